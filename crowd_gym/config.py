@@ -1,0 +1,186 @@
+"""The one configuration of :class:`crowd_gym.env.CrowdNavEnv`.
+
+Every field has a default taken from the paper (or, where the paper is silent,
+from the authors' code); ``docs/PROTOCOL.md`` lists the source of each value.
+``gym.make("CrowdNav-CVaR-v0", **overrides)`` builds a :class:`CrowdNavConfig`
+from the keyword arguments, so an unknown key or an out-of-range value raises a
+``ValueError`` that names the field and what is allowed.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any
+
+ROBOT_MODELS = ("double_integrator", "holonomic")
+SCENARIOS = ("circle_crossing", "square_crossing")
+OBSTACLE_POLICIES = ("sfm", "linear", "orca")
+
+
+def _check_range(name: str, value: float, low: float, high: float, *, low_open: bool = False) -> None:
+    ok = (low < value if low_open else low <= value) and value <= high
+    if not ok:
+        left = "(" if low_open else "["
+        raise ValueError(f"CrowdNavConfig.{name} = {value!r} is out of range; allowed: {left}{low}, {high}]")
+
+
+def _check_choice(name: str, value: str, choices: tuple[str, ...]) -> None:
+    if value not in choices:
+        raise ValueError(f"CrowdNavConfig.{name} = {value!r} is not allowed; choose one of {list(choices)}")
+
+
+@dataclass(frozen=True)
+class RewardConfig:
+    """CrowdNav-style reward terms (CrowdNav++ magnitudes); each is reported in ``info["reward_terms"]``.
+
+    Per step, the reward is the sum of
+      * ``success``: +success_reward when the robot reaches the goal;
+      * ``collision``: collision_penalty (< 0) when the robot touches an obstacle;
+      * ``discomfort``: (d_min - discomfort_dist) * discomfort_factor * dt when the smallest
+        surface gap d_min [m] to any obstacle is below discomfort_dist;
+      * ``progress``: progress_factor * (previous goal distance - goal distance) [m], a
+        potential-based shaping term.
+    """
+
+    success_reward: float = 10.0
+    collision_penalty: float = -20.0
+    discomfort_dist: float = 0.25
+    discomfort_factor: float = 10.0
+    progress_factor: float = 2.0
+
+    def __post_init__(self) -> None:
+        _check_range("reward.collision_penalty", self.collision_penalty, -1e6, 0.0)
+        _check_range("reward.success_reward", self.success_reward, 0.0, 1e6)
+        _check_range("reward.discomfort_dist", self.discomfort_dist, 0.0, 5.0)
+        _check_range("reward.discomfort_factor", self.discomfort_factor, 0.0, 1e6)
+        _check_range("reward.progress_factor", self.progress_factor, 0.0, 1e6)
+
+
+@dataclass(frozen=True)
+class CrowdNavConfig:
+    """Simulation protocol of CrowdNav-CVaR-v0 (units: metres, seconds, m/s, m/s^2).
+
+    Arena and episode:
+        arena_size: side of the square arena centred at the origin (12 m).
+        scenario: "circle_crossing" (obstacles cross a circle to the antipodal point) or
+            "square_crossing" (obstacles cross the square from one side to the other).
+        robot_start_distance: the robot starts at (0, -d/2) and its goal is (0, +d/2).
+        goal_tolerance: success when the robot centre is closer than this to the goal.
+        time_limit: the episode is truncated at this time [s].
+    Robot:
+        robot: "double_integrator" (action = acceleration) or "holonomic" (action = velocity).
+        robot_radius, max_accel (per axis, m/s^2), max_speed (per axis, m/s), dt [s].
+    Obstacles:
+        num_obstacles: number of obstacles N (the observation is padded to N).
+        obstacle_policy: "sfm" (Social Force Model), "linear" (straight to the goal) or
+            "orca" (reference RVO2 library through the optional ``pyrvo`` package).
+        cooperative: if True the obstacles also avoid the robot; by default they ignore it.
+        obstacle_speeds / obstacle_radii: each obstacle's maximum speed per axis and radius are
+            drawn uniformly from these sets.
+        sfm_strength, sfm_range, sfm_relaxation: SFM repulsion A [m/s^2], range B [m] and
+            relaxation time tau [s] of the goal force.
+        circle_radius: radius of the circle-crossing circle.
+    Uncertainty and prediction:
+        noise_std: std sigma [m] of the zero-mean Gaussian position noise added to every
+            obstacle's true motion each step.
+        prediction_std: std of the prediction samples; None means "same as noise_std".
+        num_samples: L samples of each obstacle's next position in the observation.
+        prediction_horizon: H steps of mean predicted positions in the observation.
+        sensor_range: obstacles farther than this from the robot are masked out.
+    """
+
+    arena_size: float = 12.0
+    scenario: str = "circle_crossing"
+    robot_start_distance: float = 12.0
+    goal_tolerance: float = 0.3
+    time_limit: float = 50.0
+    dt: float = 0.1
+
+    robot: str = "double_integrator"
+    robot_radius: float = 0.38
+    max_accel: float = 3.0
+    max_speed: float = 2.0
+
+    num_obstacles: int = 5
+    obstacle_policy: str = "sfm"
+    cooperative: bool = False
+    obstacle_speeds: tuple[float, ...] = (0.3, 0.6, 0.9, 1.2)
+    obstacle_radii: tuple[float, ...] = (0.3, 0.4, 0.5)
+    sfm_strength: float = 2.0
+    sfm_range: float = 0.5
+    sfm_relaxation: float = 1.0
+    circle_radius: float = 4.5
+
+    noise_std: float = 0.05
+    prediction_std: float | None = None
+    num_samples: int = 20
+    prediction_horizon: int = 5
+    sensor_range: float = 5.0
+
+    reward: RewardConfig = field(default_factory=RewardConfig)
+
+    def __post_init__(self) -> None:
+        _check_range("arena_size", self.arena_size, 2.0, 1000.0)
+        _check_choice("scenario", self.scenario, SCENARIOS)
+        _check_range("robot_start_distance", self.robot_start_distance, 0.5, self.arena_size * 1.5)
+        _check_range("goal_tolerance", self.goal_tolerance, 0.0, 5.0, low_open=True)
+        _check_range("dt", self.dt, 0.0, 1.0, low_open=True)
+        _check_range("time_limit", self.time_limit, self.dt, 1e5)
+        _check_choice("robot", self.robot, ROBOT_MODELS)
+        _check_range("robot_radius", self.robot_radius, 0.0, 2.0, low_open=True)
+        _check_range("max_accel", self.max_accel, 0.0, 100.0, low_open=True)
+        _check_range("max_speed", self.max_speed, 0.0, 20.0, low_open=True)
+        if not isinstance(self.num_obstacles, int) or isinstance(self.num_obstacles, bool):
+            raise ValueError(f"CrowdNavConfig.num_obstacles must be an int, got {self.num_obstacles!r}")
+        _check_range("num_obstacles", self.num_obstacles, 1, 200)
+        _check_choice("obstacle_policy", self.obstacle_policy, OBSTACLE_POLICIES)
+        if not self.obstacle_speeds or min(self.obstacle_speeds) <= 0:
+            raise ValueError(f"CrowdNavConfig.obstacle_speeds = {self.obstacle_speeds!r}; allowed: non-empty, all > 0")
+        if not self.obstacle_radii or min(self.obstacle_radii) <= 0:
+            raise ValueError(f"CrowdNavConfig.obstacle_radii = {self.obstacle_radii!r}; allowed: non-empty, all > 0")
+        _check_range("sfm_strength", self.sfm_strength, 0.0, 100.0)
+        _check_range("sfm_range", self.sfm_range, 0.0, 10.0, low_open=True)
+        _check_range("sfm_relaxation", self.sfm_relaxation, 0.0, 100.0, low_open=True)
+        _check_range("circle_radius", self.circle_radius, 0.5, self.arena_size / 2)
+        _check_range("noise_std", self.noise_std, 0.0, 1.0)
+        if self.prediction_std is not None:
+            _check_range("prediction_std", self.prediction_std, 0.0, 1.0)
+        if not isinstance(self.num_samples, int) or self.num_samples < 1 or self.num_samples > 1000:
+            raise ValueError(f"CrowdNavConfig.num_samples = {self.num_samples!r}; allowed: int in [1, 1000]")
+        if not isinstance(self.prediction_horizon, int) or not 1 <= self.prediction_horizon <= 100:
+            raise ValueError(
+                f"CrowdNavConfig.prediction_horizon = {self.prediction_horizon!r}; allowed: int in [1, 100]"
+            )
+        _check_range("sensor_range", self.sensor_range, 0.0, 1000.0, low_open=True)
+        if isinstance(self.reward, dict):
+            object.__setattr__(self, "reward", _build(RewardConfig, self.reward, "reward."))
+        object.__setattr__(self, "obstacle_speeds", tuple(float(v) for v in self.obstacle_speeds))
+        object.__setattr__(self, "obstacle_radii", tuple(float(v) for v in self.obstacle_radii))
+
+    @property
+    def sample_std(self) -> float:
+        """Std [m] of the prediction samples (``prediction_std`` or, if None, ``noise_std``)."""
+        return self.noise_std if self.prediction_std is None else self.prediction_std
+
+    @property
+    def max_steps(self) -> int:
+        """Number of steps before truncation."""
+        return int(round(self.time_limit / self.dt))
+
+    @classmethod
+    def from_kwargs(cls, **kwargs: Any) -> "CrowdNavConfig":
+        """Build a config from keyword overrides, rejecting unknown keys with the list of valid ones."""
+        return _build(cls, kwargs, "")
+
+    def replace(self, **kwargs: Any) -> "CrowdNavConfig":
+        """A copy with some fields changed (validated)."""
+        return _build(type(self), {**dataclasses.asdict(self), "reward": self.reward, **kwargs}, "")
+
+
+def _build(cls: type, kwargs: dict[str, Any], prefix: str) -> Any:
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(kwargs) - names)
+    if unknown:
+        raise ValueError(f"unknown {cls.__name__} field(s) {[prefix + u for u in unknown]}; valid fields: {sorted(names)}")
+    return cls(**kwargs)

@@ -1,0 +1,1 @@
+"""Command-line scripts of crowd-cvar (train, evaluate, benchmark, render)."""
