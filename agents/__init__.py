@@ -1,0 +1,11 @@
+"""Robot policies for CrowdNav-CVaR-v0: the nominal go-to-goal controller, ORCA and trained RL policies.
+
+Every policy implements :class:`agents.base.Policy` (``act(observation) -> action`` in physical units).
+The RL policies need the ``rl`` extra (torch, stable-baselines3): ``agents.rl.load_policy("crowdnav++")``.
+"""
+
+from agents.base import Policy
+from agents.nominal import GoToGoal
+from agents.orca import OrcaPolicy
+
+__all__ = ["GoToGoal", "OrcaPolicy", "Policy"]

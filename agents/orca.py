@@ -1,0 +1,54 @@
+"""ORCA as a robot policy (holonomic, as in the paper) through the reference RVO2 library (pyrvo).
+
+Each step builds an RVO2 simulation of the robot and the obstacles in sensor range (observed
+positions and velocities), gives the robot a preferred velocity towards the goal and returns the
+collision-free velocity ORCA picks for it. Obstacles keep their observed velocity as preferred one.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from crowd_gym.orca import MAX_NEIGHBORS, NEIGHBOR_DIST, TIME_HORIZON, TIME_HORIZON_OBST, require_pyrvo
+
+SAFETY_SPACE = 0.05  # m added to the robot radius, as CrowdNav's ORCA baseline does with its safety space
+
+
+class OrcaPolicy:
+    """Holonomic ORCA robot. Args: max_speed per axis [m/s] (the speed norm is capped at max_speed)."""
+
+    def __init__(self, max_speed: float = 2.0, time_horizon: float = TIME_HORIZON, dt: float = 0.1) -> None:
+        self.rvo = require_pyrvo()
+        self.max_speed = max_speed
+        self.time_horizon = time_horizon
+        self.dt = dt
+
+    @classmethod
+    def for_env(cls, env) -> "OrcaPolicy":
+        cfg = env.unwrapped.config
+        if cfg.robot != "holonomic":
+            raise ValueError("OrcaPolicy outputs velocities: make the env with robot='holonomic'")
+        return cls(cfg.max_speed, dt=cfg.dt)
+
+    def reset(self) -> None:
+        pass
+
+    def act(self, observation: dict[str, np.ndarray]) -> np.ndarray:
+        r = np.asarray(observation["robot"], dtype=np.float64)
+        mask = observation["obstacle_mask"].astype(bool)
+        obst = np.asarray(observation["obstacles"], dtype=np.float64)[mask]
+        sim = self.rvo.RVOSimulator(self.dt, NEIGHBOR_DIST, MAX_NEIGHBORS, self.time_horizon, TIME_HORIZON_OBST,
+                                    0.3, self.max_speed)
+        sim.add_agent(tuple(r[0:2]), NEIGHBOR_DIST, MAX_NEIGHBORS, self.time_horizon, TIME_HORIZON_OBST,
+                      float(r[6]) + SAFETY_SPACE, self.max_speed, tuple(r[2:4]))
+        for px, py, vx, vy, rad in obst:
+            sim.add_agent((px, py), NEIGHBOR_DIST, MAX_NEIGHBORS, self.time_horizon, TIME_HORIZON_OBST,
+                          float(rad) + 0.01, float(np.hypot(vx, vy)) + 1e-3, (vx, vy))
+            sim.set_agent_pref_velocity(sim.get_num_agents() - 1, (vx, vy))
+        offset = r[4:6] - r[0:2]
+        dist = float(np.hypot(*offset))
+        pref = offset * (min(self.max_speed, dist / self.dt) / max(dist, 1e-9))
+        sim.set_agent_pref_velocity(0, tuple(pref))
+        sim.do_step()
+        v = np.array(sim.get_agent_velocity(0).to_tuple())
+        return np.clip(v, -self.max_speed, self.max_speed)
