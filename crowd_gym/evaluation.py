@@ -160,3 +160,112 @@ def aggregate(records: Iterable[EpisodeRecord]) -> Metrics:
         step_ms_mean=ms_mean,
         step_ms_p95=float(np.median([r.step_ms_p95 for r in recs])),
     )
+
+
+# ---------------------------------------------------------------------------- many episodes
+@dataclass(frozen=True)
+class Task:
+    """One episode to run: a method name, env settings (CrowdNavConfig overrides) and a seed."""
+
+    method: str
+    settings: tuple[tuple[str, Any], ...]
+    seed: int
+
+    @property
+    def label(self) -> str:
+        return settings_label(dict(self.settings))
+
+    @property
+    def key(self) -> tuple[str, str, int]:
+        return (self.method, self.label, self.seed)
+
+
+def settings_label(settings: dict[str, Any]) -> str:
+    """Canonical text of a settings dict, e.g. ``"noise_std=0.05;num_obstacles=5"``."""
+    return ";".join(f"{k}={settings[k]}" for k in sorted(settings))
+
+
+Builder = Callable[[str, dict[str, Any]], tuple[Any, Callable[[dict[str, np.ndarray]], np.ndarray]]]
+_WORKER_CACHE: dict[tuple[str, str], Any] = {}
+
+
+def _run_task(args: tuple[Builder, Task]) -> EpisodeRecord:
+    build, task = args
+    cache_key = (task.method, task.label)
+    if cache_key not in _WORKER_CACHE:
+        _WORKER_CACHE.clear()  # one env at a time per worker: tasks arrive grouped by method
+        _WORKER_CACHE[cache_key] = build(task.method, dict(task.settings))
+    env, act = _WORKER_CACHE[cache_key]
+    return run_episode(env, act, task.seed, method=task.method, settings=task.label)
+
+
+def _init_worker() -> None:
+    try:  # keep each worker on one core; torch is optional
+        import torch
+
+        torch.set_num_threads(1)
+    except ImportError:
+        pass
+
+
+def read_records(csv_path) -> list[EpisodeRecord]:
+    """Episode records already written to ``csv_path`` (empty if the file does not exist)."""
+    import csv
+    from pathlib import Path
+
+    path = Path(csv_path)
+    if not path.exists():
+        return []
+    with path.open(newline="") as f:
+        return [EpisodeRecord.from_row(row) for row in csv.DictReader(f)]
+
+
+def run_tasks(
+    tasks: list[Task],
+    build: Builder,
+    csv_path,
+    workers: int = 1,
+    progress: bool = True,
+) -> list[EpisodeRecord]:
+    """Run ``tasks`` over ``workers`` processes, appending each record to ``csv_path`` as it finishes.
+
+    Tasks whose (method, settings, seed) already has a row in ``csv_path`` are skipped, so an
+    interrupted run resumes where it stopped. Returns the records of all ``tasks`` (old and new).
+    Outcomes depend only on the tasks, not on the number of workers or the order of completion.
+    """
+    import csv
+    import multiprocessing as mp
+    from pathlib import Path
+
+    from tqdm import tqdm
+
+    path = Path(csv_path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    wanted = {t.key for t in tasks}
+    done = {(r.method, r.settings, r.seed): r for r in read_records(path) if (r.method, r.settings, r.seed) in wanted}
+    todo = sorted((t for t in tasks if t.key not in done), key=lambda t: (t.method, t.label, t.seed))
+    fields = [f.name for f in dataclasses.fields(EpisodeRecord)]
+    new_file = not path.exists() or path.stat().st_size == 0
+    with path.open("a", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=fields)
+        if new_file:
+            writer.writeheader()
+        bar = tqdm(total=len(todo), desc="episodes", unit="ep", disable=not progress or not todo)
+        if workers <= 1:
+            _init_worker()
+            results = (_run_task((build, t)) for t in todo)
+            pool = None
+        else:
+            pool = mp.get_context("spawn").Pool(workers, initializer=_init_worker)
+            results = pool.imap_unordered(_run_task, [(build, t) for t in todo], chunksize=4)
+        try:
+            for record in results:
+                writer.writerow(record.as_row())
+                f.flush()
+                done[(record.method, record.settings, record.seed)] = record
+                bar.update()
+        finally:
+            bar.close()
+            if pool is not None:
+                pool.terminate()
+    return [done[t.key] for t in tasks]

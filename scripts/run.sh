@@ -1,0 +1,40 @@
+#!/usr/bin/env bash
+# One-command set-up and run on a fresh machine (Python >= 3.10 with venv).
+#   bash scripts/run.sh demo    # install, then the quick benchmark: table + figures under out/
+#   bash scripts/run.sh test    # install, then the whole test suite
+#   bash scripts/run.sh setup   # install only
+# The virtual environment lives in .venv (override with VENV=...).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+VENV="${VENV:-.venv}"
+PY="${PYTHON:-python3}"
+
+setup() {
+    if [ ! -x "$VENV/bin/python" ]; then
+        "$PY" -m venv "$VENV"
+    fi
+    "$VENV/bin/python" -m pip install -q --upgrade pip
+    # The CPU build of torch first, pinned, so that the rl extra does not pull a CUDA build.
+    "$VENV/bin/python" -m pip install -q "torch==2.13.0"
+    "$VENV/bin/python" -m pip install -q -e ".[rl,dev]"
+    # ORCA (reference RVO2) bindings; --no-deps because pyrvo declares a heavy simulator it never imports.
+    "$VENV/bin/python" -m pip install -q --no-deps "pyrvo>=0.4"
+}
+
+case "${1:-}" in
+    setup) setup ;;
+    test)
+        setup
+        shift
+        exec "$VENV/bin/python" -m pytest "$@"
+        ;;
+    demo)
+        setup
+        shift
+        exec "$VENV/bin/python" -m scripts.benchmark --quick "$@"
+        ;;
+    *)
+        echo "usage: bash scripts/run.sh {demo|test|setup} [extra args]" >&2
+        exit 2
+        ;;
+esac
