@@ -19,7 +19,8 @@ POLICIES = ("nominal", "orca", "crowdnav", "crowdnav++")
 
 @dataclass(frozen=True)
 class Method:
-    """A benchmark method. ``filter`` is a preset name of :data:`safety_filter.PRESETS` or None."""
+    """A benchmark method. ``policy`` is one of :data:`POLICIES` or the path of a trained model zip;
+    ``filter`` is a preset name of :data:`safety_filter.PRESETS` or None."""
 
     name: str
     policy: str
@@ -27,8 +28,10 @@ class Method:
     robot: str = "double_integrator"
 
     def __post_init__(self) -> None:
-        if self.policy not in POLICIES:
-            raise ValueError(f"Method.policy = {self.policy!r} is not allowed; choose one of {list(POLICIES)}")
+        if self.policy not in POLICIES and not self.policy.endswith(".zip"):
+            raise ValueError(
+                f"Method.policy = {self.policy!r} is not allowed; choose one of {list(POLICIES)} or a model .zip path"
+            )
 
 
 def _filtered(preset: str) -> Method:

@@ -97,6 +97,7 @@ class CrowdNavEnv(gym.Env):
         self._window: HumanWindow | None = None
         self.last_observation: dict[str, np.ndarray] | None = None
         self.scenario: scenarios.Scenario | None = None
+        self.trajectory: list[np.ndarray] = []  # robot positions since reset, for rendering
 
         n, L, H = cfg.num_obstacles, cfg.num_samples, cfg.prediction_horizon
         P = POSITION_BOUND
@@ -137,6 +138,7 @@ class CrowdNavEnv(gym.Env):
             self.scenario = scenarios.generate(self.config, self.np_random, pinned)
         self.robot.reset(self.scenario.robot_start)
         self.crowd.reset(self.scenario)
+        self.trajectory = [self.robot.position.copy()]
         self.steps = 0
         self.path_length = 0.0
         self.goal_distance = float(np.linalg.norm(self.scenario.robot_goal - self.robot.position))
@@ -154,6 +156,7 @@ class CrowdNavEnv(gym.Env):
         old_pos = self.robot.position.copy()
         self.crowd.step(old_pos, self.robot.velocity.copy(), self.np_random)
         self.robot.step(a)
+        self.trajectory.append(self.robot.position.copy())
         self.steps += 1
         self.path_length += float(np.sqrt(np.sum((self.robot.position - old_pos) ** 2)))
 

@@ -78,6 +78,8 @@ def draw_scene(canvas: Canvas, env, hooks: Sequence[Callable[[Canvas], None]] = 
     for p, v, r in zip(crowd.positions, crowd.velocities, crowd.radii):
         canvas.circle(p, r, outline=OBSTACLE, width=2)
         canvas.line([p, p + v], OBSTACLE, 2)
+    if len(env.trajectory) > 1:
+        canvas.line(env.trajectory, ROBOT, 2)
     canvas.circle(robot.position, cfg.robot_radius, outline=ROBOT, fill=ROBOT)
     canvas.line([robot.position, robot.position + robot.velocity], (0, 0, 0), 2)
     canvas.text_px((8, 8), f"t = {env.elapsed_time:5.1f} s", TEXT)

@@ -10,6 +10,9 @@ from crowd_gym.config import CrowdNavConfig
 
 # Extra clearance [m] kept between sampled starts (and between goals) beyond touching discs.
 SPAWN_CLEARANCE = 0.2
+# Clearance [m] between an obstacle's start (goal) and the robot's start (goal): the robot starts at
+# rest, so an obstacle spawned next to it would make every method fail in the first steps.
+ROBOT_CLEARANCE = 1.0
 _MAX_TRIES = 200
 
 
@@ -29,8 +32,8 @@ class Scenario:
 def generate(config: CrowdNavConfig, rng: np.random.Generator, scenario: str | None = None) -> Scenario:
     """Draw a scenario of type ``scenario`` (default ``config.scenario``) from ``rng``.
 
-    Obstacle starts keep ``r_i + r_j + SPAWN_CLEARANCE`` from each other and from the robot's start,
-    goals likewise from each other and from the robot's goal. Circle crossing: start on the circle of
+    Obstacle starts keep ``r_i + r_j + SPAWN_CLEARANCE`` from each other and ``ROBOT_CLEARANCE`` (surface
+    gap) from the robot's start; goals likewise from each other and from the robot's goal. Circle crossing: start on the circle of
     radius ``circle_radius`` at a uniform angle, jittered by U(-1, 1) m per axis, goal antipodal.
     Square crossing: start on one half of the arena, goal on the other (left/right).
     """
@@ -48,7 +51,7 @@ def generate(config: CrowdNavConfig, rng: np.random.Generator, scenario: str | N
     goals = np.zeros((n, 2))
     placed_s = [robot_start]
     placed_g = [robot_goal]
-    placed_r = [config.robot_radius]
+    placed_r = [config.robot_radius + ROBOT_CLEARANCE - SPAWN_CLEARANCE]
     for i in range(n):
         r = radii[i]
         clearance = SPAWN_CLEARANCE

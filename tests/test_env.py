@@ -12,6 +12,7 @@ import crowd_gym
 from crowd_gym import ENV_ID, CrowdNavConfig
 from crowd_gym.crowd import GOAL_REACHED
 from crowd_gym.prediction import TRUNCATION
+from crowd_gym.scenarios import ROBOT_CLEARANCE, SPAWN_CLEARANCE
 
 # The one checker warning we accept, and why: actions are physical units (m/s^2 or m/s) so that a
 # safety filter and a controller act on the same input; learning agents use RescaleAction([-1, 1]).
@@ -281,7 +282,8 @@ def test_scenario_starts_do_not_overlap():
             np.fill_diagonal(gaps, np.inf)
             assert gaps.min() > 0
             assert env.ground_truth()["obstacle_positions"].shape == (20, 2)
-            assert np.min(np.linalg.norm(s - env.scenario.robot_start, axis=1) - r) > env.config.robot_radius
+            robot_gap = np.linalg.norm(s - env.scenario.robot_start, axis=1) - r - env.config.robot_radius
+            assert robot_gap.min() > ROBOT_CLEARANCE - SPAWN_CLEARANCE
 
 
 def test_rgb_render_and_hooks():
@@ -293,6 +295,18 @@ def test_rgb_render_and_hooks():
     assert frame.dtype == np.uint8 and frame.ndim == 3 and frame.shape[2] == 3
     assert calls == [(300.0, 300.0)]
     assert frame.std() > 0
+
+
+def test_human_render_mode_runs_headless(monkeypatch):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    env = gym.make(ENV_ID, render_mode="human")
+    env.reset(seed=0)
+    env.step(np.zeros(2))
+    assert env.unwrapped._window is not None
+    env.close()
+    assert env.unwrapped._window is None
 
 
 def test_record_video_wrapper_accepts_the_env(tmp_path):

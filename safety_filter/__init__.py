@@ -1,0 +1,69 @@
+"""Risk-adaptive CVaR barrier-function safety filter for crowd navigation.
+
+Implements "Safe Navigation in Uncertain Crowded Environments Using Risk Adaptive CVaR Barrier
+Functions" (Wang et al.): distance / collision-cone / dynamic-zone barriers, empirical CVaR of the
+predicted obstacle samples, the adaptive risk level beta_k with its upper bound beta_bar_u, an exact
+2-D solver and qpsolvers backends, the paper's baselines as presets, and Gymnasium / SB3 wrappers.
+
+Quick start (an env, any policy)::
+
+    import gymnasium as gym, crowd_gym
+    from safety_filter import SafetyFilterWrapper
+    env = SafetyFilterWrapper(gym.make("CrowdNav-CVaR-v0"), "Proposed")   # info["safety_filter"]
+
+An SB3 model outside an env wrapper::
+
+    from safety_filter import FilteredPolicy
+    policy = FilteredPolicy(PPO.load("model.zip"), "Proposed", env.unwrapped.config)
+    action, _ = policy.predict(obs, deterministic=True)
+
+One step by hand: ``u_safe, info = SafetyFilter("Proposed", DoubleIntegrator()).filter(obs, u_nominal)``.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from . import barriers, risk
+from .barriers import Barrier
+from .config import PRESETS, FilterConfig, make_config
+from .dynamics import DoubleIntegrator, LinearDynamics, SingleIntegrator, make_dynamics
+from .errors import InfeasibleError, SafetyFilterError, SolverNotFound
+from .filter import FilterInfo, SafetyFilter
+from .problem import LinearizedProblem, Scene
+from .solvers import CutPool, SolveResult, available_solvers, solve
+
+__all__ = [
+    "PRESETS",
+    "Barrier",
+    "CutPool",
+    "DoubleIntegrator",
+    "FilterConfig",
+    "FilterInfo",
+    "FilteredPolicy",
+    "InfeasibleError",
+    "LinearDynamics",
+    "LinearizedProblem",
+    "SafetyFilter",
+    "SafetyFilterError",
+    "SafetyFilterWrapper",
+    "Scene",
+    "SingleIntegrator",
+    "SolveResult",
+    "SolverNotFound",
+    "available_solvers",
+    "barriers",
+    "make_config",
+    "make_dynamics",
+    "risk",
+    "solve",
+]
+
+
+def __getattr__(name: str) -> Any:
+    # the wrappers import gymnasium; keep ``import safety_filter`` light
+    if name in ("SafetyFilterWrapper", "FilteredPolicy"):
+        from . import wrappers
+
+        return getattr(wrappers, name)
+    raise AttributeError(f"module 'safety_filter' has no attribute {name!r}")

@@ -1,0 +1,258 @@
+"""Barrier functions of the paper, as pure vectorised numpy functions.
+
+Notation (paper, section "Dynamic Zones for CVaR Barrier Functions"):
+
+* ``p_rel = p - p_o`` [m] and ``v_rel = v - v_o`` [m/s]: robot minus obstacle position / velocity.
+* ``R_safe`` [m]: robot radius + obstacle radius (+ an optional margin), see :func:`safe_radius`.
+* ``h_dist`` (eq. hd): ``||p_rel||^2 - R_safe^2`` [m^2].
+* ``h_cone`` (eq. cone): ``<p_rel, v_rel> + ||v_rel|| sqrt(||p_rel||^2 - R_safe^2)`` [m^2/s]
+  (``||p_rel|| ||v_rel|| cos(phi)`` with ``cos(phi) = sqrt(||p_rel||^2 - R^2)/||p_rel||``).
+* ``h_zone`` (eq. hz): ``||p_rel||^2 - R_safe^2 (1 + Delta)`` [m^2], with the dynamic-zone inflation
+  ``Delta = scale * softplus_kappa(-cos(p_rel, v_rel))``, ``softplus_kappa(x) = ln(1 + e^{kappa x}) / kappa``
+  (the paper's ``(.)_+`` smoothed as in its footnote; ``kappa = 10`` as in the authors' code).
+  ``scale = 1`` is the paper's variant; the authors' code uses ``scale = ||v_o|| / v_est``
+  (:func:`zone_scale`).
+
+Every function works on arrays of any leading shape ``(...)`` (e.g. ``(N, L)`` for N obstacles
+and L samples) with vectors in a trailing axis of size 2, and returns the value together with its
+partial derivatives with respect to ``p_rel`` and ``v_rel`` (:class:`BarrierEval`). The chain rule to
+the control ``u`` (``p_{k+1} = p0 + Bp u``, ``v_{k+1} = v0 + Bv u``) is :func:`next_step_barrier`.
+
+Degenerate inputs are guarded so that every result stays finite: when ``||p_rel||`` or
+``||v_rel||`` is below ``EPS`` the cosine is taken as 0 with zero gradient (as the authors' numeric
+path does); inside the safe radius the square root of ``h_cone`` is 0 and its gradient term is 0.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from enum import Enum
+
+import numpy as np
+
+EPS = 1e-9
+"""Norms below this [m or m/s] count as zero."""
+
+
+class Barrier(str, Enum):
+    """Which barrier function the filter uses."""
+
+    DISTANCE = "distance"
+    CONE = "cone"
+    ZONE = "zone"
+
+
+@dataclass(frozen=True)
+class BarrierEval:
+    """A barrier value and its partial derivatives.
+
+    Attributes:
+        h: value, shape (...).
+        dh_dp: derivative with respect to ``p_rel``, shape (..., 2).
+        dh_dv: derivative with respect to ``v_rel``, shape (..., 2).
+        h_dist: the distance barrier at the same point (zone barrier only), shape (...).
+        delta: the zone inflation Delta at the same point (zone barrier only), shape (...).
+    """
+
+    h: np.ndarray
+    dh_dp: np.ndarray
+    dh_dv: np.ndarray
+    h_dist: np.ndarray | None = None
+    delta: np.ndarray | None = None
+
+
+def safe_radius(robot_radius: float, obstacle_radius: np.ndarray, margin: float = 0.0) -> np.ndarray:
+    """R_safe [m] = robot radius + obstacle radius + margin, shape of ``obstacle_radius``."""
+    return robot_radius + np.asarray(obstacle_radius, dtype=float) + margin
+
+
+def softplus(x: np.ndarray, kappa: float) -> np.ndarray:
+    """Smooth positive part ``ln(1 + exp(kappa x)) / kappa`` (overflow-safe)."""
+    return np.logaddexp(0.0, kappa * x) / kappa
+
+
+def _dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    return a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1]
+
+
+def _norm(a: np.ndarray) -> np.ndarray:
+    return np.sqrt(_dot(a, a))
+
+
+# The math is written once, on x/y components (arrays of any broadcastable shapes); the public
+# functions below take (..., 2) vectors and stack the component results.
+
+
+def _cos_xy(px, py, vx, vy):
+    """cos(p, v) and its partial derivatives in px, py, vx, vy (0 where a norm is below EPS)."""
+    pn2 = px * px + py * py
+    vn2 = vx * vx + vy * vy
+    ok = (pn2 > EPS * EPS) & (vn2 > EPS * EPS)
+    pn2 = np.where(ok, pn2, 1.0)
+    vn2 = np.where(ok, vn2, 1.0)
+    inv = np.where(ok, 1.0 / np.sqrt(pn2 * vn2), 0.0)
+    c = (px * vx + py * vy) * inv
+    cp = c / pn2
+    cv = c / vn2
+    return c, vx * inv - cp * px, vy * inv - cp * py, px * inv - cv * vx, py * inv - cv * vy
+
+
+def _zone_delta_xy(px, py, vx, vy, kappa, scale):
+    """Delta = scale softplus_kappa(-cos) and its partial derivatives."""
+    c, cpx, cpy, cvx, cvy = _cos_xy(px, py, vx, vy)
+    z = -kappa * c
+    delta = scale * np.logaddexp(0.0, z) / kappa
+    dd = -scale * (0.5 * (1.0 + np.tanh(0.5 * z)))  # dDelta/dc = -scale sigmoid(-kappa c)
+    return delta, dd * cpx, dd * cpy, dd * cvx, dd * cvy
+
+
+def evaluate_xy(kind, px, py, vx, vy, r_safe, kappa=10.0, scale=1.0):
+    """Barrier ``kind`` on components: ``(h, dh/dpx, dh/dpy, dh/dvx, dh/dvy, h_dist, delta)``.
+
+    ``delta`` is None except for the zone barrier; ``h_dist`` is the distance barrier at the same point.
+    """
+    kind = Barrier(kind)
+    r2 = np.asarray(r_safe, dtype=float) ** 2
+    d2 = px * px + py * py
+    hd = d2 - r2
+    if kind is Barrier.DISTANCE:
+        zero = np.zeros(np.broadcast_shapes(np.shape(hd), np.shape(vx), np.shape(vy)))
+        return hd, 2.0 * px + zero, 2.0 * py + zero, zero, zero, hd, None
+    if kind is Barrier.CONE:
+        s = np.sqrt(np.maximum(hd, 0.0))
+        vn = np.sqrt(vx * vx + vy * vy)
+        h = px * vx + py * vy + vn * s
+        a = np.where(s > EPS, vn / np.where(s > EPS, s, 1.0), 0.0)
+        b2 = np.where(vn > EPS, s / np.where(vn > EPS, vn, 1.0), 0.0)
+        return h, vx + a * px, vy + a * py, px + b2 * vx, py + b2 * vy, hd, None
+    delta, dpx, dpy, dvx, dvy = _zone_delta_xy(px, py, vx, vy, kappa, scale)
+    return hd - r2 * delta, 2.0 * px - r2 * dpx, 2.0 * py - r2 * dpy, -r2 * dvx, -r2 * dvy, hd, delta
+
+
+def _split(p_rel: np.ndarray, v_rel: np.ndarray):
+    p_rel = np.asarray(p_rel, dtype=float)
+    v_rel = np.asarray(v_rel, dtype=float)
+    return p_rel[..., 0], p_rel[..., 1], v_rel[..., 0], v_rel[..., 1]
+
+
+def _stack(x: np.ndarray, y: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
+    return np.stack(np.broadcast_arrays(x + np.zeros(shape), y), axis=-1)
+
+
+def cos_rel(p_rel: np.ndarray, v_rel: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Cosine of the angle between ``p_rel`` and ``v_rel`` and its gradients.
+
+    Returns:
+        ``(c, dc_dp, dc_dv)`` with shapes (...), (..., 2), (..., 2); ``c = 0`` with zero
+        gradients where either norm is below :data:`EPS`.
+    """
+    c, cpx, cpy, cvx, cvy = _cos_xy(*_split(p_rel, v_rel))
+    return c, _stack(cpx, cpy, c.shape), _stack(cvx, cvy, c.shape)
+
+
+def zone_scale(obstacle_velocity: np.ndarray, variant: str = "relative", v_est: float = 1.0) -> np.ndarray:
+    """Factor multiplying Delta, shape (...) for ``obstacle_velocity`` of shape (..., 2).
+
+    ``variant="relative"`` (the paper): 1. ``variant="obstacle_speed"`` (the authors' code):
+    ``||v_o|| / v_est`` with ``v_est`` [m/s] (1.0 in their code).
+    """
+    if variant == "relative":
+        return np.ones(np.shape(obstacle_velocity)[:-1])
+    if variant == "obstacle_speed":
+        return _norm(np.asarray(obstacle_velocity, dtype=float)) / v_est
+    raise ValueError(f"zone variant = {variant!r} is not allowed; choose 'relative' or 'obstacle_speed'")
+
+
+def zone_delta(
+    p_rel: np.ndarray, v_rel: np.ndarray, kappa: float = 10.0, scale: np.ndarray | float = 1.0
+) -> BarrierEval:
+    """Dynamic-zone inflation ``Delta = scale * softplus_kappa(-cos(p_rel, v_rel))`` (dimensionless).
+
+    ``Delta`` is about ``scale`` when robot and obstacle approach head-on, ``scale ln2/kappa`` when
+    they move perpendicularly and about 0 when they recede. Returned as a :class:`BarrierEval`.
+    """
+    d, dpx, dpy, dvx, dvy = _zone_delta_xy(*_split(p_rel, v_rel), kappa, np.asarray(scale, dtype=float))
+    return BarrierEval(d, _stack(dpx, dpy, d.shape), _stack(dvx, dvy, d.shape))
+
+
+def evaluate(
+    kind: Barrier | str,
+    p_rel: np.ndarray,
+    v_rel: np.ndarray,
+    r_safe: np.ndarray | float,
+    kappa: float = 10.0,
+    scale: np.ndarray | float = 1.0,
+) -> BarrierEval:
+    """Evaluate barrier ``kind`` ("distance" | "cone" | "zone") at relative states (..., 2)."""
+    h, hpx, hpy, hvx, hvy, hd, delta = evaluate_xy(
+        kind, *_split(p_rel, v_rel), r_safe, kappa, np.asarray(scale, dtype=float)
+    )
+    shape = np.shape(h)
+    return BarrierEval(h, _stack(hpx, hpy, shape), _stack(hvx, hvy, shape), h_dist=hd, delta=delta)
+
+
+def h_dist(p_rel: np.ndarray, v_rel: np.ndarray, r_safe: np.ndarray | float) -> BarrierEval:
+    """Distance barrier (eq. hd) ``||p_rel||^2 - R_safe^2`` [m^2]; ``v_rel`` only sets the shape."""
+    return evaluate(Barrier.DISTANCE, p_rel, v_rel, r_safe)
+
+
+def h_cone(p_rel: np.ndarray, v_rel: np.ndarray, r_safe: np.ndarray | float) -> BarrierEval:
+    """Collision-cone barrier (eq. cone) ``<p_rel, v_rel> + ||v_rel|| sqrt(||p_rel||^2 - R^2)`` [m^2/s].
+
+    Inside the safe radius the square root is taken as 0 (with a zero gradient term).
+    """
+    return evaluate(Barrier.CONE, p_rel, v_rel, r_safe)
+
+
+def h_zone(
+    p_rel: np.ndarray,
+    v_rel: np.ndarray,
+    r_safe: np.ndarray | float,
+    kappa: float = 10.0,
+    scale: np.ndarray | float = 1.0,
+) -> BarrierEval:
+    """Dynamic-zone barrier (eq. hz) ``||p_rel||^2 - R_safe^2 (1 + Delta)`` [m^2]."""
+    return evaluate(Barrier.ZONE, p_rel, v_rel, r_safe, kappa, scale)
+
+
+def next_step_barrier(
+    kind: Barrier | str,
+    u: np.ndarray,
+    p0: np.ndarray,
+    bp: np.ndarray,
+    v0: np.ndarray,
+    bv: np.ndarray,
+    samples: np.ndarray,
+    obstacle_velocity: np.ndarray,
+    r_safe: np.ndarray,
+    kappa: float = 10.0,
+    scale: np.ndarray | float = 1.0,
+) -> tuple[np.ndarray, np.ndarray, BarrierEval]:
+    """Barrier on the L predicted obstacle samples at the next state, as a function of ``u``.
+
+    Args:
+        kind: "distance" | "cone" | "zone".
+        u: control, shape (2,) (acceleration [m/s^2] or velocity [m/s]).
+        p0, bp: next robot position ``p_{k+1} = p0 + bp @ u``, shapes (2,), (2, 2).
+        v0, bv: next robot velocity ``v_{k+1} = v0 + bv @ u``, shapes (2,), (2, 2).
+        samples: obstacle positions at k+1, shape (N, L, 2) [m].
+        obstacle_velocity: obstacle velocities, shape (N, 2) [m/s].
+        r_safe: safe radii, shape (N,) [m].
+        kappa, scale: zone parameters, see :func:`zone_delta` (``scale`` shape (N,) or scalar).
+
+    Returns:
+        ``(h, dh_du, eval)`` with shapes (N, L), (N, L, 2) and the :class:`BarrierEval` on the
+        samples (with ``h_dist`` and ``delta`` for the zone barrier).
+    """
+    p_next = p0 + bp @ u
+    v_next = v0 + bv @ u
+    p_rel = p_next - samples
+    v_rel = (v_next - obstacle_velocity)[:, None, :]
+    scale_b = np.asarray(scale, dtype=float)
+    if scale_b.ndim:
+        scale_b = scale_b[:, None]
+    ev = evaluate(kind, p_rel, v_rel, np.asarray(r_safe, dtype=float)[:, None], kappa, scale_b)
+    grad = ev.dh_dp @ bp
+    if kind != Barrier.DISTANCE and kind != "distance":
+        grad = grad + ev.dh_dv @ bv
+    return ev.h, grad, ev

@@ -1,0 +1,196 @@
+"""Configuration of the safety filter and the named presets of the paper's Tables I and II.
+
+One parametrised filter serves every method; a preset is only a :class:`FilterConfig`.
+
+======================================  =========  ==========  =======================================
+preset                                  barrier    risk        notes
+======================================  =========  ==========  =======================================
+``"Proposed"``                          zone       adaptive    beta_u = 0.5, beta_bar_u derived
+``"CVaR(Dist) beta=0.01"``              distance   fixed       beta = 0.01
+``"CVaR(Dist) beta=0.99"``              distance   fixed       beta = 0.99
+``"CBF(Cone)"``                         cone       mean        CBF on the mean predicted position
+``"RCBF(Cone)"``                        cone       worst       robust over every sample
+``"w/o zone: Dist-based"``              distance   adaptive    beta_bar_u = beta_u
+``"w/o zone: Cone-based"``              cone       adaptive    beta_bar_u = beta_u
+``"w/o adaptation: beta=0.01"``         zone       fixed       beta = 0.01
+``"w/o adaptation: beta=0.99"``         zone       fixed       beta = 0.99
+======================================  =========  ==========  =======================================
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+from .barriers import Barrier
+
+RISK_POLICIES = ("fixed", "adaptive", "mean", "worst")
+ADAPTIVE_SEARCHES = ("grid", "bisection")
+ON_INFEASIBLE = ("fallback", "raise")
+FALLBACKS = ("least_violating", "brake", "nominal")
+ZONE_VARIANTS = ("relative", "obstacle_speed")
+DELTA_TAILS = ("lower", "upper")
+H_K_OBSTACLE = ("current", "predicted")
+
+
+def _choice(name: str, value: Any, allowed: tuple[str, ...]) -> None:
+    if value not in allowed:
+        raise ValueError(f"FilterConfig.{name} = {value!r} is not allowed; choose one of {list(allowed)}")
+
+
+def _number(name: str, value: Any, low: float, high: float, *, low_open: bool = False, high_open: bool = False) -> None:
+    ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+    if ok:
+        ok = (value > low if low_open else value >= low) and (value < high if high_open else value <= high)
+    if not ok:
+        left, right = "(" if low_open else "[", ")" if high_open else "]"
+        raise ValueError(f"FilterConfig.{name} = {value!r} is not allowed; it must be a number in {left}{low}, {high}{right}")
+
+
+def _integer(name: str, value: Any, low: int, high: int) -> None:
+    if not isinstance(value, int) or isinstance(value, bool) or not low <= value <= high:
+        raise ValueError(f"FilterConfig.{name} = {value!r} is not allowed; it must be an int in [{low}, {high}]")
+
+
+@dataclass(frozen=True)
+class FilterConfig:
+    """Every setting of :class:`safety_filter.SafetyFilter` (paper notation in brackets).
+
+    Barrier:
+        barrier: "distance" (h^D, eq. hd) | "cone" (h^C, eq. cone) | "zone" (h^Z, eq. hz).
+        kappa: softplus sharpness of the dynamic zone Delta (10, as the authors' code).
+        zone_variant: "relative" (the paper: Delta from the relative velocity only) or
+            "obstacle_speed" (the authors' code: Delta scaled by ||v_o|| / v_est).
+        v_est: speed normalisation of the "obstacle_speed" variant [m/s].
+        margin: extra safety distance added to R_safe = r_robot + r_obstacle [m].
+        gamma: decay rate gamma of the discrete-time CBF condition, in (0, 1].
+        h_k_obstacle: obstacle position used in h_k: "current" (the paper's eq. safeset) or
+            "predicted" (the mean prediction at k+1, as the authors' code).
+    Risk:
+        risk: "fixed" (a given beta), "adaptive" (eq. beta_k), "mean" (risk-neutral CBF on the
+            mean predicted position) or "worst" (robust over every sample).
+        beta: the risk level of the "fixed" policy, in (0, 1].
+        beta_u: desired risk level beta_u of the "adaptive" policy.
+        derive_beta_bar: for the zone barrier, derive beta_bar_u per obstacle from eq.
+            cvar_relation (else beta_bar_u = beta_u). Distance and cone always use beta_u.
+        beta_max: cap on beta_bar_u, in [beta_u, 1].
+        delta_tail: tail of CVaR(Delta_{k+1}) in the offset delta_{k+1}: "lower" (sound, default)
+            or "upper" (the paper's remark CVaR(Delta) >= E(Delta)); see ``risk.beta_bar``.
+        adaptive_search: "grid" (the paper: B candidates beta_bar * j / B, j = 1..B) or
+            "bisection" (continuous, to ``bisection_tol``). Both use monotonicity in beta.
+        num_candidates: B, the grid size.
+        bisection_tol: absolute tolerance on beta_k of the "bisection" search.
+    Problem and solver:
+        relinearize_iters: extra linearisations of h_{k+1} about the previous solution (the first
+            is about the clipped nominal control).
+        max_obstacles: keep only this many nearest in-range obstacles (None = all; the authors'
+            code keeps 5).
+        solver: "exact" (default, exact 2-D cutting planes) or a qpsolvers name ("piqp",
+            "clarabel", "osqp", ...).
+        solver_options: keyword arguments passed to the qpsolvers backend.
+        tol: feasibility tolerance on each CVaR constraint [units of h].
+    Infeasibility:
+        on_infeasible: "fallback" (return ``fallback``'s action, feasible=False) or "raise"
+            (:class:`safety_filter.errors.InfeasibleError`).
+        fallback: "least_violating" (the control maximising the smallest constraint margin at the
+            largest allowed risk levels, then closest to the nominal), "brake" (double integrator:
+            clip(-v/dt); holonomic: zero velocity) or "nominal" (the clipped nominal control).
+    """
+
+    barrier: str = "zone"
+    kappa: float = 10.0
+    zone_variant: str = "relative"
+    v_est: float = 1.0
+    margin: float = 0.0
+    gamma: float = 0.1
+    h_k_obstacle: str = "current"
+
+    risk: str = "adaptive"
+    beta: float = 0.5
+    beta_u: float = 0.5
+    derive_beta_bar: bool = True
+    beta_max: float = 0.99
+    delta_tail: str = "lower"
+    adaptive_search: str = "grid"
+    num_candidates: int = 10
+    bisection_tol: float = 1e-3
+
+    relinearize_iters: int = 0
+    max_obstacles: int | None = None
+    solver: str = "exact"
+    solver_options: Mapping[str, Any] = field(default_factory=dict)
+    tol: float = 1e-9
+
+    on_infeasible: str = "fallback"
+    fallback: str = "least_violating"
+
+    def __post_init__(self) -> None:
+        if isinstance(self.barrier, Barrier):
+            object.__setattr__(self, "barrier", self.barrier.value)
+        _choice("barrier", self.barrier, tuple(b.value for b in Barrier))
+        _number("kappa", self.kappa, 0.0, 1e6, low_open=True)
+        _choice("zone_variant", self.zone_variant, ZONE_VARIANTS)
+        _number("v_est", self.v_est, 0.0, 1e3, low_open=True)
+        _number("margin", self.margin, 0.0, 10.0)
+        _number("gamma", self.gamma, 0.0, 1.0, low_open=True)
+        _choice("h_k_obstacle", self.h_k_obstacle, H_K_OBSTACLE)
+        _choice("risk", self.risk, RISK_POLICIES)
+        _number("beta", self.beta, 0.0, 1.0, low_open=True)
+        _number("beta_u", self.beta_u, 0.0, 1.0, low_open=True)
+        if not isinstance(self.derive_beta_bar, bool):
+            raise ValueError(f"FilterConfig.derive_beta_bar = {self.derive_beta_bar!r} is not allowed; use True or False")
+        _number("beta_max", self.beta_max, self.beta_u, 1.0)
+        _choice("delta_tail", self.delta_tail, DELTA_TAILS)
+        _choice("adaptive_search", self.adaptive_search, ADAPTIVE_SEARCHES)
+        _integer("num_candidates", self.num_candidates, 1, 10_000)
+        _number("bisection_tol", self.bisection_tol, 0.0, 0.5, low_open=True)
+        _integer("relinearize_iters", self.relinearize_iters, 0, 100)
+        if self.max_obstacles is not None:
+            _integer("max_obstacles", self.max_obstacles, 1, 100_000)
+        if not isinstance(self.solver, str) or not self.solver:
+            raise ValueError(f"FilterConfig.solver = {self.solver!r} is not allowed; use 'exact' or a qpsolvers name")
+        if not isinstance(self.solver_options, Mapping):
+            raise ValueError(f"FilterConfig.solver_options = {self.solver_options!r} is not allowed; use a dict")
+        _number("tol", self.tol, 0.0, 1e-3, low_open=True)
+        _choice("on_infeasible", self.on_infeasible, ON_INFEASIBLE)
+        _choice("fallback", self.fallback, FALLBACKS)
+
+    def replace(self, **overrides: Any) -> FilterConfig:
+        """A validated copy with some fields changed; unknown names raise ``ValueError``."""
+        names = {f.name for f in dataclasses.fields(self)}
+        unknown = sorted(set(overrides) - names)
+        if unknown:
+            raise ValueError(f"unknown FilterConfig field(s) {unknown}; valid fields: {sorted(names)}")
+        return dataclasses.replace(self, **overrides)
+
+
+PRESETS: dict[str, FilterConfig] = {
+    "Proposed": FilterConfig(barrier="zone", risk="adaptive", beta_u=0.5),
+    "CVaR(Dist) beta=0.01": FilterConfig(barrier="distance", risk="fixed", beta=0.01),
+    "CVaR(Dist) beta=0.99": FilterConfig(barrier="distance", risk="fixed", beta=0.99),
+    "CBF(Cone)": FilterConfig(barrier="cone", risk="mean"),
+    "RCBF(Cone)": FilterConfig(barrier="cone", risk="worst"),
+    "w/o zone: Dist-based": FilterConfig(barrier="distance", risk="adaptive", beta_u=0.5),
+    "w/o zone: Cone-based": FilterConfig(barrier="cone", risk="adaptive", beta_u=0.5),
+    "w/o adaptation: beta=0.01": FilterConfig(barrier="zone", risk="fixed", beta=0.01),
+    "w/o adaptation: beta=0.99": FilterConfig(barrier="zone", risk="fixed", beta=0.99),
+}
+"""The methods of the paper's Tables I and II, by name."""
+
+
+def make_config(name_or_config: str | FilterConfig = "Proposed", **overrides: Any) -> FilterConfig:
+    """A :class:`FilterConfig` from a preset name (see :data:`PRESETS`) or a config, with overrides."""
+    if isinstance(name_or_config, FilterConfig):
+        base = name_or_config
+    elif isinstance(name_or_config, str):
+        if name_or_config not in PRESETS:
+            raise ValueError(f"unknown preset {name_or_config!r}; valid names: {list(PRESETS)}")
+        base = PRESETS[name_or_config]
+    else:
+        raise ValueError(
+            f"preset = {name_or_config!r} is not allowed; pass a FilterConfig or one of {list(PRESETS)}"
+        )
+    return base.replace(**overrides) if overrides else base

@@ -1,0 +1,192 @@
+"""Robot models ``x_{k+1} = A x_k + B u`` and the box of admissible controls they imply.
+
+Two models, both with per-axis limits (as the paper and the authors' code):
+
+* :class:`DoubleIntegrator` (default; the paper's robot): state ``[px, py, vx, vy]``, control =
+  acceleration [m/s^2], ``p+ = p + dt v + dt^2/2 u``, ``v+ = v + dt u``; ``|u_i| <= max_accel`` and
+  the next-step velocity bound ``|v+_i| <= max_speed``.
+* :class:`SingleIntegrator` (holonomic): state ``[px, py]``, control = velocity [m/s],
+  ``p+ = p + dt u``; ``|u_i| <= max_speed``. Its "next velocity" is ``u`` itself.
+
+For both models the next position and velocity are affine in ``u``: ``p+ = p0 + Bp u`` and
+``v+ = v0 + Bv u`` (:meth:`LinearDynamics.next_maps`), which is all the barrier functions need, and
+the input bounds together with the next-step velocity bounds reduce to a per-axis box on ``u``
+(:meth:`LinearDynamics.control_box`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+
+def _positive(cls: str, name: str, value: float) -> None:
+    if not (isinstance(value, (int, float)) and np.isfinite(value) and value > 0):
+        raise ValueError(f"{cls}.{name} = {value!r} is not allowed; it must be a finite number > 0")
+
+
+@dataclass(frozen=True)
+class LinearDynamics:
+    """Common interface of the linear robot models (see the module docstring)."""
+
+    dt: float = 0.1
+
+    #: "acceleration" or "velocity": what the control means.
+    control: str = "acceleration"
+
+    @property
+    def A(self) -> np.ndarray:  # noqa: N802 (paper notation)
+        """State matrix, shape (n, n)."""
+        raise NotImplementedError
+
+    @property
+    def B(self) -> np.ndarray:  # noqa: N802 (paper notation)
+        """Input matrix, shape (n, 2)."""
+        raise NotImplementedError
+
+    def state(self, position: np.ndarray, velocity: np.ndarray) -> np.ndarray:
+        """Model state from a position [m] and a velocity [m/s] (each shape (2,))."""
+        raise NotImplementedError
+
+    def step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """``A x + B u``."""
+        return self.A @ np.asarray(x, dtype=float) + self.B @ np.asarray(u, dtype=float)
+
+    def next_maps(
+        self, position: np.ndarray, velocity: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """``(p0, Bp, v0, Bv)`` with ``p_{k+1} = p0 + Bp u`` and ``v_{k+1} = v0 + Bv u``.
+
+        Shapes (2,), (2, 2), (2,), (2, 2); units m, m/(control), m/s, m/s/(control).
+        """
+        raise NotImplementedError
+
+    def control_box(self, velocity: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Per-axis bounds ``(lower, upper)`` on u, each shape (2,)."""
+        raise NotImplementedError
+
+    def brake(self, velocity: np.ndarray) -> np.ndarray:
+        """The fallback "braking" control (within the box), shape (2,)."""
+        raise NotImplementedError
+
+
+@dataclass(frozen=True)
+class DoubleIntegrator(LinearDynamics):
+    """Double integrator; control = acceleration [m/s^2] (see the module docstring).
+
+    Attributes:
+        dt: time step [s].
+        max_accel: per-axis acceleration bound [m/s^2].
+        max_speed: per-axis velocity bound at the next step [m/s].
+    """
+
+    dt: float = 0.1
+    control: str = "acceleration"
+    max_accel: float = 3.0
+    max_speed: float = 2.0
+
+    def __post_init__(self) -> None:
+        for name in ("dt", "max_accel", "max_speed"):
+            _positive("DoubleIntegrator", name, getattr(self, name))
+
+    @property
+    def A(self) -> np.ndarray:  # noqa: N802
+        """State matrix (4, 4)."""
+        a = np.eye(4)
+        a[0, 2] = a[1, 3] = self.dt
+        return a
+
+    @property
+    def B(self) -> np.ndarray:  # noqa: N802
+        """Input matrix (4, 2)."""
+        return np.vstack([0.5 * self.dt**2 * np.eye(2), self.dt * np.eye(2)])
+
+    def state(self, position: np.ndarray, velocity: np.ndarray) -> np.ndarray:
+        """``[px, py, vx, vy]``."""
+        return np.concatenate([np.asarray(position, dtype=float), np.asarray(velocity, dtype=float)])
+
+    def next_maps(self, position, velocity):  # noqa: D102 (documented in the base class)
+        p = np.asarray(position, dtype=float)
+        v = np.asarray(velocity, dtype=float)
+        return p + self.dt * v, 0.5 * self.dt**2 * np.eye(2), v.copy(), self.dt * np.eye(2)
+
+    def control_box(self, velocity: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``|u_i| <= max_accel`` and ``|v_i + dt u_i| <= max_speed``, per axis.
+
+        If the current velocity is so far beyond ``max_speed`` that no admissible acceleration
+        brings it back in one step, the box degenerates to the point of maximal braking on that
+        axis (``-max_accel * sign(v_i)``).
+        """
+        v = np.asarray(velocity, dtype=float)
+        lo = np.maximum(-self.max_accel, (-self.max_speed - v) / self.dt)
+        hi = np.minimum(self.max_accel, (self.max_speed - v) / self.dt)
+        empty = lo > hi
+        if np.any(empty):
+            brake = -self.max_accel * np.sign(v)
+            lo = np.where(empty, brake, lo)
+            hi = np.where(empty, brake, hi)
+        return lo, hi
+
+    def brake(self, velocity: np.ndarray) -> np.ndarray:
+        """Maximal braking toward zero velocity, ``clip(-v / dt, box)``."""
+        lo, hi = self.control_box(velocity)
+        return np.clip(-np.asarray(velocity, dtype=float) / self.dt, lo, hi)
+
+
+@dataclass(frozen=True)
+class SingleIntegrator(LinearDynamics):
+    """Holonomic robot; control = velocity [m/s] (see the module docstring).
+
+    Attributes:
+        dt: time step [s].
+        max_speed: per-axis velocity bound [m/s].
+    """
+
+    dt: float = 0.1
+    control: str = "velocity"
+    max_speed: float = 2.0
+
+    def __post_init__(self) -> None:
+        for name in ("dt", "max_speed"):
+            _positive("SingleIntegrator", name, getattr(self, name))
+
+    @property
+    def A(self) -> np.ndarray:  # noqa: N802
+        """State matrix (2, 2)."""
+        return np.eye(2)
+
+    @property
+    def B(self) -> np.ndarray:  # noqa: N802
+        """Input matrix (2, 2)."""
+        return self.dt * np.eye(2)
+
+    def state(self, position: np.ndarray, velocity: np.ndarray) -> np.ndarray:
+        """``[px, py]`` (the velocity is the control)."""
+        return np.asarray(position, dtype=float).copy()
+
+    def next_maps(self, position, velocity):  # noqa: D102 (documented in the base class)
+        p = np.asarray(position, dtype=float)
+        return p.copy(), self.dt * np.eye(2), np.zeros(2), np.eye(2)
+
+    def control_box(self, velocity: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``|u_i| <= max_speed``."""
+        return np.full(2, -self.max_speed), np.full(2, self.max_speed)
+
+    def brake(self, velocity: np.ndarray) -> np.ndarray:
+        """Zero velocity."""
+        return np.zeros(2)
+
+
+def make_dynamics(env_config: Any) -> LinearDynamics:
+    """Robot model from a ``crowd_gym.config.CrowdNavConfig`` (fields ``robot``, ``dt``,
+    ``max_accel``, ``max_speed``) or a mapping with the same keys."""
+    get = env_config.get if isinstance(env_config, dict) else lambda k, d=None: getattr(env_config, k, d)
+    robot = get("robot", "double_integrator")
+    dt = float(get("dt", 0.1))
+    if robot == "double_integrator":
+        return DoubleIntegrator(dt=dt, max_accel=float(get("max_accel", 3.0)), max_speed=float(get("max_speed", 2.0)))
+    if robot == "holonomic":
+        return SingleIntegrator(dt=dt, max_speed=float(get("max_speed", 2.0)))
+    raise ValueError(f"robot = {robot!r} is not allowed; choose 'double_integrator' or 'holonomic'")

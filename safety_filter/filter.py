@@ -1,0 +1,315 @@
+"""The risk-adaptive CVaR barrier-function safety filter (paper eqs. opt3, beta_k, cvar_relation).
+
+:meth:`SafetyFilter.filter` takes one ``CrowdNav-CVaR-v0`` observation and a nominal control and
+returns the safe control with a :class:`FilterInfo`. Per step:
+
+1. Parse the in-range obstacles (``obstacle_mask == 1``; optionally the ``max_obstacles`` nearest).
+   NaN/inf anywhere in the observation or the nominal control raises ``ValueError`` naming the key.
+2. The control box from the dynamics (input bounds and next-step velocity bounds); ``u0 =
+   clip(u_nominal)``. With no obstacle in range, ``u0`` is returned.
+3. ``h_k`` (and ``Delta_k``) at the current robot state and current obstacle estimate; ``h_{k+1}``
+   on the L samples linearised about ``u0`` (:mod:`safety_filter.problem`).
+4. Risk levels by policy: "fixed" (beta for every obstacle), "mean" (one atom: the barrier at the
+   mean predicted position, i.e. a deterministic CBF), "worst" (every sample: level = the smallest
+   sample probability, at which CVaR equals the minimum), "adaptive" (below).
+5. Solve (default: exact cutting planes; or a qpsolvers backend); optionally re-linearise about the
+   solution with the levels fixed, keeping the last feasible solution.
+6. If nothing is feasible: the fallback action (``FilterConfig.fallback``), ``feasible=False``; or
+   :class:`~safety_filter.errors.InfeasibleError` with ``on_infeasible="raise"``.
+
+Adaptive risk with per-obstacle ``beta_bar_u`` (decision of this project)
+-------------------------------------------------------------------------
+The paper defines ``beta_bar_u`` per obstacle (eq. cvar_relation involves that obstacle's
+``h^D_{k+1}`` and ``delta_{k+1}``) but searches one ``beta_k``. We compute ``beta_bar_u,i`` for every
+in-range obstacle at the linearisation point (``risk.beta_bar``; ``delta_{k+1} <= 0`` gives
+``beta_u``; capped at ``beta_max``), search one shared ``beta_k`` over ``(0, max_i beta_bar_u,i]``, and
+obstacle ``i``'s constraint uses the level ``min(beta_k, beta_bar_u,i)``. Every obstacle therefore
+keeps the guarantee of the distance barrier at ``beta_u``, while approaching obstacles may relax
+further. The levels are non-decreasing in ``beta_k``, so feasibility stays monotone in ``beta_k`` and
+the searches of :mod:`safety_filter.adaptive` are exact. ``FilterInfo.beta_bar_u`` reports
+``max_i beta_bar_u,i`` and ``FilterInfo.beta_bar_u_per_obstacle`` the individual values. For the
+distance and cone barriers (and with ``derive_beta_bar=False``) ``beta_bar_u = beta_u``.
+
+Infeasible steps report ``beta_k`` as the largest level that was tried (``max_i beta_bar_u,i`` for
+"adaptive"), and the fallback acts at those levels.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from . import adaptive, barriers, risk
+from .config import FilterConfig, make_config
+from .dynamics import DoubleIntegrator, LinearDynamics
+from .errors import InfeasibleError, SolverNotFound
+from .problem import BarrierModel, LinearizedProblem, Scene, build_step, linearize
+from .solvers import CutPool, SolveResult, available_solvers, exact
+from .solvers import solve as solve_problem
+
+
+@dataclass
+class FilterInfo:
+    """What one filter step did. Per-obstacle arrays have one entry per observation row (N rows),
+    NaN where the obstacle is not in range (or not used).
+
+    Attributes:
+        beta_k: risk level used (adaptive: the selected beta_k; fixed: beta; mean: 1; worst: the
+            smallest sample probability); on infeasible steps the largest level tried.
+        beta_bar_u: ``max_i beta_bar_u,i`` (``beta_u`` for non-adaptive policies and non-zone barriers).
+        feasible: a control satisfying every CVaR constraint (within tolerance) was found.
+        intervened: ``u_safe`` differs from the clipped nominal (by more than 1e-9).
+        u_nominal, u_safe: shape (2,).
+        status: solver status ("solved", "infeasible", "inconclusive", "no_obstacles", ...).
+        num_solves: backend calls (search, re-linearisation and fallback).
+        solve_time: wall time of the whole filter step [s].
+        num_in_range: obstacles used.
+        in_range: shape (N,), bool.
+        h_k: barrier at the current state, shape (N,).
+        cvar: ``CVaR_{level_i}`` of the linearised barrier samples at ``u_safe`` (the quantity the
+            constraint ``cvar >= (1 - gamma) h_k`` is imposed on), shape (N,).
+        delta: dynamic-zone inflation ``Delta_k`` at the current state (0 for non-zone barriers), shape (N,).
+        r_safe: safe radius [m], shape (N,).
+        levels: per-obstacle risk level ``min(beta_k, beta_bar_u,i)``, shape (N,).
+        beta_bar_u_per_obstacle: shape (N,).
+        violation: uniform relaxation used by the "least_violating" fallback (0 when feasible).
+        problem: the last linearised problem (None without obstacles).
+    """
+
+    beta_k: float
+    beta_bar_u: float
+    feasible: bool
+    intervened: bool
+    u_nominal: np.ndarray
+    u_safe: np.ndarray
+    status: str
+    num_solves: int
+    solve_time: float
+    num_in_range: int
+    in_range: np.ndarray
+    h_k: np.ndarray
+    cvar: np.ndarray
+    delta: np.ndarray
+    r_safe: np.ndarray
+    levels: np.ndarray
+    beta_bar_u_per_obstacle: np.ndarray
+    violation: float = 0.0
+    problem: LinearizedProblem | None = field(default=None, repr=False)
+
+    def as_dict(self) -> dict[str, Any]:
+        """Flat dict of Python scalars and numpy arrays (fixed shapes), for ``info["safety_filter"]``."""
+        out: dict[str, Any] = {}
+        for key in self.__dataclass_fields__:
+            if key == "problem":
+                continue
+            value = getattr(self, key)
+            if isinstance(value, np.ndarray):
+                out[key] = value.copy()
+            elif isinstance(value, (bool, np.bool_)):
+                out[key] = bool(value)
+            elif isinstance(value, (int, np.integer)):
+                out[key] = int(value)
+            elif isinstance(value, (float, np.floating)):
+                out[key] = float(value)
+            else:
+                out[key] = value
+        return out
+
+
+class SafetyFilter:
+    """Risk-adaptive CVaR barrier-function safety filter (see the module docstring).
+
+    Args:
+        config: a :class:`FilterConfig` or a preset name (:data:`safety_filter.PRESETS`).
+        dynamics: the robot model (default :class:`DoubleIntegrator` with the paper's limits).
+        **overrides: fields of :class:`FilterConfig` to change.
+
+    Example:
+        >>> sf = SafetyFilter("Proposed", DoubleIntegrator())
+        >>> u_safe, info = sf.filter(observation, u_nominal)  # doctest: +SKIP
+    """
+
+    def __init__(
+        self, config: FilterConfig | str = "Proposed", dynamics: LinearDynamics | None = None, **overrides: Any
+    ) -> None:
+        self.config = make_config(config, **overrides)
+        self.dynamics = dynamics if dynamics is not None else DoubleIntegrator()
+        if self.config.solver not in available_solvers():
+            raise SolverNotFound(
+                f"FilterConfig.solver = {self.config.solver!r} is not available; choose one of {available_solvers()}"
+            )
+
+    # ------------------------------------------------------------------ helpers
+    def _solve(self, problem: LinearizedProblem, levels: np.ndarray, pool: CutPool | None) -> SolveResult:
+        cfg = self.config
+        if cfg.solver == "exact":
+            return exact.solve(problem, levels, pool=pool, tol=cfg.tol)
+        return solve_problem(problem, levels, solver=cfg.solver, pool=pool, tol=cfg.tol, **dict(cfg.solver_options))
+
+    def _fallback(
+        self, problem: LinearizedProblem, levels: np.ndarray, pool: CutPool, velocity: np.ndarray
+    ) -> tuple[np.ndarray, float, int]:
+        """Fallback control, the relaxation it needed, and the number of solves."""
+        kind = self.config.fallback
+        lo, hi = problem.lower, problem.upper
+        if kind == "least_violating":
+            try:
+                res, shift = exact.least_violating(problem, levels, pool=pool, tol=self.config.tol)
+                if np.all(np.isfinite(res.u)):
+                    return np.clip(res.u, lo, hi), float(shift), 1
+            except (FloatingPointError, ValueError):  # pragma: no cover - defensive
+                pass
+            kind = "brake"
+        if kind == "brake":
+            u = np.clip(self.dynamics.brake(velocity), lo, hi)
+        else:
+            u = np.clip(problem.u_nominal, lo, hi)
+        return u, float(max(np.max(problem.violation(u, levels)), 0.0)), 0
+
+    # ------------------------------------------------------------------ main
+    def filter(self, observation: dict[str, Any], u_nominal: np.ndarray) -> tuple[np.ndarray, FilterInfo]:
+        """Filter one nominal control.
+
+        Args:
+            observation: a ``CrowdNav-CVaR-v0`` observation dict (keys ``robot``, ``obstacles``,
+                ``obstacle_mask``, ``prediction_samples``, ``prediction_weights``, optionally
+                ``predicted_positions``), world frame, metres and m/s.
+            u_nominal: nominal control, shape (2,), physical units (acceleration or velocity).
+
+        Returns:
+            ``(u_safe, info)``: ``u_safe`` shape (2,) float64, always finite and within the box.
+
+        Raises:
+            ValueError: NaN/inf or malformed input (the message names the key).
+            InfeasibleError: nothing is feasible and ``on_infeasible="raise"``.
+        """
+        t0 = time.perf_counter()
+        cfg = self.config
+        u_nom = np.asarray(u_nominal, dtype=float).reshape(-1)
+        if u_nom.shape != (2,):
+            raise ValueError(f"u_nominal has shape {np.shape(u_nominal)}; expected (2,)")
+        if not np.all(np.isfinite(u_nom)):
+            raise ValueError("u_nominal contains NaN or inf")
+        scene = Scene.from_observation(observation, cfg.max_obstacles)
+        lo, hi = self.dynamics.control_box(scene.velocity)
+        u0 = np.clip(u_nom, lo, hi)
+        rows = scene.num_rows
+        nan = np.full(rows, np.nan)
+        in_range = np.zeros(rows, dtype=bool)
+        in_range[scene.index] = True
+        n = scene.num_obstacles
+        default_beta = {"fixed": cfg.beta, "adaptive": cfg.beta_u, "mean": 1.0, "worst": 1.0}[cfg.risk]
+        if n == 0:
+            return u0, FilterInfo(
+                beta_k=float(default_beta), beta_bar_u=float(cfg.beta_u), feasible=True, intervened=False,
+                u_nominal=u_nom, u_safe=u0.copy(), status="no_obstacles", num_solves=0,
+                solve_time=time.perf_counter() - t0, num_in_range=0, in_range=in_range, h_k=nan.copy(),
+                cvar=nan.copy(), delta=nan.copy(), r_safe=nan.copy(), levels=nan.copy(),
+                beta_bar_u_per_obstacle=nan.copy(),
+            )
+
+        r_safe = barriers.safe_radius(scene.robot_radius, scene.obstacle_radius, cfg.margin)
+        if cfg.barrier == "zone":
+            scale = barriers.zone_scale(scene.obstacle_velocity, cfg.zone_variant, cfg.v_est)
+        else:
+            scale = np.zeros(n)  # Delta is not part of the distance and cone barriers
+        model = BarrierModel(cfg.barrier, r_safe, cfg.gamma, cfg.kappa, scale)
+        obst_k = scene.obstacle_position if cfg.h_k_obstacle == "current" else scene.predicted_next
+        maps = self.dynamics.next_maps(scene.position, scene.velocity)
+
+        if cfg.risk == "mean":
+            samples = np.einsum("nl,nlk->nk", scene.weights, scene.samples)[:, None, :]
+            weights = np.ones((n, 1))
+        else:
+            samples, weights = scene.samples, scene.weights
+
+        step = build_step(model, scene, maps, samples, weights, u_nom, (lo, hi), u0, obst_k)
+        problem, h_k, delta_k = step.problem, step.h_k, step.delta_k
+        bb = np.full(n, cfg.beta_u)
+        if cfg.risk == "adaptive" and cfg.barrier == "zone" and cfg.derive_beta_bar:
+            bb, _ = risk.beta_bar(
+                step.h_dist_next, step.delta_next, delta_k, weights, r_safe, cfg.beta_u, cfg.gamma, cfg.beta_max,
+                cfg.delta_tail,
+            )
+        pool = CutPool(problem)
+        num_solves = 0
+
+        if cfg.risk == "adaptive":
+            beta_hi = float(np.max(bb))
+
+            def oracle(beta: float) -> SolveResult:
+                nonlocal num_solves
+                num_solves += 1
+                return self._solve(problem, np.minimum(beta, bb), pool)
+
+            if cfg.adaptive_search == "grid":
+                found = adaptive.search_grid(oracle, adaptive.grid_candidates(beta_hi, cfg.num_candidates))
+            else:
+                found = adaptive.search_bisection(oracle, beta_hi, cfg.bisection_tol)
+            beta_k = found.beta if found.beta is not None else beta_hi
+            levels = np.minimum(beta_k, bb)
+            result = found.result
+        else:
+            if cfg.risk == "fixed":
+                levels = np.full(n, cfg.beta)
+            elif cfg.risk == "mean":
+                levels = np.ones(n)
+            else:  # worst: CVaR at the smallest atom mass is the minimum over the samples
+                levels = np.min(np.where(weights > 0, weights, np.inf), axis=1)
+            beta_k = float(np.min(levels)) if cfg.risk == "worst" else float(levels[0])
+            result = self._solve(problem, levels, pool)
+            num_solves += 1
+
+        violation = 0.0
+        if result.feasible:
+            u = result.u
+            for _ in range(cfg.relinearize_iters):
+                p2 = linearize(model, scene, maps, samples, weights, h_k, u_nom, (lo, hi), u)
+                r2 = self._solve(p2, levels, CutPool(p2))
+                num_solves += 1
+                if not r2.feasible:
+                    break
+                u, problem, result = r2.u, p2, r2
+        else:
+            if cfg.on_infeasible == "raise":
+                raise InfeasibleError(
+                    f"no control satisfies the CVaR barrier constraints of {n} obstacle(s) at risk levels up to "
+                    f"{float(np.max(levels)):.4g} (status {result.status!r})"
+                )
+            u, violation, extra = self._fallback(problem, levels, pool, scene.velocity)
+            num_solves += extra
+
+        u = np.clip(u, lo, hi)
+        cv = result.extras.get("cvar") if result.feasible else None
+        if cv is None or not np.array_equal(result.u, u):
+            cv = problem.cvar(u, levels)
+
+        def full(values: np.ndarray) -> np.ndarray:
+            out = nan.copy()
+            out[scene.index] = values
+            return out
+
+        return u, FilterInfo(
+            beta_k=float(beta_k),
+            beta_bar_u=float(np.max(bb)),
+            feasible=bool(result.feasible),
+            intervened=bool(np.max(np.abs(u - u0)) > 1e-9),
+            u_nominal=u_nom,
+            u_safe=u.copy(),
+            status=result.status,
+            num_solves=num_solves,
+            solve_time=time.perf_counter() - t0,
+            num_in_range=n,
+            in_range=in_range,
+            h_k=full(h_k),
+            cvar=full(cv),
+            delta=full(delta_k),
+            r_safe=full(r_safe),
+            levels=full(levels),
+            beta_bar_u_per_obstacle=full(bb),
+            violation=float(violation),
+            problem=problem,
+        )

@@ -1,0 +1,330 @@
+"""The per-step problem (paper eq. opt3), linearised in the control.
+
+At each step the filter solves
+
+    min_u ||u - u_nominal||^2   s.t.   lower <= u <= upper,
+                                       CVaR_{beta_i}(h_{i,k+1}(u)) >= (1 - gamma) h_{i,k}   for every obstacle i,
+
+where ``h_{i,k+1}(u)`` is the barrier on obstacle i's L predicted samples at the next state. It is
+linearised about a point ``u_lin`` (the clipped nominal control, then optionally the previous
+solution): ``h_ij(u) ~ a_ij + g_ij . u``. The distance barrier is convex in ``u`` (a convex
+quadratic of the next position), so its linearisation is a global lower bound and, CVaR being
+monotone, the linearised constraint implies the true one. The cone and zone barriers are not
+convex; their linearisation is a first-order approximation (``relinearize_iters`` refines it).
+
+``h_{i,k}`` is evaluated at the **current** robot state and the **current** estimated obstacle state
+(paper eq. safeset). The authors' code evaluates it against the predicted obstacle position at k+1
+instead; ``FilterConfig.h_k_obstacle="predicted"`` reproduces that.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from . import barriers, risk
+
+OBS_KEYS = ("robot", "obstacles", "obstacle_mask", "prediction_samples", "prediction_weights")
+
+
+@dataclass(frozen=True)
+class LinearizedProblem:
+    """Data of one linearised per-step problem (N obstacles, L samples).
+
+    Attributes:
+        u_nominal: nominal control, shape (2,).
+        lower, upper: per-axis control box, shape (2,) each.
+        a: offsets of the linearised barrier samples, shape (N, L).
+        g: gradients of the barrier samples in u, shape (N, L, 2).
+        weights: sample probabilities, rows sum to 1, shape (N, L).
+        c: right-hand sides ``(1 - gamma) h_k``, shape (N,).
+        u_lin: linearisation point, shape (2,).
+    """
+
+    u_nominal: np.ndarray
+    lower: np.ndarray
+    upper: np.ndarray
+    a: np.ndarray
+    g: np.ndarray
+    weights: np.ndarray
+    c: np.ndarray
+    u_lin: np.ndarray = field(default_factory=lambda: np.zeros(2))
+
+    @property
+    def num_obstacles(self) -> int:
+        """N."""
+        return int(self.a.shape[0])
+
+    def h(self, u: np.ndarray) -> np.ndarray:
+        """Linearised barrier samples ``a + g u``, shape (N, L)."""
+        u = np.asarray(u, dtype=float)
+        return self.a + self.g[..., 0] * u[0] + self.g[..., 1] * u[1]
+
+    def cvar(self, u: np.ndarray, levels: np.ndarray | float) -> np.ndarray:
+        """``CVaR_{levels_i}`` of the linearised barrier at ``u``, shape (N,)."""
+        return risk.cvar(self.h(u), self.weights, levels)
+
+    def violation(self, u: np.ndarray, levels: np.ndarray | float) -> np.ndarray:
+        """``c - CVaR``, shape (N,); <= 0 where the constraint holds."""
+        return self.c - self.cvar(u, levels)
+
+    def save(self, path: str | Path) -> None:
+        """Write the problem to an ``.npz`` file (for replaying a failed step)."""
+        np.savez(path, **{k: getattr(self, k) for k in self.__dataclass_fields__})
+
+    @classmethod
+    def load(cls, path: str | Path) -> LinearizedProblem:
+        """Read a problem written by :meth:`save`."""
+        with np.load(path) as data:
+            return cls(**{k: np.array(data[k]) for k in cls.__dataclass_fields__})
+
+
+@dataclass(frozen=True)
+class Scene:
+    """The in-range obstacles of one observation, in float64.
+
+    Attributes:
+        position, velocity: robot position [m] and velocity [m/s], shape (2,).
+        robot_radius: [m].
+        index: rows of the observation's obstacle arrays that are used, shape (N,).
+        obstacle_position, obstacle_velocity: shape (N, 2).
+        obstacle_radius: shape (N,).
+        samples: predicted obstacle positions at k+1, shape (N, L, 2).
+        weights: normalised sample probabilities, shape (N, L).
+        predicted_next: mean predicted obstacle position at k+1, shape (N, 2).
+        num_rows: number of obstacle rows in the observation.
+    """
+
+    position: np.ndarray
+    velocity: np.ndarray
+    robot_radius: float
+    index: np.ndarray
+    obstacle_position: np.ndarray
+    obstacle_velocity: np.ndarray
+    obstacle_radius: np.ndarray
+    samples: np.ndarray
+    weights: np.ndarray
+    predicted_next: np.ndarray
+    num_rows: int
+
+    @property
+    def num_obstacles(self) -> int:
+        """N (in range)."""
+        return int(self.index.shape[0])
+
+    @classmethod
+    def from_observation(cls, observation: dict[str, Any], max_obstacles: int | None = None) -> Scene:
+        """Parse and check a ``CrowdNav-CVaR-v0`` observation dict (see ``crowd_gym``).
+
+        Raises:
+            ValueError: a key is missing, has the wrong shape, or holds NaN/inf (the message
+                names the key), or an in-range row of ``prediction_weights`` is negative or sums to 0.
+        """
+        arrays = {}
+        for key in OBS_KEYS:
+            try:
+                value = observation[key]
+            except KeyError:
+                raise ValueError(f"observation is missing key {key!r}; required keys: {list(OBS_KEYS)}") from None
+            arr = np.asarray(value, dtype=float)
+            if not np.isfinite(arr).all():
+                raise ValueError(f"observation[{key!r}] contains NaN or inf")
+            arrays[key] = arr
+        robot, obs, mask = arrays["robot"], arrays["obstacles"], arrays["obstacle_mask"]
+        samples, weights = arrays["prediction_samples"], arrays["prediction_weights"]
+        if robot.shape != (7,):
+            raise ValueError(f"observation['robot'] has shape {robot.shape}; expected (7,)")
+        if obs.ndim != 2 or obs.shape[1] != 5:
+            raise ValueError(f"observation['obstacles'] has shape {obs.shape}; expected (N, 5)")
+        n_rows = obs.shape[0]
+        if mask.shape != (n_rows,):
+            raise ValueError(f"observation['obstacle_mask'] has shape {mask.shape}; expected ({n_rows},)")
+        if samples.ndim != 3 or samples.shape[0] != n_rows or samples.shape[2] != 2:
+            raise ValueError(f"observation['prediction_samples'] has shape {samples.shape}; expected ({n_rows}, L, 2)")
+        if weights.shape != samples.shape[:2]:
+            raise ValueError(
+                f"observation['prediction_weights'] has shape {weights.shape}; expected {samples.shape[:2]}"
+            )
+        pred = observation.get("predicted_positions")
+        if pred is not None:
+            pred = np.asarray(pred, dtype=float)
+            if not np.isfinite(pred).all():
+                raise ValueError("observation['predicted_positions'] contains NaN or inf")
+            if pred.ndim != 3 or pred.shape[0] != n_rows or pred.shape[2] != 2:
+                raise ValueError(
+                    f"observation['predicted_positions'] has shape {pred.shape}; expected ({n_rows}, H, 2)"
+                )
+        index = np.flatnonzero(mask > 0.5)
+        position, velocity = robot[0:2], robot[2:4]
+        if max_obstacles is not None and index.size > max_obstacles:
+            dist = np.linalg.norm(obs[index, 0:2] - position, axis=1)
+            index = np.sort(index[np.argsort(dist, kind="stable")[:max_obstacles]])
+        full = index.size == n_rows
+        w = weights if full else weights[index]
+        if (w < 0).any():
+            raise ValueError("observation['prediction_weights'] has negative entries")
+        total = w.sum(axis=1)
+        if (total <= 0).any():
+            raise ValueError("observation['prediction_weights'] has an in-range row that sums to 0")
+        o = obs if full else obs[index]
+        s = samples if full else samples[index]
+        w = w / total[:, None]
+        if pred is not None:
+            nxt = pred[index, 0]
+        else:  # the mean of the samples is the mean prediction
+            nxt = np.einsum("nl,nlk->nk", w, s)
+        return cls(
+            position=position,
+            velocity=velocity,
+            robot_radius=float(robot[6]),
+            index=index,
+            obstacle_position=o[:, 0:2],
+            obstacle_velocity=o[:, 2:4],
+            obstacle_radius=o[:, 4],
+            samples=s,
+            weights=w,
+            predicted_next=nxt,
+            num_rows=n_rows,
+        )
+
+
+@dataclass(frozen=True)
+class BarrierModel:
+    """Barrier settings shared by the problem builder (see :mod:`safety_filter.barriers`).
+
+    Attributes:
+        kind: "distance" | "cone" | "zone".
+        r_safe: safe radii, shape (N,) [m].
+        gamma: CBF decay rate.
+        kappa: zone softplus sharpness.
+        scale: zone Delta scale, shape (N,).
+    """
+
+    kind: str
+    r_safe: np.ndarray
+    gamma: float
+    kappa: float
+    scale: np.ndarray
+
+    def next(
+        self, scene: Scene, maps: tuple[np.ndarray, ...], u: np.ndarray, samples: np.ndarray, kind: str | None = None
+    ) -> tuple[np.ndarray, np.ndarray, barriers.BarrierEval]:
+        """Barrier samples at k+1, their u-gradients and the raw evaluation at control ``u``.
+
+        Shapes (N, L), (N, L, 2); see :func:`safety_filter.barriers.next_step_barrier`.
+        """
+        p0, bp, v0, bv = maps
+        return barriers.next_step_barrier(
+            kind or self.kind, u, p0, bp, v0, bv, samples, scene.obstacle_velocity, self.r_safe, self.kappa, self.scale
+        )
+
+
+def linearize(
+    model: BarrierModel,
+    scene: Scene,
+    maps: tuple[np.ndarray, ...],
+    samples: np.ndarray,
+    weights: np.ndarray,
+    h_k: np.ndarray,
+    u_nominal: np.ndarray,
+    box: tuple[np.ndarray, np.ndarray],
+    u_lin: np.ndarray,
+) -> LinearizedProblem:
+    """Linearise ``h_{k+1}`` about ``u_lin`` with a given ``h_k`` (used for re-linearisation).
+
+    ``samples`` (N, L', 2) and ``weights`` (N, L') may differ from the scene's (e.g. the mean
+    prediction for the "mean" policy).
+    """
+    h, grad, _ = model.next(scene, maps, u_lin, samples)
+    a = h - grad[..., 0] * u_lin[0] - grad[..., 1] * u_lin[1]
+    return LinearizedProblem(
+        u_nominal=np.asarray(u_nominal, dtype=float),
+        lower=box[0],
+        upper=box[1],
+        a=a,
+        g=grad,
+        weights=weights,
+        c=(1.0 - model.gamma) * np.asarray(h_k, dtype=float),
+        u_lin=np.asarray(u_lin, dtype=float).copy(),
+    )
+
+
+@dataclass(frozen=True)
+class StepEvaluation:
+    """Barrier quantities of one step, from one vectorised evaluation (see :func:`build_step`).
+
+    Attributes:
+        problem: the linearised problem about ``u_lin``.
+        h_k: barrier at the current state, shape (N,).
+        delta_k: zone inflation Delta_k at the current state (zeros for non-zone barriers), shape (N,).
+        h_dist_next: distance barrier on the samples at ``u_lin``, shape (N, L).
+        delta_next: Delta_{k+1} on the samples at ``u_lin`` (zeros for non-zone barriers), shape (N, L).
+    """
+
+    problem: LinearizedProblem
+    h_k: np.ndarray
+    delta_k: np.ndarray
+    h_dist_next: np.ndarray
+    delta_next: np.ndarray
+
+
+def build_step(
+    model: BarrierModel,
+    scene: Scene,
+    maps: tuple[np.ndarray, ...],
+    samples: np.ndarray,
+    weights: np.ndarray,
+    u_nominal: np.ndarray,
+    box: tuple[np.ndarray, np.ndarray],
+    u_lin: np.ndarray,
+    obstacle_now: np.ndarray,
+) -> StepEvaluation:
+    """Evaluate ``h_k`` (robot now vs ``obstacle_now``) and ``h_{k+1}`` on ``samples`` at ``u_lin`` in one
+    pass (the current state is an extra column), and linearise ``h_{k+1}`` about ``u_lin``."""
+    p0, bp, v0, bv = maps
+    n, L = samples.shape[0], samples.shape[1]
+    p_next = p0 + bp @ u_lin
+    v_next = v0 + bv @ u_lin
+    # components of p_rel, v_rel: columns 0..L-1 are the samples at k+1, column L is the state at k
+    px = np.empty((n, L + 1))
+    py = np.empty((n, L + 1))
+    px[:, :L] = p_next[0] - samples[..., 0]
+    py[:, :L] = p_next[1] - samples[..., 1]
+    px[:, L] = scene.position[0] - obstacle_now[:, 0]
+    py[:, L] = scene.position[1] - obstacle_now[:, 1]
+    vx = np.empty((n, 2))
+    vy = np.empty((n, 2))
+    vx[:, 0] = v_next[0] - scene.obstacle_velocity[:, 0]
+    vy[:, 0] = v_next[1] - scene.obstacle_velocity[:, 1]
+    vx[:, 1] = scene.velocity[0] - scene.obstacle_velocity[:, 0]
+    vy[:, 1] = scene.velocity[1] - scene.obstacle_velocity[:, 1]
+    col = np.zeros(L + 1, dtype=np.intp)
+    col[L] = 1
+    vx, vy = vx[:, col], vy[:, col]
+    h, hpx, hpy, hvx, hvy, hd, delta = barriers.evaluate_xy(
+        model.kind, px, py, vx, vy, model.r_safe[:, None], model.kappa, model.scale[:, None]
+    )
+    hpx, hpy, hvx, hvy = hpx[:, :L], hpy[:, :L], hvx[:, :L], hvy[:, :L]
+    # chain rule: dh/du = dh/dp Bp + dh/dv Bv
+    gx = hpx * bp[0, 0] + hpy * bp[1, 0] + hvx * bv[0, 0] + hvy * bv[1, 0]
+    gy = hpx * bp[0, 1] + hpy * bp[1, 1] + hvx * bv[0, 1] + hvy * bv[1, 1]
+    grad = np.stack([gx, gy], axis=-1)
+    h_next = h[:, :L]
+    a = h_next - gx * u_lin[0] - gy * u_lin[1]
+    h_k = h[:, L]
+    if delta is None:
+        delta = np.zeros_like(h)
+    problem = LinearizedProblem(
+        u_nominal=np.asarray(u_nominal, dtype=float),
+        lower=box[0],
+        upper=box[1],
+        a=a,
+        g=grad,
+        weights=weights,
+        c=(1.0 - model.gamma) * h_k,
+        u_lin=np.asarray(u_lin, dtype=float).copy(),
+    )
+    return StepEvaluation(problem, h_k, delta[:, L], hd[:, :L], delta[:, :L])
