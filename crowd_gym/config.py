@@ -86,6 +86,8 @@ class CrowdNavConfig:
             obstacle's true motion each step.
         prediction_std: std of the prediction samples; None means "same as noise_std".
         num_samples: L samples of each obstacle's next position in the observation.
+        resample_predictions: draw the L sample offsets afresh every step; by default each
+            obstacle's finite uncertainty set is drawn once per episode (paper's set W, authors' code).
         prediction_horizon: H steps of mean predicted positions in the observation.
         sensor_range: obstacles farther than this from the robot are masked out.
     """
@@ -115,6 +117,7 @@ class CrowdNavConfig:
     noise_std: float = 0.05
     prediction_std: float | None = None
     num_samples: int = 20
+    resample_predictions: bool = False
     prediction_horizon: int = 5
     sensor_range: float = 5.0
 

@@ -91,7 +91,7 @@ class CrowdNavEnv(gym.Env):
         self.robot = Robot(cfg)
         self.crowd = Crowd(cfg)
         self.predictor = predictor or ConstantVelocityPredictor(
-            cfg.dt, cfg.sample_std, cfg.num_samples, cfg.prediction_horizon
+            cfg.dt, cfg.sample_std, cfg.num_samples, cfg.prediction_horizon, cfg.resample_predictions
         )
         self.render_hooks: list[Callable[[Canvas], None]] = []
         self._window: HumanWindow | None = None
@@ -138,6 +138,7 @@ class CrowdNavEnv(gym.Env):
             self.scenario = scenarios.generate(self.config, self.np_random, pinned)
         self.robot.reset(self.scenario.robot_start)
         self.crowd.reset(self.scenario)
+        self.predictor.reset(self.config.num_obstacles, self.np_random)
         self.trajectory = [self.robot.position.copy()]
         self.steps = 0
         self.path_length = 0.0

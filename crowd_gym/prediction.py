@@ -2,8 +2,8 @@
 
 A predictor maps the current obstacle estimates to (i) L weighted samples of each obstacle's next
 position and (ii) the mean predicted positions over a horizon of H steps. Any object with the same
-``predict`` signature can replace :class:`ConstantVelocityPredictor` (e.g. a learned predictor):
-pass it as ``gym.make("CrowdNav-CVaR-v0", predictor=...)``.
+``reset`` and ``predict`` signatures can replace :class:`ConstantVelocityPredictor` (e.g. a learned
+predictor): pass it as ``gym.make("CrowdNav-CVaR-v0", predictor=...)``.
 """
 
 from __future__ import annotations
@@ -16,6 +16,10 @@ TRUNCATION = 3.0  # samples are truncated at +- TRUNCATION sigma per axis
 
 
 class Predictor(Protocol):
+    def reset(self, num_obstacles: int, rng: np.random.Generator) -> None:
+        """Start an episode with ``num_obstacles`` obstacles."""
+        ...
+
     def predict(
         self, positions: np.ndarray, velocities: np.ndarray, rng: np.random.Generator
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -34,28 +38,41 @@ def truncated_normal(rng: np.random.Generator, shape: tuple[int, ...], bound: fl
 
 
 class ConstantVelocityPredictor:
-    """Samples p_{k+1} = p_k + dt v_k + w, w ~ N(0, std^2 I) truncated at +-3 std per axis, weights 1/L.
+    """Samples p_{k+1} = p_k + dt v_k + w^(j), w^(j) ~ N(0, std^2 I) truncated at +-3 std per axis, weights 1/L.
+
+    By default each obstacle's uncertainty set W = {w^(1), ..., w^(L)} is drawn once per episode (at
+    ``reset``) and applied to every step's constant-velocity prediction: the paper's finite set of
+    noise realisations with their probabilities, as in the authors' code. With ``resample=True`` a
+    fresh set is drawn every step.
 
     Args:
-        dt: step [s]; std: sample std [m]; num_samples: L; horizon: H steps of mean prediction.
+        dt: step [s]; std: sample std [m]; num_samples: L; horizon: H steps of mean prediction;
+        resample: draw new offsets every step instead of once per episode.
     """
 
-    def __init__(self, dt: float, std: float, num_samples: int, horizon: int) -> None:
+    def __init__(self, dt: float, std: float, num_samples: int, horizon: int, resample: bool = False) -> None:
         self.dt = dt
         self.std = std
         self.num_samples = num_samples
+        self.resample = resample
         self._steps = dt * np.arange(1, horizon + 1)[None, :, None]  # (1, H, 1)
-        self._weights = None
+        self._offsets = np.zeros((0, num_samples, 2))
+        self._weights = np.zeros((0, num_samples))
+
+    def reset(self, num_obstacles: int, rng: np.random.Generator) -> None:
+        self._offsets = self._draw(num_obstacles, rng)
+        self._weights = np.full((num_obstacles, self.num_samples), 1.0 / self.num_samples)
+
+    def _draw(self, n: int, rng: np.random.Generator) -> np.ndarray:
+        if self.std == 0:
+            return np.zeros((n, self.num_samples, 2))
+        return self.std * truncated_normal(rng, (n, self.num_samples, 2))
 
     def predict(self, positions, velocities, rng):
         n = positions.shape[0]
-        mean_next = positions + self.dt * velocities
-        if self.std > 0:
-            noise = self.std * truncated_normal(rng, (n, self.num_samples, 2))
-            samples = mean_next[:, None, :] + noise
-        else:
-            samples = np.repeat(mean_next[:, None, :], self.num_samples, axis=1)
-        if self._weights is None or self._weights.shape[0] != n:
-            self._weights = np.full((n, self.num_samples), 1.0 / self.num_samples)
+        if n != self._offsets.shape[0]:
+            self.reset(n, rng)
+        offsets = self._draw(n, rng) if self.resample else self._offsets
+        samples = (positions + self.dt * velocities)[:, None, :] + offsets
         horizon = positions[:, None, :] + self._steps * velocities[:, None, :]
         return samples, self._weights, horizon

@@ -67,8 +67,9 @@ class FilterConfig:
         v_est: speed normalisation of the "obstacle_speed" variant [m/s].
         margin: extra safety distance added to R_safe = r_robot + r_obstacle [m].
         gamma: decay rate gamma of the discrete-time CBF condition, in (0, 1].
-        h_k_obstacle: obstacle position used in h_k: "current" (the paper's eq. safeset) or
-            "predicted" (the mean prediction at k+1, as the authors' code).
+        h_k_obstacle: obstacle position used in h_k: "predicted" (default: the mean prediction at
+            k+1, as the authors' code that produced the paper's tables) or "current" (the literal
+            reading of the paper's eq. safeset). See docs/PROTOCOL.md for the measured difference.
     Risk:
         risk: "fixed" (a given beta), "adaptive" (eq. beta_k), "mean" (risk-neutral CBF on the
             mean predicted position) or "worst" (robust over every sample).
@@ -86,6 +87,11 @@ class FilterConfig:
     Problem and solver:
         relinearize_iters: extra linearisations of h_{k+1} about the previous solution (the first
             is about the clipped nominal control).
+        linearization_restarts: when the problem linearised about the nominal is infeasible at the
+            largest allowed risk level, re-linearise about up to this many other controls (the points
+            of a ``restart_grid`` x ``restart_grid`` grid over the control box with the largest true,
+            nonlinear constraint margin) and search again. 0 disables it.
+        restart_grid: points per axis of that grid.
         max_obstacles: keep only this many nearest in-range obstacles (None = all; the authors'
             code keeps 5).
         solver: "exact" (default, exact 2-D cutting planes) or a qpsolvers name ("piqp",
@@ -106,7 +112,7 @@ class FilterConfig:
     v_est: float = 1.0
     margin: float = 0.0
     gamma: float = 0.1
-    h_k_obstacle: str = "current"
+    h_k_obstacle: str = "predicted"
 
     risk: str = "adaptive"
     beta: float = 0.5
@@ -119,6 +125,8 @@ class FilterConfig:
     bisection_tol: float = 1e-3
 
     relinearize_iters: int = 0
+    linearization_restarts: int = 2
+    restart_grid: int = 7
     max_obstacles: int | None = None
     solver: str = "exact"
     solver_options: Mapping[str, Any] = field(default_factory=dict)
@@ -148,6 +156,8 @@ class FilterConfig:
         _integer("num_candidates", self.num_candidates, 1, 10_000)
         _number("bisection_tol", self.bisection_tol, 0.0, 0.5, low_open=True)
         _integer("relinearize_iters", self.relinearize_iters, 0, 100)
+        _integer("linearization_restarts", self.linearization_restarts, 0, 1000)
+        _integer("restart_grid", self.restart_grid, 2, 101)
         if self.max_obstacles is not None:
             _integer("max_obstacles", self.max_obstacles, 1, 100_000)
         if not isinstance(self.solver, str) or not self.solver:

@@ -7,14 +7,19 @@ returns the safe control with a :class:`FilterInfo`. Per step:
    NaN/inf anywhere in the observation or the nominal control raises ``ValueError`` naming the key.
 2. The control box from the dynamics (input bounds and next-step velocity bounds); ``u0 =
    clip(u_nominal)``. With no obstacle in range, ``u0`` is returned.
-3. ``h_k`` (and ``Delta_k``) at the current robot state and current obstacle estimate; ``h_{k+1}``
-   on the L samples linearised about ``u0`` (:mod:`safety_filter.problem`).
+3. ``h_k`` (and ``Delta_k``) at the current robot state against the obstacle's mean prediction at
+   k+1 (``h_k_obstacle``); ``h_{k+1}`` on the L samples linearised about ``u0``
+   (:mod:`safety_filter.problem`).
 4. Risk levels by policy: "fixed" (beta for every obstacle), "mean" (one atom: the barrier at the
    mean predicted position, i.e. a deterministic CBF), "worst" (every sample: level = the smallest
    sample probability, at which CVaR equals the minimum), "adaptive" (below).
 5. Solve (default: exact cutting planes; or a qpsolvers backend); optionally re-linearise about the
    solution with the levels fixed, keeping the last feasible solution.
-6. If nothing is feasible: the fallback action (``FilterConfig.fallback``), ``feasible=False``; or
+6. If the linearisation about ``u0`` is infeasible at the most relaxed level, re-linearise about the
+   best controls of a coarse grid over the box (ranked by the true nonlinear constraint margin,
+   ``linearization_restarts``) and search again: a poor linearisation point must not be mistaken for
+   an infeasible step.
+7. If nothing is feasible: the fallback action (``FilterConfig.fallback``), ``feasible=False``; or
    :class:`~safety_filter.errors.InfeasibleError` with ``on_infeasible="raise"``.
 
 Adaptive risk with per-obstacle ``beta_bar_u`` (decision of this project)
@@ -169,6 +174,17 @@ class SafetyFilter:
             u = np.clip(problem.u_nominal, lo, hi)
         return u, float(max(np.max(problem.violation(u, levels)), 0.0)), 0
 
+    def _restart_points(self, model, scene, maps, samples, weights, c, levels, lo, hi) -> list[np.ndarray]:
+        """Controls of a grid over the box ordered by their true (nonlinear) constraint margin
+        ``min_i CVaR_{levels_i}(h_i(u)) - c_i``, best first; at most ``linearization_restarts`` of them."""
+        k = self.config.restart_grid
+        gx, gy = np.meshgrid(np.linspace(lo[0], hi[0], k), np.linspace(lo[1], hi[1], k))
+        grid = np.stack([gx.ravel(), gy.ravel()], axis=1)
+        margins = np.array([np.min(risk.cvar(model.next(scene, maps, u, samples)[0], weights, levels) - c)
+                            for u in grid])
+        order = np.argsort(-margins)[: self.config.linearization_restarts]
+        return [grid[i] for i in order]
+
     # ------------------------------------------------------------------ main
     def filter(self, observation: dict[str, Any], u_nominal: np.ndarray) -> tuple[np.ndarray, FilterInfo]:
         """Filter one nominal control.
@@ -234,10 +250,24 @@ class SafetyFilter:
                 step.h_dist_next, step.delta_next, delta_k, weights, r_safe, cfg.beta_u, cfg.gamma, cfg.beta_max,
                 cfg.delta_tail,
             )
-        pool = CutPool(problem)
         num_solves = 0
+        if cfg.risk == "fixed":
+            fixed_levels = np.full(n, cfg.beta)
+        elif cfg.risk == "mean":
+            fixed_levels = np.ones(n)
+        elif cfg.risk == "worst":  # CVaR at the smallest atom mass is the minimum over the samples
+            fixed_levels = np.min(np.where(weights > 0, weights, np.inf), axis=1)
+        else:
+            fixed_levels = None
 
-        if cfg.risk == "adaptive":
+        def search(problem: LinearizedProblem) -> tuple[SolveResult, float, np.ndarray, CutPool]:
+            """Solve ``problem`` under the risk policy: (result, beta_k, per-obstacle levels, cut pool)."""
+            nonlocal num_solves
+            pool = CutPool(problem)
+            if fixed_levels is not None:
+                num_solves += 1
+                beta = float(np.min(fixed_levels)) if cfg.risk == "worst" else float(fixed_levels[0])
+                return self._solve(problem, fixed_levels, pool), beta, fixed_levels, pool
             beta_hi = float(np.max(bb))
 
             def oracle(beta: float) -> SolveResult:
@@ -249,19 +279,18 @@ class SafetyFilter:
                 found = adaptive.search_grid(oracle, adaptive.grid_candidates(beta_hi, cfg.num_candidates))
             else:
                 found = adaptive.search_bisection(oracle, beta_hi, cfg.bisection_tol)
-            beta_k = found.beta if found.beta is not None else beta_hi
-            levels = np.minimum(beta_k, bb)
-            result = found.result
-        else:
-            if cfg.risk == "fixed":
-                levels = np.full(n, cfg.beta)
-            elif cfg.risk == "mean":
-                levels = np.ones(n)
-            else:  # worst: CVaR at the smallest atom mass is the minimum over the samples
-                levels = np.min(np.where(weights > 0, weights, np.inf), axis=1)
-            beta_k = float(np.min(levels)) if cfg.risk == "worst" else float(levels[0])
-            result = self._solve(problem, levels, pool)
-            num_solves += 1
+            beta = found.beta if found.beta is not None else beta_hi
+            return found.result, beta, np.minimum(beta, bb), pool
+
+        result, beta_k, levels, pool = search(problem)
+        if not result.feasible and cfg.linearization_restarts:
+            most_relaxed = fixed_levels if fixed_levels is not None else bb
+            for u_lin in self._restart_points(model, scene, maps, samples, weights, problem.c, most_relaxed, lo, hi):
+                p2 = linearize(model, scene, maps, samples, weights, h_k, u_nom, (lo, hi), u_lin)
+                r2, b2, l2, pool2 = search(p2)
+                if r2.feasible:
+                    problem, result, beta_k, levels, pool = p2, r2, b2, l2, pool2
+                    break
 
         violation = 0.0
         if result.feasible:

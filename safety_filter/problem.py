@@ -12,9 +12,10 @@ quadratic of the next position), so its linearisation is a global lower bound an
 monotone, the linearised constraint implies the true one. The cone and zone barriers are not
 convex; their linearisation is a first-order approximation (``relinearize_iters`` refines it).
 
-``h_{i,k}`` is evaluated at the **current** robot state and the **current** estimated obstacle state
-(paper eq. safeset). The authors' code evaluates it against the predicted obstacle position at k+1
-instead; ``FilterConfig.h_k_obstacle="predicted"`` reproduces that.
+``h_{i,k}`` is evaluated at the current robot state against, by default, the obstacle's mean
+predicted position at k+1, as in the authors' code (``FilterConfig.h_k_obstacle="predicted"``), so
+that the obstacle's own predicted motion does not consume the decay budget ``gamma h_k``; with
+``h_k_obstacle="current"`` it uses the current obstacle position (the literal paper eq. safeset).
 """
 
 from __future__ import annotations

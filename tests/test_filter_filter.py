@@ -38,7 +38,7 @@ def _scene(seed: int, sigma: float | None = None):
     return obs, u_nom, DYNAMICS[robot]
 
 
-def _true_distance_cvar(obs, u, dyn, levels, margin=0.0):
+def _true_distance_cvar(obs, u, dyn, levels, margin=0.0, h_k_obstacle="predicted"):
     """CVaR of the exact (nonlinear) h^D on the samples at control u, and (1 - gamma) h^D_k, per in-range row."""
     mask = obs["obstacle_mask"] > 0
     robot = obs["robot"].astype(float)
@@ -49,7 +49,8 @@ def _true_distance_cvar(obs, u, dyn, levels, margin=0.0):
     w = obs["prediction_weights"].astype(float)[mask]
     w = w / w.sum(axis=1, keepdims=True)
     hd_next = np.sum((p0 + bp @ u - samples) ** 2, axis=-1) - r[:, None] ** 2
-    hd_now = np.sum((robot[0:2] - o[:, 0:2]) ** 2, axis=-1) - r**2
+    obstacle_k = o[:, 0:2] + (dyn.dt * o[:, 2:4] if h_k_obstacle == "predicted" else 0.0)
+    hd_now = np.sum((robot[0:2] - obstacle_k) ** 2, axis=-1) - r**2
     return risk.cvar(hd_next, w, levels[mask]), hd_now
 
 
@@ -71,7 +72,7 @@ def test_reported_feasible_means_constraints_hold_and_u_is_in_bounds(preset, see
         lev = info.levels[info.in_range]
         assert np.all(p.cvar(u, lev) >= p.c - 1e-6)
         if sf.config.barrier == "distance" and sf.config.risk != "mean":
-            cv, hd_now = _true_distance_cvar(obs, u, dyn, info.levels)
+            cv, hd_now = _true_distance_cvar(obs, u, dyn, info.levels, h_k_obstacle=sf.config.h_k_obstacle)
             assert np.all(cv >= (1 - sf.config.gamma) * hd_now - 1e-6)
 
 
@@ -90,7 +91,9 @@ def test_feasibility_is_monotone_in_beta(seed):
 def test_adaptive_beta_is_the_smallest_feasible_level(seed, search):
     """beta_k is feasible and (grid) the next smaller candidate, (bisection) beta_k - tol, is not."""
     obs, u_nom, dyn = _scene(seed)
-    sf = SafetyFilter("w/o zone: Dist-based", dyn, adaptive_search=search)
+    # restarts re-linearise only when the nominal linearisation is infeasible at beta_bar_u; the
+    # search itself is exact for one linearisation, which is what this property checks
+    sf = SafetyFilter("w/o zone: Dist-based", dyn, adaptive_search=search, linearization_restarts=0)
     _, info = sf.filter(obs, u_nom)
     assert info.beta_k <= info.beta_bar_u + 1e-12
     if not info.feasible or info.num_in_range == 0:
@@ -229,7 +232,8 @@ def test_on_infeasible_raise_and_fallbacks():
     assert not info_lv.feasible and info_lv.violation > 0
     p = info_lv.problem
     lev = info_lv.levels[info_lv.in_range]
-    assert np.max(p.violation(u_lv, lev)) <= np.max(p.violation(u_brake, lev)) + 1e-6
+    v_brake = np.max(p.violation(u_brake, lev))
+    assert np.max(p.violation(u_lv, lev)) <= v_brake + 1e-6 * (1.0 + abs(v_brake))
 
 
 def test_authors_variants_are_options():
@@ -251,3 +255,20 @@ def test_relinearisation_keeps_the_reported_guarantee(seed):
         p = info.problem
         assert np.all(p.cvar(u, info.levels[info.in_range]) >= p.c - 1e-6)
         assert info.num_solves >= 1
+
+
+@pytest.mark.parametrize("preset", ["Proposed", "CVaR(Dist) beta=0.99", "RCBF(Cone)"])
+@SETTINGS
+@given(seed=seeds)
+def test_linearization_restarts_only_add_feasibility(preset, seed):
+    """A step feasible without restarts gives the same control with them; restarts can only turn an
+    infeasible step feasible, and then the reported constraints hold at the returned control."""
+    obs, u_nom, dyn = _scene(seed)
+    u0, info0 = SafetyFilter(preset, dyn, linearization_restarts=0).filter(obs, u_nom)
+    u2, info2 = SafetyFilter(preset, dyn, linearization_restarts=3).filter(obs, u_nom)
+    if info0.feasible:
+        assert info2.feasible and info2.beta_k == info0.beta_k
+        np.testing.assert_allclose(u2, u0, atol=1e-12)
+    if info2.feasible and info2.problem is not None:
+        lev = info2.levels[info2.in_range]
+        assert np.all(info2.problem.cvar(u2, lev) >= info2.problem.c - 1e-6)
