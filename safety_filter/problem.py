@@ -240,7 +240,12 @@ def linearize(
     prediction for the "mean" policy).
     """
     h, grad, _ = model.next(scene, maps, u_lin, samples)
-    a = h - grad[..., 0] * u_lin[0] - grad[..., 1] * u_lin[1]
+    return _linearized(h, grad, u_lin, u_nominal, box, weights, (1.0 - model.gamma) * np.asarray(h_k, dtype=float))
+
+
+def _linearized(h_next, grad, u_lin, u_nominal, box, weights, c) -> LinearizedProblem:
+    """The problem whose barrier samples are ``h_next + grad . (u - u_lin)``."""
+    a = h_next - grad[..., 0] * u_lin[0] - grad[..., 1] * u_lin[1]
     return LinearizedProblem(
         u_nominal=np.asarray(u_nominal, dtype=float),
         lower=box[0],
@@ -248,7 +253,7 @@ def linearize(
         a=a,
         g=grad,
         weights=weights,
-        c=(1.0 - model.gamma) * np.asarray(h_k, dtype=float),
+        c=c,
         u_lin=np.asarray(u_lin, dtype=float).copy(),
     )
 
@@ -314,18 +319,8 @@ def build_step(
     gy = hpx * bp[0, 1] + hpy * bp[1, 1] + hvx * bv[0, 1] + hvy * bv[1, 1]
     grad = np.stack([gx, gy], axis=-1)
     h_next = h[:, :L]
-    a = h_next - gx * u_lin[0] - gy * u_lin[1]
     h_k = h[:, L]
     if delta is None:
         delta = np.zeros_like(h)
-    problem = LinearizedProblem(
-        u_nominal=np.asarray(u_nominal, dtype=float),
-        lower=box[0],
-        upper=box[1],
-        a=a,
-        g=grad,
-        weights=weights,
-        c=(1.0 - model.gamma) * h_k,
-        u_lin=np.asarray(u_lin, dtype=float).copy(),
-    )
+    problem = _linearized(h_next, grad, u_lin, u_nominal, box, weights, (1.0 - model.gamma) * h_k)
     return StepEvaluation(problem, h_k, delta[:, L], hd[:, :L], delta[:, :L])

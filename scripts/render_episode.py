@@ -19,17 +19,22 @@ from crowd_gym.evaluation import run_episode
 
 
 def record_episode(method: str, settings: dict, seed: int, frames_every: int = 1):
-    """Run one episode with rendering; returns (record, per-step log dict of arrays, frames)."""
+    """Run one episode with rendering; returns (record, per-step log dict of arrays, animation frames,
+    the frame at the closest approach)."""
     env, act = build(method, {**settings, "render_mode": "rgb_array"})
     log: dict[str, list] = {k: [] for k in ("t", "u", "u_nominal", "beta_k", "beta_bar_u", "h_min", "gap",
                                             "feasible")}
     frames: list[np.ndarray] = []
+    closest: dict[str, object] = {"gap": np.inf, "frame": None}
 
     def on_step(obs, action, info):
         core = env.unwrapped
         sf = info.get("safety_filter")
         log["t"].append(info["elapsed_time"])
-        log["gap"].append(float(np.min(core._gaps())))
+        gap = float(np.min(core._gaps()))
+        log["gap"].append(gap)
+        if gap < closest["gap"]:
+            closest.update(gap=gap, frame=env.render())
         if sf is not None:
             log["u"].append(np.asarray(sf["u_safe"], float))
             log["u_nominal"].append(np.asarray(sf["u_nominal"], float))
@@ -44,8 +49,10 @@ def record_episode(method: str, settings: dict, seed: int, frames_every: int = 1
             frames.append(env.render())
 
     record = run_episode(env, act, seed, method=method, on_step=on_step)
+    if len(log["t"]) % frames_every:
+        frames.append(env.render())  # always end the animation on the final state
     env.close()
-    return record, {k: np.asarray(v) for k, v in log.items()}, frames
+    return record, {k: np.asarray(v) for k, v in log.items()}, frames, closest["frame"]
 
 
 def save_animation(frames: list[np.ndarray], path: Path, fps: int) -> None:
@@ -60,8 +67,7 @@ def save_animation(frames: list[np.ndarray], path: Path, fps: int) -> None:
     images[0].save(path, save_all=True, append_images=images[1:], duration=int(1000 / fps), loop=0)
 
 
-def save_panel(log: dict, frames: list[np.ndarray], frames_every: int, beta_u: float | None, path: Path,
-               title: str) -> None:
+def save_panel(log: dict, snapshot: np.ndarray, beta_u: float | None, path: Path, title: str) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -69,11 +75,10 @@ def save_panel(log: dict, frames: list[np.ndarray], frames_every: int, beta_u: f
 
     t = log["t"]
     critical = int(np.argmin(log["gap"]))
-    frame = frames[min(len(frames) - 1, max(0, (critical + 1) // frames_every - 1))]
     fig = plt.figure(figsize=(15, 6.5))
     grid = fig.add_gridspec(2, 4)
     ax = fig.add_subplot(grid[:, :2])
-    ax.imshow(frame)
+    ax.imshow(snapshot)
     ax.set_axis_off()
     ax.set_title(f"(a) snapshot at t = {t[critical]:.1f} s (closest approach)")
     ax = fig.add_subplot(grid[0, 2])
@@ -124,7 +129,7 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     method = get_method(args.method)
     settings = {"num_obstacles": args.num_obstacles, "noise_std": args.noise_std}
-    record, log, frames = record_episode(args.method, settings, args.seed, args.frames_every)
+    record, log, frames, snapshot = record_episode(args.method, settings, args.seed, args.frames_every)
     args.out.mkdir(parents=True, exist_ok=True)
     stem = f"episode_{args.method.replace(' ', '_').replace('/', '')}_n{args.num_obstacles}_seed{args.seed}"
     stem = "".join(c for c in stem if c.isalnum() or c in "._-+=")
@@ -137,7 +142,7 @@ def main(argv: list[str] | None = None) -> None:
         cfg = make_config(method.filter)
         beta_u = cfg.beta_u if cfg.risk == "adaptive" else None
     panel = args.out / f"{stem}_panel.png"
-    save_panel(log, frames, args.frames_every, beta_u, panel,
+    save_panel(log, snapshot, beta_u, panel,
                f"{args.method}, {args.num_obstacles} obstacles, sigma = {args.noise_std}, seed {args.seed}: "
                f"{record.outcome} at t = {record.time:.1f} s")
     print(f"{record.outcome} after {record.steps} steps ({record.time:.1f} s, path {record.path_length:.2f} m)")

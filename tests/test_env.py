@@ -332,3 +332,19 @@ def test_orca_obstacles():
 
 def test_package_exports_registered_id():
     assert crowd_gym.ENV_ID in gym.registry
+
+
+@pytest.mark.parametrize("resample", [False, True])
+def test_uncertainty_set_is_fixed_per_episode_unless_resampled(resample):
+    env = gym.make(ENV_ID, sensor_range=100.0, resample_predictions=resample).unwrapped
+    offsets = []
+    obs, _ = env.reset(seed=0)
+    for _ in range(3):
+        cv = obs["obstacles"][:, :2] + 0.1 * obs["obstacles"][:, 2:4]
+        offsets.append(obs["prediction_samples"] - cv[:, None, :])
+        obs, *_ = env.step(np.zeros(2))
+    same = all(np.allclose(offsets[0], o, atol=1e-5) for o in offsets[1:])
+    assert same != resample
+    env.reset(seed=1)
+    cv = env.last_observation["obstacles"][:, :2] + 0.1 * env.last_observation["obstacles"][:, 2:4]
+    assert not np.allclose(env.last_observation["prediction_samples"] - cv[:, None, :], offsets[0], atol=1e-5)
