@@ -135,7 +135,9 @@ class SarlPooling(nn.Module):
     w = masked_softmax(alpha); c = sum_i w_i h_i (zero when no obstacle is present).
     """
 
-    def __init__(self, joint_dim: int, embed_dims: tuple[int, ...], feature_dims: tuple[int, ...], attention_dims: tuple[int, ...]) -> None:
+    def __init__(
+        self, joint_dim: int, embed_dims: tuple[int, ...], feature_dims: tuple[int, ...], attention_dims: tuple[int, ...]
+    ) -> None:
         super().__init__()
         self.embed = mlp([joint_dim, *embed_dims])
         self.feature = mlp([embed_dims[-1], *feature_dims])

@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # One-command set-up and run on a fresh machine (Python >= 3.10 with venv).
-#   bash scripts/run.sh demo    # install, then the quick benchmark: table + figures under out/
+#   bash scripts/run.sh demo    # install, then the quick benchmark (Table I) and one rendered episode under out/quick
 #   bash scripts/run.sh test    # install, then the whole test suite
 #   bash scripts/run.sh setup   # install only
 # The virtual environment lives in .venv (override with VENV=...).
@@ -31,7 +31,9 @@ case "${1:-}" in
     demo)
         setup
         shift
-        exec "$VENV/bin/python" -m scripts.benchmark --quick "$@"
+        "$VENV/bin/python" -m scripts.benchmark --quick "$@"
+        exec "$VENV/bin/python" -m scripts.render_episode --method Proposed --num-obstacles 20 --seed 10076 \
+            --frames-every 4 --out out/quick
         ;;
     *)
         echo "usage: bash scripts/run.sh {demo|test|setup} [extra args]" >&2
