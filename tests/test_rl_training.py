@@ -23,7 +23,8 @@ EXTRACTORS = [CrowdNavExtractor, CrowdNavPPExtractor]
 
 
 def _env(**overrides) -> gym.Env:
-    return gym.wrappers.RescaleAction(gym.make(crowd_gym.ENV_ID, **overrides), -1.0, 1.0)
+    unit = np.ones(2, np.float32)  # float32 bounds, as scripts/train.py, so the Box keeps its dtype
+    return gym.wrappers.RescaleAction(gym.make(crowd_gym.ENV_ID, **overrides), -unit, unit)
 
 
 def _model(cls, n_envs: int = 2, seed: int = 0) -> PPO:
