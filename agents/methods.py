@@ -20,12 +20,14 @@ POLICIES = ("nominal", "orca", "crowdnav", "crowdnav++")
 @dataclass(frozen=True)
 class Method:
     """A benchmark method. ``policy`` is one of :data:`POLICIES` or the path of a trained model zip;
-    ``filter`` is a preset name of :data:`safety_filter.PRESETS` or None."""
+    ``filter`` is a preset name of :data:`safety_filter.PRESETS` or None; ``filter_options`` are
+    ``FilterConfig`` overrides as (name, value) pairs."""
 
     name: str
     policy: str
     filter: str | None = None
     robot: str = "double_integrator"
+    filter_options: tuple[tuple[str, Any], ...] = ()
 
     def __post_init__(self) -> None:
         if self.policy not in POLICIES and not self.policy.endswith(".zip"):
@@ -65,7 +67,7 @@ TABLE1 = ["Proposed", "CVaR(Dist) beta=0.01", "CVaR(Dist) beta=0.99", "RCBF(Cone
 TABLE2 = ["Proposed", "w/o zone: Dist-based", "w/o zone: Cone-based", "w/o adaptation: beta=0.01",
           "w/o adaptation: beta=0.99"]
 FIGURE3 = ["Proposed", "CVaR(Dist) beta=0.01", "CVaR(Dist) beta=0.99", "RCBF(Cone)", "CBF(Cone)", "ORCA",
-           "CrowdNav", "CrowdNav++"]
+           "CrowdNav", "CrowdNav++", "CrowdNav + filter", "CrowdNav++ + filter"]
 
 
 def get_method(name: str) -> Method:
@@ -106,5 +108,5 @@ def build(method: Method | str, settings: dict[str, Any]) -> tuple[gym.Env, Call
     if m.filter is not None:
         from safety_filter import SafetyFilterWrapper
 
-        env = SafetyFilterWrapper(env, m.filter)
+        env = SafetyFilterWrapper(env, m.filter, **dict(m.filter_options))
     return env, policy.act

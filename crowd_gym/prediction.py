@@ -40,6 +40,11 @@ def truncated_normal(rng: np.random.Generator, shape: tuple[int, ...], bound: fl
 class ConstantVelocityPredictor:
     """Samples p_{k+1} = p_k + dt v_k + w^(j), w^(j) ~ N(0, std^2 I) truncated at +-3 std per axis, weights 1/L.
 
+    The offsets come in antithetic pairs (w, -w) (and one zero offset if L is odd): every sample is
+    still a truncated-Gaussian draw, and the samples' mean is exactly the constant-velocity
+    prediction, so a barrier evaluated at the mean prediction and the CVaR over the samples refer to
+    the same centre.
+
     By default each obstacle's uncertainty set W = {w^(1), ..., w^(L)} is drawn once per episode (at
     ``reset``) and applied to every step's constant-velocity prediction: the paper's finite set of
     noise realisations with their probabilities, as in the authors' code. With ``resample=True`` a
@@ -64,9 +69,15 @@ class ConstantVelocityPredictor:
         self._weights = np.full((num_obstacles, self.num_samples), 1.0 / self.num_samples)
 
     def _draw(self, n: int, rng: np.random.Generator) -> np.ndarray:
-        if self.std == 0:
-            return np.zeros((n, self.num_samples, 2))
-        return self.std * truncated_normal(rng, (n, self.num_samples, 2))
+        """Offsets (n, L, 2) in antithetic pairs (w, -w), plus a zero offset when L is odd, so that
+        each obstacle's samples average exactly to the constant-velocity prediction."""
+        offsets = np.zeros((n, self.num_samples, 2))
+        half = self.num_samples // 2
+        if self.std > 0 and half:
+            z = self.std * truncated_normal(rng, (n, half, 2))
+            offsets[:, :half] = z
+            offsets[:, half : 2 * half] = -z
+        return offsets
 
     def predict(self, positions, velocities, rng):
         n = positions.shape[0]

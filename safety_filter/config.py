@@ -80,8 +80,9 @@ class FilterConfig:
         beta_max: cap on beta_bar_u, in [beta_u, 1].
         delta_tail: tail of CVaR(Delta_{k+1}) in the offset delta_{k+1}: "lower" (sound, default)
             or "upper" (the paper's remark CVaR(Delta) >= E(Delta)); see ``risk.beta_bar``.
-        adaptive_search: "grid" (the paper: B candidates beta_bar * j / B, j = 1..B) or
-            "bisection" (continuous, to ``bisection_tol``). Both use monotonicity in beta.
+        adaptive_search: "bisection" (default: eq. beta_k's minimum over the interval (0, beta_bar_u],
+            found to ``bisection_tol``) or "grid" (the paper's implementation: B candidates
+            beta_bar * j / B, j = 1..B). Both use monotonicity in beta.
         num_candidates: B, the grid size.
         bisection_tol: absolute tolerance on beta_k of the "bisection" search.
     Problem and solver:
@@ -120,7 +121,7 @@ class FilterConfig:
     derive_beta_bar: bool = True
     beta_max: float = 0.99
     delta_tail: str = "lower"
-    adaptive_search: str = "grid"
+    adaptive_search: str = "bisection"
     num_candidates: int = 10
     bisection_tol: float = 1e-3
 

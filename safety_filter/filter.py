@@ -242,14 +242,20 @@ class SafetyFilter:
         else:
             samples, weights = scene.samples, scene.weights
 
-        step = build_step(model, scene, maps, samples, weights, u_nom, (lo, hi), u0, obst_k)
-        problem, h_k, delta_k = step.problem, step.h_k, step.delta_k
-        bb = np.full(n, cfg.beta_u)
-        if cfg.risk == "adaptive" and cfg.barrier == "zone" and cfg.derive_beta_bar:
-            bb, _ = risk.beta_bar(
-                step.h_dist_next, step.delta_next, delta_k, weights, r_safe, cfg.beta_u, cfg.gamma, cfg.beta_max,
-                cfg.delta_tail,
-            )
+        derive = cfg.risk == "adaptive" and cfg.barrier == "zone" and cfg.derive_beta_bar
+
+        def prepare(u_lin: np.ndarray) -> tuple[LinearizedProblem, np.ndarray, np.ndarray, np.ndarray]:
+            """Problem linearised about ``u_lin``, h_k, Delta_k and beta_bar_u per obstacle at ``u_lin``."""
+            step = build_step(model, scene, maps, samples, weights, u_nom, (lo, hi), u_lin, obst_k)
+            bb = np.full(n, cfg.beta_u)
+            if derive:
+                bb, _ = risk.beta_bar(
+                    step.h_dist_next, step.delta_next, step.delta_k, weights, r_safe, cfg.beta_u, cfg.gamma,
+                    cfg.beta_max, cfg.delta_tail,
+                )
+            return step.problem, step.h_k, step.delta_k, bb
+
+        problem, h_k, delta_k, bb = prepare(u0)
         num_solves = 0
         if cfg.risk == "fixed":
             fixed_levels = np.full(n, cfg.beta)
@@ -260,8 +266,9 @@ class SafetyFilter:
         else:
             fixed_levels = None
 
-        def search(problem: LinearizedProblem) -> tuple[SolveResult, float, np.ndarray, CutPool]:
-            """Solve ``problem`` under the risk policy: (result, beta_k, per-obstacle levels, cut pool)."""
+        def search(problem: LinearizedProblem, bb: np.ndarray) -> tuple[SolveResult, float, np.ndarray, CutPool]:
+            """Solve ``problem`` under the risk policy with the per-obstacle caps ``bb``: (result, beta_k,
+            per-obstacle levels, cut pool)."""
             nonlocal num_solves
             pool = CutPool(problem)
             if fixed_levels is not None:
@@ -282,14 +289,14 @@ class SafetyFilter:
             beta = found.beta if found.beta is not None else beta_hi
             return found.result, beta, np.minimum(beta, bb), pool
 
-        result, beta_k, levels, pool = search(problem)
+        result, beta_k, levels, pool = search(problem, bb)
         if not result.feasible and cfg.linearization_restarts:
             most_relaxed = fixed_levels if fixed_levels is not None else bb
             for u_lin in self._restart_points(model, scene, maps, samples, weights, problem.c, most_relaxed, lo, hi):
-                p2 = linearize(model, scene, maps, samples, weights, h_k, u_nom, (lo, hi), u_lin)
-                r2, b2, l2, pool2 = search(p2)
+                p2, _, _, bb2 = prepare(u_lin)  # h_k and Delta_k do not depend on u_lin
+                r2, b2, l2, pool2 = search(p2, bb2)
                 if r2.feasible:
-                    problem, result, beta_k, levels, pool = p2, r2, b2, l2, pool2
+                    problem, result, beta_k, levels, pool, bb = p2, r2, b2, l2, pool2, bb2
                     break
 
         violation = 0.0

@@ -95,7 +95,7 @@ class Scene:
         obstacle_radius: shape (N,).
         samples: predicted obstacle positions at k+1, shape (N, L, 2).
         weights: normalised sample probabilities, shape (N, L).
-        predicted_next: mean predicted obstacle position at k+1, shape (N, 2).
+        predicted_next: mean predicted obstacle position at k+1, the samples' weighted mean, shape (N, 2).
         num_rows: number of obstacle rows in the observation.
     """
 
@@ -149,15 +149,6 @@ class Scene:
             raise ValueError(
                 f"observation['prediction_weights'] has shape {weights.shape}; expected {samples.shape[:2]}"
             )
-        pred = observation.get("predicted_positions")
-        if pred is not None:
-            pred = np.asarray(pred, dtype=float)
-            if not np.isfinite(pred).all():
-                raise ValueError("observation['predicted_positions'] contains NaN or inf")
-            if pred.ndim != 3 or pred.shape[0] != n_rows or pred.shape[2] != 2:
-                raise ValueError(
-                    f"observation['predicted_positions'] has shape {pred.shape}; expected ({n_rows}, H, 2)"
-                )
         index = np.flatnonzero(mask > 0.5)
         position, velocity = robot[0:2], robot[2:4]
         if max_obstacles is not None and index.size > max_obstacles:
@@ -173,10 +164,7 @@ class Scene:
         o = obs if full else obs[index]
         s = samples if full else samples[index]
         w = w / total[:, None]
-        if pred is not None:
-            nxt = pred[index, 0]
-        else:  # the mean of the samples is the mean prediction
-            nxt = np.einsum("nl,nlk->nk", w, s)
+        nxt = np.einsum("nl,nlk->nk", w, s)  # the mean prediction is the samples' weighted mean
         return cls(
             position=position,
             velocity=velocity,

@@ -84,7 +84,7 @@ def main() -> None:
     args = parser.parse_args()
     warnings.simplefilter("ignore")
     backends = args.backends or available_solvers()
-    print("one filter step, Proposed preset (zone barrier, adaptive beta on a grid of 10, L = 20)")
+    print("one filter step, Proposed preset (zone barrier, adaptive beta by bisection to 1e-3, L = 20)")
     for n in args.obstacles:
         config = None
         source = "synthetic"

@@ -79,7 +79,7 @@ def _fmt(x: float | None, digits: int = 3) -> str:
 
 
 def markdown_table(metrics: dict[str, Metrics], paper: dict[str, tuple]) -> str:
-    head = ("| Method | SR | FR | CR | Timeout | ATL [m] | ATT [s] | ms/step mean | ms/step p95 "
+    head = ("| Method | SR | FR | CR | Timeout | ATL [m] | ATT [s] | ms/step mean | ms/step p95* "
             "| paper SR | paper FR | paper CR | paper ATL | paper ATT |")
     lines = [head, "|" + "|".join(["---"] * 14) + "|"]
     for name, m in metrics.items():
@@ -215,7 +215,8 @@ def main(argv: list[str] | None = None) -> None:
         metrics = {m: aggregate(records_by[(m, table_label)]) for m in plan[name][0]}
         text = markdown_table(metrics, paper)
         header = (f"# {title}\n\n{args.configs} seeded configurations per method (seeds {args.base_seed}.."
-                  f"{args.base_seed + args.configs - 1}).\n\n")
+                  f"{args.base_seed + args.configs - 1}). ms/step: policy + filter compute time per step; "
+                  "p95*: median over episodes of each episode's 95th percentile.\n\n")
         (args.out / f"{name}.md").write_text(header + text)
         plot_table(metrics, paper, args.out / f"{name}.png", title)
         print(f"\n{title}\n{text}")

@@ -4,6 +4,7 @@
     python -m scripts.evaluate --policy crowdnav++ --noise-std 0.0 --configs 120
     python -m scripts.evaluate --policy orca --robot holonomic
     python -m scripts.evaluate --policy path/to/model.zip --filter "CVaR(Dist) beta=0.99"
+    python -m scripts.evaluate --filter Proposed --filter-option h_k_obstacle=current --filter-option linearization_restarts=0
 
 Prints SR, FR, CR, timeout rate, ATL, ATT and the per-step compute time, and writes the episode
 records to ``--out`` (CSV; a rerun resumes from it).
@@ -12,6 +13,7 @@ records to ``--out`` (CSV; a rerun resumes from it).
 from __future__ import annotations
 
 import argparse
+import ast
 import functools
 from pathlib import Path
 
@@ -24,11 +26,24 @@ def _build_custom(method: Method, name: str, settings: dict):
     return build(method, settings)
 
 
+def parse_option(text: str) -> tuple[str, object]:
+    """``"key=value"`` -> (key, value); the value is a Python literal if it parses as one, else a string."""
+    key, sep, value = text.partition("=")
+    if not sep or not key:
+        raise argparse.ArgumentTypeError(f"expected KEY=VALUE, got {text!r}")
+    try:
+        return key, ast.literal_eval(value)
+    except (ValueError, SyntaxError):
+        return key, value
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--policy", default="nominal",
                         help="nominal | orca | crowdnav | crowdnav++ | path of a trained model zip")
     parser.add_argument("--filter", default=None, help="a safety_filter preset name (default: no filter)")
+    parser.add_argument("--filter-option", type=parse_option, action="append", default=[], metavar="KEY=VALUE",
+                        help="override a FilterConfig field of the preset (repeatable)")
     parser.add_argument("--robot", default=None, choices=["double_integrator", "holonomic"],
                         help="robot model (default: holonomic for orca, else double integrator)")
     parser.add_argument("--num-obstacles", type=int, default=5)
@@ -41,8 +56,16 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
 
     robot = args.robot or ("holonomic" if args.policy == "orca" else "double_integrator")
+    if args.filter_option and not args.filter:
+        parser.error("--filter-option needs --filter")
+    options = tuple(sorted(args.filter_option))
     name = args.policy + (f" + {args.filter}" if args.filter else "")
-    method = Method(name, args.policy, args.filter, robot)
+    name += "".join(f" [{k}={v}]" for k, v in options)
+    if args.filter:
+        from safety_filter import make_config
+
+        make_config(args.filter, **dict(options))  # fail early, with the list of valid fields
+    method = Method(name, args.policy, args.filter, robot, options)
     settings = {"num_obstacles": args.num_obstacles, "noise_std": args.noise_std, "scenario": args.scenario}
     tasks = [Task(name, tuple(sorted(settings.items())), args.base_seed + i) for i in range(args.configs)]
     records = run_tasks(tasks, functools.partial(_build_custom, method), args.out, workers=args.workers)

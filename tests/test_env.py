@@ -188,9 +188,17 @@ def test_prediction_samples_centred_on_constant_velocity_within_three_sigma():
     cv = obs["obstacles"][:, :2] + env.config.dt * obs["obstacles"][:, 2:4]
     offsets = obs["prediction_samples"] - cv[:, None, :]
     assert np.all(np.abs(offsets) <= TRUNCATION * sigma + 1e-5)
-    assert np.all(np.abs(offsets.mean(axis=1)) < 4 * sigma / np.sqrt(400))
+    np.testing.assert_allclose(offsets.mean(axis=1), 0.0, atol=1e-5)  # antithetic pairs: exact centre
     assert 0.8 * sigma < offsets.std() < 1.0 * sigma
     np.testing.assert_allclose(obs["prediction_weights"].sum(axis=1), 1.0, rtol=1e-6)
+
+
+@pytest.mark.parametrize("num_samples", [1, 7, 20])
+def test_samples_average_to_the_prediction_for_any_sample_count(num_samples):
+    env = gym.make(ENV_ID, noise_std=0.1, num_samples=num_samples, sensor_range=100.0).unwrapped
+    obs, _ = env.reset(seed=2)
+    cv = obs["obstacles"][:, :2] + 0.1 * obs["obstacles"][:, 2:4]
+    np.testing.assert_allclose(obs["prediction_samples"].mean(axis=1), cv, atol=1e-5)
 
 
 def test_horizon_predictions_follow_constant_velocity():

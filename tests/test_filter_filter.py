@@ -49,7 +49,8 @@ def _true_distance_cvar(obs, u, dyn, levels, margin=0.0, h_k_obstacle="predicted
     w = obs["prediction_weights"].astype(float)[mask]
     w = w / w.sum(axis=1, keepdims=True)
     hd_next = np.sum((p0 + bp @ u - samples) ** 2, axis=-1) - r[:, None] ** 2
-    obstacle_k = o[:, 0:2] + (dyn.dt * o[:, 2:4] if h_k_obstacle == "predicted" else 0.0)
+    mean_prediction = np.einsum("nl,nlk->nk", w, samples)
+    obstacle_k = mean_prediction if h_k_obstacle == "predicted" else o[:, 0:2]
     hd_now = np.sum((robot[0:2] - obstacle_k) ** 2, axis=-1) - r**2
     return risk.cvar(hd_next, w, levels[mask]), hd_now
 
@@ -149,7 +150,7 @@ def test_degenerate_input_gives_finite_results(preset):
 
 
 @pytest.mark.parametrize(
-    "key", ["robot", "obstacles", "obstacle_mask", "prediction_samples", "prediction_weights", "predicted_positions"]
+    "key", ["robot", "obstacles", "obstacle_mask", "prediction_samples", "prediction_weights"]
 )
 @pytest.mark.parametrize("bad", [np.nan, np.inf])
 def test_nan_or_inf_input_raises_value_error_naming_the_key(key, bad):
