@@ -179,3 +179,19 @@ def test_least_violating_minimises_the_largest_violation(seed, beta):
     pts = rng.uniform(problem.lower, problem.upper, size=(3000, 2))
     best = min(np.max(problem.violation(p, beta)) for p in pts)
     assert s <= max(best, 0.0) + 1e-6
+
+
+@settings(max_examples=30, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), scale=st.sampled_from([0.3, 3.0, 30.0]))
+def test_an_iteration_limit_is_never_taken_as_infeasibility(seed, scale):
+    """Cut off after one round, the exact solver hands the decision to a certified QP backend and
+    reaches the same feasibility verdict and control as the full cutting-plane run."""
+    pytest.importorskip("piqp")
+    rng = np.random.default_rng(seed)
+    problem = random_problem(rng, num_obstacles=5, rhs_scale=scale)
+    full = exact.solve(problem, 0.3)
+    cut_off = exact.solve(problem, 0.3, max_iter=1)
+    assert cut_off.status != "max_iterations" or not full.feasible
+    assert cut_off.feasible == full.feasible
+    if full.feasible:
+        np.testing.assert_allclose(cut_off.u, full.u, atol=1e-4)

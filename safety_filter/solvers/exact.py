@@ -322,7 +322,19 @@ def solve(
         u = np.minimum(np.maximum(u_new, lo), hi)
     cv = problem.cvar(u, levels)
     worst = float(np.max(c - cv))
-    return done(u, worst <= 1e-7, "max_iterations", max_iter, worst, cv)
+    if np.all(c - cv <= tol_c):
+        return done(u, True, "solved", max_iter, worst, cv)
+    # An iteration limit proves nothing: let an interior-point QP decide (its solution is accepted
+    # only if the exact CVaR constraint holds at it, its "infeasible" only with a certificate).
+    from .qp import available_qp_solvers
+    from .qp import solve as qp_solve
+
+    if "piqp" in available_qp_solvers():
+        r = qp_solve(problem, levels, solver="piqp", verify=False)
+        if r.status != "inconclusive":
+            r.extras = {**r.extras, "decided_by": "piqp after max_iterations"}
+            return r
+    return done(u, False, "max_iterations", max_iter, worst, cv)
 
 
 def minimax_affine(
