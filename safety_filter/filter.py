@@ -29,8 +29,8 @@ The paper defines ``beta_bar_u`` per obstacle (eq. cvar_relation involves that o
 in-range obstacle at the linearisation point (``risk.beta_bar``; ``delta_{k+1} <= 0`` gives
 ``beta_u``; capped at ``beta_max``), search one shared ``beta_k`` over ``(0, max_i beta_bar_u,i]``, and
 obstacle ``i``'s constraint uses the level ``min(beta_k, beta_bar_u,i)``. Every obstacle therefore
-keeps the guarantee of the distance barrier at ``beta_u``, while approaching obstacles may relax
-further. The levels are non-decreasing in ``beta_k``, so feasibility stays monotone in ``beta_k`` and
+keeps the guarantee of the distance barrier at ``beta_u`` (as evaluated at the linearisation point,
+on the linearised zone barrier), while approaching obstacles may relax further. The levels are non-decreasing in ``beta_k``, so feasibility stays monotone in ``beta_k`` and
 the searches of :mod:`safety_filter.adaptive` are exact. ``FilterInfo.beta_bar_u`` reports
 ``max_i beta_bar_u,i`` and ``FilterInfo.beta_bar_u_per_obstacle`` the individual values. For the
 distance and cone barriers (and with ``derive_beta_bar=False``) ``beta_bar_u = beta_u``.

@@ -98,13 +98,13 @@ def main() -> None:
             obs = synthetic_observations(n, args.steps, args.seed)
         dynamics = make_dynamics(config if config is not None else {})
         print(f"\n{n} obstacles in range ({len(obs)} observations, {source})")
-        print(f"  {'backend':10s} {'median':>9s} {'p95':>9s} {'feasible':>9s} {'intervened':>11s} {'solves':>7s}")
-        for backend in backends:
+        print(f"  {'backend':10s} {'steps':>6s} {'median':>9s} {'p95':>9s} {'feasible':>9s} {'intervened':>11s} {'solves':>7s}")
+        runs = [("exact", obs)] + [(b, obs[: args.backend_steps]) for b in backends]  # exact also on the QP subset
+        for backend, sub in runs:
             sf = SafetyFilter("Proposed", dynamics, solver=backend)
-            sub = obs if backend == "exact" else obs[: args.backend_steps]
             times, stats = time_filter(sf, sub, args.repeats if backend == "exact" else 1)
             print(
-                f"  {backend:10s} {np.median(times) * 1e3:7.3f}ms {np.percentile(times, 95) * 1e3:7.3f}ms "
+                f"  {backend:10s} {len(sub):6d} {np.median(times) * 1e3:7.3f}ms {np.percentile(times, 95) * 1e3:7.3f}ms "
                 f"{stats['feasible']:9.2f} {stats['intervened']:11.2f} {stats['solves']:7.2f}"
             )
 

@@ -32,7 +32,7 @@ case "${1:-}" in
         setup
         shift
         "$VENV/bin/python" -m scripts.benchmark --quick "$@"
-        exec "$VENV/bin/python" -m scripts.render_episode --method Proposed --num-obstacles 20 --seed 10076 \
+        exec "$VENV/bin/python" -m scripts.render_episode --method Proposed --num-obstacles 20 --seed 10070 \
             --frames-every 4 --out out/quick
         ;;
     *)
