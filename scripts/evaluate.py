@@ -13,28 +13,17 @@ records to ``--out`` (CSV; a rerun resumes from it).
 from __future__ import annotations
 
 import argparse
-import ast
 import functools
 from pathlib import Path
 
 from agents.methods import Method, build
 from crowd_gym.evaluation import Task, aggregate, run_tasks
 from scripts.benchmark import _fmt
+from scripts.cli import key_value
 
 
 def _build_custom(method: Method, name: str, settings: dict):
     return build(method, settings)
-
-
-def parse_option(text: str) -> tuple[str, object]:
-    """``"key=value"`` -> (key, value); the value is a Python literal if it parses as one, else a string."""
-    key, sep, value = text.partition("=")
-    if not sep or not key:
-        raise argparse.ArgumentTypeError(f"expected KEY=VALUE, got {text!r}")
-    try:
-        return key, ast.literal_eval(value)
-    except (ValueError, SyntaxError):
-        return key, value
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -42,7 +31,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--policy", default="nominal",
                         help="nominal | orca | crowdnav | crowdnav++ | path of a trained model zip")
     parser.add_argument("--filter", default=None, help="a safety_filter preset name (default: no filter)")
-    parser.add_argument("--filter-option", type=parse_option, action="append", default=[], metavar="KEY=VALUE",
+    parser.add_argument("--filter-option", type=key_value, action="append", default=[], metavar="KEY=VALUE",
                         help="override a FilterConfig field of the preset (repeatable)")
     parser.add_argument("--robot", default=None, choices=["double_integrator", "holonomic"],
                         help="robot model (default: holonomic for orca, else double integrator)")

@@ -35,6 +35,7 @@ import gymnasium as gym
 import numpy as np
 
 import crowd_gym
+from scripts.cli import key_value
 
 POLICIES = ("crowdnav", "crowdnav++")
 TRAIN_SEED_BASE = 1_000_000
@@ -354,26 +355,15 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
 
 
 # ---------------------------------------------------------------------------------------------- CLI
-def _key_value(text: str) -> tuple[str, Any]:
-    """"KEY=VALUE" -> (key, value); the value is parsed as JSON when it can be (numbers, lists), else kept as text."""
-    key, sep, value = text.partition("=")
-    if not sep or not key:
-        raise argparse.ArgumentTypeError(f"expected KEY=VALUE, got {text!r}")
-    try:
-        return key, json.loads(value)
-    except json.JSONDecodeError:
-        return key, value
-
-
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--policy", choices=POLICIES, default="crowdnav", help="features extractor (default crowdnav)")
     p.add_argument("--num-obstacles", type=int, default=5)
     p.add_argument("--noise-std", type=float, default=0.05, help="sigma of the training env [m]")
     p.add_argument("--robot", choices=("double_integrator", "holonomic"), default="double_integrator")
-    p.add_argument("--env", type=_key_value, action="append", metavar="KEY=VALUE",
+    p.add_argument("--env", type=key_value, action="append", metavar="KEY=VALUE",
                    help="any other CrowdNavConfig override, repeatable (e.g. --env time_limit=30)")
-    p.add_argument("--reward", type=_key_value, action="append", metavar="KEY=VALUE",
+    p.add_argument("--reward", type=key_value, action="append", metavar="KEY=VALUE",
                    help="RewardConfig override, repeatable (e.g. --reward collision_penalty=-20)")
     p.add_argument("--timesteps", type=int, default=2_000_000)
     p.add_argument("--seed", type=int, default=0)
