@@ -127,7 +127,7 @@ def plot_figure3(records_by: dict, methods: list[str], path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 3, figsize=(15, 4.2), sharey=True)
+    fig, axes = plt.subplots(1, 3, figsize=(15, 5.0), sharey=True)
     panels = [
         ("SR vs. number of obstacles (sigma = 0.0)", [(n, {"num_obstacles": n, "noise_std": 0.0}) for n in FIG3_COUNTS],
          "number of obstacles"),
@@ -151,8 +151,9 @@ def plot_figure3(records_by: dict, methods: list[str], path: Path) -> None:
         ax.grid(alpha=0.3)
     axes[0].set_ylabel("success rate")
     axes[0].set_ylim(-0.02, 1.02)
-    axes[2].legend(fontsize=8)
-    fig.tight_layout()
+    handles, labels = axes[0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="lower center", ncol=min(len(labels), 5), fontsize=9, frameon=False)
+    fig.tight_layout(rect=(0, 0.12, 1, 1))
     fig.savefig(path, dpi=120)
     plt.close(fig)
 
