@@ -14,7 +14,9 @@ setup() {
         "$PY" -m venv "$VENV"
     fi
     "$VENV/bin/python" -m pip install -q --upgrade pip
-    # The CPU build of torch first, pinned, so that the rl extra does not pull a CUDA build.
+    # torch first, pinned, so that the rl extra resolves to it and pulls nothing bigger. Where pip has a
+    # CPU wheel of this release (a local wheel, or PyTorch's CPU index set through PIP_EXTRA_INDEX_URL)
+    # it takes that one; from the default index alone it would take a multi-GB CUDA build.
     "$VENV/bin/python" -m pip install -q "torch==2.13.0"
     "$VENV/bin/python" -m pip install -q -e ".[rl,dev]"
     # ORCA (reference RVO2) bindings; --no-deps because pyrvo declares a heavy simulator it never imports.

@@ -57,6 +57,7 @@ def test_orca_avoids_a_head_on_obstacle():
         if terminated or truncated:
             break
     assert not info["collision"] and min_sep > 0
+    assert info["is_success"] and min_sep < 0.5  # it passed the obstacle closely rather than waiting
 
 
 def test_orca_needs_holonomic_robot():

@@ -249,13 +249,13 @@ def test_info_tracks_path_length_and_min_separation():
     env = gym.make(ENV_ID).unwrapped
     env.reset(seed=0)
     positions = [env.robot.position.copy()]
-    seps = []
+    seps = [float(np.min(env._gaps()))]
     for _ in range(20):
         _, _, _, _, info = env.step(np.array([0.0, 3.0]))
         positions.append(env.robot.position.copy())
         seps.append(np.min(np.linalg.norm(env.crowd.positions - env.robot.position, axis=1) - env.crowd.radii) - 0.38)
     assert info["path_length"] == pytest.approx(np.sum(np.linalg.norm(np.diff(positions, axis=0), axis=1)))
-    assert info["min_separation"] <= min(seps) + 1e-12
+    assert info["min_separation"] == pytest.approx(min(seps))
 
 
 def test_config_errors_name_the_field():

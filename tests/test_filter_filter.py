@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from safety_filter import (
@@ -238,12 +238,24 @@ def test_on_infeasible_raise_and_fallbacks():
 
 
 def test_authors_variants_are_options():
-    """h_k at the predicted position and the obstacle-speed zone scaling are documented options."""
+    """h_k against the current or the predicted obstacle position, and the obstacle-speed zone
+    scaling, are options that change exactly what they say."""
     obs = random_observation(np.random.default_rng(4), 4, 4)
     u_nom = go_to_goal(obs)
-    _, paper = SafetyFilter("Proposed").filter(obs, u_nom)
-    _, authors = SafetyFilter("Proposed", h_k_obstacle="predicted", zone_variant="obstacle_speed").filter(obs, u_nom)
-    assert not np.allclose(paper.h_k[paper.in_range], authors.h_k[authors.in_range])
+    dyn = DYNAMICS["double_integrator"]
+    mask = obs["obstacle_mask"] > 0
+    robot = obs["robot"].astype(float)
+    o = obs["obstacles"].astype(float)[mask]
+    r = robot[6] + o[:, 4]
+    w = obs["prediction_weights"].astype(float)[mask]
+    mean_prediction = np.einsum("nl,nlk->nk", w / w.sum(axis=1, keepdims=True), obs["prediction_samples"][mask])
+    for where, centre in (("current", o[:, 0:2]), ("predicted", mean_prediction)):
+        _, info = SafetyFilter("w/o zone: Dist-based", dyn, h_k_obstacle=where).filter(obs, u_nom)
+        np.testing.assert_allclose(info.h_k[info.in_range], np.sum((robot[0:2] - centre) ** 2, axis=1) - r**2,
+                                   rtol=1e-9, atol=1e-9)
+    _, paper = SafetyFilter("Proposed", dyn).filter(obs, u_nom)
+    _, authors = SafetyFilter("Proposed", dyn, zone_variant="obstacle_speed").filter(obs, u_nom)
+    assert not np.allclose(paper.delta[paper.in_range], authors.delta[authors.in_range])
 
 
 @settings(max_examples=20, deadline=None)
@@ -252,15 +264,18 @@ def test_relinearisation_keeps_the_reported_guarantee(seed):
     """With re-linearisation, a feasible step satisfies the constraints of its last linearisation."""
     obs, u_nom, dyn = _scene(seed)
     u, info = SafetyFilter("Proposed", dyn, relinearize_iters=2).filter(obs, u_nom)
+    _, once = SafetyFilter("Proposed", dyn, relinearize_iters=0).filter(obs, u_nom)
     if info.feasible and info.problem is not None:
         p = info.problem
         assert np.all(p.cvar(u, info.levels[info.in_range]) >= p.c - 1e-6)
-        assert info.num_solves >= 1
+    if once.feasible and once.intervened:  # an active constraint is re-linearised at least once more
+        assert info.num_solves > once.num_solves
 
 
 @pytest.mark.parametrize("preset", ["Proposed", "CVaR(Dist) beta=0.99", "RCBF(Cone)"])
 @SETTINGS
 @given(seed=seeds)
+@example(seed=255)  # a scene where only the restarts find a feasible control
 def test_linearization_restarts_only_add_feasibility(preset, seed):
     """A step feasible without restarts gives the same control with them; restarts can only turn an
     infeasible step feasible, and then the reported constraints hold at the returned control."""
@@ -273,3 +288,12 @@ def test_linearization_restarts_only_add_feasibility(preset, seed):
     if info2.feasible and info2.problem is not None:
         lev = info2.levels[info2.in_range]
         assert np.all(info2.problem.cvar(u2, lev) >= info2.problem.c - 1e-6)
+
+
+def test_linearization_restarts_rescue_a_badly_linearised_step():
+    obs, u_nom, dyn = _scene(255)
+    _, without = SafetyFilter("Proposed", dyn, linearization_restarts=0).filter(obs, u_nom)
+    u, with_restarts = SafetyFilter("Proposed", dyn).filter(obs, u_nom)
+    assert not without.feasible and with_restarts.feasible
+    lev = with_restarts.levels[with_restarts.in_range]
+    assert np.all(with_restarts.problem.cvar(u, lev) >= with_restarts.problem.c - 1e-6)

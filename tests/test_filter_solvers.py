@@ -16,7 +16,7 @@ from safety_filter.synthetic import random_problem
 
 SETTINGS = settings(max_examples=25, deadline=None)
 seeds = st.integers(0, 2**32 - 1)
-BACKENDS = [name for name in ("piqp", "clarabel") if name in qp.available_qp_solvers()]
+BACKENDS = ["piqp", "clarabel"]  # core dependencies: a missing one must fail, not skip
 
 
 def _problem(seed: int, n: int | None = None, infeasible_share: float = 0.4, uniform: bool = True) -> LinearizedProblem:
@@ -186,7 +186,6 @@ def test_least_violating_minimises_the_largest_violation(seed, beta):
 def test_an_iteration_limit_is_never_taken_as_infeasibility(seed, scale):
     """Cut off after one round, the exact solver hands the decision to a certified QP backend and
     reaches the same feasibility verdict and control as the full cutting-plane run."""
-    pytest.importorskip("piqp")
     rng = np.random.default_rng(seed)
     problem = random_problem(rng, num_obstacles=5, rhs_scale=scale)
     full = exact.solve(problem, 0.3)

@@ -9,7 +9,7 @@ import pytest
 from safety_filter import FilteredPolicy, SafetyFilter, SafetyFilterWrapper
 from safety_filter.synthetic import go_to_goal, random_observation
 
-crowd_gym = pytest.importorskip("crowd_gym", reason="crowd_gym is not available")
+import crowd_gym  # noqa: E402
 ENV_ID = "CrowdNav-CVaR-v0"
 INFO_KEYS = {"beta_k", "beta_bar_u", "feasible", "intervened", "u_nominal", "u_safe", "solve_time", "h_k", "cvar",
              "delta", "status", "num_solves"}

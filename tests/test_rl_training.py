@@ -149,7 +149,7 @@ def test_train_script_writes_model_metadata_and_logs(tmp_path):
 
 
 def test_train_script_with_the_safety_filter_in_the_loop(tmp_path):
-    pytest.importorskip("safety_filter.wrappers", reason="safety_filter wrappers are not available")
+    import safety_filter.wrappers  # noqa: F401
     from scripts.train import main
 
     meta = main([
@@ -162,7 +162,7 @@ def test_train_script_with_the_safety_filter_in_the_loop(tmp_path):
 
 
 def test_training_env_factory_puts_the_filter_inside_the_rescaling():
-    pytest.importorskip("safety_filter.wrappers", reason="safety_filter wrappers are not available")
+    import safety_filter.wrappers  # noqa: F401
     from scripts.train import make_train_env
 
     env = make_train_env({"num_obstacles": 5}, "Proposed")()

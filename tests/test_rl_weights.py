@@ -76,7 +76,7 @@ def test_shipped_policy_reaches_the_goal_on_an_easy_seed(name):
 
 @pytest.mark.parametrize("name", NAMES)
 def test_filtered_shipped_policy_acts_within_bounds(name):
-    wrappers = pytest.importorskip("safety_filter.wrappers", reason="safety_filter wrappers are not available")
+    from safety_filter import wrappers
     env = wrappers.SafetyFilterWrapper(gym.make(crowd_gym.ENV_ID), "Proposed")
     policy = load_policy(name)
     filtered = wrappers.FilteredPolicy(policy, "Proposed", env.unwrapped.config)

@@ -20,7 +20,10 @@ def test_benchmark_two_episodes_resumes_and_is_reproducible(tmp_path):
     rows = _rows(tmp_path / "a" / "episodes.csv")
     assert len(rows) == 4
     table = (tmp_path / "a" / "table1.md").read_text()
-    assert "| Proposed |" in table and "0.917" in table  # our row beside the paper's numbers
+    row = next(line for line in table.splitlines() if line.startswith("| Proposed |")).split("|")
+    successes = sum(r["outcome"] == "success" for r in rows if r["method"] == "Proposed")
+    assert float(row[2]) == successes / 2  # our SR, from the episode records
+    assert row[10].strip() == "0.917"  # beside the paper's
     assert Image.open(tmp_path / "a" / "table1.png").size[0] > 100
 
     benchmark.main(args + ["--out", str(tmp_path / "a"), "--workers", "1"])  # resume: nothing new
@@ -36,11 +39,15 @@ def test_benchmark_two_episodes_resumes_and_is_reproducible(tmp_path):
 def test_evaluate_script(tmp_path, capsys):
     evaluate.main(["--policy", "nominal", "--filter", "RCBF(Cone)", "--configs", "2", "--workers", "1",
                    "--out", str(tmp_path / "e.csv")])
-    assert "SR" in capsys.readouterr().out
-    assert len(_rows(tmp_path / "e.csv")) == 2
+    out = capsys.readouterr().out
+    rows = _rows(tmp_path / "e.csv")
+    assert len(rows) == 2
+    printed_sr = float(out.split("SR ")[1].split()[0])
+    assert printed_sr == sum(r["outcome"] == "success" for r in rows) / 2
 
 
 def test_render_episode_writes_animation_and_panel(tmp_path):
+    """One rendered episode: the animation has frames and the panel is a full figure."""
     render_episode.main(["--method", "Proposed", "--num-obstacles", "5", "--seed", "1", "--frames-every", "10",
                          "--out", str(tmp_path)])
     gifs = list(tmp_path.glob("*.gif"))
