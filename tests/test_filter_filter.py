@@ -79,6 +79,9 @@ def test_reported_feasible_means_constraints_hold_and_u_is_in_bounds(preset, see
 
 @SETTINGS
 @given(seed=seeds)
+@example(seed=1)  # scenes whose feasibility switches between the tested levels
+@example(seed=4)
+@example(seed=13)
 def test_feasibility_is_monotone_in_beta(seed):
     """With a fixed risk level, feasible at beta implies feasible at every larger beta."""
     obs, u_nom, dyn = _scene(seed)
@@ -89,6 +92,9 @@ def test_feasibility_is_monotone_in_beta(seed):
 
 @SETTINGS
 @given(seed=seeds, search=st.sampled_from(["grid", "bisection"]))
+@example(seed=4, search="bisection")  # scenes where beta_k is above the smallest level
+@example(seed=9, search="grid")
+@example(seed=13, search="bisection")
 def test_adaptive_beta_is_the_smallest_feasible_level(seed, search):
     """beta_k is feasible and (grid) the next smaller candidate, (bisection) beta_k - tol, is not."""
     obs, u_nom, dyn = _scene(seed)
@@ -121,6 +127,9 @@ def test_no_obstacle_in_range_returns_the_clipped_nominal(seed):
 @pytest.mark.parametrize("barrier", ["distance", "cone", "zone"])
 @settings(max_examples=20, deadline=None)
 @given(seed=seeds)
+@example(seed=2)  # scenes where the deterministic CBF is active (it changes the nominal control)
+@example(seed=12)
+@example(seed=16)
 def test_zero_noise_makes_every_beta_the_deterministic_cbf(barrier, seed):
     """With sigma = 0 (identical samples) every fixed beta gives the deterministic CBF's answer."""
     obs, u_nom, dyn = _scene(seed, sigma=0.0)
@@ -297,3 +306,16 @@ def test_linearization_restarts_rescue_a_badly_linearised_step():
     assert not without.feasible and with_restarts.feasible
     lev = with_restarts.levels[with_restarts.in_range]
     assert np.all(with_restarts.problem.cvar(u, lev) >= with_restarts.problem.c - 1e-6)
+
+
+def test_the_property_examples_exercise_the_properties():
+    """The pinned examples above are scenes where each property has something to check."""
+    feas = [SafetyFilter("CVaR(Dist) beta=0.01", _scene(1)[2], beta=b).filter(*_scene(1)[:2])[1].feasible
+            for b in (0.01, 0.05, 0.2, 0.5, 0.8, 1.0)]
+    assert len(set(feas)) == 2
+    obs, u_nom, dyn = _scene(4)
+    _, info = SafetyFilter("w/o zone: Dist-based", dyn, linearization_restarts=0).filter(obs, u_nom)
+    assert info.feasible and info.beta_k > 2e-3
+    obs, u_nom, dyn = _scene(2, sigma=0.0)
+    _, ref = SafetyFilter(FilterConfig(barrier="distance", risk="mean"), dyn).filter(obs, u_nom)
+    assert ref.feasible and ref.intervened
