@@ -33,6 +33,7 @@ ON_INFEASIBLE = ("fallback", "raise")
 FALLBACKS = ("least_violating", "brake", "nominal")
 ZONE_VARIANTS = ("relative", "obstacle_speed")
 DELTA_TAILS = ("lower", "upper")
+BETA_BAR_SCOPES = ("obstacle", "shared")
 H_K_OBSTACLE = ("current", "predicted")
 
 
@@ -78,6 +79,10 @@ class FilterConfig:
         derive_beta_bar: for the zone barrier, derive beta_bar_u per obstacle from eq.
             cvar_relation (else beta_bar_u = beta_u). Distance and cone always use beta_u.
         beta_max: cap on beta_bar_u, in [beta_u, 1].
+        beta_bar_scope: "obstacle" (default: obstacle i's constraint uses min(beta_k, beta_bar_u,i),
+            so every obstacle keeps the distance barrier's guarantee at beta_u) or "shared" (one
+            beta_bar_u = max_i beta_bar_u,i bounds the single beta_k used for every obstacle, the
+            literal reading of eq. beta_k).
         delta_tail: tail of CVaR(Delta_{k+1}) in the offset delta_{k+1}: "lower" (sound, default)
             or "upper" (the paper's remark CVaR(Delta) >= E(Delta)); see ``risk.beta_bar``.
         adaptive_search: "bisection" (default: eq. beta_k's minimum over the interval (0, beta_bar_u],
@@ -120,6 +125,7 @@ class FilterConfig:
     beta_u: float = 0.5
     derive_beta_bar: bool = True
     beta_max: float = 0.99
+    beta_bar_scope: str = "obstacle"
     delta_tail: str = "lower"
     adaptive_search: str = "bisection"
     num_candidates: int = 10
@@ -153,6 +159,7 @@ class FilterConfig:
             raise ValueError(f"FilterConfig.derive_beta_bar = {self.derive_beta_bar!r} is not allowed; use True or False")
         _number("beta_max", self.beta_max, self.beta_u, 1.0)
         _choice("delta_tail", self.delta_tail, DELTA_TAILS)
+        _choice("beta_bar_scope", self.beta_bar_scope, BETA_BAR_SCOPES)
         _choice("adaptive_search", self.adaptive_search, ADAPTIVE_SEARCHES)
         _integer("num_candidates", self.num_candidates, 1, 10_000)
         _number("bisection_tol", self.bisection_tol, 0.0, 0.5, low_open=True)

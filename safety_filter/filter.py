@@ -253,6 +253,8 @@ class SafetyFilter:
                     step.h_dist_next, step.delta_next, step.delta_k, weights, r_safe, cfg.beta_u, cfg.gamma,
                     cfg.beta_max, cfg.delta_tail,
                 )
+                if cfg.beta_bar_scope == "shared":
+                    bb = np.full(n, np.max(bb))
             return step.problem, step.h_k, step.delta_k, bb
 
         problem, h_k, delta_k, bb = prepare(u0)

@@ -319,3 +319,20 @@ def test_the_property_examples_exercise_the_properties():
     obs, u_nom, dyn = _scene(2, sigma=0.0)
     _, ref = SafetyFilter(FilterConfig(barrier="distance", risk="mean"), dyn).filter(obs, u_nom)
     assert ref.feasible and ref.intervened
+
+
+@SETTINGS
+@given(seed=seeds)
+def test_shared_beta_bar_scope_uses_one_level_for_every_obstacle(seed):
+    """``beta_bar_scope="shared"``: every in-range obstacle gets the same level beta_k, bounded by the
+    largest per-obstacle beta_bar_u; the default scope caps each obstacle at its own beta_bar_u."""
+    obs, u_nom, dyn = _scene(seed)
+    _, own = SafetyFilter("Proposed", dyn).filter(obs, u_nom)
+    _, shared = SafetyFilter("Proposed", dyn, beta_bar_scope="shared").filter(obs, u_nom)
+    if own.num_in_range == 0:
+        return
+    m = own.in_range
+    assert np.all(own.levels[m] <= own.beta_bar_u_per_obstacle[m] + 1e-12)
+    assert np.allclose(shared.levels[m], shared.levels[m][0])
+    assert shared.beta_k <= shared.beta_bar_u + 1e-12
+    assert shared.beta_bar_u == pytest.approx(own.beta_bar_u)
