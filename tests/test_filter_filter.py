@@ -327,8 +327,10 @@ def test_shared_beta_bar_scope_uses_one_level_for_every_obstacle(seed):
     """``beta_bar_scope="shared"``: every in-range obstacle gets the same level beta_k, bounded by the
     largest per-obstacle beta_bar_u; the default scope caps each obstacle at its own beta_bar_u."""
     obs, u_nom, dyn = _scene(seed)
-    _, own = SafetyFilter("Proposed", dyn).filter(obs, u_nom)
-    _, shared = SafetyFilter("Proposed", dyn, beta_bar_scope="shared").filter(obs, u_nom)
+    # without restarts both scopes evaluate beta_bar_u at the same linearisation point (a restart
+    # re-evaluates it at its own point, which may differ between the two runs)
+    _, own = SafetyFilter("Proposed", dyn, linearization_restarts=0).filter(obs, u_nom)
+    _, shared = SafetyFilter("Proposed", dyn, linearization_restarts=0, beta_bar_scope="shared").filter(obs, u_nom)
     if own.num_in_range == 0:
         return
     m = own.in_range
