@@ -4,11 +4,21 @@ Gains follow the authors' code (see docs/PROTOCOL.md): the position error e = go
 per-axis dead band of 0.05 m; the desired velocity v_des = k_v e is norm-clipped to the per-axis
 speed box's diagonal; the double integrator tracks it with a = k_a (v_des - v), norm-clipped to the
 acceleration box's diagonal (the env, or the filter, clips per axis). The holonomic robot gets v_des.
+
+Units: :meth:`GoToGoal.act` computes a physical control; a controller built with
+:meth:`GoToGoal.for_env` returns it in the units of that env's action space (e.g. [-1, 1] behind
+``RescaleAction``, mapped exactly by :func:`safety_filter.action_units.env_action_map`).
 """
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
+
+from safety_filter.action_units import ActionMap, env_action_map
+
+ROBOT_MODELS = ("double_integrator", "holonomic")
 
 
 def _norm_clip(x: np.ndarray, limit: float) -> np.ndarray:
@@ -17,7 +27,17 @@ def _norm_clip(x: np.ndarray, limit: float) -> np.ndarray:
 
 
 class GoToGoal:
-    """Nominal controller. Args: robot model, per-axis speed [m/s] and acceleration [m/s^2] limits, gains."""
+    """Nominal go-to-goal controller.
+
+    Args:
+        robot: "double_integrator" (acts with an acceleration [m/s^2]) or "holonomic" (a velocity [m/s]).
+        max_speed: per-axis speed limit [m/s].
+        max_accel: per-axis acceleration limit [m/s^2].
+        k_v: position gain [1/s].
+        k_a: velocity gain [1/s] (double integrator).
+        dead_band: per-axis position dead band [m].
+        action_map: the map of the env's action units (None: physical units).
+    """
 
     def __init__(
         self,
@@ -27,23 +47,40 @@ class GoToGoal:
         k_v: float = 0.5,
         k_a: float = 2.5,
         dead_band: float = 0.05,
+        action_map: ActionMap | None = None,
     ) -> None:
-        if robot not in ("double_integrator", "holonomic"):
-            raise ValueError(f"robot={robot!r} is not allowed; choose 'double_integrator' or 'holonomic'")
+        if robot not in ROBOT_MODELS:
+            raise ValueError(f"robot={robot!r} is not allowed; choose one of {list(ROBOT_MODELS)}")
         self.robot = robot
         self.v_lim = np.sqrt(2.0) * max_speed
         self.a_lim = np.sqrt(2.0) * max_accel
         self.k_v, self.k_a, self.dead_band = k_v, k_a, dead_band
+        self.action_map = None if action_map is None or action_map.is_identity else action_map
 
     @classmethod
-    def for_env(cls, env) -> "GoToGoal":
+    def for_env(cls, env: Any) -> GoToGoal:
+        """The controller for ``env``'s robot (``env.unwrapped.config``), acting in ``env``'s action units.
+
+        Raises:
+            ValueError: an action wrapper in ``env`` other than ``RescaleAction`` / ``ClipAction``.
+            TypeError: an observation wrapper in ``env`` (the controller reads the raw observation).
+        """
         cfg = env.unwrapped.config
-        return cls(cfg.robot, cfg.max_speed, cfg.max_accel)
+        return cls(cfg.robot, cfg.max_speed, cfg.max_accel, action_map=env_action_map(env, "GoToGoal"))
 
     def reset(self) -> None:
-        pass
+        """Start of an episode (the controller is stateless)."""
 
     def act(self, observation: dict[str, np.ndarray]) -> np.ndarray:
+        """One observation -> action (2,) float64: physical, or in the env's units (see :meth:`for_env`).
+
+        Not clipped per axis: the env, or the filter, clips to the action box.
+        """
+        u = self.physical_action(observation)
+        return u if self.action_map is None else self.action_map.to_agent(u, clip=False)
+
+    def physical_action(self, observation: dict[str, np.ndarray]) -> np.ndarray:
+        """The physical control (2,): acceleration [m/s^2] or velocity [m/s]."""
         r = np.asarray(observation["robot"], dtype=np.float64)
         e = r[4:6] - r[0:2]
         e = np.sign(e) * np.maximum(np.abs(e) - self.dead_band, 0.0)

@@ -1,7 +1,7 @@
 """Trained stable-baselines3 models as navigation policies.
 
     from agents.rl import load_policy
-    policy = load_policy("crowdnav")          # or "crowdnav++", or a path to a model zip
+    policy = load_policy("crowdnav", env=env) # or "crowdnav++", or a path; env= checks robot and layout
     policy.reset()
     action = policy.act(observation)          # physical units: acceleration [m/s^2] or velocity [m/s]
 
@@ -119,11 +119,16 @@ def read_metadata(model_path: Path) -> dict[str, Any]:
     return json.loads(meta.read_text())
 
 
+PER_OBSTACLE_KEYS = ("obstacles", "obstacle_mask", "prediction_samples", "prediction_weights", "predicted_positions")
+"""Observation keys with one row per obstacle: their first axis (N) may differ between training and use."""
+
+
 def load_policy(
     name_or_path: str | Path,
     action_limit: float | None = None,
     deterministic: bool = True,
     device: str = "cpu",
+    env: Any = None,
 ) -> SB3Policy:
     """Load a shipped or trained PPO model as an :class:`SB3Policy`.
 
@@ -131,8 +136,12 @@ def load_policy(
     :param action_limit: physical action bound; by default ``env.action_limit`` from the metadata json.
     :param deterministic: act with the Gaussian mean.
     :param device: torch device of the model.
+    :param env: the env the policy will act in (any wrapping; its ``unwrapped.config`` is read), or its
+        ``CrowdNavConfig`` / a dict with ``robot``. When given, the weights must have been trained for
+        that robot model (metadata ``env.robot``) and observation layout (see :func:`check_compatible`).
     :raises FileNotFoundError: no such model.
-    :raises ValueError: the action limit is neither given nor in the metadata.
+    :raises ValueError: the action limit is neither given nor in the metadata, or the weights do not
+        match ``env`` (robot model, observation keys or per-obstacle feature shapes).
     """
     path, label = resolve(name_or_path)
     if not path.is_file():
@@ -143,5 +152,69 @@ def load_policy(
         raise ValueError(
             f"{path} has no metadata json with env.action_limit; pass action_limit= (3.0 for the double integrator)"
         )
+    if env is not None:
+        check_robot(metadata, env, str(path))
     model = PPO.load(path, device=device)
+    if env is not None and hasattr(env, "observation_space"):
+        check_observation_layout(model.observation_space, env.observation_space, str(path))
     return SB3Policy(model, float(limit), deterministic=deterministic, name=label, metadata=metadata)
+
+
+def _env_config(env: Any) -> Any:
+    """``env.unwrapped.config`` of an env, or the argument (a config or a dict)."""
+    unwrapped = getattr(env, "unwrapped", None)
+    return getattr(unwrapped, "config", None) if unwrapped is not None else env
+
+
+def check_robot(metadata: dict[str, Any], env: Any, what: str = "the model") -> None:
+    """The weights' robot model (metadata ``env.robot``) must be the env's.
+
+    :param metadata: the training metadata (:func:`read_metadata`).
+    :param env: an env, its ``CrowdNavConfig`` or a dict with ``robot``.
+    :param what: the model's name or path, for the message.
+    :raises ValueError: no metadata robot, or another robot than the env's.
+    """
+    config = _env_config(env)
+    robot = config.get("robot") if isinstance(config, dict) else getattr(config, "robot", None)
+    if robot is None:
+        raise ValueError(f"cannot read the env's robot model from {env!r}; pass the env or its CrowdNavConfig")
+    trained = metadata.get("env", {}).get("robot")
+    if trained is None:
+        raise ValueError(
+            f"{what} has no metadata json with env.robot, so its robot model cannot be checked against the env's "
+            f"({robot!r}); write <model>.json with {{'env': {{'robot': ..., 'action_limit': ...}}}} next to the zip"
+        )
+    if trained != robot:
+        raise ValueError(
+            f"{what} was trained for robot={trained!r} but the env's robot is {robot!r}; its actions mean "
+            f"{'accelerations' if trained == 'double_integrator' else 'velocities'} there. Load weights trained "
+            f"for {robot!r} or make the env with robot={trained!r}"
+        )
+
+
+def check_observation_layout(trained: Any, current: Any, what: str = "the model") -> None:
+    """The model's observation keys and per-obstacle feature shapes must be the env's.
+
+    The number of obstacles (first axis of :data:`PER_OBSTACLE_KEYS`) may differ: the extractors pool
+    over obstacles. Every other axis (robot features, obstacle features, samples, horizon) must agree.
+
+    :param trained: the model's ``observation_space`` (a ``gymnasium.spaces.Dict``).
+    :param current: the env's ``observation_space``.
+    :param what: the model's name or path, for the message.
+    :raises ValueError: a key of the model is missing from the env, or a shape differs.
+    """
+    want = getattr(trained, "spaces", {})
+    have = getattr(current, "spaces", None)
+    if have is None:
+        raise ValueError(f"{what} needs a Dict observation with keys {sorted(want)}; the env's is {current}")
+    for key, space in want.items():
+        if key not in have:
+            raise ValueError(f"{what} reads observation[{key!r}], which the env does not provide (keys {sorted(have)})")
+        a, b = tuple(space.shape), tuple(have[key].shape)
+        if key in PER_OBSTACLE_KEYS:
+            a, b = a[1:], b[1:]
+        if a != b:
+            raise ValueError(
+                f"{what} was trained with observation[{key!r}] of shape {tuple(space.shape)}, the env gives "
+                f"{tuple(have[key].shape)} (only the number of obstacles may differ)"
+            )

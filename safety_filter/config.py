@@ -42,6 +42,14 @@ def _choice(name: str, value: Any, allowed: tuple[str, ...]) -> None:
         raise ValueError(f"FilterConfig.{name} = {value!r} is not allowed; choose one of {list(allowed)}")
 
 
+def _check_solver(value: Any) -> None:
+    if value == "exact":
+        return
+    from .solvers import available_solvers  # imported here: qpsolvers loads only for a QP backend
+
+    _choice("solver", value, tuple(available_solvers()))
+
+
 def _number(name: str, value: Any, low: float, high: float, *, low_open: bool = False, high_open: bool = False) -> None:
     ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
     if ok:
@@ -168,8 +176,7 @@ class FilterConfig:
         _integer("restart_grid", self.restart_grid, 2, 101)
         if self.max_obstacles is not None:
             _integer("max_obstacles", self.max_obstacles, 1, 100_000)
-        if not isinstance(self.solver, str) or not self.solver:
-            raise ValueError(f"FilterConfig.solver = {self.solver!r} is not allowed; use 'exact' or a qpsolvers name")
+        _check_solver(self.solver)
         if not isinstance(self.solver_options, Mapping):
             raise ValueError(f"FilterConfig.solver_options = {self.solver_options!r} is not allowed; use a dict")
         _number("tol", self.tol, 0.0, 1e-3, low_open=True)

@@ -16,8 +16,9 @@ the input bounds together with the next-step velocity bounds reduce to a per-axi
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 
@@ -35,6 +36,14 @@ class LinearDynamics:
 
     #: "acceleration" or "velocity": what the control means.
     control: str = "acceleration"
+
+    #: the env's name of this robot model (``CrowdNavConfig.robot``).
+    robot: ClassVar[str] = ""
+
+    @property
+    def action_limit(self) -> float:
+        """Per-axis bound of the control in physical units: the env's action box is ``[-limit, limit]^2``."""
+        raise NotImplementedError
 
     @property
     def A(self) -> np.ndarray:  # noqa: N802 (paper notation)
@@ -87,9 +96,16 @@ class DoubleIntegrator(LinearDynamics):
     max_accel: float = 3.0
     max_speed: float = 2.0
 
+    robot: ClassVar[str] = "double_integrator"
+
     def __post_init__(self) -> None:
         for name in ("dt", "max_accel", "max_speed"):
             _positive("DoubleIntegrator", name, getattr(self, name))
+
+    @property
+    def action_limit(self) -> float:
+        """``max_accel`` [m/s^2]."""
+        return float(self.max_accel)
 
     @property
     def A(self) -> np.ndarray:  # noqa: N802
@@ -148,9 +164,16 @@ class SingleIntegrator(LinearDynamics):
     control: str = "velocity"
     max_speed: float = 2.0
 
+    robot: ClassVar[str] = "holonomic"
+
     def __post_init__(self) -> None:
         for name in ("dt", "max_speed"):
             _positive("SingleIntegrator", name, getattr(self, name))
+
+    @property
+    def action_limit(self) -> float:
+        """``max_speed`` [m/s]."""
+        return float(self.max_speed)
 
     @property
     def A(self) -> np.ndarray:  # noqa: N802
@@ -179,14 +202,73 @@ class SingleIntegrator(LinearDynamics):
         return np.zeros(2)
 
 
+ROBOT_MODELS = ("double_integrator", "holonomic")
+"""The robot models of ``CrowdNavConfig.robot``, each with its :class:`LinearDynamics`."""
+
+
 def make_dynamics(env_config: Any) -> LinearDynamics:
     """Robot model from a ``crowd_gym.config.CrowdNavConfig`` (fields ``robot``, ``dt``,
-    ``max_accel``, ``max_speed``) or a mapping with the same keys."""
-    get = env_config.get if isinstance(env_config, dict) else lambda k, d=None: getattr(env_config, k, d)
+    ``max_accel``, ``max_speed``) or a mapping with the same keys (missing keys take the env's defaults).
+
+    Raises:
+        ValueError: ``robot`` is not one of :data:`ROBOT_MODELS`, or a limit is not a finite number > 0.
+    """
+    if isinstance(env_config, Mapping):
+        get = env_config.get
+    else:
+        def get(key: str, default: Any = None) -> Any:
+            return getattr(env_config, key, default)
     robot = get("robot", "double_integrator")
     dt = float(get("dt", 0.1))
     if robot == "double_integrator":
         return DoubleIntegrator(dt=dt, max_accel=float(get("max_accel", 3.0)), max_speed=float(get("max_speed", 2.0)))
     if robot == "holonomic":
         return SingleIntegrator(dt=dt, max_speed=float(get("max_speed", 2.0)))
-    raise ValueError(f"robot = {robot!r} is not allowed; choose 'double_integrator' or 'holonomic'")
+    raise ValueError(f"robot = {robot!r} is not allowed; choose one of {list(ROBOT_MODELS)}")
+
+
+def env_config_of(env_or_config: Any) -> Any:
+    """The env config behind an env (any wrapper: ``env.unwrapped.config``), or the argument itself.
+
+    Args:
+        env_or_config: a Gymnasium env (wrapped or not) whose unwrapped env has a ``config``, a
+            ``CrowdNavConfig`` or a mapping with its keys.
+
+    Raises:
+        TypeError: an env without ``unwrapped.config``, or None.
+    """
+    if env_or_config is None:
+        raise TypeError("pass the env or its config (CrowdNavConfig or a dict with 'robot', 'dt', ...), not None")
+    unwrapped = getattr(env_or_config, "unwrapped", None)
+    if unwrapped is None:
+        return env_or_config
+    config = getattr(unwrapped, "config", None)
+    if config is None:
+        raise TypeError(
+            f"{unwrapped!r} has no 'config' attribute; the robot model is read from env.unwrapped.config "
+            "(a CrowdNavConfig with fields robot, dt, max_accel, max_speed)"
+        )
+    return config
+
+
+def dynamics_for_env(env_or_config: Any) -> LinearDynamics:
+    """The robot model of an env or env config (see :func:`env_config_of` and :func:`make_dynamics`)."""
+    return make_dynamics(env_config_of(env_or_config))
+
+
+def check_same_robot(dynamics: LinearDynamics, expected: LinearDynamics, what: str) -> None:
+    """Refuse a robot model that is not the env's.
+
+    Args:
+        dynamics: the model that is about to be used (e.g. a ready ``SafetyFilter``'s).
+        expected: the env's model (:func:`dynamics_for_env`).
+        what: what carries ``dynamics``, for the message.
+
+    Raises:
+        ValueError: the models differ in kind, ``dt`` or limits; the message names both.
+    """
+    if dynamics != expected:
+        raise ValueError(
+            f"{what} uses the robot model {dynamics!r} but the env's robot is {expected!r} "
+            f"(robot={expected.robot!r}); build it with SafetyFilter.for_env(env, preset)"
+        )

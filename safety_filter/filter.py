@@ -49,11 +49,14 @@ import numpy as np
 
 from . import adaptive, barriers, risk
 from .config import FilterConfig, make_config
-from .dynamics import DoubleIntegrator, LinearDynamics
+from .dynamics import DoubleIntegrator, LinearDynamics, dynamics_for_env
 from .errors import InfeasibleError, SolverNotFound
 from .problem import BarrierModel, LinearizedProblem, Scene, build_step, linearize
 from .solvers import CutPool, SolveResult, available_solvers, exact
 from .solvers import solve as solve_problem
+
+NOMINAL_BOUND = 1e6
+"""Per-axis bound [physical units] the nominal control is clipped to before solving (far beyond any box)."""
 
 
 @dataclass
@@ -147,6 +150,11 @@ class SafetyFilter:
                 f"FilterConfig.solver = {self.config.solver!r} is not available; choose one of {available_solvers()}"
             )
 
+    @classmethod
+    def for_env(cls, env: Any, config: FilterConfig | str = "Proposed", **overrides: Any) -> SafetyFilter:
+        """A filter with the robot model of ``env`` (``env.unwrapped.config``; an env config works too)."""
+        return cls(config, dynamics_for_env(env), **overrides)
+
     # ------------------------------------------------------------------ helpers
     def _solve(self, problem: LinearizedProblem, levels: np.ndarray, pool: CutPool | None) -> SolveResult:
         cfg = self.config
@@ -193,7 +201,8 @@ class SafetyFilter:
             observation: a ``CrowdNav-CVaR-v0`` observation dict (keys ``robot``, ``obstacles``,
                 ``obstacle_mask``, ``prediction_samples``, ``prediction_weights``, optionally
                 ``predicted_positions``), world frame, metres and m/s.
-            u_nominal: nominal control, shape (2,), physical units (acceleration or velocity).
+            u_nominal: nominal control, shape (2,), physical units (acceleration or velocity); per axis
+                it is clipped to ``+-NOMINAL_BOUND`` first (this leaves ``clip(u_nominal, box)`` unchanged).
 
         Returns:
             ``(u_safe, info)``: ``u_safe`` shape (2,) float64, always finite and within the box.
@@ -209,6 +218,7 @@ class SafetyFilter:
             raise ValueError(f"u_nominal has shape {np.shape(u_nominal)}; expected (2,)")
         if not np.all(np.isfinite(u_nom)):
             raise ValueError("u_nominal contains NaN or inf")
+        u_nom = np.clip(u_nom, -NOMINAL_BOUND, NOMINAL_BOUND)  # huge values overflow the solvers' arithmetic
         scene = Scene.from_observation(observation, cfg.max_obstacles)
         lo, hi = self.dynamics.control_box(scene.velocity)
         u0 = np.clip(u_nom, lo, hi)

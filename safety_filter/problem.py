@@ -20,6 +20,7 @@ that the obstacle's own predicted motion does not consume the decay budget ``gam
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -29,6 +30,11 @@ import numpy as np
 from . import barriers, risk
 
 OBS_KEYS = ("robot", "obstacles", "obstacle_mask", "prediction_samples", "prediction_weights")
+"""Keys of the ``CrowdNav-CVaR-v0`` observation dict that the filter reads."""
+
+
+class ObservationTypeError(TypeError, ValueError):
+    """The observation is not a mapping (e.g. a flattened array); a ``ValueError`` and a ``TypeError``."""
 
 
 @dataclass(frozen=True)
@@ -120,36 +126,31 @@ class Scene:
     def from_observation(cls, observation: dict[str, Any], max_obstacles: int | None = None) -> Scene:
         """Parse and check a ``CrowdNav-CVaR-v0`` observation dict (see ``crowd_gym``).
 
+        Args:
+            observation: mapping with the keys of :data:`OBS_KEYS` (world frame, m and m/s):
+                ``robot`` (7,), ``obstacles`` (N, 5), ``obstacle_mask`` (N,) of 0/1,
+                ``prediction_samples`` (N, L, 2), ``prediction_weights`` (N, L).
+            max_obstacles: keep only this many nearest in-range obstacles (None: all).
+
         Raises:
-            ValueError: a key is missing, has the wrong shape, or holds NaN/inf (the message
-                names the key), or an in-range row of ``prediction_weights`` is negative or sums to 0.
+            ObservationTypeError: ``observation`` is not a mapping (a ``TypeError`` and a ``ValueError``).
+            ValueError: a key is missing, has the wrong shape, or holds NaN/inf; the mask holds a value
+                other than 0/1; the robot radius or an in-range obstacle radius is <= 0; or an in-range row
+                of ``prediction_weights`` is negative or sums to 0. The message names the key.
         """
-        arrays = {}
-        for key in OBS_KEYS:
-            try:
-                value = observation[key]
-            except KeyError:
-                raise ValueError(f"observation is missing key {key!r}; required keys: {list(OBS_KEYS)}") from None
-            arr = np.asarray(value, dtype=float)
-            if not np.isfinite(arr).all():
-                raise ValueError(f"observation[{key!r}] contains NaN or inf")
-            arrays[key] = arr
+        if not isinstance(observation, Mapping):
+            raise ObservationTypeError(
+                f"observation must be a mapping with keys {list(OBS_KEYS)} (the CrowdNav-CVaR-v0 Dict observation), "
+                f"got {type(observation).__name__}{_shape_note(observation)}; a flattened observation cannot be "
+                "filtered: put FlattenObservation outside the safety filter"
+            )
+        arrays = _finite_arrays(observation)
         robot, obs, mask = arrays["robot"], arrays["obstacles"], arrays["obstacle_mask"]
         samples, weights = arrays["prediction_samples"], arrays["prediction_weights"]
-        if robot.shape != (7,):
-            raise ValueError(f"observation['robot'] has shape {robot.shape}; expected (7,)")
-        if obs.ndim != 2 or obs.shape[1] != 5:
-            raise ValueError(f"observation['obstacles'] has shape {obs.shape}; expected (N, 5)")
+        _check_shapes(robot, obs, mask, samples, weights)
+        _check_values(robot, obs, mask)
         n_rows = obs.shape[0]
-        if mask.shape != (n_rows,):
-            raise ValueError(f"observation['obstacle_mask'] has shape {mask.shape}; expected ({n_rows},)")
-        if samples.ndim != 3 or samples.shape[0] != n_rows or samples.shape[2] != 2:
-            raise ValueError(f"observation['prediction_samples'] has shape {samples.shape}; expected ({n_rows}, L, 2)")
-        if weights.shape != samples.shape[:2]:
-            raise ValueError(
-                f"observation['prediction_weights'] has shape {weights.shape}; expected {samples.shape[:2]}"
-            )
-        index = np.flatnonzero(mask > 0.5)
+        index = np.flatnonzero(mask == 1)
         position, velocity = robot[0:2], robot[2:4]
         if max_obstacles is not None and index.size > max_obstacles:
             dist = np.linalg.norm(obs[index, 0:2] - position, axis=1)
@@ -177,6 +178,60 @@ class Scene:
             weights=w,
             predicted_next=nxt,
             num_rows=n_rows,
+        )
+
+
+def _shape_note(value: Any) -> str:
+    shape = getattr(value, "shape", None)
+    return f" of shape {shape}" if shape is not None else ""
+
+
+def _finite_arrays(observation: Mapping[str, Any]) -> dict[str, np.ndarray]:
+    """The filter's keys as float64 arrays; a missing key, a non-numeric value or NaN/inf raise ValueError."""
+    arrays = {}
+    for key in OBS_KEYS:
+        try:
+            value = observation[key]
+        except KeyError:
+            raise ValueError(f"observation is missing key {key!r}; required keys: {list(OBS_KEYS)}") from None
+        try:
+            arr = np.asarray(value, dtype=float)
+        except (TypeError, ValueError):
+            raise ValueError(f"observation[{key!r}] is not a numeric array: {value!r}") from None
+        if not np.isfinite(arr).all():
+            raise ValueError(f"observation[{key!r}] contains NaN or inf")
+        arrays[key] = arr
+    return arrays
+
+
+def _check_shapes(robot: np.ndarray, obs: np.ndarray, mask: np.ndarray, samples: np.ndarray,
+                  weights: np.ndarray) -> None:
+    """Shapes of the observation arrays (see :meth:`Scene.from_observation`)."""
+    if robot.shape != (7,):
+        raise ValueError(f"observation['robot'] has shape {robot.shape}; expected (7,)")
+    if obs.ndim != 2 or obs.shape[1] != 5:
+        raise ValueError(f"observation['obstacles'] has shape {obs.shape}; expected (N, 5)")
+    n_rows = obs.shape[0]
+    if mask.shape != (n_rows,):
+        raise ValueError(f"observation['obstacle_mask'] has shape {mask.shape}; expected ({n_rows},)")
+    if samples.ndim != 3 or samples.shape[0] != n_rows or samples.shape[2] != 2:
+        raise ValueError(f"observation['prediction_samples'] has shape {samples.shape}; expected ({n_rows}, L, 2)")
+    if weights.shape != samples.shape[:2]:
+        raise ValueError(f"observation['prediction_weights'] has shape {weights.shape}; expected {samples.shape[:2]}")
+
+
+def _check_values(robot: np.ndarray, obs: np.ndarray, mask: np.ndarray) -> None:
+    """Mask entries are 0 or 1, radii are > 0 (the robot's and every in-range obstacle's)."""
+    if not np.all((mask == 0) | (mask == 1)):
+        bad = np.unique(mask[(mask != 0) & (mask != 1)])
+        raise ValueError(f"observation['obstacle_mask'] must hold only 0 and 1, got {bad[:5].tolist()}")
+    if not robot[6] > 0:
+        raise ValueError(f"observation['robot'][6] (robot radius) = {robot[6]!r}; it must be > 0 [m]")
+    radii = obs[mask == 1, 4]
+    if np.any(radii <= 0):
+        raise ValueError(
+            f"observation['obstacles'][:, 4] (radius) of an in-range obstacle is {float(radii.min())!r}; "
+            "it must be > 0 [m]"
         )
 
 

@@ -9,50 +9,108 @@
   ``predict`` returns filtered actions, for use outside an env wrapper (batched VecEnv
   observations included).
 
+Units rule: the filter certifies the physical control the robot executes (acceleration [m/s^2] or
+velocity [m/s], the unwrapped env's action units), and both wrappers take and return actions in the
+units of the policy in front of them (:mod:`safety_filter.action_units`). The recommended order puts
+action transforms outside the filter, ``RescaleAction(SafetyFilterWrapper(env, preset), -1, 1)``;
+``RescaleAction`` and ``ClipAction`` below the filter are mapped through exactly, any other action
+wrapper or an observation wrapper below it is refused.
+
 Example::
 
-    env = SafetyFilterWrapper(gym.make("CrowdNav-CVaR-v0"), "Proposed")
-    policy = FilteredPolicy(PPO.load("ppo.zip"), "Proposed", env.unwrapped.config)
+    env = RescaleAction(SafetyFilterWrapper(gym.make("CrowdNav-CVaR-v0"), "Proposed"), -1, 1)
+    policy = FilteredPolicy(PPO.load("ppo.zip"), "Proposed", env)   # predict() in the model's units
 """
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
 
 from . import barriers
+from .action_units import ActionMap, env_action_map
 from .config import FilterConfig
-from .dynamics import LinearDynamics, make_dynamics
+from .dynamics import LinearDynamics, check_same_robot, dynamics_for_env
 from .filter import FilterInfo, SafetyFilter
-from .problem import Scene
+from .problem import OBS_KEYS, Scene
 
 ZONE_COLOR = (220, 60, 160)
 TEXT_COLOR = (120, 20, 90)
+PER_OBSTACLE_INFO = ("in_range", "h_k", "cvar", "delta", "r_safe", "levels", "beta_bar_u_per_obstacle")
+"""Keys of ``info["safety_filter"]`` with one entry per observation row."""
 
 
-def _dynamics_of(env: gym.Env) -> LinearDynamics:
-    cfg = getattr(env.unwrapped, "config", None)
-    return make_dynamics(cfg if cfg is not None else {})
+def check_observation_space(space: gym.spaces.Space) -> None:
+    """The env must hand the filter its raw ``CrowdNav-CVaR-v0`` Dict observation.
+
+    Raises:
+        TypeError: ``space`` is not a ``Dict`` or lacks one of :data:`safety_filter.problem.OBS_KEYS`;
+            the message names the expected keys.
+    """
+    if not isinstance(space, gym.spaces.Dict):
+        raise TypeError(
+            f"the safety filter needs the CrowdNav-CVaR-v0 Dict observation with keys {list(OBS_KEYS)}, but the "
+            f"env's observation space is a {type(space).__name__} of shape {space.shape}; put observation wrappers (e.g. FlattenObservation) outside "
+            "the filter: FlattenObservation(SafetyFilterWrapper(env, preset))"
+        )
+    missing = [k for k in OBS_KEYS if k not in space.spaces]
+    if missing:
+        raise TypeError(
+            f"the env's Dict observation lacks the key(s) {missing}; the safety filter needs {list(OBS_KEYS)}"
+        )
 
 
-class SafetyFilterWrapper(gym.Wrapper):
+def _filter_for(preset_or_config: str | FilterConfig | SafetyFilter, dynamics: LinearDynamics, what: str,
+                **overrides: Any) -> SafetyFilter:
+    """A filter with the env's robot model; a ready filter must already have it."""
+    if isinstance(preset_or_config, SafetyFilter):
+        if overrides:
+            raise ValueError("overrides cannot be combined with a ready SafetyFilter")
+        check_same_robot(preset_or_config.dynamics, dynamics, what)
+        return preset_or_config
+    return SafetyFilter(preset_or_config, dynamics, **overrides)
+
+
+class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
     """Filter every action of ``env`` through a :class:`SafetyFilter`.
 
     Args:
-        env: a ``CrowdNav-CVaR-v0`` env (or any env with the same observation dict); the robot
-            model is built from ``env.unwrapped.config``.
+        env: a ``CrowdNav-CVaR-v0`` env (or any env with the same observation dict and a
+            ``unwrapped.config``); the robot model is built from ``env.unwrapped.config``.
         preset_or_config: a preset name (:data:`safety_filter.PRESETS`), a :class:`FilterConfig`
-            or a ready :class:`SafetyFilter`.
+            or a ready :class:`SafetyFilter` (whose robot model must be the env's, see
+            :meth:`SafetyFilter.for_env`).
         record_time: report the wall time of each filter step in ``info["safety_filter"]["solve_time"]``
-            [s]; with False it is 0.0, so that infos are bit-reproducible (e.g. for gymnasium's check_env).
+            [s]; with False it is 0.0, so that infos are bit-reproducible.
+        fill_value: entry of the per-obstacle info arrays (:data:`PER_OBSTACLE_INFO`, except ``in_range``)
+            for rows that are not in range. NaN by default; NaN never compares equal, so for
+            gymnasium's ``check_env`` (which compares two seeded step infos) use a finite value such as
+            0.0 together with ``record_time=False`` (``in_range`` tells which rows are valid).
         **overrides: :class:`FilterConfig` fields to change.
+
+    Units: ``step`` takes actions in this wrapper's action space, which is ``env``'s. The filter
+    certifies the physical control the unwrapped env executes: ``RescaleAction`` and ``ClipAction``
+    layers inside ``env`` are mapped through exactly (the nominal action is mapped to physical
+    units, the safe control back to ``env``'s units), any other action wrapper inside ``env`` raises
+    ``ValueError``. The recommended order keeps transforms outside:
+    ``RescaleAction(SafetyFilterWrapper(env, preset), -1, 1)``. ``info["safety_filter"]["u_nominal"]``
+    and ``["u_safe"]`` are always physical.
 
     ``info["safety_filter"]`` holds ``beta_k``, ``beta_bar_u``, ``feasible``, ``intervened``,
     ``u_nominal``, ``u_safe``, ``solve_time`` [s], ``status``, ``num_solves``, ``num_in_range`` and
-    per-obstacle arrays (NaN where out of range): ``h_k``, ``cvar``, ``delta``, ``r_safe``,
-    ``levels``, ``beta_bar_u_per_obstacle``, ``in_range``. The action space is unchanged.
+    per-obstacle arrays (``fill_value`` where out of range): ``h_k``, ``cvar``, ``delta``, ``r_safe``,
+    ``levels``, ``beta_bar_u_per_obstacle``, and the bool ``in_range``. The action space is unchanged.
+    The constructor arguments are recorded in ``env.spec`` (``gym.utils.RecordConstructorArgs``), so
+    ``env.spec.make()`` rebuilds the filtered env.
+
+    Raises:
+        TypeError: the observation space is not the Dict observation (e.g. flattened), an observation
+            wrapper sits inside ``env``, or the action space is not a Box of shape (2,).
+        ValueError: an unsupported action wrapper inside ``env``, or a ready filter whose robot model
+            differs from the env's.
     """
 
     def __init__(
@@ -60,18 +118,22 @@ class SafetyFilterWrapper(gym.Wrapper):
         env: gym.Env,
         preset_or_config: str | FilterConfig | SafetyFilter = "Proposed",
         record_time: bool = True,
+        fill_value: float = float("nan"),
         **overrides: Any,
     ) -> None:
-        super().__init__(env)
+        gym.utils.RecordConstructorArgs.__init__(
+            self, preset_or_config=preset_or_config, record_time=record_time, fill_value=fill_value, **overrides
+        )
+        gym.Wrapper.__init__(self, env)
         self.record_time = bool(record_time)
+        self.fill_value = float(fill_value)
         if not isinstance(env.action_space, gym.spaces.Box) or env.action_space.shape != (2,):
             raise TypeError(f"SafetyFilterWrapper needs a Box action space of shape (2,), got {env.action_space}")
-        if isinstance(preset_or_config, SafetyFilter):
-            if overrides:
-                raise ValueError("overrides cannot be combined with a ready SafetyFilter")
-            self.safety_filter = preset_or_config
-        else:
-            self.safety_filter = SafetyFilter(preset_or_config, _dynamics_of(env), **overrides)
+        check_observation_space(env.observation_space)
+        self.action_map: ActionMap = env_action_map(env, "SafetyFilterWrapper")
+        self.safety_filter = _filter_for(
+            preset_or_config, dynamics_for_env(env), "the SafetyFilter given to SafetyFilterWrapper", **overrides
+        )
         self._last_obs: dict[str, np.ndarray] | None = None
         self.last_info: FilterInfo | None = None
         hooks = getattr(env.unwrapped, "render_hooks", None)
@@ -85,21 +147,36 @@ class SafetyFilterWrapper(gym.Wrapper):
         self.last_info = None
         return obs, info
 
-    def step(self, action):
-        """Filter ``action`` at the last observation, step with the safe action, report in info."""
+    def step(self, action: np.ndarray):
+        """Filter ``action`` (this wrapper's units) at the last observation, step with the safe action.
+
+        Returns:
+            ``env.step``'s tuple, with ``info["safety_filter"]`` added (see the class docstring).
+        """
         if self._last_obs is None:
             raise gym.error.ResetNeeded("call reset() before step() on SafetyFilterWrapper")
-        u_safe, finfo = self.safety_filter.filter(self._last_obs, action)
-        space = self.env.action_space
-        safe = np.clip(u_safe.astype(space.dtype), space.low, space.high)
-        obs, reward, terminated, truncated, info = self.env.step(safe)
+        if np.shape(action) != (2,):
+            raise ValueError(f"action has shape {np.shape(action)}; expected (2,) in {self.action_space}")
+        u_nominal = self.action_map.to_physical(action)
+        u_safe, finfo = self.safety_filter.filter(self._last_obs, u_nominal)
+        obs, reward, terminated, truncated, info = self.env.step(self.action_map.to_agent(u_safe))
         info = dict(info)
-        info["safety_filter"] = finfo.as_dict()
-        if not self.record_time:
-            info["safety_filter"]["solve_time"] = 0.0
+        info["safety_filter"] = self._info_dict(finfo)
         self._last_obs = obs
         self.last_info = finfo
         return obs, reward, terminated, truncated, info
+
+    def _info_dict(self, finfo: FilterInfo) -> dict[str, Any]:
+        """``finfo.as_dict()`` with the time and the fill value of out-of-range rows as configured."""
+        out = finfo.as_dict()
+        if not self.record_time:
+            out["solve_time"] = 0.0
+        if not np.isnan(self.fill_value):
+            for key in PER_OBSTACLE_INFO:
+                value = out.get(key)
+                if key != "in_range" and isinstance(value, np.ndarray) and value.dtype.kind == "f":
+                    value[np.isnan(value)] = self.fill_value
+        return out
 
     def draw(self, canvas: Any) -> None:
         """Render hook: each in-range obstacle's dynamic zone at the current state and ``beta_k``."""
@@ -132,17 +209,29 @@ class FilteredPolicy:
     """A stable-baselines3 model (or anything with ``predict``) whose actions pass the safety filter.
 
     Args:
-        model: object with ``predict(obs, state=None, episode_start=None, deterministic=False)``.
-        filter_or_preset: a :class:`SafetyFilter`, a :class:`FilterConfig` or a preset name.
-        env_config: the env's ``CrowdNavConfig`` (or a dict with ``robot``, ``dt``, ``max_accel``,
-            ``max_speed``), for the robot model and the physical action limits.
-        action_scale: physical units per model unit. None: read ``model.action_space``; a model
-            acting in [-1, 1] is scaled by the physical limit (``max_accel`` for the double
-            integrator, ``max_speed`` for the holonomic robot), any other Box by 1.
-        return_model_units: return the filtered action in the model's units instead of physical ones.
+        model: object with ``predict(obs, state=None, episode_start=None, deterministic=False)`` and,
+            usually, an ``action_space`` (a Box of shape (2,)).
+        filter_or_preset: a :class:`SafetyFilter` (its robot model must be the env's), a
+            :class:`FilterConfig` or a preset name.
+        env_config: the env (any wrapping: its ``unwrapped.config`` is read), its ``CrowdNavConfig``
+            or a dict with ``robot``, ``dt``, ``max_accel``, ``max_speed``: the robot model and the
+            physical action box. May be None only with a ready :class:`SafetyFilter`.
 
-    Observations must be raw (not normalised). ``last_infos`` holds the FilterInfo of each env of
-    the last call. Torch and SB3 are never imported here.
+    Units (as SB3's ``predict``): ``predict`` takes and returns actions in the model's own action
+    space. A model acting in a finite Box (e.g. [-1, 1]^2, trained on ``RescaleAction(env, -1, 1)``)
+    is mapped affinely onto the physical box ``[-limit, limit]^2`` (``max_accel`` for the double
+    integrator, ``max_speed`` for the holonomic robot), exactly as ``RescaleAction`` maps it; a model
+    without an action space, or with unbounded or physical bounds, acts in physical units. So
+    ``evaluate_policy(FilteredPolicy(model, preset, env), env)`` steps ``env`` (in the model's units)
+    with the certified control. ``last_infos`` holds the :class:`FilterInfo` of each env of the last
+    call (``u_nominal`` and ``u_safe`` in physical units); :attr:`action_map` is the unit map.
+
+    Raises:
+        ValueError: ``env_config`` is missing, a ready filter's robot model differs from the env's, or
+            the model's metadata (``model.metadata["env"]["robot"]``, e.g. an ``agents.rl.SB3Policy``)
+            names another robot.
+
+    Observations must be raw (not normalised). Torch and SB3 are never imported here.
     """
 
     def __init__(
@@ -150,29 +239,20 @@ class FilteredPolicy:
         model: Any,
         filter_or_preset: SafetyFilter | FilterConfig | str = "Proposed",
         env_config: Any = None,
-        action_scale: float | np.ndarray | None = None,
-        return_model_units: bool = False,
     ) -> None:
         self.model = model
-        dynamics = make_dynamics(env_config if env_config is not None else {})
-        if isinstance(filter_or_preset, SafetyFilter):
-            self.safety_filter = filter_or_preset
+        if env_config is None:
+            if not isinstance(filter_or_preset, SafetyFilter):
+                raise ValueError(
+                    "FilteredPolicy needs the env or its config for the robot model: "
+                    "FilteredPolicy(model, preset, env) (or pass SafetyFilter.for_env(env, preset))"
+                )
+            dynamics = filter_or_preset.dynamics
         else:
-            self.safety_filter = SafetyFilter(filter_or_preset, dynamics)
-        dyn = self.safety_filter.dynamics
-        limit = float(dyn.max_accel) if dyn.control == "acceleration" else float(dyn.max_speed)
-        if action_scale is None:
-            space = getattr(model, "action_space", None)
-            unit = (
-                isinstance(space, gym.spaces.Box)
-                and np.allclose(space.low, -1.0)
-                and np.allclose(space.high, 1.0)
-            )
-            action_scale = limit if unit else 1.0
-        self.action_scale = np.asarray(action_scale, dtype=float)
-        if not np.all(np.isfinite(self.action_scale)) or np.any(self.action_scale <= 0):
-            raise ValueError(f"action_scale = {action_scale!r} is not allowed; it must be > 0")
-        self.return_model_units = bool(return_model_units)
+            dynamics = dynamics_for_env(env_config)
+        self.safety_filter = _filter_for(filter_or_preset, dynamics, "the SafetyFilter given to FilteredPolicy")
+        _check_model_robot(model, dynamics)
+        self.action_map: ActionMap = model_action_map(getattr(model, "action_space", None), dynamics)
         self.last_infos: list[FilterInfo] = []
 
     def predict(
@@ -182,18 +262,55 @@ class FilteredPolicy:
         episode_start: np.ndarray | None = None,
         deterministic: bool = False,
     ) -> tuple[np.ndarray, Any]:
-        """Filtered ``model.predict``; handles one observation dict or a VecEnv batch (leading axis)."""
+        """Filtered ``model.predict``; one observation dict or a VecEnv batch (leading axis).
+
+        Returns:
+            ``(actions, state)``: actions in the model's action units, shape (2,) or (n_envs, 2).
+        """
+        if not isinstance(observation, Mapping):
+            Scene.from_observation(observation)  # raises the clear error for a non-dict observation
         actions, state = self.model.predict(
             observation, state=state, episode_start=episode_start, deterministic=deterministic
         )
         batched = np.ndim(observation["robot"]) == 2
         acts = np.asarray(actions, dtype=float).reshape(-1, 2)
-        out = np.empty_like(acts)
+        out = np.empty((acts.shape[0], 2), dtype=self.action_map.dtype)
         self.last_infos = []
         for i in range(acts.shape[0]):
             obs_i = {k: np.asarray(v)[i] for k, v in observation.items()} if batched else observation
-            u, info = self.safety_filter.filter(obs_i, acts[i] * self.action_scale)
-            out[i] = u / self.action_scale if self.return_model_units else u
+            u, info = self.safety_filter.filter(obs_i, self.action_map.to_physical(acts[i]))
+            out[i] = self.action_map.to_agent(u)
             self.last_infos.append(info)
-        dtype = np.asarray(actions).dtype if np.issubdtype(np.asarray(actions).dtype, np.floating) else np.float32
-        return out.reshape(np.shape(actions)).astype(dtype), state
+        return out.reshape(np.shape(actions)), state
+
+
+def model_action_map(space: gym.spaces.Space | None, dynamics: LinearDynamics) -> ActionMap:
+    """The map between a model's action units and the physical box of ``dynamics``.
+
+    A finite Box other than the physical one is mapped onto it affinely (as ``RescaleAction``); no
+    space, an unbounded Box or the physical box itself mean physical units.
+
+    Raises:
+        TypeError: ``space`` is not a Box of shape (2,).
+    """
+    limit = dynamics.action_limit
+    physical = gym.spaces.Box(-limit, limit, (2,), np.float32)
+    if space is None:
+        return ActionMap.identity(physical)
+    if not isinstance(space, gym.spaces.Box) or space.shape != (2,):
+        raise TypeError(f"the model's action space must be a Box of shape (2,), got {space}")
+    if not (np.all(np.isfinite(space.low)) and np.all(np.isfinite(space.high))):
+        return ActionMap(physical.low, physical.high, np.ones(2), np.zeros(2), space.dtype)
+    return ActionMap.rescale(space, physical)
+
+
+def _check_model_robot(model: Any, dynamics: LinearDynamics) -> None:
+    """Refuse a model whose metadata names another robot model than the env's."""
+    metadata = getattr(model, "metadata", None)
+    env_meta = metadata.get("env") if isinstance(metadata, dict) else None
+    robot = env_meta.get("robot") if isinstance(env_meta, dict) else None
+    if robot is not None and robot != dynamics.robot:
+        raise ValueError(
+            f"the model was trained for robot={robot!r} but the env's robot is {dynamics.robot!r}; "
+            "load weights trained for this robot model"
+        )

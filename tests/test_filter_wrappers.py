@@ -123,18 +123,29 @@ class _DummyModel:
         return (act if batched else act[0]), state
 
 
-def test_filtered_policy_rescales_and_filters_batched_and_single_observations():
-    """predict() scales [-1, 1] actions to physical units, filters them, and handles VecEnv batches."""
+def test_filtered_policy_filters_in_physical_units_and_returns_model_units():
+    """predict() maps [-1, 1] actions to physical units, filters them, returns the model's units, and
+    handles VecEnv batches; last_infos keep the physical controls."""
     rng = np.random.default_rng(0)
     single = random_observation(rng, 4, 4)
     batch = {k: np.stack([v, random_observation(rng, 4, 4)[k]]) for k, v in single.items()}
     policy = FilteredPolicy(_DummyModel(), "Proposed", {"robot": "double_integrator", "max_accel": 3.0})
-    assert float(policy.action_scale) == 3.0
+    np.testing.assert_allclose(policy.action_map.scale, [3.0, 3.0])
     a, _ = policy.predict(single)
     u_ref, _ = SafetyFilter("Proposed").filter(single, np.array([3.0, 1.5]))
-    np.testing.assert_allclose(a, u_ref, atol=1e-6)
+    assert a.dtype == np.float32 and np.all(np.abs(a) <= 1.0)
+    np.testing.assert_allclose(a * 3.0, u_ref, atol=1e-6)
+    np.testing.assert_allclose(policy.last_infos[0].u_safe, u_ref)
     b, _ = policy.predict(batch, deterministic=True)
     assert b.shape == (2, 2) and len(policy.last_infos) == 2
-    np.testing.assert_allclose(b[0], u_ref, atol=1e-6)
-    scaled = FilteredPolicy(_DummyModel(), "Proposed", return_model_units=True).predict(single)[0]
-    np.testing.assert_allclose(scaled * 3.0, u_ref, atol=1e-6)
+    np.testing.assert_allclose(b[0] * 3.0, u_ref, atol=1e-6)
+
+
+def test_filtered_policy_needs_the_robot_model():
+    """Without the env (or its config) the robot model is unknown: a clear error, not a silent default."""
+    with pytest.raises(ValueError, match="robot model"):
+        FilteredPolicy(_DummyModel(), "Proposed")
+    holonomic = {"robot": "holonomic", "max_speed": 2.0}
+    policy = FilteredPolicy(_DummyModel(), "Proposed", holonomic)
+    assert policy.safety_filter.dynamics.control == "velocity"
+    np.testing.assert_allclose(policy.action_map.scale, [2.0, 2.0])
