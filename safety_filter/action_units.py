@@ -20,6 +20,7 @@ the filter. Plain ``gym.Wrapper`` layers (``TimeLimit``, ``OrderEnforcing``, mon
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -44,7 +45,7 @@ class ActionMap:
     high: np.ndarray
     scale: np.ndarray
     offset: np.ndarray
-    dtype: np.dtype = np.dtype(np.float32)
+    dtype: Any = np.float32
 
     def __post_init__(self) -> None:
         for name in ("low", "high", "scale", "offset"):
@@ -183,7 +184,7 @@ def _through(layer: gym.Wrapper, inner: ActionMap, who: str) -> ActionMap:
         space = layer.env.action_space
         return inner.then_clip(space.low, space.high)
     if isinstance(layer, gym.ActionWrapper):
-        raise ValueError(
+        raise ValueError(  # noqa: TRY004 (a supported type of wrapper, but not invertible)
             f"{who} cannot map its safe physical action through the action wrapper {name} below it (only "
             f"RescaleAction and ClipAction are mapped exactly); put action wrappers outside the filter, e.g. "
             f"{RIGHT_ORDER}"

@@ -45,7 +45,8 @@ def _choice(name: str, value: Any, allowed: tuple[str, ...]) -> None:
 def _check_solver(value: Any) -> None:
     if value == "exact":
         return
-    from .solvers import available_solvers  # imported here: qpsolvers loads only for a QP backend
+    # imported here, so that qpsolvers loads only when a QP backend is asked for
+    from .solvers import available_solvers
 
     _choice("solver", value, tuple(available_solvers()))
 

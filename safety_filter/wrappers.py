@@ -53,8 +53,8 @@ def check_observation_space(space: gym.spaces.Space) -> None:
     if not isinstance(space, gym.spaces.Dict):
         raise TypeError(
             f"the safety filter needs the CrowdNav-CVaR-v0 Dict observation with keys {list(OBS_KEYS)}, but the "
-            f"env's observation space is a {type(space).__name__} of shape {space.shape}; put observation wrappers (e.g. FlattenObservation) outside "
-            "the filter: FlattenObservation(SafetyFilterWrapper(env, preset))"
+            f"env's observation space is a {type(space).__name__} of shape {space.shape}; put observation "
+            "wrappers (e.g. FlattenObservation) outside the filter: FlattenObservation(SafetyFilterWrapper(env, preset))"
         )
     missing = [k for k in OBS_KEYS if k not in space.spaces]
     if missing:

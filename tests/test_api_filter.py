@@ -8,13 +8,26 @@ import warnings
 import gymnasium as gym
 import numpy as np
 import pytest
-from gymnasium.wrappers import ClipAction, FlattenObservation, RescaleAction, StickyAction, TransformAction
+from gymnasium.wrappers import (
+    ClipAction,
+    FlattenObservation,
+    RescaleAction,
+    StickyAction,
+    TransformAction,
+)
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 import crowd_gym  # noqa: F401  (registers the env)
 from agents import GoToGoal
-from safety_filter import PRESETS, FilterConfig, FilteredPolicy, SafetyFilter, SafetyFilterWrapper, make_config
+from safety_filter import (
+    PRESETS,
+    FilterConfig,
+    FilteredPolicy,
+    SafetyFilter,
+    SafetyFilterWrapper,
+    make_config,
+)
 from safety_filter.action_units import ActionMap, env_action_map
 from safety_filter.dynamics import DoubleIntegrator, SingleIntegrator
 from safety_filter.synthetic import random_observation
