@@ -23,9 +23,13 @@ from typing import Any, ClassVar
 import numpy as np
 
 
-def _positive(cls: str, name: str, value: float) -> None:
-    if not (isinstance(value, (int, float)) and np.isfinite(value) and value > 0):
-        raise ValueError(f"{cls}.{name} = {value!r} is not allowed; it must be a finite number > 0")
+MAX_LIMIT = 1000.0
+"""Largest accepted ``max_accel`` [m/s^2] / ``max_speed`` [m/s] (the filter clips nominal controls far beyond it)."""
+
+
+def _positive(cls: str, name: str, value: float, high: float = np.inf) -> None:
+    if not (isinstance(value, (int, float)) and np.isfinite(value) and 0 < value <= high):
+        raise ValueError(f"{cls}.{name} = {value!r} is not allowed; it must be a finite number in (0, {high}]")
 
 
 @dataclass(frozen=True)
@@ -99,8 +103,9 @@ class DoubleIntegrator(LinearDynamics):
     robot: ClassVar[str] = "double_integrator"
 
     def __post_init__(self) -> None:
-        for name in ("dt", "max_accel", "max_speed"):
-            _positive("DoubleIntegrator", name, getattr(self, name))
+        _positive("DoubleIntegrator", "dt", self.dt)
+        for name in ("max_accel", "max_speed"):
+            _positive("DoubleIntegrator", name, getattr(self, name), MAX_LIMIT)
 
     @property
     def action_limit(self) -> float:
@@ -167,8 +172,8 @@ class SingleIntegrator(LinearDynamics):
     robot: ClassVar[str] = "holonomic"
 
     def __post_init__(self) -> None:
-        for name in ("dt", "max_speed"):
-            _positive("SingleIntegrator", name, getattr(self, name))
+        _positive("SingleIntegrator", "dt", self.dt)
+        _positive("SingleIntegrator", "max_speed", self.max_speed, MAX_LIMIT)
 
     @property
     def action_limit(self) -> float:

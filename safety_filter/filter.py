@@ -55,8 +55,9 @@ from .problem import BarrierModel, LinearizedProblem, Scene, build_step, lineari
 from .solvers import CutPool, SolveResult, available_solvers, exact
 from .solvers import solve as solve_problem
 
-NOMINAL_BOUND = 1e6
-"""Per-axis bound [physical units] the nominal control is clipped to before solving (far beyond any box)."""
+NOMINAL_BOUND = 1e4
+"""Per-axis bound [physical units] the nominal control is clipped to before solving: 10 times the largest
+control box (``dynamics.MAX_LIMIT``), so ``clip(u_nominal, box)`` is unchanged, and small enough for the solvers."""
 
 
 @dataclass
@@ -152,7 +153,13 @@ class SafetyFilter:
 
     @classmethod
     def for_env(cls, env: Any, config: FilterConfig | str = "Proposed", **overrides: Any) -> SafetyFilter:
-        """A filter with the robot model of ``env`` (``env.unwrapped.config``; an env config works too)."""
+        """A filter with the robot model of ``env`` (kind, dt and limits from ``env.unwrapped.config``).
+
+        Args:
+            env: a ``CrowdNav-CVaR-v0`` env (any wrapping), its ``CrowdNavConfig`` or a dict with its keys.
+            config: a :class:`FilterConfig` or a preset name.
+            **overrides: fields of :class:`FilterConfig` to change.
+        """
         return cls(config, dynamics_for_env(env), **overrides)
 
     # ------------------------------------------------------------------ helpers

@@ -352,12 +352,17 @@ def test_a_mask_that_is_not_zero_or_one_is_refused(obs, value):
         SafetyFilter("Proposed").filter(bad, np.zeros(2))
 
 
-@pytest.mark.parametrize("preset", ["Proposed", "CVaR(Dist) beta=0.99", "RCBF(Cone)"])
+@pytest.mark.parametrize(
+    "preset, solver",
+    [("Proposed", "exact"), ("CVaR(Dist) beta=0.99", "exact"), ("RCBF(Cone)", "exact"), ("Proposed", "clarabel")],
+)
 @pytest.mark.parametrize("magnitude", [1e155, 1e200, 1.7e308])
-def test_huge_nominal_controls_give_a_finite_in_box_action(obs, preset, magnitude):
+def test_huge_nominal_controls_give_a_finite_in_box_action(obs, preset, solver, magnitude):
     """Nominal controls up to the float64 maximum: a finite in-box action and finite FilterInfo when feasible
     (once an OverflowError from the exact solver's projection)."""
-    sf = SafetyFilter(preset)
+    if solver not in __import__("safety_filter").available_solvers():
+        pytest.skip(f"{solver} is not installed")
+    sf = SafetyFilter(preset, solver=solver)
     lo, hi = sf.dynamics.control_box(obs["robot"][2:4].astype(float))
     for direction in ([1.0, -0.3], [-1.0, -1.0], [0.2, 1.0]):
         u, info = sf.filter(obs, magnitude * np.array(direction))
@@ -367,6 +372,15 @@ def test_huge_nominal_controls_give_a_finite_in_box_action(obs, preset, magnitud
             rows = info.in_range
             for arr in (info.h_k, info.cvar, info.levels, info.r_safe):
                 assert np.all(np.isfinite(arr[rows]))
+
+
+def test_robot_limits_beyond_the_nominal_bound_are_refused():
+    """The filter clips nominal controls to +-1e4 per axis, so the robot models accept limits up to 1e3."""
+    with pytest.raises(ValueError, match=r"DoubleIntegrator.max_accel = 2000.0 .* \(0, 1000.0\]"):
+        DoubleIntegrator(max_accel=2000.0)
+    with pytest.raises(ValueError, match="SingleIntegrator.max_speed"):
+        SingleIntegrator(max_speed=0.0)
+    assert DoubleIntegrator(max_accel=1000.0, max_speed=1000.0).action_limit == 1000.0
 
 
 # ----------------------------------------------------------------------------- item 5: solver name
