@@ -45,13 +45,16 @@ class Recorder(gym.Wrapper):
         self.accelerations: list[np.ndarray] = []
         self.velocities: list[np.ndarray] = []
 
+    def _velocity(self) -> np.ndarray:
+        return self.env.unwrapped.ground_truth()["robot_state"][2:4]
+
     def step(self, action):
-        robot = self.env.unwrapped.robot
-        v0 = robot.velocity.copy()
+        v0 = self._velocity()
         self.actions.append(np.array(action, copy=True))
         out = self.env.step(action)
-        self.velocities.append(robot.velocity.copy())
-        self.accelerations.append((robot.velocity - v0) / self.env.unwrapped.config.dt)
+        v1 = self._velocity()
+        self.velocities.append(v1)
+        self.accelerations.append((v1 - v0) / self.env.unwrapped.config.dt)
         return out
 
 
