@@ -37,13 +37,12 @@ pytestmark = pytest.mark.filterwarnings("ignore:.*precision lowered by casting:U
 
 
 class Recorder(gym.Wrapper):
-    """Records every action that reaches the wrapped env and the robot velocity around each step."""
+    """Records every action that reaches the wrapped env and the acceleration the robot executed with it."""
 
     def __init__(self, env: gym.Env) -> None:
         super().__init__(env)
         self.actions: list[np.ndarray] = []
         self.accelerations: list[np.ndarray] = []
-        self.velocities: list[np.ndarray] = []
 
     def _velocity(self) -> np.ndarray:
         return self.env.unwrapped.ground_truth()["robot_state"][2:4]
@@ -53,7 +52,6 @@ class Recorder(gym.Wrapper):
         self.actions.append(np.array(action, copy=True))
         out = self.env.step(action)
         v1 = self._velocity()
-        self.velocities.append(v1)
         self.accelerations.append((v1 - v0) / self.env.unwrapped.config.dt)
         return out
 
@@ -229,8 +227,10 @@ def test_go_to_goal_acts_in_the_units_of_its_env():
         ctrl = GoToGoal.for_env(env)
         trace = []
         for _ in range(10):
-            obs, *_, info = env.step(ctrl.act(obs))
+            obs, _, terminated, truncated, info = env.step(ctrl.act(obs))
             trace.append(info["safety_filter"]["u_nominal"])
+            if terminated or truncated:
+                break
         nominal[name] = np.array(trace)
     np.testing.assert_allclose(nominal["scaled"], nominal["plain"], atol=1e-6)
     assert np.max(np.abs(nominal["plain"])) > 1.0

@@ -149,3 +149,10 @@ def test_filtered_policy_needs_the_robot_model():
     policy = FilteredPolicy(_DummyModel(), "Proposed", holonomic)
     assert policy.safety_filter.dynamics.control == "velocity"
     np.testing.assert_allclose(policy.action_map.scale, [2.0, 2.0])
+
+
+def test_filtered_policy_refuses_a_flattened_observation_by_name():
+    """A flat array (e.g. from FlattenObservation) is refused before the model sees it, naming the Dict keys."""
+    policy = FilteredPolicy(_DummyModel(), "Proposed", {"robot": "double_integrator"})
+    with pytest.raises(ValueError, match="must be a mapping with keys.*'robot'"):
+        policy.predict(np.zeros(40, np.float32))
