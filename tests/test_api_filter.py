@@ -297,6 +297,15 @@ def test_a_flattened_observation_under_the_filter_is_a_clear_error():
         SafetyFilterWrapper(FlattenObservation(gym.make(ENV_ID)), "Proposed")
 
 
+def test_an_observation_wrapper_under_the_filter_is_refused_even_if_it_keeps_the_dict():
+    """TransformObservation could change units unseen (same Dict space): refused, naming the right order."""
+    from gymnasium.wrappers import TransformObservation
+
+    inner = gym.make(ENV_ID)
+    with pytest.raises(TypeError, match=r"TransformObservation\(SafetyFilterWrapper\(env, preset\)\)"):
+        SafetyFilterWrapper(TransformObservation(inner, lambda o: o, inner.observation_space), "Proposed")
+
+
 def test_a_non_dict_observation_space_is_a_clear_error():
     """An env whose observation is a Box (no observation wrapper involved) is refused by name."""
     class BoxObs(gym.Env):
