@@ -132,16 +132,20 @@ def load_policy(
 ) -> SB3Policy:
     """Load a shipped or trained PPO model as an :class:`SB3Policy`.
 
-    :param name_or_path: "crowdnav", "crowdnav++" (shipped weights) or the path of a model zip.
-    :param action_limit: physical action bound; by default ``env.action_limit`` from the metadata json.
-    :param deterministic: act with the Gaussian mean.
-    :param device: torch device of the model.
-    :param env: the env the policy will act in (any wrapping; its ``unwrapped.config`` is read), or its
-        ``CrowdNavConfig`` / a dict with ``robot``. When given, the weights must have been trained for
-        that robot model (metadata ``env.robot``) and observation layout (see :func:`check_compatible`).
-    :raises FileNotFoundError: no such model.
-    :raises ValueError: the action limit is neither given nor in the metadata, or the weights do not
-        match ``env`` (robot model, observation keys or per-obstacle feature shapes).
+    Args:
+        name_or_path: "crowdnav", "crowdnav++" (shipped weights) or the path of a model zip.
+        action_limit: physical action bound; by default ``env.action_limit`` from the metadata json.
+        deterministic: act with the Gaussian mean.
+        device: torch device of the model.
+        env: the env the policy will act in (any wrapping; its ``unwrapped.config`` is read), or its
+            ``CrowdNavConfig`` / a dict with ``robot``. When given, the weights must have been trained
+            for that robot model (:func:`check_robot`) and observation layout
+            (:func:`check_observation_layout`).
+
+    Raises:
+        FileNotFoundError: no such model.
+        ValueError: the action limit is neither given nor in the metadata, or the weights do not match
+            ``env`` (robot model, observation keys or per-obstacle feature shapes).
     """
     path, label = resolve(name_or_path)
     if not path.is_file():
@@ -169,10 +173,13 @@ def _env_config(env: Any) -> Any:
 def check_robot(metadata: dict[str, Any], env: Any, what: str = "the model") -> None:
     """The weights' robot model (metadata ``env.robot``) must be the env's.
 
-    :param metadata: the training metadata (:func:`read_metadata`).
-    :param env: an env, its ``CrowdNavConfig`` or a dict with ``robot``.
-    :param what: the model's name or path, for the message.
-    :raises ValueError: no metadata robot, or another robot than the env's.
+    Args:
+        metadata: the training metadata (:func:`read_metadata`).
+        env: an env, its ``CrowdNavConfig`` or a dict with ``robot``.
+        what: the model's name or path, for the message.
+
+    Raises:
+        ValueError: the env's robot is unreadable, the metadata has no robot, or it names another one.
     """
     config = _env_config(env)
     robot = config.get("robot") if isinstance(config, dict) else getattr(config, "robot", None)
@@ -198,10 +205,13 @@ def check_observation_layout(trained: Any, current: Any, what: str = "the model"
     The number of obstacles (first axis of :data:`PER_OBSTACLE_KEYS`) may differ: the extractors pool
     over obstacles. Every other axis (robot features, obstacle features, samples, horizon) must agree.
 
-    :param trained: the model's ``observation_space`` (a ``gymnasium.spaces.Dict``).
-    :param current: the env's ``observation_space``.
-    :param what: the model's name or path, for the message.
-    :raises ValueError: a key of the model is missing from the env, or a shape differs.
+    Args:
+        trained: the model's ``observation_space`` (a ``gymnasium.spaces.Dict``).
+        current: the env's ``observation_space``.
+        what: the model's name or path, for the message.
+
+    Raises:
+        ValueError: the env's observation is not a Dict, a key of the model is missing, or a shape differs.
     """
     want = getattr(trained, "spaces", {})
     have = getattr(current, "spaces", None)
