@@ -9,8 +9,9 @@ control ``u`` that reaches the unwrapped env:
     u = offset + scale * a        (the filter, and the env, clip u to the physical box),
     a = clip((u - offset) / scale, low, high)        for a physical u inside that box,
 
-with ``scale > 0``; ``[low, high]`` are the agent's bounds that map onto the physical box. Gymnasium's ``RescaleAction`` (affine) and ``ClipAction`` (a clip) compose to such
-a map, and so does the env's own clipping of out-of-box actions; any other ``gym.ActionWrapper``
+with ``scale > 0``; ``[low, high]`` are the agent's bounds that map onto the physical box.
+Gymnasium's ``RescaleAction`` (affine) and ``ClipAction`` (a clip) compose to such a map, and so does
+the env's own clipping of out-of-box actions; any other ``gym.ActionWrapper``
 (``TransformAction``, ``StickyAction``, user wrappers) has no known inverse and is refused
 (:func:`env_action_map`), as is an observation wrapper, which would hide the raw observation from
 the filter. Plain ``gym.Wrapper`` layers (``TimeLimit``, ``OrderEnforcing``, monitors,
@@ -30,7 +31,7 @@ RIGHT_ORDER = "RescaleAction(SafetyFilterWrapper(env, preset), -1, 1)"
 """The wrapper order that always works: action transforms outside the filter."""
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class ActionMap:
     """Per-axis map between an agent's action units and physical units (see the module docstring).
 
