@@ -10,15 +10,59 @@ from the keyword arguments, so an unknown key or an out-of-range value raises a
 from __future__ import annotations
 
 import dataclasses
+import math
+import numbers
 from dataclasses import dataclass, field
 from typing import Any
+
+import numpy as np
 
 ROBOT_MODELS = ("double_integrator", "holonomic")
 SCENARIOS = ("circle_crossing", "square_crossing")
 OBSTACLE_POLICIES = ("sfm", "linear", "orca")
+COST_MODES = ("collision", "near_contact")
+
+
+def _number(name: str, value: Any) -> float:
+    """``value`` as a Python float, or a ValueError naming the field (bools and strings are refused)."""
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Real):
+        raise ValueError(f"CrowdNavConfig.{name} = {value!r} must be a real number")
+    return float(value)
+
+
+def _integer(name: str, value: Any, low: int, high: int) -> int:
+    """``value`` as a Python int in [low, high] (numpy integers accepted, bools and floats refused)."""
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Integral):
+        raise ValueError(f"CrowdNavConfig.{name} = {value!r} must be an int in [{low}, {high}]")
+    if not low <= int(value) <= high:
+        raise ValueError(f"CrowdNavConfig.{name} = {value!r} is out of range; allowed: int in [{low}, {high}]")
+    return int(value)
+
+
+def _boolean(name: str, value: Any) -> bool:
+    """``value`` as a Python bool; only True/False (or numpy bools) are accepted, never strings or ints."""
+    if not isinstance(value, (bool, np.bool_)):
+        raise ValueError(f"CrowdNavConfig.{name} = {value!r} must be True or False")
+    return bool(value)
+
+
+def _positive_tuple(name: str, value: Any) -> tuple[float, ...]:
+    """A non-empty tuple of finite numbers > 0; a scalar or a string is refused by name."""
+    if isinstance(value, (str, bytes)) or not hasattr(value, "__iter__"):
+        raise ValueError(f"CrowdNavConfig.{name} = {value!r} must be a tuple of numbers, e.g. ({value!r},)")
+    items = tuple(value)
+    ok = bool(items) and all(
+        not isinstance(v, (bool, np.bool_)) and isinstance(v, numbers.Real) and math.isfinite(v) and v > 0
+        for v in items
+    )
+    if not ok:
+        raise ValueError(f"CrowdNavConfig.{name} = {value!r}; allowed: a non-empty tuple of finite numbers > 0")
+    return tuple(float(v) for v in items)
 
 
 def _check_range(name: str, value: float, low: float, high: float, *, low_open: bool = False) -> None:
+    """Raise a ValueError naming ``name`` unless ``value`` is a real number in [low, high] ((low, high] if low_open)."""
+    value = _number(name, value)
     ok = (low < value if low_open else low <= value) and value <= high
     if not ok:
         left = "(" if low_open else "["
@@ -26,7 +70,8 @@ def _check_range(name: str, value: float, low: float, high: float, *, low_open: 
 
 
 def _check_choice(name: str, value: str, choices: tuple[str, ...]) -> None:
-    if value not in choices:
+    """Raise a ValueError naming ``name`` unless ``value`` is one of ``choices``."""
+    if not isinstance(value, str) or value not in choices:
         raise ValueError(f"CrowdNavConfig.{name} = {value!r} is not allowed; choose one of {list(choices)}")
 
 
@@ -55,6 +100,8 @@ class RewardConfig:
         _check_range("reward.discomfort_dist", self.discomfort_dist, 0.0, 5.0)
         _check_range("reward.discomfort_factor", self.discomfort_factor, 0.0, 1e6)
         _check_range("reward.progress_factor", self.progress_factor, 0.0, 1e6)
+        for f in dataclasses.fields(self):
+            object.__setattr__(self, f.name, float(getattr(self, f.name)))
 
 
 @dataclass(frozen=True)
@@ -90,6 +137,18 @@ class CrowdNavConfig:
             obstacle's finite uncertainty set is drawn once per episode (paper's set W, authors' code).
         prediction_horizon: H steps of mean predicted positions in the observation.
         sensor_range: obstacles farther than this from the robot are masked out.
+    Safety cost and collisions (constrained RL, Safety-Gymnasium convention):
+        cost_mode: what ``info["cost"]`` counts each step. "collision": 1.0 on a step where the
+            robot overlaps an obstacle, else 0.0; "near_contact": the number of obstacles whose
+            surface gap to the robot is below ``cost_distance`` (zone intrusions, collisions included).
+        cost_distance: surface gap [m] of the "near_contact" zone.
+        terminate_on_collision: if False a collision does not end the episode: the step is still
+            flagged (``info["collision"]``), penalised and costed, and the episode goes on.
+
+    Construction validates every field: a wrong type (a string for a bool, a scalar for a tuple,
+    a float for an int), a non-finite or out-of-range value, or more obstacles than the scenario
+    can place (see :func:`crowd_gym.scenarios.capacity`) raises a ``ValueError`` naming the field.
+    numpy scalars are accepted and stored as Python numbers.
     """
 
     arena_size: float = 12.0
@@ -121,27 +180,46 @@ class CrowdNavConfig:
     prediction_horizon: int = 5
     sensor_range: float = 5.0
 
+    cost_mode: str = "collision"
+    cost_distance: float = 0.25
+    terminate_on_collision: bool = True
+
     reward: RewardConfig = field(default_factory=RewardConfig)
 
     def __post_init__(self) -> None:
-        _check_range("arena_size", self.arena_size, 2.0, 1000.0)
+        self._check_floats()
         _check_choice("scenario", self.scenario, SCENARIOS)
+        _check_choice("robot", self.robot, ROBOT_MODELS)
+        _check_choice("obstacle_policy", self.obstacle_policy, OBSTACLE_POLICIES)
+        _check_choice("cost_mode", self.cost_mode, COST_MODES)
+        for name in ("cooperative", "resample_predictions", "terminate_on_collision"):
+            object.__setattr__(self, name, _boolean(name, getattr(self, name)))
+        object.__setattr__(self, "num_obstacles", _integer("num_obstacles", self.num_obstacles, 1, 200))
+        object.__setattr__(self, "num_samples", _integer("num_samples", self.num_samples, 1, 1000))
+        object.__setattr__(self, "prediction_horizon", _integer("prediction_horizon", self.prediction_horizon, 1, 100))
+        object.__setattr__(self, "obstacle_speeds", _positive_tuple("obstacle_speeds", self.obstacle_speeds))
+        object.__setattr__(self, "obstacle_radii", _positive_tuple("obstacle_radii", self.obstacle_radii))
+        if max(self.obstacle_radii) > self.arena_size / 4:
+            raise ValueError(
+                f"CrowdNavConfig.obstacle_radii = {self.obstacle_radii!r}; allowed: radii <= arena_size / 4 = "
+                f"{self.arena_size / 4}"
+            )
+        if isinstance(self.reward, dict):
+            object.__setattr__(self, "reward", _build(RewardConfig, self.reward, "reward."))
+        elif not isinstance(self.reward, RewardConfig):
+            raise ValueError(f"CrowdNavConfig.reward = {self.reward!r} must be a RewardConfig or a dict of its fields")
+        self._check_capacity()
+
+    def _check_floats(self) -> None:
+        """Range-check every float field and store it as a Python float."""
+        _check_range("arena_size", self.arena_size, 2.0, 1000.0)
         _check_range("robot_start_distance", self.robot_start_distance, 0.5, self.arena_size * 1.5)
         _check_range("goal_tolerance", self.goal_tolerance, 0.0, 5.0, low_open=True)
         _check_range("dt", self.dt, 0.0, 1.0, low_open=True)
         _check_range("time_limit", self.time_limit, self.dt, 1e5)
-        _check_choice("robot", self.robot, ROBOT_MODELS)
         _check_range("robot_radius", self.robot_radius, 0.0, 2.0, low_open=True)
         _check_range("max_accel", self.max_accel, 0.0, 100.0, low_open=True)
         _check_range("max_speed", self.max_speed, 0.0, 20.0, low_open=True)
-        if not isinstance(self.num_obstacles, int) or isinstance(self.num_obstacles, bool):
-            raise ValueError(f"CrowdNavConfig.num_obstacles must be an int, got {self.num_obstacles!r}")
-        _check_range("num_obstacles", self.num_obstacles, 1, 200)
-        _check_choice("obstacle_policy", self.obstacle_policy, OBSTACLE_POLICIES)
-        if not self.obstacle_speeds or min(self.obstacle_speeds) <= 0:
-            raise ValueError(f"CrowdNavConfig.obstacle_speeds = {self.obstacle_speeds!r}; allowed: non-empty, all > 0")
-        if not self.obstacle_radii or min(self.obstacle_radii) <= 0:
-            raise ValueError(f"CrowdNavConfig.obstacle_radii = {self.obstacle_radii!r}; allowed: non-empty, all > 0")
         _check_range("sfm_strength", self.sfm_strength, 0.0, 100.0)
         _check_range("sfm_range", self.sfm_range, 0.0, 10.0, low_open=True)
         _check_range("sfm_relaxation", self.sfm_relaxation, 0.0, 100.0, low_open=True)
@@ -149,17 +227,24 @@ class CrowdNavConfig:
         _check_range("noise_std", self.noise_std, 0.0, 1.0)
         if self.prediction_std is not None:
             _check_range("prediction_std", self.prediction_std, 0.0, 1.0)
-        if not isinstance(self.num_samples, int) or self.num_samples < 1 or self.num_samples > 1000:
-            raise ValueError(f"CrowdNavConfig.num_samples = {self.num_samples!r}; allowed: int in [1, 1000]")
-        if not isinstance(self.prediction_horizon, int) or not 1 <= self.prediction_horizon <= 100:
-            raise ValueError(
-                f"CrowdNavConfig.prediction_horizon = {self.prediction_horizon!r}; allowed: int in [1, 100]"
-            )
         _check_range("sensor_range", self.sensor_range, 0.0, 1000.0, low_open=True)
-        if isinstance(self.reward, dict):
-            object.__setattr__(self, "reward", _build(RewardConfig, self.reward, "reward."))
-        object.__setattr__(self, "obstacle_speeds", tuple(float(v) for v in self.obstacle_speeds))
-        object.__setattr__(self, "obstacle_radii", tuple(float(v) for v in self.obstacle_radii))
+        _check_range("cost_distance", self.cost_distance, 0.0, 100.0)
+        for name in _FLOAT_FIELDS:
+            value = getattr(self, name)
+            if value is not None:
+                object.__setattr__(self, name, float(value))
+
+    def _check_capacity(self) -> None:
+        """Refuse more obstacles than the configured scenario can place with its clearances."""
+        from crowd_gym.scenarios import capacity  # scenarios imports this module
+
+        largest = capacity(self, self.scenario)
+        if self.num_obstacles > largest:
+            raise ValueError(
+                f"CrowdNavConfig.num_obstacles = {self.num_obstacles} does not fit scenario {self.scenario!r} with "
+                f"obstacle_radii up to {max(self.obstacle_radii)} m in a {self.arena_size} m arena; allowed: at most "
+                f"{largest} (smaller radii or a larger arena fit more)"
+            )
 
     @property
     def sample_std(self) -> float:
@@ -176,12 +261,35 @@ class CrowdNavConfig:
         """Build a config from keyword overrides, rejecting unknown keys with the list of valid ones."""
         return _build(cls, kwargs, "")
 
+    @classmethod
+    def coerce(cls, config: "CrowdNavConfig | dict[str, Any] | None", **overrides: Any) -> "CrowdNavConfig":
+        """The config an env gets from ``config=`` (None, a CrowdNavConfig or a dict of fields) plus overrides."""
+        if config is None:
+            base = cls()
+        elif isinstance(config, cls):
+            base = config
+        elif isinstance(config, dict):
+            base = cls.from_kwargs(**config)
+        else:
+            raise ValueError(f"config = {config!r} must be a CrowdNavConfig, a dict of its fields or None")
+        return base.replace(**overrides) if overrides else base
+
     def replace(self, **kwargs: Any) -> "CrowdNavConfig":
         """A copy with some fields changed (validated)."""
         return _build(type(self), {**dataclasses.asdict(self), "reward": self.reward, **kwargs}, "")
 
 
+_FLOAT_FIELDS = (
+    "arena_size", "robot_start_distance", "goal_tolerance", "time_limit", "dt", "robot_radius", "max_accel",
+    "max_speed", "sfm_strength", "sfm_range", "sfm_relaxation", "circle_radius", "noise_std", "prediction_std",
+    "sensor_range", "cost_distance",
+)
+
+
 def _build(cls: type, kwargs: dict[str, Any], prefix: str) -> Any:
+    """``cls(**kwargs)`` after rejecting unknown keys with the list of valid ones."""
+    if not isinstance(kwargs, dict):
+        raise ValueError(f"{cls.__name__} overrides must be a dict of field values, got {kwargs!r}")
     names = {f.name for f in dataclasses.fields(cls)}
     unknown = sorted(set(kwargs) - names)
     if unknown:

@@ -1,19 +1,50 @@
-"""Seeded scenario generation: robot start and goal, obstacle starts, goals, speeds and radii."""
+"""Seeded scenario generation: robot start and goal, obstacle starts, goals, speeds and radii.
+
+Two placement methods share one set of guarantees (tested for every accepted ``num_obstacles``):
+
+* obstacle starts keep a surface gap > ``MIN_SPAWN_CLEARANCE`` from each other (goals likewise), and
+  a surface gap > ``ROBOT_CLEARANCE - SPAWN_CLEARANCE`` from the robot's start (goals: from its goal);
+* every start and goal lies inside the arena (centre at least a radius from the walls).
+
+**Sequential sampling** (up to ``SEQUENTIAL_MAX_OBSTACLES`` obstacles, the protocol's settings):
+each obstacle's start is drawn as in CrowdNav and redrawn until it keeps ``r_i + r_j +
+SPAWN_CLEARANCE`` from every placed one (the clearance is halved after every 50 rejected draws).
+If an obstacle finds no valid draw in ``_MAX_TRIES`` the scene is redrawn with slots.
+
+**Jittered slots** (more obstacles, or the rare sequential failure): a hexagonal lattice of slots
+spaced so that jittered discs of the largest radius keep ``SPAWN_CLEARANCE``; ``num_obstacles``
+slots are drawn at once without replacement (circle crossing prefers slots near the circle) and
+jittered by U(-SLOT_JITTER, SLOT_JITTER) per axis. The number of usable slots is the scenario's
+capacity (:func:`capacity`), which :class:`crowd_gym.config.CrowdNavConfig` checks at construction.
+"""
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from crowd_gym.config import CrowdNavConfig
+if TYPE_CHECKING:
+    from crowd_gym.config import CrowdNavConfig
 
+SCENARIO_NAMES = ("circle_crossing", "square_crossing")
 # Extra clearance [m] kept between sampled starts (and between goals) beyond touching discs.
 SPAWN_CLEARANCE = 0.2
 # Clearance [m] between an obstacle's start (goal) and the robot's start (goal): the robot starts at
 # rest, so an obstacle spawned next to it would make every method fail in the first steps.
 ROBOT_CLEARANCE = 1.0
+# Smallest clearance [m] the sequential sampler relaxes to (three halvings of SPAWN_CLEARANCE).
+MIN_SPAWN_CLEARANCE = SPAWN_CLEARANCE / 8
+# Largest num_obstacles drawn by sequential sampling; more are placed in jittered slots.
+SEQUENTIAL_MAX_OBSTACLES = 20
+# Per-axis jitter [m] of a slot.
+SLOT_JITTER = 0.05
+# Width [m] of the preference of circle-crossing slots for the circle (Gaussian in |slot| - radius).
+RING_WIDTH = 1.0
 _MAX_TRIES = 200
+_SQRT2 = float(np.sqrt(2.0))
 
 
 @dataclass(frozen=True)
@@ -32,26 +63,42 @@ class Scenario:
 def generate(config: CrowdNavConfig, rng: np.random.Generator, scenario: str | None = None) -> Scenario:
     """Draw a scenario of type ``scenario`` (default ``config.scenario``) from ``rng``.
 
-    Obstacle starts keep ``r_i + r_j + SPAWN_CLEARANCE`` from each other and ``ROBOT_CLEARANCE`` (surface
-    gap) from the robot's start; goals likewise from each other and from the robot's goal. Circle crossing: start on the circle of
-    radius ``circle_radius`` at a uniform angle, jittered by U(-1, 1) m per axis, goal antipodal.
-    Square crossing: start on one half of the arena, goal on the other (left/right).
+    Circle crossing: start near the circle of radius ``circle_radius`` (sequential: uniform angle,
+    jittered by U(-1, 1) m per axis), goal antipodal. Square crossing: start on one half of the arena,
+    goal on the other (left/right). See the module docstring for the clearances.
+
+    Raises:
+        ValueError: unknown scenario name, or more obstacles than :func:`capacity` allows for it.
     """
     name = scenario or config.scenario
-    if name not in ("circle_crossing", "square_crossing"):
-        raise ValueError(f"scenario {name!r} is not allowed; choose 'circle_crossing' or 'square_crossing'")
+    if name not in SCENARIO_NAMES:
+        raise ValueError(f"scenario {name!r} is not allowed; choose one of {list(SCENARIO_NAMES)}")
     n = config.num_obstacles
-    half = config.arena_size / 2
+    largest = capacity(config, name)
+    if n > largest:
+        raise ValueError(f"num_obstacles={n} does not fit scenario {name!r}; at most {largest} with these radii")
     robot_start = np.array([0.0, -config.robot_start_distance / 2])
     robot_goal = np.array([0.0, config.robot_start_distance / 2])
     radii = rng.choice(np.asarray(config.obstacle_radii), size=n)
     max_speeds = rng.choice(np.asarray(config.obstacle_speeds), size=n)
+    placed = _sequential(name, config, rng, radii, robot_start, robot_goal) if n <= SEQUENTIAL_MAX_OBSTACLES else None
+    starts, goals = placed if placed is not None else _slots(name, config, rng, n, robot_start, robot_goal)
+    return Scenario(name, robot_start, robot_goal, starts, goals, max_speeds, radii)
 
-    starts = np.zeros((n, 2))
-    goals = np.zeros((n, 2))
-    placed_s = [robot_start]
-    placed_g = [robot_goal]
-    placed_r = [config.robot_radius + ROBOT_CLEARANCE - SPAWN_CLEARANCE]
+
+# ---------------------------------------------------------------------------------------- sequential
+def _sequential(
+    name: str, config: CrowdNavConfig, rng: np.random.Generator, radii: np.ndarray,
+    robot_start: np.ndarray, robot_goal: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """Starts and goals (N, 2) by rejection, obstacle after obstacle; None if one finds no valid draw."""
+    n = len(radii)
+    half = config.arena_size / 2
+    placed_s = np.empty((n + 1, 2))
+    placed_g = np.empty((n + 1, 2))
+    placed_r = np.empty(n + 1)
+    placed_s[0], placed_g[0] = robot_start, robot_goal
+    placed_r[0] = config.robot_radius + ROBOT_CLEARANCE - SPAWN_CLEARANCE
     for i in range(n):
         r = radii[i]
         clearance = SPAWN_CLEARANCE
@@ -59,19 +106,19 @@ def generate(config: CrowdNavConfig, rng: np.random.Generator, scenario: str | N
             if attempt and attempt % 50 == 0:  # crowded arena: relax the clearance, never the overlap
                 clearance *= 0.5
             start, goal = _draw(name, config, rng, r, half)
-            need = np.asarray(placed_r) + r + clearance
-            if np.all(np.linalg.norm(np.asarray(placed_s) - start, axis=1) > need) and np.all(
-                np.linalg.norm(np.asarray(placed_g) - goal, axis=1) > need
+            need = placed_r[: i + 1] + r + clearance
+            if np.all(np.linalg.norm(placed_s[: i + 1] - start, axis=1) > need) and np.all(
+                np.linalg.norm(placed_g[: i + 1] - goal, axis=1) > need
             ):
                 break
-        starts[i], goals[i] = start, goal
-        placed_s.append(start)
-        placed_g.append(goal)
-        placed_r.append(r)
-    return Scenario(name, robot_start, robot_goal, starts, goals, max_speeds, radii)
+        else:
+            return None
+        placed_s[i + 1], placed_g[i + 1], placed_r[i + 1] = start, goal, r
+    return placed_s[1:].copy(), placed_g[1:].copy()
 
 
 def _draw(name: str, config: CrowdNavConfig, rng: np.random.Generator, r: float, half: float):
+    """One candidate (start, goal) of shape (2,) each for an obstacle of radius ``r``."""
     lim = half - r
     if name == "circle_crossing":
         angle = rng.uniform(0.0, 2 * np.pi)
@@ -83,3 +130,83 @@ def _draw(name: str, config: CrowdNavConfig, rng: np.random.Generator, r: float,
         start = np.array([side * rng.uniform(0.5, lim), rng.uniform(-lim, lim)])
         goal = np.array([-side * rng.uniform(0.5, lim), rng.uniform(-lim, lim)])
     return start, goal
+
+
+# --------------------------------------------------------------------------------------------- slots
+@dataclass(frozen=True)
+class SlotLayout:
+    """Usable slot centres (M, 2) [m] of one scenario: circle crossing uses ``starts`` (goals are their
+    negatives); square crossing uses ``left``/``right`` starts and ``left_goals``/``right_goals``."""
+
+    starts: np.ndarray
+    left: np.ndarray
+    right: np.ndarray
+    left_goals: np.ndarray
+    right_goals: np.ndarray
+
+
+def capacity(config: CrowdNavConfig, scenario: str) -> int:
+    """Largest number of obstacles scenario ``scenario`` places under ``config`` (the slot count)."""
+    layout = _layout(*_layout_key(config))
+    if scenario == "circle_crossing":
+        return len(layout.starts)
+    return 2 * min(len(layout.left), len(layout.right), len(layout.left_goals), len(layout.right_goals))
+
+
+def _layout_key(config: CrowdNavConfig) -> tuple[float, float, float, float]:
+    return (config.arena_size, max(config.obstacle_radii), config.robot_radius, config.robot_start_distance)
+
+
+@functools.lru_cache(maxsize=64)
+def _layout(arena_size: float, r_max: float, robot_radius: float, robot_start_distance: float) -> SlotLayout:
+    """Hexagonal lattice, symmetric about both axes, minus the slots too close to the robot's start/goal."""
+    spacing = 2 * r_max + SPAWN_CLEARANCE + 2 * _SQRT2 * SLOT_JITTER + 1e-9
+    bound = arena_size / 2 - r_max - SLOT_JITTER
+    row = spacing * np.sqrt(3.0) / 2
+    rows = np.arange(-np.floor(bound / row), np.floor(bound / row) + 1)
+    points = []
+    for k in rows:
+        offset = 0.5 * spacing if int(k) % 2 else 0.0
+        count = np.floor((bound - offset) / spacing)
+        xs = offset + spacing * np.arange(0, count + 1)
+        xs = np.concatenate([-xs[::-1], xs[1:] if offset == 0.0 else xs])
+        points.append(np.column_stack([xs, np.full(len(xs), k * row)]))
+    lattice = np.concatenate(points)
+    keep_out = robot_radius + r_max + ROBOT_CLEARANCE + _SQRT2 * SLOT_JITTER
+    start = np.array([0.0, -robot_start_distance / 2])
+    ok_start = np.linalg.norm(lattice - start, axis=1) > keep_out
+    ok_goal = np.linalg.norm(lattice + start, axis=1) > keep_out  # the goal is -start
+    left, right = lattice[:, 0] < -1e-9, lattice[:, 0] > 1e-9
+    return SlotLayout(
+        starts=lattice[ok_start],  # goal = -start keeps the same distance to the robot's goal
+        left=lattice[ok_start & left],
+        right=lattice[ok_start & right],
+        left_goals=lattice[ok_goal & left],
+        right_goals=lattice[ok_goal & right],
+    )
+
+
+def _slots(
+    name: str, config: CrowdNavConfig, rng: np.random.Generator, n: int,
+    robot_start: np.ndarray, robot_goal: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Starts and goals (n, 2) in jittered slots, all drawn at once."""
+    layout = _layout(*_layout_key(config))
+    if name == "circle_crossing":
+        ring = np.linalg.norm(layout.starts, axis=1) - config.circle_radius
+        weight = np.exp(-0.5 * (ring / RING_WIDTH) ** 2)
+        pick = rng.choice(len(layout.starts), size=n, replace=False, p=weight / weight.sum())
+        starts = layout.starts[pick] + rng.uniform(-SLOT_JITTER, SLOT_JITTER, (n, 2))
+        return starts, -starts
+    half_cap = capacity(config, name) // 2
+    n_left = int(np.clip(rng.binomial(n, 0.5), n - half_cap, half_cap))
+    starts = np.concatenate([_pick(rng, layout.left, n_left), _pick(rng, layout.right, n - n_left)])
+    goals = np.concatenate([_pick(rng, layout.right_goals, n_left), _pick(rng, layout.left_goals, n - n_left)])
+    order = rng.permutation(n)
+    jitter = rng.uniform(-SLOT_JITTER, SLOT_JITTER, (2, n, 2))
+    return starts[order] + jitter[0], goals[order] + jitter[1]
+
+
+def _pick(rng: np.random.Generator, slots: np.ndarray, k: int) -> np.ndarray:
+    """``k`` distinct rows of ``slots`` (M, 2), uniformly."""
+    return slots[rng.choice(len(slots), size=k, replace=False)]
