@@ -8,14 +8,12 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from crowd_gym import scenarios
+from crowd_gym import scenarios, simulation
 from crowd_gym.config import CrowdNavConfig
-from crowd_gym.crowd import Crowd
 from crowd_gym.prediction import ConstantVelocityPredictor, Predictor
 from crowd_gym.rendering import Canvas, HumanWindow, draw_scene
-from crowd_gym.robot import Robot
+from crowd_gym.simulation import REWARD_TERMS, ObstaclePolicy, SimParams, SimState, StepOutcome
 
-REWARD_TERMS = ("success", "collision", "discomfort", "progress")
 POSITION_BOUND = 1000.0  # m: finite observation bound for positions (the arena is far smaller)
 
 
@@ -58,19 +56,44 @@ class CrowdNavEnv(gym.Env):
 
     ## Episode end
     * terminated: success (robot centre within ``goal_tolerance`` of the goal) or collision (robot and
-      obstacle discs overlap; collision takes precedence over success in the same step);
-    * truncated: ``time_limit`` (50 s = 500 steps) reached.
+      obstacle discs overlap; collision takes precedence over success in the same step). With
+      ``terminate_on_collision=False`` a collision does not end the episode (it is still flagged,
+      penalised and costed every step it lasts);
+    * truncated: ``time_limit`` (50 s = 500 steps) reached; ``info["timeout"]`` is True on that step.
+      The env owns its time limit: set the episode length with ``time_limit`` [s]. The registration
+      has no ``max_episode_steps``; a Gymnasium ``TimeLimit`` added outside
+      (``gym.make(..., max_episode_steps=k)``) truncates without the env seeing it, so there
+      ``info["timeout"]`` stays False: prefer ``time_limit=k * dt``.
+    * stepping a finished episode raises ``gymnasium.error.ResetNeeded``, as does stepping before
+      the first ``reset()`` or after :meth:`configure`.
 
     ## Info
-    ``is_success``, ``collision``, ``timeout``, ``cost`` (1.0 on a collision step, Safety-Gymnasium
-    convention), ``elapsed_time`` [s], ``path_length`` [m], ``min_separation`` (smallest surface gap to
-    any obstacle so far in the episode [m]), ``goal_distance`` [m], ``reward_terms``.
+    ``is_success``, ``collision``, ``timeout``, ``cost``, ``elapsed_time`` [s], ``path_length`` [m],
+    ``min_separation`` (smallest surface gap to any obstacle so far in the episode [m]),
+    ``goal_distance`` [m], ``reward_terms``.
+
+    ``cost`` follows Safety-Gymnasium (a per-step cost apart from the reward, for constrained RL):
+    ``cost_mode="collision"`` (default) gives 1.0 on a collision step, else 0.0;
+    ``cost_mode="near_contact"`` gives the number of obstacles whose surface gap to the robot is below
+    ``cost_distance`` [m] (intrusions into that zone around the robot, collisions included).
 
     ## Arguments
-    ``gym.make("CrowdNav-CVaR-v0", render_mode=None, predictor=None, config=None, **overrides)``: the
-    overrides are fields of :class:`crowd_gym.config.CrowdNavConfig` (an unknown key raises
-    ``ValueError``). ``reset(seed=..., options={"scenario": "square_crossing" | Scenario})`` fixes the
-    whole episode; ``options["scenario"]`` may pin the scenario type or a prepared scenario.
+    ``gym.make("CrowdNav-CVaR-v0", render_mode=None, predictor=None, config=None, **overrides)``:
+    ``config`` is a :class:`crowd_gym.config.CrowdNavConfig` or a dict of its fields, the overrides
+    are fields of it (an unknown key or a bad value raises a ``ValueError`` naming the field).
+    ``reset(seed=..., options={"scenario": "square_crossing" | Scenario})`` fixes the whole episode;
+    ``options["scenario"]`` may pin the scenario type or a prepared scenario.
+
+    ## Configuration
+    ``env.unwrapped.config`` is read-only. :meth:`configure` (highway-env's convention) applies
+    overrides and rebuilds everything that depends on them (spaces, robot, crowd, predictor); the
+    next ``reset()`` starts an episode under the new config, and until then ``step()`` raises. Every
+    ``reset()`` draws a new scenario from the env's generator (re-seeded if ``seed`` is given).
+
+    ## Batched twin
+    ``gym.make_vec("CrowdNav-CVaR-v0", num_envs=B, vectorization_mode="vector_entry_point")`` is
+    :class:`crowd_gym.vector_env.CrowdNavVectorEnv`, which steps B scenes in arrays and gives each
+    scene the same observations, rewards and infos as B single envs with the same seeds.
     """
 
     metadata = {"render_modes": ["human", "rgb_array"], "render_fps": 10}
@@ -79,117 +102,113 @@ class CrowdNavEnv(gym.Env):
         self,
         render_mode: str | None = None,
         predictor: Predictor | None = None,
-        config: CrowdNavConfig | None = None,
+        config: CrowdNavConfig | dict[str, Any] | None = None,
         **overrides: Any,
     ) -> None:
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode={render_mode!r} is not allowed; choose one of {self.metadata['render_modes']}")
-        base = config if config is not None else CrowdNavConfig()
-        self.config = base.replace(**overrides) if overrides else base
-        cfg = self.config
         self.render_mode = render_mode
-        self.robot = Robot(cfg)
-        self.crowd = Crowd(cfg)
-        self.predictor = predictor or ConstantVelocityPredictor(
-            cfg.dt, cfg.sample_std, cfg.num_samples, cfg.prediction_horizon, cfg.resample_predictions
-        )
         self.render_hooks: list[Callable[[Canvas], None]] = []
         self._window: HumanWindow | None = None
+        self._custom_predictor = predictor
+        self._build(CrowdNavConfig.coerce(config, **overrides))
+
+    # ------------------------------------------------------------------ configuration
+    @property
+    def config(self) -> CrowdNavConfig:
+        """The frozen config of this env (read-only: use :meth:`configure` to change it)."""
+        return self._config
+
+    @config.setter
+    def config(self, value: Any) -> None:
+        raise AttributeError(
+            "CrowdNavEnv.config is read-only (assigning it would leave the spaces, robot, crowd and predictor "
+            "on the old config): call env.unwrapped.configure(**overrides), then reset()"
+        )
+
+    def configure(self, **overrides: Any) -> CrowdNavConfig:
+        """Apply config overrides and rebuild spaces, robot, crowd and predictor; the next ``reset()``
+        starts an episode under them (``step()`` raises until then). Returns the new config.
+
+        A custom ``predictor`` passed at construction is kept (and reset at the next ``reset()``).
+        """
+        self._build(self._config.replace(**overrides))
+        return self._config
+
+    def _build(self, config: CrowdNavConfig) -> None:
+        """Everything derived from ``config``; the env then needs a ``reset()``."""
+        self._config = config
+        self._params = SimParams.from_config(config)
+        self.predictor = self._custom_predictor or ConstantVelocityPredictor(
+            config.dt, config.sample_std, config.num_samples, config.prediction_horizon, config.resample_predictions
+        )
+        self.action_space, self.observation_space = build_spaces(config)
+        self._state = SimState.empty(1, config.num_obstacles)
+        self.robot = RobotView(self)
+        self.crowd = CrowdView(self)
+        self._orca = None
         self.last_observation: dict[str, np.ndarray] | None = None
         self.scenario: scenarios.Scenario | None = None
         self.trajectory: list[np.ndarray] = []  # robot positions since reset, for rendering
-
-        n, L, H = cfg.num_obstacles, cfg.num_samples, cfg.prediction_horizon
-        P = POSITION_BOUND
-        vo = max(cfg.obstacle_speeds)
-        limit = self.robot.action_limit
-        self.action_space = spaces.Box(-limit, limit, (2,), np.float32)
-        robot_high = np.array([P, P, cfg.max_speed, cfg.max_speed, P, P, cfg.robot_radius], np.float32)
-        robot_low = -robot_high
-        robot_low[-1] = 0.0
-        obst_high = np.broadcast_to(np.array([P, P, vo, vo, max(cfg.obstacle_radii)], np.float32), (n, 5))
-        obst_low = np.broadcast_to(np.array([-P, -P, -vo, -vo, 0.0], np.float32), (n, 5))
-        self.observation_space = spaces.Dict(
-            {
-                "robot": spaces.Box(robot_low, robot_high, dtype=np.float32),
-                "obstacles": spaces.Box(obst_low.copy(), obst_high.copy(), dtype=np.float32),
-                "obstacle_mask": spaces.MultiBinary(n),
-                "prediction_samples": spaces.Box(-P, P, (n, L, 2), np.float32),
-                "prediction_weights": spaces.Box(0.0, 1.0, (n, L), np.float32),
-                "predicted_positions": spaces.Box(-P, P, (n, H, 2), np.float32),
-            }
-        )
+        self._needs_reset = True
 
     # ------------------------------------------------------------------ gymnasium API
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         super().reset(seed=seed)
-        options = options or {}
+        self.scenario = self._scenario(options or {})
+        simulation.load_scenarios(self._state, np.array([0]), [self.scenario], self._config.robot_radius)
+        if self._params.policy is ObstaclePolicy.ORCA:
+            from crowd_gym.orca import OrcaCrowd  # optional dependency
+
+            self._orca = OrcaCrowd(self._config, self.crowd.radii.copy(), self.crowd.max_speeds.copy())
+        self.predictor.reset(self._config.num_obstacles, self.np_random)
+        self.trajectory = [self.robot.position.copy()]
+        self._needs_reset = False
+        obs = self._observation()
+        return obs, self._reset_info()
+
+    def _scenario(self, options: dict[str, Any]) -> scenarios.Scenario:
+        """The episode's scenario: drawn from the env's generator, or pinned by ``options["scenario"]``."""
         unknown = set(options) - {"scenario"}
         if unknown:
             raise ValueError(f"unknown reset option(s) {sorted(unknown)}; allowed: ['scenario']")
         pinned = options.get("scenario")
         if isinstance(pinned, scenarios.Scenario):
-            if len(pinned.radii) != self.config.num_obstacles:
+            if len(pinned.radii) != self._config.num_obstacles:
                 raise ValueError(
-                    f"pinned scenario has {len(pinned.radii)} obstacles, env has num_obstacles={self.config.num_obstacles}"
+                    f"pinned scenario has {len(pinned.radii)} obstacles, env has num_obstacles={self._config.num_obstacles}"
                 )
-            self.scenario = pinned
-        else:
-            self.scenario = scenarios.generate(self.config, self.np_random, pinned)
-        self.robot.reset(self.scenario.robot_start)
-        self.crowd.reset(self.scenario)
-        self.predictor.reset(self.config.num_obstacles, self.np_random)
-        self.trajectory = [self.robot.position.copy()]
-        self.steps = 0
-        self.path_length = 0.0
-        self.goal_distance = float(np.linalg.norm(self.scenario.robot_goal - self.robot.position))
-        self.min_separation = float(np.min(self._gaps()))
-        obs = self._observation()
-        return obs, self._info(False, False, False, dict.fromkeys(REWARD_TERMS, 0.0))
+            return pinned
+        return scenarios.generate(self._config, self.np_random, pinned)
 
     def step(self, action):
+        if self._needs_reset:
+            raise gym.error.ResetNeeded(
+                "CrowdNavEnv.step() called on a finished episode (or before reset() / after configure()): call reset()"
+            )
         a = np.asarray(action, dtype=np.float64)
         if a.shape != (2,):
             raise ValueError(f"action must have shape (2,), got {a.shape}")
         if not np.all(np.isfinite(a)):
             raise ValueError(f"action must be finite, got {a.tolist()}")
-        cfg, rew = self.config, self.config.reward
-        old_pos = self.robot.position.copy()
-        self.crowd.step(old_pos, self.robot.velocity.copy(), self.np_random)
-        self.robot.step(a)
+        cfg = self._config
+        commanded = self._orca_velocity() if self._orca is not None else None
+        noise = self.np_random.normal(0.0, cfg.noise_std, (1, cfg.num_obstacles, 2)) if cfg.noise_std > 0 else None
+        outcome, dist2 = simulation.step(self._params, self._state, a[None], noise, commanded)
         self.trajectory.append(self.robot.position.copy())
-        self.steps += 1
-        self.path_length += float(np.sqrt(np.sum((self.robot.position - old_pos) ** 2)))
-
-        rel = self.crowd.positions - self.robot.position
-        dist2 = (rel * rel).sum(axis=1)
-        gap = float(np.min(np.sqrt(dist2) - self.crowd.radii)) - cfg.robot_radius
-        self.min_separation = min(self.min_separation, gap)
-        prev_goal_distance = self.goal_distance
-        self.goal_distance = float(np.sqrt(np.sum((self.scenario.robot_goal - self.robot.position) ** 2)))
-        collision = gap < 0.0
-        success = (not collision) and self.goal_distance < cfg.goal_tolerance
-        terminated = collision or success
-        timeout = (not terminated) and self.steps >= cfg.max_steps
-
-        terms = {
-            "success": rew.success_reward if success else 0.0,
-            "collision": rew.collision_penalty if collision else 0.0,
-            "discomfort": (gap - rew.discomfort_dist) * rew.discomfort_factor * cfg.dt
-            if 0.0 <= gap < rew.discomfort_dist else 0.0,
-            "progress": rew.progress_factor * (prev_goal_distance - self.goal_distance),
-        }
+        terminated, truncated = bool(outcome.terminated[0]), bool(outcome.timeout[0])
+        self._needs_reset = terminated or truncated
         obs = self._observation(dist2)
-        info = self._info(success, collision, timeout, terms)
+        info = self._info(outcome)
         if self.render_mode == "human":
             self.render()
-        return obs, float(sum(terms.values())), terminated, timeout, info
+        return obs, float(outcome.reward[0]), terminated, truncated, info
 
     def render(self):
         if self.render_mode is None:
             gym.logger.warn("render() called without a render_mode; pass render_mode='rgb_array' to gym.make")
             return None
-        canvas = Canvas(extent=self.config.arena_size / 2 + 0.5)
+        canvas = Canvas(extent=self._config.arena_size / 2 + 0.5)
         draw_scene(canvas, self, self.render_hooks)
         frame = canvas.to_array()
         if self.render_mode == "rgb_array":
@@ -206,8 +225,29 @@ class CrowdNavEnv(gym.Env):
 
     # ------------------------------------------------------------------ accessors
     @property
+    def steps(self) -> int:
+        """Steps taken in the current episode."""
+        return int(self._state.steps[0])
+
+    @property
     def elapsed_time(self) -> float:
-        return self.steps * self.config.dt
+        """Time [s] since the episode started."""
+        return float(self._state.steps[0] * self._config.dt)
+
+    @property
+    def path_length(self) -> float:
+        """Distance [m] the robot has travelled in the episode."""
+        return float(self._state.path_length[0])
+
+    @property
+    def goal_distance(self) -> float:
+        """Distance [m] from the robot centre to its goal."""
+        return float(self._state.goal_distance[0])
+
+    @property
+    def min_separation(self) -> float:
+        """Smallest robot-obstacle surface gap [m] so far in the episode."""
+        return float(self._state.min_separation[0])
 
     def ground_truth(self) -> dict[str, np.ndarray]:
         """True state of every obstacle (not only those in range) and of the robot, for evaluation code."""
@@ -223,47 +263,128 @@ class CrowdNavEnv(gym.Env):
     # ------------------------------------------------------------------ internals
     def _gaps(self) -> np.ndarray:
         """Surface gaps (N,) [m] between the robot and each obstacle (negative = overlap)."""
-        d = self.crowd.positions - self.robot.position
-        return np.sqrt((d * d).sum(axis=1)) - self.crowd.radii - self.config.robot_radius
+        s = self._state
+        return simulation.surface_gaps(simulation.robot_obstacle_dist2(s.robot, s.crowd.positions), s.crowd.radii,
+                                       self._config.robot_radius)[0]
+
+    def _orca_velocity(self) -> np.ndarray:
+        """ORCA's commanded obstacle velocities (1, N, 2)."""
+        from crowd_gym.crowd import preferred_velocity
+
+        c = self.crowd
+        v_pref = preferred_velocity(c.positions, c.goals, c.max_speeds)
+        v = self._orca.velocities(c.positions, c.velocities, v_pref, self.robot.position.copy(), self.robot.velocity.copy())
+        return v[None]
 
     def _observation(self, dist2: np.ndarray | None = None) -> dict[str, np.ndarray]:
-        """Build the observation; ``dist2`` (N,) are squared robot-obstacle centre distances if known."""
-        cfg, crowd = self.config, self.crowd
+        """Build the observation; ``dist2`` (1, N) are squared robot-obstacle centre distances if known."""
+        s = self._state
         if dist2 is None:
-            rel = crowd.positions - self.robot.position
-            dist2 = (rel * rel).sum(axis=1)
-        mask = dist2 <= cfg.sensor_range**2
-        samples, weights, horizon = self.predictor.predict(crowd.positions, crowd.velocities, self.np_random)
-        m = mask[:, None]
-        obstacles = np.empty((len(mask), 5), np.float32)
-        obstacles[:, :2] = crowd.positions
-        obstacles[:, 2:4] = crowd.velocities
-        obstacles[:, 4] = crowd.radii
-        obstacles *= m
-        robot = np.empty(7, np.float32)
-        robot[:4] = self.robot.state
-        robot[4:6] = self.scenario.robot_goal
-        robot[6] = cfg.robot_radius
-        obs = {
-            "robot": robot,
-            "obstacles": obstacles,
-            "obstacle_mask": mask.astype(np.int8),
-            "prediction_samples": np.multiply(samples, m[:, :, None], dtype=np.float32),
-            "prediction_weights": weights.astype(np.float32),
-            "predicted_positions": np.multiply(horizon, m[:, :, None], dtype=np.float32),
-        }
+            dist2 = simulation.robot_obstacle_dist2(s.robot, s.crowd.positions)
+        samples, weights, horizon = self.predictor.predict(self.crowd.positions, self.crowd.velocities, self.np_random)
+        batch = simulation.observation(self._params, s, dist2, samples[None], np.asarray(weights)[None], horizon[None])
+        obs = {key: value[0] for key, value in batch.items()}
         self.last_observation = obs
         return obs
 
-    def _info(self, success: bool, collision: bool, timeout: bool, terms: dict[str, float]) -> dict[str, Any]:
+    def _reset_info(self) -> dict[str, Any]:
+        return self._info_dict(False, False, False, 0.0, dict.fromkeys(REWARD_TERMS, 0.0))
+
+    def _info(self, outcome: StepOutcome) -> dict[str, Any]:
+        terms = {name: float(value[0]) for name, value in outcome.terms.items()}
+        return self._info_dict(bool(outcome.success[0]), bool(outcome.collision[0]), bool(outcome.timeout[0]),
+                               float(outcome.cost[0]), terms)
+
+    def _info_dict(self, success: bool, collision: bool, timeout: bool, cost: float,
+                   terms: dict[str, float]) -> dict[str, Any]:
         return {
             "is_success": success,
             "collision": collision,
             "timeout": timeout,
-            "cost": 1.0 if collision else 0.0,
+            "cost": cost,
             "elapsed_time": self.elapsed_time,
             "path_length": self.path_length,
             "min_separation": self.min_separation,
             "goal_distance": self.goal_distance,
-            "reward_terms": dict(terms),
+            "reward_terms": terms,
         }
+
+
+class RobotView:
+    """The single env's robot: views (writable) into its batch-of-one state, plus the model constants."""
+
+    def __init__(self, env: CrowdNavEnv) -> None:
+        self._env = env
+        model = env._params.robot
+        self.model = env.config.robot
+        self.dt, self.radius, self.max_speed, self.action_limit = model.dt, model.radius, model.max_speed, model.action_limit
+
+    @property
+    def state(self) -> np.ndarray:
+        """[px, py, vx, vy] (4,) (a view: writing to it moves the robot)."""
+        return self._env._state.robot[0]
+
+    @property
+    def position(self) -> np.ndarray:
+        return self._env._state.robot[0, :2]
+
+    @property
+    def velocity(self) -> np.ndarray:
+        return self._env._state.robot[0, 2:]
+
+
+class CrowdView:
+    """The single env's obstacles: views (writable) into its batch-of-one state, (N, 2) or (N,)."""
+
+    def __init__(self, env: CrowdNavEnv) -> None:
+        self._env = env
+
+    @property
+    def positions(self) -> np.ndarray:
+        return self._env._state.crowd.positions[0]
+
+    @property
+    def velocities(self) -> np.ndarray:
+        return self._env._state.crowd.velocities[0]
+
+    @property
+    def goals(self) -> np.ndarray:
+        return self._env._state.crowd.goals[0]
+
+    @property
+    def starts(self) -> np.ndarray:
+        return self._env._state.crowd.starts[0]
+
+    @property
+    def radii(self) -> np.ndarray:
+        return self._env._state.crowd.radii[0]
+
+    @property
+    def max_speeds(self) -> np.ndarray:
+        return self._env._state.crowd.max_speeds[0]
+
+
+def build_spaces(config: CrowdNavConfig) -> tuple[spaces.Box, spaces.Dict]:
+    """Action and observation spaces of one env under ``config`` (see :class:`CrowdNavEnv`)."""
+    cfg = config
+    n, L, H = cfg.num_obstacles, cfg.num_samples, cfg.prediction_horizon
+    P = POSITION_BOUND
+    vo = max(cfg.obstacle_speeds)
+    limit = cfg.max_accel if cfg.robot == "double_integrator" else cfg.max_speed
+    action_space = spaces.Box(-limit, limit, (2,), np.float32)
+    robot_high = np.array([P, P, cfg.max_speed, cfg.max_speed, P, P, cfg.robot_radius], np.float32)
+    robot_low = -robot_high
+    robot_low[-1] = 0.0
+    obst_high = np.broadcast_to(np.array([P, P, vo, vo, max(cfg.obstacle_radii)], np.float32), (n, 5))
+    obst_low = np.broadcast_to(np.array([-P, -P, -vo, -vo, 0.0], np.float32), (n, 5))
+    observation_space = spaces.Dict(
+        {
+            "robot": spaces.Box(robot_low, robot_high, dtype=np.float32),
+            "obstacles": spaces.Box(obst_low.copy(), obst_high.copy(), dtype=np.float32),
+            "obstacle_mask": spaces.MultiBinary(n),
+            "prediction_samples": spaces.Box(-P, P, (n, L, 2), np.float32),
+            "prediction_weights": spaces.Box(0.0, 1.0, (n, L), np.float32),
+            "predicted_positions": spaces.Box(-P, P, (n, H, 2), np.float32),
+        }
+    )
+    return action_space, observation_space

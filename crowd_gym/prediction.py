@@ -16,6 +16,8 @@ TRUNCATION = 3.0  # samples are truncated at +- TRUNCATION sigma per axis
 
 
 class Predictor(Protocol):
+    """What the single env needs from a predictor (the vector env uses the constant-velocity one)."""
+
     def reset(self, num_obstacles: int, rng: np.random.Generator) -> None:
         """Start an episode with ``num_obstacles`` obstacles."""
         ...
@@ -35,6 +37,38 @@ def truncated_normal(rng: np.random.Generator, shape: tuple[int, ...], bound: fl
         z[bad] = rng.standard_normal(int(bad.sum()))
         bad = np.abs(z) > bound
     return z
+
+
+def draw_offsets(rng: np.random.Generator, num_obstacles: int, num_samples: int, std: float) -> np.ndarray:
+    """Offsets (num_obstacles, L, 2) [m] in antithetic pairs (w, -w), w ~ N(0, std^2 I) truncated at
+    +-3 std per axis, plus a zero offset when L is odd, so each obstacle's samples average exactly to
+    the constant-velocity prediction."""
+    offsets = np.zeros((num_obstacles, num_samples, 2))
+    half = num_samples // 2
+    if std > 0 and half:
+        z = std * truncated_normal(rng, (num_obstacles, half, 2))
+        offsets[:, :half] = z
+        offsets[:, half : 2 * half] = -z
+    return offsets
+
+
+def constant_velocity(
+    positions: np.ndarray, velocities: np.ndarray, offsets: np.ndarray, dt: float, steps: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Samples (..., N, L, 2) = p + dt v + offsets and horizon means (..., N, H, 2) = p + t_h v.
+
+    Args:
+        positions, velocities: (..., N, 2) [m], [m/s] (any leading batch axes).
+        offsets: (..., N, L, 2) [m]. dt: step [s]. steps: (H, 1) look-ahead times t_h = h dt [s].
+    """
+    samples = (positions + dt * velocities)[..., None, :] + offsets
+    horizon = positions[..., None, :] + steps * velocities[..., None, :]
+    return samples, horizon
+
+
+def horizon_times(dt: float, horizon: int) -> np.ndarray:
+    """Look-ahead times (H, 1) [s] of the mean predictions: dt, 2 dt, ..., H dt."""
+    return dt * np.arange(1, horizon + 1)[:, None]
 
 
 class ConstantVelocityPredictor:
@@ -60,7 +94,7 @@ class ConstantVelocityPredictor:
         self.std = std
         self.num_samples = num_samples
         self.resample = resample
-        self._steps = dt * np.arange(1, horizon + 1)[None, :, None]  # (1, H, 1)
+        self._steps = horizon_times(dt, horizon)
         self._offsets = np.zeros((0, num_samples, 2))
         self._weights = np.zeros((0, num_samples))
 
@@ -69,21 +103,15 @@ class ConstantVelocityPredictor:
         self._weights = np.full((num_obstacles, self.num_samples), 1.0 / self.num_samples)
 
     def _draw(self, n: int, rng: np.random.Generator) -> np.ndarray:
-        """Offsets (n, L, 2) in antithetic pairs (w, -w), plus a zero offset when L is odd, so that
-        each obstacle's samples average exactly to the constant-velocity prediction."""
-        offsets = np.zeros((n, self.num_samples, 2))
-        half = self.num_samples // 2
-        if self.std > 0 and half:
-            z = self.std * truncated_normal(rng, (n, half, 2))
-            offsets[:, :half] = z
-            offsets[:, half : 2 * half] = -z
-        return offsets
+        return draw_offsets(rng, n, self.num_samples, self.std)
 
-    def predict(self, positions, velocities, rng):
+    def predict(
+        self, positions: np.ndarray, velocities: np.ndarray, rng: np.random.Generator
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """positions, velocities (N, 2) -> samples (N, L, 2), weights (N, L), horizon means (N, H, 2)."""
         n = positions.shape[0]
         if n != self._offsets.shape[0]:
             self.reset(n, rng)
         offsets = self._draw(n, rng) if self.resample else self._offsets
-        samples = (positions + self.dt * velocities)[:, None, :] + offsets
-        horizon = positions[:, None, :] + self._steps * velocities[:, None, :]
+        samples, horizon = constant_velocity(positions, velocities, offsets, self.dt, self._steps)
         return samples, self._weights, horizon

@@ -88,19 +88,41 @@ def draw_scene(canvas: Canvas, env, hooks: Sequence[Callable[[Canvas], None]] = 
 
 
 class HumanWindow:
-    """A matplotlib window that shows successive frames (``render_mode="human"``)."""
+    """A matplotlib window that shows successive frames (``render_mode="human"``).
+
+    Without a display (matplotlib picks a non-interactive backend such as Agg) there is nothing to
+    show: the window warns once, keeps the latest frame in ``last_frame`` and never sleeps.
+    """
 
     def __init__(self, fps: int) -> None:
+        import matplotlib
+        from matplotlib.backends import BackendFilter, backend_registry
+
+        self._pause = 1.0 / fps
+        self.last_frame: np.ndarray | None = None
+        non_interactive = backend_registry.list_builtin(BackendFilter.NON_INTERACTIVE)
+        self.headless = matplotlib.get_backend().lower() in non_interactive
+        if self.headless:
+            import gymnasium as gym
+
+            gym.logger.warn(
+                f"render_mode='human' without a display (matplotlib backend {matplotlib.get_backend()!r}): frames are "
+                "not shown; use render_mode='rgb_array' to record them"
+            )
+            return
         import matplotlib.pyplot as plt
 
         self._plt = plt
-        self._pause = 1.0 / fps
         plt.ion()
         self.fig, self.ax = plt.subplots(figsize=(6, 6))
         self.ax.set_axis_off()
         self._im = None
 
     def show(self, frame: np.ndarray) -> None:
+        """Show ``frame`` (H, W, 3) uint8 and wait one frame period (headless: only keep it)."""
+        self.last_frame = frame
+        if self.headless:
+            return
         if self._im is None:
             self._im = self.ax.imshow(frame)
         else:
@@ -108,4 +130,5 @@ class HumanWindow:
         self._plt.pause(self._pause)
 
     def close(self) -> None:
-        self._plt.close(self.fig)
+        if not self.headless:
+            self._plt.close(self.fig)

@@ -1,51 +1,48 @@
-"""Robot motion models. State x = [px, py, vx, vy] in the world frame (m, m/s)."""
+"""Robot motion models as array functions. State x = [px, py, vx, vy] in the world frame (m, m/s).
+
+``double_integrator``: the action is the acceleration a (m/s^2), clipped to |a_i| <= max_accel;
+    v_{k+1} = clip(v_k + dt a, +-max_speed) and p_{k+1} = p_k + dt (v_k + v_{k+1}) / 2, which is
+    the exact double integrator p + dt v + dt^2/2 a whenever the speed limit is not hit.
+``holonomic``: the action is the velocity (m/s), clipped to |v_i| <= max_speed; p_{k+1} = p_k + dt v.
+"""
 
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import numpy as np
 
 from crowd_gym.config import CrowdNavConfig
 
 
-class Robot:
-    """Point robot with a disc footprint.
+@dataclass(frozen=True)
+class RobotModel:
+    """Constants of the robot: ``double_integrator`` (else holonomic), dt [s], per-axis ``action_limit``
+    (m/s^2 or m/s), per-axis ``max_speed`` [m/s] and disc ``radius`` [m]."""
 
-    ``double_integrator``: the action is the acceleration a (m/s^2), clipped to |a_i| <= max_accel;
-        v_{k+1} = clip(v_k + dt a, +-max_speed) and p_{k+1} = p_k + dt (v_k + v_{k+1}) / 2, which is
-        the exact double integrator p + dt v + dt^2/2 a whenever the speed limit is not hit.
-    ``holonomic``: the action is the velocity (m/s), clipped to |v_i| <= max_speed; p_{k+1} = p_k + dt v.
-    """
+    double_integrator: bool
+    dt: float
+    action_limit: float
+    max_speed: float
+    radius: float
 
-    def __init__(self, config: CrowdNavConfig) -> None:
-        self.model = config.robot
-        self.dt = config.dt
-        self.radius = config.robot_radius
-        self.max_speed = config.max_speed
-        self.action_limit = config.max_accel if self.model == "double_integrator" else config.max_speed
-        self.state = np.zeros(4)
+    @classmethod
+    def from_config(cls, config: CrowdNavConfig) -> "RobotModel":
+        di = config.robot == "double_integrator"
+        return cls(di, config.dt, config.max_accel if di else config.max_speed, config.max_speed, config.robot_radius)
 
-    def reset(self, position: np.ndarray) -> None:
-        self.state = np.array([position[0], position[1], 0.0, 0.0])
 
-    @property
-    def position(self) -> np.ndarray:
-        return self.state[:2]
-
-    @property
-    def velocity(self) -> np.ndarray:
-        return self.state[2:]
-
-    def step(self, action: np.ndarray) -> None:
-        """Advance one step with an already validated action of shape (2,)."""
-        lim, vmax, dt = self.action_limit, self.max_speed, self.dt
-        u = np.minimum(np.maximum(action, -lim), lim)
-        state = self.state.copy()
-        if self.model == "double_integrator":
-            v = state[2:]
-            v_next = np.minimum(np.maximum(v + dt * u, -vmax), vmax)
-            state[:2] += 0.5 * dt * (v + v_next)
-            state[2:] = v_next
-        else:
-            state[:2] += dt * u
-            state[2:] = u
-        self.state = state
+def robot_step(model: RobotModel, state: np.ndarray, action: np.ndarray) -> np.ndarray:
+    """Next states (B, 4) from states (B, 4) and validated actions (B, 2) (clipped to the action box)."""
+    lim, vmax, dt = model.action_limit, model.max_speed, model.dt
+    u = np.minimum(np.maximum(action, -lim), lim)
+    out = state.copy()
+    if model.double_integrator:
+        v = state[:, 2:]
+        v_next = np.minimum(np.maximum(v + dt * u, -vmax), vmax)
+        out[:, :2] += 0.5 * dt * (v + v_next)
+        out[:, 2:] = v_next
+    else:
+        out[:, :2] += dt * u
+        out[:, 2:] = u
+    return out

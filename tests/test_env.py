@@ -16,7 +16,9 @@ from crowd_gym.scenarios import ROBOT_CLEARANCE, SPAWN_CLEARANCE
 
 # The one checker warning we accept, and why: actions are physical units (m/s^2 or m/s) so that a
 # safety filter and a controller act on the same input; learning agents use RescaleAction([-1, 1]).
-ACCEPTED_WARNINGS = ("we recommend using a symmetric and normalized space",)
+# check_env also renders in "human" mode, which on a machine without a display warns (once) that
+# nothing can be shown.
+ACCEPTED_WARNINGS = ("we recommend using a symmetric and normalized space", "render_mode='human' without a display")
 # Largest overlap [m] between two SFM obstacles in the noiseless case (documented in docs/PROTOCOL.md).
 OVERLAP_TOLERANCE = 0.05
 
@@ -146,7 +148,8 @@ def test_sfm_obstacles_stay_in_arena_and_do_not_overlap(num_obstacles):
 
 
 def _obstacle_paths(cooperative: bool, robot_action: np.ndarray) -> np.ndarray:
-    env = gym.make(ENV_ID, cooperative=cooperative, noise_std=0.05).unwrapped
+    # a collision must not end the 60 steps: the obstacles are what is compared
+    env = gym.make(ENV_ID, cooperative=cooperative, noise_std=0.05, terminate_on_collision=False).unwrapped
     env.reset(seed=5)
     path = []
     for _ in range(60):

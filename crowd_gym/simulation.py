@@ -1,0 +1,252 @@
+"""The simulation of CrowdNav-CVaR-v0 as array functions over a batch of B independent scenes.
+
+This module holds the physics, the episode bookkeeping, the reward, the safety cost and the
+observation arrays; it knows nothing of Gymnasium. :class:`crowd_gym.env.CrowdNavEnv` calls it with
+B = 1 and :class:`crowd_gym.vector_env.CrowdNavVectorEnv` with B = num_envs, so both share one
+implementation. Randomness never enters here: the callers draw each scene's noise from that scene's
+own generator and pass it in, which keeps every scene of a batch bit-identical to a single env run
+with the same seed.
+
+One step (:func:`step`), from the state at k: the obstacles and the robot move simultaneously; then
+collision (robot and obstacle discs overlap), success (robot centre within ``goal_tolerance`` of the
+goal, never on a collision step) and the time limit are evaluated, with the reward terms and cost.
+"""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass
+
+import numpy as np
+
+from crowd_gym import crowd as crowd_motion
+from crowd_gym.config import CrowdNavConfig, RewardConfig
+from crowd_gym.crowd import CrowdArrays
+from crowd_gym.robot import RobotModel, robot_step
+from crowd_gym.scenarios import Scenario
+
+REWARD_TERMS = ("success", "collision", "discomfort", "progress")
+
+
+class ObstaclePolicy(enum.Enum):
+    """How obstacles choose their commanded velocity (``CrowdNavConfig.obstacle_policy``)."""
+
+    SFM = "sfm"
+    LINEAR = "linear"
+    ORCA = "orca"
+
+
+class CostMode(enum.Enum):
+    """What ``info["cost"]`` counts (``CrowdNavConfig.cost_mode``)."""
+
+    COLLISION = "collision"
+    NEAR_CONTACT = "near_contact"
+
+
+@dataclass(frozen=True)
+class SimParams:
+    """Every constant of the simulation, read once from a :class:`CrowdNavConfig` (SI units)."""
+
+    robot: RobotModel
+    policy: ObstaclePolicy
+    cooperative: bool
+    sfm_strength: float
+    sfm_range: float
+    sfm_relaxation: float
+    noise_std: float
+    arena_half: float
+    goal_tolerance: float
+    sensor_range: float
+    max_steps: int
+    reward: RewardConfig
+    cost_mode: CostMode
+    cost_distance: float
+    terminate_on_collision: bool
+
+    @classmethod
+    def from_config(cls, config: CrowdNavConfig) -> "SimParams":
+        return cls(
+            robot=RobotModel.from_config(config),
+            policy=ObstaclePolicy(config.obstacle_policy),
+            cooperative=config.cooperative,
+            sfm_strength=config.sfm_strength,
+            sfm_range=config.sfm_range,
+            sfm_relaxation=config.sfm_relaxation,
+            noise_std=config.noise_std,
+            arena_half=config.arena_size / 2,
+            goal_tolerance=config.goal_tolerance,
+            sensor_range=config.sensor_range,
+            max_steps=config.max_steps,
+            reward=config.reward,
+            cost_mode=CostMode(config.cost_mode),
+            cost_distance=config.cost_distance,
+            terminate_on_collision=config.terminate_on_collision,
+        )
+
+
+@dataclass
+class SimState:
+    """State of B scenes. ``robot`` (B, 4) [px, py, vx, vy]; ``robot_goal`` (B, 2); ``crowd`` arrays
+    (B, N, ...); per-episode ``steps`` (B,) int, ``path_length``, ``goal_distance`` and
+    ``min_separation`` (smallest surface gap so far) (B,) [m]."""
+
+    robot: np.ndarray
+    robot_goal: np.ndarray
+    crowd: CrowdArrays
+    steps: np.ndarray
+    path_length: np.ndarray
+    goal_distance: np.ndarray
+    min_separation: np.ndarray
+
+    @classmethod
+    def empty(cls, batch: int, num_obstacles: int) -> "SimState":
+        b, n = batch, num_obstacles
+        crowd = CrowdArrays(*(np.zeros((b, n, 2)) for _ in range(4)), np.zeros((b, n)), np.zeros((b, n)))
+        return cls(np.zeros((b, 4)), np.zeros((b, 2)), crowd, np.zeros(b, np.int64), np.zeros(b), np.zeros(b),
+                   np.zeros(b))
+
+
+@dataclass(frozen=True)
+class StepOutcome:
+    """What one step did, per scene (B,): ``reward`` and its ``terms`` (name -> (B,)), ``cost``,
+    ``collision``, ``success``, ``terminated`` and ``timeout`` (bool)."""
+
+    reward: np.ndarray
+    terms: dict[str, np.ndarray]
+    cost: np.ndarray
+    collision: np.ndarray
+    success: np.ndarray
+    terminated: np.ndarray
+    timeout: np.ndarray
+
+
+def load_scenarios(state: SimState, rows: np.ndarray, scenarios: list[Scenario], robot_radius: float) -> None:
+    """Start a new episode in scenes ``rows`` (K,) from ``scenarios`` (K of them), in place."""
+    c = state.crowd
+    for row, sc in zip(rows, scenarios):
+        state.robot[row] = (sc.robot_start[0], sc.robot_start[1], 0.0, 0.0)
+        state.robot_goal[row] = sc.robot_goal
+        c.positions[row] = sc.starts
+        c.velocities[row] = 0.0
+        c.goals[row] = sc.goals
+        c.starts[row] = sc.starts
+        c.radii[row] = sc.radii
+        c.max_speeds[row] = sc.max_speeds
+    pos = state.robot[rows, :2]
+    goal_offset = state.robot_goal[rows] - pos
+    state.steps[rows] = 0
+    state.path_length[rows] = 0.0
+    state.goal_distance[rows] = np.sqrt((goal_offset * goal_offset).sum(axis=-1))
+    gaps = surface_gaps(robot_obstacle_dist2(state.robot[rows], c.positions[rows]), c.radii[rows], robot_radius)
+    state.min_separation[rows] = gaps.min(axis=-1)
+
+
+def robot_obstacle_dist2(robot: np.ndarray, positions: np.ndarray) -> np.ndarray:
+    """Squared centre distances (B, N) [m^2] from robots (B, >=2) to obstacles (B, N, 2)."""
+    rel = positions - robot[:, None, :2]
+    return (rel * rel).sum(axis=-1)
+
+
+def surface_gaps(dist2: np.ndarray, radii: np.ndarray, robot_radius: float) -> np.ndarray:
+    """Surface gaps (B, N) [m] between robot and obstacle discs (negative = overlap)."""
+    return np.sqrt(dist2) - radii - robot_radius
+
+
+def commanded_velocity(params: SimParams, state: SimState) -> np.ndarray:
+    """Obstacle velocities (B, N, 2) the SFM or the linear policy commands (ORCA lives in the single env)."""
+    c = state.crowd
+    if params.policy is ObstaclePolicy.LINEAR:
+        return crowd_motion.preferred_velocity(c.positions, c.goals, c.max_speeds)
+    if params.policy is ObstaclePolicy.ORCA:
+        raise ValueError("obstacle_policy='orca' steps agents through the RVO2 binding: single env only")
+    robot_pos = state.robot[:, :2] if params.cooperative else None
+    return crowd_motion.sfm_velocity(c, robot_pos, params.robot.radius, params.sfm_strength, params.sfm_range,
+                                     params.sfm_relaxation, params.robot.dt)
+
+
+def step(
+    params: SimParams, state: SimState, actions: np.ndarray, noise: np.ndarray | None,
+    commanded: np.ndarray | None = None,
+) -> tuple[StepOutcome, np.ndarray]:
+    """Advance every scene one step in place.
+
+    Args:
+        params: constants. state: the B scenes (modified in place).
+        actions: validated robot actions (B, 2) (acceleration or velocity, clipped here).
+        noise: obstacle position noise (B, N, 2) [m] drawn by the caller, or None (noiseless).
+        commanded: obstacle velocities (B, N, 2) from an external policy (ORCA), or None.
+
+    Returns:
+        The outcome, and the squared robot-obstacle distances (B, N) after the step.
+    """
+    if commanded is None:
+        commanded = commanded_velocity(params, state)
+    old_pos = state.robot[:, :2].copy()
+    state.crowd = crowd_motion.move(state.crowd, commanded, noise, params.robot.dt, params.arena_half,
+                                    params.policy is not ObstaclePolicy.LINEAR)
+    state.robot = robot_step(params.robot, state.robot, actions)
+    moved = state.robot[:, :2] - old_pos
+    state.steps = state.steps + 1
+    state.path_length = state.path_length + np.sqrt((moved * moved).sum(axis=-1))
+    dist2 = robot_obstacle_dist2(state.robot, state.crowd.positions)
+    gaps = surface_gaps(dist2, state.crowd.radii, params.robot.radius)
+    return _outcome(params, state, gaps), dist2
+
+
+def _outcome(params: SimParams, state: SimState, gaps: np.ndarray) -> StepOutcome:
+    """Collision, success, time limit, reward terms and cost after a step (updates the episode stats)."""
+    rew = params.reward
+    gap = gaps.min(axis=-1)
+    state.min_separation = np.minimum(state.min_separation, gap)
+    prev_goal_distance = state.goal_distance
+    goal_offset = state.robot_goal - state.robot[:, :2]
+    state.goal_distance = np.sqrt((goal_offset * goal_offset).sum(axis=-1))
+    collision = gap < 0.0
+    success = ~collision & (state.goal_distance < params.goal_tolerance)
+    terminated = (collision & params.terminate_on_collision) | success
+    timeout = ~terminated & (state.steps >= params.max_steps)
+    discomfort = (0.0 <= gap) & (gap < rew.discomfort_dist)
+    terms = {
+        "success": np.where(success, rew.success_reward, 0.0),
+        "collision": np.where(collision, rew.collision_penalty, 0.0),
+        "discomfort": np.where(discomfort, (gap - rew.discomfort_dist) * rew.discomfort_factor * params.robot.dt, 0.0),
+        "progress": rew.progress_factor * (prev_goal_distance - state.goal_distance),
+    }
+    reward = terms["success"] + terms["collision"] + terms["discomfort"] + terms["progress"]
+    if params.cost_mode is CostMode.NEAR_CONTACT:
+        cost = (gaps < params.cost_distance).sum(axis=-1).astype(np.float64)
+    else:
+        cost = collision.astype(np.float64)
+    return StepOutcome(reward, terms, cost, collision, success, terminated, timeout)
+
+
+def observation(
+    params: SimParams, state: SimState, dist2: np.ndarray, samples: np.ndarray, weights: np.ndarray,
+    horizon: np.ndarray,
+) -> dict[str, np.ndarray]:
+    """The observation arrays (B, ...) (see the table in :class:`crowd_gym.env.CrowdNavEnv`).
+
+    Args:
+        dist2: squared robot-obstacle distances (B, N). samples (B, N, L, 2), weights (B, N, L) and
+            horizon (B, N, H, 2): the predictor's output; masked (zeroed) beyond ``sensor_range``.
+    """
+    c = state.crowd
+    mask = dist2 <= params.sensor_range**2
+    m = mask[..., None]
+    obstacles = np.empty(mask.shape + (5,), np.float32)
+    obstacles[..., :2] = c.positions
+    obstacles[..., 2:4] = c.velocities
+    obstacles[..., 4] = c.radii
+    obstacles *= m
+    robot = np.empty((len(mask), 7), np.float32)
+    robot[:, :4] = state.robot
+    robot[:, 4:6] = state.robot_goal
+    robot[:, 6] = params.robot.radius
+    return {
+        "robot": robot,
+        "obstacles": obstacles,
+        "obstacle_mask": mask.astype(np.int8),
+        "prediction_samples": np.multiply(samples, m[..., None], dtype=np.float32),
+        "prediction_weights": np.broadcast_to(weights, mask.shape + weights.shape[-1:]).astype(np.float32),
+        "predicted_positions": np.multiply(horizon, m[..., None], dtype=np.float32),
+    }
