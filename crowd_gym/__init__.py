@@ -1,8 +1,12 @@
-"""crowd_gym: the CrowdNav-CVaR-v0 Gymnasium environment.
+"""crowd_gym: the CrowdNav-CVaR-v0 Gymnasium environment and its native vector env.
 
     import gymnasium as gym
     import crowd_gym  # registers the environment
     env = gym.make("CrowdNav-CVaR-v0", num_obstacles=5, noise_std=0.05)
+    envs = gym.make_vec("CrowdNav-CVaR-v0", num_envs=64, vectorization_mode="vector_entry_point")
+
+The registration sets no ``max_episode_steps``: the env truncates itself at ``time_limit`` (see
+:class:`crowd_gym.env.CrowdNavEnv`, "Episode end").
 """
 
 from gymnasium.envs.registration import register
@@ -13,6 +17,11 @@ from crowd_gym.scenarios import Scenario
 
 ENV_ID = "CrowdNav-CVaR-v0"
 
-register(id=ENV_ID, entry_point="crowd_gym.env:CrowdNavEnv")
+register(
+    id=ENV_ID,
+    entry_point="crowd_gym.env:CrowdNavEnv",
+    vector_entry_point="crowd_gym.vector_env:CrowdNavVectorEnv",
+    max_episode_steps=None,
+)
 
 __all__ = ["ENV_ID", "CrowdNavConfig", "CrowdNavEnv", "RewardConfig", "Scenario"]

@@ -1,0 +1,235 @@
+"""CrowdNav-CVaR-v0 as a native Gymnasium vector env: B scenes stepped together in numpy arrays.
+
+    import gymnasium as gym
+    import crowd_gym  # registers the env and its vector entry point
+    envs = gym.make_vec("CrowdNav-CVaR-v0", num_envs=64, vectorization_mode="vector_entry_point",
+                        num_obstacles=5)
+
+Each scene keeps its own ``np.random.Generator`` (scene i is seeded with ``seed + i``, as
+``SyncVectorEnv`` seeds its sub-envs) and the physics is :mod:`crowd_gym.simulation`, the code the
+single env runs with a batch of one; so every scene's observations, rewards, terminations,
+truncations and infos equal those of a :class:`crowd_gym.env.CrowdNavEnv` with the same seed under
+``SyncVectorEnv`` (tested bit for bit, autoresets included).
+
+Autoreset follows Gymnasium 1.x's ``AutoresetMode.NEXT_STEP``: the step after a scene terminates or
+truncates resets it (that step returns its first observation, reward 0, terminated and truncated
+False, and the reset info) and ignores its action. Infos use the vector layout: a dict of arrays
+(B,) with a boolean mask ``_key`` per key (``reward_terms`` is a nested dict of the same form).
+
+Not supported here (a clear ``ValueError`` at construction): ``obstacle_policy="orca"`` (the RVO2
+binding steps agents one by one), custom predictors (the constant-velocity predictor is built in)
+and rendering.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Sequence
+
+import gymnasium as gym
+import numpy as np
+from gymnasium.utils import seeding
+from gymnasium.vector import AutoresetMode
+from gymnasium.vector.utils import batch_space
+
+from crowd_gym import scenarios, simulation
+from crowd_gym.config import CrowdNavConfig
+from crowd_gym.env import build_spaces
+from crowd_gym.prediction import constant_velocity, draw_offsets, horizon_times
+from crowd_gym.simulation import REWARD_TERMS, ObstaclePolicy, SimParams, SimState, StepOutcome
+
+
+class CrowdNavVectorEnv(gym.vector.VectorEnv):
+    """``num_envs`` CrowdNav-CVaR-v0 scenes in arrays of shape (num_envs, ...).
+
+    Args:
+        num_envs: number of scenes B (>= 1).
+        config: a :class:`crowd_gym.config.CrowdNavConfig`, a dict of its fields, or None.
+        render_mode: must be None.
+        **overrides: config fields, as for the single env.
+    """
+
+    metadata = {"autoreset_mode": AutoresetMode.NEXT_STEP, "render_modes": []}
+
+    def __init__(
+        self,
+        num_envs: int,
+        config: CrowdNavConfig | dict[str, Any] | None = None,
+        render_mode: str | None = None,
+        **overrides: Any,
+    ) -> None:
+        if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
+            raise ValueError(f"num_envs = {num_envs!r} must be an int >= 1")
+        if render_mode is not None:
+            raise ValueError(f"render_mode={render_mode!r}: the native vector env does not render; use single envs")
+        cfg = CrowdNavConfig.coerce(config, **overrides)
+        if cfg.obstacle_policy == ObstaclePolicy.ORCA.value:
+            raise ValueError("obstacle_policy='orca' steps agents through the RVO2 binding one by one: it is single-env "
+                             "only; use gym.make_vec(..., vectorization_mode='sync') for ORCA obstacles")
+        self._config = cfg
+        self._params = SimParams.from_config(cfg)
+        self.num_envs = int(num_envs)
+        self.render_mode = None
+        self.single_action_space, self.single_observation_space = build_spaces(cfg)
+        self.action_space = batch_space(self.single_action_space, self.num_envs)
+        self.observation_space = batch_space(self.single_observation_space, self.num_envs)
+        n, L = cfg.num_obstacles, cfg.num_samples
+        self._state = SimState.empty(self.num_envs, n)
+        self._rngs: list[np.random.Generator | None] = [None] * self.num_envs
+        self._offsets = np.zeros((self.num_envs, n, L, 2))
+        self._weights = np.full((n, L), 1.0 / L)
+        self._horizon_times = horizon_times(cfg.dt, cfg.prediction_horizon)
+        self._autoreset = np.zeros(self.num_envs, dtype=bool)
+        self._needs_reset = True
+
+    @property
+    def config(self) -> CrowdNavConfig:
+        """The frozen config shared by every scene (read-only)."""
+        return self._config
+
+    @property
+    def generators(self) -> tuple[np.random.Generator | None, ...]:
+        """Each scene's random generator (None before the first reset)."""
+        return tuple(self._rngs)
+
+    # ------------------------------------------------------------------ gymnasium API
+    def reset(
+        self, *, seed: int | Sequence[int | None] | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+        """Reset every scene (or those in ``options["reset_mask"]``, a (B,) bool array).
+
+        ``seed``: an int s seeds scene i with s + i; a sequence gives one seed (or None) per scene.
+        ``options["scenario"]``: a scenario name or a prepared :class:`Scenario` for every reset scene.
+        """
+        super().reset(seed=seed if isinstance(seed, (int, np.integer)) else None)
+        options = dict(options or {})
+        mask = np.asarray(options.pop("reset_mask", np.ones(self.num_envs, dtype=bool)))
+        if mask.shape != (self.num_envs,) or mask.dtype != np.bool_:
+            raise ValueError(f"options['reset_mask'] must be a bool array of shape ({self.num_envs},)")
+        unknown = set(options) - {"scenario"}
+        if unknown:
+            raise ValueError(f"unknown reset option(s) {sorted(unknown)}; allowed: ['reset_mask', 'scenario']")
+        rows = np.flatnonzero(mask)
+        for i, s in zip(range(self.num_envs), self._seeds(seed)):
+            if mask[i] and (s is not None or self._rngs[i] is None):
+                self._rngs[i] = seeding.np_random(s)[0]
+        self._start_episodes(rows, options.get("scenario"))
+        self._resample(rows)
+        self._autoreset[rows] = False
+        self._needs_reset = False
+        obs = self._observation(simulation.robot_obstacle_dist2(self._state.robot, self._state.crowd.positions))
+        return obs, self._infos(None, mask)
+
+    def step(
+        self, actions: np.ndarray
+    ) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
+        """One step of every scene; scenes that finished at the previous step are reset instead."""
+        if self._needs_reset:
+            raise gym.error.ResetNeeded("CrowdNavVectorEnv.step() called before reset()")
+        a = self._check_actions(actions)
+        resetting = self._autoreset.copy()
+        active = ~resetting
+        outcome, dist2 = simulation.step(self._params, self._state, a, self._noise(active))
+        rows = np.flatnonzero(resetting)
+        if rows.size:
+            self._start_episodes(rows, None)
+            dist2 = simulation.robot_obstacle_dist2(self._state.robot, self._state.crowd.positions)
+        self._resample(np.arange(self.num_envs))
+        obs = self._observation(dist2)
+        reward = np.where(active, outcome.reward, 0.0)
+        terminated = outcome.terminated & active
+        truncated = outcome.timeout & active
+        self._autoreset = terminated | truncated
+        return obs, reward, terminated, truncated, self._infos(outcome, resetting)
+
+    def close_extras(self, **kwargs: Any) -> None:
+        """Nothing to release (no subprocesses, no windows)."""
+
+    # ------------------------------------------------------------------ internals
+    def _seeds(self, seed: int | Sequence[int | None] | None) -> list[int | None]:
+        if seed is None:
+            return [None] * self.num_envs
+        if isinstance(seed, (int, np.integer)):
+            return [int(seed) + i for i in range(self.num_envs)]
+        seeds = list(seed)
+        if len(seeds) != self.num_envs:
+            raise ValueError(f"reset(seed=...) got {len(seeds)} seeds for num_envs={self.num_envs}")
+        return seeds
+
+    def _check_actions(self, actions: np.ndarray) -> np.ndarray:
+        a = np.asarray(actions, dtype=np.float64)
+        if a.shape != (self.num_envs, 2):
+            raise ValueError(f"actions must have shape ({self.num_envs}, 2), got {a.shape}")
+        finite = np.isfinite(a).all(axis=1)
+        if not finite.all():
+            raise ValueError(f"actions must be finite; not finite for scenes {np.flatnonzero(~finite).tolist()}")
+        return a
+
+    def _start_episodes(self, rows: np.ndarray, pinned: str | scenarios.Scenario | None) -> None:
+        """New scenarios and prediction offsets for scenes ``rows``, drawn from each scene's generator."""
+        cfg = self._config
+        drawn = []
+        for i in rows:
+            rng = self._rngs[i]
+            if isinstance(pinned, scenarios.Scenario):
+                if len(pinned.radii) != cfg.num_obstacles:
+                    raise ValueError(f"pinned scenario has {len(pinned.radii)} obstacles, env has "
+                                     f"num_obstacles={cfg.num_obstacles}")
+                drawn.append(pinned)
+            else:
+                drawn.append(scenarios.generate(cfg, rng, pinned))
+            self._offsets[i] = draw_offsets(rng, cfg.num_obstacles, cfg.num_samples, cfg.sample_std)
+        simulation.load_scenarios(self._state, rows, drawn, cfg.robot_radius)
+
+    def _resample(self, rows: np.ndarray) -> None:
+        """Fresh prediction offsets for ``rows`` when ``resample_predictions`` (one draw per scene)."""
+        cfg = self._config
+        if cfg.resample_predictions:
+            for i in rows:
+                self._offsets[i] = draw_offsets(self._rngs[i], cfg.num_obstacles, cfg.num_samples, cfg.sample_std)
+
+    def _noise(self, active: np.ndarray) -> np.ndarray | None:
+        """Obstacle position noise (B, N, 2) [m]: each active scene draws from its own generator."""
+        std = self._config.noise_std
+        if std <= 0:
+            return None
+        noise = np.zeros((self.num_envs, self._config.num_obstacles, 2))
+        for i in np.flatnonzero(active):
+            self._rngs[i].standard_normal(out=noise[i])
+        noise *= std
+        noise += 0.0  # exactly Generator.normal(0, std): 0 + std z (turns -0.0 into 0.0)
+        return noise
+
+    def _observation(self, dist2: np.ndarray) -> dict[str, np.ndarray]:
+        c = self._state.crowd
+        samples, horizon = constant_velocity(c.positions, c.velocities, self._offsets, self._config.dt,
+                                             self._horizon_times)
+        return simulation.observation(self._params, self._state, dist2, samples, self._weights, horizon)
+
+    def _infos(self, outcome: StepOutcome | None, reset: np.ndarray) -> dict[str, Any]:
+        """Vector-layout infos; scenes in ``reset`` (B,) get their reset info (all of them if no outcome)."""
+        s, b = self._state, self.num_envs
+        stepped = ~reset if outcome is not None else np.zeros(b, dtype=bool)
+        zeros = np.zeros(b)
+        terms = {name: np.where(stepped, outcome.terms[name], 0.0) if outcome is not None else zeros.copy()
+                 for name in REWARD_TERMS}
+        values = {
+            "is_success": outcome.success & stepped if outcome is not None else np.zeros(b, dtype=bool),
+            "collision": outcome.collision & stepped if outcome is not None else np.zeros(b, dtype=bool),
+            "timeout": outcome.timeout & stepped if outcome is not None else np.zeros(b, dtype=bool),
+            "cost": np.where(stepped, outcome.cost, 0.0) if outcome is not None else zeros.copy(),
+            "elapsed_time": s.steps * self._config.dt,
+            "path_length": s.path_length.copy(),
+            "min_separation": s.min_separation.copy(),
+            "goal_distance": s.goal_distance.copy(),
+        }
+        present = np.ones(b, dtype=bool) if outcome is not None else reset.copy()
+        if outcome is None:  # a partial reset reports only the reset scenes, zeros elsewhere
+            values = {key: np.where(present, value, np.zeros_like(value)) for key, value in values.items()}
+        infos: dict[str, Any] = {}
+        for key, value in values.items():
+            infos[key], infos[f"_{key}"] = value, present.copy()
+        nested: dict[str, Any] = {}
+        for key, value in terms.items():
+            nested[key], nested[f"_{key}"] = value, present.copy()
+        infos["reward_terms"], infos["_reward_terms"] = nested, present.copy()
+        return infos
