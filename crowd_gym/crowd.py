@@ -37,9 +37,15 @@ class CrowdArrays:
 def preferred_velocity(pos: np.ndarray, goals: np.ndarray, max_speeds: np.ndarray) -> np.ndarray:
     """Velocity (..., N, 2) towards the goal at the obstacle's preferred speed, slowing within 1 m of it."""
     offset = goals - pos
-    dist = np.sqrt((offset * offset).sum(axis=-1))
+    dist = np.sqrt(squared_norm(offset))
     scale = max_speeds * np.minimum(dist, 1.0) / np.maximum(dist, 1e-9)
     return offset * scale[..., None]
+
+
+def squared_norm(v: np.ndarray) -> np.ndarray:
+    """x^2 + y^2 (...,) of vectors (..., 2) (the same sum as ``(v * v).sum(-1)``, without its short inner loop)."""
+    x, y = v[..., 0], v[..., 1]
+    return x * x + y * y
 
 
 def _pair_offsets(pos: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -115,8 +121,7 @@ def move(
         moved = separate_overlaps(moved, crowd.radii)
     wall = arena_half - crowd.radii[..., None]
     positions = np.minimum(np.maximum(moved, -wall), wall)
-    offset = crowd.goals - positions
-    turned = ((offset * offset).sum(axis=-1) < GOAL_REACHED**2)[..., None]
+    turned = (squared_norm(crowd.goals - positions) < GOAL_REACHED**2)[..., None]
     return CrowdArrays(
         positions=positions,
         velocities=velocities,

@@ -57,13 +57,20 @@ def constant_velocity(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Samples (..., N, L, 2) = p + dt v + offsets and horizon means (..., N, H, 2) = p + t_h v.
 
+    The sums run on (..., N, 2 L) and (..., N, 2 H) views (tiled x, y pairs), which numpy loops over
+    far faster than broadcasting over a trailing axis of length 2; each element is the same sum.
+
     Args:
         positions, velocities: (..., N, 2) [m], [m/s] (any leading batch axes).
         offsets: (..., N, L, 2) [m]. dt: step [s]. steps: (H, 1) look-ahead times t_h = h dt [s].
     """
-    samples = (positions + dt * velocities)[..., None, :] + offsets
-    horizon = positions[..., None, :] + steps * velocities[..., None, :]
-    return samples, horizon
+    lead = positions.shape[:-1]
+    num_samples, num_steps = offsets.shape[-2], steps.shape[0]
+    centre = positions + dt * velocities
+    samples = offsets.reshape(lead + (2 * num_samples,)) + np.tile(centre, num_samples)
+    times = np.repeat(steps[:, 0], 2)
+    horizon = np.tile(positions, num_steps) + times * np.tile(velocities, num_steps)
+    return samples.reshape(lead + (num_samples, 2)), horizon.reshape(lead + (num_steps, 2))
 
 
 def horizon_times(dt: float, horizon: int) -> np.ndarray:

@@ -21,7 +21,7 @@ import numpy as np
 
 from crowd_gym import crowd as crowd_motion
 from crowd_gym.config import CrowdNavConfig, RewardConfig
-from crowd_gym.crowd import CrowdArrays
+from crowd_gym.crowd import CrowdArrays, squared_norm
 from crowd_gym.robot import RobotModel, robot_step
 from crowd_gym.scenarios import Scenario
 
@@ -132,19 +132,18 @@ def load_scenarios(state: SimState, rows: np.ndarray, scenarios: list[Scenario],
         c.starts[row] = sc.starts
         c.radii[row] = sc.radii
         c.max_speeds[row] = sc.max_speeds
-    pos = state.robot[rows, :2]
-    goal_offset = state.robot_goal[rows] - pos
     state.steps[rows] = 0
     state.path_length[rows] = 0.0
-    state.goal_distance[rows] = np.sqrt((goal_offset * goal_offset).sum(axis=-1))
+    state.goal_distance[rows] = np.sqrt(squared_norm(state.robot_goal[rows] - state.robot[rows, :2]))
     gaps = surface_gaps(robot_obstacle_dist2(state.robot[rows], c.positions[rows]), c.radii[rows], robot_radius)
     state.min_separation[rows] = gaps.min(axis=-1)
 
 
 def robot_obstacle_dist2(robot: np.ndarray, positions: np.ndarray) -> np.ndarray:
     """Squared centre distances (B, N) [m^2] from robots (B, >=2) to obstacles (B, N, 2)."""
-    rel = positions - robot[:, None, :2]
-    return (rel * rel).sum(axis=-1)
+    dx = positions[..., 0] - robot[:, None, 0]
+    dy = positions[..., 1] - robot[:, None, 1]
+    return dx * dx + dy * dy
 
 
 def surface_gaps(dist2: np.ndarray, radii: np.ndarray, robot_radius: float) -> np.ndarray:
@@ -185,9 +184,8 @@ def step(
     state.crowd = crowd_motion.move(state.crowd, commanded, noise, params.robot.dt, params.arena_half,
                                     params.policy is not ObstaclePolicy.LINEAR)
     state.robot = robot_step(params.robot, state.robot, actions)
-    moved = state.robot[:, :2] - old_pos
     state.steps = state.steps + 1
-    state.path_length = state.path_length + np.sqrt((moved * moved).sum(axis=-1))
+    state.path_length = state.path_length + np.sqrt(squared_norm(state.robot[:, :2] - old_pos))
     dist2 = robot_obstacle_dist2(state.robot, state.crowd.positions)
     gaps = surface_gaps(dist2, state.crowd.radii, params.robot.radius)
     return _outcome(params, state, gaps), dist2
@@ -199,8 +197,7 @@ def _outcome(params: SimParams, state: SimState, gaps: np.ndarray) -> StepOutcom
     gap = gaps.min(axis=-1)
     state.min_separation = np.minimum(state.min_separation, gap)
     prev_goal_distance = state.goal_distance
-    goal_offset = state.robot_goal - state.robot[:, :2]
-    state.goal_distance = np.sqrt((goal_offset * goal_offset).sum(axis=-1))
+    state.goal_distance = np.sqrt(squared_norm(state.robot_goal - state.robot[:, :2]))
     collision = gap < 0.0
     success = ~collision & (state.goal_distance < params.goal_tolerance)
     terminated = (collision & params.terminate_on_collision) | success
@@ -231,14 +228,15 @@ def observation(
             horizon (B, N, H, 2): the predictor's output; masked (zeroed) beyond ``sensor_range``.
     """
     c = state.crowd
+    batch, n = dist2.shape
     mask = dist2 <= params.sensor_range**2
     m = mask[..., None]
-    obstacles = np.empty(mask.shape + (5,), np.float32)
+    obstacles = np.empty((batch, n, 5), np.float32)
     obstacles[..., :2] = c.positions
     obstacles[..., 2:4] = c.velocities
     obstacles[..., 4] = c.radii
     obstacles *= m
-    robot = np.empty((len(mask), 7), np.float32)
+    robot = np.empty((batch, 7), np.float32)
     robot[:, :4] = state.robot
     robot[:, 4:6] = state.robot_goal
     robot[:, 6] = params.robot.radius
@@ -246,7 +244,16 @@ def observation(
         "robot": robot,
         "obstacles": obstacles,
         "obstacle_mask": mask.astype(np.int8),
-        "prediction_samples": np.multiply(samples, m[..., None], dtype=np.float32),
-        "prediction_weights": np.broadcast_to(weights, mask.shape + weights.shape[-1:]).astype(np.float32),
-        "predicted_positions": np.multiply(horizon, m[..., None], dtype=np.float32),
+        "prediction_samples": _masked_float32(samples, m),
+        "prediction_weights": np.broadcast_to(weights, (batch, n, weights.shape[-1])).astype(np.float32),
+        "predicted_positions": _masked_float32(horizon, m),
     }
+
+
+def _masked_float32(values: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """float32(values) * mask for values (B, N, K, 2) and mask (B, N, 1), i.e. zeros where masked
+    (the same products as ``np.multiply(values, mask, dtype=np.float32)``, on a (B, N, 2K) view)."""
+    out = values.astype(np.float32)
+    flat = out.reshape(out.shape[0], out.shape[1], -1)
+    flat *= mask
+    return out

@@ -1,23 +1,31 @@
-"""Env steps per second with random actions in one process, at 5 and 20 obstacles.
+"""Env steps per second with random actions in one process: the single env, Gymnasium's
+SyncVectorEnv over single envs, and the native vector env, at 5 and 20 obstacles.
 
-    python scripts/bench_env.py [--steps 20000]
+    python scripts/bench_env.py [--num-envs 64] [--steps 20000] [--repeats 3]
+
+Each figure is the best of ``--repeats`` runs of about ``--steps`` env steps (autoresets included);
+the native vector env's figure counts every sub-env step (num_envs per call).
 """
 
 from __future__ import annotations
 
 import argparse
 import time
+from typing import Callable
 
 import gymnasium as gym
+import numpy as np
 
-import crowd_gym  # noqa: F401  (registers the env)
+import crowd_gym
+
+NUM_OBSTACLES = (5, 20)
 
 
-def steps_per_second(num_obstacles: int, steps: int, seed: int = 0) -> float:
+def single_env_rate(num_obstacles: int, steps: int, seed: int) -> float:
+    """Env steps/s of one ``gym.make`` env (reset by hand at each episode end)."""
     env = gym.make(crowd_gym.ENV_ID, num_obstacles=num_obstacles)
     env.reset(seed=seed)
-    env.action_space.seed(seed)
-    actions = [env.action_space.sample() for _ in range(steps)]
+    actions = np.random.default_rng(seed).uniform(-3.0, 3.0, (steps, 2))
     start = time.perf_counter()
     for action in actions:
         _, _, terminated, truncated, _ = env.step(action)
@@ -26,13 +34,40 @@ def steps_per_second(num_obstacles: int, steps: int, seed: int = 0) -> float:
     return steps / (time.perf_counter() - start)
 
 
+def vector_env_rate(mode: str, num_obstacles: int, num_envs: int, steps: int, seed: int) -> float:
+    """Env steps/s (sub-env steps) of ``gym.make_vec`` in ``mode`` ("sync" or "vector_entry_point")."""
+    envs = gym.make_vec(crowd_gym.ENV_ID, num_envs=num_envs, vectorization_mode=mode, num_obstacles=num_obstacles)
+    envs.reset(seed=seed)
+    calls = max(1, steps // num_envs)
+    actions = np.random.default_rng(seed).uniform(-3.0, 3.0, (calls, num_envs, 2))
+    start = time.perf_counter()
+    for action in actions:
+        envs.step(action)
+    rate = calls * num_envs / (time.perf_counter() - start)
+    envs.close()
+    return rate
+
+
+def best(run: Callable[[int], float], repeats: int) -> float:
+    return max(run(seed) for seed in range(repeats))
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--steps", type=int, default=20000)
+    parser.add_argument("--num-envs", type=int, default=64, help="sub-envs of the vector envs (default 64)")
+    parser.add_argument("--steps", type=int, default=20000, help="env steps per run (default 20000)")
+    parser.add_argument("--repeats", type=int, default=3, help="runs per figure, best kept (default 3)")
     args = parser.parse_args()
-    for n in (5, 20):
-        best = max(steps_per_second(n, args.steps, seed) for seed in range(3))
-        print(f"{n:2d} obstacles: {best:8.0f} env steps/s (best of 3 runs of {args.steps} random-action steps)")
+    if args.num_envs < 1 or args.steps < 1 or args.repeats < 1:
+        parser.error("--num-envs, --steps and --repeats must be >= 1")
+    print(f"env steps/s, random actions, best of {args.repeats} runs of ~{args.steps} steps; vector envs: "
+          f"{args.num_envs} sub-envs")
+    print(f"{'obstacles':>9} | {'single env':>10} | {'SyncVectorEnv':>13} | {'native vector env':>17} | native / single")
+    for n in NUM_OBSTACLES:
+        single = best(lambda s: single_env_rate(n, args.steps, s), args.repeats)
+        sync = best(lambda s: vector_env_rate("sync", n, args.num_envs, args.steps, s), args.repeats)
+        native = best(lambda s: vector_env_rate("vector_entry_point", n, args.num_envs, args.steps, s), args.repeats)
+        print(f"{n:>9} | {single:>10,.0f} | {sync:>13,.0f} | {native:>17,.0f} | {native / single:>7.1f}x")
 
 
 if __name__ == "__main__":
