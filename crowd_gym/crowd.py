@@ -19,6 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 GOAL_REACHED = 0.3  # m: an obstacle closer than this to its goal turns around
+_SMALL = 64  # elements: below this, fewer numpy calls beat better inner loops
 
 
 @dataclass
@@ -43,51 +44,53 @@ def preferred_velocity(pos: np.ndarray, goals: np.ndarray, max_speeds: np.ndarra
 
 
 def squared_norm(v: np.ndarray) -> np.ndarray:
-    """x^2 + y^2 (...,) of vectors (..., 2) (the same sum as ``(v * v).sum(-1)``, without its short inner loop)."""
+    """x^2 + y^2 (...,) of vectors (..., 2): the same sum either way; small arrays reduce in one call,
+    large ones add the two components (numpy's reduction over a trailing axis of 2 is slow on them)."""
+    if v.size <= _SMALL:
+        return np.add.reduce(v * v, axis=-1)
     x, y = v[..., 0], v[..., 1]
     return x * x + y * y
 
 
-def _pair_offsets(pos: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """dx, dy, dist (B, N, N) with element [b, j, i] = p_i - p_j (the axis summed over, j, comes first)."""
-    x, y = pos[..., 0], pos[..., 1]
-    dx = x[:, None, :] - x[:, :, None]
-    dy = y[:, None, :] - y[:, :, None]
-    return dx, dy, np.sqrt(dx * dx + dy * dy)
+def _pair_offsets(pos: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Offsets (B, 2, N, N) with element [b, k, j, i] = p_i[k] - p_j[k] (the summed axis j before i),
+    and distances (B, N, N)."""
+    p = np.ascontiguousarray(pos.transpose(0, 2, 1))  # (B, 2, N)
+    d = p[:, :, None, :] - p[:, :, :, None]
+    return d, np.sqrt((d * d).sum(axis=1))
 
 
-def _sum_over_pairs(weight: np.ndarray, dx: np.ndarray, dy: np.ndarray) -> np.ndarray:
+def _sum_over_pairs(weight: np.ndarray, d: np.ndarray) -> np.ndarray:
     """sum_j weight[b, j, i] * (p_i - p_j), shape (B, N, 2), accumulated in the order j = 0, 1, ..."""
-    out = np.empty(weight.shape[:1] + weight.shape[2:] + (2,))
-    out[..., 0] = (weight * dx).sum(axis=1)
-    out[..., 1] = (weight * dy).sum(axis=1)
-    return out
+    return (weight[:, None] * d).sum(axis=2).transpose(0, 2, 1)
 
 
 def _zero_diagonal(a: np.ndarray) -> None:
-    idx = np.arange(a.shape[1])
-    a[:, idx, idx] = 0.0
+    """Set a[b, i, i] = 0 in place for a C-contiguous (B, N, N) array (one strided slice per call)."""
+    a.reshape(a.shape[0], -1)[:, :: a.shape[1] + 1] = 0.0
 
 
 def social_forces(pos: np.ndarray, radii: np.ndarray, strength: float, force_range: float) -> np.ndarray:
     """Sum over j != i of A exp((r_i + r_j - d_ij) / B) n_ij for agents ``pos`` (B, M, 2); (B, M, 2) [m/s^2]."""
-    dx, dy, dist = _pair_offsets(pos)
+    d, dist = _pair_offsets(pos)
     magnitude = strength * np.exp((radii[:, :, None] + radii[:, None, :] - dist) / force_range)
     _zero_diagonal(magnitude)
-    return _sum_over_pairs(magnitude / np.maximum(dist, 1e-9), dx, dy)
+    return _sum_over_pairs(magnitude / np.maximum(dist, 1e-9), d)
 
 
 def separate_overlaps(pos: np.ndarray, radii: np.ndarray) -> np.ndarray:
     """One symmetric contact-resolution pass: each overlapping pair is pushed apart along the line of
     centres by half the overlap each (vectorised over pairs and scenes). Pedestrians do not walk
     through each other; the SFM alone cannot stop two fast obstacles meeting head-on within one step."""
-    dx, dy, dist = _pair_offsets(pos)
+    d, dist = _pair_offsets(pos)
     overlap = radii[:, :, None] + radii[:, None, :] - dist
     _zero_diagonal(overlap)
     touching = overlap > 0
+    if not touching.any():  # the common case: nothing to resolve in any scene
+        return pos
     push = np.where(touching, 0.5 * overlap / np.maximum(dist, 1e-9), 0.0)
     any_touching = touching.any(axis=(1, 2))[:, None, None]
-    return np.where(any_touching, pos + _sum_over_pairs(push, dx, dy), pos)
+    return np.where(any_touching, pos + _sum_over_pairs(push, d), pos)
 
 
 def sfm_velocity(
@@ -122,11 +125,7 @@ def move(
     wall = arena_half - crowd.radii[..., None]
     positions = np.minimum(np.maximum(moved, -wall), wall)
     turned = (squared_norm(crowd.goals - positions) < GOAL_REACHED**2)[..., None]
-    return CrowdArrays(
-        positions=positions,
-        velocities=velocities,
-        goals=np.where(turned, crowd.starts, crowd.goals),
-        starts=np.where(turned, crowd.goals, crowd.starts),
-        radii=crowd.radii,
-        max_speeds=crowd.max_speeds,
-    )
+    goals, starts = crowd.goals, crowd.starts
+    if turned.any():
+        goals, starts = np.where(turned, starts, goals), np.where(turned, goals, starts)
+    return CrowdArrays(positions, velocities, goals, starts, crowd.radii, crowd.max_speeds)

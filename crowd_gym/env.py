@@ -189,20 +189,20 @@ class CrowdNavEnv(gym.Env):
         a = np.asarray(action, dtype=np.float64)
         if a.shape != (2,):
             raise ValueError(f"action must have shape (2,), got {a.shape}")
-        if not np.all(np.isfinite(a)):
+        if not np.isfinite(a).all():
             raise ValueError(f"action must be finite, got {a.tolist()}")
         cfg = self._config
         commanded = self._orca_velocity() if self._orca is not None else None
         noise = self.np_random.normal(0.0, cfg.noise_std, (1, cfg.num_obstacles, 2)) if cfg.noise_std > 0 else None
         outcome, dist2 = simulation.step(self._params, self._state, a[None], noise, commanded)
         self.trajectory.append(self.robot.position.copy())
-        terminated, truncated = bool(outcome.terminated[0]), bool(outcome.timeout[0])
+        terminated, truncated = outcome.terminated.item(), outcome.timeout.item()
         self._needs_reset = terminated or truncated
         obs = self._observation(dist2)
         info = self._info(outcome)
         if self.render_mode == "human":
             self.render()
-        return obs, float(outcome.reward[0]), terminated, truncated, info
+        return obs, outcome.reward.item(), terminated, truncated, info
 
     def render(self):
         if self.render_mode is None:
@@ -227,27 +227,27 @@ class CrowdNavEnv(gym.Env):
     @property
     def steps(self) -> int:
         """Steps taken in the current episode."""
-        return int(self._state.steps[0])
+        return self._state.steps.item()
 
     @property
     def elapsed_time(self) -> float:
         """Time [s] since the episode started."""
-        return float(self._state.steps[0] * self._config.dt)
+        return (self._state.steps * self._config.dt).item()
 
     @property
     def path_length(self) -> float:
         """Distance [m] the robot has travelled in the episode."""
-        return float(self._state.path_length[0])
+        return self._state.path_length.item()
 
     @property
     def goal_distance(self) -> float:
         """Distance [m] from the robot centre to its goal."""
-        return float(self._state.goal_distance[0])
+        return self._state.goal_distance.item()
 
     @property
     def min_separation(self) -> float:
         """Smallest robot-obstacle surface gap [m] so far in the episode."""
-        return float(self._state.min_separation[0])
+        return self._state.min_separation.item()
 
     def ground_truth(self) -> dict[str, np.ndarray]:
         """True state of every obstacle (not only those in range) and of the robot, for evaluation code."""
@@ -291,9 +291,9 @@ class CrowdNavEnv(gym.Env):
         return self._info_dict(False, False, False, 0.0, dict.fromkeys(REWARD_TERMS, 0.0))
 
     def _info(self, outcome: StepOutcome) -> dict[str, Any]:
-        terms = {name: float(value[0]) for name, value in outcome.terms.items()}
-        return self._info_dict(bool(outcome.success[0]), bool(outcome.collision[0]), bool(outcome.timeout[0]),
-                               float(outcome.cost[0]), terms)
+        terms = {name: value.item() for name, value in outcome.terms.items()}
+        return self._info_dict(outcome.success.item(), outcome.collision.item(), outcome.timeout.item(),
+                               outcome.cost.item(), terms)
 
     def _info_dict(self, success: bool, collision: bool, timeout: bool, cost: float,
                    terms: dict[str, float]) -> dict[str, Any]:

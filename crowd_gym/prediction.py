@@ -13,6 +13,7 @@ from typing import Protocol
 import numpy as np
 
 TRUNCATION = 3.0  # samples are truncated at +- TRUNCATION sigma per axis
+_XY = np.tile(np.arange(2), (1000, 1))  # rows of (x, y) indices: tiles a (..., 2) array along its last axis
 
 
 class Predictor(Protocol):
@@ -67,9 +68,10 @@ def constant_velocity(
     lead = positions.shape[:-1]
     num_samples, num_steps = offsets.shape[-2], steps.shape[0]
     centre = positions + dt * velocities
-    samples = offsets.reshape(lead + (2 * num_samples,)) + np.tile(centre, num_samples)
-    times = np.repeat(steps[:, 0], 2)
-    horizon = np.tile(positions, num_steps) + times * np.tile(velocities, num_steps)
+    samples = offsets.reshape(lead + (2 * num_samples,)) + centre.take(_XY[:num_samples].ravel(), axis=-1)
+    xy = _XY[:num_steps].ravel()
+    times = steps[:, 0].repeat(2)
+    horizon = positions.take(xy, axis=-1) + times * velocities.take(xy, axis=-1)
     return samples.reshape(lead + (num_samples, 2)), horizon.reshape(lead + (num_steps, 2))
 
 

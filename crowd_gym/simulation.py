@@ -199,10 +199,10 @@ def _outcome(params: SimParams, state: SimState, gaps: np.ndarray) -> StepOutcom
     prev_goal_distance = state.goal_distance
     state.goal_distance = np.sqrt(squared_norm(state.robot_goal - state.robot[:, :2]))
     collision = gap < 0.0
-    success = ~collision & (state.goal_distance < params.goal_tolerance)
-    terminated = (collision & params.terminate_on_collision) | success
-    timeout = ~terminated & (state.steps >= params.max_steps)
-    discomfort = (0.0 <= gap) & (gap < rew.discomfort_dist)
+    success = (state.goal_distance < params.goal_tolerance) & ~collision
+    terminated = (collision | success) if params.terminate_on_collision else success
+    timeout = (state.steps >= params.max_steps) & ~terminated
+    discomfort = (gap >= 0.0) & (gap < rew.discomfort_dist)
     terms = {
         "success": np.where(success, rew.success_reward, 0.0),
         "collision": np.where(collision, rew.collision_penalty, 0.0),
@@ -240,12 +240,14 @@ def observation(
     robot[:, :4] = state.robot
     robot[:, 4:6] = state.robot_goal
     robot[:, 6] = params.robot.radius
+    sample_weights = np.empty((batch, n, weights.shape[-1]), np.float32)
+    sample_weights[...] = weights
     return {
         "robot": robot,
         "obstacles": obstacles,
         "obstacle_mask": mask.astype(np.int8),
         "prediction_samples": _masked_float32(samples, m),
-        "prediction_weights": np.broadcast_to(weights, (batch, n, weights.shape[-1])).astype(np.float32),
+        "prediction_weights": sample_weights,
         "predicted_positions": _masked_float32(horizon, m),
     }
 

@@ -117,7 +117,7 @@ class CrowdNavVectorEnv(gym.vector.VectorEnv):
         self._autoreset[rows] = False
         self._needs_reset = False
         obs = self._observation(simulation.robot_obstacle_dist2(self._state.robot, self._state.crowd.positions))
-        return obs, self._infos(None, mask)
+        return obs, self._reset_infos(mask)
 
     def step(
         self, actions: np.ndarray
@@ -139,7 +139,7 @@ class CrowdNavVectorEnv(gym.vector.VectorEnv):
         terminated = outcome.terminated & active
         truncated = outcome.timeout & active
         self._autoreset = terminated | truncated
-        return obs, reward, terminated, truncated, self._infos(outcome, resetting)
+        return obs, reward, terminated, truncated, self._step_infos(outcome, resetting)
 
     def close_extras(self, **kwargs: Any) -> None:
         """Nothing to release (no subprocesses, no windows)."""
@@ -205,31 +205,44 @@ class CrowdNavVectorEnv(gym.vector.VectorEnv):
                                              self._horizon_times)
         return simulation.observation(self._params, self._state, dist2, samples, self._weights, horizon)
 
-    def _infos(self, outcome: StepOutcome | None, reset: np.ndarray) -> dict[str, Any]:
-        """Vector-layout infos; scenes in ``reset`` (B,) get their reset info (all of them if no outcome)."""
-        s, b = self._state, self.num_envs
-        stepped = ~reset if outcome is not None else np.zeros(b, dtype=bool)
-        zeros = np.zeros(b)
-        terms = {name: np.where(stepped, outcome.terms[name], 0.0) if outcome is not None else zeros.copy()
-                 for name in REWARD_TERMS}
-        values = {
-            "is_success": outcome.success & stepped if outcome is not None else np.zeros(b, dtype=bool),
-            "collision": outcome.collision & stepped if outcome is not None else np.zeros(b, dtype=bool),
-            "timeout": outcome.timeout & stepped if outcome is not None else np.zeros(b, dtype=bool),
-            "cost": np.where(stepped, outcome.cost, 0.0) if outcome is not None else zeros.copy(),
+    def _stats(self) -> dict[str, np.ndarray]:
+        s = self._state
+        return {
             "elapsed_time": s.steps * self._config.dt,
             "path_length": s.path_length.copy(),
             "min_separation": s.min_separation.copy(),
             "goal_distance": s.goal_distance.copy(),
         }
-        present = np.ones(b, dtype=bool) if outcome is not None else reset.copy()
-        if outcome is None:  # a partial reset reports only the reset scenes, zeros elsewhere
-            values = {key: np.where(present, value, np.zeros_like(value)) for key, value in values.items()}
-        infos: dict[str, Any] = {}
-        for key, value in values.items():
-            infos[key], infos[f"_{key}"] = value, present.copy()
-        nested: dict[str, Any] = {}
-        for key, value in terms.items():
-            nested[key], nested[f"_{key}"] = value, present.copy()
-        infos["reward_terms"], infos["_reward_terms"] = nested, present.copy()
-        return infos
+
+    def _step_infos(self, outcome: StepOutcome, resetting: np.ndarray) -> dict[str, Any]:
+        """Infos of a step: every scene reports; scenes in ``resetting`` (B,) report their reset info."""
+        partial = bool(resetting.any())
+
+        def stepped(value: np.ndarray) -> np.ndarray:
+            return np.where(resetting, np.zeros_like(value), value) if partial else value
+
+        flags = {"is_success": outcome.success, "collision": outcome.collision, "timeout": outcome.timeout,
+                 "cost": outcome.cost}
+        values = {key: stepped(value) for key, value in flags.items()} | self._stats()
+        terms = {name: stepped(outcome.terms[name]) for name in REWARD_TERMS}
+        return _vector_layout(values, terms, np.ones(self.num_envs, dtype=bool))
+
+    def _reset_infos(self, mask: np.ndarray) -> dict[str, Any]:
+        """Infos of ``reset()``: the scenes in ``mask`` (B,) report, the others are zero and masked out."""
+        b = self.num_envs
+        values = {"is_success": np.zeros(b, dtype=bool), "collision": np.zeros(b, dtype=bool),
+                  "timeout": np.zeros(b, dtype=bool), "cost": np.zeros(b)} | self._stats()
+        values = {key: np.where(mask, value, np.zeros_like(value)) for key, value in values.items()}
+        return _vector_layout(values, {name: np.zeros(b) for name in REWARD_TERMS}, mask.copy())
+
+
+def _vector_layout(values: dict[str, np.ndarray], terms: dict[str, np.ndarray], present: np.ndarray) -> dict[str, Any]:
+    """Gymnasium's vector info dict: each array with its ``_key`` mask ``present`` (B,); terms nested."""
+    infos: dict[str, Any] = {}
+    for key, value in values.items():
+        infos[key], infos[f"_{key}"] = value, present.copy()
+    nested: dict[str, Any] = {}
+    for key, value in terms.items():
+        nested[key], nested[f"_{key}"] = value, present.copy()
+    infos["reward_terms"], infos["_reward_terms"] = nested, present.copy()
+    return infos
