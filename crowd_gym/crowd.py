@@ -86,11 +86,13 @@ def separate_overlaps(pos: np.ndarray, radii: np.ndarray) -> np.ndarray:
     overlap = radii[:, :, None] + radii[:, None, :] - dist
     _zero_diagonal(overlap)
     touching = overlap > 0
-    if not touching.any():  # the common case: nothing to resolve in any scene
+    rows = np.flatnonzero(touching.any(axis=(1, 2)))
+    if rows.size == 0:  # the common case: nothing to resolve in any scene
         return pos
-    push = np.where(touching, 0.5 * overlap / np.maximum(dist, 1e-9), 0.0)
-    any_touching = touching.any(axis=(1, 2))[:, None, None]
-    return np.where(any_touching, pos + _sum_over_pairs(push, d), pos)
+    push = np.where(touching[rows], 0.5 * overlap[rows] / np.maximum(dist[rows], 1e-9), 0.0)
+    out = pos.copy()
+    out[rows] = pos[rows] + _sum_over_pairs(push, d[rows])
+    return out
 
 
 def sfm_velocity(

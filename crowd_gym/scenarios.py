@@ -107,14 +107,18 @@ def _sequential(
                 clearance *= 0.5
             start, goal = _draw(name, config, rng, r, half)
             need = placed_r[: i + 1] + r + clearance
-            if np.all(np.linalg.norm(placed_s[: i + 1] - start, axis=1) > need) and np.all(
-                np.linalg.norm(placed_g[: i + 1] - goal, axis=1) > need
-            ):
+            if (_distances(placed_s[: i + 1], start) > need).all() and (_distances(placed_g[: i + 1], goal) > need).all():
                 break
         else:
             return None
         placed_s[i + 1], placed_g[i + 1], placed_r[i + 1] = start, goal, r
     return placed_s[1:].copy(), placed_g[1:].copy()
+
+
+def _distances(points: np.ndarray, point: np.ndarray) -> np.ndarray:
+    """Euclidean distances (M,) from ``points`` (M, 2) to ``point`` (2,) (``np.linalg.norm``'s sum)."""
+    d = points - point
+    return np.sqrt(np.add.reduce(d * d, axis=1))
 
 
 def _draw(name: str, config: CrowdNavConfig, rng: np.random.Generator, r: float, half: float):
@@ -123,7 +127,7 @@ def _draw(name: str, config: CrowdNavConfig, rng: np.random.Generator, r: float,
     if name == "circle_crossing":
         angle = rng.uniform(0.0, 2 * np.pi)
         start = config.circle_radius * np.array([np.cos(angle), np.sin(angle)]) + rng.uniform(-1.0, 1.0, 2)
-        start = np.clip(start, -lim, lim)
+        start = np.minimum(np.maximum(start, -lim), lim)
         goal = -start
     else:
         side = rng.choice([-1.0, 1.0])
