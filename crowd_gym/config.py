@@ -26,14 +26,14 @@ COST_MODES = ("collision", "near_contact")
 def _number(name: str, value: Any) -> float:
     """``value`` as a Python float, or a ValueError naming the field (bools and strings are refused)."""
     if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Real):
-        raise ValueError(f"CrowdNavConfig.{name} = {value!r} must be a real number")
+        raise ValueError(f"CrowdNavConfig.{name} = {value!r} must be a real number")  # noqa: TRY004 - config errors are ValueErrors naming the field
     return float(value)
 
 
 def _integer(name: str, value: Any, low: int, high: int) -> int:
     """``value`` as a Python int in [low, high] (numpy integers accepted, bools and floats refused)."""
     if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Integral):
-        raise ValueError(f"CrowdNavConfig.{name} = {value!r} must be an int in [{low}, {high}]")
+        raise ValueError(f"CrowdNavConfig.{name} = {value!r} must be an int in [{low}, {high}]")  # noqa: TRY004 - config errors are ValueErrors naming the field
     if not low <= int(value) <= high:
         raise ValueError(f"CrowdNavConfig.{name} = {value!r} is out of range; allowed: int in [{low}, {high}]")
     return int(value)
@@ -42,7 +42,7 @@ def _integer(name: str, value: Any, low: int, high: int) -> int:
 def _boolean(name: str, value: Any) -> bool:
     """``value`` as a Python bool; only True/False (or numpy bools) are accepted, never strings or ints."""
     if not isinstance(value, (bool, np.bool_)):
-        raise ValueError(f"CrowdNavConfig.{name} = {value!r} must be True or False")
+        raise ValueError(f"CrowdNavConfig.{name} = {value!r} must be True or False")  # noqa: TRY004 - config errors are ValueErrors naming the field
     return bool(value)
 
 
@@ -207,7 +207,7 @@ class CrowdNavConfig:
         if isinstance(self.reward, dict):
             object.__setattr__(self, "reward", _build(RewardConfig, self.reward, "reward."))
         elif not isinstance(self.reward, RewardConfig):
-            raise ValueError(f"CrowdNavConfig.reward = {self.reward!r} must be a RewardConfig or a dict of its fields")
+            raise ValueError(f"CrowdNavConfig.reward = {self.reward!r} must be a RewardConfig or a dict of its fields")  # noqa: TRY004 - config errors are ValueErrors naming the field
         self._check_capacity()
 
     def _check_floats(self) -> None:
@@ -254,15 +254,15 @@ class CrowdNavConfig:
     @property
     def max_steps(self) -> int:
         """Number of steps before truncation."""
-        return int(round(self.time_limit / self.dt))
+        return round(self.time_limit / self.dt)
 
     @classmethod
-    def from_kwargs(cls, **kwargs: Any) -> "CrowdNavConfig":
+    def from_kwargs(cls, **kwargs: Any) -> CrowdNavConfig:
         """Build a config from keyword overrides, rejecting unknown keys with the list of valid ones."""
         return _build(cls, kwargs, "")
 
     @classmethod
-    def coerce(cls, config: "CrowdNavConfig | dict[str, Any] | None", **overrides: Any) -> "CrowdNavConfig":
+    def coerce(cls, config: CrowdNavConfig | dict[str, Any] | None, **overrides: Any) -> CrowdNavConfig:
         """The config an env gets from ``config=`` (None, a CrowdNavConfig or a dict of fields) plus overrides."""
         if config is None:
             base = cls()
@@ -274,7 +274,7 @@ class CrowdNavConfig:
             raise ValueError(f"config = {config!r} must be a CrowdNavConfig, a dict of its fields or None")
         return base.replace(**overrides) if overrides else base
 
-    def replace(self, **kwargs: Any) -> "CrowdNavConfig":
+    def replace(self, **kwargs: Any) -> CrowdNavConfig:
         """A copy with some fields changed (validated)."""
         return _build(type(self), {**dataclasses.asdict(self), "reward": self.reward, **kwargs}, "")
 
@@ -289,7 +289,7 @@ _FLOAT_FIELDS = (
 def _build(cls: type, kwargs: dict[str, Any], prefix: str) -> Any:
     """``cls(**kwargs)`` after rejecting unknown keys with the list of valid ones."""
     if not isinstance(kwargs, dict):
-        raise ValueError(f"{cls.__name__} overrides must be a dict of field values, got {kwargs!r}")
+        raise ValueError(f"{cls.__name__} overrides must be a dict of field values, got {kwargs!r}")  # noqa: TRY004 - config errors are ValueErrors naming the field
     names = {f.name for f in dataclasses.fields(cls)}
     unknown = sorted(set(kwargs) - names)
     if unknown:

@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -12,7 +13,13 @@ from crowd_gym import scenarios, simulation
 from crowd_gym.config import CrowdNavConfig
 from crowd_gym.prediction import ConstantVelocityPredictor, Predictor
 from crowd_gym.rendering import Canvas, HumanWindow, draw_scene
-from crowd_gym.simulation import REWARD_TERMS, ObstaclePolicy, SimParams, SimState, StepOutcome
+from crowd_gym.simulation import (
+    REWARD_TERMS,
+    ObstaclePolicy,
+    SimParams,
+    SimState,
+    StepOutcome,
+)
 
 POSITION_BOUND = 1000.0  # m: finite observation bound for positions (the arena is far smaller)
 

@@ -3,7 +3,7 @@ samples, sensor range, plus whatever the render hooks draw on top (e.g. a filter
 
 from __future__ import annotations
 
-from typing import Callable, Sequence
+from collections.abc import Callable, Sequence
 
 import numpy as np
 from PIL import Image, ImageDraw

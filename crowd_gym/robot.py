@@ -27,7 +27,7 @@ class RobotModel:
     radius: float
 
     @classmethod
-    def from_config(cls, config: CrowdNavConfig) -> "RobotModel":
+    def from_config(cls, config: CrowdNavConfig) -> RobotModel:
         di = config.robot == "double_integrator"
         return cls(di, config.dt, config.max_accel if di else config.max_speed, config.max_speed, config.robot_radius)
 

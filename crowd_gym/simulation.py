@@ -64,7 +64,7 @@ class SimParams:
     terminate_on_collision: bool
 
     @classmethod
-    def from_config(cls, config: CrowdNavConfig) -> "SimParams":
+    def from_config(cls, config: CrowdNavConfig) -> SimParams:
         return cls(
             robot=RobotModel.from_config(config),
             policy=ObstaclePolicy(config.obstacle_policy),
@@ -99,7 +99,7 @@ class SimState:
     min_separation: np.ndarray
 
     @classmethod
-    def empty(cls, batch: int, num_obstacles: int) -> "SimState":
+    def empty(cls, batch: int, num_obstacles: int) -> SimState:
         b, n = batch, num_obstacles
         crowd = CrowdArrays(*(np.zeros((b, n, 2)) for _ in range(4)), np.zeros((b, n)), np.zeros((b, n)))
         return cls(np.zeros((b, 4)), np.zeros((b, 2)), crowd, np.zeros(b, np.int64), np.zeros(b), np.zeros(b),

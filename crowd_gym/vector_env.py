@@ -23,7 +23,8 @@ and rendering.
 
 from __future__ import annotations
 
-from typing import Any, Sequence
+from collections.abc import Sequence
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -35,7 +36,13 @@ from crowd_gym import scenarios, simulation
 from crowd_gym.config import CrowdNavConfig
 from crowd_gym.env import build_spaces
 from crowd_gym.prediction import constant_velocity, draw_offsets, horizon_times
-from crowd_gym.simulation import REWARD_TERMS, ObstaclePolicy, SimParams, SimState, StepOutcome
+from crowd_gym.simulation import (
+    REWARD_TERMS,
+    ObstaclePolicy,
+    SimParams,
+    SimState,
+    StepOutcome,
+)
 
 
 class CrowdNavVectorEnv(gym.vector.VectorEnv):

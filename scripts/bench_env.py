@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import argparse
 import time
-from typing import Callable
+from collections.abc import Callable
 
 import gymnasium as gym
 import numpy as np
@@ -64,9 +64,10 @@ def main() -> None:
           f"{args.num_envs} sub-envs")
     print(f"{'obstacles':>9} | {'single env':>10} | {'SyncVectorEnv':>13} | {'native vector env':>17} | native / single")
     for n in NUM_OBSTACLES:
-        single = best(lambda s: single_env_rate(n, args.steps, s), args.repeats)
-        sync = best(lambda s: vector_env_rate("sync", n, args.num_envs, args.steps, s), args.repeats)
-        native = best(lambda s: vector_env_rate("vector_entry_point", n, args.num_envs, args.steps, s), args.repeats)
+        single = best(lambda s, n=n: single_env_rate(n, args.steps, s), args.repeats)
+        sync = best(lambda s, n=n: vector_env_rate("sync", n, args.num_envs, args.steps, s), args.repeats)
+        native = best(lambda s, n=n: vector_env_rate("vector_entry_point", n, args.num_envs, args.steps, s),
+                      args.repeats)
         print(f"{n:>9} | {single:>10,.0f} | {sync:>13,.0f} | {native:>17,.0f} | {native / single:>7.1f}x")
 
 

@@ -9,7 +9,12 @@ import numpy as np
 import pytest
 
 from crowd_gym import ENV_ID, CrowdNavConfig, scenarios
-from crowd_gym.scenarios import MIN_SPAWN_CLEARANCE, ROBOT_CLEARANCE, SPAWN_CLEARANCE, capacity
+from crowd_gym.scenarios import (
+    MIN_SPAWN_CLEARANCE,
+    ROBOT_CLEARANCE,
+    SPAWN_CLEARANCE,
+    capacity,
+)
 
 
 # ----------------------------------------------------------------------------------- crowded scenes
@@ -200,7 +205,7 @@ def test_non_terminating_collisions_continue_with_cost_and_penalty():
     env = _one_obstacle_env(terminate_on_collision=False)
     _place_obstacle_at_gap(env, -0.1)
     for _ in range(3):
-        _, reward, terminated, truncated, info = env.step(np.zeros(2))
+        _, _, terminated, truncated, info = env.step(np.zeros(2))
         assert info["collision"] and info["cost"] == 1.0 and not terminated and not truncated
         assert info["reward_terms"]["collision"] == env.config.reward.collision_penalty
     assert env.steps == 3
