@@ -14,6 +14,7 @@ from gymnasium.envs.registration import register
 from crowd_gym.config import CrowdNavConfig, RewardConfig
 from crowd_gym.env import CrowdNavEnv
 from crowd_gym.scenarios import Scenario
+from crowd_gym.vector_env import CrowdNavVectorEnv
 
 ENV_ID = "CrowdNav-CVaR-v0"
 
@@ -24,4 +25,4 @@ register(
     max_episode_steps=None,
 )
 
-__all__ = ["ENV_ID", "CrowdNavConfig", "CrowdNavEnv", "RewardConfig", "Scenario"]
+__all__ = ["ENV_ID", "CrowdNavConfig", "CrowdNavEnv", "CrowdNavVectorEnv", "RewardConfig", "Scenario"]

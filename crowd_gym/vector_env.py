@@ -68,6 +68,9 @@ class CrowdNavVectorEnv(gym.vector.VectorEnv):
             raise ValueError(f"num_envs = {num_envs!r} must be an int >= 1")
         if render_mode is not None:
             raise ValueError(f"render_mode={render_mode!r}: the native vector env does not render; use single envs")
+        if "predictor" in overrides:
+            raise ValueError("a custom predictor is single-env only (the native vector env builds in the constant-"
+                             "velocity predictor); use gym.make_vec(..., vectorization_mode='sync') for it")
         cfg = CrowdNavConfig.coerce(config, **overrides)
         if cfg.obstacle_policy == ObstaclePolicy.ORCA.value:
             raise ValueError("obstacle_policy='orca' steps agents through the RVO2 binding one by one: it is single-env "

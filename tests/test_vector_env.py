@@ -102,6 +102,8 @@ def test_vector_env_refuses_what_it_cannot_do():
         CrowdNavVectorEnv(2, render_mode="rgb_array")
     with pytest.raises(ValueError, match="num_envs"):
         CrowdNavVectorEnv(0)
+    with pytest.raises(ValueError, match="predictor"):
+        CrowdNavVectorEnv(2, predictor=object())
     envs = CrowdNavVectorEnv(2)
     with pytest.raises(gym.error.ResetNeeded):
         envs.step(np.zeros((2, 2)))
