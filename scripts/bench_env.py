@@ -10,6 +10,7 @@ the native vector env's figure counts every sub-env step (num_envs per call).
 from __future__ import annotations
 
 import argparse
+import os
 import time
 from collections.abc import Callable
 
@@ -61,7 +62,8 @@ def main() -> None:
     if args.num_envs < 1 or args.steps < 1 or args.repeats < 1:
         parser.error("--num-envs, --steps and --repeats must be >= 1")
     print(f"env steps/s, random actions, best of {args.repeats} runs of ~{args.steps} steps; vector envs: "
-          f"{args.num_envs} sub-envs")
+          f"{args.num_envs} sub-envs; {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f} at start "
+          "(other processes slow every column alike)")
     print(f"{'obstacles':>9} | {'single env':>10} | {'SyncVectorEnv':>13} | {'native vector env':>17} | native / single")
     for n in NUM_OBSTACLES:
         single = best(lambda s, n=n: single_env_rate(n, args.steps, s), args.repeats)
