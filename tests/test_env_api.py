@@ -92,11 +92,12 @@ def test_protocol_scenes_keep_the_crowdnav_draws():
 
 
 def test_pinned_scenario_type_that_does_not_fit_is_refused_at_reset():
-    n = capacity(CrowdNavConfig(), "circle_crossing")
-    env = gym.make(ENV_ID, num_obstacles=n, scenario="circle_crossing")
-    if n > capacity(CrowdNavConfig(), "square_crossing"):
-        with pytest.raises(ValueError, match="square_crossing"):
-            env.reset(seed=0, options={"scenario": "square_crossing"})
+    fits_square = capacity(CrowdNavConfig(), "square_crossing")
+    assert capacity(CrowdNavConfig(), "circle_crossing") > fits_square  # the default layouts differ
+    env = gym.make(ENV_ID, num_obstacles=fits_square + 1, scenario="circle_crossing")
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match=rf"square_crossing.*at most {fits_square}"):
+        env.reset(seed=0, options={"scenario": "square_crossing"})
 
 
 # ------------------------------------------------------------------------------------ configuration
