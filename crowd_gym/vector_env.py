@@ -115,6 +115,8 @@ class CrowdNavVectorEnv(gym.vector.VectorEnv):
         mask = np.asarray(options.pop("reset_mask", np.ones(self.num_envs, dtype=bool)))
         if mask.shape != (self.num_envs,) or mask.dtype != np.bool_:
             raise ValueError(f"options['reset_mask'] must be a bool array of shape ({self.num_envs},)")
+        if self._needs_reset and not mask.all():
+            raise ValueError("the first reset() must reset every scene: drop options['reset_mask']")
         unknown = set(options) - {"scenario"}
         if unknown:
             raise ValueError(f"unknown reset option(s) {sorted(unknown)}; allowed: ['reset_mask', 'scenario']")

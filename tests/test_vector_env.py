@@ -107,6 +107,8 @@ def test_vector_env_refuses_what_it_cannot_do():
     envs = CrowdNavVectorEnv(2)
     with pytest.raises(gym.error.ResetNeeded):
         envs.step(np.zeros((2, 2)))
+    with pytest.raises(ValueError, match="first reset"):
+        envs.reset(seed=0, options={"reset_mask": np.array([True, False])})
     envs.reset(seed=0)
     with pytest.raises(ValueError, match="shape"):
         envs.step(np.zeros(2))
