@@ -180,7 +180,7 @@ def step(
     """
     if commanded is None:
         commanded = commanded_velocity(params, state)
-    old_pos = state.robot[:, :2].copy()
+    old_pos = state.robot[:, :2]  # robot_step returns a new array: this view keeps the old position
     state.crowd = crowd_motion.move(state.crowd, commanded, noise, params.robot.dt, params.arena_half,
                                     params.policy is not ObstaclePolicy.LINEAR)
     state.robot = robot_step(params.robot, state.robot, actions)
