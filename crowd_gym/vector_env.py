@@ -23,6 +23,7 @@ and rendering.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
 from typing import Any, ClassVar
 
@@ -52,6 +53,9 @@ class CrowdNavVectorEnv(gym.vector.VectorEnv):
         num_envs: number of scenes B (>= 1).
         config: a :class:`crowd_gym.config.CrowdNavConfig`, a dict of its fields, or None.
         render_mode: must be None.
+        max_episode_steps: optional step limit below ``time_limit / dt``; ``gym.make_vec(...,
+            max_episode_steps=k)`` passes it here (a vector entry point applies its own limit), and
+            the env truncates at it with ``info["timeout"]`` True.
         **overrides: config fields, as for the single env.
     """
 
@@ -62,6 +66,7 @@ class CrowdNavVectorEnv(gym.vector.VectorEnv):
         num_envs: int,
         config: CrowdNavConfig | dict[str, Any] | None = None,
         render_mode: str | None = None,
+        max_episode_steps: int | None = None,
         **overrides: Any,
     ) -> None:
         if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
@@ -77,6 +82,8 @@ class CrowdNavVectorEnv(gym.vector.VectorEnv):
                              "only; use gym.make_vec(..., vectorization_mode='sync') for ORCA obstacles")
         self._config = cfg
         self._params = SimParams.from_config(cfg)
+        if max_episode_steps is not None:
+            self._params = dataclasses.replace(self._params, max_steps=_step_limit(max_episode_steps, cfg.max_steps))
         self.num_envs = int(num_envs)
         self.render_mode = None
         self.single_action_space, self.single_observation_space = build_spaces(cfg)
@@ -246,6 +253,14 @@ class CrowdNavVectorEnv(gym.vector.VectorEnv):
                   "timeout": np.zeros(b, dtype=bool), "cost": np.zeros(b)} | self._stats()
         values = {key: np.where(mask, value, np.zeros_like(value)) for key, value in values.items()}
         return _vector_layout(values, {name: np.zeros(b) for name in REWARD_TERMS}, mask.copy())
+
+
+def _step_limit(max_episode_steps: Any, max_steps: int) -> int:
+    """The smaller of ``max_episode_steps`` (validated: an int >= 1) and the config's ``max_steps``."""
+    ok = isinstance(max_episode_steps, (int, np.integer)) and not isinstance(max_episode_steps, bool)
+    if not ok or max_episode_steps < 1:
+        raise ValueError(f"max_episode_steps = {max_episode_steps!r} must be an int >= 1 or None")
+    return min(int(max_episode_steps), max_steps)
 
 
 def _vector_layout(values: dict[str, np.ndarray], terms: dict[str, np.ndarray], present: np.ndarray) -> dict[str, Any]:

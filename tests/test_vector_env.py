@@ -95,6 +95,15 @@ def test_per_env_seeds_and_partial_reset_match_sync_vector_env():
         assert_same(x, y)
 
 
+def test_make_vec_step_limit_truncates_with_timeout_info():
+    envs = gym.make_vec(ENV_ID, num_envs=2, vectorization_mode=NATIVE, max_episode_steps=3)
+    envs.reset(seed=0)
+    for _ in range(3):
+        _, _, terminated, truncated, info = envs.step(np.zeros((2, 2)))
+    assert truncated.all() and info["timeout"].all() and not terminated.any()
+    np.testing.assert_allclose(info["elapsed_time"], 0.3)
+
+
 def test_vector_env_refuses_what_it_cannot_do():
     with pytest.raises(ValueError, match="orca"):
         CrowdNavVectorEnv(2, obstacle_policy="orca")
