@@ -70,7 +70,8 @@ class CrowdNavEnv(gym.Env):
       The env owns its time limit: set the episode length with ``time_limit`` [s]. The registration
       has no ``max_episode_steps``; a Gymnasium ``TimeLimit`` added outside
       (``gym.make(..., max_episode_steps=k)``) truncates without the env seeing it, so there
-      ``info["timeout"]`` stays False: prefer ``time_limit=k * dt``.
+      ``info["timeout"]`` stays False: prefer ``time_limit=k * dt``. (The native vector env applies
+      ``gym.make_vec(..., max_episode_steps=k)`` itself, with ``info["timeout"]``.)
     * stepping a finished episode raises ``gymnasium.error.ResetNeeded``, as does stepping before
       the first ``reset()`` or after :meth:`configure`.
 
