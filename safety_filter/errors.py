@@ -13,3 +13,7 @@ class InfeasibleError(SafetyFilterError):
 
 class SolverNotFound(SafetyFilterError, ValueError):
     """The requested backend is unknown or its package is not installed."""
+
+
+class SolverError(SafetyFilterError, RuntimeError):
+    """A solver backend raised an unexpected exception (the original is chained as ``__cause__``)."""

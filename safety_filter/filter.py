@@ -150,9 +150,7 @@ class SafetyFilter:
     # ------------------------------------------------------------------ helpers
     def _solve(self, problem: LinearizedProblem, levels: np.ndarray, pool: CutPool | None) -> SolveResult:
         cfg = self.config
-        if cfg.solver == "exact":
-            return exact.solve(problem, levels, pool=pool, tol=cfg.tol)
-        return solve_problem(problem, levels, solver=cfg.solver, pool=pool, tol=cfg.tol, **dict(cfg.solver_options))
+        return solve_problem(problem, levels, cfg.solver, pool=pool, tol=cfg.tol, **dict(cfg.solver_options))
 
     def _fallback(
         self, problem: LinearizedProblem, levels: np.ndarray, pool: CutPool, velocity: np.ndarray

@@ -26,11 +26,16 @@ earlier ones, and usually ends after one projection and one check.
 from __future__ import annotations
 
 import time
+from typing import Any
 
 import numpy as np
 
+from .. import kernels
 from ..problem import LinearizedProblem
 from .result import SolveResult
+
+STATUS_NAMES = ("solved", "infeasible", "max_iterations")
+"""Status of each code returned by the compiled solver (:mod:`safety_filter.kernels.exact`)."""
 
 _BOX_NX = np.array([1.0, -1.0, 0.0, 0.0])
 _BOX_NY = np.array([0.0, 0.0, 1.0, -1.0])
@@ -253,6 +258,7 @@ def solve(
     tol: float = 1e-9,
     shift: float = 0.0,
     max_iter: int | None = None,
+    compiled: bool | None = None,
 ) -> SolveResult:
     """Solve the linearised problem exactly at risk level(s) ``beta`` (scalar or shape (N,)).
 
@@ -262,7 +268,10 @@ def solve(
         pool: pieces to reuse and extend (must belong to ``problem``); a fresh pool if None.
         tol: constraint tolerance, scaled by ``1 + |c_i|``.
         shift: solve with right-hand sides ``c - shift`` instead of ``c`` (used by the fallback).
-        max_iter: cutting-plane rounds before giving up (default ``50 + 4 N``).
+        max_iter: cutting-plane rounds before giving up (default ``50 + 4 N``); reaching it proves
+            nothing (status "max_iterations", which the dispatcher escalates to a certifying backend).
+        compiled: run the compiled kernel (True), the numpy reference (False), or the default of
+            :func:`safety_filter.kernels.use_compiled` (None). Both give the same decisions.
 
     Returns:
         A :class:`SolveResult`; ``extras["cvar"]`` holds the linearised CVaR per obstacle at ``u``.
@@ -280,6 +289,8 @@ def solve(
     lev_col = levels[:, None]
     mass_uniform = pool.tail_mass(lev_col) if pool.uniform else None
     max_iter = 50 + 4 * problem.num_obstacles if max_iter is None else max_iter
+    if kernels.use_compiled(compiled):
+        return _solve_compiled(problem, levels, pool, tol, c, max_iter, t0)
     n_cuts0 = pool.count
 
     def done(u: np.ndarray, feasible: bool, status: str, it: int, viol: float, cv: np.ndarray | None) -> SolveResult:
@@ -324,17 +335,44 @@ def solve(
     worst = float(np.max(c - cv))
     if np.all(c - cv <= tol_c):
         return done(u, True, "solved", max_iter, worst, cv)
-    # An iteration limit proves nothing: let an interior-point QP decide (its solution is accepted
-    # only if the exact CVaR constraint holds at it, its "infeasible" only with a certificate).
-    from .qp import available_qp_solvers
-    from .qp import solve as qp_solve
-
-    if "piqp" in available_qp_solvers():
-        r = qp_solve(problem, levels, solver="piqp", verify=False)
-        if r.status != "inconclusive":
-            r.extras = {**r.extras, "decided_by": "piqp after max_iterations"}
-            return r
     return done(u, False, "max_iterations", max_iter, worst, cv)
+
+
+def _solve_compiled(
+    problem: LinearizedProblem, levels: np.ndarray, pool: CutPool, tol: float, c: np.ndarray, max_iter: int, t0: float
+) -> SolveResult:
+    """:func:`solve` on the compiled kernel, sharing ``pool``'s pieces (same decisions as the numpy loop)."""
+    from ..kernels import exact as kexact
+
+    n, L = problem.a.shape
+    n_cuts0 = pool.count
+    u, code, it, viol, cv, pool._obstacle, pool._flat, pool.count = kexact.solve(
+        np.ascontiguousarray(problem.a, dtype=float), pool.gx2, pool.gy2, pool._p.reshape(n, L), pool.uniform,
+        np.ascontiguousarray(c, dtype=float), np.ascontiguousarray(levels, dtype=float),
+        np.ascontiguousarray(problem.lower, dtype=float), np.ascontiguousarray(problem.upper, dtype=float),
+        np.ascontiguousarray(problem.u_nominal, dtype=float), float(tol), int(max_iter),
+        pool._obstacle, pool._flat, pool.count,
+    )
+    return SolveResult(
+        u=u, feasible=code == kexact.SOLVED, status=STATUS_NAMES[code], solver="exact", iterations=int(it),
+        num_cuts=pool.count - n_cuts0, max_violation=float(viol), solve_time=time.perf_counter() - t0,
+        extras={} if code == kexact.INFEASIBLE else {"cvar": cv},
+    )
+
+
+class ExactBackend:
+    """The exact cutting-plane backend behind the :class:`~safety_filter.solvers.base.Backend` interface.
+
+    Its answers are always conclusive except at the iteration limit ("max_iterations").
+    """
+
+    name = "exact"
+
+    def solve(
+        self, problem: LinearizedProblem, levels: np.ndarray, pool: Any, tol: float, **options: Any
+    ) -> SolveResult:
+        """:func:`solve` (options: ``shift``, ``max_iter``, ``compiled``)."""
+        return solve(problem, levels, pool=pool, tol=tol, **options)
 
 
 def minimax_affine(

@@ -11,8 +11,8 @@ The Hessian is singular (zero on zeta and eta), which rules out quadprog. Matric
 ``scipy.sparse`` CSC. **Feasibility** is reported only when the backend returns a solution whose
 exact CVaR constraints hold within ``accept_tol``; "infeasible" only with the backend's own primal
 infeasibility certificate. Anything else (iteration limit, "solved inaccurate", a solution that
-violates the constraints) is "inconclusive" and is never taken as a proof of infeasibility: with
-``verify=True`` (default) the decision and the control then come from the exact solver.
+violates the constraints) is "inconclusive" and is never taken as a proof of infeasibility: the
+dispatcher (:func:`safety_filter.solvers.solve`) then takes the decision from a certifying backend.
 
 OSQP defaults are tightened (``eps_abs = eps_rel = 1e-7``, ``polishing=True``,
 ``max_iter=20000``) because at its own defaults it violates the CVaR constraint by up to 3e-2;
@@ -117,10 +117,7 @@ def solve(
     beta: np.ndarray | float,
     *,
     solver: str = "piqp",
-    verify: bool = True,
     accept_tol: float = 1e-6,
-    pool: Any = None,
-    tol: float = 1e-9,
     **options: Any,
 ) -> SolveResult:
     """Solve with qpsolvers backend ``solver`` (see the module docstring for the decision rule).
@@ -129,10 +126,11 @@ def solve(
         problem: the linearised problem.
         beta: risk level per obstacle (or one for all), in (0, 1].
         solver: a name in ``qpsolvers.available_solvers``.
-        verify: on an inconclusive outcome, decide with the exact solver.
         accept_tol: largest exact CVaR violation accepted from the backend's solution.
-        pool, tol: passed to the exact solver when verifying.
         options: backend options (override :data:`DEFAULT_OPTIONS`).
+
+    Returns:
+        status "solved", "infeasible" (certificate) or "inconclusive".
     """
     from qpsolvers import Problem, solve_problem
 
@@ -158,15 +156,24 @@ def solve(
     elif _certified_infeasible(extras):
         status = "infeasible"
     extras["backend_status"] = _status_text(extras)
-    if status == "inconclusive" and verify:
-        from . import exact
-
-        r = exact.solve(problem, levels, pool=pool, tol=tol)
-        r.solver = solver
-        r.extras = {**extras, "verified_by": "exact", "backend_outcome": "inconclusive"}
-        r.solve_time = time.perf_counter() - t0
-        return r
     return SolveResult(
         u=u, feasible=status == "solved", status=status, solver=solver,
         max_violation=viol, solve_time=time.perf_counter() - t0, extras=extras,
     )
+
+
+class QPBackend:
+    """One qpsolvers backend behind the :class:`~safety_filter.solvers.base.Backend` interface.
+
+    Args:
+        name: a name in ``qpsolvers.available_solvers``.
+    """
+
+    def __init__(self, name: str) -> None:
+        self.name = name
+
+    def solve(
+        self, problem: LinearizedProblem, levels: np.ndarray, pool: Any, tol: float, **options: Any
+    ) -> SolveResult:
+        """:func:`solve` (``pool`` and ``tol`` are not used: acceptance is ``accept_tol``)."""
+        return solve(problem, levels, solver=self.name, **options)

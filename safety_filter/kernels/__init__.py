@@ -1,0 +1,77 @@
+"""Compiled (numba) hot path of the filter, and the one switch that decides whether it runs.
+
+The kernels (:mod:`.cvar`, :mod:`.exact`, :mod:`.search`) are ``@numba.njit(cache=True)``
+translations of the pure-numpy reference implementations in :mod:`safety_filter.risk`,
+:mod:`safety_filter.solvers.exact` and :mod:`safety_filter.adaptive`; the tests compare both paths
+on random problems (same feasibility decisions, same controls to 1e-9). They work on the data of a
+:class:`~safety_filter.problem.LinearizedProblem` (offsets, gradients, weights, right-hand sides),
+so any barrier kind that produces such a problem runs on them without a new kernel.
+
+Which path runs is decided here and nowhere else, by :func:`use_compiled`:
+
+* an explicit argument (``compiled=True`` / ``False`` of the public functions) wins;
+* otherwise the module default, set by :func:`set_compiled` and initialised from the environment
+  variable ``CROWD_CVAR_NO_NUMBA`` (``1`` / ``true`` / ``yes`` select the numpy path);
+* without numba installed the numpy path always runs.
+
+Compilation is cached on disk (``cache=True``); :func:`warmup` compiles (or loads) every kernel
+on tiny inputs, so that the first real call is not slowed down by compilation.
+"""
+
+from __future__ import annotations
+
+import os
+
+try:  # numba is a dependency; without it the numpy reference path still works
+    import numba  # noqa: F401
+
+    NUMBA_AVAILABLE = True
+except ImportError:  # pragma: no cover - numba is installed with the package
+    NUMBA_AVAILABLE = False
+
+ENV_VAR = "CROWD_CVAR_NO_NUMBA"
+"""Environment variable: ``1`` / ``true`` / ``yes`` select the numpy reference path by default."""
+
+
+def _default_from_env() -> bool:
+    return NUMBA_AVAILABLE and os.environ.get(ENV_VAR, "").strip().lower() not in ("1", "true", "yes")
+
+
+_state = {"compiled": _default_from_env()}
+
+
+def use_compiled(compiled: bool | None = None) -> bool:
+    """Whether the compiled path runs: ``compiled`` if given (and numba is installed), else the default.
+
+    Args:
+        compiled: True / False to force a path for one call, None for the module default.
+
+    Raises:
+        ValueError: ``compiled`` is not None, True or False.
+    """
+    if compiled is None:
+        return _state["compiled"]
+    if not isinstance(compiled, bool):
+        raise ValueError(f"compiled = {compiled!r} is not allowed; use None, True or False")
+    return compiled and NUMBA_AVAILABLE
+
+
+def set_compiled(enabled: bool) -> None:
+    """Set the module default (True: compiled kernels, False: numpy reference path)."""
+    if not isinstance(enabled, bool):
+        raise ValueError(f"enabled = {enabled!r} is not allowed; use True or False")
+    _state["compiled"] = enabled and NUMBA_AVAILABLE
+
+
+def warmup() -> None:
+    """Compile (or load from the on-disk cache) every kernel by calling it on tiny inputs."""
+    if not NUMBA_AVAILABLE:
+        return
+    from . import cvar, exact, search
+
+    cvar.warmup()
+    exact.warmup()
+    search.warmup()
+
+
+__all__ = ["ENV_VAR", "NUMBA_AVAILABLE", "set_compiled", "use_compiled", "warmup"]

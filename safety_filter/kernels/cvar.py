@@ -1,0 +1,128 @@
+"""Compiled CVaR of weighted samples and the adaptive bound ``beta_bar_u`` (row by row).
+
+Translations of :func:`safety_filter.risk.cvar`, :func:`safety_filter.risk.beta_bar` (both its
+uniform-weight and general branches) and the segment-wise inverse of the CVaR profile
+(``risk._inverse_sorted``); see those functions for the mathematics. Rows are sorted with a stable
+sort, as in the reference.
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+
+
+@numba.njit(cache=True)
+def cvar_sorted_row(v: np.ndarray, w: np.ndarray, beta: float, uniform: bool) -> float:
+    """Lower-tail ``CVaR_beta`` of one row already sorted by value (v, w shape (L,)).
+
+    With ``uniform`` the mass before sorted atom ``j`` is ``j w_0`` (as the reference's uniform
+    branch), otherwise the running sum of the sorted weights.
+    """
+    total = 0.0
+    before = 0.0
+    for j in range(v.shape[0]):
+        wj = w[j]
+        cb = j * w[0] if uniform else before
+        m = beta - cb
+        if m < 0.0:
+            m = 0.0
+        if m > wj:
+            m = wj
+        total += m * v[j]
+        before += wj
+    return total / beta
+
+
+@numba.njit(cache=True)
+def cvar_rows(values: np.ndarray, weights: np.ndarray, beta: np.ndarray) -> np.ndarray:
+    """``CVaR_{beta_i}`` of each row: values, weights shape (M, L), beta shape (M,); returns (M,)."""
+    m, L = values.shape
+    out = np.empty(m)
+    v = np.empty(L)
+    w = np.empty(L)
+    for i in range(m):
+        order = np.argsort(values[i], kind="mergesort")
+        for j in range(L):
+            v[j] = values[i, order[j]]
+            w[j] = weights[i, order[j]]
+        out[i] = cvar_sorted_row(v, w, beta[i], False)
+    return out
+
+
+@numba.njit(cache=True)
+def inverse_sorted_row(v: np.ndarray, w: np.ndarray, target: float, lo: float, beta_high: float) -> float:
+    """Largest beta in ``[lo, beta_high]`` with ``CVaR_beta <= target`` on one sorted row (no lo check)."""
+    cum = 0.0
+    gsum = 0.0
+    out = beta_high
+    for j in range(v.shape[0]):
+        wj = w[j]
+        wv = wj * v[j]
+        cb = cum
+        gb = gsum
+        cum += wj
+        gsum += wv
+        end = gsum / (cum if cum > 0.0 else 1.0)
+        if cum > lo and end > target and wj > 0.0:
+            denom = v[j] - target
+            out = (v[j] * cb - gb) / denom if denom > 0.0 else beta_high
+            break
+    if out < lo:
+        out = lo
+    if out > beta_high:
+        out = beta_high
+    return out
+
+
+@numba.njit(cache=True)
+def _sort_row(x: np.ndarray, w: np.ndarray, sign: float, v_out: np.ndarray, w_out: np.ndarray) -> None:
+    order = np.argsort(sign * x, kind="mergesort")
+    for j in range(x.shape[0]):
+        v_out[j] = sign * x[order[j]]
+        w_out[j] = w[order[j]]
+
+
+@numba.njit(cache=True)
+def beta_bar_rows(
+    h_dist_next: np.ndarray,
+    delta_next: np.ndarray,
+    delta_now: np.ndarray,
+    weights: np.ndarray,
+    r_safe: np.ndarray,
+    beta_u: float,
+    gamma: float,
+    beta_max: float,
+    lower_tail: bool,
+    uniform: bool,
+) -> tuple[np.ndarray, np.ndarray]:
+    """``(beta_bar_u, delta_{k+1})`` per row, shapes (N,); inputs as :func:`safety_filter.risk.beta_bar`.
+
+    ``uniform``: every row has equal weights (the reference then uses its uniform branch).
+    """
+    n, L = h_dist_next.shape
+    bb = np.full(n, beta_u)
+    delta = np.empty(n)
+    v = np.empty(L)
+    w = np.empty(L)
+    high = beta_max if beta_max > beta_u else beta_u
+    for i in range(n):
+        sign = 1.0 if lower_tail else -1.0
+        _sort_row(delta_next[i], weights[i], sign, v, w)
+        tail = sign * cvar_sorted_row(v, w, beta_u, uniform)
+        d = (tail - (1.0 - gamma) * delta_now[i]) * r_safe[i] * r_safe[i]
+        delta[i] = d
+        if d > 0.0:
+            _sort_row(h_dist_next[i], weights[i], 1.0, v, w)
+            target = cvar_sorted_row(v, w, beta_u, uniform) + d
+            b = inverse_sorted_row(v, w, target, beta_u, high)
+            bb[i] = b if b > beta_u else beta_u
+    return bb, delta
+
+
+def warmup() -> None:
+    """Compile (or load) the kernels of this module."""
+    x = np.array([[0.0, 1.0]])
+    w = np.full((1, 2), 0.5)
+    cvar_rows(x, w, np.array([0.5]))
+    beta_bar_rows(x, x, np.zeros(1), w, np.ones(1), 0.5, 0.1, 0.99, True, True)
