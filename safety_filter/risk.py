@@ -15,11 +15,17 @@ Equivalently ``CVaR_beta(h) = min_{w in W_beta} sum_j w_j h_j`` over the risk en
 
 Arrays: ``values`` and ``weights`` have shape (..., L) (e.g. (N, L)); ``beta`` is a scalar or has
 shape (...). Weights must be non-negative and each row must sum to 1.
+
+:func:`cvar` and :func:`beta_bar` run on compiled kernels (:mod:`safety_filter.kernels.cvar`) unless
+the numpy reference is selected (``compiled=False`` or :func:`safety_filter.kernels.use_compiled`);
+the numpy code below is the reference both are tested against.
 """
 
 from __future__ import annotations
 
 import numpy as np
+
+from . import kernels
 
 
 def _sorted(values: np.ndarray, weights: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -49,11 +55,35 @@ def _beta(beta: np.ndarray | float, shape: tuple[int, ...]) -> np.ndarray:
     return b
 
 
-def cvar(values: np.ndarray, weights: np.ndarray, beta: np.ndarray | float) -> np.ndarray:
-    """Lower-tail ``CVaR_beta`` of weighted samples, shape (...)."""
+def cvar(
+    values: np.ndarray, weights: np.ndarray, beta: np.ndarray | float, compiled: bool | None = None
+) -> np.ndarray:
+    """Lower-tail ``CVaR_beta`` of weighted samples, shape (...).
+
+    Args:
+        values, weights: shape (..., L).
+        beta: scalar or shape (...), in (0, 1].
+        compiled: compiled kernel (True), numpy reference (False) or the default (None).
+    """
+    if kernels.use_compiled(compiled):
+        return _cvar_compiled(values, weights, beta)
     _, v, w = _sorted(values, weights)
     b = _beta(beta, v.shape[:-1])
     return np.sum(_tail_mass(w, b) * v, axis=-1) / b
+
+
+def _cvar_compiled(values: np.ndarray, weights: np.ndarray, beta: np.ndarray | float) -> np.ndarray:
+    from .kernels import cvar as kcvar
+
+    values = np.asarray(values, dtype=float)
+    lead, L = values.shape[:-1], values.shape[-1]
+    w = np.broadcast_to(np.asarray(weights, dtype=float), values.shape)
+    b = _beta(beta, lead)
+    out = kcvar.cvar_rows(
+        np.ascontiguousarray(values.reshape(-1, L)), np.ascontiguousarray(w.reshape(-1, L)),
+        np.ascontiguousarray(b.reshape(-1)),
+    )
+    return out.reshape(lead)
 
 
 def cvar_weights(
@@ -161,6 +191,7 @@ def beta_bar(
     gamma: float,
     beta_max: float = 0.99,
     delta_tail: str = "lower",
+    compiled: bool | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Per-obstacle upper bound ``beta_bar_u`` of the adaptive risk level (paper eq. cvar_relation).
 
@@ -180,6 +211,8 @@ def beta_bar(
         weights: shape (N, L).
         r_safe: shape (N,) [m].
 
+        compiled: compiled kernel (True), numpy reference (False) or the default (None).
+
     Returns:
         ``(beta_bar_u, delta_{k+1})``, both shape (N,).
     """
@@ -188,7 +221,17 @@ def beta_bar(
     if n == 0:
         return bu, np.zeros(0)
     weights = np.asarray(weights, dtype=float)
-    if (weights == weights[:, :1]).all():
+    uniform = bool((weights == weights[:, :1]).all())
+    if kernels.use_compiled(compiled):
+        from .kernels import cvar as kcvar
+
+        c64 = np.ascontiguousarray
+        return kcvar.beta_bar_rows(
+            c64(h_dist_next, dtype=float), c64(delta_next, dtype=float), c64(delta_now, dtype=float),
+            c64(weights), c64(r_safe, dtype=float), float(beta_u), float(gamma), float(beta_max),
+            delta_tail == "lower", uniform,
+        )
+    if uniform:
         return _beta_bar_uniform(
             h_dist_next, delta_next, delta_now, weights[:, 0], r_safe, float(beta_u), gamma, beta_max, delta_tail
         )

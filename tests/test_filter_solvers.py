@@ -10,6 +10,7 @@ from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 from safety_filter import solvers
+from safety_filter.errors import SolverNotFound
 from safety_filter.problem import LinearizedProblem
 from safety_filter.solvers import exact, qp
 from safety_filter.synthetic import random_problem
@@ -98,7 +99,7 @@ def test_exact_and_qp_backends_agree(backend, seed, beta):
     r = exact.solve(problem, beta)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        q = qp.solve(problem, beta, solver=backend, verify=False)
+        q = qp.solve(problem, beta, solver=backend)
     assert q.status in ("solved", "infeasible")
     assert q.feasible == r.feasible
     if r.feasible:
@@ -123,25 +124,74 @@ def test_qp_epigraph_encodes_the_cvar_constraint():
 
 
 def test_osqp_iteration_limit_is_not_a_proof_of_infeasibility():
-    """An OSQP stop without a certificate is 'inconclusive' and, verified, defers to the exact solver."""
+    """An OSQP stop without a certificate is 'inconclusive'; the dispatcher escalates it to the exact solver."""
     if "osqp" not in qp.available_qp_solvers():
         pytest.skip("osqp not installed")
     problem = _problem(11, n=6, infeasible_share=0.0)
     r = exact.solve(problem, 0.2)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        raw = qp.solve(problem, 0.2, solver="osqp", verify=False, max_iter=3, polishing=False)
-        checked = qp.solve(problem, 0.2, solver="osqp", verify=True, max_iter=3, polishing=False)
+        raw = solvers.solve(problem, 0.2, "osqp", escalate=False, max_iter=3, polishing=False)
+        checked = solvers.solve(problem, 0.2, "osqp", max_iter=3, polishing=False)
     assert raw.status == "inconclusive" and not raw.feasible
-    assert checked.feasible == r.feasible and checked.extras["verified_by"] == "exact"
+    assert checked.feasible == r.feasible and checked.solver == "exact"
+    assert checked.extras["escalated_from"] == "osqp" and checked.extras["backend_outcome"] == "inconclusive"
     if r.feasible:
         np.testing.assert_allclose(checked.u, r.u, atol=1e-9)
 
 
 def test_unknown_backend_is_rejected():
     """solve() names the available backends when the solver is unknown."""
-    with pytest.raises(ValueError, match="available"):
+    with pytest.raises(SolverNotFound, match="available"):
         solvers.solve(_problem(0, n=2), 0.5, solver="no-such-solver")
+
+
+class _Broken:
+    name = "broken"
+
+    def solve(self, problem, levels, pool, tol, **options):
+        raise ZeroDivisionError("boom")
+
+
+class _Unsure:
+    name = "unsure"
+
+    def solve(self, problem, levels, pool, tol, **options):
+        return solvers.SolveResult(u=np.zeros(2), feasible=False, status="inconclusive", solver="unsure")
+
+
+def test_registry_backends_errors_and_escalation():
+    """Registered backends are dispatched by name; a backend's exception becomes SolverError; an
+    inconclusive answer is escalated to the exact solver (same decision as calling it directly)."""
+    from safety_filter.errors import SolverError
+
+    solvers.register(_Broken())
+    solvers.register(_Unsure())
+    try:
+        _check_registered_backends()
+    finally:
+        solvers.unregister("broken")
+        solvers.unregister("unsure")
+    assert "broken" not in solvers.available_solvers()
+
+
+def _check_registered_backends():
+    from safety_filter.errors import SolverError
+
+    assert {"exact", "broken", "unsure"} <= set(solvers.available_solvers())
+    assert isinstance(solvers.get_backend("piqp"), solvers.Backend)
+    problem = _problem(5, n=3, infeasible_share=0.0)
+    with pytest.raises(SolverError, match="broken.*ZeroDivisionError") as err:
+        solvers.solve(problem, 0.4, "broken")
+    assert isinstance(err.value.__cause__, ZeroDivisionError)
+    direct = exact.solve(problem, 0.4)
+    escalated = solvers.solve(problem, 0.4, "unsure")
+    assert escalated.solver == "exact" and escalated.extras["escalated_from"] == "unsure"
+    assert escalated.status == direct.status
+    np.testing.assert_allclose(escalated.u, direct.u, atol=1e-12)
+    assert solvers.solve(problem, 0.4, "unsure", escalate=False).status == "inconclusive"
+    with pytest.raises(ValueError, match="reserved"):
+        solvers.register(type("Fake", (), {"name": "exact", "solve": _Unsure.solve})())
 
 
 @SETTINGS
@@ -184,13 +234,19 @@ def test_least_violating_minimises_the_largest_violation(seed, beta):
 @settings(max_examples=30, deadline=None)
 @given(seed=st.integers(0, 2**31 - 1), scale=st.sampled_from([0.3, 3.0, 30.0]))
 def test_an_iteration_limit_is_never_taken_as_infeasibility(seed, scale):
-    """Cut off after one round, the exact solver hands the decision to a certified QP backend and
-    reaches the same feasibility verdict and control as the full cutting-plane run."""
+    """Cut off after one round, the exact solver reports "max_iterations" (no proof); the dispatcher
+    hands the decision to a certified QP backend, which reaches the same verdict and control as the
+    full cutting-plane run."""
     rng = np.random.default_rng(seed)
     problem = random_problem(rng, num_obstacles=5, rhs_scale=scale)
     full = exact.solve(problem, 0.3)
-    cut_off = exact.solve(problem, 0.3, max_iter=1)
-    assert cut_off.status != "max_iterations" or not full.feasible
+    raw = exact.solve(problem, 0.3, max_iter=1)
+    assert raw.status in ("solved", "infeasible", "max_iterations")
+    assert raw.status != "max_iterations" or not raw.feasible
+    cut_off = solvers.solve(problem, 0.3, max_iter=1)
+    assert cut_off.status != "max_iterations"
     assert cut_off.feasible == full.feasible
+    if raw.status == "max_iterations":
+        assert cut_off.extras["escalated_from"] == "exact"
     if full.feasible:
         np.testing.assert_allclose(cut_off.u, full.u, atol=1e-4)

@@ -27,7 +27,7 @@ from ..errors import SafetyFilterError, SolverError
 from ..problem import LinearizedProblem
 from .base import INCONCLUSIVE, Backend
 from .exact import CutPool, least_violating, project_polygon
-from .registry import CERTIFIERS, available_solvers, certifiers_for, get_backend, register
+from .registry import CERTIFIERS, available_solvers, certifiers_for, get_backend, register, unregister
 from .result import SolveResult
 
 
@@ -102,4 +102,5 @@ __all__ = [
     "project_polygon",
     "register",
     "solve",
+    "unregister",
 ]

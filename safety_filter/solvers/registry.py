@@ -38,6 +38,11 @@ def register(backend: Backend) -> None:
     _custom[backend.name] = backend
 
 
+def unregister(name: str) -> None:
+    """Remove a backend added by :func:`register` (unknown names are ignored)."""
+    _custom.pop(name, None)
+
+
 def get_backend(name: str) -> Backend:
     """The backend registered as ``name``.
 
