@@ -24,11 +24,12 @@ from __future__ import annotations
 
 from typing import Any
 
-from . import barriers, risk
+from . import barriers, kernels, risk
 from .barriers import Barrier
+from .batch import BatchInfo
 from .config import PRESETS, FilterConfig, make_config
-from .dynamics import DoubleIntegrator, LinearDynamics, SingleIntegrator, make_dynamics
-from .errors import InfeasibleError, SafetyFilterError, SolverNotFound
+from .dynamics import DoubleIntegrator, LinearDynamics, NextStateMap, SingleIntegrator, make_dynamics
+from .errors import InfeasibleError, SafetyFilterError, SolverError, SolverNotFound
 from .filter import FilterInfo, SafetyFilter
 from .problem import LinearizedProblem, Scene
 from .solvers import CutPool, SolveResult, available_solvers, solve
@@ -36,6 +37,7 @@ from .solvers import CutPool, SolveResult, available_solvers, solve
 __all__ = [
     "PRESETS",
     "Barrier",
+    "BatchInfo",
     "CutPool",
     "DoubleIntegrator",
     "FilterConfig",
@@ -44,15 +46,19 @@ __all__ = [
     "InfeasibleError",
     "LinearDynamics",
     "LinearizedProblem",
+    "NextStateMap",
     "SafetyFilter",
     "SafetyFilterError",
+    "SafetyFilterVectorWrapper",
     "SafetyFilterWrapper",
     "Scene",
     "SingleIntegrator",
     "SolveResult",
+    "SolverError",
     "SolverNotFound",
     "available_solvers",
     "barriers",
+    "kernels",
     "make_config",
     "make_dynamics",
     "risk",
@@ -66,4 +72,8 @@ def __getattr__(name: str) -> Any:
         from . import wrappers
 
         return getattr(wrappers, name)
+    if name == "SafetyFilterVectorWrapper":
+        from . import vector
+
+        return vector.SafetyFilterVectorWrapper
     raise AttributeError(f"module 'safety_filter' has no attribute {name!r}")

@@ -17,9 +17,25 @@ the input bounds together with the next-step velocity bounds reduce to a per-axi
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
+
+
+class NextStateMap(NamedTuple):
+    """The next state as an affine map of the control: ``p_{k+1} = p0 + Bp u``, ``v_{k+1} = v0 + Bv u``.
+
+    Attributes:
+        p0: [m], shape (2,) (or (B, 2) for a batch of states).
+        Bp: [m per control unit], shape (2, 2); does not depend on the state.
+        v0: [m/s], shape (2,) (or (B, 2)).
+        Bv: [m/s per control unit], shape (2, 2); does not depend on the state.
+    """
+
+    p0: np.ndarray
+    Bp: np.ndarray  # noqa: N815 (paper notation)
+    v0: np.ndarray
+    Bv: np.ndarray  # noqa: N815 (paper notation)
 
 
 def _positive(cls: str, name: str, value: float) -> None:
@@ -54,12 +70,11 @@ class LinearDynamics:
         """``A x + B u``."""
         return self.A @ np.asarray(x, dtype=float) + self.B @ np.asarray(u, dtype=float)
 
-    def next_maps(
-        self, position: np.ndarray, velocity: np.ndarray
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """``(p0, Bp, v0, Bv)`` with ``p_{k+1} = p0 + Bp u`` and ``v_{k+1} = v0 + Bv u``.
+    def next_maps(self, position: np.ndarray, velocity: np.ndarray) -> NextStateMap:
+        """:class:`NextStateMap` ``(p0, Bp, v0, Bv)`` with ``p_{k+1} = p0 + Bp u`` and ``v_{k+1} = v0 + Bv u``.
 
-        Shapes (2,), (2, 2), (2,), (2, 2); units m, m/(control), m/s, m/s/(control).
+        Shapes (2,), (2, 2), (2,), (2, 2) (``position``, ``velocity`` may also be (B, 2); then
+        ``p0``, ``v0`` are (B, 2)); units m, m/(control), m/s, m/s/(control).
         """
         raise NotImplementedError
 
@@ -110,7 +125,7 @@ class DoubleIntegrator(LinearDynamics):
     def next_maps(self, position, velocity):  # noqa: D102 (documented in the base class)
         p = np.asarray(position, dtype=float)
         v = np.asarray(velocity, dtype=float)
-        return p + self.dt * v, 0.5 * self.dt**2 * np.eye(2), v.copy(), self.dt * np.eye(2)
+        return NextStateMap(p + self.dt * v, 0.5 * self.dt**2 * np.eye(2), v.copy(), self.dt * np.eye(2))
 
     def control_box(self, velocity: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``|u_i| <= max_accel`` and ``|v_i + dt u_i| <= max_speed``, per axis.
@@ -168,7 +183,7 @@ class SingleIntegrator(LinearDynamics):
 
     def next_maps(self, position, velocity):  # noqa: D102 (documented in the base class)
         p = np.asarray(position, dtype=float)
-        return p.copy(), self.dt * np.eye(2), np.zeros(2), np.eye(2)
+        return NextStateMap(p.copy(), self.dt * np.eye(2), np.zeros_like(p), np.eye(2))
 
     def control_box(self, velocity: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``|u_i| <= max_speed``."""

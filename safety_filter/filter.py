@@ -184,6 +184,15 @@ class SafetyFilter:
         return [grid[i] for i in order]
 
     # ------------------------------------------------------------------ main
+    def filter_batch(self, observations: dict[str, Any], u_nominal: np.ndarray) -> tuple[np.ndarray, Any]:
+        """Filter a batch (leading axis B): ``(u_safe (B, 2), BatchInfo)``, equal to ``filter`` per env.
+
+        See :func:`safety_filter.batch.filter_batch`.
+        """
+        from .batch import filter_batch
+
+        return filter_batch(self, observations, u_nominal)
+
     def filter(self, observation: dict[str, Any], u_nominal: np.ndarray) -> tuple[np.ndarray, FilterInfo]:
         """Filter one nominal control.
 

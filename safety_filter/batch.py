@@ -1,0 +1,392 @@
+"""Batched filtering: many observations (a vector env's batch) in one call.
+
+:func:`filter_batch` (used by :meth:`safety_filter.SafetyFilter.filter_batch`) returns the same
+controls and diagnostics as ``[sf.filter(obs_i, u_i) for i]``, as arrays with a leading batch axis
+(:class:`BatchInfo`). The common step runs without per-env Python objects:
+
+1. parsing, validation, the control box and the linearisation of ``h_{k+1}`` about the clipped
+   nominal control are vectorised over the padded (B, R, L) arrays of the batch, with the same
+   barrier code (:func:`safety_filter.barriers.evaluate_xy`) as the single step;
+2. ``beta_bar_u``, the risk-level search and the exact solver run per env in one compiled loop
+   (:func:`safety_filter.kernels.batch.decide`).
+
+Steps that need more than that (no feasible level at the first linearisation: linearisation
+restarts and the fallback; an inconclusive solve; ``relinearize_iters > 0``; a non-exact solver;
+settings this module does not know) take the reference path ``sf.filter(obs_i, u_i)`` for that env,
+so both give identical answers. With the compiled path disabled
+(:func:`safety_filter.kernels.use_compiled`) every env takes the reference path.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from . import barriers, kernels
+from .config import FilterConfig
+from .problem import OBS_KEYS
+
+if TYPE_CHECKING:  # pragma: no cover
+    from .filter import FilterInfo, SafetyFilter
+
+STATUS = ("solved", "infeasible", "max_iterations", "no_obstacles")
+"""Statuses the compiled path can report (the reference path may report others)."""
+
+_KNOWN_INFO = (
+    "beta_k", "beta_bar_u", "feasible", "intervened", "u_nominal", "u_safe", "status", "num_solves", "solve_time",
+    "num_in_range", "in_range", "h_k", "cvar", "delta", "r_safe", "levels", "beta_bar_u_per_obstacle", "violation",
+    "problem",
+)
+_PER_OBSTACLE = ("in_range", "h_k", "cvar", "delta", "r_safe", "levels", "beta_bar_u_per_obstacle")
+_KNOWN_CONFIG = frozenset({
+    "barrier", "kappa", "zone_variant", "v_est", "margin", "gamma", "h_k_obstacle", "risk", "beta", "beta_u",
+    "derive_beta_bar", "beta_max", "beta_bar_scope", "delta_tail", "adaptive_search", "num_candidates",
+    "bisection_tol", "relinearize_iters", "linearization_restarts", "restart_grid", "max_obstacles", "solver",
+    "solver_options", "tol", "on_infeasible", "fallback",
+})
+
+
+@dataclass
+class BatchInfo:
+    """What one batched filter step did, per env (leading axis B; R observation rows per env).
+
+    Same meaning as the fields of :class:`~safety_filter.filter.FilterInfo`, stacked:
+
+    Attributes:
+        beta_k, beta_bar_u, violation, solve_time: float arrays (B,); ``solve_time`` [s] is the
+            wall time of the whole batch divided by B (the reference path's own time for envs it served).
+        feasible, intervened: bool arrays (B,).
+        u_nominal, u_safe: (B, 2).
+        status: str array (B,).
+        num_solves, num_in_range: int arrays (B,).
+        in_range: bool (B, R); h_k, cvar, delta, r_safe, levels, beta_bar_u_per_obstacle: (B, R), NaN
+            where a row is not in range.
+        reference: bool (B,): the env took the reference path (``SafetyFilter.filter``).
+        extra: further per-env fields of ``FilterInfo`` (e.g. a certification flag), stacked (B, ...);
+            only filled when every env took the reference path.
+    """
+
+    beta_k: np.ndarray
+    beta_bar_u: np.ndarray
+    feasible: np.ndarray
+    intervened: np.ndarray
+    u_nominal: np.ndarray
+    u_safe: np.ndarray
+    status: np.ndarray
+    num_solves: np.ndarray
+    solve_time: np.ndarray
+    num_in_range: np.ndarray
+    in_range: np.ndarray
+    h_k: np.ndarray
+    cvar: np.ndarray
+    delta: np.ndarray
+    r_safe: np.ndarray
+    levels: np.ndarray
+    beta_bar_u_per_obstacle: np.ndarray
+    violation: np.ndarray
+    reference: np.ndarray
+    extra: dict[str, np.ndarray] = field(default_factory=dict)
+
+    def __len__(self) -> int:
+        return int(self.beta_k.shape[0])
+
+    def as_dict(self) -> dict[str, np.ndarray]:
+        """Dict of the (B, ...) arrays (``extra`` merged in), for a vector env's ``info``."""
+        out = {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name != "extra"}
+        out.update(self.extra)
+        return out
+
+    def env(self, i: int) -> dict[str, Any]:
+        """Env ``i``'s entries as Python scalars and arrays (the layout of ``FilterInfo.as_dict``)."""
+        out: dict[str, Any] = {}
+        for key, value in self.as_dict().items():
+            item = value[i]
+            out[key] = item.copy() if isinstance(item, np.ndarray) else item.item() if hasattr(item, "item") else item
+        return out
+
+
+def _empty(b: int, rows: int) -> BatchInfo:
+    nan1, nan2 = np.full(b, np.nan), np.full((b, rows), np.nan)
+    return BatchInfo(
+        beta_k=nan1.copy(), beta_bar_u=nan1.copy(), feasible=np.zeros(b, bool), intervened=np.zeros(b, bool),
+        u_nominal=np.zeros((b, 2)), u_safe=np.zeros((b, 2)), status=np.full(b, "", dtype="<U32"),
+        num_solves=np.zeros(b, np.int64), solve_time=np.zeros(b), num_in_range=np.zeros(b, np.int64),
+        in_range=np.zeros((b, rows), bool), h_k=nan2.copy(), cvar=nan2.copy(), delta=nan2.copy(),
+        r_safe=nan2.copy(), levels=nan2.copy(), beta_bar_u_per_obstacle=nan2.copy(), violation=np.zeros(b),
+        reference=np.zeros(b, bool),
+    )
+
+
+def _write(info: BatchInfo, i: int, finfo: FilterInfo) -> None:
+    """Store one reference-path ``FilterInfo`` as env ``i``."""
+    for name in _KNOWN_INFO:
+        if name != "problem":
+            getattr(info, name)[i] = getattr(finfo, name)
+    info.reference[i] = True
+
+
+def fast_path_supports(config: FilterConfig, info_fields: tuple[str, ...]) -> bool:
+    """Whether the compiled batch path reproduces ``SafetyFilter.filter`` for ``config``.
+
+    It does for the exact solver without re-linearisation, when every ``FilterInfo`` field is one it
+    fills and every ``FilterConfig`` field it does not know keeps its default value.
+    """
+    if config.solver != "exact" or config.relinearize_iters != 0:
+        return False
+    if any(name not in _KNOWN_INFO for name in info_fields):
+        return False
+    defaults = FilterConfig()
+    return all(
+        getattr(config, f.name) == getattr(defaults, f.name)
+        for f in dataclasses.fields(config)
+        if f.name not in _KNOWN_CONFIG
+    )
+
+
+@dataclass(frozen=True)
+class _Batch:
+    """The parsed batch: float64 arrays with a leading axis B (R rows, L samples)."""
+
+    robot: np.ndarray  # (B, 7)
+    obstacles: np.ndarray  # (B, R, 5)
+    in_range: np.ndarray  # (B, R) bool
+    samples: np.ndarray  # (B, R, L, 2)
+    weights: np.ndarray  # (B, R, L), normalised on in-range rows (uniform elsewhere)
+    u_nominal: np.ndarray  # (B, 2)
+
+
+def _parse(observations: dict[str, Any], u_nominal: np.ndarray, max_obstacles: int | None) -> _Batch:
+    """Vectorised :meth:`Scene.from_observation` over the batch (same checks, same messages + env index)."""
+    arrays: dict[str, np.ndarray] = {}
+    for key in OBS_KEYS:
+        try:
+            value = observations[key]
+        except KeyError:
+            raise ValueError(f"observation is missing key {key!r}; required keys: {list(OBS_KEYS)}") from None
+        arr = np.asarray(value, dtype=float)
+        finite = np.isfinite(arr).reshape(arr.shape[0], -1).all(axis=1) if arr.ndim else np.isfinite(arr)
+        if not np.all(finite):
+            raise ValueError(f"observation[{key!r}] contains NaN or inf (env {int(np.argmin(finite))})")
+        arrays[key] = arr
+    robot, obs, mask = arrays["robot"], arrays["obstacles"], arrays["obstacle_mask"]
+    samples, weights = arrays["prediction_samples"], arrays["prediction_weights"]
+    if robot.ndim != 2 or robot.shape[1] != 7:
+        raise ValueError(f"observation['robot'] has shape {robot.shape}; expected (B, 7)")
+    b = robot.shape[0]
+    if obs.ndim != 3 or obs.shape[0] != b or obs.shape[2] != 5:
+        raise ValueError(f"observation['obstacles'] has shape {obs.shape}; expected ({b}, N, 5)")
+    rows = obs.shape[1]
+    if mask.shape != (b, rows):
+        raise ValueError(f"observation['obstacle_mask'] has shape {mask.shape}; expected ({b}, {rows})")
+    if samples.ndim != 4 or samples.shape[:2] != (b, rows) or samples.shape[3] != 2:
+        raise ValueError(f"observation['prediction_samples'] has shape {samples.shape}; expected ({b}, {rows}, L, 2)")
+    if weights.shape != samples.shape[:3]:
+        raise ValueError(f"observation['prediction_weights'] has shape {weights.shape}; expected {samples.shape[:3]}")
+    u = np.asarray(u_nominal, dtype=float)
+    if u.shape != (b, 2):
+        raise ValueError(f"u_nominal has shape {np.shape(u_nominal)}; expected ({b}, 2)")
+    if not np.all(np.isfinite(u)):
+        raise ValueError("u_nominal contains NaN or inf")
+    in_range = mask > 0.5
+    if max_obstacles is not None:
+        dist = np.linalg.norm(obs[..., 0:2] - robot[:, None, 0:2], axis=-1)
+        rank = np.argsort(np.argsort(np.where(in_range, dist, np.inf), axis=1, kind="stable"), axis=1)
+        in_range &= rank < max_obstacles
+    if (weights[in_range] < 0).any():
+        raise ValueError("observation['prediction_weights'] has negative entries")
+    total = weights.sum(axis=2)
+    if (total[in_range] <= 0).any():
+        raise ValueError("observation['prediction_weights'] has an in-range row that sums to 0")
+    L = weights.shape[2]
+    w = np.where(in_range[..., None], weights / np.where(in_range, total, 1.0)[..., None], 1.0 / max(L, 1))
+    return _Batch(robot, obs, in_range, samples, w, u)
+
+
+def filter_batch(sf: SafetyFilter, observations: dict[str, Any], u_nominal: np.ndarray,
+                 compiled: bool | None = None) -> tuple[np.ndarray, BatchInfo]:
+    """Filter a batch; see the module docstring and :meth:`SafetyFilter.filter_batch`.
+
+    Args:
+        sf: the filter.
+        observations: dict of arrays with a leading axis B (as a Gymnasium vector env returns them).
+        u_nominal: nominal controls, shape (B, 2), physical units.
+        compiled: compiled path (True), reference path for every env (False) or the default (None).
+
+    Returns:
+        ``(u_safe (B, 2), BatchInfo)``.
+    """
+    t0 = time.perf_counter()
+    info_fields = tuple(f.name for f in dataclasses.fields(_filter_info_type()))
+    batch = _parse(observations, u_nominal, sf.config.max_obstacles)
+    b, rows = batch.in_range.shape
+    if b == 0:
+        return np.zeros((0, 2)), _empty(0, rows)
+    if not (kernels.use_compiled(compiled) and fast_path_supports(sf.config, info_fields)):
+        return _reference(sf, observations, batch, range(b), _empty(b, rows), info_fields, all_envs=True)
+    info = _fast(sf, batch)
+    todo = np.flatnonzero(info.reference)
+    info.reference[:] = False
+    if todo.size:
+        _reference(sf, observations, batch, todo, info, info_fields, all_envs=False)
+    spent = (time.perf_counter() - t0) / b
+    info.solve_time[~info.reference] = spent
+    return info.u_safe.copy(), info
+
+
+def _filter_info_type() -> type:
+    from .filter import FilterInfo
+
+    return FilterInfo
+
+
+def _reference(sf, observations, batch, envs, info, info_fields, all_envs) -> tuple[np.ndarray, BatchInfo]:
+    """``sf.filter`` for ``envs``, written into ``info`` (and its extra fields when ``all_envs``)."""
+    extras = [name for name in info_fields if name not in _KNOWN_INFO] if all_envs else []
+    collected: dict[str, list[Any]] = {name: [] for name in extras}
+    for i in envs:
+        obs_i = {k: np.asarray(v)[i] for k, v in observations.items()}
+        _, finfo = sf.filter(obs_i, batch.u_nominal[i])
+        _write(info, int(i), finfo)
+        for name in extras:
+            collected[name].append(getattr(finfo, name))
+    for name, values in collected.items():
+        info.extra[name] = np.asarray(values)
+    return info.u_safe.copy(), info
+
+
+def _fixed_caps(cfg: FilterConfig, weights: np.ndarray) -> np.ndarray | None:
+    """Per-row levels of the non-adaptive policies (shape (B, R)), or None for "adaptive"."""
+    shape = weights.shape[:2]
+    if cfg.risk == "fixed":
+        return np.full(shape, float(cfg.beta))
+    if cfg.risk == "mean":
+        return np.ones(shape)
+    if cfg.risk == "worst":
+        return np.min(np.where(weights > 0, weights, np.inf), axis=2)
+    return None
+
+
+def _linearize(sf: SafetyFilter, batch: _Batch, u_lin: np.ndarray, samples: np.ndarray) -> dict[str, np.ndarray]:
+    """``problem.build_step`` vectorised over the batch (all rows; padded rows are ignored later)."""
+    cfg, dyn = sf.config, sf.dynamics
+    robot, obs = batch.robot, batch.obstacles
+    position, velocity = robot[:, 0:2], robot[:, 2:4]
+    ov = obs[..., 2:4]
+    r_safe = barriers.safe_radius(robot[:, 6:7], obs[..., 4], cfg.margin)
+    if cfg.barrier == "zone":
+        scale = barriers.zone_scale(ov, cfg.zone_variant, cfg.v_est)
+    else:
+        scale = np.zeros(r_safe.shape)
+    if cfg.h_k_obstacle == "current":
+        obst_k = obs[..., 0:2]
+    else:
+        obst_k = np.einsum("bnl,bnlk->bnk", batch.weights, batch.samples)
+    maps = dyn.next_maps(position, velocity)
+    bp, bv = maps[1], maps[3]
+    p_next = maps[0] + u_lin @ bp.T
+    v_next = maps[2] + u_lin @ bv.T
+    L = samples.shape[2]
+    shape = samples.shape[:2] + (L + 1,)
+    px, py = np.empty(shape), np.empty(shape)
+    px[..., :L] = p_next[:, None, None, 0] - samples[..., 0]
+    py[..., :L] = p_next[:, None, None, 1] - samples[..., 1]
+    px[..., L] = position[:, None, 0] - obst_k[..., 0]
+    py[..., L] = position[:, None, 1] - obst_k[..., 1]
+    col = np.zeros(L + 1, dtype=np.intp)
+    col[L] = 1
+    vx = np.stack([v_next[:, None, 0] - ov[..., 0], velocity[:, None, 0] - ov[..., 0]], axis=-1)[..., col]
+    vy = np.stack([v_next[:, None, 1] - ov[..., 1], velocity[:, None, 1] - ov[..., 1]], axis=-1)[..., col]
+    h, hpx, hpy, hvx, hvy, hd, delta = barriers.evaluate_xy(
+        cfg.barrier, px, py, vx, vy, r_safe[..., None], cfg.kappa, scale[..., None]
+    )
+    hpx, hpy, hvx, hvy = hpx[..., :L], hpy[..., :L], hvx[..., :L], hvy[..., :L]
+    gx = hpx * bp[0, 0] + hpy * bp[1, 0] + hvx * bv[0, 0] + hvy * bv[1, 0]
+    gy = hpx * bp[0, 1] + hpy * bp[1, 1] + hvx * bv[0, 1] + hvy * bv[1, 1]
+    if delta is None:
+        delta = np.zeros_like(h)
+    h_next = h[..., :L]
+    a = h_next - gx * u_lin[:, None, None, 0] - gy * u_lin[:, None, None, 1]
+    return {
+        "a": a, "gx": gx, "gy": gy, "c": (1.0 - cfg.gamma) * h[..., L], "h_k": h[..., L], "delta_k": delta[..., L],
+        "h_dist_next": hd[..., :L], "delta_next": delta[..., :L], "r_safe": r_safe,
+    }
+
+
+def _fast(sf: SafetyFilter, batch: _Batch) -> BatchInfo:
+    """The compiled path for every env; envs it cannot finish are flagged in ``reference``."""
+    from .kernels import batch as kbatch
+    from .kernels import search as ksearch
+
+    cfg = sf.config
+    b, rows = batch.in_range.shape
+    lo, hi = sf.dynamics.control_box(batch.robot[:, 2:4])
+    lo, hi = np.broadcast_to(lo, (b, 2)), np.broadcast_to(hi, (b, 2))
+    u0 = np.minimum(np.maximum(batch.u_nominal, lo), hi)
+    if cfg.risk == "mean":
+        samples = np.einsum("bnl,bnlk->bnk", batch.weights, batch.samples)[:, :, None, :]
+        weights = np.ones(samples.shape[:3])
+    else:
+        samples, weights = batch.samples, batch.weights
+    lin = _linearize(sf, batch, u0, samples)
+    fixed = _fixed_caps(cfg, weights)
+    caps = fixed if fixed is not None else np.full((b, rows), float(cfg.beta_u))
+    kind = ksearch.FIXED if fixed is not None else (ksearch.GRID if cfg.adaptive_search == "grid" else ksearch.BISECTION)
+    derive = cfg.risk == "adaptive" and cfg.barrier == "zone" and cfg.derive_beta_bar
+    count = batch.in_range.sum(axis=1)
+    index = np.argsort(~batch.in_range, axis=1, kind="stable")
+    out_u = np.empty((b, 2))
+    status = np.zeros(b, dtype=np.intp)
+    beta = np.zeros(b)
+    found = np.zeros(b, dtype=np.bool_)
+    solves = np.zeros(b, dtype=np.intp)
+    inconclusive = np.zeros(b, dtype=np.bool_)
+    levels_c, caps_c, cvar_c = np.empty((b, rows)), np.empty((b, rows)), np.empty((b, rows))
+    c64 = np.ascontiguousarray
+    kbatch.decide(
+        c64(lin["a"]), c64(lin["gx"]), c64(lin["gy"]), c64(weights), c64(lin["c"]), c64(index), c64(count),
+        c64(lo), c64(hi), c64(batch.u_nominal), float(cfg.tol), c64(caps), derive, c64(lin["h_dist_next"]),
+        c64(lin["delta_next"]), c64(lin["delta_k"]), c64(lin["r_safe"]), float(cfg.beta_u), float(cfg.gamma),
+        float(cfg.beta_max), cfg.delta_tail == "lower", cfg.beta_bar_scope == "shared", kind,
+        float(cfg.bisection_tol), int(cfg.num_candidates), out_u, status, beta, found, solves, inconclusive,
+        levels_c, caps_c, cvar_c,
+    )
+    info = _empty(b, rows)
+    info.u_nominal[:] = batch.u_nominal
+    info.in_range[:] = batch.in_range
+    info.num_in_range[:] = count
+    none = count == 0
+    # scatter the compacted per-obstacle outputs back to their rows (NaN elsewhere)
+    slot = np.arange(rows)[None, :] < count[:, None]
+    env_idx = np.repeat(np.arange(b), rows).reshape(b, rows)[slot]
+    row_idx = index[slot]
+    for name, compact in (("levels", levels_c), ("beta_bar_u_per_obstacle", caps_c), ("cvar", cvar_c)):
+        getattr(info, name)[env_idx, row_idx] = compact[slot]
+    for name, full in (("h_k", lin["h_k"]), ("delta", lin["delta_k"]), ("r_safe", lin["r_safe"])):
+        getattr(info, name)[batch.in_range] = full[batch.in_range]
+    u = np.where(none[:, None], u0, out_u)
+    info.u_safe[:] = u
+    info.feasible[:] = found | none
+    info.intervened[:] = np.max(np.abs(u - u0), axis=1) > 1e-9
+    info.status[:] = np.where(none, "no_obstacles", "solved")
+    info.num_solves[:] = np.where(none, 0, solves)
+    if fixed is not None:
+        first = np.where(batch.in_range, fixed, np.inf)
+        beta_fixed = np.min(first, axis=1) if cfg.risk == "worst" else np.full(b, float(fixed.flat[0]) if fixed.size else 1.0)
+        info.beta_k[:] = np.where(none, _default_beta(cfg), beta_fixed)
+    else:
+        info.beta_k[:] = np.where(none, _default_beta(cfg), beta)
+    if fixed is not None:  # non-adaptive policies report beta_bar_u = beta_u (the levels are fixed)
+        info.beta_bar_u_per_obstacle[batch.in_range] = float(cfg.beta_u)
+    bb_max = np.max(np.where(batch.in_range, info.beta_bar_u_per_obstacle, -np.inf), axis=1, initial=-np.inf)
+    info.beta_bar_u[:] = np.where(none, float(cfg.beta_u), bb_max)
+    info.reference[:] = ~none & (~found | inconclusive)
+    return info
+
+
+def _default_beta(cfg: FilterConfig) -> float:
+    """``FilterInfo.beta_k`` of a step without obstacles in range."""
+    return float({"fixed": cfg.beta, "adaptive": cfg.beta_u, "mean": 1.0, "worst": 1.0}[cfg.risk])

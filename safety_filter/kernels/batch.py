@@ -1,0 +1,146 @@
+"""Compiled per-env decision of a batch of linearised problems (used by :mod:`safety_filter.batch`).
+
+For each env ``b`` the in-range rows ``index[b, :count[b]]`` of the padded (B, R, ...) arrays are
+gathered into one problem, ``beta_bar_u`` is derived per obstacle (if asked), and the risk level is
+searched (or fixed) with the compiled exact solver: the same steps, in the same order, as
+:meth:`safety_filter.SafetyFilter.filter` on the linearisation about the clipped nominal control.
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+
+from . import cvar, exact, search
+
+
+@numba.njit(cache=True)
+def _uniform_rows(w: np.ndarray) -> bool:
+    for i in range(w.shape[0]):
+        for j in range(1, w.shape[1]):
+            if w[i, j] != w[i, 0]:
+                return False
+    return True
+
+
+@numba.njit(cache=True)
+def decide(
+    a: np.ndarray,
+    gx: np.ndarray,
+    gy: np.ndarray,
+    w: np.ndarray,
+    c: np.ndarray,
+    index: np.ndarray,
+    count: np.ndarray,
+    lo: np.ndarray,
+    hi: np.ndarray,
+    target: np.ndarray,
+    tol: float,
+    caps: np.ndarray,
+    derive: bool,
+    h_dist_next: np.ndarray,
+    delta_next: np.ndarray,
+    delta_now: np.ndarray,
+    r_safe: np.ndarray,
+    beta_u: float,
+    gamma: float,
+    beta_max: float,
+    lower_tail: bool,
+    shared_scope: bool,
+    kind: int,
+    bisection_tol: float,
+    num_candidates: int,
+    u_out: np.ndarray,
+    status_out: np.ndarray,
+    beta_out: np.ndarray,
+    found_out: np.ndarray,
+    solves_out: np.ndarray,
+    inconclusive_out: np.ndarray,
+    levels_out: np.ndarray,
+    caps_out: np.ndarray,
+    cvar_out: np.ndarray,
+) -> None:
+    """Decide every env of the batch; results are written into the ``*_out`` arrays.
+
+    Args:
+        a, gx, gy, w: offsets, u-gradients and weights of the linearised barrier samples, (B, R, L).
+        c: right-hand sides, (B, R).
+        index, count: in-range rows of each env, (B, R) (first ``count[b]`` used) and (B,).
+        lo, hi, target: control box and nominal control, (B, 2).
+        tol: constraint tolerance.
+        caps: per-obstacle caps (adaptive: ``beta_u``, replaced when ``derive``) or fixed levels, (B, R).
+        derive: derive ``beta_bar_u`` from the zone barrier (``risk.beta_bar``).
+        h_dist_next, delta_next: (B, R, L); delta_now, r_safe: (B, R).
+        beta_u, gamma, beta_max, lower_tail, shared_scope: ``FilterConfig`` settings.
+        kind, bisection_tol, num_candidates: the search (:mod:`.search` codes).
+        u_out (B, 2), status_out (B,), beta_out (B,), found_out (B,), solves_out (B,),
+        inconclusive_out (B,), levels_out (B, R), caps_out (B, R), cvar_out (B, R): outputs; only
+        the first ``count[b]`` entries of the (B, R) outputs are written (in the order of ``index``).
+    """
+    nb = a.shape[0]
+    L = a.shape[2]
+    for b in range(nb):
+        n = count[b]
+        if n == 0:
+            continue
+        rows = index[b, :n]
+        ab = np.empty((n, L))
+        gxb = np.empty((n, L))
+        gyb = np.empty((n, L))
+        wb = np.empty((n, L))
+        cb = np.empty(n)
+        bb = np.empty(n)
+        for q in range(n):
+            r = rows[q]
+            ab[q] = a[b, r]
+            gxb[q] = gx[b, r]
+            gyb[q] = gy[b, r]
+            wb[q] = w[b, r]
+            cb[q] = c[b, r]
+            bb[q] = caps[b, r]
+        uniform = _uniform_rows(wb)
+        if derive:
+            hd = np.empty((n, L))
+            dn = np.empty((n, L))
+            dk = np.empty(n)
+            rs = np.empty(n)
+            for q in range(n):
+                r = rows[q]
+                hd[q] = h_dist_next[b, r]
+                dn[q] = delta_next[b, r]
+                dk[q] = delta_now[b, r]
+                rs[q] = r_safe[b, r]
+            bb, _ = cvar.beta_bar_rows(hd, dn, dk, wb, rs, beta_u, gamma, beta_max, lower_tail, uniform)
+            if shared_scope:
+                bb = np.full(n, bb.max())
+        pool_ob = np.empty(32, dtype=np.intp)
+        pool_fl = np.empty((32, L), dtype=np.intp)
+        res = search.search(ab, gxb, gyb, wb, uniform, cb, lo[b], hi[b], target[b], tol, 50 + 4 * n, bb, kind,
+                            bisection_tol, num_candidates, pool_ob, pool_fl, 0)
+        u = res[0]
+        u_out[b, 0] = min(max(u[0], lo[b, 0]), hi[b, 0])
+        u_out[b, 1] = min(max(u[1], lo[b, 1]), hi[b, 1])
+        status_out[b] = res[1]
+        beta = res[5]
+        beta_out[b] = beta
+        found_out[b] = res[6]
+        solves_out[b] = res[7]
+        inconclusive_out[b] = res[8]
+        cv = res[4]
+        for q in range(n):
+            caps_out[b, q] = bb[q]
+            levels_out[b, q] = bb[q] if kind == search.FIXED else min(beta, bb[q])
+            cvar_out[b, q] = cv[q]
+
+
+def warmup() -> None:
+    """Compile (or load) the kernel of this module."""
+    B, R, L = 1, 1, 2
+    f3 = np.ones((B, R, L))
+    f2 = np.ones((B, R))
+    box = np.ones((B, 2))
+    decide(f3, f3 * 0, f3 * 0, f3 * 0.5, f2 * 0, np.zeros((B, R), dtype=np.intp), np.ones(B, dtype=np.intp),
+           -box, box, box * 0, 1e-9, f2 * 0.5, True, f3, f3, f2, f2, 0.5, 0.1, 0.99, True, False, 0, 1e-3, 10,
+           np.empty((B, 2)), np.empty(B, dtype=np.intp), np.empty(B), np.empty(B, dtype=np.bool_),
+           np.empty(B, dtype=np.intp), np.empty(B, dtype=np.bool_), np.empty((B, R)), np.empty((B, R)),
+           np.empty((B, R)))
