@@ -68,6 +68,9 @@ class BatchInfo:
         reference: bool (B,): the env took the reference path (``SafetyFilter.filter``).
         extra: further per-env fields of ``FilterInfo`` (e.g. a certification flag), stacked (B, ...);
             only filled when every env took the reference path.
+        phase_time: wall time of the whole batch per phase [s]: "parse", "linearize" (vectorised
+            numpy), "decide" (compiled loop), "pack" (the info arrays), "reference" (envs on the
+            reference path).
     """
 
     beta_k: np.ndarray
@@ -90,13 +93,14 @@ class BatchInfo:
     violation: np.ndarray
     reference: np.ndarray
     extra: dict[str, np.ndarray] = field(default_factory=dict)
+    phase_time: dict[str, float] = field(default_factory=dict)
 
     def __len__(self) -> int:
         return int(self.beta_k.shape[0])
 
     def as_dict(self) -> dict[str, np.ndarray]:
         """Dict of the (B, ...) arrays (``extra`` merged in), for a vector env's ``info``."""
-        out = {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name != "extra"}
+        out = {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name not in ("extra", "phase_time")}
         out.update(self.extra)
         return out
 
@@ -223,17 +227,25 @@ def filter_batch(sf: SafetyFilter, observations: dict[str, Any], u_nominal: np.n
     info_fields = tuple(f.name for f in dataclasses.fields(_filter_info_type()))
     batch = _parse(observations, u_nominal, sf.config.max_obstacles)
     b, rows = batch.in_range.shape
+    phases = {"parse": time.perf_counter() - t0, "linearize": 0.0, "decide": 0.0, "reference": 0.0}
     if b == 0:
         return np.zeros((0, 2)), _empty(0, rows)
     if not (kernels.use_compiled(compiled) and fast_path_supports(sf.config, info_fields)):
-        return _reference(sf, observations, batch, range(b), _empty(b, rows), info_fields, all_envs=True)
-    info = _fast(sf, batch)
+        t1 = time.perf_counter()
+        u, info = _reference(sf, observations, batch, range(b), _empty(b, rows), info_fields, all_envs=True)
+        phases["reference"] = time.perf_counter() - t1
+        info.phase_time = phases
+        return u, info
+    info = _fast(sf, batch, phases)
     todo = np.flatnonzero(info.reference)
     info.reference[:] = False
+    t1 = time.perf_counter()
     if todo.size:
         _reference(sf, observations, batch, todo, info, info_fields, all_envs=False)
-    spent = (time.perf_counter() - t0) / b
+    phases["reference"] = time.perf_counter() - t1
+    spent = (t1 - t0) / b
     info.solve_time[~info.reference] = spent
+    info.phase_time = phases
     return info.u_safe.copy(), info
 
 
@@ -316,11 +328,12 @@ def _linearize(sf: SafetyFilter, batch: _Batch, u_lin: np.ndarray, samples: np.n
     }
 
 
-def _fast(sf: SafetyFilter, batch: _Batch) -> BatchInfo:
+def _fast(sf: SafetyFilter, batch: _Batch, phases: dict[str, float]) -> BatchInfo:
     """The compiled path for every env; envs it cannot finish are flagged in ``reference``."""
     from .kernels import batch as kbatch
     from .kernels import search as ksearch
 
+    t0 = time.perf_counter()
     cfg = sf.config
     b, rows = batch.in_range.shape
     lo, hi = sf.dynamics.control_box(batch.robot[:, 2:4])
@@ -346,6 +359,8 @@ def _fast(sf: SafetyFilter, batch: _Batch) -> BatchInfo:
     inconclusive = np.zeros(b, dtype=np.bool_)
     levels_c, caps_c, cvar_c = np.empty((b, rows)), np.empty((b, rows)), np.empty((b, rows))
     c64 = np.ascontiguousarray
+    t1 = time.perf_counter()
+    phases["linearize"] = t1 - t0
     kbatch.decide(
         c64(lin["a"]), c64(lin["gx"]), c64(lin["gy"]), c64(weights), c64(lin["c"]), c64(index), c64(count),
         c64(lo), c64(hi), c64(batch.u_nominal), float(cfg.tol), c64(caps), derive, c64(lin["h_dist_next"]),
@@ -354,6 +369,7 @@ def _fast(sf: SafetyFilter, batch: _Batch) -> BatchInfo:
         float(cfg.bisection_tol), int(cfg.num_candidates), out_u, status, beta, found, solves, inconclusive,
         levels_c, caps_c, cvar_c,
     )
+    phases["decide"] = time.perf_counter() - t1
     info = _empty(b, rows)
     info.u_nominal[:] = batch.u_nominal
     info.in_range[:] = batch.in_range
@@ -384,6 +400,7 @@ def _fast(sf: SafetyFilter, batch: _Batch) -> BatchInfo:
     bb_max = np.max(np.where(batch.in_range, info.beta_bar_u_per_obstacle, -np.inf), axis=1, initial=-np.inf)
     info.beta_bar_u[:] = np.where(none, float(cfg.beta_u), bb_max)
     info.reference[:] = ~none & (~found | inconclusive)
+    phases["pack"] = time.perf_counter() - t1 - phases["decide"]
     return info
 
 

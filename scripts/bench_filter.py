@@ -1,14 +1,24 @@
-"""Time one full safety-filter step (Proposed preset, adaptive beta, L = 20) and every backend.
+"""Time the safety filter: single steps on the numpy and the compiled path, and batches.
 
 Observations are realistic and seeded: states visited by a go-to-goal robot behind the Proposed
 filter in ``CrowdNav-CVaR-v0`` (with the sensor range widened so that exactly the requested number of
-obstacles is in range), or, with ``--synthetic`` / without ``crowd_gym``, seeded synthetic crowds
-(:func:`safety_filter.synthetic.random_observation`). For each obstacle count the script prints the
-median and p95 time of ``SafetyFilter.filter`` (whole step: parsing, barriers, beta_bar_u, search,
-fallback), and then the same steps with each backend.
+obstacles is in range, L = 20 samples), or, with ``--synthetic`` / without ``crowd_gym``, seeded
+synthetic crowds (:func:`safety_filter.synthetic.random_observation`). For each obstacle count and
+each preset, side by side in the same run:
 
-    python scripts/bench_filter.py                 # 5 and 20 obstacles, all backends
-    python scripts/bench_filter.py --steps 300 --backends exact piqp
+* ``numpy``: one ``SafetyFilter.filter`` call on the pure-numpy reference path;
+* ``compiled``: the same call with the numba kernels (:mod:`safety_filter.kernels`);
+* ``B=1``, ``B=16``, ``B=64``: ``SafetyFilter.filter_batch`` on batches of consecutive
+  observations, time per env (batch time / B) and env-steps per second.
+
+Times are medians (and p95) over the observations of the best of ``--repeats`` runs of each step.
+Then, for the Proposed preset at B=64, the batch's time per phase (parse, linearize, decide, pack,
+reference), and the throughput of a vector env of 64 envs with and without
+``SafetyFilterVectorWrapper`` (``--vector-mode``: "sync" or, once available, "vector_entry_point").
+
+    python scripts/bench_filter.py                            # 5 and 20 obstacles, every preset
+    python scripts/bench_filter.py --presets Proposed --steps 200
+    python scripts/bench_filter.py --backends piqp clarabel   # also time qpsolvers backends (single steps)
 """
 
 from __future__ import annotations
@@ -19,8 +29,10 @@ import warnings
 
 import numpy as np
 
-from safety_filter import SafetyFilter, available_solvers, make_dynamics
+from safety_filter import PRESETS, SafetyFilter, kernels, make_dynamics
 from safety_filter.synthetic import go_to_goal, random_observation
+
+BATCH_SIZES = (1, 16, 64)
 
 
 def env_observations(num_obstacles: int, steps: int, seed: int) -> tuple[list[dict], object]:
@@ -54,40 +66,82 @@ def synthetic_observations(num_obstacles: int, steps: int, seed: int) -> list[di
     return [random_observation(rng, num_obstacles, num_obstacles) for _ in range(steps)]
 
 
-def time_filter(sf: SafetyFilter, observations: list[dict], repeats: int) -> tuple[np.ndarray, dict]:
-    """Per-step wall times [s] (best of ``repeats`` for each step) and summary statistics."""
-    nominal = [go_to_goal(o) for o in observations]
+def time_single(sf: SafetyFilter, observations: list[dict], nominal: list[np.ndarray], repeats: int) -> np.ndarray:
+    """Per-step wall times [s] of ``sf.filter`` (best of ``repeats`` for each step)."""
     times = np.full(len(observations), np.inf)
-    feasible = intervened = solves = 0
-    for r in range(repeats):
+    for _ in range(repeats):
         for i, (o, u) in enumerate(zip(observations, nominal)):
             t0 = time.perf_counter()
-            _, info = sf.filter(o, u)
+            sf.filter(o, u)
             times[i] = min(times[i], time.perf_counter() - t0)
-            if r == 0:
-                feasible += info.feasible
-                intervened += info.intervened
-                solves += info.num_solves
-    n = len(observations)
-    return times, {"feasible": feasible / n, "intervened": intervened / n, "solves": solves / n}
+    return times
+
+
+def stack(observations: list[dict], nominal: list[np.ndarray], size: int) -> list[tuple[dict, np.ndarray]]:
+    """Consecutive batches of ``size`` observations (dicts of arrays with a leading axis)."""
+    out = []
+    for start in range(0, len(observations) - size + 1, size):
+        chunk = observations[start : start + size]
+        out.append(({k: np.stack([o[k] for o in chunk]) for k in chunk[0]}, np.array(nominal[start : start + size])))
+    return out
+
+
+def time_batches(sf: SafetyFilter, batches: list[tuple[dict, np.ndarray]], repeats: int) -> tuple[np.ndarray, dict]:
+    """Per-env wall time [s] of each batch (best of ``repeats``) and the summed phase times of the last run."""
+    times = np.full(len(batches), np.inf)
+    phases: dict[str, float] = {}
+    for _ in range(repeats):
+        phases = {}
+        for i, (obs, u) in enumerate(batches):
+            t0 = time.perf_counter()
+            _, info = sf.filter_batch(obs, u)
+            times[i] = min(times[i], (time.perf_counter() - t0) / u.shape[0])
+            for key, value in info.phase_time.items():
+                phases[key] = phases.get(key, 0.0) + value
+    return times, phases
+
+
+def vector_throughput(num_envs: int, num_obstacles: int, steps: int, mode: str, preset: str | None) -> float:
+    """Env-steps per second of ``gym.make_vec`` (optionally behind SafetyFilterVectorWrapper), go-to-goal actions."""
+    import gymnasium as gym
+
+    import crowd_gym  # noqa: F401
+    from safety_filter import SafetyFilterVectorWrapper
+
+    envs = gym.make_vec("CrowdNav-CVaR-v0", num_envs=num_envs, vectorization_mode=mode, num_obstacles=num_obstacles)
+    if preset is not None:
+        envs = SafetyFilterVectorWrapper(envs, preset)
+    obs, _ = envs.reset(seed=0)
+    goal = lambda o: np.stack([go_to_goal({"robot": r}) for r in o["robot"]])  # noqa: E731
+    envs.step(goal(obs))
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        obs, *_ = envs.step(goal(obs))
+    elapsed = time.perf_counter() - t0
+    envs.close()
+    return num_envs * steps / elapsed
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--obstacles", type=int, nargs="+", default=[5, 20])
-    parser.add_argument("--steps", type=int, default=400, help="observations per obstacle count")
-    parser.add_argument("--repeats", type=int, default=3, help="timing repeats (best of) for the exact path")
-    parser.add_argument("--backends", nargs="+", default=None, help="default: every available backend")
+    parser.add_argument("--steps", type=int, default=384, help="observations per obstacle count")
+    parser.add_argument("--repeats", type=int, default=3, help="timing repeats (best of)")
+    parser.add_argument("--presets", nargs="+", default=list(PRESETS), help="default: every preset")
+    parser.add_argument("--backends", nargs="*", default=[], help="qpsolvers backends to time (single steps)")
     parser.add_argument("--backend-steps", type=int, default=100, help="observations timed per QP backend")
+    parser.add_argument("--vector-mode", default="sync", help="gym.make_vec vectorization_mode")
+    parser.add_argument("--vector-steps", type=int, default=50, help="vector env steps timed")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--synthetic", action="store_true", help="synthetic crowds instead of env rollouts")
     args = parser.parse_args()
     warnings.simplefilter("ignore")
-    backends = args.backends or available_solvers()
-    print("one filter step, Proposed preset (zone barrier, adaptive beta by bisection to 1e-3, L = 20)")
+    t0 = time.perf_counter()
+    kernels.warmup()
+    print(f"kernel warm-up (compile or load from cache): {time.perf_counter() - t0:.2f} s")
+    print("time per filter step [ms], median (p95); batches: per env; L = 20 samples")
     for n in args.obstacles:
-        config = None
-        source = "synthetic"
+        config, source = None, "synthetic"
         if not args.synthetic:
             try:
                 obs, config = env_observations(n, args.steps, args.seed)
@@ -97,16 +151,48 @@ def main() -> None:
         else:
             obs = synthetic_observations(n, args.steps, args.seed)
         dynamics = make_dynamics(config if config is not None else {})
+        nominal = [go_to_goal(o) for o in obs]
+        batches = {size: stack(obs, nominal, size) for size in BATCH_SIZES}
         print(f"\n{n} obstacles in range ({len(obs)} observations, {source})")
-        print(f"  {'backend':10s} {'steps':>6s} {'median':>9s} {'p95':>9s} {'feasible':>9s} {'intervened':>11s} {'solves':>7s}")
-        runs = [("exact", obs)] + [(b, obs[: args.backend_steps]) for b in backends]  # exact also on the QP subset
-        for backend, sub in runs:
-            sf = SafetyFilter("Proposed", dynamics, solver=backend)
-            times, stats = time_filter(sf, sub, args.repeats if backend == "exact" else 1)
-            print(
-                f"  {backend:10s} {len(sub):6d} {np.median(times) * 1e3:7.3f}ms {np.percentile(times, 95) * 1e3:7.3f}ms "
-                f"{stats['feasible']:9.2f} {stats['intervened']:11.2f} {stats['solves']:7.2f}"
+        header = f"  {'preset':28s} {'numpy':>16s} {'compiled':>16s}"
+        header += "".join(f" {f'B={s}':>16s}" for s in BATCH_SIZES) + f" {'B=64 steps/s':>13s} {'speed-up':>9s}"
+        print(header)
+        phases_proposed: dict[str, float] = {}
+        for preset in args.presets:
+            sf = SafetyFilter(preset, dynamics)
+            cells = []
+            kernels.set_compiled(False)
+            t_np = time_single(sf, obs, nominal, args.repeats)
+            kernels.set_compiled(True)
+            t_c = time_single(sf, obs, nominal, args.repeats)
+            cells += [t_np, t_c]
+            t_last = t_c
+            for size in BATCH_SIZES:
+                t_last, phases = time_batches(sf, batches[size], args.repeats)
+                cells.append(t_last)
+                if preset == "Proposed" and size == 64:
+                    phases_proposed = phases
+            row = f"  {preset:28s}" + "".join(
+                f" {np.median(t) * 1e3:7.4f} ({np.percentile(t, 95) * 1e3:6.3f})" for t in cells
             )
+            row += f" {1.0 / np.median(t_last):13,.0f} {np.median(t_np) / np.median(t_last):8.1f}x"
+            print(row)
+        if phases_proposed:
+            total = sum(phases_proposed.values())
+            parts = ", ".join(f"{k} {v / total:.0%}" for k, v in phases_proposed.items())
+            print(f"  Proposed, B=64, where the time goes: {parts}")
+        for backend in args.backends:
+            sf = SafetyFilter("Proposed", dynamics, solver=backend)
+            t = time_single(sf, obs[: args.backend_steps], nominal[: args.backend_steps], 1)
+            print(f"  Proposed with backend {backend}: {np.median(t) * 1e3:.3f} ms ({np.percentile(t, 95) * 1e3:.3f})")
+    print(f"\nvector env, 64 envs, {args.vector_mode!r} mode, go-to-goal actions, env-steps/s:")
+    for n in args.obstacles:
+        try:
+            raw = vector_throughput(64, n, args.vector_steps, args.vector_mode, None)
+            filt = vector_throughput(64, n, args.vector_steps, args.vector_mode, "Proposed")
+        except ImportError:
+            break
+        print(f"  {n:2d} obstacles: env alone {raw:10,.0f}   behind SafetyFilterVectorWrapper(Proposed) {filt:10,.0f}")
 
 
 if __name__ == "__main__":
