@@ -328,10 +328,32 @@ def _linearize(sf: SafetyFilter, batch: _Batch, u_lin: np.ndarray, samples: np.n
     }
 
 
+FUSED = True
+"""Use the fused compiled step (:mod:`safety_filter.kernels.step`) for the barrier kinds it knows;
+False forces the generic path (numpy linearisation + compiled decision) for every kind."""
+
+
+@dataclass
+class _Decision:
+    """Per-env outputs of either compiled path, per-obstacle arrays (B, R) NaN off range."""
+
+    u: np.ndarray
+    beta: np.ndarray
+    found: np.ndarray
+    solves: np.ndarray
+    inconclusive: np.ndarray
+    levels: np.ndarray
+    caps: np.ndarray
+    cvar: np.ndarray
+    h_k: np.ndarray
+    delta: np.ndarray
+    r_safe: np.ndarray
+
+
 def _fast(sf: SafetyFilter, batch: _Batch, phases: dict[str, float]) -> BatchInfo:
     """The compiled path for every env; envs it cannot finish are flagged in ``reference``."""
-    from .kernels import batch as kbatch
     from .kernels import search as ksearch
+    from .kernels import step as kstep
 
     t0 = time.perf_counter()
     cfg = sf.config
@@ -344,13 +366,93 @@ def _fast(sf: SafetyFilter, batch: _Batch, phases: dict[str, float]) -> BatchInf
         weights = np.ones(samples.shape[:3])
     else:
         samples, weights = batch.samples, batch.weights
-    lin = _linearize(sf, batch, u0, samples)
     fixed = _fixed_caps(cfg, weights)
     caps = fixed if fixed is not None else np.full((b, rows), float(cfg.beta_u))
     kind = ksearch.FIXED if fixed is not None else (ksearch.GRID if cfg.adaptive_search == "grid" else ksearch.BISECTION)
     derive = cfg.risk == "adaptive" and cfg.barrier == "zone" and cfg.derive_beta_bar
     count = batch.in_range.sum(axis=1)
     index = np.argsort(~batch.in_range, axis=1, kind="stable")
+    settings = (cfg, kind, derive, caps, index, count, lo, hi, u0, samples, weights)
+    if FUSED and cfg.barrier in kstep.BARRIER_CODES:
+        dec = _decide_fused(sf, batch, settings, phases)
+    else:
+        dec = _decide_generic(sf, batch, settings, phases)
+    t1 = time.perf_counter()
+    info = _empty(b, rows)
+    info.u_nominal[:] = batch.u_nominal
+    info.in_range[:] = batch.in_range
+    info.num_in_range[:] = count
+    info.levels, info.beta_bar_u_per_obstacle, info.cvar = dec.levels, dec.caps, dec.cvar
+    info.h_k, info.delta = dec.h_k, dec.delta
+    info.r_safe[batch.in_range] = dec.r_safe[batch.in_range]
+    none = count == 0
+    u = np.where(none[:, None], u0, dec.u)
+    info.u_safe[:] = u
+    info.feasible[:] = dec.found | none
+    info.intervened[:] = np.max(np.abs(u - u0), axis=1) > 1e-9
+    info.status[:] = np.where(none, "no_obstacles", "solved")
+    info.num_solves[:] = np.where(none, 0, dec.solves)
+    if fixed is not None:
+        first = np.where(batch.in_range, fixed, np.inf)
+        beta_fixed = np.min(first, axis=1) if cfg.risk == "worst" else np.full(b, float(fixed.flat[0]) if fixed.size else 1.0)
+        info.beta_k[:] = np.where(none, _default_beta(cfg), beta_fixed)
+        # non-adaptive policies report beta_bar_u = beta_u (their levels are fixed)
+        info.beta_bar_u_per_obstacle[batch.in_range] = float(cfg.beta_u)
+    else:
+        info.beta_k[:] = np.where(none, _default_beta(cfg), dec.beta)
+    bb_max = np.max(np.where(batch.in_range, info.beta_bar_u_per_obstacle, -np.inf), axis=1, initial=-np.inf)
+    info.beta_bar_u[:] = np.where(none, float(cfg.beta_u), bb_max)
+    info.reference[:] = ~none & (~dec.found | dec.inconclusive)
+    phases["pack"] = time.perf_counter() - t1
+    return info
+
+
+def _decide_fused(sf: SafetyFilter, batch: _Batch, settings: tuple, phases: dict[str, float]) -> _Decision:
+    """Linearisation and decision in one compiled loop (:func:`safety_filter.kernels.step.step`)."""
+    from .kernels import step as kstep
+
+    t0 = time.perf_counter()
+    cfg, kind, derive, caps, index, count, lo, hi, _, samples, weights = settings
+    robot, obs = batch.robot, batch.obstacles
+    b, rows = batch.in_range.shape
+    r_safe = barriers.safe_radius(robot[:, 6:7], obs[..., 4], cfg.margin)
+    scale = barriers.zone_scale(obs[..., 2:4], cfg.zone_variant, cfg.v_est) if cfg.barrier == "zone" else np.zeros((b, rows))
+    if cfg.h_k_obstacle == "current":
+        obst_k = obs[..., 0:2]
+    else:
+        obst_k = np.einsum("bnl,bnlk->bnk", batch.weights, batch.samples)
+    maps = sf.dynamics.next_maps(robot[:, 0:2], robot[:, 2:4])
+    fparams = np.array([cfg.kappa, cfg.gamma, cfg.tol, cfg.beta_u, cfg.beta_max, cfg.bisection_tol], dtype=float)
+    iparams = np.array([kstep.BARRIER_CODES[cfg.barrier], derive, cfg.delta_tail == "lower",
+                        cfg.beta_bar_scope == "shared", kind, cfg.num_candidates], dtype=np.intp)
+    out_f = np.empty((b, 3))
+    out_i = np.zeros((b, 4), dtype=np.intp)
+    out_obstacle = np.full((5, b, rows), np.nan)
+    c64 = np.ascontiguousarray
+    t1 = time.perf_counter()
+    phases["linearize"] = t1 - t0
+    kstep.step(
+        c64(robot), c64(obs), c64(index), c64(count), c64(samples), c64(weights), c64(obst_k), c64(r_safe),
+        c64(scale, dtype=float), c64(np.broadcast_to(maps.p0, (b, 2))), c64(np.broadcast_to(maps.v0, (b, 2))),
+        c64(maps.Bp, dtype=float), c64(maps.Bv, dtype=float), np.concatenate([lo, hi], axis=1), c64(batch.u_nominal),
+        c64(caps), fparams, iparams, out_f, out_i, out_obstacle,
+    )
+    phases["decide"] = time.perf_counter() - t1
+    return _Decision(
+        u=out_f[:, 0:2], beta=out_f[:, 2], found=out_i[:, 1] != 0, solves=out_i[:, 2], inconclusive=out_i[:, 3] != 0,
+        levels=out_obstacle[kstep.O_LEVELS], caps=out_obstacle[kstep.O_CAPS], cvar=out_obstacle[kstep.O_CVAR],
+        h_k=out_obstacle[kstep.O_H_K], delta=out_obstacle[kstep.O_DELTA], r_safe=r_safe,
+    )
+
+
+def _decide_generic(sf: SafetyFilter, batch: _Batch, settings: tuple, phases: dict[str, float]) -> _Decision:
+    """Numpy linearisation (any barrier kind of ``barriers.evaluate_xy``), then the compiled decision."""
+    from .kernels import batch as kbatch
+
+    t0 = time.perf_counter()
+    cfg, kind, derive, caps, index, count, lo, hi, u0, samples, weights = settings
+    b, rows = batch.in_range.shape
+    lin = _linearize(sf, batch, u0, samples)
     out_u = np.empty((b, 2))
     status = np.zeros(b, dtype=np.intp)
     beta = np.zeros(b)
@@ -370,38 +472,18 @@ def _fast(sf: SafetyFilter, batch: _Batch, phases: dict[str, float]) -> BatchInf
         levels_c, caps_c, cvar_c,
     )
     phases["decide"] = time.perf_counter() - t1
-    info = _empty(b, rows)
-    info.u_nominal[:] = batch.u_nominal
-    info.in_range[:] = batch.in_range
-    info.num_in_range[:] = count
-    none = count == 0
     # scatter the compacted per-obstacle outputs back to their rows (NaN elsewhere)
     slot = np.arange(rows)[None, :] < count[:, None]
     env_idx = np.repeat(np.arange(b), rows).reshape(b, rows)[slot]
     row_idx = index[slot]
-    for name, compact in (("levels", levels_c), ("beta_bar_u_per_obstacle", caps_c), ("cvar", cvar_c)):
-        getattr(info, name)[env_idx, row_idx] = compact[slot]
-    for name, full in (("h_k", lin["h_k"]), ("delta", lin["delta_k"]), ("r_safe", lin["r_safe"])):
-        getattr(info, name)[batch.in_range] = full[batch.in_range]
-    u = np.where(none[:, None], u0, out_u)
-    info.u_safe[:] = u
-    info.feasible[:] = found | none
-    info.intervened[:] = np.max(np.abs(u - u0), axis=1) > 1e-9
-    info.status[:] = np.where(none, "no_obstacles", "solved")
-    info.num_solves[:] = np.where(none, 0, solves)
-    if fixed is not None:
-        first = np.where(batch.in_range, fixed, np.inf)
-        beta_fixed = np.min(first, axis=1) if cfg.risk == "worst" else np.full(b, float(fixed.flat[0]) if fixed.size else 1.0)
-        info.beta_k[:] = np.where(none, _default_beta(cfg), beta_fixed)
-    else:
-        info.beta_k[:] = np.where(none, _default_beta(cfg), beta)
-    if fixed is not None:  # non-adaptive policies report beta_bar_u = beta_u (the levels are fixed)
-        info.beta_bar_u_per_obstacle[batch.in_range] = float(cfg.beta_u)
-    bb_max = np.max(np.where(batch.in_range, info.beta_bar_u_per_obstacle, -np.inf), axis=1, initial=-np.inf)
-    info.beta_bar_u[:] = np.where(none, float(cfg.beta_u), bb_max)
-    info.reference[:] = ~none & (~found | inconclusive)
-    phases["pack"] = time.perf_counter() - t1 - phases["decide"]
-    return info
+    full = {}
+    for name, compact in (("levels", levels_c), ("caps", caps_c), ("cvar", cvar_c)):
+        full[name] = np.full((b, rows), np.nan)
+        full[name][env_idx, row_idx] = compact[slot]
+    for name, key in (("h_k", "h_k"), ("delta", "delta_k")):
+        full[name] = np.where(batch.in_range, lin[key], np.nan)
+    return _Decision(u=out_u, beta=beta, found=found, solves=solves, inconclusive=inconclusive,
+                     r_safe=lin["r_safe"], **full)
 
 
 def _default_beta(cfg: FilterConfig) -> float:

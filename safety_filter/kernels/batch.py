@@ -24,6 +24,31 @@ def _uniform_rows(w: np.ndarray) -> bool:
 
 
 @numba.njit(cache=True)
+def decide_env(a, gx, gy, w, c, lo, hi, target, tol, caps, derive, h_dist_next, delta_next, delta_now, r_safe,
+               beta_u, gamma, beta_max, lower_tail, shared_scope, kind, bisection_tol, num_candidates):
+    """One env: ``beta_bar_u`` (if ``derive``), then the search; arrays are the env's in-range rows.
+
+    Returns:
+        ``(u, status, beta, found, num_solves, inconclusive, levels, caps, cvar)``.
+    """
+    n = a.shape[0]
+    uniform = _uniform_rows(w)
+    bb = caps
+    if derive:
+        bb, _ = cvar.beta_bar_rows(h_dist_next, delta_next, delta_now, w, r_safe, beta_u, gamma, beta_max,
+                                   lower_tail, uniform)
+        if shared_scope:
+            bb = np.full(n, bb.max())
+    pool_ob = np.empty(32, dtype=np.intp)
+    pool_fl = np.empty((32, a.shape[1]), dtype=np.intp)
+    res = search.search(a, gx, gy, w, uniform, c, lo, hi, target, tol, 50 + 4 * n, bb, kind, bisection_tol,
+                        num_candidates, pool_ob, pool_fl, 0)
+    beta = res[5]
+    levels = bb.copy() if kind == search.FIXED else np.minimum(beta, bb)
+    return res[0], res[1], beta, res[6], res[7], res[8], levels, bb, res[4]
+
+
+@numba.njit(cache=True)
 def decide(
     a: np.ndarray,
     gx: np.ndarray,
@@ -88,48 +113,37 @@ def decide(
         gxb = np.empty((n, L))
         gyb = np.empty((n, L))
         wb = np.empty((n, L))
+        hd = np.empty((n, L))
+        dn = np.empty((n, L))
         cb = np.empty(n)
         bb = np.empty(n)
+        dk = np.empty(n)
+        rs = np.empty(n)
         for q in range(n):
             r = rows[q]
             ab[q] = a[b, r]
             gxb[q] = gx[b, r]
             gyb[q] = gy[b, r]
             wb[q] = w[b, r]
+            hd[q] = h_dist_next[b, r]
+            dn[q] = delta_next[b, r]
             cb[q] = c[b, r]
             bb[q] = caps[b, r]
-        uniform = _uniform_rows(wb)
-        if derive:
-            hd = np.empty((n, L))
-            dn = np.empty((n, L))
-            dk = np.empty(n)
-            rs = np.empty(n)
-            for q in range(n):
-                r = rows[q]
-                hd[q] = h_dist_next[b, r]
-                dn[q] = delta_next[b, r]
-                dk[q] = delta_now[b, r]
-                rs[q] = r_safe[b, r]
-            bb, _ = cvar.beta_bar_rows(hd, dn, dk, wb, rs, beta_u, gamma, beta_max, lower_tail, uniform)
-            if shared_scope:
-                bb = np.full(n, bb.max())
-        pool_ob = np.empty(32, dtype=np.intp)
-        pool_fl = np.empty((32, L), dtype=np.intp)
-        res = search.search(ab, gxb, gyb, wb, uniform, cb, lo[b], hi[b], target[b], tol, 50 + 4 * n, bb, kind,
-                            bisection_tol, num_candidates, pool_ob, pool_fl, 0)
-        u = res[0]
+            dk[q] = delta_now[b, r]
+            rs[q] = r_safe[b, r]
+        u, status, beta, found, solves, inconclusive, levels, caps_used, cv = decide_env(
+            ab, gxb, gyb, wb, cb, lo[b], hi[b], target[b], tol, bb, derive, hd, dn, dk, rs, beta_u, gamma,
+            beta_max, lower_tail, shared_scope, kind, bisection_tol, num_candidates)
         u_out[b, 0] = min(max(u[0], lo[b, 0]), hi[b, 0])
         u_out[b, 1] = min(max(u[1], lo[b, 1]), hi[b, 1])
-        status_out[b] = res[1]
-        beta = res[5]
+        status_out[b] = status
         beta_out[b] = beta
-        found_out[b] = res[6]
-        solves_out[b] = res[7]
-        inconclusive_out[b] = res[8]
-        cv = res[4]
+        found_out[b] = found
+        solves_out[b] = solves
+        inconclusive_out[b] = inconclusive
         for q in range(n):
-            caps_out[b, q] = bb[q]
-            levels_out[b, q] = bb[q] if kind == search.FIXED else min(beta, bb[q])
+            caps_out[b, q] = caps_used[q]
+            levels_out[b, q] = levels[q]
             cvar_out[b, q] = cv[q]
 
 

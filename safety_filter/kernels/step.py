@@ -1,0 +1,192 @@
+"""Compiled whole filter step for the built-in barriers: linearisation and decision in one loop.
+
+For the barrier kinds of :data:`BARRIER_CODES` ("distance", "cone", "zone") the per-sample barrier
+values and their u-gradients (:func:`safety_filter.barriers.evaluate_xy`, translated element-wise in
+:func:`barrier_xy`) are computed inside the per-env loop, so a step costs no numpy call per
+obstacle. Other barrier kinds take the generic path of :mod:`safety_filter.batch` (numpy
+linearisation, then :func:`safety_filter.kernels.batch.decide`); both paths feed the same solver
+and search kernels.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+
+from . import batch as kbatch
+
+BARRIER_CODES = {"distance": 0, "cone": 1, "zone": 2}
+"""Barrier kinds with a compiled element-wise evaluation (``FilterConfig.barrier`` -> code)."""
+
+EPS = 1e-9
+"""Norms below this count as zero (as :data:`safety_filter.barriers.EPS`)."""
+
+F_KAPPA, F_GAMMA, F_TOL, F_BETA_U, F_BETA_MAX, F_BISECTION_TOL = range(6)
+I_BARRIER, I_DERIVE, I_LOWER_TAIL, I_SHARED, I_KIND, I_NUM_CANDIDATES = range(6)
+O_LEVELS, O_CAPS, O_CVAR, O_H_K, O_DELTA = range(5)
+
+
+@numba.njit(cache=True, inline="always")
+def _logaddexp0(z: float) -> float:
+    """``log(1 + e^z)`` as numpy's ``logaddexp(0, z)``."""
+    if z == 0.0:
+        return math.log(2.0)
+    if z > 0.0:
+        return z + math.log1p(math.exp(-z))
+    return math.log1p(math.exp(z))
+
+
+@numba.njit(cache=True)
+def barrier_xy(code: int, px: float, py: float, vx: float, vy: float, r2: float, kappa: float, scale: float):
+    """One barrier value: ``(h, dh/dpx, dh/dpy, dh/dvx, dh/dvy, h_dist, delta)`` (delta 0 unless zone)."""
+    hd = px * px + py * py - r2
+    if code == 0:
+        return hd, 2.0 * px, 2.0 * py, 0.0, 0.0, hd, 0.0
+    if code == 1:
+        s = math.sqrt(max(hd, 0.0))
+        vn = math.sqrt(vx * vx + vy * vy)
+        h = px * vx + py * vy + vn * s
+        a = vn / s if s > EPS else 0.0
+        b2 = s / vn if vn > EPS else 0.0
+        return h, vx + a * px, vy + a * py, px + b2 * vx, py + b2 * vy, hd, 0.0
+    pn2 = px * px + py * py
+    vn2 = vx * vx + vy * vy
+    if pn2 > EPS * EPS and vn2 > EPS * EPS:
+        inv = 1.0 / math.sqrt(pn2 * vn2)
+    else:
+        pn2, vn2, inv = 1.0, 1.0, 0.0
+    c = (px * vx + py * vy) * inv
+    cp = c / pn2
+    cv = c / vn2
+    z = -kappa * c
+    delta = scale * _logaddexp0(z) / kappa
+    dd = -scale * (0.5 * (1.0 + math.tanh(0.5 * z)))
+    dpx, dpy = dd * (vx * inv - cp * px), dd * (vy * inv - cp * py)
+    dvx, dvy = dd * (px * inv - cv * vx), dd * (py * inv - cv * vy)
+    return hd - r2 * delta, 2.0 * px - r2 * dpx, 2.0 * py - r2 * dpy, -r2 * dvx, -r2 * dvy, hd, delta
+
+
+@numba.njit(cache=True)
+def step(
+    robot: np.ndarray,
+    obstacles: np.ndarray,
+    index: np.ndarray,
+    count: np.ndarray,
+    samples: np.ndarray,
+    weights: np.ndarray,
+    obstacle_now: np.ndarray,
+    r_safe: np.ndarray,
+    scale: np.ndarray,
+    p0: np.ndarray,
+    v0: np.ndarray,
+    bp: np.ndarray,
+    bv: np.ndarray,
+    box: np.ndarray,
+    u_nominal: np.ndarray,
+    caps: np.ndarray,
+    fparams: np.ndarray,
+    iparams: np.ndarray,
+    out_f: np.ndarray,
+    out_i: np.ndarray,
+    out_obstacle: np.ndarray,
+) -> None:
+    """Linearise about the clipped nominal and decide, for every env of the batch.
+
+    Args:
+        robot (B, 7), obstacles (B, R, 5): the observation (float64).
+        index (B, R), count (B,): in-range rows of each env (first ``count[b]`` of ``index[b]``).
+        samples (B, R, L, 2), weights (B, R, L): predicted positions at k+1 and their normalised weights.
+        obstacle_now (B, R, 2): obstacle position in ``h_k``; r_safe, scale (B, R): barrier settings.
+        p0, v0 (B, 2), bp, bv (2, 2): the next-state maps; box (B, 4): ``lo0, lo1, hi0, hi1``.
+        u_nominal (B, 2); caps (B, R): ``beta_u`` caps (adaptive) or the fixed levels.
+        fparams: kappa, gamma, tol, beta_u, beta_max, bisection_tol (indices ``F_*``).
+        iparams: barrier code, derive, lower tail, shared scope, search kind, num_candidates (``I_*``).
+        out_f (B, 3): u_safe (2), beta. out_i (B, 4): status, found, num_solves, inconclusive.
+        out_obstacle (5, B, R): levels, caps, cvar, h_k, delta on in-range rows (untouched elsewhere).
+    """
+    nb, _, L = weights.shape
+    code = iparams[I_BARRIER]
+    kappa, gamma = fparams[F_KAPPA], fparams[F_GAMMA]
+    lo = np.empty(2)
+    hi = np.empty(2)
+    target = np.empty(2)
+    for b in range(nb):
+        n = count[b]
+        if n == 0:
+            continue
+        lo[0], lo[1], hi[0], hi[1] = box[b, 0], box[b, 1], box[b, 2], box[b, 3]
+        target[0], target[1] = u_nominal[b, 0], u_nominal[b, 1]
+        u0 = min(max(target[0], lo[0]), hi[0])
+        u1 = min(max(target[1], lo[1]), hi[1])
+        pn0 = p0[b, 0] + (bp[0, 0] * u0 + bp[0, 1] * u1)
+        pn1 = p0[b, 1] + (bp[1, 0] * u0 + bp[1, 1] * u1)
+        vn0 = v0[b, 0] + (bv[0, 0] * u0 + bv[0, 1] * u1)
+        vn1 = v0[b, 1] + (bv[1, 0] * u0 + bv[1, 1] * u1)
+        a = np.empty((n, L))
+        gx = np.empty((n, L))
+        gy = np.empty((n, L))
+        w = np.empty((n, L))
+        hd = np.empty((n, L))
+        dn = np.empty((n, L))
+        c = np.empty(n)
+        dk = np.empty(n)
+        rs = np.empty(n)
+        bb = np.empty(n)
+        for q in range(n):
+            r = index[b, q]
+            rr = r_safe[b, r]
+            r2 = rr * rr
+            sc = scale[b, r]
+            ovx, ovy = obstacles[b, r, 2], obstacles[b, r, 3]
+            for j in range(L):
+                h, hpx, hpy, hvx, hvy, hdist, delta = barrier_xy(
+                    code, pn0 - samples[b, r, j, 0], pn1 - samples[b, r, j, 1], vn0 - ovx, vn1 - ovy, r2, kappa, sc
+                )
+                g0 = hpx * bp[0, 0] + hpy * bp[1, 0] + hvx * bv[0, 0] + hvy * bv[1, 0]
+                g1 = hpx * bp[0, 1] + hpy * bp[1, 1] + hvx * bv[0, 1] + hvy * bv[1, 1]
+                gx[q, j] = g0
+                gy[q, j] = g1
+                a[q, j] = h - g0 * u0 - g1 * u1
+                w[q, j] = weights[b, r, j]
+                hd[q, j] = hdist
+                dn[q, j] = delta
+            h, _, _, _, _, _, delta = barrier_xy(
+                code, robot[b, 0] - obstacle_now[b, r, 0], robot[b, 1] - obstacle_now[b, r, 1],
+                robot[b, 2] - ovx, robot[b, 3] - ovy, r2, kappa, sc,
+            )
+            c[q] = (1.0 - gamma) * h
+            dk[q] = delta
+            rs[q] = rr
+            bb[q] = caps[b, r]
+            out_obstacle[O_H_K, b, r] = h
+            out_obstacle[O_DELTA, b, r] = delta
+        res = kbatch.decide_env(a, gx, gy, w, c, lo, hi, target, fparams[F_TOL], bb, iparams[I_DERIVE] != 0, hd, dn,
+                                dk, rs, fparams[F_BETA_U], gamma, fparams[F_BETA_MAX], iparams[I_LOWER_TAIL] != 0,
+                                iparams[I_SHARED] != 0, iparams[I_KIND], fparams[F_BISECTION_TOL],
+                                iparams[I_NUM_CANDIDATES])
+        u, status, beta, found, solves, inconclusive, levels, caps_used, cv = res
+        out_f[b, 0] = min(max(u[0], lo[0]), hi[0])
+        out_f[b, 1] = min(max(u[1], lo[1]), hi[1])
+        out_f[b, 2] = beta
+        out_i[b, 0] = status
+        out_i[b, 1] = found
+        out_i[b, 2] = solves
+        out_i[b, 3] = inconclusive
+        for q in range(n):
+            r = index[b, q]
+            out_obstacle[O_LEVELS, b, r] = levels[q]
+            out_obstacle[O_CAPS, b, r] = caps_used[q]
+            out_obstacle[O_CVAR, b, r] = cv[q]
+
+
+def warmup() -> None:
+    """Compile (or load) the kernels of this module."""
+    B, R, L = 1, 1, 2
+    f2 = np.ones((B, R))
+    step(np.ones((B, 7)), np.ones((B, R, 5)), np.zeros((B, R), dtype=np.intp), np.ones(B, dtype=np.intp),
+         np.zeros((B, R, L, 2)), np.full((B, R, L), 0.5), np.zeros((B, R, 2)), f2, f2, np.zeros((B, 2)),
+         np.zeros((B, 2)), np.eye(2), np.eye(2), np.array([[-1.0, -1.0, 1.0, 1.0]]), np.zeros((B, 2)), f2 * 0.5,
+         np.array([10.0, 0.1, 1e-9, 0.5, 0.99, 1e-3]), np.array([2, 1, 1, 0, 0, 10], dtype=np.intp),
+         np.empty((B, 3)), np.empty((B, 4), dtype=np.intp), np.full((5, B, R), np.nan))
