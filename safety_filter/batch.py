@@ -428,7 +428,7 @@ def _decide_fused(sf: SafetyFilter, batch: _Batch, settings: tuple, phases: dict
     out_f = np.empty((b, 3))
     out_i = np.zeros((b, 4), dtype=np.intp)
     out_obstacle = np.full((5, b, rows), np.nan)
-    c64 = np.ascontiguousarray
+    c64 = _kernel_array
     t1 = time.perf_counter()
     phases["linearize"] = t1 - t0
     kstep.step(
@@ -460,7 +460,7 @@ def _decide_generic(sf: SafetyFilter, batch: _Batch, settings: tuple, phases: di
     solves = np.zeros(b, dtype=np.intp)
     inconclusive = np.zeros(b, dtype=np.bool_)
     levels_c, caps_c, cvar_c = np.empty((b, rows)), np.empty((b, rows)), np.empty((b, rows))
-    c64 = np.ascontiguousarray
+    c64 = _kernel_array
     t1 = time.perf_counter()
     phases["linearize"] = t1 - t0
     kbatch.decide(
@@ -484,6 +484,11 @@ def _decide_generic(sf: SafetyFilter, batch: _Batch, settings: tuple, phases: di
         full[name] = np.where(batch.in_range, lin[key], np.nan)
     return _Decision(u=out_u, beta=beta, found=found, solves=solves, inconclusive=inconclusive,
                      r_safe=lin["r_safe"], **full)
+
+
+def _kernel_array(x: Any, dtype: Any = None) -> np.ndarray:
+    """``x`` as a C-contiguous, writable array (one compiled signature for every call)."""
+    return np.require(x, dtype=dtype, requirements=("C", "W"))
 
 
 def _default_beta(cfg: FilterConfig) -> float:

@@ -79,9 +79,10 @@ def _cvar_compiled(values: np.ndarray, weights: np.ndarray, beta: np.ndarray | f
     lead, L = values.shape[:-1], values.shape[-1]
     w = np.broadcast_to(np.asarray(weights, dtype=float), values.shape)
     b = _beta(beta, lead)
+    req = ("C", "W")
     out = kcvar.cvar_rows(
-        np.ascontiguousarray(values.reshape(-1, L)), np.ascontiguousarray(w.reshape(-1, L)),
-        np.ascontiguousarray(b.reshape(-1)),
+        np.require(values.reshape(-1, L), float, req), np.require(w.reshape(-1, L), float, req),
+        np.require(b.reshape(-1), float, req),
     )
     return out.reshape(lead)
 
@@ -225,7 +226,9 @@ def beta_bar(
     if kernels.use_compiled(compiled):
         from .kernels import cvar as kcvar
 
-        c64 = np.ascontiguousarray
+        def c64(x, dtype=float):
+            return np.require(x, dtype=dtype, requirements=("C", "W"))
+
         return kcvar.beta_bar_rows(
             c64(h_dist_next, dtype=float), c64(delta_next, dtype=float), c64(delta_now, dtype=float),
             c64(weights), c64(r_safe, dtype=float), float(beta_u), float(gamma), float(beta_max),

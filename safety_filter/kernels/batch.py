@@ -45,7 +45,10 @@ def decide_env(a, gx, gy, w, c, lo, hi, target, tol, caps, derive, h_dist_next, 
                         num_candidates, pool_ob, pool_fl, 0)
     beta = res[5]
     levels = bb.copy() if kind == search.FIXED else np.minimum(beta, bb)
-    return res[0], res[1], beta, res[6], res[7], res[8], levels, bb, res[4]
+    cv = res[4]
+    if res[6]:  # the exact CVaR at the selected control and levels (the search only bounds it)
+        exact.cvar_at(a, gx, gy, w, uniform, c, levels, res[0][0], res[0][1], cv)
+    return res[0], res[1], beta, res[6], res[7], res[8], levels, bb, cv
 
 
 @numba.njit(cache=True)

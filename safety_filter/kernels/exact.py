@@ -150,6 +150,38 @@ def _add_halfplanes(
 
 
 @numba.njit(cache=True)
+def _sorted_cvar(h: np.ndarray, p: np.ndarray, i: int, order: np.ndarray, level: float, uniform: bool) -> float:
+    """CVaR at ``level`` of row ``i`` with values ``h`` (L,) in the order ``order`` (as the reference loop)."""
+    total = 0.0
+    before = 0.0
+    for q in range(h.shape[0]):
+        wq = p[i, order[q]]
+        cb = q * p[i, order[0]] if uniform else before
+        mass = level - cb
+        if mass < 0.0:
+            mass = 0.0
+        if mass > wq:
+            mass = wq
+        total += mass * h[order[q]]
+        before += wq
+    return total / level
+
+
+@numba.njit(cache=True)
+def cvar_at(a, gx, gy, p, uniform, c, levels, u0, u1, out):
+    """CVaR of every row of the linearised problem at ``(u0, u1)`` into ``out`` (N,); returns ``max_i (c_i - CVaR_i)``."""
+    n, L = a.shape
+    h = np.empty(L)
+    worst = -np.inf
+    for i in range(n):
+        for j in range(L):
+            h[j] = a[i, j] + gx[i, j] * u0 + gy[i, j] * u1
+        out[i] = _sorted_cvar(h, p, i, np.argsort(h), levels[i], uniform)
+        worst = max(worst, c[i] - out[i])
+    return worst
+
+
+@numba.njit(cache=True)
 def solve(
     a: np.ndarray,
     gx: np.ndarray,
@@ -166,12 +198,18 @@ def solve(
     pool_ob: np.ndarray,
     pool_fl: np.ndarray,
     count: int,
+    want_cvar: bool,
 ):
     """Exact cutting-plane solve (see the module docstring).
 
+    Rows whose smallest sample already satisfies the constraint (``min_j h_ij >= c_i``, a lower
+    bound of the CVaR) are not sorted; the decisions are those of the reference.
+
     Returns:
         ``(u (2,), status, iterations, max_violation, cvar (N,), pool_ob, pool_fl, count)``; the pool
-        arrays may be reallocated (larger) and hold ``count`` pieces.
+        arrays may be reallocated (larger) and hold ``count`` pieces. With ``want_cvar`` False,
+        ``cvar`` and ``max_violation`` of a "solved" result are only bounds (:func:`cvar_at` gives
+        the exact values).
     """
     n, L = a.shape
     af, gxf, gyf, pf = a.ravel(), gx.ravel(), gy.ravel(), p.ravel()
@@ -201,23 +239,16 @@ def solve(
         worst = -np.inf
         nbad = 0
         for i in range(n):
+            hmin = np.inf
             for j in range(L):
                 h[j] = a[i, j] + gx[i, j] * u0 + gy[i, j] * u1
+                hmin = min(hmin, h[j])
+            if hmin >= c[i]:
+                # CVaR >= min_j h_j >= c_i: the constraint holds, no sort needed (exact CVaR filled in below)
+                worst = max(worst, c[i] - hmin)
+                continue
             order = np.argsort(h)
-            total = 0.0
-            before = 0.0
-            lev = levels[i]
-            for q in range(L):
-                wq = p[i, order[q]]
-                cb = q * p[i, order[0]] if uniform else before
-                mass = lev - cb
-                if mass < 0.0:
-                    mass = 0.0
-                if mass > wq:
-                    mass = wq
-                total += mass * h[order[q]]
-                before += wq
-            cv[i] = total / lev
+            cv[i] = _sorted_cvar(h, p, i, order, levels[i], uniform)
             viol = c[i] - cv[i]
             worst = max(worst, viol)
             if viol > tol_c[i]:
@@ -229,6 +260,8 @@ def solve(
                 bad[nbad] = i
                 nbad += 1
         if nbad == 0:
+            if want_cvar:
+                worst = cvar_at(a, gx, gy, p, uniform, c, levels, u0, u1, cv)
             return np.array([u0, u1]), SOLVED, it, worst, cv, pool_ob, pool_fl, count
         nx, ny, d, m, proof = _add_halfplanes(af, gxf, gyf, pf, L, uniform, c, tol_c, levels, pool_ob, pool_fl,
                                               count - nbad, count, nx, ny, d, m, w)
@@ -273,4 +306,4 @@ def warmup() -> None:
     a = np.ones((1, 2))
     g = np.zeros((1, 2))
     solve(a, g, g, np.full((1, 2), 0.5), True, np.zeros(1), np.full(1, 0.5), -np.ones(2), np.ones(2),
-          np.zeros(2), 1e-9, 10, np.empty(4, dtype=np.intp), np.empty((4, 2), dtype=np.intp), 0)
+          np.zeros(2), 1e-9, 10, np.empty(4, dtype=np.intp), np.empty((4, 2), dtype=np.intp), 0, True)

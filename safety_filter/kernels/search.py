@@ -24,7 +24,8 @@ FIXED = 2
 @numba.njit(cache=True)
 def _oracle(a, gx, gy, p, uniform, c, lo, hi, target, tol, max_iter, bb, beta, pool_ob, pool_fl, count):
     levels = np.minimum(beta, bb)
-    return exact.solve(a, gx, gy, p, uniform, c, levels, lo, hi, target, tol, max_iter, pool_ob, pool_fl, count)
+    return exact.solve(a, gx, gy, p, uniform, c, levels, lo, hi, target, tol, max_iter, pool_ob, pool_fl, count,
+                       False)
 
 
 @numba.njit(cache=True)
@@ -61,10 +62,12 @@ def search(
         ``(u, status, iterations, max_violation, cvar, beta, found, num_solves, inconclusive,
         pool_ob, pool_fl, count)`` where the solve outputs belong to the selected level (or the last
         infeasible solve when nothing is feasible, ``found = False``; then ``beta = max(bb)``).
+        ``cvar`` and ``max_violation`` are bounds only (the solves skip rows far from their
+        constraint); :func:`safety_filter.kernels.exact.cvar_at` gives the exact values.
     """
     beta_hi = bb.max()
     if kind == FIXED:
-        r = exact.solve(a, gx, gy, p, uniform, c, bb, lo, hi, target, tol, max_iter, pool_ob, pool_fl, count)
+        r = exact.solve(a, gx, gy, p, uniform, c, bb, lo, hi, target, tol, max_iter, pool_ob, pool_fl, count, False)
         inc = r[1] == exact.MAX_ITERATIONS
         return r[0], r[1], r[2], r[3], r[4], beta_hi, r[1] == exact.SOLVED, 1, inc, r[5], r[6], r[7]
     if kind == GRID:

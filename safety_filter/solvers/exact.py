@@ -346,18 +346,22 @@ def _solve_compiled(
 
     n, L = problem.a.shape
     n_cuts0 = pool.count
+    c64 = _kernel_array
     u, code, it, viol, cv, pool._obstacle, pool._flat, pool.count = kexact.solve(
-        np.ascontiguousarray(problem.a, dtype=float), pool.gx2, pool.gy2, pool._p.reshape(n, L), pool.uniform,
-        np.ascontiguousarray(c, dtype=float), np.ascontiguousarray(levels, dtype=float),
-        np.ascontiguousarray(problem.lower, dtype=float), np.ascontiguousarray(problem.upper, dtype=float),
-        np.ascontiguousarray(problem.u_nominal, dtype=float), float(tol), int(max_iter),
-        pool._obstacle, pool._flat, pool.count,
+        c64(problem.a), c64(pool.gx2), c64(pool.gy2), c64(pool._p.reshape(n, L)), pool.uniform, c64(c), c64(levels),
+        c64(problem.lower), c64(problem.upper), c64(problem.u_nominal), float(tol), int(max_iter),
+        pool._obstacle, pool._flat, pool.count, True,
     )
     return SolveResult(
         u=u, feasible=code == kexact.SOLVED, status=STATUS_NAMES[code], solver="exact", iterations=int(it),
         num_cuts=pool.count - n_cuts0, max_violation=float(viol), solve_time=time.perf_counter() - t0,
         extras={} if code == kexact.INFEASIBLE else {"cvar": cv},
     )
+
+
+def _kernel_array(x: np.ndarray) -> np.ndarray:
+    """``x`` as a C-contiguous, writable float64 array (one compiled signature for every call)."""
+    return np.require(x, dtype=float, requirements=("C", "W"))
 
 
 class ExactBackend:
