@@ -137,18 +137,29 @@ def fast_path_supports(config: FilterConfig, info_fields: tuple[str, ...]) -> bo
     """Whether the compiled batch path reproduces ``SafetyFilter.filter`` for ``config``.
 
     It does for the exact solver without re-linearisation, when every ``FilterInfo`` field is one it
-    fills and every ``FilterConfig`` field it does not know keeps its default value.
+    fills and every ``FilterConfig`` field it does not know keeps its default value. The answer is
+    cached per config object (configs are frozen).
     """
-    if config.solver != "exact" or config.relinearize_iters != 0:
-        return False
-    if any(name not in _KNOWN_INFO for name in info_fields):
-        return False
-    defaults = FilterConfig()
-    return all(
-        getattr(config, f.name) == getattr(defaults, f.name)
-        for f in dataclasses.fields(config)
-        if f.name not in _KNOWN_CONFIG
-    )
+    key = id(config)
+    cached = _SUPPORT_CACHE.get(key)
+    if cached is not None and cached[0] is config:
+        return cached[1]
+    ok = config.solver == "exact" and config.relinearize_iters == 0
+    ok = ok and all(name in _KNOWN_INFO for name in info_fields)
+    if ok:
+        defaults = FilterConfig()
+        ok = all(
+            getattr(config, f.name) == getattr(defaults, f.name)
+            for f in dataclasses.fields(config)
+            if f.name not in _KNOWN_CONFIG
+        )
+    if len(_SUPPORT_CACHE) > 256:
+        _SUPPORT_CACHE.clear()
+    _SUPPORT_CACHE[key] = (config, ok)
+    return ok
+
+
+_SUPPORT_CACHE: dict[int, tuple[FilterConfig, bool]] = {}
 
 
 @dataclass(frozen=True)
@@ -172,8 +183,8 @@ def _parse(observations: dict[str, Any], u_nominal: np.ndarray, max_obstacles: i
         except KeyError:
             raise ValueError(f"observation is missing key {key!r}; required keys: {list(OBS_KEYS)}") from None
         arr = np.asarray(value, dtype=float)
-        finite = np.isfinite(arr).reshape(arr.shape[0], -1).all(axis=1) if arr.ndim else np.isfinite(arr)
-        if not np.all(finite):
+        if not np.isfinite(arr).all():
+            finite = np.isfinite(arr).reshape(arr.shape[0], -1).all(axis=1) if arr.ndim else np.isfinite(arr)
             raise ValueError(f"observation[{key!r}] contains NaN or inf (env {int(np.argmin(finite))})")
         arrays[key] = arr
     robot, obs, mask = arrays["robot"], arrays["obstacles"], arrays["obstacle_mask"]
@@ -200,11 +211,12 @@ def _parse(observations: dict[str, Any], u_nominal: np.ndarray, max_obstacles: i
         dist = np.linalg.norm(obs[..., 0:2] - robot[:, None, 0:2], axis=-1)
         rank = np.argsort(np.argsort(np.where(in_range, dist, np.inf), axis=1, kind="stable"), axis=1)
         in_range &= rank < max_obstacles
-    if (weights[in_range] < 0).any():
-        raise ValueError("observation['prediction_weights'] has negative entries")
     total = weights.sum(axis=2)
-    if (total[in_range] <= 0).any():
-        raise ValueError("observation['prediction_weights'] has an in-range row that sums to 0")
+    if weights.min(initial=0.0) < 0 or (total <= 0).any():  # checked on the in-range rows only
+        if (weights[in_range] < 0).any():
+            raise ValueError("observation['prediction_weights'] has negative entries")
+        if (total[in_range] <= 0).any():
+            raise ValueError("observation['prediction_weights'] has an in-range row that sums to 0")
     L = weights.shape[2]
     w = np.where(in_range[..., None], weights / np.where(in_range, total, 1.0)[..., None], 1.0 / max(L, 1))
     return _Batch(robot, obs, in_range, samples, w, u)
@@ -224,7 +236,7 @@ def filter_batch(sf: SafetyFilter, observations: dict[str, Any], u_nominal: np.n
         ``(u_safe (B, 2), BatchInfo)``.
     """
     t0 = time.perf_counter()
-    info_fields = tuple(f.name for f in dataclasses.fields(_filter_info_type()))
+    info_fields = _filter_info_fields()
     batch = _parse(observations, u_nominal, sf.config.max_obstacles)
     b, rows = batch.in_range.shape
     phases = {"parse": time.perf_counter() - t0, "linearize": 0.0, "decide": 0.0, "reference": 0.0}
@@ -249,10 +261,10 @@ def filter_batch(sf: SafetyFilter, observations: dict[str, Any], u_nominal: np.n
     return info.u_safe.copy(), info
 
 
-def _filter_info_type() -> type:
+def _filter_info_fields() -> tuple[str, ...]:
     from .filter import FilterInfo
 
-    return FilterInfo
+    return tuple(FilterInfo.__dataclass_fields__)
 
 
 def _reference(sf, observations, batch, envs, info, info_fields, all_envs) -> tuple[np.ndarray, BatchInfo]:

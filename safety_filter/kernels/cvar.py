@@ -12,6 +12,29 @@ import numba
 import numpy as np
 
 
+SMALL = 32
+"""Rows up to this length are sorted by insertion (stable, no allocation); longer ones by merge sort."""
+
+
+@numba.njit(cache=True)
+def stable_argsort(x: np.ndarray, order: np.ndarray) -> None:
+    """Stable ascending order of ``x`` (L,) into ``order`` (L,), the order of ``np.argsort(kind="stable")``."""
+    L = x.shape[0]
+    if L > SMALL:
+        order[:] = np.argsort(x, kind="mergesort")
+        return
+    for j in range(L):
+        order[j] = j
+    for j in range(1, L):
+        k = order[j]
+        v = x[k]
+        m = j - 1
+        while m >= 0 and x[order[m]] > v:
+            order[m + 1] = order[m]
+            m -= 1
+        order[m + 1] = k
+
+
 @numba.njit(cache=True)
 def cvar_sorted_row(v: np.ndarray, w: np.ndarray, beta: float, uniform: bool) -> float:
     """Lower-tail ``CVaR_beta`` of one row already sorted by value (v, w shape (L,)).
@@ -41,8 +64,9 @@ def cvar_rows(values: np.ndarray, weights: np.ndarray, beta: np.ndarray) -> np.n
     out = np.empty(m)
     v = np.empty(L)
     w = np.empty(L)
+    order = np.empty(L, dtype=np.intp)
     for i in range(m):
-        order = np.argsort(values[i], kind="mergesort")
+        stable_argsort(values[i], order)
         for j in range(L):
             v[j] = values[i, order[j]]
             w[j] = weights[i, order[j]]
@@ -76,11 +100,15 @@ def inverse_sorted_row(v: np.ndarray, w: np.ndarray, target: float, lo: float, b
 
 
 @numba.njit(cache=True)
-def _sort_row(x: np.ndarray, w: np.ndarray, sign: float, v_out: np.ndarray, w_out: np.ndarray) -> None:
-    order = np.argsort(sign * x, kind="mergesort")
+def _sort_row(x: np.ndarray, w: np.ndarray, sign: float, v_out: np.ndarray, w_out: np.ndarray,
+              order: np.ndarray) -> None:
+    """``sign * x`` sorted (stable) into ``v_out`` with its weights in ``w_out``."""
     for j in range(x.shape[0]):
-        v_out[j] = sign * x[order[j]]
+        v_out[j] = sign * x[j]
+    stable_argsort(v_out, order)
+    for j in range(x.shape[0]):
         w_out[j] = w[order[j]]
+        v_out[j] = sign * x[order[j]]
 
 
 @numba.njit(cache=True)
@@ -106,14 +134,15 @@ def beta_bar_rows(
     v = np.empty(L)
     w = np.empty(L)
     high = beta_max if beta_max > beta_u else beta_u
+    order = np.empty(L, dtype=np.intp)
     for i in range(n):
         sign = 1.0 if lower_tail else -1.0
-        _sort_row(delta_next[i], weights[i], sign, v, w)
+        _sort_row(delta_next[i], weights[i], sign, v, w, order)
         tail = sign * cvar_sorted_row(v, w, beta_u, uniform)
         d = (tail - (1.0 - gamma) * delta_now[i]) * r_safe[i] * r_safe[i]
         delta[i] = d
         if d > 0.0:
-            _sort_row(h_dist_next[i], weights[i], 1.0, v, w)
+            _sort_row(h_dist_next[i], weights[i], 1.0, v, w, order)
             target = cvar_sorted_row(v, w, beta_u, uniform) + d
             b = inverse_sorted_row(v, w, target, beta_u, high)
             bb[i] = b if b > beta_u else beta_u

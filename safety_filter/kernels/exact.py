@@ -16,6 +16,8 @@ from __future__ import annotations
 import numba
 import numpy as np
 
+from .cvar import stable_argsort
+
 SOLVED = 0
 """Status code: feasible, every constraint holds at u."""
 INFEASIBLE = 1
@@ -172,11 +174,13 @@ def cvar_at(a, gx, gy, p, uniform, c, levels, u0, u1, out):
     """CVaR of every row of the linearised problem at ``(u0, u1)`` into ``out`` (N,); returns ``max_i (c_i - CVaR_i)``."""
     n, L = a.shape
     h = np.empty(L)
+    order = np.empty(L, dtype=np.intp)
     worst = -np.inf
     for i in range(n):
         for j in range(L):
             h[j] = a[i, j] + gx[i, j] * u0 + gy[i, j] * u1
-        out[i] = _sorted_cvar(h, p, i, np.argsort(h), levels[i], uniform)
+        stable_argsort(h, order)
+        out[i] = _sorted_cvar(h, p, i, order, levels[i], uniform)
         worst = max(worst, c[i] - out[i])
     return worst
 
@@ -234,6 +238,7 @@ def solve(
             return np.array([u0, u1]), INFEASIBLE, 0, np.inf, cv, pool_ob, pool_fl, count
         u0, u1 = min(max(x, lo[0]), hi[0]), min(max(y, lo[1]), hi[1])
     h = np.empty(L)
+    order = np.empty(L, dtype=np.intp)
     bad = np.empty(n, dtype=np.intp)
     for it in range(1, max_iter + 1):
         worst = -np.inf
@@ -247,7 +252,7 @@ def solve(
                 # CVaR >= min_j h_j >= c_i: the constraint holds, no sort needed (exact CVaR filled in below)
                 worst = max(worst, c[i] - hmin)
                 continue
-            order = np.argsort(h)
+            stable_argsort(h, order)
             cv[i] = _sorted_cvar(h, p, i, order, levels[i], uniform)
             viol = c[i] - cv[i]
             worst = max(worst, viol)

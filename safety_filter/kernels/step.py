@@ -28,16 +28,6 @@ I_BARRIER, I_DERIVE, I_LOWER_TAIL, I_SHARED, I_KIND, I_NUM_CANDIDATES = range(6)
 O_LEVELS, O_CAPS, O_CVAR, O_H_K, O_DELTA = range(5)
 
 
-@numba.njit(cache=True, inline="always")
-def _logaddexp0(z: float) -> float:
-    """``log(1 + e^z)`` as numpy's ``logaddexp(0, z)``."""
-    if z == 0.0:
-        return math.log(2.0)
-    if z > 0.0:
-        return z + math.log1p(math.exp(-z))
-    return math.log1p(math.exp(z))
-
-
 @numba.njit(cache=True)
 def barrier_xy(code: int, px: float, py: float, vx: float, vy: float, r2: float, kappa: float, scale: float):
     """One barrier value: ``(h, dh/dpx, dh/dpy, dh/dvx, dh/dvy, h_dist, delta)`` (delta 0 unless zone)."""
@@ -61,8 +51,9 @@ def barrier_xy(code: int, px: float, py: float, vx: float, vy: float, r2: float,
     cp = c / pn2
     cv = c / vn2
     z = -kappa * c
-    delta = scale * _logaddexp0(z) / kappa
-    dd = -scale * (0.5 * (1.0 + math.tanh(0.5 * z)))
+    e = math.exp(-abs(z))  # one exponential for softplus and its derivative (the sigmoid)
+    delta = scale * ((z if z > 0.0 else 0.0) + math.log1p(e)) / kappa
+    dd = -scale * (1.0 / (1.0 + e) if z >= 0.0 else e / (1.0 + e))
     dpx, dpy = dd * (vx * inv - cp * px), dd * (vy * inv - cp * py)
     dvx, dvy = dd * (px * inv - cv * vx), dd * (py * inv - cv * vy)
     return hd - r2 * delta, 2.0 * px - r2 * dpx, 2.0 * py - r2 * dpy, -r2 * dvx, -r2 * dvy, hd, delta
