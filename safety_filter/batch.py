@@ -436,7 +436,8 @@ def _decide_fused(sf: SafetyFilter, batch: _Batch, settings: tuple, phases: dict
     maps = sf.dynamics.next_maps(robot[:, 0:2], robot[:, 2:4])
     fparams = np.array([cfg.kappa, cfg.gamma, cfg.tol, cfg.beta_u, cfg.beta_max, cfg.bisection_tol], dtype=float)
     iparams = np.array([kstep.BARRIER_CODES[cfg.barrier], derive, cfg.delta_tail == "lower",
-                        cfg.beta_bar_scope == "shared", kind, cfg.num_candidates], dtype=np.intp)
+                        cfg.beta_bar_scope == "shared", kind, cfg.num_candidates, cfg.linearization_restarts,
+                        cfg.restart_grid], dtype=np.intp)
     out_f = np.empty((b, 3))
     out_i = np.zeros((b, 4), dtype=np.intp)
     out_obstacle = np.full((5, b, rows), np.nan)

@@ -164,3 +164,24 @@ def test_vector_wrapper_needs_reset_and_a_planar_action_space():
     with pytest.raises(gym.error.ResetNeeded):
         envs.step(np.zeros((2, 2)))
     envs.close()
+
+
+@pytest.mark.parametrize("preset", ["Proposed", "CVaR(Dist) beta=0.01", "RCBF(Cone)", "CBF(Cone)"])
+def test_generic_path_equals_the_fused_path(preset, monkeypatch):
+    """The numpy-linearised generic path (any barrier kind) gives the fused kernel's answers."""
+    import safety_filter.batch as batch_module
+
+    sf = SafetyFilter(preset)
+    batch, u, _ = _batch(21, size=16)
+    u_fused, fused = sf.filter_batch(batch, u)
+    monkeypatch.setattr(batch_module, "FUSED", False)
+    u_generic, generic = sf.filter_batch(batch, u)
+    np.testing.assert_allclose(u_generic, u_fused, atol=1e-9, rtol=0)
+    for key, value in fused.as_dict().items():
+        if key == "solve_time":
+            continue
+        other = generic.as_dict()[key]
+        if value.dtype.kind == "f":
+            np.testing.assert_allclose(other, value, atol=1e-9, rtol=0, err_msg=key)
+        else:
+            np.testing.assert_array_equal(other, value, err_msg=key)

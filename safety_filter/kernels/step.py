@@ -1,11 +1,13 @@
-"""Compiled whole filter step for the built-in barriers: linearisation and decision in one loop.
+"""Compiled whole filter step for the built-in barriers: linearisation, decision and restarts in one loop.
 
 For the barrier kinds of :data:`BARRIER_CODES` ("distance", "cone", "zone") the per-sample barrier
 values and their u-gradients (:func:`safety_filter.barriers.evaluate_xy`, translated element-wise in
 :func:`barrier_xy`) are computed inside the per-env loop, so a step costs no numpy call per
 obstacle. Other barrier kinds take the generic path of :mod:`safety_filter.batch` (numpy
 linearisation, then :func:`safety_filter.kernels.batch.decide`); both paths feed the same solver
-and search kernels.
+and search kernels. When no level is feasible at the first linearisation, the kernel also runs the
+filter's linearisation restarts (the best points of a grid over the box by the true, nonlinear
+constraint margin); only steps that stay infeasible need the reference path (its fallback).
 """
 
 from __future__ import annotations
@@ -16,6 +18,7 @@ import numba
 import numpy as np
 
 from . import batch as kbatch
+from .cvar import cvar_sorted_row, stable_argsort
 
 BARRIER_CODES = {"distance": 0, "cone": 1, "zone": 2}
 """Barrier kinds with a compiled element-wise evaluation (``FilterConfig.barrier`` -> code)."""
@@ -24,7 +27,7 @@ EPS = 1e-9
 """Norms below this count as zero (as :data:`safety_filter.barriers.EPS`)."""
 
 F_KAPPA, F_GAMMA, F_TOL, F_BETA_U, F_BETA_MAX, F_BISECTION_TOL = range(6)
-I_BARRIER, I_DERIVE, I_LOWER_TAIL, I_SHARED, I_KIND, I_NUM_CANDIDATES = range(6)
+I_BARRIER, I_DERIVE, I_LOWER_TAIL, I_SHARED, I_KIND, I_NUM_CANDIDATES, I_RESTARTS, I_RESTART_GRID = range(8)
 O_LEVELS, O_CAPS, O_CVAR, O_H_K, O_DELTA = range(5)
 
 
@@ -60,6 +63,95 @@ def barrier_xy(code: int, px: float, py: float, vx: float, vy: float, r2: float,
 
 
 @numba.njit(cache=True)
+def _linearize_env(code, b, rows, samples, weights, obstacles, r_safe, scale, p0, v0, bp, bv, kappa, u0, u1,
+                   a, gx, gy, w, hd, dn):
+    """Barrier samples of env ``b``'s rows linearised about ``(u0, u1)`` into a, gx, gy (and w, h^D, Delta)."""
+    L = weights.shape[2]
+    pn0 = p0[b, 0] + (bp[0, 0] * u0 + bp[0, 1] * u1)
+    pn1 = p0[b, 1] + (bp[1, 0] * u0 + bp[1, 1] * u1)
+    vn0 = v0[b, 0] + (bv[0, 0] * u0 + bv[0, 1] * u1)
+    vn1 = v0[b, 1] + (bv[1, 0] * u0 + bv[1, 1] * u1)
+    for q in range(rows.shape[0]):
+        r = rows[q]
+        rr = r_safe[b, r]
+        ovx, ovy = obstacles[b, r, 2], obstacles[b, r, 3]
+        for j in range(L):
+            h, hpx, hpy, hvx, hvy, hdist, delta = barrier_xy(
+                code, pn0 - samples[b, r, j, 0], pn1 - samples[b, r, j, 1], vn0 - ovx, vn1 - ovy, rr * rr, kappa,
+                scale[b, r],
+            )
+            g0 = hpx * bp[0, 0] + hpy * bp[1, 0] + hvx * bv[0, 0] + hvy * bv[1, 0]
+            g1 = hpx * bp[0, 1] + hpy * bp[1, 1] + hvx * bv[0, 1] + hvy * bv[1, 1]
+            gx[q, j] = g0
+            gy[q, j] = g1
+            a[q, j] = h - g0 * u0 - g1 * u1
+            w[q, j] = weights[b, r, j]
+            hd[q, j] = hdist
+            dn[q, j] = delta
+
+
+@numba.njit(cache=True)
+def _true_margin(code, b, rows, samples, w, obstacles, r_safe, scale, p0, v0, bp, bv, kappa, u0, u1, c, levels,
+                 h, v, ws, order):
+    """``min_i CVaR_{levels_i}(h_i(u)) - c_i`` of the nonlinear barrier at ``u = (u0, u1)`` (``risk.cvar``)."""
+    L = w.shape[1]
+    pn0 = p0[b, 0] + (bp[0, 0] * u0 + bp[0, 1] * u1)
+    pn1 = p0[b, 1] + (bp[1, 0] * u0 + bp[1, 1] * u1)
+    vn0 = v0[b, 0] + (bv[0, 0] * u0 + bv[0, 1] * u1)
+    vn1 = v0[b, 1] + (bv[1, 0] * u0 + bv[1, 1] * u1)
+    margin = np.inf
+    for q in range(rows.shape[0]):
+        r = rows[q]
+        rr = r_safe[b, r]
+        for j in range(L):
+            h[j] = barrier_xy(code, pn0 - samples[b, r, j, 0], pn1 - samples[b, r, j, 1], vn0 - obstacles[b, r, 2],
+                              vn1 - obstacles[b, r, 3], rr * rr, kappa, scale[b, r])[0]
+        stable_argsort(h, order)
+        for j in range(L):
+            v[j] = h[order[j]]
+            ws[j] = w[q, order[j]]
+        margin = min(margin, cvar_sorted_row(v, ws, levels[q], False) - c[q])
+    return margin
+
+
+@numba.njit(cache=True)
+def _linspace(start: float, stop: float, num: int) -> np.ndarray:
+    """``np.linspace(start, stop, num)`` (same arithmetic)."""
+    out = np.empty(num)
+    div = num - 1
+    step = (stop - start) / div
+    for j in range(num):
+        out[j] = (j / div) * (stop - start) + start if step == 0.0 else j * step + start
+    out[num - 1] = stop
+    return out
+
+
+@numba.njit(cache=True)
+def _restart_points(code, b, rows, samples, w, obstacles, r_safe, scale, p0, v0, bp, bv, kappa, c, levels, lo, hi,
+                    grid, num):
+    """The ``num`` controls of a ``grid`` x ``grid`` mesh over the box with the largest true margin, best first
+    (the filter's ``_restart_points``; ties keep the mesh order), shape (num, 2)."""
+    L = w.shape[1]
+    xs = _linspace(lo[0], hi[0], grid)
+    ys = _linspace(lo[1], hi[1], grid)
+    m = grid * grid
+    margins = np.empty(m)
+    h, v, ws = np.empty(L), np.empty(L), np.empty(L)
+    order = np.empty(L, dtype=np.intp)
+    for i in range(grid):
+        for j in range(grid):
+            margins[i * grid + j] = _true_margin(code, b, rows, samples, w, obstacles, r_safe, scale, p0, v0, bp, bv,
+                                                 kappa, xs[j], ys[i], c, levels, h, v, ws, order)
+    best = np.argsort(-margins, kind="mergesort")
+    k = min(num, m)
+    out = np.empty((k, 2))
+    for q in range(k):
+        out[q, 0] = xs[best[q] % grid]
+        out[q, 1] = ys[best[q] // grid]
+    return out
+
+
+@numba.njit(cache=True)
 def step(
     robot: np.ndarray,
     obstacles: np.ndarray,
@@ -83,7 +175,7 @@ def step(
     out_i: np.ndarray,
     out_obstacle: np.ndarray,
 ) -> None:
-    """Linearise about the clipped nominal and decide, for every env of the batch.
+    """Linearise about the clipped nominal and decide (with linearisation restarts), for every env.
 
     Args:
         robot (B, 7), obstacles (B, R, 5): the observation (float64).
@@ -93,13 +185,15 @@ def step(
         p0, v0 (B, 2), bp, bv (2, 2): the next-state maps; box (B, 4): ``lo0, lo1, hi0, hi1``.
         u_nominal (B, 2); caps (B, R): ``beta_u`` caps (adaptive) or the fixed levels.
         fparams: kappa, gamma, tol, beta_u, beta_max, bisection_tol (indices ``F_*``).
-        iparams: barrier code, derive, lower tail, shared scope, search kind, num_candidates (``I_*``).
+        iparams: barrier code, derive, lower tail, shared scope, search kind, num_candidates,
+            linearization_restarts, restart_grid (``I_*``).
         out_f (B, 3): u_safe (2), beta. out_i (B, 4): status, found, num_solves, inconclusive.
         out_obstacle (5, B, R): levels, caps, cvar, h_k, delta on in-range rows (untouched elsewhere).
     """
     nb, _, L = weights.shape
     code = iparams[I_BARRIER]
     kappa, gamma = fparams[F_KAPPA], fparams[F_GAMMA]
+    derive, kind = iparams[I_DERIVE] != 0, iparams[I_KIND]
     lo = np.empty(2)
     hi = np.empty(2)
     target = np.empty(2)
@@ -107,45 +201,22 @@ def step(
         n = count[b]
         if n == 0:
             continue
+        rows = index[b, :n]
         lo[0], lo[1], hi[0], hi[1] = box[b, 0], box[b, 1], box[b, 2], box[b, 3]
         target[0], target[1] = u_nominal[b, 0], u_nominal[b, 1]
         u0 = min(max(target[0], lo[0]), hi[0])
         u1 = min(max(target[1], lo[1]), hi[1])
-        pn0 = p0[b, 0] + (bp[0, 0] * u0 + bp[0, 1] * u1)
-        pn1 = p0[b, 1] + (bp[1, 0] * u0 + bp[1, 1] * u1)
-        vn0 = v0[b, 0] + (bv[0, 0] * u0 + bv[0, 1] * u1)
-        vn1 = v0[b, 1] + (bv[1, 0] * u0 + bv[1, 1] * u1)
-        a = np.empty((n, L))
-        gx = np.empty((n, L))
-        gy = np.empty((n, L))
-        w = np.empty((n, L))
-        hd = np.empty((n, L))
-        dn = np.empty((n, L))
-        c = np.empty(n)
-        dk = np.empty(n)
-        rs = np.empty(n)
-        bb = np.empty(n)
+        a, gx, gy, w = np.empty((n, L)), np.empty((n, L)), np.empty((n, L)), np.empty((n, L))
+        hd, dn = np.empty((n, L)), np.empty((n, L))
+        c, dk, rs, bb = np.empty(n), np.empty(n), np.empty(n), np.empty(n)
+        _linearize_env(code, b, rows, samples, weights, obstacles, r_safe, scale, p0, v0, bp, bv, kappa, u0, u1,
+                       a, gx, gy, w, hd, dn)
         for q in range(n):
-            r = index[b, q]
+            r = rows[q]
             rr = r_safe[b, r]
-            r2 = rr * rr
-            sc = scale[b, r]
-            ovx, ovy = obstacles[b, r, 2], obstacles[b, r, 3]
-            for j in range(L):
-                h, hpx, hpy, hvx, hvy, hdist, delta = barrier_xy(
-                    code, pn0 - samples[b, r, j, 0], pn1 - samples[b, r, j, 1], vn0 - ovx, vn1 - ovy, r2, kappa, sc
-                )
-                g0 = hpx * bp[0, 0] + hpy * bp[1, 0] + hvx * bv[0, 0] + hvy * bv[1, 0]
-                g1 = hpx * bp[0, 1] + hpy * bp[1, 1] + hvx * bv[0, 1] + hvy * bv[1, 1]
-                gx[q, j] = g0
-                gy[q, j] = g1
-                a[q, j] = h - g0 * u0 - g1 * u1
-                w[q, j] = weights[b, r, j]
-                hd[q, j] = hdist
-                dn[q, j] = delta
             h, _, _, _, _, _, delta = barrier_xy(
                 code, robot[b, 0] - obstacle_now[b, r, 0], robot[b, 1] - obstacle_now[b, r, 1],
-                robot[b, 2] - ovx, robot[b, 3] - ovy, r2, kappa, sc,
+                robot[b, 2] - obstacles[b, r, 2], robot[b, 3] - obstacles[b, r, 3], rr * rr, kappa, scale[b, r],
             )
             c[q] = (1.0 - gamma) * h
             dk[q] = delta
@@ -153,11 +224,29 @@ def step(
             bb[q] = caps[b, r]
             out_obstacle[O_H_K, b, r] = h
             out_obstacle[O_DELTA, b, r] = delta
-        res = kbatch.decide_env(a, gx, gy, w, c, lo, hi, target, fparams[F_TOL], bb, iparams[I_DERIVE] != 0, hd, dn,
-                                dk, rs, fparams[F_BETA_U], gamma, fparams[F_BETA_MAX], iparams[I_LOWER_TAIL] != 0,
-                                iparams[I_SHARED] != 0, iparams[I_KIND], fparams[F_BISECTION_TOL],
-                                iparams[I_NUM_CANDIDATES])
-        u, status, beta, found, solves, inconclusive, levels, caps_used, cv = res
+        args = (fparams[F_TOL], iparams[I_LOWER_TAIL] != 0, iparams[I_SHARED] != 0, fparams[F_BISECTION_TOL],
+                iparams[I_NUM_CANDIDATES])
+        res = kbatch.decide_env(a, gx, gy, w, c, lo, hi, target, args[0], bb, derive, hd, dn, dk, rs,
+                                fparams[F_BETA_U], gamma, fparams[F_BETA_MAX], args[1], args[2], kind, args[3],
+                                args[4])
+        solves = res[4]
+        inconclusive = res[5]
+        if not res[3] and iparams[I_RESTARTS] > 0 and not inconclusive:
+            relaxed = res[7]  # the most relaxed levels: the fixed levels or the caps beta_bar_u
+            points = _restart_points(code, b, rows, samples, w, obstacles, r_safe, scale, p0, v0, bp, bv, kappa, c,
+                                     relaxed, lo, hi, iparams[I_RESTART_GRID], iparams[I_RESTARTS])
+            for k in range(points.shape[0]):
+                _linearize_env(code, b, rows, samples, weights, obstacles, r_safe, scale, p0, v0, bp, bv, kappa,
+                               points[k, 0], points[k, 1], a, gx, gy, w, hd, dn)
+                res2 = kbatch.decide_env(a, gx, gy, w, c, lo, hi, target, args[0], bb, derive, hd, dn, dk, rs,
+                                         fparams[F_BETA_U], gamma, fparams[F_BETA_MAX], args[1], args[2], kind,
+                                         args[3], args[4])
+                solves += res2[4]
+                inconclusive = inconclusive or res2[5]
+                if res2[3] or inconclusive:
+                    res = res2
+                    break
+        u, status, beta, found, _, _, levels, caps_used, cv = res
         out_f[b, 0] = min(max(u[0], lo[0]), hi[0])
         out_f[b, 1] = min(max(u[1], lo[1]), hi[1])
         out_f[b, 2] = beta
@@ -166,7 +255,7 @@ def step(
         out_i[b, 2] = solves
         out_i[b, 3] = inconclusive
         for q in range(n):
-            r = index[b, q]
+            r = rows[q]
             out_obstacle[O_LEVELS, b, r] = levels[q]
             out_obstacle[O_CAPS, b, r] = caps_used[q]
             out_obstacle[O_CVAR, b, r] = cv[q]
@@ -179,5 +268,5 @@ def warmup() -> None:
     step(np.ones((B, 7)), np.ones((B, R, 5)), np.zeros((B, R), dtype=np.intp), np.ones(B, dtype=np.intp),
          np.zeros((B, R, L, 2)), np.full((B, R, L), 0.5), np.zeros((B, R, 2)), f2, f2, np.zeros((B, 2)),
          np.zeros((B, 2)), np.eye(2), np.eye(2), np.array([[-1.0, -1.0, 1.0, 1.0]]), np.zeros((B, 2)), f2 * 0.5,
-         np.array([10.0, 0.1, 1e-9, 0.5, 0.99, 1e-3]), np.array([2, 1, 1, 0, 0, 10], dtype=np.intp),
+         np.array([10.0, 0.1, 1e-9, 0.5, 0.99, 1e-3]), np.array([2, 1, 1, 0, 0, 10, 2, 3], dtype=np.intp),
          np.empty((B, 3)), np.empty((B, 4), dtype=np.intp), np.full((5, B, R), np.nan))
