@@ -177,8 +177,9 @@ def test_generic_path_equals_the_fused_path(preset, monkeypatch):
     monkeypatch.setattr(batch_module, "FUSED", False)
     u_generic, generic = sf.filter_batch(batch, u)
     np.testing.assert_allclose(u_generic, u_fused, atol=1e-9, rtol=0)
+    assert fused.reference.sum() <= generic.reference.sum()  # the fused kernel also runs the restarts
     for key, value in fused.as_dict().items():
-        if key == "solve_time":
+        if key in ("solve_time", "reference"):
             continue
         other = generic.as_dict()[key]
         if value.dtype.kind == "f":
