@@ -501,7 +501,11 @@ def _decide_generic(sf: SafetyFilter, batch: _Batch, settings: tuple, phases: di
 
 def _kernel_array(x: Any, dtype: Any = None) -> np.ndarray:
     """``x`` as a C-contiguous, writable array (one compiled signature for every call)."""
-    return np.require(x, dtype=dtype, requirements=("C", "W"))
+    if type(x) is np.ndarray and (dtype is None or x.dtype == dtype):
+        flags = x.flags
+        if flags.c_contiguous and flags.writeable:
+            return x
+    return np.array(x, dtype=dtype, order="C")
 
 
 def _default_beta(cfg: FilterConfig) -> float:
