@@ -367,7 +367,6 @@ def _fast(sf: SafetyFilter, batch: _Batch, phases: dict[str, float]) -> BatchInf
     from .kernels import search as ksearch
     from .kernels import step as kstep
 
-    t0 = time.perf_counter()
     cfg = sf.config
     b, rows = batch.in_range.shape
     lo, hi = sf.dynamics.control_box(batch.robot[:, 2:4])

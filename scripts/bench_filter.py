@@ -112,7 +112,7 @@ def vector_throughput(num_envs: int, num_obstacles: int, steps: int, mode: str, 
     if preset is not None:
         envs = SafetyFilterVectorWrapper(envs, preset)
     obs, _ = envs.reset(seed=0)
-    goal = lambda o: np.stack([go_to_goal({"robot": r}) for r in o["robot"]])  # noqa: E731
+    goal = lambda o: np.stack([go_to_goal({"robot": r}) for r in o["robot"]])
     envs.step(goal(obs))
     t0 = time.perf_counter()
     for _ in range(steps):

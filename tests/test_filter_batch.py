@@ -140,8 +140,8 @@ def test_vector_wrapper_equals_per_env_wrappers_and_uses_the_vector_info_layout(
     resets = 0
     for _ in range(40):
         a = rng.uniform(-3.0, 3.0, (4, 2))
-        o1, r1, te1, tr1, i1 = envs.step(a)
-        o2, r2, te2, tr2, i2 = ref.step(a)
+        o1, r1, _, _, i1 = envs.step(a)
+        o2, r2, _, _, i2 = ref.step(a)
         for k in o1:
             np.testing.assert_array_equal(o1[k], o2[k])
         np.testing.assert_array_equal(r1, r2)

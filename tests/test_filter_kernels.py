@@ -115,7 +115,7 @@ def test_compiled_beta_search_equals_the_python_search(seed, grid):
         ref = search_grid(oracle, grid_candidates(float(bb.max()), 10))
     else:
         ref = search_bisection(oracle, float(bb.max()), 1e-3)
-    u, status, beta, found = _kernel_search(problem, bb, ksearch.GRID if grid else ksearch.BISECTION)
+    u, _, beta, found = _kernel_search(problem, bb, ksearch.GRID if grid else ksearch.BISECTION)
     assert found == (ref.beta is not None)
     if found:
         assert beta == pytest.approx(ref.beta, abs=1e-12)
@@ -155,7 +155,7 @@ def test_the_path_switch(monkeypatch):
         assert kernels._default_from_env() is False
         monkeypatch.setenv(kernels.ENV_VAR, "0")
         assert kernels._default_from_env() is True
-        with pytest.raises(ValueError, match="compiled"):
+        with pytest.raises(TypeError, match="compiled"):
             kernels.use_compiled("yes")  # type: ignore[arg-type]
     finally:
         kernels.set_compiled(saved)

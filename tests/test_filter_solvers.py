@@ -163,7 +163,6 @@ class _Unsure:
 def test_registry_backends_errors_and_escalation():
     """Registered backends are dispatched by name; a backend's exception becomes SolverError; an
     inconclusive answer is escalated to the exact solver (same decision as calling it directly)."""
-    from safety_filter.errors import SolverError
 
     solvers.register(_Broken())
     solvers.register(_Unsure())

@@ -47,19 +47,19 @@ def use_compiled(compiled: bool | None = None) -> bool:
         compiled: True / False to force a path for one call, None for the module default.
 
     Raises:
-        ValueError: ``compiled`` is not None, True or False.
+        TypeError: ``compiled`` is not None, True or False.
     """
     if compiled is None:
         return _state["compiled"]
     if not isinstance(compiled, bool):
-        raise ValueError(f"compiled = {compiled!r} is not allowed; use None, True or False")
+        raise TypeError(f"compiled = {compiled!r} is not allowed; use None, True or False")
     return compiled and NUMBA_AVAILABLE
 
 
 def set_compiled(enabled: bool) -> None:
     """Set the module default (True: compiled kernels, False: numpy reference path)."""
     if not isinstance(enabled, bool):
-        raise ValueError(f"enabled = {enabled!r} is not allowed; use True or False")
+        raise TypeError(f"enabled = {enabled!r} is not allowed; use True or False")
     _state["compiled"] = enabled and NUMBA_AVAILABLE
 
 

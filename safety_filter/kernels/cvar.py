@@ -11,7 +11,6 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-
 SMALL = 32
 """Rows up to this length are sorted by insertion (stable, no allocation); longer ones by merge sort."""
 
@@ -48,10 +47,8 @@ def cvar_sorted_row(v: np.ndarray, w: np.ndarray, beta: float, uniform: bool) ->
         wj = w[j]
         cb = j * w[0] if uniform else before
         m = beta - cb
-        if m < 0.0:
-            m = 0.0
-        if m > wj:
-            m = wj
+        m = max(m, 0.0)
+        m = min(m, wj)
         total += m * v[j]
         before += wj
     return total / beta
@@ -92,10 +89,8 @@ def inverse_sorted_row(v: np.ndarray, w: np.ndarray, target: float, lo: float, b
             denom = v[j] - target
             out = (v[j] * cb - gb) / denom if denom > 0.0 else beta_high
             break
-    if out < lo:
-        out = lo
-    if out > beta_high:
-        out = beta_high
+    out = max(out, lo)
+    out = min(out, beta_high)
     return out
 
 
@@ -133,7 +128,7 @@ def beta_bar_rows(
     delta = np.empty(n)
     v = np.empty(L)
     w = np.empty(L)
-    high = beta_max if beta_max > beta_u else beta_u
+    high = max(beta_u, beta_max)
     order = np.empty(L, dtype=np.intp)
     for i in range(n):
         sign = 1.0 if lower_tail else -1.0
@@ -145,7 +140,7 @@ def beta_bar_rows(
             _sort_row(h_dist_next[i], weights[i], 1.0, v, w, order)
             target = cvar_sorted_row(v, w, beta_u, uniform) + d
             b = inverse_sorted_row(v, w, target, beta_u, high)
-            bb[i] = b if b > beta_u else beta_u
+            bb[i] = max(beta_u, b)
     return bb, delta
 
 

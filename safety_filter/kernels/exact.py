@@ -90,10 +90,8 @@ def _tail_weight(p: np.ndarray, fl: np.ndarray, L: int, level: float, uniform: b
         wq = p[fl[q]]
         cb = q * p[fl[0]] if uniform else before
         mass = level - cb
-        if mass < 0.0:
-            mass = 0.0
-        if mass > wq:
-            mass = wq
+        mass = max(mass, 0.0)
+        mass = min(mass, wq)
         out[q] = mass / level
         before += wq
 
@@ -160,10 +158,8 @@ def _sorted_cvar(h: np.ndarray, p: np.ndarray, i: int, order: np.ndarray, level:
         wq = p[i, order[q]]
         cb = q * p[i, order[0]] if uniform else before
         mass = level - cb
-        if mass < 0.0:
-            mass = 0.0
-        if mass > wq:
-            mass = wq
+        mass = max(mass, 0.0)
+        mass = min(mass, wq)
         total += mass * h[order[q]]
         before += wq
     return total / level
@@ -292,10 +288,8 @@ def solve(
         before = 0.0
         for q in range(L):
             mass = levels[i] - before
-            if mass < 0.0:
-                mass = 0.0
-            if mass > ws[q]:
-                mass = ws[q]
+            mass = max(mass, 0.0)
+            mass = min(mass, ws[q])
             total += mass * v[q]
             before += ws[q]
         cv[i] = total / levels[i]

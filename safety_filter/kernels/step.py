@@ -55,7 +55,7 @@ def barrier_xy(code: int, px: float, py: float, vx: float, vy: float, r2: float,
     cv = c / vn2
     z = -kappa * c
     e = math.exp(-abs(z))  # one exponential for softplus and its derivative (the sigmoid)
-    delta = scale * ((z if z > 0.0 else 0.0) + math.log1p(e)) / kappa
+    delta = scale * ((max(0.0, z)) + math.log1p(e)) / kappa
     dd = -scale * (1.0 / (1.0 + e) if z >= 0.0 else e / (1.0 + e))
     dpx, dpy = dd * (vx * inv - cp * px), dd * (vy * inv - cp * py)
     dvx, dvy = dd * (px * inv - cv * vx), dd * (py * inv - cv * vy)

@@ -27,7 +27,14 @@ from ..errors import SafetyFilterError, SolverError
 from ..problem import LinearizedProblem
 from .base import INCONCLUSIVE, Backend
 from .exact import CutPool, least_violating, project_polygon
-from .registry import CERTIFIERS, available_solvers, certifiers_for, get_backend, register, unregister
+from .registry import (
+    CERTIFIERS,
+    available_solvers,
+    certifiers_for,
+    get_backend,
+    register,
+    unregister,
+)
 from .result import SolveResult
 
 

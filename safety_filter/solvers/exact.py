@@ -446,7 +446,6 @@ def least_violating(
     levels = _levels(problem, beta)
     pool = CutPool(problem) if pool is None else pool
     c = problem.c
-    tol_c = tol * (1.0 + np.abs(c))
     first = solve(problem, levels, pool=pool, tol=tol)
     if first.feasible:
         return first, 0.0
