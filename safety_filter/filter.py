@@ -48,11 +48,12 @@ from typing import Any
 import numpy as np
 
 from . import adaptive, barriers, risk
+from .batch import BatchInfo
 from .config import FilterConfig, make_config
 from .dynamics import DoubleIntegrator, LinearDynamics
-from .errors import InfeasibleError, SolverNotFound
+from .errors import InfeasibleError
 from .problem import BarrierModel, LinearizedProblem, Scene, build_step, linearize
-from .solvers import CutPool, SolveResult, available_solvers, exact
+from .solvers import CutPool, SolveResult, exact, get_backend
 from .solvers import solve as solve_problem
 
 
@@ -142,10 +143,7 @@ class SafetyFilter:
     ) -> None:
         self.config = make_config(config, **overrides)
         self.dynamics = dynamics if dynamics is not None else DoubleIntegrator()
-        if self.config.solver not in available_solvers():
-            raise SolverNotFound(
-                f"FilterConfig.solver = {self.config.solver!r} is not available; choose one of {available_solvers()}"
-            )
+        get_backend(self.config.solver)  # raises SolverNotFound for an unknown or uninstalled backend
 
     # ------------------------------------------------------------------ helpers
     def _solve(self, problem: LinearizedProblem, levels: np.ndarray, pool: CutPool | None) -> SolveResult:
@@ -184,7 +182,7 @@ class SafetyFilter:
         return [grid[i] for i in order]
 
     # ------------------------------------------------------------------ main
-    def filter_batch(self, observations: dict[str, Any], u_nominal: np.ndarray) -> tuple[np.ndarray, Any]:
+    def filter_batch(self, observations: dict[str, Any], u_nominal: np.ndarray) -> tuple[np.ndarray, BatchInfo]:
         """Filter a batch (leading axis B): ``(u_safe (B, 2), BatchInfo)``, equal to ``filter`` per env.
 
         See :func:`safety_filter.batch.filter_batch`.

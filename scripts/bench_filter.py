@@ -9,9 +9,11 @@ each preset, side by side in the same run:
 * ``numpy``: one ``SafetyFilter.filter`` call on the pure-numpy reference path;
 * ``compiled``: the same call with the numba kernels (:mod:`safety_filter.kernels`);
 * ``B=1``, ``B=16``, ``B=64``: ``SafetyFilter.filter_batch`` on batches of consecutive
-  observations, time per env (batch time / B) and env-steps per second.
+  observations, time per env (batch time / B);
+* throughput (steps per second over all observations, slow steps included) of the numpy single
+  calls and of the batches of 64, and their ratio.
 
-Times are medians (and p95) over the observations of the best of ``--repeats`` runs of each step.
+Times are medians (and p95) over the observations (batches) of the best of ``--repeats`` runs.
 Then, for the Proposed preset at B=64, the batch's time per phase (parse, linearize, decide, pack,
 reference), and the throughput of a vector env of 64 envs with and without
 ``SafetyFilterVectorWrapper`` (``--vector-mode``: "sync" or, once available, "vector_entry_point").
@@ -155,7 +157,8 @@ def main() -> None:
         batches = {size: stack(obs, nominal, size) for size in BATCH_SIZES}
         print(f"\n{n} obstacles in range ({len(obs)} observations, {source})")
         header = f"  {'preset':28s} {'numpy':>16s} {'compiled':>16s}"
-        header += "".join(f" {f'B={s}':>16s}" for s in BATCH_SIZES) + f" {'B=64 steps/s':>13s} {'speed-up':>9s}"
+        header += "".join(f" {f'B={s}':>16s}" for s in BATCH_SIZES)
+        header += f" {'numpy steps/s':>14s} {'B=64 steps/s':>13s} {'speed-up':>9s}"
         print(header)
         phases_proposed: dict[str, float] = {}
         for preset in args.presets:
@@ -175,7 +178,8 @@ def main() -> None:
             row = f"  {preset:28s}" + "".join(
                 f" {np.median(t) * 1e3:7.4f} ({np.percentile(t, 95) * 1e3:6.3f})" for t in cells
             )
-            row += f" {1.0 / np.median(t_last):13,.0f} {np.median(t_np) / np.median(t_last):8.1f}x"
+            # throughput = steps / total time (slow steps included), numpy single calls vs batches of 64
+            row += f" {1.0 / np.mean(t_np):14,.0f} {1.0 / np.mean(t_last):13,.0f} {np.mean(t_np) / np.mean(t_last):8.1f}x"
             print(row)
         if phases_proposed:
             total = sum(phases_proposed.values())

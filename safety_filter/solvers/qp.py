@@ -33,7 +33,6 @@ from typing import Any
 
 import numpy as np
 
-from ..errors import SolverNotFound
 from ..problem import LinearizedProblem
 from .result import SolveResult
 
@@ -125,7 +124,7 @@ def solve(
     Args:
         problem: the linearised problem.
         beta: risk level per obstacle (or one for all), in (0, 1].
-        solver: a name in ``qpsolvers.available_solvers``.
+        solver: a name in ``qpsolvers.available_solvers`` (checked by the dispatcher's registry).
         accept_tol: largest exact CVaR violation accepted from the backend's solution.
         options: backend options (override :data:`DEFAULT_OPTIONS`).
 
@@ -134,8 +133,6 @@ def solve(
     """
     from qpsolvers import Problem, solve_problem
 
-    if solver not in available_qp_solvers():
-        raise SolverNotFound(f"solver = {solver!r} is not available; installed: ['exact', *{available_qp_solvers()}]")
     t0 = time.perf_counter()
     levels = np.broadcast_to(np.asarray(beta, dtype=float), (problem.num_obstacles,))
     data = build_qp(problem, levels)
