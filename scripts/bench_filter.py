@@ -15,12 +15,13 @@ each preset, side by side in the same run:
 
 Times are medians (and p95) over the observations (batches) of the best of ``--repeats`` runs.
 Then, for the Proposed preset at B=64, the batch's time per phase (parse, linearize, decide, pack,
-reference), and the throughput of a vector env of 64 envs with and without
+reference), each qpsolvers backend on the first ``--backend-steps`` observations (next to the exact
+solver on the same steps), and the throughput of a vector env of 64 envs with and without
 ``SafetyFilterVectorWrapper`` (``--vector-mode``: "sync" or, once available, "vector_entry_point").
 
     python scripts/bench_filter.py                            # 5 and 20 obstacles, every preset
     python scripts/bench_filter.py --presets Proposed --steps 200
-    python scripts/bench_filter.py --backends piqp clarabel   # also time qpsolvers backends (single steps)
+    python scripts/bench_filter.py --backends piqp clarabel   # only these qpsolvers backends (single steps)
 """
 
 from __future__ import annotations
@@ -31,7 +32,13 @@ import warnings
 
 import numpy as np
 
-from safety_filter import PRESETS, SafetyFilter, kernels, make_dynamics
+from safety_filter import (
+    PRESETS,
+    SafetyFilter,
+    available_solvers,
+    kernels,
+    make_dynamics,
+)
 from safety_filter.synthetic import go_to_goal, random_observation
 
 BATCH_SIZES = (1, 16, 64)
@@ -130,7 +137,8 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=384, help="observations per obstacle count")
     parser.add_argument("--repeats", type=int, default=3, help="timing repeats (best of)")
     parser.add_argument("--presets", nargs="+", default=list(PRESETS), help="default: every preset")
-    parser.add_argument("--backends", nargs="*", default=[], help="qpsolvers backends to time (single steps)")
+    parser.add_argument("--backends", nargs="*", default=None,
+                        help="qpsolvers backends to time on single Proposed steps (default: every installed one)")
     parser.add_argument("--backend-steps", type=int, default=100, help="observations timed per QP backend")
     parser.add_argument("--vector-mode", default="sync", help="gym.make_vec vectorization_mode")
     parser.add_argument("--vector-steps", type=int, default=50, help="vector env steps timed")
@@ -185,10 +193,13 @@ def main() -> None:
             total = sum(phases_proposed.values())
             parts = ", ".join(f"{k} {v / total:.0%}" for k, v in phases_proposed.items())
             print(f"  Proposed, B=64, where the time goes: {parts}")
-        for backend in args.backends:
+        backends = [b for b in available_solvers() if b != "exact"] if args.backends is None else args.backends
+        sub_obs, sub_nom = obs[: args.backend_steps], nominal[: args.backend_steps]
+        for backend in ["exact", *backends] if backends else []:
             sf = SafetyFilter("Proposed", dynamics, solver=backend)
-            t = time_single(sf, obs[: args.backend_steps], nominal[: args.backend_steps], 1)
-            print(f"  Proposed with backend {backend}: {np.median(t) * 1e3:.3f} ms ({np.percentile(t, 95) * 1e3:.3f})")
+            t = time_single(sf, sub_obs, sub_nom, 1)
+            print(f"  Proposed, solver {backend!r} ({len(sub_obs)} steps, compiled path): "
+                  f"median {np.median(t) * 1e3:.3f} ms, p95 {np.percentile(t, 95) * 1e3:.3f} ms")
     print(f"\nvector env, 64 envs, {args.vector_mode!r} mode, go-to-goal actions, env-steps/s:")
     for n in args.obstacles:
         try:

@@ -20,14 +20,12 @@ on tiny inputs, so that the first real call is not slowed down by compilation.
 
 from __future__ import annotations
 
+import importlib.util
 import os
 
-try:  # numba is a dependency; without it the numpy reference path still works
-    import numba  # noqa: F401
-
-    NUMBA_AVAILABLE = True
-except ImportError:  # pragma: no cover - numba is installed with the package
-    NUMBA_AVAILABLE = False
+# numba is a dependency; without it the numpy reference path still works. It is imported only when
+# a kernel module is first used, which keeps ``import safety_filter`` light.
+NUMBA_AVAILABLE = importlib.util.find_spec("numba") is not None
 
 ENV_VAR = "CROWD_CVAR_NO_NUMBA"
 """Environment variable: ``1`` / ``true`` / ``yes`` select the numpy reference path by default."""
