@@ -248,10 +248,18 @@ def filter_batch(sf: SafetyFilter, observations: dict[str, Any], u_nominal: np.n
         phases["reference"] = time.perf_counter() - t1
         info.phase_time = phases
         return u, info
-    info = _fast(sf, batch, phases)
-    todo = np.flatnonzero(info.reference)
+    info, fallback_only, restart_solves = _fast(sf, batch, phases)
+    todo = info.reference & ~fallback_only
     info.reference[:] = False
     t1 = time.perf_counter()
+    fallback = np.flatnonzero(fallback_only)
+    if fallback.size:
+        # the restarts already failed on the compiled path, and failed restarts change nothing but
+        # the solve count: the reference step without restarts gives the same fallback
+        no_restarts = _without_restarts(sf)
+        _reference(no_restarts, observations, batch, fallback, info, info_fields, all_envs=False)
+        info.num_solves[fallback] += restart_solves[fallback]
+    todo = np.flatnonzero(todo)
     if todo.size:
         _reference(sf, observations, batch, todo, info, info_fields, all_envs=False)
     phases["reference"] = time.perf_counter() - t1
@@ -259,6 +267,21 @@ def filter_batch(sf: SafetyFilter, observations: dict[str, Any], u_nominal: np.n
     info.solve_time[~info.reference] = spent
     info.phase_time = phases
     return info.u_safe.copy(), info
+
+
+def _without_restarts(sf: SafetyFilter) -> SafetyFilter:
+    """``sf`` with ``linearization_restarts = 0`` (same dynamics), cached per filter."""
+    cached = _NO_RESTARTS.get(id(sf))
+    if cached is not None and cached[0] is sf:
+        return cached[1]
+    if len(_NO_RESTARTS) > 64:
+        _NO_RESTARTS.clear()
+    other = type(sf)(sf.config.replace(linearization_restarts=0), sf.dynamics)
+    _NO_RESTARTS[id(sf)] = (sf, other)
+    return other
+
+
+_NO_RESTARTS: dict[int, tuple[Any, Any]] = {}
 
 
 def _filter_info_fields() -> tuple[str, ...]:
@@ -360,10 +383,16 @@ class _Decision:
     h_k: np.ndarray
     delta: np.ndarray
     r_safe: np.ndarray
+    restart_solves: np.ndarray | None  # (B,): solves of the failed restarts; None: restarts not run
 
 
-def _fast(sf: SafetyFilter, batch: _Batch, phases: dict[str, float]) -> BatchInfo:
-    """The compiled path for every env; envs it cannot finish are flagged in ``reference``."""
+def _fast(sf: SafetyFilter, batch: _Batch, phases: dict[str, float]) -> tuple[BatchInfo, np.ndarray, np.ndarray]:
+    """The compiled path for every env; envs it cannot finish are flagged in ``reference``.
+
+    Returns:
+        ``(info, fallback_only, restart_solves)``: the envs (B,) whose restarts already failed on the
+        compiled path (only the fallback is left to do) and the solves those restarts took (B,).
+    """
     from .kernels import search as ksearch
     from .kernels import step as kstep
 
@@ -415,7 +444,9 @@ def _fast(sf: SafetyFilter, batch: _Batch, phases: dict[str, float]) -> BatchInf
     info.beta_bar_u[:] = np.where(none, float(cfg.beta_u), bb_max)
     info.reference[:] = ~none & (~dec.found | dec.inconclusive)
     phases["pack"] = time.perf_counter() - t1
-    return info
+    if dec.restart_solves is None:
+        return info, np.zeros(b, dtype=bool), np.zeros(b, dtype=np.intp)
+    return info, info.reference & ~dec.inconclusive, dec.restart_solves
 
 
 def _decide_fused(sf: SafetyFilter, batch: _Batch, settings: tuple, phases: dict[str, float]) -> _Decision:
@@ -438,7 +469,7 @@ def _decide_fused(sf: SafetyFilter, batch: _Batch, settings: tuple, phases: dict
                         cfg.beta_bar_scope == "shared", kind, cfg.num_candidates, cfg.linearization_restarts,
                         cfg.restart_grid], dtype=np.intp)
     out_f = np.empty((b, 3))
-    out_i = np.zeros((b, 4), dtype=np.intp)
+    out_i = np.zeros((b, 5), dtype=np.intp)
     out_obstacle = np.full((5, b, rows), np.nan)
     c64 = _kernel_array
     t1 = time.perf_counter()
@@ -452,6 +483,7 @@ def _decide_fused(sf: SafetyFilter, batch: _Batch, settings: tuple, phases: dict
     phases["decide"] = time.perf_counter() - t1
     return _Decision(
         u=out_f[:, 0:2], beta=out_f[:, 2], found=out_i[:, 1] != 0, solves=out_i[:, 2], inconclusive=out_i[:, 3] != 0,
+        restart_solves=out_i[:, 4],
         levels=out_obstacle[kstep.O_LEVELS], caps=out_obstacle[kstep.O_CAPS], cvar=out_obstacle[kstep.O_CVAR],
         h_k=out_obstacle[kstep.O_H_K], delta=out_obstacle[kstep.O_DELTA], r_safe=r_safe,
     )
@@ -494,8 +526,9 @@ def _decide_generic(sf: SafetyFilter, batch: _Batch, settings: tuple, phases: di
         full[name][env_idx, row_idx] = compact[slot]
     for name, key in (("h_k", "h_k"), ("delta", "delta_k")):
         full[name] = np.where(batch.in_range, lin[key], np.nan)
+    restart_solves = np.zeros(b, dtype=np.intp) if cfg.linearization_restarts == 0 else None
     return _Decision(u=out_u, beta=beta, found=found, solves=solves, inconclusive=inconclusive,
-                     r_safe=lin["r_safe"], **full)
+                     restart_solves=restart_solves, r_safe=lin["r_safe"], **full)
 
 
 def _kernel_array(x: Any, dtype: Any = None) -> np.ndarray:

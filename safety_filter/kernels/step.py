@@ -187,7 +187,8 @@ def step(
         fparams: kappa, gamma, tol, beta_u, beta_max, bisection_tol (indices ``F_*``).
         iparams: barrier code, derive, lower tail, shared scope, search kind, num_candidates,
             linearization_restarts, restart_grid (``I_*``).
-        out_f (B, 3): u_safe (2), beta. out_i (B, 4): status, found, num_solves, inconclusive.
+        out_f (B, 3): u_safe (2), beta. out_i (B, 5): status, found, num_solves, inconclusive, and the
+            solves spent in restarts (all of which failed when ``found`` is 0).
         out_obstacle (5, B, R): levels, caps, cvar, h_k, delta on in-range rows (untouched elsewhere).
     """
     nb, _, L = weights.shape
@@ -230,6 +231,7 @@ def step(
                                 fparams[F_BETA_U], gamma, fparams[F_BETA_MAX], args[1], args[2], kind, args[3],
                                 args[4])
         solves = res[4]
+        restart_solves = 0
         inconclusive = res[5]
         if not res[3] and iparams[I_RESTARTS] > 0 and not inconclusive:
             relaxed = res[7]  # the most relaxed levels: the fixed levels or the caps beta_bar_u
@@ -242,6 +244,7 @@ def step(
                                          fparams[F_BETA_U], gamma, fparams[F_BETA_MAX], args[1], args[2], kind,
                                          args[3], args[4])
                 solves += res2[4]
+                restart_solves += res2[4]
                 inconclusive = inconclusive or res2[5]
                 if res2[3] or inconclusive:
                     res = res2
@@ -254,6 +257,7 @@ def step(
         out_i[b, 1] = found
         out_i[b, 2] = solves
         out_i[b, 3] = inconclusive
+        out_i[b, 4] = restart_solves
         for q in range(n):
             r = rows[q]
             out_obstacle[O_LEVELS, b, r] = levels[q]
@@ -269,4 +273,4 @@ def warmup() -> None:
          np.zeros((B, R, L, 2)), np.full((B, R, L), 0.5), np.zeros((B, R, 2)), f2, f2, np.zeros((B, 2)),
          np.zeros((B, 2)), np.eye(2), np.eye(2), np.array([[-1.0, -1.0, 1.0, 1.0]]), np.zeros((B, 2)), f2 * 0.5,
          np.array([10.0, 0.1, 1e-9, 0.5, 0.99, 1e-3]), np.array([2, 1, 1, 0, 0, 10, 2, 3], dtype=np.intp),
-         np.empty((B, 3)), np.empty((B, 4), dtype=np.intp), np.full((5, B, R), np.nan))
+         np.empty((B, 3)), np.empty((B, 5), dtype=np.intp), np.full((5, B, R), np.nan))
