@@ -4,17 +4,21 @@
 controls and diagnostics as ``[sf.filter(obs_i, u_i) for i]``, as arrays with a leading batch axis
 (:class:`BatchInfo`). The common step runs without per-env Python objects:
 
-1. parsing, validation, the control box and the linearisation of ``h_{k+1}`` about the clipped
-   nominal control are vectorised over the padded (B, R, L) arrays of the batch, with the same
-   barrier code (:func:`safety_filter.barriers.evaluate_xy`) as the single step;
-2. ``beta_bar_u``, the risk-level search and the exact solver run per env in one compiled loop
-   (:func:`safety_filter.kernels.batch.decide`).
+1. parsing, validation and the control box are vectorised over the padded (B, R, L) arrays of the
+   batch;
+2. for the built-in barriers ("distance", "cone", "zone") one compiled loop
+   (:func:`safety_filter.kernels.step.step`) linearises ``h_{k+1}`` about the clipped nominal
+   control, derives ``beta_bar_u``, searches the risk level with the exact solver and, when no level
+   is feasible, runs the linearisation restarts; for any other barrier kind the linearisation is
+   vectorised in numpy with the single step's code (:func:`safety_filter.barriers.evaluate_xy`) and
+   the decision runs in :func:`safety_filter.kernels.batch.decide` (set :data:`FUSED` to False to
+   force this generic path).
 
-Steps that need more than that (no feasible level at the first linearisation: linearisation
-restarts and the fallback; an inconclusive solve; ``relinearize_iters > 0``; a non-exact solver;
-settings this module does not know) take the reference path ``sf.filter(obs_i, u_i)`` for that env,
-so both give identical answers. With the compiled path disabled
-(:func:`safety_filter.kernels.use_compiled`) every env takes the reference path.
+Envs that need more take the reference path ``sf.filter(obs_i, u_i)``, so both give identical
+answers: steps that stay infeasible (the fallback; when the restarts already failed on the compiled
+path, the reference step runs without them), an inconclusive solve, ``relinearize_iters > 0``, a
+non-exact solver, or settings this module does not know (:func:`fast_path_supports`). With the
+compiled path disabled (:func:`safety_filter.kernels.use_compiled`) every env takes the reference path.
 """
 
 from __future__ import annotations
