@@ -48,11 +48,12 @@ from typing import Any
 import numpy as np
 
 from . import adaptive, barriers, risk
+from .batch import BatchInfo
 from .config import FilterConfig, make_config
 from .dynamics import DoubleIntegrator, LinearDynamics, dynamics_for_env
-from .errors import InfeasibleError, SolverNotFound
+from .errors import InfeasibleError
 from .problem import BarrierModel, LinearizedProblem, Scene, build_step, linearize
-from .solvers import CutPool, SolveResult, available_solvers, exact
+from .solvers import CutPool, SolveResult, exact, get_backend
 from .solvers import solve as solve_problem
 
 NOMINAL_BOUND = 1e4
@@ -146,10 +147,7 @@ class SafetyFilter:
     ) -> None:
         self.config = make_config(config, **overrides)
         self.dynamics = dynamics if dynamics is not None else DoubleIntegrator()
-        if self.config.solver not in available_solvers():
-            raise SolverNotFound(
-                f"FilterConfig.solver = {self.config.solver!r} is not available; choose one of {available_solvers()}"
-            )
+        get_backend(self.config.solver)  # raises SolverNotFound for an unknown or uninstalled backend
 
     @classmethod
     def for_env(cls, env: Any, config: FilterConfig | str = "Proposed", **overrides: Any) -> SafetyFilter:
@@ -165,9 +163,7 @@ class SafetyFilter:
     # ------------------------------------------------------------------ helpers
     def _solve(self, problem: LinearizedProblem, levels: np.ndarray, pool: CutPool | None) -> SolveResult:
         cfg = self.config
-        if cfg.solver == "exact":
-            return exact.solve(problem, levels, pool=pool, tol=cfg.tol)
-        return solve_problem(problem, levels, solver=cfg.solver, pool=pool, tol=cfg.tol, **dict(cfg.solver_options))
+        return solve_problem(problem, levels, cfg.solver, pool=pool, tol=cfg.tol, **dict(cfg.solver_options))
 
     def _fallback(
         self, problem: LinearizedProblem, levels: np.ndarray, pool: CutPool, velocity: np.ndarray
@@ -201,6 +197,15 @@ class SafetyFilter:
         return [grid[i] for i in order]
 
     # ------------------------------------------------------------------ main
+    def filter_batch(self, observations: dict[str, Any], u_nominal: np.ndarray) -> tuple[np.ndarray, BatchInfo]:
+        """Filter a batch (leading axis B): ``(u_safe (B, 2), BatchInfo)``, equal to ``filter`` per env.
+
+        See :func:`safety_filter.batch.filter_batch`.
+        """
+        from .batch import filter_batch
+
+        return filter_batch(self, observations, u_nominal)
+
     def filter(self, observation: dict[str, Any], u_nominal: np.ndarray) -> tuple[np.ndarray, FilterInfo]:
         """Filter one nominal control.
 
