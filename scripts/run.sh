@@ -18,8 +18,10 @@ setup() {
     # CPU wheel of this release (a local wheel, or PyTorch's CPU index set through PIP_EXTRA_INDEX_URL)
     # it takes that one; from the default index alone it would take a multi-GB CUDA build.
     "$VENV/bin/python" -m pip install -q "torch==2.13.0"
-    "$VENV/bin/python" -m pip install -q -e ".[rl,dev]"
-    # ORCA (reference RVO2) bindings; --no-deps because pyrvo declares a heavy simulator it never imports.
+    # rl: torch policies; dev: tests and ruff; dask, ray: the distributed engines the tests exercise.
+    "$VENV/bin/python" -m pip install -q -e ".[rl,dev,dask,ray]"
+    # ORCA (reference RVO2) bindings, the `orca` extra; installed with --no-deps here because pyrvo
+    # declares a heavy simulator it never imports.
     "$VENV/bin/python" -m pip install -q --no-deps "pyrvo>=0.4"
 }
 
@@ -33,8 +35,8 @@ case "${1:-}" in
     demo)
         setup
         shift
-        "$VENV/bin/python" -m scripts.benchmark --quick "$@"
-        exec "$VENV/bin/python" -m scripts.render_episode --method Proposed --num-obstacles 20 --seed 10070 \
+        "$VENV/bin/crowd-cvar-benchmark" --quick "$@"
+        exec "$VENV/bin/crowd-cvar-render" --method Proposed --num-obstacles 20 --seed 10070 \
             --frames-every 4 --out out/quick
         ;;
     *)

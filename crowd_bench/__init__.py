@@ -1,0 +1,32 @@
+"""crowd_bench: the benchmark harness of crowd-cvar.
+
+One episode loop (:mod:`crowd_bench.runner`) with two protocols, the method table
+(:mod:`crowd_bench.methods`), one outcome definition and aggregation with 95% Wilson intervals
+(:mod:`crowd_bench.metrics`), content-hashed resumable result stores (:mod:`crowd_bench.store`),
+parallel engines through joblib (:mod:`crowd_bench.engine`), TOML sweeps (:mod:`crowd_bench.sweep`),
+the paper's tables (:mod:`crowd_bench.paper`), reports (:mod:`crowd_bench.reports`) and the
+command-line tools (``crowd-cvar-benchmark``, ``crowd-cvar-evaluate``, ``crowd-cvar-train``,
+``crowd-cvar-render``; also ``python -m crowd_bench.benchmark`` and friends).
+"""
+
+from crowd_bench.methods import METHODS, Method, get_method
+from crowd_bench.metrics import Metrics, Rate, aggregate, wilson_interval
+from crowd_bench.records import EpisodeRecord
+from crowd_bench.runner import EpisodeSpec, run_episode, run_spec
+from crowd_bench.schema import Outcome, Protocol
+
+__all__ = [
+    "METHODS",
+    "EpisodeRecord",
+    "EpisodeSpec",
+    "Method",
+    "Metrics",
+    "Outcome",
+    "Protocol",
+    "Rate",
+    "aggregate",
+    "get_method",
+    "run_episode",
+    "run_spec",
+    "wilson_interval",
+]

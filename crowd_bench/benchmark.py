@@ -1,0 +1,172 @@
+"""Reproduce the paper's evaluation (Tables I and II, Figure 3) or run any sweep, on seeded configurations.
+
+Every method runs on the same seeded configurations (configuration i of a seed range is
+``reset(seed=base + i)``: the same obstacles, goals, speeds, radii and noise sequence for every method).
+Writes, under ``--out``: ``records.csv`` (one row per episode, keyed by a content hash; reruns reuse
+matching rows and say how many), ``table1.md``, ``table2.md``, ``figure3.md`` and their PNGs (deploy
+protocol: ``*_deploy.*``). A table that would replace a larger one is refused unless ``--allow-partial``.
+
+    crowd-cvar-benchmark --quick                                          # 30 configurations, Table I
+    crowd-cvar-benchmark --experiments table1 table2 --configs 120 --out docs/results
+    crowd-cvar-benchmark --experiments table1 --protocol deploy --seeds test
+    crowd-cvar-benchmark --sweep sweeps/figure3.toml --out docs/results
+    crowd-cvar-benchmark --sweep sweeps/figure3.toml --backend dask --address tcp://scheduler:8786
+"""
+
+from __future__ import annotations
+
+import argparse
+from collections import defaultdict
+from pathlib import Path
+
+from crowd_bench.cli import HelpFormatter, add_run_options, check_run_options, resolved
+from crowd_bench.harness import Outcomes, execute
+from crowd_bench.methods import METHODS, Method, get_method, unavailable_reason
+from crowd_bench.metrics import Metrics, aggregate
+from crowd_bench.paper import EXPERIMENTS, Experiment
+from crowd_bench.records import EpisodeRecord
+from crowd_bench.reports import grid_markdown, markdown_table, plot_figure3, plot_table
+from crowd_bench.runner import EpisodeSpec, settings_label
+from crowd_bench.schema import Protocol
+from crowd_bench.seeds import seed_range
+from crowd_bench.store import PartialTableError, check_table, write_table
+
+
+def available(names: list[str] | tuple[str, ...]) -> tuple[list[Method], dict[str, str]]:
+    """The methods that can run here, and why each other one cannot (name -> reason)."""
+    methods, skipped = [], {}
+    for name in names:
+        method = get_method(name)
+        reason = unavailable_reason(method)
+        if reason is None:
+            methods.append(method)
+        else:
+            skipped[name] = reason
+    return methods, skipped
+
+
+def experiment_specs(exp: Experiment, methods: list[Method], seeds: list[int], protocol: Protocol) -> list[EpisodeSpec]:
+    """Every episode of ``exp`` for ``methods``."""
+    return [EpisodeSpec.make(m, s, seed, protocol) for m in methods for s in exp.setting_dicts() for seed in seeds]
+
+
+def group(records: list[EpisodeRecord]) -> dict[tuple[str, str], list[EpisodeRecord]]:
+    """Records by (method, settings label)."""
+    out: dict[tuple[str, str], list[EpisodeRecord]] = defaultdict(list)
+    for r in records:
+        out[(r.method, r.settings)].append(r)
+    return out
+
+
+def _header(exp: Experiment, configs: int, seeds: str, first: int, protocol: Protocol) -> str:
+    return (f"# {exp.title} ({protocol.value} protocol)\n\n{configs} seeded configurations per method (seeds {first}.."
+            f"{first + configs - 1}, range `{seeds}`). Rates with their 95% Wilson intervals. "
+            "ms/step: policy + filter compute time per step; p95*: median over episodes of each episode's 95th "
+            "percentile.\n\n")
+
+
+def write_experiment(exp: Experiment, records: list[EpisodeRecord], methods: list[str], out: Path, seeds: str,
+                     protocol: Protocol, allow_partial: bool) -> str:
+    """Write the report of ``exp`` (markdown + PNG) from ``records``; returns the markdown."""
+    by = group(records)
+    suffix = "" if protocol is Protocol.PAPER else f"_{protocol.value}"
+    seed_list = sorted({r.seed for r in records})
+    configs, first = len(seed_list), seed_list[0]
+    header = _header(exp, configs, seeds, first, protocol)
+    if exp.is_table:
+        label = settings_label(exp.setting_dicts()[0])
+        metrics = {m: aggregate(by[(m, label)]) for m in methods if by.get((m, label))}
+        text = markdown_table(metrics, exp.paper, protocol)
+        write_table(out / f"{exp.stem}{suffix}.md", header + text, min(x.episodes for x in metrics.values()),
+                    len(metrics), allow_partial)
+        plot_table(metrics, exp.paper, out / f"{exp.stem}{suffix}.png", f"{exp.title} ({protocol.value} protocol)")
+        return text
+    columns = {settings_label(s): f"N={s['num_obstacles']}, sigma={s['noise_std']}" for s in exp.setting_dicts()}
+    cells: dict[str, dict[str, Metrics]] = {
+        m: {columns[lab]: aggregate(by[(m, lab)]) for lab in columns if by.get((m, lab))} for m in methods
+    }
+    text = "Success rate (SR) per setting, with its 95% Wilson interval.\n\n" + grid_markdown(
+        cells, list(columns.values()))
+    sizes = [x.episodes for row in cells.values() for x in row.values()]
+    write_table(out / f"{exp.stem}{suffix}.md", header + text, min(sizes), len(sizes), allow_partial)
+
+    def lookup(method: str, setting: dict) -> Metrics | None:
+        recs = by.get((method, settings_label(setting)))
+        return aggregate(recs) if recs else None
+
+    plot_figure3(lookup, methods, out / f"{exp.stem}{suffix}.png")
+    return text
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The command line of ``crowd-cvar-benchmark``."""
+    parser = argparse.ArgumentParser(prog="crowd-cvar-benchmark", description=__doc__, formatter_class=HelpFormatter,
+                                     epilog="methods: " + "; ".join(METHODS))
+    what = parser.add_argument_group("what to run")
+    what.add_argument("--experiments", nargs="+", choices=list(EXPERIMENTS), default=["table1"],
+                      help="the paper's experiments")
+    what.add_argument("--sweep", type=Path, default=None, help="a sweep file (TOML) instead of --experiments")
+    what.add_argument("--methods", nargs="+", default=None, help="only these method names (see the list below)")
+    what.add_argument("--quick", action="store_true", help="Table I on 30 configurations into out/quick")
+    what.add_argument("--allow-partial", action="store_true",
+                      help="let a table replace one that holds more episodes or rows")
+    add_run_options(parser, out="out/benchmark")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> Outcomes:
+    """Entry point of ``crowd-cvar-benchmark``; returns the run's records."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.quick:
+        args.experiments, args.configs, args.out = ["table1"], 30, Path("out/quick")
+    engine = check_run_options(parser, args)
+    for name in args.methods or []:
+        if name not in METHODS:
+            parser.error(f"unknown method {name!r}; valid names: {list(METHODS)}")
+    if args.sweep is not None:
+        from crowd_bench.sweep import load_sweep, run_sweep
+
+        if not args.sweep.is_file():
+            parser.error(f"--sweep: no such file {args.sweep}")
+        try:
+            sweep = load_sweep(args.sweep)
+        except ValueError as err:
+            parser.error(f"--sweep {args.sweep}: {err}")
+        return run_sweep(sweep, args, engine)
+
+    configs, seeds_name, protocol = resolved(args)
+    seeds = seed_range(seeds_name, configs)
+    plan: dict[str, list[Method]] = {}
+    skipped: dict[str, str] = {}
+    for name in args.experiments:
+        exp = EXPERIMENTS[name]
+        methods, why = available([m for m in exp.methods if args.methods is None or m in args.methods])
+        plan[name], skipped = methods, {**skipped, **why}
+    for name, reason in skipped.items():
+        print(f"note: {name} row skipped ({reason})")
+    specs = [s for name, methods in plan.items() for s in experiment_specs(EXPERIMENTS[name], methods, seeds, protocol)]
+    for name, methods in plan.items():
+        exp = EXPERIMENTS[name]
+        suffix = "" if protocol is Protocol.PAPER else f"_{protocol.value}"
+        try:
+            check_table(args.out / f"{exp.stem}{suffix}.md", configs, len(methods) * len(exp.settings),
+                        args.allow_partial)
+        except PartialTableError as err:
+            parser.error(str(err))
+    print(f"{len({s.key for s in specs})} episodes: {', '.join(plan)}; {configs} configurations (seeds "
+          f"{seeds_name}); {protocol.value} protocol")
+    outcomes = execute(specs, args.out, engine, args.retry_failed, not args.no_progress)
+    args.out.mkdir(parents=True, exist_ok=True)
+    for name, methods in plan.items():
+        exp = EXPERIMENTS[name]
+        wanted = {s.key for s in experiment_specs(exp, methods, seeds, protocol)}
+        text = write_experiment(exp, [r for r in outcomes.records if r.key in wanted], [m.name for m in methods],
+                                args.out, seeds_name, protocol, args.allow_partial)
+        print(f"\n{exp.title} ({protocol.value} protocol)\n{text}")
+    print(f"outputs in {args.out}/")
+    return outcomes
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,188 @@
+"""The methods compared in the benchmark: a robot policy, optionally behind a safety-filter preset.
+
+Every row of the paper's Tables I and II is a :class:`Method`. :func:`build` makes the env for a set
+of ``CrowdNavConfig`` overrides (wrapped in the filter when the method has one) and the policy;
+:meth:`Method.fingerprint` is everything about the method that can change an episode's outcome (the
+full filter configuration, the policy weights' file hash), for the result keys.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import hashlib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+
+from crowd_gym import ENV_ID
+
+POLICIES = ("nominal", "orca", "crowdnav", "crowdnav++")
+RL_POLICIES = ("crowdnav", "crowdnav++")
+ROBOTS = ("double_integrator", "holonomic")
+
+
+@dataclass(frozen=True)
+class Method:
+    """A benchmark method.
+
+    Attributes:
+        name: row label.
+        policy: one of :data:`POLICIES` or the path of a trained model zip.
+        filter: a preset name of :data:`safety_filter.PRESETS`, or None for no filter.
+        robot: robot model the method runs on (one of :data:`ROBOTS`).
+        filter_options: ``FilterConfig`` overrides as sorted (name, value) pairs.
+    """
+
+    name: str
+    policy: str
+    filter: str | None = None
+    robot: str = "double_integrator"
+    filter_options: tuple[tuple[str, Any], ...] = ()
+
+    def __post_init__(self) -> None:
+        """Validate the policy and robot names."""
+        if self.policy not in POLICIES and not self.policy.endswith(".zip"):
+            raise ValueError(
+                f"Method.policy = {self.policy!r} is not allowed; choose one of {list(POLICIES)} or a model .zip path"
+            )
+        if self.robot not in ROBOTS:
+            raise ValueError(f"Method.robot = {self.robot!r} is not allowed; choose one of {list(ROBOTS)}")
+        if self.filter_options and self.filter is None:
+            raise ValueError("Method.filter_options need Method.filter (a preset name)")
+        object.__setattr__(self, "filter_options", tuple(sorted(self.filter_options)))
+
+    @property
+    def uses_rl(self) -> bool:
+        """The policy is a trained network (needs torch and stable-baselines3)."""
+        return self.policy in RL_POLICIES or self.policy.endswith(".zip")
+
+    def with_filter_options(self, **options: Any) -> Method:
+        """A copy with more ``FilterConfig`` overrides (a no-op for a method without a filter)."""
+        if self.filter is None or not options:
+            return self
+        return dataclasses.replace(self, filter_options=tuple({**dict(self.filter_options), **options}.items()))
+
+    def filter_config(self) -> dict[str, Any] | None:
+        """The full ``FilterConfig`` of the method as a dict (None without a filter)."""
+        if self.filter is None:
+            return None
+        from safety_filter import make_config
+
+        return dataclasses.asdict(make_config(self.filter, **dict(self.filter_options)))
+
+    def fingerprint(self) -> dict[str, Any]:
+        """Everything about the method that can change an outcome (for the result key)."""
+        return {
+            "name": self.name,
+            "policy": self.policy,
+            "robot": self.robot,
+            "filter": self.filter,
+            "filter_config": self.filter_config(),
+            "weights_sha256": weights_hash(self.policy) if self.uses_rl else None,
+        }
+
+
+def _filtered(preset: str) -> Method:
+    return Method(preset, "nominal", preset)
+
+
+METHODS: dict[str, Method] = {
+    m.name: m
+    for m in [
+        _filtered("Proposed"),
+        _filtered("CVaR(Dist) beta=0.01"),
+        _filtered("CVaR(Dist) beta=0.99"),
+        _filtered("RCBF(Cone)"),
+        _filtered("CBF(Cone)"),
+        Method("ORCA", "orca", robot="holonomic"),
+        Method("CrowdNav", "crowdnav"),
+        Method("CrowdNav + filter", "crowdnav", "Proposed"),
+        Method("CrowdNav++", "crowdnav++"),
+        Method("CrowdNav++ + filter", "crowdnav++", "Proposed"),
+        _filtered("w/o zone: Dist-based"),
+        _filtered("w/o zone: Cone-based"),
+        _filtered("w/o adaptation: beta=0.01"),
+        _filtered("w/o adaptation: beta=0.99"),
+        Method("Nominal (no filter)", "nominal"),
+    ]
+}
+"""Every method by name: the filter presets on the nominal controller, ORCA, and the RL policies."""
+
+
+def get_method(name: str) -> Method:
+    """The method called ``name``; raises ``ValueError`` with the valid names."""
+    if name not in METHODS:
+        raise ValueError(f"unknown method {name!r}; valid names: {list(METHODS)}")
+    return METHODS[name]
+
+
+@functools.cache
+def rl_available() -> bool:
+    """True when torch and stable-baselines3 import and the shipped weights exist."""
+    try:
+        from agents import rl
+    except ImportError:
+        return False
+    return all(rl.resolve(name)[0].is_file() for name in RL_POLICIES)
+
+
+@functools.cache
+def orca_available() -> bool:
+    """True when the RVO2 binding (``pyrvo``, the ``orca`` extra) imports."""
+    try:
+        import pyrvo  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def unavailable_reason(method: Method) -> str | None:
+    """Why ``method`` cannot run here (the extra to install), or None when it can."""
+    if method.uses_rl and not rl_available():
+        return "needs the rl extra: pip install 'crowd-cvar[rl]'"
+    if method.policy == "orca" and not orca_available():
+        return "needs the RVO2 binding: pip install 'crowd-cvar[orca]'"
+    return None
+
+
+@functools.cache
+def weights_hash(policy: str) -> str:
+    """SHA-256 of the policy's weights file (shipped name or model zip path)."""
+    from agents import rl
+
+    path, _ = rl.resolve(policy)
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+def make_policy(policy: str, env: gym.Env):
+    """The :class:`agents.base.Policy` called ``policy`` for ``env``."""
+    if policy == "nominal":
+        from agents.nominal import GoToGoal
+
+        return GoToGoal.for_env(env)
+    if policy == "orca":
+        from agents.orca import OrcaPolicy
+
+        return OrcaPolicy.for_env(env)
+    from agents.rl import load_policy
+
+    return load_policy(policy, action_limit=float(env.action_space.high[0]))
+
+
+def build(method: Method | str, settings: dict[str, Any]):
+    """The env for ``settings`` (CrowdNavConfig overrides) behind the method's filter, and its policy.
+
+    Returns:
+        (env, policy): a Gymnasium env and an :class:`agents.base.Policy` (``act`` in physical units).
+    """
+    m = get_method(method) if isinstance(method, str) else method
+    env = gym.make(ENV_ID, **{"robot": m.robot, **settings})
+    policy = make_policy(m.policy, env)
+    if m.filter is not None:
+        from safety_filter import SafetyFilterWrapper
+
+        env = SafetyFilterWrapper(env, m.filter, **dict(m.filter_options))
+    return env, policy

@@ -1,0 +1,324 @@
+"""The one episode loop, and an episode as a pure function of (method, env config, seed, protocol).
+
+:func:`run_episode` runs one seeded episode of a policy on an env (possibly behind a
+``SafetyFilterWrapper``) under a :class:`~crowd_bench.schema.Protocol` and returns an
+:class:`~crowd_bench.records.EpisodeRecord`. :func:`run_spec` does the same for an
+:class:`EpisodeSpec` (building the env and the policy itself) and never raises: an exception becomes a
+``failed`` record with its traceback. :attr:`EpisodeSpec.key` is a content hash of everything that can
+change the outcome, so that stored records are reused only for the exact same episode.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import hashlib
+import json
+import math
+import sys
+import threading
+import time
+import traceback
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from crowd_bench.methods import Method, build
+from crowd_bench.records import EpisodeRecord
+from crowd_bench.schema import ROBOT_VELOCITY, EnvKey, FilterKey, Outcome, Protocol
+
+DEADLOCK_SPEED = 0.05
+"""A robot slower than this [m/s] ..."""
+DEADLOCK_TIME = 2.0
+"""... for longer than this [s], farther than the goal tolerance from the goal, is in a deadlock."""
+FALLBACK_CONTACT_STEPS = 10
+"""A collision within this many steps after a fallback step counts as a fallback contact."""
+RECORD_VERSION = 2
+"""Bumped whenever the episode loop or the record's meaning changes (part of every key)."""
+
+Act = Callable[[dict[str, np.ndarray]], np.ndarray]
+
+
+def settings_label(settings: dict[str, Any]) -> str:
+    """Canonical text of env overrides, e.g. ``"noise_std=0.05;num_obstacles=5"``."""
+    return ";".join(f"{k}={settings[k]}" for k in sorted(settings))
+
+
+@functools.cache
+def package_version() -> str:
+    """The installed crowd-cvar version, else the one in the source tree's pyproject.toml."""
+    from importlib import metadata
+    from pathlib import Path
+
+    try:
+        return metadata.version("crowd-cvar")
+    except metadata.PackageNotFoundError:
+        pass
+    pyproject = Path(__file__).resolve().parents[1] / "pyproject.toml"
+    if pyproject.is_file():
+        from crowd_bench.sweep import load_toml
+
+        return str(load_toml(pyproject)["project"]["version"])
+    return "unknown"
+
+
+@dataclass(frozen=True)
+class EpisodeSpec:
+    """One episode to run.
+
+    Attributes:
+        method: the method (policy, filter preset and its overrides, robot model).
+        env: ``CrowdNavConfig`` overrides as sorted (name, value) pairs (the robot model comes from
+            ``method`` unless overridden here).
+        seed: ``reset`` seed of the configuration.
+        protocol: paper or deploy.
+    """
+
+    method: Method
+    env: tuple[tuple[str, Any], ...]
+    seed: int
+    protocol: Protocol = Protocol.PAPER
+
+    def __post_init__(self) -> None:
+        """Normalise the env overrides and the protocol."""
+        object.__setattr__(self, "env", tuple(sorted(dict(self.env).items())))
+        object.__setattr__(self, "protocol", Protocol.parse(self.protocol))
+        object.__setattr__(self, "seed", int(self.seed))
+
+    @classmethod
+    def make(cls, method: Method, env: dict[str, Any], seed: int, protocol: Protocol | str = Protocol.PAPER):
+        """Spec from a dict of env overrides."""
+        return cls(method, tuple(env.items()), seed, Protocol.parse(protocol))
+
+    @property
+    def label(self) -> str:
+        """Canonical text of the env overrides (the record's ``settings``)."""
+        return settings_label(dict(self.env))
+
+    def env_config(self) -> dict[str, Any]:
+        """The full ``CrowdNavConfig`` of the episode as a dict (every field, defaults included)."""
+        from crowd_gym import CrowdNavConfig
+
+        config = CrowdNavConfig.from_kwargs(**{"robot": self.method.robot, **dict(self.env)})
+        return dataclasses.asdict(config)
+
+    @functools.cached_property
+    def key(self) -> str:
+        """SHA-256 (first 24 hex digits) of the method's fingerprint (full filter config, weights hash),
+        the full env config, the seed, the protocol, the package version and :data:`RECORD_VERSION`."""
+        content = {
+            "method": self.method.fingerprint(),
+            "env": self.env_config(),
+            "seed": self.seed,
+            "protocol": self.protocol.value,
+            "version": package_version(),
+            "record_version": RECORD_VERSION,
+        }
+        text = json.dumps(content, sort_keys=True, default=repr)
+        return hashlib.sha256(text.encode()).hexdigest()[:24]
+
+
+# ---------------------------------------------------------------------------------------------- the loop
+@dataclass
+class _Tally:
+    """Per-step accumulators of one episode."""
+
+    step_ms: list[float] = dataclasses.field(default_factory=list)
+    interventions: list[bool] = dataclasses.field(default_factory=list)
+    betas: list[float] = dataclasses.field(default_factory=list)
+    beta_bars: list[float] = dataclasses.field(default_factory=list)
+    infeasible: int = 0
+    certified: float = 0.0
+    fallback: float = 0.0
+    last_fallback: int | None = None
+    stall: int = 0
+    deadlocks: int = 0
+
+    def filter_step(self, step: int, sf: dict[str, Any]) -> None:
+        self.interventions.append(bool(sf[FilterKey.INTERVENED]))
+        self.betas.append(float(sf[FilterKey.BETA_K]))
+        self.beta_bars.append(float(sf[FilterKey.BETA_BAR_U]))
+        feasible = bool(sf[FilterKey.FEASIBLE])
+        self.infeasible += not feasible
+        self.certified += _flag(sf.get(FilterKey.CERTIFIED))
+        used_fallback = _flag(sf.get(FilterKey.FALLBACK))
+        self.fallback += used_fallback
+        # without a `fallback` key, today's filter applies its fallback exactly on infeasible steps
+        if used_fallback == 1.0 or (math.isnan(used_fallback) and not feasible):
+            self.last_fallback = step
+
+    def motion(self, speed: float, goal_distance: float, tolerance: float, stall_steps: int) -> None:
+        if speed < DEADLOCK_SPEED and goal_distance > tolerance:
+            self.stall += 1
+            if self.stall == stall_steps + 1:
+                self.deadlocks += 1
+        else:
+            self.stall = 0
+
+
+def _flag(value: Any) -> float:
+    """1.0 / 0.0 for a reported flag (bool, or a fallback name where "" / "none" mean no), NaN if missing."""
+    if value is None:
+        return math.nan
+    if isinstance(value, str):
+        return float(value.lower() not in ("", "none", "false"))
+    return float(bool(value))
+
+
+def _nanmean(values: list[float]) -> float:
+    arr = np.asarray(values, float)
+    return float(np.nanmean(arr)) if arr.size and np.isfinite(arr).any() else math.nan
+
+
+def _nanmax(values: list[float]) -> float:
+    arr = np.asarray(values, float)
+    return float(np.nanmax(arr)) if arr.size and np.isfinite(arr).any() else math.nan
+
+
+def run_episode(
+    env,
+    policy: Any,
+    seed: int,
+    protocol: Protocol | str = Protocol.PAPER,
+    method: str = "",
+    settings: str = "",
+    key: str = "",
+    options: dict[str, Any] | None = None,
+    on_step: Callable[[dict[str, np.ndarray], np.ndarray, dict[str, Any]], None] | None = None,
+) -> EpisodeRecord:
+    """Run one seeded episode and return its record.
+
+    Args:
+        env: a ``CrowdNav-CVaR-v0`` env, possibly behind a ``SafetyFilterWrapper``.
+        policy: an :class:`agents.base.Policy` (reset at the start) or a bare ``act(obs) -> action``.
+        seed: ``env.reset`` seed.
+        protocol: ``paper`` ends the episode at the first infeasible filter step (outcome
+            ``infeasible``); ``deploy`` continues with the filter's fallback action.
+        method, settings, key: copied into the record.
+        options: ``env.reset`` options.
+        on_step: called as ``on_step(obs, action, info)`` after every step (rendering, logging).
+
+    Returns:
+        The episode's :class:`EpisodeRecord`; the episode ends on success, collision, time limit or
+        (paper protocol) the first infeasible step.
+    """
+    protocol = Protocol.parse(protocol)
+    act: Act = policy.act if hasattr(policy, "act") else policy
+    start = time.perf_counter()
+    obs, info = env.reset(seed=seed, options=options)
+    if hasattr(policy, "reset"):
+        policy.reset()
+    cfg = env.unwrapped.config
+    stall_steps = int(round(DEADLOCK_TIME / cfg.dt))
+    tally = _Tally()
+    certified_known = fallback_known = True
+    uses_filter = False
+    outcome = Outcome.TIMEOUT
+    collided_at: int | None = None
+    while True:
+        t0 = time.perf_counter()
+        action = act(obs)
+        policy_s = time.perf_counter() - t0
+        obs, _, terminated, truncated, info = env.step(action)
+        step = len(tally.step_ms)
+        sf = info.get(EnvKey.FILTER_INFO)
+        filter_s = 0.0
+        if sf is not None:
+            uses_filter = True
+            filter_s = float(sf[FilterKey.SOLVE_TIME])
+            tally.filter_step(step, sf)
+            certified_known &= FilterKey.CERTIFIED in sf
+            fallback_known &= FilterKey.FALLBACK in sf
+        tally.step_ms.append(1e3 * (policy_s + filter_s))
+        speed = float(np.hypot(*np.asarray(obs[EnvKey.OBS_ROBOT], float)[ROBOT_VELOCITY]))
+        tally.motion(speed, float(info[EnvKey.GOAL_DISTANCE]), cfg.goal_tolerance, stall_steps)
+        if on_step is not None:
+            on_step(obs, action, info)
+        if protocol is Protocol.PAPER and sf is not None and not sf[FilterKey.FEASIBLE]:
+            outcome = Outcome.INFEASIBLE
+            break
+        if info[EnvKey.COLLISION]:
+            outcome, collided_at = Outcome.COLLISION, step
+            break
+        if info[EnvKey.SUCCESS]:
+            outcome = Outcome.SUCCESS
+            break
+        if terminated or truncated:
+            break
+    wall = time.perf_counter() - start
+    ms = np.asarray(tally.step_ms)
+    fallback_contact = (
+        collided_at is not None and tally.last_fallback is not None
+        and collided_at - tally.last_fallback <= FALLBACK_CONTACT_STEPS
+    )
+    return EpisodeRecord(
+        method=method,
+        seed=int(seed),
+        outcome=outcome.value,
+        steps=len(ms),
+        time=float(info[EnvKey.ELAPSED_TIME]),
+        path_length=float(info[EnvKey.PATH_LENGTH]),
+        min_separation=float(info[EnvKey.MIN_SEPARATION]),
+        step_ms_mean=float(ms.mean()),
+        step_ms_p95=float(np.percentile(ms, 95)),
+        uses_filter=uses_filter,
+        intervention_rate=float(np.mean(tally.interventions)) if tally.interventions else math.nan,
+        infeasible_steps=tally.infeasible,
+        certified_steps=tally.certified if uses_filter and certified_known else math.nan,
+        fallback_steps=tally.fallback if uses_filter and fallback_known else math.nan,
+        fallback_contact=int(fallback_contact),
+        deadlocks=tally.deadlocks,
+        ended_frozen=tally.stall > stall_steps,
+        beta_k_mean=_nanmean(tally.betas),
+        beta_k_max=_nanmax(tally.betas),
+        beta_bar_u_mean=_nanmean(tally.beta_bars),
+        protocol=protocol.value,
+        settings=settings,
+        key=key,
+        wall_s=wall,
+    )
+
+
+# ---------------------------------------------------------------------------------------------- pure episodes
+_LOCAL = threading.local()
+
+
+def _built(spec: EpisodeSpec):
+    """The (env, policy) of the spec's method and env, built once per worker thread and reused.
+
+    ``reset(seed)`` fully determines an episode, so reusing the env between episodes changes nothing.
+    """
+    cache_key = (repr(spec.method), spec.env)
+    cached = getattr(_LOCAL, "built", None)
+    if cached is None or cached[0] != cache_key:
+        if cached is not None:
+            cached[1][0].close()
+        _LOCAL.built = None
+        _LOCAL.built = (cache_key, build(spec.method, dict(spec.env)))
+    return _LOCAL.built[1]
+
+
+def run_spec(spec: EpisodeSpec) -> EpisodeRecord:
+    """Run the episode ``spec`` describes; an exception becomes a ``failed`` record with its traceback."""
+    try:
+        env, policy = _built(spec)
+        _one_thread()
+        return run_episode(env, policy, spec.seed, spec.protocol, spec.method.name, spec.label, spec.key)
+    except Exception:  # noqa: BLE001 - a failed episode is recorded, never fatal to a sweep
+        _LOCAL.built = None
+        return EpisodeRecord.failure(spec.method.name, spec.seed, spec.protocol.value, spec.label, spec.key,
+                                     traceback.format_exc())
+
+
+def run_specs(specs: list[EpisodeSpec]) -> list[EpisodeRecord]:
+    """Run a batch of specs in order (one engine task)."""
+    return [run_spec(s) for s in specs]
+
+
+def _one_thread() -> None:
+    """Keep each worker on one core when a policy loaded torch (never imports torch itself)."""
+    torch = sys.modules.get("torch")
+    if torch is not None and torch.get_num_threads() != 1:
+        torch.set_num_threads(1)

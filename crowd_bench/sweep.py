@@ -1,0 +1,328 @@
+"""Sweeps: a TOML file describing a grid over env fields, filter fields, methods, seeds and protocols.
+
+A sweep file::
+
+    name = "figure3"                       # stem of the output files
+    report = "fig3"                        # optional: also write this paper experiment's report
+    methods = ["Proposed", "CBF(Cone)"]    # method names (crowd_bench.methods.METHODS)
+    protocol = "paper"                     # or a list: ["paper", "deploy"] (then swept)
+    seeds = "paper"                        # named seed range: paper, dev, test
+    configs = 120                          # configurations per point
+    [env]                                  # fixed CrowdNavConfig overrides
+    time_limit = 50.0
+    [filter]                               # fixed FilterConfig overrides (filtered methods only)
+    [[grid]]                               # the sweep is the union of every grid's product
+    env.num_obstacles = [5, 10, 15, 20]
+    env.noise_std = [0.0, 0.05]
+    filter.beta_u = [0.5, 0.99]
+    [[plots]]                              # metric against a swept field, one line per other combination
+    metric = "sr"
+    x = "env.num_obstacles"
+
+Outputs under ``--out``: ``records.csv`` (the resumable log), ``NAME_results.parquet`` (one tidy row per
+episode with the swept fields as columns; ``NAME_results.csv`` without pyarrow), ``NAME_summary.md`` and
+``NAME_summary.csv`` (aggregates with 95% Wilson intervals) and ``NAME_METRIC_vs_FIELD.png``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import itertools
+import sys
+from collections import defaultdict
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from crowd_bench.engine import Engine
+from crowd_bench.harness import Outcomes, execute
+from crowd_bench.methods import Method, get_method, unavailable_reason
+from crowd_bench.metrics import METRIC_NAMES, aggregate, metric_value
+from crowd_bench.paper import EXPERIMENTS
+from crowd_bench.records import EpisodeRecord
+from crowd_bench.reports import fmt, fmt_rate, plot_metric
+from crowd_bench.runner import EpisodeSpec
+from crowd_bench.schema import Protocol
+from crowd_bench.seeds import SEED_RANGES, seed_range
+
+SWEEP_KEYS = ("name", "report", "methods", "protocol", "seeds", "configs", "env", "filter", "grid", "plots")
+GRID_SCOPES = ("env", "filter")
+SUMMARY_METRICS = ("sr", "fr", "cr", "timeout", "infeasible_steps", "certified_steps", "deadlock",
+                   "fallback_contact", "atl", "att", "step_ms_mean")
+
+
+def load_toml(path: Path | str) -> dict[str, Any]:
+    """Parse a TOML file (tomllib on Python >= 3.11, else the tomli package)."""
+    if sys.version_info >= (3, 11):
+        import tomllib
+    else:  # pragma: no cover - Python 3.10
+        import tomli as tomllib
+    with Path(path).open("rb") as f:
+        return tomllib.load(f)
+
+
+@dataclass(frozen=True)
+class Plot:
+    """A plot of ``metric`` (one of :data:`crowd_bench.metrics.METRIC_NAMES`) against swept field ``x``."""
+
+    metric: str
+    x: str
+
+
+@dataclass(frozen=True)
+class Sweep:
+    """A validated sweep (see the module docstring for the file format).
+
+    Attributes:
+        name: stem of the output files.
+        report: a paper experiment whose report is also written (or None).
+        methods: method names.
+        protocols: protocols (swept when more than one).
+        seeds: named seed range.
+        configs: configurations per point.
+        env, filter: fixed overrides as sorted (field, value) pairs.
+        grids: each grid as sorted ("env.FIELD" or "filter.FIELD", values) pairs.
+        plots: plots to draw.
+    """
+
+    name: str
+    report: str | None
+    methods: tuple[str, ...]
+    protocols: tuple[Protocol, ...]
+    seeds: str
+    configs: int
+    env: tuple[tuple[str, Any], ...]
+    filter: tuple[tuple[str, Any], ...]
+    grids: tuple[tuple[tuple[str, tuple[Any, ...]], ...], ...]
+    plots: tuple[Plot, ...]
+
+    @property
+    def swept(self) -> list[str]:
+        """Swept field names in order ("env.x", "filter.y", then "protocol" when several)."""
+        names = list(dict.fromkeys(field for grid in self.grids for field, _ in grid))
+        return names + (["protocol"] if len(self.protocols) > 1 else [])
+
+
+def _flatten_grid(grid: dict[str, Any], where: str) -> tuple[tuple[str, tuple[Any, ...]], ...]:
+    out = []
+    for scope, fields in grid.items():
+        if scope not in GRID_SCOPES or not isinstance(fields, dict):
+            raise ValueError(f"{where}: {scope!r} is not allowed; grid keys are env.FIELD or filter.FIELD")
+        for field, values in fields.items():
+            values = values if isinstance(values, list) else [values]
+            if not values:
+                raise ValueError(f"{where}: {scope}.{field} has no values")
+            out.append((f"{scope}.{field}", tuple(values)))
+    return tuple(sorted(out))
+
+
+def parse_sweep(data: dict[str, Any], source: str = "sweep") -> Sweep:
+    """Validate a parsed sweep file; errors name the key and the allowed values."""
+    unknown = sorted(set(data) - set(SWEEP_KEYS))
+    if unknown:
+        raise ValueError(f"unknown key(s) {unknown}; allowed: {list(SWEEP_KEYS)}")
+    methods = data.get("methods")
+    if not methods or not isinstance(methods, list):
+        raise ValueError("methods must be a non-empty list of method names")
+    for name in methods:
+        get_method(name)
+    report = data.get("report")
+    if report is not None and report not in EXPERIMENTS:
+        raise ValueError(f"report = {report!r} is not allowed; choose one of {list(EXPERIMENTS)}")
+    protocols = data.get("protocol", Protocol.PAPER.value)
+    protocols = tuple(Protocol.parse(p) for p in (protocols if isinstance(protocols, list) else [protocols]))
+    seeds = data.get("seeds", "paper")
+    if seeds not in SEED_RANGES:
+        raise ValueError(f"seeds = {seeds!r} is not allowed; choose one of {list(SEED_RANGES)}")
+    configs = data.get("configs", 120)
+    seed_range(seeds, configs)  # validates configs
+    grids = tuple(_flatten_grid(g, f"grid[{i}]") for i, g in enumerate(data.get("grid", [{}])))
+    plots = []
+    for i, p in enumerate(data.get("plots", [])):
+        if set(p) != {"metric", "x"}:
+            raise ValueError(f"plots[{i}] needs exactly the keys 'metric' and 'x', got {sorted(p)}")
+        if p["metric"] not in METRIC_NAMES:
+            raise ValueError(f"plots[{i}].metric = {p['metric']!r} is not allowed; choose one of {list(METRIC_NAMES)}")
+        plots.append(Plot(p["metric"], p["x"]))
+    sweep = Sweep(
+        name=str(data.get("name", Path(source).stem)), report=report, methods=tuple(methods), protocols=protocols,
+        seeds=seeds, configs=configs, env=tuple(sorted(data.get("env", {}).items())),
+        filter=tuple(sorted(data.get("filter", {}).items())), grids=grids, plots=tuple(plots),
+    )
+    for p in sweep.plots:
+        if p.x not in sweep.swept:
+            raise ValueError(f"plots: x = {p.x!r} is not a swept field; swept: {sweep.swept}")
+    return sweep
+
+
+def load_sweep(path: Path | str) -> Sweep:
+    """Read and validate a sweep file."""
+    return parse_sweep(load_toml(path), str(path))
+
+
+@dataclass(frozen=True)
+class Point:
+    """One point of a sweep: a method with its filter overrides, env overrides, protocol, swept values."""
+
+    method: Method
+    env: tuple[tuple[str, Any], ...]
+    protocol: Protocol
+    values: tuple[tuple[str, Any], ...]
+
+
+def points(sweep: Sweep, methods: list[Method]) -> list[Point]:
+    """Every distinct point of ``sweep`` for ``methods`` (filter fields do not apply to unfiltered methods)."""
+    out: dict[tuple, Point] = {}
+    for grid in sweep.grids:
+        fields = [f for f, _ in grid]
+        for combo in itertools.product(*(v for _, v in grid)):
+            chosen = dict(zip(fields, combo))
+            env = {**dict(sweep.env), **{f[4:]: v for f, v in chosen.items() if f.startswith("env.")}}
+            options = {**dict(sweep.filter), **{f[7:]: v for f, v in chosen.items() if f.startswith("filter.")}}
+            for method in methods:
+                m = method.with_filter_options(**options)
+                vals = {f: (None if f.startswith("filter.") and m.filter is None else v) for f, v in chosen.items()}
+                for protocol in sweep.protocols:
+                    if len(sweep.protocols) > 1:
+                        vals["protocol"] = protocol.value
+                    key = (m.name, tuple(sorted(env.items())), protocol, tuple(sorted(vals.items(), key=str)))
+                    out.setdefault(key, Point(m, tuple(sorted(env.items())), protocol, tuple(vals.items())))
+    return list(out.values())
+
+
+def sweep_specs(sweep: Sweep, methods: list[Method], seeds: list[int]) -> list[tuple[Point, EpisodeSpec]]:
+    """(point, episode) for every point and seed."""
+    return [(p, EpisodeSpec(p.method, p.env, seed, p.protocol)) for p in points(sweep, methods) for seed in seeds]
+
+
+def write_tidy(rows: list[dict[str, Any]], out: Path, stem: str) -> Path:
+    """One row per episode as Parquet (pyarrow) or, without pyarrow, CSV; returns the path written."""
+    try:
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+    except ImportError:
+        path = out / f"{stem}_results.csv"
+        with path.open("w", newline="") as f:
+            writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+            writer.writeheader()
+            writer.writerows(rows)
+        return path
+    path = out / f"{stem}_results.parquet"
+    columns = {k: [_cell(r[k]) for r in rows] for k in rows[0]}
+    pq.write_table(pa.table(columns), path)
+    return path
+
+
+def _cell(value: Any) -> Any:
+    return value if value is None or isinstance(value, (bool, int, float, str)) else str(value)
+
+
+def summarize(sweep: Sweep, pairs: list[tuple[Point, EpisodeSpec]], records: list[EpisodeRecord], out: Path) -> str:
+    """Write ``NAME_summary.md`` / ``.csv`` (aggregates with 95% intervals) and the plots; returns the markdown."""
+    groups: dict[tuple[str, tuple], list[EpisodeRecord]] = defaultdict(list)
+    for (point, _), record in zip(pairs, records):
+        groups[(point.method.name, point.values)].append(record)
+    swept = sweep.swept
+    head = ["method", *swept, "episodes", "failed", *SUMMARY_METRICS]
+    lines = ["| " + " | ".join(head) + " |", "|" + "|".join(["---"] * len(head)) + "|"]
+    table_rows, summary = [], {}
+    for (method, values), recs in groups.items():
+        m = aggregate(recs)
+        vals = dict(values)
+        summary[(method, values)] = m
+        cells = [fmt_rate(getattr(m, k)) if k not in ("atl", "att", "step_ms_mean") else fmt(getattr(m, k))
+                 for k in SUMMARY_METRICS]
+        lines.append(f"| {method} | " + " | ".join(str(vals.get(f, "-")) for f in swept)
+                     + f" | {m.episodes} | {m.failed} | " + " | ".join(cells) + " |")
+        row: dict[str, Any] = {"method": method, **{f: vals.get(f) for f in swept}, "episodes": m.episodes,
+                               "failed": m.failed}
+        for k in SUMMARY_METRICS:
+            v, low, high = metric_value(m, k)
+            row.update({k: v, f"{k}_low": low, f"{k}_high": high})
+        table_rows.append(row)
+    text = "\n".join(lines) + "\n"
+    (out / f"{sweep.name}_summary.md").write_text(
+        f"# Sweep {sweep.name}\n\n{sweep.configs} configurations per point (seeds `{sweep.seeds}`); rates with "
+        f"their 95% Wilson intervals.\n\n{text}")
+    with (out / f"{sweep.name}_summary.csv").open("w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(table_rows[0]))
+        writer.writeheader()
+        writer.writerows(table_rows)
+    for plot in sweep.plots:
+        draw(summary, swept, plot, out / f"{sweep.name}_{plot.metric}_vs_{plot.x.replace('.', '_')}.png")
+    return text
+
+
+def draw(summary: dict, swept: list[str], plot: Plot, path: Path) -> None:
+    """``plot.metric`` against ``plot.x``, one line per method and combination of the other swept fields."""
+    series: dict[str, list[tuple[float, float, float, float]]] = defaultdict(list)
+    for (method, values), m in summary.items():
+        vals = dict(values)
+        x = vals.get(plot.x)
+        if x is None:
+            continue
+        rest = ", ".join(f"{f}={vals[f]}" for f in swept if f != plot.x and vals.get(f) is not None)
+        label = method + (f" ({rest})" if rest else "")
+        series[label].append((float(x), *metric_value(m, plot.metric)))
+    plot_metric({k: sorted(v) for k, v in series.items()}, plot.metric, plot.x, path)
+
+
+def run_sweep(sweep: Sweep, args: argparse.Namespace, engine: Engine) -> Outcomes:
+    """Run ``sweep`` (command-line ``--configs``, ``--seeds``, ``--protocol`` override the file's values)."""
+    from dataclasses import replace
+
+    if args.configs is not None:
+        sweep = replace(sweep, configs=args.configs)
+    if args.seeds is not None:
+        sweep = replace(sweep, seeds=args.seeds)
+    if args.protocol is not None:
+        sweep = replace(sweep, protocols=(Protocol.parse(args.protocol),))
+    names = [m for m in sweep.methods if args.methods is None or m in args.methods]
+    methods = []
+    for name in names:
+        reason = unavailable_reason(get_method(name))
+        if reason:
+            print(f"note: {name} row skipped ({reason})")
+        else:
+            methods.append(get_method(name))
+    seeds = seed_range(sweep.seeds, sweep.configs)
+    pairs = sweep_specs(sweep, methods, seeds)
+    specs = [s for _, s in pairs]
+    print(f"sweep {sweep.name}: {len({s.key for s in specs})} episodes, {len(pairs) // len(seeds)} points x "
+          f"{len(seeds)} configurations (seeds {sweep.seeds})")
+    if sweep.report is not None:
+        _check_report(sweep, methods, args)
+    outcomes = execute(specs, args.out, engine, args.retry_failed, not args.no_progress)
+    args.out.mkdir(parents=True, exist_ok=True)
+    rows = [{**{f: dict(p.values).get(f) for f in sweep.swept}, **r.as_row()} for (p, _), r in
+            zip(pairs, outcomes.records)]
+    tidy = write_tidy(rows, args.out, sweep.name)
+    print(summarize(sweep, pairs, outcomes.records, args.out))
+    if sweep.report is not None:
+        _write_report(sweep, methods, outcomes.records, args)
+    print(f"tidy results in {tidy}; summary in {args.out / (sweep.name + '_summary.md')}")
+    return outcomes
+
+
+def _check_report(sweep: Sweep, methods: list[Method], args: argparse.Namespace) -> None:
+    from crowd_bench.store import PartialTableError, check_table
+
+    exp = EXPERIMENTS[sweep.report]
+    for protocol in sweep.protocols:
+        suffix = "" if protocol is Protocol.PAPER else f"_{protocol.value}"
+        try:
+            check_table(args.out / f"{exp.stem}{suffix}.md", sweep.configs, len(methods) * len(exp.settings),
+                        args.allow_partial)
+        except PartialTableError as err:
+            raise SystemExit(f"crowd-cvar-benchmark: error: {err}") from None
+
+
+def _write_report(sweep: Sweep, methods: list[Method], records: list[EpisodeRecord], args) -> None:
+    from crowd_bench.benchmark import write_experiment
+
+    exp = EXPERIMENTS[sweep.report]
+    for protocol in sweep.protocols:
+        recs = [r for r in records if r.protocol == protocol.value]
+        write_experiment(exp, recs, [m.name for m in methods], args.out, sweep.seeds, protocol, args.allow_partial)
+

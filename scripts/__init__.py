@@ -1,1 +1,0 @@
-"""Command-line scripts of crowd-cvar (train, evaluate, benchmark, render)."""
