@@ -13,7 +13,10 @@ from crowd_bench.seeds import RANGE_SIZE, SEED_RANGES
 
 
 class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionHelpFormatter):
-    """Keeps the docstring's layout and shows every option's default (options defaulting to None say so in their help)."""
+    """Keeps the docstring's layout and shows every option's default.
+
+    Options that default to None (or flags) state their default in their own help text.
+    """
 
     def _get_help_string(self, action: argparse.Action) -> str:
         if action.default is None or isinstance(action.default, bool):

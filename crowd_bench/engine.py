@@ -129,6 +129,18 @@ def _processes(engine: Engine) -> Iterator[int]:
         yield engine.workers
 
 
+def _parallel(n_jobs: int):
+    """A ``joblib.Parallel`` yielding results as they finish (in order where the backend cannot do better)."""
+    import joblib
+
+    for return_as in ("generator_unordered", "generator", "list"):
+        try:
+            return joblib.Parallel(n_jobs=n_jobs, return_as=return_as, batch_size=1, pre_dispatch="2*n_jobs")
+        except ValueError:  # e.g. Ray's backend supports no unordered generator
+            continue
+    raise RuntimeError("joblib.Parallel accepts no return_as mode")  # pragma: no cover
+
+
 _BACKEND_CONTEXTS = {"processes": _processes, "dask": _dask, "ray": _ray}
 
 
@@ -145,8 +157,7 @@ def run(specs: list[EpisodeSpec], engine: Engine, on_records: Callable[[list[Epi
     todo = batches(specs, engine.batch)
     if todo:
         with _BACKEND_CONTEXTS[engine.backend](engine) as n_jobs:
-            parallel = joblib.Parallel(n_jobs=n_jobs, return_as="generator_unordered", batch_size=1,
-                                       pre_dispatch="2*n_jobs")
+            parallel = _parallel(n_jobs)
             for records in parallel(joblib.delayed(run_specs)(b) for b in todo):
                 episode_s += sum(r.wall_s for r in records if r.wall_s == r.wall_s)
                 on_records(records)

@@ -121,9 +121,9 @@ def aggregate(records: Iterable[EpisodeRecord]) -> Metrics:
         fr=Rate(int((outcome != Outcome.INFEASIBLE.value).sum()), n) if uses_filter else None,
         cr=Rate(int((outcome == Outcome.COLLISION.value).sum()), n),
         timeout=Rate(int((outcome == Outcome.TIMEOUT.value).sum()), n),
-        atl=_mean([r.path_length for r, s in zip(recs, success) if s]),
-        att=_mean([r.time for r, s in zip(recs, success) if s]),
-        step_ms_mean=float(np.sum(steps * [r.step_ms_mean for r in recs]) / steps.sum()) if n and steps.sum() else math.nan,
+        atl=_mean([r.path_length for r, s in zip(recs, success, strict=True) if s]),
+        att=_mean([r.time for r, s in zip(recs, success, strict=True) if s]),
+        step_ms_mean=float(np.sum(steps * [r.step_ms_mean for r in recs]) / steps.sum()) if steps.sum() else math.nan,
         step_ms_p95=float(np.median([r.step_ms_p95 for r in recs])) if n else math.nan,
         infeasible_steps=Rate(sum(r.infeasible_steps for r in recs), filter_steps) if uses_filter else None,
         certified_steps=(Rate(float(certified.sum()), filter_steps)

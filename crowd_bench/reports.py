@@ -92,7 +92,8 @@ def plot_table(metrics: dict[str, Metrics], paper: dict[str, PaperRow], path: Pa
     names = list(metrics)
     x = np.arange(len(names))
     fig, axes = plt.subplots(1, 3, figsize=(14, 4.2), sharey=True)
-    for ax, key, label in zip(axes, ("sr", "cr", "fr"), ("success rate", "collision rate", "feasibility rate")):
+    panels = (("sr", "success rate"), ("cr", "collision rate"), ("fr", "feasibility rate"))
+    for ax, (key, label) in zip(axes, panels, strict=True):
         vals = np.array([metric_value(metrics[n], key) for n in names]).reshape(len(names), 3)
         err = np.abs(vals[:, 1:].T - vals[:, 0])
         theirs = [getattr(paper[n], key) if n in paper else None for n in names]
@@ -129,7 +130,7 @@ def plot_figure3(lookup: Callable[[str, dict], Metrics | None], methods: Sequenc
         (f"SR vs. noise level ({FIG3_SIGMA_SWEEP_COUNT} obstacles)",
          [(s, {"num_obstacles": FIG3_SIGMA_SWEEP_COUNT, "noise_std": s}) for s in FIG3_SIGMAS], "sigma [m]"),
     ]
-    for ax, (title, points, xlabel) in zip(axes, panels):
+    for ax, (title, points, xlabel) in zip(axes, panels, strict=True):
         for m in methods:
             xs, ys, lo, hi = [], [], [], []
             for x, s in points:
@@ -158,7 +159,8 @@ def plot_metric(series: dict[str, list[tuple[float, float, float, float]]], metr
 
     Args:
         series: group label -> sorted points (x, value, low, high).
-        metric, field: axis labels.
+        metric: y-axis label (the metric's name).
+        field: x-axis label (the swept field's name).
         path: PNG to write.
     """
     plt = _pyplot()

@@ -106,8 +106,11 @@ class EpisodeSpec:
 
     @functools.cached_property
     def key(self) -> str:
-        """SHA-256 (first 24 hex digits) of the method's fingerprint (full filter config, weights hash),
-        the full env config, the seed, the protocol, the package version and :data:`RECORD_VERSION`."""
+        """Content hash of everything that can change the outcome: SHA-256, first 24 hex digits.
+
+        Hashed: the method's fingerprint (full filter config, weights hash), the full env config, the seed,
+        the protocol, the package version and :data:`RECORD_VERSION`.
+        """
         content = {
             "method": self.method.fingerprint(),
             "env": self.env_config(),
@@ -196,7 +199,9 @@ def run_episode(
         seed: ``env.reset`` seed.
         protocol: ``paper`` ends the episode at the first infeasible filter step (outcome
             ``infeasible``); ``deploy`` continues with the filter's fallback action.
-        method, settings, key: copied into the record.
+        method: method name, copied into the record.
+        settings: settings label, copied into the record.
+        key: the episode's content hash, copied into the record.
         options: ``env.reset`` options.
         on_step: called as ``on_step(obs, action, info)`` after every step (rendering, logging).
 

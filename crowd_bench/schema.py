@@ -39,7 +39,7 @@ class Protocol(str, enum.Enum):
     DEPLOY = "deploy"
 
     @classmethod
-    def parse(cls, value: "str | Protocol") -> "Protocol":
+    def parse(cls, value: str | Protocol) -> Protocol:
         """The protocol named ``value``; raises ``ValueError`` naming the allowed values."""
         try:
             return cls(value)

@@ -177,7 +177,7 @@ def points(sweep: Sweep, methods: list[Method]) -> list[Point]:
     for grid in sweep.grids:
         fields = [f for f, _ in grid]
         for combo in itertools.product(*(v for _, v in grid)):
-            chosen = dict(zip(fields, combo))
+            chosen = dict(zip(fields, combo, strict=True))
             env = {**dict(sweep.env), **{f[4:]: v for f, v in chosen.items() if f.startswith("env.")}}
             options = {**dict(sweep.filter), **{f[7:]: v for f, v in chosen.items() if f.startswith("filter.")}}
             for method in methods:
@@ -221,7 +221,7 @@ def _cell(value: Any) -> Any:
 def summarize(sweep: Sweep, pairs: list[tuple[Point, EpisodeSpec]], records: list[EpisodeRecord], out: Path) -> str:
     """Write ``NAME_summary.md`` / ``.csv`` (aggregates with 95% intervals) and the plots; returns the markdown."""
     groups: dict[tuple[str, tuple], list[EpisodeRecord]] = defaultdict(list)
-    for (point, _), record in zip(pairs, records):
+    for (point, _), record in zip(pairs, records, strict=True):
         groups[(point.method.name, point.values)].append(record)
     swept = sweep.swept
     head = ["method", *swept, "episodes", "failed", *SUMMARY_METRICS]
@@ -296,7 +296,7 @@ def run_sweep(sweep: Sweep, args: argparse.Namespace, engine: Engine) -> Outcome
     outcomes = execute(specs, args.out, engine, args.retry_failed, not args.no_progress)
     args.out.mkdir(parents=True, exist_ok=True)
     rows = [{**{f: dict(p.values).get(f) for f in sweep.swept}, **r.as_row()} for (p, _), r in
-            zip(pairs, outcomes.records)]
+            zip(pairs, outcomes.records, strict=True)]
     tidy = write_tidy(rows, args.out, sweep.name)
     print(summarize(sweep, pairs, outcomes.records, args.out))
     if sweep.report is not None:

@@ -179,8 +179,11 @@ def _callbacks():
                 self.bar.close()
 
     class Evaluation(BaseCallback):
-        """Every ``every`` env steps: deterministic episodes on the validation seeds; logs eval/* to
-        TensorBoard and ``evaluations.jsonl``, keeps the best model by success rate (then fewer collisions)."""
+        """Every ``every`` env steps: deterministic episodes on the validation seeds.
+
+        Logs eval/* to TensorBoard and ``evaluations.jsonl``, keeps the best model by success rate (then
+        fewer collisions).
+        """
 
         def __init__(self, every: int, seeds: Sequence[int], overrides: dict[str, Any], limit: float,
                      out: Path, filter_preset: str | None) -> None:
@@ -275,8 +278,10 @@ def _summary(res: dict[str, Any]) -> str:
 
 
 def final_evaluation(path: Path, action_limit: float, args: argparse.Namespace, overrides: dict[str, Any]) -> dict:
-    """Test episodes (the first ``eval_episodes`` seeds of the ``test`` range) at each ``--final-noise-std``,
-    without and (if trained with one) with the filter; keys like "sigma=0" and "sigma=0.05 filter=Proposed"."""
+    """Test episodes (the first ``eval_episodes`` seeds of the ``test`` range) at each ``--final-noise-std``.
+
+    Without and (if trained with one) with the filter; keys like "sigma=0" and "sigma=0.05 filter=Proposed".
+    """
     from stable_baselines3 import PPO
 
     from agents.rl import SB3Policy
@@ -299,6 +304,10 @@ def run_metadata(args: argparse.Namespace, overrides: dict[str, Any], action_lim
     """Everything needed to reproduce and judge a run (written as ``<model>.json``).
 
     Args:
+        args: the parsed command line.
+        overrides: env overrides of the training env.
+        action_limit: physical action bound.
+        steps: env steps trained.
         wall: wall time of ``model.learn`` [s] (periodic evaluations included).
         eval_seconds: time of the periodic evaluations during ``model.learn`` [s] (not the final ones).
     """
@@ -434,7 +443,8 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--eval-noise-std", type=float, default=None,
                     help="sigma of the validation env (default: the training sigma)")
     ev.add_argument("--eval-episodes", type=int, default=None,
-                    help=f"final test episodes, seeds {TEST_SEED_BASE}.. (default: timesteps / 15000, clipped to 5..100)")
+                    help=f"final test episodes, seeds {TEST_SEED_BASE}.. "
+                         "(default: timesteps / 15000, clipped to 5..100)")
     ev.add_argument("--final-noise-std", type=float, nargs="+", default=[0.0, 0.05])
     ev.add_argument("--checkpoint-every", type=int, default=500_000, help="env steps between checkpoints")
     ev.add_argument("--no-progress", action="store_true", help="no progress bar")

@@ -1,4 +1,7 @@
-"""``python scripts/benchmark.py ARGS`` is ``crowd-cvar-benchmark ARGS`` (the command lives in ``crowd_bench.benchmark``)."""
+"""``python scripts/benchmark.py ARGS`` is ``crowd-cvar-benchmark ARGS``.
+
+The command lives in ``crowd_bench.benchmark``.
+"""
 
 from crowd_bench.benchmark import main
 

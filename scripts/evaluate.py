@@ -1,4 +1,7 @@
-"""``python scripts/evaluate.py ARGS`` is ``crowd-cvar-evaluate ARGS`` (the command lives in ``crowd_bench.evaluate``)."""
+"""``python scripts/evaluate.py ARGS`` is ``crowd-cvar-evaluate ARGS``.
+
+The command lives in ``crowd_bench.evaluate``.
+"""
 
 from crowd_bench.evaluate import main
 

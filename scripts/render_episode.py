@@ -1,4 +1,7 @@
-"""``python scripts/render_episode.py ARGS`` is ``crowd-cvar-render ARGS`` (the command lives in ``crowd_bench.render``)."""
+"""``python scripts/render_episode.py ARGS`` is ``crowd-cvar-render ARGS``.
+
+The command lives in ``crowd_bench.render``.
+"""
 
 from crowd_bench.render import main
 

@@ -1,4 +1,7 @@
-"""``python scripts/train.py ARGS`` is ``crowd-cvar-train ARGS`` (the command lives in ``crowd_bench.train``)."""
+"""``python scripts/train.py ARGS`` is ``crowd-cvar-train ARGS``.
+
+The command lives in ``crowd_bench.train``.
+"""
 
 from crowd_bench.train import main, make_train_env
 
