@@ -1,12 +1,20 @@
-"""End-to-end smoke runs of the benchmark, evaluation and rendering scripts (two episodes each)."""
+"""End-to-end runs of the commands (two episodes each), resume by content key, and the table guard."""
 
 from __future__ import annotations
 
 import csv
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
 
+import pytest
 from PIL import Image
 
-from scripts import benchmark, evaluate, render_episode
+from crowd_bench import benchmark, evaluate, render
+
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def _rows(path):
@@ -14,44 +22,121 @@ def _rows(path):
         return list(csv.DictReader(f))
 
 
-def test_benchmark_two_episodes_resumes_and_is_reproducible(tmp_path):
+def test_benchmark_two_episodes_resumes_and_is_reproducible(tmp_path, capsys):
     args = ["--experiments", "table1", "--methods", "Proposed", "CBF(Cone)", "--configs", "2", "--no-progress"]
     benchmark.main(args + ["--out", str(tmp_path / "a"), "--workers", "1"])
-    rows = _rows(tmp_path / "a" / "episodes.csv")
-    assert len(rows) == 4
+    rows = _rows(tmp_path / "a" / "records.csv")
+    assert len(rows) == 4 and {r["seed"] for r in rows} == {"10000", "10001"}
     table = (tmp_path / "a" / "table1.md").read_text()
     row = next(line for line in table.splitlines() if line.startswith("| Proposed |")).split("|")
     successes = sum(r["outcome"] == "success" for r in rows if r["method"] == "Proposed")
-    assert float(row[2]) == successes / 2  # our SR, from the episode records
+    assert float(row[2].split()[0]) == successes / 2  # our SR, from the episode records
+    assert "[" in row[2]  # with its interval
     assert row[10].strip() == "0.917"  # beside the paper's
     assert Image.open(tmp_path / "a" / "table1.png").size[0] > 100
+    capsys.readouterr()
 
-    benchmark.main(args + ["--out", str(tmp_path / "a"), "--workers", "1"])  # resume: nothing new
-    assert len(_rows(tmp_path / "a" / "episodes.csv")) == 4
+    benchmark.main(args + ["--out", str(tmp_path / "a"), "--workers", "1"])  # resume: nothing new, and it says so
+    assert "reused 4 of 4 episodes" in capsys.readouterr().out
+    assert len(_rows(tmp_path / "a" / "records.csv")) == 4
 
     benchmark.main(args + ["--out", str(tmp_path / "b"), "--workers", "2"])  # other process layout
     key = lambda r: (r["method"], r["seed"])  # noqa: E731
-    a = {key(r): (r["outcome"], r["steps"], r["path_length"]) for r in rows}
-    b = {key(r): (r["outcome"], r["steps"], r["path_length"]) for r in _rows(tmp_path / "b" / "episodes.csv")}
+    a = {key(r): (r["key"], r["outcome"], r["steps"], r["path_length"]) for r in rows}
+    b = {key(r): (r["key"], r["outcome"], r["steps"], r["path_length"]) for r in _rows(tmp_path / "b" / "records.csv")}
     assert a == b
 
 
-def test_evaluate_script(tmp_path, capsys):
+def test_seed_ranges_and_deploy_protocol_write_their_own_tables(tmp_path):
+    out = tmp_path / "d"
+    benchmark.main(["--experiments", "table1", "--methods", "Proposed", "--configs", "1", "--seeds", "dev",
+                    "--protocol", "deploy", "--no-progress", "--workers", "1", "--out", str(out)])
+    rows = _rows(out / "records.csv")
+    assert [r["seed"] for r in rows] == ["20000"] and rows[0]["protocol"] == "deploy"
+    text = (out / "table1_deploy.md").read_text()
+    assert "certified steps" in text and "deadlock" in text and "range `dev`" in text
+    assert not (out / "table1.md").exists()
+
+
+def test_rerun_with_another_robot_reuses_nothing(tmp_path, capsys):
+    """Regression: evaluate --robot holonomic into the same folder reused the double-integrator rows."""
+    common = ["--policy", "nominal", "--configs", "2", "--workers", "1", "--no-progress", "--out", str(tmp_path)]
+    evaluate.main(common)
+    capsys.readouterr()
+    evaluate.main(common + ["--robot", "holonomic"])
+    assert "reused 0 of 2 episodes" in capsys.readouterr().out
+    rows = _rows(tmp_path / "records.csv")
+    assert len(rows) == 4 and len({r["key"] for r in rows}) == 4
+    evaluate.main(common + ["--robot", "holonomic"])
+    assert "reused 2 of 2 episodes" in capsys.readouterr().out
+
+
+def test_filter_option_changes_the_key(tmp_path, capsys):
+    common = ["--filter", "Proposed", "--configs", "1", "--workers", "1", "--no-progress", "--out", str(tmp_path)]
+    evaluate.main(common)
+    capsys.readouterr()
+    evaluate.main(common + ["--filter-option", "beta_u=0.99"])
+    assert "reused 0 of 1 episodes" in capsys.readouterr().out
+
+
+def test_a_subset_does_not_overwrite_the_committed_table(tmp_path):
+    """Regression: a 4-configuration subset with --out docs/results replaced table1.md by a one-row table."""
+    results = tmp_path / "docs" / "results"
+    results.mkdir(parents=True)
+    shutil.copy(ROOT / "docs" / "results" / "table1.md", results / "table1.md")
+    before = (results / "table1.md").read_text()
+    args = ["--experiments", "table1", "--methods", "Proposed", "--configs", "4", "--workers", "1", "--no-progress",
+            "--out", str(results)]
+    with pytest.raises(SystemExit) as err:
+        benchmark.main(args)
+    assert err.value.code == 2
+    assert (results / "table1.md").read_text() == before
+    assert not (results / "records.csv").exists()  # refused before running anything
+    benchmark.main(args[:5] + ["1"] + args[6:] + ["--allow-partial"])
+    assert (results / "table1.md").read_text() != before
+
+
+def test_evaluate_script_prints_rates_from_its_records(tmp_path, capsys):
     evaluate.main(["--policy", "nominal", "--filter", "RCBF(Cone)", "--configs", "2", "--workers", "1",
-                   "--out", str(tmp_path / "e.csv")])
+                   "--no-progress", "--out", str(tmp_path)])
     out = capsys.readouterr().out
-    rows = _rows(tmp_path / "e.csv")
+    rows = _rows(tmp_path / "records.csv")
     assert len(rows) == 2
     printed_sr = float(out.split("SR ")[1].split()[0])
     assert printed_sr == sum(r["outcome"] == "success" for r in rows) / 2
 
 
+def test_user_errors_go_through_the_parser(tmp_path, capsys):
+    for argv in (["--configs", "0"], ["--methods", "Nope"], ["--backend", "processes", "--address", "tcp://x:1"],
+                 ["--out", str(tmp_path / "f.txt")]):
+        (tmp_path / "f.txt").write_text("")
+        with pytest.raises(SystemExit) as err:
+            benchmark.main(argv + ["--no-progress"])
+        assert err.value.code == 2, argv
+    with pytest.raises(SystemExit):
+        evaluate.main(["--filter", "Proposed", "--filter-option", "not_a_field=1", "--out", str(tmp_path / "e")])
+    assert "not_a_field" in capsys.readouterr().err
+
+
 def test_render_episode_writes_animation_and_panel(tmp_path):
     """One rendered episode: the animation has frames and the panel is a full figure."""
-    render_episode.main(["--method", "Proposed", "--num-obstacles", "5", "--seed", "1", "--frames-every", "10",
-                         "--out", str(tmp_path)])
+    render.main(["--method", "Proposed", "--num-obstacles", "5", "--seed", "1", "--frames-every", "10",
+                 "--out", str(tmp_path)])
     gifs = list(tmp_path.glob("*.gif"))
     panels = list(tmp_path.glob("*_panel.png"))
     assert len(gifs) == 1 and len(panels) == 1
     assert Image.open(gifs[0]).n_frames >= 1
     assert Image.open(panels[0]).size[0] > 500
+
+
+def test_scripts_are_plain_files_that_call_the_package():
+    """scripts/ is no package: every script runs as a file and none imports scripts.*."""
+    assert not (ROOT / "scripts" / "__init__.py").exists()
+    for path in (ROOT / "scripts").glob("*.py"):
+        text = path.read_text()
+        assert "from scripts" not in text and "import scripts" not in text, path.name
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    for script, marker in (("benchmark.py", "--sweep"), ("train.py", "--timesteps")):
+        done = subprocess.run([sys.executable, str(ROOT / "scripts" / script), "--help"], capture_output=True,
+                              text=True, env=env, cwd=ROOT, timeout=120)
+        assert done.returncode == 0 and marker in done.stdout, done.stderr
