@@ -55,7 +55,7 @@ FIGURE3 = TABLE1
 
 
 def figure3_settings() -> list[dict[str, Any]]:
-    """The 12 distinct settings of Figure 3's three panels (N sweeps at sigma 0 and 0.05, sigma sweep at N = 15)."""
+    """The 11 distinct settings of Figure 3's three panels (N sweeps at sigma 0 and 0.05, sigma sweep at N = 15)."""
     grid = [{"num_obstacles": n, "noise_std": s} for s in (0.0, 0.05) for n in FIG3_COUNTS]
     grid += [{"num_obstacles": FIG3_SIGMA_SWEEP_COUNT, "noise_std": s} for s in FIG3_SIGMAS]
     unique = {tuple(sorted(s.items())): s for s in grid}
