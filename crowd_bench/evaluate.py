@@ -49,9 +49,10 @@ def build_parser() -> argparse.ArgumentParser:
                         help="override a FilterConfig field of the preset (repeatable)")
     parser.add_argument("--robot", default=None, choices=ROBOTS,
                         help="robot model (default: holonomic for orca, else double integrator)")
-    parser.add_argument("--num-obstacles", type=int, default=5)
+    parser.add_argument("--num-obstacles", type=int, default=5, help="obstacles N")
     parser.add_argument("--noise-std", type=float, default=0.05, help="sigma [m]")
-    parser.add_argument("--scenario", default="circle_crossing", choices=["circle_crossing", "square_crossing"])
+    parser.add_argument("--scenario", default="circle_crossing", choices=["circle_crossing", "square_crossing"],
+                        help="crossing scenario")
     parser.add_argument("--env", type=key_value, action="append", default=[], metavar="KEY=VALUE",
                         help="any other CrowdNavConfig override (repeatable)")
     add_run_options(parser, out="out/evaluate")

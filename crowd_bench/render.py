@@ -132,12 +132,12 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="crowd-cvar-render", description=__doc__, formatter_class=HelpFormatter,
                                      epilog="methods: " + "; ".join(METHODS))
     parser.add_argument("--method", default="Proposed", help="a method name (see the list below)")
-    parser.add_argument("--num-obstacles", type=int, default=20)
+    parser.add_argument("--num-obstacles", type=int, default=20, help="obstacles N")
     parser.add_argument("--noise-std", type=float, default=0.05, help="sigma [m]")
     parser.add_argument("--seed", type=int, default=3, help="reset seed of the configuration")
     parser.add_argument("--protocol", choices=[p.value for p in Protocol], default=Protocol.PAPER.value,
                         help="paper: stop at the first infeasible filter step; deploy: continue with the fallback")
-    parser.add_argument("--format", choices=["gif", "mp4"], default="gif")
+    parser.add_argument("--format", choices=["gif", "mp4"], default="gif", help="animation format")
     parser.add_argument("--frames-every", type=int, default=2, help="keep every n-th frame in the animation")
     parser.add_argument("--out", type=Path, default=Path("out/render"), help="output folder")
     return parser

@@ -27,7 +27,6 @@ filtered one.
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 import os
 import platform
@@ -55,10 +54,10 @@ TEST_SEED_BASE = SEED_RANGES["test"]
 def auto_sizes(timesteps: int) -> tuple[int, int]:
     """(validation episodes, final test episodes) that fit a budget of ``timesteps`` env steps.
 
-    About one validation episode per 30,000 steps (5..50) and one test episode per 15,000 steps (5..100):
-    a 2,048-step smoke run evaluates on 5 + 5 episodes, a 1.5M-step training on 50 + 100.
+    About one validation episode per 30,000 steps (2..50) and one test episode per 15,000 steps (2..100):
+    a 2,048-step smoke run evaluates on 2 + 2 episodes per setting, a 1.5M-step training on 50 + 100.
     """
-    return min(50, max(5, timesteps // 30_000)), min(100, max(5, timesteps // 15_000))
+    return min(50, max(2, timesteps // 30_000)), min(100, max(2, timesteps // 15_000))
 
 
 # ---------------------------------------------------------------------------------------------- envs
@@ -386,13 +385,13 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
 
     metadata = run_metadata(args, overrides, action_limit, steps, wall, eval_seconds)
     written: dict[str, Any] = {}
-    finals: dict[bytes, dict] = {}
+    finals: dict[int, dict] = {}
     for stem, validation_result in (("model", evaluation.last_result), ("best_model", evaluation.best_result)):
         path = out / f"{stem}.zip"
-        digest = hashlib.sha256(path.read_bytes()).digest()
-        if digest not in finals:  # best_model.zip is often the final model itself
-            finals[digest] = final_evaluation(path, action_limit, args, overrides)
-        meta = {**metadata, "model": path.name, "validation_eval": validation_result, "final_eval": finals[digest]}
+        saved_at = int(validation_result["timesteps"])  # best_model.zip is often the final model itself
+        if saved_at not in finals:
+            finals[saved_at] = final_evaluation(path, action_limit, args, overrides)
+        meta = {**metadata, "model": path.name, "validation_eval": validation_result, "final_eval": finals[saved_at]}
         path.with_suffix(".json").write_text(json.dumps(meta, indent=2) + "\n")
         written[stem] = meta
     return written["model"]
@@ -407,45 +406,49 @@ def build_parser() -> argparse.ArgumentParser:
                                 epilog=f"policies: {', '.join(POLICIES)}. filter presets (--filter): "
                                        + "; ".join(PRESETS))
     p.add_argument("--policy", choices=POLICIES, default="crowdnav", help="features extractor")
-    p.add_argument("--num-obstacles", type=int, default=5)
+    p.add_argument("--num-obstacles", type=int, default=5, help="obstacles in the training env")
     p.add_argument("--noise-std", type=float, default=0.05, help="sigma of the training env [m]")
     p.add_argument("--robot", choices=("double_integrator", "holonomic"), default="double_integrator")
     p.add_argument("--env", type=key_value, action="append", metavar="KEY=VALUE",
                    help="any other CrowdNavConfig override, repeatable (e.g. --env time_limit=30)")
     p.add_argument("--reward", type=key_value, action="append", metavar="KEY=VALUE",
                    help="RewardConfig override, repeatable (e.g. --reward collision_penalty=-20)")
-    p.add_argument("--timesteps", type=int, default=2_000_000)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--n-envs", type=int, default=8)
-    p.add_argument("--vec-env", choices=("dummy", "subproc"), default="dummy")
+    p.add_argument("--timesteps", type=int, default=2_000_000, help="env steps of training")
+    p.add_argument("--seed", type=int, default=0,
+                   help="PPO seed (torch, numpy, action sampling; training env seeds derive from it)")
+    p.add_argument("--n-envs", type=int, default=8, help="training envs")
+    p.add_argument("--vec-env", choices=("dummy", "subproc"), default="dummy",
+                   help="vector env: one process or subprocesses")
     p.add_argument("--threads", type=int, default=1, help="torch threads")
     p.add_argument("--filter", metavar="PRESET", default=None,
                    help="safety filter preset in the training loop (default: none; presets listed below)")
     p.add_argument("--out", default="runs/train", help="output folder")
     ppo = p.add_argument_group("PPO")
     ppo.add_argument("--n-steps", type=int, default=256, help="rollout length per env")
-    ppo.add_argument("--batch-size", type=int, default=512)
-    ppo.add_argument("--n-epochs", type=int, default=5)
-    ppo.add_argument("--lr", type=float, default=3e-4)
-    ppo.add_argument("--gamma", type=float, default=0.99)
-    ppo.add_argument("--gae-lambda", type=float, default=0.95)
-    ppo.add_argument("--clip-range", type=float, default=0.2)
-    ppo.add_argument("--ent-coef", type=float, default=0.0)
-    ppo.add_argument("--target-kl", type=float, default=None)
+    ppo.add_argument("--batch-size", type=int, default=512, help="minibatch size")
+    ppo.add_argument("--n-epochs", type=int, default=5, help="epochs per rollout")
+    ppo.add_argument("--lr", type=float, default=3e-4, help="learning rate")
+    ppo.add_argument("--gamma", type=float, default=0.99, help="discount factor")
+    ppo.add_argument("--gae-lambda", type=float, default=0.95, help="GAE lambda")
+    ppo.add_argument("--clip-range", type=float, default=0.2, help="PPO clip range")
+    ppo.add_argument("--ent-coef", type=float, default=0.0, help="entropy coefficient")
+    ppo.add_argument("--target-kl", type=float, default=None,
+                     help="stop an update early above this KL divergence (default: never)")
     ppo.add_argument("--net-arch", type=int, nargs="+", default=[64, 64], help="actor and critic hidden sizes")
-    ppo.add_argument("--log-std-init", type=float, default=-0.5)
+    ppo.add_argument("--log-std-init", type=float, default=-0.5, help="initial log std of the Gaussian policy")
     ppo.add_argument("--no-normalize-reward", dest="normalize_reward", action="store_false",
                      help="do not scale rewards with VecNormalize (observations are never normalised)")
     ev = p.add_argument_group("evaluation and logging")
     ev.add_argument("--eval-every", type=int, default=100_000, help="env steps between validation runs")
     ev.add_argument("--val-episodes", type=int, default=None,
-                    help="episodes per validation run (default: timesteps / 30000, clipped to 5..50)")
+                    help="episodes per validation run (default: timesteps / 30000, clipped to 2..50)")
     ev.add_argument("--eval-noise-std", type=float, default=None,
                     help="sigma of the validation env (default: the training sigma)")
     ev.add_argument("--eval-episodes", type=int, default=None,
                     help=f"final test episodes, seeds {TEST_SEED_BASE}.. "
-                         "(default: timesteps / 15000, clipped to 5..100)")
-    ev.add_argument("--final-noise-std", type=float, nargs="+", default=[0.0, 0.05])
+                         "(default: timesteps / 15000, clipped to 2..100)")
+    ev.add_argument("--final-noise-std", type=float, nargs="+", default=[0.0, 0.05],
+                    help="sigmas [m] of the final test evaluation")
     ev.add_argument("--checkpoint-every", type=int, default=500_000, help="env steps between checkpoints")
     ev.add_argument("--no-progress", action="store_true", help="no progress bar")
     return p

@@ -1,0 +1,93 @@
+"""Command lines: help texts, user errors through the parser, train's budget-sized evaluation, lint, entry points."""
+
+from __future__ import annotations
+
+import importlib
+import re
+import shutil
+import subprocess
+from pathlib import Path
+
+import pytest
+
+from crowd_bench import benchmark, evaluate, render, train
+from crowd_bench.sweep import load_toml
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _help(module, capsys) -> str:
+    with pytest.raises(SystemExit) as err:
+        module.main(["--help"])
+    assert err.value.code == 0
+    return " ".join(capsys.readouterr().out.split())
+
+
+def test_help_shows_defaults_and_the_lists(capsys):
+    text = _help(train, capsys)
+    assert "(default: 2000000)" in text and "(default: crowdnav)" in text
+    assert "w/o zone: Dist-based" in text and "crowdnav++" in text
+    text = _help(benchmark, capsys)
+    assert "(default: processes)" in text and "CrowdNav++ + filter" in text and "paper = 10000.." in text
+    assert "Proposed" in _help(evaluate, capsys)
+    assert "(default: 20)" in _help(render, capsys)
+
+
+@pytest.mark.parametrize(("argv", "message"), [
+    (["--timesteps", "0"], "--timesteps"),
+    (["--env", "bogus_field=1"], "bogus_field"),
+    (["--filter", "Nope"], "Nope"),
+    (["--eval-episodes", "0"], "--eval-episodes"),
+])
+def test_train_user_errors_go_through_the_parser(argv, message, capsys, tmp_path):
+    with pytest.raises(SystemExit) as err:
+        train.main(argv + ["--out", str(tmp_path)])
+    assert err.value.code == 2 and message in capsys.readouterr().err
+
+
+def test_train_out_must_be_a_folder(tmp_path, capsys):
+    (tmp_path / "file").write_text("")
+    with pytest.raises(SystemExit):
+        train.main(["--out", str(tmp_path / "file")])
+    assert "folder" in capsys.readouterr().err
+
+
+def test_final_evaluation_size_follows_the_budget():
+    assert train.auto_sizes(2048) == (2, 2)
+    assert train.auto_sizes(1_500_000) == (50, 100)
+    assert train.auto_sizes(10**9) == (50, 100)
+
+
+def test_train_records_steps_per_second_before_the_final_evaluations(tmp_path):
+    pytest.importorskip("stable_baselines3")
+    meta = train.main(["--timesteps", "128", "--n-envs", "2", "--n-steps", "64", "--batch-size", "64",
+                       "--n-epochs", "1", "--final-noise-std", "0", "--net-arch", "16", "--env", "time_limit=3",
+                       "--no-progress", "--out", str(tmp_path)])
+    assert 0 < meta["steps_per_s"] <= meta["steps_per_s_without_eval"] < 1e6  # was 2e12: divisor read too late
+    assert meta["seeds"]["test"] == [30000, 30001]
+    assert meta["final_eval"]["sigma=0"]["episodes"] == 2
+
+
+def test_ruff_passes_on_the_harness():
+    ruff = shutil.which("ruff") or str(Path(__import__("sys").executable).with_name("ruff"))
+    if not Path(ruff).exists():
+        pytest.skip("ruff is not installed (dev extra)")
+    own = ["crowd_bench", "scripts/benchmark.py", "scripts/evaluate.py", "scripts/train.py", "scripts/render_episode.py"]
+    done = subprocess.run([ruff, "check", *own], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stdout + done.stderr
+
+
+def test_readme_commands_are_console_entry_points():
+    scripts = load_toml(ROOT / "pyproject.toml")["project"]["scripts"]
+    named = set(re.findall(r"crowd-cvar-[a-z]+", (ROOT / "README.md").read_text()))
+    assert {"crowd-cvar-benchmark", "crowd-cvar-evaluate", "crowd-cvar-train", "crowd-cvar-render"} <= named
+    for name in named:
+        assert name in scripts, name
+        module, func = scripts[name].split(":")
+        assert callable(getattr(importlib.import_module(module), func))
+
+
+def test_extras_name_the_optional_engines_and_orca():
+    extras = load_toml(ROOT / "pyproject.toml")["project"]["optional-dependencies"]
+    assert any(d.startswith("pyrvo") for d in extras["orca"])
+    assert any(d.startswith("dask") for d in extras["dask"]) and any(d.startswith("ray") for d in extras["ray"])
