@@ -140,3 +140,18 @@ def test_scripts_are_plain_files_that_call_the_package():
         done = subprocess.run([sys.executable, str(ROOT / "scripts" / script), "--help"], capture_output=True,
                               text=True, env=env, cwd=ROOT, timeout=120)
         assert done.returncode == 0 and marker in done.stdout, done.stderr
+
+
+def test_missing_extras_skip_their_rows_with_a_note(tmp_path, monkeypatch, capsys):
+    """Without pyrvo (the orca extra) the ORCA row is skipped with a note, as the RL rows without torch."""
+    from crowd_bench import methods
+
+    monkeypatch.setattr(methods, "orca_available", lambda: False)
+    monkeypatch.setattr(methods, "rl_available", lambda: False)
+    benchmark.main(["--experiments", "table1", "--methods", "Proposed", "ORCA", "CrowdNav", "--configs", "1",
+                    "--workers", "1", "--no-progress", "--out", str(tmp_path)])
+    out = capsys.readouterr().out
+    assert "ORCA row skipped (needs the RVO2 binding: pip install 'crowd-cvar[orca]')" in out
+    assert "CrowdNav row skipped (needs the rl extra" in out
+    table = (tmp_path / "table1.md").read_text()
+    assert "| Proposed |" in table and "| ORCA |" not in table and "| CrowdNav |" not in table
