@@ -21,7 +21,7 @@ from pathlib import Path
 
 from crowd_bench.cli import HelpFormatter, add_run_options, check_run_options, resolved
 from crowd_bench.harness import Outcomes, execute
-from crowd_bench.methods import METHODS, Method, get_method, unavailable_reason
+from crowd_bench.methods import METHODS, Method, split_available
 from crowd_bench.metrics import Metrics, aggregate
 from crowd_bench.paper import EXPERIMENTS, Experiment
 from crowd_bench.records import EpisodeRecord
@@ -30,19 +30,6 @@ from crowd_bench.runner import EpisodeSpec, settings_label
 from crowd_bench.schema import Protocol
 from crowd_bench.seeds import seed_range
 from crowd_bench.store import PartialTableError, check_table, write_table
-
-
-def available(names: list[str] | tuple[str, ...]) -> tuple[list[Method], dict[str, str]]:
-    """The methods that can run here, and why each other one cannot (name -> reason)."""
-    methods, skipped = [], {}
-    for name in names:
-        method = get_method(name)
-        reason = unavailable_reason(method)
-        if reason is None:
-            methods.append(method)
-        else:
-            skipped[name] = reason
-    return methods, skipped
 
 
 def experiment_specs(exp: Experiment, methods: list[Method], seeds: list[int], protocol: Protocol) -> list[EpisodeSpec]:
@@ -69,7 +56,7 @@ def write_experiment(exp: Experiment, records: list[EpisodeRecord], methods: lis
                      protocol: Protocol, allow_partial: bool) -> str:
     """Write the report of ``exp`` (markdown + PNG) from ``records``; returns the markdown."""
     by = group(records)
-    suffix = "" if protocol is Protocol.PAPER else f"_{protocol.value}"
+    stem = exp.report_stem(protocol)
     seed_list = sorted({r.seed for r in records})
     configs, first = len(seed_list), seed_list[0]
     header = _header(exp, configs, seeds, first, protocol)
@@ -77,9 +64,9 @@ def write_experiment(exp: Experiment, records: list[EpisodeRecord], methods: lis
         label = settings_label(exp.setting_dicts()[0])
         metrics = {m: aggregate(by[(m, label)]) for m in methods if by.get((m, label))}
         text = markdown_table(metrics, exp.paper, protocol)
-        write_table(out / f"{exp.stem}{suffix}.md", header + text, min(x.episodes for x in metrics.values()),
+        write_table(out / f"{stem}.md", header + text, min(x.episodes for x in metrics.values()),
                     len(metrics), allow_partial)
-        plot_table(metrics, exp.paper, out / f"{exp.stem}{suffix}.png", f"{exp.title} ({protocol.value} protocol)")
+        plot_table(metrics, exp.paper, out / f"{stem}.png", f"{exp.title} ({protocol.value} protocol)")
         return text
     columns = {settings_label(s): f"N={s['num_obstacles']}, sigma={s['noise_std']}" for s in exp.setting_dicts()}
     cells: dict[str, dict[str, Metrics]] = {
@@ -88,13 +75,13 @@ def write_experiment(exp: Experiment, records: list[EpisodeRecord], methods: lis
     text = "Success rate (SR) per setting, with its 95% Wilson interval.\n\n" + grid_markdown(
         cells, list(columns.values()))
     sizes = [x.episodes for row in cells.values() for x in row.values()]
-    write_table(out / f"{exp.stem}{suffix}.md", header + text, min(sizes), len(sizes), allow_partial)
+    write_table(out / f"{stem}.md", header + text, min(sizes), len(sizes), allow_partial)
 
     def lookup(method: str, setting: dict) -> Metrics | None:
         recs = by.get((method, settings_label(setting)))
         return aggregate(recs) if recs else None
 
-    plot_figure3(lookup, methods, out / f"{exp.stem}{suffix}.png")
+    plot_figure3(lookup, methods, out / f"{stem}.png")
     return text
 
 
@@ -135,22 +122,22 @@ def main(argv: list[str] | None = None) -> Outcomes:
             parser.error(f"--sweep {args.sweep}: {err}")
         return run_sweep(sweep, args, engine)
 
-    configs, seeds_name, protocol = resolved(args)
+    choice = resolved(args)
+    configs, seeds_name, protocol = choice.configs, choice.seeds, choice.protocol
     seeds = seed_range(seeds_name, configs)
     plan: dict[str, list[Method]] = {}
     skipped: dict[str, str] = {}
     for name in args.experiments:
         exp = EXPERIMENTS[name]
-        methods, why = available([m for m in exp.methods if args.methods is None or m in args.methods])
-        plan[name], skipped = methods, {**skipped, **why}
+        found = split_available([m for m in exp.methods if args.methods is None or m in args.methods])
+        plan[name], skipped = found.methods, {**skipped, **found.skipped}
     for name, reason in skipped.items():
         print(f"note: {name} row skipped ({reason})")
     specs = [s for name, methods in plan.items() for s in experiment_specs(EXPERIMENTS[name], methods, seeds, protocol)]
     for name, methods in plan.items():
         exp = EXPERIMENTS[name]
-        suffix = "" if protocol is Protocol.PAPER else f"_{protocol.value}"
         try:
-            check_table(args.out / f"{exp.stem}{suffix}.md", configs, len(methods) * len(exp.settings),
+            check_table(args.out / f"{exp.report_stem(protocol)}.md", configs, len(methods) * len(exp.settings),
                         args.allow_partial)
         except PartialTableError as err:
             parser.error(str(err))

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -81,7 +82,16 @@ def check_run_options(parser: argparse.ArgumentParser, args: argparse.Namespace)
         raise  # unreachable: parser.error exits
 
 
-def resolved(args: argparse.Namespace) -> tuple[int, str, Protocol]:
-    """(configs, seed range name, protocol) with the defaults filled in."""
+@dataclass(frozen=True)
+class RunChoice:
+    """The episodes asked for: configurations per setting, seed range name, protocol."""
+
+    configs: int
+    seeds: str
+    protocol: Protocol
+
+
+def resolved(args: argparse.Namespace) -> RunChoice:
+    """The command line's configurations, seed range and protocol with the defaults filled in."""
     configs = DEFAULT_CONFIGS if args.configs is None else args.configs
-    return configs, args.seeds or DEFAULT_SEEDS, Protocol.parse(args.protocol or Protocol.PAPER.value)
+    return RunChoice(configs, args.seeds or DEFAULT_SEEDS, Protocol.parse(args.protocol or Protocol.PAPER.value))

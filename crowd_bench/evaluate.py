@@ -64,7 +64,8 @@ def main(argv: list[str] | None = None) -> Metrics:
     parser = build_parser()
     args = parser.parse_args(argv)
     engine = check_run_options(parser, args)
-    configs, seeds_name, protocol = resolved(args)
+    choice = resolved(args)
+    configs, seeds_name, protocol = choice.configs, choice.seeds, choice.protocol
     robot = args.robot or ("holonomic" if args.policy == "orca" else "double_integrator")
     if args.filter_option and not args.filter:
         parser.error("--filter-option needs --filter")

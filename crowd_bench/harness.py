@@ -35,7 +35,8 @@ def execute(specs: list[EpisodeSpec], out: Path, engine: engines.Engine, retry_f
 
     store = RecordStore(out)
     unique = list({s.key: s for s in specs}.values())
-    found, reuse = store.resume([s.key for s in unique], retry_failed)
+    reuse = store.resume([s.key for s in unique], retry_failed)
+    found = dict(reuse.found)
     print(reuse.message(store.path, len(unique)))
     todo = [s for s in unique if s.key not in found]
     todo.sort(key=lambda s: (s.method.name, s.label, s.protocol.value, s.seed))

@@ -148,6 +148,27 @@ def unavailable_reason(method: Method) -> str | None:
     return None
 
 
+@dataclass(frozen=True)
+class Availability:
+    """Methods that can run here, and why each other one cannot (name -> the extra to install)."""
+
+    methods: list[Method]
+    skipped: dict[str, str]
+
+
+def split_available(names: list[str] | tuple[str, ...]) -> Availability:
+    """Sort the methods called ``names`` into those that can run here and those that cannot."""
+    methods, skipped = [], {}
+    for name in names:
+        method = get_method(name)
+        reason = unavailable_reason(method)
+        if reason is None:
+            methods.append(method)
+        else:
+            skipped[name] = reason
+    return Availability(methods, skipped)
+
+
 @functools.cache
 def weights_hash(policy: str) -> str:
     """SHA-256 of the policy's weights file (shipped name or model zip path)."""
@@ -172,12 +193,21 @@ def make_policy(policy: str, env: gym.Env):
     return load_policy(policy, action_limit=float(env.action_space.high[0]))
 
 
-def build(method: Method | str, settings: dict[str, Any]):
-    """The env for ``settings`` (CrowdNavConfig overrides) behind the method's filter, and its policy.
+@dataclass(frozen=True)
+class Built:
+    """A method made runnable: its env (behind the filter wrapper when it has one) and its policy.
 
-    Returns:
-        (env, policy): a Gymnasium env and an :class:`agents.base.Policy` (``act`` in physical units).
+    Attributes:
+        env: a ``CrowdNav-CVaR-v0`` Gymnasium env.
+        policy: an :class:`agents.base.Policy` (``act`` in physical units).
     """
+
+    env: gym.Env
+    policy: Any
+
+
+def build(method: Method | str, settings: dict[str, Any]) -> Built:
+    """The env for ``settings`` (CrowdNavConfig overrides) behind the method's filter, and its policy."""
     m = get_method(method) if isinstance(method, str) else method
     env = gym.make(ENV_ID, **{"robot": m.robot, **settings})
     policy = make_policy(m.policy, env)
@@ -185,4 +215,4 @@ def build(method: Method | str, settings: dict[str, Any]):
         from safety_filter import SafetyFilterWrapper
 
         env = SafetyFilterWrapper(env, m.filter, **dict(m.filter_options))
-    return env, policy
+    return Built(env, policy)

@@ -143,8 +143,17 @@ METRIC_NAMES = ("sr", "fr", "cr", "timeout", "atl", "att", "step_ms_mean", "step
 """Names of :class:`Metrics` fields that sweeps can tabulate and plot."""
 
 
-def metric_value(metrics: Metrics, name: str) -> tuple[float, float, float]:
-    """(value, low, high) of the metric called ``name``; the interval is NaN for non-rates.
+@dataclass(frozen=True)
+class Estimate:
+    """A metric's value with its 95% interval [low, high] (NaN bounds for non-rates, NaN value if unknown)."""
+
+    value: float
+    low: float
+    high: float
+
+
+def metric_value(metrics: Metrics, name: str) -> Estimate:
+    """The metric called ``name`` with its interval (NaN bounds for non-rates).
 
     Raises:
         ValueError: ``name`` is not one of :data:`METRIC_NAMES`.
@@ -153,8 +162,8 @@ def metric_value(metrics: Metrics, name: str) -> tuple[float, float, float]:
         raise ValueError(f"metric = {name!r} is not allowed; choose one of {list(METRIC_NAMES)}")
     value = getattr(metrics, name)
     if value is None:
-        return (math.nan, math.nan, math.nan)
+        return Estimate(math.nan, math.nan, math.nan)
     if isinstance(value, Rate):
         low, high = value.interval
-        return (value.value, low, high)
-    return (float(value), math.nan, math.nan)
+        return Estimate(value.value, low, high)
+    return Estimate(float(value), math.nan, math.nan)

@@ -10,6 +10,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
+from crowd_bench.schema import Protocol
+
 
 @dataclass(frozen=True)
 class PaperRow:
@@ -86,6 +88,10 @@ class Experiment:
     def is_table(self) -> bool:
         """A one-setting table (Tables I and II) rather than Figure 3's grid."""
         return len(self.settings) == 1
+
+    def report_stem(self, protocol: Protocol) -> str:
+        """Stem of the report files for ``protocol`` (``table1``; deploy: ``table1_deploy``)."""
+        return self.stem if protocol is Protocol.PAPER else f"{self.stem}_{protocol.value}"
 
     def setting_dicts(self) -> list[dict[str, Any]]:
         """The settings as dicts."""

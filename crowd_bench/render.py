@@ -28,7 +28,8 @@ def record_episode(method: str, settings: dict, seed: int, frames_every: int = 1
     Returns:
         (record, per-step log dict of arrays, animation frames, the frame at the closest approach).
     """
-    env, policy = build(method, {**settings, "render_mode": "rgb_array"})
+    built = build(method, {**settings, "render_mode": "rgb_array"})
+    env, policy = built.env, built.policy
     log: dict[str, list] = {k: [] for k in ("t", "u", "u_nominal", "beta_k", "beta_bar_u", "h_min", "gap",
                                             "feasible")}
     frames: list[np.ndarray] = []

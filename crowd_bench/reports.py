@@ -4,9 +4,10 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
-from crowd_bench.metrics import Metrics, Rate, metric_value
+from crowd_bench.metrics import Estimate, Metrics, Rate, metric_value
 from crowd_bench.paper import FIG3_COUNTS, FIG3_SIGMA_SWEEP_COUNT, FIG3_SIGMAS, PaperRow
 from crowd_bench.schema import Protocol
 
@@ -94,7 +95,8 @@ def plot_table(metrics: dict[str, Metrics], paper: dict[str, PaperRow], path: Pa
     fig, axes = plt.subplots(1, 3, figsize=(14, 4.2), sharey=True)
     panels = (("sr", "success rate"), ("cr", "collision rate"), ("fr", "feasibility rate"))
     for ax, (key, label) in zip(axes, panels, strict=True):
-        vals = np.array([metric_value(metrics[n], key) for n in names]).reshape(len(names), 3)
+        est = [metric_value(metrics[n], key) for n in names]
+        vals = np.array([[e.value, e.low, e.high] for e in est], float).reshape(len(names), 3)
         err = np.abs(vals[:, 1:].T - vals[:, 0])
         theirs = [getattr(paper[n], key) if n in paper else None for n in names]
         theirs = [np.nan if v is None else v for v in theirs]
@@ -136,8 +138,8 @@ def plot_figure3(lookup: Callable[[str, dict], Metrics | None], methods: Sequenc
             for x, s in points:
                 metrics = lookup(m, s)
                 if metrics is not None:
-                    v, low, high = metric_value(metrics, "sr")
-                    xs.append(x), ys.append(v), lo.append(low), hi.append(high)
+                    e = metric_value(metrics, "sr")
+                    xs.append(x), ys.append(e.value), lo.append(e.low), hi.append(e.high)
             if xs:
                 (line,) = ax.plot(xs, ys, marker="o", label=m, linewidth=2.5 if m == "Proposed" else 1.2)
                 ax.fill_between(xs, lo, hi, color=line.get_color(), alpha=0.1)
@@ -153,12 +155,19 @@ def plot_figure3(lookup: Callable[[str, dict], Metrics | None], methods: Sequenc
     plt.close(fig)
 
 
-def plot_metric(series: dict[str, list[tuple[float, float, float, float]]], metric: str, field: str,
-                path: Path) -> None:
+@dataclass(frozen=True)
+class PlotPoint:
+    """One point of a line: the swept field's value and the metric's estimate there."""
+
+    x: float
+    y: Estimate
+
+
+def plot_metric(series: dict[str, list[PlotPoint]], metric: str, field: str, path: Path) -> None:
     """One line per group of ``metric`` against a swept ``field``, with 95% bands for rates.
 
     Args:
-        series: group label -> sorted points (x, value, low, high).
+        series: group label -> points sorted by x.
         metric: y-axis label (the metric's name).
         field: x-axis label (the swept field's name).
         path: PNG to write.
@@ -166,9 +175,9 @@ def plot_metric(series: dict[str, list[tuple[float, float, float, float]]], metr
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(7.5, 4.8))
     for label, points in series.items():
-        xs = [p[0] for p in points]
-        (line,) = ax.plot(xs, [p[1] for p in points], marker="o", label=label)
-        lows, highs = [p[2] for p in points], [p[3] for p in points]
+        xs = [p.x for p in points]
+        (line,) = ax.plot(xs, [p.y.value for p in points], marker="o", label=label)
+        lows, highs = [p.y.low for p in points], [p.y.high for p in points]
         if all(v == v for v in lows + highs):
             ax.fill_between(xs, lows, highs, color=line.get_color(), alpha=0.12)
     ax.set_xlabel(field)

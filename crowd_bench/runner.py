@@ -299,7 +299,7 @@ def _built(spec: EpisodeSpec):
     cached = getattr(_LOCAL, "built", None)
     if cached is None or cached[0] != cache_key:
         if cached is not None:
-            cached[1][0].close()
+            cached[1].env.close()
         _LOCAL.built = None
         _LOCAL.built = (cache_key, build(spec.method, dict(spec.env)))
     return _LOCAL.built[1]
@@ -308,9 +308,9 @@ def _built(spec: EpisodeSpec):
 def run_spec(spec: EpisodeSpec) -> EpisodeRecord:
     """Run the episode ``spec`` describes; an exception becomes a ``failed`` record with its traceback."""
     try:
-        env, policy = _built(spec)
+        built = _built(spec)
         _one_thread()
-        return run_episode(env, policy, spec.seed, spec.protocol, spec.method.name, spec.label, spec.key)
+        return run_episode(built.env, built.policy, spec.seed, spec.protocol, spec.method.name, spec.label, spec.key)
     except Exception:  # noqa: BLE001 - a failed episode is recorded, never fatal to a sweep
         _LOCAL.built = None
         return EpisodeRecord.failure(spec.method.name, spec.seed, spec.protocol.value, spec.label, spec.key,

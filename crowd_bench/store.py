@@ -32,11 +32,22 @@ def read_records(path: Path | str) -> list[EpisodeRecord]:
 
 @dataclass(frozen=True)
 class Reuse:
-    """What a resume found: records reused, stored records ignored (other keys), failures to rerun."""
+    """What a resume found: the reusable records by key, and the counts reported to the user.
 
-    reused: int
+    Attributes:
+        found: stored records whose key is wanted (failed ones left out when retrying them).
+        ignored: stored records with other keys.
+        retried: stored failed records that will be rerun.
+    """
+
+    found: dict[str, EpisodeRecord]
     ignored: int
     retried: int
+
+    @property
+    def reused(self) -> int:
+        """Records reused."""
+        return len(self.found)
 
     def message(self, path: Path, wanted: int) -> str:
         """One line for the user."""
@@ -74,15 +85,15 @@ class RecordStore:
         """Stored records by key (the last one written wins)."""
         return {r.key: r for r in read_records(self.path) if r.key}
 
-    def resume(self, keys: list[str], retry_failed: bool) -> tuple[dict[str, EpisodeRecord], Reuse]:
-        """Stored records for ``keys`` (failed ones left out when ``retry_failed``) and what was found."""
+    def resume(self, keys: list[str], retry_failed: bool) -> Reuse:
+        """Stored records for ``keys`` (failed ones left out when ``retry_failed``) and what else was found."""
         stored = self.stored()
         wanted = set(keys)
         found = {k: r for k, r in stored.items() if k in wanted}
         retried = sum(r.failed for r in found.values()) if retry_failed else 0
         if retry_failed:
             found = {k: r for k, r in found.items() if not r.failed}
-        return found, Reuse(len(found), len(set(stored) - wanted), retried)
+        return Reuse(found, len(set(stored) - wanted), retried)
 
     def append(self, records: list[EpisodeRecord]) -> None:
         """Append ``records`` and flush (the header is written with the first row)."""

@@ -37,11 +37,11 @@ from typing import Any
 
 from crowd_bench.engine import Engine
 from crowd_bench.harness import Outcomes, execute
-from crowd_bench.methods import Method, get_method, unavailable_reason
+from crowd_bench.methods import Method, get_method, split_available
 from crowd_bench.metrics import METRIC_NAMES, aggregate, metric_value
 from crowd_bench.paper import EXPERIMENTS
 from crowd_bench.records import EpisodeRecord
-from crowd_bench.reports import fmt, fmt_rate, plot_metric
+from crowd_bench.reports import PlotPoint, fmt, fmt_rate, plot_metric
 from crowd_bench.runner import EpisodeSpec
 from crowd_bench.schema import Protocol
 from crowd_bench.seeds import SEED_RANGES, seed_range
@@ -238,8 +238,8 @@ def summarize(sweep: Sweep, pairs: list[tuple[Point, EpisodeSpec]], records: lis
         row: dict[str, Any] = {"method": method, **{f: vals.get(f) for f in swept}, "episodes": m.episodes,
                                "failed": m.failed}
         for k in SUMMARY_METRICS:
-            v, low, high = metric_value(m, k)
-            row.update({k: v, f"{k}_low": low, f"{k}_high": high})
+            e = metric_value(m, k)
+            row.update({k: e.value, f"{k}_low": e.low, f"{k}_high": e.high})
         table_rows.append(row)
     text = "\n".join(lines) + "\n"
     (out / f"{sweep.name}_summary.md").write_text(
@@ -256,7 +256,7 @@ def summarize(sweep: Sweep, pairs: list[tuple[Point, EpisodeSpec]], records: lis
 
 def draw(summary: dict, swept: list[str], plot: Plot, path: Path) -> None:
     """``plot.metric`` against ``plot.x``, one line per method and combination of the other swept fields."""
-    series: dict[str, list[tuple[float, float, float, float]]] = defaultdict(list)
+    series: dict[str, list[PlotPoint]] = defaultdict(list)
     for (method, values), m in summary.items():
         vals = dict(values)
         x = vals.get(plot.x)
@@ -264,8 +264,8 @@ def draw(summary: dict, swept: list[str], plot: Plot, path: Path) -> None:
             continue
         rest = ", ".join(f"{f}={vals[f]}" for f in swept if f != plot.x and vals.get(f) is not None)
         label = method + (f" ({rest})" if rest else "")
-        series[label].append((float(x), *metric_value(m, plot.metric)))
-    plot_metric({k: sorted(v) for k, v in series.items()}, plot.metric, plot.x, path)
+        series[label].append(PlotPoint(float(x), metric_value(m, plot.metric)))
+    plot_metric({k: sorted(v, key=lambda p: p.x) for k, v in series.items()}, plot.metric, plot.x, path)
 
 
 def run_sweep(sweep: Sweep, args: argparse.Namespace, engine: Engine) -> Outcomes:
@@ -278,14 +278,10 @@ def run_sweep(sweep: Sweep, args: argparse.Namespace, engine: Engine) -> Outcome
         sweep = replace(sweep, seeds=args.seeds)
     if args.protocol is not None:
         sweep = replace(sweep, protocols=(Protocol.parse(args.protocol),))
-    names = [m for m in sweep.methods if args.methods is None or m in args.methods]
-    methods = []
-    for name in names:
-        reason = unavailable_reason(get_method(name))
-        if reason:
-            print(f"note: {name} row skipped ({reason})")
-        else:
-            methods.append(get_method(name))
+    found = split_available([m for m in sweep.methods if args.methods is None or m in args.methods])
+    for name, reason in found.skipped.items():
+        print(f"note: {name} row skipped ({reason})")
+    methods = found.methods
     seeds = seed_range(sweep.seeds, sweep.configs)
     pairs = sweep_specs(sweep, methods, seeds)
     specs = [s for _, s in pairs]
@@ -310,9 +306,8 @@ def _check_report(sweep: Sweep, methods: list[Method], args: argparse.Namespace)
 
     exp = EXPERIMENTS[sweep.report]
     for protocol in sweep.protocols:
-        suffix = "" if protocol is Protocol.PAPER else f"_{protocol.value}"
         try:
-            check_table(args.out / f"{exp.stem}{suffix}.md", sweep.configs, len(methods) * len(exp.settings),
+            check_table(args.out / f"{exp.report_stem(protocol)}.md", sweep.configs, len(methods) * len(exp.settings),
                         args.allow_partial)
         except PartialTableError as err:
             raise SystemExit(f"crowd-cvar-benchmark: error: {err}") from None

@@ -50,15 +50,16 @@ def test_rates_follow_the_paper_definitions_and_carry_intervals():
     assert m.timeout.value == pytest.approx(0.2)
     assert m.atl == pytest.approx(13.0) and m.att == pytest.approx(11.0)
     assert m.sr.interval == wilson_interval(2, 5)
-    value, low, high = metric_value(m, "cr")
-    assert low < value < high
+    e = metric_value(m, "cr")
+    assert e.low < e.value < e.high
 
 
 def test_fr_is_none_without_filter_and_atl_nan_without_success():
     m = aggregate([rec("collision", uses_filter=False), rec("timeout", uses_filter=False)])
     assert m.fr is None and m.infeasible_steps is None
     assert math.isnan(m.atl) and math.isnan(m.att)
-    assert all(math.isnan(v) for v in metric_value(m, "fr"))
+    e = metric_value(m, "fr")
+    assert math.isnan(e.value) and math.isnan(e.low) and math.isnan(e.high)
 
 
 def test_failed_episodes_are_counted_apart():
