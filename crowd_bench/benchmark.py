@@ -54,8 +54,8 @@ def _header(exp: Experiment, configs: int, seeds: str, first: int, protocol: Pro
 
 def write_experiment(exp: Experiment, records: list[EpisodeRecord], methods: list[str], out: Path, seeds: str,
                      protocol: Protocol, allow_partial: bool) -> str:
-    """Write the report of ``exp`` (markdown + PNG) from ``records``; returns the markdown."""
-    by = group(records)
+    """Write the report of ``exp`` (markdown + PNG) from ``records`` (one per key); returns the markdown."""
+    by = group(list({r.key: r for r in records}.values()))
     stem = exp.report_stem(protocol)
     seed_list = sorted({r.seed for r in records})
     configs, first = len(seed_list), seed_list[0]
@@ -133,7 +133,8 @@ def main(argv: list[str] | None = None) -> Outcomes:
         plan[name], skipped = found.methods, {**skipped, **found.skipped}
     for name, reason in skipped.items():
         print(f"note: {name} row skipped ({reason})")
-    specs = [s for name, methods in plan.items() for s in experiment_specs(EXPERIMENTS[name], methods, seeds, protocol)]
+    every = [s for name, methods in plan.items() for s in experiment_specs(EXPERIMENTS[name], methods, seeds, protocol)]
+    specs = list({s.key: s for s in every}.values())  # Proposed is in Table I and Table II: run it once
     for name, methods in plan.items():
         exp = EXPERIMENTS[name]
         try:
@@ -141,7 +142,7 @@ def main(argv: list[str] | None = None) -> Outcomes:
                         args.allow_partial)
         except PartialTableError as err:
             parser.error(str(err))
-    print(f"{len({s.key for s in specs})} episodes: {', '.join(plan)}; {configs} configurations (seeds "
+    print(f"{len(specs)} episodes: {', '.join(plan)}; {configs} configurations (seeds "
           f"{seeds_name}); {protocol.value} protocol")
     outcomes = execute(specs, args.out, engine, args.retry_failed, not args.no_progress)
     args.out.mkdir(parents=True, exist_ok=True)

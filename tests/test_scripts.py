@@ -47,6 +47,15 @@ def test_benchmark_two_episodes_resumes_and_is_reproducible(tmp_path, capsys):
     assert a == b
 
 
+def test_a_method_in_two_tables_runs_once_and_counts_once(tmp_path, capsys):
+    benchmark.main(["--experiments", "table1", "table2", "--methods", "Proposed", "--configs", "2", "--workers", "1",
+                    "--no-progress", "--out", str(tmp_path)])
+    assert "2 episodes: table1, table2" in capsys.readouterr().out
+    assert len(_rows(tmp_path / "records.csv")) == 2
+    for name in ("table1.md", "table2.md"):
+        assert "<!-- episodes per row: 2; rows: 1 -->" in (tmp_path / name).read_text()
+
+
 def test_seed_ranges_and_deploy_protocol_write_their_own_tables(tmp_path):
     out = tmp_path / "d"
     benchmark.main(["--experiments", "table1", "--methods", "Proposed", "--configs", "1", "--seeds", "dev",
