@@ -148,6 +148,9 @@ def main(argv: list[str] | None = None) -> Outcomes:
     args.out.mkdir(parents=True, exist_ok=True)
     for name, methods in plan.items():
         exp = EXPERIMENTS[name]
+        if not methods:
+            print(f"note: nothing to report for {name} (no method of it can run here)")
+            continue
         wanted = {s.key for s in experiment_specs(exp, methods, seeds, protocol)}
         text = write_experiment(exp, [r for r in outcomes.records if r.key in wanted], [m.name for m in methods],
                                 args.out, seeds_name, protocol, args.allow_partial)

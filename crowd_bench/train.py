@@ -137,13 +137,13 @@ def evaluate(
         return {"episodes": 0, "success_rate": 0.0, "collision_rate": 0.0, "timeout_rate": 0.0, "other_rate": 0.0,
                 "mean_time": None, "mean_reward": None}
     m = aggregate(records)
-    other = 1.0 - m.sr.value - m.cr.value - m.timeout.value
+    other = (m.episodes - m.sr.count - m.cr.count - m.timeout.count) / m.episodes  # failed or infeasible
     return {
         "episodes": len(records),
         "success_rate": m.sr.value,
         "collision_rate": m.cr.value,
         "timeout_rate": m.timeout.value,
-        "other_rate": max(0.0, other),
+        "other_rate": other,
         "mean_time": None if m.att != m.att else float(m.att),
         "mean_reward": float(np.mean(returns)),
     }

@@ -91,3 +91,25 @@ def test_extras_name_the_optional_engines_and_orca():
     extras = load_toml(ROOT / "pyproject.toml")["project"]["optional-dependencies"]
     assert any(d.startswith("pyrvo") for d in extras["orca"])
     assert any(d.startswith("dask") for d in extras["dask"]) and any(d.startswith("ray") for d in extras["ray"])
+
+
+def test_train_evaluation_runs_the_benchmark_loop():
+    """Regression: train.py's evaluation had its own loop that disagreed with the benchmark on infeasible steps."""
+    import gymnasium as gym
+
+    from agents import GoToGoal
+    from crowd_bench.metrics import aggregate
+    from crowd_bench.runner import run_episode
+    from crowd_gym import ENV_ID
+    from safety_filter import SafetyFilterWrapper
+
+    overrides = {"num_obstacles": 8, "time_limit": 6.0}
+    seeds = [30000, 30001, 30002]
+    policy = GoToGoal(max_accel=3.0)
+    result = train.evaluate(policy, overrides, seeds, "CBF(Cone)")
+    env = SafetyFilterWrapper(gym.make(ENV_ID, **overrides), "CBF(Cone)")
+    records = [run_episode(env, policy, s, "deploy") for s in seeds]
+    m = aggregate(records)
+    assert result["episodes"] == 3 and result["other_rate"] == 0.0
+    assert (result["success_rate"], result["collision_rate"], result["timeout_rate"]) == (
+        m.sr.value, m.cr.value, m.timeout.value)
