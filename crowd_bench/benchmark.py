@@ -54,20 +54,35 @@ def _header(exp: Experiment, configs: int, seeds: str, first: int, protocol: Pro
 
 def write_experiment(exp: Experiment, records: list[EpisodeRecord], methods: list[str], out: Path, seeds: str,
                      protocol: Protocol, allow_partial: bool) -> str:
-    """Write the report of ``exp`` (markdown + PNG) from ``records`` (one per key); returns the markdown."""
+    """Write the report of ``exp`` (markdown + PNG) from ``records`` (one per key); returns the markdown.
+
+    Raises:
+        PartialTableError: the report would replace a larger one and ``allow_partial`` is False.
+    """
     by = group(list({r.key: r for r in records}.values()))
-    stem = exp.report_stem(protocol)
     seed_list = sorted({r.seed for r in records})
-    configs, first = len(seed_list), seed_list[0]
-    header = _header(exp, configs, seeds, first, protocol)
+    header = _header(exp, len(seed_list), seeds, seed_list[0], protocol)
+    path = out / f"{exp.report_stem(protocol)}.md"
     if exp.is_table:
-        label = settings_label(exp.setting_dicts()[0])
-        metrics = {m: aggregate(by[(m, label)]) for m in methods if by.get((m, label))}
-        text = markdown_table(metrics, exp.paper, protocol)
-        write_table(out / f"{stem}.md", header + text, min(x.episodes for x in metrics.values()),
-                    len(metrics), allow_partial)
-        plot_table(metrics, exp.paper, out / f"{stem}.png", f"{exp.title} ({protocol.value} protocol)")
-        return text
+        return _write_table(exp, by, methods, path, header, protocol, allow_partial)
+    return _write_grid(exp, by, methods, path, header, allow_partial)
+
+
+def _write_table(exp: Experiment, by: dict, methods: list[str], path: Path, header: str, protocol: Protocol,
+                 allow_partial: bool) -> str:
+    """Tables I and II: one row per method at the experiment's one setting."""
+    label = settings_label(exp.setting_dicts()[0])
+    metrics = {m: aggregate(by[(m, label)]) for m in methods if by.get((m, label))}
+    if not metrics:
+        raise ValueError(f"no episode at {exp.name}'s setting {label!r}: the sweep does not contain it")
+    text = markdown_table(metrics, exp.paper, protocol)
+    write_table(path, header + text, min(x.episodes for x in metrics.values()), len(metrics), allow_partial)
+    plot_table(metrics, exp.paper, path.with_suffix(".png"), f"{exp.title} ({protocol.value} protocol)")
+    return text
+
+
+def _write_grid(exp: Experiment, by: dict, methods: list[str], path: Path, header: str, allow_partial: bool) -> str:
+    """Figure 3: SR per method and setting, and the three-panel plot."""
     columns = {settings_label(s): f"N={s['num_obstacles']}, sigma={s['noise_std']}" for s in exp.setting_dicts()}
     cells: dict[str, dict[str, Metrics]] = {
         m: {columns[lab]: aggregate(by[(m, lab)]) for lab in columns if by.get((m, lab))} for m in methods
@@ -75,13 +90,15 @@ def write_experiment(exp: Experiment, records: list[EpisodeRecord], methods: lis
     text = "Success rate (SR) per setting, with its 95% Wilson interval.\n\n" + grid_markdown(
         cells, list(columns.values()))
     sizes = [x.episodes for row in cells.values() for x in row.values()]
-    write_table(out / f"{stem}.md", header + text, min(sizes), len(sizes), allow_partial)
+    if not sizes:
+        raise ValueError(f"no episode at any of {exp.name}'s settings: the sweep does not contain them")
+    write_table(path, header + text, min(sizes), len(sizes), allow_partial)
 
     def lookup(method: str, setting: dict) -> Metrics | None:
         recs = by.get((method, settings_label(setting)))
         return aggregate(recs) if recs else None
 
-    plot_figure3(lookup, methods, out / f"{stem}.png")
+    plot_figure3(lookup, methods, path.with_suffix(".png"))
     return text
 
 

@@ -288,7 +288,7 @@ def run_sweep(sweep: Sweep, args: argparse.Namespace, engine: Engine) -> Outcome
     print(f"sweep {sweep.name}: {len({s.key for s in specs})} episodes, {len(pairs) // len(seeds)} points x "
           f"{len(seeds)} configurations (seeds {sweep.seeds})")
     if sweep.report is not None:
-        _check_report(sweep, methods, args)
+        _check_report(sweep, methods, args, {p.env for p, _ in pairs})
     outcomes = execute(specs, args.out, engine, args.retry_failed, not args.no_progress)
     args.out.mkdir(parents=True, exist_ok=True)
     rows = [{**{f: dict(p.values).get(f) for f in sweep.swept}, **r.as_row()} for (p, _), r in
@@ -301,10 +301,15 @@ def run_sweep(sweep: Sweep, args: argparse.Namespace, engine: Engine) -> Outcome
     return outcomes
 
 
-def _check_report(sweep: Sweep, methods: list[Method], args: argparse.Namespace) -> None:
+def _check_report(sweep: Sweep, methods: list[Method], args: argparse.Namespace, envs: set) -> None:
+    """Refuse, before running, a report the sweep cannot fill or one that would shrink a committed table."""
     from crowd_bench.store import PartialTableError, check_table
 
     exp = EXPERIMENTS[sweep.report]
+    missing = [dict(s) for s in exp.settings if s not in envs]
+    if missing:
+        raise SystemExit(f"crowd-cvar-benchmark: error: report = {sweep.report!r} needs the settings {missing}, "
+                         "which the sweep does not run")
     for protocol in sweep.protocols:
         try:
             check_table(args.out / f"{exp.report_stem(protocol)}.md", sweep.configs, len(methods) * len(exp.settings),

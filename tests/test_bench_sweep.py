@@ -117,3 +117,21 @@ def test_sweep_writes_tidy_results_summary_and_plots_and_records_failures(tmp_pa
 
     assert [same(r) for r in retried.records if r.seed == 20000] == [same(r) for r in outcomes.records
                                                                        if r.seed == 20000]
+
+
+def test_committed_figure3_sweep_writes_the_paper_report(tmp_path):
+    out = tmp_path / "fig3"
+    outcomes = benchmark.main(["--sweep", str(ROOT / "sweeps" / "figure3.toml"), "--methods", "CBF(Cone)",
+                               "--configs", "1", "--workers", "1", "--no-progress", "--out", str(out)])
+    assert len(outcomes.records) == 11  # the distinct settings of Figure 3's three panels
+    text = (out / "figure3.md").read_text()
+    assert "N=20, sigma=0.05" in text and "<!-- episodes per row: 1; rows: 11 -->" in text
+    for name in ("figure3.png", "figure3_sr_vs_env_num_obstacles.png", "figure3_sr_vs_env_noise_std.png"):
+        assert Image.open(out / name).size[0] > 300, name
+
+
+def test_a_report_the_sweep_cannot_fill_is_refused_before_running(tmp_path):
+    (tmp_path / "s.toml").write_text('methods = ["Proposed"]\nreport = "table1"\nconfigs = 1\n[env]\nnum_obstacles = 3\n')
+    with pytest.raises(SystemExit, match="needs the settings"):
+        benchmark.main(["--sweep", str(tmp_path / "s.toml"), "--no-progress", "--out", str(tmp_path / "o")])
+    assert not (tmp_path / "o" / "records.csv").exists()
