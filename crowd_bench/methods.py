@@ -52,7 +52,8 @@ class Method:
             raise ValueError(f"Method.robot = {self.robot!r} is not allowed; choose one of {list(ROBOTS)}")
         if self.filter_options and self.filter is None:
             raise ValueError("Method.filter_options need Method.filter (a preset name)")
-        object.__setattr__(self, "filter_options", tuple(sorted(self.filter_options)))
+        options = {k: tuple(v) if isinstance(v, list) else v for k, v in dict(self.filter_options).items()}
+        object.__setattr__(self, "filter_options", tuple(sorted(options.items())))
 
     @property
     def uses_rl(self) -> bool:

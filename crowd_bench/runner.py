@@ -41,6 +41,13 @@ RECORD_VERSION = 2
 Act = Callable[[dict[str, np.ndarray]], np.ndarray]
 
 
+def freeze(value: Any) -> Any:
+    """Lists (e.g. from TOML or JSON) as tuples, recursively, so that specs stay hashable."""
+    if isinstance(value, (list, tuple)):
+        return tuple(freeze(v) for v in value)
+    return value
+
+
 def settings_label(settings: dict[str, Any]) -> str:
     """Canonical text of env overrides, e.g. ``"noise_std=0.05;num_obstacles=5"``."""
     return ";".join(f"{k}={settings[k]}" for k in sorted(settings))
@@ -83,7 +90,7 @@ class EpisodeSpec:
 
     def __post_init__(self) -> None:
         """Normalise the env overrides and the protocol."""
-        object.__setattr__(self, "env", tuple(sorted(dict(self.env).items())))
+        object.__setattr__(self, "env", tuple(sorted((k, freeze(v)) for k, v in dict(self.env).items())))
         object.__setattr__(self, "protocol", Protocol.parse(self.protocol))
         object.__setattr__(self, "seed", int(self.seed))
 

@@ -42,7 +42,7 @@ from crowd_bench.metrics import METRIC_NAMES, aggregate, metric_value
 from crowd_bench.paper import EXPERIMENTS
 from crowd_bench.records import EpisodeRecord
 from crowd_bench.reports import PlotPoint, fmt, fmt_rate, plot_metric
-from crowd_bench.runner import EpisodeSpec
+from crowd_bench.runner import EpisodeSpec, freeze
 from crowd_bench.schema import Protocol
 from crowd_bench.seeds import SEED_RANGES, seed_range
 
@@ -113,7 +113,7 @@ def _flatten_grid(grid: dict[str, Any], where: str) -> tuple[tuple[str, tuple[An
             values = values if isinstance(values, list) else [values]
             if not values:
                 raise ValueError(f"{where}: {scope}.{field} has no values")
-            out.append((f"{scope}.{field}", tuple(values)))
+            out.append((f"{scope}.{field}", tuple(freeze(v) for v in values)))
     return tuple(sorted(out))
 
 
@@ -147,8 +147,10 @@ def parse_sweep(data: dict[str, Any], source: str = "sweep") -> Sweep:
         plots.append(Plot(p["metric"], p["x"]))
     sweep = Sweep(
         name=str(data.get("name", Path(source).stem)), report=report, methods=tuple(methods), protocols=protocols,
-        seeds=seeds, configs=configs, env=tuple(sorted(data.get("env", {}).items())),
-        filter=tuple(sorted(data.get("filter", {}).items())), grids=grids, plots=tuple(plots),
+        seeds=seeds, configs=configs,
+        env=tuple(sorted((k, freeze(v)) for k, v in data.get("env", {}).items())),
+        filter=tuple(sorted((k, freeze(v)) for k, v in data.get("filter", {}).items())),
+        grids=grids, plots=tuple(plots),
     )
     for p in sweep.plots:
         if p.x not in sweep.swept:

@@ -135,3 +135,13 @@ def test_a_report_the_sweep_cannot_fill_is_refused_before_running(tmp_path):
     with pytest.raises(SystemExit, match="needs the settings"):
         benchmark.main(["--sweep", str(tmp_path / "s.toml"), "--no-progress", "--out", str(tmp_path / "o")])
     assert not (tmp_path / "o" / "records.csv").exists()
+
+
+def test_list_valued_fields_can_be_swept():
+    sweep = parse_sweep({"methods": ["Proposed"], "env": {"obstacle_speeds": [0.3, 0.6]},
+                         "grid": [{"env": {"obstacle_radii": [[0.3], [0.3, 0.5]]}}]})
+    pts = points(sweep, [get_method("Proposed")])
+    specs = {runner.EpisodeSpec(p.method, p.env, 20000) for p in pts}
+    assert len(specs) == 2
+    assert {s.env_config()["obstacle_radii"] for s in specs} == {(0.3,), (0.3, 0.5)}
+    assert len({s.key for s in specs}) == 2
