@@ -51,19 +51,28 @@ class Engine:
 
 @dataclass(frozen=True)
 class RunStats:
-    """Timing of one engine run: wall time [s], episodes run and the harness overhead."""
+    """Timing of one engine run.
+
+    Attributes:
+        wall_s: wall time of the run [s], backend start-up included.
+        startup_s: time to start the backend (a local Dask or Ray cluster; ~0 for processes) [s].
+        episodes: episodes run.
+        episode_s: sum of the bare episodes' wall times [s].
+        workers: parallel workers.
+    """
 
     wall_s: float
+    startup_s: float
     episodes: int
     episode_s: float
     workers: int
 
     @property
     def overhead(self) -> float:
-        """Harness overhead over the bare episodes: wall / (sum of episode times / workers) - 1."""
+        """Harness overhead over the bare episodes, after start-up: (wall - startup) / (episode_s / workers) - 1."""
         if not self.episodes or self.episode_s <= 0:
             return float("nan")
-        return self.wall_s / (self.episode_s / self.workers) - 1.0
+        return (self.wall_s - self.startup_s) / (self.episode_s / self.workers) - 1.0
 
 
 def batches(specs: list[EpisodeSpec], size: int) -> list[list[EpisodeSpec]]:
@@ -153,12 +162,13 @@ def run(specs: list[EpisodeSpec], engine: Engine, on_records: Callable[[list[Epi
     import joblib
 
     start = time.perf_counter()
-    episode_s = 0.0
+    episode_s = startup_s = 0.0
     todo = batches(specs, engine.batch)
     if todo:
         with _BACKEND_CONTEXTS[engine.backend](engine) as n_jobs:
+            startup_s = time.perf_counter() - start
             parallel = _parallel(n_jobs)
             for records in parallel(joblib.delayed(run_specs)(b) for b in todo):
                 episode_s += sum(r.wall_s for r in records if r.wall_s == r.wall_s)
                 on_records(records)
-    return RunStats(time.perf_counter() - start, len(specs), episode_s, engine.workers)
+    return RunStats(time.perf_counter() - start, startup_s, len(specs), episode_s, engine.workers)

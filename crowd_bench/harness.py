@@ -54,7 +54,8 @@ def execute(specs: list[EpisodeSpec], out: Path, engine: engines.Engine, retry_f
         finally:
             bar.close()
         print(f"ran {stats.episodes} episodes in {stats.wall_s:.1f} s on {engine.backend} with {engine.workers} "
-              f"workers; harness overhead over the bare episodes: {100 * stats.overhead:.1f}%")
+              f"workers ({stats.startup_s:.1f} s to start it); harness overhead over the bare episodes: "
+              f"{100 * stats.overhead:.1f}%")
     result = Outcomes([found[s.key] for s in specs], stats)
     failed = {r.key: r for r in result.failed}
     if failed:
