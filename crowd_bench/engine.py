@@ -55,7 +55,8 @@ class RunStats:
 
     Attributes:
         wall_s: wall time of the run [s], backend start-up included.
-        startup_s: time to start the backend (a local Dask or Ray cluster; ~0 for processes) [s].
+        startup_s: time to start the backend and its workers (a local Dask or Ray cluster, worker processes
+            and their imports) [s].
         episodes: episodes run.
         episode_s: sum of the bare episodes' wall times [s].
         workers: parallel workers.
@@ -138,6 +139,13 @@ def _processes(engine: Engine) -> Iterator[int]:
         yield engine.workers
 
 
+def warm_up() -> None:
+    """Start a worker: import the env, the filter and the runner (part of the start-up, not of the overhead)."""
+    import crowd_gym  # noqa: F401
+    import safety_filter.wrappers  # noqa: F401
+    from crowd_bench import runner  # noqa: F401
+
+
 def _parallel(n_jobs: int):
     """A ``joblib.Parallel`` yielding results as they finish (in order where the backend cannot do better)."""
     import joblib
@@ -166,6 +174,7 @@ def run(specs: list[EpisodeSpec], engine: Engine, on_records: Callable[[list[Epi
     todo = batches(specs, engine.batch)
     if todo:
         with _BACKEND_CONTEXTS[engine.backend](engine) as n_jobs:
+            joblib.Parallel(n_jobs=n_jobs)(joblib.delayed(warm_up)() for _ in range(n_jobs))
             startup_s = time.perf_counter() - start
             parallel = _parallel(n_jobs)
             for records in parallel(joblib.delayed(run_specs)(b) for b in todo):
