@@ -18,7 +18,7 @@ import numpy as np
 from crowd_bench.cli import HelpFormatter
 from crowd_bench.methods import METHODS, build, get_method, unavailable_reason
 from crowd_bench.runner import run_episode, settings_label
-from crowd_bench.schema import Protocol
+from crowd_bench.schema import EnvKey, FilterKey, Protocol
 
 
 def record_episode(method: str, settings: dict, seed: int, frames_every: int = 1,
@@ -37,20 +37,20 @@ def record_episode(method: str, settings: dict, seed: int, frames_every: int = 1
 
     def on_step(obs, action, info):
         core = env.unwrapped
-        sf = info.get("safety_filter")
-        log["t"].append(info["elapsed_time"])
+        sf = info.get(EnvKey.FILTER_INFO)
+        log["t"].append(info[EnvKey.ELAPSED_TIME])
         gap = float(np.min(core._gaps()))
         log["gap"].append(gap)
         if gap < closest["gap"]:
             closest.update(gap=gap, frame=env.render())
         if sf is not None:
-            log["u"].append(np.asarray(sf["u_safe"], float))
-            log["u_nominal"].append(np.asarray(sf["u_nominal"], float))
-            log["beta_k"].append(float(sf["beta_k"]))
-            log["beta_bar_u"].append(float(sf["beta_bar_u"]))
-            h = np.asarray(sf["h_k"], float)
+            log["u"].append(np.asarray(sf[FilterKey.U_SAFE], float))
+            log["u_nominal"].append(np.asarray(sf[FilterKey.U_NOMINAL], float))
+            log["beta_k"].append(float(sf[FilterKey.BETA_K]))
+            log["beta_bar_u"].append(float(sf[FilterKey.BETA_BAR_U]))
+            h = np.asarray(sf[FilterKey.H_K], float)
             log["h_min"].append(float(np.nanmin(h)) if np.isfinite(h).any() else np.nan)
-            log["feasible"].append(bool(sf["feasible"]))
+            log["feasible"].append(bool(sf[FilterKey.FEASIBLE]))
         else:
             log["u"].append(np.asarray(action, float))
         if len(log["t"]) % frames_every == 0:

@@ -57,6 +57,9 @@ class FilterKey:
     BETA_BAR_U = "beta_bar_u"  # float: upper bound of the risk level
     CERTIFIED = "certified"  # optional bool: independent check of the returned control passed
     FALLBACK = "fallback"  # optional bool or str: the step used the fallback action
+    U_NOMINAL = "u_nominal"  # (2,) the policy's action
+    U_SAFE = "u_safe"  # (2,) the filtered action
+    H_K = "h_k"  # (N,) barrier values at the current state (NaN out of range)
 
 
 OPTIONAL_FILTER_KEYS = (FilterKey.CERTIFIED, FilterKey.FALLBACK)

@@ -87,7 +87,7 @@ def make_train_env(overrides: dict[str, Any], filter_preset: str | None) -> Call
     def _init() -> gym.Env:
         unit = np.ones(2, np.float32)
         env = gym.wrappers.RescaleAction(make_raw_env(overrides, filter_preset), -unit, unit)
-        return Monitor(env, info_keywords=("is_success", "collision"))
+        return Monitor(env, info_keywords=(EnvKey.SUCCESS, EnvKey.COLLISION))
 
     return _init
 
