@@ -107,8 +107,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="crowd-cvar-benchmark", description=__doc__, formatter_class=HelpFormatter,
                                      epilog="methods: " + "; ".join(METHODS))
     what = parser.add_argument_group("what to run")
-    what.add_argument("--experiments", nargs="+", choices=list(EXPERIMENTS), default=["table1"],
-                      help="the paper's experiments")
+    what.add_argument("--experiments", nargs="+", choices=list(EXPERIMENTS), default=None,
+                      help="the paper's experiments (default: table1)")
     what.add_argument("--sweep", type=Path, default=None, help="a sweep file (TOML) instead of --experiments")
     what.add_argument("--methods", nargs="+", default=None, help="only these method names (see the list below)")
     what.add_argument("--quick", action="store_true", help="Table I on 30 configurations into out/quick")
@@ -131,6 +131,8 @@ def main(argv: list[str] | None = None) -> Outcomes:
     if args.sweep is not None:
         from crowd_bench.sweep import load_sweep, run_sweep
 
+        if args.experiments is not None or args.quick:
+            parser.error("--sweep replaces --experiments and --quick; give one of them")
         if not args.sweep.is_file():
             parser.error(f"--sweep: no such file {args.sweep}")
         try:
@@ -144,7 +146,7 @@ def main(argv: list[str] | None = None) -> Outcomes:
     seeds = seed_range(seeds_name, configs)
     plan: dict[str, list[Method]] = {}
     skipped: dict[str, str] = {}
-    for name in args.experiments:
+    for name in args.experiments or ["table1"]:
         exp = EXPERIMENTS[name]
         found = split_available([m for m in exp.methods if args.methods is None or m in args.methods])
         plan[name], skipped = found.methods, {**skipped, **found.skipped}

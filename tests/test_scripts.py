@@ -117,7 +117,8 @@ def test_evaluate_script_prints_rates_from_its_records(tmp_path, capsys):
 
 def test_user_errors_go_through_the_parser(tmp_path, capsys):
     for argv in (["--configs", "0"], ["--methods", "Nope"], ["--backend", "processes", "--address", "tcp://x:1"],
-                 ["--out", str(tmp_path / "f.txt")]):
+                 ["--out", str(tmp_path / "f.txt")], ["--sweep", str(tmp_path / "missing.toml")],
+                 ["--sweep", str(ROOT / "sweeps" / "table1.toml"), "--experiments", "table2"]):
         (tmp_path / "f.txt").write_text("")
         with pytest.raises(SystemExit) as err:
             benchmark.main(argv + ["--no-progress"])
