@@ -22,3 +22,15 @@ def test_readme_snippets_run(monkeypatch):
     assert "safety_filter" in namespace["info"]
     action = np.asarray(namespace["action"])
     assert action.shape == (2,) and np.all(np.abs(action) <= 3.0 + 1e-9)
+
+
+def test_readme_sweep_example_is_a_valid_sweep():
+    import tomllib
+
+    from crowd_bench.sweep import parse_sweep
+
+    blocks = re.findall(r"```toml\n(.*?)```", (ROOT / "README.md").read_text(), flags=re.S)
+    assert blocks
+    for block in blocks:
+        sweep = parse_sweep(tomllib.loads(block))
+        assert sweep.swept and all(p.x in sweep.swept for p in sweep.plots)
