@@ -25,7 +25,10 @@ def test_readme_snippets_run(monkeypatch):
 
 
 def test_readme_sweep_example_is_a_valid_sweep():
-    import tomllib
+    try:
+        import tomllib
+    except ImportError:  # Python 3.10
+        import tomli as tomllib
 
     from crowd_bench.sweep import parse_sweep
 
