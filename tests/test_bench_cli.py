@@ -72,7 +72,7 @@ def test_ruff_passes_on_the_harness():
     ruff = shutil.which("ruff") or str(Path(__import__("sys").executable).with_name("ruff"))
     if not Path(ruff).exists():
         pytest.skip("ruff is not installed (dev extra)")
-    own = ["crowd_bench", "scripts/benchmark.py", "scripts/evaluate.py", "scripts/train.py", "scripts/render_episode.py"]
+    own = ["crowd_bench", *(f"scripts/{n}.py" for n in ("benchmark", "evaluate", "train", "render_episode"))]
     done = subprocess.run([ruff, "check", *own], cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stdout + done.stderr
 

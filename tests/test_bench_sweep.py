@@ -131,7 +131,8 @@ def test_committed_figure3_sweep_writes_the_paper_report(tmp_path):
 
 
 def test_a_report_the_sweep_cannot_fill_is_refused_before_running(tmp_path):
-    (tmp_path / "s.toml").write_text('methods = ["Proposed"]\nreport = "table1"\nconfigs = 1\n[env]\nnum_obstacles = 3\n')
+    text = 'methods = ["Proposed"]\nreport = "table1"\nconfigs = 1\n[env]\nnum_obstacles = 3\n'
+    (tmp_path / "s.toml").write_text(text)
     with pytest.raises(SystemExit, match="needs the settings"):
         benchmark.main(["--sweep", str(tmp_path / "s.toml"), "--no-progress", "--out", str(tmp_path / "o")])
     assert not (tmp_path / "o" / "records.csv").exists()

@@ -111,7 +111,8 @@ def test_first_release_episode_file_stays_readable():
     table = ROOT / "docs" / "results" / "table1.md"
     if not path.exists() or "episodes per row" in table.read_text():
         pytest.skip("the first release's episodes.csv has been replaced")
-    records = [r for r in read_records(path) if r.method == "Proposed" and r.settings == "noise_std=0.05;num_obstacles=5"]
+    table_setting = "noise_std=0.05;num_obstacles=5"
+    records = [r for r in read_records(path) if r.method == "Proposed" and r.settings == table_setting]
     assert len(records) == 120 and all(r.key == "" for r in records)
     row = next(line for line in table.read_text().splitlines() if line.startswith("| Proposed |")).split("|")
     assert aggregate(records).sr.value == pytest.approx(float(row[2].split()[0]), abs=5e-4)
