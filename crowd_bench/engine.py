@@ -146,16 +146,25 @@ def warm_up() -> None:
     from crowd_bench import runner  # noqa: F401
 
 
-def _parallel(n_jobs: int):
-    """A ``joblib.Parallel`` yielding results as they finish (in order where the backend cannot do better)."""
+ROUND_TASKS_PER_JOB = 8
+"""Where a backend returns results only at the end of a call (Ray), tasks go out in rounds of this many per job."""
+
+
+def _results(n_jobs: int, tasks: list[list[EpisodeSpec]]) -> Iterator[list[EpisodeRecord]]:
+    """Each task's records as it finishes, or round by round where the backend cannot stream (Ray)."""
     import joblib
 
-    for return_as in ("generator_unordered", "generator", "list"):
+    for return_as in ("generator_unordered", "generator"):
         try:
-            return joblib.Parallel(n_jobs=n_jobs, return_as=return_as, batch_size=1, pre_dispatch="2*n_jobs")
-        except ValueError:  # e.g. Ray's backend supports no unordered generator
+            parallel = joblib.Parallel(n_jobs=n_jobs, return_as=return_as, batch_size=1, pre_dispatch="2*n_jobs")
+        except ValueError:  # e.g. Ray's backend supports neither generator
             continue
-    raise RuntimeError("joblib.Parallel accepts no return_as mode")  # pragma: no cover
+        yield from parallel(joblib.delayed(run_specs)(t) for t in tasks)
+        return
+    size = ROUND_TASKS_PER_JOB * n_jobs
+    for start in range(0, len(tasks), size):
+        yield from joblib.Parallel(n_jobs=n_jobs, batch_size=1)(joblib.delayed(run_specs)(t)
+                                                                for t in tasks[start:start + size])
 
 
 _BACKEND_CONTEXTS = {"processes": _processes, "dask": _dask, "ray": _ray}
@@ -176,8 +185,7 @@ def run(specs: list[EpisodeSpec], engine: Engine, on_records: Callable[[list[Epi
         with _BACKEND_CONTEXTS[engine.backend](engine) as n_jobs:
             joblib.Parallel(n_jobs=n_jobs)(joblib.delayed(warm_up)() for _ in range(n_jobs))
             startup_s = time.perf_counter() - start
-            parallel = _parallel(n_jobs)
-            for records in parallel(joblib.delayed(run_specs)(b) for b in todo):
+            for records in _results(n_jobs, todo):
                 episode_s += sum(r.wall_s for r in records if r.wall_s == r.wall_s)
                 on_records(records)
     return RunStats(time.perf_counter() - start, startup_s, len(specs), episode_s, engine.workers)

@@ -53,17 +53,23 @@ def test_dask_local_cluster_gives_the_same_records(reference, processes):
     assert outcome(got) == reference
 
 
-def test_ray_local_gives_the_same_records(reference):
+def test_ray_local_gives_the_same_records(reference, monkeypatch):
+    """Ray's joblib backend cannot stream results: they come round by round (here one task per worker)."""
     ray = pytest.importorskip("ray")
+    from crowd_bench import engine
+
+    monkeypatch.setattr(engine, "ROUND_TASKS_PER_JOB", 1)
+    calls = []
     if ray.is_initialized():
         ray.shutdown()
     ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
     try:
         got = []
-        run(specs(), Engine("ray", 2, batch=3), got.extend)
+        run(specs(), Engine("ray", 2, batch=3), lambda records: (got.extend(records), calls.append(len(records))))
     finally:
         ray.shutdown()
     assert outcome(got) == reference
+    assert calls == [3, 3, 3, 3]  # four tasks of three episodes, in two rounds
 
 
 def test_engine_fields_are_validated():
