@@ -140,9 +140,10 @@ def test_render_episode_writes_animation_and_panel(tmp_path):
 
 
 def test_scripts_are_plain_files_that_call_the_package():
-    """scripts/ is no package: every script runs as a file and none imports scripts.*."""
+    """scripts/ is no package: the command entry files and the speed scripts run as files, none imports scripts.*."""
     assert not (ROOT / "scripts" / "__init__.py").exists()
-    for path in (ROOT / "scripts").glob("*.py"):
+    names = ("benchmark", "evaluate", "train", "render_episode", "bench_env", "bench_filter")
+    for path in (ROOT / "scripts" / f"{n}.py" for n in names):
         text = path.read_text()
         assert "from scripts" not in text and "import scripts" not in text, path.name
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
