@@ -150,21 +150,28 @@ ROUND_TASKS_PER_JOB = 8
 """Where a backend returns results only at the end of a call (Ray), tasks go out in rounds of this many per job."""
 
 
-def _results(n_jobs: int, tasks: list[list[EpisodeSpec]]) -> Iterator[list[EpisodeRecord]]:
-    """Each task's records as it finishes, or round by round where the backend cannot stream (Ray)."""
+def _parallel(n_jobs: int):
+    """A ``joblib.Parallel`` that yields results as they finish where the backend can; returns (it, streams)."""
     import joblib
 
     for return_as in ("generator_unordered", "generator"):
         try:
-            parallel = joblib.Parallel(n_jobs=n_jobs, return_as=return_as, batch_size=1, pre_dispatch="2*n_jobs")
+            return joblib.Parallel(n_jobs=n_jobs, return_as=return_as, batch_size=1, pre_dispatch="2*n_jobs"), True
         except ValueError:  # e.g. Ray's backend supports neither generator
             continue
+    return joblib.Parallel(n_jobs=n_jobs, batch_size=1), False
+
+
+def _results(parallel, streams: bool, n_jobs: int, tasks: list[list[EpisodeSpec]]) -> Iterator[list[EpisodeRecord]]:
+    """Each task's records as it finishes, or round by round where the backend cannot stream (Ray)."""
+    import joblib
+
+    if streams:
         yield from parallel(joblib.delayed(run_specs)(t) for t in tasks)
         return
     size = ROUND_TASKS_PER_JOB * n_jobs
     for start in range(0, len(tasks), size):
-        yield from joblib.Parallel(n_jobs=n_jobs, batch_size=1)(joblib.delayed(run_specs)(t)
-                                                                for t in tasks[start:start + size])
+        yield from parallel(joblib.delayed(run_specs)(t) for t in tasks[start:start + size])
 
 
 _BACKEND_CONTEXTS = {"processes": _processes, "dask": _dask, "ray": _ray}
@@ -183,9 +190,11 @@ def run(specs: list[EpisodeSpec], engine: Engine, on_records: Callable[[list[Epi
     todo = batches(specs, engine.batch)
     if todo:
         with _BACKEND_CONTEXTS[engine.backend](engine) as n_jobs:
-            joblib.Parallel(n_jobs=n_jobs)(joblib.delayed(warm_up)() for _ in range(n_jobs))
-            startup_s = time.perf_counter() - start
-            for records in _results(n_jobs, todo):
-                episode_s += sum(r.wall_s for r in records if r.wall_s == r.wall_s)
-                on_records(records)
+            parallel, streams = _parallel(n_jobs)
+            with parallel:  # one pool of workers for the warm-up and every task
+                list(parallel(joblib.delayed(warm_up)() for _ in range(n_jobs)))
+                startup_s = time.perf_counter() - start
+                for records in _results(parallel, streams, n_jobs, todo):
+                    episode_s += sum(r.wall_s for r in records if r.wall_s == r.wall_s)
+                    on_records(records)
     return RunStats(time.perf_counter() - start, startup_s, len(specs), episode_s, engine.workers)
