@@ -191,7 +191,7 @@ def make_policy(policy: str, env: gym.Env):
         return OrcaPolicy.for_env(env)
     from agents.rl import load_policy
 
-    return load_policy(policy, action_limit=float(env.action_space.high[0]))
+    return load_policy(policy, action_limit=float(env.action_space.high[0]), env=env)
 
 
 @dataclass(frozen=True)
