@@ -28,8 +28,17 @@ from stable_baselines3.common.base_class import BaseAlgorithm
 
 import agents.extractors  # noqa: F401  (the pickled policy_kwargs refer to its classes)
 
-SHIPPED: dict[str, str] = {"crowdnav": "crowdnav", "crowdnav++": "crowdnav_pp"}
-"""Shipped policy name -> file stem in ``agents/weights`` (``<stem>.zip`` + ``<stem>.json``)."""
+SHIPPED: dict[str, str] = {
+    "crowdnav": "crowdnav",
+    "crowdnav++": "crowdnav_pp",
+    "crowdnav-holonomic": "crowdnav_holonomic",
+    "crowdnav++-holonomic": "crowdnav_pp_holonomic",
+}
+"""Shipped policy name -> file stem in ``agents/weights`` (``<stem>.zip`` + ``<stem>.json``).
+
+"crowdnav" / "crowdnav++": double integrator, trained at sigma = 0.05; "crowdnav-holonomic" /
+"crowdnav++-holonomic": holonomic (velocity-controlled) robot, trained at sigma = 0 as in the paper
+(``docs/results/rl_holonomic.md``; each json's ``env`` holds the robot model and its ``max_speed``)."""
 
 
 class SB3Policy:

@@ -16,7 +16,7 @@ from agents.extractors import CrowdNavExtractor, CrowdNavPPExtractor  # noqa: E4
 from agents.rl import SHIPPED, load_policy, weights_dir  # noqa: E402
 
 th.set_num_threads(1)
-NAMES = sorted(SHIPPED)
+NAMES = ["crowdnav", "crowdnav++"]  # the double-integrator weights; the holonomic ones: test_rl_holonomic.py
 EXPECTED_EXTRACTOR = {"crowdnav": CrowdNavExtractor, "crowdnav++": CrowdNavPPExtractor}
 
 
