@@ -23,6 +23,7 @@ NAMES = sorted(EXTRACTOR)
 
 
 def metadata(name: str) -> dict:
+    """The training metadata json of the shipped weights ``name``."""
     return json.loads((weights_dir() / SHIPPED[name]).with_suffix(".json").read_text())
 
 
@@ -34,6 +35,7 @@ def holonomic_env(name: str, **overrides) -> gym.Env:
 
 @pytest.mark.parametrize("name", NAMES)
 def test_json_records_the_holonomic_deterministic_training_env(name):
+    """The json says holonomic, sigma 0, the max_speed the command set, and holds no machine path."""
     stem = weights_dir() / SHIPPED[name]
     assert stem.with_suffix(".zip").stat().st_size < 2_000_000
     text = stem.with_suffix(".json").read_text()
@@ -54,6 +56,7 @@ def test_json_records_the_holonomic_deterministic_training_env(name):
 
 @pytest.mark.parametrize("name", NAMES)
 def test_model_spaces_match_the_recorded_env(name):
+    """The model was trained on the env its json describes (observation space, action limit)."""
     policy = load_policy(name)
     assert isinstance(policy.model.policy.features_extractor, EXTRACTOR[name])
     env = holonomic_env(name, noise_std=0.0)
@@ -65,6 +68,7 @@ def test_model_spaces_match_the_recorded_env(name):
 
 @pytest.mark.parametrize("name", NAMES)
 def test_shipped_holonomic_policy_acts_in_the_action_space_and_reaches_goals(name):
+    """Actions lie in the holonomic env's velocity box, depend on the observation and reach goals."""
     policy = load_policy(name)
     env = holonomic_env(name, noise_std=0.0)
     successes, actions = 0, []
