@@ -19,8 +19,10 @@ import gymnasium as gym
 
 from crowd_gym import ENV_ID
 
-POLICIES = ("nominal", "orca", "crowdnav", "crowdnav++")
-RL_POLICIES = ("crowdnav", "crowdnav++")
+RL_POLICIES = ("crowdnav", "crowdnav++", "crowdnav-holonomic", "crowdnav++-holonomic")
+POLICIES = ("nominal", "orca", *RL_POLICIES)
+HOLONOMIC_RL_ENV = (("max_speed", 1.5),)
+"""Env overrides the shipped holonomic RL policies were trained with (their json's ``env``)."""
 ROBOTS = ("double_integrator", "holonomic")
 
 
@@ -34,6 +36,8 @@ class Method:
         filter: a preset name of :data:`safety_filter.PRESETS`, or None for no filter.
         robot: robot model the method runs on (one of :data:`ROBOTS`).
         filter_options: ``FilterConfig`` overrides as sorted (name, value) pairs.
+        env_options: ``CrowdNavConfig`` overrides the method itself needs (e.g. the robot speed its
+            policy was trained for), as (name, value) pairs; an episode's settings override them.
     """
 
     name: str
@@ -41,6 +45,7 @@ class Method:
     filter: str | None = None
     robot: str = "double_integrator"
     filter_options: tuple[tuple[str, Any], ...] = ()
+    env_options: tuple[tuple[str, Any], ...] = ()
 
     def __post_init__(self) -> None:
         """Validate the policy and robot names."""
@@ -54,6 +59,10 @@ class Method:
             raise ValueError("Method.filter_options need Method.filter (a preset name)")
         options = {k: tuple(v) if isinstance(v, list) else v for k, v in dict(self.filter_options).items()}
         object.__setattr__(self, "filter_options", tuple(sorted(options.items())))
+
+    def env_overrides(self, settings: dict[str, Any] | None = None) -> dict[str, Any]:
+        """``CrowdNavConfig`` overrides of an episode: the robot model, the method's env options, then ``settings``."""
+        return {"robot": self.robot, **dict(self.env_options), **(settings or {})}
 
     @property
     def uses_rl(self) -> bool:
@@ -99,10 +108,16 @@ METHODS: dict[str, Method] = {
         _filtered("RCBF(Cone)"),
         _filtered("CBF(Cone)"),
         Method("ORCA", "orca", robot="holonomic"),
-        Method("CrowdNav", "crowdnav"),
-        Method("CrowdNav + filter", "crowdnav", "Proposed"),
-        Method("CrowdNav++", "crowdnav++"),
-        Method("CrowdNav++ + filter", "crowdnav++", "Proposed"),
+        Method("CrowdNav", "crowdnav-holonomic", robot="holonomic", env_options=HOLONOMIC_RL_ENV),
+        Method("CrowdNav + filter", "crowdnav-holonomic", "Proposed", robot="holonomic", env_options=HOLONOMIC_RL_ENV),
+        Method("CrowdNav++", "crowdnav++-holonomic", robot="holonomic", env_options=HOLONOMIC_RL_ENV),
+        Method(
+            "CrowdNav++ + filter", "crowdnav++-holonomic", "Proposed", robot="holonomic", env_options=HOLONOMIC_RL_ENV
+        ),
+        Method("CrowdNav (double integrator)", "crowdnav"),
+        Method("CrowdNav (double integrator) + filter", "crowdnav", "Proposed"),
+        Method("CrowdNav++ (double integrator)", "crowdnav++"),
+        Method("CrowdNav++ (double integrator) + filter", "crowdnav++", "Proposed"),
         _filtered("w/o zone: Dist-based"),
         _filtered("w/o zone: Cone-based"),
         _filtered("w/o adaptation: beta=0.01"),
@@ -191,7 +206,7 @@ def make_policy(policy: str, env: gym.Env):
         return OrcaPolicy.for_env(env)
     from agents.rl import load_policy
 
-    return load_policy(policy, action_limit=float(env.action_space.high[0]), env=env)
+    return load_policy(policy, env=env)  # the action limit it was trained with (its metadata json)
 
 
 @dataclass(frozen=True)
@@ -210,7 +225,7 @@ class Built:
 def build(method: Method | str, settings: dict[str, Any]) -> Built:
     """The env for ``settings`` (CrowdNavConfig overrides) behind the method's filter, and its policy."""
     m = get_method(method) if isinstance(method, str) else method
-    env = gym.make(ENV_ID, **{"robot": m.robot, **settings})
+    env = gym.make(ENV_ID, **m.env_overrides(settings))
     policy = make_policy(m.policy, env)
     if m.filter is not None:
         from safety_filter import SafetyFilterWrapper

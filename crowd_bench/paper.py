@@ -49,11 +49,12 @@ FIG3_COUNTS = (5, 10, 15, 20)
 FIG3_SIGMAS = (0.0, 0.025, 0.05, 0.075, 0.15)
 FIG3_SIGMA_SWEEP_COUNT = 15
 
-TABLE1 = ("Proposed", "CVaR(Dist) beta=0.01", "CVaR(Dist) beta=0.99", "RCBF(Cone)", "CBF(Cone)", "ORCA",
-          "CrowdNav", "CrowdNav++", "CrowdNav + filter", "CrowdNav++ + filter")
+FIGURE3 = ("Proposed", "CVaR(Dist) beta=0.01", "CVaR(Dist) beta=0.99", "RCBF(Cone)", "CBF(Cone)", "ORCA",
+           "CrowdNav", "CrowdNav++", "CrowdNav + filter", "CrowdNav++ + filter")
+TABLE1 = (*FIGURE3, "CrowdNav (double integrator)", "CrowdNav++ (double integrator)",
+          "CrowdNav (double integrator) + filter", "CrowdNav++ (double integrator) + filter")
 TABLE2 = ("Proposed", "w/o zone: Dist-based", "w/o zone: Cone-based", "w/o adaptation: beta=0.01",
           "w/o adaptation: beta=0.99")
-FIGURE3 = TABLE1
 
 
 def figure3_settings() -> list[dict[str, Any]]:

@@ -108,7 +108,7 @@ class EpisodeSpec:
         """The full ``CrowdNavConfig`` of the episode as a dict (every field, defaults included)."""
         from crowd_gym import CrowdNavConfig
 
-        config = CrowdNavConfig.from_kwargs(**{"robot": self.method.robot, **dict(self.env)})
+        config = CrowdNavConfig.from_kwargs(**self.method.env_overrides(dict(self.env)))
         return dataclasses.asdict(config)
 
     @functools.cached_property
