@@ -14,6 +14,10 @@ preset                                  barrier    risk        notes
 ``"w/o zone: Cone-based"``              cone       adaptive    beta_bar_u = beta_u
 ``"w/o adaptation: beta=0.01"``         zone       fixed       beta = 0.01
 ``"w/o adaptation: beta=0.99"``         zone       fixed       beta = 0.99
+``"Proposed (sound)"``                  zone       adaptive    formulation "sound" (not in the paper):
+                                                               chained h_k, look-ahead, contact floor,
+                                                               explicit beta_u guarantee, min-risk
+                                                               fallback, liveness rule
 ======================================  =========  ==========  =======================================
 """
 
@@ -30,7 +34,8 @@ from .barriers import Barrier
 RISK_POLICIES = ("fixed", "adaptive", "mean", "worst")
 ADAPTIVE_SEARCHES = ("grid", "bisection")
 ON_INFEASIBLE = ("fallback", "raise")
-FALLBACKS = ("least_violating", "brake", "nominal")
+FALLBACKS = ("least_violating", "brake", "nominal", "min_risk")
+FORMULATIONS = ("paper", "sound")
 ZONE_VARIANTS = ("relative", "obstacle_speed")
 DELTA_TAILS = ("lower", "upper")
 BETA_BAR_SCOPES = ("obstacle", "shared")
@@ -90,6 +95,15 @@ class FilterConfig:
             beta_bar * j / B, j = 1..B). Both use monotonicity in beta.
         num_candidates: B, the grid size.
         bisection_tol: absolute tolerance on beta_k of the "bisection" search.
+    Formulation (see :mod:`safety_filter.sound`):
+        formulation: "paper" (the paper's single CVaR barrier constraint per obstacle) or "sound"
+            (forward-invariant chain, look-ahead, explicit beta_u guarantee, contact floor, checked
+            on the true barrier). "sound" needs ``h_k_obstacle="current"`` and risk "adaptive" or "fixed".
+        lookahead: look-ahead T [s] of the sound formulation's barriers (0: the next state only).
+        explicit_guarantee: sound: impose CVaR_{beta_u}(h^D_T,k+1) >= (1 - gamma) h^D_T,k explicitly.
+        contact_floor: sound: impose CVaR_{min(level_i, beta_u)}(h^D_{k+1}) >= 0.
+        refine_iters: sound: re-linearisations about a solution that fails the true check.
+        certify_tol: tolerance of :func:`safety_filter.certify.certify` (scaled by 1 + |rhs|).
     Problem and solver:
         relinearize_iters: extra linearisations of h_{k+1} about the previous solution (the first
             is about the clipped nominal control).
@@ -109,7 +123,17 @@ class FilterConfig:
             (:class:`safety_filter.errors.InfeasibleError`).
         fallback: "least_violating" (the control maximising the smallest constraint margin at the
             largest allowed risk levels, then closest to the nominal), "brake" (double integrator:
-            clip(-v/dt); holonomic: zero velocity) or "nominal" (the clipped nominal control).
+            clip(-v/dt); holonomic: zero velocity), "nominal" (the clipped nominal control) or
+            "min_risk" (:mod:`safety_filter.fallback`: the candidate control with the largest predicted
+            clearance, braking included).
+        fallback_grid: points per axis of the "min_risk" candidate grid.
+    Liveness (see :mod:`safety_filter.liveness`):
+        liveness: add a tangential bias to the nominal after a deadlock.
+        stall_speed: speed below which the robot counts as stopped [m/s].
+        stall_time: stall duration that declares a deadlock [s].
+        stall_goal_distance: no stall is counted within this distance of the goal [m].
+        liveness_bias: bias magnitude [m/s^2 for the double integrator, m/s for the holonomic robot].
+        liveness_hold: how long the bias stays on after a deadlock [s].
     """
 
     barrier: str = "zone"
@@ -139,8 +163,23 @@ class FilterConfig:
     solver_options: Mapping[str, Any] = field(default_factory=dict)
     tol: float = 1e-9
 
+    formulation: str = "paper"
+    lookahead: float = 0.0
+    explicit_guarantee: bool = True
+    contact_floor: bool = True
+    refine_iters: int = 3
+    certify_tol: float = 1e-6
+
     on_infeasible: str = "fallback"
     fallback: str = "least_violating"
+    fallback_grid: int = 9
+
+    liveness: bool = False
+    stall_speed: float = 0.05
+    stall_time: float = 2.0
+    stall_goal_distance: float = 0.5
+    liveness_bias: float = 2.0
+    liveness_hold: float = 1.0
 
     def __post_init__(self) -> None:
         if isinstance(self.barrier, Barrier):
@@ -175,6 +214,30 @@ class FilterConfig:
         _number("tol", self.tol, 0.0, 1e-3, low_open=True)
         _choice("on_infeasible", self.on_infeasible, ON_INFEASIBLE)
         _choice("fallback", self.fallback, FALLBACKS)
+        _integer("fallback_grid", self.fallback_grid, 2, 101)
+        _choice("formulation", self.formulation, FORMULATIONS)
+        _number("lookahead", self.lookahead, 0.0, 10.0)
+        for name in ("explicit_guarantee", "contact_floor", "liveness"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"FilterConfig.{name} = {getattr(self, name)!r} is not allowed; use True or False")
+        _integer("refine_iters", self.refine_iters, 0, 100)
+        _number("certify_tol", self.certify_tol, 0.0, 1e-2, low_open=True)
+        _number("stall_speed", self.stall_speed, 0.0, 10.0, low_open=True)
+        _number("stall_time", self.stall_time, 0.0, 1e4, low_open=True)
+        _number("stall_goal_distance", self.stall_goal_distance, 0.0, 1e3)
+        _number("liveness_bias", self.liveness_bias, 0.0, 100.0)
+        _number("liveness_hold", self.liveness_hold, 0.0, 1e4)
+        if self.formulation == "sound":
+            if self.h_k_obstacle != "current":
+                raise ValueError(
+                    f"FilterConfig.h_k_obstacle = {self.h_k_obstacle!r} is not allowed with formulation='sound'; "
+                    "use 'current' (the forward-invariant chain)"
+                )
+            if self.risk not in ("adaptive", "fixed"):
+                raise ValueError(
+                    f"FilterConfig.risk = {self.risk!r} is not allowed with formulation='sound'; "
+                    "choose one of ['adaptive', 'fixed']"
+                )
 
     def replace(self, **overrides: Any) -> FilterConfig:
         """A validated copy with some fields changed; unknown names raise ``ValueError``."""
@@ -195,8 +258,12 @@ PRESETS: dict[str, FilterConfig] = {
     "w/o zone: Cone-based": FilterConfig(barrier="cone", risk="adaptive", beta_u=0.5),
     "w/o adaptation: beta=0.01": FilterConfig(barrier="zone", risk="fixed", beta=0.01),
     "w/o adaptation: beta=0.99": FilterConfig(barrier="zone", risk="fixed", beta=0.99),
+    "Proposed (sound)": FilterConfig(
+        barrier="zone", risk="adaptive", beta_u=0.5, formulation="sound", h_k_obstacle="current",
+        lookahead=1.0, fallback="min_risk", liveness=True,
+    ),
 }
-"""The methods of the paper's Tables I and II, by name."""
+"""The methods of the paper's Tables I and II, by name, and the sound preset (:mod:`safety_filter.sound`)."""
 
 
 def make_config(name_or_config: str | FilterConfig = "Proposed", **overrides: Any) -> FilterConfig:

@@ -47,19 +47,43 @@ from typing import Any
 
 import numpy as np
 
-from . import adaptive, barriers, risk
+from . import adaptive, barriers, fallback, risk
+from .certify import ConstraintFamily, certify
 from .config import FilterConfig, make_config
 from .dynamics import DoubleIntegrator, LinearDynamics
 from .errors import InfeasibleError, SolverNotFound
+from .liveness import LivenessMonitor
 from .problem import BarrierModel, LinearizedProblem, Scene, build_step, linearize
 from .solvers import CutPool, SolveResult, available_solvers, exact
 from .solvers import solve as solve_problem
+from .sound import SoundStep
 
 
 @dataclass
 class FilterInfo:
     """What one filter step did. Per-obstacle arrays have one entry per observation row (N rows),
     NaN where the obstacle is not in range (or not used).
+
+    Contract (field names other modules and scripts rely on; also the keys of :meth:`as_dict`):
+
+    * ``feasible`` (bool): the method's OWN constraint set was satisfiable and the returned control is
+      its solution. For the paper's presets this is the linearised constraint of eq. opt3 (it does
+      not say that the true constraint holds, nor that no contact is predicted); for
+      ``formulation="sound"`` it means every constraint family holds on the TRUE barriers at
+      ``u_safe`` (see :mod:`safety_filter.sound`).
+    * ``certified`` (bool): the independent check of :func:`safety_filter.certify.certify` at the
+      RETURNED control (after clipping) passed: (a) the true nonlinear constraint(s) the preset
+      imposes hold for every in-range obstacle, ``CVaR_{level_i}(h_i(x_{k+1}(u_safe))) >= rhs_i``
+      within ``certify_tol (1 + |rhs_i|)``, and (b) the filter's own samples at each obstacle's
+      declared level predict no contact, ``cvar_dist_i >= -certify_tol``. Computed on every step
+      (fallback steps included); True without obstacles in range.
+    * ``fallback`` (bool): the fallback action was executed (nothing was feasible).
+    * ``levels`` (N,): each obstacle's declared risk level.
+    * ``u_safe`` (2,): the returned control.
+    * ``rhs`` (N,): right-hand side ``c_i`` of the preset's (first) barrier constraint,
+      ``(1 - gamma) h_k``.
+    * ``cvar_dist`` (N,): ``CVaR_{levels_i}(h^D_{k+1}(u_safe))`` of the true distance barrier on the
+      filter's samples [m^2]; negative means predicted contact.
 
     Attributes:
         beta_k: risk level used (adaptive: the selected beta_k; fixed: beta; mean: 1; worst: the
@@ -81,6 +105,14 @@ class FilterInfo:
         levels: per-obstacle risk level ``min(beta_k, beta_bar_u,i)``, shape (N,).
         beta_bar_u_per_obstacle: shape (N,).
         violation: uniform relaxation used by the "least_violating" fallback (0 when feasible).
+        certified: see the contract above.
+        fallback: see the contract above.
+        rhs: see the contract above, shape (N,).
+        cvar_dist: see the contract above, shape (N,) [m^2].
+        cvar_true: ``CVaR_{level_i}`` of the TRUE (nonlinear) barrier at ``u_safe``, shape (N,).
+        margin: smallest true margin ``CVaR - rhs`` over the step's constraint families, shape (N,).
+        liveness_bias: the deadlock bias added to the nominal before filtering, shape (2,)
+            (zeros unless :mod:`safety_filter.liveness` is active).
         problem: the last linearised problem (None without obstacles).
     """
 
@@ -102,6 +134,13 @@ class FilterInfo:
     levels: np.ndarray
     beta_bar_u_per_obstacle: np.ndarray
     violation: float = 0.0
+    certified: bool = True
+    fallback: bool = False
+    rhs: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    cvar_dist: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    cvar_true: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    margin: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    liveness_bias: np.ndarray = field(default_factory=lambda: np.zeros(2))
     problem: LinearizedProblem | None = field(default=None, repr=False)
 
     def as_dict(self) -> dict[str, Any]:
@@ -132,6 +171,9 @@ class SafetyFilter:
         dynamics: the robot model (default :class:`DoubleIntegrator` with the paper's limits).
         **overrides: fields of :class:`FilterConfig` to change.
 
+    With ``liveness=True`` the filter keeps a stall timer between calls (:mod:`safety_filter.liveness`);
+    call :meth:`reset` at the start of an episode (a jump of the robot position is also recognised).
+
     Example:
         >>> sf = SafetyFilter("Proposed", DoubleIntegrator())
         >>> u_safe, info = sf.filter(observation, u_nominal)  # doctest: +SKIP
@@ -146,6 +188,18 @@ class SafetyFilter:
             raise SolverNotFound(
                 f"FilterConfig.solver = {self.config.solver!r} is not available; choose one of {available_solvers()}"
             )
+        cfg = self.config
+        self.liveness: LivenessMonitor | None = None
+        if cfg.liveness:
+            self.liveness = LivenessMonitor(
+                dt=float(self.dynamics.dt), stall_speed=cfg.stall_speed, stall_time=cfg.stall_time,
+                goal_distance=cfg.stall_goal_distance, bias=cfg.liveness_bias, hold=cfg.liveness_hold,
+            )
+
+    def reset(self) -> None:
+        """Start a new episode (clears the liveness monitor's stall history)."""
+        if self.liveness is not None:
+            self.liveness.reset()
 
     # ------------------------------------------------------------------ helpers
     def _solve(self, problem: LinearizedProblem, levels: np.ndarray, pool: CutPool | None) -> SolveResult:
@@ -155,11 +209,19 @@ class SafetyFilter:
         return solve_problem(problem, levels, solver=cfg.solver, pool=pool, tol=cfg.tol, **dict(cfg.solver_options))
 
     def _fallback(
-        self, problem: LinearizedProblem, levels: np.ndarray, pool: CutPool, velocity: np.ndarray
+        self, problem: LinearizedProblem, levels: np.ndarray, pool: CutPool | None, scene: Scene,
+        model: BarrierModel, obstacle_levels: np.ndarray,
     ) -> tuple[np.ndarray, float, int]:
-        """Fallback control, the relaxation it needed, and the number of solves."""
+        """Fallback control, the relaxation it needed, and the number of solves.
+
+        ``levels`` are the rows' levels of ``problem``; ``obstacle_levels`` (N,) the declared ones.
+        """
         kind = self.config.fallback
         lo, hi = problem.lower, problem.upper
+        if kind == "min_risk":
+            choice = fallback.min_risk(model, scene, self.dynamics, (lo, hi), problem.u_nominal, obstacle_levels,
+                                       self.config.lookahead, self.config.fallback_grid)
+            return choice.u, float(max(np.max(problem.violation(choice.u, levels)), 0.0)), 0
         if kind == "least_violating":
             try:
                 res, shift = exact.least_violating(problem, levels, pool=pool, tol=self.config.tol)
@@ -169,7 +231,7 @@ class SafetyFilter:
                 pass
             kind = "brake"
         if kind == "brake":
-            u = np.clip(self.dynamics.brake(velocity), lo, hi)
+            u = np.clip(self.dynamics.brake(scene.velocity), lo, hi)
         else:
             u = np.clip(problem.u_nominal, lo, hi)
         return u, float(max(np.max(problem.violation(u, levels)), 0.0)), 0
@@ -185,54 +247,13 @@ class SafetyFilter:
         order = np.argsort(-margins)[: self.config.linearization_restarts]
         return [grid[i] for i in order]
 
-    # ------------------------------------------------------------------ main
-    def filter(self, observation: dict[str, Any], u_nominal: np.ndarray) -> tuple[np.ndarray, FilterInfo]:
-        """Filter one nominal control.
-
-        Args:
-            observation: a ``CrowdNav-CVaR-v0`` observation dict (keys ``robot``, ``obstacles``,
-                ``obstacle_mask``, ``prediction_samples``, ``prediction_weights``, optionally
-                ``predicted_positions``), world frame, metres and m/s.
-            u_nominal: nominal control, shape (2,), physical units (acceleration or velocity).
-
-        Returns:
-            ``(u_safe, info)``: ``u_safe`` shape (2,) float64, always finite and within the box.
-
-        Raises:
-            ValueError: NaN/inf or malformed input (the message names the key).
-            InfeasibleError: nothing is feasible and ``on_infeasible="raise"``.
-        """
-        t0 = time.perf_counter()
+    def _paper_step(
+        self, scene: Scene, model: BarrierModel, u_nom: np.ndarray, u0: np.ndarray, lo: np.ndarray, hi: np.ndarray
+    ) -> StepOutcome:
+        """The paper's formulation (eq. opt3), steps 3-6 of the module docstring."""
         cfg = self.config
-        u_nom = np.asarray(u_nominal, dtype=float).reshape(-1)
-        if u_nom.shape != (2,):
-            raise ValueError(f"u_nominal has shape {np.shape(u_nominal)}; expected (2,)")
-        if not np.all(np.isfinite(u_nom)):
-            raise ValueError("u_nominal contains NaN or inf")
-        scene = Scene.from_observation(observation, cfg.max_obstacles)
-        lo, hi = self.dynamics.control_box(scene.velocity)
-        u0 = np.clip(u_nom, lo, hi)
-        rows = scene.num_rows
-        nan = np.full(rows, np.nan)
-        in_range = np.zeros(rows, dtype=bool)
-        in_range[scene.index] = True
         n = scene.num_obstacles
-        default_beta = {"fixed": cfg.beta, "adaptive": cfg.beta_u, "mean": 1.0, "worst": 1.0}[cfg.risk]
-        if n == 0:
-            return u0, FilterInfo(
-                beta_k=float(default_beta), beta_bar_u=float(cfg.beta_u), feasible=True, intervened=False,
-                u_nominal=u_nom, u_safe=u0.copy(), status="no_obstacles", num_solves=0,
-                solve_time=time.perf_counter() - t0, num_in_range=0, in_range=in_range, h_k=nan.copy(),
-                cvar=nan.copy(), delta=nan.copy(), r_safe=nan.copy(), levels=nan.copy(),
-                beta_bar_u_per_obstacle=nan.copy(),
-            )
-
-        r_safe = barriers.safe_radius(scene.robot_radius, scene.obstacle_radius, cfg.margin)
-        if cfg.barrier == "zone":
-            scale = barriers.zone_scale(scene.obstacle_velocity, cfg.zone_variant, cfg.v_est)
-        else:
-            scale = np.zeros(n)  # Delta is not part of the distance and cone barriers
-        model = BarrierModel(cfg.barrier, r_safe, cfg.gamma, cfg.kappa, scale)
+        r_safe = model.r_safe
         obst_k = scene.obstacle_position if cfg.h_k_obstacle == "current" else scene.predicted_next
         maps = self.dynamics.next_maps(scene.position, scene.velocity)
 
@@ -301,7 +322,7 @@ class SafetyFilter:
                     problem, result, beta_k, levels, pool, bb = p2, r2, b2, l2, pool2, bb2
                     break
 
-        violation = 0.0
+        u = None
         if result.feasible:
             u = result.u
             for _ in range(cfg.relinearize_iters):
@@ -311,19 +332,106 @@ class SafetyFilter:
                 if not r2.feasible:
                     break
                 u, problem, result = r2.u, p2, r2
+        families = (ConstraintFamily("barrier", cfg.barrier, 0.0, np.asarray(levels, dtype=float), problem.c),)
+        return StepOutcome(
+            u=u, feasible=bool(result.feasible), status=result.status, beta_k=float(beta_k),
+            levels=np.asarray(levels, dtype=float), row_levels=np.asarray(levels, dtype=float), bb=bb,
+            families=families, problem=problem, pool=pool, num_solves=num_solves, h_k=h_k, delta_k=delta_k,
+            samples=samples, weights=weights, cvar_lin=result.extras.get("cvar") if result.feasible else None,
+        )
+
+    def _sound_step(
+        self, scene: Scene, model: BarrierModel, u_nom: np.ndarray, u0: np.ndarray, lo: np.ndarray, hi: np.ndarray
+    ) -> StepOutcome:
+        """The sound formulation (:mod:`safety_filter.sound`)."""
+        out = SoundStep(self.config, self.dynamics, scene, model, u_nom, (lo, hi), self._solve).run(u0)
+        return StepOutcome(
+            u=out.u, feasible=out.feasible, status=out.status, beta_k=out.beta_k, levels=out.levels,
+            row_levels=SoundStep.stacked_levels(out.families), bb=out.bb, families=out.families,
+            problem=out.problem, pool=None, num_solves=out.num_solves, h_k=out.h_k, delta_k=out.delta_k,
+            samples=scene.samples, weights=scene.weights, cvar_lin=None,
+        )
+
+    # ------------------------------------------------------------------ main
+    def filter(self, observation: dict[str, Any], u_nominal: np.ndarray) -> tuple[np.ndarray, FilterInfo]:
+        """Filter one nominal control.
+
+        Args:
+            observation: a ``CrowdNav-CVaR-v0`` observation dict (keys ``robot``, ``obstacles``,
+                ``obstacle_mask``, ``prediction_samples``, ``prediction_weights``, optionally
+                ``predicted_positions``), world frame, metres and m/s.
+            u_nominal: nominal control, shape (2,), physical units (acceleration or velocity).
+
+        Returns:
+            ``(u_safe, info)``: ``u_safe`` shape (2,) float64, always finite and within the box.
+
+        Raises:
+            ValueError: NaN/inf or malformed input (the message names the key).
+            InfeasibleError: nothing is feasible and ``on_infeasible="raise"``.
+        """
+        t0 = time.perf_counter()
+        cfg = self.config
+        u_nom = np.asarray(u_nominal, dtype=float).reshape(-1)
+        if u_nom.shape != (2,):
+            raise ValueError(f"u_nominal has shape {np.shape(u_nominal)}; expected (2,)")
+        if not np.all(np.isfinite(u_nom)):
+            raise ValueError("u_nominal contains NaN or inf")
+        scene = Scene.from_observation(observation, cfg.max_obstacles)
+        lo, hi = self.dynamics.control_box(scene.velocity)
+        u0_user = np.clip(u_nom, lo, hi)
+        bias = np.zeros(2)
+        if self.liveness is not None:
+            goal = np.asarray(observation["robot"], dtype=float)[4:6]
+            bias = self.liveness.update(scene.position, scene.velocity, goal)
+        u_target = u_nom + bias
+        u0 = np.clip(u_target, lo, hi)
+        rows = scene.num_rows
+        nan = np.full(rows, np.nan)
+        in_range = np.zeros(rows, dtype=bool)
+        in_range[scene.index] = True
+        n = scene.num_obstacles
+        default_beta = {"fixed": cfg.beta, "adaptive": cfg.beta_u, "mean": 1.0, "worst": 1.0}[cfg.risk]
+        if n == 0:
+            return u0, FilterInfo(
+                beta_k=float(default_beta), beta_bar_u=float(cfg.beta_u), feasible=True,
+                intervened=bool(np.max(np.abs(u0 - u0_user)) > 1e-9),
+                u_nominal=u_nom, u_safe=u0.copy(), status="no_obstacles", num_solves=0,
+                solve_time=time.perf_counter() - t0, num_in_range=0, in_range=in_range, h_k=nan.copy(),
+                cvar=nan.copy(), delta=nan.copy(), r_safe=nan.copy(), levels=nan.copy(),
+                beta_bar_u_per_obstacle=nan.copy(), rhs=nan.copy(), cvar_dist=nan.copy(), cvar_true=nan.copy(),
+                margin=nan.copy(), liveness_bias=bias,
+            )
+
+        r_safe = barriers.safe_radius(scene.robot_radius, scene.obstacle_radius, cfg.margin)
+        if cfg.barrier == "zone":
+            scale = barriers.zone_scale(scene.obstacle_velocity, cfg.zone_variant, cfg.v_est)
+        else:
+            scale = np.zeros(n)  # Delta is not part of the distance and cone barriers
+        model = BarrierModel(cfg.barrier, r_safe, cfg.gamma, cfg.kappa, scale)
+        step = (self._sound_step if cfg.formulation == "sound" else self._paper_step)(scene, model, u_target, u0, lo, hi)
+        problem = step.problem
+
+        violation = 0.0
+        num_solves = step.num_solves
+        if step.feasible:
+            u = step.u
         else:
             if cfg.on_infeasible == "raise":
                 raise InfeasibleError(
                     f"no control satisfies the CVaR barrier constraints of {n} obstacle(s) at risk levels up to "
-                    f"{float(np.max(levels)):.4g} (status {result.status!r})"
+                    f"{float(np.max(step.levels)):.4g} (status {step.status!r})"
                 )
-            u, violation, extra = self._fallback(problem, levels, pool, scene.velocity)
+            u, violation, extra = self._fallback(problem, step.row_levels, step.pool, scene, model, step.levels)
             num_solves += extra
 
         u = np.clip(u, lo, hi)
-        cv = result.extras.get("cvar") if result.feasible else None
-        if cv is None or not np.array_equal(result.u, u):
-            cv = problem.cvar(u, levels)
+        cv = step.cvar_lin
+        if cv is None or not np.array_equal(step.u, u):
+            cv = problem.cvar(u, step.row_levels)
+        cv = cv[:n]
+        cert = certify(model, step.families, scene, self.dynamics, u, step.samples, step.weights, step.levels,
+                       cfg.certify_tol)
+        margin = np.min(np.stack(cert.margins), axis=0)
 
         def full(values: np.ndarray) -> np.ndarray:
             out = nan.copy()
@@ -331,23 +439,69 @@ class SafetyFilter:
             return out
 
         return u, FilterInfo(
-            beta_k=float(beta_k),
-            beta_bar_u=float(np.max(bb)),
-            feasible=bool(result.feasible),
-            intervened=bool(np.max(np.abs(u - u0)) > 1e-9),
+            beta_k=float(step.beta_k),
+            beta_bar_u=float(np.max(step.bb)),
+            feasible=bool(step.feasible),
+            intervened=bool(np.max(np.abs(u - u0_user)) > 1e-9),
             u_nominal=u_nom,
             u_safe=u.copy(),
-            status=result.status,
+            status=step.status,
             num_solves=num_solves,
             solve_time=time.perf_counter() - t0,
             num_in_range=n,
             in_range=in_range,
-            h_k=full(h_k),
+            h_k=full(step.h_k),
             cvar=full(cv),
-            delta=full(delta_k),
+            delta=full(step.delta_k),
             r_safe=full(r_safe),
-            levels=full(levels),
-            beta_bar_u_per_obstacle=full(bb),
+            levels=full(step.levels),
+            beta_bar_u_per_obstacle=full(step.bb),
             violation=float(violation),
+            certified=bool(cert.certified),
+            fallback=not step.feasible,
+            rhs=full(step.families[0].rhs),
+            cvar_dist=full(cert.cvar_dist),
+            cvar_true=full(cert.cvar_true),
+            margin=full(margin),
+            liveness_bias=bias,
             problem=problem,
         )
+
+
+@dataclass(frozen=True)
+class StepOutcome:
+    """What a formulation's step hands to :meth:`SafetyFilter.filter` (N in-range obstacles).
+
+    Attributes:
+        u: the solution, shape (2,), or None when nothing was feasible.
+        feasible: the formulation's own constraints were satisfiable (see :class:`FilterInfo`).
+        status: solver status.
+        beta_k: selected (or largest tried) risk level.
+        levels: declared per-obstacle levels, shape (N,).
+        row_levels: levels of ``problem``'s rows, shape (rows,).
+        bb: beta_bar_u per obstacle, shape (N,).
+        families: the constraints imposed (the barrier family first), for certification.
+        problem: the last linearised problem.
+        pool: its cut pool (None where not kept).
+        num_solves: backend calls.
+        h_k, delta_k: barrier family at step k and its Delta_k, shape (N,).
+        samples, weights: the samples the constraints used, shapes (N, L, 2) and (N, L).
+        cvar_lin: linearised CVaR per row at ``u`` from the solver, or None.
+    """
+
+    u: np.ndarray | None
+    feasible: bool
+    status: str
+    beta_k: float
+    levels: np.ndarray
+    row_levels: np.ndarray
+    bb: np.ndarray
+    families: tuple[ConstraintFamily, ...]
+    problem: LinearizedProblem
+    pool: CutPool | None
+    num_solves: int
+    h_k: np.ndarray
+    delta_k: np.ndarray
+    samples: np.ndarray
+    weights: np.ndarray
+    cvar_lin: np.ndarray | None

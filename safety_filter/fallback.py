@@ -1,0 +1,80 @@
+"""The "min_risk" emergency action: the control that minimises the predicted contact risk.
+
+Used when no control satisfies the step's constraints (``FilterConfig.fallback="min_risk"``, the
+default of the sound preset). It never trades a constraint that already admits contact (such as the
+zone condition inside the zone) against the nominal; it only looks at contact:
+
+1. Candidates: a ``fallback_grid`` x ``fallback_grid`` grid over the control box, the maximal
+   braking control (:meth:`LinearDynamics.brake`) and the clipped nominal.
+2. Immediate clearance ``s1(u) = min_i CVaR_{levels_i}(h^D_{i,k+1}(u))`` [m^2] on the filter's own
+   samples at the given levels, and look-ahead clearance ``s2(u) = min_i CVaR_{levels_i}(h^D_T)``
+   with the look-ahead ``T = FilterConfig.lookahead`` (``s2 = s1`` for ``T = 0``).
+3. If some candidates predict no contact at k+1 (``s1 >= 0``), the one among them with the largest
+   ``s2`` is chosen; otherwise the one with the largest ``s1``. Ties (within 1e-9) go to the
+   candidate closest to the nominal.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .certify import distance_cvar
+from .dynamics import LinearDynamics
+from .problem import BarrierModel, Scene
+
+
+@dataclass(frozen=True)
+class FallbackChoice:
+    """The emergency action and its predicted clearances.
+
+    Attributes:
+        u: the control, shape (2,).
+        clearance_next: ``s1`` at ``u`` [m^2].
+        clearance_lookahead: ``s2`` at ``u`` [m^2].
+    """
+
+    u: np.ndarray
+    clearance_next: float
+    clearance_lookahead: float
+
+
+def candidates(dynamics: LinearDynamics, velocity: np.ndarray, box: tuple[np.ndarray, np.ndarray],
+               u_nominal: np.ndarray, grid: int) -> np.ndarray:
+    """Grid over the box, maximal braking and the clipped nominal, shape (grid^2 + 2, 2)."""
+    lo, hi = box
+    gx, gy = np.meshgrid(np.linspace(lo[0], hi[0], grid), np.linspace(lo[1], hi[1], grid))
+    extra = np.stack([np.clip(dynamics.brake(velocity), lo, hi), np.clip(u_nominal, lo, hi)])
+    return np.concatenate([np.stack([gx.ravel(), gy.ravel()], axis=1), extra])
+
+
+def min_risk(
+    model: BarrierModel, scene: Scene, dynamics: LinearDynamics, box: tuple[np.ndarray, np.ndarray],
+    u_nominal: np.ndarray, levels: np.ndarray, horizon: float, grid: int,
+) -> FallbackChoice:
+    """The emergency action of the module docstring.
+
+    Args:
+        model: barrier geometry.
+        scene: the parsed observation (N >= 1).
+        dynamics: the robot model.
+        box: control bounds.
+        u_nominal: nominal control, shape (2,).
+        levels: risk level per obstacle, shape (N,).
+        horizon: look-ahead T [s].
+        grid: points per axis.
+    """
+    cand = candidates(dynamics, scene.velocity, box, u_nominal, grid)
+    s1 = np.min(distance_cvar(model, scene, dynamics, cand, scene.samples, scene.weights, levels), axis=1)
+    if horizon > 0:
+        s2 = np.min(distance_cvar(model, scene, dynamics, cand, scene.samples, scene.weights, levels, horizon), axis=1)
+    else:
+        s2 = s1
+    safe = s1 >= 0.0
+    score = np.where(safe, s2, -np.inf) if safe.any() else s1
+    best = np.max(score)
+    ties = np.flatnonzero(score >= best - 1e-9)
+    dist = np.sum((cand[ties] - np.clip(u_nominal, *box)) ** 2, axis=1)
+    i = int(ties[np.argmin(dist)])
+    return FallbackChoice(cand[i].copy(), float(s1[i]), float(s2[i]))

@@ -1,0 +1,79 @@
+"""Deadlock detection and resolution (``FilterConfig.liveness``).
+
+A filter that freezes the robot is not a success. The rule, applied before filtering:
+
+* **Stall.** The robot is *stalled* while its speed is below ``stall_speed`` [m/s] and it is farther
+  than ``stall_goal_distance`` [m] from its goal. After ``stall_time`` [s] of continuous stall, a
+  deadlock is declared.
+* **Resolution.** For the next ``liveness_hold`` [s] the nominal control gets a tangential bias of
+  magnitude ``liveness_bias`` [control units: m/s^2 for the double integrator, m/s for the
+  holonomic robot], perpendicular to the goal direction, always on the same side (to the left of
+  the goal direction), so the robot slides around the blocking obstacle instead of pressing into it.
+* **The filter stays the last word.** Only the NOMINAL is changed; the biased nominal goes through
+  the same constraints, certification and fallback, so the rule preserves every guarantee.
+
+The monitor keeps a little state between calls. A new episode is recognised by :meth:`reset` or by
+a jump of the robot position larger than ``max_jump`` metres between two calls (no admissible step
+moves the robot that far), so a filter reused across episodes needs no explicit reset.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass
+class LivenessMonitor:
+    """Stall timer of one robot (see the module docstring).
+
+    Attributes:
+        dt: time step [s].
+        stall_speed: speed below which the robot counts as stopped [m/s].
+        stall_time: stall duration that declares a deadlock [s].
+        goal_distance: no stall is counted within this distance of the goal [m].
+        bias: magnitude of the tangential bias [control units].
+        hold: how long the bias stays on after a deadlock [s].
+        max_jump: a larger position change between calls starts a new episode [m].
+    """
+
+    dt: float
+    stall_speed: float
+    stall_time: float
+    goal_distance: float
+    bias: float
+    hold: float
+    max_jump: float = 1.0
+    _stalled_for: float = 0.0
+    _hold_left: float = 0.0
+    _last_position: np.ndarray | None = None
+
+    def reset(self) -> None:
+        """Forget the stall history (new episode)."""
+        self._stalled_for = 0.0
+        self._hold_left = 0.0
+        self._last_position = None
+
+    def update(self, position: np.ndarray, velocity: np.ndarray, goal: np.ndarray) -> np.ndarray:
+        """Advance the timer by one step; the bias to add to the nominal control, shape (2,).
+
+        Args:
+            position, velocity, goal: robot position [m], velocity [m/s] and goal [m], shape (2,).
+        """
+        p = np.asarray(position, dtype=float)
+        if self._last_position is not None and np.linalg.norm(p - self._last_position) > self.max_jump:
+            self.reset()
+        self._last_position = p.copy()
+        to_goal = np.asarray(goal, dtype=float) - p
+        dist = float(np.linalg.norm(to_goal))
+        stalled = float(np.linalg.norm(velocity)) < self.stall_speed and dist > self.goal_distance
+        self._stalled_for = self._stalled_for + self.dt if stalled else 0.0
+        if self._stalled_for >= self.stall_time - 1e-9:
+            self._hold_left = self.hold
+            self._stalled_for = 0.0
+        if self._hold_left <= 0.0 or dist <= 1e-9:
+            return np.zeros(2)
+        self._hold_left -= self.dt
+        direction = to_goal / dist
+        return self.bias * np.array([-direction[1], direction[0]])
