@@ -1,0 +1,226 @@
+"""Tests of the sound preset, the certification flag, the min-risk fallback and the liveness rule."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+import crowd_gym  # noqa: F401  (registers the env)
+from agents import GoToGoal
+from safety_filter import PRESETS, DoubleIntegrator, FilterConfig, SafetyFilter, SafetyFilterWrapper, make_config
+from safety_filter.fallback import min_risk
+from safety_filter.liveness import LivenessMonitor
+from safety_filter.problem import BarrierModel, Scene
+from safety_filter.synthetic import go_to_goal, random_observation
+
+SOUND = "Proposed (sound)"
+CONTRACT = ("certified", "feasible", "levels", "u_safe", "rhs", "cvar_dist", "fallback")
+
+
+# ---------------------------------------------------------------- independent numpy checker
+def own_cvar(values: np.ndarray, weights: np.ndarray, beta: float) -> float:
+    """Lower-tail CVaR of one row of weighted samples: mean of the smallest ``beta`` mass."""
+    order = np.argsort(values)
+    v, w = values[order], weights[order]
+    before = np.concatenate([[0.0], np.cumsum(w)[:-1]])
+    mass = np.clip(beta - before, 0.0, w)
+    return float(np.sum(mass * v) / beta)
+
+
+def own_contact_cvar(obs: dict, u: np.ndarray, levels: np.ndarray, dt: float = 0.1) -> np.ndarray:
+    """CVaR of h^D = ||p_{k+1} - s_j||^2 - R^2 at each in-range row's level (own double-integrator step)."""
+    robot = np.asarray(obs["robot"], dtype=float)
+    p_next = robot[0:2] + dt * robot[2:4] + 0.5 * dt**2 * np.asarray(u, dtype=float)
+    out = []
+    for i in np.flatnonzero(obs["obstacle_mask"] > 0):
+        r = robot[6] + float(obs["obstacles"][i, 4])
+        s = np.asarray(obs["prediction_samples"][i], dtype=float)
+        w = np.asarray(obs["prediction_weights"][i], dtype=float)
+        h = np.sum((p_next - s) ** 2, axis=1) - r**2
+        out.append(own_cvar(h, w / w.sum(), float(levels[i])))
+    return np.array(out)
+
+
+# ---------------------------------------------------------------- the committed collision seed
+def _rollout(preset: str, seed: int, steps: int) -> list[dict]:
+    env = SafetyFilterWrapper(gym.make("CrowdNav-CVaR-v0", noise_std=0.0), preset, record_time=False)
+    policy = GoToGoal.for_env(env)
+    obs, _ = env.reset(seed=seed)
+    infos = []
+    for _ in range(steps):
+        obs, _, terminated, truncated, info = env.step(policy.act(obs))
+        infos.append(info)
+        if terminated or truncated:
+            break
+    return infos
+
+
+def test_collision_seed_is_feasible_but_not_certified_for_proposed():
+    """Proposed, sigma 0, seed 10109, step 39: feasible, yet its own samples predict contact: certified=False."""
+    infos = _rollout("Proposed", 10109, 39)
+    f = infos[38]["safety_filter"]
+    assert f["feasible"] and not f["certified"]
+    cd = f["cvar_dist"][f["in_range"]]
+    assert np.min(cd) < 0.0
+    assert infos[38]["collision"]
+
+
+def test_collision_seed_has_no_feasible_contact_step_for_the_sound_preset():
+    """The same configuration under the sound preset: no feasible step predicts contact, every one certified."""
+    infos = _rollout(SOUND, 10109, 500)
+    assert not infos[-1]["collision"]
+    for info in infos:
+        f = info["safety_filter"]
+        if f["feasible"]:
+            assert f["certified"]
+            cd = f["cvar_dist"][f["in_range"]]
+            assert cd.size == 0 or np.min(cd) >= -1e-6
+
+
+# ---------------------------------------------------------------- hypothesis scenes
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), sigma=st.sampled_from([0.0, 0.05, 0.15]))
+def test_sound_feasible_steps_are_certified_and_predict_no_contact(seed, sigma):
+    """Sound preset: feasible implies certified, and certified implies an own-code CVaR of h^D >= 0."""
+    rng = np.random.default_rng(seed)
+    n_rows = int(rng.integers(1, 8))
+    obs = random_observation(rng, n_rows, int(rng.integers(1, n_rows + 1)), sigma=sigma,
+                             min_distance=float(rng.uniform(-0.2, 1.5)))
+    u_nom = go_to_goal(obs) if rng.uniform() < 0.5 else rng.uniform(-5, 5, 2)
+    sf = SafetyFilter(SOUND, DoubleIntegrator(), liveness=False)
+    u, info = sf.filter(obs, u_nom)
+    assert isinstance(info.certified, bool)
+    if info.feasible:
+        assert info.certified
+    if info.feasible and info.certified:
+        assert np.all(own_contact_cvar(obs, u, info.levels) >= -1e-6)
+        m = info.in_range
+        assert np.all(info.cvar_true[m] - info.rhs[m] >= -1e-6 * (1 + np.abs(info.rhs[m])))
+
+
+def test_hypothesis_has_infeasible_and_feasible_examples():
+    """The scene generator above produces both feasible steps and fallback steps (the property is not vacuous)."""
+    seen = set()
+    sf = SafetyFilter(SOUND, DoubleIntegrator(), liveness=False)
+    for seed in range(60):
+        rng = np.random.default_rng(seed)
+        obs = random_observation(rng, 6, 6, sigma=0.05, min_distance=float(rng.uniform(-0.2, 1.5)))
+        _, info = sf.filter(obs, go_to_goal(obs))
+        seen.add(info.feasible)
+        assert info.fallback == (not info.feasible)
+    assert seen == {True, False}
+
+
+# ---------------------------------------------------------------- fallback
+def _obs(robot_p, robot_v, goal, obstacles, sigma=0.0, num_samples=4):
+    """A hand-made observation: obstacles = [(px, py, vx, vy, r), ...], samples at the constant-velocity step."""
+    o = np.asarray(obstacles, dtype=float)
+    rng = np.random.default_rng(0)
+    nxt = o[:, 0:2] + 0.1 * o[:, 2:4]
+    samples = nxt[:, None, :] + sigma * rng.standard_normal((len(o), num_samples, 2))
+    return {
+        "robot": np.array([*robot_p, *robot_v, *goal, 0.38], dtype=np.float32),
+        "obstacles": o.astype(np.float32),
+        "obstacle_mask": np.ones(len(o), dtype=np.int8),
+        "prediction_samples": samples.astype(np.float32),
+        "prediction_weights": np.full((len(o), num_samples), 1.0 / num_samples, dtype=np.float32),
+    }
+
+
+def test_fallback_brakes_when_braking_is_safest():
+    """Obstacles left, right and ahead of the robot's look-ahead point: maximal braking keeps it farthest away."""
+    dyn = DoubleIntegrator()
+    # look-ahead point after T = 1 s spans (0, 1.65) +- 0.315 m over the box; braking puts it at (0, 1.335)
+    obstacles = [(-1.0, 1.65, 0.0, 0.0, 0.3), (1.0, 1.65, 0.0, 0.0, 0.3), (0.0, 2.6, 0.0, 0.0, 0.3)]
+    obs = _obs((0.0, 0.0), (0.0, 1.5), (0.0, 6.0), obstacles)
+    scene = Scene.from_observation(obs)
+    r = 0.38 + scene.obstacle_radius
+    model = BarrierModel("zone", r, 0.1, 10.0, np.ones(scene.num_obstacles))
+    box = dyn.control_box(scene.velocity)
+    choice = min_risk(model, scene, dyn, box, np.array([0.0, 3.0]), np.full(scene.num_obstacles, 0.5), 1.0, 9)
+    np.testing.assert_allclose(choice.u, dyn.brake(scene.velocity), atol=1e-12)
+    # and the filter executes it when nothing is feasible
+    sf = SafetyFilter(SOUND, dyn, liveness=False)
+    u, info = sf.filter(obs, np.array([0.0, 3.0]))
+    if info.fallback:
+        assert u[1] < 0.0
+
+
+def test_fallback_never_picks_a_control_predicting_contact_when_one_avoids_it():
+    """Among candidates some of which avoid contact at k+1, the chosen one does."""
+    dyn = DoubleIntegrator()
+    obs = _obs((0.0, 0.0), (0.0, 2.0), (0.0, 6.0), [(0.0, 0.97, 0.0, -1.0, 0.3)])
+    assert own_contact_cvar(obs, np.array([0.0, 0.0]), np.full(1, 0.5))[0] < 0.0  # the nominal predicts contact
+    scene = Scene.from_observation(obs)
+    model = BarrierModel("zone", 0.38 + scene.obstacle_radius, 0.1, 10.0, np.ones(1))
+    choice = min_risk(model, scene, dyn, dyn.control_box(scene.velocity), np.zeros(2), np.full(1, 0.5), 1.0, 9)
+    assert choice.clearance_next >= 0.0
+    assert own_contact_cvar(obs, choice.u, np.full(1, 0.5))[0] >= -1e-9
+
+
+# ---------------------------------------------------------------- liveness
+def test_liveness_monitor_triggers_after_the_stall_time_and_resets_on_a_jump():
+    """No bias before 2 s of stall; then a bias perpendicular to the goal direction; a jump resets it."""
+    mon = LivenessMonitor(dt=0.1, stall_speed=0.05, stall_time=2.0, goal_distance=0.5, bias=2.0, hold=1.0)
+    p, goal = np.zeros(2), np.array([0.0, 5.0])
+    biases = [mon.update(p, np.zeros(2), goal) for _ in range(25)]
+    first = next(i for i, b in enumerate(biases) if np.any(b))
+    assert first == 19  # the 20th stalled step completes 2.0 s
+    np.testing.assert_allclose(biases[first], [-2.0, 0.0])
+    assert abs(float(biases[first] @ goal)) < 1e-12
+    assert not np.any(mon.update(p + 3.0, np.zeros(2), goal))  # new episode: history cleared
+    near = LivenessMonitor(dt=0.1, stall_speed=0.05, stall_time=2.0, goal_distance=0.5, bias=2.0, hold=1.0)
+    assert not any(np.any(near.update(goal - 0.1, np.zeros(2), goal)) for _ in range(40))
+
+
+def test_deadlock_rule_biases_the_nominal_and_keeps_every_step_certified():
+    """A robot pushed into a wall of static obstacles stalls; the bias switches on and certification holds."""
+    dyn = DoubleIntegrator()
+    sf = SafetyFilter(SOUND, dyn)
+    p, v = np.array([0.0, 0.0]), np.zeros(2)
+    obstacle = [(x, 1.2, 0.0, 0.0, 0.5) for x in np.arange(-3.0, 3.01, 0.75)]
+    infos = []
+    for _ in range(60):
+        obs = _obs(p, v, (0.0, 6.0), obstacle)
+        u, info = sf.filter(obs, np.array([0.0, 3.0]))
+        infos.append(info)
+        x = dyn.step(dyn.state(p, v), u)
+        p, v = x[0:2], x[2:4]
+    biased = [i for i in infos if np.any(i.liveness_bias)]
+    assert biased
+    assert all(i.certified for i in infos if i.feasible)
+    assert all(i.feasible and i.certified for i in biased)
+    assert np.linalg.norm(p) > 0.05  # the robot moved
+
+
+# ---------------------------------------------------------------- every preset
+@pytest.mark.parametrize("preset", list(PRESETS))
+def test_every_preset_reports_the_contract_fields(preset):
+    """Each preset fills the contract fields of FilterInfo with the documented types and shapes."""
+    rng = np.random.default_rng(7)
+    obs = random_observation(rng, 5, 3, sigma=0.05, min_distance=0.2)
+    _, info = SafetyFilter(preset, DoubleIntegrator()).filter(obs, go_to_goal(obs))
+    d = info.as_dict()
+    for key in CONTRACT:
+        assert key in d
+    assert isinstance(d["certified"], bool) and isinstance(d["fallback"], bool)
+    assert d["rhs"].shape == d["cvar_dist"].shape == d["levels"].shape == (5,)
+    m = d["in_range"]
+    assert np.all(np.isfinite(d["cvar_dist"][m])) and np.all(np.isnan(d["cvar_dist"][~m]))
+    np.testing.assert_allclose(d["cvar_dist"][m], own_contact_cvar(obs, d["u_safe"], d["levels"]), atol=1e-9)
+    if d["certified"]:
+        assert np.min(d["cvar_dist"][m]) >= -1e-6
+
+
+def test_sound_config_validation_names_the_field():
+    """The sound formulation needs the chained h_k and a supported risk policy."""
+    with pytest.raises(ValueError, match="h_k_obstacle"):
+        FilterConfig(formulation="sound", h_k_obstacle="predicted")
+    with pytest.raises(ValueError, match="risk"):
+        make_config(SOUND, risk="mean")
+    with pytest.raises(ValueError, match="formulation"):
+        FilterConfig(formulation="other")
+    assert make_config(SOUND).fallback == "min_risk"
