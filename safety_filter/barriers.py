@@ -12,6 +12,12 @@ Notation (paper, section "Dynamic Zones for CVaR Barrier Functions"):
   (the paper's ``(.)_+`` smoothed as in its footnote; ``kappa = 10`` as in the authors' code).
   ``scale = 1`` is the paper's variant; the authors' code uses ``scale = ||v_o|| / v_est``
   (:func:`zone_scale`).
+* ``h_closing_zone`` (ours, for the sound formulation): the same form with the inflation driven by
+  the CLOSING SPEED instead of the angle alone, ``Delta = scale * softplus_kappa(s / V0)``,
+  ``s = -<p_rel, v_rel> / ||p_rel||`` [m/s], ``V0 = 1 m/s``. It equals the paper's zone's
+  ``-cos(p_rel, v_rel)`` times ``||v_rel||``, so it vanishes smoothly as the relative velocity goes
+  to 0, where the paper's Delta jumps between 0 and 1 with the direction of an arbitrarily small
+  ``v_rel`` (its gradient in ``v_rel`` is unbounded there).
 
 Every function works on arrays of any leading shape ``(...)`` (e.g. ``(N, L)`` for N obstacles
 and L samples) with vectors in a trailing axis of size 2, and returns the value together with its
@@ -40,6 +46,12 @@ class Barrier(str, Enum):
     DISTANCE = "distance"
     CONE = "cone"
     ZONE = "zone"
+    CLOSING_ZONE = "closing_zone"
+
+
+def is_zone(kind: Barrier | str) -> bool:
+    """Whether barrier ``kind`` has a dynamic-zone inflation Delta ("zone", "closing_zone")."""
+    return Barrier(kind) in (Barrier.ZONE, Barrier.CLOSING_ZONE)
 
 
 @dataclass(frozen=True)
@@ -106,6 +118,26 @@ def _zone_delta_xy(px, py, vx, vy, kappa, scale):
     return delta, dd * cpx, dd * cpy, dd * cvx, dd * cvy
 
 
+CLOSING_SPEED_SCALE = 1.0
+"""V0 [m/s] of the closing-speed zone."""
+
+
+def _closing_delta_xy(px, py, vx, vy, kappa, scale):
+    """Delta = scale softplus_kappa(s / V0), s = -<p, v>/||p||, and its partial derivatives."""
+    pn2 = px * px + py * py
+    ok = pn2 > EPS * EPS
+    inv = np.where(ok, 1.0 / np.sqrt(np.where(ok, pn2, 1.0)), 0.0)
+    pv = px * vx + py * vy
+    s = -pv * inv / CLOSING_SPEED_SCALE
+    z = kappa * s
+    delta = scale * np.logaddexp(0.0, z) / kappa
+    dd = scale * (0.5 * (1.0 + np.tanh(0.5 * z))) / CLOSING_SPEED_SCALE  # dDelta/ds, s in m/s
+    inv3 = inv * inv * inv
+    dpx = -(vx * inv - pv * px * inv3)
+    dpy = -(vy * inv - pv * py * inv3)
+    return delta, dd * dpx, dd * dpy, dd * (-px * inv), dd * (-py * inv)
+
+
 def evaluate_xy(kind, px, py, vx, vy, r_safe, kappa=10.0, scale=1.0):
     """Barrier ``kind`` on components: ``(h, dh/dpx, dh/dpy, dh/dvx, dh/dvy, h_dist, delta)``.
 
@@ -125,7 +157,8 @@ def evaluate_xy(kind, px, py, vx, vy, r_safe, kappa=10.0, scale=1.0):
         a = np.where(s > EPS, vn / np.where(s > EPS, s, 1.0), 0.0)
         b2 = np.where(vn > EPS, s / np.where(vn > EPS, vn, 1.0), 0.0)
         return h, vx + a * px, vy + a * py, px + b2 * vx, py + b2 * vy, hd, None
-    delta, dpx, dpy, dvx, dvy = _zone_delta_xy(px, py, vx, vy, kappa, scale)
+    inflation = _closing_delta_xy if kind is Barrier.CLOSING_ZONE else _zone_delta_xy
+    delta, dpx, dpy, dvx, dvy = inflation(px, py, vx, vy, kappa, scale)
     return hd - r2 * delta, 2.0 * px - r2 * dpx, 2.0 * py - r2 * dpy, -r2 * dvx, -r2 * dvy, hd, delta
 
 
@@ -183,7 +216,7 @@ def evaluate(
     kappa: float = 10.0,
     scale: np.ndarray | float = 1.0,
 ) -> BarrierEval:
-    """Evaluate barrier ``kind`` ("distance" | "cone" | "zone") at relative states (..., 2)."""
+    """Evaluate barrier ``kind`` ("distance" | "cone" | "zone" | "closing_zone") at relative states (..., 2)."""
     h, hpx, hpy, hvx, hvy, hd, delta = evaluate_xy(
         kind, *_split(p_rel, v_rel), r_safe, kappa, np.asarray(scale, dtype=float)
     )
@@ -256,3 +289,51 @@ def next_step_barrier(
     if kind != Barrier.DISTANCE and kind != "distance":
         grad = grad + ev.dh_dv @ bv
     return ev.h, grad, ev
+
+
+LOOKAHEAD_MODES = ("closest", "endpoint")
+"""How a look-ahead of T seconds moves the relative position (see :func:`lookahead`)."""
+
+
+def lookahead(
+    p_rel: np.ndarray, v_rel: np.ndarray, horizon: float, mode: str = "closest"
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The relative position after a look-ahead at constant relative velocity, with its Jacobians.
+
+    * ``mode="endpoint"``: ``p' = p_rel + T v_rel`` (the position after exactly T seconds).
+    * ``mode="closest"``: ``p' = p_rel + t* v_rel`` with ``t* = clip(-<p_rel, v_rel>/||v_rel||^2, 0, T)``,
+      the point of closest approach within the horizon; unlike the endpoint, it cannot jump past an
+      obstacle that the straight path sweeps through. ``t* = 0`` when receding (``p' = p_rel``).
+
+    Args:
+        p_rel: relative positions, shape (..., 2) [m].
+        v_rel: relative velocities, broadcastable to ``p_rel`` [m/s].
+        horizon: T [s] (0: ``p' = p_rel``).
+        mode: "closest" | "endpoint".
+
+    Returns:
+        ``(p', dp'/dp_rel, dp'/dv_rel)`` with shapes (..., 2), (..., 2, 2), (..., 2, 2).
+    """
+    if mode not in LOOKAHEAD_MODES:
+        raise ValueError(f"look-ahead mode = {mode!r} is not allowed; choose one of {list(LOOKAHEAD_MODES)}")
+    p = np.asarray(p_rel, dtype=float)
+    v = np.broadcast_to(np.asarray(v_rel, dtype=float), p.shape)
+    eye = np.broadcast_to(np.eye(2), (*p.shape[:-1], 2, 2))
+    if horizon <= 0.0:
+        return p.copy(), eye.copy(), np.zeros_like(eye)
+    if mode == "endpoint":
+        return p + horizon * v, eye.copy(), horizon * eye
+    vv = _dot(v, v)
+    pv = _dot(p, v)
+    moving = vv > EPS * EPS
+    vv_safe = np.where(moving, vv, 1.0)
+    t_free = np.where(moving, -pv / vv_safe, 0.0)
+    t = np.clip(t_free, 0.0, horizon)
+    interior = moving & (t_free > 0.0) & (t_free < horizon)
+    # dt/dp = -v/|v|^2 and dt/dv = -p/|v|^2 + 2 <p,v> v/|v|^4 where t* is interior, else 0
+    dt_dp = np.where(interior[..., None], -v / vv_safe[..., None], 0.0)
+    dt_dv = np.where(interior[..., None], -p / vv_safe[..., None] + 2.0 * (pv / vv_safe**2)[..., None] * v, 0.0)
+    p_new = p + t[..., None] * v
+    jp = eye + v[..., :, None] * dt_dp[..., None, :]
+    jv = t[..., None, None] * eye + v[..., :, None] * dt_dv[..., None, :]
+    return p_new, jp, jv

@@ -16,8 +16,9 @@ contact. Both checks use the same samples and weights the filter used (for the "
 the mean prediction as one atom).
 
 Look-ahead families (:attr:`ConstraintFamily.horizon` ``T > 0``) evaluate the barrier at the
-relative state after a further ``T`` seconds at constant velocity from ``x_{k+1}``:
-``p_rel^T = (p_{k+1} - s_j) + T (v_{k+1} - v_o)`` against sample ``s_j`` moved on with the obstacle's
+relative position reached by a further look-ahead of at most ``T`` seconds at constant relative
+velocity from ``x_{k+1}`` (:func:`safety_filter.barriers.lookahead`: the point of closest approach
+within T, or the endpoint ``p_rel + T v_rel``), against sample ``s_j`` moved on with the obstacle's
 velocity; ``v_rel`` is unchanged. With ``T = 0`` this is the plain next-state barrier.
 
 Every evaluation is vectorised over a leading axis of candidate controls (shape (G, 2)), which the
@@ -41,8 +42,9 @@ class ConstraintFamily:
 
     Attributes:
         name: what the family is for ("barrier", "guarantee", "contact"), for reports.
-        kind: barrier function, "distance" | "cone" | "zone".
+        kind: barrier function, "distance" | "cone" | "zone" | "closing_zone".
         horizon: look-ahead T [s] (0: the barrier at x_{k+1}).
+        mode: look-ahead mode, "closest" | "endpoint" (:func:`safety_filter.barriers.lookahead`).
         levels: risk level of each obstacle's constraint, shape (N,), in (0, 1].
         rhs: right-hand side of each constraint, shape (N,) [units of the barrier].
     """
@@ -50,6 +52,7 @@ class ConstraintFamily:
     name: str
     kind: str
     horizon: float
+    mode: str
     levels: np.ndarray
     rhs: np.ndarray
 
@@ -72,16 +75,15 @@ class Certificate:
 
 
 def relative_next(
-    scene: Scene, dynamics: LinearDynamics, controls: np.ndarray, samples: np.ndarray, horizon: float
+    scene: Scene, dynamics: LinearDynamics, controls: np.ndarray, samples: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Relative state after control(s) ``controls`` and a look-ahead of ``horizon`` seconds.
+    """Relative state at k+1 after control(s) ``controls`` (no look-ahead).
 
     Args:
         scene: the parsed observation.
         dynamics: the robot model.
         controls: shape (G, 2).
         samples: obstacle samples at k+1, shape (N, L, 2) [m].
-        horizon: T [s].
 
     Returns:
         ``(p_rel, v_rel)`` with shapes (G, N, L, 2) [m] and (G, N, 1, 2) [m/s].
@@ -91,23 +93,26 @@ def relative_next(
     p = p0 + u @ bp.T  # (G, 2)
     v = v0 + u @ bv.T
     v_rel = v[:, None, :] - scene.obstacle_velocity[None, :, :]  # (G, N, 2)
-    p_rel = p[:, None, None, :] - samples[None] + horizon * v_rel[:, :, None, :]
+    p_rel = p[:, None, None, :] - samples[None]
     return p_rel, v_rel[:, :, None, :]
 
 
-def relative_now(scene: Scene, obstacle_now: np.ndarray, horizon: float) -> tuple[np.ndarray, np.ndarray]:
-    """Relative state at step k against ``obstacle_now`` (N, 2), look-ahead ``horizon`` [s]: (N, 2), (N, 2)."""
+def relative_now(
+    scene: Scene, obstacle_now: np.ndarray, horizon: float, mode: str
+) -> tuple[np.ndarray, np.ndarray]:
+    """Relative state at step k against ``obstacle_now`` (N, 2) after the look-ahead: (N, 2), (N, 2)."""
     v_rel = scene.velocity - scene.obstacle_velocity
-    return scene.position - obstacle_now + horizon * v_rel, v_rel
+    return barriers.lookahead(scene.position - obstacle_now, v_rel, horizon, mode)[0], v_rel
 
 
 def family_values(
-    model: BarrierModel, family_kind: str, horizon: float, scene: Scene, dynamics: LinearDynamics,
+    model: BarrierModel, family_kind: str, horizon: float, mode: str, scene: Scene, dynamics: LinearDynamics,
     controls: np.ndarray, samples: np.ndarray,
 ) -> np.ndarray:
-    """True barrier ``family_kind`` on the samples at each control, shape (G, N, L)."""
-    p_rel, v_rel = relative_next(scene, dynamics, controls, samples, horizon)
-    scale = model.scale if family_kind == "zone" else 0.0
+    """True barrier ``family_kind`` on the samples at each control after the look-ahead, shape (G, N, L)."""
+    p_rel, v_rel = relative_next(scene, dynamics, controls, samples)
+    p_rel = barriers.lookahead(p_rel, v_rel, horizon, mode)[0]
+    scale = model.scale if barriers.is_zone(family_kind) else 0.0
     scale_b = np.asarray(scale, dtype=float)
     if scale_b.ndim:
         scale_b = scale_b[:, None]
@@ -119,16 +124,17 @@ def family_cvar(
     controls: np.ndarray, samples: np.ndarray, weights: np.ndarray,
 ) -> np.ndarray:
     """``CVaR_{levels_i}`` of the true barrier of ``family`` at each control, shape (G, N)."""
-    h = family_values(model, family.kind, family.horizon, scene, dynamics, controls, samples)
+    h = family_values(model, family.kind, family.horizon, family.mode, scene, dynamics, controls, samples)
     return risk.cvar(h, np.broadcast_to(weights, h.shape), np.broadcast_to(family.levels, h.shape[:-1]))
 
 
 def distance_cvar(
     model: BarrierModel, scene: Scene, dynamics: LinearDynamics, controls: np.ndarray,
-    samples: np.ndarray, weights: np.ndarray, levels: np.ndarray, horizon: float = 0.0,
+    samples: np.ndarray, weights: np.ndarray, levels: np.ndarray, horizon: float = 0.0, mode: str = "closest",
 ) -> np.ndarray:
     """``CVaR_{levels_i}(h^D)`` at the next state (or after a look-ahead), shape (G, N) [m^2]."""
-    fam = ConstraintFamily("contact", "distance", horizon, np.asarray(levels, dtype=float), np.zeros(len(levels)))
+    fam = ConstraintFamily("contact", "distance", horizon, mode, np.asarray(levels, dtype=float),
+                           np.zeros(len(levels)))
     return family_cvar(model, fam, scene, dynamics, controls, samples, weights)
 
 

@@ -29,7 +29,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
-from .barriers import Barrier
+from .barriers import LOOKAHEAD_MODES, Barrier
 
 RISK_POLICIES = ("fixed", "adaptive", "mean", "worst")
 ADAPTIVE_SEARCHES = ("grid", "bisection")
@@ -66,7 +66,8 @@ class FilterConfig:
     """Every setting of :class:`safety_filter.SafetyFilter` (paper notation in brackets).
 
     Barrier:
-        barrier: "distance" (h^D, eq. hd) | "cone" (h^C, eq. cone) | "zone" (h^Z, eq. hz).
+        barrier: "distance" (h^D, eq. hd) | "cone" (h^C, eq. cone) | "zone" (h^Z, eq. hz) |
+            "closing_zone" (ours: Delta driven by the closing speed, see :mod:`safety_filter.barriers`).
         kappa: softplus sharpness of the dynamic zone Delta (10, as the authors' code).
         zone_variant: "relative" (the paper: Delta from the relative velocity only) or
             "obstacle_speed" (the authors' code: Delta scaled by ||v_o|| / v_est).
@@ -99,14 +100,18 @@ class FilterConfig:
         formulation: "paper" (the paper's single CVaR barrier constraint per obstacle) or "sound"
             (forward-invariant chain, look-ahead, explicit beta_u guarantee, contact floor, checked
             on the true barrier). "sound" needs ``h_k_obstacle="current"`` and risk "adaptive" or "fixed".
-        lookahead: look-ahead T [s] of the sound formulation's barriers (0: the next state only).
+        lookahead: look-ahead T [s] of the sound formulation's barriers (0: the next state only) and
+            of the "min_risk" fallback's look-ahead clearance.
+        lookahead_mode: "closest" (the relative position of closest approach within T) or
+            "endpoint" (the relative position after exactly T); :func:`safety_filter.barriers.lookahead`.
         explicit_guarantee: sound: impose CVaR_{beta_u}(h^D_T,k+1) >= (1 - gamma) h^D_T,k explicitly.
         contact_floor: sound: impose CVaR_{min(level_i, beta_u)}(h^D_{k+1}) >= 0.
         refine_iters: sound: re-linearisations about a solution that fails the true check.
         certify_tol: tolerance of :func:`safety_filter.certify.certify` (scaled by 1 + |rhs|).
     Problem and solver:
         relinearize_iters: extra linearisations of h_{k+1} about the previous solution (the first
-            is about the clipped nominal control).
+            is about the clipped nominal control). Sound formulation: each one is a full search about
+            the last certified solution, kept only if it is feasible and certified again.
         linearization_restarts: when the problem linearised about the nominal is infeasible at the
             largest allowed risk level, re-linearise about up to this many other controls (the points
             of a ``restart_grid`` x ``restart_grid`` grid over the control box with the largest true,
@@ -165,6 +170,7 @@ class FilterConfig:
 
     formulation: str = "paper"
     lookahead: float = 0.0
+    lookahead_mode: str = "closest"
     explicit_guarantee: bool = True
     contact_floor: bool = True
     refine_iters: int = 3
@@ -217,6 +223,7 @@ class FilterConfig:
         _integer("fallback_grid", self.fallback_grid, 2, 101)
         _choice("formulation", self.formulation, FORMULATIONS)
         _number("lookahead", self.lookahead, 0.0, 10.0)
+        _choice("lookahead_mode", self.lookahead_mode, LOOKAHEAD_MODES)
         for name in ("explicit_guarantee", "contact_floor", "liveness"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"FilterConfig.{name} = {getattr(self, name)!r} is not allowed; use True or False")
@@ -260,7 +267,7 @@ PRESETS: dict[str, FilterConfig] = {
     "w/o adaptation: beta=0.99": FilterConfig(barrier="zone", risk="fixed", beta=0.99),
     "Proposed (sound)": FilterConfig(
         barrier="zone", risk="adaptive", beta_u=0.5, formulation="sound", h_k_obstacle="current",
-        lookahead=1.0, fallback="min_risk", liveness=True,
+        lookahead=1.0, fallback="min_risk", liveness=True, relinearize_iters=2,
     ),
 }
 """The methods of the paper's Tables I and II, by name, and the sound preset (:mod:`safety_filter.sound`)."""

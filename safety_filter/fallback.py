@@ -51,7 +51,7 @@ def candidates(dynamics: LinearDynamics, velocity: np.ndarray, box: tuple[np.nda
 
 def min_risk(
     model: BarrierModel, scene: Scene, dynamics: LinearDynamics, box: tuple[np.ndarray, np.ndarray],
-    u_nominal: np.ndarray, levels: np.ndarray, horizon: float, grid: int,
+    u_nominal: np.ndarray, levels: np.ndarray, horizon: float, grid: int, mode: str = "closest",
 ) -> FallbackChoice:
     """The emergency action of the module docstring.
 
@@ -64,11 +64,13 @@ def min_risk(
         levels: risk level per obstacle, shape (N,).
         horizon: look-ahead T [s].
         grid: points per axis.
+        mode: look-ahead mode ("closest" | "endpoint").
     """
     cand = candidates(dynamics, scene.velocity, box, u_nominal, grid)
     s1 = np.min(distance_cvar(model, scene, dynamics, cand, scene.samples, scene.weights, levels), axis=1)
     if horizon > 0:
-        s2 = np.min(distance_cvar(model, scene, dynamics, cand, scene.samples, scene.weights, levels, horizon), axis=1)
+        s2 = np.min(distance_cvar(model, scene, dynamics, cand, scene.samples, scene.weights, levels, horizon,
+                                   mode), axis=1)
     else:
         s2 = s1
     safe = s1 >= 0.0

@@ -220,7 +220,7 @@ class SafetyFilter:
         lo, hi = problem.lower, problem.upper
         if kind == "min_risk":
             choice = fallback.min_risk(model, scene, self.dynamics, (lo, hi), problem.u_nominal, obstacle_levels,
-                                       self.config.lookahead, self.config.fallback_grid)
+                                       self.config.lookahead, self.config.fallback_grid, self.config.lookahead_mode)
             return choice.u, float(max(np.max(problem.violation(choice.u, levels)), 0.0)), 0
         if kind == "least_violating":
             try:
@@ -263,7 +263,7 @@ class SafetyFilter:
         else:
             samples, weights = scene.samples, scene.weights
 
-        derive = cfg.risk == "adaptive" and cfg.barrier == "zone" and cfg.derive_beta_bar
+        derive = cfg.risk == "adaptive" and barriers.is_zone(cfg.barrier) and cfg.derive_beta_bar
 
         def prepare(u_lin: np.ndarray) -> tuple[LinearizedProblem, np.ndarray, np.ndarray, np.ndarray]:
             """Problem linearised about ``u_lin``, h_k, Delta_k and beta_bar_u per obstacle at ``u_lin``."""
@@ -332,7 +332,7 @@ class SafetyFilter:
                 if not r2.feasible:
                     break
                 u, problem, result = r2.u, p2, r2
-        families = (ConstraintFamily("barrier", cfg.barrier, 0.0, np.asarray(levels, dtype=float), problem.c),)
+        families = (ConstraintFamily("barrier", cfg.barrier, 0.0, "endpoint", np.asarray(levels, dtype=float), problem.c),)
         return StepOutcome(
             u=u, feasible=bool(result.feasible), status=result.status, beta_k=float(beta_k),
             levels=np.asarray(levels, dtype=float), row_levels=np.asarray(levels, dtype=float), bb=bb,
@@ -403,7 +403,7 @@ class SafetyFilter:
             )
 
         r_safe = barriers.safe_radius(scene.robot_radius, scene.obstacle_radius, cfg.margin)
-        if cfg.barrier == "zone":
+        if barriers.is_zone(cfg.barrier):
             scale = barriers.zone_scale(scene.obstacle_velocity, cfg.zone_variant, cfg.v_est)
         else:
             scale = np.zeros(n)  # Delta is not part of the distance and cone barriers

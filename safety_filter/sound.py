@@ -6,22 +6,25 @@ per step and bounded by ``beta_bar_u`` -- with five changes that make ``feasible
 1. **Forward-invariant chain.** The right-hand side at step k is ``(1 - gamma) h(x_k, o_k)`` against
    the CURRENT observed obstacle ``o_k``: exactly the quantity step k-1 bounded (in distribution, at
    its level), so ``{h >= 0}`` is chained from step to step. ``h_k_obstacle`` must be "current".
-2. **Reaction through a look-ahead.** Every barrier is evaluated at the relative state after a
-   look-ahead of ``T = FilterConfig.lookahead`` seconds at constant velocity from ``x_{k+1}``:
-   ``p_rel^T = p_rel,k+1 + T v_rel,k+1`` (:mod:`safety_filter.certify`). Its gradient in the
-   acceleration is ``dt (T + dt/2)`` instead of ``dt^2/2``, so the robot can react. ``T = 0`` is
-   the plain next-state barrier.
+2. **Reaction through a look-ahead.** The barrier and guarantee families are evaluated at the
+   relative position reached within a look-ahead of ``T = FilterConfig.lookahead`` seconds at
+   constant relative velocity from ``x_{k+1}`` (:func:`safety_filter.barriers.lookahead`;
+   ``lookahead_mode="closest"``: the point of closest approach within T, ``"endpoint"``:
+   ``p_rel + T v_rel``). Its gradient in the acceleration is up to ``dt (T + dt/2)`` instead of
+   ``dt^2/2``, so the robot can react. ``T = 0`` is the plain next-state barrier.
 3. **Explicit beta_u guarantee** (``explicit_guarantee``): the look-ahead DISTANCE barrier's
    condition ``CVaR_{beta_u}(h^D_T,k+1) >= (1 - gamma) h^D_T,k`` is imposed as its own constraint
    for every obstacle, not only derived through ``beta_bar_u``.
 4. **Hard contact floor** (``contact_floor``): ``CVaR_{min(level_i, beta_u)}(h^D_{k+1}) >= 0``
    (no look-ahead), so a step whose own samples at the declared level predict contact is never
    accepted. The declared level of obstacle ``i`` is ``level_i = min(beta_k, beta_bar_u,i)``.
-5. **Checked on the true barrier.** The distance families are convex in u (a convex quadratic of an
-   affine map), so their linearisation is a global lower bound and the solution satisfies them
-   exactly. The zone family is not convex: the returned control is checked on the true barrier
-   (:func:`safety_filter.certify.certify`); if it fails, the problem is re-linearised about it and
-   searched again (``refine_iters`` times), otherwise the step is reported infeasible.
+5. **Checked on the true barrier.** The zone family and the closest-approach look-ahead are not
+   convex in u (the contact floor and the endpoint distance families are: their linearisation is a
+   global lower bound). Every solution is checked on the true barriers of every family
+   (:func:`safety_filter.certify.certify`); if the check fails, the problem is re-linearised about it
+   and searched again (``refine_iters`` times), otherwise the step is reported infeasible. A
+   certified solution is then re-linearised about ``relinearize_iters`` times (each kept only if
+   certified again), since a linearisation far from the solution over-restricts the control.
 
 All families are stacked into one :class:`~safety_filter.problem.LinearizedProblem` (3N rows), so
 the exact 2-D solver and the adaptive search apply unchanged; feasibility stays monotone in
@@ -36,7 +39,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import adaptive, barriers, risk
-from .certify import ConstraintFamily, certify, family_cvar, relative_next, relative_now
+from .certify import ConstraintFamily, certify, distance_cvar, family_cvar, relative_next, relative_now, tolerance
 from .config import FilterConfig
 from .dynamics import LinearDynamics
 from .problem import BarrierModel, LinearizedProblem, Scene
@@ -53,6 +56,7 @@ class FamilySpec:
         name: "barrier" | "guarantee" | "contact".
         kind: barrier function.
         horizon: look-ahead T [s].
+        mode: look-ahead mode ("closest" | "endpoint").
         rhs: shape (N,).
         level_rule: how the family's levels follow beta_k: "adaptive" (``min(beta_k, bb_i)``),
             "beta_u" (fixed at beta_u) or "floor" (``min(adaptive level, beta_u)``).
@@ -61,6 +65,7 @@ class FamilySpec:
     name: str
     kind: str
     horizon: float
+    mode: str
     rhs: np.ndarray
     level_rule: str
 
@@ -97,17 +102,20 @@ class SoundOutcome:
 
 
 def _linear_family(
-    model: BarrierModel, kind: str, horizon: float, scene: Scene, dynamics: LinearDynamics,
+    model: BarrierModel, spec: FamilySpec, scene: Scene, dynamics: LinearDynamics,
     u_lin: np.ndarray, samples: np.ndarray,
 ) -> tuple[np.ndarray, np.ndarray, barriers.BarrierEval]:
     """Barrier samples (N, L), their u-gradients (N, L, 2) and the raw evaluation at ``u_lin``."""
     _, bp, _, bv = dynamics.next_maps(scene.position, scene.velocity)
-    p_rel, v_rel = relative_next(scene, dynamics, u_lin[None, :], samples, horizon)
-    scale = np.asarray(model.scale if kind == "zone" else 0.0, dtype=float)
-    ev = barriers.evaluate(kind, p_rel[0], v_rel[0], model.r_safe[:, None], model.kappa,
+    p_rel, v_rel = relative_next(scene, dynamics, u_lin[None, :], samples)
+    p_rel, v_rel = p_rel[0], np.broadcast_to(v_rel[0], p_rel[0].shape)
+    p_la, jp, jv = barriers.lookahead(p_rel, v_rel, spec.horizon, spec.mode)
+    scale = np.asarray(model.scale if barriers.is_zone(spec.kind) else 0.0, dtype=float)
+    ev = barriers.evaluate(spec.kind, p_la, v_rel, model.r_safe[:, None], model.kappa,
                            scale[:, None] if scale.ndim else scale)
-    dp = bp + horizon * bv  # d p_rel^T / du
-    grad = ev.dh_dp @ dp + ev.dh_dv @ bv
+    # chain rule: p' = p'(p_rel, v_rel), dp_rel/du = Bp, dv_rel/du = Bv
+    dpla_du = jp @ bp + jv @ bv  # (N, L, 2, 2)
+    grad = np.einsum("nli,nlij->nlj", ev.dh_dp, dpla_du) + ev.dh_dv @ bv
     return ev.h, grad, ev
 
 
@@ -133,21 +141,21 @@ class SoundStep:
         self.samples, self.weights = scene.samples, scene.weights
         self.num_solves = 0
         n = scene.num_obstacles
-        T = config.lookahead
-        p_rel, v_rel = relative_now(scene, scene.obstacle_position, T)
-        scale = model.scale if config.barrier == "zone" else 0.0
+        T, mode = config.lookahead, config.lookahead_mode
+        p_rel, v_rel = relative_now(scene, scene.obstacle_position, T, mode)
+        scale = model.scale if barriers.is_zone(config.barrier) else 0.0
         ev = barriers.evaluate(config.barrier, p_rel, v_rel, model.r_safe, model.kappa, scale)
         self.h_k = np.asarray(ev.h, dtype=float)
         self.delta_k = np.zeros(n) if ev.delta is None else np.asarray(ev.delta, dtype=float)
         g1 = 1.0 - config.gamma
-        specs = [FamilySpec("barrier", config.barrier, T, g1 * self.h_k, "adaptive")]
+        specs = [FamilySpec("barrier", config.barrier, T, mode, g1 * self.h_k, "adaptive")]
         if config.explicit_guarantee:
             hd_T = np.sum(p_rel**2, axis=-1) - model.r_safe**2
-            specs.append(FamilySpec("guarantee", "distance", T, g1 * hd_T, "beta_u"))
+            specs.append(FamilySpec("guarantee", "distance", T, mode, g1 * hd_T, "beta_u"))
         if config.contact_floor:
-            specs.append(FamilySpec("contact", "distance", 0.0, np.zeros(n), "floor"))
+            specs.append(FamilySpec("contact", "distance", 0.0, mode, np.zeros(n), "floor"))
         self.specs = tuple(specs)
-        self.derive = config.risk == "adaptive" and config.barrier == "zone" and config.derive_beta_bar
+        self.derive = config.risk == "adaptive" and barriers.is_zone(config.barrier) and config.derive_beta_bar
 
     # ---------------------------------------------------------------- levels
     def _declared(self, beta: float, bb: np.ndarray) -> np.ndarray:
@@ -166,7 +174,7 @@ class SoundStep:
                 lev = np.full_like(declared, self.cfg.beta_u)
             else:
                 lev = np.minimum(declared, self.cfg.beta_u)
-            out.append(ConstraintFamily(s.name, s.kind, s.horizon, lev, s.rhs))
+            out.append(ConstraintFamily(s.name, s.kind, s.horizon, s.mode, lev, s.rhs))
         return tuple(out)
 
     # ---------------------------------------------------------------- linearisation
@@ -175,7 +183,7 @@ class SoundStep:
         a_rows, g_rows = [], []
         bb = np.full(self.scene.num_obstacles, self.cfg.beta_u)
         for s in self.specs:
-            h, grad, ev = _linear_family(self.model, s.kind, s.horizon, self.scene, self.dyn, u_lin, self.samples)
+            h, grad, ev = _linear_family(self.model, s, self.scene, self.dyn, u_lin, self.samples)
             a_rows.append(h - grad[..., 0] * u_lin[0] - grad[..., 1] * u_lin[1])
             g_rows.append(grad)
             if s.name == "barrier" and self.derive:
@@ -231,40 +239,84 @@ class SoundStep:
                 return result, beta, bb, problem, False
             u = np.clip(result.u, self.lo, self.hi)
             if self._certified(u, beta, bb):
-                return result, beta, bb, problem, True
+                return self.polish(result, beta, bb, problem)
             if it == self.cfg.refine_iters:
                 break
             problem, bb = self.linearise(u)
             result, beta = self.search(problem, bb)
         return result, beta, bb, problem, False
 
-    def restart_points(self, bb: np.ndarray) -> list[np.ndarray]:
-        """Grid controls ranked by their true margin at the most relaxed levels, best first."""
+    def polish(
+        self, result: SolveResult, beta: float, bb: np.ndarray, problem: LinearizedProblem
+    ) -> tuple[SolveResult, float, np.ndarray, LinearizedProblem, bool]:
+        """Re-linearise about a certified solution ``relinearize_iters`` times at its levels (a
+        linearisation far from the solution under-estimates the convex families and over-restricts the
+        control); keep the last solution that is feasible and certified."""
+        best = (result, beta, bb, problem, True)
+        levels = self.stacked_levels(self.families(beta, bb))
+        for _ in range(self.cfg.relinearize_iters):
+            u = np.clip(best[0].u, self.lo, self.hi)
+            if float(np.max(np.abs(u - np.clip(self.u_nom, self.lo, self.hi)))) < 1e-9:
+                break  # the nominal itself: nothing to gain
+            p2, _ = self.linearise(u)  # the levels stay those of the certified solution
+            self.num_solves += 1
+            r2 = self._solve(p2, levels, CutPool(p2))
+            if not r2.feasible or not self._certified(np.clip(r2.u, self.lo, self.hi), beta, bb):
+                break
+            moved = float(np.max(np.abs(r2.u - best[0].u)))
+            best = (r2, beta, bb, p2, True)
+            if moved < 1e-6:
+                break
+        return best
+
+    def grid_margins(self, bb: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+        """Controls of a ``restart_grid`` x ``restart_grid`` grid over the box, their true margin
+        ``min`` over families and obstacles of ``CVaR - rhs - tol`` at the most relaxed levels, and
+        that level: shapes (G, 2), (G,), scalar."""
         k = self.cfg.restart_grid
         gx, gy = np.meshgrid(np.linspace(self.lo[0], self.hi[0], k), np.linspace(self.lo[1], self.hi[1], k))
         grid = np.stack([gx.ravel(), gy.ravel()], axis=1)
-        beta_hi = 1.0 if self.cfg.risk == "fixed" else float(np.max(bb))
+        beta_hi = self.cfg.beta if self.cfg.risk == "fixed" else float(np.max(bb))
+        fams = self.families(beta_hi, bb)
         margin = np.full(grid.shape[0], np.inf)
-        for fam in self.families(beta_hi, bb):
+        for fam in fams:
             cv = family_cvar(self.model, fam, self.scene, self.dyn, grid, self.samples, self.weights)
-            margin = np.minimum(margin, np.min(cv - fam.rhs, axis=1))
-        order = np.argsort(-margin, kind="stable")[: self.cfg.linearization_restarts]
-        return [grid[i] for i in order]
+            margin = np.minimum(margin, np.min(cv - fam.rhs + tolerance(fam.rhs, self.cfg.certify_tol), axis=1))
+        declared = fams[0].levels
+        contact = distance_cvar(self.model, self.scene, self.dyn, grid, self.samples, self.weights, declared)
+        margin = np.minimum(margin, np.min(contact + self.cfg.certify_tol, axis=1))
+        return grid, margin, beta_hi
 
     def run(self, u0: np.ndarray) -> SoundOutcome:
-        """Search about ``u0``, then about the restart points; the first certified solution wins."""
+        """Search about ``u0``, then about the restart points; the first certified solution wins.
+
+        If no linearisation yields a certified solution, the grid control closest to the nominal
+        whose true margin is non-negative at the most relaxed levels is returned (status "grid"):
+        the zone barrier's Delta changes abruptly with the direction of a small relative velocity,
+        where a linearisation can miss a control as simple as "keep still".
+        """
         result, beta, bb, problem, ok = self.refine(u0)
         status = result.status if not result.feasible else "uncertified"
-        if not ok and self.cfg.linearization_restarts:
-            for u_lin in self.restart_points(bb):
+        u = np.clip(result.u, self.lo, self.hi)
+        if not ok:
+            grid, margin, beta_hi = self.grid_margins(bb)
+            order = np.argsort(-margin, kind="stable")[: self.cfg.linearization_restarts]
+            for u_lin in grid[order]:
                 r2, b2, bb2, p2, ok2 = self.refine(u_lin)
                 if ok2:
                     result, beta, bb, problem, ok = r2, b2, bb2, p2, True
+                    u = np.clip(r2.u, self.lo, self.hi)
                     break
-        if ok:
+            if not ok and np.any(margin >= 0.0):
+                good = np.flatnonzero(margin >= 0.0)
+                target = np.clip(self.u_nom, self.lo, self.hi)
+                pick = grid[good[np.argmin(np.sum((grid[good] - target) ** 2, axis=1))]]
+                if self._certified(pick, beta_hi, bb):
+                    u, beta, ok, status = pick, beta_hi, True, "grid"
+        if ok and status != "grid":
             status = result.status
         fams = self.families(beta, bb)
-        u = np.clip(result.u, self.lo, self.hi) if ok else None
+        u = u if ok else None
         return SoundOutcome(
             u=u, feasible=ok, status=status, beta_k=float(beta), levels=fams[0].levels.copy(), bb=bb,
             families=fams, problem=problem, num_solves=self.num_solves, h_k=self.h_k, delta_k=self.delta_k,

@@ -40,15 +40,22 @@ SETTINGS: dict[str, dict[str, Any]] = {
 VARIANTS: dict[str, tuple[str, dict[str, Any]]] = {
     "Proposed": ("Proposed", {}),
     "Proposed current": ("Proposed", {"h_k_obstacle": "current"}),
+    "sound": ("Proposed (sound)", {}),
+    "sound zone": ("Proposed (sound)", {"barrier": "zone"}),
+    "sound closing": ("Proposed (sound)", {"barrier": "closing_zone"}),
+    "sound distance": ("Proposed (sound)", {"barrier": "distance"}),
+    "sound endpoint": ("Proposed (sound)", {"lookahead_mode": "endpoint"}),
     "sound T=0": ("Proposed (sound)", {"lookahead": 0.0}),
     "sound T=0.5": ("Proposed (sound)", {"lookahead": 0.5}),
-    "sound": ("Proposed (sound)", {}),
     "sound T=1.5": ("Proposed (sound)", {"lookahead": 1.5}),
+    "sound T=2": ("Proposed (sound)", {"lookahead": 2.0}),
     "sound no liveness": ("Proposed (sound)", {"liveness": False}),
-    "sound distance": ("Proposed (sound)", {"barrier": "distance"}),
     "sound no guarantee": ("Proposed (sound)", {"explicit_guarantee": False}),
+    "sound no polish": ("Proposed (sound)", {"relinearize_iters": 0}),
+    "sound brake fallback": ("Proposed (sound)", {"fallback": "brake"}),
+    "sound least-violating": ("Proposed (sound)", {"fallback": "least_violating"}),
 }
-"""Filter variants: (preset, FilterConfig overrides). "sound" is the preset as shipped (T = 1 s)."""
+"""Filter variants: (preset, FilterConfig overrides). "sound" is the preset as shipped."""
 
 STALL_SPEED = 0.05  # m/s
 STALL_STEPS = 20  # 2 s at dt = 0.1 s

@@ -68,7 +68,9 @@ def test_reported_feasible_means_constraints_hold_and_u_is_in_bounds(preset, see
     assert np.all(np.isfinite(u)) and np.all(u >= lo - 1e-12) and np.all(u <= hi + 1e-12)
     assert info.beta_bar_u >= sf.config.beta_u - 1e-12
     assert np.all(info.beta_bar_u_per_obstacle[info.in_range] >= sf.config.beta_u - 1e-12)
-    if info.feasible and info.problem is not None:
+    if info.feasible and sf.config.formulation == "sound":
+        assert info.certified  # sound: feasible is checked on the true barriers (tests/test_filter_sound.py)
+    elif info.feasible and info.problem is not None:
         p = info.problem
         lev = info.levels[info.in_range]
         assert np.all(p.cvar(u, lev) >= p.c - 1e-6)
@@ -201,7 +203,7 @@ def test_presets_are_the_papers_methods():
         "CVaR(Dist) beta=0.99": ("distance", "fixed"), "CBF(Cone)": ("cone", "mean"),
         "RCBF(Cone)": ("cone", "worst"), "w/o zone: Dist-based": ("distance", "adaptive"),
         "w/o zone: Cone-based": ("cone", "adaptive"), "w/o adaptation: beta=0.01": ("zone", "fixed"),
-        "w/o adaptation: beta=0.99": ("zone", "fixed"),
+        "w/o adaptation: beta=0.99": ("zone", "fixed"), "Proposed (sound)": ("zone", "adaptive"),
     }
     assert set(table) == set(PRESETS)
     for name, (barrier, policy) in table.items():

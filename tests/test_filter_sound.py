@@ -202,8 +202,12 @@ def test_every_preset_reports_the_contract_fields(preset):
     """Each preset fills the contract fields of FilterInfo with the documented types and shapes."""
     rng = np.random.default_rng(7)
     obs = random_observation(rng, 5, 3, sigma=0.05, min_distance=0.2)
-    _, info = SafetyFilter(preset, DoubleIntegrator()).filter(obs, go_to_goal(obs))
+    sf = SafetyFilter(preset, DoubleIntegrator())
+    _, info = sf.filter(obs, go_to_goal(obs))
     d = info.as_dict()
+    if sf.config.risk == "mean":  # the filter's own samples are the mean prediction, one atom
+        mean = np.einsum("nl,nlk->nk", obs["prediction_weights"], obs["prediction_samples"])
+        obs = {**obs, "prediction_samples": mean[:, None, :], "prediction_weights": np.ones((5, 1))}
     for key in CONTRACT:
         assert key in d
     assert isinstance(d["certified"], bool) and isinstance(d["fallback"], bool)
