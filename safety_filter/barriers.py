@@ -295,6 +295,22 @@ LOOKAHEAD_MODES = ("closest", "endpoint")
 """How a look-ahead of T seconds moves the relative position (see :func:`lookahead`)."""
 
 
+def lookahead_position(p_rel: np.ndarray, v_rel: np.ndarray, horizon: float, mode: str = "closest") -> np.ndarray:
+    """The relative position of :func:`lookahead` alone (no Jacobians), shape of ``p_rel``."""
+    p = np.asarray(p_rel, dtype=float)
+    if horizon <= 0.0:
+        return p
+    v = np.asarray(v_rel, dtype=float)
+    if mode == "endpoint":
+        return p + horizon * v
+    if mode != "closest":
+        raise ValueError(f"look-ahead mode = {mode!r} is not allowed; choose one of {list(LOOKAHEAD_MODES)}")
+    vv = _dot(v, v)
+    moving = vv > EPS * EPS
+    t = np.clip(np.where(moving, -_dot(p, v) / np.where(moving, vv, 1.0), 0.0), 0.0, horizon)
+    return p + t[..., None] * v
+
+
 def lookahead(
     p_rel: np.ndarray, v_rel: np.ndarray, horizon: float, mode: str = "closest"
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

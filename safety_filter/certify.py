@@ -102,7 +102,7 @@ def relative_now(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Relative state at step k against ``obstacle_now`` (N, 2) after the look-ahead: (N, 2), (N, 2)."""
     v_rel = scene.velocity - scene.obstacle_velocity
-    return barriers.lookahead(scene.position - obstacle_now, v_rel, horizon, mode)[0], v_rel
+    return barriers.lookahead_position(scene.position - obstacle_now, v_rel, horizon, mode), v_rel
 
 
 def family_values(
@@ -111,12 +111,13 @@ def family_values(
 ) -> np.ndarray:
     """True barrier ``family_kind`` on the samples at each control after the look-ahead, shape (G, N, L)."""
     p_rel, v_rel = relative_next(scene, dynamics, controls, samples)
-    p_rel = barriers.lookahead(p_rel, v_rel, horizon, mode)[0]
+    p_rel = barriers.lookahead_position(p_rel, v_rel, horizon, mode)
     scale = model.scale if barriers.is_zone(family_kind) else 0.0
     scale_b = np.asarray(scale, dtype=float)
     if scale_b.ndim:
         scale_b = scale_b[:, None]
-    return barriers.evaluate(family_kind, p_rel, v_rel, model.r_safe[:, None], model.kappa, scale_b).h
+    return barriers.evaluate_xy(family_kind, p_rel[..., 0], p_rel[..., 1], v_rel[..., 0], v_rel[..., 1],
+                                model.r_safe[:, None], model.kappa, scale_b)[0]
 
 
 def family_cvar(

@@ -71,6 +71,18 @@ class FamilySpec:
 
 
 @dataclass(frozen=True)
+class Attempt:
+    """One linearise-search-check attempt: the certified control (None if none), its beta_k, the
+    beta_bar_u caps, the last problem and the status."""
+
+    u: np.ndarray | None
+    beta: float
+    bb: np.ndarray
+    problem: LinearizedProblem
+    status: str
+
+
+@dataclass(frozen=True)
 class SoundOutcome:
     """Result of :func:`sound_step` (N in-range obstacles).
 
@@ -102,21 +114,37 @@ class SoundOutcome:
 
 
 def _linear_family(
-    model: BarrierModel, spec: FamilySpec, scene: Scene, dynamics: LinearDynamics,
-    u_lin: np.ndarray, samples: np.ndarray,
-) -> tuple[np.ndarray, np.ndarray, barriers.BarrierEval]:
-    """Barrier samples (N, L), their u-gradients (N, L, 2) and the raw evaluation at ``u_lin``."""
-    _, bp, _, bv = dynamics.next_maps(scene.position, scene.velocity)
-    p_rel, v_rel = relative_next(scene, dynamics, u_lin[None, :], samples)
-    p_rel, v_rel = p_rel[0], np.broadcast_to(v_rel[0], p_rel[0].shape)
-    p_la, jp, jv = barriers.lookahead(p_rel, v_rel, spec.horizon, spec.mode)
-    scale = np.asarray(model.scale if barriers.is_zone(spec.kind) else 0.0, dtype=float)
-    ev = barriers.evaluate(spec.kind, p_la, v_rel, model.r_safe[:, None], model.kappa,
-                           scale[:, None] if scale.ndim else scale)
-    # chain rule: p' = p'(p_rel, v_rel), dp_rel/du = Bp, dv_rel/du = Bv
-    dpla_du = jp @ bp + jv @ bv  # (N, L, 2, 2)
-    grad = np.einsum("nli,nlij->nlj", ev.dh_dp, dpla_du) + ev.dh_dv @ bv
-    return ev.h, grad, ev
+    model: BarrierModel, spec: FamilySpec, p_la: np.ndarray, dpla_du: np.ndarray, v_rel: np.ndarray, bv: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, np.ndarray | None]:
+    """Barrier samples (N, L), their u-gradients (N, L, 2), and (zone kinds) h^D and Delta (N, L).
+
+    Args:
+        model: barrier geometry.
+        spec: the family.
+        p_la: relative positions after the family's look-ahead, shape (N, L, 2).
+        dpla_du: their Jacobian in u, shape (N, L, 2, 2).
+        v_rel: relative velocities at k+1, shape (N, L, 2).
+        bv: ``d v_{k+1} / du``, shape (2, 2).
+    """
+    px, py = p_la[..., 0], p_la[..., 1]
+    r2 = model.r_safe[:, None] ** 2
+    if spec.kind == "distance":
+        hpx, hpy = 2.0 * px, 2.0 * py
+        h = px * px + py * py - r2
+        hvx = hvy = None
+        hd = delta = None
+    else:
+        scale = np.asarray(model.scale if barriers.is_zone(spec.kind) else 0.0, dtype=float)
+        h, hpx, hpy, hvx, hvy, hd, delta = barriers.evaluate_xy(
+            spec.kind, px, py, v_rel[..., 0], v_rel[..., 1], model.r_safe[:, None], model.kappa,
+            scale[:, None] if scale.ndim else scale,
+        )
+    gx = hpx * dpla_du[..., 0, 0] + hpy * dpla_du[..., 1, 0]
+    gy = hpx * dpla_du[..., 0, 1] + hpy * dpla_du[..., 1, 1]
+    if hvx is not None:
+        gx = gx + hvx * bv[0, 0] + hvy * bv[1, 0]
+        gy = gy + hvx * bv[0, 1] + hvy * bv[1, 1]
+    return h, np.stack([gx, gy], axis=-1), hd, delta
 
 
 class SoundStep:
@@ -182,12 +210,20 @@ class SoundStep:
         """The stacked problem about ``u_lin`` and ``beta_bar_u`` per obstacle there."""
         a_rows, g_rows = [], []
         bb = np.full(self.scene.num_obstacles, self.cfg.beta_u)
+        _, bp, _, bv = self.dyn.next_maps(self.scene.position, self.scene.velocity)
+        p_rel, v_rel = relative_next(self.scene, self.dyn, u_lin[None, :], self.samples)
+        p_rel, v_rel = p_rel[0], np.broadcast_to(v_rel[0], p_rel[0].shape)
+        cache: dict[tuple[float, str], tuple[np.ndarray, np.ndarray]] = {}
         for s in self.specs:
-            h, grad, ev = _linear_family(self.model, s, self.scene, self.dyn, u_lin, self.samples)
+            key = (s.horizon, s.mode)
+            if key not in cache:  # the relative position after the look-ahead and its u-Jacobian
+                p_la, jp, jv = barriers.lookahead(p_rel, v_rel, s.horizon, s.mode)
+                cache[key] = (p_la, jp @ bp + jv @ bv)
+            h, grad, hd, delta = _linear_family(self.model, s, *cache[key], v_rel, bv)
             a_rows.append(h - grad[..., 0] * u_lin[0] - grad[..., 1] * u_lin[1])
             g_rows.append(grad)
             if s.name == "barrier" and self.derive:
-                bb, _ = risk.beta_bar(ev.h_dist, ev.delta, self.delta_k, self.weights, self.model.r_safe,
+                bb, _ = risk.beta_bar(hd, delta, self.delta_k, self.weights, self.model.r_safe,
                                       self.cfg.beta_u, self.cfg.gamma, self.cfg.beta_max, self.cfg.delta_tail)
                 if self.cfg.beta_bar_scope == "shared":
                     bb = np.full_like(bb, np.max(bb))
@@ -227,47 +263,58 @@ class SoundStep:
         return certify(self.model, fams, self.scene, self.dyn, u, self.samples, self.weights,
                        fams[0].levels, self.cfg.certify_tol).certified
 
-    def refine(self, u_lin: np.ndarray) -> tuple[SolveResult, float, np.ndarray, LinearizedProblem, bool]:
-        """Search about ``u_lin``; while the solution fails the true check, re-linearise about it.
+    def _holds(self, problem: LinearizedProblem, u: np.ndarray, levels: np.ndarray, declared: np.ndarray) -> bool:
+        """The true check at ``u`` from ``problem`` linearised ABOUT ``u`` (there its samples equal the
+        true barrier values): every stacked row holds, and no contact at the declared levels."""
+        ok = bool(np.all(problem.cvar(u, levels) >= problem.c - tolerance(problem.c, self.cfg.certify_tol)))
+        if ok and not self.cfg.contact_floor:  # else implied by the contact rows (at levels <= declared)
+            cd = distance_cvar(self.model, self.scene, self.dyn, u[None, :], self.samples, self.weights, declared)
+            ok = bool(np.all(cd >= -self.cfg.certify_tol))
+        return ok
 
-        Returns ``(result, beta_k, bb, problem, certified)`` of the last attempt.
-        """
+    def refine(self, u_lin: np.ndarray) -> Attempt:
+        """Search about ``u_lin``; while the solution fails the true check, re-linearise about it."""
         problem, bb = self.linearise(u_lin)
         result, beta = self.search(problem, bb)
         for it in range(self.cfg.refine_iters + 1):
             if not result.feasible:
-                return result, beta, bb, problem, False
+                return Attempt(None, beta, bb, problem, result.status)
             u = np.clip(result.u, self.lo, self.hi)
-            if self._certified(u, beta, bb):
-                return self.polish(result, beta, bb, problem)
+            fams = self.families(beta, bb)
+            levels = self.stacked_levels(fams)
+            p_at, bb_at = self.linearise(u)
+            if self._holds(p_at, u, levels, fams[0].levels):
+                return self.polish(u, beta, bb, levels, fams[0].levels, p_at, result.status)
             if it == self.cfg.refine_iters:
                 break
-            problem, bb = self.linearise(u)
+            problem, bb = p_at, bb_at
             result, beta = self.search(problem, bb)
-        return result, beta, bb, problem, False
+        return Attempt(None, beta, bb, problem, "uncertified")
 
     def polish(
-        self, result: SolveResult, beta: float, bb: np.ndarray, problem: LinearizedProblem
-    ) -> tuple[SolveResult, float, np.ndarray, LinearizedProblem, bool]:
-        """Re-linearise about a certified solution ``relinearize_iters`` times at its levels (a
-        linearisation far from the solution under-estimates the convex families and over-restricts the
-        control); keep the last solution that is feasible and certified."""
-        best = (result, beta, bb, problem, True)
-        levels = self.stacked_levels(self.families(beta, bb))
+        self, u: np.ndarray, beta: float, bb: np.ndarray, levels: np.ndarray, declared: np.ndarray,
+        p_at: LinearizedProblem, status: str,
+    ) -> Attempt:
+        """Re-solve about a certified solution ``relinearize_iters`` times at its levels (a linearisation
+        far from the solution under-estimates the convex families and over-restricts the control);
+        keep the last solution that passes the true check. ``p_at`` is linearised about ``u``."""
+        target = np.clip(self.u_nom, self.lo, self.hi)
         for _ in range(self.cfg.relinearize_iters):
-            u = np.clip(best[0].u, self.lo, self.hi)
-            if float(np.max(np.abs(u - np.clip(self.u_nom, self.lo, self.hi)))) < 1e-9:
+            if float(np.max(np.abs(u - target))) < 1e-9:
                 break  # the nominal itself: nothing to gain
-            p2, _ = self.linearise(u)  # the levels stay those of the certified solution
             self.num_solves += 1
-            r2 = self._solve(p2, levels, CutPool(p2))
-            if not r2.feasible or not self._certified(np.clip(r2.u, self.lo, self.hi), beta, bb):
+            r2 = self._solve(p_at, levels, CutPool(p_at))
+            if not r2.feasible:
                 break
-            moved = float(np.max(np.abs(r2.u - best[0].u)))
-            best = (r2, beta, bb, p2, True)
+            u2 = np.clip(r2.u, self.lo, self.hi)
+            p2, _ = self.linearise(u2)
+            if not self._holds(p2, u2, levels, declared):
+                break
+            moved = float(np.max(np.abs(u2 - u)))
+            u, p_at = u2, p2
             if moved < 1e-6:
                 break
-        return best
+        return Attempt(u, beta, bb, p_at, status)
 
     def grid_margins(self, bb: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
         """Controls of a ``restart_grid`` x ``restart_grid`` grid over the box, their true margin
@@ -295,28 +342,24 @@ class SoundStep:
         the zone barrier's Delta changes abruptly with the direction of a small relative velocity,
         where a linearisation can miss a control as simple as "keep still".
         """
-        result, beta, bb, problem, ok = self.refine(u0)
-        status = result.status if not result.feasible else "uncertified"
-        u = np.clip(result.u, self.lo, self.hi)
-        if not ok:
-            grid, margin, beta_hi = self.grid_margins(bb)
+        att = self.refine(u0)
+        if att.u is None:
+            grid, margin, beta_hi = self.grid_margins(att.bb)
             order = np.argsort(-margin, kind="stable")[: self.cfg.linearization_restarts]
             for u_lin in grid[order]:
-                r2, b2, bb2, p2, ok2 = self.refine(u_lin)
-                if ok2:
-                    result, beta, bb, problem, ok = r2, b2, bb2, p2, True
-                    u = np.clip(r2.u, self.lo, self.hi)
+                att2 = self.refine(u_lin)
+                if att2.u is not None:
+                    att = att2
                     break
-            if not ok and np.any(margin >= 0.0):
+            if att.u is None and np.any(margin >= 0.0):
                 good = np.flatnonzero(margin >= 0.0)
                 target = np.clip(self.u_nom, self.lo, self.hi)
                 pick = grid[good[np.argmin(np.sum((grid[good] - target) ** 2, axis=1))]]
-                if self._certified(pick, beta_hi, bb):
-                    u, beta, ok, status = pick, beta_hi, True, "grid"
-        if ok and status != "grid":
-            status = result.status
+                if self._certified(pick, beta_hi, att.bb):
+                    att = Attempt(pick, beta_hi, att.bb, att.problem, "grid")
+        beta, bb, problem, u = att.beta, att.bb, att.problem, att.u
+        ok, status = u is not None, att.status
         fams = self.families(beta, bb)
-        u = u if ok else None
         return SoundOutcome(
             u=u, feasible=ok, status=status, beta_k=float(beta), levels=fams[0].levels.copy(), bb=bb,
             families=fams, problem=problem, num_solves=self.num_solves, h_k=self.h_k, delta_k=self.delta_k,

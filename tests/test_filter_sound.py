@@ -206,7 +206,8 @@ def test_every_preset_reports_the_contract_fields(preset):
     _, info = sf.filter(obs, go_to_goal(obs))
     d = info.as_dict()
     if sf.config.risk == "mean":  # the filter's own samples are the mean prediction, one atom
-        mean = np.einsum("nl,nlk->nk", obs["prediction_weights"], obs["prediction_samples"])
+        w, smp = (np.asarray(obs[k], dtype=float) for k in ("prediction_weights", "prediction_samples"))
+        mean = np.einsum("nl,nlk->nk", w / w.sum(axis=1, keepdims=True), smp)
         obs = {**obs, "prediction_samples": mean[:, None, :], "prediction_weights": np.ones((5, 1))}
     for key in CONTRACT:
         assert key in d
