@@ -134,8 +134,8 @@ class FilterConfig:
         fallback_grid: points per axis of the "min_risk" candidate grid.
     Liveness (see :mod:`safety_filter.liveness`):
         liveness: add a tangential bias to the nominal after a deadlock.
-        stall_speed: speed below which the robot counts as stopped [m/s].
-        stall_time: stall duration that declares a deadlock [s].
+        stall_speed: average progress toward the goal [m/s] below which the robot counts as stalled.
+        stall_time: window over which that progress is measured [s].
         stall_goal_distance: no stall is counted within this distance of the goal [m].
         liveness_bias: bias magnitude [m/s^2 for the double integrator, m/s for the holonomic robot].
         liveness_hold: how long the bias stays on after a deadlock [s].

@@ -19,8 +19,26 @@ returns the safe control with a :class:`FilterInfo`. Per step:
    best controls of a coarse grid over the box (ranked by the true nonlinear constraint margin,
    ``linearization_restarts``) and search again: a poor linearisation point must not be mistaken for
    an infeasible step.
-7. If nothing is feasible: the fallback action (``FilterConfig.fallback``), ``feasible=False``; or
-   :class:`~safety_filter.errors.InfeasibleError` with ``on_infeasible="raise"``.
+7. If nothing is feasible: the fallback action (``FilterConfig.fallback``), ``feasible=False``,
+   ``fallback=True``; or :class:`~safety_filter.errors.InfeasibleError` with ``on_infeasible="raise"``.
+8. Certification (every preset, every step): :func:`safety_filter.certify.certify` re-evaluates the
+   true barrier constraint(s) and the contact condition at the returned control (``certified``).
+
+With ``formulation="sound"`` (preset ``"Proposed (sound)"``) steps 3-6 are those of
+:mod:`safety_filter.sound`. With ``liveness=True`` a deadlock bias is added to the nominal first
+(:mod:`safety_filter.liveness`).
+
+What ``feasible`` certifies for the paper's presets
+---------------------------------------------------
+For ``"Proposed"`` and the other paper presets, ``feasible=True`` says only that the LINEARISED
+constraint ``CVaR_{level_i}(a_i + g_i u) >= (1 - gamma) h_k,i`` holds at ``u_safe`` for every obstacle.
+It does not say that (a) the true, nonlinear zone or cone constraint holds at ``u_safe`` (the
+linearisation is a lower bound only for the distance barrier), nor that (b) no contact is predicted:
+inside an obstacle's dynamic zone ``h^Z_k < 0``, so the right-hand side is negative and the zone
+condition admits a next state in contact; and with ``h_k_obstacle="predicted"`` step k's right-hand
+side starts from the obstacle's prediction, not from what step k-1 bounded, so ``{h >= 0}`` is not
+forward invariant. ``certified`` reports (a) and (b) at the returned control; ``"Proposed (sound)"``
+reports ``feasible=True`` only for certified controls.
 
 Adaptive risk with per-obstacle ``beta_bar_u`` (decision of this project)
 -------------------------------------------------------------------------
@@ -29,8 +47,10 @@ The paper defines ``beta_bar_u`` per obstacle (eq. cvar_relation involves that o
 in-range obstacle at the linearisation point (``risk.beta_bar``; ``delta_{k+1} <= 0`` gives
 ``beta_u``; capped at ``beta_max``), search one shared ``beta_k`` over ``(0, max_i beta_bar_u,i]``, and
 obstacle ``i``'s constraint uses the level ``min(beta_k, beta_bar_u,i)``. Every obstacle therefore
-keeps the guarantee of the distance barrier at ``beta_u`` (as evaluated at the linearisation point,
-on the linearised zone barrier), while approaching obstacles may relax further. The levels are non-decreasing in ``beta_k``, so feasibility stays monotone in ``beta_k`` and
+keeps the guarantee of the distance barrier at ``beta_u`` AS EVALUATED AT THE LINEARISATION POINT, ON THE LINEARISED zone
+barrier (not at ``u_safe`` on the true barrier; ``delta_{k+1} <= 0`` gives no bound), while
+approaching obstacles may relax further. The sound formulation imposes the beta_u guarantee as a
+constraint of its own instead. The levels are non-decreasing in ``beta_k``, so feasibility stays monotone in ``beta_k`` and
 the searches of :mod:`safety_filter.adaptive` are exact. ``FilterInfo.beta_bar_u`` reports
 ``max_i beta_bar_u,i`` and ``FilterInfo.beta_bar_u_per_obstacle`` the individual values. For the
 distance and cone barriers (and with ``derive_beta_bar=False``) ``beta_bar_u = beta_u``.
@@ -382,7 +402,7 @@ class SafetyFilter:
         bias = np.zeros(2)
         if self.liveness is not None:
             goal = np.asarray(observation["robot"], dtype=float)[4:6]
-            bias = self.liveness.update(scene.position, scene.velocity, goal)
+            bias = self.liveness.update(scene.position, goal)
         u_target = u_nom + bias
         u0 = np.clip(u_target, lo, hi)
         rows = scene.num_rows

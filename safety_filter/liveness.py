@@ -2,9 +2,12 @@
 
 A filter that freezes the robot is not a success. The rule, applied before filtering:
 
-* **Stall.** The robot is *stalled* while its speed is below ``stall_speed`` [m/s] and it is farther
-  than ``stall_goal_distance`` [m] from its goal. After ``stall_time`` [s] of continuous stall, a
-  deadlock is declared.
+* **Stall.** The robot is *stalled* when, over the last ``stall_time`` [s], its distance to the goal
+  decreased by less than ``stall_speed * stall_time`` (an average progress below ``stall_speed``
+  [m/s]; a robot at rest is the special case of zero progress) while it is farther than
+  ``stall_goal_distance`` [m] from the goal. A stall declares a deadlock. (A robot hovering around an
+  obstacle that lingers on its path moves, yet makes no progress: that is the common case in dense
+  crowds.)
 * **Resolution.** For the next ``liveness_hold`` [s] the nominal control gets a tangential bias of
   magnitude ``liveness_bias`` [control units: m/s^2 for the double integrator, m/s for the
   holonomic robot], perpendicular to the goal direction, always on the same side (to the left of
@@ -19,19 +22,19 @@ moves the robot that far), so a filter reused across episodes needs no explicit 
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
 
 @dataclass
 class LivenessMonitor:
-    """Stall timer of one robot (see the module docstring).
+    """Progress monitor of one robot (see the module docstring).
 
     Attributes:
         dt: time step [s].
-        stall_speed: speed below which the robot counts as stopped [m/s].
-        stall_time: stall duration that declares a deadlock [s].
+        stall_speed: average progress toward the goal below which the robot counts as stalled [m/s].
+        stall_time: window over which the progress is measured [s].
         goal_distance: no stall is counted within this distance of the goal [m].
         bias: magnitude of the tangential bias [control units].
         hold: how long the bias stays on after a deadlock [s].
@@ -45,21 +48,21 @@ class LivenessMonitor:
     bias: float
     hold: float
     max_jump: float = 1.0
-    _stalled_for: float = 0.0
+    _distances: list[float] = field(default_factory=list)
     _hold_left: float = 0.0
     _last_position: np.ndarray | None = None
 
     def reset(self) -> None:
-        """Forget the stall history (new episode)."""
-        self._stalled_for = 0.0
+        """Forget the progress history (new episode)."""
+        self._distances = []
         self._hold_left = 0.0
         self._last_position = None
 
-    def update(self, position: np.ndarray, velocity: np.ndarray, goal: np.ndarray) -> np.ndarray:
-        """Advance the timer by one step; the bias to add to the nominal control, shape (2,).
+    def update(self, position: np.ndarray, goal: np.ndarray) -> np.ndarray:
+        """Advance by one step; the bias to add to the nominal control, shape (2,).
 
         Args:
-            position, velocity, goal: robot position [m], velocity [m/s] and goal [m], shape (2,).
+            position, goal: robot position and goal [m], shape (2,).
         """
         p = np.asarray(position, dtype=float)
         if self._last_position is not None and np.linalg.norm(p - self._last_position) > self.max_jump:
@@ -67,12 +70,16 @@ class LivenessMonitor:
         self._last_position = p.copy()
         to_goal = np.asarray(goal, dtype=float) - p
         dist = float(np.linalg.norm(to_goal))
-        stalled = float(np.linalg.norm(velocity)) < self.stall_speed and dist > self.goal_distance
-        self._stalled_for = self._stalled_for + self.dt if stalled else 0.0
-        if self._stalled_for >= self.stall_time - 1e-9:
+        window = max(int(round(self.stall_time / self.dt)), 1)
+        self._distances.append(dist)
+        if len(self._distances) > window + 1:
+            del self._distances[0]
+        full = len(self._distances) == window + 1
+        progress = self._distances[0] - dist
+        if full and dist > self.goal_distance and progress < self.stall_speed * self.stall_time:
             self._hold_left = self.hold
-            self._stalled_for = 0.0
-        if self._hold_left <= 0.0 or dist <= 1e-9:
+            self._distances = [dist]  # the next deadlock needs another full window
+        if self._hold_left <= 1e-12 or dist <= 1e-9:
             return np.zeros(2)
         self._hold_left -= self.dt
         direction = to_goal / dist

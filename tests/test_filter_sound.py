@@ -162,18 +162,33 @@ def test_fallback_never_picks_a_control_predicting_contact_when_one_avoids_it():
 
 
 # ---------------------------------------------------------------- liveness
+def _monitor() -> LivenessMonitor:
+    return LivenessMonitor(dt=0.1, stall_speed=0.05, stall_time=2.0, goal_distance=0.5, bias=2.0, hold=1.0)
+
+
 def test_liveness_monitor_triggers_after_the_stall_time_and_resets_on_a_jump():
-    """No bias before 2 s of stall; then a bias perpendicular to the goal direction; a jump resets it."""
-    mon = LivenessMonitor(dt=0.1, stall_speed=0.05, stall_time=2.0, goal_distance=0.5, bias=2.0, hold=1.0)
+    """No bias before 2 s without progress; then a bias perpendicular to the goal direction; a jump resets it."""
+    mon = _monitor()
     p, goal = np.zeros(2), np.array([0.0, 5.0])
-    biases = [mon.update(p, np.zeros(2), goal) for _ in range(25)]
+    biases = [mon.update(p, goal) for _ in range(25)]
     first = next(i for i, b in enumerate(biases) if np.any(b))
-    assert first == 19  # the 20th stalled step completes 2.0 s
+    assert first == 20  # the 21st distance closes a 2.0 s window
     np.testing.assert_allclose(biases[first], [-2.0, 0.0])
     assert abs(float(biases[first] @ goal)) < 1e-12
-    assert not np.any(mon.update(p + 3.0, np.zeros(2), goal))  # new episode: history cleared
-    near = LivenessMonitor(dt=0.1, stall_speed=0.05, stall_time=2.0, goal_distance=0.5, bias=2.0, hold=1.0)
-    assert not any(np.any(near.update(goal - 0.1, np.zeros(2), goal)) for _ in range(40))
+    assert not np.any(mon.update(p + 3.0, goal))  # new episode: history cleared
+    near = _monitor()
+    assert not any(np.any(near.update(goal - 0.1, goal)) for _ in range(40))
+
+
+def test_liveness_monitor_counts_progress_not_speed():
+    """Steady progress at 0.5 m/s never triggers; circling at 1 m/s around a point without progress does."""
+    goal = np.array([0.0, 50.0])
+    steady = _monitor()
+    assert not any(np.any(steady.update(np.array([0.0, 0.05 * k]), goal)) for k in range(80))
+    circling = _monitor()
+    angles = 0.1 * np.arange(80)
+    fired = [np.any(circling.update(0.5 * np.array([np.cos(a), np.sin(a)]), goal)) for a in angles]
+    assert any(fired)
 
 
 def test_deadlock_rule_biases_the_nominal_and_keeps_every_step_certified():
