@@ -147,6 +147,15 @@ def _linear_family(
     return h, np.stack([gx, gy], axis=-1), hd, delta
 
 
+def _compose(jac: np.ndarray, mat: np.ndarray) -> np.ndarray:
+    """``jac @ mat`` for a stack of 2 x 2 Jacobians (..., 2, 2) and one 2 x 2 matrix, by components."""
+    out = np.empty_like(jac)
+    for i in range(2):
+        for j in range(2):
+            out[..., i, j] = jac[..., i, 0] * mat[0, j] + jac[..., i, 1] * mat[1, j]
+    return out
+
+
 class SoundStep:
     """One step of the sound formulation (see the module docstring).
 
@@ -206,8 +215,9 @@ class SoundStep:
         return tuple(out)
 
     # ---------------------------------------------------------------- linearisation
-    def linearise(self, u_lin: np.ndarray) -> tuple[LinearizedProblem, np.ndarray]:
-        """The stacked problem about ``u_lin`` and ``beta_bar_u`` per obstacle there."""
+    def linearise(self, u_lin: np.ndarray, with_bb: bool = True) -> tuple[LinearizedProblem, np.ndarray]:
+        """The stacked problem about ``u_lin`` and ``beta_bar_u`` per obstacle there (``beta_u`` for
+        every obstacle when ``with_bb`` is False: the caller does not need it)."""
         a_rows, g_rows = [], []
         bb = np.full(self.scene.num_obstacles, self.cfg.beta_u)
         _, bp, _, bv = self.dyn.next_maps(self.scene.position, self.scene.velocity)
@@ -218,11 +228,11 @@ class SoundStep:
             key = (s.horizon, s.mode)
             if key not in cache:  # the relative position after the look-ahead and its u-Jacobian
                 p_la, jp, jv = barriers.lookahead(p_rel, v_rel, s.horizon, s.mode)
-                cache[key] = (p_la, jp @ bp + jv @ bv)
+                cache[key] = (p_la, _compose(jp, bp) + _compose(jv, bv))
             h, grad, hd, delta = _linear_family(self.model, s, *cache[key], v_rel, bv)
             a_rows.append(h - grad[..., 0] * u_lin[0] - grad[..., 1] * u_lin[1])
             g_rows.append(grad)
-            if s.name == "barrier" and self.derive:
+            if s.name == "barrier" and self.derive and with_bb:
                 bb, _ = risk.beta_bar(hd, delta, self.delta_k, self.weights, self.model.r_safe,
                                       self.cfg.beta_u, self.cfg.gamma, self.cfg.beta_max, self.cfg.delta_tail)
                 if self.cfg.beta_bar_scope == "shared":
@@ -282,12 +292,12 @@ class SoundStep:
             u = np.clip(result.u, self.lo, self.hi)
             fams = self.families(beta, bb)
             levels = self.stacked_levels(fams)
-            p_at, bb_at = self.linearise(u)
+            p_at, _ = self.linearise(u, with_bb=False)
             if self._holds(p_at, u, levels, fams[0].levels):
                 return self.polish(u, beta, bb, levels, fams[0].levels, p_at, result.status)
             if it == self.cfg.refine_iters:
                 break
-            problem, bb = p_at, bb_at
+            problem, bb = self.linearise(u) if self.derive else (p_at, bb)
             result, beta = self.search(problem, bb)
         return Attempt(None, beta, bb, problem, "uncertified")
 
@@ -307,7 +317,7 @@ class SoundStep:
             if not r2.feasible:
                 break
             u2 = np.clip(r2.u, self.lo, self.hi)
-            p2, _ = self.linearise(u2)
+            p2, _ = self.linearise(u2, with_bb=False)
             if not self._holds(p2, u2, levels, declared):
                 break
             moved = float(np.max(np.abs(u2 - u)))
