@@ -14,8 +14,8 @@ preset                                  barrier    risk        notes
 ``"w/o zone: Cone-based"``              cone       adaptive    beta_bar_u = beta_u
 ``"w/o adaptation: beta=0.01"``         zone       fixed       beta = 0.01
 ``"w/o adaptation: beta=0.99"``         zone       fixed       beta = 0.99
-``"Proposed (sound)"``                  zone       adaptive    formulation "sound" (not in the paper):
-                                                               chained h_k, look-ahead, contact floor,
+``"Proposed (sound)"``                  closing    adaptive    formulation "sound" (not in the paper):
+                                       zone                    chained h_k, look-ahead, contact floor,
                                                                explicit beta_u guarantee, min-risk
                                                                fallback, liveness rule
 ======================================  =========  ==========  =======================================
@@ -266,7 +266,7 @@ PRESETS: dict[str, FilterConfig] = {
     "w/o adaptation: beta=0.01": FilterConfig(barrier="zone", risk="fixed", beta=0.01),
     "w/o adaptation: beta=0.99": FilterConfig(barrier="zone", risk="fixed", beta=0.99),
     "Proposed (sound)": FilterConfig(
-        barrier="zone", risk="adaptive", beta_u=0.5, formulation="sound", h_k_obstacle="current",
+        barrier="closing_zone", risk="adaptive", beta_u=0.5, formulation="sound", h_k_obstacle="current",
         lookahead=1.0, fallback="min_risk", liveness=True, relinearize_iters=2,
     ),
 }
