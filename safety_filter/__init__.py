@@ -24,7 +24,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from . import barriers, risk
+from . import barriers, certify, risk
 from .barriers import Barrier
 from .config import PRESETS, FilterConfig, make_config
 from .dynamics import DoubleIntegrator, LinearDynamics, SingleIntegrator, make_dynamics
@@ -53,6 +53,7 @@ __all__ = [
     "SolverNotFound",
     "available_solvers",
     "barriers",
+    "certify",
     "make_config",
     "make_dynamics",
     "risk",

@@ -58,7 +58,7 @@ class SafetyFilterWrapper(gym.Wrapper):
     def __init__(
         self,
         env: gym.Env,
-        preset_or_config: str | FilterConfig | SafetyFilter = "Proposed",
+        preset_or_config: str | FilterConfig | SafetyFilter = "Proposed (sound)",
         record_time: bool = True,
         **overrides: Any,
     ) -> None:
@@ -79,8 +79,9 @@ class SafetyFilterWrapper(gym.Wrapper):
             hooks.append(self.draw)
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
-        """Reset the env and remember the first observation."""
+        """Reset the env and the filter's episode state, and remember the first observation."""
         obs, info = self.env.reset(seed=seed, options=options)
+        self.safety_filter.reset()  # a new episode: clear the liveness monitor
         self._last_obs = obs
         self.last_info = None
         return obs, info
@@ -148,7 +149,7 @@ class FilteredPolicy:
     def __init__(
         self,
         model: Any,
-        filter_or_preset: SafetyFilter | FilterConfig | str = "Proposed",
+        filter_or_preset: SafetyFilter | FilterConfig | str = "Proposed (sound)",
         env_config: Any = None,
         action_scale: float | np.ndarray | None = None,
         return_model_units: bool = False,

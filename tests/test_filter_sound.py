@@ -191,24 +191,39 @@ def test_liveness_monitor_counts_progress_not_speed():
     assert any(fired)
 
 
-def test_deadlock_rule_biases_the_nominal_and_keeps_every_step_certified():
-    """A robot pushed into a wall of static obstacles stalls; the bias switches on and certification holds."""
-    dyn = DoubleIntegrator()
-    sf = SafetyFilter(SOUND, dyn)
+WALL = [(x, 1.2, 0.0, 0.0, 0.5) for x in np.arange(-3.0, 3.01, 0.75)]
+
+
+def _push_into_wall(sf: SafetyFilter, steps: int = 60) -> tuple[list, np.ndarray]:
+    """A robot at rest 1.2 m below a wall of static obstacles, nominal straight into it; (infos, final position)."""
+    dyn = sf.dynamics
     p, v = np.array([0.0, 0.0]), np.zeros(2)
-    obstacle = [(x, 1.2, 0.0, 0.0, 0.5) for x in np.arange(-3.0, 3.01, 0.75)]
     infos = []
-    for _ in range(60):
-        obs = _obs(p, v, (0.0, 6.0), obstacle)
-        u, info = sf.filter(obs, np.array([0.0, 3.0]))
+    for _ in range(steps):
+        u, info = sf.filter(_obs(p, v, (0.0, 6.0), WALL), np.array([0.0, 3.0]))
         infos.append(info)
         x = dyn.step(dyn.state(p, v), u)
         p, v = x[0:2], x[2:4]
+    return infos, p
+
+
+def test_deadlock_rule_biases_the_nominal_and_keeps_every_step_certified():
+    """A robot pushed into a wall of static obstacles stalls; the bias switches on and certification holds."""
+    infos, p = _push_into_wall(SafetyFilter(SOUND, DoubleIntegrator()))
     biased = [i for i in infos if np.any(i.liveness_bias)]
     assert biased
     assert all(i.certified for i in infos if i.feasible)
     assert all(i.feasible and i.certified for i in biased)
     assert np.linalg.norm(p) > 0.05  # the robot moved
+
+
+def test_the_papers_zone_cannot_start_moving_beside_obstacles_under_the_chain():
+    """With the paper's angular Delta the same robot stays frozen despite the bias (why the sound preset
+    uses the closing-speed zone): Delta jumps with the direction of an arbitrarily small velocity."""
+    infos, p = _push_into_wall(SafetyFilter(SOUND, DoubleIntegrator(), barrier="zone"))
+    assert any(np.any(i.liveness_bias) for i in infos)
+    assert np.linalg.norm(p) < 1e-9
+    assert all(i.certified for i in infos)
 
 
 # ---------------------------------------------------------------- every preset
