@@ -70,7 +70,7 @@ class LivenessMonitor:
         self._last_position = p.copy()
         to_goal = np.asarray(goal, dtype=float) - p
         dist = float(np.linalg.norm(to_goal))
-        window = max(int(round(self.stall_time / self.dt)), 1)
+        window = max(round(self.stall_time / self.dt), 1)
         self._distances.append(dist)
         if len(self._distances) > window + 1:
             del self._distances[0]

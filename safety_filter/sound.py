@@ -39,7 +39,15 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import adaptive, barriers, risk
-from .certify import ConstraintFamily, certify, distance_cvar, family_cvar, relative_next, relative_now, tolerance
+from .certify import (
+    ConstraintFamily,
+    certify,
+    distance_cvar,
+    family_cvar,
+    relative_next,
+    relative_now,
+    tolerance,
+)
 from .config import FilterConfig
 from .dynamics import LinearDynamics
 from .problem import BarrierModel, LinearizedProblem, Scene

@@ -10,7 +10,14 @@ from hypothesis import strategies as st
 
 import crowd_gym  # noqa: F401  (registers the env)
 from agents import GoToGoal
-from safety_filter import PRESETS, DoubleIntegrator, FilterConfig, SafetyFilter, SafetyFilterWrapper, make_config
+from safety_filter import (
+    PRESETS,
+    DoubleIntegrator,
+    FilterConfig,
+    SafetyFilter,
+    SafetyFilterWrapper,
+    make_config,
+)
 from safety_filter.fallback import min_risk
 from safety_filter.liveness import LivenessMonitor
 from safety_filter.problem import BarrierModel, Scene
