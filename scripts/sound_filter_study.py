@@ -13,6 +13,7 @@ collisions on a feasible step, contacts within 10 steps after a fallback, episod
 
     python scripts/sound_filter_study.py --episodes 40
     python scripts/sound_filter_study.py --episodes 120 --settings n5_s0.05 n20_s0.05 --variants sound
+    python scripts/sound_filter_study.py --timing --settings n5_s0.05 n20_s0.05   # ms per call, same observations
 """
 
 from __future__ import annotations
@@ -27,7 +28,7 @@ import numpy as np
 
 import crowd_gym  # noqa: F401  (registers the env)
 from agents import GoToGoal
-from safety_filter import SafetyFilterWrapper
+from safety_filter import SafetyFilter, SafetyFilterWrapper
 
 SETTINGS: dict[str, dict[str, Any]] = {
     "n5_s0.05": {"num_obstacles": 5, "noise_std": 0.05},
@@ -61,6 +62,7 @@ VARIANTS: dict[str, tuple[str, dict[str, Any]]] = {
     "sound zone gamma=0.5": ("Proposed (sound)", {"barrier": "zone", "gamma": 0.5}),
     "sound zone gamma=0.2": ("Proposed (sound)", {"barrier": "zone", "gamma": 0.2}),
     "sound gamma=0.15": ("Proposed (sound)", {"gamma": 0.15}),
+    "sound gamma=0.2": ("Proposed (sound)", {"gamma": 0.2}),
     "sound no liveness": ("Proposed (sound)", {"liveness": False}),
     "sound no guarantee": ("Proposed (sound)", {"explicit_guarantee": False}),
     "sound no polish": ("Proposed (sound)", {"relinearize_iters": 0}),
@@ -158,6 +160,32 @@ def study(setting: str, variant: str, episodes: int, seed_start: int) -> Tally:
     return tally
 
 
+def timing(setting: str, variants: list[str], episodes: int, seed_start: int, steps: int = 150) -> dict[str, float]:
+    """Mean ms per ``SafetyFilter.filter`` call of each variant on the SAME observations (those of a
+    "Proposed" deploy rollout, up to ``steps`` per episode), the variants interleaved call by call so
+    that a shared machine's load affects them alike."""
+    env = SafetyFilterWrapper(gym.make("CrowdNav-CVaR-v0", **SETTINGS[setting]), "Proposed")
+    policy = GoToGoal.for_env(env)
+    observations = []
+    for i in range(episodes):
+        obs, _ = env.reset(seed=seed_start + i)
+        for _ in range(steps):
+            observations.append(obs)
+            obs, _, terminated, truncated, _ = env.step(policy.act(obs))
+            if terminated or truncated:
+                break
+    dyn = env.safety_filter.dynamics
+    filters = {v: SafetyFilter(VARIANTS[v][0], dyn, **{**VARIANTS[v][1], "liveness": False}) for v in variants}
+    total = dict.fromkeys(variants, 0.0)
+    for obs in observations:
+        u_nom = policy.act(obs)
+        for v, sf in filters.items():
+            t0 = time.perf_counter()
+            sf.filter(obs, u_nom)
+            total[v] += time.perf_counter() - t0
+    return {v: 1e3 * t / len(observations) for v, t in total.items()}
+
+
 def main(argv: list[str] | None = None) -> None:
     """Print one table row per (setting, variant)."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -165,7 +193,16 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--seed-start", type=int, default=20000)
     ap.add_argument("--settings", nargs="+", default=list(SETTINGS), choices=list(SETTINGS))
     ap.add_argument("--variants", nargs="+", default=["Proposed", "Proposed current", "sound"], choices=list(VARIANTS))
+    ap.add_argument("--timing", action="store_true", help="only time the variants on the same observations")
     args = ap.parse_args(argv)
+    if args.timing:
+        n = min(args.episodes, 5)
+        print(f"ms per filter call on the observations of {n} 'Proposed' rollouts (liveness off: same inputs)")
+        for setting in args.settings:
+            ms = timing(setting, args.variants, n, args.seed_start)
+            print(f"{setting}: " + ", ".join(f"{v} {t:.2f} ms" for v, t in ms.items())
+                  + f"; ratio to the first {', '.join(f'{t / next(iter(ms.values())):.2f}' for t in ms.values())}")
+        return
     cols = ["SR", "CR", "TO", "infeas", "cert|feas", "feas_contact", "coll_feas", "coll<=10 after fb", "deadlock",
             "ms/call"]
     print(f"deploy protocol, go-to-goal, {args.episodes} episodes from seed {args.seed_start}")
