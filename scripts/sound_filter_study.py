@@ -101,7 +101,7 @@ class Tally:
         e, f = max(self.episodes, 1), max(self.feasible, 1)
         return {
             "SR": self.success / e, "CR": self.collision / e, "TO": self.timeout / e,
-            "infeas": self.infeasible / max(self.steps, 1), "cert|feas": self.certified_feasible / f,
+            "infeas": self.infeasible / max(self.steps, 1), "cert/feas": self.certified_feasible / f,
             "feas_contact": self.feasible_contact, "coll_feas": self.collision_feasible,
             "coll<=10 after fb": self.contact_after_fallback, "deadlock": self.deadlock / e,
             "ms/call": 1e3 * float(np.mean(self.filter_time)) if self.filter_time else 0.0,
@@ -203,7 +203,7 @@ def main(argv: list[str] | None = None) -> None:
             print(f"{setting}: " + ", ".join(f"{v} {t:.2f} ms" for v, t in ms.items())
                   + f"; ratio to the first {', '.join(f'{t / next(iter(ms.values())):.2f}' for t in ms.values())}")
         return
-    cols = ["SR", "CR", "TO", "infeas", "cert|feas", "feas_contact", "coll_feas", "coll<=10 after fb", "deadlock",
+    cols = ["SR", "CR", "TO", "infeas", "cert/feas", "feas_contact", "coll_feas", "coll<=10 after fb", "deadlock",
             "ms/call"]
     print(f"deploy protocol, go-to-goal, {args.episodes} episodes from seed {args.seed_start}")
     print(f"| setting | variant | {' | '.join(cols)} |")
