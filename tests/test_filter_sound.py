@@ -266,3 +266,16 @@ def test_sound_config_validation_names_the_field():
     with pytest.raises(ValueError, match="formulation"):
         FilterConfig(formulation="other")
     assert make_config(SOUND).fallback == "min_risk"
+
+
+# ---------------------------------------------------------------- the study script
+def test_study_script_counts_one_deploy_episode_consistently():
+    """One deploy-protocol episode: exactly one outcome, rates in [0, 1], the sound preset certified."""
+    from scripts.sound_filter_study import study
+
+    tally = study("n5_s0.05", "sound", episodes=1, seed_start=20000)
+    row = tally.row()
+    assert tally.episodes == 1 and tally.steps > 0
+    assert row["SR"] + row["CR"] + row["TO"] == pytest.approx(1.0)
+    assert tally.feasible + tally.infeasible == tally.steps
+    assert row["cert/feas"] == 1.0 and row["feas_contact"] == 0
