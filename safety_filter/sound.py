@@ -1,7 +1,11 @@
 """The sound formulation of the filter (``FilterConfig.formulation="sound"``, preset ``"Proposed (sound)"``).
 
 Same idea as the paper -- the CVaR of a dynamic-zone barrier with the risk level ``beta_k`` adapted
-per step and bounded by ``beta_bar_u`` -- with five changes that make ``feasible`` mean what it says:
+per step and bounded by ``beta_bar_u`` -- with five changes that make ``feasible`` mean what it says.
+The preset uses the closing-speed zone (``barrier="closing_zone"``, :mod:`safety_filter.barriers`):
+the paper's zone inflation jumps with the direction of a vanishing relative velocity, which under a
+chained constraint can freeze a robot at rest beside obstacles. Measured alternatives and their
+numbers: docs/PROTOCOL.md, section 2b.
 
 1. **Forward-invariant chain.** The right-hand side at step k is ``(1 - gamma) h(x_k, o_k)`` against
    the CURRENT observed obstacle ``o_k``: exactly the quantity step k-1 bounded (in distribution, at
