@@ -24,7 +24,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from . import barriers, kernels, risk
+from . import barriers, certify, kernels, risk
 from .barriers import Barrier
 from .batch import BatchInfo
 from .config import PRESETS, FilterConfig, make_config
@@ -58,6 +58,7 @@ __all__ = [
     "SolverNotFound",
     "available_solvers",
     "barriers",
+    "certify",
     "kernels",
     "make_config",
     "make_dynamics",

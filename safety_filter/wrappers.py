@@ -116,7 +116,7 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
     def __init__(
         self,
         env: gym.Env,
-        preset_or_config: str | FilterConfig | SafetyFilter = "Proposed",
+        preset_or_config: str | FilterConfig | SafetyFilter = "Proposed (sound)",
         record_time: bool = True,
         fill_value: float = float("nan"),
         **overrides: Any,
@@ -141,8 +141,9 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             hooks.append(self.draw)
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
-        """Reset the env and remember the first observation."""
+        """Reset the env and the filter's episode state, and remember the first observation."""
         obs, info = self.env.reset(seed=seed, options=options)
+        self.safety_filter.reset()  # a new episode: clear the liveness monitor
         self._last_obs = obs
         self.last_info = None
         return obs, info
@@ -237,7 +238,7 @@ class FilteredPolicy:
     def __init__(
         self,
         model: Any,
-        filter_or_preset: SafetyFilter | FilterConfig | str = "Proposed",
+        filter_or_preset: SafetyFilter | FilterConfig | str = "Proposed (sound)",
         env_config: Any = None,
     ) -> None:
         self.model = model
