@@ -114,6 +114,11 @@ METHODS: dict[str, Method] = {
         Method(
             "CrowdNav++ + filter", "crowdnav++-holonomic", "Proposed", robot="holonomic", env_options=HOLONOMIC_RL_ENV
         ),
+        _filtered("Proposed (sound)"),
+        Method("CrowdNav + sound filter", "crowdnav-holonomic", "Proposed (sound)", robot="holonomic",
+               env_options=HOLONOMIC_RL_ENV),
+        Method("CrowdNav++ + sound filter", "crowdnav++-holonomic", "Proposed (sound)", robot="holonomic",
+               env_options=HOLONOMIC_RL_ENV),
         Method("CrowdNav (double integrator)", "crowdnav"),
         Method("CrowdNav (double integrator) + filter", "crowdnav", "Proposed"),
         Method("CrowdNav++ (double integrator)", "crowdnav++"),

@@ -51,8 +51,12 @@ FIG3_SIGMA_SWEEP_COUNT = 15
 
 FIGURE3 = ("Proposed", "CVaR(Dist) beta=0.01", "CVaR(Dist) beta=0.99", "RCBF(Cone)", "CBF(Cone)", "ORCA",
            "CrowdNav", "CrowdNav++", "CrowdNav + filter", "CrowdNav++ + filter")
-TABLE1 = (*FIGURE3, "CrowdNav (double integrator)", "CrowdNav++ (double integrator)",
+TABLE1 = (*FIGURE3, "Proposed (sound)", "CrowdNav + sound filter", "CrowdNav++ + sound filter",
+          "CrowdNav (double integrator)", "CrowdNav++ (double integrator)",
           "CrowdNav (double integrator) + filter", "CrowdNav++ (double integrator) + filter")
+DEPLOY = ("Proposed (sound)", "Proposed", "CVaR(Dist) beta=0.01", "CVaR(Dist) beta=0.99", "RCBF(Cone)", "CBF(Cone)",
+          "CrowdNav + sound filter", "CrowdNav++ + sound filter", "CrowdNav + filter", "CrowdNav++ + filter")
+"""The filter methods and the RL + filter rows of the deployment-protocol tables (``sweeps/deploy_*.toml``)."""
 TABLE2 = ("Proposed", "w/o zone: Dist-based", "w/o zone: Cone-based", "w/o adaptation: beta=0.01",
           "w/o adaptation: beta=0.99")
 

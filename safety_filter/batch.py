@@ -46,6 +46,9 @@ _KNOWN_INFO = (
     "problem",
 )
 _PER_OBSTACLE = ("in_range", "h_k", "cvar", "delta", "r_safe", "levels", "beta_bar_u_per_obstacle")
+_CERT_INFO = ("certified", "fallback", "rhs", "cvar_dist", "cvar_true", "margin", "liveness_bias")
+"""``FilterInfo`` fields the compiled path adds after its decision (:meth:`SafetyFilter.paper_certificate`):
+every env of a batch reports them, in ``BatchInfo.extra``."""
 _KNOWN_CONFIG = frozenset({
     "barrier", "kappa", "zone_variant", "v_est", "margin", "gamma", "h_k_obstacle", "risk", "beta", "beta_u",
     "derive_beta_bar", "beta_max", "beta_bar_scope", "delta_tail", "adaptive_search", "num_candidates",
@@ -70,8 +73,8 @@ class BatchInfo:
         in_range: bool (B, R); h_k, cvar, delta, r_safe, levels, beta_bar_u_per_obstacle: (B, R), NaN
             where a row is not in range.
         reference: bool (B,): the env took the reference path (``SafetyFilter.filter``).
-        extra: further per-env fields of ``FilterInfo`` (e.g. a certification flag), stacked (B, ...);
-            only filled when every env took the reference path.
+        extra: the further per-env fields of ``FilterInfo`` (``certified``, ``fallback``, ``rhs``,
+            ``cvar_dist``, ``cvar_true``, ``margin``, ``liveness_bias``), stacked (B, ...), for every env.
         phase_time: wall time of the whole batch per phase [s]: "parse", "linearize" (vectorised
             numpy), "decide" (compiled loop), "pack" (the info arrays), "reference" (envs on the
             reference path).
@@ -149,7 +152,8 @@ def fast_path_supports(config: FilterConfig, info_fields: tuple[str, ...]) -> bo
     if cached is not None and cached[0] is config:
         return cached[1]
     ok = config.solver == "exact" and config.relinearize_iters == 0
-    ok = ok and all(name in _KNOWN_INFO for name in info_fields)
+    ok = ok and config.formulation == "paper" and not config.liveness
+    ok = ok and all(name in _KNOWN_INFO or name in _CERT_INFO for name in info_fields)
     if ok:
         defaults = FilterConfig()
         ok = all(
@@ -267,6 +271,9 @@ def filter_batch(sf: SafetyFilter, observations: dict[str, Any], u_nominal: np.n
     if todo.size:
         _reference(sf, observations, batch, todo, info, info_fields, all_envs=False)
     phases["reference"] = time.perf_counter() - t1
+    t2 = time.perf_counter()
+    _certify_fast(sf, observations, info, np.flatnonzero(~info.reference))
+    phases["certify"] = time.perf_counter() - t2
     spent = (t1 - t0) / b
     info.solve_time[~info.reference] = spent
     info.phase_time = phases
@@ -294,18 +301,44 @@ def _filter_info_fields() -> tuple[str, ...]:
     return tuple(FilterInfo.__dataclass_fields__)
 
 
-def _reference(sf, observations, batch, envs, info, info_fields, all_envs) -> tuple[np.ndarray, BatchInfo]:
-    """``sf.filter`` for ``envs``, written into ``info`` (and its extra fields when ``all_envs``)."""
-    extras = [name for name in info_fields if name not in _KNOWN_INFO] if all_envs else []
-    collected: dict[str, list[Any]] = {name: [] for name in extras}
+def _extra_array(info: BatchInfo, name: str, value: Any) -> np.ndarray:
+    """The (B, ...) array of ``info.extra[name]``, allocated (NaN / False) from one env's ``value``."""
+    if name not in info.extra:
+        b = info.u_safe.shape[0]
+        sample = np.asarray(value)
+        fill = False if sample.dtype == bool else np.nan
+        info.extra[name] = np.full((b, *sample.shape), fill, dtype=bool if sample.dtype == bool else float)
+    return info.extra[name]
+
+
+def _certify_fast(sf: SafetyFilter, observations: dict[str, Any], info: BatchInfo, envs: np.ndarray) -> None:
+    """The certification fields (:data:`_CERT_INFO`) of the envs the compiled path decided, as ``filter`` reports."""
     for i in envs:
         obs_i = {k: np.asarray(v)[i] for k, v in observations.items()}
-        _, finfo = sf.filter(obs_i, batch.u_nominal[i])
-        _write(info, int(i), finfo)
-        for name in extras:
-            collected[name].append(getattr(finfo, name))
-    for name, values in collected.items():
-        info.extra[name] = np.asarray(values)
+        fields = sf.paper_certificate(obs_i, info.u_safe[i], info.levels[i], info.h_k[i])
+        fields["fallback"] = not bool(info.feasible[i])
+        fields["liveness_bias"] = np.zeros(2)
+        for name, value in fields.items():
+            _extra_array(info, name, value)[i] = value
+
+
+def _reference(sf, observations, batch, envs, info, info_fields, all_envs) -> tuple[np.ndarray, BatchInfo]:
+    """``sf.filter`` for ``envs``, written into ``info`` (its extra fields too: every ``FilterInfo`` field
+    the compiled path does not fill, stacked in ``info.extra``; ``all_envs`` is kept for the callers)."""
+    extras = [name for name in info_fields if name not in _KNOWN_INFO]
+    shared = sf.liveness
+    try:
+        for i in envs:
+            obs_i = {k: np.asarray(v)[i] for k, v in observations.items()}
+            sf.liveness = sf.env_liveness(int(i))  # each env keeps its own stall history
+            _, finfo = sf.filter(obs_i, batch.u_nominal[i])
+            _write(info, int(i), finfo)
+            for name in extras:
+                value = getattr(finfo, name)
+                if isinstance(value, (bool, int, float, np.ndarray, np.bool_, np.floating)):
+                    _extra_array(info, name, value)[i] = value
+    finally:
+        sf.liveness = shared
     return info.u_safe.copy(), info
 
 

@@ -210,18 +210,35 @@ class SafetyFilter:
         self.config = make_config(config, **overrides)
         self.dynamics = dynamics if dynamics is not None else DoubleIntegrator()
         get_backend(self.config.solver)  # raises SolverNotFound for an unknown or uninstalled backend
-        cfg = self.config
-        self.liveness: LivenessMonitor | None = None
-        if cfg.liveness:
-            self.liveness = LivenessMonitor(
-                dt=float(self.dynamics.dt), stall_speed=cfg.stall_speed, stall_time=cfg.stall_time,
-                goal_distance=cfg.stall_goal_distance, bias=cfg.liveness_bias, hold=cfg.liveness_hold,
-            )
+        self.liveness: LivenessMonitor | None = self._new_monitor()
+        self._env_monitors: list[LivenessMonitor] = []
 
-    def reset(self) -> None:
-        """Start a new episode (clears the liveness monitor's stall history)."""
-        if self.liveness is not None:
-            self.liveness.reset()
+    def _new_monitor(self) -> LivenessMonitor | None:
+        """A fresh liveness monitor from the config (None when ``liveness`` is off)."""
+        cfg = self.config
+        if not cfg.liveness:
+            return None
+        return LivenessMonitor(
+            dt=float(self.dynamics.dt), stall_speed=cfg.stall_speed, stall_time=cfg.stall_time,
+            goal_distance=cfg.stall_goal_distance, bias=cfg.liveness_bias, hold=cfg.liveness_hold,
+        )
+
+    def env_liveness(self, index: int) -> LivenessMonitor | None:
+        """The liveness monitor of env ``index`` of a batch (:meth:`filter_batch`): one per env, so that
+        the envs of a vector env never share a stall history. None when ``liveness`` is off."""
+        if self.liveness is None:
+            return None
+        while len(self._env_monitors) <= index:
+            self._env_monitors.append(self._new_monitor())
+        return self._env_monitors[index]
+
+    def reset(self, index: int | None = None) -> None:
+        """Start a new episode: clears the liveness stall history (of every env, or of batch env ``index``)."""
+        if self.liveness is None:
+            return
+        monitors = [self.liveness, *self._env_monitors] if index is None else [self.env_liveness(index)]
+        for monitor in monitors:
+            monitor.reset()
 
     @classmethod
     def for_env(cls, env: Any, config: FilterConfig | str = "Proposed", **overrides: Any) -> SafetyFilter:
@@ -238,6 +255,60 @@ class SafetyFilter:
     def _solve(self, problem: LinearizedProblem, levels: np.ndarray, pool: CutPool | None) -> SolveResult:
         cfg = self.config
         return solve_problem(problem, levels, cfg.solver, pool=pool, tol=cfg.tol, **dict(cfg.solver_options))
+
+    def _barrier_model(self, scene: Scene) -> BarrierModel:
+        """Barrier geometry of the in-range obstacles of ``scene`` (radii, zone scale) from the config."""
+        cfg = self.config
+        r_safe = barriers.safe_radius(scene.robot_radius, scene.obstacle_radius, cfg.margin)
+        if barriers.is_zone(cfg.barrier):
+            scale = barriers.zone_scale(scene.obstacle_velocity, cfg.zone_variant, cfg.v_est)
+        else:
+            scale = np.zeros(scene.num_obstacles)  # Delta is not part of the distance and cone barriers
+        return BarrierModel(cfg.barrier, r_safe, cfg.gamma, cfg.kappa, scale)
+
+    def _risk_samples(self, scene: Scene) -> tuple[np.ndarray, np.ndarray]:
+        """Samples (N, L, 2) and weights (N, L) the risk policy uses ("mean": the mean prediction as one atom)."""
+        if self.config.risk == "mean":
+            samples = np.einsum("nl,nlk->nk", scene.weights, scene.samples)[:, None, :]
+            return samples, np.ones((scene.num_obstacles, 1))
+        return scene.samples, scene.weights
+
+    def paper_certificate(
+        self, observation: dict[str, Any], u_safe: np.ndarray, levels: np.ndarray, h_k: np.ndarray
+    ) -> dict[str, Any]:
+        """Certification fields of a paper-formulation step decided elsewhere (the compiled batch path).
+
+        Args:
+            observation: the step's observation dict.
+            u_safe: the returned control, shape (2,).
+            levels: declared per-row risk levels, shape (R,) (NaN where out of range).
+            h_k: per-row barrier at step k, shape (R,).
+
+        Returns:
+            ``certified``, ``rhs``, ``cvar_dist``, ``cvar_true`` and ``margin`` exactly as :meth:`filter`
+            reports them for the same step (per-row arrays NaN where out of range).
+        """
+        cfg = self.config
+        scene = Scene.from_observation(observation, cfg.max_obstacles)
+        nan = np.full(scene.num_rows, np.nan)
+        if scene.num_obstacles == 0:
+            return {"certified": True, "rhs": nan.copy(), "cvar_dist": nan.copy(), "cvar_true": nan.copy(),
+                    "margin": nan.copy()}
+        index = scene.index
+        lv = np.asarray(levels, dtype=float)[index]
+        rhs = (1.0 - cfg.gamma) * np.asarray(h_k, dtype=float)[index]
+        samples, weights = self._risk_samples(scene)
+        families = (ConstraintFamily("barrier", cfg.barrier, 0.0, "endpoint", lv, rhs),)
+        cert = certify(self._barrier_model(scene), families, scene, self.dynamics, np.asarray(u_safe, dtype=float),
+                       samples, weights, lv, cfg.certify_tol)
+
+        def full(values: np.ndarray) -> np.ndarray:
+            out = nan.copy()
+            out[index] = values
+            return out
+
+        return {"certified": bool(cert.certified), "rhs": full(rhs), "cvar_dist": full(cert.cvar_dist),
+                "cvar_true": full(cert.cvar_true), "margin": full(np.min(np.stack(cert.margins), axis=0))}
 
     def _fallback(
         self, problem: LinearizedProblem, levels: np.ndarray, pool: CutPool | None, scene: Scene,
@@ -297,11 +368,7 @@ class SafetyFilter:
         obst_k = scene.obstacle_position if cfg.h_k_obstacle == "current" else scene.predicted_next
         maps = self.dynamics.next_maps(scene.position, scene.velocity)
 
-        if cfg.risk == "mean":
-            samples = np.einsum("nl,nlk->nk", scene.weights, scene.samples)[:, None, :]
-            weights = np.ones((n, 1))
-        else:
-            samples, weights = scene.samples, scene.weights
+        samples, weights = self._risk_samples(scene)
 
         derive = cfg.risk == "adaptive" and barriers.is_zone(cfg.barrier) and cfg.derive_beta_bar
 
@@ -444,12 +511,8 @@ class SafetyFilter:
                 margin=nan.copy(), liveness_bias=bias,
             )
 
-        r_safe = barriers.safe_radius(scene.robot_radius, scene.obstacle_radius, cfg.margin)
-        if barriers.is_zone(cfg.barrier):
-            scale = barriers.zone_scale(scene.obstacle_velocity, cfg.zone_variant, cfg.v_est)
-        else:
-            scale = np.zeros(n)  # Delta is not part of the distance and cone barriers
-        model = BarrierModel(cfg.barrier, r_safe, cfg.gamma, cfg.kappa, scale)
+        model = self._barrier_model(scene)
+        r_safe = model.r_safe
         step = (self._sound_step if cfg.formulation == "sound" else self._paper_step)(scene, model, u_target, u0, lo, hi)
         problem = step.problem
 

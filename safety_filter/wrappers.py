@@ -39,7 +39,8 @@ from .problem import OBS_KEYS, Scene
 
 ZONE_COLOR = (220, 60, 160)
 TEXT_COLOR = (120, 20, 90)
-PER_OBSTACLE_INFO = ("in_range", "h_k", "cvar", "delta", "r_safe", "levels", "beta_bar_u_per_obstacle")
+PER_OBSTACLE_INFO = ("in_range", "h_k", "cvar", "delta", "r_safe", "levels", "beta_bar_u_per_obstacle", "rhs",
+                     "cvar_dist", "cvar_true", "margin")
 """Keys of ``info["safety_filter"]`` with one entry per observation row."""
 
 
@@ -102,7 +103,8 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
     ``info["safety_filter"]`` holds ``beta_k``, ``beta_bar_u``, ``feasible``, ``intervened``,
     ``u_nominal``, ``u_safe``, ``solve_time`` [s], ``status``, ``num_solves``, ``num_in_range`` and
     per-obstacle arrays (``fill_value`` where out of range): ``h_k``, ``cvar``, ``delta``, ``r_safe``,
-    ``levels``, ``beta_bar_u_per_obstacle``, and the bool ``in_range``. The action space is unchanged.
+    ``levels``, ``beta_bar_u_per_obstacle``, ``rhs``, ``cvar_dist``, ``cvar_true``, ``margin``, and the bool
+    ``in_range``; ``certified`` and ``fallback`` (see :class:`~safety_filter.filter.FilterInfo`). The action space is unchanged.
     The constructor arguments are recorded in ``env.spec`` (``gym.utils.RecordConstructorArgs``), so
     ``env.spec.make()`` rebuilds the filtered env.
 
@@ -277,11 +279,18 @@ class FilteredPolicy:
         acts = np.asarray(actions, dtype=float).reshape(-1, 2)
         out = np.empty((acts.shape[0], 2), dtype=self.action_map.dtype)
         self.last_infos = []
-        for i in range(acts.shape[0]):
-            obs_i = {k: np.asarray(v)[i] for k, v in observation.items()} if batched else observation
-            u, info = self.safety_filter.filter(obs_i, self.action_map.to_physical(acts[i]))
-            out[i] = self.action_map.to_agent(u)
-            self.last_infos.append(info)
+        sf = self.safety_filter
+        shared = sf.liveness
+        try:
+            for i in range(acts.shape[0]):
+                obs_i = {k: np.asarray(v)[i] for k, v in observation.items()} if batched else observation
+                if batched:
+                    sf.liveness = sf.env_liveness(i)  # each env of a VecEnv batch keeps its own stall history
+                u, info = sf.filter(obs_i, self.action_map.to_physical(acts[i]))
+                out[i] = self.action_map.to_agent(u)
+                self.last_infos.append(info)
+        finally:
+            sf.liveness = shared
         return out.reshape(np.shape(actions)), state
 
 
