@@ -109,9 +109,9 @@ def cvar_by_sorting(values: np.ndarray, weights: np.ndarray | None, beta: float)
     h, p = _rows(np.asarray(values, dtype=float).reshape(-1), None if weights is None else np.reshape(weights, -1))
     taken, total = 0.0, 0.0
     for j in np.argsort(h, kind="stable"):
-        share = min(p[j], beta - taken)
-        if share <= 0.0:
+        if taken >= beta:
             break
+        share = min(p[j], beta - taken)
         taken += share
         total += share * h[j]
     return total / beta
@@ -354,8 +354,9 @@ class StepCheck:
     Attributes:
         rows: observation rows, shape (N,).
         levels: declared risk levels, shape (N,).
-        cvar_dist: ``CVaR_{level}(h^D_{k+1}(u))`` on the samples [m^2], shape (N,).
-        min_gap: smallest predicted surface gap over the samples [m], shape (N,).
+        cvar_dist: ``CVaR_{level}(h^D_{k+1}(u))`` on the preset's own samples (the observation's; their
+            weighted mean for the "mean" risk policy) [m^2], shape (N,).
+        min_gap: smallest predicted surface gap over those samples [m], shape (N,).
         gap_now: surface gap to the obstacle's current position [m], shape (N,).
         barrier_cvar: ``CVaR_{level}(h_{k+1}(u))`` of the preset's barrier, shape (N,) (None: not checked).
         rhs: ``(1 - gamma) h_k``, shape (N,) (None: not checked).
@@ -437,11 +438,13 @@ def check_step(
                          None if constraint is None else empty, in_box, tol)
     r_safe = obs.robot_radius + obs.obstacle_radius + margin
     p_next, v_next = robot.next_state(obs.position, obs.velocity, u)
-    p_rel = p_next[None, None, :] - obs.samples  # (N, L, 2)
+    # the filter's own samples: the observation's, or their weighted mean for the "mean" risk policy
+    own, own_weights = _own_samples(obs, constraint)
+    p_rel = p_next[None, None, :] - own  # (N, L, 2)
     h_dist = barrier_distance(p_rel, r_safe[:, None])
-    cvar_dist = cvar(h_dist, obs.weights, lev)
+    cvar_dist = cvar(h_dist, own_weights, lev)
     gap = np.sqrt(np.einsum("nlk,nlk->nl", p_rel, p_rel)) - r_safe[:, None]
-    weighted_gap = np.where(obs.weights > 0, gap, np.inf)
+    weighted_gap = np.where(own_weights > 0, gap, np.inf)
     barrier_cvar = rhs = None
     if constraint is not None:
         barrier_cvar, rhs = _constraint_sides(obs, constraint, r_safe, p_next, v_next, lev)
@@ -449,14 +452,19 @@ def check_step(
     return StepCheck(obs.rows, lev, cvar_dist, weighted_gap.min(axis=1), gap_now, barrier_cvar, rhs, in_box, tol)
 
 
+def _own_samples(obs: Observed, constraint: Constraint | None) -> tuple[np.ndarray, np.ndarray]:
+    """The samples the preset reasons on, (N, L', 2), and their weights (N, L'): one atom at the weighted
+    mean for a ``mean_atom`` constraint, else the observation's samples."""
+    if constraint is not None and constraint.mean_atom:
+        return obs.mean_prediction[:, None, :], np.ones((obs.rows.size, 1))
+    return obs.samples, obs.weights
+
+
 def _constraint_sides(
     obs: Observed, constraint: Constraint, r_safe: np.ndarray, p_next: np.ndarray, v_next: np.ndarray, lev: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
     """``CVaR_{lev}(h_{k+1}(u))`` and ``(1 - gamma) h_k`` of the preset's barrier, shape (N,) each."""
-    if constraint.mean_atom:
-        targets, weights = obs.mean_prediction[:, None, :], np.ones((obs.rows.size, 1))
-    else:
-        targets, weights = obs.samples, obs.weights
+    targets, weights = _own_samples(obs, constraint)
     v_obs = obs.obstacle_velocity[:, None, :]
     h_next = constraint.evaluate(p_next - targets, v_next - v_obs, r_safe[:, None], v_obs)
     obstacle_k = obs.mean_prediction if constraint.obstacle_at_k == "predicted" else obs.obstacle_position
