@@ -127,7 +127,7 @@ def generate_batch(
     B, R, S = count, MAX_ROWS, max(SAMPLE_COUNTS)
     robots = np.full(B, robot) if robot else np.array(ROBOTS)[rng.integers(0, 2, B)]
     cats = np.full(B, category) if category else np.array(CATEGORIES)[rng.choice(len(CATEGORIES), B, p=CATEGORY_PROBS)]
-    few, several, many = cats == "few", cats == "several", cats == "many"
+    few, several = cats == "few", cats == "several"
     near, degen = cats == "near_contact", cats == "degenerate"
 
     # obstacles in range and rows
@@ -336,14 +336,17 @@ def main(argv: list[str] | None = None) -> None:
     command = "python -m scripts.fuzz_filter" + (f" --calls {args.calls}" if args.calls != 100_000 else "")
     command += f" --seed {args.seed}" if args.seed else ""
     command += "".join(f' --presets "{p}"' for p in args.presets or [])
-    notes = [
-        f"# Fuzzing the safety filter\n\n`{command}` ({total} calls, {seconds:.0f} s on one core)\n",
+    legend = (
         "Each random scene (few / several / many obstacles in range, near contact, degenerate inputs; both robot "
         "models; some obstacles moving with the robot) goes through every preset. \"Own samples predict contact\": "
         "at the returned control, CVaR at the declared level of the distance barrier on the filter's own samples "
         "is negative (the independent checker in `tests/independent_check.py`); \"not in contact now\": of those, "
-        "the steps where the robot does not overlap any obstacle's current position. \"True constraint violated\": the "
-        "paper preset's exact (not linearised) CVaR barrier constraint fails at the returned control.\n",
+        "the steps where the robot does not overlap any obstacle's current position. \"True constraint violated\": "
+        "the paper preset's exact (not linearised) CVaR barrier constraint fails at the returned control."
+    )
+    notes = [
+        f"# Fuzzing the safety filter\n\n`{command}` ({total} calls, {seconds:.0f} s on one core)\n\n",
+        legend + "\n\n",
         text + "\n",
     ]
     if not all(c.certified_reported for c in counts.values()):

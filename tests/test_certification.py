@@ -209,7 +209,7 @@ def test_paper_presets_against_the_checker(preset, scene):
     is in the box; for the convex distance barrier (every linearisation a global lower bound) feasible
     implies the true constraint; and, once reported, ``certified`` is exactly the checker's verdict."""
     obs, u_nom, robot, _ = scene
-    u, info, check = _filter_and_check(preset, obs, u_nom, robot)
+    _, info, check = _filter_and_check(preset, obs, u_nom, robot)
     assert check.in_box
     gamma = PRESETS[preset].gamma
     np.testing.assert_allclose(check.rhs, (1 - gamma) * info.h_k[info.in_range], rtol=1e-9, atol=1e-9)
@@ -340,3 +340,21 @@ def test_sound_preset_rollouts_are_certified_on_every_feasible_step(robot, num_o
         if terminated or truncated:
             break
     assert certified_steps > 0
+
+
+def test_fuzz_script_counts_add_up(tmp_path, capsys):
+    """A short fuzz run: every preset gets its share of the calls, the sub-counts never exceed their
+    totals, and the markdown written to --out holds the command and the printed table."""
+    out = tmp_path / "fuzz.md"
+    fuzz_filter.main(["--calls", "45", "--seed", "4", "--out", str(out), "--no-progress"])
+    printed = capsys.readouterr().out
+    rows = [line.split("|")[1:-1] for line in printed.splitlines() if line.startswith("| ") and "preset" not in line]
+    assert [r[0].strip() for r in rows] == list(PRESETS)
+    numbers = [[int(x.strip().rstrip("*")) if x.strip() != "-" else 0 for x in r[1:]] for r in rows]
+    assert sum(n[0] for n in numbers) == 45
+    for calls, feasible, certified, not_cert, contact, contact_now, violated, box, nonfinite, exc in numbers:
+        assert feasible <= calls and certified <= calls and not_cert <= feasible
+        assert contact_now <= contact <= feasible and violated <= feasible
+        assert box == nonfinite == exc == 0
+    text = out.read_text()
+    assert "python -m scripts.fuzz_filter --calls 45 --seed 4" in text and rows[0][0] in text
