@@ -298,6 +298,8 @@ class Constraint:
         obstacle_at_k: obstacle position in h_k: "predicted" (mean prediction at k+1) | "current".
         mean_atom: the barrier is taken at the samples' weighted mean only (a deterministic CBF: the
             "mean" risk policy); else on every sample.
+        lookahead: T [s]: the barrier is evaluated at ``p_rel + T v_rel`` (constant velocity for T more
+            seconds; 0 is the paper's barrier at the state itself).
     """
 
     barrier: str = "zone"
@@ -308,6 +310,7 @@ class Constraint:
     margin: float = 0.0
     obstacle_at_k: str = "predicted"
     mean_atom: bool = False
+    lookahead: float = 0.0
 
     def __post_init__(self) -> None:
         for name, value, allowed in (
@@ -319,11 +322,14 @@ class Constraint:
                 raise ValueError(f"Constraint.{name} = {value!r} is not allowed; choose one of {list(allowed)}")
         if not 0.0 < self.gamma <= 1.0:
             raise ValueError(f"Constraint.gamma = {self.gamma!r} is not allowed; it must lie in (0, 1]")
+        if not (math.isfinite(self.lookahead) and self.lookahead >= 0.0):
+            raise ValueError(f"Constraint.lookahead = {self.lookahead!r} is not allowed; it must be a number >= 0")
 
     @classmethod
     def from_config(cls, config: Any) -> Constraint:
         """Read a filter configuration's field values (``barrier``, ``gamma``, ``kappa``, ``zone_variant``,
-        ``v_est``, ``margin``, ``h_k_obstacle``, ``risk``)."""
+        ``v_est``, ``margin``, ``h_k_obstacle``, ``risk``; ``lookahead`` where ``formulation`` is "sound")."""
+        sound = getattr(config, "formulation", "paper") == "sound"
         return cls(
             barrier=str(config.barrier),
             gamma=float(config.gamma),
@@ -333,10 +339,13 @@ class Constraint:
             margin=float(config.margin),
             obstacle_at_k=str(config.h_k_obstacle),
             mean_atom=config.risk == "mean",
+            lookahead=float(getattr(config, "lookahead", 0.0)) if sound else 0.0,
         )
 
     def evaluate(self, p_rel: np.ndarray, v_rel: np.ndarray, r_safe: np.ndarray, v_obstacle: np.ndarray) -> np.ndarray:
         """The barrier at relative states (..., 2); ``r_safe`` and ``v_obstacle`` broadcast against (...)."""
+        if self.lookahead:
+            p_rel = np.asarray(p_rel, dtype=float) + self.lookahead * np.asarray(v_rel, dtype=float)
         if self.barrier == "distance":
             return barrier_distance(p_rel, r_safe)
         if self.barrier == "cone":

@@ -358,3 +358,24 @@ def test_fuzz_script_counts_add_up(tmp_path, capsys):
         assert box == nonfinite == exc == 0
     text = out.read_text()
     assert "python -m scripts.fuzz_filter --calls 45 --seed 4" in text and rows[0][0] in text
+
+
+def test_calibration_script_records_and_outputs(tmp_path):
+    """A tiny calibration run: the bins partition the recorded pairs, every frequency is a count over
+    pairs, the contact records agree with the env's collision flag, and the script writes its files."""
+    from scripts import calibration
+
+    setting = calibration.Setting("Proposed", 5, 0.05, resample=True)
+    rec = calibration.run_setting(setting, [20000], max_steps=60)
+    assert rec.levels.size == rec.violated.size == rec.contact.size > 0
+    assert np.all((rec.levels > 0) & (rec.levels <= 1))
+    bins = calibration.reliability(rec)
+    assert sum(b.pairs for b in bins) == rec.levels.size
+    assert sum(b.violations for b in bins) == int(rec.violated.sum())
+    assert rec.contacts_on_feasible <= rec.collisions <= rec.episodes == 1
+    assert int(rec.contact.sum()) >= rec.contacts_on_feasible  # a contact step has a touching pair
+    calibration.main(["--episodes", "1", "--mc-episodes", "1", "--obstacles", "5", "--sigmas", "0.05",
+                      "--mc-obstacles", "5", "--max-steps", "40", "--out", str(tmp_path)])
+    text = (tmp_path / "calibration.md").read_text()
+    assert "python -m scripts.calibration --episodes 1" in text and "once per episode" in text
+    assert (tmp_path / "calibration.png").stat().st_size > 10_000

@@ -1,0 +1,309 @@
+"""Calibration of the filter's declared risk levels against the env's true obstacle motion.
+
+    python -m scripts.calibration                       # -> docs/results/calibration.md and calibration.png
+    python -m scripts.calibration --episodes 5 --mc-episodes 10 --out out/calibration
+
+The filter (default presets: ``Proposed`` and, where ``safety_filter.PRESETS`` has it, ``Proposed (sound)``)
+runs in front of the go-to-goal controller in seeded episodes (development seeds 20000 and up), deploy
+protocol: episodes continue through infeasible steps with the filter's fallback and end at the goal, a
+collision or the time limit. At every feasible step and every in-range obstacle ``i`` the filter declares a
+level ``beta_i``: on its own samples, ``P(h_{k+1} >= c_i) >= 1 - beta_i`` for the barrier condition (eq. psafe).
+After the step the env's TRUE next state (``env.unwrapped.ground_truth()``) says whether
+
+* the condition is violated: the preset's barrier at the true next robot and obstacle states is below the
+  right-hand side ``c_i`` (``FilterInfo.rhs`` where reported, else ``(1 - gamma) h_k``), and
+* the robot touches obstacle ``i`` (true ``h^D_{k+1} < 0``).
+
+Per declared-level bin the observed frequencies are compared with the level (a reliability diagram): a
+calibrated (or conservative) filter has every point on or below the diagonal. Each setting is run with the
+default prediction sets (offsets drawn once per episode) and with per-step resampled sets
+(``resample_predictions=True``). A Monte Carlo run estimates the contact frequency per feasible step (the
+issue's target is <= 1e-4) with an exact 95% interval.
+"""
+
+from __future__ import annotations
+
+import argparse
+import shlex
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from scripts.fuzz_filter import ROOT, load_checker
+
+LEVEL_EDGES = (0.0, 0.002, 0.01, 0.05, 0.1, 0.25, 0.5, 0.75, 1.0)
+SET_NAMES = {False: "once per episode", True: "resampled per step"}
+SOUND = "Proposed (sound)"
+
+
+@dataclass(frozen=True)
+class Setting:
+    """One experimental cell.
+
+    Attributes:
+        preset: filter preset name.
+        num_obstacles: N.
+        noise_std: sigma [m] of the true motion noise and of the prediction samples.
+        resample: per-step resampled prediction sets instead of once per episode.
+    """
+
+    preset: str
+    num_obstacles: int
+    noise_std: float
+    resample: bool
+
+    @property
+    def label(self) -> str:
+        """Short text for tables and legends."""
+        return f"{self.preset}, N={self.num_obstacles}, sigma={self.noise_std:g}, {SET_NAMES[self.resample]}"
+
+
+@dataclass
+class Records:
+    """What the episodes of one setting produced.
+
+    Attributes:
+        levels: declared level of each (feasible step, in-range obstacle) pair, shape (P,).
+        violated: the condition failed at the true next state, shape (P,).
+        contact: the robot touched that obstacle at the true next state, shape (P,).
+        steps, feasible_steps, contacts_on_feasible, episodes, collisions: counts.
+    """
+
+    levels: np.ndarray
+    violated: np.ndarray
+    contact: np.ndarray
+    steps: int = 0
+    feasible_steps: int = 0
+    contacts_on_feasible: int = 0
+    episodes: int = 0
+    collisions: int = 0
+
+
+def _true_condition(checker, constraint, gt, robot_next, rows, r_safe, rhs) -> tuple[np.ndarray, np.ndarray]:
+    """(violated, contact) of the in-range ``rows`` at the true next state ``gt`` (env ground truth)."""
+    p_rel = robot_next[0:2] - gt["obstacle_positions"][rows]
+    v_obst = gt["obstacle_velocities"][rows]
+    v_rel = robot_next[2:4] - v_obst
+    h_true = constraint.evaluate(p_rel, v_rel, r_safe, v_obst)
+    contact = checker.barrier_distance(p_rel, r_safe) < 0.0
+    return h_true < rhs, contact
+
+
+def run_setting(setting: Setting, seeds: list[int], max_steps: int | None = None) -> Records:
+    """Run the episodes of ``setting`` (one per seed) and record every feasible (step, obstacle) pair."""
+    import gymnasium as gym
+
+    import crowd_gym  # noqa: F401  (registers the env)
+    from agents import GoToGoal
+    from safety_filter import SafetyFilterWrapper
+
+    checker = load_checker()
+    env = SafetyFilterWrapper(
+        gym.make("CrowdNav-CVaR-v0", num_obstacles=setting.num_obstacles, noise_std=setting.noise_std,
+                 resample_predictions=setting.resample),
+        setting.preset, record_time=False,
+    )
+    config = env.safety_filter.config
+    constraint = checker.Constraint.from_config(config)
+    policy = GoToGoal.for_env(env)
+    levels, violated, contact = [], [], []
+    rec = Records(np.zeros(0), np.zeros(0, bool), np.zeros(0, bool))
+    for seed in seeds:
+        obs, _ = env.reset(seed=seed)
+        rec.episodes += 1
+        for _ in range(max_steps or env.unwrapped.config.max_steps):
+            obs, _, terminated, truncated, info = env.step(policy.act(obs))
+            rec.steps += 1
+            fi = env.last_info
+            if fi.feasible:
+                rec.feasible_steps += 1
+                rec.contacts_on_feasible += bool(info["collision"])
+                rows = np.flatnonzero(fi.in_range)
+                if rows.size:
+                    rhs = getattr(fi, "rhs", None)
+                    rhs = (1.0 - config.gamma) * fi.h_k[rows] if rhs is None else np.asarray(rhs)[rows]
+                    gt = env.unwrapped.ground_truth()
+                    bad, touch = _true_condition(checker, constraint, gt, gt["robot_state"], rows, fi.r_safe[rows], rhs)
+                    levels.append(fi.levels[rows])
+                    violated.append(bad)
+                    contact.append(touch)
+            if terminated or truncated:
+                rec.collisions += bool(info["collision"])
+                break
+    if levels:
+        rec.levels, rec.violated, rec.contact = np.concatenate(levels), np.concatenate(violated), np.concatenate(contact)
+    return rec
+
+
+@dataclass(frozen=True)
+class BinRow:
+    """One declared-level bin of a reliability diagram."""
+
+    low: float
+    high: float
+    pairs: int
+    mean_level: float
+    violations: int
+    contacts: int
+
+
+def reliability(rec: Records, edges: tuple[float, ...] = LEVEL_EDGES) -> list[BinRow]:
+    """Bins of the declared level (``low < level <= high``) with their observed counts; empty bins dropped."""
+    rows = []
+    for lo, hi in zip(edges[:-1], edges[1:]):
+        m = (rec.levels > lo) & (rec.levels <= hi)
+        if m.any():
+            rows.append(BinRow(lo, hi, int(m.sum()), float(rec.levels[m].mean()), int(rec.violated[m].sum()),
+                               int(rec.contact[m].sum())))
+    return rows
+
+
+def _freq(events: int, trials: int) -> str:
+    lo, hi = load_checker().binomial_interval(events, trials)
+    return f"{events / trials:.4f} [{lo:.4f}, {hi:.4f}]"
+
+
+def calibration_table(results: dict[Setting, Records]) -> str:
+    """Markdown: per setting and level bin, the pairs, mean level and observed frequencies (95% interval)."""
+    lines = ["| setting | declared level | pairs | mean level | P(condition violated) [95%] | P(contact) [95%] |",
+             "|---|---|---|---|---|---|"]
+    for setting, rec in results.items():
+        for b in reliability(rec):
+            lines.append(f"| {setting.label} | ({b.low:g}, {b.high:g}] | {b.pairs} | {b.mean_level:.4f} "
+                         f"| {_freq(b.violations, b.pairs)} | {_freq(b.contacts, b.pairs)} |")
+    return "\n".join(lines)
+
+
+def summary_table(results: dict[Setting, Records]) -> str:
+    """Markdown: per setting, the pair-weighted excess of the violation frequency over the declared level."""
+    lines = ["| setting | episodes | collisions | feasible steps | pairs | mean declared level "
+             "| violation frequency | pairs violated above their bin's level | contact frequency |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for setting, rec in results.items():
+        n = rec.levels.size
+        over = sum(b.pairs for b in reliability(rec) if b.violations / b.pairs > b.high)
+        lines.append(
+            f"| {setting.label} | {rec.episodes} | {rec.collisions} | {rec.feasible_steps} | {n} "
+            f"| {rec.levels.mean() if n else float('nan'):.4f} | {rec.violated.mean() if n else float('nan'):.4f} "
+            f"| {over / n if n else float('nan'):.3f} | {rec.contact.mean() if n else float('nan'):.5f} |"
+        )
+    return "\n".join(lines)
+
+
+def monte_carlo_table(results: dict[Setting, Records]) -> str:
+    """Markdown: contacts per feasible step with an exact 95% interval."""
+    lines = ["| setting | episodes | feasible steps | contacts on feasible steps | contact frequency per feasible step [95%] |",
+             "|---|---|---|---|---|"]
+    for setting, rec in results.items():
+        lo, hi = load_checker().binomial_interval(rec.contacts_on_feasible, rec.feasible_steps)
+        freq = rec.contacts_on_feasible / max(rec.feasible_steps, 1)
+        lines.append(f"| {setting.label} | {rec.episodes} | {rec.feasible_steps} | {rec.contacts_on_feasible} "
+                     f"| {freq:.2e} [{lo:.2e}, {hi:.2e}] |")
+    return "\n".join(lines)
+
+
+def plot(results: dict[Setting, Records], path: Path) -> None:
+    """Reliability diagram (log-log): observed violation and contact frequency against the mean level per bin."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    floor = 1e-5
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.8), sharey=True)
+    for ax, kind, title in ((axes[0], "violations", "barrier condition violated"), (axes[1], "contacts", "contact")):
+        ax.plot([1e-4, 1], [1e-4, 1], color="0.5", lw=1, ls="--", label="observed = declared")
+        for setting, rec in results.items():
+            rows = reliability(rec)
+            if not rows:
+                continue
+            x = np.array([b.mean_level for b in rows])
+            k = np.array([getattr(b, kind) for b in rows])
+            n = np.array([b.pairs for b in rows])
+            ci = np.array([load_checker().binomial_interval(int(a), int(b)) for a, b in zip(k, n)])
+            y = np.maximum(k / n, floor)
+            err = np.stack([y - np.maximum(ci[:, 0], floor), np.maximum(ci[:, 1], floor) - y])
+            ax.errorbar(x, y, yerr=np.maximum(err, 0), marker="o" if setting.resample else "s", ms=4, capsize=2,
+                        ls="-" if setting.resample else ":", label=setting.label)
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.set_xlim(5e-4, 1.2)
+        ax.set_ylim(floor / 2, 1.2)
+        ax.set_xlabel("declared risk level (bin mean)")
+        ax.set_title(title)
+        ax.grid(True, which="both", alpha=0.2)
+    axes[0].set_ylabel(f"observed frequency per (step, obstacle) (zero drawn at {floor:g})")
+    handles, labels = axes[0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="lower center", ncol=2, fontsize=7, frameon=False)
+    fig.tight_layout(rect=(0, 0.05 + 0.025 * ((len(labels) + 1) // 2), 1, 1))
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def default_presets() -> list[str]:
+    """``Proposed`` and, where it exists, ``Proposed (sound)``."""
+    from safety_filter import PRESETS
+
+    return ["Proposed"] + ([SOUND] if SOUND in PRESETS else [])
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--presets", nargs="+", default=None, help="default: Proposed (and Proposed (sound) if present)")
+    parser.add_argument("--obstacles", type=int, nargs="+", default=[5, 20])
+    parser.add_argument("--sigmas", type=float, nargs="+", default=[0.05, 0.15])
+    parser.add_argument("--episodes", type=int, default=16, help="episodes per calibration setting")
+    parser.add_argument("--mc-obstacles", type=int, nargs="+", default=[5, 20])
+    parser.add_argument("--mc-sigma", type=float, default=0.05)
+    parser.add_argument("--mc-episodes", type=int, default=80, help="episodes per Monte Carlo setting")
+    parser.add_argument("--seed", type=int, default=20000, help="first seed (development seeds: 20000 and up)")
+    parser.add_argument("--max-steps", type=int, default=None, help="cap on the steps of an episode")
+    parser.add_argument("--out", type=Path, default=ROOT / "docs" / "results")
+    args = parser.parse_args(argv)
+    if args.seed < 20000:
+        parser.error("--seed must be >= 20000 (development seeds; 10000+ are the benchmark's)")
+    presets = args.presets or default_presets()
+    t0 = time.perf_counter()
+    calib: dict[Setting, Records] = {}
+    seeds = [args.seed + i for i in range(args.episodes)]
+    for preset in presets:
+        for n in args.obstacles:
+            for sigma in args.sigmas:
+                for resample in (False, True):
+                    s = Setting(preset, n, sigma, resample)
+                    calib[s] = run_setting(s, seeds, args.max_steps)
+                    print(f"  {s.label}: {calib[s].levels.size} pairs, {time.perf_counter() - t0:.0f} s",
+                          file=sys.stderr, flush=True)
+    mc: dict[Setting, Records] = {}
+    mc_seeds = [args.seed + args.episodes + i for i in range(args.mc_episodes)]
+    for preset in presets:
+        for n in args.mc_obstacles:
+            for resample in (False, True):
+                s = Setting(preset, n, args.mc_sigma, resample)
+                mc[s] = run_setting(s, mc_seeds, args.max_steps)
+                print(f"  MC {s.label}: {mc[s].feasible_steps} feasible steps, {time.perf_counter() - t0:.0f} s",
+                      file=sys.stderr, flush=True)
+    seconds = time.perf_counter() - t0
+    args.out.mkdir(parents=True, exist_ok=True)
+    plot(calib, args.out / "calibration.png")
+    given = sys.argv[1:] if argv is None else list(argv)
+    command = " ".join(["python -m scripts.calibration", *map(shlex.quote, given)])
+    text = "\n\n".join([
+        f"# Calibration of the declared risk levels\n\n`{command}` ({seconds:.0f} s on one core; seeds "
+        f"{args.seed}-{args.seed + args.episodes - 1} for the reliability diagram, "
+        f"{mc_seeds[0]}-{mc_seeds[-1]} for the Monte Carlo run)" if mc_seeds else
+        f"# Calibration of the declared risk levels\n\n`{command}` ({seconds:.0f} s on one core)",
+        "![reliability diagram](calibration.png)",
+        "## Per setting\n\n" + summary_table(calib),
+        "## Reliability diagram (per declared-level bin)\n\n" + calibration_table(calib),
+        "## Monte Carlo: contact frequency per feasible step\n\n" + monte_carlo_table(mc),
+    ]) + "\n"
+    (args.out / "calibration.md").write_text(text)
+    print(text)
+
+
+if __name__ == "__main__":
+    main()
