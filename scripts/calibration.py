@@ -24,6 +24,7 @@ issue's target is <= 1e-4) with an exact 95% interval.
 from __future__ import annotations
 
 import argparse
+import itertools
 import shlex
 import sys
 import time
@@ -153,7 +154,7 @@ class BinRow:
 def reliability(rec: Records, edges: tuple[float, ...] = LEVEL_EDGES) -> list[BinRow]:
     """Bins of the declared level (``low < level <= high``) with their observed counts; empty bins dropped."""
     rows = []
-    for lo, hi in zip(edges[:-1], edges[1:]):
+    for lo, hi in itertools.pairwise(edges):
         m = (rec.levels > lo) & (rec.levels <= hi)
         if m.any():
             rows.append(BinRow(lo, hi, int(m.sum()), float(rec.levels[m].mean()), int(rec.violated[m].sum()),
@@ -179,8 +180,8 @@ def calibration_table(results: dict[Setting, Records]) -> str:
 
 def summary_table(results: dict[Setting, Records]) -> str:
     """Markdown: per setting, the pair-weighted excess of the violation frequency over the declared level."""
-    lines = ["| setting | episodes | collisions | feasible steps | pairs | mean declared level "
-             "| violation frequency | pairs violated above their bin's level | contact frequency |",
+    lines = [("| setting | episodes | collisions | feasible steps | pairs | mean declared level "
+              "| violation frequency | share of pairs in bins violated above the bin's upper level | contact frequency |"),
              "|---|---|---|---|---|---|---|---|---|"]
     for setting, rec in results.items():
         n = rec.levels.size

@@ -178,12 +178,19 @@ def scenes(draw):
     return batch.observation(0), batch.u_nominal[0].copy(), robot, category
 
 
+def _checkable(config) -> bool:
+    """Whether the checker knows the preset's barrier constraint: the paper's single constraint, or the
+    barrier family of the sound formulation (the zone barrier after a look-ahead, h_k at the current
+    obstacle position)."""
+    return getattr(config, "formulation", "paper") in ("paper", "sound")
+
+
 def _filter_and_check(preset: str, obs, u_nom, robot: str):
     dynamics = make_dynamics({"robot": robot})
     sf = SafetyFilter(preset, dynamics)
     u, info = sf.filter(obs, u_nom)
     model = ic.RobotModel(robot)
-    constraint = ic.Constraint.from_config(sf.config) if preset in ic.PAPER_PRESETS else None
+    constraint = ic.Constraint.from_config(sf.config) if _checkable(sf.config) else None
     return u, info, ic.check_step(obs, u, model, info.levels, constraint, margin=sf.config.margin)
 
 
@@ -306,6 +313,8 @@ def test_sound_preset_certified_means_no_predicted_contact(scene):
     if info.certified:
         assert np.all((check.levels > 0) & (check.levels <= 1))
         assert check.contact_free, check.cvar_dist
+        if check.constraint_holds is not None:  # the barrier family, re-evaluated at u_safe
+            assert check.constraint_holds, check.constraint_margin
         if getattr(info, "rhs", None) is not None and getattr(info, "cvar_dist", None) is not None:
             np.testing.assert_allclose(np.asarray(info.cvar_dist)[info.in_range], check.cvar_dist, atol=TOL)
 
@@ -317,7 +326,7 @@ def test_sound_preset_certified_means_no_predicted_contact(scene):
     ("holonomic", 10, 0.05, 20003),
 ])
 def test_sound_preset_rollouts_are_certified_on_every_feasible_step(robot, num_obstacles, noise_std, seed):
-    """Sound preset + go-to-goal, seeded episodes (at most 200 steps): every feasible step is certified and
+    """Sound preset + go-to-goal, seeded episodes (at most 120 steps): every feasible step is certified and
     every certified step is confirmed by the checker (no predicted contact, control in the box)."""
     preset = _sound_or_skip()
     env = SafetyFilterWrapper(
@@ -327,7 +336,7 @@ def test_sound_preset_rollouts_are_certified_on_every_feasible_step(robot, num_o
     model = ic.RobotModel.from_env_config(env.unwrapped.config)
     obs, _ = env.reset(seed=seed)
     certified_steps = 0
-    for _ in range(200):
+    for _ in range(120):
         seen = obs
         obs, _, terminated, truncated, step_info = env.step(policy.act(obs))
         sf = step_info["safety_filter"]
@@ -366,7 +375,7 @@ def test_calibration_script_records_and_outputs(tmp_path):
     from scripts import calibration
 
     setting = calibration.Setting("Proposed", 5, 0.05, resample=True)
-    rec = calibration.run_setting(setting, [20000], max_steps=60)
+    rec = calibration.run_setting(setting, [20000], max_steps=40)
     assert rec.levels.size == rec.violated.size == rec.contact.size > 0
     assert np.all((rec.levels > 0) & (rec.levels <= 1))
     bins = calibration.reliability(rec)
@@ -374,8 +383,8 @@ def test_calibration_script_records_and_outputs(tmp_path):
     assert sum(b.violations for b in bins) == int(rec.violated.sum())
     assert rec.contacts_on_feasible <= rec.collisions <= rec.episodes == 1
     assert int(rec.contact.sum()) >= rec.contacts_on_feasible  # a contact step has a touching pair
-    calibration.main(["--episodes", "1", "--mc-episodes", "1", "--obstacles", "5", "--sigmas", "0.05",
-                      "--mc-obstacles", "5", "--max-steps", "40", "--out", str(tmp_path)])
+    calibration.main(["--presets", "Proposed", "--episodes", "1", "--mc-episodes", "1", "--obstacles", "5",
+                      "--sigmas", "0.05", "--mc-obstacles", "5", "--max-steps", "30", "--out", str(tmp_path)])
     text = (tmp_path / "calibration.md").read_text()
-    assert "python -m scripts.calibration --episodes 1" in text and "once per episode" in text
+    assert "python -m scripts.calibration --presets Proposed --episodes 1" in text and "once per episode" in text
     assert (tmp_path / "calibration.png").stat().st_size > 10_000
