@@ -259,7 +259,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--episodes", type=int, default=16, help="episodes per calibration setting")
     parser.add_argument("--mc-obstacles", type=int, nargs="+", default=[5, 20])
     parser.add_argument("--mc-sigma", type=float, default=0.05)
-    parser.add_argument("--mc-episodes", type=int, default=80, help="episodes per Monte Carlo setting")
+    parser.add_argument("--mc-episodes", type=int, default=150, help="episodes per Monte Carlo setting")
     parser.add_argument("--seed", type=int, default=20000, help="first seed (development seeds: 20000 and up)")
     parser.add_argument("--max-steps", type=int, default=None, help="cap on the steps of an episode")
     parser.add_argument("--out", type=Path, default=ROOT / "docs" / "results")
@@ -267,7 +267,7 @@ def main(argv: list[str] | None = None) -> None:
     if args.seed < 20000:
         parser.error("--seed must be >= 20000 (development seeds; 10000+ are the benchmark's)")
     presets = args.presets or default_presets()
-    t0 = time.perf_counter()
+    t0 = time.process_time()
     calib: dict[Setting, Records] = {}
     seeds = [args.seed + i for i in range(args.episodes)]
     for preset in presets:
@@ -276,7 +276,7 @@ def main(argv: list[str] | None = None) -> None:
                 for resample in (False, True):
                     s = Setting(preset, n, sigma, resample)
                     calib[s] = run_setting(s, seeds, args.max_steps)
-                    print(f"  {s.label}: {calib[s].levels.size} pairs, {time.perf_counter() - t0:.0f} s",
+                    print(f"  {s.label}: {calib[s].levels.size} pairs, {time.process_time() - t0:.0f} s",
                           file=sys.stderr, flush=True)
     mc: dict[Setting, Records] = {}
     mc_seeds = [args.seed + args.episodes + i for i in range(args.mc_episodes)]
@@ -285,18 +285,18 @@ def main(argv: list[str] | None = None) -> None:
             for resample in (False, True):
                 s = Setting(preset, n, args.mc_sigma, resample)
                 mc[s] = run_setting(s, mc_seeds, args.max_steps)
-                print(f"  MC {s.label}: {mc[s].feasible_steps} feasible steps, {time.perf_counter() - t0:.0f} s",
+                print(f"  MC {s.label}: {mc[s].feasible_steps} feasible steps, {time.process_time() - t0:.0f} s",
                       file=sys.stderr, flush=True)
-    seconds = time.perf_counter() - t0
+    seconds = time.process_time() - t0
     args.out.mkdir(parents=True, exist_ok=True)
     plot(calib, args.out / "calibration.png")
     given = sys.argv[1:] if argv is None else list(argv)
     command = " ".join(["python -m scripts.calibration", *map(shlex.quote, given)])
+    seeds_note = f"seeds {args.seed}-{args.seed + args.episodes - 1} for the reliability diagram"
+    if mc_seeds:
+        seeds_note += f", {mc_seeds[0]}-{mc_seeds[-1]} for the Monte Carlo run"
     text = "\n\n".join([
-        f"# Calibration of the declared risk levels\n\n`{command}` ({seconds:.0f} s on one core; seeds "
-        f"{args.seed}-{args.seed + args.episodes - 1} for the reliability diagram, "
-        f"{mc_seeds[0]}-{mc_seeds[-1]} for the Monte Carlo run)" if mc_seeds else
-        f"# Calibration of the declared risk levels\n\n`{command}` ({seconds:.0f} s on one core)",
+        f"# Calibration of the declared risk levels\n\n`{command}` ({seconds:.0f} s of CPU time, one process; {seeds_note})",
         "![reliability diagram](calibration.png)",
         "## Per setting\n\n" + summary_table(calib),
         "## Reliability diagram (per declared-level bin)\n\n" + calibration_table(calib),

@@ -278,7 +278,8 @@ def tally(counts: Counts, checker: ModuleType, obs: dict, u_nom: np.ndarray, sf:
 
 
 def run(calls: int, seed: int, presets: list[str] | None = None, progress: bool = False) -> tuple[dict[str, Counts], float]:
-    """Fuzz ``calls`` filter calls (each scene through every preset); returns the counts and the seconds."""
+    """Fuzz ``calls`` filter calls (each scene through every preset); returns the counts and the CPU seconds
+    of this process (wall time on a shared machine says little)."""
     import warnings
 
     from safety_filter import PRESETS, SafetyFilter, make_dynamics
@@ -293,7 +294,7 @@ def run(calls: int, seed: int, presets: list[str] | None = None, progress: bool 
     constraints = {n: checker.Constraint.from_config(filters[(n, ROBOTS[0])].config) if n in checker.PAPER_PRESETS else None
                    for n in names}
     rng = np.random.default_rng(seed)
-    t0 = time.perf_counter()
+    t0 = time.process_time()
     num_scenes = -(-calls // len(names))
     for k, (obs, u_nom, robot, _) in enumerate(scenes(rng, num_scenes)):
         for name in names:
@@ -301,8 +302,8 @@ def run(calls: int, seed: int, presets: list[str] | None = None, progress: bool 
                 break
             tally(counts[name], checker, obs, u_nom, filters[(name, robot)], models[robot], constraints[name])
         if progress and k % 1000 == 0:
-            print(f"  {k}/{num_scenes} scenes, {time.perf_counter() - t0:.0f} s", file=sys.stderr, flush=True)
-    return counts, time.perf_counter() - t0
+            print(f"  {k}/{num_scenes} scenes, {time.process_time() - t0:.0f} s CPU", file=sys.stderr, flush=True)
+    return counts, time.process_time() - t0
 
 
 def table(counts: dict[str, Counts]) -> str:
@@ -332,7 +333,7 @@ def main(argv: list[str] | None = None) -> None:
     text = table(counts)
     print(text)
     total = sum(c.calls for c in counts.values())
-    print(f"{total} calls in {seconds:.0f} s ({total / seconds:.0f} calls/s)")
+    print(f"{total} calls in {seconds:.0f} s CPU ({total / max(seconds, 1e-9):.0f} calls per CPU second)")
     command = "python -m scripts.fuzz_filter" + (f" --calls {args.calls}" if args.calls != 100_000 else "")
     command += f" --seed {args.seed}" if args.seed else ""
     command += "".join(f' --presets "{p}"' for p in args.presets or [])
@@ -345,7 +346,7 @@ def main(argv: list[str] | None = None) -> None:
         "the paper preset's exact (not linearised) CVaR barrier constraint fails at the returned control."
     )
     notes = [
-        f"# Fuzzing the safety filter\n\n`{command}` ({total} calls, {seconds:.0f} s on one core)\n\n",
+        f"# Fuzzing the safety filter\n\n`{command}` ({total} calls, {seconds:.0f} s of CPU time, one process)\n\n",
         legend + "\n\n",
         text + "\n",
     ]
