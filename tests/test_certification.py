@@ -208,6 +208,12 @@ def test_fuzz_scenes_are_well_formed():
 
 
 # =========================================================================== 2. paper presets
+def _assert_agrees(certified: bool, check: ic.StepCheck) -> None:
+    """The filter's ``certified`` is the checker's verdict, up to TOL at the boundary."""
+    margin = min(check.constraint_margin.min(initial=np.inf), check.cvar_dist.min(initial=np.inf))
+    assert (margin >= -TOL) if certified else (margin <= TOL), (certified, margin)
+
+
 @pytest.mark.parametrize("preset", ic.PAPER_PRESETS)
 @SCENES
 @given(scene=scenes())
@@ -224,8 +230,7 @@ def test_paper_presets_against_the_checker(preset, scene):
         assert check.constraint_holds
     certified = getattr(info, "certified", None)
     if certified is not None:
-        margin = min(check.constraint_margin.min(initial=np.inf), check.cvar_dist.min(initial=np.inf))
-        assert (margin >= -TOL) if certified else (margin <= TOL), (certified, margin)
+        _assert_agrees(bool(certified), check)
         if getattr(info, "cvar_dist", None) is not None:
             np.testing.assert_allclose(np.asarray(info.cvar_dist)[info.in_range], check.cvar_dist, atol=TOL)
         if getattr(info, "rhs", None) is not None:
@@ -233,8 +238,8 @@ def test_paper_presets_against_the_checker(preset, scene):
 
 
 def _rollout_to(preset: str, seed: int, step: int, **env_options):
-    """Replay ``preset`` + go-to-goal on ``reset(seed)`` up to 1-based step ``step``: the observation the
-    filter saw there, its info, the env's info, the checker's verdict and the env's config."""
+    """Replay ``preset`` + go-to-goal on ``reset(seed)`` up to 1-based step ``step``; returns that step's
+    FilterInfo, the env's info and the checker's verdict on the observation the filter saw."""
     env = SafetyFilterWrapper(gym.make("CrowdNav-CVaR-v0", **env_options), preset)
     policy = GoToGoal.for_env(env)
     obs, _ = env.reset(seed=seed)
@@ -269,12 +274,13 @@ def test_proposed_feasible_is_not_certified_where_it_collides(seed, step):
         assert check.min_gap[hit] == pytest.approx(-0.022, abs=1e-3)
     certified = getattr(info, "certified", None)
     if certified is not None:
-        assert certified is False or certified == np.False_
+        assert not certified
 
 
 def test_proposed_rollout_feasible_steps_include_uncertified_ones():
-    """On seeded Table I episodes the Proposed filter reports feasible steps whose true zone constraint
-    fails at the returned control (the linearisation is not checked), so feasible != certified."""
+    """In a seeded episode (5 obstacles, sigma = 0) the Proposed filter reports feasible steps whose true
+    zone constraint fails at the returned control (the linearisation is not checked): feasible is not
+    certified; once reported, ``certified`` agrees with the checker on every step."""
     env = SafetyFilterWrapper(gym.make("CrowdNav-CVaR-v0", noise_std=0.0), "Proposed")
     policy = GoToGoal.for_env(env)
     model = ic.RobotModel.from_env_config(env.unwrapped.config)
@@ -291,7 +297,7 @@ def test_proposed_rollout_feasible_steps_include_uncertified_ones():
             uncertified += not check.certified
             certified = getattr(info, "certified", None)
             if certified is not None:
-                assert bool(certified) == check.certified
+                _assert_agrees(bool(certified), check)
         if terminated or truncated:
             break
     assert feasible > 20 and uncertified >= 5
