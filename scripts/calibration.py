@@ -38,6 +38,16 @@ from scripts.fuzz_filter import ROOT, load_checker
 LEVEL_EDGES = (0.0, 0.002, 0.01, 0.05, 0.1, 0.25, 0.5, 0.75, 1.0)
 SET_NAMES = {False: "once per episode", True: "resampled per step"}
 SOUND = "Proposed (sound)"
+WHY = (
+    "Why: with the default sets each obstacle's L offsets are drawn once per episode and reused at every step, "
+    "so the true noise of step k is not a fresh draw beside the samples: an obstacle whose set happens to be "
+    "narrow (or lopsided) under-covers at every step of the episode, and the errors of a whole episode are "
+    "correlated. Resampled sets make the true next position and the L samples exchangeable draws at every step "
+    "(up to the samples' 3-sigma truncation), so the chance that the truth falls below the j-th smallest sample "
+    "is j / (L + 1) whatever the episode. Neither can be calibrated below a level of about 1 / (L + 1): at "
+    "beta < 1 / L the CVaR is the smallest sample, and the truth falls below the smallest of L = 20 exchangeable "
+    "samples with probability 1 / 21 ~ 0.05, so levels near 0.001 are only met where the constraint is slack."
+)
 
 
 @dataclass(frozen=True)
@@ -70,12 +80,14 @@ class Records:
         levels: declared level of each (feasible step, in-range obstacle) pair, shape (P,).
         violated: the condition failed at the true next state, shape (P,).
         contact: the robot touched that obstacle at the true next state, shape (P,).
+        outside: the obstacle's true next position lies outside the bounding box of its samples, shape (P,).
         steps, feasible_steps, contacts_on_feasible, episodes, collisions: counts.
     """
 
     levels: np.ndarray
     violated: np.ndarray
     contact: np.ndarray
+    outside: np.ndarray
     steps: int = 0
     feasible_steps: int = 0
     contacts_on_feasible: int = 0
@@ -110,12 +122,13 @@ def run_setting(setting: Setting, seeds: list[int], max_steps: int | None = None
     config = env.safety_filter.config
     constraint = checker.Constraint.from_config(config)
     policy = GoToGoal.for_env(env)
-    levels, violated, contact = [], [], []
-    rec = Records(np.zeros(0), np.zeros(0, bool), np.zeros(0, bool))
+    levels, violated, contact, outside = [], [], [], []
+    rec = Records(np.zeros(0), np.zeros(0, bool), np.zeros(0, bool), np.zeros(0, bool))
     for seed in seeds:
         obs, _ = env.reset(seed=seed)
         rec.episodes += 1
         for _ in range(max_steps or env.unwrapped.config.max_steps):
+            seen = obs
             obs, _, terminated, truncated, info = env.step(policy.act(obs))
             rec.steps += 1
             fi = env.last_info
@@ -131,12 +144,20 @@ def run_setting(setting: Setting, seeds: list[int], max_steps: int | None = None
                     levels.append(fi.levels[rows])
                     violated.append(bad)
                     contact.append(touch)
+                    outside.append(_outside_samples(seen["prediction_samples"][rows], gt["obstacle_positions"][rows]))
             if terminated or truncated:
                 rec.collisions += bool(info["collision"])
                 break
     if levels:
-        rec.levels, rec.violated, rec.contact = np.concatenate(levels), np.concatenate(violated), np.concatenate(contact)
+        rec.levels, rec.violated = np.concatenate(levels), np.concatenate(violated)
+        rec.contact, rec.outside = np.concatenate(contact), np.concatenate(outside)
     return rec
+
+
+def _outside_samples(samples: np.ndarray, truth: np.ndarray) -> np.ndarray:
+    """Whether each true position (N, 2) lies outside the axis-aligned box of its samples (N, L, 2)."""
+    s = np.asarray(samples, dtype=float)
+    return np.any((truth < s.min(axis=1)) | (truth > s.max(axis=1)), axis=1)
 
 
 @dataclass(frozen=True)
@@ -181,16 +202,46 @@ def calibration_table(results: dict[Setting, Records]) -> str:
 def summary_table(results: dict[Setting, Records]) -> str:
     """Markdown: per setting, the pair-weighted excess of the violation frequency over the declared level."""
     lines = [("| setting | episodes | collisions | feasible steps | pairs | mean declared level "
-              "| violation frequency | share of pairs in bins violated above the bin's upper level | contact frequency |"),
-             "|---|---|---|---|---|---|---|---|---|"]
+              "| violation frequency | excess over the level | truth outside the samples' box | contact frequency |"),
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for setting, rec in results.items():
         n = rec.levels.size
-        over = sum(b.pairs for b in reliability(rec) if b.violations / b.pairs > b.high)
+        nan = float("nan")
         lines.append(
             f"| {setting.label} | {rec.episodes} | {rec.collisions} | {rec.feasible_steps} | {n} "
-            f"| {rec.levels.mean() if n else float('nan'):.4f} | {rec.violated.mean() if n else float('nan'):.4f} "
-            f"| {over / n if n else float('nan'):.3f} | {rec.contact.mean() if n else float('nan'):.5f} |"
+            f"| {rec.levels.mean() if n else nan:.4f} | {rec.violated.mean() if n else nan:.4f} "
+            f"| {excess(rec):.4f} | {rec.outside.mean() if n else nan:.3f} | {rec.contact.mean() if n else nan:.5f} |"
         )
+    return "\n".join(lines)
+
+
+def excess(rec: Records) -> float:
+    """Pair-weighted excess of the observed violation frequency over the declared level, over the bins:
+    ``sum_b pairs_b max(0, f_b - mean_level_b) / sum_b pairs_b`` (0 for a calibrated or conservative filter)."""
+    rows = reliability(rec)
+    total = sum(b.pairs for b in rows)
+    if not total:
+        return float("nan")
+    return sum(b.pairs * max(0.0, b.violations / b.pairs - b.mean_level) for b in rows) / total
+
+
+def comparison(results: dict[Setting, Records]) -> str:
+    """Markdown: per preset, N and sigma, which prediction set has the smaller :func:`excess`."""
+    lines = ["| preset, N, sigma | excess, once per episode | excess, resampled per step | better calibrated |",
+             "|---|---|---|---|"]
+    wins = {False: 0, True: 0}
+    for setting, rec in results.items():
+        if setting.resample:
+            continue
+        other = results.get(Setting(setting.preset, setting.num_obstacles, setting.noise_std, True))
+        if other is None:
+            continue
+        a, b = excess(rec), excess(other)
+        better = a > b
+        wins[better] += 1
+        lines.append(f"| {setting.preset}, {setting.num_obstacles}, {setting.noise_std:g} | {a:.4f} | {b:.4f} "
+                     f"| {SET_NAMES[better]} |")
+    lines.append(f"\nResampled sets calibrate better in {wins[True]} of {wins[True] + wins[False]} settings.")
     return "\n".join(lines)
 
 
@@ -299,6 +350,7 @@ def main(argv: list[str] | None = None) -> None:
         f"# Calibration of the declared risk levels\n\n`{command}` ({seconds:.0f} s of CPU time, one process; {seeds_note})",
         "![reliability diagram](calibration.png)",
         "## Per setting\n\n" + summary_table(calib),
+        "## Once-per-episode against per-step resampled prediction sets\n\n" + comparison(calib) + "\n\n" + WHY,
         "## Reliability diagram (per declared-level bin)\n\n" + calibration_table(calib),
         "## Monte Carlo: contact frequency per feasible step\n\n" + monte_carlo_table(mc),
     ]) + "\n"
