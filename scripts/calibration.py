@@ -120,6 +120,8 @@ def run_setting(setting: Setting, seeds: list[int], max_steps: int | None = None
         setting.preset, record_time=False,
     )
     config = env.safety_filter.config
+    if not checker.Constraint.covers(config):
+        raise ValueError(f"preset {setting.preset!r}: the checker does not know its barrier constraint")
     constraint = checker.Constraint.from_config(config)
     policy = GoToGoal.for_env(env)
     levels, violated, contact, outside = [], [], [], []

@@ -11,7 +11,7 @@ robot (``v_rel = 0``), on both robot models. Every scene goes through every pres
 where the filter reports it), feasible but not certified, feasible steps whose own samples predict contact
 at the declared levels (``CVaR_level(h^D_{k+1}(u_safe)) < 0``, from the independent checker of
 ``tests/independent_check.py``), feasible steps whose true (nonlinear) preset constraint fails at ``u_safe``
-(paper presets only), controls outside the box, non-finite outputs and exceptions.
+(the paper presets' constraint, the sound formulation's barrier family), controls outside the box, non-finite outputs and exceptions.
 """
 
 from __future__ import annotations
@@ -228,6 +228,7 @@ class Counts:
     feasible: int = 0
     certified: int = 0
     certified_reported: bool = False
+    constraint_checked: bool = False
     feasible_not_certified: int = 0
     feasible_contact: int = 0
     feasible_contact_clear_now: int = 0
@@ -267,6 +268,7 @@ def tally(counts: Counts, checker: ModuleType, obs: dict, u_nom: np.ndarray, sf:
     reported = getattr(info, "certified", None)
     certified = bool(reported) if reported is not None else check.certified
     counts.certified_reported = counts.certified_reported or reported is not None
+    counts.constraint_checked = constraint is not None
     counts.out_of_box += not check.in_box
     counts.certified += bool(certified)
     if info.feasible:
@@ -291,8 +293,9 @@ def run(calls: int, seed: int, presets: list[str] | None = None, progress: bool 
     env_like = {robot: {"robot": robot, "dt": DT, "max_accel": MAX_ACCEL, "max_speed": MAX_SPEED} for robot in ROBOTS}
     filters = {(n, r): SafetyFilter(n, make_dynamics(env_like[r])) for n in names for r in ROBOTS}
     models = {r: checker.RobotModel(r, DT, MAX_ACCEL, MAX_SPEED) for r in ROBOTS}
-    constraints = {n: checker.Constraint.from_config(filters[(n, ROBOTS[0])].config) if n in checker.PAPER_PRESETS else None
-                   for n in names}
+    configs = {n: filters[(n, ROBOTS[0])].config for n in names}
+    constraints = {n: checker.Constraint.from_config(c) if checker.Constraint.covers(c) else None
+                   for n, c in configs.items()}
     rng = np.random.default_rng(seed)
     t0 = time.process_time()
     num_scenes = -(-calls // len(names))
@@ -313,7 +316,7 @@ def table(counts: dict[str, Counts]) -> str:
     lines = [head, "|" + "---|" * 11]
     for name, c in counts.items():
         source = "" if c.certified_reported else "*"
-        violated = str(c.feasible_constraint_violated) if name in load_checker().PAPER_PRESETS else "-"
+        violated = str(c.feasible_constraint_violated) if c.constraint_checked else "-"
         lines.append(f"| {name} | {c.calls} | {c.feasible} | {c.certified}{source} | {c.feasible_not_certified}{source} "
                      f"| {c.feasible_contact} | {c.feasible_contact_clear_now} | {violated} | {c.out_of_box} | {c.non_finite} | {c.exceptions} |")
     return "\n".join(lines)

@@ -325,6 +325,13 @@ class Constraint:
         if not (math.isfinite(self.lookahead) and self.lookahead >= 0.0):
             raise ValueError(f"Constraint.lookahead = {self.lookahead!r} is not allowed; it must be a number >= 0")
 
+    @staticmethod
+    def covers(config: Any) -> bool:
+        """Whether :meth:`from_config` describes the configuration's (first) barrier constraint: the paper's
+        formulation, or the "sound" one's barrier family (a look-ahead barrier, ``h_k`` at the current
+        obstacle position; its further constraint families are not re-checked here)."""
+        return getattr(config, "formulation", "paper") in ("paper", "sound")
+
     @classmethod
     def from_config(cls, config: Any) -> Constraint:
         """Read a filter configuration's field values (``barrier``, ``gamma``, ``kappa``, ``zone_variant``,

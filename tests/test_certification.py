@@ -178,19 +178,12 @@ def scenes(draw):
     return batch.observation(0), batch.u_nominal[0].copy(), robot, category
 
 
-def _checkable(config) -> bool:
-    """Whether the checker knows the preset's barrier constraint: the paper's single constraint, or the
-    barrier family of the sound formulation (the zone barrier after a look-ahead, h_k at the current
-    obstacle position)."""
-    return getattr(config, "formulation", "paper") in ("paper", "sound")
-
-
 def _filter_and_check(preset: str, obs, u_nom, robot: str):
     dynamics = make_dynamics({"robot": robot})
     sf = SafetyFilter(preset, dynamics)
     u, info = sf.filter(obs, u_nom)
     model = ic.RobotModel(robot)
-    constraint = ic.Constraint.from_config(sf.config) if _checkable(sf.config) else None
+    constraint = ic.Constraint.from_config(sf.config) if ic.Constraint.covers(sf.config) else None
     return u, info, ic.check_step(obs, u, model, info.levels, constraint, margin=sf.config.margin)
 
 
@@ -248,7 +241,8 @@ def _rollout_to(preset: str, seed: int, step: int, **env_options):
         obs, _, terminated, truncated, env_info = env.step(policy.act(obs))
         assert not (terminated or truncated) or k == step, f"episode ended at step {k}"
     info = env.last_info
-    constraint = ic.Constraint.from_config(env.safety_filter.config) if preset in ic.PAPER_PRESETS else None
+    config = env.safety_filter.config
+    constraint = ic.Constraint.from_config(config) if ic.Constraint.covers(config) else None
     model = ic.RobotModel.from_env_config(env.unwrapped.config)
     check = ic.check_step(seen, info.u_safe, model, info.levels, constraint, margin=env.safety_filter.config.margin)
     return info, env_info, check
