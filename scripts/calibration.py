@@ -260,39 +260,52 @@ def monte_carlo_table(results: dict[Setting, Records]) -> str:
 
 
 def plot(results: dict[Setting, Records], path: Path) -> None:
-    """Reliability diagram (log-log): observed violation and contact frequency against the mean level per bin."""
+    """Reliability diagram (log-log), one row per preset: observed violation and contact frequency (95%
+    intervals) against the mean declared level per bin; colour = (N, sigma), marker = prediction set;
+    bins with no event are drawn as open triangles on the floor."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    checker = load_checker()
     floor = 1e-5
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4.8), sharey=True)
-    for ax, kind, title in ((axes[0], "violations", "barrier condition violated"), (axes[1], "contacts", "contact")):
-        ax.plot([1e-4, 1], [1e-4, 1], color="0.5", lw=1, ls="--", label="observed = declared")
-        for setting, rec in results.items():
-            rows = reliability(rec)
-            if not rows:
-                continue
-            x = np.array([b.mean_level for b in rows])
-            k = np.array([getattr(b, kind) for b in rows])
-            n = np.array([b.pairs for b in rows])
-            ci = np.array([load_checker().binomial_interval(int(a), int(b)) for a, b in zip(k, n)])
-            y = np.maximum(k / n, floor)
-            err = np.stack([y - np.maximum(ci[:, 0], floor), np.maximum(ci[:, 1], floor) - y])
-            ax.errorbar(x, y, yerr=np.maximum(err, 0), marker="o" if setting.resample else "s", ms=4, capsize=2,
-                        ls="-" if setting.resample else ":", label=setting.label)
-        ax.set_xscale("log")
-        ax.set_yscale("log")
-        ax.set_xlim(5e-4, 1.2)
-        ax.set_ylim(floor / 2, 1.2)
-        ax.set_xlabel("declared risk level (bin mean)")
-        ax.set_title(title)
-        ax.grid(True, which="both", alpha=0.2)
-    axes[0].set_ylabel(f"observed frequency per (step, obstacle) (zero drawn at {floor:g})")
-    handles, labels = axes[0].get_legend_handles_labels()
-    fig.legend(handles, labels, loc="lower center", ncol=2, fontsize=7, frameon=False)
-    fig.tight_layout(rect=(0, 0.05 + 0.025 * ((len(labels) + 1) // 2), 1, 1))
+    presets = list(dict.fromkeys(s.preset for s in results))
+    cells = list(dict.fromkeys((s.num_obstacles, s.noise_std) for s in results))
+    colors = {c: plt.get_cmap("tab10")(i % 10) for i, c in enumerate(cells)}
+    fig, axes = plt.subplots(len(presets), 2, figsize=(11, 4.2 * len(presets) + 1.0), squeeze=False, sharey=True)
+    for row, preset in enumerate(presets):
+        for col, (kind, title) in enumerate((("violations", "barrier condition violated"), ("contacts", "contact"))):
+            ax = axes[row, col]
+            ax.plot([1e-4, 1], [1e-4, 1], color="0.5", lw=1, ls="--", label="observed = declared")
+            for setting, rec in results.items():
+                bins = reliability(rec)
+                if setting.preset != preset or not bins:
+                    continue
+                x = np.array([b.mean_level for b in bins])
+                k = np.array([getattr(b, kind) for b in bins])
+                n = np.array([b.pairs for b in bins])
+                ci = np.array([checker.binomial_interval(int(a), int(b)) for a, b in zip(k, n)])
+                y = k / n
+                hit = k > 0
+                color = colors[(setting.num_obstacles, setting.noise_std)]
+                style = {"marker": "o", "ls": "-"} if setting.resample else {"marker": "s", "ls": ":"}
+                ax.errorbar(x[hit], y[hit], yerr=np.stack([y - ci[:, 0], ci[:, 1] - y])[:, hit], color=color,
+                            ms=4, capsize=2, label=f"N={setting.num_obstacles}, sigma={setting.noise_std:g}, "
+                            f"{SET_NAMES[setting.resample]}", **style)
+                ax.scatter(x[~hit], np.full((~hit).sum(), floor), marker="^", facecolors="none", edgecolors=[color])
+            ax.set_xscale("log")
+            ax.set_yscale("log")
+            ax.set_xlim(5e-4, 1.2)
+            ax.set_ylim(floor / 2, 1.2)
+            ax.set_xlabel("declared risk level (bin mean)")
+            ax.set_title(f"{preset}: {title}")
+            ax.grid(True, which="both", alpha=0.2)
+        axes[row, 0].set_ylabel("observed frequency per (step, obstacle)")
+    handles, labels = axes[0, 0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="lower center", ncol=3, fontsize=7, frameon=False)
+    fig.text(0.99, 0.005, f"open triangles: no event in the bin (drawn at {floor:g})", ha="right", fontsize=7)
+    fig.tight_layout(rect=(0, 0.04 + 0.02 * ((len(labels) + 2) // 3), 1, 1))
     fig.savefig(path, dpi=120)
     plt.close(fig)
 
