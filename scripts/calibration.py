@@ -81,6 +81,7 @@ class Records:
         violated: the condition failed at the true next state, shape (P,).
         contact: the robot touched that obstacle at the true next state, shape (P,).
         outside: the obstacle's true next position lies outside the bounding box of its samples, shape (P,).
+        condition_checked: the checker knows the preset's barrier (else ``violated`` is all False and unused).
         steps, feasible_steps, contacts_on_feasible, episodes, collisions: counts.
     """
 
@@ -88,6 +89,7 @@ class Records:
     violated: np.ndarray
     contact: np.ndarray
     outside: np.ndarray
+    condition_checked: bool = True
     steps: int = 0
     feasible_steps: int = 0
     contacts_on_feasible: int = 0
@@ -120,12 +122,11 @@ def run_setting(setting: Setting, seeds: list[int], max_steps: int | None = None
         setting.preset, record_time=False,
     )
     config = env.safety_filter.config
-    if not checker.Constraint.covers(config):
-        raise ValueError(f"preset {setting.preset!r}: the checker does not know its barrier constraint")
-    constraint = checker.Constraint.from_config(config)
+    known = checker.Constraint.covers(config)
+    constraint = checker.Constraint.from_config(config) if known else checker.Constraint(barrier="distance")
     policy = GoToGoal.for_env(env)
     levels, violated, contact, outside = [], [], [], []
-    rec = Records(np.zeros(0), np.zeros(0, bool), np.zeros(0, bool), np.zeros(0, bool))
+    rec = Records(np.zeros(0), np.zeros(0, bool), np.zeros(0, bool), np.zeros(0, bool), condition_checked=known)
     for seed in seeds:
         obs, _ = env.reset(seed=seed)
         rec.episodes += 1
@@ -143,6 +144,7 @@ def run_setting(setting: Setting, seeds: list[int], max_steps: int | None = None
                     rhs = (1.0 - config.gamma) * fi.h_k[rows] if rhs is None else np.asarray(rhs)[rows]
                     gt = env.unwrapped.ground_truth()
                     bad, touch = _true_condition(checker, constraint, gt, gt["robot_state"], rows, fi.r_safe[rows], rhs)
+                    bad = bad & known
                     levels.append(fi.levels[rows])
                     violated.append(bad)
                     contact.append(touch)
@@ -196,8 +198,9 @@ def calibration_table(results: dict[Setting, Records]) -> str:
              "|---|---|---|---|---|---|"]
     for setting, rec in results.items():
         for b in reliability(rec):
+            violations = _freq(b.violations, b.pairs) if rec.condition_checked else "n/a"
             lines.append(f"| {setting.label} | ({b.low:g}, {b.high:g}] | {b.pairs} | {b.mean_level:.4f} "
-                         f"| {_freq(b.violations, b.pairs)} | {_freq(b.contacts, b.pairs)} |")
+                         f"| {violations} | {_freq(b.contacts, b.pairs)} |")
     return "\n".join(lines)
 
 
@@ -211,7 +214,7 @@ def summary_table(results: dict[Setting, Records]) -> str:
         nan = float("nan")
         lines.append(
             f"| {setting.label} | {rec.episodes} | {rec.collisions} | {rec.feasible_steps} | {n} "
-            f"| {rec.levels.mean() if n else nan:.4f} | {rec.violated.mean() if n else nan:.4f} "
+            f"| {rec.levels.mean() if n else nan:.4f} | {rec.violated.mean() if n and rec.condition_checked else nan:.4f} "
             f"| {excess(rec):.4f} | {rec.outside.mean() if n else nan:.3f} | {rec.contact.mean() if n else nan:.5f} |"
         )
     return "\n".join(lines)
@@ -222,7 +225,7 @@ def excess(rec: Records) -> float:
     ``sum_b pairs_b max(0, f_b - mean_level_b) / sum_b pairs_b`` (0 for a calibrated or conservative filter)."""
     rows = reliability(rec)
     total = sum(b.pairs for b in rows)
-    if not total:
+    if not total or not rec.condition_checked:
         return float("nan")
     return sum(b.pairs * max(0.0, b.violations / b.pairs - b.mean_level) for b in rows) / total
 
@@ -239,6 +242,8 @@ def comparison(results: dict[Setting, Records]) -> str:
         if other is None:
             continue
         a, b = excess(rec), excess(other)
+        if not (np.isfinite(a) and np.isfinite(b)):
+            continue
         better = a > b
         wins[better] += 1
         lines.append(f"| {setting.preset}, {setting.num_obstacles}, {setting.noise_std:g} | {a:.4f} | {b:.4f} "
@@ -280,7 +285,7 @@ def plot(results: dict[Setting, Records], path: Path) -> None:
             ax.plot([1e-4, 1], [1e-4, 1], color="0.5", lw=1, ls="--", label="observed = declared")
             for setting, rec in results.items():
                 bins = reliability(rec)
-                if setting.preset != preset or not bins:
+                if setting.preset != preset or not bins or (kind == "violations" and not rec.condition_checked):
                     continue
                 x = np.array([b.mean_level for b in bins])
                 k = np.array([getattr(b, kind) for b in bins])

@@ -32,9 +32,10 @@ from typing import Any
 import numpy as np
 
 ROBOT_KINDS = ("double_integrator", "holonomic")
-BARRIER_KINDS = ("distance", "cone", "zone")
+BARRIER_KINDS = ("distance", "cone", "zone", "closing_zone")
 OBSTACLE_AT_K = ("predicted", "current")
 ZONE_SCALES = ("relative", "obstacle_speed")
+LOOKAHEAD_MODES = ("endpoint", "closest")
 TINY = 1e-9
 """Norms below this [m or m/s] count as zero (the cosine of the dynamic zone is then 0)."""
 
@@ -159,6 +160,22 @@ def zone_inflation(
         positive = np.maximum(-cos, 0.0)
     else:
         positive = np.logaddexp(0.0, -kappa * cos) / kappa
+    return np.asarray(scale, dtype=float) * positive
+
+
+def closing_inflation(
+    p_rel: np.ndarray, v_rel: np.ndarray, kappa: float | None, scale: np.ndarray | float = 1.0, v0: float = 1.0
+) -> np.ndarray:
+    """Closing-speed inflation (the sound formulation's zone, not the paper's): ``Delta = scale
+    softplus_kappa(s / v0)`` with the closing speed ``s = -<p_rel, v_rel> / ||p_rel||`` [m/s] (0 where
+    ``||p_rel||`` is below :data:`TINY`) and ``v0`` [m/s]; ``kappa=None``: the exact positive part."""
+    p = np.asarray(p_rel, dtype=float)
+    v = np.broadcast_to(np.asarray(v_rel, dtype=float), p.shape)
+    norm = np.sqrt(_dot(p, p))
+    ok = norm > TINY
+    closing = np.where(ok, -_dot(p, v) / np.where(ok, norm, 1.0), 0.0)
+    x = closing / v0
+    positive = np.maximum(x, 0.0) if kappa is None else np.logaddexp(0.0, kappa * x) / kappa
     return np.asarray(scale, dtype=float) * positive
 
 
@@ -289,7 +306,8 @@ class Constraint:
     """Which paper constraint a preset imposes (eq. cvar_bc with barrier ``barrier``).
 
     Attributes:
-        barrier: "distance" | "cone" | "zone".
+        barrier: "distance" | "cone" | "zone" | "closing_zone" (the zone barrier with
+            :func:`closing_inflation`).
         gamma: decay rate in (0, 1].
         kappa: softplus sharpness of Delta (None: exact positive part).
         zone_scale: "relative" (Delta's scale is 1) | "obstacle_speed" (||v_o|| / v_est).
@@ -298,8 +316,12 @@ class Constraint:
         obstacle_at_k: obstacle position in h_k: "predicted" (mean prediction at k+1) | "current".
         mean_atom: the barrier is taken at the samples' weighted mean only (a deterministic CBF: the
             "mean" risk policy); else on every sample.
-        lookahead: T [s]: the barrier is evaluated at ``p_rel + T v_rel`` (constant velocity for T more
-            seconds; 0 is the paper's barrier at the state itself).
+        lookahead: T [s]: the barrier is evaluated at a relative position reached at constant relative
+            velocity within T more seconds (0: the paper's barrier at the state itself).
+        lookahead_mode: "endpoint" (``p_rel + T v_rel``) or "closest" (``p_rel + t* v_rel`` with
+            ``t* = clip(-<p_rel, v_rel> / ||v_rel||^2, 0, T)``, the closest approach within T; ``t* = 0`` where
+            ``||v_rel||`` is below :data:`TINY`).
+        closing_speed: v0 [m/s] of the closing-speed zone.
     """
 
     barrier: str = "zone"
@@ -311,12 +333,15 @@ class Constraint:
     obstacle_at_k: str = "predicted"
     mean_atom: bool = False
     lookahead: float = 0.0
+    lookahead_mode: str = "endpoint"
+    closing_speed: float = 1.0
 
     def __post_init__(self) -> None:
         for name, value, allowed in (
             ("barrier", self.barrier, BARRIER_KINDS),
             ("zone_scale", self.zone_scale, ZONE_SCALES),
             ("obstacle_at_k", self.obstacle_at_k, OBSTACLE_AT_K),
+            ("lookahead_mode", self.lookahead_mode, LOOKAHEAD_MODES),
         ):
             if value not in allowed:
                 raise ValueError(f"Constraint.{name} = {value!r} is not allowed; choose one of {list(allowed)}")
@@ -330,7 +355,11 @@ class Constraint:
         """Whether :meth:`from_config` describes the configuration's (first) barrier constraint: the paper's
         formulation, or the "sound" one's barrier family (a look-ahead barrier, ``h_k`` at the current
         obstacle position; its further constraint families are not re-checked here)."""
-        return getattr(config, "formulation", "paper") in ("paper", "sound")
+        return (
+            getattr(config, "formulation", "paper") in ("paper", "sound")
+            and config.barrier in BARRIER_KINDS
+            and getattr(config, "lookahead_mode", "endpoint") in LOOKAHEAD_MODES
+        )
 
     @classmethod
     def from_config(cls, config: Any) -> Constraint:
@@ -347,18 +376,32 @@ class Constraint:
             obstacle_at_k=str(config.h_k_obstacle),
             mean_atom=config.risk == "mean",
             lookahead=float(getattr(config, "lookahead", 0.0)) if sound else 0.0,
+            lookahead_mode=str(getattr(config, "lookahead_mode", "endpoint")),
         )
+
+    def _ahead(self, p: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """The look-ahead relative position (see ``lookahead_mode``), shape of ``p``."""
+        v = np.broadcast_to(v, p.shape)
+        if self.lookahead_mode == "endpoint":
+            return p + self.lookahead * v
+        vv = _dot(v, v)
+        moving = np.sqrt(vv) > TINY
+        t = np.where(moving, -_dot(p, v) / np.where(moving, vv, 1.0), 0.0)
+        return p + np.clip(t, 0.0, self.lookahead)[..., None] * v
 
     def evaluate(self, p_rel: np.ndarray, v_rel: np.ndarray, r_safe: np.ndarray, v_obstacle: np.ndarray) -> np.ndarray:
         """The barrier at relative states (..., 2); ``r_safe`` and ``v_obstacle`` broadcast against (...)."""
         if self.lookahead:
-            p_rel = np.asarray(p_rel, dtype=float) + self.lookahead * np.asarray(v_rel, dtype=float)
+            p_rel = self._ahead(np.asarray(p_rel, dtype=float), np.asarray(v_rel, dtype=float))
         if self.barrier == "distance":
             return barrier_distance(p_rel, r_safe)
         if self.barrier == "cone":
             return barrier_cone(p_rel, v_rel, r_safe)
         speed = np.sqrt(_dot(v_obstacle, v_obstacle))
         scale = np.ones_like(speed) if self.zone_scale == "relative" else speed / self.v_est
+        if self.barrier == "closing_zone":
+            inflation = closing_inflation(p_rel, v_rel, self.kappa, scale, self.closing_speed)
+            return barrier_distance(p_rel, r_safe) - np.asarray(r_safe, dtype=float) ** 2 * inflation
         return barrier_zone(p_rel, v_rel, r_safe, self.kappa, scale)
 
 

@@ -133,6 +133,18 @@ def test_barriers_known_values():
     assert ic.zone_inflation(p, np.array([0.0, 1.0]), 10.0) == pytest.approx(math.log(2.0) / 10.0)
     assert ic.zone_inflation(p, np.zeros(2), 10.0) == pytest.approx(math.log(2.0) / 10.0)  # v_rel = 0: cos = 0
     assert ic.barrier_zone(p, toward, 1.0, None, 0.5) == pytest.approx(9.0 - 1.0 * 1.5)
+    # closing-speed zone: Delta = softplus(closing speed / v0); 2 m/s head-on, 0 when v_rel is 0 or tangent
+    assert ic.closing_inflation(p, toward, None) == pytest.approx(2.0)
+    assert ic.closing_inflation(p, toward, 10.0, v0=2.0) == pytest.approx(1.0 + math.log1p(math.exp(-10.0)) / 10.0)
+    assert ic.closing_inflation(p, np.zeros(2), 10.0) == pytest.approx(math.log(2.0) / 10.0)
+    assert ic.closing_inflation(p, np.array([0.0, 3.0]), None) == 0.0
+    closing = ic.Constraint(barrier="closing_zone", kappa=None, lookahead=0.5)
+    # look-ahead: p_rel + T v_rel = (2, 0), still closing at 2 m/s: 4 - 1 * (1 + 2)
+    assert closing.evaluate(p, toward, 1.0, np.zeros(2)) == pytest.approx(1.0)
+    # closest approach within T = 2 s: at t* = 1.5 s the robot is on the obstacle, 0 - 1 * (1 + 0)
+    closest = ic.Constraint(barrier="closing_zone", kappa=None, lookahead=2.0, lookahead_mode="closest")
+    assert closest.evaluate(p, toward, 1.0, np.zeros(2)) == pytest.approx(-1.0)
+    assert closest.evaluate(p, -toward, 1.0, np.zeros(2)) == pytest.approx(8.0)  # receding: t* = 0
 
 
 @pytest.mark.parametrize("robot", ["double_integrator", "holonomic"])
