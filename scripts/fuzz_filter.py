@@ -346,7 +346,8 @@ def main(argv: list[str] | None = None) -> None:
         "at the returned control, CVaR at the declared level of the distance barrier on the filter's own samples "
         "is negative (the independent checker in `tests/independent_check.py`); \"not in contact now\": of those, "
         "the steps where the robot does not overlap any obstacle's current position. \"True constraint violated\": "
-        "the paper preset's exact (not linearised) CVaR barrier constraint fails at the returned control."
+        "the preset's exact (not linearised) CVaR barrier constraint (for the sound formulation: its barrier family) "
+        "fails at the returned control by more than 1e-6 (1 + |rhs|); the contact check's tolerance is 1e-6 m^2."
     )
     notes = [
         f"# Fuzzing the safety filter\n\n`{command}` ({total} calls, {seconds:.0f} s of CPU time, one process)\n\n",

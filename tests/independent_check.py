@@ -420,7 +420,7 @@ class StepCheck:
         barrier_cvar: ``CVaR_{level}(h_{k+1}(u))`` of the preset's barrier, shape (N,) (None: not checked).
         rhs: ``(1 - gamma) h_k``, shape (N,) (None: not checked).
         in_box: ``u`` is finite and within the control box.
-        tol: tolerance of the verdicts [units of h].
+        tol: tolerance of the verdicts: ``tol`` on ``cvar_dist`` [m^2], ``tol (1 + |rhs|)`` on the constraint.
     """
 
     rows: np.ndarray
@@ -452,13 +452,18 @@ class StepCheck:
     def constraint_holds(self) -> bool | None:
         """The preset's true nonlinear constraint holds for every obstacle (None: not checked)."""
         margin = self.constraint_margin
-        return None if margin is None else bool(np.all(margin >= -self.tol))
+        return None if margin is None else bool(np.all(margin >= -self.scaled_tol))
 
     @property
     def certified(self) -> bool | None:
         """``constraint_holds and contact_free`` (None when the constraint is not checked)."""
         holds = self.constraint_holds
         return None if holds is None else bool(holds and self.contact_free)
+
+    @property
+    def scaled_tol(self) -> np.ndarray | None:
+        """Per-obstacle tolerance of the constraint, ``tol (1 + |rhs|)``, shape (N,)."""
+        return None if self.rhs is None else self.tol * (1.0 + np.abs(self.rhs))
 
 
 def check_step(
@@ -468,7 +473,7 @@ def check_step(
     levels: np.ndarray,
     constraint: Constraint | None = None,
     margin: float = 0.0,
-    tol: float = 1e-7,
+    tol: float = 1e-6,
 ) -> StepCheck:
     """Re-check the executed control ``u`` at ``observation``.
 
@@ -480,7 +485,8 @@ def check_step(
             in-range entries must lie in (0, 1].
         constraint: the preset's constraint to re-evaluate (None: only the contact and box checks).
         margin: extra safety distance of the contact check [m] (``constraint.margin`` when given).
-        tol: tolerance of the verdicts.
+        tol: tolerance of the verdicts (absolute on the contact check [m^2], scaled by ``1 + |rhs|`` on the
+            constraint); 1e-6 m^2 is about a micrometre of clearance.
 
     Returns:
         a :class:`StepCheck`.

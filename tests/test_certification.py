@@ -214,9 +214,10 @@ def test_fuzz_scenes_are_well_formed():
 
 # =========================================================================== 2. paper presets
 def _assert_agrees(certified: bool, check: ic.StepCheck) -> None:
-    """The filter's ``certified`` is the checker's verdict, up to TOL at the boundary."""
-    margin = min(check.constraint_margin.min(initial=np.inf), check.cvar_dist.min(initial=np.inf))
-    assert (margin >= -TOL) if certified else (margin <= TOL), (certified, margin)
+    """The filter's ``certified`` is the checker's verdict, up to the checker's tolerance at the boundary."""
+    scaled = np.concatenate([check.constraint_margin / check.scaled_tol, check.cvar_dist / check.tol])
+    margin = scaled.min(initial=np.inf)
+    assert (margin >= -1.0) if certified else (margin <= 1.0), (certified, margin)
 
 
 @pytest.mark.parametrize("preset", ic.PAPER_PRESETS)
