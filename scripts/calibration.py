@@ -37,6 +37,13 @@ from scripts.fuzz_filter import ROOT, load_checker
 
 LEVEL_EDGES = (0.0, 0.002, 0.01, 0.05, 0.1, 0.25, 0.5, 0.75, 1.0)
 SET_NAMES = {False: "once per episode", True: "resampled per step"}
+CONTACT_TARGET = 1e-4
+"""The issue's target for the contact frequency per feasible step."""
+DEFAULT_NOTE = (
+    "The env's default stays once per episode (`resample_predictions=False`): it is the paper's finite "
+    "uncertainty set W and what the authors' code does, and the reproduction tables use it; per-step "
+    "resampling is the option to choose where the declared levels must mean what they say."
+)
 SOUND = "Proposed (sound)"
 WHY = (
     "Why: with the default sets each obstacle's L offsets are drawn once per episode and reused at every step, "
@@ -252,15 +259,17 @@ def comparison(results: dict[Setting, Records]) -> str:
     return "\n".join(lines)
 
 
-def monte_carlo_table(results: dict[Setting, Records]) -> str:
-    """Markdown: contacts per feasible step with an exact 95% interval."""
-    lines = ["| setting | episodes | feasible steps | contacts on feasible steps | contact frequency per feasible step [95%] |",
-             "|---|---|---|---|---|"]
+def monte_carlo_table(results: dict[Setting, Records], target: float = CONTACT_TARGET) -> str:
+    """Markdown: contacts per feasible step with an exact 95% interval, against ``target``."""
+    lines = [("| setting | episodes | feasible steps | contacts on feasible steps "
+              f"| contact frequency per feasible step [95%] | <= {target:g} |"),
+             "|---|---|---|---|---|---|"]
     for setting, rec in results.items():
         lo, hi = load_checker().binomial_interval(rec.contacts_on_feasible, rec.feasible_steps)
         freq = rec.contacts_on_feasible / max(rec.feasible_steps, 1)
+        verdict = "shown (upper bound below)" if hi <= target else ("no (lower bound above)" if lo > target else "not resolved")
         lines.append(f"| {setting.label} | {rec.episodes} | {rec.feasible_steps} | {rec.contacts_on_feasible} "
-                     f"| {freq:.2e} [{lo:.2e}, {hi:.2e}] |")
+                     f"| {freq:.2e} [{lo:.2e}, {hi:.2e}] | {verdict} |")
     return "\n".join(lines)
 
 
@@ -313,6 +322,13 @@ def plot(results: dict[Setting, Records], path: Path) -> None:
     fig.tight_layout(rect=(0, 0.04 + 0.02 * ((len(labels) + 2) // 3), 1, 1))
     fig.savefig(path, dpi=120)
     plt.close(fig)
+
+
+MC_NOTE = (
+    "Deploy protocol with the true noise (sigma = {sigma:g}): contacts on steps the filter reported feasible, over "
+    "those steps, with an exact (Clopper-Pearson) 95% interval. Showing a frequency <= {target:g} at 95% "
+    "needs about 30,000 contact-free feasible steps (3 / n); raise `--mc-episodes` for a tighter bound."
+)
 
 
 def default_presets() -> list[str]:
@@ -370,9 +386,11 @@ def main(argv: list[str] | None = None) -> None:
         f"# Calibration of the declared risk levels\n\n`{command}` ({seconds:.0f} s of CPU time, one process; {seeds_note})",
         "![reliability diagram](calibration.png)",
         "## Per setting\n\n" + summary_table(calib),
-        "## Once-per-episode against per-step resampled prediction sets\n\n" + comparison(calib) + "\n\n" + WHY,
+        "## Once-per-episode against per-step resampled prediction sets\n\n" + comparison(calib) + "\n\n" + WHY
+        + "\n\n" + DEFAULT_NOTE,
         "## Reliability diagram (per declared-level bin)\n\n" + calibration_table(calib),
-        "## Monte Carlo: contact frequency per feasible step\n\n" + monte_carlo_table(mc),
+        "## Monte Carlo: contact frequency per feasible step\n\n" + MC_NOTE.format(sigma=args.mc_sigma, target=CONTACT_TARGET) + "\n\n"
+        + monte_carlo_table(mc),
     ]) + "\n"
     (args.out / "calibration.md").write_text(text)
     print(text)
