@@ -17,6 +17,10 @@ Definitions (paper, section "Preliminaries" and "Dynamic Zones"):
   its footnote); ``p_rel = p - p_o`` [m], ``v_rel = v - v_o`` [m/s], ``R = R_safe`` [m].
 * The constraint of a paper preset: ``CVaR_{beta_i}(h_{i,k+1}(u)) >= (1 - gamma) h_{i,k}`` (eq. cvar_bc), on the
   exact (not linearised) barrier at the executed control ``u``.
+* The sound formulation (not in the paper) is re-checked on its first constraint family only: the same
+  condition on a look-ahead barrier (the relative position after T seconds, or the closest approach within
+  T, at constant relative velocity), with the closing-speed zone ``Delta = scale softplus_kappa(s / v0)``,
+  ``s = -<p_rel, v_rel> / ||p_rel||``, and ``h_k`` against the current obstacle position.
 * No predicted contact at the declared level: ``CVaR_{beta_i}(h^D_{i,k+1}(u)) >= 0`` (eq. psafe then gives
   ``P(h^D_{k+1} >= 0) >= 1 - beta_i`` under the samples' distribution).
 
