@@ -22,11 +22,19 @@ evaluation of ``best_model.zip`` reuses that of ``model.zip`` when the two files
 The safety filter (``--filter PRESET``) wraps each training env (``safety_filter.SafetyFilterWrapper``,
 physical units, inside ``RescaleAction``); PPO stores the policy's action while the env executes the
 filtered one.
+
+With ``--risk-action`` the policy also chooses the filter's risk level beta and a safety margin
+(``safety_filter.risk_action.RiskActionWrapper``: action in [-1, 1]^4, the preset applied at the
+policy's fixed beta, the preset's adaptive filter as the fallback; a small cost per intervention and
+per infeasible step is added to the reward). ``--init-from MODEL.zip`` starts such a policy from a
+trained 2-d policy (its network, with beta and margin starting at the action 0). The training
+throughput with the filter in the loop is printed at the end of training.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import platform
@@ -34,6 +42,7 @@ import shlex
 import sys
 import time
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -61,6 +70,28 @@ def auto_sizes(timesteps: int) -> tuple[int, int]:
 
 
 # ---------------------------------------------------------------------------------------------- envs
+@dataclass(frozen=True)
+class RiskAction:
+    """``--risk-action``: the policy chooses beta (and a margin) through ``RiskActionWrapper``.
+
+    Attributes:
+        margin_max: largest margin the policy may add [m] (0: no margin component, 3-d action).
+        intervention_cost: reward subtracted per step on which the filter changed the control.
+        infeasible_cost: reward subtracted per step on which the policy's level was infeasible.
+    """
+
+    margin_max: float = 0.3
+    intervention_cost: float = 0.01
+    infeasible_cost: float = 0.1
+
+    def wrap(self, env: gym.Env, preset: str) -> gym.Env:
+        """``env`` (physical units) behind ``RiskActionWrapper(env, preset, ...)``; actions in [-1, 1]."""
+        from safety_filter.risk_action import RiskActionWrapper
+
+        return RiskActionWrapper(env, preset, margin_max=self.margin_max, intervention_cost=self.intervention_cost,
+                                 infeasible_cost=self.infeasible_cost)
+
+
 def env_overrides(args: argparse.Namespace) -> dict[str, Any]:
     """CrowdNavConfig overrides of the training env from the command line."""
     overrides: dict[str, Any] = dict(args.env or [])
@@ -70,9 +101,14 @@ def env_overrides(args: argparse.Namespace) -> dict[str, Any]:
     return overrides
 
 
-def make_raw_env(overrides: dict[str, Any], filter_preset: str | None = None) -> gym.Env:
-    """The env in physical units, with the safety filter wrapper if a preset is given."""
+def make_raw_env(overrides: dict[str, Any], filter_preset: str | None = None, risk: RiskAction | None = None) -> gym.Env:
+    """The env in physical units, with the safety filter wrapper if a preset is given.
+
+    With ``risk`` (and a preset) the env is behind ``RiskActionWrapper`` instead, acting in [-1, 1]^3 or ^4.
+    """
     env = gym.make(crowd_gym.ENV_ID, **overrides)
+    if filter_preset and risk is not None:
+        return risk.wrap(env, filter_preset)
     if filter_preset:
         from safety_filter.wrappers import SafetyFilterWrapper  # optional, imported only when asked for
 
@@ -80,23 +116,31 @@ def make_raw_env(overrides: dict[str, Any], filter_preset: str | None = None) ->
     return env
 
 
-def make_train_env(overrides: dict[str, Any], filter_preset: str | None) -> Callable[[], gym.Env]:
-    """Factory of one training env: raw env (+ filter) -> RescaleAction([-1, 1]) -> Monitor."""
+def make_train_env(overrides: dict[str, Any], filter_preset: str | None,
+                   risk: RiskAction | None = None) -> Callable[[], gym.Env]:
+    """Factory of one training env: raw env (+ filter) -> RescaleAction([-1, 1]) -> Monitor.
+
+    With ``risk``: raw env -> ``RiskActionWrapper`` (already in [-1, 1]) -> Monitor.
+    """
     from stable_baselines3.common.monitor import Monitor
 
     def _init() -> gym.Env:
         unit = np.ones(2, np.float32)
-        env = gym.wrappers.RescaleAction(make_raw_env(overrides, filter_preset), -unit, unit)
+        if risk is not None and filter_preset:
+            env = make_raw_env(overrides, filter_preset, risk)
+        else:
+            env = gym.wrappers.RescaleAction(make_raw_env(overrides, filter_preset), -unit, unit)
         return Monitor(env, info_keywords=(EnvKey.SUCCESS, EnvKey.COLLISION))
 
     return _init
 
 
-def make_vec_env(overrides: dict[str, Any], n_envs: int, filter_preset: str | None, vec_env: str):
+def make_vec_env(overrides: dict[str, Any], n_envs: int, filter_preset: str | None, vec_env: str,
+                 risk: RiskAction | None = None):
     """``n_envs`` training envs in a dummy (one process) or subprocess vector env."""
     from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
 
-    fns = [make_train_env(overrides, filter_preset) for _ in range(n_envs)]
+    fns = [make_train_env(overrides, filter_preset, risk) for _ in range(n_envs)]
     if vec_env == "subproc":
         return SubprocVecEnv(fns, start_method="fork")
     return DummyVecEnv(fns)
@@ -110,8 +154,11 @@ def evaluate(
     filter_preset: str | None = None,
     progress: bool = False,
     desc: str = "evaluation",
+    risk: RiskAction | None = None,
 ) -> dict[str, float]:
     """Run one episode per seed with ``policy.act`` (physical units), deploy protocol; rates and means.
+
+    With ``risk`` the env is behind ``RiskActionWrapper`` and ``policy.act`` returns its [-1, 1] action.
 
     Returns:
         episodes, success_rate, collision_rate, timeout_rate, other_rate (0 under the deploy protocol),
@@ -119,7 +166,7 @@ def evaluate(
     """
     from tqdm import tqdm
 
-    env = make_raw_env(overrides, filter_preset)
+    env = make_raw_env(overrides, filter_preset, risk)
     returns: list[float] = []
     records = []
     try:
@@ -185,10 +232,10 @@ def _callbacks():
         """
 
         def __init__(self, every: int, seeds: Sequence[int], overrides: dict[str, Any], limit: float,
-                     out: Path, filter_preset: str | None) -> None:
+                     out: Path, filter_preset: str | None, risk: RiskAction | None = None) -> None:
             super().__init__()
             self.every, self.seeds, self.overrides, self.limit = every, list(seeds), overrides, limit
-            self.out, self.filter_preset = out, filter_preset
+            self.out, self.filter_preset, self.risk = out, filter_preset, risk
             self.next_at = every
             self.best: tuple[float, float] | None = None
             self.best_result: dict[str, Any] | None = None
@@ -203,7 +250,8 @@ def _callbacks():
 
         def run(self) -> dict[str, Any]:
             start = time.perf_counter()
-            result = evaluate(SB3Policy(self.model, self.limit), self.overrides, self.seeds, self.filter_preset)
+            result = evaluate(SB3Policy(self.model, self.limit), self.overrides, self.seeds, self.filter_preset,
+                              risk=self.risk)
             result["timesteps"] = int(self.num_timesteps)
             for key in ("success_rate", "collision_rate", "timeout_rate", "mean_time", "mean_reward"):
                 if result[key] is not None:
@@ -261,13 +309,53 @@ def build_model(args: argparse.Namespace, overrides: dict[str, Any], out: Path):
     from stable_baselines3 import PPO
     from stable_baselines3.common.vec_env import VecNormalize
 
-    venv = make_vec_env(overrides, args.n_envs, args.filter, args.vec_env)
+    venv = make_vec_env(overrides, args.n_envs, args.filter, args.vec_env, risk_action(args))
     if args.normalize_reward:
         venv = VecNormalize(venv, norm_obs=False, norm_reward=True, gamma=args.gamma)
     model = PPO("MultiInputPolicy", venv, policy_kwargs=policy_kwargs(args), tensorboard_log=str(out / "tb"),
                 seed=args.seed, device="cpu", verbose=0, **ppo_settings(args))
     venv.seed(TRAIN_SEED_BASE + 1000 * args.seed)  # PPO seeded the envs with `seed`: keep them off the test seeds
+    if args.init_from:
+        init_from(model, Path(args.init_from))
     return model
+
+
+def risk_action(args: argparse.Namespace) -> RiskAction | None:
+    """The ``--risk-action`` settings, or None without that option."""
+    if not args.risk_action:
+        return None
+    return RiskAction(args.margin_max, args.intervention_cost, args.infeasible_cost)
+
+
+def policy_limit(args: argparse.Namespace, action_limit: float) -> float:
+    """Scale of the policy's [-1, 1] action for ``SB3Policy``: 1 with ``--risk-action`` (the wrapper maps it)."""
+    return 1.0 if args.risk_action else action_limit
+
+
+def init_from(model: Any, path: Path) -> None:
+    """Copy the weights of a trained model into ``model`` wherever the shapes agree.
+
+    The action head and the log std, whose first dimension grows from 2 (control) to 3 or 4 (control,
+    beta, margin), get the trained rows for the control and zero weights (action 0: the middle of the
+    beta and margin ranges) for the rest, so the new policy starts as the trained one.
+    """
+    from stable_baselines3 import PPO
+
+    source = PPO.load(path, device="cpu").policy.state_dict()
+    target = model.policy.state_dict()
+    for name, value in target.items():
+        old = source.get(name)
+        if old is None:
+            continue
+        if old.shape == value.shape:
+            target[name] = old.clone()
+        elif old.ndim == value.ndim and old.shape[1:] == value.shape[1:] and old.shape[0] < value.shape[0]:
+            grown = value.clone()
+            if name.startswith("action_net"):
+                grown.zero_()
+            grown[: old.shape[0]] = old
+            target[name] = grown
+    model.policy.load_state_dict(target)
 
 
 def _summary(res: dict[str, Any]) -> str:
@@ -285,14 +373,15 @@ def final_evaluation(path: Path, action_limit: float, args: argparse.Namespace, 
 
     from agents.rl import SB3Policy
 
-    policy = SB3Policy(PPO.load(path, device="cpu"), action_limit)
+    policy = SB3Policy(PPO.load(path, device="cpu"), policy_limit(args, action_limit))
     seeds = range(TEST_SEED_BASE, TEST_SEED_BASE + args.eval_episodes)
     results = {}
-    for preset in dict.fromkeys([None, args.filter]):
+    presets = [args.filter] if args.risk_action else [None, args.filter]  # a risk action needs its filter
+    for preset in dict.fromkeys(presets):
         for sigma in args.final_noise_std:
             key = f"sigma={sigma:g}" + (f" filter={preset}" if preset else "")
             results[key] = evaluate(policy, {**overrides, "noise_std": sigma}, seeds, preset,
-                                    progress=not args.no_progress, desc=f"{path.name} {key}")
+                                    progress=not args.no_progress, desc=f"{path.name} {key}", risk=risk_action(args))
             print(f"{path.name}: test seeds {seeds.start}..{seeds.stop - 1}, {key}: {_summary(results[key])}",
                   flush=True)
     return results
@@ -323,6 +412,8 @@ def run_metadata(args: argparse.Namespace, overrides: dict[str, Any], action_lim
         "vec_env": args.vec_env,
         "threads": args.threads,
         "filter": args.filter,
+        "risk_action": None if not args.risk_action else dataclasses.asdict(risk_action(args)),
+        "init_from": args.init_from,
         "wall_time_s": round(wall, 1),
         "steps_per_s": round(steps / wall, 1),
         "steps_per_s_without_eval": round(steps / max(wall - eval_seconds, 1e-9), 1),
@@ -364,8 +455,8 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
     ProgressBar, Evaluation = _callbacks()
     eval_sigma = args.noise_std if args.eval_noise_std is None else args.eval_noise_std
     validation = range(VALIDATION_SEED_BASE, VALIDATION_SEED_BASE + args.val_episodes)
-    evaluation = Evaluation(args.eval_every, validation, {**overrides, "noise_std": eval_sigma}, action_limit, out,
-                            args.filter)
+    evaluation = Evaluation(args.eval_every, validation, {**overrides, "noise_std": eval_sigma},
+                            policy_limit(args, action_limit), out, args.filter, risk_action(args))
     checkpoints = CheckpointCallback(max(args.checkpoint_every // args.n_envs, 1), str(out / "checkpoints"), "ppo")
     callbacks = [evaluation, checkpoints] + ([] if args.no_progress else [ProgressBar(args.timesteps)])
 
@@ -376,7 +467,9 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
     model.get_env().close()
     eval_seconds = evaluation.seconds  # the periodic evaluations inside `wall`, before the final validation
     rate, rate_no_eval = steps / wall, steps / max(wall - eval_seconds, 1e-9)
-    print(f"trained {steps} env steps in {wall:.0f} s: {rate:.0f} env steps/s "
+    loop = "" if args.filter is None else f" with the filter {args.filter!r}" + (
+        " (risk action)" if args.risk_action else "") + " in the loop"
+    print(f"trained {steps} env steps{loop} in {wall:.0f} s: {rate:.0f} env steps/s "
           f"({rate_no_eval:.0f} env steps/s without the periodic evaluations)", flush=True)
 
     if evaluation.last_result is None or evaluation.last_result["timesteps"] != steps:
@@ -422,6 +515,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--threads", type=int, default=1, help="torch threads")
     p.add_argument("--filter", metavar="PRESET", default=None,
                    help="safety filter preset in the training loop (default: none; presets listed below)")
+    p.add_argument("--risk-action", action="store_true",
+                   help="the policy also chooses the filter's risk level beta and a margin (needs --filter)")
+    p.add_argument("--margin-max", type=float, default=0.3,
+                   help="largest margin [m] of --risk-action (0: beta only, a 3-d action)")
+    p.add_argument("--intervention-cost", type=float, default=0.01,
+                   help="--risk-action: reward subtracted per step the filter changes the control")
+    p.add_argument("--infeasible-cost", type=float, default=0.1,
+                   help="--risk-action: reward subtracted per step the policy's beta is infeasible")
+    p.add_argument("--init-from", metavar="MODEL.zip", default=None,
+                   help="start from a trained model's weights (a 2-d policy grows the beta/margin outputs)")
     p.add_argument("--out", default="runs/train", help="output folder")
     ppo = p.add_argument_group("PPO")
     ppo.add_argument("--n-steps", type=int, default=256, help="rollout length per env")
@@ -473,8 +576,16 @@ def check_args(parser: argparse.ArgumentParser, args: argparse.Namespace) -> Non
             from safety_filter import make_config
 
             make_config(args.filter)
+        if args.risk_action:
+            from safety_filter.risk_action import RiskActionSpace
+
+            RiskActionSpace(1e-3, 0.5, args.margin_max)
     except (ValueError, TypeError) as err:
         parser.error(str(err))
+    if args.risk_action and args.filter is None:
+        parser.error("--risk-action needs --filter PRESET (the filter whose risk level the policy chooses)")
+    if args.init_from is not None and not Path(args.init_from).is_file():
+        parser.error(f"--init-from: no model at {args.init_from}")
 
 
 def main(argv: Sequence[str] | None = None) -> dict[str, Any]:

@@ -36,6 +36,7 @@ from .solvers import CutPool, SolveResult, available_solvers, solve
 
 __all__ = [
     "PRESETS",
+    "RiskActionWrapper",
     "Barrier",
     "BatchInfo",
     "CutPool",
@@ -72,6 +73,10 @@ def __getattr__(name: str) -> Any:
         from . import wrappers
 
         return getattr(wrappers, name)
+    if name == "RiskActionWrapper":
+        from . import risk_action
+
+        return risk_action.RiskActionWrapper
     if name == "SafetyFilterVectorWrapper":
         from . import vector
 
