@@ -4,6 +4,11 @@ Every row of the paper's Tables I and II is a :class:`Method`. :func:`build` mak
 of ``CrowdNavConfig`` overrides (wrapped in the filter when the method has one) and the policy;
 :meth:`Method.fingerprint` is everything about the method that can change an episode's outcome (the
 full filter configuration, the policy weights' file hash), for the result keys.
+
+A learned-risk policy (:data:`RISK_POLICIES`, trained with ``crowd-cvar-train --risk-action``) chooses
+the filter's risk level and margin as well as its control: its env is behind
+``safety_filter.risk_action.RiskActionWrapper`` (settings from the weights' metadata json) instead of
+``SafetyFilterWrapper``, with the method's preset as the filter.
 """
 
 from __future__ import annotations
@@ -19,7 +24,9 @@ import gymnasium as gym
 
 from crowd_gym import ENV_ID
 
-POLICIES = ("nominal", "orca", "crowdnav", "crowdnav++")
+RISK_POLICIES: dict[str, str] = {"crowdnav-learned-risk": "crowdnav_learned_risk"}
+"""Learned-risk policy name -> file stem of its shipped weights in ``agents/weights``."""
+POLICIES = ("nominal", "orca", "crowdnav", "crowdnav++", *RISK_POLICIES)
 RL_POLICIES = ("crowdnav", "crowdnav++")
 ROBOTS = ("double_integrator", "holonomic")
 
@@ -52,13 +59,20 @@ class Method:
             raise ValueError(f"Method.robot = {self.robot!r} is not allowed; choose one of {list(ROBOTS)}")
         if self.filter_options and self.filter is None:
             raise ValueError("Method.filter_options need Method.filter (a preset name)")
+        if self.policy in RISK_POLICIES and self.filter is None:
+            raise ValueError(f"Method.policy = {self.policy!r} chooses a filter's risk level: it needs Method.filter")
         options = {k: tuple(v) if isinstance(v, list) else v for k, v in dict(self.filter_options).items()}
         object.__setattr__(self, "filter_options", tuple(sorted(options.items())))
 
     @property
     def uses_rl(self) -> bool:
         """The policy is a trained network (needs torch and stable-baselines3)."""
-        return self.policy in RL_POLICIES or self.policy.endswith(".zip")
+        return self.policy in RL_POLICIES or self.policy in RISK_POLICIES or self.policy.endswith(".zip")
+
+    @property
+    def learned_risk(self) -> bool:
+        """The policy also chooses the filter's risk level (a :data:`RISK_POLICIES` name)."""
+        return self.policy in RISK_POLICIES
 
     def with_filter_options(self, **options: Any) -> Method:
         """A copy with more ``FilterConfig`` overrides (a no-op for a method without a filter)."""
@@ -83,6 +97,7 @@ class Method:
             "filter": self.filter,
             "filter_config": self.filter_config(),
             "weights_sha256": weights_hash(self.policy) if self.uses_rl else None,
+            **({"risk_action": risk_settings(self.policy)} if self.learned_risk else {}),
         }
 
 
@@ -103,6 +118,7 @@ METHODS: dict[str, Method] = {
         Method("CrowdNav + filter", "crowdnav", "Proposed"),
         Method("CrowdNav++", "crowdnav++"),
         Method("CrowdNav++ + filter", "crowdnav++", "Proposed"),
+        Method("CrowdNav + learned risk", "crowdnav-learned-risk", "Proposed"),
         _filtered("w/o zone: Dist-based"),
         _filtered("w/o zone: Cone-based"),
         _filtered("w/o adaptation: beta=0.01"),
@@ -144,6 +160,8 @@ def unavailable_reason(method: Method) -> str | None:
     """Why ``method`` cannot run here (the extra to install), or None when it can."""
     if method.uses_rl and not rl_available():
         return "needs the rl extra: pip install 'crowd-cvar[rl]'"
+    if method.learned_risk and not policy_path(method.policy).is_file():
+        return f"its weights {policy_path(method.policy).name} are not installed"
     if method.policy == "orca" and not orca_available():
         return "needs the RVO2 binding: pip install 'crowd-cvar[orca]'"
     return None
@@ -170,13 +188,34 @@ def split_available(names: list[str] | tuple[str, ...]) -> Availability:
     return Availability(methods, skipped)
 
 
+def policy_path(policy: str) -> Path:
+    """The weights zip of an RL policy: a :data:`RISK_POLICIES` name, a shipped name or a model zip path."""
+    from agents import rl
+
+    if policy in RISK_POLICIES:
+        return rl.weights_dir() / f"{RISK_POLICIES[policy]}.zip"
+    return Path(rl.resolve(policy)[0])
+
+
 @functools.cache
 def weights_hash(policy: str) -> str:
     """SHA-256 of the policy's weights file (shipped name or model zip path)."""
+    return hashlib.sha256(policy_path(policy).read_bytes()).hexdigest()
+
+
+@functools.cache
+def risk_settings(policy: str) -> dict[str, Any]:
+    """``RiskActionWrapper`` settings a learned-risk policy was trained with (its metadata ``risk_action``).
+
+    Raises:
+        ValueError: the metadata json has no ``risk_action`` entry.
+    """
     from agents import rl
 
-    path, _ = rl.resolve(policy)
-    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+    settings = rl.read_metadata(policy_path(policy)).get("risk_action")
+    if not isinstance(settings, dict):
+        raise ValueError(f"{policy_path(policy)} has no metadata json with a 'risk_action' entry")
+    return dict(settings)
 
 
 def make_policy(policy: str, env: gym.Env):
@@ -211,9 +250,26 @@ def build(method: Method | str, settings: dict[str, Any]) -> Built:
     """The env for ``settings`` (CrowdNavConfig overrides) behind the method's filter, and its policy."""
     m = get_method(method) if isinstance(method, str) else method
     env = gym.make(ENV_ID, **{"robot": m.robot, **settings})
+    if m.learned_risk:
+        return _build_learned_risk(m, env)
     policy = make_policy(m.policy, env)
     if m.filter is not None:
         from safety_filter import SafetyFilterWrapper
 
         env = SafetyFilterWrapper(env, m.filter, **dict(m.filter_options))
     return Built(env, policy)
+
+
+def _build_learned_risk(m: Method, env: gym.Env) -> Built:
+    """``env`` behind ``RiskActionWrapper`` (the method's preset, the weights' settings) and the policy.
+
+    The policy's ``act`` returns the wrapper's normalised action (control, beta, margin) in [-1, 1].
+    """
+    from agents.rl import load_policy
+    from safety_filter import make_config
+    from safety_filter.risk_action import RiskActionWrapper
+
+    assert m.filter is not None  # checked by Method
+    config = make_config(m.filter, **dict(m.filter_options))
+    wrapped = RiskActionWrapper(env, config, **risk_settings(m.policy))
+    return Built(wrapped, load_policy(policy_path(m.policy), action_limit=1.0, env=wrapped))

@@ -101,7 +101,8 @@ def env_overrides(args: argparse.Namespace) -> dict[str, Any]:
     return overrides
 
 
-def make_raw_env(overrides: dict[str, Any], filter_preset: str | None = None, risk: RiskAction | None = None) -> gym.Env:
+def make_raw_env(overrides: dict[str, Any], filter_preset: str | None = None,
+                 risk: RiskAction | None = None) -> gym.Env:
     """The env in physical units, with the safety filter wrapper if a preset is given.
 
     With ``risk`` (and a preset) the env is behind ``RiskActionWrapper`` instead, acting in [-1, 1]^3 or ^4.
