@@ -188,3 +188,49 @@ def test_sb3_save_load_round_trip(tmp_path):
     assert np.array_equal(a, b)
     _, _, _, infos = venv.step(b)
     assert infos[0]["safety_filter"]["beta_source"] in BETA_SOURCES
+
+
+# ---------------------------------------------------------------------------------------------- training and rows
+def test_training_with_the_risk_action_starts_from_a_2d_policy(tmp_path):
+    pytest.importorskip("stable_baselines3")
+    from stable_baselines3 import PPO
+
+    from agents.rl import weights_dir
+    from crowd_bench import train
+
+    base = weights_dir() / "crowdnav.zip"
+    meta = train.main(["--filter", "Proposed", "--risk-action", "--init-from", str(base), "--timesteps", "64",
+                       "--n-envs", "1", "--n-steps", "64", "--batch-size", "64", "--n-epochs", "1", "--lr", "1e-12",
+                       "--final-noise-std", "0", "--val-episodes", "1", "--eval-episodes", "1",
+                       "--env", "time_limit=2", "--no-progress", "--out", str(tmp_path)])
+    assert meta["risk_action"]["margin_max"] == 0.3 and meta["filter"] == "Proposed"
+    assert list(meta["final_eval"]) == ["sigma=0 filter=Proposed"]
+    model = PPO.load(tmp_path / "model.zip", device="cpu")
+    assert model.action_space.shape == (4,)
+    # the control rows start from the trained 2-d policy (a learning rate of 1e-12 keeps them)
+    old = PPO.load(base, device="cpu").policy.state_dict()["action_net.weight"]
+    new = model.policy.state_dict()["action_net.weight"]
+    assert np.allclose(new[:2].numpy(), old.numpy(), atol=1e-6)
+
+
+def test_risk_action_needs_a_filter():
+    from crowd_bench import train
+
+    with pytest.raises(SystemExit):
+        train.main(["--risk-action", "--timesteps", "64", "--no-progress"])
+
+
+def test_learned_risk_row_runs_behind_the_risk_action_wrapper():
+    pytest.importorskip("stable_baselines3")
+    from crowd_bench.methods import build, get_method, policy_path
+    from crowd_bench.runner import run_episode
+
+    method = get_method("CrowdNav + learned risk")
+    if not policy_path(method.policy).is_file():
+        pytest.skip("learned-risk weights are not installed")
+    built = build(method, {"num_obstacles": 5, "noise_std": 0.05, "time_limit": 3.0})
+    assert isinstance(built.env, RiskActionWrapper)
+    assert built.policy.act(built.env.reset(seed=0)[0]).shape == built.env.action_space.shape
+    record = run_episode(built.env, built.policy, 30000, "deploy")
+    assert record.steps > 0
+    assert "risk_action" in method.fingerprint()
