@@ -24,7 +24,10 @@ import gymnasium as gym
 
 from crowd_gym import ENV_ID
 
-RISK_POLICIES: dict[str, str] = {"crowdnav-learned-risk": "crowdnav_learned_risk"}
+RISK_POLICIES: dict[str, str] = {
+    "crowdnav-learned-risk": "crowdnav_learned_risk",
+    "crowdnav++-learned-risk": "crowdnav_pp_learned_risk",
+}
 """Learned-risk policy name -> file stem of its shipped weights in ``agents/weights``."""
 POLICIES = ("nominal", "orca", "crowdnav", "crowdnav++", *RISK_POLICIES)
 RL_POLICIES = ("crowdnav", "crowdnav++")
@@ -119,6 +122,7 @@ METHODS: dict[str, Method] = {
         Method("CrowdNav++", "crowdnav++"),
         Method("CrowdNav++ + filter", "crowdnav++", "Proposed"),
         Method("CrowdNav + learned risk", "crowdnav-learned-risk", "Proposed"),
+        Method("CrowdNav++ + learned risk", "crowdnav++-learned-risk", "Proposed"),
         _filtered("w/o zone: Dist-based"),
         _filtered("w/o zone: Cone-based"),
         _filtered("w/o adaptation: beta=0.01"),
