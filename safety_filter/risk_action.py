@@ -132,9 +132,9 @@ class RiskActionSpace:
 
     def beta_value(self, index: int) -> float:
         """The risk level of quantisation index ``index`` (log-spaced, ends exact)."""
-        t = index / (self.beta_levels - 1)
-        return float(self.beta_min * (self.beta_hi / self.beta_min) ** t) if index < self.beta_levels - 1 \
-            else float(self.beta_hi)
+        if index >= self.beta_levels - 1:
+            return float(self.beta_hi)
+        return float(self.beta_min * (self.beta_hi / self.beta_min) ** (index / (self.beta_levels - 1)))
 
     def margin_value(self, index: int) -> float:
         """The margin [m] of quantisation index ``index``."""
