@@ -114,11 +114,14 @@ def aggregate(records: Iterable[EpisodeRecord]) -> Metrics:
     steps = np.array([r.steps for r in recs], float)
     filter_steps = float(steps.sum()) if uses_filter else 0.0
     certified = np.array([r.certified_steps for r in recs], float)
+    infeasible = np.array([r.infeasible_steps for r in recs], int)
     return Metrics(
         episodes=n,
         failed=len(every) - n,
         sr=Rate(int(success.sum()), n),
-        fr=Rate(int((outcome != Outcome.INFEASIBLE.value).sum()), n) if uses_filter else None,
+        # every step feasible: in the paper protocol the episode ends at its first infeasible step, in
+        # the deploy protocol it continues through it, so the step count decides
+        fr=Rate(int(((outcome != Outcome.INFEASIBLE.value) & (infeasible == 0)).sum()), n) if uses_filter else None,
         cr=Rate(int((outcome == Outcome.COLLISION.value).sum()), n),
         timeout=Rate(int((outcome == Outcome.TIMEOUT.value).sum()), n),
         atl=_mean([r.path_length for r, s in zip(recs, success, strict=True) if s]),

@@ -235,8 +235,8 @@ def summarize(sweep: Sweep, pairs: list[tuple[Point, EpisodeSpec]], records: lis
         summary[(method, values)] = m
         cells = [fmt_rate(getattr(m, k)) if k not in ("atl", "att", "step_ms_mean") else fmt(getattr(m, k))
                  for k in SUMMARY_METRICS]
-        lines.append(f"| {method} | " + " | ".join(str(vals.get(f, "-")) for f in swept)
-                     + f" | {m.episodes} | {m.failed} | " + " | ".join(cells) + " |")
+        row_cells = [method, *(str(vals.get(f, "-")) for f in swept), str(m.episodes), str(m.failed), *cells]
+        lines.append("| " + " | ".join(row_cells) + " |")
         row: dict[str, Any] = {"method": method, **{f: vals.get(f) for f in swept}, "episodes": m.episodes,
                                "failed": m.failed}
         for k in SUMMARY_METRICS:
