@@ -17,7 +17,7 @@ Times are medians (and p95) over the observations (batches) of the best of ``--r
 Then, for the Proposed preset at B=64, the batch's time per phase (parse, linearize, decide, pack,
 reference), each qpsolvers backend on the first ``--backend-steps`` observations (next to the exact
 solver on the same steps), and the throughput of a vector env of 64 envs with and without
-``SafetyFilterVectorWrapper`` (``--vector-mode``: "sync" or, once available, "vector_entry_point").
+``SafetyFilterVectorWrapper`` (``--vector-mode``: "vector_entry_point", the native vector env, by default, or "sync").
 
     python scripts/bench_filter.py                            # 5 and 20 obstacles, every preset
     python scripts/bench_filter.py --presets Proposed --steps 200
@@ -140,7 +140,7 @@ def main() -> None:
     parser.add_argument("--backends", nargs="*", default=None,
                         help="qpsolvers backends to time on single Proposed steps (default: every installed one)")
     parser.add_argument("--backend-steps", type=int, default=100, help="observations timed per QP backend")
-    parser.add_argument("--vector-mode", default="sync", help="gym.make_vec vectorization_mode")
+    parser.add_argument("--vector-mode", default="vector_entry_point", help="gym.make_vec vectorization_mode")
     parser.add_argument("--vector-steps", type=int, default=50, help="vector env steps timed")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--synthetic", action="store_true", help="synthetic crowds instead of env rollouts")
