@@ -92,5 +92,11 @@ def main(argv: list[str] | None = None) -> Metrics:
     return m
 
 
+def cli() -> int:
+    """Console entry point: run :func:`main` on ``sys.argv`` and exit 0 (its return value is for callers in Python)."""
+    main()
+    return 0
+
+
 if __name__ == "__main__":
     main()

@@ -598,5 +598,11 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     return train(args)
 
 
+def cli() -> int:
+    """Console entry point: run :func:`main` on ``sys.argv`` and exit 0 (its return value is for callers in Python)."""
+    main()
+    return 0
+
+
 if __name__ == "__main__":
     main()

@@ -113,3 +113,15 @@ def test_train_evaluation_runs_the_benchmark_loop():
     assert result["episodes"] == 3 and result["other_rate"] == 0.0
     assert (result["success_rate"], result["collision_rate"], result["timeout_rate"]) == (
         m.sr.value, m.cr.value, m.timeout.value)
+
+
+def test_console_entry_points_exit_zero(monkeypatch):
+    """Every console script of pyproject.toml exits 0: its ``main`` returns records for Python callers,
+    which ``sys.exit`` would print and turn into exit status 1."""
+    scripts = load_toml(ROOT / "pyproject.toml")["project"]["scripts"]
+    assert set(scripts) == {"crowd-cvar-benchmark", "crowd-cvar-evaluate", "crowd-cvar-train", "crowd-cvar-render"}
+    for target in scripts.values():
+        module_name, func = target.split(":")
+        module = importlib.import_module(module_name)
+        monkeypatch.setattr(module, "main", lambda: {"records": [1, 2, 3]})
+        assert getattr(module, func)() == 0, target
