@@ -45,7 +45,6 @@ _KNOWN_INFO = (
     "num_in_range", "in_range", "h_k", "cvar", "delta", "r_safe", "levels", "beta_bar_u_per_obstacle", "violation",
     "problem",
 )
-_PER_OBSTACLE = ("in_range", "h_k", "cvar", "delta", "r_safe", "levels", "beta_bar_u_per_obstacle")
 _CERT_INFO = ("certified", "fallback", "rhs", "cvar_dist", "cvar_true", "margin", "liveness_bias")
 """``FilterInfo`` fields the compiled path adds after its decision (:meth:`SafetyFilter.paper_certificate`):
 every env of a batch reports them, in ``BatchInfo.extra``."""

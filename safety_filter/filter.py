@@ -84,6 +84,11 @@ NOMINAL_BOUND = 1e4
 control box (``dynamics.MAX_LIMIT``), so ``clip(u_nominal, box)`` is unchanged, and small enough for the solvers."""
 
 
+PER_OBSTACLE_INFO = ("in_range", "h_k", "cvar", "delta", "r_safe", "levels", "beta_bar_u_per_obstacle", "rhs",
+                     "cvar_dist", "cvar_true", "margin")
+"""The per-obstacle fields of :class:`FilterInfo` (one entry per observation row, NaN out of range)."""
+
+
 @dataclass
 class FilterInfo:
     """What one filter step did. Per-obstacle arrays have one entry per observation row (N rows),
@@ -159,7 +164,7 @@ class FilterInfo:
     levels: np.ndarray
     beta_bar_u_per_obstacle: np.ndarray
     violation: float = 0.0
-    certified: bool = True
+    certified: bool = False
     fallback: bool = False
     rhs: np.ndarray = field(default_factory=lambda: np.zeros(0))
     cvar_dist: np.ndarray = field(default_factory=lambda: np.zeros(0))
@@ -508,7 +513,7 @@ class SafetyFilter:
                 solve_time=time.perf_counter() - t0, num_in_range=0, in_range=in_range, h_k=nan.copy(),
                 cvar=nan.copy(), delta=nan.copy(), r_safe=nan.copy(), levels=nan.copy(),
                 beta_bar_u_per_obstacle=nan.copy(), rhs=nan.copy(), cvar_dist=nan.copy(), cvar_true=nan.copy(),
-                margin=nan.copy(), liveness_bias=bias,
+                margin=nan.copy(), liveness_bias=bias, certified=True,  # nothing in range: no contact to predict
             )
 
         model = self._barrier_model(scene)

@@ -34,13 +34,11 @@ from . import barriers
 from .action_units import ActionMap, env_action_map
 from .config import FilterConfig
 from .dynamics import LinearDynamics, check_same_robot, dynamics_for_env
-from .filter import FilterInfo, SafetyFilter
+from .filter import PER_OBSTACLE_INFO, FilterInfo, SafetyFilter
 from .problem import OBS_KEYS, Scene
 
 ZONE_COLOR = (220, 60, 160)
 TEXT_COLOR = (120, 20, 90)
-PER_OBSTACLE_INFO = ("in_range", "h_k", "cvar", "delta", "r_safe", "levels", "beta_bar_u_per_obstacle", "rhs",
-                     "cvar_dist", "cvar_true", "margin")
 """Keys of ``info["safety_filter"]`` with one entry per observation row."""
 
 
