@@ -30,7 +30,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from . import barriers, kernels
+from . import barriers, kernels, risk
 from .config import FilterConfig
 from .problem import OBS_KEYS
 
@@ -271,7 +271,7 @@ def filter_batch(sf: SafetyFilter, observations: dict[str, Any], u_nominal: np.n
         _reference(sf, observations, batch, todo, info, info_fields, all_envs=False)
     phases["reference"] = time.perf_counter() - t1
     t2 = time.perf_counter()
-    _certify_fast(sf, observations, info, np.flatnonzero(~info.reference))
+    _certify_fast(sf, batch, info, np.flatnonzero(~info.reference))
     phases["certify"] = time.perf_counter() - t2
     spent = (t1 - t0) / b
     info.solve_time[~info.reference] = spent
@@ -310,15 +310,61 @@ def _extra_array(info: BatchInfo, name: str, value: Any) -> np.ndarray:
     return info.extra[name]
 
 
-def _certify_fast(sf: SafetyFilter, observations: dict[str, Any], info: BatchInfo, envs: np.ndarray) -> None:
-    """The certification fields (:data:`_CERT_INFO`) of the envs the compiled path decided, as ``filter`` reports."""
-    for i in envs:
-        obs_i = {k: np.asarray(v)[i] for k, v in observations.items()}
-        fields = sf.paper_certificate(obs_i, info.u_safe[i], info.levels[i], info.h_k[i])
-        fields["fallback"] = not bool(info.feasible[i])
-        fields["liveness_bias"] = np.zeros(2)
-        for name, value in fields.items():
-            _extra_array(info, name, value)[i] = value
+def _certify_fast(sf: SafetyFilter, batch: _Batch, info: BatchInfo, envs: np.ndarray) -> None:
+    """The certification fields (:data:`_CERT_INFO`) of the envs the compiled path decided, as ``filter``
+    reports them (:meth:`SafetyFilter.paper_certificate`), for all ``envs`` in one vectorised evaluation.
+
+    The paper's formulation imposes one constraint family, its barrier at ``x_{k+1}``; the check is that of
+    :func:`safety_filter.certify.certify` on the padded (E, R, L) arrays of the batch: the true barrier and
+    the distance barrier on the samples at the returned control, their CVaR at the declared levels, and the
+    tolerances ``certify_tol (1 + |rhs|)`` (barrier) and ``certify_tol`` (contact).
+    """
+    b, rows = info.in_range.shape
+    extra = info.extra
+    for name, shape, fill in (("certified", (), False), ("fallback", (), False), ("rhs", (rows,), np.nan),
+                              ("cvar_dist", (rows,), np.nan), ("cvar_true", (rows,), np.nan),
+                              ("margin", (rows,), np.nan), ("liveness_bias", (2,), np.nan)):
+        if name not in extra:
+            extra[name] = np.full((b, *shape), fill, dtype=bool if shape == () else float)
+    if envs.size == 0:
+        return
+    cfg = sf.config
+    robot, obs, in_range = batch.robot[envs], batch.obstacles[envs], batch.in_range[envs]
+    if cfg.risk == "mean":  # the mean prediction as one atom
+        samples = np.einsum("enl,enlk->enk", batch.weights[envs], batch.samples[envs])[:, :, None, :]
+        weights = np.ones(samples.shape[:3])
+    else:
+        samples, weights = batch.samples[envs], batch.weights[envs]
+    u = info.u_safe[envs]
+    maps = sf.dynamics.next_maps(robot[:, 0:2], robot[:, 2:4])
+    p_next = maps.p0 + u @ np.asarray(maps.Bp, dtype=float).T  # (E, 2)
+    v_next = maps.v0 + u @ np.asarray(maps.Bv, dtype=float).T
+    px = p_next[:, None, None, 0] - samples[..., 0]  # (E, R, L)
+    py = p_next[:, None, None, 1] - samples[..., 1]
+    vx = (v_next[:, None, 0] - obs[..., 2])[..., None]  # (E, R, 1)
+    vy = (v_next[:, None, 1] - obs[..., 3])[..., None]
+    r_safe = barriers.safe_radius(robot[:, 6:7], obs[..., 4], cfg.margin)  # (E, R)
+    if barriers.is_zone(cfg.barrier):
+        scale = barriers.zone_scale(obs[..., 2:4], cfg.zone_variant, cfg.v_est)
+    else:
+        scale = np.zeros(r_safe.shape)
+    h, *_, h_dist, _ = barriers.evaluate_xy(cfg.barrier, px, py, vx, vy, r_safe[..., None], cfg.kappa,
+                                             scale[..., None])
+    levels = np.where(in_range, info.levels[envs], 1.0)
+    cvar_true = risk.cvar(h, weights, levels)
+    cvar_dist = risk.cvar(h_dist, weights, levels)
+    rhs = (1.0 - cfg.gamma) * info.h_k[envs]
+    margin = cvar_true - rhs
+    tol = cfg.certify_tol
+    holds = (margin >= -tol * (1.0 + np.abs(rhs))) & (cvar_dist >= -tol)
+    nan = np.nan
+    extra["certified"][envs] = np.all(holds | ~in_range, axis=1)
+    extra["fallback"][envs] = ~info.feasible[envs]
+    extra["rhs"][envs] = np.where(in_range, rhs, nan)
+    extra["cvar_dist"][envs] = np.where(in_range, cvar_dist, nan)
+    extra["cvar_true"][envs] = np.where(in_range, cvar_true, nan)
+    extra["margin"][envs] = np.where(in_range, margin, nan)
+    extra["liveness_bias"][envs] = 0.0
 
 
 def _reference(sf, observations, batch, envs, info, info_fields, all_envs) -> tuple[np.ndarray, BatchInfo]:
