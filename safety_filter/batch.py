@@ -255,7 +255,8 @@ def filter_batch(sf: SafetyFilter, observations: dict[str, Any], u_nominal: np.n
         phases["reference"] = time.perf_counter() - t1
         info.phase_time = phases
         return u, info
-    info, fallback_only, restart_solves = _fast(sf, batch, phases)
+    fast = _fast(sf, batch, phases)
+    info, fallback_only, restart_solves = fast.info, fast.fallback_only, fast.restart_solves
     todo = info.reference & ~fallback_only
     info.reference[:] = False
     t1 = time.perf_counter()
@@ -271,7 +272,7 @@ def filter_batch(sf: SafetyFilter, observations: dict[str, Any], u_nominal: np.n
         _reference(sf, observations, batch, todo, info, info_fields, all_envs=False)
     phases["reference"] = time.perf_counter() - t1
     t2 = time.perf_counter()
-    _certify_fast(sf, batch, info, np.flatnonzero(~info.reference))
+    _certify_fast(sf, batch, info, np.flatnonzero(~info.reference & ~fast.certified))
     phases["certify"] = time.perf_counter() - t2
     spent = (t1 - t0) / b
     info.solve_time[~info.reference] = spent
@@ -310,15 +311,8 @@ def _extra_array(info: BatchInfo, name: str, value: Any) -> np.ndarray:
     return info.extra[name]
 
 
-def _certify_fast(sf: SafetyFilter, batch: _Batch, info: BatchInfo, envs: np.ndarray) -> None:
-    """The certification fields (:data:`_CERT_INFO`) of the envs the compiled path decided, as ``filter``
-    reports them (:meth:`SafetyFilter.paper_certificate`), for all ``envs`` in one vectorised evaluation.
-
-    The paper's formulation imposes one constraint family, its barrier at ``x_{k+1}``; the check is that of
-    :func:`safety_filter.certify.certify` on the padded (E, R, L) arrays of the batch: the true barrier and
-    the distance barrier on the samples at the returned control, their CVaR at the declared levels, and the
-    tolerances ``certify_tol (1 + |rhs|)`` (barrier) and ``certify_tol`` (contact).
-    """
+def _certificate_arrays(info: BatchInfo) -> dict[str, np.ndarray]:
+    """``info.extra``'s certification arrays (:data:`_CERT_INFO`), allocated where missing."""
     b, rows = info.in_range.shape
     extra = info.extra
     for name, shape, fill in (("certified", (), False), ("fallback", (), False), ("rhs", (rows,), np.nan),
@@ -326,6 +320,35 @@ def _certify_fast(sf: SafetyFilter, batch: _Batch, info: BatchInfo, envs: np.nda
                               ("margin", (rows,), np.nan), ("liveness_bias", (2,), np.nan)):
         if name not in extra:
             extra[name] = np.full((b, *shape), fill, dtype=bool if shape == () else float)
+    return extra
+
+
+def _store_certificate(sf: SafetyFilter, info: BatchInfo, envs: np.ndarray, cvar_true: np.ndarray,
+                       cvar_dist: np.ndarray, certified: np.ndarray) -> None:
+    """Write the certification fields of ``envs`` (E,) from their true and distance CVaR (E, R) and verdict (E,)."""
+    extra = _certificate_arrays(info)
+    in_range = info.in_range[envs]
+    rhs = (1.0 - sf.config.gamma) * info.h_k[envs]
+    extra["certified"][envs] = certified
+    extra["fallback"][envs] = ~info.feasible[envs]
+    extra["rhs"][envs] = np.where(in_range, rhs, np.nan)
+    extra["cvar_dist"][envs] = np.where(in_range, cvar_dist, np.nan)
+    extra["cvar_true"][envs] = np.where(in_range, cvar_true, np.nan)
+    extra["margin"][envs] = np.where(in_range, cvar_true - rhs, np.nan)
+    extra["liveness_bias"][envs] = 0.0
+
+
+def _certify_fast(sf: SafetyFilter, batch: _Batch, info: BatchInfo, envs: np.ndarray) -> None:
+    """The certification fields (:data:`_CERT_INFO`) of the envs the compiled path decided, as ``filter``
+    reports them (:meth:`SafetyFilter.paper_certificate`), for all ``envs`` in one vectorised evaluation.
+
+    The paper's formulation imposes one constraint family, its barrier at ``x_{k+1}``; the check is that of
+    :func:`safety_filter.certify.certify` on the padded (E, R, L) arrays of the batch: the true barrier and
+    the distance barrier on the samples at the returned control, their CVaR at the declared levels, and the
+    tolerances ``certify_tol (1 + |rhs|)`` (barrier) and ``certify_tol`` (contact). The fused kernel does the
+    same check per env (:func:`safety_filter.kernels.step.step`); tests compare the two.
+    """
+    _certificate_arrays(info)
     if envs.size == 0:
         return
     cfg = sf.config
@@ -354,17 +377,9 @@ def _certify_fast(sf: SafetyFilter, batch: _Batch, info: BatchInfo, envs: np.nda
     cvar_true = risk.cvar(h, weights, levels)
     cvar_dist = risk.cvar(h_dist, weights, levels)
     rhs = (1.0 - cfg.gamma) * info.h_k[envs]
-    margin = cvar_true - rhs
     tol = cfg.certify_tol
-    holds = (margin >= -tol * (1.0 + np.abs(rhs))) & (cvar_dist >= -tol)
-    nan = np.nan
-    extra["certified"][envs] = np.all(holds | ~in_range, axis=1)
-    extra["fallback"][envs] = ~info.feasible[envs]
-    extra["rhs"][envs] = np.where(in_range, rhs, nan)
-    extra["cvar_dist"][envs] = np.where(in_range, cvar_dist, nan)
-    extra["cvar_true"][envs] = np.where(in_range, cvar_true, nan)
-    extra["margin"][envs] = np.where(in_range, margin, nan)
-    extra["liveness_bias"][envs] = 0.0
+    holds = (cvar_true - rhs >= -tol * (1.0 + np.abs(rhs))) & (cvar_dist >= -tol)
+    _store_certificate(sf, info, envs, cvar_true, cvar_dist, np.all(holds | ~in_range, axis=1))
 
 
 def _reference(sf, observations, batch, envs, info, info_fields, all_envs) -> tuple[np.ndarray, BatchInfo]:
@@ -466,9 +481,29 @@ class _Decision:
     delta: np.ndarray
     r_safe: np.ndarray
     restart_solves: np.ndarray | None  # (B,): solves of the failed restarts; None: restarts not run
+    certificate: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+    """(certified (B,), cvar_true (B, R), cvar_dist (B, R)) of the envs with a solution, from the kernel; or None."""
 
 
-def _fast(sf: SafetyFilter, batch: _Batch, phases: dict[str, float]) -> tuple[BatchInfo, np.ndarray, np.ndarray]:
+@dataclass
+class _FastResult:
+    """What the compiled path hands back to :func:`filter_batch`.
+
+    Attributes:
+        info: the batch's info; envs it could not finish are flagged in ``info.reference``.
+        fallback_only: (B,) envs whose restarts already failed on the compiled path (only the
+            fallback is left to do).
+        restart_solves: (B,) solves those restarts took.
+        certified: (B,) envs whose certification fields the kernel already wrote.
+    """
+
+    info: BatchInfo
+    fallback_only: np.ndarray
+    restart_solves: np.ndarray
+    certified: np.ndarray
+
+
+def _fast(sf: SafetyFilter, batch: _Batch, phases: dict[str, float]) -> _FastResult:
     """The compiled path for every env; envs it cannot finish are flagged in ``reference``.
 
     Returns:
@@ -525,10 +560,16 @@ def _fast(sf: SafetyFilter, batch: _Batch, phases: dict[str, float]) -> tuple[Ba
     bb_max = np.max(np.where(batch.in_range, info.beta_bar_u_per_obstacle, -np.inf), axis=1, initial=-np.inf)
     info.beta_bar_u[:] = np.where(none, float(cfg.beta_u), bb_max)
     info.reference[:] = ~none & (~dec.found | dec.inconclusive)
+    certified = np.zeros(b, dtype=bool)
+    if dec.certificate is not None:
+        certified = ~info.reference & ~none
+        envs = np.flatnonzero(certified)
+        verdict, cvar_true, cvar_dist = dec.certificate
+        _store_certificate(sf, info, envs, cvar_true[envs], cvar_dist[envs], verdict[envs])
     phases["pack"] = time.perf_counter() - t1
     if dec.restart_solves is None:
-        return info, np.zeros(b, dtype=bool), np.zeros(b, dtype=np.intp)
-    return info, info.reference & ~dec.inconclusive, dec.restart_solves
+        return _FastResult(info, np.zeros(b, dtype=bool), np.zeros(b, dtype=np.intp), certified)
+    return _FastResult(info, info.reference & ~dec.inconclusive, dec.restart_solves, certified)
 
 
 def _decide_fused(sf: SafetyFilter, batch: _Batch, settings: tuple, phases: dict[str, float]) -> _Decision:
@@ -546,13 +587,14 @@ def _decide_fused(sf: SafetyFilter, batch: _Batch, settings: tuple, phases: dict
     else:
         obst_k = np.einsum("bnl,bnlk->bnk", batch.weights, batch.samples)
     maps = sf.dynamics.next_maps(robot[:, 0:2], robot[:, 2:4])
-    fparams = np.array([cfg.kappa, cfg.gamma, cfg.tol, cfg.beta_u, cfg.beta_max, cfg.bisection_tol], dtype=float)
+    fparams = np.array([cfg.kappa, cfg.gamma, cfg.tol, cfg.beta_u, cfg.beta_max, cfg.bisection_tol, cfg.certify_tol],
+                       dtype=float)
     iparams = np.array([kstep.BARRIER_CODES[cfg.barrier], derive, cfg.delta_tail == "lower",
                         cfg.beta_bar_scope == "shared", kind, cfg.num_candidates, cfg.linearization_restarts,
                         cfg.restart_grid], dtype=np.intp)
     out_f = np.empty((b, 3))
-    out_i = np.zeros((b, 5), dtype=np.intp)
-    out_obstacle = np.full((5, b, rows), np.nan)
+    out_i = np.zeros((b, 6), dtype=np.intp)
+    out_obstacle = np.full((7, b, rows), np.nan)
     c64 = _kernel_array
     t1 = time.perf_counter()
     phases["linearize"] = t1 - t0
@@ -568,6 +610,7 @@ def _decide_fused(sf: SafetyFilter, batch: _Batch, settings: tuple, phases: dict
         restart_solves=out_i[:, 4],
         levels=out_obstacle[kstep.O_LEVELS], caps=out_obstacle[kstep.O_CAPS], cvar=out_obstacle[kstep.O_CVAR],
         h_k=out_obstacle[kstep.O_H_K], delta=out_obstacle[kstep.O_DELTA], r_safe=r_safe,
+        certificate=(out_i[:, 5] != 0, out_obstacle[kstep.O_CVAR_TRUE], out_obstacle[kstep.O_CVAR_DIST]),
     )
 
 

@@ -29,6 +29,7 @@ from hypothesis import strategies as st
 import crowd_gym  # noqa: F401  (registers the env)
 from agents import GoToGoal
 from safety_filter import PRESETS, SafetyFilter, SafetyFilterWrapper, make_dynamics
+from safety_filter.synthetic import go_to_goal, random_observation
 from scripts import fuzz_filter
 
 SOUND = "Proposed (sound)"
@@ -241,6 +242,29 @@ def test_paper_presets_against_the_checker(preset, scene):
             np.testing.assert_allclose(np.asarray(info.cvar_dist)[info.in_range], check.cvar_dist, atol=TOL)
         if getattr(info, "rhs", None) is not None:
             np.testing.assert_allclose(np.asarray(info.rhs)[info.in_range], check.rhs, atol=TOL)
+
+
+@pytest.mark.parametrize("preset", ["Proposed", "CBF(Cone)", "CVaR(Dist) beta=0.01"])
+def test_batch_certification_agrees_with_the_checker(preset):
+    """The batch path's ``certified`` (compiled kernel on the fused path) is the checker's verdict at the
+    returned control for every env of a batch, and the batches contain uncertified feasible steps too."""
+    rng = np.random.default_rng(7)
+    sf = SafetyFilter(preset)
+    constraint = ic.Constraint.from_config(sf.config)
+    model = ic.RobotModel()  # the default double integrator, as the filter's
+    verdicts = []
+    for _ in range(8):
+        obs = [random_observation(rng, 6, int(rng.integers(1, 7)), num_samples=20,
+                                              min_distance=float(rng.uniform(-0.3, 1.0))) for _ in range(16)]
+        u_nom = np.array([go_to_goal(o) + rng.normal(0.0, 1.5, 2) for o in obs])
+        batch = {k: np.stack([o[k] for o in obs]) for k in obs[0]}
+        u, info = sf.filter_batch(batch, u_nom)
+        for i, o in enumerate(obs):
+            check = ic.check_step(o, u[i], model, info.levels[i], constraint, margin=sf.config.margin)
+            _assert_agrees(bool(info.extra["certified"][i]), check)
+            if info.feasible[i]:
+                verdicts.append(bool(info.extra["certified"][i]))
+    assert len(verdicts) > 50 and (sf.config.barrier == "distance" or not all(verdicts))
 
 
 def _rollout_to(preset: str, seed: int, step: int, **env_options):

@@ -26,9 +26,9 @@ BARRIER_CODES = {"distance": 0, "cone": 1, "zone": 2}
 EPS = 1e-9
 """Norms below this count as zero (as :data:`safety_filter.barriers.EPS`)."""
 
-F_KAPPA, F_GAMMA, F_TOL, F_BETA_U, F_BETA_MAX, F_BISECTION_TOL = range(6)
+F_KAPPA, F_GAMMA, F_TOL, F_BETA_U, F_BETA_MAX, F_BISECTION_TOL, F_CERTIFY_TOL = range(7)
 I_BARRIER, I_DERIVE, I_LOWER_TAIL, I_SHARED, I_KIND, I_NUM_CANDIDATES, I_RESTARTS, I_RESTART_GRID = range(8)
-O_LEVELS, O_CAPS, O_CVAR, O_H_K, O_DELTA = range(5)
+O_LEVELS, O_CAPS, O_CVAR, O_H_K, O_DELTA, O_CVAR_TRUE, O_CVAR_DIST = range(7)
 
 
 @numba.njit(cache=True)
@@ -115,6 +115,46 @@ def _true_margin(code, b, rows, samples, w, obstacles, r_safe, scale, p0, v0, bp
 
 
 @numba.njit(cache=True)
+def _certify_env(code, b, rows, samples, w, obstacles, r_safe, scale, p0, v0, bp, bv, kappa, u0, u1, c, levels, tol,
+                 out_obstacle):
+    """Certification of env ``b`` at the returned control ``u = (u0, u1)`` (:func:`safety_filter.certify.certify`
+    for the paper's one family): the true barrier's and the distance barrier's CVaR at each row's declared level
+    into ``out_obstacle`` (``O_CVAR_TRUE``, ``O_CVAR_DIST``); returns whether every row holds, ``CVaR - c >=
+    -tol (1 + |c|)`` and ``CVaR(h^D) >= -tol``."""
+    L = w.shape[1]
+    pn0 = p0[b, 0] + (bp[0, 0] * u0 + bp[0, 1] * u1)
+    pn1 = p0[b, 1] + (bp[1, 0] * u0 + bp[1, 1] * u1)
+    vn0 = v0[b, 0] + (bv[0, 0] * u0 + bv[0, 1] * u1)
+    vn1 = v0[b, 1] + (bv[1, 0] * u0 + bv[1, 1] * u1)
+    h, hd, v, ws = np.empty(L), np.empty(L), np.empty(L), np.empty(L)
+    order = np.empty(L, dtype=np.intp)
+    ok = True
+    for q in range(rows.shape[0]):
+        r = rows[q]
+        rr = r_safe[b, r]
+        for j in range(L):
+            res = barrier_xy(code, pn0 - samples[b, r, j, 0], pn1 - samples[b, r, j, 1], vn0 - obstacles[b, r, 2],
+                             vn1 - obstacles[b, r, 3], rr * rr, kappa, scale[b, r])
+            h[j] = res[0]
+            hd[j] = res[5]
+        stable_argsort(h, order)
+        for j in range(L):
+            v[j] = h[order[j]]
+            ws[j] = w[q, order[j]]
+        cv_true = cvar_sorted_row(v, ws, levels[q], False)
+        stable_argsort(hd, order)
+        for j in range(L):
+            v[j] = hd[order[j]]
+            ws[j] = w[q, order[j]]
+        cv_dist = cvar_sorted_row(v, ws, levels[q], False)
+        out_obstacle[O_CVAR_TRUE, b, r] = cv_true
+        out_obstacle[O_CVAR_DIST, b, r] = cv_dist
+        if not (cv_true - c[q] >= -tol * (1.0 + abs(c[q])) and cv_dist >= -tol):
+            ok = False
+    return ok
+
+
+@numba.njit(cache=True)
 def _linspace(start: float, stop: float, num: int) -> np.ndarray:
     """``np.linspace(start, stop, num)`` (same arithmetic)."""
     out = np.empty(num)
@@ -184,12 +224,14 @@ def step(
         obstacle_now (B, R, 2): obstacle position in ``h_k``; r_safe, scale (B, R): barrier settings.
         p0, v0 (B, 2), bp, bv (2, 2): the next-state maps; box (B, 4): ``lo0, lo1, hi0, hi1``.
         u_nominal (B, 2); caps (B, R): ``beta_u`` caps (adaptive) or the fixed levels.
-        fparams: kappa, gamma, tol, beta_u, beta_max, bisection_tol (indices ``F_*``).
+        fparams: kappa, gamma, tol, beta_u, beta_max, bisection_tol, certify_tol (indices ``F_*``).
         iparams: barrier code, derive, lower tail, shared scope, search kind, num_candidates,
             linearization_restarts, restart_grid (``I_*``).
-        out_f (B, 3): u_safe (2), beta. out_i (B, 5): status, found, num_solves, inconclusive, and the
-            solves spent in restarts (all of which failed when ``found`` is 0).
-        out_obstacle (5, B, R): levels, caps, cvar, h_k, delta on in-range rows (untouched elsewhere).
+        out_f (B, 3): u_safe (2), beta. out_i (B, 6): status, found, num_solves, inconclusive, the
+            solves spent in restarts (all of which failed when ``found`` is 0), and certified (the
+            check of :func:`_certify_env` at the returned control; computed where ``found``).
+        out_obstacle (7, B, R): levels, caps, cvar, h_k, delta, and on found envs the true barrier's and the
+            distance barrier's CVaR at u_safe, on in-range rows (untouched elsewhere).
     """
     nb, _, L = weights.shape
     code = iparams[I_BARRIER]
@@ -263,6 +305,9 @@ def step(
             out_obstacle[O_LEVELS, b, r] = levels[q]
             out_obstacle[O_CAPS, b, r] = caps_used[q]
             out_obstacle[O_CVAR, b, r] = cv[q]
+        if found:
+            out_i[b, 5] = _certify_env(code, b, rows, samples, w, obstacles, r_safe, scale, p0, v0, bp, bv, kappa,
+                                       out_f[b, 0], out_f[b, 1], c, levels, fparams[F_CERTIFY_TOL], out_obstacle)
 
 
 def warmup() -> None:
@@ -272,5 +317,5 @@ def warmup() -> None:
     step(np.ones((B, 7)), np.ones((B, R, 5)), np.zeros((B, R), dtype=np.intp), np.ones(B, dtype=np.intp),
          np.zeros((B, R, L, 2)), np.full((B, R, L), 0.5), np.zeros((B, R, 2)), f2, f2, np.zeros((B, 2)),
          np.zeros((B, 2)), np.eye(2), np.eye(2), np.array([[-1.0, -1.0, 1.0, 1.0]]), np.zeros((B, 2)), f2 * 0.5,
-         np.array([10.0, 0.1, 1e-9, 0.5, 0.99, 1e-3]), np.array([2, 1, 1, 0, 0, 10, 2, 3], dtype=np.intp),
-         np.empty((B, 3)), np.empty((B, 5), dtype=np.intp), np.full((5, B, R), np.nan))
+         np.array([10.0, 0.1, 1e-9, 0.5, 0.99, 1e-3, 1e-6]), np.array([2, 1, 1, 0, 0, 10, 2, 3], dtype=np.intp),
+         np.empty((B, 3)), np.empty((B, 6), dtype=np.intp), np.full((7, B, R), np.nan))
