@@ -353,11 +353,7 @@ def _certify_fast(sf: SafetyFilter, batch: _Batch, info: BatchInfo, envs: np.nda
         return
     cfg = sf.config
     robot, obs, in_range = batch.robot[envs], batch.obstacles[envs], batch.in_range[envs]
-    if cfg.risk == "mean":  # the mean prediction as one atom
-        samples = np.einsum("enl,enlk->enk", batch.weights[envs], batch.samples[envs])[:, :, None, :]
-        weights = np.ones(samples.shape[:3])
-    else:
-        samples, weights = batch.samples[envs], batch.weights[envs]
+    samples, weights = sf.risk_policy.samples(batch.samples[envs], batch.weights[envs])
     u = info.u_safe[envs]
     maps = sf.dynamics.next_maps(robot[:, 0:2], robot[:, 2:4])
     p_next = maps.p0 + u @ np.asarray(maps.Bp, dtype=float).T  # (E, 2)
@@ -400,18 +396,6 @@ def _reference(sf, observations, batch, envs, info, info_fields, all_envs) -> tu
     finally:
         sf.liveness = shared
     return info.u_safe.copy(), info
-
-
-def _fixed_caps(cfg: FilterConfig, weights: np.ndarray) -> np.ndarray | None:
-    """Per-row levels of the non-adaptive policies (shape (B, R)), or None for "adaptive"."""
-    shape = weights.shape[:2]
-    if cfg.risk == "fixed":
-        return np.full(shape, float(cfg.beta))
-    if cfg.risk == "mean":
-        return np.ones(shape)
-    if cfg.risk == "worst":
-        return np.min(np.where(weights > 0, weights, np.inf), axis=2)
-    return None
 
 
 def _linearize(sf: SafetyFilter, batch: _Batch, u_lin: np.ndarray, samples: np.ndarray) -> dict[str, np.ndarray]:
@@ -518,15 +502,12 @@ def _fast(sf: SafetyFilter, batch: _Batch, phases: dict[str, float]) -> _FastRes
     lo, hi = sf.dynamics.control_box(batch.robot[:, 2:4])
     lo, hi = np.broadcast_to(lo, (b, 2)), np.broadcast_to(hi, (b, 2))
     u0 = np.minimum(np.maximum(batch.u_nominal, lo), hi)
-    if cfg.risk == "mean":
-        samples = np.einsum("bnl,bnlk->bnk", batch.weights, batch.samples)[:, :, None, :]
-        weights = np.ones(samples.shape[:3])
-    else:
-        samples, weights = batch.samples, batch.weights
-    fixed = _fixed_caps(cfg, weights)
+    policy = sf.risk_policy
+    samples, weights = policy.samples(batch.samples, batch.weights)
+    fixed = policy.fixed_levels(weights)  # (B, R), None: searched per step
     caps = fixed if fixed is not None else np.full((b, rows), float(cfg.beta_u))
     kind = ksearch.FIXED if fixed is not None else (ksearch.GRID if cfg.adaptive_search == "grid" else ksearch.BISECTION)
-    derive = cfg.risk == "adaptive" and cfg.barrier == "zone" and cfg.derive_beta_bar
+    derive = policy.adaptive and cfg.barrier == "zone" and cfg.derive_beta_bar
     count = batch.in_range.sum(axis=1)
     index = np.argsort(~batch.in_range, axis=1, kind="stable")
     settings = (cfg, kind, derive, caps, index, count, lo, hi, u0, samples, weights)
@@ -550,13 +531,12 @@ def _fast(sf: SafetyFilter, batch: _Batch, phases: dict[str, float]) -> _FastRes
     info.status[:] = np.where(none, "no_obstacles", "solved")
     info.num_solves[:] = np.where(none, 0, dec.solves)
     if fixed is not None:
-        first = np.where(batch.in_range, fixed, np.inf)
-        beta_fixed = np.min(first, axis=1) if cfg.risk == "worst" else np.full(b, float(fixed.flat[0]) if fixed.size else 1.0)
-        info.beta_k[:] = np.where(none, _default_beta(cfg), beta_fixed)
+        beta_fixed = policy.reported_beta(np.where(batch.in_range, fixed, np.nan))
+        info.beta_k[:] = np.where(none, policy.default_beta, beta_fixed)
         # non-adaptive policies report beta_bar_u = beta_u (their levels are fixed)
         info.beta_bar_u_per_obstacle[batch.in_range] = float(cfg.beta_u)
     else:
-        info.beta_k[:] = np.where(none, _default_beta(cfg), dec.beta)
+        info.beta_k[:] = np.where(none, policy.default_beta, dec.beta)
     bb_max = np.max(np.where(batch.in_range, info.beta_bar_u_per_obstacle, -np.inf), axis=1, initial=-np.inf)
     info.beta_bar_u[:] = np.where(none, float(cfg.beta_u), bb_max)
     info.reference[:] = ~none & (~dec.found | dec.inconclusive)
@@ -663,8 +643,3 @@ def _kernel_array(x: Any, dtype: Any = None) -> np.ndarray:
         if flags.c_contiguous and flags.writeable:
             return x
     return np.array(x, dtype=dtype, order="C")
-
-
-def _default_beta(cfg: FilterConfig) -> float:
-    """``FilterInfo.beta_k`` of a step without obstacles in range."""
-    return float({"fixed": cfg.beta, "adaptive": cfg.beta_u, "mean": 1.0, "worst": 1.0}[cfg.risk])

@@ -75,6 +75,7 @@ from .dynamics import DoubleIntegrator, LinearDynamics, dynamics_for_env
 from .errors import InfeasibleError
 from .liveness import LivenessMonitor
 from .problem import BarrierModel, LinearizedProblem, Scene, build_step, linearize
+from .risk_policy import RiskPolicy, risk_policy
 from .solvers import CutPool, SolveResult, exact, get_backend
 from .solvers import solve as solve_problem
 from .sound import SoundStep
@@ -217,6 +218,7 @@ class SafetyFilter:
         get_backend(self.config.solver)  # raises SolverNotFound for an unknown or uninstalled backend
         self.liveness: LivenessMonitor | None = self._new_monitor()
         self._env_monitors: list[LivenessMonitor] = []
+        self._risk_policy: tuple[FilterConfig, RiskPolicy] | None = None
 
     def _new_monitor(self) -> LivenessMonitor | None:
         """A fresh liveness monitor from the config (None when ``liveness`` is off)."""
@@ -271,12 +273,17 @@ class SafetyFilter:
             scale = np.zeros(scene.num_obstacles)  # Delta is not part of the distance and cone barriers
         return BarrierModel(cfg.barrier, r_safe, cfg.gamma, cfg.kappa, scale)
 
+    @property
+    def risk_policy(self) -> RiskPolicy:
+        """The :class:`~safety_filter.risk_policy.RiskPolicy` of ``config.risk``."""
+        cached = self._risk_policy
+        if cached is None or cached[0] is not self.config:
+            cached = self._risk_policy = (self.config, risk_policy(self.config))
+        return cached[1]
+
     def _risk_samples(self, scene: Scene) -> tuple[np.ndarray, np.ndarray]:
         """Samples (N, L, 2) and weights (N, L) the risk policy uses ("mean": the mean prediction as one atom)."""
-        if self.config.risk == "mean":
-            samples = np.einsum("nl,nlk->nk", scene.weights, scene.samples)[:, None, :]
-            return samples, np.ones((scene.num_obstacles, 1))
-        return scene.samples, scene.weights
+        return self.risk_policy.samples(scene.samples, scene.weights)
 
     def paper_certificate(
         self, observation: dict[str, Any], u_safe: np.ndarray, levels: np.ndarray, h_k: np.ndarray
@@ -375,7 +382,8 @@ class SafetyFilter:
 
         samples, weights = self._risk_samples(scene)
 
-        derive = cfg.risk == "adaptive" and barriers.is_zone(cfg.barrier) and cfg.derive_beta_bar
+        policy = self.risk_policy
+        derive = policy.adaptive and barriers.is_zone(cfg.barrier) and cfg.derive_beta_bar
 
         def prepare(u_lin: np.ndarray) -> tuple[LinearizedProblem, np.ndarray, np.ndarray, np.ndarray]:
             """Problem linearised about ``u_lin``, h_k, Delta_k and beta_bar_u per obstacle at ``u_lin``."""
@@ -392,14 +400,7 @@ class SafetyFilter:
 
         problem, h_k, delta_k, bb = prepare(u0)
         num_solves = 0
-        if cfg.risk == "fixed":
-            fixed_levels = np.full(n, cfg.beta)
-        elif cfg.risk == "mean":
-            fixed_levels = np.ones(n)
-        elif cfg.risk == "worst":  # CVaR at the smallest atom mass is the minimum over the samples
-            fixed_levels = np.min(np.where(weights > 0, weights, np.inf), axis=1)
-        else:
-            fixed_levels = None
+        fixed_levels = policy.fixed_levels(weights)  # None: searched per step
 
         def search(problem: LinearizedProblem, bb: np.ndarray) -> tuple[SolveResult, float, np.ndarray, CutPool]:
             """Solve ``problem`` under the risk policy with the per-obstacle caps ``bb``: (result, beta_k,
@@ -408,7 +409,7 @@ class SafetyFilter:
             pool = CutPool(problem)
             if fixed_levels is not None:
                 num_solves += 1
-                beta = float(np.min(fixed_levels)) if cfg.risk == "worst" else float(fixed_levels[0])
+                beta = float(policy.reported_beta(fixed_levels))
                 return self._solve(problem, fixed_levels, pool), beta, fixed_levels, pool
             beta_hi = float(np.max(bb))
 
@@ -466,7 +467,7 @@ class SafetyFilter:
 
     # ------------------------------------------------------------------ main
     def filter(self, observation: dict[str, Any], u_nominal: np.ndarray) -> tuple[np.ndarray, FilterInfo]:
-        """Filter one nominal control.
+        """Filter one nominal control: :meth:`prepare`, then :meth:`decide`.
 
         Args:
             observation: a ``CrowdNav-CVaR-v0`` observation dict (keys ``robot``, ``obstacles``,
@@ -482,88 +483,109 @@ class SafetyFilter:
             ValueError: NaN/inf or malformed input (the message names the key).
             InfeasibleError: nothing is feasible and ``on_infeasible="raise"``.
         """
+        return self.decide(self.prepare(observation, u_nominal))
+
+    def prepare(self, observation: dict[str, Any], u_nominal: np.ndarray) -> StepModel:
+        """Steps 1-2 of the module docstring: parse and validate, the control box, the liveness bias and the
+        barrier geometry of the in-range obstacles. Updates the liveness monitor (one call per step).
+
+        Args and Raises: as :meth:`filter`.
+        """
         t0 = time.perf_counter()
-        cfg = self.config
         u_nom = np.asarray(u_nominal, dtype=float).reshape(-1)
         if u_nom.shape != (2,):
             raise ValueError(f"u_nominal has shape {np.shape(u_nominal)}; expected (2,)")
         if not np.all(np.isfinite(u_nom)):
             raise ValueError("u_nominal contains NaN or inf")
         u_nom = np.clip(u_nom, -NOMINAL_BOUND, NOMINAL_BOUND)  # huge values overflow the solvers' arithmetic
-        scene = Scene.from_observation(observation, cfg.max_obstacles)
+        scene = Scene.from_observation(observation, self.config.max_obstacles)
         lo, hi = self.dynamics.control_box(scene.velocity)
-        u0_user = np.clip(u_nom, lo, hi)
         bias = np.zeros(2)
         if self.liveness is not None:
             goal = np.asarray(observation["robot"], dtype=float)[4:6]
             bias = self.liveness.update(scene.position, goal)
         u_target = u_nom + bias
-        u0 = np.clip(u_target, lo, hi)
-        rows = scene.num_rows
-        nan = np.full(rows, np.nan)
-        in_range = np.zeros(rows, dtype=bool)
-        in_range[scene.index] = True
-        n = scene.num_obstacles
-        default_beta = {"fixed": cfg.beta, "adaptive": cfg.beta_u, "mean": 1.0, "worst": 1.0}[cfg.risk]
-        if n == 0:
-            return u0, FilterInfo(
-                beta_k=float(default_beta), beta_bar_u=float(cfg.beta_u), feasible=True,
-                intervened=bool(np.max(np.abs(u0 - u0_user)) > 1e-9),
-                u_nominal=u_nom, u_safe=u0.copy(), status="no_obstacles", num_solves=0,
-                solve_time=time.perf_counter() - t0, num_in_range=0, in_range=in_range, h_k=nan.copy(),
-                cvar=nan.copy(), delta=nan.copy(), r_safe=nan.copy(), levels=nan.copy(),
-                beta_bar_u_per_obstacle=nan.copy(), rhs=nan.copy(), cvar_dist=nan.copy(), cvar_true=nan.copy(),
-                margin=nan.copy(), liveness_bias=bias, certified=True,  # nothing in range: no contact to predict
-            )
+        barrier = self._barrier_model(scene) if scene.num_obstacles else None
+        return StepModel(scene=scene, barrier=barrier, u_nominal=u_nom, u_target=u_target,
+                         u_clipped=np.clip(u_nom, lo, hi), u0=np.clip(u_target, lo, hi), lower=lo, upper=hi,
+                         liveness_bias=bias, started=t0)
 
-        model = self._barrier_model(scene)
-        r_safe = model.r_safe
-        step = (self._sound_step if cfg.formulation == "sound" else self._paper_step)(scene, model, u_target, u0, lo, hi)
-        problem = step.problem
+    def decide(self, model: StepModel) -> tuple[np.ndarray, FilterInfo]:
+        """Steps 3-8 of the module docstring on a prepared step: the formulation's search, the fallback where
+        nothing is feasible, and the certification of the returned control.
 
-        violation = 0.0
-        num_solves = step.num_solves
+        Raises:
+            InfeasibleError: nothing is feasible and ``on_infeasible="raise"``.
+        """
+        if model.barrier is None:
+            return model.u0, self._info_without_obstacles(model)
+        step_fn = self._sound_step if self.config.formulation == "sound" else self._paper_step
+        step = step_fn(model.scene, model.barrier, model.u_target, model.u0, model.lower, model.upper)
+        u, violation, extra_solves = self._execute(model, step)
+        return u, self._info(model, step, u, violation, extra_solves)
+
+    def _execute(self, model: StepModel, step: StepOutcome) -> tuple[np.ndarray, float, int]:
+        """The control to return (the solution, or the fallback), clipped to the box: ``(u, violation, solves)``."""
         if step.feasible:
-            u = step.u
-        else:
-            if cfg.on_infeasible == "raise":
-                raise InfeasibleError(
-                    f"no control satisfies the CVaR barrier constraints of {n} obstacle(s) at risk levels up to "
-                    f"{float(np.max(step.levels)):.4g} (status {step.status!r})"
-                )
-            u, violation, extra = self._fallback(problem, step.row_levels, step.pool, scene, model, step.levels)
-            num_solves += extra
+            return np.clip(step.u, model.lower, model.upper), 0.0, 0
+        if self.config.on_infeasible == "raise":
+            raise InfeasibleError(
+                f"no control satisfies the CVaR barrier constraints of {model.scene.num_obstacles} obstacle(s) at "
+                f"risk levels up to {float(np.max(step.levels)):.4g} (status {step.status!r})"
+            )
+        u, violation, extra = self._fallback(step.problem, step.row_levels, step.pool, model.scene, model.barrier,
+                                             step.levels)
+        return np.clip(u, model.lower, model.upper), violation, extra
 
-        u = np.clip(u, lo, hi)
+    def _info_without_obstacles(self, model: StepModel) -> FilterInfo:
+        """The :class:`FilterInfo` of a step with nothing in range (the clipped nominal is returned)."""
+        nan = np.full(model.scene.num_rows, np.nan)
+        return FilterInfo(
+            beta_k=float(self.risk_policy.default_beta), beta_bar_u=float(self.config.beta_u), feasible=True,
+            intervened=bool(np.max(np.abs(model.u0 - model.u_clipped)) > 1e-9),
+            u_nominal=model.u_nominal, u_safe=model.u0.copy(), status="no_obstacles", num_solves=0,
+            solve_time=time.perf_counter() - model.started, num_in_range=0,
+            in_range=np.zeros(model.scene.num_rows, dtype=bool), h_k=nan.copy(), cvar=nan.copy(), delta=nan.copy(),
+            r_safe=nan.copy(), levels=nan.copy(), beta_bar_u_per_obstacle=nan.copy(), rhs=nan.copy(),
+            cvar_dist=nan.copy(), cvar_true=nan.copy(), margin=nan.copy(), liveness_bias=model.liveness_bias,
+            certified=True,  # nothing in range: no contact to predict
+        )
+
+    def _info(self, model: StepModel, step: StepOutcome, u: np.ndarray, violation: float,
+              extra_solves: int) -> FilterInfo:
+        """Certify the returned control ``u`` and pack the step's :class:`FilterInfo`."""
+        scene, barrier = model.scene, model.barrier
+        n = scene.num_obstacles
         cv = step.cvar_lin
         if cv is None or not np.array_equal(step.u, u):
-            cv = problem.cvar(u, step.row_levels)
-        cv = cv[:n]
-        cert = certify(model, step.families, scene, self.dynamics, u, step.samples, step.weights, step.levels,
-                       cfg.certify_tol)
-        margin = np.min(np.stack(cert.margins), axis=0)
+            cv = step.problem.cvar(u, step.row_levels)
+        cert = certify(barrier, step.families, scene, self.dynamics, u, step.samples, step.weights, step.levels,
+                       self.config.certify_tol)
+        nan = np.full(scene.num_rows, np.nan)
+        in_range = np.zeros(scene.num_rows, dtype=bool)
+        in_range[scene.index] = True
 
         def full(values: np.ndarray) -> np.ndarray:
             out = nan.copy()
             out[scene.index] = values
             return out
 
-        return u, FilterInfo(
+        return FilterInfo(
             beta_k=float(step.beta_k),
             beta_bar_u=float(np.max(step.bb)),
             feasible=bool(step.feasible),
-            intervened=bool(np.max(np.abs(u - u0_user)) > 1e-9),
-            u_nominal=u_nom,
+            intervened=bool(np.max(np.abs(u - model.u_clipped)) > 1e-9),
+            u_nominal=model.u_nominal,
             u_safe=u.copy(),
             status=step.status,
-            num_solves=num_solves,
-            solve_time=time.perf_counter() - t0,
+            num_solves=step.num_solves + extra_solves,
+            solve_time=time.perf_counter() - model.started,
             num_in_range=n,
             in_range=in_range,
             h_k=full(step.h_k),
-            cvar=full(cv),
+            cvar=full(cv[:n]),
             delta=full(step.delta_k),
-            r_safe=full(r_safe),
+            r_safe=full(barrier.r_safe),
             levels=full(step.levels),
             beta_bar_u_per_obstacle=full(step.bb),
             violation=float(violation),
@@ -572,10 +594,38 @@ class SafetyFilter:
             rhs=full(step.families[0].rhs),
             cvar_dist=full(cert.cvar_dist),
             cvar_true=full(cert.cvar_true),
-            margin=full(margin),
-            liveness_bias=bias,
-            problem=problem,
+            margin=full(np.min(np.stack(cert.margins), axis=0)),
+            liveness_bias=model.liveness_bias,
+            problem=step.problem,
         )
+
+
+@dataclass(frozen=True)
+class StepModel:
+    """One prepared filter step (:meth:`SafetyFilter.prepare`), the input of :meth:`SafetyFilter.decide`.
+
+    Attributes:
+        scene: the parsed observation (N in-range obstacles).
+        barrier: barrier geometry of the in-range obstacles (None when none is in range).
+        u_nominal: the nominal control clipped to ``+-NOMINAL_BOUND``, shape (2,).
+        u_target: ``u_nominal`` plus the liveness bias, shape (2,): what the filter stays close to.
+        u_clipped: ``u_nominal`` clipped to the box, shape (2,) (``intervened`` compares with it).
+        u0: ``u_target`` clipped to the box, shape (2,): the first linearisation point.
+        lower, upper: the control box, shape (2,) each.
+        liveness_bias: the deadlock bias, shape (2,) (zeros unless liveness is on).
+        started: ``time.perf_counter()`` when the step began [s].
+    """
+
+    scene: Scene
+    barrier: BarrierModel | None
+    u_nominal: np.ndarray
+    u_target: np.ndarray
+    u_clipped: np.ndarray
+    u0: np.ndarray
+    lower: np.ndarray
+    upper: np.ndarray
+    liveness_bias: np.ndarray
+    started: float
 
 
 @dataclass(frozen=True)

@@ -222,3 +222,25 @@ def test_dynamics_matrices_and_factory():
         DoubleIntegrator(max_accel=-1.0)
     with pytest.raises(ValueError, match="robot"):
         make_dynamics({"robot": "unicycle"})
+
+
+def test_risk_policies_cover_every_configured_name_and_report_their_levels():
+    """One RiskPolicy class per ``FilterConfig.risk`` value; fixed levels and reported beta per policy."""
+    from safety_filter.config import RISK_POLICIES, FilterConfig
+    from safety_filter.risk_policy import POLICIES, risk_policy
+
+    assert set(POLICIES) == set(RISK_POLICIES)
+    weights = np.array([[0.5, 0.25, 0.25], [0.1, 0.6, 0.3]])
+    samples = np.arange(12, dtype=float).reshape(2, 3, 2)
+    fixed = risk_policy(FilterConfig(risk="fixed", beta=0.2))
+    np.testing.assert_array_equal(fixed.fixed_levels(weights), [0.2, 0.2])
+    assert fixed.default_beta == 0.2
+    worst = risk_policy(FilterConfig(risk="worst"))
+    np.testing.assert_array_equal(worst.fixed_levels(weights), [0.25, 0.1])
+    np.testing.assert_array_equal(worst.reported_beta(np.array([[0.25, np.nan, 0.1]])), [0.1])
+    mean = risk_policy(FilterConfig(risk="mean"))
+    atoms, atom_weights = mean.samples(samples, weights)
+    assert atoms.shape == (2, 1, 2) and np.all(atom_weights == 1.0)
+    np.testing.assert_allclose(atoms[:, 0], np.einsum("nl,nlk->nk", weights, samples))
+    adaptive = risk_policy(FilterConfig(risk="adaptive", beta_u=0.3))
+    assert adaptive.adaptive and adaptive.fixed_levels(weights) is None and adaptive.default_beta == 0.3
