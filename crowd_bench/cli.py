@@ -67,6 +67,9 @@ def add_run_options(parser: argparse.ArgumentParser, out: str) -> None:
     eng.add_argument("--address", default=None, help="scheduler address of an existing Dask or Ray cluster")
     eng.add_argument("--workers", type=int, default=2, help="parallel workers")
     eng.add_argument("--batch", type=int, default=4, help="episodes per task")
+    eng.add_argument("--vector-envs", type=int, default=0, metavar="N",
+                     help="run each task's episodes N scenes at a time in lockstep (native vector env, one batched "
+                          "filter call per step; the same records); 0: episode by episode (default: 0)")
 
 
 def check_run_options(parser: argparse.ArgumentParser, args: argparse.Namespace) -> Engine:
@@ -76,7 +79,7 @@ def check_run_options(parser: argparse.ArgumentParser, args: argparse.Namespace)
     if args.out.exists() and not args.out.is_dir():
         parser.error(f"--out must be a folder, got the file {args.out}")
     try:
-        return Engine(args.backend, args.workers, args.address, args.batch)
+        return Engine(args.backend, args.workers, args.address, args.batch, args.vector_envs)
     except ValueError as err:
         parser.error(str(err))
         raise  # unreachable: parser.error exits

@@ -30,12 +30,17 @@ class Engine:
         address: scheduler address of an existing cluster ("tcp://host:8786" for Dask, "auto" or
             "ray://host:10001" for Ray); None starts a local one.
         batch: episodes per task (consecutive episodes of one method and setting share a worker's env).
+        vector_envs: 0 runs each task episode by episode (:func:`crowd_bench.runner.run_specs`); N > 0 runs
+            its episodes N scenes at a time in lockstep (:func:`crowd_bench.vector_runner.run_specs_vectorised`:
+            the same records, the native vector env and one batched filter call per step); tasks then hold at
+            least ``4 N`` episodes.
     """
 
     backend: str = "processes"
     workers: int = 2
     address: str | None = None
     batch: int = 4
+    vector_envs: int = 0
 
     def __post_init__(self) -> None:
         """Validate the fields."""
@@ -45,6 +50,8 @@ class Engine:
             raise ValueError(f"Engine.workers = {self.workers!r} is not allowed; choose an int >= 1")
         if not isinstance(self.batch, int) or self.batch < 1:
             raise ValueError(f"Engine.batch = {self.batch!r} is not allowed; choose an int >= 1")
+        if not isinstance(self.vector_envs, int) or self.vector_envs < 0:
+            raise ValueError(f"Engine.vector_envs = {self.vector_envs!r} is not allowed; choose an int >= 0")
         if self.address is not None and self.backend == "processes":
             raise ValueError("Engine.address needs backend 'dask' or 'ray'")
 
@@ -162,16 +169,26 @@ def _parallel(n_jobs: int):
     return joblib.Parallel(n_jobs=n_jobs, batch_size=1), False
 
 
-def _results(parallel, streams: bool, n_jobs: int, tasks: list[list[EpisodeSpec]]) -> Iterator[list[EpisodeRecord]]:
+def run_task(specs: list[EpisodeSpec], vector_envs: int = 0) -> list[EpisodeRecord]:
+    """One engine task: episode by episode (``vector_envs = 0``) or ``vector_envs`` scenes in lockstep."""
+    if vector_envs:
+        from crowd_bench.vector_runner import run_specs_vectorised
+
+        return run_specs_vectorised(specs, vector_envs)
+    return run_specs(specs)
+
+
+def _results(parallel, streams: bool, n_jobs: int, tasks: list[list[EpisodeSpec]],
+             vector_envs: int) -> Iterator[list[EpisodeRecord]]:
     """Each task's records as it finishes, or round by round where the backend cannot stream (Ray)."""
     import joblib
 
     if streams:
-        yield from parallel(joblib.delayed(run_specs)(t) for t in tasks)
+        yield from parallel(joblib.delayed(run_task)(t, vector_envs) for t in tasks)
         return
     size = ROUND_TASKS_PER_JOB * n_jobs
     for start in range(0, len(tasks), size):
-        yield from parallel(joblib.delayed(run_specs)(t) for t in tasks[start:start + size])
+        yield from parallel(joblib.delayed(run_task)(t, vector_envs) for t in tasks[start:start + size])
 
 
 _BACKEND_CONTEXTS = {"processes": _processes, "dask": _dask, "ray": _ray}
@@ -187,14 +204,14 @@ def run(specs: list[EpisodeSpec], engine: Engine, on_records: Callable[[list[Epi
 
     start = time.perf_counter()
     episode_s = startup_s = 0.0
-    todo = batches(specs, engine.batch)
+    todo = batches(specs, max(engine.batch, 4 * engine.vector_envs))
     if todo:
         with _BACKEND_CONTEXTS[engine.backend](engine) as n_jobs:
             parallel, streams = _parallel(n_jobs)
             with parallel:  # one pool of workers for the warm-up and every task
                 list(parallel(joblib.delayed(warm_up)() for _ in range(n_jobs)))
                 startup_s = time.perf_counter() - start
-                for records in _results(parallel, streams, n_jobs, todo):
+                for records in _results(parallel, streams, n_jobs, todo, engine.vector_envs):
                     episode_s += sum(r.wall_s for r in records if r.wall_s == r.wall_s)
                     on_records(records)
     return RunStats(time.perf_counter() - start, startup_s, len(specs), episode_s, engine.workers)

@@ -259,7 +259,17 @@ def run_episode(
             break
         if terminated or truncated:
             break
-    wall = time.perf_counter() - start
+    return episode_record(tally, info, outcome, collided_at, uses_filter and certified_known,
+                          uses_filter and fallback_known, stall_steps, protocol, method, seed, settings, key,
+                          time.perf_counter() - start, uses_filter)
+
+
+def episode_record(
+    tally: _Tally, info: dict[str, Any], outcome: Outcome, collided_at: int | None, certified_known: bool,
+    fallback_known: bool, stall_steps: int, protocol: Protocol, method: str, seed: int, settings: str, key: str,
+    wall: float, uses_filter: bool,
+) -> EpisodeRecord:
+    """The record of a finished episode from its tallies and its last step's env ``info`` (scalars)."""
     ms = np.asarray(tally.step_ms)
     fallback_contact = (
         collided_at is not None and tally.last_fallback is not None
@@ -278,8 +288,8 @@ def run_episode(
         uses_filter=uses_filter,
         intervention_rate=float(np.mean(tally.interventions)) if tally.interventions else math.nan,
         infeasible_steps=tally.infeasible,
-        certified_steps=tally.certified if uses_filter and certified_known else math.nan,
-        fallback_steps=tally.fallback if uses_filter and fallback_known else math.nan,
+        certified_steps=tally.certified if certified_known else math.nan,
+        fallback_steps=tally.fallback if fallback_known else math.nan,
         fallback_contact=int(fallback_contact),
         deadlocks=tally.deadlocks,
         ended_frozen=tally.stall > stall_steps,

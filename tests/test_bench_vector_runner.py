@@ -1,0 +1,68 @@
+"""The lockstep runner (crowd_bench.vector_runner) gives the records of the episode-by-episode runner."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import pytest
+
+from crowd_bench.engine import Engine, run_task
+from crowd_bench.methods import get_method
+from crowd_bench.runner import EpisodeSpec, run_spec
+from crowd_bench.vector_runner import run_specs_vectorised, supports
+
+TIMING = ("step_ms_mean", "step_ms_p95", "wall_s")
+
+
+def _assert_same_records(single, vectorised) -> None:
+    assert len(single) == len(vectorised)
+    for a, b in zip(single, vectorised, strict=True):
+        da, db = dataclasses.asdict(a), dataclasses.asdict(b)
+        for key, value in da.items():
+            if key in TIMING:
+                continue
+            other = db[key]
+            if isinstance(value, float) and math.isnan(value):
+                assert isinstance(other, float) and math.isnan(other), (a.seed, key)
+            elif isinstance(value, float):
+                assert other == pytest.approx(value, abs=1e-9), (a.seed, key)
+            else:
+                assert other == value, (a.seed, key, value, other)
+
+
+@pytest.mark.parametrize(
+    ("method", "env", "protocol", "seeds"),
+    [
+        ("Proposed", {"num_obstacles": 5}, "paper", 9),
+        ("CBF(Cone)", {"num_obstacles": 10, "noise_std": 0.15}, "deploy", 7),
+        ("Nominal (no filter)", {"num_obstacles": 5}, "paper", 5),
+        ("CrowdNav + filter", {"num_obstacles": 5}, "deploy", 3),
+        ("Proposed (sound)", {"num_obstacles": 5}, "deploy", 3),
+    ],
+)
+def test_lockstep_records_equal_episode_by_episode_records(method, env, protocol, seeds):
+    """Fewer scenes than episodes, so slots are refilled with the next seed as their episodes end."""
+    specs = [EpisodeSpec.make(get_method(method), env, 10000 + i, protocol) for i in range(seeds)]
+    vectorised = run_specs_vectorised(specs, num_envs=2)
+    _assert_same_records([run_spec(s) for s in specs], vectorised)
+    assert [r.seed for r in vectorised] == [s.seed for s in specs]
+    outcomes = {r.outcome for r in vectorised}
+    assert "failed" not in outcomes
+
+
+def test_mixed_specs_keep_their_order_and_group_wall_time_is_shared():
+    specs = [EpisodeSpec.make(get_method(m), {"num_obstacles": 5}, 10000 + i)
+             for i in range(3) for m in ("Proposed", "Nominal (no filter)")]
+    records = run_task(specs, vector_envs=4)
+    assert [(r.method, r.seed) for r in records] == [(s.method.name, s.seed) for s in specs]
+    assert all(r.wall_s > 0 for r in records)
+
+
+def test_learned_risk_methods_run_episode_by_episode_and_bad_sizes_are_refused():
+    assert not supports(get_method("CrowdNav + learned risk")) and supports(get_method("CrowdNav + filter"))
+    with pytest.raises(ValueError, match="num_envs"):
+        run_specs_vectorised([], num_envs=0)
+    with pytest.raises(ValueError, match="vector_envs"):
+        Engine(vector_envs=-1)
+
