@@ -53,8 +53,11 @@ class RiskPolicy:
         return None
 
     def reported_beta(self, levels: np.ndarray) -> np.ndarray:
-        """``FilterInfo.beta_k`` of a non-adaptive policy from its levels (..., N), NaN on rows not in range;
-        shape (...)."""
+        """``FilterInfo.beta_k`` of a non-adaptive policy, shape (...).
+
+        Args:
+            levels: the policy's levels (..., N), NaN on rows not in range.
+        """
         raise NotImplementedError(f"the {self.name!r} policy searches its level")
 
     @property
