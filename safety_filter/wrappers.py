@@ -32,6 +32,7 @@ import numpy as np
 
 from . import barriers
 from .action_units import ActionMap, env_action_map
+from .batch import BatchInfo
 from .config import FilterConfig
 from .dynamics import LinearDynamics, check_same_robot, dynamics_for_env
 from .filter import PER_OBSTACLE_INFO, FilterInfo, SafetyFilter
@@ -275,21 +276,23 @@ class FilteredPolicy:
         )
         batched = np.ndim(observation["robot"]) == 2
         acts = np.asarray(actions, dtype=float).reshape(-1, 2)
-        out = np.empty((acts.shape[0], 2), dtype=self.action_map.dtype)
-        self.last_infos = []
+        physical = np.stack([self.action_map.to_physical(a) for a in acts])
         sf = self.safety_filter
-        shared = sf.liveness
-        try:
-            for i in range(acts.shape[0]):
-                obs_i = {k: np.asarray(v)[i] for k, v in observation.items()} if batched else observation
-                if batched:
-                    sf.liveness = sf.env_liveness(i)  # each env of a VecEnv batch keeps its own stall history
-                u, info = sf.filter(obs_i, self.action_map.to_physical(acts[i]))
-                out[i] = self.action_map.to_agent(u)
-                self.last_infos.append(info)
-        finally:
-            sf.liveness = shared
+        if batched:  # a VecEnv batch: one filter_batch call; each env keeps its own stall history
+            u_safe, batch = sf.filter_batch(observation, physical)
+            self.last_infos = [batch_filter_info(batch, i) for i in range(len(batch))]
+        else:
+            u, info = sf.filter(observation, physical[0])
+            u_safe, self.last_infos = u[None, :], [info]
+        out = np.stack([self.action_map.to_agent(u) for u in u_safe]).astype(self.action_map.dtype)
         return out.reshape(np.shape(actions)), state
+
+
+def batch_filter_info(batch: BatchInfo, index: int) -> FilterInfo:
+    """Env ``index`` of a :class:`BatchInfo` as the :class:`FilterInfo` ``SafetyFilter.filter`` returns (no
+    ``problem``: the batch keeps none)."""
+    values = batch.env(index)
+    return FilterInfo(**{name: values[name] for name in FilterInfo.__dataclass_fields__ if name in values})
 
 
 def model_action_map(space: gym.spaces.Space | None, dynamics: LinearDynamics) -> ActionMap:

@@ -141,6 +141,28 @@ def test_filtered_policy_filters_in_physical_units_and_returns_model_units():
     np.testing.assert_allclose(b[0] * 3.0, u_ref, atol=1e-6)
 
 
+@pytest.mark.parametrize("preset", ["Proposed", "Proposed (sound)"])
+def test_filtered_policy_filters_a_vecenv_batch_in_one_call_equal_to_single_steps(preset, monkeypatch):
+    """A VecEnv batch goes through one ``filter_batch`` call; each env's control and FilterInfo equal a
+    single step of a fresh filter on that env alone."""
+    rng = np.random.default_rng(3)
+    obs = [random_observation(rng, 5, int(rng.integers(0, 6))) for _ in range(6)]
+    batch = {k: np.stack([o[k] for o in obs]) for k in obs[0]}
+    config = {"robot": "double_integrator", "max_accel": 3.0}
+    policy = FilteredPolicy(_DummyModel(), preset, config)
+    calls = []
+    original = SafetyFilter.filter_batch
+    monkeypatch.setattr(SafetyFilter, "filter_batch", lambda self, *a: calls.append(1) or original(self, *a))
+    actions, _ = policy.predict(batch)
+    assert len(calls) == 1 and actions.shape == (6, 2) and len(policy.last_infos) == 6
+    for i, o in enumerate(obs):
+        u, info = SafetyFilter(preset).filter(o, np.array([3.0, 1.5]))
+        np.testing.assert_allclose(actions[i] * 3.0, u, atol=1e-6)
+        got = policy.last_infos[i]
+        assert (got.feasible, got.certified, got.status) == (info.feasible, info.certified, info.status)
+        np.testing.assert_allclose(got.levels, info.levels, atol=1e-9)
+
+
 def test_filtered_policy_needs_the_robot_model():
     """Without the env (or its config) the robot model is unknown: a clear error, not a silent default."""
     with pytest.raises(ValueError, match="robot model"):
