@@ -35,7 +35,7 @@ from .config import FilterConfig
 from .problem import OBS_KEYS
 
 if TYPE_CHECKING:  # pragma: no cover
-    from .filter import FilterInfo, SafetyFilter
+    from .filter import FilterInfo, SafetyFilter, StepModel
 
 STATUS = ("solved", "infeasible", "max_iterations", "no_obstacles")
 """Statuses the compiled path can report (the reference path may report others)."""
@@ -488,13 +488,8 @@ class _FastResult:
 
 
 def _fast(sf: SafetyFilter, batch: _Batch, phases: dict[str, float]) -> _FastResult:
-    """The compiled path for every env; envs it cannot finish are flagged in ``reference``.
-
-    Returns:
-        ``(info, fallback_only, restart_solves)``: the envs (B,) whose restarts already failed on the
-        compiled path (only the fallback is left to do) and the solves those restarts took (B,).
-    """
-    from .kernels import search as ksearch
+    """The compiled path for every env; envs it cannot finish are flagged in ``info.reference``
+    (see :class:`_FastResult`)."""
     from .kernels import step as kstep
 
     cfg = sf.config
@@ -506,7 +501,7 @@ def _fast(sf: SafetyFilter, batch: _Batch, phases: dict[str, float]) -> _FastRes
     samples, weights = policy.samples(batch.samples, batch.weights)
     fixed = policy.fixed_levels(weights)  # (B, R), None: searched per step
     caps = fixed if fixed is not None else np.full((b, rows), float(cfg.beta_u))
-    kind = ksearch.FIXED if fixed is not None else (ksearch.GRID if cfg.adaptive_search == "grid" else ksearch.BISECTION)
+    kind = _search_kind(cfg, fixed is not None)
     derive = policy.adaptive and cfg.barrier == "zone" and cfg.derive_beta_bar
     count = batch.in_range.sum(axis=1)
     index = np.argsort(~batch.in_range, axis=1, kind="stable")
@@ -567,11 +562,7 @@ def _decide_fused(sf: SafetyFilter, batch: _Batch, settings: tuple, phases: dict
     else:
         obst_k = np.einsum("bnl,bnlk->bnk", batch.weights, batch.samples)
     maps = sf.dynamics.next_maps(robot[:, 0:2], robot[:, 2:4])
-    fparams = np.array([cfg.kappa, cfg.gamma, cfg.tol, cfg.beta_u, cfg.beta_max, cfg.bisection_tol, cfg.certify_tol],
-                       dtype=float)
-    iparams = np.array([kstep.BARRIER_CODES[cfg.barrier], derive, cfg.delta_tail == "lower",
-                        cfg.beta_bar_scope == "shared", kind, cfg.num_candidates, cfg.linearization_restarts,
-                        cfg.restart_grid], dtype=np.intp)
+    fparams, iparams = _float_params(cfg), _int_params(cfg, kind, derive)
     out_f = np.empty((b, 3))
     out_i = np.zeros((b, 6), dtype=np.intp)
     out_obstacle = np.full((7, b, rows), np.nan)
@@ -643,3 +634,109 @@ def _kernel_array(x: Any, dtype: Any = None) -> np.ndarray:
         if flags.c_contiguous and flags.writeable:
             return x
     return np.array(x, dtype=dtype, order="C")
+
+
+def compiled_supports(sf: SafetyFilter) -> bool:
+    """Whether :func:`compiled_step` serves ``sf``'s single steps (the batch's fused kernel applies)."""
+    from .kernels import step as kstep
+
+    cfg = sf.config
+    return (kernels.use_compiled() and FUSED and cfg.barrier in kstep.BARRIER_CODES
+            and fast_path_supports(cfg, _filter_info_fields()))
+
+
+def compiled_step(sf: SafetyFilter, model: StepModel) -> tuple[np.ndarray, FilterInfo] | None:
+    """One prepared paper-formulation step on the fused compiled kernel (:func:`safety_filter.kernels.step.step`).
+
+    The same kernel as the batch's (here with B = 1 and the in-range rows only), so the answer equals the
+    numpy path's to 1e-9 (tested). ``FilterInfo.problem`` is None: the kernel builds no
+    :class:`~safety_filter.problem.LinearizedProblem`.
+
+    Args:
+        sf: the filter (:func:`compiled_supports` must hold).
+        model: the prepared step (at least one obstacle in range).
+
+    Returns:
+        ``(u_safe, info)``, or None when the kernel found no feasible control or a solve was inconclusive:
+        the caller then runs the reference step (restarts, fallback).
+    """
+    from .filter import FilterInfo
+    from .kernels import step as kstep
+
+    cfg, scene, policy = sf.config, model.scene, sf.risk_policy
+    n = scene.num_obstacles
+    robot = np.zeros((1, 7))
+    robot[0, 0:2], robot[0, 2:4], robot[0, 6] = scene.position, scene.velocity, scene.robot_radius
+    obstacles = np.empty((1, n, 5))
+    obstacles[0, :, 0:2], obstacles[0, :, 2:4] = scene.obstacle_position, scene.obstacle_velocity
+    obstacles[0, :, 4] = scene.obstacle_radius
+    samples, weights = policy.samples(scene.samples[None], scene.weights[None])
+    fixed = policy.fixed_levels(weights)
+    caps = fixed if fixed is not None else np.full((1, n), float(cfg.beta_u))
+    kind = _search_kind(cfg, fixed is not None)
+    derive = policy.adaptive and cfg.barrier == "zone" and cfg.derive_beta_bar
+    obst_k = (scene.obstacle_position if cfg.h_k_obstacle == "current" else scene.predicted_next)[None]
+    maps = sf.dynamics.next_maps(scene.position[None], scene.velocity[None])
+    box = np.concatenate([model.lower, model.upper])[None]
+    out_f, out_i, out_obstacle = np.empty((1, 3)), np.zeros((1, 6), dtype=np.intp), np.full((7, 1, n), np.nan)
+    c64 = _kernel_array
+    kstep.step(
+        robot, obstacles, np.arange(n, dtype=np.intp)[None], np.array([n], dtype=np.intp), c64(samples),
+        c64(weights), c64(obst_k), c64(model.barrier.r_safe[None], dtype=float),
+        c64(np.broadcast_to(model.barrier.scale, (n,))[None], dtype=float), c64(np.asarray(maps.p0, dtype=float)),
+        c64(np.asarray(maps.v0, dtype=float)), c64(maps.Bp, dtype=float), c64(maps.Bv, dtype=float), box,
+        c64(model.u_target[None]), c64(caps), _float_params(cfg), _int_params(cfg, kind, derive), out_f, out_i,
+        out_obstacle,
+    )
+    if not out_i[0, 1] or out_i[0, 3]:
+        return None
+    u = out_f[0, 0:2].copy()
+    levels = out_obstacle[kstep.O_LEVELS, 0]
+    bb = out_obstacle[kstep.O_CAPS, 0] if fixed is None else np.full(n, float(cfg.beta_u))
+    h_k = out_obstacle[kstep.O_H_K, 0]
+    rhs = (1.0 - cfg.gamma) * h_k
+    cvar_true = out_obstacle[kstep.O_CVAR_TRUE, 0]
+    nan = np.full(scene.num_rows, np.nan)
+    in_range = np.zeros(scene.num_rows, dtype=bool)
+    in_range[scene.index] = True
+
+    def full(values: np.ndarray) -> np.ndarray:
+        out = nan.copy()
+        out[scene.index] = values
+        return out
+
+    beta_k = float(out_f[0, 2]) if fixed is None else float(policy.reported_beta(levels))
+    return u, FilterInfo(
+        beta_k=beta_k, beta_bar_u=float(np.max(bb)), feasible=True,
+        intervened=bool(np.max(np.abs(u - model.u_clipped)) > 1e-9), u_nominal=model.u_nominal, u_safe=u.copy(),
+        status="solved", num_solves=int(out_i[0, 2]), solve_time=time.perf_counter() - model.started,
+        num_in_range=n, in_range=in_range, h_k=full(h_k), cvar=full(out_obstacle[kstep.O_CVAR, 0]),
+        delta=full(out_obstacle[kstep.O_DELTA, 0]), r_safe=full(model.barrier.r_safe), levels=full(levels),
+        beta_bar_u_per_obstacle=full(bb), certified=bool(out_i[0, 5]), fallback=False, rhs=full(rhs),
+        cvar_dist=full(out_obstacle[kstep.O_CVAR_DIST, 0]), cvar_true=full(cvar_true), margin=full(cvar_true - rhs),
+        liveness_bias=model.liveness_bias,
+    )
+
+
+def _search_kind(cfg: FilterConfig, fixed: bool) -> int:
+    """The search kernel's code for ``cfg`` (fixed levels, grid or bisection)."""
+    from .kernels import search as ksearch
+
+    if fixed:
+        return ksearch.FIXED
+    return ksearch.GRID if cfg.adaptive_search == "grid" else ksearch.BISECTION
+
+
+def _float_params(cfg: FilterConfig) -> np.ndarray:
+    """The fused kernel's float parameters (``kernels.step.F_*``)."""
+    return np.array([cfg.kappa, cfg.gamma, cfg.tol, cfg.beta_u, cfg.beta_max, cfg.bisection_tol, cfg.certify_tol],
+                    dtype=float)
+
+
+def _int_params(cfg: FilterConfig, kind: int, derive: bool) -> np.ndarray:
+    """The fused kernel's integer parameters (``kernels.step.I_*``)."""
+    from .kernels import step as kstep
+
+    return np.array([kstep.BARRIER_CODES[cfg.barrier], derive, cfg.delta_tail == "lower",
+                     cfg.beta_bar_scope == "shared", kind, cfg.num_candidates, cfg.linearization_restarts,
+                     cfg.restart_grid], dtype=np.intp)

@@ -24,7 +24,10 @@ returns the safe control with a :class:`FilterInfo`. Per step:
 8. Certification (every preset, every step): :func:`safety_filter.certify.certify` re-evaluates the
    true barrier constraint(s) and the contact condition at the returned control (``certified``).
 
-With ``formulation="sound"`` (preset ``"Proposed (sound)"``) steps 3-6 are those of
+Steps 3-6 and 8 of the paper formulation run in one compiled kernel where it applies
+(:func:`safety_filter.batch.compiled_step`: the batch's fused kernel with B = 1, equal to the numpy path
+to 1e-9; a step it finds infeasible runs the numpy steps 3-7 above). With ``formulation="sound"``
+(preset ``"Proposed (sound)"``) steps 3-6 are those of
 :mod:`safety_filter.sound`. With ``liveness=True`` a deadlock bias is added to the nominal first
 (:mod:`safety_filter.liveness`).
 
@@ -67,7 +70,7 @@ from typing import Any
 
 import numpy as np
 
-from . import adaptive, barriers, fallback, risk
+from . import adaptive, barriers, batch, fallback, kernels, risk
 from .batch import BatchInfo
 from .certify import ConstraintFamily, certify
 from .config import FilterConfig, make_config
@@ -144,7 +147,8 @@ class FilterInfo:
         margin: smallest true margin ``CVaR - rhs`` over the step's constraint families, shape (N,).
         liveness_bias: the deadlock bias added to the nominal before filtering, shape (2,)
             (zeros unless :mod:`safety_filter.liveness` is active).
-        problem: the last linearised problem (None without obstacles).
+        problem: the last linearised problem (None without obstacles, and for steps the compiled
+            kernel decided: :func:`safety_filter.batch.compiled_step` builds none).
     """
 
     beta_k: float
@@ -219,6 +223,7 @@ class SafetyFilter:
         self.liveness: LivenessMonitor | None = self._new_monitor()
         self._env_monitors: list[LivenessMonitor] = []
         self._risk_policy: tuple[FilterConfig, RiskPolicy] | None = None
+        self._compiled_cache: tuple[tuple[FilterConfig, bool], bool] | None = None
 
     def _new_monitor(self) -> LivenessMonitor | None:
         """A fresh liveness monitor from the config (None when ``liveness`` is off)."""
@@ -519,10 +524,23 @@ class SafetyFilter:
         """
         if model.barrier is None:
             return model.u0, self._info_without_obstacles(model)
+        if self._compiled_paper_step():
+            compiled = batch.compiled_step(self, model)
+            if compiled is not None:
+                return compiled
         step_fn = self._sound_step if self.config.formulation == "sound" else self._paper_step
         step = step_fn(model.scene, model.barrier, model.u_target, model.u0, model.lower, model.upper)
         u, violation, extra_solves = self._execute(model, step)
         return u, self._info(model, step, u, violation, extra_solves)
+
+    def _compiled_paper_step(self) -> bool:
+        """Whether a step goes to the fused compiled kernel first (:func:`safety_filter.batch.compiled_step`);
+        decided per config object (configs are frozen) and per module default of :mod:`safety_filter.kernels`."""
+        key = (self.config, kernels.use_compiled())
+        cached = self._compiled_cache
+        if cached is None or cached[0][0] is not key[0] or cached[0][1] != key[1]:
+            cached = self._compiled_cache = (key, batch.compiled_supports(self))
+        return cached[1]
 
     def _execute(self, model: StepModel, step: StepOutcome) -> tuple[np.ndarray, float, int]:
         """The control to return (the solution, or the fallback), clipped to the box: ``(u, violation, solves)``."""

@@ -14,6 +14,7 @@ from safety_filter import (
     InfeasibleError,
     SafetyFilter,
     SingleIntegrator,
+    kernels,
     make_config,
     risk,
 )
@@ -21,6 +22,17 @@ from safety_filter.synthetic import go_to_goal, random_observation
 
 SETTINGS = settings(max_examples=30, deadline=None)
 seeds = st.integers(0, 2**32 - 1)
+
+
+@pytest.fixture(autouse=True)
+def _numpy_path():
+    """This module checks the formulation through ``FilterInfo.problem``, which only the numpy path keeps;
+    the compiled path equals it field by field (tests/test_filter_kernels.py)."""
+    saved = kernels.use_compiled()
+    kernels.set_compiled(False)
+    yield
+    kernels.set_compiled(saved)
+
 DYNAMICS = {"double_integrator": DoubleIntegrator(), "holonomic": SingleIntegrator()}
 
 

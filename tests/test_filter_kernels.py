@@ -137,8 +137,14 @@ def test_filter_steps_are_equal_on_both_paths(preset):
             u_new, i_new = sf.filter(obs, u_nom)
             assert i_new.feasible == i_ref.feasible and i_new.status == i_ref.status
             np.testing.assert_allclose(u_new, u_ref, atol=1e-9, rtol=0)
-            assert i_new.beta_k == pytest.approx(i_ref.beta_k, abs=1e-9)
-            np.testing.assert_allclose(i_new.beta_bar_u_per_obstacle, i_ref.beta_bar_u_per_obstacle, atol=1e-9)
+            for key, want in i_ref.as_dict().items():  # every field but the timing
+                got = getattr(i_new, key)
+                if key == "solve_time":
+                    continue
+                if isinstance(want, (float, np.ndarray)) and np.asarray(want).dtype.kind == "f":
+                    np.testing.assert_allclose(got, want, atol=1e-9, rtol=0, err_msg=key)
+                else:
+                    np.testing.assert_array_equal(got, want, err_msg=key)
     finally:
         kernels.set_compiled(kernels._default_from_env())
 
