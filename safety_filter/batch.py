@@ -661,8 +661,8 @@ def compiled_step(sf: SafetyFilter, model: StepModel) -> tuple[np.ndarray, Filte
         the caller then runs the reference step (restarts, fallback).
     """
     from .filter import FilterInfo
-    from .kernels import step as kstep
 
+    kstep = _step_kernels()
     cfg, scene, policy = sf.config, model.scene, sf.risk_policy
     n = scene.num_obstacles
     robot = np.zeros((1, 7))
@@ -683,7 +683,7 @@ def compiled_step(sf: SafetyFilter, model: StepModel) -> tuple[np.ndarray, Filte
     kstep.step(
         robot, obstacles, np.arange(n, dtype=np.intp)[None], np.array([n], dtype=np.intp), c64(samples),
         c64(weights), c64(obst_k), c64(model.barrier.r_safe[None], dtype=float),
-        c64(np.broadcast_to(model.barrier.scale, (n,))[None], dtype=float), c64(np.asarray(maps.p0, dtype=float)),
+        c64(np.asarray(model.barrier.scale, dtype=float).reshape(1, n)), c64(np.asarray(maps.p0, dtype=float)),
         c64(np.asarray(maps.v0, dtype=float)), c64(maps.Bp, dtype=float), c64(maps.Bv, dtype=float), box,
         c64(model.u_target[None]), c64(caps), _float_params(cfg), _int_params(cfg, kind, derive), out_f, out_i,
         out_obstacle,
@@ -716,6 +716,19 @@ def compiled_step(sf: SafetyFilter, model: StepModel) -> tuple[np.ndarray, Filte
         cvar_dist=full(out_obstacle[kstep.O_CVAR_DIST, 0]), cvar_true=full(cvar_true), margin=full(cvar_true - rhs),
         liveness_bias=model.liveness_bias,
     )
+
+
+def _step_kernels() -> Any:
+    """:mod:`safety_filter.kernels.step`, imported on first use (numba loads only when a kernel runs)."""
+    global _KSTEP
+    if _KSTEP is None:
+        from .kernels import step
+
+        _KSTEP = step
+    return _KSTEP
+
+
+_KSTEP: Any = None
 
 
 def _search_kind(cfg: FilterConfig, fixed: bool) -> int:

@@ -224,6 +224,7 @@ class SafetyFilter:
         self._env_monitors: list[LivenessMonitor] = []
         self._risk_policy: tuple[FilterConfig, RiskPolicy] | None = None
         self._compiled_cache: tuple[tuple[FilterConfig, bool], bool] | None = None
+        self._zone_cache: tuple[FilterConfig, bool] | None = None
 
     def _new_monitor(self) -> LivenessMonitor | None:
         """A fresh liveness monitor from the config (None when ``liveness`` is off)."""
@@ -272,11 +273,19 @@ class SafetyFilter:
         """Barrier geometry of the in-range obstacles of ``scene`` (radii, zone scale) from the config."""
         cfg = self.config
         r_safe = barriers.safe_radius(scene.robot_radius, scene.obstacle_radius, cfg.margin)
-        if barriers.is_zone(cfg.barrier):
+        if self._zone_barrier:
             scale = barriers.zone_scale(scene.obstacle_velocity, cfg.zone_variant, cfg.v_est)
         else:
             scale = np.zeros(scene.num_obstacles)  # Delta is not part of the distance and cone barriers
         return BarrierModel(cfg.barrier, r_safe, cfg.gamma, cfg.kappa, scale)
+
+    @property
+    def _zone_barrier(self) -> bool:
+        """Whether the config's barrier has a dynamic zone (cached per config object)."""
+        cached = self._zone_cache
+        if cached is None or cached[0] is not self.config:
+            cached = self._zone_cache = (self.config, barriers.is_zone(self.config.barrier))
+        return cached[1]
 
     @property
     def risk_policy(self) -> RiskPolicy:
@@ -502,7 +511,7 @@ class SafetyFilter:
             raise ValueError(f"u_nominal has shape {np.shape(u_nominal)}; expected (2,)")
         if not np.all(np.isfinite(u_nom)):
             raise ValueError("u_nominal contains NaN or inf")
-        u_nom = np.clip(u_nom, -NOMINAL_BOUND, NOMINAL_BOUND)  # huge values overflow the solvers' arithmetic
+        u_nom = _clip(u_nom, -NOMINAL_BOUND, NOMINAL_BOUND)  # huge values overflow the solvers' arithmetic
         scene = Scene.from_observation(observation, self.config.max_obstacles)
         lo, hi = self.dynamics.control_box(scene.velocity)
         bias = np.zeros(2)
@@ -511,9 +520,10 @@ class SafetyFilter:
             bias = self.liveness.update(scene.position, goal)
         u_target = u_nom + bias
         barrier = self._barrier_model(scene) if scene.num_obstacles else None
-        return StepModel(scene=scene, barrier=barrier, u_nominal=u_nom, u_target=u_target,
-                         u_clipped=np.clip(u_nom, lo, hi), u0=np.clip(u_target, lo, hi), lower=lo, upper=hi,
-                         liveness_bias=bias, started=t0)
+        u_clipped = _clip(u_nom, lo, hi)
+        u0 = u_clipped if self.liveness is None else _clip(u_target, lo, hi)
+        return StepModel(scene=scene, barrier=barrier, u_nominal=u_nom, u_target=u_target, u_clipped=u_clipped,
+                         u0=u0, lower=lo, upper=hi, liveness_bias=bias, started=t0)
 
     def decide(self, model: StepModel) -> tuple[np.ndarray, FilterInfo]:
         """Steps 3-8 of the module docstring on a prepared step: the formulation's search, the fallback where
@@ -616,6 +626,11 @@ class SafetyFilter:
             liveness_bias=model.liveness_bias,
             problem=step.problem,
         )
+
+
+def _clip(x: np.ndarray, lo: np.ndarray | float, hi: np.ndarray | float) -> np.ndarray:
+    """``np.clip(x, lo, hi)`` for finite arrays (the same values, without ``np.clip``'s overhead)."""
+    return np.minimum(np.maximum(x, lo), hi)
 
 
 @dataclass(frozen=True)
