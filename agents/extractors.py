@@ -47,7 +47,7 @@ def mlp(dims: list[int], last_activation: bool = True, activation: type[nn.Modul
     if len(dims) < 2:
         raise ValueError(f"mlp needs at least an input and an output size, got {dims}")
     layers: list[nn.Module] = []
-    for i, (n_in, n_out) in enumerate(zip(dims[:-1], dims[1:])):
+    for i, (n_in, n_out) in enumerate(zip(dims[:-1], dims[1:], strict=True)):
         layers.append(nn.Linear(n_in, n_out))
         if last_activation or i < len(dims) - 2:
             layers.append(activation())
@@ -136,7 +136,11 @@ class SarlPooling(nn.Module):
     """
 
     def __init__(
-        self, joint_dim: int, embed_dims: tuple[int, ...], feature_dims: tuple[int, ...], attention_dims: tuple[int, ...]
+        self,
+        joint_dim: int,
+        embed_dims: tuple[int, ...],
+        feature_dims: tuple[int, ...],
+        attention_dims: tuple[int, ...],
     ) -> None:
         super().__init__()
         self.embed = mlp([joint_dim, *embed_dims])
@@ -181,6 +185,7 @@ class CrowdNavExtractor(BaseFeaturesExtractor):
         self.attention_weights: th.Tensor | None = None  # (B, N) of the last forward, for rendering
 
     def forward(self, observations: TensorDict) -> th.Tensor:
+        """Batch of the env's Dict observations -> features (B, SELF_DIM + feature_dims[-1])."""
         state = joint_state(observations)
         n = state.obstacles.shape[1]
         self_tiled = state.robot.unsqueeze(1).expand(-1, n, -1)
@@ -208,6 +213,7 @@ class MaskedSelfAttention(nn.Module):
         self.out = nn.Linear(dim, dim)
 
     def forward(self, x: th.Tensor, mask: th.Tensor) -> th.Tensor:
+        """Embeddings ``x`` (B, N, D) and bool ``mask`` (B, N) -> attended embeddings (B, N, D), zero where masked."""
         b, n, d = x.shape
         h = self.num_heads
         q, k, v = self.qkv(x).view(b, n, 3, h, d // h).permute(2, 0, 3, 1, 4)  # each (B, h, N, d/h)
@@ -233,6 +239,7 @@ class RobotCrowdAttention(nn.Module):
         self.scale = key_dim**-0.5
 
     def forward(self, robot: th.Tensor, obstacles: th.Tensor, mask: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+        """Robot (B, Dr), obstacles (B, N, D), bool mask (B, N) -> crowd feature (B, D), weights (B, N)."""
         scores = (self.key(obstacles) @ self.query(robot).unsqueeze(-1)).squeeze(-1) * self.scale  # (B, N)
         weights = masked_softmax(scores, mask)
         return (weights.unsqueeze(-1) * self.value(obstacles)).sum(dim=1), weights
@@ -274,6 +281,7 @@ class CrowdNavPPExtractor(BaseFeaturesExtractor):
         self.attention_weights: th.Tensor | None = None  # (B, N) robot-obstacle weights of the last forward
 
     def forward(self, observations: TensorDict) -> th.Tensor:
+        """Batch of the env's Dict observations -> features (B, robot_dims[-1] + embed_dims[-1])."""
         state = joint_state(observations, with_predictions=True)
         robot = self.robot_embed(state.robot)
         obstacles = self.self_attention(self.obstacle_embed(state.obstacles), state.mask)

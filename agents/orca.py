@@ -24,16 +24,18 @@ class OrcaPolicy:
         self.dt = dt
 
     @classmethod
-    def for_env(cls, env) -> "OrcaPolicy":
+    def for_env(cls, env) -> OrcaPolicy:
+        """Build the policy from a holonomic CrowdNav-CVaR-v0 env's config (its max_speed [m/s] and dt [s])."""
         cfg = env.unwrapped.config
         if cfg.robot != "holonomic":
             raise ValueError("OrcaPolicy outputs velocities: make the env with robot='holonomic'")
         return cls(cfg.max_speed, dt=cfg.dt)
 
     def reset(self) -> None:
-        pass
+        """Do nothing: ORCA keeps no state between steps."""
 
     def act(self, observation: dict[str, np.ndarray]) -> np.ndarray:
+        """Return ORCA's collision-free robot velocity (2,) [m/s], each axis clipped to max_speed."""
         r = np.asarray(observation["robot"], dtype=np.float64)
         mask = observation["obstacle_mask"].astype(bool)
         obst = np.asarray(observation["obstacles"], dtype=np.float64)[mask]

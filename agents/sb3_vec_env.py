@@ -60,9 +60,11 @@ class Sb3VecEnv(VecEnv):
         return obs
 
     def step_async(self, actions: np.ndarray) -> None:
+        """Store the batched actions (num_envs, action_dim) for the next :meth:`step_wait`."""
         self._actions = np.asarray(actions)
 
     def step_wait(self) -> VecEnvStepReturn:
+        """Step every sub-env with the stored actions, resetting finished ones at once (SB3's convention)."""
         obs, reward, terminated, truncated, info = self.venv.step(self._actions)
         done = np.logical_or(terminated, truncated)
         infos = _split_infos(info, self.num_envs)
@@ -78,6 +80,7 @@ class Sb3VecEnv(VecEnv):
         return obs, np.asarray(reward, dtype=np.float32), done, infos
 
     def close(self) -> None:
+        """Close the underlying vector env."""
         self.venv.close()
 
     def get_attr(self, attr_name: str, indices: VecEnvIndices = None) -> list[Any]:
@@ -86,9 +89,11 @@ class Sb3VecEnv(VecEnv):
         return [value for _ in self._get_indices(indices)]
 
     def set_attr(self, attr_name: str, value: Any, indices: VecEnvIndices = None) -> None:
+        """Always raise ``AttributeError``: the sub-envs share one batched state."""
         raise AttributeError(f"Sb3VecEnv cannot set {attr_name!r}: the sub-envs share one batched state")
 
     def env_method(self, method_name: str, *method_args, indices: VecEnvIndices = None, **method_kwargs) -> list[Any]:
+        """Always raise ``AttributeError``: the sub-envs share one batched state."""
         raise AttributeError(f"Sb3VecEnv cannot call {method_name!r} per sub-env: the sub-envs share one batched state")
 
     def env_is_wrapped(self, wrapper_class: type[gym.Wrapper], indices: VecEnvIndices = None) -> list[bool]:

@@ -24,8 +24,11 @@ _SMALL = 64  # elements: below this, fewer numpy calls beat better inner loops
 
 @dataclass
 class CrowdArrays:
-    """Obstacle state of B scenes (world frame): positions, velocities (last commanded, noise-free),
-    goals and starts (B, N, 2); radii and per-axis max_speeds (B, N)."""
+    """Obstacle state of B scenes in the world frame.
+
+    Positions [m], velocities (last commanded, noise-free) [m/s], goals and starts [m] are (B, N, 2);
+    radii [m] and per-axis max_speeds [m/s] are (B, N).
+    """
 
     positions: np.ndarray
     velocities: np.ndarray
@@ -44,8 +47,11 @@ def preferred_velocity(pos: np.ndarray, goals: np.ndarray, max_speeds: np.ndarra
 
 
 def squared_norm(v: np.ndarray) -> np.ndarray:
-    """x^2 + y^2 (...,) of vectors (..., 2): the same sum either way; small arrays reduce in one call,
-    large ones add the two components (numpy's reduction over a trailing axis of 2 is slow on them)."""
+    """Return x^2 + y^2 (...,) of vectors (..., 2).
+
+    The same sum either way: small arrays reduce in one call, large ones add the two components
+    (numpy's reduction over a trailing axis of 2 is slow on them).
+    """
     if v.size <= _SMALL:
         return np.add.reduce(v * v, axis=-1)
     x, y = v[..., 0], v[..., 1]
@@ -53,8 +59,10 @@ def squared_norm(v: np.ndarray) -> np.ndarray:
 
 
 def _pair_offsets(pos: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Offsets (B, 2, N, N) with element [b, k, j, i] = p_i[k] - p_j[k] (the summed axis j before i),
-    and distances (B, N, N)."""
+    """Pairwise offsets (B, 2, N, N) and distances (B, N, N) [m] of positions ``pos`` (B, N, 2).
+
+    Offset element [b, k, j, i] = p_i[k] - p_j[k] (the summed axis j before i).
+    """
     p = np.ascontiguousarray(pos.transpose(0, 2, 1))  # (B, 2, N)
     d = p[:, :, None, :] - p[:, :, :, None]
     return d, np.sqrt((d * d).sum(axis=1))
@@ -79,9 +87,12 @@ def social_forces(pos: np.ndarray, radii: np.ndarray, strength: float, force_ran
 
 
 def separate_overlaps(pos: np.ndarray, radii: np.ndarray) -> np.ndarray:
-    """One symmetric contact-resolution pass: each overlapping pair is pushed apart along the line of
-    centres by half the overlap each (vectorised over pairs and scenes). Pedestrians do not walk
-    through each other; the SFM alone cannot stop two fast obstacles meeting head-on within one step."""
+    """One symmetric contact-resolution pass over positions ``pos`` (B, N, 2) [m] with ``radii`` (B, N).
+
+    Each overlapping pair is pushed apart along the line of centres by half the overlap each
+    (vectorised over pairs and scenes). Pedestrians do not walk through each other; the SFM alone
+    cannot stop two fast obstacles meeting head-on within one step.
+    """
     d, dist = _pair_offsets(pos)
     overlap = radii[:, :, None] + radii[:, None, :] - dist
     _zero_diagonal(overlap)
@@ -115,8 +126,11 @@ def move(
     crowd: CrowdArrays, commanded: np.ndarray, noise: np.ndarray | None, dt: float, arena_half: float,
     resolve_contacts: bool,
 ) -> CrowdArrays:
-    """The crowd one step later: speed limit, motion plus ``noise`` (B, N, 2) [m] (None: noiseless),
-    contact resolution (if ``resolve_contacts``), walls and goal switching."""
+    """Return the crowd one step later.
+
+    Applies the speed limit, motion plus ``noise`` (B, N, 2) [m] (None: noiseless), contact resolution
+    (if ``resolve_contacts``), walls and goal switching.
+    """
     limit = crowd.max_speeds[..., None]
     velocities = np.minimum(np.maximum(commanded, -limit), limit)
     moved = crowd.positions + dt * velocities

@@ -1,5 +1,8 @@
-"""Pillow drawing of the arena: robot, goal, obstacles with their radius and velocity, prediction
-samples, sensor range, plus whatever the render hooks draw on top (e.g. a filter's dynamic zones)."""
+"""Pillow drawing of the arena.
+
+Draws the robot, goal, obstacles with their radius and velocity, prediction samples and sensor range,
+plus whatever the render hooks draw on top (e.g. a filter's dynamic zones).
+"""
 
 from __future__ import annotations
 
@@ -34,28 +37,35 @@ class Canvas:
         self.draw = ImageDraw.Draw(self.image)
 
     def to_px(self, xy: Sequence[float]) -> tuple[float, float]:
+        """Pixel coordinates (column, row) [px] of the world point ``xy`` (2,) [m]."""
         return ((xy[0] + self.extent) * self.scale, (self.extent - xy[1]) * self.scale)
 
     def circle(self, center, radius: float, outline: Color | None = (0, 0, 0), width: int = 1,
                fill: Color | None = None) -> None:
+        """Draw a circle of ``radius`` [m] around the world point ``center`` (2,) [m]; ``width`` in px."""
         x, y = self.to_px(center)
         r = radius * self.scale
         self.draw.ellipse([x - r, y - r, x + r, y + r], outline=outline, width=width, fill=fill)
 
     def line(self, points, color: Color = (0, 0, 0), width: int = 1) -> None:
+        """Draw a polyline through the world points ``points`` (K, 2) [m]; ``width`` in px."""
         self.draw.line([self.to_px(p) for p in points], fill=color, width=width)
 
     def text(self, xy, string: str, color: Color = TEXT) -> None:
+        """Write ``string`` with its top-left corner at the world point ``xy`` (2,) [m]."""
         self.draw.text(self.to_px(xy), string, fill=color)
 
     def text_px(self, xy_px, string: str, color: Color = TEXT) -> None:
+        """Write ``string`` with its top-left corner at the pixel ``xy_px`` (2,) [px]."""
         self.draw.text(tuple(xy_px), string, fill=color)
 
     def points(self, xy: np.ndarray, color: Color, radius_px: float = 1.5) -> None:
+        """Draw a filled dot of ``radius_px`` [px] at each world point of ``xy`` (K, 2) [m]."""
         for x, y in (self.to_px(p) for p in xy):
             self.draw.ellipse([x - radius_px, y - radius_px, x + radius_px, y + radius_px], fill=color)
 
     def to_array(self) -> np.ndarray:
+        """Return the image as a (size, size, 3) uint8 RGB array."""
         return np.asarray(self.image, dtype=np.uint8)
 
 
@@ -75,7 +85,7 @@ def draw_scene(canvas: Canvas, env, hooks: Sequence[Callable[[Canvas], None]] = 
         mask = obs["obstacle_mask"].astype(bool)
         canvas.points(obs["prediction_samples"][mask].reshape(-1, 2), SAMPLE)
     crowd = env.crowd
-    for p, v, r in zip(crowd.positions, crowd.velocities, crowd.radii):
+    for p, v, r in zip(crowd.positions, crowd.velocities, crowd.radii, strict=True):
         canvas.circle(p, r, outline=OBSTACLE, width=2)
         canvas.line([p, p + v], OBSTACLE, 2)
     if len(env.trajectory) > 1:
@@ -130,5 +140,6 @@ class HumanWindow:
         self._plt.pause(self._pause)
 
     def close(self) -> None:
+        """Close the matplotlib figure (nothing to do when headless)."""
         if not self.headless:
             self._plt.close(self.fig)

@@ -17,8 +17,11 @@ from crowd_gym.config import CrowdNavConfig
 
 @dataclass(frozen=True)
 class RobotModel:
-    """Constants of the robot: ``double_integrator`` (else holonomic), dt [s], per-axis ``action_limit``
-    (m/s^2 or m/s), per-axis ``max_speed`` [m/s] and disc ``radius`` [m]."""
+    """Constants of the robot model.
+
+    ``double_integrator`` (else holonomic), dt [s], per-axis ``action_limit`` (m/s^2 or m/s), per-axis
+    ``max_speed`` [m/s] and disc ``radius`` [m].
+    """
 
     double_integrator: bool
     dt: float
@@ -28,6 +31,7 @@ class RobotModel:
 
     @classmethod
     def from_config(cls, config: CrowdNavConfig) -> RobotModel:
+        """Build the model from the env config (``config.robot`` picks the dynamics)."""
         di = config.robot == "double_integrator"
         return cls(di, config.dt, config.max_accel if di else config.max_speed, config.max_speed, config.robot_radius)
 

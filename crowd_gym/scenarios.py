@@ -107,7 +107,9 @@ def _sequential(
                 clearance *= 0.5
             start, goal = _draw(name, config, rng, r, half)
             need = placed_r[: i + 1] + r + clearance
-            if (_distances(placed_s[: i + 1], start) > need).all() and (_distances(placed_g[: i + 1], goal) > need).all():
+            if (_distances(placed_s[: i + 1], start) > need).all() and (
+                _distances(placed_g[: i + 1], goal) > need
+            ).all():
                 break
         else:
             return None
@@ -139,8 +141,11 @@ def _draw(name: str, config: CrowdNavConfig, rng: np.random.Generator, r: float,
 # --------------------------------------------------------------------------------------------- slots
 @dataclass(frozen=True)
 class SlotLayout:
-    """Usable slot centres (M, 2) [m] of one scenario: circle crossing uses ``starts`` (goals are their
-    negatives); square crossing uses ``left``/``right`` starts and ``left_goals``/``right_goals``."""
+    """Usable slot centres (M, 2) [m] of one scenario.
+
+    Circle crossing uses ``starts`` (goals are their negatives); square crossing uses ``left``/``right``
+    starts and ``left_goals``/``right_goals``.
+    """
 
     starts: np.ndarray
     left: np.ndarray

@@ -65,6 +65,7 @@ class SimParams:
 
     @classmethod
     def from_config(cls, config: CrowdNavConfig) -> SimParams:
+        """Read every simulation constant from ``config`` (enum fields parsed from their strings)."""
         return cls(
             robot=RobotModel.from_config(config),
             policy=ObstaclePolicy(config.obstacle_policy),
@@ -86,9 +87,12 @@ class SimParams:
 
 @dataclass
 class SimState:
-    """State of B scenes. ``robot`` (B, 4) [px, py, vx, vy]; ``robot_goal`` (B, 2); ``crowd`` arrays
-    (B, N, ...); per-episode ``steps`` (B,) int, ``path_length``, ``goal_distance`` and
-    ``min_separation`` (smallest surface gap so far) (B,) [m]."""
+    """State of B scenes.
+
+    ``robot`` (B, 4) [px, py, vx, vy] (m, m/s); ``robot_goal`` (B, 2) [m]; ``crowd`` arrays (B, N, ...);
+    per-episode ``steps`` (B,) int, ``path_length``, ``goal_distance`` and ``min_separation``
+    (smallest surface gap so far) (B,) [m].
+    """
 
     robot: np.ndarray
     robot_goal: np.ndarray
@@ -100,6 +104,7 @@ class SimState:
 
     @classmethod
     def empty(cls, batch: int, num_obstacles: int) -> SimState:
+        """All-zero state of ``batch`` scenes of ``num_obstacles`` obstacles (filled by :func:`load_scenarios`)."""
         b, n = batch, num_obstacles
         crowd = CrowdArrays(*(np.zeros((b, n, 2)) for _ in range(4)), np.zeros((b, n)), np.zeros((b, n)))
         return cls(np.zeros((b, 4)), np.zeros((b, 2)), crowd, np.zeros(b, np.int64), np.zeros(b), np.zeros(b),
@@ -108,8 +113,11 @@ class SimState:
 
 @dataclass(frozen=True)
 class StepOutcome:
-    """What one step did, per scene (B,): ``reward`` and its ``terms`` (name -> (B,)), ``cost``,
-    ``collision``, ``success``, ``terminated`` and ``timeout`` (bool)."""
+    """What one step did, per scene (B,).
+
+    ``reward`` and its ``terms`` (name -> (B,)), ``cost``, and the bool flags ``collision``,
+    ``success``, ``terminated`` and ``timeout``.
+    """
 
     reward: np.ndarray
     terms: dict[str, np.ndarray]
@@ -123,7 +131,7 @@ class StepOutcome:
 def load_scenarios(state: SimState, rows: np.ndarray, scenarios: list[Scenario], robot_radius: float) -> None:
     """Start a new episode in scenes ``rows`` (K,) from ``scenarios`` (K of them), in place."""
     c = state.crowd
-    for row, sc in zip(rows, scenarios):
+    for row, sc in zip(rows, scenarios, strict=True):
         state.robot[row] = (sc.robot_start[0], sc.robot_start[1], 0.0, 0.0)
         state.robot_goal[row] = sc.robot_goal
         c.positions[row] = sc.starts
@@ -170,7 +178,8 @@ def step(
     """Advance every scene one step in place.
 
     Args:
-        params: constants. state: the B scenes (modified in place).
+        params: constants.
+        state: the B scenes (modified in place).
         actions: validated robot actions (B, 2) (acceleration or velocity, clipped here).
         noise: obstacle position noise (B, N, 2) [m] drawn by the caller, or None (noiseless).
         commanded: obstacle velocities (B, N, 2) from an external policy (ORCA), or None.
@@ -224,8 +233,12 @@ def observation(
     """The observation arrays (B, ...) (see the table in :class:`crowd_gym.env.CrowdNavEnv`).
 
     Args:
-        dist2: squared robot-obstacle distances (B, N). samples (B, N, L, 2), weights (B, N, L) and
-            horizon (B, N, H, 2): the predictor's output; masked (zeroed) beyond ``sensor_range``.
+        params: constants (``sensor_range`` [m] sets the mask, ``robot.radius`` [m] the robot row).
+        state: the B scenes (read only).
+        dist2: squared robot-obstacle distances (B, N) [m^2].
+        samples: predicted position samples (B, N, L, 2) [m]; zeroed beyond ``sensor_range``.
+        weights: sample weights (B, N, L).
+        horizon: predicted positions (B, N, H, 2) [m]; zeroed beyond ``sensor_range``.
     """
     c = state.crowd
     batch, n = dist2.shape
@@ -253,8 +266,10 @@ def observation(
 
 
 def _masked_float32(values: np.ndarray, mask: np.ndarray) -> np.ndarray:
-    """float32(values) * mask for values (B, N, K, 2) and mask (B, N, 1), i.e. zeros where masked
-    (the same products as ``np.multiply(values, mask, dtype=np.float32)``, on a (B, N, 2K) view)."""
+    """Return float32(values) * mask for values (B, N, K, 2) and mask (B, N, 1), i.e. zeros where masked.
+
+    The same products as ``np.multiply(values, mask, dtype=np.float32)``, on a (B, N, 2K) view.
+    """
     out = values.astype(np.float32)
     flat = out.reshape(out.shape[0], out.shape[1], -1)
     flat *= mask
