@@ -116,8 +116,10 @@ class ActionMap:
 
     def after_affine(self, alpha: np.ndarray, beta: np.ndarray, low: np.ndarray, high: np.ndarray,
                      dtype: np.dtype) -> ActionMap:
-        """The map of an outer action ``b`` whose inner action is ``alpha b + beta`` (``alpha > 0``), with
-        the outer bounds ``[low, high]``."""
+        """Return the map of an outer action ``b`` whose inner action is ``alpha b + beta`` (``alpha > 0``).
+
+        The outer action is bounded by ``[low, high]``; ``alpha``, ``beta``, ``low``, ``high`` are (2,).
+        """
         alpha = np.asarray(alpha, dtype=float)
         beta = np.asarray(beta, dtype=float)
         lo = np.maximum((self.low - beta) / alpha, np.asarray(low, dtype=float))

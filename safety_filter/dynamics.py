@@ -227,8 +227,10 @@ ROBOT_MODELS = ("double_integrator", "holonomic")
 
 
 def make_dynamics(env_config: Any) -> LinearDynamics:
-    """Robot model from a ``crowd_gym.config.CrowdNavConfig`` (fields ``robot``, ``dt``,
-    ``max_accel``, ``max_speed``) or a mapping with the same keys (missing keys take the env's defaults).
+    """Build the robot model of an env config.
+
+    ``env_config`` is a ``crowd_gym.config.CrowdNavConfig`` (fields ``robot``, ``dt`` [s], ``max_accel``
+    [m/s^2], ``max_speed`` [m/s]) or a mapping with the same keys (missing keys take the env's defaults).
 
     Raises:
         ValueError: ``robot`` is not one of :data:`ROBOT_MODELS`, or a limit is not a finite number > 0.

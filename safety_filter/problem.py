@@ -331,8 +331,11 @@ def build_step(
     u_lin: np.ndarray,
     obstacle_now: np.ndarray,
 ) -> StepEvaluation:
-    """Evaluate ``h_k`` (robot now vs ``obstacle_now``) and ``h_{k+1}`` on ``samples`` at ``u_lin`` in one
-    pass (the current state is an extra column), and linearise ``h_{k+1}`` about ``u_lin``."""
+    """Evaluate ``h_k`` and ``h_{k+1}`` in one pass and linearise ``h_{k+1}`` about ``u_lin``.
+
+    ``h_k`` compares the robot now with ``obstacle_now``, ``h_{k+1}`` the robot at ``u_lin`` with
+    ``samples``; the current state is an extra column of the same arrays.
+    """
     p0, bp, v0, bv = maps
     n, L = samples.shape[0], samples.shape[1]
     p_next = p0 + bp @ u_lin

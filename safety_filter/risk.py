@@ -61,7 +61,8 @@ def cvar(
     """Lower-tail ``CVaR_beta`` of weighted samples, shape (...).
 
     Args:
-        values, weights: shape (..., L).
+        values: sample values, shape (..., L).
+        weights: sample weights, shape (..., L) (broadcast to ``values``).
         beta: scalar or shape (...), in (0, 1].
         compiled: compiled kernel (True), numpy reference (False) or the default (None).
     """
@@ -164,7 +165,8 @@ def cvar_profile_inverse(
     return ``beta_low``.
 
     Args:
-        values, weights: shape (N, L).
+        values: sample values, shape (N, L).
+        weights: sample weights, shape (N, L).
         target: shape (N,).
         beta_low: shape (N,) or scalar, in (0, 1].
         beta_high: scalar in [beta_low, 1].
@@ -211,7 +213,10 @@ def beta_bar(
         delta_now: ``Delta_k``, shape (N,).
         weights: shape (N, L).
         r_safe: shape (N,) [m].
-
+        beta_u: the user-defined risk level, in (0, 1].
+        gamma: decay rate of the discrete-time CBF condition, in (0, 1].
+        beta_max: cap on ``beta_bar_u``, in [beta_u, 1].
+        delta_tail: ``"lower"`` or ``"upper"``, the tail of the CVaR of Delta (see above).
         compiled: compiled kernel (True), numpy reference (False) or the default (None).
 
     Returns:
@@ -266,8 +271,10 @@ def _beta_bar_uniform(
     beta_max: float,
     delta_tail: str,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`beta_bar` when every sample of a row has the same weight ``p`` (shape (N,)): the tail
-    masses of the sorted samples do not depend on the values, so plain sorts suffice."""
+    """Compute :func:`beta_bar` when every sample of a row has the same weight ``p`` (shape (N,)).
+
+    The tail masses of the sorted samples then do not depend on the values, so plain sorts suffice.
+    """
     n, L = h_dist_next.shape
     pc = p[:, None]
     before = np.arange(L) * pc  # mass before each sorted sample

@@ -63,7 +63,9 @@ def random_observation(
     }
 
 
-def go_to_goal(observation: dict[str, np.ndarray], k_v: float = 0.5, k_a: float = 2.5, v_max: float = 2.0) -> np.ndarray:
+def go_to_goal(
+    observation: dict[str, np.ndarray], k_v: float = 0.5, k_a: float = 2.5, v_max: float = 2.0
+) -> np.ndarray:
     """Proportional go-to-goal acceleration (as the authors' nominal controller), shape (2,)."""
     robot = np.asarray(observation["robot"], dtype=float)
     v_des = k_v * (robot[4:6] - robot[0:2])

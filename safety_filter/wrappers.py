@@ -54,7 +54,8 @@ def check_observation_space(space: gym.spaces.Space) -> None:
         raise TypeError(
             f"the safety filter needs the CrowdNav-CVaR-v0 Dict observation with keys {list(OBS_KEYS)}, but the "
             f"env's observation space is a {type(space).__name__} of shape {space.shape}; put observation "
-            "wrappers (e.g. FlattenObservation) outside the filter: FlattenObservation(SafetyFilterWrapper(env, preset))"
+            "wrappers (e.g. FlattenObservation) outside the filter: "
+            "FlattenObservation(SafetyFilterWrapper(env, preset))"
         )
     missing = [k for k in OBS_KEYS if k not in space.spaces]
     if missing:
@@ -103,7 +104,8 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
     ``u_nominal``, ``u_safe``, ``solve_time`` [s], ``status``, ``num_solves``, ``num_in_range`` and
     per-obstacle arrays (``fill_value`` where out of range): ``h_k``, ``cvar``, ``delta``, ``r_safe``,
     ``levels``, ``beta_bar_u_per_obstacle``, ``rhs``, ``cvar_dist``, ``cvar_true``, ``margin``, and the bool
-    ``in_range``; ``certified`` and ``fallback`` (see :class:`~safety_filter.filter.FilterInfo`). The action space is unchanged.
+    ``in_range``; ``certified`` and ``fallback`` (see :class:`~safety_filter.filter.FilterInfo`). The action
+    space is unchanged.
     The constructor arguments are recorded in ``env.spec`` (``gym.utils.RecordConstructorArgs``), so
     ``env.spec.make()`` rebuilds the filtered env.
 
@@ -199,7 +201,7 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
                 ).h
             else:
                 delta = np.zeros(scene.num_obstacles)
-            for p, r in zip(scene.obstacle_position, r_safe * np.sqrt(1.0 + delta)):
+            for p, r in zip(scene.obstacle_position, r_safe * np.sqrt(1.0 + delta), strict=True):
                 canvas.circle(tuple(p), float(r), outline=ZONE_COLOR, width=1)
         info = self.last_info
         if info is not None:
@@ -289,8 +291,10 @@ class FilteredPolicy:
 
 
 def batch_filter_info(batch: BatchInfo, index: int) -> FilterInfo:
-    """Env ``index`` of a :class:`BatchInfo` as the :class:`FilterInfo` ``SafetyFilter.filter`` returns (no
-    ``problem``: the batch keeps none)."""
+    """Env ``index`` of a :class:`BatchInfo` as the :class:`FilterInfo` ``SafetyFilter.filter`` returns.
+
+    The result has no ``problem``: the batch keeps none.
+    """
     values = batch.env(index)
     return FilterInfo(**{name: values[name] for name in FilterInfo.__dataclass_fields__ if name in values})
 

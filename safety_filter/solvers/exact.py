@@ -142,7 +142,8 @@ def project_polygon(
 
     Args:
         target: shape (2,).
-        lower, upper: box, shape (2,) each.
+        lower: lower corner of the box, shape (2,).
+        upper: upper corner of the box, shape (2,).
         normals: unit normals of the half-planes, shape (M, 2).
         rhs: shape (M,).
         tol: feasibility tolerance, scaled by ``1 + |rhs|``.
@@ -188,7 +189,9 @@ class CutPool:
         self._obstacle = np.empty(capacity, dtype=np.intp)
         self._flat = np.empty((capacity, L), dtype=np.intp)
 
-    def tail_mass(self, levels_col: np.ndarray, flat: np.ndarray | None = None, rows: np.ndarray | None = None) -> np.ndarray:
+    def tail_mass(
+        self, levels_col: np.ndarray, flat: np.ndarray | None = None, rows: np.ndarray | None = None
+    ) -> np.ndarray:
         """Tail mass of the sorted samples (shape of ``flat``) at levels (column vector)."""
         if self.uniform:
             cb = self._cum_before if rows is None else self._cum_before[rows]
@@ -214,8 +217,11 @@ class CutPool:
     def halfplanes(
         self, levels: np.ndarray, c: np.ndarray, tol_c: np.ndarray, start: int = 0
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, bool]:
-        """Half-planes ``nx u_0 + ny u_1 <= d`` (unit normals) of pieces ``start..count`` at ``levels``
-        (N,) and right-hand sides ``c`` (N,); the flag is True when a piece alone proves infeasibility."""
+        """Half-planes ``nx u_0 + ny u_1 <= d`` (unit normals) of pieces ``start..count``.
+
+        The pieces are evaluated at ``levels`` (N,) with right-hand sides ``c`` (N,); the flag is True
+        when a piece alone proves infeasibility.
+        """
         k = self.count
         ob = self._obstacle[start:k]
         fl = self._flat[start:k]
