@@ -90,20 +90,43 @@ def decide(
 ) -> None:
     """Decide every env of the batch; results are written into the ``*_out`` arrays.
 
+    Only the first ``count[b]`` entries of the (B, R) outputs are written, in the order of ``index``.
+
     Args:
-        a, gx, gy, w: offsets, u-gradients and weights of the linearised barrier samples, (B, R, L).
+        a: offsets of the linearised barrier samples, (B, R, L).
+        gx: u_0-gradients of the linearised barrier samples, (B, R, L).
+        gy: u_1-gradients of the linearised barrier samples, (B, R, L).
+        w: sample weights, (B, R, L).
         c: right-hand sides, (B, R).
-        index, count: in-range rows of each env, (B, R) (first ``count[b]`` used) and (B,).
-        lo, hi, target: control box and nominal control, (B, 2).
+        index: in-range rows of each env, (B, R) (first ``count[b]`` used).
+        count: number of in-range rows of each env, (B,).
+        lo: lower corner of the control box, (B, 2).
+        hi: upper corner of the control box, (B, 2).
+        target: nominal control, (B, 2).
         tol: constraint tolerance.
         caps: per-obstacle caps (adaptive: ``beta_u``, replaced when ``derive``) or fixed levels, (B, R).
         derive: derive ``beta_bar_u`` from the zone barrier (``risk.beta_bar``).
-        h_dist_next, delta_next: (B, R, L); delta_now, r_safe: (B, R).
-        beta_u, gamma, beta_max, lower_tail, shared_scope: ``FilterConfig`` settings.
-        kind, bisection_tol, num_candidates: the search (:mod:`.search` codes).
-        u_out (B, 2), status_out (B,), beta_out (B,), found_out (B,), solves_out (B,),
-        inconclusive_out (B,), levels_out (B, R), caps_out (B, R), cvar_out (B, R): outputs; only
-        the first ``count[b]`` entries of the (B, R) outputs are written (in the order of ``index``).
+        h_dist_next: ``h^D_{k+1}`` on the samples, (B, R, L) [m^2].
+        delta_next: ``Delta_{k+1}`` on the samples, (B, R, L).
+        delta_now: ``Delta_k``, (B, R).
+        r_safe: safe radii, (B, R) [m].
+        beta_u: ``FilterConfig.beta_u``, the user-defined risk level.
+        gamma: ``FilterConfig.gamma``, the CBF decay rate.
+        beta_max: ``FilterConfig.beta_max``, the cap on ``beta_bar_u``.
+        lower_tail: lower-tail (True) or upper-tail CVaR of Delta (``FilterConfig.delta_tail``).
+        shared_scope: one ``beta_bar_u`` (the largest) for every obstacle of an env.
+        kind: the search kind (:mod:`.search` codes).
+        bisection_tol: tolerance of the bisection search on beta.
+        num_candidates: number of candidate levels of the grid search.
+        u_out: output safe controls, (B, 2).
+        status_out: output solver status codes, (B,).
+        beta_out: output risk levels, (B,).
+        found_out: output flags, True where a feasible control was found, (B,).
+        solves_out: output numbers of solves, (B,).
+        inconclusive_out: output flags of inconclusive searches, (B,).
+        levels_out: output per-obstacle levels, (B, R).
+        caps_out: output per-obstacle caps used, (B, R).
+        cvar_out: output per-obstacle CVaR at the selected control and levels, (B, R).
     """
     nb = a.shape[0]
     L = a.shape[2]

@@ -167,7 +167,10 @@ def _sorted_cvar(h: np.ndarray, p: np.ndarray, i: int, order: np.ndarray, level:
 
 @numba.njit(cache=True)
 def cvar_at(a, gx, gy, p, uniform, c, levels, u0, u1, out):
-    """CVaR of every row of the linearised problem at ``(u0, u1)`` into ``out`` (N,); returns ``max_i (c_i - CVaR_i)``."""
+    """CVaR of every row of the linearised problem at ``(u0, u1)`` into ``out`` (N,).
+
+    Returns ``max_i (c_i - CVaR_i)``.
+    """
     n, L = a.shape
     h = np.empty(L)
     order = np.empty(L, dtype=np.intp)

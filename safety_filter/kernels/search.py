@@ -51,12 +51,27 @@ def search(
 ):
     """Smallest feasible shared ``beta`` in ``(0, max(bb)]`` (or one solve at ``bb`` for ``FIXED``).
 
+    The problem arguments are those of :func:`exact.solve` (layout in the :mod:`.exact` docstring).
+
     Args:
-        a, gx, gy, p, uniform, c, lo, hi, target, tol, max_iter: the problem, see :func:`exact.solve`.
+        a: offsets of the linearised barrier samples, shape (N, L).
+        gx: u_0-gradients of the samples, shape (N, L).
+        gy: u_1-gradients of the samples, shape (N, L).
+        p: sample weights, shape (N, L).
+        uniform: every row's samples share one weight.
+        c: right-hand sides, shape (N,).
+        lo: lower corner of the control box, shape (2,).
+        hi: upper corner of the control box, shape (2,).
+        target: nominal control, shape (2,).
+        tol: constraint tolerance (scaled by ``1 + |c|``).
+        max_iter: iteration limit of each cutting-plane solve.
         bb: per-obstacle caps ``beta_bar_u,i`` (``FIXED``: the levels themselves), shape (N,).
         kind: :data:`BISECTION`, :data:`GRID` or :data:`FIXED`.
-        bisection_tol, num_candidates: search settings (``FilterConfig``).
-        pool_ob, pool_fl, count: the shared cut pool.
+        bisection_tol: absolute tolerance on beta of :data:`BISECTION` (``FilterConfig``).
+        num_candidates: number of grid levels of :data:`GRID` (``FilterConfig``).
+        pool_ob: obstacle index of each piece of the shared cut pool, shape (capacity,).
+        pool_fl: flat sorted sample indices of each piece, shape (capacity, L).
+        count: number of pieces in the pool.
 
     Returns:
         ``(u, status, iterations, max_violation, cvar, beta, found, num_solves, inconclusive,

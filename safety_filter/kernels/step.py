@@ -117,10 +117,13 @@ def _true_margin(code, b, rows, samples, w, obstacles, r_safe, scale, p0, v0, bp
 @numba.njit(cache=True)
 def _certify_env(code, b, rows, samples, w, obstacles, r_safe, scale, p0, v0, bp, bv, kappa, u0, u1, c, levels, tol,
                  out_obstacle):
-    """Certification of env ``b`` at the returned control ``u = (u0, u1)`` (:func:`safety_filter.certify.certify`
-    for the paper's one family): the true barrier's and the distance barrier's CVaR at each row's declared level
-    into ``out_obstacle`` (``O_CVAR_TRUE``, ``O_CVAR_DIST``); returns whether every row holds, ``CVaR - c >=
-    -tol (1 + |c|)`` and ``CVaR(h^D) >= -tol``."""
+    """Certify env ``b`` at the returned control ``u = (u0, u1)``.
+
+    This is :func:`safety_filter.certify.certify` for the paper's one family: the true barrier's and the
+    distance barrier's CVaR at each row's declared level go into ``out_obstacle`` (``O_CVAR_TRUE``,
+    ``O_CVAR_DIST``); returns whether every row holds, ``CVaR - c >= -tol (1 + |c|)`` and
+    ``CVaR(h^D) >= -tol``.
+    """
     L = w.shape[1]
     pn0 = p0[b, 0] + (bp[0, 0] * u0 + bp[0, 1] * u1)
     pn1 = p0[b, 1] + (bp[1, 0] * u0 + bp[1, 1] * u1)
@@ -169,8 +172,10 @@ def _linspace(start: float, stop: float, num: int) -> np.ndarray:
 @numba.njit(cache=True)
 def _restart_points(code, b, rows, samples, w, obstacles, r_safe, scale, p0, v0, bp, bv, kappa, c, levels, lo, hi,
                     grid, num):
-    """The ``num`` controls of a ``grid`` x ``grid`` mesh over the box with the largest true margin, best first
-    (the filter's ``_restart_points``; ties keep the mesh order), shape (num, 2)."""
+    """Return the ``num`` controls of a ``grid`` x ``grid`` mesh over the box with the largest true margin.
+
+    Best first, shape (num, 2), as the filter's ``_restart_points`` (ties keep the mesh order).
+    """
     L = w.shape[1]
     xs = _linspace(lo[0], hi[0], grid)
     ys = _linspace(lo[1], hi[1], grid)
@@ -218,20 +223,31 @@ def step(
     """Linearise about the clipped nominal and decide (with linearisation restarts), for every env.
 
     Args:
-        robot (B, 7), obstacles (B, R, 5): the observation (float64).
-        index (B, R), count (B,): in-range rows of each env (first ``count[b]`` of ``index[b]``).
-        samples (B, R, L, 2), weights (B, R, L): predicted positions at k+1 and their normalised weights.
-        obstacle_now (B, R, 2): obstacle position in ``h_k``; r_safe, scale (B, R): barrier settings.
-        p0, v0 (B, 2), bp, bv (2, 2): the next-state maps; box (B, 4): ``lo0, lo1, hi0, hi1``.
-        u_nominal (B, 2); caps (B, R): ``beta_u`` caps (adaptive) or the fixed levels.
+        robot: the observation's robot rows, (B, 7) float64.
+        obstacles: the observation's obstacle rows, (B, R, 5) float64.
+        index: in-range rows of each env, (B, R) (first ``count[b]`` of ``index[b]`` used).
+        count: number of in-range rows of each env, (B,).
+        samples: predicted obstacle positions at k+1, (B, R, L, 2) [m].
+        weights: normalised sample weights, (B, R, L).
+        obstacle_now: obstacle position in ``h_k``, (B, R, 2) [m].
+        r_safe: safe radii, (B, R) [m].
+        scale: dynamic-zone scales of the barrier, (B, R).
+        p0: next robot position at zero control, (B, 2) [m].
+        v0: next robot velocity at zero control, (B, 2) [m/s].
+        bp: control-to-next-position map, (2, 2) (``p_{k+1} = p0 + bp u``).
+        bv: control-to-next-velocity map, (2, 2) (``v_{k+1} = v0 + bv u``).
+        box: control box ``lo0, lo1, hi0, hi1``, (B, 4).
+        u_nominal: nominal controls, (B, 2).
+        caps: ``beta_u`` caps (adaptive) or the fixed levels, (B, R).
         fparams: kappa, gamma, tol, beta_u, beta_max, bisection_tol, certify_tol (indices ``F_*``).
         iparams: barrier code, derive, lower tail, shared scope, search kind, num_candidates,
             linearization_restarts, restart_grid (``I_*``).
-        out_f (B, 3): u_safe (2), beta. out_i (B, 6): status, found, num_solves, inconclusive, the
-            solves spent in restarts (all of which failed when ``found`` is 0), and certified (the
-            check of :func:`_certify_env` at the returned control; computed where ``found``).
-        out_obstacle (7, B, R): levels, caps, cvar, h_k, delta, and on found envs the true barrier's and the
-            distance barrier's CVaR at u_safe, on in-range rows (untouched elsewhere).
+        out_f: output u_safe (2) and beta, (B, 3).
+        out_i: output status, found, num_solves, inconclusive, the solves spent in restarts (all of
+            which failed when ``found`` is 0), and certified (the check of :func:`_certify_env` at the
+            returned control; computed where ``found``), (B, 6).
+        out_obstacle: output levels, caps, cvar, h_k, delta, and on found envs the true barrier's and the
+            distance barrier's CVaR at u_safe, on in-range rows (untouched elsewhere), (7, B, R).
     """
     nb, _, L = weights.shape
     code = iparams[I_BARRIER]
