@@ -114,7 +114,9 @@ class CrowdNavEnv(gym.Env):
         **overrides: Any,
     ) -> None:
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(f"render_mode={render_mode!r} is not allowed; choose one of {self.metadata['render_modes']}")
+            raise ValueError(
+                f"render_mode={render_mode!r} is not allowed; choose one of {self.metadata['render_modes']}"
+            )
         self.render_mode = render_mode
         self.render_hooks: list[Callable[[Canvas], None]] = []
         self._window: HumanWindow | None = None
@@ -135,10 +137,16 @@ class CrowdNavEnv(gym.Env):
         )
 
     def configure(self, **overrides: Any) -> CrowdNavConfig:
-        """Apply config overrides and rebuild spaces, robot, crowd and predictor; the next ``reset()``
-        starts an episode under them (``step()`` raises until then). Returns the new config.
+        """Apply config overrides and rebuild spaces, robot, crowd and predictor.
 
-        A custom ``predictor`` passed at construction is kept (and reset at the next ``reset()``).
+        The next ``reset()`` starts an episode under them (``step()`` raises until then). A custom
+        ``predictor`` passed at construction is kept (and reset at the next ``reset()``).
+
+        Args:
+            **overrides: fields of :class:`crowd_gym.config.CrowdNavConfig` to change.
+
+        Returns:
+            The new config.
         """
         self._build(self._config.replace(**overrides))
         return self._config
@@ -162,6 +170,15 @@ class CrowdNavEnv(gym.Env):
 
     # ------------------------------------------------------------------ gymnasium API
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        """Start an episode: draw (or pin) a scenario and reset the predictor.
+
+        Args:
+            seed: re-seeds the env's generator when given.
+            options: ``{"scenario": name | Scenario}`` pins the scenario type or a prepared scenario.
+
+        Returns:
+            The first observation (see the class docstring) and the info dict (no step taken yet).
+        """
         super().reset(seed=seed)
         self.scenario = self._scenario(options or {})
         simulation.load_scenarios(self._state, np.array([0]), [self.scenario], self._config.robot_radius)
@@ -184,12 +201,25 @@ class CrowdNavEnv(gym.Env):
         if isinstance(pinned, scenarios.Scenario):
             if len(pinned.radii) != self._config.num_obstacles:
                 raise ValueError(
-                    f"pinned scenario has {len(pinned.radii)} obstacles, env has num_obstacles={self._config.num_obstacles}"
+                    f"pinned scenario has {len(pinned.radii)} obstacles, "
+                    f"env has num_obstacles={self._config.num_obstacles}"
                 )
             return pinned
         return scenarios.generate(self._config, self.np_random, pinned)
 
     def step(self, action):
+        """Advance the scene by one step of ``dt`` [s].
+
+        Args:
+            action: (2,) acceleration [m/s^2] or velocity [m/s] (see the class docstring); clipped to the limit.
+
+        Returns:
+            ``(observation, reward, terminated, truncated, info)``.
+
+        Raises:
+            gymnasium.error.ResetNeeded: the episode is finished or was never started.
+            ValueError: the action does not have shape (2,) or is not finite.
+        """
         if self._needs_reset:
             raise gym.error.ResetNeeded(
                 "CrowdNavEnv.step() called on a finished episode (or before reset() / after configure()): call reset()"
@@ -213,6 +243,11 @@ class CrowdNavEnv(gym.Env):
         return obs, outcome.reward.item(), terminated, truncated, info
 
     def render(self):
+        """Draw the scene.
+
+        Returns:
+            An (H, W, 3) uint8 frame under ``render_mode="rgb_array"``; None otherwise (``"human"`` shows it).
+        """
         if self.render_mode is None:
             gym.logger.warn("render() called without a render_mode; pass render_mode='rgb_array' to gym.make")
             return None
@@ -227,6 +262,7 @@ class CrowdNavEnv(gym.Env):
         return None
 
     def close(self) -> None:
+        """Close the human-render window, if one is open."""
         if self._window is not None:
             self._window.close()
             self._window = None
@@ -281,7 +317,9 @@ class CrowdNavEnv(gym.Env):
 
         c = self.crowd
         v_pref = preferred_velocity(c.positions, c.goals, c.max_speeds)
-        v = self._orca.velocities(c.positions, c.velocities, v_pref, self.robot.position.copy(), self.robot.velocity.copy())
+        v = self._orca.velocities(
+            c.positions, c.velocities, v_pref, self.robot.position.copy(), self.robot.velocity.copy()
+        )
         return v[None]
 
     def _observation(self, dist2: np.ndarray | None = None) -> dict[str, np.ndarray]:
@@ -325,7 +363,9 @@ class RobotView:
         self._env = env
         model = env._params.robot
         self.model = env.config.robot
-        self.dt, self.radius, self.max_speed, self.action_limit = model.dt, model.radius, model.max_speed, model.action_limit
+        self.dt, self.radius, self.max_speed, self.action_limit = (
+            model.dt, model.radius, model.max_speed, model.action_limit
+        )
 
     @property
     def state(self) -> np.ndarray:
@@ -334,10 +374,12 @@ class RobotView:
 
     @property
     def position(self) -> np.ndarray:
+        """Robot position [m] (2,) (a view)."""
         return self._env._state.robot[0, :2]
 
     @property
     def velocity(self) -> np.ndarray:
+        """Robot velocity [m/s] (2,) (a view)."""
         return self._env._state.robot[0, 2:]
 
 
@@ -349,26 +391,32 @@ class CrowdView:
 
     @property
     def positions(self) -> np.ndarray:
+        """Obstacle positions [m] (N, 2)."""
         return self._env._state.crowd.positions[0]
 
     @property
     def velocities(self) -> np.ndarray:
+        """Obstacle velocities [m/s] (N, 2), as last commanded (noise-free)."""
         return self._env._state.crowd.velocities[0]
 
     @property
     def goals(self) -> np.ndarray:
+        """Obstacle goal positions [m] (N, 2)."""
         return self._env._state.crowd.goals[0]
 
     @property
     def starts(self) -> np.ndarray:
+        """Obstacle start positions [m] (N, 2) of the episode."""
         return self._env._state.crowd.starts[0]
 
     @property
     def radii(self) -> np.ndarray:
+        """Obstacle radii [m] (N,)."""
         return self._env._state.crowd.radii[0]
 
     @property
     def max_speeds(self) -> np.ndarray:
+        """Obstacle preferred speeds [m/s] (N,)."""
         return self._env._state.crowd.max_speeds[0]
 
 

@@ -22,6 +22,11 @@ TIME_HORIZON_OBST = 5.0
 
 
 def require_pyrvo():
+    """Return the ``pyrvo`` module.
+
+    Raises:
+        ImportError: the optional RVO2 binding is not installed (the message says how to install it).
+    """
     if pyrvo is None:
         raise ImportError(
             "obstacle_policy='orca' and the ORCA agent need the RVO2 binding: pip install 'crowd-cvar[orca]' "
@@ -39,7 +44,7 @@ class OrcaCrowd:
         self.cooperative = config.cooperative
         self.sim = rvo.RVOSimulator(config.dt, NEIGHBOR_DIST, MAX_NEIGHBORS, TIME_HORIZON, TIME_HORIZON_OBST, 0.3, 1.0)
         speeds = np.sqrt(2.0) * max_speeds  # the per-axis limit is applied afterwards
-        for r, s in zip(radii, speeds):
+        for r, s in zip(radii, speeds, strict=True):
             self.sim.add_agent((0.0, 0.0), NEIGHBOR_DIST, MAX_NEIGHBORS, TIME_HORIZON, TIME_HORIZON_OBST,
                                float(r) + 0.01, float(s))
         if self.cooperative:
@@ -47,6 +52,18 @@ class OrcaCrowd:
                                config.robot_radius + 0.01, config.max_speed * np.sqrt(2.0))
 
     def velocities(self, pos, vel, v_pref, robot_pos, robot_vel) -> np.ndarray:
+        """Run one ORCA step of ``config.dt`` and return the obstacles' new velocities.
+
+        Args:
+            pos: obstacle positions (N, 2) [m].
+            vel: obstacle velocities (N, 2) [m/s].
+            v_pref: obstacle preferred velocities (N, 2) [m/s].
+            robot_pos: robot position (2,) [m] (used only when cooperative).
+            robot_vel: robot velocity (2,) [m/s], also its preferred velocity (used only when cooperative).
+
+        Returns:
+            ORCA velocities (N, 2) [m/s] of the obstacles.
+        """
         for i in range(self.n):
             self.sim.set_agent_position(i, tuple(pos[i]))
             self.sim.set_agent_velocity(i, tuple(vel[i]))

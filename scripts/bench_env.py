@@ -1,5 +1,6 @@
-"""Env steps per second with random actions in one process: the single env, Gymnasium's
-SyncVectorEnv over single envs, and the native vector env, at 5 and 20 obstacles.
+"""Env steps per second with random actions in one process, at 5 and 20 obstacles.
+
+Three columns: the single env, Gymnasium's SyncVectorEnv over single envs, and the native vector env.
 
     python scripts/bench_env.py [--num-envs 64] [--steps 20000] [--repeats 3]
 
@@ -50,10 +51,12 @@ def vector_env_rate(mode: str, num_obstacles: int, num_envs: int, steps: int, se
 
 
 def best(run: Callable[[int], float], repeats: int) -> float:
+    """Return the highest rate [steps/s] of ``run(seed)`` over seeds 0 ... ``repeats - 1``."""
     return max(run(seed) for seed in range(repeats))
 
 
 def main() -> None:
+    """Parse the command line and print one table row of rates [env steps/s] per obstacle count."""
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--num-envs", type=int, default=64, help="sub-envs of the vector envs (default 64)")
     parser.add_argument("--steps", type=int, default=20000, help="env steps per run (default 20000)")
@@ -64,7 +67,8 @@ def main() -> None:
     print(f"env steps/s, random actions, best of {args.repeats} runs of ~{args.steps} steps; vector envs: "
           f"{args.num_envs} sub-envs; {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f} at start "
           "(other processes slow every column alike)")
-    print(f"{'obstacles':>9} | {'single env':>10} | {'SyncVectorEnv':>13} | {'native vector env':>17} | native / single")
+    print(f"{'obstacles':>9} | {'single env':>10} | {'SyncVectorEnv':>13} | {'native vector env':>17} | "
+          "native / single")
     for n in NUM_OBSTACLES:
         single = best(lambda s, n=n: single_env_rate(n, args.steps, s), args.repeats)
         sync = best(lambda s, n=n: vector_env_rate("sync", n, args.num_envs, args.steps, s), args.repeats)

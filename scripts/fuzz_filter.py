@@ -11,7 +11,8 @@ robot (``v_rel = 0``), on both robot models. Every scene goes through every pres
 where the filter reports it), feasible but not certified, feasible steps whose own samples predict contact
 at the declared levels (``CVaR_level(h^D_{k+1}(u_safe)) < 0``, from the independent checker of
 ``tests/independent_check.py``), feasible steps whose true (nonlinear) preset constraint fails at ``u_safe``
-(the paper presets' constraint, the sound formulation's barrier family), controls outside the box, non-finite outputs and exceptions.
+(the paper presets' constraint, the sound formulation's barrier family), controls outside the box,
+non-finite outputs and exceptions.
 """
 
 from __future__ import annotations
@@ -135,7 +136,8 @@ def generate_batch(
     n_in = np.where(near | degen, rng.integers(1, 8, B), n_in)
     n_rows = np.minimum(R, n_in + rng.integers(0, 4, B))
     slots = np.arange(R)[None, :]
-    rank = np.argsort(rng.uniform(size=(B, R)) + (slots >= n_rows[:, None]) * 2.0, axis=1)  # in-range rows among the first n_rows
+    # in-range rows among the first n_rows
+    rank = np.argsort(rng.uniform(size=(B, R)) + (slots >= n_rows[:, None]) * 2.0, axis=1)
     mask = np.zeros((B, R), np.int8)
     np.put_along_axis(mask, rank, (slots < n_in[:, None]).astype(np.int8), axis=1)
 
@@ -196,7 +198,9 @@ def generate_batch(
     return SceneBatch(robots, cats, n_rows, L, robot_state, obstacles, mask, samples, weights, u_nominal)
 
 
-def _nominal(rng: np.random.Generator, robots: np.ndarray, p: np.ndarray, v: np.ndarray, goal: np.ndarray) -> np.ndarray:
+def _nominal(
+    rng: np.random.Generator, robots: np.ndarray, p: np.ndarray, v: np.ndarray, goal: np.ndarray
+) -> np.ndarray:
     """Half go-to-goal (velocity toward the goal; the double integrator tracks it), half random (beyond the box)."""
     B = robots.shape[0]
     v_des = 0.5 * (goal - p)
@@ -209,7 +213,9 @@ def _nominal(rng: np.random.Generator, robots: np.ndarray, p: np.ndarray, v: np.
     return np.where((rng.uniform(size=B) < 0.5)[:, None], tracking, random)
 
 
-def scenes(rng: np.random.Generator, count: int, batch: int = 2000) -> Iterator[tuple[dict[str, np.ndarray], np.ndarray, str, str]]:
+def scenes(
+    rng: np.random.Generator, count: int, batch: int = 2000
+) -> Iterator[tuple[dict[str, np.ndarray], np.ndarray, str, str]]:
     """``count`` scenes as ``(observation, u_nominal, robot, category)``, generated ``batch`` at a time."""
     done = 0
     while done < count:
@@ -251,7 +257,9 @@ def _finite_outputs(u: np.ndarray, info: Any) -> bool:
     return bool(np.isfinite(info.beta_k))
 
 
-def tally(counts: Counts, checker: ModuleType, obs: dict, u_nom: np.ndarray, sf: Any, robot: Any, constraint: Any) -> None:
+def tally(
+    counts: Counts, checker: ModuleType, obs: dict, u_nom: np.ndarray, sf: Any, robot: Any, constraint: Any
+) -> None:
     """One filter call on ``obs`` and its independent re-check, added to ``counts``."""
     counts.calls += 1
     try:
@@ -279,9 +287,20 @@ def tally(counts: Counts, checker: ModuleType, obs: dict, u_nom: np.ndarray, sf:
         counts.feasible_constraint_violated += check.constraint_holds is False
 
 
-def run(calls: int, seed: int, presets: list[str] | None = None, progress: bool = False) -> tuple[dict[str, Counts], float]:
-    """Fuzz ``calls`` filter calls (each scene through every preset); returns the counts and the CPU seconds
-    of this process (wall time on a shared machine says little)."""
+def run(
+    calls: int, seed: int, presets: list[str] | None = None, progress: bool = False
+) -> tuple[dict[str, Counts], float]:
+    """Fuzz ``calls`` filter calls, each scene through every preset.
+
+    Args:
+        calls: filter calls in total (over all presets).
+        seed: seed of the scene generator.
+        presets: names in ``safety_filter.PRESETS`` to fuzz; None fuzzes all of them.
+        progress: print a progress line to stderr every 1000 scenes.
+
+    Returns:
+        The counts per preset, and the CPU seconds of this process (wall time on a shared machine says little).
+    """
     import warnings
 
     from safety_filter import PRESETS, SafetyFilter, make_dynamics
@@ -312,17 +331,20 @@ def run(calls: int, seed: int, presets: list[str] | None = None, progress: bool 
 def table(counts: dict[str, Counts]) -> str:
     """Markdown table of the counts."""
     head = ("| preset | calls | feasible | certified | feasible, not certified | feasible, own samples predict contact "
-            "| of which not in contact now | feasible, true constraint violated | outside box | non-finite | exceptions |")
+            "| of which not in contact now | feasible, true constraint violated | outside box | non-finite "
+            "| exceptions |")
     lines = [head, "|" + "---|" * 11]
     for name, c in counts.items():
         source = "" if c.certified_reported else "*"
         violated = str(c.feasible_constraint_violated) if c.constraint_checked else "-"
-        lines.append(f"| {name} | {c.calls} | {c.feasible} | {c.certified}{source} | {c.feasible_not_certified}{source} "
-                     f"| {c.feasible_contact} | {c.feasible_contact_clear_now} | {violated} | {c.out_of_box} | {c.non_finite} | {c.exceptions} |")
+        lines.append(f"| {name} | {c.calls} | {c.feasible} | {c.certified}{source} "
+                     f"| {c.feasible_not_certified}{source} | {c.feasible_contact} | {c.feasible_contact_clear_now} "
+                     f"| {violated} | {c.out_of_box} | {c.non_finite} | {c.exceptions} |")
     return "\n".join(lines)
 
 
 def main(argv: list[str] | None = None) -> None:
+    """Parse ``argv`` (default: the command line), fuzz, print the table and write it with a legend to ``--out``."""
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--calls", type=int, default=100_000, help="filter calls in total")
     parser.add_argument("--seed", type=int, default=0)

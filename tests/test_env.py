@@ -65,7 +65,7 @@ def test_same_seed_same_actions_identical_rollout():
     a = rollout(gym.make(ENV_ID), actions, seed=11)
     b = rollout(gym.make(ENV_ID), actions, seed=11)
     assert len(a) == len(b)
-    for oa, ob in zip(a, b):
+    for oa, ob in zip(a, b, strict=True):
         for key in oa:
             np.testing.assert_array_equal(oa[key], ob[key])
 
@@ -322,7 +322,9 @@ def test_human_render_mode_runs_headless(monkeypatch):
 
 def test_record_video_wrapper_accepts_the_env(tmp_path):
     pytest.importorskip("moviepy")
-    env = gym.wrappers.RecordVideo(gym.make(ENV_ID, render_mode="rgb_array"), str(tmp_path / "videos"), disable_logger=True)
+    env = gym.wrappers.RecordVideo(
+        gym.make(ENV_ID, render_mode="rgb_array"), str(tmp_path / "videos"), disable_logger=True
+    )
     env.reset(seed=0)
     for _ in range(5):
         env.step(env.action_space.sample())

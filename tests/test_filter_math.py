@@ -37,7 +37,7 @@ def test_cvar_matches_rockafellar_uryasev_minimisation(seed, beta):
     """CVaR of weighted samples equals the brute-force Rockafellar-Uryasev optimum (fractional atoms)."""
     values, weights, _ = _weighted(seed)
     got = risk.cvar(values, weights, beta)
-    want = [_cvar_rockafellar_uryasev(v, w, beta) for v, w in zip(values, weights)]
+    want = [_cvar_rockafellar_uryasev(v, w, beta) for v, w in zip(values, weights, strict=True)]
     np.testing.assert_allclose(got, want, rtol=1e-10, atol=1e-10)
 
 
@@ -46,7 +46,7 @@ def test_cvar_matches_rockafellar_uryasev_minimisation(seed, beta):
 def test_cvar_matches_expanded_samples(seed, k):
     """With integer weights, CVaR is the mean of the k smallest values of the expanded sample list."""
     values, weights, counts = _weighted(seed, integer=True)
-    for v, w, c in zip(values, weights, counts):
+    for v, w, c in zip(values, weights, counts, strict=True):
         expanded = np.sort(np.repeat(v, c))
         kk = min(k, expanded.size)
         beta = kk / expanded.size
@@ -59,7 +59,7 @@ def test_var_matches_definition(seed, beta):
     """VaR_beta = sup{zeta : P(h >= zeta) >= 1 - beta}, checked over all sample values."""
     values, weights, _ = _weighted(seed)
     got = risk.var(values, weights, beta)
-    for v, w, g in zip(values, weights, got):
+    for v, w, g in zip(values, weights, got, strict=True):
         ok = [z for z in v if w[v >= z].sum() >= 1.0 - beta - 1e-12]
         assert g == pytest.approx(max(ok))
 
@@ -109,7 +109,7 @@ def test_cvar_profile_inverse_matches_bisection(seed, frac, lo):
     c_hi = values.max(axis=1)
     target = c_lo + frac * (c_hi - c_lo) - 0.1 * (frac < 0.05)
     got = risk.cvar_profile_inverse(values, weights, target, lo, 0.99)
-    want = [_inverse_by_bisection(v, w, t, lo, 0.99) for v, w, t in zip(values, weights, target)]
+    want = [_inverse_by_bisection(v, w, t, lo, 0.99) for v, w, t in zip(values, weights, target, strict=True)]
     np.testing.assert_allclose(got, want, atol=1e-9)
 
 

@@ -6,10 +6,10 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
+import crowd_gym  # noqa: F401  (registers the env)
 from safety_filter import FilteredPolicy, SafetyFilter, SafetyFilterWrapper
 from safety_filter.synthetic import go_to_goal, random_observation
 
-import crowd_gym  # noqa: E402
 ENV_ID = "CrowdNav-CVaR-v0"
 INFO_KEYS = {"beta_k", "beta_bar_u", "feasible", "intervened", "u_nominal", "u_safe", "solve_time", "h_k", "cvar",
              "delta", "status", "num_solves"}
@@ -77,8 +77,8 @@ def test_wrapper_step_before_reset_raises():
 
 def test_wrapper_works_in_a_sync_vector_env():
     """gym.make_vec(..., vectorization_mode="sync") collates info["safety_filter"] into arrays."""
-    envs = gym.make_vec(ENV_ID, num_envs=2, vectorization_mode="sync", wrappers=[lambda e: SafetyFilterWrapper(e, "Proposed")],
-                        num_obstacles=5)
+    envs = gym.make_vec(ENV_ID, num_envs=2, vectorization_mode="sync",
+                        wrappers=[lambda e: SafetyFilterWrapper(e, "Proposed")], num_obstacles=5)
     obs, _ = envs.reset(seed=1)
     for _ in range(3):
         obs, rewards, terminated, truncated, infos = envs.step(np.zeros((2, 2), np.float32))

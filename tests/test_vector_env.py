@@ -32,14 +32,14 @@ def _rollouts_match(num_envs: int, steps: int, seed: int, **overrides) -> tuple[
     assert every output matches; return the numbers of terminations and truncations seen."""
     sync = gym.make_vec(ENV_ID, num_envs=num_envs, vectorization_mode="sync", **overrides)
     native = gym.make_vec(ENV_ID, num_envs=num_envs, vectorization_mode=NATIVE, **overrides)
-    for x, y in zip(sync.reset(seed=seed), native.reset(seed=seed)):
+    for x, y in zip(sync.reset(seed=seed), native.reset(seed=seed), strict=True):
         assert_same(x, y)
     rng = np.random.default_rng(seed)
     ends = np.zeros(2, int)
     for _ in range(steps):
         action = rng.uniform(-4.0, 4.0, (num_envs, 2))
         expected, got = sync.step(action), native.step(action)
-        for x, y in zip(expected, got):
+        for x, y in zip(expected, got, strict=True):
             assert_same(x, y)
         ends += expected[2].sum(), expected[3].sum()
     return int(ends[0]), int(ends[1])
@@ -83,15 +83,15 @@ def test_vector_env_follows_gymnasium_conventions():
 def test_per_env_seeds_and_partial_reset_match_sync_vector_env():
     sync = gym.make_vec(ENV_ID, num_envs=3, vectorization_mode="sync")
     native = gym.make_vec(ENV_ID, num_envs=3, vectorization_mode=NATIVE)
-    for x, y in zip(sync.reset(seed=[5, 8, 9]), native.reset(seed=[5, 8, 9])):
+    for x, y in zip(sync.reset(seed=[5, 8, 9]), native.reset(seed=[5, 8, 9]), strict=True):
         assert_same(x, y)
     action = np.full((3, 2), 0.5)
     sync.step(action)
     native.step(action)
     mask = np.array([True, False, True])
-    for x, y in zip(sync.reset(options={"reset_mask": mask}), native.reset(options={"reset_mask": mask})):
+    for x, y in zip(sync.reset(options={"reset_mask": mask}), native.reset(options={"reset_mask": mask}), strict=True):
         assert_same(x, y)
-    for x, y in zip(sync.step(action), native.step(action)):
+    for x, y in zip(sync.step(action), native.step(action), strict=True):
         assert_same(x, y)
 
 
@@ -173,7 +173,7 @@ def test_sb3_adapter_resets_finished_envs_at_once_with_terminal_observation():
     obs = venv.reset()
     start = obs["robot"][:, :2].copy()
     action = np.tile([3.0, 3.0], (3, 1))
-    for step in range(3):
+    for _ in range(3):
         obs, reward, done, infos = venv.step(action)
         assert reward.dtype == np.float32 and len(infos) == 3
     assert done.all()
