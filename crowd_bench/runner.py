@@ -38,7 +38,22 @@ FALLBACK_CONTACT_STEPS = 10
 RECORD_VERSION = 2
 """Bumped whenever the episode loop or the record's meaning changes (part of every key)."""
 
+KEY_NEUTRAL_FILTER: dict[str, Any] = {
+    "h_k_center": "mean", "distance_inflation": 1.0, "velocity_bound": "box", "velocity_gamma": 0.1,
+}
+"""``FilterConfig`` fields added after records were first keyed, with the value that reproduces the
+behaviour before them: at that value a field is left out of the key, so every earlier record keeps its key."""
+KEY_NEUTRAL_ENV: dict[str, Any] = {"prediction_sampling": "truncated"}
+"""The same for ``CrowdNavConfig`` fields."""
+
 Act = Callable[[dict[str, np.ndarray]], np.ndarray]
+
+
+def _without_neutral(config: dict[str, Any] | None, neutral: dict[str, Any]) -> dict[str, Any] | None:
+    """``config`` without the fields that hold their key-neutral value (see :data:`KEY_NEUTRAL_FILTER`)."""
+    if config is None:
+        return None
+    return {k: v for k, v in config.items() if not (k in neutral and v == neutral[k])}
 
 
 def freeze(value: Any) -> Any:
@@ -116,11 +131,14 @@ class EpisodeSpec:
         """Content hash of everything that can change the outcome: SHA-256, first 24 hex digits.
 
         Hashed: the method's fingerprint (full filter config, weights hash), the full env config, the seed,
-        the protocol, the package version and :data:`RECORD_VERSION`.
+        the protocol, the package version and :data:`RECORD_VERSION`; fields added later are left out
+        while they hold their neutral value (:data:`KEY_NEUTRAL_FILTER`, :data:`KEY_NEUTRAL_ENV`).
         """
+        method = self.method.fingerprint()
+        method["filter_config"] = _without_neutral(method["filter_config"], KEY_NEUTRAL_FILTER)
         content = {
-            "method": self.method.fingerprint(),
-            "env": self.env_config(),
+            "method": method,
+            "env": _without_neutral(self.env_config(), KEY_NEUTRAL_ENV),
             "seed": self.seed,
             "protocol": self.protocol.value,
             "version": package_version(),

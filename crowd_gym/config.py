@@ -17,10 +17,14 @@ from typing import Any
 
 import numpy as np
 
+from crowd_gym.prediction import SAMPLINGS
+
 ROBOT_MODELS = ("double_integrator", "holonomic")
 SCENARIOS = ("circle_crossing", "square_crossing")
 OBSTACLE_POLICIES = ("sfm", "linear", "orca")
 COST_MODES = ("collision", "near_contact")
+PREDICTION_SAMPLINGS = SAMPLINGS
+"""``CrowdNavConfig.prediction_sampling`` values (see :data:`crowd_gym.prediction.SAMPLINGS`)."""
 
 
 def _number(name: str, value: Any) -> float:
@@ -135,6 +139,10 @@ class CrowdNavConfig:
         num_samples: L samples of each obstacle's next position in the observation.
         resample_predictions: draw the L sample offsets afresh every step; by default each
             obstacle's finite uncertainty set is drawn once per episode (paper's set W, authors' code).
+        prediction_sampling: how the L offsets and their weights are drawn: "truncated" (default, the
+            paper: N(0, sigma^2 I) truncated at +-3 sigma, antithetic pairs, weights 1/L) or
+            "pdf_weighted" (the authors' code: untruncated i.i.d. N(0, sigma^2 I) draws weighted by their
+            own density, an effective spread of sigma / sqrt(2)).
         prediction_horizon: H steps of mean predicted positions in the observation.
         sensor_range: obstacles farther than this from the robot are masked out.
     Safety cost and collisions (constrained RL, Safety-Gymnasium convention):
@@ -186,9 +194,12 @@ class CrowdNavConfig:
 
     reward: RewardConfig = field(default_factory=RewardConfig)
 
+    prediction_sampling: str = "truncated"
+
     def __post_init__(self) -> None:
         self._check_floats()
         _check_choice("scenario", self.scenario, SCENARIOS)
+        _check_choice("prediction_sampling", self.prediction_sampling, PREDICTION_SAMPLINGS)
         _check_choice("robot", self.robot, ROBOT_MODELS)
         _check_choice("obstacle_policy", self.obstacle_policy, OBSTACLE_POLICIES)
         _check_choice("cost_mode", self.cost_mode, COST_MODES)

@@ -148,7 +148,8 @@ class CrowdNavEnv(gym.Env):
         self._config = config
         self._params = SimParams.from_config(config)
         self.predictor = self._custom_predictor or ConstantVelocityPredictor(
-            config.dt, config.sample_std, config.num_samples, config.prediction_horizon, config.resample_predictions
+            config.dt, config.sample_std, config.num_samples, config.prediction_horizon, config.resample_predictions,
+            config.prediction_sampling,
         )
         self.action_space, self.observation_space = build_spaces(config)
         self._state = SimState.empty(1, config.num_obstacles)

@@ -13,6 +13,10 @@ from typing import Protocol
 import numpy as np
 
 TRUNCATION = 3.0  # samples are truncated at +- TRUNCATION sigma per axis
+SAMPLINGS = ("truncated", "pdf_weighted")
+"""How the L prediction offsets and their weights are drawn (``CrowdNavConfig.prediction_sampling``):
+"truncated" (the paper: truncated Gaussian, antithetic pairs, uniform weights 1/L) or "pdf_weighted" (the
+authors' code: untruncated i.i.d. Gaussian draws weighted by their own density)."""
 _XY = np.tile(np.arange(2), (1000, 1))  # rows of (x, y) indices: tiles a (..., 2) array along its last axis
 
 
@@ -51,6 +55,43 @@ def draw_offsets(rng: np.random.Generator, num_obstacles: int, num_samples: int,
         offsets[:, :half] = z
         offsets[:, half : 2 * half] = -z
     return offsets
+
+
+def draw_pdf_weighted(
+    rng: np.random.Generator, num_obstacles: int, num_samples: int, std: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Offsets (num_obstacles, L, 2) [m] w = std z, z ~ N(0, I) i.i.d. and untruncated, with weights
+    (num_obstacles, L) proportional to the density of each draw, normalised per obstacle.
+
+    This is the sample set of the authors' public code. Weighting draws from N(0, std^2) by their own
+    density makes the weighted set approximate N(0, std^2 / 2): its effective spread is std / sqrt(2).
+    The draws are made (and the generator advanced) even for ``std = 0``, where every offset is 0.
+    """
+    z = rng.standard_normal((num_obstacles, num_samples, 2))
+    log_density = -0.5 * (z[..., 0] * z[..., 0] + z[..., 1] * z[..., 1])
+    weights = np.exp(log_density - log_density.max(axis=1, keepdims=True))
+    weights /= weights.sum(axis=1, keepdims=True)
+    return std * z, weights
+
+
+def draw_sample_set(
+    rng: np.random.Generator, num_obstacles: int, num_samples: int, std: float, sampling: str = "truncated"
+) -> tuple[np.ndarray, np.ndarray]:
+    """One episode's (or step's) prediction offsets (N, L, 2) [m] and weights (N, L) for ``sampling``.
+
+    Args:
+        rng: the generator to draw from. num_obstacles: N. num_samples: L. std: sample std [m].
+        sampling: one of :data:`SAMPLINGS`; "truncated" is :func:`draw_offsets` with weights 1/L,
+            "pdf_weighted" is :func:`draw_pdf_weighted`.
+
+    Raises:
+        ValueError: ``sampling`` is not one of :data:`SAMPLINGS`.
+    """
+    if sampling == "truncated":
+        return draw_offsets(rng, num_obstacles, num_samples, std), np.full((num_obstacles, num_samples), 1.0 / num_samples)
+    if sampling == "pdf_weighted":
+        return draw_pdf_weighted(rng, num_obstacles, num_samples, std)
+    raise ValueError(f"prediction sampling = {sampling!r} is not allowed; choose one of {list(SAMPLINGS)}")
 
 
 def constant_velocity(
@@ -93,26 +134,36 @@ class ConstantVelocityPredictor:
     noise realisations with their probabilities, as in the authors' code. With ``resample=True`` a
     fresh set is drawn every step.
 
+    With ``sampling="pdf_weighted"`` the offsets are untruncated i.i.d. Gaussian draws weighted by
+    their density instead (the authors' code, :func:`draw_pdf_weighted`); their weighted mean is then
+    not exactly the constant-velocity prediction.
+
     Args:
         dt: step [s]; std: sample std [m]; num_samples: L; horizon: H steps of mean prediction;
-        resample: draw new offsets every step instead of once per episode.
+        resample: draw new offsets every step instead of once per episode;
+        sampling: one of :data:`SAMPLINGS`.
     """
 
-    def __init__(self, dt: float, std: float, num_samples: int, horizon: int, resample: bool = False) -> None:
+    def __init__(
+        self, dt: float, std: float, num_samples: int, horizon: int, resample: bool = False,
+        sampling: str = "truncated",
+    ) -> None:
+        if sampling not in SAMPLINGS:
+            raise ValueError(f"sampling = {sampling!r} is not allowed; choose one of {list(SAMPLINGS)}")
         self.dt = dt
         self.std = std
         self.num_samples = num_samples
         self.resample = resample
+        self.sampling = sampling
         self._steps = horizon_times(dt, horizon)
         self._offsets = np.zeros((0, num_samples, 2))
         self._weights = np.zeros((0, num_samples))
 
     def reset(self, num_obstacles: int, rng: np.random.Generator) -> None:
-        self._offsets = self._draw(num_obstacles, rng)
-        self._weights = np.full((num_obstacles, self.num_samples), 1.0 / self.num_samples)
+        self._offsets, self._weights = self._draw(num_obstacles, rng)
 
-    def _draw(self, n: int, rng: np.random.Generator) -> np.ndarray:
-        return draw_offsets(rng, n, self.num_samples, self.std)
+    def _draw(self, n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+        return draw_sample_set(rng, n, self.num_samples, self.std, self.sampling)
 
     def predict(
         self, positions: np.ndarray, velocities: np.ndarray, rng: np.random.Generator
@@ -121,6 +172,7 @@ class ConstantVelocityPredictor:
         n = positions.shape[0]
         if n != self._offsets.shape[0]:
             self.reset(n, rng)
-        offsets = self._draw(n, rng) if self.resample else self._offsets
-        samples, horizon = constant_velocity(positions, velocities, offsets, self.dt, self._steps)
+        if self.resample:
+            self._offsets, self._weights = self._draw(n, rng)
+        samples, horizon = constant_velocity(positions, velocities, self._offsets, self.dt, self._steps)
         return samples, self._weights, horizon

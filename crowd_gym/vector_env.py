@@ -36,7 +36,7 @@ from gymnasium.vector.utils import batch_space
 from crowd_gym import scenarios, simulation
 from crowd_gym.config import CrowdNavConfig
 from crowd_gym.env import build_spaces
-from crowd_gym.prediction import constant_velocity, draw_offsets, horizon_times
+from crowd_gym.prediction import constant_velocity, draw_sample_set, horizon_times
 from crowd_gym.simulation import (
     REWARD_TERMS,
     ObstaclePolicy,
@@ -93,7 +93,7 @@ class CrowdNavVectorEnv(gym.vector.VectorEnv):
         self._state = SimState.empty(self.num_envs, n)
         self._rngs: list[np.random.Generator | None] = [None] * self.num_envs
         self._offsets = np.zeros((self.num_envs, n, L, 2))
-        self._weights = np.full((n, L), 1.0 / L)
+        self._weights = np.full((self.num_envs, n, L), 1.0 / L)
         self._horizon_times = horizon_times(cfg.dt, cfg.prediction_horizon)
         self._autoreset = np.zeros(self.num_envs, dtype=bool)
         self._needs_reset = True
@@ -196,7 +196,9 @@ class CrowdNavVectorEnv(gym.vector.VectorEnv):
                 drawn.append(pinned)
             else:
                 drawn.append(scenarios.generate(cfg, rng, pinned))
-            self._offsets[i] = draw_offsets(rng, cfg.num_obstacles, cfg.num_samples, cfg.sample_std)
+            self._offsets[i], self._weights[i] = draw_sample_set(
+                rng, cfg.num_obstacles, cfg.num_samples, cfg.sample_std, cfg.prediction_sampling
+            )
         simulation.load_scenarios(self._state, rows, drawn, cfg.robot_radius)
 
     def _resample(self, rows: np.ndarray) -> None:
@@ -204,7 +206,9 @@ class CrowdNavVectorEnv(gym.vector.VectorEnv):
         cfg = self._config
         if cfg.resample_predictions:
             for i in rows:
-                self._offsets[i] = draw_offsets(self._rngs[i], cfg.num_obstacles, cfg.num_samples, cfg.sample_std)
+                self._offsets[i], self._weights[i] = draw_sample_set(
+                    self._rngs[i], cfg.num_obstacles, cfg.num_samples, cfg.sample_std, cfg.prediction_sampling
+                )
 
     def _noise(self, active: np.ndarray) -> np.ndarray | None:
         """Obstacle position noise (B, N, 2) [m]: each active scene draws from its own generator."""

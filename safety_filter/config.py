@@ -40,6 +40,8 @@ ZONE_VARIANTS = ("relative", "obstacle_speed")
 DELTA_TAILS = ("lower", "upper")
 BETA_BAR_SCOPES = ("obstacle", "shared")
 H_K_OBSTACLE = ("current", "predicted")
+H_K_CENTERS = ("mean", "nominal")
+VELOCITY_BOUNDS = ("box", "dcbf")
 
 
 def _choice(name: str, value: Any, allowed: tuple[str, ...]) -> None:
@@ -86,7 +88,20 @@ class FilterConfig:
         h_k_obstacle: obstacle position used in h_k: "predicted" (default: the mean prediction at
             k+1, as the authors' code that produced the paper's tables) or "current" (the literal
             reading of the paper's eq. safeset). See docs/PROTOCOL.md for the measured difference.
-    Risk:
+        h_k_center: what "predicted" means: "mean" (default: the samples' weighted mean) or
+            "nominal" (the authors' code: the noise-free constant-velocity prediction p_o + dt v_o).
+            The two coincide for the env's default antithetic samples; they differ for pdf-weighted ones.
+        distance_inflation: factor s on R_safe^2 in the distance barrier h^D = ||p_rel||^2 - s R_safe^2
+            (1: the paper; 1.05: the authors' code, an effective radius sqrt(1.05) R_safe). It applies
+            to ``barrier="distance"`` only, as in the authors' code (their zone barrier has no factor).
+            ``FilterInfo.r_safe`` reports the effective radius sqrt(s) R_safe.
+    Velocity bound (double integrator; the holonomic robot's control is its velocity):
+        velocity_bound: "box" (default: the next velocity stays within +-max_speed per axis,
+            |v_i + dt u_i| <= max_speed) or "dcbf" (the authors' code: a discrete-time CBF per axis on
+            h = max_speed -+ v_i, h_{k+1} >= (1 - velocity_gamma) h_k, i.e.
+            -velocity_gamma (max_speed + v_i) / dt <= u_i <= velocity_gamma (max_speed - v_i) / dt).
+        velocity_gamma: decay rate of the "dcbf" velocity bound, in (0, 1] (0.1 in the authors' code;
+            1 gives the box).
         risk: "fixed" (a given beta), "adaptive" (eq. beta_k), "mean" (risk-neutral CBF on the
             mean predicted position) or "worst" (robust over every sample).
         beta: the risk level of the "fixed" policy, in (0, 1].
@@ -196,6 +211,11 @@ class FilterConfig:
     liveness_bias: float = 2.0
     liveness_hold: float = 1.0
 
+    h_k_center: str = "mean"
+    distance_inflation: float = 1.0
+    velocity_bound: str = "box"
+    velocity_gamma: float = 0.1
+
     def __post_init__(self) -> None:
         if isinstance(self.barrier, Barrier):
             object.__setattr__(self, "barrier", self.barrier.value)
@@ -242,6 +262,10 @@ class FilterConfig:
         _number("stall_goal_distance", self.stall_goal_distance, 0.0, 1e3)
         _number("liveness_bias", self.liveness_bias, 0.0, 100.0)
         _number("liveness_hold", self.liveness_hold, 0.0, 1e4)
+        _choice("h_k_center", self.h_k_center, H_K_CENTERS)
+        _number("distance_inflation", self.distance_inflation, 1.0, 4.0)
+        _choice("velocity_bound", self.velocity_bound, VELOCITY_BOUNDS)
+        _number("velocity_gamma", self.velocity_gamma, 0.0, 1.0, low_open=True)
         if self.formulation == "sound":
             if self.h_k_obstacle != "current":
                 raise ValueError(

@@ -265,11 +265,47 @@ class SafetyFilter:
         """Barrier geometry of the in-range obstacles of ``scene`` (radii, zone scale) from the config."""
         cfg = self.config
         r_safe = barriers.safe_radius(scene.robot_radius, scene.obstacle_radius, cfg.margin)
+        if cfg.barrier == barriers.Barrier.DISTANCE.value and cfg.distance_inflation != 1.0:
+            r_safe = r_safe * np.sqrt(cfg.distance_inflation)  # ||p||^2 - s R^2 = ||p||^2 - (sqrt(s) R)^2
         if barriers.is_zone(cfg.barrier):
             scale = barriers.zone_scale(scene.obstacle_velocity, cfg.zone_variant, cfg.v_est)
         else:
             scale = np.zeros(scene.num_obstacles)  # Delta is not part of the distance and cone barriers
         return BarrierModel(cfg.barrier, r_safe, cfg.gamma, cfg.kappa, scale)
+
+    def _h_k_obstacle(self, scene: Scene) -> np.ndarray:
+        """Obstacle positions (N, 2) [m] that h_k is evaluated against (``h_k_obstacle``, ``h_k_center``)."""
+        cfg = self.config
+        if cfg.h_k_obstacle == "current":
+            return scene.obstacle_position
+        if cfg.h_k_center == "nominal":
+            return scene.obstacle_position + self.dynamics.dt * scene.obstacle_velocity
+        return scene.predicted_next
+
+    def control_box(self, velocity: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Per-axis bounds ``(lower, upper)`` on u, shape (2,) each: the robot model's box
+        (:meth:`LinearDynamics.control_box`), tightened by the velocity DCBF when ``velocity_bound="dcbf"``.
+
+        The DCBF (double integrator only) keeps ``h = max_speed -+ v_i`` with ``h_{k+1} >= (1 - g) h_k``,
+        ``g = velocity_gamma``: ``-g (max_speed + v_i) / dt <= u_i <= g (max_speed - v_i) / dt``. Where
+        that interval misses the input bounds, the box is the input bound nearest to it (a point).
+        """
+        lo, hi = self.dynamics.control_box(velocity)
+        cfg = self.config
+        if cfg.velocity_bound != "dcbf" or self.dynamics.control != "acceleration":
+            return lo, hi
+        dyn = self.dynamics
+        v = np.asarray(velocity, dtype=float)
+        g = cfg.velocity_gamma / dyn.dt
+        lo_v, hi_v = -g * (dyn.max_speed + v), g * (dyn.max_speed - v)
+        accel = dyn.action_limit
+        lo2 = np.clip(np.maximum(lo, lo_v), -accel, accel)
+        hi2 = np.clip(np.minimum(hi, hi_v), -accel, accel)
+        empty = lo2 > hi2
+        if np.any(empty):  # |v_i| beyond max_speed: brake as hard as the input bound allows
+            point = np.clip(np.where(hi_v < lo, lo, hi), -accel, accel)
+            lo2, hi2 = np.where(empty, point, lo2), np.where(empty, point, hi2)
+        return lo2, hi2
 
     def _risk_samples(self, scene: Scene) -> tuple[np.ndarray, np.ndarray]:
         """Samples (N, L, 2) and weights (N, L) the risk policy uses ("mean": the mean prediction as one atom)."""
@@ -370,7 +406,7 @@ class SafetyFilter:
         cfg = self.config
         n = scene.num_obstacles
         r_safe = model.r_safe
-        obst_k = scene.obstacle_position if cfg.h_k_obstacle == "current" else scene.predicted_next
+        obst_k = self._h_k_obstacle(scene)
         maps = self.dynamics.next_maps(scene.position, scene.velocity)
 
         samples, weights = self._risk_samples(scene)
@@ -491,7 +527,7 @@ class SafetyFilter:
             raise ValueError("u_nominal contains NaN or inf")
         u_nom = np.clip(u_nom, -NOMINAL_BOUND, NOMINAL_BOUND)  # huge values overflow the solvers' arithmetic
         scene = Scene.from_observation(observation, cfg.max_obstacles)
-        lo, hi = self.dynamics.control_box(scene.velocity)
+        lo, hi = self.control_box(scene.velocity)
         u0_user = np.clip(u_nom, lo, hi)
         bias = np.zeros(2)
         if self.liveness is not None:
