@@ -22,6 +22,7 @@ from typing import Any
 
 import gymnasium as gym
 
+from crowd_bench.profiles import AUTHORS_CODE, profiled
 from crowd_gym import ENV_ID
 
 RISK_POLICIES: dict[str, str] = {
@@ -117,6 +118,30 @@ def _filtered(preset: str) -> Method:
     return Method(preset, "nominal", preset)
 
 
+AUTHORS_CODE_PRESETS = ("Proposed", "CVaR(Dist) beta=0.01", "CVaR(Dist) beta=0.99", "RCBF(Cone)", "CBF(Cone)",
+                        "w/o zone: Dist-based", "w/o zone: Cone-based", "w/o adaptation: beta=0.01",
+                        "w/o adaptation: beta=0.99")
+"""The filter rows of Tables I and II that also run under the authors'-code profile, as "NAME (authors' code)"."""
+
+
+def authors_code_name(preset: str) -> str:
+    """Row label of ``preset`` under every item of the authors'-code profile."""
+    return f"{preset} (authors' code)"
+
+
+def authors_item_name(item: str) -> str:
+    """Row label of "Proposed" with the single authors'-code item ``item`` (the one-at-a-time ablation)."""
+    return f"Proposed + authors' {item}"
+
+
+def _authors_code_rows() -> list[Method]:
+    """Every preset of :data:`AUTHORS_CODE_PRESETS` under the whole profile, and "Proposed" under each item alone."""
+    rows = [profiled(_filtered(p), AUTHORS_CODE.name, name=authors_code_name(p)) for p in AUTHORS_CODE_PRESETS]
+    rows += [profiled(_filtered("Proposed"), AUTHORS_CODE.name, items=(item,), name=authors_item_name(item))
+             for item in AUTHORS_CODE.item_names]
+    return rows
+
+
 METHODS: dict[str, Method] = {
     m.name: m
     for m in [
@@ -148,9 +173,11 @@ METHODS: dict[str, Method] = {
         _filtered("w/o adaptation: beta=0.01"),
         _filtered("w/o adaptation: beta=0.99"),
         Method("Nominal (no filter)", "nominal"),
+        *_authors_code_rows(),
     ]
 }
-"""Every method by name: the filter presets on the nominal controller, ORCA, and the RL policies."""
+"""Every method by name: the filter presets on the nominal controller, ORCA, the RL policies, and the filter
+presets under the authors'-code profile (:mod:`crowd_bench.profiles`)."""
 
 
 def get_method(name: str) -> Method:
