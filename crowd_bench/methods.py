@@ -22,7 +22,7 @@ from typing import Any
 
 import gymnasium as gym
 
-from crowd_bench.profiles import AUTHORS_CODE, profiled
+from crowd_bench.profiles import AUTHORS_CODE, AUTHORS_CODE_EXACT, NONLINEAR, profiled
 from crowd_gym import ENV_ID
 
 RISK_POLICIES: dict[str, str] = {
@@ -134,11 +134,27 @@ def authors_item_name(item: str) -> str:
     return f"Proposed + authors' {item}"
 
 
+def authors_without_name(item: str) -> str:
+    """Row label of "Proposed" under every authors'-code item but ``item`` (the leave-one-out ablation)."""
+    return f"Proposed (authors' code without {item})"
+
+
+AUTHORS_CODE_EXACT_NAME = "Proposed (authors' code, nonlinear barrier)"
+"""Row label of "Proposed" under ``profile="authors_code_exact"`` (the profile plus the true nonlinear barrier)."""
+
+
 def _authors_code_rows() -> list[Method]:
-    """Every preset of :data:`AUTHORS_CODE_PRESETS` under the whole profile, and "Proposed" under each item alone."""
+    """Every preset of :data:`AUTHORS_CODE_PRESETS` under the whole profile; "Proposed" under each item alone,
+    under every item but one, and with the nonlinear barrier (alone and with the whole profile)."""
+    proposed = _filtered("Proposed")
+    names = AUTHORS_CODE.item_names
     rows = [profiled(_filtered(p), AUTHORS_CODE.name, name=authors_code_name(p)) for p in AUTHORS_CODE_PRESETS]
-    rows += [profiled(_filtered("Proposed"), AUTHORS_CODE.name, items=(item,), name=authors_item_name(item))
-             for item in AUTHORS_CODE.item_names]
+    rows += [profiled(proposed, AUTHORS_CODE.name, items=(item,), name=authors_item_name(item)) for item in names]
+    rows += [profiled(proposed, AUTHORS_CODE.name, items=tuple(n for n in names if n != item),
+                      name=authors_without_name(item)) for item in names]
+    rows.append(profiled(proposed, AUTHORS_CODE_EXACT.name, items=(NONLINEAR.name,),
+                         name=authors_item_name(NONLINEAR.name)))
+    rows.append(profiled(proposed, AUTHORS_CODE_EXACT.name, name=AUTHORS_CODE_EXACT_NAME))
     return rows
 
 

@@ -19,6 +19,10 @@ item                  overrides (env: ``CrowdNavConfig``; filter: ``FilterConfig
 ``obstacle_speed``    env ``obstacle_speeds=(2.0,)``: every obstacle's preferred speed is 2 m/s
 ``h_k_nominal``       filter ``h_k_obstacle="predicted"``, ``h_k_center="nominal"``: h_k against p_o + dt v_o
 ====================  ======================================================================================
+
+``profile="authors_code_exact"`` adds the item ``nonlinear`` (filter ``nonlinear_solve=True``: the true,
+nonlinearised barrier, :mod:`safety_filter.nonlinear`), which is opt-in because it costs about 20 times more
+per step.
 """
 
 from __future__ import annotations
@@ -128,7 +132,16 @@ AUTHORS_CODE = Profile(
 )
 """The authors' public code where the paper is silent or says otherwise (docs/PROTOCOL.md, section 4)."""
 
-PROFILES: dict[str, Profile] = {"paper": Profile("paper", ()), "authors_code": AUTHORS_CODE}
+NONLINEAR = ProfileItem(
+    "nonlinear", "the true nonlinear barrier h_{k+1}(u): control lattice + local refinement, checked on the "
+    "true constraint (no linearisation)", filter=(("nonlinear_solve", True),),
+)
+"""The authors' code solves the nonlinear problem (with IPOPT); opt-in because it is ~20x slower per step."""
+AUTHORS_CODE_EXACT = Profile("authors_code_exact", (*AUTHORS_CODE.items, NONLINEAR))
+"""``authors_code`` plus :data:`NONLINEAR`."""
+
+PROFILES: dict[str, Profile] = {"paper": Profile("paper", ()), "authors_code": AUTHORS_CODE,
+                                "authors_code_exact": AUTHORS_CODE_EXACT}
 """Every profile by name; "paper" has no overrides."""
 
 

@@ -102,6 +102,13 @@ class FilterConfig:
             -velocity_gamma (max_speed + v_i) / dt <= u_i <= velocity_gamma (max_speed - v_i) / dt).
         velocity_gamma: decay rate of the "dcbf" velocity bound, in (0, 1] (0.1 in the authors' code;
             1 gives the box).
+    Exact nonlinear barrier (paper formulation; :mod:`safety_filter.nonlinear`):
+        nonlinear_solve: solve each risk level's problem on the TRUE barrier h_{k+1}(u) (no
+            linearisation): a lattice over the control box, then local refinement; every returned
+            feasible control is checked on the true constraint. Replaces the linearisation restarts
+            and ``relinearize_iters``.
+        nonlinear_grid: lattice points per axis.
+        nonlinear_refine: linearisations about the current point in the refinement.
         risk: "fixed" (a given beta), "adaptive" (eq. beta_k), "mean" (risk-neutral CBF on the
             mean predicted position) or "worst" (robust over every sample).
         beta: the risk level of the "fixed" policy, in (0, 1].
@@ -216,6 +223,10 @@ class FilterConfig:
     velocity_bound: str = "box"
     velocity_gamma: float = 0.1
 
+    nonlinear_solve: bool = False
+    nonlinear_grid: int = 31
+    nonlinear_refine: int = 3
+
     def __post_init__(self) -> None:
         if isinstance(self.barrier, Barrier):
             object.__setattr__(self, "barrier", self.barrier.value)
@@ -266,6 +277,10 @@ class FilterConfig:
         _number("distance_inflation", self.distance_inflation, 1.0, 4.0)
         _choice("velocity_bound", self.velocity_bound, VELOCITY_BOUNDS)
         _number("velocity_gamma", self.velocity_gamma, 0.0, 1.0, low_open=True)
+        if not isinstance(self.nonlinear_solve, bool):
+            raise ValueError(f"FilterConfig.nonlinear_solve = {self.nonlinear_solve!r} is not allowed; use True or False")
+        _integer("nonlinear_grid", self.nonlinear_grid, 2, 401)
+        _integer("nonlinear_refine", self.nonlinear_refine, 0, 100)
         if self.formulation == "sound":
             if self.h_k_obstacle != "current":
                 raise ValueError(

@@ -74,6 +74,7 @@ from .config import FilterConfig, make_config
 from .dynamics import DoubleIntegrator, LinearDynamics, dynamics_for_env
 from .errors import InfeasibleError
 from .liveness import LivenessMonitor
+from .nonlinear import NonlinearSolver, TrueConstraint
 from .problem import BarrierModel, LinearizedProblem, Scene, build_step, linearize
 from .solvers import CutPool, SolveResult, exact, get_backend
 from .solvers import solve as solve_problem
@@ -428,6 +429,17 @@ class SafetyFilter:
 
         problem, h_k, delta_k, bb = prepare(u0)
         num_solves = 0
+        nonlinear = None
+        if cfg.nonlinear_solve:
+            nonlinear = NonlinearSolver(
+                TrueConstraint(model, scene, maps, samples, weights, np.asarray(h_k, dtype=float),
+                               np.asarray(u_nom, dtype=float), lo, hi, cfg.nonlinear_grid),
+                self._solve, cfg.nonlinear_refine, cfg.tol,
+            )
+
+        def solve(problem: LinearizedProblem, levels: np.ndarray, pool: CutPool) -> SolveResult:
+            """One risk level's problem: linearised (default) or on the true barrier (``nonlinear_solve``)."""
+            return self._solve(problem, levels, pool) if nonlinear is None else nonlinear(levels)
         if cfg.risk == "fixed":
             fixed_levels = np.full(n, cfg.beta)
         elif cfg.risk == "mean":
@@ -445,13 +457,13 @@ class SafetyFilter:
             if fixed_levels is not None:
                 num_solves += 1
                 beta = float(np.min(fixed_levels)) if cfg.risk == "worst" else float(fixed_levels[0])
-                return self._solve(problem, fixed_levels, pool), beta, fixed_levels, pool
+                return solve(problem, fixed_levels, pool), beta, fixed_levels, pool
             beta_hi = float(np.max(bb))
 
             def oracle(beta: float) -> SolveResult:
                 nonlocal num_solves
                 num_solves += 1
-                return self._solve(problem, np.minimum(beta, bb), pool)
+                return solve(problem, np.minimum(beta, bb), pool)
 
             if cfg.adaptive_search == "grid":
                 found = adaptive.search_grid(oracle, adaptive.grid_candidates(beta_hi, cfg.num_candidates))
@@ -461,7 +473,7 @@ class SafetyFilter:
             return found.result, beta, np.minimum(beta, bb), pool
 
         result, beta_k, levels, pool = search(problem, bb)
-        if not result.feasible and cfg.linearization_restarts:
+        if not result.feasible and cfg.linearization_restarts and nonlinear is None:
             most_relaxed = fixed_levels if fixed_levels is not None else bb
             for u_lin in self._restart_points(model, scene, maps, samples, weights, problem.c, most_relaxed, lo, hi):
                 p2, _, _, bb2 = prepare(u_lin)  # h_k and Delta_k do not depend on u_lin
@@ -471,7 +483,10 @@ class SafetyFilter:
                     break
 
         u = None
-        if result.feasible:
+        if result.feasible and nonlinear is not None:
+            u = result.u
+            problem = linearize(model, scene, maps, samples, weights, h_k, u_nom, (lo, hi), u)  # exact at u
+        elif result.feasible:
             u = result.u
             for _ in range(cfg.relinearize_iters):
                 p2 = linearize(model, scene, maps, samples, weights, h_k, u_nom, (lo, hi), u)
