@@ -19,7 +19,16 @@ import numpy as np
 import pytest
 
 import crowd_gym  # noqa: F401 - registers the env
-from crowd_bench.methods import AUTHORS_CODE_PRESETS, METHODS, Method, authors_code_name, authors_item_name, build
+from crowd_bench.methods import (
+    AUTHORS_CODE_EXACT_NAME,
+    AUTHORS_CODE_PRESETS,
+    METHODS,
+    Method,
+    authors_code_name,
+    authors_item_name,
+    authors_without_name,
+    build,
+)
 from crowd_bench.profiles import AUTHORS_CODE, PROFILES, Profile, ProfileItem, get_profile, profiled
 from crowd_bench.runner import EpisodeSpec, run_spec
 from crowd_gym import CrowdNavConfig
@@ -101,7 +110,7 @@ def test_paper_profile_changes_nothing_and_the_methods_own_options_win():
 
 
 def test_profile_lookups_name_the_valid_values():
-    with pytest.raises(ValueError, match=r"profile = 'authors'.*\['paper', 'authors_code'\]"):
+    with pytest.raises(ValueError, match=r"profile = 'authors'.*\['paper', 'authors_code', 'authors_code_exact'\]"):
         get_profile("authors")
     with pytest.raises(ValueError, match=r"no item\(s\) \['beta'\].*samples"):
         AUTHORS_CODE.select(["beta"])
@@ -109,7 +118,7 @@ def test_profile_lookups_name_the_valid_values():
         Profile("bad", (ProfileItem("a", "", filter=(("gamma", 0.2),)), ProfileItem("b", "", filter=(("gamma", 0.3),))))
     with pytest.raises(ValueError, match="repeated item names"):
         Profile("bad", (ProfileItem("a", ""), ProfileItem("a", "")))
-    assert set(PROFILES) == {"paper", "authors_code"}
+    assert set(PROFILES) == {"paper", "authors_code", "authors_code_exact"}
 
 
 # ----------------------------------------------------------------------------- defaults unchanged
@@ -218,6 +227,15 @@ def _scene(num_samples: int = 15, spread: float = 0.05, seed: int = 0) -> dict:
     }
 
 
+def _moved(obs: dict, position: list[float], velocity: list[float]) -> dict:
+    """``obs`` with its obstacle at ``position`` [m] moving at ``velocity`` [m/s], the same sample offsets."""
+    o = obs["obstacles"][0]
+    offsets = obs["prediction_samples"] - (o[:2] + 0.1 * o[2:4])
+    o[:2], o[2:4] = position, velocity
+    obs["prediction_samples"] = o[:2] + 0.1 * o[2:4] + offsets
+    return obs
+
+
 def test_h_k_center_nominal_uses_the_noise_free_prediction():
     obs = _scene()
     nominal = obs["obstacles"][0, :2] + 0.1 * obs["obstacles"][0, 2:4]
@@ -277,3 +295,84 @@ def test_a_short_episode_runs_under_the_profile():
         if terminated or truncated:
             break
     env.close()
+
+
+@pytest.mark.parametrize("item", AUTHORS_CODE.item_names)
+def test_leave_one_out_rows_apply_every_item_but_one(item):
+    method = METHODS[authors_without_name(item)]
+    rest = [n for n in AUTHORS_CODE.item_names if n != item]
+    _check_applied(method, AUTHORS_CODE.env_overrides(rest), AUTHORS_CODE.filter_overrides(rest))
+    dropped = AUTHORS_CODE.select([item])[0]
+    env = CrowdNavConfig.from_kwargs(**method.env_overrides(TABLE1))
+    for name, _ in dropped.env:
+        assert getattr(env, name) == getattr(CrowdNavConfig.from_kwargs(**TABLE1), name)
+
+
+def test_nonlinear_rows_add_only_the_true_barrier():
+    exact = METHODS[AUTHORS_CODE_EXACT_NAME]
+    assert dict(exact.filter_options) == {**AUTHORS_CODE.filter_overrides(), "nonlinear_solve": True}
+    alone = METHODS[authors_item_name("nonlinear")]
+    assert dict(alone.filter_options) == {"nonlinear_solve": True}
+    assert alone.env_options == ()
+
+
+# ----------------------------------------------------------------------------- the nonlinear barrier
+
+
+def test_nonlinear_options_validate():
+    with pytest.raises(ValueError, match=r"FilterConfig\.nonlinear_solve = 'yes'.*True or False"):
+        FilterConfig(nonlinear_solve="yes")
+    with pytest.raises(ValueError, match=r"FilterConfig\.nonlinear_grid = 1 .*int in \[2, 401\]"):
+        FilterConfig(nonlinear_grid=1)
+
+
+def _true_margin(obs: dict, u: np.ndarray, beta: float, gamma: float = 0.1) -> float:
+    """CVaR_beta of the true zone barrier at the next state minus (1 - gamma) h_k, from scratch (numpy)."""
+    robot, o = obs["robot"], obs["obstacles"][0]
+    p, v = robot[:2], robot[2:4]
+    p1, v1 = p + 0.1 * v + 0.005 * u, v + 0.1 * u
+    r2 = (robot[6] + o[4]) ** 2
+
+    def zone(p_rel, v_rel):
+        n = np.linalg.norm(p_rel, axis=-1) * np.linalg.norm(v_rel)
+        cos = np.where(n > 1e-9, p_rel @ v_rel / np.where(n > 1e-9, n, 1.0), 0.0)
+        return np.sum(p_rel**2, axis=-1) - r2 * (1 + np.logaddexp(0.0, -10 * cos) / 10)
+
+    w = obs["prediction_weights"][0] / obs["prediction_weights"][0].sum()
+    centre = w @ obs["prediction_samples"][0]
+    h_k = zone(p - centre, v - o[2:4])
+    h = zone(p1 - obs["prediction_samples"][0], v1 - o[2:4])
+    order = np.argsort(h)
+    mass = np.clip(beta - (np.cumsum(w[order]) - w[order]), 0.0, w[order])
+    return float(np.sum(mass * h[order]) / beta - (1 - gamma) * h_k)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_nonlinear_solution_is_truly_feasible_and_beats_every_feasible_lattice_point(seed):
+    obs = _moved(_scene(seed=seed), [0.1 * seed, 1.2], [0.3, -0.2])
+    obs["robot"][2:4] = [0.0, 0.5]
+    u_nom = np.array([0.0, 3.0])
+    assert _true_margin(obs, u_nom, 0.99) < 0  # the nominal violates the true constraint
+    sf = SafetyFilter("w/o adaptation: beta=0.99", nonlinear_solve=True, nonlinear_grid=15)
+    u, info = sf.filter(obs, u_nom)
+    assert info.feasible
+    assert _true_margin(obs, u, 0.99) >= -1e-8
+    lo, hi = sf.control_box(obs["robot"][2:4])
+    grid = [np.array([x, y]) for x in np.linspace(lo[0], hi[0], 15) for y in np.linspace(lo[1], hi[1], 15)]
+    feasible = [g for g in grid if _true_margin(obs, g, 0.99) >= 0]
+    assert feasible
+    assert np.linalg.norm(u - u_nom) <= min(np.linalg.norm(g - u_nom) for g in feasible) + 1e-9
+    assert info.certified or np.nanmin(info.cvar_dist) < 0  # a true-feasible zone step may still predict contact
+
+
+def test_nonlinear_declares_infeasible_when_no_control_meets_the_true_constraint():
+    obs = _scene(spread=0.0)
+    obs["robot"][2:4] = [0.0, 2.0]  # fast toward an obstacle just ahead
+    obs["obstacles"][0, :2] = [0.0, 0.85]
+    obs["obstacles"][0, 2:4] = [0.0, -1.2]
+    obs["prediction_samples"] = np.broadcast_to(obs["obstacles"][0, :2] + 0.1 * obs["obstacles"][0, 2:4], (1, 15, 2))
+    u, info = SafetyFilter("w/o adaptation: beta=0.99", nonlinear_solve=True).filter(obs, np.zeros(2))
+    assert not info.feasible
+    lo, hi = SafetyFilter("Proposed").control_box(obs["robot"][2:4])
+    corners = [np.array([x, y]) for x in np.linspace(lo[0], hi[0], 9) for y in np.linspace(lo[1], hi[1], 9)]
+    assert max(_true_margin(obs, g, 0.99) for g in corners) < 0
