@@ -144,8 +144,11 @@ AUTHORS_CODE_EXACT_NAME = "Proposed (authors' code, nonlinear barrier)"
 
 
 def _authors_code_rows() -> list[Method]:
-    """Every preset of :data:`AUTHORS_CODE_PRESETS` under the whole profile; "Proposed" under each item alone,
-    under every item but one, and with the nonlinear barrier (alone and with the whole profile)."""
+    """The authors'-code rows of :data:`METHODS`.
+
+    Every preset of :data:`AUTHORS_CODE_PRESETS` under the whole profile; "Proposed" under each item alone,
+    under every item but one, and with the nonlinear barrier (alone and with the whole profile).
+    """
     proposed = _filtered("Proposed")
     names = AUTHORS_CODE.item_names
     rows = [profiled(_filtered(p), AUTHORS_CODE.name, name=authors_code_name(p)) for p in AUTHORS_CODE_PRESETS]

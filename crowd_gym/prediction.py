@@ -60,11 +60,12 @@ def draw_offsets(rng: np.random.Generator, num_obstacles: int, num_samples: int,
 def draw_pdf_weighted(
     rng: np.random.Generator, num_obstacles: int, num_samples: int, std: float
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Offsets (num_obstacles, L, 2) [m] w = std z, z ~ N(0, I) i.i.d. and untruncated, with weights
-    (num_obstacles, L) proportional to the density of each draw, normalised per obstacle.
+    """Untruncated i.i.d. Gaussian offsets weighted by their own density (the authors' sample set).
 
-    This is the sample set of the authors' public code. Weighting draws from N(0, std^2) by their own
-    density makes the weighted set approximate N(0, std^2 / 2): its effective spread is std / sqrt(2).
+    Offsets (num_obstacles, L, 2) [m] are w = std z, z ~ N(0, I); the weights (num_obstacles, L) are
+    proportional to the density of each draw, normalised per obstacle. Weighting draws from N(0, std^2)
+    by their own density makes the weighted set approximate N(0, std^2 / 2): its effective spread is
+    std / sqrt(2).
     The draws are made (and the generator advanced) even for ``std = 0``, where every offset is 0.
     """
     z = rng.standard_normal((num_obstacles, num_samples, 2))
@@ -80,7 +81,10 @@ def draw_sample_set(
     """One episode's (or step's) prediction offsets (N, L, 2) [m] and weights (N, L) for ``sampling``.
 
     Args:
-        rng: the generator to draw from. num_obstacles: N. num_samples: L. std: sample std [m].
+        rng: the generator to draw from.
+        num_obstacles: N.
+        num_samples: L.
+        std: sample std [m].
         sampling: one of :data:`SAMPLINGS`; "truncated" is :func:`draw_offsets` with weights 1/L,
             "pdf_weighted" is :func:`draw_pdf_weighted`.
 
@@ -88,7 +92,8 @@ def draw_sample_set(
         ValueError: ``sampling`` is not one of :data:`SAMPLINGS`.
     """
     if sampling == "truncated":
-        return draw_offsets(rng, num_obstacles, num_samples, std), np.full((num_obstacles, num_samples), 1.0 / num_samples)
+        uniform = np.full((num_obstacles, num_samples), 1.0 / num_samples)
+        return draw_offsets(rng, num_obstacles, num_samples, std), uniform
     if sampling == "pdf_weighted":
         return draw_pdf_weighted(rng, num_obstacles, num_samples, std)
     raise ValueError(f"prediction sampling = {sampling!r} is not allowed; choose one of {list(SAMPLINGS)}")

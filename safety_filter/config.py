@@ -278,7 +278,9 @@ class FilterConfig:
         _choice("velocity_bound", self.velocity_bound, VELOCITY_BOUNDS)
         _number("velocity_gamma", self.velocity_gamma, 0.0, 1.0, low_open=True)
         if not isinstance(self.nonlinear_solve, bool):
-            raise ValueError(f"FilterConfig.nonlinear_solve = {self.nonlinear_solve!r} is not allowed; use True or False")
+            raise ValueError(
+                f"FilterConfig.nonlinear_solve = {self.nonlinear_solve!r} is not allowed; use True or False"
+            )
         _integer("nonlinear_grid", self.nonlinear_grid, 2, 401)
         _integer("nonlinear_refine", self.nonlinear_refine, 0, 100)
         if self.formulation == "sound":

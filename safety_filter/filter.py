@@ -284,10 +284,11 @@ class SafetyFilter:
         return scene.predicted_next
 
     def control_box(self, velocity: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Per-axis bounds ``(lower, upper)`` on u, shape (2,) each: the robot model's box
-        (:meth:`LinearDynamics.control_box`), tightened by the velocity DCBF when ``velocity_bound="dcbf"``.
+        """Per-axis bounds ``(lower, upper)`` on u, shape (2,) each.
 
-        The DCBF (double integrator only) keeps ``h = max_speed -+ v_i`` with ``h_{k+1} >= (1 - g) h_k``,
+        The robot model's box (:meth:`LinearDynamics.control_box`), tightened by the velocity DCBF when
+        ``velocity_bound="dcbf"``. The DCBF (double integrator only) keeps ``h = max_speed -+ v_i`` with
+        ``h_{k+1} >= (1 - g) h_k``,
         ``g = velocity_gamma``: ``-g (max_speed + v_i) / dt <= u_i <= g (max_speed - v_i) / dt``. Where
         that interval misses the input bounds, the box is the input bound nearest to it (a point).
         """
