@@ -21,7 +21,7 @@ item                  overrides (env: ``CrowdNavConfig``; filter: ``FilterConfig
 ====================  ======================================================================================
 
 ``profile="authors_code_exact"`` adds the item ``nonlinear`` (filter ``nonlinear_solve=True``: the true,
-nonlinearised barrier, :mod:`safety_filter.nonlinear`), which is opt-in because it costs about 20 times more
+not linearised barrier, :mod:`safety_filter.nonlinear`), which is opt-in because it costs several times more
 per step.
 """
 
@@ -136,7 +136,7 @@ NONLINEAR = ProfileItem(
     "nonlinear", "the true nonlinear barrier h_{k+1}(u): control lattice + local refinement, checked on the "
     "true constraint (no linearisation)", filter=(("nonlinear_solve", True),),
 )
-"""The authors' code solves the nonlinear problem (with IPOPT); opt-in because it is ~20x slower per step."""
+"""The authors solve the nonlinear problem (with IPOPT); opt-in: it is several times slower per step."""
 AUTHORS_CODE_EXACT = Profile("authors_code_exact", (*AUTHORS_CODE.items, NONLINEAR))
 """``authors_code`` plus :data:`NONLINEAR`."""
 
