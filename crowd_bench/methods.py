@@ -134,9 +134,13 @@ def authors_item_name(item: str) -> str:
     return f"Proposed + authors' {item}"
 
 
-def authors_without_name(item: str) -> str:
-    """Row label of "Proposed" under every authors'-code item but ``item`` (the leave-one-out ablation)."""
-    return f"Proposed (authors' code without {item})"
+def authors_without_name(*items: str) -> str:
+    """Row label of "Proposed" under every authors'-code item but ``items`` (the leave-one-out ablation)."""
+    return f"Proposed (authors' code without {', '.join(items)})"
+
+
+AUTHORS_CODE_OMITTED = (("beta_grid", "obstacle_speed"),)
+"""Sets of authors'-code items left out together in extra "Proposed (authors' code without ...)" rows."""
 
 
 AUTHORS_CODE_EXACT_NAME = "Proposed (authors' code, nonlinear barrier)"
@@ -153,8 +157,9 @@ def _authors_code_rows() -> list[Method]:
     names = AUTHORS_CODE.item_names
     rows = [profiled(_filtered(p), AUTHORS_CODE.name, name=authors_code_name(p)) for p in AUTHORS_CODE_PRESETS]
     rows += [profiled(proposed, AUTHORS_CODE.name, items=(item,), name=authors_item_name(item)) for item in names]
-    rows += [profiled(proposed, AUTHORS_CODE.name, items=tuple(n for n in names if n != item),
-                      name=authors_without_name(item)) for item in names]
+    omitted = [(item,) for item in names] + list(AUTHORS_CODE_OMITTED)
+    rows += [profiled(proposed, AUTHORS_CODE.name, items=tuple(n for n in names if n not in out),
+                      name=authors_without_name(*out)) for out in omitted]
     rows.append(profiled(proposed, AUTHORS_CODE_EXACT.name, items=(NONLINEAR.name,),
                          name=authors_item_name(NONLINEAR.name)))
     rows.append(profiled(proposed, AUTHORS_CODE_EXACT.name, name=AUTHORS_CODE_EXACT_NAME))

@@ -308,6 +308,14 @@ def test_leave_one_out_rows_apply_every_item_but_one(item):
         assert getattr(env, name) == getattr(CrowdNavConfig.from_kwargs(**TABLE1), name)
 
 
+def test_rows_without_several_items_drop_exactly_those():
+    method = METHODS[authors_without_name("beta_grid", "obstacle_speed")]
+    rest = [n for n in AUTHORS_CODE.item_names if n not in ("beta_grid", "obstacle_speed")]
+    _check_applied(method, AUTHORS_CODE.env_overrides(rest), AUTHORS_CODE.filter_overrides(rest))
+    assert "obstacle_speeds" not in dict(method.env_options)
+    assert "adaptive_search" not in dict(method.filter_options)
+
+
 def test_nonlinear_rows_add_only_the_true_barrier():
     exact = METHODS[AUTHORS_CODE_EXACT_NAME]
     assert dict(exact.filter_options) == {**AUTHORS_CODE.filter_overrides(), "nonlinear_solve": True}
