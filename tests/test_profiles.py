@@ -384,3 +384,48 @@ def test_nonlinear_declares_infeasible_when_no_control_meets_the_true_constraint
     lo, hi = SafetyFilter("Proposed").control_box(obs["robot"][2:4])
     corners = [np.array([x, y]) for x in np.linspace(lo[0], hi[0], 9) for y in np.linspace(lo[1], hi[1], 9)]
     assert max(_true_margin(obs, g, 0.99) for g in corners) < 0
+
+
+# ----------------------------------------------------------------------------- the report script
+
+
+def _summary_row(method: str, sr: float, fr: float, **extra: str) -> dict:
+    row = {"method": method, "episodes": "120", "failed": "0", **extra}
+    for name, value in (("sr", sr), ("fr", fr), ("cr", 0.05), ("timeout", 0.0), ("atl", 13.0), ("att", 14.0),
+                        ("step_ms_mean", 2.0)):
+        row.update({name: str(value), f"{name}_low": str(value - 0.05), f"{name}_high": str(value + 0.05)})
+    return row
+
+
+def _write_csv(path: Path, rows: list[dict]) -> None:
+    with path.open("w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+
+
+def test_report_script_marks_the_published_numbers_and_keeps_the_findings(tmp_path):
+    from scripts import authors_ablation_report as report
+
+    folder = tmp_path / "authors_ablation"
+    folder.mkdir()
+    _write_csv(folder / "authors_ablation_summary.csv", [
+        _summary_row("Proposed", 0.84, 0.86), _summary_row("Proposed + authors' velocity_dcbf", 0.80, 0.97),
+        _summary_row(authors_code_name("CBF(Cone)"), 0.30, 0.70),
+    ])
+    _write_csv(folder / "authors_ablation_fig3_summary.csv", [
+        _summary_row("Proposed", 0.04, 0.3, **{"env.noise_std": "0.0"}),
+        _summary_row("Proposed", 0.0, 0.02, **{"env.noise_std": "0.15"}),
+    ])
+    _write_csv(tmp_path / "table1_summary.csv", [_summary_row("CBF(Cone)", 0.33, 0.65)])
+    _write_csv(tmp_path / "table2_summary.csv", [_summary_row("Proposed", 0.84, 0.86)])
+    (tmp_path / "figure3.md").write_text(
+        "| Method | N=15, sigma=0.0 | N=15, sigma=0.15 |\n|---|---|---|\n| RCBF(Cone) | 0.258 | 0.117 |\n")
+    (tmp_path / "authors_ablation.md").write_text(f"old tables\n{report.MARKER}\nhand-written findings\n")
+    report.main(["--results", str(tmp_path)])
+    text = (tmp_path / "authors_ablation.md").read_text()
+    assert "old tables" not in text and text.endswith(f"{report.MARKER}\nhand-written findings\n")
+    line = next(row for row in text.splitlines() if row.startswith("| Proposed + authors' velocity_dcbf |"))
+    assert line.endswith("| no | yes |")  # [0.75, 0.85] misses SR 0.917; [0.92, 1.02] holds FR 1.000
+    assert "| CBF(Cone) | 0.330 / 0.650 / 0.050 |" in text
+    assert "| RCBF(Cone) (paper text, `figure3.md`) | 0.258 | - | - | 0.117 | - | - |" in text
