@@ -5,8 +5,9 @@ returns the safe control with a :class:`FilterInfo`. Per step:
 
 1. Parse the in-range obstacles (``obstacle_mask == 1``; optionally the ``max_obstacles`` nearest).
    NaN/inf anywhere in the observation or the nominal control raises ``ValueError`` naming the key.
-2. The control box from the dynamics (input bounds and next-step velocity bounds); ``u0 =
-   clip(u_nominal)``. With no obstacle in range, ``u0`` is returned.
+2. The control box from the dynamics (input bounds and next-step velocity bounds; with
+   ``velocity_bound="dcbf"`` the velocity DCBF of the authors' code, :meth:`SafetyFilter.control_box`);
+   ``u0 = clip(u_nominal)``. With no obstacle in range, ``u0`` is returned.
 3. ``h_k`` (and ``Delta_k``) at the current robot state against the obstacle's mean prediction at
    k+1 (``h_k_obstacle``); ``h_{k+1}`` on the L samples linearised about ``u0``
    (:mod:`safety_filter.problem`).
@@ -14,7 +15,9 @@ returns the safe control with a :class:`FilterInfo`. Per step:
    mean predicted position, i.e. a deterministic CBF), "worst" (every sample: level = the smallest
    sample probability, at which CVaR equals the minimum), "adaptive" (below).
 5. Solve (default: exact cutting planes; or a qpsolvers backend); optionally re-linearise about the
-   solution with the levels fixed, keeping the last feasible solution.
+   solution with the levels fixed, keeping the last feasible solution. With ``nonlinear_solve=True``
+   each level's problem is solved on the true barrier instead (:mod:`safety_filter.nonlinear`; no
+   restarts, step 6, are needed then).
 6. If the linearisation about ``u0`` is infeasible at the most relaxed level, re-linearise about the
    best controls of a coarse grid over the box (ranked by the true nonlinear constraint margin,
    ``linearization_restarts``) and search again: a poor linearisation point must not be mistaken for
@@ -288,9 +291,9 @@ class SafetyFilter:
 
         The robot model's box (:meth:`LinearDynamics.control_box`), tightened by the velocity DCBF when
         ``velocity_bound="dcbf"``. The DCBF (double integrator only) keeps ``h = max_speed -+ v_i`` with
-        ``h_{k+1} >= (1 - g) h_k``,
-        ``g = velocity_gamma``: ``-g (max_speed + v_i) / dt <= u_i <= g (max_speed - v_i) / dt``. Where
-        that interval misses the input bounds, the box is the input bound nearest to it (a point).
+        ``h_{k+1} >= (1 - g) h_k``, ``g = velocity_gamma``, i.e.
+        ``-g (max_speed + v_i) / dt <= u_i <= g (max_speed - v_i) / dt``. Where that interval misses the
+        input bounds, the box is the input bound nearest to it (a point).
         """
         lo, hi = self.dynamics.control_box(velocity)
         cfg = self.config
