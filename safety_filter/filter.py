@@ -5,8 +5,9 @@ returns the safe control with a :class:`FilterInfo`. Per step:
 
 1. Parse the in-range obstacles (``obstacle_mask == 1``; optionally the ``max_obstacles`` nearest).
    NaN/inf anywhere in the observation or the nominal control raises ``ValueError`` naming the key.
-2. The control box from the dynamics (input bounds and next-step velocity bounds); ``u0 =
-   clip(u_nominal)``. With no obstacle in range, ``u0`` is returned.
+2. The control box from the dynamics (input bounds and next-step velocity bounds; with
+   ``velocity_bound="dcbf"`` the velocity DCBF of the authors' code, :meth:`SafetyFilter.control_box`);
+   ``u0 = clip(u_nominal)``. With no obstacle in range, ``u0`` is returned.
 3. ``h_k`` (and ``Delta_k``) at the current robot state against the obstacle's mean prediction at
    k+1 (``h_k_obstacle``); ``h_{k+1}`` on the L samples linearised about ``u0``
    (:mod:`safety_filter.problem`).
@@ -14,7 +15,9 @@ returns the safe control with a :class:`FilterInfo`. Per step:
    mean predicted position, i.e. a deterministic CBF), "worst" (every sample: level = the smallest
    sample probability, at which CVaR equals the minimum), "adaptive" (below).
 5. Solve (default: exact cutting planes; or a qpsolvers backend); optionally re-linearise about the
-   solution with the levels fixed, keeping the last feasible solution.
+   solution with the levels fixed, keeping the last feasible solution. With ``nonlinear_solve=True``
+   each level's problem is solved on the true barrier instead (:mod:`safety_filter.nonlinear`; no
+   restarts, step 6, are needed then).
 6. If the linearisation about ``u0`` is infeasible at the most relaxed level, re-linearise about the
    best controls of a coarse grid over the box (ranked by the true nonlinear constraint margin,
    ``linearization_restarts``) and search again: a poor linearisation point must not be mistaken for
@@ -77,6 +80,7 @@ from .config import FilterConfig, make_config
 from .dynamics import DoubleIntegrator, LinearDynamics, dynamics_for_env
 from .errors import InfeasibleError
 from .liveness import LivenessMonitor
+from .nonlinear import NonlinearSolver, TrueConstraint
 from .problem import BarrierModel, LinearizedProblem, Scene, build_step, linearize
 from .risk_policy import RiskPolicy, risk_policy
 from .solvers import CutPool, SolveResult, exact, get_backend
@@ -273,6 +277,8 @@ class SafetyFilter:
         """Barrier geometry of the in-range obstacles of ``scene`` (radii, zone scale) from the config."""
         cfg = self.config
         r_safe = barriers.safe_radius(scene.robot_radius, scene.obstacle_radius, cfg.margin)
+        if cfg.barrier == barriers.Barrier.DISTANCE.value and cfg.distance_inflation != 1.0:
+            r_safe = r_safe * np.sqrt(cfg.distance_inflation)  # ||p||^2 - s R^2 = ||p||^2 - (sqrt(s) R)^2
         if self._zone_barrier:
             scale = barriers.zone_scale(scene.obstacle_velocity, cfg.zone_variant, cfg.v_est)
         else:
@@ -294,6 +300,41 @@ class SafetyFilter:
         if cached is None or cached[0] is not self.config:
             cached = self._risk_policy = (self.config, risk_policy(self.config))
         return cached[1]
+
+    def _h_k_obstacle(self, scene: Scene) -> np.ndarray:
+        """Obstacle positions (N, 2) [m] that h_k is evaluated against (``h_k_obstacle``, ``h_k_center``)."""
+        cfg = self.config
+        if cfg.h_k_obstacle == "current":
+            return scene.obstacle_position
+        if cfg.h_k_center == "nominal":
+            return scene.obstacle_position + self.dynamics.dt * scene.obstacle_velocity
+        return scene.predicted_next
+
+    def control_box(self, velocity: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Per-axis bounds ``(lower, upper)`` on u, shape (2,) each.
+
+        The robot model's box (:meth:`LinearDynamics.control_box`), tightened by the velocity DCBF when
+        ``velocity_bound="dcbf"``. The DCBF (double integrator only) keeps ``h = max_speed -+ v_i`` with
+        ``h_{k+1} >= (1 - g) h_k``, ``g = velocity_gamma``, i.e.
+        ``-g (max_speed + v_i) / dt <= u_i <= g (max_speed - v_i) / dt``. Where that interval misses the
+        input bounds, the box is the input bound nearest to it (a point).
+        """
+        lo, hi = self.dynamics.control_box(velocity)
+        cfg = self.config
+        if cfg.velocity_bound != "dcbf" or self.dynamics.control != "acceleration":
+            return lo, hi
+        dyn = self.dynamics
+        v = np.asarray(velocity, dtype=float)
+        g = cfg.velocity_gamma / dyn.dt
+        lo_v, hi_v = -g * (dyn.max_speed + v), g * (dyn.max_speed - v)
+        accel = dyn.action_limit
+        lo2 = np.clip(np.maximum(lo, lo_v), -accel, accel)
+        hi2 = np.clip(np.minimum(hi, hi_v), -accel, accel)
+        empty = lo2 > hi2
+        if np.any(empty):  # |v_i| beyond max_speed: brake as hard as the input bound allows
+            point = np.clip(np.where(hi_v < lo, lo, hi), -accel, accel)
+            lo2, hi2 = np.where(empty, point, lo2), np.where(empty, point, hi2)
+        return lo2, hi2
 
     def _risk_samples(self, scene: Scene) -> tuple[np.ndarray, np.ndarray]:
         """Samples (N, L, 2) and weights (N, L) the risk policy uses ("mean": the mean prediction as one atom)."""
@@ -391,7 +432,7 @@ class SafetyFilter:
         cfg = self.config
         n = scene.num_obstacles
         r_safe = model.r_safe
-        obst_k = scene.obstacle_position if cfg.h_k_obstacle == "current" else scene.predicted_next
+        obst_k = self._h_k_obstacle(scene)
         maps = self.dynamics.next_maps(scene.position, scene.velocity)
 
         samples, weights = self._risk_samples(scene)
@@ -414,6 +455,17 @@ class SafetyFilter:
 
         problem, h_k, delta_k, bb = prepare(u0)
         num_solves = 0
+        nonlinear = None
+        if cfg.nonlinear_solve:
+            nonlinear = NonlinearSolver(
+                TrueConstraint(model, scene, maps, samples, weights, np.asarray(h_k, dtype=float),
+                               np.asarray(u_nom, dtype=float), lo, hi, cfg.nonlinear_grid),
+                self._solve, cfg.nonlinear_refine, cfg.tol,
+            )
+
+        def solve(problem: LinearizedProblem, levels: np.ndarray, pool: CutPool) -> SolveResult:
+            """One risk level's problem: linearised (default) or on the true barrier (``nonlinear_solve``)."""
+            return self._solve(problem, levels, pool) if nonlinear is None else nonlinear(levels)
         fixed_levels = policy.fixed_levels(weights)  # None: searched per step
 
         def search(problem: LinearizedProblem, bb: np.ndarray) -> tuple[SolveResult, float, np.ndarray, CutPool]:
@@ -424,13 +476,13 @@ class SafetyFilter:
             if fixed_levels is not None:
                 num_solves += 1
                 beta = float(policy.reported_beta(fixed_levels))
-                return self._solve(problem, fixed_levels, pool), beta, fixed_levels, pool
+                return solve(problem, fixed_levels, pool), beta, fixed_levels, pool
             beta_hi = float(np.max(bb))
 
             def oracle(beta: float) -> SolveResult:
                 nonlocal num_solves
                 num_solves += 1
-                return self._solve(problem, np.minimum(beta, bb), pool)
+                return solve(problem, np.minimum(beta, bb), pool)
 
             if cfg.adaptive_search == "grid":
                 found = adaptive.search_grid(oracle, adaptive.grid_candidates(beta_hi, cfg.num_candidates))
@@ -440,7 +492,7 @@ class SafetyFilter:
             return found.result, beta, np.minimum(beta, bb), pool
 
         result, beta_k, levels, pool = search(problem, bb)
-        if not result.feasible and cfg.linearization_restarts:
+        if not result.feasible and cfg.linearization_restarts and nonlinear is None:
             most_relaxed = fixed_levels if fixed_levels is not None else bb
             for u_lin in self._restart_points(model, scene, maps, samples, weights, problem.c, most_relaxed, lo, hi):
                 p2, _, _, bb2 = prepare(u_lin)  # h_k and Delta_k do not depend on u_lin
@@ -450,7 +502,10 @@ class SafetyFilter:
                     break
 
         u = None
-        if result.feasible:
+        if result.feasible and nonlinear is not None:
+            u = result.u
+            problem = linearize(model, scene, maps, samples, weights, h_k, u_nom, (lo, hi), u)  # exact at u
+        elif result.feasible:
             u = result.u
             for _ in range(cfg.relinearize_iters):
                 p2 = linearize(model, scene, maps, samples, weights, h_k, u_nom, (lo, hi), u)
@@ -513,7 +568,7 @@ class SafetyFilter:
             raise ValueError("u_nominal contains NaN or inf")
         u_nom = _clip(u_nom, -NOMINAL_BOUND, NOMINAL_BOUND)  # huge values overflow the solvers' arithmetic
         scene = Scene.from_observation(observation, self.config.max_obstacles)
-        lo, hi = self.dynamics.control_box(scene.velocity)
+        lo, hi = self.control_box(scene.velocity)
         bias = np.zeros(2)
         if self.liveness is not None:
             goal = np.asarray(observation["robot"], dtype=float)[4:6]
