@@ -304,5 +304,6 @@ def _build(cls: type, kwargs: dict[str, Any], prefix: str) -> Any:
     names = {f.name for f in dataclasses.fields(cls)}
     unknown = sorted(set(kwargs) - names)
     if unknown:
-        raise ValueError(f"unknown {cls.__name__} field(s) {[prefix + u for u in unknown]}; valid fields: {sorted(names)}")
+        fields = [prefix + u for u in unknown]
+        raise ValueError(f"unknown {cls.__name__} field(s) {fields}; valid fields: {sorted(names)}")
     return cls(**kwargs)

@@ -45,9 +45,11 @@ def truncated_normal(rng: np.random.Generator, shape: tuple[int, ...], bound: fl
 
 
 def draw_offsets(rng: np.random.Generator, num_obstacles: int, num_samples: int, std: float) -> np.ndarray:
-    """Offsets (num_obstacles, L, 2) [m] in antithetic pairs (w, -w), w ~ N(0, std^2 I) truncated at
-    +-3 std per axis, plus a zero offset when L is odd, so each obstacle's samples average exactly to
-    the constant-velocity prediction."""
+    """Offsets (num_obstacles, L, 2) [m] in antithetic pairs (w, -w), w ~ N(0, std^2 I) truncated at +-3 std.
+
+    Per axis; plus a zero offset when L is odd, so each obstacle's samples average exactly to the
+    constant-velocity prediction.
+    """
     offsets = np.zeros((num_obstacles, num_samples, 2))
     half = num_samples // 2
     if std > 0 and half:
@@ -108,8 +110,11 @@ def constant_velocity(
     far faster than broadcasting over a trailing axis of length 2; each element is the same sum.
 
     Args:
-        positions, velocities: (..., N, 2) [m], [m/s] (any leading batch axes).
-        offsets: (..., N, L, 2) [m]. dt: step [s]. steps: (H, 1) look-ahead times t_h = h dt [s].
+        positions: (..., N, 2) [m] (any leading batch axes).
+        velocities: (..., N, 2) [m/s].
+        offsets: (..., N, L, 2) [m].
+        dt: step [s].
+        steps: (H, 1) look-ahead times t_h = h dt [s].
     """
     lead = positions.shape[:-1]
     num_samples, num_steps = offsets.shape[-2], steps.shape[0]
@@ -165,6 +170,7 @@ class ConstantVelocityPredictor:
         self._weights = np.zeros((0, num_samples))
 
     def reset(self, num_obstacles: int, rng: np.random.Generator) -> None:
+        """Draw the episode's sample offsets and weights for ``num_obstacles`` obstacles from ``rng``."""
         self._offsets, self._weights = self._draw(num_obstacles, rng)
 
     def _draw(self, n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:

@@ -78,8 +78,8 @@ class CrowdNavVectorEnv(gym.vector.VectorEnv):
                              "velocity predictor); use gym.make_vec(..., vectorization_mode='sync') for it")
         cfg = CrowdNavConfig.coerce(config, **overrides)
         if cfg.obstacle_policy == ObstaclePolicy.ORCA.value:
-            raise ValueError("obstacle_policy='orca' steps agents through the RVO2 binding one by one: it is single-env "
-                             "only; use gym.make_vec(..., vectorization_mode='sync') for ORCA obstacles")
+            raise ValueError("obstacle_policy='orca' steps agents through the RVO2 binding one by one: it is "
+                             "single-env only; use gym.make_vec(..., vectorization_mode='sync') for ORCA obstacles")
         self._config = cfg
         self._params = SimParams.from_config(cfg)
         if max_episode_steps is not None:
@@ -128,7 +128,7 @@ class CrowdNavVectorEnv(gym.vector.VectorEnv):
         if unknown:
             raise ValueError(f"unknown reset option(s) {sorted(unknown)}; allowed: ['reset_mask', 'scenario']")
         rows = np.flatnonzero(mask)
-        for i, s in zip(range(self.num_envs), self._seeds(seed)):
+        for i, s in zip(range(self.num_envs), self._seeds(seed), strict=True):
             if mask[i] and (s is not None or self._rngs[i] is None):
                 self._rngs[i] = seeding.np_random(s)[0]
         self._start_episodes(rows, options.get("scenario"))
