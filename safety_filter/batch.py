@@ -249,6 +249,11 @@ def filter_batch(sf: SafetyFilter, observations: dict[str, Any], u_nominal: np.n
     phases = {"parse": time.perf_counter() - t0, "linearize": 0.0, "decide": 0.0, "reference": 0.0}
     if b == 0:
         return np.zeros((0, 2)), _empty(0, rows)
+    if sf.config.formulation == "sound" and kernels.use_compiled(compiled):
+        from . import sound_compiled
+
+        if sound_compiled.supports(sf.config, info_fields):
+            return sound_compiled.filter_batch(sf, observations, batch, info_fields, phases, t0)
     if not (kernels.use_compiled(compiled) and fast_path_supports(sf.config, info_fields)):
         t1 = time.perf_counter()
         u, info = _reference(sf, observations, batch, range(b), _empty(b, rows), info_fields, all_envs=True)

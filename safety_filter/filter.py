@@ -67,7 +67,7 @@ from typing import Any
 
 import numpy as np
 
-from . import adaptive, barriers, fallback, risk
+from . import adaptive, barriers, fallback, kernels, risk, sound_compiled
 from .batch import BatchInfo
 from .certify import ConstraintFamily, certify
 from .config import FilterConfig, make_config
@@ -513,6 +513,21 @@ class SafetyFilter:
     def decide(self, model: StepModel) -> tuple[np.ndarray, FilterInfo]:
         """Steps 3-8 of the module docstring on a prepared step: the formulation's search, the fallback where
         nothing is feasible, and the certification of the returned control.
+
+        Raises:
+            InfeasibleError: nothing is feasible and ``on_infeasible="raise"``.
+        """
+        if model.barrier is None:
+            return model.u0, self._info_without_obstacles(model)
+        if self.config.formulation == "sound" and kernels.use_compiled() and sound_compiled.supports(
+                self.config, tuple(FilterInfo.__dataclass_fields__)):
+            done = sound_compiled.decide(self, model)  # None: nothing certified, the reference step decides
+            if done is not None:
+                return done
+        return self.decide_reference(model)
+
+    def decide_reference(self, model: StepModel) -> tuple[np.ndarray, FilterInfo]:
+        """:meth:`decide` on the reference (Python) formulation step, whatever the compiled-path setting.
 
         Raises:
             InfeasibleError: nothing is feasible and ``on_infeasible="raise"``.

@@ -1,6 +1,6 @@
 """Compiled (numba) hot path of the filter, and the one switch that decides whether it runs.
 
-The kernels (:mod:`.cvar`, :mod:`.exact`, :mod:`.search`, :mod:`.batch`, :mod:`.step`) are ``@numba.njit(cache=True)``
+The kernels (:mod:`.cvar`, :mod:`.exact`, :mod:`.search`, :mod:`.batch`, :mod:`.step`, :mod:`.sound`) are ``@numba.njit(cache=True)``
 translations of the pure-numpy reference implementations in :mod:`safety_filter.risk`,
 :mod:`safety_filter.solvers.exact` and :mod:`safety_filter.adaptive`; the tests compare both paths
 on random problems (same feasibility decisions, same controls to 1e-9). They work on the data of a
@@ -65,13 +65,14 @@ def warmup() -> None:
     """Compile (or load from the on-disk cache) every kernel by calling it on tiny inputs."""
     if not NUMBA_AVAILABLE:
         return
-    from . import batch, cvar, exact, search, step
+    from . import batch, cvar, exact, search, sound, step
 
     cvar.warmup()
     exact.warmup()
     search.warmup()
     batch.warmup()
     step.warmup()
+    sound.warmup()
 
 
 __all__ = ["ENV_VAR", "NUMBA_AVAILABLE", "set_compiled", "use_compiled", "warmup"]

@@ -22,8 +22,8 @@ FIXED = 2
 
 
 @numba.njit(cache=True)
-def _oracle(a, gx, gy, p, uniform, c, lo, hi, target, tol, max_iter, bb, beta, pool_ob, pool_fl, count):
-    levels = np.minimum(beta, bb)
+def _oracle(a, gx, gy, p, uniform, c, lo, hi, target, tol, max_iter, bb, floor, beta, pool_ob, pool_fl, count):
+    levels = np.minimum(np.maximum(beta, floor), bb)  # floor 0: min(beta, bb), beta > 0
     return exact.solve(a, gx, gy, p, uniform, c, levels, lo, hi, target, tol, max_iter, pool_ob, pool_fl, count,
                        False)
 
@@ -65,6 +65,37 @@ def search(
         ``cvar`` and ``max_violation`` are bounds only (the solves skip rows far from their
         constraint); :func:`safety_filter.kernels.exact.cvar_at` gives the exact values.
     """
+    return search_rows(a, gx, gy, p, uniform, c, lo, hi, target, tol, max_iter, bb, np.zeros_like(bb), kind,
+                       bisection_tol, num_candidates, pool_ob, pool_fl, count)
+
+
+@numba.njit(cache=True)
+def search_rows(
+    a: np.ndarray,
+    gx: np.ndarray,
+    gy: np.ndarray,
+    p: np.ndarray,
+    uniform: bool,
+    c: np.ndarray,
+    lo: np.ndarray,
+    hi: np.ndarray,
+    target: np.ndarray,
+    tol: float,
+    max_iter: int,
+    bb: np.ndarray,
+    floor: np.ndarray,
+    kind: int,
+    bisection_tol: float,
+    num_candidates: int,
+    pool_ob: np.ndarray,
+    pool_fl: np.ndarray,
+    count: int,
+):
+    """:func:`search` with per-row levels ``min(max(beta, floor_i), bb_i)`` (``floor`` shape (N,)).
+
+    A row with ``floor_i = bb_i`` keeps a fixed level; ``floor = 0`` is :func:`search`. The upper end
+    of the search is ``max(bb)``; the levels stay non-decreasing in ``beta``, so the search is exact.
+    """
     beta_hi = bb.max()
     if kind == FIXED:
         r = exact.solve(a, gx, gy, p, uniform, c, bb, lo, hi, target, tol, max_iter, pool_ob, pool_fl, count, False)
@@ -74,7 +105,7 @@ def search(
         first = (beta_hi * 1) / num_candidates
     else:
         first = min(bisection_tol, beta_hi)
-    r = _oracle(a, gx, gy, p, uniform, c, lo, hi, target, tol, max_iter, bb, first, pool_ob, pool_fl, count)
+    r = _oracle(a, gx, gy, p, uniform, c, lo, hi, target, tol, max_iter, bb, floor, first, pool_ob, pool_fl, count)
     pool_ob, pool_fl, count = r[5], r[6], r[7]
     inc = r[1] == exact.MAX_ITERATIONS
     if r[1] == exact.SOLVED:
@@ -83,7 +114,7 @@ def search(
     if single:
         return r[0], r[1], r[2], r[3], r[4], beta_hi, False, 1, inc, pool_ob, pool_fl, count
     top = beta_hi * num_candidates / num_candidates if kind == GRID else beta_hi
-    best = _oracle(a, gx, gy, p, uniform, c, lo, hi, target, tol, max_iter, bb, top, pool_ob, pool_fl, count)
+    best = _oracle(a, gx, gy, p, uniform, c, lo, hi, target, tol, max_iter, bb, floor, top, pool_ob, pool_fl, count)
     pool_ob, pool_fl, count = best[5], best[6], best[7]
     inc = inc or best[1] == exact.MAX_ITERATIONS
     solves = 2
@@ -93,7 +124,7 @@ def search(
         lo_i, hi_i = 0, num_candidates - 1
         while hi_i - lo_i > 1:
             mid = (lo_i + hi_i) // 2
-            r = _oracle(a, gx, gy, p, uniform, c, lo, hi, target, tol, max_iter, bb,
+            r = _oracle(a, gx, gy, p, uniform, c, lo, hi, target, tol, max_iter, bb, floor,
                         (beta_hi * (mid + 1)) / num_candidates, pool_ob, pool_fl, count)
             pool_ob, pool_fl, count = r[5], r[6], r[7]
             inc = inc or r[1] == exact.MAX_ITERATIONS
@@ -107,7 +138,7 @@ def search(
     b_lo, b_hi = first, beta_hi
     while b_hi - b_lo > bisection_tol:
         mid = 0.5 * (b_lo + b_hi)
-        r = _oracle(a, gx, gy, p, uniform, c, lo, hi, target, tol, max_iter, bb, mid, pool_ob, pool_fl, count)
+        r = _oracle(a, gx, gy, p, uniform, c, lo, hi, target, tol, max_iter, bb, floor, mid, pool_ob, pool_fl, count)
         pool_ob, pool_fl, count = r[5], r[6], r[7]
         inc = inc or r[1] == exact.MAX_ITERATIONS
         solves += 1

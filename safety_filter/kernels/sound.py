@@ -1,0 +1,644 @@
+"""Compiled step of the sound formulation (:mod:`safety_filter.sound`), for every env of a batch.
+
+One loop over the envs of a batch (leading axis B, in-range rows ``index[b, :count[b]]`` as in
+:mod:`.step`) runs :meth:`safety_filter.sound.SoundStep.run` with the same arithmetic, in the same
+order:
+
+* ``h_k`` against the current obstacle after the look-ahead (:func:`safety_filter.certify.relative_now`)
+  and the right-hand sides of the stacked families (barrier, guarantee, contact);
+* the stacked linearisation about a control with the look-ahead Jacobians
+  (:func:`safety_filter.barriers.lookahead`) for the barrier kinds of :data:`BARRIER_CODES`, and
+  ``beta_bar_u`` per obstacle (:func:`.cvar.beta_bar_rows`);
+* the risk search on the exact solver with per-row levels ``min(max(beta, floor), cap)``
+  (:func:`.search.search_rows`): barrier rows ``min(beta, bb)``, guarantee rows ``beta_u``, contact
+  rows ``min(beta, bb, beta_u)``; or one solve at the fixed levels;
+* the true check, refinement and polish (``SoundStep.refine`` / ``polish``), the grid restarts and
+  the "grid" pick (``SoundStep.run``), and the certification of the returned control
+  (:func:`safety_filter.certify.certify`).
+
+Envs where nothing is feasible and certified, or where a solve reached its iteration limit (an
+inconclusive answer the reference dispatcher would escalate), are reported as not found: the caller
+runs the reference step for them (which applies the fallback).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+
+from . import exact, search
+from .cvar import beta_bar_rows, cvar_sorted_row, stable_argsort
+from .step import _linspace, barrier_xy
+
+BARRIER_CODES = {"distance": 0, "zone": 2, "closing_zone": 3}
+"""Barrier kinds of the barrier family with a compiled evaluation (``FilterConfig.barrier`` -> code)."""
+DISTANCE, ZONE, CLOSING_ZONE = 0, 2, 3
+MODE_CODES = {"closest": 0, "endpoint": 1}
+"""Look-ahead modes (``FilterConfig.lookahead_mode`` -> code)."""
+ENDPOINT = 1
+
+EPS = 1e-9
+"""Norms below this count as zero (:data:`safety_filter.barriers.EPS`)."""
+CLOSING_SPEED_SCALE = 1.0
+"""V0 [m/s] of the closing-speed zone (:data:`safety_filter.barriers.CLOSING_SPEED_SCALE`)."""
+LOG2 = math.log(2.0)
+
+FAMILY_BARRIER, FAMILY_GUARANTEE, FAMILY_CONTACT = 0, 1, 2
+"""Family codes, in the stacking order of ``SoundStep.specs``."""
+STATUS_SOLVED, STATUS_GRID = 0, 1
+"""Status codes of a found step: "solved" (a refined solution) or "grid" (the grid pick)."""
+STATUS_NAMES = ("solved", "grid")
+
+(F_KAPPA, F_GAMMA, F_TOL, F_BETA_U, F_BETA_MAX, F_BISECTION_TOL, F_CERTIFY_TOL, F_LOOKAHEAD, F_BETA) = range(9)
+(I_BARRIER, I_DERIVE, I_LOWER_TAIL, I_SHARED, I_KIND, I_NUM_CANDIDATES, I_RESTARTS, I_RESTART_GRID, I_MODE,
+ I_GUARANTEE, I_CONTACT, I_REFINE, I_RELINEARIZE, I_FIXED) = range(14)
+(O_LEVELS, O_CAPS, O_CVAR, O_H_K, O_DELTA, O_RHS, O_CVAR_TRUE, O_CVAR_DIST, O_MARGIN) = range(9)
+NUM_OBSTACLE_OUTPUTS = 9
+(R_FOUND, R_STATUS, R_SOLVES, R_INCONCLUSIVE, R_CERTIFIED) = range(5)
+NUM_INT_OUTPUTS = 5
+NUM_FLOAT_OUTPUTS = 5
+"""out_f columns: u_safe (2), beta_k, and the linearisation point of the last problem (2)."""
+
+
+# ---------------------------------------------------------------------------------------- barriers
+@numba.njit(cache=True)
+def _logaddexp0(z: float) -> float:
+    """``np.logaddexp(0, z)`` (same branches)."""
+    if z == 0.0:
+        return LOG2
+    if z > 0.0:
+        return z + math.log1p(math.exp(-z))
+    return math.log1p(math.exp(z))
+
+
+@numba.njit(cache=True)
+def barrier(code: int, px: float, py: float, vx: float, vy: float, r2: float, kappa: float, scale: float):
+    """``barriers.evaluate_xy`` of one element: ``(h, dh/dpx, dh/dpy, dh/dvx, dh/dvy, h_dist, delta)``."""
+    if code != CLOSING_ZONE:
+        return barrier_xy(code, px, py, vx, vy, r2, kappa, scale)
+    pn2 = px * px + py * py
+    inv = 1.0 / math.sqrt(pn2) if pn2 > EPS * EPS else 0.0
+    pv = px * vx + py * vy
+    s = -pv * inv / CLOSING_SPEED_SCALE
+    z = kappa * s
+    delta = scale * _logaddexp0(z) / kappa
+    dd = scale * (0.5 * (1.0 + math.tanh(0.5 * z))) / CLOSING_SPEED_SCALE
+    inv3 = inv * inv * inv
+    dpx = dd * -(vx * inv - pv * px * inv3)
+    dpy = dd * -(vy * inv - pv * py * inv3)
+    dvx = dd * (-px * inv)
+    dvy = dd * (-py * inv)
+    hd = pn2 - r2
+    return hd - r2 * delta, 2.0 * px - r2 * dpx, 2.0 * py - r2 * dpy, -r2 * dvx, -r2 * dvy, hd, delta
+
+
+@numba.njit(cache=True)
+def lookahead_position(px: float, py: float, vx: float, vy: float, horizon: float, mode: int):
+    """``barriers.lookahead_position`` of one relative state: ``(px', py')``."""
+    if horizon <= 0.0:
+        return px, py
+    if mode == ENDPOINT:
+        return px + horizon * vx, py + horizon * vy
+    vv = vx * vx + vy * vy
+    t = -(px * vx + py * vy) / vv if vv > EPS * EPS else 0.0
+    t = min(max(t, 0.0), horizon)
+    return px + t * vx, py + t * vy
+
+
+@numba.njit(cache=True)
+def lookahead_jacobian(px, py, vx, vy, horizon, mode, bp, bv):
+    """``barriers.lookahead`` composed with the next-state maps: ``(px', py', d00, d01, d10, d11)`` with
+    ``d = dp'/dp_rel Bp + dp'/dv_rel Bv`` (the u-Jacobian of the look-ahead position)."""
+    if horizon <= 0.0:
+        return px, py, bp[0, 0] + 0.0, bp[0, 1] + 0.0, bp[1, 0] + 0.0, bp[1, 1] + 0.0
+    if mode == ENDPOINT:
+        return (px + horizon * vx, py + horizon * vy, bp[0, 0] + horizon * bv[0, 0], bp[0, 1] + horizon * bv[0, 1],
+                bp[1, 0] + horizon * bv[1, 0], bp[1, 1] + horizon * bv[1, 1])
+    vv = vx * vx + vy * vy
+    pv = px * vx + py * vy
+    moving = vv > EPS * EPS
+    vvs = vv if moving else 1.0
+    t_free = -pv / vvs if moving else 0.0
+    t = min(max(t_free, 0.0), horizon)
+    tpx = tpy = tvx = tvy = 0.0
+    if moving and t_free > 0.0 and t_free < horizon:
+        tpx, tpy = -vx / vvs, -vy / vvs
+        k = pv / (vvs * vvs)
+        tvx = -px / vvs + 2.0 * k * vx
+        tvy = -py / vvs + 2.0 * k * vy
+    jp00, jp01, jp10, jp11 = 1.0 + vx * tpx, 0.0 + vx * tpy, 0.0 + vy * tpx, 1.0 + vy * tpy
+    jv00, jv01, jv10, jv11 = t * 1.0 + vx * tvx, t * 0.0 + vx * tvy, t * 0.0 + vy * tvx, t * 1.0 + vy * tvy
+    d00 = (jp00 * bp[0, 0] + jp01 * bp[1, 0]) + (jv00 * bv[0, 0] + jv01 * bv[1, 0])
+    d01 = (jp00 * bp[0, 1] + jp01 * bp[1, 1]) + (jv00 * bv[0, 1] + jv01 * bv[1, 1])
+    d10 = (jp10 * bp[0, 0] + jp11 * bp[1, 0]) + (jv10 * bv[0, 0] + jv11 * bv[1, 0])
+    d11 = (jp10 * bp[0, 1] + jp11 * bp[1, 1]) + (jv10 * bv[0, 1] + jv11 * bv[1, 1])
+    return px + t * vx, py + t * vy, d00, d01, d10, d11
+
+
+# ---------------------------------------------------------------------------------------- one env
+@numba.njit(cache=True)
+def _next_state(p0, v0, bp, bv, u0, u1):
+    """``p_{k+1}`` and ``v_{k+1}`` at ``u`` (``p0 + u @ Bp.T``, as ``certify.relative_next``)."""
+    pn0 = p0[0] + (u0 * bp[0, 0] + u1 * bp[0, 1])
+    pn1 = p0[1] + (u0 * bp[1, 0] + u1 * bp[1, 1])
+    vn0 = v0[0] + (u0 * bv[0, 0] + u1 * bv[0, 1])
+    vn1 = v0[1] + (u0 * bv[1, 0] + u1 * bv[1, 1])
+    return pn0, pn1, vn0, vn1
+
+
+@numba.njit(cache=True)
+def _linearise(u0, u1, fam, code, horizon, mode, kappa, smp, ov, r2, scale, p0, v0, bp, bv, a, gx, gy, hd, dl):
+    """``SoundStep.linearise`` about ``(u0, u1)``: the stacked rows into ``a``, ``gx``, ``gy`` (K n, L) and
+    the barrier family's h^D and Delta on the samples into ``hd``, ``dl`` (n, L)."""
+    n, L = smp.shape[0], smp.shape[1]
+    pn0, pn1, vn0, vn1 = _next_state(p0, v0, bp, bv, u0, u1)
+    for f in range(fam.shape[0]):
+        kind = code if fam[f] == FAMILY_BARRIER else DISTANCE
+        T = horizon if fam[f] != FAMILY_CONTACT else 0.0
+        for i in range(n):
+            row = f * n + i
+            vx, vy = vn0 - ov[i, 0], vn1 - ov[i, 1]
+            for j in range(L):
+                qx, qy, d00, d01, d10, d11 = lookahead_jacobian(pn0 - smp[i, j, 0], pn1 - smp[i, j, 1], vx, vy, T,
+                                                                mode, bp, bv)
+                if kind == DISTANCE:
+                    hpx, hpy = 2.0 * qx, 2.0 * qy
+                    h = qx * qx + qy * qy - r2[i]
+                    g0 = hpx * d00 + hpy * d10
+                    g1 = hpx * d01 + hpy * d11
+                    hdist, delta = h, 0.0
+                else:
+                    h, hpx, hpy, hvx, hvy, hdist, delta = barrier(kind, qx, qy, vx, vy, r2[i], kappa, scale[i])
+                    g0 = hpx * d00 + hpy * d10
+                    g1 = hpx * d01 + hpy * d11
+                    g0 = g0 + hvx * bv[0, 0] + hvy * bv[1, 0]
+                    g1 = g1 + hvx * bv[0, 1] + hvy * bv[1, 1]
+                gx[row, j] = g0
+                gy[row, j] = g1
+                a[row, j] = h - g0 * u0 - g1 * u1
+                if fam[f] == FAMILY_BARRIER:
+                    hd[i, j] = hdist
+                    dl[i, j] = delta
+
+
+@numba.njit(cache=True)
+def _row_levels(fam, beta, bb, fixed, beta_fixed, beta_u, out):
+    """Levels of the stacked rows at shared level ``beta`` (``SoundStep.families``) into ``out`` (K n,)."""
+    n = bb.shape[0]
+    for f in range(fam.shape[0]):
+        for i in range(n):
+            declared = beta_fixed if fixed else min(beta, bb[i])
+            if fam[f] == FAMILY_BARRIER:
+                out[f * n + i] = declared
+            elif fam[f] == FAMILY_GUARANTEE:
+                out[f * n + i] = beta_u
+            else:
+                out[f * n + i] = min(declared, beta_u)
+
+
+@numba.njit(cache=True)
+def _row_bounds(fam, bb, beta_u, floor, cap):
+    """Per-row ``floor`` and ``cap`` with ``min(max(beta, floor), cap)`` = the adaptive row levels."""
+    n = bb.shape[0]
+    for f in range(fam.shape[0]):
+        for i in range(n):
+            r = f * n + i
+            if fam[f] == FAMILY_BARRIER:
+                floor[r], cap[r] = 0.0, bb[i]
+            elif fam[f] == FAMILY_GUARANTEE:
+                floor[r], cap[r] = beta_u, beta_u
+            else:
+                floor[r], cap[r] = 0.0, min(bb[i], beta_u)
+
+
+@numba.njit(cache=True)
+def _cvar_of(h, w, level, v, ws, order) -> float:
+    """``risk.cvar`` of one row of values ``h`` (L,) with weights ``w`` (L,) at ``level``."""
+    stable_argsort(h, order)
+    for j in range(h.shape[0]):
+        v[j] = h[order[j]]
+        ws[j] = w[order[j]]
+    return cvar_sorted_row(v, ws, level, False)
+
+
+@numba.njit(cache=True)
+def _true_cvar(u0, u1, kind, T, mode, kappa, smp, w, ov, r2, scale, p0, v0, bp, bv, levels, out):
+    """``certify.family_cvar`` of one family at ``u``: the true barrier ``kind`` after the look-ahead T,
+    its CVaR at ``levels`` (n,) into ``out`` (n,)."""
+    n, L = smp.shape[0], smp.shape[1]
+    pn0, pn1, vn0, vn1 = _next_state(p0, v0, bp, bv, u0, u1)
+    h, v, ws = np.empty(L), np.empty(L), np.empty(L)
+    order = np.empty(L, dtype=np.intp)
+    for i in range(n):
+        vx, vy = vn0 - ov[i, 0], vn1 - ov[i, 1]
+        for j in range(L):
+            qx, qy = lookahead_position(pn0 - smp[i, j, 0], pn1 - smp[i, j, 1], vx, vy, T, mode)
+            if kind == DISTANCE:
+                h[j] = qx * qx + qy * qy - r2[i]
+            else:
+                h[j] = barrier(kind, qx, qy, vx, vy, r2[i], kappa, scale[i])[0]
+        out[i] = _cvar_of(h, w[i], levels[i], v, ws, order)
+
+
+@numba.njit(cache=True)
+def _holds(a, gx, gy, w, c, levels, declared, u0, u1, certify_tol, contact_floor, smp, ov, r2, p0, v0, bp, bv,
+           mode) -> bool:
+    """``SoundStep._holds``: every stacked row of the problem linearised about ``u`` holds at ``u`` (and,
+    without contact rows, no contact at the declared levels)."""
+    rows, L = a.shape
+    h, v, ws = np.empty(L), np.empty(L), np.empty(L)
+    order = np.empty(L, dtype=np.intp)
+    for r in range(rows):
+        for j in range(L):
+            h[j] = a[r, j] + gx[r, j] * u0 + gy[r, j] * u1
+        cv = _cvar_of(h, w[r], levels[r], v, ws, order)
+        if not cv >= c[r] - certify_tol * (1.0 + abs(c[r])):
+            return False
+    if not contact_floor:
+        n = declared.shape[0]
+        cd = np.empty(n)
+        _true_cvar(u0, u1, DISTANCE, 0.0, mode, 1.0, smp, w, ov, r2, r2, p0, v0, bp, bv, declared, cd)
+        for i in range(n):
+            if not cd[i] >= -certify_tol:
+                return False
+    return True
+
+
+@numba.njit(cache=True)
+def _certify(u0, u1, fam, code, horizon, mode, kappa, smp, w, ov, r2, scale, p0, v0, bp, bv, c, row_levels,
+             declared, tol, cvar_true, cvar_dist, margin) -> bool:
+    """``certify.certify`` at ``u`` for the stacked families: ``cvar_true`` (first family), ``cvar_dist``
+    (declared levels) and the smallest margin over the families (n,) are written; returns the verdict."""
+    n = declared.shape[0]
+    cv = np.empty(n)
+    ok = True
+    for f in range(fam.shape[0]):
+        kind = code if fam[f] == FAMILY_BARRIER else DISTANCE
+        T = horizon if fam[f] != FAMILY_CONTACT else 0.0
+        _true_cvar(u0, u1, kind, T, mode, kappa, smp, w, ov, r2, scale, p0, v0, bp, bv, row_levels[f * n:(f + 1) * n],
+                   cv)
+        for i in range(n):
+            rhs = c[f * n + i]
+            m = cv[i] - rhs
+            margin[i] = m if f == 0 else min(margin[i], m)
+            if f == 0:
+                cvar_true[i] = cv[i]
+            if not m >= -tol * (1.0 + abs(rhs)):
+                ok = False
+    _true_cvar(u0, u1, DISTANCE, 0.0, mode, kappa, smp, w, ov, r2, scale, p0, v0, bp, bv, declared, cvar_dist)
+    for i in range(n):
+        if not cvar_dist[i] >= -tol:
+            ok = False
+    return ok
+
+
+@numba.njit(cache=True)
+def _grid_margins(fam, code, horizon, mode, kappa, smp, w, ov, r2, scale, p0, v0, bp, bv, c, row_levels,
+                  declared, tol, xs, ys):
+    """``SoundStep.grid_margins``: the true margin of every point of the ``xs`` x ``ys`` mesh (point
+    ``i * len(xs) + j`` is ``(xs[j], ys[i])``), shape (G,)."""
+    k = xs.shape[0]
+    n = declared.shape[0]
+    margins = np.empty(k * ys.shape[0])
+    cv = np.empty(n)
+    for gi in range(ys.shape[0]):
+        for gj in range(k):
+            u0, u1 = xs[gj], ys[gi]
+            m = np.inf
+            for f in range(fam.shape[0]):
+                kind = code if fam[f] == FAMILY_BARRIER else DISTANCE
+                T = horizon if fam[f] != FAMILY_CONTACT else 0.0
+                _true_cvar(u0, u1, kind, T, mode, kappa, smp, w, ov, r2, scale, p0, v0, bp, bv,
+                           row_levels[f * n:(f + 1) * n], cv)
+                fm = np.inf
+                for i in range(n):
+                    rhs = c[f * n + i]
+                    fm = min(fm, cv[i] - rhs + tol * (1.0 + abs(rhs)))
+                m = min(m, fm)
+            _true_cvar(u0, u1, DISTANCE, 0.0, mode, kappa, smp, w, ov, r2, scale, p0, v0, bp, bv, declared, cv)
+            fm = np.inf
+            for i in range(n):
+                fm = min(fm, cv[i] + tol)
+            margins[gi * k + gj] = min(m, fm)
+    return margins
+
+
+@numba.njit(cache=True)
+def _search(a, gx, gy, w, uniform, c, lo, hi, target, fam, bb, fparams, iparams):
+    """``SoundStep.search`` on one linearisation: ``(u0, u1, feasible, beta, num_solves, inconclusive)``."""
+    rows, L = a.shape
+    beta_u = fparams[F_BETA_U]
+    tol = fparams[F_TOL]
+    pool_ob = np.empty(32, dtype=np.intp)
+    pool_fl = np.empty((32, L), dtype=np.intp)
+    max_iter = 50 + 4 * rows
+    if iparams[I_FIXED] != 0:
+        levels = np.empty(rows)
+        _row_levels(fam, fparams[F_BETA], bb, True, fparams[F_BETA], beta_u, levels)
+        r = exact.solve(a, gx, gy, w, uniform, c, levels, lo, hi, target, tol, max_iter, pool_ob, pool_fl, 0, False)
+        return r[0][0], r[0][1], r[1] == exact.SOLVED, fparams[F_BETA], 1, r[1] == exact.MAX_ITERATIONS
+    floor, cap = np.empty(rows), np.empty(rows)
+    _row_bounds(fam, bb, beta_u, floor, cap)
+    res = search.search_rows(a, gx, gy, w, uniform, c, lo, hi, target, tol, max_iter, cap, floor, iparams[I_KIND],
+                             fparams[F_BISECTION_TOL], iparams[I_NUM_CANDIDATES], pool_ob, pool_fl, 0)
+    beta = res[5] if res[6] else bb.max()
+    return res[0][0], res[0][1], res[6], beta, res[7], res[8]
+
+
+@numba.njit(cache=True)
+def _derive_bb(hd, dl, delta_k, w, rs, fparams, iparams, uniform):
+    """``beta_bar_u`` per obstacle at a linearisation (``risk.beta_bar``; the shared scope takes the max)."""
+    bb, _ = beta_bar_rows(hd, dl, delta_k, w, rs, fparams[F_BETA_U], fparams[F_GAMMA], fparams[F_BETA_MAX],
+                          iparams[I_LOWER_TAIL] != 0, uniform)
+    if iparams[I_SHARED] != 0:
+        bb = np.full(bb.shape[0], bb.max())
+    return bb
+
+
+@numba.njit(cache=True)
+def _refine(ul0, ul1, fam, smp, w, wk, ov, r2, rs, scale, delta_k, c, p0, v0, bp, bv, lo, hi, target, uniform,
+            fparams, iparams):
+    """``SoundStep.refine`` about ``(ul0, ul1)``.
+
+    Returns:
+        ``(found, u0, u1, beta, bb, a, gx, gy, lin0, lin1, solves, inconclusive)``: the attempt's control
+        (when found), its level, caps and last problem (``a``, ``gx``, ``gy`` about ``(lin0, lin1)``).
+    """
+    n, L = smp.shape[0], smp.shape[1]
+    rows = fam.shape[0] * n
+    code, T, mode = iparams[I_BARRIER], fparams[F_LOOKAHEAD], iparams[I_MODE]
+    kappa, ctol, beta_u = fparams[F_KAPPA], fparams[F_CERTIFY_TOL], fparams[F_BETA_U]
+    derive = iparams[I_DERIVE] != 0
+    fixed = iparams[I_FIXED] != 0
+    contact_floor = iparams[I_CONTACT] != 0
+    a, gx, gy = np.empty((rows, L)), np.empty((rows, L)), np.empty((rows, L))
+    hd, dl = np.empty((n, L)), np.empty((n, L))
+    _linearise(ul0, ul1, fam, code, T, mode, kappa, smp, ov, r2, scale, p0, v0, bp, bv, a, gx, gy, hd, dl)
+    bb = _derive_bb(hd, dl, delta_k, w, rs, fparams, iparams, uniform) if derive else np.full(n, beta_u)
+    x0, x1, feasible, beta, solves, inc = _search(a, gx, gy, wk, uniform, c, lo, hi, target, fam, bb, fparams,
+                                                  iparams)
+    levels = np.empty(rows)
+    declared = np.empty(n)
+    a2, gx2, gy2 = np.empty((rows, L)), np.empty((rows, L)), np.empty((rows, L))
+    for it in range(iparams[I_REFINE] + 1):
+        if inc or not feasible:
+            return False, x0, x1, beta, bb, a, gx, gy, ul0, ul1, solves, inc
+        u0 = min(max(x0, lo[0]), hi[0])
+        u1 = min(max(x1, lo[1]), hi[1])
+        _row_levels(fam, beta, bb, fixed, fparams[F_BETA], beta_u, levels)
+        declared[:] = levels[:n]
+        _linearise(u0, u1, fam, code, T, mode, kappa, smp, ov, r2, scale, p0, v0, bp, bv, a2, gx2, gy2, hd, dl)
+        if _holds(a2, gx2, gy2, wk, c, levels, declared, u0, u1, ctol, contact_floor, smp, ov, r2, p0, v0, bp, bv,
+                  mode):
+            return _polish(u0, u1, beta, bb, levels, declared, a2, gx2, gy2, solves, fam, smp, w, wk, ov, r2, scale,
+                           c, p0, v0, bp, bv, lo, hi, target, uniform, fparams, iparams)
+        if it == iparams[I_REFINE]:
+            break
+        a, a2 = a2, a
+        gx, gx2 = gx2, gx
+        gy, gy2 = gy2, gy
+        ul0, ul1 = u0, u1
+        if derive:
+            bb = _derive_bb(hd, dl, delta_k, w, rs, fparams, iparams, uniform)
+        x0, x1, feasible, beta, s, inc = _search(a, gx, gy, wk, uniform, c, lo, hi, target, fam, bb, fparams,
+                                                 iparams)
+        solves += s
+    return False, x0, x1, beta, bb, a, gx, gy, ul0, ul1, solves, inc
+
+
+@numba.njit(cache=True)
+def _polish(u0, u1, beta, bb, levels, declared, a, gx, gy, solves, fam, smp, w, wk, ov, r2, scale, c, p0, v0, bp,
+            bv, lo, hi, target, uniform, fparams, iparams):
+    """``SoundStep.polish`` from the certified ``(u0, u1)`` with ``a``, ``gx``, ``gy`` linearised about it."""
+    n, L = smp.shape[0], smp.shape[1]
+    rows = a.shape[0]
+    code, T, mode = iparams[I_BARRIER], fparams[F_LOOKAHEAD], iparams[I_MODE]
+    t0 = min(max(target[0], lo[0]), hi[0])
+    t1 = min(max(target[1], lo[1]), hi[1])
+    a2, gx2, gy2 = np.empty((rows, L)), np.empty((rows, L)), np.empty((rows, L))
+    hd, dl = np.empty((n, L)), np.empty((n, L))
+    for _ in range(iparams[I_RELINEARIZE]):
+        if max(abs(u0 - t0), abs(u1 - t1)) < 1e-9:
+            break
+        solves += 1
+        pool_ob = np.empty(32, dtype=np.intp)
+        pool_fl = np.empty((32, L), dtype=np.intp)
+        r = exact.solve(a, gx, gy, wk, uniform, c, levels, lo, hi, target, fparams[F_TOL], 50 + 4 * rows, pool_ob,
+                        pool_fl, 0, False)
+        if r[1] == exact.MAX_ITERATIONS:
+            return False, u0, u1, beta, bb, a, gx, gy, u0, u1, solves, True
+        if r[1] != exact.SOLVED:
+            break
+        v0_ = min(max(r[0][0], lo[0]), hi[0])
+        v1_ = min(max(r[0][1], lo[1]), hi[1])
+        _linearise(v0_, v1_, fam, code, T, mode, fparams[F_KAPPA], smp, ov, r2, scale, p0, v0, bp, bv, a2, gx2, gy2,
+                   hd, dl)
+        if not _holds(a2, gx2, gy2, wk, c, levels, declared, v0_, v1_, fparams[F_CERTIFY_TOL],
+                      iparams[I_CONTACT] != 0, smp, ov, r2, p0, v0, bp, bv, mode):
+            break
+        moved = max(abs(v0_ - u0), abs(v1_ - u1))
+        u0, u1 = v0_, v1_
+        a, a2 = a2, a
+        gx, gx2 = gx2, gx
+        gy, gy2 = gy2, gy
+        if moved < 1e-6:
+            break
+    return True, u0, u1, beta, bb, a, gx, gy, u0, u1, solves, False
+
+
+@numba.njit(cache=True)
+def _env_step(b, rows_b, robot, obstacles, samples, weights, r_safe, scale_all, p0_all, v0_all, bp, bv, box,
+              u_target, fam, fparams, iparams, out_f, out_i, out_obstacle, prob_a, prob_gx, prob_gy, prob_c,
+              want_problem):
+    """``SoundStep.run`` for env ``b`` (in-range rows ``rows_b``) with its certification, into the outputs."""
+    n = rows_b.shape[0]
+    L = weights.shape[2]
+    k = fam.shape[0]
+    code, T, mode = iparams[I_BARRIER], fparams[F_LOOKAHEAD], iparams[I_MODE]
+    kappa, gamma, ctol, beta_u = fparams[F_KAPPA], fparams[F_GAMMA], fparams[F_CERTIFY_TOL], fparams[F_BETA_U]
+    fixed = iparams[I_FIXED] != 0
+    smp = np.empty((n, L, 2))
+    w = np.empty((n, L))
+    ov = np.empty((n, 2))
+    r2, rs, scale, h_k, delta_k = np.empty(n), np.empty(n), np.empty(n), np.empty(n), np.empty(n)
+    c = np.zeros(k * n)
+    lo = np.array([box[b, 0], box[b, 1]])
+    hi = np.array([box[b, 2], box[b, 3]])
+    target = np.array([u_target[b, 0], u_target[b, 1]])
+    p0 = np.array([p0_all[b, 0], p0_all[b, 1]])
+    v0 = np.array([v0_all[b, 0], v0_all[b, 1]])
+    g1 = 1.0 - gamma
+    uniform = True
+    for q in range(n):
+        r = rows_b[q]
+        smp[q] = samples[b, r]
+        w[q] = weights[b, r]
+        for j in range(1, L):
+            if w[q, j] != w[q, 0]:
+                uniform = False
+        ov[q, 0], ov[q, 1] = obstacles[b, r, 2], obstacles[b, r, 3]
+        rs[q] = r_safe[b, r]
+        r2[q] = rs[q] * rs[q]
+        scale[q] = scale_all[b, r]
+        vx, vy = robot[b, 2] - ov[q, 0], robot[b, 3] - ov[q, 1]
+        qx, qy = lookahead_position(robot[b, 0] - obstacles[b, r, 0], robot[b, 1] - obstacles[b, r, 1], vx, vy, T,
+                                    mode)
+        res = barrier(code, qx, qy, vx, vy, r2[q], kappa, scale[q])
+        h_k[q] = res[0]
+        delta_k[q] = res[6]
+        for f in range(k):
+            if fam[f] == FAMILY_BARRIER:
+                c[f * n + q] = g1 * h_k[q]
+            elif fam[f] == FAMILY_GUARANTEE:
+                c[f * n + q] = g1 * (qx * qx + qy * qy - r2[q])
+    wk = np.empty((k * n, L))
+    for f in range(k):
+        wk[f * n:(f + 1) * n] = w
+    att = _refine(min(max(target[0], lo[0]), hi[0]), min(max(target[1], lo[1]), hi[1]),
+                  fam, smp, w, wk, ov, r2, rs, scale, delta_k, c, p0, v0, bp, bv, lo, hi, target, uniform, fparams,
+                  iparams)
+    found, u0, u1, beta, bb, a, gx, gy, lin0, lin1, solves, inc = att
+    status = STATUS_SOLVED
+    if not found and not inc:
+        first_bb = bb
+        beta_hi = fparams[F_BETA] if fixed else bb.max()
+        levels = np.empty(k * n)
+        _row_levels(fam, beta_hi, first_bb, fixed, fparams[F_BETA], beta_u, levels)
+        declared = levels[:n].copy()
+        g = iparams[I_RESTART_GRID]
+        xs = _linspace(lo[0], hi[0], g)
+        ys = _linspace(lo[1], hi[1], g)
+        margins = _grid_margins(fam, code, T, mode, kappa, smp, w, ov, r2, scale, p0, v0, bp, bv, c, levels,
+                                declared, ctol, xs, ys)
+        order = np.argsort(-margins, kind="mergesort")
+        for q in range(min(iparams[I_RESTARTS], margins.shape[0])):
+            pt = order[q]
+            att2 = _refine(xs[pt % g], ys[pt // g], fam, smp, w, wk, ov, r2, rs, scale, delta_k, c, p0, v0, bp, bv,
+                           lo, hi, target, uniform, fparams, iparams)
+            ok2, x0, x1, beta2, bb2, a2, gx2, gy2, l0, l1, s2, inc2 = att2
+            solves += s2
+            if inc2:
+                inc = True
+                break
+            if ok2:
+                found, u0, u1, beta, bb, a, gx, gy, lin0, lin1 = ok2, x0, x1, beta2, bb2, a2, gx2, gy2, l0, l1
+                break
+        if not found and not inc:
+            t0 = min(max(target[0], lo[0]), hi[0])
+            t1 = min(max(target[1], lo[1]), hi[1])
+            best, pick = np.inf, -1
+            for q in range(margins.shape[0]):
+                if margins[q] >= 0.0:
+                    d = (xs[q % g] - t0) ** 2 + (ys[q // g] - t1) ** 2
+                    if d < best:
+                        best, pick = d, q
+            if pick >= 0:
+                cvt, cvd, mg = np.empty(n), np.empty(n), np.empty(n)
+                if _certify(xs[pick % g], ys[pick // g], fam, code, T, mode, kappa, smp, w, ov, r2, scale, p0, v0, bp,
+                            bv, c, levels, declared, ctol, cvt, cvd, mg):
+                    found, u0, u1, beta, bb, status = True, xs[pick % g], ys[pick // g], beta_hi, first_bb, STATUS_GRID
+    out_i[b, R_SOLVES] = solves
+    out_i[b, R_INCONCLUSIVE] = 1 if inc else 0
+    out_i[b, R_FOUND] = 1 if found and not inc else 0
+    if not found or inc:
+        return
+    u0 = min(max(u0, lo[0]), hi[0])
+    u1 = min(max(u1, lo[1]), hi[1])
+    levels = np.empty(k * n)
+    _row_levels(fam, beta, bb, fixed, fparams[F_BETA], beta_u, levels)
+    declared = levels[:n].copy()
+    cv_lin = np.empty(n)
+    exact.cvar_at(a[:n], gx[:n], gy[:n], w, False, c[:n], declared, u0, u1, cv_lin)
+    cvt, cvd, mg = np.empty(n), np.empty(n), np.empty(n)
+    certified = _certify(u0, u1, fam, code, T, mode, kappa, smp, w, ov, r2, scale, p0, v0, bp, bv, c, levels,
+                         declared, ctol, cvt, cvd, mg)
+    out_f[b, 0], out_f[b, 1], out_f[b, 2], out_f[b, 3], out_f[b, 4] = u0, u1, beta, lin0, lin1
+    out_i[b, R_STATUS] = status
+    out_i[b, R_CERTIFIED] = 1 if certified else 0
+    for q in range(n):
+        r = rows_b[q]
+        out_obstacle[O_LEVELS, b, r] = declared[q]
+        out_obstacle[O_CAPS, b, r] = bb[q]
+        out_obstacle[O_CVAR, b, r] = cv_lin[q]
+        out_obstacle[O_H_K, b, r] = h_k[q]
+        out_obstacle[O_DELTA, b, r] = delta_k[q]
+        out_obstacle[O_RHS, b, r] = c[q]
+        out_obstacle[O_CVAR_TRUE, b, r] = cvt[q]
+        out_obstacle[O_CVAR_DIST, b, r] = cvd[q]
+        out_obstacle[O_MARGIN, b, r] = mg[q]
+    if want_problem:
+        prob_a[b, :k * n] = a
+        prob_gx[b, :k * n] = gx
+        prob_gy[b, :k * n] = gy
+        prob_c[b, :k * n] = c
+
+
+@numba.njit(cache=True)
+def step(
+    robot: np.ndarray,
+    obstacles: np.ndarray,
+    index: np.ndarray,
+    count: np.ndarray,
+    samples: np.ndarray,
+    weights: np.ndarray,
+    r_safe: np.ndarray,
+    scale: np.ndarray,
+    p0: np.ndarray,
+    v0: np.ndarray,
+    bp: np.ndarray,
+    bv: np.ndarray,
+    box: np.ndarray,
+    u_target: np.ndarray,
+    families: np.ndarray,
+    fparams: np.ndarray,
+    iparams: np.ndarray,
+    out_f: np.ndarray,
+    out_i: np.ndarray,
+    out_obstacle: np.ndarray,
+    prob_a: np.ndarray,
+    prob_gx: np.ndarray,
+    prob_gy: np.ndarray,
+    prob_c: np.ndarray,
+    want_problem: bool,
+) -> None:
+    """``SoundStep.run`` and the certification of its control for every env with obstacles in range.
+
+    Args:
+        robot (B, 7), obstacles (B, R, 5): the observation (float64).
+        index (B, R), count (B,): in-range rows of each env (first ``count[b]`` of ``index[b]``).
+        samples (B, R, L, 2), weights (B, R, L): predicted positions at k+1 and their normalised weights.
+        r_safe, scale (B, R): barrier settings. p0, v0 (B, 2), bp, bv (2, 2): the next-state maps.
+        box (B, 4): ``lo0, lo1, hi0, hi1``. u_target (B, 2): the nominal (plus the liveness bias).
+        families (K,): the stacked families (``FAMILY_*`` codes, barrier first).
+        fparams: ``F_*`` settings; iparams: ``I_*`` settings.
+        out_f (B, 5): u_safe, beta_k, the last problem's linearisation point (found envs).
+        out_i (B, 5): ``R_*`` (found, status code, num_solves, inconclusive, certified).
+        out_obstacle (9, B, R): ``O_*`` per-obstacle outputs of found envs on in-range rows.
+        prob_a, prob_gx, prob_gy (B, K R, L), prob_c (B, K R): the last problem's rows (with ``want_problem``).
+    """
+    for b in range(weights.shape[0]):
+        n = count[b]
+        if n == 0:
+            continue
+        _env_step(b, index[b, :n], robot, obstacles, samples, weights, r_safe, scale, p0, v0, bp, bv, box,
+                  u_target, families, fparams, iparams, out_f, out_i, out_obstacle, prob_a, prob_gx, prob_gy, prob_c,
+                  want_problem)
+
+
+def warmup() -> None:
+    """Compile (or load) the kernel of this module."""
+    B, R, L = 1, 1, 2
+    f2 = np.ones((B, R))
+    obstacles = np.array([[[1.0, 0.0, -0.5, 0.0, 0.3]]])
+    robot = np.array([[0.0, 0.0, 0.5, 0.0, 5.0, 0.0, 0.3]])
+    samples = np.array([[[[0.95, 0.0], [0.95, 0.1]]]])
+    fparams = np.array([10.0, 0.1, 1e-9, 0.5, 0.99, 1e-3, 1e-6, 1.0, 0.5])
+    iparams = np.array([3, 1, 1, 0, 0, 10, 2, 3, 0, 1, 1, 3, 2, 0], dtype=np.intp)
+    step(robot, obstacles, np.zeros((B, R), dtype=np.intp), np.ones(B, dtype=np.intp), samples,
+         np.full((B, R, L), 0.5), f2 * 0.6, f2, np.zeros((B, 2)), np.zeros((B, 2)), 0.005 * np.eye(2),
+         0.1 * np.eye(2), np.array([[-1.0, -1.0, 1.0, 1.0]]), np.zeros((B, 2)), np.array([0, 1, 2], dtype=np.intp),
+         fparams, iparams, np.zeros((B, NUM_FLOAT_OUTPUTS)), np.zeros((B, NUM_INT_OUTPUTS), dtype=np.intp),
+         np.full((NUM_OBSTACLE_OUTPUTS, B, R), np.nan), np.zeros((1, 1, 1)), np.zeros((1, 1, 1)),
+         np.zeros((1, 1, 1)), np.zeros((1, 1)), False)

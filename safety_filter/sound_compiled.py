@@ -1,0 +1,369 @@
+"""The compiled path of the sound formulation (``formulation="sound"``), single steps and batches.
+
+:func:`decide` (called by :meth:`safety_filter.SafetyFilter.decide`) and :func:`filter_batch` (called by
+:func:`safety_filter.batch.filter_batch`) run :func:`safety_filter.kernels.sound.step` -- the whole of
+:meth:`safety_filter.sound.SoundStep.run` and the certification of its control, per env -- and pack its
+arrays into a :class:`~safety_filter.filter.FilterInfo` or a :class:`~safety_filter.batch.BatchInfo`
+equal to the reference path's (to 1e-9 on every field).
+
+The liveness bias stays in Python: it is computed before the kernel (per env of a batch, from that
+env's own monitor) and the kernel gets the biased nominal ``u_target``. Envs the kernel does not finish
+(nothing feasible and certified: the fallback; or an inconclusive solve) take the reference step with
+the same bias.
+
+The path runs only for configs it reproduces (:func:`supports`): every ``FilterConfig`` field outside
+:data:`KNOWN_CONFIG` must keep its default value, so fields added later fall back to the reference path
+until the kernel implements them.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from . import barriers
+from .config import FilterConfig
+from .problem import LinearizedProblem
+
+if TYPE_CHECKING:  # pragma: no cover
+    from .batch import BatchInfo, _Batch
+    from .filter import FilterInfo, SafetyFilter, StepModel
+
+KNOWN_CONFIG = frozenset({
+    "barrier", "kappa", "zone_variant", "v_est", "margin", "gamma", "h_k_obstacle", "risk", "beta", "beta_u",
+    "derive_beta_bar", "beta_max", "beta_bar_scope", "delta_tail", "adaptive_search", "num_candidates",
+    "bisection_tol", "relinearize_iters", "linearization_restarts", "restart_grid", "max_obstacles", "solver",
+    "solver_options", "tol", "formulation", "lookahead", "lookahead_mode", "explicit_guarantee", "contact_floor",
+    "refine_iters", "certify_tol", "on_infeasible", "fallback", "fallback_grid", "liveness", "stall_speed",
+    "stall_time", "stall_goal_distance", "liveness_bias", "liveness_hold",
+})
+"""``FilterConfig`` fields the compiled sound path implements (the fallback and liveness ones run in Python)."""
+
+KNOWN_INFO = frozenset({
+    "beta_k", "beta_bar_u", "feasible", "intervened", "u_nominal", "u_safe", "status", "num_solves", "solve_time",
+    "num_in_range", "in_range", "h_k", "cvar", "delta", "r_safe", "levels", "beta_bar_u_per_obstacle", "violation",
+    "certified", "fallback", "rhs", "cvar_dist", "cvar_true", "margin", "liveness_bias", "problem",
+})
+"""``FilterInfo`` fields the compiled sound path fills."""
+
+_SUPPORT_CACHE: dict[int, tuple[FilterConfig, bool]] = {}
+
+
+def supports(config: FilterConfig, info_fields: tuple[str, ...] | None = None) -> bool:
+    """Whether the compiled sound path reproduces the reference step for ``config``.
+
+    True for ``formulation="sound"`` with the exact solver (no options), a barrier of
+    :data:`safety_filter.kernels.sound.BARRIER_CODES`, every field outside :data:`KNOWN_CONFIG` at
+    its default, and (if given) every ``FilterInfo`` field in :data:`KNOWN_INFO`. Cached per config.
+    """
+    from .kernels.sound import BARRIER_CODES
+
+    if info_fields is not None and not all(name in KNOWN_INFO for name in info_fields):
+        return False
+    cached = _SUPPORT_CACHE.get(id(config))
+    if cached is not None and cached[0] is config:
+        return cached[1]
+    ok = (config.formulation == "sound" and config.solver == "exact" and not config.solver_options
+          and config.barrier in BARRIER_CODES and config.risk in ("adaptive", "fixed"))
+    if ok:
+        defaults = FilterConfig()
+        ok = all(getattr(config, f.name) == getattr(defaults, f.name)
+                 for f in dataclasses.fields(config) if f.name not in KNOWN_CONFIG)
+    if len(_SUPPORT_CACHE) > 256:
+        _SUPPORT_CACHE.clear()
+    _SUPPORT_CACHE[id(config)] = (config, ok)
+    return ok
+
+
+@dataclass(frozen=True)
+class KernelInput:
+    """The padded arrays of a batch the kernel reads (B envs, R rows, L samples).
+
+    Attributes:
+        robot: (B, 7); obstacles: (B, R, 5); in_range: (B, R) bool.
+        samples: (B, R, L, 2) [m]; weights: (B, R, L), normalised on in-range rows.
+        u_target: (B, 2), the nominal plus the liveness bias; lower, upper: (B, 2) control box.
+    """
+
+    robot: np.ndarray
+    obstacles: np.ndarray
+    in_range: np.ndarray
+    samples: np.ndarray
+    weights: np.ndarray
+    u_target: np.ndarray
+    lower: np.ndarray
+    upper: np.ndarray
+
+
+@dataclass(frozen=True)
+class KernelOutput:
+    """What the kernel decided, per env (B,) and per row (B, R), NaN off range and on envs not found.
+
+    Attributes:
+        found: (B,) the kernel returned a certified solution (else the reference step must run).
+        u: (B, 2) u_safe; beta: (B,) beta_k; u_lin: (B, 2) linearisation point of the last problem.
+        status: (B,) code of :data:`safety_filter.kernels.sound.STATUS_NAMES`.
+        num_solves: (B,); certified: (B,) bool.
+        levels, caps, cvar, h_k, delta, rhs, cvar_true, cvar_dist, margin, r_safe: (B, R).
+        problem: ``(a, gx, gy, c)`` of the last problem, (B, K R, L) and (B, K R), or None.
+        num_families: K.
+    """
+
+    found: np.ndarray
+    u: np.ndarray
+    beta: np.ndarray
+    u_lin: np.ndarray
+    status: np.ndarray
+    num_solves: np.ndarray
+    certified: np.ndarray
+    levels: np.ndarray
+    caps: np.ndarray
+    cvar: np.ndarray
+    h_k: np.ndarray
+    delta: np.ndarray
+    rhs: np.ndarray
+    cvar_true: np.ndarray
+    cvar_dist: np.ndarray
+    margin: np.ndarray
+    r_safe: np.ndarray
+    problem: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None
+    num_families: int
+
+
+def _families(config: FilterConfig) -> np.ndarray:
+    """Family codes of ``SoundStep.specs``, in order (K,)."""
+    from .kernels import sound as ksound
+
+    fams = [ksound.FAMILY_BARRIER]
+    if config.explicit_guarantee:
+        fams.append(ksound.FAMILY_GUARANTEE)
+    if config.contact_floor:
+        fams.append(ksound.FAMILY_CONTACT)
+    return np.array(fams, dtype=np.intp)
+
+
+def _params(config: FilterConfig) -> tuple[np.ndarray, np.ndarray]:
+    """``(fparams, iparams)`` of the kernel (:mod:`safety_filter.kernels.sound` ``F_*`` and ``I_*``)."""
+    from .kernels import search as ksearch
+    from .kernels import sound as ksound
+
+    fixed = config.risk == "fixed"
+    derive = not fixed and barriers.is_zone(config.barrier) and config.derive_beta_bar
+    fparams = np.array([config.kappa, config.gamma, config.tol, config.beta_u, config.beta_max, config.bisection_tol,
+                        config.certify_tol, config.lookahead, config.beta], dtype=float)
+    iparams = np.array([
+        ksound.BARRIER_CODES[config.barrier], derive, config.delta_tail == "lower", config.beta_bar_scope == "shared",
+        ksearch.GRID if config.adaptive_search == "grid" else ksearch.BISECTION, config.num_candidates,
+        config.linearization_restarts, config.restart_grid, ksound.MODE_CODES[config.lookahead_mode],
+        config.explicit_guarantee, config.contact_floor, config.refine_iters, config.relinearize_iters, fixed,
+    ], dtype=np.intp)
+    return fparams, iparams
+
+
+def run_kernel(sf: SafetyFilter, data: KernelInput, want_problem: bool = False) -> KernelOutput:
+    """Run :func:`safety_filter.kernels.sound.step` on ``data`` for ``sf``'s config and dynamics."""
+    from .kernels import sound as ksound
+
+    cfg = sf.config
+    robot, obs = data.robot, data.obstacles
+    b, rows = data.in_range.shape
+    L = data.weights.shape[2]
+    r_safe = barriers.safe_radius(robot[:, 6:7], obs[..., 4], cfg.margin)
+    if barriers.is_zone(cfg.barrier):
+        scale = barriers.zone_scale(obs[..., 2:4], cfg.zone_variant, cfg.v_est)
+    else:
+        scale = np.zeros((b, rows))
+    maps = sf.dynamics.next_maps(robot[:, 0:2], robot[:, 2:4])
+    count = data.in_range.sum(axis=1)
+    index = np.argsort(~data.in_range, axis=1, kind="stable")
+    fams = _families(cfg)
+    k = fams.shape[0]
+    fparams, iparams = _params(cfg)
+    out_f = np.full((b, ksound.NUM_FLOAT_OUTPUTS), np.nan)
+    out_i = np.zeros((b, ksound.NUM_INT_OUTPUTS), dtype=np.intp)
+    out_o = np.full((ksound.NUM_OBSTACLE_OUTPUTS, b, rows), np.nan)
+    shape = (b, k * rows, L) if want_problem else (1, 1, 1)
+    prob = (np.zeros(shape), np.zeros(shape), np.zeros(shape), np.zeros(shape[:2]))
+    c64 = _kernel_array
+    ksound.step(
+        c64(robot), c64(obs), c64(index), c64(count), c64(data.samples), c64(data.weights), c64(r_safe),
+        c64(scale, dtype=float), c64(np.broadcast_to(maps.p0, (b, 2))), c64(np.broadcast_to(maps.v0, (b, 2))),
+        c64(maps.Bp, dtype=float), c64(maps.Bv, dtype=float),
+        np.concatenate([data.lower, data.upper], axis=1), c64(data.u_target), fams, fparams, iparams, out_f, out_i,
+        out_o, *prob, want_problem,
+    )
+    found = out_i[:, ksound.R_FOUND] != 0
+    return KernelOutput(
+        found=found, u=out_f[:, 0:2], beta=out_f[:, 2], u_lin=out_f[:, 3:5], status=out_i[:, ksound.R_STATUS],
+        num_solves=out_i[:, ksound.R_SOLVES], certified=out_i[:, ksound.R_CERTIFIED] != 0,
+        levels=out_o[ksound.O_LEVELS], caps=out_o[ksound.O_CAPS], cvar=out_o[ksound.O_CVAR], h_k=out_o[ksound.O_H_K],
+        delta=out_o[ksound.O_DELTA], rhs=out_o[ksound.O_RHS], cvar_true=out_o[ksound.O_CVAR_TRUE],
+        cvar_dist=out_o[ksound.O_CVAR_DIST], margin=out_o[ksound.O_MARGIN],
+        r_safe=np.where(data.in_range, r_safe, np.nan), problem=prob if want_problem else None, num_families=k,
+    )
+
+
+def _kernel_array(x: Any, dtype: Any = None) -> np.ndarray:
+    """``x`` as a C-contiguous, writable array (one compiled signature for every call)."""
+    if type(x) is np.ndarray and (dtype is None or x.dtype == dtype):
+        if x.flags.c_contiguous and x.flags.writeable:
+            return x
+    return np.array(x, dtype=dtype, order="C")
+
+
+# ------------------------------------------------------------------------------------------ single step
+def decide(sf: SafetyFilter, model: StepModel) -> tuple[np.ndarray, FilterInfo] | None:
+    """:meth:`SafetyFilter.decide` of a sound step on the kernel, or None where the reference step must run
+    (nothing feasible and certified, or an inconclusive solve). ``model`` has obstacles in range."""
+    from .filter import FilterInfo
+    from .kernels import sound as ksound
+
+    scene, barrier = model.scene, model.barrier
+    n = scene.num_obstacles
+    robot = np.zeros((1, 7))
+    robot[0, 0:2], robot[0, 2:4], robot[0, 6] = scene.position, scene.velocity, scene.robot_radius
+    obstacles = np.empty((1, n, 5))
+    obstacles[0, :, 0:2], obstacles[0, :, 2:4] = scene.obstacle_position, scene.obstacle_velocity
+    obstacles[0, :, 4] = scene.obstacle_radius
+    data = KernelInput(robot, obstacles, np.ones((1, n), dtype=bool), scene.samples[None], scene.weights[None],
+                       model.u_target[None], model.lower[None], model.upper[None])
+    out = run_kernel(sf, data, want_problem=True)
+    if not out.found[0]:
+        return None
+    u = out.u[0].copy()
+    k = out.num_families
+    a, gx, gy, c = (p[0] for p in out.problem)
+    problem = LinearizedProblem(
+        u_nominal=np.asarray(model.u_target, dtype=float), lower=model.lower, upper=model.upper, a=a,
+        g=np.stack([gx, gy], axis=-1), weights=np.tile(scene.weights, (k, 1)), c=c, u_lin=out.u_lin[0].copy(),
+    )
+    nan = np.full(scene.num_rows, np.nan)
+    in_range = np.zeros(scene.num_rows, dtype=bool)
+    in_range[scene.index] = True
+
+    def full(values: np.ndarray) -> np.ndarray:
+        row = nan.copy()
+        row[scene.index] = values[0]
+        return row
+
+    bb = out.caps[:, :n]
+    return u, FilterInfo(
+        beta_k=float(out.beta[0]), beta_bar_u=float(np.max(bb)), feasible=True,
+        intervened=bool(np.max(np.abs(u - model.u_clipped)) > 1e-9), u_nominal=model.u_nominal, u_safe=u.copy(),
+        status=ksound.STATUS_NAMES[int(out.status[0])], num_solves=int(out.num_solves[0]),
+        solve_time=time.perf_counter() - model.started, num_in_range=n, in_range=in_range, h_k=full(out.h_k),
+        cvar=full(out.cvar), delta=full(out.delta), r_safe=full(barrier.r_safe[None]), levels=full(out.levels),
+        beta_bar_u_per_obstacle=full(bb), violation=0.0, certified=bool(out.certified[0]), fallback=False,
+        rhs=full(out.rhs), cvar_dist=full(out.cvar_dist), cvar_true=full(out.cvar_true), margin=full(out.margin),
+        liveness_bias=model.liveness_bias, problem=problem,
+    )
+
+
+# ------------------------------------------------------------------------------------------ batch
+class _GivenBias:
+    """Stands in for an env's liveness monitor on the reference path: this step's bias is already known
+    (the env's monitor was advanced once, before the kernel ran)."""
+
+    def __init__(self, bias: np.ndarray) -> None:
+        self.bias = bias
+
+    def update(self, position: np.ndarray, goal: np.ndarray) -> np.ndarray:
+        """The known bias, shape (2,) (``position`` and ``goal`` are ignored)."""
+        return self.bias.copy()
+
+
+def filter_batch(sf: SafetyFilter, observations: dict[str, Any], batch: _Batch, info_fields: tuple[str, ...],
+                 phases: dict[str, float], started: float) -> tuple[np.ndarray, BatchInfo]:
+    """:func:`safety_filter.batch.filter_batch` of a sound config (:func:`supports`): every env in one kernel
+    call, the envs it does not finish on the reference step; equal to ``sf.filter`` per env."""
+    from .filter import NOMINAL_BOUND
+
+    t0 = time.perf_counter()
+    cfg = sf.config
+    b, rows = batch.in_range.shape
+    robot = batch.robot
+    u_nom = np.clip(batch.u_nominal, -NOMINAL_BOUND, NOMINAL_BOUND)
+    bias = np.zeros((b, 2))
+    if sf.liveness is not None:
+        for i in range(b):  # each env keeps its own stall history
+            bias[i] = sf.env_liveness(i).update(robot[i, 0:2], robot[i, 4:6])
+    u_target = u_nom + bias
+    lo, hi = sf.dynamics.control_box(robot[:, 2:4])
+    lo, hi = np.broadcast_to(lo, (b, 2)), np.broadcast_to(hi, (b, 2))
+    t1 = time.perf_counter()
+    out = run_kernel(sf, KernelInput(robot, batch.obstacles, batch.in_range, batch.samples, batch.weights, u_target,
+                                     lo, hi))
+    t2 = time.perf_counter()
+    info = _pack(sf, batch, out, u_nom, u_target, bias, lo, hi)
+    t3 = time.perf_counter()
+    none = info.num_in_range == 0
+    todo = np.flatnonzero(~out.found & ~none)
+    if todo.size:
+        _reference(sf, observations, batch, todo, bias, info, info_fields)
+    t4 = time.perf_counter()
+    info.solve_time[~info.reference] = (t3 - started) / b
+    phases.update({"linearize": t1 - t0, "decide": t2 - t1, "pack": t3 - t2, "reference": t4 - t3})
+    info.phase_time = phases
+    return info.u_safe.copy(), info
+
+
+def _pack(sf: SafetyFilter, batch: _Batch, out: KernelOutput, u_nom: np.ndarray, u_target: np.ndarray,
+          bias: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> BatchInfo:
+    """The :class:`BatchInfo` of the envs the kernel finished and of the envs without obstacles in range."""
+    from . import batch as sbatch
+    from .kernels import sound as ksound
+
+    b, rows = batch.in_range.shape
+    info = sbatch._empty(b, rows)
+    extra = sbatch._certificate_arrays(info)
+    count = batch.in_range.sum(axis=1)
+    none = count == 0
+    u0 = np.minimum(np.maximum(u_target, lo), hi)
+    u_clipped = np.minimum(np.maximum(u_nom, lo), hi)
+    u = np.where(none[:, None], u0, out.u)
+    info.u_nominal[:] = u_nom
+    info.u_safe[:] = u
+    info.in_range[:] = batch.in_range
+    info.num_in_range[:] = count
+    info.feasible[:] = out.found | none
+    info.intervened[:] = np.max(np.abs(u - u_clipped), axis=1) > 1e-9
+    status = np.asarray(ksound.STATUS_NAMES)[np.clip(out.status, 0, len(ksound.STATUS_NAMES) - 1)]
+    info.status[:] = np.where(none, "no_obstacles", status)
+    info.num_solves[:] = np.where(none, 0, out.num_solves)
+    info.beta_k[:] = np.where(none, sf.risk_policy.default_beta, out.beta)
+    bb_max = np.max(np.where(batch.in_range, out.caps, -np.inf), axis=1, initial=-np.inf)
+    info.beta_bar_u[:] = np.where(none, float(sf.config.beta_u), bb_max)
+    info.h_k, info.cvar, info.delta, info.levels = out.h_k, out.cvar, out.delta, out.levels
+    info.beta_bar_u_per_obstacle, info.r_safe = out.caps, out.r_safe
+    extra["certified"][:] = out.certified | none
+    extra["fallback"][:] = False
+    extra["rhs"][:], extra["cvar_dist"][:], extra["cvar_true"][:] = out.rhs, out.cvar_dist, out.cvar_true
+    extra["margin"][:] = out.margin
+    extra["liveness_bias"][:] = bias
+    return info
+
+
+def _reference(sf: SafetyFilter, observations: dict[str, Any], batch: _Batch, envs: np.ndarray, bias: np.ndarray,
+               info: BatchInfo, info_fields: tuple[str, ...]) -> None:
+    """The reference step (:meth:`SafetyFilter.decide_reference`) of ``envs`` with their known liveness bias,
+    written into ``info`` (extra ``FilterInfo`` fields too)."""
+    from . import batch as sbatch
+
+    extras = [name for name in info_fields if name not in sbatch._KNOWN_INFO]
+    shared = sf.liveness
+    try:
+        for i in envs:
+            obs_i = {key: np.asarray(value)[i] for key, value in observations.items()}
+            sf.liveness = _GivenBias(bias[i]) if shared is not None else None
+            _, finfo = sf.decide_reference(sf.prepare(obs_i, batch.u_nominal[i]))
+            sbatch._write(info, int(i), finfo)
+            for name in extras:
+                value = getattr(finfo, name)
+                if isinstance(value, (bool, int, float, np.ndarray, np.bool_, np.floating)):
+                    sbatch._extra_array(info, name, value)[i] = value
+    finally:
+        sf.liveness = shared
