@@ -14,6 +14,10 @@ controls and diagnostics as ``[sf.filter(obs_i, u_i) for i]``, as arrays with a 
    the decision runs in :func:`safety_filter.kernels.batch.decide` (set :data:`FUSED` to False to
    force this generic path).
 
+A config with ``formulation="sound"`` runs every env through the compiled sound kernel in one call
+(:func:`safety_filter.sound_compiled.filter_batch`), the fallback on the kernel's outcome where nothing is
+certified; its liveness bias is computed per env before the kernel.
+
 Envs that need more take the reference path ``sf.filter(obs_i, u_i)``, so both give identical
 answers: steps that stay infeasible (the fallback; when the restarts already failed on the compiled
 path, the reference step runs without them), an inconclusive solve, ``relinearize_iters > 0``, a

@@ -25,7 +25,8 @@ returns the safe control with a :class:`FilterInfo`. Per step:
    true barrier constraint(s) and the contact condition at the returned control (``certified``).
 
 With ``formulation="sound"`` (preset ``"Proposed (sound)"``) steps 3-6 are those of
-:mod:`safety_filter.sound`. With ``liveness=True`` a deadlock bias is added to the nominal first
+:mod:`safety_filter.sound`; on the compiled path (:func:`safety_filter.kernels.use_compiled`) they and the
+certification run in one kernel (:mod:`safety_filter.sound_compiled`) with the same results. With ``liveness=True`` a deadlock bias is added to the nominal first
 (:mod:`safety_filter.liveness`).
 
 What ``feasible`` certifies for the paper's presets
@@ -521,7 +522,7 @@ class SafetyFilter:
             return model.u0, self._info_without_obstacles(model)
         if self.config.formulation == "sound" and kernels.use_compiled() and sound_compiled.supports(
                 self.config, tuple(FilterInfo.__dataclass_fields__)):
-            done = sound_compiled.decide(self, model)  # None: nothing certified, the reference step decides
+            done = sound_compiled.decide(self, model)  # None: an inconclusive solve, the reference step decides
             if done is not None:
                 return done
         return self.decide_reference(model)

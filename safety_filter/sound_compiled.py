@@ -104,8 +104,10 @@ class KernelOutput:
     """What the kernel decided, per env (B,) and per row (B, R), NaN off range and on envs not found.
 
     Attributes:
-        found: (B,) the kernel returned a certified solution (else the reference step must run).
-        u: (B, 2) u_safe; beta: (B,) beta_k; u_lin: (B, 2) linearisation point of the last problem.
+        found: (B,) the kernel returned a certified solution.
+        inconclusive: (B,) a solve reached its iteration limit: the reference step must run.
+        u: (B, 2) u_safe (found envs); beta: (B,) beta_k; u_lin: (B, 2) linearisation point of the last
+            problem (on envs not found: of ``SoundStep.run``'s first attempt).
         status: (B,) code of :data:`safety_filter.kernels.sound.STATUS_NAMES`.
         num_solves: (B,); certified: (B,) bool.
         levels, caps, cvar, h_k, delta, rhs, cvar_true, cvar_dist, margin, r_safe: (B, R).
@@ -114,6 +116,7 @@ class KernelOutput:
     """
 
     found: np.ndarray
+    inconclusive: np.ndarray
     u: np.ndarray
     beta: np.ndarray
     u_lin: np.ndarray
@@ -144,6 +147,22 @@ def _families(config: FilterConfig) -> np.ndarray:
     if config.contact_floor:
         fams.append(ksound.FAMILY_CONTACT)
     return np.array(fams, dtype=np.intp)
+
+
+def _settings(config: FilterConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(families, fparams, iparams)`` of the kernel for ``config``, cached per config (configs are frozen)."""
+    cached = _SETTINGS_CACHE.get(id(config))
+    if cached is not None and cached[0] is config:
+        return cached[1]
+    fparams, iparams = _params(config)
+    value = (_families(config), fparams, iparams)
+    if len(_SETTINGS_CACHE) > 256:
+        _SETTINGS_CACHE.clear()
+    _SETTINGS_CACHE[id(config)] = (config, value)
+    return value
+
+
+_SETTINGS_CACHE: dict[int, tuple[FilterConfig, tuple[np.ndarray, np.ndarray, np.ndarray]]] = {}
 
 
 def _params(config: FilterConfig) -> tuple[np.ndarray, np.ndarray]:
@@ -180,14 +199,13 @@ def run_kernel(sf: SafetyFilter, data: KernelInput, want_problem: bool = False) 
     maps = sf.dynamics.next_maps(robot[:, 0:2], robot[:, 2:4])
     count = data.in_range.sum(axis=1)
     index = np.argsort(~data.in_range, axis=1, kind="stable")
-    fams = _families(cfg)
+    fams, fparams, iparams = _settings(cfg)
     k = fams.shape[0]
-    fparams, iparams = _params(cfg)
     out_f = np.full((b, ksound.NUM_FLOAT_OUTPUTS), np.nan)
     out_i = np.zeros((b, ksound.NUM_INT_OUTPUTS), dtype=np.intp)
     out_o = np.full((ksound.NUM_OBSTACLE_OUTPUTS, b, rows), np.nan)
     shape = (b, k * rows, L) if want_problem else (1, 1, 1)
-    prob = (np.zeros(shape), np.zeros(shape), np.zeros(shape), np.zeros(shape[:2]))
+    prob = (np.empty(shape), np.empty(shape), np.empty(shape), np.empty(shape[:2]))
     c64 = _kernel_array
     ksound.step(
         c64(robot), c64(obs), c64(index), c64(count), c64(data.samples), c64(data.weights), c64(r_safe),
@@ -198,7 +216,7 @@ def run_kernel(sf: SafetyFilter, data: KernelInput, want_problem: bool = False) 
     )
     found = out_i[:, ksound.R_FOUND] != 0
     return KernelOutput(
-        found=found, u=out_f[:, 0:2], beta=out_f[:, 2], u_lin=out_f[:, 3:5], status=out_i[:, ksound.R_STATUS],
+        found=found, inconclusive=out_i[:, ksound.R_INCONCLUSIVE] != 0, u=out_f[:, 0:2], beta=out_f[:, 2], u_lin=out_f[:, 3:5], status=out_i[:, ksound.R_STATUS],
         num_solves=out_i[:, ksound.R_SOLVES], certified=out_i[:, ksound.R_CERTIFIED] != 0,
         levels=out_o[ksound.O_LEVELS], caps=out_o[ksound.O_CAPS], cvar=out_o[ksound.O_CVAR], h_k=out_o[ksound.O_H_K],
         delta=out_o[ksound.O_DELTA], rhs=out_o[ksound.O_RHS], cvar_true=out_o[ksound.O_CVAR_TRUE],
@@ -217,8 +235,13 @@ def _kernel_array(x: Any, dtype: Any = None) -> np.ndarray:
 
 # ------------------------------------------------------------------------------------------ single step
 def decide(sf: SafetyFilter, model: StepModel) -> tuple[np.ndarray, FilterInfo] | None:
-    """:meth:`SafetyFilter.decide` of a sound step on the kernel, or None where the reference step must run
-    (nothing feasible and certified, or an inconclusive solve). ``model`` has obstacles in range."""
+    """:meth:`SafetyFilter.decide` of a sound step on the kernel (the fallback, where nothing is feasible and
+    certified, applied to the kernel's outcome), or None where the reference step must run (an inconclusive
+    solve). ``model`` has obstacles in range.
+
+    Raises:
+        InfeasibleError: nothing is feasible and ``on_infeasible="raise"``.
+    """
     from .filter import FilterInfo
     from .kernels import sound as ksound
 
@@ -232,15 +255,12 @@ def decide(sf: SafetyFilter, model: StepModel) -> tuple[np.ndarray, FilterInfo] 
     data = KernelInput(robot, obstacles, np.ones((1, n), dtype=bool), scene.samples[None], scene.weights[None],
                        model.u_target[None], model.lower[None], model.upper[None])
     out = run_kernel(sf, data, want_problem=True)
-    if not out.found[0]:
+    if out.inconclusive[0]:
         return None
+    if not out.found[0]:
+        return not_found(sf, model, out, 0, out.caps[0, :n].copy())
     u = out.u[0].copy()
-    k = out.num_families
-    a, gx, gy, c = (p[0] for p in out.problem)
-    problem = LinearizedProblem(
-        u_nominal=np.asarray(model.u_target, dtype=float), lower=model.lower, upper=model.upper, a=a,
-        g=np.stack([gx, gy], axis=-1), weights=np.tile(scene.weights, (k, 1)), c=c, u_lin=out.u_lin[0].copy(),
-    )
+    problem = _problem(model, out, 0, out.problem[3][0, :out.num_families * n].copy())
     nan = np.full(scene.num_rows, np.nan)
     in_range = np.zeros(scene.num_rows, dtype=bool)
     in_range[scene.index] = True
@@ -261,6 +281,46 @@ def decide(sf: SafetyFilter, model: StepModel) -> tuple[np.ndarray, FilterInfo] 
         rhs=full(out.rhs), cvar_dist=full(out.cvar_dist), cvar_true=full(out.cvar_true), margin=full(out.margin),
         liveness_bias=model.liveness_bias, problem=problem,
     )
+
+
+def _problem(model: StepModel, out: KernelOutput, env: int, c: np.ndarray) -> LinearizedProblem:
+    """The last linearised problem of env ``env`` (K n rows) with right-hand sides ``c``."""
+    rows = c.shape[0]
+    a, gx, gy = (p[env, :rows].copy() for p in out.problem[:3])
+    return LinearizedProblem(
+        u_nominal=np.asarray(model.u_target, dtype=float), lower=model.lower, upper=model.upper, a=a,
+        g=np.stack([gx, gy], axis=-1), weights=np.tile(model.scene.weights, (out.num_families, 1)), c=c,
+        u_lin=out.u_lin[env].copy(),
+    )
+
+
+def not_found(sf: SafetyFilter, model: StepModel, out: KernelOutput, env: int,
+              bb: np.ndarray) -> tuple[np.ndarray, FilterInfo]:
+    """A step the kernel found nothing for: ``SoundStep.run``'s outcome from the kernel's (its first attempt's
+    level ``beta_k``, caps ``bb`` (N,), last problem, status and solve count), then the reference fallback and
+    :class:`FilterInfo` (:meth:`SafetyFilter._execute`, :meth:`SafetyFilter._info`).
+
+    Raises:
+        InfeasibleError: ``on_infeasible="raise"``.
+    """
+    from .filter import StepOutcome
+    from .kernels import sound as ksound
+    from .sound import SoundStep
+
+    scene = model.scene
+    sound = SoundStep(sf.config, sf.dynamics, scene, model.barrier, model.u_target, (model.lower, model.upper),
+                      sf._solve)
+    beta = float(out.beta[env])
+    families = sound.families(beta, bb)
+    problem = _problem(model, out, env, np.concatenate([spec.rhs for spec in sound.specs]))
+    step = StepOutcome(
+        u=None, feasible=False, status=ksound.STATUS_NAMES[int(out.status[env])], beta_k=beta,
+        levels=families[0].levels.copy(), row_levels=SoundStep.stacked_levels(families), bb=bb, families=families,
+        problem=problem, pool=None, num_solves=int(out.num_solves[env]), h_k=sound.h_k, delta_k=sound.delta_k,
+        samples=scene.samples, weights=scene.weights, cvar_lin=None,
+    )
+    u, violation, extra = sf._execute(model, step)
+    return u, sf._info(model, step, u, violation, extra)
 
 
 # ------------------------------------------------------------------------------------------ batch
@@ -296,14 +356,14 @@ def filter_batch(sf: SafetyFilter, observations: dict[str, Any], batch: _Batch, 
     lo, hi = np.broadcast_to(lo, (b, 2)), np.broadcast_to(hi, (b, 2))
     t1 = time.perf_counter()
     out = run_kernel(sf, KernelInput(robot, batch.obstacles, batch.in_range, batch.samples, batch.weights, u_target,
-                                     lo, hi))
+                                     lo, hi), want_problem=True)
     t2 = time.perf_counter()
     info = _pack(sf, batch, out, u_nom, u_target, bias, lo, hi)
     t3 = time.perf_counter()
     none = info.num_in_range == 0
     todo = np.flatnonzero(~out.found & ~none)
     if todo.size:
-        _reference(sf, observations, batch, todo, bias, info, info_fields)
+        _reference(sf, observations, batch, todo, bias, out, info, info_fields)
     t4 = time.perf_counter()
     info.solve_time[~info.reference] = (t3 - started) / b
     phases.update({"linearize": t1 - t0, "decide": t2 - t1, "pack": t3 - t2, "reference": t4 - t3})
@@ -348,9 +408,10 @@ def _pack(sf: SafetyFilter, batch: _Batch, out: KernelOutput, u_nom: np.ndarray,
 
 
 def _reference(sf: SafetyFilter, observations: dict[str, Any], batch: _Batch, envs: np.ndarray, bias: np.ndarray,
-               info: BatchInfo, info_fields: tuple[str, ...]) -> None:
-    """The reference step (:meth:`SafetyFilter.decide_reference`) of ``envs`` with their known liveness bias,
-    written into ``info`` (extra ``FilterInfo`` fields too)."""
+               out: KernelOutput, info: BatchInfo, info_fields: tuple[str, ...]) -> None:
+    """The envs the kernel did not finish, with their known liveness bias, written into ``info`` (extra
+    ``FilterInfo`` fields too): the fallback on the kernel's outcome (:func:`not_found`), or the reference
+    step (:meth:`SafetyFilter.decide_reference`) where a solve was inconclusive."""
     from . import batch as sbatch
 
     extras = [name for name in info_fields if name not in sbatch._KNOWN_INFO]
@@ -359,7 +420,11 @@ def _reference(sf: SafetyFilter, observations: dict[str, Any], batch: _Batch, en
         for i in envs:
             obs_i = {key: np.asarray(value)[i] for key, value in observations.items()}
             sf.liveness = _GivenBias(bias[i]) if shared is not None else None
-            _, finfo = sf.decide_reference(sf.prepare(obs_i, batch.u_nominal[i]))
+            model = sf.prepare(obs_i, batch.u_nominal[i])
+            if out.inconclusive[i]:
+                _, finfo = sf.decide_reference(model)
+            else:
+                _, finfo = not_found(sf, model, out, int(i), out.caps[i, model.scene.index].copy())
             sbatch._write(info, int(i), finfo)
             for name in extras:
                 value = getattr(finfo, name)

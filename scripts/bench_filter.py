@@ -11,7 +11,10 @@ each preset, side by side in the same run:
 * ``B=1``, ``B=16``, ``B=64``: ``SafetyFilter.filter_batch`` on batches of consecutive
   observations, time per env (batch time / B);
 * throughput (steps per second over all observations, slow steps included) of the numpy single
-  calls and of the batches of 64, and their ratio.
+  calls and of the batches of 64, and their ratio;
+* for every other preset, its median per column divided by the Proposed preset's (same run, so the
+  ratio holds on a loaded machine). ``Proposed (sound)`` runs its own compiled kernel
+  (:mod:`safety_filter.kernels.sound`) in the compiled and batch columns.
 
 Times are medians (and p95) over the observations (batches) of the best of ``--repeats`` runs.
 Then, for the Proposed preset at B=64, the batch's time per phase (parse, linearize, decide, pack,
@@ -169,6 +172,7 @@ def main() -> None:
         header += f" {'numpy steps/s':>14s} {'B=64 steps/s':>13s} {'speed-up':>9s}"
         print(header)
         phases_proposed: dict[str, float] = {}
+        medians: dict[str, list[float]] = {}
         for preset in args.presets:
             sf = SafetyFilter(preset, dynamics)
             cells = []
@@ -189,6 +193,11 @@ def main() -> None:
             # throughput = steps / total time (slow steps included), numpy single calls vs batches of 64
             row += f" {1.0 / np.mean(t_np):14,.0f} {1.0 / np.mean(t_last):13,.0f} {np.mean(t_np) / np.mean(t_last):8.1f}x"
             print(row)
+            medians[preset] = [float(np.median(t)) for t in cells]
+        for preset, cells_median in medians.items():
+            if preset != "Proposed" and "Proposed" in medians:
+                ratios = " ".join(f"{m / p:6.2f}" for m, p in zip(cells_median, medians["Proposed"]))
+                print(f"  {preset} / Proposed, median per column (same run): {ratios}")
         if phases_proposed:
             total = sum(phases_proposed.values())
             parts = ", ".join(f"{k} {v / total:.0%}" for k, v in phases_proposed.items())

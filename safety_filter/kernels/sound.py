@@ -16,9 +16,10 @@ order:
   the "grid" pick (``SoundStep.run``), and the certification of the returned control
   (:func:`safety_filter.certify.certify`).
 
-Envs where nothing is feasible and certified, or where a solve reached its iteration limit (an
-inconclusive answer the reference dispatcher would escalate), are reported as not found: the caller
-runs the reference step for them (which applies the fallback).
+Envs where nothing is feasible and certified are reported as not found, with what ``SoundStep.run``
+reports for them (the first attempt's level, caps, last problem and status): the caller applies the
+fallback to that outcome. Envs where a solve reached its iteration limit (an inconclusive answer the
+reference dispatcher would escalate) are reported as inconclusive: the caller runs the reference step.
 """
 
 from __future__ import annotations
@@ -47,9 +48,10 @@ LOG2 = math.log(2.0)
 
 FAMILY_BARRIER, FAMILY_GUARANTEE, FAMILY_CONTACT = 0, 1, 2
 """Family codes, in the stacking order of ``SoundStep.specs``."""
-STATUS_SOLVED, STATUS_GRID = 0, 1
-"""Status codes of a found step: "solved" (a refined solution) or "grid" (the grid pick)."""
-STATUS_NAMES = ("solved", "grid")
+STATUS_SOLVED, STATUS_GRID, STATUS_INFEASIBLE, STATUS_UNCERTIFIED = 0, 1, 2, 3
+"""Status codes: a found step is "solved" (a refined solution) or "grid" (the grid pick); a step not found
+reports its first attempt's status, "infeasible" (no level feasible) or "uncertified" (refinement failed)."""
+STATUS_NAMES = ("solved", "grid", "infeasible", "uncertified")
 
 (F_KAPPA, F_GAMMA, F_TOL, F_BETA_U, F_BETA_MAX, F_BISECTION_TOL, F_CERTIFY_TOL, F_LOOKAHEAD, F_BETA) = range(9)
 (I_BARRIER, I_DERIVE, I_LOWER_TAIL, I_SHARED, I_KIND, I_NUM_CANDIDATES, I_RESTARTS, I_RESTART_GRID, I_MODE,
@@ -384,7 +386,7 @@ def _refine(ul0, ul1, fam, smp, w, wk, ov, r2, rs, scale, delta_k, c, p0, v0, bp
     a2, gx2, gy2 = np.empty((rows, L)), np.empty((rows, L)), np.empty((rows, L))
     for it in range(iparams[I_REFINE] + 1):
         if inc or not feasible:
-            return False, x0, x1, beta, bb, a, gx, gy, ul0, ul1, solves, inc
+            return False, x0, x1, beta, bb, a, gx, gy, ul0, ul1, solves, inc, STATUS_INFEASIBLE
         u0 = min(max(x0, lo[0]), hi[0])
         u1 = min(max(x1, lo[1]), hi[1])
         _row_levels(fam, beta, bb, fixed, fparams[F_BETA], beta_u, levels)
@@ -405,7 +407,7 @@ def _refine(ul0, ul1, fam, smp, w, wk, ov, r2, rs, scale, delta_k, c, p0, v0, bp
         x0, x1, feasible, beta, s, inc = _search(a, gx, gy, wk, uniform, c, lo, hi, target, fam, bb, fparams,
                                                  iparams)
         solves += s
-    return False, x0, x1, beta, bb, a, gx, gy, ul0, ul1, solves, inc
+    return False, x0, x1, beta, bb, a, gx, gy, ul0, ul1, solves, inc, STATUS_UNCERTIFIED
 
 
 @numba.njit(cache=True)
@@ -428,7 +430,7 @@ def _polish(u0, u1, beta, bb, levels, declared, a, gx, gy, solves, fam, smp, w, 
         r = exact.solve(a, gx, gy, wk, uniform, c, levels, lo, hi, target, fparams[F_TOL], 50 + 4 * rows, pool_ob,
                         pool_fl, 0, False)
         if r[1] == exact.MAX_ITERATIONS:
-            return False, u0, u1, beta, bb, a, gx, gy, u0, u1, solves, True
+            return False, u0, u1, beta, bb, a, gx, gy, u0, u1, solves, True, STATUS_INFEASIBLE
         if r[1] != exact.SOLVED:
             break
         v0_ = min(max(r[0][0], lo[0]), hi[0])
@@ -445,7 +447,7 @@ def _polish(u0, u1, beta, bb, levels, declared, a, gx, gy, solves, fam, smp, w, 
         gy, gy2 = gy2, gy
         if moved < 1e-6:
             break
-    return True, u0, u1, beta, bb, a, gx, gy, u0, u1, solves, False
+    return True, u0, u1, beta, bb, a, gx, gy, u0, u1, solves, False, STATUS_SOLVED
 
 
 @numba.njit(cache=True)
@@ -499,8 +501,7 @@ def _env_step(b, rows_b, robot, obstacles, samples, weights, r_safe, scale_all, 
     att = _refine(min(max(target[0], lo[0]), hi[0]), min(max(target[1], lo[1]), hi[1]),
                   fam, smp, w, wk, ov, r2, rs, scale, delta_k, c, p0, v0, bp, bv, lo, hi, target, uniform, fparams,
                   iparams)
-    found, u0, u1, beta, bb, a, gx, gy, lin0, lin1, solves, inc = att
-    status = STATUS_SOLVED
+    found, u0, u1, beta, bb, a, gx, gy, lin0, lin1, solves, inc, status = att
     if not found and not inc:
         first_bb = bb
         beta_hi = fparams[F_BETA] if fixed else bb.max()
@@ -517,13 +518,14 @@ def _env_step(b, rows_b, robot, obstacles, samples, weights, r_safe, scale_all, 
             pt = order[q]
             att2 = _refine(xs[pt % g], ys[pt // g], fam, smp, w, wk, ov, r2, rs, scale, delta_k, c, p0, v0, bp, bv,
                            lo, hi, target, uniform, fparams, iparams)
-            ok2, x0, x1, beta2, bb2, a2, gx2, gy2, l0, l1, s2, inc2 = att2
+            ok2, x0, x1, beta2, bb2, a2, gx2, gy2, l0, l1, s2, inc2, st2 = att2
             solves += s2
             if inc2:
                 inc = True
                 break
             if ok2:
                 found, u0, u1, beta, bb, a, gx, gy, lin0, lin1 = ok2, x0, x1, beta2, bb2, a2, gx2, gy2, l0, l1
+                status = st2
                 break
         if not found and not inc:
             t0 = min(max(target[0], lo[0]), hi[0])
@@ -542,7 +544,18 @@ def _env_step(b, rows_b, robot, obstacles, samples, weights, r_safe, scale_all, 
     out_i[b, R_SOLVES] = solves
     out_i[b, R_INCONCLUSIVE] = 1 if inc else 0
     out_i[b, R_FOUND] = 1 if found and not inc else 0
-    if not found or inc:
+    if inc:
+        return
+    out_f[b, 2], out_f[b, 3], out_f[b, 4] = beta, lin0, lin1
+    out_i[b, R_STATUS] = status
+    for q in range(n):
+        out_obstacle[O_CAPS, b, rows_b[q]] = bb[q]
+    if want_problem:
+        prob_a[b, :k * n] = a
+        prob_gx[b, :k * n] = gx
+        prob_gy[b, :k * n] = gy
+        prob_c[b, :k * n] = c
+    if not found:
         return
     u0 = min(max(u0, lo[0]), hi[0])
     u1 = min(max(u1, lo[1]), hi[1])
@@ -554,13 +567,11 @@ def _env_step(b, rows_b, robot, obstacles, samples, weights, r_safe, scale_all, 
     cvt, cvd, mg = np.empty(n), np.empty(n), np.empty(n)
     certified = _certify(u0, u1, fam, code, T, mode, kappa, smp, w, ov, r2, scale, p0, v0, bp, bv, c, levels,
                          declared, ctol, cvt, cvd, mg)
-    out_f[b, 0], out_f[b, 1], out_f[b, 2], out_f[b, 3], out_f[b, 4] = u0, u1, beta, lin0, lin1
-    out_i[b, R_STATUS] = status
+    out_f[b, 0], out_f[b, 1] = u0, u1
     out_i[b, R_CERTIFIED] = 1 if certified else 0
     for q in range(n):
         r = rows_b[q]
         out_obstacle[O_LEVELS, b, r] = declared[q]
-        out_obstacle[O_CAPS, b, r] = bb[q]
         out_obstacle[O_CVAR, b, r] = cv_lin[q]
         out_obstacle[O_H_K, b, r] = h_k[q]
         out_obstacle[O_DELTA, b, r] = delta_k[q]
@@ -568,11 +579,6 @@ def _env_step(b, rows_b, robot, obstacles, samples, weights, r_safe, scale_all, 
         out_obstacle[O_CVAR_TRUE, b, r] = cvt[q]
         out_obstacle[O_CVAR_DIST, b, r] = cvd[q]
         out_obstacle[O_MARGIN, b, r] = mg[q]
-    if want_problem:
-        prob_a[b, :k * n] = a
-        prob_gx[b, :k * n] = gx
-        prob_gy[b, :k * n] = gy
-        prob_c[b, :k * n] = c
 
 
 @numba.njit(cache=True)
@@ -613,10 +619,13 @@ def step(
         box (B, 4): ``lo0, lo1, hi0, hi1``. u_target (B, 2): the nominal (plus the liveness bias).
         families (K,): the stacked families (``FAMILY_*`` codes, barrier first).
         fparams: ``F_*`` settings; iparams: ``I_*`` settings.
-        out_f (B, 5): u_safe, beta_k, the last problem's linearisation point (found envs).
+        out_f (B, 5): u_safe (found envs), beta_k and the last problem's linearisation point (envs not
+            inconclusive; of the first attempt where nothing was found, as ``SoundStep.run`` reports them).
         out_i (B, 5): ``R_*`` (found, status code, num_solves, inconclusive, certified).
-        out_obstacle (9, B, R): ``O_*`` per-obstacle outputs of found envs on in-range rows.
-        prob_a, prob_gx, prob_gy (B, K R, L), prob_c (B, K R): the last problem's rows (with ``want_problem``).
+        out_obstacle (9, B, R): ``O_*`` per-obstacle outputs on in-range rows: ``O_CAPS`` on envs not
+            inconclusive, the others on found envs.
+        prob_a, prob_gx, prob_gy (B, K R, L), prob_c (B, K R): the last problem's rows (with ``want_problem``,
+            envs not inconclusive).
     """
     for b in range(weights.shape[0]):
         n = count[b]
