@@ -216,7 +216,8 @@ def run_kernel(sf: SafetyFilter, data: KernelInput, want_problem: bool = False) 
     )
     found = out_i[:, ksound.R_FOUND] != 0
     return KernelOutput(
-        found=found, inconclusive=out_i[:, ksound.R_INCONCLUSIVE] != 0, u=out_f[:, 0:2], beta=out_f[:, 2], u_lin=out_f[:, 3:5], status=out_i[:, ksound.R_STATUS],
+        found=found, inconclusive=out_i[:, ksound.R_INCONCLUSIVE] != 0, u=out_f[:, 0:2], beta=out_f[:, 2],
+        u_lin=out_f[:, 3:5], status=out_i[:, ksound.R_STATUS],
         num_solves=out_i[:, ksound.R_SOLVES], certified=out_i[:, ksound.R_CERTIFIED] != 0,
         levels=out_o[ksound.O_LEVELS], caps=out_o[ksound.O_CAPS], cvar=out_o[ksound.O_CVAR], h_k=out_o[ksound.O_H_K],
         delta=out_o[ksound.O_DELTA], rhs=out_o[ksound.O_RHS], cvar_true=out_o[ksound.O_CVAR_TRUE],
@@ -235,9 +236,10 @@ def _kernel_array(x: Any, dtype: Any = None) -> np.ndarray:
 
 # ------------------------------------------------------------------------------------------ single step
 def decide(sf: SafetyFilter, model: StepModel) -> tuple[np.ndarray, FilterInfo] | None:
-    """:meth:`SafetyFilter.decide` of a sound step on the kernel (the fallback, where nothing is feasible and
-    certified, applied to the kernel's outcome), or None where the reference step must run (an inconclusive
-    solve). ``model`` has obstacles in range.
+    """:meth:`SafetyFilter.decide` of a sound step on the kernel, or None where the reference step must run.
+
+    Where nothing is feasible and certified, the fallback is applied to the kernel's outcome
+    (:func:`not_found`); None means an inconclusive solve. ``model`` has obstacles in range.
 
     Raises:
         InfeasibleError: nothing is feasible and ``on_infeasible="raise"``.
@@ -296,9 +298,11 @@ def _problem(model: StepModel, out: KernelOutput, env: int, c: np.ndarray) -> Li
 
 def not_found(sf: SafetyFilter, model: StepModel, out: KernelOutput, env: int,
               bb: np.ndarray) -> tuple[np.ndarray, FilterInfo]:
-    """A step the kernel found nothing for: ``SoundStep.run``'s outcome from the kernel's (its first attempt's
-    level ``beta_k``, caps ``bb`` (N,), last problem, status and solve count), then the reference fallback and
-    :class:`FilterInfo` (:meth:`SafetyFilter._execute`, :meth:`SafetyFilter._info`).
+    """The fallback and :class:`FilterInfo` of a step the kernel found nothing for.
+
+    ``SoundStep.run``'s outcome is rebuilt from the kernel's (its first attempt's level ``beta_k``, caps
+    ``bb`` (N,), last problem, status and solve count); the reference fallback and info follow
+    (:meth:`SafetyFilter._execute`, :meth:`SafetyFilter._info`).
 
     Raises:
         InfeasibleError: ``on_infeasible="raise"``.
@@ -325,8 +329,10 @@ def not_found(sf: SafetyFilter, model: StepModel, out: KernelOutput, env: int,
 
 # ------------------------------------------------------------------------------------------ batch
 class _GivenBias:
-    """Stands in for an env's liveness monitor on the reference path: this step's bias is already known
-    (the env's monitor was advanced once, before the kernel ran)."""
+    """Stands in for an env's liveness monitor on the reference path: this step's bias is already known.
+
+    (The env's own monitor was advanced once, before the kernel ran.)
+    """
 
     def __init__(self, bias: np.ndarray) -> None:
         self.bias = bias
@@ -338,13 +344,14 @@ class _GivenBias:
 
 def filter_batch(sf: SafetyFilter, observations: dict[str, Any], batch: _Batch, info_fields: tuple[str, ...],
                  phases: dict[str, float], started: float) -> tuple[np.ndarray, BatchInfo]:
-    """:func:`safety_filter.batch.filter_batch` of a sound config (:func:`supports`): every env in one kernel
-    call, the envs it does not finish on the reference step; equal to ``sf.filter`` per env."""
+    """:func:`safety_filter.batch.filter_batch` of a sound config (:func:`supports`), equal to ``sf.filter`` per env.
+
+    Every env runs in one kernel call; the envs it does not finish take :func:`_reference`.
+    """
     from .filter import NOMINAL_BOUND
 
     t0 = time.perf_counter()
-    cfg = sf.config
-    b, rows = batch.in_range.shape
+    b = batch.in_range.shape[0]
     robot = batch.robot
     u_nom = np.clip(batch.u_nominal, -NOMINAL_BOUND, NOMINAL_BOUND)
     bias = np.zeros((b, 2))
@@ -409,9 +416,11 @@ def _pack(sf: SafetyFilter, batch: _Batch, out: KernelOutput, u_nom: np.ndarray,
 
 def _reference(sf: SafetyFilter, observations: dict[str, Any], batch: _Batch, envs: np.ndarray, bias: np.ndarray,
                out: KernelOutput, info: BatchInfo, info_fields: tuple[str, ...]) -> None:
-    """The envs the kernel did not finish, with their known liveness bias, written into ``info`` (extra
-    ``FilterInfo`` fields too): the fallback on the kernel's outcome (:func:`not_found`), or the reference
-    step (:meth:`SafetyFilter.decide_reference`) where a solve was inconclusive."""
+    """The envs the kernel did not finish, with their known liveness bias, written into ``info``.
+
+    Each gets the fallback on the kernel's outcome (:func:`not_found`), or the reference step
+    (:meth:`SafetyFilter.decide_reference`) where a solve was inconclusive; extra ``FilterInfo`` fields too.
+    """
     from . import batch as sbatch
 
     extras = [name for name in info_fields if name not in sbatch._KNOWN_INFO]

@@ -196,7 +196,7 @@ def main() -> None:
             medians[preset] = [float(np.median(t)) for t in cells]
         for preset, cells_median in medians.items():
             if preset != "Proposed" and "Proposed" in medians:
-                ratios = " ".join(f"{m / p:6.2f}" for m, p in zip(cells_median, medians["Proposed"]))
+                ratios = " ".join(f"{m / p:6.2f}" for m, p in zip(cells_median, medians["Proposed"], strict=True))
                 print(f"  {preset} / Proposed, median per column (same run): {ratios}")
         if phases_proposed:
             total = sum(phases_proposed.values())

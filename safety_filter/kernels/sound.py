@@ -44,7 +44,6 @@ EPS = 1e-9
 """Norms below this count as zero (:data:`safety_filter.barriers.EPS`)."""
 CLOSING_SPEED_SCALE = 1.0
 """V0 [m/s] of the closing-speed zone (:data:`safety_filter.barriers.CLOSING_SPEED_SCALE`)."""
-LOG2 = math.log(2.0)
 
 FAMILY_BARRIER, FAMILY_GUARANTEE, FAMILY_CONTACT = 0, 1, 2
 """Family codes, in the stacking order of ``SoundStep.specs``."""
@@ -66,16 +65,6 @@ NUM_FLOAT_OUTPUTS = 5
 
 # ---------------------------------------------------------------------------------------- barriers
 @numba.njit(cache=True)
-def _logaddexp0(z: float) -> float:
-    """``np.logaddexp(0, z)`` (same branches)."""
-    if z == 0.0:
-        return LOG2
-    if z > 0.0:
-        return z + math.log1p(math.exp(-z))
-    return math.log1p(math.exp(z))
-
-
-@numba.njit(cache=True)
 def barrier(code: int, px: float, py: float, vx: float, vy: float, r2: float, kappa: float, scale: float):
     """``barriers.evaluate_xy`` of one element: ``(h, dh/dpx, dh/dpy, dh/dvx, dh/dvy, h_dist, delta)``."""
     if code != CLOSING_ZONE:
@@ -85,8 +74,9 @@ def barrier(code: int, px: float, py: float, vx: float, vy: float, r2: float, ka
     pv = px * vx + py * vy
     s = -pv * inv / CLOSING_SPEED_SCALE
     z = kappa * s
-    delta = scale * _logaddexp0(z) / kappa
-    dd = scale * (0.5 * (1.0 + math.tanh(0.5 * z))) / CLOSING_SPEED_SCALE
+    e = math.exp(-abs(z))  # one exponential for softplus and its derivative (the sigmoid)
+    delta = scale * (max(0.0, z) + math.log1p(e)) / kappa
+    dd = scale * (1.0 / (1.0 + e) if z >= 0.0 else e / (1.0 + e)) / CLOSING_SPEED_SCALE
     inv3 = inv * inv * inv
     dpx = dd * -(vx * inv - pv * px * inv3)
     dpy = dd * -(vy * inv - pv * py * inv3)
@@ -111,8 +101,10 @@ def lookahead_position(px: float, py: float, vx: float, vy: float, horizon: floa
 
 @numba.njit(cache=True)
 def lookahead_jacobian(px, py, vx, vy, horizon, mode, bp, bv):
-    """``barriers.lookahead`` composed with the next-state maps: ``(px', py', d00, d01, d10, d11)`` with
-    ``d = dp'/dp_rel Bp + dp'/dv_rel Bv`` (the u-Jacobian of the look-ahead position)."""
+    """``barriers.lookahead`` composed with the next-state maps: ``(px', py', d00, d01, d10, d11)``.
+
+    ``d = dp'/dp_rel Bp + dp'/dv_rel Bv`` is the u-Jacobian of the look-ahead position.
+    """
     if horizon <= 0.0:
         return px, py, bp[0, 0] + 0.0, bp[0, 1] + 0.0, bp[1, 0] + 0.0, bp[1, 1] + 0.0
     if mode == ENDPOINT:
@@ -152,8 +144,11 @@ def _next_state(p0, v0, bp, bv, u0, u1):
 
 @numba.njit(cache=True)
 def _linearise(u0, u1, fam, code, horizon, mode, kappa, smp, ov, r2, scale, p0, v0, bp, bv, a, gx, gy, hd, dl):
-    """``SoundStep.linearise`` about ``(u0, u1)``: the stacked rows into ``a``, ``gx``, ``gy`` (K n, L) and
-    the barrier family's h^D and Delta on the samples into ``hd``, ``dl`` (n, L)."""
+    """``SoundStep.linearise`` about ``(u0, u1)``.
+
+    The stacked rows go into ``a``, ``gx``, ``gy`` (K n, L), the barrier family's h^D and Delta on the
+    samples into ``hd``, ``dl`` (n, L).
+    """
     n, L = smp.shape[0], smp.shape[1]
     pn0, pn1, vn0, vn1 = _next_state(p0, v0, bp, bv, u0, u1)
     for f in range(fam.shape[0]):
@@ -227,8 +222,10 @@ def _cvar_of(h, w, level, v, ws, order) -> float:
 
 @numba.njit(cache=True)
 def _true_cvar(u0, u1, kind, T, mode, kappa, smp, w, ov, r2, scale, p0, v0, bp, bv, levels, out):
-    """``certify.family_cvar`` of one family at ``u``: the true barrier ``kind`` after the look-ahead T,
-    its CVaR at ``levels`` (n,) into ``out`` (n,)."""
+    """``certify.family_cvar`` of one family at ``u``, into ``out`` (n,).
+
+    The true barrier ``kind`` after the look-ahead T on the samples, its CVaR at ``levels`` (n,).
+    """
     n, L = smp.shape[0], smp.shape[1]
     pn0, pn1, vn0, vn1 = _next_state(p0, v0, bp, bv, u0, u1)
     h, v, ws = np.empty(L), np.empty(L), np.empty(L)
@@ -247,16 +244,23 @@ def _true_cvar(u0, u1, kind, T, mode, kappa, smp, w, ov, r2, scale, p0, v0, bp, 
 @numba.njit(cache=True)
 def _holds(a, gx, gy, w, c, levels, declared, u0, u1, certify_tol, contact_floor, smp, ov, r2, p0, v0, bp, bv,
            mode) -> bool:
-    """``SoundStep._holds``: every stacked row of the problem linearised about ``u`` holds at ``u`` (and,
-    without contact rows, no contact at the declared levels)."""
+    """``SoundStep._holds``: every stacked row of the problem linearised about ``u`` holds at ``u``.
+
+    Without contact rows, no contact at the declared levels is checked too. A row whose smallest sample
+    already meets the threshold holds (CVaR >= min) without a sort, as in :func:`.exact.solve`.
+    """
     rows, L = a.shape
     h, v, ws = np.empty(L), np.empty(L), np.empty(L)
     order = np.empty(L, dtype=np.intp)
     for r in range(rows):
+        hmin = np.inf
         for j in range(L):
             h[j] = a[r, j] + gx[r, j] * u0 + gy[r, j] * u1
-        cv = _cvar_of(h, w[r], levels[r], v, ws, order)
-        if not cv >= c[r] - certify_tol * (1.0 + abs(c[r])):
+            hmin = min(hmin, h[j])
+        bound = c[r] - certify_tol * (1.0 + abs(c[r]))
+        if hmin >= bound:
+            continue
+        if not _cvar_of(h, w[r], levels[r], v, ws, order) >= bound:
             return False
     if not contact_floor:
         n = declared.shape[0]
@@ -271,8 +275,11 @@ def _holds(a, gx, gy, w, c, levels, declared, u0, u1, certify_tol, contact_floor
 @numba.njit(cache=True)
 def _certify(u0, u1, fam, code, horizon, mode, kappa, smp, w, ov, r2, scale, p0, v0, bp, bv, c, row_levels,
              declared, tol, cvar_true, cvar_dist, margin) -> bool:
-    """``certify.certify`` at ``u`` for the stacked families: ``cvar_true`` (first family), ``cvar_dist``
-    (declared levels) and the smallest margin over the families (n,) are written; returns the verdict."""
+    """``certify.certify`` at ``u`` for the stacked families; returns the verdict.
+
+    ``cvar_true`` (first family), ``cvar_dist`` (declared levels) and the smallest margin over the
+    families, each (n,), are written.
+    """
     n = declared.shape[0]
     cv = np.empty(n)
     ok = True
@@ -299,8 +306,10 @@ def _certify(u0, u1, fam, code, horizon, mode, kappa, smp, w, ov, r2, scale, p0,
 @numba.njit(cache=True)
 def _grid_margins(fam, code, horizon, mode, kappa, smp, w, ov, r2, scale, p0, v0, bp, bv, c, row_levels,
                   declared, tol, xs, ys):
-    """``SoundStep.grid_margins``: the true margin of every point of the ``xs`` x ``ys`` mesh (point
-    ``i * len(xs) + j`` is ``(xs[j], ys[i])``), shape (G,)."""
+    """``SoundStep.grid_margins``: the true margin of every point of the ``xs`` x ``ys`` mesh, shape (G,).
+
+    Point ``i * len(xs) + j`` is ``(xs[j], ys[i])``.
+    """
     k = xs.shape[0]
     n = declared.shape[0]
     margins = np.empty(k * ys.shape[0])
@@ -612,20 +621,33 @@ def step(
     """``SoundStep.run`` and the certification of its control for every env with obstacles in range.
 
     Args:
-        robot (B, 7), obstacles (B, R, 5): the observation (float64).
-        index (B, R), count (B,): in-range rows of each env (first ``count[b]`` of ``index[b]``).
-        samples (B, R, L, 2), weights (B, R, L): predicted positions at k+1 and their normalised weights.
-        r_safe, scale (B, R): barrier settings. p0, v0 (B, 2), bp, bv (2, 2): the next-state maps.
-        box (B, 4): ``lo0, lo1, hi0, hi1``. u_target (B, 2): the nominal (plus the liveness bias).
-        families (K,): the stacked families (``FAMILY_*`` codes, barrier first).
-        fparams: ``F_*`` settings; iparams: ``I_*`` settings.
-        out_f (B, 5): u_safe (found envs), beta_k and the last problem's linearisation point (envs not
+        robot: (B, 7), the observation's robot rows (float64).
+        obstacles: (B, R, 5), the observation's obstacle rows.
+        index: (B, R), in-range rows of each env (the first ``count[b]`` of ``index[b]``).
+        count: (B,), number of in-range rows.
+        samples: (B, R, L, 2), predicted obstacle positions at k+1 [m].
+        weights: (B, R, L), their normalised weights.
+        r_safe: (B, R), safe radii [m].
+        scale: (B, R), zone Delta scale.
+        p0: (B, 2), next position at u = 0 [m].
+        v0: (B, 2), next velocity at u = 0 [m/s].
+        bp: (2, 2), ``d p_{k+1} / du``.
+        bv: (2, 2), ``d v_{k+1} / du``.
+        box: (B, 4), ``lo0, lo1, hi0, hi1``.
+        u_target: (B, 2), the nominal (plus the liveness bias).
+        families: (K,), the stacked families (``FAMILY_*`` codes, barrier first).
+        fparams: ``F_*`` settings.
+        iparams: ``I_*`` settings.
+        out_f: (B, 5): u_safe (found envs), beta_k and the last problem's linearisation point (envs not
             inconclusive; of the first attempt where nothing was found, as ``SoundStep.run`` reports them).
-        out_i (B, 5): ``R_*`` (found, status code, num_solves, inconclusive, certified).
-        out_obstacle (9, B, R): ``O_*`` per-obstacle outputs on in-range rows: ``O_CAPS`` on envs not
+        out_i: (B, 5), ``R_*`` (found, status code, num_solves, inconclusive, certified).
+        out_obstacle: (9, B, R), ``O_*`` per-obstacle outputs on in-range rows: ``O_CAPS`` on envs not
             inconclusive, the others on found envs.
-        prob_a, prob_gx, prob_gy (B, K R, L), prob_c (B, K R): the last problem's rows (with ``want_problem``,
-            envs not inconclusive).
+        prob_a: (B, K R, L), the last problem's offsets (with ``want_problem``, envs not inconclusive).
+        prob_gx: (B, K R, L), its gradients in u_0.
+        prob_gy: (B, K R, L), its gradients in u_1.
+        prob_c: (B, K R), its right-hand sides.
+        want_problem: write the ``prob_*`` outputs.
     """
     for b in range(weights.shape[0]):
         n = count[b]
