@@ -304,35 +304,62 @@ def _certify(u0, u1, fam, code, horizon, mode, kappa, smp, w, ov, r2, scale, p0,
 
 
 @numba.njit(cache=True)
+def _sorted_values(h, w, v, ws, order) -> None:
+    """``h`` (L,) sorted (stable) into ``v`` with its weights ``w`` into ``ws``."""
+    stable_argsort(h, order)
+    for j in range(h.shape[0]):
+        v[j] = h[order[j]]
+        ws[j] = w[order[j]]
+
+
+@numba.njit(cache=True)
 def _grid_margins(fam, code, horizon, mode, kappa, smp, w, ov, r2, scale, p0, v0, bp, bv, c, row_levels,
                   declared, tol, xs, ys):
     """``SoundStep.grid_margins``: the true margin of every point of the ``xs`` x ``ys`` mesh, shape (G,).
 
-    Point ``i * len(xs) + j`` is ``(xs[j], ys[i])``.
+    Point ``i * len(xs) + j`` is ``(xs[j], ys[i])``. The families share their evaluations: the barrier and
+    guarantee families one look-ahead position per sample, the contact family and the contact check at the
+    declared levels one sort (the same values as :func:`_true_cvar`, the same minimum over all terms).
     """
     k = xs.shape[0]
-    n = declared.shape[0]
+    n, L = smp.shape[0], smp.shape[1]
     margins = np.empty(k * ys.shape[0])
-    cv = np.empty(n)
+    hb, hg, hc = np.empty(L), np.empty(L), np.empty(L)
+    v, ws = np.empty(L), np.empty(L)
+    order = np.empty(L, dtype=np.intp)
+    nf = fam.shape[0]
     for gi in range(ys.shape[0]):
         for gj in range(k):
-            u0, u1 = xs[gj], ys[gi]
+            pn0, pn1, vn0, vn1 = _next_state(p0, v0, bp, bv, xs[gj], ys[gi])
             m = np.inf
-            for f in range(fam.shape[0]):
-                kind = code if fam[f] == FAMILY_BARRIER else DISTANCE
-                T = horizon if fam[f] != FAMILY_CONTACT else 0.0
-                _true_cvar(u0, u1, kind, T, mode, kappa, smp, w, ov, r2, scale, p0, v0, bp, bv,
-                           row_levels[f * n:(f + 1) * n], cv)
-                fm = np.inf
-                for i in range(n):
-                    rhs = c[f * n + i]
-                    fm = min(fm, cv[i] - rhs + tol * (1.0 + abs(rhs)))
-                m = min(m, fm)
-            _true_cvar(u0, u1, DISTANCE, 0.0, mode, kappa, smp, w, ov, r2, scale, p0, v0, bp, bv, declared, cv)
-            fm = np.inf
             for i in range(n):
-                fm = min(fm, cv[i] + tol)
-            margins[gi * k + gj] = min(m, fm)
+                vx, vy = vn0 - ov[i, 0], vn1 - ov[i, 1]
+                for j in range(L):
+                    px, py = pn0 - smp[i, j, 0], pn1 - smp[i, j, 1]
+                    qx, qy = lookahead_position(px, py, vx, vy, horizon, mode)
+                    if code == DISTANCE:
+                        hb[j] = qx * qx + qy * qy - r2[i]
+                    else:
+                        hb[j] = barrier(code, qx, qy, vx, vy, r2[i], kappa, scale[i])[0]
+                    hg[j] = qx * qx + qy * qy - r2[i]
+                    hc[j] = px * px + py * py - r2[i]
+                for f in range(nf):
+                    if fam[f] == FAMILY_BARRIER:
+                        _sorted_values(hb, w[i], v, ws, order)
+                    elif fam[f] == FAMILY_GUARANTEE:
+                        _sorted_values(hg, w[i], v, ws, order)
+                    else:
+                        continue  # the contact family: below, with the contact check
+                    rhs = c[f * n + i]
+                    m = min(m, cvar_sorted_row(v, ws, row_levels[f * n + i], False) - rhs + tol * (1.0 + abs(rhs)))
+                _sorted_values(hc, w[i], v, ws, order)
+                for f in range(nf):
+                    if fam[f] == FAMILY_CONTACT:
+                        rhs = c[f * n + i]
+                        m = min(m, cvar_sorted_row(v, ws, row_levels[f * n + i], False) - rhs
+                                + tol * (1.0 + abs(rhs)))
+                m = min(m, cvar_sorted_row(v, ws, declared[i], False) + tol)
+            margins[gi * k + gj] = m
     return margins
 
 
