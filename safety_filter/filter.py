@@ -26,8 +26,8 @@ returns the safe control with a :class:`FilterInfo`. Per step:
 
 With ``formulation="sound"`` (preset ``"Proposed (sound)"``) steps 3-6 are those of
 :mod:`safety_filter.sound`; on the compiled path (:func:`safety_filter.kernels.use_compiled`) they and the
-certification run in one kernel (:mod:`safety_filter.sound_compiled`) with the same results. With ``liveness=True`` a deadlock bias is added to the nominal first
-(:mod:`safety_filter.liveness`).
+certification run in one kernel (:mod:`safety_filter.sound_compiled`) with the same results. With
+``liveness=True`` a deadlock bias is added to the nominal first (:mod:`safety_filter.liveness`).
 
 What ``feasible`` certifies for the paper's presets
 ---------------------------------------------------
