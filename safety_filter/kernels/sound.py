@@ -150,34 +150,39 @@ def _linearise(u0, u1, fam, code, horizon, mode, kappa, smp, ov, r2, scale, p0, 
     samples into ``hd``, ``dl`` (n, L).
     """
     n, L = smp.shape[0], smp.shape[1]
+    nf = fam.shape[0]
     pn0, pn1, vn0, vn1 = _next_state(p0, v0, bp, bv, u0, u1)
-    for f in range(fam.shape[0]):
-        kind = code if fam[f] == FAMILY_BARRIER else DISTANCE
-        T = horizon if fam[f] != FAMILY_CONTACT else 0.0
-        for i in range(n):
-            row = f * n + i
-            vx, vy = vn0 - ov[i, 0], vn1 - ov[i, 1]
-            for j in range(L):
-                qx, qy, d00, d01, d10, d11 = lookahead_jacobian(pn0 - smp[i, j, 0], pn1 - smp[i, j, 1], vx, vy, T,
-                                                                mode, bp, bv)
-                if kind == DISTANCE:
+    for i in range(n):
+        vx, vy = vn0 - ov[i, 0], vn1 - ov[i, 1]
+        for j in range(L):
+            px, py = pn0 - smp[i, j, 0], pn1 - smp[i, j, 1]
+            # the barrier and guarantee families share the look-ahead T; the contact family has T = 0
+            qx, qy, d00, d01, d10, d11 = lookahead_jacobian(px, py, vx, vy, horizon, mode, bp, bv)
+            cx, cy, c00, c01, c10, c11 = lookahead_jacobian(px, py, vx, vy, 0.0, mode, bp, bv)
+            for f in range(nf):
+                row = f * n + i
+                if fam[f] == FAMILY_CONTACT:
+                    hpx, hpy = 2.0 * cx, 2.0 * cy
+                    h = cx * cx + cy * cy - r2[i]
+                    g0 = hpx * c00 + hpy * c10
+                    g1 = hpx * c01 + hpy * c11
+                elif fam[f] == FAMILY_GUARANTEE or code == DISTANCE:
                     hpx, hpy = 2.0 * qx, 2.0 * qy
                     h = qx * qx + qy * qy - r2[i]
                     g0 = hpx * d00 + hpy * d10
                     g1 = hpx * d01 + hpy * d11
-                    hdist, delta = h, 0.0
+                    if fam[f] == FAMILY_BARRIER:
+                        hd[i, j], dl[i, j] = h, 0.0
                 else:
-                    h, hpx, hpy, hvx, hvy, hdist, delta = barrier(kind, qx, qy, vx, vy, r2[i], kappa, scale[i])
+                    h, hpx, hpy, hvx, hvy, hdist, delta = barrier(code, qx, qy, vx, vy, r2[i], kappa, scale[i])
                     g0 = hpx * d00 + hpy * d10
                     g1 = hpx * d01 + hpy * d11
                     g0 = g0 + hvx * bv[0, 0] + hvy * bv[1, 0]
                     g1 = g1 + hvx * bv[0, 1] + hvy * bv[1, 1]
+                    hd[i, j], dl[i, j] = hdist, delta
                 gx[row, j] = g0
                 gy[row, j] = g1
                 a[row, j] = h - g0 * u0 - g1 * u1
-                if fam[f] == FAMILY_BARRIER:
-                    hd[i, j] = hdist
-                    dl[i, j] = delta
 
 
 @numba.njit(cache=True)
