@@ -14,6 +14,10 @@ controls and diagnostics as ``[sf.filter(obs_i, u_i) for i]``, as arrays with a 
    the decision runs in :func:`safety_filter.kernels.batch.decide` (set :data:`FUSED` to False to
    force this generic path).
 
+A config with ``formulation="sound"`` runs every env through the compiled sound kernel in one call
+(:func:`safety_filter.sound_compiled.filter_batch`), the fallback on the kernel's outcome where nothing is
+certified; its liveness bias is computed per env before the kernel.
+
 Envs that need more take the reference path ``sf.filter(obs_i, u_i)``, so both give identical
 answers: steps that stay infeasible (the fallback; when the restarts already failed on the compiled
 path, the reference step runs without them), an inconclusive solve, ``relinearize_iters > 0``, a
@@ -249,6 +253,11 @@ def filter_batch(sf: SafetyFilter, observations: dict[str, Any], u_nominal: np.n
     phases = {"parse": time.perf_counter() - t0, "linearize": 0.0, "decide": 0.0, "reference": 0.0}
     if b == 0:
         return np.zeros((0, 2)), _empty(0, rows)
+    if sf.config.formulation == "sound" and kernels.use_compiled(compiled):
+        from . import sound_compiled
+
+        if sound_compiled.supports(sf.config, info_fields):
+            return sound_compiled.filter_batch(sf, observations, batch, info_fields, phases, t0)
     if not (kernels.use_compiled(compiled) and fast_path_supports(sf.config, info_fields)):
         t1 = time.perf_counter()
         u, info = _reference(sf, observations, batch, range(b), _empty(b, rows), info_fields, all_envs=True)

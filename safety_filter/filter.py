@@ -30,9 +30,10 @@ returns the safe control with a :class:`FilterInfo`. Per step:
 Steps 3-6 and 8 of the paper formulation run in one compiled kernel where it applies
 (:func:`safety_filter.batch.compiled_step`: the batch's fused kernel with B = 1, equal to the numpy path
 to 1e-9; a step it finds infeasible runs the numpy steps 3-7 above). With ``formulation="sound"``
-(preset ``"Proposed (sound)"``) steps 3-6 are those of
-:mod:`safety_filter.sound`. With ``liveness=True`` a deadlock bias is added to the nominal first
-(:mod:`safety_filter.liveness`).
+(preset ``"Proposed (sound)"``) steps 3-6 are those of :mod:`safety_filter.sound`; on the compiled path
+(:func:`safety_filter.kernels.use_compiled`) they and the certification run in one kernel
+(:mod:`safety_filter.sound_compiled`) with the same results. With ``liveness=True`` a deadlock bias is
+added to the nominal first (:mod:`safety_filter.liveness`).
 
 What ``feasible`` certifies for the paper's presets
 ---------------------------------------------------
@@ -73,7 +74,7 @@ from typing import Any
 
 import numpy as np
 
-from . import adaptive, barriers, batch, fallback, kernels, risk
+from . import adaptive, barriers, batch, fallback, kernels, risk, sound_compiled
 from .batch import BatchInfo
 from .certify import ConstraintFamily, certify
 from .config import FilterConfig, make_config
@@ -593,6 +594,21 @@ class SafetyFilter:
             compiled = batch.compiled_step(self, model)
             if compiled is not None:
                 return compiled
+        if self.config.formulation == "sound" and kernels.use_compiled() and sound_compiled.supports(
+                self.config, tuple(FilterInfo.__dataclass_fields__)):
+            done = sound_compiled.decide(self, model)  # None: an inconclusive solve, the reference step decides
+            if done is not None:
+                return done
+        return self.decide_reference(model)
+
+    def decide_reference(self, model: StepModel) -> tuple[np.ndarray, FilterInfo]:
+        """:meth:`decide` on the reference (Python) formulation step, whatever the compiled-path setting.
+
+        Raises:
+            InfeasibleError: nothing is feasible and ``on_infeasible="raise"``.
+        """
+        if model.barrier is None:
+            return model.u0, self._info_without_obstacles(model)
         step_fn = self._sound_step if self.config.formulation == "sound" else self._paper_step
         step = step_fn(model.scene, model.barrier, model.u_target, model.u0, model.lower, model.upper)
         u, violation, extra_solves = self._execute(model, step)
