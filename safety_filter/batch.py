@@ -348,8 +348,10 @@ def _store_certificate(sf: SafetyFilter, info: BatchInfo, envs: np.ndarray, cvar
 
 
 def _certify_fast(sf: SafetyFilter, batch: _Batch, info: BatchInfo, envs: np.ndarray) -> None:
-    """The certification fields (:data:`_CERT_INFO`) of the envs the compiled path decided, as ``filter``
-    reports them (:meth:`SafetyFilter.paper_certificate`), for all ``envs`` in one vectorised evaluation.
+    """The certification fields (:data:`_CERT_INFO`) of ``envs``, in one vectorised evaluation.
+
+    The envs are those the compiled path decided; the fields are those ``filter`` reports
+    (:meth:`SafetyFilter.paper_certificate`).
 
     The paper's formulation imposes one constraint family, its barrier at ``x_{k+1}``; the check is that of
     :func:`safety_filter.certify.certify` on the padded (E, R, L) arrays of the batch: the true barrier and
@@ -388,8 +390,11 @@ def _certify_fast(sf: SafetyFilter, batch: _Batch, info: BatchInfo, envs: np.nda
 
 
 def _reference(sf, observations, batch, envs, info, info_fields, all_envs) -> tuple[np.ndarray, BatchInfo]:
-    """``sf.filter`` for ``envs``, written into ``info`` (its extra fields too: every ``FilterInfo`` field
-    the compiled path does not fill, stacked in ``info.extra``; ``all_envs`` is kept for the callers)."""
+    """``sf.filter`` for ``envs``, written into ``info``.
+
+    Its extra fields too: every ``FilterInfo`` field the compiled path does not fill, stacked in
+    ``info.extra``; ``all_envs`` is kept for the callers.
+    """
     extras = [name for name in info_fields if name not in _KNOWN_INFO]
     shared = sf.liveness
     try:
@@ -497,8 +502,10 @@ class _FastResult:
 
 
 def _fast(sf: SafetyFilter, batch: _Batch, phases: dict[str, float]) -> _FastResult:
-    """The compiled path for every env; envs it cannot finish are flagged in ``info.reference``
-    (see :class:`_FastResult`)."""
+    """The compiled path for every env; envs it cannot finish are flagged in ``info.reference``.
+
+    See :class:`_FastResult`.
+    """
     from .kernels import step as kstep
 
     cfg = sf.config
@@ -565,7 +572,10 @@ def _decide_fused(sf: SafetyFilter, batch: _Batch, settings: tuple, phases: dict
     robot, obs = batch.robot, batch.obstacles
     b, rows = batch.in_range.shape
     r_safe = barriers.safe_radius(robot[:, 6:7], obs[..., 4], cfg.margin)
-    scale = barriers.zone_scale(obs[..., 2:4], cfg.zone_variant, cfg.v_est) if cfg.barrier == "zone" else np.zeros((b, rows))
+    if cfg.barrier == "zone":
+        scale = barriers.zone_scale(obs[..., 2:4], cfg.zone_variant, cfg.v_est)
+    else:
+        scale = np.zeros((b, rows))
     if cfg.h_k_obstacle == "current":
         obst_k = obs[..., 0:2]
     else:

@@ -54,13 +54,13 @@ The paper defines ``beta_bar_u`` per obstacle (eq. cvar_relation involves that o
 in-range obstacle at the linearisation point (``risk.beta_bar``; ``delta_{k+1} <= 0`` gives
 ``beta_u``; capped at ``beta_max``), search one shared ``beta_k`` over ``(0, max_i beta_bar_u,i]``, and
 obstacle ``i``'s constraint uses the level ``min(beta_k, beta_bar_u,i)``. Every obstacle therefore
-keeps the guarantee of the distance barrier at ``beta_u`` AS EVALUATED AT THE LINEARISATION POINT, ON THE LINEARISED zone
-barrier (not at ``u_safe`` on the true barrier; ``delta_{k+1} <= 0`` gives no bound), while
-approaching obstacles may relax further. The sound formulation imposes the beta_u guarantee as a
-constraint of its own instead. The levels are non-decreasing in ``beta_k``, so feasibility stays monotone in ``beta_k`` and
-the searches of :mod:`safety_filter.adaptive` are exact. ``FilterInfo.beta_bar_u`` reports
-``max_i beta_bar_u,i`` and ``FilterInfo.beta_bar_u_per_obstacle`` the individual values. For the
-distance and cone barriers (and with ``derive_beta_bar=False``) ``beta_bar_u = beta_u``.
+keeps the guarantee of the distance barrier at ``beta_u`` AS EVALUATED AT THE LINEARISATION POINT, ON
+THE LINEARISED zone barrier (not at ``u_safe`` on the true barrier; ``delta_{k+1} <= 0`` gives no
+bound), while approaching obstacles may relax further. The sound formulation imposes the beta_u
+guarantee as a constraint of its own instead. The levels are non-decreasing in ``beta_k``, so
+feasibility stays monotone in ``beta_k`` and the searches of :mod:`safety_filter.adaptive` are exact.
+``FilterInfo.beta_bar_u`` reports ``max_i beta_bar_u,i`` and ``FilterInfo.beta_bar_u_per_obstacle``
+the individual values. For the distance and cone barriers (and with ``derive_beta_bar=False``) ``beta_bar_u = beta_u``.
 
 Infeasible steps report ``beta_k`` as the largest level that was tried (``max_i beta_bar_u,i`` for
 "adaptive"), and the fallback acts at those levels.
@@ -100,8 +100,10 @@ PER_OBSTACLE_INFO = ("in_range", "h_k", "cvar", "delta", "r_safe", "levels", "be
 
 @dataclass
 class FilterInfo:
-    """What one filter step did. Per-obstacle arrays have one entry per observation row (N rows),
-    NaN where the obstacle is not in range (or not used).
+    """What one filter step did.
+
+    Per-obstacle arrays have one entry per observation row (N rows), NaN where the obstacle is not in
+    range (or not used).
 
     Contract (field names other modules and scripts rely on; also the keys of :meth:`as_dict`):
 
@@ -242,8 +244,10 @@ class SafetyFilter:
         )
 
     def env_liveness(self, index: int) -> LivenessMonitor | None:
-        """The liveness monitor of env ``index`` of a batch (:meth:`filter_batch`): one per env, so that
-        the envs of a vector env never share a stall history. None when ``liveness`` is off."""
+        """The liveness monitor of env ``index`` of a batch (:meth:`filter_batch`), None when ``liveness`` is off.
+
+        One per env, so that the envs of a vector env never share a stall history.
+        """
         if self.liveness is None:
             return None
         while len(self._env_monitors) <= index:
@@ -407,8 +411,10 @@ class SafetyFilter:
         return u, float(max(np.max(problem.violation(u, levels)), 0.0)), 0
 
     def _restart_points(self, model, scene, maps, samples, weights, c, levels, lo, hi) -> list[np.ndarray]:
-        """Controls of a grid over the box ordered by their true (nonlinear) constraint margin
-        ``min_i CVaR_{levels_i}(h_i(u)) - c_i``, best first; at most ``linearization_restarts`` of them."""
+        """Controls of a grid over the box, best first by their true (nonlinear) constraint margin.
+
+        The margin is ``min_i CVaR_{levels_i}(h_i(u)) - c_i``; at most ``linearization_restarts`` controls.
+        """
         k = self.config.restart_grid
         gx, gy = np.meshgrid(np.linspace(lo[0], hi[0], k), np.linspace(lo[1], hi[1], k))
         grid = np.stack([gx.ravel(), gy.ravel()], axis=1)
@@ -470,8 +476,10 @@ class SafetyFilter:
         fixed_levels = policy.fixed_levels(weights)  # None: searched per step
 
         def search(problem: LinearizedProblem, bb: np.ndarray) -> tuple[SolveResult, float, np.ndarray, CutPool]:
-            """Solve ``problem`` under the risk policy with the per-obstacle caps ``bb``: (result, beta_k,
-            per-obstacle levels, cut pool)."""
+            """Solve ``problem`` under the risk policy with the per-obstacle caps ``bb``.
+
+            Returns (result, beta_k, per-obstacle levels, cut pool).
+            """
             nonlocal num_solves
             pool = CutPool(problem)
             if fixed_levels is not None:
@@ -515,7 +523,8 @@ class SafetyFilter:
                 if not r2.feasible:
                     break
                 u, problem, result = r2.u, p2, r2
-        families = (ConstraintFamily("barrier", cfg.barrier, 0.0, "endpoint", np.asarray(levels, dtype=float), problem.c),)
+        levels = np.asarray(levels, dtype=float)
+        families = (ConstraintFamily("barrier", cfg.barrier, 0.0, "endpoint", levels, problem.c),)
         return StepOutcome(
             u=u, feasible=bool(result.feasible), status=result.status, beta_k=float(beta_k),
             levels=np.asarray(levels, dtype=float), row_levels=np.asarray(levels, dtype=float), bb=bb,
@@ -556,8 +565,10 @@ class SafetyFilter:
         return self.decide(self.prepare(observation, u_nominal))
 
     def prepare(self, observation: dict[str, Any], u_nominal: np.ndarray) -> StepModel:
-        """Steps 1-2 of the module docstring: parse and validate, the control box, the liveness bias and the
-        barrier geometry of the in-range obstacles. Updates the liveness monitor (one call per step).
+        """Steps 1-2 of the module docstring: parse and validate, the box, the liveness bias, the barrier geometry.
+
+        The barrier geometry is that of the in-range obstacles. Updates the liveness monitor (one call per
+        step).
 
         Args and Raises: as :meth:`filter`.
         """
@@ -582,8 +593,10 @@ class SafetyFilter:
                          u0=u0, lower=lo, upper=hi, liveness_bias=bias, started=t0)
 
     def decide(self, model: StepModel) -> tuple[np.ndarray, FilterInfo]:
-        """Steps 3-8 of the module docstring on a prepared step: the formulation's search, the fallback where
-        nothing is feasible, and the certification of the returned control.
+        """Steps 3-8 of the module docstring on a prepared step.
+
+        The formulation's search, the fallback where nothing is feasible, and the certification of the
+        returned control.
 
         Raises:
             InfeasibleError: nothing is feasible and ``on_infeasible="raise"``.
@@ -615,8 +628,10 @@ class SafetyFilter:
         return u, self._info(model, step, u, violation, extra_solves)
 
     def _compiled_paper_step(self) -> bool:
-        """Whether a step goes to the fused compiled kernel first (:func:`safety_filter.batch.compiled_step`);
-        decided per config object (configs are frozen) and per module default of :mod:`safety_filter.kernels`."""
+        """Whether a step goes to the fused compiled kernel first (:func:`safety_filter.batch.compiled_step`).
+
+        Decided per config object (configs are frozen) and per module default of :mod:`safety_filter.kernels`.
+        """
         key = (self.config, kernels.use_compiled())
         cached = self._compiled_cache
         if cached is None or cached[0][0] is not key[0] or cached[0][1] != key[1]:

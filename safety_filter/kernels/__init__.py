@@ -1,7 +1,7 @@
 """Compiled (numba) hot path of the filter, and the one switch that decides whether it runs.
 
-The kernels (:mod:`.cvar`, :mod:`.exact`, :mod:`.search`, :mod:`.batch`, :mod:`.step`, :mod:`.sound`) are ``@numba.njit(cache=True)``
-translations of the pure-numpy reference implementations in :mod:`safety_filter.risk`,
+The kernels (:mod:`.cvar`, :mod:`.exact`, :mod:`.search`, :mod:`.batch`, :mod:`.step`, :mod:`.sound`) are
+``@numba.njit(cache=True)`` translations of the pure-numpy reference implementations in :mod:`safety_filter.risk`,
 :mod:`safety_filter.solvers.exact` and :mod:`safety_filter.adaptive`; the tests compare both paths
 on random problems (same feasibility decisions, same controls to 1e-9). They work on the data of a
 :class:`~safety_filter.problem.LinearizedProblem` (offsets, gradients, weights, right-hand sides),
