@@ -19,16 +19,22 @@ deploy protocol (infeasible filter steps do not end the episode, as in training)
 ``--val-episodes`` / ``--eval-episodes`` their sizes follow the budget (see ``--help``), and the final
 evaluation of ``best_model.zip`` reuses that of ``model.zip`` when the two files are identical.
 
-The safety filter (``--filter PRESET``) wraps each training env (``safety_filter.SafetyFilterWrapper``,
-physical units, inside ``RescaleAction``); PPO stores the policy's action while the env executes the
-filtered one.
+Training envs (``--vec-env``): by default the native vector env (``gym.make_vec(...,
+vectorization_mode="vector_entry_point")``, all ``--n-envs`` scenes in numpy arrays) through the SB3
+adapter ``agents.sb3_vec_env.Sb3VecEnv``, with the batched filter; ``dummy`` / ``subproc`` run single
+envs (needed for ORCA obstacles). Both give the same trajectories per env for the same seeds.
+
+The safety filter (``--filter PRESET``) sits in physical units inside ``RescaleAction``
+(``safety_filter.SafetyFilterVectorWrapper`` on the native env, ``safety_filter.SafetyFilterWrapper``
+on single envs); PPO stores the policy's action while the env executes the filtered one.
 
 With ``--risk-action`` the policy also chooses the filter's risk level beta and a safety margin
-(``safety_filter.risk_action.RiskActionWrapper``: action in [-1, 1]^4, the preset applied at the
-policy's fixed beta, the preset's adaptive filter as the fallback; a small cost per intervention and
-per infeasible step is added to the reward). ``--init-from MODEL.zip`` starts such a policy from a
-trained 2-d policy (its network, with beta and margin starting at the action 0). The training
-throughput with the filter in the loop is printed at the end of training.
+(``safety_filter.risk_action.RiskActionVectorWrapper`` on the native env, ``RiskActionWrapper`` on single
+envs: action in [-1, 1]^4, the preset applied at the policy's fixed beta, the preset's adaptive filter
+as the fallback; a small cost per intervention and per infeasible step is added to the reward).
+``--init-from MODEL.zip`` starts such a policy from a trained 2-d policy (its network, with beta and
+margin starting at the action 0). The training throughput (env steps/s, with the filter in the loop)
+is printed at the end of training.
 """
 
 from __future__ import annotations
@@ -88,8 +94,17 @@ class RiskAction:
         """``env`` (physical units) behind ``RiskActionWrapper(env, preset, ...)``; actions in [-1, 1]."""
         from safety_filter.risk_action import RiskActionWrapper
 
-        return RiskActionWrapper(env, preset, margin_max=self.margin_max, intervention_cost=self.intervention_cost,
-                                 infeasible_cost=self.infeasible_cost)
+        return RiskActionWrapper(env, preset, **self._settings())
+
+    def wrap_vector(self, venv: gym.vector.VectorEnv, preset: str) -> gym.vector.VectorEnv:
+        """``venv`` (physical units) behind ``RiskActionVectorWrapper(venv, preset, ...)``; actions in [-1, 1]."""
+        from safety_filter.risk_action import RiskActionVectorWrapper
+
+        return RiskActionVectorWrapper(venv, preset, **self._settings())
+
+    def _settings(self) -> dict[str, float]:
+        return {"margin_max": self.margin_max, "intervention_cost": self.intervention_cost,
+                "infeasible_cost": self.infeasible_cost}
 
 
 def env_overrides(args: argparse.Namespace) -> dict[str, Any]:
@@ -136,11 +151,44 @@ def make_train_env(overrides: dict[str, Any], filter_preset: str | None,
     return _init
 
 
+VEC_ENVS = ("native", "dummy", "subproc")
+"""``--vec-env`` choices: the native batched env (:func:`make_native_vec_env`), SB3's ``DummyVecEnv`` of
+single envs (one process) or its ``SubprocVecEnv`` (one process per env)."""
+
+
+def make_native_vec_env(overrides: dict[str, Any], n_envs: int, filter_preset: str | None,
+                        risk: RiskAction | None = None):
+    """``n_envs`` scenes of the native vector env behind the batched filter, as an SB3 ``VecEnv``.
+
+    ``gym.make_vec(..., vectorization_mode="vector_entry_point")`` -> (``RiskActionVectorWrapper`` with
+    ``risk``; else ``SafetyFilterVectorWrapper`` if a preset is given, then ``RescaleAction([-1, 1])``)
+    -> ``agents.sb3_vec_env.Sb3VecEnv`` -> ``VecMonitor``. Per env this is the ``DummyVecEnv`` of
+    :func:`make_train_env` (same seeds, same trajectories), with the filter run once per level per step.
+    """
+    from stable_baselines3.common.vec_env import VecMonitor
+
+    from agents.sb3_vec_env import Sb3VecEnv
+
+    venv = gym.make_vec(crowd_gym.ENV_ID, num_envs=n_envs, vectorization_mode="vector_entry_point", **overrides)
+    if filter_preset and risk is not None:
+        venv = risk.wrap_vector(venv, filter_preset)
+    else:
+        if filter_preset:
+            from safety_filter.vector import SafetyFilterVectorWrapper
+
+            venv = SafetyFilterVectorWrapper(venv, filter_preset)
+        unit = np.ones(2, np.float32)
+        venv = gym.wrappers.vector.RescaleAction(venv, -unit, unit)
+    return VecMonitor(Sb3VecEnv(venv), info_keywords=(EnvKey.SUCCESS, EnvKey.COLLISION))
+
+
 def make_vec_env(overrides: dict[str, Any], n_envs: int, filter_preset: str | None, vec_env: str,
                  risk: RiskAction | None = None):
-    """``n_envs`` training envs in a dummy (one process) or subprocess vector env."""
+    """``n_envs`` training envs: the native batched env, or single envs in a dummy / subprocess vector env."""
     from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
 
+    if vec_env == "native":
+        return make_native_vec_env(overrides, n_envs, filter_preset, risk)
     fns = [make_train_env(overrides, filter_preset, risk) for _ in range(n_envs)]
     if vec_env == "subproc":
         return SubprocVecEnv(fns, start_method="fork")
@@ -511,8 +559,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0,
                    help="PPO seed (torch, numpy, action sampling; training env seeds derive from it)")
     p.add_argument("--n-envs", type=int, default=8, help="training envs")
-    p.add_argument("--vec-env", choices=("dummy", "subproc"), default="dummy",
-                   help="vector env: one process or subprocesses")
+    p.add_argument("--vec-env", choices=VEC_ENVS, default="native",
+                   help="vector env: the native batched env with the batched filter (one process), single envs "
+                        "in one process (dummy) or in subprocesses (subproc); ORCA obstacles need dummy or subproc")
     p.add_argument("--threads", type=int, default=1, help="torch threads")
     p.add_argument("--filter", metavar="PRESET", default=None,
                    help="safety filter preset in the training loop (default: none; presets listed below)")
@@ -573,6 +622,8 @@ def check_args(parser: argparse.ArgumentParser, args: argparse.Namespace) -> Non
         parser.error(f"--out must be a folder, got the file {args.out}")
     try:
         crowd_gym.CrowdNavConfig.from_kwargs(**env_overrides(args))
+        if args.vec_env == "native":
+            crowd_gym.CrowdNavVectorEnv(1, **env_overrides(args))  # refuses what it cannot batch
         if args.filter is not None:
             from safety_filter import make_config
 

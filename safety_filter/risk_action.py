@@ -46,9 +46,12 @@ There is no reward for collisions the filter prevented: the env's own terms (col
 discomfort, progress, success) are computed on the executed control only. ``info["cost"]`` (the
 env's Safety-Gymnasium-style cost) is passed through unchanged.
 
-Vector envs: wrap each sub-env (``gym.vector.SyncVectorEnv([lambda: RiskActionWrapper(make(), preset)
-...])`` or SB3's ``DummyVecEnv``); the info dict has fixed shapes, so it batches. The native
-``CrowdNav-CVaR-v0`` vector env would need a batched version of this wrapper (not provided).
+Vector envs: :class:`RiskActionVectorWrapper` serves a Gymnasium vector env of ``CrowdNav-CVaR-v0``
+(the native one, ``gym.make_vec("CrowdNav-CVaR-v0", num_envs=N, vectorization_mode="vector_entry_point")``,
+or ``SyncVectorEnv``) with the batched filter: the envs are grouped by the quantised (beta, margin) level
+they asked for, each group is filtered in one :meth:`SafetyFilter.filter_batch` call, and the envs
+whose level was infeasible go through one more ``filter_batch`` call of the preset's filter. Per env
+it equals this wrapper on the same seeds; its info uses Gymnasium's vector layout.
 """
 
 from __future__ import annotations
@@ -59,11 +62,13 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
+from gymnasium.vector import AutoresetMode, VectorEnv, VectorWrapper
 
 from .action_units import ActionMap, env_action_map
 from .config import FilterConfig, make_config
-from .dynamics import dynamics_for_env
+from .dynamics import LinearDynamics, dynamics_for_env
 from .filter import FilterInfo, SafetyFilter
+from .vector import _dynamics_of
 from .wrappers import check_observation_space
 
 BETA_SOURCES = ("policy", "adaptive", "fallback")
@@ -71,6 +76,9 @@ BETA_SOURCES = ("policy", "adaptive", "fallback")
 
 REWARD_TERMS = ("intervention", "infeasible")
 """Keys this wrapper adds to ``info["reward_terms"]``."""
+
+RISK_INFO = ("beta_source", "beta_policy", "margin_policy", "policy_feasible")
+"""Keys the risk-action wrappers add to the filter's own fields in ``info["safety_filter"]``."""
 
 
 def _check(name: str, ok: bool, allowed: str, value: Any) -> None:
@@ -130,6 +138,14 @@ class RiskActionSpace:
         t = (min(max(a, -1.0), 1.0) + 1.0) / 2.0
         return int(round(t * (levels - 1)))
 
+    @staticmethod
+    def _index_batch(a: np.ndarray, levels: int) -> np.ndarray:
+        """:meth:`_index` of every entry of the float64 array ``a`` (B,): same arithmetic, same ties (to even)."""
+        if not np.all(np.isfinite(a)):
+            raise ValueError(f"risk action components {a[~np.isfinite(a)].tolist()} are not finite")
+        t = (np.minimum(np.maximum(a, -1.0), 1.0) + 1.0) / 2.0
+        return np.round(t * (levels - 1)).astype(np.intp)
+
     def beta_value(self, index: int) -> float:
         """The risk level of quantisation index ``index`` (log-spaced, ends exact)."""
         if index >= self.beta_levels - 1:
@@ -140,10 +156,25 @@ class RiskActionSpace:
         """The margin [m] of quantisation index ``index``."""
         return float(self.margin_max * index / (self.margin_levels - 1)) if self.learn_margin else 0.0
 
+    def beta_table(self) -> np.ndarray:
+        """Every quantised risk level, :meth:`beta_value` of 0..beta_levels-1, shape (beta_levels,)."""
+        return np.array([self.beta_value(i) for i in range(self.beta_levels)])
+
+    def margin_table(self) -> np.ndarray:
+        """Every quantised margin [m], :meth:`margin_value` of 0..margin_levels-1, shape (margin_levels,)."""
+        return np.array([self.margin_value(i) for i in range(self.margin_levels)])
+
     def indices(self, action: np.ndarray) -> tuple[int, int]:
         """(beta index, margin index) of a normalised action of shape (size,)."""
         beta_i = self._index(float(action[2]), self.beta_levels)
         margin_i = self._index(float(action[3]), self.margin_levels) if self.learn_margin else 0
+        return beta_i, margin_i
+
+    def indices_batch(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(beta indices (B,), margin indices (B,)) of normalised actions of shape (B, size), as :meth:`indices`."""
+        a = np.asarray(actions, dtype=float)
+        beta_i = self._index_batch(a[:, 2], self.beta_levels)
+        margin_i = self._index_batch(a[:, 3], self.margin_levels) if self.learn_margin else np.zeros_like(beta_i)
         return beta_i, margin_i
 
     def beta(self, a: float) -> float:
@@ -155,7 +186,133 @@ class RiskActionSpace:
         return self.margin_value(self._index(float(a), self.margin_levels)) if self.learn_margin else 0.0
 
 
-class RiskActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
+@dataclass(frozen=True)
+class RiskCosts:
+    """The training costs of the risk action (subtracted from the reward, see the module docstring).
+
+    Attributes:
+        intervention: per step on which the filter changed the nominal control, in [0, 1000].
+        infeasible: per step on which the policy's level was infeasible, in [0, 1000].
+    """
+
+    intervention: float = 0.01
+    infeasible: float = 0.1
+
+    def __post_init__(self) -> None:
+        for name in ("intervention", "infeasible"):
+            value = getattr(self, name)
+            _check(f"{name}_cost", isinstance(value, (int, float)) and not isinstance(value, bool)
+                   and 0.0 <= value <= 1e3, "a number in [0, 1000]", value)
+
+    def terms(self, intervened: np.ndarray | bool, policy_used: np.ndarray | bool) -> dict[str, Any]:
+        """The reward terms (:data:`REWARD_TERMS`) of a step, scalars or arrays (B,) like the inputs."""
+        return {"intervention": -self.intervention * np.asarray(intervened, dtype=float),
+                "infeasible": -self.infeasible * (1.0 - np.asarray(policy_used, dtype=float))}
+
+
+class RiskFilters:
+    """The filters a risk action selects from: the preset's own filter and one fixed-risk filter per level.
+
+    Shared by :class:`RiskActionWrapper` and :class:`RiskActionVectorWrapper`, so both map an action
+    to exactly the same filters.
+
+    Args:
+        preset: the filter preset (or a :class:`FilterConfig`); the policy's filters are
+            ``preset.replace(risk="fixed", beta=..., margin=preset.margin + ...)``.
+        dynamics: the robot model of the env.
+        margin_max, beta_min, beta_levels, margin_levels: the :class:`RiskActionSpace` settings (its
+            ``beta_hi`` is the preset's ``beta_u``).
+
+    Raises:
+        ValueError: a setting out of range (the message names it).
+    """
+
+    def __init__(self, preset: str | FilterConfig, dynamics: LinearDynamics, margin_max: float,
+                 beta_min: float, beta_levels: int, margin_levels: int) -> None:
+        self.base_config = make_config(preset)
+        self.mapping = RiskActionSpace(beta_min, self.base_config.beta_u, float(margin_max), beta_levels,
+                                       margin_levels)
+        self.dynamics = dynamics
+        self.limit = float(dynamics.action_limit)
+        self.adaptive_filter = SafetyFilter(self.base_config, dynamics)
+        self._filters: dict[tuple[int, int], SafetyFilter] = {}
+
+    def policy_filter(self, beta_index: int, margin_index: int) -> SafetyFilter:
+        """The cached fixed-risk filter of quantisation indices (beta, margin), built on first use."""
+        key = (int(beta_index), int(margin_index))
+        sf = self._filters.get(key)
+        if sf is None:
+            config = self.base_config.replace(
+                risk="fixed", beta=self.mapping.beta_value(key[0]),
+                margin=self.base_config.margin + self.mapping.margin_value(key[1]),
+            )
+            sf = self._filters[key] = SafetyFilter(config, self.dynamics)
+        return sf
+
+    def nominal_control(self, action: np.ndarray) -> np.ndarray:
+        """Physical nominal control(s) (..., 2): ``action[..., :2]`` clipped to [-1, 1] times the limit."""
+        return np.clip(np.asarray(action, dtype=float)[..., :2], -1.0, 1.0) * self.limit
+
+
+def _settings(margin_max: float, beta_min: float, beta_levels: int, margin_levels: int,
+              intervention_cost: float, infeasible_cost: float, record_time: bool) -> dict[str, Any]:
+    """The constructor arguments both wrappers record (``gym.utils.RecordConstructorArgs``)."""
+    return {"margin_max": margin_max, "beta_min": beta_min, "beta_levels": beta_levels,
+            "margin_levels": margin_levels, "intervention_cost": intervention_cost,
+            "infeasible_cost": infeasible_cost, "record_time": record_time}
+
+
+class _RiskActionBase:
+    """What both wrappers expose: the filters, the action map and the costs."""
+
+    filters: RiskFilters
+    costs: RiskCosts
+
+    @property
+    def base_config(self) -> FilterConfig:
+        """The preset's config (its filter is the fallback)."""
+        return self.filters.base_config
+
+    @property
+    def mapping(self) -> RiskActionSpace:
+        """The action map and its quantisation."""
+        return self.filters.mapping
+
+    @property
+    def dynamics(self) -> LinearDynamics:
+        """The robot model the filters use."""
+        return self.filters.dynamics
+
+    @property
+    def limit(self) -> float:
+        """Physical bound of the nominal control (action 1)."""
+        return self.filters.limit
+
+    @property
+    def adaptive_filter(self) -> SafetyFilter:
+        """The preset's own filter, used when the policy's level is infeasible."""
+        return self.filters.adaptive_filter
+
+    @property
+    def intervention_cost(self) -> float:
+        """Reward subtracted per step on which the filter changed the control."""
+        return self.costs.intervention
+
+    @property
+    def infeasible_cost(self) -> float:
+        """Reward subtracted per step on which the policy's level was infeasible."""
+        return self.costs.infeasible
+
+    def policy_filter(self, beta_index: int, margin_index: int) -> SafetyFilter:
+        """The cached fixed-risk filter of quantisation indices (beta, margin) (:meth:`RiskFilters.policy_filter`)."""
+        return self.filters.policy_filter(beta_index, margin_index)
+
+    def nominal_control(self, action: np.ndarray) -> np.ndarray:
+        """Physical nominal control(s) (..., 2) of normalised action(s) (:meth:`RiskFilters.nominal_control`)."""
+        return self.filters.nominal_control(action)
+
+
+class RiskActionWrapper(_RiskActionBase, gym.Wrapper, gym.utils.RecordConstructorArgs):
     """The policy acts with (nominal control, risk level beta[, margin]); the env executes the filtered control.
 
     Args:
@@ -189,47 +346,19 @@ class RiskActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         record_time: bool = True,
     ) -> None:
         gym.utils.RecordConstructorArgs.__init__(
-            self, preset=preset, margin_max=margin_max, beta_min=beta_min, beta_levels=beta_levels,
-            margin_levels=margin_levels, intervention_cost=intervention_cost, infeasible_cost=infeasible_cost,
-            record_time=record_time,
-        )
+            self, preset=preset, **_settings(margin_max, beta_min, beta_levels, margin_levels, intervention_cost,
+                                             infeasible_cost, record_time))
         gym.Wrapper.__init__(self, env)
         if not isinstance(env.action_space, gym.spaces.Box) or env.action_space.shape != (2,):
             raise TypeError(f"RiskActionWrapper needs a Box action space of shape (2,), got {env.action_space}")
         check_observation_space(env.observation_space)
-        for name, value in (("intervention_cost", intervention_cost), ("infeasible_cost", infeasible_cost)):
-            _check(name, isinstance(value, (int, float)) and 0.0 <= value <= 1e3, "a number in [0, 1000]", value)
-        self.base_config = make_config(preset)
-        self.mapping = RiskActionSpace(beta_min, self.base_config.beta_u, float(margin_max), beta_levels,
-                                       margin_levels)
+        self.costs = RiskCosts(intervention_cost, infeasible_cost)
+        self.filters = RiskFilters(preset, dynamics_for_env(env), margin_max, beta_min, beta_levels, margin_levels)
         self.action_space = self.mapping.box()
         self.env_map: ActionMap = env_action_map(env, "RiskActionWrapper")
-        self.dynamics = dynamics_for_env(env)
-        self.limit = float(self.dynamics.action_limit)
-        self.adaptive_filter = SafetyFilter(self.base_config, self.dynamics)
-        self.intervention_cost = float(intervention_cost)
-        self.infeasible_cost = float(infeasible_cost)
         self.record_time = bool(record_time)
-        self._filters: dict[tuple[int, int], SafetyFilter] = {}
         self._last_obs: dict[str, np.ndarray] | None = None
         self.last_info: FilterInfo | None = None
-
-    # ------------------------------------------------------------------ mapping
-    def policy_filter(self, beta_index: int, margin_index: int) -> SafetyFilter:
-        """The cached fixed-risk filter of quantisation indices (beta, margin), built on first use."""
-        key = (beta_index, margin_index)
-        sf = self._filters.get(key)
-        if sf is None:
-            config = self.base_config.replace(
-                risk="fixed", beta=self.mapping.beta_value(beta_index),
-                margin=self.base_config.margin + self.mapping.margin_value(margin_index),
-            )
-            sf = self._filters[key] = SafetyFilter(config, self.dynamics)
-        return sf
-
-    def nominal_control(self, action: np.ndarray) -> np.ndarray:
-        """Physical nominal control (2,) of a normalised action: ``action[:2]`` clipped to [-1, 1] times the limit."""
-        return np.clip(np.asarray(action[:2], dtype=float), -1.0, 1.0) * self.limit
 
     # ------------------------------------------------------------------ gym API
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
@@ -278,9 +407,189 @@ class RiskActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             report["solve_time"] = 0.0
         report.update(extra)
         info["safety_filter"] = report
-        terms = {"intervention": -self.intervention_cost * float(finfo.intervened),
-                 "infeasible": -self.infeasible_cost * float(extra["beta_source"] != "policy")}
+        terms = {k: float(v) for k, v in self.costs.terms(finfo.intervened, extra["beta_source"] == "policy").items()}
         info["reward_terms"] = {**dict(info.get("reward_terms", {})), **terms}
         self._last_obs = obs
         self.last_info = finfo
         return obs, float(reward) + sum(terms.values()), terminated, truncated, info
+
+
+# ---------------------------------------------------------------------------------------------- vector envs
+def _blank(value: np.ndarray, b: int) -> np.ndarray:
+    """An array (b, ...) of ``value``'s dtype and trailing shape, filled with NaN / False / 0 / ""."""
+    fill: Any = {"f": np.nan, "b": False, "U": ""}.get(value.dtype.kind, 0)
+    return np.full((b, *value.shape[1:]), fill, dtype=value.dtype)
+
+
+def _scatter(out: dict[str, np.ndarray], rows: np.ndarray, fields: dict[str, np.ndarray], b: int) -> None:
+    """Write ``fields`` (arrays with a leading axis len(rows)) into the rows ``rows`` of ``out`` (arrays (b, ...))."""
+    for key, value in fields.items():
+        value = np.asarray(value)
+        target = out.get(key)
+        if target is None:
+            target = out[key] = _blank(value, b)
+        elif value.dtype.kind == "U" and value.dtype.itemsize > target.dtype.itemsize:
+            target = out[key] = target.astype(value.dtype)
+        target[rows] = value
+
+
+def _take(observations: dict[str, np.ndarray], rows: np.ndarray) -> dict[str, np.ndarray]:
+    """The rows ``rows`` of a batched observation dict."""
+    return {key: value[rows] for key, value in observations.items()}
+
+
+class RiskActionVectorWrapper(_RiskActionBase, VectorWrapper):
+    """:class:`RiskActionWrapper` for a vector env: every sub-env's risk action filtered in few batched calls.
+
+    Per step, the active sub-envs (those the vector env does not reset on this step) are grouped by
+    the quantised (beta, margin) level their action asks for; each group is one
+    :meth:`SafetyFilter.filter_batch` call of that level's fixed-risk filter, and the sub-envs whose
+    level was infeasible go through one ``filter_batch`` call of the preset's own filter (the
+    adaptive search). Per sub-env this is :meth:`RiskActionWrapper.choose` (``filter_batch`` equals
+    ``filter`` per env), so the trajectories equal those of :class:`RiskActionWrapper` on single envs
+    with the same seeds. The number of calls per step is the number of distinct levels asked for
+    (at most ``beta_levels * margin_levels``) plus one.
+
+    ``info["safety_filter"]`` uses Gymnasium's vector layout: each field of
+    :class:`~safety_filter.batch.BatchInfo` (``u_safe`` (num_envs, 2) physical, ``beta_k``, ``feasible``,
+    per-obstacle fields (num_envs, N), ...) and the keys of :data:`RISK_INFO` (``beta_source`` a str
+    array), each with its ``"_<key>"`` mask, False for the sub-envs the vector env resets on this step
+    (their action is ignored and nothing is filtered); ``info["reward_terms"]`` gains
+    :data:`REWARD_TERMS` with the same masks, and their sum is added to the reward of the active
+    sub-envs. ``info["cost"]`` is the vector env's.
+
+    Args:
+        env: a Gymnasium vector env of ``CrowdNav-CVaR-v0`` whose single action space is the physical
+            Box of shape (2,) (no action rescaling inside), e.g. ``gym.make_vec("CrowdNav-CVaR-v0",
+            num_envs=N, vectorization_mode="vector_entry_point")``; autoreset mode ``NEXT_STEP``
+            (or a wrapper such as the SB3 adapter that resets finished sub-envs through
+            ``reset(options={"reset_mask": ...})``).
+        preset: as for :class:`RiskActionWrapper` (presets with ``liveness`` are refused: their
+            per-env stall history cannot follow a sub-env from one level's filter to another's).
+        margin_max, beta_min, beta_levels, margin_levels, intervention_cost, infeasible_cost,
+        record_time: as for :class:`RiskActionWrapper`.
+
+    Raises:
+        TypeError: the single action space is not a Box of shape (2,) or the observation is not the Dict one.
+        ValueError: a setting out of range (the message names it), or a preset with ``liveness``.
+    """
+
+    def __init__(
+        self,
+        env: VectorEnv,
+        preset: str | FilterConfig = "Proposed",
+        margin_max: float = 0.3,
+        beta_min: float = 1e-3,
+        beta_levels: int = 16,
+        margin_levels: int = 7,
+        intervention_cost: float = 0.01,
+        infeasible_cost: float = 0.1,
+        record_time: bool = True,
+    ) -> None:
+        super().__init__(env)
+        space = env.single_action_space
+        if not isinstance(space, gym.spaces.Box) or space.shape != (2,):
+            raise TypeError(f"RiskActionVectorWrapper needs a Box single action space of shape (2,), got {space}")
+        check_observation_space(env.single_observation_space)
+        self.costs = RiskCosts(intervention_cost, infeasible_cost)
+        self.filters = RiskFilters(preset, _dynamics_of(env), margin_max, beta_min, beta_levels, margin_levels)
+        if self.base_config.liveness:
+            raise ValueError("RiskActionVectorWrapper preset has liveness=True, which is not allowed: the per-env "
+                             "stall history cannot follow a sub-env across the level filters; use single envs "
+                             "(RiskActionWrapper) or a preset with liveness=False")
+        self.single_action_space = self.mapping.box()
+        self.action_space = gym.vector.utils.batch_space(self.single_action_space, self.num_envs)
+        self.record_time = bool(record_time)
+        self._next_step_reset = env.metadata.get("autoreset_mode", AutoresetMode.NEXT_STEP) == AutoresetMode.NEXT_STEP
+        self._last_obs: dict[str, np.ndarray] | None = None
+        self._resetting = np.zeros(self.num_envs, dtype=bool)
+        self.last_info: dict[str, np.ndarray] | None = None
+
+    def reset(self, *, seed: int | list[int] | None = None, options: dict[str, Any] | None = None):
+        """Reset the vector env (or the sub-envs of ``options["reset_mask"]``) and remember the observations."""
+        obs, info = self.env.reset(seed=seed, options=options)
+        mask = (options or {}).get("reset_mask")
+        self._resetting[np.ones(self.num_envs, dtype=bool) if mask is None else np.asarray(mask, dtype=bool)] = False
+        self._last_obs = obs
+        self.last_info = None
+        return obs, info
+
+    def choose(self, observations: dict[str, np.ndarray], actions: np.ndarray) -> dict[str, np.ndarray]:
+        """Filter a batch of normalised actions (B, size) at ``observations`` (a batch of B).
+
+        Returns:
+            The per-env report, arrays (B, ...): the executed filter's :class:`BatchInfo` fields
+            (``u_safe`` physical) and :data:`RISK_INFO`.
+        """
+        actions = np.asarray(actions, dtype=float)
+        b = actions.shape[0] if actions.ndim == 2 else -1
+        if actions.shape != (b, self.mapping.size):
+            raise ValueError(f"actions have shape {actions.shape}; expected (B, {self.mapping.size})")
+        beta_i, margin_i = self.mapping.indices_batch(actions)
+        u_nominal = self.nominal_control(actions)
+        report: dict[str, np.ndarray] = {}
+        level = beta_i * self.mapping.margin_levels + margin_i
+        policy_feasible = np.zeros(b, dtype=bool)
+        for key in np.unique(level):
+            rows = np.flatnonzero(level == key)
+            sf = self.policy_filter(*divmod(int(key), self.mapping.margin_levels))
+            _, binfo = sf.filter_batch(_take(observations, rows), u_nominal[rows])
+            ok = binfo.feasible
+            policy_feasible[rows] = ok
+            _scatter(report, rows[ok], {k: v[ok] for k, v in binfo.as_dict().items()}, b)
+        rows = np.flatnonzero(~policy_feasible)
+        source = np.full(b, "policy", dtype="<U8")
+        if rows.size:
+            _, binfo = self.adaptive_filter.filter_batch(_take(observations, rows), u_nominal[rows])
+            _scatter(report, rows, binfo.as_dict(), b)
+            source[rows] = np.where(binfo.feasible, "adaptive", "fallback")
+        report["beta_source"] = source
+        report["beta_policy"] = self.mapping.beta_table()[beta_i]
+        report["margin_policy"] = self.mapping.margin_table()[margin_i]
+        report["policy_feasible"] = policy_feasible
+        return report
+
+    def step(self, actions: np.ndarray):
+        """Filter ``actions`` (num_envs, size) at the last observations and step the vector env with the safe controls.
+
+        Returns:
+            The vector env's tuple with ``info["safety_filter"]`` and the reward terms (see the class docstring).
+        """
+        if self._last_obs is None:
+            raise gym.error.ResetNeeded("call reset() before step() on RiskActionVectorWrapper")
+        actions = np.asarray(actions, dtype=float)
+        if actions.shape != (self.num_envs, self.mapping.size):
+            raise ValueError(f"actions have shape {actions.shape}; expected ({self.num_envs}, {self.mapping.size})")
+        active = ~self._resetting
+        rows = np.flatnonzero(active)
+        report: dict[str, np.ndarray] = {}
+        _scatter(report, rows, self.choose(_take(self._last_obs, rows), actions[rows]), self.num_envs)
+        space = self.env.single_action_space
+        u_safe = report.get("u_safe", np.zeros((self.num_envs, 2)))
+        safe = np.clip(np.where(active[:, None], u_safe, 0.0).astype(space.dtype), space.low, space.high)
+        obs, reward, terminated, truncated, info = self.env.step(safe)
+        if not self.record_time and "solve_time" in report:
+            report["solve_time"][:] = 0.0
+        info = self._vector_info(dict(info), report, active)
+        terms = self.costs.terms(report.get("intervened", np.zeros(self.num_envs, dtype=bool)),
+                                 report.get("beta_source", np.full(self.num_envs, "")) == "policy")
+        terms = {name: np.where(active, value, 0.0) for name, value in terms.items()}
+        nested = dict(info.get("reward_terms", {}))
+        for name, value in terms.items():
+            nested[name], nested[f"_{name}"] = value, active.copy()
+        info["reward_terms"] = nested
+        info["_reward_terms"] = np.logical_or(info.get("_reward_terms", active), active)
+        self._last_obs = obs
+        self.last_info = report
+        if self._next_step_reset:
+            self._resetting = np.logical_or(terminated, truncated)
+        return obs, np.asarray(reward, dtype=float) + sum(terms.values()), terminated, truncated, info
+
+    @staticmethod
+    def _vector_info(info: dict[str, Any], report: dict[str, np.ndarray], active: np.ndarray) -> dict[str, Any]:
+        """``info`` with ``report`` as ``info["safety_filter"]`` in the vector layout (masks ``active``)."""
+        layout: dict[str, np.ndarray] = {}
+        for key, value in report.items():
+            layout[key], layout[f"_{key}"] = value, active.copy()
+        info["safety_filter"], info["_safety_filter"] = layout, active.copy()
+        return info
