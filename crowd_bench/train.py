@@ -622,8 +622,6 @@ def check_args(parser: argparse.ArgumentParser, args: argparse.Namespace) -> Non
         parser.error(f"--out must be a folder, got the file {args.out}")
     try:
         crowd_gym.CrowdNavConfig.from_kwargs(**env_overrides(args))
-        if args.vec_env == "native":
-            crowd_gym.CrowdNavVectorEnv(1, **env_overrides(args))  # refuses what it cannot batch
         if args.filter is not None:
             from safety_filter import make_config
 
@@ -634,6 +632,11 @@ def check_args(parser: argparse.ArgumentParser, args: argparse.Namespace) -> Non
             RiskActionSpace(1e-3, 0.5, args.margin_max)
     except (ValueError, TypeError) as err:
         parser.error(str(err))
+    if args.vec_env == "native":
+        try:
+            crowd_gym.CrowdNavVectorEnv(1, **env_overrides(args))  # refuses what it cannot batch
+        except ValueError as err:
+            parser.error(f"--vec-env native: {err} (or train on single envs: --vec-env dummy or subproc)")
     if args.risk_action and args.filter is None:
         parser.error("--risk-action needs --filter PRESET (the filter whose risk level the policy chooses)")
     if args.init_from is not None and not Path(args.init_from).is_file():

@@ -8,7 +8,14 @@ import pytest
 
 import crowd_gym
 from safety_filter import PRESETS, SafetyFilter
-from safety_filter.risk_action import BETA_SOURCES, RiskActionSpace, RiskActionWrapper
+from safety_filter.risk_action import (
+    BETA_SOURCES,
+    REWARD_TERMS,
+    RISK_INFO,
+    RiskActionSpace,
+    RiskActionVectorWrapper,
+    RiskActionWrapper,
+)
 
 
 def make(preset: str = "Proposed", **kwargs) -> RiskActionWrapper:
@@ -164,6 +171,148 @@ def test_works_with_the_adaptive_presets(preset):
             assert "certified" in sf
         if terminated or truncated:
             break
+
+
+# ---------------------------------------------------------------------------------------------- vector envs
+DENSE = {"num_obstacles": 10, "noise_std": 0.1, "time_limit": 2.0}
+
+
+def make_vector(num_envs: int, preset: str = "Proposed", **env_kwargs) -> RiskActionVectorWrapper:
+    venv = gym.make_vec(crowd_gym.ENV_ID, num_envs=num_envs, vectorization_mode="vector_entry_point", **env_kwargs)
+    return RiskActionVectorWrapper(venv, preset, record_time=False)
+
+
+def make_single_envs(num_envs: int, **env_kwargs) -> gym.vector.SyncVectorEnv:
+    def one() -> RiskActionWrapper:
+        return RiskActionWrapper(gym.make(crowd_gym.ENV_ID, **env_kwargs), "Proposed", record_time=False)
+
+    return gym.vector.SyncVectorEnv([one for _ in range(num_envs)])
+
+
+def test_batched_indices_equal_the_single_ones_ties_included():
+    space = RiskActionSpace(beta_min=1e-3, beta_hi=0.5, margin_max=0.3)
+    rng = np.random.default_rng(0)
+    grid = np.linspace(-1.0, 1.0, 2 * (space.beta_levels - 1) + 1)  # every level and every half-way tie
+    column = np.concatenate([grid, np.linspace(-1.0, 1.0, 2 * (space.margin_levels - 1) + 1),
+                             rng.uniform(-1.5, 1.5, 200)]).astype(np.float32)
+    actions = np.zeros((column.size, 4), np.float32)
+    actions[:, 2] = column
+    actions[:, 3] = column[::-1]
+    beta_i, margin_i = space.indices_batch(actions)
+    assert [tuple(map(int, pair)) for pair in zip(beta_i, margin_i)] == [space.indices(a) for a in actions]
+    assert np.array_equal(space.beta_table()[beta_i], [space.beta(a) for a in actions[:, 2]])
+    with pytest.raises(ValueError, match="not finite"):
+        space.indices_batch(np.array([[0.0, 0.0, np.nan, 0.0]]))
+
+
+def test_vector_wrapper_equals_single_wrappers_on_the_same_seeds():
+    """Same observations, rewards, flags and info["safety_filter"] per env as RiskActionWrapper on single
+    envs, through autoresets, with the policy's level used on some steps and the adaptive filter on others."""
+    n = 4
+    vec, ref = make_vector(n, **DENSE), make_single_envs(n, **DENSE)
+    o1, _ = vec.reset(seed=5)
+    o2, _ = ref.reset(seed=5)
+    rng = np.random.default_rng(0)
+    sources, resets = set(), 0
+    for _ in range(50):
+        a = rng.uniform(-1, 1, (n, 4)).astype(np.float32)
+        a[:, 2] = rng.choice([-1.0, -0.5, 0.3, 1.0], n)  # few levels: groups of several envs
+        o1, r1, te1, tr1, i1 = vec.step(a)
+        o2, r2, te2, tr2, i2 = ref.step(a)
+        for key in o1:
+            np.testing.assert_array_equal(o1[key], o2[key])
+        np.testing.assert_array_equal(r1, r2)
+        np.testing.assert_array_equal(te1 | tr1, te2 | tr2)
+        mask = i2.get("_safety_filter", np.zeros(n, dtype=bool))  # absent when every env resets
+        np.testing.assert_array_equal(i1["_safety_filter"], mask)
+        sf1, sf2 = i1["safety_filter"], i2.get("safety_filter", {})
+        assert set(RISK_INFO) <= set(sf1)
+        for key, want in sf2.items():
+            if key.startswith("_"):
+                continue
+            np.testing.assert_array_equal(sf1[f"_{key}"], mask, err_msg=key)
+            got, want = np.asarray(sf1[key])[mask], np.asarray(want)[mask]
+            if got.dtype.kind == "f":
+                np.testing.assert_allclose(got, want, atol=1e-9, rtol=0, err_msg=key)
+            else:
+                np.testing.assert_array_equal(got, want, err_msg=key)
+        for name in REWARD_TERMS:
+            np.testing.assert_array_equal(i1["reward_terms"][f"_{name}"], mask)
+            if mask.any():
+                np.testing.assert_array_equal(i1["reward_terms"][name][mask], i2["reward_terms"][name][mask])
+        sources |= set(sf1["beta_source"][mask].tolist())
+        resets += int(np.sum(~mask))
+    assert {"policy", "adaptive"} <= sources  # both branches were compared
+    assert resets > 0  # and the autoreset steps
+    vec.close()
+    ref.close()
+
+
+def test_vector_wrapper_executes_u_safe_and_adds_the_costs_to_the_reward():
+    n = 3
+    vec = make_vector(n, **DENSE)
+    raw = gym.make_vec(crowd_gym.ENV_ID, num_envs=n, vectorization_mode="vector_entry_point", **DENSE)
+    vec.reset(seed=11)
+    raw.reset(seed=11)
+    rng = np.random.default_rng(1)
+    for _ in range(10):
+        a = rng.uniform(-1, 1, (n, 4)).astype(np.float32)
+        _, reward, terminated, truncated, info = vec.step(a)
+        sf = info["safety_filter"]
+        np.testing.assert_allclose(sf["u_nominal"], np.clip(a[:, :2], -1, 1) * vec.limit)
+        _, raw_reward, _, _, _ = raw.step(sf["u_safe"].astype(np.float32))  # the same control, without wrapper
+        terms = info["reward_terms"]
+        costs = terms["intervention"] + terms["infeasible"]
+        np.testing.assert_allclose(reward, raw_reward + costs)
+        np.testing.assert_array_equal(terms["infeasible"] < 0, sf["beta_source"] != "policy")
+        np.testing.assert_array_equal(terms["intervention"] < 0, sf["intervened"])
+        assert "cost" in info
+        if np.any(terminated | truncated):
+            break
+
+
+def test_vector_wrapper_checks_its_inputs():
+    vec = make_vector(2)
+    assert vec.action_space.shape == (2, 4) and vec.single_action_space.shape == (4,)
+    with pytest.raises(gym.error.ResetNeeded):
+        vec.step(np.zeros((2, 4)))
+    vec.reset(seed=0)
+    with pytest.raises(ValueError, match="shape"):
+        vec.step(np.zeros((2, 2)))
+    with pytest.raises(ValueError, match="margin_max"):
+        RiskActionVectorWrapper(vec.env, "Proposed", margin_max=-1.0)
+    if "Proposed (sound)" in PRESETS and PRESETS["Proposed (sound)"].liveness:
+        with pytest.raises(ValueError, match="liveness"):
+            RiskActionVectorWrapper(vec.env, "Proposed (sound)")
+
+
+def test_training_on_the_native_vector_env_equals_training_on_single_envs():
+    """PPO on the native env behind RiskActionVectorWrapper learns exactly what it learns on a DummyVecEnv
+    of RiskActionWrappers (same seeds): the same rollouts, hence the same weights."""
+    pytest.importorskip("stable_baselines3")
+    import torch as th
+    from stable_baselines3 import PPO
+
+    from agents.extractors import EXTRACTORS
+    from crowd_bench import train
+
+    th.set_num_threads(1)
+    weights, episodes = {}, {}
+    for vec_env in ("dummy", "native"):
+        venv = train.make_vec_env({"num_obstacles": 5, "noise_std": 0.05, "time_limit": 2.0}, 3, "Proposed", vec_env,
+                                  train.RiskAction())
+        model = PPO("MultiInputPolicy", venv, n_steps=48, batch_size=72, n_epochs=1, seed=0, device="cpu",
+                    policy_kwargs={"features_extractor_class": EXTRACTORS["crowdnav"], "net_arch": [8]})
+        venv.seed(7)
+        model.learn(288)
+        weights[vec_env] = model.policy.state_dict()
+        episodes[vec_env] = [(float(e["r"]), int(e["l"])) for e in model.ep_info_buffer]
+    assert episodes["native"]
+    assert [length for _, length in episodes["native"]] == [length for _, length in episodes["dummy"]]
+    # Monitor rounds returns to 6 digits, VecMonitor keeps float32
+    assert [r for r, _ in episodes["native"]] == pytest.approx([r for r, _ in episodes["dummy"]], abs=1e-5)
+    for name, value in weights["dummy"].items():
+        assert th.equal(weights["native"][name], value), name
 
 
 # ---------------------------------------------------------------------------------------------- SB3

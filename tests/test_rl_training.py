@@ -170,3 +170,23 @@ def test_training_env_factory_puts_the_filter_inside_the_rescaling():
     env.reset(seed=0)
     _, _, _, _, info = env.step(np.array([1.0, 1.0], np.float32))
     np.testing.assert_allclose(info["safety_filter"]["u_nominal"], [3.0, 3.0])
+
+
+def test_native_training_env_puts_the_batched_filter_inside_the_rescaling():
+    from crowd_bench.train import make_vec_env
+
+    venv = make_vec_env({"num_obstacles": 5}, 2, "Proposed", "native")
+    assert np.allclose(venv.action_space.low, -1.0) and np.allclose(venv.action_space.high, 1.0)
+    venv.seed(0)
+    venv.reset()
+    _, _, _, infos = venv.step(np.array([[1.0, 1.0], [-1.0, 0.0]], np.float32))
+    np.testing.assert_allclose(infos[0]["safety_filter"]["u_nominal"], [3.0, 3.0])
+    np.testing.assert_allclose(infos[1]["safety_filter"]["u_nominal"], [-3.0, 0.0])
+    venv.close()
+
+
+def test_native_vector_env_refuses_orca_obstacles_on_the_command_line():
+    from scripts.train import main
+
+    with pytest.raises(SystemExit):
+        main(["--env", "obstacle_policy=orca", "--timesteps", "64", "--no-progress"])
