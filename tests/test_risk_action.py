@@ -199,7 +199,7 @@ def test_batched_indices_equal_the_single_ones_ties_included():
     actions[:, 2] = column
     actions[:, 3] = column[::-1]
     beta_i, margin_i = space.indices_batch(actions)
-    assert [tuple(map(int, pair)) for pair in zip(beta_i, margin_i)] == [space.indices(a) for a in actions]
+    assert [tuple(map(int, pair)) for pair in zip(beta_i, margin_i, strict=True)] == [space.indices(a) for a in actions]
     assert np.array_equal(space.beta_table()[beta_i], [space.beta(a) for a in actions[:, 2]])
     with pytest.raises(ValueError, match="not finite"):
         space.indices_batch(np.array([[0.0, 0.0, np.nan, 0.0]]))

@@ -155,7 +155,8 @@ def test_train_script_with_the_safety_filter_in_the_loop(tmp_path):
     meta = main([
         "--policy", "crowdnav", "--timesteps", "128", "--n-envs", "2", "--n-steps", "64", "--batch-size", "64",
         "--n-epochs", "1", "--filter", "Proposed", "--val-episodes", "1", "--eval-episodes", "1",
-        "--final-noise-std", "0.05", "--net-arch", "16", "--env", "time_limit=5", "--no-progress", "--out", str(tmp_path),
+        "--final-noise-std", "0.05", "--net-arch", "16", "--env", "time_limit=5", "--no-progress",
+        "--out", str(tmp_path),
     ])
     assert meta["filter"] == "Proposed"
     assert set(meta["final_eval"]) == {"sigma=0.05", "sigma=0.05 filter=Proposed"}
