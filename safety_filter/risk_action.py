@@ -504,6 +504,7 @@ class RiskActionVectorWrapper(_RiskActionBase, VectorWrapper):
         self._last_obs: dict[str, np.ndarray] | None = None
         self._resetting = np.zeros(self.num_envs, dtype=bool)
         self.last_info: dict[str, np.ndarray] | None = None
+        self.filter_calls = 0  # filter_batch calls so far (one per level asked for per step, plus the fallbacks)
 
     def reset(self, *, seed: int | list[int] | None = None, options: dict[str, Any] | None = None):
         """Reset the vector env (or the sub-envs of ``options["reset_mask"]``) and remember the observations."""
@@ -534,6 +535,7 @@ class RiskActionVectorWrapper(_RiskActionBase, VectorWrapper):
             rows = np.flatnonzero(level == key)
             sf = self.policy_filter(*divmod(int(key), self.mapping.margin_levels))
             _, binfo = sf.filter_batch(_take(observations, rows), u_nominal[rows])
+            self.filter_calls += 1
             ok = binfo.feasible
             policy_feasible[rows] = ok
             _scatter(report, rows[ok], {k: v[ok] for k, v in binfo.as_dict().items()}, b)
@@ -541,6 +543,7 @@ class RiskActionVectorWrapper(_RiskActionBase, VectorWrapper):
         source = np.full(b, "policy", dtype="<U8")
         if rows.size:
             _, binfo = self.adaptive_filter.filter_batch(_take(observations, rows), u_nominal[rows])
+            self.filter_calls += 1
             _scatter(report, rows, binfo.as_dict(), b)
             source[rows] = np.where(binfo.feasible, "adaptive", "fallback")
         report["beta_source"] = source
