@@ -36,6 +36,7 @@ from .solvers import CutPool, SolveResult, available_solvers, solve
 
 __all__ = [
     "PRESETS",
+    "RiskActionVectorWrapper",
     "RiskActionWrapper",
     "Barrier",
     "BatchInfo",
@@ -74,10 +75,10 @@ def __getattr__(name: str) -> Any:
         from . import wrappers
 
         return getattr(wrappers, name)
-    if name == "RiskActionWrapper":
+    if name in ("RiskActionWrapper", "RiskActionVectorWrapper"):
         from . import risk_action
 
-        return risk_action.RiskActionWrapper
+        return getattr(risk_action, name)
     if name == "SafetyFilterVectorWrapper":
         from . import vector
 
