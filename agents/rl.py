@@ -33,12 +33,15 @@ SHIPPED: dict[str, str] = {
     "crowdnav++": "crowdnav_pp",
     "crowdnav-holonomic": "crowdnav_holonomic",
     "crowdnav++-holonomic": "crowdnav_pp_holonomic",
+    "crowdnav-filter-trained": "crowdnav_filter_trained",
 }
 """Shipped policy name -> file stem in ``agents/weights`` (``<stem>.zip`` + ``<stem>.json``).
 
 "crowdnav" / "crowdnav++": double integrator, trained at sigma = 0.05; "crowdnav-holonomic" /
 "crowdnav++-holonomic": holonomic (velocity-controlled) robot, trained at sigma = 0 as in the paper
-(``docs/results/rl_holonomic.md``; each json's ``env`` holds the robot model and its ``max_speed``)."""
+(``docs/results/rl_holonomic.md``; each json's ``env`` holds the robot model and its ``max_speed``);
+"crowdnav-filter-trained": double integrator, "crowdnav" fine-tuned with the Proposed filter (adaptive
+beta) in the training loop (``docs/results/learned_risk.md``)."""
 
 
 class SB3Policy:

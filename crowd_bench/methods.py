@@ -29,7 +29,7 @@ RISK_POLICIES: dict[str, str] = {
     "crowdnav++-learned-risk": "crowdnav_pp_learned_risk",
 }
 """Learned-risk policy name -> file stem of its shipped weights in ``agents/weights``."""
-RL_POLICIES = ("crowdnav", "crowdnav++", "crowdnav-holonomic", "crowdnav++-holonomic")
+RL_POLICIES = ("crowdnav", "crowdnav++", "crowdnav-holonomic", "crowdnav++-holonomic", "crowdnav-filter-trained")
 POLICIES = ("nominal", "orca", *RL_POLICIES, *RISK_POLICIES)
 HOLONOMIC_RL_ENV = (("max_speed", 1.5),)
 """Env overrides the shipped holonomic RL policies were trained with (their json's ``env``)."""
@@ -142,6 +142,7 @@ METHODS: dict[str, Method] = {
         Method("CrowdNav++ (double integrator)", "crowdnav++"),
         Method("CrowdNav++ (double integrator) + filter", "crowdnav++", "Proposed"),
         Method("CrowdNav + learned risk", "crowdnav-learned-risk", "Proposed"),
+        Method("CrowdNav (trained with filter) + filter", "crowdnav-filter-trained", "Proposed"),
         Method("CrowdNav++ + learned risk", "crowdnav++-learned-risk", "Proposed"),
         _filtered("w/o zone: Dist-based"),
         _filtered("w/o zone: Cone-based"),
