@@ -383,3 +383,20 @@ def test_learned_risk_row_runs_behind_the_risk_action_wrapper():
     record = run_episode(built.env, built.policy, 30000, "deploy")
     assert record.steps > 0
     assert "risk_action" in method.fingerprint()
+
+
+def test_filter_trained_row_runs_its_2d_policy_behind_the_adaptive_filter():
+    pytest.importorskip("stable_baselines3")
+    from agents.rl import read_metadata
+    from crowd_bench.methods import build, get_method, policy_path
+    from crowd_bench.runner import run_episode
+    from safety_filter import SafetyFilterWrapper
+
+    method = get_method("CrowdNav (trained with filter) + filter")
+    meta = read_metadata(policy_path(method.policy))
+    assert meta["filter"] == method.filter and meta["risk_action"] is None  # trained with the filter, adaptive beta
+    built = build(method, {"num_obstacles": 5, "noise_std": 0.05, "time_limit": 3.0})
+    assert isinstance(built.env, SafetyFilterWrapper)
+    obs, _ = built.env.reset(seed=0)
+    assert built.policy.act(obs).shape == (2,)
+    assert run_episode(built.env, built.policy, 30000, "deploy").steps > 0
