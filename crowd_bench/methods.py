@@ -27,6 +27,7 @@ from crowd_gym import ENV_ID
 RISK_POLICIES: dict[str, str] = {
     "crowdnav-learned-risk": "crowdnav_learned_risk",
     "crowdnav++-learned-risk": "crowdnav_pp_learned_risk",
+    "crowdnav-learned-risk-dense": "crowdnav_learned_risk_dense",
 }
 """Learned-risk policy name -> file stem of its shipped weights in ``agents/weights``."""
 RL_POLICIES = ("crowdnav", "crowdnav++", "crowdnav-holonomic", "crowdnav++-holonomic", "crowdnav-filter-trained")
@@ -143,6 +144,7 @@ METHODS: dict[str, Method] = {
         Method("CrowdNav++ (double integrator) + filter", "crowdnav++", "Proposed"),
         Method("CrowdNav + learned risk", "crowdnav-learned-risk", "Proposed"),
         Method("CrowdNav (trained with filter) + filter", "crowdnav-filter-trained", "Proposed"),
+        Method("CrowdNav + learned risk (dense)", "crowdnav-learned-risk-dense", "Proposed"),
         Method("CrowdNav++ + learned risk", "crowdnav++-learned-risk", "Proposed"),
         _filtered("w/o zone: Dist-based"),
         _filtered("w/o zone: Cone-based"),
