@@ -3,10 +3,11 @@
     python scripts/learned_risk_beta.py --seed 30000 --num-obstacles 5 --noise-std 0.05 \
         --out docs/results/learned_risk_beta.png
 
-Runs the benchmark methods "CrowdNav + learned risk" and "CrowdNav + filter" on the same seeded
-configuration and plots, per step, the risk level each one used (``info["safety_filter"]["beta_k"]``)
-and, for the learned policy, the level it asked for (``beta_policy``) and its margin [m]; prints
-the mean of each and the share of steps per ``beta_source``.
+Runs a learned-risk benchmark method (``--learned``, default "CrowdNav + learned risk") and an
+adaptive-filter method (``--adaptive``, default "CrowdNav + filter") on the same seeded configuration
+and plots, per step, the risk level each one used (``info["safety_filter"]["beta_k"]``) and, for the
+learned policy, the level it asked for (``beta_policy``) and its margin [m]; prints the mean of each
+and the share of steps per ``beta_source``.
 """
 
 from __future__ import annotations
@@ -20,7 +21,8 @@ import numpy as np
 
 from crowd_bench.methods import build, get_method
 
-METHODS = ("CrowdNav + learned risk", "CrowdNav + filter")
+LEARNED = ("CrowdNav + learned risk", "CrowdNav + learned risk (dense)", "CrowdNav++ + learned risk")
+ADAPTIVE = ("CrowdNav + filter", "CrowdNav (double integrator) + filter", "CrowdNav (trained with filter) + filter")
 
 
 def trace(method: str, settings: dict, seed: int) -> dict[str, list]:
@@ -46,6 +48,8 @@ def main(argv: Sequence[str] | None = None) -> None:
     p.add_argument("--seed", type=int, default=30000)
     p.add_argument("--num-obstacles", type=int, default=5)
     p.add_argument("--noise-std", type=float, default=0.05)
+    p.add_argument("--learned", choices=LEARNED, default=LEARNED[0], help="the learned-risk method")
+    p.add_argument("--adaptive", choices=ADAPTIVE, default=ADAPTIVE[0], help="the adaptive-filter method")
     p.add_argument("--out", type=Path, default=Path("learned_risk_beta.png"))
     args = p.parse_args(argv)
     import matplotlib
@@ -55,12 +59,12 @@ def main(argv: Sequence[str] | None = None) -> None:
 
     settings = {"num_obstacles": args.num_obstacles, "noise_std": args.noise_std}
     fig, (ax, ax_m) = plt.subplots(2, 1, figsize=(7, 4.5), sharex=True, height_ratios=(3, 1))
-    for method in METHODS:
+    for method in (args.learned, args.adaptive):
         t = trace(method, settings, args.seed)
         steps = np.arange(len(t["beta_k"]))
         ax.plot(steps, t["beta_k"], label=f"{method}: beta_k used")
         msg = f"{method}: {len(steps)} steps, mean beta_k {np.nanmean(t['beta_k']):.3f}"
-        if method == METHODS[0]:
+        if method == args.learned:
             ax.plot(steps, t["beta_policy"], ":", label=f"{method}: beta asked for")
             ax_m.plot(steps, t["margin_policy"], color="C0")
             shares = {k: round(v / len(steps), 3) for k, v in Counter(t["beta_source"]).items()}
