@@ -369,12 +369,13 @@ def test_risk_action_needs_a_filter():
         train.main(["--risk-action", "--timesteps", "64", "--no-progress"])
 
 
-def test_learned_risk_row_runs_behind_the_risk_action_wrapper():
+@pytest.mark.parametrize("name", ["CrowdNav + learned risk", "CrowdNav + learned risk (dense)"])
+def test_learned_risk_row_runs_behind_the_risk_action_wrapper(name):
     pytest.importorskip("stable_baselines3")
     from crowd_bench.methods import build, get_method, policy_path
     from crowd_bench.runner import run_episode
 
-    method = get_method("CrowdNav + learned risk")
+    method = get_method(name)
     if not policy_path(method.policy).is_file():
         pytest.skip("learned-risk weights are not installed")
     built = build(method, {"num_obstacles": 5, "noise_std": 0.05, "time_limit": 3.0})
