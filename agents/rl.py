@@ -34,6 +34,8 @@ SHIPPED: dict[str, str] = {
     "crowdnav-holonomic": "crowdnav_holonomic",
     "crowdnav++-holonomic": "crowdnav_pp_holonomic",
     "crowdnav-filter-trained": "crowdnav_filter_trained",
+    "crowdnav-holonomic-sound-trained": "crowdnav_holonomic_sound",
+    "crowdnav++-holonomic-sound-trained": "crowdnav_pp_holonomic_sound",
 }
 """Shipped policy name -> file stem in ``agents/weights`` (``<stem>.zip`` + ``<stem>.json``).
 
@@ -41,7 +43,9 @@ SHIPPED: dict[str, str] = {
 "crowdnav++-holonomic": holonomic (velocity-controlled) robot, trained at sigma = 0 as in the paper
 (``docs/results/rl_holonomic.md``; each json's ``env`` holds the robot model and its ``max_speed``);
 "crowdnav-filter-trained": double integrator, "crowdnav" fine-tuned with the Proposed filter (adaptive
-beta) in the training loop (``docs/results/learned_risk.md``)."""
+beta) in the training loop (``docs/results/learned_risk.md``); "crowdnav-holonomic-sound-trained" /
+"crowdnav++-holonomic-sound-trained": the holonomic policies fine-tuned at sigma = 0.05 with the
+"Proposed (sound)" filter in the training loop (``docs/results/rl_holonomic.md``)."""
 
 
 class SB3Policy:

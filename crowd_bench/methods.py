@@ -31,7 +31,8 @@ RISK_POLICIES: dict[str, str] = {
     "crowdnav-learned-risk-dense": "crowdnav_learned_risk_dense",
 }
 """Learned-risk policy name -> file stem of its shipped weights in ``agents/weights``."""
-RL_POLICIES = ("crowdnav", "crowdnav++", "crowdnav-holonomic", "crowdnav++-holonomic", "crowdnav-filter-trained")
+RL_POLICIES = ("crowdnav", "crowdnav++", "crowdnav-holonomic", "crowdnav++-holonomic", "crowdnav-filter-trained",
+               "crowdnav-holonomic-sound-trained", "crowdnav++-holonomic-sound-trained")
 POLICIES = ("nominal", "orca", *RL_POLICIES, *RISK_POLICIES)
 HOLONOMIC_RL_ENV = (("max_speed", 1.5),)
 """Env overrides the shipped holonomic RL policies were trained with (their json's ``env``)."""
@@ -193,6 +194,10 @@ METHODS: dict[str, Method] = {
         Method("CrowdNav++ (double integrator) + filter", "crowdnav++", "Proposed"),
         Method("CrowdNav + learned risk", "crowdnav-learned-risk", "Proposed"),
         Method("CrowdNav (trained with filter) + filter", "crowdnav-filter-trained", "Proposed"),
+        Method("CrowdNav (trained with sound filter) + sound filter", "crowdnav-holonomic-sound-trained",
+               "Proposed (sound)", robot="holonomic", env_options=HOLONOMIC_RL_ENV),
+        Method("CrowdNav++ (trained with sound filter) + sound filter", "crowdnav++-holonomic-sound-trained",
+               "Proposed (sound)", robot="holonomic", env_options=HOLONOMIC_RL_ENV),
         Method("CrowdNav + learned risk (dense)", "crowdnav-learned-risk-dense", "Proposed"),
         Method("CrowdNav++ + learned risk", "crowdnav++-learned-risk", "Proposed"),
         _filtered("w/o zone: Dist-based"),
