@@ -1,7 +1,7 @@
 """Calibration of the filter's declared risk levels against the env's true obstacle motion.
 
     python -m scripts.calibration                       # -> docs/results/calibration.md and calibration.png
-    python -m scripts.calibration --episodes 5 --mc-episodes 10 --out out/calibration
+    python -m scripts.calibration --episodes 5 --mc-steps 2000 --mc-comparison-steps 500 --out out/calibration
 
 The filter (default presets: ``Proposed`` and, where ``safety_filter.PRESETS`` has it, ``Proposed (sound)``)
 runs in front of the go-to-goal controller in seeded episodes (development seeds 20000 and up), deploy
@@ -18,7 +18,10 @@ Per declared-level bin the observed frequencies are compared with the level (a r
 calibrated (or conservative) filter has every point on or below the diagonal. Each setting is run with the
 default prediction sets (offsets drawn once per episode) and with per-step resampled sets
 (``resample_predictions=True``). A Monte Carlo run estimates the contact frequency per feasible step (the
-issue's target is <= 1e-4) with an exact 95% interval.
+issue's target is <= 1e-4) with an exact (Clopper-Pearson) 95% interval: each Monte Carlo setting runs
+episodes on consecutive seeds until it has ``--mc-steps`` feasible steps (the sound preset) or
+``--mc-comparison-steps`` (every other preset); with no contact, 30,000 feasible steps put the exact upper
+bound at about 3 / 30,000 = 1e-4.
 """
 
 from __future__ import annotations
@@ -28,6 +31,7 @@ import itertools
 import shlex
 import sys
 import time
+from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -90,6 +94,7 @@ class Records:
         outside: the obstacle's true next position lies outside the bounding box of its samples, shape (P,).
         condition_checked: the checker knows the preset's barrier (else ``violated`` is all False and unused).
         steps, feasible_steps, contacts_on_feasible, episodes, collisions: counts.
+        first_seed, last_seed: the seeds of the first and the last episode run (None before any).
     """
 
     levels: np.ndarray
@@ -102,6 +107,8 @@ class Records:
     contacts_on_feasible: int = 0
     episodes: int = 0
     collisions: int = 0
+    first_seed: int | None = None
+    last_seed: int | None = None
 
 
 def _true_condition(checker, constraint, gt, robot_next, rows, r_safe, rhs) -> tuple[np.ndarray, np.ndarray]:
@@ -114,8 +121,21 @@ def _true_condition(checker, constraint, gt, robot_next, rows, r_safe, rhs) -> t
     return h_true < rhs, contact
 
 
-def run_setting(setting: Setting, seeds: list[int], max_steps: int | None = None) -> Records:
-    """Run the episodes of ``setting`` (one per seed) and record every feasible (step, obstacle) pair."""
+def run_setting(setting: Setting, seeds: Iterable[int], max_steps: int | None = None,
+                min_feasible_steps: int | None = None) -> Records:
+    """Run the episodes of ``setting`` (one per seed) and record every feasible (step, obstacle) pair.
+
+    Args:
+        setting: the experimental cell.
+        seeds: reset seeds, one episode each, in order (may be an endless iterator if ``min_feasible_steps``
+            is given).
+        max_steps: cap on the steps of an episode (None: the env's time limit).
+        min_feasible_steps: stop after the first episode that brings the feasible steps to at least this many
+            (None: run every seed).
+
+    Returns:
+        The setting's records.
+    """
     import gymnasium as gym
 
     import crowd_gym  # noqa: F401  (registers the env)
@@ -137,6 +157,8 @@ def run_setting(setting: Setting, seeds: list[int], max_steps: int | None = None
     for seed in seeds:
         obs, _ = env.reset(seed=seed)
         rec.episodes += 1
+        if rec.first_seed is None:
+            rec.first_seed = seed
         for _ in range(max_steps or env.unwrapped.config.max_steps):
             seen = obs
             obs, _, terminated, truncated, info = env.step(policy.act(obs))
@@ -159,6 +181,9 @@ def run_setting(setting: Setting, seeds: list[int], max_steps: int | None = None
             if terminated or truncated:
                 rec.collisions += bool(info["collision"])
                 break
+        rec.last_seed = seed
+        if min_feasible_steps is not None and rec.feasible_steps >= min_feasible_steps:
+            break
     if levels:
         rec.levels, rec.violated = np.concatenate(levels), np.concatenate(violated)
         rec.contact, rec.outside = np.concatenate(contact), np.concatenate(outside)
@@ -259,17 +284,49 @@ def comparison(results: dict[Setting, Records]) -> str:
     return "\n".join(lines)
 
 
+def upper_bound(events: int, trials: int) -> float:
+    """Exact one-sided 95% upper confidence bound of a binomial proportion.
+
+    The ``p`` with ``P(X <= events | p) = 0.05``: the upper end of the two-sided 90% Clopper-Pearson interval
+    (~3.0 / trials at 0 events).
+    """
+    return load_checker().binomial_interval(events, trials, confidence=0.90)[1]
+
+
+def bound_verdict(events: int, trials: int, target: float = CONTACT_TARGET) -> str:
+    """Whether ``events / trials`` is shown to be <= ``target`` at 95% confidence.
+
+    Returns:
+        "yes" (the one-sided 95% upper bound, :func:`upper_bound`, is <= target; "yes, also two-sided" where
+        the two-sided 95% interval's upper end is too), "no" (the two-sided interval lies above the target)
+        or "not resolved".
+    """
+    lo, hi = load_checker().binomial_interval(events, trials)
+    if hi <= target:
+        return "yes, also two-sided"
+    if upper_bound(events, trials) <= target:
+        return "yes"
+    return "no" if lo > target else "not resolved"
+
+
 def monte_carlo_table(results: dict[Setting, Records], target: float = CONTACT_TARGET) -> str:
-    """Markdown: contacts per feasible step with an exact 95% interval, against ``target``."""
-    lines = [("| setting | episodes | feasible steps | contacts on feasible steps "
-              f"| contact frequency per feasible step [95%] | <= {target:g} |"),
-             "|---|---|---|---|---|---|"]
+    """Markdown table of the Monte Carlo settings.
+
+    Per setting: contacts per feasible step with the exact (Clopper-Pearson) two-sided 95% interval and the
+    exact one-sided 95% upper bound, and whether the frequency is shown to be <= ``target``; collisions over
+    all steps beside it.
+    """
+    lines = [("| setting | seeds | episodes | feasible steps | contacts on feasible steps "
+              "| contacts per feasible step [two-sided 95%] | one-sided 95% upper bound "
+              f"| shown <= {target:g} | steps | collisions (any step) |"),
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for setting, rec in results.items():
-        lo, hi = load_checker().binomial_interval(rec.contacts_on_feasible, rec.feasible_steps)
-        freq = rec.contacts_on_feasible / max(rec.feasible_steps, 1)
-        verdict = "shown (upper bound below)" if hi <= target else ("no (lower bound above)" if lo > target else "not resolved")
-        lines.append(f"| {setting.label} | {rec.episodes} | {rec.feasible_steps} | {rec.contacts_on_feasible} "
-                     f"| {freq:.2e} [{lo:.2e}, {hi:.2e}] | {verdict} |")
+        k, n = rec.contacts_on_feasible, rec.feasible_steps
+        lo, hi = load_checker().binomial_interval(k, n)
+        seeds = f"{rec.first_seed}-{rec.last_seed}" if rec.episodes else "-"
+        lines.append(f"| {setting.label} | {seeds} | {rec.episodes} | {n} | {k} "
+                     f"| {k / max(n, 1):.2e} [{lo:.2e}, {hi:.2e}] | {upper_bound(k, n):.2e} "
+                     f"| {bound_verdict(k, n, target)} | {rec.steps} | {rec.collisions} |")
     return "\n".join(lines)
 
 
@@ -325,9 +382,14 @@ def plot(results: dict[Setting, Records], path: Path) -> None:
 
 
 MC_NOTE = (
-    "Deploy protocol with the true noise (sigma = {sigma:g}): contacts on steps the filter reported feasible, over "
-    "those steps, with an exact (Clopper-Pearson) 95% interval. Showing a frequency <= {target:g} at 95% "
-    "needs about 30,000 contact-free feasible steps (3 / n); raise `--mc-episodes` for a tighter bound."
+    "Deploy protocol with the true noise (sigma = {sigma:g}, the env's own motion noise; the robot's next state "
+    "and every obstacle's come from the env, not from the filter's samples): contacts on steps the filter "
+    "reported feasible, over those steps, with an exact (Clopper-Pearson) 95% interval. Each setting runs "
+    "episodes on consecutive development seeds from {first} until it has {steps} feasible steps (the sound preset) or "
+    "{comparison} (other presets), at most {max_episodes} episodes. With no contact the exact one-sided 95% upper "
+    "bound is 1 - 0.05^(1/n) ~ 3.0 / n (30,000 contact-free feasible steps show <= {target:g}) and the upper end "
+    "of the two-sided 95% interval is 1 - 0.025^(1/n) ~ 3.7 / n (about 37,000 steps). A collision ends the "
+    "episode, so a setting has at most one contact per episode."
 )
 
 
@@ -338,21 +400,52 @@ def default_presets() -> list[str]:
     return ["Proposed"] + ([SOUND] if SOUND in PRESETS else [])
 
 
-def main(argv: list[str] | None = None) -> None:
+MC_SETS = {"once": (False,), "resampled": (True,), "both": (False, True)}
+"""``--mc-sets`` choices: which prediction sets the Monte Carlo run uses (``resample_predictions`` values)."""
+
+
+def _positive(text: str) -> int:
+    """Parse a command-line integer >= 1 (an argparse ``type``)."""
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"{text!r} is not allowed; it must be an integer >= 1")
+    return value
+
+
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    """The command line (see the module docstring)."""
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--presets", nargs="+", default=None, help="default: Proposed (and Proposed (sound) if present)")
+    parser.add_argument("--presets", nargs="+", default=None,
+                        help="default: Proposed (and Proposed (sound) if present)")
     parser.add_argument("--obstacles", type=int, nargs="+", default=[5, 20])
     parser.add_argument("--sigmas", type=float, nargs="+", default=[0.05, 0.15])
-    parser.add_argument("--episodes", type=int, default=16, help="episodes per calibration setting")
+    parser.add_argument("--episodes", type=_positive, default=16, help="episodes per calibration setting")
     parser.add_argument("--mc-obstacles", type=int, nargs="+", default=[5, 20])
     parser.add_argument("--mc-sigma", type=float, default=0.05)
-    parser.add_argument("--mc-episodes", type=int, default=150, help="episodes per Monte Carlo setting")
+    parser.add_argument("--mc-sets", choices=list(MC_SETS), default="both",
+                        help="prediction sets of the Monte Carlo run (default: both)")
+    parser.add_argument("--mc-steps", type=_positive, default=40_000,
+                        help=f"feasible steps per Monte Carlo setting of {SOUND!r} (default 40000)")
+    parser.add_argument("--mc-comparison-steps", type=_positive, default=10_000,
+                        help="feasible steps per Monte Carlo setting of every other preset (default 10000)")
+    parser.add_argument("--mc-max-episodes", type=_positive, default=2000,
+                        help="cap on the episodes of a Monte Carlo setting (default 2000)")
     parser.add_argument("--seed", type=int, default=20000, help="first seed (development seeds: 20000 and up)")
-    parser.add_argument("--max-steps", type=int, default=None, help="cap on the steps of an episode")
+    parser.add_argument("--max-steps", type=_positive, default=None, help="cap on the steps of an episode")
     parser.add_argument("--out", type=Path, default=ROOT / "docs" / "results")
     args = parser.parse_args(argv)
     if args.seed < 20000:
         parser.error("--seed must be >= 20000 (development seeds; 10000+ are the benchmark's)")
+    return args
+
+
+def _progress(text: str, t0: float) -> None:
+    print(f"  {text}, {time.process_time() - t0:.0f} s", file=sys.stderr, flush=True)
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Run the calibration and Monte Carlo settings and write ``calibration.md`` and ``calibration.png``."""
+    args = parse_args(argv)
     presets = args.presets or default_presets()
     t0 = time.process_time()
     calib: dict[Setting, Records] = {}
@@ -363,34 +456,35 @@ def main(argv: list[str] | None = None) -> None:
                 for resample in (False, True):
                     s = Setting(preset, n, sigma, resample)
                     calib[s] = run_setting(s, seeds, args.max_steps)
-                    print(f"  {s.label}: {calib[s].levels.size} pairs, {time.process_time() - t0:.0f} s",
-                          file=sys.stderr, flush=True)
+                    _progress(f"{s.label}: {calib[s].levels.size} pairs", t0)
     mc: dict[Setting, Records] = {}
-    mc_seeds = [args.seed + args.episodes + i for i in range(args.mc_episodes)]
+    mc_first = args.seed + args.episodes
     for preset in presets:
+        target_steps = args.mc_steps if preset == SOUND else args.mc_comparison_steps
         for n in args.mc_obstacles:
-            for resample in (False, True):
+            for resample in MC_SETS[args.mc_sets]:
                 s = Setting(preset, n, args.mc_sigma, resample)
-                mc[s] = run_setting(s, mc_seeds, args.max_steps)
-                print(f"  MC {s.label}: {mc[s].feasible_steps} feasible steps, {time.process_time() - t0:.0f} s",
-                      file=sys.stderr, flush=True)
+                mc_seeds = range(mc_first, mc_first + args.mc_max_episodes)
+                mc[s] = run_setting(s, mc_seeds, args.max_steps, min_feasible_steps=target_steps)
+                _progress(f"MC {s.label}: {mc[s].feasible_steps} feasible steps, {mc[s].episodes} episodes", t0)
     seconds = time.process_time() - t0
     args.out.mkdir(parents=True, exist_ok=True)
     plot(calib, args.out / "calibration.png")
     given = sys.argv[1:] if argv is None else list(argv)
     command = " ".join(["python -m scripts.calibration", *map(shlex.quote, given)])
-    seeds_note = f"seeds {args.seed}-{args.seed + args.episodes - 1} for the reliability diagram"
-    if mc_seeds:
-        seeds_note += f", {mc_seeds[0]}-{mc_seeds[-1]} for the Monte Carlo run"
+    seeds_note = (f"seeds {args.seed}-{args.seed + args.episodes - 1} for the reliability diagram, "
+                  f"{mc_first} and up for the Monte Carlo run")
+    mc_note = MC_NOTE.format(sigma=args.mc_sigma, target=CONTACT_TARGET, first=mc_first, steps=args.mc_steps,
+                             comparison=args.mc_comparison_steps, max_episodes=args.mc_max_episodes)
     text = "\n\n".join([
-        f"# Calibration of the declared risk levels\n\n`{command}` ({seconds:.0f} s of CPU time, one process; {seeds_note})",
+        f"# Calibration of the declared risk levels\n\n`{command}` ({seconds:.0f} s of CPU time, one process; "
+        f"{seeds_note})",
         "![reliability diagram](calibration.png)",
         "## Per setting\n\n" + summary_table(calib),
         "## Once-per-episode against per-step resampled prediction sets\n\n" + comparison(calib) + "\n\n" + WHY
         + "\n\n" + DEFAULT_NOTE,
         "## Reliability diagram (per declared-level bin)\n\n" + calibration_table(calib),
-        "## Monte Carlo: contact frequency per feasible step\n\n" + MC_NOTE.format(sigma=args.mc_sigma, target=CONTACT_TARGET) + "\n\n"
-        + monte_carlo_table(mc),
+        "## Monte Carlo: contact frequency per feasible step\n\n" + mc_note + "\n\n" + monte_carlo_table(mc),
     ]) + "\n"
     (args.out / "calibration.md").write_text(text)
     print(text)
