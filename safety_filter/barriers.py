@@ -291,8 +291,38 @@ def next_step_barrier(
     return ev.h, grad, ev
 
 
-LOOKAHEAD_MODES = ("closest", "endpoint")
+LOOKAHEAD_MODES = ("closest", "endpoint", "braking")
 """How a look-ahead of T seconds moves the relative position (see :func:`lookahead`)."""
+
+BRAKING_DECEL = 3.0
+"""Deceleration a_b [m/s^2] of the "braking" look-ahead: the double integrator's default per-axis bound
+``max_accel``, so the robot can reach it in every direction (a per-axis box contains the disc of that radius)."""
+
+
+def _braking_terms(p: np.ndarray, v: np.ndarray, horizon: float, decel: float):
+    """Pieces of the "braking" look-ahead: unit direction n, ||p||, stopping distance d, dd/ds, and the
+    Jacobians of the closing speed s = -<n, v> (see :func:`lookahead`)."""
+    r = _norm(p)
+    ok = r > EPS
+    r_safe = np.where(ok, r, 1.0)
+    n = np.where(ok[..., None], p / r_safe[..., None], 0.0)
+    s = -_dot(n, v)
+    closing = s > 0.0
+    t_stop = np.where(closing, s / decel, 0.0)
+    full = t_stop <= horizon  # stops within the horizon: d = s^2 / (2 a_b)
+    d = np.where(closing, np.where(full, 0.5 * s * s / decel, s * horizon - 0.5 * decel * horizon**2), 0.0)
+    dd_ds = np.where(closing, np.where(full, s / decel, horizon), 0.0)
+    # ds/dp = -(I - n n^T) v / ||p||, ds/dv = -n
+    ds_dp = np.where(ok[..., None], -(v - _dot(n, v)[..., None] * n) / r_safe[..., None], 0.0)
+    return n, r, d, dd_ds, ds_dp, -n
+
+
+def braking_position(p_rel: np.ndarray, v_rel: np.ndarray, horizon: float, decel: float = BRAKING_DECEL) -> np.ndarray:
+    """The "braking" look-ahead position alone (see :func:`lookahead`), shape of ``p_rel`` [m]."""
+    p = np.asarray(p_rel, dtype=float)
+    v = np.broadcast_to(np.asarray(v_rel, dtype=float), p.shape)
+    n, r, d, *_ = _braking_terms(p, v, horizon, decel)
+    return np.maximum(r - d, 0.0)[..., None] * n
 
 
 def lookahead_position(p_rel: np.ndarray, v_rel: np.ndarray, horizon: float, mode: str = "closest") -> np.ndarray:
@@ -303,6 +333,8 @@ def lookahead_position(p_rel: np.ndarray, v_rel: np.ndarray, horizon: float, mod
     v = np.asarray(v_rel, dtype=float)
     if mode == "endpoint":
         return p + horizon * v
+    if mode == "braking":
+        return braking_position(p, v, horizon)
     if mode != "closest":
         raise ValueError(f"look-ahead mode = {mode!r} is not allowed; choose one of {list(LOOKAHEAD_MODES)}")
     vv = _dot(v, v)
@@ -320,6 +352,12 @@ def lookahead(
     * ``mode="closest"``: ``p' = p_rel + t* v_rel`` with ``t* = clip(-<p_rel, v_rel>/||v_rel||^2, 0, T)``,
       the point of closest approach within the horizon; unlike the endpoint, it cannot jump past an
       obstacle that the straight path sweeps through. ``t* = 0`` when receding (``p' = p_rel``).
+    * ``mode="braking"``: ``p' = max(||p_rel|| - d, 0) p_rel / ||p_rel||``, the relative position pulled
+      toward the obstacle by the distance the gap closes while the robot brakes at
+      ``a_b = BRAKING_DECEL`` for at most T seconds: with closing speed ``s = -<p_rel, v_rel>/||p_rel||``,
+      ``d = s^2 / (2 a_b)`` if ``s / a_b <= T``, else ``s T - a_b T^2 / 2``; ``d = 0`` when receding. The
+      distance barrier at ``p'`` is ``>= 0`` exactly when ``||p_rel|| >= R_safe + d``: the safe radius grown
+      by the stopping distance along the closing direction.
 
     Args:
         p_rel: relative positions, shape (..., 2) [m].
@@ -339,6 +377,8 @@ def lookahead(
         return p.copy(), eye.copy(), np.zeros_like(eye)
     if mode == "endpoint":
         return p + horizon * v, eye.copy(), horizon * eye
+    if mode == "braking":
+        return _braking_lookahead(p, v, horizon, eye)
     vv = _dot(v, v)
     pv = _dot(p, v)
     moving = vv > EPS * EPS
@@ -353,3 +393,19 @@ def lookahead(
     jp = eye + v[..., :, None] * dt_dp[..., None, :]
     jv = t[..., None, None] * eye + v[..., :, None] * dt_dv[..., None, :]
     return p_new, jp, jv
+
+
+def _braking_lookahead(
+    p: np.ndarray, v: np.ndarray, horizon: float, eye: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`lookahead` for ``mode="braking"``: ``p' = (||p|| - d) n`` (0 where ``d >= ||p||``) and its Jacobians
+    ``dp'/dp = I - d (I - n n^T) / ||p|| - dd/ds n (ds/dp)^T``, ``dp'/dv = dd/ds n n^T``."""
+    n, r, d, dd_ds, ds_dp, ds_dv = _braking_terms(p, v, horizon, BRAKING_DECEL)
+    inside = (r - d > 0.0) & (r > EPS)
+    r_safe = np.where(r > EPS, r, 1.0)
+    nn = n[..., :, None] * n[..., None, :]
+    jp = eye - (d / r_safe)[..., None, None] * (eye - nn) - dd_ds[..., None, None] * n[..., :, None] * ds_dp[..., None, :]
+    jv = -dd_ds[..., None, None] * n[..., :, None] * ds_dv[..., None, :]
+    mask = inside[..., None, None]
+    p_new = np.maximum(r - d, 0.0)[..., None] * n
+    return p_new, np.where(mask, jp, 0.0), np.where(mask, jv, 0.0)

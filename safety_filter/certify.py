@@ -47,6 +47,10 @@ class ConstraintFamily:
         mode: look-ahead mode, "closest" | "endpoint" (:func:`safety_filter.barriers.lookahead`).
         levels: risk level of each obstacle's constraint, shape (N,), in (0, 1].
         rhs: right-hand side of each constraint, shape (N,) [units of the barrier].
+        shift: a drift step [s] taken before the look-ahead: the barrier is evaluated at
+            ``p_rel + shift v_rel`` (robot and sample moved on at constant velocity), then the look-ahead.
+        base_weight: w of a second-order (two-step) family: the value is ``h(shift) - w h(0)``, both
+            after the look-ahead (0: the plain barrier).
     """
 
     name: str
@@ -55,6 +59,8 @@ class ConstraintFamily:
     mode: str
     levels: np.ndarray
     rhs: np.ndarray
+    shift: float = 0.0
+    base_weight: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -107,10 +113,13 @@ def relative_now(
 
 def family_values(
     model: BarrierModel, family_kind: str, horizon: float, mode: str, scene: Scene, dynamics: LinearDynamics,
-    controls: np.ndarray, samples: np.ndarray,
+    controls: np.ndarray, samples: np.ndarray, shift: float = 0.0,
 ) -> np.ndarray:
-    """True barrier ``family_kind`` on the samples at each control after the look-ahead, shape (G, N, L)."""
+    """True barrier ``family_kind`` on the samples at each control after a drift of ``shift`` seconds at
+    constant relative velocity and the look-ahead, shape (G, N, L)."""
     p_rel, v_rel = relative_next(scene, dynamics, controls, samples)
+    if shift:
+        p_rel = p_rel + shift * v_rel
     p_rel = barriers.lookahead_position(p_rel, v_rel, horizon, mode)
     scale = model.scale if barriers.is_zone(family_kind) else 0.0
     scale_b = np.asarray(scale, dtype=float)
@@ -125,7 +134,11 @@ def family_cvar(
     controls: np.ndarray, samples: np.ndarray, weights: np.ndarray,
 ) -> np.ndarray:
     """``CVaR_{levels_i}`` of the true barrier of ``family`` at each control, shape (G, N)."""
-    h = family_values(model, family.kind, family.horizon, family.mode, scene, dynamics, controls, samples)
+    h = family_values(model, family.kind, family.horizon, family.mode, scene, dynamics, controls, samples,
+                      family.shift)
+    if family.base_weight:
+        h = h - family.base_weight * family_values(model, family.kind, family.horizon, family.mode, scene,
+                                                   dynamics, controls, samples)
     return risk.cvar(h, np.broadcast_to(weights, h.shape), np.broadcast_to(family.levels, h.shape[:-1]))
 
 

@@ -111,12 +111,18 @@ class FilterConfig:
             on the true barrier). "sound" needs ``h_k_obstacle="current"`` and risk "adaptive" or "fixed".
         lookahead: look-ahead T [s] of the sound formulation's barriers (0: the next state only) and
             of the "min_risk" fallback's look-ahead clearance.
-        lookahead_mode: "closest" (the relative position of closest approach within T) or
-            "endpoint" (the relative position after exactly T); :func:`safety_filter.barriers.lookahead`.
+        lookahead_mode: "closest" (the relative position of closest approach within T),
+            "endpoint" (the relative position after exactly T) or "braking" (the relative position pulled
+            toward the obstacle by the robot's stopping distance along the closing direction,
+            ``s^2 / (2 a_b)`` with braking time capped at T); :func:`safety_filter.barriers.lookahead`.
         explicit_guarantee: sound: impose CVaR_{beta_u}(h^D_T,k+1) >= (1 - gamma) h^D_T,k explicitly.
         contact_floor: sound: impose CVaR_{min(level_i, beta_u)}(h^D_{k+1}) >= 0.
         refine_iters: sound: re-linearisations about a solution that fails the true check.
         certify_tol: tolerance of :func:`safety_filter.certify.certify` (scaled by 1 + |rhs|).
+        second_order: sound: replace the barrier and guarantee families by a second-order (two-step)
+            discrete CBF: with ``psi(x) = h(f0(x)) - (1 - gamma) h(x)`` (``f0``: one drift step of dt at
+            constant velocity), impose ``CVaR(psi(x_{k+1})) >= (1 - second_order_gamma) psi(x_k)``.
+        second_order_gamma: gamma_2 in (0, 1] of that condition (``gamma`` is gamma_1).
     Problem and solver:
         relinearize_iters: extra linearisations of h_{k+1} about the previous solution (the first
             is about the clipped nominal control). Sound formulation: each one is a full search about
@@ -196,6 +202,9 @@ class FilterConfig:
     liveness_bias: float = 2.0
     liveness_hold: float = 1.0
 
+    second_order: bool = False
+    second_order_gamma: float = 0.1
+
     def __post_init__(self) -> None:
         if isinstance(self.barrier, Barrier):
             object.__setattr__(self, "barrier", self.barrier.value)
@@ -232,11 +241,17 @@ class FilterConfig:
         _choice("formulation", self.formulation, FORMULATIONS)
         _number("lookahead", self.lookahead, 0.0, 10.0)
         _choice("lookahead_mode", self.lookahead_mode, LOOKAHEAD_MODES)
-        for name in ("explicit_guarantee", "contact_floor", "liveness"):
+        for name in ("explicit_guarantee", "contact_floor", "liveness", "second_order"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"FilterConfig.{name} = {getattr(self, name)!r} is not allowed; use True or False")
         _integer("refine_iters", self.refine_iters, 0, 100)
         _number("certify_tol", self.certify_tol, 0.0, 1e-2, low_open=True)
+        _number("second_order_gamma", self.second_order_gamma, 0.0, 1.0, low_open=True)
+        if self.second_order and self.formulation != "sound":
+            raise ValueError(
+                f"FilterConfig.second_order = True is not allowed with formulation={self.formulation!r}; "
+                "use formulation='sound'"
+            )
         _number("stall_speed", self.stall_speed, 0.0, 10.0, low_open=True)
         _number("stall_time", self.stall_time, 0.0, 1e4, low_open=True)
         _number("stall_goal_distance", self.stall_goal_distance, 0.0, 1e3)

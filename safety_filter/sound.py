@@ -30,6 +30,15 @@ numbers: docs/PROTOCOL.md, section 2b.
    certified solution is then re-linearised about ``relinearize_iters`` times (each kept only if
    certified again), since a linearisation far from the solution over-restricts the control.
 
+Opt-in alternatives for dense crowds (measured in docs/PROTOCOL.md, section 2b):
+``lookahead_mode="braking"`` evaluates every look-ahead barrier at the relative position pulled toward
+the obstacle by the robot's stopping distance along the closing direction (the safe radius grown by
+``s^2 / (2 a_b)``); ``second_order=True`` replaces the barrier and guarantee families by a second-order
+(two-step) discrete CBF, ``psi(x) = h(f0(x)) - (1 - gamma) h(x)`` with ``f0`` one drift step at constant
+velocity, imposing ``CVaR(psi(x_{k+1})) >= (1 - second_order_gamma) psi(x_k)``: one sample's offset enters
+both terms of ``psi``, so the sample spread consumes far less of the decay budget than in
+``h_{k+1} >= (1 - gamma) h_k``.
+
 All families are stacked into one :class:`~safety_filter.problem.LinearizedProblem` (3N rows), so
 the exact 2-D solver and the adaptive search apply unchanged; feasibility stays monotone in
 ``beta_k`` (every level is non-decreasing in it).
@@ -72,6 +81,8 @@ class FamilySpec:
         rhs: shape (N,).
         level_rule: how the family's levels follow beta_k: "adaptive" (``min(beta_k, bb_i)``),
             "beta_u" (fixed at beta_u) or "floor" (``min(adaptive level, beta_u)``).
+        shift: drift step [s] before the look-ahead (second-order families: dt).
+        base_weight: second-order families: ``1 - gamma``, the value is ``h(shift) - base_weight h(0)``.
     """
 
     name: str
@@ -80,6 +91,8 @@ class FamilySpec:
     mode: str
     rhs: np.ndarray
     level_rule: str
+    shift: float = 0.0
+    base_weight: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -197,14 +210,36 @@ class SoundStep:
         self.h_k = np.asarray(ev.h, dtype=float)
         self.delta_k = np.zeros(n) if ev.delta is None else np.asarray(ev.delta, dtype=float)
         g1 = 1.0 - config.gamma
-        specs = [FamilySpec("barrier", config.barrier, T, mode, g1 * self.h_k, "adaptive")]
-        if config.explicit_guarantee:
-            hd_T = np.sum(p_rel**2, axis=-1) - model.r_safe**2
-            specs.append(FamilySpec("guarantee", "distance", T, mode, g1 * hd_T, "beta_u"))
+        hd_T = np.sum(p_rel**2, axis=-1) - model.r_safe**2
+        if config.second_order:
+            specs = self._second_order_specs(hd_T)
+        else:
+            specs = [FamilySpec("barrier", config.barrier, T, mode, g1 * self.h_k, "adaptive")]
+            if config.explicit_guarantee:
+                specs.append(FamilySpec("guarantee", "distance", T, mode, g1 * hd_T, "beta_u"))
         if config.contact_floor:
             specs.append(FamilySpec("contact", "distance", 0.0, mode, np.zeros(n), "floor"))
         self.specs = tuple(specs)
         self.derive = config.risk == "adaptive" and barriers.is_zone(config.barrier) and config.derive_beta_bar
+
+    def _second_order_specs(self, hd_now: np.ndarray) -> list[FamilySpec]:
+        """Second-order barrier (and guarantee) families: ``psi`` at step k as right-hand side.
+
+        Args:
+            hd_now: the look-ahead distance barrier at step k, shape (N,) [m^2].
+        """
+        cfg, scene, model = self.cfg, self.scene, self.model
+        dt, T, mode = float(self.dyn.dt), cfg.lookahead, cfg.lookahead_mode
+        w, g2 = 1.0 - cfg.gamma, 1.0 - cfg.second_order_gamma
+        v_rel = scene.velocity - scene.obstacle_velocity
+        p_drift = barriers.lookahead_position(scene.position - scene.obstacle_position + dt * v_rel, v_rel, T, mode)
+        scale = model.scale if barriers.is_zone(cfg.barrier) else 0.0
+        h_drift = np.asarray(barriers.evaluate(cfg.barrier, p_drift, v_rel, model.r_safe, model.kappa, scale).h)
+        specs = [FamilySpec("barrier", cfg.barrier, T, mode, g2 * (h_drift - w * self.h_k), "adaptive", dt, w)]
+        if cfg.explicit_guarantee:
+            hd_drift = np.sum(p_drift**2, axis=-1) - model.r_safe**2
+            specs.append(FamilySpec("guarantee", "distance", T, mode, g2 * (hd_drift - w * hd_now), "beta_u", dt, w))
+        return specs
 
     # ---------------------------------------------------------------- levels
     def _declared(self, beta: float, bb: np.ndarray) -> np.ndarray:
@@ -223,7 +258,7 @@ class SoundStep:
                 lev = np.full_like(declared, self.cfg.beta_u)
             else:
                 lev = np.minimum(declared, self.cfg.beta_u)
-            out.append(ConstraintFamily(s.name, s.kind, s.horizon, s.mode, lev, s.rhs))
+            out.append(ConstraintFamily(s.name, s.kind, s.horizon, s.mode, lev, s.rhs, s.shift, s.base_weight))
         return tuple(out)
 
     # ---------------------------------------------------------------- linearisation
@@ -235,13 +270,21 @@ class SoundStep:
         _, bp, _, bv = self.dyn.next_maps(self.scene.position, self.scene.velocity)
         p_rel, v_rel = relative_next(self.scene, self.dyn, u_lin[None, :], self.samples)
         p_rel, v_rel = p_rel[0], np.broadcast_to(v_rel[0], p_rel[0].shape)
-        cache: dict[tuple[float, str], tuple[np.ndarray, np.ndarray]] = {}
+        cache: dict[tuple[float, str, float], tuple[np.ndarray, np.ndarray]] = {}
+
+        def ahead(horizon: float, mode: str, shift: float) -> tuple[np.ndarray, np.ndarray]:
+            """The relative position after a drift of ``shift`` s and the look-ahead, and its u-Jacobian."""
+            key = (horizon, mode, shift)
+            if key not in cache:
+                p_la, jp, jv = barriers.lookahead(p_rel + shift * v_rel, v_rel, horizon, mode)
+                cache[key] = (p_la, _compose(jp, bp + shift * bv) + _compose(jv, bv))
+            return cache[key]
+
         for s in self.specs:
-            key = (s.horizon, s.mode)
-            if key not in cache:  # the relative position after the look-ahead and its u-Jacobian
-                p_la, jp, jv = barriers.lookahead(p_rel, v_rel, s.horizon, s.mode)
-                cache[key] = (p_la, _compose(jp, bp) + _compose(jv, bv))
-            h, grad, hd, delta = _linear_family(self.model, s, *cache[key], v_rel, bv)
+            h, grad, hd, delta = _linear_family(self.model, s, *ahead(s.horizon, s.mode, s.shift), v_rel, bv)
+            if s.base_weight:  # second order: h(shift) - w h(0); beta_bar from the barrier at x_{k+1}
+                h0, grad0, hd, delta = _linear_family(self.model, s, *ahead(s.horizon, s.mode, 0.0), v_rel, bv)
+                h, grad = h - s.base_weight * h0, grad - s.base_weight * grad0
             a_rows.append(h - grad[..., 0] * u_lin[0] - grad[..., 1] * u_lin[1])
             g_rows.append(grad)
             if s.name == "barrier" and self.derive and with_bb:

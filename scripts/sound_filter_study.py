@@ -68,6 +68,21 @@ VARIANTS: dict[str, tuple[str, dict[str, Any]]] = {
     "sound no polish": ("Proposed (sound)", {"relinearize_iters": 0}),
     "sound brake fallback": ("Proposed (sound)", {"fallback": "brake"}),
     "sound least-violating": ("Proposed (sound)", {"fallback": "least_violating"}),
+    "sound braking": ("Proposed (sound)", {"lookahead_mode": "braking"}),
+    "sound braking T=0.5": ("Proposed (sound)", {"lookahead_mode": "braking", "lookahead": 0.5}),
+    "sound braking T=2": ("Proposed (sound)", {"lookahead_mode": "braking", "lookahead": 2.0}),
+    "sound braking gamma=0.3": ("Proposed (sound)", {"lookahead_mode": "braking", "gamma": 0.3}),
+    "sound braking gamma=0.5": ("Proposed (sound)", {"lookahead_mode": "braking", "gamma": 0.5}),
+    "sound braking gamma=1": ("Proposed (sound)", {"lookahead_mode": "braking", "gamma": 1.0}),
+    "sound braking distance gamma=0.5": ("Proposed (sound)",
+                                         {"lookahead_mode": "braking", "barrier": "distance", "gamma": 0.5}),
+    "sound 2nd order": ("Proposed (sound)", {"second_order": True}),
+    "sound 2nd order T=0": ("Proposed (sound)", {"second_order": True, "lookahead": 0.0}),
+    "sound 2nd order braking": ("Proposed (sound)", {"second_order": True, "lookahead_mode": "braking"}),
+    "sound 2nd order gamma2=0.3": ("Proposed (sound)", {"second_order": True, "second_order_gamma": 0.3}),
+    "sound 2nd order gamma2=0.5": ("Proposed (sound)", {"second_order": True, "second_order_gamma": 0.5}),
+    "sound 2nd order gamma=0.2": ("Proposed (sound)", {"second_order": True, "gamma": 0.2}),
+    "sound 2nd order gamma=0.05": ("Proposed (sound)", {"second_order": True, "gamma": 0.05}),
 }
 """Filter variants: (preset, FilterConfig overrides). "sound" is the preset as shipped."""
 
