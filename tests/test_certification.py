@@ -396,8 +396,35 @@ def test_calibration_script_records_and_outputs(tmp_path):
     assert sum(b.violations for b in bins) == int(rec.violated.sum())
     assert rec.contacts_on_feasible <= rec.collisions <= rec.episodes == 1
     assert int(rec.contact.sum()) >= rec.contacts_on_feasible  # a contact step has a touching pair
-    calibration.main(["--presets", "Proposed", "--episodes", "1", "--mc-episodes", "1", "--obstacles", "5",
-                      "--sigmas", "0.05", "--mc-obstacles", "5", "--max-steps", "30", "--out", str(tmp_path)])
+    calibration.main(["--presets", "Proposed", "--episodes", "1", "--mc-comparison-steps", "50", "--obstacles", "5",
+                      "--sigmas", "0.05", "--mc-obstacles", "5", "--mc-sets", "once", "--max-steps", "30",
+                      "--out", str(tmp_path)])
     text = (tmp_path / "calibration.md").read_text()
     assert "python -m scripts.calibration --presets Proposed --episodes 1" in text and "once per episode" in text
+    mc_rows = [line for line in text.splitlines() if line.startswith("| Proposed, N=5") and "20001-20002" in line]
+    assert len(mc_rows) == 1  # two episodes of <= 30 steps reach 50 feasible steps; only the once-per-episode set
     assert (tmp_path / "calibration.png").stat().st_size > 10_000
+
+
+def test_monte_carlo_stops_at_the_requested_feasible_steps():
+    """A Monte Carlo setting runs whole episodes until it has the requested feasible steps, and no more."""
+    from scripts import calibration
+
+    setting = calibration.Setting("Proposed", 5, 0.05, resample=False)
+    rec = calibration.run_setting(setting, iter(range(20000, 20100)), max_steps=25, min_feasible_steps=60)
+    assert rec.feasible_steps >= 60 and rec.feasible_steps - 25 < 60  # the last episode was needed
+    assert (rec.first_seed, rec.last_seed) == (20000, 20000 + rec.episodes - 1)
+
+
+def test_contact_bounds_are_exact_binomial_bounds():
+    """One-sided bound at 0 events is 1 - 0.05^(1/n); 30,000 clean steps show 1e-4 one-sided only, 40,000
+    also two-sided; 10 contacts in 21,437 steps lie above the target."""
+    from scripts import calibration
+
+    for n in (10, 3000, 30_000):
+        assert calibration.upper_bound(0, n) == pytest.approx(1.0 - 0.05 ** (1.0 / n), rel=1e-6)
+    assert calibration.upper_bound(3, 1000) > calibration.upper_bound(2, 1000) > calibration.upper_bound(0, 1000)
+    assert calibration.bound_verdict(0, 30_000) == "yes"
+    assert calibration.bound_verdict(0, 40_000) == "yes, also two-sided"
+    assert calibration.bound_verdict(0, 20_000) == "not resolved"
+    assert calibration.bound_verdict(10, 21_437) == "no"

@@ -279,3 +279,149 @@ def test_study_script_counts_one_deploy_episode_consistently():
     assert row["SR"] + row["CR"] + row["TO"] == pytest.approx(1.0)
     assert tally.feasible + tally.infeasible == tally.steps
     assert row["cert/feas"] == 1.0 and row["feas_contact"] == 0
+
+
+# ---------------------------------------------------------------- dense-crowd options (opt-in)
+def own_braking_position(p: np.ndarray, v: np.ndarray, horizon: float, decel: float) -> np.ndarray:
+    """Own reference of the braking look-ahead, one relative state at a time (loops, no vectorisation)."""
+    out = np.zeros_like(p)
+    for i in range(p.shape[0]):
+        r = float(np.hypot(*p[i]))
+        s = -float(p[i] @ v[i]) / r  # closing speed [m/s]
+        if s <= 0.0:
+            d = 0.0
+        elif s / decel <= horizon:
+            d = s * s / (2.0 * decel)
+        else:
+            d = s * horizon - 0.5 * decel * horizon**2
+        out[i] = max(r - d, 0.0) * p[i] / r
+    return out
+
+
+@settings(max_examples=30, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), horizon=st.sampled_from([0.2, 1.0, 3.0]))
+def test_braking_lookahead_matches_an_own_reference_and_its_jacobians(seed, horizon):
+    """The braking look-ahead equals an own loop implementation, and its Jacobians finite differences."""
+    from safety_filter import barriers
+
+    rng = np.random.default_rng(seed)
+    p = rng.uniform(-4.0, 4.0, (40, 2))
+    p = p[np.hypot(p[:, 0], p[:, 1]) > 0.1]
+    v = rng.uniform(-3.0, 3.0, p.shape)
+    ref = own_braking_position(p, v, horizon, barriers.BRAKING_DECEL)
+    p_new, jp, jv = barriers.lookahead(p, v, horizon, "braking")
+    np.testing.assert_allclose(p_new, ref, atol=1e-12)
+    np.testing.assert_allclose(barriers.lookahead_position(p, v, horizon, "braking"), ref, atol=1e-12)
+    gap = np.hypot(ref[:, 0], ref[:, 1])
+    smooth = gap > 1e-3  # away from the clamp at p' = 0
+    eps = 1e-6
+    for k in range(2):
+        e = np.zeros(2)
+        e[k] = eps
+        fd_p = (own_braking_position(p + e, v, horizon, barriers.BRAKING_DECEL)
+                - own_braking_position(p - e, v, horizon, barriers.BRAKING_DECEL)) / (2 * eps)
+        fd_v = (own_braking_position(p, v + e, horizon, barriers.BRAKING_DECEL)
+                - own_braking_position(p, v - e, horizon, barriers.BRAKING_DECEL)) / (2 * eps)
+        np.testing.assert_allclose(jp[smooth, :, k], fd_p[smooth], atol=1e-5)
+        np.testing.assert_allclose(jv[smooth, :, k], fd_v[smooth], atol=1e-5)
+
+
+def test_braking_distance_barrier_is_the_safe_radius_grown_by_the_stopping_distance():
+    """Head-on at closing speed s: h^D(p') >= 0 exactly when the gap exceeds R + s^2 / (2 a_b)."""
+    from safety_filter import barriers
+
+    r_safe, s = 0.7, 2.0
+    stop = s * s / (2.0 * barriers.BRAKING_DECEL)
+    for gap, safe in ((r_safe + stop + 0.01, True), (r_safe + stop - 0.01, False), (r_safe + 0.05, False)):
+        p = np.array([[gap, 0.0]])
+        p_b = barriers.lookahead_position(p, np.array([[-s, 0.0]]), 2.0, "braking")
+        assert (float(np.sum(p_b**2)) - r_safe**2 >= 0.0) == safe
+        receding = barriers.lookahead_position(p, np.array([[s, 0.0]]), 2.0, "braking")
+        np.testing.assert_allclose(receding, p)  # no stopping distance when the gap opens
+
+
+def own_second_order(obs: dict, u: np.ndarray, gamma: float, dt: float = 0.1) -> tuple[np.ndarray, np.ndarray]:
+    """Own second-order distance CBF (no look-ahead): per in-range obstacle, the samples' ``psi`` at x_{k+1}
+    (N, L) and the right-hand side ``psi(x_k)`` (N,), ``psi(x) = h^D(drift step of x) - (1 - gamma) h^D(x)``."""
+    robot = np.asarray(obs["robot"], dtype=float)
+    p, v = robot[0:2], robot[2:4]
+    p1, v1 = p + dt * v + 0.5 * dt**2 * np.asarray(u, dtype=float), v + dt * np.asarray(u, dtype=float)
+    psi_next, psi_now = [], []
+    for i in np.flatnonzero(obs["obstacle_mask"] > 0):
+        o = np.asarray(obs["obstacles"][i], dtype=float)
+        r2 = (robot[6] + o[4]) ** 2
+        s = np.asarray(obs["prediction_samples"][i], dtype=float)
+        h1 = np.sum((p1 - s) ** 2, axis=1) - r2
+        h2 = np.sum((p1 + dt * v1 - s - dt * o[2:4]) ** 2, axis=1) - r2
+        psi_next.append(h2 - (1.0 - gamma) * h1)
+        h0 = float(np.sum((p - o[0:2]) ** 2) - r2)
+        h0_drift = float(np.sum((p + dt * v - o[0:2] - dt * o[2:4]) ** 2) - r2)
+        psi_now.append(h0_drift - (1.0 - gamma) * h0)
+    return np.array(psi_next), np.array(psi_now)
+
+
+@settings(max_examples=30, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), gamma2=st.sampled_from([0.1, 0.3, 1.0]))
+def test_second_order_feasible_steps_hold_an_own_second_order_condition(seed, gamma2):
+    """second_order=True (distance barrier, no look-ahead): feasible implies certified, no predicted contact
+    (own CVaR), and the own CVaR of psi(x_{k+1}) >= (1 - gamma_2) psi(x_k) at the returned control."""
+    rng = np.random.default_rng(seed)
+    n_rows = int(rng.integers(1, 7))
+    obs = random_observation(rng, n_rows, int(rng.integers(1, n_rows + 1)), sigma=0.05,
+                             min_distance=float(rng.uniform(0.0, 1.5)))
+    sf = SafetyFilter(SOUND, DoubleIntegrator(), liveness=False, second_order=True, second_order_gamma=gamma2,
+                      barrier="distance", lookahead=0.0)
+    u, info = sf.filter(obs, go_to_goal(obs))
+    if not info.feasible:
+        return
+    assert info.certified
+    assert np.all(own_contact_cvar(obs, u, info.levels) >= -1e-6)
+    psi_next, psi_now = own_second_order(obs, u, sf.config.gamma)
+    rows = np.flatnonzero(obs["obstacle_mask"] > 0)
+    w = np.asarray(obs["prediction_weights"], dtype=float)
+    for j, i in enumerate(rows):
+        rhs = (1.0 - gamma2) * psi_now[j]
+        np.testing.assert_allclose(info.rhs[i], rhs, rtol=1e-5, atol=1e-6)
+        assert own_cvar(psi_next[j], w[i] / w[i].sum(), float(info.levels[i])) >= rhs - 1e-5 * (1 + abs(rhs))
+
+
+@pytest.mark.parametrize("overrides", [{"lookahead_mode": "braking"}, {"second_order": True},
+                                       {"second_order": True, "lookahead_mode": "braking"}])
+def test_dense_crowd_options_keep_every_feasible_step_certified(overrides):
+    """Random scenes and a short real rollout: with each opt-in option every feasible step is certified
+    and predicts no contact by an own CVaR, and the scenes include feasible steps."""
+    sf = SafetyFilter(SOUND, DoubleIntegrator(), liveness=False, **overrides)
+    feasible = 0
+    for seed in range(25):
+        rng = np.random.default_rng(seed)
+        obs = random_observation(rng, 6, int(rng.integers(1, 7)), sigma=0.05,
+                                 min_distance=float(rng.uniform(-0.2, 1.5)))
+        u, info = sf.filter(obs, go_to_goal(obs))
+        feasible += info.feasible
+        if info.feasible:
+            assert info.certified and np.all(own_contact_cvar(obs, u, info.levels) >= -1e-6)
+    assert feasible > 0
+    env = SafetyFilterWrapper(gym.make("CrowdNav-CVaR-v0", num_obstacles=10), SOUND, record_time=False, **overrides)
+    policy = GoToGoal.for_env(env)
+    obs, _ = env.reset(seed=20003)
+    for _ in range(40):
+        obs, _, terminated, truncated, info = env.step(policy.act(obs))
+        f = info["safety_filter"]
+        assert not f["feasible"] or f["certified"]
+        if terminated or truncated:
+            break
+
+
+def test_dense_crowd_options_are_validated_and_off_by_default():
+    """The new fields are validated with their names, opt-in only, and the preset's defaults are unchanged."""
+    cfg = make_config(SOUND)
+    assert cfg.second_order is False and cfg.lookahead_mode == "closest"
+    with pytest.raises(ValueError, match="second_order"):
+        FilterConfig(second_order=True)  # the paper formulation
+    with pytest.raises(ValueError, match="second_order_gamma"):
+        make_config(SOUND, second_order=True, second_order_gamma=0.0)
+    with pytest.raises(ValueError, match="second_order"):
+        make_config(SOUND, second_order=1)
+    with pytest.raises(ValueError, match="lookahead_mode"):
+        make_config(SOUND, lookahead_mode="stop")
+    assert make_config(SOUND, lookahead_mode="braking").lookahead_mode == "braking"
