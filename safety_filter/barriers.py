@@ -299,9 +299,19 @@ BRAKING_DECEL = 3.0
 ``max_accel``, so the robot can reach it in every direction (a per-axis box contains the disc of that radius)."""
 
 
-def _braking_terms(p: np.ndarray, v: np.ndarray, horizon: float, decel: float):
-    """Pieces of the "braking" look-ahead: unit direction n, ||p||, stopping distance d, dd/ds, and the
-    Jacobians of the closing speed s = -<n, v> (see :func:`lookahead`)."""
+def _braking_terms(p: np.ndarray, v: np.ndarray, horizon: float, decel: float) -> tuple[np.ndarray, ...]:
+    """Pieces of the "braking" look-ahead (see :func:`lookahead`).
+
+    Args:
+        p: relative positions, shape (..., 2) [m].
+        v: relative velocities, shape (..., 2) [m/s].
+        horizon: cap T on the braking time [s].
+        decel: deceleration a_b [m/s^2].
+
+    Returns:
+        ``(n, ||p||, d, dd/ds, ds/dp, ds/dv)``: unit direction (..., 2), norm (...), stopping distance (...) [m],
+        its derivative in the closing speed ``s = -<n, v>`` (...) [s], and the gradients of ``s``, (..., 2) each.
+    """
     r = _norm(p)
     ok = r > EPS
     r_safe = np.where(ok, r, 1.0)
@@ -398,13 +408,17 @@ def lookahead(
 def _braking_lookahead(
     p: np.ndarray, v: np.ndarray, horizon: float, eye: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """:func:`lookahead` for ``mode="braking"``: ``p' = (||p|| - d) n`` (0 where ``d >= ||p||``) and its Jacobians
-    ``dp'/dp = I - d (I - n n^T) / ||p|| - dd/ds n (ds/dp)^T``, ``dp'/dv = dd/ds n n^T``."""
+    """:func:`lookahead` for ``mode="braking"``.
+
+    ``p' = (||p|| - d) n`` (0 where ``d >= ||p||``) with the Jacobians
+    ``dp'/dp = I - d (I - n n^T) / ||p|| - dd/ds n (ds/dp)^T`` and ``dp'/dv = dd/ds n n^T`` (0 at the clamp).
+    """
     n, r, d, dd_ds, ds_dp, ds_dv = _braking_terms(p, v, horizon, BRAKING_DECEL)
     inside = (r - d > 0.0) & (r > EPS)
     r_safe = np.where(r > EPS, r, 1.0)
     nn = n[..., :, None] * n[..., None, :]
-    jp = eye - (d / r_safe)[..., None, None] * (eye - nn) - dd_ds[..., None, None] * n[..., :, None] * ds_dp[..., None, :]
+    jp = (eye - (d / r_safe)[..., None, None] * (eye - nn)
+          - dd_ds[..., None, None] * n[..., :, None] * ds_dp[..., None, :])
     jv = -dd_ds[..., None, None] * n[..., :, None] * ds_dv[..., None, :]
     mask = inside[..., None, None]
     p_new = np.maximum(r - d, 0.0)[..., None] * n

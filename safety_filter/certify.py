@@ -115,8 +115,11 @@ def family_values(
     model: BarrierModel, family_kind: str, horizon: float, mode: str, scene: Scene, dynamics: LinearDynamics,
     controls: np.ndarray, samples: np.ndarray, shift: float = 0.0,
 ) -> np.ndarray:
-    """True barrier ``family_kind`` on the samples at each control after a drift of ``shift`` seconds at
-    constant relative velocity and the look-ahead, shape (G, N, L)."""
+    """True barrier ``family_kind`` on the samples at each control, shape (G, N, L).
+
+    The barrier is taken after a drift of ``shift`` seconds at constant relative velocity (0: none), then
+    the look-ahead (``horizon``, ``mode``).
+    """
     p_rel, v_rel = relative_next(scene, dynamics, controls, samples)
     if shift:
         p_rel = p_rel + shift * v_rel
