@@ -358,11 +358,13 @@ class Constraint:
     def covers(config: Any) -> bool:
         """Whether :meth:`from_config` describes the configuration's (first) barrier constraint: the paper's
         formulation, or the "sound" one's barrier family (a look-ahead barrier, ``h_k`` at the current
-        obstacle position; its further constraint families are not re-checked here)."""
+        obstacle position; its further constraint families are not re-checked here). Not the second-order
+        family (``second_order=True``)."""
         return (
             getattr(config, "formulation", "paper") in ("paper", "sound")
             and config.barrier in BARRIER_KINDS
             and getattr(config, "lookahead_mode", "endpoint") in LOOKAHEAD_MODES
+            and not getattr(config, "second_order", False)
         )
 
     @classmethod
