@@ -14,6 +14,11 @@ collisions on a feasible step, contacts within 10 steps after a fallback, episod
     python scripts/sound_filter_study.py --episodes 40
     python scripts/sound_filter_study.py --episodes 120 --settings n5_s0.05 n20_s0.05 --variants sound
     python scripts/sound_filter_study.py --timing --settings n5_s0.05 n20_s0.05   # ms per call, same observations
+
+Dense-crowd candidates against the preset (braking look-ahead, second-order discrete CBF; docs/PROTOCOL.md 2b):
+
+    python scripts/sound_filter_study.py --episodes 40 --settings n20_s0.05 \
+        --variants sound "sound braking" "sound 2nd order" "sound 2nd order gamma2=0.3" "sound 2nd order gamma2=0.5"
 """
 
 from __future__ import annotations
