@@ -44,7 +44,7 @@ class ConstraintFamily:
         name: what the family is for ("barrier", "guarantee", "contact"), for reports.
         kind: barrier function, "distance" | "cone" | "zone" | "closing_zone".
         horizon: look-ahead T [s] (0: the barrier at x_{k+1}).
-        mode: look-ahead mode, "closest" | "endpoint" (:func:`safety_filter.barriers.lookahead`).
+        mode: look-ahead mode, "closest" | "endpoint" | "braking" (:func:`safety_filter.barriers.lookahead`).
         levels: risk level of each obstacle's constraint, shape (N,), in (0, 1].
         rhs: right-hand side of each constraint, shape (N,) [units of the barrier].
         shift: a drift step [s] taken before the look-ahead: the barrier is evaluated at

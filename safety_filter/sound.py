@@ -77,7 +77,7 @@ class FamilySpec:
         name: "barrier" | "guarantee" | "contact".
         kind: barrier function.
         horizon: look-ahead T [s].
-        mode: look-ahead mode ("closest" | "endpoint").
+        mode: look-ahead mode ("closest" | "endpoint" | "braking").
         rhs: shape (N,).
         level_rule: how the family's levels follow beta_k: "adaptive" (``min(beta_k, bb_i)``),
             "beta_u" (fixed at beta_u) or "floor" (``min(adaptive level, beta_u)``).
