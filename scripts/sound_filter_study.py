@@ -84,6 +84,7 @@ VARIANTS: dict[str, tuple[str, dict[str, Any]]] = {
     "sound 2nd order": ("Proposed (sound)", {"second_order": True}),
     "sound 2nd order T=0": ("Proposed (sound)", {"second_order": True, "lookahead": 0.0}),
     "sound 2nd order braking": ("Proposed (sound)", {"second_order": True, "lookahead_mode": "braking"}),
+    "sound 2nd order gamma2=0.15": ("Proposed (sound)", {"second_order": True, "second_order_gamma": 0.15}),
     "sound 2nd order gamma2=0.2": ("Proposed (sound)", {"second_order": True, "second_order_gamma": 0.2}),
     "sound 2nd order gamma2=0.3": ("Proposed (sound)", {"second_order": True, "second_order_gamma": 0.3}),
     "sound 2nd order gamma2=0.5": ("Proposed (sound)", {"second_order": True, "second_order_gamma": 0.5}),
