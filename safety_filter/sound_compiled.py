@@ -57,10 +57,11 @@ def supports(config: FilterConfig, info_fields: tuple[str, ...] | None = None) -
     """Whether the compiled sound path reproduces the reference step for ``config``.
 
     True for ``formulation="sound"`` with the exact solver (no options), a barrier of
-    :data:`safety_filter.kernels.sound.BARRIER_CODES`, every field outside :data:`KNOWN_CONFIG` at
+    :data:`safety_filter.kernels.sound.BARRIER_CODES`, a look-ahead mode of its ``MODE_CODES`` (the
+    "braking" look-ahead takes the reference path), every field outside :data:`KNOWN_CONFIG` at
     its default, and (if given) every ``FilterInfo`` field in :data:`KNOWN_INFO`. Cached per config.
     """
-    from .kernels.sound import BARRIER_CODES
+    from .kernels.sound import BARRIER_CODES, MODE_CODES
 
     if info_fields is not None and not all(name in KNOWN_INFO for name in info_fields):
         return False
@@ -68,7 +69,8 @@ def supports(config: FilterConfig, info_fields: tuple[str, ...] | None = None) -
     if cached is not None and cached[0] is config:
         return cached[1]
     ok = (config.formulation == "sound" and config.solver == "exact" and not config.solver_options
-          and config.barrier in BARRIER_CODES and config.risk in ("adaptive", "fixed"))
+          and config.barrier in BARRIER_CODES and config.lookahead_mode in MODE_CODES
+          and config.risk in ("adaptive", "fixed"))
     if ok:
         defaults = FilterConfig()
         ok = all(getattr(config, f.name) == getattr(defaults, f.name)

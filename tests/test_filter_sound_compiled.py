@@ -14,7 +14,7 @@ from hypothesis import strategies as st
 
 import crowd_gym  # noqa: F401  (registers the env)
 from agents import GoToGoal
-from safety_filter import SafetyFilter, SafetyFilterWrapper, SingleIntegrator, kernels, sound_compiled
+from safety_filter import SafetyFilter, SafetyFilterWrapper, SingleIntegrator, kernels, make_config, sound_compiled
 from safety_filter.synthetic import go_to_goal, random_observation
 
 SOUND = "Proposed (sound)"
@@ -212,3 +212,14 @@ def test_unsupported_settings_take_the_reference_path(monkeypatch):
     assert sound_compiled.supports(default_refine)
     assert not sound_compiled.supports(changed)
     assert not sound_compiled.supports(base, ("u_safe", "a_new_field"))
+
+
+@pytest.mark.parametrize("overrides", [{"lookahead_mode": "braking"}, {"second_order": True}])
+def test_options_the_kernel_does_not_implement_take_the_reference_path(overrides):
+    """Opt-in options of the sound formulation without a compiled counterpart run on the numpy step."""
+    config = make_config("Proposed (sound)", **overrides)
+    assert not sound_compiled.supports(config)
+    rng = np.random.default_rng(5)
+    obs = random_observation(rng, 4, 3)
+    u, info = SafetyFilter(config).filter(obs, go_to_goal(obs))
+    assert np.all(np.isfinite(u)) and (info.certified or not info.feasible)
