@@ -266,12 +266,15 @@ def next_step_barrier(
     Args:
         kind: "distance" | "cone" | "zone".
         u: control, shape (2,) (acceleration [m/s^2] or velocity [m/s]).
-        p0, bp: next robot position ``p_{k+1} = p0 + bp @ u``, shapes (2,), (2, 2).
-        v0, bv: next robot velocity ``v_{k+1} = v0 + bv @ u``, shapes (2,), (2, 2).
+        p0: offset of the next robot position ``p_{k+1} = p0 + bp @ u``, shape (2,) [m].
+        bp: input matrix of the next robot position, shape (2, 2).
+        v0: offset of the next robot velocity ``v_{k+1} = v0 + bv @ u``, shape (2,) [m/s].
+        bv: input matrix of the next robot velocity, shape (2, 2).
         samples: obstacle positions at k+1, shape (N, L, 2) [m].
         obstacle_velocity: obstacle velocities, shape (N, 2) [m/s].
         r_safe: safe radii, shape (N,) [m].
-        kappa, scale: zone parameters, see :func:`zone_delta` (``scale`` shape (N,) or scalar).
+        kappa: softplus sharpness of the zone inflation, see :func:`zone_delta`.
+        scale: zone inflation scale (dimensionless), shape (N,) or scalar, see :func:`zone_delta`.
 
     Returns:
         ``(h, dh_du, eval)`` with shapes (N, L), (N, L, 2) and the :class:`BarrierEval` on the

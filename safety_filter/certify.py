@@ -179,7 +179,8 @@ def certify(
         scene: the parsed observation.
         dynamics: the robot model.
         u_safe: the returned control, shape (2,).
-        samples, weights: the filter's samples (N, L, 2) and weights (N, L).
+        samples: the filter's obstacle samples, shape (N, L, 2) [m].
+        weights: the filter's sample weights, shape (N, L).
         declared_levels: each obstacle's declared risk level, shape (N,).
         tol: tolerance, scaled by ``1 + |rhs|``.
 

@@ -64,7 +64,9 @@ def _number(name: str, value: Any, low: float, high: float, *, low_open: bool = 
         ok = (value > low if low_open else value >= low) and (value < high if high_open else value <= high)
     if not ok:
         left, right = "(" if low_open else "[", ")" if high_open else "]"
-        raise ValueError(f"FilterConfig.{name} = {value!r} is not allowed; it must be a number in {left}{low}, {high}{right}")
+        raise ValueError(
+            f"FilterConfig.{name} = {value!r} is not allowed; it must be a number in {left}{low}, {high}{right}"
+        )
 
 
 def _integer(name: str, value: Any, low: int, high: int) -> None:
@@ -250,7 +252,9 @@ class FilterConfig:
         _number("beta", self.beta, 0.0, 1.0, low_open=True)
         _number("beta_u", self.beta_u, 0.0, 1.0, low_open=True)
         if not isinstance(self.derive_beta_bar, bool):
-            raise ValueError(f"FilterConfig.derive_beta_bar = {self.derive_beta_bar!r} is not allowed; use True or False")
+            raise ValueError(
+                f"FilterConfig.derive_beta_bar = {self.derive_beta_bar!r} is not allowed; use True or False"
+            )
         _number("beta_max", self.beta_max, self.beta_u, 1.0)
         _choice("delta_tail", self.delta_tail, DELTA_TAILS)
         _choice("beta_bar_scope", self.beta_bar_scope, BETA_BAR_SCOPES)

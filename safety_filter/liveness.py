@@ -62,7 +62,11 @@ class LivenessMonitor:
         """Advance by one step; the bias to add to the nominal control, shape (2,).
 
         Args:
-            position, goal: robot position and goal [m], shape (2,).
+            position: robot position, shape (2,) [m].
+            goal: goal position, shape (2,) [m].
+
+        Returns:
+            The bias to add to the nominal control, shape (2,).
         """
         p = np.asarray(position, dtype=float)
         if self._last_position is not None and np.linalg.norm(p - self._last_position) > self.max_jump:

@@ -97,8 +97,11 @@ class FamilySpec:
 
 @dataclass(frozen=True)
 class Attempt:
-    """One linearise-search-check attempt: the certified control (None if none), its beta_k, the
-    beta_bar_u caps, the last problem and the status."""
+    """One linearise-search-check attempt.
+
+    Holds the certified control ``u`` (shape (2,), None if none), its ``beta`` (beta_k), the
+    ``beta_bar_u`` caps ``bb`` (shape (N,)), the last problem and the status.
+    """
 
     u: np.ndarray | None
     beta: float
@@ -263,8 +266,11 @@ class SoundStep:
 
     # ---------------------------------------------------------------- linearisation
     def linearise(self, u_lin: np.ndarray, with_bb: bool = True) -> tuple[LinearizedProblem, np.ndarray]:
-        """The stacked problem about ``u_lin`` and ``beta_bar_u`` per obstacle there (``beta_u`` for
-        every obstacle when ``with_bb`` is False: the caller does not need it)."""
+        """The stacked problem about ``u_lin`` and ``beta_bar_u`` per obstacle there, shape (N,).
+
+        ``beta_bar_u`` is ``beta_u`` for every obstacle when ``with_bb`` is False (the caller does
+        not need it).
+        """
         a_rows, g_rows = [], []
         bb = np.full(self.scene.num_obstacles, self.cfg.beta_u)
         _, bp, _, bv = self.dyn.next_maps(self.scene.position, self.scene.velocity)
@@ -329,8 +335,11 @@ class SoundStep:
                        fams[0].levels, self.cfg.certify_tol).certified
 
     def _holds(self, problem: LinearizedProblem, u: np.ndarray, levels: np.ndarray, declared: np.ndarray) -> bool:
-        """The true check at ``u`` from ``problem`` linearised ABOUT ``u`` (there its samples equal the
-        true barrier values): every stacked row holds, and no contact at the declared levels."""
+        """The true check at ``u`` from ``problem`` linearised ABOUT ``u``.
+
+        There its samples equal the true barrier values: every stacked row holds, and no contact
+        at the declared levels.
+        """
         ok = bool(np.all(problem.cvar(u, levels) >= problem.c - tolerance(problem.c, self.cfg.certify_tol)))
         if ok and not self.cfg.contact_floor:  # else implied by the contact rows (at levels <= declared)
             cd = distance_cvar(self.model, self.scene, self.dyn, u[None, :], self.samples, self.weights, declared)
@@ -360,9 +369,12 @@ class SoundStep:
         self, u: np.ndarray, beta: float, bb: np.ndarray, levels: np.ndarray, declared: np.ndarray,
         p_at: LinearizedProblem, status: str,
     ) -> Attempt:
-        """Re-solve about a certified solution ``relinearize_iters`` times at its levels (a linearisation
-        far from the solution under-estimates the convex families and over-restricts the control);
-        keep the last solution that passes the true check. ``p_at`` is linearised about ``u``."""
+        """Re-solve about a certified solution ``relinearize_iters`` times at its levels.
+
+        A linearisation far from the solution under-estimates the convex families and
+        over-restricts the control; keep the last solution that passes the true check. ``p_at`` is
+        linearised about ``u``.
+        """
         target = np.clip(self.u_nom, self.lo, self.hi)
         for _ in range(self.cfg.relinearize_iters):
             if float(np.max(np.abs(u - target))) < 1e-9:
@@ -382,9 +394,12 @@ class SoundStep:
         return Attempt(u, beta, bb, p_at, status)
 
     def grid_margins(self, bb: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
-        """Controls of a ``restart_grid`` x ``restart_grid`` grid over the box, their true margin
-        ``min`` over families and obstacles of ``CVaR - rhs - tol`` at the most relaxed levels, and
-        that level: shapes (G, 2), (G,), scalar."""
+        """True margins of a ``restart_grid`` x ``restart_grid`` grid of controls over the box.
+
+        Returns the controls, their margin ``min`` over families and obstacles of
+        ``CVaR - rhs - tol`` at the most relaxed levels, and that level: shapes (G, 2), (G,),
+        scalar.
+        """
         k = self.cfg.restart_grid
         gx, gy = np.meshgrid(np.linspace(self.lo[0], self.hi[0], k), np.linspace(self.lo[1], self.hi[1], k))
         grid = np.stack([gx.ravel(), gy.ravel()], axis=1)

@@ -82,7 +82,7 @@ def time_single(sf: SafetyFilter, observations: list[dict], nominal: list[np.nda
     """Per-step wall times [s] of ``sf.filter`` (best of ``repeats`` for each step)."""
     times = np.full(len(observations), np.inf)
     for _ in range(repeats):
-        for i, (o, u) in enumerate(zip(observations, nominal)):
+        for i, (o, u) in enumerate(zip(observations, nominal, strict=True)):
             t0 = time.perf_counter()
             sf.filter(o, u)
             times[i] = min(times[i], time.perf_counter() - t0)
@@ -124,7 +124,10 @@ def vector_throughput(num_envs: int, num_obstacles: int, steps: int, mode: str, 
     if preset is not None:
         envs = SafetyFilterVectorWrapper(envs, preset)
     obs, _ = envs.reset(seed=0)
-    goal = lambda o: np.stack([go_to_goal({"robot": r}) for r in o["robot"]])
+    def goal(o: dict) -> np.ndarray:
+        """Go-to-goal actions of every env from the batched observation ``o``, shape (num_envs, 2)."""
+        return np.stack([go_to_goal({"robot": r}) for r in o["robot"]])
+
     envs.step(goal(obs))
     t0 = time.perf_counter()
     for _ in range(steps):
@@ -135,6 +138,7 @@ def vector_throughput(num_envs: int, num_obstacles: int, steps: int, mode: str, 
 
 
 def main() -> None:
+    """Time every preset per step (numpy, compiled, batches), the QP backends and the vector env; print tables."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--obstacles", type=int, nargs="+", default=[5, 20])
     parser.add_argument("--steps", type=int, default=384, help="observations per obstacle count")
@@ -191,7 +195,8 @@ def main() -> None:
                 f" {np.median(t) * 1e3:7.4f} ({np.percentile(t, 95) * 1e3:6.3f})" for t in cells
             )
             # throughput = steps / total time (slow steps included), numpy single calls vs batches of 64
-            row += f" {1.0 / np.mean(t_np):14,.0f} {1.0 / np.mean(t_last):13,.0f} {np.mean(t_np) / np.mean(t_last):8.1f}x"
+            row += f" {1.0 / np.mean(t_np):14,.0f} {1.0 / np.mean(t_last):13,.0f}"
+            row += f" {np.mean(t_np) / np.mean(t_last):8.1f}x"
             print(row)
             medians[preset] = [float(np.median(t)) for t in cells]
         for preset, cells_median in medians.items():

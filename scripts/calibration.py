@@ -246,15 +246,19 @@ def summary_table(results: dict[Setting, Records]) -> str:
         nan = float("nan")
         lines.append(
             f"| {setting.label} | {rec.episodes} | {rec.collisions} | {rec.feasible_steps} | {n} "
-            f"| {rec.levels.mean() if n else nan:.4f} | {rec.violated.mean() if n and rec.condition_checked else nan:.4f} "
+            f"| {rec.levels.mean() if n else nan:.4f} "
+            f"| {rec.violated.mean() if n and rec.condition_checked else nan:.4f} "
             f"| {excess(rec):.4f} | {rec.outside.mean() if n else nan:.3f} | {rec.contact.mean() if n else nan:.5f} |"
         )
     return "\n".join(lines)
 
 
 def excess(rec: Records) -> float:
-    """Pair-weighted excess of the observed violation frequency over the declared level, over the bins:
-    ``sum_b pairs_b max(0, f_b - mean_level_b) / sum_b pairs_b`` (0 for a calibrated or conservative filter)."""
+    """Pair-weighted excess of the observed violation frequency over the declared level, over the bins.
+
+    ``sum_b pairs_b max(0, f_b - mean_level_b) / sum_b pairs_b`` (0 for a calibrated or conservative
+    filter; NaN when there are no pairs or the condition was not checked).
+    """
     rows = reliability(rec)
     total = sum(b.pairs for b in rows)
     if not total or not rec.condition_checked:
@@ -331,9 +335,12 @@ def monte_carlo_table(results: dict[Setting, Records], target: float = CONTACT_T
 
 
 def plot(results: dict[Setting, Records], path: Path) -> None:
-    """Reliability diagram (log-log), one row per preset: observed violation and contact frequency (95%
-    intervals) against the mean declared level per bin; colour = (N, sigma), marker = prediction set;
-    bins with no event are drawn as open triangles on the floor."""
+    """Reliability diagram (log-log) saved to ``path``, one row per preset.
+
+    Observed violation and contact frequency (95% intervals) against the mean declared level per
+    bin; colour = (N, sigma), marker = prediction set; bins with no event are drawn as open
+    triangles on the floor.
+    """
     import matplotlib
 
     matplotlib.use("Agg")
@@ -356,7 +363,7 @@ def plot(results: dict[Setting, Records], path: Path) -> None:
                 x = np.array([b.mean_level for b in bins])
                 k = np.array([getattr(b, kind) for b in bins])
                 n = np.array([b.pairs for b in bins])
-                ci = np.array([checker.binomial_interval(int(a), int(b)) for a, b in zip(k, n)])
+                ci = np.array([checker.binomial_interval(int(a), int(b)) for a, b in zip(k, n, strict=True)])
                 y = k / n
                 hit = k > 0
                 color = colors[(setting.num_obstacles, setting.noise_std)]

@@ -186,9 +186,11 @@ def study(setting: str, variant: str, episodes: int, seed_start: int) -> Tally:
 
 
 def timing(setting: str, variants: list[str], episodes: int, seed_start: int, steps: int = 150) -> dict[str, float]:
-    """Mean ms per ``SafetyFilter.filter`` call of each variant on the SAME observations (those of a
-    "Proposed" deploy rollout, up to ``steps`` per episode), the variants interleaved call by call so
-    that a shared machine's load affects them alike."""
+    """Mean time per ``SafetyFilter.filter`` call [ms] of each variant on the SAME observations.
+
+    The observations are those of a "Proposed" deploy rollout, up to ``steps`` per episode; the
+    variants are interleaved call by call so that a shared machine's load affects them alike.
+    """
     env = SafetyFilterWrapper(gym.make("CrowdNav-CVaR-v0", **SETTINGS[setting]), "Proposed")
     policy = GoToGoal.for_env(env)
     observations = []
