@@ -152,7 +152,7 @@ class EpisodeSpec:
 
 # ---------------------------------------------------------------------------------------------- the loop
 @dataclass
-class _Tally:
+class EpisodeTally:
     """Per-step accumulators of one episode."""
 
     step_ms: list[float] = dataclasses.field(default_factory=list)
@@ -167,6 +167,7 @@ class _Tally:
     deadlocks: int = 0
 
     def filter_step(self, step: int, sf: dict[str, Any]) -> None:
+        """Count step ``step``'s filter report ``sf`` (the keys of :class:`~crowd_bench.schema.FilterKey`)."""
         self.interventions.append(bool(sf[FilterKey.INTERVENED]))
         self.betas.append(float(sf[FilterKey.BETA_K]))
         self.beta_bars.append(float(sf[FilterKey.BETA_BAR_U]))
@@ -180,6 +181,11 @@ class _Tally:
             self.last_fallback = step
 
     def motion(self, speed: float, goal_distance: float, tolerance: float, stall_steps: int) -> None:
+        """Update the stall counter from the robot's ``speed`` [m/s] and ``goal_distance`` [m] after a step.
+
+        A deadlock is counted once the robot has stalled for more than ``stall_steps`` steps farther than
+        ``tolerance`` [m] from the goal.
+        """
         if speed < DEADLOCK_SPEED and goal_distance > tolerance:
             self.stall += 1
             if self.stall == stall_steps + 1:
@@ -244,7 +250,7 @@ def run_episode(
         policy.reset()
     cfg = env.unwrapped.config
     stall_steps = int(round(DEADLOCK_TIME / cfg.dt))
-    tally = _Tally()
+    tally = EpisodeTally()
     certified_known = fallback_known = True
     uses_filter = False
     outcome = Outcome.TIMEOUT
@@ -285,7 +291,7 @@ def run_episode(
 
 
 def episode_record(
-    tally: _Tally, info: dict[str, Any], outcome: Outcome, collided_at: int | None, certified_known: bool,
+    tally: EpisodeTally, info: dict[str, Any], outcome: Outcome, collided_at: int | None, certified_known: bool,
     fallback_known: bool, stall_steps: int, protocol: Protocol, method: str, seed: int, settings: str, key: str,
     wall: float, uses_filter: bool,
 ) -> EpisodeRecord:
@@ -346,7 +352,7 @@ def run_spec(spec: EpisodeSpec) -> EpisodeRecord:
     """Run the episode ``spec`` describes; an exception becomes a ``failed`` record with its traceback."""
     try:
         built = _built(spec)
-        _one_thread()
+        one_torch_thread()
         return run_episode(built.env, built.policy, spec.seed, spec.protocol, spec.method.name, spec.label, spec.key)
     except Exception:  # noqa: BLE001 - a failed episode is recorded, never fatal to a sweep
         _LOCAL.built = None
@@ -359,7 +365,7 @@ def run_specs(specs: list[EpisodeSpec]) -> list[EpisodeRecord]:
     return [run_spec(s) for s in specs]
 
 
-def _one_thread() -> None:
+def one_torch_thread() -> None:
     """Keep each worker on one core when a policy loaded torch (never imports torch itself)."""
     torch = sys.modules.get("torch")
     if torch is not None and torch.get_num_threads() != 1:

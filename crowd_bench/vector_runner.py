@@ -37,7 +37,7 @@ import numpy as np
 
 from crowd_bench.methods import ENV_ID, Method, build
 from crowd_bench.records import EpisodeRecord
-from crowd_bench.runner import DEADLOCK_TIME, EpisodeSpec, _one_thread, _Tally, episode_record, run_spec
+from crowd_bench.runner import DEADLOCK_TIME, EpisodeSpec, EpisodeTally, episode_record, one_torch_thread, run_spec
 from crowd_bench.schema import ROBOT_VELOCITY, EnvKey, FilterKey, Outcome, Protocol
 
 DEFAULT_NUM_ENVS = 32
@@ -66,7 +66,7 @@ class _Slot:
 
     spec: int | None
     policy: Any
-    tally: _Tally = field(default_factory=_Tally)
+    tally: EpisodeTally = field(default_factory=EpisodeTally)
     started: float = 0.0
     policy_s: float = 0.0
 
@@ -117,7 +117,7 @@ def _lockstep(specs: list[EpisodeSpec], num_envs: int) -> list[EpisodeRecord]:
     first = specs[0]
     method, settings, protocol = first.method, dict(first.env), first.protocol
     built = build(method, settings)  # the single env: the filter, its unit map and the policy, as run_spec has them
-    _one_thread()
+    one_torch_thread()
     sf = getattr(built.env, "safety_filter", None)
     action_map = getattr(built.env, "action_map", None)
     cfg = built.env.unwrapped.config
@@ -179,7 +179,7 @@ def _rows(mask: np.ndarray, value: np.ndarray) -> np.ndarray:
 
 def _start(slot: _Slot, sf: Any, index: int) -> None:
     """A new episode in ``slot`` (scene ``index``): fresh tallies, the policy's and the filter's reset."""
-    slot.tally = _Tally()
+    slot.tally = EpisodeTally()
     slot.started = time.perf_counter()
     if hasattr(slot.policy, "reset"):
         slot.policy.reset()
