@@ -127,7 +127,7 @@ def _lockstep(specs: list[EpisodeSpec], num_envs: int) -> list[EpisodeRecord]:
                         **method.env_overrides(settings))
     stall_steps = int(round(DEADLOCK_TIME / cfg.dt))
     queue = deque(range(len(specs)))
-    slots = [_Slot(queue.popleft(), copy.deepcopy(built.policy)) for _ in range(b)]
+    slots = [_Slot(queue.popleft(), _policy_copy(built.policy, method, settings)) for _ in range(b)]
     records: list[EpisodeRecord | None] = [None] * len(specs)
     try:
         obs, _ = envs.reset(seed=[specs[s.spec].seed for s in slots])
@@ -170,6 +170,20 @@ def _share_wall_time(records: list[EpisodeRecord], wall: float) -> list[EpisodeR
     """The group's wall time [s] shared among its records by their steps (episodes overlap in lockstep)."""
     steps = sum(r.steps for r in records)
     return [dataclasses.replace(r, wall_s=wall * r.steps / steps if steps else 0.0) for r in records]
+
+
+def _policy_copy(policy: Any, method: Method, settings: dict[str, Any]) -> Any:
+    """A slot's own copy of ``policy``.
+
+    A deep copy, or a freshly built one where the policy holds something that cannot be copied (ORCA keeps
+    the RVO2 module).
+    """
+    try:
+        return copy.deepcopy(policy)
+    except TypeError:
+        fresh = build(method, settings)
+        fresh.env.close()
+        return fresh.policy
 
 
 def _rows(mask: np.ndarray, value: np.ndarray) -> np.ndarray:

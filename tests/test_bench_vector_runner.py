@@ -51,6 +51,15 @@ def test_lockstep_records_equal_episode_by_episode_records(method, env, protocol
     assert "failed" not in outcomes
 
 
+def test_orca_runs_in_lockstep_with_its_own_policy_per_slot():
+    """ORCA's policy holds the RVO2 module (not deep-copyable): each slot builds its own; same records."""
+    pytest.importorskip("pyrvo")
+    specs = [EpisodeSpec.make(get_method("ORCA"), {"num_obstacles": 5}, 10000 + i) for i in range(3)]
+    vectorised = run_specs_vectorised(specs, num_envs=2)
+    assert all(r.outcome != "failed" for r in vectorised)
+    _assert_same_records([run_spec(s) for s in specs], vectorised)
+
+
 def test_mixed_specs_keep_their_order_and_group_wall_time_is_shared():
     specs = [EpisodeSpec.make(get_method(m), {"num_obstacles": 5}, 10000 + i)
              for i in range(3) for m in ("Proposed", "Nominal (no filter)")]
