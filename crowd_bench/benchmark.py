@@ -139,6 +139,8 @@ def main(argv: list[str] | None = None) -> Outcomes:
             sweep = load_sweep(args.sweep)
         except ValueError as err:
             parser.error(f"--sweep {args.sweep}: {err}")
+        if args.methods is not None and not set(args.methods) & set(sweep.methods):
+            parser.error(f"--methods {args.methods}: none of them is in the sweep's methods {list(sweep.methods)}")
         return run_sweep(sweep, args, engine)
 
     choice = resolved(args)

@@ -125,3 +125,11 @@ def test_console_entry_points_exit_zero(monkeypatch):
         module = importlib.import_module(module_name)
         monkeypatch.setattr(module, "main", lambda: {"records": [1, 2, 3]})
         assert getattr(module, func)() == 0, target
+
+
+def test_sweep_with_methods_outside_it_is_refused_by_name(tmp_path, capsys):
+    """``--methods`` that match none of a sweep's methods: a clear parser error before anything runs."""
+    with pytest.raises(SystemExit) as err:
+        benchmark.main(["--sweep", str(ROOT / "sweeps" / "table2.toml"), "--methods", "ORCA", "--out", str(tmp_path)])
+    assert err.value.code == 2
+    assert "none of them is in the sweep's methods" in capsys.readouterr().err
