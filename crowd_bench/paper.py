@@ -53,12 +53,16 @@ FIGURE3 = ("Proposed", "CVaR(Dist) beta=0.01", "CVaR(Dist) beta=0.99", "RCBF(Con
            "CrowdNav", "CrowdNav++", "CrowdNav + filter", "CrowdNav++ + filter")
 TABLE1 = (*FIGURE3, "Proposed (sound)", "CrowdNav + sound filter", "CrowdNav++ + sound filter",
           "CrowdNav (double integrator)", "CrowdNav++ (double integrator)",
-          "CrowdNav (double integrator) + filter", "CrowdNav++ (double integrator) + filter")
+          "CrowdNav (double integrator) + filter", "CrowdNav++ (double integrator) + filter",
+          "Proposed (authors' code)", "CVaR(Dist) beta=0.01 (authors' code)", "CVaR(Dist) beta=0.99 (authors' code)",
+          "RCBF(Cone) (authors' code)", "CBF(Cone) (authors' code)")
 DEPLOY = ("Proposed (sound)", "Proposed", "CVaR(Dist) beta=0.01", "CVaR(Dist) beta=0.99", "RCBF(Cone)", "CBF(Cone)",
           "CrowdNav + sound filter", "CrowdNav++ + sound filter", "CrowdNav + filter", "CrowdNav++ + filter")
 """The filter methods and the RL + filter rows of the deployment-protocol tables (``sweeps/deploy_*.toml``)."""
 TABLE2 = ("Proposed", "w/o zone: Dist-based", "w/o zone: Cone-based", "w/o adaptation: beta=0.01",
-          "w/o adaptation: beta=0.99")
+          "w/o adaptation: beta=0.99", "Proposed (authors' code)", "w/o zone: Dist-based (authors' code)",
+          "w/o zone: Cone-based (authors' code)", "w/o adaptation: beta=0.01 (authors' code)",
+          "w/o adaptation: beta=0.99 (authors' code)")
 
 
 def figure3_settings() -> list[dict[str, Any]]:
