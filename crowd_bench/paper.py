@@ -49,13 +49,16 @@ FIG3_COUNTS = (5, 10, 15, 20)
 FIG3_SIGMAS = (0.0, 0.025, 0.05, 0.075, 0.15)
 FIG3_SIGMA_SWEEP_COUNT = 15
 
-FIGURE3 = ("Proposed", "CVaR(Dist) beta=0.01", "CVaR(Dist) beta=0.99", "RCBF(Cone)", "CBF(Cone)", "ORCA",
-           "CrowdNav", "CrowdNav++", "CrowdNav + filter", "CrowdNav++ + filter")
-TABLE1 = (*FIGURE3, "Proposed (sound)", "CrowdNav + sound filter", "CrowdNav++ + sound filter",
+PAPER_ROWS = ("Proposed", "CVaR(Dist) beta=0.01", "CVaR(Dist) beta=0.99", "RCBF(Cone)", "CBF(Cone)", "ORCA",
+              "CrowdNav", "CrowdNav++", "CrowdNav + filter", "CrowdNav++ + filter")
+"""The methods of the paper's Table I and Figure 3."""
+AUTHORS_CODE_ROWS = ("Proposed (authors' code)", "CVaR(Dist) beta=0.01 (authors' code)",
+                     "CVaR(Dist) beta=0.99 (authors' code)", "RCBF(Cone) (authors' code)", "CBF(Cone) (authors' code)")
+"""The filter rows under the authors'-code profile (``crowd_bench.profiles``), beside the paper-text rows."""
+FIGURE3 = (*PAPER_ROWS, *AUTHORS_CODE_ROWS)
+TABLE1 = (*PAPER_ROWS, "Proposed (sound)", "CrowdNav + sound filter", "CrowdNav++ + sound filter",
           "CrowdNav (double integrator)", "CrowdNav++ (double integrator)",
-          "CrowdNav (double integrator) + filter", "CrowdNav++ (double integrator) + filter",
-          "Proposed (authors' code)", "CVaR(Dist) beta=0.01 (authors' code)", "CVaR(Dist) beta=0.99 (authors' code)",
-          "RCBF(Cone) (authors' code)", "CBF(Cone) (authors' code)")
+          "CrowdNav (double integrator) + filter", "CrowdNav++ (double integrator) + filter", *AUTHORS_CODE_ROWS)
 DEPLOY = ("Proposed (sound)", "Proposed", "CVaR(Dist) beta=0.01", "CVaR(Dist) beta=0.99", "RCBF(Cone)", "CBF(Cone)",
           "CrowdNav + sound filter", "CrowdNav++ + sound filter", "CrowdNav + filter", "CrowdNav++ + filter")
 """The filter methods and the RL + filter rows of the deployment-protocol tables (``sweeps/deploy_*.toml``)."""
