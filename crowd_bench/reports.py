@@ -114,6 +114,10 @@ def plot_table(metrics: dict[str, Metrics], paper: dict[str, PaperRow], path: Pa
     plt.close(fig)
 
 
+VARIANT_SUFFIX = " (authors' code)"
+"""Rows drawn as a dashed variant of the row without this suffix (same colour, no band)."""
+
+
 def plot_figure3(lookup: Callable[[str, dict], Metrics | None], methods: Sequence[str], path: Path) -> None:
     """Figure 3's three panels of SR (95% bands): N at sigma 0, N at sigma 0.05, sigma at N = 15.
 
@@ -133,6 +137,7 @@ def plot_figure3(lookup: Callable[[str, dict], Metrics | None], methods: Sequenc
          [(s, {"num_obstacles": FIG3_SIGMA_SWEEP_COUNT, "noise_std": s}) for s in FIG3_SIGMAS], "sigma [m]"),
     ]
     for ax, (title, points, xlabel) in zip(axes, panels, strict=True):
+        colors: dict[str, str] = {}
         for m in methods:
             xs, ys, lo, hi = [], [], [], []
             for x, s in points:
@@ -141,7 +146,12 @@ def plot_figure3(lookup: Callable[[str, dict], Metrics | None], methods: Sequenc
                     e = metric_value(metrics, "sr")
                     xs.append(x), ys.append(e.value), lo.append(e.low), hi.append(e.high)
             if xs:
+                base = m.removesuffix(VARIANT_SUFFIX)
+                if base != m and base in colors:  # a variant of a drawn row: its colour, dashed, no band
+                    ax.plot(xs, ys, marker="x", label=m, linestyle="--", linewidth=1.2, color=colors[base])
+                    continue
                 (line,) = ax.plot(xs, ys, marker="o", label=m, linewidth=2.5 if m == "Proposed" else 1.2)
+                colors[m] = line.get_color()
                 ax.fill_between(xs, lo, hi, color=line.get_color(), alpha=0.1)
         ax.set_title(title)
         ax.set_xlabel(xlabel)
