@@ -50,7 +50,7 @@ _KNOWN_INFO = (
     "problem",
 )
 _CERT_INFO = ("certified", "fallback", "rhs", "cvar_dist", "cvar_true", "margin", "liveness_bias")
-"""``FilterInfo`` fields the compiled path adds after its decision (:meth:`SafetyFilter.paper_certificate`):
+"""``FilterInfo`` fields the compiled path adds after its decision (as :meth:`SafetyFilter.filter` reports them):
 every env of a batch reports them, in ``BatchInfo.extra``."""
 _KNOWN_CONFIG = frozenset({
     "barrier", "kappa", "zone_variant", "v_est", "margin", "gamma", "h_k_obstacle", "risk", "beta", "beta_u",
@@ -351,7 +351,7 @@ def _certify_fast(sf: SafetyFilter, batch: _Batch, info: BatchInfo, envs: np.nda
     """The certification fields (:data:`_CERT_INFO`) of ``envs``, in one vectorised evaluation.
 
     The envs are those the compiled path decided; the fields are those ``filter`` reports
-    (:meth:`SafetyFilter.paper_certificate`).
+    (:func:`safety_filter.certify.certify` on the paper formulation's one family).
 
     The paper's formulation imposes one constraint family, its barrier at ``x_{k+1}``; the check is that of
     :func:`safety_filter.certify.certify` on the padded (E, R, L) arrays of the batch: the true barrier and
@@ -684,11 +684,7 @@ def compiled_step(sf: SafetyFilter, model: StepModel) -> tuple[np.ndarray, Filte
     kstep = _step_kernels()
     cfg, scene, policy = sf.config, model.scene, sf.risk_policy
     n = scene.num_obstacles
-    robot = np.zeros((1, 7))
-    robot[0, 0:2], robot[0, 2:4], robot[0, 6] = scene.position, scene.velocity, scene.robot_radius
-    obstacles = np.empty((1, n, 5))
-    obstacles[0, :, 0:2], obstacles[0, :, 2:4] = scene.obstacle_position, scene.obstacle_velocity
-    obstacles[0, :, 4] = scene.obstacle_radius
+    robot, obstacles = scene.as_batch()
     samples, weights = policy.samples(scene.samples[None], scene.weights[None])
     fixed = policy.fixed_levels(weights)
     caps = fixed if fixed is not None else np.full((1, n), float(cfg.beta_u))
@@ -715,21 +711,13 @@ def compiled_step(sf: SafetyFilter, model: StepModel) -> tuple[np.ndarray, Filte
     h_k = out_obstacle[kstep.O_H_K, 0]
     rhs = (1.0 - cfg.gamma) * h_k
     cvar_true = out_obstacle[kstep.O_CVAR_TRUE, 0]
-    nan = np.full(scene.num_rows, np.nan)
-    in_range = np.zeros(scene.num_rows, dtype=bool)
-    in_range[scene.index] = True
-
-    def full(values: np.ndarray) -> np.ndarray:
-        out = nan.copy()
-        out[scene.index] = values
-        return out
-
+    full = scene.rows
     beta_k = float(out_f[0, 2]) if fixed is None else float(policy.reported_beta(levels))
     return u, FilterInfo(
         beta_k=beta_k, beta_bar_u=float(np.max(bb)), feasible=True,
         intervened=bool(np.max(np.abs(u - model.u_clipped)) > 1e-9), u_nominal=model.u_nominal, u_safe=u.copy(),
         status="solved", num_solves=int(out_i[0, 2]), solve_time=time.perf_counter() - model.started,
-        num_in_range=n, in_range=in_range, h_k=full(h_k), cvar=full(out_obstacle[kstep.O_CVAR, 0]),
+        num_in_range=n, in_range=scene.in_range, h_k=full(h_k), cvar=full(out_obstacle[kstep.O_CVAR, 0]),
         delta=full(out_obstacle[kstep.O_DELTA, 0]), r_safe=full(model.barrier.r_safe), levels=full(levels),
         beta_bar_u_per_obstacle=full(bb), certified=bool(out_i[0, 5]), fallback=False, rhs=full(rhs),
         cvar_dist=full(out_obstacle[kstep.O_CVAR_DIST, 0]), cvar_true=full(cvar_true), margin=full(cvar_true - rhs),

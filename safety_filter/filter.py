@@ -345,43 +345,6 @@ class SafetyFilter:
         """Samples (N, L, 2) and weights (N, L) the risk policy uses ("mean": the mean prediction as one atom)."""
         return self.risk_policy.samples(scene.samples, scene.weights)
 
-    def paper_certificate(
-        self, observation: dict[str, Any], u_safe: np.ndarray, levels: np.ndarray, h_k: np.ndarray
-    ) -> dict[str, Any]:
-        """Certification fields of a paper-formulation step decided elsewhere (the compiled batch path).
-
-        Args:
-            observation: the step's observation dict.
-            u_safe: the returned control, shape (2,).
-            levels: declared per-row risk levels, shape (R,) (NaN where out of range).
-            h_k: per-row barrier at step k, shape (R,).
-
-        Returns:
-            ``certified``, ``rhs``, ``cvar_dist``, ``cvar_true`` and ``margin`` exactly as :meth:`filter`
-            reports them for the same step (per-row arrays NaN where out of range).
-        """
-        cfg = self.config
-        scene = Scene.from_observation(observation, cfg.max_obstacles)
-        nan = np.full(scene.num_rows, np.nan)
-        if scene.num_obstacles == 0:
-            return {"certified": True, "rhs": nan.copy(), "cvar_dist": nan.copy(), "cvar_true": nan.copy(),
-                    "margin": nan.copy()}
-        index = scene.index
-        lv = np.asarray(levels, dtype=float)[index]
-        rhs = (1.0 - cfg.gamma) * np.asarray(h_k, dtype=float)[index]
-        samples, weights = self._risk_samples(scene)
-        families = (ConstraintFamily("barrier", cfg.barrier, 0.0, "endpoint", lv, rhs),)
-        cert = certify(self._barrier_model(scene), families, scene, self.dynamics, np.asarray(u_safe, dtype=float),
-                       samples, weights, lv, cfg.certify_tol)
-
-        def full(values: np.ndarray) -> np.ndarray:
-            out = nan.copy()
-            out[index] = values
-            return out
-
-        return {"certified": bool(cert.certified), "rhs": full(rhs), "cvar_dist": full(cert.cvar_dist),
-                "cvar_true": full(cert.cvar_true), "margin": full(np.min(np.stack(cert.margins), axis=0))}
-
     def _fallback(
         self, problem: LinearizedProblem, levels: np.ndarray, pool: CutPool | None, scene: Scene,
         model: BarrierModel, obstacle_levels: np.ndarray,
@@ -675,15 +638,7 @@ class SafetyFilter:
             cv = step.problem.cvar(u, step.row_levels)
         cert = certify(barrier, step.families, scene, self.dynamics, u, step.samples, step.weights, step.levels,
                        self.config.certify_tol)
-        nan = np.full(scene.num_rows, np.nan)
-        in_range = np.zeros(scene.num_rows, dtype=bool)
-        in_range[scene.index] = True
-
-        def full(values: np.ndarray) -> np.ndarray:
-            out = nan.copy()
-            out[scene.index] = values
-            return out
-
+        full = scene.rows
         return FilterInfo(
             beta_k=float(step.beta_k),
             beta_bar_u=float(np.max(step.bb)),
@@ -695,7 +650,7 @@ class SafetyFilter:
             num_solves=step.num_solves + extra_solves,
             solve_time=time.perf_counter() - model.started,
             num_in_range=n,
-            in_range=in_range,
+            in_range=scene.in_range,
             h_k=full(step.h_k),
             cvar=full(cv[:n]),
             delta=full(step.delta_k),

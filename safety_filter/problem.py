@@ -122,6 +122,33 @@ class Scene:
         """N (in range)."""
         return int(self.index.shape[0])
 
+    @property
+    def in_range(self) -> np.ndarray:
+        """Which observation rows are used, bool shape (num_rows,)."""
+        mask = np.zeros(self.num_rows, dtype=bool)
+        mask[self.index] = True
+        return mask
+
+    def rows(self, values: np.ndarray) -> np.ndarray:
+        """Per-obstacle ``values`` (N,) as one entry per observation row (num_rows,), NaN where not used."""
+        out = np.full(self.num_rows, np.nan)
+        out[self.index] = values
+        return out
+
+    def as_batch(self) -> tuple[np.ndarray, np.ndarray]:
+        """The in-range obstacles as a batch of one in the compiled kernels' layout.
+
+        Returns:
+            ``(robot, obstacles)`` of shapes (1, 7) (position, velocity, zero goal, radius) and (1, N, 5)
+            (position, velocity, radius), float64.
+        """
+        robot = np.zeros((1, 7))
+        robot[0, 0:2], robot[0, 2:4], robot[0, 6] = self.position, self.velocity, self.robot_radius
+        obstacles = np.empty((1, self.num_obstacles, 5))
+        obstacles[0, :, 0:2], obstacles[0, :, 2:4] = self.obstacle_position, self.obstacle_velocity
+        obstacles[0, :, 4] = self.obstacle_radius
+        return robot, obstacles
+
     @classmethod
     def from_observation(cls, observation: dict[str, Any], max_obstacles: int | None = None) -> Scene:
         """Parse and check a ``CrowdNav-CVaR-v0`` observation dict (see ``crowd_gym``).

@@ -251,11 +251,7 @@ def decide(sf: SafetyFilter, model: StepModel) -> tuple[np.ndarray, FilterInfo] 
 
     scene, barrier = model.scene, model.barrier
     n = scene.num_obstacles
-    robot = np.zeros((1, 7))
-    robot[0, 0:2], robot[0, 2:4], robot[0, 6] = scene.position, scene.velocity, scene.robot_radius
-    obstacles = np.empty((1, n, 5))
-    obstacles[0, :, 0:2], obstacles[0, :, 2:4] = scene.obstacle_position, scene.obstacle_velocity
-    obstacles[0, :, 4] = scene.obstacle_radius
+    robot, obstacles = scene.as_batch()
     data = KernelInput(robot, obstacles, np.ones((1, n), dtype=bool), scene.samples[None], scene.weights[None],
                        model.u_target[None], model.lower[None], model.upper[None])
     out = run_kernel(sf, data, want_problem=True)
@@ -265,21 +261,15 @@ def decide(sf: SafetyFilter, model: StepModel) -> tuple[np.ndarray, FilterInfo] 
         return not_found(sf, model, out, 0, out.caps[0, :n].copy())
     u = out.u[0].copy()
     problem = _problem(model, out, 0, out.problem[3][0, :out.num_families * n].copy())
-    nan = np.full(scene.num_rows, np.nan)
-    in_range = np.zeros(scene.num_rows, dtype=bool)
-    in_range[scene.index] = True
-
     def full(values: np.ndarray) -> np.ndarray:
-        row = nan.copy()
-        row[scene.index] = values[0]
-        return row
+        return scene.rows(values[0])
 
     bb = out.caps[:, :n]
     return u, FilterInfo(
         beta_k=float(out.beta[0]), beta_bar_u=float(np.max(bb)), feasible=True,
         intervened=bool(np.max(np.abs(u - model.u_clipped)) > 1e-9), u_nominal=model.u_nominal, u_safe=u.copy(),
         status=ksound.STATUS_NAMES[int(out.status[0])], num_solves=int(out.num_solves[0]),
-        solve_time=time.perf_counter() - model.started, num_in_range=n, in_range=in_range, h_k=full(out.h_k),
+        solve_time=time.perf_counter() - model.started, num_in_range=n, in_range=scene.in_range, h_k=full(out.h_k),
         cvar=full(out.cvar), delta=full(out.delta), r_safe=full(barrier.r_safe[None]), levels=full(out.levels),
         beta_bar_u_per_obstacle=full(bb), violation=0.0, certified=bool(out.certified[0]), fallback=False,
         rhs=full(out.rhs), cvar_dist=full(out.cvar_dist), cvar_true=full(out.cvar_true), margin=full(out.margin),
