@@ -39,7 +39,7 @@ KNOWN_CONFIG = frozenset({
     "bisection_tol", "relinearize_iters", "linearization_restarts", "restart_grid", "max_obstacles", "solver",
     "solver_options", "tol", "formulation", "lookahead", "lookahead_mode", "explicit_guarantee", "contact_floor",
     "refine_iters", "certify_tol", "on_infeasible", "fallback", "fallback_grid", "liveness", "stall_speed",
-    "stall_time", "stall_goal_distance", "liveness_bias", "liveness_hold",
+    "stall_time", "stall_goal_distance", "liveness_bias", "liveness_hold", "second_order", "second_order_gamma",
 })
 """``FilterConfig`` fields the compiled sound path implements (the fallback and liveness ones run in Python)."""
 
@@ -151,31 +151,40 @@ def _families(config: FilterConfig) -> np.ndarray:
     return np.array(fams, dtype=np.intp)
 
 
-def _settings(config: FilterConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``(families, fparams, iparams)`` of the kernel for ``config``, cached per config (configs are frozen)."""
+def _settings(config: FilterConfig, dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(families, fparams, iparams)`` of the kernel for ``config`` and time step ``dt`` [s].
+
+    Cached per config (configs are frozen) and time step.
+    """
     cached = _SETTINGS_CACHE.get(id(config))
-    if cached is not None and cached[0] is config:
-        return cached[1]
-    fparams, iparams = _params(config)
+    if cached is not None and cached[0] is config and cached[1] == dt:
+        return cached[2]
+    fparams, iparams = _params(config, dt)
     value = (_families(config), fparams, iparams)
     if len(_SETTINGS_CACHE) > 256:
         _SETTINGS_CACHE.clear()
-    _SETTINGS_CACHE[id(config)] = (config, value)
+    _SETTINGS_CACHE[id(config)] = (config, dt, value)
     return value
 
 
-_SETTINGS_CACHE: dict[int, tuple[FilterConfig, tuple[np.ndarray, np.ndarray, np.ndarray]]] = {}
+_SETTINGS_CACHE: dict[int, tuple[FilterConfig, float, tuple[np.ndarray, np.ndarray, np.ndarray]]] = {}
 
 
-def _params(config: FilterConfig) -> tuple[np.ndarray, np.ndarray]:
-    """``(fparams, iparams)`` of the kernel (:mod:`safety_filter.kernels.sound` ``F_*`` and ``I_*``)."""
+def _params(config: FilterConfig, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """``(fparams, iparams)`` of the kernel (:mod:`safety_filter.kernels.sound` ``F_*`` and ``I_*``).
+
+    The second-order families (``second_order``) drift one step of ``dt`` [s]: ``F_SHIFT`` = dt and
+    ``F_BASE_WEIGHT`` = 1 - gamma (both 0 for first order).
+    """
     from .kernels import search as ksearch
     from .kernels import sound as ksound
 
     fixed = config.risk == "fixed"
     derive = not fixed and barriers.is_zone(config.barrier) and config.derive_beta_bar
     fparams = np.array([config.kappa, config.gamma, config.tol, config.beta_u, config.beta_max, config.bisection_tol,
-                        config.certify_tol, config.lookahead, config.beta], dtype=float)
+                        config.certify_tol, config.lookahead, config.beta,
+                        dt if config.second_order else 0.0, 1.0 - config.gamma if config.second_order else 0.0,
+                        config.second_order_gamma], dtype=float)
     iparams = np.array([
         ksound.BARRIER_CODES[config.barrier], derive, config.delta_tail == "lower", config.beta_bar_scope == "shared",
         ksearch.GRID if config.adaptive_search == "grid" else ksearch.BISECTION, config.num_candidates,
@@ -201,7 +210,7 @@ def run_kernel(sf: SafetyFilter, data: KernelInput, want_problem: bool = False) 
     maps = sf.dynamics.next_maps(robot[:, 0:2], robot[:, 2:4])
     count = data.in_range.sum(axis=1)
     index = np.argsort(~data.in_range, axis=1, kind="stable")
-    fams, fparams, iparams = _settings(cfg)
+    fams, fparams, iparams = _settings(cfg, float(sf.dynamics.dt))
     k = fams.shape[0]
     out_f = np.full((b, ksound.NUM_FLOAT_OUTPUTS), np.nan)
     out_i = np.zeros((b, ksound.NUM_INT_OUTPUTS), dtype=np.intp)

@@ -326,6 +326,9 @@ class Constraint:
             ``t* = clip(-<p_rel, v_rel> / ||v_rel||^2, 0, T)``, the closest approach within T; ``t* = 0`` where
             ``||v_rel||`` is below :data:`TINY`).
         closing_speed: v0 [m/s] of the closing-speed zone.
+        second_order_gamma: gamma_2 of a second-order (two-step) condition (None: first order). Then with
+            psi(x) = h(x after one more step of dt at constant velocity) - (1 - gamma) h(x), the constraint is
+            ``CVaR(psi(x_{k+1})) >= (1 - gamma_2) psi(x_k)``.
     """
 
     barrier: str = "zone"
@@ -339,6 +342,7 @@ class Constraint:
     lookahead: float = 0.0
     lookahead_mode: str = "endpoint"
     closing_speed: float = 1.0
+    second_order_gamma: float | None = None
 
     def __post_init__(self) -> None:
         for name, value, allowed in (
@@ -353,18 +357,19 @@ class Constraint:
             raise ValueError(f"Constraint.gamma = {self.gamma!r} is not allowed; it must lie in (0, 1]")
         if not (math.isfinite(self.lookahead) and self.lookahead >= 0.0):
             raise ValueError(f"Constraint.lookahead = {self.lookahead!r} is not allowed; it must be a number >= 0")
+        if self.second_order_gamma is not None and not 0.0 < self.second_order_gamma <= 1.0:
+            raise ValueError(f"Constraint.second_order_gamma = {self.second_order_gamma!r} is not allowed; it must "
+                             "be None or lie in (0, 1]")
 
     @staticmethod
     def covers(config: Any) -> bool:
         """Whether :meth:`from_config` describes the configuration's (first) barrier constraint: the paper's
         formulation, or the "sound" one's barrier family (a look-ahead barrier, ``h_k`` at the current
-        obstacle position; its further constraint families are not re-checked here). Not the second-order
-        family (``second_order=True``)."""
+        obstacle position, first or second order; its further constraint families are not re-checked here)."""
         return (
             getattr(config, "formulation", "paper") in ("paper", "sound")
             and config.barrier in BARRIER_KINDS
             and getattr(config, "lookahead_mode", "endpoint") in LOOKAHEAD_MODES
-            and not getattr(config, "second_order", False)
         )
 
     @classmethod
@@ -383,6 +388,7 @@ class Constraint:
             mean_atom=config.risk == "mean",
             lookahead=float(getattr(config, "lookahead", 0.0)) if sound else 0.0,
             lookahead_mode=str(getattr(config, "lookahead_mode", "endpoint")),
+            second_order_gamma=float(config.second_order_gamma) if getattr(config, "second_order", False) else None,
         )
 
     def _ahead(self, p: np.ndarray, v: np.ndarray) -> np.ndarray:
@@ -518,7 +524,7 @@ def check_step(
     weighted_gap = np.where(own_weights > 0, gap, np.inf)
     barrier_cvar = rhs = None
     if constraint is not None:
-        barrier_cvar, rhs = _constraint_sides(obs, constraint, r_safe, p_next, v_next, lev)
+        barrier_cvar, rhs = _constraint_sides(obs, constraint, r_safe, p_next, v_next, lev, robot.dt)
     gap_now = np.sqrt(barrier_distance(obs.position - obs.obstacle_position, 0.0)) - r_safe
     return StepCheck(obs.rows, lev, cvar_dist, weighted_gap.min(axis=1), gap_now, barrier_cvar, rhs, in_box, tol)
 
@@ -532,16 +538,24 @@ def _own_samples(obs: Observed, constraint: Constraint | None) -> tuple[np.ndarr
 
 
 def _constraint_sides(
-    obs: Observed, constraint: Constraint, r_safe: np.ndarray, p_next: np.ndarray, v_next: np.ndarray, lev: np.ndarray
+    obs: Observed, constraint: Constraint, r_safe: np.ndarray, p_next: np.ndarray, v_next: np.ndarray,
+    lev: np.ndarray, dt: float,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """``CVaR_{lev}(h_{k+1}(u))`` and ``(1 - gamma) h_k`` of the preset's barrier, shape (N,) each."""
+    """``CVaR_{lev}(h_{k+1}(u))`` and ``(1 - gamma) h_k`` of the preset's barrier, shape (N,) each; for a
+    second-order constraint ``CVaR_{lev}(psi(x_{k+1}))`` and ``(1 - gamma_2) psi(x_k)`` (drift step ``dt`` [s])."""
     targets, weights = _own_samples(obs, constraint)
     v_obs = obs.obstacle_velocity[:, None, :]
-    h_next = constraint.evaluate(p_next - targets, v_next - v_obs, r_safe[:, None], v_obs)
     obstacle_k = obs.mean_prediction if constraint.obstacle_at_k == "predicted" else obs.obstacle_position
-    h_now = constraint.evaluate(obs.position - obstacle_k, obs.velocity - obs.obstacle_velocity, r_safe,
-                                obs.obstacle_velocity)
-    return cvar(h_next, weights, lev), (1.0 - constraint.gamma) * h_now
+    rel_next, vel_next = p_next - targets, v_next - v_obs
+    rel_now, vel_now = obs.position - obstacle_k, obs.velocity - obs.obstacle_velocity
+    h_next = constraint.evaluate(rel_next, vel_next, r_safe[:, None], v_obs)
+    h_now = constraint.evaluate(rel_now, vel_now, r_safe, obs.obstacle_velocity)
+    if constraint.second_order_gamma is None:
+        return cvar(h_next, weights, lev), (1.0 - constraint.gamma) * h_now
+    w = 1.0 - constraint.gamma
+    psi_next = constraint.evaluate(rel_next + dt * vel_next, vel_next, r_safe[:, None], v_obs) - w * h_next
+    psi_now = constraint.evaluate(rel_now + dt * vel_now, vel_now, r_safe, obs.obstacle_velocity) - w * h_now
+    return cvar(psi_next, weights, lev), (1.0 - constraint.second_order_gamma) * psi_now
 
 
 # --------------------------------------------------------------------------- statistics

@@ -52,7 +52,10 @@ STATUS_SOLVED, STATUS_GRID, STATUS_INFEASIBLE, STATUS_UNCERTIFIED = 0, 1, 2, 3
 reports its first attempt's status, "infeasible" (no level feasible) or "uncertified" (refinement failed)."""
 STATUS_NAMES = ("solved", "grid", "infeasible", "uncertified")
 
-(F_KAPPA, F_GAMMA, F_TOL, F_BETA_U, F_BETA_MAX, F_BISECTION_TOL, F_CERTIFY_TOL, F_LOOKAHEAD, F_BETA) = range(9)
+(F_KAPPA, F_GAMMA, F_TOL, F_BETA_U, F_BETA_MAX, F_BISECTION_TOL, F_CERTIFY_TOL, F_LOOKAHEAD, F_BETA, F_SHIFT,
+ F_BASE_WEIGHT, F_GAMMA2) = range(12)
+"""``F_SHIFT``, ``F_BASE_WEIGHT``: the drift step dt [s] and w = 1 - gamma_1 of the second-order barrier and
+guarantee families (both 0: first order); ``F_GAMMA2``: gamma_2 of their right-hand side."""
 (I_BARRIER, I_DERIVE, I_LOWER_TAIL, I_SHARED, I_KIND, I_NUM_CANDIDATES, I_RESTARTS, I_RESTART_GRID, I_MODE,
  I_GUARANTEE, I_CONTACT, I_REFINE, I_RELINEARIZE, I_FIXED) = range(14)
 (O_LEVELS, O_CAPS, O_CVAR, O_H_K, O_DELTA, O_RHS, O_CVAR_TRUE, O_CVAR_DIST, O_MARGIN) = range(9)
@@ -143,43 +146,56 @@ def _next_state(p0, v0, bp, bv, u0, u1):
 
 
 @numba.njit(cache=True)
-def _linearise(u0, u1, fam, code, horizon, mode, kappa, smp, ov, r2, scale, p0, v0, bp, bv, a, gx, gy, hd, dl):
+def _look_row(code, px, py, vx, vy, horizon, mode, kappa, r2, scale, bp, bv):
+    """One look-ahead barrier row at a relative state: ``(h, dh/du0, dh/du1, h_dist, delta)``.
+
+    ``code`` is the barrier kind (``DISTANCE`` for the guarantee family); ``bp`` is ``d p_rel / du`` of the
+    relative position given (``Bp`` plus a drift step's ``shift Bv``).
+    """
+    qx, qy, d00, d01, d10, d11 = lookahead_jacobian(px, py, vx, vy, horizon, mode, bp, bv)
+    if code == DISTANCE:
+        hpx, hpy = 2.0 * qx, 2.0 * qy
+        h = qx * qx + qy * qy - r2
+        return h, hpx * d00 + hpy * d10, hpx * d01 + hpy * d11, h, 0.0
+    h, hpx, hpy, hvx, hvy, hdist, delta = barrier(code, qx, qy, vx, vy, r2, kappa, scale)
+    g0 = hpx * d00 + hpy * d10
+    g1 = hpx * d01 + hpy * d11
+    return h, g0 + hvx * bv[0, 0] + hvy * bv[1, 0], g1 + hvx * bv[0, 1] + hvy * bv[1, 1], hdist, delta
+
+
+@numba.njit(cache=True)
+def _linearise(u0, u1, fam, code, horizon, mode, shift, bw, kappa, smp, ov, r2, scale, p0, v0, bp, bv, a, gx, gy,
+               hd, dl):
     """``SoundStep.linearise`` about ``(u0, u1)``.
 
     The stacked rows go into ``a``, ``gx``, ``gy`` (K n, L), the barrier family's h^D and Delta on the
-    samples into ``hd``, ``dl`` (n, L).
+    samples (at x_{k+1}, no drift) into ``hd``, ``dl`` (n, L). With ``bw != 0`` the barrier and guarantee
+    rows are second order: the value after a drift of ``shift`` s minus ``bw`` times the value without it.
     """
     n, L = smp.shape[0], smp.shape[1]
     nf = fam.shape[0]
     pn0, pn1, vn0, vn1 = _next_state(p0, v0, bp, bv, u0, u1)
+    bps = bp + shift * bv
     for i in range(n):
         vx, vy = vn0 - ov[i, 0], vn1 - ov[i, 1]
         for j in range(L):
             px, py = pn0 - smp[i, j, 0], pn1 - smp[i, j, 1]
-            # the barrier and guarantee families share the look-ahead T; the contact family has T = 0
-            qx, qy, d00, d01, d10, d11 = lookahead_jacobian(px, py, vx, vy, horizon, mode, bp, bv)
-            cx, cy, c00, c01, c10, c11 = lookahead_jacobian(px, py, vx, vy, 0.0, mode, bp, bv)
             for f in range(nf):
                 row = f * n + i
-                if fam[f] == FAMILY_CONTACT:
-                    hpx, hpy = 2.0 * cx, 2.0 * cy
-                    h = cx * cx + cy * cy - r2[i]
-                    g0 = hpx * c00 + hpy * c10
-                    g1 = hpx * c01 + hpy * c11
-                elif fam[f] == FAMILY_GUARANTEE or code == DISTANCE:
-                    hpx, hpy = 2.0 * qx, 2.0 * qy
-                    h = qx * qx + qy * qy - r2[i]
-                    g0 = hpx * d00 + hpy * d10
-                    g1 = hpx * d01 + hpy * d11
-                    if fam[f] == FAMILY_BARRIER:
-                        hd[i, j], dl[i, j] = h, 0.0
+                if fam[f] == FAMILY_CONTACT:  # the contact family has T = 0
+                    h = px * px + py * py - r2[i]
+                    g0 = 2.0 * px * bp[0, 0] + 2.0 * py * bp[1, 0]
+                    g1 = 2.0 * px * bp[0, 1] + 2.0 * py * bp[1, 1]
                 else:
-                    h, hpx, hpy, hvx, hvy, hdist, delta = barrier(code, qx, qy, vx, vy, r2[i], kappa, scale[i])
-                    g0 = hpx * d00 + hpy * d10
-                    g1 = hpx * d01 + hpy * d11
-                    g0 = g0 + hvx * bv[0, 0] + hvy * bv[1, 0]
-                    g1 = g1 + hvx * bv[0, 1] + hvy * bv[1, 1]
-                    hd[i, j], dl[i, j] = hdist, delta
+                    kind = DISTANCE if fam[f] == FAMILY_GUARANTEE else code
+                    h, g0, g1, hdist, delta = _look_row(kind, px, py, vx, vy, horizon, mode, kappa, r2[i], scale[i],
+                                                        bp, bv)
+                    if fam[f] == FAMILY_BARRIER:
+                        hd[i, j], dl[i, j] = hdist, delta
+                    if bw != 0.0:
+                        hs, gs0, gs1, _, _ = _look_row(kind, px + shift * vx, py + shift * vy, vx, vy, horizon, mode,
+                                                       kappa, r2[i], scale[i], bps, bv)
+                        h, g0, g1 = hs - bw * h, gs0 - bw * g0, gs1 - bw * g1
                 gx[row, j] = g0
                 gy[row, j] = g1
                 a[row, j] = h - g0 * u0 - g1 * u1
@@ -226,10 +242,11 @@ def _cvar_of(h, w, level, v, ws, order) -> float:
 
 
 @numba.njit(cache=True)
-def _true_cvar(u0, u1, kind, T, mode, kappa, smp, w, ov, r2, scale, p0, v0, bp, bv, levels, out):
+def _true_cvar(u0, u1, kind, T, mode, shift, bw, kappa, smp, w, ov, r2, scale, p0, v0, bp, bv, levels, out):
     """``certify.family_cvar`` of one family at ``u``, into ``out`` (n,).
 
-    The true barrier ``kind`` after the look-ahead T on the samples, its CVaR at ``levels`` (n,).
+    The true barrier ``kind`` after the look-ahead T on the samples (second order with ``bw != 0``: after a
+    drift of ``shift`` s, minus ``bw`` times the value without it), its CVaR at ``levels`` (n,).
     """
     n, L = smp.shape[0], smp.shape[1]
     pn0, pn1, vn0, vn1 = _next_state(p0, v0, bp, bv, u0, u1)
@@ -238,12 +255,21 @@ def _true_cvar(u0, u1, kind, T, mode, kappa, smp, w, ov, r2, scale, p0, v0, bp, 
     for i in range(n):
         vx, vy = vn0 - ov[i, 0], vn1 - ov[i, 1]
         for j in range(L):
-            qx, qy = lookahead_position(pn0 - smp[i, j, 0], pn1 - smp[i, j, 1], vx, vy, T, mode)
-            if kind == DISTANCE:
-                h[j] = qx * qx + qy * qy - r2[i]
-            else:
-                h[j] = barrier(kind, qx, qy, vx, vy, r2[i], kappa, scale[i])[0]
+            px, py = pn0 - smp[i, j, 0], pn1 - smp[i, j, 1]
+            h[j] = _look_value(kind, px, py, vx, vy, T, mode, kappa, r2[i], scale[i])
+            if bw != 0.0:
+                h[j] = _look_value(kind, px + shift * vx, py + shift * vy, vx, vy, T, mode, kappa, r2[i],
+                                   scale[i]) - bw * h[j]
         out[i] = _cvar_of(h, w[i], levels[i], v, ws, order)
+
+
+@numba.njit(cache=True)
+def _look_value(kind, px, py, vx, vy, T, mode, kappa, r2, scale) -> float:
+    """The true barrier ``kind`` at the look-ahead position of one relative state."""
+    qx, qy = lookahead_position(px, py, vx, vy, T, mode)
+    if kind == DISTANCE:
+        return qx * qx + qy * qy - r2
+    return barrier(kind, qx, qy, vx, vy, r2, kappa, scale)[0]
 
 
 @numba.njit(cache=True)
@@ -270,7 +296,7 @@ def _holds(a, gx, gy, w, c, levels, declared, u0, u1, certify_tol, contact_floor
     if not contact_floor:
         n = declared.shape[0]
         cd = np.empty(n)
-        _true_cvar(u0, u1, DISTANCE, 0.0, mode, 1.0, smp, w, ov, r2, r2, p0, v0, bp, bv, declared, cd)
+        _true_cvar(u0, u1, DISTANCE, 0.0, mode, 0.0, 0.0, 1.0, smp, w, ov, r2, r2, p0, v0, bp, bv, declared, cd)
         for i in range(n):
             if not cd[i] >= -certify_tol:
                 return False
@@ -278,7 +304,7 @@ def _holds(a, gx, gy, w, c, levels, declared, u0, u1, certify_tol, contact_floor
 
 
 @numba.njit(cache=True)
-def _certify(u0, u1, fam, code, horizon, mode, kappa, smp, w, ov, r2, scale, p0, v0, bp, bv, c, row_levels,
+def _certify(u0, u1, fam, code, horizon, mode, shift, bw, kappa, smp, w, ov, r2, scale, p0, v0, bp, bv, c, row_levels,
              declared, tol, cvar_true, cvar_dist, margin) -> bool:
     """``certify.certify`` at ``u`` for the stacked families; returns the verdict.
 
@@ -291,7 +317,8 @@ def _certify(u0, u1, fam, code, horizon, mode, kappa, smp, w, ov, r2, scale, p0,
     for f in range(fam.shape[0]):
         kind = code if fam[f] == FAMILY_BARRIER else DISTANCE
         T = horizon if fam[f] != FAMILY_CONTACT else 0.0
-        _true_cvar(u0, u1, kind, T, mode, kappa, smp, w, ov, r2, scale, p0, v0, bp, bv, row_levels[f * n:(f + 1) * n],
+        sh, b_w = (shift, bw) if fam[f] != FAMILY_CONTACT else (0.0, 0.0)
+        _true_cvar(u0, u1, kind, T, mode, sh, b_w, kappa, smp, w, ov, r2, scale, p0, v0, bp, bv, row_levels[f * n:(f + 1) * n],
                    cv)
         for i in range(n):
             rhs = c[f * n + i]
@@ -301,7 +328,8 @@ def _certify(u0, u1, fam, code, horizon, mode, kappa, smp, w, ov, r2, scale, p0,
                 cvar_true[i] = cv[i]
             if not m >= -tol * (1.0 + abs(rhs)):
                 ok = False
-    _true_cvar(u0, u1, DISTANCE, 0.0, mode, kappa, smp, w, ov, r2, scale, p0, v0, bp, bv, declared, cvar_dist)
+    _true_cvar(u0, u1, DISTANCE, 0.0, mode, 0.0, 0.0, kappa, smp, w, ov, r2, scale, p0, v0, bp, bv, declared,
+               cvar_dist)
     for i in range(n):
         if not cvar_dist[i] >= -tol:
             ok = False
@@ -318,7 +346,7 @@ def _sorted_values(h, w, v, ws, order) -> None:
 
 
 @numba.njit(cache=True)
-def _grid_margins(fam, code, horizon, mode, kappa, smp, w, ov, r2, scale, p0, v0, bp, bv, c, row_levels,
+def _grid_margins(fam, code, horizon, mode, shift, bw, kappa, smp, w, ov, r2, scale, p0, v0, bp, bv, c, row_levels,
                   declared, tol, xs, ys):
     """``SoundStep.grid_margins``: the true margin of every point of the ``xs`` x ``ys`` mesh, shape (G,).
 
@@ -341,12 +369,12 @@ def _grid_margins(fam, code, horizon, mode, kappa, smp, w, ov, r2, scale, p0, v0
                 vx, vy = vn0 - ov[i, 0], vn1 - ov[i, 1]
                 for j in range(L):
                     px, py = pn0 - smp[i, j, 0], pn1 - smp[i, j, 1]
-                    qx, qy = lookahead_position(px, py, vx, vy, horizon, mode)
-                    if code == DISTANCE:
-                        hb[j] = qx * qx + qy * qy - r2[i]
-                    else:
-                        hb[j] = barrier(code, qx, qy, vx, vy, r2[i], kappa, scale[i])[0]
-                    hg[j] = qx * qx + qy * qy - r2[i]
+                    hb[j] = _look_value(code, px, py, vx, vy, horizon, mode, kappa, r2[i], scale[i])
+                    hg[j] = _look_value(DISTANCE, px, py, vx, vy, horizon, mode, kappa, r2[i], scale[i])
+                    if bw != 0.0:
+                        sx, sy = px + shift * vx, py + shift * vy
+                        hb[j] = _look_value(code, sx, sy, vx, vy, horizon, mode, kappa, r2[i], scale[i]) - bw * hb[j]
+                        hg[j] = _look_value(DISTANCE, sx, sy, vx, vy, horizon, mode, kappa, r2[i], scale[i]) - bw * hg[j]
                     hc[j] = px * px + py * py - r2[i]
                 for f in range(nf):
                     if fam[f] == FAMILY_BARRIER:
@@ -412,13 +440,14 @@ def _refine(ul0, ul1, fam, smp, w, wk, ov, r2, rs, scale, delta_k, c, p0, v0, bp
     n, L = smp.shape[0], smp.shape[1]
     rows = fam.shape[0] * n
     code, T, mode = iparams[I_BARRIER], fparams[F_LOOKAHEAD], iparams[I_MODE]
+    shift, bw = fparams[F_SHIFT], fparams[F_BASE_WEIGHT]
     kappa, ctol, beta_u = fparams[F_KAPPA], fparams[F_CERTIFY_TOL], fparams[F_BETA_U]
     derive = iparams[I_DERIVE] != 0
     fixed = iparams[I_FIXED] != 0
     contact_floor = iparams[I_CONTACT] != 0
     a, gx, gy = np.empty((rows, L)), np.empty((rows, L)), np.empty((rows, L))
     hd, dl = np.empty((n, L)), np.empty((n, L))
-    _linearise(ul0, ul1, fam, code, T, mode, kappa, smp, ov, r2, scale, p0, v0, bp, bv, a, gx, gy, hd, dl)
+    _linearise(ul0, ul1, fam, code, T, mode, shift, bw, kappa, smp, ov, r2, scale, p0, v0, bp, bv, a, gx, gy, hd, dl)
     bb = _derive_bb(hd, dl, delta_k, w, rs, fparams, iparams, uniform) if derive else np.full(n, beta_u)
     x0, x1, feasible, beta, solves, inc = _search(a, gx, gy, wk, uniform, c, lo, hi, target, fam, bb, fparams,
                                                   iparams)
@@ -432,7 +461,7 @@ def _refine(ul0, ul1, fam, smp, w, wk, ov, r2, rs, scale, delta_k, c, p0, v0, bp
         u1 = min(max(x1, lo[1]), hi[1])
         _row_levels(fam, beta, bb, fixed, fparams[F_BETA], beta_u, levels)
         declared[:] = levels[:n]
-        _linearise(u0, u1, fam, code, T, mode, kappa, smp, ov, r2, scale, p0, v0, bp, bv, a2, gx2, gy2, hd, dl)
+        _linearise(u0, u1, fam, code, T, mode, shift, bw, kappa, smp, ov, r2, scale, p0, v0, bp, bv, a2, gx2, gy2, hd, dl)
         if _holds(a2, gx2, gy2, wk, c, levels, declared, u0, u1, ctol, contact_floor, smp, ov, r2, p0, v0, bp, bv,
                   mode):
             return _polish(u0, u1, beta, bb, levels, declared, a2, gx2, gy2, solves, fam, smp, w, wk, ov, r2, scale,
@@ -476,7 +505,7 @@ def _polish(u0, u1, beta, bb, levels, declared, a, gx, gy, solves, fam, smp, w, 
             break
         v0_ = min(max(r[0][0], lo[0]), hi[0])
         v1_ = min(max(r[0][1], lo[1]), hi[1])
-        _linearise(v0_, v1_, fam, code, T, mode, fparams[F_KAPPA], smp, ov, r2, scale, p0, v0, bp, bv, a2, gx2, gy2,
+        _linearise(v0_, v1_, fam, code, T, mode, fparams[F_SHIFT], fparams[F_BASE_WEIGHT], fparams[F_KAPPA], smp, ov, r2, scale, p0, v0, bp, bv, a2, gx2, gy2,
                    hd, dl)
         if not _holds(a2, gx2, gy2, wk, c, levels, declared, v0_, v1_, fparams[F_CERTIFY_TOL],
                       iparams[I_CONTACT] != 0, smp, ov, r2, p0, v0, bp, bv, mode):
@@ -501,6 +530,7 @@ def _env_step(b, rows_b, robot, obstacles, samples, weights, r_safe, scale_all, 
     k = fam.shape[0]
     code, T, mode = iparams[I_BARRIER], fparams[F_LOOKAHEAD], iparams[I_MODE]
     kappa, gamma, ctol, beta_u = fparams[F_KAPPA], fparams[F_GAMMA], fparams[F_CERTIFY_TOL], fparams[F_BETA_U]
+    shift, bw, g2 = fparams[F_SHIFT], fparams[F_BASE_WEIGHT], 1.0 - fparams[F_GAMMA2]
     fixed = iparams[I_FIXED] != 0
     smp = np.empty((n, L, 2))
     w = np.empty((n, L))
@@ -526,16 +556,25 @@ def _env_step(b, rows_b, robot, obstacles, samples, weights, r_safe, scale_all, 
         r2[q] = rs[q] * rs[q]
         scale[q] = scale_all[b, r]
         vx, vy = robot[b, 2] - ov[q, 0], robot[b, 3] - ov[q, 1]
-        qx, qy = lookahead_position(robot[b, 0] - obstacles[b, r, 0], robot[b, 1] - obstacles[b, r, 1], vx, vy, T,
-                                    mode)
+        px, py = robot[b, 0] - obstacles[b, r, 0], robot[b, 1] - obstacles[b, r, 1]
+        qx, qy = lookahead_position(px, py, vx, vy, T, mode)
         res = barrier(code, qx, qy, vx, vy, r2[q], kappa, scale[q])
         h_k[q] = res[0]
         delta_k[q] = res[6]
+        hd_now = qx * qx + qy * qy - r2[q]
         for f in range(k):
             if fam[f] == FAMILY_BARRIER:
-                c[f * n + q] = g1 * h_k[q]
+                if bw != 0.0:  # second order: psi(x_k) = h(drift of x_k) - w h(x_k), against the current obstacle
+                    c[f * n + q] = g2 * (_look_value(code, px + shift * vx, py + shift * vy, vx, vy, T, mode, kappa,
+                                                     r2[q], scale[q]) - bw * h_k[q])
+                else:
+                    c[f * n + q] = g1 * h_k[q]
             elif fam[f] == FAMILY_GUARANTEE:
-                c[f * n + q] = g1 * (qx * qx + qy * qy - r2[q])
+                if bw != 0.0:
+                    c[f * n + q] = g2 * (_look_value(DISTANCE, px + shift * vx, py + shift * vy, vx, vy, T, mode,
+                                                     kappa, r2[q], scale[q]) - bw * hd_now)
+                else:
+                    c[f * n + q] = g1 * hd_now
     wk = np.empty((k * n, L))
     for f in range(k):
         wk[f * n:(f + 1) * n] = w
@@ -552,7 +591,7 @@ def _env_step(b, rows_b, robot, obstacles, samples, weights, r_safe, scale_all, 
         g = iparams[I_RESTART_GRID]
         xs = _linspace(lo[0], hi[0], g)
         ys = _linspace(lo[1], hi[1], g)
-        margins = _grid_margins(fam, code, T, mode, kappa, smp, w, ov, r2, scale, p0, v0, bp, bv, c, levels,
+        margins = _grid_margins(fam, code, T, mode, shift, bw, kappa, smp, w, ov, r2, scale, p0, v0, bp, bv, c, levels,
                                 declared, ctol, xs, ys)
         order = np.argsort(-margins, kind="mergesort")
         for q in range(min(iparams[I_RESTARTS], margins.shape[0])):
@@ -579,7 +618,7 @@ def _env_step(b, rows_b, robot, obstacles, samples, weights, r_safe, scale_all, 
                         best, pick = d, q
             if pick >= 0:
                 cvt, cvd, mg = np.empty(n), np.empty(n), np.empty(n)
-                if _certify(xs[pick % g], ys[pick // g], fam, code, T, mode, kappa, smp, w, ov, r2, scale, p0, v0, bp,
+                if _certify(xs[pick % g], ys[pick // g], fam, code, T, mode, shift, bw, kappa, smp, w, ov, r2, scale, p0, v0, bp,
                             bv, c, levels, declared, ctol, cvt, cvd, mg):
                     found, u0, u1, beta, bb, status = True, xs[pick % g], ys[pick // g], beta_hi, first_bb, STATUS_GRID
     out_i[b, R_SOLVES] = solves
@@ -606,7 +645,7 @@ def _env_step(b, rows_b, robot, obstacles, samples, weights, r_safe, scale_all, 
     cv_lin = np.empty(n)
     exact.cvar_at(a[:n], gx[:n], gy[:n], w, False, c[:n], declared, u0, u1, cv_lin)
     cvt, cvd, mg = np.empty(n), np.empty(n), np.empty(n)
-    certified = _certify(u0, u1, fam, code, T, mode, kappa, smp, w, ov, r2, scale, p0, v0, bp, bv, c, levels,
+    certified = _certify(u0, u1, fam, code, T, mode, shift, bw, kappa, smp, w, ov, r2, scale, p0, v0, bp, bv, c, levels,
                          declared, ctol, cvt, cvd, mg)
     out_f[b, 0], out_f[b, 1] = u0, u1
     out_i[b, R_CERTIFIED] = 1 if certified else 0
@@ -697,7 +736,7 @@ def warmup() -> None:
     obstacles = np.array([[[1.0, 0.0, -0.5, 0.0, 0.3]]])
     robot = np.array([[0.0, 0.0, 0.5, 0.0, 5.0, 0.0, 0.3]])
     samples = np.array([[[[0.95, 0.0], [0.95, 0.1]]]])
-    fparams = np.array([10.0, 0.1, 1e-9, 0.5, 0.99, 1e-3, 1e-6, 1.0, 0.5])
+    fparams = np.array([10.0, 0.1, 1e-9, 0.5, 0.99, 1e-3, 1e-6, 1.0, 0.5, 0.0, 0.0, 0.1])
     iparams = np.array([3, 1, 1, 0, 0, 10, 2, 3, 0, 1, 1, 3, 2, 0], dtype=np.intp)
     step(robot, obstacles, np.zeros((B, R), dtype=np.intp), np.ones(B, dtype=np.intp), samples,
          np.full((B, R, L), 0.5), f2 * 0.6, f2, np.zeros((B, 2)), np.zeros((B, 2)), 0.005 * np.eye(2),
