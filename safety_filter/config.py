@@ -15,7 +15,8 @@ preset                                  barrier    risk        notes
 ``"w/o adaptation: beta=0.01"``         zone       fixed       beta = 0.01
 ``"w/o adaptation: beta=0.99"``         zone       fixed       beta = 0.99
 ``"Proposed (sound)"``                  closing    adaptive    formulation "sound" (not in the paper):
-                                       zone                    chained h_k, look-ahead, contact floor,
+                                       zone                    chained h_k, look-ahead, second-order
+                                                               CBF (gamma_2 = 0.15), contact floor,
                                                                explicit beta_u guarantee, min-risk
                                                                fallback, liveness rule
 ======================================  =========  ==========  =======================================
@@ -335,7 +336,8 @@ PRESETS: dict[str, FilterConfig] = {
     "w/o adaptation: beta=0.99": FilterConfig(barrier="zone", risk="fixed", beta=0.99),
     "Proposed (sound)": FilterConfig(
         barrier="closing_zone", risk="adaptive", beta_u=0.5, formulation="sound", h_k_obstacle="current",
-        lookahead=1.0, fallback="min_risk", liveness=True, relinearize_iters=2,
+        lookahead=1.0, fallback="min_risk", liveness=True, relinearize_iters=2, second_order=True,
+        second_order_gamma=0.15,
     ),
 }
 """The methods of the paper's Tables I and II, by name, and the sound preset (:mod:`safety_filter.sound`)."""

@@ -1,7 +1,8 @@
 """The sound formulation of the filter (``FilterConfig.formulation="sound"``, preset ``"Proposed (sound)"``).
 
 Same idea as the paper -- the CVaR of a dynamic-zone barrier with the risk level ``beta_k`` adapted
-per step and bounded by ``beta_bar_u`` -- with five changes that make ``feasible`` mean what it says.
+per step and bounded by ``beta_bar_u`` -- with five changes that make ``feasible`` mean what it says,
+and a sixth that keeps the robot moving in dense crowds.
 The preset uses the closing-speed zone (``barrier="closing_zone"``, :mod:`safety_filter.barriers`):
 the paper's zone inflation jumps with the direction of a vanishing relative velocity, which under a
 chained constraint can freeze a robot at rest beside obstacles. Measured alternatives and their
@@ -30,14 +31,18 @@ numbers: docs/PROTOCOL.md, section 2b.
    certified solution is then re-linearised about ``relinearize_iters`` times (each kept only if
    certified again), since a linearisation far from the solution over-restricts the control.
 
-Opt-in alternatives for dense crowds (measured in docs/PROTOCOL.md, section 2b):
-``lookahead_mode="braking"`` evaluates every look-ahead barrier at the relative position pulled toward
-the obstacle by the robot's stopping distance along the closing direction (the safe radius grown by
-``s^2 / (2 a_b)``); ``second_order=True`` replaces the barrier and guarantee families by a second-order
-(two-step) discrete CBF, ``psi(x) = h(f0(x)) - (1 - gamma) h(x)`` with ``f0`` one drift step at constant
-velocity, imposing ``CVaR(psi(x_{k+1})) >= (1 - second_order_gamma) psi(x_k)``: one sample's offset enters
-both terms of ``psi``, so the sample spread consumes far less of the decay budget than in
-``h_{k+1} >= (1 - gamma) h_k``.
+6. **Second-order condition** (``second_order``, the preset's default with ``second_order_gamma`` =
+   gamma_2 = 0.15): the barrier and guarantee families become a second-order (two-step) discrete CBF,
+   ``psi(x) = h(f0(x)) - (1 - gamma) h(x)`` with ``f0`` one drift step at constant velocity, imposing
+   ``CVaR(psi(x_{k+1})) >= (1 - gamma_2) psi(x_k)`` (``psi(x_k)`` against the current obstacle, so the
+   chain of 1. holds for psi): one sample's offset enters both terms of ``psi``, so the sample spread
+   consumes far less of the decay budget than in ``h_{k+1} >= (1 - gamma) h_k``, which held the robot
+   far from every obstacle of a dense crowd. The contact floor is unchanged. ``second_order=False`` is
+   the first-order formulation.
+
+Opt-in alternative (measured in docs/PROTOCOL.md, section 2b): ``lookahead_mode="braking"`` evaluates
+every look-ahead barrier at the relative position pulled toward the obstacle by the robot's stopping
+distance along the closing direction (the safe radius grown by ``s^2 / (2 a_b)``).
 
 All families are stacked into one :class:`~safety_filter.problem.LinearizedProblem` (3N rows), so
 the exact 2-D solver and the adaptive search apply unchanged; feasibility stays monotone in

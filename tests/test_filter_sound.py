@@ -225,9 +225,10 @@ def test_deadlock_rule_biases_the_nominal_and_keeps_every_step_certified():
 
 
 def test_the_papers_zone_cannot_start_moving_beside_obstacles_under_the_chain():
-    """With the paper's angular Delta the same robot stays frozen despite the bias (why the sound preset
-    uses the closing-speed zone): Delta jumps with the direction of an arbitrarily small velocity."""
-    infos, p = _push_into_wall(SafetyFilter(SOUND, DoubleIntegrator(), barrier="zone"))
+    """Under the first-order chain, with the paper's angular Delta the same robot stays frozen despite the bias
+    (why the sound formulation uses the closing-speed zone): Delta jumps with the direction of an arbitrarily
+    small velocity."""
+    infos, p = _push_into_wall(SafetyFilter(SOUND, DoubleIntegrator(), barrier="zone", second_order=False))
     assert any(np.any(i.liveness_bias) for i in infos)
     assert np.linalg.norm(p) < 1e-9
     assert all(i.certified for i in infos)
@@ -385,8 +386,8 @@ def test_second_order_feasible_steps_hold_an_own_second_order_condition(seed, ga
         assert own_cvar(psi_next[j], w[i] / w[i].sum(), float(info.levels[i])) >= rhs - 1e-5 * (1 + abs(rhs))
 
 
-@pytest.mark.parametrize("overrides", [{"lookahead_mode": "braking"}, {"second_order": True},
-                                       {"second_order": True, "lookahead_mode": "braking"}])
+@pytest.mark.parametrize("overrides", [{"lookahead_mode": "braking"}, {"second_order": False},
+                                       {"second_order": False, "lookahead_mode": "braking"}])
 def test_dense_crowd_options_keep_every_feasible_step_certified(overrides):
     """Random scenes and a short real rollout: with each opt-in option every feasible step is certified
     and predicts no contact by an own CVaR, and the scenes include feasible steps."""
@@ -412,10 +413,12 @@ def test_dense_crowd_options_keep_every_feasible_step_certified(overrides):
             break
 
 
-def test_dense_crowd_options_are_validated_and_off_by_default():
-    """The new fields are validated with their names, opt-in only, and the preset's defaults are unchanged."""
+def test_dense_crowd_options_are_validated_and_the_preset_is_second_order():
+    """The dense-crowd fields are validated with their names; the preset is second order (gamma_2 = 0.15) with
+    the closest-approach look-ahead; a plain sound config and the paper formulation are first order."""
     cfg = make_config(SOUND)
-    assert cfg.second_order is False and cfg.lookahead_mode == "closest"
+    assert cfg.second_order is True and cfg.second_order_gamma == 0.15 and cfg.lookahead_mode == "closest"
+    assert FilterConfig().second_order is False
     with pytest.raises(ValueError, match="second_order"):
         FilterConfig(second_order=True)  # the paper formulation
     with pytest.raises(ValueError, match="second_order_gamma"):

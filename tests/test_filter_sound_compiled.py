@@ -27,7 +27,9 @@ VARIANTS = {
     "grid search": {"adaptive_search": "grid", "explicit_guarantee": False},
     "paper zone, shared": {"barrier": "zone", "beta_bar_scope": "shared", "delta_tail": "upper"},
     "distance, no polish": {"barrier": "distance", "relinearize_iters": 0, "refine_iters": 1},
-    "second order": {"second_order": True},
+    "first order": {"second_order": False},
+    "first order, fixed risk": {"second_order": False, "risk": "fixed", "beta": 0.2},
+    "second order, gamma2 0.1": {"second_order_gamma": 0.1},
     "second order, gamma2 0.3, no guarantee": {"second_order": True, "second_order_gamma": 0.3,
                                                "explicit_guarantee": False, "gamma": 0.2},
     "second order, fixed, distance": {"second_order": True, "risk": "fixed", "beta": 0.3, "barrier": "distance"},
@@ -121,8 +123,8 @@ def test_the_compiled_path_serves_filter_and_the_switch_restores_numpy():
     ("double_integrator", "endpoint", 32),
     ("holonomic", "preset", 33),
     ("double_integrator", "fixed risk", 34),
-    ("double_integrator", "second order", 35),
-    ("holonomic", "second order", 36),
+    ("double_integrator", "first order", 35),
+    ("holonomic", "first order", 36),
 ])
 def test_compiled_sound_step_equals_the_reference_on_env_rollouts(robot, variant, seed):
     """Along a filtered go-to-goal rollout (dense crowd), every step: compiled == reference, and the
@@ -160,7 +162,7 @@ def _batch(seed: int, size: int = 10, rows: int = 6):
     return {k: np.stack([o[k] for o in obs]) for k in obs[0]}, u
 
 
-@pytest.mark.parametrize("variant", ["preset", "lookahead 0", "fixed risk", "no contact floor", "second order"])
+@pytest.mark.parametrize("variant", ["preset", "lookahead 0", "fixed risk", "no contact floor", "first order"])
 @settings(max_examples=4, deadline=None)
 @given(seed=seeds)
 def test_compiled_sound_batch_equals_reference_batches(variant, seed):
@@ -220,7 +222,7 @@ def test_unsupported_settings_take_the_reference_path(monkeypatch):
     assert not sound_compiled.supports(base, ("u_safe", "a_new_field"))
 
 
-@pytest.mark.parametrize("overrides", [{"lookahead_mode": "braking"}, {"second_order": True, "lookahead_mode": "braking"}])
+@pytest.mark.parametrize("overrides", [{"lookahead_mode": "braking"}, {"second_order": False, "lookahead_mode": "braking"}])
 def test_options_the_kernel_does_not_implement_take_the_reference_path(overrides):
     """Opt-in options of the sound formulation without a compiled counterpart run on the numpy step."""
     config = make_config("Proposed (sound)", **overrides)
