@@ -12,13 +12,14 @@ collisions on a feasible step, contacts within 10 steps after a fallback, episod
 (speed < 0.05 m/s for > 2 s farther than 0.5 m from the goal) and the mean ms per filter call.
 
     python scripts/sound_filter_study.py --episodes 40
-    python scripts/sound_filter_study.py --episodes 120 --settings n5_s0.05 n20_s0.05 --variants sound
+    python scripts/sound_filter_study.py --episodes 120 --settings n5_s0.05 n20_s0.05 --variants sound "sound 1st order"
     python scripts/sound_filter_study.py --timing --settings n5_s0.05 n20_s0.05   # ms per call, same observations
 
-Dense-crowd candidates against the preset (braking look-ahead, second-order discrete CBF; docs/PROTOCOL.md 2b):
+Dense-crowd candidates against the first-order formulation (braking look-ahead, second-order discrete CBF;
+docs/PROTOCOL.md 2b):
 
     python scripts/sound_filter_study.py --episodes 40 --settings n20_s0.05 \
-        --variants sound "sound braking" "sound 2nd order" "sound 2nd order gamma2=0.3" "sound 2nd order gamma2=0.5"
+        --variants "sound 1st order" "sound braking" "sound 2nd order" "sound 2nd order gamma2=0.3"
 """
 
 from __future__ import annotations
@@ -43,58 +44,73 @@ SETTINGS: dict[str, dict[str, Any]] = {
 }
 """Env settings of the study, by name."""
 
+SOUND = "Proposed (sound)"
+
+
+def _first(overrides: dict[str, Any] | None = None) -> tuple[str, dict[str, Any]]:
+    """A first-order variant of the sound preset: (preset, overrides)."""
+    return SOUND, {"second_order": False, **(overrides or {})}
+
+
+def _second(overrides: dict[str, Any]) -> tuple[str, dict[str, Any]]:
+    """A second-order variant of the sound preset: (preset, overrides)."""
+    return SOUND, {"second_order": True, **overrides}
+
+
 VARIANTS: dict[str, tuple[str, dict[str, Any]]] = {
     "Proposed": ("Proposed", {}),
     "Proposed current": ("Proposed", {"h_k_obstacle": "current"}),
-    "sound": ("Proposed (sound)", {}),
-    "sound zone": ("Proposed (sound)", {"barrier": "zone"}),
-    "sound closing": ("Proposed (sound)", {"barrier": "closing_zone"}),
-    "sound distance": ("Proposed (sound)", {"barrier": "distance"}),
-    "sound endpoint": ("Proposed (sound)", {"lookahead_mode": "endpoint"}),
-    "sound zone T=1.5": ("Proposed (sound)", {"barrier": "zone", "lookahead": 1.5}),
-    "sound zone T=2": ("Proposed (sound)", {"barrier": "zone", "lookahead": 2.0}),
-    "sound zone gamma=0.15": ("Proposed (sound)", {"barrier": "zone", "gamma": 0.15}),
-    "sound T=0": ("Proposed (sound)", {"lookahead": 0.0}),
-    "sound T=0.5": ("Proposed (sound)", {"lookahead": 0.5}),
-    "sound T=1.5": ("Proposed (sound)", {"lookahead": 1.5}),
-    "sound T=2": ("Proposed (sound)", {"lookahead": 2.0}),
-    "sound distance T=0.5": ("Proposed (sound)", {"barrier": "distance", "lookahead": 0.5}),
-    "sound closing T=0.5": ("Proposed (sound)", {"barrier": "closing_zone", "lookahead": 0.5}),
-    "sound closing gamma=0.3": ("Proposed (sound)", {"barrier": "closing_zone", "gamma": 0.3}),
-    "sound distance gamma=0.3": ("Proposed (sound)", {"barrier": "distance", "gamma": 0.3}),
-    "sound zone gamma=0.3": ("Proposed (sound)", {"barrier": "zone", "gamma": 0.3}),
-    "sound closing gamma=0.5": ("Proposed (sound)", {"barrier": "closing_zone", "gamma": 0.5}),
-    "sound zone gamma=0.5": ("Proposed (sound)", {"barrier": "zone", "gamma": 0.5}),
-    "sound zone gamma=0.2": ("Proposed (sound)", {"barrier": "zone", "gamma": 0.2}),
-    "sound gamma=0.15": ("Proposed (sound)", {"gamma": 0.15}),
-    "sound gamma=0.2": ("Proposed (sound)", {"gamma": 0.2}),
-    "sound no liveness": ("Proposed (sound)", {"liveness": False}),
-    "sound no guarantee": ("Proposed (sound)", {"explicit_guarantee": False}),
-    "sound no polish": ("Proposed (sound)", {"relinearize_iters": 0}),
-    "sound brake fallback": ("Proposed (sound)", {"fallback": "brake"}),
-    "sound least-violating": ("Proposed (sound)", {"fallback": "least_violating"}),
-    "sound braking": ("Proposed (sound)", {"lookahead_mode": "braking"}),
-    "sound braking T=0.5": ("Proposed (sound)", {"lookahead_mode": "braking", "lookahead": 0.5}),
-    "sound braking T=2": ("Proposed (sound)", {"lookahead_mode": "braking", "lookahead": 2.0}),
-    "sound braking gamma=0.3": ("Proposed (sound)", {"lookahead_mode": "braking", "gamma": 0.3}),
-    "sound braking gamma=0.5": ("Proposed (sound)", {"lookahead_mode": "braking", "gamma": 0.5}),
-    "sound braking gamma=1": ("Proposed (sound)", {"lookahead_mode": "braking", "gamma": 1.0}),
-    "sound braking distance gamma=0.5": ("Proposed (sound)",
-                                         {"lookahead_mode": "braking", "barrier": "distance", "gamma": 0.5}),
-    "sound 2nd order": ("Proposed (sound)", {"second_order": True}),
-    "sound 2nd order T=1.5": ("Proposed (sound)", {"second_order": True, "lookahead": 1.5}),
-    "sound 2nd order T=2": ("Proposed (sound)", {"second_order": True, "lookahead": 2.0}),
-    "sound 2nd order T=3": ("Proposed (sound)", {"second_order": True, "lookahead": 3.0}),
-    "sound 2nd order T=0": ("Proposed (sound)", {"second_order": True, "lookahead": 0.0}),
-    "sound 2nd order braking": ("Proposed (sound)", {"second_order": True, "lookahead_mode": "braking"}),
-    "sound 2nd order gamma2=0.15": ("Proposed (sound)", {"second_order": True, "second_order_gamma": 0.15}),
-    "sound 2nd order gamma2=0.2": ("Proposed (sound)", {"second_order": True, "second_order_gamma": 0.2}),
-    "sound 2nd order gamma2=0.3": ("Proposed (sound)", {"second_order": True, "second_order_gamma": 0.3}),
-    "sound 2nd order gamma2=0.5": ("Proposed (sound)", {"second_order": True, "second_order_gamma": 0.5}),
-    "sound 2nd order gamma=0.2": ("Proposed (sound)", {"second_order": True, "gamma": 0.2}),
-    "sound 2nd order gamma=0.05": ("Proposed (sound)", {"second_order": True, "gamma": 0.05}),
+    "sound": (SOUND, {}),
+    "sound 1st order": _first(),
+    "sound zone": _first({"barrier": "zone"}),
+    "sound closing": _first({"barrier": "closing_zone"}),
+    "sound distance": _first({"barrier": "distance"}),
+    "sound endpoint": _first({"lookahead_mode": "endpoint"}),
+    "sound zone T=1.5": _first({"barrier": "zone", "lookahead": 1.5}),
+    "sound zone T=2": _first({"barrier": "zone", "lookahead": 2.0}),
+    "sound zone gamma=0.15": _first({"barrier": "zone", "gamma": 0.15}),
+    "sound T=0": _first({"lookahead": 0.0}),
+    "sound T=0.5": _first({"lookahead": 0.5}),
+    "sound T=1.5": _first({"lookahead": 1.5}),
+    "sound T=2": _first({"lookahead": 2.0}),
+    "sound distance T=0.5": _first({"barrier": "distance", "lookahead": 0.5}),
+    "sound closing T=0.5": _first({"barrier": "closing_zone", "lookahead": 0.5}),
+    "sound closing gamma=0.3": _first({"barrier": "closing_zone", "gamma": 0.3}),
+    "sound distance gamma=0.3": _first({"barrier": "distance", "gamma": 0.3}),
+    "sound zone gamma=0.3": _first({"barrier": "zone", "gamma": 0.3}),
+    "sound closing gamma=0.5": _first({"barrier": "closing_zone", "gamma": 0.5}),
+    "sound zone gamma=0.5": _first({"barrier": "zone", "gamma": 0.5}),
+    "sound zone gamma=0.2": _first({"barrier": "zone", "gamma": 0.2}),
+    "sound gamma=0.15": _first({"gamma": 0.15}),
+    "sound gamma=0.2": _first({"gamma": 0.2}),
+    "sound no liveness": _first({"liveness": False}),
+    "sound no guarantee": _first({"explicit_guarantee": False}),
+    "sound no polish": _first({"relinearize_iters": 0}),
+    "sound brake fallback": _first({"fallback": "brake"}),
+    "sound least-violating": _first({"fallback": "least_violating"}),
+    "sound braking": _first({"lookahead_mode": "braking"}),
+    "sound braking T=0.5": _first({"lookahead_mode": "braking", "lookahead": 0.5}),
+    "sound braking T=2": _first({"lookahead_mode": "braking", "lookahead": 2.0}),
+    "sound braking gamma=0.3": _first({"lookahead_mode": "braking", "gamma": 0.3}),
+    "sound braking gamma=0.5": _first({"lookahead_mode": "braking", "gamma": 0.5}),
+    "sound braking gamma=1": _first({"lookahead_mode": "braking", "gamma": 1.0}),
+    "sound braking distance gamma=0.5": _first({"lookahead_mode": "braking", "barrier": "distance", "gamma": 0.5}),
+    "sound 2nd order": _second({"second_order_gamma": 0.1}),
+    "sound 2nd order T=1.5": _second({"second_order_gamma": 0.1, "lookahead": 1.5}),
+    "sound 2nd order T=2": _second({"second_order_gamma": 0.1, "lookahead": 2.0}),
+    "sound 2nd order T=3": _second({"second_order_gamma": 0.1, "lookahead": 3.0}),
+    "sound 2nd order T=0": _second({"second_order_gamma": 0.1, "lookahead": 0.0}),
+    "sound 2nd order braking": _second({"second_order_gamma": 0.1, "lookahead_mode": "braking"}),
+    "sound 2nd order gamma2=0.15": _second({"second_order_gamma": 0.15}),
+    "sound 2nd order gamma2=0.2": _second({"second_order_gamma": 0.2}),
+    "sound 2nd order gamma2=0.3": _second({"second_order_gamma": 0.3}),
+    "sound 2nd order gamma2=0.5": _second({"second_order_gamma": 0.5}),
+    "sound 2nd order gamma=0.2": _second({"second_order_gamma": 0.1, "gamma": 0.2}),
+    "sound 2nd order gamma=0.05": _second({"second_order_gamma": 0.1, "gamma": 0.05}),
 }
-"""Filter variants: (preset, FilterConfig overrides). "sound" is the preset as shipped."""
+"""Filter variants: (preset, FilterConfig overrides). "sound" is the preset as shipped (second order,
+gamma_2 = 0.15); the other "sound ..." names without "2nd order" are the first-order formulation with the
+named change, the "sound 2nd order ..." names the second-order one at gamma_2 = 0.1 unless named."""
 
 STALL_SPEED = 0.05  # m/s
 STALL_STEPS = 20  # 2 s at dt = 0.1 s

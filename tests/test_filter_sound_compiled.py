@@ -222,7 +222,8 @@ def test_unsupported_settings_take_the_reference_path(monkeypatch):
     assert not sound_compiled.supports(base, ("u_safe", "a_new_field"))
 
 
-@pytest.mark.parametrize("overrides", [{"lookahead_mode": "braking"}, {"second_order": False, "lookahead_mode": "braking"}])
+@pytest.mark.parametrize("overrides", [{"lookahead_mode": "braking"},
+                                       {"second_order": False, "lookahead_mode": "braking"}])
 def test_options_the_kernel_does_not_implement_take_the_reference_path(overrides):
     """Opt-in options of the sound formulation without a compiled counterpart run on the numpy step."""
     config = make_config("Proposed (sound)", **overrides)

@@ -318,8 +318,8 @@ def _certify(u0, u1, fam, code, horizon, mode, shift, bw, kappa, smp, w, ov, r2,
         kind = code if fam[f] == FAMILY_BARRIER else DISTANCE
         T = horizon if fam[f] != FAMILY_CONTACT else 0.0
         sh, b_w = (shift, bw) if fam[f] != FAMILY_CONTACT else (0.0, 0.0)
-        _true_cvar(u0, u1, kind, T, mode, sh, b_w, kappa, smp, w, ov, r2, scale, p0, v0, bp, bv, row_levels[f * n:(f + 1) * n],
-                   cv)
+        _true_cvar(u0, u1, kind, T, mode, sh, b_w, kappa, smp, w, ov, r2, scale, p0, v0, bp, bv,
+                   row_levels[f * n:(f + 1) * n], cv)
         for i in range(n):
             rhs = c[f * n + i]
             m = cv[i] - rhs
@@ -373,8 +373,10 @@ def _grid_margins(fam, code, horizon, mode, shift, bw, kappa, smp, w, ov, r2, sc
                     hg[j] = _look_value(DISTANCE, px, py, vx, vy, horizon, mode, kappa, r2[i], scale[i])
                     if bw != 0.0:
                         sx, sy = px + shift * vx, py + shift * vy
-                        hb[j] = _look_value(code, sx, sy, vx, vy, horizon, mode, kappa, r2[i], scale[i]) - bw * hb[j]
-                        hg[j] = _look_value(DISTANCE, sx, sy, vx, vy, horizon, mode, kappa, r2[i], scale[i]) - bw * hg[j]
+                        hb[j] = (_look_value(code, sx, sy, vx, vy, horizon, mode, kappa, r2[i], scale[i])
+                                 - bw * hb[j])
+                        hg[j] = (_look_value(DISTANCE, sx, sy, vx, vy, horizon, mode, kappa, r2[i], scale[i])
+                                 - bw * hg[j])
                     hc[j] = px * px + py * py - r2[i]
                 for f in range(nf):
                     if fam[f] == FAMILY_BARRIER:
@@ -461,7 +463,8 @@ def _refine(ul0, ul1, fam, smp, w, wk, ov, r2, rs, scale, delta_k, c, p0, v0, bp
         u1 = min(max(x1, lo[1]), hi[1])
         _row_levels(fam, beta, bb, fixed, fparams[F_BETA], beta_u, levels)
         declared[:] = levels[:n]
-        _linearise(u0, u1, fam, code, T, mode, shift, bw, kappa, smp, ov, r2, scale, p0, v0, bp, bv, a2, gx2, gy2, hd, dl)
+        _linearise(u0, u1, fam, code, T, mode, shift, bw, kappa, smp, ov, r2, scale, p0, v0, bp, bv, a2, gx2, gy2, hd,
+                   dl)
         if _holds(a2, gx2, gy2, wk, c, levels, declared, u0, u1, ctol, contact_floor, smp, ov, r2, p0, v0, bp, bv,
                   mode):
             return _polish(u0, u1, beta, bb, levels, declared, a2, gx2, gy2, solves, fam, smp, w, wk, ov, r2, scale,
@@ -505,8 +508,8 @@ def _polish(u0, u1, beta, bb, levels, declared, a, gx, gy, solves, fam, smp, w, 
             break
         v0_ = min(max(r[0][0], lo[0]), hi[0])
         v1_ = min(max(r[0][1], lo[1]), hi[1])
-        _linearise(v0_, v1_, fam, code, T, mode, fparams[F_SHIFT], fparams[F_BASE_WEIGHT], fparams[F_KAPPA], smp, ov, r2, scale, p0, v0, bp, bv, a2, gx2, gy2,
-                   hd, dl)
+        _linearise(v0_, v1_, fam, code, T, mode, fparams[F_SHIFT], fparams[F_BASE_WEIGHT], fparams[F_KAPPA], smp, ov,
+                   r2, scale, p0, v0, bp, bv, a2, gx2, gy2, hd, dl)
         if not _holds(a2, gx2, gy2, wk, c, levels, declared, v0_, v1_, fparams[F_CERTIFY_TOL],
                       iparams[I_CONTACT] != 0, smp, ov, r2, p0, v0, bp, bv, mode):
             break
@@ -618,8 +621,8 @@ def _env_step(b, rows_b, robot, obstacles, samples, weights, r_safe, scale_all, 
                         best, pick = d, q
             if pick >= 0:
                 cvt, cvd, mg = np.empty(n), np.empty(n), np.empty(n)
-                if _certify(xs[pick % g], ys[pick // g], fam, code, T, mode, shift, bw, kappa, smp, w, ov, r2, scale, p0, v0, bp,
-                            bv, c, levels, declared, ctol, cvt, cvd, mg):
+                if _certify(xs[pick % g], ys[pick // g], fam, code, T, mode, shift, bw, kappa, smp, w, ov, r2, scale,
+                            p0, v0, bp, bv, c, levels, declared, ctol, cvt, cvd, mg):
                     found, u0, u1, beta, bb, status = True, xs[pick % g], ys[pick // g], beta_hi, first_bb, STATUS_GRID
     out_i[b, R_SOLVES] = solves
     out_i[b, R_INCONCLUSIVE] = 1 if inc else 0
