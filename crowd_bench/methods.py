@@ -184,6 +184,8 @@ METHODS: dict[str, Method] = {
             "CrowdNav++ + filter", "crowdnav++-holonomic", "Proposed", robot="holonomic", env_options=HOLONOMIC_RL_ENV
         ),
         _filtered("Proposed (sound)"),
+        Method("Proposed (sound, first order)", "nominal", "Proposed (sound)",
+               filter_options=(("second_order", False),)),
         Method("CrowdNav + sound filter", "crowdnav-holonomic", "Proposed (sound)", robot="holonomic",
                env_options=HOLONOMIC_RL_ENV),
         Method("CrowdNav++ + sound filter", "crowdnav++-holonomic", "Proposed (sound)", robot="holonomic",

@@ -59,7 +59,8 @@ FIGURE3 = (*PAPER_ROWS, *AUTHORS_CODE_ROWS)
 TABLE1 = (*PAPER_ROWS, "Proposed (sound)", "CrowdNav + sound filter", "CrowdNav++ + sound filter",
           "CrowdNav (double integrator)", "CrowdNav++ (double integrator)",
           "CrowdNav (double integrator) + filter", "CrowdNav++ (double integrator) + filter", *AUTHORS_CODE_ROWS)
-DEPLOY = ("Proposed (sound)", "Proposed", "CVaR(Dist) beta=0.01", "CVaR(Dist) beta=0.99", "RCBF(Cone)", "CBF(Cone)",
+DEPLOY = ("Proposed (sound)", "Proposed (sound, first order)", "Proposed", "CVaR(Dist) beta=0.01",
+          "CVaR(Dist) beta=0.99", "RCBF(Cone)", "CBF(Cone)",
           "CrowdNav + sound filter", "CrowdNav++ + sound filter", "CrowdNav + filter", "CrowdNav++ + filter")
 """The filter methods and the RL + filter rows of the deployment-protocol tables (``sweeps/deploy_*.toml``)."""
 TABLE2 = ("Proposed", "w/o zone: Dist-based", "w/o zone: Cone-based", "w/o adaptation: beta=0.01",
