@@ -56,7 +56,8 @@ AUTHORS_CODE_ROWS = ("Proposed (authors' code)", "CVaR(Dist) beta=0.01 (authors'
                      "CVaR(Dist) beta=0.99 (authors' code)", "RCBF(Cone) (authors' code)", "CBF(Cone) (authors' code)")
 """The filter rows under the authors'-code profile (``crowd_bench.profiles``), beside the paper-text rows."""
 FIGURE3 = (*PAPER_ROWS, *AUTHORS_CODE_ROWS)
-TABLE1 = (*PAPER_ROWS, "Proposed (sound)", "CrowdNav + sound filter", "CrowdNav++ + sound filter",
+TABLE1 = (*PAPER_ROWS, "Proposed (sound)", "Proposed (sound, first order)", "CrowdNav + sound filter",
+          "CrowdNav++ + sound filter",
           "CrowdNav (double integrator)", "CrowdNav++ (double integrator)",
           "CrowdNav (double integrator) + filter", "CrowdNav++ (double integrator) + filter", *AUTHORS_CODE_ROWS)
 DEPLOY = ("Proposed (sound)", "Proposed (sound, first order)", "Proposed", "CVaR(Dist) beta=0.01",

@@ -16,6 +16,7 @@ settings meeting both; the Table I setting (5 obstacles, sigma 0.05) must keep C
 per setting the sound preset beside the best of the other filters (the README's table):
 
     python -m scripts.figure3_claim --test
+    python -m scripts.figure3_claim --test --method "Proposed (sound, first order)"
 """
 
 from __future__ import annotations
@@ -66,8 +67,8 @@ FILTERS = ("Proposed", "CVaR(Dist) beta=0.01", "CVaR(Dist) beta=0.99", "RCBF(Con
 """The other filter methods on the go-to-goal controller."""
 
 
-def test_table(path: Path) -> None:
-    """Print, per setting of a deploy sweep summary, the sound preset beside the best other filter."""
+def test_table(path: Path, method: str = SOUND) -> None:
+    """Print, per setting of a deploy sweep summary, ``method`` (the sound preset) beside the best other filter."""
     rates = read_rates(path, lambda row: row["method"])
     print("| N | sigma | sound SR | sound CR | sound timeout | best other SR | lowest other CR | "
           f"sound has the lowest CR and the highest SR | {RL_ROW} SR / CR |")
@@ -77,9 +78,9 @@ def test_table(path: Path) -> None:
     for n, sigma in panels:  # the N sweeps at sigma 0 and 0.05, then the sigma sweep
         cells = rates[(n, sigma)]
         others = [m for m in FILTERS if m in cells]
-        sr, cr, to = cells[SOUND]
+        sr, cr, to = cells[method]
         best = max(others, key=lambda m: cells[m][0])
-        lowest_cr, higher_sr = meets_claim(cells, SOUND, others)
+        lowest_cr, higher_sr = meets_claim(cells, method, others)
         met += lowest_cr and higher_sr
         verdict = "yes" if lowest_cr and higher_sr else "no: " + ", ".join(
             [w for w, bad in (("higher CR", not lowest_cr), ("lower SR", not higher_sr)) if bad])
@@ -95,9 +96,10 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--dir", type=Path, default=Path("docs/results/dev_sound"))
     ap.add_argument("--test", nargs="?", type=Path, const=Path("docs/results/deploy/deploy_figure3_summary.csv"),
                     default=None, help="a deploy sweep summary of TEST configurations (default: deploy_figure3)")
+    ap.add_argument("--method", default=SOUND, help="the row checked against the other filters (--test)")
     args = ap.parse_args(argv)
     if args.test is not None:
-        test_table(args.test)
+        test_table(args.test, args.method)
         return
     variants = read_rates(args.dir / "dev_sound_second_order_summary.csv", variant_name)
     filters = read_rates(args.dir / "dev_filters_summary.csv", lambda row: row["method"])
