@@ -50,7 +50,7 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any, Union
 
 import gymnasium as gym
 import numpy as np
@@ -61,6 +61,12 @@ from crowd_bench.metrics import aggregate
 from crowd_bench.runner import run_episode
 from crowd_bench.schema import EnvKey, Protocol
 from crowd_bench.seeds import SEED_RANGES, TRAIN_SEED_BASE, VALIDATION_SEED_BASE
+
+if TYPE_CHECKING:  # pragma: no cover
+    from safety_filter import FilterConfig
+
+FilterSpec = Union[str, "FilterConfig", None]
+"""The filter of a training or evaluation env: a preset name, a ``FilterConfig``, or None (no filter)."""
 
 POLICIES = ("crowdnav", "crowdnav++")
 TEST_SEED_BASE = SEED_RANGES["test"]
@@ -107,6 +113,15 @@ class RiskAction:
                 "infeasible_cost": self.infeasible_cost}
 
 
+def filter_spec(args: argparse.Namespace) -> FilterSpec:
+    """The filter of the training loop: the preset name, or its ``FilterConfig`` with ``--filter-option`` overrides."""
+    if args.filter is None or not args.filter_option:
+        return args.filter
+    from safety_filter import make_config
+
+    return make_config(args.filter, **dict(args.filter_option))
+
+
 def env_overrides(args: argparse.Namespace) -> dict[str, Any]:
     """CrowdNavConfig overrides of the training env from the command line."""
     overrides: dict[str, Any] = dict(args.env or [])
@@ -116,7 +131,7 @@ def env_overrides(args: argparse.Namespace) -> dict[str, Any]:
     return overrides
 
 
-def make_raw_env(overrides: dict[str, Any], filter_preset: str | None = None,
+def make_raw_env(overrides: dict[str, Any], filter_preset: FilterSpec = None,
                  risk: RiskAction | None = None) -> gym.Env:
     """The env in physical units, with the safety filter wrapper if a preset is given.
 
@@ -132,7 +147,7 @@ def make_raw_env(overrides: dict[str, Any], filter_preset: str | None = None,
     return env
 
 
-def make_train_env(overrides: dict[str, Any], filter_preset: str | None,
+def make_train_env(overrides: dict[str, Any], filter_preset: FilterSpec,
                    risk: RiskAction | None = None) -> Callable[[], gym.Env]:
     """Factory of one training env: raw env (+ filter) -> RescaleAction([-1, 1]) -> Monitor.
 
@@ -156,7 +171,7 @@ VEC_ENVS = ("native", "dummy", "subproc")
 single envs (one process) or its ``SubprocVecEnv`` (one process per env)."""
 
 
-def make_native_vec_env(overrides: dict[str, Any], n_envs: int, filter_preset: str | None,
+def make_native_vec_env(overrides: dict[str, Any], n_envs: int, filter_preset: FilterSpec,
                         risk: RiskAction | None = None):
     """``n_envs`` scenes of the native vector env behind the batched filter, as an SB3 ``VecEnv``.
 
@@ -182,7 +197,7 @@ def make_native_vec_env(overrides: dict[str, Any], n_envs: int, filter_preset: s
     return VecMonitor(Sb3VecEnv(venv), info_keywords=(EnvKey.SUCCESS, EnvKey.COLLISION))
 
 
-def make_vec_env(overrides: dict[str, Any], n_envs: int, filter_preset: str | None, vec_env: str,
+def make_vec_env(overrides: dict[str, Any], n_envs: int, filter_preset: FilterSpec, vec_env: str,
                  risk: RiskAction | None = None):
     """``n_envs`` training envs: the native batched env, or single envs in a dummy / subprocess vector env."""
     from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
@@ -200,7 +215,7 @@ def evaluate(
     policy: Any,
     overrides: dict[str, Any],
     seeds: Sequence[int],
-    filter_preset: str | None = None,
+    filter_preset: FilterSpec = None,
     progress: bool = False,
     desc: str = "evaluation",
     risk: RiskAction | None = None,
@@ -281,7 +296,7 @@ def _callbacks():
         """
 
         def __init__(self, every: int, seeds: Sequence[int], overrides: dict[str, Any], limit: float,
-                     out: Path, filter_preset: str | None, risk: RiskAction | None = None) -> None:
+                     out: Path, filter_preset: FilterSpec, risk: RiskAction | None = None) -> None:
             super().__init__()
             self.every, self.seeds, self.overrides, self.limit = every, list(seeds), overrides, limit
             self.out, self.filter_preset, self.risk = out, filter_preset, risk
@@ -358,7 +373,7 @@ def build_model(args: argparse.Namespace, overrides: dict[str, Any], out: Path):
     from stable_baselines3 import PPO
     from stable_baselines3.common.vec_env import VecNormalize
 
-    venv = make_vec_env(overrides, args.n_envs, args.filter, args.vec_env, risk_action(args))
+    venv = make_vec_env(overrides, args.n_envs, filter_spec(args), args.vec_env, risk_action(args))
     if args.normalize_reward:
         venv = VecNormalize(venv, norm_obs=False, norm_reward=True, gamma=args.gamma)
     model = PPO("MultiInputPolicy", venv, policy_kwargs=policy_kwargs(args), tensorboard_log=str(out / "tb"),
@@ -429,7 +444,8 @@ def final_evaluation(path: Path, action_limit: float, args: argparse.Namespace, 
     for preset in dict.fromkeys(presets):
         for sigma in args.final_noise_std:
             key = f"sigma={sigma:g}" + (f" filter={preset}" if preset else "")
-            results[key] = evaluate(policy, {**overrides, "noise_std": sigma}, seeds, preset,
+            results[key] = evaluate(policy, {**overrides, "noise_std": sigma}, seeds,
+                                    filter_spec(args) if preset else None,
                                     progress=not args.no_progress, desc=f"{path.name} {key}", risk=risk_action(args))
             print(f"{path.name}: test seeds {seeds.start}..{seeds.stop - 1}, {key}: {_summary(results[key])}",
                   flush=True)
@@ -461,6 +477,7 @@ def run_metadata(args: argparse.Namespace, overrides: dict[str, Any], action_lim
         "vec_env": args.vec_env,
         "threads": args.threads,
         "filter": args.filter,
+        "filter_options": dict(args.filter_option or []),
         "risk_action": None if not args.risk_action else dataclasses.asdict(risk_action(args)),
         "init_from": args.init_from,
         "wall_time_s": round(wall, 1),
@@ -505,7 +522,7 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
     eval_sigma = args.noise_std if args.eval_noise_std is None else args.eval_noise_std
     validation = range(VALIDATION_SEED_BASE, VALIDATION_SEED_BASE + args.val_episodes)
     evaluation = Evaluation(args.eval_every, validation, {**overrides, "noise_std": eval_sigma},
-                            policy_limit(args, action_limit), out, args.filter, risk_action(args))
+                            policy_limit(args, action_limit), out, filter_spec(args), risk_action(args))
     checkpoints = CheckpointCallback(max(args.checkpoint_every // args.n_envs, 1), str(out / "checkpoints"), "ppo")
     callbacks = [evaluation, checkpoints] + ([] if args.no_progress else [ProgressBar(args.timesteps)])
 
@@ -565,6 +582,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--threads", type=int, default=1, help="torch threads")
     p.add_argument("--filter", metavar="PRESET", default=None,
                    help="safety filter preset in the training loop (default: none; presets listed below)")
+    p.add_argument("--filter-option", type=key_value, action="append", metavar="KEY=VALUE",
+                   help="FilterConfig override of --filter (repeatable), e.g. second_order=false")
     p.add_argument("--risk-action", action="store_true",
                    help="the policy also chooses the filter's risk level beta and a margin (needs --filter)")
     p.add_argument("--margin-max", type=float, default=0.3,
@@ -625,7 +644,9 @@ def check_args(parser: argparse.ArgumentParser, args: argparse.Namespace) -> Non
         if args.filter is not None:
             from safety_filter import make_config
 
-            make_config(args.filter)
+            make_config(args.filter, **dict(args.filter_option or []))
+        elif args.filter_option:
+            parser.error("--filter-option needs --filter PRESET")
         if args.risk_action:
             from safety_filter.risk_action import RiskActionSpace
 

@@ -191,3 +191,23 @@ def test_native_vector_env_refuses_orca_obstacles_on_the_command_line():
 
     with pytest.raises(SystemExit):
         main(["--env", "obstacle_policy=orca", "--timesteps", "64", "--no-progress"])
+
+
+def test_filter_options_reach_the_training_filter_and_are_validated():
+    """``--filter-option KEY=VALUE`` overrides the preset of the training loop (a FilterConfig), bad fields are
+    refused by name, and an option without ``--filter`` is an error."""
+    from crowd_bench.train import build_parser, check_args, filter_spec
+
+    parser = build_parser()
+    args = parser.parse_args(["--filter", "Proposed (sound)", "--filter-option", "second_order=false",
+                              "--timesteps", "64"])
+    check_args(parser, args)
+    spec = filter_spec(args)
+    assert spec.second_order is False and spec.formulation == "sound"
+    plain = parser.parse_args(["--filter", "Proposed (sound)", "--timesteps", "64"])
+    assert filter_spec(plain) == "Proposed (sound)"
+    for argv in (["--filter", "Proposed (sound)", "--filter-option", "no_such_field=1"],
+                 ["--filter-option", "second_order=false"]):
+        bad = parser.parse_args([*argv, "--timesteps", "64"])
+        with pytest.raises(SystemExit):
+            check_args(parser, bad)
