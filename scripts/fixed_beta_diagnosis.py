@@ -1,0 +1,263 @@
+"""Why do the fixed-risk zone rows of Table II end so many episodes infeasible? (issue 9)
+
+Runs paper-protocol episodes (an episode ends at its first infeasible filter step) of named variants of the
+"w/o adaptation" presets and, at every episode's infeasible step, re-evaluates the step on the exact barrier
+over a dense control lattice with the plain-numpy code of :mod:`crowd_bench.fixed_beta`. Prints one markdown
+table of outcomes (with 95% Wilson intervals) and one of the infeasible steps:
+
+    python -m scripts.fixed_beta_diagnosis --variants "beta=0.01" "beta=0.99" --configs 60
+    python -m scripts.fixed_beta_diagnosis --variants "beta=0.01" --configs 40 --no-diagnosis
+    python -m scripts.fixed_beta_diagnosis --list
+
+Columns of the infeasible-step table (medians and shares over the infeasible episodes; "worst obstacle":
+the one whose constraint alone has the smallest best margin over the lattice):
+``step``: median index of the infeasible step (10 steps = 1 s); ``<=1 s``: share within the first second;
+``speed``: robot speed [m/s]; ``in zone``: share with h_k < 0 for the worst obstacle (the robot inside its
+dynamic zone, so the condition asks h to grow by gamma |h_k|); ``closing``: share with cos(p_rel, v_rel) < 0;
+``gap``: surface gap to the worst obstacle [m]; ``Delta``: its Delta_k; ``v_o``: its speed [m/s];
+``new``: share where it had been in range <= 10 steps; ``lattice feasible``: share of steps that a lattice
+control satisfies on the exact barrier (the filter's verdict is an artefact of the linearisation there);
+``mean feasible``: share where the worst obstacle's constraint is feasible once every sample is moved onto
+the samples' mean (the sample spread, not the noise-free prediction, makes it infeasible).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from crowd_bench.fixed_beta import StepDiagnosis, diagnose_step, fraction
+from crowd_bench.methods import Method, build, get_method
+from crowd_bench.metrics import wilson_interval
+from crowd_bench.profiles import profiled
+from crowd_bench.records import EpisodeRecord
+from crowd_bench.runner import run_episode
+from crowd_bench.schema import EnvKey, FilterKey, Outcome
+from crowd_bench.seeds import seed_range
+
+TABLE2_SETTINGS: dict[str, Any] = {"num_obstacles": 5, "noise_std": 0.05}
+"""Table II's setting (env overrides of every episode)."""
+SENSOR_RANGES = (6.0, 7.5, 10.0, 17.0)
+"""Sensor ranges [m] of the sensitivity variants (the paper's is 5 m; 17 m covers the 12 m arena's diagonal)."""
+NEW_OBSTACLE_STEPS = 10
+"""An obstacle in range for at most this many steps counts as newly sensed."""
+
+
+@dataclass(frozen=True)
+class Variant:
+    """A named way of running a preset.
+
+    Attributes:
+        name: row label.
+        preset: a ``safety_filter.PRESETS`` name.
+        filter_options: ``FilterConfig`` overrides as (field, value) pairs.
+        env_options: ``CrowdNavConfig`` overrides as (field, value) pairs.
+        profile: a ``crowd_bench.profiles`` profile applied first ("paper": none).
+    """
+
+    name: str
+    preset: str
+    filter_options: tuple[tuple[str, Any], ...] = ()
+    env_options: tuple[tuple[str, Any], ...] = ()
+    profile: str = "paper"
+
+    def method(self) -> Method:
+        """The benchmark :class:`Method` of this variant (profile items first, then the variant's overrides)."""
+        base = profiled(get_method(self.preset), self.profile)
+        return dataclasses.replace(
+            base, name=self.name,
+            filter_options=tuple({**dict(base.filter_options), **dict(self.filter_options)}.items()),
+            env_options=tuple({**dict(base.env_options), **dict(self.env_options)}.items()),
+        )
+
+
+def _variants() -> dict[str, Variant]:
+    """Every named variant (see ``--list``)."""
+    out: list[Variant] = []
+    for beta in ("0.01", "0.99"):
+        preset = f"w/o adaptation: beta={beta}"
+        tag = f"beta={beta}"
+        out += [
+            Variant(tag, preset),
+            Variant(f"{tag} authors' code", preset, profile="authors_code"),
+            Variant(f"{tag} authors' code exact", preset, profile="authors_code_exact"),
+            Variant(f"{tag} nonlinear", preset, (("nonlinear_solve", True),)),
+            Variant(f"{tag} h_k current", preset, (("h_k_obstacle", "current"),)),
+            Variant(f"{tag} gamma=0.2", preset, (("gamma", 0.2),)),
+            Variant(f"{tag} gamma=0.3", preset, (("gamma", 0.3),)),
+            Variant(f"{tag} gamma=0.5", preset, (("gamma", 0.5),)),
+            Variant(f"{tag} gamma=1", preset, (("gamma", 1.0),)),
+            Variant(f"{tag} pred std 0.025", preset, env_options=(("prediction_std", 0.025),)),
+            Variant(f"{tag} pred std 0.01", preset, env_options=(("prediction_std", 0.01),)),
+            Variant(f"{tag} pred std 0", preset, env_options=(("prediction_std", 0.0),)),
+            Variant(f"{tag} L=5", preset, env_options=(("num_samples", 5),)),
+            Variant(f"{tag} L=100", preset, env_options=(("num_samples", 100),)),
+            Variant(f"{tag} pdf samples", preset, env_options=(("prediction_sampling", "pdf_weighted"),
+                                                               ("num_samples", 15))),
+            Variant(f"{tag} resampled", preset, env_options=(("resample_predictions", True),)),
+            Variant(f"{tag} zone speed", preset, (("zone_variant", "obstacle_speed"),)),
+            Variant(f"{tag} kappa=5", preset, (("kappa", 5.0),)),
+            Variant(f"{tag} margin 0.1", preset, (("margin", 0.1),)),
+            Variant(f"{tag} robot r 0.3", preset, env_options=(("robot_radius", 0.3),)),
+            Variant(f"{tag} velocity dcbf", preset, (("velocity_bound", "dcbf"),)),
+            *[Variant(f"{tag} sensor {r:g} m", preset, env_options=(("sensor_range", r),)) for r in SENSOR_RANGES],
+            Variant(f"{tag} max speed 1", preset, env_options=(("max_speed", 1.0),)),
+        ]
+    out += [Variant("Proposed", "Proposed")]
+    return {v.name: v for v in out}
+
+
+VARIANTS: dict[str, Variant] = _variants()
+"""The variants by name."""
+
+
+class ObservationRecorder(gym.Wrapper):
+    """Keeps the observation each step was taken from and how long each obstacle row has been in range.
+
+    Attributes:
+        before: the observation passed to the filter at the last step.
+        steps_in_range: per obstacle row, steps it had been in range before the last step, shape (rows,).
+        steps: steps taken in this episode.
+    """
+
+    def __init__(self, env: gym.Env) -> None:
+        super().__init__(env)
+        self.before: dict[str, np.ndarray] | None = None
+        self._current: dict[str, np.ndarray] | None = None
+        self._count = np.zeros(0, dtype=int)
+        self.steps_in_range = np.zeros(0, dtype=int)
+        self.steps = 0
+
+    def reset(self, **kwargs: Any):
+        """Reset and start counting in-range steps afresh."""
+        obs, info = self.env.reset(**kwargs)
+        self._current, self.before, self.steps = obs, None, 0
+        self._count = np.zeros(np.asarray(obs["obstacle_mask"]).shape[0], dtype=int)
+        return obs, info
+
+    def step(self, action: np.ndarray):
+        """Step; remember the observation the step started from."""
+        assert self._current is not None  # reset() first, as the inner wrapper also requires
+        self.before = self._current
+        self.steps += 1
+        self.steps_in_range = self._count.copy()
+        self._count = self._count + (np.asarray(self.before["obstacle_mask"]) == 1)
+        result = self.env.step(action)
+        self._current = result[0]
+        return result
+
+
+@dataclass(frozen=True)
+class EpisodeResult:
+    """One episode: its record and, if it ended infeasible, the diagnosis of that step."""
+
+    record: EpisodeRecord
+    diagnosis: StepDiagnosis | None
+
+
+def run_variant(variant: Variant, seeds: Sequence[int], diagnose: bool = True, points: int = 161) -> list[EpisodeResult]:
+    """Run ``variant`` on Table II's setting for every seed (paper protocol), diagnosing the infeasible steps."""
+    built = build(variant.method(), dict(TABLE2_SETTINGS))
+    env = ObservationRecorder(built.env)
+    sf = built.env.safety_filter
+    dt = float(built.env.unwrapped.config.dt)
+    results = []
+    for seed in seeds:
+        found: list[StepDiagnosis] = []
+
+        def on_step(obs: dict[str, np.ndarray], action: np.ndarray, info: dict[str, Any],
+                    found: list[StepDiagnosis] = found) -> None:
+            report = info[EnvKey.FILTER_INFO]
+            if not diagnose or report[FilterKey.FEASIBLE] or found or env.before is None:
+                return
+            finfo = built.env.last_info
+            box = sf.control_box(np.asarray(env.before["robot"], float)[2:4])
+            found.append(diagnose_step(env.before, sf.config, box, finfo.levels, dt, env.steps - 1, env.steps_in_range,
+                                       points))
+
+        record = run_episode(env, built.policy, seed, method=variant.name, on_step=on_step)
+        results.append(EpisodeResult(record, found[0] if found else None))
+    return results
+
+
+def _rate(results: list[EpisodeResult], outcomes: tuple[str, ...]) -> str:
+    n = len(results)
+    k = sum(r.record.outcome in outcomes for r in results)
+    lo, hi = wilson_interval(k, n)
+    return f"{k / n:.3f} [{lo:.3f}, {hi:.3f}]"
+
+
+def outcome_row(name: str, results: list[EpisodeResult]) -> str:
+    """Markdown row: episodes, SR, FR, CR, timeouts (with 95% Wilson intervals)."""
+    ok = (Outcome.SUCCESS.value,)
+    feasible = (Outcome.SUCCESS.value, Outcome.COLLISION.value, Outcome.TIMEOUT.value)
+    return (f"| {name} | {len(results)} | {_rate(results, ok)} | {_rate(results, feasible)} | "
+            f"{_rate(results, (Outcome.COLLISION.value,))} | {_rate(results, (Outcome.TIMEOUT.value,))} |")
+
+
+OUTCOME_HEADER = ("| variant | episodes | SR [95% CI] | FR [95% CI] | CR [95% CI] | timeout [95% CI] |\n"
+                  "|---|---|---|---|---|---|")
+DIAGNOSIS_HEADER = ("| variant | infeasible | step | <=1 s | speed | in zone | closing | gap | Delta | v_o | new | "
+                    "lattice feasible | mean feasible |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+
+
+def _median(values: list[float]) -> str:
+    return f"{float(np.median(values)):.2f}" if values else "-"
+
+
+def diagnosis_row(name: str, results: list[EpisodeResult]) -> str:
+    """Markdown row of the infeasible steps' diagnosis (see the module docstring)."""
+    d = [r.diagnosis for r in results if r.diagnosis is not None]
+    w = [x.worst for x in d]
+
+    def share(flags: list[bool]) -> str:
+        value = fraction(flags)
+        return "-" if math.isnan(value) else f"{value:.2f}"
+
+    return (f"| {name} | {len(d)} | {_median([x.step for x in d])} | {share([x.step < 10 for x in d])} | "
+            f"{_median([x.speed for x in d])} | {share([o.h_k < 0 for o in w])} | {share([o.cos_k < 0 for o in w])} | "
+            f"{_median([o.gap for o in w])} | {_median([o.delta_k for o in w])} | "
+            f"{_median([o.obstacle_speed for o in w])} | "
+            f"{share([o.steps_in_range <= NEW_OBSTACLE_STEPS for o in w])} | "
+            f"{share([x.lattice_feasible for x in d])} | {share([o.best_margin_mean >= 0 for o in w])} |")
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    """Command line (see the module docstring)."""
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--variants", nargs="+", default=["beta=0.01", "beta=0.99"], help="names from --list")
+    parser.add_argument("--configs", type=int, default=60, help="configurations reset(seed=base + i)")
+    parser.add_argument("--seeds", default="paper", help="named seed range (paper, dev, test)")
+    parser.add_argument("--points", type=int, default=161, help="lattice points per control axis")
+    parser.add_argument("--no-diagnosis", action="store_true", help="outcomes only")
+    parser.add_argument("--list", action="store_true", help="list the variants and exit")
+    args = parser.parse_args(argv)
+    if args.list:
+        for v in VARIANTS.values():
+            print(f"{v.name}: preset {v.preset!r}, profile {v.profile}, filter {dict(v.filter_options)}, "
+                  f"env {dict(v.env_options)}")
+        return
+    unknown = [n for n in args.variants if n not in VARIANTS]
+    if unknown:
+        parser.error(f"unknown variant(s) {unknown}; see --list")
+    seeds = seed_range(args.seeds, args.configs)
+    runs = {n: run_variant(VARIANTS[n], seeds, not args.no_diagnosis, args.points) for n in args.variants}
+    print(f"{args.configs} configurations of range {args.seeds!r}, 5 obstacles, sigma 0.05, paper protocol\n")
+    print(OUTCOME_HEADER)
+    for name, results in runs.items():
+        print(outcome_row(name, results))
+    if not args.no_diagnosis:
+        print("\n" + DIAGNOSIS_HEADER)
+        for name, results in runs.items():
+            print(diagnosis_row(name, results))
+
+
+if __name__ == "__main__":
+    main()
