@@ -194,7 +194,10 @@ def next_barrier(geom: Geometry, scene: StepScene, controls: np.ndarray, dt: flo
     """The barrier at k+1 for every control and sample, shape (G, N, L) [m^2].
 
     Args:
-        geom: the barrier. scene: the step. controls: accelerations (G, 2) [m/s^2]. dt: step [s].
+        geom: the barrier.
+        scene: the step.
+        controls: accelerations, shape (G, 2) [m/s^2].
+        dt: step [s].
         samples: obstacle positions at k+1 (N, L, 2) (default: the scene's prediction samples).
     """
     samples = scene.samples if samples is None else samples
@@ -271,7 +274,8 @@ def diagnose_step(obs: dict[str, Any], config: Any, box: tuple[np.ndarray, np.nd
         config: the filter's ``FilterConfig`` (barrier "zone" or "distance", risk "fixed" or "adaptive").
         box: the filter's control box ``(lower, upper)``, (2,) each [m/s^2].
         levels: per-observation-row risk levels the filter used (``FilterInfo.levels``; NaN out of range).
-        dt: step [s]. step: the step's index in the episode.
+        dt: step [s].
+        step: the step's index in the episode.
         steps_in_range: per observation row, steps it had been in range before this one, shape (rows,).
         points: lattice points per axis.
 

@@ -1,4 +1,4 @@
-"""Why do the fixed-risk zone rows of Table II end so many episodes infeasible? (issue 9)
+"""Why the fixed-risk zone rows of Table II end so many episodes infeasible (issue 9).
 
 Runs paper-protocol episodes (an episode ends at its first infeasible filter step) of named variants of the
 "w/o adaptation" presets and, at every episode's infeasible step, re-evaluates the step on the exact barrier
@@ -162,7 +162,8 @@ class EpisodeResult:
     diagnosis: StepDiagnosis | None
 
 
-def run_variant(variant: Variant, seeds: Sequence[int], diagnose: bool = True, points: int = 161) -> list[EpisodeResult]:
+def run_variant(variant: Variant, seeds: Sequence[int], diagnose: bool = True,
+                points: int = 161) -> list[EpisodeResult]:
     """Run ``variant`` on Table II's setting for every seed (paper protocol), diagnosing the infeasible steps."""
     built = build(variant.method(), dict(TABLE2_SETTINGS))
     env = ObservationRecorder(built.env)
