@@ -44,6 +44,10 @@ from crowd_bench.seeds import seed_range
 
 TABLE2_SETTINGS: dict[str, Any] = {"num_obstacles": 5, "noise_std": 0.05}
 """Table II's setting (env overrides of every episode)."""
+GAMMAS = (0.2, 0.3, 0.5, 1.0)
+"""CBF decay rates of the sensitivity variants (the project's default, from the authors' code, is 0.1)."""
+PREDICTION_STDS = (0.0, 0.01, 0.025)
+"""Prediction-sample spreads [m] of the sensitivity variants (default: the true noise sigma = 0.05 m)."""
 SENSOR_RANGES = (6.0, 7.5, 10.0, 17.0)
 """Sensor ranges [m] of the sensitivity variants (the paper's is 5 m; 17 m covers the 12 m arena's diagonal)."""
 NEW_OBSTACLE_STEPS = 10
@@ -78,25 +82,23 @@ class Variant:
         )
 
 
+PRESETS = {"beta=0.01": "w/o adaptation: beta=0.01", "beta=0.99": "w/o adaptation: beta=0.99",
+           "Proposed": "Proposed"}
+"""Tag -> preset of the rows the variants are made for."""
+
+
 def _variants() -> dict[str, Variant]:
-    """Every named variant (see ``--list``)."""
+    """Every named variant (see ``--list``): each preset of :data:`PRESETS` under each setting."""
     out: list[Variant] = []
-    for beta in ("0.01", "0.99"):
-        preset = f"w/o adaptation: beta={beta}"
-        tag = f"beta={beta}"
+    for tag, preset in PRESETS.items():
         out += [
             Variant(tag, preset),
             Variant(f"{tag} authors' code", preset, profile="authors_code"),
             Variant(f"{tag} authors' code exact", preset, profile="authors_code_exact"),
             Variant(f"{tag} nonlinear", preset, (("nonlinear_solve", True),)),
             Variant(f"{tag} h_k current", preset, (("h_k_obstacle", "current"),)),
-            Variant(f"{tag} gamma=0.2", preset, (("gamma", 0.2),)),
-            Variant(f"{tag} gamma=0.3", preset, (("gamma", 0.3),)),
-            Variant(f"{tag} gamma=0.5", preset, (("gamma", 0.5),)),
-            Variant(f"{tag} gamma=1", preset, (("gamma", 1.0),)),
-            Variant(f"{tag} pred std 0.025", preset, env_options=(("prediction_std", 0.025),)),
-            Variant(f"{tag} pred std 0.01", preset, env_options=(("prediction_std", 0.01),)),
-            Variant(f"{tag} pred std 0", preset, env_options=(("prediction_std", 0.0),)),
+            *[Variant(f"{tag} gamma={g:g}", preset, (("gamma", g),)) for g in GAMMAS],
+            *[Variant(f"{tag} pred std {s:g}", preset, env_options=(("prediction_std", s),)) for s in PREDICTION_STDS],
             Variant(f"{tag} L=5", preset, env_options=(("num_samples", 5),)),
             Variant(f"{tag} L=100", preset, env_options=(("num_samples", 100),)),
             Variant(f"{tag} pdf samples", preset, env_options=(("prediction_sampling", "pdf_weighted"),
@@ -110,7 +112,6 @@ def _variants() -> dict[str, Variant]:
             *[Variant(f"{tag} sensor {r:g} m", preset, env_options=(("sensor_range", r),)) for r in SENSOR_RANGES],
             Variant(f"{tag} max speed 1", preset, env_options=(("max_speed", 1.0),)),
         ]
-    out += [Variant("Proposed", "Proposed")]
     return {v.name: v for v in out}
 
 
