@@ -219,11 +219,17 @@ class ObstacleReport:
             inside the dynamic zone. h_dist_k: ``||p_rel||^2 - R^2`` at the same point [m^2].
         delta_k: Delta at k; cos_k: cos(p_rel, v_rel) at k (-1: closing head-on).
         closing_speed: ``-<p_rel, v_rel> / ||p_rel||`` at k [m/s]; obstacle_speed: ``||v_o||`` [m/s].
+        robot_closing_speed: the robot's own velocity toward the obstacle position of h_k [m/s] (with h_k against
+            the predicted obstacle, the obstacle's predicted motion cancels from the condition; the robot's does not).
         level: the risk level the filter used.
         rhs: ``(1 - gamma) h_k``.
         best_margin: ``max_u CVaR_level(h_{k+1}(u)) - rhs`` over the lattice, this obstacle alone.
         best_margin_mean: the same with every sample moved onto the samples' mean (no spread).
         steps_in_range: steps this obstacle had been in sensor range before this one.
+
+    The best margin splits into ``budget - approach_cost - spread_cost`` (properties): the decay budget
+    ``gamma h_k``, the fall of the noise-free barrier over the step at the best control, and what the samples'
+    spread at the filter's level takes on top.
     """
 
     row: int
@@ -235,11 +241,28 @@ class ObstacleReport:
     cos_k: float
     closing_speed: float
     obstacle_speed: float
+    robot_closing_speed: float
     level: float
     rhs: float
     best_margin: float
     best_margin_mean: float
     steps_in_range: int
+    gamma: float = 0.1
+
+    @property
+    def budget(self) -> float:
+        """The decay budget ``gamma h_k`` [m^2]."""
+        return self.gamma * self.h_k
+
+    @property
+    def approach_cost(self) -> float:
+        """``h_k - max_u h_{k+1}`` on the samples' mean [m^2]: how far the noise-free barrier must fall."""
+        return self.budget - self.best_margin_mean
+
+    @property
+    def spread_cost(self) -> float:
+        """``best_margin_mean - best_margin`` [m^2]: what the samples' spread at the filter's level adds."""
+        return self.best_margin_mean - self.best_margin
 
 
 @dataclass(frozen=True)
@@ -306,13 +329,15 @@ def diagnose_step(obs: dict[str, Any], config: Any, box: tuple[np.ndarray, np.nd
     dist = np.hypot(*(scene.position - scene.obstacle_position[i]))
     pr, vr = p_rel_k[i], v_rel_k[i]
     closing = -float(pr @ vr) / max(float(np.hypot(*pr)), ZERO_NORM)
+    robot_closing = -float(pr @ scene.velocity) / max(float(np.hypot(*pr)), ZERO_NORM)
     worst = ObstacleReport(
         row=int(rows[i]), distance=float(dist), gap=float(dist - geom.r_safe[i]), h_k=float(h_k[i]),
         h_dist_k=float(pr @ pr - geom.r_safe[i] ** 2), delta_k=float(geom.inflation_delta(p_rel_k, v_rel_k)[i]),
         cos_k=float(cosine(pr, vr)), closing_speed=closing,
-        obstacle_speed=float(np.hypot(*scene.obstacle_velocity[i])), level=float(lvl[i]), rhs=float(rhs[i]),
-        best_margin=float(best[i]), best_margin_mean=float(margin_mean[:, i].max()),
-        steps_in_range=int(steps_in_range[rows[i]]),
+        obstacle_speed=float(np.hypot(*scene.obstacle_velocity[i])), robot_closing_speed=robot_closing,
+        level=float(lvl[i]), rhs=float(rhs[i]), best_margin=float(best[i]),
+        best_margin_mean=float(margin_mean[:, i].max()), steps_in_range=int(steps_in_range[rows[i]]),
+        gamma=geom.gamma,
     )
     return StepDiagnosis(step=step, speed=float(np.hypot(*scene.velocity)), num_in_range=int(rows.size),
                          lattice_feasible=bool(joint.max() >= 0.0), best_joint_margin=float(joint.max()),

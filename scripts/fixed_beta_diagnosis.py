@@ -15,10 +15,14 @@ the one whose constraint alone has the smallest best margin over the lattice):
 ``speed``: robot speed [m/s]; ``in zone``: share with h_k < 0 for the worst obstacle (the robot inside its
 dynamic zone, so the condition asks h to grow by gamma |h_k|); ``closing``: share with cos(p_rel, v_rel) < 0;
 ``gap``: surface gap to the worst obstacle [m]; ``Delta``: its Delta_k; ``v_o``: its speed [m/s];
+``robot closing``: the robot's own speed toward it [m/s];
 ``new``: share where it had been in range <= 10 steps; ``lattice feasible``: share of steps that a lattice
 control satisfies on the exact barrier (the filter's verdict is an artefact of the linearisation there);
 ``mean feasible``: share where the worst obstacle's constraint is feasible once every sample is moved onto
-the samples' mean (the sample spread, not the noise-free prediction, makes it infeasible).
+the samples' mean (the sample spread, not the noise-free prediction, makes it infeasible); ``budget``,
+``approach``, ``spread`` [m^2]: the worst obstacle's best margin split as budget - approach - spread
+(:class:`crowd_bench.fixed_beta.ObstacleReport`): the decay budget gamma h_k, the fall of the noise-free barrier
+over the step at the best control, and the extra fall the spread of the samples at the filter's level adds.
 """
 
 from __future__ import annotations
@@ -206,8 +210,9 @@ def outcome_row(name: str, results: list[EpisodeResult]) -> str:
 
 OUTCOME_HEADER = ("| variant | episodes | SR [95% CI] | FR [95% CI] | CR [95% CI] | timeout [95% CI] |\n"
                   "|---|---|---|---|---|---|")
-DIAGNOSIS_HEADER = ("| variant | infeasible | step | <=1 s | speed | in zone | closing | gap | Delta | v_o | new | "
-                    "lattice feasible | mean feasible |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+DIAGNOSIS_HEADER = ("| variant | infeasible | step | <=1 s | speed | robot closing | in zone | closing | gap | Delta | "
+                    "v_o | new | lattice feasible | mean feasible | budget | approach | spread |\n"
+                    "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
 
 
 def _median(values: list[float]) -> str:
@@ -224,11 +229,14 @@ def diagnosis_row(name: str, results: list[EpisodeResult]) -> str:
         return "-" if math.isnan(value) else f"{value:.2f}"
 
     return (f"| {name} | {len(d)} | {_median([x.step for x in d])} | {share([x.step < 10 for x in d])} | "
-            f"{_median([x.speed for x in d])} | {share([o.h_k < 0 for o in w])} | {share([o.cos_k < 0 for o in w])} | "
+            f"{_median([x.speed for x in d])} | {_median([o.robot_closing_speed for o in w])} | "
+            f"{share([o.h_k < 0 for o in w])} | {share([o.cos_k < 0 for o in w])} | "
             f"{_median([o.gap for o in w])} | {_median([o.delta_k for o in w])} | "
             f"{_median([o.obstacle_speed for o in w])} | "
             f"{share([o.steps_in_range <= NEW_OBSTACLE_STEPS for o in w])} | "
-            f"{share([x.lattice_feasible for x in d])} | {share([o.best_margin_mean >= 0 for o in w])} |")
+            f"{share([x.lattice_feasible for x in d])} | {share([o.best_margin_mean >= 0 for o in w])} | "
+            f"{_median([o.budget for o in w])} | {_median([o.approach_cost for o in w])} | "
+            f"{_median([o.spread_cost for o in w])} |")
 
 
 def main(argv: Sequence[str] | None = None) -> None:

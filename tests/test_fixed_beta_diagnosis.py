@@ -73,6 +73,13 @@ def test_a_fast_approach_on_sensing_is_infeasible_only_because_of_the_sample_spr
     assert fast.worst.delta_k == pytest.approx(1.0, abs=1e-4)
     assert fast.speed == pytest.approx(2.0) and fast.worst.closing_speed == pytest.approx(2.3)
     assert fast.worst.gap == pytest.approx(4.9 - 0.78)
+    # the split of the margin: budget 0.1 h_k; the best control (full braking) leaves the robot 0.185 m nearer
+    # the mean prediction (4.87 m ahead), the worst sample is 0.15 m nearer still
+    r2 = 0.78**2
+    assert fast.worst.budget == pytest.approx(0.1 * (4.87**2 - r2 * (1 + fast.worst.delta_k)))
+    assert fast.worst.approach_cost == pytest.approx(4.87**2 - 4.685**2, rel=0.02)
+    assert fast.worst.spread_cost == pytest.approx(4.685**2 - 4.535**2, rel=0.03)
+    assert fast.worst.robot_closing_speed == pytest.approx(2.0)
     # the same approach at 0.5 m/s, or without the spread, is feasible
     assert _diagnose(_observation(robot_speed=0.5, spread=0.15)).lattice_feasible
     assert _diagnose(_observation(robot_speed=2.0, spread=0.0)).lattice_feasible
