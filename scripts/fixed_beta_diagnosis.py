@@ -12,6 +12,7 @@ table of outcomes (with 95% Wilson intervals) and one of the infeasible steps:
 Columns of the infeasible-step table (medians and shares over the infeasible episodes; "worst obstacle":
 the one whose constraint alone has the smallest best margin over the lattice):
 ``step``: median index of the infeasible step (10 steps = 1 s); ``<=1 s``: share within the first second;
+``active before``: consecutive steps before it on which the filter changed the nominal control;
 ``speed``: robot speed [m/s]; ``in zone``: share with h_k < 0 for the worst obstacle (the robot inside its
 dynamic zone, so the condition asks h to grow by gamma |h_k|); ``closing``: share with cos(p_rel, v_rel) < 0;
 ``gap``: surface gap to the worst obstacle [m]; ``Delta``: its Delta_k; ``v_o``: its speed [m/s];
@@ -115,6 +116,10 @@ def _variants() -> dict[str, Variant]:
             Variant(f"{tag} velocity dcbf", preset, (("velocity_bound", "dcbf"),)),
             *[Variant(f"{tag} sensor {r:g} m", preset, env_options=(("sensor_range", r),)) for r in SENSOR_RANGES],
             Variant(f"{tag} max speed 1", preset, env_options=(("max_speed", 1.0),)),
+            Variant(f"{tag} cooperative", preset, env_options=(("cooperative", True),)),
+            Variant(f"{tag} L=5 sensor 17 m", preset, env_options=(("num_samples", 5), ("sensor_range", 17.0))),
+            Variant(f"{tag} authors' code sensor 17 m", preset, env_options=(("sensor_range", 17.0),),
+                    profile="authors_code"),
         ]
     return {v.name: v for v in out}
 
@@ -161,10 +166,18 @@ class ObservationRecorder(gym.Wrapper):
 
 @dataclass(frozen=True)
 class EpisodeResult:
-    """One episode: its record and, if it ended infeasible, the diagnosis of that step."""
+    """One episode: its record and, if it ended infeasible, the diagnosis of that step.
+
+    Attributes:
+        record: the episode's record.
+        diagnosis: the infeasible step's diagnosis (None if the episode never met one).
+        active_before: consecutive steps right before the infeasible one on which the filter changed the nominal
+            control (0: the constraint was inactive until the step that was infeasible).
+    """
 
     record: EpisodeRecord
     diagnosis: StepDiagnosis | None
+    active_before: int = 0
 
 
 def run_variant(variant: Variant, seeds: Sequence[int], diagnose: bool = True,
@@ -177,10 +190,13 @@ def run_variant(variant: Variant, seeds: Sequence[int], diagnose: bool = True,
     results = []
     for seed in seeds:
         found: list[StepDiagnosis] = []
+        active: list[int] = [0]
 
         def on_step(obs: dict[str, np.ndarray], action: np.ndarray, info: dict[str, Any],
-                    found: list[StepDiagnosis] = found) -> None:
+                    found: list[StepDiagnosis] = found, active: list[int] = active) -> None:
             report = info[EnvKey.FILTER_INFO]
+            if report[FilterKey.FEASIBLE]:
+                active[0] = active[0] + 1 if report[FilterKey.INTERVENED] else 0
             if not diagnose or report[FilterKey.FEASIBLE] or found or env.before is None:
                 return
             finfo = built.env.last_info
@@ -189,7 +205,7 @@ def run_variant(variant: Variant, seeds: Sequence[int], diagnose: bool = True,
                                        points))
 
         record = run_episode(env, built.policy, seed, method=variant.name, on_step=on_step)
-        results.append(EpisodeResult(record, found[0] if found else None))
+        results.append(EpisodeResult(record, found[0] if found else None, active[0] if found else 0))
     return results
 
 
@@ -210,9 +226,10 @@ def outcome_row(name: str, results: list[EpisodeResult]) -> str:
 
 OUTCOME_HEADER = ("| variant | episodes | SR [95% CI] | FR [95% CI] | CR [95% CI] | timeout [95% CI] |\n"
                   "|---|---|---|---|---|---|")
-DIAGNOSIS_HEADER = ("| variant | infeasible | step | <=1 s | speed | robot closing | in zone | closing | gap | Delta | "
-                    "v_o | new | lattice feasible | mean feasible | budget | approach | spread |\n"
-                    "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+DIAGNOSIS_HEADER = ("| variant | infeasible | step | <=1 s | active before | speed | robot closing | in zone | "
+                    "closing | gap | Delta | v_o | new | lattice feasible | mean feasible | budget | approach | "
+                    "spread |\n"
+                    "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
 
 
 def _median(values: list[float]) -> str:
@@ -223,12 +240,14 @@ def diagnosis_row(name: str, results: list[EpisodeResult]) -> str:
     """Markdown row of the infeasible steps' diagnosis (see the module docstring)."""
     d = [r.diagnosis for r in results if r.diagnosis is not None]
     w = [x.worst for x in d]
+    active = [r.active_before for r in results if r.diagnosis is not None]
 
     def share(flags: list[bool]) -> str:
         value = fraction(flags)
         return "-" if math.isnan(value) else f"{value:.2f}"
 
     return (f"| {name} | {len(d)} | {_median([x.step for x in d])} | {share([x.step < 10 for x in d])} | "
+            f"{_median(active)} | "
             f"{_median([x.speed for x in d])} | {_median([o.robot_closing_speed for o in w])} | "
             f"{share([o.h_k < 0 for o in w])} | {share([o.cos_k < 0 for o in w])} | "
             f"{_median([o.gap for o in w])} | {_median([o.delta_k for o in w])} | "
