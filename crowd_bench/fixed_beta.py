@@ -275,6 +275,8 @@ class StepDiagnosis:
         lattice_feasible: some lattice control satisfies every obstacle's exact constraint (then the filter's
             infeasible verdict is an artefact of the linearisation).
         best_joint_margin: ``max_u min_i (CVaR_i(u) - rhs_i)`` over the lattice [m^2].
+        lattice_feasible_mean: the same joint test with every sample moved onto its obstacle's mean prediction
+            (False: even the noise-free prediction leaves no control).
         infeasible_alone: obstacles whose constraint is infeasible on its own.
         worst: the obstacle with the smallest ``best_margin``.
     """
@@ -284,6 +286,7 @@ class StepDiagnosis:
     num_in_range: int
     lattice_feasible: bool
     best_joint_margin: float
+    lattice_feasible_mean: bool
     infeasible_alone: int
     worst: ObstacleReport
 
@@ -341,6 +344,7 @@ def diagnose_step(obs: dict[str, Any], config: Any, box: tuple[np.ndarray, np.nd
     )
     return StepDiagnosis(step=step, speed=float(np.hypot(*scene.velocity)), num_in_range=int(rows.size),
                          lattice_feasible=bool(joint.max() >= 0.0), best_joint_margin=float(joint.max()),
+                         lattice_feasible_mean=bool(margin_mean.min(axis=1).max() >= 0.0),
                          infeasible_alone=int(np.sum(best < 0.0)), worst=worst)
 
 

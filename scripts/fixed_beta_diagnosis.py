@@ -19,8 +19,11 @@ dynamic zone, so the condition asks h to grow by gamma |h_k|); ``closing``: shar
 ``robot closing``: the robot's own speed toward it [m/s];
 ``new``: share where it had been in range <= 10 steps; ``lattice feasible``: share of steps that a lattice
 control satisfies on the exact barrier (the filter's verdict is an artefact of the linearisation there);
+``one alone``: share where some obstacle's constraint is infeasible on its own (else only their conjunction is);
 ``mean feasible``: share where the worst obstacle's constraint is feasible once every sample is moved onto
-the samples' mean (the sample spread, not the noise-free prediction, makes it infeasible); ``budget``,
+the samples' mean (the sample spread, not the noise-free prediction, makes it infeasible); ``joint mean
+feasible``: share where every obstacle's constraint holds at one lattice control with the samples on their means;
+``budget``,
 ``approach``, ``spread`` [m^2]: the worst obstacle's best margin split as budget - approach - spread
 (:class:`crowd_bench.fixed_beta.ObstacleReport`): the decay budget gamma h_k, the fall of the noise-free barrier
 over the step at the best control, and the extra fall the spread of the samples at the filter's level adds.
@@ -227,9 +230,9 @@ def outcome_row(name: str, results: list[EpisodeResult]) -> str:
 OUTCOME_HEADER = ("| variant | episodes | SR [95% CI] | FR [95% CI] | CR [95% CI] | timeout [95% CI] |\n"
                   "|---|---|---|---|---|---|")
 DIAGNOSIS_HEADER = ("| variant | infeasible | step | <=1 s | active before | speed | robot closing | in zone | "
-                    "closing | gap | Delta | v_o | new | lattice feasible | mean feasible | budget | approach | "
-                    "spread |\n"
-                    "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+                    "closing | gap | Delta | v_o | new | lattice feasible | one alone | mean feasible | "
+                    "joint mean feasible | budget | approach | spread |\n"
+                    "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
 
 
 def _median(values: list[float]) -> str:
@@ -253,7 +256,8 @@ def diagnosis_row(name: str, results: list[EpisodeResult]) -> str:
             f"{_median([o.gap for o in w])} | {_median([o.delta_k for o in w])} | "
             f"{_median([o.obstacle_speed for o in w])} | "
             f"{share([o.steps_in_range <= NEW_OBSTACLE_STEPS for o in w])} | "
-            f"{share([x.lattice_feasible for x in d])} | {share([o.best_margin_mean >= 0 for o in w])} | "
+            f"{share([x.lattice_feasible for x in d])} | {share([x.infeasible_alone > 0 for x in d])} | "
+            f"{share([o.best_margin_mean >= 0 for o in w])} | {share([x.lattice_feasible_mean for x in d])} | "
             f"{_median([o.budget for o in w])} | {_median([o.approach_cost for o in w])} | "
             f"{_median([o.spread_cost for o in w])} |")
 

@@ -67,7 +67,7 @@ def test_a_fast_approach_on_sensing_is_infeasible_only_because_of_the_sample_spr
     # decay budget gamma h_k ~ 0.1 * 4.87^2 = 2.4 m^2; the robot's 0.2 m closes 2 d 0.2 ~ 1.9 m^2 of it and the
     # worst sample, 0.15 m nearer, another 2 d 0.15 ~ 1.4 m^2: infeasible with the spread, feasible without it
     fast = _diagnose(_observation(robot_speed=2.0, spread=0.15))
-    assert not fast.lattice_feasible and fast.infeasible_alone == 1
+    assert not fast.lattice_feasible and fast.infeasible_alone == 1 and fast.lattice_feasible_mean
     assert fast.worst.best_margin < 0.0 <= fast.worst.best_margin_mean
     assert fast.worst.h_k > 0 and fast.worst.cos_k == pytest.approx(-1.0)
     assert fast.worst.delta_k == pytest.approx(1.0, abs=1e-4)
@@ -85,6 +85,14 @@ def test_a_fast_approach_on_sensing_is_infeasible_only_because_of_the_sample_spr
     assert _diagnose(_observation(robot_speed=2.0, spread=0.0)).lattice_feasible
     # at the expectation (beta = 0.99) the two antithetic samples cancel to first order: feasible
     assert _diagnose(_observation(robot_speed=2.0, spread=0.15), "w/o adaptation: beta=0.99").lattice_feasible
+
+
+def test_a_fast_close_approach_is_infeasible_even_on_the_noise_free_prediction():
+    # 2 m ahead: budget 0.1 (1.97^2 - 2 R^2) ~ 0.27 m^2 against an approach of 1.97^2 - 1.785^2 ~ 0.69 m^2
+    close = _diagnose(_observation(robot_speed=2.0, spread=0.0, distance=2.0), "w/o adaptation: beta=0.99")
+    assert not close.lattice_feasible and not close.lattice_feasible_mean and close.infeasible_alone == 1
+    assert close.worst.spread_cost == pytest.approx(0.0, abs=1e-9)
+    assert close.worst.approach_cost > close.worst.budget > 0
 
 
 def test_the_lattice_agrees_with_the_filter_on_a_feasible_step():
