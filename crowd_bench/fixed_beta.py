@@ -351,3 +351,23 @@ def diagnose_step(obs: dict[str, Any], config: Any, box: tuple[np.ndarray, np.nd
 def fraction(flags: list[bool]) -> float:
     """Share of True in ``flags`` (NaN for none)."""
     return float(np.mean(flags)) if flags else math.nan
+
+
+def episode_totals(rates: tuple[float, ...], low: int, high: int, decimals: int = 3) -> list[int]:
+    """Episode totals N in [low, high] for which every rate is some k/N rounded to ``decimals`` decimals.
+
+    A published table's rates (SR, FR, CR of one row) are counts over the same N episodes; this lists the N
+    that they are consistent with (half-way cases count as either rounding).
+
+    Args:
+        rates: the published rates, each in [0, 1].
+        low: the smallest N searched.
+        high: the largest N searched.
+        decimals: decimals the rates were printed with.
+    """
+    half = 0.5 * 10.0**-decimals + 1e-12
+    out = []
+    for n in range(max(low, 1), high + 1):
+        if all(min(abs(k / n - r) for k in (math.floor(r * n), math.ceil(r * n))) <= half for r in rates):
+            out.append(n)
+    return out

@@ -8,6 +8,7 @@ table of outcomes (with 95% Wilson intervals) and one of the infeasible steps:
     python -m scripts.fixed_beta_diagnosis --variants "beta=0.01" "beta=0.99" --configs 60
     python -m scripts.fixed_beta_diagnosis --variants "beta=0.01" --configs 40 --no-diagnosis
     python -m scripts.fixed_beta_diagnosis --list
+    python -m scripts.fixed_beta_diagnosis --paper-totals
 
 Columns of the infeasible-step table (medians and shares over the infeasible episodes; "worst obstacle":
 the one whose constraint alone has the smallest best margin over the lattice):
@@ -41,7 +42,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from crowd_bench.fixed_beta import StepDiagnosis, diagnose_step, fraction
+from crowd_bench.fixed_beta import StepDiagnosis, diagnose_step, episode_totals, fraction
 from crowd_bench.methods import Method, build, get_method
 from crowd_bench.metrics import wilson_interval
 from crowd_bench.profiles import profiled
@@ -50,6 +51,15 @@ from crowd_bench.runner import run_episode
 from crowd_bench.schema import EnvKey, FilterKey, Outcome
 from crowd_bench.seeds import seed_range
 
+PAPER_RATES: dict[str, tuple[float, ...]] = {
+    "Table I: Proposed": (0.917, 1.000, 0.058), "Table I: CVaR(Dist) beta=0.01": (0.008, 0.008, 0.000),
+    "Table I: CVaR(Dist) beta=0.99": (0.575, 0.683, 0.108), "Table I: RCBF(Cone)": (0.267, 0.267, 0.000),
+    "Table I: CBF(Cone)": (0.450, 0.750, 0.300), "Table I: ORCA": (0.417, 0.583), "Table I: CrowdNav": (0.642, 0.358),
+    "Table I: CrowdNav++": (0.833, 0.167), "Table II: Dist-based": (0.859, 1.000, 0.133),
+    "Table II: Cone-based": (0.548, 0.615, 0.067), "Table II: fix beta=0.01": (0.681, 0.689, 0.007),
+    "Table II: fix beta=0.99": (0.741, 0.793, 0.052),
+}
+"""The paper's published SR, FR, CR (SR, CR for the rows without an optimisation)."""
 TABLE2_SETTINGS: dict[str, Any] = {"num_obstacles": 5, "noise_std": 0.05}
 """Table II's setting (env overrides of every episode)."""
 GAMMAS = (0.2, 0.3, 0.5, 1.0)
@@ -271,7 +281,17 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--points", type=int, default=161, help="lattice points per control axis")
     parser.add_argument("--no-diagnosis", action="store_true", help="outcomes only")
     parser.add_argument("--list", action="store_true", help="list the variants and exit")
+    parser.add_argument("--paper-totals", action="store_true",
+                        help="print the episode totals (100..300) each published row of Tables I and II fits, and exit")
     args = parser.parse_args(argv)
+    if args.paper_totals:
+        print("| row | published rates | totals N in 100..300 that every rate fits (k/N to 3 decimals) | 120 fits |")
+        print("|---|---|---|---|")
+        for row, rates in PAPER_RATES.items():
+            totals = episode_totals(rates, 100, 300)
+            shown = ", ".join(map(str, totals[:8])) + (", ..." if len(totals) > 8 else "")
+            print(f"| {row} | {' / '.join(f'{r:.3f}' for r in rates)} | {shown} | {'yes' if 120 in totals else 'no'} |")
+        return
     if args.list:
         for v in VARIANTS.values():
             print(f"{v.name}: preset {v.preset!r}, profile {v.profile}, filter {dict(v.filter_options)}, "

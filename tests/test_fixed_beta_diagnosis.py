@@ -137,3 +137,19 @@ def test_variants_apply_the_profile_then_their_own_overrides():
     assert dict(sensed.env_options) == {"sensor_range": 10.0}
     with pytest.raises(SystemExit):
         script.main(["--variants", "no such variant"])
+
+
+def test_episode_totals_find_the_denominators_a_row_of_rates_fits():
+    # 92/135, 93/135, 1/135 print as 0.681, 0.689, 0.007; no k/120 prints as 0.681
+    assert 135 in fb.episode_totals((0.681, 0.689, 0.007), 100, 300)
+    assert 120 not in fb.episode_totals((0.681, 0.689, 0.007), 100, 300)
+    assert fb.episode_totals((0.5, 0.25), 1, 8) == [4, 8]
+    brute = [n for n in range(100, 131) if any(round(k / n, 3) == 0.917 for k in range(n + 1))]
+    assert fb.episode_totals((0.917,), 100, 130) == brute
+
+
+def test_the_paper_totals_command_prints_every_published_row(capsys):
+    script.main(["--paper-totals"])
+    out = capsys.readouterr().out
+    assert out.count("| Table I:") == 8 and out.count("| Table II") == 4
+    assert "| Table II: fix beta=0.01 | 0.681 / 0.689 / 0.007 | 135, 270, 273 | no |" in out
