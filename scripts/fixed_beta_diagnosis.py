@@ -45,7 +45,7 @@ import numpy as np
 from crowd_bench.fixed_beta import StepDiagnosis, diagnose_step, episode_totals, fraction
 from crowd_bench.methods import Method, build, get_method
 from crowd_bench.metrics import wilson_interval
-from crowd_bench.profiles import profiled
+from crowd_bench.profiles import get_profile, profiled
 from crowd_bench.records import EpisodeRecord
 from crowd_bench.runner import run_episode
 from crowd_bench.schema import EnvKey, FilterKey, Outcome
@@ -82,6 +82,7 @@ class Variant:
         filter_options: ``FilterConfig`` overrides as (field, value) pairs.
         env_options: ``CrowdNavConfig`` overrides as (field, value) pairs.
         profile: a ``crowd_bench.profiles`` profile applied first ("paper": none).
+        without: items of ``profile`` left out.
     """
 
     name: str
@@ -89,10 +90,12 @@ class Variant:
     filter_options: tuple[tuple[str, Any], ...] = ()
     env_options: tuple[tuple[str, Any], ...] = ()
     profile: str = "paper"
+    without: tuple[str, ...] = ()
 
     def method(self) -> Method:
         """The benchmark :class:`Method` of this variant (profile items first, then the variant's overrides)."""
-        base = profiled(get_method(self.preset), self.profile)
+        items = tuple(n for n in get_profile(self.profile).item_names if n not in self.without)
+        base = profiled(get_method(self.preset), self.profile, items=items)
         return dataclasses.replace(
             base, name=self.name,
             filter_options=tuple({**dict(base.filter_options), **dict(self.filter_options)}.items()),
@@ -113,6 +116,8 @@ def _variants() -> dict[str, Variant]:
             Variant(tag, preset),
             Variant(f"{tag} authors' code", preset, profile="authors_code"),
             Variant(f"{tag} authors' code exact", preset, profile="authors_code_exact"),
+            Variant(f"{tag} authors' code without obstacle_speed", preset, profile="authors_code",
+                    without=("obstacle_speed",)),
             Variant(f"{tag} nonlinear", preset, (("nonlinear_solve", True),)),
             Variant(f"{tag} h_k current", preset, (("h_k_obstacle", "current"),)),
             *[Variant(f"{tag} gamma={g:g}", preset, (("gamma", g),)) for g in GAMMAS],

@@ -133,6 +133,8 @@ def test_variants_apply_the_profile_then_their_own_overrides():
     method = script.VARIANTS["beta=0.99 authors' code"].method()
     assert dict(method.env_options)["obstacle_speeds"] == (2.0,)
     assert method.filter == "w/o adaptation: beta=0.99" and dict(method.filter_options)["velocity_bound"] == "dcbf"
+    without = script.VARIANTS["beta=0.99 authors' code without obstacle_speed"].method()
+    assert "obstacle_speeds" not in dict(without.env_options) and dict(without.env_options)["num_samples"] == 15
     sensed = script.VARIANTS["beta=0.01 sensor 10 m"].method()
     assert dict(sensed.env_options) == {"sensor_range": 10.0}
     with pytest.raises(SystemExit):
