@@ -104,7 +104,7 @@ class Variant:
 
 
 PRESETS = {"beta=0.01": "w/o adaptation: beta=0.01", "beta=0.99": "w/o adaptation: beta=0.99",
-           "Proposed": "Proposed"}
+           "Proposed": "Proposed", "dist beta=0.01": "CVaR(Dist) beta=0.01", "dist beta=0.99": "CVaR(Dist) beta=0.99"}
 """Tag -> preset of the rows the variants are made for."""
 
 
