@@ -132,6 +132,8 @@ def _variants() -> dict[str, Variant]:
             Variant(f"{tag} margin 0.1", preset, (("margin", 0.1),)),
             Variant(f"{tag} robot r 0.3", preset, env_options=(("robot_radius", 0.3),)),
             Variant(f"{tag} velocity dcbf", preset, (("velocity_bound", "dcbf"),)),
+            *[Variant(f"{tag} velocity dcbf pred std {s:g}", preset, (("velocity_bound", "dcbf"),),
+                      (("prediction_std", s),)) for s in PREDICTION_STDS if s > 0],
             *[Variant(f"{tag} sensor {r:g} m", preset, env_options=(("sensor_range", r),)) for r in SENSOR_RANGES],
             Variant(f"{tag} max speed 1", preset, env_options=(("max_speed", 1.0),)),
             Variant(f"{tag} cooperative", preset, env_options=(("cooperative", True),)),
