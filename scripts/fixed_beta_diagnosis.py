@@ -27,7 +27,9 @@ feasible``: share where every obstacle's constraint holds at one lattice control
 ``budget``,
 ``approach``, ``spread`` [m^2]: the worst obstacle's best margin split as budget - approach - spread
 (:class:`crowd_bench.fixed_beta.ObstacleReport`): the decay budget gamma h_k, the fall of the noise-free barrier
-over the step at the best control, and the extra fall the spread of the samples at the filter's level adds.
+over the step at the best control, and the extra fall the spread of the samples at the filter's level adds;
+``deficit``: ``-max_u min_i (CVaR_i(u) - rhs_i)`` over the lattice [m^2], by how much the best control misses;
+``within 1e-4``: share of steps whose deficit is within a local solver's default constraint tolerance.
 """
 
 from __future__ import annotations
@@ -68,6 +70,8 @@ PREDICTION_STDS = (0.0, 0.01, 0.025)
 """Prediction-sample spreads [m] of the sensitivity variants (default: the true noise sigma = 0.05 m)."""
 SENSOR_RANGES = (6.0, 7.5, 10.0, 17.0)
 """Sensor ranges [m] of the sensitivity variants (the paper's is 5 m; 17 m covers the 12 m arena's diagonal)."""
+SOLVER_TOLERANCE = 1e-4
+"""Constraint violation [m^2] a local NLP solver accepts as feasible (IPOPT's default ``constr_viol_tol``)."""
 NEW_OBSTACLE_STEPS = 10
 """An obstacle in range for at most this many steps counts as newly sensed."""
 
@@ -248,8 +252,8 @@ OUTCOME_HEADER = ("| variant | episodes | SR [95% CI] | FR [95% CI] | CR [95% CI
                   "|---|---|---|---|---|---|")
 DIAGNOSIS_HEADER = ("| variant | infeasible | step | <=1 s | active before | speed | robot closing | in zone | "
                     "closing | gap | Delta | v_o | new | lattice feasible | one alone | mean feasible | "
-                    "joint mean feasible | budget | approach | spread |\n"
-                    "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+                    "joint mean feasible | budget | approach | spread | deficit | within 1e-4 |\n"
+                    "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
 
 
 def _median(values: list[float]) -> str:
@@ -276,7 +280,8 @@ def diagnosis_row(name: str, results: list[EpisodeResult]) -> str:
             f"{share([x.lattice_feasible for x in d])} | {share([x.infeasible_alone > 0 for x in d])} | "
             f"{share([o.best_margin_mean >= 0 for o in w])} | {share([x.lattice_feasible_mean for x in d])} | "
             f"{_median([o.budget for o in w])} | {_median([o.approach_cost for o in w])} | "
-            f"{_median([o.spread_cost for o in w])} |")
+            f"{_median([o.spread_cost for o in w])} | {_median([-x.best_joint_margin for x in d])} | "
+            f"{share([x.best_joint_margin >= -SOLVER_TOLERANCE for x in d])} |")
 
 
 def main(argv: Sequence[str] | None = None) -> None:
