@@ -57,23 +57,18 @@ def lower_cvar(values: np.ndarray, weights: np.ndarray, beta: np.ndarray | float
     return np.sum(taken * v, axis=-1) / beta
 
 
-def zone_inflation(p_rel: np.ndarray, v_rel: np.ndarray, kappa: float, scale: np.ndarray | float) -> np.ndarray:
-    """Delta = scale softplus_kappa(-cos(p_rel, v_rel)), shape (...) for vectors of shape (..., 2)."""
-    pn = np.hypot(p_rel[..., 0], p_rel[..., 1])
-    vn = np.hypot(v_rel[..., 0], v_rel[..., 1])
-    ok = (pn > ZERO_NORM) & (vn > ZERO_NORM)
-    dot = p_rel[..., 0] * v_rel[..., 0] + p_rel[..., 1] * v_rel[..., 1]
-    cos = np.where(ok, dot / np.where(ok, pn * vn, 1.0), 0.0)
-    return np.asarray(scale) * np.logaddexp(0.0, -kappa * cos) / kappa
-
-
 def cosine(p_rel: np.ndarray, v_rel: np.ndarray) -> np.ndarray:
-    """cos(p_rel, v_rel), 0 where a norm is below :data:`ZERO_NORM`; shape (...)."""
+    """cos(p_rel, v_rel), 0 where a norm is below :data:`ZERO_NORM`; shape (...) for (..., 2) vectors."""
     pn = np.hypot(p_rel[..., 0], p_rel[..., 1])
     vn = np.hypot(v_rel[..., 0], v_rel[..., 1])
     ok = (pn > ZERO_NORM) & (vn > ZERO_NORM)
     dot = p_rel[..., 0] * v_rel[..., 0] + p_rel[..., 1] * v_rel[..., 1]
     return np.where(ok, dot / np.where(ok, pn * vn, 1.0), 0.0)
+
+
+def zone_inflation(p_rel: np.ndarray, v_rel: np.ndarray, kappa: float, scale: np.ndarray | float) -> np.ndarray:
+    """Delta = scale softplus_kappa(-cos(p_rel, v_rel)), shape (...) for vectors of shape (..., 2)."""
+    return np.asarray(scale) * np.logaddexp(0.0, -kappa * cosine(p_rel, v_rel)) / kappa
 
 
 @dataclass(frozen=True)
