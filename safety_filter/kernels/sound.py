@@ -5,7 +5,9 @@ One loop over the envs of a batch (leading axis B, in-range rows ``index[b, :cou
 order:
 
 * ``h_k`` against the current obstacle after the look-ahead (:func:`safety_filter.certify.relative_now`)
-  and the right-hand sides of the stacked families (barrier, guarantee, contact);
+  and the right-hand sides of the stacked families (barrier, guarantee, contact); with ``second_order``
+  the barrier and guarantee families are ``psi = h(after a drift of dt) - (1 - gamma) h`` and their
+  right-hand sides ``(1 - gamma_2) psi(x_k)`` (``F_SHIFT``, ``F_BASE_WEIGHT``, ``F_GAMMA2``);
 * the stacked linearisation about a control with the look-ahead Jacobians
   (:func:`safety_filter.barriers.lookahead`) for the barrier kinds of :data:`BARRIER_CODES`, and
   ``beta_bar_u`` per obstacle (:func:`.cvar.beta_bar_rows`);
