@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+from collections.abc import Callable
 from pathlib import Path
 
 Setting = tuple[int, float]
@@ -45,7 +46,7 @@ def variant_name(row: dict[str, str]) -> str:
     return " ".join(parts)
 
 
-def read_rates(path: Path, label) -> dict[Setting, dict[str, Rates]]:
+def read_rates(path: Path, label: Callable[[dict[str, str]], str]) -> dict[Setting, dict[str, Rates]]:
     """``{(N, sigma): {label: (SR, CR, timeout)}}`` of a sweep summary CSV; ``label(row)`` names a row."""
     out: dict[Setting, dict[str, Rates]] = {}
     with path.open(newline="") as f:

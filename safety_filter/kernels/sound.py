@@ -148,13 +148,11 @@ def _next_state(p0, v0, bp, bv, u0, u1):
 
 
 @numba.njit(cache=True)
-def _look_row(code, px, py, vx, vy, horizon, mode, kappa, r2, scale, bp, bv):
-    """One look-ahead barrier row at a relative state: ``(h, dh/du0, dh/du1, h_dist, delta)``.
+def _row_at(code, qx, qy, d00, d01, d10, d11, vx, vy, kappa, r2, scale, bv):
+    """One barrier row at the look-ahead position ``(qx, qy)`` (u-Jacobian ``d``): ``(h, dh/du0, dh/du1, h^D, Delta)``.
 
-    ``code`` is the barrier kind (``DISTANCE`` for the guarantee family); ``bp`` is ``d p_rel / du`` of the
-    relative position given (``Bp`` plus a drift step's ``shift Bv``).
+    ``code`` is the barrier kind (``DISTANCE`` for the guarantee family).
     """
-    qx, qy, d00, d01, d10, d11 = lookahead_jacobian(px, py, vx, vy, horizon, mode, bp, bv)
     if code == DISTANCE:
         hpx, hpy = 2.0 * qx, 2.0 * qy
         h = qx * qx + qy * qy - r2
@@ -173,15 +171,22 @@ def _linearise(u0, u1, fam, code, horizon, mode, shift, bw, kappa, smp, ov, r2, 
     The stacked rows go into ``a``, ``gx``, ``gy`` (K n, L), the barrier family's h^D and Delta on the
     samples (at x_{k+1}, no drift) into ``hd``, ``dl`` (n, L). With ``bw != 0`` the barrier and guarantee
     rows are second order: the value after a drift of ``shift`` s minus ``bw`` times the value without it.
+    The look-ahead position and its Jacobian are computed once per sample (and once after the drift) and
+    shared by the families.
     """
     n, L = smp.shape[0], smp.shape[1]
     nf = fam.shape[0]
     pn0, pn1, vn0, vn1 = _next_state(p0, v0, bp, bv, u0, u1)
-    bps = bp + shift * bv
+    bps = bp + shift * bv  # d p_rel / du after the drift step
     for i in range(n):
         vx, vy = vn0 - ov[i, 0], vn1 - ov[i, 1]
         for j in range(L):
             px, py = pn0 - smp[i, j, 0], pn1 - smp[i, j, 1]
+            qx, qy, d00, d01, d10, d11 = lookahead_jacobian(px, py, vx, vy, horizon, mode, bp, bv)
+            sx = sy = s00 = s01 = s10 = s11 = 0.0
+            if bw != 0.0:
+                sx, sy, s00, s01, s10, s11 = lookahead_jacobian(px + shift * vx, py + shift * vy, vx, vy, horizon,
+                                                                mode, bps, bv)
             for f in range(nf):
                 row = f * n + i
                 if fam[f] == FAMILY_CONTACT:  # the contact family has T = 0
@@ -190,13 +195,13 @@ def _linearise(u0, u1, fam, code, horizon, mode, shift, bw, kappa, smp, ov, r2, 
                     g1 = 2.0 * px * bp[0, 1] + 2.0 * py * bp[1, 1]
                 else:
                     kind = DISTANCE if fam[f] == FAMILY_GUARANTEE else code
-                    h, g0, g1, hdist, delta = _look_row(kind, px, py, vx, vy, horizon, mode, kappa, r2[i], scale[i],
-                                                        bp, bv)
+                    h, g0, g1, hdist, delta = _row_at(kind, qx, qy, d00, d01, d10, d11, vx, vy, kappa, r2[i],
+                                                      scale[i], bv)
                     if fam[f] == FAMILY_BARRIER:
                         hd[i, j], dl[i, j] = hdist, delta
                     if bw != 0.0:
-                        hs, gs0, gs1, _, _ = _look_row(kind, px + shift * vx, py + shift * vy, vx, vy, horizon, mode,
-                                                       kappa, r2[i], scale[i], bps, bv)
+                        hs, gs0, gs1, _, _ = _row_at(kind, sx, sy, s00, s01, s10, s11, vx, vy, kappa, r2[i],
+                                                     scale[i], bv)
                         h, g0, g1 = hs - bw * h, gs0 - bw * g0, gs1 - bw * g1
                 gx[row, j] = g0
                 gy[row, j] = g1
@@ -266,12 +271,18 @@ def _true_cvar(u0, u1, kind, T, mode, shift, bw, kappa, smp, w, ov, r2, scale, p
 
 
 @numba.njit(cache=True)
-def _look_value(kind, px, py, vx, vy, T, mode, kappa, r2, scale) -> float:
-    """The true barrier ``kind`` at the look-ahead position of one relative state."""
-    qx, qy = lookahead_position(px, py, vx, vy, T, mode)
+def _value_at(kind, qx, qy, vx, vy, kappa, r2, scale) -> float:
+    """The true barrier ``kind`` at the look-ahead position ``(qx, qy)``."""
     if kind == DISTANCE:
         return qx * qx + qy * qy - r2
     return barrier(kind, qx, qy, vx, vy, r2, kappa, scale)[0]
+
+
+@numba.njit(cache=True)
+def _look_value(kind, px, py, vx, vy, T, mode, kappa, r2, scale) -> float:
+    """The true barrier ``kind`` at the look-ahead position of one relative state."""
+    qx, qy = lookahead_position(px, py, vx, vy, T, mode)
+    return _value_at(kind, qx, qy, vx, vy, kappa, r2, scale)
 
 
 @numba.njit(cache=True)
@@ -371,14 +382,13 @@ def _grid_margins(fam, code, horizon, mode, shift, bw, kappa, smp, w, ov, r2, sc
                 vx, vy = vn0 - ov[i, 0], vn1 - ov[i, 1]
                 for j in range(L):
                     px, py = pn0 - smp[i, j, 0], pn1 - smp[i, j, 1]
-                    hb[j] = _look_value(code, px, py, vx, vy, horizon, mode, kappa, r2[i], scale[i])
-                    hg[j] = _look_value(DISTANCE, px, py, vx, vy, horizon, mode, kappa, r2[i], scale[i])
+                    qx, qy = lookahead_position(px, py, vx, vy, horizon, mode)
+                    hb[j] = _value_at(code, qx, qy, vx, vy, kappa, r2[i], scale[i])
+                    hg[j] = _value_at(DISTANCE, qx, qy, vx, vy, kappa, r2[i], scale[i])
                     if bw != 0.0:
-                        sx, sy = px + shift * vx, py + shift * vy
-                        hb[j] = (_look_value(code, sx, sy, vx, vy, horizon, mode, kappa, r2[i], scale[i])
-                                 - bw * hb[j])
-                        hg[j] = (_look_value(DISTANCE, sx, sy, vx, vy, horizon, mode, kappa, r2[i], scale[i])
-                                 - bw * hg[j])
+                        sx, sy = lookahead_position(px + shift * vx, py + shift * vy, vx, vy, horizon, mode)
+                        hb[j] = _value_at(code, sx, sy, vx, vy, kappa, r2[i], scale[i]) - bw * hb[j]
+                        hg[j] = _value_at(DISTANCE, sx, sy, vx, vy, kappa, r2[i], scale[i]) - bw * hg[j]
                     hc[j] = px * px + py * py - r2[i]
                 for f in range(nf):
                     if fam[f] == FAMILY_BARRIER:
