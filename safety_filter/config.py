@@ -35,7 +35,7 @@ from .barriers import LOOKAHEAD_MODES, Barrier
 RISK_POLICIES = ("fixed", "adaptive", "mean", "worst")
 ADAPTIVE_SEARCHES = ("grid", "bisection")
 ON_INFEASIBLE = ("fallback", "raise")
-FALLBACKS = ("least_violating", "brake", "nominal", "min_risk")
+FALLBACKS = ("least_violating", "brake", "nominal", "min_risk", "first_order")
 FORMULATIONS = ("paper", "sound")
 ZONE_VARIANTS = ("relative", "obstacle_speed")
 DELTA_TAILS = ("lower", "upper")
@@ -170,7 +170,9 @@ class FilterConfig:
             largest allowed risk levels, then closest to the nominal), "brake" (double integrator:
             clip(-v/dt); holonomic: zero velocity), "nominal" (the clipped nominal control) or
             "min_risk" (:mod:`safety_filter.fallback`: the candidate control with the largest predicted
-            clearance, braking included).
+            clearance, braking included) or "first_order" (second-order sound configs only: the
+            first-order sound step of the same config where it finds a certified control, else
+            "min_risk").
         fallback_grid: points per axis of the "min_risk" candidate grid.
     Liveness (see :mod:`safety_filter.liveness`):
         liveness: add a tangential bias to the nominal after a deadlock.
@@ -283,6 +285,11 @@ class FilterConfig:
         _integer("refine_iters", self.refine_iters, 0, 100)
         _number("certify_tol", self.certify_tol, 0.0, 1e-2, low_open=True)
         _number("second_order_gamma", self.second_order_gamma, 0.0, 1.0, low_open=True)
+        if self.fallback == "first_order" and not self.second_order:
+            raise ValueError(
+                f"FilterConfig.fallback = 'first_order' is not allowed with second_order={self.second_order!r}; "
+                "use second_order=True (formulation='sound') or another fallback of " + repr(FALLBACKS)
+            )
         if self.second_order and self.formulation != "sound":
             raise ValueError(
                 f"FilterConfig.second_order = True is not allowed with formulation={self.formulation!r}; "

@@ -24,6 +24,8 @@ returns the safe control with a :class:`FilterInfo`. Per step:
    an infeasible step.
 7. If nothing is feasible: the fallback action (``FilterConfig.fallback``), ``feasible=False``,
    ``fallback=True``; or :class:`~safety_filter.errors.InfeasibleError` with ``on_infeasible="raise"``.
+   ``fallback="first_order"`` (second-order sound configs) first tries the first-order sound step of
+   the same config and returns its control where that step certifies one (``status="first_order"``).
 8. Certification (every preset, every step): :func:`safety_filter.certify.certify` re-evaluates the
    true barrier constraint(s) and the contact condition at the returned control (``certified``).
 
@@ -68,6 +70,7 @@ Infeasible steps report ``beta_k`` as the largest level that was tried (``max_i 
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass, field
 from typing import Any
@@ -92,6 +95,9 @@ NOMINAL_BOUND = 1e4
 """Per-axis bound [physical units] the nominal control is clipped to before solving: 10 times the largest
 control box (``dynamics.MAX_LIMIT``), so ``clip(u_nominal, box)`` is unchanged, and small enough for the solvers."""
 
+
+FIRST_ORDER_STATUS = "first_order"
+"""``FilterInfo.status`` of an infeasible step whose control the ``fallback="first_order"`` cascade chose."""
 
 PER_OBSTACLE_INFO = ("in_range", "h_k", "cvar", "delta", "r_safe", "levels", "beta_bar_u_per_obstacle", "rhs",
                      "cvar_dist", "cvar_true", "margin")
@@ -133,7 +139,8 @@ class FilterInfo:
         feasible: a control satisfying every CVaR constraint (within tolerance) was found.
         intervened: ``u_safe`` differs from the clipped nominal (by more than 1e-9).
         u_nominal, u_safe: shape (2,).
-        status: solver status ("solved", "infeasible", "inconclusive", "no_obstacles", ...).
+        status: solver status ("solved", "infeasible", "inconclusive", "no_obstacles", ...;
+            "first_order": the first-order cascade of ``fallback="first_order"`` chose ``u_safe``).
         num_solves: backend calls (search, re-linearisation and fallback).
         solve_time: wall time of the whole filter step [s].
         num_in_range: obstacles used.
@@ -232,6 +239,8 @@ class SafetyFilter:
         self._risk_policy: tuple[FilterConfig, RiskPolicy] | None = None
         self._compiled_cache: tuple[tuple[FilterConfig, bool], bool] | None = None
         self._zone_cache: tuple[FilterConfig, bool] | None = None
+        self._first_order_filter: SafetyFilter | None = None  # the fallback="first_order" cascade's filter
+        self._first_order_parent: FilterConfig | None = None
 
     def _new_monitor(self) -> LivenessMonitor | None:
         """A fresh liveness monitor from the config (None when ``liveness`` is off)."""
@@ -587,8 +596,8 @@ class SafetyFilter:
             return model.u0, self._info_without_obstacles(model)
         step_fn = self._sound_step if self.config.formulation == "sound" else self._paper_step
         step = step_fn(model.scene, model.barrier, model.u_target, model.u0, model.lower, model.upper)
-        u, violation, extra_solves = self._execute(model, step)
-        return u, self._info(model, step, u, violation, extra_solves)
+        done = self._execute(model, step)
+        return done.u, self._info(model, step, done)
 
     def _compiled_paper_step(self) -> bool:
         """Whether a step goes to the fused compiled kernel first (:func:`safety_filter.batch.compiled_step`).
@@ -601,18 +610,41 @@ class SafetyFilter:
             cached = self._compiled_cache = (key, batch.compiled_supports(self))
         return cached[1]
 
-    def _execute(self, model: StepModel, step: StepOutcome) -> tuple[np.ndarray, float, int]:
-        """The control to return (the solution, or the fallback), clipped to the box: ``(u, violation, solves)``."""
+    def _execute(self, model: StepModel, step: StepOutcome) -> Executed:
+        """The control to return (the solution, or the fallback), clipped to the box."""
         if step.feasible:
-            return np.clip(step.u, model.lower, model.upper), 0.0, 0
+            return Executed(np.clip(step.u, model.lower, model.upper), 0.0, 0, step.status)
         if self.config.on_infeasible == "raise":
             raise InfeasibleError(
                 f"no control satisfies the CVaR barrier constraints of {model.scene.num_obstacles} obstacle(s) at "
                 f"risk levels up to {float(np.max(step.levels)):.4g} (status {step.status!r})"
             )
+        if self.config.fallback == "first_order":
+            u = self._first_order_control(model)
+            if u is not None:
+                violation = float(max(np.max(step.problem.violation(u, step.row_levels)), 0.0))
+                return Executed(u, violation, 0, FIRST_ORDER_STATUS)
         u, violation, extra = self._fallback(step.problem, step.row_levels, step.pool, model.scene, model.barrier,
                                              step.levels)
-        return np.clip(u, model.lower, model.upper), violation, extra
+        return Executed(np.clip(u, model.lower, model.upper), violation, extra, step.status)
+
+    def _first_order_control(self, model: StepModel) -> np.ndarray | None:
+        """The ``fallback="first_order"`` cascade: the first-order sound step's certified control, or None.
+
+        The same config with ``second_order=False`` (no liveness of its own: ``model`` already carries this
+        step's bias) decides the prepared step, on the compiled path where enabled.
+        """
+        child = self._first_order_filter
+        if child is None or self._first_order_parent is not self.config:
+            cfg = dataclasses.replace(self.config, second_order=False, fallback="min_risk", on_infeasible="raise",
+                                      liveness=False)
+            child = self._first_order_filter = SafetyFilter(cfg, self.dynamics)
+            self._first_order_parent = self.config
+        try:
+            u, info = child.decide(model)
+        except InfeasibleError:
+            return None
+        return np.clip(u, model.lower, model.upper) if info.certified else None
 
     def _info_without_obstacles(self, model: StepModel) -> FilterInfo:
         """The :class:`FilterInfo` of a step with nothing in range (the clipped nominal is returned)."""
@@ -628,10 +660,10 @@ class SafetyFilter:
             certified=True,  # nothing in range: no contact to predict
         )
 
-    def _info(self, model: StepModel, step: StepOutcome, u: np.ndarray, violation: float,
-              extra_solves: int) -> FilterInfo:
-        """Certify the returned control ``u`` and pack the step's :class:`FilterInfo`."""
+    def _info(self, model: StepModel, step: StepOutcome, done: Executed) -> FilterInfo:
+        """Certify the returned control ``done.u`` and pack the step's :class:`FilterInfo`."""
         scene, barrier = model.scene, model.barrier
+        u = done.u
         n = scene.num_obstacles
         cv = step.cvar_lin
         if cv is None or not np.array_equal(step.u, u):
@@ -646,8 +678,8 @@ class SafetyFilter:
             intervened=bool(np.max(np.abs(u - model.u_clipped)) > 1e-9),
             u_nominal=model.u_nominal,
             u_safe=u.copy(),
-            status=step.status,
-            num_solves=step.num_solves + extra_solves,
+            status=done.status,
+            num_solves=step.num_solves + done.solves,
             solve_time=time.perf_counter() - model.started,
             num_in_range=n,
             in_range=scene.in_range,
@@ -657,7 +689,7 @@ class SafetyFilter:
             r_safe=full(barrier.r_safe),
             levels=full(step.levels),
             beta_bar_u_per_obstacle=full(step.bb),
-            violation=float(violation),
+            violation=float(done.violation),
             certified=bool(cert.certified),
             fallback=not step.feasible,
             rhs=full(step.families[0].rhs),
@@ -700,6 +732,23 @@ class StepModel:
     upper: np.ndarray
     liveness_bias: np.ndarray
     started: float
+
+
+@dataclass(frozen=True)
+class Executed:
+    """The control a step returns and how it was chosen (:meth:`SafetyFilter._execute`).
+
+    Attributes:
+        u: the control, shape (2,), within the box.
+        violation: relaxation of the step's constraints at ``u`` (0 when feasible).
+        solves: backend calls the fallback added.
+        status: the step's status, or :data:`FIRST_ORDER_STATUS` where the first-order cascade chose ``u``.
+    """
+
+    u: np.ndarray
+    violation: float
+    solves: int
+    status: str
 
 
 @dataclass(frozen=True)

@@ -324,8 +324,8 @@ def not_found(sf: SafetyFilter, model: StepModel, out: KernelOutput, env: int,
         problem=problem, pool=None, num_solves=int(out.num_solves[env]), h_k=sound.h_k, delta_k=sound.delta_k,
         samples=scene.samples, weights=scene.weights, cvar_lin=None,
     )
-    u, violation, extra = sf._execute(model, step)
-    return u, sf._info(model, step, u, violation, extra)
+    done = sf._execute(model, step)
+    return done.u, sf._info(model, step, done)
 
 
 # ------------------------------------------------------------------------------------------ batch
