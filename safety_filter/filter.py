@@ -364,7 +364,7 @@ class SafetyFilter:
         """
         kind = self.config.fallback
         lo, hi = problem.lower, problem.upper
-        if kind == "min_risk":
+        if kind in ("min_risk", "first_order"):  # "first_order": the cascade found nothing (see _execute)
             choice = fallback.min_risk(model, scene, self.dynamics, (lo, hi), problem.u_nominal, obstacle_levels,
                                        self.config.lookahead, self.config.fallback_grid, self.config.lookahead_mode)
             return choice.u, float(max(np.max(problem.violation(choice.u, levels)), 0.0)), 0

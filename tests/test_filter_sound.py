@@ -18,6 +18,7 @@ from safety_filter import (
     SafetyFilterWrapper,
     make_config,
 )
+from safety_filter import kernels
 from safety_filter.fallback import min_risk
 from safety_filter.liveness import LivenessMonitor
 from safety_filter.problem import BarrierModel, Scene
@@ -428,3 +429,64 @@ def test_dense_crowd_options_are_validated_and_the_preset_is_second_order():
     with pytest.raises(ValueError, match="lookahead_mode"):
         make_config(SOUND, lookahead_mode="stop")
     assert make_config(SOUND, lookahead_mode="braking").lookahead_mode == "braking"
+
+
+# ---------------------------------------------------------------- the first-order cascade fallback
+def _cascade_scenes(seeds: tuple[int, ...] = (30037, 20013, 20107), steps: int = 60):
+    """Observations and go-to-goal nominals of rollouts (5 obstacles, sigma 0.05) whose fast approaches make
+    the second-order condition infeasible, driven by the cascade filter itself."""
+    env = gym.make("CrowdNav-CVaR-v0", num_obstacles=5, noise_std=0.05)
+    sf = SafetyFilter(SOUND, DoubleIntegrator(), liveness=False, fallback="first_order")
+    policy = GoToGoal.for_env(env)
+    for seed in seeds:
+        obs, _ = env.reset(seed=seed)
+        for _ in range(steps):
+            u_nom = policy.act(obs)
+            yield obs, u_nom
+            obs, _, terminated, truncated, _ = env.step(sf.filter(obs, u_nom)[0])
+            if terminated or truncated:
+                break
+
+
+@pytest.mark.parametrize("compiled", [False, True])
+def test_first_order_cascade_returns_the_first_order_steps_certified_control(compiled):
+    """Where the second-order step is infeasible, fallback="first_order" returns the first-order step's control
+    if that step certifies one (status "first_order", an own CVaR predicts no contact at its levels), else the
+    min-risk action; feasible steps are those of the preset. Both cases occur in the scenes."""
+    saved = kernels.use_compiled()
+    kernels.set_compiled(compiled)
+    try:
+        cascade = SafetyFilter(SOUND, DoubleIntegrator(), liveness=False, fallback="first_order")
+        plain = SafetyFilter(SOUND, DoubleIntegrator(), liveness=False)
+        first = SafetyFilter(SOUND, DoubleIntegrator(), liveness=False, second_order=False)
+        used = not_used = 0
+        for obs, u_nom in _cascade_scenes():
+            u, info = cascade.filter(obs, u_nom)
+            u_plain, info_plain = plain.filter(obs, u_nom)
+            assert info.feasible == info_plain.feasible
+            if info.feasible:
+                np.testing.assert_array_equal(u, u_plain)
+                continue
+            assert info.fallback
+            u_first, info_first = first.filter(obs, u_nom)
+            if info_first.feasible and info_first.certified:
+                used += 1
+                assert info.status == "first_order"
+                np.testing.assert_allclose(u, u_first, atol=1e-12)
+                assert np.all(own_contact_cvar(obs, u, info_first.levels) >= -1e-6)
+            else:
+                not_used += 1
+                assert info.status != "first_order"
+                np.testing.assert_allclose(u, u_plain, atol=1e-12)
+        assert used > 0 and not_used > 0
+    finally:
+        kernels.set_compiled(saved)
+
+
+def test_first_order_cascade_is_validated():
+    """The cascade needs a second-order sound config; the error names the field."""
+    with pytest.raises(ValueError, match="fallback"):
+        make_config(SOUND, second_order=False, fallback="first_order")
+    with pytest.raises(ValueError, match="fallback"):
+        FilterConfig(fallback="first_order")
+    assert make_config(SOUND, fallback="first_order").fallback == "first_order"
