@@ -37,6 +37,11 @@ POLICIES = ("nominal", "orca", *RL_POLICIES, *RISK_POLICIES)
 HOLONOMIC_RL_ENV = (("max_speed", 1.5),)
 """Env overrides the shipped holonomic RL policies were trained with (their json's ``env``)."""
 ROBOTS = ("double_integrator", "holonomic")
+EARLIER_LIVENESS = (("liveness_bias", 2.0), ("stall_speed", 0.05), ("stall_time", 2.0))
+"""The sound preset's deadlock rule before the liveness choice of docs/PROTOCOL.md 2b (bias 2 after 2 s below
+0.05 m/s). The holonomic RL + sound filter rows keep it (they were measured, and the sound-trained policies
+trained, with it; the holonomic robot's bias is a velocity [m/s] and was not re-chosen), and so do the studies
+run before that choice (their sweeps and ``scripts/sound_filter_study.py`` pin it)."""
 
 
 @dataclass(frozen=True)
@@ -187,9 +192,9 @@ METHODS: dict[str, Method] = {
         Method("Proposed (sound, first order)", "nominal", "Proposed (sound)",
                filter_options=(("second_order", False),)),
         Method("CrowdNav + sound filter", "crowdnav-holonomic", "Proposed (sound)", robot="holonomic",
-               env_options=HOLONOMIC_RL_ENV),
+               env_options=HOLONOMIC_RL_ENV, filter_options=EARLIER_LIVENESS),
         Method("CrowdNav++ + sound filter", "crowdnav++-holonomic", "Proposed (sound)", robot="holonomic",
-               env_options=HOLONOMIC_RL_ENV),
+               env_options=HOLONOMIC_RL_ENV, filter_options=EARLIER_LIVENESS),
         Method("CrowdNav (double integrator)", "crowdnav"),
         Method("CrowdNav (double integrator) + filter", "crowdnav", "Proposed"),
         Method("CrowdNav++ (double integrator)", "crowdnav++"),
@@ -197,9 +202,11 @@ METHODS: dict[str, Method] = {
         Method("CrowdNav + learned risk", "crowdnav-learned-risk", "Proposed"),
         Method("CrowdNav (trained with filter) + filter", "crowdnav-filter-trained", "Proposed"),
         Method("CrowdNav (trained with sound filter) + sound filter", "crowdnav-holonomic-sound-trained",
-               "Proposed (sound)", robot="holonomic", env_options=HOLONOMIC_RL_ENV),
+               "Proposed (sound)", robot="holonomic", env_options=HOLONOMIC_RL_ENV,
+               filter_options=EARLIER_LIVENESS),
         Method("CrowdNav++ (trained with sound filter) + sound filter", "crowdnav++-holonomic-sound-trained",
-               "Proposed (sound)", robot="holonomic", env_options=HOLONOMIC_RL_ENV),
+               "Proposed (sound)", robot="holonomic", env_options=HOLONOMIC_RL_ENV,
+               filter_options=EARLIER_LIVENESS),
         Method("CrowdNav + learned risk (dense)", "crowdnav-learned-risk-dense", "Proposed"),
         Method("CrowdNav++ + learned risk", "crowdnav++-learned-risk", "Proposed"),
         _filtered("w/o zone: Dist-based"),

@@ -344,7 +344,7 @@ PRESETS: dict[str, FilterConfig] = {
     "Proposed (sound)": FilterConfig(
         barrier="closing_zone", risk="adaptive", beta_u=0.5, formulation="sound", h_k_obstacle="current",
         lookahead=1.0, fallback="min_risk", liveness=True, relinearize_iters=2, second_order=True,
-        second_order_gamma=0.15,
+        second_order_gamma=0.15, stall_speed=0.15, stall_time=1.0, liveness_bias=6.0,
     ),
 }
 """The methods of the paper's Tables I and II, by name, and the sound preset (:mod:`safety_filter.sound`)."""

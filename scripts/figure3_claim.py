@@ -1,6 +1,7 @@
 """The paper's Figure 3 claim for the sound preset: the choice on DEVELOPMENT configurations, the check on TEST ones.
 
-Reads the summaries of ``sweeps/dev_sound_second_order.toml`` (variants of ``"Proposed (sound)"``) and
+Reads the summaries of ``sweeps/dev_sound_second_order.toml``, ``dev_sound_cascade.toml`` and
+``dev_sound_liveness_claim.toml`` (variants of ``"Proposed (sound)"``, :data:`VARIANT_SWEEPS`) and
 ``sweeps/dev_filters.toml`` (the other filter methods) under ``docs/results/dev_sound`` and prints, per
 Figure 3 setting, SR / CR / timeout of every variant and filter, then for each variant the settings where
 it has the lowest CR of all filters (ties count) AND an SR at least that of every other filter (the
@@ -8,6 +9,8 @@ paper's Figure 3 claim, issue target of the deploy protocol). The rule that chos
 settings meeting both; the Table I setting (5 obstacles, sigma 0.05) must keep CR <= 0.01.
 
     crowd-cvar-benchmark --sweep sweeps/dev_sound_second_order.toml --out docs/results/dev_sound --vector-envs 8
+    crowd-cvar-benchmark --sweep sweeps/dev_sound_cascade.toml --out docs/results/dev_sound --vector-envs 8
+    crowd-cvar-benchmark --sweep sweeps/dev_sound_liveness_claim.toml --out docs/results/dev_sound --vector-envs 8
     crowd-cvar-benchmark --sweep sweeps/dev_filters.toml --out docs/results/dev_sound --vector-envs 8
     python -m scripts.figure3_claim
 
@@ -34,6 +37,15 @@ def _blank(value: str | None) -> bool:
     return value in (None, "", "-", "None", "nan")
 
 
+VARIANT_SWEEPS: tuple[tuple[str, str | None], ...] = (
+    ("dev_sound_second_order_summary.csv", None),
+    ("dev_sound_cascade_summary.csv", None),
+    ("dev_sound_liveness_claim_summary.csv", "sound 2nd order T=1.0 gamma2=0.15 stall 0.15 m/s over 1 s, bias 6"),
+)
+"""Summaries of sound-preset variants, each with the label of its one variant where the sweep fixes (does not
+sweep) the filter fields, else None: the rows are named by their swept fields (:func:`variant_name`)."""
+
+
 def variant_name(row: dict[str, str]) -> str:
     """A readable label of a sound-preset variant row: its swept filter fields."""
     first = row.get("filter.second_order") in ("False", "false")
@@ -43,6 +55,8 @@ def variant_name(row: dict[str, str]) -> str:
     if not first:
         gamma2 = row.get("filter.second_order_gamma")
         parts.append(f"gamma2={'0.1' if _blank(gamma2) else gamma2}")
+    if row.get("filter.fallback") not in (None, "", "-", "min_risk"):
+        parts.append(f"fallback={row['filter.fallback']}")
     return " ".join(parts)
 
 
@@ -102,7 +116,12 @@ def main(argv: list[str] | None = None) -> None:
     if args.test is not None:
         test_table(args.test, args.method)
         return
-    variants = read_rates(args.dir / "dev_sound_second_order_summary.csv", variant_name)
+    variants: dict[Setting, dict[str, Rates]] = {}
+    for name, label in VARIANT_SWEEPS:
+        path = args.dir / name
+        if path.exists():
+            for setting, cells in read_rates(path, variant_name if label is None else lambda row, x=label: x).items():
+                variants.setdefault(setting, {}).update(cells)
     filters = read_rates(args.dir / "dev_filters_summary.csv", lambda row: row["method"])
     settings = sorted(variants)
     names = sorted({v for s in settings for v in variants[s]})

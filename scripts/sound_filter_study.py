@@ -34,6 +34,7 @@ import numpy as np
 
 import crowd_gym  # noqa: F401  (registers the env)
 from agents import GoToGoal
+from crowd_bench.methods import EARLIER_LIVENESS
 from safety_filter import SafetyFilter, SafetyFilterWrapper
 
 SETTINGS: dict[str, dict[str, Any]] = {
@@ -48,13 +49,13 @@ SOUND = "Proposed (sound)"
 
 
 def _first(overrides: dict[str, Any] | None = None) -> tuple[str, dict[str, Any]]:
-    """A first-order variant of the sound preset: (preset, overrides)."""
-    return SOUND, {"second_order": False, **(overrides or {})}
+    """A first-order variant of the sound preset with the deadlock rule the study ran with: (preset, overrides)."""
+    return SOUND, {"second_order": False, **dict(EARLIER_LIVENESS), **(overrides or {})}
 
 
 def _second(overrides: dict[str, Any]) -> tuple[str, dict[str, Any]]:
-    """A second-order variant of the sound preset: (preset, overrides)."""
-    return SOUND, {"second_order": True, **overrides}
+    """A second-order variant of the sound preset with the study's deadlock rule: (preset, overrides)."""
+    return SOUND, {"second_order": True, **dict(EARLIER_LIVENESS), **overrides}
 
 
 VARIANTS: dict[str, tuple[str, dict[str, Any]]] = {
