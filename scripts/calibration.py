@@ -431,8 +431,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--mc-sigma", type=float, default=0.05)
     parser.add_argument("--mc-sets", choices=list(MC_SETS), default="both",
                         help="prediction sets of the Monte Carlo run (default: both)")
-    parser.add_argument("--mc-steps", type=_positive, default=40_000,
-                        help=f"feasible steps per Monte Carlo setting of {SOUND!r} (default 40000)")
+    parser.add_argument("--mc-steps", type=_positive, default=80_000,
+                        help=f"feasible steps per Monte Carlo setting of {SOUND!r} (default 80000)")
     parser.add_argument("--mc-comparison-steps", type=_positive, default=10_000,
                         help="feasible steps per Monte Carlo setting of every other preset (default 10000)")
     parser.add_argument("--mc-max-episodes", type=_positive, default=2000,
