@@ -174,6 +174,8 @@ class FilterConfig:
             first-order sound step of the same config where it finds a certified control, else
             "min_risk").
         fallback_grid: points per axis of the "min_risk" candidate grid.
+        fallback_lookahead_mode: look-ahead mode of the "min_risk" look-ahead clearance (one of
+            ``lookahead_mode``'s values), or None for ``lookahead_mode``.
     Liveness (see :mod:`safety_filter.liveness`):
         liveness: add a tangential bias to the nominal after a deadlock.
         stall_speed: average progress toward the goal [m/s] below which the robot counts as stalled.
@@ -221,6 +223,7 @@ class FilterConfig:
     on_infeasible: str = "fallback"
     fallback: str = "least_violating"
     fallback_grid: int = 9
+    fallback_lookahead_mode: str | None = None
 
     liveness: bool = False
     stall_speed: float = 0.05
@@ -276,6 +279,8 @@ class FilterConfig:
         _choice("on_infeasible", self.on_infeasible, ON_INFEASIBLE)
         _choice("fallback", self.fallback, FALLBACKS)
         _integer("fallback_grid", self.fallback_grid, 2, 101)
+        if self.fallback_lookahead_mode is not None:
+            _choice("fallback_lookahead_mode", self.fallback_lookahead_mode, LOOKAHEAD_MODES)
         _choice("formulation", self.formulation, FORMULATIONS)
         _number("lookahead", self.lookahead, 0.0, 10.0)
         _choice("lookahead_mode", self.lookahead_mode, LOOKAHEAD_MODES)

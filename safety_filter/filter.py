@@ -366,7 +366,8 @@ class SafetyFilter:
         lo, hi = problem.lower, problem.upper
         if kind in ("min_risk", "first_order"):  # "first_order": the cascade found nothing (see _execute)
             choice = fallback.min_risk(model, scene, self.dynamics, (lo, hi), problem.u_nominal, obstacle_levels,
-                                       self.config.lookahead, self.config.fallback_grid, self.config.lookahead_mode)
+                                       self.config.lookahead, self.config.fallback_grid,
+                                       self.config.fallback_lookahead_mode or self.config.lookahead_mode)
             return choice.u, float(max(np.max(problem.violation(choice.u, levels)), 0.0)), 0
         if kind == "least_violating":
             try:

@@ -38,7 +38,8 @@ KNOWN_CONFIG = frozenset({
     "derive_beta_bar", "beta_max", "beta_bar_scope", "delta_tail", "adaptive_search", "num_candidates",
     "bisection_tol", "relinearize_iters", "linearization_restarts", "restart_grid", "max_obstacles", "solver",
     "solver_options", "tol", "formulation", "lookahead", "lookahead_mode", "explicit_guarantee", "contact_floor",
-    "refine_iters", "certify_tol", "on_infeasible", "fallback", "fallback_grid", "liveness", "stall_speed",
+    "refine_iters", "certify_tol", "on_infeasible", "fallback", "fallback_grid",
+    "fallback_lookahead_mode", "liveness", "stall_speed",
     "stall_time", "stall_goal_distance", "liveness_bias", "liveness_hold", "second_order", "second_order_gamma",
 })
 """``FilterConfig`` fields the compiled sound path implements (the fallback and liveness ones run in Python)."""
