@@ -147,9 +147,11 @@ def _processes(engine: Engine) -> Iterator[int]:
 
 
 def warm_up() -> None:
-    """Start a worker: import the env, the filter and the runner, and compile (or load from the on-disk cache)
-    the filter's kernels, so that no episode's compute time includes a compilation (part of the start-up, not
-    of the overhead)."""
+    """Start a worker: imports and the filter's kernels (part of the start-up, not of the overhead).
+
+    Imports the env, the filter and the runner, and compiles (or loads from the on-disk cache) every kernel,
+    so that no episode's compute time includes a compilation.
+    """
     import crowd_gym  # noqa: F401
     import safety_filter.wrappers  # noqa: F401
     from crowd_bench import runner  # noqa: F401

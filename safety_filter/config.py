@@ -18,7 +18,8 @@ preset                                  barrier    risk        notes
                                        zone                    chained h_k, look-ahead, second-order
                                                                CBF (gamma_2 = 0.15), contact floor,
                                                                explicit beta_u guarantee, min-risk
-                                                               fallback, liveness rule
+                                                               fallback, liveness rule (bias 6 m/s^2
+                                                               after 1 s below 0.15 m/s of progress)
 ======================================  =========  ==========  =======================================
 """
 

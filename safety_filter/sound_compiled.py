@@ -251,7 +251,8 @@ def decide(sf: SafetyFilter, model: StepModel) -> tuple[np.ndarray, FilterInfo] 
     """:meth:`SafetyFilter.decide` of a sound step on the kernel, or None where the reference step must run.
 
     Where nothing is feasible and certified, the fallback is applied to the kernel's outcome
-    (:func:`not_found`); None means an inconclusive solve. ``model`` has obstacles in range.
+    (:func:`not_found`); None means an inconclusive solve. Without obstacles in range: the clipped target,
+    as :meth:`SafetyFilter.decide` returns it.
 
     Raises:
         InfeasibleError: nothing is feasible and ``on_infeasible="raise"``.
@@ -260,6 +261,8 @@ def decide(sf: SafetyFilter, model: StepModel) -> tuple[np.ndarray, FilterInfo] 
     from .kernels import sound as ksound
 
     scene, barrier = model.scene, model.barrier
+    if barrier is None:
+        return model.u0, sf._info_without_obstacles(model)
     n = scene.num_obstacles
     robot, obstacles = scene.as_batch()
     data = KernelInput(robot, obstacles, np.ones((1, n), dtype=bool), scene.samples[None], scene.weights[None],

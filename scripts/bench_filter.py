@@ -178,6 +178,7 @@ def main() -> None:
         phases_proposed: dict[str, float] = {}
         medians: dict[str, list[float]] = {}
         infeasible: dict[str, float] = {}
+        solves: dict[str, float] = {}
         for preset in args.presets:
             sf = SafetyFilter(preset, dynamics)
             cells = []
@@ -200,10 +201,13 @@ def main() -> None:
             row += f" {np.mean(t_np) / np.mean(t_last):8.1f}x"
             print(row)
             medians[preset] = [float(np.median(t)) for t in cells]
-            verdicts = [sf.filter(o, u)[1].feasible for o, u in zip(obs, nominal, strict=True)]
-            infeasible[preset] = 1.0 - float(np.mean(verdicts))
+            infos = [sf.filter(o, u)[1] for o, u in zip(obs, nominal, strict=True)]
+            infeasible[preset] = 1.0 - float(np.mean([i.feasible for i in infos]))
+            solves[preset] = float(np.mean([i.num_solves for i in infos]))
         print("  infeasible steps (the fallback runs, on the numpy path): "
               + ", ".join(f"{p} {share:.1%}" for p, share in infeasible.items()))
+        print("  backend solves per step, mean (search, re-linearisation, restarts): "
+              + ", ".join(f"{p} {mean:.2f}" for p, mean in solves.items()))
         for preset, cells_median in medians.items():
             if preset != "Proposed" and "Proposed" in medians:
                 ratios = " ".join(f"{m / p:6.2f}" for m, p in zip(cells_median, medians["Proposed"], strict=True))

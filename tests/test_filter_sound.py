@@ -16,9 +16,9 @@ from safety_filter import (
     FilterConfig,
     SafetyFilter,
     SafetyFilterWrapper,
+    kernels,
     make_config,
 )
-from safety_filter import kernels
 from safety_filter.fallback import min_risk
 from safety_filter.liveness import LivenessMonitor
 from safety_filter.problem import BarrierModel, Scene
@@ -227,9 +227,12 @@ def test_deadlock_rule_biases_the_nominal_and_keeps_every_step_certified():
 
 def test_the_papers_zone_cannot_start_moving_beside_obstacles_under_the_chain():
     """Under the first-order chain, with the paper's angular Delta the same robot stays frozen despite the bias
-    (why the sound formulation uses the closing-speed zone): Delta jumps with the direction of an arbitrarily
-    small velocity."""
-    infos, p = _push_into_wall(SafetyFilter(SOUND, DoubleIntegrator(), barrier="zone", second_order=False))
+    of the earlier deadlock rule (why the sound formulation uses the closing-speed zone): Delta jumps with the
+    direction of an arbitrarily small velocity."""
+    from crowd_bench.methods import EARLIER_LIVENESS
+
+    infos, p = _push_into_wall(SafetyFilter(SOUND, DoubleIntegrator(), barrier="zone", second_order=False,
+                                            **dict(EARLIER_LIVENESS)))
     assert any(np.any(i.liveness_bias) for i in infos)
     assert np.linalg.norm(p) < 1e-9
     assert all(i.certified for i in infos)
@@ -490,3 +493,42 @@ def test_first_order_cascade_is_validated():
     with pytest.raises(ValueError, match="fallback"):
         FilterConfig(fallback="first_order")
     assert make_config(SOUND, fallback="first_order").fallback == "first_order"
+
+
+def test_fallback_lookahead_mode_reaches_the_min_risk_fallback(monkeypatch):
+    """``fallback_lookahead_mode`` (validated by name) is the mode the min-risk fallback scores with; unset, the
+    filter's ``lookahead_mode``."""
+    from safety_filter import fallback
+
+    with pytest.raises(ValueError, match="fallback_lookahead_mode"):
+        make_config(SOUND, fallback_lookahead_mode="stop")
+    modes = []
+    original = fallback.min_risk
+
+    def spy(*args, **kwargs):
+        modes.append(kwargs.get("mode", args[-1] if len(args) > 8 else None))
+        return original(*args, **kwargs)
+
+    monkeypatch.setattr(fallback, "min_risk", spy)
+    obs, u_nom = next(o for o in _cascade_scenes((30037,), 60)
+                      if not SafetyFilter(SOUND, DoubleIntegrator(), liveness=False).filter(*o)[1].feasible)
+    for mode, expected in ((None, "closest"), ("braking", "braking"), ("endpoint", "endpoint")):
+        sf = SafetyFilter(SOUND, DoubleIntegrator(), liveness=False, fallback_lookahead_mode=mode)
+        _, info = sf.filter(obs, u_nom)
+        assert info.fallback and modes[-1] == expected
+
+
+def test_the_preset_deadlock_rule_and_the_rows_that_keep_the_earlier_one():
+    """The preset's deadlock rule is the one chosen on development configurations; the holonomic RL + sound
+    filter rows keep the earlier rule they were measured with."""
+    from crowd_bench.methods import EARLIER_LIVENESS, get_method
+
+    cfg = make_config(SOUND)
+    assert (cfg.stall_speed, cfg.stall_time, cfg.liveness_bias, cfg.liveness_hold) == (0.15, 1.0, 6.0, 1.0)
+    for name in ("CrowdNav + sound filter", "CrowdNav++ + sound filter",
+                 "CrowdNav (trained with sound filter) + sound filter"):
+        m = get_method(name)
+        row = make_config(m.filter, **dict(m.filter_options))
+        assert {k: getattr(row, k) for k, _ in EARLIER_LIVENESS} == dict(EARLIER_LIVENESS)
+    first = get_method("Proposed (sound, first order)")
+    assert make_config(first.filter, **dict(first.filter_options)).liveness_bias == 6.0
