@@ -42,6 +42,7 @@ KEY_NEUTRAL_FILTER: dict[str, Any] = {
     "h_k_center": "mean", "distance_inflation": 1.0, "velocity_bound": "box", "velocity_gamma": 0.1,
     "nonlinear_solve": False, "nonlinear_grid": 31, "nonlinear_refine": 3,
     "second_order": False, "second_order_gamma": 0.1, "fallback_lookahead_mode": None,
+    "recovery_hold": 0.0,
 }
 """``FilterConfig`` fields added after records were first keyed, with the value that reproduces the
 behaviour before them: at that value a field is left out of the key, so every earlier record keeps its key."""

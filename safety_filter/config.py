@@ -184,6 +184,8 @@ class FilterConfig:
         stall_goal_distance: no stall is counted within this distance of the goal [m].
         liveness_bias: bias magnitude [m/s^2 for the double integrator, m/s for the holonomic robot].
         liveness_hold: how long the bias stays on after a deadlock [s].
+        recovery_hold: after an infeasible step the nominal is replaced by maximal braking for this long
+            [s] (0: off); like the bias, it changes only the nominal.
     """
 
     barrier: str = "zone"
@@ -232,6 +234,7 @@ class FilterConfig:
     stall_goal_distance: float = 0.5
     liveness_bias: float = 2.0
     liveness_hold: float = 1.0
+    recovery_hold: float = 0.0
 
     h_k_center: str = "mean"
     distance_inflation: float = 1.0
@@ -306,6 +309,7 @@ class FilterConfig:
         _number("stall_goal_distance", self.stall_goal_distance, 0.0, 1e3)
         _number("liveness_bias", self.liveness_bias, 0.0, 100.0)
         _number("liveness_hold", self.liveness_hold, 0.0, 1e4)
+        _number("recovery_hold", self.recovery_hold, 0.0, 1e4)
         _choice("h_k_center", self.h_k_center, H_K_CENTERS)
         _number("distance_inflation", self.distance_inflation, 1.0, 4.0)
         _choice("velocity_bound", self.velocity_bound, VELOCITY_BOUNDS)

@@ -245,12 +245,26 @@ class SafetyFilter:
     def _new_monitor(self) -> LivenessMonitor | None:
         """A fresh liveness monitor from the config (None when ``liveness`` is off)."""
         cfg = self.config
-        if not cfg.liveness:
+        if not cfg.liveness and cfg.recovery_hold <= 0.0:
             return None
         return LivenessMonitor(
             dt=float(self.dynamics.dt), stall_speed=cfg.stall_speed, stall_time=cfg.stall_time,
-            goal_distance=cfg.stall_goal_distance, bias=cfg.liveness_bias, hold=cfg.liveness_hold,
+            goal_distance=cfg.stall_goal_distance, bias=cfg.liveness_bias if cfg.liveness else 0.0,
+            hold=cfg.liveness_hold, recovery=cfg.recovery_hold,
         )
+
+    def nominal_change(self, monitor: Any, position: np.ndarray, velocity: np.ndarray, goal: np.ndarray,
+                       u_nominal: np.ndarray) -> np.ndarray:
+        """Advance ``monitor`` one step; what it adds to the nominal ``u_nominal``, shape (2,).
+
+        The tangential bias after a deadlock, or (``recovery_hold``, while recovering) the change that turns
+        the nominal into maximal braking.
+        """
+        bias = monitor.update(position, goal)
+        if getattr(monitor, "braking", False):
+            lo, hi = self.control_box(velocity)
+            bias = np.clip(self.dynamics.brake(velocity), lo, hi) - u_nominal
+        return bias
 
     def env_liveness(self, index: int) -> LivenessMonitor | None:
         """The liveness monitor of env ``index`` of a batch (:meth:`filter_batch`), None when ``liveness`` is off.
@@ -535,7 +549,10 @@ class SafetyFilter:
             ValueError: NaN/inf or malformed input (the message names the key).
             InfeasibleError: nothing is feasible and ``on_infeasible="raise"``.
         """
-        return self.decide(self.prepare(observation, u_nominal))
+        u, info = self.decide(self.prepare(observation, u_nominal))
+        if self.liveness is not None:
+            self.liveness.notify(info.feasible)
+        return u, info
 
     def prepare(self, observation: dict[str, Any], u_nominal: np.ndarray) -> StepModel:
         """Steps 1-2 of the module docstring: parse and validate, the box, the liveness bias, the barrier geometry.
@@ -557,7 +574,7 @@ class SafetyFilter:
         bias = np.zeros(2)
         if self.liveness is not None:
             goal = np.asarray(observation["robot"], dtype=float)[4:6]
-            bias = self.liveness.update(scene.position, goal)
+            bias = self.nominal_change(self.liveness, scene.position, scene.velocity, goal, u_nom)
         u_target = u_nom + bias
         barrier = self._barrier_model(scene) if scene.num_obstacles else None
         u_clipped = _clip(u_nom, lo, hi)

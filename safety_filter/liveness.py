@@ -12,6 +12,9 @@ A filter that freezes the robot is not a success. The rule, applied before filte
   magnitude ``liveness_bias`` [control units: m/s^2 for the double integrator, m/s for the
   holonomic robot], perpendicular to the goal direction, always on the same side (to the left of
   the goal direction), so the robot slides around the blocking obstacle instead of pressing into it.
+* **Recovery** (``recovery_hold`` > 0, off by default). After a step the filter reports infeasible,
+  the nominal is replaced by maximal braking for the next ``recovery_hold`` [s], so that the steps
+  right after an emergency do not accelerate back into the approach that made the step infeasible.
 * **The filter stays the last word.** Only the NOMINAL is changed; the biased nominal goes through
   the same constraints, certification and fallback, so the rule preserves every guarantee.
 
@@ -38,6 +41,8 @@ class LivenessMonitor:
         goal_distance: no stall is counted within this distance of the goal [m].
         bias: magnitude of the tangential bias [control units].
         hold: how long the bias stays on after a deadlock [s].
+        recovery: how long the nominal is replaced by braking after an infeasible step [s] (0: never;
+            :meth:`notify` reports the steps' verdicts, :attr:`braking` says whether this step brakes).
         max_jump: a larger position change between calls starts a new episode [m].
     """
 
@@ -47,16 +52,26 @@ class LivenessMonitor:
     goal_distance: float
     bias: float
     hold: float
+    recovery: float = 0.0
     max_jump: float = 1.0
+    braking: bool = False
     _distances: list[float] = field(default_factory=list)
     _hold_left: float = 0.0
+    _recovery_left: float = 0.0
     _last_position: np.ndarray | None = None
 
     def reset(self) -> None:
         """Forget the progress history (new episode)."""
         self._distances = []
         self._hold_left = 0.0
+        self._recovery_left = 0.0
+        self.braking = False
         self._last_position = None
+
+    def notify(self, feasible: bool) -> None:
+        """Report this step's verdict: an infeasible step starts ``recovery`` seconds of braking."""
+        if not feasible and self.recovery > 0.0:
+            self._recovery_left = self.recovery
 
     def update(self, position: np.ndarray, goal: np.ndarray) -> np.ndarray:
         """Advance by one step; the bias to add to the nominal control, shape (2,).
@@ -72,6 +87,9 @@ class LivenessMonitor:
         if self._last_position is not None and np.linalg.norm(p - self._last_position) > self.max_jump:
             self.reset()
         self._last_position = p.copy()
+        self.braking = self._recovery_left > 1e-12
+        if self.braking:
+            self._recovery_left -= self.dt
         to_goal = np.asarray(goal, dtype=float) - p
         dist = float(np.linalg.norm(to_goal))
         window = max(round(self.stall_time / self.dt), 1)

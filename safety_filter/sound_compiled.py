@@ -40,7 +40,8 @@ KNOWN_CONFIG = frozenset({
     "solver_options", "tol", "formulation", "lookahead", "lookahead_mode", "explicit_guarantee", "contact_floor",
     "refine_iters", "certify_tol", "on_infeasible", "fallback", "fallback_grid",
     "fallback_lookahead_mode", "liveness", "stall_speed",
-    "stall_time", "stall_goal_distance", "liveness_bias", "liveness_hold", "second_order", "second_order_gamma",
+    "stall_time", "stall_goal_distance", "liveness_bias", "liveness_hold", "recovery_hold", "second_order",
+    "second_order_gamma",
 })
 """``FilterConfig`` fields the compiled sound path implements (the fallback and liveness ones run in Python)."""
 
@@ -341,10 +342,14 @@ class _GivenBias:
 
     def __init__(self, bias: np.ndarray) -> None:
         self.bias = bias
+        self.braking = False  # the known bias already includes any recovery braking
 
     def update(self, position: np.ndarray, goal: np.ndarray) -> np.ndarray:
         """The known bias, shape (2,) (``position`` and ``goal`` are ignored)."""
         return self.bias.copy()
+
+    def notify(self, feasible: bool) -> None:
+        """Nothing: the env's own monitor hears the step's verdict once the batch is done."""
 
 
 def filter_batch(sf: SafetyFilter, observations: dict[str, Any], batch: _Batch, info_fields: tuple[str, ...],
@@ -362,7 +367,7 @@ def filter_batch(sf: SafetyFilter, observations: dict[str, Any], batch: _Batch, 
     bias = np.zeros((b, 2))
     if sf.liveness is not None:
         for i in range(b):  # each env keeps its own stall history
-            bias[i] = sf.env_liveness(i).update(robot[i, 0:2], robot[i, 4:6])
+            bias[i] = sf.nominal_change(sf.env_liveness(i), robot[i, 0:2], robot[i, 2:4], robot[i, 4:6], u_nom[i])
     u_target = u_nom + bias
     lo, hi = sf.dynamics.control_box(robot[:, 2:4])
     lo, hi = np.broadcast_to(lo, (b, 2)), np.broadcast_to(hi, (b, 2))
@@ -376,6 +381,9 @@ def filter_batch(sf: SafetyFilter, observations: dict[str, Any], batch: _Batch, 
     todo = np.flatnonzero(~out.found & ~none)
     if todo.size:
         _reference(sf, observations, batch, todo, bias, out, info, info_fields)
+    if sf.liveness is not None:
+        for i in range(b):
+            sf.env_liveness(i).notify(bool(info.feasible[i]))
     t4 = time.perf_counter()
     info.solve_time[~info.reference] = (t3 - started) / b
     phases.update({"linearize": t1 - t0, "decide": t2 - t1, "pack": t3 - t2, "reference": t4 - t3})
