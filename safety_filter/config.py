@@ -176,7 +176,8 @@ class FilterConfig:
             "min_risk").
         fallback_grid: points per axis of the "min_risk" candidate grid.
         fallback_lookahead_mode: look-ahead mode of the "min_risk" look-ahead clearance (one of
-            ``lookahead_mode``'s values), or None for ``lookahead_mode``.
+            ``lookahead_mode``'s values, or "hold": the control held for the look-ahead,
+            :func:`safety_filter.fallback.hold_clearance`), or None for ``lookahead_mode``.
     Liveness (see :mod:`safety_filter.liveness`):
         liveness: add a tangential bias to the nominal after a deadlock.
         stall_speed: average progress toward the goal [m/s] below which the robot counts as stalled.
@@ -284,7 +285,7 @@ class FilterConfig:
         _choice("fallback", self.fallback, FALLBACKS)
         _integer("fallback_grid", self.fallback_grid, 2, 101)
         if self.fallback_lookahead_mode is not None:
-            _choice("fallback_lookahead_mode", self.fallback_lookahead_mode, LOOKAHEAD_MODES)
+            _choice("fallback_lookahead_mode", self.fallback_lookahead_mode, (*LOOKAHEAD_MODES, "hold"))
         _choice("formulation", self.formulation, FORMULATIONS)
         _number("lookahead", self.lookahead, 0.0, 10.0)
         _choice("lookahead_mode", self.lookahead_mode, LOOKAHEAD_MODES)

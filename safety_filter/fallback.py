@@ -8,7 +8,10 @@ zone condition inside the zone) against the nominal; it only looks at contact:
    braking control (:meth:`LinearDynamics.brake`) and the clipped nominal.
 2. Immediate clearance ``s1(u) = min_i CVaR_{levels_i}(h^D_{i,k+1}(u))`` [m^2] on the filter's own
    samples at the given levels, and look-ahead clearance ``s2(u) = min_i CVaR_{levels_i}(h^D_T)``
-   with the look-ahead ``T = FilterConfig.lookahead`` (``s2 = s1`` for ``T = 0``).
+   with the look-ahead ``T = FilterConfig.lookahead`` (``s2 = s1`` for ``T = 0``). With
+   ``mode="hold"`` (``FilterConfig.fallback_lookahead_mode``), ``s2`` is instead the smallest clearance
+   over the steps of holding ``u`` for T (clipped to each step's control box, so the robot's speed limit
+   holds), the obstacles' samples moving at their observed velocities (:func:`hold_clearance`).
 3. If some candidates predict no contact at k+1 (``s1 >= 0``), the one among them with the largest
    ``s2`` is chosen; otherwise the one with the largest ``s1``. Ties (within 1e-9) go to the
    candidate closest to the nominal.
@@ -20,9 +23,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from . import risk
 from .certify import distance_cvar
 from .dynamics import LinearDynamics
 from .problem import BarrierModel, Scene
+
+HOLD = "hold"
+"""The fallback-only look-ahead mode of :func:`hold_clearance`."""
 
 
 @dataclass(frozen=True)
@@ -64,11 +71,13 @@ def min_risk(
         levels: risk level per obstacle, shape (N,).
         horizon: look-ahead T [s].
         grid: points per axis.
-        mode: look-ahead mode ("closest" | "endpoint").
+        mode: look-ahead mode ("closest" | "endpoint" | "braking" | "hold").
     """
     cand = candidates(dynamics, scene.velocity, box, u_nominal, grid)
     s1 = np.min(distance_cvar(model, scene, dynamics, cand, scene.samples, scene.weights, levels), axis=1)
-    if horizon > 0:
+    if horizon > 0 and mode == HOLD:
+        s2 = np.minimum(s1, hold_clearance(model, scene, dynamics, cand, levels, horizon))
+    elif horizon > 0:
         s2 = np.min(distance_cvar(model, scene, dynamics, cand, scene.samples, scene.weights, levels, horizon,
                                    mode), axis=1)
     else:
@@ -80,3 +89,43 @@ def min_risk(
     dist = np.sum((cand[ties] - np.clip(u_nominal, *box)) ** 2, axis=1)
     i = int(ties[np.argmin(dist)])
     return FallbackChoice(cand[i].copy(), float(s1[i]), float(s2[i]))
+
+
+def hold_clearance(
+    model: BarrierModel, scene: Scene, dynamics: LinearDynamics, controls: np.ndarray, levels: np.ndarray,
+    horizon: float,
+) -> np.ndarray:
+    """Smallest ``CVaR_{levels_i}(h^D)`` over the steps 2..m of holding each control, shape (G,) [m^2].
+
+    The robot applies ``controls[g]`` (clipped to each step's box) for ``m = round(horizon / dt)`` steps; at
+    step j the obstacle samples (positions at k+1) have moved on by ``(j - 1) dt`` times the obstacle's
+    observed velocity.
+
+    Args:
+        model: barrier geometry (``r_safe`` per obstacle).
+        scene: the parsed observation (N >= 1).
+        dynamics: the robot model.
+        controls: candidate controls, shape (G, 2).
+        levels: risk level per obstacle, shape (N,).
+        horizon: T [s].
+    """
+    dt = float(dynamics.dt)
+    steps = max(int(round(horizon / dt)), 1)
+    g = controls.shape[0]
+    p = np.broadcast_to(scene.position, (g, 2)).astype(float)
+    v = np.broadcast_to(scene.velocity, (g, 2)).astype(float)
+    r2 = np.asarray(model.r_safe, dtype=float) ** 2  # (N,)
+    weights = scene.weights[None]  # (1, N, L)
+    out = np.full(g, np.inf)
+    for j in range(1, steps + 1):
+        lo, hi = dynamics.control_box(v)
+        u = np.clip(controls, lo, hi)
+        maps = dynamics.next_maps(p, v)
+        p, v = maps.p0 + u @ maps.Bp.T, maps.v0 + u @ maps.Bv.T
+        if j == 1:
+            continue  # the next step is s1's
+        shifted = scene.samples + ((j - 1) * dt) * scene.obstacle_velocity[:, None, :]  # (N, L, 2)
+        h = np.sum((p[:, None, None, :] - shifted[None]) ** 2, axis=-1) - r2[None, :, None]  # (G, N, L)
+        cv = risk.cvar(h, np.broadcast_to(weights, h.shape), np.broadcast_to(levels, h.shape[:-1]))
+        out = np.minimum(out, np.min(cv, axis=1))
+    return out
