@@ -37,17 +37,23 @@ def _blank(value: str | None) -> bool:
     return value in (None, "", "-", "None", "nan")
 
 
+CHOSEN_LIVENESS = "sound 2nd order T=1.0 gamma2=0.15 stall 0.15 m/s over 1 s, bias 6"
 VARIANT_SWEEPS: tuple[tuple[str, str | None], ...] = (
     ("dev_sound_second_order_summary.csv", None),
     ("dev_sound_cascade_summary.csv", None),
-    ("dev_sound_liveness_claim_summary.csv", "sound 2nd order T=1.0 gamma2=0.15 stall 0.15 m/s over 1 s, bias 6"),
+    ("dev_sound_liveness_claim_summary.csv", CHOSEN_LIVENESS),
+    ("dev_sound_fallback_lookahead_summary.csv", CHOSEN_LIVENESS),
+    ("dev_sound_recovery_summary.csv", CHOSEN_LIVENESS),
 )
-"""Summaries of sound-preset variants, each with the label of its one variant where the sweep fixes (does not
-sweep) the filter fields, else None: the rows are named by their swept fields (:func:`variant_name`)."""
+"""Summaries of sound-preset variants, each with the label of the filter fields its sweep fixes (does not sweep),
+or None where the rows are named by their swept fields alone (:func:`variant_name`)."""
 
 
-def variant_name(row: dict[str, str]) -> str:
-    """A readable label of a sound-preset variant row: its swept filter fields."""
+def variant_name(row: dict[str, str], fixed: str | None = None) -> str:
+    """A readable label of a sound-preset variant row: ``fixed`` (or its swept formulation fields), then its
+    swept fallback and recovery fields."""
+    if fixed is not None:
+        return fixed + _fallback_suffix(row)
     first = row.get("filter.second_order") in ("False", "false")
     parts = ["sound 1st order" if first else "sound 2nd order"]
     if not _blank(row.get("filter.lookahead")):
@@ -55,9 +61,19 @@ def variant_name(row: dict[str, str]) -> str:
     if not first:
         gamma2 = row.get("filter.second_order_gamma")
         parts.append(f"gamma2={'0.1' if _blank(gamma2) else gamma2}")
+    return " ".join(parts) + _fallback_suffix(row)
+
+
+def _fallback_suffix(row: dict[str, str]) -> str:
+    """The swept fallback fields of a row (empty at the preset's values)."""
+    parts = []
     if row.get("filter.fallback") not in (None, "", "-", "min_risk"):
         parts.append(f"fallback={row['filter.fallback']}")
-    return " ".join(parts)
+    if not _blank(row.get("filter.fallback_lookahead_mode")):
+        parts.append(f"fallback look-ahead={row['filter.fallback_lookahead_mode']}")
+    if not _blank(row.get("filter.recovery_hold")) and float(row["filter.recovery_hold"]) > 0:
+        parts.append(f"recovery={float(row['filter.recovery_hold']):g} s")
+    return "".join(" " + p for p in parts)
 
 
 def read_rates(path: Path, label: Callable[[dict[str, str]], str]) -> dict[Setting, dict[str, Rates]]:
@@ -120,7 +136,7 @@ def main(argv: list[str] | None = None) -> None:
     for name, label in VARIANT_SWEEPS:
         path = args.dir / name
         if path.exists():
-            for setting, cells in read_rates(path, variant_name if label is None else lambda row, x=label: x).items():
+            for setting, cells in read_rates(path, lambda row, x=label: variant_name(row, x)).items():
                 variants.setdefault(setting, {}).update(cells)
     filters = read_rates(args.dir / "dev_filters_summary.csv", lambda row: row["method"])
     settings = sorted(variants)
@@ -135,16 +151,18 @@ def main(argv: list[str] | None = None) -> None:
               + " | ".join("{:.3f} / {:.3f} / {:.3f}".format(*cells[n]) if n in cells else "-"
                            for n in names + others) + " |")
     print("\nsettings where the variant has the lowest CR and an SR at least every other filter's (of "
-          f"{len(settings)}); CR at N=5, sigma=0.05\n")
-    print("| variant | lowest CR | SR >= others | both | not met at | CR (5, 0.05) |")
-    print("|---|---|---|---|---|---|")
+          f"{len(settings)}); CR at N=5, sigma=0.05; CR and timeout averaged over the settings\n")
+    print("| variant | lowest CR | SR >= others | both | not met at | CR (5, 0.05) | mean CR | mean timeout |")
+    print("|---|---|---|---|---|---|---|---|")
     for name in names:
         verdicts = {s: meets_claim({**variants[s], **filters[s]}, name, others) for s in settings if s in filters}
         both = [s for s, (a, b) in verdicts.items() if a and b]
         missed = ", ".join(f"({n}, {sg:g})" for (n, sg) in verdicts if (n, sg) not in both) or "-"
         cr5 = variants.get((5, 0.05), {}).get(name, (float("nan"),) * 3)[1]
+        cells = [variants[s][name] for s in settings if name in variants[s]]
+        mean_cr, mean_to = (sum(c[i] for c in cells) / len(cells) for i in (1, 2))
         print(f"| {name} | {sum(a for a, _ in verdicts.values())} | {sum(b for _, b in verdicts.values())} | "
-              f"{len(both)} | {missed} | {cr5:.3f} |")
+              f"{len(both)} | {missed} | {cr5:.3f} | {mean_cr:.3f} | {mean_to:.3f} |")
 
 
 if __name__ == "__main__":
