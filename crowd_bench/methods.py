@@ -37,11 +37,12 @@ POLICIES = ("nominal", "orca", *RL_POLICIES, *RISK_POLICIES)
 HOLONOMIC_RL_ENV = (("max_speed", 1.5),)
 """Env overrides the shipped holonomic RL policies were trained with (their json's ``env``)."""
 ROBOTS = ("double_integrator", "holonomic")
-EARLIER_LIVENESS = (("liveness_bias", 2.0), ("stall_speed", 0.05), ("stall_time", 2.0))
-"""The sound preset's deadlock rule before the liveness choice of docs/PROTOCOL.md 2b (bias 2 after 2 s below
-0.05 m/s). The holonomic RL + sound filter rows keep it (they were measured, and the sound-trained policies
-trained, with it; the holonomic robot's bias is a velocity [m/s] and was not re-chosen), and so do the studies
-run before that choice (their sweeps and ``scripts/sound_filter_study.py`` pin it)."""
+EARLIER_NOMINAL_RULES = (("liveness_bias", 2.0), ("recovery_hold", 0.0), ("stall_speed", 0.05), ("stall_time", 2.0))
+"""The sound preset's rules that change the nominal, before the choices of docs/PROTOCOL.md 2b: the deadlock
+rule (bias 2 after 2 s below 0.05 m/s) and no recovery braking. The holonomic RL + sound filter rows keep them
+(they were measured, and the sound-trained policies trained, with them; for the holonomic robot the bias is a
+velocity [m/s] and neither rule was re-chosen), and so do the studies run before those choices (their sweeps
+and ``scripts/sound_filter_study.py`` pin them)."""
 
 
 @dataclass(frozen=True)
@@ -192,9 +193,9 @@ METHODS: dict[str, Method] = {
         Method("Proposed (sound, first order)", "nominal", "Proposed (sound)",
                filter_options=(("second_order", False),)),
         Method("CrowdNav + sound filter", "crowdnav-holonomic", "Proposed (sound)", robot="holonomic",
-               env_options=HOLONOMIC_RL_ENV, filter_options=EARLIER_LIVENESS),
+               env_options=HOLONOMIC_RL_ENV, filter_options=EARLIER_NOMINAL_RULES),
         Method("CrowdNav++ + sound filter", "crowdnav++-holonomic", "Proposed (sound)", robot="holonomic",
-               env_options=HOLONOMIC_RL_ENV, filter_options=EARLIER_LIVENESS),
+               env_options=HOLONOMIC_RL_ENV, filter_options=EARLIER_NOMINAL_RULES),
         Method("CrowdNav (double integrator)", "crowdnav"),
         Method("CrowdNav (double integrator) + filter", "crowdnav", "Proposed"),
         Method("CrowdNav++ (double integrator)", "crowdnav++"),
@@ -203,10 +204,10 @@ METHODS: dict[str, Method] = {
         Method("CrowdNav (trained with filter) + filter", "crowdnav-filter-trained", "Proposed"),
         Method("CrowdNav (trained with sound filter) + sound filter", "crowdnav-holonomic-sound-trained",
                "Proposed (sound)", robot="holonomic", env_options=HOLONOMIC_RL_ENV,
-               filter_options=EARLIER_LIVENESS),
+               filter_options=EARLIER_NOMINAL_RULES),
         Method("CrowdNav++ (trained with sound filter) + sound filter", "crowdnav++-holonomic-sound-trained",
                "Proposed (sound)", robot="holonomic", env_options=HOLONOMIC_RL_ENV,
-               filter_options=EARLIER_LIVENESS),
+               filter_options=EARLIER_NOMINAL_RULES),
         Method("CrowdNav + learned risk (dense)", "crowdnav-learned-risk-dense", "Proposed"),
         Method("CrowdNav++ + learned risk", "crowdnav++-learned-risk", "Proposed"),
         _filtered("w/o zone: Dist-based"),

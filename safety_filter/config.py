@@ -19,7 +19,8 @@ preset                                  barrier    risk        notes
                                                                CBF (gamma_2 = 0.15), contact floor,
                                                                explicit beta_u guarantee, min-risk
                                                                fallback, liveness rule (bias 6 m/s^2
-                                                               after 1 s below 0.15 m/s of progress)
+                                                               after 1 s below 0.15 m/s of progress),
+                                                               0.6 s of braking after an infeasible step
 ======================================  =========  ==========  =======================================
 """
 
@@ -355,7 +356,7 @@ PRESETS: dict[str, FilterConfig] = {
     "Proposed (sound)": FilterConfig(
         barrier="closing_zone", risk="adaptive", beta_u=0.5, formulation="sound", h_k_obstacle="current",
         lookahead=1.0, fallback="min_risk", liveness=True, relinearize_iters=2, second_order=True,
-        second_order_gamma=0.15, stall_speed=0.15, stall_time=1.0, liveness_bias=6.0,
+        second_order_gamma=0.15, stall_speed=0.15, stall_time=1.0, liveness_bias=6.0, recovery_hold=0.6,
     ),
 }
 """The methods of the paper's Tables I and II, by name, and the sound preset (:mod:`safety_filter.sound`)."""

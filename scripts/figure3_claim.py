@@ -50,8 +50,7 @@ or None where the rows are named by their swept fields alone (:func:`variant_nam
 
 
 def variant_name(row: dict[str, str], fixed: str | None = None) -> str:
-    """A readable label of a sound-preset variant row: ``fixed`` (or its swept formulation fields), then its
-    swept fallback and recovery fields."""
+    """A readable label of a sound-preset variant row: ``fixed`` (or its swept fields), then its fallback fields."""
     if fixed is not None:
         return fixed + _fallback_suffix(row)
     first = row.get("filter.second_order") in ("False", "false")

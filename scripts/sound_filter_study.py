@@ -34,7 +34,7 @@ import numpy as np
 
 import crowd_gym  # noqa: F401  (registers the env)
 from agents import GoToGoal
-from crowd_bench.methods import EARLIER_LIVENESS
+from crowd_bench.methods import EARLIER_NOMINAL_RULES
 from safety_filter import SafetyFilter, SafetyFilterWrapper
 
 SETTINGS: dict[str, dict[str, Any]] = {
@@ -50,12 +50,12 @@ SOUND = "Proposed (sound)"
 
 def _first(overrides: dict[str, Any] | None = None) -> tuple[str, dict[str, Any]]:
     """A first-order variant of the sound preset with the deadlock rule the study ran with: (preset, overrides)."""
-    return SOUND, {"second_order": False, **dict(EARLIER_LIVENESS), **(overrides or {})}
+    return SOUND, {"second_order": False, **dict(EARLIER_NOMINAL_RULES), **(overrides or {})}
 
 
 def _second(overrides: dict[str, Any]) -> tuple[str, dict[str, Any]]:
     """A second-order variant of the sound preset with the study's deadlock rule: (preset, overrides)."""
-    return SOUND, {"second_order": True, **dict(EARLIER_LIVENESS), **overrides}
+    return SOUND, {"second_order": True, **dict(EARLIER_NOMINAL_RULES), **overrides}
 
 
 VARIANTS: dict[str, tuple[str, dict[str, Any]]] = {

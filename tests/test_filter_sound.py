@@ -229,10 +229,10 @@ def test_the_papers_zone_cannot_start_moving_beside_obstacles_under_the_chain():
     """Under the first-order chain, with the paper's angular Delta the same robot stays frozen despite the bias
     of the earlier deadlock rule (why the sound formulation uses the closing-speed zone): Delta jumps with the
     direction of an arbitrarily small velocity."""
-    from crowd_bench.methods import EARLIER_LIVENESS
+    from crowd_bench.methods import EARLIER_NOMINAL_RULES
 
     infos, p = _push_into_wall(SafetyFilter(SOUND, DoubleIntegrator(), barrier="zone", second_order=False,
-                                            **dict(EARLIER_LIVENESS)))
+                                            **dict(EARLIER_NOMINAL_RULES)))
     assert any(np.any(i.liveness_bias) for i in infos)
     assert np.linalg.norm(p) < 1e-9
     assert all(i.certified for i in infos)
@@ -439,7 +439,7 @@ def _cascade_scenes(seeds: tuple[int, ...] = (30037, 20013, 20107), steps: int =
     """Observations and go-to-goal nominals of rollouts (5 obstacles, sigma 0.05) whose fast approaches make
     the second-order condition infeasible, driven by the cascade filter itself."""
     env = gym.make("CrowdNav-CVaR-v0", num_obstacles=5, noise_std=0.05)
-    sf = SafetyFilter(SOUND, DoubleIntegrator(), liveness=False, fallback="first_order")
+    sf = SafetyFilter(SOUND, DoubleIntegrator(), liveness=False, recovery_hold=0.0, fallback="first_order")
     policy = GoToGoal.for_env(env)
     for seed in seeds:
         obs, _ = env.reset(seed=seed)
@@ -459,9 +459,9 @@ def test_first_order_cascade_returns_the_first_order_steps_certified_control(com
     saved = kernels.use_compiled()
     kernels.set_compiled(compiled)
     try:
-        cascade = SafetyFilter(SOUND, DoubleIntegrator(), liveness=False, fallback="first_order")
-        plain = SafetyFilter(SOUND, DoubleIntegrator(), liveness=False)
-        first = SafetyFilter(SOUND, DoubleIntegrator(), liveness=False, second_order=False)
+        cascade = SafetyFilter(SOUND, DoubleIntegrator(), liveness=False, recovery_hold=0.0, fallback="first_order")
+        plain = SafetyFilter(SOUND, DoubleIntegrator(), liveness=False, recovery_hold=0.0)
+        first = SafetyFilter(SOUND, DoubleIntegrator(), liveness=False, recovery_hold=0.0, second_order=False)
         used = not_used = 0
         for obs, u_nom in _cascade_scenes():
             u, info = cascade.filter(obs, u_nom)
@@ -511,9 +511,9 @@ def test_fallback_lookahead_mode_reaches_the_min_risk_fallback(monkeypatch):
 
     monkeypatch.setattr(fallback, "min_risk", spy)
     obs, u_nom = next(o for o in _cascade_scenes((30037,), 60)
-                      if not SafetyFilter(SOUND, DoubleIntegrator(), liveness=False).filter(*o)[1].feasible)
+                      if not SafetyFilter(SOUND, DoubleIntegrator(), liveness=False, recovery_hold=0.0).filter(*o)[1].feasible)
     for mode, expected in ((None, "closest"), ("braking", "braking"), ("endpoint", "endpoint")):
-        sf = SafetyFilter(SOUND, DoubleIntegrator(), liveness=False, fallback_lookahead_mode=mode)
+        sf = SafetyFilter(SOUND, DoubleIntegrator(), liveness=False, recovery_hold=0.0, fallback_lookahead_mode=mode)
         _, info = sf.filter(obs, u_nom)
         assert info.fallback and modes[-1] == expected
 
@@ -521,14 +521,15 @@ def test_fallback_lookahead_mode_reaches_the_min_risk_fallback(monkeypatch):
 def test_the_preset_deadlock_rule_and_the_rows_that_keep_the_earlier_one():
     """The preset's deadlock rule is the one chosen on development configurations; the holonomic RL + sound
     filter rows keep the earlier rule they were measured with."""
-    from crowd_bench.methods import EARLIER_LIVENESS, get_method
+    from crowd_bench.methods import EARLIER_NOMINAL_RULES, get_method
 
     cfg = make_config(SOUND)
     assert (cfg.stall_speed, cfg.stall_time, cfg.liveness_bias, cfg.liveness_hold) == (0.15, 1.0, 6.0, 1.0)
+    assert cfg.recovery_hold == 0.6
     for name in ("CrowdNav + sound filter", "CrowdNav++ + sound filter",
                  "CrowdNav (trained with sound filter) + sound filter"):
         m = get_method(name)
         row = make_config(m.filter, **dict(m.filter_options))
-        assert {k: getattr(row, k) for k, _ in EARLIER_LIVENESS} == dict(EARLIER_LIVENESS)
+        assert {k: getattr(row, k) for k, _ in EARLIER_NOMINAL_RULES} == dict(EARLIER_NOMINAL_RULES)
     first = get_method("Proposed (sound, first order)")
     assert make_config(first.filter, **dict(first.filter_options)).liveness_bias == 6.0
