@@ -435,7 +435,7 @@ def test_dense_crowd_options_are_validated_and_the_preset_is_second_order():
 
 
 # ---------------------------------------------------------------- the first-order cascade fallback
-def _cascade_scenes(seeds: tuple[int, ...] = (30037, 20013, 20107), steps: int = 60):
+def _cascade_scenes(seeds: tuple[int, ...] = (20128, 20013, 20107), steps: int = 60):
     """Observations and go-to-goal nominals of rollouts (5 obstacles, sigma 0.05) whose fast approaches make
     the second-order condition infeasible, driven by the cascade filter itself."""
     env = gym.make("CrowdNav-CVaR-v0", num_obstacles=5, noise_std=0.05)
@@ -510,8 +510,8 @@ def test_fallback_lookahead_mode_reaches_the_min_risk_fallback(monkeypatch):
         return original(*args, **kwargs)
 
     monkeypatch.setattr(fallback, "min_risk", spy)
-    obs, u_nom = next(o for o in _cascade_scenes((30037,), 60)
-                      if not SafetyFilter(SOUND, DoubleIntegrator(), liveness=False, recovery_hold=0.0).filter(*o)[1].feasible)
+    plain = SafetyFilter(SOUND, DoubleIntegrator(), liveness=False, recovery_hold=0.0)
+    obs, u_nom = next(o for o in _cascade_scenes((20128,), 60) if not plain.filter(*o)[1].feasible)
     for mode, expected in ((None, "closest"), ("braking", "braking"), ("endpoint", "endpoint")):
         sf = SafetyFilter(SOUND, DoubleIntegrator(), liveness=False, recovery_hold=0.0, fallback_lookahead_mode=mode)
         _, info = sf.filter(obs, u_nom)
@@ -533,3 +533,55 @@ def test_the_preset_deadlock_rule_and_the_rows_that_keep_the_earlier_one():
         assert {k: getattr(row, k) for k, _ in EARLIER_NOMINAL_RULES} == dict(EARLIER_NOMINAL_RULES)
     first = get_method("Proposed (sound, first order)")
     assert make_config(first.filter, **dict(first.filter_options)).liveness_bias == 6.0
+
+
+def test_recovery_monitor_brakes_for_the_hold_after_an_infeasible_step():
+    """``notify(False)`` starts ``recovery`` seconds of braking; feasible steps do not; a jump resets it."""
+    m = LivenessMonitor(dt=0.1, stall_speed=0.05, stall_time=2.0, goal_distance=0.5, bias=0.0, hold=1.0,
+                        recovery=0.3)
+    goal, p = np.array([0.0, 10.0]), np.zeros(2)
+    m.update(p, goal)
+    assert not m.braking
+    m.notify(True)
+    m.update(p, goal)
+    assert not m.braking
+    m.notify(False)
+    flags = []
+    for k in range(5):
+        m.update(p + [0.0, 0.01 * k], goal)
+        flags.append(m.braking)
+    assert flags == [True, True, True, False, False]
+    m.notify(False)
+    m.update(p + [5.0, 0.0], goal)  # a new episode
+    assert not m.braking
+
+
+@pytest.mark.parametrize("compiled", [False, True])
+def test_recovery_hold_turns_the_nominal_into_braking_after_an_infeasible_step(compiled):
+    """With ``recovery_hold`` the ``round(hold / dt)`` steps after an infeasible one filter maximal braking instead
+    of the nominal (``u_nominal + liveness_bias``); the batch path does the same per env."""
+    saved = kernels.use_compiled()
+    kernels.set_compiled(compiled)
+    try:
+        single = SafetyFilter(SOUND, DoubleIntegrator(), liveness=False, recovery_hold=0.3)
+        batched = SafetyFilter(SOUND, DoubleIntegrator(), liveness=False, recovery_hold=0.3)
+        dyn = DoubleIntegrator()
+        left, braked = 0, 0
+        for obs, u_nom in _cascade_scenes((20128,), 60):
+            _, info = single.filter(obs, u_nom)
+            _, binfo = batched.filter_batch({k: np.asarray(v)[None] for k, v in obs.items()}, u_nom[None])
+            np.testing.assert_allclose(binfo.extra["liveness_bias"][0], info.liveness_bias, atol=1e-12)
+            v = np.asarray(obs["robot"], dtype=float)[2:4]
+            target = info.u_nominal + info.liveness_bias
+            if left > 0:
+                lo, hi = dyn.control_box(v)
+                np.testing.assert_allclose(target, np.clip(dyn.brake(v), lo, hi), atol=1e-12)
+                braked += 1
+                left -= 1
+            else:
+                np.testing.assert_allclose(target, info.u_nominal, atol=1e-12)
+            if not info.feasible:
+                left = 3
+        assert braked > 0
+    finally:
+        kernels.set_compiled(saved)
