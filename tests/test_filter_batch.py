@@ -43,6 +43,7 @@ def _assert_equal_to_single_steps(sf: SafetyFilter, batch, u, obs) -> BatchInfo:
     u_b, info = sf.filter_batch(batch, u)
     assert u_b.shape == (len(obs), 2) and len(info) == len(obs)
     for i, o in enumerate(obs):
+        sf.reset()  # each random scene is a new episode, as for env i of the batch (no stall or recovery history)
         u_i, f_i = sf.filter(o, u[i])
         np.testing.assert_allclose(u_b[i], u_i, atol=1e-9, rtol=0)
         got = info.env(i)

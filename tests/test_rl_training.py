@@ -64,9 +64,12 @@ def test_save_load_round_trip_gives_identical_actions(trained, tmp_path):
     env = _env()
     observations = []
     obs, _ = env.reset(seed=3)
+    env.action_space.seed(3)
     for _ in range(20):
         observations.append(obs)
-        obs, *_ = env.step(env.action_space.sample())
+        obs, _, terminated, truncated, _ = env.step(env.action_space.sample())
+        if terminated or truncated:
+            obs, _ = env.reset()
     model.save(tmp_path / "m.zip")
     loaded = PPO.load(tmp_path / "m.zip", device="cpu")
     assert type(loaded.policy.features_extractor) is type(model.policy.features_extractor)
