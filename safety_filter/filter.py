@@ -159,8 +159,9 @@ class FilterInfo:
         cvar_dist: see the contract above, shape (N,) [m^2].
         cvar_true: ``CVaR_{level_i}`` of the TRUE (nonlinear) barrier at ``u_safe``, shape (N,).
         margin: smallest true margin ``CVaR - rhs`` over the step's constraint families, shape (N,).
-        liveness_bias: the deadlock bias added to the nominal before filtering, shape (2,)
-            (zeros unless :mod:`safety_filter.liveness` is active).
+        liveness_bias: what the nominal rules of :mod:`safety_filter.liveness` added to the nominal before
+            filtering, shape (2,): the deadlock bias, or while recovering from an infeasible step the change
+            to maximal braking (zeros when neither acts).
         problem: the last linearised problem (None without obstacles, and for steps the compiled
             kernel decided: :func:`safety_filter.batch.compiled_step` builds none).
     """
