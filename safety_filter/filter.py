@@ -244,7 +244,7 @@ class SafetyFilter:
         self._first_order_parent: FilterConfig | None = None
 
     def _new_monitor(self) -> LivenessMonitor | None:
-        """A fresh liveness monitor from the config (None when ``liveness`` is off)."""
+        """A fresh liveness monitor from the config (None when neither ``liveness`` nor ``recovery_hold`` is on)."""
         cfg = self.config
         if not cfg.liveness and cfg.recovery_hold <= 0.0:
             return None
@@ -268,7 +268,7 @@ class SafetyFilter:
         return bias
 
     def env_liveness(self, index: int) -> LivenessMonitor | None:
-        """The liveness monitor of env ``index`` of a batch (:meth:`filter_batch`), None when ``liveness`` is off.
+        """The liveness monitor of env ``index`` of a batch (:meth:`filter_batch`), None when no nominal rule is on.
 
         One per env, so that the envs of a vector env never share a stall history.
         """
