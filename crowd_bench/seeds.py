@@ -11,6 +11,7 @@ SEED_RANGES: dict[str, int] = {
     "paper": 10_000,  # committed reproduction tables (docs/results)
     "dev": 20_000,  # development: every design choice is measured here
     "test": 30_000,  # held-out test configurations, reported, never tuned on
+    "calibration": 40_000,  # calibration and Monte Carlo runs of scripts/calibration.py, never tuned on
 }
 """Range name -> first seed. Each range holds up to :data:`RANGE_SIZE` configurations."""
 

@@ -33,6 +33,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from .barriers import LOOKAHEAD_MODES, Barrier
+from .fallback import HOLD
 
 RISK_POLICIES = ("fixed", "adaptive", "mean", "worst")
 ADAPTIVE_SEARCHES = ("grid", "bisection")
@@ -286,7 +287,7 @@ class FilterConfig:
         _choice("fallback", self.fallback, FALLBACKS)
         _integer("fallback_grid", self.fallback_grid, 2, 101)
         if self.fallback_lookahead_mode is not None:
-            _choice("fallback_lookahead_mode", self.fallback_lookahead_mode, (*LOOKAHEAD_MODES, "hold"))
+            _choice("fallback_lookahead_mode", self.fallback_lookahead_mode, (*LOOKAHEAD_MODES, HOLD))
         _choice("formulation", self.formulation, FORMULATIONS)
         _number("lookahead", self.lookahead, 0.0, 10.0)
         _choice("lookahead_mode", self.lookahead_mode, LOOKAHEAD_MODES)

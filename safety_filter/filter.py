@@ -240,8 +240,7 @@ class SafetyFilter:
         self._risk_policy: tuple[FilterConfig, RiskPolicy] | None = None
         self._compiled_cache: tuple[tuple[FilterConfig, bool], bool] | None = None
         self._zone_cache: tuple[FilterConfig, bool] | None = None
-        self._first_order_filter: SafetyFilter | None = None  # the fallback="first_order" cascade's filter
-        self._first_order_parent: FilterConfig | None = None
+        self._first_order: tuple[FilterConfig, SafetyFilter] | None = None  # the cascade's filter, per config
 
     def _new_monitor(self) -> LivenessMonitor | None:
         """A fresh liveness monitor from the config (None when neither ``liveness`` nor ``recovery_hold`` is on)."""
@@ -262,7 +261,7 @@ class SafetyFilter:
         the nominal into maximal braking.
         """
         bias = monitor.update(position, goal)
-        if getattr(monitor, "braking", False):
+        if monitor.braking:
             lo, hi = self.control_box(velocity)
             bias = np.clip(self.dynamics.brake(velocity), lo, hi) - u_nominal
         return bias
@@ -653,12 +652,11 @@ class SafetyFilter:
         The same config with ``second_order=False`` (no liveness of its own: ``model`` already carries this
         step's bias) decides the prepared step, on the compiled path where enabled.
         """
-        child = self._first_order_filter
-        if child is None or self._first_order_parent is not self.config:
+        if self._first_order is None or self._first_order[0] is not self.config:
             cfg = dataclasses.replace(self.config, second_order=False, fallback="min_risk", on_infeasible="raise",
-                                      liveness=False)
-            child = self._first_order_filter = SafetyFilter(cfg, self.dynamics)
-            self._first_order_parent = self.config
+                                      liveness=False, recovery_hold=0.0)
+            self._first_order = (self.config, SafetyFilter(cfg, self.dynamics))
+        child = self._first_order[1]
         try:
             u, info = child.decide(model)
         except InfeasibleError:

@@ -4,7 +4,8 @@
     python -m scripts.calibration --episodes 5 --mc-steps 2000 --mc-comparison-steps 500 --out out/calibration
 
 The filter (default presets: ``Proposed`` and, where ``safety_filter.PRESETS`` has it, ``Proposed (sound)``)
-runs in front of the go-to-goal controller in seeded episodes (development seeds 20000 and up), deploy
+runs in front of the go-to-goal controller in seeded episodes (the ``calibration`` seed range, 40000 and up,
+on which no design choice was made), deploy
 protocol: episodes continue through infeasible steps with the filter's fallback and end at the goal, a
 collision or the time limit. At every feasible step and every in-range obstacle ``i`` the filter declares a
 level ``beta_i``: on its own samples, ``P(h_{k+1} >= c_i) >= 1 - beta_i`` for the barrier condition (eq. psafe).
@@ -37,6 +38,7 @@ from pathlib import Path
 
 import numpy as np
 
+from crowd_bench.seeds import SEED_RANGES
 from scripts.fuzz_filter import ROOT, load_checker
 
 LEVEL_EDGES = (0.0, 0.002, 0.01, 0.05, 0.1, 0.25, 0.5, 0.75, 1.0)
@@ -392,7 +394,8 @@ MC_NOTE = (
     "Deploy protocol with the true noise (sigma = {sigma:g}, the env's own motion noise; the robot's next state "
     "and every obstacle's come from the env, not from the filter's samples): contacts on steps the filter "
     "reported feasible, over those steps, with an exact (Clopper-Pearson) 95% interval. Each setting runs "
-    "episodes on consecutive development seeds from {first} until it has {steps} feasible steps (the sound preset) or "
+    "episodes on consecutive seeds from {first} (the calibration range, on which no design choice was made) until "
+    "it has {steps} feasible steps (the sound preset) or "
     "{comparison} (other presets), at most {max_episodes} episodes. With no contact the exact one-sided 95% upper "
     "bound is 1 - 0.05^(1/n) ~ 3.0 / n (30,000 contact-free feasible steps show <= {target:g}) and the upper end "
     "of the two-sided 95% interval is 1 - 0.025^(1/n) ~ 3.7 / n (about 37,000 steps). A collision ends the "
@@ -437,7 +440,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                         help="feasible steps per Monte Carlo setting of every other preset (default 10000)")
     parser.add_argument("--mc-max-episodes", type=_positive, default=2000,
                         help="cap on the episodes of a Monte Carlo setting (default 2000)")
-    parser.add_argument("--seed", type=int, default=20000, help="first seed (development seeds: 20000 and up)")
+    parser.add_argument("--seed", type=int, default=SEED_RANGES["calibration"],
+                        help="first seed (default: the calibration range, 40000; 20000 and up allowed)")
     parser.add_argument("--max-steps", type=_positive, default=None, help="cap on the steps of an episode")
     parser.add_argument("--out", type=Path, default=ROOT / "docs" / "results")
     args = parser.parse_args(argv)

@@ -48,14 +48,19 @@ SETTINGS: dict[str, dict[str, Any]] = {
 SOUND = "Proposed (sound)"
 
 
+def _variant(second_order: bool, overrides: dict[str, Any] | None = None) -> tuple[str, dict[str, Any]]:
+    """A variant of the sound preset with the nominal rules the study ran with: (preset, overrides)."""
+    return SOUND, {"second_order": second_order, **dict(EARLIER_NOMINAL_RULES), **(overrides or {})}
+
+
 def _first(overrides: dict[str, Any] | None = None) -> tuple[str, dict[str, Any]]:
-    """A first-order variant of the sound preset with the deadlock rule the study ran with: (preset, overrides)."""
-    return SOUND, {"second_order": False, **dict(EARLIER_NOMINAL_RULES), **(overrides or {})}
+    """A first-order variant (:func:`_variant`)."""
+    return _variant(False, overrides)
 
 
 def _second(overrides: dict[str, Any]) -> tuple[str, dict[str, Any]]:
-    """A second-order variant of the sound preset with the study's deadlock rule: (preset, overrides)."""
-    return SOUND, {"second_order": True, **dict(EARLIER_NOMINAL_RULES), **overrides}
+    """A second-order variant (:func:`_variant`)."""
+    return _variant(True, overrides)
 
 
 VARIANTS: dict[str, tuple[str, dict[str, Any]]] = {

@@ -422,7 +422,7 @@ def test_calibration_script_records_and_outputs(tmp_path):
     assert int(rec.contact.sum()) >= rec.contacts_on_feasible  # a contact step has a touching pair
     calibration.main(["--presets", "Proposed", "--episodes", "1", "--mc-comparison-steps", "50", "--obstacles", "5",
                       "--sigmas", "0.05", "--mc-obstacles", "5", "--mc-sets", "once", "--max-steps", "30",
-                      "--out", str(tmp_path)])
+                      "--seed", "20000", "--out", str(tmp_path)])
     text = (tmp_path / "calibration.md").read_text()
     assert "python -m scripts.calibration --presets Proposed --episodes 1" in text and "once per episode" in text
     mc_rows = [line for line in text.splitlines() if line.startswith("| Proposed, N=5") and "20001-20002" in line]
