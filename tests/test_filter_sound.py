@@ -512,7 +512,7 @@ def test_fallback_lookahead_mode_reaches_the_min_risk_fallback(monkeypatch):
     monkeypatch.setattr(fallback, "min_risk", spy)
     plain = SafetyFilter(SOUND, DoubleIntegrator(), liveness=False, recovery_hold=0.0)
     obs, u_nom = next(o for o in _cascade_scenes((20128,), 60) if not plain.filter(*o)[1].feasible)
-    for mode, expected in ((None, "closest"), ("braking", "braking"), ("endpoint", "endpoint")):
+    for mode, expected in ((None, "closest"), ("braking", "braking"), ("endpoint", "endpoint"), ("hold", "hold")):
         sf = SafetyFilter(SOUND, DoubleIntegrator(), liveness=False, recovery_hold=0.0, fallback_lookahead_mode=mode)
         _, info = sf.filter(obs, u_nom)
         assert info.fallback and modes[-1] == expected
@@ -585,3 +585,34 @@ def test_recovery_hold_turns_the_nominal_into_braking_after_an_infeasible_step(c
         assert braked > 0
     finally:
         kernels.set_compiled(saved)
+
+
+def test_hold_clearance_matches_an_own_rollout_of_the_held_control():
+    """``hold_clearance`` against an own double-integrator rollout: the control held (clipped to the speed
+    limit), the obstacle samples moving at the observed velocity, the smallest own CVaR over steps 2..m."""
+    from safety_filter.fallback import hold_clearance
+
+    rng = np.random.default_rng(5)
+    obs = random_observation(rng, 3, 3, sigma=0.05, robot_speed=1.5)
+    sf = SafetyFilter(SOUND, DoubleIntegrator(), liveness=False, recovery_hold=0.0)
+    model = sf.prepare(obs, go_to_goal(obs))
+    scene, dyn = model.scene, sf.dynamics
+    controls = np.array([[3.0, 0.0], [0.0, -3.0], [-1.0, 2.0]])
+    levels = np.array([0.05, 0.3, 1.0])
+    got = hold_clearance(model.barrier, scene, dyn, controls, levels, 1.0)
+    robot = np.asarray(obs["robot"], dtype=float)
+    rows = np.flatnonzero(obs["obstacle_mask"] > 0)
+    for g, u in enumerate(controls):
+        p, v, best = robot[0:2].copy(), robot[2:4].copy(), np.inf
+        for j in range(1, 11):
+            a = np.clip(u, np.maximum(-3.0, (-2.0 - v) / 0.1), np.minimum(3.0, (2.0 - v) / 0.1))
+            p, v = p + 0.1 * v + 0.005 * a, v + 0.1 * a
+            if j == 1:
+                continue
+            for i, row in enumerate(rows):
+                vel = np.asarray(obs["obstacles"][row, 2:4], dtype=float)
+                s = np.asarray(obs["prediction_samples"][row], dtype=float) + (j - 1) * 0.1 * vel
+                w = np.asarray(obs["prediction_weights"][row], float)
+                r = robot[6] + float(obs["obstacles"][row, 4])
+                best = min(best, own_cvar(np.sum((p - s) ** 2, axis=1) - r**2, w / w.sum(), float(levels[i])))
+        assert got[g] == pytest.approx(best, abs=1e-9)
