@@ -27,7 +27,7 @@ from typing import Any
 from . import barriers, certify, kernels, risk
 from .barriers import Barrier
 from .batch import BatchInfo
-from .config import PRESETS, FilterConfig, make_config
+from .config import DEFAULT_PRESET, PRESETS, FilterConfig, make_config
 from .dynamics import DoubleIntegrator, LinearDynamics, NextStateMap, SingleIntegrator, make_dynamics
 from .errors import InfeasibleError, SafetyFilterError, SolverError, SolverNotFound
 from .filter import FilterInfo, SafetyFilter
@@ -35,6 +35,7 @@ from .problem import LinearizedProblem, Scene
 from .solvers import CutPool, SolveResult, available_solvers, solve
 
 __all__ = [
+    "DEFAULT_PRESET",
     "PRESETS",
     "RiskActionVectorWrapper",
     "RiskActionWrapper",

@@ -362,6 +362,9 @@ PRESETS: dict[str, FilterConfig] = {
 }
 """The methods of the paper's Tables I and II, by name, and the sound preset (:mod:`safety_filter.sound`)."""
 
+DEFAULT_PRESET = "Proposed (sound)"
+"""The preset every wrapper and :class:`safety_filter.SafetyFilter` uses when none is named (one default)."""
+
 
 def make_config(name_or_config: str | FilterConfig = "Proposed", **overrides: Any) -> FilterConfig:
     """A :class:`FilterConfig` from a preset name (see :data:`PRESETS`) or a config, with overrides."""
