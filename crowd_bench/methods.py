@@ -190,6 +190,7 @@ METHODS: dict[str, Method] = {
             "CrowdNav++ + filter", "crowdnav++-holonomic", "Proposed", robot="holonomic", env_options=HOLONOMIC_RL_ENV
         ),
         _filtered("Proposed (sound)"),
+        _filtered("Proposed (calibrated)"),
         Method("Proposed (sound, first order)", "nominal", "Proposed (sound)",
                filter_options=(("second_order", False),)),
         Method("CrowdNav + sound filter", "crowdnav-holonomic", "Proposed (sound)", robot="holonomic",

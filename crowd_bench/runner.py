@@ -43,10 +43,12 @@ KEY_NEUTRAL_FILTER: dict[str, Any] = {
     "nonlinear_solve": False, "nonlinear_grid": 31, "nonlinear_refine": 3,
     "second_order": False, "second_order_gamma": 0.1, "fallback_lookahead_mode": None,
     "recovery_hold": 0.0,
+    "calibration": False, "calibration_alpha": 0.05, "calibration_score": "egocentric", "calibration_apply": "radius",
+    "calibration_rates": (0.002,), "calibration_max": 0.3, "calibration_initial": 0.0,
 }
 """``FilterConfig`` fields added after records were first keyed, with the value that reproduces the
 behaviour before them: at that value a field is left out of the key, so every earlier record keeps its key."""
-KEY_NEUTRAL_ENV: dict[str, Any] = {"prediction_sampling": "truncated"}
+KEY_NEUTRAL_ENV: dict[str, Any] = {"prediction_sampling": "truncated", "prediction_bias": 0.0}
 """The same for ``CrowdNavConfig`` fields."""
 
 Act = Callable[[dict[str, np.ndarray]], np.ndarray]

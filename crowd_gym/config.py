@@ -21,7 +21,7 @@ from crowd_gym.prediction import SAMPLINGS
 
 ROBOT_MODELS = ("double_integrator", "holonomic")
 SCENARIOS = ("circle_crossing", "square_crossing")
-OBSTACLE_POLICIES = ("sfm", "linear", "orca")
+OBSTACLE_POLICIES = ("sfm", "linear", "orca", "mixed")
 COST_MODES = ("collision", "near_contact")
 PREDICTION_SAMPLINGS = SAMPLINGS
 """``CrowdNavConfig.prediction_sampling`` values (see :data:`crowd_gym.prediction.SAMPLINGS`)."""
@@ -125,7 +125,8 @@ class CrowdNavConfig:
     Obstacles:
         num_obstacles: number of obstacles N (the observation is padded to N).
         obstacle_policy: "sfm" (Social Force Model), "linear" (straight to the goal) or
-            "orca" (reference RVO2 library through the optional ``pyrvo`` package).
+            "orca" (reference RVO2 library through the optional ``pyrvo`` package) or "mixed" (a mixed
+            crowd: the even-indexed obstacles follow ORCA, the others the SFM; single env only).
         cooperative: if True the obstacles also avoid the robot; by default they ignore it.
         obstacle_speeds / obstacle_radii: each obstacle's maximum speed per axis and radius are
             drawn uniformly from these sets.
@@ -136,6 +137,9 @@ class CrowdNavConfig:
         noise_std: std sigma [m] of the zero-mean Gaussian position noise added to every
             obstacle's true motion each step.
         prediction_std: std of the prediction samples; None means "same as noise_std".
+        prediction_bias: a biased predictor: the constant-velocity prediction under-estimates every
+            obstacle's speed by this much [m/s] (its velocity estimate shrinks toward zero; 0: unbiased),
+            in the samples and the horizon means alike; single env only.
         num_samples: L samples of each obstacle's next position in the observation.
         resample_predictions: draw the L sample offsets afresh every step; by default each
             obstacle's finite uncertainty set is drawn once per episode (paper's set W, authors' code).
@@ -183,6 +187,7 @@ class CrowdNavConfig:
 
     noise_std: float = 0.05
     prediction_std: float | None = None
+    prediction_bias: float = 0.0
     num_samples: int = 20
     resample_predictions: bool = False
     prediction_horizon: int = 5
@@ -238,6 +243,7 @@ class CrowdNavConfig:
         _check_range("noise_std", self.noise_std, 0.0, 1.0)
         if self.prediction_std is not None:
             _check_range("prediction_std", self.prediction_std, 0.0, 1.0)
+        _check_range("prediction_bias", self.prediction_bias, 0.0, 10.0)
         _check_range("sensor_range", self.sensor_range, 0.0, 1000.0, low_open=True)
         _check_range("cost_distance", self.cost_distance, 0.0, 100.0)
         for name in _FLOAT_FIELDS:
@@ -293,7 +299,7 @@ class CrowdNavConfig:
 _FLOAT_FIELDS = (
     "arena_size", "robot_start_distance", "goal_tolerance", "time_limit", "dt", "robot_radius", "max_accel",
     "max_speed", "sfm_strength", "sfm_range", "sfm_relaxation", "circle_radius", "noise_std", "prediction_std",
-    "sensor_range", "cost_distance",
+    "sensor_range", "cost_distance", "prediction_bias",
 )
 
 

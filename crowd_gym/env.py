@@ -157,7 +157,7 @@ class CrowdNavEnv(gym.Env):
         self._params = SimParams.from_config(config)
         self.predictor = self._custom_predictor or ConstantVelocityPredictor(
             config.dt, config.sample_std, config.num_samples, config.prediction_horizon, config.resample_predictions,
-            config.prediction_sampling,
+            config.prediction_sampling, config.prediction_bias,
         )
         self.action_space, self.observation_space = build_spaces(config)
         self._state = SimState.empty(1, config.num_obstacles)
@@ -183,7 +183,7 @@ class CrowdNavEnv(gym.Env):
         super().reset(seed=seed)
         self.scenario = self._scenario(options or {})
         simulation.load_scenarios(self._state, np.array([0]), [self.scenario], self._config.robot_radius)
-        if self._params.policy is ObstaclePolicy.ORCA:
+        if self._params.policy in (ObstaclePolicy.ORCA, ObstaclePolicy.MIXED):
             from crowd_gym.orca import OrcaCrowd  # optional dependency
 
             self._orca = OrcaCrowd(self._config, self.crowd.radii.copy(), self.crowd.max_speeds.copy())
@@ -231,7 +231,7 @@ class CrowdNavEnv(gym.Env):
         if not np.isfinite(a).all():
             raise ValueError(f"action must be finite, got {a.tolist()}")
         cfg = self._config
-        commanded = self._orca_velocity() if self._orca is not None else None
+        commanded = self._commanded()
         noise = self.np_random.normal(0.0, cfg.noise_std, (1, cfg.num_obstacles, 2)) if cfg.noise_std > 0 else None
         outcome, dist2 = simulation.step(self._params, self._state, a[None], noise, commanded)
         self.trajectory.append(self.robot.position.copy())
@@ -311,6 +311,17 @@ class CrowdNavEnv(gym.Env):
         s = self._state
         return simulation.surface_gaps(simulation.robot_obstacle_dist2(s.robot, s.crowd.positions), s.crowd.radii,
                                        self._config.robot_radius)[0]
+
+    def _commanded(self) -> np.ndarray | None:
+        """Obstacle velocities (1, N, 2) commanded outside the simulation (ORCA, mixed), or None (SFM, linear)."""
+        if self._orca is None:
+            return None
+        orca = self._orca_velocity()
+        if self._params.policy is not ObstaclePolicy.MIXED:
+            return orca
+        commanded = simulation.commanded_velocity(self._params, self._state)  # the SFM half
+        commanded[:, 0::2] = orca[:, 0::2]
+        return commanded
 
     def _orca_velocity(self) -> np.ndarray:
         """ORCA's commanded obstacle velocities (1, N, 2)."""

@@ -126,6 +126,13 @@ def constant_velocity(
     return samples.reshape(lead + (num_samples, 2)), horizon.reshape(lead + (num_steps, 2))
 
 
+def biased_velocity(velocities: np.ndarray, speed_bias: float) -> np.ndarray:
+    """Velocities (..., 2) [m/s] with their speed lowered by ``speed_bias`` [m/s] (at least to zero)."""
+    speed = np.linalg.norm(velocities, axis=-1, keepdims=True)
+    scale = np.maximum(speed - speed_bias, 0.0) / np.where(speed > 0.0, speed, 1.0)
+    return velocities * scale
+
+
 def horizon_times(dt: float, horizon: int) -> np.ndarray:
     """Look-ahead times (H, 1) [s] of the mean predictions: dt, 2 dt, ..., H dt."""
     return dt * np.arange(1, horizon + 1)[:, None]
@@ -151,12 +158,14 @@ class ConstantVelocityPredictor:
     Args:
         dt: step [s]; std: sample std [m]; num_samples: L; horizon: H steps of mean prediction;
         resample: draw new offsets every step instead of once per episode;
-        sampling: one of :data:`SAMPLINGS`.
+        sampling: one of :data:`SAMPLINGS`;
+        speed_bias: a biased predictor: every obstacle's speed is under-estimated by this much [m/s]
+            (the velocity estimate shrinks toward zero, never past it; 0: unbiased).
     """
 
     def __init__(
         self, dt: float, std: float, num_samples: int, horizon: int, resample: bool = False,
-        sampling: str = "truncated",
+        sampling: str = "truncated", speed_bias: float = 0.0,
     ) -> None:
         if sampling not in SAMPLINGS:
             raise ValueError(f"sampling = {sampling!r} is not allowed; choose one of {list(SAMPLINGS)}")
@@ -165,6 +174,7 @@ class ConstantVelocityPredictor:
         self.num_samples = num_samples
         self.resample = resample
         self.sampling = sampling
+        self.speed_bias = float(speed_bias)
         self._steps = horizon_times(dt, horizon)
         self._offsets = np.zeros((0, num_samples, 2))
         self._weights = np.zeros((0, num_samples))
@@ -185,5 +195,7 @@ class ConstantVelocityPredictor:
             self.reset(n, rng)
         if self.resample:
             self._offsets, self._weights = self._draw(n, rng)
+        if self.speed_bias > 0.0:
+            velocities = biased_velocity(velocities, self.speed_bias)
         samples, horizon = constant_velocity(positions, velocities, self._offsets, self.dt, self._steps)
         return samples, self._weights, horizon

@@ -34,6 +34,7 @@ class ObstaclePolicy(enum.Enum):
     SFM = "sfm"
     LINEAR = "linear"
     ORCA = "orca"
+    MIXED = "mixed"
 
 
 class CostMode(enum.Enum):
@@ -166,6 +167,7 @@ def commanded_velocity(params: SimParams, state: SimState) -> np.ndarray:
         return crowd_motion.preferred_velocity(c.positions, c.goals, c.max_speeds)
     if params.policy is ObstaclePolicy.ORCA:
         raise ValueError("obstacle_policy='orca' steps agents through the RVO2 binding: single env only")
+    # SFM (and the SFM half of a "mixed" crowd, whose ORCA half the single env commands)
     robot_pos = state.robot[:, :2] if params.cooperative else None
     return crowd_motion.sfm_velocity(c, robot_pos, params.robot.radius, params.sfm_strength, params.sfm_range,
                                      params.sfm_relaxation, params.robot.dt)

@@ -77,9 +77,13 @@ class CrowdNavVectorEnv(gym.vector.VectorEnv):
             raise ValueError("a custom predictor is single-env only (the native vector env builds in the constant-"
                              "velocity predictor); use gym.make_vec(..., vectorization_mode='sync') for it")
         cfg = CrowdNavConfig.coerce(config, **overrides)
-        if cfg.obstacle_policy == ObstaclePolicy.ORCA.value:
-            raise ValueError("obstacle_policy='orca' steps agents through the RVO2 binding one by one: it is "
-                             "single-env only; use gym.make_vec(..., vectorization_mode='sync') for ORCA obstacles")
+        if cfg.prediction_bias != 0.0:
+            raise ValueError("CrowdNavConfig.prediction_bias is single-env only (the native vector env predicts "
+                             "without bias); use gym.make_vec(..., vectorization_mode='sync') for it")
+        if cfg.obstacle_policy in (ObstaclePolicy.ORCA.value, ObstaclePolicy.MIXED.value):
+            raise ValueError(f"obstacle_policy={cfg.obstacle_policy!r} steps agents through the RVO2 binding one by "
+                             "one: it is single-env only; use gym.make_vec(..., vectorization_mode='sync') for "
+                             "ORCA obstacles")
         self._config = cfg
         self._params = SimParams.from_config(cfg)
         if max_episode_steps is not None:

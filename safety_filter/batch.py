@@ -35,6 +35,8 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from . import barriers, kernels, risk
+from .calibration import CONFIG_FIELDS as CALIBRATION_CONFIG
+from .calibration import INFO_FIELDS as CALIBRATION_INFO
 from .config import FilterConfig
 from .problem import OBS_KEYS
 
@@ -56,7 +58,7 @@ _KNOWN_CONFIG = frozenset({
     "barrier", "kappa", "zone_variant", "v_est", "margin", "gamma", "h_k_obstacle", "risk", "beta", "beta_u",
     "derive_beta_bar", "beta_max", "beta_bar_scope", "delta_tail", "adaptive_search", "num_candidates",
     "bisection_tol", "relinearize_iters", "linearization_restarts", "restart_grid", "max_obstacles", "solver",
-    "solver_options", "tol", "on_infeasible", "fallback",
+    "solver_options", "tol", "on_infeasible", "fallback", *CALIBRATION_CONFIG,
 })
 
 
@@ -247,7 +249,7 @@ def filter_batch(sf: SafetyFilter, observations: dict[str, Any], u_nominal: np.n
         ``(u_safe (B, 2), BatchInfo)``.
     """
     t0 = time.perf_counter()
-    info_fields = _filter_info_fields()
+    info_fields = engine_info_fields()
     batch = _parse(observations, u_nominal, sf.config.max_obstacles)
     b, rows = batch.in_range.shape
     phases = {"parse": time.perf_counter() - t0, "linearize": 0.0, "decide": 0.0, "reference": 0.0}
@@ -304,10 +306,11 @@ def _without_restarts(sf: SafetyFilter) -> SafetyFilter:
 _NO_RESTARTS: dict[int, tuple[Any, Any]] = {}
 
 
-def _filter_info_fields() -> tuple[str, ...]:
+def engine_info_fields() -> tuple[str, ...]:
+    """The ``FilterInfo`` fields a step engine fills (the calibration layer's are filled above it)."""
     from .filter import FilterInfo
 
-    return tuple(FilterInfo.__dataclass_fields__)
+    return tuple(name for name in FilterInfo.__dataclass_fields__ if name not in CALIBRATION_INFO)
 
 
 def _extra_array(info: BatchInfo, name: str, value: Any) -> np.ndarray:
@@ -401,7 +404,7 @@ def _reference(sf, observations, batch, envs, info, info_fields, all_envs) -> tu
         for i in envs:
             obs_i = {k: np.asarray(v)[i] for k, v in observations.items()}
             sf.liveness = sf.env_liveness(int(i))  # each env keeps its own stall history
-            _, finfo = sf.filter(obs_i, batch.u_nominal[i])
+            _, finfo = sf.step(obs_i, batch.u_nominal[i])  # calibrated already (SafetyFilter.filter_batch)
             _write(info, int(i), finfo)
             for name in extras:
                 value = getattr(finfo, name)
@@ -661,7 +664,7 @@ def compiled_supports(sf: SafetyFilter) -> bool:
 
     cfg = sf.config
     return (kernels.use_compiled() and FUSED and cfg.barrier in kstep.BARRIER_CODES
-            and fast_path_supports(cfg, _filter_info_fields()))
+            and fast_path_supports(cfg, engine_info_fields()))
 
 
 def compiled_step(sf: SafetyFilter, model: StepModel) -> tuple[np.ndarray, FilterInfo] | None:

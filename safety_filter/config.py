@@ -33,6 +33,8 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from .barriers import LOOKAHEAD_MODES, Barrier
+from .calibration import APPLIES as CALIBRATION_APPLIES
+from .calibration import SCORES as CALIBRATION_SCORES
 from .fallback import HOLD
 
 RISK_POLICIES = ("fixed", "adaptive", "mean", "worst")
@@ -151,6 +153,19 @@ class FilterConfig:
             discrete CBF: with ``psi(x) = h(f0(x)) - (1 - gamma) h(x)`` (``f0``: one drift step of dt at
             constant velocity), impose ``CVaR(psi(x_{k+1})) >= (1 - second_order_gamma) psi(x_k)``.
         second_order_gamma: gamma_2 in (0, 1] of that condition (``gamma`` is gamma_1).
+    Calibration (see :mod:`safety_filter.calibration`; a layer above the step, any formulation):
+        calibration: grow each obstacle's safety radius online by an adaptive conformal quantile of the
+            prediction error observed so far (per env and obstacle).
+        calibration_alpha: target miscoverage alpha of the calibrated prediction set per obstacle and step,
+            in (0, 0.5].
+        calibration_score: "egocentric" (how much closer the obstacle came than the closest sample) or
+            "isotropic" (the distance to the nearest sample) [m].
+        calibration_apply: "radius" (add the radius to the obstacle's radius) or "shift" (move the samples
+            toward the robot by it).
+        calibration_rates: quantile-tracking rates [m per step], one (a single tracker) or several (a bank:
+            the rate with the smallest discounted pinball loss is used).
+        calibration_max: upper clamp of the radius [m].
+        calibration_initial: radius of an env before its first observed error [m].
     Problem and solver:
         relinearize_iters: extra linearisations of h_{k+1} about the previous solution (the first
             is about the clipped nominal control). Sound formulation: each one is a full search about
@@ -251,6 +266,14 @@ class FilterConfig:
     second_order: bool = False
     second_order_gamma: float = 0.1
 
+    calibration: bool = False
+    calibration_alpha: float = 0.05
+    calibration_score: str = "egocentric"
+    calibration_apply: str = "radius"
+    calibration_rates: tuple[float, ...] = (0.002,)
+    calibration_max: float = 0.3
+    calibration_initial: float = 0.0
+
     def __post_init__(self) -> None:
         if isinstance(self.barrier, Barrier):
             object.__setattr__(self, "barrier", self.barrier.value)
@@ -321,6 +344,7 @@ class FilterConfig:
             raise ValueError(
                 f"FilterConfig.nonlinear_solve = {self.nonlinear_solve!r} is not allowed; use True or False"
             )
+        self._check_calibration()
         _integer("nonlinear_grid", self.nonlinear_grid, 2, 401)
         _integer("nonlinear_refine", self.nonlinear_refine, 0, 100)
         if self.formulation == "sound":
@@ -334,6 +358,26 @@ class FilterConfig:
                     f"FilterConfig.risk = {self.risk!r} is not allowed with formulation='sound'; "
                     "choose one of ['adaptive', 'fixed']"
                 )
+
+    def _check_calibration(self) -> None:
+        """Validate the calibration fields (:mod:`safety_filter.calibration`)."""
+        if not isinstance(self.calibration, bool):
+            raise ValueError(f"FilterConfig.calibration = {self.calibration!r} is not allowed; use True or False")
+        _number("calibration_alpha", self.calibration_alpha, 0.0, 0.5, low_open=True)
+        _choice("calibration_score", self.calibration_score, CALIBRATION_SCORES)
+        _choice("calibration_apply", self.calibration_apply, CALIBRATION_APPLIES)
+        rates = self.calibration_rates
+        if isinstance(rates, list):
+            rates = tuple(rates)
+            object.__setattr__(self, "calibration_rates", rates)
+        if not isinstance(rates, tuple) or not 1 <= len(rates) <= 32:
+            raise ValueError(
+                f"FilterConfig.calibration_rates = {rates!r} is not allowed; use a tuple of 1 to 32 rates [m per step]"
+            )
+        for rate in rates:
+            _number("calibration_rates", rate, 0.0, 1.0, low_open=True)
+        _number("calibration_max", self.calibration_max, 0.0, 5.0, low_open=True)
+        _number("calibration_initial", self.calibration_initial, 0.0, self.calibration_max)
 
     def replace(self, **overrides: Any) -> FilterConfig:
         """A validated copy with some fields changed; unknown names raise ``ValueError``."""
@@ -360,6 +404,7 @@ PRESETS: dict[str, FilterConfig] = {
         second_order_gamma=0.15, stall_speed=0.15, stall_time=1.0, liveness_bias=6.0, recovery_hold=0.6,
     ),
 }
+PRESETS["Proposed (calibrated)"] = PRESETS["Proposed (sound)"].replace(calibration=True)
 """The methods of the paper's Tables I and II, by name, and the sound preset (:mod:`safety_filter.sound`)."""
 
 DEFAULT_PRESET = "Proposed (sound)"

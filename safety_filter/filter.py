@@ -79,6 +79,8 @@ import numpy as np
 
 from . import adaptive, barriers, batch, fallback, kernels, risk, sound_compiled
 from .batch import BatchInfo
+from .calibration import INFO_FIELDS as CALIBRATION_INFO
+from .calibration import CalibrationSettings, Calibrator, calibrate_observation
 from .certify import ConstraintFamily, certify
 from .config import FilterConfig, make_config
 from .dynamics import DoubleIntegrator, LinearDynamics, dynamics_for_env
@@ -100,7 +102,7 @@ FIRST_ORDER_STATUS = "first_order"
 """``FilterInfo.status`` of an infeasible step whose control the ``fallback="first_order"`` cascade chose."""
 
 PER_OBSTACLE_INFO = ("in_range", "h_k", "cvar", "delta", "r_safe", "levels", "beta_bar_u_per_obstacle", "rhs",
-                     "cvar_dist", "cvar_true", "margin")
+                     "cvar_dist", "cvar_true", "margin", *CALIBRATION_INFO)
 """The per-obstacle fields of :class:`FilterInfo` (one entry per observation row, NaN out of range)."""
 
 
@@ -162,6 +164,10 @@ class FilterInfo:
         liveness_bias: what the nominal rules of :mod:`safety_filter.liveness` added to the nominal before
             filtering, shape (2,): the deadlock bias, or while recovering from an infeasible step the change
             to maximal braking (zeros when neither acts).
+        calibration_radius: the calibrated radius added to each obstacle this step [m], shape (N,)
+            (:mod:`safety_filter.calibration`; NaN out of range and without ``calibration``).
+        calibration_miss: 1.0 where the last step's calibrated prediction set missed the obstacle's observed
+            position, 0.0 where it covered it, NaN where not scored (and without ``calibration``), shape (N,).
         problem: the last linearised problem (None without obstacles, and for steps the compiled
             kernel decided: :func:`safety_filter.batch.compiled_step` builds none).
     """
@@ -191,6 +197,8 @@ class FilterInfo:
     cvar_true: np.ndarray = field(default_factory=lambda: np.zeros(0))
     margin: np.ndarray = field(default_factory=lambda: np.zeros(0))
     liveness_bias: np.ndarray = field(default_factory=lambda: np.zeros(2))
+    calibration_radius: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    calibration_miss: np.ndarray = field(default_factory=lambda: np.zeros(0))
     problem: LinearizedProblem | None = field(default=None, repr=False)
 
     def as_dict(self) -> dict[str, Any]:
@@ -241,6 +249,7 @@ class SafetyFilter:
         self._compiled_cache: tuple[tuple[FilterConfig, bool], bool] | None = None
         self._zone_cache: tuple[FilterConfig, bool] | None = None
         self._first_order: tuple[FilterConfig, SafetyFilter] | None = None  # the cascade's filter, per config
+        self._calibrators: tuple[FilterConfig, Calibrator, Calibrator] | None = None  # (config, single, batch)
 
     def _new_monitor(self) -> LivenessMonitor | None:
         """A fresh liveness monitor from the config (None when neither ``liveness`` nor ``recovery_hold`` is on)."""
@@ -277,8 +286,22 @@ class SafetyFilter:
             self._env_monitors.append(self._new_monitor())
         return self._env_monitors[index]
 
+    def calibrator(self, batched: bool = False) -> Calibrator | None:
+        """The calibration state of :meth:`filter` (``batched=False``) or :meth:`filter_batch`; None when off."""
+        if not self.config.calibration:
+            return None
+        cached = self._calibrators
+        if cached is None or cached[0] is not self.config:
+            settings = CalibrationSettings.from_config(self.config)
+            cached = self._calibrators = (self.config, Calibrator(settings), Calibrator(settings))
+        return cached[2] if batched else cached[1]
+
     def reset(self, index: int | None = None) -> None:
-        """Start a new episode: clears the liveness stall history (of every env, or of batch env ``index``)."""
+        """Start a new episode: clear the liveness stall history and the calibration (every env, or env ``index``)."""
+        if self._calibrators is not None:
+            if index is None:
+                self._calibrators[1].reset()
+            self._calibrators[2].reset(index)
         if self.liveness is None:
             return
         monitors = [self.liveness, *self._env_monitors] if index is None else [self.env_liveness(index)]
@@ -413,11 +436,20 @@ class SafetyFilter:
     def filter_batch(self, observations: dict[str, Any], u_nominal: np.ndarray) -> tuple[np.ndarray, BatchInfo]:
         """Filter a batch (leading axis B): ``(u_safe (B, 2), BatchInfo)``, equal to ``filter`` per env.
 
-        See :func:`safety_filter.batch.filter_batch`.
+        With ``calibration`` each env's observation is calibrated first (its own state per env; see
+        :meth:`filter`). See :func:`safety_filter.batch.filter_batch`.
         """
-        from .batch import filter_batch
-
-        return filter_batch(self, observations, u_nominal)
+        cal = self.calibrator(batched=True)
+        step = None
+        if cal is not None:
+            observations, step = calibrate_observation(cal, observations, batched=True)
+        u, info = batch.filter_batch(self, observations, u_nominal)
+        for name, value in zip(CALIBRATION_INFO, ("radius", "miss"), strict=True):
+            arr = getattr(step, value) if step is not None else None
+            if arr is None or arr.shape != info.in_range.shape:
+                arr = np.full(info.in_range.shape, np.nan)
+            info.extra[name] = arr
+        return u, info
 
     def _paper_step(
         self, scene: Scene, model: BarrierModel, u_nom: np.ndarray, u0: np.ndarray, lo: np.ndarray, hi: np.ndarray
@@ -533,7 +565,24 @@ class SafetyFilter:
 
     # ------------------------------------------------------------------ main
     def filter(self, observation: dict[str, Any], u_nominal: np.ndarray) -> tuple[np.ndarray, FilterInfo]:
-        """Filter one nominal control: :meth:`prepare`, then :meth:`decide`.
+        """Filter one nominal control: calibrate the observation (with ``calibration``), then :meth:`step`.
+
+        Args and Returns: as :meth:`step`; ``info.calibration_radius`` and ``info.calibration_miss`` report
+        the calibration (:mod:`safety_filter.calibration`; NaN without it).
+        """
+        cal = self.calibrator()
+        step = None
+        if cal is not None:
+            observation, step = calibrate_observation(cal, observation, batched=False)
+        u, info = self.step(observation, u_nominal)
+        rows = info.in_range.shape
+        for name, value in zip(CALIBRATION_INFO, ("radius", "miss"), strict=True):
+            arr = getattr(step, value)[0] if step is not None and getattr(step, value).shape[1:] == rows else None
+            setattr(info, name, arr if arr is not None else np.full(rows, np.nan))
+        return u, info
+
+    def step(self, observation: dict[str, Any], u_nominal: np.ndarray) -> tuple[np.ndarray, FilterInfo]:
+        """Filter one nominal control on the observation as given: :meth:`prepare`, then :meth:`decide`.
 
         Args:
             observation: a ``CrowdNav-CVaR-v0`` observation dict (keys ``robot``, ``obstacles``,
@@ -598,7 +647,7 @@ class SafetyFilter:
             if compiled is not None:
                 return compiled
         if self.config.formulation == "sound" and kernels.use_compiled() and sound_compiled.supports(
-                self.config, tuple(FilterInfo.__dataclass_fields__)):
+                self.config, batch.engine_info_fields()):
             done = sound_compiled.decide(self, model)  # None: an inconclusive solve, the reference step decides
             if done is not None:
                 return done

@@ -26,6 +26,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from . import barriers
+from .calibration import CONFIG_FIELDS as CALIBRATION_CONFIG
 from .config import FilterConfig
 from .problem import LinearizedProblem
 
@@ -41,9 +42,10 @@ KNOWN_CONFIG = frozenset({
     "refine_iters", "certify_tol", "on_infeasible", "fallback", "fallback_grid",
     "fallback_lookahead_mode", "liveness", "stall_speed",
     "stall_time", "stall_goal_distance", "liveness_bias", "liveness_hold", "recovery_hold", "second_order",
-    "second_order_gamma",
+    "second_order_gamma", *CALIBRATION_CONFIG,
 })
-"""``FilterConfig`` fields the compiled sound path implements (the fallback and liveness ones run in Python)."""
+"""``FilterConfig`` fields the compiled sound path implements (the fallback and liveness ones run in Python; the
+calibration layer runs above it)."""
 
 KNOWN_INFO = frozenset({
     "beta_k", "beta_bar_u", "feasible", "intervened", "u_nominal", "u_safe", "status", "num_solves", "solve_time",

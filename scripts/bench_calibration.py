@@ -1,0 +1,113 @@
+"""Per-step cost of the online calibration against the filter step it serves.
+
+    python scripts/bench_calibration.py                      # 5 and 20 obstacles, single steps and batches of 64
+    python scripts/bench_calibration.py --obstacles 20 --steps 100 --batch 16
+
+Observations come from seeded go-to-goal rollouts (sigma 0). Per obstacle count it times, best of
+``--repeats``: the calibration alone (:func:`safety_filter.calibration.calibrate_observation`, a batch of one),
+the filter step of "Proposed (sound)" on the same observations, and the filter step of
+"Proposed (calibrated)" (calibration included); then the same in batches of ``--batch`` envs per env. It prints
+the calibration's share of the filter step (the issue's target: <= 10%).
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import gymnasium as gym
+import numpy as np
+
+import crowd_gym  # noqa: F401  (registers the env)
+from agents import GoToGoal
+from safety_filter import SafetyFilter
+from safety_filter.calibration import CalibrationSettings, Calibrator, calibrate_observation
+
+
+def rollout(num_obstacles: int, steps: int, seed: int) -> tuple[list[dict], list[np.ndarray]]:
+    """Observations and go-to-goal controls of seeded episodes (reset on termination)."""
+    env = gym.make("CrowdNav-CVaR-v0", num_obstacles=num_obstacles, noise_std=0.0)
+    policy = GoToGoal.for_env(env)
+    sf = SafetyFilter.for_env(env, "Proposed (sound)")
+    obs, _ = env.reset(seed=seed)
+    observations, controls = [], []
+    while len(observations) < steps:
+        u = policy.act(obs)
+        observations.append(obs)
+        controls.append(u)
+        u_safe, _ = sf.filter(obs, u)
+        obs, _, term, trunc, _ = env.step(u_safe)
+        if term or trunc:
+            obs, _ = env.reset(seed=seed + len(observations))
+    return observations, controls
+
+
+def best_of(repeats: int, fn) -> float:
+    """Best wall time of ``repeats`` calls [s]."""
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return min(times)
+
+
+def time_cells(n: int, args: argparse.Namespace) -> list[str]:
+    """The table rows of ``n`` obstacles: single steps, then batches (per env)."""
+    observations, controls = rollout(n, args.steps, args.seed)
+    plain = SafetyFilter("Proposed (sound)")
+    calibrated = SafetyFilter("Proposed (calibrated)")
+    settings = CalibrationSettings.from_config(calibrated.config)
+    for sf in (plain, calibrated):  # compile and warm up
+        sf.filter(observations[0], controls[0])
+    b = args.batch
+    stride = max(1, len(observations) // 10)
+    batches = [{k: np.stack([observations[(i + j) % len(observations)][k] for j in range(b)]) for k in observations[0]}
+               for i in range(0, len(observations), stride)]
+    u_batches = [np.stack([controls[(i + j) % len(controls)] for j in range(b)])
+                 for i in range(0, len(controls), stride)]
+
+    def calibrate(items: list[dict], batched: bool) -> None:
+        cal = Calibrator(settings)
+        for obs in items:
+            calibrate_observation(cal, obs, batched=batched)
+
+    def run(sf: SafetyFilter, batched: bool) -> None:
+        sf.reset()
+        if batched:
+            for obs, u in zip(batches, u_batches, strict=True):
+                sf.filter_batch(obs, u)
+        else:
+            for obs, u in zip(observations, controls, strict=True):
+                sf.filter(obs, u)
+
+    rows = []
+    for batched, per, label in ((False, 1e3 / len(observations), "single"),
+                                (True, 1e3 / (len(batches) * b), f"batch of {b}, per env")):
+        items = batches if batched else observations
+        t_cal = best_of(args.repeats, lambda items=items, batched=batched: calibrate(items, batched)) * per
+        t_plain = best_of(args.repeats, lambda batched=batched: run(plain, batched)) * per
+        t_full = best_of(args.repeats, lambda batched=batched: run(calibrated, batched)) * per
+        rows.append(f"| {n} | {label} | {t_cal:.4f} | {t_plain:.4f} | {t_full:.4f} | {t_cal / t_plain:.1%} |")
+    return rows
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Time and print."""
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--obstacles", type=int, nargs="+", default=[5, 20])
+    parser.add_argument("--steps", type=int, default=200)
+    parser.add_argument("--batch", type=int, default=64)
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--seed", type=int, default=20000)
+    args = parser.parse_args(argv)
+    print("| N | mode | calibration [ms/step] | sound step [ms/step] | calibrated step [ms/step] | share |")
+    print("|---|---|---|---|---|---|")
+    for n in args.obstacles:
+        for row in time_cells(n, args):
+            print(row, flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
