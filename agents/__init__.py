@@ -8,4 +8,7 @@ from agents.base import Policy
 from agents.nominal import GoToGoal
 from agents.orca import OrcaPolicy
 
+__version__ = "0.1.0"
+"""The package version (the ``version`` of pyproject.toml)."""
+
 __all__ = ["GoToGoal", "OrcaPolicy", "Policy"]

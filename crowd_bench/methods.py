@@ -349,7 +349,7 @@ def build(method: Method | str, settings: dict[str, Any]) -> Built:
     if m.filter is not None:
         from safety_filter import SafetyFilterWrapper
 
-        env = SafetyFilterWrapper(env, m.filter, **dict(m.filter_options))
+        env = SafetyFilterWrapper(env, m.filter, record_time=True, **dict(m.filter_options))  # step time metric
     return Built(env, policy)
 
 
@@ -364,5 +364,5 @@ def _build_learned_risk(m: Method, env: gym.Env) -> Built:
 
     assert m.filter is not None  # checked by Method
     config = make_config(m.filter, **dict(m.filter_options))
-    wrapped = RiskActionWrapper(env, config, **risk_settings(m.policy))
+    wrapped = RiskActionWrapper(env, config, record_time=True, **risk_settings(m.policy))
     return Built(wrapped, load_policy(policy_path(m.policy), action_limit=1.0, env=wrapped))

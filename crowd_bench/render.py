@@ -48,7 +48,7 @@ def record_episode(method: str, settings: dict, seed: int, frames_every: int = 1
             log["u_nominal"].append(np.asarray(sf[FilterKey.U_NOMINAL], float))
             log["beta_k"].append(float(sf[FilterKey.BETA_K]))
             log["beta_bar_u"].append(float(sf[FilterKey.BETA_BAR_U]))
-            h = np.asarray(sf[FilterKey.H_K], float)
+            h = np.asarray(sf[FilterKey.H_K], float)[np.asarray(sf.get("in_range", True), bool)]
             log["h_min"].append(float(np.nanmin(h)) if np.isfinite(h).any() else np.nan)
             log["feasible"].append(bool(sf[FilterKey.FEASIBLE]))
         else:

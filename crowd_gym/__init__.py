@@ -16,6 +16,9 @@ from crowd_gym.env import CrowdNavEnv
 from crowd_gym.scenarios import Scenario
 from crowd_gym.vector_env import CrowdNavVectorEnv
 
+__version__ = "0.1.0"
+"""The package version (the ``version`` of pyproject.toml)."""
+
 ENV_ID = "CrowdNav-CVaR-v0"
 
 register(

@@ -5,19 +5,20 @@ Functions" (Wang et al.): distance / collision-cone / dynamic-zone barriers, emp
 predicted obstacle samples, the adaptive risk level beta_k with its upper bound beta_bar_u, an exact
 2-D solver and qpsolvers backends, the paper's baselines as presets, and Gymnasium / SB3 wrappers.
 
-Quick start (an env, any policy)::
+Quick start (an env, any policy; every wrapper defaults to :data:`DEFAULT_PRESET`)::
 
     import gymnasium as gym, crowd_gym
     from safety_filter import SafetyFilterWrapper
-    env = SafetyFilterWrapper(gym.make("CrowdNav-CVaR-v0"), "Proposed")   # info["safety_filter"]
+    env = SafetyFilterWrapper(gym.make("CrowdNav-CVaR-v0"))   # info["safety_filter"]
 
-An SB3 model outside an env wrapper::
+A trained model outside an env wrapper (its metadata json is checked against the env)::
 
+    from agents.rl import load_policy
     from safety_filter import FilteredPolicy
-    policy = FilteredPolicy(PPO.load("model.zip"), "Proposed", env.unwrapped.config)
+    policy = FilteredPolicy(load_policy("crowdnav", env=env), env_config=env)
     action, _ = policy.predict(obs, deterministic=True)
 
-One step by hand: ``u_safe, info = SafetyFilter("Proposed", DoubleIntegrator()).filter(obs, u_nominal)``.
+One step by hand: ``u_safe, info = SafetyFilter.for_env(env, DEFAULT_PRESET).filter(obs, u_nominal)``.
 """
 
 from __future__ import annotations
@@ -33,6 +34,9 @@ from .errors import InfeasibleError, SafetyFilterError, SolverError, SolverNotFo
 from .filter import FilterInfo, SafetyFilter
 from .problem import LinearizedProblem, Scene
 from .solvers import CutPool, SolveResult, available_solvers, solve
+
+__version__ = "0.1.0"
+"""The package version (the ``version`` of pyproject.toml)."""
 
 __all__ = [
     "DEFAULT_PRESET",

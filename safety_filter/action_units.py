@@ -16,6 +16,12 @@ the env's own clipping of out-of-box actions; any other ``gym.ActionWrapper``
 (:func:`env_action_map`), as is an observation wrapper, which would hide the raw observation from
 the filter. Plain ``gym.Wrapper`` layers (``TimeLimit``, ``OrderEnforcing``, monitors,
 :class:`~safety_filter.wrappers.SafetyFilterWrapper` itself) pass actions through and are skipped.
+
+Vector envs (:func:`vector_action_map`): Gymnasium's vector ``RescaleAction`` and ``ClipAction``
+are mapped the same way; any other vector action or observation wrapper is refused, and so are
+sub-envs whose actions cannot be seen to be physical (an ``AsyncVectorEnv`` of rescaled sub-envs).
+A ``RescaleAction`` layer is read from the affine function it applies, so the map stays exact when
+the box below it changed after the wrapper was built (``env.unwrapped.configure(max_accel=...)``).
 """
 
 from __future__ import annotations
@@ -25,7 +31,9 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
+from gymnasium.vector import VectorActionWrapper, VectorEnv, VectorObservationWrapper, VectorWrapper
 from gymnasium.wrappers import ClipAction, RescaleAction
+from gymnasium.wrappers.vector import VectorizeTransformAction
 
 RIGHT_ORDER = "RescaleAction(SafetyFilterWrapper(env, preset), -1, 1)"
 """The wrapper order that always works: action transforms outside the filter."""
@@ -179,10 +187,12 @@ def _through(layer: gym.Wrapper, inner: ActionMap, who: str) -> ActionMap:
             f"put observation wrappers outside, e.g. {name}(SafetyFilterWrapper(env, preset))"
         )
     if isinstance(layer, RescaleAction):
-        in_lo, in_hi = _finite_bounds(layer.env.action_space, f"the action space below {name}")
         out_lo, out_hi = _finite_bounds(layer.action_space, f"the action space of {name}")
-        alpha = (in_hi - in_lo) / (out_hi - out_lo)
-        return inner.after_affine(alpha, in_lo - alpha * out_lo, out_lo, out_hi, layer.action_space.dtype)
+        beta = np.asarray(layer.func(np.zeros(2)), dtype=float)  # the affine map it applies: a -> alpha a + beta
+        alpha = np.asarray(layer.func(np.ones(2)), dtype=float) - beta
+        if alpha.shape != (2,) or np.any(alpha <= 0) or not np.all(np.isfinite(alpha)):
+            raise ValueError(f"{who} cannot map actions through {name} with per-axis scale {alpha}; it must be > 0")
+        return inner.after_affine(alpha, beta, out_lo, out_hi, layer.action_space.dtype)
     if isinstance(layer, ClipAction):
         space = layer.env.action_space
         return inner.then_clip(space.low, space.high)
@@ -199,3 +209,77 @@ def _through(layer: gym.Wrapper, inner: ActionMap, who: str) -> ActionMap:
             f"put it outside the filter, e.g. {RIGHT_ORDER}"
         )
     return inner
+
+
+def same_map(a: ActionMap, b: ActionMap) -> bool:
+    """The two maps send every agent action to the same physical control (same bounds, scale and offset)."""
+    return all(np.array_equal(getattr(a, k), getattr(b, k)) for k in ("low", "high", "scale", "offset"))
+
+
+def _vector_layers(env: VectorEnv) -> tuple[list[VectorWrapper], VectorEnv]:
+    """The vector wrappers of ``env`` from the outermost to the innermost, and the innermost vector env."""
+    layers = []
+    while isinstance(env, VectorWrapper):
+        layers.append(env)
+        env = env.env
+    return layers, env
+
+
+def _sub_env_map(base: VectorEnv, physical: gym.spaces.Box, who: str) -> ActionMap:
+    """The map of the innermost vector env's single action, read from its sub-envs where they are visible."""
+    sub_envs = getattr(base, "envs", None)
+    if isinstance(sub_envs, (list, tuple)) and sub_envs and all(isinstance(e, gym.Env) for e in sub_envs):
+        maps = [env_action_map(e, who) for e in sub_envs]  # SyncVectorEnv: its sub-envs' own wrappers
+        if not all(same_map(maps[0], m) for m in maps[1:]):
+            raise ValueError(f"the sub-envs of {type(base).__name__} map actions differently; {who} needs one map")
+        if not np.allclose(maps[0].physical_low, physical.low) or not np.allclose(maps[0].physical_high, physical.high):
+            raise ValueError(f"the sub-envs' physical action box differs from the robot model's {physical}; {who} "
+                             "reads the robot model from the sub-envs' config")
+        return maps[0]
+    space = base.single_action_space
+    if not isinstance(space, gym.spaces.Box) or space.shape != (2,) or not (
+            np.allclose(space.low, physical.low) and np.allclose(space.high, physical.high)):
+        raise ValueError(
+            f"the single action space of {type(base).__name__} is {space}, not the robot's physical box {physical}, "
+            f"and its sub-envs are not visible from here: {who} cannot tell what they do to actions. Put action "
+            "wrappers on the vector env, outside the filter (gymnasium.wrappers.vector.RescaleAction(filtered, -1, 1))"
+        )
+    return ActionMap.identity(space)
+
+
+def vector_action_map(env: VectorEnv, physical: gym.spaces.Box, who: str = "the safety filter") -> ActionMap:
+    """The exact map from ``env``'s single action units to the physical control its sub-envs execute.
+
+    Args:
+        env: a (possibly wrapped) Gymnasium vector env of ``CrowdNav-CVaR-v0``.
+        physical: the robot model's physical action box (``[-limit, limit]^2``).
+        who: what needs the map, for the error messages.
+
+    Returns:
+        The composition of the vector ``RescaleAction`` / ``ClipAction`` layers of ``env`` with the
+        sub-envs' own map (a ``SyncVectorEnv``'s sub-env wrappers are read like :func:`env_action_map`).
+
+    Raises:
+        ValueError: another vector action wrapper, a wrapper that changes the action space, or
+            sub-envs whose action units cannot be seen to be physical.
+        TypeError: a vector observation wrapper sits in ``env``.
+    """
+    layers, base = _vector_layers(env)
+    amap = _sub_env_map(base, physical, who)
+    for layer in reversed(layers):
+        name = type(layer).__name__
+        if isinstance(layer, VectorObservationWrapper):
+            raise TypeError(f"{who} needs the raw observation dict, but the vector observation wrapper {name} sits "
+                            f"below it; put it outside, e.g. {name}(SafetyFilterVectorWrapper(envs, preset))")
+        if isinstance(layer, VectorizeTransformAction) and isinstance(layer.wrapper, (RescaleAction, ClipAction)):
+            amap = _through(layer.wrapper, amap, who)
+        elif isinstance(layer, VectorActionWrapper):
+            raise ValueError(  # noqa: TRY004 (a supported type of wrapper, but not invertible)
+                f"{who} cannot map its safe physical action through the vector action wrapper {name} below it (only "
+                "RescaleAction and ClipAction are mapped exactly); put action wrappers outside the filter, e.g. "
+                "gymnasium.wrappers.vector.RescaleAction(SafetyFilterVectorWrapper(envs, preset), -1, 1)"
+            )
+        elif layer.single_action_space != layer.env.single_action_space:
+            raise ValueError(f"the vector wrapper {name} changes the single action space without being a "
+                             f"VectorActionWrapper; {who} cannot tell what it does to actions; put it outside")
+    return amap

@@ -64,11 +64,11 @@ import gymnasium as gym
 import numpy as np
 from gymnasium.vector import AutoresetMode, VectorEnv, VectorWrapper
 
-from .action_units import ActionMap, env_action_map
-from .config import FilterConfig, make_config
-from .dynamics import LinearDynamics, dynamics_for_env
+from .action_units import ActionMap, env_action_map, vector_action_map
+from .config import DEFAULT_PRESET, FilterConfig, make_config
+from .dynamics import LinearDynamics, dynamics_for_env, env_config_of
 from .filter import FilterInfo, SafetyFilter
-from .vector import _dynamics_of
+from .vector import fill_rows, physical_box, vector_dynamics
 from .wrappers import check_observation_space
 
 BETA_SOURCES = ("policy", "adaptive", "fallback")
@@ -255,11 +255,12 @@ class RiskFilters:
 
 
 def _settings(margin_max: float, beta_min: float, beta_levels: int, margin_levels: int,
-              intervention_cost: float, infeasible_cost: float, record_time: bool) -> dict[str, Any]:
+              intervention_cost: float, infeasible_cost: float, record_time: bool,
+              fill_value: float) -> dict[str, Any]:
     """The constructor arguments both wrappers record (``gym.utils.RecordConstructorArgs``)."""
     return {"margin_max": margin_max, "beta_min": beta_min, "beta_levels": beta_levels,
             "margin_levels": margin_levels, "intervention_cost": intervention_cost,
-            "infeasible_cost": infeasible_cost, "record_time": record_time}
+            "infeasible_cost": infeasible_cost, "record_time": record_time, "fill_value": fill_value}
 
 
 class _RiskActionBase:
@@ -326,7 +327,13 @@ class RiskActionWrapper(_RiskActionBase, gym.Wrapper, gym.utils.RecordConstructo
         margin_levels: quantisation of the margin (evenly spaced values).
         intervention_cost: reward subtracted on each step where the filter changed the control.
         infeasible_cost: reward subtracted on each step where the policy's level was infeasible.
-        record_time: report the filter's wall time in ``solve_time`` [s] (0.0 otherwise).
+        record_time: report the filter's wall time in ``solve_time`` [s]; off by default (0.0), so that
+            seeded infos are equal (gymnasium's ``check_env``).
+        fill_value: entry of the per-obstacle info fields for rows not in range (0.0 by default;
+            ``in_range`` tells the valid rows).
+
+    ``env.unwrapped.configure(...)`` under the wrapper is followed at the next ``reset()``: the filters
+    are rebuilt for the new robot model (with the same settings) and the action map is read again.
 
     Raises:
         TypeError: the observation is not the Dict observation or the action space is not a Box (2,).
@@ -336,33 +343,51 @@ class RiskActionWrapper(_RiskActionBase, gym.Wrapper, gym.utils.RecordConstructo
     def __init__(
         self,
         env: gym.Env,
-        preset: str | FilterConfig = "Proposed",
+        preset: str | FilterConfig = DEFAULT_PRESET,
         margin_max: float = 0.3,
         beta_min: float = 1e-3,
         beta_levels: int = 16,
         margin_levels: int = 7,
         intervention_cost: float = 0.01,
         infeasible_cost: float = 0.1,
-        record_time: bool = True,
+        record_time: bool = False,
+        fill_value: float = 0.0,
     ) -> None:
         gym.utils.RecordConstructorArgs.__init__(
             self, preset=preset, **_settings(margin_max, beta_min, beta_levels, margin_levels, intervention_cost,
-                                             infeasible_cost, record_time))
+                                             infeasible_cost, record_time, fill_value))
         gym.Wrapper.__init__(self, env)
         if not isinstance(env.action_space, gym.spaces.Box) or env.action_space.shape != (2,):
             raise TypeError(f"RiskActionWrapper needs a Box action space of shape (2,), got {env.action_space}")
         check_observation_space(env.observation_space)
         self.costs = RiskCosts(intervention_cost, infeasible_cost)
         self.filters = RiskFilters(preset, dynamics_for_env(env), margin_max, beta_min, beta_levels, margin_levels)
+        self._filter_args = (preset, margin_max, beta_min, beta_levels, margin_levels)
+        self._env_config = env_config_of(env)
         self.action_space = self.mapping.box()
         self.env_map: ActionMap = env_action_map(env, "RiskActionWrapper")
         self.record_time = bool(record_time)
+        self.fill_value = float(fill_value)
         self._last_obs: dict[str, np.ndarray] | None = None
         self.last_info: FilterInfo | None = None
 
     # ------------------------------------------------------------------ gym API
+    def follow_env(self) -> None:
+        """Rebuild the filters and the action map if ``env.unwrapped.configure(...)`` changed the config."""
+        config = env_config_of(self.env)
+        if config is self._env_config:
+            return
+        check_observation_space(self.env.observation_space)
+        dynamics = dynamics_for_env(config)
+        if dynamics != self.dynamics:
+            preset, margin_max, beta_min, beta_levels, margin_levels = self._filter_args
+            self.filters = RiskFilters(preset, dynamics, margin_max, beta_min, beta_levels, margin_levels)
+        self.env_map = env_action_map(self.env, "RiskActionWrapper")
+        self._env_config = config
+
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
-        """Reset the env and remember the first observation."""
+        """Reset the env (following a ``configure()`` of it) and remember the first observation."""
+        self.follow_env()
         obs, info = self.env.reset(seed=seed, options=options)
         self._last_obs = obs
         self.last_info = None
@@ -399,12 +424,16 @@ class RiskActionWrapper(_RiskActionBase, gym.Wrapper, gym.utils.RecordConstructo
         """
         if self._last_obs is None:
             raise gym.error.ResetNeeded("call reset() before step() on RiskActionWrapper")
+        if env_config_of(self.env) is not self._env_config:
+            raise gym.error.ResetNeeded("the env was reconfigured (env.unwrapped.configure): call reset(), which "
+                                        "rebuilds the filters for the new robot model")
         u_safe, finfo, extra = self.choose(self._last_obs, action)
         obs, reward, terminated, truncated, info = self.env.step(self.env_map.to_agent(u_safe))
         info = dict(info)
         report = finfo.as_dict()
         if not self.record_time:
             report["solve_time"] = 0.0
+        fill_rows(report, self.fill_value)
         report.update(extra)
         info["safety_filter"] = report
         terms = {k: float(v) for k, v in self.costs.terms(finfo.intervened, extra["beta_source"] == "policy").items()}
@@ -438,6 +467,16 @@ def _take(observations: dict[str, np.ndarray], rows: np.ndarray) -> dict[str, np
     return {key: value[rows] for key, value in observations.items()}
 
 
+def vector_default_preset() -> FilterConfig:
+    """The vector wrapper's default: :data:`safety_filter.DEFAULT_PRESET`, with ``liveness`` off if it has it.
+
+    The liveness rule keeps a per-env stall history inside one filter, which cannot follow a sub-env
+    from one level's filter to another's, so :class:`RiskActionVectorWrapper` refuses liveness presets.
+    """
+    config = make_config(DEFAULT_PRESET)
+    return config.replace(liveness=False) if config.liveness else config
+
+
 class RiskActionVectorWrapper(_RiskActionBase, VectorWrapper):
     """:class:`RiskActionWrapper` for a vector env: every sub-env's risk action filtered in few batched calls.
 
@@ -459,15 +498,17 @@ class RiskActionVectorWrapper(_RiskActionBase, VectorWrapper):
     sub-envs. ``info["cost"]`` is the vector env's.
 
     Args:
-        env: a Gymnasium vector env of ``CrowdNav-CVaR-v0`` whose single action space is the physical
-            Box of shape (2,) (no action rescaling inside), e.g. ``gym.make_vec("CrowdNav-CVaR-v0",
-            num_envs=N, vectorization_mode="vector_entry_point")``; autoreset mode ``NEXT_STEP``
-            (or a wrapper such as the SB3 adapter that resets finished sub-envs through
+        env: a Gymnasium vector env of ``CrowdNav-CVaR-v0`` with a Box single action space of shape (2,)
+            (vector ``RescaleAction`` / ``ClipAction`` inside are mapped through exactly), e.g.
+            ``gym.make_vec("CrowdNav-CVaR-v0", num_envs=N, vectorization_mode="vector_entry_point")``;
+            autoreset mode ``NEXT_STEP`` (or a wrapper such as the SB3 adapter that resets finished sub-envs through
             ``reset(options={"reset_mask": ...})``).
         preset: as for :class:`RiskActionWrapper` (presets with ``liveness`` are refused: their
-            per-env stall history cannot follow a sub-env from one level's filter to another's).
+            per-env stall history cannot follow a sub-env from one level's filter to another's). None
+            (the default) is :func:`vector_default_preset`: :data:`safety_filter.DEFAULT_PRESET` with
+            ``liveness=False``.
         margin_max, beta_min, beta_levels, margin_levels, intervention_cost, infeasible_cost,
-        record_time: as for :class:`RiskActionWrapper`.
+        record_time, fill_value: as for :class:`RiskActionWrapper`.
 
     Raises:
         TypeError: the single action space is not a Box of shape (2,) or the observation is not the Dict one.
@@ -477,14 +518,15 @@ class RiskActionVectorWrapper(_RiskActionBase, VectorWrapper):
     def __init__(
         self,
         env: VectorEnv,
-        preset: str | FilterConfig = "Proposed",
+        preset: str | FilterConfig | None = None,
         margin_max: float = 0.3,
         beta_min: float = 1e-3,
         beta_levels: int = 16,
         margin_levels: int = 7,
         intervention_cost: float = 0.01,
         infeasible_cost: float = 0.1,
-        record_time: bool = True,
+        record_time: bool = False,
+        fill_value: float = 0.0,
     ) -> None:
         super().__init__(env)
         space = env.single_action_space
@@ -492,11 +534,15 @@ class RiskActionVectorWrapper(_RiskActionBase, VectorWrapper):
             raise TypeError(f"RiskActionVectorWrapper needs a Box single action space of shape (2,), got {space}")
         check_observation_space(env.single_observation_space)
         self.costs = RiskCosts(intervention_cost, infeasible_cost)
-        self.filters = RiskFilters(preset, _dynamics_of(env), margin_max, beta_min, beta_levels, margin_levels)
+        chosen = vector_default_preset() if preset is None else preset
+        self.filters = RiskFilters(chosen, vector_dynamics(env), margin_max, beta_min, beta_levels, margin_levels)
+        self.env_map: ActionMap = vector_action_map(env, physical_box(self.dynamics), "RiskActionVectorWrapper")
+        self.fill_value = float(fill_value)
         if self.base_config.liveness:
             raise ValueError("RiskActionVectorWrapper preset has liveness=True, which is not allowed: the per-env "
                              "stall history cannot follow a sub-env across the level filters; use single envs "
-                             "(RiskActionWrapper) or a preset with liveness=False")
+                             "(RiskActionWrapper), a preset with liveness=False, e.g. "
+                             "make_config(preset, liveness=False), or preset=None (the default preset so)")
         self.single_action_space = self.mapping.box()
         self.action_space = gym.vector.utils.batch_space(self.single_action_space, self.num_envs)
         self.record_time = bool(record_time)
@@ -567,12 +613,12 @@ class RiskActionVectorWrapper(_RiskActionBase, VectorWrapper):
         rows = np.flatnonzero(active)
         report: dict[str, np.ndarray] = {}
         _scatter(report, rows, self.choose(_take(self._last_obs, rows), actions[rows]), self.num_envs)
-        space = self.env.single_action_space
         u_safe = report.get("u_safe", np.zeros((self.num_envs, 2)))
-        safe = np.clip(np.where(active[:, None], u_safe, 0.0).astype(space.dtype), space.low, space.high)
+        safe = self.env_map.to_agent(np.where(active[:, None], u_safe, 0.0))
         obs, reward, terminated, truncated, info = self.env.step(safe)
         if not self.record_time and "solve_time" in report:
             report["solve_time"][:] = 0.0
+        fill_rows(report, self.fill_value)
         info = self._vector_info(dict(info), report, active)
         terms = self.costs.terms(report.get("intervened", np.zeros(self.num_envs, dtype=bool)),
                                  report.get("beta_source", np.full(self.num_envs, "")) == "policy")

@@ -18,8 +18,8 @@ wrapper or an observation wrapper below it is refused.
 
 Example::
 
-    env = RescaleAction(SafetyFilterWrapper(gym.make("CrowdNav-CVaR-v0"), "Proposed"), -1, 1)
-    policy = FilteredPolicy(PPO.load("ppo.zip"), "Proposed", env)   # predict() in the model's units
+    env = RescaleAction(SafetyFilterWrapper(gym.make("CrowdNav-CVaR-v0")), -1, 1)   # DEFAULT_PRESET
+    policy = FilteredPolicy(load_policy("crowdnav"), env_config=env)  # predict() in the model's units
 """
 
 from __future__ import annotations
@@ -33,8 +33,8 @@ import numpy as np
 from . import barriers
 from .action_units import ActionMap, env_action_map
 from .batch import BatchInfo
-from .config import FilterConfig
-from .dynamics import LinearDynamics, check_same_robot, dynamics_for_env
+from .config import DEFAULT_PRESET, FilterConfig
+from .dynamics import LinearDynamics, check_same_robot, dynamics_for_env, env_config_of
 from .filter import PER_OBSTACLE_INFO, FilterInfo, SafetyFilter
 from .problem import OBS_KEYS, Scene
 
@@ -64,9 +64,14 @@ def check_observation_space(space: gym.spaces.Space) -> None:
         )
 
 
-def _filter_for(preset_or_config: str | FilterConfig | SafetyFilter, dynamics: LinearDynamics, what: str,
-                **overrides: Any) -> SafetyFilter:
-    """A filter with the env's robot model; a ready filter must already have it."""
+def filter_for(preset_or_config: str | FilterConfig | SafetyFilter, dynamics: LinearDynamics, what: str,
+               **overrides: Any) -> SafetyFilter:
+    """A filter with the env's robot model ``dynamics``; a ready filter must already have it.
+
+    Raises:
+        ValueError: a ready filter with another robot model (kind, ``dt`` or limits), or overrides
+            given together with a ready filter.
+    """
     if isinstance(preset_or_config, SafetyFilter):
         if overrides:
             raise ValueError("overrides cannot be combined with a ready SafetyFilter")
@@ -75,21 +80,48 @@ def _filter_for(preset_or_config: str | FilterConfig | SafetyFilter, dynamics: L
     return SafetyFilter(preset_or_config, dynamics, **overrides)
 
 
+def follow_robot(current: SafetyFilter, dynamics: LinearDynamics, owned: bool, what: str) -> SafetyFilter:
+    """The filter to use after the env's robot model may have changed (``env.unwrapped.configure(...)``).
+
+    Args:
+        current: the filter in use.
+        dynamics: the env's robot model now.
+        owned: the wrapper built ``current`` itself (from a preset or config); then it is rebuilt with
+            the same config for the new model. A ready filter given by the user is never replaced.
+        what: the wrapper, for the message.
+
+    Returns:
+        ``current`` when the model is unchanged, else a new filter with ``current.config``.
+
+    Raises:
+        ValueError: the model changed and the filter is a ready one given by the user.
+    """
+    if current.dynamics == dynamics:
+        return current
+    if not owned:
+        raise ValueError(
+            f"the env's robot model changed to {dynamics!r} (env.unwrapped.configure(...)), but {what} was given a "
+            f"ready SafetyFilter for {current.dynamics!r}; build the wrapper with a preset name or a FilterConfig "
+            "(it then follows configure()), or wrap the configured env again"
+        )
+    return SafetyFilter(current.config, dynamics)
+
+
 class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
     """Filter every action of ``env`` through a :class:`SafetyFilter`.
 
     Args:
         env: a ``CrowdNav-CVaR-v0`` env (or any env with the same observation dict and a
             ``unwrapped.config``); the robot model is built from ``env.unwrapped.config``.
-        preset_or_config: a preset name (:data:`safety_filter.PRESETS`), a :class:`FilterConfig`
-            or a ready :class:`SafetyFilter` (whose robot model must be the env's, see
-            :meth:`SafetyFilter.for_env`).
+        preset_or_config: a preset name (:data:`safety_filter.PRESETS`; default
+            :data:`safety_filter.DEFAULT_PRESET`), a :class:`FilterConfig` or a ready :class:`SafetyFilter`
+            (whose robot model must be the env's, see :meth:`SafetyFilter.for_env`).
         record_time: report the wall time of each filter step in ``info["safety_filter"]["solve_time"]``
-            [s]; with False it is 0.0, so that infos are bit-reproducible.
+            [s]. Off by default (0.0), so that two runs with the same seeds give equal infos, as
+            gymnasium's ``check_env`` requires.
         fill_value: entry of the per-obstacle info arrays (:data:`PER_OBSTACLE_INFO`, except ``in_range``)
-            for rows that are not in range. NaN by default; NaN never compares equal, so for
-            gymnasium's ``check_env`` (which compares two seeded step infos) use a finite value such as
-            0.0 together with ``record_time=False`` (``in_range`` tells which rows are valid).
+            for rows that are not in range; 0.0 by default (``in_range`` tells which rows are valid).
+            ``float("nan")`` marks them visibly, but NaN never compares equal, so ``check_env`` fails.
         **overrides: :class:`FilterConfig` fields to change.
 
     Units: ``step`` takes actions in this wrapper's action space, which is ``env``'s. The filter
@@ -109,6 +141,11 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
     The constructor arguments are recorded in ``env.spec`` (``gym.utils.RecordConstructorArgs``), so
     ``env.spec.make()`` rebuilds the filtered env.
 
+    ``env.unwrapped.configure(...)`` under the wrapper is followed: at the next ``reset()`` (or
+    ``step()``) the wrapper reads the robot model and the action map again and rebuilds its filter
+    with the same config; a ready :class:`SafetyFilter` given by the user is refused instead
+    (``ValueError``), never kept on the old model.
+
     Raises:
         TypeError: the observation space is not the Dict observation (e.g. flattened), an observation
             wrapper sits inside ``env``, or the action space is not a Box of shape (2,).
@@ -119,9 +156,9 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
     def __init__(
         self,
         env: gym.Env,
-        preset_or_config: str | FilterConfig | SafetyFilter = "Proposed (sound)",
-        record_time: bool = True,
-        fill_value: float = float("nan"),
+        preset_or_config: str | FilterConfig | SafetyFilter = DEFAULT_PRESET,
+        record_time: bool = False,
+        fill_value: float = 0.0,
         **overrides: Any,
     ) -> None:
         gym.utils.RecordConstructorArgs.__init__(
@@ -134,9 +171,11 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             raise TypeError(f"SafetyFilterWrapper needs a Box action space of shape (2,), got {env.action_space}")
         check_observation_space(env.observation_space)
         self.action_map: ActionMap = env_action_map(env, "SafetyFilterWrapper")
-        self.safety_filter = _filter_for(
+        self.safety_filter = filter_for(
             preset_or_config, dynamics_for_env(env), "the SafetyFilter given to SafetyFilterWrapper", **overrides
         )
+        self._owns_filter = not isinstance(preset_or_config, SafetyFilter)
+        self._env_config = env_config_of(env)
         self._last_obs: dict[str, np.ndarray] | None = None
         self.last_info: FilterInfo | None = None
         hooks = getattr(env.unwrapped, "render_hooks", None)
@@ -145,6 +184,7 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         """Reset the env and the filter's episode state, and remember the first observation."""
+        self.follow_env()
         obs, info = self.env.reset(seed=seed, options=options)
         self.safety_filter.reset()  # a new episode: clear the liveness monitor
         self._last_obs = obs
@@ -161,6 +201,9 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             raise gym.error.ResetNeeded("call reset() before step() on SafetyFilterWrapper")
         if np.shape(action) != (2,):
             raise ValueError(f"action has shape {np.shape(action)}; expected (2,) in {self.action_space}")
+        if env_config_of(self.env) is not self._env_config:
+            raise gym.error.ResetNeeded("the env was reconfigured (env.unwrapped.configure): call reset(), which "
+                                        "rebuilds the filter for the new robot model")
         u_nominal = self.action_map.to_physical(action)
         u_safe, finfo = self.safety_filter.filter(self._last_obs, u_nominal)
         obs, reward, terminated, truncated, info = self.env.step(self.action_map.to_agent(u_safe))
@@ -169,6 +212,22 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self._last_obs = obs
         self.last_info = finfo
         return obs, reward, terminated, truncated, info
+
+    def follow_env(self) -> None:
+        """Read the robot model and action map again if ``env.unwrapped.configure(...)`` changed the config.
+
+        Raises:
+            ValueError: the robot model changed under a ready filter given by the user
+                (:func:`follow_robot`), or the new action wrappers cannot be mapped.
+        """
+        config = env_config_of(self.env)
+        if config is self._env_config:
+            return
+        check_observation_space(self.env.observation_space)
+        self.safety_filter = follow_robot(self.safety_filter, dynamics_for_env(config), self._owns_filter,
+                                          "SafetyFilterWrapper")
+        self.action_map = env_action_map(self.env, "SafetyFilterWrapper")
+        self._env_config = config
 
     def _info_dict(self, finfo: FilterInfo) -> dict[str, Any]:
         """``finfo.as_dict()`` with the time and the fill value of out-of-range rows as configured."""
@@ -216,10 +275,11 @@ class FilteredPolicy:
         model: object with ``predict(obs, state=None, episode_start=None, deterministic=False)`` and,
             usually, an ``action_space`` (a Box of shape (2,)).
         filter_or_preset: a :class:`SafetyFilter` (its robot model must be the env's), a
-            :class:`FilterConfig` or a preset name.
+            :class:`FilterConfig` or a preset name (default :data:`safety_filter.DEFAULT_PRESET`).
         env_config: the env (any wrapping: its ``unwrapped.config`` is read), its ``CrowdNavConfig``
             or a dict with ``robot``, ``dt``, ``max_accel``, ``max_speed``: the robot model and the
-            physical action box. May be None only with a ready :class:`SafetyFilter`.
+            physical action box. May be None only with a ready :class:`SafetyFilter`. Given an env,
+            ``predict`` follows ``env.unwrapped.configure(...)`` as :class:`SafetyFilterWrapper` does.
 
     Units (as SB3's ``predict``): ``predict`` takes and returns actions in the model's own action
     space. A model acting in a finite Box (e.g. [-1, 1]^2, trained on ``RescaleAction(env, -1, 1)``)
@@ -230,10 +290,16 @@ class FilteredPolicy:
     with the certified control. ``last_infos`` holds the :class:`FilterInfo` of each env of the last
     call (``u_nominal`` and ``u_safe`` in physical units); :attr:`action_map` is the unit map.
 
+    Self-describing weights: a model with training metadata (``model.metadata["env"]``, as
+    ``agents.rl.load_policy`` gives) is checked against the env: its ``robot`` must be the env's and
+    its ``action_limit`` (and ``max_speed``) the env's physical limits, so that the model's [-1, 1]
+    actions mean what they meant in training. A bare ``PPO.load(...)`` model carries no metadata and
+    cannot be checked: load it with ``agents.rl.load_policy(path, env=env)``, which reads the json
+    next to the zip.
+
     Raises:
         ValueError: ``env_config`` is missing, a ready filter's robot model differs from the env's, or
-            the model's metadata (``model.metadata["env"]["robot"]``, e.g. an ``agents.rl.SB3Policy``)
-            names another robot.
+            the model's metadata names another robot or other limits.
 
     Observations must be raw (not normalised). Torch and SB3 are never imported here.
     """
@@ -241,10 +307,13 @@ class FilteredPolicy:
     def __init__(
         self,
         model: Any,
-        filter_or_preset: SafetyFilter | FilterConfig | str = "Proposed (sound)",
+        filter_or_preset: SafetyFilter | FilterConfig | str = DEFAULT_PRESET,
         env_config: Any = None,
     ) -> None:
         self.model = model
+        self._env = env_config if hasattr(env_config, "unwrapped") else None
+        self._env_config = env_config_of(self._env) if self._env is not None else None
+        self._owns_filter = not isinstance(filter_or_preset, SafetyFilter)
         if env_config is None:
             if not isinstance(filter_or_preset, SafetyFilter):
                 raise ValueError(
@@ -254,7 +323,7 @@ class FilteredPolicy:
             dynamics = filter_or_preset.dynamics
         else:
             dynamics = dynamics_for_env(env_config)
-        self.safety_filter = _filter_for(filter_or_preset, dynamics, "the SafetyFilter given to FilteredPolicy")
+        self.safety_filter = filter_for(filter_or_preset, dynamics, "the SafetyFilter given to FilteredPolicy")
         _check_model_robot(model, dynamics)
         self.action_map: ActionMap = model_action_map(getattr(model, "action_space", None), dynamics)
         self.last_infos: list[FilterInfo] = []
@@ -273,6 +342,7 @@ class FilteredPolicy:
         """
         if not isinstance(observation, Mapping):
             Scene.from_observation(observation)  # raises the clear error for a non-dict observation
+        self._follow_env()
         actions, state = self.model.predict(
             observation, state=state, episode_start=episode_start, deterministic=deterministic
         )
@@ -288,6 +358,20 @@ class FilteredPolicy:
             u_safe, self.last_infos = u[None, :], [info]
         out = np.stack([self.action_map.to_agent(u) for u in u_safe]).astype(self.action_map.dtype)
         return out.reshape(np.shape(actions)), state
+
+
+    def _follow_env(self) -> None:
+        """Rebuild the filter and the unit map if the env given at construction was reconfigured."""
+        if self._env is None:
+            return
+        config = env_config_of(self._env)
+        if config is self._env_config:
+            return
+        dynamics = dynamics_for_env(config)
+        self.safety_filter = follow_robot(self.safety_filter, dynamics, self._owns_filter, "FilteredPolicy")
+        _check_model_robot(self.model, dynamics)
+        self.action_map = model_action_map(getattr(self.model, "action_space", None), dynamics)
+        self._env_config = config
 
 
 def batch_filter_info(batch: BatchInfo, index: int) -> FilterInfo:
@@ -320,12 +404,26 @@ def model_action_map(space: gym.spaces.Space | None, dynamics: LinearDynamics) -
 
 
 def _check_model_robot(model: Any, dynamics: LinearDynamics) -> None:
-    """Refuse a model whose metadata names another robot model than the env's."""
+    """Refuse a model whose metadata names another robot model or other limits than the env's."""
     metadata = getattr(model, "metadata", None)
     env_meta = metadata.get("env") if isinstance(metadata, dict) else None
-    robot = env_meta.get("robot") if isinstance(env_meta, dict) else None
+    env_meta = env_meta if isinstance(env_meta, dict) else {}
+    robot = env_meta.get("robot")
     if robot is not None and robot != dynamics.robot:
         raise ValueError(
             f"the model was trained for robot={robot!r} but the env's robot is {dynamics.robot!r}; "
             "load weights trained for this robot model"
+        )
+    limit = env_meta.get("action_limit")  # what the model's [-1, 1] action meant in training
+    if isinstance(limit, (int, float)) and not np.isclose(float(limit), dynamics.action_limit):
+        raise ValueError(
+            f"the model acts with action_limit={limit} (its metadata json) but the env's limit is "
+            f"{dynamics.action_limit} ({'max_accel' if dynamics.robot == 'double_integrator' else 'max_speed'}); "
+            "make the env with the training limits (the json's 'env' entry)"
+        )
+    speed = env_meta.get("max_speed")
+    if isinstance(speed, (int, float)) and not np.isclose(float(speed), dynamics.max_speed):
+        raise ValueError(
+            f"the model was trained with max_speed={speed} (its metadata json) but the env's max_speed is "
+            f"{dynamics.max_speed}; make the env with max_speed={speed}"
         )

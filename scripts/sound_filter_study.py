@@ -198,7 +198,8 @@ def run_episode(env: SafetyFilterWrapper, policy: GoToGoal, seed: int, tally: Ta
 def study(setting: str, variant: str, episodes: int, seed_start: int) -> Tally:
     """Run ``episodes`` deploy-protocol episodes of one (setting, variant)."""
     preset, overrides = VARIANTS[variant]
-    env = SafetyFilterWrapper(gym.make("CrowdNav-CVaR-v0", **SETTINGS[setting]), preset, **overrides)
+    env = SafetyFilterWrapper(gym.make("CrowdNav-CVaR-v0", **SETTINGS[setting]), preset, record_time=True,
+                              **overrides)
     policy = GoToGoal.for_env(env)
     tally = Tally()
     for i in range(episodes):

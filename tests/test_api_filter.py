@@ -269,10 +269,10 @@ def test_load_policy_with_an_env_needs_the_robot_in_the_metadata(shipped, tmp_pa
 
 # ----------------------------------------------------------------------------- item 3: conventions
 def test_check_env_passes_on_the_filtered_env():
-    """gymnasium's check_env passes with reproducible infos (no wall time, finite fill of empty rows)."""
+    """gymnasium's check_env passes with the default reproducible infos (no wall time, rows not in range 0)."""
     from gymnasium.utils.env_checker import check_env
 
-    env = SafetyFilterWrapper(gym.make(ENV_ID, num_obstacles=6), "Proposed", record_time=False, fill_value=0.0)
+    env = SafetyFilterWrapper(gym.make(ENV_ID, num_obstacles=6), "Proposed")
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # "different from the unwrapped version", "symmetric and normalized"
         check_env(env, skip_render_check=True)
@@ -281,9 +281,9 @@ def test_check_env_passes_on_the_filtered_env():
     assert np.all(np.isfinite(sf["h_k"])) and np.all(sf["h_k"][~sf["in_range"]] == 0.0)
 
 
-def test_default_info_marks_rows_out_of_range_with_nan():
-    """Without fill_value, rows not in range are NaN (and in_range is False there)."""
-    env = SafetyFilterWrapper(gym.make(ENV_ID, num_obstacles=6, sensor_range=1.0), "Proposed")
+def test_nan_fill_marks_rows_out_of_range():
+    """With fill_value=nan, rows not in range are NaN (and in_range is False there)."""
+    env = SafetyFilterWrapper(gym.make(ENV_ID, num_obstacles=6, sensor_range=1.0), "Proposed", fill_value=np.nan)
     env.reset(seed=0)
     _, _, _, _, info = env.step(np.zeros(2, np.float32))
     sf = info["safety_filter"]
