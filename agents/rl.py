@@ -17,7 +17,6 @@ the obstacles present), not only the number the model was trained with.
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Any
 
@@ -27,6 +26,10 @@ from stable_baselines3 import PPO
 from stable_baselines3.common.base_class import BaseAlgorithm
 
 import agents.extractors  # noqa: F401  (the pickled policy_kwargs refer to its classes)
+from agents.metadata import check_env_matches, read_metadata, training_env
+
+__all__ = ["SHIPPED", "SB3Policy", "check_observation_layout", "check_robot", "load_policy", "read_metadata",
+           "resolve", "training_env", "weights_dir"]
 
 SHIPPED: dict[str, str] = {
     "crowdnav": "crowdnav",
@@ -127,14 +130,6 @@ def resolve(name_or_path: str | Path) -> tuple[Path, str]:
     return path, path.stem
 
 
-def read_metadata(model_path: Path) -> dict[str, Any]:
-    """The training metadata json next to a model zip (``<stem>.json``), or {} if there is none."""
-    meta = model_path.with_suffix(".json")
-    if not meta.is_file():
-        return {}
-    return json.loads(meta.read_text())
-
-
 PER_OBSTACLE_KEYS = ("obstacles", "obstacle_mask", "prediction_samples", "prediction_weights", "predicted_positions")
 """Observation keys with one row per obstacle: their first axis (N) may differ between training and use."""
 
@@ -155,13 +150,15 @@ def load_policy(
         device: torch device of the model.
         env: the env the policy will act in (any wrapping; its ``unwrapped.config`` is read), or its
             ``CrowdNavConfig`` / a dict with ``robot``. When given, the weights must have been trained
-            for that robot model (:func:`check_robot`) and observation layout
-            (:func:`check_observation_layout`).
+            for that robot model (:func:`check_robot`) and its limits (``action_limit``, ``max_speed``
+            of the json: :func:`agents.metadata.check_env_matches`), and for the observation layout
+            (:func:`check_observation_layout`). Make the env from the json with
+            ``gym.make("CrowdNav-CVaR-v0", **training_env(read_metadata(path)))``.
 
     Raises:
         FileNotFoundError: no such model.
         ValueError: the action limit is neither given nor in the metadata, or the weights do not match
-            ``env`` (robot model, observation keys or per-obstacle feature shapes).
+            ``env`` (robot model, limits, observation keys or per-obstacle feature shapes).
     """
     path, label = resolve(name_or_path)
     if not path.is_file():
@@ -174,6 +171,7 @@ def load_policy(
         )
     if env is not None:
         check_robot(metadata, env, str(path))
+        check_env_matches(metadata, _env_config(env), str(path))
     model = PPO.load(path, device=device)
     if env is not None and hasattr(env, "observation_space"):
         check_observation_layout(model.observation_space, env.observation_space, str(path))

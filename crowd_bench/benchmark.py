@@ -16,10 +16,11 @@ protocol: ``*_deploy.*``). A table that would replace a larger one is refused un
 from __future__ import annotations
 
 import argparse
+import sys
 from collections import defaultdict
 from pathlib import Path
 
-from crowd_bench.cli import HelpFormatter, add_run_options, check_run_options, resolved
+from crowd_bench.cli import HelpFormatter, add_run_options, check_run_options, resolved, run_cli
 from crowd_bench.harness import Outcomes, execute
 from crowd_bench.methods import METHODS, Method, split_available
 from crowd_bench.metrics import Metrics, aggregate
@@ -114,6 +115,8 @@ def build_parser() -> argparse.ArgumentParser:
     what.add_argument("--quick", action="store_true", help="Table I on 30 configurations into out/quick")
     what.add_argument("--allow-partial", action="store_true",
                       help="let a table replace one that holds more episodes or rows")
+    what.add_argument("--overwrite", action="store_true",
+                      help="let a sweep summary replace one that holds more episodes or rows")
     add_run_options(parser, out="out/benchmark")
     return parser
 
@@ -181,10 +184,9 @@ def main(argv: list[str] | None = None) -> Outcomes:
 
 
 def cli() -> int:
-    """Console entry point: run :func:`main` on ``sys.argv`` and exit 0 (its return value is for callers in Python)."""
-    main()
-    return 0
+    """Console entry point: run :func:`main` on ``sys.argv``; errors while running are one line (exit 2)."""
+    return run_cli("crowd-cvar-benchmark", main)
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(cli())

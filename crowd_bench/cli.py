@@ -4,6 +4,9 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
+import sys
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -98,3 +101,34 @@ def resolved(args: argparse.Namespace) -> RunChoice:
     """The command line's configurations, seed range and protocol with the defaults filled in."""
     configs = DEFAULT_CONFIGS if args.configs is None else args.configs
     return RunChoice(configs, args.seeds or DEFAULT_SEEDS, Protocol.parse(args.protocol or Protocol.PAPER.value))
+
+
+TRACEBACK_ENV = "CROWD_CVAR_TRACEBACK"
+"""Set this environment variable to 1 to see the full traceback instead of the one-line error."""
+
+
+def run_cli(prog: str, main: Callable[[], Any], status: Callable[[Any], int] | None = None) -> int:
+    """Run a command's ``main()``; errors of its surroundings become one line ``PROG: error: ...`` (exit 2).
+
+    Bad options are already one line (``parser.error``). This catches what only shows while running:
+    an unreachable cluster address (``OSError``, e.g. Dask's connect timeout), a missing extra
+    (``ImportError``), a file that cannot be read or written (``OSError``) and a value refused deep
+    inside (``ValueError``). With ``CROWD_CVAR_TRACEBACK=1`` the traceback is shown instead.
+
+    Args:
+        prog: the command's name, for the message.
+        main: the command's entry point, called without arguments.
+        status: maps ``main``'s result to the exit status (0 by default).
+
+    Returns:
+        The exit status.
+    """
+    try:
+        result = main()
+    except (OSError, ImportError, ValueError) as err:
+        if os.environ.get(TRACEBACK_ENV) == "1":
+            raise
+        print(f"{prog}: error: {type(err).__name__}: {err} (set {TRACEBACK_ENV}=1 for the traceback)",
+              file=sys.stderr)
+        return 2
+    return status(result) if status is not None else 0

@@ -9,15 +9,20 @@
 Prints SR, FR, CR and the timeout rate with their 95% Wilson intervals, ATL, ATT, the per-step compute
 time and (deploy protocol) the infeasible-step, certified-step, deadlock and fallback-contact rates;
 writes the episode records to ``OUT/records.csv`` (a rerun reuses the records whose key matches).
+
+A trained policy describes itself: the robot model and limits it was trained with are read from the
+metadata json beside its zip and used for the env (``--robot`` and ``--env max_speed=...`` may
+repeat them, not contradict them). The command exits with status 1 when every episode failed.
 """
 
 from __future__ import annotations
 
 import argparse
+import sys
 
-from crowd_bench.cli import HelpFormatter, add_run_options, check_run_options, key_value, resolved
+from crowd_bench.cli import HelpFormatter, add_run_options, check_run_options, key_value, resolved, run_cli
 from crowd_bench.harness import execute
-from crowd_bench.methods import POLICIES, ROBOTS, Method, unavailable_reason
+from crowd_bench.methods import POLICIES, ROBOTS, Method, policy_path, unavailable_reason
 from crowd_bench.metrics import Metrics, aggregate
 from crowd_bench.reports import fmt, fmt_rate
 from crowd_bench.runner import EpisodeSpec
@@ -48,7 +53,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--filter-option", type=key_value, action="append", default=[], metavar="KEY=VALUE",
                         help="override a FilterConfig field of the preset (repeatable)")
     parser.add_argument("--robot", default=None, choices=ROBOTS,
-                        help="robot model (default: holonomic for orca, else double integrator)")
+                        help="robot model (default: a trained policy's own, from its metadata json; holonomic for "
+                             "orca; else double integrator)")
     parser.add_argument("--num-obstacles", type=int, default=5, help="obstacles N")
     parser.add_argument("--noise-std", type=float, default=0.05, help="sigma [m]")
     parser.add_argument("--scenario", default="circle_crossing", choices=["circle_crossing", "square_crossing"],
@@ -59,6 +65,43 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def weights_env(policy: str) -> dict[str, object]:
+    """The ``CrowdNavConfig`` overrides a trained policy's metadata json states (robot, limits); {} otherwise.
+
+    Raises:
+        ValueError: ``--policy`` names a model file that does not exist, or an unreadable json.
+    """
+    if policy in ("nominal", "orca"):
+        return {}
+    try:
+        from agents.metadata import read_metadata, training_env
+
+        path = policy_path(policy)
+    except ImportError:  # no rl extra: unavailable_reason says so
+        return {}
+    except FileNotFoundError as err:
+        raise ValueError(f"--policy {policy}: {err}") from None
+    if not path.is_file():
+        raise ValueError(f"--policy {policy}: no model at {path}")
+    return training_env(read_metadata(path))
+
+
+def robot_and_env(parser: argparse.ArgumentParser, args: argparse.Namespace) -> tuple[str, tuple]:
+    """The robot model and the method's env options: the command line's, checked against the weights' json."""
+    try:
+        trained = weights_env(args.policy)
+    except ValueError as err:
+        parser.error(str(err))
+    robot = args.robot or str(trained.get("robot") or ("holonomic" if args.policy == "orca" else "double_integrator"))
+    given = {"robot": robot, **dict(args.env)}
+    for name, value in trained.items():
+        if name in given and given[name] != value:
+            option = "--robot" if name == "robot" else f"--env {name}=..."
+            parser.error(f"{option}: the policy {args.policy} was trained with {name}={value!r} (its metadata json), "
+                         f"not {given[name]!r}; leave the option out to use the policy's own")
+    return robot, tuple((k, v) for k, v in trained.items() if k != "robot")
+
+
 def main(argv: list[str] | None = None) -> Metrics:
     """Entry point of ``crowd-cvar-evaluate``; returns the aggregate."""
     parser = build_parser()
@@ -66,7 +109,7 @@ def main(argv: list[str] | None = None) -> Metrics:
     engine = check_run_options(parser, args)
     choice = resolved(args)
     configs, seeds_name, protocol = choice.configs, choice.seeds, choice.protocol
-    robot = args.robot or ("holonomic" if args.policy == "orca" else "double_integrator")
+    robot, env_options = robot_and_env(parser, args)
     if args.filter_option and not args.filter:
         parser.error("--filter-option needs --filter")
     options = tuple(sorted(args.filter_option))
@@ -75,7 +118,7 @@ def main(argv: list[str] | None = None) -> Metrics:
     settings = {"num_obstacles": args.num_obstacles, "noise_std": args.noise_std, "scenario": args.scenario,
                 **dict(args.env)}
     try:
-        method = Method(name, args.policy, args.filter, robot, options)
+        method = Method(name, args.policy, args.filter, robot, options, env_options)
         method.filter_config()  # fail early, with the list of valid fields
         specs = [EpisodeSpec.make(method, settings, s, protocol) for s in seed_range(seeds_name, configs)]
         specs[0].env_config()
@@ -92,11 +135,19 @@ def main(argv: list[str] | None = None) -> Metrics:
     return m
 
 
-def cli() -> int:
-    """Console entry point: run :func:`main` on ``sys.argv`` and exit 0 (its return value is for callers in Python)."""
-    main()
+def exit_status(m: Metrics) -> int:
+    """0 when some episode ran to its end, 1 when every episode failed (nothing was measured; says so on stderr)."""
+    if m.failed and not m.episodes:
+        print(f"crowd-cvar-evaluate: error: every one of the {m.failed} episodes failed, nothing was measured "
+              "(the errors are printed above and stored in records.csv)", file=sys.stderr)
+        return 1
     return 0
 
 
+def cli() -> int:
+    """Console entry point: run :func:`main` on ``sys.argv``; exit 1 when every episode failed, else 0."""
+    return run_cli("crowd-cvar-evaluate", main, exit_status)
+
+
 if __name__ == "__main__":
-    main()
+    sys.exit(cli())

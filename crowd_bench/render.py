@@ -11,11 +11,12 @@ smallest barrier value h_k over the obstacles in range and (e) the distance to t
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 import numpy as np
 
-from crowd_bench.cli import HelpFormatter
+from crowd_bench.cli import HelpFormatter, run_cli
 from crowd_bench.methods import METHODS, build, get_method, unavailable_reason
 from crowd_bench.runner import run_episode, settings_label
 from crowd_bench.schema import EnvKey, FilterKey, Protocol
@@ -159,6 +160,13 @@ def main(argv: list[str] | None = None) -> None:
     if reason:
         parser.error(f"{args.method} {reason}")
     settings = {"num_obstacles": args.num_obstacles, "noise_std": args.noise_std}
+    from crowd_gym import CrowdNavConfig
+
+    try:
+        CrowdNavConfig.from_kwargs(**method.env_overrides(settings))
+    except (ValueError, TypeError) as err:
+        option = next((f"--{k.replace('_', '-')}" for k in settings if k in str(err)), "--num-obstacles/--noise-std")
+        parser.error(f"{option}: {err}")
     record, log, frames, snapshot = record_episode(args.method, settings, args.seed, args.frames_every,
                                                    Protocol.parse(args.protocol))
     args.out.mkdir(parents=True, exist_ok=True)
@@ -181,10 +189,9 @@ def main(argv: list[str] | None = None) -> None:
 
 
 def cli() -> int:
-    """Console entry point: run :func:`main` on ``sys.argv`` and exit 0 (its return value is for callers in Python)."""
-    main()
-    return 0
+    """Console entry point: run :func:`main` on ``sys.argv``; errors while running are one line (exit 2)."""
+    return run_cli("crowd-cvar-render", main)
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(cli())

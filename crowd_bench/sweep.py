@@ -155,7 +155,74 @@ def parse_sweep(data: dict[str, Any], source: str = "sweep") -> Sweep:
     for p in sweep.plots:
         if p.x not in sweep.swept:
             raise ValueError(f"plots: x = {p.x!r} is not a swept field; swept: {sweep.swept}")
+    check_values(sweep)
     return sweep
+
+
+def check_values(sweep: Sweep) -> None:
+    """Every fixed override and every grid value must be a valid env / filter field value on its own.
+
+    Each ``env.FIELD`` value is checked in a ``CrowdNavConfig`` with the fixed ``[env]`` overrides, each
+    ``filter.FIELD`` value in the ``FilterConfig`` of every filtered method with the fixed ``[filter]``
+    overrides, so that a typo or an out-of-range value is one error naming the entry before any episode.
+
+    Raises:
+        ValueError: ``"env: ..."``, ``"filter: ..."`` or ``"grid[i].env.FIELD = VALUE: ..."`` with the reason.
+    """
+    from crowd_gym import CrowdNavConfig
+    from safety_filter import make_config
+
+    env = dict(sweep.env)
+    filtered = [m for m in (get_method(n) for n in sweep.methods) if m.filter is not None]
+
+    def filters(options: dict[str, Any]) -> None:
+        for m in filtered:
+            make_config(m.filter, **{**dict(m.filter_options), **options})
+
+    for where, check in (("env", lambda: CrowdNavConfig.from_kwargs(**env)),
+                         ("filter", lambda: filters(dict(sweep.filter)))):
+        try:
+            check()
+        except (ValueError, TypeError) as err:
+            raise ValueError(f"{where}: {err}") from None
+    for i, grid in enumerate(sweep.grids):
+        for field, values in grid:
+            scope, name = field.split(".", 1)
+            for value in values:
+                try:
+                    if scope == "env":
+                        CrowdNavConfig.from_kwargs(**{**env, name: value})
+                    else:
+                        filters({**dict(sweep.filter), name: value})
+                except (ValueError, TypeError) as err:
+                    raise ValueError(f"grid[{i}].{field} = {value!r}: {err}") from None
+
+
+def check_summary(path: Path, episodes: int, rows: int, overwrite: bool) -> None:
+    """Refuse to replace a sweep summary that holds more episodes or rows than the run about to write it.
+
+    Args:
+        path: the existing ``NAME_summary.csv`` (nothing to check when it does not exist).
+        episodes: episodes the new summary will count (failed ones included).
+        rows: rows (points x methods) of the new summary.
+        overwrite: replace it anyway (``--overwrite``).
+
+    Raises:
+        SystemExit: one line naming the file, both sizes and the options.
+    """
+    if overwrite or not path.is_file():
+        return
+    with path.open(newline="") as f:
+        old = list(csv.DictReader(f))
+    try:
+        old_episodes = sum(int(r["episodes"]) + int(r["failed"]) for r in old)
+    except (KeyError, ValueError):
+        old_episodes = 0
+    if old_episodes > episodes or len(old) > rows:
+        raise SystemExit(
+            f"crowd-cvar-benchmark: error: {path} holds {old_episodes} episodes in {len(old)} rows; this run would "
+            f"replace it with {episodes} in {rows}: pass --overwrite to replace it, or choose another --out"
+        )
 
 
 def load_sweep(path: Path | str) -> Sweep:
@@ -287,8 +354,14 @@ def run_sweep(sweep: Sweep, args: argparse.Namespace, engine: Engine) -> Outcome
     seeds = seed_range(sweep.seeds, sweep.configs)
     pairs = sweep_specs(sweep, methods, seeds)
     specs = [s for _, s in pairs]
-    print(f"sweep {sweep.name}: {len({s.key for s in specs})} episodes, {len(pairs) // len(seeds)} points x "
+    try:
+        keys = {s.key for s in specs}
+    except (ValueError, TypeError) as err:  # a combination of grid values that is invalid together
+        raise SystemExit(f"crowd-cvar-benchmark: error: --sweep {sweep.name}: {err}") from None
+    print(f"sweep {sweep.name}: {len(keys)} episodes, {len(pairs) // len(seeds)} points x "
           f"{len(seeds)} configurations (seeds {sweep.seeds})")
+    n_rows = len({(p.method.name, p.values) for p, _ in pairs})
+    check_summary(args.out / f"{sweep.name}_summary.csv", len(pairs), n_rows, getattr(args, "overwrite", False))
     if sweep.report is not None:
         _check_report(sweep, methods, args, {p.env for p, _ in pairs})
     outcomes = execute(specs, args.out, engine, args.retry_failed, not args.no_progress)

@@ -56,7 +56,7 @@ import gymnasium as gym
 import numpy as np
 
 import crowd_gym
-from crowd_bench.cli import HelpFormatter, key_value
+from crowd_bench.cli import HelpFormatter, key_value, run_cli
 from crowd_bench.metrics import aggregate
 from crowd_bench.runner import run_episode
 from crowd_bench.schema import EnvKey, Protocol
@@ -595,6 +595,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--init-from", metavar="MODEL.zip", default=None,
                    help="start from a trained model's weights (a 2-d policy grows the beta/margin outputs)")
     p.add_argument("--out", default="runs/train", help="output folder")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace the model.zip, best_model.zip and metadata json already in --out (refused otherwise)")
     ppo = p.add_argument_group("PPO")
     ppo.add_argument("--n-steps", type=int, default=256, help="rollout length per env")
     ppo.add_argument("--batch-size", type=int, default=512, help="minibatch size")
@@ -626,6 +628,10 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+TRAINING_OUTPUTS = ("model.zip", "best_model.zip", "model.json")
+"""Files of a finished training run in ``--out``, which a new run replaces only with ``--overwrite``."""
+
+
 def check_args(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
     """Reject bad values through ``parser.error`` and fill in the budget-sized defaults."""
     for name in ("timesteps", "n_envs", "n_steps", "batch_size", "n_epochs", "threads", "eval_every",
@@ -639,6 +645,10 @@ def check_args(parser: argparse.ArgumentParser, args: argparse.Namespace) -> Non
         parser.error("--val-episodes and --eval-episodes must be >= 1")
     if Path(args.out).exists() and not Path(args.out).is_dir():
         parser.error(f"--out must be a folder, got the file {args.out}")
+    trained = [name for name in TRAINING_OUTPUTS if (Path(args.out) / name).exists()]
+    if trained and not args.overwrite:
+        parser.error(f"--out {args.out} already holds {', '.join(trained)} from an earlier run; pass --overwrite to "
+                     "replace them, or choose another --out")
     try:
         crowd_gym.CrowdNavConfig.from_kwargs(**env_overrides(args))
         if args.filter is not None:
@@ -674,10 +684,9 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
 
 
 def cli() -> int:
-    """Console entry point: run :func:`main` on ``sys.argv`` and exit 0 (its return value is for callers in Python)."""
-    main()
-    return 0
+    """Console entry point: run :func:`main` on ``sys.argv``; errors while running are one line (exit 2)."""
+    return run_cli("crowd-cvar-train", main)
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(cli())
