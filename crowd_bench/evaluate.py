@@ -1,5 +1,6 @@
 """Evaluate one policy, with or without a safety-filter preset, on the benchmark's seeded protocol.
 
+    crowd-cvar-evaluate --policy nominal --filter default --protocol deploy --configs 30
     crowd-cvar-evaluate --policy nominal --filter Proposed --configs 120
     crowd-cvar-evaluate --policy crowdnav++ --noise-std 0.0 --configs 120 --seeds test
     crowd-cvar-evaluate --policy orca --robot holonomic
@@ -29,6 +30,9 @@ from crowd_bench.runner import EpisodeSpec
 from crowd_bench.schema import Protocol
 from crowd_bench.seeds import seed_range
 
+DEFAULT_FILTER = "default"
+"""``--filter default`` stands for :data:`safety_filter.DEFAULT_PRESET`, the wrappers' default preset."""
+
 
 def summary(m: Metrics, protocol: Protocol) -> str:
     """The metrics as two printed lines."""
@@ -49,7 +53,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="crowd-cvar-evaluate", description=__doc__, formatter_class=HelpFormatter,
                                      epilog="filter presets: " + "; ".join(PRESETS))
     parser.add_argument("--policy", default="nominal", help=f"{' | '.join(POLICIES)} | path of a trained model zip")
-    parser.add_argument("--filter", default=None, help="a safety_filter preset name (default: no filter)")
+    parser.add_argument("--filter", default=None,
+                        help=f"a safety_filter preset name, or {DEFAULT_FILTER!r} for safety_filter.DEFAULT_PRESET "
+                             "(default: no filter)")
     parser.add_argument("--filter-option", type=key_value, action="append", default=[], metavar="KEY=VALUE",
                         help="override a FilterConfig field of the preset (repeatable)")
     parser.add_argument("--robot", default=None, choices=ROBOTS,
@@ -110,6 +116,10 @@ def main(argv: list[str] | None = None) -> Metrics:
     choice = resolved(args)
     configs, seeds_name, protocol = choice.configs, choice.seeds, choice.protocol
     robot, env_options = robot_and_env(parser, args)
+    if args.filter == DEFAULT_FILTER:
+        from safety_filter import DEFAULT_PRESET
+
+        args.filter = DEFAULT_PRESET
     if args.filter_option and not args.filter:
         parser.error("--filter-option needs --filter")
     options = tuple(sorted(args.filter_option))
@@ -137,7 +147,7 @@ def main(argv: list[str] | None = None) -> Metrics:
 
 def exit_status(m: Metrics) -> int:
     """0 when some episode ran to its end, 1 when every episode failed (nothing was measured; says so on stderr)."""
-    if m.failed and not m.episodes:
+    if getattr(m, "failed", 0) and not getattr(m, "episodes", 0):
         print(f"crowd-cvar-evaluate: error: every one of the {m.failed} episodes failed, nothing was measured "
               "(the errors are printed above and stored in records.csv)", file=sys.stderr)
         return 1

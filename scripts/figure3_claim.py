@@ -16,7 +16,7 @@ settings meeting both; the Table I setting (5 obstacles, sigma 0.05) must keep C
 
 ``--test``: the same claim on the TEST configurations of the deploy tables
 (``crowd-cvar-benchmark --sweep sweeps/deploy_figure3.toml --out docs/results/deploy --vector-envs 16``),
-per setting the sound preset beside the best of the other filters (the README's table):
+per setting the sound preset beside the best of the other filters (the table in docs/results.md):
 
     python -m scripts.figure3_claim --test
     python -m scripts.figure3_claim --test --method "Proposed (sound, first order)"
