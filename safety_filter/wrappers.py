@@ -24,6 +24,7 @@ Example::
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Mapping
 from typing import Any
 
@@ -409,6 +410,14 @@ def _check_model_robot(model: Any, dynamics: LinearDynamics) -> None:
     env_meta = metadata.get("env") if isinstance(metadata, dict) else None
     env_meta = env_meta if isinstance(env_meta, dict) else {}
     robot = env_meta.get("robot")
+    space = getattr(model, "action_space", None)
+    if robot is None and isinstance(space, gym.spaces.Box) and not np.allclose(space.high, dynamics.action_limit):
+        warnings.warn(
+            f"the model acts in {space} and carries no training metadata, so FilteredPolicy cannot check that it "
+            f"was trained for robot={dynamics.robot!r} with limit {dynamics.action_limit}; load trained weights "
+            "with agents.rl.load_policy(path, env=env), which reads the json next to the zip",
+            UserWarning, stacklevel=3,
+        )
     if robot is not None and robot != dynamics.robot:
         raise ValueError(
             f"the model was trained for robot={robot!r} but the env's robot is {dynamics.robot!r}; "

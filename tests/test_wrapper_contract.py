@@ -298,3 +298,16 @@ def test_filtered_policy_refuses_metadata_limits_that_are_not_the_envs():
     with pytest.raises(ValueError, match="robot='holonomic'"):
         FilteredPolicy(Meta(), env_config=gym.make(ENV_ID))
     assert isinstance(FilteredPolicy(_Zero(), env_config=gym.make(ENV_ID)).safety_filter.dynamics, DoubleIntegrator)
+
+
+def test_filtered_policy_warns_about_a_normalised_model_without_metadata():
+    """A bare PPO.load(...)-like model in [-1, 1]: its robot cannot be checked, and FilteredPolicy says so."""
+
+    class Bare(_Zero):
+        action_space = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
+
+    with pytest.warns(UserWarning, match="agents.rl.load_policy"):
+        FilteredPolicy(Bare(), env_config=gym.make(ENV_ID, robot="holonomic"))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        FilteredPolicy(_Zero(), env_config=gym.make(ENV_ID))  # physical units: nothing to check
