@@ -38,7 +38,7 @@ Example:
     >>> from safety_filter import SafetyFilter
     >>> sf = SafetyFilter("Proposed (calibrated)")
     >>> sf.config.calibration, sf.config.calibration_alpha
-    (True, 0.05)
+    (True, 0.01)
 """
 
 from __future__ import annotations
@@ -57,7 +57,7 @@ RESPAWN_JUMP = 1.0
 """A row (or the robot) whose position changed by more than this between two steps [m] starts afresh."""
 BANK_DISCOUNT = 0.95
 """Per-step discount of each rate's pinball loss when several rates form a bank."""
-INFO_FIELDS = ("calibration_radius", "calibration_miss")
+INFO_FIELDS = ("calibration_radius", "calibration_miss", "calibration_scored")
 """The per-obstacle ``FilterInfo`` fields the calibration layer fills (above the step engines)."""
 CONFIG_FIELDS = ("calibration", "calibration_alpha", "calibration_score", "calibration_apply", "calibration_rates",
                  "calibration_max", "calibration_initial")

@@ -404,10 +404,12 @@ PRESETS: dict[str, FilterConfig] = {
         second_order_gamma=0.15, stall_speed=0.15, stall_time=1.0, liveness_bias=6.0, recovery_hold=0.6,
     ),
 }
-PRESETS["Proposed (calibrated)"] = PRESETS["Proposed (sound)"].replace(calibration=True)
+PRESETS["Proposed (calibrated)"] = PRESETS["Proposed (sound)"].replace(
+    calibration=True, calibration_alpha=0.01, calibration_rates=(0.001, 0.002, 0.005, 0.01, 0.02),
+)
 """The methods of the paper's Tables I and II, by name, and the sound preset (:mod:`safety_filter.sound`)."""
 
-DEFAULT_PRESET = "Proposed (sound)"
+DEFAULT_PRESET = "Proposed (calibrated)"
 """The preset every wrapper and :class:`safety_filter.SafetyFilter` uses when none is named (one default)."""
 
 

@@ -168,6 +168,8 @@ class FilterInfo:
             (:mod:`safety_filter.calibration`; NaN out of range and without ``calibration``).
         calibration_miss: 1.0 where the last step's calibrated prediction set missed the obstacle's observed
             position, 0.0 where it covered it, NaN where not scored (and without ``calibration``), shape (N,).
+        calibration_scored: where ``calibration_miss`` was scored (bool, shape (N,); a wrapper's ``fill_value``
+            replaces the NaN entries, this mask does not change).
         problem: the last linearised problem (None without obstacles, and for steps the compiled
             kernel decided: :func:`safety_filter.batch.compiled_step` builds none).
     """
@@ -199,6 +201,7 @@ class FilterInfo:
     liveness_bias: np.ndarray = field(default_factory=lambda: np.zeros(2))
     calibration_radius: np.ndarray = field(default_factory=lambda: np.zeros(0))
     calibration_miss: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    calibration_scored: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))
     problem: LinearizedProblem | None = field(default=None, repr=False)
 
     def as_dict(self) -> dict[str, Any]:
@@ -444,11 +447,10 @@ class SafetyFilter:
         if cal is not None:
             observations, step = calibrate_observation(cal, observations, batched=True)
         u, info = batch.filter_batch(self, observations, u_nominal)
-        for name, value in zip(CALIBRATION_INFO, ("radius", "miss"), strict=True):
-            arr = getattr(step, value) if step is not None else None
-            if arr is None or arr.shape != info.in_range.shape:
-                arr = np.full(info.in_range.shape, np.nan)
-            info.extra[name] = arr
+        ok = step is not None and step.radius.shape == info.in_range.shape
+        info.extra["calibration_radius"] = step.radius if ok else np.full(info.in_range.shape, np.nan)
+        info.extra["calibration_miss"] = step.miss if ok else np.full(info.in_range.shape, np.nan)
+        info.extra["calibration_scored"] = np.isfinite(info.extra["calibration_miss"])
         return u, info
 
     def _paper_step(
@@ -576,9 +578,10 @@ class SafetyFilter:
             observation, step = calibrate_observation(cal, observation, batched=False)
         u, info = self.step(observation, u_nominal)
         rows = info.in_range.shape
-        for name, value in zip(CALIBRATION_INFO, ("radius", "miss"), strict=True):
-            arr = getattr(step, value)[0] if step is not None and getattr(step, value).shape[1:] == rows else None
-            setattr(info, name, arr if arr is not None else np.full(rows, np.nan))
+        ok = step is not None and step.radius.shape[1:] == rows
+        info.calibration_radius = step.radius[0] if ok else np.full(rows, np.nan)
+        info.calibration_miss = step.miss[0] if ok else np.full(rows, np.nan)
+        info.calibration_scored = np.isfinite(info.calibration_miss)
         return u, info
 
     def step(self, observation: dict[str, Any], u_nominal: np.ndarray) -> tuple[np.ndarray, FilterInfo]:

@@ -105,7 +105,7 @@ def run_episode(setting: Setting, seed: int) -> Tally:
         fi = env.last_info
         tally.steps += 1
         miss = np.asarray(fi.calibration_miss, dtype=float)
-        scored = np.isfinite(miss)
+        scored = np.asarray(fi.calibration_scored, dtype=bool)
         tally.scored += int(scored.sum())
         tally.misses += int(miss[scored].sum())
         radius = np.asarray(fi.calibration_radius, dtype=float)

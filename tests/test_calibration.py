@@ -60,7 +60,7 @@ def test_scores(score):
 
 
 def test_respawn_and_entry_are_not_scored_and_start_from_the_pooled_radius():
-    cal = Calibrator(_settings(calibration_initial=0.02))
+    cal = Calibrator(_settings(calibration_initial=0.02, calibration_rates=(0.002,)))
     first = cal.step(*_scene((0.0, 0.0), (3.0, 0.0), (3.0, 0.0)))
     assert np.isnan(first.miss).all() and first.radius[0, 0] == pytest.approx(0.02)
     for _ in range(30):  # errors of 5 cm push the radius up
@@ -85,7 +85,7 @@ def test_masked_rows_are_neither_scored_nor_inflated():
 
 
 def test_reset_starts_an_episode_afresh():
-    cal = Calibrator(_settings())
+    cal = Calibrator(_settings(calibration_rates=(0.002,)))
     for x in (3.0, 2.9, 2.8, 2.7):
         cal.step(*_scene((0.0, 0.0), (x, 0.0), (x + 0.1, 0.0)))
     assert cal.step(*_scene((0.0, 0.0), (2.6, 0.0), (2.7, 0.0))).radius[0, 0] > 0
@@ -219,7 +219,9 @@ def test_bad_settings_name_the_field(field, value):
 
 def test_presets_pin_the_earlier_rows():
     """The earlier presets keep calibration off, so committed tables keep their meaning."""
-    assert PRESETS["Proposed (calibrated)"] == PRESETS["Proposed (sound)"].replace(calibration=True)
+    calibrated = PRESETS["Proposed (calibrated)"]
+    assert calibrated.calibration and calibrated.replace(
+        calibration=False, calibration_alpha=0.05, calibration_rates=(0.002,)) == PRESETS["Proposed (sound)"]
     assert not any(cfg.calibration for name, cfg in PRESETS.items() if name != "Proposed (calibrated)")
 
 
