@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 
+from crowd_gym.layout import capacity
 from crowd_gym.prediction import SAMPLINGS
 
 ROBOT_MODELS = ("double_integrator", "holonomic")
@@ -155,7 +156,7 @@ class CrowdNavConfig:
 
     Construction validates every field: a wrong type (a string for a bool, a scalar for a tuple,
     a float for an int), a non-finite or out-of-range value, or more obstacles than the scenario
-    can place (see :func:`crowd_gym.scenarios.capacity`) raises a ``ValueError`` naming the field.
+    can place (see :func:`crowd_gym.layout.capacity`) raises a ``ValueError`` naming the field.
     numpy scalars are accepted and stored as Python numbers.
     """
 
@@ -247,8 +248,6 @@ class CrowdNavConfig:
 
     def _check_capacity(self) -> None:
         """Refuse more obstacles than the configured scenario can place with its clearances."""
-        from crowd_gym.scenarios import capacity  # scenarios imports this module
-
         largest = capacity(self, self.scenario)
         if self.num_obstacles > largest:
             raise ValueError(

@@ -15,36 +15,29 @@ If an obstacle finds no valid draw in ``_MAX_TRIES`` the scene is redrawn with s
 spaced so that jittered discs of the largest radius keep ``SPAWN_CLEARANCE``; ``num_obstacles``
 slots are drawn at once without replacement (circle crossing prefers slots near the circle) and
 jittered by U(-SLOT_JITTER, SLOT_JITTER) per axis. The number of usable slots is the scenario's
-capacity (:func:`capacity`), which :class:`crowd_gym.config.CrowdNavConfig` checks at construction.
+capacity (:func:`crowd_gym.layout.capacity`), which :class:`crowd_gym.config.CrowdNavConfig` checks at construction.
 """
 
 from __future__ import annotations
 
-import functools
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import numpy as np
 
+from crowd_gym.layout import ROBOT_CLEARANCE, SLOT_JITTER, SPAWN_CLEARANCE, capacity, layout_for
+
 if TYPE_CHECKING:
     from crowd_gym.config import CrowdNavConfig
 
 SCENARIO_NAMES = ("circle_crossing", "square_crossing")
-# Extra clearance [m] kept between sampled starts (and between goals) beyond touching discs.
-SPAWN_CLEARANCE = 0.2
-# Clearance [m] between an obstacle's start (goal) and the robot's start (goal): the robot starts at
-# rest, so an obstacle spawned next to it would make every method fail in the first steps.
-ROBOT_CLEARANCE = 1.0
 # Smallest clearance [m] the sequential sampler relaxes to (three halvings of SPAWN_CLEARANCE).
 MIN_SPAWN_CLEARANCE = SPAWN_CLEARANCE / 8
 # Largest num_obstacles drawn by sequential sampling; more are placed in jittered slots.
 SEQUENTIAL_MAX_OBSTACLES = 20
-# Per-axis jitter [m] of a slot.
-SLOT_JITTER = 0.05
 # Width [m] of the preference of circle-crossing slots for the circle (Gaussian in |slot| - radius).
 RING_WIDTH = 1.0
 _MAX_TRIES = 200
-_SQRT2 = float(np.sqrt(2.0))
 
 
 @dataclass(frozen=True)
@@ -139,68 +132,12 @@ def _draw(name: str, config: CrowdNavConfig, rng: np.random.Generator, r: float,
 
 
 # --------------------------------------------------------------------------------------------- slots
-@dataclass(frozen=True)
-class SlotLayout:
-    """Usable slot centres (M, 2) [m] of one scenario.
-
-    Circle crossing uses ``starts`` (goals are their negatives); square crossing uses ``left``/``right``
-    starts and ``left_goals``/``right_goals``.
-    """
-
-    starts: np.ndarray
-    left: np.ndarray
-    right: np.ndarray
-    left_goals: np.ndarray
-    right_goals: np.ndarray
-
-
-def capacity(config: CrowdNavConfig, scenario: str) -> int:
-    """Largest number of obstacles scenario ``scenario`` places under ``config`` (the slot count)."""
-    layout = _layout(*_layout_key(config))
-    if scenario == "circle_crossing":
-        return len(layout.starts)
-    return 2 * min(len(layout.left), len(layout.right), len(layout.left_goals), len(layout.right_goals))
-
-
-def _layout_key(config: CrowdNavConfig) -> tuple[float, float, float, float]:
-    return (config.arena_size, max(config.obstacle_radii), config.robot_radius, config.robot_start_distance)
-
-
-@functools.lru_cache(maxsize=64)
-def _layout(arena_size: float, r_max: float, robot_radius: float, robot_start_distance: float) -> SlotLayout:
-    """Hexagonal lattice, symmetric about both axes, minus the slots too close to the robot's start/goal."""
-    spacing = 2 * r_max + SPAWN_CLEARANCE + 2 * _SQRT2 * SLOT_JITTER + 1e-9
-    bound = arena_size / 2 - r_max - SLOT_JITTER
-    row = spacing * np.sqrt(3.0) / 2
-    rows = np.arange(-np.floor(bound / row), np.floor(bound / row) + 1)
-    points = []
-    for k in rows:
-        offset = 0.5 * spacing if int(k) % 2 else 0.0
-        count = np.floor((bound - offset) / spacing)
-        xs = offset + spacing * np.arange(0, count + 1)
-        xs = np.concatenate([-xs[::-1], xs[1:] if offset == 0.0 else xs])
-        points.append(np.column_stack([xs, np.full(len(xs), k * row)]))
-    lattice = np.concatenate(points)
-    keep_out = robot_radius + r_max + ROBOT_CLEARANCE + _SQRT2 * SLOT_JITTER
-    start = np.array([0.0, -robot_start_distance / 2])
-    ok_start = np.linalg.norm(lattice - start, axis=1) > keep_out
-    ok_goal = np.linalg.norm(lattice + start, axis=1) > keep_out  # the goal is -start
-    left, right = lattice[:, 0] < -1e-9, lattice[:, 0] > 1e-9
-    return SlotLayout(
-        starts=lattice[ok_start],  # goal = -start keeps the same distance to the robot's goal
-        left=lattice[ok_start & left],
-        right=lattice[ok_start & right],
-        left_goals=lattice[ok_goal & left],
-        right_goals=lattice[ok_goal & right],
-    )
-
-
 def _slots(
     name: str, config: CrowdNavConfig, rng: np.random.Generator, n: int,
     robot_start: np.ndarray, robot_goal: np.ndarray,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Starts and goals (n, 2) in jittered slots, all drawn at once."""
-    layout = _layout(*_layout_key(config))
+    layout = layout_for(config)
     if name == "circle_crossing":
         ring = np.linalg.norm(layout.starts, axis=1) - config.circle_radius
         weight = np.exp(-0.5 * (ring / RING_WIDTH) ** 2)
