@@ -22,7 +22,7 @@ from typing import Any
 
 import gymnasium as gym
 
-from crowd_bench.profiles import AUTHORS_CODE, AUTHORS_CODE_EXACT, NONLINEAR, profiled
+from crowd_bench.profiles import AUTHORS_CODE, AUTHORS_CODE_EXACT, NONLINEAR, get_profile
 from crowd_gym import ENV_ID
 
 RISK_POLICIES: dict[str, str] = {
@@ -120,6 +120,28 @@ class Method:
             "weights_sha256": weights_hash(self.policy) if self.uses_rl else None,
             **({"risk_action": risk_settings(self.policy)} if self.learned_risk else {}),
         }
+
+
+def profiled(method: Method, profile: str, items: tuple[str, ...] | list[str] | None = None,
+             name: str | None = None) -> Method:
+    """``method`` run under ``profile`` (only the items ``items``; None: all of them).
+
+    The profile's env overrides are added to the method's ``env_options`` and its filter overrides to the
+    ``filter_options`` (a method without a filter takes the env overrides only); the method's own options
+    win where both set a field. An episode's settings (e.g. ``num_obstacles``) still override everything.
+
+    Args:
+        method: the method as the paper-text protocol runs it.
+        profile: a key of :data:`crowd_bench.profiles.PROFILES`.
+        items: the item names to apply (None: every item of the profile).
+        name: the new method's row label (default: the method's name).
+    """
+    prof = get_profile(profile)
+    env = {**prof.env_overrides(items), **dict(method.env_options)}
+    options = {**prof.filter_overrides(items), **dict(method.filter_options)} if method.filter else {}
+    return dataclasses.replace(
+        method, name=name or method.name, env_options=tuple(env.items()), filter_options=tuple(options.items())
+    )
 
 
 def _filtered(preset: str) -> Method:

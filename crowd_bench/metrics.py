@@ -19,7 +19,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from crowd_bench.records import EpisodeRecord
-from crowd_bench.schema import Outcome
+from crowd_bench.schema import METRIC_NAMES, Outcome
+
+__all__ = ["METRIC_NAMES", "Estimate", "Metrics", "Rate", "aggregate", "metric_value", "wilson_interval"]
 
 Z_95 = 1.959963984540054
 
@@ -139,11 +141,6 @@ def aggregate(records: Iterable[EpisodeRecord]) -> Metrics:
 
 def _mean(values: list[float]) -> float:
     return float(np.mean(values)) if values else math.nan
-
-
-METRIC_NAMES = ("sr", "fr", "cr", "timeout", "atl", "att", "step_ms_mean", "step_ms_p95", "infeasible_steps",
-                "certified_steps", "deadlock", "frozen_end", "fallback_contact")
-"""Names of :class:`Metrics` fields that sweeps can tabulate and plot."""
 
 
 @dataclass(frozen=True)

@@ -3,7 +3,7 @@
 ``profile="paper"`` is the project's default reading of the paper (no overrides). ``profile="authors_code"``
 follows the authors' public implementation wherever the paper leaves a choice open or states it
 differently (docs/PROTOCOL.md, section 4). Each of its overrides is a named :class:`ProfileItem`, so that
-an ablation can switch them on one at a time (:func:`profiled` with ``items=``).
+an ablation can switch them on one at a time (:func:`crowd_bench.methods.profiled` with ``items=``).
 
 ====================  ======================================================================================
 item                  overrides (env: ``CrowdNavConfig``; filter: ``FilterConfig``)
@@ -27,12 +27,8 @@ per step.
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
-
-if TYPE_CHECKING:  # crowd_bench.methods builds its profile rows with this module
-    from crowd_bench.methods import Method
+from typing import Any
 
 
 @dataclass(frozen=True)
@@ -150,25 +146,3 @@ def get_profile(name: str) -> Profile:
     if name not in PROFILES:
         raise ValueError(f"profile = {name!r} is not allowed; choose one of {list(PROFILES)}")
     return PROFILES[name]
-
-
-def profiled(method: Method, profile: str, items: tuple[str, ...] | list[str] | None = None,
-             name: str | None = None) -> Method:
-    """``method`` run under ``profile`` (only the items ``items``; None: all of them).
-
-    The profile's env overrides are added to the method's ``env_options`` and its filter overrides to the
-    ``filter_options`` (a method without a filter takes the env overrides only); the method's own options
-    win where both set a field. An episode's settings (e.g. ``num_obstacles``) still override everything.
-
-    Args:
-        method: the method as the paper-text protocol runs it.
-        profile: a key of :data:`PROFILES`.
-        items: the item names to apply (None: every item of the profile).
-        name: the new method's row label (default: the method's name).
-    """
-    prof = get_profile(profile)
-    env = {**prof.env_overrides(items), **dict(method.env_options)}
-    options = {**prof.filter_overrides(items), **dict(method.filter_options)} if method.filter else {}
-    return dataclasses.replace(
-        method, name=name or method.name, env_options=tuple(env.items()), filter_options=tuple(options.items())
-    )

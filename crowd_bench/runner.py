@@ -28,6 +28,7 @@ import numpy as np
 from crowd_bench.methods import Method, build
 from crowd_bench.records import EpisodeRecord
 from crowd_bench.schema import ROBOT_VELOCITY, EnvKey, FilterKey, Outcome, Protocol
+from crowd_bench.toml_file import load_toml
 
 DEADLOCK_SPEED = 0.05
 """A robot slower than this [m/s] ..."""
@@ -83,8 +84,6 @@ def package_version() -> str:
         pass
     pyproject = Path(__file__).resolve().parents[1] / "pyproject.toml"
     if pyproject.is_file():
-        from crowd_bench.sweep import load_toml
-
         return str(load_toml(pyproject)["project"]["version"])
     return "unknown"
 

@@ -82,3 +82,7 @@ class EnvKey:
 
 ROBOT_VELOCITY = slice(2, 4)
 """Columns of ``observation[EnvKey.OBS_ROBOT]`` holding the robot velocity [m/s]."""
+
+METRIC_NAMES = ("sr", "fr", "cr", "timeout", "atl", "att", "step_ms_mean", "step_ms_p95", "infeasible_steps",
+                "certified_steps", "deadlock", "frozen_end", "fallback_contact")
+"""Names of :class:`crowd_bench.metrics.Metrics` fields that sweeps can tabulate and plot."""

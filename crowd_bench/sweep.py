@@ -29,22 +29,23 @@ from __future__ import annotations
 import argparse
 import csv
 import itertools
-import sys
 from collections import defaultdict
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from crowd_bench.engine import Engine
+from crowd_bench.experiments import write_experiment
 from crowd_bench.harness import Outcomes, execute
 from crowd_bench.methods import Method, get_method, split_available
-from crowd_bench.metrics import METRIC_NAMES, aggregate, metric_value
+from crowd_bench.metrics import aggregate, metric_value
 from crowd_bench.paper import EXPERIMENTS
 from crowd_bench.records import EpisodeRecord
 from crowd_bench.reports import PlotPoint, fmt, fmt_rate, plot_metric
 from crowd_bench.runner import EpisodeSpec, freeze
-from crowd_bench.schema import Protocol
+from crowd_bench.schema import METRIC_NAMES, Protocol
 from crowd_bench.seeds import SEED_RANGES, seed_range
+from crowd_bench.toml_file import load_toml
 
 SWEEP_KEYS = ("name", "report", "methods", "protocol", "seeds", "configs", "env", "filter", "grid", "plots")
 GRID_SCOPES = ("env", "filter")
@@ -52,19 +53,9 @@ SUMMARY_METRICS = ("sr", "fr", "cr", "timeout", "infeasible_steps", "certified_s
                    "fallback_contact", "atl", "att", "step_ms_mean")
 
 
-def load_toml(path: Path | str) -> dict[str, Any]:
-    """Parse a TOML file (tomllib on Python >= 3.11, else the tomli package)."""
-    if sys.version_info >= (3, 11):
-        import tomllib
-    else:  # pragma: no cover - Python 3.10
-        import tomli as tomllib
-    with Path(path).open("rb") as f:
-        return tomllib.load(f)
-
-
 @dataclass(frozen=True)
 class Plot:
-    """A plot of ``metric`` (one of :data:`crowd_bench.metrics.METRIC_NAMES`) against swept field ``x``."""
+    """A plot of ``metric`` (one of :data:`crowd_bench.schema.METRIC_NAMES`) against swept field ``x``."""
 
     metric: str
     x: str
@@ -321,8 +312,6 @@ def _check_report(sweep: Sweep, methods: list[Method], args: argparse.Namespace,
 
 
 def _write_report(sweep: Sweep, methods: list[Method], records: list[EpisodeRecord], args) -> None:
-    from crowd_bench.benchmark import write_experiment
-
     exp = EXPERIMENTS[sweep.report]
     for protocol in sweep.protocols:
         recs = [r for r in records if r.protocol == protocol.value]

@@ -45,9 +45,9 @@ import gymnasium as gym
 import numpy as np
 
 from crowd_bench.fixed_beta import StepDiagnosis, diagnose_step, episode_totals, fraction
-from crowd_bench.methods import Method, build, get_method
+from crowd_bench.methods import Method, build, get_method, profiled
 from crowd_bench.metrics import wilson_interval
-from crowd_bench.profiles import get_profile, profiled
+from crowd_bench.profiles import get_profile
 from crowd_bench.records import EpisodeRecord
 from crowd_bench.runner import run_episode
 from crowd_bench.schema import EnvKey, FilterKey, Outcome

@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 
 from crowd_bench import benchmark, evaluate, render, train
-from crowd_bench.sweep import load_toml
+from crowd_bench.toml_file import load_toml
 
 ROOT = Path(__file__).resolve().parents[1]
 

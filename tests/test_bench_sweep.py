@@ -9,6 +9,7 @@ import pytest
 from PIL import Image
 
 from crowd_bench import benchmark, runner
+from crowd_bench.experiments import experiment_specs
 from crowd_bench.methods import get_method
 from crowd_bench.paper import EXPERIMENTS
 from crowd_bench.seeds import seed_range
@@ -26,7 +27,7 @@ def test_committed_sweep_files_expand_to_the_paper_experiments(file, experiment)
     seeds = seed_range(sweep.seeds, 2)
     from_file = [spec for _, spec in sweep_specs(sweep, methods, seeds)]
     assert len(from_file) == len(set(from_file))
-    assert set(from_file) == set(benchmark.experiment_specs(exp, methods, seeds, sweep.protocols[0]))
+    assert set(from_file) == set(experiment_specs(exp, methods, seeds, sweep.protocols[0]))
 
 
 @pytest.mark.parametrize(("data", "message"), [

@@ -28,8 +28,9 @@ from crowd_bench.methods import (
     authors_item_name,
     authors_without_name,
     build,
+    profiled,
 )
-from crowd_bench.profiles import AUTHORS_CODE, PROFILES, Profile, ProfileItem, get_profile, profiled
+from crowd_bench.profiles import AUTHORS_CODE, PROFILES, Profile, ProfileItem, get_profile
 from crowd_bench.runner import EpisodeSpec, run_spec
 from crowd_gym import CrowdNavConfig
 from crowd_gym.prediction import ConstantVelocityPredictor, draw_offsets, draw_pdf_weighted
