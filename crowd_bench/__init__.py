@@ -13,7 +13,8 @@ functions and for type hints), and no import circle exists (``tests/test_import_
 
 * spec: ``schema``, ``seeds``, ``toml_file``, ``paper``, ``profiles``, ``methods``, ``records``, ``fixed_beta``
   (what an episode is and what its record holds).
-* run: ``runner``, ``vector_runner``, ``engine``, ``store``, ``harness`` (running episodes, storing records).
+* run: ``freeze``, ``runner``, ``vector_runner``, ``engine``, ``store``, ``harness`` (running episodes, storing
+  records).
 * report: ``metrics``, ``reports``, ``experiments`` (aggregates, tables and plots from records).
 * cli: ``cli``, ``sweep``, ``benchmark``, ``evaluate``, ``train``, ``render`` (the commands and their options).
 """

@@ -19,19 +19,22 @@ from crowd_bench.cli import HelpFormatter, add_run_options, check_run_options, k
 from crowd_bench.harness import execute
 from crowd_bench.methods import POLICIES, ROBOTS, Method, unavailable_reason
 from crowd_bench.metrics import Metrics, aggregate
-from crowd_bench.reports import fmt, fmt_rate
+from crowd_bench.reports import ACCOUNTING_COLUMNS, accounting_metrics, fmt, fmt_metric, fmt_rate
 from crowd_bench.runner import EpisodeSpec
 from crowd_bench.schema import Protocol
 from crowd_bench.seeds import seed_range
 
 
 def summary(m: Metrics, protocol: Protocol) -> str:
-    """The metrics as two printed lines."""
+    """The metrics as printed lines (collision, freeze and coverage accounting where the records have it)."""
     text = (f"  SR {fmt_rate(m.sr)}  FR {fmt_rate(m.fr)}  CR {fmt_rate(m.cr)}  timeout {fmt_rate(m.timeout)}\n"
             f"  ATL {fmt(m.atl)} m  ATT {fmt(m.att)} s  step {fmt(m.step_ms_mean, 2)} ms (p95 {fmt(m.step_ms_p95, 2)})")
     if protocol is Protocol.DEPLOY:
         text += (f"\n  infeasible steps {fmt_rate(m.infeasible_steps)}  certified steps {fmt_rate(m.certified_steps)}"
                  f"  deadlock episodes {fmt_rate(m.deadlock)}  fallback contacts {fmt_rate(m.fallback_contact)}")
+    extras = accounting_metrics([m])
+    if extras:
+        text += "\n  " + "  ".join(f"{ACCOUNTING_COLUMNS[k]} {fmt_metric(m, k)}" for k in extras)
     if m.failed:
         text += f"\n  {m.failed} failed episodes (see records.csv; rerun with --retry-failed)"
     return text

@@ -10,6 +10,8 @@ from typing import Any
 from crowd_bench.schema import Outcome, Protocol
 
 _NAN = float("nan")
+PASSIVE_SPEED = 0.05
+"""A robot slower than this [m/s] at contact was hit at rest: a passive collision, counted apart."""
 
 
 @dataclass(frozen=True)
@@ -38,12 +40,29 @@ class EpisodeRecord:
         deadlocks: stalls (speed < 0.05 m/s for more than 2 s away from the goal).
         ended_frozen: the episode ended inside a stall longer than 2 s.
         beta_k_mean, beta_k_max, beta_bar_u_mean: risk-level statistics over the filter steps.
+        collision_speed: robot speed at contact [m/s] (the observation of the colliding step; NaN without
+            a collision).
+        passive_collision: 1.0 for a collision with the robot at rest (``collision_speed`` below
+            :data:`PASSIVE_SPEED`: it was hit), 0.0 for an at-fault collision or none.
+        collision_feasible, collision_certified, collision_fallback: 1.0 / 0.0, what the filter reported
+            for the step whose action was executed when the contact happened (its ``feasible``,
+            ``certified`` and ``fallback``); NaN without a collision, a filter or the key.
+        freezes: freeze events (see :mod:`crowd_bench.freeze`: progress toward the goal below 0.05 m/s
+            averaged over 2 s, farther than 0.5 m from the goal).
+        frozen_time: time spent frozen [s] (from each detection to its end).
+        coverage_scored: per-obstacle calibration scores over the episode (non-NaN entries of the filter's
+            ``calibration_miss``; 0 when the filter reports none).
+        coverage_misses: scores that missed (the observed position outside the calibrated prediction set).
+        calibration_radius_mean: mean of the filter's non-NaN ``calibration_radius`` entries [m] (NaN if none).
         protocol: :class:`~crowd_bench.schema.Protocol` value.
         settings: canonical text of the env overrides (e.g. ``"noise_std=0.05;num_obstacles=5"``).
         key: content hash of everything that can change the outcome (see
             :meth:`crowd_bench.runner.EpisodeSpec.key`); empty for rows of older files.
         wall_s: wall time of the bare episode [s] (for the harness-overhead figure).
         error: the traceback of a failed episode ("" otherwise).
+
+    Records written before the collision and freeze accounting lack those columns: their
+    ``collision_*``, ``passive_collision``, ``freezes`` and ``frozen_time`` are NaN (unknown), never 0.
     """
 
     method: str
@@ -66,6 +85,16 @@ class EpisodeRecord:
     beta_k_mean: float = _NAN
     beta_k_max: float = _NAN
     beta_bar_u_mean: float = _NAN
+    collision_speed: float = _NAN
+    passive_collision: float = _NAN
+    collision_feasible: float = _NAN
+    collision_certified: float = _NAN
+    collision_fallback: float = _NAN
+    freezes: float = _NAN
+    frozen_time: float = _NAN
+    coverage_scored: int = 0
+    coverage_misses: int = 0
+    calibration_radius_mean: float = _NAN
     protocol: str = Protocol.PAPER.value
     settings: str = ""
     key: str = ""

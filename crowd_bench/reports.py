@@ -3,11 +3,11 @@
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-from crowd_bench.metrics import Estimate, Metrics, Rate, metric_value
+from crowd_bench.metrics import Estimate, Fraction, Metrics, Rate, metric_value
 from crowd_bench.paper import FIG3_COUNTS, FIG3_SIGMA_SWEEP_COUNT, FIG3_SIGMAS, PaperRow
 from crowd_bench.schema import Protocol
 
@@ -25,6 +25,42 @@ def fmt_rate(rate: Rate | None, digits: int = 3) -> str:
         return "-"
     low, high = rate.interval
     return f"{fmt(rate.value, digits)} [{fmt(low, digits)}, {fmt(high, digits)}]"
+
+
+def fmt_fraction(fraction: Fraction | None, digits: int = 3) -> str:
+    """A pooled fraction with its denominator, e.g. ``0.081 (1234 scored)`` (``-`` for None or nothing scored)."""
+    if fraction is None or not fraction.total:
+        return "-"
+    return f"{fmt(fraction.value, digits)} ({int(fraction.total)} scored)"
+
+
+def fmt_metric(metrics: Metrics, name: str, digits: int = 3) -> str:
+    """The cell of the field ``name`` of ``metrics``: a rate with its interval, a fraction, a number or ``-``."""
+    value = getattr(metrics, name)
+    if isinstance(value, Fraction):
+        return fmt_fraction(value, digits)
+    if value is None or isinstance(value, Rate):
+        return fmt_rate(value, digits)
+    return fmt(value, digits)
+
+
+ACCOUNTING_COLUMNS: dict[str, str] = {
+    "passive_cr": "passive CR [95% CI]",
+    "at_fault_cr": "at-fault CR [95% CI]",
+    "freeze": "freeze episodes [95% CI]",
+    "frozen_time": "frozen time [s]",
+    "miscoverage": "miscoverage (scored)",
+}
+"""Collision, freeze and coverage metrics, tabulated only where some row's records have them (their headers)."""
+
+
+def accounting_metrics(metrics: Iterable[Metrics]) -> list[str]:
+    """The :data:`ACCOUNTING_COLUMNS` that at least one of ``metrics`` knows, in order.
+
+    Tables of records written before that accounting thus keep their columns.
+    """
+    rows = list(metrics)
+    return [name for name in ACCOUNTING_COLUMNS if any(getattr(m, name) is not None for m in rows)]
 
 
 PAPER_COLUMNS = ("SR [95% CI]", "FR [95% CI]", "CR [95% CI]", "Timeout [95% CI]", "ATL [m]", "ATT [s]",
@@ -53,12 +89,19 @@ def _published_cells(row: PaperRow | None) -> list[str]:
 
 
 def markdown_table(metrics: dict[str, Metrics], paper: dict[str, PaperRow], protocol: Protocol) -> str:
-    """One row per method: our metrics (with intervals) for ``protocol``, beside the published ones."""
+    """One row per method: our metrics (with intervals) for ``protocol``, beside the published ones.
+
+    The collision, freeze and coverage columns (:data:`ACCOUNTING_COLUMNS`) come before the published
+    ones, each only where some method's records have it.
+    """
     deploy = protocol is Protocol.DEPLOY
-    columns = ["Method", *(DEPLOY_COLUMNS if deploy else PAPER_COLUMNS), *PUBLISHED_COLUMNS]
+    extras = accounting_metrics(metrics.values())
+    columns = ["Method", *(DEPLOY_COLUMNS if deploy else PAPER_COLUMNS), *(ACCOUNTING_COLUMNS[k] for k in extras),
+               *PUBLISHED_COLUMNS]
     lines = ["| " + " | ".join(columns) + " |", "|" + "|".join(["---"] * len(columns)) + "|"]
     for name, m in metrics.items():
-        cells = (_deploy_cells(m) if deploy else _paper_cells(m)) + _published_cells(paper.get(name))
+        ours = _deploy_cells(m) if deploy else _paper_cells(m)
+        cells = ours + [fmt_metric(m, k) for k in extras] + _published_cells(paper.get(name))
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 

@@ -25,8 +25,9 @@ from typing import Any
 
 import numpy as np
 
+from crowd_bench.freeze import FreezeDetector, goal_distance
 from crowd_bench.methods import Method, build
-from crowd_bench.records import EpisodeRecord
+from crowd_bench.records import PASSIVE_SPEED, EpisodeRecord
 from crowd_bench.schema import ROBOT_VELOCITY, EnvKey, FilterKey, Outcome, Protocol
 from crowd_bench.toml_file import load_toml
 
@@ -165,6 +166,13 @@ class EpisodeTally:
     last_fallback: int | None = None
     stall: int = 0
     deadlocks: int = 0
+    freeze: FreezeDetector | None = None
+    collision_speed: float = math.nan
+    contact: dict[str, float] = dataclasses.field(default_factory=dict)
+    coverage_scored: int = 0
+    coverage_misses: int = 0
+    radius_sum: float = 0.0
+    radius_count: int = 0
 
     def filter_step(self, step: int, sf: dict[str, Any]) -> None:
         """Count step ``step``'s filter report ``sf`` (the keys of :class:`~crowd_bench.schema.FilterKey`)."""
@@ -179,6 +187,34 @@ class EpisodeTally:
         # without a `fallback` key, today's filter applies its fallback exactly on infeasible steps
         if used_fallback == 1.0 or (math.isnan(used_fallback) and not feasible):
             self.last_fallback = step
+        self.coverage(sf)
+
+    def coverage(self, sf: dict[str, Any]) -> None:
+        """Count the optional calibration arrays of a filter report (shape (N,), NaN where not scored / used)."""
+        miss = sf.get(FilterKey.CALIBRATION_MISS)
+        if miss is not None:
+            miss = np.asarray(miss, float)
+            scored = np.isfinite(miss)
+            self.coverage_scored += int(scored.sum())
+            self.coverage_misses += int(np.count_nonzero(miss[scored]))
+        radius = sf.get(FilterKey.CALIBRATION_RADIUS)
+        if radius is not None:
+            radius = np.asarray(radius, float)
+            used = np.isfinite(radius)
+            self.radius_sum += float(radius[used].sum())
+            self.radius_count += int(used.sum())
+
+    def observe(self, robot: np.ndarray, dt: float) -> None:
+        """Feed the freeze detector the robot row (px, py, vx, vy, gx, gy, r) observed after a step of ``dt`` [s]."""
+        if self.freeze is None:
+            self.freeze = FreezeDetector(dt)
+        self.freeze.update(goal_distance(robot))
+
+    def collide(self, speed: float, sf: dict[str, Any] | None) -> None:
+        """Note the contact: robot speed [m/s] and the filter report ``sf`` of the step that ended in it (or None)."""
+        self.collision_speed = speed
+        keys = (FilterKey.FEASIBLE, FilterKey.CERTIFIED, FilterKey.FALLBACK)
+        self.contact = {k: _flag(sf.get(k)) if sf is not None else math.nan for k in keys}
 
     def motion(self, speed: float, goal_distance: float, tolerance: float, stall_steps: int) -> None:
         """Update the stall counter from the robot's ``speed`` [m/s] and ``goal_distance`` [m] after a step.
@@ -272,6 +308,7 @@ def run_episode(
         tally.step_ms.append(1e3 * (policy_s + filter_s))
         speed = float(np.hypot(*np.asarray(obs[EnvKey.OBS_ROBOT], float)[ROBOT_VELOCITY]))
         tally.motion(speed, float(info[EnvKey.GOAL_DISTANCE]), cfg.goal_tolerance, stall_steps)
+        tally.observe(obs[EnvKey.OBS_ROBOT], cfg.dt)
         if on_step is not None:
             on_step(obs, action, info)
         if protocol is Protocol.PAPER and sf is not None and not sf[FilterKey.FEASIBLE]:
@@ -279,6 +316,7 @@ def run_episode(
             break
         if info[EnvKey.COLLISION]:
             outcome, collided_at = Outcome.COLLISION, step
+            tally.collide(speed, sf)
             break
         if info[EnvKey.SUCCESS]:
             outcome = Outcome.SUCCESS
@@ -322,11 +360,30 @@ def episode_record(
         beta_k_mean=_nanmean(tally.betas),
         beta_k_max=_nanmax(tally.betas),
         beta_bar_u_mean=_nanmean(tally.beta_bars),
+        **_contact_fields(tally, collided_at is not None),
+        freezes=float(tally.freeze.events) if tally.freeze is not None else 0.0,
+        frozen_time=tally.freeze.frozen_time if tally.freeze is not None else 0.0,
+        coverage_scored=tally.coverage_scored,
+        coverage_misses=tally.coverage_misses,
+        calibration_radius_mean=tally.radius_sum / tally.radius_count if tally.radius_count else math.nan,
         protocol=protocol.value,
         settings=settings,
         key=key,
         wall_s=wall,
     )
+
+
+def _contact_fields(tally: EpisodeTally, collided: bool) -> dict[str, float]:
+    """The record's collision accounting (see :class:`~crowd_bench.records.EpisodeRecord`)."""
+    if not collided:
+        return {"passive_collision": 0.0}
+    return {
+        "collision_speed": tally.collision_speed,
+        "passive_collision": float(tally.collision_speed < PASSIVE_SPEED),
+        "collision_feasible": tally.contact.get(FilterKey.FEASIBLE, math.nan),
+        "collision_certified": tally.contact.get(FilterKey.CERTIFIED, math.nan),
+        "collision_fallback": tally.contact.get(FilterKey.FALLBACK, math.nan),
+    }
 
 
 # ---------------------------------------------------------------------------------------------- pure episodes

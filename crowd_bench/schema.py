@@ -60,9 +60,12 @@ class FilterKey:
     U_NOMINAL = "u_nominal"  # (2,) the policy's action
     U_SAFE = "u_safe"  # (2,) the filtered action
     H_K = "h_k"  # (N,) barrier values at the current state (NaN out of range)
+    CALIBRATION_RADIUS = "calibration_radius"  # optional (N,) [m]: calibrated set radius (NaN where not used)
+    CALIBRATION_MISS = "calibration_miss"  # optional (N,): 1.0 the last step's calibrated set missed, 0.0 covered, NaN
 
 
-OPTIONAL_FILTER_KEYS = (FilterKey.CERTIFIED, FilterKey.FALLBACK)
+OPTIONAL_FILTER_KEYS = (FilterKey.CERTIFIED, FilterKey.FALLBACK, FilterKey.CALIBRATION_RADIUS,
+                        FilterKey.CALIBRATION_MISS)
 """Keys that older filters do not report (treated as unknown when missing)."""
 
 
@@ -77,12 +80,13 @@ class EnvKey:
     MIN_SEPARATION = "min_separation"  # [m], surface gap
     GOAL_DISTANCE = "goal_distance"  # [m], robot centre to goal
     REWARD_TERMS = "reward_terms"  # dict of the step's reward terms (their sum is the reward)
-    OBS_ROBOT = "robot"  # observation row (px, py, vx, vy, gx, gy, radius)
+    OBS_ROBOT = "robot"  # observation row (px, py, vx, vy, gx, gy, radius), goal (gx, gy) absolute
 
 
 ROBOT_VELOCITY = slice(2, 4)
 """Columns of ``observation[EnvKey.OBS_ROBOT]`` holding the robot velocity [m/s]."""
 
 METRIC_NAMES = ("sr", "fr", "cr", "timeout", "atl", "att", "step_ms_mean", "step_ms_p95", "infeasible_steps",
-                "certified_steps", "deadlock", "frozen_end", "fallback_contact")
+                "certified_steps", "deadlock", "frozen_end", "fallback_contact", "passive_cr", "at_fault_cr", "freeze",
+                "frozen_time", "miscoverage")
 """Names of :class:`crowd_bench.metrics.Metrics` fields that sweeps can tabulate and plot."""

@@ -4,12 +4,16 @@
 appended as each episode finishes, so an interrupted run resumes. A rerun reuses a stored record only
 when its ``key`` (the content hash of method, filter config, env config, weights, version, protocol
 and seed) matches, and says how many it reused. Files of the first release (``episodes.csv``, without
-keys) stay readable through :func:`read_records` but are never reused.
+keys) stay readable through :func:`read_records` but are never reused. A log written before a record
+field was added (its header is the current one with columns missing) stays reusable: its rows read the
+missing fields as their defaults (NaN: not recorded), and the first append rewrites the file with the
+current header, the old rows' new cells left empty (read back as the same defaults).
 """
 
 from __future__ import annotations
 
 import csv
+import os
 import re
 from dataclasses import dataclass
 from pathlib import Path
@@ -70,12 +74,16 @@ class RecordStore:
         self.path = Path(folder) / RECORDS_FILE
         self._check_header()
 
-    def _check_header(self) -> None:
+    def _header(self) -> tuple[str, ...] | None:
+        """The log's header (None without a file or an empty one)."""
         if not self.path.exists() or self.path.stat().st_size == 0:
-            return
+            return None
         with self.path.open(newline="") as f:
-            header = next(csv.reader(f), [])
-        if tuple(header) != FIELDS:
+            return tuple(next(csv.reader(f), []))
+
+    def _check_header(self) -> None:
+        header = self._header()
+        if header is not None and not is_older_schema(header):
             raise ValueError(
                 f"{self.path} was written with another record schema; move it away (it stays readable with "
                 "crowd_bench.store.read_records) or choose another --out folder"
@@ -98,13 +106,34 @@ class RecordStore:
     def append(self, records: list[EpisodeRecord]) -> None:
         """Append ``records`` and flush (the header is written with the first row)."""
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        new_file = not self.path.exists() or self.path.stat().st_size == 0
+        header = self._header()
+        if header is not None and header != FIELDS:
+            self._migrate()
+        new_file = header is None
         with self.path.open("a", newline="") as f:
             writer = csv.DictWriter(f, fieldnames=list(FIELDS))
             if new_file:
                 writer.writeheader()
             for r in records:
                 writer.writerow(r.as_row())
+
+
+    def _migrate(self) -> None:
+        """Rewrite a log of an older schema with the current header (missing cells empty), atomically."""
+        with self.path.open(newline="") as f:
+            rows = list(csv.DictReader(f))
+        tmp = self.path.with_name(self.path.name + ".tmp")
+        with tmp.open("w", newline="") as f:
+            writer = csv.DictWriter(f, fieldnames=list(FIELDS), restval="")
+            writer.writeheader()
+            writer.writerows(rows)
+        os.replace(tmp, self.path)
+
+
+def is_older_schema(header: tuple[str, ...]) -> bool:
+    """Whether ``header`` is the current record header, or it with some columns (never ``key``) missing."""
+    known = set(header) <= set(FIELDS) and "key" in header
+    return known and list(header) == [f for f in FIELDS if f in set(header)]
 
 
 class PartialTableError(ValueError):

@@ -38,10 +38,10 @@ from crowd_bench.engine import Engine
 from crowd_bench.experiments import write_experiment
 from crowd_bench.harness import Outcomes, execute
 from crowd_bench.methods import Method, get_method, split_available
-from crowd_bench.metrics import aggregate, metric_value
+from crowd_bench.metrics import Metrics, aggregate, metric_value
 from crowd_bench.paper import EXPERIMENTS
 from crowd_bench.records import EpisodeRecord
-from crowd_bench.reports import PlotPoint, fmt, fmt_rate, plot_metric
+from crowd_bench.reports import PlotPoint, accounting_metrics, fmt_metric, plot_metric
 from crowd_bench.runner import EpisodeSpec, freeze
 from crowd_bench.schema import METRIC_NAMES, Protocol
 from crowd_bench.seeds import SEED_RANGES, seed_range
@@ -212,28 +212,26 @@ def _cell(value: Any) -> Any:
 
 
 def summarize(sweep: Sweep, pairs: list[tuple[Point, EpisodeSpec]], records: list[EpisodeRecord], out: Path) -> str:
-    """Write ``NAME_summary.md`` / ``.csv`` (aggregates with 95% intervals) and the plots; returns the markdown."""
+    """Write ``NAME_summary.md`` / ``.csv`` (aggregates with 95% intervals) and the plots; returns the markdown.
+
+    The columns are :data:`SUMMARY_METRICS`, then the collision, freeze and coverage metrics
+    (:data:`crowd_bench.reports.ACCOUNTING_COLUMNS`) that some row's records have (``-`` in the other rows).
+    """
     groups: dict[tuple[str, tuple], list[EpisodeRecord]] = defaultdict(list)
     for (point, _), record in zip(pairs, records, strict=True):
         groups[(point.method.name, point.values)].append(record)
     swept = sweep.swept
-    head = ["method", *swept, "episodes", "failed", *SUMMARY_METRICS]
+    summary = {group: aggregate(recs) for group, recs in groups.items()}
+    extras = accounting_metrics(summary.values())
+    head = ["method", *swept, "episodes", "failed", *SUMMARY_METRICS, *extras]
     lines = ["| " + " | ".join(head) + " |", "|" + "|".join(["---"] * len(head)) + "|"]
-    table_rows, summary = [], {}
-    for (method, values), recs in groups.items():
-        m = aggregate(recs)
+    table_rows = []
+    for (method, values), m in summary.items():
         vals = dict(values)
-        summary[(method, values)] = m
-        cells = [fmt_rate(getattr(m, k)) if k not in ("atl", "att", "step_ms_mean") else fmt(getattr(m, k))
-                 for k in SUMMARY_METRICS]
+        cells = [fmt_metric(m, k) for k in (*SUMMARY_METRICS, *extras)]
         row_cells = [method, *(str(vals.get(f, "-")) for f in swept), str(m.episodes), str(m.failed), *cells]
         lines.append("| " + " | ".join(row_cells) + " |")
-        row: dict[str, Any] = {"method": method, **{f: vals.get(f) for f in swept}, "episodes": m.episodes,
-                               "failed": m.failed}
-        for k in SUMMARY_METRICS:
-            e = metric_value(m, k)
-            row.update({k: e.value, f"{k}_low": e.low, f"{k}_high": e.high})
-        table_rows.append(row)
+        table_rows.append(_summary_row(method, vals, swept, m, extras))
     text = "\n".join(lines) + "\n"
     (out / f"{sweep.name}_summary.md").write_text(
         f"# Sweep {sweep.name}\n\n{sweep.configs} configurations per point (seeds `{sweep.seeds}`); rates with "
@@ -245,6 +243,19 @@ def summarize(sweep: Sweep, pairs: list[tuple[Point, EpisodeSpec]], records: lis
     for plot in sweep.plots:
         draw(summary, swept, plot, out / f"{sweep.name}_{plot.metric}_vs_{plot.x.replace('.', '_')}.png")
     return text
+
+
+def _summary_row(method: str, vals: dict[str, Any], swept: list[str], m: Metrics, extras: list[str]) -> dict[str, Any]:
+    """One row of ``NAME_summary.csv``: value, low and high of every metric (miscoverage: value, scored count)."""
+    row: dict[str, Any] = {"method": method, **{f: vals.get(f) for f in swept}, "episodes": m.episodes,
+                           "failed": m.failed}
+    for k in (*SUMMARY_METRICS, *extras):
+        e = metric_value(m, k)
+        if k == "miscoverage":
+            row.update({k: e.value, f"{k}_scored": m.miscoverage.total if m.miscoverage is not None else 0})
+        else:
+            row.update({k: e.value, f"{k}_low": e.low, f"{k}_high": e.high})
+    return row
 
 
 def draw(summary: dict, swept: list[str], plot: Plot, path: Path) -> None:

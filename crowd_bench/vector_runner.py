@@ -150,7 +150,7 @@ def _lockstep(specs: list[EpisodeSpec], num_envs: int) -> list[EpisodeRecord]:
                 if slot.spec is None:
                     continue
                 record = _advance(slot, i, specs[slot.spec], obs, info, batch, terminated[i] or truncated[i],
-                                  protocol, stall_steps, cfg.goal_tolerance)
+                                  protocol, stall_steps, cfg.goal_tolerance, cfg.dt)
                 if record is not None:
                     records[slot.spec] = record
                     slot.spec = queue.popleft() if queue else None
@@ -201,30 +201,42 @@ def _start(slot: _Slot, sf: Any, index: int) -> None:
         sf.reset(index)
 
 
+def _report(batch: Any, i: int) -> dict[str, Any]:
+    """Scene ``i``'s filter report from the batch: the fields the tallies read (calibration arrays when present)."""
+    report = {key: getattr(batch, key)[i] for key in _STEP_FIELDS}
+    for key in (FilterKey.CERTIFIED, FilterKey.FALLBACK):
+        report[key] = batch.extra[key][i]
+    for key in (FilterKey.CALIBRATION_RADIUS, FilterKey.CALIBRATION_MISS):
+        if key in batch.extra:
+            report[key] = batch.extra[key][i]
+    return report
+
+
 def _advance(
     slot: _Slot, i: int, spec: EpisodeSpec, obs: dict[str, np.ndarray], info: dict[str, Any], batch: Any,
-    done: bool, protocol: Protocol, stall_steps: int, goal_tolerance: float,
+    done: bool, protocol: Protocol, stall_steps: int, goal_tolerance: float, dt: float,
 ) -> EpisodeRecord | None:
     """Tally scene ``i``'s step (as :func:`crowd_bench.runner.run_episode` does); its record if the episode ended."""
     tally = slot.tally
     step = len(tally.step_ms)
     filter_s = 0.0
     feasible = True
+    report = None
     if batch is not None:
-        report = {key: getattr(batch, key)[i] for key in _STEP_FIELDS}
-        report[FilterKey.CERTIFIED] = batch.extra[FilterKey.CERTIFIED][i]
-        report[FilterKey.FALLBACK] = batch.extra[FilterKey.FALLBACK][i]
+        report = _report(batch, i)
         tally.filter_step(step, report)
         filter_s = float(batch.solve_time[i])
         feasible = bool(batch.feasible[i])
     tally.step_ms.append(1e3 * (slot.policy_s + filter_s))
     speed = float(np.hypot(*np.asarray(obs[EnvKey.OBS_ROBOT][i], float)[ROBOT_VELOCITY]))
     tally.motion(speed, float(info[EnvKey.GOAL_DISTANCE][i]), goal_tolerance, stall_steps)
+    tally.observe(obs[EnvKey.OBS_ROBOT][i], dt)
     collided_at = None
     if protocol is Protocol.PAPER and not feasible:
         outcome = Outcome.INFEASIBLE
     elif info[EnvKey.COLLISION][i]:
         outcome, collided_at = Outcome.COLLISION, step
+        tally.collide(speed, report)
     elif info[EnvKey.SUCCESS][i]:
         outcome = Outcome.SUCCESS
     elif done:

@@ -20,7 +20,7 @@ PACKAGES = ("crowd_bench", "crowd_gym", "agents", "safety_filter")
 
 CROWD_BENCH_LAYERS: dict[str, int] = {
     **dict.fromkeys(("schema", "seeds", "toml_file", "paper", "profiles", "methods", "records", "fixed_beta"), 0),
-    **dict.fromkeys(("runner", "vector_runner", "engine", "store", "harness"), 1),
+    **dict.fromkeys(("freeze", "runner", "vector_runner", "engine", "store", "harness"), 1),
     **dict.fromkeys(("metrics", "reports", "experiments"), 2),
     **dict.fromkeys(("cli", "sweep", "benchmark", "evaluate", "train", "render"), 3),
 }
