@@ -91,17 +91,17 @@ def _published_cells(row: PaperRow | None) -> list[str]:
 def markdown_table(metrics: dict[str, Metrics], paper: dict[str, PaperRow], protocol: Protocol) -> str:
     """One row per method: our metrics (with intervals) for ``protocol``, beside the published ones.
 
-    The collision, freeze and coverage columns (:data:`ACCOUNTING_COLUMNS`) come before the published
-    ones, each only where some method's records have it.
+    The collision, freeze and coverage columns (:data:`ACCOUNTING_COLUMNS`) come last (after the published
+    ones, so the other columns keep their places), each only where some method's records have it.
     """
     deploy = protocol is Protocol.DEPLOY
     extras = accounting_metrics(metrics.values())
-    columns = ["Method", *(DEPLOY_COLUMNS if deploy else PAPER_COLUMNS), *(ACCOUNTING_COLUMNS[k] for k in extras),
-               *PUBLISHED_COLUMNS]
+    columns = ["Method", *(DEPLOY_COLUMNS if deploy else PAPER_COLUMNS), *PUBLISHED_COLUMNS,
+               *(ACCOUNTING_COLUMNS[k] for k in extras)]
     lines = ["| " + " | ".join(columns) + " |", "|" + "|".join(["---"] * len(columns)) + "|"]
     for name, m in metrics.items():
         ours = _deploy_cells(m) if deploy else _paper_cells(m)
-        cells = ours + [fmt_metric(m, k) for k in extras] + _published_cells(paper.get(name))
+        cells = ours + _published_cells(paper.get(name)) + [fmt_metric(m, k) for k in extras]
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 

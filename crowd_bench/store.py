@@ -117,7 +117,6 @@ class RecordStore:
             for r in records:
                 writer.writerow(r.as_row())
 
-
     def _migrate(self) -> None:
         """Rewrite a log of an older schema with the current header (missing cells empty), atomically."""
         with self.path.open(newline="") as f:

@@ -164,10 +164,13 @@ def test_records_before_the_accounting_are_unknown_not_zero():
     assert "passive" not in text and "freeze" not in text and "miscoverage" not in text
     known = aggregate([rec("collision", passive_collision=1.0), rec("success", coverage_scored=4, coverage_misses=1)])
     assert accounting_metrics([m, known]) == ["passive_cr", "at_fault_cr", "freeze", "frozen_time", "miscoverage"]
-    table = markdown_table({"old": m, "new": known}, {}, Protocol.DEPLOY).splitlines()
-    assert "passive CR [95% CI]" in table[0] and "miscoverage (scored)" in table[0]
-    old_cells, new_cells = table[2].split(" | "), table[3].split(" | ")
-    assert old_cells[11:16] == ["-"] * 5 and new_cells[15] == "0.250 (4 scored)"
+    lines = markdown_table({"old": m, "new": known}, {}, Protocol.DEPLOY).splitlines()
+    head, old_row, new_row = ([c.strip() for c in line.strip("|").split("|")] for line in (lines[0], *lines[2:]))
+    assert head[-5:] == ["passive CR [95% CI]", "at-fault CR [95% CI]", "freeze episodes [95% CI]", "frozen time [s]",
+                         "miscoverage (scored)"]  # last: the other columns keep their places
+    assert old_row[-5:] == ["-"] * 5
+    assert new_row[-5:] == ["0.500 [0.095, 0.905]", "0.000 [0.000, 0.658]", "0.000 [0.000, 0.658]", "0.000",
+                            "0.250 (4 scored)"]
 
 
 # ---------------------------------------------------------------------------------------------- stored records
