@@ -57,24 +57,6 @@ def wilson_interval(successes: float, trials: float, z: float = Z_95) -> tuple[f
 
 
 @dataclass(frozen=True)
-class Rate:
-    """A proportion ``count / total`` with its 95% Wilson interval [low, high]."""
-
-    count: float
-    total: float
-
-    @property
-    def value(self) -> float:
-        """The proportion (NaN when ``total`` is 0)."""
-        return self.count / self.total if self.total else math.nan
-
-    @property
-    def interval(self) -> tuple[float, float]:
-        """95% Wilson interval (low, high)."""
-        return wilson_interval(self.count, self.total)
-
-
-@dataclass(frozen=True)
 class Fraction:
     """A pooled proportion ``count / total`` reported without an interval (its trials are not independent)."""
 
@@ -85,6 +67,16 @@ class Fraction:
     def value(self) -> float:
         """The proportion (NaN when ``total`` is 0)."""
         return self.count / self.total if self.total else math.nan
+
+
+@dataclass(frozen=True)
+class Rate(Fraction):
+    """A proportion ``count / total`` of independent trials, with its 95% Wilson interval [low, high]."""
+
+    @property
+    def interval(self) -> tuple[float, float]:
+        """95% Wilson interval (low, high)."""
+        return wilson_interval(self.count, self.total)
 
 
 @dataclass(frozen=True)

@@ -37,10 +37,10 @@ def fmt_fraction(fraction: Fraction | None, digits: int = 3) -> str:
 def fmt_metric(metrics: Metrics, name: str, digits: int = 3) -> str:
     """The cell of the field ``name`` of ``metrics``: a rate with its interval, a fraction, a number or ``-``."""
     value = getattr(metrics, name)
-    if isinstance(value, Fraction):
-        return fmt_fraction(value, digits)
     if value is None or isinstance(value, Rate):
         return fmt_rate(value, digits)
+    if isinstance(value, Fraction):
+        return fmt_fraction(value, digits)
     return fmt(value, digits)
 
 
