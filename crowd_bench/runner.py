@@ -192,17 +192,24 @@ class EpisodeTally:
         self.coverage(sf)
 
     def coverage(self, sf: dict[str, Any]) -> None:
-        """Count the optional calibration arrays of a filter report (shape (N,), NaN where not scored / used)."""
+        """Count the optional calibration arrays of a filter report (shape (N,)).
+
+        The scored rows are ``calibration_scored`` where reported (a wrapper's ``fill_value`` may have replaced the
+        NaN entries of ``calibration_miss``), else the finite entries of ``calibration_miss``; the mean radius is
+        taken over the scored rows (an uncalibrated filter scores none).
+        """
         miss = sf.get(FilterKey.CALIBRATION_MISS)
-        if miss is not None:
-            miss = np.asarray(miss, float)
-            scored = np.isfinite(miss)
-            self.coverage_scored += int(scored.sum())
-            self.coverage_misses += int(np.count_nonzero(miss[scored]))
+        if miss is None:
+            return
+        miss = np.asarray(miss, float)
+        mask = sf.get(FilterKey.CALIBRATION_SCORED)
+        scored = np.isfinite(miss) if mask is None else np.asarray(mask, bool) & np.isfinite(miss)
+        self.coverage_scored += int(scored.sum())
+        self.coverage_misses += int(np.count_nonzero(miss[scored]))
         radius = sf.get(FilterKey.CALIBRATION_RADIUS)
         if radius is not None:
             radius = np.asarray(radius, float)
-            used = np.isfinite(radius)
+            used = scored & np.isfinite(radius)
             self.radius_sum += float(radius[used].sum())
             self.radius_count += int(used.sum())
 

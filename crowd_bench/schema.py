@@ -62,10 +62,12 @@ class FilterKey:
     H_K = "h_k"  # (N,) barrier values at the current state (NaN out of range)
     CALIBRATION_RADIUS = "calibration_radius"  # optional (N,) [m]: calibrated set radius (NaN where not used)
     CALIBRATION_MISS = "calibration_miss"  # optional (N,): 1.0 the last step's calibrated set missed, 0.0 covered, NaN
+    CALIBRATION_SCORED = "calibration_scored"  # optional (N,) bool: where calibration_miss was scored
+    IN_RANGE = "in_range"  # (N,) bool: the rows the filter used
 
 
 OPTIONAL_FILTER_KEYS = (FilterKey.CERTIFIED, FilterKey.FALLBACK, FilterKey.CALIBRATION_RADIUS,
-                        FilterKey.CALIBRATION_MISS)
+                        FilterKey.CALIBRATION_MISS, FilterKey.CALIBRATION_SCORED)
 """Keys that older filters do not report (treated as unknown when missing)."""
 
 

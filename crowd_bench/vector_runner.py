@@ -206,7 +206,8 @@ def _report(batch: Any, i: int) -> dict[str, Any]:
     report = {key: getattr(batch, key)[i] for key in _STEP_FIELDS}
     for key in (FilterKey.CERTIFIED, FilterKey.FALLBACK):
         report[key] = batch.extra[key][i]
-    for key in (FilterKey.CALIBRATION_RADIUS, FilterKey.CALIBRATION_MISS):
+    report[FilterKey.IN_RANGE] = batch.in_range[i]
+    for key in (FilterKey.CALIBRATION_RADIUS, FilterKey.CALIBRATION_MISS, FilterKey.CALIBRATION_SCORED):
         if key in batch.extra:
             report[key] = batch.extra[key][i]
     return report

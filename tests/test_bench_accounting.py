@@ -244,7 +244,8 @@ class CalibrationInfo(gym.Wrapper):
         miss, radius = np.full(n, np.nan), np.full(n, np.nan)
         miss[0], radius[0] = float(self.k % 4 == 0), 0.3
         info = {**info, EnvKey.FILTER_INFO: {**info[EnvKey.FILTER_INFO], FilterKey.CALIBRATION_MISS: miss,
-                                             FilterKey.CALIBRATION_RADIUS: radius}}
+                                             FilterKey.CALIBRATION_RADIUS: radius,
+                                             FilterKey.CALIBRATION_SCORED: np.isfinite(miss)}}
         return obs, reward, terminated, truncated, info
 
 

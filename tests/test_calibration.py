@@ -286,3 +286,39 @@ def test_compiled_update_equals_the_reference(score, rates):
         c = fast.step(robot, obstacles, in_range, samples, compiled=True)
         for name in ("radius", "miss", "score", "obstacles", "samples"):
             np.testing.assert_allclose(getattr(c, name), getattr(a, name), rtol=0, atol=1e-12, err_msg=name)
+
+
+@pytest.mark.parametrize("vector", [False, True])
+def test_records_count_coverage_of_a_calibrated_episode(vector):
+    """The episode record counts the scored steps and misses the filter reported (single and lockstep runners)."""
+    from crowd_bench.methods import get_method
+    from crowd_bench.runner import EpisodeSpec, run_spec
+    from crowd_bench.schema import Protocol
+
+    spec = EpisodeSpec(get_method("Proposed (calibrated)"), (("noise_std", 0.0), ("num_obstacles", 10)), 20005,
+                       Protocol.DEPLOY)
+    if vector:
+        from crowd_bench.vector_runner import run_specs_vectorised
+
+        (record,) = run_specs_vectorised([spec], num_envs=2)
+    else:
+        record = run_spec(spec)
+    assert record.error == ""
+    # an own count: the same episode through the default wrapper, misses where scored
+    env = gym.make("CrowdNav-CVaR-v0", num_obstacles=10, noise_std=0.0)
+    sf = SafetyFilter.for_env(env, "Proposed (calibrated)")
+    from agents import GoToGoal
+
+    policy = GoToGoal.for_env(env)
+    obs, _ = env.reset(seed=20005)
+    scored = misses = 0
+    while True:
+        u, info = sf.filter(obs, policy.act(obs))
+        scored += int(info.calibration_scored.sum())
+        misses += int(np.nansum(info.calibration_miss[info.calibration_scored]))
+        obs, _, term, trunc, _ = env.step(u)
+        if term or trunc:
+            break
+    assert scored > 100
+    assert (record.coverage_scored, record.coverage_misses) == (scored, misses)
+    assert 0.0 < record.calibration_radius_mean < 0.3
