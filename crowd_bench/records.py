@@ -53,7 +53,7 @@ class EpisodeRecord:
         coverage_scored: per-obstacle calibration scores over the episode (non-NaN entries of the filter's
             ``calibration_miss``; 0 when the filter reports none).
         coverage_misses: scores that missed (the observed position outside the calibrated prediction set).
-        calibration_radius_mean: mean of the filter's ``calibration_radius`` over the scored obstacle-steps [m] (NaN if none).
+        calibration_radius_mean: mean ``calibration_radius`` over the scored obstacle-steps [m] (NaN if none).
         protocol: :class:`~crowd_bench.schema.Protocol` value.
         settings: canonical text of the env overrides (e.g. ``"noise_std=0.05;num_obstacles=5"``).
         key: content hash of everything that can change the outcome (see
