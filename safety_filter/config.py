@@ -33,7 +33,9 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from .barriers import LOOKAHEAD_MODES, Barrier
-from .fallback import HOLD
+
+HOLD = "hold"
+"""The fallback-only look-ahead mode (``fallback_lookahead_mode``) of :func:`safety_filter.fallback.hold_clearance`."""
 
 RISK_POLICIES = ("fixed", "adaptive", "mean", "worst")
 ADAPTIVE_SEARCHES = ("grid", "bisection")

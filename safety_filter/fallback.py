@@ -25,11 +25,9 @@ import numpy as np
 
 from . import risk
 from .certify import distance_cvar
+from .config import HOLD
 from .dynamics import LinearDynamics
 from .problem import BarrierModel, Scene
-
-HOLD = "hold"
-"""The fallback-only look-ahead mode of :func:`hold_clearance`."""
 
 
 @dataclass(frozen=True)
