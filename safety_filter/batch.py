@@ -419,7 +419,7 @@ def _linearize(sf: SafetyFilter, batch: _Batch, u_lin: np.ndarray, samples: np.n
     position, velocity = robot[:, 0:2], robot[:, 2:4]
     ov = obs[..., 2:4]
     r_safe = barriers.safe_radius(robot[:, 6:7], obs[..., 4], cfg.margin)
-    if cfg.barrier == "zone":
+    if barriers.is_zone(cfg.barrier):
         scale = barriers.zone_scale(ov, cfg.zone_variant, cfg.v_est)
     else:
         scale = np.zeros(r_safe.shape)
@@ -518,7 +518,7 @@ def _fast(sf: SafetyFilter, batch: _Batch, phases: dict[str, float]) -> _FastRes
     fixed = policy.fixed_levels(weights)  # (B, R), None: searched per step
     caps = fixed if fixed is not None else np.full((b, rows), float(cfg.beta_u))
     kind = _search_kind(cfg, fixed is not None)
-    derive = policy.adaptive and cfg.barrier == "zone" and cfg.derive_beta_bar
+    derive = policy.adaptive and barriers.is_zone(cfg.barrier) and cfg.derive_beta_bar
     count = batch.in_range.sum(axis=1)
     index = np.argsort(~batch.in_range, axis=1, kind="stable")
     settings = (cfg, kind, derive, caps, index, count, lo, hi, u0, samples, weights)
@@ -572,7 +572,7 @@ def _decide_fused(sf: SafetyFilter, batch: _Batch, settings: tuple, phases: dict
     robot, obs = batch.robot, batch.obstacles
     b, rows = batch.in_range.shape
     r_safe = barriers.safe_radius(robot[:, 6:7], obs[..., 4], cfg.margin)
-    if cfg.barrier == "zone":
+    if barriers.is_zone(cfg.barrier):
         scale = barriers.zone_scale(obs[..., 2:4], cfg.zone_variant, cfg.v_est)
     else:
         scale = np.zeros((b, rows))
@@ -689,7 +689,7 @@ def compiled_step(sf: SafetyFilter, model: StepModel) -> tuple[np.ndarray, Filte
     fixed = policy.fixed_levels(weights)
     caps = fixed if fixed is not None else np.full((1, n), float(cfg.beta_u))
     kind = _search_kind(cfg, fixed is not None)
-    derive = policy.adaptive and cfg.barrier == "zone" and cfg.derive_beta_bar
+    derive = policy.adaptive and barriers.is_zone(cfg.barrier) and cfg.derive_beta_bar
     obst_k = (scene.obstacle_position if cfg.h_k_obstacle == "current" else scene.predicted_next)[None]
     maps = sf.dynamics.next_maps(scene.position[None], scene.velocity[None])
     box = np.concatenate([model.lower, model.upper])[None]

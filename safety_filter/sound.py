@@ -69,6 +69,7 @@ from .certify import (
 from .config import FilterConfig
 from .dynamics import LinearDynamics
 from .problem import BarrierModel, LinearizedProblem, Scene
+from .risk_policy import risk_policy
 from .solvers import CutPool, SolveResult
 
 Solver = Callable[[LinearizedProblem, np.ndarray, CutPool | None], SolveResult]
@@ -228,7 +229,7 @@ class SoundStep:
         if config.contact_floor:
             specs.append(FamilySpec("contact", "distance", 0.0, mode, np.zeros(n), "floor"))
         self.specs = tuple(specs)
-        self.derive = config.risk == "adaptive" and barriers.is_zone(config.barrier) and config.derive_beta_bar
+        self.derive = risk_policy(config).adaptive and barriers.is_zone(config.barrier) and config.derive_beta_bar
 
     def _second_order_specs(self, hd_now: np.ndarray) -> list[FamilySpec]:
         """Second-order barrier (and guarantee) families: ``psi`` at step k as right-hand side.

@@ -28,6 +28,7 @@ import numpy as np
 from . import barriers
 from .config import FilterConfig
 from .problem import LinearizedProblem
+from .risk_policy import risk_policy
 
 if TYPE_CHECKING:  # pragma: no cover
     from .batch import BatchInfo, _Batch
@@ -182,7 +183,7 @@ def _params(config: FilterConfig, dt: float) -> tuple[np.ndarray, np.ndarray]:
     from .kernels import sound as ksound
 
     fixed = config.risk == "fixed"
-    derive = not fixed and barriers.is_zone(config.barrier) and config.derive_beta_bar
+    derive = risk_policy(config).adaptive and barriers.is_zone(config.barrier) and config.derive_beta_bar
     fparams = np.array([config.kappa, config.gamma, config.tol, config.beta_u, config.beta_max, config.bisection_tol,
                         config.certify_tol, config.lookahead, config.beta,
                         dt if config.second_order else 0.0, 1.0 - config.gamma if config.second_order else 0.0,

@@ -194,11 +194,12 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             return
         if scene.num_obstacles:
             r_safe = barriers.safe_radius(scene.robot_radius, scene.obstacle_radius, cfg.margin)
-            if cfg.barrier == "zone":
+            if barriers.is_zone(cfg.barrier):
                 scale = barriers.zone_scale(scene.obstacle_velocity, cfg.zone_variant, cfg.v_est)
-                delta = barriers.zone_delta(
-                    scene.position - scene.obstacle_position, scene.velocity - scene.obstacle_velocity, cfg.kappa, scale
-                ).h
+                delta = barriers.evaluate(
+                    cfg.barrier, scene.position - scene.obstacle_position, scene.velocity - scene.obstacle_velocity,
+                    r_safe, cfg.kappa, scale,
+                ).delta  # the config's own inflation ("zone" or "closing_zone")
             else:
                 delta = np.zeros(scene.num_obstacles)
             for p, r in zip(scene.obstacle_position, r_safe * np.sqrt(1.0 + delta), strict=True):
