@@ -36,7 +36,7 @@ import numpy as np
 
 from . import barriers, kernels, risk
 from .config import FilterConfig
-from .problem import OBS_KEYS
+from .problem import OBS_KEYS, check_values, nominal_array, observation_array
 
 if TYPE_CHECKING:  # pragma: no cover
     from .filter import FilterInfo, SafetyFilter, StepModel
@@ -193,11 +193,7 @@ def _parse(observations: dict[str, Any], u_nominal: np.ndarray, max_obstacles: i
             value = observations[key]
         except KeyError:
             raise ValueError(f"observation is missing key {key!r}; required keys: {list(OBS_KEYS)}") from None
-        arr = np.asarray(value, dtype=float)
-        if not np.isfinite(arr).all():
-            finite = np.isfinite(arr).reshape(arr.shape[0], -1).all(axis=1) if arr.ndim else np.isfinite(arr)
-            raise ValueError(f"observation[{key!r}] contains NaN or inf (env {int(np.argmin(finite))})")
-        arrays[key] = arr
+        arrays[key] = observation_array(key, value, batched=True)
     robot, obs, mask = arrays["robot"], arrays["obstacles"], arrays["obstacle_mask"]
     samples, weights = arrays["prediction_samples"], arrays["prediction_weights"]
     if robot.ndim != 2 or robot.shape[1] != 7:
@@ -212,11 +208,8 @@ def _parse(observations: dict[str, Any], u_nominal: np.ndarray, max_obstacles: i
         raise ValueError(f"observation['prediction_samples'] has shape {samples.shape}; expected ({b}, {rows}, L, 2)")
     if weights.shape != samples.shape[:3]:
         raise ValueError(f"observation['prediction_weights'] has shape {weights.shape}; expected {samples.shape[:3]}")
-    u = np.asarray(u_nominal, dtype=float)
-    if u.shape != (b, 2):
-        raise ValueError(f"u_nominal has shape {np.shape(u_nominal)}; expected ({b}, 2)")
-    if not np.all(np.isfinite(u)):
-        raise ValueError("u_nominal contains NaN or inf")
+    check_values(robot, obs, mask, batched=True)
+    u = nominal_array(u_nominal, (b, 2))
     in_range = mask > 0.5
     if max_obstacles is not None:
         dist = np.linalg.norm(obs[..., 0:2] - robot[:, None, 0:2], axis=-1)
@@ -224,10 +217,14 @@ def _parse(observations: dict[str, Any], u_nominal: np.ndarray, max_obstacles: i
         in_range &= rank < max_obstacles
     total = weights.sum(axis=2)
     if weights.min(initial=0.0) < 0 or (total <= 0).any():  # checked on the in-range rows only
-        if (weights[in_range] < 0).any():
-            raise ValueError("observation['prediction_weights'] has negative entries")
-        if (total[in_range] <= 0).any():
-            raise ValueError("observation['prediction_weights'] has an in-range row that sums to 0")
+        negative = in_range & (weights < 0).any(axis=2)
+        if negative.any():
+            env = int(np.argmax(negative.any(axis=1)))
+            raise ValueError(f"observation['prediction_weights'] has negative entries (env {env})")
+        empty = in_range & (total <= 0)
+        if empty.any():
+            env = int(np.argmax(empty.any(axis=1)))
+            raise ValueError(f"observation['prediction_weights'] has an in-range row that sums to 0 (env {env})")
     L = weights.shape[2]
     w = np.where(in_range[..., None], weights / np.where(in_range, total, 1.0)[..., None], 1.0 / max(L, 1))
     return _Batch(robot, obs, in_range, samples, w, u)

@@ -4,7 +4,9 @@
 returns the safe control with a :class:`FilterInfo`. Per step:
 
 1. Parse the in-range obstacles (``obstacle_mask == 1``; optionally the ``max_obstacles`` nearest).
-   NaN/inf anywhere in the observation or the nominal control raises ``ValueError`` naming the key.
+   NaN/inf anywhere in the observation or the nominal control, an observation entry beyond
+   ``problem.MAX_MAGNITUDE`` (1e6), a complex value or a nominal control of another shape than (2,) raise
+   ``ValueError`` naming the key (:meth:`Scene.from_observation <safety_filter.problem.Scene.from_observation>`).
 2. The control box from the dynamics (input bounds and next-step velocity bounds; with
    ``velocity_bound="dcbf"`` the velocity DCBF of the authors' code, :meth:`SafetyFilter.control_box`);
    ``u0 = clip(u_nominal)``. With no obstacle in range, ``u0`` is returned.
@@ -85,7 +87,7 @@ from .dynamics import DoubleIntegrator, LinearDynamics, dynamics_for_env
 from .errors import InfeasibleError
 from .liveness import LivenessMonitor
 from .nonlinear import NonlinearSolver, TrueConstraint
-from .problem import BarrierModel, LinearizedProblem, Scene, build_step, linearize
+from .problem import BarrierModel, LinearizedProblem, Scene, build_step, linearize, nominal_array
 from .risk_policy import RiskPolicy, risk_policy
 from .solvers import CutPool, SolveResult, exact, get_backend
 from .solvers import solve as solve_problem
@@ -563,12 +565,8 @@ class SafetyFilter:
         Args and Raises: as :meth:`filter`.
         """
         t0 = time.perf_counter()
-        u_nom = np.asarray(u_nominal, dtype=float).reshape(-1)
-        if u_nom.shape != (2,):
-            raise ValueError(f"u_nominal has shape {np.shape(u_nominal)}; expected (2,)")
-        if not np.all(np.isfinite(u_nom)):
-            raise ValueError("u_nominal contains NaN or inf")
-        u_nom = _clip(u_nom, -NOMINAL_BOUND, NOMINAL_BOUND)  # huge values overflow the solvers' arithmetic
+        # huge values overflow the solvers' arithmetic
+        u_nom = _clip(nominal_array(u_nominal, (2,)), -NOMINAL_BOUND, NOMINAL_BOUND)
         scene = Scene.from_observation(observation, self.config.max_obstacles)
         lo, hi = self.control_box(scene.velocity)
         bias = np.zeros(2)

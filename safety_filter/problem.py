@@ -32,6 +32,12 @@ from . import barriers, risk
 OBS_KEYS = ("robot", "obstacles", "obstacle_mask", "prediction_samples", "prediction_weights")
 """Keys of the ``CrowdNav-CVaR-v0`` observation dict that the filter reads."""
 
+MAX_MAGNITUDE = 1e6
+"""Largest ``|entry|`` of an observation array the filter accepts (positions, samples and radii [m], velocities
+[m/s], weights). Squares of the entries then stay far from overflow (the barriers square distances, and their
+products meet in the CVaR constraints); ``crowd_gym`` observations stay within ``crowd_gym.env.POSITION_BOUND``
+= 1000 m (the arena is 12 m)."""
+
 
 class ObservationTypeError(TypeError, ValueError):
     """The observation is not a mapping (e.g. a flattened array); a ``ValueError`` and a ``TypeError``."""
@@ -161,9 +167,14 @@ class Scene:
 
         Raises:
             ObservationTypeError: ``observation`` is not a mapping (a ``TypeError`` and a ``ValueError``).
-            ValueError: a key is missing, has the wrong shape, or holds NaN/inf; the mask holds a value
-                other than 0/1; the robot radius or an in-range obstacle radius is <= 0; or an in-range row
-                of ``prediction_weights`` is negative or sums to 0. The message names the key.
+            ValueError: a key is missing, has the wrong shape, is complex or non-numeric, or holds NaN/inf;
+                an entry of any key (masked rows included) exceeds :data:`MAX_MAGNITUDE` = 1e6 in magnitude
+                (positions, samples and radii [m], velocities [m/s], weights: a bound that keeps every square
+                the barriers form finite, far above anything ``crowd_gym`` produces: its observation space
+                bounds positions at 1000 m, the arena is 12 m); the mask holds a value other than 0/1; the
+                robot radius or an in-range obstacle radius is <= 0, or a masked row's radius is < 0 (masked
+                rows are padding, zeros in ``crowd_gym``); or an in-range row of ``prediction_weights`` is
+                negative or sums to 0 (a masked row's weights are not read). The message names the key.
         """
         if not isinstance(observation, Mapping):
             raise ObservationTypeError(
@@ -175,7 +186,7 @@ class Scene:
         robot, obs, mask = arrays["robot"], arrays["obstacles"], arrays["obstacle_mask"]
         samples, weights = arrays["prediction_samples"], arrays["prediction_weights"]
         _check_shapes(robot, obs, mask, samples, weights)
-        _check_values(robot, obs, mask)
+        check_values(robot, obs, mask)
         n_rows = obs.shape[0]
         index = np.flatnonzero(mask == 1)
         position, velocity = robot[0:2], robot[2:4]
@@ -214,21 +225,70 @@ def _shape_note(value: Any) -> str:
 
 
 def _finite_arrays(observation: Mapping[str, Any]) -> dict[str, np.ndarray]:
-    """The filter's keys as float64 arrays; a missing key, a non-numeric value or NaN/inf raise ValueError."""
+    """The filter's keys as float64 arrays, checked by :func:`observation_array` (missing key: ValueError)."""
     arrays = {}
     for key in OBS_KEYS:
         try:
             value = observation[key]
         except KeyError:
             raise ValueError(f"observation is missing key {key!r}; required keys: {list(OBS_KEYS)}") from None
-        try:
-            arr = np.asarray(value, dtype=float)
-        except (TypeError, ValueError):
-            raise ValueError(f"observation[{key!r}] is not a numeric array: {value!r}") from None
-        if not np.isfinite(arr).all():
-            raise ValueError(f"observation[{key!r}] contains NaN or inf")
-        arrays[key] = arr
+        arrays[key] = observation_array(key, value)
     return arrays
+
+
+def observation_array(key: str, value: Any, batched: bool = False) -> np.ndarray:
+    """Observation entry ``key`` as a float64 array: real, numeric, finite, every ``|entry| <= MAX_MAGNITUDE``.
+
+    Args:
+        key: the observation key (named in the error messages).
+        value: its value (array-like).
+        batched: ``value`` has a leading batch axis B; the messages name the first offending env.
+
+    Raises:
+        ValueError: a complex or non-numeric value, NaN/inf, or an entry beyond :data:`MAX_MAGNITUDE`.
+    """
+    if np.iscomplexobj(value):
+        raise ValueError(f"observation[{key!r}] is complex; it must be a real array")
+    try:
+        arr = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        raise ValueError(f"observation[{key!r}] is not a numeric array: {value!r}") from None
+    finite = np.isfinite(arr)
+    if not finite.all():
+        raise ValueError(f"observation[{key!r}] contains NaN or inf{_env_note(~finite, batched)}")
+    large = np.abs(arr) > MAX_MAGNITUDE
+    if large.any():
+        raise ValueError(
+            f"observation[{key!r}] has an entry of magnitude {float(np.max(np.abs(arr))):.3g}"
+            f"{_env_note(large, batched)}; every entry must be within +-{MAX_MAGNITUDE:g} (m, m/s)"
+        )
+    return arr
+
+
+def nominal_array(u_nominal: Any, shape: tuple[int, ...]) -> np.ndarray:
+    """The nominal control(s) as a float64 array of ``shape`` ((2,) for one step, (B, 2) for a batch).
+
+    Raises:
+        ValueError: a complex or non-numeric value, another shape, or NaN/inf (the message names ``u_nominal``).
+    """
+    if np.iscomplexobj(u_nominal):
+        raise ValueError("u_nominal is complex; it must be a real array")
+    try:
+        u = np.asarray(u_nominal, dtype=float)
+    except (TypeError, ValueError):
+        raise ValueError(f"u_nominal is not a numeric array: {u_nominal!r}") from None
+    if u.shape != shape:
+        raise ValueError(f"u_nominal has shape {u.shape}; expected {shape}")
+    if not np.all(np.isfinite(u)):
+        raise ValueError("u_nominal contains NaN or inf")
+    return u
+
+
+def _env_note(bad: np.ndarray, batched: bool) -> str:
+    """`` (env i)`` for the first env of a batch with a ``bad`` entry (leading axis B), else ``""``."""
+    if not batched or bad.ndim == 0:
+        return ""
+    return f" (env {int(np.argmax(bad.reshape(bad.shape[0], -1).any(axis=1)))})"
 
 
 def _check_shapes(robot: np.ndarray, obs: np.ndarray, mask: np.ndarray, samples: np.ndarray,
@@ -247,19 +307,35 @@ def _check_shapes(robot: np.ndarray, obs: np.ndarray, mask: np.ndarray, samples:
         raise ValueError(f"observation['prediction_weights'] has shape {weights.shape}; expected {samples.shape[:2]}")
 
 
-def _check_values(robot: np.ndarray, obs: np.ndarray, mask: np.ndarray) -> None:
-    """Mask entries are 0 or 1, radii are > 0 (the robot's and every in-range obstacle's)."""
-    if not np.all((mask == 0) | (mask == 1)):
-        bad = np.unique(mask[(mask != 0) & (mask != 1)])
-        raise ValueError(f"observation['obstacle_mask'] must hold only 0 and 1, got {bad[:5].tolist()}")
-    if not robot[6] > 0:
-        raise ValueError(f"observation['robot'][6] (robot radius) = {robot[6]!r}; it must be > 0 [m]")
-    radii = obs[mask == 1, 4]
-    if np.any(radii <= 0):
-        raise ValueError(
-            f"observation['obstacles'][:, 4] (radius) of an in-range obstacle is {float(radii.min())!r}; "
-            "it must be > 0 [m]"
-        )
+def check_values(robot: np.ndarray, obs: np.ndarray, mask: np.ndarray, batched: bool = False) -> None:
+    """Mask entries are 0 or 1, radii are >= 0 on every row and > 0 for the robot and every in-range obstacle.
+
+    Args:
+        robot: the checked ``robot`` array, (7,) or (B, 7).
+        obs: the checked ``obstacles`` array, (N, 5) or (B, N, 5).
+        mask: the checked ``obstacle_mask`` array, (N,) or (B, N).
+        batched: the arrays have a leading batch axis B; the messages then name the first offending env.
+
+    Raises:
+        ValueError: naming the key. A masked row's radius may be 0 (``crowd_gym`` pads masked rows with zeros),
+            never negative.
+    """
+    bad = (mask != 0) & (mask != 1)
+    if bad.any():
+        raise ValueError(f"observation['obstacle_mask'] must hold only 0 and 1, got {np.unique(mask[bad])[:5].tolist()}"
+                         f"{_env_note(bad, batched)}")
+    radius = robot[..., 6]
+    bad = ~(radius > 0)
+    if bad.any():
+        raise ValueError(f"observation['robot'][6] (robot radius) = {float(np.min(radius))!r}"
+                         f"{_env_note(bad, batched)}; it must be > 0 [m]")
+    radii = obs[..., 4]
+    bad = (radii < 0) | ((mask == 1) & (radii <= 0))
+    if bad.any():
+        which = "an in-range obstacle" if np.all(radii >= 0) else "an obstacle row (masked rows included)"
+        limit = "> 0" if np.all(radii >= 0) else ">= 0 on every row (0 where masked)"
+        raise ValueError(f"observation['obstacles'][:, 4] (radius) of {which} is {float(np.min(radii[bad]))!r}"
+                         f"{_env_note(bad, batched)}; it must be {limit} [m]")
 
 
 @dataclass(frozen=True)
