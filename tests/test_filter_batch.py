@@ -5,13 +5,13 @@ from __future__ import annotations
 import gymnasium as gym
 import numpy as np
 import pytest
+from filter_equality import assert_batch_equals_single_steps, stack
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import crowd_gym  # noqa: F401  (registers the env)
 from safety_filter import (
     PRESETS,
-    BatchInfo,
     SafetyFilter,
     SafetyFilterVectorWrapper,
     SafetyFilterWrapper,
@@ -36,27 +36,7 @@ def _batch(seed: int, size: int = 12, rows: int = 6):
     obs = [random_observation(rng, rows, int(rng.integers(0, rows + 1)), num_samples=L,
                               min_distance=float(rng.uniform(-0.3, 1.0))) for _ in range(size)]
     u = np.array([go_to_goal(o) + rng.normal(0.0, 1.5, 2) for o in obs])
-    return {k: np.stack([o[k] for o in obs]) for k in obs[0]}, u, obs
-
-
-def _assert_equal_to_single_steps(sf: SafetyFilter, batch, u, obs) -> BatchInfo:
-    u_b, info = sf.filter_batch(batch, u)
-    assert u_b.shape == (len(obs), 2) and len(info) == len(obs)
-    for i, o in enumerate(obs):
-        sf.reset()  # each random scene is a new episode, as for env i of the batch (no stall or recovery history)
-        u_i, f_i = sf.filter(o, u[i])
-        np.testing.assert_allclose(u_b[i], u_i, atol=1e-9, rtol=0)
-        got = info.env(i)
-        for key, want in f_i.as_dict().items():
-            if key == "solve_time":
-                continue
-            if isinstance(want, np.ndarray):
-                np.testing.assert_allclose(got[key], want, atol=1e-9, rtol=0, err_msg=key)
-            elif isinstance(want, float):
-                assert got[key] == pytest.approx(want, abs=1e-9), key
-            else:
-                assert got[key] == want, key
-    return info
+    return stack(obs), u, obs
 
 
 @pytest.mark.parametrize("preset", list(PRESETS))
@@ -64,7 +44,7 @@ def _assert_equal_to_single_steps(sf: SafetyFilter, batch, u, obs) -> BatchInfo:
 @given(seed=seeds)
 def test_filter_batch_equals_single_steps_for_every_preset(preset, seed):
     """filter_batch == [filter(obs_i, u_i)] (u to 1e-9, every info field) on random batches."""
-    _assert_equal_to_single_steps(SafetyFilter(preset), *_batch(seed))
+    assert_batch_equals_single_steps(SafetyFilter(preset), *_batch(seed))
 
 
 @pytest.mark.parametrize(
@@ -80,14 +60,14 @@ def test_filter_batch_equals_single_steps_for_every_preset(preset, seed):
     ],
 )
 def test_filter_batch_equals_single_steps_for_other_settings(overrides):
-    _assert_equal_to_single_steps(SafetyFilter("Proposed", **overrides), *_batch(11))
+    assert_batch_equals_single_steps(SafetyFilter("Proposed", **overrides), *_batch(11))
 
 
 def test_filter_batch_with_holonomic_dynamics_and_both_paths():
     """Holonomic robot; the compiled path serves most envs itself and equals the reference path."""
     sf = SafetyFilter("Proposed", SingleIntegrator())
     batch, u, obs = _batch(5, size=16)
-    info = _assert_equal_to_single_steps(sf, batch, u, obs)
+    _, info = assert_batch_equals_single_steps(sf, batch, u, obs)
     assert (~info.reference & (info.num_in_range > 0)).sum() >= 8  # the compiled path did the work
     from safety_filter.batch import filter_batch
 

@@ -9,6 +9,7 @@ import gymnasium as gym
 import independent_check as ic
 import numpy as np
 import pytest
+from filter_equality import assert_same_info
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -42,21 +43,6 @@ seeds = st.integers(0, 2**32 - 1)
 def _compiled_kernels():
     kernels.warmup()
     assert kernels.NUMBA_AVAILABLE
-
-
-def assert_same_info(got, want) -> None:
-    """Every ``FilterInfo`` field (but the wall time) equal to 1e-9; the problems' arrays too."""
-    g, w = got.as_dict() if hasattr(got, "as_dict") else got, want.as_dict() if hasattr(want, "as_dict") else want
-    assert set(g) == set(w)
-    for key, value in w.items():
-        if key == "solve_time":
-            continue
-        if isinstance(value, np.ndarray):
-            np.testing.assert_allclose(g[key], value, atol=1e-9, rtol=0, err_msg=key)
-        elif isinstance(value, float):
-            assert g[key] == pytest.approx(value, abs=1e-9), key
-        else:
-            assert g[key] == value, key
 
 
 def _scene(rng: np.random.Generator) -> tuple[dict, np.ndarray]:

@@ -1,0 +1,123 @@
+"""One equality matrix: ``filter_batch`` per env == ``filter`` on that env, and the numpy reference == the compiled
+path, for every engine x formulation x barrier kind x risk policy x batch of env scenes.
+
+Each cell is a named test (``engine-formulation-barrier-risk-scenes``). A batch holds B scenes of
+``CrowdNav-CVaR-v0`` with 5 or 20 obstacles, each from its own episode (reset with its own seed, then a few
+steps of the go-to-goal policy under the sound filter, so that obstacles are in range and the filter acts); the filter
+sees each scene as the first step of a new episode. The sound formulation supports the "adaptive" and "fixed" risk
+policies only.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from filter_equality import assert_batch_equals_single_steps, assert_same_info, compiled_path, stack
+
+import crowd_gym  # noqa: F401  (registers the env)
+from safety_filter import SafetyFilter, kernels
+from safety_filter.barriers import Barrier
+from safety_filter.config import RISK_POLICIES
+from safety_filter.synthetic import go_to_goal
+
+ENGINES = ("numpy", "compiled")
+BARRIERS = tuple(b.value for b in Barrier)
+SOUND_RISKS = ("adaptive", "fixed")
+BASE = {"paper": "Proposed", "sound": "Proposed (sound)"}
+"""The preset each formulation's cells start from (its barrier and risk policy replaced)."""
+SCENES = {"n5-s0": (5, 0), "n5-s1": (5, 1), "n20-s0": (20, 0), "n20-s1": (20, 1)}
+"""Batches: (obstacles per env, seed)."""
+BATCH_SIZE = 4
+MAX_STEPS = 40
+"""Steps of the go-to-goal policy under the sound filter before a scene is taken (drawn per scene in
+[0, MAX_STEPS])."""
+
+CELLS = [
+    pytest.param(engine, formulation, barrier, risk, scenes, id=f"{engine}-{formulation}-{barrier}-{risk}-{scenes}")
+    for engine in ENGINES
+    for formulation in BASE
+    for barrier in BARRIERS
+    for risk in (RISK_POLICIES if formulation == "paper" else SOUND_RISKS)
+    for scenes in SCENES
+]
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _compiled_kernels():
+    kernels.warmup()
+    assert kernels.NUMBA_AVAILABLE  # numba is a dependency: its absence must fail, not skip
+
+
+@functools.cache
+def _scenes(name: str) -> tuple[dict[str, np.ndarray], np.ndarray, tuple[dict[str, np.ndarray], ...]]:
+    """Batch ``name`` of :data:`SCENES`: ``(batch, u_nominal (B, 2), observations)``, built once per session."""
+    num_obstacles, seed = SCENES[name]
+    rng = np.random.default_rng(seed)
+    env = gym.make("CrowdNav-CVaR-v0", num_obstacles=num_obstacles, noise_std=0.05)
+    driver = SafetyFilter.for_env(env, "Proposed (sound)")
+    observations = []
+    with compiled_path(True):
+        for i in range(BATCH_SIZE):
+            obs, _ = env.reset(seed=1000 * seed + 10 * num_obstacles + i)
+            driver.reset()
+            for _ in range(int(rng.integers(0, MAX_STEPS + 1))):
+                action, _ = driver.filter(obs, go_to_goal(obs))
+                obs, _, terminated, truncated, _ = env.step(action.astype(np.float32))
+                if terminated or truncated:
+                    break
+            observations.append({key: np.array(value) for key, value in obs.items()})
+    env.close()
+    u = np.array([go_to_goal(o) + rng.normal(0.0, 1.5, 2) for o in observations])
+    return stack(observations), u, tuple(observations)
+
+
+def _filter(formulation: str, barrier: str, risk: str) -> SafetyFilter:
+    return SafetyFilter(BASE[formulation], barrier=barrier, risk=risk, beta=0.2)
+
+
+_REFERENCE: dict[tuple[str, ...], tuple[np.ndarray, tuple[dict, ...]]] = {}
+"""The numpy reference path's batch answers by cell (formulation, barrier, risk, scenes): ``(u_safe (B, 2),
+BatchInfo.env(i) per env)``, kept by the numpy cells for the compiled ones."""
+
+
+def _reference(formulation: str, barrier: str, risk: str, scenes: str) -> tuple[np.ndarray, tuple[dict, ...]]:
+    """The numpy reference path's batch answer of a cell (the numpy cell's, or computed here)."""
+    key = (formulation, barrier, risk, scenes)
+    if key not in _REFERENCE:
+        batch, u, _ = _scenes(scenes)
+        with compiled_path(False):
+            u_safe, info = _filter(formulation, barrier, risk).filter_batch(batch, u)
+        _REFERENCE[key] = (u_safe, tuple(info.env(i) for i in range(len(u))))
+    return _REFERENCE[key]
+
+
+@pytest.mark.parametrize(("engine", "formulation", "barrier", "risk", "scenes"), CELLS)
+def test_batch_equals_single_steps_and_reference_equals_compiled(engine, formulation, barrier, risk, scenes):
+    """On ``engine``: ``filter_batch`` per env == ``filter`` (u_safe to 1e-9, every field the batch carries); on the
+    compiled engine also the batch == the numpy reference's batch, env by env."""
+    batch, u, observations = _scenes(scenes)
+    with compiled_path(engine == "compiled"):
+        u_safe, info = assert_batch_equals_single_steps(_filter(formulation, barrier, risk), batch, u,
+                                                        list(observations))
+    if engine == "numpy":
+        _REFERENCE[(formulation, barrier, risk, scenes)] = (u_safe, tuple(info.env(i) for i in range(len(u))))
+    else:
+        u_ref, envs_ref = _reference(formulation, barrier, risk, scenes)
+        np.testing.assert_allclose(u_safe, u_ref, atol=1e-9, rtol=0)
+        for i, want in enumerate(envs_ref):
+            assert_same_info(info.env(i), want)
+
+
+def test_the_scenes_exercise_the_filter():
+    """The batches are not trivial: obstacles in range in most scenes, and the filter intervenes in some."""
+    in_range = intervened = 0
+    for name in SCENES:
+        batch, u, _ = _scenes(name)
+        with compiled_path(True):
+            _, info = SafetyFilter("Proposed").filter_batch(batch, u)
+        in_range += int(np.sum(info.num_in_range > 0))
+        intervened += int(np.sum(info.intervened))
+    assert in_range >= len(SCENES) * BATCH_SIZE // 2 and intervened >= 2
