@@ -38,7 +38,7 @@ from . import barriers, kernels, risk
 from .calibration import CONFIG_FIELDS as CALIBRATION_CONFIG
 from .calibration import INFO_FIELDS as CALIBRATION_INFO
 from .config import FilterConfig
-from .problem import OBS_KEYS
+from .problem import OBS_KEYS, check_values, nominal_array, observation_array
 
 if TYPE_CHECKING:  # pragma: no cover
     from .filter import FilterInfo, SafetyFilter, StepModel
@@ -195,11 +195,7 @@ def _parse(observations: dict[str, Any], u_nominal: np.ndarray, max_obstacles: i
             value = observations[key]
         except KeyError:
             raise ValueError(f"observation is missing key {key!r}; required keys: {list(OBS_KEYS)}") from None
-        arr = np.asarray(value, dtype=float)
-        if not np.isfinite(arr).all():
-            finite = np.isfinite(arr).reshape(arr.shape[0], -1).all(axis=1) if arr.ndim else np.isfinite(arr)
-            raise ValueError(f"observation[{key!r}] contains NaN or inf (env {int(np.argmin(finite))})")
-        arrays[key] = arr
+        arrays[key] = observation_array(key, value, batched=True)
     robot, obs, mask = arrays["robot"], arrays["obstacles"], arrays["obstacle_mask"]
     samples, weights = arrays["prediction_samples"], arrays["prediction_weights"]
     if robot.ndim != 2 or robot.shape[1] != 7:
@@ -214,11 +210,8 @@ def _parse(observations: dict[str, Any], u_nominal: np.ndarray, max_obstacles: i
         raise ValueError(f"observation['prediction_samples'] has shape {samples.shape}; expected ({b}, {rows}, L, 2)")
     if weights.shape != samples.shape[:3]:
         raise ValueError(f"observation['prediction_weights'] has shape {weights.shape}; expected {samples.shape[:3]}")
-    u = np.asarray(u_nominal, dtype=float)
-    if u.shape != (b, 2):
-        raise ValueError(f"u_nominal has shape {np.shape(u_nominal)}; expected ({b}, 2)")
-    if not np.all(np.isfinite(u)):
-        raise ValueError("u_nominal contains NaN or inf")
+    check_values(robot, obs, mask, batched=True)
+    u = nominal_array(u_nominal, (b, 2))
     in_range = mask > 0.5
     if max_obstacles is not None:
         dist = np.linalg.norm(obs[..., 0:2] - robot[:, None, 0:2], axis=-1)
@@ -226,10 +219,14 @@ def _parse(observations: dict[str, Any], u_nominal: np.ndarray, max_obstacles: i
         in_range &= rank < max_obstacles
     total = weights.sum(axis=2)
     if weights.min(initial=0.0) < 0 or (total <= 0).any():  # checked on the in-range rows only
-        if (weights[in_range] < 0).any():
-            raise ValueError("observation['prediction_weights'] has negative entries")
-        if (total[in_range] <= 0).any():
-            raise ValueError("observation['prediction_weights'] has an in-range row that sums to 0")
+        negative = in_range & (weights < 0).any(axis=2)
+        if negative.any():
+            env = int(np.argmax(negative.any(axis=1)))
+            raise ValueError(f"observation['prediction_weights'] has negative entries (env {env})")
+        empty = in_range & (total <= 0)
+        if empty.any():
+            env = int(np.argmax(empty.any(axis=1)))
+            raise ValueError(f"observation['prediction_weights'] has an in-range row that sums to 0 (env {env})")
     L = weights.shape[2]
     w = np.where(in_range[..., None], weights / np.where(in_range, total, 1.0)[..., None], 1.0 / max(L, 1))
     return _Batch(robot, obs, in_range, samples, w, u)
@@ -422,7 +419,7 @@ def _linearize(sf: SafetyFilter, batch: _Batch, u_lin: np.ndarray, samples: np.n
     position, velocity = robot[:, 0:2], robot[:, 2:4]
     ov = obs[..., 2:4]
     r_safe = barriers.safe_radius(robot[:, 6:7], obs[..., 4], cfg.margin)
-    if cfg.barrier == "zone":
+    if barriers.is_zone(cfg.barrier):
         scale = barriers.zone_scale(ov, cfg.zone_variant, cfg.v_est)
     else:
         scale = np.zeros(r_safe.shape)
@@ -521,7 +518,7 @@ def _fast(sf: SafetyFilter, batch: _Batch, phases: dict[str, float]) -> _FastRes
     fixed = policy.fixed_levels(weights)  # (B, R), None: searched per step
     caps = fixed if fixed is not None else np.full((b, rows), float(cfg.beta_u))
     kind = _search_kind(cfg, fixed is not None)
-    derive = policy.adaptive and cfg.barrier == "zone" and cfg.derive_beta_bar
+    derive = policy.adaptive and barriers.is_zone(cfg.barrier) and cfg.derive_beta_bar
     count = batch.in_range.sum(axis=1)
     index = np.argsort(~batch.in_range, axis=1, kind="stable")
     settings = (cfg, kind, derive, caps, index, count, lo, hi, u0, samples, weights)
@@ -575,7 +572,7 @@ def _decide_fused(sf: SafetyFilter, batch: _Batch, settings: tuple, phases: dict
     robot, obs = batch.robot, batch.obstacles
     b, rows = batch.in_range.shape
     r_safe = barriers.safe_radius(robot[:, 6:7], obs[..., 4], cfg.margin)
-    if cfg.barrier == "zone":
+    if barriers.is_zone(cfg.barrier):
         scale = barriers.zone_scale(obs[..., 2:4], cfg.zone_variant, cfg.v_est)
     else:
         scale = np.zeros((b, rows))
@@ -692,7 +689,7 @@ def compiled_step(sf: SafetyFilter, model: StepModel) -> tuple[np.ndarray, Filte
     fixed = policy.fixed_levels(weights)
     caps = fixed if fixed is not None else np.full((1, n), float(cfg.beta_u))
     kind = _search_kind(cfg, fixed is not None)
-    derive = policy.adaptive and cfg.barrier == "zone" and cfg.derive_beta_bar
+    derive = policy.adaptive and barriers.is_zone(cfg.barrier) and cfg.derive_beta_bar
     obst_k = (scene.obstacle_position if cfg.h_k_obstacle == "current" else scene.predicted_next)[None]
     maps = sf.dynamics.next_maps(scene.position[None], scene.velocity[None])
     box = np.concatenate([model.lower, model.upper])[None]

@@ -35,7 +35,9 @@ from typing import Any
 from .barriers import LOOKAHEAD_MODES, Barrier
 from .calibration import APPLIES as CALIBRATION_APPLIES
 from .calibration import SCORES as CALIBRATION_SCORES
-from .fallback import HOLD
+
+HOLD = "hold"
+"""The fallback-only look-ahead mode (``fallback_lookahead_mode``) of :func:`safety_filter.fallback.hold_clearance`."""
 
 RISK_POLICIES = ("fixed", "adaptive", "mean", "worst")
 ADAPTIVE_SEARCHES = ("grid", "bisection")
