@@ -65,6 +65,7 @@ import numpy as np
 from gymnasium.vector import AutoresetMode, VectorEnv, VectorWrapper
 
 from .action_units import ActionMap, env_action_map, vector_action_map
+from .calibration import CalibrationSettings, CalibrationStep, Calibrator, calibrate_observation
 from .config import DEFAULT_PRESET, FilterConfig, make_config
 from .dynamics import LinearDynamics, dynamics_for_env, env_config_of
 from .filter import FilterInfo, SafetyFilter
@@ -234,15 +235,36 @@ class RiskFilters:
                                        margin_levels)
         self.dynamics = dynamics
         self.limit = float(dynamics.action_limit)
-        self.adaptive_filter = SafetyFilter(self.base_config, dynamics)
+        # a calibrated preset is calibrated here, once per step, for whichever level filter then acts
+        # (each filter keeping its own calibration state would see only the steps it served)
+        self._settings = CalibrationSettings.from_config(self.base_config) if self.base_config.calibration else None
+        self._engine_config = self.base_config.replace(calibration=False)
+        self._calibrators: dict[bool, Calibrator] = {}
+        self.adaptive_filter = SafetyFilter(self._engine_config, dynamics)
         self._filters: dict[tuple[int, int], SafetyFilter] = {}
+
+    def calibrate(self, observation: dict[str, Any], batched: bool) -> tuple[dict[str, Any], CalibrationStep | None]:
+        """The observation the level filters see (calibrated with a calibrated preset) and the calibration step.
+
+        One state for single steps and one for batches (``batched``); see :mod:`safety_filter.calibration`.
+        """
+        if self._settings is None:
+            return observation, None
+        cal = self._calibrators.setdefault(batched, Calibrator(self._settings))
+        return calibrate_observation(cal, observation, batched)
+
+    def reset_calibration(self, index: int | None = None) -> None:
+        """Start a new episode for the calibration (of every env, or of batch env ``index``)."""
+        for batched, cal in self._calibrators.items():
+            if index is None or batched:
+                cal.reset(index)
 
     def policy_filter(self, beta_index: int, margin_index: int) -> SafetyFilter:
         """The cached fixed-risk filter of quantisation indices (beta, margin), built on first use."""
         key = (int(beta_index), int(margin_index))
         sf = self._filters.get(key)
         if sf is None:
-            config = self.base_config.replace(
+            config = self._engine_config.replace(
                 risk="fixed", beta=self.mapping.beta_value(key[0]),
                 margin=self.base_config.margin + self.mapping.margin_value(key[1]),
             )
@@ -389,12 +411,13 @@ class RiskActionWrapper(_RiskActionBase, gym.Wrapper, gym.utils.RecordConstructo
         """Reset the env (following a ``configure()`` of it) and remember the first observation."""
         self.follow_env()
         obs, info = self.env.reset(seed=seed, options=options)
+        self.filters.reset_calibration()
         self._last_obs = obs
         self.last_info = None
         return obs, info
 
     def choose(self, obs: dict[str, np.ndarray], action: np.ndarray) -> tuple[np.ndarray, FilterInfo, dict[str, Any]]:
-        """Filter one normalised action at ``obs``.
+        """Filter one normalised action at ``obs`` (calibrated first with a calibrated preset).
 
         Returns:
             (u_safe (2,) physical, the executed filter's info, the extra report: beta_source,
@@ -405,12 +428,16 @@ class RiskActionWrapper(_RiskActionBase, gym.Wrapper, gym.utils.RecordConstructo
             raise ValueError(f"action has shape {action.shape}; expected ({self.mapping.size},) in {self.action_space}")
         beta_i, margin_i = self.mapping.indices(action)
         u_nominal = self.nominal_control(action)
-        u_safe, finfo = self.policy_filter(beta_i, margin_i).filter(obs, u_nominal)
+        seen, calibration = self.filters.calibrate(obs, batched=False)
+        u_safe, finfo = self.policy_filter(beta_i, margin_i).filter(seen, u_nominal)
         policy_feasible = bool(finfo.feasible)
         source = "policy"
         if not policy_feasible:
-            u_safe, finfo = self.adaptive_filter.filter(obs, u_nominal)
+            u_safe, finfo = self.adaptive_filter.filter(seen, u_nominal)
             source = "adaptive" if finfo.feasible else "fallback"
+        if calibration is not None and calibration.radius.shape[1:] == finfo.in_range.shape:
+            finfo.calibration_radius, finfo.calibration_miss = calibration.radius[0], calibration.miss[0]
+            finfo.calibration_scored = np.isfinite(finfo.calibration_miss)
         extra = {"beta_source": source, "beta_policy": self.mapping.beta_value(beta_i),
                  "margin_policy": self.mapping.margin_value(margin_i), "policy_feasible": policy_feasible}
         return u_safe, finfo, extra
@@ -556,13 +583,18 @@ class RiskActionVectorWrapper(_RiskActionBase, VectorWrapper):
         """Reset the vector env (or the sub-envs of ``options["reset_mask"]``) and remember the observations."""
         obs, info = self.env.reset(seed=seed, options=options)
         mask = (options or {}).get("reset_mask")
-        self._resetting[np.ones(self.num_envs, dtype=bool) if mask is None else np.asarray(mask, dtype=bool)] = False
+        reset = np.ones(self.num_envs, dtype=bool) if mask is None else np.asarray(mask, dtype=bool)
+        self._resetting[reset] = False
+        for i in np.flatnonzero(reset):
+            self.filters.reset_calibration(int(i))
         self._last_obs = obs
         self.last_info = None
         return obs, info
 
     def choose(self, observations: dict[str, np.ndarray], actions: np.ndarray) -> dict[str, np.ndarray]:
-        """Filter a batch of normalised actions (B, size) at ``observations`` (a batch of B).
+        """Filter a batch of normalised actions (B, size) at ``observations`` (a batch of B), as given.
+
+        :meth:`step` calibrates the observations first (a calibrated preset, :meth:`RiskFilters.calibrate`).
 
         Returns:
             The per-env report, arrays (B, ...): the executed filter's :class:`BatchInfo` fields
@@ -612,7 +644,11 @@ class RiskActionVectorWrapper(_RiskActionBase, VectorWrapper):
         active = ~self._resetting
         rows = np.flatnonzero(active)
         report: dict[str, np.ndarray] = {}
-        _scatter(report, rows, self.choose(_take(self._last_obs, rows), actions[rows]), self.num_envs)
+        seen, calibration = self.filters.calibrate(self._last_obs, batched=True)  # every env: one state per env
+        _scatter(report, rows, self.choose(_take(seen, rows), actions[rows]), self.num_envs)
+        if calibration is not None and "in_range" in report and calibration.radius.shape == report["in_range"].shape:
+            report["calibration_radius"], report["calibration_miss"] = calibration.radius, calibration.miss
+            report["calibration_scored"] = np.isfinite(calibration.miss) & active[:, None]
         u_safe = report.get("u_safe", np.zeros((self.num_envs, 2)))
         safe = self.env_map.to_agent(np.where(active[:, None], u_safe, 0.0))
         obs, reward, terminated, truncated, info = self.env.step(safe)

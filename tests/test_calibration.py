@@ -322,3 +322,25 @@ def test_records_count_coverage_of_a_calibrated_episode(vector):
     assert scored > 100
     assert (record.coverage_scored, record.coverage_misses) == (scored, misses)
     assert 0.0 < record.calibration_radius_mean < 0.3
+
+
+def test_risk_action_wrapper_calibrates_once_per_step():
+    """Whichever level filter acts, the calibration sees every step: radii equal a standalone calibrator's."""
+    from safety_filter import RiskActionWrapper
+
+    env = RiskActionWrapper(gym.make("CrowdNav-CVaR-v0", num_obstacles=8, noise_std=0.0), "Proposed (calibrated)")
+    own = Calibrator(CalibrationSettings.from_config(make_config("Proposed (calibrated)")))
+    obs, _ = env.reset(seed=20040)
+    rng = np.random.default_rng(1)
+    scored = 0
+    for _ in range(40):
+        expected = calibrate_observation(own, obs, batched=False)[1]
+        action = rng.uniform(-1, 1, env.action_space.shape).astype(np.float32)
+        obs, _, term, trunc, info = env.step(action)
+        fi = env.last_info
+        np.testing.assert_array_equal(fi.calibration_radius, expected.radius[0])
+        np.testing.assert_array_equal(fi.calibration_miss, expected.miss[0])
+        scored += int(fi.calibration_scored.sum())
+        if term or trunc:
+            break
+    assert scored > 20

@@ -74,8 +74,10 @@ def _assert_finite_and_sound(sf: SafetyFilter, u: np.ndarray, info: dict) -> Non
         arr = np.asarray(value)
         if arr.dtype.kind != "f":
             continue
+        if key == "calibration_radius" and not sf.config.calibration:
+            continue  # NaN without calibration
         if arr.shape == in_range.shape:
-            arr = arr[in_range]
+            arr = arr[np.asarray(info["calibration_scored"], bool) if key == "calibration_miss" else in_range]
         assert np.all(np.isfinite(arr)), key
     if sf.config.formulation == "sound":
         assert info["certified"] or not info["feasible"]
