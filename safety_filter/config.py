@@ -21,6 +21,11 @@ preset                                  barrier    risk        notes
                                                                fallback, liveness rule (bias 6 m/s^2
                                                                after 1 s below 0.15 m/s of progress),
                                                                0.6 s of braking after an infeasible step
+``"Proposed (calibrated)"``             closing    adaptive    the default (:data:`DEFAULT_PRESET`):
+                                       zone                    "Proposed (sound)" with the online
+                                                               calibration of the prediction samples
+                                                               (alpha = 0.01, a bank of five rates;
+                                                               :mod:`safety_filter.calibration`)
 ======================================  =========  ==========  =======================================
 """
 

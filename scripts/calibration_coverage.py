@@ -52,11 +52,13 @@ class Setting:
     obstacle_policy: str
     alpha: float
     preset: str
+    rates: tuple[float, ...] | None = None
 
     @property
     def label(self) -> str:
         """A table label."""
-        return f"N={self.num_obstacles}, sigma={self.noise_std:g}, {self.obstacle_policy}"
+        rates = "" if self.rates is None else f", rates {', '.join(f'{r:g}' for r in self.rates)}"
+        return f"N={self.num_obstacles}, sigma={self.noise_std:g}, {self.obstacle_policy}{rates}"
 
 
 @dataclass
@@ -96,6 +98,7 @@ def run_episode(setting: Setting, seed: int) -> Tally:
         gym.make("CrowdNav-CVaR-v0", num_obstacles=setting.num_obstacles, noise_std=setting.noise_std,
                  obstacle_policy=setting.obstacle_policy),
         setting.preset, record_time=False, calibration_alpha=setting.alpha,
+        **({} if setting.rates is None else {"calibration_rates": setting.rates}),
     )
     policy = GoToGoal.for_env(env)
     tally = Tally(episodes=1, seeds=[seed])
@@ -220,7 +223,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--settings", type=_setting, nargs="+",
                         default=[_setting(s) for s in ("5:0.0", "20:0.0", "5:0.05", "20:0.05")],
                         help="N:sigma[:obstacle_policy] (default: 5 and 20 obstacles at sigma 0 and 0.05, SFM)")
-    parser.add_argument("--alphas", type=float, nargs="+", default=[0.02, 0.05, 0.1, 0.2])
+    parser.add_argument("--alphas", type=float, nargs="+", default=[0.01, 0.02, 0.05, 0.1])
+    parser.add_argument("--rates", type=float, nargs="+", default=None,
+                        help="calibration_rates [m per step] instead of the preset's")
     parser.add_argument("--mc-alpha", type=float, default=0.05,
                         help="the alpha whose settings run to --mc-steps feasible steps (default 0.05)")
     parser.add_argument("--mc-steps", type=int, default=32_000)
@@ -236,7 +241,7 @@ def main(argv: list[str] | None = None) -> int:
     for preset in args.presets:
         for n, sigma, motion in args.settings:
             for alpha in args.alphas:
-                s = Setting(n, sigma, motion, alpha, preset)
+                s = Setting(n, sigma, motion, alpha, preset, None if args.rates is None else tuple(args.rates))
                 steps = args.mc_steps if alpha == args.mc_alpha else args.steps
                 results[s] = run_setting(s, first, steps, args.max_episodes, args.workers)
                 print(f"{s.preset} {s.label} alpha={alpha:g}: {results[s].episodes} episodes, "

@@ -1,0 +1,127 @@
+"""The default filter (calibrated prediction sets) against the sound preset, and the out-of-model matrix, from records.
+
+    crowd-cvar-benchmark --sweep sweeps/deploy_figure3.toml --out docs/results/deploy --vector-envs 16
+    crowd-cvar-benchmark --sweep sweeps/deploy_calibrated_figure3.toml --out docs/results/deploy
+    crowd-cvar-benchmark --sweep sweeps/deploy_out_of_model.toml --out docs/results/deploy
+    python -m scripts.calibration_report                 # the two tables of docs/results.md
+
+Reads ``docs/results/deploy/records.csv`` (no episode is run) and prints, with 95% Wilson intervals:
+
+1. per Figure 3 setting, "Proposed (calibrated)" beside "Proposed (sound)" on the same test configurations
+   (seeds 30000..30059): SR, CR, timeouts, and the episodes whose collision came within 10 steps after a
+   fallback (``fallback_contact``);
+2. the out-of-model matrix (``sweeps/deploy_out_of_model.toml``): per cell SR, CR, timeouts and the pooled
+   miscoverage of the calibrated set.
+"""
+
+from __future__ import annotations
+
+import argparse
+from collections import defaultdict
+from pathlib import Path
+
+from crowd_bench.methods import get_method
+from crowd_bench.metrics import wilson_interval
+from crowd_bench.records import EpisodeRecord
+from crowd_bench.runner import EpisodeSpec
+from crowd_bench.schema import Protocol
+from crowd_bench.seeds import seed_range
+from crowd_bench.store import read_records
+
+ROOT = Path(__file__).resolve().parents[1]
+CALIBRATED, SOUND = "Proposed (calibrated)", "Proposed (sound)"
+FIGURE3 = [(n, s) for s in (0.0, 0.05) for n in (5, 10, 15, 20)] + [(15, s) for s in (0.025, 0.075, 0.15)]
+MOTIONS = ("sfm", "orca", "linear", "mixed")
+
+
+def _rate(k: int, n: int) -> str:
+    lo, hi = wilson_interval(k, n)
+    return f"{k / n:.3f} [{lo:.3f}, {hi:.3f}]" if n else "-"
+
+
+def _records(by_key: dict[str, EpisodeRecord], method: str, env: dict[str, object], configs: int) -> list[EpisodeRecord]:
+    """The stored deploy-protocol records of ``method`` at ``env`` on the first ``configs`` test seeds.
+
+    Looked up by the episode key (method fingerprint, full env config, seed, protocol), so a record of another
+    filter configuration under the same method name never counts.
+    """
+    m = get_method(method)
+    env_pairs = tuple(sorted(env.items()))
+    keys = [EpisodeSpec(m, env_pairs, seed, Protocol.DEPLOY).key for seed in seed_range("test", configs)]
+    return [by_key[k] for k in keys if k in by_key and not by_key[k].error]
+
+
+def _summary(recs: list[EpisodeRecord]) -> tuple[str, str, str, str]:
+    n = len(recs)
+    count = defaultdict(int)
+    for r in recs:
+        count[r.outcome] += 1
+    after_fallback = sum(r.fallback_contact > 0 for r in recs)
+    return (_rate(count["success"], n), _rate(count["collision"], n), _rate(count["timeout"], n),
+            _rate(after_fallback, n))
+
+
+def figure3_table(by_key: dict[str, EpisodeRecord], configs: int) -> str:
+    """Table 1 of the module docstring."""
+    lines = ["| N | sigma | episodes | calibrated SR | calibrated CR | calibrated timeout | calibrated: collision "
+             "<= 10 steps after a fallback | sound SR | sound CR | sound timeout |", "|" + "---|" * 10]
+    for n, sigma in FIGURE3:
+        env = {"noise_std": sigma, "num_obstacles": n}
+        cal, snd = _records(by_key, CALIBRATED, env, configs), _records(by_key, SOUND, env, configs)
+        if not cal:
+            continue
+        c, s = _summary(cal), _summary(snd) if snd else ("-",) * 4
+        lines.append(f"| {n} | {sigma:g} | {len(cal)} | {c[0]} | {c[1]} | {c[2]} | {c[3]} | {s[0]} | {s[1]} | {s[2]} |")
+    return "\n".join(lines)
+
+
+def _matrix_cells() -> list[tuple[str, dict[str, object]]]:
+    """(row label, env overrides) of every cell of ``sweeps/deploy_out_of_model.toml``."""
+    cells = []
+    for n in (5, 20):
+        for sigma in (0.0, 0.05):
+            for motion in MOTIONS:
+                cells.append((f"{motion}", {"num_obstacles": n, "noise_std": sigma, "obstacle_policy": motion}))
+            cells.append(("cooperative SFM", {"num_obstacles": n, "noise_std": sigma, "cooperative": True}))
+            if sigma > 0:
+                for spread in (0.025, 0.1):
+                    cells.append((f"prediction spread {spread / sigma:g}x the noise",
+                                  {"num_obstacles": n, "noise_std": sigma, "prediction_std": spread}))
+            cells.append(("predictor under-estimates speed by 0.2 m/s",
+                          {"num_obstacles": n, "noise_std": sigma, "prediction_bias": 0.2}))
+    return cells
+
+
+def matrix_table(by_key: dict[str, EpisodeRecord], configs: int) -> str:
+    """Table 2 of the module docstring."""
+    lines = ["| N | sigma | crowd / predictor | episodes | SR | CR | timeout | miscoverage (scored obstacle-steps) |",
+             "|" + "---|" * 8]
+    for row, env in _matrix_cells():
+        recs = _records(by_key, CALIBRATED, env, configs)
+        if not recs:
+            continue
+        sr, cr, timeout, _ = _summary(recs)
+        scored = sum(r.coverage_scored for r in recs)
+        misses = sum(r.coverage_misses for r in recs)
+        coverage = f"{misses / scored:.4f} ({scored})" if scored else "-"
+        lines.append(f"| {env['num_obstacles']} | {env['noise_std']:g} | {row} | {len(recs)} | {sr} | {cr} | "
+                     f"{timeout} | {coverage} |")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Print both tables."""
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--records", type=Path, default=ROOT / "docs" / "results" / "deploy" / "records.csv")
+    parser.add_argument("--figure3-configs", type=int, default=60)
+    parser.add_argument("--matrix-configs", type=int, default=40)
+    args = parser.parse_args(argv)
+    by_key = {r.key: r for r in read_records(args.records)}
+    print(figure3_table(by_key, args.figure3_configs))
+    print()
+    print(matrix_table(by_key, args.matrix_configs))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
