@@ -144,6 +144,18 @@ def profiled(method: Method, profile: str, items: tuple[str, ...] | list[str] | 
     )
 
 
+HOLONOMIC_RL_POLICIES = (("CrowdNav", "crowdnav-holonomic"), ("CrowdNav++", "crowdnav++-holonomic"),
+                         ("CrowdNav (trained with sound filter)", "crowdnav-holonomic-sound-trained"),
+                         ("CrowdNav++ (trained with sound filter)", "crowdnav++-holonomic-sound-trained"))
+"""The shipped holonomic policies (row label, policy name)."""
+
+
+def _holonomic_rl_rows(label: str, preset: str) -> list[Method]:
+    """The shipped holonomic policies behind ``preset`` ("<policy> + <label>"), with the earlier nominal rules."""
+    return [Method(f"{name} + {label}", policy, preset, robot="holonomic", env_options=HOLONOMIC_RL_ENV,
+                   filter_options=EARLIER_NOMINAL_RULES) for name, policy in HOLONOMIC_RL_POLICIES]
+
+
 def _filtered(preset: str) -> Method:
     return Method(preset, "nominal", preset)
 
@@ -219,16 +231,7 @@ METHODS: dict[str, Method] = {
                env_options=HOLONOMIC_RL_ENV, filter_options=EARLIER_NOMINAL_RULES),
         Method("CrowdNav++ + sound filter", "crowdnav++-holonomic", "Proposed (sound)", robot="holonomic",
                env_options=HOLONOMIC_RL_ENV, filter_options=EARLIER_NOMINAL_RULES),
-        Method("CrowdNav + calibrated filter", "crowdnav-holonomic", "Proposed (calibrated)", robot="holonomic",
-               env_options=HOLONOMIC_RL_ENV, filter_options=EARLIER_NOMINAL_RULES),
-        Method("CrowdNav++ + calibrated filter", "crowdnav++-holonomic", "Proposed (calibrated)", robot="holonomic",
-               env_options=HOLONOMIC_RL_ENV, filter_options=EARLIER_NOMINAL_RULES),
-        Method("CrowdNav (trained with sound filter) + calibrated filter", "crowdnav-holonomic-sound-trained",
-               "Proposed (calibrated)", robot="holonomic", env_options=HOLONOMIC_RL_ENV,
-               filter_options=EARLIER_NOMINAL_RULES),
-        Method("CrowdNav++ (trained with sound filter) + calibrated filter", "crowdnav++-holonomic-sound-trained",
-               "Proposed (calibrated)", robot="holonomic", env_options=HOLONOMIC_RL_ENV,
-               filter_options=EARLIER_NOMINAL_RULES),
+        *_holonomic_rl_rows("calibrated filter", "Proposed (calibrated)"),
         Method("CrowdNav (double integrator)", "crowdnav"),
         Method("CrowdNav (double integrator) + filter", "crowdnav", "Proposed"),
         Method("CrowdNav++ (double integrator)", "crowdnav++"),

@@ -39,7 +39,8 @@ def _rate(k: int, n: int) -> str:
     return f"{k / n:.3f} [{lo:.3f}, {hi:.3f}]" if n else "-"
 
 
-def _records(by_key: dict[str, EpisodeRecord], method: str, env: dict[str, object], configs: int) -> list[EpisodeRecord]:
+def _records(by_key: dict[str, EpisodeRecord], method: str, env: dict[str, object],
+             configs: int) -> list[EpisodeRecord]:
     """The stored deploy-protocol records of ``method`` at ``env`` on the first ``configs`` test seeds.
 
     Looked up by the episode key (method fingerprint, full env config, seed, protocol), so a record of another

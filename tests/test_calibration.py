@@ -344,3 +344,16 @@ def test_risk_action_wrapper_calibrates_once_per_step():
         if term or trunc:
             break
     assert scored > 20
+
+
+def test_calibration_report_regenerates_from_the_committed_records(capsys):
+    """Both tables of docs/results.md come from the committed records (no episode is run)."""
+    from scripts.calibration_report import main
+
+    assert main([]) == 0
+    out = capsys.readouterr().out
+    figure3, matrix = out.strip().split("\n\n")
+    rows = [line for line in figure3.splitlines()[2:] if line.startswith("|")]
+    assert len(rows) == 11 and all(row.split("|")[3].strip() == "60" for row in rows)
+    cells = [line for line in matrix.splitlines()[2:] if line.startswith("|")]
+    assert len(cells) == 28 and all(cell.split("|")[4].strip() == "40" for cell in cells)
