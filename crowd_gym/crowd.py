@@ -2,8 +2,9 @@
 
 Every function takes a leading batch axis B of independent scenes (the single env passes B = 1, the
 vector env B = num_envs): positions (B, N, 2) [m], velocities (B, N, 2) [m/s], radii and speeds
-(B, N). There is no Python loop over scenes or obstacles; every element is computed exactly as it
-would be for one scene alone, so results do not depend on B (tested bit for bit). ORCA obstacles
+(B, N). There is no Python loop over scenes or obstacles (the pair passes, the social forces and the
+contact resolution, are compiled loops in :mod:`crowd_gym.pair_kernels`); every element is computed
+exactly as it would be for one scene alone, so results do not depend on B (tested bit for bit). ORCA obstacles
 (``crowd_gym.orca``) step agents one by one through the RVO2 binding and exist in the single env only.
 
 A policy gives a *commanded* velocity (B, N, 2); :func:`move` then applies the per-axis speed limit,
@@ -58,52 +59,36 @@ def squared_norm(v: np.ndarray) -> np.ndarray:
     return x * x + y * y
 
 
-def _pair_offsets(pos: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Pairwise offsets (B, 2, N, N) and distances (B, N, N) [m] of positions ``pos`` (B, N, 2).
-
-    Offset element [b, k, j, i] = p_i[k] - p_j[k] (the summed axis j before i).
-    """
-    p = np.ascontiguousarray(pos.transpose(0, 2, 1))  # (B, 2, N)
-    d = p[:, :, None, :] - p[:, :, :, None]
-    return d, np.sqrt((d * d).sum(axis=1))
-
-
-def _sum_over_pairs(weight: np.ndarray, d: np.ndarray) -> np.ndarray:
-    """sum_j weight[b, j, i] * (p_i - p_j), shape (B, N, 2), accumulated in the order j = 0, 1, ..."""
-    return (weight[:, None] * d).sum(axis=2).transpose(0, 2, 1)
-
-
-def _zero_diagonal(a: np.ndarray) -> None:
-    """Set a[b, i, i] = 0 in place for a C-contiguous (B, N, N) array (one strided slice per call)."""
-    a.reshape(a.shape[0], -1)[:, :: a.shape[1] + 1] = 0.0
-
-
 def social_forces(pos: np.ndarray, radii: np.ndarray, strength: float, force_range: float) -> np.ndarray:
-    """Sum over j != i of A exp((r_i + r_j - d_ij) / B) n_ij for agents ``pos`` (B, M, 2); (B, M, 2) [m/s^2]."""
-    d, dist = _pair_offsets(pos)
-    magnitude = strength * np.exp((radii[:, :, None] + radii[:, None, :] - dist) / force_range)
-    _zero_diagonal(magnitude)
-    return _sum_over_pairs(magnitude / np.maximum(dist, 1e-9), d)
+    """Sum over j != i of A exp((r_i + r_j - d_ij) / B) n_ij for agents ``pos`` (B, M, 2); (B, M, 2) [m/s^2].
+
+    One pass over the pairs of each scene (:mod:`crowd_gym.pair_kernels`), the exponentials by ``numpy.exp``.
+    """
+    from crowd_gym import pair_kernels
+
+    pos = np.ascontiguousarray(pos, dtype=np.float64)
+    batch, m = radii.shape
+    dist = np.empty((batch, m * (m - 1) // 2))
+    exponent = np.empty_like(dist)
+    pair_kernels.force_exponents(pos, np.ascontiguousarray(radii, dtype=np.float64), force_range, dist, exponent)
+    np.exp(exponent, out=exponent)
+    force = np.empty((batch, m, 2))
+    pair_kernels.force_sums(pos, dist, exponent, strength, force)
+    return force
 
 
 def separate_overlaps(pos: np.ndarray, radii: np.ndarray) -> np.ndarray:
     """One symmetric contact-resolution pass over positions ``pos`` (B, N, 2) [m] with ``radii`` (B, N).
 
     Each overlapping pair is pushed apart along the line of centres by half the overlap each
-    (vectorised over pairs and scenes). Pedestrians do not walk through each other; the SFM alone
-    cannot stop two fast obstacles meeting head-on within one step.
+    (one pass over the pairs of each scene, :mod:`crowd_gym.pair_kernels`). Pedestrians do not walk
+    through each other; the SFM alone cannot stop two fast obstacles meeting head-on within one step.
     """
-    d, dist = _pair_offsets(pos)
-    overlap = radii[:, :, None] + radii[:, None, :] - dist
-    _zero_diagonal(overlap)
-    touching = overlap > 0
-    rows = np.flatnonzero(touching.any(axis=(1, 2)))
-    if rows.size == 0:  # the common case: nothing to resolve in any scene
-        return pos
-    push = np.where(touching[rows], 0.5 * overlap[rows] / np.maximum(dist[rows], 1e-9), 0.0)
-    out = pos.copy()
-    out[rows] = pos[rows] + _sum_over_pairs(push, d[rows])
-    return out
+    from crowd_gym import pair_kernels
+
+    pos = np.ascontiguousarray(pos, dtype=np.float64)
+    out = np.empty_like(pos)
+    return out if pair_kernels.separate(pos, np.ascontiguousarray(radii, dtype=np.float64), out) else pos
 
 
 def sfm_velocity(
