@@ -2,7 +2,7 @@
 # One-command set-up and run on a fresh machine (Python >= 3.10 with venv).
 #   bash scripts/run.sh demo    # install, then the quick benchmark (Table I) and one rendered episode under out/quick
 #   bash scripts/run.sh test    # install, then the whole test suite
-#   bash scripts/run.sh setup   # install only
+#   bash scripts/run.sh setup   # install only (and compile the default filter preset's kernels into the cache)
 # The virtual environment lives in .venv (override with VENV=...).
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -23,6 +23,9 @@ setup() {
     # ORCA (reference RVO2) bindings, the `orca` extra; installed with --no-deps here because pyrvo
     # declares a heavy simulator it never imports.
     "$VENV/bin/python" -m pip install -q --no-deps "pyrvo>=0.4"
+    # Compile the default filter preset's numba kernels into the on-disk cache now (a minute or more,
+    # once), so that the first filtered step of a user's process loads them in seconds.
+    "$VENV/bin/python" -m safety_filter.kernels
 }
 
 case "${1:-}" in

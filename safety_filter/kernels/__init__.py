@@ -14,14 +14,18 @@ Which path runs is decided here and nowhere else, by :func:`use_compiled`:
   variable ``CROWD_CVAR_NO_NUMBA`` (``1`` / ``true`` / ``yes`` select the numpy path);
 * without numba installed the numpy path always runs.
 
-Compilation is cached on disk (``cache=True``); :func:`warmup` compiles (or loads) every kernel
-on tiny inputs, so that the first real call is not slowed down by compilation.
+Each kernel is compiled on its first call (only the kernels a preset uses are ever compiled) and cached on
+disk (``cache=True``); :func:`warmup` compiles (or loads) every kernel on tiny inputs, and
+``python -m safety_filter.kernels`` compiles what a preset needs by running its first filtered steps (the
+set-up script runs it). A process that compiles (rather than loads) a kernel says so once, in one line on
+stderr (:data:`COMPILE_NOTICE`): on an empty cache the first filtered step takes a minute or more.
 """
 
 from __future__ import annotations
 
 import importlib.util
 import os
+import sys
 
 # numba is a dependency; without it the numpy reference path still works. It is imported only when
 # a kernel module is first used, which keeps ``import safety_filter`` light.
@@ -35,7 +39,35 @@ def _default_from_env() -> bool:
     return NUMBA_AVAILABLE and os.environ.get(ENV_VAR, "").strip().lower() not in ("1", "true", "yes")
 
 
-_state = {"compiled": _default_from_env()}
+_state = {"compiled": _default_from_env(), "notice_installed": False, "noticed": False}
+
+COMPILE_NOTICE = ("safety_filter: compiling the filter's numba kernels (once, then cached on disk; a minute or "
+                  "more on an empty cache; `python -m safety_filter.kernels` compiles them ahead)")
+"""The one line written to stderr, once per process, when a kernel is compiled rather than loaded from the cache."""
+
+
+def notice_compilation() -> None:
+    """Write :data:`COMPILE_NOTICE` to stderr the first time this process compiles one of these kernels.
+
+    Installs a listener on numba's compile event (fired on a cache miss only, never when a kernel is loaded
+    from the on-disk cache); the kernel modules call this on import. Installing twice is a no-op.
+    """
+    if _state["notice_installed"]:
+        return
+    from numba.core import event
+
+    class _Notice(event.Listener):
+        def on_start(self, ev: event.Event) -> None:
+            func = getattr(ev.data.get("dispatcher"), "py_func", None)
+            if not _state["noticed"] and getattr(func, "__module__", "").startswith(__name__ + "."):
+                _state["noticed"] = True
+                print(COMPILE_NOTICE, file=sys.stderr, flush=True)
+
+        def on_end(self, ev: event.Event) -> None:
+            pass
+
+    event.register("numba:compile", _Notice())
+    _state["notice_installed"] = True
 
 
 def use_compiled(compiled: bool | None = None) -> bool:
@@ -75,4 +107,5 @@ def warmup() -> None:
     sound.warmup()
 
 
-__all__ = ["ENV_VAR", "NUMBA_AVAILABLE", "set_compiled", "use_compiled", "warmup"]
+__all__ = ["COMPILE_NOTICE", "ENV_VAR", "NUMBA_AVAILABLE", "notice_compilation", "set_compiled", "use_compiled",
+           "warmup"]

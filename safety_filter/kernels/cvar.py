@@ -11,6 +11,10 @@ from __future__ import annotations
 import numba
 import numpy as np
 
+from . import notice_compilation
+
+notice_compilation()  # every kernel module imports this one: one stderr line when this process compiles a kernel
+
 SMALL = 32
 """Rows up to this length are sorted by insertion (stable, no allocation); longer ones by merge sort."""
 

@@ -1,0 +1,70 @@
+"""Compile (or load from the on-disk cache) the kernels a filter preset needs, ahead of its first use.
+
+    python -m safety_filter.kernels                      # the default preset (safety_filter.DEFAULT_PRESET)
+    python -m safety_filter.kernels --preset Proposed --preset "CBF(Cone)"
+    python -m safety_filter.kernels --all                # every kernel, on tiny inputs
+
+Each preset runs a few filtered steps of a ``CrowdNav-CVaR-v0`` env with obstacles close to the robot,
+which compiles exactly the kernels (and argument types) that preset calls; the cache then serves every
+later process. Prints one line per preset with its seconds.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+WARM_STEPS = 3
+"""Filtered steps per preset (the first compiles; the others run the compiled code)."""
+
+
+def warm_preset(preset: str, steps: int = WARM_STEPS) -> float:
+    """Run ``steps`` filtered steps of the preset on a dense scene; returns the seconds they took.
+
+    Raises:
+        ValueError: ``preset`` is not a name of :data:`safety_filter.PRESETS`.
+    """
+    import gymnasium as gym
+    import numpy as np
+
+    import crowd_gym
+    from safety_filter import PRESETS, SafetyFilterWrapper
+
+    if preset not in PRESETS:
+        raise ValueError(f"preset = {preset!r} is unknown; valid names: {list(PRESETS)}")
+    start = time.perf_counter()
+    env = SafetyFilterWrapper(gym.make(crowd_gym.ENV_ID, num_obstacles=20), preset)
+    obs, _ = env.reset(seed=0)
+    for _ in range(steps):
+        goal = obs["robot"][4:6] - obs["robot"][:2]  # towards the goal: the filter has work to do
+        obs, _, terminated, truncated, _ = env.step(np.clip(goal, -1.0, 1.0))
+        if terminated or truncated:
+            obs, _ = env.reset(seed=1)
+    env.close()
+    return time.perf_counter() - start
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Parse the command line and warm the requested presets (or every kernel)."""
+    from safety_filter import DEFAULT_PRESET, PRESETS, kernels
+
+    parser = argparse.ArgumentParser(prog="python -m safety_filter.kernels", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--preset", action="append", choices=list(PRESETS), metavar="NAME",
+                        help=f"a preset to warm (repeatable; default {DEFAULT_PRESET!r})")
+    parser.add_argument("--all", action="store_true", help="every kernel on tiny inputs instead")
+    args = parser.parse_args(argv)
+    if not kernels.NUMBA_AVAILABLE:
+        print("numba is not installed: the filter runs its numpy path, nothing to compile")
+        return
+    if args.all:
+        start = time.perf_counter()
+        kernels.warmup()
+        print(f"every kernel ready ({time.perf_counter() - start:.1f} s)")
+        return
+    for preset in args.preset or [DEFAULT_PRESET]:
+        print(f"kernels of {preset!r} ready ({warm_preset(preset):.1f} s)")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,52 @@
+"""When the filter's kernels compile: a one-line notice on a cache miss only, and the warm-up command."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from safety_filter import DEFAULT_PRESET, kernels
+from safety_filter.kernels import __main__ as warm
+
+ROOT = Path(__file__).resolve().parents[1]
+SMALL_KERNEL = ("import numpy as np\nfrom safety_filter.kernels import cvar\n"
+                "print(cvar.cvar_rows(np.ones((1, 3)), np.full((1, 3), 1 / 3), np.array([0.5]))[0])\n")
+
+pytestmark = pytest.mark.skipif(not kernels.NUMBA_AVAILABLE, reason="needs numba")
+
+
+def _run(code: str, cache: Path) -> subprocess.CompletedProcess:
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(cache), "PYTHONPATH": str(ROOT)}
+    return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, cwd=ROOT,
+                          timeout=600, check=True)
+
+
+def test_compiling_prints_one_notice_and_loading_from_the_cache_prints_none(tmp_path):
+    first = _run(SMALL_KERNEL, tmp_path)
+    assert first.stderr.count(kernels.COMPILE_NOTICE) == 1  # several kernels compiled, one line
+    assert [line for line in first.stderr.splitlines() if line.strip()] == [kernels.COMPILE_NOTICE]
+    assert any(tmp_path.rglob("*.nbi"))  # the compiled kernels went to the cache
+    second = _run(SMALL_KERNEL, tmp_path)
+    assert kernels.COMPILE_NOTICE not in second.stderr
+    assert second.stdout == first.stdout == "1.0\n"
+
+
+@pytest.mark.parametrize("module", ["batch", "exact", "search", "sound", "step"])
+def test_every_kernel_module_imports_the_one_that_installs_the_notice(module, tmp_path):
+    out = _run(f"import sys\nimport safety_filter.kernels.{module}\n"
+               "print('safety_filter.kernels.cvar' in sys.modules)\n", tmp_path)
+    assert out.stdout == "True\n"
+
+
+def test_warm_up_command_runs_the_default_preset(capsys):
+    warm.main([])
+    assert capsys.readouterr().out.startswith(f"kernels of {DEFAULT_PRESET!r} ready (")
+
+
+def test_warm_up_refuses_an_unknown_preset():
+    with pytest.raises(ValueError, match="preset = 'nope' is unknown"):
+        warm.warm_preset("nope")
