@@ -6,7 +6,7 @@ One episode loop (:mod:`crowd_bench.runner`) with two protocols, the method tabl
 parallel engines through joblib (:mod:`crowd_bench.engine`), TOML sweeps (:mod:`crowd_bench.sweep`),
 the paper's tables (:mod:`crowd_bench.paper`), reports (:mod:`crowd_bench.reports`) and the
 command-line tools (``crowd-cvar-benchmark``, ``crowd-cvar-evaluate``, ``crowd-cvar-train``,
-``crowd-cvar-render``; also ``python -m crowd_bench.benchmark`` and friends).
+``crowd-cvar-render``, ``crowd-cvar-demo``; also ``python -m crowd_bench.benchmark`` and friends).
 """
 
 from crowd_bench.methods import METHODS, Method, get_method

@@ -16,14 +16,14 @@ from pathlib import Path
 import numpy as np
 
 from crowd_bench.cli import HelpFormatter
-from crowd_bench.methods import METHODS, build, get_method, unavailable_reason
+from crowd_bench.methods import METHODS, Method, build, get_method, unavailable_reason
 from crowd_bench.runner import run_episode, settings_label
 from crowd_bench.schema import EnvKey, FilterKey, Protocol
 
 
-def record_episode(method: str, settings: dict, seed: int, frames_every: int = 1,
+def record_episode(method: str | Method, settings: dict, seed: int, frames_every: int = 1,
                    protocol: Protocol = Protocol.PAPER):
-    """Run one episode with rendering.
+    """Run one episode with rendering (``method``: a :data:`METHODS` name or a :class:`Method`).
 
     Returns:
         (record, per-step log dict of arrays, animation frames, the frame at the closest approach).
@@ -56,7 +56,8 @@ def record_episode(method: str, settings: dict, seed: int, frames_every: int = 1
         if len(log["t"]) % frames_every == 0:
             frames.append(env.render())
 
-    record = run_episode(env, policy, seed, protocol, method=method, settings=settings_label(settings),
+    name = method if isinstance(method, str) else method.name
+    record = run_episode(env, policy, seed, protocol, method=name, settings=settings_label(settings),
                          on_step=on_step)
     if len(log["t"]) % frames_every:
         frames.append(env.render())  # always end the animation on the final state

@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # One-command set-up and run on a fresh machine (Python >= 3.10 with venv).
-#   bash scripts/run.sh demo    # install, then the quick benchmark (Table I) and one rendered episode under out/quick
+#   bash scripts/run.sh demo    # install, then the demo under out/demo: the default filter vs no filter (table, GIF)
 #   bash scripts/run.sh test    # install, then the whole test suite
 #   bash scripts/run.sh setup   # install only (and compile the default filter preset's kernels into the cache)
 # The virtual environment lives in .venv (override with VENV=...).
@@ -38,9 +38,8 @@ case "${1:-}" in
     demo)
         setup
         shift
-        "$VENV/bin/crowd-cvar-benchmark" --quick "$@"
-        exec "$VENV/bin/crowd-cvar-render" --method Proposed --num-obstacles 20 --seed 10070 \
-            --frames-every 4 --out out/quick
+        # The paper's quick benchmark (Table I, 30 configurations) stays: crowd-cvar-benchmark --quick
+        exec "$VENV/bin/crowd-cvar-demo" "$@"
         ;;
     *)
         echo "usage: bash scripts/run.sh {demo|test|setup} [extra args]" >&2

@@ -119,7 +119,8 @@ def test_console_entry_points_exit_zero(monkeypatch):
     """Every console script of pyproject.toml exits 0: its ``main`` returns records for Python callers,
     which ``sys.exit`` would print and turn into exit status 1."""
     scripts = load_toml(ROOT / "pyproject.toml")["project"]["scripts"]
-    assert set(scripts) == {"crowd-cvar-benchmark", "crowd-cvar-evaluate", "crowd-cvar-train", "crowd-cvar-render"}
+    assert set(scripts) == {"crowd-cvar-benchmark", "crowd-cvar-evaluate", "crowd-cvar-train", "crowd-cvar-render",
+                            "crowd-cvar-demo"}
     for target in scripts.values():
         module_name, func = target.split(":")
         module = importlib.import_module(module_name)
