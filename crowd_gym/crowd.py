@@ -73,7 +73,7 @@ def social_forces(pos: np.ndarray, radii: np.ndarray, strength: float, force_ran
     pair_kernels.force_exponents(pos, np.ascontiguousarray(radii, dtype=np.float64), force_range, dist, exponent)
     np.exp(exponent, out=exponent)
     force = np.empty((batch, m, 2))
-    pair_kernels.force_sums(pos, dist, exponent, strength, force)
+    pair_kernels.force_sums(pos, dist, exponent, strength, np.zeros((m, m)), force)
     return force
 
 
@@ -88,7 +88,9 @@ def separate_overlaps(pos: np.ndarray, radii: np.ndarray) -> np.ndarray:
 
     pos = np.ascontiguousarray(pos, dtype=np.float64)
     out = np.empty_like(pos)
-    return out if pair_kernels.separate(pos, np.ascontiguousarray(radii, dtype=np.float64), out) else pos
+    radii = np.ascontiguousarray(radii, dtype=np.float64)
+    n = radii.shape[1]
+    return out if pair_kernels.separate(pos, radii, np.zeros((n, n)), out) else pos
 
 
 def sfm_velocity(

@@ -12,6 +12,8 @@ Compiled on first use and cached on disk (``cache=True``).
 
 from __future__ import annotations
 
+import math
+
 import numba
 import numpy as np
 
@@ -35,17 +37,20 @@ def force_exponents(pos: np.ndarray, radii: np.ndarray, force_range: float, dist
             for j in range(i + 1, m):
                 dx = pos[b, i, 0] - pos[b, j, 0]
                 dy = pos[b, i, 1] - pos[b, j, 1]
-                d = np.sqrt(dx * dx + dy * dy)
+                d = math.sqrt(dx * dx + dy * dy)
                 dist[b, q] = d
                 exponent[b, q] = (radii[b, j] + radii[b, i] - d) / force_range
                 q += 1
 
 
 @numba.njit(cache=True)
-def force_sums(pos: np.ndarray, dist: np.ndarray, expo: np.ndarray, strength: float, out: np.ndarray) -> None:
-    """Social force (B, M, 2) [m/s^2]: sum over j of A exp(.) / d_ij (p_i - p_j), from ``exp`` of the exponents."""
+def force_sums(pos: np.ndarray, dist: np.ndarray, expo: np.ndarray, strength: float, w: np.ndarray,
+               out: np.ndarray) -> None:
+    """Social force ``out`` (B, M, 2) [m/s^2]: sum over j of A exp(.) / d_ij (p_i - p_j), from ``exp`` of the exponents.
+
+    ``w`` (M, M) is scratch space with a zero diagonal.
+    """
     m = pos.shape[1]
-    w = np.zeros((m, m))
     for b in range(pos.shape[0]):
         q = 0
         for i in range(m):
@@ -65,14 +70,14 @@ def force_sums(pos: np.ndarray, dist: np.ndarray, expo: np.ndarray, strength: fl
 
 
 @numba.njit(cache=True)
-def separate(pos: np.ndarray, radii: np.ndarray, out: np.ndarray) -> bool:
+def separate(pos: np.ndarray, radii: np.ndarray, push: np.ndarray, out: np.ndarray) -> bool:
     """One symmetric contact-resolution pass from ``pos`` into ``out`` (B, N, 2); returns whether any pair touched.
 
     In a scene with an overlapping pair, agent i moves by sum over j of 0.5 overlap_ij / d_ij (p_i - p_j)
-    over its overlapping partners j; a scene without one is copied unchanged.
+    over its overlapping partners j; a scene without one is copied unchanged. ``push`` (N, N) is scratch
+    space with a zero diagonal.
     """
     n = radii.shape[1]
-    push = np.zeros((n, n))
     moved = False
     for b in range(radii.shape[0]):
         touching = False
@@ -80,7 +85,7 @@ def separate(pos: np.ndarray, radii: np.ndarray, out: np.ndarray) -> bool:
             for j in range(i + 1, n):
                 dx = pos[b, i, 0] - pos[b, j, 0]
                 dy = pos[b, i, 1] - pos[b, j, 1]
-                d = np.sqrt(dx * dx + dy * dy)
+                d = math.sqrt(dx * dx + dy * dy)
                 overlap = radii[b, j] + radii[b, i] - d
                 p = 0.0
                 if overlap > 0:
