@@ -3,7 +3,7 @@
 Every function takes a leading batch axis B of independent scenes (the single env passes B = 1, the
 vector env B = num_envs): positions (B, N, 2) [m], velocities (B, N, 2) [m/s], radii and speeds
 (B, N). There is no Python loop over scenes or obstacles (the pair passes, the social forces and the
-contact resolution, are compiled loops in :mod:`crowd_gym.pair_kernels`); every element is computed
+contact resolution, are compiled loops in :mod:`crowd_gym.kernels`); every element is computed
 exactly as it would be for one scene alone, so results do not depend on B (tested bit for bit). ORCA obstacles
 (``crowd_gym.orca``) step agents one by one through the RVO2 binding and exist in the single env only.
 
@@ -62,18 +62,18 @@ def squared_norm(v: np.ndarray) -> np.ndarray:
 def social_forces(pos: np.ndarray, radii: np.ndarray, strength: float, force_range: float) -> np.ndarray:
     """Sum over j != i of A exp((r_i + r_j - d_ij) / B) n_ij for agents ``pos`` (B, M, 2); (B, M, 2) [m/s^2].
 
-    One pass over the pairs of each scene (:mod:`crowd_gym.pair_kernels`), the exponentials by ``numpy.exp``.
+    One pass over the pairs of each scene (:mod:`crowd_gym.kernels`), the exponentials by ``numpy.exp``.
     """
-    from crowd_gym import pair_kernels
+    from crowd_gym import kernels
 
     pos = np.ascontiguousarray(pos, dtype=np.float64)
     batch, m = radii.shape
     dist = np.empty((batch, m * (m - 1) // 2))
     exponent = np.empty_like(dist)
-    pair_kernels.force_exponents(pos, np.ascontiguousarray(radii, dtype=np.float64), force_range, dist, exponent)
+    kernels.force_exponents(pos, np.ascontiguousarray(radii, dtype=np.float64), force_range, dist, exponent)
     np.exp(exponent, out=exponent)
     force = np.empty((batch, m, 2))
-    pair_kernels.force_sums(pos, dist, exponent, strength, np.zeros((m, m)), force)
+    kernels.force_sums(pos, dist, exponent, strength, np.zeros((m, m)), force)
     return force
 
 
@@ -81,16 +81,16 @@ def separate_overlaps(pos: np.ndarray, radii: np.ndarray) -> np.ndarray:
     """One symmetric contact-resolution pass over positions ``pos`` (B, N, 2) [m] with ``radii`` (B, N).
 
     Each overlapping pair is pushed apart along the line of centres by half the overlap each
-    (one pass over the pairs of each scene, :mod:`crowd_gym.pair_kernels`). Pedestrians do not walk
+    (one pass over the pairs of each scene, :mod:`crowd_gym.kernels`). Pedestrians do not walk
     through each other; the SFM alone cannot stop two fast obstacles meeting head-on within one step.
     """
-    from crowd_gym import pair_kernels
+    from crowd_gym import kernels
 
     pos = np.ascontiguousarray(pos, dtype=np.float64)
     out = np.empty_like(pos)
     radii = np.ascontiguousarray(radii, dtype=np.float64)
     n = radii.shape[1]
-    return out if pair_kernels.separate(pos, radii, np.zeros((n, n)), out) else pos
+    return out if kernels.separate(pos, radii, np.zeros((n, n)), out) else pos
 
 
 def sfm_velocity(

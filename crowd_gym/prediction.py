@@ -17,7 +17,6 @@ SAMPLINGS = ("truncated", "pdf_weighted")
 """How the L prediction offsets and their weights are drawn (``CrowdNavConfig.prediction_sampling``):
 "truncated" (the paper: truncated Gaussian, antithetic pairs, uniform weights 1/L) or "pdf_weighted" (the
 authors' code: untruncated i.i.d. Gaussian draws weighted by their own density)."""
-_XY = np.tile(np.arange(2), (1000, 1))  # rows of (x, y) indices: tiles a (..., 2) array along its last axis
 
 
 class Predictor(Protocol):
@@ -106,8 +105,7 @@ def constant_velocity(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Samples (..., N, L, 2) = p + dt v + offsets and horizon means (..., N, H, 2) = p + t_h v.
 
-    The sums run on (..., N, 2 L) and (..., N, 2 H) views (tiled x, y pairs), which numpy loops over
-    far faster than broadcasting over a trailing axis of length 2; each element is the same sum.
+    One compiled loop over the obstacles (:func:`crowd_gym.kernels.predict`).
 
     Args:
         positions: (..., N, 2) [m] (any leading batch axes).
@@ -116,14 +114,21 @@ def constant_velocity(
         dt: step [s].
         steps: (H, 1) look-ahead times t_h = h dt [s].
     """
+    from crowd_gym import kernels
+
     lead = positions.shape[:-1]
     num_samples, num_steps = offsets.shape[-2], steps.shape[0]
-    centre = positions + dt * velocities
-    samples = offsets.reshape(lead + (2 * num_samples,)) + centre.take(_XY[:num_samples].ravel(), axis=-1)
-    xy = _XY[:num_steps].ravel()
-    times = steps[:, 0].repeat(2)
-    horizon = positions.take(xy, axis=-1) + times * velocities.take(xy, axis=-1)
-    return samples.reshape(lead + (num_samples, 2)), horizon.reshape(lead + (num_steps, 2))
+    samples = np.empty(lead + (num_samples, 2))
+    horizon = np.empty(lead + (num_steps, 2))
+    kernels.predict(_rows(positions, (-1, 2)), _rows(velocities, (-1, 2)), _rows(offsets, (-1, num_samples, 2)),
+                    float(dt), np.ascontiguousarray(steps[:, 0], dtype=np.float64),
+                    samples.reshape(-1, num_samples, 2), horizon.reshape(-1, num_steps, 2))
+    return samples, horizon
+
+
+def _rows(a: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
+    """``a`` as a C-contiguous float64 array of ``shape``."""
+    return np.ascontiguousarray(a, dtype=np.float64).reshape(shape)
 
 
 def horizon_times(dt: float, horizon: int) -> np.ndarray:

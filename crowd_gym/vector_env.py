@@ -97,6 +97,8 @@ class CrowdNavVectorEnv(gym.vector.VectorEnv):
         self._horizon_times = horizon_times(cfg.dt, cfg.prediction_horizon)
         self._autoreset = np.zeros(self.num_envs, dtype=bool)
         self._needs_reset = True
+        self._noise_draws = np.zeros((self.num_envs, n, 2))  # standard normal draws, one row view per scene
+        self._noise_rows = list(self._noise_draws)
 
     @property
     def config(self) -> CrowdNavConfig:
@@ -215,10 +217,12 @@ class CrowdNavVectorEnv(gym.vector.VectorEnv):
         std = self._config.noise_std
         if std <= 0:
             return None
-        noise = np.zeros((self.num_envs, self._config.num_obstacles, 2))
-        for i in np.flatnonzero(active):
-            self._rngs[i].standard_normal(out=noise[i])
-        noise *= std
+        for rng, row, on in zip(self._rngs, self._noise_rows, active, strict=True):
+            if on:
+                rng.standard_normal(out=row)
+            else:
+                row.fill(0.0)
+        noise = self._noise_draws * std
         noise += 0.0  # exactly Generator.normal(0, std): 0 + std z (turns -0.0 into 0.0)
         return noise
 

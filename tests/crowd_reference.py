@@ -1,6 +1,7 @@
-"""The crowd's pair passes as they were written in numpy, before the compiled pair kernels.
+"""The crowd's pair passes and constant-velocity predictions as they were written in numpy, before the kernels.
 
-A reference for tests only: :mod:`crowd_gym.crowd` must give the same floating-point results bit for bit
+A reference for tests only: :mod:`crowd_gym.crowd` and :func:`crowd_gym.prediction.constant_velocity` must
+give the same floating-point results bit for bit
 (the committed result records depend on the obstacles' exact motion). Shapes as there: positions
 (B, N, 2) [m], radii (B, N) [m].
 """
@@ -58,3 +59,29 @@ def separate_overlaps(pos: np.ndarray, radii: np.ndarray) -> np.ndarray:
     return out
 
 
+_XY = np.tile(np.arange(2), (1000, 1))  # rows of (x, y) indices: tiles a (..., 2) array along its last axis
+
+
+def constant_velocity(
+    positions: np.ndarray, velocities: np.ndarray, offsets: np.ndarray, dt: float, steps: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Samples (..., N, L, 2) = p + dt v + offsets and horizon means (..., N, H, 2) = p + t_h v.
+
+    The sums run on (..., N, 2 L) and (..., N, 2 H) views (tiled x, y pairs), which numpy loops over
+    far faster than broadcasting over a trailing axis of length 2; each element is the same sum.
+
+    Args:
+        positions: (..., N, 2) [m] (any leading batch axes).
+        velocities: (..., N, 2) [m/s].
+        offsets: (..., N, L, 2) [m].
+        dt: step [s].
+        steps: (H, 1) look-ahead times t_h = h dt [s].
+    """
+    lead = positions.shape[:-1]
+    num_samples, num_steps = offsets.shape[-2], steps.shape[0]
+    centre = positions + dt * velocities
+    samples = offsets.reshape(lead + (2 * num_samples,)) + centre.take(_XY[:num_samples].ravel(), axis=-1)
+    xy = _XY[:num_steps].ravel()
+    times = steps[:, 0].repeat(2)
+    horizon = positions.take(xy, axis=-1) + times * velocities.take(xy, axis=-1)
+    return samples.reshape(lead + (num_samples, 2)), horizon.reshape(lead + (num_steps, 2))

@@ -1,4 +1,4 @@
-"""Compiled (numba) pair passes of the crowd: the social forces and the contact resolution.
+"""Compiled (numba) loops of the crowd: the pair passes (social forces, contact resolution) and the predictions.
 
 Each kernel visits every unordered pair of agents of a scene once (the pair terms are symmetric) and then
 sums the terms of agent i over j = 0, 1, ... in that order, the order of the numpy sum it replaced, so that
@@ -7,7 +7,8 @@ exponentials of the social force are taken by ``numpy.exp`` between the two soci
 are numpy's on every machine. Shapes: positions (B, M, 2) [m], radii (B, M) [m], pairs (B, M (M - 1) / 2)
 in the order (0, 1), (0, 2), ..., (1, 2), ...
 
-Compiled on first use and cached on disk (``cache=True``).
+:func:`predict` writes the constant-velocity samples and horizon means with the same sums as the numpy
+code it replaced. Compiled on first use and cached on disk (``cache=True``).
 """
 
 from __future__ import annotations
@@ -108,3 +109,28 @@ def separate(pos: np.ndarray, radii: np.ndarray, push: np.ndarray, out: np.ndarr
             out[b, i, 0] = pos[b, i, 0] + sx
             out[b, i, 1] = pos[b, i, 1] + sy
     return moved
+
+
+@numba.njit(cache=True)
+def predict(pos: np.ndarray, vel: np.ndarray, offsets: np.ndarray, dt: float, times: np.ndarray,
+            samples: np.ndarray, horizon: np.ndarray) -> None:
+    """Samples ``samples`` (K, L, 2) = (p + dt v) + offsets and horizon means ``horizon`` (K, H, 2) = p + t_h v.
+
+    Args:
+        pos: (K, 2) positions [m].
+        vel: (K, 2) velocities [m/s].
+        offsets: (K, L, 2) sample offsets [m].
+        dt: step [s].
+        times: (H,) look-ahead times [s].
+        samples: (K, L, 2) output.
+        horizon: (K, H, 2) output.
+    """
+    for k in range(pos.shape[0]):
+        cx = pos[k, 0] + dt * vel[k, 0]
+        cy = pos[k, 1] + dt * vel[k, 1]
+        for j in range(offsets.shape[1]):
+            samples[k, j, 0] = offsets[k, j, 0] + cx
+            samples[k, j, 1] = offsets[k, j, 1] + cy
+        for h in range(times.shape[0]):
+            horizon[k, h, 0] = pos[k, 0] + times[h] * vel[k, 0]
+            horizon[k, h, 1] = pos[k, 1] + times[h] * vel[k, 1]

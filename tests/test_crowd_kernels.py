@@ -1,8 +1,8 @@
-"""The compiled pair passes of the crowd equal the numpy code they replaced, bit for bit.
+"""The compiled loops of the crowd equal the numpy code they replaced, bit for bit.
 
-The committed result records depend on the obstacles' exact motion, so the social forces and the contact
-resolution must be the same floating-point numbers as the numpy reference (:mod:`crowd_reference`), on
-random crowds and on whole vector-env trajectories.
+The committed result records depend on the obstacles' exact motion and predictions, so the social forces,
+the contact resolution and the constant-velocity predictions must be the same floating-point numbers as the
+numpy reference (:mod:`crowd_reference`), on random inputs and on whole vector-env trajectories.
 """
 
 from __future__ import annotations
@@ -12,7 +12,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
-from crowd_gym import ENV_ID, crowd
+from crowd_gym import ENV_ID, crowd, prediction, vector_env
 
 NATIVE = "vector_entry_point"
 
@@ -65,6 +65,17 @@ def test_contact_pass_without_contacts_returns_the_positions_unchanged():
     assert same_bits(crowd.separate_overlaps(pos, radii), pos)
 
 
+@pytest.mark.parametrize("lead", [(1, 5), (64, 20), (7,), (3, 4, 2)])
+def test_constant_velocity_predictions_equal_the_numpy_reference(lead):
+    rng = np.random.default_rng(len(lead) * 7 + lead[0])
+    pos, vel = rng.uniform(-5, 5, lead + (2,)), rng.uniform(-1.5, 1.5, lead + (2,))
+    offsets = rng.normal(0.0, 0.05, lead + (20, 2))
+    steps = prediction.horizon_times(0.1, 5)
+    for a, b in zip(prediction.constant_velocity(pos, vel, offsets, 0.1, steps),
+                    reference.constant_velocity(pos, vel, offsets, 0.1, steps), strict=True):
+        assert same_bits(a, b)
+
+
 def _rollout(steps: int, seed: int, **overrides) -> list:
     """Every output of a native vector env under seeded random actions, step by step."""
     envs = gym.make_vec(ENV_ID, num_envs=8, vectorization_mode=NATIVE, **overrides)
@@ -101,6 +112,7 @@ def test_vector_env_trajectories_equal_those_of_the_numpy_reference(monkeypatch,
 
     monkeypatch.setattr(crowd, "social_forces", reference.social_forces)
     monkeypatch.setattr(crowd, "separate_overlaps", counted)
+    monkeypatch.setattr(vector_env, "constant_velocity", reference.constant_velocity)
     ref = _rollout(150, 7, **overrides)
     assert len(contacts) == 150 and any(contacts)  # the reference ran, contacts included
     for k, (a, b) in enumerate(zip(fused, ref, strict=True)):
