@@ -5,8 +5,9 @@
 Times, in this process: the imports, building ``SafetyFilterWrapper(gym.make(...), preset)`` (the default
 preset unless ``--preset``), ``reset`` and the first ``step`` (where the filter's compiled kernels are
 compiled, or loaded from the on-disk cache), then a second step for comparison. ``--clear-cache`` first
-deletes the kernels' on-disk compilation cache (``*.nbi`` / ``*.nbc`` under ``safety_filter/kernels``):
-the state right after installing.
+deletes the on-disk compilation cache of the filter's and the env's kernels (``*.nbi`` / ``*.nbc`` under
+``safety_filter/kernels`` and ``crowd_gym``): the state right after installing. A process that compiles the
+filter's kernels says so on stderr.
 """
 
 from __future__ import annotations
@@ -17,14 +18,20 @@ import os
 import time
 from pathlib import Path
 
+KERNEL_PACKAGES = ("safety_filter.kernels", "crowd_gym")
+"""The packages whose numba kernels a filtered step compiles."""
+
 
 def kernel_cache_files() -> list[Path]:
-    """The numba cache files (index ``.nbi`` and data ``.nbc``) of the filter's kernels."""
-    spec = importlib.util.find_spec("safety_filter.kernels")
-    if spec is None or not spec.submodule_search_locations:
-        raise ValueError("safety_filter.kernels is not importable: install the package first")
-    folder = Path(next(iter(spec.submodule_search_locations)))
-    return sorted(p for p in folder.rglob("*") if p.suffix in (".nbi", ".nbc"))
+    """The numba cache files (index ``.nbi`` and data ``.nbc``) of the filter's and the env's kernels."""
+    files: list[Path] = []
+    for name in KERNEL_PACKAGES:
+        spec = importlib.util.find_spec(name)
+        if spec is None or not spec.submodule_search_locations:
+            raise ValueError(f"{name} is not importable: install the package first")
+        folder = Path(next(iter(spec.submodule_search_locations)))
+        files += [p for p in folder.rglob("*") if p.suffix in (".nbi", ".nbc")]
+    return sorted(files)
 
 
 def main() -> None:

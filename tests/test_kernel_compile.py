@@ -50,3 +50,10 @@ def test_warm_up_command_runs_the_default_preset(capsys):
 def test_warm_up_refuses_an_unknown_preset():
     with pytest.raises(ValueError, match="preset = 'nope' is unknown"):
         warm.warm_preset("nope")
+
+
+def test_first_step_benchmark_script_runs_as_a_file():
+    done = subprocess.run([sys.executable, str(ROOT / "scripts" / "bench_first_step.py"), "--help"],
+                          capture_output=True, text=True, env={**os.environ, "PYTHONPATH": str(ROOT)}, cwd=ROOT,
+                          timeout=120, check=False)
+    assert done.returncode == 0 and "--clear-cache" in done.stdout, done.stderr
