@@ -5,8 +5,9 @@
     python -m safety_filter.kernels --all                # every kernel, on tiny inputs
 
 Each preset runs a few filtered steps of a ``CrowdNav-CVaR-v0`` env with obstacles close to the robot,
-which compiles exactly the kernels (and argument types) that preset calls; the cache then serves every
-later process. Prints one line per preset with its seconds.
+which compiles exactly the kernels (and argument types) that preset calls, plus the CVaR kernel that only
+hard steps reach (the fallback, the certificates); the cache then serves every later process. Prints one
+line per preset with its seconds.
 """
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ def warm_preset(preset: str, steps: int = WARM_STEPS) -> float:
     import numpy as np
 
     import crowd_gym
-    from safety_filter import PRESETS, SafetyFilterWrapper
+    from safety_filter import PRESETS, SafetyFilterWrapper, risk
 
     if preset not in PRESETS:
         raise ValueError(f"preset = {preset!r} is unknown; valid names: {list(PRESETS)}")
@@ -41,6 +42,7 @@ def warm_preset(preset: str, steps: int = WARM_STEPS) -> float:
         if terminated or truncated:
             obs, _ = env.reset(seed=1)
     env.close()
+    risk.cvar(np.zeros((1, 2)), np.full((1, 2), 0.5), 0.5)  # the CVaR of the fallback and the certificates
     return time.perf_counter() - start
 
 
