@@ -6,7 +6,7 @@ One episode loop (:mod:`crowd_bench.runner`) with two protocols, the method tabl
 parallel engines through joblib (:mod:`crowd_bench.engine`), TOML sweeps (:mod:`crowd_bench.sweep`),
 the paper's tables (:mod:`crowd_bench.paper`, written by :mod:`crowd_bench.experiments`), reports
 (:mod:`crowd_bench.reports`) and the command-line tools (``crowd-cvar-benchmark``, ``crowd-cvar-evaluate``,
-``crowd-cvar-train``, ``crowd-cvar-render``; also ``python -m crowd_bench.benchmark`` and friends).
+``crowd-cvar-train``, ``crowd-cvar-render``, ``crowd-cvar-demo``; also ``python -m crowd_bench.benchmark`` and friends).
 
 Layers, lowest first; a module imports only modules of its own layer or of lower ones (also inside
 functions and for type hints), and no import circle exists (``tests/test_import_graph.py`` checks both):
@@ -16,7 +16,8 @@ functions and for type hints), and no import circle exists (``tests/test_import_
 * run: ``freeze``, ``runner``, ``vector_runner``, ``engine``, ``store``, ``harness`` (running episodes, storing
   records).
 * report: ``metrics``, ``reports``, ``experiments`` (aggregates, tables and plots from records).
-* cli: ``cli``, ``sweep``, ``benchmark``, ``evaluate``, ``train``, ``render`` (the commands and their options).
+* cli: ``cli``, ``sweep``, ``benchmark``, ``evaluate``, ``train``, ``render``, ``demo`` (the commands and their
+  options).
 """
 
 from crowd_bench.methods import METHODS, Method, get_method

@@ -22,7 +22,7 @@ CROWD_BENCH_LAYERS: dict[str, int] = {
     **dict.fromkeys(("schema", "seeds", "toml_file", "paper", "profiles", "methods", "records", "fixed_beta"), 0),
     **dict.fromkeys(("freeze", "runner", "vector_runner", "engine", "store", "harness"), 1),
     **dict.fromkeys(("metrics", "reports", "experiments"), 2),
-    **dict.fromkeys(("cli", "sweep", "benchmark", "evaluate", "train", "render"), 3),
+    **dict.fromkeys(("cli", "sweep", "benchmark", "evaluate", "train", "render", "demo"), 3),
 }
 """crowd_bench's layers (spec 0 -> run 1 -> report 2 -> cli 3), as its package docstring lists them."""
 
