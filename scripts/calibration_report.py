@@ -3,7 +3,9 @@
     crowd-cvar-benchmark --sweep sweeps/deploy_figure3.toml --out docs/results/deploy --vector-envs 16
     crowd-cvar-benchmark --sweep sweeps/deploy_calibrated_figure3.toml --out docs/results/deploy
     crowd-cvar-benchmark --sweep sweeps/deploy_out_of_model.toml --out docs/results/deploy
-    python -m scripts.calibration_report                 # the two tables of docs/results.md
+    crowd-cvar-benchmark --sweep sweeps/deploy_table1.toml --out docs/results/deploy
+    crowd-cvar-benchmark --sweep sweeps/deploy_calibrated_rl.toml --out docs/results/deploy
+    python -m scripts.calibration_report                 # the three tables of docs/results.md
 
 Reads ``docs/results/deploy/records.csv`` (no episode is run) and prints, with 95% Wilson intervals:
 
@@ -11,7 +13,9 @@ Reads ``docs/results/deploy/records.csv`` (no episode is run) and prints, with 9
    (seeds 30000..30059): SR, CR, timeouts, and the episodes whose collision came within 10 steps after a
    fallback (``fallback_contact``);
 2. the out-of-model matrix (``sweeps/deploy_out_of_model.toml``): per cell SR, CR, timeouts and the pooled
-   miscoverage of the calibrated set.
+   miscoverage of the calibrated set;
+3. the shipped holonomic RL policies behind the calibrated and behind the sound filter at Table I's setting
+   (``sweeps/deploy_calibrated_rl.toml`` and ``sweeps/deploy_table1.toml``, 120 test configurations).
 """
 
 from __future__ import annotations
@@ -20,7 +24,7 @@ import argparse
 from collections import defaultdict
 from pathlib import Path
 
-from crowd_bench.methods import get_method
+from crowd_bench.methods import HOLONOMIC_RL_POLICIES, get_method
 from crowd_bench.metrics import wilson_interval
 from crowd_bench.records import EpisodeRecord
 from crowd_bench.runner import EpisodeSpec
@@ -110,17 +114,34 @@ def matrix_table(by_key: dict[str, EpisodeRecord], configs: int) -> str:
     return "\n".join(lines)
 
 
+def rl_table(by_key: dict[str, EpisodeRecord], configs: int) -> str:
+    """Table 3 of the module docstring."""
+    lines = ["| policy | episodes | calibrated SR | calibrated CR | sound SR | sound CR |", "|" + "---|" * 6]
+    env = {"noise_std": 0.05, "num_obstacles": 5}
+    for name, _ in HOLONOMIC_RL_POLICIES:
+        cal = _records(by_key, f"{name} + calibrated filter", env, configs)
+        snd = _records(by_key, f"{name} + sound filter", env, configs)
+        if not cal:
+            continue
+        c, d = _summary(cal), _summary(snd) if snd else ("-",) * 4
+        lines.append(f"| {name} | {len(cal)} | {c[0]} | {c[1]} | {d[0]} | {d[1]} |")
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> int:
-    """Print both tables."""
+    """Print the three tables."""
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--records", type=Path, default=ROOT / "docs" / "results" / "deploy" / "records.csv")
     parser.add_argument("--figure3-configs", type=int, default=60)
     parser.add_argument("--matrix-configs", type=int, default=40)
+    parser.add_argument("--rl-configs", type=int, default=120)
     args = parser.parse_args(argv)
     by_key = {r.key: r for r in read_records(args.records)}
     print(figure3_table(by_key, args.figure3_configs))
     print()
     print(matrix_table(by_key, args.matrix_configs))
+    print()
+    print(rl_table(by_key, args.rl_configs))
     return 0
 
 

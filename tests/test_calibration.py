@@ -352,8 +352,10 @@ def test_calibration_report_regenerates_from_the_committed_records(capsys):
 
     assert main([]) == 0
     out = capsys.readouterr().out
-    figure3, matrix = out.strip().split("\n\n")
+    figure3, matrix, rl = out.strip().split("\n\n")
     rows = [line for line in figure3.splitlines()[2:] if line.startswith("|")]
     assert len(rows) == 11 and all(row.split("|")[3].strip() == "60" for row in rows)
     cells = [line for line in matrix.splitlines()[2:] if line.startswith("|")]
     assert len(cells) == 28 and all(cell.split("|")[4].strip() == "40" for cell in cells)
+    policies = [line for line in rl.splitlines()[2:] if line.startswith("|")]
+    assert len(policies) == 4 and all(row.split("|")[2].strip() == "120" for row in policies)
