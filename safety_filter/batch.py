@@ -29,120 +29,40 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any
+from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
-from . import barriers, kernels, risk
+from . import barriers, kernels, risk, sound_compiled
 from .calibration import CONFIG_FIELDS as CALIBRATION_CONFIG
-from .calibration import INFO_FIELDS as CALIBRATION_INFO
 from .config import FilterConfig
-from .problem import OBS_KEYS, check_values, nominal_array, observation_array
+from .info import (
+    CERTIFICATE_INFO,
+    ENGINE_INFO,
+    BatchInfo,
+    FilterInfo,
+    certificate_arrays,
+    empty_batch,
+    engine_info_fields,
+    extra_array,
+    write_env,
+)
+from .problem import ParsedBatch, parse_batch
+from .step_model import StepFilter, StepModel
 
-if TYPE_CHECKING:  # pragma: no cover
-    from .filter import FilterInfo, SafetyFilter, StepModel
+__all__ = ["FUSED", "STATUS", "BatchInfo", "compiled_step", "compiled_supports", "engine_info_fields",
+           "fast_path_supports", "filter_batch"]
 
 STATUS = ("solved", "infeasible", "max_iterations", "no_obstacles")
 """Statuses the compiled path can report (the reference path may report others)."""
 
-_KNOWN_INFO = (
-    "beta_k", "beta_bar_u", "feasible", "intervened", "u_nominal", "u_safe", "status", "num_solves", "solve_time",
-    "num_in_range", "in_range", "h_k", "cvar", "delta", "r_safe", "levels", "beta_bar_u_per_obstacle", "violation",
-    "problem",
-)
-_CERT_INFO = ("certified", "fallback", "rhs", "cvar_dist", "cvar_true", "margin", "liveness_bias")
-"""``FilterInfo`` fields the compiled path adds after its decision (as :meth:`SafetyFilter.filter` reports them):
-every env of a batch reports them, in ``BatchInfo.extra``."""
 _KNOWN_CONFIG = frozenset({
     "barrier", "kappa", "zone_variant", "v_est", "margin", "gamma", "h_k_obstacle", "risk", "beta", "beta_u",
     "derive_beta_bar", "beta_max", "beta_bar_scope", "delta_tail", "adaptive_search", "num_candidates",
     "bisection_tol", "relinearize_iters", "linearization_restarts", "restart_grid", "max_obstacles", "solver",
     "solver_options", "tol", "on_infeasible", "fallback", *CALIBRATION_CONFIG,
 })
-
-
-@dataclass
-class BatchInfo:
-    """What one batched filter step did, per env (leading axis B; R observation rows per env).
-
-    Same meaning as the fields of :class:`~safety_filter.filter.FilterInfo`, stacked:
-
-    Attributes:
-        beta_k, beta_bar_u, violation, solve_time: float arrays (B,); ``solve_time`` [s] is the
-            wall time of the whole batch divided by B (the reference path's own time for envs it served).
-        feasible, intervened: bool arrays (B,).
-        u_nominal, u_safe: (B, 2).
-        status: str array (B,).
-        num_solves, num_in_range: int arrays (B,).
-        in_range: bool (B, R); h_k, cvar, delta, r_safe, levels, beta_bar_u_per_obstacle: (B, R), NaN
-            where a row is not in range.
-        reference: bool (B,): the env took the reference path (``SafetyFilter.filter``).
-        extra: the further per-env fields of ``FilterInfo`` (``certified``, ``fallback``, ``rhs``,
-            ``cvar_dist``, ``cvar_true``, ``margin``, ``liveness_bias``), stacked (B, ...), for every env.
-        phase_time: wall time of the whole batch per phase [s]: "parse", "linearize" (vectorised
-            numpy), "decide" (compiled loop), "pack" (the info arrays), "reference" (envs on the
-            reference path).
-    """
-
-    beta_k: np.ndarray
-    beta_bar_u: np.ndarray
-    feasible: np.ndarray
-    intervened: np.ndarray
-    u_nominal: np.ndarray
-    u_safe: np.ndarray
-    status: np.ndarray
-    num_solves: np.ndarray
-    solve_time: np.ndarray
-    num_in_range: np.ndarray
-    in_range: np.ndarray
-    h_k: np.ndarray
-    cvar: np.ndarray
-    delta: np.ndarray
-    r_safe: np.ndarray
-    levels: np.ndarray
-    beta_bar_u_per_obstacle: np.ndarray
-    violation: np.ndarray
-    reference: np.ndarray
-    extra: dict[str, np.ndarray] = field(default_factory=dict)
-    phase_time: dict[str, float] = field(default_factory=dict)
-
-    def __len__(self) -> int:
-        return int(self.beta_k.shape[0])
-
-    def as_dict(self) -> dict[str, np.ndarray]:
-        """Dict of the (B, ...) arrays (``extra`` merged in), for a vector env's ``info``."""
-        out = {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name not in ("extra", "phase_time")}
-        out.update(self.extra)
-        return out
-
-    def env(self, i: int) -> dict[str, Any]:
-        """Env ``i``'s entries as Python scalars and arrays (the layout of ``FilterInfo.as_dict``)."""
-        out: dict[str, Any] = {}
-        for key, value in self.as_dict().items():
-            item = value[i]
-            out[key] = item.copy() if isinstance(item, np.ndarray) else item.item() if hasattr(item, "item") else item
-        return out
-
-
-def _empty(b: int, rows: int) -> BatchInfo:
-    nan1, nan2 = np.full(b, np.nan), np.full((b, rows), np.nan)
-    return BatchInfo(
-        beta_k=nan1.copy(), beta_bar_u=nan1.copy(), feasible=np.zeros(b, bool), intervened=np.zeros(b, bool),
-        u_nominal=np.zeros((b, 2)), u_safe=np.zeros((b, 2)), status=np.full(b, "", dtype="<U32"),
-        num_solves=np.zeros(b, np.int64), solve_time=np.zeros(b), num_in_range=np.zeros(b, np.int64),
-        in_range=np.zeros((b, rows), bool), h_k=nan2.copy(), cvar=nan2.copy(), delta=nan2.copy(),
-        r_safe=nan2.copy(), levels=nan2.copy(), beta_bar_u_per_obstacle=nan2.copy(), violation=np.zeros(b),
-        reference=np.zeros(b, bool),
-    )
-
-
-def _write(info: BatchInfo, i: int, finfo: FilterInfo) -> None:
-    """Store one reference-path ``FilterInfo`` as env ``i``."""
-    for name in _KNOWN_INFO:
-        if name != "problem":
-            getattr(info, name)[i] = getattr(finfo, name)
-    info.reference[i] = True
 
 
 def fast_path_supports(config: FilterConfig, info_fields: tuple[str, ...]) -> bool:
@@ -158,7 +78,7 @@ def fast_path_supports(config: FilterConfig, info_fields: tuple[str, ...]) -> bo
         return cached[1]
     ok = config.solver == "exact" and config.relinearize_iters == 0
     ok = ok and config.formulation == "paper" and not config.liveness
-    ok = ok and all(name in _KNOWN_INFO or name in _CERT_INFO for name in info_fields)
+    ok = ok and all(name in ENGINE_INFO or name in CERTIFICATE_INFO for name in info_fields)
     if ok:
         defaults = FilterConfig()
         ok = all(
@@ -175,64 +95,7 @@ def fast_path_supports(config: FilterConfig, info_fields: tuple[str, ...]) -> bo
 _SUPPORT_CACHE: dict[int, tuple[FilterConfig, bool]] = {}
 
 
-@dataclass(frozen=True)
-class _Batch:
-    """The parsed batch: float64 arrays with a leading axis B (R rows, L samples)."""
-
-    robot: np.ndarray  # (B, 7)
-    obstacles: np.ndarray  # (B, R, 5)
-    in_range: np.ndarray  # (B, R) bool
-    samples: np.ndarray  # (B, R, L, 2)
-    weights: np.ndarray  # (B, R, L), normalised on in-range rows (uniform elsewhere)
-    u_nominal: np.ndarray  # (B, 2)
-
-
-def _parse(observations: dict[str, Any], u_nominal: np.ndarray, max_obstacles: int | None) -> _Batch:
-    """Vectorised :meth:`Scene.from_observation` over the batch (same checks, same messages + env index)."""
-    arrays: dict[str, np.ndarray] = {}
-    for key in OBS_KEYS:
-        try:
-            value = observations[key]
-        except KeyError:
-            raise ValueError(f"observation is missing key {key!r}; required keys: {list(OBS_KEYS)}") from None
-        arrays[key] = observation_array(key, value, batched=True)
-    robot, obs, mask = arrays["robot"], arrays["obstacles"], arrays["obstacle_mask"]
-    samples, weights = arrays["prediction_samples"], arrays["prediction_weights"]
-    if robot.ndim != 2 or robot.shape[1] != 7:
-        raise ValueError(f"observation['robot'] has shape {robot.shape}; expected (B, 7)")
-    b = robot.shape[0]
-    if obs.ndim != 3 or obs.shape[0] != b or obs.shape[2] != 5:
-        raise ValueError(f"observation['obstacles'] has shape {obs.shape}; expected ({b}, N, 5)")
-    rows = obs.shape[1]
-    if mask.shape != (b, rows):
-        raise ValueError(f"observation['obstacle_mask'] has shape {mask.shape}; expected ({b}, {rows})")
-    if samples.ndim != 4 or samples.shape[:2] != (b, rows) or samples.shape[3] != 2:
-        raise ValueError(f"observation['prediction_samples'] has shape {samples.shape}; expected ({b}, {rows}, L, 2)")
-    if weights.shape != samples.shape[:3]:
-        raise ValueError(f"observation['prediction_weights'] has shape {weights.shape}; expected {samples.shape[:3]}")
-    check_values(robot, obs, mask, batched=True)
-    u = nominal_array(u_nominal, (b, 2))
-    in_range = mask > 0.5
-    if max_obstacles is not None:
-        dist = np.linalg.norm(obs[..., 0:2] - robot[:, None, 0:2], axis=-1)
-        rank = np.argsort(np.argsort(np.where(in_range, dist, np.inf), axis=1, kind="stable"), axis=1)
-        in_range &= rank < max_obstacles
-    total = weights.sum(axis=2)
-    if weights.min(initial=0.0) < 0 or (total <= 0).any():  # checked on the in-range rows only
-        negative = in_range & (weights < 0).any(axis=2)
-        if negative.any():
-            env = int(np.argmax(negative.any(axis=1)))
-            raise ValueError(f"observation['prediction_weights'] has negative entries (env {env})")
-        empty = in_range & (total <= 0)
-        if empty.any():
-            env = int(np.argmax(empty.any(axis=1)))
-            raise ValueError(f"observation['prediction_weights'] has an in-range row that sums to 0 (env {env})")
-    L = weights.shape[2]
-    w = np.where(in_range[..., None], weights / np.where(in_range, total, 1.0)[..., None], 1.0 / max(L, 1))
-    return _Batch(robot, obs, in_range, samples, w, u)
-
-
-def filter_batch(sf: SafetyFilter, observations: dict[str, Any], u_nominal: np.ndarray,
+def filter_batch(sf: StepFilter, observations: dict[str, Any], u_nominal: np.ndarray,
                  compiled: bool | None = None) -> tuple[np.ndarray, BatchInfo]:
     """Filter a batch; see the module docstring and :meth:`SafetyFilter.filter_batch`.
 
@@ -247,19 +110,17 @@ def filter_batch(sf: SafetyFilter, observations: dict[str, Any], u_nominal: np.n
     """
     t0 = time.perf_counter()
     info_fields = engine_info_fields()
-    batch = _parse(observations, u_nominal, sf.config.max_obstacles)
+    batch = parse_batch(observations, u_nominal, sf.config.max_obstacles)
     b, rows = batch.in_range.shape
     phases = {"parse": time.perf_counter() - t0, "linearize": 0.0, "decide": 0.0, "reference": 0.0}
     if b == 0:
-        return np.zeros((0, 2)), _empty(0, rows)
+        return np.zeros((0, 2)), empty_batch(0, rows)
     if sf.config.formulation == "sound" and kernels.use_compiled(compiled):
-        from . import sound_compiled
-
         if sound_compiled.supports(sf.config, info_fields):
             return sound_compiled.filter_batch(sf, observations, batch, info_fields, phases, t0)
     if not (kernels.use_compiled(compiled) and fast_path_supports(sf.config, info_fields)):
         t1 = time.perf_counter()
-        u, info = _reference(sf, observations, batch, range(b), _empty(b, rows), info_fields, all_envs=True)
+        u, info = _reference(sf, observations, batch, range(b), empty_batch(b, rows), info_fields, all_envs=True)
         phases["reference"] = time.perf_counter() - t1
         info.phase_time = phases
         return u, info
@@ -288,7 +149,7 @@ def filter_batch(sf: SafetyFilter, observations: dict[str, Any], u_nominal: np.n
     return info.u_safe.copy(), info
 
 
-def _without_restarts(sf: SafetyFilter) -> SafetyFilter:
+def _without_restarts(sf: StepFilter) -> StepFilter:
     """``sf`` with ``linearization_restarts = 0`` (same dynamics), cached per filter."""
     cached = _NO_RESTARTS.get(id(sf))
     if cached is not None and cached[0] is sf:
@@ -303,39 +164,10 @@ def _without_restarts(sf: SafetyFilter) -> SafetyFilter:
 _NO_RESTARTS: dict[int, tuple[Any, Any]] = {}
 
 
-def engine_info_fields() -> tuple[str, ...]:
-    """The ``FilterInfo`` fields a step engine fills (the calibration layer's are filled above it)."""
-    from .filter import FilterInfo
-
-    return tuple(name for name in FilterInfo.__dataclass_fields__ if name not in CALIBRATION_INFO)
-
-
-def _extra_array(info: BatchInfo, name: str, value: Any) -> np.ndarray:
-    """The (B, ...) array of ``info.extra[name]``, allocated (NaN / False) from one env's ``value``."""
-    if name not in info.extra:
-        b = info.u_safe.shape[0]
-        sample = np.asarray(value)
-        fill = False if sample.dtype == bool else np.nan
-        info.extra[name] = np.full((b, *sample.shape), fill, dtype=bool if sample.dtype == bool else float)
-    return info.extra[name]
-
-
-def _certificate_arrays(info: BatchInfo) -> dict[str, np.ndarray]:
-    """``info.extra``'s certification arrays (:data:`_CERT_INFO`), allocated where missing."""
-    b, rows = info.in_range.shape
-    extra = info.extra
-    for name, shape, fill in (("certified", (), False), ("fallback", (), False), ("rhs", (rows,), np.nan),
-                              ("cvar_dist", (rows,), np.nan), ("cvar_true", (rows,), np.nan),
-                              ("margin", (rows,), np.nan), ("liveness_bias", (2,), np.nan)):
-        if name not in extra:
-            extra[name] = np.full((b, *shape), fill, dtype=bool if shape == () else float)
-    return extra
-
-
-def _store_certificate(sf: SafetyFilter, info: BatchInfo, envs: np.ndarray, cvar_true: np.ndarray,
+def _store_certificate(sf: StepFilter, info: BatchInfo, envs: np.ndarray, cvar_true: np.ndarray,
                        cvar_dist: np.ndarray, certified: np.ndarray) -> None:
     """Write the certification fields of ``envs`` (E,) from their true and distance CVaR (E, R) and verdict (E,)."""
-    extra = _certificate_arrays(info)
+    extra = certificate_arrays(info)
     in_range = info.in_range[envs]
     rhs = (1.0 - sf.config.gamma) * info.h_k[envs]
     extra["certified"][envs] = certified
@@ -347,8 +179,8 @@ def _store_certificate(sf: SafetyFilter, info: BatchInfo, envs: np.ndarray, cvar
     extra["liveness_bias"][envs] = 0.0
 
 
-def _certify_fast(sf: SafetyFilter, batch: _Batch, info: BatchInfo, envs: np.ndarray) -> None:
-    """The certification fields (:data:`_CERT_INFO`) of ``envs``, in one vectorised evaluation.
+def _certify_fast(sf: StepFilter, batch: ParsedBatch, info: BatchInfo, envs: np.ndarray) -> None:
+    """The certification fields (:data:`CERTIFICATE_INFO`) of ``envs``, in one vectorised evaluation.
 
     The envs are those the compiled path decided; the fields are those ``filter`` reports
     (:func:`safety_filter.certify.certify` on the paper formulation's one family).
@@ -359,7 +191,7 @@ def _certify_fast(sf: SafetyFilter, batch: _Batch, info: BatchInfo, envs: np.nda
     tolerances ``certify_tol (1 + |rhs|)`` (barrier) and ``certify_tol`` (contact). The fused kernel does the
     same check per env (:func:`safety_filter.kernels.step.step`); tests compare the two.
     """
-    _certificate_arrays(info)
+    certificate_arrays(info)
     if envs.size == 0:
         return
     cfg = sf.config
@@ -395,24 +227,24 @@ def _reference(sf, observations, batch, envs, info, info_fields, all_envs) -> tu
     Its extra fields too: every ``FilterInfo`` field the compiled path does not fill, stacked in
     ``info.extra``; ``all_envs`` is kept for the callers.
     """
-    extras = [name for name in info_fields if name not in _KNOWN_INFO]
+    extras = [name for name in info_fields if name not in ENGINE_INFO]
     shared = sf.liveness
     try:
         for i in envs:
             obs_i = {k: np.asarray(v)[i] for k, v in observations.items()}
             sf.liveness = sf.env_liveness(int(i))  # each env keeps its own stall history
             _, finfo = sf.step(obs_i, batch.u_nominal[i])  # calibrated already (SafetyFilter.filter_batch)
-            _write(info, int(i), finfo)
+            write_env(info, int(i), finfo)
             for name in extras:
                 value = getattr(finfo, name)
                 if isinstance(value, (bool, int, float, np.ndarray, np.bool_, np.floating)):
-                    _extra_array(info, name, value)[i] = value
+                    extra_array(info, name, value)[i] = value
     finally:
         sf.liveness = shared
     return info.u_safe.copy(), info
 
 
-def _linearize(sf: SafetyFilter, batch: _Batch, u_lin: np.ndarray, samples: np.ndarray) -> dict[str, np.ndarray]:
+def _linearize(sf: StepFilter, batch: ParsedBatch, u_lin: np.ndarray, samples: np.ndarray) -> dict[str, np.ndarray]:
     """``problem.build_step`` vectorised over the batch (all rows; padded rows are ignored later)."""
     cfg, dyn = sf.config, sf.dynamics
     robot, obs = batch.robot, batch.obstacles
@@ -501,7 +333,7 @@ class _FastResult:
     certified: np.ndarray
 
 
-def _fast(sf: SafetyFilter, batch: _Batch, phases: dict[str, float]) -> _FastResult:
+def _fast(sf: StepFilter, batch: ParsedBatch, phases: dict[str, float]) -> _FastResult:
     """The compiled path for every env; envs it cannot finish are flagged in ``info.reference``.
 
     See :class:`_FastResult`.
@@ -527,7 +359,7 @@ def _fast(sf: SafetyFilter, batch: _Batch, phases: dict[str, float]) -> _FastRes
     else:
         dec = _decide_generic(sf, batch, settings, phases)
     t1 = time.perf_counter()
-    info = _empty(b, rows)
+    info = empty_batch(b, rows)
     info.u_nominal[:] = batch.u_nominal
     info.in_range[:] = batch.in_range
     info.num_in_range[:] = count
@@ -563,7 +395,7 @@ def _fast(sf: SafetyFilter, batch: _Batch, phases: dict[str, float]) -> _FastRes
     return _FastResult(info, info.reference & ~dec.inconclusive, dec.restart_solves, certified)
 
 
-def _decide_fused(sf: SafetyFilter, batch: _Batch, settings: tuple, phases: dict[str, float]) -> _Decision:
+def _decide_fused(sf: StepFilter, batch: ParsedBatch, settings: tuple, phases: dict[str, float]) -> _Decision:
     """Linearisation and decision in one compiled loop (:func:`safety_filter.kernels.step.step`)."""
     from .kernels import step as kstep
 
@@ -604,7 +436,7 @@ def _decide_fused(sf: SafetyFilter, batch: _Batch, settings: tuple, phases: dict
     )
 
 
-def _decide_generic(sf: SafetyFilter, batch: _Batch, settings: tuple, phases: dict[str, float]) -> _Decision:
+def _decide_generic(sf: StepFilter, batch: ParsedBatch, settings: tuple, phases: dict[str, float]) -> _Decision:
     """Numpy linearisation (any barrier kind of ``barriers.evaluate_xy``), then the compiled decision."""
     from .kernels import batch as kbatch
 
@@ -655,7 +487,7 @@ def _kernel_array(x: Any, dtype: Any = None) -> np.ndarray:
     return np.array(x, dtype=dtype, order="C")
 
 
-def compiled_supports(sf: SafetyFilter) -> bool:
+def compiled_supports(sf: StepFilter) -> bool:
     """Whether :func:`compiled_step` serves ``sf``'s single steps (the batch's fused kernel applies)."""
     from .kernels import step as kstep
 
@@ -664,7 +496,7 @@ def compiled_supports(sf: SafetyFilter) -> bool:
             and fast_path_supports(cfg, engine_info_fields()))
 
 
-def compiled_step(sf: SafetyFilter, model: StepModel) -> tuple[np.ndarray, FilterInfo] | None:
+def compiled_step(sf: StepFilter, model: StepModel) -> tuple[np.ndarray, FilterInfo] | None:
     """One prepared paper-formulation step on the fused compiled kernel (:func:`safety_filter.kernels.step.step`).
 
     The same kernel as the batch's (here with B = 1 and the in-range rows only), so the answer equals the
@@ -679,8 +511,6 @@ def compiled_step(sf: SafetyFilter, model: StepModel) -> tuple[np.ndarray, Filte
         ``(u_safe, info)``, or None when the kernel found no feasible control or a solve was inconclusive:
         the caller then runs the reference step (restarts, fallback).
     """
-    from .filter import FilterInfo
-
     kstep = _step_kernels()
     cfg, scene, policy = sf.config, model.scene, sf.risk_policy
     n = scene.num_obstacles

@@ -74,19 +74,17 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
 from . import adaptive, barriers, batch, fallback, kernels, risk, sound_compiled
-from .batch import BatchInfo
-from .calibration import INFO_FIELDS as CALIBRATION_INFO
 from .calibration import CalibrationSettings, Calibrator, calibrate_observation
 from .certify import ConstraintFamily, certify
 from .config import FilterConfig, make_config
 from .dynamics import DoubleIntegrator, LinearDynamics, dynamics_for_env
 from .errors import InfeasibleError
+from .info import PER_OBSTACLE_INFO, BatchInfo, FilterInfo
 from .liveness import LivenessMonitor
 from .nonlinear import NonlinearSolver, TrueConstraint
 from .problem import BarrierModel, LinearizedProblem, Scene, build_step, linearize, nominal_array
@@ -94,137 +92,13 @@ from .risk_policy import RiskPolicy, risk_policy
 from .solvers import CutPool, SolveResult, exact, get_backend
 from .solvers import solve as solve_problem
 from .sound import SoundStep
+from .step_model import NOMINAL_BOUND, Executed, StepModel, StepOutcome
 
-NOMINAL_BOUND = 1e4
-"""Per-axis bound [physical units] the nominal control is clipped to before solving: 10 times the largest
-control box (``dynamics.MAX_LIMIT``), so ``clip(u_nominal, box)`` is unchanged, and small enough for the solvers."""
-
+__all__ = ["FIRST_ORDER_STATUS", "NOMINAL_BOUND", "PER_OBSTACLE_INFO", "Executed", "FilterInfo", "SafetyFilter",
+           "StepModel", "StepOutcome"]
 
 FIRST_ORDER_STATUS = "first_order"
 """``FilterInfo.status`` of an infeasible step whose control the ``fallback="first_order"`` cascade chose."""
-
-PER_OBSTACLE_INFO = ("in_range", "h_k", "cvar", "delta", "r_safe", "levels", "beta_bar_u_per_obstacle", "rhs",
-                     "cvar_dist", "cvar_true", "margin", *CALIBRATION_INFO)
-"""The per-obstacle fields of :class:`FilterInfo` (one entry per observation row, NaN out of range)."""
-
-
-@dataclass
-class FilterInfo:
-    """What one filter step did.
-
-    Per-obstacle arrays have one entry per observation row (N rows), NaN where the obstacle is not in
-    range (or not used).
-
-    Contract (field names other modules and scripts rely on; also the keys of :meth:`as_dict`):
-
-    * ``feasible`` (bool): the method's OWN constraint set was satisfiable and the returned control is
-      its solution. For the paper's presets this is the linearised constraint of eq. opt3 (it does
-      not say that the true constraint holds, nor that no contact is predicted); for
-      ``formulation="sound"`` it means every constraint family holds on the TRUE barriers at
-      ``u_safe`` (see :mod:`safety_filter.sound`).
-    * ``certified`` (bool): the independent check of :func:`safety_filter.certify.certify` at the
-      RETURNED control (after clipping) passed: (a) the true nonlinear constraint(s) the preset
-      imposes hold for every in-range obstacle, ``CVaR_{level_i}(h_i(x_{k+1}(u_safe))) >= rhs_i``
-      within ``certify_tol (1 + |rhs_i|)``, and (b) the filter's own samples at each obstacle's
-      declared level predict no contact, ``cvar_dist_i >= -certify_tol``. Computed on every step
-      (fallback steps included); True without obstacles in range.
-    * ``fallback`` (bool): the fallback action was executed (nothing was feasible).
-    * ``levels`` (N,): each obstacle's declared risk level.
-    * ``u_safe`` (2,): the returned control.
-    * ``rhs`` (N,): right-hand side ``c_i`` of the preset's (first) barrier constraint,
-      ``(1 - gamma) h_k``.
-    * ``cvar_dist`` (N,): ``CVaR_{levels_i}(h^D_{k+1}(u_safe))`` of the true distance barrier on the
-      filter's samples [m^2]; negative means predicted contact.
-
-    Attributes:
-        beta_k: risk level used (adaptive: the selected beta_k; fixed: beta; mean: 1; worst: the
-            smallest sample probability); on infeasible steps the largest level tried.
-        beta_bar_u: ``max_i beta_bar_u,i`` (``beta_u`` for non-adaptive policies and non-zone barriers).
-        feasible: a control satisfying every CVaR constraint (within tolerance) was found.
-        intervened: ``u_safe`` differs from the clipped nominal (by more than 1e-9).
-        u_nominal, u_safe: shape (2,).
-        status: solver status ("solved", "infeasible", "inconclusive", "no_obstacles", ...;
-            "first_order": the first-order cascade of ``fallback="first_order"`` chose ``u_safe``).
-        num_solves: backend calls (search, re-linearisation and fallback).
-        solve_time: wall time of the whole filter step [s].
-        num_in_range: obstacles used.
-        in_range: shape (N,), bool.
-        h_k: barrier at the current state, shape (N,).
-        cvar: ``CVaR_{level_i}`` of the linearised barrier samples at ``u_safe`` (the quantity the
-            constraint ``cvar >= (1 - gamma) h_k`` is imposed on), shape (N,).
-        delta: dynamic-zone inflation ``Delta_k`` at the current state (0 for non-zone barriers), shape (N,).
-        r_safe: safe radius [m], shape (N,).
-        levels: per-obstacle risk level ``min(beta_k, beta_bar_u,i)``, shape (N,).
-        beta_bar_u_per_obstacle: shape (N,).
-        violation: uniform relaxation used by the "least_violating" fallback (0 when feasible).
-        certified: see the contract above.
-        fallback: see the contract above.
-        rhs: see the contract above, shape (N,).
-        cvar_dist: see the contract above, shape (N,) [m^2].
-        cvar_true: ``CVaR_{level_i}`` of the TRUE (nonlinear) barrier at ``u_safe``, shape (N,).
-        margin: smallest true margin ``CVaR - rhs`` over the step's constraint families, shape (N,).
-        liveness_bias: what the nominal rules of :mod:`safety_filter.liveness` added to the nominal before
-            filtering, shape (2,): the deadlock bias, or while recovering from an infeasible step the change
-            to maximal braking (zeros when neither acts).
-        calibration_radius: the calibrated radius added to each obstacle this step [m], shape (N,)
-            (:mod:`safety_filter.calibration`; NaN out of range and without ``calibration``).
-        calibration_miss: 1.0 where the last step's calibrated prediction set missed the obstacle's observed
-            position, 0.0 where it covered it, NaN where not scored (and without ``calibration``), shape (N,).
-        calibration_scored: where ``calibration_miss`` was scored (bool, shape (N,); a wrapper's ``fill_value``
-            replaces the NaN entries, this mask does not change).
-        problem: the last linearised problem (None without obstacles, and for steps the compiled
-            kernel decided: :func:`safety_filter.batch.compiled_step` builds none).
-    """
-
-    beta_k: float
-    beta_bar_u: float
-    feasible: bool
-    intervened: bool
-    u_nominal: np.ndarray
-    u_safe: np.ndarray
-    status: str
-    num_solves: int
-    solve_time: float
-    num_in_range: int
-    in_range: np.ndarray
-    h_k: np.ndarray
-    cvar: np.ndarray
-    delta: np.ndarray
-    r_safe: np.ndarray
-    levels: np.ndarray
-    beta_bar_u_per_obstacle: np.ndarray
-    violation: float = 0.0
-    certified: bool = False
-    fallback: bool = False
-    rhs: np.ndarray = field(default_factory=lambda: np.zeros(0))
-    cvar_dist: np.ndarray = field(default_factory=lambda: np.zeros(0))
-    cvar_true: np.ndarray = field(default_factory=lambda: np.zeros(0))
-    margin: np.ndarray = field(default_factory=lambda: np.zeros(0))
-    liveness_bias: np.ndarray = field(default_factory=lambda: np.zeros(2))
-    calibration_radius: np.ndarray = field(default_factory=lambda: np.zeros(0))
-    calibration_miss: np.ndarray = field(default_factory=lambda: np.zeros(0))
-    calibration_scored: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))
-    problem: LinearizedProblem | None = field(default=None, repr=False)
-
-    def as_dict(self) -> dict[str, Any]:
-        """Flat dict of Python scalars and numpy arrays (fixed shapes), for ``info["safety_filter"]``."""
-        out: dict[str, Any] = {}
-        for key in self.__dataclass_fields__:
-            if key == "problem":
-                continue
-            value = getattr(self, key)
-            if isinstance(value, np.ndarray):
-                out[key] = value.copy()
-            elif isinstance(value, (bool, np.bool_)):
-                out[key] = bool(value)
-            elif isinstance(value, (int, np.integer)):
-                out[key] = int(value)
-            elif isinstance(value, (float, np.floating)):
-                out[key] = float(value)
-            else:
-                out[key] = value
-        return out
-
 
 class SafetyFilter:
     """Risk-adaptive CVaR barrier-function safety filter (see the module docstring).
@@ -325,7 +199,8 @@ class SafetyFilter:
         return cls(config, dynamics_for_env(env), **overrides)
 
     # ------------------------------------------------------------------ helpers
-    def _solve(self, problem: LinearizedProblem, levels: np.ndarray, pool: CutPool | None) -> SolveResult:
+    def solve(self, problem: LinearizedProblem, levels: np.ndarray, pool: CutPool | None) -> SolveResult:
+        """Solve ``problem`` at the rows' risk levels ``levels`` with the config's solver, tolerance and options."""
         cfg = self.config
         return solve_problem(problem, levels, cfg.solver, pool=pool, tol=cfg.tol, **dict(cfg.solver_options))
 
@@ -490,12 +365,12 @@ class SafetyFilter:
             nonlinear = NonlinearSolver(
                 TrueConstraint(model, scene, maps, samples, weights, np.asarray(h_k, dtype=float),
                                np.asarray(u_nom, dtype=float), lo, hi, cfg.nonlinear_grid),
-                self._solve, cfg.nonlinear_refine, cfg.tol,
+                self.solve, cfg.nonlinear_refine, cfg.tol,
             )
 
         def solve(problem: LinearizedProblem, levels: np.ndarray, pool: CutPool) -> SolveResult:
             """One risk level's problem: linearised (default) or on the true barrier (``nonlinear_solve``)."""
-            return self._solve(problem, levels, pool) if nonlinear is None else nonlinear(levels)
+            return self.solve(problem, levels, pool) if nonlinear is None else nonlinear(levels)
         fixed_levels = policy.fixed_levels(weights)  # None: searched per step
 
         def search(problem: LinearizedProblem, bb: np.ndarray) -> tuple[SolveResult, float, np.ndarray, CutPool]:
@@ -541,7 +416,7 @@ class SafetyFilter:
             u = result.u
             for _ in range(cfg.relinearize_iters):
                 p2 = linearize(model, scene, maps, samples, weights, h_k, u_nom, (lo, hi), u)
-                r2 = self._solve(p2, levels, CutPool(p2))
+                r2 = self.solve(p2, levels, CutPool(p2))
                 num_solves += 1
                 if not r2.feasible:
                     break
@@ -559,7 +434,7 @@ class SafetyFilter:
         self, scene: Scene, model: BarrierModel, u_nom: np.ndarray, u0: np.ndarray, lo: np.ndarray, hi: np.ndarray
     ) -> StepOutcome:
         """The sound formulation (:mod:`safety_filter.sound`)."""
-        out = SoundStep(self.config, self.dynamics, scene, model, u_nom, (lo, hi), self._solve).run(u0)
+        out = SoundStep(self.config, self.dynamics, scene, model, u_nom, (lo, hi), self.solve).run(u0)
         return StepOutcome(
             u=out.u, feasible=out.feasible, status=out.status, beta_k=out.beta_k, levels=out.levels,
             row_levels=SoundStep.stacked_levels(out.families), bb=out.bb, families=out.families,
@@ -642,7 +517,7 @@ class SafetyFilter:
             InfeasibleError: nothing is feasible and ``on_infeasible="raise"``.
         """
         if model.barrier is None:
-            return model.u0, self._info_without_obstacles(model)
+            return model.u0, self.info_without_obstacles(model)
         if self._compiled_paper_step():
             compiled = batch.compiled_step(self, model)
             if compiled is not None:
@@ -661,11 +536,11 @@ class SafetyFilter:
             InfeasibleError: nothing is feasible and ``on_infeasible="raise"``.
         """
         if model.barrier is None:
-            return model.u0, self._info_without_obstacles(model)
+            return model.u0, self.info_without_obstacles(model)
         step_fn = self._sound_step if self.config.formulation == "sound" else self._paper_step
         step = step_fn(model.scene, model.barrier, model.u_target, model.u0, model.lower, model.upper)
-        done = self._execute(model, step)
-        return done.u, self._info(model, step, done)
+        done = self.execute(model, step)
+        return done.u, self.step_info(model, step, done)
 
     def _compiled_paper_step(self) -> bool:
         """Whether a step goes to the fused compiled kernel first (:func:`safety_filter.batch.compiled_step`).
@@ -678,7 +553,7 @@ class SafetyFilter:
             cached = self._compiled_cache = (key, batch.compiled_supports(self))
         return cached[1]
 
-    def _execute(self, model: StepModel, step: StepOutcome) -> Executed:
+    def execute(self, model: StepModel, step: StepOutcome) -> Executed:
         """The control to return (the solution, or the fallback), clipped to the box."""
         if step.feasible:
             return Executed(np.clip(step.u, model.lower, model.upper), 0.0, 0, step.status)
@@ -713,7 +588,7 @@ class SafetyFilter:
             return None
         return np.clip(u, model.lower, model.upper) if info.certified else None
 
-    def _info_without_obstacles(self, model: StepModel) -> FilterInfo:
+    def info_without_obstacles(self, model: StepModel) -> FilterInfo:
         """The :class:`FilterInfo` of a step with nothing in range (the clipped nominal is returned)."""
         nan = np.full(model.scene.num_rows, np.nan)
         return FilterInfo(
@@ -727,7 +602,7 @@ class SafetyFilter:
             certified=True,  # nothing in range: no contact to predict
         )
 
-    def _info(self, model: StepModel, step: StepOutcome, done: Executed) -> FilterInfo:
+    def step_info(self, model: StepModel, step: StepOutcome, done: Executed) -> FilterInfo:
         """Certify the returned control ``done.u`` and pack the step's :class:`FilterInfo`."""
         scene, barrier = model.scene, model.barrier
         u = done.u
@@ -771,87 +646,3 @@ class SafetyFilter:
 def _clip(x: np.ndarray, lo: np.ndarray | float, hi: np.ndarray | float) -> np.ndarray:
     """``np.clip(x, lo, hi)`` for finite arrays (the same values, without ``np.clip``'s overhead)."""
     return np.minimum(np.maximum(x, lo), hi)
-
-
-@dataclass(frozen=True)
-class StepModel:
-    """One prepared filter step (:meth:`SafetyFilter.prepare`), the input of :meth:`SafetyFilter.decide`.
-
-    Attributes:
-        scene: the parsed observation (N in-range obstacles).
-        barrier: barrier geometry of the in-range obstacles (None when none is in range).
-        u_nominal: the nominal control clipped to ``+-NOMINAL_BOUND``, shape (2,).
-        u_target: ``u_nominal`` plus the liveness bias, shape (2,): what the filter stays close to.
-        u_clipped: ``u_nominal`` clipped to the box, shape (2,) (``intervened`` compares with it).
-        u0: ``u_target`` clipped to the box, shape (2,): the first linearisation point.
-        lower, upper: the control box, shape (2,) each.
-        liveness_bias: the deadlock bias, shape (2,) (zeros unless liveness is on).
-        started: ``time.perf_counter()`` when the step began [s].
-    """
-
-    scene: Scene
-    barrier: BarrierModel | None
-    u_nominal: np.ndarray
-    u_target: np.ndarray
-    u_clipped: np.ndarray
-    u0: np.ndarray
-    lower: np.ndarray
-    upper: np.ndarray
-    liveness_bias: np.ndarray
-    started: float
-
-
-@dataclass(frozen=True)
-class Executed:
-    """The control a step returns and how it was chosen (:meth:`SafetyFilter._execute`).
-
-    Attributes:
-        u: the control, shape (2,), within the box.
-        violation: relaxation of the step's constraints at ``u`` (0 when feasible).
-        solves: backend calls the fallback added.
-        status: the step's status, or :data:`FIRST_ORDER_STATUS` where the first-order cascade chose ``u``.
-    """
-
-    u: np.ndarray
-    violation: float
-    solves: int
-    status: str
-
-
-@dataclass(frozen=True)
-class StepOutcome:
-    """What a formulation's step hands to :meth:`SafetyFilter.filter` (N in-range obstacles).
-
-    Attributes:
-        u: the solution, shape (2,), or None when nothing was feasible.
-        feasible: the formulation's own constraints were satisfiable (see :class:`FilterInfo`).
-        status: solver status.
-        beta_k: selected (or largest tried) risk level.
-        levels: declared per-obstacle levels, shape (N,).
-        row_levels: levels of ``problem``'s rows, shape (rows,).
-        bb: beta_bar_u per obstacle, shape (N,).
-        families: the constraints imposed (the barrier family first), for certification.
-        problem: the last linearised problem.
-        pool: its cut pool (None where not kept).
-        num_solves: backend calls.
-        h_k, delta_k: barrier family at step k and its Delta_k, shape (N,).
-        samples, weights: the samples the constraints used, shapes (N, L, 2) and (N, L).
-        cvar_lin: linearised CVaR per row at ``u`` from the solver, or None.
-    """
-
-    u: np.ndarray | None
-    feasible: bool
-    status: str
-    beta_k: float
-    levels: np.ndarray
-    row_levels: np.ndarray
-    bb: np.ndarray
-    families: tuple[ConstraintFamily, ...]
-    problem: LinearizedProblem
-    pool: CutPool | None
-    num_solves: int
-    h_k: np.ndarray
-    delta_k: np.ndarray
-    samples: np.ndarray
-    weights: np.ndarray
-    cvar_lin: np.ndarray | None

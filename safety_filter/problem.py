@@ -473,3 +473,60 @@ def build_step(
         delta = np.zeros_like(h)
     problem = _linearized(h_next, grad, u_lin, u_nominal, box, weights, (1.0 - model.gamma) * h_k)
     return StepEvaluation(problem, h_k, delta[:, L], hd[:, :L], delta[:, :L])
+
+
+@dataclass(frozen=True)
+class ParsedBatch:
+    """A parsed batch of observations (:func:`parse_batch`): float64 arrays, leading axis B (R rows, L samples)."""
+
+    robot: np.ndarray  # (B, 7)
+    obstacles: np.ndarray  # (B, R, 5)
+    in_range: np.ndarray  # (B, R) bool
+    samples: np.ndarray  # (B, R, L, 2)
+    weights: np.ndarray  # (B, R, L), normalised on in-range rows (uniform elsewhere)
+    u_nominal: np.ndarray  # (B, 2)
+
+
+def parse_batch(observations: dict[str, Any], u_nominal: np.ndarray, max_obstacles: int | None) -> ParsedBatch:
+    """Vectorised :meth:`Scene.from_observation` over the batch (same checks, same messages + env index)."""
+    arrays: dict[str, np.ndarray] = {}
+    for key in OBS_KEYS:
+        try:
+            value = observations[key]
+        except KeyError:
+            raise ValueError(f"observation is missing key {key!r}; required keys: {list(OBS_KEYS)}") from None
+        arrays[key] = observation_array(key, value, batched=True)
+    robot, obs, mask = arrays["robot"], arrays["obstacles"], arrays["obstacle_mask"]
+    samples, weights = arrays["prediction_samples"], arrays["prediction_weights"]
+    if robot.ndim != 2 or robot.shape[1] != 7:
+        raise ValueError(f"observation['robot'] has shape {robot.shape}; expected (B, 7)")
+    b = robot.shape[0]
+    if obs.ndim != 3 or obs.shape[0] != b or obs.shape[2] != 5:
+        raise ValueError(f"observation['obstacles'] has shape {obs.shape}; expected ({b}, N, 5)")
+    rows = obs.shape[1]
+    if mask.shape != (b, rows):
+        raise ValueError(f"observation['obstacle_mask'] has shape {mask.shape}; expected ({b}, {rows})")
+    if samples.ndim != 4 or samples.shape[:2] != (b, rows) or samples.shape[3] != 2:
+        raise ValueError(f"observation['prediction_samples'] has shape {samples.shape}; expected ({b}, {rows}, L, 2)")
+    if weights.shape != samples.shape[:3]:
+        raise ValueError(f"observation['prediction_weights'] has shape {weights.shape}; expected {samples.shape[:3]}")
+    check_values(robot, obs, mask, batched=True)
+    u = nominal_array(u_nominal, (b, 2))
+    in_range = mask > 0.5
+    if max_obstacles is not None:
+        dist = np.linalg.norm(obs[..., 0:2] - robot[:, None, 0:2], axis=-1)
+        rank = np.argsort(np.argsort(np.where(in_range, dist, np.inf), axis=1, kind="stable"), axis=1)
+        in_range &= rank < max_obstacles
+    total = weights.sum(axis=2)
+    if weights.min(initial=0.0) < 0 or (total <= 0).any():  # checked on the in-range rows only
+        negative = in_range & (weights < 0).any(axis=2)
+        if negative.any():
+            env = int(np.argmax(negative.any(axis=1)))
+            raise ValueError(f"observation['prediction_weights'] has negative entries (env {env})")
+        empty = in_range & (total <= 0)
+        if empty.any():
+            env = int(np.argmax(empty.any(axis=1)))
+            raise ValueError(f"observation['prediction_weights'] has an in-range row that sums to 0 (env {env})")
+    L = weights.shape[2]
+    w = np.where(in_range[..., None], weights / np.where(in_range, total, 1.0)[..., None], 1.0 / max(L, 1))
+    return ParsedBatch(robot, obs, in_range, samples, w, u)

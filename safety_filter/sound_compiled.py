@@ -21,19 +21,18 @@ from __future__ import annotations
 import dataclasses
 import time
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
 from . import barriers
 from .calibration import CONFIG_FIELDS as CALIBRATION_CONFIG
 from .config import FilterConfig
-from .problem import LinearizedProblem
+from .info import ENGINE_INFO, BatchInfo, FilterInfo, certificate_arrays, empty_batch, extra_array, write_env
+from .problem import LinearizedProblem, ParsedBatch
 from .risk_policy import risk_policy
-
-if TYPE_CHECKING:  # pragma: no cover
-    from .batch import BatchInfo, _Batch
-    from .filter import FilterInfo, SafetyFilter, StepModel
+from .sound import SoundStep
+from .step_model import NOMINAL_BOUND, StepFilter, StepModel, StepOutcome
 
 KNOWN_CONFIG = frozenset({
     "barrier", "kappa", "zone_variant", "v_est", "margin", "gamma", "h_k_obstacle", "risk", "beta", "beta_u",
@@ -199,7 +198,7 @@ def _params(config: FilterConfig, dt: float) -> tuple[np.ndarray, np.ndarray]:
     return fparams, iparams
 
 
-def run_kernel(sf: SafetyFilter, data: KernelInput, want_problem: bool = False) -> KernelOutput:
+def run_kernel(sf: StepFilter, data: KernelInput, want_problem: bool = False) -> KernelOutput:
     """Run :func:`safety_filter.kernels.sound.step` on ``data`` for ``sf``'s config and dynamics."""
     from .kernels import sound as ksound
 
@@ -251,7 +250,7 @@ def _kernel_array(x: Any, dtype: Any = None) -> np.ndarray:
 
 
 # ------------------------------------------------------------------------------------------ single step
-def decide(sf: SafetyFilter, model: StepModel) -> tuple[np.ndarray, FilterInfo] | None:
+def decide(sf: StepFilter, model: StepModel) -> tuple[np.ndarray, FilterInfo] | None:
     """:meth:`SafetyFilter.decide` of a sound step on the kernel, or None where the reference step must run.
 
     Where nothing is feasible and certified, the fallback is applied to the kernel's outcome
@@ -261,12 +260,11 @@ def decide(sf: SafetyFilter, model: StepModel) -> tuple[np.ndarray, FilterInfo] 
     Raises:
         InfeasibleError: nothing is feasible and ``on_infeasible="raise"``.
     """
-    from .filter import FilterInfo
     from .kernels import sound as ksound
 
     scene, barrier = model.scene, model.barrier
     if barrier is None:
-        return model.u0, sf._info_without_obstacles(model)
+        return model.u0, sf.info_without_obstacles(model)
     n = scene.num_obstacles
     robot, obstacles = scene.as_batch()
     data = KernelInput(robot, obstacles, np.ones((1, n), dtype=bool), scene.samples[None], scene.weights[None],
@@ -305,24 +303,22 @@ def _problem(model: StepModel, out: KernelOutput, env: int, c: np.ndarray) -> Li
     )
 
 
-def not_found(sf: SafetyFilter, model: StepModel, out: KernelOutput, env: int,
+def not_found(sf: StepFilter, model: StepModel, out: KernelOutput, env: int,
               bb: np.ndarray) -> tuple[np.ndarray, FilterInfo]:
     """The fallback and :class:`FilterInfo` of a step the kernel found nothing for.
 
     ``SoundStep.run``'s outcome is rebuilt from the kernel's (its first attempt's level ``beta_k``, caps
     ``bb`` (N,), last problem, status and solve count); the reference fallback and info follow
-    (:meth:`SafetyFilter._execute`, :meth:`SafetyFilter._info`).
+    (:meth:`SafetyFilter.execute`, :meth:`SafetyFilter.step_info`).
 
     Raises:
         InfeasibleError: ``on_infeasible="raise"``.
     """
-    from .filter import StepOutcome
     from .kernels import sound as ksound
-    from .sound import SoundStep
 
     scene = model.scene
     sound = SoundStep(sf.config, sf.dynamics, scene, model.barrier, model.u_target, (model.lower, model.upper),
-                      sf._solve)
+                      sf.solve)
     beta = float(out.beta[env])
     families = sound.families(beta, bb)
     problem = _problem(model, out, env, np.concatenate([spec.rhs for spec in sound.specs]))
@@ -332,8 +328,8 @@ def not_found(sf: SafetyFilter, model: StepModel, out: KernelOutput, env: int,
         problem=problem, pool=None, num_solves=int(out.num_solves[env]), h_k=sound.h_k, delta_k=sound.delta_k,
         samples=scene.samples, weights=scene.weights, cvar_lin=None,
     )
-    done = sf._execute(model, step)
-    return done.u, sf._info(model, step, done)
+    done = sf.execute(model, step)
+    return done.u, sf.step_info(model, step, done)
 
 
 # ------------------------------------------------------------------------------------------ batch
@@ -355,14 +351,12 @@ class _GivenBias:
         """Nothing: the env's own monitor hears the step's verdict once the batch is done."""
 
 
-def filter_batch(sf: SafetyFilter, observations: dict[str, Any], batch: _Batch, info_fields: tuple[str, ...],
+def filter_batch(sf: StepFilter, observations: dict[str, Any], batch: ParsedBatch, info_fields: tuple[str, ...],
                  phases: dict[str, float], started: float) -> tuple[np.ndarray, BatchInfo]:
     """:func:`safety_filter.batch.filter_batch` of a sound config (:func:`supports`), equal to ``sf.filter`` per env.
 
     Every env runs in one kernel call; the envs it does not finish take :func:`_reference`.
     """
-    from .filter import NOMINAL_BOUND
-
     t0 = time.perf_counter()
     b = batch.in_range.shape[0]
     robot = batch.robot
@@ -394,15 +388,14 @@ def filter_batch(sf: SafetyFilter, observations: dict[str, Any], batch: _Batch, 
     return info.u_safe.copy(), info
 
 
-def _pack(sf: SafetyFilter, batch: _Batch, out: KernelOutput, u_nom: np.ndarray, u_target: np.ndarray,
+def _pack(sf: StepFilter, batch: ParsedBatch, out: KernelOutput, u_nom: np.ndarray, u_target: np.ndarray,
           bias: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> BatchInfo:
     """The :class:`BatchInfo` of the envs the kernel finished and of the envs without obstacles in range."""
-    from . import batch as sbatch
     from .kernels import sound as ksound
 
     b, rows = batch.in_range.shape
-    info = sbatch._empty(b, rows)
-    extra = sbatch._certificate_arrays(info)
+    info = empty_batch(b, rows)
+    extra = certificate_arrays(info)
     count = batch.in_range.sum(axis=1)
     none = count == 0
     u0 = np.minimum(np.maximum(u_target, lo), hi)
@@ -430,16 +423,14 @@ def _pack(sf: SafetyFilter, batch: _Batch, out: KernelOutput, u_nom: np.ndarray,
     return info
 
 
-def _reference(sf: SafetyFilter, observations: dict[str, Any], batch: _Batch, envs: np.ndarray, bias: np.ndarray,
+def _reference(sf: StepFilter, observations: dict[str, Any], batch: ParsedBatch, envs: np.ndarray, bias: np.ndarray,
                out: KernelOutput, info: BatchInfo, info_fields: tuple[str, ...]) -> None:
     """The envs the kernel did not finish, with their known liveness bias, written into ``info``.
 
     Each gets the fallback on the kernel's outcome (:func:`not_found`), or the reference step
     (:meth:`SafetyFilter.decide_reference`) where a solve was inconclusive; extra ``FilterInfo`` fields too.
     """
-    from . import batch as sbatch
-
-    extras = [name for name in info_fields if name not in sbatch._KNOWN_INFO]
+    extras = [name for name in info_fields if name not in ENGINE_INFO]
     shared = sf.liveness
     try:
         for i in envs:
@@ -450,10 +441,10 @@ def _reference(sf: SafetyFilter, observations: dict[str, Any], batch: _Batch, en
                 _, finfo = sf.decide_reference(model)
             else:
                 _, finfo = not_found(sf, model, out, int(i), out.caps[i, model.scene.index].copy())
-            sbatch._write(info, int(i), finfo)
+            write_env(info, int(i), finfo)
             for name in extras:
                 value = getattr(finfo, name)
                 if isinstance(value, (bool, int, float, np.ndarray, np.bool_, np.floating)):
-                    sbatch._extra_array(info, name, value)[i] = value
+                    extra_array(info, name, value)[i] = value
     finally:
         sf.liveness = shared

@@ -124,17 +124,20 @@ def test_compiled_beta_search_equals_the_python_search(seed, grid):
 
 @pytest.mark.parametrize("preset", list(PRESETS))
 def test_filter_steps_are_equal_on_both_paths(preset):
-    """Whole filter steps agree between the compiled and the numpy path for every preset."""
+    """Whole filter steps agree between the compiled and the numpy path for every preset.
+
+    One filter per path, so that the state a filter keeps between steps (calibration, liveness) is the same on both.
+    """
     rng = np.random.default_rng(7)
-    sf = SafetyFilter(preset)
+    sf_ref, sf_new = SafetyFilter(preset), SafetyFilter(preset)
     try:
         for _ in range(15):
             obs = random_observation(rng, 6, int(rng.integers(1, 7)), min_distance=float(rng.uniform(-0.2, 1.0)))
             u_nom = go_to_goal(obs) + rng.normal(0.0, 1.0, 2)
             kernels.set_compiled(False)
-            u_ref, i_ref = sf.filter(obs, u_nom)
+            u_ref, i_ref = sf_ref.filter(obs, u_nom)
             kernels.set_compiled(True)
-            u_new, i_new = sf.filter(obs, u_nom)
+            u_new, i_new = sf_new.filter(obs, u_nom)
             assert i_new.feasible == i_ref.feasible and i_new.status == i_ref.status
             np.testing.assert_allclose(u_new, u_ref, atol=1e-9, rtol=0)
             for key, want in i_ref.as_dict().items():  # every field but the timing

@@ -115,7 +115,7 @@ def _edges_within(graph: dict[str, set[str]], component: list[str]) -> list[str]
     return [f"{a} -> {b}" for a in component for b in sorted(graph[a]) if b in component]
 
 
-@pytest.mark.parametrize("package", ["crowd_bench", "crowd_gym", "agents"])
+@pytest.mark.parametrize("package", ["crowd_bench", "crowd_gym", "agents", "safety_filter"])
 def test_no_import_cycle(package):
     graph = import_graph()
     assert any(name.startswith(package + ".") for name in graph)

@@ -1,0 +1,152 @@
+"""One formulation step's data: what :meth:`SafetyFilter.prepare` builds and what an engine hands back.
+
+:class:`StepModel` is the prepared step (steps 1-2 of :mod:`safety_filter.filter`), :class:`StepOutcome` what a
+formulation's step decided (steps 3-6), :class:`Executed` the control returned (step 7). :class:`StepFilter` is
+what an engine (:mod:`safety_filter.batch`, :mod:`safety_filter.sound_compiled`) reads and calls of a
+:class:`~safety_filter.filter.SafetyFilter`, so the engines need not import the filter module.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any, Protocol
+
+import numpy as np
+
+from .certify import ConstraintFamily
+from .config import FilterConfig
+from .dynamics import LinearDynamics
+from .problem import BarrierModel, LinearizedProblem, Scene
+from .solvers import CutPool, SolveResult
+
+if TYPE_CHECKING:  # pragma: no cover
+    from .info import FilterInfo
+    from .risk_policy import RiskPolicy
+
+NOMINAL_BOUND = 1e4
+"""Per-axis bound [physical units] the nominal control is clipped to before solving: 10 times the largest
+control box (``dynamics.MAX_LIMIT``), so ``clip(u_nominal, box)`` is unchanged, and small enough for the solvers."""
+
+
+@dataclass(frozen=True)
+class StepModel:
+    """One prepared filter step (:meth:`SafetyFilter.prepare`), the input of :meth:`SafetyFilter.decide`.
+
+    Attributes:
+        scene: the parsed observation (N in-range obstacles).
+        barrier: barrier geometry of the in-range obstacles (None when none is in range).
+        u_nominal: the nominal control clipped to ``+-NOMINAL_BOUND``, shape (2,).
+        u_target: ``u_nominal`` plus the liveness bias, shape (2,): what the filter stays close to.
+        u_clipped: ``u_nominal`` clipped to the box, shape (2,) (``intervened`` compares with it).
+        u0: ``u_target`` clipped to the box, shape (2,): the first linearisation point.
+        lower, upper: the control box, shape (2,) each.
+        liveness_bias: the deadlock bias, shape (2,) (zeros unless liveness is on).
+        started: ``time.perf_counter()`` when the step began [s].
+    """
+
+    scene: Scene
+    barrier: BarrierModel | None
+    u_nominal: np.ndarray
+    u_target: np.ndarray
+    u_clipped: np.ndarray
+    u0: np.ndarray
+    lower: np.ndarray
+    upper: np.ndarray
+    liveness_bias: np.ndarray
+    started: float
+
+
+@dataclass(frozen=True)
+class Executed:
+    """The control a step returns and how it was chosen (:meth:`SafetyFilter.execute`).
+
+    Attributes:
+        u: the control, shape (2,), within the box.
+        violation: relaxation of the step's constraints at ``u`` (0 when feasible).
+        solves: backend calls the fallback added.
+        status: the step's status, or :data:`FIRST_ORDER_STATUS` where the first-order cascade chose ``u``.
+    """
+
+    u: np.ndarray
+    violation: float
+    solves: int
+    status: str
+
+
+@dataclass(frozen=True)
+class StepOutcome:
+    """What a formulation's step hands to :meth:`SafetyFilter.filter` (N in-range obstacles).
+
+    Attributes:
+        u: the solution, shape (2,), or None when nothing was feasible.
+        feasible: the formulation's own constraints were satisfiable (see :class:`FilterInfo`).
+        status: solver status.
+        beta_k: selected (or largest tried) risk level.
+        levels: declared per-obstacle levels, shape (N,).
+        row_levels: levels of ``problem``'s rows, shape (rows,).
+        bb: beta_bar_u per obstacle, shape (N,).
+        families: the constraints imposed (the barrier family first), for certification.
+        problem: the last linearised problem.
+        pool: its cut pool (None where not kept).
+        num_solves: backend calls.
+        h_k, delta_k: barrier family at step k and its Delta_k, shape (N,).
+        samples, weights: the samples the constraints used, shapes (N, L, 2) and (N, L).
+        cvar_lin: linearised CVaR per row at ``u`` from the solver, or None.
+    """
+
+    u: np.ndarray | None
+    feasible: bool
+    status: str
+    beta_k: float
+    levels: np.ndarray
+    row_levels: np.ndarray
+    bb: np.ndarray
+    families: tuple[ConstraintFamily, ...]
+    problem: LinearizedProblem
+    pool: CutPool | None
+    num_solves: int
+    h_k: np.ndarray
+    delta_k: np.ndarray
+    samples: np.ndarray
+    weights: np.ndarray
+    cvar_lin: np.ndarray | None
+
+
+class StepFilter(Protocol):
+    """What an engine uses of a :class:`~safety_filter.filter.SafetyFilter` (its public members only)."""
+
+    config: FilterConfig
+    dynamics: LinearDynamics
+    liveness: Any
+
+    @property
+    def risk_policy(self) -> RiskPolicy:
+        """The config's risk policy."""
+
+    def prepare(self, observation: dict[str, Any], u_nominal: np.ndarray) -> StepModel:
+        """Steps 1-2: the prepared step."""
+
+    def step(self, observation: dict[str, Any], u_nominal: np.ndarray) -> tuple[np.ndarray, FilterInfo]:
+        """One uncalibrated step."""
+
+    def decide_reference(self, model: StepModel) -> tuple[np.ndarray, FilterInfo]:
+        """Steps 3-8 on the reference formulation step."""
+
+    def execute(self, model: StepModel, step: StepOutcome) -> Executed:
+        """The control to return: the solution or the fallback."""
+
+    def step_info(self, model: StepModel, step: StepOutcome, done: Executed) -> FilterInfo:
+        """Certify ``done.u`` and pack the step's info."""
+
+    def info_without_obstacles(self, model: StepModel) -> FilterInfo:
+        """The info of a step with nothing in range."""
+
+    def solve(self, problem: LinearizedProblem, levels: np.ndarray, pool: CutPool | None) -> SolveResult:
+        """One risk level's linearised problem with the config's solver."""
+
+    def nominal_change(self, monitor: Any, position: np.ndarray, velocity: np.ndarray, goal: np.ndarray,
+                       u_nominal: np.ndarray) -> np.ndarray:
+        """Advance a liveness monitor one step; what it adds to the nominal."""
+
+    def env_liveness(self, index: int) -> Any:
+        """The liveness monitor of env ``index`` of a batch."""
