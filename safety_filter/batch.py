@@ -38,14 +38,14 @@ from . import barriers, kernels, risk, sound_compiled
 from .calibration import CONFIG_FIELDS as CALIBRATION_CONFIG
 from .config import FilterConfig
 from .info import (
-    CERTIFICATE_INFO,
-    ENGINE_INFO,
+    CERTIFICATE,
+    DECISION,
     BatchInfo,
     FilterInfo,
     certificate_arrays,
     empty_batch,
     engine_info_fields,
-    extra_array,
+    layer_fields,
     write_env,
 )
 from .problem import ParsedBatch, parse_batch
@@ -56,6 +56,10 @@ __all__ = ["FUSED", "STATUS", "BatchInfo", "compiled_step", "compiled_supports",
 
 STATUS = ("solved", "infeasible", "max_iterations", "no_obstacles")
 """Statuses the compiled path can report (the reference path may report others)."""
+
+KNOWN_INFO = frozenset(layer_fields(DECISION, CERTIFICATE))
+"""``FilterInfo`` fields the compiled batch path fills: those of the decision and certificate layers
+(:mod:`safety_filter.info`); the other layer's are filled above the engines."""
 
 _KNOWN_CONFIG = frozenset({
     "barrier", "kappa", "zone_variant", "v_est", "margin", "gamma", "h_k_obstacle", "risk", "beta", "beta_u",
@@ -69,16 +73,17 @@ def fast_path_supports(config: FilterConfig, info_fields: tuple[str, ...]) -> bo
     """Whether the compiled batch path reproduces ``SafetyFilter.filter`` for ``config``.
 
     It does for the exact solver without re-linearisation, when every ``FilterInfo`` field is one it
-    fills and every ``FilterConfig`` field it does not know keeps its default value. The answer is
-    cached per config object (configs are frozen).
+    fills (:data:`KNOWN_INFO`) and every ``FilterConfig`` field it does not know keeps its default value. The
+    config's answer is cached per config object (configs are frozen).
     """
+    if not all(name in KNOWN_INFO for name in info_fields):
+        return False
     key = id(config)
     cached = _SUPPORT_CACHE.get(key)
     if cached is not None and cached[0] is config:
         return cached[1]
     ok = config.solver == "exact" and config.relinearize_iters == 0
     ok = ok and config.formulation == "paper" and not config.liveness
-    ok = ok and all(name in ENGINE_INFO or name in CERTIFICATE_INFO for name in info_fields)
     if ok:
         defaults = FilterConfig()
         ok = all(
@@ -180,7 +185,7 @@ def _store_certificate(sf: StepFilter, info: BatchInfo, envs: np.ndarray, cvar_t
 
 
 def _certify_fast(sf: StepFilter, batch: ParsedBatch, info: BatchInfo, envs: np.ndarray) -> None:
-    """The certification fields (:data:`CERTIFICATE_INFO`) of ``envs``, in one vectorised evaluation.
+    """The certification fields (``info.CERTIFICATE_INFO``) of ``envs``, in one vectorised evaluation.
 
     The envs are those the compiled path decided; the fields are those ``filter`` reports
     (:func:`safety_filter.certify.certify` on the paper formulation's one family).
@@ -224,21 +229,16 @@ def _certify_fast(sf: StepFilter, batch: ParsedBatch, info: BatchInfo, envs: np.
 def _reference(sf, observations, batch, envs, info, info_fields, all_envs) -> tuple[np.ndarray, BatchInfo]:
     """``sf.filter`` for ``envs``, written into ``info``.
 
-    Its extra fields too: every ``FilterInfo`` field the compiled path does not fill, stacked in
-    ``info.extra``; ``all_envs`` is kept for the callers.
+    Every field of ``info_fields`` (:func:`~safety_filter.info.write_env`: the decision layer's as ``info``'s
+    attributes, the others stacked in ``info.extra``); ``all_envs`` is kept for the callers.
     """
-    extras = [name for name in info_fields if name not in ENGINE_INFO]
     shared = sf.liveness
     try:
         for i in envs:
             obs_i = {k: np.asarray(v)[i] for k, v in observations.items()}
             sf.liveness = sf.env_liveness(int(i))  # each env keeps its own stall history
             _, finfo = sf.step(obs_i, batch.u_nominal[i])  # calibrated already (SafetyFilter.filter_batch)
-            write_env(info, int(i), finfo)
-            for name in extras:
-                value = getattr(finfo, name)
-                if isinstance(value, (bool, int, float, np.ndarray, np.bool_, np.floating)):
-                    extra_array(info, name, value)[i] = value
+            write_env(info, int(i), finfo, info_fields)
     finally:
         sf.liveness = shared
     return info.u_safe.copy(), info

@@ -84,7 +84,7 @@ from .certify import ConstraintFamily, certify
 from .config import FilterConfig, make_config
 from .dynamics import DoubleIntegrator, LinearDynamics, dynamics_for_env
 from .errors import InfeasibleError
-from .info import PER_OBSTACLE_INFO, BatchInfo, FilterInfo
+from .info import PER_OBSTACLE_INFO, BatchInfo, FilterInfo, obstacle_fill
 from .liveness import LivenessMonitor
 from .nonlinear import NonlinearSolver, TrueConstraint
 from .problem import BarrierModel, LinearizedProblem, Scene, build_step, linearize, nominal_array
@@ -590,16 +590,13 @@ class SafetyFilter:
 
     def info_without_obstacles(self, model: StepModel) -> FilterInfo:
         """The :class:`FilterInfo` of a step with nothing in range (the clipped nominal is returned)."""
-        nan = np.full(model.scene.num_rows, np.nan)
         return FilterInfo(
             beta_k=float(self.risk_policy.default_beta), beta_bar_u=float(self.config.beta_u), feasible=True,
             intervened=bool(np.max(np.abs(model.u0 - model.u_clipped)) > 1e-9),
             u_nominal=model.u_nominal, u_safe=model.u0.copy(), status="no_obstacles", num_solves=0,
-            solve_time=time.perf_counter() - model.started, num_in_range=0,
-            in_range=np.zeros(model.scene.num_rows, dtype=bool), h_k=nan.copy(), cvar=nan.copy(), delta=nan.copy(),
-            r_safe=nan.copy(), levels=nan.copy(), beta_bar_u_per_obstacle=nan.copy(), rhs=nan.copy(),
-            cvar_dist=nan.copy(), cvar_true=nan.copy(), margin=nan.copy(), liveness_bias=model.liveness_bias,
+            solve_time=time.perf_counter() - model.started, num_in_range=0, liveness_bias=model.liveness_bias,
             certified=True,  # nothing in range: no contact to predict
+            **obstacle_fill(model.scene.num_rows),
         )
 
     def step_info(self, model: StepModel, step: StepOutcome, done: Executed) -> FilterInfo:

@@ -1,5 +1,21 @@
 """One result table: the record of a filter step (:class:`FilterInfo`) and of a batch (:class:`BatchInfo`).
 
+The fields are declared once, in the body of :class:`FilterInfo`: each with :func:`info_field`, which states its
+shape (:data:`SCALAR`, :data:`OBSTACLE` -- one entry per observation row --, :data:`CONTROL` (2,), or
+:data:`OBJECT`, not stacked), the dtype and fill value of its batch column, and its layer:
+
+* :data:`DECISION`: what an engine decides (the attributes of :class:`BatchInfo`);
+* :data:`CERTIFICATE`: what an engine adds after its decision, the certification and the liveness bias
+  (``BatchInfo.extra``);
+* :data:`ABOVE`: filled above the engines by :meth:`SafetyFilter.filter` / :meth:`SafetyFilter.filter_batch`
+  (the calibration layer's fields, ``BatchInfo.extra``); no engine needs to know them.
+
+:data:`FIELDS` is that declaration as a table; everything else is derived from it: :data:`PER_OBSTACLE_INFO`, the
+batch's columns (:func:`empty_batch`, :func:`column`), the copy of one step into a batch (:func:`write_env`),
+``BatchInfo.env(i)``, and the fields an engine must fill (:func:`engine_info_fields`, :func:`layer_fields`).
+A new record field is one :func:`info_field` line in :class:`FilterInfo` (a new :data:`DECISION` field also one
+attribute of :class:`BatchInfo`; the import checks that the two agree).
+
 Every engine (:mod:`safety_filter.filter`'s reference step, :mod:`safety_filter.batch`,
 :mod:`safety_filter.sound_compiled`) packs its answer into these two classes, with the helpers below.
 """
@@ -12,12 +28,80 @@ from typing import Any
 
 import numpy as np
 
-from .calibration import INFO_FIELDS as CALIBRATION_INFO
 from .problem import LinearizedProblem
 
-PER_OBSTACLE_INFO = ("in_range", "h_k", "cvar", "delta", "r_safe", "levels", "beta_bar_u_per_obstacle", "rhs",
-                     "cvar_dist", "cvar_true", "margin", *CALIBRATION_INFO)
-"""The per-obstacle fields of :class:`FilterInfo` (one entry per observation row, NaN out of range)."""
+SCALAR, OBSTACLE, CONTROL, OBJECT = "scalar", "obstacle", "control", "object"
+"""Shapes of a field: one value, one entry per observation row (R,), a control (2,), an object (not stacked)."""
+
+DECISION, CERTIFICATE, ABOVE = "decision", "certificate", "above"
+"""Layers of a field (see the module docstring)."""
+
+_SHAPES = (SCALAR, OBSTACLE, CONTROL, OBJECT)
+_LAYERS = (DECISION, CERTIFICATE, ABOVE)
+
+
+@dataclass(frozen=True)
+class InfoField:
+    """One declared field of the result table.
+
+    Attributes:
+        name: the :class:`FilterInfo` attribute (and ``as_dict`` / ``BatchInfo.env`` key).
+        shape: :data:`SCALAR`, :data:`OBSTACLE`, :data:`CONTROL` or :data:`OBJECT`.
+        dtype: the numpy dtype of its batch column.
+        fill: the batch column's entry before an env is written.
+        layer: :data:`DECISION`, :data:`CERTIFICATE` or :data:`ABOVE`.
+    """
+
+    name: str
+    shape: str
+    dtype: str
+    fill: Any
+    layer: str
+
+    @property
+    def stacked(self) -> bool:
+        """Whether a batch carries the field (every shape but :data:`OBJECT`)."""
+        return self.shape != OBJECT
+
+    def column(self, b: int, rows: int) -> np.ndarray:
+        """The field's batch column for ``b`` envs of ``rows`` observation rows, at its fill value."""
+        tail = {SCALAR: (), OBSTACLE: (rows,), CONTROL: (2,)}[self.shape]
+        return np.full((b, *tail), self.fill, dtype=self.dtype)
+
+
+_REQUIRED = object()
+
+
+def info_field(shape: str, dtype: str, fill: Any, layer: str, default: Any = _REQUIRED, optional: bool = False) -> Any:
+    """A :class:`FilterInfo` field with its table entry (see :class:`InfoField`).
+
+    Args:
+        shape: as :class:`InfoField`.
+        dtype: as :class:`InfoField`.
+        fill: as :class:`InfoField`.
+        layer: as :class:`InfoField`.
+        default: the :class:`FilterInfo` default of a scalar or object field (none given: required).
+        optional: an array field that has a default: empty (:data:`OBSTACLE`, shape (0,)) or zeros
+            (:data:`CONTROL`, shape (2,)), of ``dtype``.
+
+    Raises:
+        ValueError: an unknown ``shape`` or ``layer``.
+    """
+    if shape not in _SHAPES:
+        raise ValueError(f"info_field shape {shape!r} is not one of {_SHAPES}")
+    if layer not in _LAYERS:
+        raise ValueError(f"info_field layer {layer!r} is not one of {_LAYERS}")
+    metadata = {"info": (shape, dtype, fill, layer)}
+    if optional and shape in (OBSTACLE, CONTROL):
+        size = 0 if shape == OBSTACLE else 2
+        return field(default_factory=lambda: np.zeros(size, dtype=dtype), metadata=metadata)
+    if default is _REQUIRED:
+        return field(metadata=metadata)
+    return field(default=default, repr=shape != OBJECT, metadata=metadata)
+
+
+_F, _B, _I, _S = "float64", "bool", "int64", "<U32"
+_NAN = float("nan")
 
 
 @dataclass
@@ -88,61 +172,94 @@ class FilterInfo:
             kernel decided: :func:`safety_filter.batch.compiled_step` builds none).
     """
 
-    beta_k: float
-    beta_bar_u: float
-    feasible: bool
-    intervened: bool
-    u_nominal: np.ndarray
-    u_safe: np.ndarray
-    status: str
-    num_solves: int
-    solve_time: float
-    num_in_range: int
-    in_range: np.ndarray
-    h_k: np.ndarray
-    cvar: np.ndarray
-    delta: np.ndarray
-    r_safe: np.ndarray
-    levels: np.ndarray
-    beta_bar_u_per_obstacle: np.ndarray
-    violation: float = 0.0
-    certified: bool = False
-    fallback: bool = False
-    rhs: np.ndarray = field(default_factory=lambda: np.zeros(0))
-    cvar_dist: np.ndarray = field(default_factory=lambda: np.zeros(0))
-    cvar_true: np.ndarray = field(default_factory=lambda: np.zeros(0))
-    margin: np.ndarray = field(default_factory=lambda: np.zeros(0))
-    liveness_bias: np.ndarray = field(default_factory=lambda: np.zeros(2))
-    calibration_radius: np.ndarray = field(default_factory=lambda: np.zeros(0))
-    calibration_miss: np.ndarray = field(default_factory=lambda: np.zeros(0))
-    calibration_scored: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))
-    problem: LinearizedProblem | None = field(default=None, repr=False)
+    beta_k: float = info_field(SCALAR, _F, _NAN, DECISION)
+    beta_bar_u: float = info_field(SCALAR, _F, _NAN, DECISION)
+    feasible: bool = info_field(SCALAR, _B, False, DECISION)
+    intervened: bool = info_field(SCALAR, _B, False, DECISION)
+    u_nominal: np.ndarray = info_field(CONTROL, _F, 0.0, DECISION)
+    u_safe: np.ndarray = info_field(CONTROL, _F, 0.0, DECISION)
+    status: str = info_field(SCALAR, _S, "", DECISION)
+    num_solves: int = info_field(SCALAR, _I, 0, DECISION)
+    solve_time: float = info_field(SCALAR, _F, 0.0, DECISION)
+    num_in_range: int = info_field(SCALAR, _I, 0, DECISION)
+    in_range: np.ndarray = info_field(OBSTACLE, _B, False, DECISION)
+    h_k: np.ndarray = info_field(OBSTACLE, _F, _NAN, DECISION)
+    cvar: np.ndarray = info_field(OBSTACLE, _F, _NAN, DECISION)
+    delta: np.ndarray = info_field(OBSTACLE, _F, _NAN, DECISION)
+    r_safe: np.ndarray = info_field(OBSTACLE, _F, _NAN, DECISION)
+    levels: np.ndarray = info_field(OBSTACLE, _F, _NAN, DECISION)
+    beta_bar_u_per_obstacle: np.ndarray = info_field(OBSTACLE, _F, _NAN, DECISION)
+    violation: float = info_field(SCALAR, _F, 0.0, DECISION, default=0.0)
+    certified: bool = info_field(SCALAR, _B, False, CERTIFICATE, default=False)
+    fallback: bool = info_field(SCALAR, _B, False, CERTIFICATE, default=False)
+    rhs: np.ndarray = info_field(OBSTACLE, _F, _NAN, CERTIFICATE, optional=True)
+    cvar_dist: np.ndarray = info_field(OBSTACLE, _F, _NAN, CERTIFICATE, optional=True)
+    cvar_true: np.ndarray = info_field(OBSTACLE, _F, _NAN, CERTIFICATE, optional=True)
+    margin: np.ndarray = info_field(OBSTACLE, _F, _NAN, CERTIFICATE, optional=True)
+    liveness_bias: np.ndarray = info_field(CONTROL, _F, _NAN, CERTIFICATE, optional=True)
+    calibration_radius: np.ndarray = info_field(OBSTACLE, _F, _NAN, ABOVE, optional=True)
+    calibration_miss: np.ndarray = info_field(OBSTACLE, _F, _NAN, ABOVE, optional=True)
+    calibration_scored: np.ndarray = info_field(OBSTACLE, _B, False, ABOVE, optional=True)
+    problem: LinearizedProblem | None = info_field(OBJECT, "object", None, DECISION, default=None)
 
     def as_dict(self) -> dict[str, Any]:
         """Flat dict of Python scalars and numpy arrays (fixed shapes), for ``info["safety_filter"]``."""
         out: dict[str, Any] = {}
-        for key in self.__dataclass_fields__:
-            if key == "problem":
+        for spec in FIELDS:
+            if not spec.stacked:
                 continue
-            value = getattr(self, key)
+            value = getattr(self, spec.name)
             if isinstance(value, np.ndarray):
-                out[key] = value.copy()
+                out[spec.name] = value.copy()
             elif isinstance(value, (bool, np.bool_)):
-                out[key] = bool(value)
+                out[spec.name] = bool(value)
             elif isinstance(value, (int, np.integer)):
-                out[key] = int(value)
+                out[spec.name] = int(value)
             elif isinstance(value, (float, np.floating)):
-                out[key] = float(value)
+                out[spec.name] = float(value)
             else:
-                out[key] = value
+                out[spec.name] = value
         return out
+
+
+FIELDS: tuple[InfoField, ...] = tuple(InfoField(f.name, *f.metadata["info"]) for f in dataclasses.fields(FilterInfo))
+"""The result table: every :class:`FilterInfo` field, in declaration order."""
+
+_BY_NAME = {spec.name: spec for spec in FIELDS}
+
+
+def layer_fields(*layers: str) -> tuple[str, ...]:
+    """Names of the fields of ``layers``, in declaration order."""
+    return tuple(spec.name for spec in FIELDS if spec.layer in layers)
+
+
+def obstacle_fill(rows: int) -> dict[str, np.ndarray]:
+    """The engines' per-obstacle fields of a step with nothing in range: each (rows,) at its fill value."""
+    return {spec.name: spec.column(1, rows)[0] for spec in FIELDS if spec.shape == OBSTACLE and spec.layer != ABOVE}
+
+
+def engine_info_fields() -> tuple[str, ...]:
+    """The ``FilterInfo`` fields a step engine fills (the :data:`ABOVE` layer's are filled above it)."""
+    return tuple(spec.name for spec in FIELDS if spec.layer != ABOVE)
+
+
+PER_OBSTACLE_INFO: tuple[str, ...] = tuple(spec.name for spec in FIELDS if spec.shape == OBSTACLE)
+"""The per-obstacle fields of :class:`FilterInfo` (one entry per observation row, NaN out of range)."""
+
+ENGINE_INFO = layer_fields(DECISION)
+"""``FilterInfo`` fields an engine decides (the :class:`BatchInfo` attributes, and ``problem``)."""
+
+CERTIFICATE_INFO = layer_fields(CERTIFICATE)
+"""``FilterInfo`` fields an engine adds after its decision (as :meth:`SafetyFilter.filter` reports them): every env
+of a batch reports them, in ``BatchInfo.extra``."""
 
 
 @dataclass
 class BatchInfo:
     """What one batched filter step did, per env (leading axis B; R observation rows per env).
 
-    Same meaning as the fields of :class:`~safety_filter.filter.FilterInfo`, stacked:
+    Same meaning as the fields of :class:`FilterInfo`, stacked: its :data:`DECISION` fields are the attributes
+    below, the others are in ``extra`` (:data:`FIELDS` gives each column's dtype and fill).
 
     Attributes:
         beta_k, beta_bar_u, violation, solve_time: float arrays (B,); ``solve_time`` [s] is the
@@ -154,8 +271,9 @@ class BatchInfo:
         in_range: bool (B, R); h_k, cvar, delta, r_safe, levels, beta_bar_u_per_obstacle: (B, R), NaN
             where a row is not in range.
         reference: bool (B,): the env took the reference path (``SafetyFilter.filter``).
-        extra: the further per-env fields of ``FilterInfo`` (``certified``, ``fallback``, ``rhs``,
-            ``cvar_dist``, ``cvar_true``, ``margin``, ``liveness_bias``), stacked (B, ...), for every env.
+        extra: the further per-env fields of ``FilterInfo`` (:data:`CERTIFICATE` ones: ``certified``,
+            ``fallback``, ``rhs``, ``cvar_dist``, ``cvar_true``, ``margin``, ``liveness_bias``; :data:`ABOVE`
+            ones: the calibration's), stacked (B, ...), for every env.
         phase_time: wall time of the whole batch per phase [s]: "parse", "linearize" (vectorised
             numpy), "decide" (compiled loop), "pack" (the info arrays), "reference" (envs on the
             reference path).
@@ -193,68 +311,70 @@ class BatchInfo:
         return out
 
     def env(self, i: int) -> dict[str, Any]:
-        """Env ``i``'s entries as Python scalars and arrays (the layout of ``FilterInfo.as_dict``)."""
+        """Env ``i``'s entries as Python scalars and arrays (the layout of ``FilterInfo.as_dict``).
+
+        The :data:`FIELDS` the batch carries, in their order, then ``reference`` and any further ``extra`` entry.
+        """
         out: dict[str, Any] = {}
-        for key, value in self.as_dict().items():
-            item = value[i]
-            out[key] = item.copy() if isinstance(item, np.ndarray) else item.item() if hasattr(item, "item") else item
+        for spec in FIELDS:
+            if not spec.stacked:
+                continue
+            value = getattr(self, spec.name) if spec.layer == DECISION else self.extra.get(spec.name)
+            if value is not None:
+                out[spec.name] = _item(value[i])
+        out["reference"] = _item(self.reference[i])
+        for key, value in self.extra.items():
+            if key not in out:
+                out[key] = _item(value[i])
         return out
 
-ENGINE_INFO = (
-    "beta_k", "beta_bar_u", "feasible", "intervened", "u_nominal", "u_safe", "status", "num_solves", "solve_time",
-    "num_in_range", "in_range", "h_k", "cvar", "delta", "r_safe", "levels", "beta_bar_u_per_obstacle", "violation",
-    "problem",
-)
-"""``FilterInfo`` fields the compiled batch path decides (its ``BatchInfo`` attributes, and ``problem``)."""
 
-CERTIFICATE_INFO = ("certified", "fallback", "rhs", "cvar_dist", "cvar_true", "margin", "liveness_bias")
-"""``FilterInfo`` fields the compiled path adds after its decision (as :meth:`SafetyFilter.filter` reports them):
-every env of a batch reports them, in ``BatchInfo.extra``."""
+def _item(item: Any) -> Any:
+    """One env's entry of a batch column: an array copy, or a Python scalar."""
+    return item.copy() if isinstance(item, np.ndarray) else item.item() if hasattr(item, "item") else item
+
+
+_BATCH_COLUMNS = tuple(f.name for f in dataclasses.fields(BatchInfo))[:-3]
+if _BATCH_COLUMNS != tuple(spec.name for spec in FIELDS if spec.layer == DECISION and spec.stacked):
+    raise TypeError(f"BatchInfo's columns {_BATCH_COLUMNS} are not FilterInfo's stacked DECISION fields")
 
 
 def empty_batch(b: int, rows: int) -> BatchInfo:
-    """A :class:`BatchInfo` of ``b`` envs and ``rows`` observation rows, every entry at its fill value."""
-    nan1, nan2 = np.full(b, np.nan), np.full((b, rows), np.nan)
-    return BatchInfo(
-        beta_k=nan1.copy(), beta_bar_u=nan1.copy(), feasible=np.zeros(b, bool), intervened=np.zeros(b, bool),
-        u_nominal=np.zeros((b, 2)), u_safe=np.zeros((b, 2)), status=np.full(b, "", dtype="<U32"),
-        num_solves=np.zeros(b, np.int64), solve_time=np.zeros(b), num_in_range=np.zeros(b, np.int64),
-        in_range=np.zeros((b, rows), bool), h_k=nan2.copy(), cvar=nan2.copy(), delta=nan2.copy(),
-        r_safe=nan2.copy(), levels=nan2.copy(), beta_bar_u_per_obstacle=nan2.copy(), violation=np.zeros(b),
-        reference=np.zeros(b, bool),
-    )
+    """A :class:`BatchInfo` of ``b`` envs and ``rows`` observation rows, every column at its fill value.
+
+    The :data:`DECISION` columns only; ``extra`` starts empty (:func:`column`, :func:`certificate_arrays`).
+    """
+    columns = {name: _BY_NAME[name].column(b, rows) for name in _BATCH_COLUMNS}
+    return BatchInfo(**columns, reference=np.zeros(b, bool))
 
 
-def write_env(info: BatchInfo, i: int, finfo: FilterInfo) -> None:
-    """Store one reference-path ``FilterInfo`` as env ``i``."""
-    for name in ENGINE_INFO:
-        if name != "problem":
-            getattr(info, name)[i] = getattr(finfo, name)
-    info.reference[i] = True
+def column(info: BatchInfo, name: str) -> np.ndarray:
+    """The (B, ...) column of field ``name`` in ``info`` (an attribute, or ``extra``, allocated at its fill).
 
-
-def engine_info_fields() -> tuple[str, ...]:
-    """The ``FilterInfo`` fields a step engine fills (the calibration layer's are filled above it)."""
-    return tuple(name for name in FilterInfo.__dataclass_fields__ if name not in CALIBRATION_INFO)
-
-
-def extra_array(info: BatchInfo, name: str, value: Any) -> np.ndarray:
-    """The (B, ...) array of ``info.extra[name]``, allocated (NaN / False) from one env's ``value``."""
+    Raises:
+        ValueError: ``name`` is not a stacked :class:`FilterInfo` field.
+    """
+    spec = _BY_NAME.get(name)
+    if spec is None or not spec.stacked:
+        raise ValueError(f"{name!r} is not a stacked FilterInfo field; known: {[s.name for s in FIELDS if s.stacked]}")
+    if spec.layer == DECISION:
+        return getattr(info, name)
     if name not in info.extra:
-        b = info.u_safe.shape[0]
-        sample = np.asarray(value)
-        fill = False if sample.dtype == bool else np.nan
-        info.extra[name] = np.full((b, *sample.shape), fill, dtype=bool if sample.dtype == bool else float)
+        b, rows = info.in_range.shape
+        info.extra[name] = spec.column(b, rows)
     return info.extra[name]
 
 
 def certificate_arrays(info: BatchInfo) -> dict[str, np.ndarray]:
-    """``info.extra``'s certification arrays (:data:`CERTIFICATE_INFO`), allocated where missing."""
-    b, rows = info.in_range.shape
-    extra = info.extra
-    for name, shape, fill in (("certified", (), False), ("fallback", (), False), ("rhs", (rows,), np.nan),
-                              ("cvar_dist", (rows,), np.nan), ("cvar_true", (rows,), np.nan),
-                              ("margin", (rows,), np.nan), ("liveness_bias", (2,), np.nan)):
-        if name not in extra:
-            extra[name] = np.full((b, *shape), fill, dtype=bool if shape == () else float)
-    return extra
+    """``info.extra``'s :data:`CERTIFICATE` columns, allocated where missing; returns ``info.extra``."""
+    for name in CERTIFICATE_INFO:
+        column(info, name)
+    return info.extra
+
+
+def write_env(info: BatchInfo, i: int, finfo: FilterInfo, names: tuple[str, ...]) -> None:
+    """Store the fields ``names`` of one reference-path ``FilterInfo`` as env ``i`` (objects are not stacked)."""
+    for name in names:
+        if _BY_NAME[name].stacked:
+            column(info, name)[i] = getattr(finfo, name)
+    info.reference[i] = True

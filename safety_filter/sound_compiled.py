@@ -28,7 +28,7 @@ import numpy as np
 from . import barriers
 from .calibration import CONFIG_FIELDS as CALIBRATION_CONFIG
 from .config import FilterConfig
-from .info import ENGINE_INFO, BatchInfo, FilterInfo, certificate_arrays, empty_batch, extra_array, write_env
+from .info import CERTIFICATE, DECISION, BatchInfo, FilterInfo, certificate_arrays, empty_batch, layer_fields, write_env
 from .problem import LinearizedProblem, ParsedBatch
 from .risk_policy import risk_policy
 from .sound import SoundStep
@@ -47,12 +47,9 @@ KNOWN_CONFIG = frozenset({
 """``FilterConfig`` fields the compiled sound path implements (the fallback and liveness ones run in Python; the
 calibration layer runs above it)."""
 
-KNOWN_INFO = frozenset({
-    "beta_k", "beta_bar_u", "feasible", "intervened", "u_nominal", "u_safe", "status", "num_solves", "solve_time",
-    "num_in_range", "in_range", "h_k", "cvar", "delta", "r_safe", "levels", "beta_bar_u_per_obstacle", "violation",
-    "certified", "fallback", "rhs", "cvar_dist", "cvar_true", "margin", "liveness_bias", "problem",
-})
-"""``FilterInfo`` fields the compiled sound path fills."""
+KNOWN_INFO = frozenset(layer_fields(DECISION, CERTIFICATE))
+"""``FilterInfo`` fields the compiled sound path fills: those of the decision and certificate layers
+(:mod:`safety_filter.info`)."""
 
 _SUPPORT_CACHE: dict[int, tuple[FilterConfig, bool]] = {}
 
@@ -430,7 +427,6 @@ def _reference(sf: StepFilter, observations: dict[str, Any], batch: ParsedBatch,
     Each gets the fallback on the kernel's outcome (:func:`not_found`), or the reference step
     (:meth:`SafetyFilter.decide_reference`) where a solve was inconclusive; extra ``FilterInfo`` fields too.
     """
-    extras = [name for name in info_fields if name not in ENGINE_INFO]
     shared = sf.liveness
     try:
         for i in envs:
@@ -441,10 +437,6 @@ def _reference(sf: StepFilter, observations: dict[str, Any], batch: ParsedBatch,
                 _, finfo = sf.decide_reference(model)
             else:
                 _, finfo = not_found(sf, model, out, int(i), out.caps[i, model.scene.index].copy())
-            write_env(info, int(i), finfo)
-            for name in extras:
-                value = getattr(finfo, name)
-                if isinstance(value, (bool, int, float, np.ndarray, np.bool_, np.floating)):
-                    extra_array(info, name, value)[i] = value
+            write_env(info, int(i), finfo, info_fields)
     finally:
         sf.liveness = shared
