@@ -335,99 +335,29 @@ class SafetyFilter:
     ) -> StepOutcome:
         """The paper's formulation (eq. opt3), steps 3-6 of the module docstring."""
         cfg = self.config
-        n = scene.num_obstacles
-        r_safe = model.r_safe
-        obst_k = self._h_k_obstacle(scene)
-        maps = self.dynamics.next_maps(scene.position, scene.velocity)
-
-        samples, weights = self._risk_samples(scene)
-
-        policy = self.risk_policy
-        derive = policy.adaptive and barriers.is_zone(cfg.barrier) and cfg.derive_beta_bar
-
-        def prepare(u_lin: np.ndarray) -> tuple[LinearizedProblem, np.ndarray, np.ndarray, np.ndarray]:
-            """Problem linearised about ``u_lin``, h_k, Delta_k and beta_bar_u per obstacle at ``u_lin``."""
-            step = build_step(model, scene, maps, samples, weights, u_nom, (lo, hi), u_lin, obst_k)
-            bb = np.full(n, cfg.beta_u)
-            if derive:
-                bb, _ = risk.beta_bar(
-                    step.h_dist_next, step.delta_next, step.delta_k, weights, r_safe, cfg.beta_u, cfg.gamma,
-                    cfg.beta_max, cfg.delta_tail,
-                )
-                if cfg.beta_bar_scope == "shared":
-                    bb = np.full(n, np.max(bb))
-            return step.problem, step.h_k, step.delta_k, bb
-
-        problem, h_k, delta_k, bb = prepare(u0)
-        num_solves = 0
-        nonlinear = None
+        run = _PaperSearch(self, scene, model, u_nom, lo, hi)
+        problem, h_k, delta_k, bb = run.linearise(u0)
         if cfg.nonlinear_solve:
-            nonlinear = NonlinearSolver(
-                TrueConstraint(model, scene, maps, samples, weights, np.asarray(h_k, dtype=float),
+            run.nonlinear = NonlinearSolver(
+                TrueConstraint(model, scene, run.maps, run.samples, run.weights, np.asarray(h_k, dtype=float),
                                np.asarray(u_nom, dtype=float), lo, hi, cfg.nonlinear_grid),
                 self.solve, cfg.nonlinear_refine, cfg.tol,
             )
-
-        def solve(problem: LinearizedProblem, levels: np.ndarray, pool: CutPool) -> SolveResult:
-            """One risk level's problem: linearised (default) or on the true barrier (``nonlinear_solve``)."""
-            return self.solve(problem, levels, pool) if nonlinear is None else nonlinear(levels)
-        fixed_levels = policy.fixed_levels(weights)  # None: searched per step
-
-        def search(problem: LinearizedProblem, bb: np.ndarray) -> tuple[SolveResult, float, np.ndarray, CutPool]:
-            """Solve ``problem`` under the risk policy with the per-obstacle caps ``bb``.
-
-            Returns (result, beta_k, per-obstacle levels, cut pool).
-            """
-            nonlocal num_solves
-            pool = CutPool(problem)
-            if fixed_levels is not None:
-                num_solves += 1
-                beta = float(policy.reported_beta(fixed_levels))
-                return solve(problem, fixed_levels, pool), beta, fixed_levels, pool
-            beta_hi = float(np.max(bb))
-
-            def oracle(beta: float) -> SolveResult:
-                nonlocal num_solves
-                num_solves += 1
-                return solve(problem, np.minimum(beta, bb), pool)
-
-            if cfg.adaptive_search == "grid":
-                found = adaptive.search_grid(oracle, adaptive.grid_candidates(beta_hi, cfg.num_candidates))
-            else:
-                found = adaptive.search_bisection(oracle, beta_hi, cfg.bisection_tol)
-            beta = found.beta if found.beta is not None else beta_hi
-            return found.result, beta, np.minimum(beta, bb), pool
-
-        result, beta_k, levels, pool = search(problem, bb)
-        if not result.feasible and cfg.linearization_restarts and nonlinear is None:
-            most_relaxed = fixed_levels if fixed_levels is not None else bb
-            for u_lin in self._restart_points(model, scene, maps, samples, weights, problem.c, most_relaxed, lo, hi):
-                p2, _, _, bb2 = prepare(u_lin)  # h_k and Delta_k do not depend on u_lin
-                r2, b2, l2, pool2 = search(p2, bb2)
-                if r2.feasible:
-                    problem, result, beta_k, levels, pool, bb = p2, r2, b2, l2, pool2, bb2
-                    break
-
-        u = None
-        if result.feasible and nonlinear is not None:
-            u = result.u
-            problem = linearize(model, scene, maps, samples, weights, h_k, u_nom, (lo, hi), u)  # exact at u
-        elif result.feasible:
-            u = result.u
-            for _ in range(cfg.relinearize_iters):
-                p2 = linearize(model, scene, maps, samples, weights, h_k, u_nom, (lo, hi), u)
-                r2 = self.solve(p2, levels, CutPool(p2))
-                num_solves += 1
-                if not r2.feasible:
-                    break
-                u, problem, result = r2.u, p2, r2
+        run.fixed_levels = run.policy.fixed_levels(run.weights)  # None: searched per step
+        result, beta_k, levels, pool = run.search(problem, bb)
+        if not result.feasible and cfg.linearization_restarts and run.nonlinear is None:
+            restarted = run.restarts(problem, bb)
+            if restarted is not None:
+                problem, result, beta_k, levels, pool, bb = restarted
+        u, problem, result = run.finish(problem, result, levels, h_k)
         levels = np.asarray(levels, dtype=float)
         families = (ConstraintFamily("barrier", cfg.barrier, 0.0, "endpoint", levels, problem.c),)
         return StepOutcome(
             u=u, feasible=bool(result.feasible), status=result.status, beta_k=float(beta_k),
             levels=np.asarray(levels, dtype=float), row_levels=np.asarray(levels, dtype=float), bb=bb,
-            families=families, problem=problem, pool=pool, num_solves=num_solves, h_k=h_k, delta_k=delta_k,
-            samples=samples, weights=weights, cvar_lin=result.extras.get("cvar") if result.feasible else None,
+            families=families, problem=problem, pool=pool, num_solves=run.num_solves, h_k=h_k, delta_k=delta_k,
+            samples=run.samples, weights=run.weights,
+            cvar_lin=result.extras.get("cvar") if result.feasible else None,
         )
 
     def _sound_step(
@@ -638,6 +568,107 @@ class SafetyFilter:
             liveness_bias=model.liveness_bias,
             problem=step.problem,
         )
+
+
+class _PaperSearch:
+    """Steps 3-6 of the paper formulation on one prepared step: what its linearisations and searches share.
+
+    ``num_solves`` counts the backend calls; ``nonlinear`` (set by the caller with ``nonlinear_solve``) solves
+    each level's problem on the true barrier; ``fixed_levels`` are the policy's levels (None: searched).
+    """
+
+    def __init__(self, sf: SafetyFilter, scene: Scene, model: BarrierModel, u_nom: np.ndarray, lo: np.ndarray,
+                 hi: np.ndarray) -> None:
+        cfg = sf.config
+        self.sf, self.cfg, self.scene, self.model = sf, cfg, scene, model
+        self.u_nom, self.lo, self.hi = u_nom, lo, hi
+        self.obst_k = sf._h_k_obstacle(scene)
+        self.maps = sf.dynamics.next_maps(scene.position, scene.velocity)
+        self.samples, self.weights = sf._risk_samples(scene)
+        self.policy = sf.risk_policy
+        self.derive = self.policy.adaptive and barriers.is_zone(cfg.barrier) and cfg.derive_beta_bar
+        self.num_solves = 0
+        self.nonlinear: NonlinearSolver | None = None
+        self.fixed_levels: np.ndarray | None = None
+
+    def linearise(self, u_lin: np.ndarray) -> tuple[LinearizedProblem, np.ndarray, np.ndarray, np.ndarray]:
+        """Problem linearised about ``u_lin``, h_k, Delta_k and beta_bar_u per obstacle at ``u_lin``."""
+        cfg, n = self.cfg, self.scene.num_obstacles
+        step = build_step(self.model, self.scene, self.maps, self.samples, self.weights, self.u_nom,
+                          (self.lo, self.hi), u_lin, self.obst_k)
+        bb = np.full(n, cfg.beta_u)
+        if self.derive:
+            bb, _ = risk.beta_bar(
+                step.h_dist_next, step.delta_next, step.delta_k, self.weights, self.model.r_safe, cfg.beta_u,
+                cfg.gamma, cfg.beta_max, cfg.delta_tail,
+            )
+            if cfg.beta_bar_scope == "shared":
+                bb = np.full(n, np.max(bb))
+        return step.problem, step.h_k, step.delta_k, bb
+
+    def solve(self, problem: LinearizedProblem, levels: np.ndarray, pool: CutPool) -> SolveResult:
+        """One risk level's problem: linearised (default) or on the true barrier (``nonlinear_solve``)."""
+        return self.sf.solve(problem, levels, pool) if self.nonlinear is None else self.nonlinear(levels)
+
+    def search(self, problem: LinearizedProblem, bb: np.ndarray) -> tuple[SolveResult, float, np.ndarray, CutPool]:
+        """Solve ``problem`` under the risk policy with the per-obstacle caps ``bb``.
+
+        Returns (result, beta_k, per-obstacle levels, cut pool).
+        """
+        cfg, policy = self.cfg, self.policy
+        pool = CutPool(problem)
+        if self.fixed_levels is not None:
+            self.num_solves += 1
+            beta = float(policy.reported_beta(self.fixed_levels))
+            return self.solve(problem, self.fixed_levels, pool), beta, self.fixed_levels, pool
+        beta_hi = float(np.max(bb))
+
+        def oracle(beta: float) -> SolveResult:
+            self.num_solves += 1
+            return self.solve(problem, np.minimum(beta, bb), pool)
+
+        if cfg.adaptive_search == "grid":
+            found = adaptive.search_grid(oracle, adaptive.grid_candidates(beta_hi, cfg.num_candidates))
+        else:
+            found = adaptive.search_bisection(oracle, beta_hi, cfg.bisection_tol)
+        beta = found.beta if found.beta is not None else beta_hi
+        return found.result, beta, np.minimum(beta, bb), pool
+
+    def restarts(self, problem: LinearizedProblem, bb: np.ndarray) -> tuple | None:
+        """Step 6: search again about the grid's best controls.
+
+        Returns ``(problem, result, beta_k, levels, pool, bb)`` of the first feasible search, or None.
+        """
+        most_relaxed = self.fixed_levels if self.fixed_levels is not None else bb
+        for u_lin in self.sf._restart_points(self.model, self.scene, self.maps, self.samples, self.weights,
+                                             problem.c, most_relaxed, self.lo, self.hi):
+            p2, _, _, bb2 = self.linearise(u_lin)  # h_k and Delta_k do not depend on u_lin
+            r2, b2, l2, pool2 = self.search(p2, bb2)
+            if r2.feasible:
+                return p2, r2, b2, l2, pool2, bb2
+        return None
+
+    def finish(self, problem: LinearizedProblem, result: SolveResult, levels: np.ndarray,
+               h_k: np.ndarray) -> tuple[np.ndarray | None, LinearizedProblem, SolveResult]:
+        """The solution and its problem, re-linearised at the solution.
+
+        With ``nonlinear_solve`` once, exactly there; else ``relinearize_iters`` times, keeping the last feasible
+        solution. Returns ``(u, problem, result)`` (u None when ``result`` is infeasible).
+        """
+        if not result.feasible:
+            return None, problem, result
+        model, scene, box = self.model, self.scene, (self.lo, self.hi)
+        u = result.u
+        if self.nonlinear is not None:
+            return u, linearize(model, scene, self.maps, self.samples, self.weights, h_k, self.u_nom, box, u), result
+        for _ in range(self.cfg.relinearize_iters):
+            p2 = linearize(model, scene, self.maps, self.samples, self.weights, h_k, self.u_nom, box, u)
+            r2 = self.sf.solve(p2, levels, CutPool(p2))
+            self.num_solves += 1
+            if not r2.feasible:
+                break
+            u, problem, result = r2.u, p2, r2
+        return u, problem, result
 
 
 def _clip(x: np.ndarray, lo: np.ndarray | float, hi: np.ndarray | float) -> np.ndarray:

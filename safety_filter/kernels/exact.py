@@ -185,6 +185,99 @@ def cvar_at(a, gx, gy, p, uniform, c, levels, u0, u1, out):
 
 
 @numba.njit(cache=True)
+def _box_lines(lo: np.ndarray, hi: np.ndarray, cap: int):
+    """The half-planes of the box ``lo <= u <= hi`` in arrays of capacity ``cap``: ``(nx, ny, d, 4)``."""
+    nx, ny, d = np.empty(cap), np.empty(cap), np.empty(cap)
+    nx[:4] = np.array([1.0, -1.0, 0.0, 0.0])
+    ny[:4] = np.array([0.0, 0.0, 1.0, -1.0])
+    d[0], d[1], d[2], d[3] = hi[0], -lo[0], hi[1], -lo[1]
+    return nx, ny, d, 4
+
+
+@numba.njit(cache=True)
+def _cut_and_project(af, gxf, gyf, pf, L, uniform, c, tol_c, levels, pool_ob, pool_fl, start, stop, nx, ny, d, m, w,
+                     target, lo, hi):
+    """Add the cuts of pieces ``start..stop`` and project ``target`` onto the lines.
+
+    Returns ``(nx, ny, d, m, u0, u1, infeasible)``; ``(u0, u1)`` is the projection clipped to the box (only
+    meaningful where ``infeasible`` is False).
+    """
+    nx, ny, d, m, proof = _add_halfplanes(af, gxf, gyf, pf, L, uniform, c, tol_c, levels, pool_ob, pool_fl,
+                                          start, stop, nx, ny, d, m, w)
+    if proof:
+        return nx, ny, d, m, 0.0, 0.0, True
+    x, y, ok = project(target[0], target[1], nx, ny, d, m, PROJECTION_TOL)
+    if not ok:
+        return nx, ny, d, m, 0.0, 0.0, True
+    return nx, ny, d, m, min(max(x, lo[0]), hi[0]), min(max(y, lo[1]), hi[1]), False
+
+
+@numba.njit(cache=True)
+def _violated_rows(a, gx, gy, p, uniform, c, levels, tol_c, u0, u1, cv, h, order, pool_ob, pool_fl, count):
+    """One cutting-plane pass at ``(u0, u1)``: the cuts of the rows violated beyond ``tol_c`` join the pool.
+
+    Rows whose smallest sample already satisfies the constraint are not sorted. Returns
+    ``(worst, added, pool_ob, pool_fl, count)``: the largest violation ``c_i - CVaR_i`` (or its bound) and
+    the number of cuts added.
+    """
+    n, L = a.shape
+    worst = -np.inf
+    added = 0
+    for i in range(n):
+        hmin = np.inf
+        for j in range(L):
+            h[j] = a[i, j] + gx[i, j] * u0 + gy[i, j] * u1
+            hmin = min(hmin, h[j])
+        if hmin >= c[i]:
+            # CVaR >= min_j h_j >= c_i: the constraint holds, no sort needed (exact CVaR filled in below)
+            worst = max(worst, c[i] - hmin)
+            continue
+        stable_argsort(h, order)
+        cv[i] = _sorted_cvar(h, p, i, order, levels[i], uniform)
+        viol = c[i] - cv[i]
+        worst = max(worst, viol)
+        if viol > tol_c[i]:
+            pool_ob, pool_fl = _grow_pool(pool_ob, pool_fl, count, count + 1)
+            pool_ob[count] = i
+            for q in range(L):
+                pool_fl[count, q] = i * L + order[q]
+            count += 1
+            added += 1
+    return worst, added, pool_ob, pool_fl, count
+
+
+@numba.njit(cache=True)
+def _limit_check(a, gx, gy, p, c, levels, tol_c, u0, u1, cv):
+    """At the iteration limit: every row's CVaR at ``(u0, u1)`` into ``cv``; ``(worst violation, all hold)``."""
+    n, L = a.shape
+    h = np.empty(L)
+    worst = -np.inf
+    ok_all = True
+    v = np.empty(L)
+    ws = np.empty(L)
+    for i in range(n):
+        for j in range(L):
+            h[j] = a[i, j] + gx[i, j] * u0 + gy[i, j] * u1
+        order = np.argsort(h, kind="mergesort")
+        for j in range(L):
+            v[j] = h[order[j]]
+            ws[j] = p[i, order[j]]
+        total = 0.0
+        before = 0.0
+        for q in range(L):
+            mass = levels[i] - before
+            mass = max(mass, 0.0)
+            mass = min(mass, ws[q])
+            total += mass * v[q]
+            before += ws[q]
+        cv[i] = total / levels[i]
+        worst = max(worst, c[i] - cv[i])
+        if c[i] - cv[i] > tol_c[i]:
+            ok_all = False
+    return worst, ok_all
+
+
+@numba.njit(cache=True)
 def solve(
     a: np.ndarray,
     gx: np.ndarray,
@@ -221,84 +314,29 @@ def solve(
     cv = np.zeros(n)
     u0 = min(max(target[0], lo[0]), hi[0])
     u1 = min(max(target[1], lo[1]), hi[1])
-    cap = 4 + count + 2 * n
-    nx, ny, d = np.empty(cap), np.empty(cap), np.empty(cap)
-    nx[:4] = np.array([1.0, -1.0, 0.0, 0.0])
-    ny[:4] = np.array([0.0, 0.0, 1.0, -1.0])
-    d[0], d[1], d[2], d[3] = hi[0], -lo[0], hi[1], -lo[1]
-    m = 4
+    nx, ny, d, m = _box_lines(lo, hi, 4 + count + 2 * n)
     if count > 0:
-        nx, ny, d, m, proof = _add_halfplanes(af, gxf, gyf, pf, L, uniform, c, tol_c, levels, pool_ob, pool_fl,
-                                              0, count, nx, ny, d, m, w)
-        if proof:
+        nx, ny, d, m, x, y, stop = _cut_and_project(af, gxf, gyf, pf, L, uniform, c, tol_c, levels, pool_ob, pool_fl,
+                                                    0, count, nx, ny, d, m, w, target, lo, hi)
+        if stop:
             return np.array([u0, u1]), INFEASIBLE, 0, np.inf, cv, pool_ob, pool_fl, count
-        x, y, ok = project(target[0], target[1], nx, ny, d, m, PROJECTION_TOL)
-        if not ok:
-            return np.array([u0, u1]), INFEASIBLE, 0, np.inf, cv, pool_ob, pool_fl, count
-        u0, u1 = min(max(x, lo[0]), hi[0]), min(max(y, lo[1]), hi[1])
+        u0, u1 = x, y
     h = np.empty(L)
     order = np.empty(L, dtype=np.intp)
-    bad = np.empty(n, dtype=np.intp)
     for it in range(1, max_iter + 1):
-        worst = -np.inf
-        nbad = 0
-        for i in range(n):
-            hmin = np.inf
-            for j in range(L):
-                h[j] = a[i, j] + gx[i, j] * u0 + gy[i, j] * u1
-                hmin = min(hmin, h[j])
-            if hmin >= c[i]:
-                # CVaR >= min_j h_j >= c_i: the constraint holds, no sort needed (exact CVaR filled in below)
-                worst = max(worst, c[i] - hmin)
-                continue
-            stable_argsort(h, order)
-            cv[i] = _sorted_cvar(h, p, i, order, levels[i], uniform)
-            viol = c[i] - cv[i]
-            worst = max(worst, viol)
-            if viol > tol_c[i]:
-                pool_ob, pool_fl = _grow_pool(pool_ob, pool_fl, count, count + 1)
-                pool_ob[count] = i
-                for q in range(L):
-                    pool_fl[count, q] = i * L + order[q]
-                count += 1
-                bad[nbad] = i
-                nbad += 1
+        worst, nbad, pool_ob, pool_fl, count = _violated_rows(a, gx, gy, p, uniform, c, levels, tol_c, u0, u1, cv, h,
+                                                              order, pool_ob, pool_fl, count)
         if nbad == 0:
             if want_cvar:
                 worst = cvar_at(a, gx, gy, p, uniform, c, levels, u0, u1, cv)
             return np.array([u0, u1]), SOLVED, it, worst, cv, pool_ob, pool_fl, count
-        nx, ny, d, m, proof = _add_halfplanes(af, gxf, gyf, pf, L, uniform, c, tol_c, levels, pool_ob, pool_fl,
-                                              count - nbad, count, nx, ny, d, m, w)
-        if proof:
+        nx, ny, d, m, x, y, stop = _cut_and_project(af, gxf, gyf, pf, L, uniform, c, tol_c, levels, pool_ob, pool_fl,
+                                                    count - nbad, count, nx, ny, d, m, w, target, lo, hi)
+        if stop:
             return np.array([u0, u1]), INFEASIBLE, it, worst, cv, pool_ob, pool_fl, count
-        x, y, ok = project(target[0], target[1], nx, ny, d, m, PROJECTION_TOL)
-        if not ok:
-            return np.array([u0, u1]), INFEASIBLE, it, worst, cv, pool_ob, pool_fl, count
-        u0, u1 = min(max(x, lo[0]), hi[0]), min(max(y, lo[1]), hi[1])
+        u0, u1 = x, y
     # iteration limit: the constraint may still hold at the last projection
-    worst = -np.inf
-    ok_all = True
-    v = np.empty(L)
-    ws = np.empty(L)
-    for i in range(n):
-        for j in range(L):
-            h[j] = a[i, j] + gx[i, j] * u0 + gy[i, j] * u1
-        order = np.argsort(h, kind="mergesort")
-        for j in range(L):
-            v[j] = h[order[j]]
-            ws[j] = p[i, order[j]]
-        total = 0.0
-        before = 0.0
-        for q in range(L):
-            mass = levels[i] - before
-            mass = max(mass, 0.0)
-            mass = min(mass, ws[q])
-            total += mass * v[q]
-            before += ws[q]
-        cv[i] = total / levels[i]
-        worst = max(worst, c[i] - cv[i])
-        if c[i] - cv[i] > tol_c[i]:
-            ok_all = False
+    worst, ok_all = _limit_check(a, gx, gy, p, c, levels, tol_c, u0, u1, cv)
     status = SOLVED if ok_all else MAX_ITERATIONS
     return np.array([u0, u1]), status, max_iter, worst, cv, pool_ob, pool_fl, count
 

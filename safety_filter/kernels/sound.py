@@ -536,27 +536,45 @@ def _polish(u0, u1, beta, bb, levels, declared, a, gx, gy, solves, fam, smp, w, 
 
 
 @numba.njit(cache=True)
-def _env_step(b, rows_b, robot, obstacles, samples, weights, r_safe, scale_all, p0_all, v0_all, bp, bv, box,
-              u_target, fam, fparams, iparams, out_f, out_i, out_obstacle, prob_a, prob_gx, prob_gy, prob_c,
-              want_problem):
-    """``SoundStep.run`` for env ``b`` (in-range rows ``rows_b``) with its certification, into the outputs."""
+def _family_rhs(fam, code, T, mode, kappa, shift, bw, g1, g2, px, py, vx, vy, r2q, scale_q, h_kq, hd_now, q, n, c):
+    """Right-hand sides of obstacle ``q``'s rows of every family into ``c`` (K n,).
+
+    ``h_kq`` is its barrier and ``hd_now`` its distance barrier at the look-ahead position of step k.
+    """
+    for f in range(fam.shape[0]):
+        if fam[f] == FAMILY_BARRIER:
+            if bw != 0.0:  # second order: psi(x_k) = h(drift of x_k) - w h(x_k), against the current obstacle
+                c[f * n + q] = g2 * (_look_value(code, px + shift * vx, py + shift * vy, vx, vy, T, mode, kappa,
+                                                 r2q, scale_q) - bw * h_kq)
+            else:
+                c[f * n + q] = g1 * h_kq
+        elif fam[f] == FAMILY_GUARANTEE:
+            if bw != 0.0:
+                c[f * n + q] = g2 * (_look_value(DISTANCE, px + shift * vx, py + shift * vy, vx, vy, T, mode,
+                                                 kappa, r2q, scale_q) - bw * hd_now)
+            else:
+                c[f * n + q] = g1 * hd_now
+
+
+@numba.njit(cache=True)
+def _gather(b, rows_b, robot, obstacles, samples, weights, r_safe, scale_all, fam, fparams, iparams):
+    """Env ``b``'s in-range rows and their step-k barrier values.
+
+    Returns ``(smp, w, ov, r2, rs, scale, h_k, delta_k, c, uniform)``: samples (n, L, 2), weights (n, L),
+    obstacle velocities (n, 2), squared and plain safe radii, zone scales, ``h_k`` and ``Delta_k`` (n,), the
+    right-hand sides of every family (K n,) and whether every row's weights are uniform.
+    """
     n = rows_b.shape[0]
     L = weights.shape[2]
     k = fam.shape[0]
     code, T, mode = iparams[I_BARRIER], fparams[F_LOOKAHEAD], iparams[I_MODE]
-    kappa, gamma, ctol, beta_u = fparams[F_KAPPA], fparams[F_GAMMA], fparams[F_CERTIFY_TOL], fparams[F_BETA_U]
+    kappa, gamma = fparams[F_KAPPA], fparams[F_GAMMA]
     shift, bw, g2 = fparams[F_SHIFT], fparams[F_BASE_WEIGHT], 1.0 - fparams[F_GAMMA2]
-    fixed = iparams[I_FIXED] != 0
     smp = np.empty((n, L, 2))
     w = np.empty((n, L))
     ov = np.empty((n, 2))
     r2, rs, scale, h_k, delta_k = np.empty(n), np.empty(n), np.empty(n), np.empty(n), np.empty(n)
     c = np.zeros(k * n)
-    lo = np.array([box[b, 0], box[b, 1]])
-    hi = np.array([box[b, 2], box[b, 3]])
-    target = np.array([u_target[b, 0], u_target[b, 1]])
-    p0 = np.array([p0_all[b, 0], p0_all[b, 1]])
-    v0 = np.array([v0_all[b, 0], v0_all[b, 1]])
     g1 = 1.0 - gamma
     uniform = True
     for q in range(n):
@@ -577,65 +595,129 @@ def _env_step(b, rows_b, robot, obstacles, samples, weights, r_safe, scale_all, 
         h_k[q] = res[0]
         delta_k[q] = res[6]
         hd_now = qx * qx + qy * qy - r2[q]
-        for f in range(k):
-            if fam[f] == FAMILY_BARRIER:
-                if bw != 0.0:  # second order: psi(x_k) = h(drift of x_k) - w h(x_k), against the current obstacle
-                    c[f * n + q] = g2 * (_look_value(code, px + shift * vx, py + shift * vy, vx, vy, T, mode, kappa,
-                                                     r2[q], scale[q]) - bw * h_k[q])
-                else:
-                    c[f * n + q] = g1 * h_k[q]
-            elif fam[f] == FAMILY_GUARANTEE:
-                if bw != 0.0:
-                    c[f * n + q] = g2 * (_look_value(DISTANCE, px + shift * vx, py + shift * vy, vx, vy, T, mode,
-                                                     kappa, r2[q], scale[q]) - bw * hd_now)
-                else:
-                    c[f * n + q] = g1 * hd_now
+        _family_rhs(fam, code, T, mode, kappa, shift, bw, g1, g2, px, py, vx, vy, r2[q], scale[q], h_k[q], hd_now, q,
+                    n, c)
+    return smp, w, ov, r2, rs, scale, h_k, delta_k, c, uniform
+
+
+@numba.njit(cache=True)
+def _grid_choice(margins, xs, ys, g, lo, hi, target):
+    """The grid point with a non-negative margin nearest the clipped target (index), or -1."""
+    t0 = min(max(target[0], lo[0]), hi[0])
+    t1 = min(max(target[1], lo[1]), hi[1])
+    best, pick = np.inf, -1
+    for q in range(margins.shape[0]):
+        if margins[q] >= 0.0:
+            d = (xs[q % g] - t0) ** 2 + (ys[q // g] - t1) ** 2
+            if d < best:
+                best, pick = d, q
+    return pick
+
+
+@numba.njit(cache=True)
+def _restart(att, fam, smp, w, wk, ov, r2, rs, scale, delta_k, c, p0, v0, bp, bv, lo, hi, target, uniform, fparams,
+             iparams):
+    """``SoundStep.run`` after a first attempt ``att`` that found nothing: the restarts, then the grid's choice.
+
+    Returns an attempt tuple as :func:`_refine`'s (``status`` :data:`STATUS_GRID` where the grid chose).
+    """
+    found, u0, u1, beta, bb, a, gx, gy, lin0, lin1, solves, inc, status = att
+    n = smp.shape[0]
+    k = fam.shape[0]
+    code, T, mode = iparams[I_BARRIER], fparams[F_LOOKAHEAD], iparams[I_MODE]
+    kappa, ctol, beta_u = fparams[F_KAPPA], fparams[F_CERTIFY_TOL], fparams[F_BETA_U]
+    shift, bw = fparams[F_SHIFT], fparams[F_BASE_WEIGHT]
+    fixed = iparams[I_FIXED] != 0
+    first_bb = bb
+    beta_hi = fparams[F_BETA] if fixed else bb.max()
+    levels = np.empty(k * n)
+    _row_levels(fam, beta_hi, first_bb, fixed, fparams[F_BETA], beta_u, levels)
+    declared = levels[:n].copy()
+    g = iparams[I_RESTART_GRID]
+    xs = _linspace(lo[0], hi[0], g)
+    ys = _linspace(lo[1], hi[1], g)
+    margins = _grid_margins(fam, code, T, mode, shift, bw, kappa, smp, w, ov, r2, scale, p0, v0, bp, bv, c, levels,
+                            declared, ctol, xs, ys)
+    order = np.argsort(-margins, kind="mergesort")
+    for q in range(min(iparams[I_RESTARTS], margins.shape[0])):
+        pt = order[q]
+        att2 = _refine(xs[pt % g], ys[pt // g], fam, smp, w, wk, ov, r2, rs, scale, delta_k, c, p0, v0, bp, bv,
+                       lo, hi, target, uniform, fparams, iparams)
+        ok2, x0, x1, beta2, bb2, a2, gx2, gy2, l0, l1, s2, inc2, st2 = att2
+        solves += s2
+        if inc2:
+            inc = True
+            break
+        if ok2:
+            found, u0, u1, beta, bb, a, gx, gy, lin0, lin1 = ok2, x0, x1, beta2, bb2, a2, gx2, gy2, l0, l1
+            status = st2
+            break
+    if not found and not inc:
+        pick = _grid_choice(margins, xs, ys, g, lo, hi, target)
+        if pick >= 0:
+            cvt, cvd, mg = np.empty(n), np.empty(n), np.empty(n)
+            if _certify(xs[pick % g], ys[pick // g], fam, code, T, mode, shift, bw, kappa, smp, w, ov, r2, scale,
+                        p0, v0, bp, bv, c, levels, declared, ctol, cvt, cvd, mg):
+                found, u0, u1, beta, bb, status = True, xs[pick % g], ys[pick // g], beta_hi, first_bb, STATUS_GRID
+    return found, u0, u1, beta, bb, a, gx, gy, lin0, lin1, solves, inc, status
+
+
+@numba.njit(cache=True)
+def _write_found(b, rows_b, u0, u1, beta, bb, a, gx, gy, fam, smp, w, ov, r2, scale, h_k, delta_k, c, p0, v0, bp,
+                 bv, lo, hi, fparams, iparams, out_f, out_i, out_obstacle):
+    """Certify the found control ``(u0, u1)`` of env ``b`` and write its outputs."""
+    n = rows_b.shape[0]
+    k = fam.shape[0]
+    code, T, mode = iparams[I_BARRIER], fparams[F_LOOKAHEAD], iparams[I_MODE]
+    u0 = min(max(u0, lo[0]), hi[0])
+    u1 = min(max(u1, lo[1]), hi[1])
+    levels = np.empty(k * n)
+    _row_levels(fam, beta, bb, iparams[I_FIXED] != 0, fparams[F_BETA], fparams[F_BETA_U], levels)
+    declared = levels[:n].copy()
+    cv_lin = np.empty(n)
+    exact.cvar_at(a[:n], gx[:n], gy[:n], w, False, c[:n], declared, u0, u1, cv_lin)
+    cvt, cvd, mg = np.empty(n), np.empty(n), np.empty(n)
+    certified = _certify(u0, u1, fam, code, T, mode, fparams[F_SHIFT], fparams[F_BASE_WEIGHT], fparams[F_KAPPA], smp,
+                         w, ov, r2, scale, p0, v0, bp, bv, c, levels, declared, fparams[F_CERTIFY_TOL], cvt, cvd, mg)
+    out_f[b, 0], out_f[b, 1] = u0, u1
+    out_i[b, R_CERTIFIED] = 1 if certified else 0
+    for q in range(n):
+        r = rows_b[q]
+        out_obstacle[O_LEVELS, b, r] = declared[q]
+        out_obstacle[O_CVAR, b, r] = cv_lin[q]
+        out_obstacle[O_H_K, b, r] = h_k[q]
+        out_obstacle[O_DELTA, b, r] = delta_k[q]
+        out_obstacle[O_RHS, b, r] = c[q]
+        out_obstacle[O_CVAR_TRUE, b, r] = cvt[q]
+        out_obstacle[O_CVAR_DIST, b, r] = cvd[q]
+        out_obstacle[O_MARGIN, b, r] = mg[q]
+
+
+@numba.njit(cache=True)
+def _env_step(b, rows_b, robot, obstacles, samples, weights, r_safe, scale_all, p0_all, v0_all, bp, bv, box,
+              u_target, fam, fparams, iparams, out_f, out_i, out_obstacle, prob_a, prob_gx, prob_gy, prob_c,
+              want_problem):
+    """``SoundStep.run`` for env ``b`` (in-range rows ``rows_b``) with its certification, into the outputs."""
+    n = rows_b.shape[0]
+    L = weights.shape[2]
+    k = fam.shape[0]
+    smp, w, ov, r2, rs, scale, h_k, delta_k, c, uniform = _gather(b, rows_b, robot, obstacles, samples, weights,
+                                                                  r_safe, scale_all, fam, fparams, iparams)
+    lo = np.array([box[b, 0], box[b, 1]])
+    hi = np.array([box[b, 2], box[b, 3]])
+    target = np.array([u_target[b, 0], u_target[b, 1]])
+    p0 = np.array([p0_all[b, 0], p0_all[b, 1]])
+    v0 = np.array([v0_all[b, 0], v0_all[b, 1]])
     wk = np.empty((k * n, L))
     for f in range(k):
         wk[f * n:(f + 1) * n] = w
     att = _refine(min(max(target[0], lo[0]), hi[0]), min(max(target[1], lo[1]), hi[1]),
                   fam, smp, w, wk, ov, r2, rs, scale, delta_k, c, p0, v0, bp, bv, lo, hi, target, uniform, fparams,
                   iparams)
+    if not att[0] and not att[11]:
+        att = _restart(att, fam, smp, w, wk, ov, r2, rs, scale, delta_k, c, p0, v0, bp, bv, lo, hi, target, uniform,
+                       fparams, iparams)
     found, u0, u1, beta, bb, a, gx, gy, lin0, lin1, solves, inc, status = att
-    if not found and not inc:
-        first_bb = bb
-        beta_hi = fparams[F_BETA] if fixed else bb.max()
-        levels = np.empty(k * n)
-        _row_levels(fam, beta_hi, first_bb, fixed, fparams[F_BETA], beta_u, levels)
-        declared = levels[:n].copy()
-        g = iparams[I_RESTART_GRID]
-        xs = _linspace(lo[0], hi[0], g)
-        ys = _linspace(lo[1], hi[1], g)
-        margins = _grid_margins(fam, code, T, mode, shift, bw, kappa, smp, w, ov, r2, scale, p0, v0, bp, bv, c, levels,
-                                declared, ctol, xs, ys)
-        order = np.argsort(-margins, kind="mergesort")
-        for q in range(min(iparams[I_RESTARTS], margins.shape[0])):
-            pt = order[q]
-            att2 = _refine(xs[pt % g], ys[pt // g], fam, smp, w, wk, ov, r2, rs, scale, delta_k, c, p0, v0, bp, bv,
-                           lo, hi, target, uniform, fparams, iparams)
-            ok2, x0, x1, beta2, bb2, a2, gx2, gy2, l0, l1, s2, inc2, st2 = att2
-            solves += s2
-            if inc2:
-                inc = True
-                break
-            if ok2:
-                found, u0, u1, beta, bb, a, gx, gy, lin0, lin1 = ok2, x0, x1, beta2, bb2, a2, gx2, gy2, l0, l1
-                status = st2
-                break
-        if not found and not inc:
-            t0 = min(max(target[0], lo[0]), hi[0])
-            t1 = min(max(target[1], lo[1]), hi[1])
-            best, pick = np.inf, -1
-            for q in range(margins.shape[0]):
-                if margins[q] >= 0.0:
-                    d = (xs[q % g] - t0) ** 2 + (ys[q // g] - t1) ** 2
-                    if d < best:
-                        best, pick = d, q
-            if pick >= 0:
-                cvt, cvd, mg = np.empty(n), np.empty(n), np.empty(n)
-                if _certify(xs[pick % g], ys[pick // g], fam, code, T, mode, shift, bw, kappa, smp, w, ov, r2, scale,
-                            p0, v0, bp, bv, c, levels, declared, ctol, cvt, cvd, mg):
-                    found, u0, u1, beta, bb, status = True, xs[pick % g], ys[pick // g], beta_hi, first_bb, STATUS_GRID
     out_i[b, R_SOLVES] = solves
     out_i[b, R_INCONCLUSIVE] = 1 if inc else 0
     out_i[b, R_FOUND] = 1 if found and not inc else 0
@@ -650,30 +732,9 @@ def _env_step(b, rows_b, robot, obstacles, samples, weights, r_safe, scale_all, 
         prob_gx[b, :k * n] = gx
         prob_gy[b, :k * n] = gy
         prob_c[b, :k * n] = c
-    if not found:
-        return
-    u0 = min(max(u0, lo[0]), hi[0])
-    u1 = min(max(u1, lo[1]), hi[1])
-    levels = np.empty(k * n)
-    _row_levels(fam, beta, bb, fixed, fparams[F_BETA], beta_u, levels)
-    declared = levels[:n].copy()
-    cv_lin = np.empty(n)
-    exact.cvar_at(a[:n], gx[:n], gy[:n], w, False, c[:n], declared, u0, u1, cv_lin)
-    cvt, cvd, mg = np.empty(n), np.empty(n), np.empty(n)
-    certified = _certify(u0, u1, fam, code, T, mode, shift, bw, kappa, smp, w, ov, r2, scale, p0, v0, bp, bv, c, levels,
-                         declared, ctol, cvt, cvd, mg)
-    out_f[b, 0], out_f[b, 1] = u0, u1
-    out_i[b, R_CERTIFIED] = 1 if certified else 0
-    for q in range(n):
-        r = rows_b[q]
-        out_obstacle[O_LEVELS, b, r] = declared[q]
-        out_obstacle[O_CVAR, b, r] = cv_lin[q]
-        out_obstacle[O_H_K, b, r] = h_k[q]
-        out_obstacle[O_DELTA, b, r] = delta_k[q]
-        out_obstacle[O_RHS, b, r] = c[q]
-        out_obstacle[O_CVAR_TRUE, b, r] = cvt[q]
-        out_obstacle[O_CVAR_DIST, b, r] = cvd[q]
-        out_obstacle[O_MARGIN, b, r] = mg[q]
+    if found:
+        _write_found(b, rows_b, u0, u1, beta, bb, a, gx, gy, fam, smp, w, ov, r2, scale, h_k, delta_k, c, p0, v0, bp,
+                     bv, lo, hi, fparams, iparams, out_f, out_i, out_obstacle)
 
 
 @numba.njit(cache=True)
