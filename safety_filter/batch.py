@@ -417,7 +417,7 @@ def _decide_fused(sf: StepFilter, batch: ParsedBatch, settings: tuple, phases: d
     out_f = np.empty((b, 3))
     out_i = np.zeros((b, 6), dtype=np.intp)
     out_obstacle = np.full((7, b, rows), np.nan)
-    c64 = _kernel_array
+    c64 = kernels.kernel_array
     t1 = time.perf_counter()
     phases["linearize"] = t1 - t0
     kstep.step(
@@ -451,7 +451,7 @@ def _decide_generic(sf: StepFilter, batch: ParsedBatch, settings: tuple, phases:
     solves = np.zeros(b, dtype=np.intp)
     inconclusive = np.zeros(b, dtype=np.bool_)
     levels_c, caps_c, cvar_c = np.empty((b, rows)), np.empty((b, rows)), np.empty((b, rows))
-    c64 = _kernel_array
+    c64 = kernels.kernel_array
     t1 = time.perf_counter()
     phases["linearize"] = t1 - t0
     kbatch.decide(
@@ -476,15 +476,6 @@ def _decide_generic(sf: StepFilter, batch: ParsedBatch, settings: tuple, phases:
     restart_solves = np.zeros(b, dtype=np.intp) if cfg.linearization_restarts == 0 else None
     return _Decision(u=out_u, beta=beta, found=found, solves=solves, inconclusive=inconclusive,
                      restart_solves=restart_solves, r_safe=lin["r_safe"], **full)
-
-
-def _kernel_array(x: Any, dtype: Any = None) -> np.ndarray:
-    """``x`` as a C-contiguous, writable array (one compiled signature for every call)."""
-    if type(x) is np.ndarray and (dtype is None or x.dtype == dtype):
-        flags = x.flags
-        if flags.c_contiguous and flags.writeable:
-            return x
-    return np.array(x, dtype=dtype, order="C")
 
 
 def compiled_supports(sf: StepFilter) -> bool:
@@ -524,7 +515,7 @@ def compiled_step(sf: StepFilter, model: StepModel) -> tuple[np.ndarray, FilterI
     maps = sf.dynamics.next_maps(scene.position[None], scene.velocity[None])
     box = np.concatenate([model.lower, model.upper])[None]
     out_f, out_i, out_obstacle = np.empty((1, 3)), np.zeros((1, 6), dtype=np.intp), np.full((7, 1, n), np.nan)
-    c64 = _kernel_array
+    c64 = kernels.kernel_array
     kstep.step(
         robot, obstacles, np.arange(n, dtype=np.intp)[None], np.array([n], dtype=np.intp), c64(samples),
         c64(weights), c64(obst_k), c64(model.barrier.r_safe[None], dtype=float),

@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from . import barriers
+from . import barriers, kernels
 from .calibration import CONFIG_FIELDS as CALIBRATION_CONFIG
 from .config import FilterConfig
 from .info import CERTIFICATE, DECISION, BatchInfo, FilterInfo, certificate_arrays, empty_batch, layer_fields, write_env
@@ -218,7 +218,7 @@ def run_kernel(sf: StepFilter, data: KernelInput, want_problem: bool = False) ->
     out_o = np.full((ksound.NUM_OBSTACLE_OUTPUTS, b, rows), np.nan)
     shape = (b, k * rows, L) if want_problem else (1, 1, 1)
     prob = (np.empty(shape), np.empty(shape), np.empty(shape), np.empty(shape[:2]))
-    c64 = _kernel_array
+    c64 = kernels.kernel_array
     ksound.step(
         c64(robot), c64(obs), c64(index), c64(count), c64(data.samples), c64(data.weights), c64(r_safe),
         c64(scale, dtype=float), c64(np.broadcast_to(maps.p0, (b, 2))), c64(np.broadcast_to(maps.v0, (b, 2))),
@@ -236,14 +236,6 @@ def run_kernel(sf: StepFilter, data: KernelInput, want_problem: bool = False) ->
         cvar_dist=out_o[ksound.O_CVAR_DIST], margin=out_o[ksound.O_MARGIN],
         r_safe=np.where(data.in_range, r_safe, np.nan), problem=prob if want_problem else None, num_families=k,
     )
-
-
-def _kernel_array(x: Any, dtype: Any = None) -> np.ndarray:
-    """``x`` as a C-contiguous, writable array (one compiled signature for every call)."""
-    if type(x) is np.ndarray and (dtype is None or x.dtype == dtype):
-        if x.flags.c_contiguous and x.flags.writeable:
-            return x
-    return np.array(x, dtype=dtype, order="C")
 
 
 # ------------------------------------------------------------------------------------------ single step

@@ -22,6 +22,9 @@ from __future__ import annotations
 
 import importlib.util
 import os
+from typing import Any
+
+import numpy as np
 
 # numba is a dependency; without it the numpy reference path still works. It is imported only when
 # a kernel module is first used, which keeps ``import safety_filter`` light.
@@ -61,6 +64,20 @@ def set_compiled(enabled: bool) -> None:
     _state["compiled"] = enabled and NUMBA_AVAILABLE
 
 
+def kernel_array(x: Any, dtype: Any = None) -> np.ndarray:
+    """``x`` as a C-contiguous, writable array (one compiled signature for every call); ``x`` itself where it is one.
+
+    Args:
+        x: an array or array-like.
+        dtype: the dtype wanted (None: ``x``'s own).
+    """
+    if type(x) is np.ndarray and (dtype is None or x.dtype == dtype):
+        flags = x.flags
+        if flags.c_contiguous and flags.writeable:
+            return x
+    return np.array(x, dtype=dtype, order="C")
+
+
 def warmup() -> None:
     """Compile (or load from the on-disk cache) every kernel by calling it on tiny inputs."""
     if not NUMBA_AVAILABLE:
@@ -75,4 +92,4 @@ def warmup() -> None:
     sound.warmup()
 
 
-__all__ = ["ENV_VAR", "NUMBA_AVAILABLE", "set_compiled", "use_compiled", "warmup"]
+__all__ = ["ENV_VAR", "NUMBA_AVAILABLE", "kernel_array", "set_compiled", "use_compiled", "warmup"]
