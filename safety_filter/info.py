@@ -1,0 +1,380 @@
+"""One result table: the record of a filter step (:class:`FilterInfo`) and of a batch (:class:`BatchInfo`).
+
+The fields are declared once, in the body of :class:`FilterInfo`: each with :func:`info_field`, which states its
+shape (:data:`SCALAR`, :data:`OBSTACLE` -- one entry per observation row --, :data:`CONTROL` (2,), or
+:data:`OBJECT`, not stacked), the dtype and fill value of its batch column, and its layer:
+
+* :data:`DECISION`: what an engine decides (the attributes of :class:`BatchInfo`);
+* :data:`CERTIFICATE`: what an engine adds after its decision, the certification and the liveness bias
+  (``BatchInfo.extra``);
+* :data:`ABOVE`: filled above the engines by :meth:`SafetyFilter.filter` / :meth:`SafetyFilter.filter_batch`
+  (the calibration layer's fields, ``BatchInfo.extra``); no engine needs to know them.
+
+:data:`FIELDS` is that declaration as a table; everything else is derived from it: :data:`PER_OBSTACLE_INFO`, the
+batch's columns (:func:`empty_batch`, :func:`column`), the copy of one step into a batch (:func:`write_env`),
+``BatchInfo.env(i)``, and the fields an engine must fill (:func:`engine_info_fields`, :func:`layer_fields`).
+A new record field is one :func:`info_field` line in :class:`FilterInfo` (a new :data:`DECISION` field also one
+attribute of :class:`BatchInfo`; the import checks that the two agree).
+
+Every engine (:mod:`safety_filter.filter`'s reference step, :mod:`safety_filter.batch`,
+:mod:`safety_filter.sound_compiled`) packs its answer into these two classes, with the helpers below.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from .problem import LinearizedProblem
+
+SCALAR, OBSTACLE, CONTROL, OBJECT = "scalar", "obstacle", "control", "object"
+"""Shapes of a field: one value, one entry per observation row (R,), a control (2,), an object (not stacked)."""
+
+DECISION, CERTIFICATE, ABOVE = "decision", "certificate", "above"
+"""Layers of a field (see the module docstring)."""
+
+_SHAPES = (SCALAR, OBSTACLE, CONTROL, OBJECT)
+_LAYERS = (DECISION, CERTIFICATE, ABOVE)
+
+
+@dataclass(frozen=True)
+class InfoField:
+    """One declared field of the result table.
+
+    Attributes:
+        name: the :class:`FilterInfo` attribute (and ``as_dict`` / ``BatchInfo.env`` key).
+        shape: :data:`SCALAR`, :data:`OBSTACLE`, :data:`CONTROL` or :data:`OBJECT`.
+        dtype: the numpy dtype of its batch column.
+        fill: the batch column's entry before an env is written.
+        layer: :data:`DECISION`, :data:`CERTIFICATE` or :data:`ABOVE`.
+    """
+
+    name: str
+    shape: str
+    dtype: str
+    fill: Any
+    layer: str
+
+    @property
+    def stacked(self) -> bool:
+        """Whether a batch carries the field (every shape but :data:`OBJECT`)."""
+        return self.shape != OBJECT
+
+    def column(self, b: int, rows: int) -> np.ndarray:
+        """The field's batch column for ``b`` envs of ``rows`` observation rows, at its fill value."""
+        tail = {SCALAR: (), OBSTACLE: (rows,), CONTROL: (2,)}[self.shape]
+        return np.full((b, *tail), self.fill, dtype=self.dtype)
+
+
+_REQUIRED = object()
+
+
+def info_field(shape: str, dtype: str, fill: Any, layer: str, default: Any = _REQUIRED, optional: bool = False) -> Any:
+    """A :class:`FilterInfo` field with its table entry (see :class:`InfoField`).
+
+    Args:
+        shape: as :class:`InfoField`.
+        dtype: as :class:`InfoField`.
+        fill: as :class:`InfoField`.
+        layer: as :class:`InfoField`.
+        default: the :class:`FilterInfo` default of a scalar or object field (none given: required).
+        optional: an array field that has a default: empty (:data:`OBSTACLE`, shape (0,)) or zeros
+            (:data:`CONTROL`, shape (2,)), of ``dtype``.
+
+    Raises:
+        ValueError: an unknown ``shape`` or ``layer``.
+    """
+    if shape not in _SHAPES:
+        raise ValueError(f"info_field shape {shape!r} is not one of {_SHAPES}")
+    if layer not in _LAYERS:
+        raise ValueError(f"info_field layer {layer!r} is not one of {_LAYERS}")
+    metadata = {"info": (shape, dtype, fill, layer)}
+    if optional and shape in (OBSTACLE, CONTROL):
+        size = 0 if shape == OBSTACLE else 2
+        return field(default_factory=lambda: np.zeros(size, dtype=dtype), metadata=metadata)
+    if default is _REQUIRED:
+        return field(metadata=metadata)
+    return field(default=default, repr=shape != OBJECT, metadata=metadata)
+
+
+_F, _B, _I, _S = "float64", "bool", "int64", "<U32"
+_NAN = float("nan")
+
+
+@dataclass
+class FilterInfo:
+    """What one filter step did.
+
+    Per-obstacle arrays have one entry per observation row (N rows), NaN where the obstacle is not in
+    range (or not used).
+
+    Contract (field names other modules and scripts rely on; also the keys of :meth:`as_dict`):
+
+    * ``feasible`` (bool): the method's OWN constraint set was satisfiable and the returned control is
+      its solution. For the paper's presets this is the linearised constraint of eq. opt3 (it does
+      not say that the true constraint holds, nor that no contact is predicted); for
+      ``formulation="sound"`` it means every constraint family holds on the TRUE barriers at
+      ``u_safe`` (see :mod:`safety_filter.sound`).
+    * ``certified`` (bool): the independent check of :func:`safety_filter.certify.certify` at the
+      RETURNED control (after clipping) passed: (a) the true nonlinear constraint(s) the preset
+      imposes hold for every in-range obstacle, ``CVaR_{level_i}(h_i(x_{k+1}(u_safe))) >= rhs_i``
+      within ``certify_tol (1 + |rhs_i|)``, and (b) the filter's own samples at each obstacle's
+      declared level predict no contact, ``cvar_dist_i >= -certify_tol``. Computed on every step
+      (fallback steps included); True without obstacles in range.
+    * ``fallback`` (bool): the fallback action was executed (nothing was feasible).
+    * ``levels`` (N,): each obstacle's declared risk level.
+    * ``u_safe`` (2,): the returned control.
+    * ``rhs`` (N,): right-hand side ``c_i`` of the preset's (first) barrier constraint,
+      ``(1 - gamma) h_k``.
+    * ``cvar_dist`` (N,): ``CVaR_{levels_i}(h^D_{k+1}(u_safe))`` of the true distance barrier on the
+      filter's samples [m^2]; negative means predicted contact.
+
+    Attributes:
+        beta_k: risk level used (adaptive: the selected beta_k; fixed: beta; mean: 1; worst: the
+            smallest sample probability); on infeasible steps the largest level tried.
+        beta_bar_u: ``max_i beta_bar_u,i`` (``beta_u`` for non-adaptive policies and non-zone barriers).
+        feasible: a control satisfying every CVaR constraint (within tolerance) was found.
+        intervened: ``u_safe`` differs from the clipped nominal (by more than 1e-9).
+        u_nominal, u_safe: shape (2,).
+        status: solver status ("solved", "infeasible", "inconclusive", "no_obstacles", ...;
+            "first_order": the first-order cascade of ``fallback="first_order"`` chose ``u_safe``).
+        num_solves: backend calls (search, re-linearisation and fallback).
+        solve_time: wall time of the whole filter step [s].
+        num_in_range: obstacles used.
+        in_range: shape (N,), bool.
+        h_k: barrier at the current state, shape (N,).
+        cvar: ``CVaR_{level_i}`` of the linearised barrier samples at ``u_safe`` (the quantity the
+            constraint ``cvar >= (1 - gamma) h_k`` is imposed on), shape (N,).
+        delta: dynamic-zone inflation ``Delta_k`` at the current state (0 for non-zone barriers), shape (N,).
+        r_safe: safe radius [m], shape (N,).
+        levels: per-obstacle risk level ``min(beta_k, beta_bar_u,i)``, shape (N,).
+        beta_bar_u_per_obstacle: shape (N,).
+        violation: uniform relaxation used by the "least_violating" fallback (0 when feasible).
+        certified: see the contract above.
+        fallback: see the contract above.
+        rhs: see the contract above, shape (N,).
+        cvar_dist: see the contract above, shape (N,) [m^2].
+        cvar_true: ``CVaR_{level_i}`` of the TRUE (nonlinear) barrier at ``u_safe``, shape (N,).
+        margin: smallest true margin ``CVaR - rhs`` over the step's constraint families, shape (N,).
+        liveness_bias: what the nominal rules of :mod:`safety_filter.liveness` added to the nominal before
+            filtering, shape (2,): the deadlock bias, or while recovering from an infeasible step the change
+            to maximal braking (zeros when neither acts).
+        calibration_radius: the calibrated radius added to each obstacle this step [m], shape (N,)
+            (:mod:`safety_filter.calibration`; NaN out of range and without ``calibration``).
+        calibration_miss: 1.0 where the last step's calibrated prediction set missed the obstacle's observed
+            position, 0.0 where it covered it, NaN where not scored (and without ``calibration``), shape (N,).
+        calibration_scored: where ``calibration_miss`` was scored (bool, shape (N,); a wrapper's ``fill_value``
+            replaces the NaN entries, this mask does not change).
+        problem: the last linearised problem (None without obstacles, and for steps the compiled
+            kernel decided: :func:`safety_filter.batch.compiled_step` builds none).
+    """
+
+    beta_k: float = info_field(SCALAR, _F, _NAN, DECISION)
+    beta_bar_u: float = info_field(SCALAR, _F, _NAN, DECISION)
+    feasible: bool = info_field(SCALAR, _B, False, DECISION)
+    intervened: bool = info_field(SCALAR, _B, False, DECISION)
+    u_nominal: np.ndarray = info_field(CONTROL, _F, 0.0, DECISION)
+    u_safe: np.ndarray = info_field(CONTROL, _F, 0.0, DECISION)
+    status: str = info_field(SCALAR, _S, "", DECISION)
+    num_solves: int = info_field(SCALAR, _I, 0, DECISION)
+    solve_time: float = info_field(SCALAR, _F, 0.0, DECISION)
+    num_in_range: int = info_field(SCALAR, _I, 0, DECISION)
+    in_range: np.ndarray = info_field(OBSTACLE, _B, False, DECISION)
+    h_k: np.ndarray = info_field(OBSTACLE, _F, _NAN, DECISION)
+    cvar: np.ndarray = info_field(OBSTACLE, _F, _NAN, DECISION)
+    delta: np.ndarray = info_field(OBSTACLE, _F, _NAN, DECISION)
+    r_safe: np.ndarray = info_field(OBSTACLE, _F, _NAN, DECISION)
+    levels: np.ndarray = info_field(OBSTACLE, _F, _NAN, DECISION)
+    beta_bar_u_per_obstacle: np.ndarray = info_field(OBSTACLE, _F, _NAN, DECISION)
+    violation: float = info_field(SCALAR, _F, 0.0, DECISION, default=0.0)
+    certified: bool = info_field(SCALAR, _B, False, CERTIFICATE, default=False)
+    fallback: bool = info_field(SCALAR, _B, False, CERTIFICATE, default=False)
+    rhs: np.ndarray = info_field(OBSTACLE, _F, _NAN, CERTIFICATE, optional=True)
+    cvar_dist: np.ndarray = info_field(OBSTACLE, _F, _NAN, CERTIFICATE, optional=True)
+    cvar_true: np.ndarray = info_field(OBSTACLE, _F, _NAN, CERTIFICATE, optional=True)
+    margin: np.ndarray = info_field(OBSTACLE, _F, _NAN, CERTIFICATE, optional=True)
+    liveness_bias: np.ndarray = info_field(CONTROL, _F, _NAN, CERTIFICATE, optional=True)
+    calibration_radius: np.ndarray = info_field(OBSTACLE, _F, _NAN, ABOVE, optional=True)
+    calibration_miss: np.ndarray = info_field(OBSTACLE, _F, _NAN, ABOVE, optional=True)
+    calibration_scored: np.ndarray = info_field(OBSTACLE, _B, False, ABOVE, optional=True)
+    problem: LinearizedProblem | None = info_field(OBJECT, "object", None, DECISION, default=None)
+
+    def as_dict(self) -> dict[str, Any]:
+        """Flat dict of Python scalars and numpy arrays (fixed shapes), for ``info["safety_filter"]``."""
+        out: dict[str, Any] = {}
+        for spec in FIELDS:
+            if not spec.stacked:
+                continue
+            value = getattr(self, spec.name)
+            if isinstance(value, np.ndarray):
+                out[spec.name] = value.copy()
+            elif isinstance(value, (bool, np.bool_)):
+                out[spec.name] = bool(value)
+            elif isinstance(value, (int, np.integer)):
+                out[spec.name] = int(value)
+            elif isinstance(value, (float, np.floating)):
+                out[spec.name] = float(value)
+            else:
+                out[spec.name] = value
+        return out
+
+
+FIELDS: tuple[InfoField, ...] = tuple(InfoField(f.name, *f.metadata["info"]) for f in dataclasses.fields(FilterInfo))
+"""The result table: every :class:`FilterInfo` field, in declaration order."""
+
+_BY_NAME = {spec.name: spec for spec in FIELDS}
+
+
+def layer_fields(*layers: str) -> tuple[str, ...]:
+    """Names of the fields of ``layers``, in declaration order."""
+    return tuple(spec.name for spec in FIELDS if spec.layer in layers)
+
+
+def obstacle_fill(rows: int) -> dict[str, np.ndarray]:
+    """The engines' per-obstacle fields of a step with nothing in range: each (rows,) at its fill value."""
+    return {spec.name: spec.column(1, rows)[0] for spec in FIELDS if spec.shape == OBSTACLE and spec.layer != ABOVE}
+
+
+def engine_info_fields() -> tuple[str, ...]:
+    """The ``FilterInfo`` fields a step engine fills (the :data:`ABOVE` layer's are filled above it)."""
+    return tuple(spec.name for spec in FIELDS if spec.layer != ABOVE)
+
+
+PER_OBSTACLE_INFO: tuple[str, ...] = tuple(spec.name for spec in FIELDS if spec.shape == OBSTACLE)
+"""The per-obstacle fields of :class:`FilterInfo` (one entry per observation row, NaN out of range)."""
+
+ENGINE_INFO = layer_fields(DECISION)
+"""``FilterInfo`` fields an engine decides (the :class:`BatchInfo` attributes, and ``problem``)."""
+
+CERTIFICATE_INFO = layer_fields(CERTIFICATE)
+"""``FilterInfo`` fields an engine adds after its decision (as :meth:`SafetyFilter.filter` reports them): every env
+of a batch reports them, in ``BatchInfo.extra``."""
+
+
+@dataclass
+class BatchInfo:
+    """What one batched filter step did, per env (leading axis B; R observation rows per env).
+
+    Same meaning as the fields of :class:`FilterInfo`, stacked: its :data:`DECISION` fields are the attributes
+    below, the others are in ``extra`` (:data:`FIELDS` gives each column's dtype and fill).
+
+    Attributes:
+        beta_k, beta_bar_u, violation, solve_time: float arrays (B,); ``solve_time`` [s] is the
+            wall time of the whole batch divided by B (the reference path's own time for envs it served).
+        feasible, intervened: bool arrays (B,).
+        u_nominal, u_safe: (B, 2).
+        status: str array (B,).
+        num_solves, num_in_range: int arrays (B,).
+        in_range: bool (B, R); h_k, cvar, delta, r_safe, levels, beta_bar_u_per_obstacle: (B, R), NaN
+            where a row is not in range.
+        reference: bool (B,): the env took the reference path (``SafetyFilter.filter``).
+        extra: the further per-env fields of ``FilterInfo`` (:data:`CERTIFICATE` ones: ``certified``,
+            ``fallback``, ``rhs``, ``cvar_dist``, ``cvar_true``, ``margin``, ``liveness_bias``; :data:`ABOVE`
+            ones: the calibration's), stacked (B, ...), for every env.
+        phase_time: wall time of the whole batch per phase [s]: "parse", "linearize" (vectorised
+            numpy), "decide" (compiled loop), "pack" (the info arrays), "reference" (envs on the
+            reference path).
+    """
+
+    beta_k: np.ndarray
+    beta_bar_u: np.ndarray
+    feasible: np.ndarray
+    intervened: np.ndarray
+    u_nominal: np.ndarray
+    u_safe: np.ndarray
+    status: np.ndarray
+    num_solves: np.ndarray
+    solve_time: np.ndarray
+    num_in_range: np.ndarray
+    in_range: np.ndarray
+    h_k: np.ndarray
+    cvar: np.ndarray
+    delta: np.ndarray
+    r_safe: np.ndarray
+    levels: np.ndarray
+    beta_bar_u_per_obstacle: np.ndarray
+    violation: np.ndarray
+    reference: np.ndarray
+    extra: dict[str, np.ndarray] = field(default_factory=dict)
+    phase_time: dict[str, float] = field(default_factory=dict)
+
+    def __len__(self) -> int:
+        return int(self.beta_k.shape[0])
+
+    def as_dict(self) -> dict[str, np.ndarray]:
+        """Dict of the (B, ...) arrays (``extra`` merged in), for a vector env's ``info``."""
+        out = {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name not in ("extra", "phase_time")}
+        out.update(self.extra)
+        return out
+
+    def env(self, i: int) -> dict[str, Any]:
+        """Env ``i``'s entries as Python scalars and arrays (the layout of ``FilterInfo.as_dict``).
+
+        The :data:`FIELDS` the batch carries, in their order, then ``reference`` and any further ``extra`` entry.
+        """
+        out: dict[str, Any] = {}
+        for spec in FIELDS:
+            if not spec.stacked:
+                continue
+            value = getattr(self, spec.name) if spec.layer == DECISION else self.extra.get(spec.name)
+            if value is not None:
+                out[spec.name] = _item(value[i])
+        out["reference"] = _item(self.reference[i])
+        for key, value in self.extra.items():
+            if key not in out:
+                out[key] = _item(value[i])
+        return out
+
+
+def _item(item: Any) -> Any:
+    """One env's entry of a batch column: an array copy, or a Python scalar."""
+    return item.copy() if isinstance(item, np.ndarray) else item.item() if hasattr(item, "item") else item
+
+
+_BATCH_COLUMNS = tuple(f.name for f in dataclasses.fields(BatchInfo))[:-3]
+if _BATCH_COLUMNS != tuple(spec.name for spec in FIELDS if spec.layer == DECISION and spec.stacked):
+    raise TypeError(f"BatchInfo's columns {_BATCH_COLUMNS} are not FilterInfo's stacked DECISION fields")
+
+
+def empty_batch(b: int, rows: int) -> BatchInfo:
+    """A :class:`BatchInfo` of ``b`` envs and ``rows`` observation rows, every column at its fill value.
+
+    The :data:`DECISION` columns only; ``extra`` starts empty (:func:`column`, :func:`certificate_arrays`).
+    """
+    columns = {name: _BY_NAME[name].column(b, rows) for name in _BATCH_COLUMNS}
+    return BatchInfo(**columns, reference=np.zeros(b, bool))
+
+
+def column(info: BatchInfo, name: str) -> np.ndarray:
+    """The (B, ...) column of field ``name`` in ``info`` (an attribute, or ``extra``, allocated at its fill).
+
+    Raises:
+        ValueError: ``name`` is not a stacked :class:`FilterInfo` field.
+    """
+    spec = _BY_NAME.get(name)
+    if spec is None or not spec.stacked:
+        raise ValueError(f"{name!r} is not a stacked FilterInfo field; known: {[s.name for s in FIELDS if s.stacked]}")
+    if spec.layer == DECISION:
+        return getattr(info, name)
+    if name not in info.extra:
+        b, rows = info.in_range.shape
+        info.extra[name] = spec.column(b, rows)
+    return info.extra[name]
+
+
+def certificate_arrays(info: BatchInfo) -> dict[str, np.ndarray]:
+    """``info.extra``'s :data:`CERTIFICATE` columns, allocated where missing; returns ``info.extra``."""
+    for name in CERTIFICATE_INFO:
+        column(info, name)
+    return info.extra
+
+
+def write_env(info: BatchInfo, i: int, finfo: FilterInfo, names: tuple[str, ...]) -> None:
+    """Store the fields ``names`` of one reference-path ``FilterInfo`` as env ``i`` (objects are not stacked)."""
+    for name in names:
+        if _BY_NAME[name].stacked:
+            column(info, name)[i] = getattr(finfo, name)
+    info.reference[i] = True
