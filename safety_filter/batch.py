@@ -35,6 +35,8 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from . import barriers, kernels, risk
+from .backup import CONFIG_FIELDS as BACKUP_CONFIG
+from .backup import INFO_FIELDS as BACKUP_INFO
 from .calibration import CONFIG_FIELDS as CALIBRATION_CONFIG
 from .calibration import INFO_FIELDS as CALIBRATION_INFO
 from .config import FilterConfig
@@ -59,6 +61,7 @@ _KNOWN_CONFIG = frozenset({
     "derive_beta_bar", "beta_max", "beta_bar_scope", "delta_tail", "adaptive_search", "num_candidates",
     "bisection_tol", "relinearize_iters", "linearization_restarts", "restart_grid", "max_obstacles", "solver",
     "solver_options", "tol", "on_infeasible", "fallback", *CALIBRATION_CONFIG,
+    *BACKUP_CONFIG,  # the calibration and backup layers run above the engines
 })
 
 
@@ -304,10 +307,11 @@ _NO_RESTARTS: dict[int, tuple[Any, Any]] = {}
 
 
 def engine_info_fields() -> tuple[str, ...]:
-    """The ``FilterInfo`` fields a step engine fills (the calibration layer's are filled above it)."""
+    """The ``FilterInfo`` fields a step engine fills (the calibration and backup layers' are filled above it)."""
     from .filter import FilterInfo
 
-    return tuple(name for name in FilterInfo.__dataclass_fields__ if name not in CALIBRATION_INFO)
+    return tuple(name for name in FilterInfo.__dataclass_fields__
+                 if name not in CALIBRATION_INFO and name not in BACKUP_INFO)
 
 
 def _extra_array(info: BatchInfo, name: str, value: Any) -> np.ndarray:

@@ -32,6 +32,8 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
+from .backup import POLICIES as BACKUP_POLICIES
+from .backup import RISKS as BACKUP_RISKS
 from .barriers import LOOKAHEAD_MODES, Barrier
 from .calibration import APPLIES as CALIBRATION_APPLIES
 from .calibration import SCORES as CALIBRATION_SCORES
@@ -168,6 +170,14 @@ class FilterConfig:
             the rate with the smallest discounted pinball loss is used).
         calibration_max: upper clamp of the radius [m].
         calibration_initial: radius of an env before its first observed error [m].
+    Backup horizon (see :mod:`safety_filter.backup`; a layer above the step, formulation "sound"):
+        backup: keep only controls from whose next state some backup policy keeps a positive clearance
+            over ``backup_horizon``; otherwise search the candidates, else execute the best escape.
+        backup_horizon: rollout horizon T of the backup policies [s], in (0, 10].
+        backup_policies: the backup policies (names of :data:`safety_filter.backup.POLICIES`), 1 to 6 distinct.
+        backup_risk: "worst" (the clearance of every prediction sample) or "mean" (of the samples' weighted
+            mean) [m].
+        backup_clearance: the horizon margin a control must exceed to pass [m], in [0, 1] (0: positive).
     Problem and solver:
         relinearize_iters: extra linearisations of h_{k+1} about the previous solution (the first
             is about the clipped nominal control). Sound formulation: each one is a full search about
@@ -276,6 +286,12 @@ class FilterConfig:
     calibration_max: float = 0.3
     calibration_initial: float = 0.0
 
+    backup: bool = False
+    backup_horizon: float = 1.5
+    backup_policies: tuple[str, ...] = BACKUP_POLICIES
+    backup_risk: str = "worst"
+    backup_clearance: float = 0.0
+
     def __post_init__(self) -> None:
         if isinstance(self.barrier, Barrier):
             object.__setattr__(self, "barrier", self.barrier.value)
@@ -347,6 +363,7 @@ class FilterConfig:
                 f"FilterConfig.nonlinear_solve = {self.nonlinear_solve!r} is not allowed; use True or False"
             )
         self._check_calibration()
+        self._check_backup()
         _integer("nonlinear_grid", self.nonlinear_grid, 2, 401)
         _integer("nonlinear_refine", self.nonlinear_refine, 0, 100)
         if self.formulation == "sound":
@@ -381,6 +398,29 @@ class FilterConfig:
         _number("calibration_max", self.calibration_max, 0.0, 5.0, low_open=True)
         _number("calibration_initial", self.calibration_initial, 0.0, self.calibration_max)
 
+    def _check_backup(self) -> None:
+        """Validate the backup fields (:mod:`safety_filter.backup`)."""
+        if not isinstance(self.backup, bool):
+            raise ValueError(f"FilterConfig.backup = {self.backup!r} is not allowed; use True or False")
+        if self.backup and self.formulation != "sound":
+            raise ValueError(
+                f"FilterConfig.backup = True is not allowed with formulation={self.formulation!r}; "
+                "use formulation='sound'"
+            )
+        _number("backup_horizon", self.backup_horizon, 0.0, 10.0, low_open=True)
+        policies = self.backup_policies
+        if isinstance(policies, list):
+            policies = tuple(policies)
+            object.__setattr__(self, "backup_policies", policies)
+        if (not isinstance(policies, tuple) or not 1 <= len(policies) <= len(BACKUP_POLICIES)
+                or len(set(policies)) != len(policies) or not set(policies) <= set(BACKUP_POLICIES)):
+            raise ValueError(
+                f"FilterConfig.backup_policies = {policies!r} is not allowed; use a tuple of distinct names of "
+                f"{list(BACKUP_POLICIES)}"
+            )
+        _choice("backup_risk", self.backup_risk, BACKUP_RISKS)
+        _number("backup_clearance", self.backup_clearance, 0.0, 1.0)
+
     def replace(self, **overrides: Any) -> FilterConfig:
         """A validated copy with some fields changed; unknown names raise ``ValueError``."""
         names = {f.name for f in dataclasses.fields(self)}
@@ -409,6 +449,7 @@ PRESETS: dict[str, FilterConfig] = {
 PRESETS["Proposed (calibrated)"] = PRESETS["Proposed (sound)"].replace(
     calibration=True, calibration_alpha=0.01, calibration_rates=(0.001, 0.002, 0.005, 0.01, 0.02),
 )
+PRESETS["Proposed (backup)"] = PRESETS["Proposed (calibrated)"].replace(backup=True)
 """The methods of the paper's Tables I and II, by name, and the sound preset (:mod:`safety_filter.sound`)."""
 
 DEFAULT_PRESET = "Proposed (calibrated)"

@@ -79,7 +79,7 @@ from typing import Any
 
 import numpy as np
 
-from . import adaptive, barriers, batch, fallback, kernels, risk, sound_compiled
+from . import adaptive, backup, barriers, batch, fallback, kernels, risk, sound_compiled
 from .batch import BatchInfo
 from .calibration import INFO_FIELDS as CALIBRATION_INFO
 from .calibration import CalibrationSettings, Calibrator, calibrate_observation
@@ -172,6 +172,11 @@ class FilterInfo:
             position, 0.0 where it covered it, NaN where not scored (and without ``calibration``), shape (N,).
         calibration_scored: where ``calibration_miss`` was scored (bool, shape (N,); a wrapper's ``fill_value``
             replaces the NaN entries, this mask does not change).
+        backup_policy: the backup policy that keeps the executed control's horizon clear (index into
+            ``FilterConfig.backup_policies``; -1 where none does, without obstacles in range and without
+            ``backup``; :mod:`safety_filter.backup`).
+        backup_margin: the executed control's horizon margin [m] (NaN without obstacles in range or ``backup``).
+        backup_replaced: the backup layer replaced the engine's control.
         problem: the last linearised problem (None without obstacles, and for steps the compiled
             kernel decided: :func:`safety_filter.batch.compiled_step` builds none).
     """
@@ -204,6 +209,9 @@ class FilterInfo:
     calibration_radius: np.ndarray = field(default_factory=lambda: np.zeros(0))
     calibration_miss: np.ndarray = field(default_factory=lambda: np.zeros(0))
     calibration_scored: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))
+    backup_policy: int = -1
+    backup_margin: float = float("nan")
+    backup_replaced: bool = False
     problem: LinearizedProblem | None = field(default=None, repr=False)
 
     def as_dict(self) -> dict[str, Any]:
@@ -453,6 +461,11 @@ class SafetyFilter:
         info.extra["calibration_radius"] = step.radius if ok else np.full(info.in_range.shape, np.nan)
         info.extra["calibration_miss"] = step.miss if ok else np.full(info.in_range.shape, np.nan)
         info.extra["calibration_scored"] = np.isfinite(info.extra["calibration_miss"])
+        if self.config.backup:
+            return backup.apply_batch(self, observations, info), info
+        b = u.shape[0]
+        info.extra.update(backup_policy=np.full(b, -1, np.int64), backup_margin=np.full(b, np.nan),
+                          backup_replaced=np.zeros(b, bool))
         return u, info
 
     def _paper_step(
@@ -584,6 +597,8 @@ class SafetyFilter:
         info.calibration_radius = step.radius[0] if ok else np.full(rows, np.nan)
         info.calibration_miss = step.miss[0] if ok else np.full(rows, np.nan)
         info.calibration_scored = np.isfinite(info.calibration_miss)
+        if self.config.backup:
+            u = backup.apply(self, observation, info)
         return u, info
 
     def step(self, observation: dict[str, Any], u_nominal: np.ndarray) -> tuple[np.ndarray, FilterInfo]:

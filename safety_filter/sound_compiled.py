@@ -26,6 +26,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from . import barriers
+from .backup import CONFIG_FIELDS as BACKUP_CONFIG
 from .calibration import CONFIG_FIELDS as CALIBRATION_CONFIG
 from .config import FilterConfig
 from .problem import LinearizedProblem
@@ -44,9 +45,10 @@ KNOWN_CONFIG = frozenset({
     "fallback_lookahead_mode", "liveness", "stall_speed",
     "stall_time", "stall_goal_distance", "liveness_bias", "liveness_hold", "recovery_hold", "second_order",
     "second_order_gamma", *CALIBRATION_CONFIG,
+    *BACKUP_CONFIG,  # the backup layer runs above the engines
 })
 """``FilterConfig`` fields the compiled sound path implements (the fallback and liveness ones run in Python; the
-calibration layer runs above it)."""
+calibration and backup layers run above it)."""
 
 KNOWN_INFO = frozenset({
     "beta_k", "beta_bar_u", "feasible", "intervened", "u_nominal", "u_safe", "status", "num_solves", "solve_time",

@@ -1,0 +1,126 @@
+"""Per-step cost of the certified backup horizon (:mod:`safety_filter.backup`) at 20 obstacles.
+
+    python scripts/bench_backup.py                     # 20 obstacles, single steps and batches of 64
+    python scripts/bench_backup.py --obstacles 10 20 --steps 200 --batch 16
+
+Observations come from seeded go-to-goal rollouts of "Proposed (backup)" (sigma 0, reset on termination). Per
+obstacle count it times, best of ``--repeats``: the filter step of "Proposed (calibrated)" and of
+"Proposed (backup)" (the same preset with the layer) on the same observations, single steps and in batches of
+``--batch`` envs (per env); the difference is the layer's added cost. It also times the horizon check alone (the
+part that runs on every step with obstacles in range: :func:`safety_filter.backup.check`) and prints the share of
+steps on which the engine's control failed and the layer searched the candidates
+(:func:`safety_filter.backup.escape`), with the mean cost of such a step. The issue's target: <= 0.15 ms added per
+single step, <= 0.03 ms per env in batches.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import gymnasium as gym
+import numpy as np
+
+import crowd_gym  # noqa: F401  (registers the env)
+from agents import GoToGoal
+from safety_filter import SafetyFilter, backup
+
+
+def rollout(num_obstacles: int, steps: int, seed: int) -> tuple[list[dict], list[np.ndarray]]:
+    """Observations and go-to-goal controls of seeded episodes of the backup preset (reset on termination)."""
+    env = gym.make("CrowdNav-CVaR-v0", num_obstacles=num_obstacles, noise_std=0.0)
+    policy = GoToGoal.for_env(env)
+    sf = SafetyFilter.for_env(env, "Proposed (backup)")
+    obs, _ = env.reset(seed=seed)
+    observations, controls = [], []
+    while len(observations) < steps:
+        u = policy.act(obs)
+        observations.append(obs)
+        controls.append(u)
+        u_safe, _ = sf.filter(obs, u)
+        obs, _, term, trunc, _ = env.step(u_safe)
+        if term or trunc:
+            sf.reset()
+            obs, _ = env.reset(seed=seed + len(observations))
+    return observations, controls
+
+
+def best_of(repeats: int, fn) -> float:
+    """Best wall time of ``repeats`` calls [s]."""
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return min(times)
+
+
+def check_only(sf: SafetyFilter, observations: list[dict], infos: list) -> None:
+    """The horizon check of the engine's controls on every observation (a batch of one)."""
+    settings = backup.settings_of(sf)
+    keys = ("robot", "obstacles", "prediction_samples", "prediction_weights")
+    for obs, info in zip(observations, infos, strict=True):
+        arrays = [np.asarray(obs[k], dtype=float)[None] for k in keys]
+        backup.check(sf, settings, *arrays, info.in_range[None], info.r_safe[None], info.u_safe[None])
+
+
+def time_cells(n: int, args: argparse.Namespace) -> list[str]:
+    """The table rows of ``n`` obstacles: single steps, then batches (per env)."""
+    observations, controls = rollout(n, args.steps, args.seed)
+    plain = SafetyFilter("Proposed (calibrated)")
+    layered = SafetyFilter("Proposed (backup)")
+    for sf in (plain, layered):  # compile and warm up
+        sf.filter(observations[0], controls[0])
+    b = args.batch
+    stride = max(1, len(observations) // 10)
+    batches = [{k: np.stack([observations[(i + j) % len(observations)][k] for j in range(b)]) for k in observations[0]}
+               for i in range(0, len(observations), stride)]
+    u_batches = [np.stack([controls[(i + j) % len(controls)] for j in range(b)])
+                 for i in range(0, len(controls), stride)]
+    plain.reset()
+    infos = [plain.filter(obs, u)[1] for obs, u in zip(observations, controls, strict=True)]
+    layered.reset()
+    searched = [layered.filter(obs, u)[1].backup_replaced for obs, u in zip(observations, controls, strict=True)]
+
+    def run(sf: SafetyFilter, batched: bool) -> None:
+        sf.reset()
+        if batched:
+            for obs, u in zip(batches, u_batches, strict=True):
+                sf.filter_batch(obs, u)
+        else:
+            for obs, u in zip(observations, controls, strict=True):
+                sf.filter(obs, u)
+
+    rows = []
+    share = float(np.mean(searched))
+    for batched, per, label in ((False, 1e3 / len(observations), "single"),
+                                (True, 1e3 / (len(batches) * b), f"batch of {b}, per env")):
+        t_plain = best_of(args.repeats, lambda batched=batched: run(plain, batched)) * per
+        t_full = best_of(args.repeats, lambda batched=batched: run(layered, batched)) * per
+        t_check = best_of(args.repeats, lambda: check_only(layered, observations, infos)) * 1e3 / len(observations)
+        search = (t_full - t_plain - t_check) / share if share > 0 and not batched else float("nan")
+        rows.append(f"| {n} | {label} | {t_plain:.4f} | {t_full:.4f} | {t_full - t_plain:.4f} | {t_check:.4f} "
+                    f"| {share:.1%} | {search:.2f} |")
+    return rows
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Time and print."""
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--obstacles", type=int, nargs="+", default=[20])
+    parser.add_argument("--steps", type=int, default=200)
+    parser.add_argument("--batch", type=int, default=64)
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--seed", type=int, default=20000)
+    args = parser.parse_args(argv)
+    print("| N | mode | calibrated step [ms] | backup step [ms] | added [ms] | horizon check, single [ms] "
+          "| steps searched | mean search [ms] |")
+    print("|---|---|---|---|---|---|---|---|")
+    for n in args.obstacles:
+        for row in time_cells(n, args):
+            print(row, flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
