@@ -45,7 +45,7 @@ look-ahead. With ``FilterConfig.backup`` (formulation "sound"), after the engine
    monitor hears the engine's verdict.
 
 ``FilterInfo.backup_policy`` (index into the config's ``backup_policies``, -1 where no backup passes or
-nothing is in range), ``backup_margin`` (the executed control's horizon margin [m], NaN where nothing is in
+nothing is in range), ``backup_margin`` (the executed control's horizon margin [m], inf where nothing is in
 range) and ``backup_replaced`` (the layer replaced the engine's control) report it.
 """
 
@@ -74,7 +74,7 @@ GAP_HEADINGS = 16
 """Headings the ``"gap"`` policy chooses from (evenly spaced)."""
 GAP_RANGE = 3.0
 """Obstacles whose surface gap exceeds this [m] do not bound the ``"gap"`` policy's heading."""
-_CHUNK = 8
+_CHUNK = 24
 """Candidates whose first step is certified together (the nearest passing one is usually among the first)."""
 _HEADINGS = 2.0 * np.pi * np.arange(GAP_HEADINGS) / GAP_HEADINGS
 INFO_FIELDS = ("backup_policy", "backup_margin", "backup_replaced")
@@ -100,6 +100,11 @@ class BackupSettings:
     risk: str
     grid: int
     clearance: float = 0.0
+
+    @property
+    def codes(self) -> np.ndarray:
+        """The policies' codes (indices into :data:`POLICIES`), (K,) int64."""
+        return np.array([POLICIES.index(name) for name in self.policies], dtype=np.int64)
 
     @classmethod
     def from_config(cls, config: Any, dt: float) -> BackupSettings:
@@ -133,26 +138,43 @@ class Crowd:
 
     @classmethod
     def from_arrays(cls, robot: np.ndarray, obstacles: np.ndarray, samples: np.ndarray, weights: np.ndarray,
-                    r_safe: np.ndarray, active: np.ndarray, risk: str) -> Crowd:
-        """From observation arrays (B, 7), (B, R, 5), (B, R, L, 2), (B, R, L) and the filter's (B, R) radii."""
+                    r_safe: np.ndarray, active: np.ndarray, risk: str, compiled: bool | None = None) -> Crowd:
+        """From observation arrays (B, 7), (B, R, 5), (B, R, L, 2), (B, R, L) and the filter's (B, R) radii.
+
+        ``compiled``: the compiled summary of the samples (:func:`safety_filter.kernels.backup.summarize`), the
+        numpy reference (False) or the default of :func:`safety_filter.kernels.use_compiled` (None).
+        """
+        from . import kernels
+
         active = np.asarray(active, dtype=bool)
-        w = np.where(active[..., None], np.asarray(weights, dtype=float), 1.0)
-        w = w / np.sum(w, axis=-1, keepdims=True)
         samples = np.asarray(samples, dtype=float)
-        center = np.einsum("brl,brlk->brk", w, samples)
-        r_safe = np.where(active, np.nan_to_num(r_safe), 0.0)
+        robot = np.asarray(robot, dtype=float)
+        if kernels.use_compiled(compiled):
+            from .kernels.backup import summarize
+
+            b, r = active.shape
+            center, r_out, reach = np.empty((b, r, 2)), np.empty((b, r)), np.empty((b, r))
+            c64 = np.ascontiguousarray
+            summarize(c64(samples), c64(weights, dtype=float), c64(active), c64(r_safe, dtype=float), risk != "mean",
+                      center, r_out, reach)
+            return cls(robot[:, 0:2], robot[:, 2:4], np.asarray(obstacles, dtype=float)[..., 2:4], center, r_out,
+                       reach, active)
+        w = np.where(active[..., None], np.asarray(weights, dtype=float), 1.0)
+        w = w / w.sum(axis=-1, keepdims=True)
+        cx = (w * samples[..., 0]).sum(axis=-1)
+        cy = (w * samples[..., 1]).sum(axis=-1)
+        r_safe = np.where(active, r_safe, 0.0)
         reach = r_safe
         if risk != "mean":
-            spread = samples - center[:, :, None, :]
-            reach = r_safe + np.sqrt(np.max(np.sum(spread * spread, axis=-1), axis=-1))
-        return cls(robot[:, 0:2].astype(float), robot[:, 2:4].astype(float), obstacles[..., 2:4].astype(float),
-                   center, r_safe, reach, active)
+            dx, dy = samples[..., 0] - cx[..., None], samples[..., 1] - cy[..., None]
+            reach = r_safe + np.sqrt((dx * dx + dy * dy).max(axis=-1))
+        return cls(robot[:, 0:2], robot[:, 2:4], np.asarray(obstacles, dtype=float)[..., 2:4],
+                   np.stack([cx, cy], axis=-1), r_safe, reach, active)
 
     @classmethod
     def from_scene(cls, scene: Scene, r_safe: np.ndarray, risk: str) -> Crowd:
         """One env (the in-range obstacles of ``scene``, N rows) as a batch of one."""
         robot, obstacles = scene.as_batch()
-        robot[0, 2:4] = scene.velocity
         n = scene.num_obstacles
         return cls.from_arrays(robot, obstacles, scene.samples[None], scene.weights[None], r_safe[None],
                                np.ones((1, n), dtype=bool), risk)
@@ -272,9 +294,8 @@ def horizon(dynamics: LinearDynamics, crowd: Crowd, controls: np.ndarray, settin
         low = _horizon_compiled(dynamics, crowd, controls, settings)
     else:
         low = horizon_reference(dynamics, crowd, controls, settings)
-    best = np.argmax(low, axis=-1)
-    margin = np.take_along_axis(low, best[..., None], axis=-1)[..., 0]
-    return Horizon(low, margin, np.where(margin > settings.clearance, best, -1))
+    margin = low.max(axis=-1)
+    return Horizon(low, margin, np.where(margin > settings.clearance, low.argmax(axis=-1), -1))
 
 
 def _horizon_compiled(dynamics: LinearDynamics, crowd: Crowd, controls: np.ndarray,
@@ -287,7 +308,7 @@ def _horizon_compiled(dynamics: LinearDynamics, crowd: Crowd, controls: np.ndarr
     accel = dynamics.control == "acceleration"
     kbackup.horizon(c64(crowd.position), c64(crowd.velocity), c64(controls), c64(crowd.obstacle_velocity),
                     c64(crowd.center), c64(crowd.r_safe), c64(crowd.reach), c64(crowd.active),
-                    np.array([POLICIES.index(name) for name in settings.policies], dtype=np.int64), _HEADINGS,
+                    settings.codes, _HEADINGS,
                     settings.steps, float(dynamics.dt), accel, float(getattr(dynamics, "max_accel", 0.0)),
                     float(dynamics.max_speed), GAP_RANGE, out)
     return out
@@ -491,7 +512,7 @@ def apply_batch(sf: SafetyFilter, observations: Mapping[str, Any], info: Any) ->
     fields = _decide(sf, observations, True, info.u_safe, np.asarray(extra["certified"], dtype=bool), info.in_range,
                      info.r_safe, info.u_nominal, info.beta_k, info.beta_bar_u_per_obstacle)
     extra["backup_policy"] = np.full(b, -1, dtype=np.int64)
-    extra["backup_margin"] = np.full(b, np.nan)
+    extra["backup_margin"] = np.zeros(b)
     extra["backup_replaced"] = np.zeros(b, dtype=bool)
     for i, env in enumerate(fields):
         for name, value in env.items():
@@ -515,7 +536,7 @@ def _decide(sf: SafetyFilter, observation: Mapping[str, Any], batched: bool, u: 
     out: list[dict[str, Any]] = []
     for i in range(u.shape[0]):
         if not np.any(in_range[i]):
-            out.append({"backup_policy": -1, "backup_margin": float("nan"), "backup_replaced": False})
+            out.append({"backup_policy": -1, "backup_margin": float("inf"), "backup_replaced": False})
             continue
         margin = float(hz.margin[i, 0])
         if certified[i] and hz.policy[i, 0] >= 0:

@@ -22,6 +22,11 @@ preset                                  barrier    risk        notes
                                                                after 1 s below 0.15 m/s of progress),
                                                                0.6 s of braking after an infeasible step
 ======================================  =========  ==========  =======================================
+
+``"Proposed (calibrated)"`` is ``"Proposed (sound)"`` with the online calibration of :mod:`safety_filter.calibration`;
+``"Proposed (backup)"`` adds the certified backup horizon of :mod:`safety_filter.backup` to it (horizon 1.5 s,
+every backup policy, a clearance reserve of 0.2 m; chosen on development configurations,
+sweeps/dev_backup_variants.toml).
 """
 
 from __future__ import annotations
@@ -449,7 +454,7 @@ PRESETS: dict[str, FilterConfig] = {
 PRESETS["Proposed (calibrated)"] = PRESETS["Proposed (sound)"].replace(
     calibration=True, calibration_alpha=0.01, calibration_rates=(0.001, 0.002, 0.005, 0.01, 0.02),
 )
-PRESETS["Proposed (backup)"] = PRESETS["Proposed (calibrated)"].replace(backup=True)
+PRESETS["Proposed (backup)"] = PRESETS["Proposed (calibrated)"].replace(backup=True, backup_clearance=0.2)
 """The methods of the paper's Tables I and II, by name, and the sound preset (:mod:`safety_filter.sound`)."""
 
 DEFAULT_PRESET = "Proposed (calibrated)"

@@ -175,7 +175,8 @@ class FilterInfo:
         backup_policy: the backup policy that keeps the executed control's horizon clear (index into
             ``FilterConfig.backup_policies``; -1 where none does, without obstacles in range and without
             ``backup``; :mod:`safety_filter.backup`).
-        backup_margin: the executed control's horizon margin [m] (NaN without obstacles in range or ``backup``).
+        backup_margin: the executed control's horizon margin [m] (inf without obstacles in range; 0.0 without
+            ``backup``, so that infos compare equal).
         backup_replaced: the backup layer replaced the engine's control.
         problem: the last linearised problem (None without obstacles, and for steps the compiled
             kernel decided: :func:`safety_filter.batch.compiled_step` builds none).
@@ -210,7 +211,7 @@ class FilterInfo:
     calibration_miss: np.ndarray = field(default_factory=lambda: np.zeros(0))
     calibration_scored: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))
     backup_policy: int = -1
-    backup_margin: float = float("nan")
+    backup_margin: float = 0.0
     backup_replaced: bool = False
     problem: LinearizedProblem | None = field(default=None, repr=False)
 
@@ -464,7 +465,7 @@ class SafetyFilter:
         if self.config.backup:
             return backup.apply_batch(self, observations, info), info
         b = u.shape[0]
-        info.extra.update(backup_policy=np.full(b, -1, np.int64), backup_margin=np.full(b, np.nan),
+        info.extra.update(backup_policy=np.full(b, -1, np.int64), backup_margin=np.zeros(b),
                           backup_replaced=np.zeros(b, bool))
         return u, info
 

@@ -7,7 +7,8 @@ Observations come from seeded go-to-goal rollouts of "Proposed (backup)" (sigma 
 obstacle count it times, best of ``--repeats``: the filter step of "Proposed (calibrated)" and of
 "Proposed (backup)" (the same preset with the layer) on the same observations, single steps and in batches of
 ``--batch`` envs (per env); the difference is the layer's added cost. It also times the horizon check alone (the
-part that runs on every step with obstacles in range: :func:`safety_filter.backup.check`) and prints the share of
+part that runs on every step with obstacles in range: :func:`safety_filter.backup.check`, per step or env) and
+prints the share of
 steps on which the engine's control failed and the layer searched the candidates
 (:func:`safety_filter.backup.escape`), with the mean cost of such a step. The issue's target: <= 0.15 ms added per
 single step, <= 0.03 ms per env in batches.
@@ -55,13 +56,17 @@ def best_of(repeats: int, fn) -> float:
     return min(times)
 
 
-def check_only(sf: SafetyFilter, observations: list[dict], infos: list) -> None:
-    """The horizon check of the engine's controls on every observation (a batch of one)."""
+def check_only(sf: SafetyFilter, observations: list[dict], infos: list, batched: bool) -> None:
+    """The horizon check of the engine's controls on every observation (or batch; single: a batch of one)."""
     settings = backup.settings_of(sf)
     keys = ("robot", "obstacles", "prediction_samples", "prediction_weights")
     for obs, info in zip(observations, infos, strict=True):
-        arrays = [np.asarray(obs[k], dtype=float)[None] for k in keys]
-        backup.check(sf, settings, *arrays, info.in_range[None], info.r_safe[None], info.u_safe[None])
+        if batched:
+            arrays = [np.asarray(obs[k], dtype=float) for k in keys]
+            backup.check(sf, settings, *arrays, info.in_range, info.r_safe, info.u_safe)
+        else:
+            arrays = [np.asarray(obs[k], dtype=float)[None] for k in keys]
+            backup.check(sf, settings, *arrays, info.in_range[None], info.r_safe[None], info.u_safe[None])
 
 
 def time_cells(n: int, args: argparse.Namespace) -> list[str]:
@@ -79,6 +84,8 @@ def time_cells(n: int, args: argparse.Namespace) -> list[str]:
                  for i in range(0, len(controls), stride)]
     plain.reset()
     infos = [plain.filter(obs, u)[1] for obs, u in zip(observations, controls, strict=True)]
+    plain.reset()
+    batch_infos = [plain.filter_batch(obs, u)[1] for obs, u in zip(batches, u_batches, strict=True)]
     layered.reset()
     searched = [layered.filter(obs, u)[1].backup_replaced for obs, u in zip(observations, controls, strict=True)]
 
@@ -97,7 +104,9 @@ def time_cells(n: int, args: argparse.Namespace) -> list[str]:
                                 (True, 1e3 / (len(batches) * b), f"batch of {b}, per env")):
         t_plain = best_of(args.repeats, lambda batched=batched: run(plain, batched)) * per
         t_full = best_of(args.repeats, lambda batched=batched: run(layered, batched)) * per
-        t_check = best_of(args.repeats, lambda: check_only(layered, observations, infos)) * 1e3 / len(observations)
+        items, item_infos = (batches, batch_infos) if batched else (observations, infos)
+        t_check = best_of(args.repeats, lambda items=items, item_infos=item_infos, batched=batched: check_only(
+            layered, items, item_infos, batched)) * per
         search = (t_full - t_plain - t_check) / share if share > 0 and not batched else float("nan")
         rows.append(f"| {n} | {label} | {t_plain:.4f} | {t_full:.4f} | {t_full - t_plain:.4f} | {t_check:.4f} "
                     f"| {share:.1%} | {search:.2f} |")
@@ -113,7 +122,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--seed", type=int, default=20000)
     args = parser.parse_args(argv)
-    print("| N | mode | calibrated step [ms] | backup step [ms] | added [ms] | horizon check, single [ms] "
+    print("| N | mode | calibrated step [ms] | backup step [ms] | added [ms] | horizon check [ms] "
           "| steps searched | mean search [ms] |")
     print("|---|---|---|---|---|---|---|---|")
     for n in args.obstacles:

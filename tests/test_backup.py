@@ -150,10 +150,10 @@ def test_off_by_default_and_presets_unchanged():
     assert not FilterConfig().backup
     for name, cfg in PRESETS.items():
         assert cfg.backup == (name == "Proposed (backup)")
-    assert PRESETS["Proposed (backup)"] == PRESETS["Proposed (calibrated)"].replace(backup=True)
+    assert PRESETS["Proposed (backup)"] == PRESETS["Proposed (calibrated)"].replace(backup=True, backup_clearance=0.2)
     obs = observation(TRAP_V, TRAP)
     u, info = SafetyFilter("Proposed (sound)").filter(obs, TRAP_NOMINAL)
-    assert info.backup_policy == -1 and np.isnan(info.backup_margin) and not info.backup_replaced
+    assert info.backup_policy == -1 and info.backup_margin == 0.0 and not info.backup_replaced
 
 
 def random_scene(rng, n=5, num_samples=6, noise=0.05):
@@ -235,3 +235,17 @@ def test_backup_needs_the_sound_formulation():
 def test_policies_from_list():
     cfg = PRESETS["Proposed (sound)"].replace(backup=True, backup_policies=["brake", "gap"])
     assert cfg.backup_policies == ("brake", "gap")
+
+
+def test_crowd_summary_compiled_equals_reference():
+    rng = np.random.default_rng(2)
+    b, r, n_samples = 4, 7, 9
+    robot, obs = rng.normal(0, 1, (b, 7)), rng.normal(0, 1, (b, r, 5))
+    samples, weights = rng.normal(0, 1, (b, r, n_samples, 2)), rng.uniform(0.1, 1, (b, r, n_samples))
+    active = rng.uniform(size=(b, r)) < 0.6
+    r_safe = np.where(active, rng.uniform(0.4, 0.8, (b, r)), np.nan)
+    for risk in backup.RISKS:
+        a = backup.Crowd.from_arrays(robot, obs, samples, weights, r_safe, active, risk, compiled=True)
+        c = backup.Crowd.from_arrays(robot, obs, samples, weights, r_safe, active, risk, compiled=False)
+        for name in ("center", "r_safe", "reach"):
+            np.testing.assert_allclose(getattr(a, name), getattr(c, name), atol=1e-12, err_msg=name)

@@ -61,20 +61,26 @@ def _away(px, py, vx, vy, ov, center, r_safe, active, horizon):
 @numba.njit(cache=True)
 def _gap(px, py, center, r_safe, active, headings, gap_range):
     """The heading of largest angular clearance to the active rows within ``gap_range``, as (cos, sin)."""
+    rows = center.shape[0]
+    bearing, half = np.empty(rows), np.empty(rows)
+    count = 0
+    for r in range(rows):
+        if not active[r]:
+            continue
+        dx, dy = center[r, 0] - px, center[r, 1] - py
+        dist = math.sqrt(dx * dx + dy * dy)
+        if dist - r_safe[r] >= gap_range:
+            continue
+        bearing[count] = math.atan2(dy, dx)
+        half[count] = math.asin(min(max(r_safe[r] / max(dist, 1e-12), 0.0), 1.0))
+        count += 1
     best_score, best = -np.inf, 0.0
     two_pi = 2.0 * math.pi
     for m in range(headings.shape[0]):
         score = math.pi
-        for r in range(center.shape[0]):
-            if not active[r]:
-                continue
-            dx, dy = center[r, 0] - px, center[r, 1] - py
-            dist = math.sqrt(dx * dx + dy * dy)
-            if dist - r_safe[r] >= gap_range:
-                continue
-            half = math.asin(min(max(r_safe[r] / max(dist, 1e-12), 0.0), 1.0))
-            d = (headings[m] - math.atan2(dy, dx)) % two_pi
-            score = min(score, min(d, two_pi - d) - half)
+        for i in range(count):
+            d = (headings[m] - bearing[i]) % two_pi
+            score = min(score, min(d, two_pi - d) - half[i])
         if score > best_score:
             best_score, best = score, headings[m]
     return math.cos(best), math.sin(best)
@@ -151,3 +157,39 @@ def horizon(position, velocity, controls, ov, center, r_safe, reach, active, pol
                     px, py, vx, vy = _advance(px, py, vx, vy, ux, uy, accel, dt)
                     low = min(low, _clearance(px, py, j, dt, ov[b], center[b], reach[b], active[b]))
                 out[b, g, k] = low
+
+
+@numba.njit(cache=True)
+def summarize(samples, weights, active, r_safe, worst, center, r_out, reach):
+    """Per row: the samples' weighted mean, the safe radius (0 off range) and the clearance reach.
+
+    Args:
+        samples: (B, R, L, 2) [m].
+        weights: (B, R, L).
+        active: (B, R) bool, the rows in range.
+        r_safe: (B, R) safe radii [m] (NaN off range).
+        worst: add the samples' largest distance from their mean to the reach.
+        center: (B, R, 2) output [m].
+        r_out: (B, R) output: the safe radius, 0 off range [m].
+        reach: (B, R) output [m].
+    """
+    for b in range(samples.shape[0]):
+        for r in range(samples.shape[1]):
+            n = samples.shape[2]
+            total, cx, cy = 0.0, 0.0, 0.0
+            for j in range(n):
+                w = weights[b, r, j] if active[b, r] else 1.0
+                total += w
+            for j in range(n):
+                w = (weights[b, r, j] if active[b, r] else 1.0) / total
+                cx += w * samples[b, r, j, 0]
+                cy += w * samples[b, r, j, 1]
+            center[b, r, 0], center[b, r, 1] = cx, cy
+            radius = r_safe[b, r] if active[b, r] else 0.0
+            spread = 0.0
+            if worst:
+                for j in range(n):
+                    dx, dy = samples[b, r, j, 0] - cx, samples[b, r, j, 1] - cy
+                    spread = max(spread, dx * dx + dy * dy)
+            r_out[b, r] = radius
+            reach[b, r] = radius + math.sqrt(spread)
