@@ -132,8 +132,10 @@ def test_filter_steps_are_equal_on_both_paths(preset):
             obs = random_observation(rng, 6, int(rng.integers(1, 7)), min_distance=float(rng.uniform(-0.2, 1.0)))
             u_nom = go_to_goal(obs) + rng.normal(0.0, 1.0, 2)
             kernels.set_compiled(False)
+            sf.reset()  # both paths from the same state (the calibration and liveness states advance per call)
             u_ref, i_ref = sf.filter(obs, u_nom)
             kernels.set_compiled(True)
+            sf.reset()
             u_new, i_new = sf.filter(obs, u_nom)
             assert i_new.feasible == i_ref.feasible and i_new.status == i_ref.status
             np.testing.assert_allclose(u_new, u_ref, atol=1e-9, rtol=0)
