@@ -36,6 +36,7 @@ import numpy as np
 
 from . import barriers, kernels, risk, sound_compiled
 from .calibration import CONFIG_FIELDS as CALIBRATION_CONFIG
+from .config import BACKUP_CONFIG_FIELDS as BACKUP_CONFIG
 from .config import FilterConfig
 from .info import (
     CERTIFICATE,
@@ -66,6 +67,7 @@ _KNOWN_CONFIG = frozenset({
     "derive_beta_bar", "beta_max", "beta_bar_scope", "delta_tail", "adaptive_search", "num_candidates",
     "bisection_tol", "relinearize_iters", "linearization_restarts", "restart_grid", "max_obstacles", "solver",
     "solver_options", "tol", "on_infeasible", "fallback", *CALIBRATION_CONFIG,
+    *BACKUP_CONFIG,  # the calibration and backup layers run above the engines
 })
 
 

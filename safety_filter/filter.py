@@ -78,7 +78,7 @@ from typing import Any
 
 import numpy as np
 
-from . import adaptive, barriers, batch, fallback, kernels, risk, sound_compiled
+from . import adaptive, backup, barriers, batch, fallback, kernels, risk, sound_compiled
 from .calibration import CalibrationSettings, Calibrator, calibrate_observation
 from .certify import ConstraintFamily, certify
 from .config import FilterConfig, make_config
@@ -99,6 +99,7 @@ __all__ = ["FIRST_ORDER_STATUS", "NOMINAL_BOUND", "PER_OBSTACLE_INFO", "Executed
 
 FIRST_ORDER_STATUS = "first_order"
 """``FilterInfo.status`` of an infeasible step whose control the ``fallback="first_order"`` cascade chose."""
+
 
 class SafetyFilter:
     """Risk-adaptive CVaR barrier-function safety filter (see the module docstring).
@@ -328,6 +329,11 @@ class SafetyFilter:
         info.extra["calibration_radius"] = step.radius if ok else np.full(info.in_range.shape, np.nan)
         info.extra["calibration_miss"] = step.miss if ok else np.full(info.in_range.shape, np.nan)
         info.extra["calibration_scored"] = np.isfinite(info.extra["calibration_miss"])
+        if self.config.backup:
+            return backup.apply_batch(self, observations, info), info
+        b = u.shape[0]
+        info.extra.update(backup_policy=np.full(b, -1, np.int64), backup_margin=np.zeros(b),
+                          backup_replaced=np.zeros(b, bool))
         return u, info
 
     def _paper_step(
@@ -389,6 +395,8 @@ class SafetyFilter:
         info.calibration_radius = step.radius[0] if ok else np.full(rows, np.nan)
         info.calibration_miss = step.miss[0] if ok else np.full(rows, np.nan)
         info.calibration_scored = np.isfinite(info.calibration_miss)
+        if self.config.backup:
+            u = backup.apply(self, observation, info)
         return u, info
 
     def step(self, observation: dict[str, Any], u_nominal: np.ndarray) -> tuple[np.ndarray, FilterInfo]:

@@ -8,7 +8,7 @@ shape (:data:`SCALAR`, :data:`OBSTACLE` -- one entry per observation row --, :da
 * :data:`CERTIFICATE`: what an engine adds after its decision, the certification and the liveness bias
   (``BatchInfo.extra``);
 * :data:`ABOVE`: filled above the engines by :meth:`SafetyFilter.filter` / :meth:`SafetyFilter.filter_batch`
-  (the calibration layer's fields, ``BatchInfo.extra``); no engine needs to know them.
+  (the calibration and backup layers' fields, ``BatchInfo.extra``); no engine needs to know them.
 
 :data:`FIELDS` is that declaration as a table; everything else is derived from it: :data:`PER_OBSTACLE_INFO`, the
 batch's columns (:func:`empty_batch`, :func:`column`), the copy of one step into a batch (:func:`write_env`),
@@ -168,6 +168,12 @@ class FilterInfo:
             position, 0.0 where it covered it, NaN where not scored (and without ``calibration``), shape (N,).
         calibration_scored: where ``calibration_miss`` was scored (bool, shape (N,); a wrapper's ``fill_value``
             replaces the NaN entries, this mask does not change).
+        backup_policy: the backup policy that keeps the executed control's horizon clear (index into
+            ``FilterConfig.backup_policies``; -1 where none does, without obstacles in range and without
+            ``backup``; :mod:`safety_filter.backup`).
+        backup_margin: the executed control's horizon margin [m] (inf without obstacles in range; 0.0 without
+            ``backup``, so that infos compare equal).
+        backup_replaced: the backup layer replaced the engine's control.
         problem: the last linearised problem (None without obstacles, and for steps the compiled
             kernel decided: :func:`safety_filter.batch.compiled_step` builds none).
     """
@@ -200,6 +206,9 @@ class FilterInfo:
     calibration_radius: np.ndarray = info_field(OBSTACLE, _F, _NAN, ABOVE, optional=True)
     calibration_miss: np.ndarray = info_field(OBSTACLE, _F, _NAN, ABOVE, optional=True)
     calibration_scored: np.ndarray = info_field(OBSTACLE, _B, False, ABOVE, optional=True)
+    backup_policy: int = info_field(SCALAR, _I, -1, ABOVE, default=-1)
+    backup_margin: float = info_field(SCALAR, _F, 0.0, ABOVE, default=0.0)
+    backup_replaced: bool = info_field(SCALAR, _B, False, ABOVE, default=False)
     problem: LinearizedProblem | None = info_field(OBJECT, "object", None, DECISION, default=None)
 
     def as_dict(self) -> dict[str, Any]:

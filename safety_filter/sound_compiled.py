@@ -27,6 +27,7 @@ import numpy as np
 
 from . import barriers, kernels
 from .calibration import CONFIG_FIELDS as CALIBRATION_CONFIG
+from .config import BACKUP_CONFIG_FIELDS as BACKUP_CONFIG
 from .config import FilterConfig
 from .info import CERTIFICATE, DECISION, BatchInfo, FilterInfo, certificate_arrays, empty_batch, layer_fields, write_env
 from .problem import LinearizedProblem, ParsedBatch
@@ -43,9 +44,10 @@ KNOWN_CONFIG = frozenset({
     "fallback_lookahead_mode", "liveness", "stall_speed",
     "stall_time", "stall_goal_distance", "liveness_bias", "liveness_hold", "recovery_hold", "second_order",
     "second_order_gamma", *CALIBRATION_CONFIG,
+    *BACKUP_CONFIG,  # the backup layer runs above the engines
 })
 """``FilterConfig`` fields the compiled sound path implements (the fallback and liveness ones run in Python; the
-calibration layer runs above it)."""
+calibration and backup layers run above it)."""
 
 KNOWN_INFO = frozenset(layer_fields(DECISION, CERTIFICATE))
 """``FilterInfo`` fields the compiled sound path fills: those of the decision and certificate layers
