@@ -2,6 +2,7 @@
 
     crowd-cvar-benchmark --sweep sweeps/deploy_figure3.toml --out docs/results/deploy --vector-envs 16
     crowd-cvar-benchmark --sweep sweeps/deploy_calibrated_figure3.toml --out docs/results/deploy
+    crowd-cvar-benchmark --sweep sweeps/deploy_backup_figure3.toml --out docs/results/deploy
     crowd-cvar-benchmark --sweep sweeps/deploy_out_of_model.toml --out docs/results/deploy
     crowd-cvar-benchmark --sweep sweeps/deploy_table1.toml --out docs/results/deploy
     crowd-cvar-benchmark --sweep sweeps/deploy_calibrated_rl.toml --out docs/results/deploy
@@ -9,9 +10,10 @@
 
 Reads ``docs/results/deploy/records.csv`` (no episode is run) and prints, with 95% Wilson intervals:
 
-1. per Figure 3 setting, "Proposed (calibrated)" beside "Proposed (sound)" on the same test configurations
-   (seeds 30000..30059): SR, CR, timeouts, and the episodes whose collision came within 10 steps after a
-   fallback (``fallback_contact``);
+1. per Figure 3 setting, "Proposed (calibrated)" beside "Proposed (sound)" and "Proposed (backup)"
+   (``sweeps/deploy_backup_figure3.toml``) on the same test configurations (seeds 30000..30059): SR, CR,
+   timeouts, and the calibrated preset's episodes whose collision came within 10 steps after a fallback
+   (``fallback_contact``);
 2. the out-of-model matrix (``sweeps/deploy_out_of_model.toml``): per cell SR, CR, timeouts and the pooled
    miscoverage of the calibrated set;
 3. the shipped holonomic RL policies behind the calibrated and behind the sound filter at Table I's setting
@@ -33,7 +35,7 @@ from crowd_bench.seeds import seed_range
 from crowd_bench.store import read_records
 
 ROOT = Path(__file__).resolve().parents[1]
-CALIBRATED, SOUND = "Proposed (calibrated)", "Proposed (sound)"
+CALIBRATED, SOUND, BACKUP = "Proposed (calibrated)", "Proposed (sound)", "Proposed (backup)"
 FIGURE3 = [(n, s) for s in (0.0, 0.05) for n in (5, 10, 15, 20)] + [(15, s) for s in (0.025, 0.075, 0.15)]
 MOTIONS = ("sfm", "orca", "linear", "mixed")
 
@@ -67,16 +69,20 @@ def _summary(recs: list[EpisodeRecord]) -> tuple[str, str, str, str]:
 
 
 def figure3_table(by_key: dict[str, EpisodeRecord], configs: int) -> str:
-    """Table 1 of the module docstring."""
+    """Table 1 of the module docstring (and the backup-horizon preset where its records exist)."""
     lines = ["| N | sigma | episodes | calibrated SR | calibrated CR | calibrated timeout | calibrated: collision "
-             "<= 10 steps after a fallback | sound SR | sound CR | sound timeout |", "|" + "---|" * 10]
+             "<= 10 steps after a fallback | sound SR | sound CR | sound timeout | backup SR | backup CR "
+             "| backup timeout |", "|" + "---|" * 13]
     for n, sigma in FIGURE3:
         env = {"noise_std": sigma, "num_obstacles": n}
-        cal, snd = _records(by_key, CALIBRATED, env, configs), _records(by_key, SOUND, env, configs)
+        cal = _records(by_key, CALIBRATED, env, configs)
         if not cal:
             continue
-        c, s = _summary(cal), _summary(snd) if snd else ("-",) * 4
-        lines.append(f"| {n} | {sigma:g} | {len(cal)} | {c[0]} | {c[1]} | {c[2]} | {c[3]} | {s[0]} | {s[1]} | {s[2]} |")
+        c = _summary(cal)
+        s, b = (_summary(r) if r else ("-",) * 4 for r in (_records(by_key, SOUND, env, configs),
+                                                           _records(by_key, BACKUP, env, configs)))
+        lines.append(f"| {n} | {sigma:g} | {len(cal)} | {c[0]} | {c[1]} | {c[2]} | {c[3]} | {s[0]} | {s[1]} | {s[2]} "
+                     f"| {b[0]} | {b[1]} | {b[2]} |")
     return "\n".join(lines)
 
 
