@@ -50,7 +50,7 @@ KEY_NEUTRAL_FILTER: dict[str, Any] = {
 }
 """``FilterConfig`` fields added after records were first keyed, with the value that reproduces the
 behaviour before them: at that value a field is left out of the key, so every earlier record keeps its key."""
-KEY_NEUTRAL_ENV: dict[str, Any] = {"prediction_sampling": "truncated", "prediction_bias": 0.0}
+KEY_NEUTRAL_ENV: dict[str, Any] = {"prediction_sampling": "truncated", "prediction_bias": 0.0, "noise_mixture": None}
 """The same for ``CrowdNavConfig`` fields."""
 
 Act = Callable[[dict[str, np.ndarray]], np.ndarray]

@@ -18,7 +18,8 @@ from typing import Any
 import numpy as np
 
 from crowd_gym.layout import capacity
-from crowd_gym.prediction import SAMPLINGS
+from crowd_gym.prediction import SAMPLINGS, Mixture
+from crowd_gym.presets import preset_overrides
 
 ROBOT_MODELS = ("double_integrator", "holonomic")
 SCENARIOS = ("circle_crossing", "square_crossing")
@@ -63,6 +64,26 @@ def _positive_tuple(name: str, value: Any) -> tuple[float, ...]:
     if not ok:
         raise ValueError(f"CrowdNavConfig.{name} = {value!r}; allowed: a non-empty tuple of finite numbers > 0")
     return tuple(float(v) for v in items)
+
+
+def _real(value: Any) -> bool:
+    return not isinstance(value, (bool, np.bool_)) and isinstance(value, numbers.Real) and math.isfinite(value)
+
+
+def _mixture(name: str, value: Any) -> Mixture | None:
+    """None, or a non-empty tuple of (weight > 0, std in [0, 1]) pairs whose weights sum to 1 (within 1e-6)."""
+    if value is None:
+        return None
+    allowed = "None or a non-empty tuple of (weight > 0, std [m] in [0, 1]) pairs whose weights sum to 1"
+    if isinstance(value, (str, bytes)) or not hasattr(value, "__iter__"):
+        raise ValueError(f"CrowdNavConfig.{name} = {value!r}; allowed: {allowed}")
+    pairs = [tuple(p) if hasattr(p, "__iter__") and not isinstance(p, (str, bytes)) else (p,) for p in value]
+    ok = bool(pairs) and all(
+        len(p) == 2 and _real(p[0]) and _real(p[1]) and p[0] > 0 and 0 <= p[1] <= 1 for p in pairs
+    )
+    if not ok or abs(sum(p[0] for p in pairs) - 1.0) > 1e-6:
+        raise ValueError(f"CrowdNavConfig.{name} = {value!r}; allowed: {allowed}")
+    return tuple((float(w), float(s)) for w, s in pairs)
 
 
 def _check_range(name: str, value: float, low: float, high: float, *, low_open: bool = False) -> None:
@@ -136,8 +157,13 @@ class CrowdNavConfig:
         circle_radius: radius of the circle-crossing circle.
     Uncertainty and prediction:
         noise_std: std sigma [m] of the zero-mean Gaussian position noise added to every
-            obstacle's true motion each step.
-        prediction_std: std of the prediction samples; None means "same as noise_std".
+            obstacle's true motion each step (unused when ``noise_mixture`` is set).
+        noise_mixture: None (default: the Gaussian of ``noise_std``), or a zero-mean isotropic Gaussian
+            mixture as (weight, std [m]) pairs, weights summing to 1: each obstacle's step noise picks
+            mode k with probability weight_k, then draws N(0, std_k^2 I); with ``prediction_std`` None
+            the prediction samples are drawn from the same mixture.
+        prediction_std: std of the prediction samples; None means "same as noise_std" (or, with
+            ``noise_mixture``, "from the same mixture").
         prediction_bias: a biased predictor: the constant-velocity prediction under-estimates every
             obstacle's speed by this much [m/s] (its velocity estimate shrinks toward zero; 0: unbiased),
             in the samples and the horizon means alike; single env only.
@@ -187,6 +213,7 @@ class CrowdNavConfig:
     circle_radius: float = 4.5
 
     noise_std: float = 0.05
+    noise_mixture: tuple[tuple[float, float], ...] | None = None
     prediction_std: float | None = None
     prediction_bias: float = 0.0
     num_samples: int = 20
@@ -204,6 +231,7 @@ class CrowdNavConfig:
 
     def __post_init__(self) -> None:
         self._check_floats()
+        object.__setattr__(self, "noise_mixture", _mixture("noise_mixture", self.noise_mixture))
         _check_choice("scenario", self.scenario, SCENARIOS)
         _check_choice("prediction_sampling", self.prediction_sampling, PREDICTION_SAMPLINGS)
         _check_choice("robot", self.robot, ROBOT_MODELS)
@@ -268,18 +296,32 @@ class CrowdNavConfig:
         return self.noise_std if self.prediction_std is None else self.prediction_std
 
     @property
+    def sample_mixture(self) -> Mixture | None:
+        """The mixture the prediction samples are drawn from: ``noise_mixture`` when ``prediction_std`` is None."""
+        return self.noise_mixture if self.prediction_std is None else None
+
+    @property
     def max_steps(self) -> int:
         """Number of steps before truncation."""
         return round(self.time_limit / self.dt)
 
     @classmethod
     def from_kwargs(cls, **kwargs: Any) -> CrowdNavConfig:
-        """Build a config from keyword overrides, rejecting unknown keys with the list of valid ones."""
+        """Build a config from keyword overrides, rejecting unknown keys with the list of valid ones.
+
+        ``preset=NAME`` (a :data:`crowd_gym.presets.PRESETS` name) starts from that preset's values; the
+        other keyword overrides win over them.
+        """
+        if "preset" in kwargs:
+            kwargs = {**preset_overrides(kwargs.pop("preset")), **kwargs}
         return _build(cls, kwargs, "")
 
     @classmethod
     def coerce(cls, config: CrowdNavConfig | dict[str, Any] | None, **overrides: Any) -> CrowdNavConfig:
-        """The config an env gets from ``config=`` (None, a CrowdNavConfig or a dict of fields) plus overrides."""
+        """The config an env gets from ``config=`` (None, a CrowdNavConfig or a dict of fields) plus overrides.
+
+        An override ``preset=NAME`` applies that preset's values over ``config``; the other overrides win.
+        """
         if config is None:
             base = cls()
         elif isinstance(config, cls):
@@ -288,6 +330,8 @@ class CrowdNavConfig:
             base = cls.from_kwargs(**config)
         else:
             raise ValueError(f"config = {config!r} must be a CrowdNavConfig, a dict of its fields or None")
+        if "preset" in overrides:
+            overrides = {**preset_overrides(overrides.pop("preset")), **overrides}
         return base.replace(**overrides) if overrides else base
 
     def replace(self, **kwargs: Any) -> CrowdNavConfig:

@@ -11,7 +11,7 @@ from gymnasium import spaces
 
 from crowd_gym import scenarios, simulation
 from crowd_gym.config import CrowdNavConfig
-from crowd_gym.prediction import ConstantVelocityPredictor, Predictor
+from crowd_gym.prediction import ConstantVelocityPredictor, Predictor, mixture_noise
 from crowd_gym.rendering import Canvas, HumanWindow, draw_scene
 from crowd_gym.simulation import (
     REWARD_TERMS,
@@ -89,6 +89,8 @@ class CrowdNavEnv(gym.Env):
     ``gym.make("CrowdNav-CVaR-v0", render_mode=None, predictor=None, config=None, **overrides)``:
     ``config`` is a :class:`crowd_gym.config.CrowdNavConfig` or a dict of its fields, the overrides
     are fields of it (an unknown key or a bad value raises a ``ValueError`` naming the field).
+    ``preset="diffcvar"`` (a :data:`crowd_gym.presets.PRESETS` name) applies a named protocol first; the
+    other overrides win over its values.
     ``reset(seed=..., options={"scenario": "square_crossing" | Scenario})`` fixes the whole episode;
     ``options["scenario"]`` may pin the scenario type or a prepared scenario.
 
@@ -157,7 +159,7 @@ class CrowdNavEnv(gym.Env):
         self._params = SimParams.from_config(config)
         self.predictor = self._custom_predictor or ConstantVelocityPredictor(
             config.dt, config.sample_std, config.num_samples, config.prediction_horizon, config.resample_predictions,
-            config.prediction_sampling, config.prediction_bias,
+            config.prediction_sampling, config.prediction_bias, config.sample_mixture,
         )
         self.action_space, self.observation_space = build_spaces(config)
         self._state = SimState.empty(1, config.num_obstacles)
@@ -192,6 +194,15 @@ class CrowdNavEnv(gym.Env):
         self._needs_reset = False
         obs = self._observation()
         return obs, self._reset_info()
+
+    def _motion_noise(self) -> np.ndarray | None:
+        """This step's obstacle position noise (1, N, 2) [m]: ``noise_mixture`` or N(0, noise_std^2 I); None if 0."""
+        cfg = self._config
+        if cfg.noise_mixture is not None:
+            return mixture_noise(self.np_random, cfg.num_obstacles, cfg.noise_mixture)[None]
+        if cfg.noise_std > 0:
+            return self.np_random.normal(0.0, cfg.noise_std, (1, cfg.num_obstacles, 2))
+        return None
 
     def _scenario(self, options: dict[str, Any]) -> scenarios.Scenario:
         """The episode's scenario: drawn from the env's generator, or pinned by ``options["scenario"]``."""
@@ -230,9 +241,8 @@ class CrowdNavEnv(gym.Env):
             raise ValueError(f"action must have shape (2,), got {a.shape}")
         if not np.isfinite(a).all():
             raise ValueError(f"action must be finite, got {a.tolist()}")
-        cfg = self._config
         commanded = self._commanded()
-        noise = self.np_random.normal(0.0, cfg.noise_std, (1, cfg.num_obstacles, 2)) if cfg.noise_std > 0 else None
+        noise = self._motion_noise()
         outcome, dist2 = simulation.step(self._params, self._state, a[None], noise, commanded)
         self.trajectory.append(self.robot.position.copy())
         terminated, truncated = outcome.terminated.item(), outcome.timeout.item()

@@ -17,6 +17,8 @@ SAMPLINGS = ("truncated", "pdf_weighted")
 """How the L prediction offsets and their weights are drawn (``CrowdNavConfig.prediction_sampling``):
 "truncated" (the paper: truncated Gaussian, antithetic pairs, uniform weights 1/L) or "pdf_weighted" (the
 authors' code: untruncated i.i.d. Gaussian draws weighted by their own density)."""
+Mixture = tuple[tuple[float, float], ...]
+"""A zero-mean isotropic Gaussian mixture: (weight, std [m]) per mode, weights summing to 1."""
 
 
 class Predictor(Protocol):
@@ -76,8 +78,63 @@ def draw_pdf_weighted(
     return std * z, weights
 
 
+def mixture_modes(rng: np.random.Generator, shape: tuple[int, ...], mixture: Mixture) -> np.ndarray:
+    """Each draw's mode std [m], an array of ``shape``: mode k with probability ``mixture[k][0]``."""
+    weights = np.array([w for w, _ in mixture])
+    stds = np.array([s for _, s in mixture])
+    index = np.searchsorted(np.cumsum(weights) / weights.sum(), rng.random(shape), side="right")
+    return stds[np.minimum(index, len(mixture) - 1)]
+
+
+def mixture_noise(rng: np.random.Generator, num_obstacles: int, mixture: Mixture) -> np.ndarray:
+    """Position noise (num_obstacles, 2) [m] from the mixture: one mode per obstacle, both axes N(0, std_k^2).
+
+    Draws, in this order, ``rng.random(num_obstacles)`` (the modes) and ``rng.standard_normal((num_obstacles, 2))``,
+    so the single and the vector env give a scene the same noise from the same generator.
+    """
+    std = mixture_modes(rng, (num_obstacles,), mixture)
+    return std[:, None] * rng.standard_normal((num_obstacles, 2)) + 0.0
+
+
+def mixture_density(z: np.ndarray, mixture: Mixture) -> np.ndarray:
+    """Density of the 2-D mixture at offsets ``z`` (..., 2) [m] (modes of std 0 are left out)."""
+    r2 = z[..., 0] * z[..., 0] + z[..., 1] * z[..., 1]
+    out = np.zeros(r2.shape)
+    for weight, std in mixture:
+        if std > 0:
+            out += weight * np.exp(-0.5 * r2 / (std * std)) / (2.0 * np.pi * std * std)
+    return out
+
+
+def draw_mixture_set(
+    rng: np.random.Generator, num_obstacles: int, num_samples: int, mixture: Mixture, sampling: str
+) -> tuple[np.ndarray, np.ndarray]:
+    """Prediction offsets (N, L, 2) [m] and weights (N, L) drawn from the mixture.
+
+    "truncated": one mode per antithetic pair (w, -w), w ~ N(0, std_k^2 I) truncated at +-3 std_k per axis
+    (plus a zero offset when L is odd), weights 1/L. "pdf_weighted": i.i.d. mixture draws weighted by the
+    mixture's density at each draw, normalised per obstacle.
+    """
+    if sampling == "truncated":
+        offsets = np.zeros((num_obstacles, num_samples, 2))
+        half = num_samples // 2
+        if half:
+            std = mixture_modes(rng, (num_obstacles, half), mixture)
+            z = std[..., None] * truncated_normal(rng, (num_obstacles, half, 2))
+            offsets[:, :half] = z
+            offsets[:, half : 2 * half] = -z
+        return offsets, np.full((num_obstacles, num_samples), 1.0 / num_samples)
+    std = mixture_modes(rng, (num_obstacles, num_samples), mixture)
+    z = std[..., None] * rng.standard_normal((num_obstacles, num_samples, 2))
+    density = mixture_density(z, mixture)
+    if not (density > 0).all():  # a zero-std mode: fall back to uniform weights
+        density = np.ones_like(density)
+    return z, density / density.sum(axis=1, keepdims=True)
+
+
 def draw_sample_set(
-    rng: np.random.Generator, num_obstacles: int, num_samples: int, std: float, sampling: str = "truncated"
+    rng: np.random.Generator, num_obstacles: int, num_samples: int, std: float, sampling: str = "truncated",
+    mixture: Mixture | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """One episode's (or step's) prediction offsets (N, L, 2) [m] and weights (N, L) for ``sampling``.
 
@@ -88,16 +145,19 @@ def draw_sample_set(
         std: sample std [m].
         sampling: one of :data:`SAMPLINGS`; "truncated" is :func:`draw_offsets` with weights 1/L,
             "pdf_weighted" is :func:`draw_pdf_weighted`.
+        mixture: draw from this Gaussian mixture instead of N(0, std^2 I) (:func:`draw_mixture_set`).
 
     Raises:
         ValueError: ``sampling`` is not one of :data:`SAMPLINGS`.
     """
+    if sampling not in SAMPLINGS:
+        raise ValueError(f"prediction sampling = {sampling!r} is not allowed; choose one of {list(SAMPLINGS)}")
+    if mixture is not None:
+        return draw_mixture_set(rng, num_obstacles, num_samples, mixture, sampling)
     if sampling == "truncated":
         uniform = np.full((num_obstacles, num_samples), 1.0 / num_samples)
         return draw_offsets(rng, num_obstacles, num_samples, std), uniform
-    if sampling == "pdf_weighted":
-        return draw_pdf_weighted(rng, num_obstacles, num_samples, std)
-    raise ValueError(f"prediction sampling = {sampling!r} is not allowed; choose one of {list(SAMPLINGS)}")
+    return draw_pdf_weighted(rng, num_obstacles, num_samples, std)
 
 
 def constant_velocity(
@@ -165,12 +225,13 @@ class ConstantVelocityPredictor:
         resample: draw new offsets every step instead of once per episode;
         sampling: one of :data:`SAMPLINGS`;
         speed_bias: a biased predictor: every obstacle's speed is under-estimated by this much [m/s]
-            (the velocity estimate shrinks toward zero, never past it; 0: unbiased).
+            (the velocity estimate shrinks toward zero, never past it; 0: unbiased);
+        mixture: draw the offsets from this Gaussian mixture instead of N(0, std^2 I) (std is then unused).
     """
 
     def __init__(
         self, dt: float, std: float, num_samples: int, horizon: int, resample: bool = False,
-        sampling: str = "truncated", speed_bias: float = 0.0,
+        sampling: str = "truncated", speed_bias: float = 0.0, mixture: Mixture | None = None,
     ) -> None:
         if sampling not in SAMPLINGS:
             raise ValueError(f"sampling = {sampling!r} is not allowed; choose one of {list(SAMPLINGS)}")
@@ -180,6 +241,7 @@ class ConstantVelocityPredictor:
         self.resample = resample
         self.sampling = sampling
         self.speed_bias = float(speed_bias)
+        self.mixture = mixture
         self._steps = horizon_times(dt, horizon)
         self._offsets = np.zeros((0, num_samples, 2))
         self._weights = np.zeros((0, num_samples))
@@ -189,7 +251,7 @@ class ConstantVelocityPredictor:
         self._offsets, self._weights = self._draw(num_obstacles, rng)
 
     def _draw(self, n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-        return draw_sample_set(rng, n, self.num_samples, self.std, self.sampling)
+        return draw_sample_set(rng, n, self.num_samples, self.std, self.sampling, self.mixture)
 
     def predict(
         self, positions: np.ndarray, velocities: np.ndarray, rng: np.random.Generator

@@ -36,7 +36,7 @@ from gymnasium.vector.utils import batch_space
 from crowd_gym import scenarios, simulation
 from crowd_gym.config import CrowdNavConfig
 from crowd_gym.env import build_spaces
-from crowd_gym.prediction import constant_velocity, draw_sample_set, horizon_times
+from crowd_gym.prediction import constant_velocity, draw_sample_set, horizon_times, mixture_noise
 from crowd_gym.simulation import (
     REWARD_TERMS,
     ObstaclePolicy,
@@ -203,7 +203,7 @@ class CrowdNavVectorEnv(gym.vector.VectorEnv):
             else:
                 drawn.append(scenarios.generate(cfg, rng, pinned))
             self._offsets[i], self._weights[i] = draw_sample_set(
-                rng, cfg.num_obstacles, cfg.num_samples, cfg.sample_std, cfg.prediction_sampling
+                rng, cfg.num_obstacles, cfg.num_samples, cfg.sample_std, cfg.prediction_sampling, cfg.sample_mixture
             )
         simulation.load_scenarios(self._state, rows, drawn, cfg.robot_radius)
 
@@ -213,11 +213,17 @@ class CrowdNavVectorEnv(gym.vector.VectorEnv):
         if cfg.resample_predictions:
             for i in rows:
                 self._offsets[i], self._weights[i] = draw_sample_set(
-                    self._rngs[i], cfg.num_obstacles, cfg.num_samples, cfg.sample_std, cfg.prediction_sampling
+                    self._rngs[i], cfg.num_obstacles, cfg.num_samples, cfg.sample_std, cfg.prediction_sampling,
+                    cfg.sample_mixture,
                 )
 
     def _noise(self, active: np.ndarray) -> np.ndarray | None:
         """Obstacle position noise (B, N, 2) [m]: each active scene draws from its own generator."""
+        mixture = self._config.noise_mixture
+        if mixture is not None:
+            for rng, row, on in zip(self._rngs, self._noise_rows, active, strict=True):
+                row[:] = mixture_noise(rng, row.shape[0], mixture) if on else 0.0
+            return self._noise_draws.copy()
         std = self._config.noise_std
         if std <= 0:
             return None
