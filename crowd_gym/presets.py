@@ -25,11 +25,11 @@ DIFFCVAR: dict[str, Any] = {
 0.5-1.5 m/s, the 3-mode mixture noise :data:`DIFFCVAR_MIXTURE`, robot input bounded by 1.5.
 
 Choices where the page is silent: the speeds are the set {0.5, 0.75, 1.0, 1.25, 1.5} m/s (each obstacle's
-maximum speed per axis is drawn uniformly from it); the mixture's modes are zero-mean and isotropic, and
-the prediction samples are drawn from the same mixture; the robot is this env's holonomic (single-integrator)
-robot, whose action is a velocity bounded by 1.5 m/s per axis (a box, not a disc); arena (12 m, circle
-crossing, SFM obstacles that ignore the robot), time limit (50 s), dt (0.1 s) and the rest are this env's
-defaults."""
+maximum speed per axis is drawn uniformly from it); the mixture's modes are zero-mean and isotropic, their
+stds are the position noise [m] added each 0.1 s step (as ``noise_std``), and the prediction samples are
+drawn from the same mixture; the robot is this env's holonomic (single-integrator) robot, whose action is a
+velocity bounded by 1.5 m/s per axis (a box, not a disc); arena (12 m, circle crossing, SFM obstacles that
+ignore the robot), time limit (50 s), dt (0.1 s) and the rest are this env's defaults."""
 
 PRESETS: dict[str, dict[str, Any]] = {
     "diffcvar": DIFFCVAR,

@@ -171,13 +171,15 @@ def test_the_vector_env_gives_each_scene_the_single_env_mixture_episode():
 
 def test_the_sweep_key_selects_the_preset():
     sweep = load_sweep("sweeps/diffcvar.toml")
-    assert sweep.swept == ["env.preset"]
+    assert sweep.swept == ["env.preset", "env.noise_mixture"]
     specs = [s for _, s in sweep_specs(sweep, [get_method(m) for m in sweep.methods], [30000])]
-    configs = {dict(s.env)["preset"]: s.env_config() for s in specs}
-    assert set(configs) == set(PRESETS)
+    configs = {dict(s.env)["preset"]: s.env_config() for s in specs if "noise_mixture" not in dict(s.env)}
+    assert set(configs) == set(PRESETS) and len(specs) == 5
+    (diagnosis,) = [s.env_config() for s in specs if "noise_mixture" in dict(s.env)]
+    assert diagnosis["noise_mixture"] == ((1.0, 0.05),) and diagnosis["num_obstacles"] == 20
     assert configs["diffcvar-30"]["num_obstacles"] == 30 and configs["diffcvar-r0.5"]["obstacle_radii"] == (0.5,)
     assert all(c["robot"] == "holonomic" and c["noise_mixture"] is not None for c in configs.values())
-    assert len({s.key for s in specs}) == 4
+    assert len({s.key for s in specs}) == 5
     data = {"methods": ["Proposed"], "grid": [{"env": {"preset": ["diffcvar", "nope"]}}]}
     with pytest.raises(ValueError, match=r"grid\[0\].env.preset = 'nope'.*choose one of"):
         parse_sweep(data)
