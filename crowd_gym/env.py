@@ -145,12 +145,13 @@ class CrowdNavEnv(gym.Env):
         ``predictor`` passed at construction is kept (and reset at the next ``reset()``).
 
         Args:
-            **overrides: fields of :class:`crowd_gym.config.CrowdNavConfig` to change.
+            **overrides: fields of :class:`crowd_gym.config.CrowdNavConfig` to change (``preset=NAME``
+                applies a preset's values first; the other overrides win).
 
         Returns:
             The new config.
         """
-        self._build(self._config.replace(**overrides))
+        self._build(CrowdNavConfig.coerce(self._config, **overrides))
         return self._config
 
     def _build(self, config: CrowdNavConfig) -> None:

@@ -64,6 +64,8 @@ def test_explicit_overrides_win_over_the_preset_and_unknown_names_list_the_valid
     base = CrowdNavConfig(time_limit=20.0)
     cfg = CrowdNavConfig.coerce(base, preset="diffcvar", max_speed=1.0)
     assert cfg.time_limit == 20.0 and cfg.max_speed == 1.0 and cfg.num_obstacles == 20
+    cfg = env.unwrapped.configure(preset="diffcvar-r0.5", time_limit=10.0)
+    assert cfg.obstacle_radii == (0.5,) and cfg.num_obstacles == 20 and cfg.time_limit == 10.0
     with pytest.raises(ValueError, match=r"preset = 'diffcvar-unicycle'.*diffcvar-orca"):
         gym.make("CrowdNav-CVaR-v0", preset="diffcvar-unicycle")
 
