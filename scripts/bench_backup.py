@@ -1,7 +1,7 @@
 """Per-step cost of the certified backup horizon (:mod:`safety_filter.backup`) at 20 obstacles.
 
-    python scripts/bench_backup.py                     # 20 obstacles, single steps and batches of 64
-    python scripts/bench_backup.py --obstacles 10 20 --steps 200 --batch 16
+    python -m scripts.bench_backup                     # 20 obstacles, single steps and batches of 64
+    python -m scripts.bench_backup --obstacles 10 20 --steps 200 --batch 16
 
 Observations come from seeded go-to-goal rollouts of "Proposed (backup)" (sigma 0, reset on termination). Per
 obstacle count it times, best of ``--repeats``: the filter step of "Proposed (calibrated)" and of
@@ -17,43 +17,11 @@ single step, <= 0.03 ms per env in batches.
 from __future__ import annotations
 
 import argparse
-import time
 
-import gymnasium as gym
 import numpy as np
 
-import crowd_gym  # noqa: F401  (registers the env)
-from agents import GoToGoal
 from safety_filter import SafetyFilter, backup
-
-
-def rollout(num_obstacles: int, steps: int, seed: int) -> tuple[list[dict], list[np.ndarray]]:
-    """Observations and go-to-goal controls of seeded episodes of the backup preset (reset on termination)."""
-    env = gym.make("CrowdNav-CVaR-v0", num_obstacles=num_obstacles, noise_std=0.0)
-    policy = GoToGoal.for_env(env)
-    sf = SafetyFilter.for_env(env, "Proposed (backup)")
-    obs, _ = env.reset(seed=seed)
-    observations, controls = [], []
-    while len(observations) < steps:
-        u = policy.act(obs)
-        observations.append(obs)
-        controls.append(u)
-        u_safe, _ = sf.filter(obs, u)
-        obs, _, term, trunc, _ = env.step(u_safe)
-        if term or trunc:
-            sf.reset()
-            obs, _ = env.reset(seed=seed + len(observations))
-    return observations, controls
-
-
-def best_of(repeats: int, fn) -> float:
-    """Best wall time of ``repeats`` calls [s]."""
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return min(times)
+from scripts.bench_common import best_of, rollout
 
 
 def check_only(sf: SafetyFilter, observations: list[dict], infos: list, batched: bool) -> None:
@@ -71,7 +39,7 @@ def check_only(sf: SafetyFilter, observations: list[dict], infos: list, batched:
 
 def time_cells(n: int, args: argparse.Namespace) -> list[str]:
     """The table rows of ``n`` obstacles: single steps, then batches (per env)."""
-    observations, controls = rollout(n, args.steps, args.seed)
+    observations, controls = rollout(n, args.steps, args.seed, "Proposed (backup)")
     plain = SafetyFilter("Proposed (calibrated)")
     layered = SafetyFilter("Proposed (backup)")
     for sf in (plain, layered):  # compile and warm up

@@ -1,7 +1,7 @@
 """Per-step cost of the online calibration against the filter step it serves.
 
-    python scripts/bench_calibration.py                      # 5 and 20 obstacles, single steps and batches of 64
-    python scripts/bench_calibration.py --obstacles 20 --steps 100 --batch 16
+    python -m scripts.bench_calibration                      # 5 and 20 obstacles, single steps and batches of 64
+    python -m scripts.bench_calibration --obstacles 20 --steps 100 --batch 16
 
 Observations come from seeded go-to-goal rollouts (sigma 0). Per obstacle count it times, best of
 ``--repeats``: the calibration alone (:func:`safety_filter.calibration.calibrate_observation`, a batch of one),
@@ -13,48 +13,17 @@ the calibration's share of the filter step (the issue's target: <= 10%).
 from __future__ import annotations
 
 import argparse
-import time
 
-import gymnasium as gym
 import numpy as np
 
-import crowd_gym  # noqa: F401  (registers the env)
-from agents import GoToGoal
 from safety_filter import SafetyFilter
 from safety_filter.calibration import CalibrationSettings, Calibrator, calibrate_observation
-
-
-def rollout(num_obstacles: int, steps: int, seed: int) -> tuple[list[dict], list[np.ndarray]]:
-    """Observations and go-to-goal controls of seeded episodes (reset on termination)."""
-    env = gym.make("CrowdNav-CVaR-v0", num_obstacles=num_obstacles, noise_std=0.0)
-    policy = GoToGoal.for_env(env)
-    sf = SafetyFilter.for_env(env, "Proposed (sound)")
-    obs, _ = env.reset(seed=seed)
-    observations, controls = [], []
-    while len(observations) < steps:
-        u = policy.act(obs)
-        observations.append(obs)
-        controls.append(u)
-        u_safe, _ = sf.filter(obs, u)
-        obs, _, term, trunc, _ = env.step(u_safe)
-        if term or trunc:
-            obs, _ = env.reset(seed=seed + len(observations))
-    return observations, controls
-
-
-def best_of(repeats: int, fn) -> float:
-    """Best wall time of ``repeats`` calls [s]."""
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return min(times)
+from scripts.bench_common import best_of, rollout
 
 
 def time_cells(n: int, args: argparse.Namespace) -> list[str]:
     """The table rows of ``n`` obstacles: single steps, then batches (per env)."""
-    observations, controls = rollout(n, args.steps, args.seed)
+    observations, controls = rollout(n, args.steps, args.seed, "Proposed (sound)")
     plain = SafetyFilter("Proposed (sound)")
     calibrated = SafetyFilter("Proposed (calibrated)")
     settings = CalibrationSettings.from_config(calibrated.config)
