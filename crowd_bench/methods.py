@@ -233,6 +233,7 @@ METHODS: dict[str, Method] = {
         Method("CrowdNav++ + sound filter", "crowdnav++-holonomic", "Proposed (sound)", robot="holonomic",
                env_options=HOLONOMIC_RL_ENV, filter_options=EARLIER_NOMINAL_RULES),
         *_holonomic_rl_rows("calibrated filter", "Proposed (calibrated)"),
+        *_holonomic_rl_rows("backup filter", "Proposed (backup)"),
         Method("CrowdNav (double integrator)", "crowdnav"),
         Method("CrowdNav (double integrator) + filter", "crowdnav", "Proposed"),
         Method("CrowdNav++ (double integrator)", "crowdnav++"),

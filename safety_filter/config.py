@@ -21,17 +21,19 @@ preset                                  barrier    risk        notes
                                                                fallback, liveness rule (bias 6 m/s^2
                                                                after 1 s below 0.15 m/s of progress),
                                                                0.6 s of braking after an infeasible step
-``"Proposed (calibrated)"``             closing    adaptive    the default (:data:`DEFAULT_PRESET`):
-                                       zone                    "Proposed (sound)" with the online
-                                                               calibration of the prediction samples
+``"Proposed (calibrated)"``             closing    adaptive    "Proposed (sound)" with the online
+                                       zone                    calibration of the prediction samples
                                                                (alpha = 0.01, a bank of five rates;
                                                                :mod:`safety_filter.calibration`)
+``"Proposed (backup)"``                 closing    adaptive    the default: "Proposed (calibrated)" with
+                                       zone                    the certified backup horizon
+                                                               (:mod:`safety_filter.backup`)
 ======================================  =========  ==========  =======================================
 
 ``"Proposed (calibrated)"`` is ``"Proposed (sound)"`` with the online calibration of :mod:`safety_filter.calibration`;
-``"Proposed (backup)"`` adds the certified backup horizon of :mod:`safety_filter.backup` to it (horizon 1.5 s,
-every backup policy, a clearance reserve of 0.2 m; chosen on development configurations,
-sweeps/dev_backup_variants.toml).
+``"Proposed (backup)"``, the default (:data:`DEFAULT_PRESET`), adds the certified backup horizon of
+:mod:`safety_filter.backup` to it (horizon 1.5 s, every backup policy, a clearance reserve of 0.2 m; chosen on
+development configurations, sweeps/dev_backup_variants.toml; docs/PROTOCOL.md section 2d).
 """
 
 from __future__ import annotations
@@ -466,7 +468,7 @@ PRESETS["Proposed (calibrated)"] = PRESETS["Proposed (sound)"].replace(
 PRESETS["Proposed (backup)"] = PRESETS["Proposed (calibrated)"].replace(backup=True, backup_clearance=0.2)
 """The methods of the paper's Tables I and II, by name, and the sound preset (:mod:`safety_filter.sound`)."""
 
-DEFAULT_PRESET = "Proposed (calibrated)"
+DEFAULT_PRESET = "Proposed (backup)"
 """The preset every wrapper and :class:`safety_filter.SafetyFilter` uses when none is named (one default)."""
 
 

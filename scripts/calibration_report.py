@@ -6,6 +6,8 @@
     crowd-cvar-benchmark --sweep sweeps/deploy_out_of_model.toml --out docs/results/deploy
     crowd-cvar-benchmark --sweep sweeps/deploy_table1.toml --out docs/results/deploy
     crowd-cvar-benchmark --sweep sweeps/deploy_calibrated_rl.toml --out docs/results/deploy
+    crowd-cvar-benchmark --sweep sweeps/deploy_backup_out_of_model.toml --out docs/results/deploy
+    crowd-cvar-benchmark --sweep sweeps/deploy_backup_rl.toml --out docs/results/deploy
     python -m scripts.calibration_report                 # the three tables of docs/results.md
 
 Reads ``docs/results/deploy/records.csv`` (no episode is run) and prints, with 95% Wilson intervals:
@@ -15,9 +17,10 @@ Reads ``docs/results/deploy/records.csv`` (no episode is run) and prints, with 9
    timeouts, and the calibrated preset's episodes whose collision came within 10 steps after a fallback
    (``fallback_contact``);
 2. the out-of-model matrix (``sweeps/deploy_out_of_model.toml``): per cell SR, CR, timeouts and the pooled
-   miscoverage of the calibrated set;
-3. the shipped holonomic RL policies behind the calibrated and behind the sound filter at Table I's setting
-   (``sweeps/deploy_calibrated_rl.toml`` and ``sweeps/deploy_table1.toml``, 120 test configurations).
+   miscoverage of the calibrated set, and the backup-horizon preset (``sweeps/deploy_backup_out_of_model.toml``);
+3. the shipped holonomic RL policies behind the calibrated, the sound and the backup-horizon filter at Table I's
+   setting (``sweeps/deploy_calibrated_rl.toml``, ``sweeps/deploy_table1.toml``, ``sweeps/deploy_backup_rl.toml``;
+   120 test configurations).
 """
 
 from __future__ import annotations
@@ -104,9 +107,9 @@ def _matrix_cells() -> list[tuple[str, dict[str, object]]]:
 
 
 def matrix_table(by_key: dict[str, EpisodeRecord], configs: int) -> str:
-    """Table 2 of the module docstring."""
-    lines = ["| N | sigma | crowd / predictor | episodes | SR | CR | timeout | miscoverage (scored obstacle-steps) |",
-             "|" + "---|" * 8]
+    """Table 2 of the module docstring (and the backup-horizon preset where its records exist)."""
+    lines = ["| N | sigma | crowd / predictor | episodes | SR | CR | timeout | miscoverage (scored obstacle-steps) "
+             "| backup SR | backup CR | backup timeout |", "|" + "---|" * 11]
     for row, env in _matrix_cells():
         recs = _records(by_key, CALIBRATED, env, configs)
         if not recs:
@@ -115,22 +118,26 @@ def matrix_table(by_key: dict[str, EpisodeRecord], configs: int) -> str:
         scored = sum(r.coverage_scored for r in recs)
         misses = sum(r.coverage_misses for r in recs)
         coverage = f"{misses / scored:.4f} ({scored})" if scored else "-"
+        backup = _records(by_key, BACKUP, env, configs)
+        b = _summary(backup) if backup else ("-",) * 4
         lines.append(f"| {env['num_obstacles']} | {env['noise_std']:g} | {row} | {len(recs)} | {sr} | {cr} | "
-                     f"{timeout} | {coverage} |")
+                     f"{timeout} | {coverage} | {b[0]} | {b[1]} | {b[2]} |")
     return "\n".join(lines)
 
 
 def rl_table(by_key: dict[str, EpisodeRecord], configs: int) -> str:
-    """Table 3 of the module docstring."""
-    lines = ["| policy | episodes | calibrated SR | calibrated CR | sound SR | sound CR |", "|" + "---|" * 6]
+    """Table 3 of the module docstring (and the backup-horizon preset where its records exist)."""
+    lines = ["| policy | episodes | calibrated SR | calibrated CR | sound SR | sound CR | backup SR | backup CR |",
+             "|" + "---|" * 8]
     env = {"noise_std": 0.05, "num_obstacles": 5}
     for name, _ in HOLONOMIC_RL_POLICIES:
         cal = _records(by_key, f"{name} + calibrated filter", env, configs)
-        snd = _records(by_key, f"{name} + sound filter", env, configs)
         if not cal:
             continue
-        c, d = _summary(cal), _summary(snd) if snd else ("-",) * 4
-        lines.append(f"| {name} | {len(cal)} | {c[0]} | {c[1]} | {d[0]} | {d[1]} |")
+        c = _summary(cal)
+        d, b = (_summary(r) if r else ("-",) * 4 for r in (_records(by_key, f"{name} + sound filter", env, configs),
+                                                           _records(by_key, f"{name} + backup filter", env, configs)))
+        lines.append(f"| {name} | {len(cal)} | {c[0]} | {c[1]} | {d[0]} | {d[1]} | {b[0]} | {b[1]} |")
     return "\n".join(lines)
 
 
