@@ -21,7 +21,7 @@ import argparse
 import numpy as np
 
 from safety_filter import SafetyFilter, backup
-from scripts.bench_common import best_of, rollout
+from scripts.bench_common import batches_of, bench_parser, best_of, filter_all, print_table, rollout
 
 
 def check_only(sf: SafetyFilter, observations: list[dict], infos: list, batched: bool) -> None:
@@ -45,11 +45,7 @@ def time_cells(n: int, args: argparse.Namespace) -> list[str]:
     for sf in (plain, layered):  # compile and warm up
         sf.filter(observations[0], controls[0])
     b = args.batch
-    stride = max(1, len(observations) // 10)
-    batches = [{k: np.stack([observations[(i + j) % len(observations)][k] for j in range(b)]) for k in observations[0]}
-               for i in range(0, len(observations), stride)]
-    u_batches = [np.stack([controls[(i + j) % len(controls)] for j in range(b)])
-                 for i in range(0, len(controls), stride)]
+    batches, u_batches = batches_of(observations, controls, b)
     plain.reset()
     infos = [plain.filter(obs, u)[1] for obs, u in zip(observations, controls, strict=True)]
     plain.reset()
@@ -58,13 +54,10 @@ def time_cells(n: int, args: argparse.Namespace) -> list[str]:
     searched = [layered.filter(obs, u)[1].backup_replaced for obs, u in zip(observations, controls, strict=True)]
 
     def run(sf: SafetyFilter, batched: bool) -> None:
-        sf.reset()
         if batched:
-            for obs, u in zip(batches, u_batches, strict=True):
-                sf.filter_batch(obs, u)
+            filter_all(sf, batches, u_batches, batched=True)
         else:
-            for obs, u in zip(observations, controls, strict=True):
-                sf.filter(obs, u)
+            filter_all(sf, observations, controls, batched=False)
 
     rows = []
     share = float(np.mean(searched))
@@ -83,20 +76,11 @@ def time_cells(n: int, args: argparse.Namespace) -> list[str]:
 
 def main(argv: list[str] | None = None) -> int:
     """Time and print."""
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--obstacles", type=int, nargs="+", default=[20])
-    parser.add_argument("--steps", type=int, default=200)
-    parser.add_argument("--batch", type=int, default=64)
-    parser.add_argument("--repeats", type=int, default=3)
-    parser.add_argument("--seed", type=int, default=20000)
+    parser = bench_parser(__doc__.split("\n\n")[0], [20])
     args = parser.parse_args(argv)
-    print("| N | mode | calibrated step [ms] | backup step [ms] | added [ms] | horizon check [ms] "
-          "| steps searched | mean search [ms] |")
-    print("|---|---|---|---|---|---|---|---|")
-    for n in args.obstacles:
-        for row in time_cells(n, args):
-            print(row, flush=True)
-    return 0
+    header = ["N", "mode", "calibrated step [ms]", "backup step [ms]", "added [ms]", "horizon check [ms]",
+              "steps searched", "mean search [ms]"]
+    return print_table(header, args.obstacles, lambda n: time_cells(n, args))
 
 
 if __name__ == "__main__":

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import time
 from collections.abc import Callable
 
@@ -47,3 +48,44 @@ def best_of(repeats: int, fn: Callable[[], object]) -> float:
         fn()
         times.append(time.perf_counter() - t0)
     return min(times)
+
+
+def batches_of(observations: list[dict], controls: list[np.ndarray], size: int,
+               count: int = 10) -> tuple[list[dict], list[np.ndarray]]:
+    """About ``count`` batches of ``size`` consecutive observations (wrapping around) and their controls."""
+    stride = max(1, len(observations) // count)
+    starts = range(0, len(observations), stride)
+    n = len(observations)
+    batches = [{k: np.stack([observations[(i + j) % n][k] for j in range(size)]) for k in observations[0]}
+               for i in starts]
+    u_batches = [np.stack([controls[(i + j) % n] for j in range(size)]) for i in starts]
+    return batches, u_batches
+
+
+def filter_all(sf: SafetyFilter, items: list[dict], controls: list[np.ndarray], batched: bool) -> None:
+    """Filter every observation (or batch, ``batched``) of ``items`` from a reset filter."""
+    sf.reset()
+    step = sf.filter_batch if batched else sf.filter
+    for obs, u in zip(items, controls, strict=True):
+        step(obs, u)
+
+
+def bench_parser(description: str, obstacles: list[int]) -> argparse.ArgumentParser:
+    """The options the filter benchmarks share (obstacle counts, observations, batch size, repeats, seed)."""
+    parser = argparse.ArgumentParser(description=description)
+    parser.add_argument("--obstacles", type=int, nargs="+", default=obstacles)
+    parser.add_argument("--steps", type=int, default=200, help="observations per obstacle count")
+    parser.add_argument("--batch", type=int, default=64, help="envs per batch")
+    parser.add_argument("--repeats", type=int, default=3, help="timing repeats (best of)")
+    parser.add_argument("--seed", type=int, default=20000, help="first reset seed of the rollouts")
+    return parser
+
+
+def print_table(header: list[str], obstacles: list[int], cells: Callable[[int], list[str]]) -> int:
+    """Print a markdown table: ``header``, then the rows ``cells(n)`` of every obstacle count; returns 0."""
+    print("| " + " | ".join(header) + " |")
+    print("|" + "---|" * len(header))
+    for n in obstacles:
+        for row in cells(n):
+            print(row, flush=True)
+    return 0
