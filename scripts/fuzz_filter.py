@@ -361,7 +361,11 @@ def main(argv: list[str] | None = None) -> None:
     print(f"{total} calls in {seconds:.0f} s CPU ({total / max(seconds, 1e-9):.0f} calls per CPU second)")
     command = "python -m scripts.fuzz_filter" + (f" --calls {args.calls}" if args.calls != 100_000 else "")
     command += f" --seed {args.seed}" if args.seed else ""
-    command += "".join(f' --presets "{p}"' for p in args.presets or [])
+    command += (" --presets " + " ".join(f"\"{p}\"" for p in args.presets)) if args.presets else ""
+    default_out = ROOT / "docs" / "results" / "fuzz.md"
+    if args.out.resolve() != default_out:
+        out = args.out.resolve()
+        command += f" --out {out.relative_to(ROOT) if out.is_relative_to(ROOT) else args.out}"
     legend = (
         "Each random scene (few / several / many obstacles in range, near contact, degenerate inputs; both robot "
         "models; some obstacles moving with the robot) goes through every preset. \"Own samples predict contact\": "
