@@ -22,6 +22,17 @@ MIN_DISTANCE = 1e-9  # m: distances are floored at this before dividing by them
 
 
 @numba.njit(cache=True)
+def _weighted_offsets(w: np.ndarray, pos: np.ndarray, b: int, i: int, m: int) -> tuple[float, float]:
+    """``sum_j w[j, i] (p_i - p_j)`` over the first ``m`` agents of scene ``b``, summed in the order j = 0..m-1."""
+    sx = w[0, i] * (pos[b, i, 0] - pos[b, 0, 0])
+    sy = w[0, i] * (pos[b, i, 1] - pos[b, 0, 1])
+    for j in range(1, m):
+        sx += w[j, i] * (pos[b, i, 0] - pos[b, j, 0])
+        sy += w[j, i] * (pos[b, i, 1] - pos[b, j, 1])
+    return sx, sy
+
+
+@numba.njit(cache=True)
 def _floored(dist: float) -> float:
     """``numpy.maximum(dist, MIN_DISTANCE)`` for one value (NaN stays NaN)."""
     return dist if dist >= MIN_DISTANCE or dist != dist else MIN_DISTANCE
@@ -61,11 +72,7 @@ def force_sums(pos: np.ndarray, dist: np.ndarray, expo: np.ndarray, strength: fl
                 w[j, i] = weight
                 q += 1
         for i in range(m):
-            sx = w[0, i] * (pos[b, i, 0] - pos[b, 0, 0])
-            sy = w[0, i] * (pos[b, i, 1] - pos[b, 0, 1])
-            for j in range(1, m):
-                sx += w[j, i] * (pos[b, i, 0] - pos[b, j, 0])
-                sy += w[j, i] * (pos[b, i, 1] - pos[b, j, 1])
+            sx, sy = _weighted_offsets(w, pos, b, i, m)
             out[b, i, 0] = sx
             out[b, i, 1] = sy
 
@@ -101,11 +108,7 @@ def separate(pos: np.ndarray, radii: np.ndarray, push: np.ndarray, out: np.ndarr
             continue
         moved = True
         for i in range(n):
-            sx = push[0, i] * (pos[b, i, 0] - pos[b, 0, 0])
-            sy = push[0, i] * (pos[b, i, 1] - pos[b, 0, 1])
-            for j in range(1, n):
-                sx += push[j, i] * (pos[b, i, 0] - pos[b, j, 0])
-                sy += push[j, i] * (pos[b, i, 1] - pos[b, j, 1])
+            sx, sy = _weighted_offsets(push, pos, b, i, n)
             out[b, i, 0] = pos[b, i, 0] + sx
             out[b, i, 1] = pos[b, i, 1] + sy
     return moved

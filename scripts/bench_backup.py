@@ -53,11 +53,10 @@ def time_cells(n: int, args: argparse.Namespace) -> list[str]:
     layered.reset()
     searched = [layered.filter(obs, u)[1].backup_replaced for obs, u in zip(observations, controls, strict=True)]
 
+    data = {False: (observations, controls), True: (batches, u_batches)}
+
     def run(sf: SafetyFilter, batched: bool) -> None:
-        if batched:
-            filter_all(sf, batches, u_batches, batched=True)
-        else:
-            filter_all(sf, observations, controls, batched=False)
+        filter_all(sf, *data[batched], batched=batched)
 
     rows = []
     share = float(np.mean(searched))

@@ -35,11 +35,10 @@ def time_cells(n: int, args: argparse.Namespace) -> list[str]:
         for obs in items:
             calibrate_observation(cal, obs, batched=batched)
 
+    data = {False: (observations, controls), True: (batches, u_batches)}
+
     def run(sf: SafetyFilter, batched: bool) -> None:
-        if batched:
-            filter_all(sf, batches, u_batches, batched=True)
-        else:
-            filter_all(sf, observations, controls, batched=False)
+        filter_all(sf, *data[batched], batched=batched)
 
     rows = []
     for batched, per, label in ((False, 1e3 / len(observations), "single"),
