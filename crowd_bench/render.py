@@ -178,9 +178,10 @@ def main(argv: list[str] | None = None) -> None:
     beta_u = None
     if method.filter is not None:
         from safety_filter import make_config
+        from safety_filter.risk_policy import risk_policy
 
         cfg = make_config(method.filter)
-        beta_u = cfg.beta_u if cfg.risk == "adaptive" else None
+        beta_u = cfg.beta_u if risk_policy(cfg).adaptive else None
     panel = args.out / f"{stem}_panel.png"
     save_panel(log, snapshot, beta_u, panel,
                f"{args.method}, {args.num_obstacles} obstacles, sigma = {args.noise_std}, seed {args.seed}: "
