@@ -4,6 +4,9 @@ Gains follow the authors' code (see docs/PROTOCOL.md): the position error e = go
 per-axis dead band of 0.05 m; the desired velocity v_des = k_v e is norm-clipped to the per-axis
 speed box's diagonal; the double integrator tracks it with a = k_a (v_des - v), norm-clipped to the
 acceleration box's diagonal (the env, or the filter, clips per axis). The holonomic robot gets v_des.
+The unicycle gets v_des as the velocity of its look-ahead point q = p + l [cos theta, sin theta] (the
+filter's model, :class:`safety_filter.dynamics.Unicycle`), mapped to (v, omega) exactly and clipped to its
+box: v = k_v <e, heading>, omega = k_v <e, normal> / l, the classic pursuit of the goal by the body centre.
 
 Units: :meth:`GoToGoal.act` computes a physical control; a controller built with
 :meth:`GoToGoal.for_env` returns it in the units of that env's action space (e.g. [-1, 1] behind
@@ -17,8 +20,9 @@ from typing import Any
 import numpy as np
 
 from safety_filter.action_units import ActionMap, env_action_map
+from safety_filter.dynamics import Unicycle
 
-ROBOT_MODELS = ("double_integrator", "holonomic")
+ROBOT_MODELS = ("double_integrator", "holonomic", "unicycle")
 
 
 def _norm_clip(x: np.ndarray, limit: float) -> np.ndarray:
@@ -30,13 +34,15 @@ class GoToGoal:
     """Nominal go-to-goal controller.
 
     Args:
-        robot: "double_integrator" (acts with an acceleration [m/s^2]) or "holonomic" (a velocity [m/s]).
-        max_speed: per-axis speed limit [m/s].
+        robot: "double_integrator" (acts with an acceleration [m/s^2]), "holonomic" (a velocity [m/s]) or
+            "unicycle" ((v [m/s], omega [rad/s]); reads ``observation["robot_heading"]``).
+        max_speed: per-axis speed limit [m/s] (the unicycle: |v|).
         max_accel: per-axis acceleration limit [m/s^2].
         k_v: position gain [1/s].
         k_a: velocity gain [1/s] (double integrator).
         dead_band: per-axis position dead band [m].
         action_map: the map of the env's action units (None: physical units).
+        max_turn_rate: the unicycle's |omega| bound [rad/s] (its look-ahead l is the filter model's default).
     """
 
     def __init__(
@@ -48,6 +54,7 @@ class GoToGoal:
         k_a: float = 2.5,
         dead_band: float = 0.05,
         action_map: ActionMap | None = None,
+        max_turn_rate: float = 3.0,
     ) -> None:
         if robot not in ROBOT_MODELS:
             raise ValueError(f"robot={robot!r} is not allowed; choose one of {list(ROBOT_MODELS)}")
@@ -56,6 +63,7 @@ class GoToGoal:
         self.a_lim = np.sqrt(2.0) * max_accel
         self.k_v, self.k_a, self.dead_band = k_v, k_a, dead_band
         self.action_map = None if action_map is None or action_map.is_identity else action_map
+        self.unicycle = Unicycle(max_speed=max_speed, max_turn_rate=max_turn_rate) if robot == "unicycle" else None
 
     @classmethod
     def for_env(cls, env: Any) -> GoToGoal:
@@ -66,7 +74,8 @@ class GoToGoal:
             TypeError: an observation wrapper in ``env`` (the controller reads the raw observation).
         """
         cfg = env.unwrapped.config
-        return cls(cfg.robot, cfg.max_speed, cfg.max_accel, action_map=env_action_map(env, "GoToGoal"))
+        return cls(cfg.robot, cfg.max_speed, cfg.max_accel, action_map=env_action_map(env, "GoToGoal"),
+                   max_turn_rate=cfg.max_turn_rate)
 
     def reset(self) -> None:
         """Start of an episode (the controller is stateless)."""
@@ -80,11 +89,15 @@ class GoToGoal:
         return u if self.action_map is None else self.action_map.to_agent(u, clip=False)
 
     def physical_action(self, observation: dict[str, np.ndarray]) -> np.ndarray:
-        """The physical control (2,): acceleration [m/s^2] or velocity [m/s]."""
+        """The physical control (2,): acceleration [m/s^2], velocity [m/s] or the unicycle's (v, omega)."""
         r = np.asarray(observation["robot"], dtype=np.float64)
         e = r[4:6] - r[0:2]
         e = np.sign(e) * np.maximum(np.abs(e) - self.dead_band, 0.0)
         v_des = _norm_clip(self.k_v * e, self.v_lim)
         if self.robot == "holonomic":
             return v_des
+        if self.unicycle is not None:
+            heading = float(np.asarray(observation["robot_heading"], dtype=np.float64)[0])
+            high = self.unicycle.action_high
+            return np.clip(self.unicycle.to_unicycle(heading, v_des), -high, high)
         return _norm_clip(self.k_a * (v_des - r[2:4]), self.a_lim)

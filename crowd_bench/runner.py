@@ -52,7 +52,8 @@ KEY_NEUTRAL_FILTER: dict[str, Any] = {
 }
 """``FilterConfig`` fields added after records were first keyed, with the value that reproduces the
 behaviour before them: at that value a field is left out of the key, so every earlier record keeps its key."""
-KEY_NEUTRAL_ENV: dict[str, Any] = {"prediction_sampling": "truncated", "prediction_bias": 0.0, "noise_mixture": None}
+KEY_NEUTRAL_ENV: dict[str, Any] = {"prediction_sampling": "truncated", "prediction_bias": 0.0, "noise_mixture": None,
+                                   "max_turn_rate": 3.0}
 """The same for ``CrowdNavConfig`` fields."""
 
 Act = Callable[[dict[str, np.ndarray]], np.ndarray]

@@ -21,7 +21,7 @@ from crowd_gym.layout import capacity
 from crowd_gym.prediction import SAMPLINGS, Mixture
 from crowd_gym.presets import preset_overrides
 
-ROBOT_MODELS = ("double_integrator", "holonomic")
+ROBOT_MODELS = ("double_integrator", "holonomic", "unicycle")
 SCENARIOS = ("circle_crossing", "square_crossing")
 OBSTACLE_POLICIES = ("sfm", "linear", "orca", "mixed")
 COST_MODES = ("collision", "near_contact")
@@ -142,8 +142,10 @@ class CrowdNavConfig:
         goal_tolerance: success when the robot centre is closer than this to the goal.
         time_limit: the episode is truncated at this time [s].
     Robot:
-        robot: "double_integrator" (action = acceleration) or "holonomic" (action = velocity).
-        robot_radius, max_accel (per axis, m/s^2), max_speed (per axis, m/s), dt [s].
+        robot: "double_integrator" (action = acceleration), "holonomic" (action = velocity) or "unicycle"
+            (action = forward speed v [m/s] and turn rate omega [rad/s], |v| <= max_speed, |omega| <= max_turn_rate).
+        robot_radius, max_accel (per axis, m/s^2), max_speed (per axis, m/s; the unicycle's |v|), dt [s].
+        max_turn_rate: the unicycle's |omega| bound [rad/s] (unused by the other robots).
     Obstacles:
         num_obstacles: number of obstacles N (the observation is padded to N).
         obstacle_policy: "sfm" (Social Force Model), "linear" (straight to the goal) or
@@ -201,6 +203,7 @@ class CrowdNavConfig:
     robot_radius: float = 0.38
     max_accel: float = 3.0
     max_speed: float = 2.0
+    max_turn_rate: float = 3.0
 
     num_obstacles: int = 5
     obstacle_policy: str = "sfm"
@@ -265,6 +268,7 @@ class CrowdNavConfig:
         _check_range("robot_radius", self.robot_radius, 0.0, 2.0, low_open=True)
         _check_range("max_accel", self.max_accel, 0.0, 100.0, low_open=True)
         _check_range("max_speed", self.max_speed, 0.0, 20.0, low_open=True)
+        _check_range("max_turn_rate", self.max_turn_rate, 0.0, 100.0, low_open=True)
         _check_range("sfm_strength", self.sfm_strength, 0.0, 100.0)
         _check_range("sfm_range", self.sfm_range, 0.0, 10.0, low_open=True)
         _check_range("sfm_relaxation", self.sfm_relaxation, 0.0, 100.0, low_open=True)
@@ -341,8 +345,8 @@ class CrowdNavConfig:
 
 _FLOAT_FIELDS = (
     "arena_size", "robot_start_distance", "goal_tolerance", "time_limit", "dt", "robot_radius", "max_accel",
-    "max_speed", "sfm_strength", "sfm_range", "sfm_relaxation", "circle_radius", "noise_std", "prediction_std",
-    "sensor_range", "cost_distance", "prediction_bias",
+    "max_speed", "max_turn_rate", "sfm_strength", "sfm_range", "sfm_relaxation", "circle_radius", "noise_std",
+    "prediction_std", "sensor_range", "cost_distance", "prediction_bias",
 )
 
 

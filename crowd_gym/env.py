@@ -13,6 +13,7 @@ from crowd_gym import scenarios, simulation
 from crowd_gym.config import CrowdNavConfig
 from crowd_gym.prediction import ConstantVelocityPredictor, Predictor, mixture_noise
 from crowd_gym.rendering import Canvas, HumanWindow, draw_scene
+from crowd_gym.robot import RobotModel
 from crowd_gym.simulation import (
     REWARD_TERMS,
     ObstaclePolicy,
@@ -35,7 +36,10 @@ class CrowdNavEnv(gym.Env):
     ## Action space
     ``Box(-limit, limit, (2,), float32)`` in physical units, world frame:
     * ``robot="double_integrator"`` (default): acceleration [m/s^2], limit ``max_accel`` (3) per axis;
-    * ``robot="holonomic"``: velocity [m/s], limit ``max_speed`` (2) per axis.
+    * ``robot="holonomic"``: velocity [m/s], limit ``max_speed`` (2) per axis;
+    * ``robot="unicycle"``: (v, omega), forward speed [m/s] and turn rate [rad/s] (counter-clockwise),
+      ``|v| <= max_speed``, ``|omega| <= max_turn_rate`` (3); the step integrates the arc exactly
+      (:func:`crowd_gym.robot.unicycle_step`) and the heading starts pointing at the goal.
     Out-of-bound actions are clipped; a NaN/inf action raises ``ValueError``. Learning agents that
     want [-1, 1] wrap the env in ``gymnasium.wrappers.RescaleAction``.
 
@@ -51,6 +55,10 @@ class CrowdNavEnv(gym.Env):
     | ``prediction_samples`` | (N, L, 2) | samples of each obstacle's position at k+1 |
     | ``prediction_weights`` | (N, L) | probability of each sample (rows sum to 1) |
     | ``predicted_positions`` | (N, H, 2) | mean predicted positions at k+1 ... k+H |
+    | ``robot_heading`` | (2,) | unicycle only: heading theta [rad] in [-pi, pi) and the last turn rate omega [rad/s] |
+
+    For the unicycle, ``robot``'s vx, vy are v [cos, sin](theta); the other robots' observations have no
+    ``robot_heading`` key (their layout does not depend on the unicycle).
 
     Obstacle velocities are the obstacles' commanded (noise-free) velocities; positions are exact at
     step k, the uncertainty is in the motion to k+1. Ground truth for evaluation code is available from
@@ -224,7 +232,8 @@ class CrowdNavEnv(gym.Env):
         """Advance the scene by one step of ``dt`` [s].
 
         Args:
-            action: (2,) acceleration [m/s^2] or velocity [m/s] (see the class docstring); clipped to the limit.
+            action: (2,) acceleration [m/s^2], velocity [m/s] or the unicycle's (v [m/s], omega [rad/s]) (see the
+                class docstring); clipped to the limit.
 
         Returns:
             ``(observation, reward, terminated, truncated, info)``.
@@ -314,6 +323,7 @@ class CrowdNavEnv(gym.Env):
             "obstacle_velocities": self.crowd.velocities.copy(),
             "obstacle_radii": self.crowd.radii.copy(),
             "obstacle_goals": self.crowd.goals.copy(),
+            **({"robot_heading": self._state.heading[:1].copy()} if self._params.robot.unicycle else {}),
         }
 
     # ------------------------------------------------------------------ internals
@@ -405,6 +415,11 @@ class RobotView:
         """Robot velocity [m/s] (2,) (a view)."""
         return self._env._state.robot[0, 2:]
 
+    @property
+    def heading(self) -> float:
+        """Heading [rad] (the unicycle's; the other robots keep the initial one)."""
+        return self._env._state.heading.item()
+
 
 class CrowdView:
     """The single env's obstacles: views (writable) into its batch-of-one state, (N, 2) or (N,)."""
@@ -449,8 +464,8 @@ def build_spaces(config: CrowdNavConfig) -> tuple[spaces.Box, spaces.Dict]:
     n, L, H = cfg.num_obstacles, cfg.num_samples, cfg.prediction_horizon
     P = POSITION_BOUND
     vo = max(cfg.obstacle_speeds)
-    limit = cfg.max_accel if cfg.robot == "double_integrator" else cfg.max_speed
-    action_space = spaces.Box(-limit, limit, (2,), np.float32)
+    low, high = RobotModel.from_config(cfg).action_bounds
+    action_space = spaces.Box(low.astype(np.float32), high.astype(np.float32), dtype=np.float32)
     robot_high = np.array([P, P, cfg.max_speed, cfg.max_speed, P, P, cfg.robot_radius], np.float32)
     robot_low = -robot_high
     robot_low[-1] = 0.0
@@ -466,4 +481,7 @@ def build_spaces(config: CrowdNavConfig) -> tuple[spaces.Box, spaces.Dict]:
             "predicted_positions": spaces.Box(-P, P, (n, H, 2), np.float32),
         }
     )
+    if cfg.robot == "unicycle":
+        high = np.array([np.pi, cfg.max_turn_rate], np.float32)
+        observation_space.spaces["robot_heading"] = spaces.Box(-high, high, dtype=np.float32)
     return action_space, observation_space

@@ -36,10 +36,12 @@ PRESETS: dict[str, dict[str, Any]] = {
     "diffcvar-orca": {**DIFFCVAR, "obstacle_policy": "orca"},
     "diffcvar-30": {**DIFFCVAR, "num_obstacles": 30},
     "diffcvar-r0.5": {**DIFFCVAR, "obstacle_radii": (0.5,)},
+    "diffcvar-unicycle": {**DIFFCVAR, "robot": "unicycle", "max_turn_rate": 3.0},
 }
 """Every preset by name: "diffcvar" (:data:`DIFFCVAR`) and its out-of-distribution variants "diffcvar-orca"
-(ORCA obstacles, single env only), "diffcvar-30" (30 obstacles) and "diffcvar-r0.5" (obstacle radius 0.5 m).
-The published unicycle variant is not here: this env has no unicycle robot model."""
+(ORCA obstacles, single env only), "diffcvar-30" (30 obstacles) and "diffcvar-r0.5" (obstacle radius 0.5 m),
+and the unicycle variant "diffcvar-unicycle": the unicycle robot, action (v, omega) with |v| <= 1.5 m/s (the
+published bound) and |omega| <= 3 rad/s (not published; ours)."""
 
 
 def preset_overrides(name: Any) -> dict[str, Any]:

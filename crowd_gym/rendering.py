@@ -92,6 +92,9 @@ def draw_scene(canvas: Canvas, env, hooks: Sequence[Callable[[Canvas], None]] = 
         canvas.line(env.trajectory, ROBOT, 2)
     canvas.circle(robot.position, cfg.robot_radius, outline=ROBOT, fill=ROBOT)
     canvas.line([robot.position, robot.position + robot.velocity], (0, 0, 0), 2)
+    if cfg.robot == "unicycle":  # the heading: a radius of the body disc
+        tip = robot.position + cfg.robot_radius * np.array([np.cos(robot.heading), np.sin(robot.heading)])
+        canvas.line([robot.position, tip], (255, 255, 255), 3)
     canvas.text_px((8, 8), f"t = {env.elapsed_time:5.1f} s", TEXT)
     for hook in hooks:
         hook(canvas)

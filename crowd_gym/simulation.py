@@ -22,7 +22,7 @@ import numpy as np
 from crowd_gym import crowd as crowd_motion
 from crowd_gym.config import CrowdNavConfig, RewardConfig
 from crowd_gym.crowd import CrowdArrays, squared_norm
-from crowd_gym.robot import RobotModel, robot_step
+from crowd_gym.robot import RobotModel, robot_step, unicycle_step
 from crowd_gym.scenarios import Scenario
 
 REWARD_TERMS = ("success", "collision", "discomfort", "progress")
@@ -92,7 +92,8 @@ class SimState:
 
     ``robot`` (B, 4) [px, py, vx, vy] (m, m/s); ``robot_goal`` (B, 2) [m]; ``crowd`` arrays (B, N, ...);
     per-episode ``steps`` (B,) int, ``path_length``, ``goal_distance`` and ``min_separation``
-    (smallest surface gap so far) (B,) [m].
+    (smallest surface gap so far) (B,) [m]; the unicycle's ``heading`` [rad] and last ``turn_rate``
+    [rad/s] (B,) (zeros for the other robots).
     """
 
     robot: np.ndarray
@@ -102,6 +103,8 @@ class SimState:
     path_length: np.ndarray
     goal_distance: np.ndarray
     min_separation: np.ndarray
+    heading: np.ndarray
+    turn_rate: np.ndarray
 
     @classmethod
     def empty(cls, batch: int, num_obstacles: int) -> SimState:
@@ -109,7 +112,7 @@ class SimState:
         b, n = batch, num_obstacles
         crowd = CrowdArrays(*(np.zeros((b, n, 2)) for _ in range(4)), np.zeros((b, n)), np.zeros((b, n)))
         return cls(np.zeros((b, 4)), np.zeros((b, 2)), crowd, np.zeros(b, np.int64), np.zeros(b), np.zeros(b),
-                   np.zeros(b))
+                   np.zeros(b), np.zeros(b), np.zeros(b))
 
 
 @dataclass(frozen=True)
@@ -130,11 +133,16 @@ class StepOutcome:
 
 
 def load_scenarios(state: SimState, rows: np.ndarray, scenarios: list[Scenario], robot_radius: float) -> None:
-    """Start a new episode in scenes ``rows`` (K,) from ``scenarios`` (K of them), in place."""
+    """Start a new episode in scenes ``rows`` (K,) from ``scenarios`` (K of them), in place.
+
+    The robot starts at rest; its heading (used by the unicycle only) points at its goal.
+    """
     c = state.crowd
     for row, sc in zip(rows, scenarios, strict=True):
         state.robot[row] = (sc.robot_start[0], sc.robot_start[1], 0.0, 0.0)
         state.robot_goal[row] = sc.robot_goal
+        state.heading[row] = np.arctan2(sc.robot_goal[1] - sc.robot_start[1], sc.robot_goal[0] - sc.robot_start[0])
+        state.turn_rate[row] = 0.0
         c.positions[row] = sc.starts
         c.velocities[row] = 0.0
         c.goals[row] = sc.goals
@@ -182,7 +190,7 @@ def step(
     Args:
         params: constants.
         state: the B scenes (modified in place).
-        actions: validated robot actions (B, 2) (acceleration or velocity, clipped here).
+        actions: validated robot actions (B, 2) (acceleration, velocity or the unicycle's (v, omega); clipped here).
         noise: obstacle position noise (B, N, 2) [m] drawn by the caller, or None (noiseless).
         commanded: obstacle velocities (B, N, 2) from an external policy (ORCA), or None.
 
@@ -194,7 +202,10 @@ def step(
     old_pos = state.robot[:, :2]  # robot_step returns a new array: this view keeps the old position
     state.crowd = crowd_motion.move(state.crowd, commanded, noise, params.robot.dt, params.arena_half,
                                     params.policy is not ObstaclePolicy.LINEAR)
-    state.robot = robot_step(params.robot, state.robot, actions)
+    if params.robot.unicycle:
+        state.robot, state.heading, state.turn_rate = unicycle_step(params.robot, state.robot, state.heading, actions)
+    else:
+        state.robot = robot_step(params.robot, state.robot, actions)
     state.steps = state.steps + 1
     state.path_length = state.path_length + np.sqrt(squared_norm(state.robot[:, :2] - old_pos))
     dist2 = robot_obstacle_dist2(state.robot, state.crowd.positions)
@@ -257,7 +268,7 @@ def observation(
     robot[:, 6] = params.robot.radius
     sample_weights = np.empty((batch, n, weights.shape[-1]), np.float32)
     sample_weights[...] = weights
-    return {
+    out = {
         "robot": robot,
         "obstacles": obstacles,
         "obstacle_mask": mask.astype(np.int8),
@@ -265,6 +276,9 @@ def observation(
         "prediction_weights": sample_weights,
         "predicted_positions": _masked_float32(horizon, m),
     }
+    if params.robot.unicycle:
+        out["robot_heading"] = np.stack([state.heading, state.turn_rate], axis=-1).astype(np.float32)
+    return out
 
 
 def _masked_float32(values: np.ndarray, mask: np.ndarray) -> np.ndarray:

@@ -12,6 +12,15 @@ For both models the next position and velocity are affine in ``u``: ``p+ = p0 + 
 ``v+ = v0 + Bv u`` (:meth:`LinearDynamics.next_maps`), which is all the barrier functions need, and
 the input bounds together with the next-step velocity bounds reduce to a per-axis box on ``u``
 (:meth:`LinearDynamics.control_box`).
+
+A third robot, :class:`Unicycle` (state ``[px, py, theta]``, control ``(v, omega)``), is not linear; the
+filter sees it through a transform onto the single integrator: the look-ahead point
+``q = p + l [cos theta, sin theta]`` moves with ``q_dot = R(theta) diag(1, l) (v, omega)``, so the filter
+certifies ``q_dot`` as a holonomic robot's velocity (:attr:`Unicycle.point_model`) with the safety radius grown
+by ``l`` plus the one-step discretisation bound (:attr:`Unicycle.radius_growth`), and the certified
+``q_dot`` maps back to ``(v, omega)`` exactly (:meth:`Unicycle.to_unicycle`). The point model's box is the
+largest axis-aligned square inside every rotation of the unicycle's box, so the executed ``(v, omega)`` is
+the certified control itself, never clipped (see :class:`Unicycle`).
 """
 
 from __future__ import annotations
@@ -222,15 +231,140 @@ class SingleIntegrator(LinearDynamics):
         return np.zeros(2)
 
 
-ROBOT_MODELS = ("double_integrator", "holonomic")
-"""The robot models of ``CrowdNavConfig.robot``, each with its :class:`LinearDynamics`."""
+@dataclass(frozen=True)
+class Unicycle:
+    """The unicycle robot and its transform onto the single integrator of its look-ahead point.
+
+    The env (``crowd_gym.robot.unicycle_step``) holds ``(v, omega)`` over the step and integrates the arc
+    exactly; ``|v| <= max_speed``, ``|omega| <= max_turn_rate``.
+
+    The filter's model: ``q = p + l e(theta)``, ``e(theta) = [cos theta, sin theta]``, has
+    ``q_dot = R(theta) diag(1, l) (v, omega)`` (:meth:`to_point`; :meth:`to_unicycle` is its exact inverse),
+    and the filter predicts ``q_{k+1} = q_k + dt q_dot`` (a single integrator). Over a step the true
+    ``q_{k+1}`` differs from that by at most ``eps = dt^2 omega_max (v_max + l omega_max) / 2`` [m] (the arc's
+    chord and the turned look-ahead arm, each bounded by the turned angle), so the body centre ``p_{k+1}``
+    lies within ``l + eps`` of the predicted ``q_{k+1}``: the body disc of radius ``r`` is inside the disc of
+    radius ``r + l + eps`` (:attr:`radius_growth`) around it, which is the disc the filter keeps clear.
+
+    Control limits: in ``q_dot`` space the unicycle's box is the rectangle ``[-v_max, v_max] x [-l omega_max,
+    l omega_max]`` rotated by ``theta``; the filter's per-axis box :attr:`point_speed`
+    ``S = min(v_max, l omega_max) / sqrt(2)`` is the largest axis-aligned square inside it at every heading
+    (``|v| <= S (|cos| + |sin|) <= sqrt(2) S``, likewise ``l |omega|``), so every control of the point
+    model maps back into the unicycle's box and is executed as certified (no clip after the filter). The
+    price: the robot's speed is at most ``S sqrt(2)`` in the heading-aligned axes and ``S`` per axis.
+
+    Attributes:
+        dt: time step [s].
+        max_speed: bound of |v| [m/s].
+        max_turn_rate: bound of |omega| [rad/s].
+        lookahead: l [m] (None: ``max_speed / max_turn_rate``, the smallest l that gives ``S = v_max / sqrt(2)``).
+    """
+
+    dt: float = 0.1
+    max_speed: float = 2.0
+    max_turn_rate: float = 3.0
+    lookahead: float | None = None
+
+    robot: ClassVar[str] = "unicycle"
+    control: ClassVar[str] = "unicycle"
+
+    def __post_init__(self) -> None:
+        _positive("Unicycle", "dt", self.dt)
+        _positive("Unicycle", "max_speed", self.max_speed, MAX_LIMIT)
+        _positive("Unicycle", "max_turn_rate", self.max_turn_rate, MAX_LIMIT)
+        if self.lookahead is None:
+            object.__setattr__(self, "lookahead", float(self.max_speed) / float(self.max_turn_rate))
+        _positive("Unicycle", "lookahead", self.lookahead, 10.0)
+
+    @property
+    def action_limit(self) -> float:
+        """``max_speed`` [m/s], the bound of the first action axis."""
+        return float(self.max_speed)
+
+    @property
+    def action_high(self) -> np.ndarray:
+        """The action box's upper corner ``(max_speed, max_turn_rate)`` (2,); the box is symmetric."""
+        return np.array([self.max_speed, self.max_turn_rate], dtype=float)
+
+    @property
+    def point_speed(self) -> float:
+        """The point model's per-axis speed bound S [m/s] (class docstring)."""
+        return float(min(float(self.max_speed), float(self.lookahead) * float(self.max_turn_rate)) / np.sqrt(2.0))
+
+    @property
+    def radius_growth(self) -> float:
+        """``l + dt^2 omega_max (v_max + l omega_max) / 2`` [m] added to the robot radius (class docstring)."""
+        w, arm = float(self.max_turn_rate), float(self.lookahead)
+        return arm + 0.5 * self.dt**2 * w * (float(self.max_speed) + arm * w)
+
+    @property
+    def point_model(self) -> SingleIntegrator:
+        """The look-ahead point's single integrator (speed bound :attr:`point_speed`)."""
+        return SingleIntegrator(dt=self.dt, max_speed=self.point_speed)
+
+    def to_point(self, heading: np.ndarray, control: np.ndarray) -> np.ndarray:
+        """``q_dot = R(theta) diag(1, l) (v, omega)`` [m/s], shape (..., 2), for headings (...,) [rad]."""
+        th = np.asarray(heading, dtype=float)
+        u = np.asarray(control, dtype=float)
+        c, s = np.cos(th), np.sin(th)
+        lw = self.lookahead * u[..., 1]
+        return np.stack([c * u[..., 0] - s * lw, s * u[..., 0] + c * lw], axis=-1)
+
+    def to_unicycle(self, heading: np.ndarray, point_velocity: np.ndarray) -> np.ndarray:
+        """The exact inverse of :meth:`to_point`: ``(v, omega) = diag(1, 1/l) R(theta)^T q_dot``, shape (..., 2)."""
+        th = np.asarray(heading, dtype=float)
+        q = np.asarray(point_velocity, dtype=float)
+        c, s = np.cos(th), np.sin(th)
+        return np.stack([c * q[..., 0] + s * q[..., 1], (c * q[..., 1] - s * q[..., 0]) / self.lookahead], axis=-1)
+
+    def point_observation(self, observation: Mapping[str, Any]) -> dict[str, Any]:
+        """The observation as the point model sees it (one observation or a batch with a leading axis).
+
+        The robot row becomes ``[q, q_dot, goal, r + radius_growth]``, with ``q_dot`` the point's velocity under
+        the last executed ``(v, omega)`` at the current heading (``v = <(vx, vy), e(theta)>``, omega from
+        ``robot_heading``); every other entry is shared, unchanged.
+
+        Raises:
+            ValueError: the observation has no ``robot_heading`` (not a unicycle env's observation), or the
+                heading entries are not finite.
+        """
+        if "robot_heading" not in observation:
+            raise ValueError("the unicycle's filter needs observation['robot_heading'] (theta, omega) of a "
+                             "CrowdNav-CVaR-v0 env made with robot='unicycle'")
+        heading = np.asarray(observation["robot_heading"], dtype=float)
+        robot = np.array(observation["robot"], dtype=float)
+        if heading.shape[-1:] != (2,) or heading.shape[:-1] != robot.shape[:-1] or not np.all(np.isfinite(heading)):
+            raise ValueError(f"observation['robot_heading'] = {heading!r} must be finite (theta, omega) per robot row")
+        th = heading[..., 0]
+        e = np.stack([np.cos(th), np.sin(th)], axis=-1)
+        v = np.sum(robot[..., 2:4] * e, axis=-1)
+        robot[..., 2:4] = self.to_point(th, np.stack([v, heading[..., 1]], axis=-1))
+        robot[..., 0:2] = robot[..., 0:2] + self.lookahead * e
+        robot[..., 6] = robot[..., 6] + self.radius_growth
+        out = dict(observation)
+        out["robot"] = robot
+        return out
 
 
-def make_dynamics(env_config: Any) -> LinearDynamics:
+def action_bounds(dynamics: LinearDynamics | Unicycle) -> tuple[np.ndarray, np.ndarray]:
+    """The env's physical action box ``(low, high)`` of a robot model, each (2,)."""
+    high = dynamics.action_high if isinstance(dynamics, Unicycle) else np.full(2, dynamics.action_limit)
+    return -high, high
+
+
+RobotDynamics = LinearDynamics | Unicycle
+"""A robot model of ``CrowdNavConfig.robot``: a linear model, or the unicycle (through its point model)."""
+
+ROBOT_MODELS = ("double_integrator", "holonomic", "unicycle")
+"""The robot models of ``CrowdNavConfig.robot``, each with its model (:data:`RobotDynamics`)."""
+
+
+def make_dynamics(env_config: Any) -> RobotDynamics:
     """Build the robot model of an env config.
 
     ``env_config`` is a ``crowd_gym.config.CrowdNavConfig`` (fields ``robot``, ``dt`` [s], ``max_accel``
-    [m/s^2], ``max_speed`` [m/s]) or a mapping with the same keys (missing keys take the env's defaults).
+    [m/s^2], ``max_speed`` [m/s], ``max_turn_rate`` [rad/s]) or a mapping with the same keys (missing keys take
+    the env's defaults).
 
     Raises:
         ValueError: ``robot`` is not one of :data:`ROBOT_MODELS`, or a limit is not a finite number > 0.
@@ -246,6 +380,8 @@ def make_dynamics(env_config: Any) -> LinearDynamics:
         return DoubleIntegrator(dt=dt, max_accel=float(get("max_accel", 3.0)), max_speed=float(get("max_speed", 2.0)))
     if robot == "holonomic":
         return SingleIntegrator(dt=dt, max_speed=float(get("max_speed", 2.0)))
+    if robot == "unicycle":
+        return Unicycle(dt=dt, max_speed=float(get("max_speed", 2.0)), max_turn_rate=float(get("max_turn_rate", 3.0)))
     raise ValueError(f"robot = {robot!r} is not allowed; choose one of {list(ROBOT_MODELS)}")
 
 
@@ -273,12 +409,12 @@ def env_config_of(env_or_config: Any) -> Any:
     return config
 
 
-def dynamics_for_env(env_or_config: Any) -> LinearDynamics:
+def dynamics_for_env(env_or_config: Any) -> RobotDynamics:
     """The robot model of an env or env config (see :func:`env_config_of` and :func:`make_dynamics`)."""
     return make_dynamics(env_config_of(env_or_config))
 
 
-def check_same_robot(dynamics: LinearDynamics, expected: LinearDynamics, what: str) -> None:
+def check_same_robot(dynamics: RobotDynamics, expected: RobotDynamics, what: str) -> None:
     """Refuse a robot model that is not the env's.
 
     Args:

@@ -82,7 +82,7 @@ from . import adaptive, backup, barriers, batch, fallback, kernels, risk, sound_
 from .calibration import CalibrationSettings, Calibrator, calibrate_observation
 from .certify import ConstraintFamily, certify
 from .config import FilterConfig, make_config
-from .dynamics import DoubleIntegrator, LinearDynamics, dynamics_for_env
+from .dynamics import DoubleIntegrator, LinearDynamics, RobotDynamics, Unicycle, dynamics_for_env
 from .errors import InfeasibleError
 from .info import PER_OBSTACLE_INFO, BatchInfo, FilterInfo, obstacle_fill
 from .liveness import LivenessMonitor
@@ -106,7 +106,10 @@ class SafetyFilter:
 
     Args:
         config: a :class:`FilterConfig` or a preset name (:data:`safety_filter.PRESETS`).
-        dynamics: the robot model (default :class:`DoubleIntegrator` with the paper's limits).
+        dynamics: the robot model (default :class:`DoubleIntegrator` with the paper's limits). A
+            :class:`~safety_filter.dynamics.Unicycle` is filtered as its look-ahead point's single integrator:
+            :attr:`robot_model` is the unicycle, :attr:`dynamics` the point model every engine uses, and
+            :meth:`filter` / :meth:`filter_batch` map the observation and the controls (see :meth:`filter`).
         **overrides: fields of :class:`FilterConfig` to change.
 
     With ``liveness=True`` the filter keeps a stall timer between calls (:mod:`safety_filter.liveness`);
@@ -121,7 +124,9 @@ class SafetyFilter:
         self, config: FilterConfig | str = "Proposed", dynamics: LinearDynamics | None = None, **overrides: Any
     ) -> None:
         self.config = make_config(config, **overrides)
-        self.dynamics = dynamics if dynamics is not None else DoubleIntegrator()
+        self.robot_model: RobotDynamics = dynamics if dynamics is not None else DoubleIntegrator()
+        self.unicycle = self.robot_model if isinstance(self.robot_model, Unicycle) else None
+        self.dynamics: LinearDynamics = self.robot_model if self.unicycle is None else self.unicycle.point_model
         get_backend(self.config.solver)  # raises SolverNotFound for an unknown or uninstalled backend
         self.liveness: LivenessMonitor | None = self._new_monitor()
         self._env_monitors: list[LivenessMonitor] = []
@@ -197,7 +202,7 @@ class SafetyFilter:
             config: a :class:`FilterConfig` or a preset name.
             **overrides: fields of :class:`FilterConfig` to change.
         """
-        return cls(config, dynamics_for_env(env), **overrides)
+        return cls(config, dynamics_for_env(env), **overrides)  # a unicycle env: the unicycle model
 
     # ------------------------------------------------------------------ helpers
     def solve(self, problem: LinearizedProblem, levels: np.ndarray, pool: CutPool | None) -> SolveResult:
@@ -320,6 +325,12 @@ class SafetyFilter:
         With ``calibration`` each env's observation is calibrated first (its own state per env; see
         :meth:`filter`). See :func:`safety_filter.batch.filter_batch`.
         """
+        if self.unicycle is not None:
+            return self._unicycle_call(self._filter_batch_model, observations, u_nominal)
+        return self._filter_batch_model(observations, u_nominal)
+
+    def _filter_batch_model(self, observations: dict[str, Any], u_nominal: np.ndarray) -> tuple[np.ndarray, BatchInfo]:
+        """:meth:`filter_batch` in the units of :attr:`dynamics`."""
         cal = self.calibrator(batched=True)
         step = None
         if cal is not None:
@@ -384,7 +395,33 @@ class SafetyFilter:
 
         Args and Returns: as :meth:`step`; ``info.calibration_radius`` and ``info.calibration_miss`` report
         the calibration (:mod:`safety_filter.calibration`; NaN without it).
+
+        A unicycle (:attr:`robot_model`): ``u_nominal`` and the returned control are ``(v, omega)``; the step
+        runs on :meth:`Unicycle.point_observation` with the nominal mapped to ``q_dot``
+        (:meth:`Unicycle.to_point`), and the safe ``q_dot`` maps back exactly (:meth:`Unicycle.to_unicycle`:
+        inside the unicycle's box, so the env executes it unclipped). ``info.u_nominal`` / ``info.u_safe``
+        are then ``(v, omega)``; every other field, the certificate included, is the point model's.
         """
+        if self.unicycle is not None:
+            return self._unicycle_call(self._filter_model, observation, u_nominal)
+        return self._filter_model(observation, u_nominal)
+
+    def _unicycle_call(self, run: Any, observation: dict[str, Any], u_nominal: np.ndarray) -> tuple[np.ndarray, Any]:
+        """``run`` (:meth:`_filter_model` or :meth:`_filter_batch_model`) through the unicycle's point transform."""
+        uni = self.unicycle
+        point = uni.point_observation(observation)
+        heading = np.asarray(observation["robot_heading"], dtype=float)[..., 0]
+        u_nom = np.asarray(u_nominal, dtype=float)
+        if u_nom.shape[-1:] != (2,):
+            raise ValueError(f"u_nominal has shape {u_nom.shape}; expected (..., 2) as (v, omega)")
+        u_q, info = run(point, uni.to_point(heading, u_nom))
+        u = uni.to_unicycle(heading, u_q)
+        info.u_nominal = u_nom.copy()
+        info.u_safe = u.copy()
+        return u, info
+
+    def _filter_model(self, observation: dict[str, Any], u_nominal: np.ndarray) -> tuple[np.ndarray, FilterInfo]:
+        """:meth:`filter` in the units of :attr:`dynamics`."""
         cal = self.calibrator()
         step = None
         if cal is not None:

@@ -32,7 +32,7 @@ from gymnasium.vector import AutoresetMode, VectorEnv, VectorWrapper
 
 from .action_units import ActionMap, vector_action_map
 from .config import DEFAULT_PRESET, FilterConfig
-from .dynamics import LinearDynamics, make_dynamics
+from .dynamics import RobotDynamics, action_bounds, make_dynamics
 from .filter import PER_OBSTACLE_INFO, SafetyFilter
 from .wrappers import filter_for, follow_robot
 
@@ -48,16 +48,16 @@ def vector_config(env: VectorEnv) -> object | None:
     return cfg
 
 
-def vector_dynamics(env: VectorEnv) -> LinearDynamics:
+def vector_dynamics(env: VectorEnv) -> RobotDynamics:
     """The robot model from the sub-envs' ``config`` (see :func:`vector_config`), or the default one."""
     cfg = vector_config(env)
     return make_dynamics(cfg if cfg is not None else {})
 
 
-def physical_box(dynamics: LinearDynamics) -> gym.spaces.Box:
-    """The robot model's physical action box ``[-limit, limit]^2`` (float32, as the env's action space)."""
-    limit = dynamics.action_limit
-    return gym.spaces.Box(-limit, limit, (2,), np.float32)
+def physical_box(dynamics: RobotDynamics) -> gym.spaces.Box:
+    """The robot model's physical action box (:func:`~safety_filter.dynamics.action_bounds`; float32, as the env's)."""
+    low, high = action_bounds(dynamics)
+    return gym.spaces.Box(low.astype(np.float32), high.astype(np.float32), dtype=np.float32)
 
 
 def fill_rows(fields: dict[str, np.ndarray], fill_value: float) -> None:
@@ -117,7 +117,7 @@ class SafetyFilterVectorWrapper(VectorWrapper):
     def reset(self, *, seed: int | list[int] | None = None, options: dict[str, Any] | None = None):
         """Reset the vector env and remember the observations."""
         dynamics = vector_dynamics(self.env)  # the sub-envs may have been reconfigured
-        if dynamics != self.safety_filter.dynamics:
+        if dynamics != self.safety_filter.robot_model:
             self.safety_filter = follow_robot(self.safety_filter, dynamics, self._owns_filter,
                                               "SafetyFilterVectorWrapper")
             self.action_map = vector_action_map(self.env, physical_box(dynamics), "SafetyFilterVectorWrapper")

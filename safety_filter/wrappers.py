@@ -35,7 +35,7 @@ from . import barriers
 from .action_units import ActionMap, env_action_map
 from .batch import BatchInfo
 from .config import DEFAULT_PRESET, FilterConfig
-from .dynamics import LinearDynamics, check_same_robot, dynamics_for_env, env_config_of
+from .dynamics import RobotDynamics, action_bounds, check_same_robot, dynamics_for_env, env_config_of
 from .filter import PER_OBSTACLE_INFO, FilterInfo, SafetyFilter
 from .problem import OBS_KEYS, Scene
 
@@ -65,7 +65,7 @@ def check_observation_space(space: gym.spaces.Space) -> None:
         )
 
 
-def filter_for(preset_or_config: str | FilterConfig | SafetyFilter, dynamics: LinearDynamics, what: str,
+def filter_for(preset_or_config: str | FilterConfig | SafetyFilter, dynamics: RobotDynamics, what: str,
                **overrides: Any) -> SafetyFilter:
     """A filter with the env's robot model ``dynamics``; a ready filter must already have it.
 
@@ -76,12 +76,12 @@ def filter_for(preset_or_config: str | FilterConfig | SafetyFilter, dynamics: Li
     if isinstance(preset_or_config, SafetyFilter):
         if overrides:
             raise ValueError("overrides cannot be combined with a ready SafetyFilter")
-        check_same_robot(preset_or_config.dynamics, dynamics, what)
+        check_same_robot(preset_or_config.robot_model, dynamics, what)
         return preset_or_config
     return SafetyFilter(preset_or_config, dynamics, **overrides)
 
 
-def follow_robot(current: SafetyFilter, dynamics: LinearDynamics, owned: bool, what: str) -> SafetyFilter:
+def follow_robot(current: SafetyFilter, dynamics: RobotDynamics, owned: bool, what: str) -> SafetyFilter:
     """The filter to use after the env's robot model may have changed (``env.unwrapped.configure(...)``).
 
     Args:
@@ -97,12 +97,12 @@ def follow_robot(current: SafetyFilter, dynamics: LinearDynamics, owned: bool, w
     Raises:
         ValueError: the model changed and the filter is a ready one given by the user.
     """
-    if current.dynamics == dynamics:
+    if current.robot_model == dynamics:
         return current
     if not owned:
         raise ValueError(
             f"the env's robot model changed to {dynamics!r} (env.unwrapped.configure(...)), but {what} was given a "
-            f"ready SafetyFilter for {current.dynamics!r}; build the wrapper with a preset name or a FilterConfig "
+            f"ready SafetyFilter for {current.robot_model!r}; build the wrapper with a preset name or a FilterConfig "
             "(it then follows configure()), or wrap the configured env again"
         )
     return SafetyFilter(current.config, dynamics)
@@ -322,7 +322,7 @@ class FilteredPolicy:
                     "FilteredPolicy needs the env or its config for the robot model: "
                     "FilteredPolicy(model, preset, env) (or pass SafetyFilter.for_env(env, preset))"
                 )
-            dynamics = filter_or_preset.dynamics
+            dynamics = filter_or_preset.robot_model
         else:
             dynamics = dynamics_for_env(env_config)
         self.safety_filter = filter_for(filter_or_preset, dynamics, "the SafetyFilter given to FilteredPolicy")
@@ -385,7 +385,7 @@ def batch_filter_info(batch: BatchInfo, index: int) -> FilterInfo:
     return FilterInfo(**{name: values[name] for name in FilterInfo.__dataclass_fields__ if name in values})
 
 
-def model_action_map(space: gym.spaces.Space | None, dynamics: LinearDynamics) -> ActionMap:
+def model_action_map(space: gym.spaces.Space | None, dynamics: RobotDynamics) -> ActionMap:
     """The map between a model's action units and the physical box of ``dynamics``.
 
     A finite Box other than the physical one is mapped onto it affinely (as ``RescaleAction``); no
@@ -394,8 +394,8 @@ def model_action_map(space: gym.spaces.Space | None, dynamics: LinearDynamics) -
     Raises:
         TypeError: ``space`` is not a Box of shape (2,).
     """
-    limit = dynamics.action_limit
-    physical = gym.spaces.Box(-limit, limit, (2,), np.float32)
+    low, high = action_bounds(dynamics)
+    physical = gym.spaces.Box(low.astype(np.float32), high.astype(np.float32), dtype=np.float32)
     if space is None:
         return ActionMap.identity(physical)
     if not isinstance(space, gym.spaces.Box) or space.shape != (2,):
@@ -405,7 +405,7 @@ def model_action_map(space: gym.spaces.Space | None, dynamics: LinearDynamics) -
     return ActionMap.rescale(space, physical)
 
 
-def _check_model_robot(model: Any, dynamics: LinearDynamics) -> None:
+def _check_model_robot(model: Any, dynamics: RobotDynamics) -> None:
     """Refuse a model whose metadata names another robot model or other limits than the env's."""
     metadata = getattr(model, "metadata", None)
     env_meta = metadata.get("env") if isinstance(metadata, dict) else None

@@ -38,7 +38,7 @@ def test_go_to_goal_reaches_goal_without_obstacles_in_range(robot):
 
 def test_go_to_goal_rejects_unknown_robot():
     with pytest.raises(ValueError, match="robot"):
-        GoToGoal(robot="unicycle")
+        GoToGoal(robot="bicycle")
 
 
 def test_orca_avoids_a_head_on_obstacle():

@@ -267,7 +267,7 @@ def test_config_errors_name_the_field():
     with pytest.raises(ValueError, match=r"noise_std.*\[0.0, 1.0\]"):
         gym.make(ENV_ID, noise_std=-0.1)
     with pytest.raises(ValueError, match="robot"):
-        CrowdNavConfig(robot="unicycle")
+        CrowdNavConfig(robot="bicycle")
     with pytest.raises(ValueError, match="reward.discomfort_dist"):
         CrowdNavConfig.from_kwargs(reward={"discomfort_dist": -1.0})
     with pytest.raises(ValueError, match="unknown reset option"):

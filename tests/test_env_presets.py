@@ -66,8 +66,8 @@ def test_explicit_overrides_win_over_the_preset_and_unknown_names_list_the_valid
     assert cfg.time_limit == 20.0 and cfg.max_speed == 1.0 and cfg.num_obstacles == 20
     cfg = env.unwrapped.configure(preset="diffcvar-r0.5", time_limit=10.0)
     assert cfg.obstacle_radii == (0.5,) and cfg.num_obstacles == 20 and cfg.time_limit == 10.0
-    with pytest.raises(ValueError, match=r"preset = 'diffcvar-unicycle'.*diffcvar-orca"):
-        gym.make("CrowdNav-CVaR-v0", preset="diffcvar-unicycle")
+    with pytest.raises(ValueError, match=r"preset = 'diffcvar-bicycle'.*diffcvar-orca"):
+        gym.make("CrowdNav-CVaR-v0", preset="diffcvar-bicycle")
 
 
 @pytest.mark.parametrize("value", ["0.1", 0.1, ((0.5, 0.1),), ((1.0, -0.1),), ((1.0, 0.1, 2.0),),
@@ -176,7 +176,7 @@ def test_the_sweep_key_selects_the_preset():
     assert sweep.swept == ["env.preset", "env.noise_mixture"]
     specs = [s for _, s in sweep_specs(sweep, [get_method(m) for m in sweep.methods], [30000])]
     configs = {dict(s.env)["preset"]: s.env_config() for s in specs if "noise_mixture" not in dict(s.env)}
-    assert set(configs) == set(PRESETS) and len(specs) == 5
+    assert set(configs) == set(PRESETS) - {"diffcvar-unicycle"} and len(specs) == 5  # the unicycle: its own sweep
     (diagnosis,) = [s.env_config() for s in specs if "noise_mixture" in dict(s.env)]
     assert diagnosis["noise_mixture"] == ((1.0, 0.05),) and diagnosis["num_obstacles"] == 20
     assert configs["diffcvar-30"]["num_obstacles"] == 30 and configs["diffcvar-r0.5"]["obstacle_radii"] == (0.5,)

@@ -221,7 +221,7 @@ def test_dynamics_matrices_and_factory():
     with pytest.raises(ValueError, match="max_accel"):
         DoubleIntegrator(max_accel=-1.0)
     with pytest.raises(ValueError, match="robot"):
-        make_dynamics({"robot": "unicycle"})
+        make_dynamics({"robot": "bicycle"})
 
 
 def test_risk_policies_cover_every_configured_name_and_report_their_levels():
