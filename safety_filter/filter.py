@@ -121,7 +121,7 @@ class SafetyFilter:
     """
 
     def __init__(
-        self, config: FilterConfig | str = "Proposed", dynamics: LinearDynamics | None = None, **overrides: Any
+        self, config: FilterConfig | str = "Proposed", dynamics: RobotDynamics | None = None, **overrides: Any
     ) -> None:
         self.config = make_config(config, **overrides)
         self.robot_model: RobotDynamics = dynamics if dynamics is not None else DoubleIntegrator()
@@ -438,6 +438,9 @@ class SafetyFilter:
 
     def step(self, observation: dict[str, Any], u_nominal: np.ndarray) -> tuple[np.ndarray, FilterInfo]:
         """Filter one nominal control on the observation as given: :meth:`prepare`, then :meth:`decide`.
+
+        In the units of :attr:`dynamics` (for a unicycle, its point model: the observation of
+        :meth:`Unicycle.point_observation` and a ``q_dot``; :meth:`filter` maps them).
 
         Args:
             observation: a ``CrowdNav-CVaR-v0`` observation dict (keys ``robot``, ``obstacles``,
