@@ -78,7 +78,7 @@ def fast_path_supports(config: FilterConfig, info_fields: tuple[str, ...]) -> bo
     fills (:data:`KNOWN_INFO`) and every ``FilterConfig`` field it does not know keeps its default value. The
     config's answer is cached per config object (configs are frozen).
     """
-    if not all(name in KNOWN_INFO for name in info_fields):
+    if not KNOWN_INFO.issuperset(info_fields):
         return False
     key = id(config)
     cached = _SUPPORT_CACHE.get(key)
@@ -510,42 +510,76 @@ def compiled_step(sf: StepFilter, model: StepModel) -> tuple[np.ndarray, FilterI
     robot, obstacles = scene.as_batch()
     samples, weights = policy.samples(scene.samples[None], scene.weights[None])
     fixed = policy.fixed_levels(weights)
-    caps = fixed if fixed is not None else np.full((1, n), float(cfg.beta_u))
-    kind = _search_kind(cfg, fixed is not None)
-    derive = policy.adaptive and barriers.is_zone(cfg.barrier) and cfg.derive_beta_bar
+    fparams, iparams = _single_settings(cfg, policy, fixed is not None)
+    if fixed is None:
+        caps = np.empty((1, n))
+        caps.fill(cfg.beta_u)
+    else:
+        caps = fixed
     obst_k = (scene.obstacle_position if cfg.h_k_obstacle == "current" else scene.predicted_next)[None]
     maps = sf.dynamics.next_maps(scene.position[None], scene.velocity[None])
     box = np.concatenate([model.lower, model.upper])[None]
-    out_f, out_i, out_obstacle = np.empty((1, 3)), np.zeros((1, 6), dtype=np.intp), np.full((7, 1, n), np.nan)
+    out_f, out_i, out_obstacle = np.empty((1, 3)), np.zeros((1, 6), dtype=np.intp), np.empty((7, 1, n))
+    out_obstacle.fill(np.nan)
     c64 = kernels.kernel_array
     kstep.step(
         robot, obstacles, np.arange(n, dtype=np.intp)[None], np.array([n], dtype=np.intp), c64(samples),
         c64(weights), c64(obst_k), c64(model.barrier.r_safe[None], dtype=float),
         c64(np.asarray(model.barrier.scale, dtype=float).reshape(1, n)), c64(np.asarray(maps.p0, dtype=float)),
         c64(np.asarray(maps.v0, dtype=float)), c64(maps.Bp, dtype=float), c64(maps.Bv, dtype=float), box,
-        c64(model.u_target[None]), c64(caps), _float_params(cfg), _int_params(cfg, kind, derive), out_f, out_i,
-        out_obstacle,
+        c64(model.u_target[None]), c64(caps), fparams, iparams, out_f, out_i, out_obstacle,
     )
     if not out_i[0, 1] or out_i[0, 3]:
         return None
     u = out_f[0, 0:2].copy()
-    levels = out_obstacle[kstep.O_LEVELS, 0]
-    bb = out_obstacle[kstep.O_CAPS, 0] if fixed is None else np.full(n, float(cfg.beta_u))
-    h_k = out_obstacle[kstep.O_H_K, 0]
-    rhs = (1.0 - cfg.gamma) * h_k
-    cvar_true = out_obstacle[kstep.O_CVAR_TRUE, 0]
-    full = scene.rows
+    # the per-obstacle fields, packed: the kernel's 7 rows, then r_safe, rhs and margin; one scatter to the rows
+    per = np.empty((_NUM_PACKED, n))
+    per[:7] = out_obstacle[:, 0]
+    if fixed is not None:
+        per[kstep.O_CAPS] = float(cfg.beta_u)
+    per[_P_R_SAFE] = model.barrier.r_safe
+    rhs = per[_P_RHS]
+    np.multiply(1.0 - cfg.gamma, per[kstep.O_H_K], out=rhs)
+    np.subtract(per[kstep.O_CVAR_TRUE], rhs, out=per[_P_MARGIN])
+    full = scene.rows_stacked(per)
+    levels = per[kstep.O_LEVELS]
     beta_k = float(out_f[0, 2]) if fixed is None else float(policy.reported_beta(levels))
     return u, FilterInfo(
-        beta_k=beta_k, beta_bar_u=float(np.max(bb)), feasible=True,
-        intervened=bool(np.max(np.abs(u - model.u_clipped)) > 1e-9), u_nominal=model.u_nominal, u_safe=u.copy(),
+        beta_k=beta_k, beta_bar_u=float(per[kstep.O_CAPS].max()), feasible=True,
+        intervened=bool(np.abs(u - model.u_clipped).max() > 1e-9), u_nominal=model.u_nominal, u_safe=u.copy(),
         status="solved", num_solves=int(out_i[0, 2]), solve_time=time.perf_counter() - model.started,
-        num_in_range=n, in_range=scene.in_range, h_k=full(h_k), cvar=full(out_obstacle[kstep.O_CVAR, 0]),
-        delta=full(out_obstacle[kstep.O_DELTA, 0]), r_safe=full(model.barrier.r_safe), levels=full(levels),
-        beta_bar_u_per_obstacle=full(bb), certified=bool(out_i[0, 5]), fallback=False, rhs=full(rhs),
-        cvar_dist=full(out_obstacle[kstep.O_CVAR_DIST, 0]), cvar_true=full(cvar_true), margin=full(cvar_true - rhs),
+        num_in_range=n, in_range=scene.in_range, h_k=full[kstep.O_H_K], cvar=full[kstep.O_CVAR],
+        delta=full[kstep.O_DELTA], r_safe=full[_P_R_SAFE], levels=full[kstep.O_LEVELS],
+        beta_bar_u_per_obstacle=full[kstep.O_CAPS], certified=bool(out_i[0, 5]), fallback=False, rhs=full[_P_RHS],
+        cvar_dist=full[kstep.O_CVAR_DIST], cvar_true=full[kstep.O_CVAR_TRUE], margin=full[_P_MARGIN],
         liveness_bias=model.liveness_bias,
     )
+
+
+_P_R_SAFE, _P_RHS, _P_MARGIN = 7, 8, 9
+_NUM_PACKED = 10
+"""Rows of :func:`compiled_step`'s packed per-obstacle array after the kernel's 7 (``kernels.step.O_*``)."""
+
+
+def _single_settings(cfg: FilterConfig, policy: Any, fixed: bool) -> tuple[np.ndarray, np.ndarray]:
+    """The fused kernel's ``(fparams, iparams)`` for ``cfg`` (``fixed``: the policy fixes the levels).
+
+    Cached per config object (configs are frozen; the kernel only reads them).
+    """
+    key = (id(cfg), fixed)
+    cached = _SINGLE_CACHE.get(key)
+    if cached is not None and cached[0] is cfg:
+        return cached[1]
+    kind = _search_kind(cfg, fixed)
+    derive = policy.adaptive and barriers.is_zone(cfg.barrier) and cfg.derive_beta_bar
+    value = (_float_params(cfg), _int_params(cfg, kind, derive))
+    if len(_SINGLE_CACHE) > 256:
+        _SINGLE_CACHE.clear()
+    _SINGLE_CACHE[key] = (cfg, value)
+    return value
+
+
+_SINGLE_CACHE: dict[tuple[int, bool], tuple[FilterConfig, tuple[np.ndarray, np.ndarray]]] = {}
 
 
 def _step_kernels() -> Any:

@@ -49,6 +49,8 @@ from typing import Any
 
 import numpy as np
 
+from . import kernels
+
 SCORES = ("egocentric", "isotropic")
 """Nonconformity scores of :class:`Calibrator` (module docstring, step 1)."""
 APPLIES = ("radius", "shift")
@@ -165,8 +167,6 @@ class Calibrator:
         Returns:
             The calibrated arrays and what the step measured (:class:`CalibrationStep`).
         """
-        from . import kernels
-
         b, r, n_samples = samples.shape[:3]
         st = self._state
         if st is None or st.samples.shape != samples.shape:
@@ -176,12 +176,11 @@ class Calibrator:
         radius, miss, score = np.empty((b, r)), np.empty((b, r)), np.empty((b, r))
         args = (robot_xy, position, np.ascontiguousarray(in_range), np.ascontiguousarray(samples))
         if kernels.use_compiled(compiled):
-            from .kernels.calibration import update
-
             s = self.settings
-            update(*args, st.valid, st.samples, st.position, st.radius, st.q, st.loss, st.pooled_q, st.pooled_loss,
-                   st.robot, st.started, self._rates, s.alpha, s.max_radius, s.initial, BANK_DISCOUNT,
-                   RESPAWN_JUMP, s.score == "egocentric", radius, miss, score)
+            _calibration_kernels().update(
+                *args, st.valid, st.samples, st.position, st.radius, st.q, st.loss, st.pooled_q, st.pooled_loss,
+                st.robot, st.started, self._rates, s.alpha, s.max_radius, s.initial, BANK_DISCOUNT, RESPAWN_JUMP,
+                s.score == "egocentric", radius, miss, score)
         else:
             self._update_reference(*args, radius, miss, score)
         out_samples, out_obstacles = self._apply(samples, obstacles, robot_xy, radius, in_range)
@@ -241,6 +240,19 @@ class Calibrator:
         norm = np.sqrt(np.sum(toward * toward, axis=-1, keepdims=True))
         unit = np.divide(toward, norm, out=np.zeros_like(toward), where=norm > 1e-12)
         return samples + q[..., None, None] * unit, obstacles
+
+
+def _calibration_kernels() -> Any:
+    """:mod:`safety_filter.kernels.calibration`, imported on first use (numba loads only when a kernel runs)."""
+    global _KCALIBRATION
+    if _KCALIBRATION is None:
+        from .kernels import calibration
+
+        _KCALIBRATION = calibration
+    return _KCALIBRATION
+
+
+_KCALIBRATION: Any = None
 
 
 def _pinball(e: np.ndarray, q: np.ndarray, alpha: float) -> np.ndarray:

@@ -391,10 +391,12 @@ class SafetyFilter:
             observation, step = calibrate_observation(cal, observation, batched=False)
         u, info = self.step(observation, u_nominal)
         rows = info.in_range.shape
-        ok = step is not None and step.radius.shape[1:] == rows
-        info.calibration_radius = step.radius[0] if ok else np.full(rows, np.nan)
-        info.calibration_miss = step.miss[0] if ok else np.full(rows, np.nan)
-        info.calibration_scored = np.isfinite(info.calibration_miss)
+        if step is not None and step.radius.shape[1:] == rows:
+            info.calibration_radius, info.calibration_miss = step.radius[0], step.miss[0]
+            info.calibration_scored = np.isfinite(info.calibration_miss)
+        else:  # not calibrated: NaN, nothing scored
+            info.calibration_radius, info.calibration_miss = np.full(rows, np.nan), np.full(rows, np.nan)
+            info.calibration_scored = np.zeros(rows, dtype=bool)
         if self.config.backup:
             u = backup.apply(self, observation, info)
         return u, info

@@ -211,30 +211,60 @@ class FilterInfo:
     backup_replaced: bool = info_field(SCALAR, _B, False, ABOVE, default=False)
     problem: LinearizedProblem | None = info_field(OBJECT, "object", None, DECISION, default=None)
 
-    def as_dict(self) -> dict[str, Any]:
-        """Flat dict of Python scalars and numpy arrays (fixed shapes), for ``info["safety_filter"]``."""
+    def as_dict(self, fill_value: float | None = None) -> dict[str, Any]:
+        """Flat dict of Python scalars and numpy arrays (fixed shapes), for ``info["safety_filter"]``.
+
+        Args:
+            fill_value: if given, the entry that replaces NaN in the float per-obstacle arrays (:data:`OBSTACLE`
+                fields but ``in_range``); None keeps them as they are. The arrays are copies either way.
+        """
         out: dict[str, Any] = {}
-        for spec in FIELDS:
-            if not spec.stacked:
-                continue
-            value = getattr(self, spec.name)
-            if isinstance(value, np.ndarray):
-                out[spec.name] = value.copy()
-            elif isinstance(value, (bool, np.bool_)):
-                out[spec.name] = bool(value)
-            elif isinstance(value, (int, np.integer)):
-                out[spec.name] = int(value)
-            elif isinstance(value, (float, np.floating)):
-                out[spec.name] = float(value)
+        fill: dict[tuple, list[str]] = {}  # (shape, dtype) -> names of the float arrays to fill, copied together
+        for name in _STACKED_NAMES:
+            value = getattr(self, name)
+            kind = type(value)
+            if kind is np.ndarray or isinstance(value, np.ndarray):
+                if fill_value is not None and name in _FILLABLE and value.dtype.kind == "f":
+                    if kind is np.ndarray:
+                        fill.setdefault((value.shape, value.dtype), []).append(name)
+                        out[name] = value
+                        continue
+                    value = value.copy()
+                    value[np.isnan(value)] = fill_value
+                    out[name] = value
+                else:
+                    out[name] = value.copy()
+            elif kind is bool or kind is int or kind is float or kind is str:
+                out[name] = value
             else:
-                out[spec.name] = value
+                out[name] = _plain(value)
+        for names in fill.values():
+            block = np.array([out[name] for name in names])  # one copy of the group
+            np.copyto(block, fill_value, where=np.isnan(block))
+            for name, row in zip(names, block, strict=True):
+                out[name] = row
         return out
+
+
+def _plain(value: Any) -> Any:
+    """A field's value as :meth:`FilterInfo.as_dict` reports it: an array copy or a Python scalar."""
+    if isinstance(value, np.ndarray):
+        return value.copy()
+    if isinstance(value, (bool, np.bool_)):
+        return bool(value)
+    if isinstance(value, (int, np.integer)):
+        return int(value)
+    if isinstance(value, (float, np.floating)):
+        return float(value)
+    return value
 
 
 FIELDS: tuple[InfoField, ...] = tuple(InfoField(f.name, *f.metadata["info"]) for f in dataclasses.fields(FilterInfo))
 """The result table: every :class:`FilterInfo` field, in declaration order."""
 
 _BY_NAME = {spec.name: spec for spec in FIELDS}
+_STACKED_NAMES = tuple(spec.name for spec in FIELDS if spec.stacked)
+_FILLABLE = frozenset(spec.name for spec in FIELDS if spec.shape == OBSTACLE and spec.name != "in_range")
 
 
 def layer_fields(*layers: str) -> tuple[str, ...]:
@@ -249,7 +279,10 @@ def obstacle_fill(rows: int) -> dict[str, np.ndarray]:
 
 def engine_info_fields() -> tuple[str, ...]:
     """The ``FilterInfo`` fields a step engine fills (the :data:`ABOVE` layer's are filled above it)."""
-    return tuple(spec.name for spec in FIELDS if spec.layer != ABOVE)
+    return _ENGINE_FIELDS
+
+
+_ENGINE_FIELDS = tuple(spec.name for spec in FIELDS if spec.layer != ABOVE)
 
 
 PER_OBSTACLE_INFO: tuple[str, ...] = tuple(spec.name for spec in FIELDS if spec.shape == OBSTACLE)

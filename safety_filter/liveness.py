@@ -84,14 +84,14 @@ class LivenessMonitor:
             The bias to add to the nominal control, shape (2,).
         """
         p = np.asarray(position, dtype=float)
-        if self._last_position is not None and np.linalg.norm(p - self._last_position) > self.max_jump:
+        if self._last_position is not None and _norm(p - self._last_position) > self.max_jump:
             self.reset()
         self._last_position = p.copy()
         self.braking = self._recovery_left > 1e-12
         if self.braking:
             self._recovery_left -= self.dt
         to_goal = np.asarray(goal, dtype=float) - p
-        dist = float(np.linalg.norm(to_goal))
+        dist = float(_norm(to_goal))
         window = max(round(self.stall_time / self.dt), 1)
         self._distances.append(dist)
         if len(self._distances) > window + 1:
@@ -106,3 +106,8 @@ class LivenessMonitor:
         self._hold_left -= self.dt
         direction = to_goal / dist
         return self.bias * np.array([-direction[1], direction[0]])
+
+
+def _norm(x: np.ndarray) -> np.floating:
+    """``np.linalg.norm`` of a real 1-D vector, as it computes it (``sqrt(x . x)``), without its Python overhead."""
+    return np.sqrt(x.dot(x))

@@ -141,6 +141,19 @@ class Scene:
         out[self.index] = values
         return out
 
+    def rows_stacked(self, values: np.ndarray) -> np.ndarray:
+        """K per-obstacle arrays ``values`` (K, N) as (K, num_rows), NaN where not used: :meth:`rows` of each row.
+
+        One scatter for the K arrays; ``values`` itself where every observation row is used (it is then returned
+        as given, not copied).
+        """
+        if self.index.shape[0] == self.num_rows:  # the index of every row, in order
+            return values
+        out = np.empty((values.shape[0], self.num_rows))
+        out.fill(np.nan)
+        out[:, self.index] = values
+        return out
+
     def as_batch(self) -> tuple[np.ndarray, np.ndarray]:
         """The in-range obstacles as a batch of one in the compiled kernels' layout.
 
@@ -182,23 +195,23 @@ class Scene:
                 f"got {type(observation).__name__}{_shape_note(observation)}; a flattened observation cannot be "
                 "filtered: put FlattenObservation outside the safety filter"
             )
-        arrays = _finite_arrays(observation)
-        robot, obs, mask = arrays["robot"], arrays["obstacles"], arrays["obstacle_mask"]
-        samples, weights = arrays["prediction_samples"], arrays["prediction_weights"]
-        _check_shapes(robot, obs, mask, samples, weights)
-        check_values(robot, obs, mask)
+        fast = _fast_arrays(observation)
+        robot, obs, mask, samples, weights = fast if fast is not None else _checked_arrays(observation)
+        in_range = mask == 1
+        if not (robot[6] > 0 and np.all((in_range & (obs[:, 4] > 0)) | ((mask == 0) & (obs[:, 4] >= 0)))):
+            check_values(robot, obs, mask)  # raises, naming the key
         n_rows = obs.shape[0]
-        index = np.flatnonzero(mask == 1)
+        index = np.flatnonzero(in_range)
         position, velocity = robot[0:2], robot[2:4]
         if max_obstacles is not None and index.size > max_obstacles:
             dist = np.linalg.norm(obs[index, 0:2] - position, axis=1)
             index = np.sort(index[np.argsort(dist, kind="stable")[:max_obstacles]])
         full = index.size == n_rows
         w = weights if full else weights[index]
-        if (w < 0).any():
-            raise ValueError("observation['prediction_weights'] has negative entries")
         total = w.sum(axis=1)
-        if (total <= 0).any():
+        if index.size and not (w.min(initial=0.0) >= 0 and total.min() > 0):
+            if (w < 0).any():
+                raise ValueError("observation['prediction_weights'] has negative entries")
             raise ValueError("observation['prediction_weights'] has an in-range row that sums to 0")
         o = obs if full else obs[index]
         s = samples if full else samples[index]
@@ -224,16 +237,50 @@ def _shape_note(value: Any) -> str:
     return f" of shape {shape}" if shape is not None else ""
 
 
-def _finite_arrays(observation: Mapping[str, Any]) -> dict[str, np.ndarray]:
-    """The filter's keys as float64 arrays, checked by :func:`observation_array` (missing key: ValueError)."""
-    arrays = {}
+def _checked_arrays(observation: Mapping[str, Any]) -> tuple[np.ndarray, ...]:
+    """The filter's keys (:data:`OBS_KEYS` order) as float64 arrays, checked key by key.
+
+    Raises:
+        ValueError: a missing key, or a value :func:`observation_array` refuses, or a shape
+            :func:`_check_shapes` refuses (the message names the key).
+    """
+    arrays = []
     for key in OBS_KEYS:
         try:
             value = observation[key]
         except KeyError:
             raise ValueError(f"observation is missing key {key!r}; required keys: {list(OBS_KEYS)}") from None
-        arrays[key] = observation_array(key, value)
-    return arrays
+        arrays.append(observation_array(key, value))
+    _check_shapes(*arrays)
+    return tuple(arrays)
+
+
+def _fast_arrays(observation: Mapping[str, Any]) -> tuple[np.ndarray, ...] | None:
+    """:func:`_checked_arrays` with a few array operations for the common, valid observation; else None.
+
+    Every value is cast into one float64 buffer (a complex, non-numeric or ragged value cannot be) and the whole
+    buffer is checked at once (``|entry| <= MAX_MAGNITUDE`` also excludes NaN and inf). The arrays returned are
+    views of that buffer, equal to :func:`observation_array`'s. None: a key is missing or an entry or a shape is
+    refused; :func:`_checked_arrays` then raises naming the key.
+    """
+    try:
+        values = [np.asarray(observation[key]) for key in OBS_KEYS]
+        flat = np.concatenate([v.ravel() for v in values], dtype=float, casting="same_kind")
+    except (KeyError, TypeError, ValueError):
+        return None
+    if flat.size and not np.abs(flat).max() <= MAX_MAGNITUDE:
+        return None
+    arrays = []
+    start = 0
+    for v in values:
+        arrays.append(flat[start:start + v.size].reshape(v.shape))
+        start += v.size
+    robot, obs, mask, samples, weights = arrays
+    n_rows = obs.shape[0] if obs.ndim == 2 else -1
+    if (robot.shape != (7,) or obs.ndim != 2 or obs.shape[1] != 5 or mask.shape != (n_rows,) or samples.ndim != 3
+            or samples.shape[0] != n_rows or samples.shape[2] != 2 or weights.shape != samples.shape[:2]):
+        return None
+    return tuple(arrays)
 
 
 def observation_array(key: str, value: Any, batched: bool = False) -> np.ndarray:

@@ -64,13 +64,13 @@ def supports(config: FilterConfig, info_fields: tuple[str, ...] | None = None) -
     "braking" look-ahead takes the reference path), every field outside :data:`KNOWN_CONFIG` at
     its default, and (if given) every ``FilterInfo`` field in :data:`KNOWN_INFO`. Cached per config.
     """
-    from .kernels.sound import BARRIER_CODES, MODE_CODES
-
-    if info_fields is not None and not all(name in KNOWN_INFO for name in info_fields):
+    if info_fields is not None and not KNOWN_INFO.issuperset(info_fields):
         return False
     cached = _SUPPORT_CACHE.get(id(config))
     if cached is not None and cached[0] is config:
         return cached[1]
+    from .kernels.sound import BARRIER_CODES, MODE_CODES
+
     ok = (config.formulation == "sound" and config.solver == "exact" and not config.solver_options
           and config.barrier in BARRIER_CODES and config.lookahead_mode in MODE_CODES
           and config.risk in ("adaptive", "fixed"))
@@ -92,6 +92,8 @@ class KernelInput:
         robot: (B, 7); obstacles: (B, R, 5); in_range: (B, R) bool.
         samples: (B, R, L, 2) [m]; weights: (B, R, L), normalised on in-range rows.
         u_target: (B, 2), the nominal plus the liveness bias; lower, upper: (B, 2) control box.
+        r_safe, scale: (B, R) safe radii [m] and zone scales where already known (a prepared single step's
+            barrier geometry), else None: computed from ``robot`` and ``obstacles``.
     """
 
     robot: np.ndarray
@@ -102,6 +104,8 @@ class KernelInput:
     u_target: np.ndarray
     lower: np.ndarray
     upper: np.ndarray
+    r_safe: np.ndarray | None = None
+    scale: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -118,6 +122,8 @@ class KernelOutput:
         levels, caps, cvar, h_k, delta, rhs, cvar_true, cvar_dist, margin, r_safe: (B, R).
         problem: ``(a, gx, gy, c)`` of the last problem, (B, K R, L) and (B, K R), or None.
         num_families: K.
+        obstacle: the kernel's per-row outputs, (NUM_OBSTACLE_OUTPUTS, B, R) (``kernels.sound.O_*``; the fields
+            above are its rows).
     """
 
     found: np.ndarray
@@ -140,6 +146,7 @@ class KernelOutput:
     r_safe: np.ndarray
     problem: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None
     num_families: int
+    obstacle: np.ndarray | None = None
 
 
 def _families(config: FilterConfig) -> np.ndarray:
@@ -199,17 +206,19 @@ def _params(config: FilterConfig, dt: float) -> tuple[np.ndarray, np.ndarray]:
 
 def run_kernel(sf: StepFilter, data: KernelInput, want_problem: bool = False) -> KernelOutput:
     """Run :func:`safety_filter.kernels.sound.step` on ``data`` for ``sf``'s config and dynamics."""
-    from .kernels import sound as ksound
-
+    ksound = _sound_kernels()
     cfg = sf.config
     robot, obs = data.robot, data.obstacles
     b, rows = data.in_range.shape
     L = data.weights.shape[2]
-    r_safe = barriers.safe_radius(robot[:, 6:7], obs[..., 4], cfg.margin)
-    if barriers.is_zone(cfg.barrier):
-        scale = barriers.zone_scale(obs[..., 2:4], cfg.zone_variant, cfg.v_est)
-    else:
-        scale = np.zeros((b, rows))
+    r_safe, scale = data.r_safe, data.scale
+    if r_safe is None:
+        r_safe = barriers.safe_radius(robot[:, 6:7], obs[..., 4], cfg.margin)
+    if scale is None:
+        if barriers.is_zone(cfg.barrier):
+            scale = barriers.zone_scale(obs[..., 2:4], cfg.zone_variant, cfg.v_est)
+        else:
+            scale = np.zeros((b, rows))
     maps = sf.dynamics.next_maps(robot[:, 0:2], robot[:, 2:4])
     count = data.in_range.sum(axis=1)
     index = np.argsort(~data.in_range, axis=1, kind="stable")
@@ -223,7 +232,7 @@ def run_kernel(sf: StepFilter, data: KernelInput, want_problem: bool = False) ->
     c64 = kernels.kernel_array
     ksound.step(
         c64(robot), c64(obs), c64(index), c64(count), c64(data.samples), c64(data.weights), c64(r_safe),
-        c64(scale, dtype=float), c64(np.broadcast_to(maps.p0, (b, 2))), c64(np.broadcast_to(maps.v0, (b, 2))),
+        c64(scale, dtype=float), c64(_per_env(maps.p0, b)), c64(_per_env(maps.v0, b)),
         c64(maps.Bp, dtype=float), c64(maps.Bv, dtype=float),
         np.concatenate([data.lower, data.upper], axis=1), c64(data.u_target), fams, fparams, iparams, out_f, out_i,
         out_o, *prob, want_problem,
@@ -237,7 +246,26 @@ def run_kernel(sf: StepFilter, data: KernelInput, want_problem: bool = False) ->
         delta=out_o[ksound.O_DELTA], rhs=out_o[ksound.O_RHS], cvar_true=out_o[ksound.O_CVAR_TRUE],
         cvar_dist=out_o[ksound.O_CVAR_DIST], margin=out_o[ksound.O_MARGIN],
         r_safe=np.where(data.in_range, r_safe, np.nan), problem=prob if want_problem else None, num_families=k,
+        obstacle=out_o,
     )
+
+
+def _sound_kernels() -> Any:
+    """:mod:`safety_filter.kernels.sound`, imported on first use (numba loads only when a kernel runs)."""
+    global _KSOUND
+    if _KSOUND is None:
+        from .kernels import sound
+
+        _KSOUND = sound
+    return _KSOUND
+
+
+_KSOUND: Any = None
+
+
+def _per_env(x: np.ndarray, b: int) -> np.ndarray:
+    """``x`` as (B, 2): itself where it already is (no read-only broadcast view to copy), else broadcast."""
+    return x if x.shape == (b, 2) else np.broadcast_to(x, (b, 2))
 
 
 # ------------------------------------------------------------------------------------------ single step
@@ -251,15 +279,15 @@ def decide(sf: StepFilter, model: StepModel) -> tuple[np.ndarray, FilterInfo] | 
     Raises:
         InfeasibleError: nothing is feasible and ``on_infeasible="raise"``.
     """
-    from .kernels import sound as ksound
-
+    ksound = _sound_kernels()
     scene, barrier = model.scene, model.barrier
     if barrier is None:
         return model.u0, sf.info_without_obstacles(model)
     n = scene.num_obstacles
     robot, obstacles = scene.as_batch()
     data = KernelInput(robot, obstacles, np.ones((1, n), dtype=bool), scene.samples[None], scene.weights[None],
-                       model.u_target[None], model.lower[None], model.upper[None])
+                       model.u_target[None], model.lower[None], model.upper[None], barrier.r_safe[None],
+                       np.asarray(barrier.scale, dtype=float)[None])
     out = run_kernel(sf, data, want_problem=True)
     if out.inconclusive[0]:
         return None
@@ -267,30 +295,33 @@ def decide(sf: StepFilter, model: StepModel) -> tuple[np.ndarray, FilterInfo] | 
         return not_found(sf, model, out, 0, out.caps[0, :n].copy())
     u = out.u[0].copy()
     problem = _problem(model, out, 0, out.problem[3][0, :out.num_families * n].copy())
-    def full(values: np.ndarray) -> np.ndarray:
-        return scene.rows(values[0])
-
-    bb = out.caps[:, :n]
+    # the per-obstacle fields, packed: the kernel's rows, then r_safe; one scatter to the observation rows
+    per = np.empty((ksound.NUM_OBSTACLE_OUTPUTS + 1, n))
+    per[:-1] = out.obstacle[:, 0, :n]
+    per[-1] = barrier.r_safe
+    full = scene.rows_stacked(per)
     return u, FilterInfo(
-        beta_k=float(out.beta[0]), beta_bar_u=float(np.max(bb)), feasible=True,
-        intervened=bool(np.max(np.abs(u - model.u_clipped)) > 1e-9), u_nominal=model.u_nominal, u_safe=u.copy(),
+        beta_k=float(out.beta[0]), beta_bar_u=float(per[ksound.O_CAPS].max()), feasible=True,
+        intervened=bool(np.abs(u - model.u_clipped).max() > 1e-9), u_nominal=model.u_nominal, u_safe=u.copy(),
         status=ksound.STATUS_NAMES[int(out.status[0])], num_solves=int(out.num_solves[0]),
-        solve_time=time.perf_counter() - model.started, num_in_range=n, in_range=scene.in_range, h_k=full(out.h_k),
-        cvar=full(out.cvar), delta=full(out.delta), r_safe=full(barrier.r_safe[None]), levels=full(out.levels),
-        beta_bar_u_per_obstacle=full(bb), violation=0.0, certified=bool(out.certified[0]), fallback=False,
-        rhs=full(out.rhs), cvar_dist=full(out.cvar_dist), cvar_true=full(out.cvar_true), margin=full(out.margin),
-        liveness_bias=model.liveness_bias, problem=problem,
+        solve_time=time.perf_counter() - model.started, num_in_range=n, in_range=scene.in_range,
+        h_k=full[ksound.O_H_K], cvar=full[ksound.O_CVAR], delta=full[ksound.O_DELTA], r_safe=full[-1],
+        levels=full[ksound.O_LEVELS], beta_bar_u_per_obstacle=full[ksound.O_CAPS], violation=0.0,
+        certified=bool(out.certified[0]), fallback=False, rhs=full[ksound.O_RHS], cvar_dist=full[ksound.O_CVAR_DIST],
+        cvar_true=full[ksound.O_CVAR_TRUE], margin=full[ksound.O_MARGIN], liveness_bias=model.liveness_bias,
+        problem=problem,
     )
 
 
 def _problem(model: StepModel, out: KernelOutput, env: int, c: np.ndarray) -> LinearizedProblem:
     """The last linearised problem of env ``env`` (K n rows) with right-hand sides ``c``."""
     rows = c.shape[0]
-    a, gx, gy = (p[env, :rows].copy() for p in out.problem[:3])
+    a, gx, gy = (p[env, :rows] for p in out.problem[:3])
+    g = np.empty((*gx.shape, 2))
+    g[..., 0], g[..., 1] = gx, gy
     return LinearizedProblem(
-        u_nominal=np.asarray(model.u_target, dtype=float), lower=model.lower, upper=model.upper, a=a,
-        g=np.stack([gx, gy], axis=-1), weights=np.tile(model.scene.weights, (out.num_families, 1)), c=c,
-        u_lin=out.u_lin[env].copy(),
+        u_nominal=np.asarray(model.u_target, dtype=float), lower=model.lower, upper=model.upper, a=a.copy(), g=g,
+        weights=np.concatenate([model.scene.weights] * out.num_families), c=c, u_lin=out.u_lin[env].copy(),
     )
 
 

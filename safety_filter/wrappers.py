@@ -36,7 +36,7 @@ from .action_units import ActionMap, env_action_map
 from .batch import BatchInfo
 from .config import DEFAULT_PRESET, FilterConfig
 from .dynamics import LinearDynamics, check_same_robot, dynamics_for_env, env_config_of
-from .filter import PER_OBSTACLE_INFO, FilterInfo, SafetyFilter
+from .filter import FilterInfo, SafetyFilter
 from .problem import OBS_KEYS, Scene
 
 ZONE_COLOR = (220, 60, 160)
@@ -232,14 +232,9 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
 
     def _info_dict(self, finfo: FilterInfo) -> dict[str, Any]:
         """``finfo.as_dict()`` with the time and the fill value of out-of-range rows as configured."""
-        out = finfo.as_dict()
+        out = finfo.as_dict(fill_value=None if np.isnan(self.fill_value) else self.fill_value)
         if not self.record_time:
             out["solve_time"] = 0.0
-        if not np.isnan(self.fill_value):
-            for key in PER_OBSTACLE_INFO:
-                value = out.get(key)
-                if key != "in_range" and isinstance(value, np.ndarray) and value.dtype.kind == "f":
-                    value[np.isnan(value)] = self.fill_value
         return out
 
     def draw(self, canvas: Any) -> None:

@@ -1,0 +1,199 @@
+"""Per-step cost the Gymnasium wrapper adds to an env step, at 5 and 20 obstacles.
+
+    python -m scripts.bench_wrapper                    # "Proposed" and the default preset, 5 and 20 obstacles
+    python -m scripts.bench_wrapper --obstacles 20 --steps 300 --repeats 5 --presets Proposed
+
+Per preset and obstacle count, seeded go-to-goal episodes (sigma 0, the next seed on termination) are run once
+behind ``SafetyFilterWrapper(env, preset)`` to record the nominal actions and the safe actions the env executed.
+Then, interleaved ``--repeats`` times: the bare ``gym.make("CrowdNav-CVaR-v0", ...)`` env replays the safe actions
+and the wrapped env the nominal actions, so that both go through the same states; every ``env.step`` is timed.
+Per step the best of the repeats is kept; the table prints the median per step of the bare step and of the
+wrapped step, and their difference, the wrapper-added time [ms].
+
+The breakdown times the parts of the wrapped step on the recorded observations (median per step, best of the
+repeats): "calibration" (:func:`safety_filter.calibration.calibrate_observation`, on a fresh state replayed in
+order), "parse" (:meth:`SafetyFilter.prepare`: parsing, validation, the box, the barrier geometry), "engine"
+(:meth:`SafetyFilter.decide`: the kernel, its glue, the certification and the ``FilterInfo``), "backup"
+(:func:`safety_filter.backup.apply`) and "info dict" (``info["safety_filter"]``, the wrapper's report); "other"
+is what the wrapper adds beyond those (unit conversion, checks). "kernels" is the part of calibration and engine
+spent inside the compiled step and calibration kernels (``kernels.step.step``, ``kernels.sound.step``,
+``kernels.calibration.update``, timed around each call), so "added" minus "kernels" minus "backup" is the Python
+around them. Kernels are compiled and warmed before timing.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import time
+from collections.abc import Callable, Iterator
+
+import gymnasium as gym
+import numpy as np
+
+import crowd_gym  # noqa: F401  (registers the env)
+from agents import GoToGoal
+from safety_filter import DEFAULT_PRESET, SafetyFilter, SafetyFilterWrapper, backup
+from safety_filter.calibration import CalibrationSettings, Calibrator, calibrate_observation
+from safety_filter.kernels import calibration as kcalibration
+from safety_filter.kernels import sound as ksound
+from safety_filter.kernels import step as kstep
+from scripts.bench_common import print_table
+
+PHASES = ("calibration", "parse", "engine", "backup", "info dict")
+
+
+def make_env(num_obstacles: int) -> gym.Env:
+    """The bare env of the benchmark (sigma 0)."""
+    return gym.make("CrowdNav-CVaR-v0", num_obstacles=num_obstacles, noise_std=0.0)
+
+
+Episodes = list[list[np.ndarray]]
+
+
+def record(num_obstacles: int, preset: str, steps: int,
+           seed: int) -> tuple[Episodes, Episodes, list[dict], list[np.ndarray]]:
+    """Episodes behind the wrapper: per episode the nominal and the executed actions; every filtered observation.
+
+    Returns:
+        ``(nominal, executed, observations, controls)``: per episode (seeds ``seed, seed + 1, ...``) the action
+        lists, then the observations the filter saw and their nominal actions, in order.
+    """
+    env = SafetyFilterWrapper(make_env(num_obstacles), preset)
+    policy = GoToGoal.for_env(env)
+    nominal: Episodes = []
+    executed: Episodes = []
+    observations, controls = [], []
+    total = 0
+    while total < steps:
+        obs, _ = env.reset(seed=seed + len(nominal))
+        nominal.append([])
+        executed.append([])
+        done = False
+        while not done and total < steps:
+            u = policy.act(obs)
+            observations.append(obs)
+            controls.append(u)
+            obs, _, term, trunc, info = env.step(u)
+            nominal[-1].append(u)
+            executed[-1].append(np.asarray(info["safety_filter"]["u_safe"], dtype=np.float32))
+            done = term or trunc
+            total += 1
+    return nominal, executed, observations, controls
+
+
+def replay(env: gym.Env, episodes: Episodes, seed: int) -> np.ndarray:
+    """Wall time of every ``env.step`` [s] over the episodes' actions (reset with seeds ``seed, seed + 1, ...``)."""
+    times = []
+    for k, actions in enumerate(episodes):
+        env.reset(seed=seed + k)
+        for a in actions:
+            t0 = time.perf_counter()
+            env.step(a)
+            times.append(time.perf_counter() - t0)
+    return np.array(times)
+
+
+KERNELS = ((kstep, "step"), (ksound, "step"), (kcalibration, "update"))
+"""The compiled kernels of a filter step the breakdown times: (module, function name)."""
+
+
+@contextlib.contextmanager
+def timed_kernels(spent: list[float]) -> Iterator[None]:
+    """While active, every call of a :data:`KERNELS` function adds its wall time [s] to ``spent[0]``."""
+    saved = [getattr(module, name) for module, name in KERNELS]
+
+    def timed(fn: Callable) -> Callable:
+        def call(*args):
+            t0 = time.perf_counter()
+            out = fn(*args)
+            spent[0] += time.perf_counter() - t0
+            return out
+        return call
+
+    for (module, name), fn in zip(KERNELS, saved, strict=True):
+        setattr(module, name, timed(fn))
+    try:
+        yield
+    finally:
+        for (module, name), fn in zip(KERNELS, saved, strict=True):
+            setattr(module, name, fn)
+
+
+def phase_times(sf: SafetyFilter, wrapper: SafetyFilterWrapper, observations: list[dict],
+                controls: list[np.ndarray]) -> dict[str, np.ndarray]:
+    """Wall time [s] of each part of the filter step (:data:`PHASES`) on every recorded observation, in order."""
+    out = {name: np.zeros(len(observations)) for name in (*PHASES, "kernels")}
+    cal = Calibrator(CalibrationSettings.from_config(sf.config)) if sf.config.calibration else None
+    sf.reset()
+    spent = [0.0]
+    with timed_kernels(spent):
+        for i, (obs, u) in enumerate(zip(observations, controls, strict=True)):
+            spent[0] = 0.0
+            _phases(sf, wrapper, cal, obs, u, out, i)
+            out["kernels"][i] = spent[0]
+    return out
+
+
+def _phases(sf: SafetyFilter, wrapper: SafetyFilterWrapper, cal: Calibrator | None, obs: dict, u: np.ndarray,
+            out: dict[str, np.ndarray], i: int) -> None:
+    """Time the :data:`PHASES` of one step into entry ``i`` of ``out``."""
+    t0 = time.perf_counter()
+    seen = calibrate_observation(cal, obs, batched=False)[0] if cal is not None else obs
+    t1 = time.perf_counter()
+    model = sf.prepare(seen, u)
+    t2 = time.perf_counter()
+    _, info = sf.decide(model)
+    t3 = time.perf_counter()
+    if sf.config.backup:
+        backup.apply(sf, seen, info)
+    t4 = time.perf_counter()
+    wrapper._info_dict(info)
+    t5 = time.perf_counter()
+    for name, dt in zip(PHASES, (t1 - t0, t2 - t1, t3 - t2, t4 - t3, t5 - t4), strict=True):
+        out[name][i] = dt
+
+
+def time_cells(n: int, args: argparse.Namespace) -> list[str]:
+    """The table rows of ``n`` obstacles: one per preset."""
+    rows = []
+    for preset in args.presets:
+        nominal, executed, observations, controls = record(n, preset, args.steps, args.seed)
+        bare, wrapped = make_env(n), SafetyFilterWrapper(make_env(n), preset)
+        replay(wrapped, nominal[:1], args.seed)  # warm the kernels and the env
+        replay(bare, executed[:1], args.seed)
+        best_bare = best_wrapped = None
+        best_phase: dict[str, np.ndarray] = {}
+        for _ in range(args.repeats):  # interleaved
+            t_bare = replay(bare, executed, args.seed)
+            t_wrapped = replay(wrapped, nominal, args.seed)
+            phases = phase_times(wrapped.safety_filter, wrapped, observations, controls)
+            best_bare = t_bare if best_bare is None else np.minimum(best_bare, t_bare)
+            best_wrapped = t_wrapped if best_wrapped is None else np.minimum(best_wrapped, t_wrapped)
+            for name, t in phases.items():
+                best_phase[name] = t if name not in best_phase else np.minimum(best_phase[name], t)
+        m_bare, m_wrapped = 1e3 * np.median(best_bare), 1e3 * np.median(best_wrapped)
+        added = m_wrapped - m_bare
+        parts = [1e3 * float(np.median(best_phase[name])) for name in PHASES]
+        other = added - sum(parts)
+        cells = " | ".join(f"{p:.3f}" for p in (*parts, other, 1e3 * float(np.median(best_phase["kernels"]))))
+        rows.append(f"| {n} | {preset} | {m_bare:.3f} | {m_wrapped:.3f} | {added:.3f} | {cells} |")
+    return rows
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Time and print."""
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--obstacles", type=int, nargs="+", default=[5, 20])
+    parser.add_argument("--presets", nargs="+", default=["Proposed", DEFAULT_PRESET])
+    parser.add_argument("--steps", type=int, default=300, help="env steps per preset and obstacle count")
+    parser.add_argument("--repeats", type=int, default=5, help="timing repeats (best of, per step)")
+    parser.add_argument("--seed", type=int, default=20000, help="first reset seed")
+    args = parser.parse_args(argv)
+    header = ["N", "preset", "bare step [ms]", "wrapped step [ms]", "added [ms]",
+              *(f"{name} [ms]" for name in PHASES), "other [ms]", "kernels [ms]"]
+    return print_table(header, args.obstacles, lambda n: time_cells(n, args))
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
