@@ -112,7 +112,9 @@ class ActionMap:
                 the filter or the env will clip, as they would clip the physical one).
         """
         a = (np.asarray(control, dtype=float) - self.offset) / self.scale
-        return np.clip(a, self.low, self.high).astype(self.dtype) if clip else a
+        if not clip:
+            return a
+        return np.minimum(np.maximum(a, self.low), self.high).astype(self.dtype)  # np.clip, without its overhead
 
     def then_clip(self, low: np.ndarray, high: np.ndarray) -> ActionMap:
         """This map applied after clipping the agent action to ``[low, high]`` (agent units)."""

@@ -47,6 +47,7 @@ from .info import (
     empty_batch,
     engine_info_fields,
     layer_fields,
+    packed_info,
     write_env,
 )
 from .problem import ParsedBatch, parse_batch
@@ -544,21 +545,20 @@ def compiled_step(sf: StepFilter, model: StepModel) -> tuple[np.ndarray, FilterI
     full = scene.rows_stacked(per)
     levels = per[kstep.O_LEVELS]
     beta_k = float(out_f[0, 2]) if fixed is None else float(policy.reported_beta(levels))
-    return u, FilterInfo(
-        beta_k=beta_k, beta_bar_u=float(per[kstep.O_CAPS].max()), feasible=True,
+    return u, packed_info(
+        full, _PACKED_FIELDS, beta_k=beta_k, beta_bar_u=float(per[kstep.O_CAPS].max()), feasible=True,
         intervened=bool(np.abs(u - model.u_clipped).max() > 1e-9), u_nominal=model.u_nominal, u_safe=u.copy(),
         status="solved", num_solves=int(out_i[0, 2]), solve_time=time.perf_counter() - model.started,
-        num_in_range=n, in_range=scene.in_range, h_k=full[kstep.O_H_K], cvar=full[kstep.O_CVAR],
-        delta=full[kstep.O_DELTA], r_safe=full[_P_R_SAFE], levels=full[kstep.O_LEVELS],
-        beta_bar_u_per_obstacle=full[kstep.O_CAPS], certified=bool(out_i[0, 5]), fallback=False, rhs=full[_P_RHS],
-        cvar_dist=full[kstep.O_CVAR_DIST], cvar_true=full[kstep.O_CVAR_TRUE], margin=full[_P_MARGIN],
+        num_in_range=n, in_range=scene.in_range, certified=bool(out_i[0, 5]), fallback=False,
         liveness_bias=model.liveness_bias,
     )
 
 
+_PACKED_FIELDS = ("levels", "beta_bar_u_per_obstacle", "cvar", "h_k", "delta", "cvar_true", "cvar_dist", "r_safe",
+                  "rhs", "margin")
+"""The rows of :func:`compiled_step`'s packed per-obstacle array: the kernel's 7 (``kernels.step.O_*``), then three."""
 _P_R_SAFE, _P_RHS, _P_MARGIN = 7, 8, 9
-_NUM_PACKED = 10
-"""Rows of :func:`compiled_step`'s packed per-obstacle array after the kernel's 7 (``kernels.step.O_*``)."""
+_NUM_PACKED = len(_PACKED_FIELDS)
 
 
 def _single_settings(cfg: FilterConfig, policy: Any, fixed: bool) -> tuple[np.ndarray, np.ndarray]:

@@ -286,7 +286,8 @@ def calibrate_observation(calibrator: Calibrator, observation: Mapping[str, Any]
     shapes_ok = (robot.ndim == 2 and robot.shape[1] >= 2 and obstacles.ndim == 3 and obstacles.shape[2] == 5
                  and mask.shape == obstacles.shape[:2] and samples.ndim == 4 and samples.shape[:2] == mask.shape
                  and samples.shape[3] == 2 and robot.shape[0] == obstacles.shape[0])
-    finite = shapes_ok and all(np.isfinite(a).all() for a in (robot, obstacles, mask, samples))
+    flat = (robot.ravel(), obstacles.ravel(), mask.ravel(), samples.ravel())
+    finite = shapes_ok and bool(np.isfinite(np.concatenate(flat)).all())  # one check of the four
     if not finite:
         return dict(observation), _nan_step(mask if shapes_ok else None)
     step = calibrator.step(robot, obstacles, mask == 1, samples)

@@ -159,7 +159,7 @@ class DoubleIntegrator(LinearDynamics):
         lo = np.maximum(-self.max_accel, (-self.max_speed - v) / self.dt)
         hi = np.minimum(self.max_accel, (self.max_speed - v) / self.dt)
         empty = lo > hi
-        if np.any(empty):
+        if empty.any():
             brake = -self.max_accel * np.sign(v)
             lo = np.where(empty, brake, lo)
             hi = np.where(empty, brake, hi)

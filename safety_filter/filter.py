@@ -84,7 +84,7 @@ from .certify import ConstraintFamily, certify
 from .config import FilterConfig, make_config
 from .dynamics import DoubleIntegrator, LinearDynamics, dynamics_for_env
 from .errors import InfeasibleError
-from .info import PER_OBSTACLE_INFO, BatchInfo, FilterInfo, obstacle_fill
+from .info import PER_OBSTACLE_INFO, BatchInfo, FilterInfo, empty_step_info
 from .liveness import LivenessMonitor
 from .nonlinear import NonlinearSolver, TrueConstraint
 from .problem import BarrierModel, LinearizedProblem, Scene, build_step, linearize, nominal_array
@@ -530,13 +530,12 @@ class SafetyFilter:
 
     def info_without_obstacles(self, model: StepModel) -> FilterInfo:
         """The :class:`FilterInfo` of a step with nothing in range (the clipped nominal is returned)."""
-        return FilterInfo(
-            beta_k=float(self.risk_policy.default_beta), beta_bar_u=float(self.config.beta_u), feasible=True,
-            intervened=bool(np.max(np.abs(model.u0 - model.u_clipped)) > 1e-9),
+        return empty_step_info(
+            model.scene.num_rows, beta_k=float(self.risk_policy.default_beta), beta_bar_u=float(self.config.beta_u),
+            feasible=True, intervened=bool(np.abs(model.u0 - model.u_clipped).max() > 1e-9),
             u_nominal=model.u_nominal, u_safe=model.u0.copy(), status="no_obstacles", num_solves=0,
             solve_time=time.perf_counter() - model.started, num_in_range=0, liveness_bias=model.liveness_bias,
             certified=True,  # nothing in range: no contact to predict
-            **obstacle_fill(model.scene.num_rows),
         )
 
     def step_info(self, model: StepModel, step: StepOutcome, done: Executed) -> FilterInfo:

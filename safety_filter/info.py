@@ -220,7 +220,11 @@ class FilterInfo:
         """
         out: dict[str, Any] = {}
         fill: dict[tuple, list[str]] = {}  # (shape, dtype) -> names of the float arrays to fill, copied together
+        packed = _packed_copies(self, fill_value)
         for name in _STACKED_NAMES:
+            if name in packed:
+                out[name] = packed[name]
+                continue
             value = getattr(self, name)
             kind = type(value)
             if kind is np.ndarray or isinstance(value, np.ndarray):
@@ -246,6 +250,45 @@ class FilterInfo:
         return out
 
 
+def packed_info(block: np.ndarray, names: tuple[str, ...], **fields: Any) -> FilterInfo:
+    """A :class:`FilterInfo` whose per-obstacle fields ``names`` are the rows of one array ``block`` (K, R).
+
+    An engine packs its per-obstacle outputs into one array; :meth:`FilterInfo.as_dict` then copies (and fills) the
+    block in one operation while every field of ``names`` is still that row (a field set anew later is copied on
+    its own). The record is the same as ``FilterInfo(**fields, **{names[k]: block[k]})``.
+
+    Args:
+        block: float64 array (K, R), row k the field ``names[k]`` (NaN where a row is not in range).
+        names: K distinct float per-obstacle fields other than ``in_range``.
+        **fields: the other fields.
+
+    Raises:
+        ValueError: ``names`` does not match ``block`` or holds a field that is not a float per-obstacle one.
+    """
+    if block.ndim != 2 or block.shape[0] != len(names) or block.dtype != np.float64 or not _FILLABLE.issuperset(names):
+        raise ValueError(f"packed_info needs a float64 (K, R) block of K float per-obstacle fields, got {names!r} "
+                         f"and a block of shape {block.shape}")
+    rows = tuple(block)
+    info = FilterInfo(**fields, **dict(zip(names, rows, strict=True)))
+    info.__dict__["_packed"] = (block, names, rows)
+    return info
+
+
+def _packed_copies(info: FilterInfo, fill_value: float | None) -> dict[str, np.ndarray]:
+    """The fields of :func:`packed_info`'s block, copied (and NaN filled) at once; empty where any field changed."""
+    packed = info.__dict__.get("_packed")
+    if packed is None:
+        return {}
+    block, names, rows = packed
+    for name, row in zip(names, rows, strict=True):
+        if getattr(info, name) is not row or row.base is not block:  # set anew (or unpickled): copied on its own
+            return {}
+    copy = block.copy()
+    if fill_value is not None:
+        np.copyto(copy, fill_value, where=np.isnan(copy))
+    return dict(zip(names, copy, strict=True))
+
+
 def _plain(value: Any) -> Any:
     """A field's value as :meth:`FilterInfo.as_dict` reports it: an array copy or a Python scalar."""
     if isinstance(value, np.ndarray):
@@ -265,6 +308,10 @@ FIELDS: tuple[InfoField, ...] = tuple(InfoField(f.name, *f.metadata["info"]) for
 _BY_NAME = {spec.name: spec for spec in FIELDS}
 _STACKED_NAMES = tuple(spec.name for spec in FIELDS if spec.stacked)
 _FILLABLE = frozenset(spec.name for spec in FIELDS if spec.shape == OBSTACLE and spec.name != "in_range")
+_ENGINE_OBSTACLE = tuple(spec for spec in FIELDS if spec.shape == OBSTACLE and spec.layer != ABOVE)
+_FILL_PACKED = tuple(spec.name for spec in _ENGINE_OBSTACLE if spec.name in _FILLABLE and spec.dtype == _F)
+_FILL_VALUES = np.array([[_BY_NAME[name].fill] for name in _FILL_PACKED], dtype=float)
+_FILL_OTHERS = tuple(spec for spec in _ENGINE_OBSTACLE if spec.name not in _FILL_PACKED)
 
 
 def layer_fields(*layers: str) -> tuple[str, ...]:
@@ -275,6 +322,17 @@ def layer_fields(*layers: str) -> tuple[str, ...]:
 def obstacle_fill(rows: int) -> dict[str, np.ndarray]:
     """The engines' per-obstacle fields of a step with nothing in range: each (rows,) at its fill value."""
     return {spec.name: spec.column(1, rows)[0] for spec in FIELDS if spec.shape == OBSTACLE and spec.layer != ABOVE}
+
+
+def empty_step_info(rows: int, **fields: Any) -> FilterInfo:
+    """The :class:`FilterInfo` of a step with nothing in range: ``fields``, and :func:`obstacle_fill`'s arrays.
+
+    The float ones are the rows of one block (:func:`packed_info`), the others (``in_range``) arrays of their own.
+    """
+    block = np.empty((len(_FILL_PACKED), rows))
+    block[:] = _FILL_VALUES
+    others = {spec.name: spec.column(1, rows)[0] for spec in _FILL_OTHERS}
+    return packed_info(block, _FILL_PACKED, **fields, **others)
 
 
 def engine_info_fields() -> tuple[str, ...]:

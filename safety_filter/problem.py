@@ -197,11 +197,13 @@ class Scene:
             )
         fast = _fast_arrays(observation)
         robot, obs, mask, samples, weights = fast if fast is not None else _checked_arrays(observation)
-        in_range = mask == 1
-        if not (robot[6] > 0 and np.all((in_range & (obs[:, 4] > 0)) | ((mask == 0) & (obs[:, 4] >= 0)))):
+        index = np.flatnonzero(mask == 1)
+        radii = obs[:, 4]
+        # check_values in a few array operations: every nonzero mask entry is a 1, radii >= 0, in-range radii > 0
+        if not (robot[6] > 0 and np.count_nonzero(mask) == index.size and radii.min(initial=0.0) >= 0
+                and np.count_nonzero(radii[index]) == index.size):
             check_values(robot, obs, mask)  # raises, naming the key
         n_rows = obs.shape[0]
-        index = np.flatnonzero(in_range)
         position, velocity = robot[0:2], robot[2:4]
         if max_obstacles is not None and index.size > max_obstacles:
             dist = np.linalg.norm(obs[index, 0:2] - position, axis=1)
@@ -209,7 +211,7 @@ class Scene:
         full = index.size == n_rows
         w = weights if full else weights[index]
         total = w.sum(axis=1)
-        if index.size and not (w.min(initial=0.0) >= 0 and total.min() > 0):
+        if not (w.min(initial=0.0) >= 0 and np.count_nonzero(total) == total.size):  # (w >= 0: total >= 0)
             if (w < 0).any():
                 raise ValueError("observation['prediction_weights'] has negative entries")
             raise ValueError("observation['prediction_weights'] has an in-range row that sums to 0")
@@ -326,7 +328,7 @@ def nominal_array(u_nominal: Any, shape: tuple[int, ...]) -> np.ndarray:
         raise ValueError(f"u_nominal is not a numeric array: {u_nominal!r}") from None
     if u.shape != shape:
         raise ValueError(f"u_nominal has shape {u.shape}; expected {shape}")
-    if not np.all(np.isfinite(u)):
+    if not np.isfinite(u).all():
         raise ValueError("u_nominal contains NaN or inf")
     return u
 

@@ -29,7 +29,17 @@ from . import barriers, kernels
 from .calibration import CONFIG_FIELDS as CALIBRATION_CONFIG
 from .config import BACKUP_CONFIG_FIELDS as BACKUP_CONFIG
 from .config import FilterConfig
-from .info import CERTIFICATE, DECISION, BatchInfo, FilterInfo, certificate_arrays, empty_batch, layer_fields, write_env
+from .info import (
+    CERTIFICATE,
+    DECISION,
+    BatchInfo,
+    FilterInfo,
+    certificate_arrays,
+    empty_batch,
+    layer_fields,
+    packed_info,
+    write_env,
+)
 from .problem import LinearizedProblem, ParsedBatch
 from .risk_policy import risk_policy
 from .sound import SoundStep
@@ -300,17 +310,18 @@ def decide(sf: StepFilter, model: StepModel) -> tuple[np.ndarray, FilterInfo] | 
     per[:-1] = out.obstacle[:, 0, :n]
     per[-1] = barrier.r_safe
     full = scene.rows_stacked(per)
-    return u, FilterInfo(
-        beta_k=float(out.beta[0]), beta_bar_u=float(per[ksound.O_CAPS].max()), feasible=True,
+    return u, packed_info(
+        full, _PACKED_FIELDS, beta_k=float(out.beta[0]), beta_bar_u=float(per[ksound.O_CAPS].max()), feasible=True,
         intervened=bool(np.abs(u - model.u_clipped).max() > 1e-9), u_nominal=model.u_nominal, u_safe=u.copy(),
         status=ksound.STATUS_NAMES[int(out.status[0])], num_solves=int(out.num_solves[0]),
-        solve_time=time.perf_counter() - model.started, num_in_range=n, in_range=scene.in_range,
-        h_k=full[ksound.O_H_K], cvar=full[ksound.O_CVAR], delta=full[ksound.O_DELTA], r_safe=full[-1],
-        levels=full[ksound.O_LEVELS], beta_bar_u_per_obstacle=full[ksound.O_CAPS], violation=0.0,
-        certified=bool(out.certified[0]), fallback=False, rhs=full[ksound.O_RHS], cvar_dist=full[ksound.O_CVAR_DIST],
-        cvar_true=full[ksound.O_CVAR_TRUE], margin=full[ksound.O_MARGIN], liveness_bias=model.liveness_bias,
-        problem=problem,
+        solve_time=time.perf_counter() - model.started, num_in_range=n, in_range=scene.in_range, violation=0.0,
+        certified=bool(out.certified[0]), fallback=False, liveness_bias=model.liveness_bias, problem=problem,
     )
+
+
+_PACKED_FIELDS = ("levels", "beta_bar_u_per_obstacle", "cvar", "h_k", "delta", "rhs", "cvar_true", "cvar_dist",
+                  "margin", "r_safe")
+"""The rows of :func:`decide`'s packed per-obstacle array: the kernel's (``kernels.sound.O_*``), then r_safe."""
 
 
 def _problem(model: StepModel, out: KernelOutput, env: int, c: np.ndarray) -> LinearizedProblem:
