@@ -49,6 +49,8 @@ from typing import Any
 
 import numpy as np
 
+from . import kernels
+
 SCORES = ("egocentric", "isotropic")
 """Nonconformity scores of :class:`Calibrator` (module docstring, step 1)."""
 APPLIES = ("radius", "shift")
@@ -165,8 +167,6 @@ class Calibrator:
         Returns:
             The calibrated arrays and what the step measured (:class:`CalibrationStep`).
         """
-        from . import kernels
-
         b, r, n_samples = samples.shape[:3]
         st = self._state
         if st is None or st.samples.shape != samples.shape:
@@ -176,12 +176,11 @@ class Calibrator:
         radius, miss, score = np.empty((b, r)), np.empty((b, r)), np.empty((b, r))
         args = (robot_xy, position, np.ascontiguousarray(in_range), np.ascontiguousarray(samples))
         if kernels.use_compiled(compiled):
-            from .kernels.calibration import update
-
             s = self.settings
-            update(*args, st.valid, st.samples, st.position, st.radius, st.q, st.loss, st.pooled_q, st.pooled_loss,
-                   st.robot, st.started, self._rates, s.alpha, s.max_radius, s.initial, BANK_DISCOUNT,
-                   RESPAWN_JUMP, s.score == "egocentric", radius, miss, score)
+            _calibration_kernels().update(
+                *args, st.valid, st.samples, st.position, st.radius, st.q, st.loss, st.pooled_q, st.pooled_loss,
+                st.robot, st.started, self._rates, s.alpha, s.max_radius, s.initial, BANK_DISCOUNT, RESPAWN_JUMP,
+                s.score == "egocentric", radius, miss, score)
         else:
             self._update_reference(*args, radius, miss, score)
         out_samples, out_obstacles = self._apply(samples, obstacles, robot_xy, radius, in_range)
@@ -243,6 +242,19 @@ class Calibrator:
         return samples + q[..., None, None] * unit, obstacles
 
 
+def _calibration_kernels() -> Any:
+    """:mod:`safety_filter.kernels.calibration`, imported on first use (numba loads only when a kernel runs)."""
+    global _KCALIBRATION
+    if _KCALIBRATION is None:
+        from .kernels import calibration
+
+        _KCALIBRATION = calibration
+    return _KCALIBRATION
+
+
+_KCALIBRATION: Any = None
+
+
 def _pinball(e: np.ndarray, q: np.ndarray, alpha: float) -> np.ndarray:
     """Pinball loss of radius ``q`` at the (1 - alpha) quantile for scores ``e`` [m]."""
     return np.where(e > q, (1.0 - alpha) * (e - q), alpha * (q - e))
@@ -274,7 +286,8 @@ def calibrate_observation(calibrator: Calibrator, observation: Mapping[str, Any]
     shapes_ok = (robot.ndim == 2 and robot.shape[1] >= 2 and obstacles.ndim == 3 and obstacles.shape[2] == 5
                  and mask.shape == obstacles.shape[:2] and samples.ndim == 4 and samples.shape[:2] == mask.shape
                  and samples.shape[3] == 2 and robot.shape[0] == obstacles.shape[0])
-    finite = shapes_ok and all(np.isfinite(a).all() for a in (robot, obstacles, mask, samples))
+    flat = (robot.ravel(), obstacles.ravel(), mask.ravel(), samples.ravel())
+    finite = shapes_ok and bool(np.isfinite(np.concatenate(flat)).all())  # one check of the four
     if not finite:
         return dict(observation), _nan_step(mask if shapes_ok else None)
     step = calibrator.step(robot, obstacles, mask == 1, samples)
