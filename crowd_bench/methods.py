@@ -385,8 +385,9 @@ def build(method: Method | str, settings: dict[str, Any]) -> Built:
         return _build_learned_risk(m, env)
     policy = make_policy(m.policy, env)
     if m.filter is not None:
-        from safety_filter import SafetyFilterWrapper
+        from safety_filter import SafetyFilterWrapper, kernels
 
+        kernels.set_compile_mode("block")  # every step of a benchmark on one engine, whatever the cache holds
         env = SafetyFilterWrapper(env, m.filter, record_time=True, **dict(m.filter_options))  # step time metric
     return Built(env, policy)
 

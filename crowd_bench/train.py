@@ -141,8 +141,10 @@ def make_raw_env(overrides: dict[str, Any], filter_preset: FilterSpec = None,
     if filter_preset and risk is not None:
         return risk.wrap(env, filter_preset)
     if filter_preset:
+        from safety_filter import kernels
         from safety_filter.wrappers import SafetyFilterWrapper  # optional, imported only when asked for
 
+        kernels.set_compile_mode("block")  # every training step on one engine, whatever the cache holds
         env = SafetyFilterWrapper(env, filter_preset)
     return env
 
@@ -189,8 +191,10 @@ def make_native_vec_env(overrides: dict[str, Any], n_envs: int, filter_preset: F
         venv = risk.wrap_vector(venv, filter_preset)
     else:
         if filter_preset:
+            from safety_filter import kernels
             from safety_filter.vector import SafetyFilterVectorWrapper
 
+            kernels.set_compile_mode("block")  # every training step on one engine, whatever the cache holds
             venv = SafetyFilterVectorWrapper(venv, filter_preset)
         unit = np.ones(2, np.float32)
         venv = gym.wrappers.vector.RescaleAction(venv, -unit, unit)

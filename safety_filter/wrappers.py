@@ -31,7 +31,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from . import barriers
+from . import barriers, kernels
 from .action_units import ActionMap, env_action_map
 from .batch import BatchInfo
 from .config import DEFAULT_PRESET, FilterConfig
@@ -69,6 +69,9 @@ def filter_for(preset_or_config: str | FilterConfig | SafetyFilter, dynamics: Li
                **overrides: Any) -> SafetyFilter:
     """A filter with the env's robot model ``dynamics``; a ready filter must already have it.
 
+    The filter's config is announced to :func:`safety_filter.kernels.expect`: on an empty compilation cache
+    the wrapper's first steps run on the reference engine while its kernels compile in the background.
+
     Raises:
         ValueError: a ready filter with another robot model (kind, ``dt`` or limits), or overrides
             given together with a ready filter.
@@ -77,8 +80,11 @@ def filter_for(preset_or_config: str | FilterConfig | SafetyFilter, dynamics: Li
         if overrides:
             raise ValueError("overrides cannot be combined with a ready SafetyFilter")
         check_same_robot(preset_or_config.dynamics, dynamics, what)
-        return preset_or_config
-    return SafetyFilter(preset_or_config, dynamics, **overrides)
+        sf = preset_or_config
+    else:
+        sf = SafetyFilter(preset_or_config, dynamics, **overrides)
+    kernels.expect(sf.config)
+    return sf
 
 
 def follow_robot(current: SafetyFilter, dynamics: LinearDynamics, owned: bool, what: str) -> SafetyFilter:

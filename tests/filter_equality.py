@@ -62,7 +62,7 @@ def assert_batch_equals_single_steps(sf: SafetyFilter, batch: dict[str, np.ndarr
 @contextmanager
 def compiled_path(enabled: bool) -> Iterator[None]:
     """Run the block on the compiled path (True) or the numpy reference path (False); the default is restored."""
-    saved = kernels.use_compiled()
+    saved = kernels.compiled_default()
     kernels.set_compiled(enabled)
     try:
         yield

@@ -18,7 +18,14 @@ Each kernel is compiled on its first call (only the kernels a preset uses are ev
 disk (``cache=True``); :func:`warmup` compiles (or loads) every kernel on tiny inputs, and
 ``python -m safety_filter.kernels`` compiles what a preset needs by running its first filtered steps (the
 set-up script runs it). A process that compiles (rather than loads) a kernel says so once, in one line on
-stderr (:data:`COMPILE_NOTICE`): on an empty cache the first filtered step takes a minute or more.
+stderr (:data:`COMPILE_NOTICE`): on an empty cache that takes a minute or more.
+
+The first run on an empty cache (:mod:`.background`): the interactive wrappers announce their filter's config
+(:func:`expect`); until its kernels are in the cache, :func:`use_compiled` answers False (the reference
+engine runs) while a child process compiles them, then True. This is the only place where "not compiled yet"
+turns into the reference engine. :func:`set_compile_mode` (``"block"``, or ``CROWD_CVAR_COMPILE=block``)
+compiles in the process instead, for runs whose records must not depend on timing (the benchmark harness, the
+tests); :func:`wait_until_compiled` blocks until the switch.
 """
 
 from __future__ import annotations
@@ -29,6 +36,8 @@ import sys
 from typing import Any
 
 import numpy as np
+
+from . import background
 
 # numba is a dependency; without it the numpy reference path still works. It is imported only when
 # a kernel module is first used, which keeps ``import safety_filter`` light.
@@ -76,6 +85,10 @@ def notice_compilation() -> None:
 def use_compiled(compiled: bool | None = None) -> bool:
     """Whether the compiled path runs: ``compiled`` if given (and numba is installed), else the default.
 
+    The default is False, whatever :func:`set_compiled` said, while the kernels of a config announced by
+    :func:`expect` compile in the background (:func:`.background.ready`); to save and restore the setting
+    itself use :func:`compiled_default`.
+
     Args:
         compiled: True / False to force a path for one call, None for the module default.
 
@@ -83,10 +96,36 @@ def use_compiled(compiled: bool | None = None) -> bool:
         TypeError: ``compiled`` is not None, True or False.
     """
     if compiled is None:
-        return _state["compiled"]
+        return _state["compiled"] and (not background.PENDING or background.ready())
     if not isinstance(compiled, bool):
         raise TypeError(f"compiled = {compiled!r} is not allowed; use None, True or False")
     return compiled and NUMBA_AVAILABLE
+
+
+def compiled_default() -> bool:
+    """The module default of :func:`set_compiled` (whether or not the kernels are compiled yet)."""
+    return _state["compiled"]
+
+
+def expect(config: Any) -> None:
+    """Announce a filter config this process will run (a wrapper does): see :func:`.background.expect`."""
+    if _state["compiled"]:
+        background.expect(config)
+
+
+def set_compile_mode(mode: str) -> None:
+    """``"background"`` (the default) or ``"block"``: see :func:`.background.set_mode`."""
+    background.set_mode(mode)
+
+
+def compile_mode() -> str:
+    """The compile mode (``CROWD_CVAR_COMPILE`` or :func:`set_compile_mode`)."""
+    return background.mode()
+
+
+def wait_until_compiled(timeout: float | None = None) -> bool:
+    """Block until the announced configs' kernels are compiled: see :func:`.background.wait_until_compiled`."""
+    return background.wait_until_compiled(timeout)
 
 
 def set_compiled(enabled: bool) -> None:
@@ -124,5 +163,6 @@ def warmup() -> None:
     sound.warmup()
 
 
-__all__ = ["COMPILE_NOTICE", "ENV_VAR", "NUMBA_AVAILABLE", "kernel_array", "notice_compilation", "set_compiled",
-           "use_compiled", "warmup"]
+__all__ = ["COMPILE_NOTICE", "ENV_VAR", "NUMBA_AVAILABLE", "compile_mode", "compiled_default", "expect",
+           "kernel_array", "notice_compilation", "set_compile_mode", "set_compiled", "use_compiled",
+           "wait_until_compiled", "warmup"]

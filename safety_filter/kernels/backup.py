@@ -150,7 +150,7 @@ def horizon(position, velocity, controls, ov, center, r_safe, reach, active, pol
                 elif code == GAP:
                     tx, ty = max_speed * gx, max_speed * gy
                 px, py, vx, vy = p1x, p1y, v1x, v1y
-                low = _clearance(px, py, 0, dt, ov[b], center[b], reach[b], active[b])
+                low = _clearance(px, py, np.intp(0), dt, ov[b], center[b], reach[b], active[b])
                 for j in range(1, steps + 1):
                     ux = _track(vx, tx, accel, max_accel, max_speed, dt)
                     uy = _track(vy, ty, accel, max_accel, max_speed, dt)

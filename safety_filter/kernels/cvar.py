@@ -15,6 +15,11 @@ from . import notice_compilation
 
 notice_compilation()  # every kernel module imports this one: one stderr line when this process compiles a kernel
 
+WEIGHTED = np.bool_(False)
+"""``uniform=False`` where a kernel passes it to another one: a typed constant. numba compiles a kernel once per
+argument type, and a bare ``False`` (or ``0``) is typed as that very constant (a literal), so it would compile the
+callee once more beside its ``bool`` (``int64``) version; ``np.bool_`` / ``np.intp`` constants keep one signature."""
+
 SMALL = 32
 """Rows up to this length are sorted by insertion (stable, no allocation); longer ones by merge sort."""
 
@@ -71,7 +76,7 @@ def cvar_rows(values: np.ndarray, weights: np.ndarray, beta: np.ndarray) -> np.n
         for j in range(L):
             v[j] = values[i, order[j]]
             w[j] = weights[i, order[j]]
-        out[i] = cvar_sorted_row(v, w, beta[i], False)
+        out[i] = cvar_sorted_row(v, w, beta[i], WEIGHTED)
     return out
 
 

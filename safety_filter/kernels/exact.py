@@ -191,7 +191,7 @@ def _box_lines(lo: np.ndarray, hi: np.ndarray, cap: int):
     nx[:4] = np.array([1.0, -1.0, 0.0, 0.0])
     ny[:4] = np.array([0.0, 0.0, 1.0, -1.0])
     d[0], d[1], d[2], d[3] = hi[0], -lo[0], hi[1], -lo[1]
-    return nx, ny, d, 4
+    return nx, ny, d, np.intp(4)
 
 
 @numba.njit(cache=True)
@@ -317,7 +317,7 @@ def solve(
     nx, ny, d, m = _box_lines(lo, hi, 4 + count + 2 * n)
     if count > 0:
         nx, ny, d, m, x, y, stop = _cut_and_project(af, gxf, gyf, pf, L, uniform, c, tol_c, levels, pool_ob, pool_fl,
-                                                    0, count, nx, ny, d, m, w, target, lo, hi)
+                                                    np.intp(0), count, nx, ny, d, m, w, target, lo, hi)
         if stop:
             return np.array([u0, u1]), INFEASIBLE, 0, np.inf, cv, pool_ob, pool_fl, count
         u0, u1 = x, y

@@ -32,12 +32,14 @@ import numba
 import numpy as np
 
 from . import exact, search
-from .cvar import beta_bar_rows, cvar_sorted_row, stable_argsort
+from .cvar import WEIGHTED, beta_bar_rows, cvar_sorted_row, stable_argsort
 from .step import _linspace, barrier_xy
 
 BARRIER_CODES = {"distance": 0, "zone": 2, "closing_zone": 3}
 """Barrier kinds of the barrier family with a compiled evaluation (``FilterConfig.barrier`` -> code)."""
 DISTANCE, ZONE, CLOSING_ZONE = 0, 2, 3
+DISTANCE_CODE = np.intp(DISTANCE)
+"""``DISTANCE`` where a kernel passes it to another one (typed: one signature, see :data:`.cvar.WEIGHTED`)."""
 MODE_CODES = {"closest": 0, "endpoint": 1}
 """Look-ahead modes (``FilterConfig.lookahead_mode`` -> code)."""
 ENDPOINT = 1
@@ -245,7 +247,7 @@ def _cvar_of(h, w, level, v, ws, order) -> float:
     for j in range(h.shape[0]):
         v[j] = h[order[j]]
         ws[j] = w[order[j]]
-    return cvar_sorted_row(v, ws, level, False)
+    return cvar_sorted_row(v, ws, level, WEIGHTED)
 
 
 @numba.njit(cache=True)
@@ -309,7 +311,7 @@ def _holds(a, gx, gy, w, c, levels, declared, u0, u1, certify_tol, contact_floor
     if not contact_floor:
         n = declared.shape[0]
         cd = np.empty(n)
-        _true_cvar(u0, u1, DISTANCE, 0.0, mode, 0.0, 0.0, 1.0, smp, w, ov, r2, r2, p0, v0, bp, bv, declared, cd)
+        _true_cvar(u0, u1, DISTANCE_CODE, 0.0, mode, 0.0, 0.0, 1.0, smp, w, ov, r2, r2, p0, v0, bp, bv, declared, cd)
         for i in range(n):
             if not cd[i] >= -certify_tol:
                 return False
@@ -341,7 +343,7 @@ def _certify(u0, u1, fam, code, horizon, mode, shift, bw, kappa, smp, w, ov, r2,
                 cvar_true[i] = cv[i]
             if not m >= -tol * (1.0 + abs(rhs)):
                 ok = False
-    _true_cvar(u0, u1, DISTANCE, 0.0, mode, 0.0, 0.0, kappa, smp, w, ov, r2, scale, p0, v0, bp, bv, declared,
+    _true_cvar(u0, u1, DISTANCE_CODE, 0.0, mode, 0.0, 0.0, kappa, smp, w, ov, r2, scale, p0, v0, bp, bv, declared,
                cvar_dist)
     for i in range(n):
         if not cvar_dist[i] >= -tol:
@@ -384,11 +386,11 @@ def _grid_margins(fam, code, horizon, mode, shift, bw, kappa, smp, w, ov, r2, sc
                     px, py = pn0 - smp[i, j, 0], pn1 - smp[i, j, 1]
                     qx, qy = lookahead_position(px, py, vx, vy, horizon, mode)
                     hb[j] = _value_at(code, qx, qy, vx, vy, kappa, r2[i], scale[i])
-                    hg[j] = _value_at(DISTANCE, qx, qy, vx, vy, kappa, r2[i], scale[i])
+                    hg[j] = _value_at(DISTANCE_CODE, qx, qy, vx, vy, kappa, r2[i], scale[i])
                     if bw != 0.0:
                         sx, sy = lookahead_position(px + shift * vx, py + shift * vy, vx, vy, horizon, mode)
                         hb[j] = _value_at(code, sx, sy, vx, vy, kappa, r2[i], scale[i]) - bw * hb[j]
-                        hg[j] = _value_at(DISTANCE, sx, sy, vx, vy, kappa, r2[i], scale[i]) - bw * hg[j]
+                        hg[j] = _value_at(DISTANCE_CODE, sx, sy, vx, vy, kappa, r2[i], scale[i]) - bw * hg[j]
                     hc[j] = px * px + py * py - r2[i]
                 for f in range(nf):
                     if fam[f] == FAMILY_BARRIER:
@@ -398,14 +400,14 @@ def _grid_margins(fam, code, horizon, mode, shift, bw, kappa, smp, w, ov, r2, sc
                     else:
                         continue  # the contact family: below, with the contact check
                     rhs = c[f * n + i]
-                    m = min(m, cvar_sorted_row(v, ws, row_levels[f * n + i], False) - rhs + tol * (1.0 + abs(rhs)))
+                    m = min(m, cvar_sorted_row(v, ws, row_levels[f * n + i], WEIGHTED) - rhs + tol * (1.0 + abs(rhs)))
                 _sorted_values(hc, w[i], v, ws, order)
                 for f in range(nf):
                     if fam[f] == FAMILY_CONTACT:
                         rhs = c[f * n + i]
-                        m = min(m, cvar_sorted_row(v, ws, row_levels[f * n + i], False) - rhs
+                        m = min(m, cvar_sorted_row(v, ws, row_levels[f * n + i], WEIGHTED) - rhs
                                 + tol * (1.0 + abs(rhs)))
-                m = min(m, cvar_sorted_row(v, ws, declared[i], False) + tol)
+                m = min(m, cvar_sorted_row(v, ws, declared[i], WEIGHTED) + tol)
             margins[gi * k + gj] = m
     return margins
 
@@ -421,13 +423,14 @@ def _search(a, gx, gy, w, uniform, c, lo, hi, target, fam, bb, fparams, iparams)
     max_iter = 50 + 4 * rows
     if iparams[I_FIXED] != 0:
         levels = np.empty(rows)
-        _row_levels(fam, fparams[F_BETA], bb, True, fparams[F_BETA], beta_u, levels)
-        r = exact.solve(a, gx, gy, w, uniform, c, levels, lo, hi, target, tol, max_iter, pool_ob, pool_fl, 0, False)
+        _row_levels(fam, fparams[F_BETA], bb, np.bool_(True), fparams[F_BETA], beta_u, levels)
+        r = exact.solve(a, gx, gy, w, uniform, c, levels, lo, hi, target, tol, max_iter, pool_ob, pool_fl, np.intp(0),
+                        False)
         return r[0][0], r[0][1], r[1] == exact.SOLVED, fparams[F_BETA], 1, r[1] == exact.MAX_ITERATIONS
     floor, cap = np.empty(rows), np.empty(rows)
     _row_bounds(fam, bb, beta_u, floor, cap)
     res = search.search_rows(a, gx, gy, w, uniform, c, lo, hi, target, tol, max_iter, cap, floor, iparams[I_KIND],
-                             fparams[F_BISECTION_TOL], iparams[I_NUM_CANDIDATES], pool_ob, pool_fl, 0)
+                             fparams[F_BISECTION_TOL], iparams[I_NUM_CANDIDATES], pool_ob, pool_fl, np.intp(0))
     beta = res[5] if res[6] else bb.max()
     return res[0][0], res[0][1], res[6], beta, res[7], res[8]
 
@@ -513,7 +516,7 @@ def _polish(u0, u1, beta, bb, levels, declared, a, gx, gy, solves, fam, smp, w, 
         pool_ob = np.empty(32, dtype=np.intp)
         pool_fl = np.empty((32, L), dtype=np.intp)
         r = exact.solve(a, gx, gy, wk, uniform, c, levels, lo, hi, target, fparams[F_TOL], 50 + 4 * rows, pool_ob,
-                        pool_fl, 0, False)
+                        pool_fl, np.intp(0), False)
         if r[1] == exact.MAX_ITERATIONS:
             return False, u0, u1, beta, bb, a, gx, gy, u0, u1, solves, True, STATUS_INFEASIBLE
         if r[1] != exact.SOLVED:
@@ -550,7 +553,7 @@ def _family_rhs(fam, code, T, mode, kappa, shift, bw, g1, g2, px, py, vx, vy, r2
                 c[f * n + q] = g1 * h_kq
         elif fam[f] == FAMILY_GUARANTEE:
             if bw != 0.0:
-                c[f * n + q] = g2 * (_look_value(DISTANCE, px + shift * vx, py + shift * vy, vx, vy, T, mode,
+                c[f * n + q] = g2 * (_look_value(DISTANCE_CODE, px + shift * vx, py + shift * vy, vx, vy, T, mode,
                                                  kappa, r2q, scale_q) - bw * hd_now)
             else:
                 c[f * n + q] = g1 * hd_now
@@ -675,7 +678,7 @@ def _write_found(b, rows_b, u0, u1, beta, bb, a, gx, gy, fam, smp, w, ov, r2, sc
     _row_levels(fam, beta, bb, iparams[I_FIXED] != 0, fparams[F_BETA], fparams[F_BETA_U], levels)
     declared = levels[:n].copy()
     cv_lin = np.empty(n)
-    exact.cvar_at(a[:n], gx[:n], gy[:n], w, False, c[:n], declared, u0, u1, cv_lin)
+    exact.cvar_at(a[:n], gx[:n], gy[:n], w, WEIGHTED, c[:n], declared, u0, u1, cv_lin)
     cvt, cvd, mg = np.empty(n), np.empty(n), np.empty(n)
     certified = _certify(u0, u1, fam, code, T, mode, fparams[F_SHIFT], fparams[F_BASE_WEIGHT], fparams[F_KAPPA], smp,
                          w, ov, r2, scale, p0, v0, bp, bv, c, levels, declared, fparams[F_CERTIFY_TOL], cvt, cvd, mg)

@@ -18,7 +18,7 @@ import numba
 import numpy as np
 
 from . import batch as kbatch
-from .cvar import cvar_sorted_row, stable_argsort
+from .cvar import WEIGHTED, cvar_sorted_row, stable_argsort
 
 BARRIER_CODES = {"distance": 0, "cone": 1, "zone": 2}
 """Barrier kinds with a compiled element-wise evaluation (``FilterConfig.barrier`` -> code)."""
@@ -110,7 +110,7 @@ def _true_margin(code, b, rows, samples, w, obstacles, r_safe, scale, p0, v0, bp
         for j in range(L):
             v[j] = h[order[j]]
             ws[j] = w[q, order[j]]
-        margin = min(margin, cvar_sorted_row(v, ws, levels[q], False) - c[q])
+        margin = min(margin, cvar_sorted_row(v, ws, levels[q], WEIGHTED) - c[q])
     return margin
 
 
@@ -144,12 +144,12 @@ def _certify_env(code, b, rows, samples, w, obstacles, r_safe, scale, p0, v0, bp
         for j in range(L):
             v[j] = h[order[j]]
             ws[j] = w[q, order[j]]
-        cv_true = cvar_sorted_row(v, ws, levels[q], False)
+        cv_true = cvar_sorted_row(v, ws, levels[q], WEIGHTED)
         stable_argsort(hd, order)
         for j in range(L):
             v[j] = hd[order[j]]
             ws[j] = w[q, order[j]]
-        cv_dist = cvar_sorted_row(v, ws, levels[q], False)
+        cv_dist = cvar_sorted_row(v, ws, levels[q], WEIGHTED)
         out_obstacle[O_CVAR_TRUE, b, r] = cv_true
         out_obstacle[O_CVAR_DIST, b, r] = cv_dist
         if not (cv_true - c[q] >= -tol * (1.0 + abs(c[q])) and cv_dist >= -tol):
