@@ -42,7 +42,8 @@ bit-identical to one that does not. Runs whose records must be reproducible use 
 (:func:`set_mode`, or ``CROWD_CVAR_COMPILE=block``): the first compiled call compiles in the process, as
 without this module. The benchmark harness (``crowd_bench``) sets it; so do the tests. :func:`wait_until_compiled`
 blocks a process in the background mode until it has switched. :class:`~safety_filter.SafetyFilter` used
-directly (without a wrapper) never takes the background path.
+directly (without a wrapper) announces nothing: alone in a process, it compiles there (the switch is per process:
+while a wrapper's kernels compile, every filter of the process runs on the reference engine).
 """
 
 from __future__ import annotations
