@@ -51,6 +51,7 @@ range) and ``backup_replaced`` (the layer replaced the engine's control) report 
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Mapping
 from dataclasses import dataclass
 from time import perf_counter
@@ -58,7 +59,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from .certify import Certificate, certify, distance_cvar, family_cvar, tolerance
+from .certify import certify, distance_cvar, family_cvar, tolerance
 from .config import BACKUP_POLICIES as POLICIES
 from .dynamics import DoubleIntegrator, LinearDynamics, SingleIntegrator
 from .problem import Scene
@@ -73,6 +74,9 @@ GAP_RANGE = 3.0
 """Obstacles whose surface gap exceeds this [m] do not bound the ``"gap"`` policy's heading."""
 _CHUNK = 24
 """Candidates whose first step is certified together (the nearest passing one is usually among the first)."""
+BAND = 1e-3
+"""Relative band of the compiled first-step check: a verdict that the tolerance ``certify_tol`` grown or shrunk by
+this fraction would change is decided by the numpy check (:func:`escape_compiled`)."""
 _HEADINGS = 2.0 * np.pi * np.arange(GAP_HEADINGS) / GAP_HEADINGS
 INFO_FIELDS = ("backup_policy", "backup_margin", "backup_replaced")
 """The ``FilterInfo`` fields the backup layer fills (above the step engines)."""
@@ -344,7 +348,9 @@ class Escape:
         passed: it passes both checks (certified first step, horizon margin above ``clearance``).
         policy: its backup (index into the policies), -1 where it does not pass the horizon check.
         margin: its horizon margin [m].
-        certificate: :func:`safety_filter.certify.certify` at ``u`` with the engine's families.
+        certified: the verdict of :func:`safety_filter.certify.certify` at ``u`` with the engine's families.
+        cvar_true, cvar_dist: that certificate's ``cvar_true`` and ``cvar_dist``, (N,).
+        cert_margin: its margins, the smallest over the families, (N,).
         violation: the relaxation the true constraints need at ``u`` (0 where they hold).
         index: the observation rows of the N in-range obstacles, (N,).
         intervened: ``u`` differs from the clipped nominal.
@@ -354,10 +360,30 @@ class Escape:
     passed: bool
     policy: int
     margin: float
-    certificate: Certificate
+    certified: bool
+    cvar_true: np.ndarray
+    cvar_dist: np.ndarray
+    cert_margin: np.ndarray
     violation: float
     index: np.ndarray
     intervened: bool
+
+
+@dataclass(frozen=True)
+class Search:
+    """What the search of one env starts from (both engines): the prepared step, its families, the candidates.
+
+    Attributes:
+        model: the engine's prepared step (``SafetyFilter.prepare``) of the env.
+        families: the engine's constraint families at its level and caps (:func:`engine_families`).
+        crowd: the in-range rows as the horizon check sees them (a batch of one).
+        candidates: (G, 2), nearest the engine's control first (stable order).
+    """
+
+    model: Any
+    families: tuple[ConstraintFamily, ...]
+    crowd: Crowd
+    candidates: np.ndarray
 
 
 def _first_step_ok(sf: SafetyFilter, scene: Scene, barrier: Any, families: tuple[ConstraintFamily, ...],
@@ -396,8 +422,37 @@ def engine_families(sf: SafetyFilter, model: Any, beta_k: float, caps: np.ndarra
     return step.families(float(beta_k), np.asarray(caps, dtype=float))
 
 
+def search_inputs(sf: SafetyFilter, settings: BackupSettings, observation: Mapping[str, Any], u_nominal: np.ndarray,
+                  u_engine: np.ndarray, beta_k: float, caps_rows: np.ndarray, compiled: bool = False) -> Search:
+    """The prepared step, families and candidates of :func:`escape` (arguments as there).
+
+    ``compiled``: the candidates from :func:`safety_filter.kernels.backup.candidates` (robot models of
+    :mod:`safety_filter.dynamics` only), else from :func:`safety_filter.fallback.candidates`; the same arrays.
+    """
+    from .fallback import candidates
+
+    model = _prepared(sf, observation, u_nominal)
+    scene, barrier = model.scene, model.barrier
+    families = engine_families(sf, model, beta_k, caps_rows[scene.index])
+    crowd = Crowd.from_scene(scene, barrier.r_safe, settings.risk)
+    box = (model.lower, model.upper)
+    first = np.clip(first_controls(sf.dynamics, crowd, settings)[0], *box)
+    if compiled:
+        from .kernels import backup as kbackup
+
+        _, hz_i, hz_f = _kernel_settings(sf.dynamics, settings)
+        cand = np.empty((settings.grid ** 2 + 2 + first.shape[0], 2))
+        f64 = functools.partial(np.ascontiguousarray, dtype=float)
+        kbackup.candidates(f64(scene.velocity), f64(box[0]), f64(box[1]), f64(u_engine), first, settings.grid, hz_i,
+                           hz_f, cand)
+        return Search(model, families, crowd, cand)
+    cand = np.concatenate([candidates(sf.dynamics, scene.velocity, box, u_engine, settings.grid), first])
+    cand = cand[np.argsort(np.sum((cand - u_engine) ** 2, axis=1), kind="stable")]
+    return Search(model, families, crowd, cand)
+
+
 def escape(sf: SafetyFilter, settings: BackupSettings, observation: Mapping[str, Any], u_nominal: np.ndarray,
-           u_engine: np.ndarray, beta_k: float, caps_rows: np.ndarray) -> Escape:
+           u_engine: np.ndarray, beta_k: float, caps_rows: np.ndarray, compiled: bool | None = None) -> Escape:
     """Steps 3-4 of the module docstring for one env whose engine control failed.
 
     Args:
@@ -408,19 +463,31 @@ def escape(sf: SafetyFilter, settings: BackupSettings, observation: Mapping[str,
         u_engine: the engine's control, shape (2,).
         beta_k: the engine's reported risk level.
         caps_rows: its ``beta_bar_u`` per observation row, (R,).
+        compiled: the compiled search (:func:`escape_compiled`, where it supports the robot model and the
+            families), the numpy reference (:func:`escape_reference`, False) or the default of
+            :func:`safety_filter.kernels.use_compiled` (None). Both choose the same control and report the same.
     """
-    from .fallback import candidates
+    from . import kernels
 
-    model = _prepared(sf, observation, u_nominal)
+    use = kernels.use_compiled(compiled) and type(sf.dynamics) in (DoubleIntegrator, SingleIntegrator)
+    inputs = search_inputs(sf, settings, observation, u_nominal, u_engine, beta_k, caps_rows, use)
+    if use:
+        done = escape_compiled(sf, settings, inputs)
+        if done is not None:
+            return done
+    return escape_reference(sf, settings, inputs)
+
+
+def escape_reference(sf: SafetyFilter, settings: BackupSettings, inputs: Search) -> Escape:
+    """The numpy search of :func:`escape`: the horizon of every candidate, then the first step of those that pass.
+
+    The horizon check on :func:`horizon` (its own default engine), the first step nearest first in chunks of
+    :data:`_CHUNK`, the certificate at the executed control.
+    """
+    model, families, cand = inputs.model, inputs.families, inputs.candidates
     scene, barrier = model.scene, model.barrier
-    families = engine_families(sf, model, beta_k, caps_rows[scene.index])
     levels = families[0].levels
-    crowd = Crowd.from_scene(scene, barrier.r_safe, settings.risk)
-    box = (model.lower, model.upper)
-    cand = np.concatenate([candidates(sf.dynamics, scene.velocity, box, u_engine, settings.grid),
-                           np.clip(first_controls(sf.dynamics, crowd, settings)[0], *box)])
-    cand = cand[np.argsort(np.sum((cand - u_engine) ** 2, axis=1), kind="stable")]
-    hz = horizon(sf.dynamics, crowd, cand[None], settings)
+    hz = horizon(sf.dynamics, inputs.crowd, cand[None], settings)
     margin, policy = hz.margin[0], hz.policy[0]
     found = -1
     ahead = np.flatnonzero(policy >= 0)  # the horizon passes: certify the first step, nearest first, in chunks
@@ -435,23 +502,154 @@ def escape(sf: SafetyFilter, settings: BackupSettings, observation: Mapping[str,
     cert = certify(barrier, families, scene, sf.dynamics, u, scene.samples, scene.weights, levels,
                    sf.config.certify_tol)
     violation = max(0.0, max(float(np.max(-m)) for m in cert.margins))
-    return Escape(u, found >= 0 and cert.certified, int(policy[i]), float(margin[i]), cert, violation,
+    return Escape(u, found >= 0 and cert.certified, int(policy[i]), float(margin[i]), bool(cert.certified),
+                  cert.cvar_true, cert.cvar_dist, np.min(np.stack(cert.margins), axis=0), violation,
+                  scene.index.copy(), bool(np.max(np.abs(u - model.u_clipped)) > 1e-9))
+
+
+def _kernel_families(families: tuple[ConstraintFamily, ...], kappa: float,
+                     tol: float) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """The families as :func:`safety_filter.kernels.backup.search` reads them: ``(fam_i, fam_f, cert_f)``.
+
+    None where the kernel does not evaluate them as :func:`safety_filter.certify.family_cvar` does (a barrier
+    kind or look-ahead mode without a compiled case, a drift without its base weight or the reverse): the
+    reference search runs.
+    """
+    from .kernels import backup as kbackup
+    from .kernels import sound as ksound
+
+    fam_i = np.zeros((len(families), 2), dtype=np.intp)
+    fam_f = np.zeros((len(families), 3))
+    for f, fam in enumerate(families):
+        mode = ksound.MODE_CODES.get(fam.mode, -1) if fam.horizon > 0 else 0
+        if fam.kind not in ksound.BARRIER_CODES or mode < 0 or (fam.shift != 0.0) != (fam.base_weight != 0.0):
+            return None
+        fam_i[f, kbackup.FI_KIND], fam_i[f, kbackup.FI_MODE] = ksound.BARRIER_CODES[fam.kind], mode
+        fam_f[f, kbackup.FF_HORIZON], fam_f[f, kbackup.FF_SHIFT] = fam.horizon, fam.shift
+        fam_f[f, kbackup.FF_BASE_WEIGHT] = fam.base_weight
+    cert_f = np.zeros(3)
+    cert_f[kbackup.CF_KAPPA], cert_f[kbackup.CF_TOL], cert_f[kbackup.CF_BAND] = kappa, tol, BAND
+    return fam_i, fam_f, cert_f
+
+
+@functools.lru_cache(maxsize=64)
+def _kernel_settings(dynamics: LinearDynamics, settings: BackupSettings) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(codes, hz_i, hz_f)`` of :mod:`safety_filter.kernels.backup` for the robot model and the layer's settings.
+
+    Cached (both are frozen); the arrays are read only.
+    """
+    from .kernels import backup as kbackup
+
+    hz_i = np.zeros(2, dtype=np.intp)
+    hz_i[kbackup.HZ_STEPS], hz_i[kbackup.HZ_ACCEL] = settings.steps, dynamics.control == "acceleration"
+    hz_f = np.zeros(5)
+    hz_f[[kbackup.HZ_DT, kbackup.HZ_MAX_ACCEL, kbackup.HZ_MAX_SPEED, kbackup.HZ_GAP_RANGE, kbackup.HZ_CLEARANCE]] = (
+        float(dynamics.dt), float(getattr(dynamics, "max_accel", 0.0)), float(dynamics.max_speed), GAP_RANGE,
+        settings.clearance)
+    return settings.codes, hz_i, hz_f
+
+
+def escape_compiled(sf: SafetyFilter, settings: BackupSettings, inputs: Search) -> Escape | None:
+    """The compiled search of :func:`escape` (:func:`safety_filter.kernels.backup.search`), one kernel call.
+
+    The candidates nearest first, each checked on the horizon, then, where it passes, on the first step; the loop
+    stops at the first passing both (the control :func:`escape_reference` chooses). A first-step verdict within
+    the band :data:`BAND` of the tolerance is left to the numpy check (:func:`_first_step_ok`), and so is the
+    certificate's verdict at a control that passes neither: the verdicts are the reference's whatever the last bits
+    of the kernel's arithmetic. None where the kernel does not support the robot model or the families.
+    """
+    from .kernels import backup as kbackup
+
+    model, families, crowd, cand = inputs.model, inputs.families, inputs.crowd, inputs.candidates
+    scene, barrier = model.scene, model.barrier
+    encoded = _kernel_families(families, float(barrier.kappa), float(sf.config.certify_tol))
+    if encoded is None or type(sf.dynamics) not in (DoubleIntegrator, SingleIntegrator):
+        return None
+    fam_i, fam_f, cert_f = encoded
+    n, g = scene.num_obstacles, cand.shape[0]
+    scale = np.broadcast_to(np.asarray(barrier.scale, dtype=float), (n,)).copy()
+    maps = sf.dynamics.next_maps(scene.position, scene.velocity)
+    codes, hz_i, hz_f = _kernel_settings(sf.dynamics, settings)
+    c64 = np.ascontiguousarray
+    decided = np.full(g, -1, dtype=np.int8)
+    cand_margin, cand_policy = np.empty(g), np.empty(g, dtype=np.intp)
+    out_i, out_f = np.zeros(5, dtype=np.intp), np.zeros(1)
+    cvar_true, cvar_dist, cert_margin = np.empty(n), np.empty(n), np.empty(n)
+    r_safe = np.asarray(barrier.r_safe, dtype=float)
+    levels = families[0].levels
+    f64 = functools.partial(c64, dtype=float)
+    args = (f64(scene.position), f64(scene.velocity), c64(cand), crowd.obstacle_velocity[0], crowd.center[0],
+            crowd.r_safe[0], crowd.reach[0], codes, _HEADINGS, hz_i, hz_f, fam_i, fam_f, cert_f, f64(scene.samples),
+            f64(scene.weights), r_safe ** 2, scale, f64(maps.p0), f64(maps.v0), f64(maps.Bp), f64(maps.Bv),
+            np.concatenate([f.rhs for f in families]).astype(float), np.concatenate([f.levels for f in families]),
+            f64(levels), decided)
+    start = 0
+    while True:
+        kbackup.search(*args, start, cand_margin, cand_policy, out_i, out_f, cvar_true, cvar_dist, cert_margin)
+        start = int(out_i[kbackup.SO_UNDECIDED])
+        if start < 0:
+            break
+        decided[start] = _first_step_ok(sf, scene, barrier, families, levels, cand[start:start + 1])[0]
+    i = int(out_i[kbackup.SO_CHOSEN])
+    u = cand[i].copy()
+    verdict = int(out_i[kbackup.SO_CERTIFIED])
+    certified = verdict == kbackup.PASS
+    if verdict == kbackup.UNDECIDED:
+        certified = certify(barrier, families, scene, sf.dynamics, u, scene.samples, scene.weights, levels,
+                            sf.config.certify_tol).certified
+    return Escape(u, bool(out_i[kbackup.SO_FOUND]) and certified, int(out_i[kbackup.SO_POLICY]), float(out_f[0]),
+                  bool(certified), cvar_true, cvar_dist, cert_margin, max(0.0, float(np.max(-cert_margin))),
                   scene.index.copy(), bool(np.max(np.abs(u - model.u_clipped)) > 1e-9))
 
 
 def check(sf: SafetyFilter, settings: BackupSettings, robot: np.ndarray, obstacles: np.ndarray,
-          samples: np.ndarray, weights: np.ndarray, in_range: np.ndarray, r_safe: np.ndarray,
-          u: np.ndarray) -> Horizon:
-    """The horizon check of the engine's controls ``u`` (B, 2) on padded observation arrays (B envs)."""
+          samples: np.ndarray, weights: np.ndarray, in_range: np.ndarray, r_safe: np.ndarray, u: np.ndarray,
+          compiled: bool | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """The horizon check of the engine's controls ``u`` (B, 2) on padded observation arrays (B envs).
+
+    Returns:
+        ``(margin, policy)``, (B,) each: the horizon margin [m] and the backup that attains it, -1 where the
+        margin does not exceed ``settings.clearance`` (the margin is then exact only on the reference path).
+
+    ``compiled``: one call of :func:`safety_filter.kernels.backup.check` (each rollout stopped once it cannot
+    decide the margin), the reference :func:`horizon` (False; its own default engine) or the default of
+    :func:`safety_filter.kernels.use_compiled` (None); the same backups, and the same margins where one passes.
+    """
+    from . import kernels
+
+    u = np.asarray(u, dtype=float)
+    if kernels.use_compiled(compiled) and type(sf.dynamics) in (DoubleIntegrator, SingleIntegrator):
+        from .kernels import backup as kbackup
+
+        b = u.shape[0]
+        margin, policy = np.empty(b), np.empty(b, dtype=np.intp)
+        codes, hz_i, hz_f = _kernel_settings(sf.dynamics, settings)
+        c64 = kernels.kernel_array
+        kbackup.check(c64(robot, float), c64(obstacles, float), c64(samples, float), c64(weights, float),
+                      c64(in_range, bool), c64(r_safe, float), settings.risk != "mean", c64(u), codes, _HEADINGS, hz_i,
+                      hz_f, settings.clearance, margin, policy)
+        return margin, policy
     crowd = Crowd.from_arrays(robot, obstacles, samples, weights, r_safe, in_range, settings.risk)
-    return horizon(sf.dynamics, crowd, np.asarray(u, dtype=float)[:, None], settings)
+    hz = horizon(sf.dynamics, crowd, u[:, None], settings)
+    return hz.margin[:, 0], hz.policy[:, 0]
+
+
+_SETTINGS: dict[int, tuple[Any, float, BackupSettings]] = {}
 
 
 def settings_of(sf: SafetyFilter) -> BackupSettings | None:
-    """The layer's settings of ``sf`` (None when ``backup`` is off)."""
-    if not sf.config.backup:
+    """The layer's settings of ``sf`` (None when ``backup`` is off); cached per config (frozen) and time step."""
+    config, dt = sf.config, float(sf.dynamics.dt)
+    if not config.backup:
         return None
-    return BackupSettings.from_config(sf.config, float(sf.dynamics.dt))
+    cached = _SETTINGS.get(id(config))
+    if cached is not None and cached[0] is config and cached[1] == dt:
+        return cached[2]
+    settings = BackupSettings.from_config(config, dt)
+    if len(_SETTINGS) > 256:
+        _SETTINGS.clear()
+    _SETTINGS[id(config)] = (config, dt, settings)
+    return settings
 
 
 def _rows(index: np.ndarray, values: np.ndarray, num_rows: int) -> np.ndarray:
@@ -470,75 +668,73 @@ def _batched(observation: Mapping[str, Any], batched: bool) -> tuple[np.ndarray,
 
 def _escape_fields(esc: Escape, num_rows: int) -> dict[str, Any]:
     """The ``FilterInfo`` fields of an env whose control the layer replaced (per-row arrays (num_rows,))."""
-    cert = esc.certificate
     return {
-        "u_safe": esc.u, "feasible": esc.passed, "fallback": not esc.passed, "certified": bool(cert.certified),
+        "u_safe": esc.u, "feasible": esc.passed, "fallback": not esc.passed, "certified": esc.certified,
         "intervened": esc.intervened, "violation": esc.violation,
-        "cvar": _rows(esc.index, cert.cvar_true, num_rows), "cvar_true": _rows(esc.index, cert.cvar_true, num_rows),
-        "cvar_dist": _rows(esc.index, cert.cvar_dist, num_rows),
-        "margin": _rows(esc.index, np.min(np.stack(cert.margins), axis=0), num_rows),
+        "cvar": _rows(esc.index, esc.cvar_true, num_rows), "cvar_true": _rows(esc.index, esc.cvar_true, num_rows),
+        "cvar_dist": _rows(esc.index, esc.cvar_dist, num_rows), "margin": _rows(esc.index, esc.cert_margin, num_rows),
         "backup_policy": esc.policy, "backup_margin": esc.margin, "backup_replaced": True,
     }
 
 
-def apply(sf: SafetyFilter, observation: Mapping[str, Any], info: Any) -> np.ndarray:
+def apply(sf: SafetyFilter, observation: Mapping[str, Any], info: Any, compiled: bool | None = None) -> np.ndarray:
     """The layer on one filter step: updates ``info`` (a ``FilterInfo``) in place; the control to execute.
 
     Args:
         sf: the filter (``backup`` on).
         observation: the observation the engine filtered (calibrated), one env.
         info: the engine's ``FilterInfo``.
+        compiled: the engine of the check and the search (:func:`check`, :func:`escape`).
     """
     t0 = perf_counter()
-    fields = _decide(sf, observation, False, info.u_safe[None], np.array([info.certified]),
-                     np.asarray(info.in_range)[None], np.asarray(info.r_safe)[None], info.u_nominal[None],
-                     np.array([info.beta_k]), np.asarray(info.beta_bar_u_per_obstacle)[None])[0]
-    for name, value in fields.items():
-        setattr(info, name, value)
+    settings = settings_of(sf)
+    assert settings is not None
+    in_range = np.asarray(info.in_range)
+    if not in_range.any():
+        info.backup_policy, info.backup_margin, info.backup_replaced = -1, float("inf"), False
+    else:
+        margin, policy = check(sf, settings, *_batched(observation, False), in_range[None],
+                               np.asarray(info.r_safe)[None], info.u_safe[None], compiled)
+        if info.certified and policy[0] >= 0:
+            info.feasible, info.fallback = True, False
+            info.backup_policy, info.backup_margin, info.backup_replaced = int(policy[0]), float(margin[0]), False
+        else:
+            esc = escape(sf, settings, observation, info.u_nominal, info.u_safe, float(info.beta_k),
+                         np.asarray(info.beta_bar_u_per_obstacle), compiled)
+            for name, value in _escape_fields(esc, in_range.shape[0]).items():
+                setattr(info, name, value)
     info.solve_time += perf_counter() - t0
     return np.asarray(info.u_safe, dtype=float).copy()
 
 
-def apply_batch(sf: SafetyFilter, observations: Mapping[str, Any], info: Any) -> np.ndarray:
-    """The layer on a batch (``info`` a ``BatchInfo``, updated in place); the controls to execute, (B, 2)."""
+def apply_batch(sf: SafetyFilter, observations: Mapping[str, Any], info: Any,
+                compiled: bool | None = None) -> np.ndarray:
+    """The layer on a batch (``info`` a ``BatchInfo``, updated in place); the controls to execute, (B, 2).
+
+    One call of the check for the batch (:func:`check`); the envs whose engine control fails it search
+    (:func:`escape`), each in one kernel call. ``compiled`` as in :func:`apply`.
+    """
     t0 = perf_counter()
-    b = info.u_safe.shape[0]
-    extra = info.extra
-    fields = _decide(sf, observations, True, info.u_safe, np.asarray(extra["certified"], dtype=bool), info.in_range,
-                     info.r_safe, info.u_nominal, info.beta_k, info.beta_bar_u_per_obstacle)
-    extra["backup_policy"] = np.full(b, -1, dtype=np.int64)
-    extra["backup_margin"] = np.zeros(b)
-    extra["backup_replaced"] = np.zeros(b, dtype=bool)
-    for i, env in enumerate(fields):
-        for name, value in env.items():
-            target = extra if name in extra else None
-            if target is not None:
-                target[name][i] = value
-            else:
-                getattr(info, name)[i] = value
-    info.solve_time += (perf_counter() - t0) / max(b, 1)
-    return info.u_safe.copy()
-
-
-def _decide(sf: SafetyFilter, observation: Mapping[str, Any], batched: bool, u: np.ndarray, certified: np.ndarray,
-            in_range: np.ndarray, r_safe: np.ndarray, u_nominal: np.ndarray, beta_k: np.ndarray,
-            caps: np.ndarray) -> list[dict[str, Any]]:
-    """Steps 2-4 of the module docstring for B envs: the fields each env's info changes to."""
     settings = settings_of(sf)
     assert settings is not None
-    robot, obstacles, samples, weights = _batched(observation, batched)
-    hz = check(sf, settings, robot, obstacles, samples, weights, in_range, r_safe, u)
-    out: list[dict[str, Any]] = []
-    for i in range(u.shape[0]):
-        if not np.any(in_range[i]):
-            out.append({"backup_policy": -1, "backup_margin": float("inf"), "backup_replaced": False})
-            continue
-        margin = float(hz.margin[i, 0])
-        if certified[i] and hz.policy[i, 0] >= 0:
-            out.append({"feasible": True, "fallback": False, "backup_policy": int(hz.policy[i, 0]),
-                        "backup_margin": margin, "backup_replaced": False})
-            continue
-        obs_i = {key: np.asarray(value)[i] for key, value in observation.items()} if batched else observation
-        esc = escape(sf, settings, obs_i, u_nominal[i], u[i], float(beta_k[i]), np.asarray(caps[i]))
-        out.append(_escape_fields(esc, in_range.shape[1]))
-    return out
+    b = info.u_safe.shape[0]
+    extra = info.extra
+    policy_out, margin_out = np.full(b, -1, dtype=np.int64), np.full(b, np.inf)
+    extra["backup_replaced"] = np.zeros(b, dtype=bool)
+    extra["backup_policy"], extra["backup_margin"] = policy_out, margin_out
+    active = np.any(info.in_range, axis=1)
+    if active.any():
+        margin, policy = check(sf, settings, *_batched(observations, True), info.in_range, info.r_safe, info.u_safe,
+                               compiled)
+        keep = active & np.asarray(extra["certified"], dtype=bool) & (policy >= 0)
+        info.feasible[keep] = True
+        extra["fallback"][keep] = False
+        policy_out[keep], margin_out[keep] = policy[keep], margin[keep]
+        for i in np.flatnonzero(active & ~keep):
+            obs_i = {key: np.asarray(value)[i] for key, value in observations.items()}
+            esc = escape(sf, settings, obs_i, info.u_nominal[i], info.u_safe[i], float(info.beta_k[i]),
+                         np.asarray(info.beta_bar_u_per_obstacle[i]), compiled)
+            for name, value in _escape_fields(esc, info.in_range.shape[1]).items():
+                (extra[name] if name in extra else getattr(info, name))[i] = value
+    info.solve_time += (perf_counter() - t0) / max(b, 1)
+    return info.u_safe.copy()

@@ -4,37 +4,62 @@
     python -m scripts.bench_backup --obstacles 10 20 --steps 200 --batch 16
 
 Observations come from seeded go-to-goal rollouts of "Proposed (backup)" (sigma 0, reset on termination). Per
-obstacle count it times, best of ``--repeats``: the filter step of "Proposed (calibrated)" and of
+obstacle count it runs, ``--repeats`` times in turn, the filter steps of "Proposed (calibrated)" and of
 "Proposed (backup)" (the same preset with the layer) on the same observations, single steps and in batches of
-``--batch`` envs (per env); the difference is the layer's added cost. It also times the horizon check alone (the
-part that runs on every step with obstacles in range: :func:`safety_filter.backup.check`, per step or env) and
-prints the share of
-steps on which the engine's control failed and the layer searched the candidates
-(:func:`safety_filter.backup.escape`), with the mean cost of such a step. The issue's target: <= 0.15 ms added per
-single step, <= 0.03 ms per env in batches.
+``--batch`` envs, and prints medians per step (per env in batches): the two steps, the layer's added cost (the wall
+time inside :func:`safety_filter.backup.apply` / ``apply_batch``, timed in the layered run) and its two parts, the
+horizon check (:func:`safety_filter.backup.check`, on every step with obstacles in range) and the search
+(:func:`safety_filter.backup.escape`, on the steps whose engine control fails the check), with the share of steps
+that search and the mean cost of one search. The issue's target: <= 0.15 ms added per single step, <= 0.03 ms per
+env in batches.
 """
 
 from __future__ import annotations
 
 import argparse
+import time
+from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 
 from safety_filter import SafetyFilter, backup
-from scripts.bench_common import batches_of, bench_parser, best_of, filter_all, print_table, rollout
+from scripts.bench_common import batches_of, bench_parser, filter_all, print_table, rollout
+
+TIMED = ("apply", "apply_batch", "check", "escape")
+"""The layer's functions whose wall time the layered run adds up."""
 
 
-def check_only(sf: SafetyFilter, observations: list[dict], infos: list, batched: bool) -> None:
-    """The horizon check of the engine's controls on every observation (or batch; single: a batch of one)."""
-    settings = backup.settings_of(sf)
-    keys = ("robot", "obstacles", "prediction_samples", "prediction_weights")
-    for obs, info in zip(observations, infos, strict=True):
-        if batched:
-            arrays = [np.asarray(obs[k], dtype=float) for k in keys]
-            backup.check(sf, settings, *arrays, info.in_range, info.r_safe, info.u_safe)
-        else:
-            arrays = [np.asarray(obs[k], dtype=float)[None] for k in keys]
-            backup.check(sf, settings, *arrays, info.in_range[None], info.r_safe[None], info.u_safe[None])
+class LayerTimer:
+    """Adds up the wall time of the layer's functions (:data:`TIMED`) while installed, and counts the searches."""
+
+    def __init__(self) -> None:
+        self.total = dict.fromkeys(TIMED, 0.0)
+        self.calls = dict.fromkeys(TIMED, 0)
+        self._originals: dict[str, Callable[..., Any]] = {}
+
+    def _wrap(self, name: str) -> Callable[..., Any]:
+        inner = self._originals[name]
+
+        def timed(*args: Any, **kwargs: Any) -> Any:
+            t0 = time.perf_counter()
+            try:
+                return inner(*args, **kwargs)
+            finally:
+                self.total[name] += time.perf_counter() - t0
+                self.calls[name] += 1
+
+        return timed
+
+    def __enter__(self) -> LayerTimer:
+        for name in TIMED:
+            self._originals[name] = getattr(backup, name)
+            setattr(backup, name, self._wrap(name))
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        for name, fn in self._originals.items():
+            setattr(backup, name, fn)
 
 
 def time_cells(n: int, args: argparse.Namespace) -> list[str]:
@@ -46,39 +71,39 @@ def time_cells(n: int, args: argparse.Namespace) -> list[str]:
         sf.filter(observations[0], controls[0])
     b = args.batch
     batches, u_batches = batches_of(observations, controls, b)
-    plain.reset()
-    infos = [plain.filter(obs, u)[1] for obs, u in zip(observations, controls, strict=True)]
-    plain.reset()
-    batch_infos = [plain.filter_batch(obs, u)[1] for obs, u in zip(batches, u_batches, strict=True)]
-    layered.reset()
-    searched = [layered.filter(obs, u)[1].backup_replaced for obs, u in zip(observations, controls, strict=True)]
-
     data = {False: (observations, controls), True: (batches, u_batches)}
-
-    def run(sf: SafetyFilter, batched: bool) -> None:
-        filter_all(sf, *data[batched], batched=batched)
-
     rows = []
-    share = float(np.mean(searched))
     for batched, per, label in ((False, 1e3 / len(observations), "single"),
                                 (True, 1e3 / (len(batches) * b), f"batch of {b}, per env")):
-        t_plain = best_of(args.repeats, lambda batched=batched: run(plain, batched)) * per
-        t_full = best_of(args.repeats, lambda batched=batched: run(layered, batched)) * per
-        items, item_infos = (batches, batch_infos) if batched else (observations, infos)
-        t_check = best_of(args.repeats, lambda items=items, item_infos=item_infos, batched=batched: check_only(
-            layered, items, item_infos, batched)) * per
-        search = (t_full - t_plain - t_check) / share if share > 0 and not batched else float("nan")
-        rows.append(f"| {n} | {label} | {t_plain:.4f} | {t_full:.4f} | {t_full - t_plain:.4f} | {t_check:.4f} "
-                    f"| {share:.1%} | {search:.2f} |")
+        cells: dict[str, list[float]] = {key: [] for key in ("plain", "full", "added", "check", "search", "one")}
+        share = float("nan")
+        for _ in range(args.repeats):
+            t0 = time.perf_counter()
+            filter_all(plain, *data[batched], batched=batched)
+            t1 = time.perf_counter()
+            with LayerTimer() as timer:
+                filter_all(layered, *data[batched], batched=batched)
+            t2 = time.perf_counter()
+            cells["plain"].append((t1 - t0) * per)
+            cells["full"].append((t2 - t1) * per)
+            cells["added"].append(timer.total["apply_batch" if batched else "apply"] * per)
+            cells["check"].append(timer.total["check"] * per)
+            cells["search"].append(timer.total["escape"] * per)
+            share = timer.calls["escape"] / (len(batches) * b if batched else len(observations))
+            cells["one"].append(1e3 * timer.total["escape"] / max(timer.calls["escape"], 1))
+        med = {key: float(np.median(values)) for key, values in cells.items()}
+        rows.append(f"| {n} | {label} | {med['plain']:.4f} | {med['full']:.4f} | {med['added']:.4f} "
+                    f"| {med['check']:.4f} | {med['search']:.4f} | {share:.1%} | {med['one']:.2f} |")
     return rows
 
 
 def main(argv: list[str] | None = None) -> int:
     """Time and print."""
     parser = bench_parser(__doc__.split("\n\n")[0], [20])
+    parser.set_defaults(repeats=7)
     args = parser.parse_args(argv)
-    header = ["N", "mode", "calibrated step [ms]", "backup step [ms]", "added [ms]", "horizon check [ms]",
-              "steps searched", "mean search [ms]"]
+    header = ["N", "mode", "calibrated step [ms]", "backup step [ms]", "added [ms]", "of which horizon check [ms]",
+              "of which search [ms]", "steps searched", "mean search [ms]"]
     return print_table(header, args.obstacles, lambda n: time_cells(n, args))
 
 

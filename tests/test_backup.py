@@ -250,3 +250,209 @@ def test_crowd_summary_compiled_equals_reference():
         c = backup.Crowd.from_arrays(robot, obs, samples, weights, r_safe, active, risk, compiled=False)
         for name in ("center", "r_safe", "reach"):
             np.testing.assert_allclose(getattr(a, name), getattr(c, name), atol=1e-12, err_msg=name)
+
+
+# ---------------------------------------------------------------------------- compiled check and search = reference
+def same(a, b) -> bool:
+    """Exactly equal: arrays (NaN equal to NaN), floats, everything else by ``==``."""
+    if isinstance(a, np.ndarray) or isinstance(b, np.ndarray):
+        a, b = np.asarray(a), np.asarray(b)
+        return a.shape == b.shape and np.array_equal(a, b, equal_nan=a.dtype.kind == "f")
+    if isinstance(a, float) and isinstance(b, float) and np.isnan(a):
+        return bool(np.isnan(b))
+    return type(a) is type(b) and a == b
+
+
+def assert_identical(got: dict, want: dict) -> None:
+    """Two infos' entries identical, wall times aside."""
+    assert set(got) == set(want)
+    for key, value in want.items():
+        if key not in ("solve_time", "phase_time"):
+            assert same(got[key], value), key
+
+
+def random_crowd(rng, b, r, n_samples, spread=0.05):
+    robot = np.zeros((b, 7))
+    robot[:, 0:4] = rng.normal(0, 1, (b, 4))
+    obs = np.zeros((b, r, 5))
+    obs[..., 0:2], obs[..., 2:4], obs[..., 4] = rng.normal(0, 2, (b, r, 2)), rng.normal(0, 1, (b, r, 2)), 0.3
+    samples = obs[..., None, 0:2] + rng.normal(0, spread, (b, r, n_samples, 2))
+    active = rng.uniform(size=(b, r)) < 0.7
+    return robot, obs, samples, rng.uniform(0.1, 1, (b, r, n_samples)), np.where(active, 0.6, np.nan), active
+
+
+@pytest.mark.parametrize("dyn", [DoubleIntegrator(), SingleIntegrator()])
+def test_check_kernel_equals_horizon(dyn):
+    """The check kernel (each rollout stopped once it cannot decide) gives the full horizon's margins and backups."""
+    from safety_filter.kernels import backup as kbackup
+
+    rng = np.random.default_rng(4)
+    for trial in range(20):
+        b, r, n_samples = 16, int(rng.integers(1, 9)), 5
+        arrays = random_crowd(rng, b, r, n_samples)
+        risk = BACKUP_RISKS[trial % len(BACKUP_RISKS)]
+        settings = backup.BackupSettings(15, backup.POLICIES, risk, 9, clearance=float(rng.choice([0.0, 0.2, 1.0])))
+        u = rng.uniform(-3, 3, (b, 2))
+        crowd = backup.Crowd.from_arrays(*arrays, risk)
+        full = backup.horizon(dyn, crowd, u[:, None], settings, compiled=True)
+        margin, policy = backup.check(_Dyn(dyn), settings, *arrays[:4], arrays[5], arrays[4], u, compiled=True)
+        np.testing.assert_array_equal(policy, full.policy[:, 0])
+        passed = policy >= 0
+        np.testing.assert_array_equal(margin[passed], full.margin[passed, 0])
+        ref_margin, ref_policy = backup.check(_Dyn(dyn), settings, *arrays[:4], arrays[5], arrays[4], u, compiled=False)
+        np.testing.assert_array_equal(ref_policy, policy)
+        np.testing.assert_array_equal(ref_margin[passed], margin[passed])
+        # no floor: every margin exact
+        codes, hz_i, hz_f = backup._kernel_settings(dyn, settings)
+        m, p = np.empty(b), np.empty(b, dtype=np.intp)
+        kbackup.margins(crowd.position, crowd.velocity, u, crowd.obstacle_velocity, crowd.center, crowd.r_safe,
+                        crowd.reach, crowd.active, codes, backup._HEADINGS, hz_i, hz_f, -np.inf, m, p)
+        np.testing.assert_array_equal(m, full.margin[:, 0])
+        np.testing.assert_array_equal(p, full.clearance[:, 0].argmax(axis=-1))
+
+
+class _Dyn:
+    """The part of a filter :func:`safety_filter.backup.check` reads: its robot model."""
+
+    def __init__(self, dynamics):
+        self.dynamics = dynamics
+
+
+def crowd_observations(num_obstacles, steps, seed, **env_options):
+    """Observations and go-to-goal controls of seeded episodes behind the default preset (reset on termination)."""
+    import gymnasium as gym
+
+    import crowd_gym  # noqa: F401  (registers the env)
+    from agents import GoToGoal
+
+    env = gym.make("CrowdNav-CVaR-v0", num_obstacles=num_obstacles, **env_options)
+    policy = GoToGoal.for_env(env)
+    sf = SafetyFilter.for_env(env, "Proposed (backup)")
+    obs, _ = env.reset(seed=seed)
+    observations, controls = [], []
+    while len(observations) < steps:
+        u = policy.act(obs)
+        observations.append(obs)
+        controls.append(u)
+        obs, _, term, trunc, _ = env.step(sf.filter(obs, u)[0])
+        if term or trunc:
+            sf.reset()
+            obs, _ = env.reset(seed=seed + len(observations))
+    return env, observations, controls
+
+
+@pytest.fixture(scope="module")
+def crowd_runs():
+    """Seeded crowd episodes with searches: 20 obstacles at sigma 0 (double integrator, holonomic), 10 at 0.025."""
+    return [crowd_observations(20, 500, 20000, noise_std=0.0), crowd_observations(10, 300, 21000, noise_std=0.025),
+            crowd_observations(20, 200, 22000, noise_std=0.0, robot="holonomic")]
+
+
+def random_runs(seed, episodes=6, steps=15):
+    """Hand-built scenes moved on at constant velocity (many steps search): observations and nominals."""
+    rng = np.random.default_rng(seed)
+    observations, controls = [], []
+    for _ in range(episodes):
+        obs = random_scene(rng, n=6)
+        for _ in range(steps):
+            u = rng.uniform(-3, 3, 2)
+            observations.append(obs)
+            controls.append(u)
+            robot = obs["robot"].copy()
+            robot[0:2] += DT * robot[2:4] + 0.5 * DT**2 * u
+            robot[2:4] = np.clip(robot[2:4] + DT * u, -2.0, 2.0)
+            obst = obs["obstacles"].copy()
+            obst[:, 0:2] += DT * obst[:, 2:4]
+            obs = {**obs, "robot": robot, "obstacles": obst,
+                   "prediction_samples": obs["prediction_samples"] + DT * obst[:, None, 2:4]}
+    return observations, controls
+
+
+def searches(sf, observations, controls):
+    """The arguments of every search the layer runs on the sequence (``backup.escape`` recorded)."""
+    calls = []
+    original = backup.escape
+
+    def record(*args, **kwargs):
+        calls.append(args[2:7])  # observation, nominal, engine control, level, caps
+        return original(*args, **kwargs)
+
+    backup.escape = record
+    try:
+        sf.reset()
+        for obs, u in zip(observations, controls, strict=True):
+            sf.filter(obs, u)
+    finally:
+        backup.escape = original
+    return calls
+
+
+def test_search_compiled_equals_reference(crowd_runs, monkeypatch):
+    """The compiled search chooses the reference's control and reports the same, on every search of the runs;
+    also where every first-step verdict is left to the numpy check (a band wider than any margin)."""
+    runs = [(SafetyFilter.for_env(env, "Proposed (backup)"), obs, u) for env, obs, u in crowd_runs]
+    runs.append((SafetyFilter("Proposed (backup)"), *random_runs(13)))
+    count = found = 0
+    for sf, observations, controls in runs:
+        settings = backup.settings_of(sf)
+        for args in searches(sf, observations, controls):
+            ref_inputs = backup.search_inputs(sf, settings, *args, compiled=False)
+            inputs = backup.search_inputs(sf, settings, *args, compiled=True)
+            np.testing.assert_array_equal(inputs.candidates, ref_inputs.candidates)
+            want = backup.escape_reference(sf, settings, ref_inputs)
+            got = backup.escape_compiled(sf, settings, inputs)
+            assert got is not None
+            for name in want.__dataclass_fields__:
+                assert same(getattr(got, name), getattr(want, name)), name
+            with monkeypatch.context() as m:
+                m.setattr(backup, "BAND", 1e6)
+                wide = backup.escape_compiled(sf, settings, inputs)
+            for name in want.__dataclass_fields__:
+                assert same(getattr(wide, name), getattr(want, name)), name
+            count += 1
+            found += want.passed
+    assert count >= 60 and 0 < found < count  # both outcomes: a control passing both checks, and none
+
+
+def _reference_layer(monkeypatch):
+    """Route the filter's layer calls to the reference check and search."""
+    import functools
+
+    monkeypatch.setattr(backup, "apply", functools.partial(backup.apply, compiled=False))
+    monkeypatch.setattr(backup, "apply_batch", functools.partial(backup.apply_batch, compiled=False))
+
+
+def _run(sf, observations, controls, batch):
+    """Every step's (control, info entries): single steps, or consecutive batches of ``batch`` envs."""
+    sf.reset()
+    out = []
+    if batch is None:
+        for obs, u in zip(observations, controls, strict=True):
+            u_safe, info = sf.filter(obs, u)
+            out.append((u_safe, info.as_dict()))
+        return out
+    for start in range(0, len(observations) - batch + 1, batch):
+        obs = {key: np.stack([o[key] for o in observations[start:start + batch]]) for key in observations[0]}
+        u_safe, info = sf.filter_batch(obs, np.stack(controls[start:start + batch]))
+        out.append((u_safe, info.as_dict()))
+    return out
+
+
+@pytest.mark.parametrize("batch", [None, 64, 5])
+def test_layer_compiled_equals_reference(crowd_runs, monkeypatch, batch):
+    """The default preset's controls and records are those of the reference layer, single steps and batches."""
+    runs = [(env, obs, u) for env, obs, u in crowd_runs] + [(None, *random_runs(17))]
+    replaced = 0
+    for env, observations, controls in runs:
+        def make(env=env):
+            return SafetyFilter("Proposed (backup)") if env is None else SafetyFilter.for_env(env, "Proposed (backup)")
+
+        got = _run(make(), observations, controls, batch)
+        with monkeypatch.context() as m:
+            _reference_layer(m)
+            want = _run(make(), observations, controls, batch)
+        for (u_got, info_got), (u_want, info_want) in zip(got, want, strict=True):
+            assert same(u_got, u_want)
+            assert_identical(info_got, info_want)
+            replaced += int(np.sum(info_want["backup_replaced"]))
+    assert replaced >= 30
