@@ -47,6 +47,15 @@ look-ahead. With ``FilterConfig.backup`` (formulation "sound"), after the engine
 ``FilterInfo.backup_policy`` (index into the config's ``backup_policies``, -1 where no backup passes or
 nothing is in range), ``backup_margin`` (the executed control's horizon margin [m], inf where nothing is in
 range) and ``backup_replaced`` (the layer replaced the engine's control) report it.
+
+**Engines.** The check of a step (or of a whole batch) is one call of
+:func:`safety_filter.kernels.backup.check`; the search of an env whose engine control fails is one call of
+:func:`safety_filter.kernels.backup.search` (:func:`escape_compiled`): the candidates nearest first, each
+rollout and first-step check stopped once its verdict is known, the loop stopped at the first candidate passing
+both. :func:`escape_reference` is the numpy search (the horizon of every candidate, then the first step in
+chunks); ``compiled=False`` on :func:`apply` / :func:`apply_batch` runs it with the reference check. Both choose
+the same control and fill the same fields, to the bit (``tests/test_backup.py``); first-step verdicts within
+:data:`BAND` of the tolerance are decided by the numpy check for that reason.
 """
 
 from __future__ import annotations

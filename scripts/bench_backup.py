@@ -2,12 +2,13 @@
 
     python -m scripts.bench_backup                     # 20 obstacles, single steps and batches of 64
     python -m scripts.bench_backup --obstacles 10 20 --steps 200 --batch 16
+    python -m scripts.bench_backup --clock cpu        # process CPU time: steadier than wall time on a shared machine
 
 Observations come from seeded go-to-goal rollouts of "Proposed (backup)" (sigma 0, reset on termination). Per
 obstacle count it runs, ``--repeats`` times in turn, the filter steps of "Proposed (calibrated)" and of
 "Proposed (backup)" (the same preset with the layer) on the same observations, single steps and in batches of
-``--batch`` envs, and prints medians per step (per env in batches): the two steps, the layer's added cost (the wall
-time inside :func:`safety_filter.backup.apply` / ``apply_batch``, timed in the layered run) and its two parts, the
+``--batch`` envs, and prints medians per step (per env in batches): the two steps, the layer's added cost (the time
+inside :func:`safety_filter.backup.apply` / ``apply_batch``, timed in the layered run) and its two parts, the
 horizon check (:func:`safety_filter.backup.check`, on every step with obstacles in range) and the search
 (:func:`safety_filter.backup.escape`, on the steps whose engine control fails the check), with the share of steps
 that search and the mean cost of one search. The issue's target: <= 0.15 ms added per single step, <= 0.03 ms per
@@ -30,10 +31,15 @@ TIMED = ("apply", "apply_batch", "check", "escape")
 """The layer's functions whose wall time the layered run adds up."""
 
 
-class LayerTimer:
-    """Adds up the wall time of the layer's functions (:data:`TIMED`) while installed, and counts the searches."""
+CLOCKS = {"wall": time.perf_counter, "cpu": time.process_time}
+"""``--clock``: wall time, or the process's CPU time (not counting the time other processes hold the cores)."""
 
-    def __init__(self) -> None:
+
+class LayerTimer:
+    """Adds up the time of the layer's functions (:data:`TIMED`) on ``clock`` while installed; counts the calls."""
+
+    def __init__(self, clock: Callable[[], float]) -> None:
+        self.clock = clock
         self.total = dict.fromkeys(TIMED, 0.0)
         self.calls = dict.fromkeys(TIMED, 0)
         self._originals: dict[str, Callable[..., Any]] = {}
@@ -42,11 +48,11 @@ class LayerTimer:
         inner = self._originals[name]
 
         def timed(*args: Any, **kwargs: Any) -> Any:
-            t0 = time.perf_counter()
+            t0 = self.clock()
             try:
                 return inner(*args, **kwargs)
             finally:
-                self.total[name] += time.perf_counter() - t0
+                self.total[name] += self.clock() - t0
                 self.calls[name] += 1
 
         return timed
@@ -77,13 +83,14 @@ def time_cells(n: int, args: argparse.Namespace) -> list[str]:
                                 (True, 1e3 / (len(batches) * b), f"batch of {b}, per env")):
         cells: dict[str, list[float]] = {key: [] for key in ("plain", "full", "added", "check", "search", "one")}
         share = float("nan")
+        clock = CLOCKS[args.clock]
         for _ in range(args.repeats):
-            t0 = time.perf_counter()
+            t0 = clock()
             filter_all(plain, *data[batched], batched=batched)
-            t1 = time.perf_counter()
-            with LayerTimer() as timer:
+            t1 = clock()
+            with LayerTimer(clock) as timer:
                 filter_all(layered, *data[batched], batched=batched)
-            t2 = time.perf_counter()
+            t2 = clock()
             cells["plain"].append((t1 - t0) * per)
             cells["full"].append((t2 - t1) * per)
             cells["added"].append(timer.total["apply_batch" if batched else "apply"] * per)
@@ -101,6 +108,7 @@ def main(argv: list[str] | None = None) -> int:
     """Time and print."""
     parser = bench_parser(__doc__.split("\n\n")[0], [20])
     parser.set_defaults(repeats=7)
+    parser.add_argument("--clock", choices=list(CLOCKS), default="wall", help="wall time or process CPU time")
     args = parser.parse_args(argv)
     header = ["N", "mode", "calibrated step [ms]", "backup step [ms]", "added [ms]", "of which horizon check [ms]",
               "of which search [ms]", "steps searched", "mean search [ms]"]

@@ -1,10 +1,19 @@
-"""Compiled horizon check of the backup layer (:mod:`safety_filter.backup`).
+"""Compiled horizon check and candidate search of the backup layer (:mod:`safety_filter.backup`).
 
-A loop translation of :func:`safety_filter.backup.horizon_reference` for the two robot models of
-:mod:`safety_filter.dynamics` (double integrator, holonomic): per env and control, the next state; each backup
-policy's target velocity there (maximal braking, hold, away from the most threatening row, perpendicular to it,
-the free gap); the rollout tracking it within each step's control box; the smallest clearance over the rows and
-steps. Same clearances as the reference (tests compare both).
+* :func:`horizon`: a loop translation of :func:`safety_filter.backup.horizon_reference` for the two robot models of
+  :mod:`safety_filter.dynamics` (double integrator, holonomic): per env and control, the next state; each backup
+  policy's target velocity there (maximal braking, hold, away from the most threatening row, perpendicular to it,
+  the free gap); the rollout tracking it within each step's control box; the smallest clearance over the rows and
+  steps. Same clearances as the reference (tests compare both).
+* :func:`check` (:func:`summarize` and :func:`margins` in one call): the layer's check of the engine's controls of a
+  batch, only the margin and its backup; each rollout stops once it can no longer beat the best backup so far or
+  the clearance, so the margins that pass and every backup are :func:`horizon`'s, to the bit.
+* :func:`candidates` and :func:`search`: the search of :func:`safety_filter.backup.escape` for one env, nearest the
+  engine's control first: the horizon check of each candidate as in :func:`check`, then, where it passes, the first
+  step on the engine's families (:func:`_first_step`, :func:`safety_filter.certify.certify` in a loop, stopping at
+  the first failing row); the loop stops at the first candidate passing both. A verdict within a relative band of
+  the tolerance goes back to the caller, who decides it on the numpy check: the chosen control is the numpy
+  search's whatever the last bits of either arithmetic.
 """
 
 from __future__ import annotations
