@@ -53,7 +53,10 @@ KEY_NEUTRAL_FILTER: dict[str, Any] = {
 """``FilterConfig`` fields added after records were first keyed, with the value that reproduces the
 behaviour before them: at that value a field is left out of the key, so every earlier record keeps its key."""
 KEY_NEUTRAL_ENV: dict[str, Any] = {"prediction_sampling": "truncated", "prediction_bias": 0.0, "noise_mixture": None,
-                                   "max_turn_rate": 3.0}
+                                   "max_turn_rate": 3.0, "obstacle_noise": "position", "noise_mixture_rotations": None,
+                                   "obstacle_speed_draw": "choice", "obstacle_speed_cap": "axis",
+                                   "obstacle_spawn": "scenario", "robot_spawn": "fixed",
+                                   "robot_goal_min_distance": 8.0}
 """The same for ``CrowdNavConfig`` fields."""
 
 Act = Callable[[dict[str, np.ndarray]], np.ndarray]

@@ -153,7 +153,9 @@ def parse_sweep(data: dict[str, Any], source: str = "sweep") -> Sweep:
 def check_values(sweep: Sweep) -> None:
     """Every fixed override and every grid value must be a valid env / filter field value on its own.
 
-    Each ``env.FIELD`` value is checked in a ``CrowdNavConfig`` with the fixed ``[env]`` overrides, each
+    Each ``env.FIELD`` value is checked in a ``CrowdNavConfig`` with the fixed ``[env]`` overrides and the first
+    value of the grid's other ``env`` fields (a grid is a product, so each of its points is checked this way; a
+    field that needs another, as ``noise_mixture_rotations`` a preset's velocity noise, can be swept with it), each
     ``filter.FIELD`` value in the ``FilterConfig`` of every filtered method with the fixed ``[filter]``
     overrides, so that a typo or an out-of-range value is one error naming the entry before any episode.
 
@@ -177,12 +179,13 @@ def check_values(sweep: Sweep) -> None:
         except (ValueError, TypeError) as err:
             raise ValueError(f"{where}: {err}") from None
     for i, grid in enumerate(sweep.grids):
+        firsts = {f.split(".", 1)[1]: v[0] for f, v in grid if f.startswith("env.") and len(v)}
         for field, values in grid:
             scope, name = field.split(".", 1)
             for value in values:
                 try:
                     if scope == "env":
-                        CrowdNavConfig.from_kwargs(**{**env, name: value})
+                        CrowdNavConfig.from_kwargs(**{**env, **firsts, name: value})
                     else:
                         filters({**dict(sweep.filter), name: value})
                 except (ValueError, TypeError) as err:

@@ -25,6 +25,12 @@ ROBOT_MODELS = ("double_integrator", "holonomic", "unicycle")
 SCENARIOS = ("circle_crossing", "square_crossing")
 OBSTACLE_POLICIES = ("sfm", "linear", "orca", "mixed")
 COST_MODES = ("collision", "near_contact")
+OBSTACLE_NOISES = ("position", "velocity")
+"""``CrowdNavConfig.obstacle_noise``: what the step noise perturbs (the position [m] or the velocity [m/s])."""
+OBSTACLE_SPEED_CAPS = ("axis", "norm")
+OBSTACLE_SPEED_DRAWS = ("choice", "uniform")
+OBSTACLE_SPAWNS = ("scenario", "outer_circle")
+ROBOT_SPAWNS = ("fixed", "circle_random")
 PREDICTION_SAMPLINGS = SAMPLINGS
 """``CrowdNavConfig.prediction_sampling`` values (see :data:`crowd_gym.prediction.SAMPLINGS`)."""
 
@@ -86,6 +92,17 @@ def _mixture(name: str, value: Any) -> Mixture | None:
     return tuple((float(w), float(s)) for w, s in pairs)
 
 
+def _angles(name: str, value: Any, modes: int) -> tuple[float, ...]:
+    """A tuple of ``modes`` finite angles [rad] in [-pi, pi]; anything else is refused by name."""
+    allowed = f"None or a tuple of {modes} angles [rad] in [-pi, pi], one per noise_mixture mode"
+    if isinstance(value, (str, bytes)) or not hasattr(value, "__iter__"):
+        raise ValueError(f"CrowdNavConfig.{name} = {value!r}; allowed: {allowed}")
+    items = tuple(value)
+    if len(items) != modes or not all(_real(v) and abs(v) <= math.pi for v in items):
+        raise ValueError(f"CrowdNavConfig.{name} = {value!r}; allowed: {allowed}")
+    return tuple(float(v) for v in items)
+
+
 def _check_range(name: str, value: float, low: float, high: float, *, low_open: bool = False) -> None:
     """Raise a ValueError naming ``name`` unless ``value`` is a real number in [low, high] ((low, high] if low_open)."""
     value = _number(name, value)
@@ -139,6 +156,10 @@ class CrowdNavConfig:
         scenario: "circle_crossing" (obstacles cross a circle to the antipodal point) or
             "square_crossing" (obstacles cross the square from one side to the other).
         robot_start_distance: the robot starts at (0, -d/2) and its goal is (0, +d/2).
+        robot_spawn: "fixed" (default: the start and goal above) or "circle_random" (start at a uniform
+            angle on the circle of radius arena_size / 2, goal uniform in the arena at least
+            ``robot_goal_min_distance`` [m] from the start).
+        robot_goal_min_distance: the "circle_random" goal's smallest distance to the start [m].
         goal_tolerance: success when the robot centre is closer than this to the goal.
         time_limit: the episode is truncated at this time [s].
     Robot:
@@ -154,6 +175,15 @@ class CrowdNavConfig:
         cooperative: if True the obstacles also avoid the robot; by default they ignore it.
         obstacle_speeds / obstacle_radii: each obstacle's maximum speed per axis and radius are
             drawn uniformly from these sets.
+        obstacle_speed_draw: "choice" (default: each obstacle's maximum speed uniform from the set
+            ``obstacle_speeds``) or "uniform" (one draw from U[min, max] of ``obstacle_speeds``).
+        obstacle_speed_cap: "axis" (default: the maximum speed bounds each velocity component) or "norm"
+            (it bounds the speed |v|; a longer velocity is scaled down to it).
+        obstacle_spawn: "scenario" (default: the ``scenario``'s starts and goals, an obstacle at its goal
+            turns round) or "outer_circle" (starts on the circle of radius arena_size / sqrt(2) around the
+            arena, outside it, jittered by U(-1, 1) m per axis, goals antipodal; an obstacle within its
+            radius + 0.1 m of its goal draws a new goal on that circle; centres are clipped to
+            +-(arena_size / sqrt(2) + 2) m instead of the arena; see :mod:`crowd_gym.scenarios`).
         sfm_strength, sfm_range, sfm_relaxation: SFM repulsion A [m/s^2], range B [m] and
             relaxation time tau [s] of the goal force.
         circle_radius: radius of the circle-crossing circle.
@@ -163,7 +193,15 @@ class CrowdNavConfig:
         noise_mixture: None (default: the Gaussian of ``noise_std``), or a zero-mean isotropic Gaussian
             mixture as (weight, std [m]) pairs, weights summing to 1: each obstacle's step noise picks
             mode k with probability weight_k, then draws N(0, std_k^2 I); with ``prediction_std`` None
-            the prediction samples are drawn from the same mixture.
+            the prediction samples are drawn from the same mixture. With ``obstacle_noise="velocity"`` the
+            stds are velocity noise [m/s].
+        obstacle_noise: "position" (default: the noise is added to the position, ``p + dt v + w``) or
+            "velocity" (the noise perturbs the velocity each step, which the obstacle keeps: mode k rotates
+            the capped commanded velocity by ``noise_mixture_rotations[k]`` and adds N(0, std_k^2 I) [m/s],
+            then the speed cap applies and the obstacle moves by dt v; no noise within 2 radii of its
+            goal; needs ``noise_mixture``; the prediction samples are p + dt R(angle_k) v + dt N(0, std_k^2 I)).
+        noise_mixture_rotations: None (no rotation) or one angle [rad] per ``noise_mixture`` mode (velocity
+            noise only).
         prediction_std: std of the prediction samples; None means "same as noise_std" (or, with
             ``noise_mixture``, "from the same mixture").
         prediction_bias: a biased predictor: the constant-velocity prediction under-estimates every
@@ -195,6 +233,8 @@ class CrowdNavConfig:
     arena_size: float = 12.0
     scenario: str = "circle_crossing"
     robot_start_distance: float = 12.0
+    robot_spawn: str = "fixed"
+    robot_goal_min_distance: float = 8.0
     goal_tolerance: float = 0.3
     time_limit: float = 50.0
     dt: float = 0.1
@@ -214,9 +254,14 @@ class CrowdNavConfig:
     sfm_range: float = 0.5
     sfm_relaxation: float = 1.0
     circle_radius: float = 4.5
+    obstacle_speed_draw: str = "choice"
+    obstacle_speed_cap: str = "axis"
+    obstacle_spawn: str = "scenario"
 
     noise_std: float = 0.05
     noise_mixture: tuple[tuple[float, float], ...] | None = None
+    obstacle_noise: str = "position"
+    noise_mixture_rotations: tuple[float, ...] | None = None
     prediction_std: float | None = None
     prediction_bias: float = 0.0
     num_samples: int = 20
@@ -240,6 +285,12 @@ class CrowdNavConfig:
         _check_choice("robot", self.robot, ROBOT_MODELS)
         _check_choice("obstacle_policy", self.obstacle_policy, OBSTACLE_POLICIES)
         _check_choice("cost_mode", self.cost_mode, COST_MODES)
+        _check_choice("obstacle_noise", self.obstacle_noise, OBSTACLE_NOISES)
+        _check_choice("obstacle_speed_draw", self.obstacle_speed_draw, OBSTACLE_SPEED_DRAWS)
+        _check_choice("obstacle_speed_cap", self.obstacle_speed_cap, OBSTACLE_SPEED_CAPS)
+        _check_choice("obstacle_spawn", self.obstacle_spawn, OBSTACLE_SPAWNS)
+        _check_choice("robot_spawn", self.robot_spawn, ROBOT_SPAWNS)
+        self._check_velocity_noise()
         for name in ("cooperative", "resample_predictions", "terminate_on_collision"):
             object.__setattr__(self, name, _boolean(name, getattr(self, name)))
         object.__setattr__(self, "num_obstacles", _integer("num_obstacles", self.num_obstacles, 1, 200))
@@ -262,6 +313,7 @@ class CrowdNavConfig:
         """Range-check every float field and store it as a Python float."""
         _check_range("arena_size", self.arena_size, 2.0, 1000.0)
         _check_range("robot_start_distance", self.robot_start_distance, 0.5, self.arena_size * 1.5)
+        _check_range("robot_goal_min_distance", self.robot_goal_min_distance, 0.0, self.arena_size * 1.5)
         _check_range("goal_tolerance", self.goal_tolerance, 0.0, 5.0, low_open=True)
         _check_range("dt", self.dt, 0.0, 1.0, low_open=True)
         _check_range("time_limit", self.time_limit, self.dt, 1e5)
@@ -284,8 +336,28 @@ class CrowdNavConfig:
             if value is not None:
                 object.__setattr__(self, name, float(value))
 
+    def _check_velocity_noise(self) -> None:
+        """The velocity noise needs a mixture; rotations need the velocity noise and one angle per mode."""
+        velocity = self.obstacle_noise == "velocity"
+        if velocity and self.noise_mixture is None:
+            raise ValueError("CrowdNavConfig.obstacle_noise = 'velocity' needs noise_mixture (the modes' stds [m/s])")
+        if velocity and self.sample_mixture is not None and self.prediction_sampling != "truncated":
+            raise ValueError(f"CrowdNavConfig.prediction_sampling = {self.prediction_sampling!r}: the velocity-noise "
+                             "samples are drawn 'truncated' only (or set prediction_std)")
+        if self.noise_mixture_rotations is not None:
+            if not velocity:
+                raise ValueError(f"CrowdNavConfig.noise_mixture_rotations = {self.noise_mixture_rotations!r} needs "
+                                 "obstacle_noise = 'velocity'")
+            rotations = _angles("noise_mixture_rotations", self.noise_mixture_rotations, len(self.noise_mixture))
+            object.__setattr__(self, "noise_mixture_rotations", rotations)
+
     def _check_capacity(self) -> None:
-        """Refuse more obstacles than the configured scenario can place with its clearances."""
+        """Refuse more obstacles than the configured scenario can place with its clearances.
+
+        The outer circle places any number (a crowded draw keeps its first candidate, :mod:`crowd_gym.scenarios`).
+        """
+        if self.obstacle_spawn == "outer_circle":
+            return
         largest = capacity(self, self.scenario)
         if self.num_obstacles > largest:
             raise ValueError(
@@ -303,6 +375,21 @@ class CrowdNavConfig:
     def sample_mixture(self) -> Mixture | None:
         """The mixture the prediction samples are drawn from: ``noise_mixture`` when ``prediction_std`` is None."""
         return self.noise_mixture if self.prediction_std is None else None
+
+    @property
+    def velocity_rotations(self) -> tuple[float, ...] | None:
+        """The velocity noise's per-mode rotations [rad] (zeros without ``noise_mixture_rotations``).
+
+        None for position noise.
+        """
+        if self.obstacle_noise != "velocity":
+            return None
+        return self.noise_mixture_rotations or (0.0,) * len(self.noise_mixture)
+
+    @property
+    def sample_rotations(self) -> tuple[float, ...] | None:
+        """The prediction samples' per-mode rotations [rad] if drawn from the velocity-noise mixture, else None."""
+        return self.velocity_rotations if self.sample_mixture is not None else None
 
     @property
     def max_steps(self) -> int:
@@ -346,7 +433,7 @@ class CrowdNavConfig:
 _FLOAT_FIELDS = (
     "arena_size", "robot_start_distance", "goal_tolerance", "time_limit", "dt", "robot_radius", "max_accel",
     "max_speed", "max_turn_rate", "sfm_strength", "sfm_range", "sfm_relaxation", "circle_radius", "noise_std",
-    "prediction_std", "sensor_range", "cost_distance", "prediction_bias",
+    "prediction_std", "sensor_range", "cost_distance", "prediction_bias", "robot_goal_min_distance",
 )
 
 

@@ -7,10 +7,12 @@ contact resolution, are compiled loops in :mod:`crowd_gym.kernels`); every eleme
 exactly as it would be for one scene alone, so results do not depend on B (tested bit for bit). ORCA obstacles
 (``crowd_gym.orca``) step agents one by one through the RVO2 binding and exist in the single env only.
 
-A policy gives a *commanded* velocity (B, N, 2); :func:`move` then applies the per-axis speed limit,
-the true-motion noise ``p_{k+1} = p_k + dt v_k + w_k`` with ``w_k ~ N(0, noise_std^2 I)``, the contact
-resolution, the arena walls and the goal switching (an obstacle that reaches its goal walks back to
-its start, so the crowd keeps moving for the whole episode).
+A policy gives a *commanded* velocity (B, N, 2); :func:`move` then applies the speed limit (per axis, or
+on the norm), the true-motion noise (by default on the position, ``p_{k+1} = p_k + dt v_k + w_k`` with
+``w_k ~ N(0, noise_std^2 I)``; or on the velocity, :class:`VelocityNoise`), the contact resolution, the
+arena walls and the goal switching (an obstacle that reaches its goal walks back to its start, so the
+crowd keeps moving for the whole episode; with the outer-circle spawn the caller draws a new goal instead,
+:func:`crowd_gym.scenarios.renew_goals`).
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 
 GOAL_REACHED = 0.3  # m: an obstacle closer than this to its goal turns around
+QUIET_RADII = 2.0  # the velocity noise is off within this many radii of the obstacle's goal
 _SMALL = 64  # elements: below this, fewer numpy calls beat better inner loops
 
 
@@ -27,7 +30,8 @@ _SMALL = 64  # elements: below this, fewer numpy calls beat better inner loops
 class CrowdArrays:
     """Obstacle state of B scenes in the world frame.
 
-    Positions [m], velocities (last commanded, noise-free) [m/s], goals and starts [m] are (B, N, 2);
+    Positions [m], velocities (last commanded, capped; with velocity noise the noisy executed ones) [m/s],
+    goals and starts [m] are (B, N, 2);
     radii [m] and per-axis max_speeds [m/s] are (B, N).
     """
 
@@ -37,6 +41,18 @@ class CrowdArrays:
     starts: np.ndarray
     radii: np.ndarray
     max_speeds: np.ndarray
+
+
+@dataclass(frozen=True)
+class VelocityNoise:
+    """One step's velocity noise of B scenes: rotation (B, N) [rad] and offset (B, N, 2) [m/s] per obstacle.
+
+    :func:`move` turns the capped commanded velocity v into ``R(rotation) v + offset`` (then caps it again),
+    except for obstacles within ``QUIET_RADII`` radii of their goal; the obstacle keeps that velocity.
+    """
+
+    rotation: np.ndarray
+    offset: np.ndarray
 
 
 def preferred_velocity(pos: np.ndarray, goals: np.ndarray, max_speeds: np.ndarray) -> np.ndarray:
@@ -110,25 +126,45 @@ def sfm_velocity(
 
 
 def move(
-    crowd: CrowdArrays, commanded: np.ndarray, noise: np.ndarray | None, dt: float, arena_half: float,
-    resolve_contacts: bool,
+    crowd: CrowdArrays, commanded: np.ndarray, noise: np.ndarray | VelocityNoise | None, dt: float,
+    arena_half: float, resolve_contacts: bool, speed_norm: bool = False, outer_bound: float | None = None,
 ) -> CrowdArrays:
     """Return the crowd one step later.
 
-    Applies the speed limit, motion plus ``noise`` (B, N, 2) [m] (None: noiseless), contact resolution
-    (if ``resolve_contacts``), walls and goal switching.
+    Applies the speed limit (per axis, or on the norm if ``speed_norm``), the velocity noise (a
+    :class:`VelocityNoise`), motion plus position ``noise`` (B, N, 2) [m] (None: noiseless), contact resolution
+    (if ``resolve_contacts``), walls (``+-outer_bound`` [m] if given, else the arena less a radius) and goal
+    switching (none with ``outer_bound``: the caller renews reached goals).
     """
-    limit = crowd.max_speeds[..., None]
-    velocities = np.minimum(np.maximum(commanded, -limit), limit)
+    velocities = _capped(commanded, crowd.max_speeds, speed_norm)
+    if isinstance(noise, VelocityNoise):
+        c, s = np.cos(noise.rotation), np.sin(noise.rotation)
+        vx, vy = velocities[..., 0], velocities[..., 1]
+        noisy = np.stack([c * vx - s * vy, s * vx + c * vy], axis=-1) + noise.offset
+        quiet = squared_norm(crowd.goals - crowd.positions) < (QUIET_RADII * crowd.radii) ** 2
+        velocities = _capped(np.where(quiet[..., None], velocities, noisy), crowd.max_speeds, speed_norm)
+        noise = None
     moved = crowd.positions + dt * velocities
     if noise is not None:
         moved += noise
     if resolve_contacts:
         moved = separate_overlaps(moved, crowd.radii)
+    goals, starts = crowd.goals, crowd.starts
+    if outer_bound is not None:
+        positions = np.minimum(np.maximum(moved, -outer_bound), outer_bound)
+        return CrowdArrays(positions, velocities, goals, starts, crowd.radii, crowd.max_speeds)
     wall = arena_half - crowd.radii[..., None]
     positions = np.minimum(np.maximum(moved, -wall), wall)
     turned = (squared_norm(crowd.goals - positions) < GOAL_REACHED**2)[..., None]
-    goals, starts = crowd.goals, crowd.starts
     if turned.any():
         goals, starts = np.where(turned, starts, goals), np.where(turned, goals, starts)
     return CrowdArrays(positions, velocities, goals, starts, crowd.radii, crowd.max_speeds)
+
+
+def _capped(velocities: np.ndarray, max_speeds: np.ndarray, norm: bool) -> np.ndarray:
+    """Velocities (B, N, 2) [m/s] within ``max_speeds`` (B, N): per axis, or scaled down to it in norm."""
+    limit = max_speeds[..., None]
+    if not norm:
+        return np.minimum(np.maximum(velocities, -limit), limit)
+    speed = np.sqrt(squared_norm(velocities))[..., None]
+    return np.where(speed > limit, velocities * (limit / np.maximum(speed, 1e-12)), velocities)

@@ -11,7 +11,8 @@ from gymnasium import spaces
 
 from crowd_gym import scenarios, simulation
 from crowd_gym.config import CrowdNavConfig
-from crowd_gym.prediction import ConstantVelocityPredictor, Predictor, mixture_noise
+from crowd_gym.crowd import VelocityNoise
+from crowd_gym.prediction import ConstantVelocityPredictor, Predictor, mixture_noise, velocity_noise
 from crowd_gym.rendering import Canvas, HumanWindow, draw_scene
 from crowd_gym.robot import RobotModel
 from crowd_gym.simulation import (
@@ -60,8 +61,9 @@ class CrowdNavEnv(gym.Env):
     For the unicycle, ``robot``'s vx, vy are v [cos, sin](theta); the other robots' observations have no
     ``robot_heading`` key (their layout does not depend on the unicycle).
 
-    Obstacle velocities are the obstacles' commanded (noise-free) velocities; positions are exact at
-    step k, the uncertainty is in the motion to k+1. Ground truth for evaluation code is available from
+    Obstacle velocities are the obstacles' commanded (noise-free) velocities (with
+    ``obstacle_noise="velocity"``: the noisy velocities they moved with); positions are exact at step k,
+    the uncertainty is in the motion to k+1. Ground truth for evaluation code is available from
     :meth:`ground_truth`, never from the observation.
 
     ## Reward
@@ -168,7 +170,7 @@ class CrowdNavEnv(gym.Env):
         self._params = SimParams.from_config(config)
         self.predictor = self._custom_predictor or ConstantVelocityPredictor(
             config.dt, config.sample_std, config.num_samples, config.prediction_horizon, config.resample_predictions,
-            config.prediction_sampling, config.prediction_bias, config.sample_mixture,
+            config.prediction_sampling, config.prediction_bias, config.sample_mixture, config.sample_rotations,
         )
         self.action_space, self.observation_space = build_spaces(config)
         self._state = SimState.empty(1, config.num_obstacles)
@@ -204,9 +206,16 @@ class CrowdNavEnv(gym.Env):
         obs = self._observation()
         return obs, self._reset_info()
 
-    def _motion_noise(self) -> np.ndarray | None:
-        """This step's obstacle position noise (1, N, 2) [m]: ``noise_mixture`` or N(0, noise_std^2 I); None if 0."""
+    def _motion_noise(self) -> np.ndarray | VelocityNoise | None:
+        """This step's obstacle noise: the velocity noise, or position noise (1, N, 2) [m].
+
+        The position noise is ``noise_mixture``'s or N(0, noise_std^2 I); None if 0.
+        """
         cfg = self._config
+        if cfg.velocity_rotations is not None:
+            rotation, offset = velocity_noise(self.np_random, cfg.num_obstacles, cfg.noise_mixture,
+                                              cfg.velocity_rotations)
+            return VelocityNoise(rotation[None], offset[None])
         if cfg.noise_mixture is not None:
             return mixture_noise(self.np_random, cfg.num_obstacles, cfg.noise_mixture)[None]
         if cfg.noise_std > 0:
@@ -254,6 +263,10 @@ class CrowdNavEnv(gym.Env):
         commanded = self._commanded()
         noise = self._motion_noise()
         outcome, dist2 = simulation.step(self._params, self._state, a[None], noise, commanded)
+        if self._params.outer_bound is not None:
+            s, c = self._state, self._state.crowd
+            scenarios.renew_goals(self._config, self.np_random, c.positions[0], c.goals[0], c.radii[0],
+                                  c.max_speeds[0], s.robot[0, :2], s.robot_goal[0])
         self.trajectory.append(self.robot.position.copy())
         terminated, truncated = outcome.terminated.item(), outcome.timeout.item()
         self._needs_reset = terminated or truncated
@@ -434,7 +447,7 @@ class CrowdView:
 
     @property
     def velocities(self) -> np.ndarray:
-        """Obstacle velocities [m/s] (N, 2), as last commanded (noise-free)."""
+        """Obstacle velocities [m/s] (N, 2), as last commanded (noise-free; with velocity noise the noisy ones)."""
         return self._env._state.crowd.velocities[0]
 
     @property

@@ -43,7 +43,8 @@ class OrcaCrowd:
         self.n = len(radii)
         self.cooperative = config.cooperative
         self.sim = rvo.RVOSimulator(config.dt, NEIGHBOR_DIST, MAX_NEIGHBORS, TIME_HORIZON, TIME_HORIZON_OBST, 0.3, 1.0)
-        speeds = np.sqrt(2.0) * max_speeds  # the per-axis limit is applied afterwards
+        # the speed cap is applied afterwards: per axis (ORCA may use the box's diagonal) or on the norm
+        speeds = max_speeds if config.obstacle_speed_cap == "norm" else np.sqrt(2.0) * max_speeds
         for r, s in zip(radii, speeds, strict=True):
             self.sim.add_agent((0.0, 0.0), NEIGHBOR_DIST, MAX_NEIGHBORS, TIME_HORIZON, TIME_HORIZON_OBST,
                                float(r) + 0.01, float(s))

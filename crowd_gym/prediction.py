@@ -78,12 +78,75 @@ def draw_pdf_weighted(
     return std * z, weights
 
 
+def mixture_index(rng: np.random.Generator, shape: tuple[int, ...], mixture: Mixture) -> np.ndarray:
+    """Each draw's mode index, an int array of ``shape``: mode k with probability ``mixture[k][0]``.
+
+    One ``rng.random(shape)`` draw.
+    """
+    weights = np.array([w for w, _ in mixture])
+    index = np.searchsorted(np.cumsum(weights) / weights.sum(), rng.random(shape), side="right")
+    return np.minimum(index, len(mixture) - 1)
+
+
 def mixture_modes(rng: np.random.Generator, shape: tuple[int, ...], mixture: Mixture) -> np.ndarray:
     """Each draw's mode std [m], an array of ``shape``: mode k with probability ``mixture[k][0]``."""
-    weights = np.array([w for w, _ in mixture])
     stds = np.array([s for _, s in mixture])
-    index = np.searchsorted(np.cumsum(weights) / weights.sum(), rng.random(shape), side="right")
-    return stds[np.minimum(index, len(mixture) - 1)]
+    return stds[mixture_index(rng, shape, mixture)]
+
+
+def velocity_noise(
+    rng: np.random.Generator, num_obstacles: int, mixture: Mixture, rotations: tuple[float, ...]
+) -> tuple[np.ndarray, np.ndarray]:
+    """One step's velocity noise of each obstacle: its mode's rotation (N,) [rad] and offset (N, 2) [m/s].
+
+    Mode k (probability ``mixture[k][0]``) rotates the velocity by ``rotations[k]`` and adds N(0, std_k^2 I)
+    (:func:`crowd_gym.crowd.move`). Draws, in this order, ``rng.random(N)`` and ``rng.standard_normal((N, 2))``,
+    so the single and the vector env give a scene the same noise from the same generator.
+    """
+    index = mixture_index(rng, (num_obstacles,), mixture)
+    stds = np.array([s for _, s in mixture])[index]
+    return np.asarray(rotations, dtype=float)[index], stds[:, None] * rng.standard_normal((num_obstacles, 2)) + 0.0
+
+
+def draw_velocity_set(
+    rng: np.random.Generator, num_obstacles: int, num_samples: int, mixture: Mixture, rotations: tuple[float, ...],
+    dt: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Prediction samples of the velocity-noise mixture: offsets (N, L, 2) [m], weights (N, L), angles (N, L) [rad].
+
+    Sample j of an obstacle is ``p + dt R(angle_j) v + offset_j`` (:func:`velocity_offsets`): one mode per
+    antithetic pair, both members rotated by the mode's angle, offsets ``+-dt w``, w ~ N(0, std_k^2 I)
+    truncated at +-3 std_k per axis (plus a zero offset, angle 0, when L is odd); weights 1/L. Draws
+    ``rng.random((N, L // 2))`` then the truncated normals.
+    """
+    offsets = np.zeros((num_obstacles, num_samples, 2))
+    angles = np.zeros((num_obstacles, num_samples))
+    half = num_samples // 2
+    if half:
+        index = mixture_index(rng, (num_obstacles, half), mixture)
+        std = np.array([s for _, s in mixture])[index]
+        z = (dt * std)[..., None] * truncated_normal(rng, (num_obstacles, half, 2))
+        offsets[:, :half], offsets[:, half : 2 * half] = z, -z
+        angle = np.asarray(rotations, dtype=float)[index]
+        angles[:, :half], angles[:, half : 2 * half] = angle, angle
+    return offsets, np.full((num_obstacles, num_samples), 1.0 / num_samples), angles
+
+
+def velocity_offsets(velocities: np.ndarray, angles: np.ndarray, offsets: np.ndarray, dt: float) -> np.ndarray:
+    """Offsets (..., N, L, 2) [m] from the constant-velocity prediction ``p + dt v`` of ``p + dt R(angle) v + offset``.
+
+    Args:
+        velocities: (..., N, 2) [m/s].
+        angles: (..., N, L) sample rotations [rad].
+        offsets: (..., N, L, 2) [m] (:func:`draw_velocity_set`).
+        dt: step [s].
+    """
+    c, s = np.cos(angles), np.sin(angles)
+    vx, vy = velocities[..., None, 0], velocities[..., None, 1]
+    out = offsets.copy()
+    out[..., 0] += dt * (c * vx - s * vy - vx)
+    out[..., 1] += dt * (s * vx + c * vy - vy)
+    return out
 
 
 def mixture_noise(rng: np.random.Generator, num_obstacles: int, mixture: Mixture) -> np.ndarray:
@@ -227,11 +290,14 @@ class ConstantVelocityPredictor:
         speed_bias: a biased predictor: every obstacle's speed is under-estimated by this much [m/s]
             (the velocity estimate shrinks toward zero, never past it; 0: unbiased);
         mixture: draw the offsets from this Gaussian mixture instead of N(0, std^2 I) (std is then unused).
+        rotations: with ``mixture``, the velocity-noise samples (:func:`draw_velocity_set`): the mixture's stds
+            are velocity stds [m/s] and mode k rotates the velocity by ``rotations[k]`` [rad].
     """
 
     def __init__(
         self, dt: float, std: float, num_samples: int, horizon: int, resample: bool = False,
         sampling: str = "truncated", speed_bias: float = 0.0, mixture: Mixture | None = None,
+        rotations: tuple[float, ...] | None = None,
     ) -> None:
         if sampling not in SAMPLINGS:
             raise ValueError(f"sampling = {sampling!r} is not allowed; choose one of {list(SAMPLINGS)}")
@@ -242,6 +308,8 @@ class ConstantVelocityPredictor:
         self.sampling = sampling
         self.speed_bias = float(speed_bias)
         self.mixture = mixture
+        self.rotations = rotations if mixture is not None else None
+        self._angles: np.ndarray | None = None
         self._steps = horizon_times(dt, horizon)
         self._offsets = np.zeros((0, num_samples, 2))
         self._weights = np.zeros((0, num_samples))
@@ -251,6 +319,10 @@ class ConstantVelocityPredictor:
         self._offsets, self._weights = self._draw(num_obstacles, rng)
 
     def _draw(self, n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+        if self.rotations is not None:
+            offsets, weights, self._angles = draw_velocity_set(rng, n, self.num_samples, self.mixture,
+                                                               self.rotations, self.dt)
+            return offsets, weights
         return draw_sample_set(rng, n, self.num_samples, self.std, self.sampling, self.mixture)
 
     def predict(
@@ -264,5 +336,8 @@ class ConstantVelocityPredictor:
             self._offsets, self._weights = self._draw(n, rng)
         if self.speed_bias > 0.0:
             velocities = biased_velocity(velocities, self.speed_bias)
-        samples, horizon = constant_velocity(positions, velocities, self._offsets, self.dt, self._steps)
+        offsets = self._offsets
+        if self._angles is not None:
+            offsets = velocity_offsets(velocities, self._angles, offsets, self.dt)
+        samples, horizon = constant_velocity(positions, velocities, offsets, self.dt, self._steps)
         return samples, self._weights, horizon

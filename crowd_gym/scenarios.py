@@ -16,6 +16,20 @@ spaced so that jittered discs of the largest radius keep ``SPAWN_CLEARANCE``; ``
 slots are drawn at once without replacement (circle crossing prefers slots near the circle) and
 jittered by U(-SLOT_JITTER, SLOT_JITTER) per axis. The number of usable slots is the scenario's
 capacity (:func:`crowd_gym.layout.capacity`), which :class:`crowd_gym.config.CrowdNavConfig` checks at construction.
+
+**Outer circle** (``obstacle_spawn="outer_circle"``): the obstacles start outside the arena, on the circle of
+radius R = arena_size / sqrt(2) (through the arena's corners), jittered by U(-1, 1) m per axis, each goal the
+antipodal point; each obstacle takes the first of ``OUTER_TRIES`` candidates whose start keeps
+r_i + r_j + ``OUTER_CLEARANCE`` from the placed ones' starts and goals and is at least R / 2 from the robot's
+start and goal (none: the first candidate). An obstacle within its radius + ``GOAL_SWITCH`` of its goal draws a new
+goal (:func:`renew_goals`): the first of ``OUTER_TRIES`` points of the circle jittered by U(-0.5, 0.5) v_max per
+axis that keeps r + robot radius + ``OUTER_CLEARANCE`` from the robot and its goal and r_i + r_j +
+``OUTER_CLEARANCE`` from the other obstacles and their goals (none: it keeps its goal). Centres stay within
++-(R + ``OUTER_MARGIN``) (:func:`outer_bound`).
+
+**Robot spawn** ``"circle_random"``: the robot starts at a uniform angle on the circle of radius arena_size / 2;
+its goal is the first of ``OUTER_TRIES`` uniform points of the arena at least ``robot_goal_min_distance`` from
+the start (none: the antipodal point).
 """
 
 from __future__ import annotations
@@ -38,6 +52,12 @@ SEQUENTIAL_MAX_OBSTACLES = 20
 # Width [m] of the preference of circle-crossing slots for the circle (Gaussian in |slot| - radius).
 RING_WIDTH = 1.0
 _MAX_TRIES = 200
+OUTER_TRIES = 100  # candidates per outer-circle start, new goal or random robot goal
+OUTER_JITTER = 1.0  # m: per-axis jitter U(-1, 1) of an outer-circle start
+OUTER_CLEARANCE = 0.25  # m: clearance beyond touching discs between outer-circle starts (goals)
+OUTER_MARGIN = 2.0  # m: obstacle centres stay within +-(R + OUTER_MARGIN) of the arena's centre
+GOAL_SWITCH = 0.1  # m: an outer-circle obstacle within its radius + this of its goal draws a new one
+GOAL_JITTER = 0.5  # per-axis jitter U(-0.5, 0.5) v_max [m] of a new outer-circle goal
 
 
 @dataclass(frozen=True)
@@ -67,16 +87,112 @@ def generate(config: CrowdNavConfig, rng: np.random.Generator, scenario: str | N
     if name not in SCENARIO_NAMES:
         raise ValueError(f"scenario {name!r} is not allowed; choose one of {list(SCENARIO_NAMES)}")
     n = config.num_obstacles
+    outer = config.obstacle_spawn == "outer_circle"
     largest = capacity(config, name)
-    if n > largest:
+    if n > largest and not outer:
         raise ValueError(f"num_obstacles={n} does not fit scenario {name!r}; at most {largest} with these radii")
-    robot_start = np.array([0.0, -config.robot_start_distance / 2])
-    robot_goal = np.array([0.0, config.robot_start_distance / 2])
+    if config.robot_spawn == "circle_random":
+        robot_start, robot_goal = _random_robot(config, rng)
+    else:
+        robot_start = np.array([0.0, -config.robot_start_distance / 2])
+        robot_goal = np.array([0.0, config.robot_start_distance / 2])
     radii = rng.choice(np.asarray(config.obstacle_radii), size=n)
-    max_speeds = rng.choice(np.asarray(config.obstacle_speeds), size=n)
+    if config.obstacle_speed_draw == "uniform":
+        max_speeds = rng.uniform(min(config.obstacle_speeds), max(config.obstacle_speeds), size=n)
+    else:
+        max_speeds = rng.choice(np.asarray(config.obstacle_speeds), size=n)
+    if outer:
+        starts, goals = _outer_circle(config, rng, radii, robot_start, robot_goal)
+        return Scenario(name, robot_start, robot_goal, starts, goals, max_speeds, radii)
     placed = _sequential(name, config, rng, radii, robot_start, robot_goal) if n <= SEQUENTIAL_MAX_OBSTACLES else None
     starts, goals = placed if placed is not None else _slots(name, config, rng, n, robot_start, robot_goal)
     return Scenario(name, robot_start, robot_goal, starts, goals, max_speeds, radii)
+
+
+# ------------------------------------------------------------------------------------- outer circle
+def outer_radius(config: CrowdNavConfig) -> float:
+    """Radius R [m] of the outer circle: arena_size / sqrt(2), through the arena's corners."""
+    return config.arena_size / np.sqrt(2.0)
+
+
+def outer_bound(config: CrowdNavConfig) -> float:
+    """Bound [m] of the outer-circle obstacles' centres per axis: R + ``OUTER_MARGIN``."""
+    return float(outer_radius(config) + OUTER_MARGIN)
+
+
+def _circle_points(config: CrowdNavConfig, rng: np.random.Generator, jitter: float | np.ndarray) -> np.ndarray:
+    """``OUTER_TRIES`` candidates (K, 2) [m]: uniform angles on the outer circle plus U(-jitter, jitter) per axis."""
+    angles = rng.uniform(0.0, 2 * np.pi, OUTER_TRIES)
+    noise = rng.uniform(-1.0, 1.0, (OUTER_TRIES, 2)) * jitter
+    return outer_radius(config) * np.column_stack([np.cos(angles), np.sin(angles)]) + noise
+
+
+def _first_valid(candidates: np.ndarray, valid: np.ndarray) -> np.ndarray | None:
+    """The first row of ``candidates`` (K, 2) where ``valid`` (K,) holds, or None."""
+    hits = np.flatnonzero(valid)
+    return candidates[hits[0]].copy() if hits.size else None
+
+
+def _clear(candidates: np.ndarray, points: np.ndarray, need: np.ndarray | float) -> np.ndarray:
+    """Whether each candidate (K, 2) keeps at least ``need`` (M,) [m] from every point (M, 2); (K,)."""
+    if len(points) == 0:
+        return np.ones(len(candidates), dtype=bool)
+    d = candidates[:, None, :] - points[None, :, :]
+    return (np.sqrt(np.add.reduce(d * d, axis=-1)) >= need).all(axis=1)
+
+
+def _outer_circle(
+    config: CrowdNavConfig, rng: np.random.Generator, radii: np.ndarray, robot_start: np.ndarray,
+    robot_goal: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Starts and goals (N, 2) on the outer circle, obstacle after obstacle (module docstring)."""
+    n = len(radii)
+    starts, goals = np.empty((n, 2)), np.empty((n, 2))
+    robot_keep = outer_radius(config) / 2
+    robot_points = np.stack([robot_start, robot_goal])
+    for i in range(n):
+        candidates = _circle_points(config, rng, OUTER_JITTER)
+        need = radii[:i] + radii[i] + OUTER_CLEARANCE
+        valid = (_clear(candidates, starts[:i], need) & _clear(candidates, goals[:i], need)
+                 & _clear(candidates, robot_points, robot_keep))
+        chosen = _first_valid(candidates, valid)
+        starts[i] = candidates[0] if chosen is None else chosen
+        goals[i] = -starts[i]
+    return starts, goals
+
+
+def renew_goals(
+    config: CrowdNavConfig, rng: np.random.Generator, positions: np.ndarray, goals: np.ndarray, radii: np.ndarray,
+    max_speeds: np.ndarray, robot_position: np.ndarray, robot_goal: np.ndarray,
+) -> None:
+    """Give every outer-circle obstacle within its radius + ``GOAL_SWITCH`` of its goal a new goal, in place.
+
+    One scene: positions, goals (N, 2) [m], radii, max_speeds (N,), robot position and goal (2,) [m]. Draws
+    from ``rng`` only for such obstacles, in index order (module docstring).
+    """
+    d = goals - positions
+    reached = np.flatnonzero(np.sqrt(np.add.reduce(d * d, axis=1)) <= radii + GOAL_SWITCH)
+    robot_points = np.stack([robot_position, robot_goal])
+    for i in reached:
+        candidates = _circle_points(config, rng, GOAL_JITTER * max_speeds[i])
+        others = np.arange(len(radii)) != i
+        need = radii[others] + radii[i] + OUTER_CLEARANCE
+        valid = (_clear(candidates, robot_points, radii[i] + config.robot_radius + OUTER_CLEARANCE)
+                 & _clear(candidates, positions[others], need) & _clear(candidates, goals[others], need))
+        chosen = _first_valid(candidates, valid)
+        if chosen is not None:
+            goals[i] = chosen
+
+
+def _random_robot(config: CrowdNavConfig, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """The "circle_random" robot start and goal (2,) [m] (module docstring)."""
+    half = config.arena_size / 2
+    angle = rng.uniform(0.0, 2 * np.pi)
+    start = half * np.array([np.cos(angle), np.sin(angle)])
+    candidates = rng.uniform(-half, half, (OUTER_TRIES, 2))
+    far = _clear(candidates, start[None], config.robot_goal_min_distance)
+    goal = _first_valid(candidates, far)
+    return start, (-start if goal is None else goal)
 
 
 # ---------------------------------------------------------------------------------------- sequential

@@ -21,9 +21,9 @@ import numpy as np
 
 from crowd_gym import crowd as crowd_motion
 from crowd_gym.config import CrowdNavConfig, RewardConfig
-from crowd_gym.crowd import CrowdArrays, squared_norm
+from crowd_gym.crowd import CrowdArrays, VelocityNoise, squared_norm
 from crowd_gym.robot import RobotModel, robot_step, unicycle_step
-from crowd_gym.scenarios import Scenario
+from crowd_gym.scenarios import Scenario, outer_bound
 
 REWARD_TERMS = ("success", "collision", "discomfort", "progress")
 
@@ -63,6 +63,8 @@ class SimParams:
     cost_mode: CostMode
     cost_distance: float
     terminate_on_collision: bool
+    speed_norm: bool = False
+    outer_bound: float | None = None
 
     @classmethod
     def from_config(cls, config: CrowdNavConfig) -> SimParams:
@@ -83,6 +85,8 @@ class SimParams:
             cost_mode=CostMode(config.cost_mode),
             cost_distance=config.cost_distance,
             terminate_on_collision=config.terminate_on_collision,
+            speed_norm=config.obstacle_speed_cap == "norm",
+            outer_bound=outer_bound(config) if config.obstacle_spawn == "outer_circle" else None,
         )
 
 
@@ -182,7 +186,7 @@ def commanded_velocity(params: SimParams, state: SimState) -> np.ndarray:
 
 
 def step(
-    params: SimParams, state: SimState, actions: np.ndarray, noise: np.ndarray | None,
+    params: SimParams, state: SimState, actions: np.ndarray, noise: np.ndarray | VelocityNoise | None,
     commanded: np.ndarray | None = None,
 ) -> tuple[StepOutcome, np.ndarray]:
     """Advance every scene one step in place.
@@ -191,7 +195,7 @@ def step(
         params: constants.
         state: the B scenes (modified in place).
         actions: validated robot actions (B, 2) (acceleration, velocity or the unicycle's (v, omega); clipped here).
-        noise: obstacle position noise (B, N, 2) [m] drawn by the caller, or None (noiseless).
+        noise: obstacle position noise (B, N, 2) [m] or velocity noise drawn by the caller, or None (noiseless).
         commanded: obstacle velocities (B, N, 2) from an external policy (ORCA), or None.
 
     Returns:
@@ -201,7 +205,7 @@ def step(
         commanded = commanded_velocity(params, state)
     old_pos = state.robot[:, :2]  # robot_step returns a new array: this view keeps the old position
     state.crowd = crowd_motion.move(state.crowd, commanded, noise, params.robot.dt, params.arena_half,
-                                    params.policy is not ObstaclePolicy.LINEAR)
+                                    params.policy is not ObstaclePolicy.LINEAR, params.speed_norm, params.outer_bound)
     if params.robot.unicycle:
         state.robot, state.heading, state.turn_rate = unicycle_step(params.robot, state.robot, state.heading, actions)
     else:

@@ -35,8 +35,17 @@ from gymnasium.vector.utils import batch_space
 
 from crowd_gym import scenarios, simulation
 from crowd_gym.config import CrowdNavConfig
+from crowd_gym.crowd import VelocityNoise
 from crowd_gym.env import build_spaces
-from crowd_gym.prediction import constant_velocity, draw_sample_set, horizon_times, mixture_noise
+from crowd_gym.prediction import (
+    constant_velocity,
+    draw_sample_set,
+    draw_velocity_set,
+    horizon_times,
+    mixture_noise,
+    velocity_noise,
+    velocity_offsets,
+)
 from crowd_gym.simulation import (
     REWARD_TERMS,
     ObstaclePolicy,
@@ -98,6 +107,7 @@ class CrowdNavVectorEnv(gym.vector.VectorEnv):
         self._rngs: list[np.random.Generator | None] = [None] * self.num_envs
         self._offsets = np.zeros((self.num_envs, n, L, 2))
         self._weights = np.full((self.num_envs, n, L), 1.0 / L)
+        self._angles = np.zeros((self.num_envs, n, L))  # velocity-noise sample rotations [rad]
         self._horizon_times = horizon_times(cfg.dt, cfg.prediction_horizon)
         self._autoreset = np.zeros(self.num_envs, dtype=bool)
         self._needs_reset = True
@@ -154,6 +164,8 @@ class CrowdNavVectorEnv(gym.vector.VectorEnv):
         resetting = self._autoreset.copy()
         active = ~resetting
         outcome, dist2 = simulation.step(self._params, self._state, a, self._noise(active))
+        if self._params.outer_bound is not None:
+            self._renew_goals(active)
         rows = np.flatnonzero(resetting)
         if rows.size:
             self._start_episodes(rows, None)
@@ -202,9 +214,7 @@ class CrowdNavVectorEnv(gym.vector.VectorEnv):
                 drawn.append(pinned)
             else:
                 drawn.append(scenarios.generate(cfg, rng, pinned))
-            self._offsets[i], self._weights[i] = draw_sample_set(
-                rng, cfg.num_obstacles, cfg.num_samples, cfg.sample_std, cfg.prediction_sampling, cfg.sample_mixture
-            )
+            self._draw_samples(i)
         simulation.load_scenarios(self._state, rows, drawn, cfg.robot_radius)
 
     def _resample(self, rows: np.ndarray) -> None:
@@ -212,14 +222,32 @@ class CrowdNavVectorEnv(gym.vector.VectorEnv):
         cfg = self._config
         if cfg.resample_predictions:
             for i in rows:
-                self._offsets[i], self._weights[i] = draw_sample_set(
-                    self._rngs[i], cfg.num_obstacles, cfg.num_samples, cfg.sample_std, cfg.prediction_sampling,
-                    cfg.sample_mixture,
-                )
+                self._draw_samples(i)
 
-    def _noise(self, active: np.ndarray) -> np.ndarray | None:
-        """Obstacle position noise (B, N, 2) [m]: each active scene draws from its own generator."""
+    def _draw_samples(self, i: int) -> None:
+        """Scene ``i``'s prediction offsets and weights (and the velocity noise's angles), from its generator."""
+        cfg, rng = self._config, self._rngs[i]
+        if cfg.sample_rotations is not None:
+            self._offsets[i], self._weights[i], self._angles[i] = draw_velocity_set(
+                rng, cfg.num_obstacles, cfg.num_samples, cfg.sample_mixture, cfg.sample_rotations, cfg.dt
+            )
+            return
+        self._offsets[i], self._weights[i] = draw_sample_set(
+            rng, cfg.num_obstacles, cfg.num_samples, cfg.sample_std, cfg.prediction_sampling, cfg.sample_mixture
+        )
+
+    def _noise(self, active: np.ndarray) -> np.ndarray | VelocityNoise | None:
+        """Obstacle position (B, N, 2) [m] or velocity noise: each active scene draws from its own generator."""
         mixture = self._config.noise_mixture
+        rotations = self._config.velocity_rotations
+        if rotations is not None:
+            rotation = np.zeros(self._noise_draws.shape[:2])
+            for i, (rng, on) in enumerate(zip(self._rngs, active, strict=True)):
+                if on:
+                    rotation[i], self._noise_draws[i] = velocity_noise(rng, rotation.shape[1], mixture, rotations)
+                else:
+                    self._noise_draws[i] = 0.0
+            return VelocityNoise(rotation, self._noise_draws.copy())
         if mixture is not None:
             for rng, row, on in zip(self._rngs, self._noise_rows, active, strict=True):
                 row[:] = mixture_noise(rng, row.shape[0], mixture) if on else 0.0
@@ -236,9 +264,19 @@ class CrowdNavVectorEnv(gym.vector.VectorEnv):
         noise += 0.0  # exactly Generator.normal(0, std): 0 + std z (turns -0.0 into 0.0)
         return noise
 
+    def _renew_goals(self, active: np.ndarray) -> None:
+        """New goals for the outer-circle obstacles at their goal, in each active scene (its own generator)."""
+        s, c = self._state, self._state.crowd
+        for i in np.flatnonzero(active):
+            scenarios.renew_goals(self._config, self._rngs[i], c.positions[i], c.goals[i], c.radii[i],
+                                  c.max_speeds[i], s.robot[i, :2], s.robot_goal[i])
+
     def _observation(self, dist2: np.ndarray) -> dict[str, np.ndarray]:
         c = self._state.crowd
-        samples, horizon = constant_velocity(c.positions, c.velocities, self._offsets, self._config.dt,
+        offsets = self._offsets
+        if self._config.sample_rotations is not None:
+            offsets = velocity_offsets(c.velocities, self._angles, offsets, self._config.dt)
+        samples, horizon = constant_velocity(c.positions, c.velocities, offsets, self._config.dt,
                                              self._horizon_times)
         return simulation.observation(self._params, self._state, dist2, samples, self._weights, horizon)
 

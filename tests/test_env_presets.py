@@ -48,9 +48,16 @@ def test_each_preset_builds_and_steps(name):
 def test_the_diffcvar_preset_is_the_published_protocol():
     cfg = CrowdNavConfig.from_kwargs(preset="diffcvar")
     assert cfg.num_obstacles == 20 and cfg.obstacle_radii == (0.4,)
-    assert min(cfg.obstacle_speeds) == 0.5 and max(cfg.obstacle_speeds) == 1.5
+    assert cfg.obstacle_speeds == (0.5, 1.5) and cfg.obstacle_speed_draw == "uniform"
+    assert cfg.obstacle_speed_cap == "norm" and cfg.obstacle_spawn == "outer_circle"
     assert [w for w, _ in cfg.noise_mixture] == [0.6, 0.2, 0.2] and [s for _, s in cfg.noise_mixture] == [0.1, 0.2, 0.2]
-    assert cfg.robot == "holonomic" and cfg.max_speed == 1.5
+    assert cfg.obstacle_noise == "velocity" and cfg.noise_mixture_rotations[1] == pytest.approx(0.2915, abs=1e-4)
+    assert (cfg.sfm_strength, cfg.sfm_range, cfg.sfm_relaxation) == (8.0, 0.2, pytest.approx(1 / 3))
+    assert cfg.robot == "holonomic" and cfg.max_speed == 1.5 and cfg.robot_radius == 0.3
+    assert cfg.max_steps == 400 and cfg.goal_tolerance == 0.3 and cfg.robot_spawn == "circle_random"
+    assert cfg.robot_goal_min_distance == 8.0 and cfg.sensor_range == 15.0
+    uni = CrowdNavConfig.from_kwargs(preset="diffcvar-unicycle")
+    assert uni == cfg.replace(robot="unicycle", max_turn_rate=1.57, goal_tolerance=0.6, robot_goal_min_distance=6.0)
     variants = {n: CrowdNavConfig.from_kwargs(preset=n) for n in ("diffcvar-orca", "diffcvar-30", "diffcvar-r0.5")}
     assert variants["diffcvar-orca"] == cfg.replace(obstacle_policy="orca")
     assert variants["diffcvar-30"] == cfg.replace(num_obstacles=30)
@@ -61,9 +68,9 @@ def test_explicit_overrides_win_over_the_preset_and_unknown_names_list_the_valid
     env = gym.make("CrowdNav-CVaR-v0", preset="diffcvar-30", num_obstacles=12, robot="double_integrator")
     cfg = env.unwrapped.config
     assert cfg.num_obstacles == 12 and cfg.robot == "double_integrator" and cfg.obstacle_radii == (0.4,)
-    base = CrowdNavConfig(time_limit=20.0)
+    base = CrowdNavConfig(cost_distance=0.5, time_limit=20.0)
     cfg = CrowdNavConfig.coerce(base, preset="diffcvar", max_speed=1.0)
-    assert cfg.time_limit == 20.0 and cfg.max_speed == 1.0 and cfg.num_obstacles == 20
+    assert cfg.cost_distance == 0.5 and cfg.time_limit == 40.0 and cfg.max_speed == 1.0 and cfg.num_obstacles == 20
     cfg = env.unwrapped.configure(preset="diffcvar-r0.5", time_limit=10.0)
     assert cfg.obstacle_radii == (0.5,) and cfg.num_obstacles == 20 and cfg.time_limit == 10.0
     with pytest.raises(ValueError, match=r"preset = 'diffcvar-bicycle'.*diffcvar-orca"):
@@ -173,12 +180,13 @@ def test_the_vector_env_gives_each_scene_the_single_env_mixture_episode():
 
 def test_the_sweep_key_selects_the_preset():
     sweep = load_sweep("sweeps/diffcvar.toml")
-    assert sweep.swept == ["env.preset", "env.noise_mixture"]
+    assert sweep.swept == ["env.preset", "env.noise_mixture", "env.noise_mixture_rotations"]
     specs = [s for _, s in sweep_specs(sweep, [get_method(m) for m in sweep.methods], [30000])]
     configs = {dict(s.env)["preset"]: s.env_config() for s in specs if "noise_mixture" not in dict(s.env)}
     assert set(configs) == set(PRESETS) - {"diffcvar-unicycle"} and len(specs) == 5  # the unicycle: its own sweep
     (diagnosis,) = [s.env_config() for s in specs if "noise_mixture" in dict(s.env)]
-    assert diagnosis["noise_mixture"] == ((1.0, 0.05),) and diagnosis["num_obstacles"] == 20
+    assert diagnosis["noise_mixture"] == ((1.0, 0.1),) and diagnosis["noise_mixture_rotations"] == (0.0,)
+    assert diagnosis["num_obstacles"] == 20 and diagnosis["obstacle_noise"] == "velocity"
     assert configs["diffcvar-30"]["num_obstacles"] == 30 and configs["diffcvar-r0.5"]["obstacle_radii"] == (0.5,)
     assert all(c["robot"] == "holonomic" and c["noise_mixture"] is not None for c in configs.values())
     assert len({s.key for s in specs}) == 5

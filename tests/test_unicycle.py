@@ -204,12 +204,13 @@ def test_go_to_goal_acts_inside_the_box_and_pursues_the_goal():
 
 def test_the_unicycle_preset_and_its_sweep():
     cfg = CrowdNavConfig.from_kwargs(preset="diffcvar-unicycle")
-    assert cfg == CrowdNavConfig.from_kwargs(preset="diffcvar").replace(robot="unicycle", max_turn_rate=3.0)
+    assert cfg == CrowdNavConfig.from_kwargs(preset="diffcvar").replace(
+        robot="unicycle", max_turn_rate=1.57, goal_tolerance=0.6, robot_goal_min_distance=6.0)
     assert "diffcvar-unicycle" in PRESETS
     sweep = load_sweep("sweeps/diffcvar_unicycle.toml")
     specs = [s for _, s in sweep_specs(sweep, [get_method(m) for m in sweep.methods], [30000])]
     robots = sorted(s.env_config()["robot"] for s in specs)
-    assert robots == ["holonomic", "unicycle"] and list(sweep.methods) == [DEFAULT_PRESET]
+    assert robots == ["unicycle"] and list(sweep.methods) == [DEFAULT_PRESET]
 
 
 def test_orca_drives_the_unicycle_with_actions_inside_its_box():
