@@ -105,8 +105,8 @@ def test_certified_unicycle_steps_keep_the_body_disc_clear_of_their_own_samples(
     checker = ic.RobotModel("holonomic", dt=0.1, max_speed=min(1.5, MODEL.lookahead * 3.0) / math.sqrt(2))
     certified = steps = 0
     for seed in range(3):
-        env = SafetyFilterWrapper(gym.make("CrowdNav-CVaR-v0", preset="diffcvar-unicycle", time_limit=8.0),
-                                  preset, **overrides)
+        env = SafetyFilterWrapper(gym.make("CrowdNav-CVaR-v0", preset="diffcvar-unicycle", time_limit=8.0,
+                                           max_turn_rate=MODEL.max_turn_rate), preset, **overrides)
         policy = GoToGoal.for_env(env)
         obs, _ = env.reset(seed=1000 + seed)
         for _ in range(80):
