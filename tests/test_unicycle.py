@@ -105,8 +105,8 @@ def test_certified_unicycle_steps_keep_the_body_disc_clear_of_their_own_samples(
     checker = ic.RobotModel("holonomic", dt=0.1, max_speed=min(1.5, MODEL.lookahead * 3.0) / math.sqrt(2))
     certified = steps = 0
     for seed in range(3):
-        env = SafetyFilterWrapper(gym.make("CrowdNav-CVaR-v0", preset="diffcvar-unicycle", time_limit=8.0),
-                                  preset, **overrides)
+        env = SafetyFilterWrapper(gym.make("CrowdNav-CVaR-v0", preset="diffcvar-unicycle", time_limit=8.0,
+                                           max_turn_rate=MODEL.max_turn_rate), preset, **overrides)
         policy = GoToGoal.for_env(env)
         obs, _ = env.reset(seed=1000 + seed)
         for _ in range(80):
@@ -204,12 +204,13 @@ def test_go_to_goal_acts_inside_the_box_and_pursues_the_goal():
 
 def test_the_unicycle_preset_and_its_sweep():
     cfg = CrowdNavConfig.from_kwargs(preset="diffcvar-unicycle")
-    assert cfg == CrowdNavConfig.from_kwargs(preset="diffcvar").replace(robot="unicycle", max_turn_rate=3.0)
+    assert cfg == CrowdNavConfig.from_kwargs(preset="diffcvar").replace(
+        robot="unicycle", max_turn_rate=1.57, goal_tolerance=0.6, robot_goal_min_distance=6.0)
     assert "diffcvar-unicycle" in PRESETS
     sweep = load_sweep("sweeps/diffcvar_unicycle.toml")
     specs = [s for _, s in sweep_specs(sweep, [get_method(m) for m in sweep.methods], [30000])]
     robots = sorted(s.env_config()["robot"] for s in specs)
-    assert robots == ["holonomic", "unicycle"] and list(sweep.methods) == [DEFAULT_PRESET]
+    assert robots == ["unicycle"] and list(sweep.methods) == [DEFAULT_PRESET]
 
 
 def test_orca_drives_the_unicycle_with_actions_inside_its_box():
