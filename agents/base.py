@@ -22,3 +22,24 @@ class Policy(Protocol):
     def reset(self) -> None:
         """Clear any per-episode state; called before the first step of every episode."""
         ...
+
+
+@runtime_checkable
+class BatchPolicy(Protocol):
+    """A :class:`Policy` that also acts for a batch of scenes in one call.
+
+    Row i of ``act_batch`` is, bit for bit, ``act`` of observation i alone, whatever the other rows are; the
+    policy keeps no per-episode state (``reset`` clears nothing), so one object serves every scene of a batch.
+    """
+
+    def act(self, observation: dict[str, np.ndarray]) -> np.ndarray:
+        """The (2,) action in physical units for one unbatched observation."""
+        ...
+
+    def act_batch(self, observations: dict[str, np.ndarray]) -> np.ndarray:
+        """The (B, 2) actions in physical units for B observations (each key with a leading axis B)."""
+        ...
+
+    def reset(self) -> None:
+        """Nothing to clear (see the class docstring)."""
+        ...

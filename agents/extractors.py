@@ -75,6 +75,16 @@ def masked_mean(x: th.Tensor, mask: th.Tensor) -> th.Tensor:
     return (x * m).sum(dim=1) / m.sum(dim=1).clamp_min(1.0)
 
 
+def batched_product(a: th.Tensor, b: th.Tensor) -> th.Tensor:
+    """``a @ b`` for batches of matrices (B, ..., M, K) @ (B, ..., K, P): the attention products.
+
+    The extractors call the products through their ``product`` attribute (this function), which
+    :func:`agents.batch_forward.rowwise_policy` replaces by a per-scene loop so that a scene's result does not
+    depend on the batch it is computed in.
+    """
+    return a @ b
+
+
 def rotate(vec: th.Tensor, cos: th.Tensor, sin: th.Tensor) -> th.Tensor:
     """Rotate world-frame vectors ``vec`` (..., 2) into the goal frame given cos/sin of the goal angle (broadcast)."""
     x, y = vec[..., 0], vec[..., 1]
@@ -204,6 +214,8 @@ class MaskedSelfAttention(nn.Module):
     is masked.
     """
 
+    product = staticmethod(batched_product)
+
     def __init__(self, dim: int, num_heads: int) -> None:
         super().__init__()
         if dim % num_heads:
@@ -217,9 +229,9 @@ class MaskedSelfAttention(nn.Module):
         b, n, d = x.shape
         h = self.num_heads
         q, k, v = self.qkv(x).view(b, n, 3, h, d // h).permute(2, 0, 3, 1, 4)  # each (B, h, N, d/h)
-        scores = q @ k.transpose(-1, -2) / (d // h) ** 0.5  # (B, h, N, N)
+        scores = self.product(q, k.transpose(-1, -2)) / (d // h) ** 0.5  # (B, h, N, N)
         weights = masked_softmax(scores, mask[:, None, None, :])
-        mixed = (weights @ v).transpose(1, 2).reshape(b, n, d)
+        mixed = self.product(weights, v).transpose(1, 2).reshape(b, n, d)
         y = th.relu(x + self.out(mixed))
         return y * mask.unsqueeze(-1).to(y.dtype)
 
@@ -231,6 +243,8 @@ class RobotCrowdAttention(nn.Module):
     the feature is zero when no obstacle is present.
     """
 
+    product = staticmethod(batched_product)
+
     def __init__(self, robot_dim: int, dim: int, key_dim: int) -> None:
         super().__init__()
         self.query = nn.Linear(robot_dim, key_dim)
@@ -240,7 +254,7 @@ class RobotCrowdAttention(nn.Module):
 
     def forward(self, robot: th.Tensor, obstacles: th.Tensor, mask: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
         """Robot (B, Dr), obstacles (B, N, D), bool mask (B, N) -> crowd feature (B, D), weights (B, N)."""
-        scores = (self.key(obstacles) @ self.query(robot).unsqueeze(-1)).squeeze(-1) * self.scale  # (B, N)
+        scores = self.product(self.key(obstacles), self.query(robot).unsqueeze(-1)).squeeze(-1) * self.scale  # (B, N)
         weights = masked_softmax(scores, mask)
         return (weights.unsqueeze(-1) * self.value(obstacles)).sum(dim=1), weights
 

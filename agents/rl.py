@@ -78,6 +78,7 @@ class SB3Policy:
         self.name = name
         self.metadata = metadata or {}
         self._keys = tuple(model.observation_space.spaces)
+        self._rowwise: Any = None  # the row-independent copy of the policy (act_batch), False if unsupported
 
     @property
     def action_space(self):
@@ -89,13 +90,42 @@ class SB3Policy:
 
     def act(self, observation: dict[str, np.ndarray]) -> np.ndarray:
         """One unbatched env observation -> action (2,) float64 in physical units, within +-action_limit."""
-        policy = self.model.policy
-        batch = {k: th.as_tensor(np.asarray(observation[k]), device=policy.device)[None] for k in self._keys}
+        device = self.model.policy.device
+        batch = {k: th.as_tensor(np.asarray(observation[k]), device=device)[None] for k in self._keys}
+        return self._act(self.model.policy, batch)[0]
+
+    def act_batch(self, observations: dict[str, np.ndarray]) -> np.ndarray:
+        """A batch of B env observations (each key with a leading axis B) -> actions (B, 2) float64, physical units.
+
+        Row i is, bit for bit, ``act`` of observation i alone, whatever the other rows: a deterministic policy
+        runs one forward pass of :func:`agents.batch_forward.rowwise_policy` (a policy it cannot make
+        row-independent, or a stochastic one, acts row by row).
+        """
+        rowwise = self._rowwise_policy() if self.deterministic else None
+        if rowwise is None:
+            count = len(observations[self._keys[0]])
+            return np.stack([self.act({k: observations[k][i] for k in self._keys}) for i in range(count)])
+        device = rowwise.device
+        return self._act(rowwise, {k: th.as_tensor(np.asarray(observations[k]), device=device) for k in self._keys})
+
+    def _act(self, policy: Any, batch: dict[str, th.Tensor]) -> np.ndarray:
+        """SB3's forward of ``policy`` on a batch of observations (B, ...) -> physical actions (B, 2) float64."""
         policy.set_training_mode(False)
         with th.no_grad():
             action = policy.get_distribution(batch).get_actions(deterministic=self.deterministic)
-        normalised = np.clip(action[0].cpu().numpy().astype(np.float64), -1.0, 1.0)
+        normalised = np.clip(action.cpu().numpy().astype(np.float64), -1.0, 1.0)
         return normalised * self.action_limit
+
+    def _rowwise_policy(self) -> Any:
+        """The row-independent copy of the model's policy (built once; None where it cannot be built)."""
+        if self._rowwise is None:
+            from agents.batch_forward import rowwise_policy
+
+            try:
+                self._rowwise = rowwise_policy(self.model.policy)
+            except ValueError:
+                self._rowwise = False
+        return self._rowwise or None
 
     def predict(
         self,

@@ -12,8 +12,10 @@ record's ``wall_s`` is the group's wall time shared by steps (their sum is the g
 
 Methods whose env is not a plain ``CrowdNav-CVaR-v0`` behind ``SafetyFilterWrapper`` (the learned-risk
 methods wrap it in ``RiskActionWrapper``) run episode by episode (:func:`crowd_bench.runner.run_spec`).
-Policies run per scene (each slot has its own copy, reset at the start of each of its episodes), so a
-policy's answer never depends on the batch it sits in.
+A policy's answer never depends on the batch it sits in: a :class:`~agents.base.BatchPolicy` (the trained RL
+policies) acts for every running scene in one call, each row bit for bit its ``act`` on that scene alone
+(:mod:`agents.batch_forward`); any other policy acts per scene (each slot has its own copy, reset at the start
+of each of its episodes).
 
 Example:
     >>> from crowd_bench.runner import EpisodeSpec
@@ -35,6 +37,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+from agents.base import BatchPolicy
 from crowd_bench.methods import ENV_ID, Method, build
 from crowd_bench.records import EpisodeRecord
 from crowd_bench.runner import DEADLOCK_TIME, EpisodeSpec, EpisodeTally, episode_record, one_torch_thread, run_spec
@@ -58,7 +61,7 @@ class _Slot:
 
     Attributes:
         spec: index of the running spec in the group (None: idle, nothing left to run).
-        policy: this slot's copy of the method's policy.
+        policy: this slot's copy of the method's policy (the shared one for a batch policy).
         tally: the running episode's per-step accumulators.
         started: ``time.perf_counter()`` at the episode's reset [s].
         policy_s: the slot's policy time of the current step [s].
@@ -127,19 +130,16 @@ def _lockstep(specs: list[EpisodeSpec], num_envs: int) -> list[EpisodeRecord]:
                         **method.env_overrides(settings))
     stall_steps = int(round(DEADLOCK_TIME / cfg.dt))
     queue = deque(range(len(specs)))
-    slots = [_Slot(queue.popleft(), _policy_copy(built.policy, method, settings)) for _ in range(b)]
+    shared = isinstance(built.policy, BatchPolicy)
+    slots = [_Slot(queue.popleft(), built.policy if shared else _policy_copy(built.policy, method, settings))
+             for _ in range(b)]
     records: list[EpisodeRecord | None] = [None] * len(specs)
     try:
         obs, _ = envs.reset(seed=[specs[s.spec].seed for s in slots])
         for i, slot in enumerate(slots):
             _start(slot, sf, i)
         while any(s.spec is not None for s in slots):
-            actions = np.zeros((b, 2))
-            for i, slot in enumerate(slots):
-                if slot.spec is not None:
-                    t0 = time.perf_counter()
-                    actions[i] = slot.policy.act({k: v[i] for k, v in obs.items()})
-                    slot.policy_s = time.perf_counter() - t0
+            actions = _batch_actions(built.policy, slots, obs) if shared else _slot_actions(slots, obs)
             step_actions, batch = actions, None
             if sf is not None:
                 u_safe, batch = sf.filter_batch(obs, np.stack([action_map.to_physical(a) for a in actions]))
@@ -164,6 +164,32 @@ def _lockstep(specs: list[EpisodeSpec], num_envs: int) -> list[EpisodeRecord]:
     finally:
         envs.close()
     return _share_wall_time([r for r in records if r is not None], time.perf_counter() - group_start)
+
+
+def _slot_actions(slots: list[_Slot], obs: dict[str, np.ndarray]) -> np.ndarray:
+    """Each running slot's policy on its scene's observation -> actions (B, 2) (zeros for idle slots)."""
+    actions = np.zeros((len(slots), 2))
+    for i, slot in enumerate(slots):
+        if slot.spec is not None:
+            t0 = time.perf_counter()
+            actions[i] = slot.policy.act({k: v[i] for k, v in obs.items()})
+            slot.policy_s = time.perf_counter() - t0
+    return actions
+
+
+def _batch_actions(policy: BatchPolicy, slots: list[_Slot], obs: dict[str, np.ndarray]) -> np.ndarray:
+    """A batch policy's one call on the running slots' observations -> actions (B, 2) (zeros for idle slots).
+
+    The call's time is shared equally among the running slots (their ``policy_s``).
+    """
+    running = np.array([s.spec is not None for s in slots])
+    t0 = time.perf_counter()
+    actions = np.zeros((len(slots), 2))
+    actions[running] = policy.act_batch(obs if running.all() else {k: v[running] for k, v in obs.items()})
+    share = (time.perf_counter() - t0) / running.sum()
+    for slot in (s for s in slots if s.spec is not None):
+        slot.policy_s = share
+    return actions
 
 
 def _share_wall_time(records: list[EpisodeRecord], wall: float) -> list[EpisodeRecord]:
@@ -192,7 +218,10 @@ def _rows(mask: np.ndarray, value: np.ndarray) -> np.ndarray:
 
 
 def _start(slot: _Slot, sf: Any, index: int) -> None:
-    """A new episode in ``slot`` (scene ``index``): fresh tallies, the policy's and the filter's reset."""
+    """A new episode in ``slot`` (scene ``index``): fresh tallies, the policy's and the filter's reset.
+
+    A batch policy shared by the slots keeps no per-episode state (its ``reset`` clears nothing).
+    """
     slot.tally = EpisodeTally()
     slot.started = time.perf_counter()
     if hasattr(slot.policy, "reset"):

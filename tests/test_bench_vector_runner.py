@@ -39,12 +39,23 @@ def _assert_same_records(single, vectorised) -> None:
         ("Nominal (no filter)", {"num_obstacles": 5}, "paper", 5),
         ("CrowdNav + filter", {"num_obstacles": 5}, "deploy", 3),
         ("Proposed (sound)", {"num_obstacles": 5}, "deploy", 3),
+        ("CrowdNav", {"num_obstacles": 5}, "paper", 5),
+        ("CrowdNav++", {"num_obstacles": 20, "noise_std": 0.0}, "paper", 4),
+        ("CrowdNav++ (double integrator) + filter", {"num_obstacles": 10}, "paper", 4),
+        ("CrowdNav (double integrator)", {"num_obstacles": 15}, "deploy", 4),
     ],
 )
 def test_lockstep_records_equal_episode_by_episode_records(method, env, protocol, seeds):
-    """Fewer scenes than episodes, so slots are refilled with the next seed as their episodes end."""
-    specs = [EpisodeSpec.make(get_method(method), env, 10000 + i, protocol) for i in range(seeds)]
-    vectorised = run_specs_vectorised(specs, num_envs=2)
+    """Fewer scenes than episodes, so slots are refilled with the next seed as their episodes end.
+
+    The RL rows act through one batched forward per step (``act_batch``), with 3 scenes so that the batch
+    shrinks from 3 to 1 running scenes as the group ends.
+    """
+    m = get_method(method)
+    if m.uses_rl:
+        pytest.importorskip("stable_baselines3")
+    specs = [EpisodeSpec.make(m, env, 10000 + i, protocol) for i in range(seeds)]
+    vectorised = run_specs_vectorised(specs, num_envs=3 if m.uses_rl else 2)
     _assert_same_records([run_spec(s) for s in specs], vectorised)
     assert [r.seed for r in vectorised] == [s.seed for s in specs]
     outcomes = {r.outcome for r in vectorised}
