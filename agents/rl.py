@@ -90,9 +90,10 @@ class SB3Policy:
 
     def act(self, observation: dict[str, np.ndarray]) -> np.ndarray:
         """One unbatched env observation -> action (2,) float64 in physical units, within +-action_limit."""
-        device = self.model.policy.device
-        batch = {k: th.as_tensor(np.asarray(observation[k]), device=device)[None] for k in self._keys}
-        return self._act(self.model.policy, batch)[0]
+        policy = self.model.policy
+        batch = {k: th.as_tensor(np.asarray(observation[k]), device=policy.device)[None] for k in self._keys}
+        policy.set_training_mode(False)
+        return self._act(policy, batch)[0]
 
     def act_batch(self, observations: dict[str, np.ndarray]) -> np.ndarray:
         """A batch of B env observations (each key with a leading axis B) -> actions (B, 2) float64, physical units.
@@ -109,8 +110,7 @@ class SB3Policy:
         return self._act(rowwise, {k: th.as_tensor(np.asarray(observations[k]), device=device) for k in self._keys})
 
     def _act(self, policy: Any, batch: dict[str, th.Tensor]) -> np.ndarray:
-        """SB3's forward of ``policy`` on a batch of observations (B, ...) -> physical actions (B, 2) float64."""
-        policy.set_training_mode(False)
+        """SB3's forward of ``policy`` (in eval mode) on observations (B, ...) -> physical actions (B, 2) float64."""
         with th.no_grad():
             action = policy.get_distribution(batch).get_actions(deterministic=self.deterministic)
         normalised = np.clip(action.cpu().numpy().astype(np.float64), -1.0, 1.0)
@@ -125,6 +125,8 @@ class SB3Policy:
                 self._rowwise = rowwise_policy(self.model.policy)
             except ValueError:
                 self._rowwise = False
+            else:
+                self._rowwise.set_training_mode(False)  # the copy only ever serves act_batch
         return self._rowwise or None
 
     def predict(
