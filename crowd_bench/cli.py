@@ -44,6 +44,9 @@ def key_value(text: str) -> tuple[str, Any]:
 
 DEFAULT_CONFIGS = 120
 DEFAULT_SEEDS = "paper"
+DEFAULT_VECTOR_ENVS = 16
+"""Scenes a task steps in lockstep by default (``--vector-envs``): the same records as episode by episode
+(:mod:`crowd_bench.vector_runner`), about half the wall time of the quick benchmark."""
 
 
 def add_run_options(parser: argparse.ArgumentParser, out: str) -> None:
@@ -70,9 +73,10 @@ def add_run_options(parser: argparse.ArgumentParser, out: str) -> None:
     eng.add_argument("--address", default=None, help="scheduler address of an existing Dask or Ray cluster")
     eng.add_argument("--workers", type=int, default=2, help="parallel workers")
     eng.add_argument("--batch", type=int, default=4, help="episodes per task")
-    eng.add_argument("--vector-envs", type=int, default=0, metavar="N",
+    eng.add_argument("--vector-envs", type=int, default=DEFAULT_VECTOR_ENVS, metavar="N",
                      help="run each task's episodes N scenes at a time in lockstep (native vector env, one batched "
-                          "filter call per step; the same records); 0: episode by episode (default: 0)")
+                          "filter call and one batched policy forward per step; the same records); 0: episode by "
+                          f"episode (default: {DEFAULT_VECTOR_ENVS})")
 
 
 def check_run_options(parser: argparse.ArgumentParser, args: argparse.Namespace) -> Engine:
