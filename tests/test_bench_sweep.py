@@ -88,7 +88,9 @@ def test_sweep_writes_tidy_results_summary_and_plots_and_records_failures(tmp_pa
         return real(env, policy, seed, *args, **kwargs)
 
     monkeypatch.setattr(runner, "run_episode", flaky)
-    argv = ["--sweep", str(tmp_path / "small.toml"), "--workers", "1", "--no-progress", "--out", str(tmp_path / "o")]
+    # episode by episode: the injected failure is one episode's (in lockstep it fails its whole group)
+    argv = ["--sweep", str(tmp_path / "small.toml"), "--workers", "1", "--no-progress", "--out", str(tmp_path / "o"),
+            "--vector-envs", "0"]
     outcomes = benchmark.main(argv)
     points_run = 2 * 2 + 2  # Proposed x N x beta_u, nominal x N
     assert len(outcomes.records) == points_run * 2
