@@ -11,7 +11,11 @@ import numpy as np
 
 import crowd_gym  # noqa: F401  (registers the env)
 from agents import GoToGoal
-from safety_filter import SafetyFilter
+from safety_filter import SafetyFilter, kernels
+
+# A timing must never straddle the switch from the reference to the compiled engine: the benchmark scripts
+# compile in the process (safety_filter.kernels.background), as the harness does.
+kernels.set_compile_mode("block")
 
 
 def rollout(num_obstacles: int, steps: int, seed: int, preset: str) -> tuple[list[dict], list[np.ndarray]]:
