@@ -505,7 +505,7 @@ def compiled_step(sf: StepFilter, model: StepModel) -> tuple[np.ndarray, FilterI
         ``(u_safe, info)``, or None when the kernel found no feasible control or a solve was inconclusive:
         the caller then runs the reference step (restarts, fallback).
     """
-    kstep = _step_kernels()
+    kstep = kernels.module("step")
     cfg, scene, policy = sf.config, model.scene, sf.risk_policy
     n = scene.num_obstacles
     robot, obstacles = scene.as_batch()
@@ -580,19 +580,6 @@ def _single_settings(cfg: FilterConfig, policy: Any, fixed: bool) -> tuple[np.nd
 
 
 _SINGLE_CACHE: dict[tuple[int, bool], tuple[FilterConfig, tuple[np.ndarray, np.ndarray]]] = {}
-
-
-def _step_kernels() -> Any:
-    """:mod:`safety_filter.kernels.step`, imported on first use (numba loads only when a kernel runs)."""
-    global _KSTEP
-    if _KSTEP is None:
-        from .kernels import step
-
-        _KSTEP = step
-    return _KSTEP
-
-
-_KSTEP: Any = None
 
 
 def _search_kind(cfg: FilterConfig, fixed: bool) -> int:

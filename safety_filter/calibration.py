@@ -177,7 +177,7 @@ class Calibrator:
         args = (robot_xy, position, np.ascontiguousarray(in_range), np.ascontiguousarray(samples))
         if kernels.use_compiled(compiled):
             s = self.settings
-            _calibration_kernels().update(
+            kernels.module("calibration").update(
                 *args, st.valid, st.samples, st.position, st.radius, st.q, st.loss, st.pooled_q, st.pooled_loss,
                 st.robot, st.started, self._rates, s.alpha, s.max_radius, s.initial, BANK_DISCOUNT, RESPAWN_JUMP,
                 s.score == "egocentric", radius, miss, score)
@@ -240,19 +240,6 @@ class Calibrator:
         norm = np.sqrt(np.sum(toward * toward, axis=-1, keepdims=True))
         unit = np.divide(toward, norm, out=np.zeros_like(toward), where=norm > 1e-12)
         return samples + q[..., None, None] * unit, obstacles
-
-
-def _calibration_kernels() -> Any:
-    """:mod:`safety_filter.kernels.calibration`, imported on first use (numba loads only when a kernel runs)."""
-    global _KCALIBRATION
-    if _KCALIBRATION is None:
-        from .kernels import calibration
-
-        _KCALIBRATION = calibration
-    return _KCALIBRATION
-
-
-_KCALIBRATION: Any = None
 
 
 def _pinball(e: np.ndarray, q: np.ndarray, alpha: float) -> np.ndarray:

@@ -216,7 +216,7 @@ def _params(config: FilterConfig, dt: float) -> tuple[np.ndarray, np.ndarray]:
 
 def run_kernel(sf: StepFilter, data: KernelInput, want_problem: bool = False) -> KernelOutput:
     """Run :func:`safety_filter.kernels.sound.step` on ``data`` for ``sf``'s config and dynamics."""
-    ksound = _sound_kernels()
+    ksound = kernels.module("sound")
     cfg = sf.config
     robot, obs = data.robot, data.obstacles
     b, rows = data.in_range.shape
@@ -260,19 +260,6 @@ def run_kernel(sf: StepFilter, data: KernelInput, want_problem: bool = False) ->
     )
 
 
-def _sound_kernels() -> Any:
-    """:mod:`safety_filter.kernels.sound`, imported on first use (numba loads only when a kernel runs)."""
-    global _KSOUND
-    if _KSOUND is None:
-        from .kernels import sound
-
-        _KSOUND = sound
-    return _KSOUND
-
-
-_KSOUND: Any = None
-
-
 def _per_env(x: np.ndarray, b: int) -> np.ndarray:
     """``x`` as (B, 2): itself where it already is (no read-only broadcast view to copy), else broadcast."""
     return x if x.shape == (b, 2) else np.broadcast_to(x, (b, 2))
@@ -289,7 +276,7 @@ def decide(sf: StepFilter, model: StepModel) -> tuple[np.ndarray, FilterInfo] | 
     Raises:
         InfeasibleError: nothing is feasible and ``on_infeasible="raise"``.
     """
-    ksound = _sound_kernels()
+    ksound = kernels.module("sound")
     scene, barrier = model.scene, model.barrier
     if barrier is None:
         return model.u0, sf.info_without_obstacles(model)

@@ -30,9 +30,12 @@ tests); :func:`wait_until_compiled` blocks until the switch.
 
 from __future__ import annotations
 
+import functools
+import importlib
 import importlib.util
 import os
 import sys
+from types import ModuleType
 from typing import Any
 
 import numpy as np
@@ -102,6 +105,16 @@ def use_compiled(compiled: bool | None = None) -> bool:
     return compiled and NUMBA_AVAILABLE
 
 
+@functools.cache
+def module(name: str) -> ModuleType:
+    """The kernel module ``safety_filter.kernels.<name>``, imported on first use and then served from a cache.
+
+    The engines call it on their per-step path: numba (and the module's kernels) load only when a compiled
+    step first runs, and later calls cost one cached lookup instead of an import statement.
+    """
+    return importlib.import_module(f"{__name__}.{name}")
+
+
 def compiled_default() -> bool:
     """The module default of :func:`set_compiled` (whether or not the kernels are compiled yet)."""
     return _state["compiled"]
@@ -164,5 +177,5 @@ def warmup() -> None:
 
 
 __all__ = ["COMPILE_NOTICE", "ENV_VAR", "NUMBA_AVAILABLE", "compile_mode", "compiled_default", "expect",
-           "kernel_array", "notice_compilation", "set_compile_mode", "set_compiled", "use_compiled",
+           "kernel_array", "module", "notice_compilation", "set_compile_mode", "set_compiled", "use_compiled",
            "wait_until_compiled", "warmup"]
