@@ -11,7 +11,9 @@ the same tallies, the same end conditions in the same order, the same record. Ep
 record's ``wall_s`` is the group's wall time shared by steps (their sum is the group's wall time).
 
 Methods whose env is not a plain ``CrowdNav-CVaR-v0`` behind ``SafetyFilterWrapper`` (the learned-risk
-methods wrap it in ``RiskActionWrapper``) run episode by episode (:func:`crowd_bench.runner.run_spec`).
+methods wrap it in ``RiskActionWrapper``), and envs the native vector env does not serve (ORCA and mixed
+crowds, a biased prediction: :func:`crowd_gym.vector_env.single_env_only`), run episode by episode
+(:func:`crowd_bench.runner.run_spec`).
 A policy's answer never depends on the batch it sits in: a :class:`~agents.base.BatchPolicy` (the trained RL
 policies) acts for every running scene in one call, each row bit for bit its ``act`` on that scene alone
 (:mod:`agents.batch_forward`); any other policy acts per scene (each slot has its own copy, reset at the start
@@ -42,6 +44,8 @@ from crowd_bench.methods import ENV_ID, Method, build
 from crowd_bench.records import EpisodeRecord
 from crowd_bench.runner import DEADLOCK_TIME, EpisodeSpec, EpisodeTally, episode_record, one_torch_thread, run_spec
 from crowd_bench.schema import ROBOT_VELOCITY, EnvKey, FilterKey, Outcome, Protocol
+from crowd_gym.config import CrowdNavConfig
+from crowd_gym.vector_env import single_env_only
 
 DEFAULT_NUM_ENVS = 32
 """Scenes stepped together by default."""
@@ -50,9 +54,16 @@ _STEP_FIELDS = (FilterKey.FEASIBLE, FilterKey.INTERVENED, FilterKey.BETA_K, Filt
 """Per-step filter fields the tallies read from the batch (``certified`` and ``fallback`` too)."""
 
 
-def supports(method: Method) -> bool:
-    """Whether ``method`` runs in lockstep (every method but the learned-risk ones)."""
-    return not method.learned_risk
+def supports(method: Method, settings: dict[str, Any] | None = None) -> bool:
+    """Whether ``method`` runs in lockstep on the env ``settings`` (None: the default env).
+
+    Every method but the learned-risk ones, on every env the native vector env serves
+    (:func:`crowd_gym.vector_env.single_env_only`: not ORCA or mixed crowds, not a biased prediction).
+    """
+    if method.learned_risk:
+        return False
+    config = CrowdNavConfig.coerce(None, **method.env_overrides(dict(settings or {})))
+    return single_env_only(config) is None
 
 
 @dataclass
@@ -96,7 +107,7 @@ def run_specs_vectorised(specs: list[EpisodeSpec], num_envs: int = DEFAULT_NUM_E
     records: list[EpisodeRecord | None] = [None] * len(specs)
     for members in groups.values():
         group = [specs[i] for i in members]
-        if supports(group[0].method):
+        if supports(group[0].method, dict(group[0].env)):
             out = _run_group(group, int(num_envs))
         else:
             out = [run_spec(s) for s in group]

@@ -86,13 +86,9 @@ class CrowdNavVectorEnv(gym.vector.VectorEnv):
             raise ValueError("a custom predictor is single-env only (the native vector env builds in the constant-"
                              "velocity predictor); use gym.make_vec(..., vectorization_mode='sync') for it")
         cfg = CrowdNavConfig.coerce(config, **overrides)
-        if cfg.prediction_bias != 0.0:
-            raise ValueError("CrowdNavConfig.prediction_bias is single-env only (the native vector env predicts "
-                             "without bias); use gym.make_vec(..., vectorization_mode='sync') for it")
-        if cfg.obstacle_policy in (ObstaclePolicy.ORCA.value, ObstaclePolicy.MIXED.value):
-            raise ValueError(f"obstacle_policy={cfg.obstacle_policy!r} steps agents through the RVO2 binding one by "
-                             "one: it is single-env only; use gym.make_vec(..., vectorization_mode='sync') for "
-                             "ORCA obstacles")
+        reason = single_env_only(cfg)
+        if reason is not None:
+            raise ValueError(reason)
         self._config = cfg
         self._params = SimParams.from_config(cfg)
         if max_episode_steps is not None:
@@ -329,3 +325,25 @@ def _vector_layout(values: dict[str, np.ndarray], terms: dict[str, np.ndarray], 
         nested[key], nested[f"_{key}"] = value, present.copy()
     infos["reward_terms"], infos["_reward_terms"] = nested, present.copy()
     return infos
+
+
+def single_env_only(config: CrowdNavConfig) -> str | None:
+    """Why the native vector env cannot serve ``config`` (None: it can).
+
+    ORCA and mixed crowds step their agents through the RVO2 binding one by one, and a biased prediction is
+    built by the single env's predictor only; such configs run on single envs (``gym.make_vec(...,
+    vectorization_mode="sync")``). The native vector env raises a ``ValueError`` with this reason.
+
+    Args:
+        config: the env config.
+
+    Returns:
+        The reason as a sentence naming the field, or None.
+    """
+    if config.prediction_bias != 0.0:
+        return ("CrowdNavConfig.prediction_bias is single-env only (the native vector env predicts without bias); "
+                "use gym.make_vec(..., vectorization_mode='sync') for it")
+    if config.obstacle_policy in (ObstaclePolicy.ORCA.value, ObstaclePolicy.MIXED.value):
+        return (f"obstacle_policy={config.obstacle_policy!r} steps agents through the RVO2 binding one by one: it "
+                "is single-env only; use gym.make_vec(..., vectorization_mode='sync') for ORCA obstacles")
+    return None

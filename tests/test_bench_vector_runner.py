@@ -86,3 +86,16 @@ def test_learned_risk_methods_run_episode_by_episode_and_bad_sizes_are_refused()
     with pytest.raises(ValueError, match="vector_envs"):
         Engine(vector_envs=-1)
 
+
+
+@pytest.mark.parametrize("env", [{"preset": "diffcvar-orca"}, {"num_obstacles": 5, "obstacle_policy": "mixed"},
+                                 {"num_obstacles": 5, "prediction_bias": 0.1}])
+def test_envs_the_native_vector_env_cannot_serve_run_episode_by_episode(env):
+    """ORCA / mixed crowds and a biased prediction are single-env only: the lockstep runner runs them one by one."""
+    pytest.importorskip("pyrvo")
+    method = get_method("Proposed")
+    assert not supports(method, env) and supports(method, {"num_obstacles": 5})
+    specs = [EpisodeSpec.make(method, env, 10000 + i, "deploy") for i in range(2)]
+    vectorised = run_task(specs, vector_envs=4)
+    assert all(r.outcome != "failed" for r in vectorised)
+    _assert_same_records([run_spec(s) for s in specs], vectorised)
