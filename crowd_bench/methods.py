@@ -234,6 +234,7 @@ METHODS: dict[str, Method] = {
                env_options=HOLONOMIC_RL_ENV, filter_options=EARLIER_NOMINAL_RULES),
         *_holonomic_rl_rows("calibrated filter", "Proposed (calibrated)"),
         *_holonomic_rl_rows("backup filter", "Proposed (backup)"),
+        Method("ORCA + backup filter", "orca", "Proposed (backup)", robot="holonomic"),
         Method("CrowdNav (double integrator)", "crowdnav"),
         Method("CrowdNav (double integrator) + filter", "crowdnav", "Proposed"),
         Method("CrowdNav++ (double integrator)", "crowdnav++"),
