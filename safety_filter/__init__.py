@@ -27,11 +27,11 @@ from typing import Any
 
 from . import barriers, certify, kernels, risk
 from .barriers import Barrier
-from .batch import BatchInfo
 from .config import DEFAULT_PRESET, PRESETS, FilterConfig, make_config
 from .dynamics import DoubleIntegrator, LinearDynamics, NextStateMap, SingleIntegrator, make_dynamics
 from .errors import InfeasibleError, SafetyFilterError, SolverError, SolverNotFound
 from .filter import FilterInfo, SafetyFilter
+from .info import BatchInfo
 from .problem import LinearizedProblem, Scene
 from .solvers import CutPool, SolveResult, available_solvers, solve
 

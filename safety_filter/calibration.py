@@ -61,9 +61,6 @@ BANK_DISCOUNT = 0.95
 """Per-step discount of each rate's pinball loss when several rates form a bank."""
 INFO_FIELDS = ("calibration_radius", "calibration_miss", "calibration_scored")
 """The per-obstacle ``FilterInfo`` fields the calibration layer fills (above the step engines)."""
-CONFIG_FIELDS = ("calibration", "calibration_alpha", "calibration_score", "calibration_apply", "calibration_rates",
-                 "calibration_max", "calibration_initial")
-"""The ``FilterConfig`` fields of the calibration layer; the step engines never read them."""
 
 
 @dataclass(frozen=True)

@@ -55,8 +55,26 @@ BACKUP_POLICIES = ("brake", "hold", "away", "left", "right", "gap")
 """The backup policies of :mod:`safety_filter.backup` (its module docstring, step 1)."""
 BACKUP_RISKS = ("worst", "mean")
 """How the backup layer reads the prediction samples (``FilterConfig.backup_risk``)."""
-BACKUP_CONFIG_FIELDS = ("backup", "backup_horizon", "backup_policies", "backup_risk", "backup_clearance")
-"""The ``FilterConfig`` fields of the backup layer; the step engines never read them."""
+PAPER_KERNEL, SOUND_KERNEL = "compiled paper", "compiled sound"
+"""The compiled engines (:mod:`safety_filter.engines`), as the field declarations below name them."""
+COMPILED = (PAPER_KERNEL, SOUND_KERNEL)
+ABOVE_ENGINES = "above the engines"
+"""A field's declaration for a layer above the engines (calibration, backup): no engine reads it."""
+
+
+def option(engines: str | tuple[str, ...], default: Any = None, *, factory: Any = None) -> Any:
+    """A :class:`FilterConfig` field with the engines that implement it at any value (its ``metadata["engines"]``).
+
+    ``engines``: :data:`PAPER_KERNEL`, :data:`SOUND_KERNEL`, :data:`COMPILED` (both) or :data:`ABOVE_ENGINES`. A
+    compiled engine takes a config only while every field it does not implement is at its default
+    (:func:`safety_filter.engines.implements`); a field declared with a plain default is implemented by the
+    reference engine alone.
+    """
+    metadata = {"engines": frozenset((engines,) if isinstance(engines, str) else engines)}
+    if factory is not None:
+        return field(default_factory=factory, metadata=metadata)
+    return field(default=default, metadata=metadata)
+
 RISK_POLICIES = ("fixed", "adaptive", "mean", "worst")
 ADAPTIVE_SEARCHES = ("grid", "bisection")
 ON_INFEASIBLE = ("fallback", "raise")
@@ -103,6 +121,9 @@ def _integer(name: str, value: Any, low: int, high: int) -> None:
 @dataclass(frozen=True)
 class FilterConfig:
     """Every setting of :class:`safety_filter.SafetyFilter` (paper notation in brackets).
+
+    Each field declares which compiled engines implement it (:func:`option`; a plain default: the reference
+    engine only); :mod:`safety_filter.engines` reads the declarations.
 
     Barrier:
         barrier: "distance" (h^D, eq. hd) | "cone" (h^C, eq. cone) | "zone" (h^Z, eq. hz) |
@@ -234,53 +255,53 @@ class FilterConfig:
             [s] (0: off); like the bias, it changes only the nominal.
     """
 
-    barrier: str = "zone"
-    kappa: float = 10.0
-    zone_variant: str = "relative"
-    v_est: float = 1.0
-    margin: float = 0.0
-    gamma: float = 0.1
-    h_k_obstacle: str = "predicted"
+    barrier: str = option(COMPILED, "zone")
+    kappa: float = option(COMPILED, 10.0)
+    zone_variant: str = option(COMPILED, "relative")
+    v_est: float = option(COMPILED, 1.0)
+    margin: float = option(COMPILED, 0.0)
+    gamma: float = option(COMPILED, 0.1)
+    h_k_obstacle: str = option(COMPILED, "predicted")
 
-    risk: str = "adaptive"
-    beta: float = 0.5
-    beta_u: float = 0.5
-    derive_beta_bar: bool = True
-    beta_max: float = 0.99
-    beta_bar_scope: str = "obstacle"
-    delta_tail: str = "lower"
-    adaptive_search: str = "bisection"
-    num_candidates: int = 10
-    bisection_tol: float = 1e-3
+    risk: str = option(COMPILED, "adaptive")
+    beta: float = option(COMPILED, 0.5)
+    beta_u: float = option(COMPILED, 0.5)
+    derive_beta_bar: bool = option(COMPILED, True)
+    beta_max: float = option(COMPILED, 0.99)
+    beta_bar_scope: str = option(COMPILED, "obstacle")
+    delta_tail: str = option(COMPILED, "lower")
+    adaptive_search: str = option(COMPILED, "bisection")
+    num_candidates: int = option(COMPILED, 10)
+    bisection_tol: float = option(COMPILED, 1e-3)
 
-    relinearize_iters: int = 0
-    linearization_restarts: int = 2
-    restart_grid: int = 7
-    max_obstacles: int | None = None
+    relinearize_iters: int = option(SOUND_KERNEL, 0)
+    linearization_restarts: int = option(COMPILED, 2)
+    restart_grid: int = option(COMPILED, 7)
+    max_obstacles: int | None = option(COMPILED, None)
     solver: str = "exact"
-    solver_options: Mapping[str, Any] = field(default_factory=dict)
-    tol: float = 1e-9
+    solver_options: Mapping[str, Any] = option(PAPER_KERNEL, factory=dict)
+    tol: float = option(COMPILED, 1e-9)
 
-    formulation: str = "paper"
-    lookahead: float = 0.0
-    lookahead_mode: str = "closest"
-    explicit_guarantee: bool = True
-    contact_floor: bool = True
-    refine_iters: int = 3
-    certify_tol: float = 1e-6
+    formulation: str = option(COMPILED, "paper")
+    lookahead: float = option(SOUND_KERNEL, 0.0)
+    lookahead_mode: str = option(SOUND_KERNEL, "closest")
+    explicit_guarantee: bool = option(SOUND_KERNEL, True)
+    contact_floor: bool = option(SOUND_KERNEL, True)
+    refine_iters: int = option(SOUND_KERNEL, 3)
+    certify_tol: float = option(SOUND_KERNEL, 1e-6)
 
-    on_infeasible: str = "fallback"
-    fallback: str = "least_violating"
-    fallback_grid: int = 9
-    fallback_lookahead_mode: str | None = None
+    on_infeasible: str = option(COMPILED, "fallback")
+    fallback: str = option(COMPILED, "least_violating")
+    fallback_grid: int = option(SOUND_KERNEL, 9)
+    fallback_lookahead_mode: str | None = option(SOUND_KERNEL, None)
 
-    liveness: bool = False
-    stall_speed: float = 0.05
-    stall_time: float = 2.0
-    stall_goal_distance: float = 0.5
-    liveness_bias: float = 2.0
-    liveness_hold: float = 1.0
-    recovery_hold: float = 0.0
+    liveness: bool = option(SOUND_KERNEL, False)
+    stall_speed: float = option(SOUND_KERNEL, 0.05)
+    stall_time: float = option(SOUND_KERNEL, 2.0)
+    stall_goal_distance: float = option(SOUND_KERNEL, 0.5)
+    liveness_bias: float = option(SOUND_KERNEL, 2.0)
+    liveness_hold: float = option(SOUND_KERNEL, 1.0)
+    recovery_hold: float = option(SOUND_KERNEL, 0.0)
 
     h_k_center: str = "mean"
     distance_inflation: float = 1.0
@@ -291,22 +312,22 @@ class FilterConfig:
     nonlinear_grid: int = 31
     nonlinear_refine: int = 3
 
-    second_order: bool = False
-    second_order_gamma: float = 0.1
+    second_order: bool = option(SOUND_KERNEL, False)
+    second_order_gamma: float = option(SOUND_KERNEL, 0.1)
 
-    calibration: bool = False
-    calibration_alpha: float = 0.05
-    calibration_score: str = "egocentric"
-    calibration_apply: str = "radius"
-    calibration_rates: tuple[float, ...] = (0.002,)
-    calibration_max: float = 0.3
-    calibration_initial: float = 0.0
+    calibration: bool = option(ABOVE_ENGINES, False)
+    calibration_alpha: float = option(ABOVE_ENGINES, 0.05)
+    calibration_score: str = option(ABOVE_ENGINES, "egocentric")
+    calibration_apply: str = option(ABOVE_ENGINES, "radius")
+    calibration_rates: tuple[float, ...] = option(ABOVE_ENGINES, (0.002,))
+    calibration_max: float = option(ABOVE_ENGINES, 0.3)
+    calibration_initial: float = option(ABOVE_ENGINES, 0.0)
 
-    backup: bool = False
-    backup_horizon: float = 1.5
-    backup_policies: tuple[str, ...] = BACKUP_POLICIES
-    backup_risk: str = "worst"
-    backup_clearance: float = 0.0
+    backup: bool = option(ABOVE_ENGINES, False)
+    backup_horizon: float = option(ABOVE_ENGINES, 1.5)
+    backup_policies: tuple[str, ...] = option(ABOVE_ENGINES, BACKUP_POLICIES)
+    backup_risk: str = option(ABOVE_ENGINES, "worst")
+    backup_clearance: float = option(ABOVE_ENGINES, 0.0)
 
     def __post_init__(self) -> None:
         if isinstance(self.barrier, Barrier):

@@ -31,13 +31,12 @@ returns the safe control with a :class:`FilterInfo`. Per step:
 8. Certification (every preset, every step): :func:`safety_filter.certify.certify` re-evaluates the
    true barrier constraint(s) and the contact condition at the returned control (``certified``).
 
-Steps 3-6 and 8 of the paper formulation run in one compiled kernel where it applies
-(:func:`safety_filter.batch.compiled_step`: the batch's fused kernel with B = 1, equal to the numpy path
-to 1e-9; a step it finds infeasible runs the numpy steps 3-7 above). With ``formulation="sound"``
-(preset ``"Proposed (sound)"``) steps 3-6 are those of :mod:`safety_filter.sound`; on the compiled path
-(:func:`safety_filter.kernels.use_compiled`) they and the certification run in one kernel
-(:mod:`safety_filter.sound_compiled`) with the same results. With ``liveness=True`` a deadlock bias is
-added to the nominal first (:mod:`safety_filter.liveness`).
+Steps 3-8 run on the engine :func:`safety_filter.engines.select` picks for the config: where a compiled engine
+applies (and :func:`safety_filter.kernels.use_compiled`), the paper formulation's steps 3-6 and 8 in one fused kernel
+(:mod:`safety_filter.batch`), the sound formulation's (:mod:`safety_filter.sound`) in another
+(:mod:`safety_filter.sound_compiled`), both equal to the numpy steps to 1e-9; a single step is the compiled engine's
+batch of one, and a step it does not finish (the fallback, an inconclusive solve) runs the numpy steps above. With
+``liveness=True`` a deadlock bias is added to the nominal first (:mod:`safety_filter.liveness`).
 
 What ``feasible`` certifies for the paper's presets
 ---------------------------------------------------
@@ -78,7 +77,7 @@ from typing import Any
 
 import numpy as np
 
-from . import adaptive, backup, barriers, batch, fallback, kernels, risk, sound_compiled
+from . import adaptive, backup, barriers, engines, fallback, risk
 from .calibration import CalibrationSettings, Calibrator, calibrate_observation
 from .certify import ConstraintFamily, certify
 from .config import FilterConfig, make_config
@@ -131,7 +130,6 @@ class SafetyFilter:
         self.liveness: LivenessMonitor | None = self._new_monitor()
         self._env_monitors: list[LivenessMonitor] = []
         self._risk_policy: tuple[FilterConfig, RiskPolicy] | None = None
-        self._compiled_cache: tuple[tuple[FilterConfig, bool], bool] | None = None
         self._zone_cache: tuple[FilterConfig, bool] | None = None
         self._first_order: tuple[FilterConfig, SafetyFilter] | None = None  # the cascade's filter, per config
         self._calibrators: tuple[FilterConfig, Calibrator, Calibrator] | None = None  # (config, single, batch)
@@ -323,7 +321,7 @@ class SafetyFilter:
         """Filter a batch (leading axis B): ``(u_safe (B, 2), BatchInfo)``, equal to ``filter`` per env.
 
         With ``calibration`` each env's observation is calibrated first (its own state per env; see
-        :meth:`filter`). See :func:`safety_filter.batch.filter_batch`.
+        :meth:`filter`). See :func:`safety_filter.engines.filter_batch`.
         """
         if self.unicycle is not None:
             return self._unicycle_call(self._filter_batch_model, observations, u_nominal)
@@ -335,7 +333,7 @@ class SafetyFilter:
         step = None
         if cal is not None:
             observations, step = calibrate_observation(cal, observations, batched=True)
-        u, info = batch.filter_batch(self, observations, u_nominal)
+        u, info = engines.filter_batch(self, observations, u_nominal)
         ok = step is not None and step.radius.shape == info.in_range.shape
         info.extra["calibration_radius"] = step.radius if ok else np.full(info.in_range.shape, np.nan)
         info.extra["calibration_miss"] = step.miss if ok else np.full(info.in_range.shape, np.nan)
@@ -458,7 +456,11 @@ class SafetyFilter:
             ValueError: NaN/inf or malformed input (the message names the key).
             InfeasibleError: nothing is feasible and ``on_infeasible="raise"``.
         """
-        u, info = self.decide(self.prepare(observation, u_nominal))
+        engine = engines.select(self.config)
+        if engine.decide is None:
+            u, info = self.decide_reference(self.prepare(observation, u_nominal))
+        else:  # a batch of one on the compiled engine
+            u, info = engines.step(self, engine, observation, u_nominal)
         if self.liveness is not None:
             self.liveness.notify(info.feasible)
         return u, info
@@ -498,16 +500,10 @@ class SafetyFilter:
         """
         if model.barrier is None:
             return model.u0, self.info_without_obstacles(model)
-        if self._compiled_paper_step():
-            compiled = batch.compiled_step(self, model)
-            if compiled is not None:
-                return compiled
-        if self.config.formulation == "sound" and kernels.use_compiled() and sound_compiled.supports(
-                self.config, batch.engine_info_fields()):
-            done = sound_compiled.decide(self, model)  # None: an inconclusive solve, the reference step decides
-            if done is not None:
-                return done
-        return self.decide_reference(model)
+        engine = engines.select(self.config)
+        if engine.decide is None:
+            return self.decide_reference(model)
+        return engines.decide(self, engine, model)
 
     def decide_reference(self, model: StepModel) -> tuple[np.ndarray, FilterInfo]:
         """:meth:`decide` on the reference (Python) formulation step, whatever the compiled-path setting.
@@ -521,17 +517,6 @@ class SafetyFilter:
         step = step_fn(model.scene, model.barrier, model.u_target, model.u0, model.lower, model.upper)
         done = self.execute(model, step)
         return done.u, self.step_info(model, step, done)
-
-    def _compiled_paper_step(self) -> bool:
-        """Whether a step goes to the fused compiled kernel first (:func:`safety_filter.batch.compiled_step`).
-
-        Decided per config object (configs are frozen) and per module default of :mod:`safety_filter.kernels`.
-        """
-        key = (self.config, kernels.use_compiled())
-        cached = self._compiled_cache
-        if cached is None or cached[0][0] is not key[0] or cached[0][1] != key[1]:
-            cached = self._compiled_cache = (key, batch.compiled_supports(self))
-        return cached[1]
 
     def execute(self, model: StepModel, step: StepOutcome) -> Executed:
         """The control to return (the solution, or the fallback), clipped to the box."""

@@ -17,12 +17,14 @@ A new record field is one :func:`info_field` line in :class:`FilterInfo` (a new 
 attribute of :class:`BatchInfo`; the import checks that the two agree).
 
 Every engine (:mod:`safety_filter.filter`'s reference step, :mod:`safety_filter.batch`,
-:mod:`safety_filter.sound_compiled`) packs its answer into these two classes, with the helpers below.
+:mod:`safety_filter.sound_compiled`) packs its answer into these two classes, with the helpers below; a single
+step of a compiled engine is env 0 of its batch (:func:`safety_filter.engines.env_info`).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -101,6 +103,8 @@ def info_field(shape: str, dtype: str, fill: Any, layer: str, default: Any = _RE
 
 
 _F, _B, _I, _S = "float64", "bool", "int64", "<U32"
+STATUS_DTYPE = _S
+"""The dtype of a batch's ``status`` column."""
 _NAN = float("nan")
 
 
@@ -174,8 +178,8 @@ class FilterInfo:
         backup_margin: the executed control's horizon margin [m] (inf without obstacles in range; 0.0 without
             ``backup``, so that infos compare equal).
         backup_replaced: the backup layer replaced the engine's control.
-        problem: the last linearised problem (None without obstacles, and for steps the compiled
-            kernel decided: :func:`safety_filter.batch.compiled_step` builds none).
+        problem: the last linearised problem (None without obstacles, and for steps the compiled paper
+            engine decided: :mod:`safety_filter.batch` builds none).
     """
 
     beta_k: float = info_field(SCALAR, _F, _NAN, DECISION)
@@ -439,13 +443,33 @@ if _BATCH_COLUMNS != tuple(spec.name for spec in FIELDS if spec.layer == DECISIO
     raise TypeError(f"BatchInfo's columns {_BATCH_COLUMNS} are not FilterInfo's stacked DECISION fields")
 
 
-def empty_batch(b: int, rows: int) -> BatchInfo:
+def empty_batch(b: int, rows: int, certificate: bool = False) -> BatchInfo:
     """A :class:`BatchInfo` of ``b`` envs and ``rows`` observation rows, every column at its fill value.
 
-    The :data:`DECISION` columns only; ``extra`` starts empty (:func:`column`, :func:`certificate_arrays`).
+    The :data:`DECISION` columns, and with ``certificate`` the :data:`CERTIFICATE` ones in ``extra`` (else ``extra``
+    starts empty: :func:`column`, :func:`certificate_arrays`). The columns of one dtype and shape are the rows of one
+    array, copied from a template at once.
     """
-    columns = {name: _BY_NAME[name].column(b, rows) for name in _BATCH_COLUMNS}
-    return BatchInfo(**columns, reference=np.zeros(b, bool))
+    columns: dict[str, np.ndarray] = {}
+    for template, names in _batch_layout(b, rows, certificate):
+        columns.update(zip(names, template.copy(), strict=True))
+    decision = {name: columns.pop(name) for name in _BATCH_COLUMNS}
+    return BatchInfo(**decision, reference=np.zeros(b, bool), extra=columns)
+
+
+@functools.lru_cache(maxsize=64)
+def _batch_layout(b: int, rows: int, certificate: bool) -> tuple[tuple[np.ndarray, tuple[str, ...]], ...]:
+    """:func:`empty_batch`'s templates: per (dtype, shape) group of columns one array at the fill values, and names."""
+    groups: dict[tuple[str, str], list[InfoField]] = {}
+    for name in _BATCH_COLUMNS + (CERTIFICATE_INFO if certificate else ()):
+        spec = _BY_NAME[name]
+        groups.setdefault((spec.dtype, spec.shape), []).append(spec)
+    layout = []
+    for specs in groups.values():
+        template = np.stack([spec.column(b, rows) for spec in specs])
+        template.flags.writeable = False
+        layout.append((template, tuple(spec.name for spec in specs)))
+    return tuple(layout)
 
 
 def column(info: BatchInfo, name: str) -> np.ndarray:

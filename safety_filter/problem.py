@@ -536,17 +536,17 @@ class ParsedBatch:
     u_nominal: np.ndarray  # (B, 2)
 
 
-def parse_batch(observations: dict[str, Any], u_nominal: np.ndarray, max_obstacles: int | None) -> ParsedBatch:
-    """Vectorised :meth:`Scene.from_observation` over the batch (same checks, same messages + env index)."""
-    arrays: dict[str, np.ndarray] = {}
-    for key in OBS_KEYS:
-        try:
-            value = observations[key]
-        except KeyError:
-            raise ValueError(f"observation is missing key {key!r}; required keys: {list(OBS_KEYS)}") from None
-        arrays[key] = observation_array(key, value, batched=True)
-    robot, obs, mask = arrays["robot"], arrays["obstacles"], arrays["obstacle_mask"]
-    samples, weights = arrays["prediction_samples"], arrays["prediction_weights"]
+def parse_batch(observations: dict[str, Any], u_nominal: np.ndarray, max_obstacles: int | None,
+                nominal_bound: float | None = None) -> ParsedBatch:
+    """Vectorised :meth:`Scene.from_observation` over the batch (same checks, same messages + env index).
+
+    ``nominal_bound``: clip the nominal controls to +- this per axis (None: as given).
+    """
+    fast = _fast_batch_arrays(observations)
+    if fast is None:
+        robot, obs, mask, samples, weights = _checked_batch_arrays(observations)
+    else:
+        robot, obs, mask, samples, weights = fast
     if robot.ndim != 2 or robot.shape[1] != 7:
         raise ValueError(f"observation['robot'] has shape {robot.shape}; expected (B, 7)")
     b = robot.shape[0]
@@ -559,8 +559,15 @@ def parse_batch(observations: dict[str, Any], u_nominal: np.ndarray, max_obstacl
         raise ValueError(f"observation['prediction_samples'] has shape {samples.shape}; expected ({b}, {rows}, L, 2)")
     if weights.shape != samples.shape[:3]:
         raise ValueError(f"observation['prediction_weights'] has shape {weights.shape}; expected {samples.shape[:3]}")
-    check_values(robot, obs, mask, batched=True)
+    radii = obs[..., 4]
+    # check_values in a few array operations: every nonzero mask entry is a 1, radii >= 0, in-range radii > 0
+    ones = mask == 1
+    if not (robot[:, 6].min(initial=1.0) > 0 and np.count_nonzero(mask) == np.count_nonzero(ones)
+            and radii.min(initial=0.0) >= 0 and np.count_nonzero(radii[ones]) == np.count_nonzero(ones)):
+        check_values(robot, obs, mask, batched=True)  # raises, naming the key and the env
     u = nominal_array(u_nominal, (b, 2))
+    if nominal_bound is not None:
+        u = np.minimum(np.maximum(u, -nominal_bound), nominal_bound)
     in_range = mask > 0.5
     if max_obstacles is not None:
         dist = np.linalg.norm(obs[..., 0:2] - robot[:, None, 0:2], axis=-1)
@@ -579,3 +586,35 @@ def parse_batch(observations: dict[str, Any], u_nominal: np.ndarray, max_obstacl
     L = weights.shape[2]
     w = np.where(in_range[..., None], weights / np.where(in_range, total, 1.0)[..., None], 1.0 / max(L, 1))
     return ParsedBatch(robot, obs, in_range, samples, w, u)
+
+
+def _checked_batch_arrays(observations: dict[str, Any]) -> tuple[np.ndarray, ...]:
+    """The batch's keys (:data:`OBS_KEYS` order) as float64 arrays, checked key by key (messages name the env)."""
+    arrays = []
+    for key in OBS_KEYS:
+        try:
+            value = observations[key]
+        except KeyError:
+            raise ValueError(f"observation is missing key {key!r}; required keys: {list(OBS_KEYS)}") from None
+        arrays.append(observation_array(key, value, batched=True))
+    return tuple(arrays)
+
+
+def _fast_batch_arrays(observations: dict[str, Any]) -> tuple[np.ndarray, ...] | None:
+    """:func:`_checked_batch_arrays` in one cast and one check for the common, valid batch (as :func:`_fast_arrays`).
+
+    None: a key is missing or an entry is refused; :func:`_checked_batch_arrays` then raises naming the key.
+    """
+    try:
+        values = [np.asarray(observations[key]) for key in OBS_KEYS]
+        flat = np.concatenate([v.ravel() for v in values], dtype=float, casting="same_kind")
+    except (KeyError, TypeError, ValueError):
+        return None
+    if flat.size and not np.abs(flat).max() <= MAX_MAGNITUDE:
+        return None
+    arrays = []
+    start = 0
+    for v in values:
+        arrays.append(flat[start:start + v.size].reshape(v.shape))
+        start += v.size
+    return tuple(arrays)

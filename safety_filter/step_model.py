@@ -4,10 +4,13 @@
 formulation's step decided (steps 3-6), :class:`Executed` the control returned (step 7). :class:`StepFilter` is
 what an engine (:mod:`safety_filter.batch`, :mod:`safety_filter.sound_compiled`) reads and calls of a
 :class:`~safety_filter.filter.SafetyFilter`, so the engines need not import the filter module.
+:class:`EngineBatch` is what a compiled engine reads (a batch, a single step being a batch of one), :class:`Decided`
+what it hands back to :mod:`safety_filter.engines`.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Protocol
 
@@ -16,11 +19,11 @@ import numpy as np
 from .certify import ConstraintFamily
 from .config import FilterConfig
 from .dynamics import LinearDynamics
-from .problem import BarrierModel, LinearizedProblem, Scene
+from .problem import BarrierModel, LinearizedProblem, ParsedBatch, Scene
 from .solvers import CutPool, SolveResult
 
 if TYPE_CHECKING:  # pragma: no cover
-    from .info import FilterInfo
+    from .info import BatchInfo, FilterInfo
     from .risk_policy import RiskPolicy
 
 NOMINAL_BOUND = 1e4
@@ -54,6 +57,49 @@ class StepModel:
     upper: np.ndarray
     liveness_bias: np.ndarray
     started: float
+
+
+def per_env(x: np.ndarray, b: int) -> np.ndarray:
+    """``x`` as (B, 2): itself where it already is (no read-only broadcast view to copy), else broadcast."""
+    return x if x.shape == (b, 2) else np.broadcast_to(x, (b, 2))
+
+
+@dataclass(frozen=True)
+class EngineBatch:
+    """The input of a compiled engine: B steps parsed and vectorised once (:func:`safety_filter.engines.batch_input`).
+
+    Attributes:
+        parsed: the parsed observations (``u_nominal`` clipped to ``+-NOMINAL_BOUND``), R rows per env.
+        u_target: (B, 2) ``u_nominal`` plus each env's liveness bias.
+        bias: (B, 2) that bias (zeros without a liveness monitor).
+        lower, upper: (B, 2) the control box.
+        model: env i's prepared step (:class:`StepModel`, with the bias above) for the reference engine.
+    """
+
+    parsed: ParsedBatch
+    u_target: np.ndarray
+    bias: np.ndarray
+    lower: np.ndarray
+    upper: np.ndarray
+    model: Callable[[int], StepModel]
+
+
+@dataclass
+class Decided:
+    """What a compiled engine hands back: the envs it finished, and how the others finish on the reference.
+
+    Attributes:
+        info: the batch's record; rows of the envs in ``pending`` are written by the dispatcher.
+        pending: (B,) bool, the envs the kernel did not finish (nothing found, or an inconclusive solve).
+        finish: env i's step on the reference engine from its prepared step (the dispatcher calls it for every
+            pending env).
+        problem: env i's last linearised problem, for a single step's ``FilterInfo.problem`` (None: none built).
+    """
+
+    info: BatchInfo
+    pending: np.ndarray
+    finish: Callable[[int, StepModel], tuple[np.ndarray, FilterInfo]]
+    problem: Callable[[int], LinearizedProblem | None]
 
 
 @dataclass(frozen=True)

@@ -16,6 +16,7 @@ from safety_filter import (
     SafetyFilterVectorWrapper,
     SafetyFilterWrapper,
     SingleIntegrator,
+    engines,
     kernels,
 )
 from safety_filter.synthetic import go_to_goal, random_observation
@@ -69,9 +70,7 @@ def test_filter_batch_with_holonomic_dynamics_and_both_paths():
     batch, u, obs = _batch(5, size=16)
     _, info = assert_batch_equals_single_steps(sf, batch, u, obs)
     assert (~info.reference & (info.num_in_range > 0)).sum() >= 8  # the compiled path did the work
-    from safety_filter.batch import filter_batch
-
-    u_ref, info_ref = filter_batch(sf, batch, u, compiled=False)
+    u_ref, info_ref = engines.filter_batch(sf, batch, u, compiled=False)
     assert info_ref.reference.all()
     np.testing.assert_allclose(u_ref, info.u_safe, atol=1e-9, rtol=0)
     np.testing.assert_array_equal(info_ref.feasible, info.feasible)
@@ -147,23 +146,35 @@ def test_vector_wrapper_needs_reset_and_a_planar_action_space():
     envs.close()
 
 
-@pytest.mark.parametrize("preset", ["Proposed", "CVaR(Dist) beta=0.01", "RCBF(Cone)", "CBF(Cone)"])
-def test_generic_path_equals_the_fused_path(preset, monkeypatch):
-    """The numpy-linearised generic path (any barrier kind) gives the fused kernel's answers."""
-    import safety_filter.batch as batch_module
+def _same_bits(got: object, want: object, key: str) -> None:
+    """Two record entries equal bit for bit (arrays: dtype, shape and bytes; NaN where NaN)."""
+    if isinstance(want, np.ndarray):
+        assert isinstance(got, np.ndarray) and got.dtype == want.dtype and got.shape == want.shape, key
+        assert got.tobytes() == want.tobytes(), key
+    else:
+        assert type(got) is type(want) and (got == want or got != got and want != want), key
 
-    sf = SafetyFilter(preset)
-    batch, u, _ = _batch(21, size=16)
-    u_fused, fused = sf.filter_batch(batch, u)
-    monkeypatch.setattr(batch_module, "FUSED", False)
-    u_generic, generic = sf.filter_batch(batch, u)
-    np.testing.assert_allclose(u_generic, u_fused, atol=1e-9, rtol=0)
-    assert fused.reference.sum() <= generic.reference.sum()  # the fused kernel also runs the restarts
-    for key, value in fused.as_dict().items():
-        if key in ("solve_time", "reference"):
-            continue
-        other = generic.as_dict()[key]
-        if value.dtype.kind == "f":
-            np.testing.assert_allclose(other, value, atol=1e-9, rtol=0, err_msg=key)
-        else:
-            np.testing.assert_array_equal(other, value, err_msg=key)
+
+@pytest.mark.parametrize(("preset", "overrides"), [
+    ("Proposed", {}), ("RCBF(Cone)", {}), ("CVaR(Dist) beta=0.01", {}), ("Proposed", {"max_obstacles": 2}),
+    ("Proposed (sound)", {}), ("Proposed (sound)", {"barrier": "zone"}), ("Proposed (sound)", {"liveness": False}),
+    ("Proposed (sound)", {"second_order": False, "lookahead_mode": "endpoint"}),
+])
+@pytest.mark.parametrize("seed", [3, 8])
+def test_a_single_step_is_env_i_of_a_batch_bit_for_bit(preset, overrides, seed):
+    """On a compiled engine ``step(obs_i, u_i)`` is a batch of one: env i of ``filter_batch`` bit for bit (every
+    field but the wall time; each env's first step, so every liveness monitor starts fresh)."""
+    sf = SafetyFilter(preset, **overrides)
+    assert engines.select(sf.config) is not engines.REFERENCE
+    batch, u, obs = _batch(seed)
+    _, info = engines.filter_batch(sf, batch, u)
+    for i, obs_i in enumerate(obs):
+        sf.reset()
+        u_i, f_i = sf.step(obs_i, u[i])
+        _same_bits(u_i, info.u_safe[i], "u_safe")
+        got = info.env(i)
+        for key, value in f_i.as_dict().items():
+            if key in got and key != "solve_time":
+                _same_bits(got[key], value, key)
+
+

@@ -15,7 +15,7 @@ from hypothesis import strategies as st
 
 import crowd_gym  # noqa: F401  (registers the env)
 from agents import GoToGoal
-from safety_filter import SafetyFilter, SafetyFilterWrapper, SingleIntegrator, kernels, make_config, sound_compiled
+from safety_filter import SafetyFilter, SafetyFilterWrapper, SingleIntegrator, engines, kernels, make_config
 from safety_filter.synthetic import go_to_goal, random_observation
 
 SOUND = "Proposed (sound)"
@@ -53,9 +53,11 @@ def _scene(rng: np.random.Generator) -> tuple[dict, np.ndarray]:
 
 
 def _both(sf: SafetyFilter, obs: dict, u_nom: np.ndarray):
-    """``(compiled or None, reference)`` decisions of the same prepared step."""
+    """``(compiled, reference)`` decisions of the same prepared step (compiled: None without obstacles in range)."""
     model = sf.prepare(obs, u_nom)
-    return sound_compiled.decide(sf, model), sf.decide_reference(model)
+    if model.barrier is None:
+        return None, sf.decide_reference(model)
+    return engines.decide(sf, engines.COMPILED_SOUND, model), sf.decide_reference(model)
 
 
 @pytest.mark.parametrize("variant", list(VARIANTS))
@@ -67,10 +69,10 @@ def test_compiled_sound_step_equals_the_reference(variant, seed):
     too; the kernel finds a solution exactly where the reference is feasible."""
     rng = np.random.default_rng(seed)
     sf = SafetyFilter(SOUND, **VARIANTS[variant])
-    assert sound_compiled.supports(sf.config)
+    assert engines.select(sf.config) is engines.COMPILED_SOUND
     for _ in range(4):
         compiled, (u_ref, i_ref) = _both(sf, *_scene(rng))
-        if i_ref.num_in_range == 0 or compiled is None:  # None: an inconclusive solve, the reference decides
+        if compiled is None:
             continue
         u_c, i_c = compiled
         assert i_c.fallback == (not i_ref.feasible)
@@ -94,9 +96,9 @@ def test_the_compiled_path_serves_filter_and_the_switch_restores_numpy():
             u_ref, i_ref = SafetyFilter(SOUND).filter(obs, u_nom)
             kernels.set_compiled(True)
             sf = SafetyFilter(SOUND)
-            model = sf.prepare(obs, u_nom)
-            served += sound_compiled.decide(sf, model) is not None
-            u_new, i_new = SafetyFilter(SOUND).filter(obs, u_nom)
+            assert engines.select(sf.config) is engines.COMPILED_SOUND
+            u_new, i_new = sf.filter(obs, u_nom)
+            served += i_new.num_in_range > 0 and i_new.problem is not None
             np.testing.assert_allclose(u_new, u_ref, atol=1e-9, rtol=0)
             assert_same_info(i_new, i_ref)
     finally:
@@ -192,20 +194,28 @@ def test_batch_with_a_holonomic_robot_and_max_obstacles_equals_single_steps():
         assert_same_info(got, f_i)
 
 
-def test_unsupported_settings_take_the_reference_path(monkeypatch):
-    """A non-exact solver, an uncompiled barrier, or a config field the kernel does not know that is not at
+def test_unsupported_settings_take_the_reference_path():
+    """A non-exact solver, an uncompiled barrier, or a config field no compiled engine declares that is not at
     its default: the reference path. The same field at its default keeps the compiled path."""
     base = SafetyFilter(SOUND).config
-    assert sound_compiled.supports(base)
-    assert not sound_compiled.supports(base.replace(solver="piqp"))
-    assert not sound_compiled.supports(base.replace(barrier="cone"))
-    assert not sound_compiled.supports(SafetyFilter("Proposed").config)
-    monkeypatch.setattr(sound_compiled, "KNOWN_CONFIG", sound_compiled.KNOWN_CONFIG - {"refine_iters"})
-    default_refine = dataclasses.replace(base, refine_iters=type(base)().refine_iters)
-    changed = dataclasses.replace(base, refine_iters=default_refine.refine_iters + 1)
-    assert sound_compiled.supports(default_refine)
-    assert not sound_compiled.supports(changed)
-    assert not sound_compiled.supports(base, ("u_safe", "a_new_field"))
+    sound = engines.COMPILED_SOUND
+    assert engines.supports(sound, base)
+    assert not engines.supports(sound, base.replace(solver="piqp"))
+    assert not engines.supports(sound, base.replace(barrier="cone"))
+    assert not engines.supports(sound, SafetyFilter("Proposed").config)
+    assert engines.supports(sound, base.replace(refine_iters=base.refine_iters + 1))  # declared: any value
+    assert engines.select(base.replace(velocity_bound="dcbf")) is engines.REFERENCE  # declared by no engine
+    assert not engines.supports(sound, base, ("u_safe", "a_new_field"))
+
+
+def test_a_field_added_without_a_declaration_keeps_the_compiled_engine_only_at_its_default():
+    """A ``FilterConfig`` field that declares no engine (a later option): compiled only while at its default."""
+    extended = dataclasses.make_dataclass("Extended", [("new_option", int, dataclasses.field(default=0))],
+                                          bases=(type(SafetyFilter(SOUND).config),), frozen=True)
+    base = SafetyFilter(SOUND).config
+    at_default = extended(**{f.name: getattr(base, f.name) for f in dataclasses.fields(base)})
+    assert engines.select(at_default, compiled=True) is engines.COMPILED_SOUND
+    assert engines.select(dataclasses.replace(at_default, new_option=1), compiled=True) is engines.REFERENCE
 
 
 @pytest.mark.parametrize("overrides", [{"lookahead_mode": "braking"},
@@ -213,7 +223,7 @@ def test_unsupported_settings_take_the_reference_path(monkeypatch):
 def test_options_the_kernel_does_not_implement_take_the_reference_path(overrides):
     """Opt-in options of the sound formulation without a compiled counterpart run on the numpy step."""
     config = make_config("Proposed (sound)", **overrides)
-    assert not sound_compiled.supports(config)
+    assert engines.select(config) is engines.REFERENCE
     rng = np.random.default_rng(5)
     obs = random_observation(rng, 4, 3)
     u, info = SafetyFilter(config).filter(obs, go_to_goal(obs))

@@ -7,8 +7,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from safety_filter import SafetyFilter, calibration, info, kernels, sound_compiled
-from safety_filter import batch as sbatch
+from safety_filter import SafetyFilter, calibration, engines, info, kernels
 from safety_filter import filter as sfilter
 from safety_filter.synthetic import go_to_goal, random_observation
 
@@ -32,16 +31,18 @@ def test_the_derived_lists_come_from_the_table():
     assert "in_range" in info.PER_OBSTACLE_INFO and "beta_k" not in info.PER_OBSTACLE_INFO
     assert set(calibration.INFO_FIELDS) <= set(info.layer_fields(info.ABOVE))
     assert not set(calibration.INFO_FIELDS) & set(info.engine_info_fields())
-    assert sbatch.KNOWN_INFO == sound_compiled.KNOWN_INFO == set(info.layer_fields(info.DECISION, info.CERTIFICATE))
-    assert set(info.engine_info_fields()) <= sbatch.KNOWN_INFO
+    for engine in (engines.REFERENCE, *engines.ENGINES):
+        assert set(info.engine_info_fields()) <= set(info.layer_fields(*engine.layers)), engine.name
 
 
 def test_a_field_no_engine_fills_sends_both_configs_to_the_reference_path():
     paper, sound = SafetyFilter("Proposed").config, SafetyFilter("Proposed (sound)").config
     fields = info.engine_info_fields()
-    assert sbatch.fast_path_supports(paper, fields) and sound_compiled.supports(sound, fields)
-    assert not sbatch.fast_path_supports(paper, (*fields, "a_new_field"))  # also once the config's answer is cached
-    assert not sound_compiled.supports(sound, (*fields, "a_new_field"))
+    assert engines.supports(engines.COMPILED_PAPER, paper, fields)
+    assert engines.supports(engines.COMPILED_SOUND, sound, fields)
+    assert engines.select(paper) is engines.COMPILED_PAPER  # the answer is cached per config
+    assert not engines.supports(engines.COMPILED_PAPER, paper, (*fields, "a_new_field"))
+    assert not engines.supports(engines.COMPILED_SOUND, sound, (*fields, "a_new_field"))
 
 
 def test_bad_declarations_raise_naming_the_option():

@@ -79,13 +79,13 @@ def _env() -> SafetyFilterWrapper:
 
 def _count_compiled_steps(monkeypatch) -> list[int]:
     calls = [0]
-    decide = sound_compiled.decide
+    run_kernel = sound_compiled.run_kernel
 
-    def counting(sf, model):
+    def counting(*args, **kwargs):
         calls[0] += 1
-        return decide(sf, model)
+        return run_kernel(*args, **kwargs)
 
-    monkeypatch.setattr(sound_compiled, "decide", counting)
+    monkeypatch.setattr(sound_compiled, "run_kernel", counting)
     return calls
 
 

@@ -13,8 +13,7 @@ import re
 import numpy as np
 import pytest
 
-from safety_filter import SafetyFilter, kernels, sound_compiled
-from safety_filter import batch as sbatch
+from safety_filter import SafetyFilter, kernels
 from safety_filter import problem as P
 from safety_filter.info import PER_OBSTACLE_INFO, FilterInfo, packed_info
 from safety_filter.synthetic import go_to_goal, random_observation
@@ -162,20 +161,6 @@ def test_the_filled_report_equals_the_report_filled_key_by_key(preset, fill):
     h_k = filled["h_k"].copy()
     filled["cvar"][:] = 123.0  # the filled arrays share one block, but no entries
     np.testing.assert_array_equal(filled["h_k"], h_k)
-
-
-def test_the_packed_rows_are_the_kernels_outputs_in_their_order():
-    from safety_filter.kernels import sound as ksound
-    from safety_filter.kernels import step as kstep
-
-    for module, names, extra in ((kstep, sbatch._PACKED_FIELDS, ("r_safe", "rhs", "margin")),
-                                 (ksound, sound_compiled._PACKED_FIELDS, ("r_safe",))):
-        kernel_rows = {"levels": "O_LEVELS", "beta_bar_u_per_obstacle": "O_CAPS", "cvar": "O_CVAR", "h_k": "O_H_K",
-                       "delta": "O_DELTA", "rhs": "O_RHS", "cvar_true": "O_CVAR_TRUE", "cvar_dist": "O_CVAR_DIST",
-                       "margin": "O_MARGIN"}
-        known = [name for name in names if hasattr(module, kernel_rows.get(name, "-"))]
-        assert [names.index(name) for name in known] == [getattr(module, kernel_rows[name]) for name in known]
-        assert names[len(known):] == extra
 
 
 def _packed(seed: int = 0) -> tuple[FilterInfo, FilterInfo]:

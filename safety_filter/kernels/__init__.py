@@ -166,12 +166,11 @@ def warmup() -> None:
     """Compile (or load from the on-disk cache) every kernel by calling it on tiny inputs."""
     if not NUMBA_AVAILABLE:
         return
-    from . import batch, cvar, exact, search, sound, step
+    from . import cvar, exact, search, sound, step
 
     cvar.warmup()
     exact.warmup()
     search.warmup()
-    batch.warmup()
     step.warmup()
     sound.warmup()
 

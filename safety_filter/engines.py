@@ -1,0 +1,347 @@
+"""The engines that decide a filter step, declared once, and the one dispatch between them.
+
+Three engines decide steps 3-8 of :mod:`safety_filter.filter`:
+
+* the *reference* engine, the numpy formulation step (:meth:`SafetyFilter.decide_reference`), which decides any
+  config;
+* the *compiled paper* engine (:mod:`safety_filter.batch`, the fused kernel of :mod:`safety_filter.kernels.step`);
+* the *compiled sound* engine (:mod:`safety_filter.sound_compiled`, :mod:`safety_filter.kernels.sound`).
+
+What a compiled engine implements is data: each :class:`~safety_filter.config.FilterConfig` field declares the
+engines that implement it at any value (``metadata["engines"]``, :func:`safety_filter.config.option`), or that it
+is handled above the engines (the calibration and backup layers); an engine takes a config only while every field
+it does not implement is at its default (:func:`implements`), so a field added later without a declaration sends
+its non-default configs to the reference engine. :data:`ENGINES` adds each compiled engine's formulation, its value
+checks (a barrier its kernel knows, ...) and the record layers it fills. :func:`select` picks the engine of a config
+(cached per frozen config object); :func:`safety_filter.kernels.use_compiled`, the one on/off switch, is read here
+and nowhere else.
+
+A compiled engine only decides batches (:class:`~safety_filter.step_model.EngineBatch`): a single step is a batch
+of one (:func:`step`), as one observation reshaped with a leading axis of 1. The rule "what the compiled engine
+cannot do, or leaves inconclusive, runs on the reference engine" is :func:`_run`'s: the engine hands back the envs it
+did not finish (:class:`~safety_filter.step_model.Decided`) and each is finished on the reference from its prepared
+step, with the liveness bias already computed for it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from . import batch, kernels, sound_compiled
+from .config import ABOVE_ENGINES, PAPER_KERNEL, SOUND_KERNEL, FilterConfig
+from .info import (
+    ABOVE,
+    CERTIFICATE,
+    DECISION,
+    FIELDS,
+    OBSTACLE,
+    SCALAR,
+    BatchInfo,
+    FilterInfo,
+    empty_batch,
+    engine_info_fields,
+    layer_fields,
+    packed_info,
+    write_env,
+)
+from .problem import ParsedBatch, parse_batch
+from .step_model import NOMINAL_BOUND, Decided, EngineBatch, StepFilter, StepModel, per_env
+
+__all__ = ["COMPILED_PAPER", "COMPILED_SOUND", "ENGINES", "REFERENCE", "Engine", "decide", "filter_batch",
+           "implements", "select", "step", "supports"]
+
+
+@dataclass(frozen=True)
+class Engine:
+    """One engine of the dispatch table.
+
+    Attributes:
+        name: as the ``FilterConfig`` field declarations name it (:data:`safety_filter.config.COMPILED`).
+        formulation: the ``FilterConfig.formulation`` it decides (None: any, the reference engine).
+        layers: the ``FilterInfo`` layers it fills (:mod:`safety_filter.info`).
+        accepts: value checks beyond the field declarations (None: none).
+        decide: the batch decision (None: the reference engine, one env at a time).
+    """
+
+    name: str
+    formulation: str | None
+    layers: tuple[str, ...]
+    accepts: Callable[[FilterConfig], bool] | None = None
+    decide: Callable[[StepFilter, EngineBatch], Decided] | None = None
+
+
+REFERENCE = Engine("reference", None, (DECISION, CERTIFICATE))
+COMPILED_PAPER = Engine(PAPER_KERNEL, "paper", (DECISION, CERTIFICATE), batch.accepts, batch.decide)
+COMPILED_SOUND = Engine(SOUND_KERNEL, "sound", (DECISION, CERTIFICATE), sound_compiled.accepts, sound_compiled.decide)
+ENGINES = (COMPILED_PAPER, COMPILED_SOUND)
+"""The compiled engines, in the order :func:`select` tries them (the reference engine decides the rest)."""
+
+
+def implements(engine: Engine, config: FilterConfig) -> bool:
+    """Whether every field of ``config`` that ``engine`` does not implement (or no layer above it) is at its default."""
+    defaults = _defaults(type(config))
+    for f in dataclasses.fields(config):
+        declared = f.metadata.get("engines", ())
+        if engine.name in declared or ABOVE_ENGINES in declared:
+            continue
+        if getattr(config, f.name) != getattr(defaults, f.name):
+            return False
+    return True
+
+
+def supports(engine: Engine, config: FilterConfig, info_fields: tuple[str, ...] | None = None) -> bool:
+    """Whether ``engine`` reproduces the reference engine on ``config`` (and fills every field of ``info_fields``).
+
+    ``info_fields`` defaults to the fields an engine must fill (:func:`~safety_filter.info.engine_info_fields`).
+    """
+    fields = engine_info_fields() if info_fields is None else info_fields
+    if not set(layer_fields(*engine.layers)).issuperset(fields):
+        return False
+    if engine.decide is None:
+        return True
+    return (config.formulation == engine.formulation and implements(engine, config)
+            and (engine.accepts is None or engine.accepts(config)))
+
+
+def select(config: FilterConfig, compiled: bool | None = None) -> Engine:
+    """The engine that decides ``config``'s steps: a compiled one where it applies and the switch is on.
+
+    Args:
+        config: the filter's config (the answer is cached per config object; configs are frozen).
+        compiled: force the compiled engines on (True) or off (False) for this call; None reads
+            :func:`safety_filter.kernels.use_compiled`.
+    """
+    if not kernels.use_compiled(compiled):
+        return REFERENCE
+    cached = _SELECTED.get(id(config))
+    if cached is not None and cached[0] is config:
+        return cached[1]
+    engine = next((e for e in ENGINES if supports(e, config)), REFERENCE)
+    if len(_SELECTED) > 256:
+        _SELECTED.clear()
+    _SELECTED[id(config)] = (config, engine)
+    return engine
+
+
+_SELECTED: dict[int, tuple[FilterConfig, Engine]] = {}
+
+
+@functools.cache
+def _defaults(kind: type[FilterConfig]) -> FilterConfig:
+    """The default config of ``kind`` (``FilterConfig()``), built once."""
+    return kind()
+
+
+# ------------------------------------------------------------------------------------------ inputs
+class _GivenBias:
+    """Stands in for an env's liveness monitor while its reference step is prepared: the bias is already known.
+
+    (The env's own monitor was advanced once, before the engine ran.)
+    """
+
+    def __init__(self, bias: np.ndarray) -> None:
+        self.bias = bias
+        self.braking = False  # the known bias already includes any recovery braking
+
+    def update(self, position: np.ndarray, goal: np.ndarray) -> np.ndarray:
+        """The known bias, shape (2,) (``position`` and ``goal`` are ignored)."""
+        return self.bias.copy()
+
+    def notify(self, feasible: bool) -> None:
+        """Nothing: the env's own monitor hears the step's verdict once the step is done."""
+
+
+def batch_input(sf: StepFilter, observations: dict[str, Any], u_nominal: np.ndarray,
+                monitors: Callable[[int], Any] | None) -> EngineBatch:
+    """Parse and vectorise a batch once for a compiled engine (leading axis B on every array).
+
+    Args:
+        sf: the filter.
+        observations: dict of arrays with a leading axis B.
+        u_nominal: (B, 2) nominal controls, physical units.
+        monitors: env i's liveness monitor (advanced once here, in env order), or None without liveness.
+    """
+    parsed = parse_batch(observations, u_nominal, sf.config.max_obstacles, NOMINAL_BOUND)
+    robot, u_nom = parsed.robot, parsed.u_nominal
+    b = robot.shape[0]
+    bias = np.zeros((b, 2))
+    if monitors is not None:
+        for i in range(b):  # each env keeps its own stall history
+            bias[i] = sf.nominal_change(monitors(i), robot[i, 0:2], robot[i, 2:4], robot[i, 4:6], u_nom[i])
+    lo, hi = sf.dynamics.control_box(robot[:, 2:4])
+    lo, hi = per_env(lo, b), per_env(hi, b)
+
+    def model(i: int) -> StepModel:
+        obs_i = {key: np.asarray(value)[i] for key, value in observations.items()}
+        shared = sf.liveness
+        sf.liveness = _GivenBias(bias[i]) if monitors is not None else None
+        try:
+            return sf.prepare(obs_i, u_nom[i])
+        finally:
+            sf.liveness = shared
+
+    return EngineBatch(parsed, u_nom + bias, bias, lo, hi, model)
+
+
+def model_input(model: StepModel) -> EngineBatch:
+    """A prepared step (obstacles in range) as a batch of one: its observation rows, box and biased nominal.
+
+    The rows out of range are padding (as :func:`~safety_filter.problem.parse_batch` leaves them: zeros, uniform
+    weights); the engines read the in-range rows only.
+    """
+    scene = model.scene
+    robot, compact = scene.as_batch()
+    rows, index = scene.num_rows, scene.index
+    size = scene.weights.shape[1]
+    obstacles = np.zeros((1, rows, 5))
+    obstacles[0, index] = compact[0]
+    samples = np.zeros((1, rows, size, 2))
+    samples[0, index] = scene.samples
+    weights = np.full((1, rows, size), 1.0 / size)
+    weights[0, index] = scene.weights
+    parsed = ParsedBatch(robot, obstacles, scene.in_range[None], samples, weights, model.u_nominal[None])
+    return EngineBatch(parsed, model.u_target[None], model.liveness_bias[None], model.lower[None], model.upper[None],
+                       lambda i: model)
+
+
+# ------------------------------------------------------------------------------------------ dispatch
+def _run(sf: StepFilter, engine: Engine, data: EngineBatch,
+         write: bool = True) -> tuple[Decided, dict[int, FilterInfo]]:
+    """``engine`` on ``data``; every env it leaves pending finishes on the reference engine.
+
+    Args:
+        sf: the filter.
+        engine: a compiled engine.
+        data: its input.
+        write: write the reference's records into the batch's (a single step returns the reference's own).
+
+    Returns:
+        The engine's :class:`Decided` and the reference ``FilterInfo`` of each pending env, by env index.
+    """
+    decided = engine.decide(sf, data)
+    finished: dict[int, FilterInfo] = {}
+    pending = np.flatnonzero(decided.pending)
+    if pending.size:
+        fields = engine_info_fields()
+        for i in pending:
+            _, finfo = decided.finish(int(i), data.model(int(i)))
+            if write:
+                write_env(decided.info, int(i), finfo, fields)
+            finished[int(i)] = finfo
+    return decided, finished
+
+
+def filter_batch(sf: StepFilter, observations: dict[str, Any], u_nominal: np.ndarray,
+                 compiled: bool | None = None) -> tuple[np.ndarray, BatchInfo]:
+    """Steps 1-8 for a batch (the engines' part of :meth:`SafetyFilter.filter_batch`), equal to ``sf.step`` per env.
+
+    Args:
+        sf: the filter.
+        observations: dict of arrays with a leading axis B (as a Gymnasium vector env returns them).
+        u_nominal: nominal controls, shape (B, 2), physical units.
+        compiled: as :func:`select`.
+
+    Returns:
+        ``(u_safe (B, 2), BatchInfo)``; ``BatchInfo.reference`` flags the envs the reference engine decided.
+    """
+    t0 = time.perf_counter()
+    engine = select(sf.config, compiled)
+    if engine.decide is None:
+        return _reference_batch(sf, observations, u_nominal, t0)
+    monitors = sf.env_liveness if sf.liveness is not None else None
+    data = batch_input(sf, observations, u_nominal, monitors)
+    b = data.u_target.shape[0]
+    if b == 0:
+        return np.zeros((0, 2)), empty_batch(0, data.parsed.in_range.shape[1])
+    t1 = time.perf_counter()
+    decided, _ = _run(sf, engine, data)
+    info = decided.info
+    t2 = time.perf_counter()
+    if monitors is not None:
+        for i in range(b):
+            monitors(i).notify(bool(info.feasible[i]))
+    info.solve_time[~info.reference] = (t2 - t0) / b
+    info.phase_time = {"parse": t1 - t0, **info.phase_time, "reference": t2 - t1 - sum(info.phase_time.values())}
+    return info.u_safe.copy(), info
+
+
+def _reference_batch(sf: StepFilter, observations: dict[str, Any], u_nominal: np.ndarray,
+                     started: float) -> tuple[np.ndarray, BatchInfo]:
+    """Every env on the reference engine, one after the other (each with its own liveness monitor)."""
+    parsed = parse_batch(observations, u_nominal, sf.config.max_obstacles)  # the batch's checks and messages
+    b, rows = parsed.in_range.shape
+    info = empty_batch(b, rows)
+    t1 = time.perf_counter()
+    fields = engine_info_fields()
+    shared = sf.liveness
+    try:
+        for i in range(b):
+            obs_i = {k: np.asarray(v)[i] for k, v in observations.items()}
+            sf.liveness = sf.env_liveness(i)
+            _, finfo = sf.decide_reference(sf.prepare(obs_i, parsed.u_nominal[i]))
+            if sf.liveness is not None:
+                sf.liveness.notify(finfo.feasible)
+            write_env(info, i, finfo, fields)
+    finally:
+        sf.liveness = shared
+    info.phase_time = {"parse": t1 - started, "reference": time.perf_counter() - t1}
+    return info.u_safe.copy(), info
+
+
+def step(sf: StepFilter, engine: Engine, observation: dict[str, Any],
+         u_nominal: np.ndarray) -> tuple[np.ndarray, FilterInfo]:
+    """One step on a compiled ``engine``, as a batch of one; the liveness monitor is ``sf.liveness`` (not notified).
+
+    Equal to env i of :func:`filter_batch` by construction; the info also carries the engine's last linearised
+    problem (``FilterInfo.problem``, where the engine builds one).
+    """
+    started = time.perf_counter()
+    monitor = sf.liveness
+    try:
+        batched = {key: np.asarray(value)[None] for key, value in observation.items()}
+        data = batch_input(sf, batched, np.asarray(u_nominal)[None], None if monitor is None else lambda i: monitor)
+    except (TypeError, ValueError, AttributeError):
+        sf.prepare(observation, u_nominal)  # raises with the single step's message (no env index)
+        raise
+    return _single(sf, engine, data, started)
+
+
+def decide(sf: StepFilter, engine: Engine, model: StepModel) -> tuple[np.ndarray, FilterInfo]:
+    """A prepared step (obstacles in range) on a compiled ``engine``, as a batch of one (:func:`model_input`)."""
+    return _single(sf, engine, model_input(model), model.started)
+
+
+def _single(sf: StepFilter, engine: Engine, data: EngineBatch, started: float) -> tuple[np.ndarray, FilterInfo]:
+    """The step of a batch of one: the reference's own ``FilterInfo`` where it finished the step."""
+    decided, finished = _run(sf, engine, data, write=False)
+    if 0 in finished:
+        finfo = finished[0]
+    else:
+        finfo = env_info(decided.info, 0, decided.problem(0))
+    finfo.solve_time = time.perf_counter() - started
+    return finfo.u_safe.copy(), finfo
+
+
+_FLOAT_ROWS = tuple(spec.name for spec in FIELDS if spec.layer != ABOVE and spec.shape == OBSTACLE
+                    and spec.dtype == "float64")
+"""The engines' float per-obstacle fields: the rows of :func:`env_info`'s packed block."""
+_ARRAYS = tuple(spec.name for spec in FIELDS if spec.layer != ABOVE and spec.stacked and spec.shape != SCALAR
+                and spec.name not in _FLOAT_ROWS)
+_SCALARS = tuple(spec.name for spec in FIELDS if spec.layer != ABOVE and spec.shape == SCALAR)
+
+
+def env_info(info: BatchInfo, i: int, problem: Any = None) -> FilterInfo:
+    """Env ``i`` of a batch as one step's :class:`FilterInfo` (the engine layers' fields; ``problem`` as given)."""
+    columns = {**info.extra, **vars(info)}
+    block = np.array([columns[name][i] for name in _FLOAT_ROWS])
+    fields = {name: columns[name][i].copy() for name in _ARRAYS}
+    for name in _SCALARS:
+        fields[name] = columns[name].item(i)
+    return packed_info(block, _FLOAT_ROWS, **fields, problem=problem)
