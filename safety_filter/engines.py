@@ -55,7 +55,7 @@ from .problem import ParsedBatch, parse_batch
 from .step_model import NOMINAL_BOUND, Decided, EngineBatch, StepFilter, StepModel, per_env
 
 __all__ = ["COMPILED_PAPER", "COMPILED_SOUND", "ENGINES", "REFERENCE", "Engine", "decide", "filter_batch",
-           "implements", "select", "step", "supports"]
+           "implements", "select", "single_input", "decide_single", "step", "supports"]
 
 
 @dataclass(frozen=True)
@@ -300,26 +300,37 @@ def step(sf: StepFilter, engine: Engine, observation: dict[str, Any],
     """One step on a compiled ``engine``, as a batch of one; the liveness monitor is ``sf.liveness`` (not notified).
 
     Equal to env i of :func:`filter_batch` by construction; the info also carries the engine's last linearised
-    problem (``FilterInfo.problem``, where the engine builds one).
+    problem (``FilterInfo.problem``, where the engine builds one). :func:`single_input`, then :func:`decide_single`.
     """
     started = time.perf_counter()
+    return decide_single(sf, engine, single_input(sf, observation, u_nominal), started)
+
+
+def single_input(sf: StepFilter, observation: dict[str, Any], u_nominal: np.ndarray) -> EngineBatch:
+    """One observation as a batch of one (:func:`batch_input`), advancing ``sf.liveness`` once.
+
+    Raises:
+        ValueError: as :meth:`SafetyFilter.prepare` (the single step's messages, without an env index).
+    """
     monitor = sf.liveness
     try:
         batched = {key: np.asarray(value)[None] for key, value in observation.items()}
-        data = batch_input(sf, batched, np.asarray(u_nominal)[None], None if monitor is None else lambda i: monitor)
+        return batch_input(sf, batched, np.asarray(u_nominal)[None], None if monitor is None else lambda i: monitor)
     except (TypeError, ValueError, AttributeError):
         sf.prepare(observation, u_nominal)  # raises with the single step's message (no env index)
         raise
-    return _single(sf, engine, data, started)
 
 
 def decide(sf: StepFilter, engine: Engine, model: StepModel) -> tuple[np.ndarray, FilterInfo]:
     """A prepared step (obstacles in range) on a compiled ``engine``, as a batch of one (:func:`model_input`)."""
-    return _single(sf, engine, model_input(model), model.started)
+    return decide_single(sf, engine, model_input(model), model.started)
 
 
-def _single(sf: StepFilter, engine: Engine, data: EngineBatch, started: float) -> tuple[np.ndarray, FilterInfo]:
-    """The step of a batch of one: the reference's own ``FilterInfo`` where it finished the step."""
+def decide_single(sf: StepFilter, engine: Engine, data: EngineBatch, started: float) -> tuple[np.ndarray, FilterInfo]:
+    """The step of a batch of one: env 0's record, or the reference's own ``FilterInfo`` where it finished the step.
+
+    ``started``: ``time.perf_counter()`` when the step began (``FilterInfo.solve_time`` counts from it).
+    """
     decided, finished = _run(sf, engine, data, write=False)
     if 0 in finished:
         finfo = finished[0]

@@ -378,9 +378,9 @@ class BatchInfo:
         extra: the further per-env fields of ``FilterInfo`` (:data:`CERTIFICATE` ones: ``certified``,
             ``fallback``, ``rhs``, ``cvar_dist``, ``cvar_true``, ``margin``, ``liveness_bias``; :data:`ABOVE`
             ones: the calibration's), stacked (B, ...), for every env.
-        phase_time: wall time of the whole batch per phase [s]: "parse", "linearize" (vectorised
-            numpy), "decide" (compiled loop), "pack" (the info arrays), "reference" (envs on the
-            reference path).
+        phase_time: wall time of the whole batch per phase [s]: "parse" (parsing and the vectorised input),
+            "decide" (the compiled engine: its numpy preparation and kernel), "pack" (the info arrays),
+            "reference" (envs on the reference engine).
     """
 
     beta_k: np.ndarray

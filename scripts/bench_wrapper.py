@@ -12,8 +12,9 @@ wrapped step, and their difference, the wrapper-added time [ms].
 
 The breakdown times the parts of the wrapped step on the recorded observations (median per step, best of the
 repeats): "calibration" (:func:`safety_filter.calibration.calibrate_observation`, on a fresh state replayed in
-order), "parse" (:meth:`SafetyFilter.prepare`: parsing, validation, the box, the barrier geometry), "engine"
-(:meth:`SafetyFilter.decide`: the kernel, its glue, the certification and the ``FilterInfo``), "backup"
+order), "parse" (the compiled engine's input, :func:`safety_filter.engines.single_input`: parsing, validation,
+the box, the liveness bias; :meth:`SafetyFilter.prepare` on the reference engine), "engine"
+(:func:`safety_filter.engines.decide_single`: the kernel, its glue, the certification and the ``FilterInfo``), "backup"
 (:func:`safety_filter.backup.apply`) and "info dict" (``info["safety_filter"]``, the wrapper's report); "other"
 is what the wrapper adds beyond those (unit conversion, checks). "kernels" is the part of calibration and engine
 spent inside the compiled step and calibration kernels (``kernels.step.step``, ``kernels.sound.step``,
@@ -33,7 +34,7 @@ import numpy as np
 
 import crowd_gym  # noqa: F401  (registers the env)
 from agents import GoToGoal
-from safety_filter import DEFAULT_PRESET, SafetyFilter, SafetyFilterWrapper, backup
+from safety_filter import DEFAULT_PRESET, SafetyFilter, SafetyFilterWrapper, backup, engines
 from safety_filter.calibration import CalibrationSettings, Calibrator, calibrate_observation
 from safety_filter.kernels import calibration as kcalibration
 from safety_filter.kernels import sound as ksound
@@ -141,9 +142,15 @@ def _phases(sf: SafetyFilter, wrapper: SafetyFilterWrapper, cal: Calibrator | No
     t0 = time.perf_counter()
     seen = calibrate_observation(cal, obs, batched=False)[0] if cal is not None else obs
     t1 = time.perf_counter()
-    model = sf.prepare(seen, u)
-    t2 = time.perf_counter()
-    _, info = sf.decide(model)
+    engine = engines.select(sf.config)
+    if engine.decide is None:
+        model = sf.prepare(seen, u)
+        t2 = time.perf_counter()
+        _, info = sf.decide_reference(model)
+    else:  # the compiled engine's batch of one, as SafetyFilter.step runs it
+        data = engines.single_input(sf, seen, u)
+        t2 = time.perf_counter()
+        _, info = engines.decide_single(sf, engine, data, t1)
     t3 = time.perf_counter()
     if sf.config.backup:
         backup.apply(sf, seen, info)
