@@ -172,9 +172,6 @@ class StepFilter(Protocol):
     def prepare(self, observation: dict[str, Any], u_nominal: np.ndarray) -> StepModel:
         """Steps 1-2: the prepared step."""
 
-    def step(self, observation: dict[str, Any], u_nominal: np.ndarray) -> tuple[np.ndarray, FilterInfo]:
-        """One uncalibrated step."""
-
     def decide_reference(self, model: StepModel) -> tuple[np.ndarray, FilterInfo]:
         """Steps 3-8 on the reference formulation step."""
 
@@ -183,9 +180,6 @@ class StepFilter(Protocol):
 
     def step_info(self, model: StepModel, step: StepOutcome, done: Executed) -> FilterInfo:
         """Certify ``done.u`` and pack the step's info."""
-
-    def info_without_obstacles(self, model: StepModel) -> FilterInfo:
-        """The info of a step with nothing in range."""
 
     def solve(self, problem: LinearizedProblem, levels: np.ndarray, pool: CutPool | None) -> SolveResult:
         """One risk level's linearised problem with the config's solver."""

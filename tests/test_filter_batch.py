@@ -11,6 +11,7 @@ from hypothesis import strategies as st
 
 import crowd_gym  # noqa: F401  (registers the env)
 from safety_filter import (
+    DEFAULT_PRESET,
     PRESETS,
     SafetyFilter,
     SafetyFilterVectorWrapper,
@@ -159,6 +160,7 @@ def _same_bits(got: object, want: object, key: str) -> None:
     ("Proposed", {}), ("RCBF(Cone)", {}), ("CVaR(Dist) beta=0.01", {}), ("Proposed", {"max_obstacles": 2}),
     ("Proposed (sound)", {}), ("Proposed (sound)", {"barrier": "zone"}), ("Proposed (sound)", {"liveness": False}),
     ("Proposed (sound)", {"second_order": False, "lookahead_mode": "endpoint"}),
+    ("Proposed (sound)", {"fallback": "first_order"}), ("Proposed (calibrated)", {}), (DEFAULT_PRESET, {}),
 ])
 @pytest.mark.parametrize("seed", [3, 8])
 def test_a_single_step_is_env_i_of_a_batch_bit_for_bit(preset, overrides, seed):
