@@ -42,7 +42,9 @@ class GoToGoal:
         k_a: velocity gain [1/s] (double integrator).
         dead_band: per-axis position dead band [m].
         action_map: the map of the env's action units (None: physical units).
-        max_turn_rate: the unicycle's |omega| bound [rad/s] (its look-ahead l is the filter model's default).
+        max_turn_rate: the unicycle's |omega| bound [rad/s].
+        lookahead: the unicycle's look-ahead l [m] (None: the filter model's default, ``max_speed / max_turn_rate``;
+            :meth:`for_env` takes the env's ``unicycle_lookahead``, the filter's l).
     """
 
     def __init__(
@@ -55,6 +57,7 @@ class GoToGoal:
         dead_band: float = 0.05,
         action_map: ActionMap | None = None,
         max_turn_rate: float = 3.0,
+        lookahead: float | None = None,
     ) -> None:
         if robot not in ROBOT_MODELS:
             raise ValueError(f"robot={robot!r} is not allowed; choose one of {list(ROBOT_MODELS)}")
@@ -63,7 +66,8 @@ class GoToGoal:
         self.a_lim = np.sqrt(2.0) * max_accel
         self.k_v, self.k_a, self.dead_band = k_v, k_a, dead_band
         self.action_map = None if action_map is None or action_map.is_identity else action_map
-        self.unicycle = Unicycle(max_speed=max_speed, max_turn_rate=max_turn_rate) if robot == "unicycle" else None
+        self.unicycle = (Unicycle(max_speed=max_speed, max_turn_rate=max_turn_rate, lookahead=lookahead)
+                         if robot == "unicycle" else None)
 
     @classmethod
     def for_env(cls, env: Any) -> GoToGoal:
@@ -75,7 +79,7 @@ class GoToGoal:
         """
         cfg = env.unwrapped.config
         return cls(cfg.robot, cfg.max_speed, cfg.max_accel, action_map=env_action_map(env, "GoToGoal"),
-                   max_turn_rate=cfg.max_turn_rate)
+                   max_turn_rate=cfg.max_turn_rate, lookahead=getattr(cfg, "unicycle_lookahead", 0.0) or None)
 
     def reset(self) -> None:
         """Start of an episode (the controller is stateless)."""

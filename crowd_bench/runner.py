@@ -56,8 +56,13 @@ KEY_NEUTRAL_ENV: dict[str, Any] = {"prediction_sampling": "truncated", "predicti
                                    "max_turn_rate": 3.0, "obstacle_noise": "position", "noise_mixture_rotations": None,
                                    "obstacle_speed_draw": "choice", "obstacle_speed_cap": "axis",
                                    "obstacle_spawn": "scenario", "robot_spawn": "fixed",
-                                   "robot_goal_min_distance": 8.0}
+                                   "robot_goal_min_distance": 8.0, "unicycle_lookahead": 0.0}
 """The same for ``CrowdNavConfig`` fields."""
+KEY_ROBOT_ENV: dict[str, str] = {"unicycle_lookahead": "unicycle", "unicycle_box": "unicycle",
+                                 "unicycle_anchor": "unicycle"}
+"""``CrowdNavConfig`` fields of one robot model only, left out of the key of every other robot's episode:
+``unicycle_box`` and ``unicycle_anchor`` (added with defaults that change the unicycle's behaviour: the heading's
+box, the body anchor) are in the key of every unicycle episode, so no unicycle record from before them matches."""
 
 Act = Callable[[dict[str, np.ndarray]], np.ndarray]
 
@@ -67,6 +72,11 @@ def _without_neutral(config: dict[str, Any] | None, neutral: dict[str, Any]) -> 
     if config is None:
         return None
     return {k: v for k, v in config.items() if not (k in neutral and v == neutral[k])}
+
+
+def _robot_fields(env: dict[str, Any]) -> dict[str, Any]:
+    """``env`` without the fields of the other robot models (:data:`KEY_ROBOT_ENV`)."""
+    return {k: v for k, v in env.items() if KEY_ROBOT_ENV.get(k, env.get("robot")) == env.get("robot")}
 
 
 def freeze(value: Any) -> Any:
@@ -149,7 +159,7 @@ class EpisodeSpec:
         method["filter_config"] = _without_neutral(method["filter_config"], KEY_NEUTRAL_FILTER)
         content = {
             "method": method,
-            "env": _without_neutral(self.env_config(), KEY_NEUTRAL_ENV),
+            "env": _without_neutral(_robot_fields(self.env_config()), KEY_NEUTRAL_ENV),
             "seed": self.seed,
             "protocol": self.protocol.value,
             "version": package_version(),

@@ -22,6 +22,8 @@ from crowd_gym.prediction import SAMPLINGS, Mixture
 from crowd_gym.presets import preset_overrides
 
 ROBOT_MODELS = ("double_integrator", "holonomic", "unicycle")
+UNICYCLE_BOXES = ("heading", "square")
+UNICYCLE_ANCHORS = ("lookahead", "body")
 SCENARIOS = ("circle_crossing", "square_crossing")
 OBSTACLE_POLICIES = ("sfm", "linear", "orca", "mixed")
 COST_MODES = ("collision", "near_contact")
@@ -167,6 +169,11 @@ class CrowdNavConfig:
             (action = forward speed v [m/s] and turn rate omega [rad/s], |v| <= max_speed, |omega| <= max_turn_rate).
         robot_radius, max_accel (per axis, m/s^2), max_speed (per axis, m/s; the unicycle's |v|), dt [s].
         max_turn_rate: the unicycle's |omega| bound [rad/s] (unused by the other robots).
+        unicycle_lookahead, unicycle_box, unicycle_anchor: the safety filter's model of the unicycle, read by
+            ``safety_filter.dynamics.make_dynamics`` (the env itself ignores them): the look-ahead l [m] of its
+            look-ahead point (0: ``max_speed / max_turn_rate``), its point box, "heading" (the box of the
+            current heading) or "square" (the rotation-invariant square), and the position the filter keeps
+            clear, "lookahead" (the look-ahead point) or "body" (the body centre); docs/PROTOCOL.md section 5.1.
     Obstacles:
         num_obstacles: number of obstacles N (the observation is padded to N).
         obstacle_policy: "sfm" (Social Force Model), "linear" (straight to the goal) or
@@ -244,6 +251,9 @@ class CrowdNavConfig:
     max_accel: float = 3.0
     max_speed: float = 2.0
     max_turn_rate: float = 3.0
+    unicycle_lookahead: float = 0.0
+    unicycle_box: str = "heading"
+    unicycle_anchor: str = "body"
 
     num_obstacles: int = 5
     obstacle_policy: str = "sfm"
@@ -321,6 +331,9 @@ class CrowdNavConfig:
         _check_range("max_accel", self.max_accel, 0.0, 100.0, low_open=True)
         _check_range("max_speed", self.max_speed, 0.0, 20.0, low_open=True)
         _check_range("max_turn_rate", self.max_turn_rate, 0.0, 100.0, low_open=True)
+        _check_range("unicycle_lookahead", self.unicycle_lookahead, 0.0, 10.0)
+        _check_choice("unicycle_box", self.unicycle_box, UNICYCLE_BOXES)
+        _check_choice("unicycle_anchor", self.unicycle_anchor, UNICYCLE_ANCHORS)
         _check_range("sfm_strength", self.sfm_strength, 0.0, 100.0)
         _check_range("sfm_range", self.sfm_range, 0.0, 10.0, low_open=True)
         _check_range("sfm_relaxation", self.sfm_relaxation, 0.0, 100.0, low_open=True)
@@ -432,7 +445,8 @@ class CrowdNavConfig:
 
 _FLOAT_FIELDS = (
     "arena_size", "robot_start_distance", "goal_tolerance", "time_limit", "dt", "robot_radius", "max_accel",
-    "max_speed", "max_turn_rate", "sfm_strength", "sfm_range", "sfm_relaxation", "circle_radius", "noise_std",
+    "max_speed", "max_turn_rate", "unicycle_lookahead", "sfm_strength", "sfm_range", "sfm_relaxation", "circle_radius",
+    "noise_std",
     "prediction_std", "sensor_range", "cost_distance", "prediction_bias", "robot_goal_min_distance",
 )
 

@@ -38,6 +38,7 @@ from . import barriers, kernels, risk, sound_compiled
 from .calibration import CONFIG_FIELDS as CALIBRATION_CONFIG
 from .config import BACKUP_CONFIG_FIELDS as BACKUP_CONFIG
 from .config import FilterConfig
+from .dynamics import step_box
 from .info import (
     CERTIFICATE,
     DECISION,
@@ -132,7 +133,7 @@ def filter_batch(sf: StepFilter, observations: dict[str, Any], u_nominal: np.nda
         phases["reference"] = time.perf_counter() - t1
         info.phase_time = phases
         return u, info
-    fast = _fast(sf, batch, phases)
+    fast = _fast(sf, batch, phases, observations)
     info, fallback_only, restart_solves = fast.info, fast.fallback_only, fast.restart_solves
     todo = info.reference & ~fallback_only
     info.reference[:] = False
@@ -336,7 +337,7 @@ class _FastResult:
     certified: np.ndarray
 
 
-def _fast(sf: StepFilter, batch: ParsedBatch, phases: dict[str, float]) -> _FastResult:
+def _fast(sf: StepFilter, batch: ParsedBatch, phases: dict[str, float], observations: dict[str, Any]) -> _FastResult:
     """The compiled path for every env; envs it cannot finish are flagged in ``info.reference``.
 
     See :class:`_FastResult`.
@@ -345,7 +346,7 @@ def _fast(sf: StepFilter, batch: ParsedBatch, phases: dict[str, float]) -> _Fast
 
     cfg = sf.config
     b, rows = batch.in_range.shape
-    lo, hi = sf.dynamics.control_box(batch.robot[:, 2:4])
+    lo, hi = step_box(sf.dynamics.control_box(batch.robot[:, 2:4]), observations)  # a unicycle's: its heading's box
     lo, hi = np.broadcast_to(lo, (b, 2)), np.broadcast_to(hi, (b, 2))
     u0 = np.minimum(np.maximum(batch.u_nominal, lo), hi)
     policy = sf.risk_policy

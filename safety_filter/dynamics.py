@@ -16,11 +16,13 @@ the input bounds together with the next-step velocity bounds reduce to a per-axi
 A third robot, :class:`Unicycle` (state ``[px, py, theta]``, control ``(v, omega)``), is not linear; the
 filter sees it through a transform onto the single integrator: the look-ahead point
 ``q = p + l [cos theta, sin theta]`` moves with ``q_dot = R(theta) diag(1, l) (v, omega)``, so the filter
-certifies ``q_dot`` as a holonomic robot's velocity (:attr:`Unicycle.point_model`) with the safety radius grown
-by ``l`` plus the one-step discretisation bound (:attr:`Unicycle.radius_growth`), and the certified
-``q_dot`` maps back to ``(v, omega)`` exactly (:meth:`Unicycle.to_unicycle`). The point model's box is the
-largest axis-aligned square inside every rotation of the unicycle's box, so the executed ``(v, omega)`` is
-the certified control itself, never clipped (see :class:`Unicycle`).
+certifies ``q_dot`` as a holonomic robot's velocity (:attr:`Unicycle.point_model`), at the body centre (default)
+or at ``q``, with the safety radius grown by the one-step bound of the gap (:attr:`Unicycle.radius_growth`), and
+the certified ``q_dot`` maps back to ``(v, omega)`` exactly (:meth:`Unicycle.to_unicycle`). The point model's box
+at each step is an axis-aligned box inside the unicycle's box rotated by the current heading
+(:meth:`Unicycle.point_box`, carried to the engines as the point observation's :data:`BOX_KEY` entry,
+:func:`step_box`), so the executed ``(v, omega)`` is the certified control itself, never clipped (see
+:class:`Unicycle`).
 """
 
 from __future__ import annotations
@@ -47,6 +49,17 @@ class NextStateMap(NamedTuple):
     v0: np.ndarray
     Bv: np.ndarray  # noqa: N815 (paper notation)
 
+
+BOX_KEY = "control_box"
+"""Observation entry of a step's own control box, shape (..., 2, 2) (rows: lower, upper corner), which replaces
+the robot model's box (:func:`step_box`): the unicycle's point observation carries its heading's box
+(:meth:`Unicycle.point_observation`)."""
+
+UNICYCLE_BOXES = ("heading", "square")
+"""The point model's box of :class:`Unicycle` (``Unicycle.box``): the heading's box or the rotation-invariant square."""
+
+UNICYCLE_ANCHORS = ("lookahead", "body")
+"""The position :class:`Unicycle`'s point model stands for (``Unicycle.anchor``): the look-ahead point or the body."""
 
 MAX_LIMIT = 1000.0
 """Largest accepted ``max_accel`` [m/s^2] / ``max_speed`` [m/s] (the filter clips nominal controls far beyond it)."""
@@ -244,26 +257,42 @@ class Unicycle:
     ``q_{k+1}`` differs from that by at most ``eps = dt^2 omega_max (v_max + l omega_max) / 2`` [m] (the arc's
     chord and the turned look-ahead arm, each bounded by the turned angle), so the body centre ``p_{k+1}``
     lies within ``l + eps`` of the predicted ``q_{k+1}``: the body disc of radius ``r`` is inside the disc of
-    radius ``r + l + eps`` (:attr:`radius_growth`) around it, which is the disc the filter keeps clear.
+    radius ``r + l + eps`` (:attr:`radius_growth`) around it, which is the disc the filter keeps clear
+    (``anchor="lookahead"``). With ``anchor="body"`` the point model stands at the body centre ``p`` and moves
+    with the same ``q_dot``: ``p_{k+1} = q_{k+1} - l e(theta_{k+1})`` differs from the predicted
+    ``p_k + dt q_dot = q_k + dt q_dot - l e(theta_k)`` by at most ``eps + l dt omega_max``
+    (``|e(theta_{k+1}) - e(theta_k)| <= dt |omega|``), the radius growth then (0.17 m instead of 0.98 m at the
+    ``diffcvar-unicycle`` limits; the default, chosen on development configurations, sweeps/dev_unicycle_box.toml).
+    The one-step certificate holds either way; the filter's multi-step checks
+    (its barrier's look-ahead, the fallback and backup rollouts) extrapolate the point model, which the look-ahead
+    point follows (up to ``eps`` a step) but the body only along its heading.
 
     Control limits: in ``q_dot`` space the unicycle's box is the rectangle ``[-v_max, v_max] x [-l omega_max,
-    l omega_max]`` rotated by ``theta``; the filter's per-axis box :attr:`point_speed`
-    ``S = min(v_max, l omega_max) / sqrt(2)`` is the largest axis-aligned square inside it at every heading
-    (``|v| <= S (|cos| + |sin|) <= sqrt(2) S``, likewise ``l |omega|``), so every control of the point
-    model maps back into the unicycle's box and is executed as certified (no clip after the filter). The
-    price: the robot's speed is at most ``S sqrt(2)`` in the heading-aligned axes and ``S`` per axis.
+    l omega_max]`` rotated by ``theta``; the filter's box is axis-aligned. :attr:`point_speed`
+    ``S = min(v_max, l omega_max) / sqrt(2)`` gives the largest axis-aligned square inside it at every heading
+    (``|v| <= S (|cos| + |sin|) <= sqrt(2) S``, likewise ``l |omega|``): the point model's own box
+    (:attr:`point_model`), which the look-ahead checks of later steps (fallback and backup rollouts) keep,
+    since the heading changes along them. The step's own box (:meth:`point_box`, ``box="heading"``) uses the
+    heading known at the step: the largest-area axis-aligned box inside the rotated rectangle that contains
+    that square (the rectangle itself at ``theta = 0, pi/2``); ``box="square"`` keeps the square. Either way
+    every control of the step maps back into the unicycle's box and is executed as certified (no clip after
+    the filter).
 
     Attributes:
         dt: time step [s].
         max_speed: bound of |v| [m/s].
         max_turn_rate: bound of |omega| [rad/s].
         lookahead: l [m] (None: ``max_speed / max_turn_rate``, the smallest l that gives ``S = v_max / sqrt(2)``).
+        box: the step's point box, one of :data:`UNICYCLE_BOXES` (:meth:`point_box`).
+        anchor: the point model's position, one of :data:`UNICYCLE_ANCHORS` (class docstring).
     """
 
     dt: float = 0.1
     max_speed: float = 2.0
     max_turn_rate: float = 3.0
     lookahead: float | None = None
+    box: str = "heading"
+    anchor: str = "body"
 
     robot: ClassVar[str] = "unicycle"
     control: ClassVar[str] = "unicycle"
@@ -275,6 +304,11 @@ class Unicycle:
         if self.lookahead is None:
             object.__setattr__(self, "lookahead", float(self.max_speed) / float(self.max_turn_rate))
         _positive("Unicycle", "lookahead", self.lookahead, 10.0)
+        if self.box not in UNICYCLE_BOXES:
+            raise ValueError(f"Unicycle.box = {self.box!r} is not allowed; choose one of {list(UNICYCLE_BOXES)}")
+        if self.anchor not in UNICYCLE_ANCHORS:
+            raise ValueError(f"Unicycle.anchor = {self.anchor!r} is not allowed; "
+                             f"choose one of {list(UNICYCLE_ANCHORS)}")
 
     @property
     def action_limit(self) -> float:
@@ -293,14 +327,53 @@ class Unicycle:
 
     @property
     def radius_growth(self) -> float:
-        """``l + dt^2 omega_max (v_max + l omega_max) / 2`` [m] added to the robot radius (class docstring)."""
+        """The growth [m] of the robot radius the filter keeps clear (class docstring).
+
+        ``eps + dt l omega_max`` (``anchor="body"``) or ``l + eps``, ``eps = dt^2 omega_max (v_max + l omega_max) / 2``.
+        """
         w, arm = float(self.max_turn_rate), float(self.lookahead)
-        return arm + 0.5 * self.dt**2 * w * (float(self.max_speed) + arm * w)
+        eps = 0.5 * self.dt**2 * w * (float(self.max_speed) + arm * w)
+        return eps + (self.dt * arm * w if self.anchor == "body" else arm)
 
     @property
     def point_model(self) -> SingleIntegrator:
         """The look-ahead point's single integrator (speed bound :attr:`point_speed`)."""
         return SingleIntegrator(dt=self.dt, max_speed=self.point_speed)
+
+    def point_box(self, heading: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The step's box ``(lower, upper)`` on ``q_dot`` [m/s] at headings (...,) [rad], each shape (..., 2).
+
+        ``box="square"``: ``[-S, S]^2`` (:attr:`point_speed`). ``box="heading"``: the symmetric box
+        ``[-X, X] x [-Y, Y]`` of largest area inside the rotated rectangle (class docstring) with ``X, Y >= S``:
+        with ``c = |cos theta|``, ``s = |sin theta|``, ``a = l omega_max``, the box is inside exactly when
+        ``c X + s Y <= v_max`` and ``s X + c Y <= a`` (the rectangle's corners are the box's), and the largest
+        ``X Y`` is at one of the candidates below (each constraint's own optimum, their intersection, or a
+        constraint meeting ``X = S`` or ``Y = S``); as the rectangle is symmetric about 0, no box inside it that
+        contains the square has a larger area. The box is then shrunk by a relative ``1e-12`` so that the rounding
+        of :meth:`to_unicycle` keeps its corners inside the unicycle's box to the bit (it contains the square
+        shrunk by that factor).
+        """
+        th = np.asarray(heading, dtype=float)
+        s_box = self.point_speed
+        if self.box == "square":
+            hi = np.full((*th.shape, 2), s_box)
+            return -hi, hi
+        v, a = float(self.max_speed), float(self.lookahead) * float(self.max_turn_rate)
+        c, s = np.abs(np.cos(th))[..., None], np.abs(np.sin(th))[..., None]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            det = c * c - s * s
+            x = np.concatenate([v / (2 * c), a / (2 * s), (v * c - a * s) / det, np.full_like(c, s_box),
+                                np.minimum((v - s * s_box) / c, (a - c * s_box) / s)], axis=-1)
+            y = np.concatenate([v / (2 * s), a / (2 * c), (a * c - v * s) / det,
+                                np.minimum((v - c * s_box) / s, (a - s * s_box) / c), np.full_like(c, s_box)], axis=-1)
+            tol = 1e-12 * max(v, a)
+            ok = ((c * x + s * y <= v + tol) & (s * x + c * y <= a + tol) & (x >= s_box - tol) & (y >= s_box - tol)
+                  & np.isfinite(x) & np.isfinite(y))
+            area = np.where(ok, x * y, -np.inf)
+        best = np.argmax(area, axis=-1)[..., None]
+        hi = np.stack([np.take_along_axis(x, best, -1)[..., 0], np.take_along_axis(y, best, -1)[..., 0]], axis=-1)
+        hi = np.maximum(hi, s_box) * (1.0 - 1e-12)
+        return -hi, hi
 
     def to_point(self, heading: np.ndarray, control: np.ndarray) -> np.ndarray:
         """``q_dot = R(theta) diag(1, l) (v, omega)`` [m/s], shape (..., 2), for headings (...,) [rad]."""
@@ -320,9 +393,11 @@ class Unicycle:
     def point_observation(self, observation: Mapping[str, Any]) -> dict[str, Any]:
         """The observation as the point model sees it (one observation or a batch with a leading axis).
 
-        The robot row becomes ``[q, q_dot, goal, r + radius_growth]``, with ``q_dot`` the point's velocity under
+        The robot row becomes ``[x, q_dot, goal, r + radius_growth]``, ``x`` the look-ahead point ``q``
+        (``anchor="lookahead"``) or the body centre ``p`` (``anchor="body"``), with ``q_dot`` the point's velocity under
         the last executed ``(v, omega)`` at the current heading (``v = <(vx, vy), e(theta)>``, omega from
-        ``robot_heading``); every other entry is shared, unchanged.
+        ``robot_heading``), and :data:`BOX_KEY` holds the heading's box (:meth:`point_box`); every other entry is
+        shared, unchanged.
 
         Raises:
             ValueError: the observation has no ``robot_heading`` (not a unicycle env's observation), or the
@@ -339,11 +414,27 @@ class Unicycle:
         e = np.stack([np.cos(th), np.sin(th)], axis=-1)
         v = np.sum(robot[..., 2:4] * e, axis=-1)
         robot[..., 2:4] = self.to_point(th, np.stack([v, heading[..., 1]], axis=-1))
-        robot[..., 0:2] = robot[..., 0:2] + self.lookahead * e
+        if self.anchor != "body":
+            robot[..., 0:2] = robot[..., 0:2] + self.lookahead * e
         robot[..., 6] = robot[..., 6] + self.radius_growth
         out = dict(observation)
         out["robot"] = robot
+        out[BOX_KEY] = np.stack(self.point_box(th), axis=-2)
         return out
+
+
+def step_box(box: tuple[np.ndarray, np.ndarray], observation: Mapping[str, Any]) -> tuple[np.ndarray, np.ndarray]:
+    """A step's control box: the observation's :data:`BOX_KEY` entry where it has one, else ``box``.
+
+    Args:
+        box: the robot model's box ``(lower, upper)``, each (2,) (or (B, 2)).
+        observation: one observation (the entry (2, 2)) or a batch (the entry (B, 2, 2)).
+    """
+    own = observation.get(BOX_KEY)
+    if own is None:
+        return box
+    own = np.asarray(own, dtype=float)
+    return own[..., 0, :].copy(), own[..., 1, :].copy()
 
 
 def action_bounds(dynamics: LinearDynamics | Unicycle) -> tuple[np.ndarray, np.ndarray]:
@@ -363,8 +454,9 @@ def make_dynamics(env_config: Any) -> RobotDynamics:
     """Build the robot model of an env config.
 
     ``env_config`` is a ``crowd_gym.config.CrowdNavConfig`` (fields ``robot``, ``dt`` [s], ``max_accel``
-    [m/s^2], ``max_speed`` [m/s], ``max_turn_rate`` [rad/s]) or a mapping with the same keys (missing keys take
-    the env's defaults).
+    [m/s^2], ``max_speed`` [m/s], ``max_turn_rate`` [rad/s], and the unicycle's filter model
+    ``unicycle_lookahead`` [m] (0: ``max_speed / max_turn_rate``), ``unicycle_box`` and ``unicycle_anchor``) or a
+    mapping with the same keys (missing keys take the env's defaults).
 
     Raises:
         ValueError: ``robot`` is not one of :data:`ROBOT_MODELS`, or a limit is not a finite number > 0.
@@ -381,7 +473,10 @@ def make_dynamics(env_config: Any) -> RobotDynamics:
     if robot == "holonomic":
         return SingleIntegrator(dt=dt, max_speed=float(get("max_speed", 2.0)))
     if robot == "unicycle":
-        return Unicycle(dt=dt, max_speed=float(get("max_speed", 2.0)), max_turn_rate=float(get("max_turn_rate", 3.0)))
+        arm = float(get("unicycle_lookahead", 0.0))
+        return Unicycle(dt=dt, max_speed=float(get("max_speed", 2.0)), max_turn_rate=float(get("max_turn_rate", 3.0)),
+                        lookahead=arm if arm > 0.0 else None, box=str(get("unicycle_box", "heading")),
+                        anchor=str(get("unicycle_anchor", "body")))
     raise ValueError(f"robot = {robot!r} is not allowed; choose one of {list(ROBOT_MODELS)}")
 
 

@@ -82,7 +82,7 @@ from . import adaptive, backup, barriers, batch, fallback, kernels, risk, sound_
 from .calibration import CalibrationSettings, Calibrator, calibrate_observation
 from .certify import ConstraintFamily, certify
 from .config import FilterConfig, make_config
-from .dynamics import DoubleIntegrator, LinearDynamics, RobotDynamics, Unicycle, dynamics_for_env
+from .dynamics import DoubleIntegrator, LinearDynamics, RobotDynamics, Unicycle, dynamics_for_env, step_box
 from .errors import InfeasibleError
 from .info import PER_OBSTACLE_INFO, BatchInfo, FilterInfo, empty_step_info
 from .liveness import LivenessMonitor
@@ -107,7 +107,7 @@ class SafetyFilter:
     Args:
         config: a :class:`FilterConfig` or a preset name (:data:`safety_filter.PRESETS`).
         dynamics: the robot model (default :class:`DoubleIntegrator` with the paper's limits). A
-            :class:`~safety_filter.dynamics.Unicycle` is filtered as its look-ahead point's single integrator:
+            :class:`~safety_filter.dynamics.Unicycle` is filtered as the single integrator of its point model:
             :attr:`robot_model` is the unicycle, :attr:`dynamics` the point model every engine uses, and
             :meth:`filter` / :meth:`filter_batch` map the observation and the controls (see :meth:`filter`).
         **overrides: fields of :class:`FilterConfig` to change.
@@ -475,7 +475,7 @@ class SafetyFilter:
         # huge values overflow the solvers' arithmetic
         u_nom = _clip(nominal_array(u_nominal, (2,)), -NOMINAL_BOUND, NOMINAL_BOUND)
         scene = Scene.from_observation(observation, self.config.max_obstacles)
-        lo, hi = self.control_box(scene.velocity)
+        lo, hi = step_box(self.control_box(scene.velocity), observation)  # a unicycle's: its heading's box
         bias = np.zeros(2)
         if self.liveness is not None:
             goal = np.asarray(observation["robot"], dtype=float)[4:6]

@@ -29,6 +29,7 @@ from . import barriers, kernels
 from .calibration import CONFIG_FIELDS as CALIBRATION_CONFIG
 from .config import BACKUP_CONFIG_FIELDS as BACKUP_CONFIG
 from .config import FilterConfig
+from .dynamics import step_box
 from .info import (
     CERTIFICATE,
     DECISION,
@@ -386,7 +387,7 @@ def filter_batch(sf: StepFilter, observations: dict[str, Any], batch: ParsedBatc
         for i in range(b):  # each env keeps its own stall history
             bias[i] = sf.nominal_change(sf.env_liveness(i), robot[i, 0:2], robot[i, 2:4], robot[i, 4:6], u_nom[i])
     u_target = u_nom + bias
-    lo, hi = sf.dynamics.control_box(robot[:, 2:4])
+    lo, hi = step_box(sf.dynamics.control_box(robot[:, 2:4]), observations)  # a unicycle's: its heading's box
     lo, hi = np.broadcast_to(lo, (b, 2)), np.broadcast_to(hi, (b, 2))
     t1 = time.perf_counter()
     out = run_kernel(sf, KernelInput(robot, batch.obstacles, batch.in_range, batch.samples, batch.weights, u_target,
