@@ -36,6 +36,7 @@ import numpy as np
 
 from . import batch, kernels, sound_compiled
 from .config import ABOVE_ENGINES, PAPER_KERNEL, SOUND_KERNEL, FilterConfig
+from .dynamics import step_box
 from .info import (
     ABOVE,
     CERTIFICATE,
@@ -175,7 +176,7 @@ def batch_input(sf: StepFilter, observations: dict[str, Any], u_nominal: np.ndar
     if monitors is not None:
         for i in range(b):  # each env keeps its own stall history
             bias[i] = sf.nominal_change(monitors(i), robot[i, 0:2], robot[i, 2:4], robot[i, 4:6], u_nom[i])
-    lo, hi = sf.dynamics.control_box(robot[:, 2:4])
+    lo, hi = step_box(sf.dynamics.control_box(robot[:, 2:4]), observations)  # a unicycle's: its heading's box
     lo, hi = per_env(lo, b), per_env(hi, b)
 
     def model(i: int) -> StepModel:
