@@ -113,16 +113,27 @@ def sfm_velocity(
     crowd: CrowdArrays, robot_pos: np.ndarray | None, robot_radius: float,
     strength: float, force_range: float, relaxation: float, dt: float,
 ) -> np.ndarray:
-    """Commanded velocity (B, N, 2) of the Social Force Model; the robot (B, 2) is an agent if given."""
-    v_pref = preferred_velocity(crowd.positions, crowd.goals, crowd.max_speeds)
-    if robot_pos is None:
-        force = social_forces(crowd.positions, crowd.radii, strength, force_range)
-    else:
-        pos = np.concatenate([crowd.positions, robot_pos[:, None, :]], axis=1)
-        radii = np.concatenate([crowd.radii, np.full((len(pos), 1), robot_radius)], axis=1)
-        force = social_forces(pos, radii, strength, force_range)[:, :-1]
-    accel = (v_pref - crowd.velocities) / relaxation + force
-    return crowd.velocities + dt * accel
+    """Commanded velocity (B, N, 2) of the Social Force Model; the robot (B, 2) is an agent if given.
+
+    ``v + dt ((v_pref - v) / relaxation + F)`` with the preferred velocity v_pref (:func:`preferred_velocity`) and
+    the social force F (:func:`social_forces`), in the pass over the pairs (:func:`crowd_gym.kernels.sfm_command`).
+    """
+    from crowd_gym import kernels
+
+    pos, radii = crowd.positions, crowd.radii
+    if robot_pos is not None:
+        pos = np.concatenate([pos, robot_pos[:, None, :]], axis=1)
+        radii = np.concatenate([radii, np.full((len(pos), 1), robot_radius)], axis=1)
+    pos = np.ascontiguousarray(pos, dtype=np.float64)
+    batch, m = radii.shape
+    dist = np.empty((batch, m * (m - 1) // 2))
+    exponent = np.empty_like(dist)
+    kernels.force_exponents(pos, np.ascontiguousarray(radii, dtype=np.float64), force_range, dist, exponent)
+    np.exp(exponent, out=exponent)
+    out = np.empty(crowd.velocities.shape)
+    kernels.sfm_command(pos, dist, exponent, strength, np.zeros((m, m)), _f64(crowd.goals), _f64(crowd.max_speeds),
+                        _f64(crowd.velocities), relaxation, dt, out)
+    return out
 
 
 def move(
@@ -134,37 +145,39 @@ def move(
     Applies the speed limit (per axis, or on the norm if ``speed_norm``), the velocity noise (a
     :class:`VelocityNoise`), motion plus position ``noise`` (B, N, 2) [m] (None: noiseless), contact resolution
     (if ``resolve_contacts``), walls (``+-outer_bound`` [m] if given, else the arena less a radius) and goal
-    switching (none with ``outer_bound``: the caller renews reached goals).
+    switching (none with ``outer_bound``: the caller renews reached goals). One compiled pass over the scenes
+    (:func:`crowd_gym.kernels.move`); the input arrays are not modified.
     """
-    velocities = _capped(commanded, crowd.max_speeds, speed_norm)
+    from crowd_gym import kernels
+
+    radii = _f64(crowd.radii)
+    batch, n = radii.shape
+    empty = np.zeros((0, 0))
+    cos_r = sin_r = quiet2 = empty
     if isinstance(noise, VelocityNoise):
-        c, s = np.cos(noise.rotation), np.sin(noise.rotation)
-        vx, vy = velocities[..., 0], velocities[..., 1]
-        noisy = np.stack([c * vx - s * vy, s * vx + c * vy], axis=-1) + noise.offset
-        quiet = squared_norm(crowd.goals - crowd.positions) < (QUIET_RADII * crowd.radii) ** 2
-        velocities = _capped(np.where(quiet[..., None], velocities, noisy), crowd.max_speeds, speed_norm)
-        noise = None
-    moved = crowd.positions + dt * velocities
-    if noise is not None:
-        moved += noise
-    if resolve_contacts:
-        moved = separate_overlaps(moved, crowd.radii)
+        kind, values = kernels.VELOCITY_NOISE, _f64(noise.offset)
+        cos_r, sin_r = _f64(np.cos(noise.rotation)), _f64(np.sin(noise.rotation))
+        quiet2 = (QUIET_RADII * radii) ** 2
+    elif noise is not None:
+        kind, values = kernels.POSITION_NOISE, _f64(noise)
+    else:
+        kind, values = kernels.NO_NOISE, np.zeros((0, 0, 2))
+    positions, velocities = np.empty((batch, n, 2)), np.empty((batch, n, 2))
+    turned = np.empty((batch, n), dtype=np.bool_)
+    outer = outer_bound is not None
+    any_turned = kernels.move(
+        _f64(crowd.positions), _f64(commanded), _f64(crowd.max_speeds), radii, _f64(crowd.goals), kind, values,
+        cos_r, sin_r, quiet2, float(dt), bool(speed_norm), bool(resolve_contacts), outer,
+        float(outer_bound if outer else arena_half), GOAL_REACHED**2, np.zeros((n, n) if resolve_contacts else (0, 0)),
+        np.empty((batch, n, 2)),
+        positions, velocities, turned)
     goals, starts = crowd.goals, crowd.starts
-    if outer_bound is not None:
-        positions = np.minimum(np.maximum(moved, -outer_bound), outer_bound)
-        return CrowdArrays(positions, velocities, goals, starts, crowd.radii, crowd.max_speeds)
-    wall = arena_half - crowd.radii[..., None]
-    positions = np.minimum(np.maximum(moved, -wall), wall)
-    turned = (squared_norm(crowd.goals - positions) < GOAL_REACHED**2)[..., None]
-    if turned.any():
-        goals, starts = np.where(turned, starts, goals), np.where(turned, goals, starts)
+    if any_turned:
+        back = turned[..., None]
+        goals, starts = np.where(back, starts, goals), np.where(back, goals, starts)
     return CrowdArrays(positions, velocities, goals, starts, crowd.radii, crowd.max_speeds)
 
 
-def _capped(velocities: np.ndarray, max_speeds: np.ndarray, norm: bool) -> np.ndarray:
-    """Velocities (B, N, 2) [m/s] within ``max_speeds`` (B, N): per axis, or scaled down to it in norm."""
-    limit = max_speeds[..., None]
-    if not norm:
-        return np.minimum(np.maximum(velocities, -limit), limit)
-    speed = np.sqrt(squared_norm(velocities))[..., None]
-    return np.where(speed > limit, velocities * (limit / np.maximum(speed, 1e-12)), velocities)
+def _f64(a: np.ndarray) -> np.ndarray:
+    """``a`` as a C-contiguous float64 array (itself when it is one)."""
+    return np.ascontiguousarray(a, dtype=np.float64)

@@ -224,11 +224,13 @@ def draw_sample_set(
 
 
 def constant_velocity(
-    positions: np.ndarray, velocities: np.ndarray, offsets: np.ndarray, dt: float, steps: np.ndarray
+    positions: np.ndarray, velocities: np.ndarray, offsets: np.ndarray, dt: float, steps: np.ndarray,
+    observed: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Samples (..., N, L, 2) = p + dt v + offsets and horizon means (..., N, H, 2) = p + t_h v.
 
-    One compiled loop over the obstacles (:func:`crowd_gym.kernels.predict`).
+    One compiled loop over the obstacles (:func:`crowd_gym.kernels.predict`). With ``observed`` the two come
+    out as the observation holds them (:func:`crowd_gym.simulation.masked_float32` of the float64 ones).
 
     Args:
         positions: (..., N, 2) [m] (any leading batch axes).
@@ -236,15 +238,18 @@ def constant_velocity(
         offsets: (..., N, L, 2) [m].
         dt: step [s].
         steps: (H, 1) look-ahead times t_h = h dt [s].
+        observed: None (float64 outputs), or the observation mask (..., N) bool: float32 outputs, zero where False.
     """
     from crowd_gym import kernels
 
     lead = positions.shape[:-1]
     num_samples, num_steps = offsets.shape[-2], steps.shape[0]
-    samples = np.empty(lead + (num_samples, 2))
-    horizon = np.empty(lead + (num_steps, 2))
+    dtype = np.float64 if observed is None else np.float32
+    scale = np.ones(lead, dtype) if observed is None else observed.astype(dtype)
+    samples = np.empty(lead + (num_samples, 2), dtype)
+    horizon = np.empty(lead + (num_steps, 2), dtype)
     kernels.predict(_rows(positions, (-1, 2)), _rows(velocities, (-1, 2)), _rows(offsets, (-1, num_samples, 2)),
-                    float(dt), np.ascontiguousarray(steps[:, 0], dtype=np.float64),
+                    float(dt), np.ascontiguousarray(steps[:, 0], dtype=np.float64), scale.reshape(-1),
                     samples.reshape(-1, num_samples, 2), horizon.reshape(-1, num_steps, 2))
     return samples, horizon
 

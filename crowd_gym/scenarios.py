@@ -39,6 +39,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from crowd_gym import kernels
 from crowd_gym.layout import ROBOT_CLEARANCE, SLOT_JITTER, SPAWN_CLEARANCE, capacity, layout_for
 
 if TYPE_CHECKING:
@@ -214,37 +215,29 @@ def _sequential(
         for attempt in range(_MAX_TRIES):
             if attempt and attempt % 50 == 0:  # crowded arena: relax the clearance, never the overlap
                 clearance *= 0.5
-            start, goal = _draw(name, config, rng, r, half)
-            need = placed_r[: i + 1] + r + clearance
-            if (_distances(placed_s[: i + 1], start) > need).all() and (
-                _distances(placed_g[: i + 1], goal) > need
-            ).all():
+            candidate = _draw(name, config, rng, r, half)
+            if kernels.place(placed_s, placed_g, placed_r, i + 1, r, clearance, *candidate):
                 break
         else:
             return None
-        placed_s[i + 1], placed_g[i + 1], placed_r[i + 1] = start, goal, r
+        placed_r[i + 1] = r
     return placed_s[1:].copy(), placed_g[1:].copy()
 
 
-def _distances(points: np.ndarray, point: np.ndarray) -> np.ndarray:
-    """Euclidean distances (M,) from ``points`` (M, 2) to ``point`` (2,) (``np.linalg.norm``'s sum)."""
-    d = points - point
-    return np.sqrt(np.add.reduce(d * d, axis=1))
-
-
-def _draw(name: str, config: CrowdNavConfig, rng: np.random.Generator, r: float, half: float):
-    """One candidate (start, goal) of shape (2,) each for an obstacle of radius ``r``."""
+def _draw(
+    name: str, config: CrowdNavConfig, rng: np.random.Generator, r: float, half: float
+) -> tuple[float, float, float, float]:
+    """One candidate start and goal (x, y, x, y) [m] for an obstacle of radius ``r``."""
     lim = half - r
     if name == "circle_crossing":
         angle = rng.uniform(0.0, 2 * np.pi)
-        start = config.circle_radius * np.array([np.cos(angle), np.sin(angle)]) + rng.uniform(-1.0, 1.0, 2)
-        start = np.minimum(np.maximum(start, -lim), lim)
-        goal = -start
-    else:
-        side = rng.choice([-1.0, 1.0])
-        start = np.array([side * rng.uniform(0.5, lim), rng.uniform(-lim, lim)])
-        goal = np.array([-side * rng.uniform(0.5, lim), rng.uniform(-lim, lim)])
-    return start, goal
+        jitter = rng.uniform(-1.0, 1.0, 2)
+        x = min(max(config.circle_radius * np.cos(angle) + jitter[0], -lim), lim)
+        y = min(max(config.circle_radius * np.sin(angle) + jitter[1], -lim), lim)
+        return x, y, -x, -y
+    side = rng.choice([-1.0, 1.0])
+    start = side * rng.uniform(0.5, lim), rng.uniform(-lim, lim)
+    return start[0], start[1], -side * rng.uniform(0.5, lim), rng.uniform(-lim, lim)
 
 
 # --------------------------------------------------------------------------------------------- slots

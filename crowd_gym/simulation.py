@@ -15,6 +15,7 @@ goal, never on a collision step) and the time limit are evaluated, with the rewa
 from __future__ import annotations
 
 import enum
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -65,6 +66,19 @@ class SimParams:
     terminate_on_collision: bool
     speed_norm: bool = False
     outer_bound: float | None = None
+
+    @functools.cached_property
+    def outcome_constants(self) -> np.ndarray:
+        """The constants (11,) of :func:`crowd_gym.kernels.outcome`, in its order.
+
+        Robot radius, goal tolerance, terminate on collision (1/0), the four reward constants up to the discomfort
+        factor, dt, the progress factor, near-contact cost (1/0) and the cost distance.
+        """
+        rew = self.reward
+        return np.array([self.robot.radius, self.goal_tolerance, float(self.terminate_on_collision),
+                         rew.success_reward, rew.collision_penalty, rew.discomfort_dist, rew.discomfort_factor,
+                         self.robot.dt, rew.progress_factor, float(self.cost_mode is CostMode.NEAR_CONTACT),
+                         self.cost_distance])
 
     @classmethod
     def from_config(cls, config: CrowdNavConfig) -> SimParams:
@@ -211,36 +225,36 @@ def step(
     else:
         state.robot = robot_step(params.robot, state.robot, actions)
     state.steps = state.steps + 1
-    state.path_length = state.path_length + np.sqrt(squared_norm(state.robot[:, :2] - old_pos))
-    dist2 = robot_obstacle_dist2(state.robot, state.crowd.positions)
-    gaps = surface_gaps(dist2, state.crowd.radii, params.robot.radius)
-    return _outcome(params, state, gaps), dist2
+    return _outcome(params, state, old_pos)
 
 
-def _outcome(params: SimParams, state: SimState, gaps: np.ndarray) -> StepOutcome:
-    """Collision, success, time limit, reward terms and cost after a step (updates the episode stats)."""
-    rew = params.reward
-    gap = gaps.min(axis=-1)
-    state.min_separation = np.minimum(state.min_separation, gap)
-    prev_goal_distance = state.goal_distance
-    state.goal_distance = np.sqrt(squared_norm(state.robot_goal - state.robot[:, :2]))
-    collision = gap < 0.0
-    success = (state.goal_distance < params.goal_tolerance) & ~collision
-    terminated = (collision | success) if params.terminate_on_collision else success
-    timeout = (state.steps >= params.max_steps) & ~terminated
-    discomfort = (gap >= 0.0) & (gap < rew.discomfort_dist)
-    terms = {
-        "success": np.where(success, rew.success_reward, 0.0),
-        "collision": np.where(collision, rew.collision_penalty, 0.0),
-        "discomfort": np.where(discomfort, (gap - rew.discomfort_dist) * rew.discomfort_factor * params.robot.dt, 0.0),
-        "progress": rew.progress_factor * (prev_goal_distance - state.goal_distance),
-    }
-    reward = terms["success"] + terms["collision"] + terms["discomfort"] + terms["progress"]
-    if params.cost_mode is CostMode.NEAR_CONTACT:
-        cost = (gaps < params.cost_distance).sum(axis=-1).astype(np.float64)
-    else:
-        cost = collision.astype(np.float64)
-    return StepOutcome(reward, terms, cost, collision, success, terminated, timeout)
+def _outcome(params: SimParams, state: SimState, old_pos: np.ndarray) -> tuple[StepOutcome, np.ndarray]:
+    """Collision, success, time limit, reward terms and cost after a step, and the squared distances (B, N) [m^2].
+
+    Updates the episode stats (one compiled pass, :func:`crowd_gym.kernels.outcome`); ``old_pos`` (B, 2) [m] is
+    the robot's position before the step.
+
+    The smallest surface gap d (:func:`surface_gaps`) decides: collision d < 0; success within ``goal_tolerance``
+    of the goal and no collision; the reward is the sum of the terms (:class:`crowd_gym.config.RewardConfig`).
+    """
+    from crowd_gym import kernels
+
+    c = state.crowd
+    batch, n = c.radii.shape
+    dist2 = np.empty((batch, n))
+    values = np.empty((9, batch))
+    flags = np.empty((4, batch), dtype=np.bool_)
+    kernels.outcome(state.robot, old_pos, state.robot_goal, c.positions, c.radii, state.steps, state.path_length,
+                    state.goal_distance, state.min_separation, params.outcome_constants, params.max_steps, dist2,
+                    values, flags)
+    state.path_length, state.goal_distance, state.min_separation = values[0], values[1], values[2]
+    terms = dict(zip(REWARD_TERMS, values[4:8], strict=True))
+    return StepOutcome(values[3], terms, values[8], flags[0], flags[1], flags[2], flags[3]), dist2
+
+
+def observed(params: SimParams, dist2: np.ndarray) -> np.ndarray:
+    """The observation mask (B, N) bool: obstacles within ``sensor_range`` of squared distances ``dist2`` (B, N)."""
+    return dist2 <= params.sensor_range**2
 
 
 def observation(
@@ -257,40 +271,52 @@ def observation(
         weights: sample weights (B, N, L).
         horizon: predicted positions (B, N, H, 2) [m]; zeroed beyond ``sensor_range``.
     """
+    mask = observed(params, dist2)
+    return masked_observation(params, state, mask, masked_float32(samples, mask), weights,
+                              masked_float32(horizon, mask))
+
+
+def masked_observation(
+    params: SimParams, state: SimState, mask: np.ndarray, samples: np.ndarray, weights: np.ndarray,
+    horizon: np.ndarray,
+) -> dict[str, np.ndarray]:
+    """The observation arrays (B, ...) from the mask (B, N) and the predictions as the observation holds them.
+
+    ``samples`` (B, N, L, 2) and ``horizon`` (B, N, H, 2) are float32 and zero where ``mask`` is False
+    (:func:`masked_float32`, or :func:`crowd_gym.prediction.constant_velocity` with ``observed``); they are
+    returned as they are. ``weights`` (B, N, L) is copied as float32.
+    """
+    from crowd_gym import kernels
+
     c = state.crowd
-    batch, n = dist2.shape
-    mask = dist2 <= params.sensor_range**2
-    m = mask[..., None]
+    batch, n = mask.shape
     obstacles = np.empty((batch, n, 5), np.float32)
-    obstacles[..., :2] = c.positions
-    obstacles[..., 2:4] = c.velocities
-    obstacles[..., 4] = c.radii
-    obstacles *= m
     robot = np.empty((batch, 7), np.float32)
-    robot[:, :4] = state.robot
-    robot[:, 4:6] = state.robot_goal
-    robot[:, 6] = params.robot.radius
     sample_weights = np.empty((batch, n, weights.shape[-1]), np.float32)
-    sample_weights[...] = weights
+    kernels.observation_rows(c.positions, c.velocities, c.radii, mask.astype(np.float32), state.robot,
+                             state.robot_goal, params.robot.radius, weights, obstacles, robot, sample_weights)
     out = {
         "robot": robot,
         "obstacles": obstacles,
         "obstacle_mask": mask.astype(np.int8),
-        "prediction_samples": _masked_float32(samples, m),
+        "prediction_samples": samples,
         "prediction_weights": sample_weights,
-        "predicted_positions": _masked_float32(horizon, m),
+        "predicted_positions": horizon,
     }
     if params.robot.unicycle:
         out["robot_heading"] = np.stack([state.heading, state.turn_rate], axis=-1).astype(np.float32)
     return out
 
 
-def _masked_float32(values: np.ndarray, mask: np.ndarray) -> np.ndarray:
-    """Return float32(values) * mask for values (B, N, K, 2) and mask (B, N, 1), i.e. zeros where masked.
+def masked_float32(values: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """Return float32(values) * mask for values (B, N, K, 2) and mask (B, N) bool, i.e. zeros where masked.
 
-    The same products as ``np.multiply(values, mask, dtype=np.float32)``, on a (B, N, 2K) view.
+    The same products as ``np.multiply(values.astype(np.float32), mask[..., None, None])``, in one compiled pass
+    (:func:`crowd_gym.kernels.scaled_rows`).
     """
-    out = values.astype(np.float32)
-    flat = out.reshape(out.shape[0], out.shape[1], -1)
-    flat *= mask
+    from crowd_gym import kernels
+
+    out = np.empty(values.shape, np.float32)
+    kernels.scaled_rows(np.ascontiguousarray(values, dtype=np.float64).reshape(mask.size, -1),
+                        mask.astype(np.float32).reshape(-1), out.reshape(mask.size, -1))
     return out

@@ -276,9 +276,10 @@ class CrowdNavVectorEnv(gym.vector.VectorEnv):
         offsets = self._offsets
         if self._config.sample_rotations is not None:
             offsets = velocity_offsets(c.velocities, self._angles, offsets, self._config.dt)
+        mask = simulation.observed(self._params, dist2)
         samples, horizon = constant_velocity(c.positions, c.velocities, offsets, self._config.dt,
-                                             self._horizon_times)
-        return simulation.observation(self._params, self._state, dist2, samples, self._weights, horizon)
+                                             self._horizon_times, mask)
+        return simulation.masked_observation(self._params, self._state, mask, samples, self._weights, horizon)
 
     def _stats(self) -> dict[str, np.ndarray]:
         s = self._state

@@ -1,14 +1,20 @@
-"""The crowd's pair passes and constant-velocity predictions as they were written in numpy, before the kernels.
+"""The crowd's motion, the step's outcome and the observation's predictions as they were written in numpy,
+before the kernels.
 
-A reference for tests only: :mod:`crowd_gym.crowd` and :func:`crowd_gym.prediction.constant_velocity` must
-give the same floating-point results bit for bit
+A reference for tests only: :mod:`crowd_gym.crowd`, :func:`crowd_gym.prediction.constant_velocity` and the
+outcome and observation of :mod:`crowd_gym.simulation` must give the same floating-point results bit for bit
 (the committed result records depend on the obstacles' exact motion). Shapes as there: positions
 (B, N, 2) [m], radii (B, N) [m].
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
+
+from crowd_gym.crowd import GOAL_REACHED, QUIET_RADII, CrowdArrays, VelocityNoise, preferred_velocity, squared_norm
+from crowd_gym.simulation import REWARD_TERMS, CostMode, SimParams, SimState, StepOutcome
 
 
 def pair_offsets(pos: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -85,3 +91,142 @@ def constant_velocity(
     times = steps[:, 0].repeat(2)
     horizon = positions.take(xy, axis=-1) + times * velocities.take(xy, axis=-1)
     return samples.reshape(lead + (num_samples, 2)), horizon.reshape(lead + (num_steps, 2))
+
+
+def sfm_velocity(
+    crowd: CrowdArrays, robot_pos: np.ndarray | None, robot_radius: float,
+    strength: float, force_range: float, relaxation: float, dt: float,
+) -> np.ndarray:
+    """Commanded velocity (B, N, 2) of the Social Force Model; the robot (B, 2) is an agent if given."""
+    v_pref = preferred_velocity(crowd.positions, crowd.goals, crowd.max_speeds)
+    if robot_pos is None:
+        force = social_forces(crowd.positions, crowd.radii, strength, force_range)
+    else:
+        pos = np.concatenate([crowd.positions, robot_pos[:, None, :]], axis=1)
+        radii = np.concatenate([crowd.radii, np.full((len(pos), 1), robot_radius)], axis=1)
+        force = social_forces(pos, radii, strength, force_range)[:, :-1]
+    accel = (v_pref - crowd.velocities) / relaxation + force
+    return crowd.velocities + dt * accel
+
+
+def move(
+    crowd: CrowdArrays, commanded: np.ndarray, noise: np.ndarray | VelocityNoise | None, dt: float,
+    arena_half: float, resolve_contacts: bool, speed_norm: bool = False, outer_bound: float | None = None,
+    separate: Callable[[np.ndarray, np.ndarray], np.ndarray] = separate_overlaps,
+) -> CrowdArrays:
+    """The crowd one step later (speed limit, velocity or position noise, contacts by ``separate``, walls, turns)."""
+    velocities = _capped(commanded, crowd.max_speeds, speed_norm)
+    if isinstance(noise, VelocityNoise):
+        c, s = np.cos(noise.rotation), np.sin(noise.rotation)
+        vx, vy = velocities[..., 0], velocities[..., 1]
+        noisy = np.stack([c * vx - s * vy, s * vx + c * vy], axis=-1) + noise.offset
+        quiet = squared_norm(crowd.goals - crowd.positions) < (QUIET_RADII * crowd.radii) ** 2
+        velocities = _capped(np.where(quiet[..., None], velocities, noisy), crowd.max_speeds, speed_norm)
+        noise = None
+    moved = crowd.positions + dt * velocities
+    if noise is not None:
+        moved += noise
+    if resolve_contacts:
+        moved = separate(moved, crowd.radii)
+    goals, starts = crowd.goals, crowd.starts
+    if outer_bound is not None:
+        positions = np.minimum(np.maximum(moved, -outer_bound), outer_bound)
+        return CrowdArrays(positions, velocities, goals, starts, crowd.radii, crowd.max_speeds)
+    wall = arena_half - crowd.radii[..., None]
+    positions = np.minimum(np.maximum(moved, -wall), wall)
+    turned = (squared_norm(crowd.goals - positions) < GOAL_REACHED**2)[..., None]
+    if turned.any():
+        goals, starts = np.where(turned, starts, goals), np.where(turned, goals, starts)
+    return CrowdArrays(positions, velocities, goals, starts, crowd.radii, crowd.max_speeds)
+
+
+def _capped(velocities: np.ndarray, max_speeds: np.ndarray, norm: bool) -> np.ndarray:
+    """Velocities (B, N, 2) [m/s] within ``max_speeds`` (B, N): per axis, or scaled down to it in norm."""
+    limit = max_speeds[..., None]
+    if not norm:
+        return np.minimum(np.maximum(velocities, -limit), limit)
+    speed = np.sqrt(squared_norm(velocities))[..., None]
+    return np.where(speed > limit, velocities * (limit / np.maximum(speed, 1e-12)), velocities)
+
+
+def outcome(params: SimParams, state: SimState, old_pos: np.ndarray) -> tuple[StepOutcome, np.ndarray]:
+    """The end of a step after the motion: path length, distances, gaps, flags, reward terms and cost."""
+    state.path_length = state.path_length + np.sqrt(squared_norm(state.robot[:, :2] - old_pos))
+    dx = state.crowd.positions[..., 0] - state.robot[:, None, 0]
+    dy = state.crowd.positions[..., 1] - state.robot[:, None, 1]
+    dist2 = dx * dx + dy * dy
+    gaps = np.sqrt(dist2) - state.crowd.radii - params.robot.radius
+    rew = params.reward
+    gap = gaps.min(axis=-1)
+    state.min_separation = np.minimum(state.min_separation, gap)
+    prev_goal_distance = state.goal_distance
+    state.goal_distance = np.sqrt(squared_norm(state.robot_goal - state.robot[:, :2]))
+    collision = gap < 0.0
+    success = (state.goal_distance < params.goal_tolerance) & ~collision
+    terminated = (collision | success) if params.terminate_on_collision else success
+    timeout = (state.steps >= params.max_steps) & ~terminated
+    discomfort = (gap >= 0.0) & (gap < rew.discomfort_dist)
+    terms = {
+        "success": np.where(success, rew.success_reward, 0.0),
+        "collision": np.where(collision, rew.collision_penalty, 0.0),
+        "discomfort": np.where(discomfort, (gap - rew.discomfort_dist) * rew.discomfort_factor * params.robot.dt, 0.0),
+        "progress": rew.progress_factor * (prev_goal_distance - state.goal_distance),
+    }
+    assert tuple(terms) == REWARD_TERMS
+    reward = terms["success"] + terms["collision"] + terms["discomfort"] + terms["progress"]
+    if params.cost_mode is CostMode.NEAR_CONTACT:
+        cost = (gaps < params.cost_distance).sum(axis=-1).astype(np.float64)
+    else:
+        cost = collision.astype(np.float64)
+    return StepOutcome(reward, terms, cost, collision, success, terminated, timeout), dist2
+
+
+def masked_float32(values: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """float32(values) * mask for values (B, N, K, 2) and the observation mask (B, N) bool."""
+    out = values.astype(np.float32)
+    flat = out.reshape(out.shape[0], out.shape[1], -1)
+    flat *= mask[..., None]
+    return out
+
+
+def observed_predictions(
+    positions: np.ndarray, velocities: np.ndarray, offsets: np.ndarray, dt: float, steps: np.ndarray,
+    observed: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`constant_velocity`, masked to float32 as the observation holds them when ``observed`` (B, N) is given."""
+    samples, horizon = constant_velocity(positions, velocities, offsets, dt, steps)
+    if observed is None:
+        return samples, horizon
+    return masked_float32(samples, observed), masked_float32(horizon, observed)
+
+
+def masked_observation(
+    params: SimParams, state: SimState, mask: np.ndarray, samples: np.ndarray, weights: np.ndarray,
+    horizon: np.ndarray,
+) -> dict[str, np.ndarray]:
+    """The observation arrays from the mask (B, N) and the masked float32 predictions."""
+    c = state.crowd
+    batch, n = mask.shape
+    m = mask[..., None]
+    obstacles = np.empty((batch, n, 5), np.float32)
+    obstacles[..., :2] = c.positions
+    obstacles[..., 2:4] = c.velocities
+    obstacles[..., 4] = c.radii
+    obstacles *= m
+    robot = np.empty((batch, 7), np.float32)
+    robot[:, :4] = state.robot
+    robot[:, 4:6] = state.robot_goal
+    robot[:, 6] = params.robot.radius
+    sample_weights = np.empty((batch, n, weights.shape[-1]), np.float32)
+    sample_weights[...] = weights
+    out = {
+        "robot": robot,
+        "obstacles": obstacles,
+        "obstacle_mask": mask.astype(np.int8),
+        "prediction_samples": samples,
+        "prediction_weights": sample_weights,
+        "predicted_positions": horizon,
+    }
+    if params.robot.unicycle:
+        out["robot_heading"] = np.stack([state.heading, state.turn_rate], axis=-1).astype(np.float32)
+    return out
