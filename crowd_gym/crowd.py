@@ -2,9 +2,10 @@
 
 Every function takes a leading batch axis B of independent scenes (the single env passes B = 1, the
 vector env B = num_envs): positions (B, N, 2) [m], velocities (B, N, 2) [m/s], radii and speeds
-(B, N). There is no Python loop over scenes or obstacles (the pair passes, the social forces and the
-contact resolution, are compiled loops in :mod:`crowd_gym.kernels`); every element is computed
-exactly as it would be for one scene alone, so results do not depend on B (tested bit for bit). ORCA obstacles
+(B, N). There is no Python loop over scenes or obstacles (the Social Force Model's commands and the move,
+contact resolution included, are compiled loops in :mod:`crowd_gym.kernels`, each expression as the numpy
+code they replaced had it); every element is computed exactly as it would be for one scene alone, so
+results do not depend on B (tested bit for bit). ORCA obstacles
 (``crowd_gym.orca``) step agents one by one through the RVO2 binding and exist in the single env only.
 
 A policy gives a *commanded* velocity (B, N, 2); :func:`move` then applies the speed limit (per axis, or

@@ -1,14 +1,16 @@
-"""Compiled (numba) loops of the crowd: the pair passes (social forces, contact resolution) and the predictions.
+"""Compiled (numba) loops of the simulation: crowd, robot, outcome, predictions and observation rows.
 
-Each kernel visits every unordered pair of agents of a scene once (the pair terms are symmetric) and then
-sums the terms of agent i over j = 0, 1, ... in that order, the order of the numpy sum it replaced, so that
-every sum is the same floating-point sum as before (tested bit for bit against that numpy reference). The
-exponentials of the social force are taken by ``numpy.exp`` between the two social-force kernels, so they
-are numpy's on every machine. Shapes: positions (B, M, 2) [m], radii (B, M) [m], pairs (B, M (M - 1) / 2)
-in the order (0, 1), (0, 2), ..., (1, 2), ...
+Every kernel computes the same floating-point expressions, in the same order, as the numpy code it replaced
+(``tests/crowd_reference.py`` keeps that code; the tests compare bit for bit): no sum is reassociated, no
+product fused, and ``numpy.minimum`` / ``numpy.maximum`` keep their NaN rule (:func:`_minimum`, :func:`_maximum`).
+The pair kernels visit every unordered pair of agents of a scene once (the pair terms are symmetric) and then
+sum the terms of agent i over j = 0, 1, ... in that order, the order of the numpy sum they replaced. The
+exponentials of the social force are taken by ``numpy.exp`` between :func:`force_exponents` and the kernels
+that use them, so they are numpy's on every machine (the cosines and sines of the velocity noise likewise).
+Shapes: positions (B, M, 2) [m], radii (B, M) [m], pairs (B, M (M - 1) / 2) in the order (0, 1), (0, 2), ...,
+(1, 2), ...
 
-:func:`predict` writes the constant-velocity samples and horizon means with the same sums as the numpy
-code it replaced. Compiled on first use and cached on disk (``cache=True``).
+Compiled on first use and cached on disk (``cache=True``).
 """
 
 from __future__ import annotations
@@ -388,3 +390,24 @@ def observation_rows(positions: np.ndarray, velocities: np.ndarray, radii: np.nd
         robot_row[b, 4] = goal[b, 0]
         robot_row[b, 5] = goal[b, 1]
         robot_row[b, 6] = robot_radius
+
+
+@numba.njit(cache=True)
+def robot_step(state: np.ndarray, action: np.ndarray, double_integrator: bool, limit: float, max_speed: float,
+               dt: float, out: np.ndarray) -> None:
+    """Next robot states ``out`` (B, 4) from ``state`` (B, 4) [m, m/s] and ``action`` (B, 2) (:mod:`crowd_gym.robot`).
+
+    The action is clipped to +-``limit``; the double integrator's v' = clip(v + dt a, +-``max_speed``) and
+    p' = p + (0.5 dt) (v + v'); the holonomic robot's p' = p + dt u and v' = u.
+    """
+    for b in range(state.shape[0]):
+        for k in range(2):
+            u = _minimum(_maximum(action[b, k], -limit), limit)
+            if double_integrator:
+                v = state[b, 2 + k]
+                v_next = _minimum(_maximum(v + dt * u, -max_speed), max_speed)
+                out[b, k] = state[b, k] + 0.5 * dt * (v + v_next)
+                out[b, 2 + k] = v_next
+            else:
+                out[b, k] = state[b, k] + dt * u
+                out[b, 2 + k] = u

@@ -56,19 +56,13 @@ class RobotModel:
 def robot_step(model: RobotModel, state: np.ndarray, action: np.ndarray) -> np.ndarray:
     """Next states (B, 4) from states (B, 4) and validated actions (B, 2) (clipped to the action box).
 
-    Not for the unicycle (see :func:`unicycle_step`).
+    Not for the unicycle (see :func:`unicycle_step`). One compiled pass (:func:`crowd_gym.kernels.robot_step`).
     """
-    lim, vmax, dt = model.action_limit, model.max_speed, model.dt
-    u = np.minimum(np.maximum(action, -lim), lim)
-    out = state.copy()
-    if model.double_integrator:
-        v = state[:, 2:]
-        v_next = np.minimum(np.maximum(v + dt * u, -vmax), vmax)
-        out[:, :2] += 0.5 * dt * (v + v_next)
-        out[:, 2:] = v_next
-    else:
-        out[:, :2] += dt * u
-        out[:, 2:] = u
+    from crowd_gym import kernels
+
+    out = np.empty(state.shape)
+    kernels.robot_step(state, np.asarray(action, dtype=np.float64), model.double_integrator, model.action_limit,
+                       model.max_speed, model.dt, out)
     return out
 
 

@@ -14,6 +14,7 @@ from collections.abc import Callable
 import numpy as np
 
 from crowd_gym.crowd import GOAL_REACHED, QUIET_RADII, CrowdArrays, VelocityNoise, preferred_velocity, squared_norm
+from crowd_gym.robot import RobotModel
 from crowd_gym.simulation import REWARD_TERMS, CostMode, SimParams, SimState, StepOutcome
 
 
@@ -229,4 +230,20 @@ def masked_observation(
     }
     if params.robot.unicycle:
         out["robot_heading"] = np.stack([state.heading, state.turn_rate], axis=-1).astype(np.float32)
+    return out
+
+
+def robot_step(model: RobotModel, state: np.ndarray, action: np.ndarray) -> np.ndarray:
+    """Next robot states (B, 4) from states (B, 4) and actions (B, 2) (double integrator or holonomic)."""
+    lim, vmax, dt = model.action_limit, model.max_speed, model.dt
+    u = np.minimum(np.maximum(action, -lim), lim)
+    out = state.copy()
+    if model.double_integrator:
+        v = state[:, 2:]
+        v_next = np.minimum(np.maximum(v + dt * u, -vmax), vmax)
+        out[:, :2] += 0.5 * dt * (v + v_next)
+        out[:, 2:] = v_next
+    else:
+        out[:, :2] += dt * u
+        out[:, 2:] = u
     return out

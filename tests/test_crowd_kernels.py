@@ -151,6 +151,18 @@ def test_step_outcomes_equal_the_numpy_reference(cost_mode, terminate):
     assert flags.all()  # collisions, successes, terminations and timeouts all occurred
 
 
+@pytest.mark.parametrize("kind", ["double_integrator", "holonomic"])
+def test_robot_steps_equal_the_numpy_reference(kind):
+    from crowd_gym.config import CrowdNavConfig
+    from crowd_gym.robot import RobotModel, robot_step
+
+    model = RobotModel.from_config(CrowdNavConfig(robot=kind))
+    rng = np.random.default_rng(len(kind))
+    for batch in (1, 7, 64):
+        state, action = rng.uniform(-3.0, 3.0, (batch, 4)), rng.uniform(-6.0, 6.0, (batch, 2))
+        assert same_bits(robot_step(model, state, action), reference.robot_step(model, state, action))
+
+
 def _rollout(steps: int, seed: int, single: bool = False, **overrides) -> list:
     """Every output of a native vector env (or one single env) under seeded random actions, step by step."""
     rng = np.random.default_rng(seed)
@@ -205,6 +217,7 @@ def test_trajectories_equal_those_of_the_numpy_reference(monkeypatch, overrides)
     monkeypatch.setattr(crowd, "sfm_velocity", reference.sfm_velocity)
     monkeypatch.setattr(crowd, "move", moved)
     monkeypatch.setattr(simulation, "_outcome", reference.outcome)
+    monkeypatch.setattr(simulation, "robot_step", reference.robot_step)
     monkeypatch.setattr(simulation, "masked_float32", reference.masked_float32)
     monkeypatch.setattr(simulation, "masked_observation", reference.masked_observation)
     monkeypatch.setattr(vector_env, "constant_velocity", reference.observed_predictions)
