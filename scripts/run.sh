@@ -26,6 +26,11 @@ setup() {
     # Compile the default filter preset's numba kernels into the on-disk cache now (a minute or more,
     # once), so that the first filtered step of a user's process loads them in seconds.
     "$VENV/bin/python" -m safety_filter.kernels
+    # And the env's kernels (seconds, once): one step of a single env and of the native vector env.
+    "$VENV/bin/python" -c 'import gymnasium as gym, numpy as np, crowd_gym
+env = gym.make(crowd_gym.ENV_ID); env.reset(seed=0); env.step(np.zeros(2))
+envs = gym.make_vec(crowd_gym.ENV_ID, num_envs=2, vectorization_mode="vector_entry_point")
+envs.reset(seed=0); envs.step(np.zeros((2, 2)))'
 }
 
 case "${1:-}" in
