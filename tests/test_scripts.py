@@ -166,3 +166,34 @@ def test_missing_extras_skip_their_rows_with_a_note(tmp_path, monkeypatch, capsy
     assert "CrowdNav row skipped (needs the rl extra" in out
     table = (tmp_path / "table1.md").read_text()
     assert "| Proposed |" in table and "| ORCA |" not in table and "| CrowdNav |" not in table
+
+
+def _script_module(name: str):
+    """Load ``scripts/<name>.py`` as a module (scripts/ is no package)."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(f"script_{name}", ROOT / "scripts" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_compare_trajectories_tells_the_sign_of_zero_apart(tmp_path, monkeypatch):
+    """The trajectory check compares bytes: -0.0 against 0.0 differs; rollouts stack every output per step."""
+    import numpy as np
+
+    compare = _script_module("compare_trajectories")
+    monkeypatch.setattr(compare, "CASES", {"a": ("vector", {}), "b": ("single", {})})
+    ours, theirs = tmp_path / "ours", tmp_path / "theirs"
+    ours.mkdir()
+    theirs.mkdir()
+    for folder, zero in ((ours, 0.0), (theirs, -0.0)):
+        np.savez(folder / "a.npz", x=np.array([1.0, 2.0]))
+        np.savez(folder / "b.npz", x=np.array([zero, 1.0]))
+    assert not compare.compare(ours, theirs)
+    np.savez(theirs / "b.npz", x=np.array([0.0, 1.0]))
+    assert compare.compare(ours, theirs)
+    vector = compare.rollout("vector", {"num_obstacles": 5}, 3)
+    single = compare.rollout("single", {"num_obstacles": 5}, 3)
+    assert vector["step/0/prediction_samples"].shape == (3, compare.NUM_ENVS, 5, 20, 2)
+    assert single["step/0/prediction_samples"].shape[0] == 3 * compare.NUM_ENVS // 4
