@@ -2,11 +2,13 @@
 
     python -m scripts.bench_wrapper                    # "Proposed" and the default preset, 5 and 20 obstacles
     python -m scripts.bench_wrapper --obstacles 20 --steps 300 --repeats 5 --presets Proposed
+    python -m scripts.bench_wrapper --clock cpu         # the process's CPU time: less sensitive to a shared machine
 
 Per preset and obstacle count, seeded go-to-goal episodes (sigma 0, the next seed on termination) are run once
 behind ``SafetyFilterWrapper(env, preset)`` to record the nominal actions and the safe actions the env executed.
 Then, interleaved ``--repeats`` times: the bare ``gym.make("CrowdNav-CVaR-v0", ...)`` env replays the safe actions
 and the wrapped env the nominal actions, so that both go through the same states; every ``env.step`` is timed.
+Every timing reads ``--clock``: the wall time, or the process's CPU time (less sensitive to a shared machine).
 Per step the best of the repeats is kept; the table prints the median per step of the bare step and of the
 wrapped step, and their difference, the wrapper-added time [ms].
 
@@ -42,6 +44,10 @@ from safety_filter.kernels import step as kstep
 from scripts.bench_common import print_table
 
 PHASES = ("calibration", "parse", "engine", "backup", "info dict")
+CLOCKS = {"wall": time.perf_counter, "cpu": time.process_time}
+"""The clocks of ``--clock``: wall time, or the CPU time of the process (what other processes take is left out)."""
+clock = time.perf_counter
+"""The clock every timing of this module reads (set by :func:`main`)."""
 
 
 def make_env(num_obstacles: int) -> gym.Env:
@@ -89,9 +95,9 @@ def replay(env: gym.Env, episodes: Episodes, seed: int) -> np.ndarray:
     for k, actions in enumerate(episodes):
         env.reset(seed=seed + k)
         for a in actions:
-            t0 = time.perf_counter()
+            t0 = clock()
             env.step(a)
-            times.append(time.perf_counter() - t0)
+            times.append(clock() - t0)
     return np.array(times)
 
 
@@ -106,9 +112,9 @@ def timed_kernels(spent: list[float]) -> Iterator[None]:
 
     def timed(fn: Callable) -> Callable:
         def call(*args):
-            t0 = time.perf_counter()
+            t0 = clock()
             out = fn(*args)
-            spent[0] += time.perf_counter() - t0
+            spent[0] += clock() - t0
             return out
         return call
 
@@ -139,24 +145,24 @@ def phase_times(sf: SafetyFilter, wrapper: SafetyFilterWrapper, observations: li
 def _phases(sf: SafetyFilter, wrapper: SafetyFilterWrapper, cal: Calibrator | None, obs: dict, u: np.ndarray,
             out: dict[str, np.ndarray], i: int) -> None:
     """Time the :data:`PHASES` of one step into entry ``i`` of ``out``."""
-    t0 = time.perf_counter()
+    t0 = clock()
     seen = calibrate_observation(cal, obs, batched=False)[0] if cal is not None else obs
-    t1 = time.perf_counter()
+    t1 = clock()
     engine = engines.select(sf.config)
     if engine.decide is None:
         model = sf.prepare(seen, u)
-        t2 = time.perf_counter()
+        t2 = clock()
         _, info = sf.decide_reference(model)
     else:  # the compiled engine's batch of one, as SafetyFilter.step runs it
         data = engines.single_input(sf, seen, u)
-        t2 = time.perf_counter()
-        _, info = engines.decide_single(sf, engine, data, t1)
-    t3 = time.perf_counter()
+        t2 = clock()
+        _, info = engines.decide_single(sf, engine, data, time.perf_counter())
+    t3 = clock()
     if sf.config.backup:
         backup.apply(sf, seen, info)
-    t4 = time.perf_counter()
+    t4 = clock()
     wrapper._info_dict(info)
-    t5 = time.perf_counter()
+    t5 = clock()
     for name, dt in zip(PHASES, (t1 - t0, t2 - t1, t3 - t2, t4 - t3, t5 - t4), strict=True):
         out[name][i] = dt
 
@@ -196,7 +202,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--steps", type=int, default=300, help="env steps per preset and obstacle count")
     parser.add_argument("--repeats", type=int, default=5, help="timing repeats (best of, per step)")
     parser.add_argument("--seed", type=int, default=20000, help="first reset seed")
+    parser.add_argument("--clock", choices=sorted(CLOCKS), default="wall",
+                        help="wall time, or the process's CPU time (less sensitive to other processes)")
     args = parser.parse_args(argv)
+    global clock
+    clock = CLOCKS[args.clock]
     header = ["N", "preset", "bare step [ms]", "wrapped step [ms]", "added [ms]",
               *(f"{name} [ms]" for name in PHASES), "other [ms]", "kernels [ms]"]
     return print_table(header, args.obstacles, lambda n: time_cells(n, args))

@@ -1,0 +1,131 @@
+"""Byte-for-byte comparison of the filter's outputs between this checkout and another one.
+
+    python -m scripts.bit_compare --other PATH              # PATH: the root of the other checkout
+    python -m scripts.bit_compare --other PATH --obstacles 5 20 --steps 150
+
+Seeded rollouts (:func:`scripts.bench_common.rollout`, behind "Proposed") give the observations and go-to-goal
+controls; both checkouts then filter the same observations, each in a subprocess of its own (``PYTHONPATH`` and
+the working directory set to the checkout), for the presets "Proposed", "Proposed (sound)",
+"Proposed (calibrated)" and the default (:data:`safety_filter.DEFAULT_PRESET`), with liveness on and off, one step
+at a time (:meth:`SafetyFilter.filter`, in order from a reset filter) and in batches of ``--batch`` consecutive
+observations (:meth:`SafetyFilter.filter_batch`). Every returned control and every record field (the
+``FilterInfo`` fields, ``FilterInfo.as_dict`` with and without a fill value, ``FilterInfo.problem``'s arrays, the
+``BatchInfo`` columns) is compared by dtype, shape and bytes; the wall times (``solve_time``, ``phase_time``) are
+left out. Prints one line per cell and exits 1 on any difference.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import pickle
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+PRESETS = ("Proposed", "Proposed (sound)", "Proposed (calibrated)", "Proposed (backup)")
+"""The presets compared (the last is the default preset)."""
+
+_TIMES = ("solve_time", "phase_time")
+
+
+def encode(value: Any) -> Any:
+    """A value as comparable plain data: arrays as ``(dtype, shape, bytes)``, containers element-wise."""
+    if isinstance(value, np.ndarray):
+        return ("array", value.dtype.str, value.shape, value.tobytes())
+    if isinstance(value, np.generic):
+        return ("scalar", value.dtype.str, value.tobytes())
+    if isinstance(value, dict):
+        return {key: encode(v) for key, v in value.items() if key not in _TIMES}
+    if isinstance(value, (list, tuple)):
+        return [encode(v) for v in value]
+    if isinstance(value, float):
+        return ("float", np.float64(value).tobytes())
+    if hasattr(value, "__dataclass_fields__"):
+        return (type(value).__name__, encode({k: getattr(value, k) for k in value.__dataclass_fields__}))
+    return (type(value).__name__, repr(value))
+
+
+def _run_cells(observations: list[dict], controls: list[np.ndarray], batch: int) -> dict[str, list]:
+    """Every cell's encoded outputs in this process (the checkout on ``sys.path``; the env's robot model)."""
+    import gymnasium as gym
+
+    import crowd_gym  # noqa: F401  (registers the env)
+    from safety_filter import SafetyFilter, kernels, make_config
+
+    kernels.set_compile_mode("block")
+    env = gym.make("CrowdNav-CVaR-v0", num_obstacles=observations[0]["obstacles"].shape[0], noise_std=0.0)
+    out: dict[str, list] = {}
+    for preset in PRESETS:
+        for liveness in (False, True):
+            sf = SafetyFilter.for_env(env, make_config(preset, liveness=liveness))
+            rows = []
+            for obs, u in zip(observations, controls, strict=True):
+                u_safe, info = sf.filter(obs, u)
+                fields = {k: getattr(info, k) for k in info.__dataclass_fields__}
+                rows.append(encode([u_safe, fields, info.as_dict(), info.as_dict(fill_value=0.0)]))
+            out[f"{preset} | liveness={liveness} | single"] = rows
+            sf = SafetyFilter.for_env(env, make_config(preset, liveness=liveness))
+            rows = []
+            for start in range(0, len(observations) - batch + 1, batch):
+                obs = {k: np.stack([o[k] for o in observations[start:start + batch]]) for k in observations[0]}
+                u_safe, binfo = sf.filter_batch(obs, np.stack(controls[start:start + batch]))
+                rows.append(encode([u_safe, binfo.as_dict(), [binfo.env(i) for i in range(len(binfo))]]))
+            out[f"{preset} | liveness={liveness} | batch {batch}"] = rows
+    return out
+
+
+def _in_checkout(root: Path, data: Path, result: Path, batch: int) -> None:
+    """Run :func:`_run_cells` in a subprocess with ``root`` as its checkout (this file loaded by its path)."""
+    env = {**os.environ, "PYTHONPATH": str(root)}
+    code = ("import sys, pickle, importlib.util as u; s = u.spec_from_file_location('bit_compare', sys.argv[1]); "
+            "m = u.module_from_spec(s); s.loader.exec_module(m); d = pickle.load(open(sys.argv[2], 'rb')); "
+            "pickle.dump(m._run_cells(d[0], d[1], int(sys.argv[4])), open(sys.argv[3], 'wb'))")
+    args = [str(Path(__file__).resolve()), str(data), str(result), str(batch)]
+    subprocess.run([sys.executable, "-c", code, *args], cwd=root, env=env, check=True)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Roll out, run both checkouts, compare."""
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--other", type=Path, required=True, help="root of the checkout to compare against")
+    parser.add_argument("--obstacles", type=int, nargs="+", default=[5, 20])
+    parser.add_argument("--steps", type=int, default=150, help="observations per obstacle count")
+    parser.add_argument("--batch", type=int, default=8, help="envs per batch")
+    parser.add_argument("--seed", type=int, default=20000, help="first reset seed of the rollouts")
+    args = parser.parse_args(argv)
+    from scripts.bench_common import rollout
+
+    observations, controls = [], []
+    for n in args.obstacles:
+        obs, us = rollout(n, args.steps, args.seed, "Proposed")
+        observations.append(obs)
+        controls.append(us)
+    here = Path(__file__).resolve().parent.parent
+    failed = 0
+    with tempfile.TemporaryDirectory() as tmp:
+        results = {}
+        for k, (obs, us) in enumerate(zip(observations, controls, strict=True)):
+            data = Path(tmp) / f"data{k}.pkl"
+            data.write_bytes(pickle.dumps((obs, us)))
+            for name, root in (("this", here), ("other", args.other.resolve())):
+                result = Path(tmp) / f"{name}{k}.pkl"
+                _in_checkout(root, data, result, args.batch)
+                results[name, k] = pickle.loads(result.read_bytes())
+        for k, n in enumerate(args.obstacles):
+            mine, theirs = results["this", k], results["other", k]
+            for cell in mine:
+                same = sum(a == b for a, b in zip(mine[cell], theirs[cell], strict=True))
+                ok = same == len(mine[cell])
+                failed += not ok
+                print(f"N={n} | {cell} | {same}/{len(mine[cell])} identical | {'OK' if ok else 'DIFFERENT'}")
+    print("all identical" if not failed else f"{failed} cells differ")
+    return 1 if failed else 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
