@@ -36,6 +36,9 @@ look-ahead. With ``FilterConfig.backup`` (formulation "sound"), after the engine
    :func:`safety_filter.certify.certify`), and the horizon. The nearest that passes both is executed;
    when none does, the candidate of largest horizon margin (which is at least that of the best backup's
    first control), never a one-step guess.
+   With ``backup_escape`` that last case runs :func:`wide_escape` instead: a denser set of first controls and
+   full- and half-speed flee rollouts, the executed control the one of largest worst-case horizon margin among
+   those whose next state is clear of every prediction set.
 4. **Honest report**: where the layer replaces the engine's control, :func:`safety_filter.certify.certify`
    is run again at the executed control; ``certified``, ``cvar_true``, ``cvar_dist``, ``margin`` are its,
    ``cvar`` is the true CVaR of the first family (the linearisation about the executed control itself),
@@ -60,6 +63,7 @@ the same control and fill the same fields, to the bit (``tests/test_backup.py``)
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -101,6 +105,10 @@ class BackupSettings:
         risk: "worst" or "mean" (:data:`RISKS`).
         grid: candidate grid points per axis (``fallback_grid``).
         clearance: the horizon margin a control must exceed to pass [m].
+        escape: run :func:`wide_escape` where no candidate passes both checks (``backup_escape``).
+        escape_grid: its grid points per axis (``backup_escape_grid``).
+        escape_headings: its flee headings (``backup_escape_headings``).
+        escape_steps: its rollout steps (``backup_escape_horizon``; 0: ``steps``).
     """
 
     steps: int
@@ -108,6 +116,10 @@ class BackupSettings:
     risk: str
     grid: int
     clearance: float = 0.0
+    escape: bool = False
+    escape_grid: int = 11
+    escape_headings: int = 24
+    escape_steps: int = 0
 
     @property
     def codes(self) -> np.ndarray:
@@ -119,7 +131,8 @@ class BackupSettings:
         """The settings of a ``FilterConfig`` for a robot of time step ``dt`` [s]."""
         steps = max(int(round(float(config.backup_horizon) / dt)), 1)
         return cls(steps, tuple(config.backup_policies), config.backup_risk, int(config.fallback_grid),
-                   float(config.backup_clearance))
+                   float(config.backup_clearance), bool(config.backup_escape), int(config.backup_escape_grid),
+                   int(config.backup_escape_headings), int(round(float(config.backup_escape_horizon) / dt)))
 
 
 @dataclass(frozen=True)
@@ -323,14 +336,20 @@ def _horizon_compiled(dynamics: LinearDynamics, crowd: Crowd, controls: np.ndarr
 
 
 def horizon_reference(dynamics: LinearDynamics, crowd: Crowd, controls: np.ndarray,
-                      settings: BackupSettings) -> np.ndarray:
-    """The numpy reference of :func:`horizon`: each backup's smallest clearance, (B, G, K) [m]."""
+                      settings: BackupSettings, extra: np.ndarray | None = None) -> np.ndarray:
+    """The numpy reference of :func:`horizon`: each backup's smallest clearance, (B, G, K) [m].
+
+    ``extra``: fixed target velocities (E, 2) [m/s] rolled out after the policies' (then K = policies + E).
+    """
     dt = float(dynamics.dt)
     g = controls.shape[1]
     p0 = np.broadcast_to(crowd.position[:, None], (crowd.position.shape[0], g, 2))
     v0 = np.broadcast_to(crowd.velocity[:, None], p0.shape)
     p1, v1 = _advance(dynamics, p0, v0, controls)
     target = targets(dynamics, crowd, p1, v1, settings.policies, settings.steps * dt)
+    if extra is not None:
+        fixed = np.broadcast_to(np.asarray(extra, dtype=float), (*target.shape[:2], *np.shape(extra)))
+        target = np.concatenate([target, fixed], axis=2)
     k = target.shape[2]
     p = np.repeat(p1[:, :, None], k, axis=2)
     v = np.repeat(v1[:, :, None], k, axis=2)
@@ -480,11 +499,64 @@ def escape(sf: SafetyFilter, settings: BackupSettings, observation: Mapping[str,
 
     use = kernels.use_compiled(compiled) and type(sf.dynamics) in (DoubleIntegrator, SingleIntegrator)
     inputs = search_inputs(sf, settings, observation, u_nominal, u_engine, beta_k, caps_rows, use)
-    if use:
-        done = escape_compiled(sf, settings, inputs)
-        if done is not None:
-            return done
-    return escape_reference(sf, settings, inputs)
+    done = escape_compiled(sf, settings, inputs) if use else None
+    if done is None:
+        done = escape_reference(sf, settings, inputs)
+    if settings.escape and not done.passed:
+        return wide_escape(sf, settings, inputs)
+    return done
+
+
+FLEE_SPEEDS = (1.0, 0.5)
+"""Speeds of :func:`wide_escape`'s flee targets, as fractions of the robot's ``max_speed``."""
+
+
+def flee_velocities(dynamics: LinearDynamics, headings: int) -> np.ndarray:
+    """The flee targets of :func:`wide_escape`: each speed of :data:`FLEE_SPEEDS` along each heading, (S H, 2) [m/s]."""
+    angle = 2.0 * np.pi * np.arange(headings) / headings
+    unit = np.stack([np.cos(angle), np.sin(angle)], axis=-1)
+    return np.concatenate([f * float(dynamics.max_speed) * unit for f in FLEE_SPEEDS])
+
+
+def wide_escape(sf: SafetyFilter, settings: BackupSettings, inputs: Search) -> Escape:
+    """The escape of a step where no candidate passes both checks (``backup_escape``; numpy, one env).
+
+    The first controls: the regular candidates, an ``escape_grid`` x ``escape_grid`` grid over the box and the
+    controls that track each flee target (:func:`flee_velocities`) fastest. From each next state the configured
+    backups and every flee target are rolled out against the calibrated prediction sets (:func:`horizon_reference`,
+    the layer's worst-case clearance) over ``escape_steps`` (else the layer's horizon). Executed: among the first
+    controls whose next state is clear of every prediction set (clearance at rollout step 0 positive), the one of
+    largest horizon margin (the largest over its rollouts of the smallest clearance); where none is, the one of
+    largest clearance at the next state (the contact is put off). Ties go to the first in that order (the regular
+    candidates nearest the engine's control first). The report is as :func:`escape_reference`'s where nothing
+    passes: ``passed`` False, ``policy`` -1, ``margin`` the executed control's margin over the wider set of
+    rollouts, the certificate at the executed control.
+    """
+    model, families, crowd = inputs.model, inputs.families, inputs.crowd
+    scene, barrier, dyn = model.scene, model.barrier, sf.dynamics
+    lower, upper = np.asarray(model.lower, dtype=float), np.asarray(model.upper, dtype=float)
+    n = settings.escape_grid
+    axes = [np.linspace(lower[i], upper[i], n) for i in range(2)]
+    grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 2)
+    flee = flee_velocities(dyn, settings.escape_headings)
+    v = np.broadcast_to(crowd.velocity[0], flee.shape)
+    first = np.clip(track(dyn, v, flee), lower, upper)
+    cand = np.concatenate([inputs.candidates, grid, first])
+    rollout = dataclasses.replace(settings, steps=settings.escape_steps or settings.steps)
+    low = horizon_reference(dyn, crowd, cand[None], rollout, extra=flee)[0]  # (G, K)
+    margin = low.max(axis=-1)
+    p0 = np.broadcast_to(crowd.position[:, None], (1, cand.shape[0], 2))
+    p1, _ = _advance(dyn, p0, np.broadcast_to(crowd.velocity[:, None], p0.shape), cand[None])
+    next_clear = _clearance(crowd, p1[:, :, None], 0, float(dyn.dt))[0, :, 0]  # (G,)
+    score = np.where(next_clear > 0.0, margin, -np.inf)
+    i = int(np.argmax(score)) if np.isfinite(score).any() else int(np.argmax(next_clear))
+    u = cand[i].copy()
+    levels = families[0].levels
+    cert = certify(barrier, families, scene, dyn, u, scene.samples, scene.weights, levels, sf.config.certify_tol)
+    violation = max(0.0, max(float(np.max(-m)) for m in cert.margins))
+    return Escape(u, False, -1, float(margin[i]), bool(cert.certified), cert.cvar_true, cert.cvar_dist,
+                  np.min(np.stack(cert.margins), axis=0), violation, scene.index.copy(),
+                  bool(np.max(np.abs(u - model.u_clipped)) > 1e-9))
 
 
 def escape_reference(sf: SafetyFilter, settings: BackupSettings, inputs: Search) -> Escape:

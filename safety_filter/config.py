@@ -28,6 +28,9 @@ preset                                  barrier    risk        notes
 ``"Proposed (backup)"``                 closing    adaptive    the default: "Proposed (calibrated)" with
                                        zone                    the certified backup horizon
                                                                (:mod:`safety_filter.backup`)
+``"Proposed (backup, escape)"``         closing    adaptive    "Proposed (backup)" with the wider escape
+                                       zone                    search on steps no candidate passes
+                                                               (``backup_escape``)
 ======================================  =========  ==========  =======================================
 
 ``"Proposed (calibrated)"`` is ``"Proposed (sound)"`` with the online calibration of :mod:`safety_filter.calibration`;
@@ -215,6 +218,13 @@ class FilterConfig:
         backup_risk: "worst" (the clearance of every prediction sample) or "mean" (of the samples' weighted
             mean) [m].
         backup_clearance: the horizon margin a control must exceed to pass [m], in [0, 1] (0: positive).
+        backup_escape: on a step where no candidate passes both checks, execute the escape of a wider search
+            (:func:`safety_filter.backup.wide_escape`: a dense grid of first controls and full- and half-speed
+            flee targets along ``backup_escape_headings`` headings, chosen by worst-case clearance over the
+            horizon) instead of the best of the regular candidates; needs ``backup``.
+        backup_escape_grid: points per axis of the escape search's grid of first controls, in [2, 41].
+        backup_escape_headings: headings of the escape search's flee targets and first controls, in [4, 128].
+        backup_escape_horizon: rollout horizon of the escape search [s], in [0, 10] (0: ``backup_horizon``).
     Problem and solver:
         relinearize_iters: extra linearisations of h_{k+1} about the previous solution (the first
             is about the clipped nominal control). Sound formulation: each one is a full search about
@@ -328,6 +338,10 @@ class FilterConfig:
     backup_policies: tuple[str, ...] = option(ABOVE_ENGINES, BACKUP_POLICIES)
     backup_risk: str = option(ABOVE_ENGINES, "worst")
     backup_clearance: float = option(ABOVE_ENGINES, 0.0)
+    backup_escape: bool = option(ABOVE_ENGINES, False)
+    backup_escape_grid: int = option(ABOVE_ENGINES, 11)
+    backup_escape_headings: int = option(ABOVE_ENGINES, 24)
+    backup_escape_horizon: float = option(ABOVE_ENGINES, 0.0)
 
     def __post_init__(self) -> None:
         if isinstance(self.barrier, Barrier):
@@ -457,6 +471,13 @@ class FilterConfig:
             )
         _choice("backup_risk", self.backup_risk, BACKUP_RISKS)
         _number("backup_clearance", self.backup_clearance, 0.0, 1.0)
+        if not isinstance(self.backup_escape, bool):
+            raise ValueError(f"FilterConfig.backup_escape = {self.backup_escape!r} is not allowed; use True or False")
+        if self.backup_escape and not self.backup:
+            raise ValueError("FilterConfig.backup_escape = True is not allowed with backup=False; use backup=True")
+        _integer("backup_escape_grid", self.backup_escape_grid, 2, 41)
+        _integer("backup_escape_headings", self.backup_escape_headings, 4, 128)
+        _number("backup_escape_horizon", self.backup_escape_horizon, 0.0, 10.0)
 
     def replace(self, **overrides: Any) -> FilterConfig:
         """A validated copy with some fields changed; unknown names raise ``ValueError``."""
@@ -487,6 +508,7 @@ PRESETS["Proposed (calibrated)"] = PRESETS["Proposed (sound)"].replace(
     calibration=True, calibration_alpha=0.01, calibration_rates=(0.001, 0.002, 0.005, 0.01, 0.02),
 )
 PRESETS["Proposed (backup)"] = PRESETS["Proposed (calibrated)"].replace(backup=True, backup_clearance=0.2)
+PRESETS["Proposed (backup, escape)"] = PRESETS["Proposed (backup)"].replace(backup_escape=True)
 """The methods of the paper's Tables I and II, by name, and the sound preset (:mod:`safety_filter.sound`)."""
 
 DEFAULT_PRESET = "Proposed (backup)"
