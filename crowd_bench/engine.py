@@ -94,21 +94,6 @@ def batches(specs: list[EpisodeSpec], size: int) -> list[list[EpisodeSpec]]:
     return out
 
 
-def longest_first(tasks: list[list[EpisodeSpec]]) -> list[list[EpisodeSpec]]:
-    """``tasks`` in the order the workers should take them: the ones expected to run longest first.
-
-    A long task started last keeps one worker busy while the others idle (the quick benchmark's RL rows cost
-    several times a nominal row per episode). Expected cost is ranked by what a task runs, not measured: an
-    RL policy's forward before a filter, a filter before a bare policy, then the number of episodes. The sort is
-    stable and records do not depend on the order (each is a pure function of its spec).
-    """
-    def rank(task: list[EpisodeSpec]) -> tuple[bool, bool, int]:
-        method = task[0].method
-        return (not method.uses_rl, method.filter is None, -len(task))
-
-    return sorted(tasks, key=rank)
-
-
 @contextlib.contextmanager
 def _dask(engine: Engine) -> Iterator[int]:
     try:
@@ -226,7 +211,7 @@ def run(specs: list[EpisodeSpec], engine: Engine, on_records: Callable[[list[Epi
 
     start = time.perf_counter()
     episode_s = startup_s = 0.0
-    todo = longest_first(batches(specs, max(engine.batch, 4 * engine.vector_envs)))
+    todo = batches(specs, max(engine.batch, 4 * engine.vector_envs))
     if todo:
         with _BACKEND_CONTEXTS[engine.backend](engine) as n_jobs:
             parallel, streams = _parallel(n_jobs)

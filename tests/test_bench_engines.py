@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from crowd_bench.engine import Engine, batches, longest_first, run
+from crowd_bench.engine import Engine, batches, run
 from crowd_bench.methods import get_method
 from crowd_bench.runner import EpisodeSpec
 
@@ -34,17 +34,6 @@ def test_batches_never_mix_methods_or_settings():
     b = batches(specs(), 4)
     assert all(len({(s.method, s.env) for s in batch}) == 1 for batch in b)
     assert sum(len(x) for x in b) == len(specs()) and max(len(x) for x in b) <= 4
-
-
-def test_tasks_run_longest_first_and_keep_every_spec():
-    """RL rows before filter rows before bare rows, larger tasks first within a kind; nothing lost."""
-    mixed = [EpisodeSpec.make(get_method(m), SETTINGS, 20000 + i)
-             for m in ("Nominal (no filter)", "Proposed", "CrowdNav") for i in range(3 if m == "Proposed" else 2)]
-    mixed.append(EpisodeSpec.make(get_method("Proposed"), {"num_obstacles": 10}, 20000))
-    ordered = longest_first(batches(mixed, 4))
-    assert [t[0].method.name for t in ordered] == ["CrowdNav", "Proposed", "Proposed", "Nominal (no filter)"]
-    assert [len(t) for t in ordered] == [2, 3, 1, 2]
-    assert sorted(s.key for t in ordered for s in t) == sorted(s.key for s in mixed)
 
 
 def test_two_local_processes_give_the_same_records(reference):
