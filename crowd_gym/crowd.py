@@ -83,15 +83,33 @@ def social_forces(pos: np.ndarray, radii: np.ndarray, strength: float, force_ran
     """
     from crowd_gym import kernels
 
+    pos, dist, exponent = _pair_terms(pos, radii, force_range)
+    batch, m = radii.shape
+    force = np.empty((batch, m, 2))
+    kernels.force_sums(pos, dist, exponent, strength, np.zeros((m, m)), force)
+    return force
+
+
+def _pair_terms(pos: np.ndarray, radii: np.ndarray, force_range: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(pos, dist, exp((r_i + r_j - d_ij) / B))`` of every pair of each scene (:func:`kernels.force_exponents`).
+
+    Args:
+        pos: (B, M, 2) agent positions [m].
+        radii: (B, M) agent radii [m].
+        force_range: B [m].
+
+    Returns:
+        ``pos`` as contiguous float64, and the pair distances and exponentials, each (B, M (M - 1) / 2).
+    """
+    from crowd_gym import kernels
+
     pos = np.ascontiguousarray(pos, dtype=np.float64)
     batch, m = radii.shape
     dist = np.empty((batch, m * (m - 1) // 2))
     exponent = np.empty_like(dist)
     kernels.force_exponents(pos, np.ascontiguousarray(radii, dtype=np.float64), force_range, dist, exponent)
     np.exp(exponent, out=exponent)
-    force = np.empty((batch, m, 2))
-    kernels.force_sums(pos, dist, exponent, strength, np.zeros((m, m)), force)
-    return force
+    return pos, dist, exponent
 
 
 def separate_overlaps(pos: np.ndarray, radii: np.ndarray) -> np.ndarray:
@@ -125,12 +143,8 @@ def sfm_velocity(
     if robot_pos is not None:
         pos = np.concatenate([pos, robot_pos[:, None, :]], axis=1)
         radii = np.concatenate([radii, np.full((len(pos), 1), robot_radius)], axis=1)
-    pos = np.ascontiguousarray(pos, dtype=np.float64)
-    batch, m = radii.shape
-    dist = np.empty((batch, m * (m - 1) // 2))
-    exponent = np.empty_like(dist)
-    kernels.force_exponents(pos, np.ascontiguousarray(radii, dtype=np.float64), force_range, dist, exponent)
-    np.exp(exponent, out=exponent)
+    pos, dist, exponent = _pair_terms(pos, radii, force_range)
+    m = radii.shape[1]
     out = np.empty(crowd.velocities.shape)
     kernels.sfm_command(pos, dist, exponent, strength, np.zeros((m, m)), _f64(crowd.goals), _f64(crowd.max_speeds),
                         _f64(crowd.velocities), relaxation, dt, out)

@@ -257,13 +257,11 @@ def _checked_arrays(observation: Mapping[str, Any]) -> tuple[np.ndarray, ...]:
     return tuple(arrays)
 
 
-def _fast_arrays(observation: Mapping[str, Any]) -> tuple[np.ndarray, ...] | None:
-    """:func:`_checked_arrays` with a few array operations for the common, valid observation; else None.
+def _one_buffer(observation: Mapping[str, Any]) -> tuple[np.ndarray, ...] | None:
+    """The :data:`OBS_KEYS` entries of ``observation`` (one step or a batch) as views of one float64 buffer.
 
-    Every value is cast into one float64 buffer (a complex, non-numeric or ragged value cannot be) and the whole
-    buffer is checked at once (``|entry| <= MAX_MAGNITUDE`` also excludes NaN and inf). The arrays returned are
-    views of that buffer, equal to :func:`observation_array`'s. None: a key is missing or an entry or a shape is
-    refused; :func:`_checked_arrays` then raises naming the key.
+    Every value is cast at once (a complex, non-numeric or ragged value cannot be) and the whole buffer is checked
+    at once (``|entry| <= MAX_MAGNITUDE`` also excludes NaN and inf). None: a key is missing or an entry refused.
     """
     try:
         values = [np.asarray(observation[key]) for key in OBS_KEYS]
@@ -277,6 +275,20 @@ def _fast_arrays(observation: Mapping[str, Any]) -> tuple[np.ndarray, ...] | Non
     for v in values:
         arrays.append(flat[start:start + v.size].reshape(v.shape))
         start += v.size
+    return tuple(arrays)
+
+
+def _fast_arrays(observation: Mapping[str, Any]) -> tuple[np.ndarray, ...] | None:
+    """:func:`_checked_arrays` with a few array operations for the common, valid observation; else None.
+
+    Every value is cast into one float64 buffer (a complex, non-numeric or ragged value cannot be) and the whole
+    buffer is checked at once (``|entry| <= MAX_MAGNITUDE`` also excludes NaN and inf). The arrays returned are
+    views of that buffer, equal to :func:`observation_array`'s. None: a key is missing or an entry or a shape is
+    refused; :func:`_checked_arrays` then raises naming the key.
+    """
+    arrays = _one_buffer(observation)
+    if arrays is None:
+        return None
     robot, obs, mask, samples, weights = arrays
     n_rows = obs.shape[0] if obs.ndim == 2 else -1
     if (robot.shape != (7,) or obs.ndim != 2 or obs.shape[1] != 5 or mask.shape != (n_rows,) or samples.ndim != 3
@@ -542,7 +554,7 @@ def parse_batch(observations: dict[str, Any], u_nominal: np.ndarray, max_obstacl
 
     ``nominal_bound``: clip the nominal controls to +- this per axis (None: as given).
     """
-    fast = _fast_batch_arrays(observations)
+    fast = _one_buffer(observations)  # None: _checked_batch_arrays raises naming the key
     if fast is None:
         robot, obs, mask, samples, weights = _checked_batch_arrays(observations)
     else:
@@ -597,24 +609,4 @@ def _checked_batch_arrays(observations: dict[str, Any]) -> tuple[np.ndarray, ...
         except KeyError:
             raise ValueError(f"observation is missing key {key!r}; required keys: {list(OBS_KEYS)}") from None
         arrays.append(observation_array(key, value, batched=True))
-    return tuple(arrays)
-
-
-def _fast_batch_arrays(observations: dict[str, Any]) -> tuple[np.ndarray, ...] | None:
-    """:func:`_checked_batch_arrays` in one cast and one check for the common, valid batch (as :func:`_fast_arrays`).
-
-    None: a key is missing or an entry is refused; :func:`_checked_batch_arrays` then raises naming the key.
-    """
-    try:
-        values = [np.asarray(observations[key]) for key in OBS_KEYS]
-        flat = np.concatenate([v.ravel() for v in values], dtype=float, casting="same_kind")
-    except (KeyError, TypeError, ValueError):
-        return None
-    if flat.size and not np.abs(flat).max() <= MAX_MAGNITUDE:
-        return None
-    arrays = []
-    start = 0
-    for v in values:
-        arrays.append(flat[start:start + v.size].reshape(v.shape))
-        start += v.size
     return tuple(arrays)
