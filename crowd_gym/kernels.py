@@ -10,7 +10,8 @@ that use them, so they are numpy's on every machine (the cosines and sines of th
 Shapes: positions (B, M, 2) [m], radii (B, M) [m], pairs (B, M (M - 1) / 2) in the order (0, 1), (0, 2), ...,
 (1, 2), ...
 
-Compiled on first use and cached on disk (``cache=True``).
+Compiled on first use and cached on disk (``cache=True``); a process that compiles (rather than loads) one
+says so once, in one line on stderr (:data:`COMPILE_NOTICE`).
 """
 
 from __future__ import annotations
@@ -19,6 +20,13 @@ import math
 
 import numba
 import numpy as np
+
+from crowd_gym import compile_notice
+
+COMPILE_NOTICE = ("crowd_gym: compiling the simulation's numba kernels (once, then cached on disk; seconds on an "
+                  "empty cache)")
+"""The one line written to stderr, once per process, when an env kernel is compiled rather than loaded."""
+compile_notice.install(__name__, COMPILE_NOTICE)
 
 MIN_DISTANCE = 1e-9  # m: distances are floored at this before dividing by them
 

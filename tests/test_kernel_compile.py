@@ -57,3 +57,32 @@ def test_first_step_benchmark_script_runs_as_a_file():
                           capture_output=True, text=True, env={**os.environ, "PYTHONPATH": str(ROOT)}, cwd=ROOT,
                           timeout=120, check=False)
     assert done.returncode == 0 and "--clear-cache" in done.stdout, done.stderr
+
+
+ENV_STEP = ("import gymnasium as gym\nimport crowd_gym\nenv = gym.make('CrowdNav-CVaR-v0', num_obstacles=3)\n"
+            "env.reset(seed=0)\nprint(env.step(env.action_space.sample() * 0)[1] is not None)\n")
+
+
+def test_the_env_kernels_print_their_own_notice_on_a_cache_miss_only(tmp_path):
+    from crowd_gym import kernels as env_kernels
+
+    first = _run(ENV_STEP, tmp_path)
+    assert [line for line in first.stderr.splitlines() if line.strip()] == [env_kernels.COMPILE_NOTICE]
+    second = _run(ENV_STEP, tmp_path)
+    assert env_kernels.COMPILE_NOTICE not in second.stderr
+    assert second.stdout == first.stdout == "True\n"
+
+
+def test_a_notice_names_its_prefix_and_is_written_once_per_process(capsys):
+    import numba
+
+    from crowd_gym import compile_notice
+
+    compile_notice.install("no_such_package.kernels", "other line")
+    compile_notice.install(__name__, "this module's line")
+    compile_notice.install(__name__, "this module's line")  # installing again adds no listener
+    assert not compile_notice.written(__name__)
+    numba.njit(lambda x: x + 1)(1)
+    numba.njit(lambda x: x * 2.0)(1.0)
+    assert capsys.readouterr().err.splitlines() == ["this module's line"]
+    assert compile_notice.written(__name__) and not compile_notice.written("no_such_package.kernels")

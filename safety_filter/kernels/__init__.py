@@ -34,11 +34,12 @@ import functools
 import importlib
 import importlib.util
 import os
-import sys
 from types import ModuleType
 from typing import Any
 
 import numpy as np
+
+from crowd_gym import compile_notice
 
 from . import background
 
@@ -54,7 +55,7 @@ def _default_from_env() -> bool:
     return NUMBA_AVAILABLE and os.environ.get(ENV_VAR, "").strip().lower() not in ("1", "true", "yes")
 
 
-_state = {"compiled": _default_from_env(), "notice_installed": False, "noticed": False}
+_state = {"compiled": _default_from_env()}
 
 COMPILE_NOTICE = ("safety_filter: compiling the filter's numba kernels (once, then cached on disk; a minute or "
                   "more on an empty cache; `python -m safety_filter.kernels` compiles them ahead)")
@@ -64,25 +65,11 @@ COMPILE_NOTICE = ("safety_filter: compiling the filter's numba kernels (once, th
 def notice_compilation() -> None:
     """Write :data:`COMPILE_NOTICE` to stderr the first time this process compiles one of these kernels.
 
-    Installs a listener on numba's compile event (fired on a cache miss only, never when a kernel is loaded
-    from the on-disk cache); the kernel modules call this on import. Installing twice is a no-op.
+    Installs a listener on numba's compile event (:func:`crowd_gym.compile_notice.install`: fired on a cache
+    miss only, never when a kernel is loaded from the on-disk cache); the kernel modules call this on import.
+    Installing twice is a no-op.
     """
-    if _state["notice_installed"]:
-        return
-    from numba.core import event
-
-    class _Notice(event.Listener):
-        def on_start(self, ev: event.Event) -> None:
-            func = getattr(ev.data.get("dispatcher"), "py_func", None)
-            if not _state["noticed"] and getattr(func, "__module__", "").startswith(__name__ + "."):
-                _state["noticed"] = True
-                print(COMPILE_NOTICE, file=sys.stderr, flush=True)
-
-        def on_end(self, ev: event.Event) -> None:
-            pass
-
-    event.register("numba:compile", _Notice())
-    _state["notice_installed"] = True
+    compile_notice.install(__name__, COMPILE_NOTICE)
 
 
 def use_compiled(compiled: bool | None = None) -> bool:
