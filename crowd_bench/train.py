@@ -61,6 +61,7 @@ from crowd_bench.metrics import aggregate
 from crowd_bench.runner import run_episode
 from crowd_bench.schema import EnvKey, Protocol
 from crowd_bench.seeds import SEED_RANGES, TRAIN_SEED_BASE, VALIDATION_SEED_BASE
+from crowd_gym.presets import PRESETS as ENV_PRESETS
 
 if TYPE_CHECKING:  # pragma: no cover
     from safety_filter import FilterConfig
@@ -122,10 +123,25 @@ def filter_spec(args: argparse.Namespace) -> FilterSpec:
     return make_config(args.filter, **dict(args.filter_option))
 
 
+TRAIN_DEFAULTS: dict[str, Any] = {"num_obstacles": 5, "noise_std": 0.05, "robot": "double_integrator"}
+"""The training env's obstacle count, sigma [m] and robot where the command line names neither them nor a preset."""
+
+
 def env_overrides(args: argparse.Namespace) -> dict[str, Any]:
-    """CrowdNavConfig overrides of the training env from the command line."""
+    """CrowdNavConfig overrides of the training env from the command line.
+
+    ``--num-obstacles``, ``--noise-std`` and ``--robot`` win where given; otherwise an env preset
+    (``--preset``, or ``--env preset=...``) keeps its own values, and without one :data:`TRAIN_DEFAULTS` apply.
+    """
     overrides: dict[str, Any] = dict(args.env or [])
-    overrides.update(num_obstacles=args.num_obstacles, noise_std=args.noise_std, robot=args.robot)
+    if args.preset is not None:
+        overrides["preset"] = args.preset
+    for key, default in TRAIN_DEFAULTS.items():
+        value = getattr(args, key)
+        if value is not None:
+            overrides[key] = value
+        elif "preset" not in overrides:
+            overrides[key] = default
     if args.reward:
         overrides["reward"] = dict(args.reward)
     return overrides
@@ -523,9 +539,9 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
     model = build_model(args, overrides, out)
 
     ProgressBar, Evaluation = _callbacks()
-    eval_sigma = args.noise_std if args.eval_noise_std is None else args.eval_noise_std
+    eval_env = overrides if args.eval_noise_std is None else {**overrides, "noise_std": args.eval_noise_std}
     validation = range(VALIDATION_SEED_BASE, VALIDATION_SEED_BASE + args.val_episodes)
-    evaluation = Evaluation(args.eval_every, validation, {**overrides, "noise_std": eval_sigma},
+    evaluation = Evaluation(args.eval_every, validation, eval_env,
                             policy_limit(args, action_limit), out, filter_spec(args), risk_action(args))
     checkpoints = CheckpointCallback(max(args.checkpoint_every // args.n_envs, 1), str(out / "checkpoints"), "ppo")
     callbacks = [evaluation, checkpoints] + ([] if args.no_progress else [ProgressBar(args.timesteps)])
@@ -569,9 +585,14 @@ def build_parser() -> argparse.ArgumentParser:
                                 epilog=f"policies: {', '.join(POLICIES)}. filter presets (--filter): "
                                        + "; ".join(PRESETS))
     p.add_argument("--policy", choices=POLICIES, default="crowdnav", help="features extractor")
-    p.add_argument("--num-obstacles", type=int, default=5, help="obstacles in the training env")
-    p.add_argument("--noise-std", type=float, default=0.05, help="sigma of the training env [m]")
-    p.add_argument("--robot", choices=("double_integrator", "holonomic"), default="double_integrator")
+    p.add_argument("--preset", choices=list(ENV_PRESETS), default=None,
+                   help="a named env preset (crowd_gym.presets), e.g. diffcvar; the options below override it")
+    p.add_argument("--num-obstacles", type=int, default=None,
+                   help=f"training env obstacles (default: the preset's, else {TRAIN_DEFAULTS['num_obstacles']})")
+    p.add_argument("--noise-std", type=float, default=None,
+                   help=f"sigma of the training env [m] (default: the preset's, else {TRAIN_DEFAULTS['noise_std']})")
+    p.add_argument("--robot", choices=("double_integrator", "holonomic"), default=None,
+                   help=f"robot model (default: the preset's, else {TRAIN_DEFAULTS['robot']})")
     p.add_argument("--env", type=key_value, action="append", metavar="KEY=VALUE",
                    help="any other CrowdNavConfig override, repeatable (e.g. --env time_limit=30)")
     p.add_argument("--reward", type=key_value, action="append", metavar="KEY=VALUE",

@@ -214,3 +214,20 @@ def test_filter_options_reach_the_training_filter_and_are_validated():
         bad = parser.parse_args([*argv, "--timesteps", "64"])
         with pytest.raises(SystemExit):
             check_args(parser, bad)
+
+
+def test_an_env_preset_keeps_its_own_obstacles_noise_and_robot_unless_named():
+    """``--preset`` (or ``--env preset=...``) is not overridden by the command line's defaults; explicit options
+    win over it; without a preset the training defaults apply."""
+    from crowd_bench.train import TRAIN_DEFAULTS, build_parser, env_overrides
+    from crowd_gym import CrowdNavConfig
+
+    parser = build_parser()
+    for argv in (["--preset", "diffcvar"], ["--env", "preset=diffcvar"]):
+        config = CrowdNavConfig.from_kwargs(**env_overrides(parser.parse_args(argv)))
+        assert (config.num_obstacles, config.robot, config.noise_mixture is not None) == (20, "holonomic", True)
+    named = env_overrides(parser.parse_args(["--preset", "diffcvar", "--num-obstacles", "7"]))
+    assert CrowdNavConfig.from_kwargs(**named).num_obstacles == 7
+    assert env_overrides(parser.parse_args([])) == TRAIN_DEFAULTS
+    with pytest.raises(SystemExit):
+        parser.parse_args(["--preset", "no-such-preset"])
