@@ -17,14 +17,13 @@ from __future__ import annotations
 
 import functools
 import time
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
 from . import barriers, kernels
 from .config import FilterConfig
-from .info import STATUS_DTYPE, BatchInfo, FilterInfo
+from .info import STATUS_DTYPE, BatchInfo, FilterInfo, pack_columns
 from .step_model import Decided, EngineBatch, StepFilter, StepModel, per_env
 
 __all__ = ["STATUS", "accepts", "decide"]
@@ -41,60 +40,69 @@ def accepts(config: FilterConfig) -> bool:
 def decide(sf: StepFilter, data: EngineBatch) -> Decided:
     """The fused kernel on every env of ``data``; see the module docstring.
 
+    The kernel's entry :func:`safety_filter.kernels.paper.decide` also writes the batch's record columns; the
+    :class:`BatchInfo` holds views of its few output arrays.
+
     Returns:
         The envs the kernel finished (and those without obstacles in range) in ``info``, the others pending.
     """
     t0 = time.perf_counter()
+    kpaper = kernels.module("paper")
     cfg = sf.config
     parsed = data.parsed
     b, rows = parsed.in_range.shape
-    lo, hi = data.lower, data.upper
-    u0 = np.minimum(np.maximum(data.u_target, lo), hi)
     policy = sf.risk_policy
     samples, weights = policy.samples(parsed.samples, parsed.weights)
     fixed = policy.fixed_levels(weights)  # (B, R), None: searched per step
-    if fixed is None:
-        caps = np.empty((b, rows))
-        caps.fill(cfg.beta_u)
-    else:
-        caps = fixed
-    count = parsed.in_range.sum(axis=1)
-    index = np.argsort(~parsed.in_range, axis=1, kind="stable")
-    dec = _decide_fused(sf, data, fixed is not None, caps, index, count, samples, weights)
-    t1 = time.perf_counter()
-    in_range = parsed.in_range
-    none = count == 0
-    some_none = bool(none.any())
-    u, found, solves, beta_k = dec.u, dec.found, dec.solves, dec.beta
-    if some_none:  # envs without obstacles in range: the clipped nominal, certified
-        u, found = np.where(none[:, None], u0, u), found | none
-        solves, beta_k = np.where(none, 0, solves), np.where(none, policy.default_beta, beta_k)
-    caps = dec.caps
-    if fixed is not None:  # non-adaptive policies report their beta, and beta_bar_u = beta_u
-        beta_k = np.where(none, policy.default_beta, policy.reported_beta(np.where(in_range, fixed, np.nan)))
-        caps = np.where(in_range, float(cfg.beta_u), caps)
-    bb_max = np.fmax.reduce(caps, axis=1)  # NaN off range (and on envs without obstacles, replaced below)
-    status = _statuses(b)
-    verdict, cvar_true, cvar_dist = dec.certificate
-    if some_none:
-        bb_max = np.where(none, float(cfg.beta_u), bb_max)
-        status[none] = "no_obstacles"
-        verdict = verdict | none
-    rhs = (1.0 - cfg.gamma) * dec.h_k  # NaN off range, as the kernel's per-row outputs
-    certificate = {"certified": verdict, "fallback": ~found, "rhs": rhs, "cvar_dist": cvar_dist,
-                   "cvar_true": cvar_true, "margin": cvar_true - rhs, "liveness_bias": np.zeros((b, 2))}
-    info = BatchInfo(
-        beta_k=beta_k, beta_bar_u=bb_max, feasible=found, intervened=np.abs(u - u0).max(axis=1) > 1e-9,
-        u_nominal=parsed.u_nominal.copy(), u_safe=u, status=status, num_solves=solves, solve_time=np.zeros(b),
-        num_in_range=count, in_range=in_range.copy(), h_k=dec.h_k, cvar=dec.cvar, delta=dec.delta,
-        r_safe=np.where(in_range, dec.r_safe, np.nan), levels=dec.levels, beta_bar_u_per_obstacle=caps,
-        violation=np.zeros(b), reference=np.zeros(b, bool), extra=certificate,
+    robot, obs = parsed.robot, parsed.obstacles
+    fparams, iparams, pparams, modes = _settings(cfg, policy, fixed is not None)
+    scale = _NO_LEVELS
+    if modes[kpaper.M_SCALE] == kpaper.SCALE_GIVEN:
+        scale = kernels.kernel_array(barriers.zone_scale(obs[..., 2:4], cfg.zone_variant, cfg.v_est), dtype=float)
+    maps = sf.dynamics.next_maps(robot[:, 0:2], robot[:, 2:4])
+    rec = np.empty((len(kpaper.RECORD_ROWS), b, rows))
+    scal = np.empty((4, b))
+    flags = np.empty((6, b), dtype=bool)
+    ints = np.empty((4, b), dtype=np.int64)
+    ctl = np.empty((3, b, 2))
+    in_range = np.empty((b, rows), dtype=bool)
+    c64 = kernels.kernel_array
+    p_samples, p_weights = c64(parsed.samples, dtype=float), c64(parsed.weights, dtype=float)
+    none = kpaper.decide(
+        c64(robot, dtype=float), c64(obs, dtype=float), c64(parsed.in_range, dtype=bool), p_samples, p_weights,
+        p_samples if samples is parsed.samples else c64(samples, dtype=float),
+        p_weights if weights is parsed.weights else c64(weights, dtype=float), scale,
+        c64(per_env(maps.p0, b), dtype=float), c64(per_env(maps.v0, b), dtype=float), c64(maps.Bp, dtype=float),
+        c64(maps.Bv, dtype=float), c64(data.lower, dtype=float), c64(data.upper, dtype=float),
+        c64(data.u_target, dtype=float), c64(parsed.u_nominal, dtype=float),
+        _NO_LEVELS if fixed is None else c64(fixed, dtype=float), fixed is not None, fparams, iparams, pparams, modes,
+        rec, scal, flags, ints, ctl, in_range,
     )
-    pending = ~(dec.found & ~dec.inconclusive)
-    if some_none:
-        pending &= ~none
+    t1 = time.perf_counter()
+    status = _statuses(b)
+    if none:
+        status[ints[kpaper.I_IN_RANGE] == 0] = "no_obstacles"
+    if fixed is not None:  # non-adaptive policies report their beta
+        scal[kpaper.S_BETA_K] = np.where(ints[kpaper.I_IN_RANGE] == 0, policy.default_beta,
+                                         policy.reported_beta(np.where(in_range, fixed, np.nan)))
+    columns = dict(zip(kpaper.RECORD_ROWS, rec, strict=True))
+    certificate = {"certified": flags[kpaper.B_CERTIFIED], "fallback": flags[kpaper.B_FALLBACK],
+                   "rhs": columns["rhs"], "cvar_dist": columns["cvar_dist"], "cvar_true": columns["cvar_true"],
+                   "margin": columns["margin"], "liveness_bias": ctl[kpaper.C_LIVENESS_BIAS]}
+    info = BatchInfo(
+        beta_k=scal[kpaper.S_BETA_K], beta_bar_u=scal[kpaper.S_BETA_BAR_U], feasible=flags[kpaper.B_FEASIBLE],
+        intervened=flags[kpaper.B_INTERVENED], u_nominal=ctl[kpaper.C_U_NOMINAL], u_safe=ctl[kpaper.C_U_SAFE],
+        status=status, num_solves=ints[kpaper.I_SOLVES], solve_time=scal[kpaper.S_SOLVE_TIME],
+        num_in_range=ints[kpaper.I_IN_RANGE], in_range=in_range, h_k=columns["h_k"], cvar=columns["cvar"],
+        delta=columns["delta"], r_safe=columns["r_safe"], levels=columns["levels"],
+        beta_bar_u_per_obstacle=columns["beta_bar_u_per_obstacle"], violation=scal[kpaper.S_VIOLATION],
+        reference=flags[kpaper.B_REFERENCE], extra=certificate,
+    )
+    pack_columns(info, (rec, kpaper.RECORD_ROWS), (scal, kpaper.SCALAR_ROWS), (flags[:4], kpaper.FLAG_ROWS),
+                 (ints[:2], kpaper.INT_ROWS), (ctl, kpaper.CONTROL_ROWS))
+    pending = flags[kpaper.B_PENDING]
     info.phase_time.update({"decide": t1 - t0, "pack": time.perf_counter() - t1})
-    inconclusive, restart_solves = dec.inconclusive, dec.restart_solves
+    inconclusive, restart_solves = ints[kpaper.I_INCONCLUSIVE], ints[kpaper.I_RESTART_SOLVES]
 
     def finish(i: int, model: StepModel) -> tuple[np.ndarray, FilterInfo]:
         if inconclusive[i]:
@@ -104,6 +112,10 @@ def decide(sf: StepFilter, data: EngineBatch) -> Decided:
         return u_i, finfo
 
     return Decided(info, pending, finish, _no_problem)
+
+
+_NO_LEVELS = np.zeros((1, 1))
+"""The kernel's ``fixed`` (``scale``) argument where the policy searches its level (the kernel knows the scales)."""
 
 
 @functools.cache
@@ -139,66 +151,8 @@ def _without_restarts(sf: StepFilter) -> StepFilter:
 _NO_RESTARTS: dict[int, tuple[Any, Any]] = {}
 
 
-@dataclass
-class _Decision:
-    """Per-env outputs of the kernel, per-obstacle arrays (B, R) NaN off range."""
-
-    u: np.ndarray
-    beta: np.ndarray
-    found: np.ndarray
-    solves: np.ndarray
-    inconclusive: np.ndarray
-    levels: np.ndarray
-    caps: np.ndarray
-    cvar: np.ndarray
-    h_k: np.ndarray
-    delta: np.ndarray
-    r_safe: np.ndarray
-    restart_solves: np.ndarray  # (B,): solves of the failed restarts
-    certificate: tuple[np.ndarray, np.ndarray, np.ndarray]
-    """(certified (B,), cvar_true (B, R), cvar_dist (B, R)) of the envs with a solution."""
-
-
-def _decide_fused(sf: StepFilter, data: EngineBatch, fixed: bool, caps: np.ndarray, index: np.ndarray,
-                  count: np.ndarray, samples: np.ndarray, weights: np.ndarray) -> _Decision:
-    """Linearisation, decision and certification in one compiled loop (:func:`safety_filter.kernels.step.step`)."""
-    kstep = kernels.module("step")
-    cfg, parsed = sf.config, data.parsed
-    robot, obs = parsed.robot, parsed.obstacles
-    b, rows = parsed.in_range.shape
-    r_safe = barriers.safe_radius(robot[:, 6:7], obs[..., 4], cfg.margin)
-    if barriers.is_zone(cfg.barrier):
-        scale = barriers.zone_scale(obs[..., 2:4], cfg.zone_variant, cfg.v_est)
-    else:
-        scale = np.zeros((b, rows))
-    if cfg.h_k_obstacle == "current":
-        obst_k = obs[..., 0:2]
-    else:
-        obst_k = np.einsum("bnl,bnlk->bnk", parsed.weights, parsed.samples)
-    maps = sf.dynamics.next_maps(robot[:, 0:2], robot[:, 2:4])
-    fparams, iparams = _settings(cfg, sf.risk_policy, fixed)
-    out_f = np.empty((b, 3))
-    out_i = np.zeros((b, 6), dtype=np.intp)
-    out_obstacle = np.empty((7, b, rows))
-    out_obstacle.fill(np.nan)
-    c64 = kernels.kernel_array
-    kstep.step(
-        c64(robot), c64(obs), c64(index), c64(count), c64(samples), c64(weights), c64(obst_k), c64(r_safe),
-        c64(scale, dtype=float), c64(per_env(maps.p0, b)), c64(per_env(maps.v0, b)),
-        c64(maps.Bp, dtype=float), c64(maps.Bv, dtype=float), np.concatenate([data.lower, data.upper], axis=1),
-        c64(data.u_target), c64(caps), fparams, iparams, out_f, out_i, out_obstacle,
-    )
-    return _Decision(
-        u=out_f[:, 0:2], beta=out_f[:, 2], found=out_i[:, 1] != 0, solves=out_i[:, 2], inconclusive=out_i[:, 3] != 0,
-        restart_solves=out_i[:, 4],
-        levels=out_obstacle[kstep.O_LEVELS], caps=out_obstacle[kstep.O_CAPS], cvar=out_obstacle[kstep.O_CVAR],
-        h_k=out_obstacle[kstep.O_H_K], delta=out_obstacle[kstep.O_DELTA], r_safe=r_safe,
-        certificate=(out_i[:, 5] != 0, out_obstacle[kstep.O_CVAR_TRUE], out_obstacle[kstep.O_CVAR_DIST]),
-    )
-
-
-def _settings(cfg: FilterConfig, policy: Any, fixed: bool) -> tuple[np.ndarray, np.ndarray]:
-    """The fused kernel's ``(fparams, iparams)`` for ``cfg`` (``fixed``: the policy fixes the levels).
+def _settings(cfg: FilterConfig, policy: Any, fixed: bool) -> tuple[np.ndarray, ...]:
+    """The kernel's ``(fparams, iparams, pparams, modes)`` for ``cfg`` (``fixed``: the policy fixes the levels).
 
     Cached per config object (configs are frozen; the kernel only reads them).
     """
@@ -208,14 +162,21 @@ def _settings(cfg: FilterConfig, policy: Any, fixed: bool) -> tuple[np.ndarray, 
         return cached[1]
     kind = _search_kind(cfg, fixed)
     derive = policy.adaptive and barriers.is_zone(cfg.barrier) and cfg.derive_beta_bar
-    value = (_float_params(cfg), _int_params(cfg, kind, derive))
+    kpaper = kernels.module("paper")
+    if not barriers.is_zone(cfg.barrier):
+        scale = kpaper.SCALE_ZERO
+    else:
+        scale = kpaper.SCALE_ONE if cfg.zone_variant == "relative" else kpaper.SCALE_GIVEN  # barriers.zone_scale
+    now = kpaper.NOW_CURRENT if cfg.h_k_obstacle == "current" else kpaper.NOW_PREDICTED
+    value = (_float_params(cfg), _int_params(cfg, kind, derive),
+             np.array([cfg.margin, policy.default_beta], dtype=float), np.array([scale, now], dtype=np.intp))
     if len(_SETTINGS_CACHE) > 256:
         _SETTINGS_CACHE.clear()
     _SETTINGS_CACHE[key] = (cfg, value)
     return value
 
 
-_SETTINGS_CACHE: dict[tuple[int, bool], tuple[FilterConfig, tuple[np.ndarray, np.ndarray]]] = {}
+_SETTINGS_CACHE: dict[tuple[int, bool], tuple[FilterConfig, tuple[np.ndarray, ...]]] = {}
 
 
 def _search_kind(cfg: FilterConfig, fixed: bool) -> int:

@@ -27,6 +27,7 @@ at each step is an axis-aligned box inside the unicycle's box rotated by the cur
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any, ClassVar, NamedTuple
@@ -122,6 +123,14 @@ class LinearDynamics:
         raise NotImplementedError
 
 
+@functools.lru_cache(maxsize=64)
+def _scaled_eye(scale: float) -> np.ndarray:
+    """``scale * np.eye(2)`` (read-only, built once per scale; :meth:`LinearDynamics.next_maps` returns copies)."""
+    out = scale * np.eye(2)
+    out.flags.writeable = False
+    return out
+
+
 @dataclass(frozen=True)
 class DoubleIntegrator(LinearDynamics):
     """Double integrator; control = acceleration [m/s^2] (see the module docstring).
@@ -168,7 +177,8 @@ class DoubleIntegrator(LinearDynamics):
     def next_maps(self, position, velocity):  # noqa: D102 (documented in the base class)
         p = np.asarray(position, dtype=float)
         v = np.asarray(velocity, dtype=float)
-        return NextStateMap(p + self.dt * v, 0.5 * self.dt**2 * np.eye(2), v.copy(), self.dt * np.eye(2))
+        bp, bv = _scaled_eye(0.5 * self.dt**2).copy(), _scaled_eye(self.dt).copy()
+        return NextStateMap(p + self.dt * v, bp, v.copy(), bv)
 
     def control_box(self, velocity: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``|u_i| <= max_accel`` and ``|v_i + dt u_i| <= max_speed``, per axis.
@@ -233,7 +243,7 @@ class SingleIntegrator(LinearDynamics):
 
     def next_maps(self, position, velocity):  # noqa: D102 (documented in the base class)
         p = np.asarray(position, dtype=float)
-        return NextStateMap(p.copy(), self.dt * np.eye(2), np.zeros_like(p), np.eye(2))
+        return NextStateMap(p.copy(), _scaled_eye(self.dt).copy(), np.zeros_like(p), _scaled_eye(1.0).copy())
 
     def control_box(self, velocity: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``|u_i| <= max_speed``."""

@@ -28,7 +28,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -36,7 +36,7 @@ import numpy as np
 
 from . import batch, kernels, sound_compiled
 from .config import ABOVE_ENGINES, PAPER_KERNEL, SOUND_KERNEL, FilterConfig
-from .dynamics import step_box
+from .dynamics import BOX_KEY, step_box
 from .info import (
     ABOVE,
     CERTIFICATE,
@@ -46,13 +46,15 @@ from .info import (
     SCALAR,
     BatchInfo,
     FilterInfo,
+    defer_problem,
     empty_batch,
     engine_info_fields,
     layer_fields,
+    packed_env,
     packed_info,
     write_env,
 )
-from .problem import ParsedBatch, parse_batch
+from .problem import OBS_KEYS, ParsedBatch, parse_batch
 from .step_model import NOMINAL_BOUND, Decided, EngineBatch, StepFilter, StepModel, per_env
 
 __all__ = ["COMPILED_PAPER", "COMPILED_SOUND", "ENGINES", "REFERENCE", "Engine", "decide", "filter_batch",
@@ -160,7 +162,8 @@ class _GivenBias:
 
 
 def batch_input(sf: StepFilter, observations: dict[str, Any], u_nominal: np.ndarray,
-                monitors: Callable[[int], Any] | None) -> EngineBatch:
+                monitors: Callable[[int], Any] | None,
+                env_observation: Callable[[int], dict[str, Any]] | None = None) -> EngineBatch:
     """Parse and vectorise a batch once for a compiled engine (leading axis B on every array).
 
     Args:
@@ -168,8 +171,10 @@ def batch_input(sf: StepFilter, observations: dict[str, Any], u_nominal: np.ndar
         observations: dict of arrays with a leading axis B.
         u_nominal: (B, 2) nominal controls, physical units.
         monitors: env i's liveness monitor (advanced once here, in env order), or None without liveness.
+        env_observation: env i's observation, for its reference step (None: row i of ``observations``).
     """
-    parsed = parse_batch(observations, u_nominal, sf.config.max_obstacles, NOMINAL_BOUND)
+    parsed = parse_batch(observations, u_nominal, sf.config.max_obstacles, NOMINAL_BOUND,
+                         kernels.module("parse").check_batch)
     robot, u_nom = parsed.robot, parsed.u_nominal
     b = robot.shape[0]
     bias = np.zeros((b, 2))
@@ -180,7 +185,10 @@ def batch_input(sf: StepFilter, observations: dict[str, Any], u_nominal: np.ndar
     lo, hi = per_env(lo, b), per_env(hi, b)
 
     def model(i: int) -> StepModel:
-        obs_i = {key: np.asarray(value)[i] for key, value in observations.items()}
+        if env_observation is not None:
+            obs_i = env_observation(i)
+        else:
+            obs_i = {key: np.asarray(value)[i] for key, value in observations.items()}
         shared = sf.liveness
         sf.liveness = _GivenBias(bias[i]) if monitors is not None else None
         try:
@@ -228,10 +236,9 @@ def _run(sf: StepFilter, engine: Engine, data: EngineBatch,
     """
     decided = engine.decide(sf, data)
     finished: dict[int, FilterInfo] = {}
-    pending = np.flatnonzero(decided.pending)
-    if pending.size:
+    if decided.pending.any():
         fields = engine_info_fields()
-        for i in pending:
+        for i in np.flatnonzero(decided.pending):
             _, finfo = decided.finish(int(i), data.model(int(i)))
             if write:
                 write_env(decided.info, int(i), finfo, fields)
@@ -315,11 +322,18 @@ def single_input(sf: StepFilter, observation: dict[str, Any], u_nominal: np.ndar
     """
     monitor = sf.liveness
     try:
-        batched = {key: np.asarray(value)[None] for key, value in observation.items()}
-        return batch_input(sf, batched, np.asarray(u_nominal)[None], None if monitor is None else lambda i: monitor)
+        if not isinstance(observation, Mapping):
+            raise TypeError("not a mapping")  # sf.prepare below words the error
+        batched = {key: np.asarray(observation[key])[None] for key in _INPUT_KEYS if key in observation}
+        return batch_input(sf, batched, np.asarray(u_nominal)[None], None if monitor is None else lambda i: monitor,
+                           lambda i: observation)
     except (TypeError, ValueError, AttributeError):
         sf.prepare(observation, u_nominal)  # raises with the single step's message (no env index)
         raise
+
+
+_INPUT_KEYS = (*OBS_KEYS, BOX_KEY)
+"""The observation keys :func:`batch_input` reads (the filter's, and a state-dependent control box)."""
 
 
 def decide(sf: StepFilter, engine: Engine, model: StepModel) -> tuple[np.ndarray, FilterInfo]:
@@ -336,7 +350,8 @@ def decide_single(sf: StepFilter, engine: Engine, data: EngineBatch, started: fl
     if 0 in finished:
         finfo = finished[0]
     else:
-        finfo = env_info(decided.info, 0, decided.problem(0))
+        finfo = env_info(decided.info, 0)
+        defer_problem(finfo, functools.partial(decided.problem, 0))  # built when read
     finfo.solve_time = time.perf_counter() - started
     return finfo.u_safe.copy(), finfo
 
@@ -350,10 +365,30 @@ _SCALARS = tuple(spec.name for spec in FIELDS if spec.layer != ABOVE and spec.sh
 
 
 def env_info(info: BatchInfo, i: int, problem: Any = None) -> FilterInfo:
-    """Env ``i`` of a batch as one step's :class:`FilterInfo` (the engine layers' fields; ``problem`` as given)."""
-    columns = {**info.extra, **vars(info)}
-    block = np.array([columns[name][i] for name in _FLOAT_ROWS])
-    fields = {name: columns[name][i].copy() for name in _ARRAYS}
-    for name in _SCALARS:
-        fields[name] = columns[name].item(i)
+    """Env ``i`` of a batch as one step's :class:`FilterInfo` (the engine layers' fields; ``problem`` as given).
+
+    The columns an engine packed into a few arrays (:func:`~safety_filter.info.pack_columns`) are read a group at a
+    time; the float per-obstacle fields become the rows of one array (:func:`~safety_filter.info.packed_info`).
+    """
+    fields: dict[str, Any] = {}
+    block = None
+    for names, values in packed_env(info, i):
+        if names == _FLOAT_ROWS:
+            block = values
+        elif len(names) == len(_FLOAT_ROWS) and set(names) == _FLOAT_SET:  # the float rows in another order
+            block = values[[names.index(name) for name in _FLOAT_ROWS]]
+        else:
+            fields.update(zip(names, values, strict=True))
+    columns = None
+    for name in _ARRAYS + _SCALARS:
+        if name not in fields:
+            columns = {**info.extra, **vars(info)} if columns is None else columns
+            fields[name] = columns[name].item(i) if name in _SCALAR_SET else columns[name][i].copy()
+    if block is None:
+        columns = {**info.extra, **vars(info)} if columns is None else columns
+        block = np.array([columns[name][i] for name in _FLOAT_ROWS])
     return packed_info(block, _FLOAT_ROWS, **fields, problem=problem)
+
+
+_SCALAR_SET = frozenset(_SCALARS)
+_FLOAT_SET = frozenset(_FLOAT_ROWS)

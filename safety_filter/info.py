@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -215,6 +216,12 @@ class FilterInfo:
     backup_replaced: bool = info_field(SCALAR, _B, False, ABOVE, default=False)
     problem: LinearizedProblem | None = info_field(OBJECT, "object", None, DECISION, default=None)
 
+    def __getstate__(self) -> dict[str, Any]:
+        """The fields for pickling and copying (a deferred ``problem`` is built first: :func:`defer_problem`)."""
+        if "_build_problem" in self.__dict__:
+            _ = self.problem
+        return dict(self.__dict__)
+
     def as_dict(self, fill_value: float | None = None) -> dict[str, Any]:
         """Flat dict of Python scalars and numpy arrays (fixed shapes), for ``info["safety_filter"]``.
 
@@ -252,6 +259,35 @@ class FilterInfo:
             for name, row in zip(names, block, strict=True):
                 out[name] = row
         return out
+
+
+class _DeferredProblem:
+    """``FilterInfo.problem`` of a record whose problem is built on first read (:func:`defer_problem`).
+
+    A non-data descriptor: a record with its problem set (the dataclass's ``__init__`` sets it) reads its own
+    attribute and never reaches it.
+    """
+
+    def __get__(self, info: FilterInfo | None, kind: type | None = None) -> LinearizedProblem | None:
+        if info is None:
+            return None  # the field's default
+        build = info.__dict__.pop("_build_problem", None)
+        value = build() if build is not None else None
+        info.__dict__["problem"] = value
+        return value
+
+
+FilterInfo.problem = _DeferredProblem()  # type: ignore[assignment]
+
+
+def defer_problem(info: FilterInfo, build: Callable[[], LinearizedProblem | None]) -> None:
+    """Build ``info.problem`` with ``build()`` when it is first read (it is the same object from then on).
+
+    An engine's last linearised problem is seldom read; a single step defers it. Pickling and copying build it
+    first (:meth:`FilterInfo.__getstate__`).
+    """
+    info.__dict__.pop("problem", None)
+    info.__dict__["_build_problem"] = build
 
 
 def packed_info(block: np.ndarray, names: tuple[str, ...], **fields: Any) -> FilterInfo:
@@ -439,6 +475,7 @@ def _item(item: Any) -> Any:
 
 
 _BATCH_COLUMNS = tuple(f.name for f in dataclasses.fields(BatchInfo))[:-3]
+_BATCH_COLUMN_SET = frozenset(_BATCH_COLUMNS)
 if _BATCH_COLUMNS != tuple(spec.name for spec in FIELDS if spec.layer == DECISION and spec.stacked):
     raise TypeError(f"BatchInfo's columns {_BATCH_COLUMNS} are not FilterInfo's stacked DECISION fields")
 
@@ -494,6 +531,49 @@ def certificate_arrays(info: BatchInfo) -> dict[str, np.ndarray]:
     for name in CERTIFICATE_INFO:
         column(info, name)
     return info.extra
+
+
+def pack_columns(info: BatchInfo, *groups: tuple[np.ndarray, tuple[str, ...]]) -> None:
+    """Note that some of ``info``'s columns are the rows of a few arrays (groups ``(block, names)``).
+
+    Row k of a group's ``block`` (K, B, ...) is the column of ``names[k]``. An engine that writes its columns into
+    a few arrays says so; :func:`packed_env` then reads env i's entries of a group at once (while every column of
+    the group is still that row: a group with a column set anew later is read column by column).
+
+    Raises:
+        ValueError: a column of ``names`` is not a row of ``block``.
+    """
+    entries = []
+    for block, names in groups:
+        owner = block if block.base is None else block.base
+        rows = tuple(_column_of(info, name) for name in names)
+        if block.shape[0] != len(names) or any(
+                row is None or row.base is not owner or row.shape != block.shape[1:] for row in rows):
+            raise ValueError(f"pack_columns: the columns {names!r} are not the rows of their block")
+        entries.append((block, names, rows))
+    info.__dict__["_packed"] = tuple(entries)
+
+
+def packed_env(info: BatchInfo, i: int) -> list[tuple[tuple[str, ...], Any]]:
+    """Env ``i``'s entries of the groups of :func:`pack_columns`, one ``(names, values)`` per group.
+
+    ``values``: a list of Python scalars (a group of scalar columns), else a (K, ...) copy of env i's rows.
+    """
+    out = []
+    columns, extra = info.__dict__, info.extra
+    for block, names, rows in info.__dict__.get("_packed", ()):
+        for name, row in zip(names, rows, strict=True):
+            if (columns[name] if name in _BATCH_COLUMN_SET else extra.get(name)) is not row:
+                break
+        else:
+            sub = block[:, i]
+            out.append((names, sub.tolist() if sub.ndim == 1 else sub.copy()))
+    return out
+
+
+def _column_of(info: BatchInfo, name: str) -> np.ndarray | None:
+    """``info``'s column of field ``name`` (None where ``extra`` lacks it)."""
+    return getattr(info, name) if _BY_NAME[name].layer == DECISION else info.extra.get(name)
 
 
 def write_env(info: BatchInfo, i: int, finfo: FilterInfo, names: tuple[str, ...]) -> None:

@@ -20,7 +20,7 @@ that the obstacle's own predicted motion does not consume the decay budget ``gam
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -257,25 +257,40 @@ def _checked_arrays(observation: Mapping[str, Any]) -> tuple[np.ndarray, ...]:
     return tuple(arrays)
 
 
-def _one_buffer(observation: Mapping[str, Any]) -> tuple[np.ndarray, ...] | None:
-    """The :data:`OBS_KEYS` entries of ``observation`` (one step or a batch) as views of one float64 buffer.
+def _cast_buffer(observation: Mapping[str, Any]) -> tuple[np.ndarray, tuple[np.ndarray, ...]] | None:
+    """The :data:`OBS_KEYS` entries of ``observation`` (one step or a batch) cast into one float64 buffer.
 
-    Every value is cast at once (a complex, non-numeric or ragged value cannot be) and the whole buffer is checked
-    at once (``|entry| <= MAX_MAGNITUDE`` also excludes NaN and inf). None: a key is missing or an entry refused.
+    Returns:
+        ``(flat, arrays)``: the buffer and the entries as C-contiguous views of it, in :data:`OBS_KEYS` order; None
+        where a key is missing or a value cannot be cast (a complex, non-numeric or ragged value). No value is
+        checked.
     """
     try:
         values = [np.asarray(observation[key]) for key in OBS_KEYS]
         flat = np.concatenate([v.ravel() for v in values], dtype=float, casting="same_kind")
     except (KeyError, TypeError, ValueError):
         return None
-    if flat.size and not np.abs(flat).max() <= MAX_MAGNITUDE:
-        return None
     arrays = []
     start = 0
     for v in values:
         arrays.append(flat[start:start + v.size].reshape(v.shape))
         start += v.size
-    return tuple(arrays)
+    return flat, tuple(arrays)
+
+
+def _one_buffer(observation: Mapping[str, Any]) -> tuple[np.ndarray, ...] | None:
+    """The :data:`OBS_KEYS` entries of ``observation`` (one step or a batch) as views of one float64 buffer.
+
+    Every value is cast at once (:func:`_cast_buffer`) and the whole buffer is checked at once
+    (``|entry| <= MAX_MAGNITUDE`` also excludes NaN and inf). None: a key is missing or an entry refused.
+    """
+    cast = _cast_buffer(observation)
+    if cast is None:
+        return None
+    flat, arrays = cast
+    if flat.size and not np.abs(flat).max() <= MAX_MAGNITUDE:
+        return None
+    return arrays
 
 
 def _fast_arrays(observation: Mapping[str, Any]) -> tuple[np.ndarray, ...] | None:
@@ -549,11 +564,22 @@ class ParsedBatch:
 
 
 def parse_batch(observations: dict[str, Any], u_nominal: np.ndarray, max_obstacles: int | None,
-                nominal_bound: float | None = None) -> ParsedBatch:
+                nominal_bound: float | None = None, check: Callable[..., int] | None = None) -> ParsedBatch:
     """Vectorised :meth:`Scene.from_observation` over the batch (same checks, same messages + env index).
 
-    ``nominal_bound``: clip the nominal controls to +- this per axis (None: as given).
+    Args:
+        observations: dict of arrays with a leading axis B.
+        u_nominal: (B, 2) nominal controls.
+        max_obstacles: keep only this many nearest in-range obstacles per env (None: all).
+        nominal_bound: clip the nominal controls to +- this per axis (None: as given).
+        check: the compiled value checks (:func:`safety_filter.kernels.parse.check_batch`; None: the numpy code
+            below, which is its reference). Where it accepts the batch its arrays are returned; on any other code
+            the numpy code runs (and raises naming the key).
     """
+    if check is not None:
+        parsed = _compiled_parse(observations, u_nominal, max_obstacles, nominal_bound, check)
+        if parsed is not None:
+            return parsed
     fast = _one_buffer(observations)  # None: _checked_batch_arrays raises naming the key
     if fast is None:
         robot, obs, mask, samples, weights = _checked_batch_arrays(observations)
@@ -598,6 +624,31 @@ def parse_batch(observations: dict[str, Any], u_nominal: np.ndarray, max_obstacl
     L = weights.shape[2]
     w = np.where(in_range[..., None], weights / np.where(in_range, total, 1.0)[..., None], 1.0 / max(L, 1))
     return ParsedBatch(robot, obs, in_range, samples, w, u)
+
+
+def _compiled_parse(observations: dict[str, Any], u_nominal: Any, max_obstacles: int | None,
+                    nominal_bound: float | None, check: Callable[..., int]) -> ParsedBatch | None:
+    """:func:`parse_batch` with its value checks in one compiled call; None where the numpy code must run.
+
+    The shapes are checked here, the values by ``check`` (:func:`safety_filter.kernels.parse.check_batch`).
+    """
+    cast = _cast_buffer(observations)
+    u = u_nominal
+    if cast is None or type(u) is not np.ndarray or u.dtype.kind not in "fiu" or u.ndim != 2:
+        return None
+    flat, (robot, obs, mask, samples, weights) = cast
+    b = robot.shape[0] if robot.ndim == 2 else -1
+    if (robot.shape != (b, 7) or obs.ndim != 3 or obs.shape[0] != b or obs.shape[2] != 5 or u.shape != (b, 2)
+            or mask.shape != obs.shape[:2] or samples.ndim != 4 or samples.shape[:2] != obs.shape[:2]
+            or samples.shape[3] != 2 or weights.shape != samples.shape[:3]):
+        return None
+    u = u.astype(float)  # a copy: the caller's array is never returned
+    in_range = np.empty(mask.shape, dtype=bool)
+    w = np.empty(weights.shape)
+    bound = np.inf if nominal_bound is None else float(nominal_bound)
+    code = check(flat, robot, obs, mask, weights, u, MAX_MAGNITUDE, bound,
+                 -1 if max_obstacles is None else int(max_obstacles), in_range, w, u)
+    return ParsedBatch(robot, obs, in_range, samples, w, u) if code == 0 else None
 
 
 def _checked_batch_arrays(observations: dict[str, Any]) -> tuple[np.ndarray, ...]:

@@ -26,7 +26,7 @@ import numpy as np
 
 from . import barriers, kernels
 from .config import FilterConfig
-from .info import STATUS_DTYPE, BatchInfo, FilterInfo
+from .info import STATUS_DTYPE, BatchInfo, FilterInfo, pack_columns
 from .problem import LinearizedProblem, ParsedBatch
 from .risk_policy import risk_policy
 from .sound import SoundStep
@@ -45,11 +45,12 @@ def decide(sf: StepFilter, data: EngineBatch) -> Decided:
     t0 = time.perf_counter()
     parsed = data.parsed
     out = run_kernel(sf, KernelInput(parsed.robot, parsed.obstacles, parsed.in_range, parsed.samples, parsed.weights,
-                                     data.u_target, data.lower, data.upper), want_problem=True)
+                                     data.u_target, data.lower, data.upper), want_problem=True,
+                     record=(parsed.u_nominal, data.bias))
     t1 = time.perf_counter()
     info = _pack(sf, parsed, out, data.u_target, data.bias, data.lower, data.upper)
     info.phase_time.update({"decide": t1 - t0, "pack": time.perf_counter() - t1})
-    pending = ~out.found & (info.num_in_range > 0)
+    pending = out.record[1][kernels.module("paper").B_PENDING]
 
     def finish(i: int, model: StepModel) -> tuple[np.ndarray, FilterInfo]:
         if out.inconclusive[i]:
@@ -125,6 +126,9 @@ class KernelOutput:
     problem: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None
     num_families: int
     obstacle: np.ndarray | None = None
+    record: tuple[np.ndarray, ...] | None = None
+    """With ``run_kernel(..., record=...)``: the record columns ``(scal, flags, ints, ctl, in_range)`` and the number
+    of envs without obstacles (:func:`safety_filter.kernels.sound_entry.decide`)."""
 
 
 def _families(config: FilterConfig) -> np.ndarray:
@@ -139,8 +143,8 @@ def _families(config: FilterConfig) -> np.ndarray:
     return np.array(fams, dtype=np.intp)
 
 
-def _settings(config: FilterConfig, dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``(families, fparams, iparams)`` of the kernel for ``config`` and time step ``dt`` [s].
+def _settings(config: FilterConfig, dt: float) -> tuple[np.ndarray, ...]:
+    """``(families, fparams, iparams, pparams, modes)`` of the kernel for ``config`` and time step ``dt`` [s].
 
     Cached per config (configs are frozen) and time step.
     """
@@ -148,14 +152,20 @@ def _settings(config: FilterConfig, dt: float) -> tuple[np.ndarray, np.ndarray, 
     if cached is not None and cached[0] is config and cached[1] == dt:
         return cached[2]
     fparams, iparams = _params(config, dt)
-    value = (_families(config), fparams, iparams)
+    kpaper = kernels.module("paper")
+    if not barriers.is_zone(config.barrier):
+        scale = kpaper.SCALE_ZERO
+    else:
+        scale = kpaper.SCALE_ONE if config.zone_variant == "relative" else kpaper.SCALE_GIVEN  # barriers.zone_scale
+    pparams = np.array([config.margin, risk_policy(config).default_beta], dtype=float)
+    value = (_families(config), fparams, iparams, pparams, np.array([scale, 0], dtype=np.intp))
     if len(_SETTINGS_CACHE) > 256:
         _SETTINGS_CACHE.clear()
     _SETTINGS_CACHE[id(config)] = (config, dt, value)
     return value
 
 
-_SETTINGS_CACHE: dict[int, tuple[FilterConfig, float, tuple[np.ndarray, np.ndarray, np.ndarray]]] = {}
+_SETTINGS_CACHE: dict[int, tuple[FilterConfig, float, tuple[np.ndarray, ...]]] = {}
 
 
 def _params(config: FilterConfig, dt: float) -> tuple[np.ndarray, np.ndarray]:
@@ -182,38 +192,51 @@ def _params(config: FilterConfig, dt: float) -> tuple[np.ndarray, np.ndarray]:
     return fparams, iparams
 
 
-def run_kernel(sf: StepFilter, data: KernelInput, want_problem: bool = False) -> KernelOutput:
-    """Run :func:`safety_filter.kernels.sound.step` on ``data`` for ``sf``'s config and dynamics."""
+def run_kernel(sf: StepFilter, data: KernelInput, want_problem: bool = False,
+               record: tuple[np.ndarray, np.ndarray] | None = None) -> KernelOutput:
+    """Run :func:`safety_filter.kernels.sound.step` on ``data`` for ``sf``'s config and dynamics.
+
+    Through :func:`safety_filter.kernels.sound_entry.decide`, which also writes the batch's record columns
+    (``KernelOutput.record``) from ``record`` = ``(u_nominal, bias)``, the clipped nominal and the liveness bias,
+    (B, 2) each (None: zeros, the record not read).
+    """
+    kentry = kernels.module("sound_entry")
     ksound = kernels.module("sound")
+    kpaper = kernels.module("paper")
     cfg = sf.config
     robot, obs = data.robot, data.obstacles
     b, rows = data.in_range.shape
     L = data.weights.shape[2]
-    r_safe, scale = data.r_safe, data.scale
-    if r_safe is None:
-        r_safe = barriers.safe_radius(robot[:, 6:7], obs[..., 4], cfg.margin)
-    if scale is None:
-        if barriers.is_zone(cfg.barrier):
+    fams, fparams, iparams, pparams, modes = _settings(cfg, float(sf.dynamics.dt))
+    scale = _NONE
+    if data.scale is not None or modes[kentry.M_SCALE] == kpaper.SCALE_GIVEN:
+        scale = data.scale
+        if scale is None:
             scale = barriers.zone_scale(obs[..., 2:4], cfg.zone_variant, cfg.v_est)
-        else:
-            scale = np.zeros((b, rows))
+        modes = modes.copy()
+        modes[kentry.M_SCALE] = kpaper.SCALE_GIVEN
+    if data.r_safe is not None:
+        modes = modes.copy()
+        modes[kentry.M_R_SAFE] = 1
     maps = sf.dynamics.next_maps(robot[:, 0:2], robot[:, 2:4])
-    count = data.in_range.sum(axis=1)
-    index = np.argsort(~data.in_range, axis=1, kind="stable")
-    fams, fparams, iparams = _settings(cfg, float(sf.dynamics.dt))
     k = fams.shape[0]
     out_f = np.full((b, ksound.NUM_FLOAT_OUTPUTS), np.nan)
     out_i = np.zeros((b, ksound.NUM_INT_OUTPUTS), dtype=np.intp)
-    out_o = np.full((ksound.NUM_OBSTACLE_OUTPUTS, b, rows), np.nan)
+    out_o = np.full((ksound.NUM_OBSTACLE_OUTPUTS + 1, b, rows), np.nan)
     shape = (b, k * rows, L) if want_problem else (1, 1, 1)
     prob = (np.empty(shape), np.empty(shape), np.empty(shape), np.empty(shape[:2]))
+    scal, flags = np.empty((4, b)), np.empty((6, b), dtype=bool)
+    ints, ctl, in_range = np.empty((5, b), dtype=np.int64), np.empty((3, b, 2)), np.empty((b, rows), dtype=bool)
+    u_nominal, bias = record if record is not None else (np.zeros((b, 2)), np.zeros((b, 2)))
     c64 = kernels.kernel_array
-    ksound.step(
-        c64(robot), c64(obs), c64(index), c64(count), c64(data.samples), c64(data.weights), c64(r_safe),
-        c64(scale, dtype=float), c64(per_env(maps.p0, b)), c64(per_env(maps.v0, b)),
-        c64(maps.Bp, dtype=float), c64(maps.Bv, dtype=float),
-        np.concatenate([data.lower, data.upper], axis=1), c64(data.u_target), fams, fparams, iparams, out_f, out_i,
-        out_o, *prob, want_problem,
+    none = kentry.decide(
+        c64(robot, dtype=float), c64(obs, dtype=float), c64(data.in_range, dtype=bool), c64(data.samples, dtype=float),
+        c64(data.weights, dtype=float), _NONE if data.r_safe is None else c64(data.r_safe, dtype=float),
+        c64(scale, dtype=float), c64(per_env(maps.p0, b), dtype=float), c64(per_env(maps.v0, b), dtype=float),
+        c64(maps.Bp, dtype=float), c64(maps.Bv, dtype=float), c64(data.lower, dtype=float),
+        c64(data.upper, dtype=float), c64(data.u_target, dtype=float), c64(u_nominal, dtype=float),
+        c64(bias, dtype=float), fams, fparams, iparams, pparams, modes, out_f, out_i, out_o, *prob, want_problem,
+        scal, flags, ints, ctl, in_range,
     )
     found = out_i[:, ksound.R_FOUND] != 0
     return KernelOutput(
@@ -222,10 +245,14 @@ def run_kernel(sf: StepFilter, data: KernelInput, want_problem: bool = False) ->
         num_solves=out_i[:, ksound.R_SOLVES], certified=out_i[:, ksound.R_CERTIFIED] != 0,
         levels=out_o[ksound.O_LEVELS], caps=out_o[ksound.O_CAPS], cvar=out_o[ksound.O_CVAR], h_k=out_o[ksound.O_H_K],
         delta=out_o[ksound.O_DELTA], rhs=out_o[ksound.O_RHS], cvar_true=out_o[ksound.O_CVAR_TRUE],
-        cvar_dist=out_o[ksound.O_CVAR_DIST], margin=out_o[ksound.O_MARGIN],
-        r_safe=np.where(data.in_range, r_safe, np.nan), problem=prob if want_problem else None, num_families=k,
-        obstacle=out_o,
+        cvar_dist=out_o[ksound.O_CVAR_DIST], margin=out_o[ksound.O_MARGIN], r_safe=out_o[kentry.O_R_SAFE],
+        problem=prob if want_problem else None, num_families=k, obstacle=out_o,
+        record=(scal, flags, ints, ctl, in_range, none) if record is not None else None,
     )
+
+
+_NONE = np.zeros((1, 1))
+"""The kernel's ``r_safe`` / ``scale`` argument where it computes them (never read)."""
 
 
 def env_problem(data: EngineBatch, out: KernelOutput, env: int) -> LinearizedProblem:
@@ -280,30 +307,33 @@ def not_found(sf: StepFilter, model: StepModel, out: KernelOutput, env: int,
 
 def _pack(sf: StepFilter, batch: ParsedBatch, out: KernelOutput, u_target: np.ndarray, bias: np.ndarray,
           lo: np.ndarray, hi: np.ndarray) -> BatchInfo:
-    """The :class:`BatchInfo` of the envs the kernel finished and of the envs without obstacles in range."""
-    b = batch.in_range.shape[0]
-    count = batch.in_range.sum(axis=1)
-    none = count == 0
-    u_nom = batch.u_nominal
-    u_clipped = np.minimum(np.maximum(u_nom, lo), hi)
-    u, found, solves, beta_k, certified = out.u, out.found, out.num_solves, out.beta, out.certified
-    status = _status_names()[np.minimum(np.maximum(out.status, 0), len(_status_names()) - 1)]
-    bb_max = np.fmax.reduce(out.caps, axis=1)  # NaN off range (and on envs without obstacles, replaced below)
-    if none.any():  # envs without obstacles in range: the clipped target, certified
-        u = np.where(none[:, None], np.minimum(np.maximum(u_target, lo), hi), u)
-        found, certified = found | none, certified | none
-        solves, beta_k = np.where(none, 0, solves), np.where(none, sf.risk_policy.default_beta, beta_k)
-        bb_max = np.where(none, float(sf.config.beta_u), bb_max)
-        status[none] = "no_obstacles"
-    certificate = {"certified": certified, "fallback": np.zeros(b, bool), "rhs": out.rhs, "cvar_dist": out.cvar_dist,
-                   "cvar_true": out.cvar_true, "margin": out.margin, "liveness_bias": bias.copy()}
-    return BatchInfo(
-        beta_k=beta_k, beta_bar_u=bb_max, feasible=found, intervened=np.abs(u - u_clipped).max(axis=1) > 1e-9,
-        u_nominal=u_nom.copy(), u_safe=u, status=status, num_solves=solves, solve_time=np.zeros(b),
-        num_in_range=count, in_range=batch.in_range.copy(), h_k=out.h_k, cvar=out.cvar, delta=out.delta,
-        r_safe=out.r_safe, levels=out.levels, beta_bar_u_per_obstacle=out.caps, violation=np.zeros(b),
-        reference=np.zeros(b, bool), extra=certificate,
+    """The :class:`BatchInfo` of the envs the kernel finished and of the envs without obstacles in range.
+
+    Its columns are views of the kernel's outputs (``out.record``, ``out.obstacle``; :func:`run_kernel` with
+    ``record``).
+    """
+    kentry = kernels.module("sound_entry")
+    kpaper = kernels.module("paper")
+    scal, flags, ints, ctl, in_range, none = out.record
+    status = _status_names()[ints[kentry.I_STATUS]]
+    if none:
+        status[ints[kpaper.I_IN_RANGE] == 0] = "no_obstacles"
+    columns = dict(zip(kentry.RECORD_ROWS, out.obstacle, strict=True))
+    certificate = {"certified": flags[kpaper.B_CERTIFIED], "fallback": flags[kpaper.B_FALLBACK],
+                   "rhs": columns["rhs"], "cvar_dist": columns["cvar_dist"], "cvar_true": columns["cvar_true"],
+                   "margin": columns["margin"], "liveness_bias": ctl[kpaper.C_LIVENESS_BIAS]}
+    info = BatchInfo(
+        beta_k=scal[kpaper.S_BETA_K], beta_bar_u=scal[kpaper.S_BETA_BAR_U], feasible=flags[kpaper.B_FEASIBLE],
+        intervened=flags[kpaper.B_INTERVENED], u_nominal=ctl[kpaper.C_U_NOMINAL], u_safe=ctl[kpaper.C_U_SAFE],
+        status=status, num_solves=ints[kpaper.I_SOLVES], solve_time=scal[kpaper.S_SOLVE_TIME],
+        num_in_range=ints[kpaper.I_IN_RANGE], in_range=in_range, h_k=columns["h_k"], cvar=columns["cvar"],
+        delta=columns["delta"], r_safe=columns["r_safe"], levels=columns["levels"],
+        beta_bar_u_per_obstacle=columns["beta_bar_u_per_obstacle"], violation=scal[kpaper.S_VIOLATION],
+        reference=flags[kpaper.B_REFERENCE], extra=certificate,
     )
+    pack_columns(info, (out.obstacle, kentry.RECORD_ROWS), (scal, kpaper.SCALAR_ROWS), (flags[:4], kpaper.FLAG_ROWS),
+                 (ints[:2], kpaper.INT_ROWS), (ctl, kpaper.CONTROL_ROWS))
+    return info
 
 
 @functools.cache

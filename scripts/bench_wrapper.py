@@ -18,10 +18,11 @@ order), "parse" (the compiled engine's input, :func:`safety_filter.engines.singl
 the box, the liveness bias; :meth:`SafetyFilter.prepare` on the reference engine), "engine"
 (:func:`safety_filter.engines.decide_single`: the kernel, its glue, the certification and the ``FilterInfo``), "backup"
 (:func:`safety_filter.backup.apply`) and "info dict" (``info["safety_filter"]``, the wrapper's report); "other"
-is what the wrapper adds beyond those (unit conversion, checks). "kernels" is the part of calibration and engine
-spent inside the compiled step and calibration kernels (``kernels.step.step``, ``kernels.sound.step``,
-``kernels.calibration.update``, timed around each call), so "added" minus "kernels" minus "backup" is the Python
-around them. Kernels are compiled and warmed before timing.
+is what the wrapper adds beyond those (unit conversion, checks). "kernels" is the part of calibration, parse and
+engine spent inside the compiled kernels called from Python (the engines' entries ``kernels.paper.decide`` and
+``kernels.sound_entry.decide``, which run the step kernels ``kernels.step.step`` / ``kernels.sound.step`` and pack the
+record; the parse's checks ``kernels.parse.check_batch``; ``kernels.calibration.update``; timed around each call), so
+"added" minus "kernels" minus "backup" is the Python around them. Kernels are compiled and warmed before timing.
 """
 
 from __future__ import annotations
@@ -39,7 +40,10 @@ from agents import GoToGoal
 from safety_filter import DEFAULT_PRESET, SafetyFilter, SafetyFilterWrapper, backup, engines
 from safety_filter.calibration import CalibrationSettings, Calibrator, calibrate_observation
 from safety_filter.kernels import calibration as kcalibration
+from safety_filter.kernels import paper as kpaper
+from safety_filter.kernels import parse as kparse
 from safety_filter.kernels import sound as ksound
+from safety_filter.kernels import sound_entry as ksound_entry
 from safety_filter.kernels import step as kstep
 from scripts.bench_common import print_table
 
@@ -101,7 +105,8 @@ def replay(env: gym.Env, episodes: Episodes, seed: int) -> np.ndarray:
     return np.array(times)
 
 
-KERNELS = ((kstep, "step"), (ksound, "step"), (kcalibration, "update"))
+KERNELS = ((kstep, "step"), (ksound, "step"), (kpaper, "decide"), (ksound_entry, "decide"), (kparse, "check_batch"),
+           (kcalibration, "update"))
 """The compiled kernels of a filter step the breakdown times: (module, function name)."""
 
 

@@ -1,6 +1,7 @@
 """Compiled (numba) hot path of the filter, and the one switch that decides whether it runs.
 
-The kernels (:mod:`.cvar`, :mod:`.exact`, :mod:`.search`, :mod:`.batch`, :mod:`.step`, :mod:`.sound`) are
+The kernels (:mod:`.cvar`, :mod:`.exact`, :mod:`.search`, :mod:`.batch`, :mod:`.step`, :mod:`.sound`; the engines'
+entries :mod:`.paper` and :mod:`.sound_entry`, the parse's checks :mod:`.parse`) are
 ``@numba.njit(cache=True)`` translations of the pure-numpy reference implementations in :mod:`safety_filter.risk`,
 :mod:`safety_filter.solvers.exact` and :mod:`safety_filter.adaptive`; the tests compare both paths
 on random problems (same feasibility decisions, same controls to 1e-9). They work on the data of a
@@ -166,13 +167,16 @@ def warmup() -> None:
     """Compile (or load from the on-disk cache) every kernel by calling it on tiny inputs."""
     if not NUMBA_AVAILABLE:
         return
-    from . import cvar, exact, search, sound, step
+    from . import cvar, exact, paper, parse, search, sound, sound_entry, step
 
     cvar.warmup()
     exact.warmup()
+    parse.warmup()
     search.warmup()
     step.warmup()
+    paper.warmup()
     sound.warmup()
+    sound_entry.warmup()
 
 
 __all__ = ["COMPILE_NOTICE", "ENV_VAR", "NUMBA_AVAILABLE", "compile_mode", "compiled_default", "expect",
