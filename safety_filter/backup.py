@@ -58,7 +58,11 @@ rollout and first-step check stopped once its verdict is known, the loop stopped
 both. :func:`escape_reference` is the numpy search (the horizon of every candidate, then the first step in
 chunks); ``compiled=False`` on :func:`apply` / :func:`apply_batch` runs it with the reference check. Both choose
 the same control and fill the same fields, to the bit (``tests/test_backup.py``); first-step verdicts within
-:data:`BAND` of the tolerance are decided by the numpy check for that reason.
+:data:`BAND` of the tolerance are decided by the numpy check for that reason. The wide escape likewise:
+:func:`wide_escape_compiled` (:func:`safety_filter.kernels.backup.wide`, one call) and the numpy
+:func:`wide_escape_reference`, the same first controls (:func:`escape_controls`), control and fields
+(``tests/test_backup_escape.py``). In a batch each env that searches makes its own calls. :func:`warm` compiles
+the search kernels ahead (``python -m safety_filter.kernels``).
 """
 
 from __future__ import annotations
@@ -503,7 +507,7 @@ def escape(sf: SafetyFilter, settings: BackupSettings, observation: Mapping[str,
     if done is None:
         done = escape_reference(sf, settings, inputs)
     if settings.escape and not done.passed:
-        return wide_escape(sf, settings, inputs)
+        return wide_escape(sf, settings, inputs, use)
     return done
 
 
@@ -518,32 +522,58 @@ def flee_velocities(dynamics: LinearDynamics, headings: int) -> np.ndarray:
     return np.concatenate([f * float(dynamics.max_speed) * unit for f in FLEE_SPEEDS])
 
 
-def wide_escape(sf: SafetyFilter, settings: BackupSettings, inputs: Search) -> Escape:
-    """The escape of a step where no candidate passes both checks (``backup_escape``; numpy, one env).
+def escape_controls(dynamics: LinearDynamics, settings: BackupSettings,
+                    inputs: Search) -> tuple[np.ndarray, np.ndarray]:
+    """The first controls of :func:`wide_escape`, (G, 2), in the order its ties go by, and its flee targets (E, 2).
 
-    The first controls: the regular candidates, an ``escape_grid`` x ``escape_grid`` grid over the box and the
-    controls that track each flee target (:func:`flee_velocities`) fastest. From each next state the configured
-    backups and every flee target are rolled out against the calibrated prediction sets (:func:`horizon_reference`,
-    the layer's worst-case clearance) over ``escape_steps`` (else the layer's horizon). Executed: among the first
+    The regular candidates (nearest the engine's control first), an ``escape_grid`` x ``escape_grid`` grid over
+    the box and the controls that track each flee target (:func:`flee_velocities`) fastest, clipped to the box.
+    """
+    model, crowd = inputs.model, inputs.crowd
+    lower, upper = np.asarray(model.lower, dtype=float), np.asarray(model.upper, dtype=float)
+    n = settings.escape_grid
+    axes = [np.linspace(lower[i], upper[i], n) for i in range(2)]
+    grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 2)
+    flee = flee_velocities(dynamics, settings.escape_headings)
+    first = np.clip(track(dynamics, np.broadcast_to(crowd.velocity[0], flee.shape), flee), lower, upper)
+    return np.concatenate([inputs.candidates, grid, first]), flee
+
+
+def wide_escape(sf: SafetyFilter, settings: BackupSettings, inputs: Search, compiled: bool | None = None) -> Escape:
+    """The escape of a step where no candidate passes both checks (``backup_escape``; one env).
+
+    The first controls (:func:`escape_controls`): the regular candidates, an ``escape_grid`` x ``escape_grid`` grid
+    over the box and the controls that track each flee target (:func:`flee_velocities`) fastest. From each next
+    state the configured backups and every flee target are rolled out against the calibrated prediction sets (the
+    layer's worst-case clearance) over ``escape_steps`` (else the layer's horizon). Executed: among the first
     controls whose next state is clear of every prediction set (clearance at rollout step 0 positive), the one of
     largest horizon margin (the largest over its rollouts of the smallest clearance); where none is, the one of
     largest clearance at the next state (the contact is put off). Ties go to the first in that order (the regular
     candidates nearest the engine's control first). The report is as :func:`escape_reference`'s where nothing
     passes: ``passed`` False, ``policy`` -1, ``margin`` the executed control's margin over the wider set of
     rollouts, the certificate at the executed control.
+
+    ``compiled``: :func:`wide_escape_compiled` (where it supports the robot model and the families), the numpy
+    reference :func:`wide_escape_reference` (False) or the default of :func:`safety_filter.kernels.use_compiled`
+    (None). Both choose the same control and report the same fields, to the bit (``tests/test_backup_escape.py``).
     """
+    from . import kernels
+
+    done = wide_escape_compiled(sf, settings, inputs) if kernels.use_compiled(compiled) else None
+    return wide_escape_reference(sf, settings, inputs) if done is None else done
+
+
+def _rollout_settings(settings: BackupSettings) -> BackupSettings:
+    """``settings`` with the escape's rollout steps (``escape_steps``, else the layer's ``steps``)."""
+    return dataclasses.replace(settings, steps=settings.escape_steps or settings.steps)
+
+
+def wide_escape_reference(sf: SafetyFilter, settings: BackupSettings, inputs: Search) -> Escape:
+    """The numpy reference of :func:`wide_escape`: every rollout of every first control (:func:`horizon_reference`)."""
     model, families, crowd = inputs.model, inputs.families, inputs.crowd
     scene, barrier, dyn = model.scene, model.barrier, sf.dynamics
-    lower, upper = np.asarray(model.lower, dtype=float), np.asarray(model.upper, dtype=float)
-    n = settings.escape_grid
-    axes = [np.linspace(lower[i], upper[i], n) for i in range(2)]
-    grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 2)
-    flee = flee_velocities(dyn, settings.escape_headings)
-    v = np.broadcast_to(crowd.velocity[0], flee.shape)
-    first = np.clip(track(dyn, v, flee), lower, upper)
-    cand = np.concatenate([inputs.candidates, grid, first])
-    rollout = dataclasses.replace(settings, steps=settings.escape_steps or settings.steps)
-    low = horizon_reference(dyn, crowd, cand[None], rollout, extra=flee)[0]  # (G, K)
+    cand, flee = escape_controls(dyn, settings, inputs)
+    low = horizon_reference(dyn, crowd, cand[None], _rollout_settings(settings), extra=flee)[0]  # (G, K)
     margin = low.max(axis=-1)
     p0 = np.broadcast_to(crowd.position[:, None], (1, cand.shape[0], 2))
     p1, _ = _advance(dyn, p0, np.broadcast_to(crowd.velocity[:, None], p0.shape), cand[None])
@@ -556,6 +586,35 @@ def wide_escape(sf: SafetyFilter, settings: BackupSettings, inputs: Search) -> E
     violation = max(0.0, max(float(np.max(-m)) for m in cert.margins))
     return Escape(u, False, -1, float(margin[i]), bool(cert.certified), cert.cvar_true, cert.cvar_dist,
                   np.min(np.stack(cert.margins), axis=0), violation, scene.index.copy(),
+                  bool(np.max(np.abs(u - model.u_clipped)) > 1e-9))
+
+
+def wide_escape_compiled(sf: SafetyFilter, settings: BackupSettings, inputs: Search) -> Escape | None:
+    """The compiled :func:`wide_escape` (:func:`safety_filter.kernels.backup.wide`), one kernel call.
+
+    The same first controls (:func:`escape_controls`) and rollouts; each rollout stops once it cannot beat the
+    best margin so far, and a first control whose next-state clearance cannot beat it is not rolled out, so the
+    chosen control and its margin are the reference's. The certificate at it comes from the kernel's first-step
+    check, its verdict from the numpy check where the kernel's is within the band :data:`BAND` of the tolerance.
+    None where the kernel does not support the robot model or the families.
+    """
+    from .kernels import backup as kbackup
+
+    arrays = _kernel_inputs(sf, _rollout_settings(settings), inputs)
+    if arrays is None:
+        return None
+    (position, velocity, *crowd), first = arrays
+    model = inputs.model
+    scene = model.scene
+    cand, flee = escape_controls(sf.dynamics, settings, inputs)
+    n = scene.num_obstacles
+    out_i, out_f = np.zeros(2, dtype=np.intp), np.zeros(1)
+    cvar_true, cvar_dist, cert_margin = np.empty(n), np.empty(n), np.empty(n)
+    kbackup.wide(position, velocity, cand, flee, *crowd, *first, out_i, out_f, cvar_true, cvar_dist, cert_margin)
+    u = cand[int(out_i[0])].copy()
+    certified = _verdict(sf, inputs, u, int(out_i[1]))
+    return Escape(u, False, -1, float(out_f[0]), certified, cvar_true, cvar_dist, cert_margin,
+                  max(0.0, float(np.max(-cert_margin))), scene.index.copy(),
                   bool(np.max(np.abs(u - model.u_clipped)) > 1e-9))
 
 
@@ -630,6 +689,45 @@ def _kernel_settings(dynamics: LinearDynamics, settings: BackupSettings) -> tupl
     return settings.codes, hz_i, hz_f
 
 
+def _kernel_inputs(sf: SafetyFilter, settings: BackupSettings, inputs: Search) -> tuple[tuple, tuple] | None:
+    """The arrays :func:`safety_filter.kernels.backup.search` and ``wide`` read, but the candidates.
+
+    Returns ``(crowd, check)``: the robot state, the crowd and the horizon settings of ``settings``
+    (``position, velocity, ov, center, r_safe, reach, codes, headings, hz_i, hz_f``), and the first-step check's
+    inputs (``fam_i, fam_f, cert_f, smp, w, r2, scale, p0, v0, bp, bv, c, row_levels, declared``); None where the
+    kernels do not support the robot model or the families.
+    """
+    model, families, crowd = inputs.model, inputs.families, inputs.crowd
+    scene, barrier = model.scene, model.barrier
+    encoded = _kernel_families(families, float(barrier.kappa), float(sf.config.certify_tol))
+    if encoded is None or type(sf.dynamics) not in (DoubleIntegrator, SingleIntegrator):
+        return None
+    n = scene.num_obstacles
+    scale = np.broadcast_to(np.asarray(barrier.scale, dtype=float), (n,)).copy()
+    maps = sf.dynamics.next_maps(scene.position, scene.velocity)
+    codes, hz_i, hz_f = _kernel_settings(sf.dynamics, settings)
+    f64 = functools.partial(np.ascontiguousarray, dtype=float)
+    r_safe = np.asarray(barrier.r_safe, dtype=float)
+    state = (f64(scene.position), f64(scene.velocity), f64(crowd.obstacle_velocity[0]), f64(crowd.center[0]),
+             f64(crowd.r_safe[0]), f64(crowd.reach[0]), codes, _HEADINGS, hz_i, hz_f)  # contiguous: one signature
+    first = (*encoded, f64(scene.samples), f64(scene.weights), r_safe ** 2, scale, f64(maps.p0), f64(maps.v0),
+             f64(maps.Bp), f64(maps.Bv), np.concatenate([f.rhs for f in families]).astype(float),
+             np.concatenate([f.levels for f in families]), f64(families[0].levels))
+    return state, first
+
+
+def _verdict(sf: SafetyFilter, inputs: Search, u: np.ndarray, verdict: int) -> bool:
+    """The certificate's verdict at ``u`` from a kernel's: the numpy check's where the kernel left it undecided."""
+    from .kernels import backup as kbackup
+
+    if verdict != kbackup.UNDECIDED:
+        return verdict == kbackup.PASS
+    model, families = inputs.model, inputs.families
+    scene = model.scene
+    return bool(certify(model.barrier, families, scene, sf.dynamics, u, scene.samples, scene.weights,
+                        families[0].levels, sf.config.certify_tol).certified)
+
+
 def escape_compiled(sf: SafetyFilter, settings: BackupSettings, inputs: Search) -> Escape | None:
     """The compiled search of :func:`escape` (:func:`safety_filter.kernels.backup.search`), one kernel call.
 
@@ -641,43 +739,28 @@ def escape_compiled(sf: SafetyFilter, settings: BackupSettings, inputs: Search) 
     """
     from .kernels import backup as kbackup
 
-    model, families, crowd, cand = inputs.model, inputs.families, inputs.crowd, inputs.candidates
-    scene, barrier = model.scene, model.barrier
-    encoded = _kernel_families(families, float(barrier.kappa), float(sf.config.certify_tol))
-    if encoded is None or type(sf.dynamics) not in (DoubleIntegrator, SingleIntegrator):
+    arrays = _kernel_inputs(sf, settings, inputs)
+    if arrays is None:
         return None
-    fam_i, fam_f, cert_f = encoded
+    (position, velocity, *crowd), first = arrays
+    model, families, cand = inputs.model, inputs.families, inputs.candidates
+    scene, barrier = model.scene, model.barrier
     n, g = scene.num_obstacles, cand.shape[0]
-    scale = np.broadcast_to(np.asarray(barrier.scale, dtype=float), (n,)).copy()
-    maps = sf.dynamics.next_maps(scene.position, scene.velocity)
-    codes, hz_i, hz_f = _kernel_settings(sf.dynamics, settings)
-    c64 = np.ascontiguousarray
     decided = np.full(g, -1, dtype=np.int8)
     cand_margin, cand_policy = np.empty(g), np.empty(g, dtype=np.intp)
     out_i, out_f = np.zeros(5, dtype=np.intp), np.zeros(1)
     cvar_true, cvar_dist, cert_margin = np.empty(n), np.empty(n), np.empty(n)
-    r_safe = np.asarray(barrier.r_safe, dtype=float)
-    levels = families[0].levels
-    f64 = functools.partial(c64, dtype=float)
-    args = (f64(scene.position), f64(scene.velocity), c64(cand), crowd.obstacle_velocity[0], crowd.center[0],
-            crowd.r_safe[0], crowd.reach[0], codes, _HEADINGS, hz_i, hz_f, fam_i, fam_f, cert_f, f64(scene.samples),
-            f64(scene.weights), r_safe ** 2, scale, f64(maps.p0), f64(maps.v0), f64(maps.Bp), f64(maps.Bv),
-            np.concatenate([f.rhs for f in families]).astype(float), np.concatenate([f.levels for f in families]),
-            f64(levels), decided)
+    args = (position, velocity, np.ascontiguousarray(cand), *crowd, *first, decided)
     start = 0
     while True:
         kbackup.search(*args, start, cand_margin, cand_policy, out_i, out_f, cvar_true, cvar_dist, cert_margin)
         start = int(out_i[kbackup.SO_UNDECIDED])
         if start < 0:
             break
-        decided[start] = _first_step_ok(sf, scene, barrier, families, levels, cand[start:start + 1])[0]
+        decided[start] = _first_step_ok(sf, scene, barrier, families, families[0].levels, cand[start:start + 1])[0]
     i = int(out_i[kbackup.SO_CHOSEN])
     u = cand[i].copy()
-    verdict = int(out_i[kbackup.SO_CERTIFIED])
-    certified = verdict == kbackup.PASS
-    if verdict == kbackup.UNDECIDED:
-        certified = certify(barrier, families, scene, sf.dynamics, u, scene.samples, scene.weights, levels,
-                            sf.config.certify_tol).certified
+    certified = _verdict(sf, inputs, u, int(out_i[kbackup.SO_CERTIFIED]))
     return Escape(u, bool(out_i[kbackup.SO_FOUND]) and certified, int(out_i[kbackup.SO_POLICY]), float(out_f[0]),
                   bool(certified), cvar_true, cvar_dist, cert_margin, max(0.0, float(np.max(-cert_margin))),
                   scene.index.copy(), bool(np.max(np.abs(u - model.u_clipped)) > 1e-9))
@@ -713,6 +796,26 @@ def check(sf: SafetyFilter, settings: BackupSettings, robot: np.ndarray, obstacl
     crowd = Crowd.from_arrays(robot, obstacles, samples, weights, r_safe, in_range, settings.risk)
     hz = horizon(sf.dynamics, crowd, u[:, None], settings)
     return hz.margin[:, 0], hz.policy[:, 0]
+
+
+def warm(sf: SafetyFilter) -> None:
+    """Compile (or load from the cache) the layer's search kernels, regular and wide, on a one-obstacle step.
+
+    The search and the wide escape run only on the hard steps, which a few warm-up steps may not reach; their
+    kernels' argument types do not depend on the scene nor on the robot model. Nothing without ``backup``.
+    """
+    settings = settings_of(sf)
+    if settings is None:
+        return
+    samples = np.array([[[1.0, 0.0], [1.0, 0.05]]])
+    observation = {"robot": np.array([0.0, 0.0, 0.5, 0.0, 5.0, 0.0, 0.3]), "obstacles": np.array([[1.05, 0.0, -0.5,
+                   0.0, 0.3]]), "obstacle_mask": np.ones(1), "prediction_samples": samples,
+                   "prediction_weights": np.full((1, 2), 0.5)}
+    u = np.zeros(2)
+    inputs = search_inputs(sf, settings, observation, u, u, 0.5, np.full(1, 0.5), compiled=True)
+    escape_compiled(sf, settings, inputs)
+    if settings.escape:
+        wide_escape_compiled(sf, settings, inputs)
 
 
 _SETTINGS: dict[int, tuple[Any, float, BackupSettings]] = {}

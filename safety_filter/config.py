@@ -25,18 +25,20 @@ preset                                  barrier    risk        notes
                                        zone                    calibration of the prediction samples
                                                                (alpha = 0.01, a bank of five rates;
                                                                :mod:`safety_filter.calibration`)
-``"Proposed (backup)"``                 closing    adaptive    the default: "Proposed (calibrated)" with
-                                       zone                    the certified backup horizon
-                                                               (:mod:`safety_filter.backup`)
-``"Proposed (backup, escape)"``         closing    adaptive    "Proposed (backup)" with the wider escape
-                                       zone                    search on steps no candidate passes
-                                                               (``backup_escape``)
+``"Proposed (backup)"``                 closing    adaptive    "Proposed (calibrated)" with the certified
+                                       zone                    backup horizon (:mod:`safety_filter.backup`)
+``"Proposed (backup, escape)"``         closing    adaptive    the default: "Proposed (backup)" with the
+                                       zone                    wider escape search on steps no candidate
+                                                               passes (``backup_escape``)
 ======================================  =========  ==========  =======================================
 
 ``"Proposed (calibrated)"`` is ``"Proposed (sound)"`` with the online calibration of :mod:`safety_filter.calibration`;
-``"Proposed (backup)"``, the default (:data:`DEFAULT_PRESET`), adds the certified backup horizon of
-:mod:`safety_filter.backup` to it (horizon 1.5 s, every backup policy, a clearance reserve of 0.2 m; chosen on
-development configurations, sweeps/dev_backup_variants.toml; docs/PROTOCOL.md section 2d).
+``"Proposed (backup)"`` adds the certified backup horizon of :mod:`safety_filter.backup` to it (horizon 1.5 s, every
+backup policy, a clearance reserve of 0.2 m; chosen on development configurations, sweeps/dev_backup_variants.toml;
+docs/PROTOCOL.md section 2d). ``"Proposed (backup, escape)"``, the default (:data:`DEFAULT_PRESET`), adds the wider
+escape search (:func:`safety_filter.backup.wide_escape`, compiled) on the steps where no candidate passes both
+checks; ``"Proposed (backup)"``, the default before it, stays as it was (the tables recorded under it keep their
+meaning).
 """
 
 from __future__ import annotations
@@ -511,7 +513,7 @@ PRESETS["Proposed (backup)"] = PRESETS["Proposed (calibrated)"].replace(backup=T
 PRESETS["Proposed (backup, escape)"] = PRESETS["Proposed (backup)"].replace(backup_escape=True)
 """The methods of the paper's Tables I and II, by name, and the sound preset (:mod:`safety_filter.sound`)."""
 
-DEFAULT_PRESET = "Proposed (backup)"
+DEFAULT_PRESET = "Proposed (backup, escape)"
 """The preset every wrapper and :class:`safety_filter.SafetyFilter` uses when none is named (one default)."""
 
 

@@ -319,7 +319,7 @@ class _Dyn:
 
 
 def crowd_observations(num_obstacles, steps, seed, **env_options):
-    """Observations and go-to-goal controls of seeded episodes behind the default preset (reset on termination)."""
+    """Observations and go-to-goal controls of seeded episodes behind "Proposed (backup)" (reset on termination)."""
     import gymnasium as gym
 
     import crowd_gym  # noqa: F401  (registers the env)
@@ -438,14 +438,17 @@ def _run(sf, observations, controls, batch):
     return out
 
 
-@pytest.mark.parametrize("batch", [None, 64, 5])
-def test_layer_compiled_equals_reference(crowd_runs, monkeypatch, batch):
-    """The default preset's controls and records are those of the reference layer, single steps and batches."""
+@pytest.mark.parametrize(("batch", "preset"), [(None, "Proposed (backup)"), (64, "Proposed (backup)"),
+                                               (5, "Proposed (backup)"), (None, "Proposed (backup, escape)"),
+                                               (5, "Proposed (backup, escape)")])
+def test_layer_compiled_equals_reference(crowd_runs, monkeypatch, batch, preset):
+    """The backup presets' controls and records are those of the reference layer (the numpy check, search and wide
+    escape), single steps and batches."""
     runs = [(env, obs, u) for env, obs, u in crowd_runs] + [(None, *random_runs(17))]
     replaced = 0
     for env, observations, controls in runs:
         def make(env=env):
-            return SafetyFilter("Proposed (backup)") if env is None else SafetyFilter.for_env(env, "Proposed (backup)")
+            return SafetyFilter(preset) if env is None else SafetyFilter.for_env(env, preset)
 
         got = _run(make(), observations, controls, batch)
         with monkeypatch.context() as m:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from safety_filter import PRESETS, SafetyFilter
+from safety_filter import DEFAULT_PRESET, PRESETS, DoubleIntegrator, SafetyFilter, SingleIntegrator, backup
 
 DT = 0.1
 R_SAFE = 0.6  # robot radius 0.3 + obstacle radius 0.3
@@ -106,6 +106,8 @@ def test_batch_equals_single_with_escape():
 
 def test_preset_and_defaults():
     assert PRESETS["Proposed (backup, escape)"] == PRESETS["Proposed (backup)"].replace(backup_escape=True)
+    assert DEFAULT_PRESET == "Proposed (backup, escape)"  # the default runs the escape; "Proposed (backup)" is pinned
+    assert PRESETS["Proposed (backup)"] == PRESETS["Proposed (calibrated)"].replace(backup=True, backup_clearance=0.2)
     for name, cfg in PRESETS.items():
         assert cfg.backup_escape == (name == "Proposed (backup, escape)")
 
@@ -122,3 +124,161 @@ def test_bad_escape_settings_name_the_field(field, value):
 def test_escape_needs_the_layer():
     with pytest.raises(ValueError, match="FilterConfig.backup_escape "):
         PRESETS["Proposed (sound)"].replace(backup_escape=True)
+
+
+# ------------------------------------------------------------------ the compiled wide escape = the numpy reference
+def same(a, b) -> bool:
+    """Exactly equal: arrays (NaN equal to NaN), floats, everything else by ``==`` and type."""
+    if isinstance(a, np.ndarray) or isinstance(b, np.ndarray):
+        a, b = np.asarray(a), np.asarray(b)
+        return a.shape == b.shape and np.array_equal(a, b, equal_nan=a.dtype.kind == "f")
+    return type(a) is type(b) and a == b
+
+
+def closing_scene(rng, n, robot_v):
+    """``n`` obstacles around the robot, each heading for it (a closing crowd: the regular search often fails)."""
+    obstacles = []
+    for _ in range(n):
+        ang, dist = rng.uniform(0, 2 * np.pi), rng.uniform(0.7, 1.8)
+        p = dist * np.array([np.cos(ang), np.sin(ang)])
+        aim = -p / dist + rng.normal(0.0, 0.25, 2)
+        obstacles.append((tuple(p), tuple(aim * rng.uniform(0.3, 1.3))))
+    return observation(robot_v, obstacles)
+
+
+def recorded_searches(sf, scenes):
+    """The arguments of every search the layer runs on the scenes (observation, nominal, engine control, ...)."""
+    calls = []
+    original = backup.escape
+
+    def record(*args, **kwargs):
+        calls.append(args[2:7])
+        return original(*args, **kwargs)
+
+    backup.escape = record
+    try:
+        for obs, nominal in scenes:
+            sf.reset()
+            sf.filter(obs, nominal)
+    finally:
+        backup.escape = original
+    return calls
+
+
+def random_scenes(seed, count, max_speed):
+    rng = np.random.default_rng(seed)
+    scenes = [(observation(SCENE_V, SCENE), SCENE_NOMINAL)]
+    for _ in range(count):
+        obs = closing_scene(rng, int(rng.integers(3, 9)), tuple(rng.uniform(-0.8, 0.8, 2) * max_speed))
+        scenes.append((obs, rng.uniform(-3, 3, 2)))
+    return scenes
+
+
+ESCAPE_SETTINGS = [
+    {},
+    {"backup_escape_grid": 2, "backup_escape_headings": 4, "backup_escape_horizon": 0.5},
+    {"backup_escape_grid": 7, "backup_escape_headings": 13, "backup_escape_horizon": 2.5},
+    {"backup_escape_grid": 16, "backup_escape_headings": 40, "backup_policies": ("brake", "gap"),
+     "backup_risk": "mean", "backup_clearance": 0.1, "backup_horizon": 1.0},
+]
+
+
+@pytest.mark.parametrize("robot", ["double", "holonomic"])
+@pytest.mark.parametrize("overrides", ESCAPE_SETTINGS, ids=lambda o: ",".join(map(str, o.values())) or "default")
+def test_wide_escape_compiled_equals_reference(robot, overrides, monkeypatch):
+    """On every search of random closing crowds (and the constructed scene), the compiled wide escape chooses the
+    reference's control and reports the same fields, to the bit; also where every certificate verdict is left to the
+    numpy check (a band wider than any margin)."""
+    dyn = DoubleIntegrator() if robot == "double" else SingleIntegrator()
+    sf = SafetyFilter(BASE.replace(backup_escape=True, **overrides), dyn)
+    settings = backup.settings_of(sf)
+    count = needed = 0
+    for args in recorded_searches(sf, random_scenes(len(overrides) + 7, 40, dyn.max_speed)):
+        inputs = backup.search_inputs(sf, settings, *args, compiled=True)
+        np.testing.assert_array_equal(inputs.candidates, backup.search_inputs(sf, settings, *args).candidates)
+        want = backup.wide_escape_reference(sf, settings, inputs)
+        got = backup.wide_escape_compiled(sf, settings, inputs)
+        assert got is not None
+        for name in want.__dataclass_fields__:
+            assert same(getattr(got, name), getattr(want, name)), name
+        with monkeypatch.context() as m:
+            m.setattr(backup, "BAND", 1e6)
+            banded = backup.wide_escape_compiled(sf, settings, inputs)
+        for name in want.__dataclass_fields__:
+            assert same(getattr(banded, name), getattr(want, name)), name
+        count += 1
+        needed += not backup.escape_compiled(sf, settings, inputs).passed
+    assert count >= 10 and needed >= 5  # the escape runs where the regular search fails: at least those
+
+
+def test_wide_escape_reference_where_the_kernel_does_not_serve(monkeypatch):
+    """Families without a compiled case: the compiled path declines and the dispatch runs the reference."""
+    sf = SafetyFilter(BASE.replace(backup_escape=True))
+    settings = backup.settings_of(sf)
+    args = recorded_searches(sf, [(observation(SCENE_V, SCENE), SCENE_NOMINAL)])[0]
+    inputs = backup.search_inputs(sf, settings, *args, compiled=True)
+    want = backup.wide_escape_reference(sf, settings, inputs)
+    monkeypatch.setattr(backup, "_kernel_families", lambda *a: None)
+    assert backup.wide_escape_compiled(sf, settings, inputs) is None
+    got = backup.wide_escape(sf, settings, inputs, compiled=True)
+    for name in want.__dataclass_fields__:
+        assert same(getattr(got, name), getattr(want, name)), name
+
+
+def test_wide_escape_ties_go_to_the_first_candidate():
+    """Repeated first controls (the regular candidates, the grid and the flee controls share the box's corners):
+    the chosen index is the first of largest margin, as the reference's argmax."""
+    from safety_filter.kernels import backup as kbackup
+
+    sf = SafetyFilter(BASE.replace(backup_escape=True))
+    settings = backup.settings_of(sf)
+    args = recorded_searches(sf, [(observation(SCENE_V, SCENE), SCENE_NOMINAL)])[0]
+    inputs = backup.search_inputs(sf, settings, *args, compiled=True)
+    cand, flee = backup.escape_controls(sf.dynamics, settings, inputs)
+    (position, velocity, *crowd), first = backup._kernel_inputs(sf, backup._rollout_settings(settings), inputs)
+    n = inputs.model.scene.num_obstacles
+    for doubled in (cand, np.concatenate([cand, cand]), np.concatenate([cand[::-1], cand])):
+        out_i, out_f = np.zeros(2, dtype=np.intp), np.zeros(1)
+        kbackup.wide(position, velocity, np.ascontiguousarray(doubled), flee, *crowd, *first, out_i, out_f,
+                     np.empty(n), np.empty(n), np.empty(n))
+        low = backup.horizon_reference(sf.dynamics, inputs.crowd, doubled[None], settings, extra=flee)[0]
+        margin = low.max(axis=-1)
+        assert out_i[0] == int(np.argmax(margin)) and out_f[0] == margin.max()
+
+
+def test_clearest_first_is_the_stable_descending_order():
+    from safety_filter.kernels import backup as kbackup
+
+    rng = np.random.default_rng(5)
+    for n in (1, 2, 3, 7, 64, 258, 1000):
+        for trial in range(6):
+            key = rng.integers(0, 4, n).astype(float) if trial % 2 else rng.normal(size=n)
+            np.testing.assert_array_equal(kbackup._clearest_first(key), np.argsort(-key, kind="mergesort"))
+
+
+def test_warm_compiles_the_signatures_the_layer_calls(monkeypatch):
+    """``backup.warm`` (run by ``python -m safety_filter.kernels``) calls the searches with the argument types of real
+    hard steps (one and six obstacles in range): no later compile."""
+    import numba
+
+    from safety_filter.kernels import backup as kbackup
+
+    seen = {"search": set(), "wide": set()}
+
+    def recorder(name, inner):
+        def record(*args):
+            seen[name].add(tuple(str(numba.typeof(a)) for a in args))
+            return inner(*args)
+
+        return record
+
+    for name in seen:
+        monkeypatch.setattr(kbackup, name, recorder(name, getattr(kbackup, name)))
+    sf = SafetyFilter(BASE.replace(backup_escape=True, backup_clearance=0.2))
+    backup.warm(sf)
+    warmed = {name: set(types) for name, types in seen.items()}
+    assert all(len(types) == 1 for types in warmed.values())
+    _, info = sf.filter(observation(SCENE_V, SCENE), SCENE_NOMINAL)
+    assert info.backup_replaced and info.fallback  # the wide escape ran
+    sf.filter(observation((0.0, 0.0), [((0.7, 0.0), (-1.5, 0.0))]), np.array([3.0, 0.0]))
+    assert seen == warmed

@@ -326,7 +326,7 @@ def test_the_unicycle_preset_and_its_sweep():
     models = sorted((s.env_config()["robot"], s.env_config()["unicycle_box"], s.env_config()["unicycle_anchor"])
                     for s in specs)
     assert models == [("unicycle", "heading", "body"), ("unicycle", "square", "lookahead")]  # the default, the former
-    assert list(sweep.methods) == [DEFAULT_PRESET]
+    assert list(sweep.methods) == ["Proposed (backup)"]  # the default when its records were made (kept)
 
 
 def test_orca_drives_the_unicycle_with_actions_inside_its_box():

@@ -51,7 +51,7 @@ def warm_config(config: Any, steps: int = WARM_STEPS) -> float:
     import numpy as np
 
     import crowd_gym
-    from safety_filter import SafetyFilterWrapper, risk
+    from safety_filter import SafetyFilter, SafetyFilterWrapper, backup, risk
 
     start = time.perf_counter()
     background.fingerprint()  # of the sources as they are now, as the process that waits for the stamp saw them
@@ -67,6 +67,7 @@ def warm_config(config: Any, steps: int = WARM_STEPS) -> float:
         env.safety_filter.filter_batch(pair, np.zeros((2, 2)))  # the batch path of the vector wrappers
         env.close()
         risk.cvar(np.zeros((1, 2)), np.full((1, 2), 0.5), 0.5)  # the CVaR of the fallback and the certificates
+        backup.warm(SafetyFilter(config))  # the backup layer's searches (hard steps only), where it is on
         seconds = time.perf_counter() - start
         background.write_stamps([config, *configs], seconds)
     return seconds

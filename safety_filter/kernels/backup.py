@@ -14,6 +14,10 @@
   the first failing row); the loop stops at the first candidate passing both. A verdict within a relative band of
   the tolerance goes back to the caller, who decides it on the numpy check: the chosen control is the numpy
   search's whatever the last bits of either arithmetic.
+* :func:`wide`: the wide escape of :func:`safety_filter.backup.wide_escape` for one env: the rollouts of the
+  backups and the flee targets from every first control, each stopped once it cannot beat the best margin so far,
+  the first controls clearest next state first (a margin never exceeds the next state's clearance), then the
+  certificate at the chosen one (:func:`_first_step`): the reference's control and margin, to the bit.
 """
 
 from __future__ import annotations
@@ -548,3 +552,152 @@ def check(robot, obstacles, samples, weights, active, r_safe, worst, controls, p
         out_margin[b], out_policy[b] = _margin(robot[b, 0], robot[b, 1], robot[b, 2], robot[b, 3], controls[b, 0],
                                                controls[b, 1], floor, ov, center, r_out, reach, active[b], policies,
                                                headings, hz_i, hz_f, tx, ty)
+
+
+@numba.njit(cache=True)
+def _wide_margin(p1x, p1y, v1x, v1y, floor, cap, flee, ov, center, r_safe, reach, active, policies, headings, hz_i,
+                 hz_f, tx, ty):
+    """The margin of a next state over the backups and the fixed targets ``flee`` (E, 2) [m/s], above ``floor``.
+
+    The largest over the rollouts (the backups' targets from the next state, then each row of ``flee``) of the
+    smallest clearance, exact where it exceeds ``floor``; otherwise some value ``<= floor`` (each rollout stops
+    once it cannot beat the best so far). ``cap``: the next state's clearance, which no rollout exceeds (the
+    rollouts stop once one reaches it). ``tx``, ``ty``: (K,) scratch.
+    """
+    steps, accel = hz_i[HZ_STEPS], hz_i[HZ_ACCEL] != 0
+    dt, max_accel, max_speed = hz_f[HZ_DT], hz_f[HZ_MAX_ACCEL], hz_f[HZ_MAX_SPEED]
+    _targets(p1x, p1y, v1x, v1y, ov, center, r_safe, active, policies, headings, steps * dt, max_speed,
+             hz_f[HZ_GAP_RANGE], tx, ty)
+    k_count = policies.shape[0]
+    best = floor
+    for k in range(k_count + flee.shape[0]):
+        gx, gy = (tx[k], ty[k]) if k < k_count else (flee[k - k_count, 0], flee[k - k_count, 1])
+        best = max(best, _rollout(p1x, p1y, v1x, v1y, gx, gy, best, steps, dt, accel, max_accel, max_speed, ov,
+                                  center, reach, active))
+        if best >= cap:
+            break
+    return best
+
+
+@numba.njit(cache=True)
+def _clearest_first(key):
+    """The indices of ``key`` (G,) largest first, ties by index (NaN as -inf): a stable bottom-up merge sort.
+
+    Written out rather than ``np.argsort(kind="mergesort")``, whose generic implementation takes most of this
+    module's compile time where it is inlined.
+    """
+    n = key.shape[0]
+    k = np.empty(n)
+    for g in range(n):
+        k[g] = key[g] if key[g] == key[g] else -np.inf
+    a, b = np.arange(n), np.empty(n, dtype=np.intp)
+    width = 1
+    while width < n:
+        for lo in range(0, n, 2 * width):
+            mid, hi = min(lo + width, n), min(lo + 2 * width, n)
+            i, j = lo, mid
+            for m in range(lo, hi):
+                if j < hi and (i >= mid or k[a[j]] > k[a[i]]):
+                    b[m] = a[j]
+                    j += 1
+                else:
+                    b[m] = a[i]
+                    i += 1
+        a, b = b, a
+        width *= 2
+    return a
+
+
+@numba.njit(cache=True)
+def _repeats(cand, order, block, i):
+    """Whether candidate ``order[i]`` repeats one of ``order[block:i]`` (earlier ones: the same margin, which wins)."""
+    g = order[i]
+    for h in order[block:i]:
+        if cand[h, 0] == cand[g, 0] and cand[h, 1] == cand[g, 1]:
+            return True
+    return False
+
+
+@numba.njit(cache=True)
+def wide(position, velocity, cand, flee, ov, center, r_safe, reach, policies, headings, hz_i, hz_f, fam_i, fam_f,
+         cert_f, smp, w, r2, scale, p0, v0, bp, bv, c, row_levels, declared, out_i, out_f, cvar_true, cvar_dist,
+         margin):
+    """The wider escape of one env (:func:`safety_filter.backup.wide_escape`): the chosen first control.
+
+    Among the candidates whose next state is clear of every prediction set (clearance at rollout step 0 above 0),
+    the first of largest margin over the backups and the ``flee`` targets (:func:`_wide_margin`; a candidate whose
+    next-state clearance cannot beat the best so far is skipped: its margin is at most that clearance); where none
+    is clear, the first of largest next-state clearance and its whole margin. Then the certificate at the chosen
+    control (:func:`_first_step`, no hint): its values to ``cvar_true``, ``cvar_dist``, ``margin`` (n,), its verdict
+    to ``out_i[1]`` (an :data:`UNDECIDED` one is the caller's to decide).
+
+    Args:
+        position: (2,) robot position [m].
+        velocity: (2,) robot velocity [m/s].
+        cand: (G, 2) first controls, in the order the reference's ties go by.
+        flee: (E, 2) the flee targets [m/s].
+        ov: (n, 2) the in-range rows' velocities [m/s].
+        center: (n, 2) their sample means [m].
+        r_safe: (n,) their safe radii [m].
+        reach: (n,) the safe radii plus the samples' spread [m].
+        policies: (K,) policy codes.
+        headings: (H,) headings of the gap policy [rad].
+        hz_i: (2,) ``HZ_*`` integer settings, ``HZ_STEPS`` the escape's rollout steps.
+        hz_f: (5,) ``HZ_*`` float settings.
+        fam_i: (F, 2) the families' ``FI_*`` columns.
+        fam_f: (F, 3) their ``FF_*`` columns.
+        cert_f: (3,) ``CF_*`` settings.
+        smp: (n, L, 2) samples at k+1 [m].
+        w: (n, L) their weights.
+        r2: (n,) squared safe radii [m^2].
+        scale: (n,) zone scales.
+        p0: (2,) next position at u = 0 [m].
+        v0: (2,) next velocity at u = 0 [m/s].
+        bp: (2, 2) ``d p_{k+1} / du``.
+        bv: (2, 2) ``d v_{k+1} / du``.
+        c: (F n,) right-hand sides of the stacked families.
+        row_levels: (F n,) their levels.
+        declared: (n,) the declared levels.
+        out_i: (2,) output: the chosen candidate, its certificate's verdict.
+        out_f: (1,) output: its margin [m].
+        cvar_true: (n,) output: the certificate's CVaR of the first family at the chosen control.
+        cvar_dist: (n,) output: its contact CVaR at the declared levels.
+        margin: (n,) output: its margins, the smallest over the families.
+    """
+    accel, dt = hz_i[HZ_ACCEL] != 0, hz_f[HZ_DT]
+    g_count = cand.shape[0]
+    active = np.ones(declared.shape[0], dtype=np.bool_)
+    tx, ty = np.empty(policies.shape[0]), np.empty(policies.shape[0])
+    state, clear = np.empty((g_count, 4)), np.empty(g_count)
+    near = 0
+    for g in range(g_count):
+        p1x, p1y, v1x, v1y = _advance(position[0], position[1], velocity[0], velocity[1], cand[g, 0], cand[g, 1],
+                                      accel, dt)
+        state[g, 0], state[g, 1], state[g, 2], state[g, 3] = p1x, p1y, v1x, v1y
+        clear[g] = _clearance(p1x, p1y, np.intp(0), dt, ov, center, reach, active)
+        if clear[g] > clear[near]:
+            near = g
+    # branch and bound: the clearest next states first (a margin never exceeds its next state's clearance); ties in
+    # the margin go to the first candidate, as the reference's argmax
+    order = _clearest_first(clear)
+    pick, best, block = -1, -np.inf, 0
+    for i in range(g_count):
+        g = order[i]
+        if not (clear[g] > 0.0 and clear[g] >= best):
+            break
+        if clear[g] != clear[order[block]]:
+            block = i
+        if (pick >= 0 and clear[g] == best and g > pick) or _repeats(cand, order, block, i):
+            continue
+        floor = best if pick < 0 or g > pick else np.nextafter(best, -np.inf)
+        m = _wide_margin(state[g, 0], state[g, 1], state[g, 2], state[g, 3], floor, clear[g], flee, ov, center,
+                         r_safe, reach, active, policies, headings, hz_i, hz_f, tx, ty)
+        if m > floor:
+            pick, best = g, m
+    if pick < 0:  # no next state clear: the clearest one (the contact put off), its whole margin
+        pick = near
+        best = _wide_margin(state[pick, 0], state[pick, 1], state[pick, 2], state[pick, 3], -np.inf, np.inf, flee, ov,
+                            center, r_safe, reach, active, policies, headings, hz_i, hz_f, tx, ty)
+    out_i[0], out_f[0] = pick, best
+    out_i[1] = _first_step(cand[pick, 0], cand[pick, 1], fam_i, fam_f, cert_f, smp, w, ov, r2, scale, p0, v0, bp, bv,
+                           c, row_levels, declared, None, cvar_true, cvar_dist, margin)
