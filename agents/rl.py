@@ -39,6 +39,7 @@ SHIPPED: dict[str, str] = {
     "crowdnav-filter-trained": "crowdnav_filter_trained",
     "crowdnav-holonomic-sound-trained": "crowdnav_holonomic_sound",
     "crowdnav++-holonomic-sound-trained": "crowdnav_pp_holonomic_sound",
+    "crowdnav-diffcvar": "crowdnav_diffcvar",
 }
 """Shipped policy name -> file stem in ``agents/weights`` (``<stem>.zip`` + ``<stem>.json``).
 
@@ -48,7 +49,9 @@ SHIPPED: dict[str, str] = {
 "crowdnav-filter-trained": double integrator, "crowdnav" fine-tuned with the Proposed filter (adaptive
 beta) in the training loop (``docs/results/learned_risk.md``); "crowdnav-holonomic-sound-trained" /
 "crowdnav++-holonomic-sound-trained": the holonomic policies fine-tuned at sigma = 0.05 with the
-"Proposed (sound)" filter in the training loop (``docs/results/rl_holonomic.md``)."""
+"Proposed (sound)" filter in the training loop (``docs/results/rl_holonomic.md``); "crowdnav-diffcvar":
+"crowdnav-holonomic" fine-tuned on the env preset "diffcvar" with "Proposed (backup)" in the training loop
+(``docs/results/diffcvar.md``; the json's ``command`` regenerates it)."""
 
 
 class SB3Policy:

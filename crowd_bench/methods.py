@@ -32,7 +32,7 @@ RISK_POLICIES: dict[str, str] = {
 }
 """Learned-risk policy name -> file stem of its shipped weights in ``agents/weights``."""
 RL_POLICIES = ("crowdnav", "crowdnav++", "crowdnav-holonomic", "crowdnav++-holonomic", "crowdnav-filter-trained",
-               "crowdnav-holonomic-sound-trained", "crowdnav++-holonomic-sound-trained")
+               "crowdnav-holonomic-sound-trained", "crowdnav++-holonomic-sound-trained", "crowdnav-diffcvar")
 POLICIES = ("nominal", "orca", *RL_POLICIES, *RISK_POLICIES)
 HOLONOMIC_RL_ENV = (("max_speed", 1.5),)
 """Env overrides the shipped holonomic RL policies were trained with (their json's ``env``)."""
@@ -236,6 +236,9 @@ METHODS: dict[str, Method] = {
         *_holonomic_rl_rows("calibrated filter", "Proposed (calibrated)"),
         *_holonomic_rl_rows("backup filter", "Proposed (backup)"),
         Method("ORCA + backup filter", "orca", "Proposed (backup)", robot="holonomic"),
+        Method("CrowdNav (trained on diffcvar)", "crowdnav-diffcvar", robot="holonomic"),
+        Method("CrowdNav (trained on diffcvar) + backup filter", "crowdnav-diffcvar", "Proposed (backup)",
+               robot="holonomic"),
         Method("CrowdNav (double integrator)", "crowdnav"),
         Method("CrowdNav (double integrator) + filter", "crowdnav", "Proposed"),
         Method("CrowdNav++ (double integrator)", "crowdnav++"),

@@ -472,6 +472,20 @@ def final_evaluation(path: Path, action_limit: float, args: argparse.Namespace, 
     return results
 
 
+def recorded_env(overrides: dict[str, Any], action_limit: float) -> dict[str, Any]:
+    """The metadata's ``env``: the overrides, the robot model and, for a preset, its ``max_speed``, and the limit.
+
+    A preset's robot is written out so that the weights' robot can be checked against an env
+    (:func:`agents.metadata.check_env_matches`) without expanding the preset.
+    """
+    env: dict[str, Any] = dict(overrides)
+    if "preset" in env:
+        config = crowd_gym.CrowdNavConfig.from_kwargs(**{k: v for k, v in overrides.items() if k != "reward"})
+        env.setdefault("robot", config.robot)
+        env.setdefault("max_speed", config.max_speed)
+    return {**env, "action_limit": action_limit}
+
+
 def run_metadata(args: argparse.Namespace, overrides: dict[str, Any], action_limit: float, steps: int,
                  wall: float, eval_seconds: float) -> dict[str, Any]:
     """Everything needed to reproduce and judge a run (written as ``<model>.json``).
@@ -503,7 +517,7 @@ def run_metadata(args: argparse.Namespace, overrides: dict[str, Any], action_lim
         "wall_time_s": round(wall, 1),
         "steps_per_s": round(steps / wall, 1),
         "steps_per_s_without_eval": round(steps / max(wall - eval_seconds, 1e-9), 1),
-        "env": {**overrides, "action_limit": action_limit},
+        "env": recorded_env(overrides, action_limit),
         "ppo": ppo_settings(args),
         "normalize_reward": args.normalize_reward,
         "net_arch": list(args.net_arch),

@@ -219,7 +219,8 @@ def test_filter_options_reach_the_training_filter_and_are_validated():
 def test_an_env_preset_keeps_its_own_obstacles_noise_and_robot_unless_named():
     """``--preset`` (or ``--env preset=...``) is not overridden by the command line's defaults; explicit options
     win over it; without a preset the training defaults apply."""
-    from crowd_bench.train import TRAIN_DEFAULTS, build_parser, env_overrides
+    from agents.metadata import training_env
+    from crowd_bench.train import TRAIN_DEFAULTS, build_parser, env_overrides, recorded_env
     from crowd_gym import CrowdNavConfig
 
     parser = build_parser()
@@ -229,5 +230,7 @@ def test_an_env_preset_keeps_its_own_obstacles_noise_and_robot_unless_named():
     named = env_overrides(parser.parse_args(["--preset", "diffcvar", "--num-obstacles", "7"]))
     assert CrowdNavConfig.from_kwargs(**named).num_obstacles == 7
     assert env_overrides(parser.parse_args([])) == TRAIN_DEFAULTS
+    recorded = recorded_env(env_overrides(parser.parse_args(["--preset", "diffcvar"])), 1.5)
+    assert training_env({"env": recorded}) == {"robot": "holonomic", "max_speed": 1.5}  # checkable without the preset
     with pytest.raises(SystemExit):
         parser.parse_args(["--preset", "no-such-preset"])
