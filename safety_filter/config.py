@@ -31,6 +31,12 @@ preset                                  barrier    risk        notes
 ``"Proposed (backup, escape)"``         closing    adaptive    "Proposed (backup)" with the wider escape
                                        zone                    search on steps no candidate passes
                                                                (``backup_escape``)
+``"Proposed (dense)"``                  closing    fixed       "Proposed (backup, escape)" with the
+                                       zone                    barrier family's risk level fixed at
+                                                               0.35 instead of the adaptive smallest
+                                                               feasible level (the beta_u = 0.5
+                                                               guarantee unchanged; dense crowds with
+                                                               wide prediction noise)
 ======================================  =========  ==========  =======================================
 
 ``"Proposed (calibrated)"`` is ``"Proposed (sound)"`` with the online calibration of :mod:`safety_filter.calibration`;
@@ -509,6 +515,7 @@ PRESETS["Proposed (calibrated)"] = PRESETS["Proposed (sound)"].replace(
 )
 PRESETS["Proposed (backup)"] = PRESETS["Proposed (calibrated)"].replace(backup=True, backup_clearance=0.2)
 PRESETS["Proposed (backup, escape)"] = PRESETS["Proposed (backup)"].replace(backup_escape=True)
+PRESETS["Proposed (dense)"] = PRESETS["Proposed (backup, escape)"].replace(risk="fixed", beta=0.35)
 """The methods of the paper's Tables I and II, by name, and the sound preset (:mod:`safety_filter.sound`)."""
 
 DEFAULT_PRESET = "Proposed (backup)"

@@ -107,7 +107,7 @@ def test_batch_equals_single_with_escape():
 def test_preset_and_defaults():
     assert PRESETS["Proposed (backup, escape)"] == PRESETS["Proposed (backup)"].replace(backup_escape=True)
     for name, cfg in PRESETS.items():
-        assert cfg.backup_escape == (name == "Proposed (backup, escape)")
+        assert cfg.backup_escape == (name in ("Proposed (backup, escape)", "Proposed (dense)"))
 
 
 @pytest.mark.parametrize(("field", "value"), [
