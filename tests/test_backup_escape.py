@@ -109,7 +109,7 @@ def test_preset_and_defaults():
     assert DEFAULT_PRESET == "Proposed (backup, escape)"  # the default runs the escape; "Proposed (backup)" is pinned
     assert PRESETS["Proposed (backup)"] == PRESETS["Proposed (calibrated)"].replace(backup=True, backup_clearance=0.2)
     for name, cfg in PRESETS.items():
-        assert cfg.backup_escape == (name == "Proposed (backup, escape)")
+        assert cfg.backup_escape == (name in ("Proposed (backup, escape)", "Proposed (dense)"))
 
 
 @pytest.mark.parametrize(("field", "value"), [
