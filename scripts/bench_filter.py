@@ -20,11 +20,13 @@ Times are medians (and p95) over the observations (batches) of the best of ``--r
 Then, for the Proposed preset at B=64, the batch's time per phase (parse, linearize, decide, pack,
 reference), each qpsolvers backend on the first ``--backend-steps`` observations (next to the exact
 solver on the same steps), and the throughput of a vector env of 64 envs with and without
-``SafetyFilterVectorWrapper`` (``--vector-mode``: "vector_entry_point", the native vector env, by default, or "sync").
+``SafetyFilterVectorWrapper`` (one run per preset of ``--vector-presets``; ``--vector-mode``: "vector_entry_point",
+the native vector env, by default, or "sync").
 
     python scripts/bench_filter.py                            # 5 and 20 obstacles, every preset
     python scripts/bench_filter.py --presets Proposed --steps 200
     python scripts/bench_filter.py --backends piqp clarabel   # only these qpsolvers backends (single steps)
+    python scripts/bench_filter.py --vector-presets Proposed "Proposed (backup)"   # the vector env behind each
 """
 
 from __future__ import annotations
@@ -149,6 +151,8 @@ def main() -> None:
     parser.add_argument("--backend-steps", type=int, default=100, help="observations timed per QP backend")
     parser.add_argument("--vector-mode", default="vector_entry_point", help="gym.make_vec vectorization_mode")
     parser.add_argument("--vector-steps", type=int, default=50, help="vector env steps timed")
+    parser.add_argument("--vector-presets", nargs="+", default=["Proposed"],
+                        help="presets of SafetyFilterVectorWrapper timed on the vector env")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--synthetic", action="store_true", help="synthetic crowds instead of env rollouts")
     args = parser.parse_args()
@@ -227,10 +231,11 @@ def main() -> None:
     for n in args.obstacles:
         try:
             raw = vector_throughput(64, n, args.vector_steps, args.vector_mode, None)
-            filt = vector_throughput(64, n, args.vector_steps, args.vector_mode, "Proposed")
+            filt = {p: vector_throughput(64, n, args.vector_steps, args.vector_mode, p) for p in args.vector_presets}
         except ImportError:
             break
-        print(f"  {n:2d} obstacles: env alone {raw:10,.0f}   behind SafetyFilterVectorWrapper(Proposed) {filt:10,.0f}")
+        print(f"  {n:2d} obstacles: env alone {raw:10,.0f}" + "".join(
+            f"   behind SafetyFilterVectorWrapper({p}) {v:10,.0f}" for p, v in filt.items()))
 
 
 if __name__ == "__main__":

@@ -168,3 +168,36 @@ def test_the_path_switch(monkeypatch):
             kernels.use_compiled("yes")  # type: ignore[arg-type]
     finally:
         kernels.set_compiled(saved)
+
+
+def _sorted_cvar_bits(x: np.ndarray, w: np.ndarray, beta: float, uniform: bool) -> bytes:
+    """The CVaR of a row by the full stable sort and ``cvar_sorted_row``, as bytes."""
+    from safety_filter.kernels import cvar as kcvar
+
+    order = np.argsort(x, kind="stable")
+    return np.float64(kcvar.cvar_sorted_row(x[order].copy(), w[order].copy(), beta, uniform)).tobytes()
+
+
+@given(seeds, st.sampled_from(["random", "ties", "zeros", "signed zeros", "non-finite"]),
+       st.sampled_from([1, 2, 7, 20, 40]), st.booleans(), st.booleans())
+@SETTINGS
+def test_partial_selection_cvar_is_bit_identical_to_the_sorted_cvar(seed, values, L, uniform, equal_weights):
+    from safety_filter.kernels import cvar as kcvar
+
+    rng = np.random.default_rng(seed)
+    x = {"random": lambda: rng.normal(size=L), "ties": lambda: rng.integers(-2, 3, size=L).astype(float),
+         "zeros": lambda: np.zeros(L), "signed zeros": lambda: rng.choice([0.0, -0.0, 1e-300], size=L),
+         "non-finite": lambda: np.where(rng.uniform(size=L) < 0.3, rng.choice([np.inf, -np.inf, np.nan], size=L),
+                                        rng.normal(size=L))}[values]()
+    w = np.full(L, 1.0 / L) if equal_weights else rng.dirichlet(np.ones(L))
+    uniform = uniform and equal_weights  # the uniform branch is only taken on equal weights
+    betas = [float(rng.uniform(1e-3, 1.0)), 1e-3, 1.0, 1.0 / L, 3.0 / L if L >= 3 else 0.5, 0.999]
+    scratch = np.empty(L), np.empty(L), np.empty(L, dtype=np.intp)
+    for beta in betas:
+        got = np.float64(kcvar.cvar_row(x, w, beta, uniform, *scratch)).tobytes()
+        assert got == _sorted_cvar_bits(x, w, beta, uniform), (x, beta)
+    if np.all(np.isfinite(x)):
+        for k in range(L + 1):
+            order = np.empty(L, dtype=np.intp)
+            assert kcvar._smallest(x, k, order)
+            np.testing.assert_array_equal(order[:k], np.argsort(x, kind="stable")[:k])

@@ -8,6 +8,8 @@ sort, as in the reference.
 
 from __future__ import annotations
 
+import math
+
 import numba
 import numpy as np
 
@@ -61,6 +63,78 @@ def cvar_sorted_row(v: np.ndarray, w: np.ndarray, beta: float, uniform: bool) ->
         total += m * v[j]
         before += wj
     return total / beta
+
+
+@numba.njit(cache=True)
+def _smallest(x: np.ndarray, k: int, order: np.ndarray) -> bool:
+    """The first ``k`` indices of the stable ascending order of ``x`` (L,) into ``order[:k]``.
+
+    Returns False (``order`` unspecified) where ``x`` has a value that is not finite. A partial insertion
+    sort: ``order[:k]`` is kept sorted, ties in index order (as :func:`stable_argsort`).
+    """
+    cnt = 0
+    for i in range(x.shape[0]):
+        xi = x[i]
+        if not math.isfinite(xi):
+            return False
+        if cnt < k:
+            m = cnt - 1
+            cnt += 1
+        elif k > 0 and xi < x[order[k - 1]]:
+            m = k - 2  # the last of the k drops out
+        else:
+            continue
+        while m >= 0 and x[order[m]] > xi:
+            order[m + 1] = order[m]
+            m -= 1
+        order[m + 1] = i
+    return True
+
+
+@numba.njit(cache=True)
+def cvar_row(x: np.ndarray, w: np.ndarray, beta: float, uniform: bool, v: np.ndarray, ws: np.ndarray,
+             order: np.ndarray) -> float:
+    """``CVaR_beta`` of one unsorted row ``x`` (L,) with weights ``w`` (L,): bit for bit sort + :func:`cvar_sorted_row`.
+
+    ``v``, ``ws`` (L,) and ``order`` (L,) are scratch space. Where every weight of the row is one value
+    ``w0``, only the atoms before the tail mass reaches ``beta`` weigh in (the mass of each later atom is 0,
+    and ``total + 0 * v_j`` is ``total`` unless ``total`` is zero): they are selected (:func:`_smallest`)
+    rather than the whole row sorted, and summed in the same order. A zero total, a
+    value that is not finite or unequal weights take the full sort.
+    """
+    L = x.shape[0]
+    w0 = w[0]
+    same = True
+    for j in range(1, L):
+        if w[j] != w0:
+            same = False
+            break
+    if same:
+        k = L
+        before = 0.0
+        for j in range(L):
+            cb = j * w0 if uniform else before
+            if cb >= beta:  # the mass of atom j and of every later one is 0
+                k = j
+                break
+            before += w0
+        if _smallest(x, k, order):
+            total = 0.0
+            before = 0.0
+            for j in range(k):
+                cb = j * w0 if uniform else before
+                m = beta - cb
+                m = max(m, 0.0)
+                m = min(m, w0)
+                total += m * x[order[j]]
+                before += w0
+            if total != 0.0:
+                return total / beta
+    stable_argsort(x, order)
+    for j in range(L):
+        v[j] = x[order[j]]
+        ws[j] = w[order[j]]
+    return cvar_sorted_row(v, ws, beta, uniform)
 
 
 @numba.njit(cache=True)
@@ -139,10 +213,12 @@ def beta_bar_rows(
     w = np.empty(L)
     high = max(beta_u, beta_max)
     order = np.empty(L, dtype=np.intp)
+    x = np.empty(L)
     for i in range(n):
         sign = 1.0 if lower_tail else -1.0
-        _sort_row(delta_next[i], weights[i], sign, v, w, order)
-        tail = sign * cvar_sorted_row(v, w, beta_u, uniform)
+        for j in range(L):
+            x[j] = sign * delta_next[i, j]
+        tail = sign * cvar_row(x, weights[i], beta_u, uniform, v, w, order)
         d = (tail - (1.0 - gamma) * delta_now[i]) * r_safe[i] * r_safe[i]
         delta[i] = d
         if d > 0.0:

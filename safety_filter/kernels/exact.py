@@ -16,7 +16,7 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-from .cvar import stable_argsort
+from .cvar import cvar_row, stable_argsort
 
 SOLVED = 0
 """Status code: feasible, every constraint holds at u."""
@@ -172,14 +172,13 @@ def cvar_at(a, gx, gy, p, uniform, c, levels, u0, u1, out):
     Returns ``max_i (c_i - CVaR_i)``.
     """
     n, L = a.shape
-    h = np.empty(L)
+    h, v, ws = np.empty(L), np.empty(L), np.empty(L)
     order = np.empty(L, dtype=np.intp)
     worst = -np.inf
     for i in range(n):
         for j in range(L):
             h[j] = a[i, j] + gx[i, j] * u0 + gy[i, j] * u1
-        stable_argsort(h, order)
-        out[i] = _sorted_cvar(h, p, i, order, levels[i], uniform)
+        out[i] = cvar_row(h, p[i], levels[i], uniform, v, ws, order)
         worst = max(worst, c[i] - out[i])
     return worst
 

@@ -32,8 +32,8 @@ import numba
 import numpy as np
 
 from . import exact, search
-from .cvar import WEIGHTED, beta_bar_rows, cvar_sorted_row, stable_argsort
-from .step import _linspace, barrier_xy
+from .cvar import WEIGHTED, beta_bar_rows, cvar_row, cvar_sorted_row, stable_argsort
+from .step import _linspace, _same_bits, barrier_xy
 
 BARRIER_CODES = {"distance": 0, "zone": 2, "closing_zone": 3}
 """Barrier kinds of the barrier family with a compiled evaluation (``FilterConfig.barrier`` -> code)."""
@@ -167,10 +167,11 @@ def _row_at(code, qx, qy, d00, d01, d10, d11, vx, vy, kappa, r2, scale, bv):
 
 @numba.njit(cache=True)
 def _linearise(u0, u1, fam, code, horizon, mode, shift, bw, kappa, smp, ov, r2, scale, p0, v0, bp, bv, a, gx, gy,
-               hd, dl):
+               hd, dl, hv):
     """``SoundStep.linearise`` about ``(u0, u1)``.
 
-    The stacked rows go into ``a``, ``gx``, ``gy`` (K n, L), the barrier family's h^D and Delta on the
+    The stacked rows go into ``a``, ``gx``, ``gy`` (K n, L) and their values at ``(u0, u1)`` into ``hv`` (K n, L,
+    the true barriers of :func:`_certify` at that control), the barrier family's h^D and Delta on the
     samples (at x_{k+1}, no drift) into ``hd``, ``dl`` (n, L). With ``bw != 0`` the barrier and guarantee
     rows are second order: the value after a drift of ``shift`` s minus ``bw`` times the value without it.
     The look-ahead position and its Jacobian are computed once per sample (and once after the drift) and
@@ -208,6 +209,7 @@ def _linearise(u0, u1, fam, code, horizon, mode, shift, bw, kappa, smp, ov, r2, 
                 gx[row, j] = g0
                 gy[row, j] = g1
                 a[row, j] = h - g0 * u0 - g1 * u1
+                hv[row, j] = h
 
 
 @numba.njit(cache=True)
@@ -242,12 +244,8 @@ def _row_bounds(fam, bb, beta_u, floor, cap):
 
 @numba.njit(cache=True)
 def _cvar_of(h, w, level, v, ws, order) -> float:
-    """``risk.cvar`` of one row of values ``h`` (L,) with weights ``w`` (L,) at ``level``."""
-    stable_argsort(h, order)
-    for j in range(h.shape[0]):
-        v[j] = h[order[j]]
-        ws[j] = w[order[j]]
-    return cvar_sorted_row(v, ws, level, WEIGHTED)
+    """``risk.cvar`` of one row of values ``h`` (L,) with weights ``w`` (L,) at ``level`` (:func:`.cvar.cvar_row`)."""
+    return cvar_row(h, w, level, WEIGHTED, v, ws, order)
 
 
 @numba.njit(cache=True)
@@ -320,21 +318,33 @@ def _holds(a, gx, gy, w, c, levels, declared, u0, u1, certify_tol, contact_floor
 
 @numba.njit(cache=True)
 def _certify(u0, u1, fam, code, horizon, mode, shift, bw, kappa, smp, w, ov, r2, scale, p0, v0, bp, bv, c, row_levels,
-             declared, tol, cvar_true, cvar_dist, margin) -> bool:
+             declared, tol, cvar_true, cvar_dist, margin, hv, at_lin) -> bool:
     """``certify.certify`` at ``u`` for the stacked families; returns the verdict.
 
     ``cvar_true`` (first family), ``cvar_dist`` (declared levels) and the smallest margin over the
-    families, each (n,), are written.
+    families, each (n,), are written. With ``at_lin`` ``u`` is (bit for bit) the point a problem was linearised
+    about and ``hv`` (K n, L) its rows' values there (:func:`_linearise`): the same values as the true barriers
+    here, read instead of evaluated again.
     """
     n = declared.shape[0]
+    L = w.shape[1]
     cv = np.empty(n)
+    v, ws = np.empty(L), np.empty(L)
+    order = np.empty(L, dtype=np.intp)
     ok = True
+    contact = -1
     for f in range(fam.shape[0]):
         kind = code if fam[f] == FAMILY_BARRIER else DISTANCE
         T = horizon if fam[f] != FAMILY_CONTACT else 0.0
         sh, b_w = (shift, bw) if fam[f] != FAMILY_CONTACT else (0.0, 0.0)
-        _true_cvar(u0, u1, kind, T, mode, sh, b_w, kappa, smp, w, ov, r2, scale, p0, v0, bp, bv,
-                   row_levels[f * n:(f + 1) * n], cv)
+        if fam[f] == FAMILY_CONTACT:
+            contact = f
+        if at_lin:
+            for i in range(n):
+                cv[i] = cvar_row(hv[f * n + i], w[i], row_levels[f * n + i], WEIGHTED, v, ws, order)
+        else:
+            _true_cvar(u0, u1, kind, T, mode, sh, b_w, kappa, smp, w, ov, r2, scale, p0, v0, bp, bv,
+                       row_levels[f * n:(f + 1) * n], cv)
         for i in range(n):
             rhs = c[f * n + i]
             m = cv[i] - rhs
@@ -343,8 +353,12 @@ def _certify(u0, u1, fam, code, horizon, mode, shift, bw, kappa, smp, w, ov, r2,
                 cvar_true[i] = cv[i]
             if not m >= -tol * (1.0 + abs(rhs)):
                 ok = False
-    _true_cvar(u0, u1, DISTANCE_CODE, 0.0, mode, 0.0, 0.0, kappa, smp, w, ov, r2, scale, p0, v0, bp, bv, declared,
-               cvar_dist)
+    if at_lin and contact >= 0:  # the distance at x_{k+1}: the contact family's values
+        for i in range(n):
+            cvar_dist[i] = cvar_row(hv[contact * n + i], w[i], declared[i], WEIGHTED, v, ws, order)
+    else:
+        _true_cvar(u0, u1, DISTANCE_CODE, 0.0, mode, 0.0, 0.0, kappa, smp, w, ov, r2, scale, p0, v0, bp, bv, declared,
+                   cvar_dist)
     for i in range(n):
         if not cvar_dist[i] >= -tol:
             ok = False
@@ -451,8 +465,9 @@ def _refine(ul0, ul1, fam, smp, w, wk, ov, r2, rs, scale, delta_k, c, p0, v0, bp
     """``SoundStep.refine`` about ``(ul0, ul1)``.
 
     Returns:
-        ``(found, u0, u1, beta, bb, a, gx, gy, lin0, lin1, solves, inconclusive)``: the attempt's control
-        (when found), its level, caps and last problem (``a``, ``gx``, ``gy`` about ``(lin0, lin1)``).
+        ``(found, u0, u1, beta, bb, a, gx, gy, hv, lin0, lin1, solves, inconclusive, status)``: the attempt's
+        control (when found), its level, caps and last problem (``a``, ``gx``, ``gy`` about ``(lin0, lin1)``, ``hv``
+        its rows' values there).
     """
     n, L = smp.shape[0], smp.shape[1]
     rows = fam.shape[0] * n
@@ -462,44 +477,49 @@ def _refine(ul0, ul1, fam, smp, w, wk, ov, r2, rs, scale, delta_k, c, p0, v0, bp
     derive = iparams[I_DERIVE] != 0
     fixed = iparams[I_FIXED] != 0
     contact_floor = iparams[I_CONTACT] != 0
-    a, gx, gy = np.empty((rows, L)), np.empty((rows, L)), np.empty((rows, L))
+    a, gx, gy, hv = np.empty((rows, L)), np.empty((rows, L)), np.empty((rows, L)), np.empty((rows, L))
     hd, dl = np.empty((n, L)), np.empty((n, L))
-    _linearise(ul0, ul1, fam, code, T, mode, shift, bw, kappa, smp, ov, r2, scale, p0, v0, bp, bv, a, gx, gy, hd, dl)
+    _linearise(ul0, ul1, fam, code, T, mode, shift, bw, kappa, smp, ov, r2, scale, p0, v0, bp, bv, a, gx, gy, hd, dl,
+               hv)
     bb = _derive_bb(hd, dl, delta_k, w, rs, fparams, iparams, uniform) if derive else np.full(n, beta_u)
     x0, x1, feasible, beta, solves, inc = _search(a, gx, gy, wk, uniform, c, lo, hi, target, fam, bb, fparams,
                                                   iparams)
     levels = np.empty(rows)
     declared = np.empty(n)
-    a2, gx2, gy2 = np.empty((rows, L)), np.empty((rows, L)), np.empty((rows, L))
+    a2, gx2, gy2, hv2 = np.empty((rows, L)), np.empty((rows, L)), np.empty((rows, L)), np.empty((rows, L))
     for it in range(iparams[I_REFINE] + 1):
         if inc or not feasible:
-            return False, x0, x1, beta, bb, a, gx, gy, ul0, ul1, solves, inc, STATUS_INFEASIBLE
+            return False, x0, x1, beta, bb, a, gx, gy, hv, ul0, ul1, solves, inc, STATUS_INFEASIBLE
         u0 = min(max(x0, lo[0]), hi[0])
         u1 = min(max(x1, lo[1]), hi[1])
         _row_levels(fam, beta, bb, fixed, fparams[F_BETA], beta_u, levels)
         declared[:] = levels[:n]
-        _linearise(u0, u1, fam, code, T, mode, shift, bw, kappa, smp, ov, r2, scale, p0, v0, bp, bv, a2, gx2, gy2, hd,
-                   dl)
+        if _same_bits(u0, ul0) and _same_bits(u1, ul1):  # the problem about u is the one in hand (hd, dl too)
+            a2[:], gx2[:], gy2[:], hv2[:] = a, gx, gy, hv
+        else:
+            _linearise(u0, u1, fam, code, T, mode, shift, bw, kappa, smp, ov, r2, scale, p0, v0, bp, bv, a2, gx2, gy2,
+                       hd, dl, hv2)
         if _holds(a2, gx2, gy2, wk, c, levels, declared, u0, u1, ctol, contact_floor, smp, ov, r2, p0, v0, bp, bv,
                   mode):
-            return _polish(u0, u1, beta, bb, levels, declared, a2, gx2, gy2, solves, fam, smp, w, wk, ov, r2, scale,
-                           c, p0, v0, bp, bv, lo, hi, target, uniform, fparams, iparams)
+            return _polish(u0, u1, beta, bb, levels, declared, a2, gx2, gy2, hv2, solves, fam, smp, w, wk, ov, r2,
+                           scale, c, p0, v0, bp, bv, lo, hi, target, uniform, fparams, iparams)
         if it == iparams[I_REFINE]:
             break
         a, a2 = a2, a
         gx, gx2 = gx2, gx
         gy, gy2 = gy2, gy
+        hv, hv2 = hv2, hv
         ul0, ul1 = u0, u1
         if derive:
             bb = _derive_bb(hd, dl, delta_k, w, rs, fparams, iparams, uniform)
         x0, x1, feasible, beta, s, inc = _search(a, gx, gy, wk, uniform, c, lo, hi, target, fam, bb, fparams,
                                                  iparams)
         solves += s
-    return False, x0, x1, beta, bb, a, gx, gy, ul0, ul1, solves, inc, STATUS_UNCERTIFIED
+    return False, x0, x1, beta, bb, a, gx, gy, hv, ul0, ul1, solves, inc, STATUS_UNCERTIFIED
 
 
 @numba.njit(cache=True)
-def _polish(u0, u1, beta, bb, levels, declared, a, gx, gy, solves, fam, smp, w, wk, ov, r2, scale, c, p0, v0, bp,
+def _polish(u0, u1, beta, bb, levels, declared, a, gx, gy, hv, solves, fam, smp, w, wk, ov, r2, scale, c, p0, v0, bp,
             bv, lo, hi, target, uniform, fparams, iparams):
     """``SoundStep.polish`` from the certified ``(u0, u1)`` with ``a``, ``gx``, ``gy`` linearised about it."""
     n, L = smp.shape[0], smp.shape[1]
@@ -507,7 +527,7 @@ def _polish(u0, u1, beta, bb, levels, declared, a, gx, gy, solves, fam, smp, w, 
     code, T, mode = iparams[I_BARRIER], fparams[F_LOOKAHEAD], iparams[I_MODE]
     t0 = min(max(target[0], lo[0]), hi[0])
     t1 = min(max(target[1], lo[1]), hi[1])
-    a2, gx2, gy2 = np.empty((rows, L)), np.empty((rows, L)), np.empty((rows, L))
+    a2, gx2, gy2, hv2 = np.empty((rows, L)), np.empty((rows, L)), np.empty((rows, L)), np.empty((rows, L))
     hd, dl = np.empty((n, L)), np.empty((n, L))
     for _ in range(iparams[I_RELINEARIZE]):
         if max(abs(u0 - t0), abs(u1 - t1)) < 1e-9:
@@ -518,13 +538,15 @@ def _polish(u0, u1, beta, bb, levels, declared, a, gx, gy, solves, fam, smp, w, 
         r = exact.solve(a, gx, gy, wk, uniform, c, levels, lo, hi, target, fparams[F_TOL], 50 + 4 * rows, pool_ob,
                         pool_fl, np.intp(0), False)
         if r[1] == exact.MAX_ITERATIONS:
-            return False, u0, u1, beta, bb, a, gx, gy, u0, u1, solves, True, STATUS_INFEASIBLE
+            return False, u0, u1, beta, bb, a, gx, gy, hv, u0, u1, solves, True, STATUS_INFEASIBLE
         if r[1] != exact.SOLVED:
             break
         v0_ = min(max(r[0][0], lo[0]), hi[0])
         v1_ = min(max(r[0][1], lo[1]), hi[1])
+        if _same_bits(v0_, u0) and _same_bits(v1_, u1):
+            break  # the same point: its problem is the one in hand, which holds (a move of 0)
         _linearise(v0_, v1_, fam, code, T, mode, fparams[F_SHIFT], fparams[F_BASE_WEIGHT], fparams[F_KAPPA], smp, ov,
-                   r2, scale, p0, v0, bp, bv, a2, gx2, gy2, hd, dl)
+                   r2, scale, p0, v0, bp, bv, a2, gx2, gy2, hd, dl, hv2)
         if not _holds(a2, gx2, gy2, wk, c, levels, declared, v0_, v1_, fparams[F_CERTIFY_TOL],
                       iparams[I_CONTACT] != 0, smp, ov, r2, p0, v0, bp, bv, mode):
             break
@@ -533,9 +555,10 @@ def _polish(u0, u1, beta, bb, levels, declared, a, gx, gy, solves, fam, smp, w, 
         a, a2 = a2, a
         gx, gx2 = gx2, gx
         gy, gy2 = gy2, gy
+        hv, hv2 = hv2, hv
         if moved < 1e-6:
             break
-    return True, u0, u1, beta, bb, a, gx, gy, u0, u1, solves, False, STATUS_SOLVED
+    return True, u0, u1, beta, bb, a, gx, gy, hv, u0, u1, solves, False, STATUS_SOLVED
 
 
 @numba.njit(cache=True)
@@ -624,7 +647,7 @@ def _restart(att, fam, smp, w, wk, ov, r2, rs, scale, delta_k, c, p0, v0, bp, bv
 
     Returns an attempt tuple as :func:`_refine`'s (``status`` :data:`STATUS_GRID` where the grid chose).
     """
-    found, u0, u1, beta, bb, a, gx, gy, lin0, lin1, solves, inc, status = att
+    found, u0, u1, beta, bb, a, gx, gy, hv, lin0, lin1, solves, inc, status = att
     n = smp.shape[0]
     k = fam.shape[0]
     code, T, mode = iparams[I_BARRIER], fparams[F_LOOKAHEAD], iparams[I_MODE]
@@ -646,13 +669,13 @@ def _restart(att, fam, smp, w, wk, ov, r2, rs, scale, delta_k, c, p0, v0, bp, bv
         pt = order[q]
         att2 = _refine(xs[pt % g], ys[pt // g], fam, smp, w, wk, ov, r2, rs, scale, delta_k, c, p0, v0, bp, bv,
                        lo, hi, target, uniform, fparams, iparams)
-        ok2, x0, x1, beta2, bb2, a2, gx2, gy2, l0, l1, s2, inc2, st2 = att2
+        ok2, x0, x1, beta2, bb2, a2, gx2, gy2, hv2, l0, l1, s2, inc2, st2 = att2
         solves += s2
         if inc2:
             inc = True
             break
         if ok2:
-            found, u0, u1, beta, bb, a, gx, gy, lin0, lin1 = ok2, x0, x1, beta2, bb2, a2, gx2, gy2, l0, l1
+            found, u0, u1, beta, bb, a, gx, gy, hv, lin0, lin1 = ok2, x0, x1, beta2, bb2, a2, gx2, gy2, hv2, l0, l1
             status = st2
             break
     if not found and not inc:
@@ -660,15 +683,18 @@ def _restart(att, fam, smp, w, wk, ov, r2, rs, scale, delta_k, c, p0, v0, bp, bv
         if pick >= 0:
             cvt, cvd, mg = np.empty(n), np.empty(n), np.empty(n)
             if _certify(xs[pick % g], ys[pick // g], fam, code, T, mode, shift, bw, kappa, smp, w, ov, r2, scale,
-                        p0, v0, bp, bv, c, levels, declared, ctol, cvt, cvd, mg):
+                        p0, v0, bp, bv, c, levels, declared, ctol, cvt, cvd, mg, hv, False):
                 found, u0, u1, beta, bb, status = True, xs[pick % g], ys[pick // g], beta_hi, first_bb, STATUS_GRID
-    return found, u0, u1, beta, bb, a, gx, gy, lin0, lin1, solves, inc, status
+    return found, u0, u1, beta, bb, a, gx, gy, hv, lin0, lin1, solves, inc, status
 
 
 @numba.njit(cache=True)
-def _write_found(b, rows_b, u0, u1, beta, bb, a, gx, gy, fam, smp, w, ov, r2, scale, h_k, delta_k, c, p0, v0, bp,
-                 bv, lo, hi, fparams, iparams, out_f, out_i, out_obstacle):
-    """Certify the found control ``(u0, u1)`` of env ``b`` and write its outputs."""
+def _write_found(b, rows_b, u0, u1, beta, bb, a, gx, gy, hv, lin0, lin1, fam, smp, w, ov, r2, scale, h_k, delta_k, c,
+                 p0, v0, bp, bv, lo, hi, fparams, iparams, out_f, out_i, out_obstacle):
+    """Certify the found control ``(u0, u1)`` of env ``b`` and write its outputs.
+
+    ``a``, ``gx``, ``gy`` are its last problem, linearised about ``(lin0, lin1)``, ``hv`` the values there.
+    """
     n = rows_b.shape[0]
     k = fam.shape[0]
     code, T, mode = iparams[I_BARRIER], fparams[F_LOOKAHEAD], iparams[I_MODE]
@@ -680,8 +706,10 @@ def _write_found(b, rows_b, u0, u1, beta, bb, a, gx, gy, fam, smp, w, ov, r2, sc
     cv_lin = np.empty(n)
     exact.cvar_at(a[:n], gx[:n], gy[:n], w, WEIGHTED, c[:n], declared, u0, u1, cv_lin)
     cvt, cvd, mg = np.empty(n), np.empty(n), np.empty(n)
+    at_lin = _same_bits(u0, lin0) and _same_bits(u1, lin1)
     certified = _certify(u0, u1, fam, code, T, mode, fparams[F_SHIFT], fparams[F_BASE_WEIGHT], fparams[F_KAPPA], smp,
-                         w, ov, r2, scale, p0, v0, bp, bv, c, levels, declared, fparams[F_CERTIFY_TOL], cvt, cvd, mg)
+                         w, ov, r2, scale, p0, v0, bp, bv, c, levels, declared, fparams[F_CERTIFY_TOL], cvt, cvd, mg,
+                         hv, at_lin)
     out_f[b, 0], out_f[b, 1] = u0, u1
     out_i[b, R_CERTIFIED] = 1 if certified else 0
     for q in range(n):
@@ -717,10 +745,10 @@ def _env_step(b, rows_b, robot, obstacles, samples, weights, r_safe, scale_all, 
     att = _refine(min(max(target[0], lo[0]), hi[0]), min(max(target[1], lo[1]), hi[1]),
                   fam, smp, w, wk, ov, r2, rs, scale, delta_k, c, p0, v0, bp, bv, lo, hi, target, uniform, fparams,
                   iparams)
-    if not att[0] and not att[11]:
+    if not att[0] and not att[12]:
         att = _restart(att, fam, smp, w, wk, ov, r2, rs, scale, delta_k, c, p0, v0, bp, bv, lo, hi, target, uniform,
                        fparams, iparams)
-    found, u0, u1, beta, bb, a, gx, gy, lin0, lin1, solves, inc, status = att
+    found, u0, u1, beta, bb, a, gx, gy, hv, lin0, lin1, solves, inc, status = att
     out_i[b, R_SOLVES] = solves
     out_i[b, R_INCONCLUSIVE] = 1 if inc else 0
     out_i[b, R_FOUND] = 1 if found and not inc else 0
@@ -736,8 +764,8 @@ def _env_step(b, rows_b, robot, obstacles, samples, weights, r_safe, scale_all, 
         prob_gy[b, :k * n] = gy
         prob_c[b, :k * n] = c
     if found:
-        _write_found(b, rows_b, u0, u1, beta, bb, a, gx, gy, fam, smp, w, ov, r2, scale, h_k, delta_k, c, p0, v0, bp,
-                     bv, lo, hi, fparams, iparams, out_f, out_i, out_obstacle)
+        _write_found(b, rows_b, u0, u1, beta, bb, a, gx, gy, hv, lin0, lin1, fam, smp, w, ov, r2, scale, h_k, delta_k,
+                     c, p0, v0, bp, bv, lo, hi, fparams, iparams, out_f, out_i, out_obstacle)
 
 
 @numba.njit(cache=True)

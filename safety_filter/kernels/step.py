@@ -18,7 +18,7 @@ import numba
 import numpy as np
 
 from . import batch as kbatch
-from .cvar import WEIGHTED, cvar_sorted_row, stable_argsort
+from .cvar import WEIGHTED, cvar_row
 
 BARRIER_CODES = {"distance": 0, "cone": 1, "zone": 2}
 """Barrier kinds with a compiled element-wise evaluation (``FilterConfig.barrier`` -> code)."""
@@ -64,8 +64,8 @@ def barrier_xy(code: int, px: float, py: float, vx: float, vy: float, r2: float,
 
 @numba.njit(cache=True)
 def _linearize_env(code, b, rows, samples, weights, obstacles, r_safe, scale, p0, v0, bp, bv, kappa, u0, u1,
-                   a, gx, gy, w, hd, dn):
-    """Barrier samples of env ``b``'s rows linearised about ``(u0, u1)`` into a, gx, gy (and w, h^D, Delta)."""
+                   a, gx, gy, w, hd, dn, hv):
+    """Barrier samples of env ``b``'s rows linearised about ``(u0, u1)`` into a, gx, gy (and w, h^D, Delta, h)."""
     L = weights.shape[2]
     pn0 = p0[b, 0] + (bp[0, 0] * u0 + bp[0, 1] * u1)
     pn1 = p0[b, 1] + (bp[1, 0] * u0 + bp[1, 1] * u1)
@@ -88,6 +88,7 @@ def _linearize_env(code, b, rows, samples, weights, obstacles, r_safe, scale, p0
             w[q, j] = weights[b, r, j]
             hd[q, j] = hdist
             dn[q, j] = delta
+            hv[q, j] = h
 
 
 @numba.njit(cache=True)
@@ -106,23 +107,20 @@ def _true_margin(code, b, rows, samples, w, obstacles, r_safe, scale, p0, v0, bp
         for j in range(L):
             h[j] = barrier_xy(code, pn0 - samples[b, r, j, 0], pn1 - samples[b, r, j, 1], vn0 - obstacles[b, r, 2],
                               vn1 - obstacles[b, r, 3], rr * rr, kappa, scale[b, r])[0]
-        stable_argsort(h, order)
-        for j in range(L):
-            v[j] = h[order[j]]
-            ws[j] = w[q, order[j]]
-        margin = min(margin, cvar_sorted_row(v, ws, levels[q], WEIGHTED) - c[q])
+        margin = min(margin, cvar_row(h, w[q], levels[q], WEIGHTED, v, ws, order) - c[q])
     return margin
 
 
 @numba.njit(cache=True)
 def _certify_env(code, b, rows, samples, w, obstacles, r_safe, scale, p0, v0, bp, bv, kappa, u0, u1, c, levels, tol,
-                 out_obstacle):
+                 out_obstacle, h_lin, hd_lin, at_lin):
     """Certify env ``b`` at the returned control ``u = (u0, u1)``.
 
     This is :func:`safety_filter.certify.certify` for the paper's one family: the true barrier's and the
     distance barrier's CVaR at each row's declared level go into ``out_obstacle`` (``O_CVAR_TRUE``,
     ``O_CVAR_DIST``); returns whether every row holds, ``CVaR - c >= -tol (1 + |c|)`` and
-    ``CVaR(h^D) >= -tol``.
+    ``CVaR(h^D) >= -tol``. With ``at_lin`` ``u`` is (bit for bit) the last linearisation point, whose barrier
+    values ``h_lin`` and ``hd_lin`` (n, L) are then read instead of evaluated again (the same values).
     """
     L = w.shape[1]
     pn0 = p0[b, 0] + (bp[0, 0] * u0 + bp[0, 1] * u1)
@@ -135,26 +133,28 @@ def _certify_env(code, b, rows, samples, w, obstacles, r_safe, scale, p0, v0, bp
     for q in range(rows.shape[0]):
         r = rows[q]
         rr = r_safe[b, r]
-        for j in range(L):
-            res = barrier_xy(code, pn0 - samples[b, r, j, 0], pn1 - samples[b, r, j, 1], vn0 - obstacles[b, r, 2],
-                             vn1 - obstacles[b, r, 3], rr * rr, kappa, scale[b, r])
-            h[j] = res[0]
-            hd[j] = res[5]
-        stable_argsort(h, order)
-        for j in range(L):
-            v[j] = h[order[j]]
-            ws[j] = w[q, order[j]]
-        cv_true = cvar_sorted_row(v, ws, levels[q], WEIGHTED)
-        stable_argsort(hd, order)
-        for j in range(L):
-            v[j] = hd[order[j]]
-            ws[j] = w[q, order[j]]
-        cv_dist = cvar_sorted_row(v, ws, levels[q], WEIGHTED)
+        if at_lin:
+            h[:] = h_lin[q]
+            hd[:] = hd_lin[q]
+        else:
+            for j in range(L):
+                res = barrier_xy(code, pn0 - samples[b, r, j, 0], pn1 - samples[b, r, j, 1],
+                                 vn0 - obstacles[b, r, 2], vn1 - obstacles[b, r, 3], rr * rr, kappa, scale[b, r])
+                h[j] = res[0]
+                hd[j] = res[5]
+        cv_true = cvar_row(h, w[q], levels[q], WEIGHTED, v, ws, order)
+        cv_dist = cvar_row(hd, w[q], levels[q], WEIGHTED, v, ws, order)
         out_obstacle[O_CVAR_TRUE, b, r] = cv_true
         out_obstacle[O_CVAR_DIST, b, r] = cv_dist
         if not (cv_true - c[q] >= -tol * (1.0 + abs(c[q])) and cv_dist >= -tol):
             ok = False
     return ok
+
+
+@numba.njit(cache=True)
+def _same_bits(x: float, y: float) -> bool:
+    """Whether two floats are the same value with the same sign (``0.0`` and ``-0.0`` differ)."""
+    return x == y and math.copysign(1.0, x) == math.copysign(1.0, y)
 
 
 @numba.njit(cache=True)
@@ -266,10 +266,11 @@ def step(
         u0 = min(max(target[0], lo[0]), hi[0])
         u1 = min(max(target[1], lo[1]), hi[1])
         a, gx, gy, w = np.empty((n, L)), np.empty((n, L)), np.empty((n, L)), np.empty((n, L))
-        hd, dn = np.empty((n, L)), np.empty((n, L))
+        hd, dn, hv = np.empty((n, L)), np.empty((n, L)), np.empty((n, L))
         c, dk, rs, bb = np.empty(n), np.empty(n), np.empty(n), np.empty(n)
         _linearize_env(code, b, rows, samples, weights, obstacles, r_safe, scale, p0, v0, bp, bv, kappa, u0, u1,
-                       a, gx, gy, w, hd, dn)
+                       a, gx, gy, w, hd, dn, hv)
+        lin0, lin1 = u0, u1
         for q in range(n):
             r = rows[q]
             rr = r_safe[b, r]
@@ -297,7 +298,8 @@ def step(
                                      relaxed, lo, hi, iparams[I_RESTART_GRID], iparams[I_RESTARTS])
             for k in range(points.shape[0]):
                 _linearize_env(code, b, rows, samples, weights, obstacles, r_safe, scale, p0, v0, bp, bv, kappa,
-                               points[k, 0], points[k, 1], a, gx, gy, w, hd, dn)
+                               points[k, 0], points[k, 1], a, gx, gy, w, hd, dn, hv)
+                lin0, lin1 = points[k, 0], points[k, 1]
                 res2 = kbatch.decide_env(a, gx, gy, w, c, lo, hi, target, args[0], bb, derive, hd, dn, dk, rs,
                                          fparams[F_BETA_U], gamma, fparams[F_BETA_MAX], args[1], args[2], kind,
                                          args[3], args[4])
@@ -322,8 +324,10 @@ def step(
             out_obstacle[O_CAPS, b, r] = caps_used[q]
             out_obstacle[O_CVAR, b, r] = cv[q]
         if found:
+            at_lin = _same_bits(out_f[b, 0], lin0) and _same_bits(out_f[b, 1], lin1)
             out_i[b, 5] = _certify_env(code, b, rows, samples, w, obstacles, r_safe, scale, p0, v0, bp, bv, kappa,
-                                       out_f[b, 0], out_f[b, 1], c, levels, fparams[F_CERTIFY_TOL], out_obstacle)
+                                       out_f[b, 0], out_f[b, 1], c, levels, fparams[F_CERTIFY_TOL], out_obstacle,
+                                       hv, hd, at_lin)
 
 
 def warmup() -> None:
