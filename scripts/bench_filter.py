@@ -27,6 +27,7 @@ the native vector env, by default, or "sync").
     python scripts/bench_filter.py --presets Proposed --steps 200
     python scripts/bench_filter.py --backends piqp clarabel   # only these qpsolvers backends (single steps)
     python scripts/bench_filter.py --vector-presets Proposed "Proposed (backup)"   # the vector env behind each
+    python scripts/bench_filter.py --clock cpu                # the process's CPU time (a shared machine)
 """
 
 from __future__ import annotations
@@ -47,6 +48,10 @@ from safety_filter import (
 from safety_filter.synthetic import go_to_goal, random_observation
 
 BATCH_SIZES = (1, 16, 64)
+CLOCKS = {"wall": time.perf_counter, "cpu": time.process_time}
+"""The clocks of ``--clock``: wall time, or the CPU time of the process (what other processes take is left out)."""
+clock = time.perf_counter
+"""The clock the step, batch and vector env timings read (set by :func:`main`)."""
 
 
 def env_observations(num_obstacles: int, steps: int, seed: int) -> tuple[list[dict], object]:
@@ -85,9 +90,9 @@ def time_single(sf: SafetyFilter, observations: list[dict], nominal: list[np.nda
     times = np.full(len(observations), np.inf)
     for _ in range(repeats):
         for i, (o, u) in enumerate(zip(observations, nominal, strict=True)):
-            t0 = time.perf_counter()
+            t0 = clock()
             sf.filter(o, u)
-            times[i] = min(times[i], time.perf_counter() - t0)
+            times[i] = min(times[i], clock() - t0)
     return times
 
 
@@ -107,9 +112,9 @@ def time_batches(sf: SafetyFilter, batches: list[tuple[dict, np.ndarray]], repea
     for _ in range(repeats):
         phases = {}
         for i, (obs, u) in enumerate(batches):
-            t0 = time.perf_counter()
+            t0 = clock()
             _, info = sf.filter_batch(obs, u)
-            times[i] = min(times[i], (time.perf_counter() - t0) / u.shape[0])
+            times[i] = min(times[i], (clock() - t0) / u.shape[0])
             for key, value in info.phase_time.items():
                 phases[key] = phases.get(key, 0.0) + value
     return times, phases
@@ -131,10 +136,10 @@ def vector_throughput(num_envs: int, num_obstacles: int, steps: int, mode: str, 
         return np.stack([go_to_goal({"robot": r}) for r in o["robot"]])
 
     envs.step(goal(obs))
-    t0 = time.perf_counter()
+    t0 = clock()
     for _ in range(steps):
         obs, *_ = envs.step(goal(obs))
-    elapsed = time.perf_counter() - t0
+    elapsed = clock() - t0
     envs.close()
     return num_envs * steps / elapsed
 
@@ -155,7 +160,12 @@ def main() -> None:
                         help="presets of SafetyFilterVectorWrapper timed on the vector env")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--synthetic", action="store_true", help="synthetic crowds instead of env rollouts")
+    parser.add_argument("--clock", choices=sorted(CLOCKS), default="wall",
+                        help="the timings' clock: wall time or the process's CPU time")
     args = parser.parse_args()
+    global clock
+    clock = CLOCKS[args.clock]
+    kernels.set_compile_mode("block")  # no timing may straddle the switch from the reference to the compiled engine
     warnings.simplefilter("ignore")
     t0 = time.perf_counter()
     kernels.warmup()

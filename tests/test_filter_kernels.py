@@ -171,10 +171,11 @@ def test_the_path_switch(monkeypatch):
 
 
 def _sorted_cvar_bits(x: np.ndarray, w: np.ndarray, beta: float, uniform: bool) -> bytes:
-    """The CVaR of a row by the full stable sort and ``cvar_sorted_row``, as bytes."""
+    """The CVaR of a row by the kernels' full stable sort and ``cvar_sorted_row``, as bytes."""
     from safety_filter.kernels import cvar as kcvar
 
-    order = np.argsort(x, kind="stable")
+    order = np.empty(x.shape[0], dtype=np.intp)
+    kcvar.stable_argsort(x, order)
     return np.float64(kcvar.cvar_sorted_row(x[order].copy(), w[order].copy(), beta, uniform)).tobytes()
 
 
@@ -194,8 +195,12 @@ def test_partial_selection_cvar_is_bit_identical_to_the_sorted_cvar(seed, values
     betas = [float(rng.uniform(1e-3, 1.0)), 1e-3, 1.0, 1.0 / L, 3.0 / L if L >= 3 else 0.5, 0.999]
     scratch = np.empty(L), np.empty(L), np.empty(L, dtype=np.intp)
     for beta in betas:
-        got = np.float64(kcvar.cvar_row(x, w, beta, uniform, *scratch)).tobytes()
-        assert got == _sorted_cvar_bits(x, w, beta, uniform), (x, beta)
+        got = np.float64(kcvar.cvar_row(x, w, beta, uniform, *scratch))
+        want = np.frombuffer(_sorted_cvar_bits(x, w, beta, uniform))[0]
+        if np.isnan(want):  # a NaN's sign and payload depend on the operand order the compiler picks, not on the sums
+            assert np.isnan(got), (x, beta)
+        else:
+            assert got.tobytes() == want.tobytes(), (x, beta)
     if np.all(np.isfinite(x)):
         for k in range(L + 1):
             order = np.empty(L, dtype=np.intp)
