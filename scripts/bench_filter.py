@@ -20,11 +20,14 @@ Times are medians (and p95) over the observations (batches) of the best of ``--r
 Then, for the Proposed preset at B=64, the batch's time per phase (parse, linearize, decide, pack,
 reference), each qpsolvers backend on the first ``--backend-steps`` observations (next to the exact
 solver on the same steps), and the throughput of a vector env of 64 envs with and without
-``SafetyFilterVectorWrapper`` (``--vector-mode``: "vector_entry_point", the native vector env, by default, or "sync").
+``SafetyFilterVectorWrapper`` (one run per preset of ``--vector-presets``; ``--vector-mode``: "vector_entry_point",
+the native vector env, by default, or "sync").
 
     python scripts/bench_filter.py                            # 5 and 20 obstacles, every preset
     python scripts/bench_filter.py --presets Proposed --steps 200
     python scripts/bench_filter.py --backends piqp clarabel   # only these qpsolvers backends (single steps)
+    python scripts/bench_filter.py --vector-presets Proposed "Proposed (backup)"   # the vector env behind each
+    python scripts/bench_filter.py --clock cpu                # the process's CPU time (a shared machine)
 """
 
 from __future__ import annotations
@@ -45,6 +48,10 @@ from safety_filter import (
 from safety_filter.synthetic import go_to_goal, random_observation
 
 BATCH_SIZES = (1, 16, 64)
+CLOCKS = {"wall": time.perf_counter, "cpu": time.process_time}
+"""The clocks of ``--clock``: wall time, or the CPU time of the process (what other processes take is left out)."""
+clock = time.perf_counter
+"""The clock the step, batch and vector env timings read (set by :func:`main`)."""
 
 
 def env_observations(num_obstacles: int, steps: int, seed: int) -> tuple[list[dict], object]:
@@ -83,9 +90,9 @@ def time_single(sf: SafetyFilter, observations: list[dict], nominal: list[np.nda
     times = np.full(len(observations), np.inf)
     for _ in range(repeats):
         for i, (o, u) in enumerate(zip(observations, nominal, strict=True)):
-            t0 = time.perf_counter()
+            t0 = clock()
             sf.filter(o, u)
-            times[i] = min(times[i], time.perf_counter() - t0)
+            times[i] = min(times[i], clock() - t0)
     return times
 
 
@@ -105,9 +112,9 @@ def time_batches(sf: SafetyFilter, batches: list[tuple[dict, np.ndarray]], repea
     for _ in range(repeats):
         phases = {}
         for i, (obs, u) in enumerate(batches):
-            t0 = time.perf_counter()
+            t0 = clock()
             _, info = sf.filter_batch(obs, u)
-            times[i] = min(times[i], (time.perf_counter() - t0) / u.shape[0])
+            times[i] = min(times[i], (clock() - t0) / u.shape[0])
             for key, value in info.phase_time.items():
                 phases[key] = phases.get(key, 0.0) + value
     return times, phases
@@ -129,10 +136,10 @@ def vector_throughput(num_envs: int, num_obstacles: int, steps: int, mode: str, 
         return np.stack([go_to_goal({"robot": r}) for r in o["robot"]])
 
     envs.step(goal(obs))
-    t0 = time.perf_counter()
+    t0 = clock()
     for _ in range(steps):
         obs, *_ = envs.step(goal(obs))
-    elapsed = time.perf_counter() - t0
+    elapsed = clock() - t0
     envs.close()
     return num_envs * steps / elapsed
 
@@ -149,9 +156,16 @@ def main() -> None:
     parser.add_argument("--backend-steps", type=int, default=100, help="observations timed per QP backend")
     parser.add_argument("--vector-mode", default="vector_entry_point", help="gym.make_vec vectorization_mode")
     parser.add_argument("--vector-steps", type=int, default=50, help="vector env steps timed")
+    parser.add_argument("--vector-presets", nargs="+", default=["Proposed"],
+                        help="presets of SafetyFilterVectorWrapper timed on the vector env")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--synthetic", action="store_true", help="synthetic crowds instead of env rollouts")
+    parser.add_argument("--clock", choices=sorted(CLOCKS), default="wall",
+                        help="the timings' clock: wall time or the process's CPU time")
     args = parser.parse_args()
+    global clock
+    clock = CLOCKS[args.clock]
+    kernels.set_compile_mode("block")  # no timing may straddle the switch from the reference to the compiled engine
     warnings.simplefilter("ignore")
     t0 = time.perf_counter()
     kernels.warmup()
@@ -227,10 +241,11 @@ def main() -> None:
     for n in args.obstacles:
         try:
             raw = vector_throughput(64, n, args.vector_steps, args.vector_mode, None)
-            filt = vector_throughput(64, n, args.vector_steps, args.vector_mode, "Proposed")
+            filt = {p: vector_throughput(64, n, args.vector_steps, args.vector_mode, p) for p in args.vector_presets}
         except ImportError:
             break
-        print(f"  {n:2d} obstacles: env alone {raw:10,.0f}   behind SafetyFilterVectorWrapper(Proposed) {filt:10,.0f}")
+        print(f"  {n:2d} obstacles: env alone {raw:10,.0f}" + "".join(
+            f"   behind SafetyFilterVectorWrapper({p}) {v:10,.0f}" for p, v in filt.items()))
 
 
 if __name__ == "__main__":
