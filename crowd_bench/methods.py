@@ -237,6 +237,7 @@ METHODS: dict[str, Method] = {
         *_holonomic_rl_rows("calibrated filter", "Proposed (calibrated)"),
         *_holonomic_rl_rows("backup filter", "Proposed (backup)"),
         Method("ORCA + backup filter", "orca", "Proposed (backup)", robot="holonomic"),
+        Method("ORCA + backup filter (escape)", "orca", "Proposed (backup, escape)", robot="holonomic"),
         Method("CrowdNav (trained on diffcvar)", "crowdnav-diffcvar", robot="holonomic"),
         Method("CrowdNav (trained on diffcvar) + backup filter", "crowdnav-diffcvar", "Proposed (backup)",
                robot="holonomic"),
