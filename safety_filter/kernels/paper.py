@@ -77,13 +77,11 @@ def _obstacle_now(obs, parsed_samples, parsed_weights, mode):
 
 
 @numba.njit(cache=True)
-def _rows(robot, obs, in_range, fixed, use_fixed, beta_u, margin):
-    """Per env: the in-range rows first (a stable argsort of ``~in_range``), their count, safe radii and caps."""
+def in_range_first(in_range):
+    """Per env, the rows in range first (a stable argsort of ``~in_range``), (B, rows), and their count, (B,)."""
     nb, rows = in_range.shape
     index = np.empty((nb, rows), dtype=np.intp)
     count = np.empty(nb, dtype=np.intp)
-    r_safe = np.empty((nb, rows))
-    caps = np.empty((nb, rows))
     for b in range(nb):
         n = 0
         for r in range(rows):
@@ -95,7 +93,28 @@ def _rows(robot, obs, in_range, fixed, use_fixed, beta_u, margin):
             if not in_range[b, r]:
                 index[b, n] = r
                 n += 1
-            r_safe[b, r] = robot[b, 6] + obs[b, r, 4] + margin  # barriers.safe_radius
+    return index, count
+
+
+@numba.njit(cache=True)
+def safe_radii(robot, obs, margin):
+    """Per env and row: robot radius + obstacle radius + margin (``barriers.safe_radius``), (B, rows) [m]."""
+    nb, rows = obs.shape[0], obs.shape[1]
+    r_safe = np.empty((nb, rows))
+    for b in range(nb):
+        for r in range(rows):
+            r_safe[b, r] = robot[b, 6] + obs[b, r, 4] + margin
+    return r_safe
+
+
+@numba.njit(cache=True)
+def _rows(robot, obs, in_range, fixed, use_fixed, beta_u, margin):
+    """Per env: the in-range rows first, their count (:func:`in_range_first`), safe radii and caps."""
+    index, count = in_range_first(in_range)
+    r_safe = safe_radii(robot, obs, margin)
+    caps = np.empty(in_range.shape)
+    for b in range(in_range.shape[0]):
+        for r in range(in_range.shape[1]):
             caps[b, r] = fixed[b, r] if use_fixed else beta_u
     return index, count, r_safe, caps
 

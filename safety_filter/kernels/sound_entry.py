@@ -42,6 +42,8 @@ from .paper import (
     SCALE_ZERO,
     _nan_max,
     clip,
+    in_range_first,
+    safe_radii,
 )
 
 notice_compilation()
@@ -59,25 +61,9 @@ I_STATUS = 4
 
 @numba.njit(cache=True)
 def _rows(robot, obs, in_range, r_safe, given, margin):
-    """Per env: the in-range rows first (a stable argsort of ``~in_range``), their count, and the safe radii."""
-    nb, rows = in_range.shape
-    index = np.empty((nb, rows), dtype=np.intp)
-    count = np.empty(nb, dtype=np.intp)
-    radii = r_safe if given else np.empty((nb, rows))
-    for b in range(nb):
-        n = 0
-        for r in range(rows):
-            if in_range[b, r]:
-                index[b, n] = r
-                n += 1
-        count[b] = n
-        for r in range(rows):
-            if not in_range[b, r]:
-                index[b, n] = r
-                n += 1
-            if not given:
-                radii[b, r] = robot[b, 6] + obs[b, r, 4] + margin  # barriers.safe_radius
-    return index, count, radii
+    """Per env: the in-range rows first, their count (:func:`.paper.in_range_first`), and the safe radii."""
+    index, count = in_range_first(in_range)
+    return index, count, (r_safe if given else safe_radii(robot, obs, margin))
 
 
 @numba.njit(cache=True)
