@@ -85,21 +85,7 @@ def decide(sf: StepFilter, data: EngineBatch) -> Decided:
     if fixed is not None:  # non-adaptive policies report their beta
         scal[kpaper.S_BETA_K] = np.where(ints[kpaper.I_IN_RANGE] == 0, policy.default_beta,
                                          policy.reported_beta(np.where(in_range, fixed, np.nan)))
-    columns = dict(zip(kpaper.RECORD_ROWS, rec, strict=True))
-    certificate = {"certified": flags[kpaper.B_CERTIFIED], "fallback": flags[kpaper.B_FALLBACK],
-                   "rhs": columns["rhs"], "cvar_dist": columns["cvar_dist"], "cvar_true": columns["cvar_true"],
-                   "margin": columns["margin"], "liveness_bias": ctl[kpaper.C_LIVENESS_BIAS]}
-    info = BatchInfo(
-        beta_k=scal[kpaper.S_BETA_K], beta_bar_u=scal[kpaper.S_BETA_BAR_U], feasible=flags[kpaper.B_FEASIBLE],
-        intervened=flags[kpaper.B_INTERVENED], u_nominal=ctl[kpaper.C_U_NOMINAL], u_safe=ctl[kpaper.C_U_SAFE],
-        status=status, num_solves=ints[kpaper.I_SOLVES], solve_time=scal[kpaper.S_SOLVE_TIME],
-        num_in_range=ints[kpaper.I_IN_RANGE], in_range=in_range, h_k=columns["h_k"], cvar=columns["cvar"],
-        delta=columns["delta"], r_safe=columns["r_safe"], levels=columns["levels"],
-        beta_bar_u_per_obstacle=columns["beta_bar_u_per_obstacle"], violation=scal[kpaper.S_VIOLATION],
-        reference=flags[kpaper.B_REFERENCE], extra=certificate,
-    )
-    pack_columns(info, (rec, kpaper.RECORD_ROWS), (scal, kpaper.SCALAR_ROWS), (flags[:4], kpaper.FLAG_ROWS),
-                 (ints[:2], kpaper.INT_ROWS), (ctl, kpaper.CONTROL_ROWS))
+    info = kernel_info(kpaper.RECORD_ROWS, rec, (scal, flags, ints, ctl, in_range), status)
     pending = flags[kpaper.B_PENDING]
     info.phase_time.update({"decide": t1 - t0, "pack": time.perf_counter() - t1})
     inconclusive, restart_solves = ints[kpaper.I_INCONCLUSIVE], ints[kpaper.I_RESTART_SOLVES]
@@ -201,3 +187,34 @@ def _int_params(cfg: FilterConfig, kind: int, derive: bool) -> np.ndarray:
     return np.array([kstep.BARRIER_CODES[cfg.barrier], derive, cfg.delta_tail == "lower",
                      cfg.beta_bar_scope == "shared", kind, cfg.num_candidates, cfg.linearization_restarts,
                      cfg.restart_grid], dtype=np.intp)
+
+
+def kernel_info(record_rows: tuple[str, ...], obstacle: np.ndarray, record: tuple[np.ndarray, ...],
+                status: np.ndarray) -> BatchInfo:
+    """The :class:`BatchInfo` of a compiled engine entry's outputs, its columns views of them, packed once.
+
+    Args:
+        record_rows: the names of ``obstacle``'s rows (the entry's ``RECORD_ROWS``).
+        obstacle: (R, B, rows) per-obstacle record columns.
+        record: the entry's ``scal`` (4, B), ``flags`` (6, B), ``ints`` (>= 2, B), ``ctl`` (3, B, 2) and
+            ``in_range`` (B, rows), indexed by :mod:`safety_filter.kernels.paper`'s row constants.
+        status: (B,) status names.
+    """
+    kpaper = kernels.module("paper")
+    scal, flags, ints, ctl, in_range = record
+    columns = dict(zip(record_rows, obstacle, strict=True))
+    certificate = {"certified": flags[kpaper.B_CERTIFIED], "fallback": flags[kpaper.B_FALLBACK],
+                   "rhs": columns["rhs"], "cvar_dist": columns["cvar_dist"], "cvar_true": columns["cvar_true"],
+                   "margin": columns["margin"], "liveness_bias": ctl[kpaper.C_LIVENESS_BIAS]}
+    info = BatchInfo(
+        beta_k=scal[kpaper.S_BETA_K], beta_bar_u=scal[kpaper.S_BETA_BAR_U], feasible=flags[kpaper.B_FEASIBLE],
+        intervened=flags[kpaper.B_INTERVENED], u_nominal=ctl[kpaper.C_U_NOMINAL], u_safe=ctl[kpaper.C_U_SAFE],
+        status=status, num_solves=ints[kpaper.I_SOLVES], solve_time=scal[kpaper.S_SOLVE_TIME],
+        num_in_range=ints[kpaper.I_IN_RANGE], in_range=in_range, h_k=columns["h_k"], cvar=columns["cvar"],
+        delta=columns["delta"], r_safe=columns["r_safe"], levels=columns["levels"],
+        beta_bar_u_per_obstacle=columns["beta_bar_u_per_obstacle"], violation=scal[kpaper.S_VIOLATION],
+        reference=flags[kpaper.B_REFERENCE], extra=certificate,
+    )
+    pack_columns(info, (obstacle, record_rows), (scal, kpaper.SCALAR_ROWS), (flags[:4], kpaper.FLAG_ROWS),
+                 (ints[:2], kpaper.INT_ROWS), (ctl, kpaper.CONTROL_ROWS))
+    return info

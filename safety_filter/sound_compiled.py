@@ -25,8 +25,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import barriers, kernels
+from .batch import kernel_info
 from .config import FilterConfig
-from .info import STATUS_DTYPE, BatchInfo, FilterInfo, pack_columns
+from .info import STATUS_DTYPE, BatchInfo, FilterInfo
 from .problem import LinearizedProblem, ParsedBatch
 from .risk_policy import risk_policy
 from .sound import SoundStep
@@ -318,22 +319,7 @@ def _pack(sf: StepFilter, batch: ParsedBatch, out: KernelOutput, u_target: np.nd
     status = _status_names()[ints[kentry.I_STATUS]]
     if none:
         status[ints[kpaper.I_IN_RANGE] == 0] = "no_obstacles"
-    columns = dict(zip(kentry.RECORD_ROWS, out.obstacle, strict=True))
-    certificate = {"certified": flags[kpaper.B_CERTIFIED], "fallback": flags[kpaper.B_FALLBACK],
-                   "rhs": columns["rhs"], "cvar_dist": columns["cvar_dist"], "cvar_true": columns["cvar_true"],
-                   "margin": columns["margin"], "liveness_bias": ctl[kpaper.C_LIVENESS_BIAS]}
-    info = BatchInfo(
-        beta_k=scal[kpaper.S_BETA_K], beta_bar_u=scal[kpaper.S_BETA_BAR_U], feasible=flags[kpaper.B_FEASIBLE],
-        intervened=flags[kpaper.B_INTERVENED], u_nominal=ctl[kpaper.C_U_NOMINAL], u_safe=ctl[kpaper.C_U_SAFE],
-        status=status, num_solves=ints[kpaper.I_SOLVES], solve_time=scal[kpaper.S_SOLVE_TIME],
-        num_in_range=ints[kpaper.I_IN_RANGE], in_range=in_range, h_k=columns["h_k"], cvar=columns["cvar"],
-        delta=columns["delta"], r_safe=columns["r_safe"], levels=columns["levels"],
-        beta_bar_u_per_obstacle=columns["beta_bar_u_per_obstacle"], violation=scal[kpaper.S_VIOLATION],
-        reference=flags[kpaper.B_REFERENCE], extra=certificate,
-    )
-    pack_columns(info, (out.obstacle, kentry.RECORD_ROWS), (scal, kpaper.SCALAR_ROWS), (flags[:4], kpaper.FLAG_ROWS),
-                 (ints[:2], kpaper.INT_ROWS), (ctl, kpaper.CONTROL_ROWS))
-    return info
+    return kernel_info(kentry.RECORD_ROWS, out.obstacle, (scal, flags, ints, ctl, in_range), status)
 
 
 @functools.cache
