@@ -76,6 +76,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from .calibration import GROWTH_KEY
 from .certify import certify, distance_cvar, family_cvar, tolerance
 from .config import BACKUP_POLICIES as POLICIES
 from .dynamics import DoubleIntegrator, LinearDynamics, SingleIntegrator
@@ -151,6 +152,9 @@ class Crowd:
         reach: ``r_safe`` plus the samples' largest distance from ``center`` (``risk="worst"``; plus 0 with
             ``"mean"``), (B, R) [m]: the clearance is ``||p - center|| - reach``.
         active: the rows in range, (B, R) bool.
+        growth: per rollout step j, the calibrated radius added to ``reach`` (``calibration_horizon``:
+            ``q_j - q_0``; steps beyond the last take the last), (B, R, J) [m]; None: the radius of every step
+            is the one-step radius already in ``r_safe``.
     """
 
     position: np.ndarray
@@ -160,18 +164,23 @@ class Crowd:
     r_safe: np.ndarray
     reach: np.ndarray
     active: np.ndarray
+    growth: np.ndarray | None = None
 
     @classmethod
     def from_arrays(cls, robot: np.ndarray, obstacles: np.ndarray, samples: np.ndarray, weights: np.ndarray,
-                    r_safe: np.ndarray, active: np.ndarray, risk: str, compiled: bool | None = None) -> Crowd:
+                    r_safe: np.ndarray, active: np.ndarray, risk: str, compiled: bool | None = None,
+                    growth: np.ndarray | None = None) -> Crowd:
         """From observation arrays (B, 7), (B, R, 5), (B, R, L, 2), (B, R, L) and the filter's (B, R) radii.
 
         ``compiled``: the compiled summary of the samples (:func:`safety_filter.kernels.backup.summarize`), the
         numpy reference (False) or the default of :func:`safety_filter.kernels.use_compiled` (None).
+        ``growth``: the per-step radius growth (B, R, J) of the ``growth`` attribute (None: none).
         """
         from . import kernels
 
         active = np.asarray(active, dtype=bool)
+        if growth is not None:
+            growth = np.where(active[..., None], np.asarray(growth, dtype=float), 0.0)
         samples = np.asarray(samples, dtype=float)
         robot = np.asarray(robot, dtype=float)
         if kernels.use_compiled(compiled):
@@ -183,7 +192,7 @@ class Crowd:
             summarize(c64(samples), c64(weights, dtype=float), c64(active), c64(r_safe, dtype=float), risk != "mean",
                       center, r_out, reach)
             return cls(robot[:, 0:2], robot[:, 2:4], np.asarray(obstacles, dtype=float)[..., 2:4], center, r_out,
-                       reach, active)
+                       reach, active, growth)
         w = np.where(active[..., None], np.asarray(weights, dtype=float), 1.0)
         w = w / w.sum(axis=-1, keepdims=True)
         cx = (w * samples[..., 0]).sum(axis=-1)
@@ -194,15 +203,19 @@ class Crowd:
             dx, dy = samples[..., 0] - cx[..., None], samples[..., 1] - cy[..., None]
             reach = r_safe + np.sqrt((dx * dx + dy * dy).max(axis=-1))
         return cls(robot[:, 0:2], robot[:, 2:4], np.asarray(obstacles, dtype=float)[..., 2:4],
-                   np.stack([cx, cy], axis=-1), r_safe, reach, active)
+                   np.stack([cx, cy], axis=-1), r_safe, reach, active, growth)
 
     @classmethod
-    def from_scene(cls, scene: Scene, r_safe: np.ndarray, risk: str) -> Crowd:
-        """One env (the in-range obstacles of ``scene``, N rows) as a batch of one."""
+    def from_scene(cls, scene: Scene, r_safe: np.ndarray, risk: str, growth_rows: np.ndarray | None = None) -> Crowd:
+        """One env (the in-range obstacles of ``scene``, N rows) as a batch of one.
+
+        ``growth_rows``: the per-step growth of every observation row, (R, J) [m] (None: none).
+        """
         robot, obstacles = scene.as_batch()
         n = scene.num_obstacles
+        growth = None if growth_rows is None else np.asarray(growth_rows, dtype=float)[scene.index][None]
         return cls.from_arrays(robot, obstacles, scene.samples[None], scene.weights[None], r_safe[None],
-                               np.ones((1, n), dtype=bool), risk)
+                               np.ones((1, n), dtype=bool), risk, growth=growth)
 
 
 def _unit(x: np.ndarray) -> np.ndarray:
@@ -281,7 +294,9 @@ def _clearance(crowd: Crowd, p: np.ndarray, step: int, dt: float) -> np.ndarray:
     obstacle = crowd.center + (step * dt) * crowd.obstacle_velocity  # (B, R, 2)
     dx = p[:, :, :, None, 0] - obstacle[:, None, None, :, 0]  # (B, G, K, R)
     dy = p[:, :, :, None, 1] - obstacle[:, None, None, :, 1]
-    gap = np.sqrt(dx * dx + dy * dy) - crowd.reach[:, None, None]
+    growth = crowd.growth
+    reach = crowd.reach if growth is None else crowd.reach + growth[..., min(step, growth.shape[-1] - 1)]
+    gap = np.sqrt(dx * dx + dy * dy) - reach[:, None, None]
     return np.min(np.where(crowd.active[:, None, None], gap, np.inf), axis=-1)
 
 
@@ -315,7 +330,8 @@ def horizon(dynamics: LinearDynamics, crowd: Crowd, controls: np.ndarray, settin
     from . import kernels
 
     controls = np.asarray(controls, dtype=float)
-    if kernels.use_compiled(compiled) and type(dynamics) in (DoubleIntegrator, SingleIntegrator):
+    compiled_ok = crowd.growth is None and type(dynamics) in (DoubleIntegrator, SingleIntegrator)
+    if compiled_ok and kernels.use_compiled(compiled):
         low = _horizon_compiled(dynamics, crowd, controls, settings)
     else:
         low = horizon_reference(dynamics, crowd, controls, settings)
@@ -466,7 +482,7 @@ def search_inputs(sf: SafetyFilter, settings: BackupSettings, observation: Mappi
     model = _prepared(sf, observation, u_nominal)
     scene, barrier = model.scene, model.barrier
     families = engine_families(sf, model, beta_k, caps_rows[scene.index])
-    crowd = Crowd.from_scene(scene, barrier.r_safe, settings.risk)
+    crowd = Crowd.from_scene(scene, barrier.r_safe, settings.risk, observation.get(GROWTH_KEY))
     box = (model.lower, model.upper)
     first = np.clip(first_controls(sf.dynamics, crowd, settings)[0], *box)
     if compiled:
@@ -501,7 +517,8 @@ def escape(sf: SafetyFilter, settings: BackupSettings, observation: Mapping[str,
     """
     from . import kernels
 
-    use = kernels.use_compiled(compiled) and type(sf.dynamics) in (DoubleIntegrator, SingleIntegrator)
+    use = (kernels.use_compiled(compiled) and type(sf.dynamics) in (DoubleIntegrator, SingleIntegrator)
+           and GROWTH_KEY not in observation)  # the kernels take one radius for every rollout step
     inputs = search_inputs(sf, settings, observation, u_nominal, u_engine, beta_k, caps_rows, use)
     done = escape_compiled(sf, settings, inputs) if use else None
     if done is None:
@@ -768,7 +785,7 @@ def escape_compiled(sf: SafetyFilter, settings: BackupSettings, inputs: Search) 
 
 def check(sf: SafetyFilter, settings: BackupSettings, robot: np.ndarray, obstacles: np.ndarray,
           samples: np.ndarray, weights: np.ndarray, in_range: np.ndarray, r_safe: np.ndarray, u: np.ndarray,
-          compiled: bool | None = None) -> tuple[np.ndarray, np.ndarray]:
+          compiled: bool | None = None, growth: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """The horizon check of the engine's controls ``u`` (B, 2) on padded observation arrays (B envs).
 
     Returns:
@@ -778,11 +795,14 @@ def check(sf: SafetyFilter, settings: BackupSettings, robot: np.ndarray, obstacl
     ``compiled``: one call of :func:`safety_filter.kernels.backup.check` (each rollout stopped once it cannot
     decide the margin), the reference :func:`horizon` (False; its own default engine) or the default of
     :func:`safety_filter.kernels.use_compiled` (None); the same backups, and the same margins where one passes.
+    ``growth``: the per-step radius growth (B, R, J) of :class:`Crowd` (``calibration_horizon``; the reference
+    only).
     """
     from . import kernels
 
     u = np.asarray(u, dtype=float)
-    if kernels.use_compiled(compiled) and type(sf.dynamics) in (DoubleIntegrator, SingleIntegrator):
+    compiled_ok = growth is None and type(sf.dynamics) in (DoubleIntegrator, SingleIntegrator)
+    if compiled_ok and kernels.use_compiled(compiled):
         from .kernels import backup as kbackup
 
         b = u.shape[0]
@@ -793,7 +813,7 @@ def check(sf: SafetyFilter, settings: BackupSettings, robot: np.ndarray, obstacl
                       c64(in_range, bool), c64(r_safe, float), settings.risk != "mean", c64(u), codes, _HEADINGS, hz_i,
                       hz_f, settings.clearance, margin, policy)
         return margin, policy
-    crowd = Crowd.from_arrays(robot, obstacles, samples, weights, r_safe, in_range, settings.risk)
+    crowd = Crowd.from_arrays(robot, obstacles, samples, weights, r_safe, in_range, settings.risk, growth=growth)
     hz = horizon(sf.dynamics, crowd, u[:, None], settings)
     return hz.margin[:, 0], hz.policy[:, 0]
 
@@ -877,8 +897,10 @@ def apply(sf: SafetyFilter, observation: Mapping[str, Any], info: Any, compiled:
     if not in_range.any():
         info.backup_policy, info.backup_margin, info.backup_replaced = -1, float("inf"), False
     else:
+        growth = observation.get(GROWTH_KEY)
         margin, policy = check(sf, settings, *_batched(observation, False), in_range[None],
-                               np.asarray(info.r_safe)[None], info.u_safe[None], compiled)
+                               np.asarray(info.r_safe)[None], info.u_safe[None], compiled,
+                               None if growth is None else np.asarray(growth)[None])
         if info.certified and policy[0] >= 0:
             info.feasible, info.fallback = True, False
             info.backup_policy, info.backup_margin, info.backup_replaced = int(policy[0]), float(margin[0]), False
@@ -909,7 +931,7 @@ def apply_batch(sf: SafetyFilter, observations: Mapping[str, Any], info: Any,
     active = np.any(info.in_range, axis=1)
     if active.any():
         margin, policy = check(sf, settings, *_batched(observations, True), info.in_range, info.r_safe, info.u_safe,
-                               compiled)
+                               compiled, observations.get(GROWTH_KEY))
         keep = active & np.asarray(extra["certified"], dtype=bool) & (policy >= 0)
         info.feasible[keep] = True
         extra["fallback"][keep] = False

@@ -29,6 +29,14 @@ Per env and observation row (one obstacle), every step:
    (hence to its safe radius), ``"shift"`` moves every sample by ``q`` toward the robot. Either way the
    egocentric miss means the same thing: the obstacle came closer than the calibrated set allowed.
 
+**Per horizon step** (``FilterConfig.calibration_horizon``, :class:`HorizonCalibrator`): the backup layer's
+rollout (:mod:`safety_filter.backup`) carries each sample forward at its obstacle's observed velocity,
+``s_l + j dt v_o`` at rollout step j (time k+1+j). Each such prediction is scored with the same score j+1
+steps later, when the position it predicts is observed (rows tracked without a break over those steps), and
+each step j keeps its own radius q_j, by the same tracking (alpha, rates, bank, pooled tracker; a row not yet
+scorable at step j follows the env's pooled tracker of step j). q_0 is the one-step radius; the rollout's
+clearance at step j uses the safe radius plus q_j instead of plus q_0 (:data:`GROWTH_KEY`).
+
 A row first seen starts from the env's pooled tracker (updated with the mean miss of all rows scored in that
 env), itself starting at ``calibration_initial``. :meth:`Calibrator.reset` (an episode start) clears an env;
 a robot position that jumps by more than :data:`RESPAWN_JUMP` also does. The state is deterministic: the
@@ -59,6 +67,9 @@ RESPAWN_JUMP = 1.0
 """A row (or the robot) whose position changed by more than this between two steps [m] starts afresh."""
 BANK_DISCOUNT = 0.95
 """Per-step discount of each rate's pinball loss when several rates form a bank."""
+GROWTH_KEY = "calibration_horizon_growth"
+"""Observation key (added by :func:`calibrate_observation` with a horizon tracker) of ``q_j - q_0`` per row and
+rollout step j, (R, J) (a batch: (B, R, J)) [m], 0 on rows not in range; read by the backup layer."""
 INFO_FIELDS = ("calibration_radius", "calibration_miss", "calibration_scored")
 """The per-obstacle ``FilterInfo`` fields the calibration layer fills (above the step engines)."""
 
@@ -109,6 +120,8 @@ class CalibrationStep:
         miss: 1.0 where last step's calibrated set missed the observed position, 0.0 where it covered it,
             NaN where the row was not scored, (B, R).
         score: the nonconformity score per row [m], (B, R), NaN where not scored.
+        growth: with a horizon tracker, ``q_j - radius`` per row and rollout step j, (B, R, J) [m], 0 where
+            not in range; else None.
     """
 
     samples: np.ndarray
@@ -116,6 +129,7 @@ class CalibrationStep:
     radius: np.ndarray
     miss: np.ndarray
     score: np.ndarray
+    growth: np.ndarray | None = None
 
 
 class Calibrator:
@@ -128,13 +142,17 @@ class Calibrator:
     number of envs, rows or samples starts every env afresh.
     """
 
-    def __init__(self, settings: CalibrationSettings) -> None:
+    def __init__(self, settings: CalibrationSettings, horizon: HorizonCalibrator | None = None) -> None:
         self.settings = settings
         self._rates = np.asarray(settings.rates, dtype=float)
         self._state: _State | None = None
+        self.horizon = horizon
+        """The per-horizon-step tracker (``calibration_horizon``), stepped and reset with this one; or None."""
 
     def reset(self, index: int | None = None) -> None:
         """Forget env ``index`` (every env when None): its next step starts a new episode."""
+        if self.horizon is not None:
+            self.horizon.reset(index)
         st = self._state
         if st is None:
             return
@@ -181,7 +199,11 @@ class Calibrator:
         else:
             self._update_reference(*args, radius, miss, score)
         out_samples, out_obstacles = self._apply(samples, obstacles, robot_xy, radius, in_range)
-        return CalibrationStep(out_samples, out_obstacles, radius, miss, score)
+        growth = None
+        if self.horizon is not None:
+            radii = self.horizon.step(robot_xy, obstacles, in_range, samples)
+            growth = np.where(in_range[..., None], radii - np.where(in_range, radius, 0.0)[..., None], 0.0)
+        return CalibrationStep(out_samples, out_obstacles, radius, miss, score, growth)
 
     def _update_reference(self, robot: np.ndarray, position: np.ndarray, in_range: np.ndarray, samples: np.ndarray,
                           radius: np.ndarray, miss: np.ndarray, score: np.ndarray) -> None:
@@ -194,31 +216,11 @@ class Calibrator:
         st.started[:] = True
         moved = np.linalg.norm(position - st.position, axis=-1)
         scored = st.valid & in_range & (moved <= RESPAWN_JUMP)
-        if s.score == "egocentric":
-            closest = np.linalg.norm(st.samples - robot[:, None, None, :], axis=-1).min(axis=-1)
-            value = np.maximum(closest - np.linalg.norm(position - robot[:, None, :], axis=-1), 0.0)
-        else:
-            value = np.linalg.norm(st.samples - position[:, :, None, :], axis=-1).min(axis=-1)
+        value = _score(st.samples, position, robot, s.score == "egocentric")
         score[:] = np.where(scored, value, np.nan)
         miss[:] = np.where(scored, (value > st.radius).astype(float), np.nan)
-        e = np.where(scored, value, 0.0)[..., None]  # (B, R, 1)
-        st.loss = np.where(scored[..., None], BANK_DISCOUNT * st.loss + _pinball(e, st.q, s.alpha), st.loss)
-        step = self._rates * ((e > st.q) - s.alpha)
-        st.q = np.where(scored[..., None], np.clip(st.q + step, 0.0, s.max_radius), st.q)
-        count = scored.sum(axis=1)  # (B,)
-        has = (count > 0)[:, None]
-        per = np.maximum(count, 1)[:, None]
-        pooled = st.pooled_q[:, None, :]
-        rate = np.where(scored[..., None], e > pooled, False).sum(axis=1) / per  # (B, K)
-        pin = np.where(scored[..., None], _pinball(e, pooled, s.alpha), 0.0).sum(axis=1) / per
-        st.pooled_loss = np.where(has, BANK_DISCOUNT * st.pooled_loss + pin, st.pooled_loss)
-        st.pooled_q = np.where(has, np.clip(st.pooled_q + self._rates * (rate - s.alpha), 0.0, s.max_radius),
-                               st.pooled_q)
         fresh = in_range & ~scored  # new in range, or respawned: start from the env's pooled tracker
-        st.q = np.where(fresh[..., None], st.pooled_q[:, None, :], st.q)
-        st.loss = np.where(fresh[..., None], st.pooled_loss[:, None, :], st.loss)
-        best = np.argmin(st.loss, axis=-1)
-        chosen = np.take_along_axis(st.q, best[..., None], axis=-1)[..., 0]
+        chosen = _track(st, np.where(scored, value, 0.0), scored, fresh, self._rates, s)
         radius[:] = np.where(in_range, chosen, np.nan)
         st.valid, st.samples, st.position, st.robot = in_range.copy(), samples.copy(), position.copy(), robot.copy()
         st.radius = np.where(in_range, chosen, 0.0)
@@ -237,6 +239,149 @@ class Calibrator:
         norm = np.sqrt(np.sum(toward * toward, axis=-1, keepdims=True))
         unit = np.divide(toward, norm, out=np.zeros_like(toward), where=norm > 1e-12)
         return samples + q[..., None, None] * unit, obstacles
+
+
+@dataclass
+class _HorizonState:
+    """Per rollout step (J), env (B) and row (R) state of :class:`HorizonCalibrator`; K rates, a ring of J steps."""
+
+    samples: np.ndarray  # (J, B, R, L, 2): the samples given t steps ago in ring slot t % J
+    velocity: np.ndarray  # (J, B, R, 2): the observed obstacle velocities of those steps [m/s]
+    applied: np.ndarray  # (J, B, R, J): the radii q_0..q_{J-1} applied at those steps
+    run: np.ndarray  # (B, R) int: steps the row has been tracked without a break
+    position: np.ndarray  # (B, R, 2)
+    robot: np.ndarray  # (B, 2)
+    valid: np.ndarray  # (B, R) bool: in range last step
+    started: np.ndarray  # (B,) bool
+    q: np.ndarray  # (J, B, R, K)
+    loss: np.ndarray  # (J, B, R, K)
+    pooled_q: np.ndarray  # (J, B, K)
+    pooled_loss: np.ndarray  # (J, B, K)
+    t: int = 0  # steps taken (the ring's write slot is t % J)
+
+
+class HorizonCalibrator:
+    """Per-horizon-step calibration of the backup rollout's predictions (module docstring, "Per horizon step").
+
+    Args:
+        settings: from :meth:`CalibrationSettings.from_config` (alpha, score, rates, clamp, initial radius).
+        steps: the rollout's steps after the next state, m (radii for j = 0..m, J = m + 1).
+        dt: the time step [s].
+
+    Attributes:
+        scored, missed: per step j, how many scores and misses (score above the q_j applied to that
+            prediction) were counted since construction (episodes included), (J,) int.
+        missed_one_step: the misses against the one-step radius q_0 applied to that prediction (the radius
+            of every step without the option), (J,) int.
+
+    numpy only (no compiled kernel); deterministic, per env in a batch. A call with another number of envs,
+    rows or samples starts every env afresh.
+    """
+
+    def __init__(self, settings: CalibrationSettings, steps: int, dt: float) -> None:
+        self.settings = settings
+        self.steps, self.dt = int(steps), float(dt)
+        self._rates = np.asarray(settings.rates, dtype=float)
+        self._state: _HorizonState | None = None
+        self.scored = np.zeros(self.steps + 1, dtype=np.int64)
+        self.missed = np.zeros(self.steps + 1, dtype=np.int64)
+        self.missed_one_step = np.zeros(self.steps + 1, dtype=np.int64)
+
+    def reset(self, index: int | None = None) -> None:
+        """Forget env ``index`` (every env when None): its next step starts a new episode."""
+        if self._state is not None:
+            self._state.started[slice(None) if index is None else index] = False
+
+    def _new_state(self, b: int, r: int, n_samples: int) -> _HorizonState:
+        j, k = self.steps + 1, self._rates.size
+        return _HorizonState(
+            samples=np.zeros((j, b, r, n_samples, 2)), velocity=np.zeros((j, b, r, 2)), applied=np.zeros((j, b, r, j)),
+            run=np.zeros((b, r), dtype=np.int64), position=np.zeros((b, r, 2)), robot=np.zeros((b, 2)),
+            valid=np.zeros((b, r), bool), started=np.zeros(b, bool), q=np.zeros((j, b, r, k)),
+            loss=np.zeros((j, b, r, k)), pooled_q=np.zeros((j, b, k)), pooled_loss=np.zeros((j, b, k)),
+        )
+
+    def step(self, robot: np.ndarray, obstacles: np.ndarray, in_range: np.ndarray,
+             samples: np.ndarray) -> np.ndarray:
+        """Score the predictions that reach this step, update every q_j, and return this step's radii.
+
+        Args:
+            robot: (B, 2) robot positions [m].
+            obstacles: (B, R, 5) obstacle rows (position, velocity, radius).
+            in_range: (B, R) bool.
+            samples: (B, R, L, 2) the samples of each row's next position [m] (not calibrated).
+
+        Returns:
+            q_j per row and step j, (B, R, J) [m], NaN where not in range.
+        """
+        b, r, n_samples = samples.shape[:3]
+        st, s, j_all = self._state, self.settings, self.steps + 1
+        if st is None or st.samples.shape[1:] != samples.shape:
+            st = self._state = self._new_state(b, r, n_samples)
+        position = obstacles[..., 0:2]
+        fresh_env = ~st.started | (np.linalg.norm(robot - st.robot, axis=1) > RESPAWN_JUMP)
+        st.valid[fresh_env] = False
+        st.pooled_q[:, fresh_env] = s.initial
+        st.pooled_loss[:, fresh_env] = 0.0
+        st.started[:] = True
+        moved = np.linalg.norm(position - st.position, axis=-1)
+        tracked = st.valid & in_range & (moved <= RESPAWN_JUMP)
+        st.run = np.where(tracked, st.run + 1, 0)
+        lag = np.arange(1, j_all + 1)  # the prediction for rollout step j was given j + 1 steps ago
+        scored = st.run[None] >= lag[:, None, None]  # (J, B, R): the row was tracked over all those steps
+        slot = (st.t - lag) % j_all
+        ahead = (lag - 1) * self.dt  # (J,) the carry-forward time of step j [s]
+        predicted = st.samples[slot] + ahead[:, None, None, None, None] * st.velocity[slot][:, :, :, None, :]
+        value = _score(predicted, position, robot, s.score == "egocentric")  # (J, B, R)
+        given = st.applied[slot]  # (J, B, R, J): the radii applied at the step each prediction was given
+        applied = np.take_along_axis(given, (lag - 1)[:, None, None, None], axis=-1)[..., 0]
+        self.scored += scored.sum(axis=(1, 2))
+        self.missed += (scored & (value > applied)).sum(axis=(1, 2))
+        self.missed_one_step += (scored & (value > given[..., 0])).sum(axis=(1, 2))
+        fresh = in_range[None] & ~scored  # not yet scorable at step j: follow the env's pooled tracker of j
+        chosen = _track(st, np.where(scored, value, 0.0), scored, fresh, self._rates, s)  # (J, B, R)
+        radii = np.moveaxis(np.where(in_range[None], chosen, 0.0), 0, -1)  # (B, R, J)
+        write = st.t % j_all
+        st.samples[write], st.velocity[write], st.applied[write] = samples, obstacles[..., 2:4], radii
+        st.valid, st.position, st.robot = in_range.copy(), position.copy(), robot.copy()
+        st.t += 1
+        return np.where(in_range[..., None], radii, np.nan)
+
+
+def _track(st: Any, e: np.ndarray, scored: np.ndarray, fresh: np.ndarray, rates: np.ndarray,
+           s: CalibrationSettings) -> np.ndarray:
+    """Quantile tracking (module docstring, step 3) in place on ``st``; the radius of each row's best rate [m].
+
+    ``st``'s ``q``, ``loss`` are (..., B, R, K), ``pooled_q``, ``pooled_loss`` (..., B, K); ``e`` the scores
+    (..., B, R) [m] of the ``scored`` rows (0 elsewhere); ``fresh`` rows restart from the pooled tracker.
+    """
+    e = e[..., None]  # (..., B, R, 1)
+    st.loss = np.where(scored[..., None], BANK_DISCOUNT * st.loss + _pinball(e, st.q, s.alpha), st.loss)
+    step = rates * ((e > st.q) - s.alpha)
+    st.q = np.where(scored[..., None], np.clip(st.q + step, 0.0, s.max_radius), st.q)
+    count = scored.sum(axis=-1)  # (..., B)
+    has = (count > 0)[..., None]
+    per = np.maximum(count, 1)[..., None]
+    pooled = st.pooled_q[..., None, :]
+    rate = np.where(scored[..., None], e > pooled, False).sum(axis=-2) / per  # (..., B, K)
+    pin = np.where(scored[..., None], _pinball(e, pooled, s.alpha), 0.0).sum(axis=-2) / per
+    st.pooled_loss = np.where(has, BANK_DISCOUNT * st.pooled_loss + pin, st.pooled_loss)
+    st.pooled_q = np.where(has, np.clip(st.pooled_q + rates * (rate - s.alpha), 0.0, s.max_radius), st.pooled_q)
+    st.q = np.where(fresh[..., None], st.pooled_q[..., None, :], st.q)
+    st.loss = np.where(fresh[..., None], st.pooled_loss[..., None, :], st.loss)
+    best = np.argmin(st.loss, axis=-1)
+    return np.take_along_axis(st.q, best[..., None], axis=-1)[..., 0]
+
+
+def _score(samples: np.ndarray, position: np.ndarray, robot: np.ndarray, egocentric: bool) -> np.ndarray:
+    """Scores (module docstring, step 1) of predictions ``samples`` (..., B, R, L, 2), shape (..., B, R) [m].
+
+    ``position``: the observed positions (B, R, 2) [m]; ``robot``: the robot's (B, 2) [m].
+    """
+    if egocentric:
+        closest = np.linalg.norm(samples - robot[:, None, None, :], axis=-1).min(axis=-1)
+        return np.maximum(closest - np.linalg.norm(position - robot[:, None, :], axis=-1), 0.0)
+    return np.linalg.norm(samples - position[..., None, :], axis=-1).min(axis=-1)
 
 
 def _pinball(e: np.ndarray, q: np.ndarray, alpha: float) -> np.ndarray:
@@ -278,6 +423,8 @@ def calibrate_observation(calibrator: Calibrator, observation: Mapping[str, Any]
     out = dict(observation)
     out["prediction_samples"] = step.samples if batched else step.samples[0]
     out["obstacles"] = step.obstacles if batched else step.obstacles[0]
+    if step.growth is not None:
+        out[GROWTH_KEY] = step.growth if batched else step.growth[0]
     return out, step
 
 

@@ -233,6 +233,10 @@ class FilterConfig:
         backup_escape_grid: points per axis of the escape search's grid of first controls, in [2, 41].
         backup_escape_headings: headings of the escape search's flee targets and first controls, in [4, 128].
         backup_escape_horizon: rollout horizon of the escape search [s], in [0, 10] (0: ``backup_horizon``).
+        calibration_horizon: calibrate the backup rollout per horizon step: each step k's clearance uses the
+            safe radius plus a radius q_k tracked on the k-step errors of the carried-forward samples
+            (:class:`safety_filter.calibration.HorizonCalibrator`) instead of the one-step radius; needs
+            ``calibration`` (``calibration_apply="radius"``) and ``backup``.
     Problem and solver:
         relinearize_iters: extra linearisations of h_{k+1} about the previous solution (the first
             is about the clipped nominal control). Sound formulation: each one is a full search about
@@ -350,6 +354,7 @@ class FilterConfig:
     backup_escape_grid: int = option(ABOVE_ENGINES, 11)
     backup_escape_headings: int = option(ABOVE_ENGINES, 24)
     backup_escape_horizon: float = option(ABOVE_ENGINES, 0.0)
+    calibration_horizon: bool = option(ABOVE_ENGINES, False)
 
     def __post_init__(self) -> None:
         if isinstance(self.barrier, Barrier):
@@ -486,6 +491,19 @@ class FilterConfig:
         _integer("backup_escape_grid", self.backup_escape_grid, 2, 41)
         _integer("backup_escape_headings", self.backup_escape_headings, 4, 128)
         _number("backup_escape_horizon", self.backup_escape_horizon, 0.0, 10.0)
+        self._check_calibration_horizon()
+
+    def _check_calibration_horizon(self) -> None:
+        """Validate ``calibration_horizon`` (:class:`safety_filter.calibration.HorizonCalibrator`)."""
+        value = self.calibration_horizon
+        if not isinstance(value, bool):
+            raise ValueError(f"FilterConfig.calibration_horizon = {value!r} is not allowed; use True or False")
+        if not value:
+            return
+        for name, needed in (("calibration", True), ("backup", True), ("calibration_apply", "radius")):
+            if getattr(self, name) != needed:
+                raise ValueError(f"FilterConfig.calibration_horizon = True is not allowed with {name}="
+                                 f"{getattr(self, name)!r}; use {name}={needed!r}")
 
     def replace(self, **overrides: Any) -> FilterConfig:
         """A validated copy with some fields changed; unknown names raise ``ValueError``."""

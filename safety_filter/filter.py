@@ -78,7 +78,7 @@ from typing import Any
 import numpy as np
 
 from . import adaptive, backup, barriers, engines, fallback, risk
-from .calibration import CalibrationSettings, Calibrator, calibrate_observation
+from .calibration import CalibrationSettings, Calibrator, HorizonCalibrator, calibrate_observation
 from .certify import ConstraintFamily, certify
 from .config import FilterConfig, make_config
 from .dynamics import DoubleIntegrator, LinearDynamics, RobotDynamics, Unicycle, dynamics_for_env, step_box
@@ -98,6 +98,16 @@ __all__ = ["FIRST_ORDER_STATUS", "NOMINAL_BOUND", "PER_OBSTACLE_INFO", "Executed
 
 FIRST_ORDER_STATUS = "first_order"
 """``FilterInfo.status`` of an infeasible step whose control the ``fallback="first_order"`` cascade chose."""
+
+
+
+def horizon_calibrator(sf: SafetyFilter, settings: CalibrationSettings,
+                       config: FilterConfig) -> HorizonCalibrator | None:
+    """A per-horizon-step tracker over ``sf``'s backup rollout steps when ``config.calibration_horizon``, else None."""
+    layer = backup.settings_of(sf)
+    if not config.calibration_horizon or layer is None:
+        return None
+    return HorizonCalibrator(settings, max(layer.steps, layer.escape_steps), float(sf.dynamics.dt))
 
 
 class SafetyFilter:
@@ -176,7 +186,8 @@ class SafetyFilter:
         cached = self._calibrators
         if cached is None or cached[0] is not self.config:
             settings = CalibrationSettings.from_config(self.config)
-            cached = self._calibrators = (self.config, Calibrator(settings), Calibrator(settings))
+            single, batch = (Calibrator(settings, horizon_calibrator(self, settings, self.config)) for _ in range(2))
+            cached = self._calibrators = (self.config, single, batch)
         return cached[2] if batched else cached[1]
 
     def reset(self, index: int | None = None) -> None:

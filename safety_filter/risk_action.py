@@ -68,7 +68,7 @@ from .action_units import ActionMap, env_action_map, vector_action_map
 from .calibration import CalibrationSettings, CalibrationStep, Calibrator, calibrate_observation
 from .config import DEFAULT_PRESET, FilterConfig, make_config
 from .dynamics import LinearDynamics, dynamics_for_env, env_config_of
-from .filter import FilterInfo, SafetyFilter
+from .filter import FilterInfo, SafetyFilter, horizon_calibrator
 from .vector import fill_rows, physical_box, vector_dynamics
 from .wrappers import check_observation_space
 
@@ -238,7 +238,7 @@ class RiskFilters:
         # a calibrated preset is calibrated here, once per step, for whichever level filter then acts
         # (each filter keeping its own calibration state would see only the steps it served)
         self._settings = CalibrationSettings.from_config(self.base_config) if self.base_config.calibration else None
-        self._engine_config = self.base_config.replace(calibration=False)
+        self._engine_config = self.base_config.replace(calibration=False, calibration_horizon=False)
         self._calibrators: dict[bool, Calibrator] = {}
         self.adaptive_filter = SafetyFilter(self._engine_config, dynamics)
         self._filters: dict[tuple[int, int], SafetyFilter] = {}
@@ -250,7 +250,10 @@ class RiskFilters:
         """
         if self._settings is None:
             return observation, None
-        cal = self._calibrators.setdefault(batched, Calibrator(self._settings))
+        cal = self._calibrators.get(batched)
+        if cal is None:  # with calibration_horizon, the per-step growth reaches the level filters' backup layer
+            horizon = horizon_calibrator(self.adaptive_filter, self._settings, self.base_config)
+            cal = self._calibrators[batched] = Calibrator(self._settings, horizon)
         return calibrate_observation(cal, observation, batched)
 
     def reset_calibration(self, index: int | None = None) -> None:
