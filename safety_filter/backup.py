@@ -61,8 +61,11 @@ the same control and fill the same fields, to the bit (``tests/test_backup.py``)
 :data:`BAND` of the tolerance are decided by the numpy check for that reason. The wide escape likewise:
 :func:`wide_escape_compiled` (:func:`safety_filter.kernels.backup.wide`, one call) and the numpy
 :func:`wide_escape_reference`, the same first controls (:func:`escape_controls`), control and fields
-(``tests/test_backup_escape.py``). In a batch each env that searches makes its own calls. :func:`warm` compiles
-the search kernels ahead (``python -m safety_filter.kernels``).
+(``tests/test_backup_escape.py``). In a batch the inputs of all the envs that search are built at once
+(:func:`batch_given`: each env's step prepared, the engine's families of all of them in one pass over their rows,
+the backups' first controls in one call on the batch's arrays; each env's own to the bit, ``tests/test_backup.py``),
+then each env makes its own kernel calls. :func:`warm` compiles the search kernels ahead (``python -m
+safety_filter.kernels``).
 """
 
 from __future__ import annotations
@@ -372,6 +375,84 @@ def first_controls(dynamics: LinearDynamics, crowd: Crowd, settings: BackupSetti
 
 
 @dataclass(frozen=True)
+class Given:
+    """What a batch builds for the search of each of its searching envs at once (:func:`batch_given`).
+
+    Attributes:
+        model: the env's prepared step (``SafetyFilter.prepare``).
+        families: the engine's constraint families of that step (:func:`engine_families`).
+        first: each backup's first control from the current state, unclipped (K, 2) (:func:`first_controls`).
+    """
+
+    model: Any
+    families: tuple[ConstraintFamily, ...]
+    first: np.ndarray
+
+
+def batch_families(sf: SafetyFilter, models: list[Any], beta_k: np.ndarray,
+                   caps: list[np.ndarray]) -> list[tuple[ConstraintFamily, ...]]:
+    """:func:`engine_families` of several prepared steps (E envs, N_e rows each) in one pass over all their rows.
+
+    The rows of the E steps are stacked into one scene (the robot state repeated per row) and one barrier model:
+    the families' arithmetic is per row, so each env's slice is its own step's families, to the bit
+    (``tests/test_backup.py``). Per env where the barrier models do not share their scalars.
+    """
+    from .sound import SoundStep
+
+    first = models[0]
+    if any(m.barrier.kappa != first.barrier.kappa or m.barrier.gamma != first.barrier.gamma for m in models):
+        return [engine_families(sf, m, b, c) for m, b, c in zip(models, beta_k, caps, strict=True)]
+    scenes = [m.scene for m in models]
+    sizes = [sc.num_obstacles for sc in scenes]
+
+    def rows(values: list[Any], tail: tuple[int, ...] = ()) -> np.ndarray:
+        """Each env's per-row values (or its one value, repeated over its rows) stacked, (sum N_e, *tail)."""
+        return np.concatenate([np.broadcast_to(v, (n, *tail)) for v, n in zip(values, sizes, strict=True)])
+
+    scene = dataclasses.replace(
+        scenes[0], position=rows([sc.position for sc in scenes], (2,)),
+        velocity=rows([sc.velocity for sc in scenes], (2,)), index=np.arange(sum(sizes)),
+        obstacle_position=rows([sc.obstacle_position for sc in scenes], (2,)),
+        obstacle_velocity=rows([sc.obstacle_velocity for sc in scenes], (2,)),
+        obstacle_radius=rows([sc.obstacle_radius for sc in scenes]))
+    barrier = dataclasses.replace(first.barrier, r_safe=rows([m.barrier.r_safe for m in models]),
+                                  scale=rows([m.barrier.scale for m in models]))
+    step = SoundStep(sf.config, sf.dynamics, scene, barrier, first.u_target, (first.lower, first.upper), _no_solve)
+    level = np.repeat(np.asarray(beta_k, dtype=float), sizes)
+    stacked = step.families(level, np.concatenate([np.asarray(c, dtype=float) for c in caps]))
+    out, start = [], 0
+    for n in sizes:
+        out.append(tuple(dataclasses.replace(f, levels=f.levels[start:start + n], rhs=f.rhs[start:start + n])
+                         for f in stacked))
+        start += n
+    return out
+
+
+def batch_given(sf: SafetyFilter, settings: BackupSettings, observations: Mapping[str, Any], info: Any,
+                envs: np.ndarray, each: list[dict[str, Any]]) -> list[Given]:
+    """The prepared steps, families and first controls of the envs ``envs`` (E,) of a batch that search.
+
+    ``each``: those envs' observations (one dict each, sliced from ``observations``).
+
+    Each env's step is prepared on its own (``SafetyFilter.prepare``); the families come from one pass over all
+    the envs' rows (:func:`batch_families`), the first controls from one call of :func:`first_controls` on the
+    batch's padded arrays and the ``BatchInfo``'s ``in_range`` and ``r_safe`` (the rows out of range take no
+    part). Each env's :class:`Given` is what :func:`search_inputs` builds on its own step, to the bit.
+    """
+    models = [_prepared(sf, obs, info.u_nominal[i]) for i, obs in zip(envs, each, strict=True)]
+    caps = [np.asarray(info.beta_bar_u_per_obstacle[i])[m.scene.index] for i, m in zip(envs, models, strict=True)]
+    families = batch_families(sf, models, np.asarray(info.beta_k, dtype=float)[envs], caps)
+    robot, obstacles, samples, weights = (a[envs] for a in _batched(observations, True))
+    in_range = np.asarray(info.in_range, dtype=bool)[envs]
+    r_safe = np.where(in_range, np.asarray(info.r_safe, dtype=float)[envs], 0.0)
+    total = np.where(in_range, weights.sum(axis=-1), 1.0)
+    weights = weights / total[..., None]  # normalised per row as the step's Scene holds them
+    crowd = Crowd.from_arrays(robot, obstacles, samples, weights, r_safe, in_range, settings.risk)
+    first = first_controls(sf.dynamics, crowd, settings)
+    return [Given(m, f, first[e]) for e, (m, f) in enumerate(zip(models, families, strict=True))]
+
+
+@dataclass(frozen=True)
 class Escape:
     """The layer's control for one env whose engine control failed (N in-range rows).
 
@@ -455,20 +536,26 @@ def engine_families(sf: SafetyFilter, model: Any, beta_k: float, caps: np.ndarra
 
 
 def search_inputs(sf: SafetyFilter, settings: BackupSettings, observation: Mapping[str, Any], u_nominal: np.ndarray,
-                  u_engine: np.ndarray, beta_k: float, caps_rows: np.ndarray, compiled: bool = False) -> Search:
+                  u_engine: np.ndarray, beta_k: float, caps_rows: np.ndarray, compiled: bool = False,
+                  given: Given | None = None) -> Search:
     """The prepared step, families and candidates of :func:`escape` (arguments as there).
 
     ``compiled``: the candidates from :func:`safety_filter.kernels.backup.candidates` (robot models of
     :mod:`safety_filter.dynamics` only), else from :func:`safety_filter.fallback.candidates`; the same arrays.
+    ``given``: the prepared step, its families and the backups' first controls where a batch has built them for
+    all its searching envs at once (:func:`batch_given`; the same arrays); else built here.
     """
     from .fallback import candidates
 
-    model = _prepared(sf, observation, u_nominal)
+    if given is None:
+        model = _prepared(sf, observation, u_nominal)
+        families = engine_families(sf, model, beta_k, caps_rows[model.scene.index])
+    else:
+        model, families = given.model, given.families
     scene, barrier = model.scene, model.barrier
-    families = engine_families(sf, model, beta_k, caps_rows[scene.index])
     crowd = Crowd.from_scene(scene, barrier.r_safe, settings.risk)
     box = (model.lower, model.upper)
-    first = np.clip(first_controls(sf.dynamics, crowd, settings)[0], *box)
+    first = np.clip(first_controls(sf.dynamics, crowd, settings)[0] if given is None else given.first, *box)
     if compiled:
         from .kernels import backup as kbackup
 
@@ -484,7 +571,8 @@ def search_inputs(sf: SafetyFilter, settings: BackupSettings, observation: Mappi
 
 
 def escape(sf: SafetyFilter, settings: BackupSettings, observation: Mapping[str, Any], u_nominal: np.ndarray,
-           u_engine: np.ndarray, beta_k: float, caps_rows: np.ndarray, compiled: bool | None = None) -> Escape:
+           u_engine: np.ndarray, beta_k: float, caps_rows: np.ndarray, compiled: bool | None = None,
+           given: Given | None = None) -> Escape:
     """Steps 3-4 of the module docstring for one env whose engine control failed.
 
     Args:
@@ -498,11 +586,12 @@ def escape(sf: SafetyFilter, settings: BackupSettings, observation: Mapping[str,
         compiled: the compiled search (:func:`escape_compiled`, where it supports the robot model and the
             families), the numpy reference (:func:`escape_reference`, False) or the default of
             :func:`safety_filter.kernels.use_compiled` (None). Both choose the same control and report the same.
+        given: what a batch has built for the env's search (:func:`batch_given`, as in :func:`search_inputs`).
     """
     from . import kernels
 
     use = kernels.use_compiled(compiled) and type(sf.dynamics) in (DoubleIntegrator, SingleIntegrator)
-    inputs = search_inputs(sf, settings, observation, u_nominal, u_engine, beta_k, caps_rows, use)
+    inputs = search_inputs(sf, settings, observation, u_nominal, u_engine, beta_k, caps_rows, use, given)
     done = escape_compiled(sf, settings, inputs) if use else None
     if done is None:
         done = escape_reference(sf, settings, inputs)
@@ -515,11 +604,17 @@ FLEE_SPEEDS = (1.0, 0.5)
 """Speeds of :func:`wide_escape`'s flee targets, as fractions of the robot's ``max_speed``."""
 
 
+@functools.lru_cache(maxsize=64)
 def flee_velocities(dynamics: LinearDynamics, headings: int) -> np.ndarray:
-    """The flee targets of :func:`wide_escape`: each speed of :data:`FLEE_SPEEDS` along each heading, (S H, 2) [m/s]."""
+    """The flee targets of :func:`wide_escape`: each speed of :data:`FLEE_SPEEDS` along each heading, (S H, 2) [m/s].
+
+    Cached (the robot model is frozen); the array is read only.
+    """
     angle = 2.0 * np.pi * np.arange(headings) / headings
     unit = np.stack([np.cos(angle), np.sin(angle)], axis=-1)
-    return np.concatenate([f * float(dynamics.max_speed) * unit for f in FLEE_SPEEDS])
+    flee = np.concatenate([f * float(dynamics.max_speed) * unit for f in FLEE_SPEEDS])
+    flee.flags.writeable = False
+    return flee
 
 
 def escape_controls(dynamics: LinearDynamics, settings: BackupSettings,
@@ -896,7 +991,8 @@ def apply_batch(sf: SafetyFilter, observations: Mapping[str, Any], info: Any,
     """The layer on a batch (``info`` a ``BatchInfo``, updated in place); the controls to execute, (B, 2).
 
     One call of the check for the batch (:func:`check`); the envs whose engine control fails it search
-    (:func:`escape`), each in one kernel call. ``compiled`` as in :func:`apply`.
+    (:func:`escape`) on inputs built for all of them at once (:func:`batch_given`), each in one kernel call.
+    ``compiled`` as in :func:`apply`.
     """
     t0 = perf_counter()
     settings = settings_of(sf)
@@ -914,10 +1010,12 @@ def apply_batch(sf: SafetyFilter, observations: Mapping[str, Any], info: Any,
         info.feasible[keep] = True
         extra["fallback"][keep] = False
         policy_out[keep], margin_out[keep] = policy[keep], margin[keep]
-        for i in np.flatnonzero(active & ~keep):
-            obs_i = {key: np.asarray(value)[i] for key, value in observations.items()}
-            esc = escape(sf, settings, obs_i, info.u_nominal[i], info.u_safe[i], float(info.beta_k[i]),
-                         np.asarray(info.beta_bar_u_per_obstacle[i]), compiled)
+        envs = np.flatnonzero(active & ~keep)
+        each = [{key: np.asarray(value)[i] for key, value in observations.items()} for i in envs]
+        given = batch_given(sf, settings, observations, info, envs, each) if envs.size else []
+        for e, i in enumerate(envs):
+            esc = escape(sf, settings, each[e], info.u_nominal[i], info.u_safe[i], float(info.beta_k[i]),
+                         np.asarray(info.beta_bar_u_per_obstacle[i]), compiled, given[e])
             for name, value in _escape_fields(esc, info.in_range.shape[1]).items():
                 (extra[name] if name in extra else getattr(info, name))[i] = value
     info.solve_time += (perf_counter() - t0) / max(b, 1)

@@ -11,10 +11,13 @@ obstacle count it runs, ``--repeats`` times in turn, the filter steps of "Propos
 ``--batch`` envs, and prints medians per step (per env in batches): the two steps, the layer's added cost (the time
 inside :func:`safety_filter.backup.apply` / ``apply_batch``, timed in the layered run) and its two parts, the
 horizon check (:func:`safety_filter.backup.check`, on every step with obstacles in range) and the search
-(:func:`safety_filter.backup.escape`, on the steps whose engine control fails the check), with the share of steps
-that search and the mean cost of one search. The issue's target: <= 0.15 ms added per single step, <= 0.03 ms per
-env in batches. The escape preset "Proposed (backup, escape)" runs in the same turns on the same observations (its
-step per observation, single and batched).
+(:func:`safety_filter.backup.escape`, on the steps whose engine control fails the check; in a batch with
+:func:`safety_filter.backup.batch_given`, which builds the inputs of all its searching envs at once), of which the
+Python that builds the search inputs (:func:`safety_filter.backup.search_inputs` and ``batch_given``; the rest is
+the compiled search and the report), with the share of steps that search (in batches also the mean number of
+searching envs per batch step) and the mean cost of one search. The issue's target: <= 0.15 ms added per single
+step, <= 0.03 ms per env in batches. The escape preset "Proposed (backup, escape)" runs in the same turns on the
+same observations (its step per observation, single and batched).
 
 ``--escape``: the steps that run the wide escape (:func:`safety_filter.backup.wide_escape`). Observations come from
 ``--steps`` steps of rollouts behind "Proposed (backup, escape)"; every wide escape they run is recorded with its
@@ -35,7 +38,7 @@ import numpy as np
 from safety_filter import SafetyFilter, backup
 from scripts.bench_common import batches_of, bench_parser, filter_all, print_table, rollout
 
-TIMED = ("apply", "apply_batch", "check", "escape", "wide_escape")
+TIMED = ("apply", "apply_batch", "check", "escape", "wide_escape", "batch_given", "search_inputs")
 """The layer's functions whose wall time the layered run adds up."""
 
 
@@ -90,8 +93,8 @@ def time_cells(n: int, args: argparse.Namespace) -> list[str]:
     rows = []
     for batched, per, label in ((False, 1e3 / len(observations), "single"),
                                 (True, 1e3 / (len(batches) * b), f"batch of {b}, per env")):
-        cells: dict[str, list[float]] = {key: [] for key in ("plain", "full", "added", "check", "search", "one",
-                                                             "escape")}
+        cells: dict[str, list[float]] = {key: [] for key in ("plain", "full", "added", "check", "search", "setup",
+                                                             "one", "escape")}
         share = float("nan")
         clock = CLOCKS[args.clock]
         for _ in range(args.repeats):
@@ -107,13 +110,16 @@ def time_cells(n: int, args: argparse.Namespace) -> list[str]:
             cells["full"].append((t2 - t1) * per)
             cells["added"].append(timer.total["apply_batch" if batched else "apply"] * per)
             cells["check"].append(timer.total["check"] * per)
-            cells["search"].append(timer.total["escape"] * per)
+            search = timer.total["escape"] + timer.total["batch_given"]  # a batch builds its envs' inputs at once
+            cells["search"].append(search * per)
+            cells["setup"].append((timer.total["search_inputs"] + timer.total["batch_given"]) * per)
             share = timer.calls["escape"] / (len(batches) * b if batched else len(observations))
-            cells["one"].append(1e3 * timer.total["escape"] / max(timer.calls["escape"], 1))
+            cells["one"].append(1e3 * search / max(timer.calls["escape"], 1))
         med = {key: float(np.median(values)) for key, values in cells.items()}
+        searching = f"{share:.1%}" + (f" ({share * b:.1f} per batch)" if batched else "")
         rows.append(f"| {n} | {label} | {med['plain']:.4f} | {med['full']:.4f} | {med['added']:.4f} "
-                    f"| {med['check']:.4f} | {med['search']:.4f} | {share:.1%} | {med['one']:.2f} "
-                    f"| {med['escape']:.4f} |")
+                    f"| {med['check']:.4f} | {med['search']:.4f} | {med['setup']:.4f} | {searching} "
+                    f"| {med['one']:.2f} | {med['escape']:.4f} |")
     return rows
 
 
@@ -174,7 +180,8 @@ def main(argv: list[str] | None = None) -> int:
                   "regular search [ms]", "speed-up"]
         return print_table(header, args.obstacles, lambda n: escape_cells(n, args))
     header = ["N", "mode", "calibrated step [ms]", "backup step [ms]", "added [ms]", "of which horizon check [ms]",
-              "of which search [ms]", "steps searched", "mean search [ms]", "escape preset step [ms]"]
+              "of which search [ms]", "of which search inputs [ms]", "steps searched", "mean search [ms]",
+              "escape preset step [ms]"]
     return print_table(header, args.obstacles, lambda n: time_cells(n, args))
 
 

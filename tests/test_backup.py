@@ -459,3 +459,50 @@ def test_layer_compiled_equals_reference(crowd_runs, monkeypatch, batch, preset)
             assert_identical(info_got, info_want)
             replaced += int(np.sum(info_want["backup_replaced"]))
     assert replaced >= 30
+
+
+def test_batched_search_inputs_equal_per_env(crowd_runs):
+    """In a batch, the search inputs built for all the envs that search at once (the families from one pass over
+    their rows, the backups' first controls from the batch arrays) are each env's own, to the bit, and so is its
+    escape, on random batches where several envs search."""
+    runs = [(SafetyFilter.for_env(env, preset), obs, u) for env, obs, u in crowd_runs
+            for preset in ("Proposed (backup)", "Proposed (backup, escape)")]
+    runs.append((SafetyFilter("Proposed (backup)"), *random_runs(19)))
+    rng = np.random.default_rng(5)
+    several = count = 0
+    for sf, observations, controls in runs:
+        settings = backup.settings_of(sf)
+        calls = []
+        original = backup.escape
+
+        def record(*args, original=original, calls=calls):
+            out = original(*args)
+            calls[-1].append((args, out))
+            return out
+
+        backup.escape = record
+        try:
+            for _ in range(6):
+                pick = rng.choice(len(observations), 16, replace=False)
+                batch = {key: np.stack([observations[i][key] for i in pick]) for key in observations[0]}
+                calls.append([])
+                sf.reset()
+                sf.filter_batch(batch, np.stack([controls[i] for i in pick]))
+        finally:
+            backup.escape = original
+        for batch_calls in calls:
+            several += len(batch_calls) >= 2
+            for args, got in batch_calls:
+                assert args[8] is not None  # built for the batch's searching envs at once
+                batched = backup.search_inputs(sf, settings, *args[2:7], True, args[8])
+                own = backup.search_inputs(sf, settings, *args[2:7], True)
+                assert same(batched.candidates, own.candidates)
+                assert len(batched.families) == len(own.families)
+                for a, b in zip(batched.families, own.families, strict=True):
+                    for name in a.__dataclass_fields__:
+                        assert same(np.asarray(getattr(a, name)), np.asarray(getattr(b, name))), name
+                want = original(*args[:8])
+                for name in want.__dataclass_fields__:
+                    assert same(getattr(got, name), getattr(want, name)), name
+                count += 1
+    assert several >= 5 and count >= 40
