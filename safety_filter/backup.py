@@ -393,9 +393,10 @@ def batch_families(sf: SafetyFilter, models: list[Any], beta_k: np.ndarray,
                    caps: list[np.ndarray]) -> list[tuple[ConstraintFamily, ...]]:
     """:func:`engine_families` of several prepared steps (E envs, N_e rows each) in one pass over all their rows.
 
-    The rows of the E steps are stacked into one scene (the robot state repeated per row) and one barrier model:
-    the families' arithmetic is per row, so each env's slice is its own step's families, to the bit
-    (``tests/test_backup.py``). Per env where the barrier models do not share their scalars.
+    The rows of the E steps are stacked into one scene (the robot state repeated per row; the samples, which the
+    families do not read, the first env's) and one barrier model: the families' arithmetic is per row, so each
+    env's slice is its own step's families, to the bit (``tests/test_backup.py``). Per env where the barrier
+    models do not share their scalars.
     """
     from .sound import SoundStep
 
@@ -436,15 +437,16 @@ def batch_given(sf: SafetyFilter, settings: BackupSettings, observations: Mappin
 
     Each env's step is prepared on its own (``SafetyFilter.prepare``); the families come from one pass over all
     the envs' rows (:func:`batch_families`), the first controls from one call of :func:`first_controls` on the
-    batch's padded arrays and the ``BatchInfo``'s ``in_range`` and ``r_safe`` (the rows out of range take no
-    part). Each env's :class:`Given` is what :func:`search_inputs` builds on its own step, to the bit.
+    batch's padded arrays with each step's rows and safe radii (the rows out of range take no part). Each env's
+    :class:`Given` is what :func:`search_inputs` builds on its own step, to the bit.
     """
     models = [_prepared(sf, obs, info.u_nominal[i]) for i, obs in zip(envs, each, strict=True)]
     caps = [np.asarray(info.beta_bar_u_per_obstacle[i])[m.scene.index] for i, m in zip(envs, models, strict=True)]
     families = batch_families(sf, models, np.asarray(info.beta_k, dtype=float)[envs], caps)
     robot, obstacles, samples, weights = (a[envs] for a in _batched(observations, True))
-    in_range = np.asarray(info.in_range, dtype=bool)[envs]
-    r_safe = np.where(in_range, np.asarray(info.r_safe, dtype=float)[envs], 0.0)
+    in_range, r_safe = np.zeros(weights.shape[:2], dtype=bool), np.zeros(weights.shape[:2])
+    for e, m in enumerate(models):  # each step's rows and radii, as its own search reads them
+        in_range[e, m.scene.index], r_safe[e, m.scene.index] = True, m.barrier.r_safe
     total = np.where(in_range, weights.sum(axis=-1), 1.0)
     weights = weights / total[..., None]  # normalised per row as the step's Scene holds them
     crowd = Crowd.from_arrays(robot, obstacles, samples, weights, r_safe, in_range, settings.risk)

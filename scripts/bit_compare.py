@@ -2,11 +2,13 @@
 
     python -m scripts.bit_compare --other PATH              # PATH: the root of the other checkout
     python -m scripts.bit_compare --other PATH --obstacles 5 20 --steps 150
+    python -m scripts.bit_compare --other PATH --presets "Proposed (backup, escape)" --batch 16
 
 Seeded rollouts (:func:`scripts.bench_common.rollout`, behind "Proposed") give the observations and go-to-goal
 controls; both checkouts then filter the same observations, each in a subprocess of its own (``PYTHONPATH`` and
 the working directory set to the checkout), for the presets "Proposed", "Proposed (sound)",
-"Proposed (calibrated)" and the default (:data:`safety_filter.DEFAULT_PRESET`), with liveness on and off, one step
+"Proposed (calibrated)", "Proposed (backup)" and the default "Proposed (backup, escape)" (:data:`PRESETS`;
+``--presets``: some of them), with liveness on and off, one step
 at a time (:meth:`SafetyFilter.filter`, in order from a reset filter) and in batches of ``--batch`` consecutive
 observations (:meth:`SafetyFilter.filter_batch`). Every returned control and every record field (the
 ``FilterInfo`` fields, ``FilterInfo.as_dict`` with and without a fill value, ``FilterInfo.problem``'s arrays, the
@@ -27,7 +29,7 @@ from typing import Any
 
 import numpy as np
 
-PRESETS = ("Proposed", "Proposed (sound)", "Proposed (calibrated)", "Proposed (backup)")
+PRESETS = ("Proposed", "Proposed (sound)", "Proposed (calibrated)", "Proposed (backup)", "Proposed (backup, escape)")
 """The presets compared (the last is the default preset)."""
 
 _TIMES = ("solve_time", "phase_time")
@@ -50,7 +52,8 @@ def encode(value: Any) -> Any:
     return (type(value).__name__, repr(value))
 
 
-def _run_cells(observations: list[dict], controls: list[np.ndarray], batch: int) -> dict[str, list]:
+def _run_cells(observations: list[dict], controls: list[np.ndarray], batch: int,
+               presets: tuple[str, ...] = PRESETS) -> dict[str, list]:
     """Every cell's encoded outputs in this process (the checkout on ``sys.path``; the env's robot model)."""
     import gymnasium as gym
 
@@ -60,7 +63,7 @@ def _run_cells(observations: list[dict], controls: list[np.ndarray], batch: int)
     kernels.set_compile_mode("block")
     env = gym.make("CrowdNav-CVaR-v0", num_obstacles=observations[0]["obstacles"].shape[0], noise_std=0.0)
     out: dict[str, list] = {}
-    for preset in PRESETS:
+    for preset in presets:
         for liveness in (False, True):
             sf = SafetyFilter.for_env(env, make_config(preset, liveness=liveness))
             rows = []
@@ -79,13 +82,13 @@ def _run_cells(observations: list[dict], controls: list[np.ndarray], batch: int)
     return out
 
 
-def _in_checkout(root: Path, data: Path, result: Path, batch: int) -> None:
+def _in_checkout(root: Path, data: Path, result: Path, batch: int, presets: tuple[str, ...]) -> None:
     """Run :func:`_run_cells` in a subprocess with ``root`` as its checkout (this file loaded by its path)."""
     env = {**os.environ, "PYTHONPATH": str(root)}
     code = ("import sys, pickle, importlib.util as u; s = u.spec_from_file_location('bit_compare', sys.argv[1]); "
             "m = u.module_from_spec(s); s.loader.exec_module(m); d = pickle.load(open(sys.argv[2], 'rb')); "
-            "pickle.dump(m._run_cells(d[0], d[1], int(sys.argv[4])), open(sys.argv[3], 'wb'))")
-    args = [str(Path(__file__).resolve()), str(data), str(result), str(batch)]
+            "pickle.dump(m._run_cells(d[0], d[1], int(sys.argv[4]), tuple(sys.argv[5:])), open(sys.argv[3], 'wb'))")
+    args = [str(Path(__file__).resolve()), str(data), str(result), str(batch), *presets]
     subprocess.run([sys.executable, "-c", code, *args], cwd=root, env=env, check=True)
 
 
@@ -97,6 +100,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--steps", type=int, default=150, help="observations per obstacle count")
     parser.add_argument("--batch", type=int, default=8, help="envs per batch")
     parser.add_argument("--seed", type=int, default=20000, help="first reset seed of the rollouts")
+    parser.add_argument("--presets", nargs="+", default=list(PRESETS), help="the presets to compare")
     args = parser.parse_args(argv)
     from scripts.bench_common import rollout
 
@@ -114,7 +118,7 @@ def main(argv: list[str] | None = None) -> int:
             data.write_bytes(pickle.dumps((obs, us)))
             for name, root in (("this", here), ("other", args.other.resolve())):
                 result = Path(tmp) / f"{name}{k}.pkl"
-                _in_checkout(root, data, result, args.batch)
+                _in_checkout(root, data, result, args.batch, tuple(args.presets))
                 results[name, k] = pickle.loads(result.read_bytes())
         for k, n in enumerate(args.obstacles):
             mine, theirs = results["this", k], results["other", k]
