@@ -1,4 +1,4 @@
-"""Shared assertions of the filter's equality tests: two steps' infos, and a batch against its single steps."""
+"""Shared helpers of the filter's tests: two steps' infos, a batch against its single steps, a seeded rollout."""
 
 from __future__ import annotations
 
@@ -6,6 +6,7 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from typing import Any
 
+import gymnasium as gym
 import numpy as np
 import pytest
 
@@ -68,3 +69,27 @@ def compiled_path(enabled: bool) -> Iterator[None]:
         yield
     finally:
         kernels.set_compiled(saved)
+
+
+def go_to_goal(obs: dict[str, Any]) -> np.ndarray:
+    """A go-to-goal acceleration of the double integrator, (2,) [m/s^2], from the observation's robot row."""
+    r = obs["robot"]
+    return np.clip(1.5 * (r[4:6] - r[0:2]) - 2.0 * r[2:4], -3.0, 3.0)
+
+
+def rollout(sf: SafetyFilter, seed: int, steps: int, **env_kw: Any) -> list[tuple[dict[str, Any], np.ndarray, Any]]:
+    """(observation, executed control, info) of each step of one seeded go-to-goal episode behind ``sf``.
+
+    ``sf`` is reset first; the episode stops after ``steps`` steps or when the env ends it.
+    """
+    env = gym.make("CrowdNav-CVaR-v0", **env_kw)
+    obs, _ = env.reset(seed=seed)
+    sf.reset()
+    out = []
+    for _ in range(steps):
+        u, info = sf.filter(obs, go_to_goal(obs))
+        out.append((obs, u, info))
+        obs, _, term, trunc, _ = env.step(u)
+        if term or trunc:
+            break
+    return out

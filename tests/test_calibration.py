@@ -5,6 +5,7 @@ from __future__ import annotations
 import gymnasium as gym
 import numpy as np
 import pytest
+from filter_equality import go_to_goal, rollout
 
 import crowd_gym  # noqa: F401 - registers the env
 from safety_filter import PRESETS, SafetyFilter, make_config
@@ -105,31 +106,12 @@ def test_shift_moves_every_sample_toward_the_robot_by_the_radius():
     np.testing.assert_array_equal(out.obstacles, obstacles)  # the radius is left alone
 
 
-def _go_to_goal(obs):
-    r = obs["robot"]
-    return np.clip(1.5 * (r[4:6] - r[0:2]) - 2.0 * r[2:4], -3.0, 3.0)
-
-
-def _rollout(sf, seed, steps, **env_kw):
-    env = gym.make("CrowdNav-CVaR-v0", **env_kw)
-    obs, _ = env.reset(seed=seed)
-    sf.reset()
-    out = []
-    for _ in range(steps):
-        u, info = sf.filter(obs, _go_to_goal(obs))
-        out.append((obs, info))
-        obs, _, term, trunc, _ = env.step(u)
-        if term or trunc:
-            break
-    return out
-
-
 def test_miss_and_radius_match_an_own_check_on_a_rollout():
     """The reported miss is recomputed from the raw observations and the radius reported one step earlier."""
     sf = SafetyFilter.for_env(gym.make("CrowdNav-CVaR-v0"), "Proposed (calibrated)")
-    steps = _rollout(sf, seed=20011, steps=120, num_obstacles=10, noise_std=0.0)
+    steps = rollout(sf, seed=20011, steps=120, num_obstacles=10, noise_std=0.0)
     checked = 0
-    for (prev, prev_info), (obs, info) in zip(steps, steps[1:], strict=False):
+    for (prev, _, prev_info), (obs, _, info) in zip(steps, steps[1:], strict=False):
         p_r = obs["robot"][0:2]
         for i in range(obs["obstacles"].shape[0]):
             both = prev["obstacle_mask"][i] == 1 and obs["obstacle_mask"][i] == 1
@@ -154,12 +136,12 @@ def test_radius_enters_the_safe_radius():
     cal = SafetyFilter.for_env(env, "Proposed (calibrated)", calibration_initial=0.07)
     obs, _ = env.reset(seed=20003)
     for _ in range(30):
-        _, a = plain.filter(obs, _go_to_goal(obs))
-        _, b = cal.filter(obs, _go_to_goal(obs))
+        _, a = plain.filter(obs, go_to_goal(obs))
+        _, b = cal.filter(obs, go_to_goal(obs))
         used = a.in_range & b.in_range
         np.testing.assert_allclose(b.r_safe[used] - a.r_safe[used], b.calibration_radius[used], atol=1e-12)
         assert np.isnan(a.calibration_radius).all() and np.isnan(a.calibration_miss).all()
-        obs, *_ = env.step(_go_to_goal(obs))
+        obs, *_ = env.step(go_to_goal(obs))
 
 
 def test_batch_equals_single_per_env():
@@ -171,7 +153,7 @@ def test_batch_equals_single_per_env():
     singles = [SafetyFilter.for_env(envs[0], "Proposed (calibrated)") for _ in range(num)]
     for _ in range(40):
         stacked = {k: np.stack([o[k] for o in obs]) for k in obs[0]}
-        u_nom = np.stack([_go_to_goal(o) for o in obs])
+        u_nom = np.stack([go_to_goal(o) for o in obs])
         u_b, info = batch_sf.filter_batch(stacked, u_nom)
         for i in range(num):
             u_s, finfo = singles[i].filter(obs[i], u_nom[i])
@@ -187,9 +169,9 @@ def test_batch_equals_single_per_env():
 
 
 def test_same_observations_give_the_same_radii():
-    a = _rollout(SafetyFilter("Proposed (calibrated)"), 20031, 60, num_obstacles=10, noise_std=0.0)
-    b = _rollout(SafetyFilter("Proposed (calibrated)"), 20031, 60, num_obstacles=10, noise_std=0.0)
-    for (_, ia), (_, ib) in zip(a, b, strict=True):
+    a = rollout(SafetyFilter("Proposed (calibrated)"), 20031, 60, num_obstacles=10, noise_std=0.0)
+    b = rollout(SafetyFilter("Proposed (calibrated)"), 20031, 60, num_obstacles=10, noise_std=0.0)
+    for (_, _, ia), (_, _, ib) in zip(a, b, strict=True):
         np.testing.assert_array_equal(ia.calibration_radius, ib.calibration_radius)
         np.testing.assert_array_equal(ia.u_safe, ib.u_safe)
 

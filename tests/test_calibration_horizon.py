@@ -8,6 +8,7 @@ from statistics import NormalDist
 import gymnasium as gym
 import numpy as np
 import pytest
+from filter_equality import go_to_goal, rollout
 
 import crowd_gym  # noqa: F401 - registers the env
 from safety_filter import SafetyFilter, make_config
@@ -143,23 +144,8 @@ def test_respawn_exit_and_reset_restart_a_row_from_the_pooled_tracker():
         np.testing.assert_array_equal(hc.scored - before, 2 * (m >= lag))
 
 
-def _go_to_goal(obs):
-    r = obs["robot"]
-    return np.clip(1.5 * (r[4:6] - r[0:2]) - 2.0 * r[2:4], -3.0, 3.0)
-
-
 def _records(sf, seed=20003, steps=120):
-    env = gym.make("CrowdNav-CVaR-v0", num_obstacles=20, noise_std=0.0)
-    obs, _ = env.reset(seed=seed)
-    sf.reset()
-    out = []
-    for _ in range(steps):
-        u, info = sf.filter(obs, _go_to_goal(obs))
-        out.append((u, info))
-        obs, _, term, trunc, _ = env.step(u)
-        if term or trunc:
-            break
-    return out
+    return [(u, info) for _, u, info in rollout(sf, seed, steps, num_obstacles=20, noise_std=0.0)]
 
 
 def _same_records(a, b):
@@ -235,7 +221,7 @@ def test_batch_equals_single_per_env():
     singles = [SafetyFilter.for_env(envs[0], config) for _ in range(num)]
     for _ in range(60):
         stacked = {k: np.stack([o[k] for o in obs]) for k in obs[0]}
-        u_nom = np.stack([_go_to_goal(o) for o in obs])
+        u_nom = np.stack([go_to_goal(o) for o in obs])
         u_b, info = batch_sf.filter_batch(stacked, u_nom)
         for i in range(num):
             u_s, finfo = singles[i].filter(obs[i], u_nom[i])
