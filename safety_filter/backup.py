@@ -411,14 +411,12 @@ def batch_families(sf: SafetyFilter, models: list[Any], beta_k: np.ndarray,
 
     The rows of the E steps are stacked into one scene (the robot state repeated per row; the samples, which the
     families do not read, the first env's) and one barrier model: the families' arithmetic is per row, so each
-    env's slice is its own step's families, to the bit (``tests/test_backup.py``). Per env where the barrier
-    models do not share their scalars.
+    env's slice is its own step's families, to the bit (``tests/test_backup.py``). The barrier models' scalars
+    (kappa, gamma) are the filter's config, shared by every env.
     """
     from .sound import SoundStep
 
     first = models[0]
-    if any(m.barrier.kappa != first.barrier.kappa or m.barrier.gamma != first.barrier.gamma for m in models):
-        return [engine_families(sf, m, b, c) for m, b, c in zip(models, beta_k, caps, strict=True)]
     scenes = [m.scene for m in models]
     sizes = [sc.num_obstacles for sc in scenes]
 
