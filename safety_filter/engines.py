@@ -10,11 +10,11 @@ Three engines decide steps 3-8 of :mod:`safety_filter.filter`:
 What a compiled engine implements is data: each :class:`~safety_filter.config.FilterConfig` field declares the
 engines that implement it at any value (``metadata["engines"]``, :func:`safety_filter.config.option`), or that it
 is handled above the engines (the calibration and backup layers); an engine takes a config only while every field
-it does not implement is at its default (:func:`implements`), so a field added later without a declaration sends
-its non-default configs to the reference engine. :data:`ENGINES` adds each compiled engine's formulation, its value
-checks (a barrier its kernel knows, ...) and the record layers it fills. :func:`select` picks the engine of a config
-(cached per frozen config object); :func:`safety_filter.kernels.use_compiled`, the one on/off switch, is read here
-and nowhere else.
+it does not implement is at its default (:func:`implements`), so a field declared for no compiled engine
+(:data:`~safety_filter.config.REFERENCE_ONLY`) sends its non-default configs to the reference engine.
+:data:`ENGINES` adds each compiled engine's formulation, its value checks (a barrier its kernel knows, ...) and the
+record layers it fills. :func:`select` picks the engine of a config (cached per frozen config object);
+:func:`safety_filter.kernels.use_compiled`, the one on/off switch, is read here and nowhere else.
 
 A compiled engine only decides batches (:class:`~safety_filter.step_model.EngineBatch`): a single step is a batch
 of one (:func:`step`), as one observation reshaped with a leading axis of 1. The rule "what the compiled engine
