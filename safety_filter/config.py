@@ -574,6 +574,9 @@ class FilterConfig:
             fields = GROUPS.get(group)
             if fields is None:
                 raise ValueError(f"unknown FilterConfig group {group!r}; valid groups: {list(GROUPS)}")
+            if not isinstance(values, Mapping):
+                raise ValueError(f"FilterConfig group {group!r} = {values!r} is not allowed; use a dict of its fields "
+                                 f"{list(fields)}")
             for name in values:
                 if name not in fields:
                     where = f" (a field of group {GROUP_OF[name]!r})" if name in GROUP_OF else ""

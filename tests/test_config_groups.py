@@ -147,6 +147,8 @@ def test_replace_groups_names_the_group_and_its_fields_for_a_field_of_another_gr
         FilterConfig().replace_groups(risk={"betta": 0.3})
     with pytest.raises(ValueError, match=r"unknown FilterConfig group 'solver'"):
         FilterConfig().replace_groups(solver={"tol": 1e-6})
+    with pytest.raises(ValueError, match=r"FilterConfig group 'risk' = 0.3 is not allowed; use a dict of its fields"):
+        FilterConfig().replace_groups(risk=0.3)
 
 
 @pytest.mark.parametrize("name", list(PRESETS))
