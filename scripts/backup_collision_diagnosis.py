@@ -64,7 +64,7 @@ class StepLog:
     action: np.ndarray
 
 
-def _true_future(snapshot: Any, steps: int) -> np.ndarray:
+def true_future(snapshot: Any, steps: int) -> np.ndarray:
     """The obstacles' true positions over ``steps`` steps after the snapshot's state, (steps, N, 2) [m]."""
     env = copy.deepcopy(snapshot)
     out = []
@@ -76,21 +76,28 @@ def _true_future(snapshot: Any, steps: int) -> np.ndarray:
     return np.stack(out)
 
 
-def _rollouts(model: Any, robot: np.ndarray, first: np.ndarray, obstacles: np.ndarray,
-              radii: np.ndarray) -> np.ndarray:
-    """Smallest surface gap [m] of each first control (G, 2) over one step (column 0) and the horizon (column 1).
+def escape_targets(model: Any) -> np.ndarray:
+    """The fixed escape velocities [m/s] (2 * HEADINGS + 1, 2): rest, then full and half speed along each heading."""
+    ang = 2 * np.pi * np.arange(HEADINGS) / HEADINGS
+    dirs = np.stack([np.cos(ang), np.sin(ang)], -1)
+    vmax = float(model.max_speed)
+    return np.concatenate([np.zeros((1, 2)), vmax * dirs, 0.5 * vmax * dirs])
 
-    The first control, then the best of the escape targets; ``obstacles`` (H, N, 2) positions at steps 1..H.
+
+def target_gaps(model: Any, robot: np.ndarray, first: np.ndarray, obstacles: np.ndarray,
+                radii: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Each first control (G, 2) followed by tracking each escape target, against positions (H, N, 2) at steps 1..H.
+
+    Returns:
+        The one-step gap [m] (G,), the smallest gap over the horizon [m] (G, K) and the target velocities [m/s]
+        (G, K, 2) (:func:`escape_targets`, then holding the first step's velocity).
     """
     from crowd_gym.robot import robot_step
 
     g = first.shape[0]
     s1 = robot_step(model, np.repeat(robot[None, :4], g, axis=0), first)
     gap1 = (np.sqrt(((s1[:, None, :2] - obstacles[0][None]) ** 2).sum(-1)) - radii).min(-1)
-    ang = 2 * np.pi * np.arange(HEADINGS) / HEADINGS
-    dirs = np.stack([np.cos(ang), np.sin(ang)], -1)
-    vmax = float(model.max_speed)
-    targets = np.concatenate([np.zeros((1, 2)), vmax * dirs, 0.5 * vmax * dirs])  # brake, full, half speed
+    targets = escape_targets(model)
     k = targets.shape[0] + 1  # + hold
     s = np.repeat(s1[:, None], k, axis=1).reshape(-1, 4)
     tgt = np.concatenate([np.repeat(targets[None], g, 0), s1[:, None, 2:]], axis=1).reshape(-1, 2)
@@ -101,16 +108,28 @@ def _rollouts(model: Any, robot: np.ndarray, first: np.ndarray, obstacles: np.nd
         s = robot_step(model, s, u)
         gap = (np.sqrt(((s[:, None, :2] - obstacles[j][None]) ** 2).sum(-1)) - radii).min(-1)
         low = np.minimum(low, gap)
-    return np.stack([gap1, low.reshape(g, k).max(axis=1)], axis=1)
+    return gap1, low.reshape(g, k), tgt.reshape(g, k, 2)
 
 
-def _grid(model: Any) -> np.ndarray:
+def rollouts(model: Any, robot: np.ndarray, first: np.ndarray, obstacles: np.ndarray,
+             radii: np.ndarray) -> np.ndarray:
+    """Smallest surface gap [m] of each first control (G, 2) over one step (column 0) and the horizon (column 1).
+
+    The first control, then the best of the escape targets (:func:`target_gaps`); ``obstacles`` (H, N, 2)
+    positions at steps 1..H.
+    """
+    gap1, low, _ = target_gaps(model, robot, first, obstacles, radii)
+    return np.stack([gap1, low.max(axis=1)], axis=1)
+
+
+def grid(model: Any) -> np.ndarray:
+    """The first controls of the avoidability check: a GRID x GRID grid over the box (GRID**2, 2)."""
     lim = float(np.max(model.action_limit))
     axis = np.linspace(-lim, lim, GRID)
     return np.stack(np.meshgrid(axis, axis), -1).reshape(-1, 2)
 
 
-def _avoidable(env: Any, log: StepLog, predicted: bool) -> tuple[bool, bool]:
+def avoidable(env: Any, log: StepLog, predicted: bool) -> tuple[bool, bool]:
     """Whether some grid control keeps clear one step and over the horizon from the state before ``log``'s step."""
     model = env.unwrapped._params.robot
     obs = log.obs
@@ -123,17 +142,22 @@ def _avoidable(env: Any, log: StepLog, predicted: bool) -> tuple[bool, bool]:
         future = o[None, rows, :2] + j * o[None, rows, 2:4]
         radii = r_safe[rows]
     else:
-        future = _true_future(log.snapshot, HORIZON_STEPS)
+        future = true_future(log.snapshot, HORIZON_STEPS)
         c = log.snapshot._state.crowd
         radii = c.radii[0] + float(model.radius)
     if future.shape[1] == 0:
         return True, True
-    best = _rollouts(model, robot, _grid(model), future, radii).max(axis=0)
+    best = rollouts(model, robot, grid(model), future, radii).max(axis=0)
     return bool(best[0] > 0.0), bool(best[1] > 0.0)
 
 
-def run_episode(method: Any, env_overrides: dict[str, Any], seed: int) -> tuple[Any, list[StepLog], bool]:
-    """Step the episode by hand; the env, the logs of the last :data:`WINDOW` + 1 steps, whether it collided."""
+def run_logged(method: Any, env_overrides: dict[str, Any], seed: int,
+               window: int = WINDOW) -> tuple[Any, list[StepLog], list[bool], bool]:
+    """Step the episode by hand.
+
+    Returns:
+        The env, the logs of the last ``window`` + 1 steps, every step's ``feasible`` flag, whether it collided.
+    """
     from crowd_bench.methods import build
 
     built = build(method, env_overrides)
@@ -141,15 +165,24 @@ def run_episode(method: Any, env_overrides: dict[str, Any], seed: int) -> tuple[
     obs, _ = env.reset(seed=seed)
     policy.reset()
     logs: list[StepLog] = []
+    feasible: list[bool] = []
     while True:
         snapshot = copy.deepcopy(env.unwrapped)
         action = policy.act(obs)
         before = {k: np.array(v, copy=True) for k, v in obs.items()}
         obs, _, terminated, truncated, info = env.step(action)
-        logs.append(StepLog(snapshot, before, dict(info["safety_filter"]), np.asarray(action, float)))
-        logs = logs[-(WINDOW + 1):]
+        sf = dict(info["safety_filter"])
+        feasible.append(bool(sf["feasible"]))
+        logs.append(StepLog(snapshot, before, sf, np.asarray(action, float)))
+        logs = logs[-(window + 1):]
         if terminated or truncated:
-            return env, logs, bool(info.get("collision", False))
+            return env, logs, feasible, bool(info.get("collision", False))
+
+
+def run_episode(method: Any, env_overrides: dict[str, Any], seed: int) -> tuple[Any, list[StepLog], bool]:
+    """Step the episode by hand; the env, the logs of the last :data:`WINDOW` + 1 steps, whether it collided."""
+    env, logs, _, collided = run_logged(method, env_overrides, seed)
+    return env, logs, collided
 
 
 def diagnose(env: Any, logs: list[StepLog]) -> dict[str, Any]:
@@ -158,12 +191,12 @@ def diagnose(env: Any, logs: list[StepLog]) -> dict[str, Any]:
     feasible = [bool(lg.sf["feasible"]) for lg in logs]
     inf = [i for i, f in enumerate(feasible) if not f]
     speed = float(np.hypot(*np.asarray(last.obs["robot"], float)[2:4]))
-    true1, true_h = _avoidable(env, last, predicted=False)
-    _, pred_h = _avoidable(env, last, predicted=True)
+    true1, true_h = avoidable(env, last, predicted=False)
+    _, pred_h = avoidable(env, last, predicted=True)
     last_ok, filt_ok = -1, "-"
     for back in range(len(logs)):
         lg = logs[-1 - back]
-        if _avoidable(env, lg, predicted=False)[1]:
+        if avoidable(env, lg, predicted=False)[1]:
             last_ok = back
             filt_ok = "pass" if lg.sf["feasible"] else "infeasible"
             break
@@ -178,8 +211,8 @@ def trace(env: Any, logs: list[StepLog]) -> None:
     """Print the analysed steps of a collided episode, oldest first (``--trace``)."""
     for back in range(len(logs) - 1, -1, -1):
         lg = logs[-1 - back]
-        t1, th = _avoidable(env, lg, predicted=False)
-        _, ph = _avoidable(env, lg, predicted=True)
+        t1, th = avoidable(env, lg, predicted=False)
+        _, ph = avoidable(env, lg, predicted=True)
         r, o = np.asarray(lg.obs["robot"], float), np.asarray(lg.obs["obstacles"], float)
         gap = float((np.hypot(o[:, 0] - r[0], o[:, 1] - r[1]) - o[:, 4] - r[6]).min()) if o.size else np.inf
         print(f"    -{back:2d} feasible={int(lg.sf['feasible'])} replaced={int(lg.sf['backup_replaced'])} "

@@ -1,0 +1,191 @@
+"""The contacts of the default preset after fallback (infeasible) steps, at Social-Force settings, step by step.
+
+For each listed development seed whose episode ends in contact, the env and the filter wrapper are stepped by hand
+(``scripts.backup_collision_diagnosis.run_logged``) and the table prints:
+
+* ``since_inf``: steps from the first infeasible step of the run of steps before the contact in which no more than
+  :data:`GAP` consecutive steps passed (the "fallback episode" the contact ends) to the contact; ``n_inf``: the
+  infeasible steps of the whole episode; ``last_inf``: steps from the last infeasible step to the contact;
+* ``speed``: the robot's speed at the contact step [m/s];
+* ``exec``: what the layer executed at the contact step: ``engine`` (the engine's control passed both checks),
+  ``candidate`` (a regular candidate passed both) or ``escape`` (none passed: the wide escape), and ``margin`` its
+  predicted horizon margin [m];
+* ``last_ok``: steps before the contact of the last state from which some control of a dense grid (31 x 31 first
+  controls, then braking, holding or full / half speed along 32 headings) keeps clear of the TRUE obstacles over
+  1.5 s; ``ok_exec`` / ``ok_margin`` what the layer executed there and its predicted margin, ``ok_pred`` whether
+  the same grid finds a clear control against the filter's own prediction there (constant velocity, calibrated
+  radius), ``ok_speed`` the robot's speed there, and ``ok_replay`` whether the grid's best control, replayed in a
+  copy of the env with the robot driven (so the Social-Force obstacles react to it), stays contact free;
+* ``class``: ``prediction`` (the last avoidable step passed both checks: the prediction said it was safe),
+  ``search`` (it was a fallback step and the grid finds a control clear of the prediction: the layer's escape did
+  not take one), ``prediction+fallback`` (a fallback step from which only the true obstacles leave an escape: the
+  constant-velocity prediction showed none), ``unavoidable`` (no analysed state was avoidable: the robot entered
+  the window already committed).
+
+The TRUE future of the avoidability check is the env copy carried forward with the robot parked at its position
+(velocity zeroed each step): Social-Force obstacles react to the robot, so it is approximate for a moving robot;
+``ok_replay`` checks the one control it proposes with the robot driven.
+
+``python -m scripts.fallback_contact_diagnosis --setting 20/0 --seeds 20168`` (the default preset; ``--method`` another,
+``--configs N`` scans the first N development configurations instead, ``--trace`` prints every analysed step).
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+from typing import Any
+
+import numpy as np
+
+from scripts.backup_collision_diagnosis import (
+    HORIZON_STEPS,
+    StepLog,
+    avoidable,
+    grid,
+    run_logged,
+    target_gaps,
+    true_future,
+)
+
+GAP = 10
+"""Consecutive passing steps that end a run of fallback steps (``since_inf``)."""
+WINDOW = 40
+"""Steps before a contact that are analysed."""
+
+
+def setting(label: str) -> dict[str, Any]:
+    """The env overrides of a setting label ``N/sigma`` (Social-Force obstacles)."""
+    n, sigma = label.split("/")
+    return {"num_obstacles": int(n), "noise_std": float(sigma)}
+
+
+def executed(sf: dict[str, Any]) -> str:
+    """What the backup layer executed on a step (module docstring, ``exec``)."""
+    if not sf["backup_replaced"]:
+        return "engine"
+    return "candidate" if sf["feasible"] else "escape"
+
+
+def best_control(env: Any, log: StepLog) -> tuple[np.ndarray, np.ndarray, float]:
+    """The grid's best first control (2,) and escape target (2,) against the parked-robot true future, its gap [m]."""
+    model = env.unwrapped._params.robot
+    robot = np.asarray(log.obs["robot"], float)
+    future = true_future(log.snapshot, HORIZON_STEPS)
+    radii = log.snapshot._state.crowd.radii[0] + float(model.radius)
+    first = grid(model)
+    _, low, targets = target_gaps(model, robot, first, future, radii)
+    g, k = np.unravel_index(int(np.argmax(low)), low.shape)
+    return first[g], targets[g, k], float(low[g, k])
+
+
+def replay(env: Any, log: StepLog, first: np.ndarray, target: np.ndarray) -> bool:
+    """Whether ``first`` then tracking ``target`` stays contact free over the horizon, the robot driven in a copy."""
+    model = env.unwrapped._params.robot
+    sim = copy.deepcopy(log.snapshot)
+    u = first
+    for _ in range(HORIZON_STEPS):
+        lim = np.asarray(model.action_limit, float)
+        _, _, terminated, _, info = sim.step(np.clip(u, -lim, lim))
+        if info.get("collision", False):
+            return False
+        if terminated:
+            return True
+        v = sim._state.robot[0, 2:4]
+        u = (target - v) / float(model.dt) if model.double_integrator else target
+    return True
+
+
+def since_first_infeasible(feasible: list[bool]) -> tuple[int, int]:
+    """Steps from the first infeasible step of the contact's fallback run to the contact, and from the last one."""
+    last = len(feasible) - 1
+    inf = [i for i, f in enumerate(feasible) if not f]
+    if not inf:
+        return -1, -1
+    first = inf[-1]
+    for i in reversed(inf[:-1]):
+        if first - i > GAP:
+            break
+        first = i
+    return last - first, last - inf[-1]
+
+
+def diagnose(env: Any, logs: list[StepLog], feasible: list[bool]) -> dict[str, Any]:
+    """One table row for a collided episode (the last log is the contact step)."""
+    last = logs[-1]
+    since, last_inf = since_first_infeasible(feasible)
+    row: dict[str, Any] = {
+        "since_inf": since, "last_inf": last_inf, "n_inf": int(np.sum(~np.asarray(feasible))),
+        "speed": float(np.hypot(*np.asarray(last.obs["robot"], float)[2:4])), "exec": executed(last.sf),
+        "margin": float(last.sf["backup_margin"]),
+        "last_ok": -1, "ok_exec": "-", "ok_margin": float("nan"), "ok_pred": "-", "ok_speed": float("nan"),
+        "ok_replay": "-", "class": "unavoidable",
+    }
+    for back in range(len(logs)):
+        lg = logs[-1 - back]
+        if not avoidable(env, lg, predicted=False)[1]:
+            continue
+        pred = avoidable(env, lg, predicted=True)[1]
+        first, target, _ = best_control(env, lg)
+        kind = executed(lg.sf)
+        row.update(last_ok=back, ok_exec=kind, ok_margin=float(lg.sf["backup_margin"]), ok_pred=pred,
+                   ok_speed=float(np.hypot(*np.asarray(lg.obs["robot"], float)[2:4])),
+                   ok_replay=replay(env, lg, first, target))
+        row["class"] = "prediction" if lg.sf["feasible"] else ("search" if pred else "prediction+fallback")
+        break
+    return row
+
+
+def trace(env: Any, logs: list[StepLog]) -> None:
+    """Print the analysed steps of a collided episode, oldest first (``--trace``)."""
+    for back in range(len(logs) - 1, -1, -1):
+        lg = logs[-1 - back]
+        _, th = avoidable(env, lg, predicted=False)
+        _, ph = avoidable(env, lg, predicted=True)
+        r, o = np.asarray(lg.obs["robot"], float), np.asarray(lg.obs["obstacles"], float)
+        gap = float((np.hypot(o[:, 0] - r[0], o[:, 1] - r[1]) - o[:, 4] - r[6]).min()) if o.size else np.inf
+        u = np.asarray(lg.sf["u_safe"], float)
+        print(f"    -{back:2d} {executed(lg.sf):9s} feasible={int(lg.sf['feasible'])} "
+              f"margin={float(lg.sf['backup_margin']):+.3f} v=({r[2]:+.2f},{r[3]:+.2f}) |v|={np.hypot(r[2], r[3]):.2f} "
+              f"u=({u[0]:+.2f},{u[1]:+.2f}) gap={gap:.3f} trueH={int(th)} pred={int(ph)}")
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Print the table."""
+    from crowd_bench.methods import get_method
+    from crowd_bench.seeds import seed_range
+
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--method", default="Proposed (backup, escape)")
+    parser.add_argument("--setting", default="20/0", help="N/sigma, Social-Force obstacles")
+    parser.add_argument("--seeds", type=int, nargs="*", default=[])
+    parser.add_argument("--configs", type=int, default=0, help="scan the first N dev configurations instead")
+    parser.add_argument("--filter", nargs="*", default=[], help="filter options name=value (Python literals)")
+    parser.add_argument("--trace", action="store_true")
+    args = parser.parse_args(argv)
+    import ast
+
+    method = get_method(args.method)
+    if args.filter:
+        method = method.with_filter_options(**{k: ast.literal_eval(v) for k, v in
+                                               (item.split("=", 1) for item in args.filter)})
+    head = ("setting", "seed", "steps", "since_inf", "last_inf", "n_inf", "speed", "exec", "margin", "last_ok",
+            "ok_exec", "ok_margin", "ok_pred", "ok_speed", "ok_replay", "class")
+    print(f"method {args.method!r} {args.filter}")
+    print(" | ".join(head))
+    seeds = seed_range("dev", args.configs) if args.configs else args.seeds
+    for seed in seeds:
+        env, logs, feasible, collided = run_logged(method, setting(args.setting), seed, WINDOW)
+        if not collided:
+            print(f"{args.setting} | {seed} | {env.unwrapped.steps} | no contact", flush=True)
+            continue
+        row = diagnose(env, logs, feasible)
+        cells = [args.setting, str(seed), str(env.unwrapped.steps)] + [
+            f"{v:.3f}" if isinstance(v, float) else str(v) for v in row.values()]
+        print(" | ".join(cells), flush=True)
+        if args.trace:
+            trace(env, logs)
+
+
+if __name__ == "__main__":
+    main()
