@@ -26,8 +26,11 @@ The TRUE future of the avoidability check is the env copy carried forward with t
 (velocity zeroed each step): Social-Force obstacles react to the robot, so it is approximate for a moving robot;
 ``ok_replay`` checks the one control it proposes with the robot driven.
 
-``python -m scripts.fallback_contact_diagnosis --setting 20/0 --seeds 20168`` (the default preset; ``--method`` another,
-``--configs N`` scans the first N development configurations instead, ``--trace`` prints every analysed step).
+``python -m scripts.fallback_contact_diagnosis --sweep sweeps/dev_backup_after_fallback.toml --records
+docs/results/dev_backup/records.csv`` diagnoses every contact of a sweep's points (each rerun by hand; a row whose run
+does not end as its record did is flagged); ``--setting 20/0 --seeds 20168`` named episodes instead (the default
+preset; ``--method`` another, ``--filter name=value`` overrides, ``--configs N`` the first N development
+configurations); ``--trace`` prints every analysed step.
 """
 
 from __future__ import annotations
@@ -150,12 +153,52 @@ def trace(env: Any, logs: list[StepLog]) -> None:
               f"u=({u[0]:+.2f},{u[1]:+.2f}) gap={gap:.3f} trueH={int(th)} pred={int(ph)}")
 
 
-def main(argv: list[str] | None = None) -> None:
-    """Print the table."""
+HEAD = ("point", "seed", "steps", "since_inf", "last_inf", "n_inf", "speed", "exec", "margin", "last_ok", "ok_exec",
+        "ok_margin", "ok_pred", "ok_speed", "ok_replay", "class")
+"""The table's columns."""
+
+
+def sweep_contacts(sweep_path: str, records_path: str) -> list[tuple[str, Any, dict[str, Any], int, int]]:
+    """Every episode of a sweep's points that ended in contact in ``records_path``.
+
+    Returns:
+        (point label, method, env overrides, seed, recorded steps) per contact, in the sweep's order.
+    """
+    import csv
+
+    from crowd_bench.methods import get_method
+    from crowd_bench.seeds import seed_range
+    from crowd_bench.sweep import load_sweep, sweep_specs
+
+    sweep = load_sweep(sweep_path)
+    with open(records_path, newline="") as f:
+        steps = {r["key"]: int(r["steps"]) for r in csv.DictReader(f) if r["outcome"] == "collision"}
+    pairs = sweep_specs(sweep, [get_method(m) for m in sweep.methods], seed_range(sweep.seeds, sweep.configs))
+    return [(";".join(f"{k}={v}" for k, v in point.values), spec.method, dict(spec.env), spec.seed, steps[spec.key])
+            for point, spec in pairs if spec.key in steps]
+
+
+def listed_contacts(args: argparse.Namespace) -> list[tuple[str, Any, dict[str, Any], int, int]]:
+    """The episodes named on the command line (``--setting``, ``--seeds`` or ``--configs``, ``--filter``)."""
+    import ast
+
     from crowd_bench.methods import get_method
     from crowd_bench.seeds import seed_range
 
+    method = get_method(args.method)
+    if args.filter:
+        method = method.with_filter_options(**{k: ast.literal_eval(v) for k, v in
+                                               (item.split("=", 1) for item in args.filter)})
+    label = ";".join([args.setting, *args.filter])
+    seeds = seed_range("dev", args.configs) if args.configs else args.seeds
+    return [(label, method, setting(args.setting), seed, -1) for seed in seeds]
+
+
+def main(argv: list[str] | None = None) -> dict[str, dict[str, int]]:
+    """Print the table and, per point, the contacts of each class; returns those counts."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--sweep", default=None, help="diagnose every contact of this sweep's points (with --records)")
+    parser.add_argument("--records", default=None, help="the records.csv the sweep wrote")
     parser.add_argument("--method", default="Proposed (backup, escape)")
     parser.add_argument("--setting", default="20/0", help="N/sigma, Social-Force obstacles")
     parser.add_argument("--seeds", type=int, nargs="*", default=[])
@@ -163,28 +206,28 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--filter", nargs="*", default=[], help="filter options name=value (Python literals)")
     parser.add_argument("--trace", action="store_true")
     args = parser.parse_args(argv)
-    import ast
-
-    method = get_method(args.method)
-    if args.filter:
-        method = method.with_filter_options(**{k: ast.literal_eval(v) for k, v in
-                                               (item.split("=", 1) for item in args.filter)})
-    head = ("setting", "seed", "steps", "since_inf", "last_inf", "n_inf", "speed", "exec", "margin", "last_ok",
-            "ok_exec", "ok_margin", "ok_pred", "ok_speed", "ok_replay", "class")
-    print(f"method {args.method!r} {args.filter}")
-    print(" | ".join(head))
-    seeds = seed_range("dev", args.configs) if args.configs else args.seeds
-    for seed in seeds:
-        env, logs, feasible, collided = run_logged(method, setting(args.setting), seed, WINDOW)
-        if not collided:
-            print(f"{args.setting} | {seed} | {env.unwrapped.steps} | no contact", flush=True)
+    if (args.sweep is None) != (args.records is None):
+        parser.error("--sweep and --records go together")
+    jobs = sweep_contacts(args.sweep, args.records) if args.sweep else listed_contacts(args)
+    print(" | ".join(HEAD))
+    counts: dict[str, dict[str, int]] = {}
+    for label, method, env_overrides, seed, recorded in jobs:
+        env, logs, feasible, collided = run_logged(method, env_overrides, seed, WINDOW)
+        steps = env.unwrapped.steps
+        if not collided or recorded not in (-1, steps):
+            print(f"{label} | {seed} | {steps} | no contact" if not collided else
+                  f"{label} | {seed} | {steps} | the record ended at step {recorded}", flush=True)
             continue
         row = diagnose(env, logs, feasible)
-        cells = [args.setting, str(seed), str(env.unwrapped.steps)] + [
-            f"{v:.3f}" if isinstance(v, float) else str(v) for v in row.values()]
+        counts.setdefault(label, {})
+        counts[label][row["class"]] = counts[label].get(row["class"], 0) + 1
+        cells = [label, str(seed), str(steps)] + [f"{v:.3f}" if isinstance(v, float) else str(v) for v in row.values()]
         print(" | ".join(cells), flush=True)
         if args.trace:
             trace(env, logs)
+    for label, per_class in counts.items():
+        print(f"{label}: " + ", ".join(f"{k} {v}" for k, v in sorted(per_class.items())))
+    return counts
 
 
 if __name__ == "__main__":
