@@ -195,7 +195,7 @@ def listed_contacts(args: argparse.Namespace) -> list[tuple[str, Any, dict[str, 
 
 
 def main(argv: list[str] | None = None) -> dict[str, dict[str, int]]:
-    """Print the table and, per point, the contacts of each class; returns those counts."""
+    """Print the table (Markdown) and, per point, the contacts of each class; returns those counts."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sweep", default=None, help="diagnose every contact of this sweep's points (with --records)")
     parser.add_argument("--records", default=None, help="the records.csv the sweep wrote")
@@ -209,24 +209,25 @@ def main(argv: list[str] | None = None) -> dict[str, dict[str, int]]:
     if (args.sweep is None) != (args.records is None):
         parser.error("--sweep and --records go together")
     jobs = sweep_contacts(args.sweep, args.records) if args.sweep else listed_contacts(args)
-    print(" | ".join(HEAD))
+    print("| " + " | ".join(HEAD) + " |\n|" + "---|" * len(HEAD))
     counts: dict[str, dict[str, int]] = {}
     for label, method, env_overrides, seed, recorded in jobs:
         env, logs, feasible, collided = run_logged(method, env_overrides, seed, WINDOW)
         steps = env.unwrapped.steps
         if not collided or recorded not in (-1, steps):
-            print(f"{label} | {seed} | {steps} | no contact" if not collided else
-                  f"{label} | {seed} | {steps} | the record ended at step {recorded}", flush=True)
+            print(f"| {label} | {seed} | {steps} | no contact |" if not collided else
+                  f"| {label} | {seed} | {steps} | the record ended at step {recorded} |", flush=True)
             continue
         row = diagnose(env, logs, feasible)
         counts.setdefault(label, {})
         counts[label][row["class"]] = counts[label].get(row["class"], 0) + 1
         cells = [label, str(seed), str(steps)] + [f"{v:.3f}" if isinstance(v, float) else str(v) for v in row.values()]
-        print(" | ".join(cells), flush=True)
+        print("| " + " | ".join(cells) + " |", flush=True)
         if args.trace:
             trace(env, logs)
+    print()
     for label, per_class in counts.items():
-        print(f"{label}: " + ", ".join(f"{k} {v}" for k, v in sorted(per_class.items())))
+        print(f"- {label}: " + ", ".join(f"{k} {v}" for k, v in sorted(per_class.items())))
     return counts
 
 

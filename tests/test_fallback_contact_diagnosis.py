@@ -1,0 +1,71 @@
+"""The diagnosis of the default preset's contacts after fallback steps (scripts/fallback_contact_diagnosis.py)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from crowd_bench.methods import get_method
+from scripts import backup_collision_diagnosis as bcd
+from scripts import fallback_contact_diagnosis as script
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def runs_by_walking_forward(feasible: list[bool]) -> tuple[int, int]:
+    """Independent check of ``since_first_infeasible``: group the infeasible steps front to back."""
+    inf = [i for i, f in enumerate(feasible) if not f]
+    if not inf:
+        return -1, -1
+    start = inf[0]
+    for prev, cur in zip(inf, inf[1:], strict=False):
+        if cur - prev > script.GAP:
+            start = cur
+    last = len(feasible) - 1
+    return last - start, last - inf[-1]
+
+
+def test_since_first_infeasible_groups_fallback_steps_within_the_gap():
+    g = script.GAP
+    steps = [True] * 5 + [False] + [True] * (g + 1) + [False] + [True] * (g - 1) + [False, False] + [True] * 2
+    # the first infeasible step is more than GAP steps before the second: the run starts at the second
+    second = 5 + 1 + g + 1
+    assert script.since_first_infeasible(steps) == (len(steps) - 1 - second, 2)
+    assert script.since_first_infeasible([True] * 7) == (-1, -1)
+    rng = np.random.default_rng(5)
+    for _ in range(300):
+        flags = list(rng.random(int(rng.integers(1, 80))) > rng.uniform(0.02, 0.5))
+        assert script.since_first_infeasible(flags) == runs_by_walking_forward(flags)
+
+
+def test_sweep_contacts_are_the_collisions_of_the_results_table():
+    pq = pytest.importorskip("pyarrow.parquet")
+    sweep = ROOT / "sweeps/dev_backup_after_fallback.toml"
+    records = ROOT / "docs/results/dev_backup/records.csv"
+    table = pq.read_table(ROOT / "docs/results/dev_backup/dev_backup_after_fallback_results.parquet").to_pylist()
+    want = sorted((r["seed"], r["steps"], r["filter.backup_escape_horizon"] or 0.0) for r in table
+                  if r["outcome"] == "collision")
+    got = script.sweep_contacts(str(sweep), str(records))
+    assert sorted((seed, steps, dict(m.filter_options).get("backup_escape_horizon", 0.0))
+                  for _, m, _, seed, steps in got) == want
+    assert want  # the table holds contacts
+    for label, _, env, _, _ in got:
+        assert f"env.num_obstacles={env['num_obstacles']}" in label
+
+
+def test_best_control_is_the_grid_best_against_the_true_future():
+    env, logs, feasible, collided = bcd.run_logged(get_method("Proposed (backup, escape)"),
+                                                   {"num_obstacles": 10, "noise_std": 0.0}, 20247, 3)
+    assert len(feasible) == env.unwrapped.steps and len(logs) == 4
+    log = logs[0]
+    first, target, gap = script.best_control(env, log)
+    model = env.unwrapped._params.robot
+    future = bcd.true_future(log.snapshot, bcd.HORIZON_STEPS)
+    radii = log.snapshot._state.crowd.radii[0] + float(model.radius)
+    best = bcd.rollouts(model, np.asarray(log.obs["robot"], float), bcd.grid(model), future, radii)[:, 1].max()
+    assert gap == pytest.approx(best, abs=1e-12)
+    assert bcd.avoidable(env, log, predicted=False)[1] == (gap > 0.0)
+    assert np.all(np.abs(first) <= np.max(model.action_limit) + 1e-12)
+    assert np.linalg.norm(target) <= float(model.max_speed) * np.sqrt(2) + 1e-9
