@@ -69,3 +69,18 @@ def test_best_control_is_the_grid_best_against_the_true_future():
     assert bcd.avoidable(env, log, predicted=False)[1] == (gap > 0.0)
     assert np.all(np.abs(first) <= np.max(model.action_limit) + 1e-12)
     assert np.linalg.norm(target) <= float(model.max_speed) * np.sqrt(2) + 1e-9
+
+
+def test_escape_horizon_report_pairs_every_episode_of_the_two_points(capsys):
+    pq = pytest.importorskip("pyarrow.parquet")
+    from scripts import escape_horizon_report as report
+
+    table = pq.read_table(report.RESULTS).to_pylist()
+    changes = report.main([])
+    out = capsys.readouterr().out
+    for value, side in ((None, 0), (3.0, 1)):
+        per_outcome = {o: sum(n for pair, n in changes.items() if pair[side] == o) for o in ("success", "collision")}
+        rows = [r for r in table if r[report.FIELD] == value]
+        assert per_outcome == {o: sum(r["outcome"] == o for r in rows) for o in ("success", "collision")}
+        assert sum(changes.values()) == len(rows)
+    assert out.count("| all | all |") == 2
