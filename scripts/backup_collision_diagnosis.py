@@ -207,14 +207,25 @@ def diagnose(env: Any, logs: list[StepLog]) -> dict[str, Any]:
     }
 
 
+def trace_step(env: Any, lg: StepLog) -> tuple[bool, bool, bool, np.ndarray, float]:
+    """One analysed step of a trace.
+
+    Returns:
+        Avoidable over one step and over the horizon (true obstacles), over the horizon (the prediction), the
+        observed robot row (7,) and the observed nearest surface gap [m].
+    """
+    t1, th = avoidable(env, lg, predicted=False)
+    _, ph = avoidable(env, lg, predicted=True)
+    r, o = np.asarray(lg.obs["robot"], float), np.asarray(lg.obs["obstacles"], float)
+    gap = float((np.hypot(o[:, 0] - r[0], o[:, 1] - r[1]) - o[:, 4] - r[6]).min()) if o.size else np.inf
+    return t1, th, ph, r, gap
+
+
 def trace(env: Any, logs: list[StepLog]) -> None:
     """Print the analysed steps of a collided episode, oldest first (``--trace``)."""
     for back in range(len(logs) - 1, -1, -1):
         lg = logs[-1 - back]
-        t1, th = avoidable(env, lg, predicted=False)
-        _, ph = avoidable(env, lg, predicted=True)
-        r, o = np.asarray(lg.obs["robot"], float), np.asarray(lg.obs["obstacles"], float)
-        gap = float((np.hypot(o[:, 0] - r[0], o[:, 1] - r[1]) - o[:, 4] - r[6]).min()) if o.size else np.inf
+        t1, th, ph, r, gap = trace_step(env, lg)
         print(f"    -{back:2d} feasible={int(lg.sf['feasible'])} replaced={int(lg.sf['backup_replaced'])} "
               f"policy={int(lg.sf['backup_policy']):2d} margin={float(lg.sf['backup_margin']):+.3f} "
               f"v=({r[2]:+.2f},{r[3]:+.2f}) gap={gap:.3f} true1={int(t1)} trueH={int(th)} pred={int(ph)}")

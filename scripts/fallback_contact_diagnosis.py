@@ -48,6 +48,7 @@ from scripts.backup_collision_diagnosis import (
     grid,
     run_logged,
     target_gaps,
+    trace_step,
     true_future,
 )
 
@@ -143,10 +144,7 @@ def trace(env: Any, logs: list[StepLog]) -> None:
     """Print the analysed steps of a collided episode, oldest first (``--trace``)."""
     for back in range(len(logs) - 1, -1, -1):
         lg = logs[-1 - back]
-        _, th = avoidable(env, lg, predicted=False)
-        _, ph = avoidable(env, lg, predicted=True)
-        r, o = np.asarray(lg.obs["robot"], float), np.asarray(lg.obs["obstacles"], float)
-        gap = float((np.hypot(o[:, 0] - r[0], o[:, 1] - r[1]) - o[:, 4] - r[6]).min()) if o.size else np.inf
+        _, th, ph, r, gap = trace_step(env, lg)
         u = np.asarray(lg.sf["u_safe"], float)
         print(f"    -{back:2d} {executed(lg.sf):9s} feasible={int(lg.sf['feasible'])} "
               f"margin={float(lg.sf['backup_margin']):+.3f} v=({r[2]:+.2f},{r[3]:+.2f}) |v|={np.hypot(r[2], r[3]):.2f} "
