@@ -44,7 +44,7 @@ KEY_NEUTRAL_FILTER: dict[str, Any] = {
     "h_k_center": "mean", "distance_inflation": 1.0, "velocity_bound": "box", "velocity_gamma": 0.1,
     "nonlinear_solve": False, "nonlinear_grid": 31, "nonlinear_refine": 3,
     "second_order": False, "second_order_gamma": 0.1, "fallback_lookahead_mode": None,
-    "recovery_hold": 0.0,
+    "recovery_hold": 0.0, "beta_min": 0.0,
     "calibration": False, "calibration_alpha": 0.05, "calibration_score": "egocentric", "calibration_apply": "radius",
     "calibration_rates": (0.002,), "calibration_max": 0.3, "calibration_initial": 0.0,
     "backup": False, "backup_horizon": 1.5, "backup_policies": ("brake", "hold", "away", "left", "right", "gap"),

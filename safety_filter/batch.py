@@ -176,8 +176,8 @@ def _search_kind(cfg: FilterConfig, fixed: bool) -> int:
 
 def _float_params(cfg: FilterConfig) -> np.ndarray:
     """The fused kernel's float parameters (``kernels.step.F_*``)."""
-    return np.array([cfg.kappa, cfg.gamma, cfg.tol, cfg.beta_u, cfg.beta_max, cfg.bisection_tol, cfg.certify_tol],
-                    dtype=float)
+    return np.array([cfg.kappa, cfg.gamma, cfg.tol, cfg.beta_u, cfg.beta_max, cfg.bisection_tol, cfg.certify_tol,
+                     cfg.beta_min], dtype=float)
 
 
 def _int_params(cfg: FilterConfig, kind: int, derive: bool) -> np.ndarray:

@@ -198,6 +198,14 @@ class FilterConfig:
             mean predicted position) or "worst" (robust over every sample).
         beta: the risk level of the "fixed" policy, in (0, 1].
         beta_u: desired risk level beta_u of the "adaptive" policy.
+        beta_min: floor of the "adaptive" search, in [0, 1] (0, the default: the paper's interval
+            (0, beta_bar_u]): beta_k is the smallest feasible level in [beta_min, beta_bar_u], so the
+            filter is never more risk-averse than beta_min where beta_min is feasible. The cap wins over
+            the floor: the search starts at min(beta_min, max_i beta_bar_u,i), so when every beta_bar_u,i
+            is below beta_min it tests max_i beta_bar_u,i alone, and an obstacle with beta_bar_u,i <
+            beta_min keeps beta_bar_u,i (its level is min(beta_k, beta_bar_u,i), as always). The bisection
+            starts at max(beta_min, bisection_tol); the grid's candidates below beta_min are raised to it.
+            A positive beta_min needs risk "adaptive".
         derive_beta_bar: for the zone barrier, derive beta_bar_u per obstacle from eq.
             cvar_relation (else beta_bar_u = beta_u). Distance and cone always use beta_u.
         beta_max: cap on beta_bar_u, in [beta_u, 1].
@@ -207,7 +215,7 @@ class FilterConfig:
             literal reading of eq. beta_k).
         delta_tail: tail of CVaR(Delta_{k+1}) in the offset delta_{k+1}: "lower" (sound, default)
             or "upper" (the paper's remark CVaR(Delta) >= E(Delta)); see ``risk.beta_bar``.
-        adaptive_search: "bisection" (default: eq. beta_k's minimum over the interval (0, beta_bar_u],
+        adaptive_search: "bisection" (default: eq. beta_k's minimum over the interval [beta_min, beta_bar_u],
             found to ``bisection_tol``) or "grid" (the paper's implementation: B candidates
             beta_bar * j / B, j = 1..B). Both use monotonicity in beta.
         num_candidates: B, the grid size.
@@ -330,6 +338,7 @@ class FilterConfig:
     risk: str = option(COMPILED, "adaptive", group="risk")
     beta: float = option(COMPILED, 0.5, group="risk")
     beta_u: float = option(COMPILED, 0.5, group="risk")
+    beta_min: float = option(COMPILED, 0.0, group="risk")
     derive_beta_bar: bool = option(COMPILED, True, group="risk")
     beta_max: float = option(COMPILED, 0.99, group="risk")
     beta_bar_scope: str = option(COMPILED, "obstacle", group="risk")
@@ -424,6 +433,10 @@ class FilterConfig:
         _choice("risk", self.risk, RISK_POLICIES)
         _number("beta", self.beta, 0.0, 1.0, low_open=True)
         _number("beta_u", self.beta_u, 0.0, 1.0, low_open=True)
+        _number("beta_min", self.beta_min, 0.0, 1.0)
+        if self.beta_min > 0 and self.risk != "adaptive":
+            raise ValueError(f"FilterConfig.beta_min = {self.beta_min!r} is not allowed with risk={self.risk!r}; "
+                             "use risk='adaptive' (the floor of its search) or beta_min=0")
         _flag("derive_beta_bar", self.derive_beta_bar)
         _number("beta_max", self.beta_max, self.beta_u, 1.0)
         _choice("delta_tail", self.delta_tail, DELTA_TAILS)

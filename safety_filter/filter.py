@@ -672,10 +672,7 @@ class _PaperSearch:
             self.num_solves += 1
             return self.solve(problem, np.minimum(beta, bb), pool)
 
-        if cfg.adaptive_search == "grid":
-            found = adaptive.search_grid(oracle, adaptive.grid_candidates(beta_hi, cfg.num_candidates))
-        else:
-            found = adaptive.search_bisection(oracle, beta_hi, cfg.bisection_tol)
+        found = adaptive.search(oracle, beta_hi, cfg)
         beta = found.beta if found.beta is not None else beta_hi
         return found.result, beta, np.minimum(beta, bb), pool
 

@@ -329,10 +329,7 @@ class SoundStep:
         if self.cfg.risk == "fixed":
             return oracle(self.cfg.beta), self.cfg.beta
         beta_hi = float(np.max(bb))
-        if self.cfg.adaptive_search == "grid":
-            found = adaptive.search_grid(oracle, adaptive.grid_candidates(beta_hi, self.cfg.num_candidates))
-        else:
-            found = adaptive.search_bisection(oracle, beta_hi, self.cfg.bisection_tol)
+        found = adaptive.search(oracle, beta_hi, self.cfg)
         return found.result, (found.beta if found.beta is not None else beta_hi)
 
     def _certified(self, u: np.ndarray, beta: float, bb: np.ndarray) -> bool:

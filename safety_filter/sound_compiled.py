@@ -183,7 +183,7 @@ def _params(config: FilterConfig, dt: float) -> tuple[np.ndarray, np.ndarray]:
     fparams = np.array([config.kappa, config.gamma, config.tol, config.beta_u, config.beta_max, config.bisection_tol,
                         config.certify_tol, config.lookahead, config.beta,
                         dt if config.second_order else 0.0, 1.0 - config.gamma if config.second_order else 0.0,
-                        config.second_order_gamma], dtype=float)
+                        config.second_order_gamma, config.beta_min], dtype=float)
     iparams = np.array([
         ksound.BARRIER_CODES[config.barrier], derive, config.delta_tail == "lower", config.beta_bar_scope == "shared",
         ksearch.GRID if config.adaptive_search == "grid" else ksearch.BISECTION, config.num_candidates,

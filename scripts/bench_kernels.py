@@ -166,8 +166,8 @@ def _paper_harness():
         pool_ob, pool_fl = np.empty(32, dtype=np.intp), np.empty((32, L), dtype=np.intp)
         for _ in range(reps if which == 2 else 1):
             res = kse.search(a, gx, gy, w, uniform, c, lo, hi, target, fparams[kp.F_TOL], 50 + 4 * n, bb,
-                             iparams[kp.I_KIND], fparams[kp.F_BISECTION_TOL], iparams[kp.I_NUM_CANDIDATES], pool_ob,
-                             pool_fl, np.intp(0))
+                             iparams[kp.I_KIND], fparams[kp.F_BISECTION_TOL], iparams[kp.I_NUM_CANDIDATES],
+                             fparams[kp.F_BETA_MIN], pool_ob, pool_fl, np.intp(0))
         levels, cv = np.minimum(res[5], bb), np.empty(n)
         for _ in range(reps if which == 3 else 1):
             ke.cvar_at(a, gx, gy, w, uniform, c, levels, res[0][0], res[0][1], cv)

@@ -137,6 +137,18 @@ def test_replace_groups_equals_the_flat_replace_and_validates_once():
         base.replace_groups(risk={"beta": 2})
 
 
+def test_beta_min_is_a_risk_field_validated_by_name():
+    """The adaptive search's floor: in the risk group, 0 by default, a number in [0, 1], only with risk adaptive."""
+    assert "beta_min" in GROUPS["risk"] and FilterConfig().beta_min == 0.0
+    assert make_config("Proposed (backup, escape)", beta_min=0.35).group("risk")["beta_min"] == 0.35
+    for bad in (-0.1, 1.5, float("nan"), "0.3", True):
+        with pytest.raises(ValueError, match=r"FilterConfig\.beta_min = .* is not allowed; it must be a number in \[0"):
+            FilterConfig(beta_min=bad)
+    with pytest.raises(ValueError, match=r"FilterConfig\.beta_min = 0\.3 is not allowed with risk='fixed'"):
+        make_config("Proposed (dense)", beta_min=0.3)
+    assert make_config("Proposed (dense)", beta_min=0.0).risk == "fixed"
+
+
 def test_replace_groups_names_the_group_and_its_fields_for_a_field_of_another_group():
     with pytest.raises(ValueError) as err:
         FilterConfig().replace_groups(risk={"lookahead": 1.0})

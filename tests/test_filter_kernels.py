@@ -90,19 +90,20 @@ def test_compiled_beta_bar_equals_the_numpy_beta_bar(seed, uniform, tail, beta_u
     assert np.all(bb_new >= beta_u)
 
 
-def _kernel_search(problem, bb, kind, tol=1e-3, num=10):
+def _kernel_search(problem, bb, kind, tol=1e-3, num=10, beta_min=0.0):
     pool = exact.CutPool(problem)
     n, L = problem.a.shape
     out = ksearch.search(problem.a, pool.gx2, pool.gy2, pool._p.reshape(n, L), pool.uniform, problem.c,
                          problem.lower, problem.upper, problem.u_nominal, 1e-9, 50 + 4 * n, bb, kind, tol, num,
-                         pool._obstacle, pool._flat, pool.count)
+                         beta_min, pool._obstacle, pool._flat, pool.count)
     return out[0], out[1], out[5], out[6]
 
 
 @SETTINGS
-@given(seed=seeds, grid=st.booleans())
-def test_compiled_beta_search_equals_the_python_search(seed, grid):
-    """The compiled bisection / grid search selects the same beta_k and control as adaptive.search_*."""
+@given(seed=seeds, grid=st.booleans(), beta_min=st.sampled_from([0.0, 0.35, 0.95]))
+def test_compiled_beta_search_equals_the_python_search(seed, grid, beta_min):
+    """The compiled bisection / grid search selects the same beta_k and control as adaptive.search_*, with and
+    without a floor ``beta_min`` (0.95: often above every cap, where the cap wins)."""
     problem = _problem(seed, True)
     rng = np.random.default_rng(seed)
     bb = rng.uniform(0.3, 0.99, problem.num_obstacles)
@@ -112,13 +113,14 @@ def test_compiled_beta_search_equals_the_python_search(seed, grid):
         return exact.solve(problem, np.minimum(beta, bb), pool=pool, compiled=False)
 
     if grid:
-        ref = search_grid(oracle, grid_candidates(float(bb.max()), 10))
+        ref = search_grid(oracle, grid_candidates(float(bb.max()), 10, beta_min))
     else:
-        ref = search_bisection(oracle, float(bb.max()), 1e-3)
-    u, _, beta, found = _kernel_search(problem, bb, ksearch.GRID if grid else ksearch.BISECTION)
+        ref = search_bisection(oracle, float(bb.max()), 1e-3, beta_min)
+    u, _, beta, found = _kernel_search(problem, bb, ksearch.GRID if grid else ksearch.BISECTION, beta_min=beta_min)
     assert found == (ref.beta is not None)
     if found:
         assert beta == pytest.approx(ref.beta, abs=1e-12)
+        assert beta >= min(beta_min, float(bb.max()))
         np.testing.assert_allclose(u, ref.result.u, atol=1e-9, rtol=0)
 
 

@@ -5,7 +5,8 @@ Each cell is a named test (``engine-formulation-barrier-risk-scenes``). A batch 
 ``CrowdNav-CVaR-v0`` with 5 or 20 obstacles, each from its own episode (reset with its own seed, then a few
 steps of the go-to-goal policy under the sound filter, so that obstacles are in range and the filter acts); the filter
 sees each scene as the first step of a new episode. The sound formulation supports the "adaptive" and "fixed" risk
-policies only.
+policies only. Every formulation also has the "adaptive" policy with a floor ``beta_min`` on its search
+(:data:`FLOORS`).
 """
 
 from __future__ import annotations
@@ -26,6 +27,10 @@ from safety_filter.synthetic import go_to_goal
 ENGINES = ("numpy", "compiled")
 BARRIERS = tuple(b.value for b in Barrier)
 SOUND_RISKS = ("adaptive", "fixed")
+FLOORS = {"adaptive_floor35": 0.35, "adaptive_floor60": 0.6}
+"""Cells of the "adaptive" policy with a floor ``beta_min`` (``FilterConfig.beta_min``) on its search: 0.35, below
+beta_u = 0.5 and so below every cap; 0.6, above the distance and cone barriers' caps beta_u (the cap wins: one level)
+and among the zone barriers' derived caps beta_bar_u,i."""
 BASE = {"paper": "Proposed", "sound": "Proposed (sound)"}
 """The preset each formulation's cells start from (its barrier and risk policy replaced)."""
 SCENES = {"n5-s0": (5, 0), "n5-s1": (5, 1), "n20-s0": (20, 0), "n20-s1": (20, 1)}
@@ -40,7 +45,7 @@ CELLS = [
     for engine in ENGINES
     for formulation in BASE
     for barrier in BARRIERS
-    for risk in (RISK_POLICIES if formulation == "paper" else SOUND_RISKS)
+    for risk in (*(RISK_POLICIES if formulation == "paper" else SOUND_RISKS), *FLOORS)
     for scenes in SCENES
 ]
 
@@ -75,6 +80,8 @@ def _scenes(name: str) -> tuple[dict[str, np.ndarray], np.ndarray, tuple[dict[st
 
 
 def _filter(formulation: str, barrier: str, risk: str) -> SafetyFilter:
+    if risk in FLOORS:
+        return SafetyFilter(BASE[formulation], barrier=barrier, risk="adaptive", beta=0.2, beta_min=FLOORS[risk])
     return SafetyFilter(BASE[formulation], barrier=barrier, risk=risk, beta=0.2)
 
 
@@ -121,3 +128,24 @@ def test_the_scenes_exercise_the_filter():
         in_range += int(np.sum(info.num_in_range > 0))
         intervened += int(np.sum(info.intervened))
     assert in_range >= len(SCENES) * BATCH_SIZE // 2 and intervened >= 2
+
+
+@pytest.mark.parametrize("formulation", list(BASE))
+def test_the_floor_cells_search_from_their_floor(formulation):
+    """The floor cells are not the plain adaptive cells: on the zone barrier beta_k >= min(beta_min, beta_bar_u) on
+    every env with an obstacle in range, it differs from the plain search's somewhere, and each obstacle's level
+    lies in [min(beta_min, beta_bar_u,i), beta_bar_u,i] (the cap wins over the floor)."""
+    changed = 0
+    for name in SCENES:
+        plain = _reference(formulation, "zone", "adaptive", name)[1]
+        for risk, floor in FLOORS.items():
+            for env, base in zip(_reference(formulation, "zone", risk, name)[1], plain, strict=True):
+                if env["num_in_range"] == 0:
+                    continue
+                assert env["beta_k"] >= min(floor, env["beta_bar_u"]) - 1e-12
+                levels, caps = env["levels"], env["beta_bar_u_per_obstacle"]
+                rows = ~np.isnan(levels)  # the obstacles in range
+                assert np.all(levels[rows] <= caps[rows] + 1e-12)
+                assert np.all(levels[rows] >= np.minimum(floor, caps[rows]) - 1e-12)
+                changed += env["beta_k"] != base["beta_k"]
+    assert changed >= 4

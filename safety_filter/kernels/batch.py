@@ -24,7 +24,7 @@ def _uniform_rows(w: np.ndarray) -> bool:
 
 @numba.njit(cache=True)
 def decide_env(a, gx, gy, w, c, lo, hi, target, tol, caps, derive, h_dist_next, delta_next, delta_now, r_safe,
-               beta_u, gamma, beta_max, lower_tail, shared_scope, kind, bisection_tol, num_candidates):
+               beta_u, gamma, beta_max, lower_tail, shared_scope, kind, bisection_tol, num_candidates, beta_min):
     """One env: ``beta_bar_u`` (if ``derive``), then the search; arrays are the env's in-range rows.
 
     Returns:
@@ -41,7 +41,7 @@ def decide_env(a, gx, gy, w, c, lo, hi, target, tol, caps, derive, h_dist_next, 
     pool_ob = np.empty(32, dtype=np.intp)
     pool_fl = np.empty((32, a.shape[1]), dtype=np.intp)
     res = search.search(a, gx, gy, w, uniform, c, lo, hi, target, tol, 50 + 4 * n, bb, kind, bisection_tol,
-                        num_candidates, pool_ob, pool_fl, np.intp(0))
+                        num_candidates, beta_min, pool_ob, pool_fl, np.intp(0))
     beta = res[5]
     levels = bb.copy() if kind == search.FIXED else np.minimum(beta, bb)
     cv = res[4]

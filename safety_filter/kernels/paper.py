@@ -220,7 +220,7 @@ def warmup() -> None:
     samples, weights = np.zeros((B, R, L, 2)), np.full((B, R, L), 0.5)
     decide(np.ones((B, 7)), np.ones((B, R, 5)), np.ones((B, R), dtype=np.bool_), samples, weights, samples, weights, f2,
            np.zeros((B, 2)), np.zeros((B, 2)), np.eye(2), np.eye(2), -np.ones((B, 2)), np.ones((B, 2)),
-           np.zeros((B, 2)), np.zeros((B, 2)), f2 * 0.5, False, np.array([10.0, 0.1, 1e-9, 0.5, 0.99, 1e-3, 1e-6]),
+           np.zeros((B, 2)), np.zeros((B, 2)), f2 * 0.5, False, np.array([10.0, 0.1, 1e-9, 0.5, 0.99, 1e-3, 1e-6, 0.0]),
            np.array([2, 1, 1, 0, 0, 10, 2, 3], dtype=np.intp), np.array([0.0, 0.5]),
            np.array([SCALE_ONE, NOW_PREDICTED], dtype=np.intp), np.empty((10, B, R)), np.empty((4, B)),
            np.empty((6, B), dtype=np.bool_),

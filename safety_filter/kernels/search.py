@@ -45,11 +45,12 @@ def search(
     kind: int,
     bisection_tol: float,
     num_candidates: int,
+    beta_min: float,
     pool_ob: np.ndarray,
     pool_fl: np.ndarray,
     count: int,
 ):
-    """Smallest feasible shared ``beta`` in ``(0, max(bb)]`` (or one solve at ``bb`` for ``FIXED``).
+    """Smallest feasible shared ``beta`` in ``[beta_min, max(bb)]`` (or one solve at ``bb`` for ``FIXED``).
 
     The problem arguments are those of :func:`exact.solve` (layout in the :mod:`.exact` docstring).
 
@@ -69,6 +70,9 @@ def search(
         kind: :data:`BISECTION`, :data:`GRID` or :data:`FIXED`.
         bisection_tol: absolute tolerance on beta of :data:`BISECTION` (``FilterConfig``).
         num_candidates: number of grid levels of :data:`GRID` (``FilterConfig``).
+        beta_min: floor of the search (``FilterConfig.beta_min``; 0: the paper's ``(0, max(bb)]``), as
+            :func:`safety_filter.adaptive.search_bisection` and :func:`~safety_filter.adaptive.grid_candidates`
+            apply it (never above ``max(bb)``).
         pool_ob: obstacle index of each piece of the shared cut pool, shape (capacity,).
         pool_fl: flat sorted sample indices of each piece, shape (capacity, L).
         count: number of pieces in the pool.
@@ -81,7 +85,7 @@ def search(
         constraint); :func:`safety_filter.kernels.exact.cvar_at` gives the exact values.
     """
     return search_rows(a, gx, gy, p, uniform, c, lo, hi, target, tol, max_iter, bb, np.zeros_like(bb), kind,
-                       bisection_tol, num_candidates, pool_ob, pool_fl, count)
+                       bisection_tol, num_candidates, beta_min, pool_ob, pool_fl, count)
 
 
 @numba.njit(cache=True)
@@ -102,6 +106,7 @@ def search_rows(
     kind: int,
     bisection_tol: float,
     num_candidates: int,
+    beta_min: float,
     pool_ob: np.ndarray,
     pool_fl: np.ndarray,
     count: int,
@@ -116,10 +121,11 @@ def search_rows(
         r = exact.solve(a, gx, gy, p, uniform, c, bb, lo, hi, target, tol, max_iter, pool_ob, pool_fl, count, False)
         inc = r[1] == exact.MAX_ITERATIONS
         return r[0], r[1], r[2], r[3], r[4], beta_hi, r[1] == exact.SOLVED, 1, inc, r[5], r[6], r[7]
+    floor_beta = min(beta_min, beta_hi)  # the cap wins over the floor
     if kind == GRID:
-        first = (beta_hi * 1) / num_candidates
+        first = max(floor_beta, (beta_hi * 1) / num_candidates)
     else:
-        first = min(bisection_tol, beta_hi)
+        first = min(max(beta_min, bisection_tol), beta_hi)
     r = _oracle(a, gx, gy, p, uniform, c, lo, hi, target, tol, max_iter, bb, floor, first, pool_ob, pool_fl, count)
     pool_ob, pool_fl, count = r[5], r[6], r[7]
     inc = r[1] == exact.MAX_ITERATIONS
@@ -128,7 +134,7 @@ def search_rows(
     single = num_candidates == 1 if kind == GRID else first == beta_hi
     if single:
         return r[0], r[1], r[2], r[3], r[4], beta_hi, False, 1, inc, pool_ob, pool_fl, count
-    top = beta_hi * num_candidates / num_candidates if kind == GRID else beta_hi
+    top = max(floor_beta, beta_hi * num_candidates / num_candidates) if kind == GRID else beta_hi
     best = _oracle(a, gx, gy, p, uniform, c, lo, hi, target, tol, max_iter, bb, floor, top, pool_ob, pool_fl, count)
     pool_ob, pool_fl, count = best[5], best[6], best[7]
     inc = inc or best[1] == exact.MAX_ITERATIONS
@@ -140,7 +146,7 @@ def search_rows(
         while hi_i - lo_i > 1:
             mid = (lo_i + hi_i) // 2
             r = _oracle(a, gx, gy, p, uniform, c, lo, hi, target, tol, max_iter, bb, floor,
-                        (beta_hi * (mid + 1)) / num_candidates, pool_ob, pool_fl, count)
+                        max(floor_beta, (beta_hi * (mid + 1)) / num_candidates), pool_ob, pool_fl, count)
             pool_ob, pool_fl, count = r[5], r[6], r[7]
             inc = inc or r[1] == exact.MAX_ITERATIONS
             solves += 1
@@ -148,7 +154,7 @@ def search_rows(
                 hi_i, best = mid, r
             else:
                 lo_i = mid
-        beta = (beta_hi * (hi_i + 1)) / num_candidates
+        beta = max(floor_beta, (beta_hi * (hi_i + 1)) / num_candidates)
         return best[0], best[1], best[2], best[3], best[4], beta, True, solves, inc, pool_ob, pool_fl, count
     b_lo, b_hi = first, beta_hi
     while b_hi - b_lo > bisection_tol:
@@ -170,4 +176,4 @@ def warmup() -> None:
     g = np.zeros((1, 2))
     for kind in (BISECTION, GRID, FIXED):
         search(a, g, g, np.full((1, 2), 0.5), True, np.zeros(1), -np.ones(2), np.ones(2), np.zeros(2), 1e-9, 10,
-               np.full(1, 0.5), kind, 1e-3, 10, np.empty(4, dtype=np.intp), np.empty((4, 2), dtype=np.intp), 0)
+               np.full(1, 0.5), kind, 1e-3, 10, 0.0, np.empty(4, dtype=np.intp), np.empty((4, 2), dtype=np.intp), 0)

@@ -57,9 +57,10 @@ reports its first attempt's status, "infeasible" (no level feasible) or "uncerti
 STATUS_NAMES = ("solved", "grid", "infeasible", "uncertified")
 
 (F_KAPPA, F_GAMMA, F_TOL, F_BETA_U, F_BETA_MAX, F_BISECTION_TOL, F_CERTIFY_TOL, F_LOOKAHEAD, F_BETA, F_SHIFT,
- F_BASE_WEIGHT, F_GAMMA2) = range(12)
+ F_BASE_WEIGHT, F_GAMMA2, F_BETA_MIN) = range(13)
 """``F_SHIFT``, ``F_BASE_WEIGHT``: the drift step dt [s] and w = 1 - gamma_1 of the second-order barrier and
-guarantee families (both 0: first order); ``F_GAMMA2``: gamma_2 of their right-hand side."""
+guarantee families (both 0: first order); ``F_GAMMA2``: gamma_2 of their right-hand side; ``F_BETA_MIN``: the
+floor of the adaptive search (``FilterConfig.beta_min``)."""
 (I_BARRIER, I_DERIVE, I_LOWER_TAIL, I_SHARED, I_KIND, I_NUM_CANDIDATES, I_RESTARTS, I_RESTART_GRID, I_MODE,
  I_GUARANTEE, I_CONTACT, I_REFINE, I_RELINEARIZE, I_FIXED) = range(14)
 (O_LEVELS, O_CAPS, O_CVAR, O_H_K, O_DELTA, O_RHS, O_CVAR_TRUE, O_CVAR_DIST, O_MARGIN) = range(9)
@@ -444,7 +445,8 @@ def _search(a, gx, gy, w, uniform, c, lo, hi, target, fam, bb, fparams, iparams)
     floor, cap = np.empty(rows), np.empty(rows)
     _row_bounds(fam, bb, beta_u, floor, cap)
     res = search.search_rows(a, gx, gy, w, uniform, c, lo, hi, target, tol, max_iter, cap, floor, iparams[I_KIND],
-                             fparams[F_BISECTION_TOL], iparams[I_NUM_CANDIDATES], pool_ob, pool_fl, np.intp(0))
+                             fparams[F_BISECTION_TOL], iparams[I_NUM_CANDIDATES], fparams[F_BETA_MIN], pool_ob, pool_fl,
+                             np.intp(0))
     beta = res[5] if res[6] else bb.max()
     return res[0][0], res[0][1], res[6], beta, res[7], res[8]
 
@@ -843,7 +845,7 @@ def warmup() -> None:
     obstacles = np.array([[[1.0, 0.0, -0.5, 0.0, 0.3]]])
     robot = np.array([[0.0, 0.0, 0.5, 0.0, 5.0, 0.0, 0.3]])
     samples = np.array([[[[0.95, 0.0], [0.95, 0.1]]]])
-    fparams = np.array([10.0, 0.1, 1e-9, 0.5, 0.99, 1e-3, 1e-6, 1.0, 0.5, 0.0, 0.0, 0.1])
+    fparams = np.array([10.0, 0.1, 1e-9, 0.5, 0.99, 1e-3, 1e-6, 1.0, 0.5, 0.0, 0.0, 0.1, 0.0])
     iparams = np.array([3, 1, 1, 0, 0, 10, 2, 3, 0, 1, 1, 3, 2, 0], dtype=np.intp)
     step(robot, obstacles, np.zeros((B, R), dtype=np.intp), np.ones(B, dtype=np.intp), samples,
          np.full((B, R, L), 0.5), f2 * 0.6, f2, np.zeros((B, 2)), np.zeros((B, 2)), 0.005 * np.eye(2),

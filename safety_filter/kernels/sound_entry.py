@@ -150,7 +150,7 @@ def warmup() -> None:
     """Compile (or load) the kernels of this module."""
     B, R, L, K = 1, 1, 2, 1
     f2 = np.ones((B, R))
-    fparams = np.array([10.0, 0.1, 1e-9, 0.5, 0.99, 1e-3, 1e-6, 1.0, 0.5, 0.0, 0.0, 0.15])
+    fparams = np.array([10.0, 0.1, 1e-9, 0.5, 0.99, 1e-3, 1e-6, 1.0, 0.5, 0.0, 0.0, 0.15, 0.0])
     iparams = np.array([3, 1, 1, 0, 0, 10, 2, 3, 0, 0, 0, 2, 2, 0], dtype=np.intp)
     decide(np.ones((B, 7)), np.ones((B, R, 5)), np.ones((B, R), dtype=np.bool_), np.zeros((B, R, L, 2)),
            np.full((B, R, L), 0.5), f2, f2, np.zeros((B, 2)), np.zeros((B, 2)), np.eye(2), np.eye(2),

@@ -26,7 +26,7 @@ BARRIER_CODES = {"distance": 0, "cone": 1, "zone": 2}
 EPS = 1e-9
 """Norms below this count as zero (as :data:`safety_filter.barriers.EPS`)."""
 
-F_KAPPA, F_GAMMA, F_TOL, F_BETA_U, F_BETA_MAX, F_BISECTION_TOL, F_CERTIFY_TOL = range(7)
+F_KAPPA, F_GAMMA, F_TOL, F_BETA_U, F_BETA_MAX, F_BISECTION_TOL, F_CERTIFY_TOL, F_BETA_MIN = range(8)
 I_BARRIER, I_DERIVE, I_LOWER_TAIL, I_SHARED, I_KIND, I_NUM_CANDIDATES, I_RESTARTS, I_RESTART_GRID = range(8)
 O_LEVELS, O_CAPS, O_CVAR, O_H_K, O_DELTA, O_CVAR_TRUE, O_CVAR_DIST = range(7)
 
@@ -239,7 +239,7 @@ def step(
         box: control box ``lo0, lo1, hi0, hi1``, (B, 4).
         u_nominal: nominal controls, (B, 2).
         caps: ``beta_u`` caps (adaptive) or the fixed levels, (B, R).
-        fparams: kappa, gamma, tol, beta_u, beta_max, bisection_tol, certify_tol (indices ``F_*``).
+        fparams: kappa, gamma, tol, beta_u, beta_max, bisection_tol, certify_tol, beta_min (indices ``F_*``).
         iparams: barrier code, derive, lower tail, shared scope, search kind, num_candidates,
             linearization_restarts, restart_grid (``I_*``).
         out_f: output u_safe (2) and beta, (B, 3).
@@ -285,10 +285,10 @@ def step(
             out_obstacle[O_H_K, b, r] = h
             out_obstacle[O_DELTA, b, r] = delta
         args = (fparams[F_TOL], iparams[I_LOWER_TAIL] != 0, iparams[I_SHARED] != 0, fparams[F_BISECTION_TOL],
-                iparams[I_NUM_CANDIDATES])
+                iparams[I_NUM_CANDIDATES], fparams[F_BETA_MIN])
         res = kbatch.decide_env(a, gx, gy, w, c, lo, hi, target, args[0], bb, derive, hd, dn, dk, rs,
                                 fparams[F_BETA_U], gamma, fparams[F_BETA_MAX], args[1], args[2], kind, args[3],
-                                args[4])
+                                args[4], args[5])
         solves = res[4]
         restart_solves = 0
         inconclusive = res[5]
@@ -302,7 +302,7 @@ def step(
                 lin0, lin1 = points[k, 0], points[k, 1]
                 res2 = kbatch.decide_env(a, gx, gy, w, c, lo, hi, target, args[0], bb, derive, hd, dn, dk, rs,
                                          fparams[F_BETA_U], gamma, fparams[F_BETA_MAX], args[1], args[2], kind,
-                                         args[3], args[4])
+                                         args[3], args[4], args[5])
                 solves += res2[4]
                 restart_solves += res2[4]
                 inconclusive = inconclusive or res2[5]
@@ -337,5 +337,5 @@ def warmup() -> None:
     step(np.ones((B, 7)), np.ones((B, R, 5)), np.zeros((B, R), dtype=np.intp), np.ones(B, dtype=np.intp),
          np.zeros((B, R, L, 2)), np.full((B, R, L), 0.5), np.zeros((B, R, 2)), f2, f2, np.zeros((B, 2)),
          np.zeros((B, 2)), np.eye(2), np.eye(2), np.array([[-1.0, -1.0, 1.0, 1.0]]), np.zeros((B, 2)), f2 * 0.5,
-         np.array([10.0, 0.1, 1e-9, 0.5, 0.99, 1e-3, 1e-6]), np.array([2, 1, 1, 0, 0, 10, 2, 3], dtype=np.intp),
+         np.array([10.0, 0.1, 1e-9, 0.5, 0.99, 1e-3, 1e-6, 0.0]), np.array([2, 1, 1, 0, 0, 10, 2, 3], dtype=np.intp),
          np.empty((B, 3)), np.empty((B, 6), dtype=np.intp), np.full((7, B, R), np.nan))
