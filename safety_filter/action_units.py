@@ -65,6 +65,7 @@ class ActionMap:
         if np.any(self.scale <= 0) or np.any(self.low > self.high):
             raise ValueError(f"ActionMap needs scale > 0 and low <= high, got {self!r}")
         object.__setattr__(self, "dtype", np.dtype(self.dtype))
+        object.__setattr__(self, "_identity", self.is_identity)  # the maps skip the exact no-op arithmetic
 
     @classmethod
     def identity(cls, box: gym.spaces.Box) -> ActionMap:
@@ -100,7 +101,10 @@ class ActionMap:
         Not clipped: the robot executes this control clipped to the physical box (the env clips, and so
         does the filter, whose objective keeps the unclipped nominal as the plain env would see it).
         """
-        return self.offset + self.scale * np.asarray(action, dtype=float)
+        a = np.asarray(action, dtype=float)
+        if self._identity and a.shape[-1:] == (2,):
+            return a + 0.0  # offset + 1.0 * a, to the bit (-0.0 becomes 0.0 as there)
+        return self.offset + self.scale * a
 
     def to_agent(self, control: np.ndarray, clip: bool = True) -> np.ndarray:
         """Physical control(s), shape (..., 2), -> agent action(s).
@@ -111,7 +115,11 @@ class ActionMap:
                 False: the plain inverse ``(u - offset) / scale`` in float64 (a nominal action that
                 the filter or the env will clip, as they would clip the physical one).
         """
-        a = (np.asarray(control, dtype=float) - self.offset) / self.scale
+        a = np.asarray(control, dtype=float)
+        if self._identity and a.shape[-1:] == (2,):
+            a = a.copy() if not clip else a  # (u - 0.0) / 1.0 is u, to the bit
+        else:
+            a = (a - self.offset) / self.scale
         if not clip:
             return a
         return np.minimum(np.maximum(a, self.low), self.high).astype(self.dtype)  # np.clip, without its overhead

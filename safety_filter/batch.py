@@ -17,13 +17,14 @@ from __future__ import annotations
 
 import functools
 import time
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
 
 from . import barriers, kernels
 from .config import FilterConfig
-from .info import STATUS_DTYPE, BatchInfo, FilterInfo, pack_columns
+from .info import STATUS_DTYPE, BatchInfo, FilterInfo, group_record, packed_batch
 from .step_model import Decided, EngineBatch, StepFilter, StepModel, per_env
 
 __all__ = ["STATUS", "accepts", "decide"]
@@ -85,9 +86,8 @@ def decide(sf: StepFilter, data: EngineBatch) -> Decided:
     if fixed is not None:  # non-adaptive policies report their beta
         scal[kpaper.S_BETA_K] = np.where(ints[kpaper.I_IN_RANGE] == 0, policy.default_beta,
                                          policy.reported_beta(np.where(in_range, fixed, np.nan)))
-    info = kernel_info(kpaper.RECORD_ROWS, rec, (scal, flags, ints, ctl, in_range), status)
+    build, env = kernel_record(kpaper.RECORD_ROWS, rec, (scal, flags, ints, ctl, in_range), status, t1 - t0)
     pending = flags[kpaper.B_PENDING]
-    info.phase_time.update({"decide": t1 - t0, "pack": time.perf_counter() - t1})
     inconclusive, restart_solves = ints[kpaper.I_INCONCLUSIVE], ints[kpaper.I_RESTART_SOLVES]
 
     def finish(i: int, model: StepModel) -> tuple[np.ndarray, FilterInfo]:
@@ -97,7 +97,7 @@ def decide(sf: StepFilter, data: EngineBatch) -> Decided:
         finfo.num_solves += int(restart_solves[i])
         return u_i, finfo
 
-    return Decided(info, pending, finish, _no_problem)
+    return Decided(pending, finish, _no_problem, build, env)
 
 
 _NO_LEVELS = np.zeros((1, 1))
@@ -189,9 +189,13 @@ def _int_params(cfg: FilterConfig, kind: int, derive: bool) -> np.ndarray:
                      cfg.restart_grid], dtype=np.intp)
 
 
-def kernel_info(record_rows: tuple[str, ...], obstacle: np.ndarray, record: tuple[np.ndarray, ...],
-                status: np.ndarray) -> BatchInfo:
-    """The :class:`BatchInfo` of a compiled engine entry's outputs, its columns views of them, packed once.
+def kernel_record(record_rows: tuple[str, ...], obstacle: np.ndarray, record: tuple[np.ndarray, ...],
+                  status: np.ndarray, decide_time: float) -> tuple[Callable[[], BatchInfo], Callable[[int], Any]]:
+    """The records of a compiled engine entry's outputs: ``(build, env)`` of :class:`~safety_filter.step_model.Decided`.
+
+    ``build()``: the batch's :class:`BatchInfo`, its columns views of the outputs, packed once (its ``phase_time``
+    "decide" is ``decide_time`` [s], "pack" its own time); ``env(i)``: env i's ``FilterInfo`` read from the outputs
+    directly (:func:`~safety_filter.info.group_record`, the same record; a :class:`FilterInfo`).
 
     Args:
         record_rows: the names of ``obstacle``'s rows (the entry's ``RECORD_ROWS``).
@@ -199,22 +203,23 @@ def kernel_info(record_rows: tuple[str, ...], obstacle: np.ndarray, record: tupl
         record: the entry's ``scal`` (4, B), ``flags`` (6, B), ``ints`` (>= 2, B), ``ctl`` (3, B, 2) and
             ``in_range`` (B, rows), indexed by :mod:`safety_filter.kernels.paper`'s row constants.
         status: (B,) status names.
+        decide_time: the entry's time [s].
     """
     kpaper = kernels.module("paper")
     scal, flags, ints, ctl, in_range = record
-    columns = dict(zip(record_rows, obstacle, strict=True))
-    certificate = {"certified": flags[kpaper.B_CERTIFIED], "fallback": flags[kpaper.B_FALLBACK],
-                   "rhs": columns["rhs"], "cvar_dist": columns["cvar_dist"], "cvar_true": columns["cvar_true"],
-                   "margin": columns["margin"], "liveness_bias": ctl[kpaper.C_LIVENESS_BIAS]}
-    info = BatchInfo(
-        beta_k=scal[kpaper.S_BETA_K], beta_bar_u=scal[kpaper.S_BETA_BAR_U], feasible=flags[kpaper.B_FEASIBLE],
-        intervened=flags[kpaper.B_INTERVENED], u_nominal=ctl[kpaper.C_U_NOMINAL], u_safe=ctl[kpaper.C_U_SAFE],
-        status=status, num_solves=ints[kpaper.I_SOLVES], solve_time=scal[kpaper.S_SOLVE_TIME],
-        num_in_range=ints[kpaper.I_IN_RANGE], in_range=in_range, h_k=columns["h_k"], cvar=columns["cvar"],
-        delta=columns["delta"], r_safe=columns["r_safe"], levels=columns["levels"],
-        beta_bar_u_per_obstacle=columns["beta_bar_u_per_obstacle"], violation=scal[kpaper.S_VIOLATION],
-        reference=flags[kpaper.B_REFERENCE], extra=certificate,
-    )
-    pack_columns(info, (obstacle, record_rows), (scal, kpaper.SCALAR_ROWS), (flags[:4], kpaper.FLAG_ROWS),
-                 (ints[:2], kpaper.INT_ROWS), (ctl, kpaper.CONTROL_ROWS))
-    return info
+    groups = ((obstacle, record_rows), (scal, kpaper.SCALAR_ROWS), (flags[:4], kpaper.FLAG_ROWS),
+              (ints[:2], kpaper.INT_ROWS), (ctl, kpaper.CONTROL_ROWS), (in_range[None], _IN_RANGE),
+              (status[None], _STATUS))
+    reference = flags[kpaper.B_REFERENCE]
+
+    def build() -> BatchInfo:
+        t0 = time.perf_counter()
+        info = packed_batch(groups, reference)
+        info.phase_time.update({"decide": decide_time, "pack": time.perf_counter() - t0})
+        return info
+
+    return build, functools.partial(group_record, groups)
+
+
+_IN_RANGE, _STATUS = ("in_range",), ("status",)
+"""The names of the one-row groups of :func:`kernel_record` (the column as a block of one row)."""

@@ -186,21 +186,31 @@ class Calibrator:
         st = self._state
         if st is None or st.samples.shape != samples.shape:
             st = self._state = self._new_state(b, r, n_samples)
-        position = np.ascontiguousarray(obstacles[..., 0:2])
-        robot_xy = np.ascontiguousarray(robot[:, 0:2])
         radius, miss, score = np.empty((b, r)), np.empty((b, r)), np.empty((b, r))
-        args = (robot_xy, position, np.ascontiguousarray(in_range), np.ascontiguousarray(samples))
+        s = self.settings
+        robot_xy = None
         if kernels.use_compiled(compiled):
-            s = self.settings
-            kernels.module("calibration").update(
-                *args, st.valid, st.samples, st.position, st.radius, st.q, st.loss, st.pooled_q, st.pooled_loss,
-                st.robot, st.started, self._rates, s.alpha, s.max_radius, s.initial, BANK_DISCOUNT, RESPAWN_JUMP,
-                s.score == "egocentric", radius, miss, score)
+            c64 = kernels.kernel_array
+            grow = s.apply == "radius"  # the kernel grows the radii (the "shift" case is _apply's)
+            grown = np.empty(obstacles.shape) if grow else _NO_ROWS
+            nonzero = kernels.module("calibration").update(
+                c64(robot, dtype=float), c64(obstacles, dtype=float), c64(in_range, dtype=bool),
+                c64(samples, dtype=float), st.valid, st.samples, st.position, st.radius, st.q, st.loss, st.pooled_q,
+                st.pooled_loss, st.robot, st.started, self._rates, s.alpha, s.max_radius, s.initial, BANK_DISCOUNT,
+                RESPAWN_JUMP, s.score == "egocentric", radius, miss, score, grow, grown)
+            if grow:
+                out_samples, out_obstacles = samples, grown if nonzero else obstacles
         else:
-            self._update_reference(*args, radius, miss, score)
-        out_samples, out_obstacles = self._apply(samples, obstacles, robot_xy, radius, in_range)
+            robot_xy = np.ascontiguousarray(robot[:, 0:2])
+            self._update_reference(robot_xy, np.ascontiguousarray(obstacles[..., 0:2]), np.ascontiguousarray(in_range),
+                                   np.ascontiguousarray(samples), radius, miss, score)
+            grow = False
+        if not grow:
+            robot_xy = np.ascontiguousarray(robot[:, 0:2]) if robot_xy is None else robot_xy
+            out_samples, out_obstacles = self._apply(samples, obstacles, robot_xy, radius, in_range)
         growth = None
         if self.horizon is not None:
+            robot_xy = np.ascontiguousarray(robot[:, 0:2]) if robot_xy is None else robot_xy
             radii = self.horizon.step(robot_xy, obstacles, in_range, samples)
             growth = np.where(in_range[..., None], radii - np.where(in_range, radius, 0.0)[..., None], 0.0)
         return CalibrationStep(out_samples, out_obstacles, radius, miss, score, growth)
@@ -227,7 +237,10 @@ class Calibrator:
 
     def _apply(self, samples: np.ndarray, obstacles: np.ndarray, robot: np.ndarray, radius: np.ndarray,
                in_range: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The samples and obstacle rows the filter sees (copies where changed)."""
+        """The samples and obstacle rows the filter sees (copies where changed).
+
+        The numpy reference; the compiled update does the ``"radius"`` case itself (``kernels.calibration._grown``).
+        """
         q = np.where(in_range, radius, 0.0)
         if not q.any():
             return samples, obstacles
@@ -415,9 +428,7 @@ def calibrate_observation(calibrator: Calibrator, observation: Mapping[str, Any]
     shapes_ok = (robot.ndim == 2 and robot.shape[1] >= 2 and obstacles.ndim == 3 and obstacles.shape[2] == 5
                  and mask.shape == obstacles.shape[:2] and samples.ndim == 4 and samples.shape[:2] == mask.shape
                  and samples.shape[3] == 2 and robot.shape[0] == obstacles.shape[0])
-    flat = (robot.ravel(), obstacles.ravel(), mask.ravel(), samples.ravel())
-    finite = shapes_ok and bool(np.isfinite(np.concatenate(flat)).all())  # one check of the four
-    if not finite:
+    if not (shapes_ok and _finite(robot, obstacles, mask, samples)):
         return dict(observation), _nan_step(mask if shapes_ok else None)
     step = calibrator.step(robot, obstacles, mask == 1, samples)
     out = dict(observation)
@@ -426,6 +437,20 @@ def calibrate_observation(calibrator: Calibrator, observation: Mapping[str, Any]
     if step.growth is not None:
         out[GROWTH_KEY] = step.growth if batched else step.growth[0]
     return out, step
+
+
+def _finite(robot: np.ndarray, obstacles: np.ndarray, mask: np.ndarray, samples: np.ndarray) -> bool:
+    """Whether every entry of the four float arrays is finite (compiled where the kernels run)."""
+    if kernels.use_compiled():
+        c64 = kernels.kernel_array
+        return bool(kernels.module("calibration").finite(c64(robot, dtype=float), c64(obstacles, dtype=float),
+                                                         c64(mask, dtype=float), c64(samples, dtype=float)))
+    flat = (robot.ravel(), obstacles.ravel(), mask.ravel(), samples.ravel())
+    return bool(np.isfinite(np.concatenate(flat)).all())  # one check of the four
+
+
+_NO_ROWS = np.zeros((1, 1, 5))
+"""The compiled update's ``grown`` argument where it does not grow the radii (never read)."""
 
 
 def _nan_step(mask: np.ndarray | None) -> CalibrationStep:

@@ -42,7 +42,7 @@ from .info import (
     CERTIFICATE,
     DECISION,
     FIELDS,
-    OBSTACLE,
+    FLOAT_ROWS,
     SCALAR,
     BatchInfo,
     FilterInfo,
@@ -51,7 +51,7 @@ from .info import (
     engine_info_fields,
     layer_fields,
     packed_env,
-    packed_info,
+    packed_record,
     write_env,
 )
 from .problem import OBS_KEYS, ParsedBatch, parse_batch
@@ -349,18 +349,15 @@ def decide_single(sf: StepFilter, engine: Engine, data: EngineBatch, started: fl
     decided, finished = _run(sf, engine, data, write=False)
     if 0 in finished:
         finfo = finished[0]
-    else:
-        finfo = env_info(decided.info, 0)
+    else:  # the engine's own record of env 0 where it reads one without the batch's
+        finfo = env_info(decided.info, 0) if decided.env is None else decided.env(0)
         defer_problem(finfo, functools.partial(decided.problem, 0))  # built when read
     finfo.solve_time = time.perf_counter() - started
     return finfo.u_safe.copy(), finfo
 
 
-_FLOAT_ROWS = tuple(spec.name for spec in FIELDS if spec.layer != ABOVE and spec.shape == OBSTACLE
-                    and spec.dtype == "float64")
-"""The engines' float per-obstacle fields: the rows of :func:`env_info`'s packed block."""
 _ARRAYS = tuple(spec.name for spec in FIELDS if spec.layer != ABOVE and spec.stacked and spec.shape != SCALAR
-                and spec.name not in _FLOAT_ROWS)
+                and spec.name not in FLOAT_ROWS)
 _SCALARS = tuple(spec.name for spec in FIELDS if spec.layer != ABOVE and spec.shape == SCALAR)
 
 
@@ -368,27 +365,17 @@ def env_info(info: BatchInfo, i: int, problem: Any = None) -> FilterInfo:
     """Env ``i`` of a batch as one step's :class:`FilterInfo` (the engine layers' fields; ``problem`` as given).
 
     The columns an engine packed into a few arrays (:func:`~safety_filter.info.pack_columns`) are read a group at a
-    time; the float per-obstacle fields become the rows of one array (:func:`~safety_filter.info.packed_info`).
+    time; the float per-obstacle fields become the rows of one array (:func:`~safety_filter.info.packed_record`).
     """
-    fields: dict[str, Any] = {}
-    block = None
-    for names, values in packed_env(info, i):
-        if names == _FLOAT_ROWS:
-            block = values
-        elif len(names) == len(_FLOAT_ROWS) and set(names) == _FLOAT_SET:  # the float rows in another order
-            block = values[[names.index(name) for name in _FLOAT_ROWS]]
-        else:
-            fields.update(zip(names, values, strict=True))
+    groups = packed_env(info, i)
+    have = {name for names, _ in groups for name in names}
+    rest: dict[str, Any] = {}
     columns = None
-    for name in _ARRAYS + _SCALARS:
-        if name not in fields:
+    for name in _ARRAYS + _SCALARS + FLOAT_ROWS:
+        if name not in have:
             columns = {**info.extra, **vars(info)} if columns is None else columns
-            fields[name] = columns[name].item(i) if name in _SCALAR_SET else columns[name][i].copy()
-    if block is None:
-        columns = {**info.extra, **vars(info)} if columns is None else columns
-        block = np.array([columns[name][i] for name in _FLOAT_ROWS])
-    return packed_info(block, _FLOAT_ROWS, **fields, problem=problem)
+            rest[name] = columns[name].item(i) if name in _SCALAR_SET else columns[name][i].copy()
+    return packed_record(groups, rest, problem)
 
 
 _SCALAR_SET = frozenset(_SCALARS)
-_FLOAT_SET = frozenset(_FLOAT_ROWS)

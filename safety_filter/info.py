@@ -554,6 +554,30 @@ def pack_columns(info: BatchInfo, *groups: tuple[np.ndarray, tuple[str, ...]]) -
     info.__dict__["_packed"] = tuple(entries)
 
 
+def packed_batch(groups: tuple[tuple[np.ndarray, tuple[str, ...]], ...], reference: np.ndarray) -> BatchInfo:
+    """A :class:`BatchInfo` whose every column is a row of one of a few arrays (packed, :func:`pack_columns`).
+
+    The batch of a compiled engine entry's outputs, built from the blocks at once: ``BatchInfo(**columns)`` with
+    each column the row of its block, then :func:`pack_columns` of the groups without its checks (the rows are the
+    blocks' own here).
+
+    Args:
+        groups: ``(block, names)``: row k of ``block`` (K, B, ...) is the column of ``names[k]``; the names of all
+            groups are every :data:`DECISION` column and some :data:`CERTIFICATE` ones (``extra``).
+        reference: (B,) bool, the ``reference`` column.
+    """
+    columns: dict[str, np.ndarray] = {}
+    entries = []
+    for block, names in groups:
+        rows = tuple(block)
+        columns.update(zip(names, rows, strict=True))
+        entries.append((block, names, rows))
+    decision = {name: columns.pop(name) for name in _BATCH_COLUMNS}
+    info = BatchInfo(**decision, reference=reference, extra=columns)
+    info.__dict__["_packed"] = tuple(entries)
+    return info
+
+
 def packed_env(info: BatchInfo, i: int) -> list[tuple[tuple[str, ...], Any]]:
     """Env ``i``'s entries of the groups of :func:`pack_columns`, one ``(names, values)`` per group.
 
@@ -566,9 +590,70 @@ def packed_env(info: BatchInfo, i: int) -> list[tuple[tuple[str, ...], Any]]:
             if (columns[name] if name in _BATCH_COLUMN_SET else extra.get(name)) is not row:
                 break
         else:
-            sub = block[:, i]
-            out.append((names, sub.tolist() if sub.ndim == 1 else sub.copy()))
+            out.append((names, _group_values(block, i)))
     return out
+
+
+def _group_values(block: np.ndarray, i: int) -> Any:
+    """Env ``i``'s entries of a packed group's ``block`` (K, B, ...): Python scalars (a list), else a (K, ...) copy."""
+    sub = block[:, i]
+    return sub.tolist() if sub.ndim == 1 else sub.copy()
+
+
+FLOAT_ROWS = tuple(spec.name for spec in FIELDS if spec.layer != ABOVE and spec.shape == OBSTACLE and spec.dtype == _F)
+"""The engines' float per-obstacle fields, in declaration order: the rows of a step record's packed block."""
+_FLOAT_SET = frozenset(FLOAT_ROWS)
+_SAME_ORDER = np.arange(0)
+""":func:`_float_order`'s answer for a group already in the order of :data:`FLOAT_ROWS`."""
+
+
+@functools.lru_cache(maxsize=64)
+def _float_order(names: tuple[str, ...]) -> np.ndarray | None:
+    """Where a packed group's rows ``names`` are the float per-obstacle fields: their rows in :data:`FLOAT_ROWS` order.
+
+    :data:`_SAME_ORDER` where ``names`` is that order, the row index array (read only) where it is another; None where
+    the group holds other fields.
+    """
+    if names == FLOAT_ROWS:
+        return _SAME_ORDER
+    if len(names) != len(FLOAT_ROWS) or set(names) != _FLOAT_SET:
+        return None
+    order = np.array([names.index(name) for name in FLOAT_ROWS], dtype=np.intp)
+    order.flags.writeable = False
+    return order
+
+
+def packed_record(groups: list[tuple[tuple[str, ...], Any]], rest: dict[str, Any], problem: Any = None) -> FilterInfo:
+    """One step's :class:`FilterInfo` from its packed groups' entries and its other fields.
+
+    Args:
+        groups: ``(names, values)`` per packed group (:func:`packed_env`'s, or :func:`group_record`'s).
+        rest: the engine fields no group holds (as they are stored).
+        problem: the record's ``problem``.
+
+    The float per-obstacle fields (:data:`FLOAT_ROWS`) become the rows of one array (:func:`packed_info`): the group
+    that holds them, in its row order, or the rows of ``rest``.
+    """
+    fields = rest
+    block = None
+    for names, values in groups:
+        order = _float_order(names)
+        if order is None:
+            fields.update(zip(names, values, strict=True))
+        else:
+            block = values if order is _SAME_ORDER else values[order]
+    if block is None:
+        block = np.array([fields.pop(name) for name in FLOAT_ROWS])
+    return packed_info(block, FLOAT_ROWS, **fields, problem=problem)
+
+
+def group_record(groups: tuple[tuple[np.ndarray, tuple[str, ...]], ...], i: int) -> FilterInfo:
+    """Env ``i`` of :func:`packed_batch`'s ``groups`` as one step's :class:`FilterInfo`, without the batch's record.
+
+    The same record as :func:`safety_filter.engines.env_info` of ``packed_batch(groups, reference)``: the same
+    entries of each group (:func:`packed_record`), read from the blocks directly.
+    """
+    return packed_record([(names, _group_values(block, i)) for block, names in groups], {})
 
 
 def _column_of(info: BatchInfo, name: str) -> np.ndarray | None:

@@ -20,15 +20,17 @@ from __future__ import annotations
 
 import functools
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
 from . import barriers, kernels
-from .batch import kernel_info
+from .batch import kernel_record
 from .config import FilterConfig
 from .info import STATUS_DTYPE, BatchInfo, FilterInfo
-from .problem import LinearizedProblem, ParsedBatch
+from .problem import LinearizedProblem
 from .risk_policy import risk_policy
 from .sound import SoundStep
 from .step_model import Decided, EngineBatch, StepFilter, StepModel, StepOutcome, per_env
@@ -49,9 +51,9 @@ def decide(sf: StepFilter, data: EngineBatch) -> Decided:
                                      data.u_target, data.lower, data.upper), want_problem=True,
                      record=(parsed.u_nominal, data.bias))
     t1 = time.perf_counter()
-    info = _pack(sf, parsed, out, data.u_target, data.bias, data.lower, data.upper)
-    info.phase_time.update({"decide": t1 - t0, "pack": time.perf_counter() - t1})
-    pending = out.record[1][kernels.module("paper").B_PENDING]
+    build, env = _records(out, t1 - t0)
+    kpaper = kernels.module("paper")
+    pending, num_in_range = out.record[1][kpaper.B_PENDING], out.record[2][kpaper.I_IN_RANGE]
 
     def finish(i: int, model: StepModel) -> tuple[np.ndarray, FilterInfo]:
         if out.inconclusive[i]:
@@ -59,9 +61,9 @@ def decide(sf: StepFilter, data: EngineBatch) -> Decided:
         return not_found(sf, model, out, i, out.caps[i, parsed.in_range[i]])  # the in-range rows, in order
 
     def problem(i: int) -> LinearizedProblem | None:
-        return env_problem(data, out, i) if info.num_in_range[i] else None
+        return env_problem(data, out, i) if num_in_range[i] else None
 
-    return Decided(info, pending, finish, problem)
+    return Decided(pending, finish, problem, build, env)
 
 
 @dataclass(frozen=True)
@@ -88,9 +90,20 @@ class KernelInput:
     scale: np.ndarray | None = None
 
 
-@dataclass(frozen=True)
 class KernelOutput:
     """What the kernel decided, per env (B,) and per row (B, R), NaN off range and on envs not found.
+
+    Holds the kernel's output arrays; each attribute below is a view of them, made when read (a single step reads
+    few of them).
+
+    Args:
+        out_f, out_i: the kernel's float and int outputs, (B, NUM_FLOAT_OUTPUTS) and (B, NUM_INT_OUTPUTS).
+        obstacle: the kernel's per-row outputs, (NUM_OBSTACLE_OUTPUTS + 1, B, R) (``kernels.sound.O_*``, then
+            ``kernels.sound_entry.O_R_SAFE``; the per-row fields below are its rows).
+        problem: ``(a, gx, gy, c)`` of the last problem, (B, K R, L) and (B, K R), or None.
+        num_families: K.
+        record: with ``run_kernel(..., record=...)``: the record columns ``(scal, flags, ints, ctl, in_range)`` and
+            the number of envs without obstacles (:func:`safety_filter.kernels.sound_entry.decide`); else None.
 
     Attributes:
         found: (B,) the kernel returned a certified solution.
@@ -100,36 +113,39 @@ class KernelOutput:
         status: (B,) code of :data:`safety_filter.kernels.sound.STATUS_NAMES`.
         num_solves: (B,); certified: (B,) bool.
         levels, caps, cvar, h_k, delta, rhs, cvar_true, cvar_dist, margin, r_safe: (B, R).
-        problem: ``(a, gx, gy, c)`` of the last problem, (B, K R, L) and (B, K R), or None.
-        num_families: K.
-        obstacle: the kernel's per-row outputs, (NUM_OBSTACLE_OUTPUTS, B, R) (``kernels.sound.O_*``; the fields
-            above are its rows).
     """
 
-    found: np.ndarray
-    inconclusive: np.ndarray
-    u: np.ndarray
-    beta: np.ndarray
-    u_lin: np.ndarray
-    status: np.ndarray
-    num_solves: np.ndarray
-    certified: np.ndarray
-    levels: np.ndarray
-    caps: np.ndarray
-    cvar: np.ndarray
-    h_k: np.ndarray
-    delta: np.ndarray
-    rhs: np.ndarray
-    cvar_true: np.ndarray
-    cvar_dist: np.ndarray
-    margin: np.ndarray
-    r_safe: np.ndarray
-    problem: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None
-    num_families: int
-    obstacle: np.ndarray | None = None
-    record: tuple[np.ndarray, ...] | None = None
-    """With ``run_kernel(..., record=...)``: the record columns ``(scal, flags, ints, ctl, in_range)`` and the number
-    of envs without obstacles (:func:`safety_filter.kernels.sound_entry.decide`)."""
+    __slots__ = ("out_f", "out_i", "obstacle", "problem", "num_families", "record")
+
+    def __init__(self, out_f: np.ndarray, out_i: np.ndarray, obstacle: np.ndarray,
+                 problem: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None, num_families: int,
+                 record: tuple[Any, ...] | None = None) -> None:
+        self.out_f, self.out_i, self.obstacle = out_f, out_i, obstacle
+        self.problem, self.num_families, self.record = problem, num_families, record
+
+    found = property(lambda self: self.out_i[:, _ksound().R_FOUND] != 0)
+    inconclusive = property(lambda self: self.out_i[:, _ksound().R_INCONCLUSIVE] != 0)
+    u = property(lambda self: self.out_f[:, 0:2])
+    beta = property(lambda self: self.out_f[:, 2])
+    u_lin = property(lambda self: self.out_f[:, 3:5])
+    status = property(lambda self: self.out_i[:, _ksound().R_STATUS])
+    num_solves = property(lambda self: self.out_i[:, _ksound().R_SOLVES])
+    certified = property(lambda self: self.out_i[:, _ksound().R_CERTIFIED] != 0)
+    levels = property(lambda self: self.obstacle[_ksound().O_LEVELS])
+    caps = property(lambda self: self.obstacle[_ksound().O_CAPS])
+    cvar = property(lambda self: self.obstacle[_ksound().O_CVAR])
+    h_k = property(lambda self: self.obstacle[_ksound().O_H_K])
+    delta = property(lambda self: self.obstacle[_ksound().O_DELTA])
+    rhs = property(lambda self: self.obstacle[_ksound().O_RHS])
+    cvar_true = property(lambda self: self.obstacle[_ksound().O_CVAR_TRUE])
+    cvar_dist = property(lambda self: self.obstacle[_ksound().O_CVAR_DIST])
+    margin = property(lambda self: self.obstacle[_ksound().O_MARGIN])
+    r_safe = property(lambda self: self.obstacle[kernels.module("sound_entry").O_R_SAFE])
+
+
+def _ksound() -> Any:
+    """:mod:`safety_filter.kernels.sound` (imported on first use)."""
+    return kernels.module("sound")
 
 
 def _families(config: FilterConfig) -> np.ndarray:
@@ -239,17 +255,8 @@ def run_kernel(sf: StepFilter, data: KernelInput, want_problem: bool = False,
         c64(bias, dtype=float), fams, fparams, iparams, pparams, modes, out_f, out_i, out_o, *prob, want_problem,
         scal, flags, ints, ctl, in_range,
     )
-    found = out_i[:, ksound.R_FOUND] != 0
-    return KernelOutput(
-        found=found, inconclusive=out_i[:, ksound.R_INCONCLUSIVE] != 0, u=out_f[:, 0:2], beta=out_f[:, 2],
-        u_lin=out_f[:, 3:5], status=out_i[:, ksound.R_STATUS],
-        num_solves=out_i[:, ksound.R_SOLVES], certified=out_i[:, ksound.R_CERTIFIED] != 0,
-        levels=out_o[ksound.O_LEVELS], caps=out_o[ksound.O_CAPS], cvar=out_o[ksound.O_CVAR], h_k=out_o[ksound.O_H_K],
-        delta=out_o[ksound.O_DELTA], rhs=out_o[ksound.O_RHS], cvar_true=out_o[ksound.O_CVAR_TRUE],
-        cvar_dist=out_o[ksound.O_CVAR_DIST], margin=out_o[ksound.O_MARGIN], r_safe=out_o[kentry.O_R_SAFE],
-        problem=prob if want_problem else None, num_families=k, obstacle=out_o,
-        record=(scal, flags, ints, ctl, in_range, none) if record is not None else None,
-    )
+    return KernelOutput(out_f, out_i, out_o, prob if want_problem else None, k,
+                        (scal, flags, ints, ctl, in_range, none) if record is not None else None)
 
 
 _NONE = np.zeros((1, 1))
@@ -306,12 +313,11 @@ def not_found(sf: StepFilter, model: StepModel, out: KernelOutput, env: int,
     return done.u, sf.step_info(model, step, done)
 
 
-def _pack(sf: StepFilter, batch: ParsedBatch, out: KernelOutput, u_target: np.ndarray, bias: np.ndarray,
-          lo: np.ndarray, hi: np.ndarray) -> BatchInfo:
-    """The :class:`BatchInfo` of the envs the kernel finished and of the envs without obstacles in range.
+def _records(out: KernelOutput, decide_time: float) -> tuple[Callable[[], BatchInfo], Callable[[int], FilterInfo]]:
+    """The batch's and env i's records of the envs the kernel finished and of the envs without obstacles in range.
 
-    Its columns are views of the kernel's outputs (``out.record``, ``out.obstacle``; :func:`run_kernel` with
-    ``record``).
+    Their columns are views of the kernel's outputs (``out.record``, ``out.obstacle``; :func:`run_kernel` with
+    ``record``): :func:`safety_filter.batch.kernel_record`.
     """
     kentry = kernels.module("sound_entry")
     kpaper = kernels.module("paper")
@@ -319,7 +325,7 @@ def _pack(sf: StepFilter, batch: ParsedBatch, out: KernelOutput, u_target: np.nd
     status = _status_names()[ints[kentry.I_STATUS]]
     if none:
         status[ints[kpaper.I_IN_RANGE] == 0] = "no_obstacles"
-    return kernel_info(kentry.RECORD_ROWS, out.obstacle, (scal, flags, ints, ctl, in_range), status)
+    return kernel_record(kentry.RECORD_ROWS, out.obstacle, (scal, flags, ints, ctl, in_range), status, decide_time)
 
 
 @functools.cache

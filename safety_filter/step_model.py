@@ -10,6 +10,7 @@ what it hands back to :mod:`safety_filter.engines`.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Protocol
@@ -89,17 +90,26 @@ class Decided:
     """What a compiled engine hands back: the envs it finished, and how the others finish on the reference.
 
     Attributes:
-        info: the batch's record; rows of the envs in ``pending`` are written by the dispatcher.
         pending: (B,) bool, the envs the kernel did not finish (nothing found, or an inconclusive solve).
         finish: env i's step on the reference engine from its prepared step (the dispatcher calls it for every
             pending env).
         problem: env i's last linearised problem, for a single step's ``FilterInfo.problem`` (None: none built).
+        build: builds the batch's record, :attr:`info` (on first read).
+        env: env i's record as one step's ``FilterInfo``, built from the engine's outputs without the batch's record
+            (the same record as :func:`safety_filter.engines.env_info` of :attr:`info` while nothing was written
+            into it); None: read from :attr:`info`.
     """
 
-    info: BatchInfo
     pending: np.ndarray
     finish: Callable[[int, StepModel], tuple[np.ndarray, FilterInfo]]
     problem: Callable[[int], LinearizedProblem | None]
+    build: Callable[[], BatchInfo]
+    env: Callable[[int], FilterInfo] | None = None
+
+    @functools.cached_property
+    def info(self) -> BatchInfo:
+        """The batch's record; rows of the envs in ``pending`` are written by the dispatcher."""
+        return self.build()
 
 
 @dataclass(frozen=True)

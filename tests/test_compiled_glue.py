@@ -7,7 +7,8 @@
   mean prediction is ``np.einsum``'s, bit for bit.
 * :func:`safety_filter.info.pack_columns`: a batch whose columns are rows of a few arrays reads back as the same
   step record as one read column by column; a single step's deferred ``FilterInfo.problem``
-  (:func:`safety_filter.info.defer_problem`) is the engine's last problem.
+  (:func:`safety_filter.info.defer_problem`) is the engine's last problem; an engine's own record of env i
+  (``Decided.env``, without the batch's record) is the batch's env i.
 """
 
 from __future__ import annotations
@@ -168,6 +169,25 @@ def test_a_packed_batch_reads_as_the_batch_read_column_by_column(preset):
     decided.info.h_k = decided.info.h_k.copy()  # a column set anew: its group is read column by column
     decided.info.h_k[0] = 7.0
     assert engines.env_info(decided.info, 0).h_k.tolist() == decided.info.h_k[0].tolist()
+
+
+@pytest.mark.parametrize("preset", ["Proposed", "CBF(Cone)", "Proposed (sound)"])
+def test_an_engines_own_env_record_is_the_batchs_env(preset):
+    """``Decided.env(i)`` (read from the kernel's outputs, no batch record) is ``env_info`` of the batch's record."""
+    sf = SafetyFilter(preset)
+    engine = engines.select(sf.config, compiled=True)
+    assert engine.decide is not None
+    obs = _batch(12, b=4, in_range=3)
+    obs["obstacle_mask"][1] = 0.0  # an env without obstacles in range
+    u = np.stack([go_to_goal({k: v[i] for k, v in obs.items()}) for i in range(4)])
+    data = engines.batch_input(sf, obs, u, None)
+    built = engine.decide(sf, data)
+    read = engine.decide(sf, data)
+    for i in range(4):
+        own = read.env(i)
+        assert "info" not in vars(read)  # the batch's record was not built
+        assert _fields(own) == _fields(engines.env_info(built.info, i))
+        assert _fields(own) != _fields(engines.env_info(built.info, (i + 1) % 4))  # the record is env i's
 
 
 def _fields(info: FilterInfo) -> dict:

@@ -3,7 +3,9 @@
 A loop translation of ``Calibrator._update_reference``: per env, restart on a reset or a robot jump; per row,
 the nonconformity score of last step's samples against the observed position, the miss, quantile tracking per
 rate and the discounted pinball loss; the env's pooled tracker; fresh rows from the pooled tracker; the radius
-of the rate with the smallest loss. Same state and outputs as the reference (tests compare both).
+of the rate with the smallest loss. Same state and outputs as the reference (tests compare both). With ``grow``
+it also writes the obstacle rows the filter sees (``Calibrator._apply``'s ``"radius"`` case); :func:`finite` is
+the calibration layer's check of its input.
 """
 
 from __future__ import annotations
@@ -58,10 +60,47 @@ def _pool(b: int, e_row: np.ndarray, scored: np.ndarray, pooled_q: np.ndarray, p
 
 
 @numba.njit(cache=True)
+def finite(robot, obstacles, mask, samples):
+    """Whether every entry of the four arrays is finite (``np.isfinite(...).all()`` of each)."""
+    for a in (robot.ravel(), obstacles.ravel(), mask.ravel()):
+        for x in a:
+            if not math.isfinite(x):
+                return False
+    for x in samples.ravel():
+        if not math.isfinite(x):
+            return False
+    return True
+
+
+@numba.njit(cache=True)
+def _grown(obstacles, in_range, radius, out):
+    """``out``: the obstacle rows with each in-range row's radius grown by ``radius``; whether any radius is nonzero.
+
+    ``q = np.where(in_range, radius, 0.0)``; ``out = obstacles.copy(); out[..., 4] += q`` (``Calibrator._apply``).
+    """
+    nonzero = False
+    for b in range(obstacles.shape[0]):
+        for i in range(obstacles.shape[1]):
+            q = radius[b, i] if in_range[b, i] else 0.0
+            if q != 0.0:
+                nonzero = True
+            for c in range(4):
+                out[b, i, c] = obstacles[b, i, c]
+            out[b, i, 4] = obstacles[b, i, 4] + q
+    return nonzero
+
+
+@numba.njit(cache=True)
 def update(robot, position, in_range, samples, valid, prev_samples, prev_position, prev_radius, q, loss, pooled_q,
            pooled_loss, prev_robot, started, rates, alpha, qmax, initial, discount, jump, egocentric, radius, miss,
-           score):
-    """One calibration step of B envs in place (state arrays) and into ``radius``, ``miss``, ``score`` (B, R)."""
+           score, grow, grown):
+    """One calibration step of B envs in place (state arrays) and into ``radius``, ``miss``, ``score`` (B, R).
+
+    ``robot`` (B, >= 2) and ``position`` (B, R, >= 2) are read in their first two columns (the robot's and the
+    obstacles' positions), so the observation's rows may be passed as they are. With ``grow``, ``grown`` (B, R, 5)
+    gets the obstacle rows ``position`` (B, R, 5) with the radii added (:func:`_grown`), and the return value says
+    whether any radius is nonzero; else ``grown`` is not read and False is returned.
+    """
     nb, nr = in_range.shape
     nk = rates.shape[0]
     e_row = np.zeros(nr)
@@ -112,3 +151,6 @@ def update(robot, position, in_range, samples, valid, prev_samples, prev_positio
                 prev_samples[b, i, j, 1] = samples[b, i, j, 1]
         prev_robot[b, 0] = robot[b, 0]
         prev_robot[b, 1] = robot[b, 1]
+    if grow:
+        return _grown(position, in_range, radius, grown)
+    return False
