@@ -65,7 +65,8 @@ class ActionMap:
         if np.any(self.scale <= 0) or np.any(self.low > self.high):
             raise ValueError(f"ActionMap needs scale > 0 and low <= high, got {self!r}")
         object.__setattr__(self, "dtype", np.dtype(self.dtype))
-        object.__setattr__(self, "_identity", self.is_identity)  # the maps skip the exact no-op arithmetic
+        # scale 1: the maps skip the multiplication and the division by 1.0 (exact no-ops)
+        object.__setattr__(self, "_unit_scale", bool(np.all(self.scale == 1.0)))
 
     @classmethod
     def identity(cls, box: gym.spaces.Box) -> ActionMap:
@@ -102,9 +103,7 @@ class ActionMap:
         does the filter, whose objective keeps the unclipped nominal as the plain env would see it).
         """
         a = np.asarray(action, dtype=float)
-        if self._identity and a.shape[-1:] == (2,):
-            return a + 0.0  # offset + 1.0 * a, to the bit (-0.0 becomes 0.0 as there)
-        return self.offset + self.scale * a
+        return self.offset + a if self._unit_scale else self.offset + self.scale * a
 
     def to_agent(self, control: np.ndarray, clip: bool = True) -> np.ndarray:
         """Physical control(s), shape (..., 2), -> agent action(s).
@@ -115,11 +114,9 @@ class ActionMap:
                 False: the plain inverse ``(u - offset) / scale`` in float64 (a nominal action that
                 the filter or the env will clip, as they would clip the physical one).
         """
-        a = np.asarray(control, dtype=float)
-        if self._identity and a.shape[-1:] == (2,):
-            a = a.copy() if not clip else a  # (u - 0.0) / 1.0 is u, to the bit
-        else:
-            a = (a - self.offset) / self.scale
+        a = np.asarray(control, dtype=float) - self.offset
+        if not self._unit_scale:
+            a = a / self.scale
         if not clip:
             return a
         return np.minimum(np.maximum(a, self.low), self.high).astype(self.dtype)  # np.clip, without its overhead

@@ -130,6 +130,19 @@ def test_action_map_round_trips_and_composes_rescale_and_clip():
         ActionMap(np.zeros(2), np.ones(2), np.array([1.0, -1.0]), np.zeros(2))
 
 
+@pytest.mark.parametrize("offset", [0.0, -0.0, 0.25])
+def test_a_unit_scale_action_map_is_the_affine_formula_to_the_bit(offset):
+    """Scale 1 skips the multiplication and the division: the same bytes as ``offset + scale a`` and its inverse."""
+    amap = ActionMap(np.full(2, -2.0), np.full(2, 2.0), np.ones(2), np.full(2, offset))
+    values = np.array([[0.0, -0.0], [1e-300, -3.5], [np.inf, np.nan], [7.25, -1.0 / 3.0]])
+    for a in (values, values[1], values.astype(np.float32)):
+        a64 = np.asarray(a, dtype=float)
+        assert amap.to_physical(a).tobytes() == (amap.offset + amap.scale * a64).tobytes()
+        assert amap.to_agent(a, clip=False).tobytes() == ((a64 - amap.offset) / amap.scale).tobytes()
+        full = np.minimum(np.maximum((a64 - amap.offset) / amap.scale, amap.low), amap.high).astype(np.float32)
+        assert amap.to_agent(a).tobytes() == full.tobytes()
+
+
 class _ConstantModel:
     """A stand-in for an SB3 model: an action space and a predict() that always pushes to +x."""
 
