@@ -238,7 +238,9 @@ class FilterInfo:
                 continue
             value = getattr(self, name)
             kind = type(value)
-            if kind is np.ndarray or isinstance(value, np.ndarray):
+            if kind in _PLAIN_KINDS:  # most fields: reported as they are
+                out[name] = value
+            elif kind is np.ndarray or isinstance(value, np.ndarray):
                 if fill_value is not None and name in _FILLABLE and value.dtype.kind == "f":
                     if kind is np.ndarray:
                         fill.setdefault((value.shape, value.dtype), []).append(name)
@@ -249,8 +251,6 @@ class FilterInfo:
                     out[name] = value
                 else:
                     out[name] = value.copy()
-            elif kind is bool or kind is int or kind is float or kind is str:
-                out[name] = value
             else:
                 out[name] = _plain(value)
         for names in fill.values():
@@ -347,6 +347,8 @@ FIELDS: tuple[InfoField, ...] = tuple(InfoField(f.name, *f.metadata["info"]) for
 
 _BY_NAME = {spec.name: spec for spec in FIELDS}
 _STACKED_NAMES = tuple(spec.name for spec in FIELDS if spec.stacked)
+_PLAIN_KINDS = frozenset((bool, int, float, str))
+""":meth:`FilterInfo.as_dict` reports a value of exactly these types as it is."""
 _FILLABLE = frozenset(spec.name for spec in FIELDS if spec.shape == OBSTACLE and spec.name != "in_range")
 _ENGINE_OBSTACLE = tuple(spec for spec in FIELDS if spec.shape == OBSTACLE and spec.layer != ABOVE)
 _FILL_PACKED = tuple(spec.name for spec in _ENGINE_OBSTACLE if spec.name in _FILLABLE and spec.dtype == _F)
