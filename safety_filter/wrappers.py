@@ -24,6 +24,7 @@ Example::
 
 from __future__ import annotations
 
+import math
 import warnings
 from collections.abc import Mapping
 from typing import Any
@@ -238,7 +239,7 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
 
     def _info_dict(self, finfo: FilterInfo) -> dict[str, Any]:
         """``finfo.as_dict()`` with the time and the fill value of out-of-range rows as configured."""
-        out = finfo.as_dict(fill_value=None if np.isnan(self.fill_value) else self.fill_value)
+        out = finfo.as_dict(fill_value=None if math.isnan(self.fill_value) else self.fill_value)
         if not self.record_time:
             out["solve_time"] = 0.0
         return out
