@@ -5,7 +5,7 @@ from __future__ import annotations
 import gymnasium as gym
 import numpy as np
 import pytest
-from filter_equality import go_to_goal, rollout
+from filter_equality import compiled_path, go_to_goal, rollout
 
 import crowd_gym  # noqa: F401 - registers the env
 from safety_filter import PRESETS, SafetyFilter, make_config
@@ -72,6 +72,30 @@ def test_respawn_and_entry_are_not_scored_and_start_from_the_pooled_radius():
     assert np.isnan(jumped.miss[0, 0]) and np.isnan(jumped.score[0, 0])
     pooled = cal._state.pooled_q[0, 0]
     assert jumped.radius[0, 0] == pytest.approx(pooled)
+
+
+@pytest.mark.parametrize("compiled", [True, False])
+@pytest.mark.parametrize("key", ["robot", "obstacles", "obstacle_mask", "prediction_samples"])
+@pytest.mark.parametrize("bad", [np.nan, np.inf])
+def test_a_non_finite_observation_is_left_to_the_filter_and_scores_nothing(compiled, key, bad):
+    """One NaN / inf entry in any key: the observation comes back unchanged, an all-NaN step, the state untouched."""
+    robot, obstacles, in_range, samples = _scene((0.0, 0.0), (3.0, 0.0), (3.0, 0.0), rows=2)
+    obs = {"robot": robot[0], "obstacles": obstacles[0], "obstacle_mask": in_range[0].astype(float),
+           "prediction_samples": samples[0], "prediction_weights": np.full((2, 4), 0.25)}
+    spoiled = {**obs, key: obs[key].copy()}
+    spoiled[key].reshape(-1)[-1] = bad
+    with compiled_path(compiled):
+        cal, plain = Calibrator(_settings(calibration_initial=0.05)), Calibrator(_settings(calibration_initial=0.05))
+        _, good = calibrate_observation(cal, obs, batched=False)
+        calibrate_observation(plain, obs, batched=False)
+        assert np.isfinite(good.radius).all()  # a finite observation is calibrated
+        out, step = calibrate_observation(cal, spoiled, batched=False)
+        assert all(out[k] is spoiled[k] for k in spoiled)
+        assert np.isnan(step.radius).all() and np.isnan(step.miss).all()
+        again, expected = (calibrate_observation(c, obs, batched=False)[1] for c in (cal, plain))
+    for name in ("radius", "miss", "score"):  # as if the refused step had not been: the state was left alone
+        np.testing.assert_array_equal(getattr(again, name), getattr(expected, name), err_msg=name)
+    assert np.isfinite(again.miss).all()
 
 
 def test_masked_rows_are_neither_scored_nor_inflated():
