@@ -10,7 +10,8 @@ Then, interleaved ``--repeats`` times: the bare ``gym.make("CrowdNav-CVaR-v0", .
 and the wrapped env the nominal actions, so that both go through the same states; every ``env.step`` is timed.
 Every timing reads ``--clock``: the wall time, or the process's CPU time (less sensitive to a shared machine).
 Per step the best of the repeats is kept; the table prints the median per step of the bare step and of the
-wrapped step, and their difference, the wrapper-added time [ms].
+wrapped step, and their difference, the wrapper-added time [ms]; "added, mean" is the difference of the means, which
+also counts the few slow steps a median leaves out (steps the reference engine finishes, backup searches).
 
 The breakdown times the parts of the wrapped step on the recorded observations (median per step, best of the
 repeats): "calibration" (:func:`safety_filter.calibration.calibrate_observation`, on a fresh state replayed in
@@ -192,10 +193,11 @@ def time_cells(n: int, args: argparse.Namespace) -> list[str]:
                 best_phase[name] = t if name not in best_phase else np.minimum(best_phase[name], t)
         m_bare, m_wrapped = 1e3 * np.median(best_bare), 1e3 * np.median(best_wrapped)
         added = m_wrapped - m_bare
+        mean_added = 1e3 * float(np.mean(best_wrapped) - np.mean(best_bare))
         parts = [1e3 * float(np.median(best_phase[name])) for name in PHASES]
         other = added - sum(parts)
         cells = " | ".join(f"{p:.3f}" for p in (*parts, other, 1e3 * float(np.median(best_phase["kernels"]))))
-        rows.append(f"| {n} | {preset} | {m_bare:.3f} | {m_wrapped:.3f} | {added:.3f} | {cells} |")
+        rows.append(f"| {n} | {preset} | {m_bare:.3f} | {m_wrapped:.3f} | {added:.3f} | {cells} | {mean_added:.3f} |")
     return rows
 
 
@@ -213,7 +215,7 @@ def main(argv: list[str] | None = None) -> int:
     global clock
     clock = CLOCKS[args.clock]
     header = ["N", "preset", "bare step [ms]", "wrapped step [ms]", "added [ms]",
-              *(f"{name} [ms]" for name in PHASES), "other [ms]", "kernels [ms]"]
+              *(f"{name} [ms]" for name in PHASES), "other [ms]", "kernels [ms]", "added, mean [ms]"]
     return print_table(header, args.obstacles, lambda n: time_cells(n, args))
 
 
