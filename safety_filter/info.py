@@ -565,7 +565,8 @@ def packed_batch(groups: tuple[tuple[np.ndarray, tuple[str, ...]], ...], referen
 
     Args:
         groups: ``(block, names)``: row k of ``block`` (K, B, ...) is the column of ``names[k]``; the names of all
-            groups are every :data:`DECISION` column and some :data:`CERTIFICATE` ones (``extra``).
+            groups are every :data:`DECISION` column and some :data:`CERTIFICATE` ones (``extra``, in the order of
+            :data:`FIELDS`, as :func:`empty_batch` and :func:`certificate_arrays` add them).
         reference: (B,) bool, the ``reference`` column.
     """
     columns: dict[str, np.ndarray] = {}
@@ -575,7 +576,9 @@ def packed_batch(groups: tuple[tuple[np.ndarray, tuple[str, ...]], ...], referen
         columns.update(zip(names, rows, strict=True))
         entries.append((block, names, rows))
     decision = {name: columns.pop(name) for name in _BATCH_COLUMNS}
-    info = BatchInfo(**decision, reference=reference, extra=columns)
+    extra = {name: columns.pop(name) for name in _STACKED_NAMES if name in columns}  # in declaration order
+    extra.update(columns)  # any further entry after them
+    info = BatchInfo(**decision, reference=reference, extra=extra)
     info.__dict__["_packed"] = tuple(entries)
     return info
 

@@ -12,8 +12,8 @@ the working directory set to the checkout), for the presets "Proposed", "Propose
 at a time (:meth:`SafetyFilter.filter`, in order from a reset filter) and in batches of ``--batch`` consecutive
 observations (:meth:`SafetyFilter.filter_batch`). Every returned control and every record field (the
 ``FilterInfo`` fields, ``FilterInfo.as_dict`` with and without a fill value, ``FilterInfo.problem``'s arrays, the
-``BatchInfo`` columns) is compared by dtype, shape and bytes; the wall times (``solve_time``, ``phase_time``) are
-left out. Prints one line per cell and exits 1 on any difference.
+``BatchInfo`` columns) is compared by dtype, shape and bytes, and every dict with its keys in their order; the wall
+times (``solve_time``, ``phase_time``) are left out. Prints one line per cell and exits 1 on any difference.
 """
 
 from __future__ import annotations
@@ -41,8 +41,8 @@ def encode(value: Any) -> Any:
         return ("array", value.dtype.str, value.shape, value.tobytes())
     if isinstance(value, np.generic):
         return ("scalar", value.dtype.str, value.tobytes())
-    if isinstance(value, dict):
-        return {key: encode(v) for key, v in value.items() if key not in _TIMES}
+    if isinstance(value, dict):  # the keys in their order: a report's key order is part of it
+        return ("dict", [(key, encode(v)) for key, v in value.items() if key not in _TIMES])
     if isinstance(value, (list, tuple)):
         return [encode(v) for v in value]
     if isinstance(value, float):

@@ -20,7 +20,7 @@ import pytest
 
 from safety_filter import SafetyFilter, engines, kernels
 from safety_filter import problem as P
-from safety_filter.info import BatchInfo, FilterInfo, packed_env
+from safety_filter.info import BatchInfo, FilterInfo, certificate_arrays, empty_batch, packed_env
 from safety_filter.synthetic import go_to_goal, random_observation
 
 pytestmark = pytest.mark.skipif(not kernels.NUMBA_AVAILABLE, reason="numba not installed")
@@ -188,6 +188,18 @@ def test_an_engines_own_env_record_is_the_batchs_env(preset):
         assert "info" not in vars(read)  # the batch's record was not built
         assert _fields(own) == _fields(engines.env_info(built.info, i))
         assert _fields(own) != _fields(engines.env_info(built.info, (i + 1) % 4))  # the record is env i's
+
+
+@pytest.mark.parametrize("preset", ["Proposed", "Proposed (sound)"])
+def test_a_compiled_batch_lists_its_columns_in_the_tables_order(preset):
+    """``BatchInfo.extra`` (and so ``as_dict``) in :data:`~safety_filter.info.FIELDS` order, as a reference batch."""
+    sf = SafetyFilter(preset)
+    engine = engines.select(sf.config, compiled=True)
+    obs = _batch(13, b=3, in_range=3)
+    u = np.stack([go_to_goal({k: v[i] for k, v in obs.items()}) for i in range(3)])
+    decided = engine.decide(sf, engines.batch_input(sf, obs, u, None))
+    reference = certificate_arrays(empty_batch(3, obs["obstacles"].shape[1]))
+    assert list(decided.info.extra) == list(reference)  # as_dict: the attributes, then these
 
 
 def _fields(info: FilterInfo) -> dict:
