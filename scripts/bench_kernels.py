@@ -6,11 +6,16 @@
 
 The observations are those of ``scripts/bench_filter.py`` (a filtered go-to-goal robot in ``CrowdNav-CVaR-v0``,
 every obstacle in range, L = 20, sigma 0.05). Each preset filters them once in batches of ``--batch`` and once
-step by step; every call of a compiled step kernel (:func:`safety_filter.kernels.step.step`,
-:func:`safety_filter.kernels.sound.step`) and of the calibration update
-(:func:`safety_filter.kernels.calibration.update`) is recorded with copies of its arguments. Then each recorded
-call is replayed ``--repeats`` times on fresh copies of its arguments and timed with ``--clock`` (the process's
-CPU time by default: the other processes of a shared machine are left out); the best of the repeats is kept.
+step by step; every call of a compiled engine entry (:func:`safety_filter.kernels.paper.decide`,
+:func:`safety_filter.kernels.sound_entry.decide`: the functions the engines call) and of the calibration update
+(:func:`safety_filter.kernels.calibration.update`) is recorded with copies of its arguments. The arguments each
+entry handed its step kernel (:func:`safety_filter.kernels.step.step`, :func:`safety_filter.kernels.sound.step`)
+are rebuilt from them by the entry's own ``step_arguments`` (the code the entry runs before its kernel), and the
+kernel's replay must give the entry's controls (else the script stops). Then each recorded call, of the kernels and
+of the entries (the kernel and the record columns around it), is replayed ``--repeats`` times on fresh copies of its
+arguments and timed with ``--clock`` (the process's CPU time by default: the other processes of a shared machine
+are left out); the best of the repeats is kept. A preset whose steps call none of these (the numpy reference
+engine, or an engine that no longer calls them through its module) stops the script with exit status 1.
 
 Printed per preset, kernel and obstacle count: the kernel time per env of the batched calls (sum over the
 batches / envs), the median time of the single-step calls, the mean solves per env (``num_solves`` of the
@@ -35,29 +40,39 @@ import argparse
 import copy
 import functools
 import hashlib
+import inspect
+import sys
 import time
 from collections.abc import Callable
 
 import numpy as np
 
 from safety_filter import DEFAULT_PRESET, SafetyFilter, kernels, make_dynamics
+from safety_filter.synthetic import go_to_goal
 
 CLOCKS = {"wall": time.perf_counter, "cpu": time.process_time}
 """The clocks of ``--clock``: wall time, or the CPU time of the process."""
-KERNELS = (("step", "step", 19), ("sound", "step", 18), ("calibration", "update", None))
-"""Recorded kernels: (module of :mod:`safety_filter.kernels`, function, index of its ``out_i`` argument or None)."""
+ENTRIES = (("paper", "decide", "step", "step", 19), ("sound_entry", "decide", "sound", "step", 18),
+           ("calibration", "update", "calibration", "update", None))
+"""Recorded entries and the kernels they call: (entry module of :mod:`safety_filter.kernels`, function, kernel
+module, function, index of the kernel's ``out_i`` argument or None). An entry that is its own kernel (the
+calibration update) is timed once."""
 SOLVE_BINS = ((1, 1), (2, 2), (3, 4), (5, 8), (9, 10**9))
 
 
+class NothingRecorded(RuntimeError):
+    """A preset's steps called none of the recorded entries: there is nothing to time."""
+
+
 class Recorder:
-    """Replace the recorded kernels by wrappers that keep a copy of each call's arguments (then call them)."""
+    """Replace the recorded entries by wrappers that keep a copy of each call's arguments (then call them)."""
 
     def __init__(self) -> None:
         self.calls: dict[str, list[tuple]] = {}
         self.originals: dict[tuple[str, str], Callable] = {}
 
     def __enter__(self) -> Recorder:
-        for mod_name, fn_name, _ in KERNELS:
+        for mod_name, fn_name, *_ in ENTRIES:
             module = kernels.module(mod_name)
             original = getattr(module, fn_name)
             self.originals[(mod_name, fn_name)] = original
@@ -112,8 +127,13 @@ def solves_of(calls: list[tuple], out_index: int | None, after: list) -> np.ndar
     return np.concatenate(rows) if rows else np.zeros(0)
 
 
-def record(preset: str, observations: list[dict], nominal: list[np.ndarray], dynamics, batch: int):
-    """The kernel calls of ``preset`` on the observations: ``(batched calls, single-step calls)`` per kernel."""
+def record(preset: str, observations: list[dict], nominal: list[np.ndarray], dynamics,
+           batch: int) -> tuple[dict[str, list[tuple]], dict[str, list[tuple]]]:
+    """The entry calls of ``preset`` on the observations: ``(batched calls, single-step calls)`` per entry module.
+
+    Raises:
+        NothingRecorded: the batched or the single steps called no entry, or not the same ones.
+    """
     sf = SafetyFilter(preset, dynamics)
     with Recorder() as rec:
         for start in range(0, len(observations) - batch + 1, batch):
@@ -125,7 +145,45 @@ def record(preset: str, observations: list[dict], nominal: list[np.ndarray], dyn
     with Recorder() as rec:
         for o, u in zip(observations, nominal, strict=True):
             sf.filter(o, u)
-    return batched, rec.calls
+    single = rec.calls
+    if not single or set(batched) != set(single):
+        names = ", ".join(f"kernels.{m}.{f}" for m, f, *_ in ENTRIES)
+        raise NothingRecorded(
+            f"preset {preset!r} recorded no call of {names} (batched: {sorted(batched) or 'none'}, single steps: "
+            f"{sorted(single) or 'none'}): its steps ran no compiled entry, or the engines no longer call them "
+            f"through their modules; there is nothing to time")
+    return batched, single
+
+
+def named(fn: Callable, args: tuple) -> dict[str, object]:
+    """The positional ``args`` of the compiled function ``fn`` by its parameter names."""
+    return dict(zip(inspect.signature(fn.py_func).parameters, args, strict=True))
+
+
+def kernel_calls(entry_module: str, entry: Callable, calls: list[tuple]) -> list[tuple]:
+    """The arguments the recorded ``calls`` of ``entry`` handed its step kernel (by the entry's ``step_arguments``)."""
+    build = kernels.module(entry_module).step_arguments
+    params = inspect.signature(build.py_func).parameters
+    out = []
+    for args in calls:
+        by_name = named(entry, copy.deepcopy(args))
+        out.append(build(*(by_name[p] for p in params)))
+    return out
+
+
+def check_controls(name: str, entry: Callable, entry_after: list, kernel: Callable, kernel_after: list) -> None:
+    """Stop unless every replayed kernel call gave the control its entry call recorded (envs with obstacles in range).
+
+    Raises:
+        RuntimeError: the rebuilt kernel arguments are not those the entry ran.
+    """
+    u_safe = kernels.module("paper").C_U_SAFE
+    for i, (e, k) in enumerate(zip(entry_after, kernel_after, strict=True)):
+        ctl, got = named(entry, e)["ctl"], named(kernel, k)
+        rows = np.asarray(got["count"]) > 0
+        if not np.array_equal(ctl[u_safe][rows], got["out_f"][rows, :2], equal_nan=True):
+            raise RuntimeError(f"{name}: call {i}: the kernel replayed on the rebuilt arguments gives other controls "
+                               "than its entry: the benchmark would time something else than a step runs")
 
 
 def _paper_harness():
@@ -262,8 +320,55 @@ def pieces(single: dict[str, list[tuple]], repeats: int, clock: Callable[[], flo
     return out
 
 
-def main() -> int:
-    """Record, replay and time the kernels of every preset; print one table row per kernel and obstacle count."""
+def timed_rows(entry_spec: tuple, batched: list[tuple], single: list[tuple], repeats: int,
+               clock: Callable[[], float]) -> tuple[list[tuple], list[tuple]]:
+    """Replay one entry's recorded calls and its kernel's: ``(rows, the kernel's single-step calls)``.
+
+    Each row is ``(name, batched times, single-step times, envs of the batched calls, solves per env, whether each
+    single step had obstacles in range, outputs)``: the kernel's row, then the entry's (where it is not the kernel).
+    """
+    entry_module, entry_fn, kernel_module, kernel_fn, out_index = entry_spec
+    entry = getattr(kernels.module(entry_module), entry_fn)
+    kernel = getattr(kernels.module(kernel_module), kernel_fn)
+    targets = [(f"{kernel_module}.{kernel_fn}", kernel, batched, single)]
+    if kernel is not entry:
+        targets = [(targets[0][0], kernel, kernel_calls(entry_module, entry, batched),
+                    kernel_calls(entry_module, entry, single)), (f"{entry_module}.{entry_fn}", entry, batched, single)]
+    rows, solves, with_rows, kernel_after = [], np.zeros(0), [], []
+    for name, fn, calls_b, calls_s in targets:
+        t_b, after_b = replay(fn, calls_b, repeats, clock)
+        t_s, after_s = replay(fn, calls_s, repeats, clock)
+        if fn is kernel:
+            solves = solves_of(calls_s, out_index, after_s)
+            with_rows = args_with_rows(calls_s, out_index)
+            kernel_after = after_b + after_s
+        else:
+            check_controls(name, entry, after_b + after_s, kernel, kernel_after)
+        envs = sum(np.asarray(c[0]).shape[0] for c in calls_b)
+        rows.append((name, t_b, t_s, envs, solves, with_rows, after_b + after_s))
+    return rows, targets[0][3]
+
+
+def table_row(preset: str, n: int, row: tuple, with_digest: bool) -> str:
+    """One printed table row of :func:`timed_rows`'s ``row`` (times in ms)."""
+    name, t_b, t_s, envs, solves, with_rows, after = row
+    cells = []
+    for lo, hi in SOLVE_BINS:
+        pick = (solves >= lo) & (solves <= hi)
+        steps_t = t_s[np.asarray(with_rows, dtype=bool)][pick] if solves.size else []
+        cells.append(f"{np.median(steps_t) * 1e3:.4f} ({pick.mean():.0%})" if len(steps_t) else "-")
+    mean_solves = f"{solves.mean():.2f}" if solves.size else "-"
+    text = (f"| {preset} | {name} | {n} | {t_b.sum() / max(envs, 1) * 1e3:.4f} | {np.median(t_s) * 1e3:.4f} | "
+            f"{mean_solves} | " + " | ".join(cells) + " |")
+    return text + (f" {digest(after)} |" if with_digest else "")
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Record, replay and time the kernels of every preset; print one table row per kernel and obstacle count.
+
+    Returns:
+        0; 1 where a preset recorded nothing (the message on stderr, no table row for it).
+    """
     from scripts.bench_filter import env_observations
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -277,11 +382,11 @@ def main() -> int:
     parser.add_argument("--digest", action="store_true", help="print a digest of every kernel's outputs")
     parser.add_argument("--pieces", action="store_true", help="time the parts of the single-step kernels too")
     parser.add_argument("--piece-repeats", type=int, default=50)
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
     kernels.set_compile_mode("block")
     kernels.warmup()
     clock = CLOCKS[args.clock]
-    bins = " | ".join(f"{lo}-{hi}" if hi < 10**9 else f">{lo - 1}" for lo, hi in SOLVE_BINS).replace("1-1", "1")
+    bins = " | ".join(f">{lo - 1}" if hi >= 10**9 else f"{lo}-{hi}" if hi > lo else f"{lo}" for lo, hi in SOLVE_BINS)
     print(f"kernel times [ms], {args.clock} clock, best of {args.repeats}; single steps by solves: median ms (share)")
     print(f"| preset | kernel | obstacles | B={args.batch} per env | single median | solves/env | {bins} |"
           + (" digest |" if args.digest else ""))
@@ -289,33 +394,22 @@ def main() -> int:
     for n in args.obstacles:
         observations, config = env_observations(n, args.steps, args.seed)
         dynamics = make_dynamics(config)
-        from safety_filter.synthetic import go_to_goal
-
         nominal = [go_to_goal(o) for o in observations]
         for preset in args.presets:
-            batched, single = record(preset, observations, nominal, dynamics, args.batch)
-            for mod_name, fn_name, out_index in KERNELS:
-                if mod_name not in single:
+            try:
+                batched, single = record(preset, observations, nominal, dynamics, args.batch)
+            except NothingRecorded as err:
+                print(f"bench_kernels: error: {err}", file=sys.stderr)
+                return 1
+            kernel_single: dict[str, list[tuple]] = {}
+            for spec in ENTRIES:
+                if spec[0] not in single:
                     continue
-                fn = getattr(kernels.module(mod_name), fn_name)
-                t_b, after_b = replay(fn, batched.get(mod_name, []), args.repeats, clock)
-                t_s, after_s = replay(fn, single[mod_name], args.repeats, clock)
-                envs = sum(np.asarray(c[0]).shape[0] for c in batched.get(mod_name, []))
-                per_env = t_b.sum() / max(envs, 1)
-                solves = solves_of(single[mod_name], out_index, after_s)
-                cells = []
-                for lo, hi in SOLVE_BINS:
-                    pick = np.array([lo <= s <= hi for s in solves]) if solves.size else np.zeros(0, bool)
-                    steps_t = t_s[np.asarray(args_with_rows(single[mod_name], out_index))][pick] if pick.size else []
-                    cells.append(f"{np.median(steps_t) * 1e3:.4f} ({pick.mean():.0%})" if len(steps_t) else "-")
-                mean_solves = f"{solves.mean():.2f}" if solves.size else "-"
-                row = (f"| {preset} | {mod_name}.{fn_name} | {n} | {per_env * 1e3:.4f} | {np.median(t_s) * 1e3:.4f} | "
-                       f"{mean_solves} | " + " | ".join(cells) + " |")
-                if args.digest:
-                    row += f" {digest(after_b + after_s)} |"
-                print(row, flush=True)
+                rows, kernel_single[spec[2]] = timed_rows(spec, batched[spec[0]], single[spec[0]], args.repeats, clock)
+                for row in rows:
+                    print(table_row(preset, n, row, args.digest), flush=True)
             if args.pieces:
-                for name, parts in pieces(single, args.piece_repeats, clock).items():
+                for name, parts in pieces(kernel_single, args.piece_repeats, clock).items():
                     print(f"  {preset}, {n} obstacles, {name} kernel parts, median ms per single step: "
                           + ", ".join(f"{p} {t:.4f}" for p, t in parts.items()), flush=True)
     return 0

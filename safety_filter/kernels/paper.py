@@ -169,6 +169,31 @@ def _record_env(b, count, in_range, r_safe, lower, upper, u_target, u_nominal, u
 
 
 @numba.njit(cache=True)
+def step_arguments(robot, obs, in_range, parsed_samples, parsed_weights, samples, weights, scale, p0, v0, bp, bv, lower,
+                   upper, u_target, fixed, use_fixed, fparams, iparams, pparams, modes):
+    """The arguments :func:`decide` hands :func:`safety_filter.kernels.step.step`, in its order (21 of them).
+
+    The arguments are :func:`decide`'s of the same names. Built here: the obstacle positions in ``h_k`` (B, R, 2),
+    the zone scales (B, R), the in-range index (B, R) and count (B,), the safe radii and the levels' caps (B, R),
+    the box (B, 4) and the fresh outputs ``out_f`` (B, 3), ``out_i`` (B, 6) and ``out_obstacle`` (7, B, R) (NaN).
+    """
+    nb, rows = in_range.shape
+    obst_k = _obstacle_now(obs, parsed_samples, parsed_weights, modes[M_OBSTACLE_NOW])
+    if modes[M_SCALE] != SCALE_GIVEN:
+        scale = np.full((nb, rows), 0.0 if modes[M_SCALE] == SCALE_ZERO else 1.0)
+    index, count, r_safe, caps = _rows(robot, obs, in_range, fixed, use_fixed, fparams[kstep.F_BETA_U],
+                                       pparams[P_MARGIN])
+    box = np.empty((nb, 4))
+    for b in range(nb):
+        box[b, 0], box[b, 1], box[b, 2], box[b, 3] = lower[b, 0], lower[b, 1], upper[b, 0], upper[b, 1]
+    out_f = np.empty((nb, 3))
+    out_i = np.zeros((nb, 6), dtype=np.intp)
+    out_o = np.full((7, nb, rows), np.nan)
+    return (robot, obs, index, count, samples, weights, obst_k, r_safe, scale, p0, v0, bp, bv, box, u_target, caps,
+            fparams, iparams, out_f, out_i, out_o)
+
+
+@numba.njit(cache=True)
 def decide(robot, obs, in_range, parsed_samples, parsed_weights, samples, weights, scale, p0, v0, bp, bv, lower, upper,
            u_target, u_nominal, fixed, use_fixed, fparams, iparams, pparams, modes, rec, scal, flags, ints, ctl,
            in_range_out):
@@ -192,20 +217,12 @@ def decide(robot, obs, in_range, parsed_samples, parsed_weights, samples, weight
       ``flags`` (6, B) bool (``B_*``); ``ints`` (4, B) int (``I_*``); ``ctl`` (3, B, 2) (``C_*``);
       ``in_range_out`` (B, R) bool, a copy of ``in_range``.
     """
-    nb, rows = in_range.shape
+    nb = in_range.shape[0]
     beta_u, gamma = fparams[kstep.F_BETA_U], fparams[kstep.F_GAMMA]
-    obst_k = _obstacle_now(obs, parsed_samples, parsed_weights, modes[M_OBSTACLE_NOW])
-    if modes[M_SCALE] != SCALE_GIVEN:
-        scale = np.full((nb, rows), 0.0 if modes[M_SCALE] == SCALE_ZERO else 1.0)
-    index, count, r_safe, caps = _rows(robot, obs, in_range, fixed, use_fixed, beta_u, pparams[P_MARGIN])
-    box = np.empty((nb, 4))
-    for b in range(nb):
-        box[b, 0], box[b, 1], box[b, 2], box[b, 3] = lower[b, 0], lower[b, 1], upper[b, 0], upper[b, 1]
-    out_f = np.empty((nb, 3))
-    out_i = np.zeros((nb, 6), dtype=np.intp)
-    out_o = np.full((7, nb, rows), np.nan)
-    kstep.step(robot, obs, index, count, samples, weights, obst_k, r_safe, scale, p0, v0, bp, bv, box, u_target, caps,
-               fparams, iparams, out_f, out_i, out_o)
+    args = step_arguments(robot, obs, in_range, parsed_samples, parsed_weights, samples, weights, scale, p0, v0, bp, bv,
+                          lower, upper, u_target, fixed, use_fixed, fparams, iparams, pparams, modes)
+    kstep.step(*args)
+    count, r_safe, out_f, out_i, out_o = args[3], args[7], args[18], args[19], args[20]
     none = 0
     for b in range(nb):
         none += _record_env(b, count, in_range, r_safe, lower, upper, u_target, u_nominal, use_fixed, beta_u, gamma,

@@ -107,6 +107,26 @@ def _record_env(b, count, in_range, radii, lower, upper, u_target, u_nominal, bi
 
 
 @numba.njit(cache=True)
+def step_arguments(robot, obs, in_range, samples, weights, r_safe, scale, p0, v0, bp, bv, lower, upper, u_target,
+                   families, fparams, iparams, pparams, modes, out_f, out_i, out_o, prob_a, prob_gx, prob_gy, prob_c,
+                   want_problem):
+    """The arguments :func:`decide` hands :func:`safety_filter.kernels.sound.step`, in its order (25 of them).
+
+    The arguments are :func:`decide`'s of the same names. Built here: the in-range index (B, R) and count (B,), the
+    safe radii (B, R) (``r_safe`` where ``modes[M_R_SAFE]``), the zone scales (B, R) and the box (B, 4).
+    """
+    nb, rows = in_range.shape
+    index, count, radii = _rows(robot, obs, in_range, r_safe, modes[M_R_SAFE] != 0, pparams[P_MARGIN])
+    if modes[M_SCALE] != SCALE_GIVEN:
+        scale = np.full((nb, rows), 0.0 if modes[M_SCALE] == SCALE_ZERO else 1.0)
+    box = np.empty((nb, 4))
+    for b in range(nb):
+        box[b, 0], box[b, 1], box[b, 2], box[b, 3] = lower[b, 0], lower[b, 1], upper[b, 0], upper[b, 1]
+    return (robot, obs, index, count, samples, weights, radii, scale, p0, v0, bp, bv, box, u_target, families, fparams,
+            iparams, out_f, out_i, out_o, prob_a, prob_gx, prob_gy, prob_c, want_problem)
+
+
+@numba.njit(cache=True)
 def decide(robot, obs, in_range, samples, weights, r_safe, scale, p0, v0, bp, bv, lower, upper, u_target, u_nominal,
            bias, families, fparams, iparams, pparams, modes, out_f, out_i, out_o, prob_a, prob_gx, prob_gy, prob_c,
            want_problem, scal, flags, ints, ctl, in_range_out):
@@ -128,16 +148,14 @@ def decide(robot, obs, in_range, samples, weights, r_safe, scale, p0, v0, bp, bv
       ``in_range_out`` (B, R) bool, a copy of ``in_range``.
     """
     nb, rows = in_range.shape
-    index, count, radii = _rows(robot, obs, in_range, r_safe, modes[M_R_SAFE] != 0, pparams[P_MARGIN])
-    if modes[M_SCALE] != SCALE_GIVEN:
-        scale = np.full((nb, rows), 0.0 if modes[M_SCALE] == SCALE_ZERO else 1.0)
-    box = np.empty((nb, 4))
     for b in range(nb):
-        box[b, 0], box[b, 1], box[b, 2], box[b, 3] = lower[b, 0], lower[b, 1], upper[b, 0], upper[b, 1]
         for r in range(rows):
             in_range_out[b, r] = in_range[b, r]
-    ksound.step(robot, obs, index, count, samples, weights, radii, scale, p0, v0, bp, bv, box, u_target, families,
-                fparams, iparams, out_f, out_i, out_o, prob_a, prob_gx, prob_gy, prob_c, want_problem)
+    args = step_arguments(robot, obs, in_range, samples, weights, r_safe, scale, p0, v0, bp, bv, lower, upper,
+                          u_target, families, fparams, iparams, pparams, modes, out_f, out_i, out_o, prob_a, prob_gx,
+                          prob_gy, prob_c, want_problem)
+    ksound.step(*args)
+    count, radii = args[3], args[6]
     none = 0
     for b in range(nb):
         none += _record_env(b, count, in_range, radii, lower, upper, u_target, u_nominal, bias,
