@@ -17,13 +17,13 @@ arguments and timed with ``--clock`` (the process's CPU time by default: the oth
 are left out); the best of the repeats is kept. A preset whose steps call none of these (the numpy reference
 engine, or an engine that no longer calls them through its module) stops the script with exit status 1.
 
-Printed per preset, kernel and obstacle count: the kernel time per env of the batched calls (sum over the
-batches / envs), the median time of the single-step calls, the mean solves per env (``num_solves`` of the
-kernel's record) and, for the single steps, the median time of the steps with 1, 2, 3-4, 5-8 and more solves
-(their share of the steps): how the time grows with the solves, the restarts and refinements being the steps
-with many. With ``--digest`` a SHA-256 digest of every recorded call's outputs (the argument arrays after the
-call) is printed: run the script from two checkouts (``PYTHONPATH`` set to each) to check that their kernels
-give the same bytes on the same inputs.
+Printed per preset, kernel (then its entry) and obstacle count: the time per env of the batched calls (sum over
+the batches / envs; "-" with fewer observations than ``--batch``), the median time of the single-step calls, the
+mean solves per env (``num_solves`` of the kernel's record; an entry's row repeats its kernel's) and, for the single
+steps, the median time of the steps with 1, 2, 3-4, 5-8 and more solves (their share of the steps): how the time
+grows with the solves, the restarts and refinements being the steps with many. With ``--digest`` a SHA-256 digest
+of every recorded call's outputs (the argument arrays after the call) is printed: run the script from two checkouts
+(``PYTHONPATH`` set to each) to check that their kernels give the same bytes on the same inputs.
 
 With ``--pieces`` the single-step calls of the paper kernel and of the sound kernel are also split into their parts,
 each timed alone on the step's own data (repeated ``--piece-repeats`` times inside one compiled loop, the time of the
@@ -132,7 +132,8 @@ def record(preset: str, observations: list[dict], nominal: list[np.ndarray], dyn
     """The entry calls of ``preset`` on the observations: ``(batched calls, single-step calls)`` per entry module.
 
     Raises:
-        NothingRecorded: the batched or the single steps called no entry, or not the same ones.
+        NothingRecorded: the single steps called no entry, or the batches (where there are any: ``batch`` observations
+            or more) not the same ones.
     """
     sf = SafetyFilter(preset, dynamics)
     with Recorder() as rec:
@@ -146,7 +147,7 @@ def record(preset: str, observations: list[dict], nominal: list[np.ndarray], dyn
         for o, u in zip(observations, nominal, strict=True):
             sf.filter(o, u)
     single = rec.calls
-    if not single or set(batched) != set(single):
+    if not single or (len(observations) >= batch and set(batched) != set(single)):
         names = ", ".join(f"kernels.{m}.{f}" for m, f, *_ in ENTRIES)
         raise NothingRecorded(
             f"preset {preset!r} recorded no call of {names} (batched: {sorted(batched) or 'none'}, single steps: "
@@ -358,7 +359,8 @@ def table_row(preset: str, n: int, row: tuple, with_digest: bool) -> str:
         steps_t = t_s[np.asarray(with_rows, dtype=bool)][pick] if solves.size else []
         cells.append(f"{np.median(steps_t) * 1e3:.4f} ({pick.mean():.0%})" if len(steps_t) else "-")
     mean_solves = f"{solves.mean():.2f}" if solves.size else "-"
-    text = (f"| {preset} | {name} | {n} | {t_b.sum() / max(envs, 1) * 1e3:.4f} | {np.median(t_s) * 1e3:.4f} | "
+    per_env = f"{t_b.sum() / envs * 1e3:.4f}" if envs else "-"
+    text = (f"| {preset} | {name} | {n} | {per_env} | {np.median(t_s) * 1e3:.4f} | "
             f"{mean_solves} | " + " | ".join(cells) + " |")
     return text + (f" {digest(after)} |" if with_digest else "")
 
@@ -405,7 +407,8 @@ def main(argv: list[str] | None = None) -> int:
             for spec in ENTRIES:
                 if spec[0] not in single:
                     continue
-                rows, kernel_single[spec[2]] = timed_rows(spec, batched[spec[0]], single[spec[0]], args.repeats, clock)
+                rows, kernel_single[spec[2]] = timed_rows(spec, batched.get(spec[0], []), single[spec[0]],
+                                                          args.repeats, clock)
                 for row in rows:
                     print(table_row(preset, n, row, args.digest), flush=True)
             if args.pieces:

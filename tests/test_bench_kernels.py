@@ -68,3 +68,12 @@ def test_a_preset_that_records_nothing_stops_the_script(capsys):
     captured = capsys.readouterr()
     assert table(captured.out) == {}
     assert "preset 'Proposed' recorded no call of kernels.paper.decide" in captured.err
+
+
+def test_fewer_observations_than_a_batch_time_the_single_steps(capsys):
+    """No batch to record (``--steps`` under ``--batch``): the single steps are timed, the batch column is "-"."""
+    assert bench_kernels.main(["--obstacles", "3", "--steps", "2", "--batch", "4", "--repeats", "1",
+                               "--presets", "Proposed"]) == 0
+    rows = table(capsys.readouterr().out)
+    assert set(rows) == {("Proposed", "step.step"), ("Proposed", "paper.decide")}
+    assert all(cells[1] == "-" and float(cells[2]) > 0 for cells in rows.values())
