@@ -24,6 +24,13 @@ engine spent inside the compiled kernels called from Python (the engines' entrie
 ``kernels.sound_entry.decide``, which run the step kernels ``kernels.step.step`` / ``kernels.sound.step`` and pack the
 record; the parse's checks ``kernels.parse.check_batch``; ``kernels.calibration.update``; timed around each call), so
 "added" minus "kernels" minus "backup" is the Python around them. Kernels are compiled and warmed before timing.
+
+A second table shows the tail a median hides: per step the wrapper-added time (wrapped minus bare, the best of the
+repeats each), its median, mean, p95, p99 and max, and the share of the steps of each route (:data:`ROUTES`), read
+from the steps' records (:func:`step_routes`, a replay of the recorded steps): the compiled engine alone; the
+compiled engine and the backup layer's search (its engine control failed the horizon check); finished on the
+reference engine after the compiled engine left the step pending, where the reference solved the step (the kernel's
+solve was inconclusive) or found nothing either (the fallback ran; the backup layer may search after either).
 """
 
 from __future__ import annotations
@@ -133,6 +140,59 @@ def timed_kernels(spent: list[float]) -> Iterator[None]:
             setattr(module, name, fn)
 
 
+ROUTES = ("compiled only", "compiled, backup search", "reference, solved", "reference, not solved")
+"""The routes of a filter step the tail table counts (each step takes exactly one; :func:`step_routes`)."""
+
+
+def step_routes(sf: SafetyFilter, lengths: list[int], observations: list[dict],
+                controls: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """The route of every recorded step (an index into :data:`ROUTES`), read from its record.
+
+    The steps are replayed in order, an episode of ``lengths[k]`` steps after a reset, as batches of one
+    (:meth:`SafetyFilter.filter_batch`, equal to :meth:`SafetyFilter.filter` per env), whose record says which
+    engine decided the step (``BatchInfo.reference``: a step the compiled engine left pending, finished on the
+    reference engine), the engine's status (the reference "solved" it: the kernel's solve was inconclusive; else
+    nothing was found and the fallback ran) and whether the backup layer searched (``backup_replaced``).
+
+    Returns:
+        ``(routes (S,), u_safe (S, 2))``: the route index and the executed control of each step.
+    """
+    routes = np.zeros(len(observations), dtype=np.int64)
+    u_safe = np.zeros((len(observations), 2))
+    starts = set(np.cumsum([0, *lengths[:-1]]).tolist())
+    for i, (obs, u) in enumerate(zip(observations, controls, strict=True)):
+        if i in starts:
+            sf.reset()
+        u_i, info = sf.filter_batch({key: np.asarray(value)[None] for key, value in obs.items()},
+                                    np.asarray(u, dtype=float)[None])
+        u_safe[i] = u_i[0]
+        if info.reference[0]:
+            routes[i] = 2 if info.status[0] in SOLVED else 3
+        else:
+            routes[i] = 1 if info.extra["backup_replaced"][0] else 0
+    return routes, u_safe
+
+
+SOLVED = ("solved", "grid")
+"""The statuses of a step the engine solved (the sound engine's "grid": found on its grid of controls)."""
+
+
+def tail_cells(added: np.ndarray, routes: np.ndarray) -> list[str]:
+    """The tail columns of one preset and obstacle count: the added time's statistics, then the routes' shares.
+
+    Args:
+        added: (S,) the wrapper-added time of each step [s].
+        routes: (S,) each step's route (an index into :data:`ROUTES`).
+
+    Returns:
+        The median, mean, p95, p99 and max of ``added`` [ms], then the share of the steps of each route [%].
+    """
+    ms = 1e3 * added
+    stats = (np.median(ms), np.mean(ms), *np.percentile(ms, [95, 99]), np.max(ms))
+    shares = 100.0 * np.bincount(routes, minlength=len(ROUTES)) / max(len(routes), 1)
+    return [*(f"{x:.3f}" for x in stats), *(f"{x:.1f}" for x in shares)]
+
+
 def phase_times(sf: SafetyFilter, wrapper: SafetyFilterWrapper, observations: list[dict],
                 controls: list[np.ndarray]) -> dict[str, np.ndarray]:
     """Wall time [s] of each part of the filter step (:data:`PHASES`) on every recorded observation, in order."""
@@ -173,8 +233,8 @@ def _phases(sf: SafetyFilter, wrapper: SafetyFilterWrapper, cal: Calibrator | No
         out[name][i] = dt
 
 
-def time_cells(n: int, args: argparse.Namespace) -> list[str]:
-    """The table rows of ``n`` obstacles: one per preset."""
+def time_cells(n: int, args: argparse.Namespace, tails: dict[int, list[str]] | None = None) -> list[str]:
+    """The table rows of ``n`` obstacles: one per preset; with ``tails``, ``tails[n]`` gets the tail table's rows."""
     rows = []
     for preset in args.presets:
         nominal, executed, observations, controls = record(n, preset, args.steps, args.seed)
@@ -198,7 +258,30 @@ def time_cells(n: int, args: argparse.Namespace) -> list[str]:
         other = added - sum(parts)
         cells = " | ".join(f"{p:.3f}" for p in (*parts, other, 1e3 * float(np.median(best_phase["kernels"]))))
         rows.append(f"| {n} | {preset} | {m_bare:.3f} | {m_wrapped:.3f} | {added:.3f} | {cells} | {mean_added:.3f} |")
+        if tails is not None:
+            routes = checked_routes(wrapped.safety_filter, executed, observations, controls)
+            tail = " | ".join(tail_cells(best_wrapped - best_bare, routes))
+            tails.setdefault(n, []).append(f"| {n} | {preset} | {len(routes)} | {tail} |")
     return rows
+
+
+def checked_routes(sf: SafetyFilter, executed: Episodes, observations: list[dict],
+                   controls: list[np.ndarray]) -> np.ndarray:
+    """:func:`step_routes` of the recorded steps, checked against the controls the recorded episodes executed.
+
+    Raises:
+        RuntimeError: the replay executed other controls (its routes would not be those of the timed steps).
+    """
+    routes, u_safe = step_routes(sf, [len(e) for e in executed], observations, controls)
+    flat = np.array([u for episode in executed for u in episode], dtype=np.float32).reshape(-1, 2)
+    if not np.array_equal(u_safe.astype(np.float32), flat):
+        raise RuntimeError("the replay of the recorded steps executed other controls than the recorded episodes")
+    return routes
+
+
+TAIL_HEADER = ["N", "preset", "steps", "added, median [ms]", "added, mean [ms]", "added, p95 [ms]",
+               "added, p99 [ms]", "added, max [ms]", *(f"{route} [%]" for route in ROUTES)]
+"""The tail table's header: per step ``wrapped - bare`` (best of the repeats each), then the share of each route."""
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -216,7 +299,10 @@ def main(argv: list[str] | None = None) -> int:
     clock = CLOCKS[args.clock]
     header = ["N", "preset", "bare step [ms]", "wrapped step [ms]", "added [ms]",
               *(f"{name} [ms]" for name in PHASES), "other [ms]", "kernels [ms]", "added, mean [ms]"]
-    return print_table(header, args.obstacles, lambda n: time_cells(n, args))
+    tails: dict[int, list[str]] = {}
+    print_table(header, args.obstacles, lambda n: time_cells(n, args, tails))
+    print()
+    return print_table(TAIL_HEADER, args.obstacles, lambda n: tails.get(n, []))
 
 
 if __name__ == "__main__":

@@ -1,0 +1,58 @@
+"""scripts/bench_wrapper.py's tail table: the added time's tail and the share of the steps of each route."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from scripts import bench_wrapper
+
+
+def _tables(text: str) -> list[list[dict[str, str]]]:
+    """The markdown tables of ``text`` as rows of ``{header: cell}``."""
+    tables, header = [], None
+    for line in text.splitlines():
+        if not line.startswith("|"):
+            header = None
+            continue
+        cells = [c.strip() for c in line.strip("|").split("|")]
+        if header is None:
+            header = cells
+            tables.append([])
+        elif not set(line) <= set("|-"):
+            tables[-1].append(dict(zip(header, cells, strict=True)))
+    return tables
+
+
+def test_tail_cells_reads_percentiles_and_route_shares():
+    added = np.array([1.0, 2.0, 3.0, 4.0, 100.0]) * 1e-3  # [s]
+    routes = np.array([0, 0, 1, 3, 3])
+    cells = bench_wrapper.tail_cells(added, routes)
+    assert [float(c) for c in cells[:5]] == pytest.approx([3.0, 22.0, 80.8, 96.16, 100.0])
+    assert [float(c) for c in cells[5:]] == [40.0, 20.0, 0.0, 40.0]
+
+
+def test_tail_table_columns_exist_and_agree(capsys):
+    assert bench_wrapper.main(["--obstacles", "20", "--presets", "Proposed", "--steps", "40", "--repeats", "1",
+                               "--clock", "cpu"]) == 0
+    main, tail = _tables(capsys.readouterr().out)
+    assert [row["preset"] for row in main] == [row["preset"] for row in tail] == ["Proposed"]
+    row = tail[0]
+    assert set(bench_wrapper.TAIL_HEADER) == set(row)
+    assert int(row["steps"]) == 40
+    shares = [float(row[f"{route} [%]"]) for route in bench_wrapper.ROUTES]
+    assert sum(shares) == pytest.approx(100.0, abs=0.2)
+    assert shares[1] == 0.0  # "Proposed" has no backup layer
+    median, p95, p99, peak = (float(row[f"added, {k} [ms]"]) for k in ("median", "p95", "p99", "max"))
+    assert median <= p95 <= p99 <= peak
+    assert float(row["added, mean [ms]"]) == pytest.approx(float(main[0]["added, mean [ms]"]), abs=2e-3)
+
+
+def test_routes_replay_must_execute_the_recorded_controls():
+    nominal, executed, observations, controls = bench_wrapper.record(5, "Proposed", 6, 20000)
+    wrapped = bench_wrapper.SafetyFilterWrapper(bench_wrapper.make_env(5), "Proposed")
+    routes = bench_wrapper.checked_routes(wrapped.safety_filter, executed, observations, controls)
+    assert routes.shape == (6,) and set(routes.tolist()) <= set(range(len(bench_wrapper.ROUTES)))
+    executed[0][0] = executed[0][0] + np.float32(0.5)
+    with pytest.raises(RuntimeError, match="other controls"):
+        bench_wrapper.checked_routes(wrapped.safety_filter, executed, observations, controls)
