@@ -26,7 +26,8 @@ record; the parse's checks ``kernels.parse.check_batch``; ``kernels.calibration.
 "added" minus "kernels" minus "backup" is the Python around them. Kernels are compiled and warmed before timing.
 
 A second table shows the tail a median hides: per step the wrapper-added time (wrapped minus bare, the best of the
-repeats each), its median, mean, p95, p99 and max, and the share of the steps of each route (:data:`ROUTES`), read
+repeats each), its median, mean, p95, p99 and max, the mean over the steps the compiled engine decided alone, and
+the share of the steps of each route (:data:`ROUTES`), read
 from the steps' records (:func:`step_routes`, a replay of the recorded steps): the compiled engine alone; the
 compiled engine and the backup layer's search (its engine control failed the horizon check); finished on the
 reference engine after the compiled engine left the step pending, where the reference solved the step (the kernel's
@@ -185,10 +186,13 @@ def tail_cells(added: np.ndarray, routes: np.ndarray) -> list[str]:
         routes: (S,) each step's route (an index into :data:`ROUTES`).
 
     Returns:
-        The median, mean, p95, p99 and max of ``added`` [ms], then the share of the steps of each route [%].
+        The median, mean, p95, p99 and max of ``added`` [ms], the mean over the steps of the first route alone (the
+        compiled engine only; NaN without one) [ms], then the share of the steps of each route [%].
     """
     ms = 1e3 * added
-    stats = (np.median(ms), np.mean(ms), *np.percentile(ms, [95, 99]), np.max(ms))
+    alone = ms[routes == 0]
+    stats = (np.median(ms), np.mean(ms), *np.percentile(ms, [95, 99]), np.max(ms),
+             np.mean(alone) if alone.size else np.nan)
     shares = 100.0 * np.bincount(routes, minlength=len(ROUTES)) / max(len(routes), 1)
     return [*(f"{x:.3f}" for x in stats), *(f"{x:.1f}" for x in shares)]
 
@@ -280,8 +284,10 @@ def checked_routes(sf: SafetyFilter, executed: Episodes, observations: list[dict
 
 
 TAIL_HEADER = ["N", "preset", "steps", "added, median [ms]", "added, mean [ms]", "added, p95 [ms]",
-               "added, p99 [ms]", "added, max [ms]", *(f"{route} [%]" for route in ROUTES)]
-"""The tail table's header: per step ``wrapped - bare`` (best of the repeats each), then the share of each route."""
+               "added, p99 [ms]", "added, max [ms]", f"added, mean of {ROUTES[0]} [ms]",
+               *(f"{route} [%]" for route in ROUTES)]
+"""The tail table's header: per step ``wrapped - bare`` (best of the repeats each), then the share of each route
+(:func:`tail_cells`)."""
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -28,8 +28,8 @@ def test_tail_cells_reads_percentiles_and_route_shares():
     added = np.array([1.0, 2.0, 3.0, 4.0, 100.0]) * 1e-3  # [s]
     routes = np.array([0, 0, 1, 3, 3])
     cells = bench_wrapper.tail_cells(added, routes)
-    assert [float(c) for c in cells[:5]] == pytest.approx([3.0, 22.0, 80.8, 96.16, 100.0])
-    assert [float(c) for c in cells[5:]] == [40.0, 20.0, 0.0, 40.0]
+    assert [float(c) for c in cells[:6]] == pytest.approx([3.0, 22.0, 80.8, 96.16, 100.0, 1.5])
+    assert [float(c) for c in cells[6:]] == [40.0, 20.0, 0.0, 40.0]
 
 
 def test_tail_table_columns_exist_and_agree(capsys):
@@ -45,6 +45,7 @@ def test_tail_table_columns_exist_and_agree(capsys):
     assert shares[1] == 0.0  # "Proposed" has no backup layer
     median, p95, p99, peak = (float(row[f"added, {k} [ms]"]) for k in ("median", "p95", "p99", "max"))
     assert median <= p95 <= p99 <= peak
+    assert float(row["added, mean of compiled only [ms]"]) <= peak
     assert float(row["added, mean [ms]"]) == pytest.approx(float(main[0]["added, mean [ms]"]), abs=2e-3)
 
 
