@@ -57,3 +57,17 @@ def test_routes_replay_must_execute_the_recorded_controls():
     executed[0][0] = executed[0][0] + np.float32(0.5)
     with pytest.raises(RuntimeError, match="other controls"):
         bench_wrapper.checked_routes(wrapped.safety_filter, executed, observations, controls)
+
+
+def test_routes_agree_with_the_single_steps_records():
+    """"Proposed" at 20 obstacles: the steps routed to the reference engine are its fallback steps, the others not."""
+    nominal, executed, observations, controls = bench_wrapper.record(20, "Proposed", 60, 20000)
+    sf = bench_wrapper.SafetyFilterWrapper(bench_wrapper.make_env(20), "Proposed").safety_filter
+    routes = bench_wrapper.checked_routes(sf, executed, observations, controls)
+    assert 3 in routes  # seeds 20000.. reach steps the kernel finds nothing for
+    starts = set(np.cumsum([0, *[len(e) for e in executed[:-1]]]).tolist())
+    for i, (obs, u) in enumerate(zip(observations, controls, strict=True)):
+        if i in starts:
+            sf.reset()
+        _, info = sf.filter(obs, u)
+        assert info.fallback == (routes[i] == 3), i
