@@ -46,6 +46,7 @@ import numpy as np
 
 import crowd_gym  # noqa: F401  (registers the env)
 from agents import GoToGoal
+from crowd_bench.metrics import wilson_interval
 from safety_filter import DEFAULT_PRESET, SafetyFilter, SafetyFilterWrapper, backup, engines
 from safety_filter.calibration import CalibrationSettings, Calibrator, calibrate_observation
 from safety_filter.kernels import calibration as kcalibration
@@ -187,14 +188,17 @@ def tail_cells(added: np.ndarray, routes: np.ndarray) -> list[str]:
 
     Returns:
         The median, mean, p95, p99 and max of ``added`` [ms], the mean over the steps of the first route alone (the
-        compiled engine only; NaN without one) [ms], then the share of the steps of each route [%].
+        compiled engine only; NaN without one) [ms], then the share of the steps of each route [%] with its 95% Wilson
+        interval (over steps, which an episode's neighbours make dependent: an optimistic interval).
     """
     ms = 1e3 * added
     alone = ms[routes == 0]
     stats = (np.median(ms), np.mean(ms), *np.percentile(ms, [95, 99]), np.max(ms),
              np.mean(alone) if alone.size else np.nan)
-    shares = 100.0 * np.bincount(routes, minlength=len(ROUTES)) / max(len(routes), 1)
-    return [*(f"{x:.3f}" for x in stats), *(f"{x:.1f}" for x in shares)]
+    counts = np.bincount(routes, minlength=len(ROUTES))
+    shares = [f"{100.0 * k / len(routes):.1f} ({100.0 * lo:.1f}-{100.0 * hi:.1f})"
+              for k, (lo, hi) in ((k, wilson_interval(int(k), len(routes))) for k in counts)]
+    return [*(f"{x:.3f}" for x in stats), *shares]
 
 
 def phase_times(sf: SafetyFilter, wrapper: SafetyFilterWrapper, observations: list[dict],

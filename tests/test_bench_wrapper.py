@@ -29,7 +29,8 @@ def test_tail_cells_reads_percentiles_and_route_shares():
     routes = np.array([0, 0, 1, 3, 3])
     cells = bench_wrapper.tail_cells(added, routes)
     assert [float(c) for c in cells[:6]] == pytest.approx([3.0, 22.0, 80.8, 96.16, 100.0, 1.5])
-    assert [float(c) for c in cells[6:]] == [40.0, 20.0, 0.0, 40.0]
+    assert [float(c.split()[0]) for c in cells[6:]] == [40.0, 20.0, 0.0, 40.0]
+    assert cells[8] == "0.0 (0.0-43.4)"  # Wilson, 0 of 5
 
 
 def test_tail_table_columns_exist_and_agree(capsys):
@@ -40,9 +41,13 @@ def test_tail_table_columns_exist_and_agree(capsys):
     row = tail[0]
     assert set(bench_wrapper.TAIL_HEADER) == set(row)
     assert int(row["steps"]) == 40
-    shares = [float(row[f"{route} [%]"]) for route in bench_wrapper.ROUTES]
+    shares = [float(row[f"{route} [%]"].split()[0]) for route in bench_wrapper.ROUTES]
     assert sum(shares) == pytest.approx(100.0, abs=0.2)
     assert shares[1] == 0.0  # "Proposed" has no backup layer
+    for route in bench_wrapper.ROUTES:
+        share, interval = row[f"{route} [%]"].split()
+        lo, hi = (float(x) for x in interval.strip("()").split("-"))
+        assert lo <= float(share) <= hi
     median, p95, p99, peak = (float(row[f"added, {k} [ms]"]) for k in ("median", "p95", "p99", "max"))
     assert median <= p95 <= p99 <= peak
     assert float(row["added, mean of compiled only [ms]"]) <= peak
