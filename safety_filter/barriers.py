@@ -31,6 +31,7 @@ path does); inside the safe radius the square root of ``h_cone`` is 0 and its gr
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from enum import Enum
 
@@ -76,6 +77,16 @@ class BarrierEval:
 def safe_radius(robot_radius: float, obstacle_radius: np.ndarray, margin: float = 0.0) -> np.ndarray:
     """R_safe [m] = robot radius + obstacle radius + margin, shape of ``obstacle_radius``."""
     return robot_radius + np.asarray(obstacle_radius, dtype=float) + margin
+
+
+def radius_factor(kind: Barrier | str, distance_inflation: float) -> float:
+    """The factor on R_safe of barrier ``kind`` (``FilterConfig.distance_inflation`` s, distance barrier only).
+
+    ``||p||^2 - s R^2 = ||p||^2 - (sqrt(s) R)^2``: ``sqrt(s)`` for the distance barrier, else 1.
+    """
+    if Barrier(kind) is Barrier.DISTANCE and distance_inflation != 1.0:
+        return math.sqrt(distance_inflation)
+    return 1.0
 
 
 def softplus(x: np.ndarray, kappa: float) -> np.ndarray:

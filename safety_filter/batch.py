@@ -56,7 +56,7 @@ def decide(sf: StepFilter, data: EngineBatch) -> Decided:
     samples, weights = policy.samples(parsed.samples, parsed.weights)
     fixed = policy.fixed_levels(weights)  # (B, R), None: searched per step
     robot, obs = parsed.robot, parsed.obstacles
-    fparams, iparams, pparams, modes = _settings(cfg, policy, fixed is not None)
+    fparams, iparams, pparams, modes = _settings(cfg, policy, fixed is not None, float(sf.dynamics.dt))
     scale = _NO_LEVELS
     if modes[kpaper.M_SCALE] == kpaper.SCALE_GIVEN:
         scale = kernels.kernel_array(barriers.zone_scale(obs[..., 2:4], cfg.zone_variant, cfg.v_est), dtype=float)
@@ -137,12 +137,13 @@ def _without_restarts(sf: StepFilter) -> StepFilter:
 _NO_RESTARTS: dict[int, tuple[Any, Any]] = {}
 
 
-def _settings(cfg: FilterConfig, policy: Any, fixed: bool) -> tuple[np.ndarray, ...]:
+def _settings(cfg: FilterConfig, policy: Any, fixed: bool, dt: float) -> tuple[np.ndarray, ...]:
     """The kernel's ``(fparams, iparams, pparams, modes)`` for ``cfg`` (``fixed``: the policy fixes the levels).
 
-    Cached per config object (configs are frozen; the kernel only reads them).
+    ``dt``: the robot model's time step [s]. Cached per config object and ``dt`` (configs are frozen; the kernel
+    only reads them).
     """
-    key = (id(cfg), fixed)
+    key = (id(cfg), fixed, dt)
     cached = _SETTINGS_CACHE.get(key)
     if cached is not None and cached[0] is cfg:
         return cached[1]
@@ -153,16 +154,21 @@ def _settings(cfg: FilterConfig, policy: Any, fixed: bool) -> tuple[np.ndarray, 
         scale = kpaper.SCALE_ZERO
     else:
         scale = kpaper.SCALE_ONE if cfg.zone_variant == "relative" else kpaper.SCALE_GIVEN  # barriers.zone_scale
-    now = kpaper.NOW_CURRENT if cfg.h_k_obstacle == "current" else kpaper.NOW_PREDICTED
+    if cfg.h_k_obstacle == "current":
+        now = kpaper.NOW_CURRENT
+    else:  # SafetyFilter._h_k_obstacle
+        now = kpaper.NOW_NOMINAL if cfg.h_k_center == "nominal" else kpaper.NOW_PREDICTED
+    factor = barriers.radius_factor(cfg.barrier, cfg.distance_inflation)  # as SafetyFilter._barrier_model
     value = (_float_params(cfg), _int_params(cfg, kind, derive),
-             np.array([cfg.margin, policy.default_beta], dtype=float), np.array([scale, now], dtype=np.intp))
+             np.array([cfg.margin, policy.default_beta, dt, factor], dtype=float),
+             np.array([scale, now], dtype=np.intp))
     if len(_SETTINGS_CACHE) > 256:
         _SETTINGS_CACHE.clear()
     _SETTINGS_CACHE[key] = (cfg, value)
     return value
 
 
-_SETTINGS_CACHE: dict[tuple[int, bool], tuple[FilterConfig, tuple[np.ndarray, ...]]] = {}
+_SETTINGS_CACHE: dict[tuple[int, bool, float], tuple[FilterConfig, tuple[np.ndarray, ...]]] = {}
 
 
 def _search_kind(cfg: FilterConfig, fixed: bool) -> int:

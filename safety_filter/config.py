@@ -327,12 +327,12 @@ class FilterConfig:
     margin: float = option(COMPILED, 0.0, group="barrier")
     gamma: float = option(COMPILED, 0.1, group="barrier")
     h_k_obstacle: str = option(COMPILED, "predicted", group="barrier")
-    h_k_center: str = option(REFERENCE_ONLY, "mean", group="barrier")
-    distance_inflation: float = option(REFERENCE_ONLY, 1.0, group="barrier")
+    h_k_center: str = option(PAPER_KERNEL, "mean", group="barrier")
+    distance_inflation: float = option(PAPER_KERNEL, 1.0, group="barrier")
 
     # velocity: the bound on the robot's next velocity
-    velocity_bound: str = option(REFERENCE_ONLY, "box", group="velocity")
-    velocity_gamma: float = option(REFERENCE_ONLY, 0.1, group="velocity")
+    velocity_bound: str = option(PAPER_KERNEL, "box", group="velocity")
+    velocity_gamma: float = option(PAPER_KERNEL, 0.1, group="velocity")
 
     # risk: the risk policy and its levels (fixed beta, adaptive beta_k and its bound beta_bar_u, the search)
     risk: str = option(COMPILED, "adaptive", group="risk")

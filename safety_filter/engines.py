@@ -181,7 +181,7 @@ def batch_input(sf: StepFilter, observations: dict[str, Any], u_nominal: np.ndar
     if monitors is not None:
         for i in range(b):  # each env keeps its own stall history
             bias[i] = sf.nominal_change(monitors(i), robot[i, 0:2], robot[i, 2:4], robot[i, 4:6], u_nom[i])
-    lo, hi = step_box(sf.dynamics.control_box(robot[:, 2:4]), observations)  # a unicycle's: its heading's box
+    lo, hi = step_box(sf.control_box(robot[:, 2:4]), observations)  # a unicycle's: its heading's box
     lo, hi = per_env(lo, b), per_env(hi, b)
 
     def model(i: int) -> StepModel:

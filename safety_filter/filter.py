@@ -223,8 +223,9 @@ class SafetyFilter:
         """Barrier geometry of the in-range obstacles of ``scene`` (radii, zone scale) from the config."""
         cfg = self.config
         r_safe = barriers.safe_radius(scene.robot_radius, scene.obstacle_radius, cfg.margin)
-        if cfg.barrier == barriers.Barrier.DISTANCE.value and cfg.distance_inflation != 1.0:
-            r_safe = r_safe * np.sqrt(cfg.distance_inflation)  # ||p||^2 - s R^2 = ||p||^2 - (sqrt(s) R)^2
+        factor = barriers.radius_factor(cfg.barrier, cfg.distance_inflation)
+        if factor != 1.0:
+            r_safe = r_safe * factor  # ||p||^2 - s R^2 = ||p||^2 - (sqrt(s) R)^2
         if self._zone_barrier:
             scale = barriers.zone_scale(scene.obstacle_velocity, cfg.zone_variant, cfg.v_est)
         else:
@@ -257,7 +258,7 @@ class SafetyFilter:
         return scene.predicted_next
 
     def control_box(self, velocity: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Per-axis bounds ``(lower, upper)`` on u, shape (2,) each.
+        """Per-axis bounds ``(lower, upper)`` on u at ``velocity`` [m/s], each of its shape ((2,), or a batch's (B, 2)).
 
         The robot model's box (:meth:`LinearDynamics.control_box`), tightened by the velocity DCBF when
         ``velocity_bound="dcbf"``. The DCBF (double integrator only) keeps ``h = max_speed -+ v_i`` with

@@ -194,6 +194,9 @@ class StepFilter(Protocol):
     def solve(self, problem: LinearizedProblem, levels: np.ndarray, pool: CutPool | None) -> SolveResult:
         """One risk level's linearised problem with the config's solver."""
 
+    def control_box(self, velocity: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The control box ``(lower, upper)`` at ``velocity`` (2,) or (B, 2): the model's, or the velocity DCBF's."""
+
     def nominal_change(self, monitor: Any, position: np.ndarray, velocity: np.ndarray, goal: np.ndarray,
                        u_nominal: np.ndarray) -> np.ndarray:
         """Advance a liveness monitor one step; what it adds to the nominal."""

@@ -204,7 +204,8 @@ def test_unsupported_settings_take_the_reference_path():
     assert not engines.supports(sound, base.replace(barrier="cone"))
     assert not engines.supports(sound, SafetyFilter("Proposed").config)
     assert engines.supports(sound, base.replace(refine_iters=base.refine_iters + 1))  # declared: any value
-    assert engines.select(base.replace(velocity_bound="dcbf")) is engines.REFERENCE  # declared by no engine
+    assert engines.select(base.replace(nonlinear_grid=41)) is engines.REFERENCE  # declared by no engine
+    assert engines.select(base.replace(velocity_bound="dcbf")) is engines.REFERENCE  # the paper kernel's only
     assert not engines.supports(sound, base, ("u_safe", "a_new_field"))
 
 

@@ -197,3 +197,37 @@ def test_compare_trajectories_tells_the_sign_of_zero_apart(tmp_path, monkeypatch
     single = compare.rollout("single", {"num_obstacles": 5}, 3)
     assert vector["step/0/prediction_samples"].shape == (3, compare.NUM_ENVS, 5, 20, 2)
     assert single["step/0/prediction_samples"].shape[0] == 3 * compare.NUM_ENVS // 4
+
+
+def _write_records(path, rows):
+    fields = ("method", "seed", "settings", "outcome", "steps", "min_separation", "fallback_steps", "wall_s")
+    with open(path, "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=fields)
+        writer.writeheader()
+        writer.writerows(dict(zip(fields, row, strict=True)) for row in rows)
+
+
+def test_method_times_and_compare_records_read_a_records_csv(tmp_path, capsys):
+    """The time per method sums each method's episodes; the comparison names the differing episode's outcome and
+    leaves out the fields the second table lacks and the methods ``--match`` leaves out."""
+    ours, theirs = tmp_path / "ours.csv", tmp_path / "theirs.csv"
+    _write_records(ours, [("Proposed", 1, "n=5", "success", 10, 0.5, 0, 1.0),
+                          ("Proposed", 2, "n=5", "collision", 5, 0.0, 0, 3.0),
+                          ("ORCA", 1, "n=5", "success", 20, 0.7, "nan", 4.0)])
+    times = _script_module("method_times")
+    assert times.read(str(ours)) == {"Proposed": (2, 15, 4.0), "ORCA": (1, 20, 4.0)}
+    assert times.main([str(ours), "--match", "Prop"]) == 0
+    assert "methods containing 'Prop': 1, 2 episodes, 4.0 s (50.0% of 8.0)" in capsys.readouterr().out
+    compare = _script_module("compare_records")
+    with open(theirs, "w", newline="") as f:  # an older table: no fallback_steps column, another outcome
+        writer = csv.writer(f)
+        writer.writerow(("method", "seed", "settings", "outcome", "steps", "min_separation", "wall_s"))
+        writer.writerows([("Proposed", 1, "n=5", "success", 10, 0.5, 9.0),
+                          ("Proposed", 2, "n=5", "timeout", 5, 0.0, 9.0), ("ORCA", 1, "n=5", "success", 21, 0.7, 9.0)])
+    assert compare.main([str(ours), str(theirs), "--list", "outcome"]) == 1
+    out = capsys.readouterr().out
+    assert "1 of 3 episodes identical" in out and "not compared): fallback_steps" in out
+    assert "outcome differs: settings=n=5, method=Proposed, seed=2: collision (was timeout)" in out
+    assert "outcome (1), steps (1)" in out
+    assert compare.main([str(ours), str(theirs), "--match", "ORCA"]) == 1
+    assert "0 of 1 episodes identical" in capsys.readouterr().out

@@ -35,12 +35,16 @@ INT_ROWS = ("num_solves", "num_in_range")
 CONTROL_ROWS = ("u_safe", "u_nominal", "liveness_bias")
 """The record fields of the rows of :func:`decide`'s ``scal`` (``S_*``), ``flags`` (``B_*``, the first four),
 ``ints`` (``I_*``, the first two) and ``ctl`` (``C_*``)."""
-P_MARGIN, P_DEFAULT_BETA = range(2)
+P_MARGIN, P_DEFAULT_BETA, P_DT, P_RADIUS_FACTOR = range(4)
+"""``pparams``: the safe radii's margin [m], the policy's ``beta_k`` without obstacles, the time step [s] (the
+nominal prediction of :data:`NOW_NOMINAL`), and the factor on the safe radii (``sqrt(distance_inflation)`` for the
+distance barrier, else 1)."""
 M_SCALE, M_OBSTACLE_NOW = range(2)
 SCALE_ZERO, SCALE_ONE, SCALE_GIVEN = range(3)
 """The zone scales: zeros (not a zone barrier), ones (the "relative" variant), given (computed in numpy)."""
-NOW_PREDICTED, NOW_CURRENT = range(2)
-"""The obstacle position in ``h_k`` (``FilterConfig.h_k_obstacle``)."""
+NOW_PREDICTED, NOW_CURRENT, NOW_NOMINAL = range(3)
+"""The obstacle position in ``h_k`` (``FilterConfig.h_k_obstacle``, ``h_k_center``): the samples' weighted mean, the
+observed position, or the noise-free prediction ``p_o + dt v_o``."""
 
 
 @numba.njit(cache=True)
@@ -59,14 +63,17 @@ def clip(x: float, lo: float, hi: float) -> float:
 
 
 @numba.njit(cache=True)
-def _obstacle_now(obs, parsed_samples, parsed_weights, mode):
-    """The obstacle positions in ``h_k``, (B, R, 2): the observed ones, or the weighted mean of the samples."""
+def _obstacle_now(obs, parsed_samples, parsed_weights, mode, dt):
+    """The obstacle positions in ``h_k``, (B, R, 2): the observed ones, ``p_o + dt v_o`` or the samples' mean."""
     nb, rows, L = parsed_weights.shape
     out = np.empty((nb, rows, 2))
     for b in range(nb):
         for r in range(rows):
             if mode == NOW_CURRENT:
                 out[b, r, 0], out[b, r, 1] = obs[b, r, 0], obs[b, r, 1]
+                continue
+            if mode == NOW_NOMINAL:  # scene.obstacle_position + dt * scene.obstacle_velocity
+                out[b, r, 0], out[b, r, 1] = obs[b, r, 0] + dt * obs[b, r, 2], obs[b, r, 1] + dt * obs[b, r, 3]
                 continue
             for k in range(2):  # np.einsum("bnl,bnlk->bnk", ...): one sum per entry, in sample order
                 acc = 0.0
@@ -108,13 +115,14 @@ def safe_radii(robot, obs, margin):
 
 
 @numba.njit(cache=True)
-def _rows(robot, obs, in_range, fixed, use_fixed, beta_u, margin):
-    """Per env: the in-range rows first, their count (:func:`in_range_first`), safe radii and caps."""
+def _rows(robot, obs, in_range, fixed, use_fixed, beta_u, margin, factor):
+    """Per env: the in-range rows first, their count (:func:`in_range_first`), safe radii (times ``factor``), caps."""
     index, count = in_range_first(in_range)
     r_safe = safe_radii(robot, obs, margin)
     caps = np.empty(in_range.shape)
     for b in range(in_range.shape[0]):
         for r in range(in_range.shape[1]):
+            r_safe[b, r] = r_safe[b, r] * factor  # factor 1: the radius itself, bit for bit
             caps[b, r] = fixed[b, r] if use_fixed else beta_u
     return index, count, r_safe, caps
 
@@ -178,11 +186,11 @@ def step_arguments(robot, obs, in_range, parsed_samples, parsed_weights, samples
     the box (B, 4) and the fresh outputs ``out_f`` (B, 3), ``out_i`` (B, 6) and ``out_obstacle`` (7, B, R) (NaN).
     """
     nb, rows = in_range.shape
-    obst_k = _obstacle_now(obs, parsed_samples, parsed_weights, modes[M_OBSTACLE_NOW])
+    obst_k = _obstacle_now(obs, parsed_samples, parsed_weights, modes[M_OBSTACLE_NOW], pparams[P_DT])
     if modes[M_SCALE] != SCALE_GIVEN:
         scale = np.full((nb, rows), 0.0 if modes[M_SCALE] == SCALE_ZERO else 1.0)
     index, count, r_safe, caps = _rows(robot, obs, in_range, fixed, use_fixed, fparams[kstep.F_BETA_U],
-                                       pparams[P_MARGIN])
+                                       pparams[P_MARGIN], pparams[P_RADIUS_FACTOR])
     box = np.empty((nb, 4))
     for b in range(nb):
         box[b, 0], box[b, 1], box[b, 2], box[b, 3] = lower[b, 0], lower[b, 1], upper[b, 0], upper[b, 1]
@@ -209,10 +217,10 @@ def decide(robot, obs, in_range, parsed_samples, parsed_weights, samples, weight
     * the next-state maps ``p0``, ``v0`` (B, 2), ``bp``, ``bv`` (2, 2); the box ``lower``, ``upper`` (B, 2); the
       biased nominal ``u_target`` and the clipped nominal ``u_nominal`` (B, 2);
     * ``fparams``, ``iparams``: :func:`safety_filter.kernels.step.step`'s parameters; ``pparams`` (``P_*``): the
-      safe radii's margin [m] and the policy's ``beta_k`` without obstacles; ``modes`` (``M_*``): the zone scales
-      (:data:`SCALE_ZERO`, :data:`SCALE_ONE`, :data:`SCALE_GIVEN`) and the obstacle position in ``h_k``
-      (:data:`NOW_PREDICTED`: the weighted mean of the parsed samples, summed as ``np.einsum`` sums them;
-      :data:`NOW_CURRENT`: the observed one);
+      safe radii's margin [m], the policy's ``beta_k`` without obstacles, the time step [s] and the safe radii's
+      factor; ``modes`` (``M_*``): the zone scales (:data:`SCALE_ZERO`, :data:`SCALE_ONE`, :data:`SCALE_GIVEN`) and
+      the obstacle position in ``h_k`` (:data:`NOW_PREDICTED`: the weighted mean of the parsed samples, summed as
+      ``np.einsum`` sums them; :data:`NOW_CURRENT`: the observed one; :data:`NOW_NOMINAL`: ``p_o + dt v_o``);
     * outputs: ``rec`` (10, B, R), the rows :data:`RECORD_ROWS` (NaN off range); ``scal`` (4, B) (``S_*``);
       ``flags`` (6, B) bool (``B_*``); ``ints`` (4, B) int (``I_*``); ``ctl`` (3, B, 2) (``C_*``);
       ``in_range_out`` (B, R) bool, a copy of ``in_range``.
@@ -238,7 +246,7 @@ def warmup() -> None:
     decide(np.ones((B, 7)), np.ones((B, R, 5)), np.ones((B, R), dtype=np.bool_), samples, weights, samples, weights, f2,
            np.zeros((B, 2)), np.zeros((B, 2)), np.eye(2), np.eye(2), -np.ones((B, 2)), np.ones((B, 2)),
            np.zeros((B, 2)), np.zeros((B, 2)), f2 * 0.5, False, np.array([10.0, 0.1, 1e-9, 0.5, 0.99, 1e-3, 1e-6, 0.0]),
-           np.array([2, 1, 1, 0, 0, 10, 2, 3], dtype=np.intp), np.array([0.0, 0.5]),
+           np.array([2, 1, 1, 0, 0, 10, 2, 3], dtype=np.intp), np.array([0.0, 0.5, 0.1, 1.0]),
            np.array([SCALE_ONE, NOW_PREDICTED], dtype=np.intp), np.empty((10, B, R)), np.empty((4, B)),
            np.empty((6, B), dtype=np.bool_),
            np.empty((4, B), dtype=np.intp), np.empty((3, B, 2)), np.empty((B, R), dtype=np.bool_))

@@ -1,0 +1,81 @@
+r"""Where a benchmark run's time went: the episodes' wall time per method, from the records it wrote.
+
+    crowd-cvar-benchmark --experiments table1 table2 fig3 --configs 12 --workers 1 --out out/small
+    python scripts/method_times.py out/small/records.csv
+    python scripts/method_times.py out/small/records.csv --other out/small_new/records.csv --match "authors' code"
+
+Reads a ``records.csv`` (one row per episode) and prints one row per method: episodes, steps, the sum of the
+episodes' ``wall_s`` [s], its share of the run's summed ``wall_s``, the ms per step, and the engine that decides the
+method's filter steps today (:func:`safety_filter.engines.select`; "-" without a filter). With ``--other`` (the same
+run from another tree) it adds that run's sums and the ratio; with ``--match`` it also prints the total of the methods
+whose name contains the text. Summed ``wall_s`` is the episodes' own time (a worker's, or a lockstep group's
+divided among its scenes), not the run's wall-clock time.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+from collections import defaultdict
+
+
+def read(path: str) -> dict[str, tuple[int, int, float]]:
+    """Per method: ``(episodes, steps, summed wall_s [s])`` of a ``records.csv``."""
+    out: dict[str, list[float]] = defaultdict(lambda: [0, 0, 0.0])
+    with open(path, newline="") as f:
+        for row in csv.DictReader(f):
+            acc = out[row["method"]]
+            acc[0] += 1
+            acc[1] += int(float(row["steps"] or 0))
+            acc[2] += float(row["wall_s"] or 0.0)
+    return {name: (int(e), int(s), w) for name, (e, s, w) in out.items()}
+
+
+def engine_of(method: str) -> str:
+    """The engine that decides ``method``'s filter steps on the compiled path ("-": no filter)."""
+    from crowd_bench.methods import get_method
+    from safety_filter import engines, make_config
+
+    m = get_method(method)
+    if m.filter is None:
+        return "-"
+    return engines.select(make_config(m.filter, **dict(m.filter_options)), True).name
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Parse the command line and print the table."""
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("records", help="a benchmark run's records.csv")
+    parser.add_argument("--other", default=None, help="the same run's records.csv from another tree")
+    parser.add_argument("--match", default=None, help="also total the methods whose name contains this text")
+    args = parser.parse_args(argv)
+    rows = read(args.records)
+    other = read(args.other) if args.other else {}
+    total = sum(w for _, _, w in rows.values())
+    total_other = sum(w for _, _, w in other.values())
+    head = f"{'method':<48} | episodes | steps  | wall [s] | share  | ms/step | engine"
+    print(head + (" | other wall [s] | ratio" if other else ""))
+    for name, (e, s, w) in sorted(rows.items(), key=lambda kv: -kv[1][2]):
+        line = f"{name:<48} | {e:>8} | {s:>6} | {w:>8.1f} | {w / total:>6.1%} | {1e3 * w / max(s, 1):>7.3f} | "
+        line += engine_of(name)
+        if other:
+            w2 = other.get(name, (0, 0, 0.0))[2]
+            line += f" | {w2:>14.1f} | {w2 / w if w else float('nan'):>5.2f}"
+        print(line)
+    print(f"{'total':<48} | {sum(e for e, _, _ in rows.values()):>8} | {sum(s for _, s, _ in rows.values()):>6} | "
+          f"{total:>8.1f} | 100.0% |" + (f" other {total_other:.1f}" if other else ""))
+    if args.match:
+        names = [n for n in rows if args.match in n]
+        w = sum(rows[n][2] for n in names)
+        e = sum(rows[n][0] for n in names)
+        line = f"methods containing {args.match!r}: {len(names)}, {e} episodes, {w:.1f} s "
+        line += f"({w / total:.1%} of {total:.1f})"
+        if other:
+            w2 = sum(other.get(n, (0, 0, 0.0))[2] for n in names)
+            line += f"; other {w2:.1f} s ({w2 / total_other:.1%} of {total_other:.1f})"
+        print(line)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
