@@ -1,15 +1,15 @@
 r"""Where a benchmark run's time went: the episodes' wall time per method, from the records it wrote.
 
     crowd-cvar-benchmark --experiments table1 table2 fig3 --configs 12 --workers 1 --out out/small
-    python scripts/method_times.py out/small/records.csv
-    python scripts/method_times.py out/small/records.csv --other out/small_new/records.csv --match "authors' code"
+    python -m scripts.method_times out/small/records.csv
+    python -m scripts.method_times out/small/records.csv --other out/small_new/records.csv --match "authors' code"
 
 Reads a ``records.csv`` (one row per episode) and prints one row per method: episodes, steps, the sum of the
 episodes' ``wall_s`` [s], its share of the run's summed ``wall_s``, the ms per step, and the engine that decides the
 method's filter steps today (:func:`safety_filter.engines.select`; "-" without a filter). With ``--other`` (the same
-run from another tree) it adds that run's sums and the ratio; with ``--match`` it also prints the total of the methods
-whose name contains the text. Summed ``wall_s`` is the episodes' own time (a worker's, or a lockstep group's
-divided among its scenes), not the run's wall-clock time.
+run from another tree) it adds that run's sums, its ms per step and the ratio of the sums (other / this); with
+``--match`` it also prints the total of the methods whose name contains the text. Summed ``wall_s`` is the
+episodes' own time (a worker's, or a lockstep group's divided among its scenes), not the run's wall-clock time.
 """
 
 from __future__ import annotations
@@ -54,13 +54,13 @@ def main(argv: list[str] | None = None) -> int:
     total = sum(w for _, _, w in rows.values())
     total_other = sum(w for _, _, w in other.values())
     head = f"{'method':<48} | episodes | steps  | wall [s] | share  | ms/step | engine"
-    print(head + (" | other wall [s] | ratio" if other else ""))
+    print(head + (" | other wall [s] | other ms/step | ratio" if other else ""))
     for name, (e, s, w) in sorted(rows.items(), key=lambda kv: -kv[1][2]):
         line = f"{name:<48} | {e:>8} | {s:>6} | {w:>8.1f} | {w / total:>6.1%} | {1e3 * w / max(s, 1):>7.3f} | "
         line += engine_of(name)
         if other:
-            w2 = other.get(name, (0, 0, 0.0))[2]
-            line += f" | {w2:>14.1f} | {w2 / w if w else float('nan'):>5.2f}"
+            _, s2, w2 = other.get(name, (0, 0, 0.0))
+            line += f" | {w2:>14.1f} | {1e3 * w2 / max(s2, 1):>13.3f} | {w2 / w if w else float('nan'):>5.2f}"
         print(line)
     print(f"{'total':<48} | {sum(e for e, _, _ in rows.values()):>8} | {sum(s for _, s, _ in rows.values()):>6} | "
           f"{total:>8.1f} | 100.0% |" + (f" other {total_other:.1f}" if other else ""))

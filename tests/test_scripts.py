@@ -218,6 +218,11 @@ def test_method_times_and_compare_records_read_a_records_csv(tmp_path, capsys):
     assert times.read(str(ours)) == {"Proposed": (2, 15, 4.0), "ORCA": (1, 20, 4.0)}
     assert times.main([str(ours), "--match", "Prop"]) == 0
     assert "methods containing 'Prop': 1, 2 episodes, 4.0 s (50.0% of 8.0)" in capsys.readouterr().out
+    slower = tmp_path / "slower.csv"  # the other tree: Proposed only, 6 s over 10 steps
+    _write_records(slower, [("Proposed", 1, "n=5", "success", 10, 0.5, 0, 6.0)])
+    assert times.main([str(ours), "--other", str(slower)]) == 0
+    proposed = next(line for line in capsys.readouterr().out.splitlines() if line.startswith("Proposed"))
+    assert proposed.endswith("| 266.667 | compiled paper |            6.0 |       600.000 |  1.50"), proposed
     compare = _script_module("compare_records")
     with open(theirs, "w", newline="") as f:  # an older table: no fallback_steps column, another outcome
         writer = csv.writer(f)
