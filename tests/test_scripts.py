@@ -200,7 +200,8 @@ def test_compare_trajectories_tells_the_sign_of_zero_apart(tmp_path, monkeypatch
 
 
 def _write_records(path, rows):
-    fields = ("method", "seed", "settings", "outcome", "steps", "min_separation", "fallback_steps", "wall_s")
+    fields = ("method", "seed", "settings", "outcome", "steps", "min_separation", "fallback_steps", "wall_s",
+              "step_ms_mean")
     with open(path, "w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=fields)
         writer.writeheader()
@@ -211,18 +212,19 @@ def test_method_times_and_compare_records_read_a_records_csv(tmp_path, capsys):
     """The time per method sums each method's episodes; the comparison names the differing episode's outcome and
     leaves out the fields the second table lacks and the methods ``--match`` leaves out."""
     ours, theirs = tmp_path / "ours.csv", tmp_path / "theirs.csv"
-    _write_records(ours, [("Proposed", 1, "n=5", "success", 10, 0.5, 0, 1.0),
-                          ("Proposed", 2, "n=5", "collision", 5, 0.0, 0, 3.0),
-                          ("ORCA", 1, "n=5", "success", 20, 0.7, "nan", 4.0)])
+    _write_records(ours, [("Proposed", 1, "n=5", "success", 10, 0.5, 0, 1.0, 0.2),
+                          ("Proposed", 2, "n=5", "collision", 5, 0.0, 0, 3.0, 0.5),
+                          ("ORCA", 1, "n=5", "success", 20, 0.7, "nan", 4.0, 0.1)])
     times = _script_module("method_times")
-    assert times.read(str(ours)) == {"Proposed": (2, 15, 4.0), "ORCA": (1, 20, 4.0)}
+    assert times.read(str(ours)) == {"Proposed": (2, 15, 4.0, pytest.approx(0.3)), "ORCA": (1, 20, 4.0, 0.1)}
     assert times.main([str(ours), "--match", "Prop"]) == 0
     assert "methods containing 'Prop': 1, 2 episodes, 4.0 s (50.0% of 8.0)" in capsys.readouterr().out
-    slower = tmp_path / "slower.csv"  # the other tree: Proposed only, 6 s over 10 steps
-    _write_records(slower, [("Proposed", 1, "n=5", "success", 10, 0.5, 0, 6.0)])
+    slower = tmp_path / "slower.csv"  # the other tree: Proposed only, 6 s over 10 steps, no step time recorded
+    _write_records(slower, [("Proposed", 1, "n=5", "success", 10, 0.5, 0, 6.0, "")])
     assert times.main([str(ours), "--other", str(slower)]) == 0
     proposed = next(line for line in capsys.readouterr().out.splitlines() if line.startswith("Proposed"))
-    assert proposed.endswith("| 266.667 | compiled paper |            6.0 |       600.000 |  1.50"), proposed
+    cells = [c.strip() for c in proposed.split("|")]
+    assert cells[5:] == ["266.667", "0.300", "compiled paper", "6.0", "600.000", "nan", "1.50"], proposed
     compare = _script_module("compare_records")
     with open(theirs, "w", newline="") as f:  # an older table: no fallback_steps column, another outcome
         writer = csv.writer(f)
