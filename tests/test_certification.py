@@ -452,3 +452,28 @@ def test_contact_bounds_are_exact_binomial_bounds():
     assert calibration.bound_verdict(0, 40_000) == "yes, also two-sided"
     assert calibration.bound_verdict(0, 20_000) == "not resolved"
     assert calibration.bound_verdict(10, 21_437) == "no"
+
+
+@pytest.mark.parametrize(("num_obstacles", "noise_std", "seed"), [(15, 0.15, 20004), (30, 0.05, 20005)])
+def test_a_floored_risk_search_keeps_every_feasible_step_certified(num_obstacles, noise_std, seed):
+    """The default preset with ``beta_min = 0.4`` + go-to-goal, dense seeded episodes (at most 150 steps): every
+    feasible step is certified, and every certified step is confirmed by the checker at its declared levels."""
+    env = SafetyFilterWrapper(gym.make("CrowdNav-CVaR-v0", num_obstacles=num_obstacles, noise_std=noise_std),
+                              beta_min=0.4)
+    policy = GoToGoal.for_env(env)
+    model = ic.RobotModel.from_env_config(env.unwrapped.config)
+    obs, _ = env.reset(seed=seed)
+    certified_steps = 0
+    for _ in range(150):
+        seen = obs
+        obs, _, terminated, truncated, step_info = env.step(policy.act(obs))
+        sf = step_info["safety_filter"]
+        if sf["feasible"]:
+            assert sf["certified"]
+        if sf["certified"]:
+            certified_steps += 1
+            check = ic.check_step(seen, sf["u_safe"], model, sf["levels"], margin=env.safety_filter.config.margin)
+            assert check.in_box and check.contact_free, check.cvar_dist
+        if terminated or truncated:
+            break
+    assert certified_steps > 0
