@@ -201,15 +201,22 @@ def tail_cells(added: np.ndarray, routes: np.ndarray) -> list[str]:
     return [*(f"{x:.3f}" for x in stats), *shares]
 
 
-def phase_times(sf: SafetyFilter, wrapper: SafetyFilterWrapper, observations: list[dict],
+def phase_times(sf: SafetyFilter, wrapper: SafetyFilterWrapper, lengths: list[int], observations: list[dict],
                 controls: list[np.ndarray]) -> dict[str, np.ndarray]:
-    """Wall time [s] of each part of the filter step (:data:`PHASES`) on every recorded observation, in order."""
+    """Wall time [s] of each part of the filter step (:data:`PHASES`) on every recorded observation, in order.
+
+    The steps are replayed as the wrapper runs them: an episode of ``lengths[k]`` steps after a reset of the filter
+    (its liveness monitor) and a fresh calibrator, so that every step sees the state it saw in the timed episodes.
+    """
     out = {name: np.zeros(len(observations)) for name in (*PHASES, "kernels")}
-    cal = Calibrator(CalibrationSettings.from_config(sf.config)) if sf.config.calibration else None
-    sf.reset()
+    starts = set(np.cumsum([0, *lengths[:-1]]).tolist())
+    cal = None
     spent = [0.0]
     with timed_kernels(spent):
         for i, (obs, u) in enumerate(zip(observations, controls, strict=True)):
+            if i in starts:
+                sf.reset()
+                cal = Calibrator(CalibrationSettings.from_config(sf.config)) if sf.config.calibration else None
             spent[0] = 0.0
             _phases(sf, wrapper, cal, obs, u, out, i)
             out["kernels"][i] = spent[0]
@@ -254,7 +261,7 @@ def time_cells(n: int, args: argparse.Namespace, tails: dict[int, list[str]] | N
         for _ in range(args.repeats):  # interleaved
             t_bare = replay(bare, executed, args.seed)
             t_wrapped = replay(wrapped, nominal, args.seed)
-            phases = phase_times(wrapped.safety_filter, wrapped, observations, controls)
+            phases = phase_times(wrapped.safety_filter, wrapped, [len(e) for e in executed], observations, controls)
             best_bare = t_bare if best_bare is None else np.minimum(best_bare, t_bare)
             best_wrapped = t_wrapped if best_wrapped is None else np.minimum(best_wrapped, t_wrapped)
             for name, t in phases.items():

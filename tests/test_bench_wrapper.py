@@ -76,3 +76,18 @@ def test_routes_agree_with_the_single_steps_records():
             sf.reset()
         _, info = sf.filter(obs, u)
         assert info.fallback == (routes[i] == 3), i
+
+
+def test_phase_times_resets_the_filter_and_the_calibrator_at_each_episode_start(monkeypatch):
+    """The breakdown replays the steps as the wrapper ran them: a filter reset and a fresh calibrator per episode."""
+    preset = bench_wrapper.DEFAULT_PRESET
+    _, _, observations, controls = bench_wrapper.record(5, preset, 6, 20000)
+    wrapped = bench_wrapper.SafetyFilterWrapper(bench_wrapper.make_env(5), preset)
+    resets, calibrators = [], []
+    monkeypatch.setattr(wrapped.safety_filter, "reset", lambda: resets.append(1))
+    made = bench_wrapper.Calibrator
+    monkeypatch.setattr(bench_wrapper, "Calibrator", lambda settings: calibrators.append(made(settings)) or
+                        calibrators[-1])
+    out = bench_wrapper.phase_times(wrapped.safety_filter, wrapped, [2, 3, 1], observations, controls)
+    assert len(resets) == 3 and len(calibrators) == 3 and len(set(map(id, calibrators))) == 3
+    assert all(t.shape == (6,) and np.all(t >= 0) for t in out.values())
