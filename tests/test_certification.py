@@ -369,23 +369,30 @@ def test_sound_preset_rollouts_are_certified_on_every_feasible_step(robot, num_o
     env = SafetyFilterWrapper(
         gym.make("CrowdNav-CVaR-v0", robot=robot, num_obstacles=num_obstacles, noise_std=noise_std), preset
     )
+    assert _certified_rollout(env, seed, 120) > 0
+
+
+def _certified_rollout(env: SafetyFilterWrapper, seed: int, steps: int) -> int:
+    """Go-to-goal behind ``env``'s filter for at most ``steps`` steps from ``reset(seed=seed)``: asserts that every
+    feasible step is certified and that the checker confirms every certified step (control in the box, no predicted
+    contact at the declared levels); returns the number of certified steps."""
     policy = GoToGoal.for_env(env)
     model = ic.RobotModel.from_env_config(env.unwrapped.config)
     obs, _ = env.reset(seed=seed)
     certified_steps = 0
-    for _ in range(120):
+    for _ in range(steps):
         seen = obs
         obs, _, terminated, truncated, step_info = env.step(policy.act(obs))
         sf = step_info["safety_filter"]
-        check = ic.check_step(seen, sf["u_safe"], model, sf["levels"], margin=env.safety_filter.config.margin)
         if sf["feasible"]:
             assert sf["certified"]
         if sf["certified"]:
             certified_steps += 1
+            check = ic.check_step(seen, sf["u_safe"], model, sf["levels"], margin=env.safety_filter.config.margin)
             assert check.in_box and check.contact_free, check.cvar_dist
         if terminated or truncated:
             break
-    assert certified_steps > 0
+    return certified_steps
 
 
 def test_fuzz_script_counts_add_up(tmp_path, capsys):
@@ -460,20 +467,4 @@ def test_a_floored_risk_search_keeps_every_feasible_step_certified(num_obstacles
     feasible step is certified, and every certified step is confirmed by the checker at its declared levels."""
     env = SafetyFilterWrapper(gym.make("CrowdNav-CVaR-v0", num_obstacles=num_obstacles, noise_std=noise_std),
                               beta_min=0.4)
-    policy = GoToGoal.for_env(env)
-    model = ic.RobotModel.from_env_config(env.unwrapped.config)
-    obs, _ = env.reset(seed=seed)
-    certified_steps = 0
-    for _ in range(150):
-        seen = obs
-        obs, _, terminated, truncated, step_info = env.step(policy.act(obs))
-        sf = step_info["safety_filter"]
-        if sf["feasible"]:
-            assert sf["certified"]
-        if sf["certified"]:
-            certified_steps += 1
-            check = ic.check_step(seen, sf["u_safe"], model, sf["levels"], margin=env.safety_filter.config.margin)
-            assert check.in_box and check.contact_free, check.cvar_dist
-        if terminated or truncated:
-            break
-    assert certified_steps > 0
+    assert _certified_rollout(env, seed, 150) > 0
