@@ -188,7 +188,8 @@ class Calibrator:
             st = self._state = self._new_state(b, r, n_samples)
         radius, miss, score = np.empty((b, r)), np.empty((b, r)), np.empty((b, r))
         s = self.settings
-        robot_xy = None
+        robot_xy = np.ascontiguousarray(robot[:, 0:2])
+        grow = False  # whether the compiled update wrote the rows the filter sees (the "radius" case)
         if kernels.use_compiled(compiled):
             c64 = kernels.kernel_array
             grow = s.apply == "radius"  # the kernel grows the radii (the "shift" case is _apply's)
@@ -198,19 +199,15 @@ class Calibrator:
                 c64(samples, dtype=float), st.valid, st.samples, st.position, st.radius, st.q, st.loss, st.pooled_q,
                 st.pooled_loss, st.robot, st.started, self._rates, s.alpha, s.max_radius, s.initial, BANK_DISCOUNT,
                 RESPAWN_JUMP, s.score == "egocentric", radius, miss, score, grow, grown)
-            if grow:
-                out_samples, out_obstacles = samples, grown if nonzero else obstacles
         else:
-            robot_xy = np.ascontiguousarray(robot[:, 0:2])
             self._update_reference(robot_xy, np.ascontiguousarray(obstacles[..., 0:2]), np.ascontiguousarray(in_range),
                                    np.ascontiguousarray(samples), radius, miss, score)
-            grow = False
-        if not grow:
-            robot_xy = np.ascontiguousarray(robot[:, 0:2]) if robot_xy is None else robot_xy
+        if grow:
+            out_samples, out_obstacles = samples, grown if nonzero else obstacles
+        else:
             out_samples, out_obstacles = self._apply(samples, obstacles, robot_xy, radius, in_range)
         growth = None
         if self.horizon is not None:
-            robot_xy = np.ascontiguousarray(robot[:, 0:2]) if robot_xy is None else robot_xy
             radii = self.horizon.step(robot_xy, obstacles, in_range, samples)
             growth = np.where(in_range[..., None], radii - np.where(in_range, radius, 0.0)[..., None], 0.0)
         return CalibrationStep(out_samples, out_obstacles, radius, miss, score, growth)

@@ -349,8 +349,8 @@ def decide_single(sf: StepFilter, engine: Engine, data: EngineBatch, started: fl
     decided, finished = _run(sf, engine, data, write=False)
     if 0 in finished:
         finfo = finished[0]
-    else:  # the engine's own record of env 0 where it reads one without the batch's
-        finfo = env_info(decided.info, 0) if decided.env is None else decided.env(0)
+    else:  # the engine's own record of env 0, read without building the batch's
+        finfo = decided.env(0)
         defer_problem(finfo, functools.partial(decided.problem, 0))  # built when read
     finfo.solve_time = time.perf_counter() - started
     return finfo.u_safe.copy(), finfo

@@ -97,14 +97,14 @@ class Decided:
         build: builds the batch's record, :attr:`info` (on first read).
         env: env i's record as one step's ``FilterInfo``, built from the engine's outputs without the batch's record
             (the same record as :func:`safety_filter.engines.env_info` of :attr:`info` while nothing was written
-            into it); None: read from :attr:`info`.
+            into it).
     """
 
     pending: np.ndarray
     finish: Callable[[int, StepModel], tuple[np.ndarray, FilterInfo]]
     problem: Callable[[int], LinearizedProblem | None]
     build: Callable[[], BatchInfo]
-    env: Callable[[int], FilterInfo] | None = None
+    env: Callable[[int], FilterInfo]
 
     @functools.cached_property
     def info(self) -> BatchInfo:

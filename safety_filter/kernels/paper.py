@@ -177,6 +177,24 @@ def _record_env(b, count, in_range, r_safe, lower, upper, u_target, u_nominal, u
 
 
 @numba.njit(cache=True)
+def box_and_scale(lower, upper, scale, scale_mode, rows):
+    """The step kernels' box and zone scales, shared by both engine entries.
+
+    Returns:
+        ``(box, scale)``: the box (B, 4) ``lo0, lo1, hi0, hi1`` of ``lower``, ``upper`` (B, 2), and the zone scales
+        (B, rows): ``scale`` itself where ``scale_mode`` is :data:`SCALE_GIVEN`, else zeros (:data:`SCALE_ZERO`) or
+        ones (:data:`SCALE_ONE`).
+    """
+    nb = lower.shape[0]
+    if scale_mode != SCALE_GIVEN:
+        scale = np.full((nb, rows), 0.0 if scale_mode == SCALE_ZERO else 1.0)
+    box = np.empty((nb, 4))
+    for b in range(nb):
+        box[b, 0], box[b, 1], box[b, 2], box[b, 3] = lower[b, 0], lower[b, 1], upper[b, 0], upper[b, 1]
+    return box, scale
+
+
+@numba.njit(cache=True)
 def step_arguments(robot, obs, in_range, parsed_samples, parsed_weights, samples, weights, scale, p0, v0, bp, bv, lower,
                    upper, u_target, fixed, use_fixed, fparams, iparams, pparams, modes):
     """The arguments :func:`decide` hands :func:`safety_filter.kernels.step.step`, in its order (21 of them).
@@ -187,13 +205,9 @@ def step_arguments(robot, obs, in_range, parsed_samples, parsed_weights, samples
     """
     nb, rows = in_range.shape
     obst_k = _obstacle_now(obs, parsed_samples, parsed_weights, modes[M_OBSTACLE_NOW], pparams[P_DT])
-    if modes[M_SCALE] != SCALE_GIVEN:
-        scale = np.full((nb, rows), 0.0 if modes[M_SCALE] == SCALE_ZERO else 1.0)
+    box, scale = box_and_scale(lower, upper, scale, modes[M_SCALE], rows)
     index, count, r_safe, caps = _rows(robot, obs, in_range, fixed, use_fixed, fparams[kstep.F_BETA_U],
                                        pparams[P_MARGIN], pparams[P_RADIUS_FACTOR])
-    box = np.empty((nb, 4))
-    for b in range(nb):
-        box[b, 0], box[b, 1], box[b, 2], box[b, 3] = lower[b, 0], lower[b, 1], upper[b, 0], upper[b, 1]
     out_f = np.empty((nb, 3))
     out_i = np.zeros((nb, 6), dtype=np.intp)
     out_o = np.full((7, nb, rows), np.nan)

@@ -38,9 +38,8 @@ from .paper import (
     S_BETA_K,
     S_SOLVE_TIME,
     S_VIOLATION,
-    SCALE_GIVEN,
-    SCALE_ZERO,
     _nan_max,
+    box_and_scale,
     clip,
     in_range_first,
     safe_radii,
@@ -115,13 +114,8 @@ def step_arguments(robot, obs, in_range, samples, weights, r_safe, scale, p0, v0
     The arguments are :func:`decide`'s of the same names. Built here: the in-range index (B, R) and count (B,), the
     safe radii (B, R) (``r_safe`` where ``modes[M_R_SAFE]``), the zone scales (B, R) and the box (B, 4).
     """
-    nb, rows = in_range.shape
     index, count, radii = _rows(robot, obs, in_range, r_safe, modes[M_R_SAFE] != 0, pparams[P_MARGIN])
-    if modes[M_SCALE] != SCALE_GIVEN:
-        scale = np.full((nb, rows), 0.0 if modes[M_SCALE] == SCALE_ZERO else 1.0)
-    box = np.empty((nb, 4))
-    for b in range(nb):
-        box[b, 0], box[b, 1], box[b, 2], box[b, 3] = lower[b, 0], lower[b, 1], upper[b, 0], upper[b, 1]
+    box, scale = box_and_scale(lower, upper, scale, modes[M_SCALE], in_range.shape[1])
     return (robot, obs, index, count, samples, weights, radii, scale, p0, v0, bp, bv, box, u_target, families, fparams,
             iparams, out_f, out_i, out_o, prob_a, prob_gx, prob_gy, prob_c, want_problem)
 
