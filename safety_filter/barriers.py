@@ -89,11 +89,6 @@ def radius_factor(kind: Barrier | str, distance_inflation: float) -> float:
     return 1.0
 
 
-def softplus(x: np.ndarray, kappa: float) -> np.ndarray:
-    """Smooth positive part ``ln(1 + exp(kappa x)) / kappa`` (overflow-safe)."""
-    return np.logaddexp(0.0, kappa * x) / kappa
-
-
 def _dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1]
 
@@ -183,17 +178,6 @@ def _stack(x: np.ndarray, y: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
     return np.stack(np.broadcast_arrays(x + np.zeros(shape), y), axis=-1)
 
 
-def cos_rel(p_rel: np.ndarray, v_rel: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Cosine of the angle between ``p_rel`` and ``v_rel`` and its gradients.
-
-    Returns:
-        ``(c, dc_dp, dc_dv)`` with shapes (...), (..., 2), (..., 2); ``c = 0`` with zero
-        gradients where either norm is below :data:`EPS`.
-    """
-    c, cpx, cpy, cvx, cvy = _cos_xy(*_split(p_rel, v_rel))
-    return c, _stack(cpx, cpy, c.shape), _stack(cvx, cvy, c.shape)
-
-
 def zone_scale(obstacle_velocity: np.ndarray, variant: str = "relative", v_est: float = 1.0) -> np.ndarray:
     """Factor multiplying Delta, shape (...) for ``obstacle_velocity`` of shape (..., 2).
 
@@ -205,18 +189,6 @@ def zone_scale(obstacle_velocity: np.ndarray, variant: str = "relative", v_est: 
     if variant == "obstacle_speed":
         return _norm(np.asarray(obstacle_velocity, dtype=float)) / v_est
     raise ValueError(f"zone variant = {variant!r} is not allowed; choose 'relative' or 'obstacle_speed'")
-
-
-def zone_delta(
-    p_rel: np.ndarray, v_rel: np.ndarray, kappa: float = 10.0, scale: np.ndarray | float = 1.0
-) -> BarrierEval:
-    """Dynamic-zone inflation ``Delta = scale * softplus_kappa(-cos(p_rel, v_rel))`` (dimensionless).
-
-    ``Delta`` is about ``scale`` when robot and obstacle approach head-on, ``scale ln2/kappa`` when
-    they move perpendicularly and about 0 when they recede. Returned as a :class:`BarrierEval`.
-    """
-    d, dpx, dpy, dvx, dvy = _zone_delta_xy(*_split(p_rel, v_rel), kappa, np.asarray(scale, dtype=float))
-    return BarrierEval(d, _stack(dpx, dpy, d.shape), _stack(dvx, dvy, d.shape))
 
 
 def evaluate(
@@ -233,11 +205,6 @@ def evaluate(
     )
     shape = np.shape(h)
     return BarrierEval(h, _stack(hpx, hpy, shape), _stack(hvx, hvy, shape), h_dist=hd, delta=delta)
-
-
-def h_dist(p_rel: np.ndarray, v_rel: np.ndarray, r_safe: np.ndarray | float) -> BarrierEval:
-    """Distance barrier (eq. hd) ``||p_rel||^2 - R_safe^2`` [m^2]; ``v_rel`` only sets the shape."""
-    return evaluate(Barrier.DISTANCE, p_rel, v_rel, r_safe)
 
 
 def h_cone(p_rel: np.ndarray, v_rel: np.ndarray, r_safe: np.ndarray | float) -> BarrierEval:
@@ -284,8 +251,8 @@ def next_step_barrier(
         samples: obstacle positions at k+1, shape (N, L, 2) [m].
         obstacle_velocity: obstacle velocities, shape (N, 2) [m/s].
         r_safe: safe radii, shape (N,) [m].
-        kappa: softplus sharpness of the zone inflation, see :func:`zone_delta`.
-        scale: zone inflation scale (dimensionless), shape (N,) or scalar, see :func:`zone_delta`.
+        kappa: softplus sharpness of the zone inflation, see :func:`evaluate`.
+        scale: zone inflation scale (dimensionless), shape (N,) or scalar, see :func:`evaluate`.
 
     Returns:
         ``(h, dh_du, eval)`` with shapes (N, L), (N, L, 2) and the :class:`BarrierEval` on the
