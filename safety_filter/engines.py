@@ -38,20 +38,14 @@ from . import batch, kernels, sound_compiled
 from .config import ABOVE_ENGINES, PAPER_KERNEL, SOUND_KERNEL, FilterConfig
 from .dynamics import BOX_KEY, step_box
 from .info import (
-    ABOVE,
     CERTIFICATE,
     DECISION,
-    FIELDS,
-    FLOAT_ROWS,
-    SCALAR,
     BatchInfo,
     FilterInfo,
     defer_problem,
     empty_batch,
     engine_info_fields,
     layer_fields,
-    packed_env,
-    packed_record,
     write_env,
 )
 from .problem import OBS_KEYS, ParsedBatch, parse_batch
@@ -354,28 +348,3 @@ def decide_single(sf: StepFilter, engine: Engine, data: EngineBatch, started: fl
         defer_problem(finfo, functools.partial(decided.problem, 0))  # built when read
     finfo.solve_time = time.perf_counter() - started
     return finfo.u_safe.copy(), finfo
-
-
-_ARRAYS = tuple(spec.name for spec in FIELDS if spec.layer != ABOVE and spec.stacked and spec.shape != SCALAR
-                and spec.name not in FLOAT_ROWS)
-_SCALARS = tuple(spec.name for spec in FIELDS if spec.layer != ABOVE and spec.shape == SCALAR)
-
-
-def env_info(info: BatchInfo, i: int, problem: Any = None) -> FilterInfo:
-    """Env ``i`` of a batch as one step's :class:`FilterInfo` (the engine layers' fields; ``problem`` as given).
-
-    The columns an engine packed into a few arrays (:func:`~safety_filter.info.pack_columns`) are read a group at a
-    time; the float per-obstacle fields become the rows of one array (:func:`~safety_filter.info.packed_record`).
-    """
-    groups = packed_env(info, i)
-    have = {name for names, _ in groups for name in names}
-    rest: dict[str, Any] = {}
-    columns = None
-    for name in _ARRAYS + _SCALARS + FLOAT_ROWS:
-        if name not in have:
-            columns = {**info.extra, **vars(info)} if columns is None else columns
-            rest[name] = columns[name].item(i) if name in _SCALAR_SET else columns[name][i].copy()
-    return packed_record(groups, rest, problem)
-
-
-_SCALAR_SET = frozenset(_SCALARS)

@@ -18,7 +18,7 @@ attribute of :class:`BatchInfo`; the import checks that the two agree).
 
 Every engine (:mod:`safety_filter.filter`'s reference step, :mod:`safety_filter.batch`,
 :mod:`safety_filter.sound_compiled`) packs its answer into these two classes, with the helpers below; a single
-step of a compiled engine is env 0 of its batch (:func:`safety_filter.engines.env_info`).
+step of a compiled engine is env 0 of its batch (:func:`group_record`).
 """
 
 from __future__ import annotations
@@ -388,9 +388,6 @@ _ENGINE_FIELDS = tuple(spec.name for spec in FIELDS if spec.layer != ABOVE)
 PER_OBSTACLE_INFO: tuple[str, ...] = tuple(spec.name for spec in FIELDS if spec.shape == OBSTACLE)
 """The per-obstacle fields of :class:`FilterInfo` (one entry per observation row, NaN out of range)."""
 
-ENGINE_INFO = layer_fields(DECISION)
-"""``FilterInfo`` fields an engine decides (the :class:`BatchInfo` attributes, and ``problem``)."""
-
 CERTIFICATE_INFO = layer_fields(CERTIFICATE)
 """``FilterInfo`` fields an engine adds after its decision (as :meth:`SafetyFilter.filter` reports them): every env
 of a batch reports them, in ``BatchInfo.extra``."""
@@ -477,7 +474,6 @@ def _item(item: Any) -> Any:
 
 
 _BATCH_COLUMNS = tuple(f.name for f in dataclasses.fields(BatchInfo))[:-3]
-_BATCH_COLUMN_SET = frozenset(_BATCH_COLUMNS)
 if _BATCH_COLUMNS != tuple(spec.name for spec in FIELDS if spec.layer == DECISION and spec.stacked):
     raise TypeError(f"BatchInfo's columns {_BATCH_COLUMNS} are not FilterInfo's stacked DECISION fields")
 
@@ -535,33 +531,11 @@ def certificate_arrays(info: BatchInfo) -> dict[str, np.ndarray]:
     return info.extra
 
 
-def pack_columns(info: BatchInfo, *groups: tuple[np.ndarray, tuple[str, ...]]) -> None:
-    """Note that some of ``info``'s columns are the rows of a few arrays (groups ``(block, names)``).
-
-    Row k of a group's ``block`` (K, B, ...) is the column of ``names[k]``. An engine that writes its columns into
-    a few arrays says so; :func:`packed_env` then reads env i's entries of a group at once (while every column of
-    the group is still that row: a group with a column set anew later is read column by column).
-
-    Raises:
-        ValueError: a column of ``names`` is not a row of ``block``.
-    """
-    entries = []
-    for block, names in groups:
-        owner = block if block.base is None else block.base
-        rows = tuple(_column_of(info, name) for name in names)
-        if block.shape[0] != len(names) or any(
-                row is None or row.base is not owner or row.shape != block.shape[1:] for row in rows):
-            raise ValueError(f"pack_columns: the columns {names!r} are not the rows of their block")
-        entries.append((block, names, rows))
-    info.__dict__["_packed"] = tuple(entries)
-
-
 def packed_batch(groups: tuple[tuple[np.ndarray, tuple[str, ...]], ...], reference: np.ndarray) -> BatchInfo:
-    """A :class:`BatchInfo` whose every column is a row of one of a few arrays (packed, :func:`pack_columns`).
+    """A :class:`BatchInfo` whose every column is a row of one of a few arrays.
 
     The batch of a compiled engine entry's outputs, built from the blocks at once: ``BatchInfo(**columns)`` with
-    each column the row of its block, then :func:`pack_columns` of the groups without its checks (the rows are the
-    blocks' own here).
+    each column the row of its block (a view).
 
     Args:
         groups: ``(block, names)``: row k of ``block`` (K, B, ...) is the column of ``names[k]``; the names of all
@@ -570,33 +544,12 @@ def packed_batch(groups: tuple[tuple[np.ndarray, tuple[str, ...]], ...], referen
         reference: (B,) bool, the ``reference`` column.
     """
     columns: dict[str, np.ndarray] = {}
-    entries = []
     for block, names in groups:
-        rows = tuple(block)
-        columns.update(zip(names, rows, strict=True))
-        entries.append((block, names, rows))
+        columns.update(zip(names, tuple(block), strict=True))
     decision = {name: columns.pop(name) for name in _BATCH_COLUMNS}
     extra = {name: columns.pop(name) for name in _STACKED_NAMES if name in columns}  # in declaration order
     extra.update(columns)  # any further entry after them
-    info = BatchInfo(**decision, reference=reference, extra=extra)
-    info.__dict__["_packed"] = tuple(entries)
-    return info
-
-
-def packed_env(info: BatchInfo, i: int) -> list[tuple[tuple[str, ...], Any]]:
-    """Env ``i``'s entries of the groups of :func:`pack_columns`, one ``(names, values)`` per group.
-
-    ``values``: a list of Python scalars (a group of scalar columns), else a (K, ...) copy of env i's rows.
-    """
-    out = []
-    columns, extra = info.__dict__, info.extra
-    for block, names, rows in info.__dict__.get("_packed", ()):
-        for name, row in zip(names, rows, strict=True):
-            if (columns[name] if name in _BATCH_COLUMN_SET else extra.get(name)) is not row:
-                break
-        else:
-            out.append((names, _group_values(block, i)))
-    return out
+    return BatchInfo(**decision, reference=reference, extra=extra)
 
 
 def _group_values(block: np.ndarray, i: int) -> Any:
@@ -628,42 +581,23 @@ def _float_order(names: tuple[str, ...]) -> np.ndarray | None:
     return order
 
 
-def packed_record(groups: list[tuple[tuple[str, ...], Any]], rest: dict[str, Any], problem: Any = None) -> FilterInfo:
-    """One step's :class:`FilterInfo` from its packed groups' entries and its other fields.
+def group_record(groups: tuple[tuple[np.ndarray, tuple[str, ...]], ...], i: int) -> FilterInfo:
+    """Env ``i`` of :func:`packed_batch`'s ``groups`` as one step's :class:`FilterInfo`, without the batch's record.
 
-    Args:
-        groups: ``(names, values)`` per packed group (:func:`packed_env`'s, or :func:`group_record`'s).
-        rest: the engine fields no group holds (as they are stored).
-        problem: the record's ``problem``.
-
-    The float per-obstacle fields (:data:`FLOAT_ROWS`) become the rows of one array (:func:`packed_info`): the group
-    that holds them, in its row order, or the rows of ``rest``.
+    The same entries as env ``i`` of ``packed_batch(groups, reference)``, read from the blocks directly; the group
+    that holds the float per-obstacle fields (:data:`FLOAT_ROWS`, in any row order) becomes the record's packed block
+    (:func:`packed_info`), in the order of :data:`FLOAT_ROWS`.
     """
-    fields = rest
+    fields: dict[str, Any] = {}
     block = None
-    for names, values in groups:
+    for source, names in groups:
+        values = _group_values(source, i)
         order = _float_order(names)
         if order is None:
             fields.update(zip(names, values, strict=True))
         else:
             block = values if order is _SAME_ORDER else values[order]
-    if block is None:
-        block = np.array([fields.pop(name) for name in FLOAT_ROWS])
-    return packed_info(block, FLOAT_ROWS, **fields, problem=problem)
-
-
-def group_record(groups: tuple[tuple[np.ndarray, tuple[str, ...]], ...], i: int) -> FilterInfo:
-    """Env ``i`` of :func:`packed_batch`'s ``groups`` as one step's :class:`FilterInfo`, without the batch's record.
-
-    The same record as :func:`safety_filter.engines.env_info` of ``packed_batch(groups, reference)``: the same
-    entries of each group (:func:`packed_record`), read from the blocks directly.
-    """
-    return packed_record([(names, _group_values(block, i)) for block, names in groups], {})
-
-
-def _column_of(info: BatchInfo, name: str) -> np.ndarray | None:
-    """``info``'s column of field ``name`` (None where ``extra`` lacks it)."""
-    return getattr(info, name) if _BY_NAME[name].layer == DECISION else info.extra.get(name)
+    return packed_info(block, FLOAT_ROWS, **fields)
 
 
 def write_env(info: BatchInfo, i: int, finfo: FilterInfo, names: tuple[str, ...]) -> None:

@@ -96,8 +96,7 @@ class Decided:
         problem: env i's last linearised problem, for a single step's ``FilterInfo.problem`` (None: none built).
         build: builds the batch's record, :attr:`info` (on first read).
         env: env i's record as one step's ``FilterInfo``, built from the engine's outputs without the batch's record
-            (the same record as :func:`safety_filter.engines.env_info` of :attr:`info` while nothing was written
-            into it).
+            (the same entries as env i of :attr:`info` while nothing was written into it).
     """
 
     pending: np.ndarray

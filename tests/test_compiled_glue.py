@@ -5,10 +5,9 @@
   bit for bit) and on bad ones (the compiled check refuses, the numpy code raises).
 * :func:`safety_filter.kernels.parse.row_sum` is numpy's pairwise sum, and :func:`safety_filter.kernels.paper.decide`'s
   mean prediction is ``np.einsum``'s, bit for bit.
-* :func:`safety_filter.info.pack_columns`: a batch whose columns are rows of a few arrays reads back as the same
-  step record as one read column by column; a single step's deferred ``FilterInfo.problem``
-  (:func:`safety_filter.info.defer_problem`) is the engine's last problem; an engine's own record of env i
-  (``Decided.env``, without the batch's record) is the batch's env i.
+* an engine's own record of env i (``Decided.env``, read from its outputs without the batch's record) is env i
+  of the batch's record read column by column; a single step's deferred ``FilterInfo.problem``
+  (:func:`safety_filter.info.defer_problem`) is the engine's last problem.
 """
 
 from __future__ import annotations
@@ -20,7 +19,16 @@ import pytest
 
 from safety_filter import SafetyFilter, engines, kernels
 from safety_filter import problem as P
-from safety_filter.info import BatchInfo, FilterInfo, certificate_arrays, empty_batch, packed_env
+from safety_filter.info import (
+    FIELDS,
+    SCALAR,
+    BatchInfo,
+    FilterInfo,
+    certificate_arrays,
+    column,
+    empty_batch,
+    engine_info_fields,
+)
 from safety_filter.synthetic import go_to_goal, random_observation
 
 pytestmark = pytest.mark.skipif(not kernels.NUMBA_AVAILABLE, reason="numba not installed")
@@ -151,29 +159,17 @@ def _with_obstacle_now(data: engines.EngineBatch, now: np.ndarray) -> engines.En
     return engines.EngineBatch(one, data.u_target, data.bias, data.lower, data.upper, data.model)
 
 
-@pytest.mark.parametrize("preset", ["Proposed", "CVaR(Dist) beta=0.01", "CBF(Cone)"])
-def test_a_packed_batch_reads_as_the_batch_read_column_by_column(preset):
-    sf = SafetyFilter(preset)
-    obs = _batch(11)
-    u = np.stack([go_to_goal({k: v[i] for k, v in obs.items()}) for i in range(3)])
-    decided = engines.COMPILED_PAPER.decide(sf, engines.batch_input(sf, obs, u, None))
-    assert packed_env(decided.info, 0)  # the engine packed its columns
-    plain = BatchInfo(**{name: getattr(decided.info, name).copy() for name in BatchInfo.__dataclass_fields__
-                         if name not in ("extra", "phase_time")},
-                      extra={k: v.copy() for k, v in decided.info.extra.items()})
-    assert not packed_env(plain, 0)
-    for i in range(3):
-        a, b = engines.env_info(decided.info, i), engines.env_info(plain, i)
-        assert _fields(a) == _fields(b)
-        assert a.as_dict(0.0).keys() == b.as_dict(0.0).keys()
-    decided.info.h_k = decided.info.h_k.copy()  # a column set anew: its group is read column by column
-    decided.info.h_k[0] = 7.0
-    assert engines.env_info(decided.info, 0).h_k.tolist() == decided.info.h_k[0].tolist()
+def _column_record(info: BatchInfo, i: int) -> FilterInfo:
+    """Env ``i`` of a batch as one step's record, read column by column (the engine fields; no problem)."""
+    shapes = {spec.name: spec.shape for spec in FIELDS if spec.stacked}
+    fields = {name: column(info, name)[i].item() if shapes[name] == SCALAR else column(info, name)[i].copy()
+              for name in engine_info_fields() if name in shapes}
+    return FilterInfo(**fields)
 
 
-@pytest.mark.parametrize("preset", ["Proposed", "CBF(Cone)", "Proposed (sound)"])
+@pytest.mark.parametrize("preset", ["Proposed", "CVaR(Dist) beta=0.01", "CBF(Cone)", "Proposed (sound)"])
 def test_an_engines_own_env_record_is_the_batchs_env(preset):
-    """``Decided.env(i)`` (read from the kernel's outputs, no batch record) is ``env_info`` of the batch's record."""
+    """``Decided.env(i)`` (read from the kernel's outputs, no batch record) is env i of the batch's record."""
     sf = SafetyFilter(preset)
     engine = engines.select(sf.config, compiled=True)
     assert engine.decide is not None
@@ -186,8 +182,9 @@ def test_an_engines_own_env_record_is_the_batchs_env(preset):
     for i in range(4):
         own = read.env(i)
         assert "info" not in vars(read)  # the batch's record was not built
-        assert _fields(own) == _fields(engines.env_info(built.info, i))
-        assert _fields(own) != _fields(engines.env_info(built.info, (i + 1) % 4))  # the record is env i's
+        assert _fields(own) == _fields(_column_record(built.info, i))
+        assert own.as_dict(0.0).keys() == _column_record(built.info, i).as_dict(0.0).keys()
+        assert _fields(own) != _fields(_column_record(built.info, (i + 1) % 4))  # the record is env i's
 
 
 @pytest.mark.parametrize("preset", ["Proposed", "Proposed (sound)"])
@@ -227,4 +224,3 @@ def test_a_single_steps_deferred_problem_is_the_engines_last_problem():
         for name in problem.__dataclass_fields__:
             assert getattr(problem, name).tobytes() == getattr(eager, name).tobytes(), name
     assert info.problem is info.problem
-    assert engines.env_info(engine.decide(sf, data).info, 0).problem is None  # env_info's default: none

@@ -241,11 +241,6 @@ class CutPool:
         inv = -1.0 / norm
         return gx * inv, gy * inv, bc * inv, False
 
-    def cuts(self, levels: np.ndarray, c: np.ndarray, tol_c: np.ndarray) -> tuple[np.ndarray, np.ndarray, bool]:
-        """All half-planes as ``(normals (M, 2), rhs (M,), proves_infeasible)``."""
-        nx, ny, d, proof = self.halfplanes(levels, c, tol_c)
-        return np.stack([nx, ny], axis=1), d, proof
-
 
 def _levels(problem: LinearizedProblem, beta: np.ndarray | float) -> np.ndarray:
     levels = np.asarray(beta, dtype=float)
