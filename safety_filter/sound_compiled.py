@@ -21,7 +21,6 @@ from __future__ import annotations
 import functools
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -47,9 +46,7 @@ def decide(sf: StepFilter, data: EngineBatch) -> Decided:
     """The kernel on every env of ``data``; see the module docstring."""
     t0 = time.perf_counter()
     parsed = data.parsed
-    out = run_kernel(sf, KernelInput(parsed.robot, parsed.obstacles, parsed.in_range, parsed.samples, parsed.weights,
-                                     data.u_target, data.lower, data.upper), want_problem=True,
-                     record=(parsed.u_nominal, data.bias))
+    out = run_kernel(sf, data)
     t1 = time.perf_counter()
     build, env = _records(out, t1 - t0)
     kpaper = kernels.module("paper")
@@ -66,30 +63,6 @@ def decide(sf: StepFilter, data: EngineBatch) -> Decided:
     return Decided(pending, finish, problem, build, env)
 
 
-@dataclass(frozen=True)
-class KernelInput:
-    """The padded arrays of a batch the kernel reads (B envs, R rows, L samples).
-
-    Attributes:
-        robot: (B, 7); obstacles: (B, R, 5); in_range: (B, R) bool.
-        samples: (B, R, L, 2) [m]; weights: (B, R, L), normalised on in-range rows.
-        u_target: (B, 2), the nominal plus the liveness bias; lower, upper: (B, 2) control box.
-        r_safe, scale: (B, R) safe radii [m] and zone scales where already known (a prepared single step's
-            barrier geometry), else None: computed from ``robot`` and ``obstacles``.
-    """
-
-    robot: np.ndarray
-    obstacles: np.ndarray
-    in_range: np.ndarray
-    samples: np.ndarray
-    weights: np.ndarray
-    u_target: np.ndarray
-    lower: np.ndarray
-    upper: np.ndarray
-    r_safe: np.ndarray | None = None
-    scale: np.ndarray | None = None
-
-
 class KernelOutput:
     """What the kernel decided, per env (B,) and per row (B, R), NaN off range and on envs not found.
 
@@ -99,48 +72,34 @@ class KernelOutput:
     Args:
         out_f, out_i: the kernel's float and int outputs, (B, NUM_FLOAT_OUTPUTS) and (B, NUM_INT_OUTPUTS).
         obstacle: the kernel's per-row outputs, (NUM_OBSTACLE_OUTPUTS + 1, B, R) (``kernels.sound.O_*``, then
-            ``kernels.sound_entry.O_R_SAFE``; the per-row fields below are its rows).
-        problem: ``(a, gx, gy, c)`` of the last problem, (B, K R, L) and (B, K R), or None.
+            ``kernels.sound_entry.O_R_SAFE``).
+        problem: ``(a, gx, gy, c)`` of the last problem, (B, K R, L) and (B, K R).
         num_families: K.
-        record: with ``run_kernel(..., record=...)``: the record columns ``(scal, flags, ints, ctl, in_range)`` and
-            the number of envs without obstacles (:func:`safety_filter.kernels.sound_entry.decide`); else None.
+        record: the record columns ``(scal, flags, ints, ctl, in_range)`` and the number of envs without obstacles
+            (:func:`safety_filter.kernels.sound_entry.decide`).
 
     Attributes:
-        found: (B,) the kernel returned a certified solution.
         inconclusive: (B,) a solve reached its iteration limit: the reference step must run.
-        u: (B, 2) u_safe (found envs); beta: (B,) beta_k; u_lin: (B, 2) linearisation point of the last
-            problem (on envs not found: of ``SoundStep.run``'s first attempt).
+        beta: (B,) beta_k; u_lin: (B, 2) linearisation point of the last problem (on envs not found: of
+            ``SoundStep.run``'s first attempt).
         status: (B,) code of :data:`safety_filter.kernels.sound.STATUS_NAMES`.
-        num_solves: (B,); certified: (B,) bool.
-        levels, caps, cvar, h_k, delta, rhs, cvar_true, cvar_dist, margin, r_safe: (B, R).
+        num_solves: (B,); caps: (B, R).
     """
 
     __slots__ = ("out_f", "out_i", "obstacle", "problem", "num_families", "record")
 
     def __init__(self, out_f: np.ndarray, out_i: np.ndarray, obstacle: np.ndarray,
-                 problem: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None, num_families: int,
-                 record: tuple[Any, ...] | None = None) -> None:
+                 problem: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray], num_families: int,
+                 record: tuple[Any, ...]) -> None:
         self.out_f, self.out_i, self.obstacle = out_f, out_i, obstacle
         self.problem, self.num_families, self.record = problem, num_families, record
 
-    found = property(lambda self: self.out_i[:, _ksound().R_FOUND] != 0)
     inconclusive = property(lambda self: self.out_i[:, _ksound().R_INCONCLUSIVE] != 0)
-    u = property(lambda self: self.out_f[:, 0:2])
     beta = property(lambda self: self.out_f[:, 2])
     u_lin = property(lambda self: self.out_f[:, 3:5])
     status = property(lambda self: self.out_i[:, _ksound().R_STATUS])
     num_solves = property(lambda self: self.out_i[:, _ksound().R_SOLVES])
-    certified = property(lambda self: self.out_i[:, _ksound().R_CERTIFIED] != 0)
-    levels = property(lambda self: self.obstacle[_ksound().O_LEVELS])
     caps = property(lambda self: self.obstacle[_ksound().O_CAPS])
-    cvar = property(lambda self: self.obstacle[_ksound().O_CVAR])
-    h_k = property(lambda self: self.obstacle[_ksound().O_H_K])
-    delta = property(lambda self: self.obstacle[_ksound().O_DELTA])
-    rhs = property(lambda self: self.obstacle[_ksound().O_RHS])
-    cvar_true = property(lambda self: self.obstacle[_ksound().O_CVAR_TRUE])
-    cvar_dist = property(lambda self: self.obstacle[_ksound().O_CVAR_DIST])
-    margin = property(lambda self: self.obstacle[_ksound().O_MARGIN])
-    r_safe = property(lambda self: self.obstacle[kernels.module("sound_entry").O_R_SAFE])
 
 
 def _ksound() -> Any:
@@ -209,58 +168,48 @@ def _params(config: FilterConfig, dt: float) -> tuple[np.ndarray, np.ndarray]:
     return fparams, iparams
 
 
-def run_kernel(sf: StepFilter, data: KernelInput, want_problem: bool = False,
-               record: tuple[np.ndarray, np.ndarray] | None = None) -> KernelOutput:
+def run_kernel(sf: StepFilter, data: EngineBatch) -> KernelOutput:
     """Run :func:`safety_filter.kernels.sound.step` on ``data`` for ``sf``'s config and dynamics.
 
     Through :func:`safety_filter.kernels.sound_entry.decide`, which also writes the batch's record columns
-    (``KernelOutput.record``) from ``record`` = ``(u_nominal, bias)``, the clipped nominal and the liveness bias,
-    (B, 2) each (None: zeros, the record not read).
+    (``KernelOutput.record``, with the clipped nominal and the liveness bias).
     """
     kentry = kernels.module("sound_entry")
     ksound = kernels.module("sound")
     kpaper = kernels.module("paper")
     cfg = sf.config
-    robot, obs = data.robot, data.obstacles
-    b, rows = data.in_range.shape
-    L = data.weights.shape[2]
+    parsed = data.parsed
+    robot, obs = parsed.robot, parsed.obstacles
+    b, rows = parsed.in_range.shape
+    L = parsed.weights.shape[2]
     fams, fparams, iparams, pparams, modes = _settings(cfg, float(sf.dynamics.dt))
     scale = _NONE
-    if data.scale is not None or modes[kentry.M_SCALE] == kpaper.SCALE_GIVEN:
-        scale = data.scale
-        if scale is None:
-            scale = barriers.zone_scale(obs[..., 2:4], cfg.zone_variant, cfg.v_est)
-        modes = modes.copy()
-        modes[kentry.M_SCALE] = kpaper.SCALE_GIVEN
-    if data.r_safe is not None:
-        modes = modes.copy()
-        modes[kentry.M_R_SAFE] = 1
+    if modes[kentry.M_SCALE] == kpaper.SCALE_GIVEN:
+        scale = barriers.zone_scale(obs[..., 2:4], cfg.zone_variant, cfg.v_est)
     maps = sf.dynamics.next_maps(robot[:, 0:2], robot[:, 2:4])
     k = fams.shape[0]
     out_f = np.full((b, ksound.NUM_FLOAT_OUTPUTS), np.nan)
     out_i = np.zeros((b, ksound.NUM_INT_OUTPUTS), dtype=np.intp)
     out_o = np.full((ksound.NUM_OBSTACLE_OUTPUTS + 1, b, rows), np.nan)
-    shape = (b, k * rows, L) if want_problem else (1, 1, 1)
+    shape = (b, k * rows, L)
     prob = (np.empty(shape), np.empty(shape), np.empty(shape), np.empty(shape[:2]))
     scal, flags = np.empty((4, b)), np.empty((6, b), dtype=bool)
     ints, ctl, in_range = np.empty((5, b), dtype=np.int64), np.empty((3, b, 2)), np.empty((b, rows), dtype=bool)
-    u_nominal, bias = record if record is not None else (np.zeros((b, 2)), np.zeros((b, 2)))
     c64 = kernels.kernel_array
     none = kentry.decide(
-        c64(robot, dtype=float), c64(obs, dtype=float), c64(data.in_range, dtype=bool), c64(data.samples, dtype=float),
-        c64(data.weights, dtype=float), _NONE if data.r_safe is None else c64(data.r_safe, dtype=float),
-        c64(scale, dtype=float), c64(per_env(maps.p0, b), dtype=float), c64(per_env(maps.v0, b), dtype=float),
+        c64(robot, dtype=float), c64(obs, dtype=float), c64(parsed.in_range, dtype=bool),
+        c64(parsed.samples, dtype=float), c64(parsed.weights, dtype=float), _NONE, c64(scale, dtype=float),
+        c64(per_env(maps.p0, b), dtype=float), c64(per_env(maps.v0, b), dtype=float),
         c64(maps.Bp, dtype=float), c64(maps.Bv, dtype=float), c64(data.lower, dtype=float),
-        c64(data.upper, dtype=float), c64(data.u_target, dtype=float), c64(u_nominal, dtype=float),
-        c64(bias, dtype=float), fams, fparams, iparams, pparams, modes, out_f, out_i, out_o, *prob, want_problem,
+        c64(data.upper, dtype=float), c64(data.u_target, dtype=float), c64(parsed.u_nominal, dtype=float),
+        c64(data.bias, dtype=float), fams, fparams, iparams, pparams, modes, out_f, out_i, out_o, *prob, True,
         scal, flags, ints, ctl, in_range,
     )
-    return KernelOutput(out_f, out_i, out_o, prob if want_problem else None, k,
-                        (scal, flags, ints, ctl, in_range, none) if record is not None else None)
+    return KernelOutput(out_f, out_i, out_o, prob, k, (scal, flags, ints, ctl, in_range, none))
 
 
 _NONE = np.zeros((1, 1))
-"""The kernel's ``r_safe`` / ``scale`` argument where it computes them (never read)."""
+"""The kernel's ``r_safe`` argument (it computes the safe radii) and ``scale`` where it knows the scales."""
 
 
 def env_problem(data: EngineBatch, out: KernelOutput, env: int) -> LinearizedProblem:
@@ -316,8 +265,8 @@ def not_found(sf: StepFilter, model: StepModel, out: KernelOutput, env: int,
 def _records(out: KernelOutput, decide_time: float) -> tuple[Callable[[], BatchInfo], Callable[[int], FilterInfo]]:
     """The batch's and env i's records of the envs the kernel finished and of the envs without obstacles in range.
 
-    Their columns are views of the kernel's outputs (``out.record``, ``out.obstacle``; :func:`run_kernel` with
-    ``record``): :func:`safety_filter.batch.kernel_record`.
+    Their columns are views of the kernel's outputs (``out.record``, ``out.obstacle``):
+    :func:`safety_filter.batch.kernel_record`.
     """
     kentry = kernels.module("sound_entry")
     kpaper = kernels.module("paper")
