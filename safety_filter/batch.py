@@ -25,6 +25,7 @@ import numpy as np
 from . import barriers, kernels
 from .config import FilterConfig
 from .info import STATUS_DTYPE, BatchInfo, FilterInfo, group_record, packed_batch
+from .risk_policy import derives_beta_bar
 from .step_model import Decided, EngineBatch, StepFilter, StepModel, per_env
 
 __all__ = ["STATUS", "accepts", "decide"]
@@ -148,12 +149,8 @@ def _settings(cfg: FilterConfig, policy: Any, fixed: bool, dt: float) -> tuple[n
     if cached is not None and cached[0] is cfg:
         return cached[1]
     kind = _search_kind(cfg, fixed)
-    derive = policy.adaptive and barriers.is_zone(cfg.barrier) and cfg.derive_beta_bar
+    derive = derives_beta_bar(cfg)
     kpaper = kernels.module("paper")
-    if not barriers.is_zone(cfg.barrier):
-        scale = kpaper.SCALE_ZERO
-    else:
-        scale = kpaper.SCALE_ONE if cfg.zone_variant == "relative" else kpaper.SCALE_GIVEN  # barriers.zone_scale
     if cfg.h_k_obstacle == "current":
         now = kpaper.NOW_CURRENT
     else:  # SafetyFilter._h_k_obstacle
@@ -161,7 +158,7 @@ def _settings(cfg: FilterConfig, policy: Any, fixed: bool, dt: float) -> tuple[n
     factor = barriers.radius_factor(cfg.barrier, cfg.distance_inflation)  # as SafetyFilter._barrier_model
     value = (_float_params(cfg), _int_params(cfg, kind, derive),
              np.array([cfg.margin, policy.default_beta, dt, factor], dtype=float),
-             np.array([scale, now], dtype=np.intp))
+             np.array([scale_mode(cfg), now], dtype=np.intp))
     if len(_SETTINGS_CACHE) > 256:
         _SETTINGS_CACHE.clear()
     _SETTINGS_CACHE[key] = (cfg, value)
@@ -169,6 +166,14 @@ def _settings(cfg: FilterConfig, policy: Any, fixed: bool, dt: float) -> tuple[n
 
 
 _SETTINGS_CACHE: dict[tuple[int, bool, float], tuple[FilterConfig, tuple[np.ndarray, ...]]] = {}
+
+
+def scale_mode(cfg: FilterConfig) -> int:
+    """The compiled entries' zone-scale mode of ``cfg`` (``kernels.paper.SCALE_*``, as ``barriers.zone_scale``)."""
+    kpaper = kernels.module("paper")
+    if not barriers.is_zone(cfg.barrier):
+        return kpaper.SCALE_ZERO
+    return kpaper.SCALE_ONE if cfg.zone_variant == "relative" else kpaper.SCALE_GIVEN
 
 
 def _search_kind(cfg: FilterConfig, fixed: bool) -> int:

@@ -27,7 +27,7 @@ from . import risk
 from .certify import distance_cvar
 from .config import HOLD
 from .dynamics import LinearDynamics
-from .problem import BarrierModel, Scene
+from .problem import BarrierModel, Scene, control_grid
 
 
 @dataclass(frozen=True)
@@ -49,9 +49,8 @@ def candidates(dynamics: LinearDynamics, velocity: np.ndarray, box: tuple[np.nda
                u_nominal: np.ndarray, grid: int) -> np.ndarray:
     """Grid over the box, maximal braking and the clipped nominal, shape (grid^2 + 2, 2)."""
     lo, hi = box
-    gx, gy = np.meshgrid(np.linspace(lo[0], hi[0], grid), np.linspace(lo[1], hi[1], grid))
     extra = np.stack([np.clip(dynamics.brake(velocity), lo, hi), np.clip(u_nominal, lo, hi)])
-    return np.concatenate([np.stack([gx.ravel(), gy.ravel()], axis=1), extra])
+    return np.concatenate([control_grid(lo, hi, grid), extra])
 
 
 def min_risk(

@@ -86,8 +86,8 @@ from .errors import InfeasibleError
 from .info import PER_OBSTACLE_INFO, BatchInfo, FilterInfo, empty_step_info
 from .liveness import LivenessMonitor
 from .nonlinear import NonlinearSolver, TrueConstraint
-from .problem import BarrierModel, LinearizedProblem, Scene, build_step, linearize, nominal_array
-from .risk_policy import RiskPolicy, risk_policy
+from .problem import BarrierModel, LinearizedProblem, Scene, build_step, control_grid, linearize, nominal_array
+from .risk_policy import RiskPolicy, beta_bar_caps, derives_beta_bar, risk_policy
 from .solvers import CutPool, SolveResult, exact, get_backend
 from .solvers import solve as solve_problem
 from .sound import SoundStep
@@ -321,9 +321,7 @@ class SafetyFilter:
 
         The margin is ``min_i CVaR_{levels_i}(h_i(u)) - c_i``; at most ``linearization_restarts`` controls.
         """
-        k = self.config.restart_grid
-        gx, gy = np.meshgrid(np.linspace(lo[0], hi[0], k), np.linspace(lo[1], hi[1], k))
-        grid = np.stack([gx.ravel(), gy.ravel()], axis=1)
+        grid = control_grid(lo, hi, self.config.restart_grid)
         margins = np.array([np.min(risk.cvar(model.next(scene, maps, u, samples)[0], weights, levels) - c)
                             for u in grid])
         order = np.argsort(-margins)[: self.config.linearization_restarts]
@@ -391,13 +389,7 @@ class SafetyFilter:
         self, scene: Scene, model: BarrierModel, u_nom: np.ndarray, u0: np.ndarray, lo: np.ndarray, hi: np.ndarray
     ) -> StepOutcome:
         """The sound formulation (:mod:`safety_filter.sound`)."""
-        out = SoundStep(self.config, self.dynamics, scene, model, u_nom, (lo, hi), self.solve).run(u0)
-        return StepOutcome(
-            u=out.u, feasible=out.feasible, status=out.status, beta_k=out.beta_k, levels=out.levels,
-            row_levels=SoundStep.stacked_levels(out.families), bb=out.bb, families=out.families,
-            problem=out.problem, pool=None, num_solves=out.num_solves, h_k=out.h_k, delta_k=out.delta_k,
-            samples=scene.samples, weights=scene.weights, cvar_lin=None,
-        )
+        return SoundStep(self.config, self.dynamics, scene, model, u_nom, (lo, hi), self.solve).run(u0)
 
     # ------------------------------------------------------------------ main
     def filter(self, observation: dict[str, Any], u_nominal: np.ndarray) -> tuple[np.ndarray, FilterInfo]:
@@ -632,7 +624,7 @@ class _PaperSearch:
         self.maps = sf.dynamics.next_maps(scene.position, scene.velocity)
         self.samples, self.weights = sf._risk_samples(scene)
         self.policy = sf.risk_policy
-        self.derive = self.policy.adaptive and barriers.is_zone(cfg.barrier) and cfg.derive_beta_bar
+        self.derive = derives_beta_bar(cfg)
         self.num_solves = 0
         self.nonlinear: NonlinearSolver | None = None
         self.fixed_levels: np.ndarray | None = None
@@ -644,12 +636,7 @@ class _PaperSearch:
                           (self.lo, self.hi), u_lin, self.obst_k)
         bb = np.full(n, cfg.beta_u)
         if self.derive:
-            bb, _ = risk.beta_bar(
-                step.h_dist_next, step.delta_next, step.delta_k, self.weights, self.model.r_safe, cfg.beta_u,
-                cfg.gamma, cfg.beta_max, cfg.delta_tail,
-            )
-            if cfg.beta_bar_scope == "shared":
-                bb = np.full(n, np.max(bb))
+            bb = beta_bar_caps(cfg, step.h_dist_next, step.delta_next, step.delta_k, self.weights, self.model.r_safe)
         return step.problem, step.h_k, step.delta_k, bb
 
     def solve(self, problem: LinearizedProblem, levels: np.ndarray, pool: CutPool) -> SolveResult:

@@ -33,7 +33,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import barriers, risk
-from .problem import BarrierModel, LinearizedProblem, Scene, linearize
+from .problem import BarrierModel, LinearizedProblem, Scene, control_grid, linearize
 from .solvers import CutPool, SolveResult
 
 HALVINGS = 4
@@ -73,9 +73,7 @@ class TrueConstraint:
     @functools.cached_property
     def points(self) -> np.ndarray:
         """The lattice controls, shape (G, 2), G = grid^2."""
-        gx, gy = np.meshgrid(np.linspace(self.lower[0], self.upper[0], self.grid),
-                             np.linspace(self.lower[1], self.upper[1], self.grid))
-        return np.stack([gx.ravel(), gy.ravel()], axis=1)
+        return control_grid(self.lower, self.upper, self.grid)
 
     @functools.cached_property
     def _lattice(self) -> tuple[np.ndarray, np.ndarray]:

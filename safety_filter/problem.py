@@ -445,6 +445,12 @@ class BarrierModel:
         )
 
 
+def control_grid(lower: np.ndarray, upper: np.ndarray, k: int) -> np.ndarray:
+    """A ``k`` x ``k`` grid of controls over the box ``[lower, upper]`` ((2,) each), shape (k^2, 2), u_0 fastest."""
+    gx, gy = np.meshgrid(np.linspace(lower[0], upper[0], k), np.linspace(lower[1], upper[1], k))
+    return np.stack([gx.ravel(), gy.ravel()], axis=1)
+
+
 def linearize(
     model: BarrierModel,
     scene: Scene,

@@ -28,6 +28,8 @@ from typing import ClassVar
 
 import numpy as np
 
+from . import risk
+from .barriers import is_zone
 from .config import FilterConfig
 
 
@@ -144,3 +146,25 @@ def risk_policy(config: FilterConfig) -> RiskPolicy:
     if cls is FixedRisk:
         return FixedRisk(beta_u=float(config.beta_u), beta=float(config.beta))
     return cls(beta_u=float(config.beta_u))
+
+
+def derives_beta_bar(config: FilterConfig) -> bool:
+    """Whether a step derives the caps ``beta_bar_u,i`` (eq. cvar_relation; else every cap is ``beta_u``).
+
+    An adaptive policy, a zone barrier and ``derive_beta_bar``.
+    """
+    return POLICIES[config.risk].adaptive and is_zone(config.barrier) and config.derive_beta_bar
+
+
+def beta_bar_caps(config: FilterConfig, h_dist_next: np.ndarray, delta_next: np.ndarray, delta_k: np.ndarray,
+                  weights: np.ndarray, r_safe: np.ndarray) -> np.ndarray:
+    """The caps ``beta_bar_u,i`` (N,) of ``config``: :func:`safety_filter.risk.beta_bar`, shared as their maximum.
+
+    From the samples' ``h^D_{k+1}`` and ``Delta_{k+1}`` (N, L), ``Delta_k`` (N,), the weights (N, L) and the safe
+    radii (N,) [m]; with ``beta_bar_scope="shared"`` every obstacle gets the largest cap.
+    """
+    bb, _ = risk.beta_bar(h_dist_next, delta_next, delta_k, weights, r_safe, config.beta_u, config.gamma,
+                          config.beta_max, config.delta_tail)
+    if config.beta_bar_scope == "shared":
+        bb = np.full(bb.shape, np.max(bb))
+    return bb

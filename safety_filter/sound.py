@@ -56,7 +56,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from . import adaptive, barriers, risk
+from . import adaptive, barriers
 from .certify import (
     ConstraintFamily,
     certify,
@@ -68,9 +68,10 @@ from .certify import (
 )
 from .config import FilterConfig
 from .dynamics import LinearDynamics
-from .problem import BarrierModel, LinearizedProblem, Scene
-from .risk_policy import risk_policy
+from .problem import BarrierModel, LinearizedProblem, Scene, control_grid
+from .risk_policy import beta_bar_caps, derives_beta_bar
 from .solvers import CutPool, SolveResult
+from .step_model import StepOutcome
 
 Solver = Callable[[LinearizedProblem, np.ndarray, CutPool | None], SolveResult]
 
@@ -114,37 +115,6 @@ class Attempt:
     bb: np.ndarray
     problem: LinearizedProblem
     status: str
-
-
-@dataclass(frozen=True)
-class SoundOutcome:
-    """Result of :func:`sound_step` (N in-range obstacles).
-
-    Attributes:
-        u: the control, shape (2,) (the solution, or None when nothing was feasible and certified).
-        feasible: a control satisfying every family on the true barriers was found.
-        status: solver status, "uncertified" when the zone family failed its true check after refinement.
-        beta_k: selected (or largest tried) risk level.
-        levels: declared per-obstacle level ``min(beta_k, bb_i)``, shape (N,).
-        bb: ``beta_bar_u`` per obstacle at the last linearisation point, shape (N,).
-        families: the constraints at the returned levels (the barrier family first).
-        problem: the last stacked linearised problem.
-        num_solves: backend calls.
-        h_k: the barrier family at step k, shape (N,).
-        delta_k: Delta_k of the barrier family (zeros for non-zone barriers), shape (N,).
-    """
-
-    u: np.ndarray | None
-    feasible: bool
-    status: str
-    beta_k: float
-    levels: np.ndarray
-    bb: np.ndarray
-    families: tuple[ConstraintFamily, ...]
-    problem: LinearizedProblem
-    num_solves: int
-    h_k: np.ndarray
-    delta_k: np.ndarray
 
 
 def _linear_family(
@@ -229,7 +199,7 @@ class SoundStep:
         if config.contact_floor:
             specs.append(FamilySpec("contact", "distance", 0.0, mode, np.zeros(n), "floor"))
         self.specs = tuple(specs)
-        self.derive = risk_policy(config).adaptive and barriers.is_zone(config.barrier) and config.derive_beta_bar
+        self.derive = derives_beta_bar(config)
 
     def _second_order_specs(self, hd_now: np.ndarray) -> list[FamilySpec]:
         """Second-order barrier (and guarantee) families: ``psi`` at step k as right-hand side.
@@ -300,10 +270,7 @@ class SoundStep:
             a_rows.append(h - grad[..., 0] * u_lin[0] - grad[..., 1] * u_lin[1])
             g_rows.append(grad)
             if s.name == "barrier" and self.derive and with_bb:
-                bb, _ = risk.beta_bar(hd, delta, self.delta_k, self.weights, self.model.r_safe,
-                                      self.cfg.beta_u, self.cfg.gamma, self.cfg.beta_max, self.cfg.delta_tail)
-                if self.cfg.beta_bar_scope == "shared":
-                    bb = np.full_like(bb, np.max(bb))
+                bb = beta_bar_caps(self.cfg, hd, delta, self.delta_k, self.weights, self.model.r_safe)
         k = len(self.specs)
         problem = LinearizedProblem(
             u_nominal=np.asarray(self.u_nom, dtype=float), lower=self.lo, upper=self.hi,
@@ -403,9 +370,7 @@ class SoundStep:
         ``CVaR - rhs - tol`` at the most relaxed levels, and that level: shapes (G, 2), (G,),
         scalar.
         """
-        k = self.cfg.restart_grid
-        gx, gy = np.meshgrid(np.linspace(self.lo[0], self.hi[0], k), np.linspace(self.lo[1], self.hi[1], k))
-        grid = np.stack([gx.ravel(), gy.ravel()], axis=1)
+        grid = control_grid(self.lo, self.hi, self.cfg.restart_grid)
         beta_hi = self.cfg.beta if self.cfg.risk == "fixed" else float(np.max(bb))
         fams = self.families(beta_hi, bb)
         margin = np.full(grid.shape[0], np.inf)
@@ -417,7 +382,7 @@ class SoundStep:
         margin = np.minimum(margin, np.min(contact + self.cfg.certify_tol, axis=1))
         return grid, margin, beta_hi
 
-    def run(self, u0: np.ndarray) -> SoundOutcome:
+    def run(self, u0: np.ndarray) -> StepOutcome:
         """Search about ``u0``, then about the restart points; the first certified solution wins.
 
         If no linearisation yields a certified solution, the grid control closest to the nominal
@@ -440,10 +405,19 @@ class SoundStep:
                 pick = grid[good[np.argmin(np.sum((grid[good] - target) ** 2, axis=1))]]
                 if self._certified(pick, beta_hi, att.bb):
                     att = Attempt(pick, beta_hi, att.bb, att.problem, "grid")
-        beta, bb, problem, u = att.beta, att.bb, att.problem, att.u
-        ok, status = u is not None, att.status
+        return self.outcome(att.u, att.status, att.beta, att.bb, att.problem, self.num_solves)
+
+    def outcome(self, u: np.ndarray | None, status: str, beta: float, bb: np.ndarray, problem: LinearizedProblem,
+                num_solves: int) -> StepOutcome:
+        """The step's :class:`~safety_filter.step_model.StepOutcome` at level ``beta`` and caps ``bb`` (N,).
+
+        ``u``: the control (None: nothing feasible and certified); the families at those levels; ``problem``: the
+        last stacked problem.
+        """
         fams = self.families(beta, bb)
-        return SoundOutcome(
-            u=u, feasible=ok, status=status, beta_k=float(beta), levels=fams[0].levels.copy(), bb=bb,
-            families=fams, problem=problem, num_solves=self.num_solves, h_k=self.h_k, delta_k=self.delta_k,
+        return StepOutcome(
+            u=u, feasible=u is not None, status=status, beta_k=float(beta), levels=fams[0].levels.copy(),
+            row_levels=self.stacked_levels(fams), bb=bb, families=fams, problem=problem, pool=None,
+            num_solves=num_solves, h_k=self.h_k, delta_k=self.delta_k, samples=self.scene.samples,
+            weights=self.scene.weights, cvar_lin=None,
         )

@@ -26,13 +26,13 @@ from typing import Any
 import numpy as np
 
 from . import barriers, kernels
-from .batch import kernel_record
+from .batch import kernel_record, scale_mode
 from .config import FilterConfig
 from .info import STATUS_DTYPE, BatchInfo, FilterInfo
 from .problem import LinearizedProblem
-from .risk_policy import risk_policy
+from .risk_policy import derives_beta_bar, risk_policy
 from .sound import SoundStep
-from .step_model import Decided, EngineBatch, StepFilter, StepModel, StepOutcome, per_env
+from .step_model import Decided, EngineBatch, StepFilter, StepModel, per_env
 
 
 def accepts(config: FilterConfig) -> bool:
@@ -128,13 +128,8 @@ def _settings(config: FilterConfig, dt: float) -> tuple[np.ndarray, ...]:
     if cached is not None and cached[0] is config and cached[1] == dt:
         return cached[2]
     fparams, iparams = _params(config, dt)
-    kpaper = kernels.module("paper")
-    if not barriers.is_zone(config.barrier):
-        scale = kpaper.SCALE_ZERO
-    else:
-        scale = kpaper.SCALE_ONE if config.zone_variant == "relative" else kpaper.SCALE_GIVEN  # barriers.zone_scale
     pparams = np.array([config.margin, risk_policy(config).default_beta], dtype=float)
-    value = (_families(config), fparams, iparams, pparams, np.array([scale, 0], dtype=np.intp))
+    value = (_families(config), fparams, iparams, pparams, np.array([scale_mode(config), 0], dtype=np.intp))
     if len(_SETTINGS_CACHE) > 256:
         _SETTINGS_CACHE.clear()
     _SETTINGS_CACHE[id(config)] = (config, dt, value)
@@ -154,7 +149,7 @@ def _params(config: FilterConfig, dt: float) -> tuple[np.ndarray, np.ndarray]:
     from .kernels import sound as ksound
 
     fixed = config.risk == "fixed"
-    derive = risk_policy(config).adaptive and barriers.is_zone(config.barrier) and config.derive_beta_bar
+    derive = derives_beta_bar(config)
     fparams = np.array([config.kappa, config.gamma, config.tol, config.beta_u, config.beta_max, config.bisection_tol,
                         config.certify_tol, config.lookahead, config.beta,
                         dt if config.second_order else 0.0, 1.0 - config.gamma if config.second_order else 0.0,
@@ -248,16 +243,10 @@ def not_found(sf: StepFilter, model: StepModel, out: KernelOutput, env: int,
     scene = model.scene
     sound = SoundStep(sf.config, sf.dynamics, scene, model.barrier, model.u_target, (model.lower, model.upper),
                       sf.solve)
-    beta = float(out.beta[env])
-    families = sound.families(beta, bb)
     problem = _env_problem(out, env, model.u_target, model.lower, model.upper, scene.weights,
                            np.concatenate([spec.rhs for spec in sound.specs]))
-    step = StepOutcome(
-        u=None, feasible=False, status=ksound.STATUS_NAMES[int(out.status[env])], beta_k=beta,
-        levels=families[0].levels.copy(), row_levels=SoundStep.stacked_levels(families), bb=bb, families=families,
-        problem=problem, pool=None, num_solves=int(out.num_solves[env]), h_k=sound.h_k, delta_k=sound.delta_k,
-        samples=scene.samples, weights=scene.weights, cvar_lin=None,
-    )
+    step = sound.outcome(None, ksound.STATUS_NAMES[int(out.status[env])], float(out.beta[env]), bb, problem,
+                         int(out.num_solves[env]))
     done = sf.execute(model, step)
     return done.u, sf.step_info(model, step, done)
 
