@@ -239,11 +239,13 @@ def _shape_note(value: Any) -> str:
     return f" of shape {shape}" if shape is not None else ""
 
 
-def _checked_arrays(observation: Mapping[str, Any]) -> tuple[np.ndarray, ...]:
+def _checked_arrays(observation: Mapping[str, Any], batched: bool = False) -> tuple[np.ndarray, ...]:
     """The filter's keys (:data:`OBS_KEYS` order) as float64 arrays, checked key by key.
 
+    ``batched``: a batch's keys (leading axis B; the messages name the env, the caller checks the shapes).
+
     Raises:
-        ValueError: a missing key, or a value :func:`observation_array` refuses, or a shape
+        ValueError: a missing key, or a value :func:`observation_array` refuses, or (one step) a shape
             :func:`_check_shapes` refuses (the message names the key).
     """
     arrays = []
@@ -252,8 +254,9 @@ def _checked_arrays(observation: Mapping[str, Any]) -> tuple[np.ndarray, ...]:
             value = observation[key]
         except KeyError:
             raise ValueError(f"observation is missing key {key!r}; required keys: {list(OBS_KEYS)}") from None
-        arrays.append(observation_array(key, value))
-    _check_shapes(*arrays)
+        arrays.append(observation_array(key, value, batched=batched))
+    if not batched:
+        _check_shapes(*arrays)
     return tuple(arrays)
 
 
@@ -586,11 +589,8 @@ def parse_batch(observations: dict[str, Any], u_nominal: np.ndarray, max_obstacl
         parsed = _compiled_parse(observations, u_nominal, max_obstacles, nominal_bound, check)
         if parsed is not None:
             return parsed
-    fast = _one_buffer(observations)  # None: _checked_batch_arrays raises naming the key
-    if fast is None:
-        robot, obs, mask, samples, weights = _checked_batch_arrays(observations)
-    else:
-        robot, obs, mask, samples, weights = fast
+    fast = _one_buffer(observations)  # None: _checked_arrays raises naming the key
+    robot, obs, mask, samples, weights = fast if fast is not None else _checked_arrays(observations, batched=True)
     if robot.ndim != 2 or robot.shape[1] != 7:
         raise ValueError(f"observation['robot'] has shape {robot.shape}; expected (B, 7)")
     b = robot.shape[0]
@@ -655,15 +655,3 @@ def _compiled_parse(observations: dict[str, Any], u_nominal: Any, max_obstacles:
     code = check(flat, robot, obs, mask, weights, u, MAX_MAGNITUDE, bound,
                  -1 if max_obstacles is None else int(max_obstacles), in_range, w, u)
     return ParsedBatch(robot, obs, in_range, samples, w, u) if code == 0 else None
-
-
-def _checked_batch_arrays(observations: dict[str, Any]) -> tuple[np.ndarray, ...]:
-    """The batch's keys (:data:`OBS_KEYS` order) as float64 arrays, checked key by key (messages name the env)."""
-    arrays = []
-    for key in OBS_KEYS:
-        try:
-            value = observations[key]
-        except KeyError:
-            raise ValueError(f"observation is missing key {key!r}; required keys: {list(OBS_KEYS)}") from None
-        arrays.append(observation_array(key, value, batched=True))
-    return tuple(arrays)
