@@ -361,13 +361,8 @@ def layer_fields(*layers: str) -> tuple[str, ...]:
     return tuple(spec.name for spec in FIELDS if spec.layer in layers)
 
 
-def obstacle_fill(rows: int) -> dict[str, np.ndarray]:
-    """The engines' per-obstacle fields of a step with nothing in range: each (rows,) at its fill value."""
-    return {spec.name: spec.column(1, rows)[0] for spec in FIELDS if spec.shape == OBSTACLE and spec.layer != ABOVE}
-
-
 def empty_step_info(rows: int, **fields: Any) -> FilterInfo:
-    """The :class:`FilterInfo` of a step with nothing in range: ``fields``, and :func:`obstacle_fill`'s arrays.
+    """The :class:`FilterInfo` of a step with nothing in range: ``fields``, each engine per-obstacle field at its fill.
 
     The float ones are the rows of one block (:func:`packed_info`), the others (``in_range``) arrays of their own.
     """

@@ -141,19 +141,6 @@ class Scene:
         out[self.index] = values
         return out
 
-    def rows_stacked(self, values: np.ndarray) -> np.ndarray:
-        """K per-obstacle arrays ``values`` (K, N) as (K, num_rows), NaN where not used: :meth:`rows` of each row.
-
-        One scatter for the K arrays; ``values`` itself where every observation row is used (it is then returned
-        as given, not copied).
-        """
-        if self.index.shape[0] == self.num_rows:  # the index of every row, in order
-            return values
-        out = np.empty((values.shape[0], self.num_rows))
-        out.fill(np.nan)
-        out[:, self.index] = values
-        return out
-
     def as_batch(self) -> tuple[np.ndarray, np.ndarray]:
         """The in-range obstacles as a batch of one in the compiled kernels' layout.
 

@@ -2,8 +2,7 @@
 
 The observation is validated in one buffer (:func:`safety_filter.problem._fast_arrays`) with the key-by-key checks
 (:func:`safety_filter.problem._checked_arrays`, :func:`safety_filter.problem.check_values`) behind it for the
-messages; the engines pack the per-obstacle fields from one array (:meth:`Scene.rows_stacked`); the wrapper's
-report fills NaN in one copy (:meth:`FilterInfo.as_dict` with ``fill_value``).
+messages; the wrapper's report fills NaN in one copy (:meth:`FilterInfo.as_dict` with ``fill_value``).
 """
 
 from __future__ import annotations
@@ -130,16 +129,6 @@ def test_masked_rows_may_hold_anything_the_checks_allow():
     assert scene.num_obstacles == int((~masked).sum())
 
 
-@pytest.mark.parametrize("in_range", [0, 2, 6])
-def test_rows_stacked_is_rows_of_each(in_range):
-    scene = P.Scene.from_observation(_obs(5, in_range))
-    values = np.random.default_rng(0).normal(size=(4, scene.num_obstacles))
-    stacked = scene.rows_stacked(values)
-    assert stacked.shape == (4, scene.num_rows)
-    for row, v in zip(stacked, values, strict=True):
-        np.testing.assert_array_equal(row, scene.rows(v))
-
-
 @pytest.mark.parametrize("preset", ["Proposed", "Proposed (backup)"])
 @pytest.mark.parametrize("fill", [0.0, -1.5])
 def test_the_filled_report_equals_the_report_filled_key_by_key(preset, fill):
@@ -204,11 +193,13 @@ def test_packed_info_refuses_a_block_that_does_not_fit():
 
 @pytest.mark.parametrize("rows", [0, 4])
 def test_the_empty_step_info_is_the_declared_fill(rows):
-    from safety_filter.info import empty_step_info, obstacle_fill
+    from safety_filter.info import ABOVE, FIELDS, OBSTACLE, empty_step_info
 
     fields = dict(beta_k=0.5, beta_bar_u=0.5, feasible=True, intervened=False, u_nominal=np.ones(2), u_safe=np.ones(2),
                   status="no_obstacles", num_solves=0, solve_time=0.0, num_in_range=0, certified=True)
-    packed, plain = empty_step_info(rows, **fields), FilterInfo(**fields, **obstacle_fill(rows))
+    fill = {spec.name: np.full(rows, spec.fill, dtype=spec.dtype) for spec in FIELDS
+            if spec.shape == OBSTACLE and spec.layer != ABOVE}  # the declared fill of each engine per-obstacle field
+    packed, plain = empty_step_info(rows, **fields), FilterInfo(**fields, **fill)
     for name in FilterInfo.__dataclass_fields__:
         a, b = getattr(packed, name), getattr(plain, name)
         assert type(a) is type(b) and getattr(a, "dtype", None) == getattr(b, "dtype", None)
