@@ -28,10 +28,7 @@ from .info import STATUS_DTYPE, BatchInfo, FilterInfo, group_record, packed_batc
 from .risk_policy import derives_beta_bar
 from .step_model import Decided, EngineBatch, StepFilter, StepModel, per_env
 
-__all__ = ["STATUS", "accepts", "decide"]
-
-STATUS = ("solved", "infeasible", "max_iterations", "no_obstacles")
-"""Statuses the compiled path can report (the reference path may report others)."""
+__all__ = ["accepts", "decide", "kernel_record", "scale_mode"]
 
 
 def accepts(config: FilterConfig) -> bool:
