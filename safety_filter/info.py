@@ -473,25 +473,23 @@ if _BATCH_COLUMNS != tuple(spec.name for spec in FIELDS if spec.layer == DECISIO
     raise TypeError(f"BatchInfo's columns {_BATCH_COLUMNS} are not FilterInfo's stacked DECISION fields")
 
 
-def empty_batch(b: int, rows: int, certificate: bool = False) -> BatchInfo:
+def empty_batch(b: int, rows: int) -> BatchInfo:
     """A :class:`BatchInfo` of ``b`` envs and ``rows`` observation rows, every column at its fill value.
 
-    The :data:`DECISION` columns, and with ``certificate`` the :data:`CERTIFICATE` ones in ``extra`` (else ``extra``
-    starts empty: :func:`column`, :func:`certificate_arrays`). The columns of one dtype and shape are the rows of one
-    array, copied from a template at once.
+    The :data:`DECISION` columns (``extra`` starts empty: :func:`column` allocates the others). The columns of one
+    dtype and shape are the rows of one array, copied from a template at once.
     """
     columns: dict[str, np.ndarray] = {}
-    for template, names in _batch_layout(b, rows, certificate):
+    for template, names in _batch_layout(b, rows):
         columns.update(zip(names, template.copy(), strict=True))
-    decision = {name: columns.pop(name) for name in _BATCH_COLUMNS}
-    return BatchInfo(**decision, reference=np.zeros(b, bool), extra=columns)
+    return BatchInfo(**columns, reference=np.zeros(b, bool))
 
 
 @functools.lru_cache(maxsize=64)
-def _batch_layout(b: int, rows: int, certificate: bool) -> tuple[tuple[np.ndarray, tuple[str, ...]], ...]:
+def _batch_layout(b: int, rows: int) -> tuple[tuple[np.ndarray, tuple[str, ...]], ...]:
     """:func:`empty_batch`'s templates: per (dtype, shape) group of columns one array at the fill values, and names."""
     groups: dict[tuple[str, str], list[InfoField]] = {}
-    for name in _BATCH_COLUMNS + (CERTIFICATE_INFO if certificate else ()):
+    for name in _BATCH_COLUMNS:
         spec = _BY_NAME[name]
         groups.setdefault((spec.dtype, spec.shape), []).append(spec)
     layout = []
@@ -519,13 +517,6 @@ def column(info: BatchInfo, name: str) -> np.ndarray:
     return info.extra[name]
 
 
-def certificate_arrays(info: BatchInfo) -> dict[str, np.ndarray]:
-    """``info.extra``'s :data:`CERTIFICATE` columns, allocated where missing; returns ``info.extra``."""
-    for name in CERTIFICATE_INFO:
-        column(info, name)
-    return info.extra
-
-
 def packed_batch(groups: tuple[tuple[np.ndarray, tuple[str, ...]], ...], reference: np.ndarray) -> BatchInfo:
     """A :class:`BatchInfo` whose every column is a row of one of a few arrays.
 
@@ -535,7 +526,7 @@ def packed_batch(groups: tuple[tuple[np.ndarray, tuple[str, ...]], ...], referen
     Args:
         groups: ``(block, names)``: row k of ``block`` (K, B, ...) is the column of ``names[k]``; the names of all
             groups are every :data:`DECISION` column and some :data:`CERTIFICATE` ones (``extra``, in the order of
-            :data:`FIELDS`, as :func:`empty_batch` and :func:`certificate_arrays` add them).
+            :data:`FIELDS`, as :func:`write_env` adds them to a reference batch).
         reference: (B,) bool, the ``reference`` column.
     """
     columns: dict[str, np.ndarray] = {}

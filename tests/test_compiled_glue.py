@@ -20,13 +20,12 @@ import pytest
 from safety_filter import SafetyFilter, engines, kernels
 from safety_filter import problem as P
 from safety_filter.info import (
+    CERTIFICATE_INFO,
     FIELDS,
     SCALAR,
     BatchInfo,
     FilterInfo,
-    certificate_arrays,
     column,
-    empty_batch,
     engine_info_fields,
 )
 from safety_filter.synthetic import go_to_goal, random_observation
@@ -195,8 +194,7 @@ def test_a_compiled_batch_lists_its_columns_in_the_tables_order(preset):
     obs = _batch(13, b=3, in_range=3)
     u = np.stack([go_to_goal({k: v[i] for k, v in obs.items()}) for i in range(3)])
     decided = engine.decide(sf, engines.batch_input(sf, obs, u, None))
-    reference = certificate_arrays(empty_batch(3, obs["obstacles"].shape[1]))
-    assert list(decided.info.extra) == list(reference)  # as_dict: the attributes, then these
+    assert list(decided.info.extra) == list(CERTIFICATE_INFO)  # as_dict: the attributes, then these
 
 
 def _fields(info: FilterInfo) -> dict:

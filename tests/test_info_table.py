@@ -58,7 +58,6 @@ def test_bad_declarations_raise_naming_the_option():
 def test_empty_batch_columns_have_the_declared_dtype_shape_and_fill():
     b, rows = 3, 4
     empty = info.empty_batch(b, rows)
-    info.certificate_arrays(empty)
     for spec in info.FIELDS:
         if not spec.stacked or spec.layer == info.ABOVE:
             continue
