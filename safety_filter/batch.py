@@ -25,8 +25,8 @@ import numpy as np
 from . import barriers, kernels
 from .config import FilterConfig
 from .info import STATUS_DTYPE, BatchInfo, FilterInfo, group_record, packed_batch
-from .risk_policy import derives_beta_bar
-from .step_model import Decided, EngineBatch, StepFilter, StepModel, per_env
+from .risk_policy import derives_beta_bar, risk_policy
+from .step_model import Decided, EngineBatch, StepFilter, StepModel, identity_cache, per_env
 
 __all__ = ["accepts", "decide", "kernel_record", "scale_mode"]
 
@@ -54,7 +54,7 @@ def decide(sf: StepFilter, data: EngineBatch) -> Decided:
     samples, weights = policy.samples(parsed.samples, parsed.weights)
     fixed = policy.fixed_levels(weights)  # (B, R), None: searched per step
     robot, obs = parsed.robot, parsed.obstacles
-    fparams, iparams, pparams, modes = _settings(cfg, policy, fixed is not None, float(sf.dynamics.dt))
+    fparams, iparams, pparams, modes = _settings(cfg, fixed is not None, float(sf.dynamics.dt))
     scale = _NO_LEVELS
     if modes[kpaper.M_SCALE] == kpaper.SCALE_GIVEN:
         scale = kernels.kernel_array(barriers.zone_scale(obs[..., 2:4], cfg.zone_variant, cfg.v_est), dtype=float)
@@ -120,31 +120,19 @@ def _no_problem(i: int) -> None:
     return None
 
 
+@identity_cache
 def _without_restarts(sf: StepFilter) -> StepFilter:
     """``sf`` with ``linearization_restarts = 0`` (same dynamics), cached per filter."""
-    cached = _NO_RESTARTS.get(id(sf))
-    if cached is not None and cached[0] is sf:
-        return cached[1]
-    if len(_NO_RESTARTS) > 64:
-        _NO_RESTARTS.clear()
-    other = type(sf)(sf.config.replace(linearization_restarts=0), sf.dynamics)
-    _NO_RESTARTS[id(sf)] = (sf, other)
-    return other
+    return type(sf)(sf.config.replace(linearization_restarts=0), sf.dynamics)
 
 
-_NO_RESTARTS: dict[int, tuple[Any, Any]] = {}
-
-
-def _settings(cfg: FilterConfig, policy: Any, fixed: bool, dt: float) -> tuple[np.ndarray, ...]:
+@identity_cache
+def _settings(cfg: FilterConfig, fixed: bool, dt: float) -> tuple[np.ndarray, ...]:
     """The kernel's ``(fparams, iparams, pparams, modes)`` for ``cfg`` (``fixed``: the policy fixes the levels).
 
     ``dt``: the robot model's time step [s]. Cached per config object and ``dt`` (configs are frozen; the kernel
     only reads them).
     """
-    key = (id(cfg), fixed, dt)
-    cached = _SETTINGS_CACHE.get(key)
-    if cached is not None and cached[0] is cfg:
-        return cached[1]
     kind = _search_kind(cfg, fixed)
     derive = derives_beta_bar(cfg)
     kpaper = kernels.module("paper")
@@ -153,16 +141,9 @@ def _settings(cfg: FilterConfig, policy: Any, fixed: bool, dt: float) -> tuple[n
     else:  # SafetyFilter._h_k_obstacle
         now = kpaper.NOW_NOMINAL if cfg.h_k_center == "nominal" else kpaper.NOW_PREDICTED
     factor = barriers.radius_factor(cfg.barrier, cfg.distance_inflation)  # as SafetyFilter._barrier_model
-    value = (_float_params(cfg), _int_params(cfg, kind, derive),
-             np.array([cfg.margin, policy.default_beta, dt, factor], dtype=float),
-             np.array([scale_mode(cfg), now], dtype=np.intp))
-    if len(_SETTINGS_CACHE) > 256:
-        _SETTINGS_CACHE.clear()
-    _SETTINGS_CACHE[key] = (cfg, value)
-    return value
-
-
-_SETTINGS_CACHE: dict[tuple[int, bool, float], tuple[FilterConfig, tuple[np.ndarray, ...]]] = {}
+    return (_float_params(cfg), _int_params(cfg, kind, derive),
+            np.array([cfg.margin, risk_policy(cfg).default_beta, dt, factor], dtype=float),
+            np.array([scale_mode(cfg), now], dtype=np.intp))
 
 
 def scale_mode(cfg: FilterConfig) -> int:

@@ -49,7 +49,7 @@ from .info import (
     write_env,
 )
 from .problem import OBS_KEYS, ParsedBatch, parse_batch
-from .step_model import NOMINAL_BOUND, Decided, EngineBatch, StepFilter, StepModel, per_env
+from .step_model import NOMINAL_BOUND, Decided, EngineBatch, StepFilter, StepModel, identity_cache, per_env
 
 __all__ = ["COMPILED_PAPER", "COMPILED_SOUND", "ENGINES", "REFERENCE", "Engine", "decide", "filter_batch",
            "implements", "select", "single_input", "decide_single", "step", "supports"]
@@ -115,19 +115,13 @@ def select(config: FilterConfig, compiled: bool | None = None) -> Engine:
         compiled: force the compiled engines on (True) or off (False) for this call; None reads
             :func:`safety_filter.kernels.use_compiled`.
     """
-    if not kernels.use_compiled(compiled):
-        return REFERENCE
-    cached = _SELECTED.get(id(config))
-    if cached is not None and cached[0] is config:
-        return cached[1]
-    engine = next((e for e in ENGINES if supports(e, config)), REFERENCE)
-    if len(_SELECTED) > 256:
-        _SELECTED.clear()
-    _SELECTED[id(config)] = (config, engine)
-    return engine
+    return _selected(config) if kernels.use_compiled(compiled) else REFERENCE
 
 
-_SELECTED: dict[int, tuple[FilterConfig, Engine]] = {}
+@identity_cache
+def _selected(config: FilterConfig) -> Engine:
+    """The first compiled engine that supports ``config``, else the reference engine."""
+    return next((e for e in ENGINES if supports(e, config)), REFERENCE)
 
 
 @functools.cache

@@ -32,7 +32,7 @@ from .info import STATUS_DTYPE, BatchInfo, FilterInfo
 from .problem import LinearizedProblem
 from .risk_policy import derives_beta_bar, risk_policy
 from .sound import SoundStep
-from .step_model import Decided, EngineBatch, StepFilter, StepModel, per_env
+from .step_model import Decided, EngineBatch, StepFilter, StepModel, identity_cache, per_env
 
 
 def accepts(config: FilterConfig) -> bool:
@@ -119,24 +119,15 @@ def _families(config: FilterConfig) -> np.ndarray:
     return np.array(fams, dtype=np.intp)
 
 
+@identity_cache
 def _settings(config: FilterConfig, dt: float) -> tuple[np.ndarray, ...]:
     """``(families, fparams, iparams, pparams, modes)`` of the kernel for ``config`` and time step ``dt`` [s].
 
     Cached per config (configs are frozen) and time step.
     """
-    cached = _SETTINGS_CACHE.get(id(config))
-    if cached is not None and cached[0] is config and cached[1] == dt:
-        return cached[2]
     fparams, iparams = _params(config, dt)
     pparams = np.array([config.margin, risk_policy(config).default_beta], dtype=float)
-    value = (_families(config), fparams, iparams, pparams, np.array([scale_mode(config), 0], dtype=np.intp))
-    if len(_SETTINGS_CACHE) > 256:
-        _SETTINGS_CACHE.clear()
-    _SETTINGS_CACHE[id(config)] = (config, dt, value)
-    return value
-
-
-_SETTINGS_CACHE: dict[int, tuple[FilterConfig, float, tuple[np.ndarray, ...]]] = {}
+    return _families(config), fparams, iparams, pparams, np.array([scale_mode(config), 0], dtype=np.intp)
 
 
 def _params(config: FilterConfig, dt: float) -> tuple[np.ndarray, np.ndarray]:

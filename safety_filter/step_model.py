@@ -60,6 +60,29 @@ class StepModel:
     started: float
 
 
+def identity_cache(fn: Callable[..., Any]) -> Callable[..., Any]:
+    """``fn(obj, *args)`` memoised per object identity and hashable ``args`` (for frozen configs, filters).
+
+    An entry keeps ``obj`` itself, so a new object that reuses a freed id never hits it; at most 256 entries (then
+    the cache starts anew).
+    """
+    cache: dict[Any, tuple[Any, Any]] = {}
+
+    @functools.wraps(fn)
+    def cached(obj: Any, *args: Any) -> Any:
+        key = (id(obj), *args) if args else id(obj)
+        hit = cache.get(key)
+        if hit is not None and hit[0] is obj:
+            return hit[1]
+        if len(cache) > 256:
+            cache.clear()
+        value = fn(obj, *args)
+        cache[key] = (obj, value)
+        return value
+
+    return cached
+
+
 def per_env(x: np.ndarray, b: int) -> np.ndarray:
     """``x`` as (B, 2): itself where it already is (no read-only broadcast view to copy), else broadcast."""
     return x if x.shape == (b, 2) else np.broadcast_to(x, (b, 2))
