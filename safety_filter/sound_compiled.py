@@ -127,7 +127,7 @@ def _settings(config: FilterConfig, dt: float) -> tuple[np.ndarray, ...]:
     """
     fparams, iparams = _params(config, dt)
     pparams = np.array([config.margin, risk_policy(config).default_beta], dtype=float)
-    return _families(config), fparams, iparams, pparams, np.array([scale_mode(config), 0], dtype=np.intp)
+    return _families(config), fparams, iparams, pparams, np.array([scale_mode(config)], dtype=np.intp)
 
 
 def _params(config: FilterConfig, dt: float) -> tuple[np.ndarray, np.ndarray]:
@@ -184,7 +184,7 @@ def run_kernel(sf: StepFilter, data: EngineBatch) -> KernelOutput:
     c64 = kernels.kernel_array
     none = kentry.decide(
         c64(robot, dtype=float), c64(obs, dtype=float), c64(parsed.in_range, dtype=bool),
-        c64(parsed.samples, dtype=float), c64(parsed.weights, dtype=float), _NONE, c64(scale, dtype=float),
+        c64(parsed.samples, dtype=float), c64(parsed.weights, dtype=float), c64(scale, dtype=float),
         c64(per_env(maps.p0, b), dtype=float), c64(per_env(maps.v0, b), dtype=float),
         c64(maps.Bp, dtype=float), c64(maps.Bv, dtype=float), c64(data.lower, dtype=float),
         c64(data.upper, dtype=float), c64(data.u_target, dtype=float), c64(parsed.u_nominal, dtype=float),
@@ -195,7 +195,7 @@ def run_kernel(sf: StepFilter, data: EngineBatch) -> KernelOutput:
 
 
 _NONE = np.zeros((1, 1))
-"""The kernel's ``r_safe`` argument (it computes the safe radii) and ``scale`` where it knows the scales."""
+"""The kernel's ``scale`` argument where it knows the scales (never read)."""
 
 
 def env_problem(data: EngineBatch, out: KernelOutput, env: int) -> LinearizedProblem:

@@ -52,17 +52,10 @@ O_R_SAFE = ksound.NUM_OBSTACLE_OUTPUTS
 RECORD_ROWS = ("levels", "beta_bar_u_per_obstacle", "cvar", "h_k", "delta", "rhs", "cvar_true", "cvar_dist", "margin",
                "r_safe")
 """The record fields of the per-obstacle output's rows (``kernels.sound.O_*``, then :data:`O_R_SAFE`)."""
-M_SCALE, M_R_SAFE = range(2)
-"""``modes``: the zone scales (``kernels.paper.SCALE_*``); 1 where the safe radii are given."""
+M_SCALE = 0
+"""``modes``: the zone scales (``kernels.paper.SCALE_*``)."""
 I_STATUS = 4
 """The row of ``ints`` with the status code, clipped to ``kernels.sound.STATUS_NAMES``."""
-
-
-@numba.njit(cache=True)
-def _rows(robot, obs, in_range, r_safe, given, margin):
-    """Per env: the in-range rows first, their count (:func:`.paper.in_range_first`), and the safe radii."""
-    index, count = in_range_first(in_range)
-    return index, count, (r_safe if given else safe_radii(robot, obs, margin))
 
 
 @numba.njit(cache=True)
@@ -106,23 +99,24 @@ def _record_env(b, count, in_range, radii, lower, upper, u_target, u_nominal, bi
 
 
 @numba.njit(cache=True)
-def step_arguments(robot, obs, in_range, samples, weights, r_safe, scale, p0, v0, bp, bv, lower, upper, u_target,
-                   families, fparams, iparams, pparams, modes, out_f, out_i, out_o, prob_a, prob_gx, prob_gy, prob_c,
+def step_arguments(robot, obs, in_range, samples, weights, scale, p0, v0, bp, bv, lower, upper, u_target, families,
+                   fparams, iparams, pparams, modes, out_f, out_i, out_o, prob_a, prob_gx, prob_gy, prob_c,
                    want_problem):
     """The arguments :func:`decide` hands :func:`safety_filter.kernels.sound.step`, in its order (25 of them).
 
-    The arguments are :func:`decide`'s of the same names. Built here: the in-range index (B, R) and count (B,), the
-    safe radii (B, R) (``r_safe`` where ``modes[M_R_SAFE]``), the zone scales (B, R) and the box (B, 4).
+    The arguments are :func:`decide`'s of the same names. Built here: the in-range index (B, R) and count (B,)
+    (:func:`.paper.in_range_first`), the safe radii (B, R), the zone scales (B, R) and the box (B, 4).
     """
-    index, count, radii = _rows(robot, obs, in_range, r_safe, modes[M_R_SAFE] != 0, pparams[P_MARGIN])
+    index, count = in_range_first(in_range)
+    radii = safe_radii(robot, obs, pparams[P_MARGIN])
     box, scale = box_and_scale(lower, upper, scale, modes[M_SCALE], in_range.shape[1])
     return (robot, obs, index, count, samples, weights, radii, scale, p0, v0, bp, bv, box, u_target, families, fparams,
             iparams, out_f, out_i, out_o, prob_a, prob_gx, prob_gy, prob_c, want_problem)
 
 
 @numba.njit(cache=True)
-def decide(robot, obs, in_range, samples, weights, r_safe, scale, p0, v0, bp, bv, lower, upper, u_target, u_nominal,
-           bias, families, fparams, iparams, pparams, modes, out_f, out_i, out_o, prob_a, prob_gx, prob_gy, prob_c,
+def decide(robot, obs, in_range, samples, weights, scale, p0, v0, bp, bv, lower, upper, u_target, u_nominal, bias,
+           families, fparams, iparams, pparams, modes, out_f, out_i, out_o, prob_a, prob_gx, prob_gy, prob_c,
            want_problem, scal, flags, ints, ctl, in_range_out):
     """The sound step on every env and the batch's record columns; returns the number of envs without obstacles.
 
@@ -130,8 +124,7 @@ def decide(robot, obs, in_range, samples, weights, r_safe, scale, p0, v0, bp, bv
 
     * the parsed batch: ``robot`` (B, 7), ``obs`` (B, R, 5), ``in_range`` (B, R) bool, ``samples`` (B, R, L, 2),
       ``weights`` (B, R, L) normalised;
-    * ``r_safe``: the safe radii (B, R) where ``modes[M_R_SAFE]`` (else computed, ``r_safe`` not read);
-      ``scale``: the zone scales (B, R) where ``modes[M_SCALE]`` is ``SCALE_GIVEN`` (else not read);
+    * ``scale``: the zone scales (B, R) where ``modes[M_SCALE]`` is ``SCALE_GIVEN`` (else not read);
     * the next-state maps ``p0``, ``v0`` (B, 2), ``bp``, ``bv`` (2, 2); the box ``lower``, ``upper`` (B, 2); the
       biased nominal ``u_target``, the clipped nominal ``u_nominal`` and the liveness ``bias`` (B, 2);
     * ``families``, ``fparams``, ``iparams``, ``out_f``, ``out_i``, ``prob_*``, ``want_problem``: as
@@ -145,9 +138,9 @@ def decide(robot, obs, in_range, samples, weights, r_safe, scale, p0, v0, bp, bv
     for b in range(nb):
         for r in range(rows):
             in_range_out[b, r] = in_range[b, r]
-    args = step_arguments(robot, obs, in_range, samples, weights, r_safe, scale, p0, v0, bp, bv, lower, upper,
-                          u_target, families, fparams, iparams, pparams, modes, out_f, out_i, out_o, prob_a, prob_gx,
-                          prob_gy, prob_c, want_problem)
+    args = step_arguments(robot, obs, in_range, samples, weights, scale, p0, v0, bp, bv, lower, upper, u_target,
+                          families, fparams, iparams, pparams, modes, out_f, out_i, out_o, prob_a, prob_gx, prob_gy,
+                          prob_c, want_problem)
     ksound.step(*args)
     count, radii = args[3], args[6]
     none = 0
@@ -165,9 +158,9 @@ def warmup() -> None:
     fparams = np.array([10.0, 0.1, 1e-9, 0.5, 0.99, 1e-3, 1e-6, 1.0, 0.5, 0.0, 0.0, 0.15, 0.0])
     iparams = np.array([3, 1, 1, 0, 0, 10, 2, 3, 0, 0, 0, 2, 2, 0], dtype=np.intp)
     decide(np.ones((B, 7)), np.ones((B, R, 5)), np.ones((B, R), dtype=np.bool_), np.zeros((B, R, L, 2)),
-           np.full((B, R, L), 0.5), f2, f2, np.zeros((B, 2)), np.zeros((B, 2)), np.eye(2), np.eye(2),
+           np.full((B, R, L), 0.5), f2, np.zeros((B, 2)), np.zeros((B, 2)), np.eye(2), np.eye(2),
            -np.ones((B, 2)), np.ones((B, 2)), np.zeros((B, 2)), np.zeros((B, 2)), np.zeros((B, 2)),
-           np.zeros(K, dtype=np.intp), fparams, iparams, np.array([0.0, 0.5]), np.array([1, 0], dtype=np.intp),
+           np.zeros(K, dtype=np.intp), fparams, iparams, np.array([0.0, 0.5]), np.array([1], dtype=np.intp),
            np.full((B, ksound.NUM_FLOAT_OUTPUTS), np.nan), np.zeros((B, ksound.NUM_INT_OUTPUTS), dtype=np.intp),
            np.full((ksound.NUM_OBSTACLE_OUTPUTS + 1, B, R), np.nan), np.empty((B, K * R, L)), np.empty((B, K * R, L)),
            np.empty((B, K * R, L)), np.empty((B, K * R)), True, np.empty((4, B)), np.empty((6, B), dtype=np.bool_),
