@@ -283,10 +283,6 @@ class SafetyFilter:
             lo2, hi2 = np.where(empty, point, lo2), np.where(empty, point, hi2)
         return lo2, hi2
 
-    def _risk_samples(self, scene: Scene) -> tuple[np.ndarray, np.ndarray]:
-        """Samples (N, L, 2) and weights (N, L) the risk policy uses ("mean": the mean prediction as one atom)."""
-        return self.risk_policy.samples(scene.samples, scene.weights)
-
     def _fallback(
         self, problem: LinearizedProblem, levels: np.ndarray, pool: CutPool | None, scene: Scene,
         model: BarrierModel, obstacle_levels: np.ndarray,
@@ -622,8 +618,8 @@ class _PaperSearch:
         self.u_nom, self.lo, self.hi = u_nom, lo, hi
         self.obst_k = sf._h_k_obstacle(scene)
         self.maps = sf.dynamics.next_maps(scene.position, scene.velocity)
-        self.samples, self.weights = sf._risk_samples(scene)
         self.policy = sf.risk_policy
+        self.samples, self.weights = self.policy.samples(scene.samples, scene.weights)  # "mean": one atom
         self.derive = derives_beta_bar(cfg)
         self.num_solves = 0
         self.nonlinear: NonlinearSolver | None = None
