@@ -69,7 +69,7 @@ from .calibration import CalibrationSettings, CalibrationStep, Calibrator, calib
 from .config import DEFAULT_PRESET, FilterConfig, make_config
 from .dynamics import LinearDynamics, dynamics_for_env, env_config_of
 from .filter import FilterInfo, SafetyFilter, horizon_calibrator
-from .vector import fill_rows, physical_box, vector_dynamics
+from .vector import fill_rows, physical_box, vector_dynamics, vector_layout
 from .wrappers import check_observation_space
 
 BETA_SOURCES = ("policy", "adaptive", "fallback")
@@ -676,8 +676,5 @@ class RiskActionVectorWrapper(_RiskActionBase, VectorWrapper):
     @staticmethod
     def _vector_info(info: dict[str, Any], report: dict[str, np.ndarray], active: np.ndarray) -> dict[str, Any]:
         """``info`` with ``report`` as ``info["safety_filter"]`` in the vector layout (masks ``active``)."""
-        layout: dict[str, np.ndarray] = {}
-        for key, value in report.items():
-            layout[key], layout[f"_{key}"] = value, active.copy()
-        info["safety_filter"], info["_safety_filter"] = layout, active.copy()
+        info["safety_filter"], info["_safety_filter"] = vector_layout(report, active)
         return info

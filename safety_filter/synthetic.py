@@ -66,13 +66,27 @@ def random_observation(
 def go_to_goal(
     observation: dict[str, np.ndarray], k_v: float = 0.5, k_a: float = 2.5, v_max: float = 2.0
 ) -> np.ndarray:
-    """Proportional go-to-goal acceleration (as the authors' nominal controller), shape (2,)."""
-    robot = np.asarray(observation["robot"], dtype=float)
-    v_des = k_v * (robot[4:6] - robot[0:2])
-    speed = np.linalg.norm(v_des)
-    if speed > v_max * np.sqrt(2):
-        v_des *= v_max * np.sqrt(2) / speed
-    return k_a * (v_des - robot[2:4])
+    """Proportional go-to-goal acceleration (as the authors' nominal controller), shape (2,).
+
+    One row of :func:`go_to_goal_batch` (the same arithmetic).
+    """
+    return go_to_goal_batch(np.asarray(observation["robot"], dtype=float)[None], k_v, k_a, v_max)[0]
+
+
+def go_to_goal_batch(robot: np.ndarray, k_v: float = 0.5, k_a: float = 2.5, v_max: float = 2.0) -> np.ndarray:
+    """:func:`go_to_goal` of every row of ``robot`` (B, 7) (a vector env's ``observation["robot"]``), shape (B, 2).
+
+    ``v_des = k_v (goal - p)``, its norm clipped to ``v_max sqrt(2)`` [m/s]; the acceleration ``k_a (v_des - v)``
+    [m/s^2], unclipped.
+    """
+    r = np.asarray(robot, dtype=float)
+    v_des = k_v * (r[:, 4:6] - r[:, 0:2])
+    speed = np.sqrt(v_des[:, 0] * v_des[:, 0] + v_des[:, 1] * v_des[:, 1])
+    limit = v_max * np.sqrt(2)
+    fast = speed > limit
+    if fast.any():
+        v_des[fast] *= (limit / speed[fast])[:, None]
+    return k_a * (v_des - r[:, 2:4])
 
 
 def random_problem(

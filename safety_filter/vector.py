@@ -70,6 +70,19 @@ def fill_rows(fields: dict[str, np.ndarray], fill_value: float) -> None:
             fields[key] = np.where(np.isnan(value), fill_value, value)
 
 
+def vector_layout(fields: dict[str, np.ndarray], mask: np.ndarray) -> tuple[dict[str, np.ndarray], np.ndarray]:
+    """Gymnasium's vector-info layout of ``fields``: each key, then its ``"_<key>"`` mask; and the entry's own mask.
+
+    Every mask is its own copy of ``mask`` (B,) bool (the rows of one array, copied at once).
+    """
+    masks = np.repeat(mask[None], len(fields) + 1, axis=0)
+    layout: dict[str, np.ndarray] = {}
+    for (key, value), row in zip(fields.items(), masks, strict=False):
+        layout[key] = value
+        layout[f"_{key}"] = row
+    return layout, masks[-1]
+
+
 class SafetyFilterVectorWrapper(VectorWrapper):
     """Filter every batch of actions of ``env`` through one :meth:`SafetyFilter.filter_batch` call.
 
@@ -139,15 +152,9 @@ class SafetyFilterVectorWrapper(VectorWrapper):
         if not self.record_time:
             binfo.solve_time[:] = 0.0
         info = dict(info)
-        mask = ~self._resetting
         fields = binfo.as_dict()
         fill_rows(fields, self.fill_value)
-        layout: dict[str, np.ndarray] = {}
-        for key, value in fields.items():
-            layout[key] = value
-            layout[f"_{key}"] = mask.copy()
-        info["safety_filter"] = layout
-        info["_safety_filter"] = mask.copy()
+        info["safety_filter"], info["_safety_filter"] = vector_layout(fields, ~self._resetting)
         self._last_obs = obs
         self.last_info = binfo
         if self._next_step_reset:

@@ -45,7 +45,7 @@ from safety_filter import (
     kernels,
     make_dynamics,
 )
-from safety_filter.synthetic import go_to_goal, random_observation
+from safety_filter.synthetic import go_to_goal, go_to_goal_batch, random_observation
 
 BATCH_SIZES = (1, 16, 64)
 CLOCKS = {"wall": time.perf_counter, "cpu": time.process_time}
@@ -121,7 +121,11 @@ def time_batches(sf: SafetyFilter, batches: list[tuple[dict, np.ndarray]], repea
 
 
 def vector_throughput(num_envs: int, num_obstacles: int, steps: int, mode: str, preset: str | None) -> float:
-    """Env-steps per second of ``gym.make_vec`` (optionally behind SafetyFilterVectorWrapper), go-to-goal actions."""
+    """Env-steps per second of ``gym.make_vec`` (optionally behind SafetyFilterVectorWrapper), go-to-goal actions.
+
+    The actions of the whole batch come from one :func:`~safety_filter.synthetic.go_to_goal_batch` call (the
+    controller's time is part of the timing).
+    """
     import gymnasium as gym
 
     import crowd_gym  # noqa: F401
@@ -131,14 +135,10 @@ def vector_throughput(num_envs: int, num_obstacles: int, steps: int, mode: str, 
     if preset is not None:
         envs = SafetyFilterVectorWrapper(envs, preset)
     obs, _ = envs.reset(seed=0)
-    def goal(o: dict) -> np.ndarray:
-        """Go-to-goal actions of every env from the batched observation ``o``, shape (num_envs, 2)."""
-        return np.stack([go_to_goal({"robot": r}) for r in o["robot"]])
-
-    envs.step(goal(obs))
+    envs.step(go_to_goal_batch(obs["robot"]))  # one untimed warm-up step
     t0 = clock()
     for _ in range(steps):
-        obs, *_ = envs.step(goal(obs))
+        obs, *_ = envs.step(go_to_goal_batch(obs["robot"]))
     elapsed = clock() - t0
     envs.close()
     return num_envs * steps / elapsed

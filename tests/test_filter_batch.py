@@ -20,7 +20,7 @@ from safety_filter import (
     engines,
     kernels,
 )
-from safety_filter.synthetic import go_to_goal, random_observation
+from safety_filter.synthetic import go_to_goal, go_to_goal_batch, random_observation
 
 SETTINGS = settings(max_examples=6, deadline=None)
 seeds = st.integers(0, 2**32 - 1)
@@ -138,6 +138,32 @@ def test_vector_wrapper_equals_per_env_wrappers_and_uses_the_vector_info_layout(
     assert resets > 0  # the autoreset steps were exercised
     envs.close()
     ref.close()
+
+
+def _go_to_goal_row(robot: np.ndarray) -> np.ndarray:
+    """The go-to-goal controller of one robot row as written before it was batched (the norm of numpy)."""
+    r = np.asarray(robot, dtype=float)
+    v_des = 0.5 * (r[4:6] - r[0:2])
+    speed = np.linalg.norm(v_des)
+    if speed > 2.0 * np.sqrt(2):
+        v_des *= 2.0 * np.sqrt(2) / speed
+    return 2.5 * (v_des - r[2:4])
+
+
+def test_go_to_goal_batch_acts_as_the_row_controller_bit_for_bit():
+    """The batched controller of the vector benchmarks (and go_to_goal, its batch of one) act as the row formula on
+    every row: float32 rows of a vector env's observation and float64 ones, far goals whose desired speed is clipped
+    and near ones."""
+    rng = np.random.default_rng(7)
+    robot = rng.normal(size=(400, 7)) * rng.choice([1e-3, 1.0, 10.0, 1e3], size=(400, 1))
+    for rows in (robot, robot.astype(np.float32)):
+        expected = np.stack([_go_to_goal_row(r) for r in rows])
+        batched = go_to_goal_batch(rows)
+        assert batched.dtype == np.float64 and batched.shape == (400, 2)
+        assert batched.tobytes() == expected.tobytes()
+        assert np.stack([go_to_goal({"robot": r}) for r in rows]).tobytes() == expected.tobytes()
+        speed = np.hypot(*(0.5 * (rows[:, 4:6].astype(float) - rows[:, 0:2])).T)
+        assert (speed > 2.0 * np.sqrt(2)).any() and (speed < 2.0 * np.sqrt(2)).any()
 
 
 def test_vector_wrapper_needs_reset_and_a_planar_action_space():
