@@ -33,8 +33,10 @@ the native vector env, by default, or "sync").
 from __future__ import annotations
 
 import argparse
+import contextlib
 import time
 import warnings
+from collections.abc import Callable, Iterator
 
 import numpy as np
 
@@ -144,6 +146,82 @@ def vector_throughput(num_envs: int, num_obstacles: int, steps: int, mode: str, 
     return num_envs * steps / elapsed
 
 
+BREAKDOWN_KERNELS = (("paper", "decide"), ("sound_entry", "decide"), ("parse", "check_batch"),
+                     ("calibration", "update"), ("backup", "check"), ("backup", "search"), ("backup", "wide"),
+                     ("backup", "candidates"), ("backup", "horizon"))
+"""The compiled kernels the vector breakdown times: (module of :mod:`safety_filter.kernels`, entry)."""
+PARTS = ("controller", "env step", "filter kernels", "reference finishes", "Python around them")
+"""The parts of a filtered vector env step in the breakdown (``--vector-breakdown``)."""
+
+
+class Spent:
+    """Exclusive time per part [s] of the calls :meth:`timed` wraps (a nested timed call counts to its own part)."""
+
+    def __init__(self) -> None:
+        self.total = dict.fromkeys(PARTS, 0.0)
+        self._stack: list[float] = []
+
+    def timed(self, part: str, fn: Callable) -> Callable:
+        """``fn`` with its time, less that of the timed calls inside it, added to ``part``."""
+        def call(*args, **kwargs):
+            self._stack.append(0.0)
+            t0 = clock()
+            try:
+                return fn(*args, **kwargs)
+            finally:
+                elapsed = clock() - t0
+                inner = self._stack.pop()
+                self.total[part] += elapsed - inner
+                if self._stack:
+                    self._stack[-1] += elapsed
+        return call
+
+
+@contextlib.contextmanager
+def patched(spent: Spent, envs: object) -> Iterator[None]:
+    """While active, the filter's kernels, its reference-engine steps and ``envs``'s step are timed into ``spent``."""
+    targets = [(kernels.module(m), name, "filter kernels") for m, name in BREAKDOWN_KERNELS]
+    targets.append((SafetyFilter, "decide_reference", "reference finishes"))
+    targets.append((envs, "step", "env step"))
+    saved = [(obj, name, obj.__dict__.get(name), getattr(obj, name)) for obj, name, _ in targets]
+    for obj, name, part in targets:
+        setattr(obj, name, spent.timed(part, getattr(obj, name)))
+    try:
+        yield
+    finally:
+        for obj, name, own, _ in saved:
+            if own is None:
+                delattr(obj, name)  # an instance attribute shadowed the class's method
+            else:
+                setattr(obj, name, own)
+
+
+def vector_breakdown(num_envs: int, num_obstacles: int, steps: int, mode: str, preset: str) -> dict[str, float]:
+    """Where a step of :func:`vector_throughput`'s filtered run goes: ms per batch step per part of :data:`PARTS`.
+
+    The same run, with the kernels, the reference-engine steps (:meth:`SafetyFilter.decide_reference`, the envs the
+    compiled engine leaves pending) and the vector env's step timed; "Python around them" is the rest of the
+    wrapper's step (parsing, validation, the info, the glue), "controller" the go-to-goal actions.
+    """
+    import gymnasium as gym
+
+    import crowd_gym  # noqa: F401
+    from safety_filter import SafetyFilterVectorWrapper
+
+    inner = gym.make_vec("CrowdNav-CVaR-v0", num_envs=num_envs, vectorization_mode=mode, num_obstacles=num_obstacles)
+    envs = SafetyFilterVectorWrapper(inner, preset)
+    obs, _ = envs.reset(seed=0)
+    envs.step(go_to_goal_batch(obs["robot"]))  # one untimed warm-up step
+    spent = Spent()
+    controller = spent.timed("controller", go_to_goal_batch)
+    wrapper = spent.timed("Python around them", envs.step)
+    with patched(spent, inner):
+        for _ in range(steps):
+            obs, *_ = wrapper(controller(obs["robot"]))
+    envs.close()
+    return {part: spent.total[part] / steps * 1e3 for part in PARTS}
+
+
 def main() -> None:
     """Time every preset per step (numpy, compiled, batches), the QP backends and the vector env; print tables."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -158,6 +236,8 @@ def main() -> None:
     parser.add_argument("--vector-steps", type=int, default=50, help="vector env steps timed")
     parser.add_argument("--vector-presets", nargs="+", default=["Proposed"],
                         help="presets of SafetyFilterVectorWrapper timed on the vector env")
+    parser.add_argument("--vector-breakdown", action="store_true",
+                        help="then time the parts of each filtered vector env step (another run, timers on)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--synthetic", action="store_true", help="synthetic crowds instead of env rollouts")
     parser.add_argument("--clock", choices=sorted(CLOCKS), default="wall",
@@ -246,6 +326,11 @@ def main() -> None:
             break
         print(f"  {n:2d} obstacles: env alone {raw:10,.0f}" + "".join(
             f"   behind SafetyFilterVectorWrapper({p}) {v:10,.0f}" for p, v in filt.items()))
+        for preset in args.vector_presets if args.vector_breakdown else ():
+            parts = vector_breakdown(64, n, args.vector_steps, args.vector_mode, preset)
+            total = sum(parts.values())
+            print(f"    {preset}, ms per batch step (timers on: {64 / total * 1e3:,.0f} env-steps/s): " + ", ".join(
+                f"{part} {ms:.3f} ({ms / total:.0%})" for part, ms in parts.items()))
 
 
 if __name__ == "__main__":
