@@ -46,6 +46,7 @@ from safety_filter import (
     available_solvers,
     kernels,
     make_dynamics,
+    sound_compiled,
 )
 from safety_filter.synthetic import go_to_goal, go_to_goal_batch, random_observation
 
@@ -181,15 +182,16 @@ class Spent:
 def patched(spent: Spent, envs: object) -> Iterator[None]:
     """While active, the filter's kernels, its reference-engine steps and ``envs``'s step are timed into ``spent``."""
     targets = [(kernels.module(m), name, "filter kernels") for m, name in BREAKDOWN_KERNELS]
-    targets.append((SafetyFilter, "decide_reference", "reference finishes"))
+    targets += [(SafetyFilter, name, "reference finishes") for name in ("prepare", "decide_reference")]
+    targets.append((sound_compiled, "not_found", "reference finishes"))
     targets.append((envs, "step", "env step"))
-    saved = [(obj, name, obj.__dict__.get(name), getattr(obj, name)) for obj, name, _ in targets]
+    saved = [(obj, name, obj.__dict__.get(name)) for obj, name, _ in targets]
     for obj, name, part in targets:
         setattr(obj, name, spent.timed(part, getattr(obj, name)))
     try:
         yield
     finally:
-        for obj, name, own, _ in saved:
+        for obj, name, own in saved:
             if own is None:
                 delattr(obj, name)  # an instance attribute shadowed the class's method
             else:
@@ -199,9 +201,11 @@ def patched(spent: Spent, envs: object) -> Iterator[None]:
 def vector_breakdown(num_envs: int, num_obstacles: int, steps: int, mode: str, preset: str) -> dict[str, float]:
     """Where a step of :func:`vector_throughput`'s filtered run goes: ms per batch step per part of :data:`PARTS`.
 
-    The same run, with the kernels, the reference-engine steps (:meth:`SafetyFilter.decide_reference`, the envs the
-    compiled engine leaves pending) and the vector env's step timed; "Python around them" is the rest of the
-    wrapper's step (parsing, validation, the info, the glue), "controller" the go-to-goal actions.
+    The same run, with the kernels, the envs the compiled engine leaves pending (their reference-engine step:
+    :meth:`SafetyFilter.prepare`, :meth:`SafetyFilter.decide_reference` or the sound engine's
+    :func:`safety_filter.sound_compiled.not_found`, the fallback) and the vector env's step timed; "Python around
+    them" is the rest of the wrapper's step (parsing, validation, the info, the glue), "controller" the go-to-goal
+    actions.
     """
     import gymnasium as gym
 

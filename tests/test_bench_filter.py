@@ -27,10 +27,11 @@ def test_spent_counts_a_nested_call_to_its_own_part_only(monkeypatch):
 def test_vector_breakdown_times_every_part_and_restores_what_it_timed():
     kernels.warmup()
     before = [getattr(kernels.module(m), name) for m, name in bench_filter.BREAKDOWN_KERNELS]
-    method = SafetyFilter.__dict__["decide_reference"]
+    methods = [SafetyFilter.__dict__[name] for name in ("prepare", "decide_reference")]
     parts = bench_filter.vector_breakdown(4, 5, 3, "vector_entry_point", "Proposed")
     assert tuple(parts) == bench_filter.PARTS
     assert all(ms >= 0.0 for ms in parts.values())
     assert parts["filter kernels"] > 0.0 and parts["env step"] > 0.0 and parts["Python around them"] > 0.0
     assert [getattr(kernels.module(m), name) for m, name in bench_filter.BREAKDOWN_KERNELS] == before
-    assert SafetyFilter.__dict__["decide_reference"] is method
+    assert [SafetyFilter.__dict__[name] for name in ("prepare", "decide_reference")] == methods
+    assert bench_filter.sound_compiled.not_found.__module__ == "safety_filter.sound_compiled"
