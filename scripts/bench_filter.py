@@ -21,12 +21,14 @@ Then, for the Proposed preset at B=64, the batch's time per phase (parse, linear
 reference), each qpsolvers backend on the first ``--backend-steps`` observations (next to the exact
 solver on the same steps), and the throughput of a vector env of 64 envs with and without
 ``SafetyFilterVectorWrapper`` (one run per preset of ``--vector-presets``; ``--vector-mode``: "vector_entry_point",
-the native vector env, by default, or "sync").
+the native vector env, by default, or "sync"), the go-to-goal actions of a batch in one call; with
+``--vector-breakdown`` another run per preset times the parts of each step (:func:`vector_breakdown`).
 
     python scripts/bench_filter.py                            # 5 and 20 obstacles, every preset
     python scripts/bench_filter.py --presets Proposed --steps 200
     python scripts/bench_filter.py --backends piqp clarabel   # only these qpsolvers backends (single steps)
     python scripts/bench_filter.py --vector-presets Proposed "Proposed (backup)"   # the vector env behind each
+    python scripts/bench_filter.py --vector-breakdown        # and where each filtered vector env step goes
     python scripts/bench_filter.py --clock cpu                # the process's CPU time (a shared machine)
 """
 
