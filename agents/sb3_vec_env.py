@@ -124,16 +124,31 @@ def _select(mask: np.ndarray, where_true: Any, where_false: Any) -> Any:
 
 
 def _split_infos(info: dict[str, Any], num_envs: int) -> list[dict[str, Any]]:
-    """Gymnasium's vector info layout (arrays plus ``_key`` masks) as one dict per sub-env."""
+    """Gymnasium's vector info layout (arrays plus ``_key`` masks) as one dict per sub-env.
+
+    Each entry is read for the whole batch at once (:func:`_entries`); a key without its mask is every sub-env's.
+    """
     out: list[dict[str, Any]] = [{} for _ in range(num_envs)]
     for key, value in info.items():
         if key.startswith("_"):
             continue
-        present = info.get(f"_{key}", np.ones(num_envs, dtype=bool))
-        rows = _split_infos(value, num_envs) if isinstance(value, dict) else None
-        for i in _indices(present):
-            out[i][key] = rows[i] if rows is not None else _item(value[i])
+        present = info.get(f"_{key}")
+        indices = range(num_envs) if present is None else _indices(present)
+        entries = _split_infos(value, num_envs) if isinstance(value, dict) else _entries(value, indices)
+        for i in indices:
+            out[i][key] = entries[i]
     return out
+
+
+def _entries(value: Any, indices: Sequence[int]) -> Sequence[Any] | dict[int, Any]:
+    """Sub-env i's entry of a batched info ``value`` for each i of ``indices``, as :func:`_item` of ``value[i]``.
+
+    A 1-D numeric array gives its Python scalars at once (``tolist``, the same scalars as ``value[i].item()``); an
+    array of more dimensions its rows (views, as ``value[i]``); anything else is read entry by entry.
+    """
+    if isinstance(value, np.ndarray) and value.ndim >= 1 and value.dtype != object:
+        return value.tolist() if value.ndim == 1 else list(value)
+    return {i: _item(value[i]) for i in indices}
 
 
 def _indices(present: Iterable[bool] | np.ndarray) -> Sequence[int]:

@@ -203,3 +203,51 @@ def test_sb3_ppo_trains_on_the_native_vector_env():
     assert len(model.ep_info_buffer) >= 4  # episodes of 20 steps ended and were counted
     action, _ = model.predict(env.reset(), deterministic=True)
     assert action.shape == (4, 2) and np.all(np.abs(action) <= 1.0)
+
+
+class _InfoVectorEnv(gym.vector.VectorEnv):
+    """Three sub-envs that never finish and return ``info`` from every step (the split's input)."""
+
+    metadata = {"autoreset_mode": gym.vector.AutoresetMode.NEXT_STEP}
+
+    def __init__(self, info: dict) -> None:
+        self.num_envs = 3
+        self.single_observation_space = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
+        self.single_action_space = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
+        self.observation_space = gym.vector.utils.batch_space(self.single_observation_space, 3)
+        self.action_space = gym.vector.utils.batch_space(self.single_action_space, 3)
+        self.info = info
+
+    def reset(self, *, seed=None, options=None):
+        return np.zeros((3, 2), np.float32), {}
+
+    def step(self, actions):
+        return np.zeros((3, 2), np.float32), np.zeros(3), np.zeros(3, bool), np.zeros(3, bool), self.info
+
+
+def test_sb3_adapter_splits_the_vector_info_into_python_scalars_and_rows_per_env():
+    """Each sub-env's dict holds its entries where its mask is set: numpy scalars as Python scalars (the type of
+    ``.item()``), rows of 2-D arrays, objects as they are; nested dicts split by their own masks; keys in order."""
+    pytest.importorskip("stable_baselines3")
+    from agents.sb3_vec_env import Sb3VecEnv
+
+    rows = np.arange(6.0).reshape(3, 2)
+    info = {"f": np.array([0.5, 1.5, 2.5], np.float32), "_f": np.array([True, False, True]),
+            "n": np.array([1, 2, 3]), "s": np.array(["a", "bc", ""]), "rows": rows,
+            "obj": np.array([None, {"k": 1}, "x"], dtype=object), "_obj": np.array([False, True, True]),
+            "sub": {"b": np.array([True, False, True]), "_b": np.array([True, True, False])},
+            "_sub": np.array([True, True, False])}
+    venv = Sb3VecEnv(_InfoVectorEnv(info))
+    venv.reset()
+    venv.step_async(np.zeros((3, 2)))
+    _, _, _, infos = venv.step_wait()
+    assert [list(d) for d in infos] == [["f", "n", "s", "rows", "sub"], ["n", "s", "rows", "obj", "sub"],
+                                        ["f", "n", "s", "rows", "obj"]]
+    assert infos[0]["f"] == 0.5 and type(infos[0]["f"]) is float and infos[2]["f"] == 2.5
+    assert [d["n"] for d in infos] == [1, 2, 3] and all(type(d["n"]) is int for d in infos)
+    assert [d["s"] for d in infos] == ["a", "bc", ""] and all(type(d["s"]) is str for d in infos)
+    for i, d in enumerate(infos):
+        np.testing.assert_array_equal(d["rows"], rows[i])
+    assert infos[1]["obj"] == {"k": 1} and infos[2]["obj"] == "x"
+    assert infos[0]["sub"] == {"b": True} and infos[1]["sub"] == {"b": False}
+    assert type(infos[0]["sub"]["b"]) is bool
