@@ -152,7 +152,9 @@ def _entries(value: Any, indices: Sequence[int]) -> Sequence[Any] | dict[int, An
 
 
 def _indices(present: Iterable[bool] | np.ndarray) -> Sequence[int]:
-    return np.flatnonzero(np.asarray(present)).tolist()
+    """The sub-envs whose mask entry is set, in order (a range where every entry is: the common case)."""
+    mask = np.asarray(present)
+    return range(mask.shape[0]) if mask.ndim == 1 and mask.all() else np.flatnonzero(mask).tolist()
 
 
 def _item(value: Any) -> Any:
