@@ -21,20 +21,24 @@ Then, for the Proposed preset at B=64, the batch's time per phase (parse, linear
 reference), each qpsolvers backend on the first ``--backend-steps`` observations (next to the exact
 solver on the same steps), and the throughput of a vector env of 64 envs with and without
 ``SafetyFilterVectorWrapper`` (one run per preset of ``--vector-presets``; ``--vector-mode``: "vector_entry_point",
-the native vector env, by default, or "sync").
+the native vector env, by default, or "sync"), the go-to-goal actions of a batch in one call; with
+``--vector-breakdown`` another run per preset times the parts of each step (:func:`vector_breakdown`).
 
     python scripts/bench_filter.py                            # 5 and 20 obstacles, every preset
     python scripts/bench_filter.py --presets Proposed --steps 200
     python scripts/bench_filter.py --backends piqp clarabel   # only these qpsolvers backends (single steps)
     python scripts/bench_filter.py --vector-presets Proposed "Proposed (backup)"   # the vector env behind each
+    python scripts/bench_filter.py --vector-breakdown        # and where each filtered vector env step goes
     python scripts/bench_filter.py --clock cpu                # the process's CPU time (a shared machine)
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import time
 import warnings
+from collections.abc import Callable, Iterator
 
 import numpy as np
 
@@ -44,8 +48,9 @@ from safety_filter import (
     available_solvers,
     kernels,
     make_dynamics,
+    sound_compiled,
 )
-from safety_filter.synthetic import go_to_goal, random_observation
+from safety_filter.synthetic import go_to_goal, go_to_goal_batch, random_observation
 
 BATCH_SIZES = (1, 16, 64)
 CLOCKS = {"wall": time.perf_counter, "cpu": time.process_time}
@@ -121,7 +126,11 @@ def time_batches(sf: SafetyFilter, batches: list[tuple[dict, np.ndarray]], repea
 
 
 def vector_throughput(num_envs: int, num_obstacles: int, steps: int, mode: str, preset: str | None) -> float:
-    """Env-steps per second of ``gym.make_vec`` (optionally behind SafetyFilterVectorWrapper), go-to-goal actions."""
+    """Env-steps per second of ``gym.make_vec`` (optionally behind SafetyFilterVectorWrapper), go-to-goal actions.
+
+    The actions of the whole batch come from one :func:`~safety_filter.synthetic.go_to_goal_batch` call (the
+    controller's time is part of the timing).
+    """
     import gymnasium as gym
 
     import crowd_gym  # noqa: F401
@@ -131,17 +140,92 @@ def vector_throughput(num_envs: int, num_obstacles: int, steps: int, mode: str, 
     if preset is not None:
         envs = SafetyFilterVectorWrapper(envs, preset)
     obs, _ = envs.reset(seed=0)
-    def goal(o: dict) -> np.ndarray:
-        """Go-to-goal actions of every env from the batched observation ``o``, shape (num_envs, 2)."""
-        return np.stack([go_to_goal({"robot": r}) for r in o["robot"]])
-
-    envs.step(goal(obs))
+    envs.step(go_to_goal_batch(obs["robot"]))  # one untimed warm-up step
     t0 = clock()
     for _ in range(steps):
-        obs, *_ = envs.step(goal(obs))
+        obs, *_ = envs.step(go_to_goal_batch(obs["robot"]))
     elapsed = clock() - t0
     envs.close()
     return num_envs * steps / elapsed
+
+
+BREAKDOWN_KERNELS = (("paper", "decide"), ("sound_entry", "decide"), ("parse", "check_batch"),
+                     ("calibration", "update"), ("backup", "check"), ("backup", "search"), ("backup", "wide"),
+                     ("backup", "candidates"), ("backup", "horizon"))
+"""The compiled kernels the vector breakdown times: (module of :mod:`safety_filter.kernels`, entry)."""
+PARTS = ("controller", "env step", "filter kernels", "reference finishes", "Python around them")
+"""The parts of a filtered vector env step in the breakdown (``--vector-breakdown``)."""
+
+
+class Spent:
+    """Exclusive time per part [s] of the calls :meth:`timed` wraps (a nested timed call counts to its own part)."""
+
+    def __init__(self) -> None:
+        self.total = dict.fromkeys(PARTS, 0.0)
+        self._stack: list[float] = []
+
+    def timed(self, part: str, fn: Callable) -> Callable:
+        """``fn`` with its time, less that of the timed calls inside it, added to ``part``."""
+        def call(*args, **kwargs):
+            self._stack.append(0.0)
+            t0 = clock()
+            try:
+                return fn(*args, **kwargs)
+            finally:
+                elapsed = clock() - t0
+                inner = self._stack.pop()
+                self.total[part] += elapsed - inner
+                if self._stack:
+                    self._stack[-1] += elapsed
+        return call
+
+
+@contextlib.contextmanager
+def patched(spent: Spent, envs: object) -> Iterator[None]:
+    """While active, the filter's kernels, its reference-engine steps and ``envs``'s step are timed into ``spent``."""
+    targets = [(kernels.module(m), name, "filter kernels") for m, name in BREAKDOWN_KERNELS]
+    targets += [(SafetyFilter, name, "reference finishes") for name in ("prepare", "decide_reference")]
+    targets.append((sound_compiled, "not_found", "reference finishes"))
+    targets.append((envs, "step", "env step"))
+    saved = [(obj, name, obj.__dict__.get(name)) for obj, name, _ in targets]
+    for obj, name, part in targets:
+        setattr(obj, name, spent.timed(part, getattr(obj, name)))
+    try:
+        yield
+    finally:
+        for obj, name, own in saved:
+            if own is None:
+                delattr(obj, name)  # an instance attribute shadowed the class's method
+            else:
+                setattr(obj, name, own)
+
+
+def vector_breakdown(num_envs: int, num_obstacles: int, steps: int, mode: str, preset: str) -> dict[str, float]:
+    """Where a step of :func:`vector_throughput`'s filtered run goes: ms per batch step per part of :data:`PARTS`.
+
+    The same run, with the kernels, the envs the compiled engine leaves pending (their reference-engine step:
+    :meth:`SafetyFilter.prepare`, :meth:`SafetyFilter.decide_reference` or the sound engine's
+    :func:`safety_filter.sound_compiled.not_found`, the fallback) and the vector env's step timed; "Python around
+    them" is the rest of the wrapper's step (parsing, validation, the info, the glue), "controller" the go-to-goal
+    actions.
+    """
+    import gymnasium as gym
+
+    import crowd_gym  # noqa: F401
+    from safety_filter import SafetyFilterVectorWrapper
+
+    inner = gym.make_vec("CrowdNav-CVaR-v0", num_envs=num_envs, vectorization_mode=mode, num_obstacles=num_obstacles)
+    envs = SafetyFilterVectorWrapper(inner, preset)
+    obs, _ = envs.reset(seed=0)
+    envs.step(go_to_goal_batch(obs["robot"]))  # one untimed warm-up step
+    spent = Spent()
+    controller = spent.timed("controller", go_to_goal_batch)
+    wrapper = spent.timed("Python around them", envs.step)
+    with patched(spent, inner):
+        for _ in range(steps):
+            obs, *_ = wrapper(controller(obs["robot"]))
+    envs.close()
+    return {part: spent.total[part] / steps * 1e3 for part in PARTS}
 
 
 def main() -> None:
@@ -158,6 +242,8 @@ def main() -> None:
     parser.add_argument("--vector-steps", type=int, default=50, help="vector env steps timed")
     parser.add_argument("--vector-presets", nargs="+", default=["Proposed"],
                         help="presets of SafetyFilterVectorWrapper timed on the vector env")
+    parser.add_argument("--vector-breakdown", action="store_true",
+                        help="then time the parts of each filtered vector env step (another run, timers on)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--synthetic", action="store_true", help="synthetic crowds instead of env rollouts")
     parser.add_argument("--clock", choices=sorted(CLOCKS), default="wall",
@@ -246,6 +332,11 @@ def main() -> None:
             break
         print(f"  {n:2d} obstacles: env alone {raw:10,.0f}" + "".join(
             f"   behind SafetyFilterVectorWrapper({p}) {v:10,.0f}" for p, v in filt.items()))
+        for preset in args.vector_presets if args.vector_breakdown else ():
+            parts = vector_breakdown(64, n, args.vector_steps, args.vector_mode, preset)
+            total = sum(parts.values())
+            print(f"    {preset}, ms per batch step (timers on: {64 / total * 1e3:,.0f} env-steps/s): " + ", ".join(
+                f"{part} {ms:.3f} ({ms / total:.0%})" for part, ms in parts.items()))
 
 
 if __name__ == "__main__":
