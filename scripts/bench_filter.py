@@ -50,6 +50,7 @@ from safety_filter import (
     make_dynamics,
     sound_compiled,
 )
+from safety_filter.kernels.__main__ import warm_preset
 from safety_filter.synthetic import go_to_goal, go_to_goal_batch, random_observation
 
 BATCH_SIZES = (1, 16, 64)
@@ -255,6 +256,8 @@ def main() -> None:
     warnings.simplefilter("ignore")
     t0 = time.perf_counter()
     kernels.warmup()
+    for preset in dict.fromkeys([*args.presets, *args.vector_presets]):
+        warm_preset(preset)  # the layers' kernels (backup search, escape, calibration) that only hard steps reach
     print(f"kernel warm-up (compile or load from cache): {time.perf_counter() - t0:.2f} s")
     print("time per filter step [ms], median (p95); batches: per env; L = 20 samples")
     for n in args.obstacles:

@@ -86,3 +86,20 @@ def test_a_notice_names_its_prefix_and_is_written_once_per_process(capsys):
     numba.njit(lambda x: x * 2.0)(1.0)
     assert capsys.readouterr().err.splitlines() == ["this module's line"]
     assert compile_notice.written(__name__) and not compile_notice.written("no_such_package.kernels")
+
+
+def test_warm_up_all_reaches_the_layers_kernels_that_only_hard_steps_call():
+    code = ("import numba\nfrom safety_filter.kernels import __main__ as warm, backup, calibration\n"
+            "warm.main(['--all'])\n"
+            "for module in (backup, calibration):\n"
+            "    for name, value in vars(module).items():\n"
+            "        if isinstance(value, numba.core.registry.CPUDispatcher) and not name.startswith('_'):\n"
+            "            print(module.__name__, name, len(value.signatures))\n")
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}  # the default cache: a fresh process loads what --all calls
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, cwd=ROOT,
+                         timeout=900, check=True).stdout
+    rows = [line.split() for line in out.splitlines() if line.startswith("safety_filter.kernels.")]
+    assert {row[1] for row in rows} >= {"wide", "search", "update"}  # the escape, the backup search, calibration
+    # every entry the compiled layers call from Python was compiled or loaded; ``margins`` runs inside ``check``
+    # only, and ``horizon`` serves the numpy search of the escape (the reference engine's steps)
+    assert [row for row in rows if row[2] == "0" and row[1] not in ("margins", "horizon")] == []

@@ -2,7 +2,8 @@
 
     python -m safety_filter.kernels                      # the default preset (safety_filter.DEFAULT_PRESET)
     python -m safety_filter.kernels --preset Proposed --preset "CBF(Cone)"
-    python -m safety_filter.kernels --all                # every kernel, on tiny inputs
+    python -m safety_filter.kernels --all                # every kernel: the engines' on tiny inputs, then the
+                                                         # default preset's layers (backup, escape, calibration)
 
 Each preset runs a few filtered steps of a ``CrowdNav-CVaR-v0`` env with obstacles close to the robot,
 which compiles exactly the kernels (and argument types) that preset calls, plus the CVaR kernel that only
@@ -81,7 +82,8 @@ def main(argv: list[str] | None = None) -> None:
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--preset", action="append", choices=list(PRESETS), metavar="NAME",
                         help=f"a preset to warm (repeatable; default {DEFAULT_PRESET!r})")
-    parser.add_argument("--all", action="store_true", help="every kernel on tiny inputs instead")
+    parser.add_argument("--all", action="store_true",
+                        help="every kernel instead (tiny inputs, then the default preset's layers)")
     parser.add_argument("--config-file", default=None, help="warm the FilterConfig pickled in this file instead")
     args = parser.parse_args(argv)
     background.set_mode("block")  # this process compiles (it is the one the others wait for)
@@ -91,6 +93,7 @@ def main(argv: list[str] | None = None) -> None:
     if args.all:
         start = time.perf_counter()
         kernels.warmup()
+        warm_preset(DEFAULT_PRESET)  # the kernels only a preset's layers call, some only on hard steps
         print(f"every kernel ready ({time.perf_counter() - start:.1f} s)")
         return
     if args.config_file is not None:
