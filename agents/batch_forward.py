@@ -24,6 +24,7 @@ Shapes: B = scenes, M = rows per scene (1, or the obstacles N), K = input size, 
 from __future__ import annotations
 
 import copy
+import math
 
 import torch as th
 import torch.nn.functional as F
@@ -38,11 +39,36 @@ SMALL_PRODUCT = 400
 
 
 def rowwise_product(a: th.Tensor, b: th.Tensor) -> th.Tensor:
-    """``a @ b`` (B, ..., M, K) @ (B, ..., K, P) -> (B, ..., M, P), computed scene by scene.
+    """``a @ b`` (B, ..., M, K) @ (B, ..., K, P) -> (B, ..., M, P), each scene's result that of the scene alone.
 
-    Each scene's product is the call a batch of that scene alone makes (``a[i:i+1] @ b[i:i+1]``).
+    Each scene's product is the call a batch of that scene alone makes (``a[i:i+1] @ b[i:i+1]``: a ``torch.bmm``
+    over the scene's ``...`` matrices, each in its own layout, row-major or transposed). ``torch.bmm`` takes
+    another kernel for a batch of one matrix than for larger batches, but not by the batch's size otherwise, and
+    below :data:`SMALL_PRODUCT` computes each matrix in a plain loop of its own: so where a scene holds several
+    matrices (the heads of an attention) or the product is small, one ``bmm`` over every scene's matrices, laid
+    out as the scene's own (:func:`_items`), gives each scene its own bits; elsewhere the product runs scene by
+    scene.
     """
+    m, k = a.shape[-2:]
+    p = b.shape[-1]
+    if math.prod(a.shape[1:-2]) > 1 or m * k * p < SMALL_PRODUCT:
+        a3, b3 = _items(a), _items(b)
+        if a3 is not None and b3 is not None:
+            return th.bmm(a3, b3).reshape(*a.shape[:-2], m, p)
     return th.cat([a[i:i + 1] @ b[i:i + 1] for i in range(a.shape[0])])
+
+
+def _items(x: th.Tensor) -> th.Tensor | None:
+    """``x`` (B, ..., R, C) as one batch of matrices (-1, R, C), each row-major or transposed as in ``x``.
+
+    None where a matrix of ``x`` is neither (the scene's own call would lay it out otherwise).
+    """
+    rows, cols = x.shape[-2:]
+    if x.stride(-1) == 1 or cols == 1:
+        return x.reshape(-1, rows, cols)
+    if x.stride(-2) == 1 or rows == 1:
+        return x.transpose(-1, -2).reshape(-1, cols, rows).transpose(-1, -2)
+    return None
 
 
 class RowwiseLinear(nn.Module):

@@ -196,46 +196,50 @@ class EpisodeTally:
 
     def filter_step(self, step: int, sf: dict[str, Any]) -> None:
         """Count step ``step``'s filter report ``sf`` (the keys of :class:`~crowd_bench.schema.FilterKey`)."""
-        self.interventions.append(bool(sf[FilterKey.INTERVENED]))
-        self.betas.append(float(sf[FilterKey.BETA_K]))
-        self.beta_bars.append(float(sf[FilterKey.BETA_BAR_U]))
-        feasible = bool(sf[FilterKey.FEASIBLE])
+        self.filter_flags(step, bool(sf[FilterKey.INTERVENED]), float(sf[FilterKey.BETA_K]),
+                          float(sf[FilterKey.BETA_BAR_U]), bool(sf[FilterKey.FEASIBLE]),
+                          _flag(sf.get(FilterKey.CERTIFIED)), _flag(sf.get(FilterKey.FALLBACK)))
+        self.coverage(sf)
+
+    def filter_flags(self, step: int, intervened: bool, beta_k: float, beta_bar_u: float, feasible: bool,
+                     certified: float, used_fallback: float) -> None:
+        """Count step ``step``'s filter verdicts (the scalars :meth:`filter_step` reads; flags as :func:`_flag`)."""
+        self.interventions.append(intervened)
+        self.betas.append(beta_k)
+        self.beta_bars.append(beta_bar_u)
         self.infeasible += not feasible
-        self.certified += _flag(sf.get(FilterKey.CERTIFIED))
-        used_fallback = _flag(sf.get(FilterKey.FALLBACK))
+        self.certified += certified
         self.fallback += used_fallback
         # without a `fallback` key, today's filter applies its fallback exactly on infeasible steps
         if used_fallback == 1.0 or (math.isnan(used_fallback) and not feasible):
             self.last_fallback = step
-        self.coverage(sf)
 
     def coverage(self, sf: dict[str, Any]) -> None:
-        """Count the optional calibration arrays of a filter report (shape (N,)).
-
-        The scored rows are ``calibration_scored`` where reported (a wrapper's ``fill_value`` may have replaced the
-        NaN entries of ``calibration_miss``), else the finite entries of ``calibration_miss``; the mean radius is
-        taken over the scored rows (an uncalibrated filter scores none).
-        """
+        """Count the optional calibration arrays of a filter report (shape (N,)); see :func:`coverage_counts`."""
         miss = sf.get(FilterKey.CALIBRATION_MISS)
         if miss is None:
             return
-        miss = np.asarray(miss, float)
-        mask = sf.get(FilterKey.CALIBRATION_SCORED)
-        scored = np.isfinite(miss) if mask is None else np.asarray(mask, bool) & np.isfinite(miss)
-        self.coverage_scored += int(scored.sum())
-        self.coverage_misses += int(np.count_nonzero(miss[scored]))
-        radius = sf.get(FilterKey.CALIBRATION_RADIUS)
-        if radius is not None:
-            radius = np.asarray(radius, float)
-            used = scored & np.isfinite(radius)
-            self.radius_sum += float(radius[used].sum())
-            self.radius_count += int(used.sum())
+        mask, radius = sf.get(FilterKey.CALIBRATION_SCORED), sf.get(FilterKey.CALIBRATION_RADIUS)
+        counts = coverage_counts(np.asarray(miss, float)[None], None if mask is None else np.asarray(mask)[None],
+                                 None if radius is None else np.asarray(radius, float)[None])
+        self.add_coverage(*(column[0] for column in counts))
+
+    def add_coverage(self, scored: int, misses: int, radius_sum: float, radius_count: int) -> None:
+        """Add one step's calibration counts (one row of :func:`coverage_counts`)."""
+        self.coverage_scored += scored
+        self.coverage_misses += misses
+        self.radius_sum += radius_sum
+        self.radius_count += radius_count
 
     def observe(self, robot: np.ndarray, dt: float) -> None:
         """Feed the freeze detector the robot row (px, py, vx, vy, gx, gy, r) observed after a step of ``dt`` [s]."""
+        self.observe_distance(goal_distance(robot), dt)
+
+    def observe_distance(self, distance: float, dt: float) -> None:
+        """Feed the freeze detector the robot's goal distance [m] after a step of ``dt`` [s]."""
         if self.freeze is None:
             self.freeze = FreezeDetector(dt)
-        self.freeze.update(goal_distance(robot))
+        self.freeze.update(distance)
 
     def collide(self, speed: float, sf: dict[str, Any] | None) -> None:
         """Note the contact: robot speed [m/s] and the filter report ``sf`` of the step that ended in it (or None)."""
@@ -255,6 +259,29 @@ class EpisodeTally:
                 self.deadlocks += 1
         else:
             self.stall = 0
+
+
+def coverage_counts(miss: np.ndarray, mask: np.ndarray | None,
+                    radius: np.ndarray | None) -> tuple[list[int], list[int], list[float], list[int]]:
+    """Per-env calibration counts of a batch of filter reports (arrays (B, N)) as lists of B Python scalars.
+
+    The scored rows are ``mask`` (``calibration_scored``) where reported (a wrapper's ``fill_value`` may have
+    replaced the NaN entries of ``calibration_miss``) and finite in ``miss``, else the finite entries of ``miss``;
+    the mean radius is taken over the scored rows (an uncalibrated filter scores none).
+
+    Returns:
+        ``(scored, misses, radius_sum, radius_count)``: scored rows, scored rows with a miss, the sum of the finite
+        radii [m] of the scored rows (each env's own sum, in row order) and their count (0 without ``radius``).
+    """
+    scored = np.isfinite(miss) if mask is None else np.asarray(mask, bool) & np.isfinite(miss)
+    counts = scored.sum(axis=1).tolist()
+    misses = np.count_nonzero(scored & (miss != 0), axis=1).tolist()
+    b = miss.shape[0]
+    if radius is None:
+        return counts, misses, [0.0] * b, [0] * b
+    used = scored & np.isfinite(radius)
+    sums = [float(radius[i][used[i]].sum()) if used[i].any() else 0.0 for i in range(b)]
+    return counts, misses, sums, used.sum(axis=1).tolist()
 
 
 def _flag(value: Any) -> float:

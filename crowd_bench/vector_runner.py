@@ -42,7 +42,15 @@ import numpy as np
 from agents.base import BatchPolicy
 from crowd_bench.methods import ENV_ID, Method, build
 from crowd_bench.records import EpisodeRecord
-from crowd_bench.runner import DEADLOCK_TIME, EpisodeSpec, EpisodeTally, episode_record, one_torch_thread, run_spec
+from crowd_bench.runner import (
+    DEADLOCK_TIME,
+    EpisodeSpec,
+    EpisodeTally,
+    coverage_counts,
+    episode_record,
+    one_torch_thread,
+    run_spec,
+)
 from crowd_bench.schema import ROBOT_VELOCITY, EnvKey, FilterKey, Outcome, Protocol
 from crowd_gym.config import CrowdNavConfig
 from crowd_gym.vector_env import single_env_only
@@ -152,16 +160,17 @@ def _lockstep(specs: list[EpisodeSpec], num_envs: int) -> list[EpisodeRecord]:
         while any(s.spec is not None for s in slots):
             actions = _batch_actions(built.policy, slots, obs) if shared else _slot_actions(slots, obs)
             step_actions, batch = actions, None
-            if sf is not None:
-                u_safe, batch = sf.filter_batch(obs, np.stack([action_map.to_physical(a) for a in actions]))
-                step_actions = np.stack([action_map.to_agent(u) for u in u_safe])
+            if sf is not None:  # the unit maps are elementwise: the whole batch at once
+                u_safe, batch = sf.filter_batch(obs, action_map.to_physical(actions))
+                step_actions = action_map.to_agent(u_safe)
             obs, _, terminated, truncated, info = envs.step(step_actions)
+            view = _StepView.read(obs, info, terminated | truncated, batch)
             ended = np.zeros(b, dtype=bool)
             for i, slot in enumerate(slots):
                 if slot.spec is None:
                     continue
-                record = _advance(slot, i, specs[slot.spec], obs, info, batch, terminated[i] or truncated[i],
-                                  protocol, stall_steps, cfg.goal_tolerance, cfg.dt)
+                record = _advance(slot, i, specs[slot.spec], view, info, batch, protocol, stall_steps,
+                                  cfg.goal_tolerance, cfg.dt)
                 if record is not None:
                     records[slot.spec] = record
                     slot.spec = queue.popleft() if queue else None
@@ -241,6 +250,51 @@ def _start(slot: _Slot, sf: Any, index: int) -> None:
         sf.reset(index)
 
 
+@dataclass(frozen=True)
+class _StepView:
+    """One lockstep step's per-scene values, read from the batch arrays once for every slot (lists of B scalars).
+
+    Each entry is the value :func:`crowd_bench.runner.run_episode` reads from its scene's own step: the robot's
+    speed (``np.hypot`` of the observed velocity) and goal distance (the freeze detector's
+    :func:`~crowd_bench.freeze.goal_distance`) [m/s, m], the env's ``goal_distance``, collision, success and
+    episode-end flags, and with a filter its verdicts (:meth:`EpisodeTally.filter_flags`, flags as ``_flag``) and
+    calibration counts (:func:`~crowd_bench.runner.coverage_counts`).
+    """
+
+    speed: list[float]
+    robot_goal: list[float]
+    goal_distance: list[float]
+    collision: list[bool]
+    success: list[bool]
+    done: list[bool]
+    flags: list[tuple] | None
+    coverage: list[tuple] | None
+
+    @classmethod
+    def read(cls, obs: dict[str, np.ndarray], info: dict[str, Any], done: np.ndarray, batch: Any) -> _StepView:
+        """The view of a vector step's ``obs``, ``info``, end flags (B,) and filter batch (None: no filter)."""
+        robot = np.asarray(obs[EnvKey.OBS_ROBOT], float)
+        velocity = robot[:, ROBOT_VELOCITY]
+        speed = np.hypot(velocity[:, 0], velocity[:, 1]).tolist()
+        robot_goal = np.hypot(robot[:, 0] - robot[:, 4], robot[:, 1] - robot[:, 5]).tolist()
+        flags = coverage = None
+        if batch is not None:
+            columns = (batch.intervened.astype(bool), batch.beta_k.astype(float), batch.beta_bar_u.astype(float),
+                       batch.feasible.astype(bool), batch.extra[FilterKey.CERTIFIED].astype(bool).astype(float),
+                       batch.extra[FilterKey.FALLBACK].astype(bool).astype(float))
+            flags = list(zip(*(c.tolist() for c in columns), strict=True))
+            miss = batch.extra.get(FilterKey.CALIBRATION_MISS)
+            if miss is not None:
+                mask = batch.extra.get(FilterKey.CALIBRATION_SCORED)
+                radius = batch.extra.get(FilterKey.CALIBRATION_RADIUS)
+                coverage = list(zip(*coverage_counts(np.asarray(miss, float), mask,
+                                                     None if radius is None else np.asarray(radius, float)),
+                                    strict=True))
+        return cls(speed, robot_goal, np.asarray(info[EnvKey.GOAL_DISTANCE], float).tolist(),
+                   np.asarray(info[EnvKey.COLLISION], bool).tolist(), np.asarray(info[EnvKey.SUCCESS], bool).tolist(),
+                   np.asarray(done, bool).tolist(), flags, coverage)
+
+
 def _report(batch: Any, i: int) -> dict[str, Any]:
     """Scene ``i``'s filter report from the batch: the fields the tallies read (calibration arrays when present)."""
     report = {key: getattr(batch, key)[i] for key in _STEP_FIELDS}
@@ -254,33 +308,34 @@ def _report(batch: Any, i: int) -> dict[str, Any]:
 
 
 def _advance(
-    slot: _Slot, i: int, spec: EpisodeSpec, obs: dict[str, np.ndarray], info: dict[str, Any], batch: Any,
-    done: bool, protocol: Protocol, stall_steps: int, goal_tolerance: float, dt: float,
+    slot: _Slot, i: int, spec: EpisodeSpec, view: _StepView, info: dict[str, Any], batch: Any,
+    protocol: Protocol, stall_steps: int, goal_tolerance: float, dt: float,
 ) -> EpisodeRecord | None:
     """Tally scene ``i``'s step (as :func:`crowd_bench.runner.run_episode` does); its record if the episode ended."""
     tally = slot.tally
     step = len(tally.step_ms)
     filter_s = 0.0
     feasible = True
-    report = None
-    if batch is not None:
-        report = _report(batch, i)
-        tally.filter_step(step, report)
+    if view.flags is not None:
+        flags = view.flags[i]
+        tally.filter_flags(step, *flags)
+        if view.coverage is not None:
+            tally.add_coverage(*view.coverage[i])
         filter_s = float(batch.solve_time[i])
-        feasible = bool(batch.feasible[i])
+        feasible = flags[3]
     tally.step_ms.append(1e3 * (slot.policy_s + filter_s))
-    speed = float(np.hypot(*np.asarray(obs[EnvKey.OBS_ROBOT][i], float)[ROBOT_VELOCITY]))
-    tally.motion(speed, float(info[EnvKey.GOAL_DISTANCE][i]), goal_tolerance, stall_steps)
-    tally.observe(obs[EnvKey.OBS_ROBOT][i], dt)
+    speed = view.speed[i]
+    tally.motion(speed, view.goal_distance[i], goal_tolerance, stall_steps)
+    tally.observe_distance(view.robot_goal[i], dt)
     collided_at = None
     if protocol is Protocol.PAPER and not feasible:
         outcome = Outcome.INFEASIBLE
-    elif info[EnvKey.COLLISION][i]:
+    elif view.collision[i]:
         outcome, collided_at = Outcome.COLLISION, step
-        tally.collide(speed, report)
-    elif info[EnvKey.SUCCESS][i]:
+        tally.collide(speed, _report(batch, i) if batch is not None else None)
+    elif view.success[i]:
         outcome = Outcome.SUCCESS
-    elif done:
+    elif view.done[i]:
         outcome = Outcome.TIMEOUT
     else:
         return None
