@@ -26,8 +26,10 @@ ROBOT_MODELS = ("double_integrator", "holonomic", "unicycle")
 
 
 def _norm_clip(x: np.ndarray, limit: float) -> np.ndarray:
-    n = float(np.hypot(x[0], x[1]))
-    return x if n <= limit else x * (limit / n)
+    """Rows of ``x`` (B, 2) scaled to Euclidean norm ``limit`` where longer (each row on its own, elementwise)."""
+    n = np.hypot(x[:, 0], x[:, 1])[:, None]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(n <= limit, x, x * (limit / n))
 
 
 class GoToGoal:
@@ -89,19 +91,31 @@ class GoToGoal:
 
         Not clipped per axis: the env, or the filter, clips to the action box.
         """
-        u = self.physical_action(observation)
+        return self.act_batch({key: np.asarray(value)[None] for key, value in observation.items()})[0]
+
+    def act_batch(self, observations: dict[str, np.ndarray]) -> np.ndarray:
+        """B observations (each key with a leading axis B) -> actions (B, 2), row i that of :meth:`act` alone.
+
+        Every operation is elementwise or within a row, so a row's bits do not depend on the batch.
+        """
+        u = self.physical_actions(observations)
         return u if self.action_map is None else self.action_map.to_agent(u, clip=False)
 
     def physical_action(self, observation: dict[str, np.ndarray]) -> np.ndarray:
         """The physical control (2,): acceleration [m/s^2], velocity [m/s] or the unicycle's (v, omega)."""
-        r = np.asarray(observation["robot"], dtype=np.float64)
-        e = r[4:6] - r[0:2]
+        return self.physical_actions({key: np.asarray(value)[None] for key, value in observation.items()})[0]
+
+    def physical_actions(self, observations: dict[str, np.ndarray]) -> np.ndarray:
+        """:meth:`physical_action` of B observations (each key with a leading axis B) -> (B, 2)."""
+        r = np.asarray(observations["robot"], dtype=np.float64)
+        e = r[:, 4:6] - r[:, 0:2]
         e = np.sign(e) * np.maximum(np.abs(e) - self.dead_band, 0.0)
         v_des = _norm_clip(self.k_v * e, self.v_lim)
         if self.robot == "holonomic":
             return v_des
         if self.unicycle is not None:
-            heading = float(np.asarray(observation["robot_heading"], dtype=np.float64)[0])
+            headings = np.asarray(observations["robot_heading"], dtype=np.float64)[:, 0]
             high = self.unicycle.action_high
-            return np.clip(self.unicycle.to_unicycle(heading, v_des), -high, high)
-        return _norm_clip(self.k_a * (v_des - r[2:4]), self.a_lim)
+            return np.stack([np.clip(self.unicycle.to_unicycle(float(h), v), -high, high)
+                             for h, v in zip(headings, v_des, strict=True)])
+        return _norm_clip(self.k_a * (v_des - r[:, 2:4]), self.a_lim)

@@ -24,11 +24,14 @@ import numpy as np
 import torch as th
 from stable_baselines3 import PPO
 from stable_baselines3.common.base_class import BaseAlgorithm
+from stable_baselines3.common.distributions import DiagGaussianDistribution
+from stable_baselines3.common.policies import BaseModel
 
 import agents.extractors  # noqa: F401  (the pickled policy_kwargs refer to its classes)
 from agents.metadata import check_env_matches, read_metadata, training_env
 
-__all__ = ["SHIPPED", "SB3Policy", "check_observation_layout", "check_robot", "load_policy", "read_metadata",
+__all__ = ["SHIPPED", "SB3Policy", "check_observation_layout", "check_robot", "gaussian_mean", "load_policy",
+           "read_metadata",
            "resolve", "training_env", "weights_dir"]
 
 SHIPPED: dict[str, str] = {
@@ -113,9 +116,16 @@ class SB3Policy:
         return self._act(rowwise, {k: th.as_tensor(np.asarray(observations[k]), device=device) for k in self._keys})
 
     def _act(self, policy: Any, batch: dict[str, th.Tensor]) -> np.ndarray:
-        """SB3's forward of ``policy`` (in eval mode) on observations (B, ...) -> physical actions (B, 2) float64."""
+        """SB3's forward of ``policy`` (in eval mode) on observations (B, ...) -> physical actions (B, 2) float64.
+
+        A deterministic Gaussian policy's action is the mean, the output of its action head: it is computed without
+        building the distribution (:func:`gaussian_mean`, the same operations as SB3's ``get_distribution``).
+        """
         with th.no_grad():
-            action = policy.get_distribution(batch).get_actions(deterministic=self.deterministic)
+            if self.deterministic and isinstance(getattr(policy, "action_dist", None), DiagGaussianDistribution):
+                action = gaussian_mean(policy, batch)
+            else:
+                action = policy.get_distribution(batch).get_actions(deterministic=self.deterministic)
         normalised = np.clip(action.cpu().numpy().astype(np.float64), -1.0, 1.0)
         return normalised * self.action_limit
 
@@ -145,6 +155,16 @@ class SB3Policy:
 
     def __repr__(self) -> str:
         return f"SB3Policy(name={self.name!r}, action_limit={self.action_limit}, deterministic={self.deterministic})"
+
+
+def gaussian_mean(policy: Any, batch: dict[str, th.Tensor]) -> th.Tensor:
+    """The mean action (B, 2) of an SB3 actor-critic ``policy`` with a diagonal Gaussian on observations (B, ...).
+
+    SB3's ``get_distribution(batch).mode()`` without the distribution: the actor's features, its latent and the
+    action head, the tensor the distribution's mean is.
+    """
+    features = BaseModel.extract_features(policy, batch, policy.pi_features_extractor)
+    return policy.action_net(policy.mlp_extractor.forward_actor(features))
 
 
 def weights_dir() -> Path:

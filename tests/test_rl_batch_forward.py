@@ -124,3 +124,22 @@ def test_rowwise_copy_shares_the_parameters_and_unknown_networks_act_row_by_row(
     fallback = SB3Policy(plain, action_limit=3.0)
     data = _rollout(fallback, {"num_obstacles": 3}, scenes=4, steps=3)
     _assert_rows_equal_act(fallback, data, (4,))
+
+
+@pytest.mark.parametrize("name", ["crowdnav", "crowdnav++"])
+def test_the_gaussian_mean_is_the_distribution_mode_bit_for_bit(name):
+    from agents.rl import gaussian_mean
+
+    policy, env_kwargs = _policy_and_env(name, num_obstacles=10)
+    data = _rollout(policy, env_kwargs, scenes=6, steps=10)
+    batch = {k: th.as_tensor(v) for k, v in data.items()}
+    model = policy.model.policy
+    with th.no_grad():
+        want = model.get_distribution(batch).mode()
+        got = gaussian_mean(model, batch)
+    assert got.shape == (60, 2) and th.equal(got, want)
+    for i in (0, 17, 59):  # act (one scene) is the clipped, scaled mode of the scene alone
+        with th.no_grad():
+            mode = model.get_distribution({k: v[i:i + 1] for k, v in batch.items()}).mode()[0]
+        want_i = np.clip(mode.numpy().astype(np.float64), -1.0, 1.0) * policy.action_limit
+        assert np.array_equal(policy.act({k: v[i] for k, v in data.items()}), want_i)
