@@ -54,12 +54,14 @@ class FreezeDetector:
     def __post_init__(self) -> None:
         if not self.dt > 0:
             raise ValueError(f"FreezeDetector.dt = {self.dt!r} is not allowed; it must be > 0 [s]")
-        self.distances = deque(maxlen=self.window + 1)
+        self._window = max(1, int(round(FREEZE_WINDOW / self.dt)))
+        self._span = self._window * self.dt
+        self.distances = deque(maxlen=self._window + 1)
 
     @property
     def window(self) -> int:
         """Steps in the progress window (at least one)."""
-        return max(1, int(round(FREEZE_WINDOW / self.dt)))
+        return self._window
 
     @property
     def frozen_time(self) -> float:
@@ -69,8 +71,8 @@ class FreezeDetector:
     def update(self, distance: float) -> bool:
         """Take the goal distance [m] after a step; returns whether the robot is frozen at that step."""
         self.distances.append(float(distance))
-        full = len(self.distances) == self.window + 1
-        progress = (self.distances[0] - distance) / (self.window * self.dt) if full else np.inf
+        full = len(self.distances) == self._window + 1
+        progress = (self.distances[0] - distance) / self._span if full else np.inf
         frozen = bool(full and progress < FREEZE_PROGRESS and distance > FREEZE_GOAL_DISTANCE)
         self.events += frozen and not self.frozen
         self.frozen_steps += frozen

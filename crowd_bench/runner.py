@@ -280,7 +280,9 @@ def coverage_counts(miss: np.ndarray, mask: np.ndarray | None,
     if radius is None:
         return counts, misses, [0.0] * b, [0] * b
     used = scored & np.isfinite(radius)
-    sums = [float(radius[i][used[i]].sum()) if used[i].any() else 0.0 for i in range(b)]
+    sums = [0.0] * b
+    for i in np.flatnonzero(used.any(axis=1)).tolist():
+        sums[i] = float(radius[i][used[i]].sum())
     return counts, misses, sums, used.sum(axis=1).tolist()
 
 

@@ -62,6 +62,15 @@ def test_lockstep_records_equal_episode_by_episode_records(method, env, protocol
     assert "failed" not in outcomes
 
 
+def test_calibrated_filter_counts_its_coverage_in_lockstep_as_episode_by_episode():
+    """The calibration's per-step counts (``coverage_scored`` / ``coverage_misses`` / the mean radius) of a batch."""
+    specs = [EpisodeSpec.make(get_method("Proposed (calibrated)"), {"num_obstacles": 10}, 10000 + i, "deploy")
+             for i in range(3)]
+    vectorised = run_specs_vectorised(specs, num_envs=2)
+    _assert_same_records([run_spec(s) for s in specs], vectorised)
+    assert all(r.coverage_scored > 0 and r.coverage_misses > 0 and r.calibration_radius_mean > 0 for r in vectorised)
+
+
 def test_orca_runs_in_lockstep_with_its_own_policy_per_slot():
     """ORCA's policy holds the RVO2 module (not deep-copyable): each slot builds its own; same records."""
     pytest.importorskip("pyrvo")
