@@ -55,7 +55,7 @@ def rowwise_product(a: th.Tensor, b: th.Tensor) -> th.Tensor:
         a3, b3 = _items(a), _items(b)
         if a3 is not None and b3 is not None:
             return th.bmm(a3, b3).reshape(*a.shape[:-2], m, p)
-    return th.cat([a[i:i + 1] @ b[i:i + 1] for i in range(a.shape[0])])
+    return th.cat([x @ y for x, y in zip(a.split(1), b.split(1), strict=True)])  # the views a[i:i+1], b[i:i+1]
 
 
 def _items(x: th.Tensor) -> th.Tensor | None:
@@ -92,7 +92,7 @@ class RowwiseLinear(nn.Module):
         p, k = weight.shape
         rows = x.shape[1] if x.dim() == 3 else 1
         if p == 1 or rows * k * p < SMALL_PRODUCT:
-            return th.cat([F.linear(x[i:i + 1], weight, bias) for i in range(x.shape[0])])
+            return th.cat([F.linear(row, weight, bias) for row in x.split(1)])  # row i: the view x[i:i+1]
         b = x.shape[0]
         x3 = x.contiguous() if x.dim() == 3 else x.unsqueeze(1)
         out = th.baddbmm(bias.expand(b, rows, p), x3, weight.t().expand(b, k, p))
