@@ -50,7 +50,7 @@ KEY_NEUTRAL_FILTER: dict[str, Any] = {
     "backup": False, "backup_horizon": 1.5, "backup_policies": ("brake", "hold", "away", "left", "right", "gap"),
     "backup_risk": "worst", "backup_clearance": 0.0,
     "backup_escape": False, "backup_escape_grid": 11, "backup_escape_headings": 24,
-    "backup_escape_horizon": 0.0, "calibration_horizon": False,
+    "backup_escape_horizon": 0.0, "backup_escape_rank": "margin", "calibration_horizon": False,
 }
 """``FilterConfig`` fields added after records were first keyed, with the value that reproduces the
 behaviour before them: at that value a field is left out of the key, so every earlier record keeps its key."""

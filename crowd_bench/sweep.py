@@ -156,8 +156,10 @@ def check_values(sweep: Sweep) -> None:
     Each ``env.FIELD`` value is checked in a ``CrowdNavConfig`` with the fixed ``[env]`` overrides and the first
     value of the grid's other ``env`` fields (a grid is a product, so each of its points is checked this way; a
     field that needs another, as ``noise_mixture_rotations`` a preset's velocity noise, can be swept with it), each
-    ``filter.FIELD`` value in the ``FilterConfig`` of every filtered method with the fixed ``[filter]``
-    overrides, so that a typo or an out-of-range value is one error naming the entry before any episode.
+    ``filter.FIELD`` value likewise in the ``FilterConfig`` of every filtered method with the fixed ``[filter]``
+    overrides and the first value of the grid's other ``filter`` fields (``backup_escape_rank`` with a
+    ``backup_escape_horizon``), so that a typo or an out-of-range value is one error naming the entry before any
+    episode.
 
     Raises:
         ValueError: ``"env: ..."``, ``"filter: ..."`` or ``"grid[i].env.FIELD = VALUE: ..."`` with the reason.
@@ -179,15 +181,16 @@ def check_values(sweep: Sweep) -> None:
         except (ValueError, TypeError) as err:
             raise ValueError(f"{where}: {err}") from None
     for i, grid in enumerate(sweep.grids):
-        firsts = {f.split(".", 1)[1]: v[0] for f, v in grid if f.startswith("env.") and len(v)}
+        firsts = {scope: {f.split(".", 1)[1]: v[0] for f, v in grid if f.startswith(f"{scope}.") and len(v)}
+                  for scope in ("env", "filter")}
         for field, values in grid:
             scope, name = field.split(".", 1)
             for value in values:
                 try:
                     if scope == "env":
-                        CrowdNavConfig.from_kwargs(**{**env, **firsts, name: value})
+                        CrowdNavConfig.from_kwargs(**{**env, **firsts["env"], name: value})
                     else:
-                        filters({**dict(sweep.filter), name: value})
+                        filters({**dict(sweep.filter), **firsts["filter"], name: value})
                 except (ValueError, TypeError) as err:
                     raise ValueError(f"grid[{i}].{field} = {value!r}: {err}") from None
 

@@ -38,7 +38,8 @@ look-ahead. With ``FilterConfig.backup`` (formulation "sound"), after the engine
    first control), never a one-step guess.
    With ``backup_escape`` that last case runs :func:`wide_escape` instead: a denser set of first controls and
    full- and half-speed flee rollouts, the executed control the one of largest worst-case horizon margin among
-   those whose next state is clear of every prediction set.
+   those whose next state is clear of every prediction set (with ``backup_escape_rank="near_clear"``: the margin
+   over ``backup_escape_horizon`` among those clear over ``backup_horizon``).
 4. **Honest report**: where the layer replaces the engine's control, :func:`safety_filter.certify.certify`
    is run again at the executed control; ``certified``, ``cvar_true``, ``cvar_dist``, ``margin`` are its,
    ``cvar`` is the true CVaR of the first family (the linearisation about the executed control itself),
@@ -117,6 +118,7 @@ class BackupSettings:
         escape_grid: its grid points per axis (``backup_escape_grid``).
         escape_headings: its flee headings (``backup_escape_headings``).
         escape_steps: its rollout steps (``backup_escape_horizon``; 0: ``steps``).
+        escape_rank: how it ranks its first controls (``backup_escape_rank``, :func:`wide_escape`).
     """
 
     steps: int
@@ -128,6 +130,15 @@ class BackupSettings:
     escape_grid: int = 11
     escape_headings: int = 24
     escape_steps: int = 0
+    escape_rank: str = "margin"
+
+    @property
+    def near_steps(self) -> int:
+        """The escape's near horizon in rollout steps: the layer's ``steps`` with ``"near_clear"``, else 0 (none).
+
+        With it a first control of the escape must stay clear over the near horizon before its longer margin ranks it.
+        """
+        return self.steps if self.escape_rank == "near_clear" else 0
 
     @property
     def codes(self) -> np.ndarray:
@@ -140,7 +151,8 @@ class BackupSettings:
         steps = max(int(round(float(config.backup_horizon) / dt)), 1)
         return cls(steps, tuple(config.backup_policies), config.backup_risk, int(config.fallback_grid),
                    float(config.backup_clearance), bool(config.backup_escape), int(config.backup_escape_grid),
-                   int(config.backup_escape_headings), int(round(float(config.backup_escape_horizon) / dt)))
+                   int(config.backup_escape_headings), int(round(float(config.backup_escape_horizon) / dt)),
+                   str(config.backup_escape_rank))
 
 
 @dataclass(frozen=True)
@@ -661,9 +673,12 @@ def wide_escape(sf: SafetyFilter, settings: BackupSettings, inputs: Search, comp
     controls whose next state is clear of every prediction set (clearance at rollout step 0 positive), the one of
     largest horizon margin (the largest over its rollouts of the smallest clearance); where none is, the one of
     largest clearance at the next state (the contact is put off). Ties go to the first in that order (the regular
-    candidates nearest the engine's control first). The report is as :func:`escape_reference`'s where nothing
-    passes: ``passed`` False, ``policy`` -1, ``margin`` the executed control's margin over the wider set of
-    rollouts, the certificate at the executed control.
+    candidates nearest the engine's control first). With ``escape_rank="near_clear"`` the first controls ranked by
+    that margin are only those whose margin over the layer's horizon (``steps``, the same rollouts) is positive;
+    where none is, the ranking above runs over the layer's horizon instead (the executed control and margin of the
+    escape with ``escape_steps = steps``). The report is as :func:`escape_reference`'s where nothing passes:
+    ``passed`` False, ``policy`` -1, ``margin`` the executed control's margin over the wider set of rollouts (over
+    the horizon it was ranked by), the certificate at the executed control.
 
     ``compiled``: :func:`wide_escape_compiled` (where it supports the robot model and the families), the numpy
     reference :func:`wide_escape_reference` (False) or the default of :func:`safety_filter.kernels.use_compiled`
@@ -691,6 +706,13 @@ def wide_escape_reference(sf: SafetyFilter, settings: BackupSettings, inputs: Se
     p1, _ = _advance(dyn, p0, np.broadcast_to(crowd.velocity[:, None], p0.shape), cand[None])
     next_clear = _clearance(crowd, p1[:, :, None], 0, float(dyn.dt))[0, :, 0]  # (G,)
     score = np.where(next_clear > 0.0, margin, -np.inf)
+    if settings.near_steps:  # "near_clear": the longer margin among the first controls clear over the near horizon
+        near = horizon_reference(dyn, crowd, cand[None], settings, extra=flee)[0].max(axis=-1)
+        if np.any(near > 0.0):
+            score = np.where(near > 0.0, margin, -np.inf)
+        else:  # none is: the escape over the near horizon
+            margin = near
+            score = np.where(next_clear > 0.0, near, -np.inf)
     i = int(np.argmax(score)) if np.isfinite(score).any() else int(np.argmax(next_clear))
     u = cand[i].copy()
     levels = families[0].levels
@@ -722,7 +744,8 @@ def wide_escape_compiled(sf: SafetyFilter, settings: BackupSettings, inputs: Sea
     n = scene.num_obstacles
     out_i, out_f = np.zeros(2, dtype=np.intp), np.zeros(1)
     cvar_true, cvar_dist, cert_margin = np.empty(n), np.empty(n), np.empty(n)
-    kbackup.wide(position, velocity, cand, flee, *crowd, *first, out_i, out_f, cvar_true, cvar_dist, cert_margin)
+    kbackup.wide(position, velocity, cand, flee, settings.near_steps, *crowd, *first, out_i, out_f, cvar_true,
+                 cvar_dist, cert_margin)
     u = cand[int(out_i[0])].copy()
     certified = _verdict(sf, inputs, u, int(out_i[1]))
     return Escape(u, False, -1, float(out_f[0]), certified, cvar_true, cvar_dist, cert_margin,

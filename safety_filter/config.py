@@ -74,6 +74,8 @@ BACKUP_POLICIES = ("brake", "hold", "away", "left", "right", "gap")
 """The backup policies of :mod:`safety_filter.backup` (its module docstring, step 1)."""
 BACKUP_RISKS = ("worst", "mean")
 """How the backup layer reads the prediction samples (``FilterConfig.backup_risk``)."""
+BACKUP_ESCAPE_RANKS = ("margin", "near_clear")
+"""How the wide escape ranks its first controls (``FilterConfig.backup_escape_rank``)."""
 PAPER_KERNEL, SOUND_KERNEL = "compiled paper", "compiled sound"
 """The compiled engines (:mod:`safety_filter.engines`), as the field declarations below name them."""
 COMPILED = (PAPER_KERNEL, SOUND_KERNEL)
@@ -314,6 +316,10 @@ class FilterConfig:
         backup_escape_grid: points per axis of the escape search's grid of first controls, in [2, 41].
         backup_escape_headings: headings of the escape search's flee targets and first controls, in [4, 128].
         backup_escape_horizon: rollout horizon of the escape search [s], in [0, 10] (0: ``backup_horizon``).
+        backup_escape_rank: how the escape search ranks its first controls: "margin" (the largest horizon
+            margin over ``backup_escape_horizon``) or "near_clear" (that margin only among the first controls whose
+            margin over ``backup_horizon`` is positive; where none is, the largest margin over ``backup_horizon``);
+            "near_clear" needs ``backup_escape`` and ``backup_escape_horizon`` above ``backup_horizon``.
     """
 
     GROUPS: ClassVar[Mapping[str, tuple[str, ...]]]
@@ -405,6 +411,7 @@ class FilterConfig:
     backup_escape_grid: int = option(ABOVE_ENGINES, 11, group="backup")
     backup_escape_headings: int = option(ABOVE_ENGINES, 24, group="backup")
     backup_escape_horizon: float = option(ABOVE_ENGINES, 0.0, group="backup")
+    backup_escape_rank: str = option(ABOVE_ENGINES, "margin", group="backup")
 
     def __post_init__(self) -> None:
         for group in GROUP_NAMES:
@@ -532,6 +539,18 @@ class FilterConfig:
         _integer("backup_escape_grid", self.backup_escape_grid, 2, 41)
         _integer("backup_escape_headings", self.backup_escape_headings, 4, 128)
         _number("backup_escape_horizon", self.backup_escape_horizon, 0.0, 10.0)
+        _choice("backup_escape_rank", self.backup_escape_rank, BACKUP_ESCAPE_RANKS)
+        if self.backup_escape_rank != "margin":
+            if not self.backup_escape:
+                raise ValueError(f"FilterConfig.backup_escape_rank = {self.backup_escape_rank!r} is not allowed with "
+                                 "backup_escape=False; use backup_escape=True")
+            if not self.backup_escape_horizon > self.backup_horizon:
+                raise ValueError(
+                    f"FilterConfig.backup_escape_rank = {self.backup_escape_rank!r} is not allowed with "
+                    f"backup_escape_horizon={self.backup_escape_horizon!r} and backup_horizon={self.backup_horizon!r}; "
+                    "use a backup_escape_horizon above backup_horizon (the near horizon the first controls must stay "
+                    "clear over)"
+                )
 
     def _check_across(self) -> None:
         """The rules between groups: what the fallback, the layers above and the sound formulation need."""

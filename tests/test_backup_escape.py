@@ -180,6 +180,10 @@ ESCAPE_SETTINGS = [
     {"backup_escape_grid": 7, "backup_escape_headings": 13, "backup_escape_horizon": 2.5},
     {"backup_escape_grid": 16, "backup_escape_headings": 40, "backup_policies": ("brake", "gap"),
      "backup_risk": "mean", "backup_clearance": 0.1, "backup_horizon": 1.0},
+    {"backup_escape_grid": 9, "backup_escape_horizon": 3.0, "backup_escape_rank": "near_clear"},
+    {"backup_escape_grid": 7, "backup_escape_headings": 13, "backup_escape_horizon": 2.5, "backup_horizon": 1.0,
+     "backup_policies": ("brake", "away", "gap"), "backup_risk": "mean", "backup_clearance": 0.1,
+     "backup_escape_rank": "near_clear"},
 ]
 
 
@@ -193,8 +197,13 @@ def test_wide_escape_compiled_equals_reference(robot, overrides, monkeypatch):
     sf = SafetyFilter(BASE.replace(backup_escape=True, **overrides), dyn)
     settings = backup.settings_of(sf)
     count = needed = 0
+    branches = set()  # near-clear rank: some first control clear over the near horizon, or none
     for args in recorded_searches(sf, random_scenes(len(overrides) + 7, 40, dyn.max_speed)):
         inputs = backup.search_inputs(sf, settings, *args, compiled=True)
+        if settings.near_steps:
+            cand, flee = backup.escape_controls(dyn, settings, inputs)
+            near = backup.horizon_reference(dyn, inputs.crowd, cand[None], settings, extra=flee)[0].max(axis=-1)
+            branches.add(bool(np.any(near > 0.0)))
         np.testing.assert_array_equal(inputs.candidates, backup.search_inputs(sf, settings, *args).candidates)
         want = backup.wide_escape_reference(sf, settings, inputs)
         got = backup.wide_escape_compiled(sf, settings, inputs)
@@ -209,6 +218,7 @@ def test_wide_escape_compiled_equals_reference(robot, overrides, monkeypatch):
         count += 1
         needed += not backup.escape_compiled(sf, settings, inputs).passed
     assert count >= 10 and needed >= 5  # the escape runs where the regular search fails: at least those
+    assert branches == ({True, False} if settings.near_steps else set())
 
 
 def test_wide_escape_reference_where_the_kernel_does_not_serve(monkeypatch):
@@ -239,11 +249,32 @@ def test_wide_escape_ties_go_to_the_first_candidate():
     n = inputs.model.scene.num_obstacles
     for doubled in (cand, np.concatenate([cand, cand]), np.concatenate([cand[::-1], cand])):
         out_i, out_f = np.zeros(2, dtype=np.intp), np.zeros(1)
-        kbackup.wide(position, velocity, np.ascontiguousarray(doubled), flee, *crowd, *first, out_i, out_f,
+        kbackup.wide(position, velocity, np.ascontiguousarray(doubled), flee, 0, *crowd, *first, out_i, out_f,
                      np.empty(n), np.empty(n), np.empty(n))
         low = backup.horizon_reference(sf.dynamics, inputs.crowd, doubled[None], settings, extra=flee)[0]
         margin = low.max(axis=-1)
         assert out_i[0] == int(np.argmax(margin)) and out_f[0] == margin.max()
+
+
+def test_near_clear_ties_go_to_the_first_candidate(monkeypatch):
+    """The near-clear rank on repeated first controls: the compiled escape executes the reference's control (the
+    first of largest margin among the near-clear ones) and reports the same, to the bit."""
+    sf = SafetyFilter(BASE.replace(backup_escape=True, backup_escape_horizon=3.0, backup_escape_rank="near_clear"))
+    settings = backup.settings_of(sf)
+    scenes = [(observation(SCENE_V, SCENE), SCENE_NOMINAL)] + random_scenes(8, 12, 2.0)[1:]
+    original = backup.escape_controls
+    count = 0
+    for args in recorded_searches(sf, scenes):
+        inputs = backup.search_inputs(sf, settings, *args, compiled=True)
+        cand, flee = original(sf.dynamics, settings, inputs)
+        for doubled in (np.concatenate([cand, cand]), np.concatenate([cand[::-1], cand])):
+            monkeypatch.setattr(backup, "escape_controls", lambda *a, doubled=doubled, flee=flee: (doubled, flee))
+            want = backup.wide_escape_reference(sf, settings, inputs)
+            got = backup.wide_escape_compiled(sf, settings, inputs)
+            for name in want.__dataclass_fields__:
+                assert same(getattr(got, name), getattr(want, name)), name
+            count += 1
+    assert count >= 10
 
 
 def test_clearest_first_is_the_stable_descending_order():

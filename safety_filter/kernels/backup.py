@@ -16,8 +16,9 @@
   search's whatever the last bits of either arithmetic.
 * :func:`wide`: the wide escape of :func:`safety_filter.backup.wide_escape` for one env: the rollouts of the
   backups and the flee targets from every first control, each stopped once it cannot beat the best margin so far,
-  the first controls clearest next state first (a margin never exceeds the next state's clearance), then the
-  certificate at the chosen one (:func:`_first_step`): the reference's control and margin, to the bit.
+  the first controls clearest next state first (a margin never exceeds the next state's clearance; :func:`_ranked`,
+  with ``"near_clear"`` only those clear over the near horizon), then the certificate at the chosen one
+  (:func:`_first_step`): the reference's control and margin, to the bit.
 """
 
 from __future__ import annotations
@@ -619,23 +620,58 @@ def _repeats(cand, order, block, i):
 
 
 @numba.njit(cache=True)
-def wide(position, velocity, cand, flee, ov, center, r_safe, reach, policies, headings, hz_i, hz_f, fam_i, fam_f,
-         cert_f, smp, w, r2, scale, p0, v0, bp, bv, c, row_levels, declared, out_i, out_f, cvar_true, cvar_dist,
+def _ranked(order, clear, state, cand, flee, near, ov, center, r_safe, reach, active, policies, headings, hz_i, hz_f,
+            tx, ty):
+    """The first control of largest margin among those whose next state is clear: ``(pick, margin)``, -1 for none.
+
+    Branch and bound over ``order`` (:func:`_clearest_first` of ``clear``): a margin never exceeds its next state's
+    clearance; ties go to the first candidate, as the reference's argmax. ``near``: 0, or the rollout steps over
+    which a first control's margin must be positive to be ranked at all (``hz_i`` with its steps replaced).
+    """
+    near_i = hz_i.copy()
+    near_i[HZ_STEPS] = near
+    pick, best, block = -1, -np.inf, 0
+    for i in range(order.shape[0]):
+        g = order[i]
+        if not (clear[g] > 0.0 and clear[g] >= best):
+            break
+        if clear[g] != clear[order[block]]:
+            block = i
+        if (pick >= 0 and clear[g] == best and g > pick) or _repeats(cand, order, block, i):
+            continue
+        if near > 0 and not _wide_margin(state[g, 0], state[g, 1], state[g, 2], state[g, 3], 0.0, clear[g], flee, ov,
+                                         center, r_safe, reach, active, policies, headings, near_i, hz_f, tx,
+                                         ty) > 0.0:
+            continue
+        floor = best if pick < 0 or g > pick else np.nextafter(best, -np.inf)
+        m = _wide_margin(state[g, 0], state[g, 1], state[g, 2], state[g, 3], floor, clear[g], flee, ov, center,
+                         r_safe, reach, active, policies, headings, hz_i, hz_f, tx, ty)
+        if m > floor:
+            pick, best = g, m
+    return pick, best
+
+
+@numba.njit(cache=True)
+def wide(position, velocity, cand, flee, near, ov, center, r_safe, reach, policies, headings, hz_i, hz_f, fam_i,
+         fam_f, cert_f, smp, w, r2, scale, p0, v0, bp, bv, c, row_levels, declared, out_i, out_f, cvar_true, cvar_dist,
          margin):
     """The wider escape of one env (:func:`safety_filter.backup.wide_escape`): the chosen first control.
 
     Among the candidates whose next state is clear of every prediction set (clearance at rollout step 0 above 0),
     the first of largest margin over the backups and the ``flee`` targets (:func:`_wide_margin`; a candidate whose
     next-state clearance cannot beat the best so far is skipped: its margin is at most that clearance); where none
-    is clear, the first of largest next-state clearance and its whole margin. Then the certificate at the chosen
-    control (:func:`_first_step`, no hint): its values to ``cvar_true``, ``cvar_dist``, ``margin`` (n,), its verdict
-    to ``out_i[1]`` (an :data:`UNDECIDED` one is the caller's to decide).
+    is clear, the first of largest next-state clearance and its whole margin. With ``near`` > 0 (``"near_clear"``)
+    only the candidates whose margin over ``near`` rollout steps is positive are ranked; where none is, the ranking
+    above over ``near`` steps instead of ``hz_i[HZ_STEPS]``. Then the certificate at the chosen control
+    (:func:`_first_step`, no hint): its values to ``cvar_true``, ``cvar_dist``, ``margin`` (n,), its verdict to
+    ``out_i[1]`` (an :data:`UNDECIDED` one is the caller's to decide).
 
     Args:
         position: (2,) robot position [m].
         velocity: (2,) robot velocity [m/s].
         cand: (G, 2) first controls, in the order the reference's ties go by.
         flee: (E, 2) the flee targets [m/s].
+        near: 0, or the near horizon's rollout steps (``"near_clear"``).
         ov: (n, 2) the in-range rows' velocities [m/s].
         center: (n, 2) their sample means [m].
         r_safe: (n,) their safe radii [m].
@@ -669,35 +705,27 @@ def wide(position, velocity, cand, flee, ov, center, r_safe, reach, policies, he
     active = np.ones(declared.shape[0], dtype=np.bool_)
     tx, ty = np.empty(policies.shape[0]), np.empty(policies.shape[0])
     state, clear = np.empty((g_count, 4)), np.empty(g_count)
-    near = 0
+    near_g = 0
     for g in range(g_count):
         p1x, p1y, v1x, v1y = _advance(position[0], position[1], velocity[0], velocity[1], cand[g, 0], cand[g, 1],
                                       accel, dt)
         state[g, 0], state[g, 1], state[g, 2], state[g, 3] = p1x, p1y, v1x, v1y
         clear[g] = _clearance(p1x, p1y, np.intp(0), dt, ov, center, reach, active)
-        if clear[g] > clear[near]:
-            near = g
-    # branch and bound: the clearest next states first (a margin never exceeds its next state's clearance); ties in
-    # the margin go to the first candidate, as the reference's argmax
+        if clear[g] > clear[near_g]:
+            near_g = g
     order = _clearest_first(clear)
-    pick, best, block = -1, -np.inf, 0
-    for i in range(g_count):
-        g = order[i]
-        if not (clear[g] > 0.0 and clear[g] >= best):
-            break
-        if clear[g] != clear[order[block]]:
-            block = i
-        if (pick >= 0 and clear[g] == best and g > pick) or _repeats(cand, order, block, i):
-            continue
-        floor = best if pick < 0 or g > pick else np.nextafter(best, -np.inf)
-        m = _wide_margin(state[g, 0], state[g, 1], state[g, 2], state[g, 3], floor, clear[g], flee, ov, center,
-                         r_safe, reach, active, policies, headings, hz_i, hz_f, tx, ty)
-        if m > floor:
-            pick, best = g, m
+    rank_i = hz_i
+    pick, best = _ranked(order, clear, state, cand, flee, near, ov, center, r_safe, reach, active, policies,
+                         headings, hz_i, hz_f, tx, ty)
+    if near > 0 and pick < 0:  # no first control clear over the near horizon: the ranking over it
+        rank_i = hz_i.copy()
+        rank_i[HZ_STEPS] = near
+        pick, best = _ranked(order, clear, state, cand, flee, 0, ov, center, r_safe, reach, active, policies,
+                             headings, rank_i, hz_f, tx, ty)
     if pick < 0:  # no next state clear: the clearest one (the contact put off), its whole margin
-        pick = near
+        pick = near_g
         best = _wide_margin(state[pick, 0], state[pick, 1], state[pick, 2], state[pick, 3], -np.inf, np.inf, flee, ov,
-                            center, r_safe, reach, active, policies, headings, hz_i, hz_f, tx, ty)
+                            center, r_safe, reach, active, policies, headings, rank_i, hz_f, tx, ty)
     out_i[0], out_f[0] = pick, best
     out_i[1] = _first_step(cand[pick, 0], cand[pick, 1], fam_i, fam_f, cert_f, smp, w, ov, r2, scale, p0, v0, bp, bv,
                            c, row_levels, declared, None, cvar_true, cvar_dist, margin)
