@@ -1,12 +1,13 @@
-"""The default preset against the wide escape rolled out over 3 s, on the same DEVELOPMENT configurations.
+"""The default preset against the wide escape over 3 s (and ranked near-clear first), on DEVELOPMENT configurations.
 
-Reads the tidy results of ``sweeps/dev_backup_after_fallback.toml`` (``docs/results/dev_backup``), and prints per
+Reads the tidy results of ``sweeps/dev_backup_after_fallback.toml`` (``docs/results/dev_backup``; ``--results``
+those of ``sweeps/dev_backup_escape_rank.toml``, which adds the 3 s escape ranked ``"near_clear"``), and prints per
 setting and pooled over the settings SR, CR, timeouts and the share of infeasible steps with their 95% Wilson
-intervals and the seeds that ended in contact, then the episodes whose outcome differs between the two (same seed
-and setting).
+intervals and the seeds that ended in contact, for each point (the escape horizon and rank), then, against the
+first point (the default), the episodes whose outcome differs (same seed and setting).
 
 ``python -m scripts.escape_horizon_report`` (needs pyarrow; seconds; ``--results`` another sweep's table with the
-same two points per setting).
+same points per setting).
 """
 
 from __future__ import annotations
@@ -22,9 +23,25 @@ from crowd_bench.reports import fmt_metric
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "docs/results/dev_backup/dev_backup_after_fallback_results.parquet"
-FIELD = "filter.backup_escape_horizon"
-"""The swept field that tells the two points apart (None: the preset's value)."""
+FIELDS = ("filter.backup_escape_horizon", "filter.backup_escape_rank")
+"""The swept fields that tell the points apart (None, or absent from a table: the preset's value)."""
 SETTING = ("env.num_obstacles", "env.noise_std")
+
+
+def point(row: dict[str, Any]) -> tuple[Any, ...]:
+    """A row's point: its values of :data:`FIELDS` (None where the preset's)."""
+    return tuple(row.get(f) for f in FIELDS)
+
+
+def point_cells(p: tuple[Any, ...]) -> str:
+    """A point as table cells (``-``: the preset's value)."""
+    return " | ".join("-" if v is None else str(v) for v in p)
+
+
+def point_label(p: tuple[Any, ...]) -> str:
+    """A point as one cell, e.g. ``backup_escape_horizon=3.0`` (``the preset`` where every value is the preset's)."""
+    named = [f"{f.split('.', 1)[1]}={v}" for f, v in zip(FIELDS, p, strict=True) if v is not None]
+    return ", ".join(named) or "the preset"
 
 
 def row_cells(rows: list[dict[str, Any]]) -> str:
@@ -36,7 +53,7 @@ def row_cells(rows: list[dict[str, Any]]) -> str:
 
 
 def main(argv: list[str] | None = None) -> dict[tuple[Any, Any], int]:
-    """Print the two tables; returns the outcome changes (default's outcome, 3 s escape's outcome) -> episodes."""
+    """Print the tables; returns the outcome changes (default's outcome, last point's outcome) -> episodes."""
     import pyarrow.parquet as pq
 
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
@@ -44,22 +61,24 @@ def main(argv: list[str] | None = None) -> dict[tuple[Any, Any], int]:
     args = parser.parse_args(argv)
     table = pq.read_table(args.results).to_pylist()
     settings = sorted({tuple(r[f] for f in SETTING) for r in table}, key=lambda s: (s[1], s[0]))
-    values = sorted({r[FIELD] for r in table}, key=lambda v: -1.0 if v is None else v)
-    print(f"| N | sigma | {FIELD} | episodes | SR | CR | timeout | infeasible steps | contact seeds |")
-    print("|---|---|---|---|---|---|---|---|---|")
+    values = sorted({point(r) for r in table}, key=lambda p: tuple((v is not None, str(v)) for v in p))
+    print(f"| N | sigma | {' | '.join(FIELDS)} | episodes | SR | CR | timeout | infeasible steps | contact seeds |")
+    print("|---|---|" + "---|" * len(FIELDS) + "---|---|---|---|---|---|")
     for setting in [*settings, None]:
         for value in values:
             rows = [r for r in table
-                    if r[FIELD] == value and (setting is None or tuple(r[f] for f in SETTING) == setting)]
+                    if point(r) == value and (setting is None or tuple(r[f] for f in SETTING) == setting)]
             where = "all | all" if setting is None else f"{setting[0]} | {setting[1]}"
-            print(f"| {where} | {'-' if value is None else value} | {row_cells(rows)} |")
-    outcome = {(tuple(r[f] for f in SETTING), r["seed"], r[FIELD]): r["outcome"] for r in table}
-    base, other = values[0], values[-1]
-    changes = Counter((outcome[(s, seed, base)], outcome[(s, seed, other)])
-                      for (s, seed, v) in outcome if v == base and (s, seed, other) in outcome)
-    print(f"\n| outcome at {FIELD} = {base} | at {other} | episodes |\n|---|---|---|")
-    for (a, b), n in sorted(changes.items()):
-        print(f"| {a} | {b} | {n} |")
+            print(f"| {where} | {point_cells(value)} | {row_cells(rows)} |")
+    outcome = {(tuple(r[f] for f in SETTING), r["seed"], point(r)): r["outcome"] for r in table}
+    base = values[0]
+    changes: Counter = Counter()
+    for other in values[1:]:
+        changes = Counter((outcome[(s, seed, base)], outcome[(s, seed, other)])
+                          for (s, seed, v) in outcome if v == base and (s, seed, other) in outcome)
+        print(f"\n| outcome at {point_label(base)} | at {point_label(other)} | episodes |\n|---|---|---|")
+        for (a, b), n in sorted(changes.items()):
+            print(f"| {a} | {b} | {n} |")
     return dict(changes)
 
 

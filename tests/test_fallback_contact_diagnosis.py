@@ -71,16 +71,22 @@ def test_best_control_is_the_grid_best_against_the_true_future():
     assert np.linalg.norm(target) <= float(model.max_speed) * np.sqrt(2) + 1e-9
 
 
-def test_escape_horizon_report_pairs_every_episode_of_the_two_points(capsys):
+@pytest.mark.parametrize(("results", "last"), [
+    ("dev_backup_after_fallback_results.parquet", (3.0, None)),
+    ("dev_backup_escape_rank_results.parquet", (3.0, "near_clear")),
+])
+def test_escape_horizon_report_pairs_every_episode_of_the_points(capsys, results, last):
     pq = pytest.importorskip("pyarrow.parquet")
     from scripts import escape_horizon_report as report
 
-    table = pq.read_table(report.RESULTS).to_pylist()
-    changes = report.main([])
+    path = ROOT / "docs/results/dev_backup" / results
+    table = pq.read_table(path).to_pylist()
+    points = {report.point(r) for r in table}
+    changes = report.main(["--results", str(path)])  # the default against the last point
     out = capsys.readouterr().out
-    for value, side in ((None, 0), (3.0, 1)):
+    for value, side in (((None, None), 0), (last, 1)):
         per_outcome = {o: sum(n for pair, n in changes.items() if pair[side] == o) for o in ("success", "collision")}
-        rows = [r for r in table if r[report.FIELD] == value]
+        rows = [r for r in table if report.point(r) == value]
         assert per_outcome == {o: sum(r["outcome"] == o for r in rows) for o in ("success", "collision")}
         assert sum(changes.values()) == len(rows)
-    assert out.count("| all | all |") == 2
+    assert out.count("| all | all |") == len(points) and out.count("| outcome at the preset |") == len(points) - 1
