@@ -674,11 +674,12 @@ def wide_escape(sf: SafetyFilter, settings: BackupSettings, inputs: Search, comp
     largest horizon margin (the largest over its rollouts of the smallest clearance); where none is, the one of
     largest clearance at the next state (the contact is put off). Ties go to the first in that order (the regular
     candidates nearest the engine's control first). With ``escape_rank="near_clear"`` the first controls ranked by
-    that margin are only those whose margin over the layer's horizon (``steps``, the same rollouts) is positive;
-    where none is, the ranking above runs over the layer's horizon instead (the executed control and margin of the
-    escape with ``escape_steps = steps``). The report is as :func:`escape_reference`'s where nothing passes:
-    ``passed`` False, ``policy`` -1, ``margin`` the executed control's margin over the wider set of rollouts (over
-    the horizon it was ranked by), the certificate at the executed control.
+    that margin are only those whose margin over the layer's horizon is positive (the rollouts of the escape with
+    ``escape_steps = steps``, whose away / left / right targets look ``steps`` ahead); where none is, the ranking
+    above runs over the layer's horizon instead (the executed control and margin of that escape). The report is as
+    :func:`escape_reference`'s where nothing passes: ``passed`` False, ``policy`` -1, ``margin`` the executed
+    control's margin over the wider set of rollouts (over the horizon it was ranked by), the certificate at the
+    executed control.
 
     ``compiled``: :func:`wide_escape_compiled` (where it supports the robot model and the families), the numpy
     reference :func:`wide_escape_reference` (False) or the default of :func:`safety_filter.kernels.use_compiled`
