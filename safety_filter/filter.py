@@ -73,6 +73,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -91,7 +92,7 @@ from .risk_policy import RiskPolicy, beta_bar_caps, derives_beta_bar, risk_polic
 from .solvers import CutPool, SolveResult, exact, get_backend
 from .solvers import solve as solve_problem
 from .sound import SoundStep
-from .step_model import NOMINAL_BOUND, Executed, StepModel, StepOutcome
+from .step_model import NOMINAL_BOUND, Executed, StepModel, StepOutcome, identity_cache
 
 __all__ = ["FIRST_ORDER_STATUS", "NOMINAL_BOUND", "PER_OBSTACLE_INFO", "Executed", "FilterInfo", "SafetyFilter",
            "StepModel", "StepOutcome"]
@@ -99,6 +100,8 @@ __all__ = ["FIRST_ORDER_STATUS", "NOMINAL_BOUND", "PER_OBSTACLE_INFO", "Executed
 FIRST_ORDER_STATUS = "first_order"
 """``FilterInfo.status`` of an infeasible step whose control the ``fallback="first_order"`` cascade chose."""
 
+_risk_policy = identity_cache(risk_policy)
+""":func:`~safety_filter.risk_policy.risk_policy` once per config object (the policies are frozen)."""
 
 
 def horizon_calibrator(sf: SafetyFilter, settings: CalibrationSettings,
@@ -139,10 +142,7 @@ class SafetyFilter:
         get_backend(self.config.solver)  # raises SolverNotFound for an unknown or uninstalled backend
         self.liveness: LivenessMonitor | None = self._new_monitor()
         self._env_monitors: list[LivenessMonitor] = []
-        self._risk_policy: tuple[FilterConfig, RiskPolicy] | None = None
-        self._zone_cache: tuple[FilterConfig, bool] | None = None
-        self._first_order: tuple[FilterConfig, SafetyFilter] | None = None  # the cascade's filter, per config
-        self._calibrators: tuple[FilterConfig, Calibrator, Calibrator] | None = None  # (config, single, batch)
+        self._state: tuple[FilterConfig, dict[str, Any]] = (self.config, {})  # see _per_config
 
     def _new_monitor(self) -> LivenessMonitor | None:
         """A fresh liveness monitor from the config (None when neither ``liveness`` nor ``recovery_hold`` is on)."""
@@ -183,19 +183,28 @@ class SafetyFilter:
         """The calibration state of :meth:`filter` (``batched=False``) or :meth:`filter_batch`; None when off."""
         if not self.config.calibration:
             return None
-        cached = self._calibrators
-        if cached is None or cached[0] is not self.config:
+        def make() -> tuple[Calibrator, ...]:  # (single, batch)
             settings = CalibrationSettings.from_config(self.config)
-            single, batch = (Calibrator(settings, horizon_calibrator(self, settings, self.config)) for _ in range(2))
-            cached = self._calibrators = (self.config, single, batch)
-        return cached[2] if batched else cached[1]
+            return tuple(Calibrator(settings, horizon_calibrator(self, settings, self.config)) for _ in range(2))
+
+        return self._per_config("calibrators", make)[batched]
+
+    def _per_config(self, name: str, make: Callable[[], Any]) -> Any:
+        """``make()``, kept on this filter while its config object stays the same (a new config starts anew)."""
+        if self._state[0] is not self.config:
+            self._state = (self.config, {})
+        values = self._state[1]
+        if name not in values:
+            values[name] = make()
+        return values[name]
 
     def reset(self, index: int | None = None) -> None:
         """Start a new episode: clear the liveness stall history and the calibration (every env, or env ``index``)."""
-        if self._calibrators is not None:
+        calibrators = self._state[1].get("calibrators")
+        if calibrators is not None:
             if index is None:
-                self._calibrators[1].reset()
-            self._calibrators[2].reset(index)
+                calibrators[0].reset()
+            calibrators[1].reset(index)
         if self.liveness is None:
             return
         monitors = [self.liveness, *self._env_monitors] if index is None else [self.env_liveness(index)]
@@ -226,27 +235,16 @@ class SafetyFilter:
         factor = barriers.radius_factor(cfg.barrier, cfg.distance_inflation)
         if factor != 1.0:
             r_safe = r_safe * factor  # ||p||^2 - s R^2 = ||p||^2 - (sqrt(s) R)^2
-        if self._zone_barrier:
+        if barriers.is_zone(cfg.barrier):
             scale = barriers.zone_scale(scene.obstacle_velocity, cfg.zone_variant, cfg.v_est)
         else:
             scale = np.zeros(scene.num_obstacles)  # Delta is not part of the distance and cone barriers
         return BarrierModel(cfg.barrier, r_safe, cfg.gamma, cfg.kappa, scale)
 
     @property
-    def _zone_barrier(self) -> bool:
-        """Whether the config's barrier has a dynamic zone (cached per config object)."""
-        cached = self._zone_cache
-        if cached is None or cached[0] is not self.config:
-            cached = self._zone_cache = (self.config, barriers.is_zone(self.config.barrier))
-        return cached[1]
-
-    @property
     def risk_policy(self) -> RiskPolicy:
-        """The :class:`~safety_filter.risk_policy.RiskPolicy` of ``config.risk``."""
-        cached = self._risk_policy
-        if cached is None or cached[0] is not self.config:
-            cached = self._risk_policy = (self.config, risk_policy(self.config))
-        return cached[1]
+        """The :class:`~safety_filter.risk_policy.RiskPolicy` of ``config.risk`` (frozen; one per config object)."""
+        return _risk_policy(self.config)
 
     def _h_k_obstacle(self, scene: Scene) -> np.ndarray:
         """Obstacle positions (N, 2) [m] that h_k is evaluated against (``h_k_obstacle``, ``h_k_center``)."""
@@ -542,11 +540,9 @@ class SafetyFilter:
         The same config with ``second_order=False`` (no liveness of its own: ``model`` already carries this
         step's bias) decides the prepared step, on the compiled path where enabled.
         """
-        if self._first_order is None or self._first_order[0] is not self.config:
-            cfg = dataclasses.replace(self.config, second_order=False, fallback="min_risk", on_infeasible="raise",
-                                      liveness=False, recovery_hold=0.0)
-            self._first_order = (self.config, SafetyFilter(cfg, self.dynamics))
-        child = self._first_order[1]
+        child = self._per_config("first_order", lambda: SafetyFilter(dataclasses.replace(
+            self.config, second_order=False, fallback="min_risk", on_infeasible="raise", liveness=False,
+            recovery_hold=0.0), self.dynamics))
         try:
             u, info = child.decide(model)
         except InfeasibleError:
