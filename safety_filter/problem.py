@@ -182,43 +182,16 @@ class Scene:
                 f"got {type(observation).__name__}{_shape_note(observation)}; a flattened observation cannot be "
                 "filtered: put FlattenObservation outside the safety filter"
             )
-        fast = _fast_arrays(observation)
-        robot, obs, mask, samples, weights = fast if fast is not None else _checked_arrays(observation)
-        index = np.flatnonzero(mask == 1)
-        radii = obs[:, 4]
-        # check_values in a few array operations: every nonzero mask entry is a 1, radii >= 0, in-range radii > 0
-        if not (robot[6] > 0 and np.count_nonzero(mask) == index.size and radii.min(initial=0.0) >= 0
-                and np.count_nonzero(radii[index]) == index.size):
-            check_values(robot, obs, mask)  # raises, naming the key
-        n_rows = obs.shape[0]
-        position, velocity = robot[0:2], robot[2:4]
-        if max_obstacles is not None and index.size > max_obstacles:
-            dist = np.linalg.norm(obs[index, 0:2] - position, axis=1)
-            index = np.sort(index[np.argsort(dist, kind="stable")[:max_obstacles]])
-        full = index.size == n_rows
-        w = weights if full else weights[index]
-        total = w.sum(axis=1)
-        if not (w.min(initial=0.0) >= 0 and np.count_nonzero(total) == total.size):  # (w >= 0: total >= 0)
-            if (w < 0).any():
-                raise ValueError("observation['prediction_weights'] has negative entries")
-            raise ValueError("observation['prediction_weights'] has an in-range row that sums to 0")
-        o = obs if full else obs[index]
-        s = samples if full else samples[index]
-        w = w / total[:, None]
-        nxt = np.einsum("nl,nlk->nk", w, s)  # the mean prediction is the samples' weighted mean
-        return cls(
-            position=position,
-            velocity=velocity,
-            robot_radius=float(robot[6]),
-            index=index,
-            obstacle_position=o[:, 0:2],
-            obstacle_velocity=o[:, 2:4],
-            obstacle_radius=o[:, 4],
-            samples=s,
-            weights=w,
-            predicted_next=nxt,
-            num_rows=n_rows,
-        )
+        arrays = _arrays(observation, batched=False)
+        robot, obs, _, samples, _ = arrays
+        in_range, weights, _ = _checked_values(tuple(a[None] for a in arrays), max_obstacles, batched=False)
+        index = np.flatnonzero(in_range[0])
+        full = index.size == obs.shape[0]
+        o, s, w = (obs, samples, weights[0]) if full else (obs[index], samples[index], weights[0, index])
+        return cls(position=robot[0:2], velocity=robot[2:4], robot_radius=float(robot[6]), index=index,
+                   obstacle_position=o[:, 0:2], obstacle_velocity=o[:, 2:4], obstacle_radius=o[:, 4], samples=s,
+                   weights=w, predicted_next=np.einsum("nl,nlk->nk", w, s),  # the samples' weighted mean
+                   num_rows=obs.shape[0])
 
 
 def _shape_note(value: Any) -> str:
@@ -226,14 +199,24 @@ def _shape_note(value: Any) -> str:
     return f" of shape {shape}" if shape is not None else ""
 
 
-def _checked_arrays(observation: Mapping[str, Any], batched: bool = False) -> tuple[np.ndarray, ...]:
-    """The filter's keys (:data:`OBS_KEYS` order) as float64 arrays, checked key by key.
+def _arrays(observation: Mapping[str, Any], batched: bool) -> tuple[np.ndarray, ...]:
+    """The filter's keys (:data:`OBS_KEYS` order) as checked float64 arrays, then their shapes.
 
-    ``batched``: a batch's keys (leading axis B; the messages name the env, the caller checks the shapes).
+    Cast and checked in one buffer (:func:`_one_buffer`), else key by key (:func:`_checked_arrays`, which raises
+    naming the key). ``batched``: a batch's keys (leading axis B; the messages name the env).
+    """
+    arrays = _one_buffer(observation) or _checked_arrays(observation, batched)
+    _check_shapes(*arrays, batched=batched)
+    return arrays
+
+
+def _checked_arrays(observation: Mapping[str, Any], batched: bool = False) -> tuple[np.ndarray, ...]:
+    """The filter's keys (:data:`OBS_KEYS` order) as float64 arrays, checked key by key (not their shapes).
+
+    ``batched``: a batch's keys (leading axis B; the messages name the env).
 
     Raises:
-        ValueError: a missing key, or a value :func:`observation_array` refuses, or (one step) a shape
-            :func:`_check_shapes` refuses (the message names the key).
+        ValueError: a missing key, or a value :func:`observation_array` refuses (the message names the key).
     """
     arrays = []
     for key in OBS_KEYS:
@@ -242,8 +225,6 @@ def _checked_arrays(observation: Mapping[str, Any], batched: bool = False) -> tu
         except KeyError:
             raise ValueError(f"observation is missing key {key!r}; required keys: {list(OBS_KEYS)}") from None
         arrays.append(observation_array(key, value, batched=batched))
-    if not batched:
-        _check_shapes(*arrays)
     return tuple(arrays)
 
 
@@ -281,25 +262,6 @@ def _one_buffer(observation: Mapping[str, Any]) -> tuple[np.ndarray, ...] | None
     if flat.size and not np.abs(flat).max() <= MAX_MAGNITUDE:
         return None
     return arrays
-
-
-def _fast_arrays(observation: Mapping[str, Any]) -> tuple[np.ndarray, ...] | None:
-    """:func:`_checked_arrays` with a few array operations for the common, valid observation; else None.
-
-    Every value is cast into one float64 buffer (a complex, non-numeric or ragged value cannot be) and the whole
-    buffer is checked at once (``|entry| <= MAX_MAGNITUDE`` also excludes NaN and inf). The arrays returned are
-    views of that buffer, equal to :func:`observation_array`'s. None: a key is missing or an entry or a shape is
-    refused; :func:`_checked_arrays` then raises naming the key.
-    """
-    arrays = _one_buffer(observation)
-    if arrays is None:
-        return None
-    robot, obs, mask, samples, weights = arrays
-    n_rows = obs.shape[0] if obs.ndim == 2 else -1
-    if (robot.shape != (7,) or obs.ndim != 2 or obs.shape[1] != 5 or mask.shape != (n_rows,) or samples.ndim != 3
-            or samples.shape[0] != n_rows or samples.shape[2] != 2 or weights.shape != samples.shape[:2]):
-        return None
-    return tuple(arrays)
 
 
 def observation_array(key: str, value: Any, batched: bool = False) -> np.ndarray:
@@ -358,19 +320,22 @@ def _env_note(bad: np.ndarray, batched: bool) -> str:
 
 
 def _check_shapes(robot: np.ndarray, obs: np.ndarray, mask: np.ndarray, samples: np.ndarray,
-                  weights: np.ndarray) -> None:
-    """Shapes of the observation arrays (see :meth:`Scene.from_observation`)."""
-    if robot.shape != (7,):
-        raise ValueError(f"observation['robot'] has shape {robot.shape}; expected (7,)")
-    if obs.ndim != 2 or obs.shape[1] != 5:
-        raise ValueError(f"observation['obstacles'] has shape {obs.shape}; expected (N, 5)")
-    n_rows = obs.shape[0]
-    if mask.shape != (n_rows,):
-        raise ValueError(f"observation['obstacle_mask'] has shape {mask.shape}; expected ({n_rows},)")
-    if samples.ndim != 3 or samples.shape[0] != n_rows or samples.shape[2] != 2:
-        raise ValueError(f"observation['prediction_samples'] has shape {samples.shape}; expected ({n_rows}, L, 2)")
-    if weights.shape != samples.shape[:2]:
-        raise ValueError(f"observation['prediction_weights'] has shape {weights.shape}; expected {samples.shape[:2]}")
+                  weights: np.ndarray, batched: bool = False) -> None:
+    """Shapes of the observation arrays (see :meth:`Scene.from_observation`; ``batched``: a leading axis B)."""
+    if robot.ndim != 1 + batched or robot.shape[-1] != 7:
+        raise ValueError(f"observation['robot'] has shape {robot.shape}; expected {'(B, 7)' if batched else '(7,)'}")
+    lead = robot.shape[:-1]
+    if obs.ndim != 2 + batched or obs.shape[:-2] != lead or obs.shape[-1] != 5:
+        raise ValueError(f"observation['obstacles'] has shape {obs.shape}; expected "
+                         f"({''.join(f'{b}, ' for b in lead)}N, 5)")
+    rows = obs.shape[:-1]
+    if mask.shape != rows:
+        raise ValueError(f"observation['obstacle_mask'] has shape {mask.shape}; expected {rows}")
+    if samples.ndim != 3 + batched or samples.shape[:-2] != rows or samples.shape[-1] != 2:
+        raise ValueError(f"observation['prediction_samples'] has shape {samples.shape}; expected "
+                         f"({', '.join(map(str, rows))}, L, 2)")
+    if weights.shape != samples.shape[:-1]:
+        raise ValueError(f"observation['prediction_weights'] has shape {weights.shape}; expected {samples.shape[:-1]}")
 
 
 def check_values(robot: np.ndarray, obs: np.ndarray, mask: np.ndarray, batched: bool = False) -> None:
@@ -576,29 +541,39 @@ def parse_batch(observations: dict[str, Any], u_nominal: np.ndarray, max_obstacl
         parsed = _compiled_parse(observations, u_nominal, max_obstacles, nominal_bound, check)
         if parsed is not None:
             return parsed
-    fast = _one_buffer(observations)  # None: _checked_arrays raises naming the key
-    robot, obs, mask, samples, weights = fast if fast is not None else _checked_arrays(observations, batched=True)
-    if robot.ndim != 2 or robot.shape[1] != 7:
-        raise ValueError(f"observation['robot'] has shape {robot.shape}; expected (B, 7)")
-    b = robot.shape[0]
-    if obs.ndim != 3 or obs.shape[0] != b or obs.shape[2] != 5:
-        raise ValueError(f"observation['obstacles'] has shape {obs.shape}; expected ({b}, N, 5)")
-    rows = obs.shape[1]
-    if mask.shape != (b, rows):
-        raise ValueError(f"observation['obstacle_mask'] has shape {mask.shape}; expected ({b}, {rows})")
-    if samples.ndim != 4 or samples.shape[:2] != (b, rows) or samples.shape[3] != 2:
-        raise ValueError(f"observation['prediction_samples'] has shape {samples.shape}; expected ({b}, {rows}, L, 2)")
-    if weights.shape != samples.shape[:3]:
-        raise ValueError(f"observation['prediction_weights'] has shape {weights.shape}; expected {samples.shape[:3]}")
+    arrays = _arrays(observations, batched=True)
+    robot, obs, _, samples, _ = arrays
+    in_range, w, u = _checked_values(arrays, max_obstacles, True, (u_nominal, nominal_bound))
+    return ParsedBatch(robot, obs, in_range, samples, w, u)
+
+
+def _checked_values(arrays: tuple[np.ndarray, ...], max_obstacles: int | None, batched: bool,
+                    nominal: tuple[Any, float | None] | None = None) -> tuple[np.ndarray, np.ndarray, Any]:
+    """The value checks of a batch's arrays (:data:`OBS_KEYS` order, leading axis B, shapes checked).
+
+    Args:
+        arrays: the cast arrays.
+        max_obstacles: keep only this many nearest in-range obstacles per env (None: all).
+        batched: the messages name the env (a single step is a batch of one whose messages do not).
+        nominal: ``(u_nominal, bound)``: the (B, 2) nominal controls, checked, clipped to +-bound (None: as given);
+            None: no nominal.
+
+    Returns:
+        ``(in_range, weights, u)``: (B, R) bool, (B, R, L) normalised on in-range rows (uniform elsewhere), the
+        checked nominal (None without ``nominal``).
+    """
+    robot, obs, mask, _, weights = arrays
     radii = obs[..., 4]
     # check_values in a few array operations: every nonzero mask entry is a 1, radii >= 0, in-range radii > 0
     ones = mask == 1
     if not (robot[:, 6].min(initial=1.0) > 0 and np.count_nonzero(mask) == np.count_nonzero(ones)
             and radii.min(initial=0.0) >= 0 and np.count_nonzero(radii[ones]) == np.count_nonzero(ones)):
-        check_values(robot, obs, mask, batched=True)  # raises, naming the key and the env
-    u = nominal_array(u_nominal, (b, 2))
-    if nominal_bound is not None:
-        u = np.minimum(np.maximum(u, -nominal_bound), nominal_bound)
+        check_values(*(arrays[:3] if batched else (a[0] for a in arrays[:3])), batched=batched)  # raises
+    u = None
+    if nominal is not None:
+        u = nominal_array(nominal[0], (robot.shape[0], 2))
+        if nominal[1] is not None:
+            u = np.minimum(np.maximum(u, -nominal[1]), nominal[1])
     in_range = mask > 0.5
     if max_obstacles is not None:
         dist = np.linalg.norm(obs[..., 0:2] - robot[:, None, 0:2], axis=-1)
@@ -608,15 +583,14 @@ def parse_batch(observations: dict[str, Any], u_nominal: np.ndarray, max_obstacl
     if weights.min(initial=0.0) < 0 or (total <= 0).any():  # checked on the in-range rows only
         negative = in_range & (weights < 0).any(axis=2)
         if negative.any():
-            env = int(np.argmax(negative.any(axis=1)))
-            raise ValueError(f"observation['prediction_weights'] has negative entries (env {env})")
+            raise ValueError(f"observation['prediction_weights'] has negative entries{_env_note(negative, batched)}")
         empty = in_range & (total <= 0)
         if empty.any():
-            env = int(np.argmax(empty.any(axis=1)))
-            raise ValueError(f"observation['prediction_weights'] has an in-range row that sums to 0 (env {env})")
+            raise ValueError("observation['prediction_weights'] has an in-range row that sums to 0"
+                             f"{_env_note(empty, batched)}")
     L = weights.shape[2]
     w = np.where(in_range[..., None], weights / np.where(in_range, total, 1.0)[..., None], 1.0 / max(L, 1))
-    return ParsedBatch(robot, obs, in_range, samples, w, u)
+    return in_range, w, u
 
 
 def _compiled_parse(observations: dict[str, Any], u_nominal: Any, max_obstacles: int | None,

@@ -1,6 +1,6 @@
 """The single step's array-operation shortcuts equal the key-by-key code they stand for.
 
-The observation is validated in one buffer (:func:`safety_filter.problem._fast_arrays`) with the key-by-key checks
+The observation is validated in one buffer (:func:`safety_filter.problem._one_buffer`) with the key-by-key checks
 (:func:`safety_filter.problem._checked_arrays`, :func:`safety_filter.problem.check_values`) behind it for the
 messages; the wrapper's report fills NaN in one copy (:meth:`FilterInfo.as_dict` with ``fill_value``).
 """
@@ -33,7 +33,7 @@ def test_the_one_buffer_arrays_equal_the_key_by_key_arrays(cast):
         obs["obstacle_mask"] = np.asarray(obs["obstacle_mask"], dtype=np.int64)
     elif cast == "bool_mask":
         obs["obstacle_mask"] = np.asarray(obs["obstacle_mask"], dtype=bool)
-    fast = P._fast_arrays(obs)
+    fast = P._one_buffer(obs)
     assert fast is not None
     for a, b in zip(fast, P._checked_arrays(obs), strict=True):
         assert a.dtype == b.dtype == np.float64 and a.shape == b.shape
@@ -67,11 +67,11 @@ def _bad(obs: dict, case: str) -> tuple[dict, str]:
 @pytest.mark.parametrize("case", ["nan", "inf", "large", "complex", "text", "shape", "missing", "ragged"])
 def test_a_refused_buffer_leaves_the_message_to_the_key_by_key_checks(case):
     obs, key = _bad(_obs(2), case)
-    assert P._fast_arrays(obs) is None
+    assert (P._one_buffer(obs) is None) == (case != "shape")  # the buffer checks values, not shapes
     with pytest.raises(ValueError) as fast_error:
         P.Scene.from_observation(obs)
     with pytest.raises(ValueError) as checked_error:
-        P._checked_arrays(obs)
+        P._check_shapes(*P._checked_arrays(obs))
     assert str(fast_error.value) == str(checked_error.value)
     if case != "ragged":  # numpy's own message for a ragged list
         assert re.search(re.escape(repr(key)), str(fast_error.value))
