@@ -51,7 +51,7 @@ from .info import (
 from .problem import OBS_KEYS, ParsedBatch, parse_batch
 from .step_model import NOMINAL_BOUND, Decided, EngineBatch, StepFilter, StepModel, identity_cache, per_env
 
-__all__ = ["COMPILED_PAPER", "COMPILED_SOUND", "ENGINES", "REFERENCE", "Engine", "decide", "filter_batch",
+__all__ = ["COMPILED_PAPER", "COMPILED_SOUND", "ENGINES", "REFERENCE", "Engine", "filter_batch",
            "implements", "select", "single_input", "decide_single", "step", "supports"]
 
 
@@ -322,11 +322,6 @@ def single_input(sf: StepFilter, observation: dict[str, Any], u_nominal: np.ndar
 
 _INPUT_KEYS = (*OBS_KEYS, BOX_KEY)
 """The observation keys :func:`batch_input` reads (the filter's, and a state-dependent control box)."""
-
-
-def decide(sf: StepFilter, engine: Engine, model: StepModel) -> tuple[np.ndarray, FilterInfo]:
-    """A prepared step (obstacles in range) on a compiled ``engine``, as a batch of one (:func:`model_input`)."""
-    return decide_single(sf, engine, model_input(model), model.started)
 
 
 def decide_single(sf: StepFilter, engine: Engine, data: EngineBatch, started: float) -> tuple[np.ndarray, FilterInfo]:

@@ -435,7 +435,7 @@ class SafetyFilter:
         return u, info
 
     def step(self, observation: dict[str, Any], u_nominal: np.ndarray) -> tuple[np.ndarray, FilterInfo]:
-        """Filter one nominal control on the observation as given: :meth:`prepare`, then :meth:`decide`.
+        """Filter one nominal control on the observation as given: :meth:`prepare`, then the step on its engine.
 
         In the units of :attr:`dynamics` (for a unicycle, its point model: the observation of
         :meth:`Unicycle.point_observation` and a ``q_dot``; :meth:`filter` maps them).
@@ -487,24 +487,11 @@ class SafetyFilter:
         return StepModel(scene=scene, barrier=barrier, u_nominal=u_nom, u_target=u_target, u_clipped=u_clipped,
                          u0=u0, lower=lo, upper=hi, liveness_bias=bias, started=t0)
 
-    def decide(self, model: StepModel) -> tuple[np.ndarray, FilterInfo]:
-        """Steps 3-8 of the module docstring on a prepared step.
+    def decide_reference(self, model: StepModel) -> tuple[np.ndarray, FilterInfo]:
+        """Steps 3-8 of the module docstring on a prepared step, on the reference (Python) engine.
 
         The formulation's search, the fallback where nothing is feasible, and the certification of the
         returned control.
-
-        Raises:
-            InfeasibleError: nothing is feasible and ``on_infeasible="raise"``.
-        """
-        if model.barrier is None:
-            return model.u0, self.info_without_obstacles(model)
-        engine = engines.select(self.config)
-        if engine.decide is None:
-            return self.decide_reference(model)
-        return engines.decide(self, engine, model)
-
-    def decide_reference(self, model: StepModel) -> tuple[np.ndarray, FilterInfo]:
-        """:meth:`decide` on the reference (Python) formulation step, whatever the compiled-path setting.
 
         Raises:
             InfeasibleError: nothing is feasible and ``on_infeasible="raise"``.
@@ -538,13 +525,16 @@ class SafetyFilter:
         """The ``fallback="first_order"`` cascade: the first-order sound step's certified control, or None.
 
         The same config with ``second_order=False`` (no liveness of its own: ``model`` already carries this
-        step's bias) decides the prepared step, on the compiled path where enabled.
+        step's bias) decides the prepared step (obstacles in range), on the compiled path where enabled (as a batch
+        of one, :func:`~safety_filter.engines.model_input`).
         """
         child = self._per_config("first_order", lambda: SafetyFilter(dataclasses.replace(
             self.config, second_order=False, fallback="min_risk", on_infeasible="raise", liveness=False,
             recovery_hold=0.0), self.dynamics))
+        engine = engines.select(child.config)
         try:
-            u, info = child.decide(model)
+            u, info = (child.decide_reference(model) if engine.decide is None
+                       else engines.decide_single(child, engine, engines.model_input(model), model.started))
         except InfeasibleError:
             return None
         return np.clip(u, model.lower, model.upper) if info.certified else None

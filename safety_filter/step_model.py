@@ -34,7 +34,7 @@ control box (``dynamics.MAX_LIMIT``), so ``clip(u_nominal, box)`` is unchanged, 
 
 @dataclass(frozen=True)
 class StepModel:
-    """One prepared filter step (:meth:`SafetyFilter.prepare`), the input of :meth:`SafetyFilter.decide`.
+    """One prepared filter step (:meth:`SafetyFilter.prepare`), the input of :meth:`SafetyFilter.decide_reference`.
 
     Attributes:
         scene: the parsed observation (N in-range obstacles).

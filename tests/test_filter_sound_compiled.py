@@ -57,7 +57,8 @@ def _both(sf: SafetyFilter, obs: dict, u_nom: np.ndarray):
     model = sf.prepare(obs, u_nom)
     if model.barrier is None:
         return None, sf.decide_reference(model)
-    return engines.decide(sf, engines.COMPILED_SOUND, model), sf.decide_reference(model)
+    compiled = engines.decide_single(sf, engines.COMPILED_SOUND, engines.model_input(model), model.started)
+    return compiled, sf.decide_reference(model)
 
 
 @pytest.mark.parametrize("variant", list(VARIANTS))
