@@ -3,6 +3,7 @@
     python -m scripts.bit_compare --other PATH              # PATH: the root of the other checkout
     python -m scripts.bit_compare --other PATH --obstacles 5 20 --steps 150
     python -m scripts.bit_compare --other PATH --presets "Proposed (backup, escape)" --batch 16
+    python -m scripts.bit_compare --other PATH --configs wide --obstacles 8 --steps 60   # the options, see WIDE
 
 Seeded rollouts (:func:`scripts.bench_common.rollout`, behind "Proposed") give the observations and go-to-goal
 controls; both checkouts then filter the same observations, each in a subprocess of its own (``PYTHONPATH`` and
@@ -10,7 +11,9 @@ the working directory set to the checkout), for the presets "Proposed", "Propose
 "Proposed (calibrated)", "Proposed (backup)" and the default "Proposed (backup, escape)" (:data:`PRESETS`;
 ``--presets``: some of them), with liveness on and off, one step
 at a time (:meth:`SafetyFilter.filter`, in order from a reset filter) and in batches of ``--batch`` consecutive
-observations (:meth:`SafetyFilter.filter_batch`). Every returned control and every record field (the
+observations (:meth:`SafetyFilter.filter_batch`). ``--configs wide``: instead, the option cells of :data:`WIDE`
+(other paper presets, risk and search modes, fallbacks, barriers, the nonlinear solve, ...; liveness as the preset
+sets it), each with the compiled engines on and off. Every returned control and every record field (the
 ``FilterInfo`` fields, ``FilterInfo.as_dict`` with and without a fill value, ``FilterInfo.problem``'s arrays, the
 ``BatchInfo`` columns) is compared by dtype, shape and bytes, and every dict with its keys in their order; the wall
 times (``solve_time``, ``phase_time``) are left out. Prints one line per cell and exits 1 on any difference.
@@ -34,6 +37,35 @@ PRESETS = ("Proposed", "Proposed (sound)", "Proposed (calibrated)", "Proposed (b
 
 _TIMES = ("solve_time", "phase_time")
 
+WIDE: dict[str, tuple[str, dict[str, Any]]] = {
+    "paper dist beta=0.01": ("CVaR(Dist) beta=0.01", {}),
+    "paper RCBF(Cone)": ("RCBF(Cone)", {}),
+    "paper CBF(Cone)": ("CBF(Cone)", {}),
+    "w/o zone: Dist-based": ("w/o zone: Dist-based", {}),
+    "beta_bar_scope shared": ("Proposed", {"beta_bar_scope": "shared"}),
+    "grid search": ("Proposed", {"adaptive_search": "grid"}),
+    "beta_min 0.35": ("Proposed", {"beta_min": 0.35}),
+    "fallback brake": ("Proposed", {"fallback": "brake"}),
+    "fallback min_risk": ("Proposed", {"fallback": "min_risk"}),
+    "max_obstacles 3": ("Proposed", {"max_obstacles": 3}),
+    "closing_zone": ("Proposed", {"barrier": "closing_zone"}),
+    "nonlinear_solve": ("Proposed", {"nonlinear_solve": True}),
+    "relinearize 2": ("Proposed", {"relinearize_iters": 2}),
+    "sound": ("Proposed (sound)", {}),
+    "sound first_order": ("Proposed (sound)", {"fallback": "first_order"}),
+    "sound brake": ("Proposed (sound)", {"fallback": "brake"}),
+    "sound first order only": ("Proposed (sound)", {"second_order": False}),
+    "risk mean": ("Proposed", {"risk": "mean"}),
+    "risk worst": ("Proposed", {"risk": "worst"}),
+    "risk fixed": ("Proposed", {"risk": "fixed", "beta": 0.35}),
+    "sound risk fixed": ("Proposed (sound)", {"risk": "fixed", "beta": 0.35}),
+    "sound shared grid": ("Proposed (sound)", {"beta_bar_scope": "shared", "adaptive_search": "grid"}),
+    "sound max_obstacles 3": ("Proposed (sound)", {"max_obstacles": 3}),
+    "sound nonlinear_solve": ("Proposed (sound)", {"nonlinear_solve": True}),
+    "dense": ("Proposed (dense)", {}),
+}
+"""``--configs wide``: label -> (preset, overrides)."""
+
 
 def encode(value: Any) -> Any:
     """A value as comparable plain data: arrays as ``(dtype, shape, bytes)``, containers element-wise."""
@@ -52,6 +84,18 @@ def encode(value: Any) -> Any:
     return (type(value).__name__, repr(value))
 
 
+def _cells(presets: tuple[str, ...]) -> list[tuple[str, str, dict[str, Any], bool | None]]:
+    """``(label, preset, overrides, compiled)`` per cell.
+
+    The presets with liveness off and on, or (``("wide",)``) the :data:`WIDE` cells with the compiled engines on and
+    off.
+    """
+    if presets == ("wide",):
+        return [(f"{label} | compiled={on}", preset, kw, on) for label, (preset, kw) in WIDE.items()
+                for on in (True, False)]
+    return [(f"{p} | liveness={live}", p, {"liveness": live}, None) for p in presets for live in (False, True)]
+
+
 def _run_cells(observations: list[dict], controls: list[np.ndarray], batch: int,
                presets: tuple[str, ...] = PRESETS) -> dict[str, list]:
     """Every cell's encoded outputs in this process (the checkout on ``sys.path``; the env's robot model)."""
@@ -63,22 +107,24 @@ def _run_cells(observations: list[dict], controls: list[np.ndarray], batch: int,
     kernels.set_compile_mode("block")
     env = gym.make("CrowdNav-CVaR-v0", num_obstacles=observations[0]["obstacles"].shape[0], noise_std=0.0)
     out: dict[str, list] = {}
-    for preset in presets:
-        for liveness in (False, True):
-            sf = SafetyFilter.for_env(env, make_config(preset, liveness=liveness))
-            rows = []
-            for obs, u in zip(observations, controls, strict=True):
-                u_safe, info = sf.filter(obs, u)
-                fields = {k: getattr(info, k) for k in info.__dataclass_fields__}
-                rows.append(encode([u_safe, fields, info.as_dict(), info.as_dict(fill_value=0.0)]))
-            out[f"{preset} | liveness={liveness} | single"] = rows
-            sf = SafetyFilter.for_env(env, make_config(preset, liveness=liveness))
-            rows = []
-            for start in range(0, len(observations) - batch + 1, batch):
-                obs = {k: np.stack([o[k] for o in observations[start:start + batch]]) for k in observations[0]}
-                u_safe, binfo = sf.filter_batch(obs, np.stack(controls[start:start + batch]))
-                rows.append(encode([u_safe, binfo.as_dict(), [binfo.env(i) for i in range(len(binfo))]]))
-            out[f"{preset} | liveness={liveness} | batch {batch}"] = rows
+    default = kernels.use_compiled()
+    for name, preset, overrides, compiled in _cells(presets):
+        kernels.set_compiled(default if compiled is None else compiled)
+        sf = SafetyFilter.for_env(env, make_config(preset, **overrides))
+        rows = []
+        for obs, u in zip(observations, controls, strict=True):
+            u_safe, info = sf.filter(obs, u)
+            fields = {k: getattr(info, k) for k in info.__dataclass_fields__}
+            rows.append(encode([u_safe, fields, info.as_dict(), info.as_dict(fill_value=0.0)]))
+        out[f"{name} | single"] = rows
+        sf = SafetyFilter.for_env(env, make_config(preset, **overrides))
+        rows = []
+        for start in range(0, len(observations) - batch + 1, batch):
+            obs = {k: np.stack([o[k] for o in observations[start:start + batch]]) for k in observations[0]}
+            u_safe, binfo = sf.filter_batch(obs, np.stack(controls[start:start + batch]))
+            rows.append(encode([u_safe, binfo.as_dict(), [binfo.env(i) for i in range(len(binfo))]]))
+        out[f"{name} | batch {batch}"] = rows
+    kernels.set_compiled(default)
     return out
 
 
@@ -101,7 +147,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--batch", type=int, default=8, help="envs per batch")
     parser.add_argument("--seed", type=int, default=20000, help="first reset seed of the rollouts")
     parser.add_argument("--presets", nargs="+", default=list(PRESETS), help="the presets to compare")
+    parser.add_argument("--configs", choices=["presets", "wide"], default="presets",
+                        help="the presets (liveness off and on), or the option cells of WIDE (compiled on and off)")
     args = parser.parse_args(argv)
+    if args.configs == "wide":
+        args.presets = ["wide"]
     from scripts.bench_common import rollout
 
     observations, controls = [], []
