@@ -78,7 +78,7 @@ from typing import Any
 
 import numpy as np
 
-from . import adaptive, backup, barriers, engines, fallback, risk
+from . import adaptive, backup, barriers, engines, fallback, kernels, risk
 from .calibration import CalibrationSettings, Calibrator, HorizonCalibrator, calibrate_observation
 from .certify import ConstraintFamily, certify
 from .config import FilterConfig, make_config
@@ -474,7 +474,8 @@ class SafetyFilter:
         t0 = time.perf_counter()
         # huge values overflow the solvers' arithmetic
         u_nom = _clip(nominal_array(u_nominal, (2,)), -NOMINAL_BOUND, NOMINAL_BOUND)
-        scene = Scene.from_observation(observation, self.config.max_obstacles)
+        scene = Scene.from_observation(observation, self.config.max_obstacles,
+                                       kernels.module("parse").check_batch if kernels.use_compiled() else None)
         lo, hi = step_box(self.control_box(scene.velocity), observation)  # a unicycle's: its heading's box
         bias = np.zeros(2)
         if self.liveness is not None:

@@ -20,6 +20,7 @@ that the obstacle's own predicted motion does not consume the decay budget ``gam
 
 from __future__ import annotations
 
+import contextlib
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -156,7 +157,8 @@ class Scene:
         return robot, obstacles
 
     @classmethod
-    def from_observation(cls, observation: dict[str, Any], max_obstacles: int | None = None) -> Scene:
+    def from_observation(cls, observation: dict[str, Any], max_obstacles: int | None = None,
+                         check: Callable[..., int] | None = None) -> Scene:
         """Parse and check a ``CrowdNav-CVaR-v0`` observation dict (see ``crowd_gym``).
 
         Args:
@@ -164,6 +166,7 @@ class Scene:
                 ``robot`` (7,), ``obstacles`` (N, 5), ``obstacle_mask`` (N,) of 0/1,
                 ``prediction_samples`` (N, L, 2), ``prediction_weights`` (N, L).
             max_obstacles: keep only this many nearest in-range obstacles (None: all).
+            check: the compiled value checks, as for :func:`parse_batch` (the same arrays; None: numpy).
 
         Raises:
             ObservationTypeError: ``observation`` is not a mapping (a ``TypeError`` and a ``ValueError``).
@@ -182,9 +185,18 @@ class Scene:
                 f"got {type(observation).__name__}{_shape_note(observation)}; a flattened observation cannot be "
                 "filtered: put FlattenObservation outside the safety filter"
             )
-        arrays = _arrays(observation, batched=False)
-        robot, obs, _, samples, _ = arrays
-        in_range, weights, _ = _checked_values(tuple(a[None] for a in arrays), max_obstacles, batched=False)
+        parsed = None
+        if check is not None:  # env 0 of a batch of one
+            with contextlib.suppress(KeyError, TypeError, ValueError):
+                batch = {key: np.asarray(observation[key])[None] for key in OBS_KEYS}
+                parsed = _compiled_parse(batch, np.zeros((1, 2)), max_obstacles, None, check)
+        if parsed is None:  # the numpy code (and its messages, without an env index)
+            arrays = _arrays(observation, batched=False)
+            robot, obs, _, samples, _ = arrays
+            in_range, weights, _ = _checked_values(tuple(a[None] for a in arrays), max_obstacles, batched=False)
+        else:
+            robot, obs, samples = parsed.robot[0], parsed.obstacles[0], parsed.samples[0]
+            in_range, weights = parsed.in_range, parsed.weights
         index = np.flatnonzero(in_range[0])
         full = index.size == obs.shape[0]
         o, s, w = (obs, samples, weights[0]) if full else (obs[index], samples[index], weights[0, index])
