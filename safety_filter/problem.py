@@ -214,10 +214,15 @@ def _shape_note(value: Any) -> str:
 def _arrays(observation: Mapping[str, Any], batched: bool) -> tuple[np.ndarray, ...]:
     """The filter's keys (:data:`OBS_KEYS` order) as checked float64 arrays, then their shapes.
 
-    Cast and checked in one buffer (:func:`_one_buffer`), else key by key (:func:`_checked_arrays`, which raises
-    naming the key). ``batched``: a batch's keys (leading axis B; the messages name the env).
+    Cast into one buffer (:func:`_cast_buffer`) and the whole buffer checked at once (``|entry| <= MAX_MAGNITUDE``
+    also excludes NaN and inf), else key by key (:func:`_checked_arrays`, which raises naming the key).
+    ``batched``: a batch's keys (leading axis B; the messages name the env).
     """
-    arrays = _one_buffer(observation) or _checked_arrays(observation, batched)
+    cast = _cast_buffer(observation)
+    if cast is not None and (not cast[0].size or np.abs(cast[0]).max() <= MAX_MAGNITUDE):
+        arrays = cast[1]
+    else:
+        arrays = _checked_arrays(observation, batched)
     _check_shapes(*arrays, batched=batched)
     return arrays
 
@@ -259,21 +264,6 @@ def _cast_buffer(observation: Mapping[str, Any]) -> tuple[np.ndarray, tuple[np.n
         arrays.append(flat[start:start + v.size].reshape(v.shape))
         start += v.size
     return flat, tuple(arrays)
-
-
-def _one_buffer(observation: Mapping[str, Any]) -> tuple[np.ndarray, ...] | None:
-    """The :data:`OBS_KEYS` entries of ``observation`` (one step or a batch) as views of one float64 buffer.
-
-    Every value is cast at once (:func:`_cast_buffer`) and the whole buffer is checked at once
-    (``|entry| <= MAX_MAGNITUDE`` also excludes NaN and inf). None: a key is missing or an entry refused.
-    """
-    cast = _cast_buffer(observation)
-    if cast is None:
-        return None
-    flat, arrays = cast
-    if flat.size and not np.abs(flat).max() <= MAX_MAGNITUDE:
-        return None
-    return arrays
 
 
 def observation_array(key: str, value: Any, batched: bool = False) -> np.ndarray:

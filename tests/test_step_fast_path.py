@@ -1,6 +1,6 @@
 """The single step's array-operation shortcuts equal the key-by-key code they stand for.
 
-The observation is validated in one buffer (:func:`safety_filter.problem._one_buffer`) with the key-by-key checks
+The observation is validated in one buffer (:func:`safety_filter.problem._cast_buffer`) with the key-by-key checks
 (:func:`safety_filter.problem._checked_arrays`, :func:`safety_filter.problem.check_values`) behind it for the
 messages; the wrapper's report fills NaN in one copy (:meth:`FilterInfo.as_dict` with ``fill_value``).
 """
@@ -33,9 +33,9 @@ def test_the_one_buffer_arrays_equal_the_key_by_key_arrays(cast):
         obs["obstacle_mask"] = np.asarray(obs["obstacle_mask"], dtype=np.int64)
     elif cast == "bool_mask":
         obs["obstacle_mask"] = np.asarray(obs["obstacle_mask"], dtype=bool)
-    fast = P._one_buffer(obs)
+    fast = P._cast_buffer(obs)
     assert fast is not None
-    for a, b in zip(fast, P._checked_arrays(obs), strict=True):
+    for a, b in zip(fast[1], P._checked_arrays(obs), strict=True):
         assert a.dtype == b.dtype == np.float64 and a.shape == b.shape
         assert np.array_equal(a, b)
 
@@ -67,7 +67,8 @@ def _bad(obs: dict, case: str) -> tuple[dict, str]:
 @pytest.mark.parametrize("case", ["nan", "inf", "large", "complex", "text", "shape", "missing", "ragged"])
 def test_a_refused_buffer_leaves_the_message_to_the_key_by_key_checks(case):
     obs, key = _bad(_obs(2), case)
-    assert (P._one_buffer(obs) is None) == (case != "shape")  # the buffer checks values, not shapes
+    cast = P._cast_buffer(obs)  # refused, or an entry beyond MAX_MAGNITUDE (NaN, inf); the shapes are not checked
+    assert (cast is None or not np.abs(cast[0]).max() <= P.MAX_MAGNITUDE) == (case != "shape")
     with pytest.raises(ValueError) as fast_error:
         P.Scene.from_observation(obs)
     with pytest.raises(ValueError) as checked_error:
