@@ -3,7 +3,7 @@
     python -m scripts.bit_compare --other PATH              # PATH: the root of the other checkout
     python -m scripts.bit_compare --other PATH --obstacles 5 20 --steps 150
     python -m scripts.bit_compare --other PATH --presets "Proposed (backup, escape)" --batch 16
-    python -m scripts.bit_compare --other PATH --configs wide --obstacles 8 --steps 60   # the options, see WIDE
+    python -m scripts.bit_compare --other PATH --configs wide --obstacles 8 30 --steps 80  # the options, WIDE
 
 Seeded rollouts (:func:`scripts.bench_common.rollout`, behind "Proposed") give the observations and go-to-goal
 controls; both checkouts then filter the same observations, each in a subprocess of its own (``PYTHONPATH`` and
@@ -13,7 +13,8 @@ the working directory set to the checkout), for the presets "Proposed", "Propose
 at a time (:meth:`SafetyFilter.filter`, in order from a reset filter) and in batches of ``--batch`` consecutive
 observations (:meth:`SafetyFilter.filter_batch`). ``--configs wide``: instead, the option cells of :data:`WIDE`
 (other paper presets, risk and search modes, fallbacks, barriers, the nonlinear solve, ...; liveness as the preset
-sets it), each with the compiled engines on and off. Every returned control and every record field (the
+sets it), each with the compiled engines on and off (at 30 obstacles the fallbacks and the first-order cascade
+run: 19 of 80 steps "first_order" in "sound first_order"). Every returned control and every record field (the
 ``FilterInfo`` fields, ``FilterInfo.as_dict`` with and without a fill value, ``FilterInfo.problem``'s arrays, the
 ``BatchInfo`` columns) is compared by dtype, shape and bytes, and every dict with its keys in their order; the wall
 times (``solve_time``, ``phase_time``) are left out. Prints one line per cell and exits 1 on any difference.
