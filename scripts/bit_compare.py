@@ -13,8 +13,8 @@ the working directory set to the checkout), for the presets "Proposed", "Propose
 at a time (:meth:`SafetyFilter.filter`, in order from a reset filter) and in batches of ``--batch`` consecutive
 observations (:meth:`SafetyFilter.filter_batch`). ``--configs wide``: instead, the option cells of :data:`WIDE`
 (other paper presets, risk and search modes, fallbacks, barriers, the nonlinear solve, ...; liveness as the preset
-sets it), each with the compiled engines on and off (at 30 obstacles the fallbacks and the first-order cascade
-run: 19 of 80 steps "first_order" in "sound first_order"). Every returned control and every record field (the
+sets it), each with the compiled engines on and off (the fallbacks and the first-order cascade run at 30
+obstacles). Every returned control and every record field (the
 ``FilterInfo`` fields, ``FilterInfo.as_dict`` with and without a fill value, ``FilterInfo.problem``'s arrays, the
 ``BatchInfo`` columns) is compared by dtype, shape and bytes, and every dict with its keys in their order; the wall
 times (``solve_time``, ``phase_time``) are left out. Prints one line per cell and exits 1 on any difference.
