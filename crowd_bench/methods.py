@@ -228,6 +228,7 @@ METHODS: dict[str, Method] = {
         _filtered("Proposed (backup)"),
         _filtered("Proposed (backup, escape)"),
         _filtered("Proposed (dense)"),
+        _filtered("Proposed (backup, near-clear escape)"),
         Method("Proposed (sound, first order)", "nominal", "Proposed (sound)",
                filter_options=(("second_order", False),)),
         Method("CrowdNav + sound filter", "crowdnav-holonomic", "Proposed (sound)", robot="holonomic",

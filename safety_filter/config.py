@@ -2,49 +2,55 @@
 
 One parametrised filter serves every method; a preset is only a :class:`FilterConfig`.
 
-======================================  =========  ==========  =======================================
-preset                                  barrier    risk        notes
-======================================  =========  ==========  =======================================
-``"Proposed"``                          zone       adaptive    beta_u = 0.5, beta_bar_u derived
-``"CVaR(Dist) beta=0.01"``              distance   fixed       beta = 0.01
-``"CVaR(Dist) beta=0.99"``              distance   fixed       beta = 0.99
-``"CBF(Cone)"``                         cone       mean        CBF on the mean predicted position
-``"RCBF(Cone)"``                        cone       worst       robust over every sample
-``"w/o zone: Dist-based"``              distance   adaptive    beta_bar_u = beta_u
-``"w/o zone: Cone-based"``              cone       adaptive    beta_bar_u = beta_u
-``"w/o adaptation: beta=0.01"``         zone       fixed       beta = 0.01
-``"w/o adaptation: beta=0.99"``         zone       fixed       beta = 0.99
-``"Proposed (sound)"``                  closing    adaptive    formulation "sound" (not in the paper):
-                                        zone                   chained h_k, look-ahead, second-order
-                                                               CBF (gamma_2 = 0.15), contact floor,
-                                                               explicit beta_u guarantee, min-risk
-                                                               fallback, liveness rule (bias 6 m/s^2
-                                                               after 1 s below 0.15 m/s of progress),
-                                                               0.6 s of braking after an infeasible step
-``"Proposed (calibrated)"``             closing    adaptive    "Proposed (sound)" with the online
-                                        zone                   calibration of the prediction samples
-                                                               (alpha = 0.01, a bank of five rates;
-                                                               :mod:`safety_filter.calibration`)
-``"Proposed (backup)"``                 closing    adaptive    "Proposed (calibrated)" with the certified
-                                        zone                   backup horizon (:mod:`safety_filter.backup`)
-``"Proposed (backup, escape)"``         closing    adaptive    the default: "Proposed (backup)" with the
-                                        zone                   wider escape search on steps no candidate
-                                                               passes (``backup_escape``)
-``"Proposed (dense)"``                  closing    fixed       "Proposed (backup, escape)" with the
-                                        zone                   barrier family's risk level fixed at
-                                                               0.35 instead of the adaptive smallest
-                                                               feasible level (the beta_u = 0.5
-                                                               guarantee unchanged; dense crowds with
-                                                               wide prediction noise)
-======================================  =========  ==========  =======================================
+============================================  =========  ==========  =======================================
+preset                                        barrier    risk        notes
+============================================  =========  ==========  =======================================
+``"Proposed"``                                zone       adaptive    beta_u = 0.5, beta_bar_u derived
+``"CVaR(Dist) beta=0.01"``                    distance   fixed       beta = 0.01
+``"CVaR(Dist) beta=0.99"``                    distance   fixed       beta = 0.99
+``"CBF(Cone)"``                               cone       mean        CBF on the mean predicted position
+``"RCBF(Cone)"``                              cone       worst       robust over every sample
+``"w/o zone: Dist-based"``                    distance   adaptive    beta_bar_u = beta_u
+``"w/o zone: Cone-based"``                    cone       adaptive    beta_bar_u = beta_u
+``"w/o adaptation: beta=0.01"``               zone       fixed       beta = 0.01
+``"w/o adaptation: beta=0.99"``               zone       fixed       beta = 0.99
+``"Proposed (sound)"``                        closing    adaptive    formulation "sound" (not in the paper):
+                                              zone                   chained h_k, look-ahead, second-order
+                                                                     CBF (gamma_2 = 0.15), contact floor,
+                                                                     explicit beta_u guarantee, min-risk
+                                                                     fallback, liveness rule (bias 6 m/s^2
+                                                                     after 1 s below 0.15 m/s of progress),
+                                                                     0.6 s of braking after an infeasible step
+``"Proposed (calibrated)"``                   closing    adaptive    "Proposed (sound)" with the online
+                                              zone                   calibration of the prediction samples
+                                                                     (alpha = 0.01, a bank of five rates;
+                                                                     :mod:`safety_filter.calibration`)
+``"Proposed (backup)"``                       closing    adaptive    "Proposed (calibrated)" with the certified
+                                              zone                   backup horizon (:mod:`safety_filter.backup`)
+``"Proposed (backup, escape)"``               closing    adaptive    "Proposed (backup)" with the wider escape
+                                              zone                   search on steps no candidate passes
+                                                                     (``backup_escape``)
+``"Proposed (dense)"``                        closing    fixed       "Proposed (backup, escape)" with the
+                                              zone                   barrier family's risk level fixed at
+                                                                     0.35 instead of the adaptive smallest
+                                                                     feasible level (the beta_u = 0.5
+                                                                     guarantee unchanged; dense crowds with
+                                                                     wide prediction noise)
+``"Proposed (backup, near-clear escape)"``    closing    adaptive    the default: "Proposed (backup, escape)"
+                                              zone                   whose escape rolls out 3 s and ranks by
+                                                                     that margin only the controls clear over
+                                                                     1.5 s (``backup_escape_rank``)
+============================================  =========  ==========  =======================================
 
 ``"Proposed (calibrated)"`` is ``"Proposed (sound)"`` with the online calibration of :mod:`safety_filter.calibration`;
 ``"Proposed (backup)"`` adds the certified backup horizon of :mod:`safety_filter.backup` to it (horizon 1.5 s, every
 backup policy, a clearance reserve of 0.2 m; chosen on development configurations, sweeps/dev_backup_variants.toml;
-docs/PROTOCOL.md section 2d). ``"Proposed (backup, escape)"``, the default (:data:`DEFAULT_PRESET`), adds the wider
-escape search (:func:`safety_filter.backup.wide_escape`, compiled) on the steps where no candidate passes both
-checks; ``"Proposed (backup)"``, the default before it, stays as it was (the tables recorded under it keep their
-meaning).
+docs/PROTOCOL.md section 2d). ``"Proposed (backup, escape)"`` adds the wider escape search
+(:func:`safety_filter.backup.wide_escape`, compiled) on the steps where no candidate passes both checks;
+``"Proposed (backup, near-clear escape)"``, the default (:data:`DEFAULT_PRESET`), rolls that escape out over 3 s and
+ranks by the 3 s margin only the controls clear over the layer's 1.5 s (chosen on development configurations,
+section 2d). The defaults before it, ``"Proposed (backup)"`` and ``"Proposed (backup, escape)"``, stay as they were
+(the tables recorded under them keep their meaning).
 
 Every field belongs to one concern group (:data:`GROUPS`, from each field's declaration): ``barrier``, ``velocity``,
 ``risk``, ``formulation``, ``solve``, ``fallback``, ``liveness``, ``calibration``, ``backup``. The fields keep their
@@ -699,12 +705,15 @@ PRESETS["Proposed (backup)"] = PRESETS["Proposed (calibrated)"].replace_groups(
 )
 PRESETS["Proposed (backup, escape)"] = PRESETS["Proposed (backup)"].replace_groups(backup={"backup_escape": True})
 PRESETS["Proposed (dense)"] = PRESETS["Proposed (backup, escape)"].replace_groups(risk={"risk": "fixed", "beta": 0.35})
+PRESETS["Proposed (backup, near-clear escape)"] = PRESETS["Proposed (backup, escape)"].replace_groups(
+    backup={"backup_escape_horizon": 3.0, "backup_escape_rank": "near_clear"},
+)
 """The methods of the paper's Tables I and II, by name, and the sound preset (:mod:`safety_filter.sound`).
 
 The sound presets are written group by group (:meth:`FilterConfig.replace_groups`), each from the one before;
 ``PRESETS[name].describe()`` reads any of them back by group."""
 
-DEFAULT_PRESET = "Proposed (backup, escape)"
+DEFAULT_PRESET = "Proposed (backup, near-clear escape)"
 """The preset every wrapper and :class:`safety_filter.SafetyFilter` uses when none is named (one default)."""
 
 

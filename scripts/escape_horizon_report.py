@@ -1,4 +1,4 @@
-"""The default preset against the wide escape over 3 s (and ranked near-clear first), on DEVELOPMENT configurations.
+"""The default preset against the wide escape over 3 s (and ranked near-clear first), per setting and pooled.
 
 Reads the tidy results of ``sweeps/dev_backup_after_fallback.toml`` (``docs/results/dev_backup``; ``--results``
 those of ``sweeps/dev_backup_escape_rank.toml``, which adds the 3 s escape ranked ``"near_clear"``), and prints per
@@ -7,7 +7,9 @@ intervals and the seeds that ended in contact, for each point (the escape horizo
 first point (the default), the episodes whose outcome differs (same seed and setting).
 
 ``python -m scripts.escape_horizon_report`` (needs pyarrow; seconds; ``--results`` another sweep's table with the
-same points per setting).
+same points per setting, or several tables read as one: e.g. the TEST sweeps
+``docs/results/deploy/deploy_backup_escape_figure3_400_results.parquet`` and
+``docs/results/deploy/deploy_escape_rank_figure3_400_results.parquet``, the same seeds for both points).
 """
 
 from __future__ import annotations
@@ -57,9 +59,9 @@ def main(argv: list[str] | None = None) -> dict[tuple[Any, Any], int]:
     import pyarrow.parquet as pq
 
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--results", type=Path, default=RESULTS)
+    parser.add_argument("--results", type=Path, nargs="+", default=[RESULTS], help="tidy results, read as one table")
     args = parser.parse_args(argv)
-    table = pq.read_table(args.results).to_pylist()
+    table = [row for path in args.results for row in pq.read_table(path).to_pylist()]
     settings = sorted({tuple(r[f] for f in SETTING) for r in table}, key=lambda s: (s[1], s[0]))
     values = sorted({point(r) for r in table}, key=lambda p: tuple((v is not None, str(v)) for v in p))
     print(f"| N | sigma | {' | '.join(FIELDS)} | episodes | SR | CR | timeout | infeasible steps | contact seeds |")

@@ -106,10 +106,14 @@ def test_batch_equals_single_with_escape():
 
 def test_preset_and_defaults():
     assert PRESETS["Proposed (backup, escape)"] == PRESETS["Proposed (backup)"].replace(backup_escape=True)
-    assert DEFAULT_PRESET == "Proposed (backup, escape)"  # the default runs the escape; "Proposed (backup)" is pinned
+    # the default runs the escape over 3 s ranked near-clear first, the configuration of the test sweeps
+    # sweeps/deploy_escape_rank_*.toml; "Proposed (backup)" and "Proposed (backup, escape)" are pinned
+    assert DEFAULT_PRESET == "Proposed (backup, near-clear escape)"
+    assert PRESETS[DEFAULT_PRESET] == PRESETS["Proposed (backup, escape)"].replace(
+        backup_escape_horizon=3.0, backup_escape_rank="near_clear")
     assert PRESETS["Proposed (backup)"] == PRESETS["Proposed (calibrated)"].replace(backup=True, backup_clearance=0.2)
     for name, cfg in PRESETS.items():
-        assert cfg.backup_escape == (name in ("Proposed (backup, escape)", "Proposed (dense)"))
+        assert cfg.backup_escape == (name in ("Proposed (backup, escape)", "Proposed (dense)", DEFAULT_PRESET))
 
 
 @pytest.mark.parametrize(("field", "value"), [

@@ -90,3 +90,18 @@ def test_escape_horizon_report_pairs_every_episode_of_the_points(capsys, results
         assert per_outcome == {o: sum(r["outcome"] == o for r in rows) for o in ("success", "collision")}
         assert sum(changes.values()) == len(rows)
     assert out.count("| all | all |") == len(points) and out.count("| outcome at the preset |") == len(points) - 1
+
+
+def test_escape_horizon_report_reads_several_tables_as_one(capsys):
+    pq = pytest.importorskip("pyarrow.parquet")
+    from scripts import escape_horizon_report as report
+
+    paths = [ROOT / "docs/results/deploy" / f"{name}_results.parquet"
+             for name in ("deploy_backup_escape_figure3_400", "deploy_escape_rank_figure3_400")]
+    tables = [pq.read_table(p).to_pylist() for p in paths]
+    changes = report.main(["--results", *map(str, paths)])
+    assert sum(changes.values()) == len(tables[0]) == len(tables[1])  # every test seed paired across the files
+    for side, table in enumerate(tables):
+        assert sum(n for pair, n in changes.items() if pair[side] == "collision") == sum(
+            r["outcome"] == "collision" for r in table)
+    assert capsys.readouterr().out.count("| all | all |") == 2
