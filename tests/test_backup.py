@@ -150,7 +150,8 @@ def test_trap_engine_control_fails_and_layer_escapes():
 def test_off_by_default_and_presets_unchanged():
     assert not FilterConfig().backup
     for name, cfg in PRESETS.items():
-        assert cfg.backup == (name in ("Proposed (backup)", "Proposed (backup, escape)", "Proposed (dense)"))
+        assert cfg.backup == (name in ("Proposed (backup)", "Proposed (backup, escape)", "Proposed (dense)",
+                                      "Proposed (backup, near-clear escape)"))
     assert PRESETS["Proposed (backup)"] == PRESETS["Proposed (calibrated)"].replace(backup=True, backup_clearance=0.2)
     obs = observation(TRAP_V, TRAP)
     u, info = SafetyFilter("Proposed (sound)").filter(obs, TRAP_NOMINAL)

@@ -11,7 +11,7 @@ from filter_equality import assert_same_info, rollout
 from test_backup_escape import BASE, random_scenes, recorded_searches
 
 from crowd_bench.runner import KEY_NEUTRAL_FILTER
-from safety_filter import PRESETS, FilterConfig, SafetyFilter, backup
+from safety_filter import DEFAULT_PRESET, PRESETS, FilterConfig, SafetyFilter, backup
 
 DT = 0.1
 A_MAX, V_MAX = 3.0, 2.0  # the double integrator's box
@@ -187,7 +187,9 @@ def test_bad_escape_rank_names_the_field(overrides, needed):
 
 def test_escape_rank_off_by_default_and_key_neutral():
     assert FilterConfig().backup_escape_rank == KEY_NEUTRAL_FILTER["backup_escape_rank"] == "margin"
-    assert all(cfg.backup_escape_rank == "margin" for cfg in PRESETS.values())
+    # only the default ranks near-clear first; every earlier preset keeps the margin rank
+    assert {name for name, cfg in PRESETS.items() if cfg.backup_escape_rank != "margin"} == {DEFAULT_PRESET}
+    assert DEFAULT_PRESET == "Proposed (backup, near-clear escape)"
     assert backup.settings_of(SafetyFilter(DEFAULT)).near_steps == 0
     assert backup.settings_of(SafetyFilter(NEAR)).near_steps == 15  # the layer's 1.5 s at dt 0.1 s
     assert NEAR.describe(DEFAULT) == "backup: backup_escape_horizon=3.0, backup_escape_rank=near_clear"

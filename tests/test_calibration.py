@@ -228,7 +228,8 @@ def test_presets_pin_the_earlier_rows():
     calibrated = PRESETS["Proposed (calibrated)"]
     assert calibrated.calibration and calibrated.replace(
         calibration=False, calibration_alpha=0.05, calibration_rates=(0.002,)) == PRESETS["Proposed (sound)"]
-    built_on_it = ("Proposed (calibrated)", "Proposed (backup)", "Proposed (backup, escape)", "Proposed (dense)")
+    built_on_it = ("Proposed (calibrated)", "Proposed (backup)", "Proposed (backup, escape)", "Proposed (dense)",
+                   "Proposed (backup, near-clear escape)")
     assert not any(cfg.calibration for name, cfg in PRESETS.items() if name not in built_on_it)
 
 

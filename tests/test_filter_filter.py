@@ -218,6 +218,7 @@ def test_presets_are_the_papers_methods():
         "w/o adaptation: beta=0.99": ("zone", "fixed"), "Proposed (sound)": ("closing_zone", "adaptive"),
         "Proposed (calibrated)": ("closing_zone", "adaptive"), "Proposed (backup)": ("closing_zone", "adaptive"),
         "Proposed (backup, escape)": ("closing_zone", "adaptive"), "Proposed (dense)": ("closing_zone", "fixed"),
+        "Proposed (backup, near-clear escape)": ("closing_zone", "adaptive"),
     }
     assert set(table) == set(PRESETS)
     for name, (barrier, policy) in table.items():
