@@ -4,8 +4,11 @@ Three engines decide steps 3-8 of :mod:`safety_filter.filter`:
 
 * the *reference* engine, the numpy formulation step (:meth:`SafetyFilter.decide_reference`), which decides any
   config;
-* the *compiled paper* engine (:mod:`safety_filter.batch`, the fused kernel of :mod:`safety_filter.kernels.step`);
-* the *compiled sound* engine (:mod:`safety_filter.sound_compiled`, :mod:`safety_filter.kernels.sound`).
+* the *compiled paper* engine (:data:`safety_filter.compiled.PAPER`, the fused kernel of
+  :mod:`safety_filter.kernels.step`);
+* the *compiled sound* engine (:data:`safety_filter.compiled.SOUND`, :mod:`safety_filter.kernels.sound`),
+
+both through the one glue of :mod:`safety_filter.compiled`.
 
 What a compiled engine implements is data: each :class:`~safety_filter.config.FilterConfig` field declares the
 engines that implement it at any value (``metadata["engines"]``, :func:`safety_filter.config.option`), or that it
@@ -34,7 +37,7 @@ from typing import Any
 
 import numpy as np
 
-from . import batch, kernels, sound_compiled
+from . import compiled, kernels
 from .config import ABOVE_ENGINES, PAPER_KERNEL, SOUND_KERNEL, FilterConfig
 from .dynamics import BOX_KEY, step_box
 from .info import (
@@ -75,8 +78,8 @@ class Engine:
 
 
 REFERENCE = Engine("reference", None, (DECISION, CERTIFICATE))
-COMPILED_PAPER = Engine(PAPER_KERNEL, "paper", (DECISION, CERTIFICATE), batch.accepts, batch.decide)
-COMPILED_SOUND = Engine(SOUND_KERNEL, "sound", (DECISION, CERTIFICATE), sound_compiled.accepts, sound_compiled.decide)
+COMPILED_PAPER = Engine(PAPER_KERNEL, "paper", (DECISION, CERTIFICATE), compiled.PAPER.accepts, compiled.PAPER.decide)
+COMPILED_SOUND = Engine(SOUND_KERNEL, "sound", (DECISION, CERTIFICATE), compiled.SOUND.accepts, compiled.SOUND.decide)
 ENGINES = (COMPILED_PAPER, COMPILED_SOUND)
 """The compiled engines, in the order :func:`select` tries them (the reference engine decides the rest)."""
 

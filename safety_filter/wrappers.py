@@ -34,10 +34,10 @@ import numpy as np
 
 from . import barriers, kernels
 from .action_units import ActionMap, env_action_map
-from .batch import BatchInfo
 from .config import DEFAULT_PRESET, FilterConfig
 from .dynamics import RobotDynamics, action_bounds, check_same_robot, dynamics_for_env, env_config_of
 from .filter import FilterInfo, SafetyFilter
+from .info import BatchInfo
 from .problem import OBS_KEYS, Scene
 
 ZONE_COLOR = (220, 60, 160)

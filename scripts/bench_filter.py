@@ -46,9 +46,9 @@ from safety_filter import (
     PRESETS,
     SafetyFilter,
     available_solvers,
+    compiled,
     kernels,
     make_dynamics,
-    sound_compiled,
 )
 from safety_filter.kernels.__main__ import warm_preset
 from safety_filter.synthetic import go_to_goal, go_to_goal_batch, random_observation
@@ -186,7 +186,7 @@ def patched(spent: Spent, envs: object) -> Iterator[None]:
     """While active, the filter's kernels, its reference-engine steps and ``envs``'s step are timed into ``spent``."""
     targets = [(kernels.module(m), name, "filter kernels") for m, name in BREAKDOWN_KERNELS]
     targets += [(SafetyFilter, name, "reference finishes") for name in ("prepare", "decide_reference")]
-    targets.append((sound_compiled, "not_found", "reference finishes"))
+    targets.append((compiled, "not_found", "reference finishes"))
     targets.append((envs, "step", "env step"))
     saved = [(obj, name, obj.__dict__.get(name)) for obj, name, _ in targets]
     for obj, name, part in targets:
@@ -206,7 +206,7 @@ def vector_breakdown(num_envs: int, num_obstacles: int, steps: int, mode: str, p
 
     The same run, with the kernels, the envs the compiled engine leaves pending (their reference-engine step:
     :meth:`SafetyFilter.prepare`, :meth:`SafetyFilter.decide_reference` or the sound engine's
-    :func:`safety_filter.sound_compiled.not_found`, the fallback) and the vector env's step timed; "Python around
+    :func:`safety_filter.compiled.not_found`, the fallback) and the vector env's step timed; "Python around
     them" is the rest of the wrapper's step (parsing, validation, the info, the glue), "controller" the go-to-goal
     actions.
     """

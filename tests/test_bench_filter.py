@@ -34,4 +34,4 @@ def test_vector_breakdown_times_every_part_and_restores_what_it_timed():
     assert parts["filter kernels"] > 0.0 and parts["env step"] > 0.0 and parts["Python around them"] > 0.0
     assert [getattr(kernels.module(m), name) for m, name in bench_filter.BREAKDOWN_KERNELS] == before
     assert [SafetyFilter.__dict__[name] for name in ("prepare", "decide_reference")] == methods
-    assert bench_filter.sound_compiled.not_found.__module__ == "safety_filter.sound_compiled"
+    assert bench_filter.compiled.not_found.__module__ == "safety_filter.compiled"

@@ -18,7 +18,7 @@ import pytest
 from filter_equality import assert_same_info
 
 import crowd_gym
-from safety_filter import DEFAULT_PRESET, SafetyFilter, SafetyFilterWrapper, kernels, sound_compiled
+from safety_filter import DEFAULT_PRESET, SafetyFilter, SafetyFilterWrapper, compiled, kernels
 from safety_filter.kernels import background
 
 pytestmark = pytest.mark.skipif(not kernels.NUMBA_AVAILABLE, reason="needs numba")
@@ -79,13 +79,13 @@ def _env() -> SafetyFilterWrapper:
 
 def _count_compiled_steps(monkeypatch) -> list[int]:
     calls = [0]
-    run_kernel = sound_compiled.run_kernel
+    run_kernel = compiled.run_kernel
 
     def counting(*args, **kwargs):
         calls[0] += 1
         return run_kernel(*args, **kwargs)
 
-    monkeypatch.setattr(sound_compiled, "run_kernel", counting)
+    monkeypatch.setattr(compiled, "run_kernel", counting)
     return calls
 
 
@@ -107,10 +107,10 @@ def test_cold_cache_serves_the_reference_engine_then_switches(cold, monkeypatch,
     assert kernels.wait_until_compiled(timeout=60)
     assert kernels.use_compiled() and not background.PENDING
     assert capfd.readouterr().err.strip() == background.SWITCHED_NOTICE
-    compiled = SafetyFilter.for_env(env, DEFAULT_PRESET).filter(obs, u)  # a fresh filter: the same first step
+    fresh = SafetyFilter.for_env(env, DEFAULT_PRESET).filter(obs, u)  # a fresh filter: the same first step
     assert calls[0] >= 1
-    np.testing.assert_allclose(served[0], compiled[0], atol=1e-9, rtol=0)
-    assert_same_info(served[1], compiled[1])
+    np.testing.assert_allclose(served[0], fresh[0], atol=1e-9, rtol=0)
+    assert_same_info(served[1], fresh[1])
 
 
 def test_a_ready_stamp_runs_compiled_from_the_first_step(cold, monkeypatch, capfd):

@@ -128,37 +128,64 @@ def _rows(robot, obs, in_range, fixed, use_fixed, beta_u, margin, factor):
 
 
 @numba.njit(cache=True)
-def _record_env(b, count, in_range, r_safe, lower, upper, u_target, u_nominal, use_fixed, beta_u, gamma,
-                default_beta, out_f, out_i, out_o, rec, scal, flags, ints, ctl, in_range_out):
-    """Env ``b``'s record columns from the step kernel's outputs (see :func:`decide`); 1 without obstacles, else 0."""
+def record_env(b, count, in_range, lower, upper, u_target, u_nominal, bias, out_f, found, certified, pending,
+               fallback, solves, inconclusive, restart_solves, beta_u, bb, default_beta, scal, flags, ints, ctl,
+               in_range_out):
+    """Env ``b``'s record columns every entry writes alike; 1 without obstacles in range, else 0.
+
+    ``out_f``: the step kernel's float outputs (B, >= 3), ``u_safe`` then ``beta_k``; ``found`` .. ``restart_solves``
+    the step's outcome (the flags and counts of :data:`FLAG_ROWS`, ``B_PENDING``, ``I_*``); ``bb``: the largest
+    cap of the env's in-range rows (``beta_bar_u``, NaN: none). Without obstacles in range the step is the clipped
+    biased nominal at ``default_beta``. ``intervened`` compares ``u_safe`` with the clipped nominal.
+    """
     empty = count[b] == 0
-    u0 = clip(u_target[b, 0], lower[b, 0], upper[b, 0])
-    u1 = clip(u_target[b, 1], lower[b, 1], upper[b, 1])
-    found = out_i[b, 1] != 0
-    us0, us1 = (u0, u1) if empty else (out_f[b, 0], out_f[b, 1])
+    if empty:
+        us0 = clip(u_target[b, 0], lower[b, 0], upper[b, 0])
+        us1 = clip(u_target[b, 1], lower[b, 1], upper[b, 1])
+    else:
+        us0, us1 = out_f[b, 0], out_f[b, 1]
+    c0 = clip(u_nominal[b, 0], lower[b, 0], upper[b, 0])
+    c1 = clip(u_nominal[b, 1], lower[b, 1], upper[b, 1])
     ctl[C_U_SAFE, b, 0], ctl[C_U_SAFE, b, 1] = us0, us1
     ctl[C_U_NOMINAL, b, 0], ctl[C_U_NOMINAL, b, 1] = u_nominal[b, 0], u_nominal[b, 1]
-    ctl[C_LIVENESS_BIAS, b, 0], ctl[C_LIVENESS_BIAS, b, 1] = 0.0, 0.0
+    ctl[C_LIVENESS_BIAS, b, 0], ctl[C_LIVENESS_BIAS, b, 1] = bias[b, 0], bias[b, 1]
     scal[S_BETA_K, b] = default_beta if empty else out_f[b, 2]
+    scal[S_BETA_BAR_U, b] = beta_u if empty else bb
     scal[S_SOLVE_TIME, b] = 0.0
     scal[S_VIOLATION, b] = 0.0
     flags[B_FEASIBLE, b] = found or empty
-    flags[B_INTERVENED, b] = _nan_max(abs(us0 - u0), abs(us1 - u1)) > 1e-9
-    flags[B_CERTIFIED, b] = out_i[b, 5] != 0 or empty
-    flags[B_FALLBACK, b] = not (found or empty)
-    flags[B_PENDING, b] = not (found and out_i[b, 3] == 0) and not empty
+    flags[B_INTERVENED, b] = _nan_max(abs(us0 - c0), abs(us1 - c1)) > 1e-9
+    flags[B_CERTIFIED, b] = certified or empty
+    flags[B_FALLBACK, b] = fallback and not empty
+    flags[B_PENDING, b] = pending and not empty
     flags[B_REFERENCE, b] = False
-    ints[I_SOLVES, b] = 0 if empty else out_i[b, 2]
+    ints[I_SOLVES, b] = 0 if empty else solves
     ints[I_IN_RANGE, b] = count[b]
-    ints[I_INCONCLUSIVE, b] = out_i[b, 3]
-    ints[I_RESTART_SOLVES, b] = out_i[b, 4]
+    ints[I_INCONCLUSIVE, b] = inconclusive
+    ints[I_RESTART_SOLVES, b] = restart_solves
+    for r in range(in_range.shape[1]):
+        in_range_out[b, r] = in_range[b, r]
+    return 1 if empty else 0
+
+
+@numba.njit(cache=True)
+def fmax(bb, cap):
+    """One step of ``np.fmax.reduce``: the larger of ``bb`` and ``cap``, a NaN ignored."""
+    if not math.isnan(cap) and (math.isnan(bb) or cap > bb):
+        return cap
+    return bb
+
+
+@numba.njit(cache=True)
+def _record_env(b, count, in_range, r_safe, lower, upper, u_target, u_nominal, bias, use_fixed, beta_u, gamma,
+                default_beta, out_f, out_i, out_o, rec, scal, flags, ints, ctl, in_range_out):
+    """Env ``b``'s record columns from the step kernel's outputs (see :func:`decide`); 1 without obstacles, else 0."""
+    found = out_i[b, 1] != 0
     bb = math.nan
     for r in range(in_range.shape[1]):
         inside = in_range[b, r]
-        in_range_out[b, r] = inside
         cap = beta_u if use_fixed and inside else out_o[kstep.O_CAPS, b, r]  # non-adaptive: beta_bar_u = beta_u
-        if not math.isnan(cap) and (math.isnan(bb) or cap > bb):  # np.fmax.reduce
-            bb = cap
+        bb = fmax(bb, cap)
         h_k = out_o[kstep.O_H_K, b, r]
         rhs = (1.0 - gamma) * h_k
         cvar_true = out_o[kstep.O_CVAR_TRUE, b, r]
@@ -172,8 +199,9 @@ def _record_env(b, count, in_range, r_safe, lower, upper, u_target, u_nominal, u
         rec[R_CVAR_DIST, b, r] = out_o[kstep.O_CVAR_DIST, b, r]
         rec[R_CVAR_TRUE, b, r] = cvar_true
         rec[R_MARGIN, b, r] = cvar_true - rhs
-    scal[S_BETA_BAR_U, b] = beta_u if empty else bb
-    return 1 if empty else 0
+    return record_env(b, count, in_range, lower, upper, u_target, u_nominal, bias, out_f, found, out_i[b, 5] != 0,
+                      not (found and out_i[b, 3] == 0), not found, out_i[b, 2], out_i[b, 3], out_i[b, 4], beta_u, bb,
+                      default_beta, scal, flags, ints, ctl, in_range_out)
 
 
 @numba.njit(cache=True)
@@ -216,28 +244,29 @@ def step_arguments(robot, obs, in_range, parsed_samples, parsed_weights, samples
 
 
 @numba.njit(cache=True)
-def decide(robot, obs, in_range, parsed_samples, parsed_weights, samples, weights, scale, p0, v0, bp, bv, lower, upper,
-           u_target, u_nominal, fixed, use_fixed, fparams, iparams, pparams, modes, rec, scal, flags, ints, ctl,
-           in_range_out):
+def decide(robot, obs, in_range, parsed_samples, parsed_weights, scale, p0, v0, bp, bv, lower, upper, u_target,
+           u_nominal, bias, fparams, iparams, pparams, modes, scal, flags, ints, ctl, in_range_out, samples, weights,
+           fixed, use_fixed, rec):
     """The fused step on every env and the batch's record columns; returns the number of envs without obstacles.
 
-    Arguments (B envs, R rows, L samples; float64 unless said):
+    Arguments (B envs, R rows, L samples; float64 unless said), the first 24 in every entry's order
+    (:func:`safety_filter.kernels.sound_entry.decide`'s too):
 
     * the parsed batch: ``robot`` (B, 7), ``obs`` (B, R, 5), ``in_range`` (B, R) bool, ``parsed_samples``
       (B, R, L, 2), ``parsed_weights`` (B, R, L) normalised;
-    * the risk policy's ``samples`` (B, R, L', 2) and ``weights`` (B, R, L'), and its ``fixed`` levels (B, R)
-      where ``use_fixed`` (else not read);
     * ``scale``: the zone scales (B, R) where ``modes[M_SCALE]`` is :data:`SCALE_GIVEN` (else not read);
     * the next-state maps ``p0``, ``v0`` (B, 2), ``bp``, ``bv`` (2, 2); the box ``lower``, ``upper`` (B, 2); the
-      biased nominal ``u_target`` and the clipped nominal ``u_nominal`` (B, 2);
+      biased nominal ``u_target``, the clipped nominal ``u_nominal`` and the liveness ``bias`` (B, 2);
     * ``fparams``, ``iparams``: :func:`safety_filter.kernels.step.step`'s parameters; ``pparams`` (``P_*``): the
       safe radii's margin [m], the policy's ``beta_k`` without obstacles, the time step [s] and the safe radii's
       factor; ``modes`` (``M_*``): the zone scales (:data:`SCALE_ZERO`, :data:`SCALE_ONE`, :data:`SCALE_GIVEN`) and
       the obstacle position in ``h_k`` (:data:`NOW_PREDICTED`: the weighted mean of the parsed samples, summed as
       ``np.einsum`` sums them; :data:`NOW_CURRENT`: the observed one; :data:`NOW_NOMINAL`: ``p_o + dt v_o``);
-    * outputs: ``rec`` (10, B, R), the rows :data:`RECORD_ROWS` (NaN off range); ``scal`` (4, B) (``S_*``);
-      ``flags`` (6, B) bool (``B_*``); ``ints`` (4, B) int (``I_*``); ``ctl`` (3, B, 2) (``C_*``);
-      ``in_range_out`` (B, R) bool, a copy of ``in_range``.
+    * outputs ``scal`` (4, B) (``S_*``); ``flags`` (6, B) bool (``B_*``); ``ints`` (4, B) int (``I_*``); ``ctl``
+      (3, B, 2) (``C_*``); ``in_range_out`` (B, R) bool, a copy of ``in_range``;
+    * this entry's own: the risk policy's ``samples`` (B, R, L', 2) and ``weights`` (B, R, L'), and its ``fixed``
+      levels (B, R) where ``use_fixed`` (else not read); the output ``rec`` (10, B, R), the rows
+      :data:`RECORD_ROWS` (NaN off range).
     """
     nb = in_range.shape[0]
     beta_u, gamma = fparams[kstep.F_BETA_U], fparams[kstep.F_GAMMA]
@@ -247,8 +276,9 @@ def decide(robot, obs, in_range, parsed_samples, parsed_weights, samples, weight
     count, r_safe, out_f, out_i, out_o = args[3], args[7], args[18], args[19], args[20]
     none = 0
     for b in range(nb):
-        none += _record_env(b, count, in_range, r_safe, lower, upper, u_target, u_nominal, use_fixed, beta_u, gamma,
-                            pparams[P_DEFAULT_BETA], out_f, out_i, out_o, rec, scal, flags, ints, ctl, in_range_out)
+        none += _record_env(b, count, in_range, r_safe, lower, upper, u_target, u_nominal, bias, use_fixed, beta_u,
+                            gamma, pparams[P_DEFAULT_BETA], out_f, out_i, out_o, rec, scal, flags, ints, ctl,
+                            in_range_out)
     return none
 
 
@@ -257,10 +287,11 @@ def warmup() -> None:
     B, R, L = 1, 1, 2
     f2 = np.ones((B, R))
     samples, weights = np.zeros((B, R, L, 2)), np.full((B, R, L), 0.5)
-    decide(np.ones((B, 7)), np.ones((B, R, 5)), np.ones((B, R), dtype=np.bool_), samples, weights, samples, weights, f2,
+    decide(np.ones((B, 7)), np.ones((B, R, 5)), np.ones((B, R), dtype=np.bool_), samples, weights, f2,
            np.zeros((B, 2)), np.zeros((B, 2)), np.eye(2), np.eye(2), -np.ones((B, 2)), np.ones((B, 2)),
-           np.zeros((B, 2)), np.zeros((B, 2)), f2 * 0.5, False, np.array([10.0, 0.1, 1e-9, 0.5, 0.99, 1e-3, 1e-6, 0.0]),
+           np.zeros((B, 2)), np.zeros((B, 2)), np.zeros((B, 2)),
+           np.array([10.0, 0.1, 1e-9, 0.5, 0.99, 1e-3, 1e-6, 0.0]),
            np.array([2, 1, 1, 0, 0, 10, 2, 3], dtype=np.intp), np.array([0.0, 0.5, 0.1, 1.0]),
-           np.array([SCALE_ONE, NOW_PREDICTED], dtype=np.intp), np.empty((10, B, R)), np.empty((4, B)),
-           np.empty((6, B), dtype=np.bool_),
-           np.empty((4, B), dtype=np.intp), np.empty((3, B, 2)), np.empty((B, R), dtype=np.bool_))
+           np.array([SCALE_ONE, NOW_PREDICTED], dtype=np.intp), np.empty((4, B)), np.empty((6, B), dtype=np.bool_),
+           np.empty((4, B), dtype=np.intp), np.empty((3, B, 2)), np.empty((B, R), dtype=np.bool_), samples, weights,
+           f2 * 0.5, False, np.empty((10, B, R)))
