@@ -33,8 +33,8 @@ returns the safe control with a :class:`FilterInfo`. Per step:
 
 Steps 3-8 run on the engine :func:`safety_filter.engines.select` picks for the config: where a compiled engine
 applies (and :func:`safety_filter.kernels.use_compiled`), the paper formulation's steps 3-6 and 8 in one fused kernel
-(:mod:`safety_filter.batch`), the sound formulation's (:mod:`safety_filter.sound`) in another
-(:mod:`safety_filter.sound_compiled`), both equal to the numpy steps to 1e-9; a single step is the compiled engine's
+(:data:`safety_filter.compiled.PAPER`), the sound formulation's (:mod:`safety_filter.sound`) in another
+(:data:`safety_filter.compiled.SOUND`), both equal to the numpy steps to 1e-9; a single step is the compiled engine's
 batch of one, and a step it does not finish (the fallback, an inconclusive solve) runs the numpy steps above. With
 ``liveness=True`` a deadlock bias is added to the nominal first (:mod:`safety_filter.liveness`).
 

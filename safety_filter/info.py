@@ -16,8 +16,8 @@ batch's columns (:func:`empty_batch`, :func:`column`), the copy of one step into
 A new record field is one :func:`info_field` line in :class:`FilterInfo` (a new :data:`DECISION` field also one
 attribute of :class:`BatchInfo`; the import checks that the two agree).
 
-Every engine (:mod:`safety_filter.filter`'s reference step, :mod:`safety_filter.batch`,
-:mod:`safety_filter.sound_compiled`) packs its answer into these two classes, with the helpers below; a single
+Every engine (:mod:`safety_filter.filter`'s reference step, the compiled engines of
+:mod:`safety_filter.compiled`) packs its answer into these two classes, with the helpers below; a single
 step of a compiled engine is env 0 of its batch (:func:`group_record`).
 """
 
@@ -180,7 +180,7 @@ class FilterInfo:
             ``backup``, so that infos compare equal).
         backup_replaced: the backup layer replaced the engine's control.
         problem: the last linearised problem (None without obstacles, and for steps the compiled paper
-            engine decided: :mod:`safety_filter.batch` builds none).
+            engine decided: :data:`safety_filter.compiled.PAPER` builds none).
     """
 
     beta_k: float = info_field(SCALAR, _F, _NAN, DECISION)

@@ -520,7 +520,7 @@ class RiskActionVectorWrapper(_RiskActionBase, VectorWrapper):
     (at most ``beta_levels * margin_levels``) plus one.
 
     ``info["safety_filter"]`` uses Gymnasium's vector layout: each field of
-    :class:`~safety_filter.batch.BatchInfo` (``u_safe`` (num_envs, 2) physical, ``beta_k``, ``feasible``,
+    :class:`~safety_filter.info.BatchInfo` (``u_safe`` (num_envs, 2) physical, ``beta_k``, ``feasible``,
     per-obstacle fields (num_envs, N), ...) and the keys of :data:`RISK_INFO` (``beta_source`` a str
     array), each with its ``"_<key>"`` mask, False for the sub-envs the vector env resets on this step
     (their action is ignored and nothing is filtered); ``info["reward_terms"]`` gains

@@ -1,7 +1,7 @@
 """Risk policies: how a filter step chooses each obstacle's risk level (``FilterConfig.risk``).
 
 One class per policy, so the single step (:mod:`safety_filter.filter`) and the batch
-(:mod:`safety_filter.batch`) ask the same object instead of dispatching on the policy's name:
+(:data:`safety_filter.compiled.PAPER`) ask the same object instead of dispatching on the policy's name:
 
 ==============  =====================================================  =========================
 policy          levels                                                 samples

@@ -2,7 +2,7 @@
 
 :class:`StepModel` is the prepared step (steps 1-2 of :mod:`safety_filter.filter`), :class:`StepOutcome` what a
 formulation's step decided (steps 3-6), :class:`Executed` the control returned (step 7). :class:`StepFilter` is
-what an engine (:mod:`safety_filter.batch`, :mod:`safety_filter.sound_compiled`) reads and calls of a
+what an engine (:mod:`safety_filter.compiled`) reads and calls of a
 :class:`~safety_filter.filter.SafetyFilter`, so the engines need not import the filter module.
 :class:`EngineBatch` is what a compiled engine reads (a batch, a single step being a batch of one), :class:`Decided`
 what it hands back to :mod:`safety_filter.engines`.

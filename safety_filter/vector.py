@@ -4,7 +4,7 @@
 actions with :meth:`SafetyFilter.filter_batch <safety_filter.SafetyFilter.filter_batch>`, steps the
 vector env with the safe actions and writes ``info["safety_filter"]`` in Gymnasium's vector-info
 layout: a dict of arrays with a leading axis ``num_envs`` (the fields of
-:class:`~safety_filter.batch.BatchInfo`), each with its ``"_<key>"`` mask, and ``info["_safety_filter"]``.
+:class:`~safety_filter.info.BatchInfo`), each with its ``"_<key>"`` mask, and ``info["_safety_filter"]``.
 The masks are False for sub-envs whose action the vector env ignores because it resets them
 (autoreset mode ``NEXT_STEP``, Gymnasium's default). It relies on the vector env API only
 (``single_action_space``, ``reset``, ``step``, ``metadata``), so it serves any vector env of

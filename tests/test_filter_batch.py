@@ -1,4 +1,4 @@
-"""Test suite for safety_filter.batch (filter_batch) and safety_filter.vector (the vector wrapper)."""
+"""Test suite for safety_filter.engines.filter_batch and safety_filter.vector (the vector wrapper)."""
 
 from __future__ import annotations
 

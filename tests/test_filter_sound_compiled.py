@@ -1,4 +1,4 @@
-"""The compiled sound formulation (safety_filter.kernels.sound, safety_filter.sound_compiled) equals the
+"""The compiled sound formulation (safety_filter.kernels.sound, safety_filter.compiled.SOUND) equals the
 reference step (safety_filter.sound) on every FilterInfo field, single steps and batches."""
 
 from __future__ import annotations

@@ -1,12 +1,13 @@
 """The compiled paper engine's whole batch in one call: its inputs, the fused step and the batch's record.
 
-:func:`decide` wraps :func:`safety_filter.kernels.step.step` (which it calls unchanged) with what
-:func:`safety_filter.batch.decide` used to do around it in numpy: the in-range index and count, the safe radii, the
+:func:`decide` wraps :func:`safety_filter.kernels.step.step` (which it calls unchanged) with what the engine's
+Python glue used to do around it in numpy: the in-range index and count, the safe radii, the
 levels' caps, the control box, and after the step the record's columns (the envs without obstacles in range, the
 right-hand sides and margins, ``beta_bar_u``, ``intervened``, the pending envs). Every record column is a row of one
-of a few output arrays, so :mod:`safety_filter.batch` packs the :class:`~safety_filter.info.BatchInfo` from views.
+of a few output arrays, so :mod:`safety_filter.compiled` packs the :class:`~safety_filter.info.BatchInfo` from views.
 The arithmetic is numpy's element-wise arithmetic, operation for operation (records are bit-identical to the numpy
-glue's; the equality tests compare the engines field by field).
+glue's; the equality tests compare the engines field by field). The record columns every entry writes alike are
+:func:`record_env`'s, and every entry takes the same first 24 arguments (:func:`decide`).
 """
 
 from __future__ import annotations

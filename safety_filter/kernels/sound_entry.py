@@ -1,11 +1,11 @@
 """The compiled sound engine's whole batch in one call: its inputs, the sound step and the batch's record.
 
 :func:`decide` wraps :func:`safety_filter.kernels.sound.step` (called unchanged) with what
-:func:`safety_filter.sound_compiled.run_kernel` and its record packing did around it in numpy: the in-range index and
+the engine's Python glue and its record packing did around it in numpy: the in-range index and
 count, the safe radii and zone scales, the control box, and after the step the record's columns (the envs without
 obstacles in range, ``beta_bar_u``, ``intervened``, the pending envs). The per-obstacle columns are the rows of the
 step kernel's own output (one row more: the safe radii on in-range rows), the others rows of a few arrays, so
-:mod:`safety_filter.sound_compiled` packs the :class:`~safety_filter.info.BatchInfo` from views. The arithmetic is
+:mod:`safety_filter.compiled` packs the :class:`~safety_filter.info.BatchInfo` from views. The arithmetic is
 numpy's element-wise arithmetic, operation for operation (the equality tests compare the engines field by field).
 """
 

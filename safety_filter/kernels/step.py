@@ -3,11 +3,11 @@
 For the barrier kinds of :data:`BARRIER_CODES` ("distance", "cone", "zone") the per-sample barrier
 values and their u-gradients (:func:`safety_filter.barriers.evaluate_xy`, translated element-wise in
 :func:`barrier_xy`) are computed inside the per-env loop, so a step costs no numpy call per
-obstacle (other barrier kinds take the reference engine: :func:`safety_filter.batch.accepts`). The decision is
-:func:`safety_filter.kernels.batch.decide_env`, on the solver and search kernels. When no level is feasible at the
-first linearisation, the kernel also runs the filter's linearisation restarts (the best points of a grid over the
-box by the true, nonlinear constraint margin); only steps that stay infeasible need the reference path (its
-fallback).
+obstacle (other barrier kinds take the reference engine: ``accepts`` of :data:`safety_filter.compiled.PAPER`).
+The decision is :func:`safety_filter.kernels.batch.decide_env`, on the solver and search kernels. When no level is
+feasible at the first linearisation, the kernel also runs the filter's linearisation restarts (the best points of a
+grid over the box by the true, nonlinear constraint margin); only steps that stay infeasible need the reference path
+(its fallback).
 """
 
 from __future__ import annotations
