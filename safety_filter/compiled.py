@@ -30,7 +30,7 @@ import functools
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -272,38 +272,23 @@ PAPER = Formulation(PaperRun, _paper_accepts)
 
 
 # ------------------------------------------------------------------------------------------ sound
-class SoundOutput:
-    """What the sound kernel decided, per env (B,) and per row (B, R), NaN off range and on envs not found.
+class SoundOutput(NamedTuple):
+    """The sound kernel's own outputs, NaN off range and on envs not found (B envs, R rows, K families, L samples).
 
-    Holds the kernel's own output arrays; each attribute below is a view of them, made when read (a single step
-    reads few of them).
-
-    Args:
-        out_f, out_i: the kernel's float and int outputs, (B, NUM_FLOAT_OUTPUTS) and (B, NUM_INT_OUTPUTS).
-        obstacle: the kernel's per-row outputs, (NUM_OBSTACLE_OUTPUTS + 1, B, R) (``kernels.sound.O_*``, then
+    Attributes:
+        out_f, out_i: float and int outputs, (B, NUM_FLOAT_OUTPUTS) and (B, NUM_INT_OUTPUTS) (``kernels.sound.R_*``;
+            ``out_f[:, 2]`` beta_k, ``out_f[:, 3:5]`` the last problem's linearisation point).
+        obstacle: per-row outputs, (NUM_OBSTACLE_OUTPUTS + 1, B, R) (``kernels.sound.O_*``, then
             ``kernels.sound_entry.O_R_SAFE``).
         problem: ``(a, gx, gy, c)`` of the last problem, (B, K R, L) and (B, K R).
         num_families: K.
-
-    Attributes:
-        beta: (B,) beta_k; u_lin: (B, 2) linearisation point of the last problem (on envs not found: of
-            ``SoundStep.run``'s first attempt).
-        status: (B,) code of :data:`safety_filter.kernels.sound.STATUS_NAMES`.
-        num_solves: (B,); caps: (B, R).
     """
 
-    __slots__ = ("out_f", "out_i", "obstacle", "problem", "num_families")
-
-    def __init__(self, out_f: np.ndarray, out_i: np.ndarray, obstacle: np.ndarray,
-                 problem: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray], num_families: int) -> None:
-        self.out_f, self.out_i, self.obstacle = out_f, out_i, obstacle
-        self.problem, self.num_families = problem, num_families
-
-    beta = property(lambda self: self.out_f[:, 2])
-    u_lin = property(lambda self: self.out_f[:, 3:5])
-    status = property(lambda self: self.out_i[:, kernels.module("sound").R_STATUS])
-    num_solves = property(lambda self: self.out_i[:, kernels.module("sound").R_SOLVES])
-    caps = property(lambda self: self.obstacle[kernels.module("sound").O_CAPS])
+    out_f: np.ndarray
+    out_i: np.ndarray
+    obstacle: np.ndarray
+    problem: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
+    num_families: int
 
 
 class SoundRun(Run):
@@ -343,7 +328,8 @@ class SoundRun(Run):
 
     def finish(self, i: int, model: StepModel, record: tuple[np.ndarray, ...]) -> tuple[np.ndarray, FilterInfo]:
         """The fallback on the kernel's outcome (:func:`not_found`)."""
-        return not_found(self.sf, model, self.out, i, self.out.caps[i, self.data.parsed.in_range[i]])
+        caps = self.out.obstacle[kernels.module("sound").O_CAPS]
+        return not_found(self.sf, model, self.out, i, caps[i, self.data.parsed.in_range[i]])
 
     def problem(self, i: int) -> LinearizedProblem | None:
         """Env i's last problem (None without obstacles in range)."""
@@ -400,7 +386,7 @@ def _env_problem(out: SoundOutput, env: int, u_target: np.ndarray, lower: np.nda
     g[..., 0], g[..., 1] = gx, gy
     return LinearizedProblem(
         u_nominal=np.asarray(u_target, dtype=float), lower=lower, upper=upper, a=a.copy(), g=g,
-        weights=np.concatenate([weights] * out.num_families), c=c, u_lin=out.u_lin[env].copy(),
+        weights=np.concatenate([weights] * out.num_families), c=c, u_lin=out.out_f[env, 3:5].copy(),
     )
 
 
@@ -421,8 +407,8 @@ def not_found(sf: StepFilter, model: StepModel, out: SoundOutput, env: int,
                       sf.solve)
     problem = _env_problem(out, env, model.u_target, model.lower, model.upper, scene.weights,
                            np.concatenate([spec.rhs for spec in sound.specs]))
-    step = sound.outcome(None, ksound.STATUS_NAMES[int(out.status[env])], float(out.beta[env]), bb, problem,
-                         int(out.num_solves[env]))
+    step = sound.outcome(None, ksound.STATUS_NAMES[int(out.out_i[env, ksound.R_STATUS])], float(out.out_f[env, 2]), bb,
+                         problem, int(out.out_i[env, ksound.R_SOLVES]))
     done = sf.execute(model, step)
     return done.u, sf.step_info(model, step, done)
 
@@ -440,19 +426,12 @@ SOUND = Formulation(SoundRun, _sound_accepts)
 # ------------------------------------------------------------------------------------------ records
 def kernel_record(record_rows: tuple[str, ...], obstacle: np.ndarray, record: tuple[np.ndarray, ...],
                   status: np.ndarray, decide_time: float) -> tuple[Callable[[], BatchInfo], Callable[[int], Any]]:
-    """The records of a compiled entry's outputs: ``(build, env)`` of :class:`~safety_filter.step_model.Decided`.
+    """``(build, env)`` of :class:`~safety_filter.step_model.Decided`: the records of an entry's outputs, as views.
 
-    ``build()``: the batch's :class:`BatchInfo`, its columns views of the outputs, packed once (its ``phase_time``
-    "decide" is ``decide_time`` [s], "pack" its own time); ``env(i)``: env i's ``FilterInfo`` read from the outputs
-    directly (:func:`~safety_filter.info.group_record`, the same record; a :class:`FilterInfo`).
-
-    Args:
-        record_rows: the names of ``obstacle``'s rows (the entry's ``RECORD_ROWS``).
-        obstacle: (R, B, rows) per-obstacle record columns.
-        record: the entry's ``scal`` (4, B), ``flags`` (6, B), ``ints`` (>= 2, B), ``ctl`` (3, B, 2) and
-            ``in_range`` (B, rows), indexed by :mod:`safety_filter.kernels.paper`'s row constants.
-        status: (B,) status names.
-        decide_time: the entry's time [s].
+    ``build()``: the batch's :class:`BatchInfo`, packed once (``phase_time`` "decide": ``decide_time`` [s], "pack"
+    its own); ``env(i)``: env i's :class:`FilterInfo` read from the outputs (:func:`~safety_filter.info.group_record`).
+    ``obstacle`` (R, B, rows): the rows ``record_rows``; ``record``: the entry's ``scal`` (4, B), ``flags`` (6, B),
+    ``ints`` (>= 2, B), ``ctl`` (3, B, 2), ``in_range`` (B, rows) (``kernels.paper``'s rows); ``status`` (B,).
     """
     kpaper = kernels.module("paper")
     scal, flags, ints, ctl, in_range = record
