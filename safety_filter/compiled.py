@@ -102,20 +102,20 @@ class Formulation:
             The envs the kernel finished (and those without obstacles in range) in ``info``, the others pending.
         """
         t0 = time.perf_counter()
+        kpaper, kentry = kernels.module("paper"), kernels.module(self.run.entry)
         run = self.run(sf, data)
         params = run.params()
-        inputs = kernel_input(sf, data, int(params[3][_M_SCALE]))
+        inputs = kernel_input(sf, data, params[3][_M_SCALE] == kpaper.SCALE_GIVEN)
         b, rows = data.parsed.in_range.shape
         record = (np.empty((4, b)), np.empty((6, b), dtype=bool), np.empty((run.num_ints, b), dtype=np.int64),
                   np.empty((3, b, 2)), np.empty((b, rows), dtype=bool))
-        none = run_kernel(run.entry, (*inputs, *params, *record, *run.arguments(inputs)))
+        none = run_kernel(kentry, (*inputs, *params, *record, *run.arguments(inputs)))
         t1 = time.perf_counter()
-        kpaper = kernels.module("paper")
         status = run.statuses(record)
         ints = record[2]
         if none:
             status[ints[kpaper.I_IN_RANGE] == 0] = "no_obstacles"
-        build, env = kernel_record(kernels.module(run.entry).RECORD_ROWS, run.obstacle, record, status, t1 - t0)
+        build, env = kernel_record(kentry.RECORD_ROWS, run.obstacle, record, status, t1 - t0)
         inconclusive = ints[kpaper.I_INCONCLUSIVE]
 
         def finish(i: int, model: StepModel) -> tuple[np.ndarray, FilterInfo]:
@@ -130,22 +130,22 @@ _M_SCALE = 0
 """The zone-scale mode's index in every entry's ``modes`` (``kernels.paper.M_SCALE``, ``sound_entry.M_SCALE``)."""
 
 
-def run_kernel(entry: str, args: tuple[Any, ...]) -> int:
-    """``kernels.<entry>.decide(*args)``, the one call of a compiled entry; the number of envs without obstacles."""
-    return kernels.module(entry).decide(*args)
+def run_kernel(entry: Any, args: tuple[Any, ...]) -> int:
+    """``entry.decide(*args)`` (a kernels module's), the one call of a compiled entry: envs without obstacles."""
+    return entry.decide(*args)
 
 
-def kernel_input(sf: StepFilter, data: EngineBatch, scale: int) -> tuple[np.ndarray, ...]:
+def kernel_input(sf: StepFilter, data: EngineBatch, scale: bool) -> tuple[np.ndarray, ...]:
     """The entries' first 15 arguments for ``data`` (:func:`safety_filter.kernels.paper.decide`), kernel arrays.
 
-    The parsed batch, the zone scales (where ``scale`` is ``kernels.paper.SCALE_GIVEN``), the next-state maps, the
-    box, the biased and clipped nominals and the liveness bias.
+    The parsed batch, the zone scales (computed where ``scale``, else not read), the next-state maps, the box, the
+    biased and clipped nominals and the liveness bias.
     """
     cfg, parsed = sf.config, data.parsed
     robot, obs = parsed.robot, parsed.obstacles
     b = robot.shape[0]
     zone = _NO_SCALE
-    if scale == kernels.module("paper").SCALE_GIVEN:
+    if scale:
         zone = barriers.zone_scale(obs[..., 2:4], cfg.zone_variant, cfg.v_est)
     maps = sf.dynamics.next_maps(robot[:, 0:2], robot[:, 2:4])
     c64 = kernels.kernel_array
