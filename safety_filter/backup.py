@@ -1013,7 +1013,7 @@ def apply(sf: SafetyFilter, observation: Mapping[str, Any], info: Any, compiled:
     settings = settings_of(sf)
     assert settings is not None
     in_range = np.asarray(info.in_range)
-    if not in_range.any():
+    if not np.count_nonzero(in_range):
         info.backup_policy, info.backup_margin, info.backup_replaced = -1, float("inf"), False
     else:
         growth = observation.get(GROWTH_KEY)

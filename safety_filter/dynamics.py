@@ -191,7 +191,7 @@ class DoubleIntegrator(LinearDynamics):
         lo = np.maximum(-self.max_accel, (-self.max_speed - v) / self.dt)
         hi = np.minimum(self.max_accel, (self.max_speed - v) / self.dt)
         empty = lo > hi
-        if empty.any():
+        if np.count_nonzero(empty):
             brake = -self.max_accel * np.sign(v)
             lo = np.where(empty, brake, lo)
             hi = np.where(empty, brake, hi)

@@ -227,7 +227,7 @@ def _run(sf: StepFilter, engine: Engine, data: EngineBatch,
     """
     decided = engine.decide(sf, data)
     finished: dict[int, FilterInfo] = {}
-    if decided.pending.any():
+    if np.count_nonzero(decided.pending):  # (cheaper than .any() on a batch of one)
         fields = engine_info_fields()
         for i in np.flatnonzero(decided.pending):
             _, finfo = decided.finish(int(i), data.model(int(i)))

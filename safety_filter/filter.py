@@ -427,8 +427,8 @@ class SafetyFilter:
         if step is not None and step.radius.shape[1:] == rows:
             info.calibration_radius, info.calibration_miss = step.radius[0], step.miss[0]
             info.calibration_scored = np.isfinite(info.calibration_miss)
-        else:  # not calibrated: NaN, nothing scored
-            info.calibration_radius, info.calibration_miss = np.full(rows, np.nan), np.full(rows, np.nan)
+        else:  # not calibrated: NaN (the two rows of one block), nothing scored
+            info.calibration_radius, info.calibration_miss = np.full((2, *rows), np.nan)
             info.calibration_scored = np.zeros(rows, dtype=bool)
         if self.config.backup:
             u = backup.apply(self, observation, info)

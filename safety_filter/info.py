@@ -308,6 +308,11 @@ def packed_info(block: np.ndarray, names: tuple[str, ...], **fields: Any) -> Fil
     if block.ndim != 2 or block.shape[0] != len(names) or block.dtype != np.float64 or not _FILLABLE.issuperset(names):
         raise ValueError(f"packed_info needs a float64 (K, R) block of K float per-obstacle fields, got {names!r} "
                          f"and a block of shape {block.shape}")
+    return _packed_record(block, names, fields)
+
+
+def _packed_record(block: np.ndarray, names: tuple[str, ...], fields: dict[str, Any]) -> FilterInfo:
+    """:func:`packed_info` of a block and names already checked (``fields``: the other fields)."""
     rows = tuple(block)
     info = FilterInfo(**fields, **dict(zip(names, rows, strict=True)))
     info.__dict__["_packed"] = (block, names, rows)
@@ -577,13 +582,14 @@ def group_record(groups: tuple[tuple[np.ndarray, tuple[str, ...]], ...], i: int)
     fields: dict[str, Any] = {}
     block = None
     for source, names in groups:
-        values = _group_values(source, i)
         order = _float_order(names)
         if order is None:
-            fields.update(zip(names, values, strict=True))
-        else:
-            block = values if order is _SAME_ORDER else values[order]
-    return packed_info(block, FLOAT_ROWS, **fields)
+            fields.update(zip(names, _group_values(source, i), strict=True))
+        else:  # a copy of env i's rows, in the order of FLOAT_ROWS
+            block = source[:, i].copy() if order is _SAME_ORDER else source[order, i]
+    if block is None:
+        raise ValueError(f"group_record needs a group of the float per-obstacle fields {FLOAT_ROWS}")
+    return _packed_record(block, FLOAT_ROWS, fields)
 
 
 def write_env(info: BatchInfo, i: int, finfo: FilterInfo, names: tuple[str, ...]) -> None:
