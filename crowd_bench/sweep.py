@@ -154,15 +154,17 @@ def check_values(sweep: Sweep) -> None:
     """Every fixed override and every grid value must be a valid env / filter field value on its own.
 
     Each ``env.FIELD`` value is checked in a ``CrowdNavConfig`` with the fixed ``[env]`` overrides and the first
-    value of the grid's other ``env`` fields (a grid is a product, so each of its points is checked this way; a
-    field that needs another, as ``noise_mixture_rotations`` a preset's velocity noise, can be swept with it), each
+    value of the grid's other ``env`` fields (a field that needs another, as ``noise_mixture_rotations`` a preset's
+    velocity noise, can be swept with it), each
     ``filter.FIELD`` value likewise in the ``FilterConfig`` of every filtered method with the fixed ``[filter]``
     overrides and the first value of the grid's other ``filter`` fields (``backup_escape_rank`` with a
     ``backup_escape_horizon``), so that a typo or an out-of-range value is one error naming the entry before any
-    episode.
+    episode; then every point of a grid's ``env`` fields and of its ``filter`` fields (a combination of values,
+    each valid on its own, that is refused together is one error naming the point).
 
     Raises:
-        ValueError: ``"env: ..."``, ``"filter: ..."`` or ``"grid[i].env.FIELD = VALUE: ..."`` with the reason.
+        ValueError: ``"env: ..."``, ``"filter: ..."``, ``"grid[i].env.FIELD = VALUE: ..."`` or ``"grid[i] {point}:
+            ..."`` with the reason.
     """
     from crowd_gym import CrowdNavConfig
     from safety_filter import make_config
@@ -193,6 +195,31 @@ def check_values(sweep: Sweep) -> None:
                         filters({**dict(sweep.filter), **firsts["filter"], name: value})
                 except (ValueError, TypeError) as err:
                     raise ValueError(f"grid[{i}].{field} = {value!r}: {err}") from None
+        _check_points(i, grid, lambda point: CrowdNavConfig.from_kwargs(**{**env, **point}), "env")
+        _check_points(i, grid, lambda point: filters({**dict(sweep.filter), **point}), "filter")
+
+
+def _check_points(i: int, grid: Any, check: Any, scope: str) -> None:
+    """Every combination of grid ``i``'s ``scope`` fields (the grid is their product) passes ``check``.
+
+    A value valid with the others' first values can still be refused with another one (``backup_escape_rank =
+    "near_clear"`` with a ``backup_escape_horizon`` below ``backup_horizon``); each point is checked, so that such
+    a combination is one error before any episode.
+
+    Raises:
+        ValueError: ``"grid[i] {FIELD: VALUE, ...}: ..."`` with the reason.
+    """
+    fields = [(f.split(".", 1)[1], list(v)) for f, v in grid if f.startswith(f"{scope}.")]
+    if len(fields) < 2:  # one field: every value was checked on its own
+        return
+    names = [name for name, _ in fields]
+    for values in itertools.product(*(v for _, v in fields)):
+        point = dict(zip(names, values, strict=True))
+        try:
+            check(point)
+        except (ValueError, TypeError) as err:
+            shown = {f"{scope}.{name}": value for name, value in point.items()}
+            raise ValueError(f"grid[{i}] {shown}: {err}") from None
 
 
 def check_summary(path: Path, episodes: int, rows: int, overwrite: bool) -> None:

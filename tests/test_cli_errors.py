@@ -81,6 +81,15 @@ def test_a_bad_sweep_grid_value_is_one_line_naming_the_file_and_entry(capsys, tm
                     "bad.toml", *needles)
 
 
+def test_a_grid_point_refused_only_as_a_combination_is_one_line_naming_the_point(capsys, tmp_path):
+    # each value is valid with the other field's first value; the point (1.0, "near_clear") is not
+    path = tmp_path / "bad.toml"
+    path.write_text(SWEEP.replace('"Proposed"', '"Proposed (backup, escape)"').format(
+        grid='filter.backup_escape_horizon = [3.0, 1.0]\nfilter.backup_escape_rank = ["margin", "near_clear"]'))
+    _one_line_error(capsys, lambda: benchmark.main(["--sweep", str(path), "--out", str(tmp_path / "o")]),
+                    "bad.toml", "grid[0] {", "'filter.backup_escape_horizon': 1.0", "'near_clear'")
+
+
 def test_a_sweep_summary_is_not_replaced_by_a_smaller_one(capsys, tmp_path):
     path = tmp_path / "ok.toml"
     path.write_text(SWEEP.format(grid="env.num_obstacles = [3]"))
