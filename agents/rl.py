@@ -122,7 +122,7 @@ class SB3Policy:
         building the distribution (:func:`gaussian_mean`, the same operations as SB3's ``get_distribution``).
         """
         with th.no_grad():
-            if self.deterministic and isinstance(getattr(policy, "action_dist", None), DiagGaussianDistribution):
+            if self.deterministic and type(getattr(policy, "action_dist", None)) is DiagGaussianDistribution:
                 action = gaussian_mean(policy, batch)
             else:
                 action = policy.get_distribution(batch).get_actions(deterministic=self.deterministic)

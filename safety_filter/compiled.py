@@ -105,9 +105,9 @@ class Formulation:
         kpaper, kentry = kernels.module("paper"), kernels.module(self.run.entry)
         run = self.run(sf, data)
         params = run.params()
-        inputs = kernel_input(sf, data, params[3][_M_SCALE] == kpaper.SCALE_GIVEN)
+        inputs = kernel_input(sf, data, params[3][kpaper.M_SCALE] == kpaper.SCALE_GIVEN)
         b, rows = data.parsed.in_range.shape
-        record = (np.empty((4, b)), np.empty((6, b), dtype=bool), np.empty((run.num_ints, b), dtype=np.int64),
+        record = (np.empty((4, b)), np.empty((6, b), dtype=bool), np.empty((run.num_ints, b), dtype=np.intp),
                   np.empty((3, b, 2)), np.empty((b, rows), dtype=bool))
         none = run_kernel(kentry, (*inputs, *params, *record, *run.arguments(inputs)))
         t1 = time.perf_counter()
@@ -124,10 +124,6 @@ class Formulation:
             return run.finish(i, model, record)
 
         return Decided(record[1][kpaper.B_PENDING], finish, run.problem, build, env)
-
-
-_M_SCALE = 0
-"""The zone-scale mode's index in every entry's ``modes`` (``kernels.paper.M_SCALE``, ``sound_entry.M_SCALE``)."""
 
 
 def run_kernel(entry: Any, args: tuple[Any, ...]) -> int:
@@ -168,7 +164,7 @@ def scale_mode(cfg: FilterConfig) -> int:
     return kpaper.SCALE_ONE if cfg.zone_variant == "relative" else kpaper.SCALE_GIVEN
 
 
-@functools.cache
+@functools.lru_cache(maxsize=64)
 def _status_template(b: int) -> np.ndarray:
     """``b`` statuses "solved" (read-only; copied per batch)."""
     out = np.full(b, "solved", dtype=STATUS_DTYPE)

@@ -16,8 +16,9 @@ is handled above the engines (the calibration and backup layers); an engine take
 it does not implement is at its default (:func:`implements`), so a field declared for no compiled engine
 (:data:`~safety_filter.config.REFERENCE_ONLY`) sends its non-default configs to the reference engine.
 :data:`ENGINES` adds each compiled engine's formulation, its value checks (a barrier its kernel knows, ...) and the
-record layers it fills. :func:`select` picks the engine of a config (cached per frozen config object);
-:func:`safety_filter.kernels.use_compiled`, the one on/off switch, is read here and nowhere else.
+record layers it fills. :func:`select` picks the engine of a config (cached per frozen config object) with
+:func:`safety_filter.kernels.use_compiled`, the one on/off switch; the layers above the engines (calibration,
+backup, the observation checks of ``SafetyFilter.prepare``) read it only for their own kernels.
 
 A compiled engine only decides batches (:class:`~safety_filter.step_model.EngineBatch`): a single step is a batch
 of one (:func:`step`), as one observation reshaped with a leading axis of 1. The rule "what the compiled engine
