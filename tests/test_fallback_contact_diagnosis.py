@@ -105,3 +105,23 @@ def test_escape_horizon_report_reads_several_tables_as_one(capsys):
         assert sum(n for pair, n in changes.items() if pair[side] == "collision") == sum(
             r["outcome"] == "collision" for r in table)
     assert capsys.readouterr().out.count("| all | all |") == 2
+
+
+def test_escape_horizon_report_other_fields_and_metrics_on_the_shared_settings(capsys):
+    pq = pytest.importorskip("pyarrow.parquet")
+    from scripts import escape_horizon_report as report
+
+    paths = [ROOT / "docs/results/deploy" / f"{name}_results.parquet"
+             for name in ("deploy_beta_min_figure3_400", "deploy_escape_rank_figure3_400")]
+    tables = [pq.read_table(p).to_pylist() for p in paths]
+    settings = [{(r["env.num_obstacles"], r["env.noise_std"]) for r in t} for t in tables]
+    assert (30, 0.05) in settings[0] - settings[1]  # the floor's sweep has a setting the other lacks
+    changes = report.main(["--results", *map(str, paths), "--fields", "filter.backup_escape_rank",
+                           "--metrics", "sr", "fallback_contact", "freeze"])
+    out = capsys.readouterr().out
+    header = out.splitlines()[0]
+    assert header.startswith("| N | sigma | filter.backup_escape_rank | episodes | SR | fallback_contact | freeze |")
+    rows = [line for line in out.splitlines() if line.startswith("| ") and line.count("|") == header.count("|")]
+    assert len(rows) == 1 + 2 * (len(settings[1]) + 1)  # the header, both points per shared setting and pooled
+    assert "| 30 | 0.05 |" not in out and out.count("| all | all |") == 2
+    assert sum(changes.values()) == len(tables[1])  # every seed of the shared settings paired
