@@ -29,8 +29,10 @@ The TRUE future of the avoidability check is the env copy carried forward with t
 ``python -m scripts.fallback_contact_diagnosis --sweep sweeps/dev_backup_after_fallback.toml --records
 docs/results/dev_backup/records.csv`` diagnoses every contact of a sweep's points (each rerun by hand; a row whose run
 does not end as its record did is flagged); ``--setting 20/0 --seeds 20168`` named episodes instead (the default
-preset; ``--method`` another, ``--filter name=value`` overrides, ``--configs N`` the first N development
-configurations); ``--trace`` prints every analysed step.
+preset; ``--method`` another, ``--filter name=value`` overrides, ``--env name=value`` env overrides on top of the
+setting's, e.g. ``--env "obstacle_policy='linear'"``, ``--configs N`` the first N configurations of ``--seed-range``,
+default ``dev``; ``--seeds`` takes any seeds, test ones included, for diagnosis only); ``--trace`` prints every
+analysed step.
 """
 
 from __future__ import annotations
@@ -176,33 +178,46 @@ def sweep_contacts(sweep_path: str, records_path: str) -> list[tuple[str, Any, d
             for point, spec in pairs if spec.key in steps]
 
 
-def listed_contacts(args: argparse.Namespace) -> list[tuple[str, Any, dict[str, Any], int, int]]:
-    """The episodes named on the command line (``--setting``, ``--seeds`` or ``--configs``, ``--filter``)."""
+def assignments(items: list[str]) -> dict[str, Any]:
+    """``name=value`` items (the value a Python literal) as a dict."""
     import ast
 
+    return {k: ast.literal_eval(v) for k, v in (item.split("=", 1) for item in items)}
+
+
+def listed_contacts(args: argparse.Namespace) -> list[tuple[str, Any, dict[str, Any], int, int]]:
+    """The episodes named on the command line (``--setting``, ``--env``, ``--seeds`` or ``--configs``, ``--filter``)."""
     from crowd_bench.methods import get_method
     from crowd_bench.seeds import seed_range
 
     method = get_method(args.method)
     if args.filter:
-        method = method.with_filter_options(**{k: ast.literal_eval(v) for k, v in
-                                               (item.split("=", 1) for item in args.filter)})
-    label = ";".join([args.setting, *args.filter])
-    seeds = seed_range("dev", args.configs) if args.configs else args.seeds
-    return [(label, method, setting(args.setting), seed, -1) for seed in seeds]
+        method = method.with_filter_options(**assignments(args.filter))
+    label = ";".join([args.setting, *args.env, *args.filter])
+    seeds = seed_range(args.seed_range, args.configs) if args.configs else args.seeds
+    env = {**setting(args.setting), **assignments(args.env)}
+    return [(label, method, env, seed, -1) for seed in seeds]
 
 
-def main(argv: list[str] | None = None) -> dict[str, dict[str, int]]:
-    """Print the table (Markdown) and, per point, the contacts of each class; returns those counts."""
+def build_parser() -> argparse.ArgumentParser:
+    """The command line (module docstring)."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sweep", default=None, help="diagnose every contact of this sweep's points (with --records)")
     parser.add_argument("--records", default=None, help="the records.csv the sweep wrote")
     parser.add_argument("--method", default="Proposed (backup, escape)")
     parser.add_argument("--setting", default="20/0", help="N/sigma, Social-Force obstacles")
     parser.add_argument("--seeds", type=int, nargs="*", default=[])
-    parser.add_argument("--configs", type=int, default=0, help="scan the first N dev configurations instead")
+    parser.add_argument("--configs", type=int, default=0, help="scan the first N of --seed-range instead")
+    parser.add_argument("--seed-range", default="dev", help="the seed range of --configs (crowd_bench.seeds)")
     parser.add_argument("--filter", nargs="*", default=[], help="filter options name=value (Python literals)")
+    parser.add_argument("--env", nargs="*", default=[], help="env overrides name=value (Python literals)")
     parser.add_argument("--trace", action="store_true")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> dict[str, dict[str, int]]:
+    """Print the table (Markdown) and, per point, the contacts of each class; returns those counts."""
+    parser = build_parser()
     args = parser.parse_args(argv)
     if (args.sweep is None) != (args.records is None):
         parser.error("--sweep and --records go together")

@@ -105,3 +105,18 @@ def test_escape_horizon_report_reads_several_tables_as_one(capsys):
         assert sum(n for pair, n in changes.items() if pair[side] == "collision") == sum(
             r["outcome"] == "collision" for r in table)
     assert capsys.readouterr().out.count("| all | all |") == 2
+
+
+def test_listed_contacts_take_env_overrides_and_a_seed_range():
+    args = script.build_parser().parse_args([
+        "--setting", "20/0", "--env", "obstacle_policy='linear'", "time_limit=30.0", "--configs", "3",
+        "--seed-range", "test", "--filter", "backup_escape_horizon=3.0"])
+    jobs = script.listed_contacts(args)
+    assert [seed for _, _, _, seed, _ in jobs] == [30000, 30001, 30002]
+    for label, method, env, _, recorded in jobs:
+        assert env == {"num_obstacles": 20, "noise_std": 0.0, "obstacle_policy": "linear", "time_limit": 30.0}
+        assert dict(method.filter_options)["backup_escape_horizon"] == 3.0
+        assert "obstacle_policy='linear'" in label and recorded == -1
+    args = script.build_parser().parse_args(["--setting", "15/0.05", "--seeds", "20003", "30031"])
+    assert [(s, e) for _, _, e, s, _ in script.listed_contacts(args)] == [
+        (20003, {"num_obstacles": 15, "noise_std": 0.05}), (30031, {"num_obstacles": 15, "noise_std": 0.05})]
