@@ -66,6 +66,11 @@ class StepLog:
 
 def true_future(snapshot: Any, steps: int) -> np.ndarray:
     """The obstacles' true positions over ``steps`` steps after the snapshot's state, (steps, N, 2) [m]."""
+    return parked_future(snapshot, steps)[0]
+
+
+def parked_future(snapshot: Any, steps: int) -> tuple[np.ndarray, Any]:
+    """:func:`true_future` (steps, N, 2) [m] and the env copy it leaves after the last step (the robot parked)."""
     env = copy.deepcopy(snapshot)
     out = []
     for _ in range(steps):
@@ -73,7 +78,7 @@ def true_future(snapshot: Any, steps: int) -> np.ndarray:
         env._needs_reset = False
         env.step(np.zeros(2))
         out.append(env._state.crowd.positions[0].copy())
-    return np.stack(out)
+    return np.stack(out), env
 
 
 def escape_targets(model: Any) -> np.ndarray:

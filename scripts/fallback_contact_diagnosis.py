@@ -32,7 +32,15 @@ does not end as its record did is flagged); ``--setting 20/0 --seeds 20168`` nam
 preset; ``--method`` another, ``--filter name=value`` overrides, ``--env name=value`` env overrides on top of the
 setting's, e.g. ``--env "obstacle_policy='linear'"``, ``--configs N`` the first N configurations of ``--seed-range``,
 default ``dev``; ``--seeds`` takes any seeds, test ones included, for diagnosis only); ``--trace`` prints every
-analysed step.
+analysed step; ``--cause`` adds the obstacle the robot touches (the nearest at the contact step):
+
+* ``hit_speed``: its speed on the contact step [m/s]; ``robot_in`` / ``hit_in``: the robot's and its velocity on
+  that step along the line towards the other [m/s] (positive: moving into the contact);
+* ``hit_err``: its largest constant-velocity prediction error over the 1.5 s horizon from the last avoidable state
+  (the observed position and velocity carried forward, against the true future) [m], nan where it was not in
+  range there; ``hit_turned``: whether it reached its goal and turned around from the step into that state to the
+  end of the horizon (the obstacles turn back towards their start within 0.3 m of their goal, slowing within 1 m of
+  it; the observed velocity of a turn on the step into the state is still the old one).
 """
 
 from __future__ import annotations
@@ -48,6 +56,7 @@ from scripts.backup_collision_diagnosis import (
     StepLog,
     avoidable,
     grid,
+    parked_future,
     run_logged,
     target_gaps,
     trace_step,
@@ -142,6 +151,26 @@ def diagnose(env: Any, logs: list[StepLog], feasible: list[bool]) -> dict[str, A
     return row
 
 
+def contact_cause(env: Any, logs: list[StepLog], last_ok: int) -> dict[str, Any]:
+    """The obstacle the robot touches and what it did (``--cause``, module docstring); ``logs`` end at the contact."""
+    state, model = env.unwrapped._state, env.unwrapped._params.robot
+    c = state.crowd
+    robot = state.robot[0]
+    rel = c.positions[0] - robot[None, :2]
+    hit = int(np.argmin(np.sqrt((rel * rel).sum(-1)) - c.radii[0]))
+    toward = rel[hit] / max(float(np.hypot(*rel[hit])), 1e-12)
+    at = len(logs) - 1 - last_ok if last_ok >= 0 else 0
+    lg, before = logs[at], logs[max(at - 1, 0)]  # the state before: a turn on the step into it is not observed yet
+    future, after = parked_future(lg.snapshot, HORIZON_STEPS)
+    o = np.asarray(lg.obs["obstacles"], float)[hit]
+    t = float(model.dt) * np.arange(1, HORIZON_STEPS + 1)[:, None]
+    err = np.sqrt(((o[None, :2] + t * o[None, 2:4] - future[:, hit]) ** 2).sum(-1)).max()
+    seen = bool(np.asarray(lg.sf["in_range"], bool)[hit])
+    return {"hit_speed": float(np.hypot(*c.velocities[0, hit])), "robot_in": float(robot[2:4] @ toward),
+            "hit_in": float(-c.velocities[0, hit] @ toward), "hit_err": float(err) if seen else float("nan"),
+            "hit_turned": bool(np.any(after._state.crowd.goals[0, hit] != before.snapshot._state.crowd.goals[0, hit]))}
+
+
 def trace(env: Any, logs: list[StepLog]) -> None:
     """Print the analysed steps of a collided episode, oldest first (``--trace``)."""
     for back in range(len(logs) - 1, -1, -1):
@@ -156,6 +185,8 @@ def trace(env: Any, logs: list[StepLog]) -> None:
 HEAD = ("point", "seed", "steps", "since_inf", "last_inf", "n_inf", "speed", "exec", "margin", "last_ok", "ok_exec",
         "ok_margin", "ok_pred", "ok_speed", "ok_replay", "class")
 """The table's columns."""
+CAUSE_HEAD = ("hit_speed", "robot_in", "hit_in", "hit_err", "hit_turned")
+"""The columns ``--cause`` adds (:func:`contact_cause`)."""
 
 
 def sweep_contacts(sweep_path: str, records_path: str) -> list[tuple[str, Any, dict[str, Any], int, int]]:
@@ -212,6 +243,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--filter", nargs="*", default=[], help="filter options name=value (Python literals)")
     parser.add_argument("--env", nargs="*", default=[], help="env overrides name=value (Python literals)")
     parser.add_argument("--trace", action="store_true")
+    parser.add_argument("--cause", action="store_true", help="add the contact obstacle's columns (contact_cause)")
     return parser
 
 
@@ -222,7 +254,8 @@ def main(argv: list[str] | None = None) -> dict[str, dict[str, int]]:
     if (args.sweep is None) != (args.records is None):
         parser.error("--sweep and --records go together")
     jobs = sweep_contacts(args.sweep, args.records) if args.sweep else listed_contacts(args)
-    print("| " + " | ".join(HEAD) + " |\n|" + "---|" * len(HEAD))
+    head = HEAD + CAUSE_HEAD if args.cause else HEAD
+    print("| " + " | ".join(head) + " |\n|" + "---|" * len(head))
     counts: dict[str, dict[str, int]] = {}
     for label, method, env_overrides, seed, recorded in jobs:
         env, logs, feasible, collided = run_logged(method, env_overrides, seed, WINDOW)
@@ -232,6 +265,8 @@ def main(argv: list[str] | None = None) -> dict[str, dict[str, int]]:
                   f"| {label} | {seed} | {steps} | the record ended at step {recorded} |", flush=True)
             continue
         row = diagnose(env, logs, feasible)
+        if args.cause:
+            row.update(contact_cause(env, logs, row["last_ok"]))
         counts.setdefault(label, {})
         counts[label][row["class"]] = counts[label].get(row["class"], 0) + 1
         cells = [label, str(seed), str(steps)] + [f"{v:.3f}" if isinstance(v, float) else str(v) for v in row.values()]
