@@ -120,3 +120,37 @@ def test_listed_contacts_take_env_overrides_and_a_seed_range():
     args = script.build_parser().parse_args(["--setting", "15/0.05", "--seeds", "20003", "30031"])
     assert [(s, e) for _, _, e, s, _ in script.listed_contacts(args)] == [
         (20003, {"num_obstacles": 15, "noise_std": 0.05}), (30031, {"num_obstacles": 15, "noise_std": 0.05})]
+
+
+def test_contact_cause_names_the_touched_obstacle_and_its_prediction_error():
+    env, logs, feasible, collided = bcd.run_logged(get_method("Proposed (backup, escape)"),
+                                                   {"num_obstacles": 10, "noise_std": 0.0}, 20247, 6)
+    assert collided
+    row = script.diagnose(env, logs, feasible)
+    cause = script.contact_cause(env, logs, row["last_ok"])
+    state, model = env.unwrapped._state, env.unwrapped._params.robot
+    c = state.crowd
+    gaps = np.linalg.norm(c.positions[0] - state.robot[0, :2], axis=-1) - c.radii[0] - model.radius
+    hit = int(np.argmin(gaps))
+    assert gaps[hit] < 0.0  # the touched obstacle overlaps the robot
+    toward = (c.positions[0, hit] - state.robot[0, :2]) / np.linalg.norm(c.positions[0, hit] - state.robot[0, :2])
+    assert cause["robot_in"] == pytest.approx(float(np.dot(state.robot[0, 2:4], toward)), abs=1e-12)
+    assert cause["hit_in"] == pytest.approx(-float(np.dot(c.velocities[0, hit], toward)), abs=1e-12)
+    lg = logs[-1 - row["last_ok"]]
+    o = np.asarray(lg.obs["obstacles"], float)[hit]
+    future = bcd.true_future(lg.snapshot, bcd.HORIZON_STEPS)[:, hit]
+    pred = [o[:2] + (j + 1) * float(model.dt) * o[2:4] for j in range(bcd.HORIZON_STEPS)]
+    assert cause["hit_err"] == pytest.approx(max(np.linalg.norm(p - f) for p, f in zip(pred, future, strict=True)))
+    assert cause["hit_turned"] in (True, False)
+
+
+def test_parked_future_shows_a_turn_at_the_goal():
+    env, logs, _, _ = bcd.run_logged(get_method("Proposed (backup, escape)"),
+                                     {"num_obstacles": 10, "noise_std": 0.0, "obstacle_policy": "linear"}, 20003, 1)
+    snap = logs[0].snapshot
+    crowd = snap._state.crowd
+    crowd.goals[0, 0] = crowd.positions[0, 0] + 0.05  # obstacle 0 within the turning distance of its goal
+    start = crowd.starts[0, 0].copy()
+    positions, after = bcd.parked_future(snap, 3)
+    assert np.array_equal(after._state.crowd.goals[0, 0], start)  # it turned back towards its start
+    np.testing.assert_array_equal(positions, bcd.true_future(snap, 3))
