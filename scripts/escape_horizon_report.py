@@ -9,7 +9,10 @@ first point (the default), the episodes whose outcome differs (same seed and set
 ``python -m scripts.escape_horizon_report`` (needs pyarrow; seconds; ``--results`` another sweep's table with the
 same points per setting, or several tables read as one: e.g. the TEST sweeps
 ``docs/results/deploy/deploy_backup_escape_figure3_400_results.parquet`` and
-``docs/results/deploy/deploy_escape_rank_figure3_400_results.parquet``, the same seeds for both points).
+``docs/results/deploy/deploy_escape_rank_figure3_400_results.parquet``, the same seeds for both points;
+``--fields`` other swept filter fields that tell the points apart, ``--env-fields`` env fields besides N and sigma
+that tell the settings apart, e.g. ``--fields filter.backup_escape_grid --env-fields env.obstacle_policy`` for
+``sweeps/dev_escape_dense.toml``).
 """
 
 from __future__ import annotations
@@ -30,9 +33,9 @@ FIELDS = ("filter.backup_escape_horizon", "filter.backup_escape_rank")
 SETTING = ("env.num_obstacles", "env.noise_std")
 
 
-def point(row: dict[str, Any]) -> tuple[Any, ...]:
-    """A row's point: its values of :data:`FIELDS` (None where the preset's)."""
-    return tuple(row.get(f) for f in FIELDS)
+def point(row: dict[str, Any], fields: tuple[str, ...] = FIELDS) -> tuple[Any, ...]:
+    """A row's point: its values of ``fields`` (None where the preset's)."""
+    return tuple(row.get(f) for f in fields)
 
 
 def point_cells(p: tuple[Any, ...]) -> str:
@@ -40,9 +43,9 @@ def point_cells(p: tuple[Any, ...]) -> str:
     return " | ".join("-" if v is None else str(v) for v in p)
 
 
-def point_label(p: tuple[Any, ...]) -> str:
+def point_label(p: tuple[Any, ...], fields: tuple[str, ...] = FIELDS) -> str:
     """A point as one cell, e.g. ``backup_escape_horizon=3.0`` (``the preset`` where every value is the preset's)."""
-    named = [f"{f.split('.', 1)[1]}={v}" for f, v in zip(FIELDS, p, strict=True) if v is not None]
+    named = [f"{f.split('.', 1)[1]}={v}" for f, v in zip(fields, p, strict=True) if v is not None]
     return ", ".join(named) or "the preset"
 
 
@@ -60,25 +63,31 @@ def main(argv: list[str] | None = None) -> dict[tuple[Any, Any], int]:
 
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--results", type=Path, nargs="+", default=[RESULTS], help="tidy results, read as one table")
+    parser.add_argument("--fields", nargs="*", default=[], help="more filter fields that tell the points apart")
+    parser.add_argument("--env-fields", nargs="*", default=[], help="more env fields that tell the settings apart")
     args = parser.parse_args(argv)
+    fields, setting_fields = (*FIELDS, *args.fields), (*SETTING, *args.env_fields)
     table = [row for path in args.results for row in pq.read_table(path).to_pylist()]
-    settings = sorted({tuple(r[f] for f in SETTING) for r in table}, key=lambda s: (s[1], s[0]))
-    values = sorted({point(r) for r in table}, key=lambda p: tuple((v is not None, str(v)) for v in p))
-    print(f"| N | sigma | {' | '.join(FIELDS)} | episodes | SR | CR | timeout | infeasible steps | contact seeds |")
-    print("|---|---|" + "---|" * len(FIELDS) + "---|---|---|---|---|---|")
+    settings = sorted({tuple(r.get(f) for f in setting_fields) for r in table},
+                      key=lambda s: (s[1], s[0], *map(str, s[2:])))
+    values = sorted({point(r, fields) for r in table}, key=lambda p: tuple((v is not None, str(v)) for v in p))
+    head = " | ".join(["N", "sigma", *args.env_fields, *fields])
+    print(f"| {head} | episodes | SR | CR | timeout | infeasible steps | contact seeds |")
+    print("|---|---|" + "---|" * (len(fields) + len(args.env_fields)) + "---|---|---|---|---|---|")
     for setting in [*settings, None]:
         for value in values:
-            rows = [r for r in table
-                    if point(r) == value and (setting is None or tuple(r[f] for f in SETTING) == setting)]
-            where = "all | all" if setting is None else f"{setting[0]} | {setting[1]}"
+            rows = [r for r in table if point(r, fields) == value
+                    and (setting is None or tuple(r.get(f) for f in setting_fields) == setting)]
+            where = " | ".join(["all"] * len(setting_fields) if setting is None else map(str, setting))
             print(f"| {where} | {point_cells(value)} | {row_cells(rows)} |")
-    outcome = {(tuple(r[f] for f in SETTING), r["seed"], point(r)): r["outcome"] for r in table}
+    outcome = {(tuple(r.get(f) for f in setting_fields), r["seed"], point(r, fields)): r["outcome"] for r in table}
     base = values[0]
     changes: Counter = Counter()
     for other in values[1:]:
         changes = Counter((outcome[(s, seed, base)], outcome[(s, seed, other)])
                           for (s, seed, v) in outcome if v == base and (s, seed, other) in outcome)
-        print(f"\n| outcome at {point_label(base)} | at {point_label(other)} | episodes |\n|---|---|---|")
+        labels = point_label(base, fields), point_label(other, fields)
+        print(f"\n| outcome at {labels[0]} | at {labels[1]} | episodes |\n|---|---|---|")
         for (a, b), n in sorted(changes.items()):
             print(f"| {a} | {b} | {n} |")
     return dict(changes)

@@ -154,3 +154,21 @@ def test_parked_future_shows_a_turn_at_the_goal():
     positions, after = bcd.parked_future(snap, 3)
     assert np.array_equal(after._state.crowd.goals[0, 0], start)  # it turned back towards its start
     np.testing.assert_array_equal(positions, bcd.true_future(snap, 3))
+
+
+def test_escape_horizon_report_tells_env_fields_apart(capsys):
+    pq = pytest.importorskip("pyarrow.parquet")
+    from scripts import escape_horizon_report as report
+
+    path = ROOT / "docs/results/deploy/deploy_escape_rank_out_of_model_results.parquet"
+    table = pq.read_table(path).to_pylist()
+    report.main(["--results", str(path), "--env-fields", "env.obstacle_policy", "env.cooperative",
+                 "--fields", "filter.backup_escape_grid"])
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0].startswith("| N | sigma | env.obstacle_policy | env.cooperative | filter.backup_escape_horizon |")
+    for n in (5, 20):
+        want = sorted(r["seed"] for r in table if r["outcome"] == "collision" and r["env.num_obstacles"] == n
+                      and r["env.noise_std"] == 0.0 and r["env.obstacle_policy"] == "linear")
+        row = [ln for ln in lines if ln.startswith(f"| {n} | 0.0 | linear | None | 3.0 | near_clear | - | 40 |")]
+        assert len(row) == 1 and row[0].endswith(f"| {', '.join(map(str, want)) or '-'} |")
+    assert sum(ln.startswith("| all | all | all | all |") for ln in lines) == 1
