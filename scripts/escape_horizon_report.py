@@ -5,8 +5,9 @@ those of ``sweeps/dev_backup_escape_rank.toml``, which adds the 3 s escape ranke
 setting and pooled over the settings SR, CR, timeouts and the share of infeasible steps with their 95% Wilson
 intervals and the seeds that ended in contact, for each point (the escape horizon and rank), then, against the
 first point (the default), the episodes whose outcome differs (same seed and setting). ``--fields`` names other
-swept fields that tell the points apart (e.g. ``filter.beta_min``), ``--metrics`` other columns; only the settings
-that every point has are tabulated.
+swept fields that tell the points apart in place of the escape's two (e.g. ``filter.beta_min``), ``--env-fields`` env
+fields besides N and sigma that tell the settings apart (e.g. ``env.obstacle_policy``), ``--metrics`` other columns;
+only the settings that every point has are tabulated.
 
 ``python -m scripts.escape_horizon_report`` (needs pyarrow; seconds; ``--results`` another sweep's table with the
 same points per setting, or several tables read as one: e.g. the TEST sweeps
@@ -40,6 +41,11 @@ def point(row: dict[str, Any], fields: tuple[str, ...] = FIELDS) -> tuple[Any, .
     return tuple(row.get(f) for f in fields)
 
 
+def setting_of(row: dict[str, Any], fields: tuple[str, ...] = SETTING) -> tuple[Any, ...]:
+    """A row's setting: its values of ``fields`` (N, sigma and any other env fields; None where absent)."""
+    return tuple(row.get(f) for f in fields)
+
+
 def point_cells(p: tuple[Any, ...]) -> str:
     """A point as table cells (``-``: the preset's value)."""
     return " | ".join("-" if v is None else str(v) for v in p)
@@ -68,23 +74,24 @@ def main(argv: list[str] | None = None) -> dict[tuple[Any, Any], int]:
     parser.add_argument("--fields", nargs="+", default=list(FIELDS), help="the swept fields that tell points apart")
     parser.add_argument("--metrics", nargs="+", default=list(METRICS),
                         help="the columns: Metrics fields (e.g. freeze fallback_contact at_fault_cr)")
+    parser.add_argument("--env-fields", nargs="*", default=[], help="more env fields that tell the settings apart")
     args = parser.parse_args(argv)
-    fields, metrics = tuple(args.fields), tuple(args.metrics)
+    fields, metrics, setting_fields = tuple(args.fields), tuple(args.metrics), (*SETTING, *args.env_fields)
     read = [row for path in args.results for row in pq.read_table(path).to_pylist()]
     values = sorted({point(r, fields) for r in read}, key=lambda p: tuple((v is not None, str(v)) for v in p))
-    shared = set.intersection(*({tuple(r[f] for f in SETTING) for r in read if point(r, fields) == v} for v in values))
-    table = [r for r in read if tuple(r[f] for f in SETTING) in shared]
-    settings = sorted(shared, key=lambda s: (s[1], s[0]))
+    shared = set.intersection(*({setting_of(r, setting_fields) for r in read if point(r, fields) == v} for v in values))
+    table = [r for r in read if setting_of(r, setting_fields) in shared]
+    settings = sorted(shared, key=lambda s: (s[1], s[0], *map(str, s[2:])))
     names = " | ".join(HEADERS.get(m, m) for m in metrics)
-    print(f"| N | sigma | {' | '.join(fields)} | episodes | {names} | contact seeds |")
-    print("|---|---|" + "---|" * (len(fields) + len(metrics) + 2))
+    print(f"| {' | '.join(['N', 'sigma', *args.env_fields, *fields])} | episodes | {names} | contact seeds |")
+    print("|---|---|" + "---|" * (len(args.env_fields) + len(fields) + len(metrics) + 2))
     for setting in [*settings, None]:
         for value in values:
             rows = [r for r in table if point(r, fields) == value
-                    and (setting is None or tuple(r[f] for f in SETTING) == setting)]
-            where = "all | all" if setting is None else f"{setting[0]} | {setting[1]}"
+                    and (setting is None or setting_of(r, setting_fields) == setting)]
+            where = " | ".join(["all"] * len(setting_fields) if setting is None else map(str, setting))
             print(f"| {where} | {point_cells(value)} | {row_cells(rows, metrics)} |")
-    outcome = {(tuple(r[f] for f in SETTING), r["seed"], point(r, fields)): r["outcome"] for r in table}
+    outcome = {(setting_of(r, setting_fields), r["seed"], point(r, fields)): r["outcome"] for r in table}
     base = values[0]
     changes: Counter = Counter()
     for other in values[1:]:

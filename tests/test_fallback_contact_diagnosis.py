@@ -125,3 +125,70 @@ def test_escape_horizon_report_other_fields_and_metrics_on_the_shared_settings(c
     assert len(rows) == 1 + 2 * (len(settings[1]) + 1)  # the header, both points per shared setting and pooled
     assert "| 30 | 0.05 |" not in out and out.count("| all | all |") == 2
     assert sum(changes.values()) == len(tables[1])  # every seed of the shared settings paired
+
+
+def test_listed_contacts_take_env_overrides_and_a_seed_range():
+    args = script.build_parser().parse_args([
+        "--setting", "20/0", "--env", "obstacle_policy='linear'", "time_limit=30.0", "--configs", "3",
+        "--seed-range", "test", "--filter", "backup_escape_horizon=3.0"])
+    jobs = script.listed_contacts(args)
+    assert [seed for _, _, _, seed, _ in jobs] == [30000, 30001, 30002]
+    for label, method, env, _, recorded in jobs:
+        assert env == {"num_obstacles": 20, "noise_std": 0.0, "obstacle_policy": "linear", "time_limit": 30.0}
+        assert dict(method.filter_options)["backup_escape_horizon"] == 3.0
+        assert "obstacle_policy='linear'" in label and recorded == -1
+    args = script.build_parser().parse_args(["--setting", "15/0.05", "--seeds", "20003", "30031"])
+    assert [(s, e) for _, _, e, s, _ in script.listed_contacts(args)] == [
+        (20003, {"num_obstacles": 15, "noise_std": 0.05}), (30031, {"num_obstacles": 15, "noise_std": 0.05})]
+
+
+def test_contact_cause_names_the_touched_obstacle_and_its_prediction_error():
+    env, logs, feasible, collided = bcd.run_logged(get_method("Proposed (backup, escape)"),
+                                                   {"num_obstacles": 10, "noise_std": 0.0}, 20247, 6)
+    assert collided
+    row = script.diagnose(env, logs, feasible)
+    cause = script.contact_cause(env, logs, row["last_ok"])
+    state, model = env.unwrapped._state, env.unwrapped._params.robot
+    c = state.crowd
+    gaps = np.linalg.norm(c.positions[0] - state.robot[0, :2], axis=-1) - c.radii[0] - model.radius
+    hit = int(np.argmin(gaps))
+    assert gaps[hit] < 0.0  # the touched obstacle overlaps the robot
+    toward = (c.positions[0, hit] - state.robot[0, :2]) / np.linalg.norm(c.positions[0, hit] - state.robot[0, :2])
+    assert cause["robot_in"] == pytest.approx(float(np.dot(state.robot[0, 2:4], toward)), abs=1e-12)
+    assert cause["hit_in"] == pytest.approx(-float(np.dot(c.velocities[0, hit], toward)), abs=1e-12)
+    lg = logs[-1 - row["last_ok"]]
+    o = np.asarray(lg.obs["obstacles"], float)[hit]
+    future = bcd.true_future(lg.snapshot, bcd.HORIZON_STEPS)[:, hit]
+    pred = [o[:2] + (j + 1) * float(model.dt) * o[2:4] for j in range(bcd.HORIZON_STEPS)]
+    assert cause["hit_err"] == pytest.approx(max(np.linalg.norm(p - f) for p, f in zip(pred, future, strict=True)))
+    assert cause["hit_turned"] in (True, False)
+
+
+def test_parked_future_shows_a_turn_at_the_goal():
+    env, logs, _, _ = bcd.run_logged(get_method("Proposed (backup, escape)"),
+                                     {"num_obstacles": 10, "noise_std": 0.0, "obstacle_policy": "linear"}, 20003, 1)
+    snap = logs[0].snapshot
+    crowd = snap._state.crowd
+    crowd.goals[0, 0] = crowd.positions[0, 0] + 0.05  # obstacle 0 within the turning distance of its goal
+    start = crowd.starts[0, 0].copy()
+    positions, after = bcd.parked_future(snap, 3)
+    assert np.array_equal(after._state.crowd.goals[0, 0], start)  # it turned back towards its start
+    np.testing.assert_array_equal(positions, bcd.true_future(snap, 3))
+
+
+def test_escape_horizon_report_tells_env_fields_apart(capsys):
+    pq = pytest.importorskip("pyarrow.parquet")
+    from scripts import escape_horizon_report as report
+
+    path = ROOT / "docs/results/deploy/deploy_escape_rank_out_of_model_results.parquet"
+    table = pq.read_table(path).to_pylist()
+    report.main(["--results", str(path), "--env-fields", "env.obstacle_policy", "env.cooperative",
+                 "--fields", "filter.backup_escape_horizon", "filter.backup_escape_rank", "filter.backup_escape_grid"])
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0].startswith("| N | sigma | env.obstacle_policy | env.cooperative | filter.backup_escape_horizon |")
+    for n in (5, 20):
+        want = sorted(r["seed"] for r in table if r["outcome"] == "collision" and r["env.num_obstacles"] == n
+                      and r["env.noise_std"] == 0.0 and r["env.obstacle_policy"] == "linear")
+        row = [ln for ln in lines if ln.startswith(f"| {n} | 0.0 | linear | None | 3.0 | near_clear | - | 40 |")]
+        assert len(row) == 1 and row[0].endswith(f"| {', '.join(map(str, want)) or '-'} |")
+    assert sum(ln.startswith("| all | all | all | all |") for ln in lines) == 1
