@@ -85,6 +85,7 @@ from .certify import certify, distance_cvar, family_cvar, tolerance
 from .config import BACKUP_POLICIES as POLICIES
 from .dynamics import DoubleIntegrator, LinearDynamics, SingleIntegrator
 from .problem import Scene
+from .step_model import identity_cache
 
 if TYPE_CHECKING:  # pragma: no cover
     from .certify import ConstraintFamily
@@ -957,22 +958,12 @@ def warm(sf: SafetyFilter) -> None:
         wide_escape_compiled(sf, settings, inputs)
 
 
-_SETTINGS: dict[int, tuple[Any, float, BackupSettings]] = {}
+_settings = identity_cache(BackupSettings.from_config)
 
 
 def settings_of(sf: SafetyFilter) -> BackupSettings | None:
     """The layer's settings of ``sf`` (None when ``backup`` is off); cached per config (frozen) and time step."""
-    config, dt = sf.config, float(sf.dynamics.dt)
-    if not config.backup:
-        return None
-    cached = _SETTINGS.get(id(config))
-    if cached is not None and cached[0] is config and cached[1] == dt:
-        return cached[2]
-    settings = BackupSettings.from_config(config, dt)
-    if len(_SETTINGS) > 256:
-        _SETTINGS.clear()
-    _SETTINGS[id(config)] = (config, dt, settings)
-    return settings
+    return _settings(sf.config, float(sf.dynamics.dt)) if sf.config.backup else None
 
 
 def _rows(index: np.ndarray, values: np.ndarray, num_rows: int) -> np.ndarray:
