@@ -22,7 +22,7 @@ Notation (paper, section "Dynamic Zones for CVaR Barrier Functions"):
 Every function works on arrays of any leading shape ``(...)`` (e.g. ``(N, L)`` for N obstacles
 and L samples) with vectors in a trailing axis of size 2, and returns the value together with its
 partial derivatives with respect to ``p_rel`` and ``v_rel`` (:class:`BarrierEval`). The chain rule to
-the control ``u`` (``p_{k+1} = p0 + Bp u``, ``v_{k+1} = v0 + Bv u``) is :func:`next_step_barrier`.
+the control ``u`` (``p_{k+1} = p0 + Bp u``, ``v_{k+1} = v0 + Bv u``) is :func:`safety_filter.problem.next_barrier`.
 
 Degenerate inputs are guarded so that every result stays finite: when ``||p_rel||`` or
 ``||v_rel||`` is below ``EPS`` the cosine is taken as 0 with zero gradient (as the authors' numeric
@@ -224,52 +224,6 @@ def h_zone(
 ) -> BarrierEval:
     """Dynamic-zone barrier (eq. hz) ``||p_rel||^2 - R_safe^2 (1 + Delta)`` [m^2]."""
     return evaluate(Barrier.ZONE, p_rel, v_rel, r_safe, kappa, scale)
-
-
-def next_step_barrier(
-    kind: Barrier | str,
-    u: np.ndarray,
-    p0: np.ndarray,
-    bp: np.ndarray,
-    v0: np.ndarray,
-    bv: np.ndarray,
-    samples: np.ndarray,
-    obstacle_velocity: np.ndarray,
-    r_safe: np.ndarray,
-    kappa: float = 10.0,
-    scale: np.ndarray | float = 1.0,
-) -> tuple[np.ndarray, np.ndarray, BarrierEval]:
-    """Barrier on the L predicted obstacle samples at the next state, as a function of ``u``.
-
-    Args:
-        kind: "distance" | "cone" | "zone".
-        u: control, shape (2,) (acceleration [m/s^2] or velocity [m/s]).
-        p0: offset of the next robot position ``p_{k+1} = p0 + bp @ u``, shape (2,) [m].
-        bp: input matrix of the next robot position, shape (2, 2).
-        v0: offset of the next robot velocity ``v_{k+1} = v0 + bv @ u``, shape (2,) [m/s].
-        bv: input matrix of the next robot velocity, shape (2, 2).
-        samples: obstacle positions at k+1, shape (N, L, 2) [m].
-        obstacle_velocity: obstacle velocities, shape (N, 2) [m/s].
-        r_safe: safe radii, shape (N,) [m].
-        kappa: softplus sharpness of the zone inflation, see :func:`evaluate`.
-        scale: zone inflation scale (dimensionless), shape (N,) or scalar, see :func:`evaluate`.
-
-    Returns:
-        ``(h, dh_du, eval)`` with shapes (N, L), (N, L, 2) and the :class:`BarrierEval` on the
-        samples (with ``h_dist`` and ``delta`` for the zone barrier).
-    """
-    p_next = p0 + bp @ u
-    v_next = v0 + bv @ u
-    p_rel = p_next - samples
-    v_rel = (v_next - obstacle_velocity)[:, None, :]
-    scale_b = np.asarray(scale, dtype=float)
-    if scale_b.ndim:
-        scale_b = scale_b[:, None]
-    ev = evaluate(kind, p_rel, v_rel, np.asarray(r_safe, dtype=float)[:, None], kappa, scale_b)
-    grad = ev.dh_dp @ bp
-    if kind != Barrier.DISTANCE and kind != "distance":
-        grad = grad + ev.dh_dv @ bv
-    return ev.h, grad, ev
 
 
 LOOKAHEAD_MODES = ("closest", "endpoint", "braking")

@@ -81,20 +81,20 @@ class Certificate:
 
 
 def relative_next(
-    scene: Scene, dynamics: LinearDynamics, controls: np.ndarray, samples: np.ndarray
+    scene: Scene, maps: tuple[np.ndarray, ...], controls: np.ndarray, samples: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
     """Relative state at k+1 after control(s) ``controls`` (no look-ahead).
 
     Args:
         scene: the parsed observation.
-        dynamics: the robot model.
+        maps: the next-state map ``(p0, Bp, v0, Bv)`` (:meth:`LinearDynamics.next_maps` at the scene's state).
         controls: shape (G, 2).
         samples: obstacle samples at k+1, shape (N, L, 2) [m].
 
     Returns:
         ``(p_rel, v_rel)`` with shapes (G, N, L, 2) [m] and (G, N, 1, 2) [m/s].
     """
-    p0, bp, v0, bv = dynamics.next_maps(scene.position, scene.velocity)
+    p0, bp, v0, bv = maps
     u = np.asarray(controls, dtype=float).reshape(-1, 2)
     p = p0 + u @ bp.T  # (G, 2)
     v = v0 + u @ bv.T
@@ -112,15 +112,16 @@ def relative_now(
 
 
 def family_values(
-    model: BarrierModel, family_kind: str, horizon: float, mode: str, scene: Scene, dynamics: LinearDynamics,
+    model: BarrierModel, family_kind: str, horizon: float, mode: str, scene: Scene, maps: tuple[np.ndarray, ...],
     controls: np.ndarray, samples: np.ndarray, shift: float = 0.0,
 ) -> np.ndarray:
-    """True barrier ``family_kind`` on the samples at each control, shape (G, N, L).
+    """True barrier ``family_kind`` on the samples at each control (G, 2), shape (G, N, L).
 
-    The barrier is taken after a drift of ``shift`` seconds at constant relative velocity (0: none), then
-    the look-ahead (``horizon``, ``mode``).
+    The one numpy next-state barrier without gradients (:func:`safety_filter.problem.next_barrier` is the one
+    with). The barrier is taken after a drift of ``shift`` seconds at constant relative velocity (0: none), then
+    the look-ahead (``horizon``, ``mode``; 0: the barrier at x_{k+1}). ``maps`` as in :func:`relative_next`.
     """
-    p_rel, v_rel = relative_next(scene, dynamics, controls, samples)
+    p_rel, v_rel = relative_next(scene, maps, controls, samples)
     if shift:
         p_rel = p_rel + shift * v_rel
     p_rel = barriers.lookahead_position(p_rel, v_rel, horizon, mode)
@@ -137,11 +138,11 @@ def family_cvar(
     controls: np.ndarray, samples: np.ndarray, weights: np.ndarray,
 ) -> np.ndarray:
     """``CVaR_{levels_i}`` of the true barrier of ``family`` at each control, shape (G, N)."""
-    h = family_values(model, family.kind, family.horizon, family.mode, scene, dynamics, controls, samples,
-                      family.shift)
+    maps = dynamics.next_maps(scene.position, scene.velocity)
+    h = family_values(model, family.kind, family.horizon, family.mode, scene, maps, controls, samples, family.shift)
     if family.base_weight:
-        h = h - family.base_weight * family_values(model, family.kind, family.horizon, family.mode, scene,
-                                                   dynamics, controls, samples)
+        h = h - family.base_weight * family_values(model, family.kind, family.horizon, family.mode, scene, maps,
+                                                   controls, samples)
     return risk.cvar(h, np.broadcast_to(weights, h.shape), np.broadcast_to(family.levels, h.shape[:-1]))
 
 

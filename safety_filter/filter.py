@@ -80,7 +80,7 @@ import numpy as np
 
 from . import adaptive, backup, barriers, engines, fallback, kernels, risk
 from .calibration import CalibrationSettings, Calibrator, HorizonCalibrator, calibrate_observation
-from .certify import ConstraintFamily, certify
+from .certify import ConstraintFamily, certify, family_values
 from .config import FilterConfig, make_config
 from .dynamics import DoubleIntegrator, LinearDynamics, RobotDynamics, Unicycle, dynamics_for_env, step_box
 from .errors import InfeasibleError
@@ -316,8 +316,9 @@ class SafetyFilter:
         The margin is ``min_i CVaR_{levels_i}(h_i(u)) - c_i``; at most ``linearization_restarts`` controls.
         """
         grid = control_grid(lo, hi, self.config.restart_grid)
-        margins = np.array([np.min(risk.cvar(model.next(scene, maps, u, samples)[0], weights, levels) - c)
-                            for u in grid])
+        h = family_values(model, model.kind, 0.0, "closest", scene, maps, grid, samples)  # (G, N, L)
+        cv = risk.cvar(h, np.broadcast_to(weights, h.shape), np.broadcast_to(levels, h.shape[:-1]))
+        margins = np.min(cv - c, axis=1)
         order = np.argsort(-margins)[: self.config.linearization_restarts]
         return [grid[i] for i in order]
 

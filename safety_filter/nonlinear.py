@@ -32,7 +32,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from . import barriers, risk
+from . import risk
+from .certify import family_values
 from .problem import BarrierModel, LinearizedProblem, Scene, control_grid, linearize
 from .solvers import CutPool, SolveResult
 
@@ -78,7 +79,7 @@ class TrueConstraint:
     @functools.cached_property
     def _lattice(self) -> tuple[np.ndarray, np.ndarray]:
         """Barrier samples at every lattice point sorted per obstacle, and their weights: (G, N, L) each."""
-        h = lattice_barrier(self.model, self.scene, self.maps, self.samples, self.points)
+        h = family_values(self.model, self.model.kind, 0.0, "closest", self.scene, self.maps, self.points, self.samples)
         _, h_sorted, w_sorted = risk._sorted(h, np.broadcast_to(self.weights, h.shape))  # noqa: SLF001
         return h_sorted, w_sorted
 
@@ -91,23 +92,8 @@ class TrueConstraint:
 
     def margin(self, u: np.ndarray, levels: np.ndarray) -> float:
         """``min_i CVaR_{levels_i}(h_i(u)) - c_i`` of the true barrier at control ``u`` (2,)."""
-        h, _, _ = self.model.next(self.scene, self.maps, np.asarray(u, dtype=float), self.samples)
+        h = family_values(self.model, self.model.kind, 0.0, "closest", self.scene, self.maps, u, self.samples)[0]
         return float(np.min(risk.cvar(h, self.weights, levels) - self.c))
-
-
-def lattice_barrier(model: BarrierModel, scene: Scene, maps: tuple[np.ndarray, ...], samples: np.ndarray,
-                    points: np.ndarray) -> np.ndarray:
-    """True barrier samples at the next state for every control of ``points`` (G, 2): shape (G, N, L)."""
-    p0, bp, v0, bv = maps
-    p_next = p0 + points @ bp.T  # (G, 2)
-    v_next = v0 + points @ bv.T
-    px = p_next[:, 0, None, None] - samples[None, :, :, 0]
-    py = p_next[:, 1, None, None] - samples[None, :, :, 1]
-    vx = (v_next[:, 0, None] - scene.obstacle_velocity[None, :, 0])[:, :, None]
-    vy = (v_next[:, 1, None] - scene.obstacle_velocity[None, :, 1])[:, :, None]
-    h = barriers.evaluate_xy(model.kind, px, py, vx, vy, model.r_safe[:, None], model.kappa,
-                             np.asarray(model.scale, dtype=float)[:, None])[0]
-    return np.broadcast_to(h, px.shape)
 
 
 @dataclass

@@ -389,23 +389,56 @@ class BarrierModel:
     kappa: float
     scale: np.ndarray
 
-    def next(
-        self, scene: Scene, maps: tuple[np.ndarray, ...], u: np.ndarray, samples: np.ndarray, kind: str | None = None
-    ) -> tuple[np.ndarray, np.ndarray, barriers.BarrierEval]:
-        """Barrier samples at k+1, their u-gradients and the raw evaluation at control ``u``.
-
-        Shapes (N, L), (N, L, 2); see :func:`safety_filter.barriers.next_step_barrier`.
-        """
-        p0, bp, v0, bv = maps
-        return barriers.next_step_barrier(
-            kind or self.kind, u, p0, bp, v0, bv, samples, scene.obstacle_velocity, self.r_safe, self.kappa, self.scale
-        )
-
 
 def control_grid(lower: np.ndarray, upper: np.ndarray, k: int) -> np.ndarray:
     """A ``k`` x ``k`` grid of controls over the box ``[lower, upper]`` ((2,) each), shape (k^2, 2), u_0 fastest."""
     gx, gy = np.meshgrid(np.linspace(lower[0], upper[0], k), np.linspace(lower[1], upper[1], k))
     return np.stack([gx.ravel(), gy.ravel()], axis=1)
+
+
+def next_barrier(
+    model: BarrierModel, scene: Scene, maps: tuple[np.ndarray, ...], samples: np.ndarray, u_lin: np.ndarray,
+    obstacle_now: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
+    """``h_{k+1}`` on the samples (N, L, 2) at control ``u_lin`` (2,) and its u-gradient.
+
+    The one numpy next-state barrier with gradients (:func:`safety_filter.certify.family_values` is the one
+    without). With ``obstacle_now`` (N, 2) the robot now against it is an extra column L of the same arrays (``h_k``).
+
+    Returns:
+        ``(h, dh/du, h_dist, delta)``: shapes (N, L'), (N, L, 2), (N, L'), (N, L') (``delta`` None unless a zone
+        barrier), L' = L + 1 with ``obstacle_now``, else L.
+    """
+    p0, bp, v0, bv = maps
+    n, L = samples.shape[0], samples.shape[1]
+    now = int(obstacle_now is not None)
+    p_next = p0 + bp @ u_lin
+    v_next = v0 + bv @ u_lin
+    # components of p_rel, v_rel: columns 0..L-1 are the samples at k+1, column L is the state at k
+    px = np.empty((n, L + now))
+    py = np.empty((n, L + now))
+    px[:, :L] = p_next[0] - samples[..., 0]
+    py[:, :L] = p_next[1] - samples[..., 1]
+    vx = np.empty((n, 1 + now))
+    vy = np.empty((n, 1 + now))
+    vx[:, 0] = v_next[0] - scene.obstacle_velocity[:, 0]
+    vy[:, 0] = v_next[1] - scene.obstacle_velocity[:, 1]
+    col = np.zeros(L + now, dtype=np.intp)
+    if now:
+        px[:, L] = scene.position[0] - obstacle_now[:, 0]
+        py[:, L] = scene.position[1] - obstacle_now[:, 1]
+        vx[:, 1] = scene.velocity[0] - scene.obstacle_velocity[:, 0]
+        vy[:, 1] = scene.velocity[1] - scene.obstacle_velocity[:, 1]
+        col[L] = 1
+    vx, vy = vx[:, col], vy[:, col]
+    h, hpx, hpy, hvx, hvy, hd, delta = barriers.evaluate_xy(
+        model.kind, px, py, vx, vy, model.r_safe[:, None], model.kappa, model.scale[:, None]
+    )
+    hpx, hpy, hvx, hvy = hpx[:, :L], hpy[:, :L], hvx[:, :L], hvy[:, :L]
+    # chain rule: dh/du = dh/dp Bp + dh/dv Bv
+    gx = hpx * bp[0, 0] + hpy * bp[1, 0] + hvx * bv[0, 0] + hvy * bv[1, 0]
+    gy = hpx * bp[0, 1] + hpy * bp[1, 1] + hvx * bv[0, 1] + hvy * bv[1, 1]
+    return h, np.stack([gx, gy], axis=-1), hd, delta
 
 
 def linearize(
@@ -424,7 +457,7 @@ def linearize(
     ``samples`` (N, L', 2) and ``weights`` (N, L') may differ from the scene's (e.g. the mean
     prediction for the "mean" policy).
     """
-    h, grad, _ = model.next(scene, maps, u_lin, samples)
+    h, grad, _, _ = next_barrier(model, scene, maps, samples, u_lin)
     return _linearized(h, grad, u_lin, u_nominal, box, weights, (1.0 - model.gamma) * np.asarray(h_k, dtype=float))
 
 
@@ -478,36 +511,9 @@ def build_step(
     ``h_k`` compares the robot now with ``obstacle_now``, ``h_{k+1}`` the robot at ``u_lin`` with
     ``samples``; the current state is an extra column of the same arrays.
     """
-    p0, bp, v0, bv = maps
-    n, L = samples.shape[0], samples.shape[1]
-    p_next = p0 + bp @ u_lin
-    v_next = v0 + bv @ u_lin
-    # components of p_rel, v_rel: columns 0..L-1 are the samples at k+1, column L is the state at k
-    px = np.empty((n, L + 1))
-    py = np.empty((n, L + 1))
-    px[:, :L] = p_next[0] - samples[..., 0]
-    py[:, :L] = p_next[1] - samples[..., 1]
-    px[:, L] = scene.position[0] - obstacle_now[:, 0]
-    py[:, L] = scene.position[1] - obstacle_now[:, 1]
-    vx = np.empty((n, 2))
-    vy = np.empty((n, 2))
-    vx[:, 0] = v_next[0] - scene.obstacle_velocity[:, 0]
-    vy[:, 0] = v_next[1] - scene.obstacle_velocity[:, 1]
-    vx[:, 1] = scene.velocity[0] - scene.obstacle_velocity[:, 0]
-    vy[:, 1] = scene.velocity[1] - scene.obstacle_velocity[:, 1]
-    col = np.zeros(L + 1, dtype=np.intp)
-    col[L] = 1
-    vx, vy = vx[:, col], vy[:, col]
-    h, hpx, hpy, hvx, hvy, hd, delta = barriers.evaluate_xy(
-        model.kind, px, py, vx, vy, model.r_safe[:, None], model.kappa, model.scale[:, None]
-    )
-    hpx, hpy, hvx, hvy = hpx[:, :L], hpy[:, :L], hvx[:, :L], hvy[:, :L]
-    # chain rule: dh/du = dh/dp Bp + dh/dv Bv
-    gx = hpx * bp[0, 0] + hpy * bp[1, 0] + hvx * bv[0, 0] + hvy * bv[1, 0]
-    gy = hpx * bp[0, 1] + hpy * bp[1, 1] + hvx * bv[0, 1] + hvy * bv[1, 1]
-    grad = np.stack([gx, gy], axis=-1)
-    h_next = h[:, :L]
-    h_k = h[:, L]
+    L = samples.shape[1]
+    h, grad, hd, delta = next_barrier(model, scene, maps, samples, u_lin, obstacle_now)
+    h_next, h_k = h[:, :L], h[:, L]
     if delta is None:
         delta = np.zeros_like(h)
     problem = _linearized(h_next, grad, u_lin, u_nominal, box, weights, (1.0 - model.gamma) * h_k)

@@ -249,8 +249,9 @@ class SoundStep:
         """
         a_rows, g_rows = [], []
         bb = np.full(self.scene.num_obstacles, self.cfg.beta_u)
-        _, bp, _, bv = self.dyn.next_maps(self.scene.position, self.scene.velocity)
-        p_rel, v_rel = relative_next(self.scene, self.dyn, u_lin[None, :], self.samples)
+        maps = self.dyn.next_maps(self.scene.position, self.scene.velocity)
+        _, bp, _, bv = maps
+        p_rel, v_rel = relative_next(self.scene, maps, u_lin[None, :], self.samples)
         p_rel, v_rel = p_rel[0], np.broadcast_to(v_rel[0], p_rel[0].shape)
         cache: dict[tuple[float, str, float], tuple[np.ndarray, np.ndarray]] = {}
 

@@ -2,13 +2,17 @@
 
 from __future__ import annotations
 
+import types
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from safety_filter import barriers, risk
+from safety_filter.certify import family_values
 from safety_filter.dynamics import DoubleIntegrator, SingleIntegrator, make_dynamics
+from safety_filter.problem import BarrierModel, next_barrier
 
 SETTINGS = settings(max_examples=40, deadline=None)
 seeds = st.integers(0, 2**32 - 1)
@@ -134,26 +138,28 @@ def test_beta_bar_solves_cvar_relation_and_is_at_least_beta_u(seed, beta_u, gamm
         np.testing.assert_allclose(risk.cvar(hd[solved], w[solved], bb[solved]), target[solved], atol=1e-9)
 
 
-@pytest.mark.parametrize("kind", ["distance", "cone", "zone"])
+@pytest.mark.parametrize("kind", ["distance", "cone", "zone", "closing_zone"])
 @SETTINGS
 @given(seed=seeds)
-def test_next_step_barrier_gradient_matches_finite_differences(kind, seed):
-    """The u-gradient of every barrier on the samples matches central differences."""
+def test_next_barrier_gradient_matches_finite_differences_and_the_values(kind, seed):
+    """The u-gradient of every barrier on the samples matches central differences, and its values those of
+    ``certify.family_values`` (the next-state barrier without gradients)."""
     rng = np.random.default_rng(seed)
     dyn = DoubleIntegrator() if seed % 2 else SingleIntegrator()
-    p0, bp, v0, bv = dyn.next_maps(rng.normal(size=2), rng.normal(size=2))
+    maps = dyn.next_maps(rng.normal(size=2), rng.normal(size=2))
     samples = rng.normal(size=(3, 4, 2)) * 2.0 + 3.0
-    vel = rng.normal(size=(3, 2))
-    r = np.full(3, 0.5)
+    scene = types.SimpleNamespace(obstacle_velocity=rng.normal(size=(3, 2)))
+    model = BarrierModel(kind, np.full(3, 0.5), 0.2, 10.0, np.ones(3))
     u = rng.normal(size=2)
-    args = (p0, bp, v0, bv, samples, vel, r, 10.0, 1.0)
-    h, grad, _ = barriers.next_step_barrier(kind, u, *args)
+    h, grad, _, _ = next_barrier(model, scene, maps, samples, u)
+    np.testing.assert_allclose(family_values(model, kind, 0.0, "closest", scene, maps, u, samples)[0], h,
+                               rtol=1e-12, atol=1e-12)
     eps = 1e-6
     for k in range(2):
         du = np.zeros(2)
         du[k] = eps
-        hp = barriers.next_step_barrier(kind, u + du, *args)[0]
-        hm = barriers.next_step_barrier(kind, u - du, *args)[0]
+        hp = next_barrier(model, scene, maps, samples, u + du)[0]
+        hm = next_barrier(model, scene, maps, samples, u - du)[0]
         np.testing.assert_allclose(grad[..., k], (hp - hm) / (2 * eps), rtol=1e-4, atol=1e-5)
 
 
