@@ -29,21 +29,18 @@ escape_compiled`); medians and the largest of the per-escape medians, per call [
 from __future__ import annotations
 
 import argparse
-import time
 from collections.abc import Callable
 from typing import Any
 
 import numpy as np
 
 from safety_filter import SafetyFilter, backup
-from scripts.bench_common import batches_of, bench_parser, filter_all, print_table, rollout
+from scripts.bench_common import CLOCKS, batches_of, bench_parser, filter_all, print_table, rollout
 
 TIMED = ("apply", "apply_batch", "check", "escape", "wide_escape", "batch_given", "search_inputs")
 """The layer's functions whose wall time the layered run adds up."""
 
 
-CLOCKS = {"wall": time.perf_counter, "cpu": time.process_time}
-"""``--clock``: wall time, or the process's CPU time (not counting the time other processes hold the cores)."""
 
 
 class LayerTimer:

@@ -4,10 +4,11 @@
     python -m scripts.bench_kernels --presets Proposed --obstacles 20 --steps 128
     python -m scripts.bench_kernels --digest               # also one digest of every kernel output (two trees)
 
-The observations are those of ``scripts/bench_filter.py`` (a filtered go-to-goal robot in ``CrowdNav-CVaR-v0``,
-every obstacle in range, L = 20, sigma 0.05). Each preset filters them once in batches of ``--batch`` and once
-step by step; every call of a compiled engine entry (:func:`safety_filter.kernels.paper.decide`,
-:func:`safety_filter.kernels.sound_entry.decide`: the functions the engines call) and of the calibration update
+The observations are those of ``scripts/bench_filter.py`` (:func:`scripts.bench_common.env_observations`: a
+filtered go-to-goal robot in ``CrowdNav-CVaR-v0``, every obstacle in range, L = 20, sigma 0.05). Each preset
+filters them once in batches of ``--batch`` and once step by step; every call of a compiled engine entry
+(:func:`safety_filter.kernels.paper.decide`, :func:`safety_filter.kernels.sound_entry.decide`: the functions the
+engines call) and of the calibration update
 (:func:`safety_filter.kernels.calibration.update`) is recorded with copies of its arguments. The arguments each
 entry handed its step kernel (:func:`safety_filter.kernels.step.step`, :func:`safety_filter.kernels.sound.step`)
 are rebuilt from them by the entry's own ``step_arguments`` (the code the entry runs before its kernel), and the
@@ -42,16 +43,14 @@ import functools
 import hashlib
 import inspect
 import sys
-import time
 from collections.abc import Callable
 
 import numpy as np
 
 from safety_filter import DEFAULT_PRESET, SafetyFilter, kernels, make_dynamics
 from safety_filter.synthetic import go_to_goal
+from scripts.bench_common import CLOCKS, env_observations
 
-CLOCKS = {"wall": time.perf_counter, "cpu": time.process_time}
-"""The clocks of ``--clock``: wall time, or the CPU time of the process."""
 ENTRIES = (("paper", "decide", "step", "step", 19), ("sound_entry", "decide", "sound", "step", 18),
            ("calibration", "update", "calibration", "update", None))
 """Recorded entries and the kernels they call: (entry module of :mod:`safety_filter.kernels`, function, kernel
@@ -371,8 +370,6 @@ def main(argv: list[str] | None = None) -> int:
     Returns:
         0; 1 where a preset recorded nothing (the message on stderr, no table row for it).
     """
-    from scripts.bench_filter import env_observations
-
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--obstacles", type=int, nargs="+", default=[5, 20])
     parser.add_argument("--steps", type=int, default=128, help="observations per obstacle count")

@@ -43,7 +43,7 @@ TOP = ("policy", "filter", "env", "build")
 
 
 def _targets() -> list[tuple[Any, str, str]]:
-    """(owner, attribute, phase) of every timed call, where the owner has it."""
+    """(owner, attribute, phase) of every timed call; raises AttributeError naming a target its owner lacks."""
     import gymnasium as gym
 
     import crowd_bench.vector_runner as runner
@@ -60,15 +60,18 @@ def _targets() -> list[tuple[Any, str, str]]:
                                        (engines, "batch_input", "f_input")]
     for name in ("paper", "sound_entry"):
         out.append((kernels.module(name), "decide", "f_kernel"))
-    for cls in (GoToGoal, OrcaPolicy):
-        out += [(cls, name, "policy") for name in ("act", "act_batch")]
+    out += [(GoToGoal, "act", "policy"), (GoToGoal, "act_batch", "policy"), (OrcaPolicy, "act", "policy")]
     try:
         from agents.rl import SB3Policy
     except ImportError:  # no torch: no RL rows
         pass
     else:
         out += [(SB3Policy, name, "policy") for name in ("act", "act_batch")]
-    return [(owner, attr, phase) for owner, attr, phase in out if attr in vars(owner)]
+    missing = [f"{getattr(owner, '__name__', owner)}.{attr}" for owner, attr, _ in out if attr not in vars(owner)]
+    if missing:
+        raise AttributeError(f"scripts.bench_phases times {', '.join(missing)}, which its owner does not define "
+                             "(renamed or moved?): update the timing targets")
+    return out
 
 
 @contextlib.contextmanager

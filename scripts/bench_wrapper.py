@@ -55,11 +55,9 @@ from safety_filter.kernels import parse as kparse
 from safety_filter.kernels import sound as ksound
 from safety_filter.kernels import sound_entry as ksound_entry
 from safety_filter.kernels import step as kstep
-from scripts.bench_common import print_table
+from scripts.bench_common import CLOCKS, print_table
 
 PHASES = ("calibration", "parse", "engine", "backup", "info dict")
-CLOCKS = {"wall": time.perf_counter, "cpu": time.process_time}
-"""The clocks of ``--clock``: wall time, or the CPU time of the process (what other processes take is left out)."""
 clock = time.perf_counter
 """The clock every timing of this module reads (set by :func:`main`)."""
 

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import csv
 
+import pytest
+
 from scripts import bench_phases
 
 
@@ -29,3 +31,11 @@ def test_phases_add_up_and_the_records_are_the_tasks_records(tmp_path, capsys):
     assert "CVaR(Dist) beta=0.01 (authors' code)" in printed and "per scene step [us]" in printed
     with open(out, newline="") as f:
         assert [row["seed"] for row in csv.DictReader(f)] == ["10000", "10001"]
+
+
+def test_a_renamed_timing_target_is_an_error_naming_it(monkeypatch):
+    from agents.nominal import GoToGoal
+
+    monkeypatch.delattr(GoToGoal, "act_batch")
+    with pytest.raises(AttributeError, match=r"GoToGoal\.act_batch"), bench_phases.timed({}):
+        pass
