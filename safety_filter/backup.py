@@ -699,8 +699,7 @@ def _rollout_settings(settings: BackupSettings) -> BackupSettings:
 
 def wide_escape_reference(sf: SafetyFilter, settings: BackupSettings, inputs: Search) -> Escape:
     """The numpy reference of :func:`wide_escape`: every rollout of every first control (:func:`horizon_reference`)."""
-    model, families, crowd = inputs.model, inputs.families, inputs.crowd
-    scene, barrier, dyn = model.scene, model.barrier, sf.dynamics
+    crowd, dyn = inputs.crowd, sf.dynamics
     cand, flee = escape_controls(dyn, settings, inputs)
     low = horizon_reference(dyn, crowd, cand[None], _rollout_settings(settings), extra=flee)[0]  # (G, K)
     margin = low.max(axis=-1)
@@ -716,13 +715,7 @@ def wide_escape_reference(sf: SafetyFilter, settings: BackupSettings, inputs: Se
             margin = near
             score = np.where(next_clear > 0.0, near, -np.inf)
     i = int(np.argmax(score)) if np.isfinite(score).any() else int(np.argmax(next_clear))
-    u = cand[i].copy()
-    levels = families[0].levels
-    cert = certify(barrier, families, scene, dyn, u, scene.samples, scene.weights, levels, sf.config.certify_tol)
-    violation = max(0.0, max(float(np.max(-m)) for m in cert.margins))
-    return Escape(u, False, -1, float(margin[i]), bool(cert.certified), cert.cvar_true, cert.cvar_dist,
-                  np.min(np.stack(cert.margins), axis=0), violation, scene.index.copy(),
-                  bool(np.max(np.abs(u - model.u_clipped)) > 1e-9))
+    return _certified_escape(sf, inputs, cand[i].copy(), False, -1, margin[i])
 
 
 def wide_escape_compiled(sf: SafetyFilter, settings: BackupSettings, inputs: Search) -> Escape | None:
@@ -740,19 +733,40 @@ def wide_escape_compiled(sf: SafetyFilter, settings: BackupSettings, inputs: Sea
     if arrays is None:
         return None
     (position, velocity, *crowd), first = arrays
-    model = inputs.model
-    scene = model.scene
     cand, flee = escape_controls(sf.dynamics, settings, inputs)
-    n = scene.num_obstacles
+    n = inputs.model.scene.num_obstacles
     out_i, out_f = np.zeros(2, dtype=np.intp), np.zeros(1)
     cvar_true, cvar_dist, cert_margin = np.empty(n), np.empty(n), np.empty(n)
     kbackup.wide(position, velocity, cand, flee, settings.near_steps, *crowd, *first, out_i, out_f, cvar_true,
                  cvar_dist, cert_margin)
     u = cand[int(out_i[0])].copy()
-    certified = _verdict(sf, inputs, u, int(out_i[1]))
-    return Escape(u, False, -1, float(out_f[0]), certified, cvar_true, cvar_dist, cert_margin,
-                  max(0.0, float(np.max(-cert_margin))), scene.index.copy(),
-                  bool(np.max(np.abs(u - model.u_clipped)) > 1e-9))
+    return _escape(inputs, u, False, -1, out_f[0], _verdict(sf, inputs, u, int(out_i[1])), cvar_true, cvar_dist,
+                   cert_margin)
+
+
+def _escape(inputs: Search, u: np.ndarray, found: bool, policy: int, margin: float, certified: bool,
+            cvar_true: np.ndarray, cvar_dist: np.ndarray, cert_margin: np.ndarray,
+            violation: float | None = None) -> Escape:
+    """The :class:`Escape` of control ``u`` (2,): ``passed`` where ``found`` and ``certified``.
+
+    ``violation`` None: from ``cert_margin`` (N,); the rows and ``intervened`` from the env's prepared step.
+    """
+    model = inputs.model
+    violation = max(0.0, float(np.max(-cert_margin))) if violation is None else violation
+    return Escape(u, found and certified, policy, float(margin), certified, cvar_true, cvar_dist, cert_margin,
+                  violation, model.scene.index.copy(), bool(np.max(np.abs(u - model.u_clipped)) > 1e-9))
+
+
+def _certified_escape(sf: SafetyFilter, inputs: Search, u: np.ndarray, found: bool, policy: int,
+                      margin: float) -> Escape:
+    """:func:`_escape` with the numpy certificate (:func:`safety_filter.certify.certify`) at ``u``."""
+    model, families = inputs.model, inputs.families
+    scene = model.scene
+    cert = certify(model.barrier, families, scene, sf.dynamics, u, scene.samples, scene.weights, families[0].levels,
+                   sf.config.certify_tol)
+    violation = max(0.0, max(float(np.max(-m)) for m in cert.margins))
+    return _escape(inputs, u, found, policy, margin, bool(cert.certified), cert.cvar_true, cert.cvar_dist,
+                   np.min(np.stack(cert.margins), axis=0), violation)
 
 
 def escape_reference(sf: SafetyFilter, settings: BackupSettings, inputs: Search) -> Escape:
@@ -775,13 +789,7 @@ def escape_reference(sf: SafetyFilter, settings: BackupSettings, inputs: Search)
             found = int(chunk[ok[0]])
             break
     i = found if found >= 0 else int(np.argmax(margin))
-    u = cand[i].copy()
-    cert = certify(barrier, families, scene, sf.dynamics, u, scene.samples, scene.weights, levels,
-                   sf.config.certify_tol)
-    violation = max(0.0, max(float(np.max(-m)) for m in cert.margins))
-    return Escape(u, found >= 0 and cert.certified, int(policy[i]), float(margin[i]), bool(cert.certified),
-                  cert.cvar_true, cert.cvar_dist, np.min(np.stack(cert.margins), axis=0), violation,
-                  scene.index.copy(), bool(np.max(np.abs(u - model.u_clipped)) > 1e-9))
+    return _certified_escape(sf, inputs, cand[i].copy(), found >= 0, int(policy[i]), margin[i])
 
 
 def _kernel_families(families: tuple[ConstraintFamily, ...], kappa: float,
@@ -895,12 +903,9 @@ def escape_compiled(sf: SafetyFilter, settings: BackupSettings, inputs: Search) 
         if start < 0:
             break
         decided[start] = _first_step_ok(sf, scene, barrier, families, families[0].levels, cand[start:start + 1])[0]
-    i = int(out_i[kbackup.SO_CHOSEN])
-    u = cand[i].copy()
-    certified = _verdict(sf, inputs, u, int(out_i[kbackup.SO_CERTIFIED]))
-    return Escape(u, bool(out_i[kbackup.SO_FOUND]) and certified, int(out_i[kbackup.SO_POLICY]), float(out_f[0]),
-                  bool(certified), cvar_true, cvar_dist, cert_margin, max(0.0, float(np.max(-cert_margin))),
-                  scene.index.copy(), bool(np.max(np.abs(u - model.u_clipped)) > 1e-9))
+    u = cand[int(out_i[kbackup.SO_CHOSEN])].copy()
+    return _escape(inputs, u, bool(out_i[kbackup.SO_FOUND]), int(out_i[kbackup.SO_POLICY]), out_f[0],
+                   bool(_verdict(sf, inputs, u, int(out_i[kbackup.SO_CERTIFIED]))), cvar_true, cvar_dist, cert_margin)
 
 
 def check(sf: SafetyFilter, settings: BackupSettings, robot: np.ndarray, obstacles: np.ndarray,

@@ -207,25 +207,6 @@ def evaluate(
     return BarrierEval(h, _stack(hpx, hpy, shape), _stack(hvx, hvy, shape), h_dist=hd, delta=delta)
 
 
-def h_cone(p_rel: np.ndarray, v_rel: np.ndarray, r_safe: np.ndarray | float) -> BarrierEval:
-    """Collision-cone barrier (eq. cone) ``<p_rel, v_rel> + ||v_rel|| sqrt(||p_rel||^2 - R^2)`` [m^2/s].
-
-    Inside the safe radius the square root is taken as 0 (with a zero gradient term).
-    """
-    return evaluate(Barrier.CONE, p_rel, v_rel, r_safe)
-
-
-def h_zone(
-    p_rel: np.ndarray,
-    v_rel: np.ndarray,
-    r_safe: np.ndarray | float,
-    kappa: float = 10.0,
-    scale: np.ndarray | float = 1.0,
-) -> BarrierEval:
-    """Dynamic-zone barrier (eq. hz) ``||p_rel||^2 - R_safe^2 (1 + Delta)`` [m^2]."""
-    return evaluate(Barrier.ZONE, p_rel, v_rel, r_safe, kappa, scale)
-
-
 LOOKAHEAD_MODES = ("closest", "endpoint", "braking")
 """How a look-ahead of T seconds moves the relative position (see :func:`lookahead`)."""
 

@@ -216,13 +216,7 @@ class Calibrator:
                           radius: np.ndarray, miss: np.ndarray, score: np.ndarray) -> None:
         """The numpy reference of :func:`safety_filter.kernels.calibration.update` (writes the three outputs)."""
         st, s = self._state, self.settings
-        fresh_env = ~st.started | (np.linalg.norm(robot - st.robot, axis=1) > RESPAWN_JUMP)
-        st.valid[fresh_env] = False
-        st.pooled_q[fresh_env] = s.initial
-        st.pooled_loss[fresh_env] = 0.0
-        st.started[:] = True
-        moved = np.linalg.norm(position - st.position, axis=-1)
-        scored = st.valid & in_range & (moved <= RESPAWN_JUMP)
+        scored = _tracked(st, robot, position, in_range, s.initial)
         value = _score(st.samples, position, robot, s.score == "egocentric")
         score[:] = np.where(scored, value, np.nan)
         miss[:] = np.where(scored, (value > st.radius).astype(float), np.nan)
@@ -329,13 +323,7 @@ class HorizonCalibrator:
         if st is None or st.samples.shape[1:] != samples.shape:
             st = self._state = self._new_state(b, r, n_samples)
         position = obstacles[..., 0:2]
-        fresh_env = ~st.started | (np.linalg.norm(robot - st.robot, axis=1) > RESPAWN_JUMP)
-        st.valid[fresh_env] = False
-        st.pooled_q[:, fresh_env] = s.initial
-        st.pooled_loss[:, fresh_env] = 0.0
-        st.started[:] = True
-        moved = np.linalg.norm(position - st.position, axis=-1)
-        tracked = st.valid & in_range & (moved <= RESPAWN_JUMP)
+        tracked = _tracked(st, robot, position, in_range, s.initial)
         st.run = np.where(tracked, st.run + 1, 0)
         lag = np.arange(1, j_all + 1)  # the prediction for rollout step j was given j + 1 steps ago
         scored = st.run[None] >= lag[:, None, None]  # (J, B, R): the row was tracked over all those steps
@@ -356,6 +344,21 @@ class HorizonCalibrator:
         st.valid, st.position, st.robot = in_range.copy(), position.copy(), robot.copy()
         st.t += 1
         return np.where(in_range[..., None], radii, np.nan)
+
+
+def _tracked(st: Any, robot: np.ndarray, position: np.ndarray, in_range: np.ndarray, initial: float) -> np.ndarray:
+    """The rows (B, R) seen last step and now, not respawned (the scorable ones); ``st`` updated in place.
+
+    An env that starts or whose robot jumped (a new episode) forgets its rows and restarts its pooled trackers
+    (``st.pooled_q`` (..., B, K)) at ``initial``. ``robot`` (B, 2), ``position`` (B, R, 2): now [m].
+    """
+    fresh_env = ~st.started | (np.linalg.norm(robot - st.robot, axis=1) > RESPAWN_JUMP)
+    st.valid[fresh_env] = False
+    st.pooled_q[..., fresh_env, :] = initial
+    st.pooled_loss[..., fresh_env, :] = 0.0
+    st.started[:] = True
+    moved = np.linalg.norm(position - st.position, axis=-1)
+    return st.valid & in_range & (moved <= RESPAWN_JUMP)
 
 
 def _track(st: Any, e: np.ndarray, scored: np.ndarray, fresh: np.ndarray, rates: np.ndarray,

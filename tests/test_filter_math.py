@@ -167,7 +167,7 @@ def test_zone_barrier_is_distance_minus_inflation():
     """h^Z = h^D - R^2 Delta with Delta in (0, 1]: ~1 head-on, ln2/kappa sideways, ~0 receding."""
     p_rel = np.array([[2.0, 0.0], [2.0, 0.0], [2.0, 0.0]])
     v_rel = np.array([[-1.0, 0.0], [0.0, 1.0], [1.0, 0.0]])
-    z = barriers.h_zone(p_rel, v_rel, 0.8, kappa=10.0)
+    z = barriers.evaluate("zone", p_rel, v_rel, 0.8, kappa=10.0)
     np.testing.assert_allclose(z.h, z.h_dist - 0.64 * z.delta)
     np.testing.assert_allclose(z.delta, [1.0, np.log(2) / 10, 0.0], atol=1e-4)
     np.testing.assert_allclose(z.h_dist, 4.0 - 0.64)
@@ -195,7 +195,7 @@ def test_cone_barrier_matches_the_paper_formula():
     p, v, R = np.array([3.0, 1.0]), np.array([-1.0, 0.2]), 0.9
     cos_phi = np.sqrt(p @ p - R**2) / np.linalg.norm(p)
     want = p @ v + np.linalg.norm(p) * np.linalg.norm(v) * cos_phi
-    assert barriers.h_cone(p, v, R).h == pytest.approx(want)
+    assert barriers.evaluate("cone", p, v, R).h == pytest.approx(want)
 
 
 @SETTINGS
