@@ -22,7 +22,8 @@ Notation (paper, section "Dynamic Zones for CVaR Barrier Functions"):
 Every function works on arrays of any leading shape ``(...)`` (e.g. ``(N, L)`` for N obstacles
 and L samples) with vectors in a trailing axis of size 2, and returns the value together with its
 partial derivatives with respect to ``p_rel`` and ``v_rel`` (:class:`BarrierEval`). The chain rule to
-the control ``u`` (``p_{k+1} = p0 + Bp u``, ``v_{k+1} = v0 + Bv u``) is :func:`safety_filter.problem.next_barrier`.
+the control ``u`` (``p_{k+1} = p0 + Bp u``, ``v_{k+1} = v0 + Bv u``) is :func:`chain_rule`
+(:func:`safety_filter.problem.next_barrier` at the next state).
 
 Degenerate inputs are guarded so that every result stays finite: when ``||p_rel||`` or
 ``||v_rel||`` is below ``EPS`` the cosine is taken as 0 with zero gradient (as the authors' numeric
@@ -166,6 +167,19 @@ def evaluate_xy(kind, px, py, vx, vy, r_safe, kappa=10.0, scale=1.0):
     inflation = _closing_delta_xy if kind is Barrier.CLOSING_ZONE else _zone_delta_xy
     delta, dpx, dpy, dvx, dvy = inflation(px, py, vx, vy, kappa, scale)
     return hd - r2 * delta, 2.0 * px - r2 * dpx, 2.0 * py - r2 * dpy, -r2 * dvx, -r2 * dvy, hd, delta
+
+
+def chain_rule(hpx, hpy, hvx, hvy, dp_du: np.ndarray, dv_du: np.ndarray) -> np.ndarray:
+    """``dh/du`` (..., 2) from the partials of :func:`evaluate_xy` and the u-Jacobians of ``p_rel`` and ``v_rel``.
+
+    ``dp_du``: (2, 2) or (..., 2, 2); ``dv_du``: (2, 2); ``hvx`` None: ``h`` does not depend on ``v_rel``.
+    """
+    gx = hpx * dp_du[..., 0, 0] + hpy * dp_du[..., 1, 0]
+    gy = hpx * dp_du[..., 0, 1] + hpy * dp_du[..., 1, 1]
+    if hvx is not None:
+        gx = gx + hvx * dv_du[0, 0] + hvy * dv_du[1, 0]
+        gy = gy + hvx * dv_du[0, 1] + hvy * dv_du[1, 1]
+    return np.stack([gx, gy], axis=-1)
 
 
 def _split(p_rel: np.ndarray, v_rel: np.ndarray):

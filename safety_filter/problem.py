@@ -434,11 +434,8 @@ def next_barrier(
     h, hpx, hpy, hvx, hvy, hd, delta = barriers.evaluate_xy(
         model.kind, px, py, vx, vy, model.r_safe[:, None], model.kappa, model.scale[:, None]
     )
-    hpx, hpy, hvx, hvy = hpx[:, :L], hpy[:, :L], hvx[:, :L], hvy[:, :L]
-    # chain rule: dh/du = dh/dp Bp + dh/dv Bv
-    gx = hpx * bp[0, 0] + hpy * bp[1, 0] + hvx * bv[0, 0] + hvy * bv[1, 0]
-    gy = hpx * bp[0, 1] + hpy * bp[1, 1] + hvx * bv[0, 1] + hvy * bv[1, 1]
-    return h, np.stack([gx, gy], axis=-1), hd, delta
+    grad = barriers.chain_rule(hpx[:, :L], hpy[:, :L], hvx[:, :L], hvy[:, :L], bp, bv)  # dh/dp Bp + dh/dv Bv
+    return h, grad, hd, delta
 
 
 def linearize(

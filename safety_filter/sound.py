@@ -143,12 +143,7 @@ def _linear_family(
             spec.kind, px, py, v_rel[..., 0], v_rel[..., 1], model.r_safe[:, None], model.kappa,
             scale[:, None] if scale.ndim else scale,
         )
-    gx = hpx * dpla_du[..., 0, 0] + hpy * dpla_du[..., 1, 0]
-    gy = hpx * dpla_du[..., 0, 1] + hpy * dpla_du[..., 1, 1]
-    if hvx is not None:
-        gx = gx + hvx * bv[0, 0] + hvy * bv[1, 0]
-        gy = gy + hvx * bv[0, 1] + hvy * bv[1, 1]
-    return h, np.stack([gx, gy], axis=-1), hd, delta
+    return h, barriers.chain_rule(hpx, hpy, hvx, hvy, dpla_du, bv), hd, delta
 
 
 def _compose(jac: np.ndarray, mat: np.ndarray) -> np.ndarray:
