@@ -80,15 +80,11 @@ class TrueConstraint:
     def _lattice(self) -> tuple[np.ndarray, np.ndarray]:
         """Barrier samples at every lattice point sorted per obstacle, and their weights: (G, N, L) each."""
         h = family_values(self.model, self.model.kind, 0.0, "closest", self.scene, self.maps, self.points, self.samples)
-        _, h_sorted, w_sorted = risk._sorted(h, np.broadcast_to(self.weights, h.shape))  # noqa: SLF001
-        return h_sorted, w_sorted
+        return risk.sort_samples(h, np.broadcast_to(self.weights, h.shape))
 
     def lattice_margins(self, levels: np.ndarray) -> np.ndarray:
         """``min_i CVaR_{levels_i}(h_i(u)) - c_i`` at every lattice point, shape (G,)."""
-        h_sorted, w_sorted = self._lattice
-        b = np.broadcast_to(np.asarray(levels, dtype=float), h_sorted.shape[:-1])
-        cv = np.sum(risk._tail_mass(w_sorted, b) * h_sorted, axis=-1) / b  # noqa: SLF001
-        return np.min(cv - self.c, axis=-1)
+        return np.min(risk.cvar_sorted(*self._lattice, levels) - self.c, axis=-1)
 
     def margin(self, u: np.ndarray, levels: np.ndarray) -> float:
         """``min_i CVaR_{levels_i}(h_i(u)) - c_i`` of the true barrier at control ``u`` (2,)."""

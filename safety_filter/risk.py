@@ -68,9 +68,19 @@ def cvar(
     """
     if kernels.use_compiled(compiled):
         return _cvar_compiled(values, weights, beta)
+    return cvar_sorted(*sort_samples(values, weights), beta)
+
+
+def sort_samples(values: np.ndarray, weights: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Samples (..., L) sorted along the last axis and their weights (broadcast to them), for :func:`cvar_sorted`."""
     _, v, w = _sorted(values, weights)
-    b = _beta(beta, v.shape[:-1])
-    return np.sum(_tail_mass(w, b) * v, axis=-1) / b
+    return v, w
+
+
+def cvar_sorted(v_sorted: np.ndarray, w_sorted: np.ndarray, beta: np.ndarray | float) -> np.ndarray:
+    """The numpy :func:`cvar` of samples already sorted (:func:`sort_samples`), shape (...): one sort, many levels."""
+    b = _beta(beta, v_sorted.shape[:-1])
+    return np.sum(_tail_mass(w_sorted, b) * v_sorted, axis=-1) / b
 
 
 def _cvar_compiled(values: np.ndarray, weights: np.ndarray, beta: np.ndarray | float) -> np.ndarray:
