@@ -36,11 +36,12 @@ import numpy as np
 
 from . import barriers, kernels
 from .config import FilterConfig
-from .info import STATUS_DTYPE, BatchInfo, FilterInfo, group_record, packed_batch
-from .problem import LinearizedProblem
-from .risk_policy import derives_beta_bar, risk_policy
+from .dynamics import BOX_KEY, DoubleIntegrator, LinearDynamics, SingleIntegrator
+from .info import STATUS_DTYPE, BatchInfo, FilterInfo, group_record, packed_batch, step_record
+from .problem import MAX_MAGNITUDE, LinearizedProblem, single_buffer
+from .risk_policy import RiskPolicy, derives_beta_bar, risk_policy
 from .sound import SoundStep
-from .step_model import Decided, EngineBatch, StepFilter, StepModel, identity_cache, per_env
+from .step_model import NOMINAL_BOUND, Decided, EngineBatch, StepFilter, StepModel, identity_cache, per_env
 
 __all__ = ["PAPER", "SOUND", "Formulation", "Run", "env_problem", "kernel_input", "kernel_record", "not_found",
            "run_kernel", "scale_mode"]
@@ -119,11 +120,15 @@ class Formulation:
         inconclusive = ints[kpaper.I_INCONCLUSIVE]
 
         def finish(i: int, model: StepModel) -> tuple[np.ndarray, FilterInfo]:
-            if inconclusive[i]:
-                return sf.decide_reference(model)
-            return run.finish(i, model, record)
+            return finish_pending(sf, model, bool(inconclusive[i]), lambda: run.finish(i, model, record))
 
         return Decided(record[1][kpaper.B_PENDING], finish, run.problem, build, env)
+
+
+def finish_pending(sf: StepFilter, model: StepModel, inconclusive: bool,
+                   finish: Callable[[], tuple[np.ndarray, FilterInfo]]) -> tuple[np.ndarray, FilterInfo]:
+    """A pending env on the reference engine: its whole step after an inconclusive solve, else ``finish()``."""
+    return sf.decide_reference(model) if inconclusive else finish()
 
 
 def run_kernel(entry: Any, args: tuple[Any, ...]) -> int:
@@ -227,10 +232,16 @@ class PaperRun(Run):
         return super().statuses(record)
 
     def finish(self, i: int, model: StepModel, record: tuple[np.ndarray, ...]) -> tuple[np.ndarray, FilterInfo]:
-        """The reference step without restarts (they failed in the kernel), plus the kernel's restart solves."""
-        u_i, finfo = _without_restarts(self.sf).decide_reference(model)
-        finfo.num_solves += int(record[2][kernels.module("paper").I_RESTART_SOLVES][i])
-        return u_i, finfo
+        """The reference step without restarts (:func:`_paper_finish`)."""
+        return _paper_finish(self.sf, model, int(record[2][kernels.module("paper").I_RESTART_SOLVES][i]))
+
+
+def _paper_finish(sf: StepFilter, model: StepModel, restart_solves: int) -> tuple[np.ndarray, FilterInfo]:
+    """A pending paper step the kernel found nothing for: the reference step without restarts (they failed in the
+    kernel), plus the kernel's ``restart_solves``."""
+    u_i, finfo = _without_restarts(sf).decide_reference(model)
+    finfo.num_solves += restart_solves
+    return u_i, finfo
 
 
 def _paper_accepts(config: FilterConfig) -> bool:
@@ -265,6 +276,77 @@ def _paper_params(cfg: FilterConfig, fixed: bool, dt: float) -> tuple[np.ndarray
 
 PAPER = Formulation(PaperRun, _paper_accepts)
 """The compiled paper engine."""
+
+
+# ------------------------------------------------------------------------------------------ paper, one step
+def single_step(sf: StepFilter, observation: Any, u_nominal: Any) -> FilterInfo | None:
+    """One step of the compiled paper engine in one kernel call (:func:`safety_filter.kernels.single.decide`).
+
+    The same step as the engine's batch of one (:func:`safety_filter.engines.step`): the parse's checks, the box, the
+    next-state maps, the fused step and the record in one compiled call, the record's parts taken as views of its
+    outputs; a pending step finishes on the reference engine as the batch's does.
+
+    Returns:
+        The step's record (``solve_time`` 0: the caller sets it), or None where the entry does not apply (the batch
+        of one then runs): a config or robot model it does not cover (:func:`_single_plan`), a liveness monitor, an
+        observation it cannot cast, of other shapes or with the state's own box (:data:`BOX_KEY`), a nominal that is
+        not a float64 (2,) array, or values the parse's checks do not accept (the batch of one words the error).
+    """
+    plan = _single_plan(sf.config, sf.dynamics)
+    if plan is None or sf.liveness is not None or type(u_nominal) is not np.ndarray or u_nominal.shape != (2,) \
+            or u_nominal.dtype != np.float64:
+        return None
+    cast = single_buffer(observation)
+    if cast is None or BOX_KEY in observation:
+        return None
+    flat, rows, size = cast
+    entry = kernels.module("single")
+    out_f, out_b, out_i, out_o = (np.empty(entry.F_SIZE), np.empty(6 + rows, dtype=bool), np.empty(4, np.intp),
+                                  np.empty((10, rows)))
+    none = entry.decide(flat, rows, size, u_nominal, *plan, out_f, out_b, out_i, out_o)
+    if none == entry.REFUSED:
+        return None
+    if out_b[kernels.module("paper").B_PENDING]:
+        return _single_pending(sf, observation, u_nominal, out_i)
+    return step_record(out_o, out_f[:entry.F_CONTROLS].tolist(), out_b[:4].tolist(), out_i[:2].tolist(),
+                       out_f[entry.F_CONTROLS:].reshape(3, 2),
+                       out_b[entry.B_IN_RANGE:], "no_obstacles" if none else "solved")
+
+
+def _single_pending(sf: StepFilter, observation: Any, u_nominal: np.ndarray, out_i: np.ndarray) -> FilterInfo:
+    """A single step the entry left pending, on the reference engine from its prepared step (as the batch's)."""
+    kpaper = kernels.module("paper")
+    model = sf.prepare(observation, u_nominal)
+    return finish_pending(sf, model, bool(out_i[kpaper.I_INCONCLUSIVE]),
+                          lambda: _paper_finish(sf, model, int(out_i[kpaper.I_RESTART_SOLVES])))[1]
+
+
+@identity_cache
+def _single_plan(cfg: FilterConfig, dynamics: LinearDynamics) -> tuple[np.ndarray, ...] | None:
+    """:func:`safety_filter.kernels.single.decide`'s ``(model, fparams, iparams, pparams, modes)`` for ``cfg`` and
+    ``dynamics``, or None where it does not apply.
+
+    It applies to the configs of the compiled paper engine whose risk policy keeps the parsed samples and searches
+    the levels, whose zone scales are zeros or ones, without ``max_obstacles``, with the robot model's own box, on a
+    double or single integrator. Cached per config object and robot model.
+    """
+    kinds = {DoubleIntegrator: 0, SingleIntegrator: 1}
+    policy = type(risk_policy(cfg))
+    if (type(dynamics) not in kinds or policy.samples is not RiskPolicy.samples
+            or policy.fixed_levels is not RiskPolicy.fixed_levels or cfg.max_obstacles is not None
+            or scale_mode(cfg) == kernels.module("paper").SCALE_GIVEN
+            or (cfg.velocity_bound == "dcbf" and dynamics.control == "acceleration")):
+        return None
+    ksingle = kernels.module("single")
+    maps = dynamics.next_maps(np.zeros(2), np.zeros(2))
+    model = np.zeros(ksingle.MODEL_SIZE)
+    model[[ksingle.M_KIND, ksingle.M_DT, ksingle.M_BOUND, ksingle.M_NOMINAL_BOUND]] = (
+        kinds[type(dynamics)], dynamics.dt, MAX_MAGNITUDE, NOMINAL_BOUND)
+    model[ksingle.M_MAX_ACCEL] = getattr(dynamics, "max_accel", 0.0)
+    model[ksingle.M_MAX_SPEED] = dynamics.max_speed
+    model[ksingle.M_BP:ksingle.M_BP + 4] = maps.Bp.ravel()
+    model[ksingle.M_BV:ksingle.M_BV + 4] = maps.Bv.ravel()
+    return (model, *_paper_params(cfg, False, float(dynamics.dt)))
 
 
 # ------------------------------------------------------------------------------------------ sound

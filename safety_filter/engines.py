@@ -69,6 +69,8 @@ class Engine:
         layers: the ``FilterInfo`` layers it fills (:mod:`safety_filter.info`).
         accepts: value checks beyond the field declarations (None: none).
         decide: the batch decision (None: the reference engine, one env at a time).
+        single: one step's record in one call, equal to the batch of one's (None where the engine has none, or where
+            it returns None: the batch of one decides the step then).
     """
 
     name: str
@@ -76,10 +78,12 @@ class Engine:
     layers: tuple[str, ...]
     accepts: Callable[[FilterConfig], bool] | None = None
     decide: Callable[[StepFilter, EngineBatch], Decided] | None = None
+    single: Callable[[StepFilter, Any, Any], FilterInfo | None] | None = None
 
 
 REFERENCE = Engine("reference", None, (DECISION, CERTIFICATE))
-COMPILED_PAPER = Engine(PAPER_KERNEL, "paper", (DECISION, CERTIFICATE), compiled.PAPER.accepts, compiled.PAPER.decide)
+COMPILED_PAPER = Engine(PAPER_KERNEL, "paper", (DECISION, CERTIFICATE), compiled.PAPER.accepts, compiled.PAPER.decide,
+                        compiled.single_step)
 COMPILED_SOUND = Engine(SOUND_KERNEL, "sound", (DECISION, CERTIFICATE), compiled.SOUND.accepts, compiled.SOUND.decide)
 ENGINES = (COMPILED_PAPER, COMPILED_SOUND)
 """The compiled engines, in the order :func:`select` tries them (the reference engine decides the rest)."""
@@ -300,9 +304,15 @@ def step(sf: StepFilter, engine: Engine, observation: dict[str, Any],
     """One step on a compiled ``engine``, as a batch of one; the liveness monitor is ``sf.liveness`` (not notified).
 
     Equal to env i of :func:`filter_batch` by construction; the info also carries the engine's last linearised
-    problem (``FilterInfo.problem``, where the engine builds one). :func:`single_input`, then :func:`decide_single`.
+    problem (``FilterInfo.problem``, where the engine builds one). The engine's single-step entry where it has one
+    that applies (``Engine.single``), else :func:`single_input`, then :func:`decide_single`.
     """
     started = time.perf_counter()
+    if engine.single is not None:
+        finfo = engine.single(sf, observation, u_nominal)
+        if finfo is not None:
+            finfo.solve_time = time.perf_counter() - started
+            return finfo.u_safe.copy(), finfo
     return decide_single(sf, engine, single_input(sf, observation, u_nominal), started)
 
 

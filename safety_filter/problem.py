@@ -266,6 +266,34 @@ def _cast_buffer(observation: Mapping[str, Any]) -> tuple[np.ndarray, tuple[np.n
     return flat, tuple(arrays)
 
 
+def single_buffer(observation: Any) -> tuple[np.ndarray, int, int] | None:
+    """One observation's :data:`OBS_KEYS` entries cast into one float64 buffer, in order, where their shapes fit.
+
+    Returns:
+        ``(flat, R, L)``: the buffer (robot (7), obstacles (R, 5), mask (R), samples (R, L, 2), weights (R, L)) and
+        the shapes; None where the observation is not a dict of such arrays or a value cannot be cast (as
+        :func:`_cast_buffer`). No value is checked.
+    """
+    if not isinstance(observation, Mapping):
+        return None
+    try:
+        robot, obs, mask, samples, weights = values = [observation[key] for key in OBS_KEYS]
+    except KeyError:
+        return None
+    if any(type(v) is not np.ndarray for v in values):
+        return None
+    rows = obs.shape[0] if obs.ndim == 2 else -1
+    size = samples.shape[1] if samples.ndim == 3 else -1
+    if (robot.shape != (7,) or obs.shape != (rows, 5) or mask.shape != (rows,) or samples.shape != (rows, size, 2)
+            or weights.shape != (rows, size)):
+        return None
+    try:
+        flat = np.concatenate([v.ravel() for v in values], dtype=float, casting="same_kind")
+    except (TypeError, ValueError):
+        return None
+    return flat, rows, size
+
+
 def observation_array(key: str, value: Any, batched: bool = False) -> np.ndarray:
     """Observation entry ``key`` as a float64 array: real, numeric, finite, every ``|entry| <= MAX_MAGNITUDE``.
 

@@ -1,0 +1,117 @@
+"""One filter step of the compiled paper engine in one call: parse, box, next-state maps, fused step and record.
+
+:func:`decide` is the single step's entry (:func:`safety_filter.compiled.single_step`): on the observation's entries
+cast into one float64 buffer it runs the parse's checks (:func:`safety_filter.kernels.parse.check_batch`), the
+robot model's control box and next-state maps (:func:`box`, :func:`next_state`: the numpy
+:meth:`~safety_filter.dynamics.DoubleIntegrator.control_box` and ``next_maps`` are their reference, the tests compare
+both on random states) and the paper engine's batch entry (:func:`safety_filter.kernels.paper.decide`, called
+unchanged on the batch of one), and writes the record into three flat outputs (:data:`F_SCALARS`, ...), whose parts
+the single step's ``FilterInfo`` takes as views. A batch of one through the batch entry gives the same record by
+construction: the same kernels run on the same arrays.
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+
+from . import paper as kpaper
+from . import parse as kparse
+from .cvar import notice_compilation
+
+notice_compilation()
+
+DOUBLE_INTEGRATOR, SINGLE_INTEGRATOR = range(2)
+"""The robot models of ``model[M_KIND]``: :class:`~safety_filter.dynamics.DoubleIntegrator`, ``SingleIntegrator``."""
+M_KIND, M_DT, M_MAX_ACCEL, M_MAX_SPEED, M_BP, M_BV, M_BOUND, M_NOMINAL_BOUND = 0, 1, 2, 3, 4, 8, 12, 13
+"""``model``: the kind, the time step [s], the acceleration and speed bounds, ``Bp`` and ``Bv`` (2, 2) each,
+row-major (the model's own ``next_maps`` matrices), then the parse's bounds: the largest ``|entry|`` of an
+observation and the nominal control's per-axis clip (``problem.MAX_MAGNITUDE``, ``step_model.NOMINAL_BOUND``)."""
+MODEL_SIZE = 14
+F_SCALARS, F_CONTROLS, F_SIZE = 0, 4, 10
+"""Offsets in ``out_f``: the rows ``kernels.paper.SCALAR_ROWS`` (4), then ``CONTROL_ROWS`` (3 x 2); its size."""
+B_IN_RANGE = 6
+"""Offset in ``out_b`` of the in-range rows (R), after the six ``kernels.paper.B_*`` flags."""
+REFUSED = -1
+""":func:`decide`'s answer where the parse's checks did not accept the observation (the numpy code must run)."""
+
+
+@numba.njit(cache=True)
+def box(kind, dt, max_accel, max_speed, v, lower, upper):
+    """The robot model's control box at velocity ``v`` (2,) into ``lower``, ``upper`` (2,) (``control_box``)."""
+    for k in range(2):
+        if kind == SINGLE_INTEGRATOR:
+            lower[k], upper[k] = -max_speed, max_speed
+            continue
+        lo = (-max_speed - v[k]) / dt  # np.maximum(-max_accel, (-max_speed - v) / dt)
+        hi = (max_speed - v[k]) / dt
+        lo = lo if lo > -max_accel else -max_accel
+        hi = hi if hi < max_accel else max_accel
+        if lo > hi:  # beyond max_speed: the point of maximal braking, -max_accel * sign(v)
+            lo = hi = -max_accel * np.sign(v[k])
+        lower[k], upper[k] = lo, hi
+
+
+@numba.njit(cache=True)
+def next_state(kind, dt, p, v, p0, v0):
+    """The next-state maps' offsets at position ``p`` and velocity ``v`` (2,) into ``p0``, ``v0`` (2,) (``next_maps``)."""
+    for k in range(2):
+        if kind == SINGLE_INTEGRATOR:
+            p0[k], v0[k] = p[k], 0.0
+        else:
+            p0[k], v0[k] = p[k] + dt * v[k], v[k]
+
+
+@numba.njit(cache=True)
+def decide(flat, rows, size, u, model, fparams, iparams, pparams, modes, out_f, out_b, out_i, out_o):
+    """The compiled paper engine's step on one observation; returns the number of envs without obstacles or REFUSED.
+
+    Args:
+        flat: the observation's ``OBS_KEYS`` entries, float64, in order: robot (7), obstacles (R, 5), mask (R),
+            samples (R, L, 2), weights (R, L).
+        rows, size: R and L.
+        u: the nominal control (2,), float64 (read only).
+        model: the robot model (``M_*``, :data:`MODEL_SIZE`).
+        fparams, iparams, pparams, modes: :func:`safety_filter.kernels.paper.decide`'s (the risk policy's samples
+            are the parsed ones, its levels searched).
+        out_f: float64 (:data:`F_SIZE`): the scalars and the controls (``F_*``).
+        out_b: bool (6 + R): the flags ``kernels.paper.B_*``, then the in-range rows.
+        out_i: intp (4): ``kernels.paper.I_*``.
+        out_o: float64 (10, R): the per-obstacle rows ``kernels.paper.RECORD_ROWS``.
+    """
+    robot = flat[0:7].reshape(1, 7)
+    start = 7 + 5 * rows
+    obs = flat[7:start].reshape(1, rows, 5)
+    mask = flat[start:start + rows].reshape(1, rows)
+    start += rows
+    samples = flat[start:start + 2 * rows * size].reshape(1, rows, size, 2)
+    start += 2 * rows * size
+    weights = flat[start:start + rows * size].reshape(1, rows, size)
+    u_in = u.reshape(1, 2)
+    u_nom = np.empty((1, 2))
+    in_range = np.empty((1, rows), dtype=np.bool_)
+    w = np.empty((1, rows, size))
+    if kparse.check_batch(flat, robot, obs, mask, weights, u_in, model[M_BOUND], model[M_NOMINAL_BOUND], -1, in_range,
+                          w, u_nom) != kparse.OK:
+        return REFUSED
+    u_target = np.empty((1, 2))
+    for k in range(2):
+        u_target[0, k] = u_nom[0, k] + 0.0  # the nominal plus the zero liveness bias, as the batch path adds it
+    kind, dt = int(model[M_KIND]), model[M_DT]
+    lower, upper = np.empty((1, 2)), np.empty((1, 2))
+    box(kind, dt, model[M_MAX_ACCEL], model[M_MAX_SPEED], robot[0, 2:4], lower[0], upper[0])
+    p0, v0 = np.empty((1, 2)), np.empty((1, 2))
+    next_state(kind, dt, robot[0, 0:2], robot[0, 2:4], p0[0], v0[0])
+    bp, bv = model[M_BP:M_BP + 4].reshape(2, 2).copy(), model[M_BV:M_BV + 4].reshape(2, 2).copy()
+    scal, flags, ints = np.empty((4, 1)), np.empty((6, 1), dtype=np.bool_), np.empty((4, 1), dtype=np.intp)
+    ctl, in_out = np.empty((3, 1, 2)), np.empty((1, rows), dtype=np.bool_)
+    rec = out_o.reshape(10, 1, rows)
+    none = kpaper.decide(robot, obs, in_range, samples, w, np.zeros((1, 1)), p0, v0, bp, bv, lower, upper,
+                         u_target, u_nom, np.zeros((1, 2)), fparams, iparams, pparams, modes, scal, flags, ints, ctl, in_out,
+                         samples, w, np.zeros((1, 1)), False, rec)
+    out_f[F_SCALARS:F_SCALARS + 4] = scal[:, 0]
+    out_f[F_CONTROLS:F_CONTROLS + 6] = ctl.reshape(6)
+    out_b[0:6] = flags[:, 0]
+    out_b[B_IN_RANGE:B_IN_RANGE + rows] = in_out[0]
+    out_i[:] = ints[:, 0]
+    return none
