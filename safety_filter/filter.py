@@ -84,7 +84,7 @@ from .certify import ConstraintFamily, certify
 from .config import FilterConfig, make_config
 from .dynamics import DoubleIntegrator, LinearDynamics, RobotDynamics, Unicycle, dynamics_for_env, step_box
 from .errors import InfeasibleError
-from .info import PER_OBSTACLE_INFO, BatchInfo, FilterInfo, empty_step_info
+from .info import PER_OBSTACLE_INFO, BatchInfo, FilterInfo, add_packed, empty_step_info
 from .liveness import LivenessMonitor
 from .nonlinear import NonlinearSolver, TrueConstraint
 from .problem import BarrierModel, LinearizedProblem, Scene, build_step, control_grid, linearize, nominal_array
@@ -96,6 +96,9 @@ from .step_model import NOMINAL_BOUND, Executed, StepModel, StepOutcome, identit
 
 __all__ = ["FIRST_ORDER_STATUS", "NOMINAL_BOUND", "PER_OBSTACLE_INFO", "Executed", "FilterInfo", "SafetyFilter",
            "StepModel", "StepOutcome"]
+
+CALIBRATION_ROWS = ("calibration_radius", "calibration_miss")
+"""The calibration layer's float per-obstacle fields (NaN where a step is not calibrated)."""
 
 FIRST_ORDER_STATUS = "first_order"
 """``FilterInfo.status`` of an infeasible step whose control the ``fallback="first_order"`` cascade chose."""
@@ -428,7 +431,7 @@ class SafetyFilter:
             info.calibration_radius, info.calibration_miss = step.radius[0], step.miss[0]
             info.calibration_scored = np.isfinite(info.calibration_miss)
         else:  # not calibrated: NaN (the two rows of one block), nothing scored
-            info.calibration_radius, info.calibration_miss = np.full((2, *rows), np.nan)
+            add_packed(info, np.full((2, *rows), np.nan), CALIBRATION_ROWS)
             info.calibration_scored = np.zeros(rows, dtype=bool)
         if self.config.backup:
             u = backup.apply(self, observation, info)

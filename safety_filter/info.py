@@ -31,6 +31,7 @@ from typing import Any
 
 import numpy as np
 
+from . import kernels
 from .problem import LinearizedProblem
 
 SCALAR, OBSTACLE, CONTROL, OBJECT = "scalar", "obstacle", "control", "object"
@@ -217,10 +218,28 @@ class FilterInfo:
     problem: LinearizedProblem | None = info_field(OBJECT, "object", None, DECISION, default=None)
 
     def __getstate__(self) -> dict[str, Any]:
-        """The fields for pickling and copying (a deferred ``problem`` is built first: :func:`defer_problem`)."""
-        if "_build_problem" in self.__dict__:
+        """The fields for pickling and copying (a deferred ``problem`` and the rows not read yet are built first)."""
+        values = self.__dict__
+        if "_build_problem" in values:
             _ = self.problem
-        return dict(self.__dict__)
+        for _, names, _ in values.get("_packed", ()):
+            for name in names:
+                if name not in values:
+                    getattr(self, name)
+        return dict(values)
+
+    def __getattr__(self, name: str) -> Any:
+        """A packed field not read yet (:func:`step_record`, :func:`add_packed`): its row of its block, the same from
+        then on.
+
+        Raises:
+            AttributeError: ``name`` is no such field.
+        """
+        for block, names, rows in self.__dict__.get("_packed", ()):
+            if name in names and name not in rows:
+                row = rows[name] = self.__dict__[name] = block[names.index(name)]
+                return row
+        raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
 
     def as_dict(self, fill_value: float | None = None) -> dict[str, Any]:
         """Flat dict of Python scalars and numpy arrays (fixed shapes), for ``info["safety_filter"]``.
@@ -229,36 +248,44 @@ class FilterInfo:
             fill_value: if given, the entry that replaces NaN in the float per-obstacle arrays (:data:`OBSTACLE`
                 fields but ``in_range``); None keeps them as they are. The arrays are copies either way.
         """
+        values = self.__dict__
+        copies = _packed_copies(self, fill_value)
         out: dict[str, Any] = {}
-        fill: dict[tuple, list[str]] = {}  # (shape, dtype) -> names of the float arrays to fill, copied together
-        packed = _packed_copies(self, fill_value)
+        fill: list[str] = []  # the float arrays to fill, copied by groups
         for name in _STACKED_NAMES:
-            if name in packed:
-                out[name] = packed[name]
+            if name in copies:
+                out[name] = copies[name]
                 continue
-            value = getattr(self, name)
+            value = out[name] = values[name] if name in values else getattr(self, name)
             kind = type(value)
             if kind in _PLAIN_KINDS:  # most fields: reported as they are
-                out[name] = value
-            elif kind is np.ndarray or isinstance(value, np.ndarray):
-                if fill_value is not None and name in _FILLABLE and value.dtype.kind == "f":
-                    if kind is np.ndarray:
-                        fill.setdefault((value.shape, value.dtype), []).append(name)
-                        out[name] = value
-                        continue
-                    value = value.copy()
-                    value[np.isnan(value)] = fill_value
-                    out[name] = value
-                else:
-                    out[name] = value.copy()
-            else:
+                continue
+            if not isinstance(value, np.ndarray):
                 out[name] = _plain(value)
-        for names in fill.values():
-            block = np.array([out[name] for name in names])  # one copy of the group
-            np.copyto(block, fill_value, where=np.isnan(block))
-            for name, row in zip(names, block, strict=True):
-                out[name] = row
+            elif fill_value is not None and name in _FILLABLE and value.dtype.kind == "f":
+                fill.append(name)
+            else:
+                out[name] = value.copy()
+        if fill:
+            _filled_copies(out, fill, fill_value)
         return out
+
+
+def _filled_copies(out: dict[str, Any], names: list[str], fill_value: float) -> None:
+    """Replace the float arrays ``out[name]`` of ``names`` by copies with NaN filled: one copy per shape and dtype."""
+    groups: dict[tuple, list[str]] = {}
+    for name in names:
+        value = out[name]
+        if type(value) is np.ndarray:
+            groups.setdefault((value.shape, value.dtype), []).append(name)
+        else:  # an ndarray subclass: on its own
+            value = value.copy()
+            value[np.isnan(value)] = fill_value
+            out[name] = value
+    for group in groups.values():
+        block = np.array([out[name] for name in group])  # one copy of the group
+        np.copyto(block, fill_value, where=np.isnan(block))
+        out.update(zip(group, block, strict=True))
 
 
 class _DeferredProblem:
@@ -313,25 +340,59 @@ def packed_info(block: np.ndarray, names: tuple[str, ...], **fields: Any) -> Fil
 
 def _packed_record(block: np.ndarray, names: tuple[str, ...], fields: dict[str, Any]) -> FilterInfo:
     """:func:`packed_info` of a block and names already checked (``fields``: the other fields)."""
-    rows = tuple(block)
-    info = FilterInfo(**fields, **dict(zip(names, rows, strict=True)))
-    info.__dict__["_packed"] = (block, names, rows)
+    rows = dict(zip(names, block, strict=True))
+    info = FilterInfo(**fields, **rows)
+    info.__dict__["_packed"] = [(block, names, rows)]
     return info
 
 
+def add_packed(info: FilterInfo, block: np.ndarray, names: tuple[str, ...]) -> None:
+    """Set the float per-obstacle fields ``names`` of ``info`` to the rows of ``block`` (K, R), made when first read.
+
+    As :func:`packed_info`'s block: :meth:`FilterInfo.as_dict` copies (and fills) it at once while its rows are the
+    fields. ``names`` must be fields of no packed block of ``info`` yet (unchecked: the callers' own fields).
+    """
+    values = info.__dict__
+    for name in names:
+        values.pop(name, None)
+    values.setdefault("_packed", []).append((block, names, {}))
+
+
 def _packed_copies(info: FilterInfo, fill_value: float | None) -> dict[str, np.ndarray]:
-    """The fields of :func:`packed_info`'s block, copied (and NaN filled) at once; empty where any field changed."""
-    packed = info.__dict__.get("_packed")
-    if packed is None:
-        return {}
-    block, names, rows = packed
-    for name, row in zip(names, rows, strict=True):
-        if getattr(info, name) is not row or row.base is not block:  # set anew (or unpickled): copied on its own
-            return {}
-    copy = block.copy()
-    if fill_value is not None:
-        np.copyto(copy, fill_value, where=np.isnan(copy))
-    return dict(zip(names, copy, strict=True))
+    """The fields of the packed blocks, each block copied (and NaN filled) at once; none of a block where any of its
+    fields changed.
+
+    ``_packed`` is a list of ``(block, names, rows)``: ``rows`` the rows handed out so far by name (a field not read
+    yet (:meth:`FilterInfo.__getattr__`) is its row).
+    """
+    values = info.__dict__
+    out: dict[str, np.ndarray] = {}
+    for block, names, rows in values.get("_packed", ()):
+        if _changed(values, block, names, rows):
+            continue
+        copy = block.copy() if fill_value is None else nan_filled(block, fill_value)
+        out.update(zip(names, copy, strict=True))
+    return out
+
+
+def nan_filled(block: np.ndarray, fill_value: float) -> np.ndarray:
+    """``np.where(np.isnan(block), fill_value, block)`` of a float64 block (K, R): compiled where the engines are
+    (:func:`safety_filter.kernels.single.nan_filled`; the numpy expression is its reference)."""
+    if block.ndim == 2 and block.flags.c_contiguous and kernels.use_compiled():
+        return kernels.module("single").nan_filled(block, float(fill_value))
+    return np.where(np.isnan(block), fill_value, block)
+
+
+def _changed(values: dict[str, Any], block: np.ndarray, names: tuple[str, ...], rows: dict[str, np.ndarray]) -> bool:
+    """Whether a field of a packed block is no longer its row: set anew, or unpickled (each field on its own then)."""
+    for row in rows.values():
+        if row.base is not block:
+            return True
+        break
+    for name in names:
+        if name in values and values[name] is not rows.get(name):
+            return True
+    return False
 
 
 def _plain(value: Any) -> Any:
@@ -608,16 +669,14 @@ def step_record(block: np.ndarray, scalars: list[float], flags: list[bool], ints
         in_range: (R,) bool.
         status: the status.
     """
-    rows = tuple(block)
     info = object.__new__(FilterInfo)
     values = info.__dict__
     values.update(zip(_STEP_SCALARS, (*scalars, *flags, *ints)))
-    values.update(zip(FLOAT_ROWS, rows))
     values.update(u_safe=controls[0], u_nominal=controls[1], liveness_bias=controls[2], in_range=in_range,
                   status=status, calibration_radius=np.zeros(0), calibration_miss=np.zeros(0),
                   calibration_scored=np.zeros(0, dtype=bool), backup_policy=-1, backup_margin=0.0,
-                  backup_replaced=False, problem=None, _packed=(block, FLOAT_ROWS, rows))
-    return info
+                  backup_replaced=False, problem=None, _packed=[(block, FLOAT_ROWS, {})])
+    return info  # the rows FLOAT_ROWS are views made when first read (FilterInfo.__getattr__)
 
 
 _STEP_SCALARS = ("beta_k", "beta_bar_u", "solve_time", "violation", "feasible", "intervened", "certified", "fallback",

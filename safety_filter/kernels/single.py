@@ -12,6 +12,8 @@ construction: the same kernels run on the same arrays.
 
 from __future__ import annotations
 
+import math
+
 import numba
 import numpy as np
 
@@ -34,6 +36,17 @@ B_IN_RANGE = 6
 """Offset in ``out_b`` of the in-range rows (R), after the six ``kernels.paper.B_*`` flags."""
 REFUSED = -1
 """:func:`decide`'s answer where the parse's checks did not accept the observation (the numpy code must run)."""
+
+
+@numba.njit(cache=True)
+def nan_filled(block, value):
+    """``np.where(np.isnan(block), value, block)`` of a (K, R) float64 block, a new array (a record's report)."""
+    out = np.empty_like(block)
+    for k in range(block.shape[0]):
+        for r in range(block.shape[1]):
+            x = block[k, r]
+            out[k, r] = value if math.isnan(x) else x
+    return out
 
 
 @numba.njit(cache=True)
