@@ -280,7 +280,7 @@ def single_buffer(observation: Any) -> tuple[np.ndarray, int, int] | None:
         robot, obs, mask, samples, weights = values = [observation[key] for key in OBS_KEYS]
     except KeyError:
         return None
-    if any(type(v) is not np.ndarray for v in values):
+    if not type(robot) is type(obs) is type(mask) is type(samples) is type(weights) is np.ndarray:
         return None
     rows = obs.shape[0] if obs.ndim == 2 else -1
     size = samples.shape[1] if samples.ndim == 3 else -1
@@ -288,7 +288,7 @@ def single_buffer(observation: Any) -> tuple[np.ndarray, int, int] | None:
             or weights.shape != (rows, size)):
         return None
     try:
-        flat = np.concatenate([v.ravel() for v in values], dtype=float, casting="same_kind")
+        flat = np.concatenate(values, axis=None, dtype=float, casting="same_kind")
     except (TypeError, ValueError):
         return None
     return flat, rows, size
