@@ -301,24 +301,22 @@ def single_step(sf: StepFilter, observation: Any, u_nominal: Any) -> FilterInfo 
         return None
     flat, rows, size = cast
     entry = kernels.module("single")
-    out_f, out_b, out_i, out_o = (np.empty(entry.F_SIZE), np.empty(6 + rows, dtype=bool), np.empty(4, np.intp),
-                                  np.empty((10, rows)))
-    none = entry.decide(flat, rows, size, u_nominal, *plan, out_f, out_b, out_i, out_o)
+    controls, in_range, block = np.empty((3, 2)), np.empty(rows, dtype=bool), np.empty((10, rows))
+    result = entry.decide(flat, rows, size, u_nominal, *plan, controls, in_range, block)
+    none = result[entry.R_NONE]
     if none == entry.REFUSED:
         return None
-    if out_b[kernels.module("paper").B_PENDING]:
-        return _single_pending(sf, observation, u_nominal, out_i)
-    return step_record(out_o, out_f[:entry.F_CONTROLS].tolist(), out_b[:4].tolist(), out_i[:2].tolist(),
-                       out_f[entry.F_CONTROLS:].reshape(3, 2),
-                       out_b[entry.B_IN_RANGE:], "no_obstacles" if none else "solved")
+    if result[entry.R_PENDING]:
+        return _single_pending(sf, observation, u_nominal, result[entry.R_INCONCLUSIVE],
+                               result[entry.R_RESTART_SOLVES])
+    return step_record(block, controls, in_range, "no_obstacles" if none else "solved", result[entry.R_SCALARS:])
 
 
-def _single_pending(sf: StepFilter, observation: Any, u_nominal: np.ndarray, out_i: np.ndarray) -> FilterInfo:
+def _single_pending(sf: StepFilter, observation: Any, u_nominal: np.ndarray, inconclusive: bool,
+                    restart_solves: int) -> FilterInfo:
     """A single step the entry left pending, on the reference engine from its prepared step (as the batch's)."""
-    kpaper = kernels.module("paper")
     model = sf.prepare(observation, u_nominal)
-    return finish_pending(sf, model, bool(out_i[kpaper.I_INCONCLUSIVE]),
-                          lambda: _paper_finish(sf, model, int(out_i[kpaper.I_RESTART_SOLVES])))[1]
+    return finish_pending(sf, model, inconclusive, lambda: _paper_finish(sf, model, restart_solves))[1]
 
 
 @identity_cache

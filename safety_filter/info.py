@@ -654,35 +654,34 @@ def group_record(groups: tuple[tuple[np.ndarray, tuple[str, ...]], ...], i: int)
     return _packed_record(block, FLOAT_ROWS, fields)
 
 
-def step_record(block: np.ndarray, scalars: list[float], flags: list[bool], ints: list[int], controls: np.ndarray,
-                in_range: np.ndarray, status: str) -> FilterInfo:
+def step_record(block: np.ndarray, controls: np.ndarray, in_range: np.ndarray, status: str,
+                scalars: tuple[Any, ...]) -> FilterInfo:
     """One step's :class:`FilterInfo` from a compiled entry's outputs, its arrays views of them.
 
-    The same record as :func:`group_record` of the groups of those outputs (the fields not given at their defaults),
-    built without the dataclass's ``__init__``.
+    The same record as :func:`group_record` of the groups of those outputs (``solve_time`` 0, the fields not given at
+    their defaults), built without the dataclass's ``__init__``; the rows of ``block`` are made when first read
+    (:meth:`FilterInfo.__getattr__`).
 
     Args:
         block: (10, R) float64, the rows :data:`FLOAT_ROWS` (the record's packed block, :func:`packed_info`).
-        scalars: ``beta_k``, ``beta_bar_u``, ``solve_time``, ``violation``.
-        flags: ``feasible``, ``intervened``, ``certified``, ``fallback``.
-        ints: ``num_solves``, ``num_in_range``.
         controls: (3, 2): ``u_safe``, ``u_nominal``, ``liveness_bias``.
         in_range: (R,) bool.
         status: the status.
+        scalars: the Python scalars of :data:`STEP_SCALARS`, in order.
     """
     info = object.__new__(FilterInfo)
     values = info.__dict__
-    values.update(zip(_STEP_SCALARS, (*scalars, *flags, *ints)))
+    values.update(zip(STEP_SCALARS, scalars))
     values.update(u_safe=controls[0], u_nominal=controls[1], liveness_bias=controls[2], in_range=in_range,
-                  status=status, calibration_radius=np.zeros(0), calibration_miss=np.zeros(0),
+                  status=status, solve_time=0.0, calibration_radius=np.zeros(0), calibration_miss=np.zeros(0),
                   calibration_scored=np.zeros(0, dtype=bool), backup_policy=-1, backup_margin=0.0,
                   backup_replaced=False, problem=None, _packed=[(block, FLOAT_ROWS, {})])
-    return info  # the rows FLOAT_ROWS are views made when first read (FilterInfo.__getattr__)
+    return info
 
 
-_STEP_SCALARS = ("beta_k", "beta_bar_u", "solve_time", "violation", "feasible", "intervened", "certified", "fallback",
-                 "num_solves", "num_in_range")
-""":func:`step_record`'s scalar fields, in the order of its lists."""
+STEP_SCALARS = ("beta_k", "beta_bar_u", "violation", "feasible", "intervened", "certified", "fallback", "num_solves",
+                "num_in_range")
+""":func:`step_record`'s scalar fields, in the order of its ``scalars``."""
 
 
 def write_env(info: BatchInfo, i: int, finfo: FilterInfo, names: tuple[str, ...]) -> None:

@@ -30,10 +30,10 @@ M_KIND, M_DT, M_MAX_ACCEL, M_MAX_SPEED, M_BP, M_BV, M_BOUND, M_NOMINAL_BOUND = 0
 row-major (the model's own ``next_maps`` matrices), then the parse's bounds: the largest ``|entry|`` of an
 observation and the nominal control's per-axis clip (``problem.MAX_MAGNITUDE``, ``step_model.NOMINAL_BOUND``)."""
 MODEL_SIZE = 14
-F_SCALARS, F_CONTROLS, F_SIZE = 0, 4, 10
-"""Offsets in ``out_f``: the rows ``kernels.paper.SCALAR_ROWS`` (4), then ``CONTROL_ROWS`` (3 x 2); its size."""
-B_IN_RANGE = 6
-"""Offset in ``out_b`` of the in-range rows (R), after the six ``kernels.paper.B_*`` flags."""
+RESULT = ("none", "pending", "inconclusive", "restart_solves", "beta_k", "beta_bar_u", "violation", "feasible",
+          "intervened", "certified", "fallback", "num_solves", "num_in_range")
+"""The entries of :func:`decide`'s tuple; from ``beta_k`` on the record's scalars (:data:`R_SCALARS` on)."""
+R_NONE, R_PENDING, R_INCONCLUSIVE, R_RESTART_SOLVES, R_SCALARS = range(5)
 REFUSED = -1
 """:func:`decide`'s answer where the parse's checks did not accept the observation (the numpy code must run)."""
 
@@ -76,8 +76,8 @@ def next_state(kind, dt, p, v, p0, v0):
 
 
 @numba.njit(cache=True)
-def decide(flat, rows, size, u, model, fparams, iparams, pparams, modes, out_f, out_b, out_i, out_o):
-    """The compiled paper engine's step on one observation; returns the number of envs without obstacles or REFUSED.
+def decide(flat, rows, size, u, model, fparams, iparams, pparams, modes, out_c, out_r, out_o):
+    """The compiled paper engine's step on one observation: its record (:data:`RESULT`), or ``REFUSED`` first.
 
     Args:
         flat: the observation's ``OBS_KEYS`` entries, float64, in order: robot (7), obstacles (R, 5), mask (R),
@@ -87,10 +87,14 @@ def decide(flat, rows, size, u, model, fparams, iparams, pparams, modes, out_f, 
         model: the robot model (``M_*``, :data:`MODEL_SIZE`).
         fparams, iparams, pparams, modes: :func:`safety_filter.kernels.paper.decide`'s (the risk policy's samples
             are the parsed ones, its levels searched).
-        out_f: float64 (:data:`F_SIZE`): the scalars and the controls (``F_*``).
-        out_b: bool (6 + R): the flags ``kernels.paper.B_*``, then the in-range rows.
-        out_i: intp (4): ``kernels.paper.I_*``.
+        out_c: float64 (3, 2): the rows ``kernels.paper.CONTROL_ROWS``.
+        out_r: bool (R,): the in-range rows.
         out_o: float64 (10, R): the per-obstacle rows ``kernels.paper.RECORD_ROWS``.
+
+    Returns:
+        The tuple :data:`RESULT`: the number of envs without obstacles (0 or 1; :data:`REFUSED` where the parse's
+        checks did not accept the observation, the rest then unset), the pending flag, the inconclusive flag, the
+        restart solves, then the record's scalars (``info.step_record``'s order).
     """
     robot = flat[0:7].reshape(1, 7)
     start = 7 + 5 * rows
@@ -100,13 +104,12 @@ def decide(flat, rows, size, u, model, fparams, iparams, pparams, modes, out_f, 
     samples = flat[start:start + 2 * rows * size].reshape(1, rows, size, 2)
     start += 2 * rows * size
     weights = flat[start:start + rows * size].reshape(1, rows, size)
-    u_in = u.reshape(1, 2)
     u_nom = np.empty((1, 2))
     in_range = np.empty((1, rows), dtype=np.bool_)
     w = np.empty((1, rows, size))
-    if kparse.check_batch(flat, robot, obs, mask, weights, u_in, model[M_BOUND], model[M_NOMINAL_BOUND], -1, in_range,
-                          w, u_nom) != kparse.OK:
-        return REFUSED
+    if kparse.check_batch(flat, robot, obs, mask, weights, u.reshape(1, 2), model[M_BOUND], model[M_NOMINAL_BOUND], -1,
+                          in_range, w, u_nom) != kparse.OK:
+        return REFUSED, False, False, 0, 0.0, 0.0, 0.0, False, False, False, False, 0, 0
     u_target = np.empty((1, 2))
     for k in range(2):
         u_target[0, k] = u_nom[0, k] + 0.0  # the nominal plus the zero liveness bias, as the batch path adds it
@@ -117,14 +120,11 @@ def decide(flat, rows, size, u, model, fparams, iparams, pparams, modes, out_f, 
     next_state(kind, dt, robot[0, 0:2], robot[0, 2:4], p0[0], v0[0])
     bp, bv = model[M_BP:M_BP + 4].reshape(2, 2).copy(), model[M_BV:M_BV + 4].reshape(2, 2).copy()
     scal, flags, ints = np.empty((4, 1)), np.empty((6, 1), dtype=np.bool_), np.empty((4, 1), dtype=np.intp)
-    ctl, in_out = np.empty((3, 1, 2)), np.empty((1, rows), dtype=np.bool_)
-    rec = out_o.reshape(10, 1, rows)
-    none = kpaper.decide(robot, obs, in_range, samples, w, np.zeros((1, 1)), p0, v0, bp, bv, lower, upper,
-                         u_target, u_nom, np.zeros((1, 2)), fparams, iparams, pparams, modes, scal, flags, ints, ctl, in_out,
-                         samples, w, np.zeros((1, 1)), False, rec)
-    out_f[F_SCALARS:F_SCALARS + 4] = scal[:, 0]
-    out_f[F_CONTROLS:F_CONTROLS + 6] = ctl.reshape(6)
-    out_b[0:6] = flags[:, 0]
-    out_b[B_IN_RANGE:B_IN_RANGE + rows] = in_out[0]
-    out_i[:] = ints[:, 0]
-    return none
+    none = kpaper.decide(robot, obs, in_range, samples, w, np.zeros((1, 1)), p0, v0, bp, bv, lower, upper, u_target,
+                         u_nom, np.zeros((1, 2)), fparams, iparams, pparams, modes, scal, flags, ints,
+                         out_c.reshape(3, 1, 2), out_r.reshape(1, rows), samples, w, np.zeros((1, 1)), False,
+                         out_o.reshape(10, 1, rows))
+    return (none, flags[kpaper.B_PENDING, 0], ints[kpaper.I_INCONCLUSIVE, 0] != 0, ints[kpaper.I_RESTART_SOLVES, 0],
+            scal[kpaper.S_BETA_K, 0], scal[kpaper.S_BETA_BAR_U, 0], scal[kpaper.S_VIOLATION, 0],
+            flags[kpaper.B_FEASIBLE, 0], flags[kpaper.B_INTERVENED, 0], flags[kpaper.B_CERTIFIED, 0],
+            flags[kpaper.B_FALLBACK, 0], ints[kpaper.I_SOLVES, 0], ints[kpaper.I_IN_RANGE, 0])
