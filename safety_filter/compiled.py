@@ -296,11 +296,11 @@ def single_step(sf: StepFilter, observation: Any, u_nominal: Any) -> FilterInfo 
     if plan is None or sf.liveness is not None or type(u_nominal) is not np.ndarray or u_nominal.shape != (2,) \
             or u_nominal.dtype != np.float64:
         return None
-    cast = single_buffer(observation)
+    entry = kernels.module("single")
+    cast = single_buffer(observation, entry.cast, entry.CAST_DTYPES)
     if cast is None or BOX_KEY in observation:
         return None
     flat, rows, size = cast
-    entry = kernels.module("single")
     controls, in_range, block = np.empty((3, 2)), np.empty(rows, dtype=bool), np.empty((10, rows))
     result = entry.decide(flat, rows, size, u_nominal, *plan, controls, in_range, block)
     none = result[entry.R_NONE]

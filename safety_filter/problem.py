@@ -266,8 +266,16 @@ def _cast_buffer(observation: Mapping[str, Any]) -> tuple[np.ndarray, tuple[np.n
     return flat, tuple(arrays)
 
 
-def single_buffer(observation: Any) -> tuple[np.ndarray, int, int] | None:
+def single_buffer(observation: Any, cast: Callable[..., np.ndarray] | None = None,
+                  dtypes: frozenset[tuple[np.dtype, np.dtype]] = frozenset()) -> tuple[np.ndarray, int, int] | None:
     """One observation's :data:`OBS_KEYS` entries cast into one float64 buffer, in order, where their shapes fit.
+
+    Args:
+        observation: the observation.
+        cast: a compiled ``np.concatenate(entries, axis=None, dtype=float)`` (its reference), used where the
+            entries' ``(dtype, mask dtype)`` is one of ``dtypes`` (every entry but the mask of that one dtype); None:
+            numpy's.
+        dtypes: see ``cast``.
 
     Returns:
         ``(flat, R, L)``: the buffer (robot (7), obstacles (R, 5), mask (R), samples (R, L, 2), weights (R, L)) and
@@ -287,6 +295,9 @@ def single_buffer(observation: Any) -> tuple[np.ndarray, int, int] | None:
     if (robot.shape != (7,) or obs.shape != (rows, 5) or mask.shape != (rows,) or samples.shape != (rows, size, 2)
             or weights.shape != (rows, size)):
         return None
+    if (cast is not None and robot.dtype == obs.dtype == samples.dtype == weights.dtype
+            and (robot.dtype, mask.dtype) in dtypes):
+        return cast(robot, obs, mask, samples, weights), rows, size
     try:
         flat = np.concatenate(values, axis=None, dtype=float, casting="same_kind")
     except (TypeError, ValueError):

@@ -38,6 +38,32 @@ REFUSED = -1
 """:func:`decide`'s answer where the parse's checks did not accept the observation (the numpy code must run)."""
 
 
+CAST_DTYPES = frozenset((np.dtype(data), np.dtype(mask)) for data in ("float32", "float64")
+                        for mask in ("int8", "float32", "float64"))
+"""The ``(entry dtype, mask dtype)`` pairs :func:`cast` is called on (the env's observation: float32 and int8)."""
+
+
+@numba.njit(cache=True)
+def _put(out, k, entry):
+    """``entry``'s values, in C order, into ``out`` from index ``k``; returns the index after them."""
+    for x in entry.flat:
+        out[k] = x
+        k += 1
+    return k
+
+
+@numba.njit(cache=True)
+def cast(robot, obs, mask, samples, weights):
+    """The observation's entries in one float64 buffer, in order: ``np.concatenate(entries, axis=None, dtype=float)``."""
+    out = np.empty(robot.size + obs.size + mask.size + samples.size + weights.size)
+    k = _put(out, 0, robot)
+    k = _put(out, k, obs)
+    k = _put(out, k, mask)
+    k = _put(out, k, samples)
+    _put(out, k, weights)
+    return out
+
+
 @numba.njit(cache=True)
 def nan_filled(block, value):
     """``np.where(np.isnan(block), value, block)`` of a (K, R) float64 block, a new array (a record's report)."""
