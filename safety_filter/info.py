@@ -385,6 +385,8 @@ def nan_filled(block: np.ndarray, fill_value: float) -> np.ndarray:
 
 def _changed(values: dict[str, Any], block: np.ndarray, names: tuple[str, ...], rows: dict[str, np.ndarray]) -> bool:
     """Whether a field of a packed block is no longer its row: set anew, or unpickled (each field on its own then)."""
+    if not rows:  # no row handed out: changed where a field was set
+        return not values.keys().isdisjoint(names)
     owner = block if block.base is None else block.base  # (numpy's views name the array that owns the memory)
     for row in rows.values():
         if row.base is not owner:
