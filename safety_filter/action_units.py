@@ -67,6 +67,8 @@ class ActionMap:
         object.__setattr__(self, "dtype", np.dtype(self.dtype))
         # scale 1: the maps skip the multiplication and the division by 1.0 (exact no-ops)
         object.__setattr__(self, "_unit_scale", bool(np.all(self.scale == 1.0)))
+        # offset +0.0: to_agent skips its subtraction (u - 0.0 is u, bit for bit, -0.0 included)
+        object.__setattr__(self, "_zero_offset", bool(np.all((self.offset == 0.0) & ~np.signbit(self.offset))))
 
     @classmethod
     def identity(cls, box: gym.spaces.Box) -> ActionMap:
@@ -114,7 +116,9 @@ class ActionMap:
                 False: the plain inverse ``(u - offset) / scale`` in float64 (a nominal action that
                 the filter or the env will clip, as they would clip the physical one).
         """
-        a = np.asarray(control, dtype=float) - self.offset
+        a = np.asarray(control, dtype=float)
+        if not self._zero_offset:
+            a = a - self.offset
         if not self._unit_scale:
             a = a / self.scale
         if not clip:

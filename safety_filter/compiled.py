@@ -292,7 +292,7 @@ def single_step(sf: StepFilter, observation: Any, u_nominal: Any) -> FilterInfo 
         observation it cannot cast, of other shapes or with the state's own box (:data:`BOX_KEY`), a nominal that is
         not a float64 (2,) array, or values the parse's checks do not accept (the batch of one words the error).
     """
-    plan = _single_plan(sf.config, sf.dynamics)
+    plan = _plan_of(sf)
     if plan is None or sf.liveness is not None or type(u_nominal) is not np.ndarray or u_nominal.shape != (2,) \
             or u_nominal.dtype != np.float64:
         return None
@@ -319,14 +319,30 @@ def _single_pending(sf: StepFilter, observation: Any, u_nominal: np.ndarray, inc
     return finish_pending(sf, model, inconclusive, lambda: _paper_finish(sf, model, restart_solves))[1]
 
 
+def _plan_of(sf: StepFilter) -> tuple[np.ndarray, ...] | None:
+    """:func:`_single_plan` of ``sf``'s config and robot model, cached per config and robot model object."""
+    plans, dynamics = _plans(sf.config), sf.dynamics
+    hit = plans.get(id(dynamics))
+    if hit is None or hit[0] is not dynamics:
+        if len(plans) > 64:
+            plans.clear()
+        hit = plans[id(dynamics)] = (dynamics, _single_plan(sf.config, dynamics))
+    return hit[1]
+
+
 @identity_cache
+def _plans(cfg: FilterConfig) -> dict[int, tuple[LinearDynamics, tuple[np.ndarray, ...] | None]]:
+    """The plans of ``cfg`` by robot model id (:func:`_plan_of`'s cache)."""
+    return {}
+
+
 def _single_plan(cfg: FilterConfig, dynamics: LinearDynamics) -> tuple[np.ndarray, ...] | None:
     """:func:`safety_filter.kernels.single.decide`'s ``(model, fparams, iparams, pparams, modes)`` for ``cfg`` and
     ``dynamics``, or None where it does not apply.
 
     It applies to the configs of the compiled paper engine whose risk policy keeps the parsed samples and searches
     the levels, whose zone scales are zeros or ones, without ``max_obstacles``, with the robot model's own box, on a
-    double or single integrator. Cached per config object and robot model.
+    double or single integrator.
     """
     kinds = {DoubleIntegrator: 0, SingleIntegrator: 1}
     policy = type(risk_policy(cfg))
