@@ -237,8 +237,10 @@ class PaperRun(Run):
 
 
 def _paper_finish(sf: StepFilter, model: StepModel, restart_solves: int) -> tuple[np.ndarray, FilterInfo]:
-    """A pending paper step the kernel found nothing for: the reference step without restarts (they failed in the
-    kernel), plus the kernel's ``restart_solves``."""
+    """A pending paper step the kernel found nothing for: the reference step without restarts, plus their solves.
+
+    The restarts failed in the kernel; ``restart_solves`` is their solve count.
+    """
     u_i, finfo = _without_restarts(sf).decide_reference(model)
     finfo.num_solves += restart_solves
     return u_i, finfo
@@ -337,16 +339,17 @@ def _plans(cfg: FilterConfig) -> dict[int, tuple[LinearDynamics, tuple[np.ndarra
 
 
 def _single_plan(cfg: FilterConfig, dynamics: LinearDynamics) -> tuple[np.ndarray, ...] | None:
-    """:func:`safety_filter.kernels.single.decide`'s ``(model, fparams, iparams, pparams, modes)`` for ``cfg`` and
-    ``dynamics``, or None where it does not apply.
+    """The single-step entry's ``(model, fparams, iparams, pparams, modes)``, or None where it does not apply.
 
-    It applies to the configs of the compiled paper engine whose risk policy keeps the parsed samples and searches
+    The arguments of :func:`safety_filter.kernels.single.decide` for ``cfg`` and ``dynamics``. It applies to the
+    configs of the compiled paper engine (those it decides) whose risk policy keeps the parsed samples and searches
     the levels, whose zone scales are zeros or ones, without ``max_obstacles``, with the robot model's own box, on a
     double or single integrator.
     """
     kinds = {DoubleIntegrator: 0, SingleIntegrator: 1}
     policy = type(risk_policy(cfg))
-    if (type(dynamics) not in kinds or policy.samples is not RiskPolicy.samples
+    if (type(dynamics) not in kinds or cfg.formulation != "paper" or not _paper_accepts(cfg)
+            or policy.samples is not RiskPolicy.samples
             or policy.fixed_levels is not RiskPolicy.fixed_levels or cfg.max_obstacles is not None
             or scale_mode(cfg) == kernels.module("paper").SCALE_GIVEN
             or (cfg.velocity_bound == "dcbf" and dynamics.control == "acceleration")):

@@ -229,8 +229,9 @@ class FilterInfo:
         return dict(values)
 
     def __getattr__(self, name: str) -> Any:
-        """A field not read yet (:func:`step_record`, :func:`add_packed`): a packed field's row of its block, or a
-        field's default (of its ``default_factory``); the same object from then on.
+        """A field not read yet (:func:`step_record`, :func:`add_packed`), the same object from then on.
+
+        A packed field's row of its block, or a field's default (of its ``default_factory``).
 
         Raises:
             AttributeError: ``name`` is no such field.
@@ -364,8 +365,9 @@ def add_packed(info: FilterInfo, block: np.ndarray, names: tuple[str, ...]) -> N
 
 
 def _packed_copies(info: FilterInfo, fill_value: float | None) -> dict[str, np.ndarray]:
-    """The fields of the packed blocks, each block copied (and NaN filled) at once; none of a block where any of its
-    fields changed.
+    """The fields of the packed blocks, each block copied (and NaN filled) at once.
+
+    None of a block where any of its fields changed.
 
     ``_packed`` is a list of ``(block, names, rows)``: ``rows`` the rows handed out so far by name (a field not read
     yet (:meth:`FilterInfo.__getattr__`) is its row).
@@ -381,8 +383,10 @@ def _packed_copies(info: FilterInfo, fill_value: float | None) -> dict[str, np.n
 
 
 def nan_filled(block: np.ndarray, fill_value: float) -> np.ndarray:
-    """``np.where(np.isnan(block), fill_value, block)`` of a float64 block (K, R): compiled where the engines are
-    (:func:`safety_filter.kernels.single.nan_filled`; the numpy expression is its reference)."""
+    """``np.where(np.isnan(block), fill_value, block)`` of a float64 block (K, R), compiled where the engines are.
+
+    The compiled one is :func:`safety_filter.kernels.single.nan_filled`; the numpy expression is its reference.
+    """
     if block.ndim == 2 and block.flags.c_contiguous and kernels.use_compiled():
         return kernels.module("single").nan_filled(block, float(fill_value))
     return np.where(np.isnan(block), fill_value, block)
@@ -423,7 +427,7 @@ _BY_NAME = {spec.name: spec for spec in FIELDS}
 _FIELD_NAMES = tuple(spec.name for spec in FIELDS)
 _FACTORIES = {f.name: f.default_factory for f in dataclasses.fields(FilterInfo)
               if f.default_factory is not dataclasses.MISSING}
-"""The fields with a ``default_factory``: a packed record's :meth:`FilterInfo.__getattr__` builds those it has not set."""
+"""The fields with a ``default_factory``: a packed record's ``__getattr__`` builds those it has not set."""
 _STACKED_NAMES = tuple(spec.name for spec in FIELDS if spec.stacked)
 _PLAIN_KINDS = frozenset((bool, int, float, str))
 """:meth:`FilterInfo.as_dict` reports a value of exactly these types as it is."""
@@ -682,7 +686,7 @@ def step_record(block: np.ndarray, controls: np.ndarray, in_range: np.ndarray, s
     """
     info = object.__new__(FilterInfo)
     values = info.__dict__
-    values.update(zip(STEP_SCALARS, scalars))
+    values.update(zip(STEP_SCALARS, scalars, strict=True))
     values.update(u_safe=controls[0], u_nominal=controls[1], liveness_bias=controls[2], in_range=in_range,
                   status=status, solve_time=0.0, backup_policy=-1, backup_margin=0.0, backup_replaced=False,
                   problem=None, _packed=[(block, FLOAT_ROWS, {})])

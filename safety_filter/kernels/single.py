@@ -54,7 +54,7 @@ def _put(out, k, entry):
 
 @numba.njit(cache=True)
 def cast(robot, obs, mask, samples, weights):
-    """The observation's entries in one float64 buffer, in order: ``np.concatenate(entries, axis=None, dtype=float)``."""
+    """The observation's entries in one float64 buffer, in order as ``np.concatenate(..., axis=None, dtype=float)``."""
     out = np.empty(robot.size + obs.size + mask.size + samples.size + weights.size)
     k = _put(out, 0, robot)
     k = _put(out, k, obs)
@@ -93,7 +93,7 @@ def box(kind, dt, max_accel, max_speed, v, lower, upper):
 
 @numba.njit(cache=True)
 def next_state(kind, dt, p, v, p0, v0):
-    """The next-state maps' offsets at position ``p`` and velocity ``v`` (2,) into ``p0``, ``v0`` (2,) (``next_maps``)."""
+    """The next-state maps' offsets at position ``p``, velocity ``v`` (2,) into ``p0``, ``v0`` (2,) (``next_maps``)."""
     for k in range(2):
         if kind == SINGLE_INTEGRATOR:
             p0[k], v0[k] = p[k], 0.0
@@ -108,11 +108,15 @@ def decide(flat, rows, size, u, model, fparams, iparams, pparams, modes, out_c, 
     Args:
         flat: the observation's ``OBS_KEYS`` entries, float64, in order: robot (7), obstacles (R, 5), mask (R),
             samples (R, L, 2), weights (R, L).
-        rows, size: R and L.
+        rows: R.
+        size: L.
         u: the nominal control (2,), float64 (read only).
         model: the robot model (``M_*``, :data:`MODEL_SIZE`).
-        fparams, iparams, pparams, modes: :func:`safety_filter.kernels.paper.decide`'s (the risk policy's samples
-            are the parsed ones, its levels searched).
+        fparams: :func:`safety_filter.kernels.paper.decide`'s (the risk policy's samples are the parsed ones, its
+            levels searched), as the next three.
+        iparams: see ``fparams``.
+        pparams: see ``fparams``.
+        modes: see ``fparams``.
         out_c: float64 (3, 2): the rows ``kernels.paper.CONTROL_ROWS``.
         out_r: bool (R,): the in-range rows.
         out_o: float64 (10, R): the per-obstacle rows ``kernels.paper.RECORD_ROWS``.
