@@ -16,13 +16,16 @@ also counts the few slow steps a median leaves out (steps the reference engine f
 The breakdown times the parts of the wrapped step on the recorded observations (median per step, best of the
 repeats): "calibration" (:func:`safety_filter.calibration.calibrate_observation`, on a fresh state replayed in
 order), "parse" (the compiled engine's input, :func:`safety_filter.engines.single_input`: parsing, validation,
-the box, the liveness bias; :meth:`SafetyFilter.prepare` on the reference engine), "engine"
-(:func:`safety_filter.engines.decide_single`: the kernel, its glue, the certification and the ``FilterInfo``), "backup"
+the box, the liveness bias; :meth:`SafetyFilter.prepare` on the reference engine; 0 where the engine's single-step
+entry runs, ``Engine.single``, whose parse is part of "engine"), "engine"
+(:func:`safety_filter.engines.decide_single`: the kernel, its glue, the certification and the ``FilterInfo``; or the
+whole :func:`safety_filter.engines.step` of a single-step entry), "backup"
 (:func:`safety_filter.backup.apply`) and "info dict" (``info["safety_filter"]``, the wrapper's report); "other"
 is what the wrapper adds beyond those (unit conversion, checks). "kernels" is the part of calibration, parse and
 engine spent inside the compiled kernels called from Python (the engines' entries ``kernels.paper.decide`` and
 ``kernels.sound_entry.decide``, which run the step kernels ``kernels.step.step`` / ``kernels.sound.step`` and pack the
-record; the parse's checks ``kernels.parse.check_batch``; ``kernels.calibration.update``; timed around each call), so
+record; the single-step entry ``kernels.single.decide`` and its cast ``kernels.single.cast``; the parse's checks
+``kernels.parse.check_batch``; ``kernels.calibration.update``; timed around each call), so
 "added" minus "kernels" minus "backup" is the Python around them. Kernels are compiled and warmed before timing.
 
 A second table shows the tail a median hides: per step the wrapper-added time (wrapped minus bare, the best of the
@@ -52,6 +55,7 @@ from safety_filter.calibration import CalibrationSettings, Calibrator, calibrate
 from safety_filter.kernels import calibration as kcalibration
 from safety_filter.kernels import paper as kpaper
 from safety_filter.kernels import parse as kparse
+from safety_filter.kernels import single as ksingle
 from safety_filter.kernels import sound as ksound
 from safety_filter.kernels import sound_entry as ksound_entry
 from safety_filter.kernels import step as kstep
@@ -116,7 +120,7 @@ def replay(env: gym.Env, episodes: Episodes, seed: int) -> np.ndarray:
 
 
 KERNELS = ((kstep, "step"), (ksound, "step"), (kpaper, "decide"), (ksound_entry, "decide"), (kparse, "check_batch"),
-           (kcalibration, "update"))
+           (kcalibration, "update"), (ksingle, "decide"), (ksingle, "cast"))
 """The compiled kernels of a filter step the breakdown times: (module, function name)."""
 
 
@@ -234,6 +238,9 @@ def _phases(sf: SafetyFilter, wrapper: SafetyFilterWrapper, cal: Calibrator | No
         model = sf.prepare(seen, u)
         t2 = clock()
         _, info = sf.decide_reference(model)
+    elif engine.single is not None:  # its single-step entry (parse and engine in one call), as SafetyFilter.step
+        t2 = t1
+        _, info = engines.step(sf, engine, seen, u)
     else:  # the compiled engine's batch of one, as SafetyFilter.step runs it
         data = engines.single_input(sf, seen, u)
         t2 = clock()
