@@ -292,11 +292,12 @@ def single_step(sf: StepFilter, observation: Any, u_nominal: Any) -> FilterInfo 
         The step's record (``solve_time`` 0: the caller sets it), or None where the entry does not apply (the batch
         of one then runs): a config or robot model it does not cover (:func:`_single_plan`), a liveness monitor, an
         observation it cannot cast, of other shapes or with the state's own box (:data:`BOX_KEY`), a nominal that is
-        not a float64 (2,) array, or values the parse's checks do not accept (the batch of one words the error).
+        not a writable, contiguous float64 (2,) array, or values the parse's checks do not accept (the batch of one
+        words the error).
     """
     plan = _plan_of(sf)
     if plan is None or sf.liveness is not None or type(u_nominal) is not np.ndarray or u_nominal.shape != (2,) \
-            or u_nominal.dtype != np.float64:
+            or u_nominal.dtype != np.float64 or not _writable_c(u_nominal.flags):
         return None
     entry = kernels.module("single")
     cast = single_buffer(observation, entry.cast, entry.CAST_DTYPES)
@@ -312,6 +313,11 @@ def single_step(sf: StepFilter, observation: Any, u_nominal: Any) -> FilterInfo 
         return _single_pending(sf, observation, u_nominal, result[entry.R_INCONCLUSIVE],
                                result[entry.R_RESTART_SOLVES])
     return step_record(block, controls, in_range, "no_obstacles" if none else "solved", result[entry.R_SCALARS:])
+
+
+def _writable_c(flags: Any) -> bool:
+    """Whether an array's ``flags`` say C-contiguous and writable (the entry's one signature)."""
+    return flags.c_contiguous and flags.writeable
 
 
 def _single_pending(sf: StepFilter, observation: Any, u_nominal: np.ndarray, inconclusive: bool,

@@ -222,16 +222,14 @@ class FilterInfo:
         values = self.__dict__
         if "_build_problem" in values:
             _ = self.problem
-        if "_packed" in values:  # the packed rows and defaults not read yet
-            for name in _FIELD_NAMES:
+        for _, names, _ in values.get("_packed", ()):  # the packed rows not read yet
+            for name in names:
                 if name not in values:
                     getattr(self, name)
         return dict(values)
 
     def __getattr__(self, name: str) -> Any:
-        """A field not read yet (:func:`step_record`, :func:`add_packed`), the same object from then on.
-
-        A packed field's row of its block, or a field's default (of its ``default_factory``).
+        """A packed field not read yet (:func:`step_record`, :func:`add_packed`): its row, the same from then on.
 
         Raises:
             AttributeError: ``name`` is no such field.
@@ -241,11 +239,7 @@ class FilterInfo:
             if name in names and name not in rows:
                 row = rows[name] = values[name] = block[names.index(name)]
                 return row
-        factory = _FACTORIES.get(name)
-        if factory is None or "_packed" not in values:
-            raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
-        value = values[name] = factory()
-        return value
+        raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
 
     def as_dict(self, fill_value: float | None = None) -> dict[str, Any]:
         """Flat dict of Python scalars and numpy arrays (fixed shapes), for ``info["safety_filter"]``.
@@ -424,10 +418,6 @@ FIELDS: tuple[InfoField, ...] = tuple(InfoField(f.name, *f.metadata["info"]) for
 """The result table: every :class:`FilterInfo` field, in declaration order."""
 
 _BY_NAME = {spec.name: spec for spec in FIELDS}
-_FIELD_NAMES = tuple(spec.name for spec in FIELDS)
-_FACTORIES = {f.name: f.default_factory for f in dataclasses.fields(FilterInfo)
-              if f.default_factory is not dataclasses.MISSING}
-"""The fields with a ``default_factory``: a packed record's ``__getattr__`` builds those it has not set."""
 _STACKED_NAMES = tuple(spec.name for spec in FIELDS if spec.stacked)
 _PLAIN_KINDS = frozenset((bool, int, float, str))
 """:meth:`FilterInfo.as_dict` reports a value of exactly these types as it is."""
@@ -688,9 +678,10 @@ def step_record(block: np.ndarray, controls: np.ndarray, in_range: np.ndarray, s
     values = info.__dict__
     values.update(zip(STEP_SCALARS, scalars, strict=True))
     values.update(u_safe=controls[0], u_nominal=controls[1], liveness_bias=controls[2], in_range=in_range,
-                  status=status, solve_time=0.0, backup_policy=-1, backup_margin=0.0, backup_replaced=False,
-                  problem=None, _packed=[(block, FLOAT_ROWS, {})])
-    return info  # the calibration's fields: their defaults, made when first read
+                  status=status, solve_time=0.0, calibration_radius=np.zeros(0), calibration_miss=np.zeros(0),
+                  calibration_scored=np.zeros(0, dtype=bool), backup_policy=-1, backup_margin=0.0,
+                  backup_replaced=False, problem=None, _packed=[(block, FLOAT_ROWS, {})])
+    return info
 
 
 STEP_SCALARS = ("beta_k", "beta_bar_u", "violation", "feasible", "intervened", "certified", "fallback", "num_solves",

@@ -86,7 +86,8 @@ def test_the_single_step_entry_declines_what_it_does_not_cover(preset, overrides
     assert np.all(np.isfinite(u)) and info.status
 
 
-@pytest.mark.parametrize("case", ["nan", "large", "mask", "weights", "radius", "shape", "list", "nominal"])
+@pytest.mark.parametrize("case", ["nan", "large", "mask", "weights", "radius", "shape", "list", "nominal", "strided",
+                                  "read-only"])
 def test_a_refused_observation_goes_to_the_batch_of_one(case):
     sf = SafetyFilter("Proposed")
     obs = {k: np.array(v) for k, v in random_observation(np.random.default_rng(5), 6, 3, num_samples=5).items()}
@@ -107,8 +108,15 @@ def test_a_refused_observation_goes_to_the_batch_of_one(case):
         obs["robot"] = obs["robot"].tolist()
     elif case == "nominal":
         u = np.array([np.inf, 0.0])
+    elif case == "strided":  # a nominal of another layout: declined (then the batch of one decides, no error)
+        u = np.repeat(u, 2)[::2]
+    elif case == "read-only":
+        u = u.copy()
+        u.flags.writeable = False
     assert compiled.single_step(sf, obs, u) is None
-    if case != "list":
+    if case in ("strided", "read-only"):
+        assert np.all(np.isfinite(sf.filter(obs, u)[0]))
+    elif case != "list":
         with pytest.raises(ValueError):
             sf.filter(obs, u)
 
@@ -171,8 +179,8 @@ def _single(seed: int = 7) -> tuple[I.FilterInfo, I.FilterInfo]:
 
 def test_a_single_records_rows_are_made_when_read_and_stay_the_same():
     fast, ref = _single()
-    assert "h_k" not in vars(fast) and "calibration_radius" not in vars(fast)
-    assert fast.h_k is fast.h_k and fast.calibration_radius is fast.calibration_radius
+    assert "h_k" not in vars(fast)
+    assert fast.h_k is fast.h_k
     assert _record(fast) == _record(ref)
     with pytest.raises(AttributeError):
         _ = fast.no_such_field
