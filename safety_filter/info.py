@@ -228,19 +228,6 @@ class FilterInfo:
                     getattr(self, name)
         return dict(values)
 
-    def __getattr__(self, name: str) -> Any:
-        """A packed field not read yet (:func:`step_record`, :func:`add_packed`): its row, the same from then on.
-
-        Raises:
-            AttributeError: ``name`` is no such field.
-        """
-        values = self.__dict__
-        for block, names, rows in values.get("_packed", ()):
-            if name in names and name not in rows:
-                row = rows[name] = values[name] = block[names.index(name)]
-                return row
-        raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
-
     def as_dict(self, fill_value: float | None = None) -> dict[str, Any]:
         """Flat dict of Python scalars and numpy arrays (fixed shapes), for ``info["safety_filter"]``.
 
@@ -307,6 +294,28 @@ class _DeferredProblem:
 FilterInfo.problem = _DeferredProblem()  # type: ignore[assignment]
 
 
+class _PackedRow:
+    """A float per-obstacle field of a record whose packed rows are made when first read (:func:`step_record`).
+
+    A non-data descriptor, as :class:`_DeferredProblem`: a record that holds the field reads its own attribute and
+    never reaches it; one that does not gets the field's row of its packed block (:func:`add_packed`), kept as the
+    field from then on.
+    """
+
+    def __init__(self, name: str) -> None:
+        self.name = name
+
+    def __get__(self, info: FilterInfo | None, kind: type | None = None) -> Any:
+        if info is None:
+            return self
+        values, name = info.__dict__, self.name
+        for block, names, rows in values.get("_packed", ()):
+            if name in names and name not in rows:
+                row = rows[name] = values[name] = block[names.index(name)]
+                return row
+        raise AttributeError(f"{type(info).__name__!r} object has no attribute {name!r}")
+
+
 def defer_problem(info: FilterInfo, build: Callable[[], LinearizedProblem | None]) -> None:
     """Build ``info.problem`` with ``build()`` when it is first read (it is the same object from then on).
 
@@ -364,7 +373,7 @@ def _packed_copies(info: FilterInfo, fill_value: float | None) -> dict[str, np.n
     None of a block where any of its fields changed.
 
     ``_packed`` is a list of ``(block, names, rows)``: ``rows`` the rows handed out so far by name (a field not read
-    yet (:meth:`FilterInfo.__getattr__`) is its row).
+    yet, :class:`_PackedRow`, is its row).
     """
     values = info.__dict__
     out: dict[str, np.ndarray] = {}
@@ -422,6 +431,8 @@ _STACKED_NAMES = tuple(spec.name for spec in FIELDS if spec.stacked)
 _PLAIN_KINDS = frozenset((bool, int, float, str))
 """:meth:`FilterInfo.as_dict` reports a value of exactly these types as it is."""
 _FILLABLE = frozenset(spec.name for spec in FIELDS if spec.shape == OBSTACLE and spec.name != "in_range")
+for _name in _FILLABLE:  # the fields a packed block may hold
+    setattr(FilterInfo, _name, _PackedRow(_name))
 _ENGINE_OBSTACLE = tuple(spec for spec in FIELDS if spec.shape == OBSTACLE and spec.layer != ABOVE)
 _FILL_PACKED = tuple(spec.name for spec in _ENGINE_OBSTACLE if spec.name in _FILLABLE and spec.dtype == _F)
 _FILL_VALUES = np.array([[_BY_NAME[name].fill] for name in _FILL_PACKED], dtype=float)
@@ -665,7 +676,7 @@ def step_record(block: np.ndarray, controls: np.ndarray, in_range: np.ndarray, s
 
     The same record as :func:`group_record` of the groups of those outputs (``solve_time`` 0, the fields not given at
     their defaults), built without the dataclass's ``__init__``; the rows of ``block`` are made when first read
-    (:meth:`FilterInfo.__getattr__`).
+    (:class:`_PackedRow`).
 
     Args:
         block: (10, R) float64, the rows :data:`FLOAT_ROWS` (the record's packed block, :func:`packed_info`).
