@@ -1,7 +1,8 @@
 """Compiled (numba) hot path of the filter, and the one switch that decides whether it runs.
 
 The kernels (:mod:`.cvar`, :mod:`.exact`, :mod:`.search`, :mod:`.batch`, :mod:`.step`, :mod:`.sound`; the engines'
-entries :mod:`.paper` and :mod:`.sound_entry`, the parse's checks :mod:`.parse`) are
+entries :mod:`.paper` and :mod:`.sound_entry`, the paper engine's single step :mod:`.single`, the parse's checks
+:mod:`.parse`) are
 ``@numba.njit(cache=True)`` translations of the pure-numpy reference implementations in :mod:`safety_filter.risk`,
 :mod:`safety_filter.solvers.exact` and :mod:`safety_filter.adaptive`; the tests compare both paths
 on random problems (same feasibility decisions, same controls to 1e-9). They work on the data of a
@@ -154,7 +155,7 @@ def warmup() -> None:
     """Compile (or load from the on-disk cache) every kernel by calling it on tiny inputs."""
     if not NUMBA_AVAILABLE:
         return
-    from . import cvar, exact, paper, parse, search, sound, sound_entry, step
+    from . import cvar, exact, paper, parse, search, single, sound, sound_entry, step
 
     cvar.warmup()
     exact.warmup()
@@ -162,6 +163,7 @@ def warmup() -> None:
     search.warmup()
     step.warmup()
     paper.warmup()
+    single.warmup()
     sound.warmup()
     sound_entry.warmup()
 

@@ -158,3 +158,22 @@ def decide(flat, rows, size, u, model, fparams, iparams, pparams, modes, out_c, 
             scal[kpaper.S_BETA_K, 0], scal[kpaper.S_BETA_BAR_U, 0], scal[kpaper.S_VIOLATION, 0],
             flags[kpaper.B_FEASIBLE, 0], flags[kpaper.B_INTERVENED, 0], flags[kpaper.B_CERTIFIED, 0],
             flags[kpaper.B_FALLBACK, 0], ints[kpaper.I_SOLVES, 0], ints[kpaper.I_IN_RANGE, 0])
+
+
+def warmup() -> None:
+    """Compile (or load) the kernels of this module (the env's float32 observation and a float64 one)."""
+    R, L = 1, 2
+    for dtype in (np.float32, np.float64):
+        entries = (np.array([0.0, 0.0, 0.5, 0.0, 5.0, 0.0, 0.3], dtype=dtype), np.array([[1.5, 0.0, 0.0, 0.0, 0.3]],
+                   dtype=dtype), np.ones(R, dtype=np.int8), np.full((R, L, 2), 1.5, dtype=dtype),
+                   np.full((R, L), 0.5, dtype=dtype))
+        flat = cast(*entries)
+    model = np.zeros(MODEL_SIZE)
+    model[[M_DT, M_MAX_ACCEL, M_MAX_SPEED, M_BOUND, M_NOMINAL_BOUND]] = 0.1, 3.0, 2.0, 1e6, 1e4
+    model[M_BP:M_BP + 4] = 0.005 * np.eye(2).ravel()
+    model[M_BV:M_BV + 4] = 0.1 * np.eye(2).ravel()
+    decide(flat, R, L, np.zeros(2), model, np.array([10.0, 0.1, 1e-9, 0.5, 0.99, 1e-3, 1e-6, 0.0]),
+           np.array([2, 1, 1, 0, 0, 10, 2, 3], dtype=np.intp), np.array([0.0, 0.5, 0.1, 1.0]),
+           np.array([kpaper.SCALE_ONE, kpaper.NOW_PREDICTED], dtype=np.intp), np.empty((3, 2)),
+           np.empty(R, dtype=np.bool_), np.empty((10, R)))
+    nan_filled(np.full((2, R), np.nan), 0.0)
