@@ -36,11 +36,12 @@ import numpy as np
 
 from . import barriers, kernels
 from .config import FilterConfig
-from .info import STATUS_DTYPE, BatchInfo, FilterInfo, group_record, packed_batch
-from .problem import LinearizedProblem
-from .risk_policy import derives_beta_bar, risk_policy
+from .dynamics import BOX_KEY, DoubleIntegrator, LinearDynamics, SingleIntegrator
+from .info import STATUS_DTYPE, BatchInfo, FilterInfo, group_record, packed_batch, step_record
+from .problem import MAX_MAGNITUDE, LinearizedProblem, single_buffer
+from .risk_policy import RiskPolicy, derives_beta_bar, risk_policy
 from .sound import SoundStep
-from .step_model import Decided, EngineBatch, StepFilter, StepModel, identity_cache, per_env
+from .step_model import NOMINAL_BOUND, Decided, EngineBatch, StepFilter, StepModel, identity_cache, per_env
 
 __all__ = ["PAPER", "SOUND", "Formulation", "Run", "env_problem", "kernel_input", "kernel_record", "not_found",
            "run_kernel", "scale_mode"]
@@ -119,11 +120,15 @@ class Formulation:
         inconclusive = ints[kpaper.I_INCONCLUSIVE]
 
         def finish(i: int, model: StepModel) -> tuple[np.ndarray, FilterInfo]:
-            if inconclusive[i]:
-                return sf.decide_reference(model)
-            return run.finish(i, model, record)
+            return finish_pending(sf, model, bool(inconclusive[i]), lambda: run.finish(i, model, record))
 
         return Decided(record[1][kpaper.B_PENDING], finish, run.problem, build, env)
+
+
+def finish_pending(sf: StepFilter, model: StepModel, inconclusive: bool,
+                   finish: Callable[[], tuple[np.ndarray, FilterInfo]]) -> tuple[np.ndarray, FilterInfo]:
+    """A pending env on the reference engine: its whole step after an inconclusive solve, else ``finish()``."""
+    return sf.decide_reference(model) if inconclusive else finish()
 
 
 def run_kernel(entry: Any, args: tuple[Any, ...]) -> int:
@@ -227,10 +232,18 @@ class PaperRun(Run):
         return super().statuses(record)
 
     def finish(self, i: int, model: StepModel, record: tuple[np.ndarray, ...]) -> tuple[np.ndarray, FilterInfo]:
-        """The reference step without restarts (they failed in the kernel), plus the kernel's restart solves."""
-        u_i, finfo = _without_restarts(self.sf).decide_reference(model)
-        finfo.num_solves += int(record[2][kernels.module("paper").I_RESTART_SOLVES][i])
-        return u_i, finfo
+        """The reference step without restarts (:func:`_paper_finish`)."""
+        return _paper_finish(self.sf, model, int(record[2][kernels.module("paper").I_RESTART_SOLVES][i]))
+
+
+def _paper_finish(sf: StepFilter, model: StepModel, restart_solves: int) -> tuple[np.ndarray, FilterInfo]:
+    """A pending paper step the kernel found nothing for: the reference step without restarts, plus their solves.
+
+    The restarts failed in the kernel; ``restart_solves`` is their solve count.
+    """
+    u_i, finfo = _without_restarts(sf).decide_reference(model)
+    finfo.num_solves += restart_solves
+    return u_i, finfo
 
 
 def _paper_accepts(config: FilterConfig) -> bool:
@@ -265,6 +278,98 @@ def _paper_params(cfg: FilterConfig, fixed: bool, dt: float) -> tuple[np.ndarray
 
 PAPER = Formulation(PaperRun, _paper_accepts)
 """The compiled paper engine."""
+
+
+# ------------------------------------------------------------------------------------------ paper, one step
+def single_step(sf: StepFilter, observation: Any, u_nominal: Any) -> FilterInfo | None:
+    """One step of the compiled paper engine in one kernel call (:func:`safety_filter.kernels.single.decide`).
+
+    The same step as the engine's batch of one (:func:`safety_filter.engines.step`): the parse's checks, the box, the
+    next-state maps, the fused step and the record in one compiled call, the record's parts taken as views of its
+    outputs; a pending step finishes on the reference engine as the batch's does.
+
+    Returns:
+        The step's record (``solve_time`` 0: the caller sets it), or None where the entry does not apply (the batch
+        of one then runs): a config or robot model it does not cover (:func:`_single_plan`), a liveness monitor, an
+        observation it cannot cast, of other shapes or with the state's own box (:data:`BOX_KEY`), a nominal that is
+        not a writable, contiguous float64 (2,) array, or values the parse's checks do not accept (the batch of one
+        words the error).
+    """
+    plan = _plan_of(sf)
+    if plan is None or sf.liveness is not None or type(u_nominal) is not np.ndarray or u_nominal.shape != (2,) \
+            or u_nominal.dtype != np.float64 or not _writable_c(u_nominal.flags):
+        return None
+    entry = kernels.module("single")
+    cast = single_buffer(observation, entry.cast, entry.CAST_DTYPES)
+    if cast is None or BOX_KEY in observation:
+        return None
+    flat, rows, size = cast
+    controls, in_range, block = np.empty((3, 2)), np.empty(rows, dtype=bool), np.empty((10, rows))
+    result = entry.decide(flat, rows, size, u_nominal, *plan, controls, in_range, block)
+    none = result[entry.R_NONE]
+    if none == entry.REFUSED:
+        return None
+    if result[entry.R_PENDING]:
+        return _single_pending(sf, observation, u_nominal, result[entry.R_INCONCLUSIVE],
+                               result[entry.R_RESTART_SOLVES])
+    return step_record(block, controls, in_range, "no_obstacles" if none else "solved", result[entry.R_SCALARS:])
+
+
+def _writable_c(flags: Any) -> bool:
+    """Whether an array's ``flags`` say C-contiguous and writable (the entry's one signature)."""
+    return flags.c_contiguous and flags.writeable
+
+
+def _single_pending(sf: StepFilter, observation: Any, u_nominal: np.ndarray, inconclusive: bool,
+                    restart_solves: int) -> FilterInfo:
+    """A single step the entry left pending, on the reference engine from its prepared step (as the batch's)."""
+    model = sf.prepare(observation, u_nominal)
+    return finish_pending(sf, model, inconclusive, lambda: _paper_finish(sf, model, restart_solves))[1]
+
+
+def _plan_of(sf: StepFilter) -> tuple[np.ndarray, ...] | None:
+    """:func:`_single_plan` of ``sf``'s config and robot model, cached per config and robot model object."""
+    plans, dynamics = _plans(sf.config), sf.dynamics
+    hit = plans.get(id(dynamics))
+    if hit is None or hit[0] is not dynamics:
+        if len(plans) > 64:
+            plans.clear()
+        hit = plans[id(dynamics)] = (dynamics, _single_plan(sf.config, dynamics))
+    return hit[1]
+
+
+@identity_cache
+def _plans(cfg: FilterConfig) -> dict[int, tuple[LinearDynamics, tuple[np.ndarray, ...] | None]]:
+    """The plans of ``cfg`` by robot model id (:func:`_plan_of`'s cache)."""
+    return {}
+
+
+def _single_plan(cfg: FilterConfig, dynamics: LinearDynamics) -> tuple[np.ndarray, ...] | None:
+    """The single-step entry's ``(model, fparams, iparams, pparams, modes)``, or None where it does not apply.
+
+    The arguments of :func:`safety_filter.kernels.single.decide` for ``cfg`` and ``dynamics``. It applies to the
+    configs of the compiled paper engine (those it decides) whose risk policy keeps the parsed samples and searches
+    the levels, whose zone scales are zeros or ones, without ``max_obstacles``, with the robot model's own box, on a
+    double or single integrator.
+    """
+    kinds = {DoubleIntegrator: 0, SingleIntegrator: 1}
+    policy = type(risk_policy(cfg))
+    if (type(dynamics) not in kinds or cfg.formulation != "paper" or not _paper_accepts(cfg)
+            or policy.samples is not RiskPolicy.samples
+            or policy.fixed_levels is not RiskPolicy.fixed_levels or cfg.max_obstacles is not None
+            or scale_mode(cfg) == kernels.module("paper").SCALE_GIVEN
+            or (cfg.velocity_bound == "dcbf" and dynamics.control == "acceleration")):
+        return None
+    ksingle = kernels.module("single")
+    maps = dynamics.next_maps(np.zeros(2), np.zeros(2))
+    model = np.zeros(ksingle.MODEL_SIZE)
+    model[[ksingle.M_KIND, ksingle.M_DT, ksingle.M_BOUND, ksingle.M_NOMINAL_BOUND]] = (
+        kinds[type(dynamics)], dynamics.dt, MAX_MAGNITUDE, NOMINAL_BOUND)
+    model[ksingle.M_MAX_ACCEL] = getattr(dynamics, "max_accel", 0.0)
+    model[ksingle.M_MAX_SPEED] = dynamics.max_speed
+    model[ksingle.M_BP:ksingle.M_BP + 4] = maps.Bp.ravel()
+    model[ksingle.M_BV:ksingle.M_BV + 4] = maps.Bv.ravel()
+    return (model, *_paper_params(cfg, False, float(dynamics.dt)))
 
 
 # ------------------------------------------------------------------------------------------ sound
