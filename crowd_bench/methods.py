@@ -237,6 +237,7 @@ METHODS: dict[str, Method] = {
                env_options=HOLONOMIC_RL_ENV, filter_options=EARLIER_NOMINAL_RULES),
         *_holonomic_rl_rows("calibrated filter", "Proposed (calibrated)"),
         *_holonomic_rl_rows("backup filter", "Proposed (backup)"),
+        *_holonomic_rl_rows("near-clear escape filter", "Proposed (backup, near-clear escape)"),
         Method("ORCA + backup filter", "orca", "Proposed (backup)", robot="holonomic"),
         Method("ORCA + backup filter (escape)", "orca", "Proposed (backup, escape)", robot="holonomic"),
         Method("CrowdNav (trained on diffcvar)", "crowdnav-diffcvar", robot="holonomic"),
