@@ -143,12 +143,7 @@ def _linear_family(
             spec.kind, px, py, v_rel[..., 0], v_rel[..., 1], model.r_safe[:, None], model.kappa,
             scale[:, None] if scale.ndim else scale,
         )
-    gx = hpx * dpla_du[..., 0, 0] + hpy * dpla_du[..., 1, 0]
-    gy = hpx * dpla_du[..., 0, 1] + hpy * dpla_du[..., 1, 1]
-    if hvx is not None:
-        gx = gx + hvx * bv[0, 0] + hvy * bv[1, 0]
-        gy = gy + hvx * bv[0, 1] + hvy * bv[1, 1]
-    return h, np.stack([gx, gy], axis=-1), hd, delta
+    return h, barriers.chain_rule(hpx, hpy, hvx, hvy, dpla_du, bv), hd, delta
 
 
 def _compose(jac: np.ndarray, mat: np.ndarray) -> np.ndarray:
@@ -249,8 +244,9 @@ class SoundStep:
         """
         a_rows, g_rows = [], []
         bb = np.full(self.scene.num_obstacles, self.cfg.beta_u)
-        _, bp, _, bv = self.dyn.next_maps(self.scene.position, self.scene.velocity)
-        p_rel, v_rel = relative_next(self.scene, self.dyn, u_lin[None, :], self.samples)
+        maps = self.dyn.next_maps(self.scene.position, self.scene.velocity)
+        _, bp, _, bv = maps
+        p_rel, v_rel = relative_next(self.scene, maps, u_lin[None, :], self.samples)
         p_rel, v_rel = p_rel[0], np.broadcast_to(v_rel[0], p_rel[0].shape)
         cache: dict[tuple[float, str, float], tuple[np.ndarray, np.ndarray]] = {}
 
