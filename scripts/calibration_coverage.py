@@ -92,8 +92,9 @@ def run_episode(setting: Setting, seed: int) -> Tally:
 
     import crowd_gym  # noqa: F401  (registers the env)
     from agents import GoToGoal
-    from safety_filter import SafetyFilterWrapper
+    from safety_filter import SafetyFilterWrapper, kernels
 
+    kernels.set_compile_mode("block")  # every step on the compiled engine, whatever the cache holds: reproducible
     env = SafetyFilterWrapper(
         gym.make("CrowdNav-CVaR-v0", num_obstacles=setting.num_obstacles, noise_std=setting.noise_std,
                  obstacle_policy=setting.obstacle_policy),
