@@ -11,8 +11,7 @@ import numpy as np
 
 import crowd_gym  # noqa: F401  (registers the env)
 from agents import GoToGoal
-from safety_filter import SafetyFilter, SafetyFilterWrapper, kernels
-from safety_filter.synthetic import go_to_goal
+from safety_filter import SafetyFilter, kernels
 
 CLOCKS = {"wall": time.perf_counter, "cpu": time.process_time}
 """The clocks of ``--clock``: wall time, or the CPU time of the process (what other processes take is left out)."""
@@ -46,34 +45,6 @@ def rollout(num_obstacles: int, steps: int, seed: int, preset: str) -> tuple[lis
             sf.reset()
             obs, _ = env.reset(seed=seed + len(observations))
     return observations, controls
-
-
-def env_observations(num_obstacles: int, steps: int, seed: int) -> tuple[list[dict], object]:
-    """Observations of a go-to-goal robot behind ``"Proposed"`` with all obstacles in range, and the env's config.
-
-    The env: ``CrowdNav-CVaR-v0`` in ``SafetyFilterWrapper``, sensor range 50 m, noise 0.05.
-
-    Args:
-        num_obstacles: N of the env (an observation is kept when all N are in range).
-        steps: observations to collect.
-        seed: first reset seed (then ``seed + 1``, ... after a termination, truncation or an infeasible step).
-    """
-    env = SafetyFilterWrapper(
-        gym.make("CrowdNav-CVaR-v0", num_obstacles=num_obstacles, sensor_range=50.0, noise_std=0.05), "Proposed"
-    )
-    out: list[dict] = []
-    episode = 0
-    obs, _ = env.reset(seed=seed)
-    while len(out) < steps:
-        if int(np.sum(obs["obstacle_mask"])) == num_obstacles:
-            out.append({k: np.array(v) for k, v in obs.items()})
-        obs, _, terminated, truncated, info = env.step(go_to_goal(obs))
-        if terminated or truncated or not info["safety_filter"]["feasible"]:
-            episode += 1
-            obs, _ = env.reset(seed=seed + episode)
-    config = env.unwrapped.config
-    env.close()
-    return out, config
 
 
 def best_of(repeats: int, fn: Callable[[], object]) -> float:

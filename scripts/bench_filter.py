@@ -36,11 +36,9 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import sys
 import time
 import warnings
 from collections.abc import Callable, Iterator
-from pathlib import Path
 
 import numpy as np
 
@@ -55,35 +53,42 @@ from safety_filter import (
 from safety_filter.kernels.__main__ import warm_preset
 from safety_filter.synthetic import go_to_goal, go_to_goal_batch, random_observation
 
+BATCH_SIZES = (1, 16, 64)
 CLOCKS = {"wall": time.perf_counter, "cpu": time.process_time}
 """The clocks of ``--clock``: wall time, or the CPU time of the process (what other processes take is left out)."""
-
-BATCH_SIZES = (1, 16, 64)
 clock = time.perf_counter
 """The clock the step, batch and vector env timings read (set by :func:`main`)."""
+
+
+def env_observations(num_obstacles: int, steps: int, seed: int) -> tuple[list[dict], object]:
+    """Observations visited by a filtered go-to-goal robot with ``num_obstacles`` all in range."""
+    import gymnasium as gym
+
+    import crowd_gym  # noqa: F401  (registers the env)
+    from safety_filter import SafetyFilterWrapper
+
+    env = SafetyFilterWrapper(
+        gym.make("CrowdNav-CVaR-v0", num_obstacles=num_obstacles, sensor_range=50.0, noise_std=0.05), "Proposed"
+    )
+    out: list[dict] = []
+    episode = 0
+    obs, _ = env.reset(seed=seed)
+    while len(out) < steps:
+        if int(np.sum(obs["obstacle_mask"])) == num_obstacles:
+            out.append({k: np.array(v) for k, v in obs.items()})
+        obs, _, terminated, truncated, info = env.step(go_to_goal(obs))
+        if terminated or truncated or not info["safety_filter"]["feasible"]:
+            episode += 1
+            obs, _ = env.reset(seed=seed + episode)
+    config = env.unwrapped.config
+    env.close()
+    return out, config
 
 
 def synthetic_observations(num_obstacles: int, steps: int, seed: int) -> list[dict]:
     """Seeded synthetic crowds with every obstacle in range."""
     rng = np.random.default_rng(seed)
     return [random_observation(rng, num_obstacles, num_obstacles) for _ in range(steps)]
-
-
-def observations(num_obstacles: int, steps: int, seed: int, synthetic: bool) -> tuple[list[dict], object, str]:
-    """The observations to time, the env's config (None: synthetic) and their source's name.
-
-    Env rollouts (:func:`scripts.bench_common.env_observations`) unless ``synthetic`` or without ``crowd_gym``.
-    """
-    if not synthetic:
-        try:  # the rollouts need crowd_gym (scripts/bench_common.py imports it)
-            if not __package__:  # run as a file (python scripts/bench_filter.py): the repository root on the path
-                sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-            from scripts.bench_common import env_observations
-
-            return (*env_observations(num_obstacles, steps, seed), "CrowdNav-CVaR-v0 rollouts")
-        except ImportError:
-            pass
-    return synthetic_observations(num_obstacles, steps, seed), None, "synthetic"
 
 
 def time_single(sf: SafetyFilter, observations: list[dict], nominal: list[np.ndarray], repeats: int) -> np.ndarray:
@@ -256,7 +261,15 @@ def main() -> None:
     print(f"kernel warm-up (compile or load from cache): {time.perf_counter() - t0:.2f} s")
     print("time per filter step [ms], median (p95); batches: per env; L = 20 samples")
     for n in args.obstacles:
-        obs, config, source = observations(n, args.steps, args.seed, args.synthetic)
+        config, source = None, "synthetic"
+        if not args.synthetic:
+            try:
+                obs, config = env_observations(n, args.steps, args.seed)
+                source = "CrowdNav-CVaR-v0 rollouts"
+            except ImportError:
+                obs = synthetic_observations(n, args.steps, args.seed)
+        else:
+            obs = synthetic_observations(n, args.steps, args.seed)
         dynamics = make_dynamics(config if config is not None else {})
         nominal = [go_to_goal(o) for o in obs]
         batches = {size: stack(obs, nominal, size) for size in BATCH_SIZES}

@@ -4,7 +4,7 @@
     python -m scripts.bench_kernels --presets Proposed --obstacles 20 --steps 128
     python -m scripts.bench_kernels --digest               # also one digest of every kernel output (two trees)
 
-The observations are those of ``scripts/bench_filter.py`` (:func:`scripts.bench_common.env_observations`: a
+The observations are those of ``scripts/bench_filter.py`` (:func:`scripts.bench_filter.env_observations`: a
 filtered go-to-goal robot in ``CrowdNav-CVaR-v0``, every obstacle in range, L = 20, sigma 0.05). Each preset
 filters them once in batches of ``--batch`` and once step by step; every call of a compiled engine entry
 (:func:`safety_filter.kernels.paper.decide`, :func:`safety_filter.kernels.sound_entry.decide`: the functions the
@@ -49,7 +49,8 @@ import numpy as np
 
 from safety_filter import DEFAULT_PRESET, SafetyFilter, kernels, make_dynamics
 from safety_filter.synthetic import go_to_goal
-from scripts.bench_common import CLOCKS, env_observations
+from scripts.bench_common import CLOCKS
+from scripts.bench_filter import env_observations
 
 ENTRIES = (("paper", "decide", "step", "step", 19), ("sound_entry", "decide", "sound", "step", 18),
            ("calibration", "update", "calibration", "update", None))
@@ -142,9 +143,9 @@ def record(preset: str, observations: list[dict], nominal: list[np.ndarray], dyn
                             np.array(nominal[start:start + batch]))
     batched = rec.calls
     sf = SafetyFilter(preset, dynamics)
-    with Recorder() as rec:
-        for o, u in zip(observations, nominal, strict=True):
-            sf.filter(o, u)
+    with Recorder() as rec:  # each step as the batch of one it is: the single-step entry of the paper engine
+        for o, u in zip(observations, nominal, strict=True):  # (kernels.single) calls the same kernel unseen
+            sf.filter_batch({k: np.asarray(v)[None] for k, v in o.items()}, np.asarray(u)[None])
     single = rec.calls
     if not single or (len(observations) >= batch and set(batched) != set(single)):
         names = ", ".join(f"kernels.{m}.{f}" for m, f, *_ in ENTRIES)

@@ -12,7 +12,7 @@ from safety_filter.synthetic import go_to_goal
 pytest.importorskip("numba")
 
 from scripts import bench_kernels  # noqa: E402  (after the skip: the script needs the compiled kernels)
-from scripts.bench_common import env_observations  # noqa: E402
+from scripts.bench_filter import env_observations  # noqa: E402
 
 TINY = ["--obstacles", "3", "--steps", "4", "--batch", "2", "--repeats", "1"]
 
