@@ -297,11 +297,11 @@ def single_step(sf: StepFilter, observation: Any, u_nominal: Any) -> FilterInfo 
     """
     plan = _plan_of(sf)
     if plan is None or sf.liveness is not None or type(u_nominal) is not np.ndarray or u_nominal.shape != (2,) \
-            or u_nominal.dtype != np.float64 or not _writable_c(u_nominal.flags) or BOX_KEY in observation:
+            or u_nominal.dtype != np.float64 or not _writable_c(u_nominal.flags):
         return None
     entry = kernels.module("single")
     cast = single_buffer(observation, entry.cast, entry.CAST_DTYPES)
-    if cast is None:
+    if cast is None or BOX_KEY in observation:
         return None
     flat, rows, size = cast
     controls, in_range, block = np.empty((3, 2)), np.empty(rows, dtype=bool), np.empty((10, rows))

@@ -55,7 +55,7 @@ undecided (-1: none), the chosen control's backup (-1: none passes its horizon),
 
 
 @numba.njit(cache=True)
-def axis_box(v: float, accel: bool, max_accel: float, max_speed: float, dt: float) -> tuple[float, float]:
+def _box(v: float, accel: bool, max_accel: float, max_speed: float, dt: float) -> tuple[float, float]:
     """Per-axis control bounds of :meth:`DoubleIntegrator.control_box` / :meth:`SingleIntegrator.control_box`."""
     if not accel:
         return -max_speed, max_speed
@@ -69,7 +69,7 @@ def axis_box(v: float, accel: bool, max_accel: float, max_speed: float, dt: floa
 
 @numba.njit(cache=True)
 def _track(v: float, target: float, accel: bool, max_accel: float, max_speed: float, dt: float) -> float:
-    lo, hi = axis_box(v, accel, max_accel, max_speed, dt)
+    lo, hi = _box(v, accel, max_accel, max_speed, dt)
     want = (target - v) / dt if accel else target
     return min(max(want, lo), hi)
 
@@ -370,7 +370,7 @@ def candidates(velocity, lo, hi, u_engine, first, grid, hz_i, hz_f, out):
     for a in range(2):
         brake = 0.0
         if accel:  # DoubleIntegrator.brake: -v / dt within the model's box
-            box_lo, box_hi = axis_box(velocity[a], accel, max_accel, max_speed, dt)
+            box_lo, box_hi = _box(velocity[a], accel, max_accel, max_speed, dt)
             brake = min(max(-velocity[a] / dt, box_lo), box_hi)
         raw[q, a] = min(max(brake, lo[a]), hi[a])
         raw[q + 1, a] = min(max(u_engine[a], lo[a]), hi[a])

@@ -17,7 +17,6 @@ import math
 import numba
 import numpy as np
 
-from . import backup as kbackup
 from . import paper as kpaper
 from . import parse as kparse
 from .cvar import notice_compilation
@@ -78,12 +77,18 @@ def nan_filled(block, value):
 
 @numba.njit(cache=True)
 def box(kind, dt, max_accel, max_speed, v, lower, upper):
-    """The robot model's control box at velocity ``v`` (2,) into ``lower``, ``upper`` (2,) (``control_box``).
-
-    Per axis :func:`safety_filter.kernels.backup.axis_box`, the backup rollouts' box.
-    """
+    """The robot model's control box at velocity ``v`` (2,) into ``lower``, ``upper`` (2,) (``control_box``)."""
     for k in range(2):
-        lower[k], upper[k] = kbackup.axis_box(v[k], kind != SINGLE_INTEGRATOR, max_accel, max_speed, dt)
+        if kind == SINGLE_INTEGRATOR:
+            lower[k], upper[k] = -max_speed, max_speed
+            continue
+        lo = (-max_speed - v[k]) / dt  # np.maximum(-max_accel, (-max_speed - v) / dt)
+        hi = (max_speed - v[k]) / dt
+        lo = lo if lo > -max_accel else -max_accel
+        hi = hi if hi < max_accel else max_accel
+        if lo > hi:  # beyond max_speed: the point of maximal braking, -max_accel * sign(v)
+            lo = hi = -max_accel * np.sign(v[k])
+        lower[k], upper[k] = lo, hi
 
 
 @numba.njit(cache=True)
